@@ -1,0 +1,431 @@
+"""Encoding and validation of every bus payload.
+
+``decode`` is the only way an incoming payload should become a message: for
+any bytes it either returns a validated protobuf message or raises
+:class:`BadMessage` (never anything else).  Encoders take numpy arrays (or
+sequences) and keep float64 bits exactly; they check sizes, not values.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from google.protobuf.message import Message
+
+from bus_config import concord_pb2 as pb
+from bus_config import keys as _keys
+from bus_config.schema import MESSAGE_TYPES
+
+ArrayLike = Sequence[float] | np.ndarray
+
+#: Tolerance of the orthonormality and determinant checks on rotations.
+ROTATION_TOL = 1e-6
+#: Longest accepted Event / Control string, in characters.
+MAX_STRING = 4096
+#: Most waypoints a Target may carry.
+MAX_TARGET_POINTS = 100_000
+#: Payloads longer than this are rejected before parsing.
+MAX_PAYLOAD = 8 * MAX_TARGET_POINTS * 3 + 65536
+
+
+class BadMessage(ValueError):  # noqa: N818 - the name is part of the API
+    """An incoming payload was rejected; ``reason`` is a short stable category."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+# --------------------------------------------------------------------------- decode
+
+# kind -> ((repeated double field, exact length), ...)
+_FIXED: dict[str, tuple[tuple[str, int], ...]] = {
+    "sense": (("p", 3), ("rel", 9)),
+    "state": (("p", 3), ("rel", 9)),
+    "cmd": (("v", 3), ("omega", 3)),
+    "term": (("u", 3),),
+    "tip": (("tip", 3), ("r_end", 9)),
+    "target": (),
+    "event": (),
+    "control": (),
+}
+_ROTATIONS: dict[str, tuple[str, ...]] = {"sense": ("rel",), "state": ("rel",), "tip": ("r_end",)}
+_SCALARS: dict[str, tuple[str, ...]] = {
+    "sense": ("sim_time",),
+    "term": ("error",),
+    "tip": ("sim_time",),
+    "target": ("gamma",),
+    "event": ("sim_time",),
+}
+_STRINGS: dict[str, tuple[str, ...]] = {"event": ("kind", "source", "detail"), "control": ("command",)}
+_INDEXED = frozenset(("sense", "state", "cmd", "term"))
+_isfinite = math.isfinite
+
+
+def _check_rotation(kind: str, name: str, r: Sequence[float]) -> None:
+    """Orthonormal rows and det +1 within ROTATION_TOL (pure Python: 9 numbers)."""
+    r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
+    tol = ROTATION_TOL
+    rows = ((r0, r1, r2), (r3, r4, r5), (r6, r7, r8))
+    for a in range(3):
+        ra = rows[a]
+        for b in range(a, 3):
+            rb = rows[b]
+            dot = ra[0] * rb[0] + ra[1] * rb[1] + ra[2] * rb[2]
+            if abs(dot - (1.0 if a == b else 0.0)) > tol:
+                raise BadMessage("rotation", f"{kind}.{name} is not orthonormal")
+    det = r0 * (r4 * r8 - r5 * r7) - r1 * (r3 * r8 - r5 * r6) + r2 * (r3 * r7 - r4 * r6)
+    if abs(det - 1.0) > tol:
+        raise BadMessage("rotation", f"{kind}.{name} has det {det:.9g}, not +1")
+
+
+def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> None:
+    for name, n in _FIXED[kind]:
+        field = getattr(msg, name)
+        if len(field) != n:
+            raise BadMessage("size", f"{kind}.{name} has {len(field)} values, expected {n}")
+        for x in field:
+            if not _isfinite(x):
+                raise BadMessage("nonfinite", f"{kind}.{name} holds {x!r}")
+    for name in _SCALARS.get(kind, ()):
+        x = getattr(msg, name)
+        if not _isfinite(x):
+            raise BadMessage("nonfinite", f"{kind}.{name} is {x!r}")
+    for name in _ROTATIONS.get(kind, ()):
+        _check_rotation(kind, name, getattr(msg, name))
+    if kind in _INDEXED:
+        i = msg.index
+        if i < 1 or (max_index is not None and i > max_index):
+            raise BadMessage("index", f"{kind}.index {i} outside 1..{max_index if max_index is not None else 'N'}")
+        if index is not None and i != index:
+            raise BadMessage("index", f"{kind}.index {i} but expected {index}")
+    if kind == "term" and msg.error < 0.0:
+        raise BadMessage("value", f"term.error {msg.error!r} is negative")
+    elif kind == "target":
+        n = len(msg.points)
+        if n == 0 or n % 3 or n > 3 * MAX_TARGET_POINTS:
+            raise BadMessage("size", f"target.points has {n} values, expected 3*k with 1 <= k <= {MAX_TARGET_POINTS}")
+        if not bool(np.isfinite(np.fromiter(msg.points, dtype=np.float64, count=n)).all()):
+            raise BadMessage("nonfinite", "target.points holds NaN or inf")
+        if msg.gamma < 0.0:
+            raise BadMessage("gamma", f"target.gamma {msg.gamma!r} is negative")
+    elif kind == "event":
+        seg = msg.segment
+        if seg < 0 or (max_index is not None and seg > max_index):
+            raise BadMessage("index", f"event.segment {seg} outside 0..{max_index if max_index is not None else 'N'}")
+    for name in _STRINGS.get(kind, ()):
+        if len(getattr(msg, name)) > MAX_STRING:
+            raise BadMessage("string", f"{kind}.{name} longer than {MAX_STRING} characters")
+
+
+def decode(
+    kind: str,
+    payload: bytes | bytearray | memoryview,
+    *,
+    index: int | None = None,
+    max_index: int | None = None,
+) -> Any:
+    """Parse and validate a payload of ``kind`` (``sense``, ``state``, ``cmd``, ``term``,
+    ``tip``, ``target``, ``event``, ``control``).
+
+    ``index``: the segment index the message must carry (e.g. taken from its key);
+    ``max_index``: N, the upper bound of indices (and of Event.segment).
+    Raises :class:`BadMessage` and nothing else for any payload.
+    """
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise BadMessage("kind", f"no message travels on kind {kind!r}")
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise BadMessage("parse", f"payload is {type(payload).__name__}, not bytes")
+    if len(payload) > MAX_PAYLOAD:
+        raise BadMessage("size", f"payload of {len(payload)} bytes is too large")
+    msg = cls()
+    try:
+        msg.ParseFromString(bytes(payload))
+    except Exception as exc:  # DecodeError, RuntimeError, ...: all mean "does not parse"
+        raise BadMessage("parse", f"{kind}: {type(exc).__name__}") from None
+    try:
+        _validate(kind, msg, index, max_index)
+    except BadMessage:
+        raise
+    except Exception as exc:  # defensive: validation must never leak another type
+        raise BadMessage("invalid", f"{kind}: {type(exc).__name__}: {exc}") from None
+    return msg
+
+
+def decode_key(
+    key: str,
+    payload: bytes | bytearray | memoryview,
+    *,
+    max_index: int | None = None,
+    robot: str | None = None,
+) -> tuple[str, int | None, Any]:
+    """Decode a payload by the key it arrived on: ``(kind, index, message)``.
+
+    The key's segment index must equal the message's index; with ``robot`` the
+    key must belong to that robot.  Raises only :class:`BadMessage`.
+    """
+    try:
+        key_robot, kind, index = _keys.parse(str(key))
+    except ValueError as exc:
+        raise BadMessage("key", str(exc)) from None
+    if robot is not None and key_robot != robot:
+        raise BadMessage("key", f"key {key!r} belongs to robot {key_robot!r}, not {robot!r}")
+    if kind == "alive":
+        raise BadMessage("key", f"liveliness key {key!r} carries no message")
+    return kind, index, decode(kind, payload, index=index, max_index=max_index)
+
+
+# --------------------------------------------------------------------------- numpy helpers
+
+
+def vec3(field: Iterable[float]) -> np.ndarray:
+    """A repeated double field of 3 values as a float64 array of shape (3,)."""
+    a = np.array(field, dtype=np.float64)
+    if a.shape != (3,):
+        raise BadMessage("size", f"expected 3 values, got shape {a.shape}")
+    return a
+
+
+def mat3(field: Iterable[float]) -> np.ndarray:
+    """A repeated double field of 9 row-major values as a float64 (3, 3) array."""
+    a = np.array(field, dtype=np.float64)
+    if a.shape != (9,):
+        raise BadMessage("size", f"expected 9 values, got shape {a.shape}")
+    return a.reshape(3, 3)
+
+
+def points(field: Iterable[float]) -> np.ndarray:
+    """Target.points as a float64 array of shape (M, 3)."""
+    a = np.array(field, dtype=np.float64)
+    if a.ndim != 1 or a.size % 3:
+        raise BadMessage("size", f"expected 3*M values, got shape {a.shape}")
+    return a.reshape(-1, 3)
+
+
+# --------------------------------------------------------------------------- encoders
+
+
+def _flat(value: ArrayLike, n: int, what: str) -> list[float]:
+    a = np.asarray(value, dtype=np.float64)
+    if a.size != n:
+        raise ValueError(f"{what} needs {n} values, got shape {a.shape}")
+    return a.reshape(-1).tolist()  # C order = row-major; tolist keeps every bit
+
+
+def encode_sense(
+    tick: int,
+    stage: int,
+    index: int,
+    sim_time: float,
+    p: ArrayLike,
+    rel: ArrayLike,
+    has_prev: bool,
+    has_next: bool,
+    is_end: bool = False,
+) -> bytes:
+    """Sense (plant -> agent ``index``); ``rel`` is (3, 3) or 9 row-major values."""
+    msg = pb.Sense(tick=tick, stage=stage, index=index, sim_time=float(sim_time),
+                   has_prev=bool(has_prev), has_next=bool(has_next), is_end=bool(is_end))
+    msg.p.extend(_flat(p, 3, "p"))
+    msg.rel.extend(_flat(rel, 9, "rel"))
+    return msg.SerializeToString()
+
+
+def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike) -> bytes:
+    """State (agent ``index`` -> neighbours)."""
+    msg = pb.State(tick=tick, stage=stage, index=index)
+    msg.p.extend(_flat(p, 3, "p"))
+    msg.rel.extend(_flat(rel, 9, "rel"))
+    return msg.SerializeToString()
+
+
+def encode_cmd(tick: int, stage: int, index: int, v: ArrayLike, omega: ArrayLike) -> bytes:
+    """Cmd (agent ``index`` -> plant)."""
+    msg = pb.Cmd(tick=tick, stage=stage, index=index)
+    msg.v.extend(_flat(v, 3, "v"))
+    msg.omega.extend(_flat(omega, 3, "omega"))
+    return msg.SerializeToString()
+
+
+def encode_term(
+    tick: int, stage: int, index: int, u: ArrayLike, waypoint: int = 0, error: float = 0.0
+) -> bytes:
+    """LeaderTerm (leader -> end segment ``index``)."""
+    msg = pb.LeaderTerm(tick=tick, stage=stage, index=index, waypoint=waypoint, error=float(error))
+    msg.u.extend(_flat(u, 3, "u"))
+    return msg.SerializeToString()
+
+
+def encode_tip(
+    tick: int, stage: int, sim_time: float, tip: ArrayLike, r_end: ArrayLike, segments: int, end_index: int = 0
+) -> bytes:
+    """Tip (plant -> leader, viewers); ``r_end`` is the frame of the live end segment ``end_index``."""
+    msg = pb.Tip(tick=tick, stage=stage, sim_time=float(sim_time), segments=segments, end_index=end_index)
+    msg.tip.extend(_flat(tip, 3, "tip"))
+    msg.r_end.extend(_flat(r_end, 9, "r_end"))
+    return msg.SerializeToString()
+
+
+def encode_target(points: ArrayLike, gamma: float = 0.0) -> bytes:
+    """Target: one point (3,) or waypoints (M, 3); ``gamma`` 0 keeps the leader's."""
+    a = np.asarray(points, dtype=np.float64)
+    if a.size == 0 or a.size % 3 or a.size > 3 * MAX_TARGET_POINTS:
+        raise ValueError(f"points needs 3*M values (1 <= M <= {MAX_TARGET_POINTS}), got shape {a.shape}")
+    msg = pb.Target(gamma=float(gamma))
+    msg.points.extend(a.reshape(-1).tolist())
+    return msg.SerializeToString()
+
+
+def encode_event(
+    kind: str,
+    source: str,
+    *,
+    tick: int = 0,
+    sim_time: float = 0.0,
+    segment: int = 0,
+    detail: str | Mapping[str, Any] = "",
+) -> bytes:
+    """Event; a mapping ``detail`` is sent as compact JSON."""
+    if not isinstance(detail, str):
+        detail = json.dumps(detail, separators=(",", ":"), sort_keys=True, default=str)
+    msg = pb.Event(tick=tick, sim_time=float(sim_time), kind=kind, source=source,
+                   segment=segment, detail=detail)
+    return msg.SerializeToString()
+
+
+def encode_control(command: str) -> bytes:
+    """Control (launcher/operator -> plant), e.g. ``"stop"``."""
+    return pb.Control(command=command).SerializeToString()
+
+
+def encode(msg: Message) -> bytes:
+    """Serialize any concord message."""
+    return msg.SerializeToString()
+
+
+# --------------------------------------------------------------------------- guards
+
+
+class TickGuard:
+    """Per-source ordering guard: a message's (tick, stage) must be newer than the last accepted.
+
+    An older (tick, stage) is rejected as ``stale`` ("its tick is not from the
+    past"); an equal one is a re-delivery, rejected as ``duplicate``.
+    Thread-safe.
+    """
+
+    def __init__(self) -> None:
+        self._newest: dict[Hashable, tuple[int, int]] = {}
+        self._lock = threading.Lock()
+
+    def check(self, source: Hashable, tick: int, stage: int = 0) -> None:
+        """Accept and remember (tick, stage), or raise BadMessage ``stale``/``duplicate``."""
+        now = (tick, stage)
+        with self._lock:
+            last = self._newest.get(source)
+            if last is not None and now <= last:
+                if now == last:
+                    raise BadMessage("duplicate", f"{source}: tick {tick} stage {stage} seen already")
+                raise BadMessage("stale", f"{source}: tick {tick} stage {stage} older than {last[0]}/{last[1]}")
+            self._newest[source] = now
+
+    def accept(self, source: Hashable, tick: int, stage: int = 0) -> bool:
+        """Like :meth:`check`, returning False instead of raising."""
+        try:
+            self.check(source, tick, stage)
+        except BadMessage:
+            return False
+        return True
+
+    def newest(self, source: Hashable) -> tuple[int, int] | None:
+        """The newest accepted (tick, stage) of ``source``."""
+        with self._lock:
+            return self._newest.get(source)
+
+    def reset(self, source: Hashable | None = None) -> None:
+        """Forget one source (e.g. after it rejoined) or, with None, all."""
+        with self._lock:
+            if source is None:
+                self._newest.clear()
+            else:
+                self._newest.pop(source, None)
+
+
+class RejectCounter:
+    """Counts rejected messages per reason; logs each reason at most once per ``interval``.
+
+    Each log line carries the count since that reason's previous log line.
+    Thread-safe.
+    """
+
+    def __init__(
+        self,
+        logger: logging.Logger | None = None,
+        *,
+        interval: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+        name: str = "",
+    ) -> None:
+        self.logger = logger if logger is not None else logging.getLogger("concord.reject")
+        self.interval = interval
+        self.name = name
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+        self._pending: dict[str, int] = {}
+        self._last_detail: dict[str, str] = {}
+        self._last_log: dict[str, float] = {}
+        self._total = 0
+
+    @property
+    def total(self) -> int:
+        """All rejections so far."""
+        return self._total
+
+    @property
+    def by_reason(self) -> dict[str, int]:
+        """A copy of the counts per reason."""
+        with self._lock:
+            return dict(self._counts)
+
+    def reject(self, reason: str | BaseException, detail: str = "") -> None:
+        """Count one rejection (a reason string or a BadMessage / other exception)."""
+        if isinstance(reason, BadMessage):
+            reason, detail = reason.reason, detail or str(reason)
+        elif isinstance(reason, BaseException):
+            reason, detail = type(reason).__name__, detail or str(reason)
+        now = self._clock()
+        with self._lock:
+            self._total += 1
+            self._counts[reason] = self._counts.get(reason, 0) + 1
+            self._pending[reason] = self._pending.get(reason, 0) + 1
+            self._last_detail[reason] = detail
+            last = self._last_log.get(reason)
+            if last is not None and now - last < self.interval:
+                return
+            self._last_log[reason] = now
+            count = self._pending.pop(reason)
+        self._log(reason, count, detail)
+
+    def flush(self) -> None:
+        """Log every reason that has unlogged rejections (e.g. at shutdown)."""
+        with self._lock:
+            pending, self._pending = self._pending, {}
+            now = self._clock()
+            for reason in pending:
+                self._last_log[reason] = now
+        for reason, count in pending.items():
+            self._log(reason, count, self._last_detail.get(reason, ""))
+
+    def _log(self, reason: str, count: int, detail: str) -> None:
+        who = f"{self.name}: " if self.name else ""
+        self.logger.warning("%srejected %d message(s) [%s] since last report; last: %s", who, count, reason, detail)

@@ -1,0 +1,134 @@
+"""Process plumbing shared by every concord process: logging, signals, an inbox, exit stats."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any
+
+STATS_PREFIX = "STATS "
+
+
+def setup_logging(name: str, level: str | None = None) -> logging.Logger:
+    """Log to stderr as ``<name>: LEVEL message``; level from CONCORD_LOG (default INFO)."""
+    level = (level or os.environ.get("CONCORD_LOG", "INFO")).upper()
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"{name}: %(levelname)s %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(getattr(logging, level, logging.INFO))
+    return logging.getLogger(name)
+
+
+class StopFlag:
+    """Set by SIGTERM or SIGINT; the main loop checks it and shuts down cleanly."""
+
+    def __init__(self, on_stop: Callable[[], None] | None = None) -> None:
+        self._event = threading.Event()
+        self.signal: int | None = None
+        self._on_stop = on_stop
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        self.signal = signum
+        self._event.set()
+        if self._on_stop is not None:
+            self._on_stop()
+
+    def set(self) -> None:
+        self._event.set()
+
+    def __bool__(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._event.wait(timeout)
+
+
+class Inbox:
+    """One FIFO that every zenoh callback of a process feeds; the main thread drains it.
+
+    Handling every message on one thread keeps the process logic free of locks
+    and lets a bad message be dropped in one place.
+    """
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+
+    def put(self, kind: str, item: Any) -> None:
+        self._q.put((kind, item))
+
+    def feeder(self, kind: str) -> Callable[[str, bytes], None]:
+        """A bus callback that files ``(key, payload)`` under ``kind``."""
+        put = self._q.put
+
+        def feed(key: str, payload: bytes) -> None:
+            put((kind, (key, payload)))
+
+        return feed
+
+    def get(self, timeout: float | None) -> tuple[str, Any] | None:
+        try:
+            return self._q.get(timeout=timeout) if timeout is None or timeout > 0 else self._q.get_nowait()
+        except queue.Empty:
+            return None
+
+
+class Serial:
+    """Run bus callbacks one at a time, right on the zenoh thread that delivered them.
+
+    The hot path of a lockstep round then costs no thread hand-off; the lock
+    keeps the process logic single-threaded all the same.
+    """
+
+    def __init__(self, handle: Callable[[str, Any], None]) -> None:
+        self._handle = handle
+        self.lock = threading.Lock()
+
+    def put(self, kind: str, item: Any) -> None:
+        with self.lock:
+            self._handle(kind, item)
+
+    def feeder(self, kind: str) -> Callable[[str, bytes], None]:
+        """A bus callback that handles ``(key, payload)`` as ``kind``."""
+        lock, handle = self.lock, self._handle
+
+        def feed(key: str, payload: bytes) -> None:
+            with lock:
+                handle(kind, (key, payload))
+
+        return feed
+
+
+def emit_stats(stats: dict[str, Any]) -> None:
+    """Print the process's closing figures as one ``STATS {json}`` line on stderr."""
+    print(STATS_PREFIX + json.dumps(stats, sort_keys=True, default=str), file=sys.stderr, flush=True)
+
+
+def parse_stats(text: str) -> dict[str, Any] | None:
+    """The last ``STATS`` line of a process's stderr, if any."""
+    for line in reversed(text.splitlines()):
+        if line.startswith(STATS_PREFIX):
+            try:
+                return json.loads(line[len(STATS_PREFIX):])
+            except json.JSONDecodeError:
+                return None
+    return None
+
+
+def die_with_parent() -> None:
+    """Ask the kernel to SIGTERM this process when its parent dies (Linux), so no orphan survives."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass

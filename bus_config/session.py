@@ -1,0 +1,205 @@
+"""Opening the Zenoh session of a concord process.
+
+Every process calls :func:`open_session` (directly or via
+:func:`add_bus_arguments` + :func:`session_from_args`).
+
+Topologies (endpoints are given at open time, never in the profile files):
+
+* peer (default): the plant opens ``profile="peer", listen=["tcp/127.0.0.1:PORT"]``;
+  every other process opens ``profile="peer", connect=["tcp/127.0.0.1:PORT"]``.
+  Gossip over the plant's link makes the peers connect to each other too.
+* router: one process opens ``profile="router", listen=[...]``; every other
+  process opens ``profile="client", connect=[...]``; all traffic goes through
+  the router.
+
+Environment fallbacks: ``CONCORD_PROFILE``, ``CONCORD_LISTEN``,
+``CONCORD_CONNECT`` (comma-separated endpoints) and ``CONCORD_ROBOT``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import socket
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from bus_config.keys import DEFAULT_ROBOT, validate_robot
+
+PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
+PROFILES: tuple[str, ...] = ("peer", "client", "router")
+DEFAULT_PROFILE = "peer"
+
+ENV_PROFILE = "CONCORD_PROFILE"
+ENV_LISTEN = "CONCORD_LISTEN"
+ENV_CONNECT = "CONCORD_CONNECT"
+ENV_ROBOT = "CONCORD_ROBOT"
+
+_ENDPOINT_RE = re.compile(r"[a-z][a-z0-9+.-]*/\S+")
+
+
+def robot_from_env(default: str = DEFAULT_ROBOT) -> str:
+    """The robot name from ``CONCORD_ROBOT`` (validated), else ``default``."""
+    return validate_robot(os.environ.get(ENV_ROBOT) or default)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free right now on ``host`` (for tests and launchers)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def split_endpoints(value: str | Iterable[str] | None) -> list[str]:
+    """Endpoints from a comma-separated string or an iterable of such strings; validated."""
+    if value is None:
+        return []
+    items = [value] if isinstance(value, str) else list(value)
+    out: list[str] = []
+    for item in items:
+        for ep in str(item).split(","):
+            ep = ep.strip()
+            if not ep:
+                continue
+            if not _ENDPOINT_RE.fullmatch(ep):
+                raise ValueError(f"bad zenoh endpoint {ep!r}: expected <proto>/<address>, e.g. tcp/127.0.0.1:7447")
+            out.append(ep)
+    return out
+
+
+def profile_path(profile: str | os.PathLike[str] | None = None) -> Path:
+    """Resolve a profile name (peer/client/router) or a JSON5 file path; ValueError if unknown."""
+    if profile is None:
+        profile = os.environ.get(ENV_PROFILE) or DEFAULT_PROFILE
+    text = os.fspath(profile)
+    if text in PROFILES:
+        return PROFILE_DIR / f"{text}.json5"
+    path = Path(text)
+    if path.is_file():
+        return path
+    if path.suffix in (".json5", ".json") or os.sep in text:
+        raise ValueError(f"zenoh profile file not found: {text}")
+    raise ValueError(f"unknown zenoh profile {text!r}: use one of {', '.join(PROFILES)} or a .json5 file path")
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def build_config(
+    profile: str | os.PathLike[str] | None = None,
+    listen: str | Iterable[str] | None = None,
+    connect: str | Iterable[str] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """The zenoh.Config :func:`open_session` would use (see there for the arguments)."""
+    path = profile_path(profile)
+    try:
+        config = zenoh.Config.from_json5(path.read_text(encoding="utf-8"))
+    except Exception as exc:
+        raise ValueError(f"bad zenoh profile {path}: {_one_line(exc)}") from None
+    listen_eps = split_endpoints(os.environ.get(ENV_LISTEN) if listen is None else listen)
+    connect_eps = split_endpoints(os.environ.get(ENV_CONNECT) if connect is None else connect)
+    if listen_eps:
+        config.insert_json5("listen/endpoints", json.dumps(listen_eps))
+    if connect_eps:
+        config.insert_json5("connect/endpoints", json.dumps(connect_eps))
+    for key, value in (extra or {}).items():
+        try:
+            config.insert_json5(key, json.dumps(value))
+        except Exception as exc:
+            raise ValueError(f"bad zenoh setting {key}={value!r}: {_one_line(exc)}") from None
+    mode = json.loads(config.get_json("mode") or "null")
+    configured = json.loads(config.get_json("connect/endpoints") or "[]")
+    if mode == "client" and not configured:
+        raise ValueError("the client profile needs a connect endpoint (--connect or CONCORD_CONNECT)")
+    return config
+
+
+def open_session(
+    profile: str | os.PathLike[str] | None = None,
+    listen: str | Iterable[str] | None = None,
+    connect: str | Iterable[str] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> zenoh.Session:
+    """Open the process's zenoh session.
+
+    ``profile``: ``peer`` (default), ``client``, ``router`` or a JSON5 file path;
+    None reads ``CONCORD_PROFILE``.  ``listen``/``connect``: endpoints (a list or a
+    comma-separated string); None reads ``CONCORD_LISTEN``/``CONCORD_CONNECT``,
+    an empty list means none.  ``extra``: zenoh config paths to values, e.g.
+    ``{"transport/link/tx/lease": 1000}``.  Bad profiles raise ValueError.
+    Close the session explicitly (``session.close()`` or ``Bus.close()``).
+    """
+    return zenoh.open(build_config(profile, listen, connect, extra))
+
+
+def _robot_arg(value: str) -> str:
+    try:
+        return validate_robot(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _endpoints_arg(value: str) -> list[str]:
+    try:
+        return split_endpoints(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add ``--profile --listen --connect --robot`` (defaults from the CONCORD_* variables)."""
+    group = parser.add_argument_group("bus")
+    group.add_argument(
+        "--profile",
+        default=os.environ.get(ENV_PROFILE) or DEFAULT_PROFILE,
+        help=f"zenoh profile: {', '.join(PROFILES)} or a .json5 path (env {ENV_PROFILE}; default %(default)s)",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        type=_endpoints_arg,
+        default=None,
+        help=f"endpoint(s) to listen on, comma-separated, repeatable (env {ENV_LISTEN})",
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        type=_endpoints_arg,
+        default=None,
+        help=f"endpoint(s) to connect to, comma-separated, repeatable (env {ENV_CONNECT})",
+    )
+    group.add_argument(
+        "--robot",
+        type=_robot_arg,
+        default=os.environ.get(ENV_ROBOT) or DEFAULT_ROBOT,
+        help=f"robot name, the key prefix concord/<robot>/ (env {ENV_ROBOT}; default %(default)s)",
+    )
+    return parser
+
+
+def _flatten(value: list[list[str]] | list[str] | str | None) -> list[str] | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        return split_endpoints(value)
+    out: list[str] = []
+    for item in value:
+        out.extend([item] if isinstance(item, str) else item)
+    return out
+
+
+def session_from_args(args: argparse.Namespace, extra: Mapping[str, Any] | None = None) -> zenoh.Session:
+    """Open the session described by the arguments of :func:`add_bus_arguments`."""
+    return open_session(
+        getattr(args, "profile", None),
+        listen=_flatten(getattr(args, "listen", None)),
+        connect=_flatten(getattr(args, "connect", None)),
+        extra=extra,
+    )

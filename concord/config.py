@@ -1,0 +1,213 @@
+"""Run configuration: defaults, scenario TOML files and CLI overrides, all validated."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_waypoints
+
+MAX_SEGMENTS = 100_000
+MAX_TICKS = 100_000_000
+MAX_SCENARIO_BYTES = 1024 * 1024
+
+
+class ConfigError(ValueError):
+    """Bad input: the message names the field and the reason, on one line."""
+
+
+@dataclass
+class RunConfig:
+    """Everything a run needs; units cm, s, rad."""
+
+    name: str = "default"
+    description: str = ""
+    segments: int = 5
+    segment_length: float = 1.0
+    init_bend: float = 0.3
+    gain: float = 0.764
+    gamma: float = 0.01
+    dt: float = 0.01
+    duration: float = 40.0
+    target: list[float] | None = field(default_factory=lambda: [-1.5, 3.5, 0.0])
+    trajectory: str | None = None
+    spacing: float = 1.0
+    integrator: str = "euler"
+    controller: str = "consensus"
+    # distributed run
+    mode: str = "lockstep"
+    rate: float = 100.0
+    time_scale: float = 1.0
+    faults: list[str] = field(default_factory=list)
+
+    @property
+    def ticks(self) -> int:
+        return round(self.duration / self.dt)
+
+    @property
+    def initial_length(self) -> float:
+        return self.segments * self.segment_length
+
+    def waypoints(self, base_dir: Path | None = None) -> np.ndarray:
+        """The leader's waypoint list: the point target, or the trajectory's points."""
+        if self.trajectory is not None:
+            ref = self.trajectory
+            if base_dir is not None and ref not in ("asu",) and not Path(ref).is_absolute():
+                candidate = base_dir / ref
+                ref = str(candidate) if candidate.exists() else ref
+            try:
+                return resolve_trajectory(ref, self.initial_length, self.spacing)
+            except WaypointError as exc:
+                raise ConfigError(str(exc)) from None
+        assert self.target is not None
+        return validate_waypoints(np.array([self.target], dtype=float), "target")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+_CHOICES = {
+    "integrator": ("euler", "rk4"),
+    "controller": ("consensus", "centralized"),
+    "mode": ("lockstep", "realtime"),
+}
+
+
+def _finite(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{name}: expected a number, got {type(value).__name__}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ConfigError(f"{name}: must be a finite number, got {value}")
+    return x
+
+
+def _positive(name: str, value: object, upper: float | None = None) -> float:
+    x = _finite(name, value)
+    if x <= 0:
+        raise ConfigError(f"{name}: must be > 0, got {value}")
+    if upper is not None and x > upper:
+        raise ConfigError(f"{name}: must be <= {upper:g}, got {value}")
+    return x
+
+
+def validate(cfg: RunConfig) -> RunConfig:
+    """Check every field; raise ConfigError naming the first bad one."""
+    if isinstance(cfg.segments, bool) or not isinstance(cfg.segments, int):
+        raise ConfigError(f"segments: expected an integer, got {cfg.segments!r}")
+    if not 1 <= cfg.segments <= MAX_SEGMENTS:
+        raise ConfigError(f"segments: must be between 1 and {MAX_SEGMENTS}, got {cfg.segments}")
+    cfg.segment_length = _positive("segment_length", cfg.segment_length, 1.0e4)
+    cfg.init_bend = _finite("init_bend", cfg.init_bend)
+    if abs(cfg.init_bend) >= 2 * math.pi:
+        raise ConfigError(f"init_bend: must lie in (-2 pi, 2 pi), got {cfg.init_bend}")
+    cfg.gain = _positive("gain", cfg.gain, 1.0e3)
+    cfg.gamma = _positive("gamma", cfg.gamma)
+    cfg.dt = _positive("dt", cfg.dt, 10.0)
+    cfg.duration = _positive("duration", cfg.duration)
+    cfg.spacing = _positive("spacing", cfg.spacing)
+    cfg.rate = _positive("rate", cfg.rate, 100_000.0)
+    cfg.time_scale = _positive("time_scale", cfg.time_scale, 1.0e4)
+    steps = cfg.duration / cfg.dt
+    if not math.isfinite(steps) or steps > MAX_TICKS + 1:  # guard before cfg.ticks rounds to int
+        raise ConfigError(f"duration: {cfg.duration:g} s at dt={cfg.dt:g} s exceeds the limit of {MAX_TICKS} steps")
+    if cfg.ticks < 1:
+        raise ConfigError(f"duration: shorter than one step dt={cfg.dt}")
+    if cfg.ticks > MAX_TICKS:
+        raise ConfigError(f"duration: {cfg.ticks} steps exceeds the limit of {MAX_TICKS}")
+    for key, choices in _CHOICES.items():
+        value = getattr(cfg, key)
+        if value not in choices:
+            raise ConfigError(f"{key}: must be one of {', '.join(choices)}, got {value!r}")
+    if cfg.trajectory is None and cfg.target is None:
+        raise ConfigError("target: give a target point or a trajectory")
+    if cfg.target is not None:
+        if not isinstance(cfg.target, (list, tuple)) or len(cfg.target) not in (2, 3):
+            raise ConfigError("target: expected 2 or 3 coordinates")
+        cfg.target = [_finite("target", c) for c in cfg.target] + ([0.0] if len(cfg.target) == 2 else [])
+    if cfg.trajectory is not None and not isinstance(cfg.trajectory, str):
+        raise ConfigError("trajectory: expected a name or a file path")
+    if not isinstance(cfg.name, str) or not isinstance(cfg.description, str):
+        raise ConfigError("name: expected a string")
+    if not isinstance(cfg.faults, list) or not all(isinstance(f, str) for f in cfg.faults):
+        raise ConfigError("faults: expected a list of fault specs")
+    return cfg
+
+
+_TYPES = {f.name: f.type for f in fields(RunConfig)}
+
+
+def load_scenario(path: str | Path) -> tuple[dict, Path]:
+    """Read a scenario TOML file into a dict of RunConfig keys; unknown keys are errors."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise ConfigError(f"scenario {path}: cannot read ({exc.strerror})") from None
+    if size > MAX_SCENARIO_BYTES:
+        raise ConfigError(f"scenario {path}: {size} bytes exceeds the limit of {MAX_SCENARIO_BYTES}")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:  # a directory, a permission problem, ...
+        raise ConfigError(f"scenario {path}: cannot read ({exc.strerror or exc.__class__.__name__})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"scenario {path}: not valid TOML ({exc})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scenario {path}: not valid TOML ({exc})") from None
+    faults = data.pop("faults", None)
+    if faults is not None:
+        if not isinstance(faults, list):
+            raise ConfigError(f"scenario {path}: faults: expected [[faults]] tables or a list of specs")
+        specs = []
+        for item in faults:
+            if isinstance(item, dict):
+                if set(item) != {"spec"} or not isinstance(item["spec"], str):
+                    raise ConfigError(f"scenario {path}: faults: each [[faults]] table holds one string 'spec'")
+                specs.append(item["spec"])
+            elif isinstance(item, str):
+                specs.append(item)
+            else:
+                raise ConfigError(f"scenario {path}: faults: expected strings")
+        data["faults"] = specs
+    for key, value in data.items():
+        if key not in _TYPES:
+            raise ConfigError(f"scenario {path}: unknown key {key!r}")
+        _check_type(f"scenario {path}: {key}", key, value)
+    return data, path.parent
+
+
+def _check_type(label: str, key: str, value: object) -> None:
+    kind = _TYPES[key]
+    ok = {
+        "int": isinstance(value, int) and not isinstance(value, bool),
+        "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+        "str": isinstance(value, str),
+    }
+    if kind in ok and not ok[kind]:
+        raise ConfigError(f"{label}: expected {kind}, got {type(value).__name__}")
+    if key == "target" and not (
+        isinstance(value, list) and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in value)
+    ):
+        raise ConfigError(f"{label}: expected a list of numbers")
+    if key == "trajectory" and not isinstance(value, str):
+        raise ConfigError(f"{label}: expected str, got {type(value).__name__}")
+
+
+def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
+    """Defaults, then the scenario's keys, then the CLI flags that were given."""
+    cfg = RunConfig()
+    for source in (scenario or {}, overrides):
+        if "target" in source and source["target"] is not None:
+            cfg.trajectory = None
+        if "trajectory" in source and source["trajectory"] is not None:
+            cfg.target = None
+        for key, value in source.items():
+            if value is not None:
+                setattr(cfg, key, value)
+    return validate(cfg)

@@ -1,0 +1,219 @@
+"""``concord up``: the plant, N segment agents and the leader, each its own OS process.
+
+The plant listens on a free loopback port; every other process connects to
+it (the embedded default bus: zenoh peers, no router to install).  Every
+child's stderr goes to ``<run-dir>/logs/<name>.log``; their PIDs are in
+``<run-dir>/pids.json`` while the run lasts.  Ctrl-C or SIGTERM stops every
+child; children also get SIGTERM if the launcher itself dies.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bus_config.proc import die_with_parent, parse_stats
+from bus_config.session import free_port
+from concord.config import RunConfig
+from concord.metrics import build_summary
+
+EXIT_RUN_FAILED = 3
+
+
+@dataclass
+class Child:
+    """One started process, by name and PID."""
+
+    name: str
+    argv: list[str]
+    popen: subprocess.Popen
+    log_path: Path
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+
+@dataclass
+class Launch:
+    """What ``concord up`` needs beyond the run configuration."""
+
+    run_dir: Path
+    robot: str = "arm"
+    cmd_timeout: float = 2.0
+    stale: float = 0.1
+    start_timeout: float = 60.0
+    progress: bool = False
+    children: dict[str, Child] = field(default_factory=dict)
+
+
+def default_run_dir(cfg: RunConfig) -> Path:
+    return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+
+
+def _wait_port(port: int, proc: subprocess.Popen, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            return False
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.02)
+    return False
+
+
+class Launcher:
+    """Starts, watches and stops the processes of one distributed run."""
+
+    def __init__(self, cfg: RunConfig, waypoints: np.ndarray, opts: Launch) -> None:
+        self.cfg, self.waypoints, self.opts = cfg, waypoints, opts
+        self.run_dir = opts.run_dir
+        (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.children = opts.children
+        self.interrupted: int | None = None
+
+    # ------------------------------------------------------------------ processes
+
+    def spawn(self, name: str, module: str, args: list[str]) -> Child:
+        argv = [sys.executable, "-m", module, *args]
+        log_path = self.run_dir / "logs" / f"{name}.log"
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        with open(log_path, "wb") as log:
+            popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                     env=env, preexec_fn=die_with_parent)
+        child = Child(name, argv, popen, log_path)
+        self.children[name] = child
+        self.write_pids()
+        return child
+
+    def write_pids(self) -> None:
+        pids = {name: c.pid for name, c in self.children.items() if c.popen.poll() is None}
+        (self.run_dir / "pids.json").write_text(json.dumps(pids))
+
+    def bus_args(self) -> list[str]:
+        return ["--robot", self.opts.robot, "--connect", self.endpoint]
+
+    def agent_args(self, i: int) -> list[str]:
+        return ["--index", str(i), "--mode", self.cfg.mode, *self.bus_args()]
+
+    def start(self) -> None:
+        cfg = self.cfg
+        self.result_path = self.run_dir / "plant_result.json"
+        plant = self.spawn("plant", "plant", [
+            "--segments", str(cfg.segments), "--segment-length", repr(cfg.segment_length),
+            "--init-bend", repr(cfg.init_bend), "--dt", repr(cfg.dt), "--duration", repr(cfg.duration),
+            "--integrator", cfg.integrator, "--mode", cfg.mode, "--rate", repr(cfg.rate),
+            "--time-scale", repr(cfg.time_scale), "--cmd-timeout", repr(self.opts.cmd_timeout),
+            "--stale", repr(self.opts.stale), "--start-timeout", repr(self.opts.start_timeout),
+            "--result", str(self.result_path), "--robot", self.opts.robot, "--listen", self.endpoint,
+        ])
+        if not _wait_port(self.port, plant.popen, 30.0):
+            raise RuntimeError(f"the plant did not start listening on {self.endpoint}; see {plant.log_path}")
+        wp_path = self.run_dir / "waypoints.json"
+        wp_path.write_text(json.dumps({"waypoints": self.waypoints.tolist()}))
+        self.spawn("leader", "tip_leader", [
+            "--gain", repr(cfg.gain), "--gamma", repr(cfg.gamma), "--trajectory", str(wp_path),
+            *self.bus_args(),
+        ])
+        for i in range(1, cfg.segments + 1):
+            self.spawn(f"seg{i}", "segment_agent", self.agent_args(i))
+
+    def stop_all(self, grace: float = 5.0) -> None:
+        """SIGTERM every live child, then SIGKILL what is left after ``grace`` s; reap all."""
+        for c in self.children.values():
+            if c.popen.poll() is None:
+                try:
+                    c.popen.send_signal(signal.SIGCONT)
+                    c.popen.terminate()
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace
+        for c in self.children.values():
+            try:
+                c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                c.popen.kill()
+                c.popen.wait()
+        self.write_pids()
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.interrupted = signum
+
+    def wait_plant(self, progress=None) -> int | None:
+        """Wait for the plant to end the run; None if interrupted."""
+        plant = self.children["plant"].popen
+        while True:
+            if self.interrupted is not None:
+                return None
+            try:
+                return plant.wait(timeout=0.2)
+            except subprocess.TimeoutExpired:
+                if progress is not None:
+                    progress()
+
+    # ------------------------------------------------------------------ run
+
+    def run(self) -> tuple[dict | None, int]:
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            self.start()
+            code = self.wait_plant()
+        finally:
+            self.stop_all()
+            for s, h in old.items():
+                signal.signal(s, h)
+        if code is None:
+            return None, 128 + (self.interrupted or signal.SIGINT)
+        if not self.result_path.exists():
+            return None, EXIT_RUN_FAILED
+        result = json.loads(self.result_path.read_text())
+        return self.summary(result), code
+
+    def process_stats(self) -> dict[str, dict]:
+        out = {}
+        for name, c in self.children.items():
+            stats = parse_stats(c.log_path.read_text(errors="replace"))
+            if stats is not None:
+                out[name] = stats
+        return out
+
+    def summary(self, result: dict) -> dict:
+        cfg = self.cfg
+        stats = self.process_stats()
+        rejected = {name: s.get("rejected", 0) for name, s in stats.items()}
+        extra = {
+            "mode": cfg.mode,
+            "controller": "consensus",
+            "integrator": cfg.integrator,
+            "status": result["status"],
+            "wall_time": result["wall"],
+            "ticks_per_s": result["ticks_per_s"],
+            "deadline_misses": result["deadline_misses"],
+            "stale_rounds": result["stale_rounds"],
+            "rejected_messages": sum(rejected.values()),
+            "rejected_by_process": rejected,
+            "run_dir": str(self.run_dir),
+            "processes": {name: c.pid for name, c in self.children.items()},
+        }
+        if cfg.mode == "realtime":
+            extra["achieved_rate_hz"] = result["achieved_rate_hz"]
+            extra["rate_hz"] = cfg.rate
+        return build_summary(
+            segments=cfg.segments, gain=cfg.gain, dt=result["dt"], gamma=cfg.gamma,
+            tips=np.array(result["tips"], dtype=float), waypoints=self.waypoints,
+            p_final=np.array(result["p"], dtype=float), R_final=np.array(result["R"], dtype=float),
+            initial_length=cfg.initial_length, mcap=None, extra=extra,
+        )

@@ -1,0 +1,108 @@
+"""The in-process simulation: plant, N segment laws and the leader in one loop, no bus.
+
+It calls the same law functions as the distributed processes, so a lockstep
+run over the bus reproduces it tick for tick.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from concord.centralized import centralized_rates
+from concord.config import RunConfig
+from concord.metrics import build_summary
+from plant.integrators import step
+from plant.kinematics import global_chords, initial_state, relative_rotations, tip_position
+from segment_agent.law import chain_rates
+from tip_leader.law import Switcher, leader_term, tip_error
+
+Array = np.ndarray
+
+
+@dataclass
+class SimResult:
+    """A run's series: per tick the tip, and when recorded the global chords; snapshots of the shape."""
+
+    config: RunConfig
+    waypoints: Array
+    tips: Array  # (T+1, 3)
+    p_final: Array
+    R_final: Array
+    p_global: Array | None = None  # (T+1, N, 3)
+    snapshots: list[tuple[int, Array, Array]] = field(default_factory=list)
+
+    def summary(self, mcap: str | None = None, extra: dict | None = None) -> dict:
+        cfg = self.config
+        return build_summary(
+            segments=cfg.segments,
+            gain=cfg.gain,
+            dt=cfg.dt,
+            gamma=cfg.gamma,
+            tips=self.tips,
+            waypoints=self.waypoints,
+            p_final=self.p_final,
+            R_final=self.R_final,
+            initial_length=cfg.initial_length,
+            mcap=mcap,
+            extra={"controller": cfg.controller, "integrator": cfg.integrator, **(extra or {})},
+        )
+
+
+def consensus_rates(switcher: Switcher, gain: float) -> Callable[[Array, Array, int], tuple[Array, Array]]:
+    """Rates of the whole decentralized system: leader (eq. 5-9) plus every segment (eq. 3-4)."""
+
+    def rates(p: Array, R: Array, stage: int) -> tuple[Array, Array]:
+        tip = tip_position(p, R)
+        if stage == 0:
+            switcher.update(tip)
+        term = leader_term(R[-1], tip_error(tip, switcher.target), gain)
+        return chain_rates(p, relative_rotations(R), term)
+
+    return rates
+
+
+def baseline_rates(switcher: Switcher, gain: float) -> Callable[[Array, Array, int], tuple[Array, Array]]:
+    """Rates of the centralized resolved-rate baseline on the same switching rule."""
+
+    def rates(p: Array, R: Array, stage: int) -> tuple[Array, Array]:
+        tip = tip_position(p, R)
+        if stage == 0:
+            switcher.update(tip)
+        return centralized_rates(p, R, tip_error(tip, switcher.target), gain)
+
+    return rates
+
+
+def simulate(
+    cfg: RunConfig,
+    waypoints: Array,
+    *,
+    record_chords: bool = True,
+    snapshots: int = 8,
+    progress: Callable[[int, Array, Switcher], None] | None = None,
+) -> SimResult:
+    """Run ``cfg.ticks`` steps from the initial PCC shape; record the tip every tick."""
+    p, R = initial_state(cfg.segments, cfg.segment_length, cfg.init_bend)
+    ticks = cfg.ticks
+    switcher = Switcher(waypoints, cfg.gamma)
+    tips = np.empty((ticks + 1, 3))
+    chords = np.empty((ticks + 1, cfg.segments, 3)) if record_chords else None
+    snap_at = set(np.linspace(0, ticks, max(snapshots, 2)).round().astype(int).tolist())
+    snaps: list[tuple[int, Array, Array]] = []
+    make = consensus_rates if cfg.controller == "consensus" else baseline_rates
+    rates = make(switcher, cfg.gain)
+    for k in range(ticks + 1):
+        tips[k] = tip_position(p, R)
+        if chords is not None:
+            chords[k] = global_chords(p, R)
+        if k in snap_at:
+            snaps.append((k, p.copy(), R.copy()))
+        if progress is not None:
+            progress(k, tips[k], switcher)
+        if k == ticks:
+            break
+        p, R = step(cfg.integrator, p, R, cfg.dt, rates)
+    return SimResult(cfg, waypoints, tips, p, R, chords, snaps)

@@ -1,0 +1,1 @@
+"""The plant: the robot's true state, its kinematics and integrators, and the plant process."""

@@ -1,0 +1,5 @@
+import sys
+
+from plant.process import main
+
+sys.exit(main())

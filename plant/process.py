@@ -1,0 +1,321 @@
+"""The plant process: the robot's true state, its sensors, and the clock.
+
+It integrates the commands ``(v_i, omega_i)`` it receives on ``seg/*/cmd`` and
+plays every segment's sensor (``seg/<i>/sense``: ``p_i`` and ``rel_i``) and the
+tip localisation sensor (``tip``).  A hardware bridge could take its place.
+
+lockstep: one bus round per integrator evaluation; the round closes when
+every live agent's command is in (a token that vanishes drops its agent; an
+agent silent for ``--cmd-timeout`` s is held still for that round).
+realtime: a fixed wall-clock period, zero-order hold of each segment's newest
+command, and commands older than ``--stale`` s count as zero.
+Dead or silent segments are held still.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bus_config import codec
+from bus_config.bus import Bus
+from bus_config.codec import BadMessage, RejectCounter
+from bus_config.keys import seg_wildcard
+from bus_config.proc import Inbox, StopFlag, emit_stats, setup_logging
+from bus_config.session import add_bus_arguments
+from plant.integrators import step
+from plant.kinematics import initial_state, relative_rotations, tip_position
+
+MAX_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as implausible
+LEADER_ALIVE = "leader/alive"
+
+
+class Plant:
+    """The plant's state and bus traffic; every callback feeds one inbox."""
+
+    def __init__(self, bus: Bus, args: argparse.Namespace, log) -> None:
+        self.bus, self.args, self.log = bus, args, log
+        n = args.segments
+        self.n = n
+        self.keys = bus.keys
+        self.p, self.R = initial_state(n, args.segment_length, args.init_bend)
+        self.inbox = Inbox()
+        self.rejects = RejectCounter(log, name="plant rejected")
+        self.live: set[int] = set()
+        self.leader_alive = False
+        self.silent: set[int] = set()
+        self.stopped = False
+        self.tick = 0
+        self.stage = 0
+        self.round_cmds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.latest_cmds: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        self.tips: list[list[float]] = []
+        self.deadline_misses = 0
+        self.stale_rounds = 0
+        self.pub_sense = [bus.publisher(self.keys.sense(i), express=True) for i in range(1, n + 1)]
+        self.pub_tip = bus.publisher(self.keys.tip(), express=True)
+        self.pub_event = bus.publisher(self.keys.event())
+        bus.subscribe(seg_wildcard("cmd", bus.robot), self.inbox.feeder("cmd"))
+        bus.subscribe(self.keys.control(), self.inbox.feeder("control"))
+        bus.watch_liveliness(seg_wildcard("alive", bus.robot), lambda k, a: self.inbox.put("live", (k, a)))
+        bus.watch_liveliness(f"concord/{bus.robot}/{LEADER_ALIVE}", lambda k, a: self.inbox.put("leader", a))
+
+    # ------------------------------------------------------------------ bus input
+
+    def event(self, kind: str, segment: int = 0, detail: object = "") -> None:
+        self.pub_event(codec.encode_event(kind, "plant", tick=self.tick, sim_time=self.tick * self.dt,
+                                          segment=segment, detail=detail))
+
+    @property
+    def dt(self) -> float:
+        return self.args.dt
+
+    def handle(self, kind: str, item) -> None:
+        if kind == "live":
+            key, alive = item
+            try:
+                i = int(key.split("/")[-2])
+            except ValueError:
+                return
+            if not 1 <= i <= self.n:
+                return
+            if alive and i not in self.live:
+                self.live.add(i)
+                self.silent.discard(i)
+                self.event("join", i)
+            elif not alive and i in self.live:
+                self.live.discard(i)
+                self.round_cmds.pop(i, None)
+                self.latest_cmds.pop(i, None)
+                self.event("death", i, {"detected_by": "liveliness"})
+                self.log.warning("segment %d died (liveliness token gone); holding it still", i)
+            return
+        if kind == "leader":
+            self.leader_alive = bool(item)
+            return
+        key, payload = item
+        try:
+            if kind == "control":
+                msg = codec.decode("control", payload)
+                if msg.command == "stop":
+                    self.stopped = True
+                return
+            _, i, msg = codec.decode_key(key, payload, max_index=self.n, robot=self.bus.robot)
+            v, w = np.array(msg.v, dtype=float), np.array(msg.omega, dtype=float)
+            if np.abs(v).max() > MAX_RATE or np.abs(w).max() > MAX_RATE:
+                raise BadMessage("range", f"cmd {i}: rate beyond {MAX_RATE:g}")
+            if self.args.mode == "lockstep":
+                if (msg.tick, msg.stage) != (self.tick, self.stage):
+                    raise BadMessage("stale", f"cmd {i}: round {msg.tick}/{msg.stage}, now {self.tick}/{self.stage}")
+                if i in self.round_cmds:
+                    raise BadMessage("duplicate", f"cmd {i} repeated")
+                self.round_cmds[i] = (v, w)
+            else:
+                self.latest_cmds[i] = (v, w, time.monotonic())
+        except BadMessage as exc:
+            self.rejects.reject(exc.reason, str(exc))
+
+    def drain(self, timeout: float) -> None:
+        """Handle inbox items for up to ``timeout`` s (returns after the first item)."""
+        item = self.inbox.get(timeout)
+        while item is not None:
+            self.handle(*item)
+            item = self.inbox.get(0)
+
+    # ------------------------------------------------------------------ sensors
+
+    def publish(self, p: np.ndarray, R: np.ndarray, stage: int, live: set[int]) -> None:
+        """Play the sensors for round (tick, stage): the tip, then each live segment's sense."""
+        t = self.tick * self.dt
+        end = max(live) if live else self.n
+        self.pub_tip(codec.encode_tip(self.tick, stage, t, tip_position(p, R), R[end - 1], self.n, end))
+        rel = relative_rotations(R)
+        for i in sorted(live):
+            self.pub_sense[i - 1](codec.encode_sense(
+                self.tick, stage, i, t, p[i - 1], rel[i - 1], (i - 1) in live, (i + 1) in live, i == end))
+
+    # ------------------------------------------------------------------ lockstep
+
+    def lockstep_rates(self, p: np.ndarray, R: np.ndarray, stage: int) -> tuple[np.ndarray, np.ndarray]:
+        """One bus round: publish the sensors, wait for every live agent's command."""
+        self.stage = stage
+        self.round_cmds = {}
+        expected = set(self.live)
+        self.publish(p, R, stage, expected)
+        deadline = time.monotonic() + self.args.cmd_timeout
+        while True:
+            waiting = (expected & self.live) - set(self.round_cmds)
+            if not waiting or self.stopped:
+                break
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.stale_rounds += 1
+                for i in sorted(waiting - self.silent):
+                    self.event("stale", i, {"detected_by": "cmd timeout", "timeout_s": self.args.cmd_timeout})
+                    self.log.warning("segment %d silent for %.2fs; holding it still", i, self.args.cmd_timeout)
+                self.silent |= waiting
+                break
+            self.drain(min(left, 0.05))
+        for i in self.round_cmds:
+            self.silent.discard(i)
+        v, w = np.zeros((self.n, 3)), np.zeros((self.n, 3))
+        for i, (vi, wi) in self.round_cmds.items():
+            v[i - 1], w[i - 1] = vi, wi
+        return v, w
+
+    def run_lockstep(self, ticks: int, stop: StopFlag) -> None:
+        p, R = self.p, self.R
+        for k in range(ticks + 1):
+            self.tick = k
+            self.tips.append(tip_position(p, R).tolist())
+            if k == ticks or stop or self.stopped:
+                break
+            p_new, R_new = step(self.args.integrator, p, R, self.dt, self.lockstep_rates)
+            if np.all(np.isfinite(p_new)) and np.all(np.isfinite(R_new)):
+                p, R = p_new, R_new
+            else:
+                self.rejects.reject("nonfinite", f"tick {k}: integration gave a non-finite state; held")
+            self.p, self.R = p, R
+        self.stage = 0
+        self.publish(p, R, 0, set())  # the final tip, for the leader and viewers
+
+    # ------------------------------------------------------------------ realtime
+
+    def run_realtime(self, ticks: int, stop: StopFlag) -> None:
+        period = 1.0 / self.args.rate
+        stale = self.args.stale
+        next_t = time.monotonic()
+        for k in range(ticks + 1):
+            self.tick = k
+            self.tips.append(tip_position(self.p, self.R).tolist())
+            self.publish(self.p, self.R, 0, set(self.live))
+            if k == ticks or stop or self.stopped:
+                break
+            next_t += period
+            while True:
+                left = next_t - time.monotonic()
+                if left <= 0:
+                    break
+                self.drain(left)
+            self.drain(0)
+            if time.monotonic() - next_t > 0.5 * period:
+                self.deadline_misses += 1
+                if time.monotonic() - next_t > period:
+                    next_t = time.monotonic()  # do not try to catch up a backlog
+            now = time.monotonic()
+            v, w = np.zeros((self.n, 3)), np.zeros((self.n, 3))
+            for i, (vi, wi, t_recv) in self.latest_cmds.items():
+                if i in self.live and now - t_recv <= stale:
+                    v[i - 1], w[i - 1] = vi, wi
+            p, R = step("euler", self.p, self.R, self.dt, lambda *_, v=v, w=w: (v, w))
+            if np.all(np.isfinite(p)) and np.all(np.isfinite(R)):
+                self.p, self.R = p, R
+
+    # ------------------------------------------------------------------ start
+
+    def wait_for_agents(self, timeout: float, stop: StopFlag) -> list[int]:
+        """Wait until every segment's token and the leader's are up; return the missing slots."""
+        deadline = time.monotonic() + timeout
+        while not stop:
+            self.drain(0.05)
+            if len(self.live) == self.n and self.leader_alive:
+                return []
+            if time.monotonic() > deadline:
+                break
+        return sorted(set(range(1, self.n + 1)) - self.live)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    env = os.environ.get
+    parser = argparse.ArgumentParser(prog="python -m plant", description=__doc__.splitlines()[0])
+    parser.add_argument("--segments", type=int, default=int(env("CONCORD_SEGMENTS", "5")))
+    parser.add_argument("--segment-length", type=float, default=float(env("CONCORD_SEGMENT_LENGTH", "1.0")))
+    parser.add_argument("--init-bend", type=float, default=float(env("CONCORD_INIT_BEND", "0.3")))
+    parser.add_argument("--dt", type=float, default=float(env("CONCORD_DT", "0.01")))
+    parser.add_argument("--duration", type=float, default=float(env("CONCORD_DURATION", "40")))
+    parser.add_argument("--integrator", choices=("euler", "rk4"), default=env("CONCORD_INTEGRATOR", "euler"))
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=env("CONCORD_MODE", "lockstep"))
+    parser.add_argument("--rate", type=float, default=float(env("CONCORD_RATE", "100")), help="realtime Hz")
+    parser.add_argument("--time-scale", type=float, default=float(env("CONCORD_TIME_SCALE", "1")),
+                        help="realtime: simulated s per wall s")
+    parser.add_argument("--cmd-timeout", type=float, default=float(env("CONCORD_CMD_TIMEOUT", "2.0")),
+                        help="lockstep: hold a silent agent still after this many wall s")
+    parser.add_argument("--stale", type=float, default=float(env("CONCORD_STALE", "0.1")),
+                        help="realtime: a command older than this many wall s counts as zero")
+    parser.add_argument("--start-timeout", type=float, default=float(env("CONCORD_START_TIMEOUT", "30")))
+    parser.add_argument("--result", help="write the run's tips and final state here (JSON)")
+    add_bus_arguments(parser)
+    return parser
+
+
+def _check(args: argparse.Namespace) -> str | None:
+    for name in ("segment_length", "dt", "duration", "rate", "time_scale", "cmd_timeout", "stale", "start_timeout"):
+        value = getattr(args, name)
+        if not math.isfinite(value) or value <= 0:
+            return f"--{name.replace('_', '-')}: must be a finite number > 0"
+    if not 1 <= args.segments <= 100_000:
+        return "--segments: must be between 1 and 100000"
+    if not math.isfinite(args.init_bend):
+        return "--init-bend: must be finite"
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    problem = _check(args)
+    if problem:
+        print(f"plant: error: {problem}", file=sys.stderr)
+        return 2
+    if args.mode == "realtime":
+        args.dt = args.time_scale / args.rate
+    ticks = round(args.duration / args.dt)
+    log = setup_logging("plant")
+    stop = StopFlag()
+    try:
+        bus = Bus.from_args(args, name="plant")
+    except ValueError as exc:
+        print(f"plant: error: {exc}", file=sys.stderr)
+        return 2
+    plant = Plant(bus, args, log)
+    status = "ok"
+    t0 = time.monotonic()
+    try:
+        missing = plant.wait_for_agents(args.start_timeout, stop)
+        if missing or not plant.leader_alive:
+            log.warning("starting without segments %s%s", missing, "" if plant.leader_alive else " and the leader")
+            plant.event("start_incomplete", detail={"missing": missing, "leader": plant.leader_alive})
+        plant.event("start", detail={"segments": args.segments, "mode": args.mode, "ticks": ticks})
+        t0 = time.monotonic()
+        if args.mode == "lockstep":
+            plant.run_lockstep(ticks, stop)
+        else:
+            plant.run_realtime(ticks, stop)
+        if stop or plant.stopped:
+            status = "stopped"
+    finally:
+        wall = time.monotonic() - t0
+        done = len(plant.tips) - 1
+        plant.event("run_end", detail={"status": status, "ticks": done})
+        stats = {
+            "process": "plant", "status": status, "ticks": done, "wall": wall,
+            "ticks_per_s": done / wall if wall > 0 else None,
+            "achieved_rate_hz": done / wall if wall > 0 else None,
+            "deadline_misses": plant.deadline_misses, "stale_rounds": plant.stale_rounds,
+            "rejected": plant.rejects.total, "rejected_by_reason": plant.rejects.by_reason,
+            "dt": args.dt,
+        }
+        if args.result:
+            Path(args.result).write_text(json.dumps({
+                **stats, "tips": plant.tips, "p": plant.p.tolist(), "R": plant.R.tolist(),
+            }))
+        plant.rejects.flush()
+        emit_stats(stats)
+        bus.close()
+    return 0 if status == "ok" else 3

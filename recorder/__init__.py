@@ -1,0 +1,1 @@
+"""The recorder: every bus message to MCAP, Rerun streaming, replay and figures."""

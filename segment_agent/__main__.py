@@ -1,0 +1,5 @@
+import sys
+
+from segment_agent.process import main
+
+sys.exit(main())

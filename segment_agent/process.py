@@ -1,0 +1,250 @@
+"""The segment agent process: eq. 3-4 for one segment, from local data only.
+
+It listens to its own ``sense``, its two neighbours' ``state`` and, once it is
+the live end of the chain, ``leader/term``; it publishes ``state`` and ``cmd``
+and holds the liveliness token ``seg/<i>/alive``.  It knows nothing of N, of
+other segments' frames, or of the target.
+
+lockstep: the command for round (tick, stage) is sent once the neighbours'
+states (and, at the end, the leader's term) for that round are in; a neighbour
+whose token vanishes is dropped from the sum.
+realtime: the command is sent on every sense, from the newest data at hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+from bus_config import codec
+from bus_config.bus import Bus
+from bus_config.codec import BadMessage, RejectCounter, TickGuard
+from bus_config.proc import Serial, StopFlag, emit_stats, setup_logging
+from bus_config.session import add_bus_arguments
+from segment_agent.law import NeighbourMsg, segment_command
+
+Round = tuple[int, int]
+MAX_BUFFERED_ROUNDS = 64
+RESEND_AFTER = 0.05  # s a lockstep round may wait before this agent re-sends its state
+LEADER_ALIVE = "leader/alive"
+
+
+class Agent:
+    """Segment i's logic around the pure law; all bus input arrives through one inbox."""
+
+    def __init__(self, bus: Bus, index: int, mode: str, log) -> None:
+        self.bus, self.i, self.mode, self.log = bus, index, mode, log
+        self.keys = bus.keys
+        self.inbox = Serial(self.handle)
+        self.rejects = RejectCounter(log, name=f"seg{index} rejected")
+        self.guard = TickGuard()
+        self.neighbours = [j for j in (index - 1, index + 1) if j >= 1]
+        self.buffered: dict[int, dict[Round, NeighbourMsg]] = {j: {} for j in self.neighbours}
+        self.latest: dict[int, NeighbourMsg] = {}
+        self.dead: set[int] = set()
+        self.terms: dict[Round, np.ndarray] = {}
+        self.latest_term: np.ndarray | None = None
+        self.leader_alive = True
+        self.term_subscribed = False
+        self.round: Round | None = None
+        self.sense = None
+        self.done_round: Round | None = None
+        self.state_bytes: bytes | None = None
+        self.state_sent = 0.0
+        self.resends = 0
+        self.commands = 0
+        self.pub_state = bus.publisher(self.keys.state(index), express=True)
+        self.pub_cmd = bus.publisher(self.keys.cmd(index), express=True)
+        self.pub_event = bus.publisher(self.keys.event())
+        bus.subscribe(self.keys.sense(index), self.inbox.feeder("sense"))
+        for j in self.neighbours:
+            bus.subscribe(self.keys.state(j), self.inbox.feeder("state"))
+            bus.watch_liveliness(self.keys.alive(j), self._on_liveliness)
+        bus.watch_liveliness(f"concord/{bus.robot}/{LEADER_ALIVE}", self._on_leader)
+        self.token = bus.declare_token(self.keys.alive(index))
+
+    # --------------------------------------------------------------- callbacks (zenoh threads)
+
+    def _on_liveliness(self, key: str, alive: bool) -> None:
+        self.inbox.put("live", (key, alive))
+
+    def _on_leader(self, _key: str, alive: bool) -> None:
+        self.inbox.put("leader", alive)
+
+    # --------------------------------------------------------------- main thread
+
+    def subscribe_term(self) -> None:
+        """Become the receiver of the leader's term (the live end of the chain)."""
+        if not self.term_subscribed:
+            self.bus.subscribe(self.keys.term(), self.inbox.feeder("term"))
+            self.term_subscribed = True
+            self.event("subscriptions", {"keys": self.bus.declared_subscriptions})
+
+    def event(self, kind: str, detail: dict) -> None:
+        tick = self.round[0] if self.round else 0
+        self.pub_event(codec.encode_event(kind, f"seg{self.i}", tick=tick, segment=self.i, detail=detail))
+
+    def handle(self, kind: str, item) -> None:
+        if kind == "live":
+            key, alive = item
+            j = int(key.rstrip("/").split("/")[-2])
+            (self.dead.discard if alive else self.dead.add)(j)
+            self.try_command()
+            return
+        if kind == "leader":
+            self.leader_alive = bool(item)
+            self.try_command()
+            return
+        key, payload = item
+        try:
+            if kind == "sense":
+                self.on_sense(codec.decode("sense", payload, index=self.i))
+            elif kind == "state":
+                j = int(key.split("/")[-2])
+                if j not in self.buffered:
+                    raise BadMessage("index", f"state from non-neighbour {j}")
+                self.on_state(j, codec.decode("state", payload, index=j))
+            elif kind == "term":
+                self.on_term(codec.decode("term", payload))
+        except BadMessage as exc:
+            if exc.reason != "duplicate":
+                self.rejects.reject(exc.reason, str(exc))
+
+    def on_sense(self, msg) -> None:
+        self.guard.check("plant", msg.tick, msg.stage)
+        self.round = (msg.tick, msg.stage)
+        self.sense = (
+            np.array(msg.p, dtype=float),
+            np.array(msg.rel, dtype=float).reshape(3, 3),
+            msg.has_prev and self.i > 1,
+            msg.has_next,
+            msg.is_end,
+        )
+        self.state_bytes = codec.encode_state(msg.tick, msg.stage, self.i, self.sense[0], self.sense[1])
+        self.pub_state(self.state_bytes)
+        self.state_sent = time.monotonic()
+        if msg.is_end:
+            self.subscribe_term()
+        self.purge()
+        self.try_command()
+
+    def on_state(self, j: int, msg) -> None:
+        self.guard.check(("state", j), msg.tick, msg.stage)
+        nb = NeighbourMsg(np.array(msg.p, dtype=float), np.array(msg.rel, dtype=float).reshape(3, 3))
+        self.latest[j] = nb
+        if self.mode == "lockstep":
+            buf = self.buffered[j]
+            buf[(msg.tick, msg.stage)] = nb
+            if len(buf) > MAX_BUFFERED_ROUNDS:
+                buf.pop(min(buf))
+            self.try_command()
+
+    def on_term(self, msg) -> None:
+        if msg.index != self.i:
+            return  # meant for another segment (failover elsewhere)
+        self.guard.check("term", msg.tick, msg.stage)
+        u = np.array(msg.u, dtype=float)
+        self.latest_term = u
+        if self.mode == "lockstep":
+            self.terms[(msg.tick, msg.stage)] = u
+            if len(self.terms) > MAX_BUFFERED_ROUNDS:
+                self.terms.pop(min(self.terms))
+            self.try_command()
+
+    def purge(self) -> None:
+        r = self.round
+        for buf in self.buffered.values():
+            for old in [k for k in buf if k < r]:
+                del buf[old]
+        for old in [k for k in self.terms if k < r]:
+            del self.terms[old]
+
+    def try_command(self) -> None:
+        """Send the command for the current round once its inputs are in (lockstep) or at once (realtime)."""
+        if self.sense is None or self.done_round == self.round:
+            return
+        p, rel, has_prev, has_next, is_end = self.sense
+        lockstep = self.mode == "lockstep"
+        msgs: dict[int, NeighbourMsg | None] = {}
+        for j, present in ((self.i - 1, has_prev), (self.i + 1, has_next)):
+            if not present or j in self.dead:
+                msgs[j] = None
+                continue
+            nb = self.buffered[j].get(self.round) if lockstep else self.latest.get(j)
+            if nb is None and lockstep:
+                return  # wait for this neighbour's state of this round
+            msgs[j] = nb
+        term = None
+        if is_end and self.leader_alive:
+            term = self.terms.get(self.round) if lockstep else self.latest_term
+            if term is None and lockstep:
+                return  # wait for the leader's term of this round
+        v, w = segment_command(p, rel, msgs[self.i - 1], msgs[self.i + 1], term)
+        self.pub_cmd(codec.encode_cmd(self.round[0], self.round[1], self.i, v, w))
+        self.done_round = self.round
+        self.commands += 1
+
+    def run(self, stop: StopFlag) -> None:
+        """Everything happens in the bus callbacks; the main thread only waits for a signal."""
+        with self.inbox.lock:
+            self.event("join", {"keys": self.bus.declared_subscriptions, "pid": os.getpid()})
+        while not stop.wait(RESEND_AFTER):
+            with self.inbox.lock:
+                self.resend_if_stuck()
+
+    def resend_if_stuck(self) -> None:
+        """A neighbour that joined the mesh late may have missed this round's state: send it again.
+
+        Receivers drop the copy as a duplicate if they had it already.
+        """
+        if (self.mode == "lockstep" and self.state_bytes is not None and self.done_round != self.round
+                and time.monotonic() - self.state_sent > RESEND_AFTER):
+            self.pub_state(self.state_bytes)
+            self.state_sent = time.monotonic()
+            self.resends += 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m segment_agent", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--index", type=int, default=int(os.environ.get("SEGMENT_INDEX", "0") or 0),
+        help="this segment's index i (1..N, base to tip; env SEGMENT_INDEX)",
+    )
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=os.environ.get("CONCORD_MODE", "lockstep"))
+    add_bus_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.index < 1:
+        print("segment_agent: error: --index: must be >= 1", file=sys.stderr)
+        return 2
+    log = setup_logging(f"seg{args.index}")
+    stop = StopFlag()
+    try:
+        bus = Bus.from_args(args, name=f"seg{args.index}")
+    except ValueError as exc:
+        print(f"segment_agent: error: {exc}", file=sys.stderr)
+        return 2
+    agent = Agent(bus, args.index, args.mode, log)
+    log.info("up: subscribed %s", ", ".join(bus.declared_subscriptions))
+    t0 = time.monotonic()
+    try:
+        agent.run(stop)
+    finally:
+        if agent.term_subscribed:
+            log.info("subscribed %s", ", ".join(bus.declared_subscriptions))
+        agent.rejects.flush()
+        emit_stats({
+            "process": f"seg{args.index}", "commands": agent.commands, "state_resends": agent.resends,
+            "rejected": agent.rejects.total,
+            "rejected_by_reason": agent.rejects.by_reason, "subscriptions": bus.declared_subscriptions,
+            "wall": time.monotonic() - t0,
+        })
+        bus.close()
+    return 0

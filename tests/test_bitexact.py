@@ -1,0 +1,177 @@
+"""Lockstep guarantee: the vectorised law and plant equal the per-segment ones bit for bit.
+
+(1) ``chain_rates`` (eq. 3-4 for the whole chain) equals ``segment_command``
+    called per segment on that segment's local data only, including dead
+    segments (a dead neighbour is passed as ``None``).
+(2) ``concord.sim.simulate`` equals a slow reference loop that runs the law
+    segment by segment and integrates with ``plant.integrators``.
+
+Equality is on the bytes of the float64 arrays (so even the sign of a zero
+counts), not ``allclose``.  Sizes cover both the small-batch and the
+component-major large-batch code paths of the kinematics and the law.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from concord.config import make_config
+from concord.sim import simulate
+from plant.integrators import euler_step, rk4_step
+from plant.kinematics import exp_so3, initial_state, matmul, matTmul, relative_rotations, tip_position
+from segment_agent.law import NeighbourMsg, chain_rates, segment_command
+from tip_leader.law import Switcher, leader_term, tip_error
+
+Array = np.ndarray
+
+# Small chains take the plain broadcasting path; 64 and 203 take the component-major path.
+SIZES = [1, 2, 7, 64, 203]
+
+
+def _same(a: Array, b: Array) -> bool:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return a.shape == b.shape and np.ascontiguousarray(a).tobytes() == np.ascontiguousarray(b).tobytes()
+
+
+def _random_rotations(rng: np.random.Generator, n: int) -> Array:
+    q, _ = np.linalg.qr(rng.normal(size=(n, 3, 3)))
+    return q * np.sign(np.linalg.det(q))[:, None, None]
+
+
+def _per_segment_rates(
+    p: Array, rel: Array, term: Array | None, live: Array, term_index: int
+) -> tuple[list[Array | None], list[Array | None]]:
+    """Eq. 3-4 segment by segment, each from its own ``p_i``, ``rel_i`` and its live neighbours' messages."""
+    n = len(p)
+    vs: list[Array | None] = []
+    ws: list[Array | None] = []
+    for i in range(n):
+        if not live[i]:
+            vs.append(None)
+            ws.append(None)
+            continue
+        prev = NeighbourMsg(p[i - 1].copy(), rel[i - 1].copy()) if i > 0 and live[i - 1] else None
+        nxt = NeighbourMsg(p[i + 1].copy(), rel[i + 1].copy()) if i + 1 < n and live[i + 1] else None
+        lead = term if i == term_index else None
+        v, w = segment_command(p[i].copy(), rel[i].copy(), prev, nxt, lead)
+        vs.append(v)
+        ws.append(w)
+    return vs, ws
+
+
+def _random_chain(rng: np.random.Generator, n: int) -> tuple[Array, Array, Array]:
+    p = rng.normal(size=(n, 3)) * rng.uniform(0.1, 2.0, size=(n, 1))
+    R = _random_rotations(rng, n)
+    term = leader_term(R[-1], rng.normal(size=3), 0.764)
+    return p, R, term
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_chain_rates_equal_segment_command_all_live(n: int) -> None:
+    rng = np.random.default_rng(1000 + n)
+    for _ in range(3):
+        p, R, term = _random_chain(rng, n)
+        rel = relative_rotations(R)
+        v, w = chain_rates(p, rel, term)
+        vs, ws = _per_segment_rates(p, rel, term, np.ones(n, dtype=bool), n - 1)
+        for i in range(n):
+            assert _same(v[i], vs[i]), i
+            assert _same(w[i], ws[i]), i
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_chain_rates_equal_segment_command_with_dead_segments(n: int) -> None:
+    rng = np.random.default_rng(2000 + n)
+    for trial in range(4):
+        p, R, term = _random_chain(rng, n)
+        rel = relative_rotations(R)
+        live = rng.random(n) > 0.3
+        if trial == 0:
+            live[-1] = False  # the end segment is dead: the leader term goes to the last live one
+        if not live.any():
+            live[0] = True
+        k = int(np.flatnonzero(live)[-1])
+        v, w = chain_rates(p, rel, term, live=live, term_index=k)
+        vs, ws = _per_segment_rates(p, rel, term, live, k)
+        for i in range(n):
+            if live[i]:
+                assert _same(v[i], vs[i]), i
+                assert _same(w[i], ws[i]), i
+            else:
+                assert not np.any(v[i]) and not np.any(w[i]), i
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_plant_batch_equals_per_segment(n: int) -> None:
+    """exp_so3, matmul and the relative rotations of a chain equal the one-segment calls."""
+    rng = np.random.default_rng(3000 + n)
+    R = _random_rotations(rng, n)
+    w = rng.normal(size=(n, 3)) * rng.choice([0.0, 1e-8, 1e-3, 1.0], size=(n, 1))
+    if n > 1:
+        w[0, :2] = 0.0  # planar: exact zeros in x and y
+    E = exp_so3(w)
+    RE = matmul(R, E)
+    rel = relative_rotations(R)
+    for i in range(n):
+        assert _same(E[i], exp_so3(w[i].copy())), i
+        assert _same(RE[i], matmul(R[i].copy(), E[i].copy())), i
+        want = R[0] if i == 0 else matTmul(R[i - 1].copy(), R[i].copy())
+        assert _same(rel[i], want), i
+
+
+def _reference_run(
+    n: int, waypoints: Array, gain: float, gamma: float, dt: float, ticks: int, integrator: str
+) -> tuple[Array, Array, Array]:
+    """The slow loop: leader (eq. 5-9), law per segment (eq. 3-4), plant per segment (Euler) or per chain (RK4)."""
+    p, R = initial_state(n, 1.0, 0.3)
+    switcher = Switcher(waypoints, gamma)
+    tips = np.empty((ticks + 1, 3))
+    live = np.ones(n, dtype=bool)
+
+    def rates(pp: Array, RR: Array, stage: int) -> tuple[Array, Array]:
+        tip = tip_position(pp, RR)
+        if stage == 0:
+            switcher.update(tip)
+        term = leader_term(RR[-1], tip_error(tip, switcher.target), gain)
+        rel = np.array([RR[0]] + [matTmul(RR[i - 1].copy(), RR[i].copy()) for i in range(1, n)])
+        vs, ws = _per_segment_rates(pp, rel, term, live, n - 1)
+        return np.array(vs), np.array(ws)
+
+    for k in range(ticks + 1):
+        tips[k] = tip_position(p, R)
+        if k == ticks:
+            break
+        if integrator == "euler":
+            v, w = rates(p, R, 0)
+            rows = [euler_step(p[i].copy(), R[i].copy(), dt, lambda *_, vi=v[i], wi=w[i]: (vi, wi)) for i in range(n)]
+            p = np.array([r[0] for r in rows])
+            R = np.array([r[1] for r in rows])
+        else:
+            p, R = rk4_step(p, R, dt, rates)
+    return tips, p, R
+
+
+@pytest.mark.parametrize(
+    ("n", "integrator", "waypoints"),
+    [
+        (5, "euler", [[-1.5, 3.5, 0.0]]),  # the paper's planar regulation case
+        (7, "euler", [[-2.0, 3.0, 1.5], [-1.0, 4.0, 1.0], [0.0, 4.0, 2.0]]),  # 3D, switching waypoints
+        (64, "euler", [[10.0, 30.0, 5.0], [12.0, 28.0, 6.0]]),
+        (7, "rk4", [[-2.0, 3.0, 1.5], [-1.0, 4.0, 1.0]]),
+        (40, "rk4", [[10.0, 20.0, 5.0]]),
+    ],
+)
+def test_sim_equals_reference_loop(n: int, integrator: str, waypoints: list[list[float]]) -> None:
+    wp = np.array(waypoints, dtype=float)
+    ticks = 150
+    cfg = make_config(
+        None,
+        {"segments": n, "gain": 4.0, "gamma": 0.2, "dt": 0.01, "duration": ticks * 0.01, "integrator": integrator,
+         "target": waypoints[0]},
+    )
+    res = simulate(cfg, wp, record_chords=False, snapshots=2)
+    tips, p, R = _reference_run(n, wp, cfg.gain, cfg.gamma, cfg.dt, ticks, integrator)
+    assert _same(res.tips, tips)
+    assert _same(res.p_final, p)
+    assert _same(res.R_final, R)

@@ -1,0 +1,156 @@
+"""The CLI contract (DESIGN section 4): bad input gets exit 2 and one line naming the field; good input runs."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+EXIT_BAD_INPUT = 2
+
+CONTRACT = (
+    "segments", "gain", "dt", "ticks", "sim_time", "initial_error", "final_error", "converged",
+    "waypoints", "waypoints_reached", "rmse", "rmse_pct_length", "initial_length",
+    "final_lengths", "final_p_global", "mcap",
+)
+
+
+def _cli() -> list[str]:
+    script = Path(sys.executable).with_name("concord")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "concord"]
+
+
+def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([*_cli(), *args], cwd=cwd, capture_output=True, text=True, timeout=120)
+
+
+def _last_json(proc: subprocess.CompletedProcess) -> dict:
+    lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
+    assert lines, proc.stderr
+    return json.loads(lines[-1])
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+# Each case: (id, files to create {name: text}, argv after "sim", words that must appear in the stderr line)
+BAD_CASES = [
+    ("segments-zero", {}, ["--segments", "0"], ["segments"]),
+    ("gain-negative", {}, ["--gain", "-1"], ["gain"]),
+    ("dt-zero", {}, ["--dt", "0"], ["dt"]),
+    ("gamma-zero", {}, ["--gamma", "0"], ["gamma"]),
+    ("target-nan", {}, ["--target", "nan", "1"], ["target"]),
+    ("trajectory-unknown", {}, ["--trajectory", "nosuch"], ["trajectory", "nosuch"]),
+    ("csv-malformed", {"bad.csv": "x,y\n1,2\n3,abc\n"}, ["--trajectory", "bad.csv"], ["bad.csv", "line 3"]),
+    ("csv-two-headers", {"h.csv": "# wp\nx,y\nfoo,bar\n1,2\n"}, ["--trajectory", "h.csv"], ["h.csv", "line 3"]),
+    ("csv-empty", {"empty.csv": ""}, ["--trajectory", "empty.csv"], ["empty.csv", "empty"]),
+    ("json-string-coord", {"str.json": '[[1.0, 2.0], [1.5, "2"]]'}, ["--trajectory", "str.json"],
+     ["str.json", "waypoint 1"]),
+    ("scenario-unknown-key", {"s.toml": "segments = 5\nsegmants = 6\n"}, ["s.toml"], ["segmants"]),
+    ("scenario-wrong-type", {"s.toml": 'segments = "five"\n'}, ["s.toml"], ["segments"]),
+    ("scenario-not-toml", {"s.toml": "segments = 5\nthis is [ not toml\n"}, ["s.toml"], ["s.toml", "TOML"]),
+    ("scenario-missing", {}, ["nosuch.toml"], ["nosuch.toml"]),
+    ("segments-huge", {}, ["--segments", "1000000000"], ["segments"]),
+    # found while writing these tests
+    ("scenario-is-directory", {"dir.toml/keep": ""}, ["dir.toml"], ["dir.toml"]),
+    ("duration-over-dt-overflows", {}, ["--dt", "1e-300", "--duration", "1e10"], ["duration"]),
+    ("scenario-dt-zero", {"s.toml": "dt = 0.0\n"}, ["s.toml"], ["dt"]),
+    ("segments-not-int", {}, ["--segments", "5.5"], ["segments"]),
+    ("target-one-coordinate", {}, ["--target", "1"], ["target"]),
+]
+
+
+@pytest.mark.parametrize(("files", "argv", "words"), [c[1:] for c in BAD_CASES], ids=[c[0] for c in BAD_CASES])
+def test_bad_input_exit_2_one_line(tmp_path: Path, files: dict, argv: list[str], words: list[str]) -> None:
+    for name, text in files.items():
+        path = tmp_path / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _write(path, text)
+    proc = _run(["sim", *argv, "--duration", "0.05"] if "--duration" not in argv else ["sim", *argv], tmp_path)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert proc.returncode == EXIT_BAD_INPUT, (proc.returncode, proc.stderr)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert proc.stderr.strip() == lines[0]
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    assert proc.stdout.strip() == ""  # nothing ran
+
+
+def test_bad_flag_in_json_mode_still_one_line(tmp_path: Path) -> None:
+    proc = _run(["sim", "--gamma", "-0.5", "--json"], tmp_path)
+    assert proc.returncode == EXIT_BAD_INPUT
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "gamma" in lines[0]
+    assert proc.stdout.strip() == ""
+
+
+def _near(a: list[float], b: list[float], tol: float) -> bool:
+    return math.dist(a, b) < tol
+
+
+WAYPOINTS = [[-1.5, 3.5], [-1.0, 3.7], [-0.6, 3.3]]
+
+
+def _assert_converged_on(summary: dict, waypoints: list[list[float]]) -> None:
+    assert summary["converged"] is True
+    assert summary["waypoints"] == len(waypoints)
+    assert summary["waypoints_reached"] == len(waypoints)
+    assert summary["final_error"] < 0.01
+    last = [*waypoints[-1], 0.0][:3]
+    tip = [sum(c[k] for c in summary["final_p_global"]) for k in range(3)]
+    assert _near(tip, last, 0.01)
+
+
+def test_valid_csv_waypoints_run_and_converge(tmp_path: Path) -> None:
+    text = "# a comment\nx,y\n" + "\n".join(f"{x},{y}" for x, y in WAYPOINTS) + "\n"
+    _write(tmp_path / "wp.csv", text)
+    proc = _run(["sim", "--trajectory", "wp.csv", "--duration", "20", "--json"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    _assert_converged_on(_last_json(proc), WAYPOINTS)
+
+
+def test_valid_json_waypoints_run_and_converge(tmp_path: Path) -> None:
+    wps3 = [[x, y, 0.1 * k] for k, (x, y) in enumerate(WAYPOINTS)]
+    _write(tmp_path / "wp.json", json.dumps({"waypoints": wps3}))
+    proc = _run(["sim", "--trajectory", "wp.json", "--duration", "20", "--json"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    _assert_converged_on(_last_json(proc), wps3)
+
+
+def test_flag_overrides_scenario_key(tmp_path: Path) -> None:
+    scen = str(SCENARIOS / "paper_regulation_k0.764.toml")
+    base = _last_json(_run(["sim", scen, "--duration", "0.5", "--json"], tmp_path))
+    over = _last_json(_run(["sim", scen, "--duration", "0.5", "--gain", "1.5", "--segments", "4", "--json"], tmp_path))
+    assert base["gain"] == 0.764 and base["segments"] == 5
+    assert over["gain"] == 1.5 and over["segments"] == 4
+    assert len(over["final_lengths"]) == 4
+    assert base["ticks"] == over["ticks"] == 50  # the scenario's dt (0.01) still applies
+    # the larger gain shrinks the error faster: |E| = |E0| e^{-K t}
+    assert over["final_error"] < base["final_error"]
+
+
+def test_json_summary_carries_the_contract(tmp_path: Path) -> None:
+    proc = _run(["sim", "--segments", "3", "--target", "1.0", "2.0", "--duration", "15", "--dt", "0.02", "--json"],
+                tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    s = _last_json(proc)
+    missing = [k for k in CONTRACT if k not in s]
+    assert not missing, missing
+    assert s["segments"] == 3 and s["gain"] == 0.764 and s["dt"] == 0.02
+    assert s["ticks"] == 750 and s["sim_time"] == pytest.approx(15.0, rel=1e-12)
+    assert s["converged"] is True and s["waypoints"] == 1 and s["waypoints_reached"] == 1
+    assert s["initial_length"] == 3.0
+    assert len(s["final_lengths"]) == 3
+    assert len(s["final_p_global"]) == 3 and all(len(r) == 3 for r in s["final_p_global"])
+    assert s["mcap"] is None or isinstance(s["mcap"], str)
+    assert s["final_error"] < s["initial_error"]
+    assert isinstance(s["rmse"], float) and s["rmse_pct_length"] == pytest.approx(100 * s["rmse"] / 3.0)

@@ -1,0 +1,1 @@
+"""The tip leader: the tip-error term, waypoint switching and trajectories."""

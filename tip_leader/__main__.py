@@ -1,0 +1,5 @@
+import sys
+
+from tip_leader.process import main
+
+sys.exit(main())

@@ -1,0 +1,161 @@
+"""The tip leader process: eq. 5-9 on the tip sensor; the only process that knows the target.
+
+It listens to ``tip`` and ``target``, publishes the end segment's term on
+``leader/term`` and waypoint switches on ``event``, and holds the liveliness
+token ``leader/alive``.  Switching (eq. 7-9) happens on stage-0 samples only,
+so an RK4 plant's intermediate evaluations never move the target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from bus_config import codec
+from bus_config.bus import Bus
+from bus_config.codec import BadMessage, RejectCounter, TickGuard
+from bus_config.proc import Inbox, StopFlag, emit_stats, setup_logging
+from bus_config.session import add_bus_arguments
+from tip_leader.law import Switcher, error_norm, leader_term, tip_error
+from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_waypoints
+
+RESEND_AFTER = 0.05  # s without a new tip before the last term is sent again
+MAX_RESENDS = 20  # per term; then the leader stays quiet until the next tip
+
+
+class Leader:
+    """Switching state plus the bus around the pure eq. 5-9 functions."""
+
+    def __init__(self, bus: Bus, waypoints: np.ndarray, gain: float, gamma: float, log) -> None:
+        self.bus, self.log = bus, log
+        self.keys = bus.keys
+        self.gain = gain
+        self.switcher = Switcher(waypoints, gamma)
+        self.inbox = Inbox()
+        self.rejects = RejectCounter(log, name="leader rejected")
+        self.guard = TickGuard()
+        self.last_term: bytes | None = None
+        self.last_sent = 0.0
+        self.resends = 0
+        self.terms_sent = 0
+        self.pub_term = bus.publisher(self.keys.term(), express=True)
+        self.pub_event = bus.publisher(self.keys.event())
+        bus.subscribe(self.keys.tip(), self.inbox.feeder("tip"))
+        bus.subscribe(self.keys.target(), self.inbox.feeder("target"))
+        self.token = bus.declare_token(f"concord/{bus.robot}/leader/alive")
+
+    def event(self, kind: str, tick: int, sim_time: float, detail: dict) -> None:
+        self.pub_event(codec.encode_event(kind, "leader", tick=tick, sim_time=sim_time, detail=detail))
+
+    def on_tip(self, msg) -> None:
+        self.guard.check("plant", msg.tick, msg.stage)
+        tip = np.array(msg.tip, dtype=float)
+        R_end = np.array(msg.r_end, dtype=float).reshape(3, 3)
+        sw = self.switcher
+        if msg.stage == 0:
+            before = sw.reached
+            switched = sw.update(tip)
+            if sw.reached > before:
+                self.event("waypoint", msg.tick, msg.sim_time,
+                           {"reached": sw.reached - 1, "next": sw.active if switched else None,
+                            "of": len(sw.waypoints)})
+        error = tip_error(tip, sw.target)
+        u = leader_term(R_end, error, self.gain)
+        end = msg.end_index or msg.segments
+        self.last_term = codec.encode_term(msg.tick, msg.stage, end, u, sw.active, error_norm(error))
+        self.pub_term(self.last_term)
+        self.last_sent = time.monotonic()
+        self.resends = 0
+        self.terms_sent += 1
+
+    def on_target(self, msg) -> None:
+        points = validate_waypoints(np.array(msg.points, dtype=float).reshape(-1, 3), "target message")
+        gamma = msg.gamma if msg.gamma > 0 else self.switcher.gamma
+        self.switcher = Switcher(points, gamma)
+        self.event("target", 0, 0.0, {"waypoints": len(points), "gamma": gamma})
+        self.log.info("new target: %d waypoint(s), gamma %g", len(points), gamma)
+
+    def handle(self, kind: str, item) -> None:
+        _key, payload = item
+        try:
+            if kind == "tip":
+                self.on_tip(codec.decode("tip", payload))
+            elif kind == "target":
+                self.on_target(codec.decode("target", payload))
+        except (BadMessage, WaypointError) as exc:
+            reason = exc.reason if isinstance(exc, BadMessage) else "target"
+            if reason != "duplicate":
+                self.rejects.reject(reason, str(exc))
+
+    def run(self, stop: StopFlag) -> None:
+        while not stop:
+            item = self.inbox.get(RESEND_AFTER)
+            if item is not None:
+                self.handle(*item)
+            elif (self.last_term is not None and self.resends < MAX_RESENDS
+                  and time.monotonic() - self.last_sent > RESEND_AFTER):
+                # A new end segment may have subscribed after the term went out: send it again.
+                self.pub_term(self.last_term)
+                self.last_sent = time.monotonic()
+                self.resends += 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    env = os.environ.get
+    parser = argparse.ArgumentParser(prog="python -m tip_leader", description=__doc__.splitlines()[0])
+    parser.add_argument("--gain", type=float, default=float(env("CONCORD_GAIN", "0.764")))
+    parser.add_argument("--gamma", type=float, default=float(env("CONCORD_GAMMA", "0.01")))
+    parser.add_argument("--target", type=float, nargs="+", metavar="X",
+                        default=[float(c) for c in env("CONCORD_TARGET", "-1.5,3.5,0").split(",")])
+    parser.add_argument("--trajectory", default=env("CONCORD_TRAJECTORY") or None,
+                        help="asu, or a .csv/.json waypoint file (overrides --target)")
+    parser.add_argument("--robot-length", type=float, default=float(env("CONCORD_ROBOT_LENGTH", "5")),
+                        help="size of built-in trajectories, cm")
+    parser.add_argument("--spacing", type=float, default=float(env("CONCORD_SPACING", "1.0")))
+    add_bus_arguments(parser)
+    return parser
+
+
+def waypoints_from_args(args: argparse.Namespace) -> np.ndarray:
+    if args.trajectory:
+        return resolve_trajectory(args.trajectory, args.robot_length, args.spacing)
+    if len(args.target) not in (2, 3):
+        raise WaypointError("--target: expected X Y [Z]")
+    return validate_waypoints(np.array([args.target]), "--target")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        for name in ("gain", "gamma", "robot_length", "spacing"):
+            if not (math.isfinite(getattr(args, name)) and getattr(args, name) > 0):
+                raise WaypointError(f"--{name.replace('_', '-')}: must be a finite number > 0")
+        waypoints = waypoints_from_args(args)
+    except WaypointError as exc:
+        print(f"tip_leader: error: {exc}", file=sys.stderr)
+        return 2
+    log = setup_logging("leader")
+    stop = StopFlag()
+    try:
+        bus = Bus.from_args(args, name="leader")
+    except ValueError as exc:
+        print(f"tip_leader: error: {exc}", file=sys.stderr)
+        return 2
+    leader = Leader(bus, waypoints, args.gain, args.gamma, log)
+    log.info("up: %d waypoint(s), K %g, gamma %g", len(waypoints), args.gain, args.gamma)
+    try:
+        leader.run(stop)
+    finally:
+        leader.rejects.flush()
+        emit_stats({"process": "leader", "terms": leader.terms_sent, "rejected": leader.rejects.total,
+                    "rejected_by_reason": leader.rejects.by_reason,
+                    "waypoints_reached": leader.switcher.reached})
+        bus.close()
+    return 0
+
+

@@ -1,0 +1,161 @@
+"""Trajectories for the leader: a point, a waypoint file (CSV or JSON), or the built-in ASU letters."""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+Array = np.ndarray
+
+MAX_WAYPOINTS = 100_000
+MAX_FILE_BYTES = 16 * 1024 * 1024
+MAX_COORD = 1.0e6  # cm
+
+BUILTIN = ("asu",)
+
+
+class WaypointError(ValueError):
+    """A waypoint list or file that cannot be used; the message is one line."""
+
+
+def validate_waypoints(points: Array, source: str = "waypoints") -> Array:
+    """Check shape ``(m, 3)``, 1 <= m <= MAX_WAYPOINTS, finite and bounded; return float64."""
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+        raise WaypointError(f"{source}: expected rows of 2 or 3 coordinates")
+    if pts.shape[0] == 0:
+        raise WaypointError(f"{source}: no waypoints")
+    if pts.shape[0] > MAX_WAYPOINTS:
+        raise WaypointError(f"{source}: {pts.shape[0]} waypoints exceeds the limit of {MAX_WAYPOINTS}")
+    if not np.all(np.isfinite(pts)):
+        raise WaypointError(f"{source}: coordinates must be finite numbers")
+    if np.any(np.abs(pts) > MAX_COORD):
+        raise WaypointError(f"{source}: coordinates must lie within +-{MAX_COORD:g} cm")
+    if pts.shape[1] == 2:
+        pts = np.hstack((pts, np.zeros((pts.shape[0], 1))))
+    return np.ascontiguousarray(pts)
+
+
+def _rows_from_csv(text: str, source: str) -> list[list[float]]:
+    rows: list[list[float]] = []
+    header_allowed = True  # one header line, before any data (comments and blank lines may precede it)
+    for lineno, row in enumerate(csv.reader(io.StringIO(text)), start=1):
+        cells = [c.strip() for c in row]
+        if not cells or all(c == "" for c in cells) or cells[0].startswith("#"):
+            continue
+        try:
+            rows.append([float(c) for c in cells])
+        except ValueError:
+            if not rows and header_allowed:  # a header line such as "x,y,z"
+                header_allowed = False
+                continue
+            raise WaypointError(f"{source}: line {lineno}: not a number in {row!r}") from None
+        if len(rows[-1]) not in (2, 3):
+            raise WaypointError(f"{source}: line {lineno}: expected 2 or 3 values, got {len(rows[-1])}")
+        if len(rows) > MAX_WAYPOINTS:
+            raise WaypointError(f"{source}: more than {MAX_WAYPOINTS} waypoints")
+    return rows
+
+
+def _rows_from_json(text: str, source: str) -> list:
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise WaypointError(f"{source}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    if isinstance(data, dict):
+        if set(data) - {"waypoints"} or "waypoints" not in data:
+            raise WaypointError(f"{source}: expected a list or an object with only a 'waypoints' key")
+        data = data["waypoints"]
+    if not isinstance(data, list):
+        raise WaypointError(f"{source}: expected a list of [x, y] or [x, y, z] points")
+    rows = []
+    for k, item in enumerate(data):
+        if isinstance(item, dict):
+            try:
+                item = [item["x"], item["y"], item.get("z", 0.0)]
+            except KeyError as exc:
+                raise WaypointError(f"{source}: waypoint {k}: missing {exc.args[0]!r}") from None
+        if not isinstance(item, list) or len(item) not in (2, 3):
+            raise WaypointError(f"{source}: waypoint {k}: expected 2 or 3 numbers")
+        if not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in item):
+            raise WaypointError(f"{source}: waypoint {k}: coordinates must be numbers")
+        rows.append([float(c) for c in item])
+    return rows
+
+
+def load_waypoints(path: str | Path) -> Array:
+    """Read waypoints from a ``.csv`` (x,y[,z] per line, optional header) or ``.json`` file."""
+    path = Path(path)
+    source = str(path)
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise WaypointError(f"{source}: cannot read ({exc.strerror})") from None
+    if size > MAX_FILE_BYTES:
+        raise WaypointError(f"{source}: {size} bytes exceeds the limit of {MAX_FILE_BYTES} bytes")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise WaypointError(f"{source}: cannot read as UTF-8 text ({exc.__class__.__name__})") from None
+    if not text.strip():
+        raise WaypointError(f"{source}: the file is empty")
+    rows = _rows_from_json(text, source) if path.suffix.lower() == ".json" else _rows_from_csv(text, source)
+    if not rows:
+        raise WaypointError(f"{source}: no waypoints")
+    widths = {len(r) for r in rows}
+    if len(widths) > 1:
+        raise WaypointError(f"{source}: rows mix 2 and 3 coordinates")
+    return validate_waypoints(np.array(rows, dtype=float), source)
+
+
+def densify(corners: Array, spacing: float) -> Array:
+    """Split every edge of a polyline into equal pieces no longer than ``spacing``."""
+    out = [corners[0]]
+    for a, b in itertools.pairwise(corners):
+        pieces = max(1, math.ceil(float(np.linalg.norm(b - a)) / spacing - 1e-9))
+        for k in range(1, pieces + 1):
+            out.append(a + (b - a) * (k / pieces))
+    return np.array(out)
+
+
+def asu_corners(robot_length: float) -> Array:
+    """Corner points of the letters A, S, U traced in one stroke, in the x-y plane.
+
+    The letters are 0.25 of the robot's length high and 0.18 wide, 0.07 apart,
+    centred on x = 0 with their baseline at y = 0.42 of the length: all within
+    reach, about 0.75 of the length from the base at the farthest.
+    """
+    h, w, gap = 0.25 * robot_length, 0.18 * robot_length, 0.07 * robot_length
+    x0 = -(3 * w + 2 * gap) / 2.0
+    y0 = 0.42 * robot_length
+    letter_a = [(0, 0), (w / 2, h), (w, 0), (0.75 * w, h / 2), (0.25 * w, h / 2)]
+    letter_s = [(w, h), (0, h), (0, h / 2), (w, h / 2), (w, 0), (0, 0)]
+    letter_u = [(0, h), (0, 0), (w, 0), (w, h)]
+    pts = []
+    for k, letter in enumerate((letter_a, letter_s, letter_u)):
+        dx = x0 + k * (w + gap)
+        pts += [(dx + x, y0 + y, 0.0) for x, y in letter]
+    return np.array(pts, dtype=float)
+
+
+def asu(robot_length: float, spacing: float = 1.0) -> Array:
+    """The built-in "ASU" trajectory: its corners, densified to ``spacing`` cm."""
+    return densify(asu_corners(robot_length), spacing)
+
+
+def resolve_trajectory(name_or_path: str, robot_length: float, spacing: float) -> Array:
+    """A built-in trajectory name, or a waypoint file path."""
+    if name_or_path in BUILTIN:
+        return asu(robot_length, spacing)
+    path = Path(name_or_path)
+    if path.suffix.lower() not in (".csv", ".json"):
+        raise WaypointError(
+            f"trajectory: unknown name {name_or_path!r} (built in: {', '.join(BUILTIN)}; or a .csv/.json file)"
+        )
+    return load_waypoints(path)
