@@ -11,6 +11,7 @@ Every key starts with ``concord/<robot>/``; segment indices run 1..N::
     concord/<robot>/target            anyone -> leader          Target
     concord/<robot>/event             anyone -> recorder        Event
     concord/<robot>/control           launcher -> plant         Control
+    concord/<robot>/claim             agent -> plant (query)    Claim, reply ClaimReply
 
 Per-segment builders accept ``sense(robot, i)`` or, with the default robot,
 ``sense(i)``.  :class:`Keys` binds a robot name once.
@@ -119,6 +120,14 @@ def event(robot: str = DEFAULT_ROBOT) -> str:
 def control(robot: str = DEFAULT_ROBOT) -> str:
     """``concord/<robot>/control``."""
     return f"{_root(robot)}/control"
+
+
+def claim(robot: str = DEFAULT_ROBOT) -> str:
+    """``concord/<robot>/claim``: the plant's queryable that hands out segment slots (``--index auto``).
+
+    Not a message kind: queries are not publications, so it is not in :data:`ROBOT_KINDS`.
+    """
+    return f"{_root(robot)}/claim"
 
 
 def all(robot: str = DEFAULT_ROBOT) -> str:
@@ -244,6 +253,10 @@ class Keys:
     def control(self) -> str:
         """Control key."""
         return control(self.robot)
+
+    def claim(self) -> str:
+        """Claim queryable key."""
+        return claim(self.robot)
 
     def all(self) -> str:
         """``concord/<robot>/**``."""

@@ -169,20 +169,30 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from recorder.figures import write_figures
+    from zipfile import BadZipFile
 
     from concord.series import read_series
+    from recorder.figures import write_figures
 
-    series = read_series(Path(args.run))
-    for path in write_figures(series, Path(args.out)):
+    try:
+        series = read_series(Path(args.run))
+        paths = write_figures(series, Path(args.out))
+    except FileNotFoundError as exc:
+        print(f"concord: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (OSError, ValueError, KeyError, BadZipFile) as exc:  # not a run, a damaged series.npz, a bad --out
+        print(f"concord: error: {args.run}: cannot make the report: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for path in paths:
         print(path)
     return EXIT_OK
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from concord.bench import bench_sim
+    from concord.bench import bench_sim, format_bench
 
     result = bench_sim(quick=args.quick)
+    print(format_bench(result), flush=True)
     if args.json:
         print(json.dumps(result))
     return EXIT_OK

@@ -100,8 +100,11 @@ class Launcher:
         return child
 
     def write_pids(self) -> None:
-        pids = {name: c.pid for name, c in self.children.items() if c.popen.poll() is None}
-        (self.run_dir / "pids.json").write_text(json.dumps(pids))
+        """Every child started so far, name -> PID (restarted children keep their newest PID)."""
+        pids = {name: c.pid for name, c in self.children.items()}
+        tmp = self.run_dir / "pids.json.tmp"
+        tmp.write_text(json.dumps(pids))
+        tmp.replace(self.run_dir / "pids.json")
 
     def bus_args(self) -> list[str]:
         return ["--robot", self.opts.robot, "--connect", self.endpoint]
@@ -122,6 +125,7 @@ class Launcher:
         ])
         if not _wait_port(self.port, plant.popen, 30.0):
             raise RuntimeError(f"the plant did not start listening on {self.endpoint}; see {plant.log_path}")
+        (self.run_dir / "bus.json").write_text(json.dumps({"endpoint": self.endpoint, "robot": self.opts.robot}))
         wp_path = self.run_dir / "waypoints.json"
         wp_path.write_text(json.dumps({"waypoints": self.waypoints.tolist()}))
         self.spawn("leader", "tip_leader", [
@@ -168,10 +172,14 @@ class Launcher:
 
     def run(self) -> tuple[dict | None, int]:
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        bar = None
         try:
             self.start()
-            code = self.wait_plant()
+            bar = ProgressBar(self.endpoint, self.opts.robot, self.cfg) if self.opts.progress else None
+            code = self.wait_plant(bar.draw if bar else None)
         finally:
+            if bar is not None:
+                bar.close()
             self.stop_all()
             for s, h in old.items():
                 signal.signal(s, h)
@@ -217,3 +225,40 @@ class Launcher:
             p_final=np.array(result["p"], dtype=float), R_final=np.array(result["R"], dtype=float),
             initial_length=cfg.initial_length, mcap=None, extra=extra,
         )
+
+
+class ProgressBar:
+    """A one-line progress display (sim time, waypoints, error) fed by a monitor session on the bus."""
+
+    def __init__(self, endpoint: str, robot: str, cfg: RunConfig) -> None:
+        from bus_config import codec
+        from bus_config.bus import Bus
+
+        self.cfg = cfg
+        self.sim_time = 0.0
+        self.error = float("nan")
+        self.waypoint = 0
+        self.bus = Bus.open("peer", listen=[], connect=[endpoint], robot=robot, name="progress")
+
+        def on_term(_key: str, payload: bytes) -> None:
+            try:
+                msg = codec.decode("term", payload)
+            except codec.BadMessage:
+                return
+            self.sim_time, self.error, self.waypoint = msg.tick * cfg.dt, msg.error, msg.waypoint
+
+        self.bus.subscribe(self.bus.keys.term(), on_term)
+
+    def draw(self) -> None:
+        frac = min(1.0, self.sim_time / self.cfg.duration)
+        filled = int(30 * frac)
+        sys.stdout.write(
+            f"\r[{'#' * filled}{'.' * (30 - filled)}] t={self.sim_time:8.2f}/{self.cfg.duration:g} s"
+            f"  waypoint {self.waypoint + 1}  |E|={self.error:.3e} cm "
+        )
+        sys.stdout.flush()
+
+    def close(self) -> None:
+        self.draw()
+        sys.stdout.write("\n")
+        self.bus.close()

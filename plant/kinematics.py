@@ -27,16 +27,19 @@ _SMALL_ANGLE = 1e-6
 # (N, 3, 3) views, so every component is one contiguous run over the chain and
 # each step is a handful of SIMD loops.  The elementwise operations and their
 # order are exactly those of the broadcasting path, so both give the same bits.
-COMPONENT_MIN = 32
+COMPONENT_MIN = 128
 
 
-def _chain_len(arrays: tuple[Array, ...], ndims: tuple[int, ...]) -> int:
-    """N if the arrays are one plain float64 chain of N >= COMPONENT_MIN segments, else 0."""
+_VEC, _MAT = (3,), (3, 3)
+
+
+def _chain_len(arrays: tuple[Array, ...], tails: tuple[tuple[int, ...], ...]) -> int:
+    """N if the arrays are float64 chains of shapes ``(N, *tail)`` with N >= COMPONENT_MIN, else 0."""
     n = arrays[0].shape[0] if arrays[0].ndim else 0
     if n < COMPONENT_MIN:
         return 0
-    for a, nd in zip(arrays, ndims, strict=True):
-        if a.ndim != nd or a.shape[0] != n or a.dtype != np.float64:
+    for a, tail in zip(arrays, tails, strict=True):
+        if a.shape != (n, *tail) or a.dtype != np.float64:
             return 0
     return n
 
@@ -117,7 +120,7 @@ def _matmul_into(out: Array, a: Array, b: Array, transpose_a: bool) -> None:
 
 def matvec(m: Array, v: Array) -> Array:
     """``m @ v`` over leading batch dims, in a fixed summation order."""
-    n = _chain_len((m, v), (3, 2))
+    n = _chain_len((m, v), (_MAT, _VEC))
     if not n:
         return m[..., :, 0] * v[..., None, 0] + m[..., :, 1] * v[..., None, 1] + m[..., :, 2] * v[..., None, 2]
     M, out = _rows(m), vec_buffer(n)
@@ -127,7 +130,7 @@ def matvec(m: Array, v: Array) -> Array:
 
 def matTvec(m: Array, v: Array) -> Array:
     """``m.T @ v`` over leading batch dims, in a fixed summation order."""
-    n = _chain_len((m, v), (3, 2))
+    n = _chain_len((m, v), (_MAT, _VEC))
     if not n:
         return m[..., 0, :] * v[..., 0, None] + m[..., 1, :] * v[..., 1, None] + m[..., 2, :] * v[..., 2, None]
     M, out = _rows(m), vec_buffer(n)
@@ -137,7 +140,7 @@ def matTvec(m: Array, v: Array) -> Array:
 
 def matmul(a: Array, b: Array) -> Array:
     """``a @ b`` for stacks of 3x3 matrices, in a fixed summation order."""
-    n = _chain_len((a, b), (3, 3))
+    n = _chain_len((a, b), (_MAT, _MAT))
     if not n:
         return (
             a[..., :, 0, None] * b[..., None, 0, :]
@@ -151,7 +154,7 @@ def matmul(a: Array, b: Array) -> Array:
 
 def matTmul(a: Array, b: Array) -> Array:
     """``a.T @ b`` for stacks of 3x3 matrices, in a fixed summation order."""
-    n = _chain_len((a, b), (3, 3))
+    n = _chain_len((a, b), (_MAT, _MAT))
     if not n:
         return (
             a[..., 0, :, None] * b[..., None, 0, :]
@@ -170,7 +173,7 @@ def dot(a: Array, b: Array) -> Array:
 
 def cross(a: Array, b: Array) -> Array:
     """Row-wise cross product."""
-    n = _chain_len((a, b), (2, 2))
+    n = _chain_len((a, b), (_VEC, _VEC))
     if n:
         out = vec_buffer(n)
         np.subtract(a[:, 1] * b[:, 2], a[:, 2] * b[:, 1], out=out[:, 0])
@@ -202,7 +205,7 @@ def hat(w: Array) -> Array:
 
 def exp_so3(w: Array) -> Array:
     """SO(3) exponential map ``exp(hat(w))`` (Rodrigues), safe at ``w = 0``."""
-    n = _chain_len((w,), (2,))
+    n = _chain_len((w,), (_VEC,))
     if n:
         return _exp_so3_chain(w, n)
     theta2 = dot(w, w)
@@ -227,10 +230,11 @@ def _exp_so3_chain(w: Array, n: int) -> Array:
     The leading ``0 +`` keeps the sign of every zero as the general path has it.
     """
     w0, w1, w2 = w[:, 0], w[:, 1], w[:, 2]
-    work = aligned((14,), n)
-    s0, s1, s2, theta2, theta, a, b, q01, q02, q12, tmp = work[:11]
-    aw = work[11:]
-    np.multiply(w.T, w.T, out=work[:3])
+    work = aligned((8,), n)  # rows are reused as soon as they are free: the step stays in cache
+    a, b, theta2, theta, tmp = work[:5]
+    S = work[5:]
+    s0, s1, s2 = S
+    np.multiply(w.T, w.T, out=S)
     np.add(s0, s1, out=theta2)
     theta2 += s2  # == dot(w, w)
     np.sqrt(theta2, out=theta)
@@ -240,8 +244,8 @@ def _exp_so3_chain(w: Array, n: int) -> Array:
         a /= theta
         np.cos(theta, out=b)
         np.subtract(1.0, b, out=b)
-        np.multiply(theta, theta, out=q01)
-        b /= q01
+        np.multiply(theta, theta, out=tmp)
+        b /= tmp
     elif small.all():
         np.divide(theta2, 6.0, out=a)
         np.subtract(1.0, a, out=a)
@@ -252,23 +256,26 @@ def _exp_so3_chain(w: Array, n: int) -> Array:
         a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
         b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
     out = mat_buffer(n)
-    # Diagonal.
+    # Diagonal: E_ii = 1 + b K^2_ii.
     np.subtract(0.0, s2, out=tmp)
-    for i, (first, last) in enumerate(((tmp, s1), (tmp, s0), (None, s0))):
+    np.subtract(tmp, s1, out=out[:, 0, 0])
+    np.subtract(tmp, s0, out=out[:, 1, 1])
+    np.subtract(0.0, s1, out=out[:, 2, 2])
+    np.subtract(out[:, 2, 2], s0, out=out[:, 2, 2])
+    for i in range(3):
         e = out[:, i, i]
-        if first is None:
-            np.subtract(0.0, s1, out=e)
-            first = e
-        np.subtract(first, last, out=e)
         e *= b
         e += 1.0
-    # Off the diagonal: (row, col, sign of a w_l, l, q_jk).
+    # Off the diagonal: b q_jk (rows 2-4, free now) and a w_l (rows 5-7).
+    Q = work[2:5]
+    q01, q02, q12 = Q
     np.multiply(w0, w1, out=q01)
     np.multiply(w0, w2, out=q02)
     np.multiply(w1, w2, out=q12)
-    work[7:10] *= b
+    Q *= b
+    aw = S
     np.multiply(a, w.T, out=aw)
-    for i, j, sign, k, bq in (
+    for i, j, sign, k, bq in (  # (row, col, sign of a w_l, l, q_jk)
         (0, 1, -1, 2, q01), (1, 0, 1, 2, q01),
         (0, 2, 1, 1, q02), (2, 0, -1, 1, q02),
         (1, 2, -1, 0, q12), (2, 1, 1, 0, q12),
@@ -351,7 +358,7 @@ def segment_bases(p: Array, R: Array) -> Array:
 
 def relative_rotations(R: Array) -> Array:
     """``rel_i = R_{i-1}^T R_i``; ``rel_1 = R_1`` (relative to the fixed base)."""
-    n = _chain_len((R,), (3,))
+    n = _chain_len((R,), (_MAT,))
     if n:
         rel = mat_buffer(n)
         rel[0] = R[0]

@@ -26,6 +26,7 @@ import numpy as np
 
 from bus_config import codec
 from bus_config.bus import Bus
+from bus_config.claim import ClaimBook, Slot, serve_claims
 from bus_config.codec import BadMessage, RejectCounter
 from bus_config.keys import seg_wildcard
 from bus_config.proc import Inbox, StopFlag, emit_stats, setup_logging
@@ -64,10 +65,29 @@ class Plant:
         self.pub_event = bus.publisher(self.keys.event())
         bus.subscribe(seg_wildcard("cmd", bus.robot), self.inbox.feeder("cmd"))
         bus.subscribe(self.keys.control(), self.inbox.feeder("control"))
-        bus.watch_liveliness(seg_wildcard("alive", bus.robot), lambda k, a: self.inbox.put("live", (k, a)))
+        # Slots for agents started with --index auto: a claimer's token holds its slot.
+        self.claims = ClaimBook(n, args.claim_hold)
+        bus.watch_liveliness(seg_wildcard("alive", bus.robot), self._on_token)
+        serve_claims(bus, self.claims, on_claim=lambda c, slot: self.inbox.put("claim", (c, slot)),
+                     on_reject=lambda exc: self.inbox.put("claim_bad", exc))
         bus.watch_liveliness(f"concord/{bus.robot}/{LEADER_ALIVE}", lambda k, a: self.inbox.put("leader", a))
 
     # ------------------------------------------------------------------ bus input
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        """Liveliness of ``seg/<i>/alive`` (zenoh thread): the claim book first, at once; then the inbox."""
+        try:
+            self.claims.token(int(key.split("/")[-2]), alive)
+        except ValueError:
+            pass
+        self.inbox.put("live", (key, alive))
+
+    def on_claim(self, claimer: str, slot: Slot | None) -> None:
+        if slot is None:
+            self.log.info("claim by %s: no free slot", claimer)
+            return
+        self.log.info("claim by %s: slot %d%s", claimer, slot.index, " (end)" if slot.is_end else "")
+        self.event("claim", slot.index, {"claimer": claimer, "is_end": slot.is_end})
 
     def event(self, kind: str, segment: int = 0, detail: object = "") -> None:
         self.pub_event(codec.encode_event(kind, "plant", tick=self.tick, sim_time=self.tick * self.dt,
@@ -99,6 +119,12 @@ class Plant:
             return
         if kind == "leader":
             self.leader_alive = bool(item)
+            return
+        if kind == "claim":
+            self.on_claim(*item)
+            return
+        if kind == "claim_bad":
+            self.rejects.reject(item.reason, f"claim query: {item}")
             return
         key, payload = item
         try:
@@ -220,16 +246,34 @@ class Plant:
 
     # ------------------------------------------------------------------ start
 
-    def wait_for_agents(self, timeout: float, stop: StopFlag) -> list[int]:
-        """Wait until every segment's token and the leader's are up; return the missing slots."""
-        deadline = time.monotonic() + timeout
+    def missing(self) -> list[int]:
+        """Slots 1..N that no agent's liveliness token holds right now."""
+        return sorted(set(range(1, self.n + 1)) - self.live)
+
+    def wait_for_agents(self, timeout: float, stop: StopFlag, report_every: float = 5.0) -> list[int]:
+        """Wait until every slot 1..N is held by a token and the leader is up; return the missing slots.
+
+        Fixed-index agents hold their slot by declaring its token; ``--index auto``
+        agents claim one first (``concord/<robot>/claim``).  Every ``report_every``
+        s the log names the slots still missing and those claimed but not yet held.
+        """
+        start = time.monotonic()
+        deadline = start + timeout
+        next_report = start + report_every
         while not stop:
             self.drain(0.05)
             if len(self.live) == self.n and self.leader_alive:
                 return []
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > deadline:
                 break
-        return sorted(set(range(1, self.n + 1)) - self.live)
+            if now >= next_report:
+                next_report = now + report_every
+                reserved = self.claims.snapshot()["reserved"]
+                self.log.info("waiting %.0fs: slots %s missing%s%s", now - start, self.missing(),
+                              f" ({sorted(reserved)} claimed, token pending)" if reserved else "",
+                              "" if self.leader_alive else "; leader not up")
+        return self.missing()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -250,13 +294,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--stale", type=float, default=float(env("CONCORD_STALE", "0.1")),
                         help="realtime: a command older than this many wall s counts as zero")
     parser.add_argument("--start-timeout", type=float, default=float(env("CONCORD_START_TIMEOUT", "30")))
-    parser.add_argument("--result", help="write the run's tips and final state here (JSON)")
+    parser.add_argument("--claim-hold", type=float, default=float(env("CONCORD_CLAIM_HOLD", "5")),
+                        help="--index auto: s a claimed slot stays reserved until the claimer's token appears")
+    parser.add_argument("--result", default=env("CONCORD_RESULT") or None,
+                        help="write the run's tips and final state here (JSON; env CONCORD_RESULT)")
     add_bus_arguments(parser)
     return parser
 
 
 def _check(args: argparse.Namespace) -> str | None:
-    for name in ("segment_length", "dt", "duration", "rate", "time_scale", "cmd_timeout", "stale", "start_timeout"):
+    for name in ("segment_length", "dt", "duration", "rate", "time_scale", "cmd_timeout", "stale", "start_timeout",
+                 "claim_hold"):
         value = getattr(args, name)
         if not math.isfinite(value) or value <= 0:
             return f"--{name.replace('_', '-')}: must be a finite number > 0"
@@ -290,8 +338,10 @@ def main(argv: list[str] | None = None) -> int:
         missing = plant.wait_for_agents(args.start_timeout, stop)
         if missing or not plant.leader_alive:
             log.warning("starting without segments %s%s", missing, "" if plant.leader_alive else " and the leader")
-            plant.event("start_incomplete", detail={"missing": missing, "leader": plant.leader_alive})
+            plant.event("start_incomplete", detail={"missing": missing, "leader": plant.leader_alive,
+                                                    "claimed": sorted(plant.claims.snapshot()["reserved"])})
         plant.event("start", detail={"segments": args.segments, "mode": args.mode, "ticks": ticks})
+        log.info("start: %d segments, %s, %d ticks of %g s", args.segments, args.mode, ticks, args.dt)
         t0 = time.monotonic()
         if args.mode == "lockstep":
             plant.run_lockstep(ticks, stop)

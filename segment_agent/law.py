@@ -18,16 +18,16 @@ Array = np.ndarray
 # component is one contiguous run over the chain (results are (N, 3) views of
 # (3, N) buffers).  The elementwise operations and their order are those of the
 # per-segment functions, so the bits are the same (tests/test_bitexact.py).
-COMPONENT_MIN = 32
+COMPONENT_MIN = 128
 
 
 def _chain_len(p: Array, *others: Array) -> int:
-    """N if ``p`` and ``others`` are plain float64 (N, 3...) chains with N >= COMPONENT_MIN, else 0."""
+    """N if ``p`` is a float64 (N, 3) chain, N >= COMPONENT_MIN, and ``others`` float64 (N, 3) or (N, 3, 3)."""
     n = p.shape[0] if p.ndim == 2 else 0
-    if n < COMPONENT_MIN or p.dtype != np.float64:
+    if n < COMPONENT_MIN or p.shape != (n, 3) or p.dtype != np.float64:
         return 0
     for a in others:
-        if a.shape[0] != n or a.dtype != np.float64:
+        if a.shape not in ((n, 3), (n, 3, 3)) or a.dtype != np.float64:
             return 0
     return n
 
@@ -120,7 +120,7 @@ def pinv_rates(p: Array, u: Array) -> tuple[Array, Array]:
     ``G G^T = (1 + |p|^2) I - p p^T``, whose inverse is ``(I + p p^T)/(1 + |p|^2)``, so
     ``v = (u + p (p.u)) / (1 + |p|^2)`` and ``omega = (p x u) / (1 + |p|^2)``.
     """
-    n = _chain_len(p, u)
+    n = _chain_len(p, u) if np.shape(u) == p.shape else 0
     if n:
         return _pinv_rates_chain(p, u, n)
     scale = 1.0 / (1.0 + _dot(p, p))
@@ -130,26 +130,22 @@ def pinv_rates(p: Array, u: Array) -> tuple[Array, Array]:
 
 
 def _pinv_rates_chain(p: Array, u: Array, n: int) -> tuple[Array, Array]:
-    """Eq. 4 for a chain, component by component, in ``pinv_rates``' order."""
+    """Eq. 4 for a chain, three components per pass, in ``pinv_rates``' order."""
     scale, pu, tmp = _aligned((3,), n)
     _sum3(scale, p[:, 0], p[:, 0], p[:, 1], p[:, 1], p[:, 2], p[:, 2], tmp)
     np.add(1.0, scale, out=scale)
     np.divide(1.0, scale, out=scale)
     _sum3(pu, p[:, 0], u[:, 0], p[:, 1], u[:, 1], p[:, 2], u[:, 2], tmp)
-    v = _aligned((3,), n).T
-    w = _aligned((3,), n).T
-    for c in range(3):
-        vc = v[:, c]
-        np.multiply(p[:, c], pu, out=vc)
-        np.add(u[:, c], vc, out=vc)
-        vc *= scale
+    v, w = _aligned((3,), n), _aligned((3,), n)  # (3, N): the transposes of the results
+    np.multiply(p.T, pu, out=v)
+    np.add(u.T, v, out=v)
+    v *= scale
     for c, (i, j) in enumerate(((1, 2), (2, 0), (0, 1))):
-        wc = w[:, c]
-        np.multiply(p[:, i], u[:, j], out=wc)
+        np.multiply(p[:, i], u[:, j], out=w[c])
         np.multiply(p[:, j], u[:, i], out=tmp)
-        wc -= tmp
-        wc *= scale
-    return v, w
+        w[c] -= tmp
+    w *= scale
+    return v.T, w.T
 
 
 def segment_command(
@@ -177,7 +173,7 @@ def chain_inputs(
     ``term_index`` (default: the last segment).
     """
     n = p.shape[0]
-    if _chain_len(p, rel) and rel.ndim == 3:
+    if _chain_len(p, rel) and rel.ndim == 3 and (live is None or live.shape == (n,)):
         return _chain_inputs_chain(p, rel, leader_term, live, n - 1 if term_index is None else term_index)
     live = np.ones(n, dtype=bool) if live is None else live
     acc = np.zeros_like(p)
@@ -196,29 +192,28 @@ def chain_inputs(
 
 
 def _chain_inputs_chain(p: Array, rel: Array, leader_term: Array | None, live: Array | None, k: int) -> Array:
-    """``chain_inputs`` component by component: ``u_i = -((0 + left_i) + right_i)`` (+ leader term)."""
+    """``chain_inputs`` three components per pass: ``u_i = -((0 + left_i) + right_i)`` (+ leader term).
+
+    ``left_i = p_i - rel_i^T p_{i-1}`` (``from_prev``), ``right_i = p_i - rel_{i+1} p_{i+1}`` (``from_next``).
+    """
     n = p.shape[0]
     ok = None if live is None else live[1:] & live[:-1]
-    u = _aligned((3,), n).T
-    left, right, tmp = _aligned((3,), n - 1)
-    prev_p = [p[:-1, j] for j in range(3)]
-    next_p = [p[1:, j] for j in range(3)]
-    r = [[rel[1:, i, j] for j in range(3)] for i in range(3)]
-    for c in range(3):
-        # left_i = p_i - rel_i^T p_{i-1} (from_prev); right_i = p_i - rel_{i+1} p_{i+1} (from_next)
-        _sum3(left, r[0][c], prev_p[0], r[1][c], prev_p[1], r[2][c], prev_p[2], tmp)
-        np.subtract(p[1:, c], left, out=left)
-        _sum3(right, r[c][0], next_p[0], r[c][1], next_p[1], r[c][2], next_p[2], tmp)
-        np.subtract(p[:-1, c], right, out=right)
-        acc = u[:, c]
-        acc[0] = 0.0
-        np.add(0.0, left, out=acc[1:])
-        if ok is None:
-            np.add(acc[:-1], right, out=acc[:-1])
-        else:
-            np.copyto(acc[1:], 0.0, where=~ok)
-            np.add(acc[:-1], right, out=acc[:-1], where=ok)
-        np.negative(acc, out=acc)
+    r = rel[1:].transpose(1, 2, 0)  # r[a, b] is entry (a, b) of rel_2..rel_N
+    left, right, tmp = _aligned((3, 3), n - 1)  # (3, N-1) each: component c in row c
+    _sum3(left, r[0], p[:-1, 0], r[1], p[:-1, 1], r[2], p[:-1, 2], tmp)
+    np.subtract(p[1:].T, left, out=left)
+    _sum3(right, r[:, 0], p[1:, 0], r[:, 1], p[1:, 1], r[:, 2], p[1:, 2], tmp)
+    np.subtract(p[:-1].T, right, out=right)
+    acc = _aligned((3,), n)
+    acc[:, 0] = 0.0
+    np.add(0.0, left, out=acc[:, 1:])
+    if ok is None:
+        np.add(acc[:, :-1], right, out=acc[:, :-1])
+    else:
+        np.copyto(acc[:, 1:], 0.0, where=~ok)
+        np.add(acc[:, :-1], right, out=acc[:, :-1], where=ok)
+    np.negative(acc, out=acc)
+    u = acc.T
     if leader_term is not None:
         u[k] = u[k] + leader_term
     if live is not None:

@@ -22,6 +22,7 @@ import numpy as np
 
 from bus_config import codec
 from bus_config.bus import Bus
+from bus_config.claim import claim_slot, claimer_id
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
 from bus_config.proc import Serial, StopFlag, emit_stats, setup_logging
 from bus_config.session import add_bus_arguments
@@ -208,12 +209,29 @@ class Agent:
             self.resends += 1
 
 
+def _index_arg(text: str) -> int | str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        index = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1 or 'auto', got {text!r}") from None
+    if index < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (or 'auto'), got {index}")
+    return index
+
+
 def build_parser() -> argparse.ArgumentParser:
+    env = os.environ.get
     parser = argparse.ArgumentParser(prog="python -m segment_agent", description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--index", type=int, default=int(os.environ.get("SEGMENT_INDEX", "0") or 0),
-        help="this segment's index i (1..N, base to tip; env SEGMENT_INDEX)",
+        "--index", type=_index_arg, default=env("SEGMENT_INDEX") or None,
+        help="this segment's index i (1..N, base to tip), or 'auto' to claim a free slot from the plant "
+             "(env SEGMENT_INDEX)",
     )
+    parser.add_argument("--claim-timeout", type=float, default=float(env("CONCORD_CLAIM_TIMEOUT", "0")),
+                        help="--index auto: give up after this many s without a slot (0: keep asking; "
+                             "env CONCORD_CLAIM_TIMEOUT)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default=os.environ.get("CONCORD_MODE", "lockstep"))
     add_bus_arguments(parser)
     return parser
@@ -221,17 +239,41 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.index < 1:
-        print("segment_agent: error: --index: must be >= 1", file=sys.stderr)
+    if args.index is None:
+        print("segment_agent: error: --index: required (a number >= 1 or 'auto'; env SEGMENT_INDEX)",
+              file=sys.stderr)
         return 2
-    log = setup_logging(f"seg{args.index}")
+    if not (args.claim_timeout >= 0 and args.claim_timeout != float("inf")):
+        print("segment_agent: error: --claim-timeout: must be a finite number >= 0", file=sys.stderr)
+        return 2
+    auto = args.index == "auto"
+    log = setup_logging("seg?" if auto else f"seg{args.index}")
     stop = StopFlag()
     try:
-        bus = Bus.from_args(args, name=f"seg{args.index}")
+        bus = Bus.from_args(args, name="seg" if auto else f"seg{args.index}")
     except ValueError as exc:
         print(f"segment_agent: error: {exc}", file=sys.stderr)
         return 2
+    slot = None
+    if auto:
+        claimer = claimer_id()
+        log.info("claiming a slot as %s", claimer)
+        try:
+            slot = claim_slot(bus, claimer, stop=stop, timeout=args.claim_timeout, log=log)
+        finally:
+            if slot is None:
+                bus.close()
+        if slot is None:
+            log.warning("no slot claimed (%s)", "stopped" if stop else f"none within {args.claim_timeout:g}s")
+            return 0 if stop else 1
+        args.index = slot.index
+        bus.name = f"seg{slot.index}"
+        log = setup_logging(f"seg{slot.index}")
+        log.info("claimed slot %d%s as %s", slot.index, " (the end segment)" if slot.is_end else "", claimer)
     agent = Agent(bus, args.index, args.mode, log)
+    if slot is not None and slot.is_end:
+        with agent.inbox.lock:  # callbacks may already be running
+            agent.subscribe_term()  # the first round need not wait for a term resend
     log.info("up: subscribed %s", ", ".join(bus.declared_subscriptions))
     t0 = time.monotonic()
     try:

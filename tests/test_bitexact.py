@@ -6,6 +6,10 @@
 (2) ``concord.sim.simulate`` equals a slow reference loop that runs the law
     segment by segment and integrates with ``plant.integrators``.
 
+(3) with the component-major fast paths switched off (``COMPONENT_MIN`` set
+    out of reach) the simulation runs the plain broadcasting code, i.e. the
+    original formulas; the fast paths must give the same bits.
+
 Equality is on the bytes of the float64 arrays (so even the sign of a zero
 counts), not ``allclose``.  Sizes cover both the small-batch and the
 component-major large-batch code paths of the kinematics and the law.
@@ -16,6 +20,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import plant.integrators
+import plant.kinematics
+import segment_agent.law
 from concord.config import make_config
 from concord.sim import simulate
 from plant.integrators import euler_step, rk4_step
@@ -25,8 +32,10 @@ from tip_leader.law import Switcher, leader_term, tip_error
 
 Array = np.ndarray
 
-# Small chains take the plain broadcasting path; 64 and 203 take the component-major path.
-SIZES = [1, 2, 7, 64, 203]
+BIG = plant.kinematics.COMPONENT_MIN  # from here on chains take the component-major path
+assert segment_agent.law.COMPONENT_MIN == BIG
+# Small chains take the plain broadcasting path; the last two the component-major path.
+SIZES = [1, 2, 7, BIG, BIG + 75]
 
 
 def _same(a: Array, b: Array) -> bool:
@@ -102,12 +111,13 @@ def test_chain_rates_equal_segment_command_with_dead_segments(n: int) -> None:
                 assert not np.any(v[i]) and not np.any(w[i]), i
 
 
+@pytest.mark.parametrize("scales", [(0.0, 1e-8, 1e-3, 1.0), (1e-9,), (0.5,)], ids=["mixed", "tiny", "large"])
 @pytest.mark.parametrize("n", SIZES)
-def test_plant_batch_equals_per_segment(n: int) -> None:
-    """exp_so3, matmul and the relative rotations of a chain equal the one-segment calls."""
+def test_plant_batch_equals_per_segment(n: int, scales: tuple[float, ...]) -> None:
+    """exp_so3 (small-angle series, Rodrigues, or both), matmul and the relative rotations: chain == per segment."""
     rng = np.random.default_rng(3000 + n)
     R = _random_rotations(rng, n)
-    w = rng.normal(size=(n, 3)) * rng.choice([0.0, 1e-8, 1e-3, 1.0], size=(n, 1))
+    w = rng.normal(size=(n, 3)) * rng.choice(scales, size=(n, 1))
     if n > 1:
         w[0, :2] = 0.0  # planar: exact zeros in x and y
     E = exp_so3(w)
@@ -157,14 +167,14 @@ def _reference_run(
     [
         (5, "euler", [[-1.5, 3.5, 0.0]]),  # the paper's planar regulation case
         (7, "euler", [[-2.0, 3.0, 1.5], [-1.0, 4.0, 1.0], [0.0, 4.0, 2.0]]),  # 3D, switching waypoints
-        (64, "euler", [[10.0, 30.0, 5.0], [12.0, 28.0, 6.0]]),
+        (BIG + 3, "euler", [[10.0, 30.0, 5.0], [12.0, 28.0, 6.0]]),
         (7, "rk4", [[-2.0, 3.0, 1.5], [-1.0, 4.0, 1.0]]),
-        (40, "rk4", [[10.0, 20.0, 5.0]]),
+        (BIG, "rk4", [[10.0, 20.0, 5.0]]),
     ],
 )
 def test_sim_equals_reference_loop(n: int, integrator: str, waypoints: list[list[float]]) -> None:
     wp = np.array(waypoints, dtype=float)
-    ticks = 150
+    ticks = 150 if n < BIG else 40
     cfg = make_config(
         None,
         {"segments": n, "gain": 4.0, "gamma": 0.2, "dt": 0.01, "duration": ticks * 0.01, "integrator": integrator,
@@ -175,3 +185,21 @@ def test_sim_equals_reference_loop(n: int, integrator: str, waypoints: list[list
     assert _same(res.tips, tips)
     assert _same(res.p_final, p)
     assert _same(res.R_final, R)
+
+
+@pytest.mark.parametrize(("n", "integrator"), [(BIG, "euler"), (3 * BIG + 5, "euler"), (BIG + 1, "rk4")])
+def test_fast_paths_equal_plain_formulas(n: int, integrator: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The whole simulation with and without the component-major paths: the same bits."""
+    wp = np.array([[0.3 * n, 0.5 * n, 0.2 * n], [0.3 * n, 0.4 * n, 0.3 * n]])
+    cfg = make_config(
+        None, {"segments": n, "gain": 2.0, "gamma": 0.5, "dt": 0.01, "duration": 0.6, "integrator": integrator,
+               "target": wp[0].tolist()},
+    )
+    fast = simulate(cfg, wp, record_chords=True, snapshots=2)
+    for module in (plant.kinematics, plant.integrators, segment_agent.law):
+        monkeypatch.setattr(module, "COMPONENT_MIN", 10**18)
+    plain = simulate(cfg, wp, record_chords=True, snapshots=2)
+    assert _same(fast.tips, plain.tips)
+    assert _same(fast.p_global, plain.p_global)
+    assert _same(fast.p_final, plain.p_final)
+    assert _same(fast.R_final, plain.R_final)

@@ -80,7 +80,8 @@ def test_schema_descriptor_set_and_message_types() -> None:
     assert [f.name for f in fds.file] == ["concord.proto"]
     assert fds.file[0].package == "concord.v1"
     names = {m.name for m in fds.file[0].message_type}
-    assert names == {"Sense", "State", "Cmd", "LeaderTerm", "Tip", "Target", "Event", "Control"}
+    assert names == {"Sense", "State", "Cmd", "LeaderTerm", "Tip", "Target", "Event", "Control",
+                     "Claim", "ClaimReply"}  # the last two are a query and its reply, not a key kind
     assert schema.file_descriptor_set_bytes() == schema.file_descriptor_set_bytes()
     assert set(schema.MESSAGE_TYPES) == set(KINDS)
     assert schema.MESSAGE_TYPES["term"] is pb.LeaderTerm

@@ -1,0 +1,318 @@
+"""Rerun view of a concord run, built from decoded bus messages (live or from an MCAP).
+
+Entities (timelines ``tick`` and ``sim_time``; stage-0 samples only):
+
+==========================  =====================================================
+``robot/arcs``              LineStrips3D: the soft arc of every segment (eq. 1)
+``robot/links``             LineStrips3D: the RPR links, i.e. the global chords
+``robot/tip``               Points3D: the tip, one point per tick (its trail)
+``robot/target``            Points3D: the active waypoint, when it changes
+``robot/waypoints``         Points3D: the leader's waypoint list
+``plots/error``             Scalars: |E| as the leader computed it (``term.error``)
+``plots/length/<i>``        Scalars: prismatic length ``|p_i|`` of segment i
+``events``                  TextLog: every ``event`` message
+==========================  =====================================================
+
+Frames are chained from the segments' ``rel_i``; a segment without a sense in
+a tick keeps its last one.  :class:`RerunView` batches everything into
+columns (``send_columns``), so it keeps up with a live lockstep run and
+replays an MCAP at hundreds of thousands of messages per second.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+
+from plant.kinematics import arc_points, chord_lengths, global_chords, rotations_from_relative, segment_bases
+from recorder.scene import waypoints_from_event
+
+APP_ID = "concord"
+ARCS = "robot/arcs"
+LINKS = "robot/links"
+TIP = "robot/tip"
+TARGET = "robot/target"
+WAYPOINTS = "robot/waypoints"
+ERROR = "plots/error"
+LENGTH = "plots/length"
+EVENTS = "events"
+#: Event kinds logged at WARN level.
+WARN_KINDS = frozenset(("fault", "death", "stale", "deadline_miss", "start_incomplete", "timeout", "rejected"))
+#: Ticks per batch when arcs are computed (bounds memory on long replays).
+BLOCK = 2048
+
+
+def open_stream(target: str, application_id: str = APP_ID, recording_id: str | None = None) -> rr.RecordingStream:
+    """A recording stream to ``spawn`` (a viewer), ``save:PATH`` / ``PATH.rrd``, or a ``rerun+http://`` URL."""
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    if target == "spawn":
+        rec.spawn()
+    elif target.startswith("save:") or target.endswith(".rrd"):
+        path = target[5:] if target.startswith("save:") else target
+        if not path:
+            raise ValueError("--rerun save:PATH needs a path")
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        rec.save(path)
+    elif target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+        rec.connect_grpc(target)
+    else:
+        raise ValueError(f"rerun target {target!r}: use spawn, save:PATH or a rerun+http://HOST:PORT/proxy URL")
+    return rec
+
+
+def close_stream(rec: rr.RecordingStream) -> None:
+    """Flush and disconnect (an .rrd sink writes its footer)."""
+    try:
+        rec.flush()
+    finally:
+        rec.disconnect()
+
+
+def _event_text(msg: Any) -> str:
+    detail = msg.detail
+    if msg.kind == "waypoints":
+        try:
+            d = json.loads(detail)
+            detail = f"{len(d['waypoints'])} waypoint(s)" + (f" from {d['start']}" if d.get("start") else "")
+        except (ValueError, KeyError, TypeError):
+            pass
+    seg = f" seg{msg.segment}" if msg.segment else ""
+    return f"[{msg.source}] {msg.kind}{seg}: {detail}" if detail else f"[{msg.source}] {msg.kind}{seg}"
+
+
+class _Series:
+    """Column buffers of one entity: ticks, sim times and values."""
+
+    __slots__ = ("ticks", "times", "values")
+
+    def __init__(self) -> None:
+        self.ticks: list[int] = []
+        self.times: list[float] = []
+        self.values: list[Any] = []
+
+    def add(self, tick: int, time: float, value: Any) -> None:
+        self.ticks.append(tick)
+        self.times.append(time)
+        self.values.append(value)
+
+    def take(self) -> tuple[list[int], list[float], list[Any]]:
+        out = (self.ticks, self.times, self.values)
+        self.ticks, self.times, self.values = [], [], []
+        return out
+
+
+class RerunView:
+    """Turns decoded concord messages into Rerun columns.
+
+    Call :meth:`add` for every message (any order within a tick), and
+    :meth:`flush` now and then; ``flush(final=True)`` at the end.  Arcs and
+    links are logged every ``every``-th tick.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, *, samples: int = 16, every: int = 1) -> None:
+        self.rec = rec
+        self.samples = samples
+        self.every = max(1, int(every))
+        self.segments = 0
+        self.time_of: dict[int, float] = {}
+        self.dt: float | None = None
+        self._tip = _Series()
+        self._error = _Series()
+        self._target = _Series()
+        self._waypoint_rows = _Series()
+        self._lengths: dict[int, _Series] = {}
+        self._events = _Series()
+        self._levels: list[str] = []
+        self._frames: dict[int, dict[int, tuple[list[float], list[float]]]] = {}
+        self._newest_frame = -1
+        self._fill_p: dict[int, np.ndarray] = {}
+        self._fill_rel: dict[int, np.ndarray] = {}
+        self._waypoints: list[list[float]] | None = None
+        self._active: int | None = None
+        self._pending_terms: list[tuple[int, float, int]] = []
+        self._static_done = False
+        self.messages = 0
+        self.logged_ticks = 0
+
+    # ---------------------------------------------------------------- input
+
+    def _time(self, tick: int) -> float:
+        t = self.time_of.get(tick)
+        if t is not None:
+            return t
+        return tick * self.dt if self.dt is not None else 0.0
+
+    def _note_time(self, tick: int, sim_time: float) -> None:
+        if tick not in self.time_of:
+            self.time_of[tick] = sim_time
+            if self.dt is None and tick > 0 and sim_time > 0:
+                self.dt = sim_time / tick
+
+    def add(self, kind: str, msg: Any) -> None:
+        """Feed one decoded message of ``kind`` (``sense``, ``tip``, ``term``, ``event``; others are ignored)."""
+        self.messages += 1
+        if kind == "sense":
+            if msg.stage:
+                return
+            tick, i = msg.tick, msg.index
+            self._note_time(tick, msg.sim_time)
+            p = msg.p
+            frame = self._frames.get(tick)
+            if frame is None:
+                frame = self._frames[tick] = {}
+                if tick > self._newest_frame:
+                    self._newest_frame = tick
+            frame[i] = (p, msg.rel)
+            series = self._lengths.get(i)
+            if series is None:
+                series = self._lengths[i] = _Series()
+            series.add(tick, msg.sim_time, p)
+            if i > self.segments:
+                self.segments = i
+        elif kind == "tip":
+            if msg.stage:
+                return
+            self._note_time(msg.tick, msg.sim_time)
+            self._tip.add(msg.tick, msg.sim_time, msg.tip)
+            if msg.segments > self.segments:
+                self.segments = msg.segments
+        elif kind == "term":
+            if msg.stage:
+                return
+            t = self._time(msg.tick)
+            self._error.add(msg.tick, t, msg.error)
+            self._pending_terms.append((msg.tick, t, msg.waypoint))
+            self._resolve_targets()
+        elif kind == "event":
+            if msg.sim_time:
+                self._note_time(msg.tick, msg.sim_time)
+            t = msg.sim_time or self._time(msg.tick)
+            self._events.add(msg.tick, t, _event_text(msg))
+            self._levels.append("WARN" if msg.kind in WARN_KINDS else "INFO")
+            if msg.kind == "waypoints":
+                self._waypoints = waypoints_from_event(msg.detail, self._waypoints)
+                if self._waypoints:
+                    self._waypoint_rows.add(msg.tick, t, [list(w) for w in self._waypoints])
+                    self._active = None  # a new list: log the target again
+                    self._resolve_targets()
+
+    def add_all(self, messages: Iterable[tuple[str, Any]]) -> None:
+        """:meth:`add` for ``(kind, message)`` pairs."""
+        add = self.add
+        for kind, msg in messages:
+            add(kind, msg)
+
+    def _resolve_targets(self) -> None:
+        wps = self._waypoints
+        if not wps:
+            return
+        for tick, t, k in self._pending_terms:
+            if k != self._active:
+                self._active = k
+                self._target.add(tick, t, wps[min(k, len(wps) - 1)])
+        self._pending_terms.clear()
+
+    # ---------------------------------------------------------------- output
+
+    def _index(self, ticks: list[int] | np.ndarray, times: list[float] | np.ndarray) -> list[rr.TimeColumn]:
+        return [
+            rr.TimeColumn("tick", sequence=np.asarray(ticks, dtype=np.int64)),
+            rr.TimeColumn("sim_time", duration=np.asarray(times, dtype=np.float64)),
+        ]
+
+    def _static(self) -> None:
+        if self._static_done:
+            return
+        self._static_done = True
+        log = self.rec.log
+        log("robot", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        log(TIP, rr.Points3D.from_fields(radii=0.03, colors=[220, 30, 30]), static=True)
+        log(TARGET, rr.Points3D.from_fields(radii=0.08, colors=[30, 180, 60]), static=True)
+        log(WAYPOINTS, rr.Points3D.from_fields(radii=0.03, colors=[140, 140, 140]), static=True)
+        log(ARCS, rr.LineStrips3D.from_fields(radii=0.04, colors=[31, 120, 180]), static=True)
+        log(LINKS, rr.LineStrips3D.from_fields(radii=0.015, colors=[255, 127, 14]), static=True)
+
+    def flush(self, final: bool = False) -> None:
+        """Log everything complete so far (every tick before the newest one; all of it when ``final``)."""
+        self._static()
+        send = self.rec.send_columns
+        ticks, times, tips = self._tip.take()
+        if ticks:
+            send(TIP, indexes=self._index(ticks, times), columns=rr.Points3D.columns(positions=np.array(tips)))
+        ticks, times, errs = self._error.take()
+        if ticks:
+            send(ERROR, indexes=self._index(ticks, times), columns=rr.Scalars.columns(scalars=np.array(errs)))
+        ticks, times, targets = self._target.take()
+        if ticks:
+            send(TARGET, indexes=self._index(ticks, times), columns=rr.Points3D.columns(positions=np.array(targets)))
+        ticks, times, rows = self._waypoint_rows.take()
+        if ticks:
+            flat = np.array([w for row in rows for w in row], dtype=float).reshape(-1, 3)
+            send(WAYPOINTS, indexes=self._index(ticks, times),
+                 columns=rr.Points3D.columns(positions=flat).partition([len(r) for r in rows]))
+        for i, series in sorted(self._lengths.items()):
+            ticks, times, ps = series.take()
+            if ticks:
+                lengths = chord_lengths(np.array(ps, dtype=float).reshape(-1, 3))
+                send(f"{LENGTH}/{i}", indexes=self._index(ticks, times), columns=rr.Scalars.columns(scalars=lengths))
+        ticks, times, texts = self._events.take()
+        if ticks:
+            levels, self._levels = self._levels, []
+            send(EVENTS, indexes=self._index(ticks, times), columns=rr.TextLog.columns(text=texts, level=levels))
+        self._flush_frames(final)
+
+    def _flush_frames(self, final: bool) -> None:
+        if not self._frames:
+            return
+        limit = self._newest_frame + 1 if final else self._newest_frame
+        ready = sorted(t for t in self._frames if t < limit)
+        if not ready:
+            return
+        n = self.segments
+        for start in range(0, len(ready), BLOCK):
+            block = ready[start : start + BLOCK]
+            keep = [t for t in block if t % self.every == 0]
+            P = np.zeros((len(keep), n, 3))
+            REL = np.zeros((len(keep), n, 3, 3))
+            row = 0
+            for t in block:
+                frame = self._frames.pop(t)
+                for i, (p, rel) in frame.items():
+                    if i <= n:
+                        self._fill_p[i] = np.array(p, dtype=float)
+                        self._fill_rel[i] = np.array(rel, dtype=float).reshape(3, 3)
+                if t % self.every:
+                    continue
+                for i in range(1, n + 1):
+                    fp = self._fill_p.get(i)
+                    if fp is None:
+                        REL[row, i - 1] = np.eye(3)
+                    else:
+                        P[row, i - 1], REL[row, i - 1] = fp, self._fill_rel[i]
+                row += 1
+            if not keep:
+                continue
+            self._log_frames(keep, P, REL)
+
+    def _log_frames(self, ticks: list[int], P: np.ndarray, REL: np.ndarray) -> None:
+        T, n = P.shape[0], P.shape[1]
+        arcs, links = chain_frames(P, REL, self.samples)
+        index = self._index(ticks, [self._time(t) for t in ticks])
+        parts = [n] * T
+        arc_cols = rr.LineStrips3D.columns(strips=arcs.reshape(T * n, self.samples, 3)).partition(parts)
+        link_cols = rr.LineStrips3D.columns(strips=links.reshape(T * n, 2, 3)).partition(parts)
+        self.rec.send_columns(ARCS, indexes=index, columns=arc_cols)
+        self.rec.send_columns(LINKS, indexes=index, columns=link_cols)
+        self.logged_ticks += T
+
+
+def chain_frames(P: np.ndarray, REL: np.ndarray, samples: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Arcs ``(T, N, samples, 3)`` and links ``(T, N, 2, 3)`` exactly as :class:`RerunView` draws them."""
+    R = rotations_from_relative(REL)
+    bases = segment_bases(P, R)
+    return arc_points(P, R, samples), np.stack((bases, bases + global_chords(P, R)), axis=-2)

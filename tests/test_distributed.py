@@ -1,0 +1,161 @@
+"""The distributed runtime: plant, N agents and the leader as real processes over real Zenoh on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from proc_helpers import Up, last_json, pid_alive, run_cli
+
+pytestmark = pytest.mark.slow
+
+CONTRACT = ("final_error", "final_lengths", "final_p_global")
+
+
+def _rel_equal(a, b, tol=1e-12) -> bool:
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_rel_equal(x, y, tol) for x, y in zip(a, b, strict=True))
+    return abs(a - b) <= tol * max(abs(a), abs(b), 1e-300)
+
+
+def test_lockstep_equals_in_process_simulation(tmp_path: Path) -> None:
+    flags = ["--segments", "5", "--target", "-2", "2.5", "--duration", "6", "--json"]
+    sim = run_cli(["sim", *flags])
+    assert sim.returncode in (0, 1), sim.stderr
+    with Up([*flags], tmp_path / "run") as up:
+        code = up.wait(timeout=300)
+        assert code in (0, 1), up.stderr
+        dist = up.summary()
+    ref = last_json(sim.stdout)
+    assert dist["ticks"] == ref["ticks"] == 600
+    for key in CONTRACT:
+        assert _rel_equal(dist[key], ref[key]), key
+    assert dist["stale_rounds"] == 0
+    assert dist["rejected_messages"] == 0
+
+
+def test_asu_fifteen_agents_matches_simulation(tmp_path: Path) -> None:
+    scenario = "scenarios/paper_asu.toml"
+    sim = last_json(run_cli(["sim", scenario, "--json"]).stdout)
+    with Up([scenario, "--json"], tmp_path / "run") as up:
+        assert up.wait(timeout=1800) == 0, up.stderr
+        dist = up.summary()
+    assert dist["segments"] == 15
+    assert dist["waypoints_reached"] == dist["waypoints"] == sim["waypoints"]
+    assert dist["rmse"] == pytest.approx(sim["rmse"], rel=1e-12)
+    assert dist["arrival_ticks"] == sim["arrival_ticks"]
+
+
+def test_process_count_and_no_orphans(tmp_path: Path) -> None:
+    n = 4
+    with Up(["--segments", str(n), "--duration", "30", "--json"], tmp_path / "run") as up:
+        pids = up.wait_children(n + 2)
+        assert set(pids) == {"plant", "leader", *(f"seg{i}" for i in range(1, n + 1))}
+        assert all(pid_alive(p) for p in pids.values())
+        for name, pid in pids.items():
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            module = {"plant": b"plant", "leader": b"tip_leader"}.get(name, b"segment_agent")
+            assert module in cmdline, (name, cmdline)
+        assert up.wait(timeout=300) in (0, 1)
+    time.sleep(0.2)
+    assert not [name for name, pid in pids.items() if pid_alive(pid)]
+
+
+def test_sigterm_stops_every_child(tmp_path: Path) -> None:
+    with Up(["--segments", "3", "--duration", "600"], tmp_path / "run") as up:
+        pids = up.wait_children(5)
+        up.wait_log("plant", "start")
+        up.proc.send_signal(signal.SIGTERM)
+        code = up.wait(timeout=60)
+    assert code == 128 + signal.SIGTERM
+    assert not [name for name, pid in pids.items() if pid_alive(pid)]
+
+
+def test_agents_subscribe_only_to_local_keys(tmp_path: Path) -> None:
+    n = 5
+    with Up(["--segments", str(n), "--duration", "1", "--json"], tmp_path / "run") as up:
+        up.wait(timeout=300)
+    for i in range(1, n + 1):
+        stats = _stats(tmp_path / "run" / "logs" / f"seg{i}.log")
+        expected = {f"concord/arm/seg/{i}/sense", f"concord/arm/seg/{i + 1}/state"}
+        if i > 1:
+            expected.add(f"concord/arm/seg/{i - 1}/state")
+        if i == n:
+            expected.add("concord/arm/leader/term")
+        assert set(stats["subscriptions"]) == expected, i
+
+
+def _stats(log: Path) -> dict:
+    line = [x for x in log.read_text().splitlines() if x.startswith("STATS ")][-1]
+    return json.loads(line[6:])
+
+
+def test_realtime_converges_and_reports_rate(tmp_path: Path) -> None:
+    with Up(["--mode", "realtime", "--rate", "100", "--duration", "15", "--json"], tmp_path / "run") as up:
+        assert up.wait(timeout=300) == 0, up.stderr
+        s = up.summary()
+    assert s["converged"], s["final_error"]
+    assert s["mode"] == "realtime"
+    assert 80 <= s["achieved_rate_hz"] <= 101
+    assert isinstance(s["deadline_misses"], int)
+
+
+def test_sigkill_of_an_agent_does_not_hang_the_run(tmp_path: Path) -> None:
+    with Up(["--segments", "5", "--duration", "15", "--json"], tmp_path / "run") as up:
+        pids = up.wait_children(7)
+        up.wait_log("plant", "start")
+        time.sleep(1.0)
+        os.kill(pids["seg3"], signal.SIGKILL)
+        code = up.wait(timeout=300)
+        s = up.summary()
+    assert code in (0, 1)
+    assert s["status"] == "ok" and s["ticks"] == 1500
+    plant_log = (tmp_path / "run" / "logs" / "plant.log").read_text()
+    assert "segment 3 died" in plant_log
+    assert s["converged"], s["final_error"]
+
+
+def test_garbage_on_every_key_is_counted_and_dropped(tmp_path: Path) -> None:
+    from bus_config.session import open_session
+
+    n = 4
+    run_dir = tmp_path / "run"
+    with Up(["--segments", str(n), "--duration", "20", "--json"], run_dir) as up:
+        pids = up.wait_children(n + 2)
+        up.wait_log("plant", "start")
+        bus = json.loads((run_dir / "bus.json").read_text())
+        keys = [f"concord/arm/seg/{i}/{k}" for i in range(1, n + 1) for k in ("sense", "state", "cmd")]
+        keys += [f"concord/arm/{k}" for k in ("leader/term", "tip", "target", "event", "control")]
+        session = open_session("peer", listen=[], connect=[bus["endpoint"]])
+        try:
+            time.sleep(0.5)
+            rng = random.Random(7)
+            pubs = [session.declare_publisher(k) for k in keys]
+            for _ in range(1000):
+                for pub in pubs:
+                    pub.put(bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 120))))
+            time.sleep(0.5)
+            assert all(pid_alive(p) for p in pids.values()), "a process died of garbage"
+        finally:
+            session.close()
+        code = up.wait(timeout=300)
+        s = up.summary()
+    assert code == 0 and s["converged"], s["final_error"]
+    rejected = s["rejected_by_process"]
+    assert rejected["plant"] >= 0.99 * 1000 * n  # every cmd key
+    assert rejected["leader"] >= 0.99 * 1000 * 2  # tip and target
+    for i in range(1, n + 1):
+        assert rejected[f"seg{i}"] >= 0.99 * 1000 * 2, i  # own sense and at least one neighbour state
+
+
+def test_bad_up_flags_exit_2_with_one_line() -> None:
+    for flags in (["--segments", "0"], ["--mode", "warp"], ["--rate", "-5"], ["--segments", "500"]):
+        r = run_cli(["up", *flags])
+        assert r.returncode == 2, flags
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
