@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import threading
 import time
 import traceback
@@ -26,6 +27,8 @@ QueryHandler = Callable[[str, "bytes | None"], "bytes | tuple[str, bytes] | None
 _BLOCK = zenoh.CongestionControl.BLOCK
 _RELIABLE = zenoh.Reliability.RELIABLE
 _PUT = zenoh.SampleKind.PUT
+PUMPED = os.environ.get("CONCORD_SUBSCRIBE", "thread") != "callback"
+PUMP_CAPACITY = 4096
 
 
 class BusPublisher:
@@ -228,10 +231,22 @@ class Bus:
 
     # ------------------------------------------------------------ subscribing
 
-    def subscribe(self, key: str, callback: SampleCallback) -> zenoh.Subscriber:
-        """Call ``callback(key, payload)`` for every PUT on ``key`` (DELETEs are ignored)."""
+    def subscribe(self, key: str, callback: SampleCallback, *, pumped: bool | None = None) -> zenoh.Subscriber:
+        """Call ``callback(key, payload)`` for every PUT on ``key`` (DELETEs are ignored).
+
+        ``pumped`` (default: the ``CONCORD_SUBSCRIBE`` setting, ``thread``) delivers from a
+        Python thread blocked on the subscriber's FIFO instead of a zenoh callback: a call
+        into Python from zenoh's own threads costs several times more CPU per message.
+        """
         key = str(key)
         failed = self._callback_failed
+        if PUMPED if pumped is None else pumped:
+            sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(PUMP_CAPACITY))
+            thread = threading.Thread(target=self._pump, args=(sub, key, callback), name=f"sub {key}", daemon=True)
+            thread.start()
+            self._entities.append(sub)
+            self.declared_subscriptions.append(key)
+            return sub
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
@@ -244,6 +259,18 @@ class Bus:
         self._entities.append(sub)
         self.declared_subscriptions.append(key)
         return sub
+
+    def _pump(self, sub: zenoh.Subscriber, key: str, callback: SampleCallback) -> None:
+        """Deliver a pumped subscription's samples until it is undeclared."""
+        try:
+            for sample in sub:
+                try:
+                    if sample.kind == _PUT:
+                        callback(str(sample.key_expr), sample.payload.to_bytes())
+                except Exception as exc:
+                    self._callback_failed(key, exc)
+        except Exception:  # the subscriber or session went away
+            return
 
     # ------------------------------------------------------------ liveliness
 

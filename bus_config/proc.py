@@ -107,8 +107,17 @@ class Serial:
         return feed
 
 
+def resource_usage() -> dict[str, float]:
+    """CPU seconds used so far and peak resident memory of this process."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return {"cpu_s": ru.ru_utime + ru.ru_stime, "max_rss_mb": ru.ru_maxrss / 1024.0}
+
+
 def emit_stats(stats: dict[str, Any]) -> None:
-    """Print the process's closing figures as one ``STATS {json}`` line on stderr."""
+    """Print the process's closing figures, with its CPU and peak RSS, as one ``STATS {json}`` line."""
+    stats = {**stats, **resource_usage()}
     print(STATS_PREFIX + json.dumps(stats, sort_keys=True, default=str), file=sys.stderr, flush=True)
 
 

@@ -163,7 +163,11 @@ def _sim_throughput(n: int, seconds: float, repeats: int) -> dict:
     probe = 20
     per_tick = min(run(probe), run(probe)) / probe  # the first run also warms up
     ticks = max(probe, int(seconds / per_tick))
-    best = min(run(ticks) for _ in range(repeats))
+    first = run(ticks)
+    if not 0.7 * seconds <= first <= 1.3 * seconds:  # the probe was off (start-up, a busy machine): rescale
+        ticks = max(probe, int(ticks * seconds / first))
+        first = run(ticks)
+    best = min([first] + [run(ticks) for _ in range(repeats - 1)])
     return {"segments": n, "ticks": ticks, "seconds": best, "segment_steps_per_s": n * ticks / best}
 
 

@@ -1,4 +1,4 @@
-"""The ``concord`` command line: sim, up, report, bench (see DESIGN section 4)."""
+"""The ``concord`` command line: sim, up, replay, report, resim, bench (see DESIGN section 4)."""
 
 from __future__ import annotations
 
@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_flags(sim)
     sim.add_argument("--controller", choices=("consensus", "centralized"))
     sim.add_argument("--out", help="write the run's series (series.npz, summary.json) to this directory")
+    sim.add_argument("--record", metavar="PATH",
+                     help="write the run's bus traffic to this MCAP file (the channels of 'concord up')")
 
     up = sub.add_parser("up", help="plant + N agents + leader, each its own OS process, over Zenoh")
     _add_run_flags(up)
@@ -68,13 +70,34 @@ def build_parser() -> argparse.ArgumentParser:
                     help="lockstep: hold an agent still after this many wall s of silence")
     up.add_argument("--stale", type=_float, default=0.1,
                     help="realtime: commands older than this many wall s count as zero")
+    up.add_argument("--record", metavar="PATH", help="MCAP file the recorder writes (default <run-dir>/run.mcap)")
+    up.add_argument("--no-record", action="store_true", dest="no_record", help="run without the recorder")
+    up.add_argument("--rerun", metavar="TARGET",
+                    help="stream live to Rerun: spawn, save:PATH or rerun+http://HOST:PORT/proxy")
 
     report = sub.add_parser("report", help="the paper's figures as PNG")
-    report.add_argument("run", help="a run directory written by 'concord sim --out'")
+    report.add_argument("run", help="a RUN.mcap, or a run directory (series.npz of 'concord sim --out', or run.mcap)")
     report.add_argument("--out", required=True, help="directory for the PNG files")
 
+    replay = sub.add_parser("replay", help="an MCAP of a run into Rerun (also a truncated one)")
+    replay.add_argument("mcap", help="RUN.mcap")
+    where = replay.add_mutually_exclusive_group()
+    where.add_argument("--save", metavar="OUT.rrd", help="write an .rrd file (default: RUN.rrd next to the MCAP)")
+    where.add_argument("--connect", metavar="URL", help="send to a Rerun viewer/server, rerun+http://HOST:PORT/proxy")
+    where.add_argument("--spawn", action="store_true", help="start a Rerun viewer")
+    replay.add_argument("--every", type=int, default=1, help="draw the arcs every k-th tick")
+    replay.add_argument("--json", action="store_true", help="print the replay statistics as one JSON line last")
+
+    resim = sub.add_parser("resim", help="re-run every agent's law on its recorded inputs; compare bit for bit")
+    resim.add_argument("mcap", help="RUN.mcap")
+    resim.add_argument("--check", action="store_true", help="exit 1 if any recorded command differs from the law")
+    resim.add_argument("--json", action="store_true", help="print the report as one JSON line last")
+
     bench = sub.add_parser("bench", help="benchmarks (figures and JSON, not tests)")
-    bench.add_argument("what", choices=("sim",))
+    bench.add_argument("what", choices=("sim", "record", "loop"))
+    bench.add_argument("--segments", type=int, nargs="+", default=[5, 15, 50], help="loop: sizes N")
+    bench.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="loop: timing mode")
+    bench.add_argument("--ticks", type=int, default=2000, help="loop: ticks per size")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
     return parser
@@ -124,8 +147,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     cfg, base = config_from_args(args)
     waypoints = cfg.waypoints(base)
-    result = simulate(cfg, waypoints)
-    summary = result.summary()
+    if args.record:
+        from concord.mcapio import record_sim
+
+        try:
+            result = record_sim(cfg, waypoints, args.record)
+        except OSError as exc:
+            raise ConfigError(f"--record: cannot write {args.record} ({exc.strerror or exc})") from None
+        summary = result.summary(mcap=str(args.record))
+    else:
+        result = simulate(cfg, waypoints)
+        summary = result.summary()
     if args.out:
         from concord.series import write_series
 
@@ -152,8 +184,16 @@ def cmd_up(args: argparse.Namespace) -> int:
     if cfg.mode == "realtime" and cfg.integrator != "euler":
         raise ConfigError("integrator: realtime mode integrates with euler (zero-order hold)")
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
+    if args.no_record and args.record:
+        raise ConfigError("--record and --no-record: give one, not both")
+    record = None if args.no_record else Path(args.record) if args.record else run_dir / "run.mcap"
+    if record is not None and record.is_dir():
+        raise ConfigError(f"--record: {record} is a directory")
+    if args.rerun is not None:
+        _check_rerun_target(args.rerun)
     launcher = Launcher(cfg, waypoints, Launch(run_dir=run_dir, robot=robot, cmd_timeout=args.cmd_timeout,
-                                               stale=args.stale, progress=sys.stdout.isatty()))
+                                               stale=args.stale, progress=sys.stdout.isatty(),
+                                               record=record, rerun=args.rerun))
     try:
         summary, code = launcher.run()
     except RuntimeError as exc:
@@ -175,7 +215,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from recorder.figures import write_figures
 
     try:
-        series = read_series(Path(args.run))
+        series = _read_report_input(Path(args.run), read_series)
         paths = write_figures(series, Path(args.out))
     except FileNotFoundError as exc:
         print(f"concord: error: {' '.join(str(exc).split())}", file=sys.stderr)
@@ -188,7 +228,105 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _check_rerun_target(target: str) -> None:
+    if target != "spawn" and not target.startswith(("save:", "rerun://", "rerun+http://", "rerun+https://")) \
+            and not target.endswith(".rrd"):
+        raise ConfigError(f"--rerun: {target!r}: use spawn, save:PATH or rerun+http://HOST:PORT/proxy")
+
+
+def _is_mcap(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(8) == b"\x89MCAP0\r\n"
+    except OSError:
+        return False
+
+
+def _read_report_input(path: Path, read_series):  # -> concord.series.Series
+    """A run's Series from an MCAP file, a run directory's series.npz, or a run directory's run.mcap."""
+    from concord.mcapio import series_from_mcap
+
+    if path.is_file() and _is_mcap(path):
+        return series_from_mcap(path)
+    if path.is_dir() and not (path / "series.npz").exists() and (path / "run.mcap").exists():
+        return series_from_mcap(path / "run.mcap")
+    return read_series(path)
+
+
+def _mcap_arg(text: str) -> Path:
+    path = Path(text)
+    if not path.is_file():
+        raise ConfigError(f"{text}: no such MCAP file")
+    if not _is_mcap(path):
+        raise ConfigError(f"{text}: not an MCAP file")
+    return path
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    path = _mcap_arg(args.mcap)
+    if args.every < 1:
+        raise ConfigError("--every: must be >= 1")
+    if args.connect:
+        _check_rerun_target(args.connect)
+        target = args.connect
+    elif args.spawn:
+        target = "spawn"
+    else:
+        target = "save:" + (args.save or str(path.with_suffix(".rrd")))
+    try:
+        from recorder.replay import replay
+    except ImportError as exc:
+        print(f"concord: error: replay needs rerun-sdk ({exc})", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        stats = replay(path, target, every=args.every)
+    except (OSError, ValueError) as exc:
+        print(f"concord: error: {args.mcap}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"{stats['messages']} messages ({stats['ticks']} ticks{'' if stats['complete'] else ', truncated file'})"
+          f" -> {target} in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")
+    if args.json:
+        print(json.dumps(stats))
+    return EXIT_OK
+
+
+def cmd_resim(args: argparse.Namespace) -> int:
+    from concord.resim import format_report, resim_check
+
+    path = _mcap_arg(args.mcap)
+    try:
+        report = resim_check(path)
+    except (OSError, ValueError) as exc:
+        print(f"concord: error: {args.mcap}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for line in format_report(report):
+        print(line)
+    if args.json:
+        print(json.dumps(report))
+    if args.check and (report["mismatches"] or not report["commands_checked"]):
+        return EXIT_NOT_CONVERGED
+    return EXIT_OK
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "loop":
+        from concord.bench_loop import bench_loop, format_bench_loop
+
+        if args.ticks < 1 or any(not 1 <= n <= MAX_UP_SEGMENTS for n in args.segments):
+            raise ConfigError(f"--ticks must be >= 1 and --segments between 1 and {MAX_UP_SEGMENTS}")
+        result = bench_loop(args.segments, args.mode, args.ticks)
+        print(format_bench_loop(result), flush=True)
+        if args.json:
+            print(json.dumps(result))
+        return EXIT_OK
+    if args.what == "record":
+        from concord.bench_record import bench_record, format_bench_record
+
+        result = bench_record(quick=args.quick)
+        print(format_bench_record(result), flush=True)
+        if args.json:
+            print(json.dumps(result))
+        return EXIT_OK
     from concord.bench import bench_sim, format_bench
 
     result = bench_sim(quick=args.quick)
@@ -198,7 +336,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"sim": cmd_sim, "up": cmd_up, "report": cmd_report, "bench": cmd_bench}
+COMMANDS = {"sim": cmd_sim, "up": cmd_up, "report": cmd_report, "bench": cmd_bench, "replay": cmd_replay,
+            "resim": cmd_resim}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -54,6 +54,13 @@ class Launch:
     start_timeout: float = 60.0
     progress: bool = False
     children: dict[str, Child] = field(default_factory=dict)
+    record: Path | None = None  # the MCAP the recorder writes (None: no file)
+    rerun: str | None = None  # the recorder's --rerun target (spawn, save:PATH, rerun+http://...)
+
+    @property
+    def recording(self) -> bool:
+        """Whether a recorder process takes part (an MCAP file or a live Rerun stream)."""
+        return self.record is not None or self.rerun is not None
 
 
 def default_run_dir(cfg: RunConfig) -> Path:
@@ -122,10 +129,13 @@ class Launcher:
             "--time-scale", repr(cfg.time_scale), "--cmd-timeout", repr(self.opts.cmd_timeout),
             "--stale", repr(self.opts.stale), "--start-timeout", repr(self.opts.start_timeout),
             "--result", str(self.result_path), "--robot", self.opts.robot, "--listen", self.endpoint,
+            *(["--wait-recorder"] if self.opts.recording else []),
         ])
         if not _wait_port(self.port, plant.popen, 30.0):
             raise RuntimeError(f"the plant did not start listening on {self.endpoint}; see {plant.log_path}")
         (self.run_dir / "bus.json").write_text(json.dumps({"endpoint": self.endpoint, "robot": self.opts.robot}))
+        if self.opts.recording:
+            self.start_recorder()
         wp_path = self.run_dir / "waypoints.json"
         wp_path.write_text(json.dumps({"waypoints": self.waypoints.tolist()}))
         self.spawn("leader", "tip_leader", [
@@ -135,9 +145,52 @@ class Launcher:
         for i in range(1, cfg.segments + 1):
             self.spawn(f"seg{i}", "segment_agent", self.agent_args(i))
 
+    def start_recorder(self, timeout: float = 30.0) -> Child:
+        """The recorder, first after the plant: wait until it has subscribed, then announce the config."""
+        ready = self.run_dir / "recorder.ready"
+        ready.unlink(missing_ok=True)
+        args = ["--ready-file", str(ready), "--ignore-sigint", "--expect-segments", str(self.cfg.segments),
+                "--expect-leader", "--expect-timeout", repr(self.opts.start_timeout), *self.bus_args()]
+        if self.opts.record is not None:
+            args += ["--out", str(self.opts.record)]
+        if self.opts.rerun is not None:
+            args += ["--rerun", self.opts.rerun]
+        rec = self.spawn("recorder", "recorder", args)
+        deadline = time.monotonic() + timeout
+        while not ready.exists():
+            if rec.popen.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the recorder did not start; see {rec.log_path}")
+            time.sleep(0.02)
+        self.announce_config()
+        return rec
+
+    def announce_config(self) -> None:
+        """Publish the run configuration as an ``event`` of kind ``config`` (the recorder files it)."""
+        from bus_config import codec
+        from bus_config.bus import Bus
+
+        detail = {**self.cfg.to_dict(), "robot": self.opts.robot, "cmd_timeout": self.opts.cmd_timeout,
+                  "stale": self.opts.stale, "ticks": self.cfg.ticks, "initial_length": self.cfg.initial_length,
+                  "record": str(self.opts.record) if self.opts.record else None, "source": "concord up"}
+        with Bus.open("peer", listen=[], connect=[self.endpoint], robot=self.opts.robot, name="launcher") as bus:
+            pub = bus.publisher(bus.keys.event())
+            pub.wait_matching(5.0)
+            pub(codec.encode_event("config", "launcher", detail=detail))
+
     def stop_all(self, grace: float = 5.0) -> None:
-        """SIGTERM every live child, then SIGKILL what is left after ``grace`` s; reap all."""
-        for c in self.children.values():
+        """SIGTERM every live child, then SIGKILL what is left after ``grace`` s; reap all.
+
+        The recorder goes last, once everyone else is gone, so that it files their last messages.
+        """
+        recorder = self.children.get("recorder")
+        others = {name: c for name, c in self.children.items() if c is not recorder}
+        self._stop(others, grace)
+        if recorder is not None:
+            self._stop({"recorder": recorder}, max(grace, 60.0))
+        self.write_pids()
+
+    def _stop(self, children: dict[str, Child], grace: float) -> None:
+        for c in children.values():
             if c.popen.poll() is None:
                 try:
                     c.popen.send_signal(signal.SIGCONT)
@@ -145,13 +198,12 @@ class Launcher:
                 except ProcessLookupError:
                     pass
         deadline = time.monotonic() + grace
-        for c in self.children.values():
+        for c in children.values():
             try:
                 c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 c.popen.kill()
                 c.popen.wait()
-        self.write_pids()
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self.interrupted = signum
@@ -219,11 +271,15 @@ class Launcher:
         if cfg.mode == "realtime":
             extra["achieved_rate_hz"] = result["achieved_rate_hz"]
             extra["rate_hz"] = cfg.rate
+        if "recorder" in stats:
+            rs = stats["recorder"]
+            extra["recorder"] = {k: rs.get(k) for k in ("messages", "channels", "malformed", "bytes", "max_backlog")}
         return build_summary(
             segments=cfg.segments, gain=cfg.gain, dt=result["dt"], gamma=cfg.gamma,
             tips=np.array(result["tips"], dtype=float), waypoints=self.waypoints,
             p_final=np.array(result["p"], dtype=float), R_final=np.array(result["R"], dtype=float),
-            initial_length=cfg.initial_length, mcap=None, extra=extra,
+            initial_length=cfg.initial_length, mcap=str(self.opts.record) if self.opts.record else None,
+            extra=extra,
         )
 
 

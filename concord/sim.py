@@ -20,6 +20,7 @@ from segment_agent.law import chain_rates
 from tip_leader.law import Switcher, leader_term, tip_error
 
 Array = np.ndarray
+Rates = Callable[[Array, Array, int], tuple[Array, Array]]
 
 
 @dataclass
@@ -83,8 +84,12 @@ def simulate(
     record_chords: bool = True,
     snapshots: int = 8,
     progress: Callable[[int, Array, Switcher], None] | None = None,
+    wrap_rates: Callable[[Rates, Switcher], Rates] | None = None,
 ) -> SimResult:
-    """Run ``cfg.ticks`` steps from the initial PCC shape; record the tip every tick."""
+    """Run ``cfg.ticks`` steps from the initial PCC shape; record the tip every tick.
+
+    ``wrap_rates(rates, switcher)`` may wrap the rates function (e.g. to record every evaluation).
+    """
     p, R = initial_state(cfg.segments, cfg.segment_length, cfg.init_bend)
     ticks = cfg.ticks
     switcher = Switcher(waypoints, cfg.gamma)
@@ -94,6 +99,8 @@ def simulate(
     snaps: list[tuple[int, Array, Array]] = []
     make = consensus_rates if cfg.controller == "consensus" else baseline_rates
     rates = make(switcher, cfg.gain)
+    if wrap_rates is not None:
+        rates = wrap_rates(rates, switcher)
     for k in range(ticks + 1):
         tips[k] = tip_position(p, R)
         if chords is not None:

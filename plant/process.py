@@ -36,6 +36,7 @@ from plant.kinematics import initial_state, relative_rotations, tip_position
 
 MAX_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as implausible
 LEADER_ALIVE = "leader/alive"
+RECORDER_ALIVE = "recorder/alive"
 
 
 class Plant:
@@ -51,6 +52,7 @@ class Plant:
         self.rejects = RejectCounter(log, name="plant rejected")
         self.live: set[int] = set()
         self.leader_alive = False
+        self.recorder_alive = not getattr(args, "wait_recorder", False)  # True: nobody to wait for
         self.silent: set[int] = set()
         self.stopped = False
         self.tick = 0
@@ -59,6 +61,7 @@ class Plant:
         self.latest_cmds: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self.tips: list[list[float]] = []
         self.deadline_misses = 0
+        self.tick_seconds: list[float] = []  # lockstep: wall time of each tick's bus rounds
         self.stale_rounds = 0
         self.pub_sense = [bus.publisher(self.keys.sense(i), express=True) for i in range(1, n + 1)]
         self.pub_tip = bus.publisher(self.keys.tip(), express=True)
@@ -71,6 +74,8 @@ class Plant:
         serve_claims(bus, self.claims, on_claim=lambda c, slot: self.inbox.put("claim", (c, slot)),
                      on_reject=lambda exc: self.inbox.put("claim_bad", exc))
         bus.watch_liveliness(f"concord/{bus.robot}/{LEADER_ALIVE}", lambda k, a: self.inbox.put("leader", a))
+        if getattr(args, "wait_recorder", False):
+            bus.watch_liveliness(f"concord/{bus.robot}/{RECORDER_ALIVE}", lambda k, a: self.inbox.put("recorder", a))
 
     # ------------------------------------------------------------------ bus input
 
@@ -119,6 +124,9 @@ class Plant:
             return
         if kind == "leader":
             self.leader_alive = bool(item)
+            return
+        if kind == "recorder":
+            self.recorder_alive = self.recorder_alive or bool(item)  # only the start waits for it
             return
         if kind == "claim":
             self.on_claim(*item)
@@ -203,7 +211,9 @@ class Plant:
             self.tips.append(tip_position(p, R).tolist())
             if k == ticks or stop or self.stopped:
                 break
+            t_start = time.perf_counter()
             p_new, R_new = step(self.args.integrator, p, R, self.dt, self.lockstep_rates)
+            self.tick_seconds.append(time.perf_counter() - t_start)
             if np.all(np.isfinite(p_new)) and np.all(np.isfinite(R_new)):
                 p, R = p_new, R_new
             else:
@@ -262,7 +272,7 @@ class Plant:
         next_report = start + report_every
         while not stop:
             self.drain(0.05)
-            if len(self.live) == self.n and self.leader_alive:
+            if len(self.live) == self.n and self.leader_alive and self.recorder_alive:
                 return []
             now = time.monotonic()
             if now > deadline:
@@ -274,6 +284,14 @@ class Plant:
                               f" ({sorted(reserved)} claimed, token pending)" if reserved else "",
                               "" if self.leader_alive else "; leader not up")
         return self.missing()
+
+
+def latency_percentiles(seconds: list[float]) -> dict[str, float | None]:
+    """p50 and p99 of the lockstep tick latency, in ms."""
+    if not seconds:
+        return {"tick_p50_ms": None, "tick_p99_ms": None}
+    ms = np.array(seconds) * 1e3
+    return {"tick_p50_ms": float(np.percentile(ms, 50)), "tick_p99_ms": float(np.percentile(ms, 99))}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -296,6 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--start-timeout", type=float, default=float(env("CONCORD_START_TIMEOUT", "30")))
     parser.add_argument("--claim-hold", type=float, default=float(env("CONCORD_CLAIM_HOLD", "5")),
                         help="--index auto: s a claimed slot stays reserved until the claimer's token appears")
+    parser.add_argument("--wait-recorder", action="store_true",
+                        help="also wait for the recorder's token (concord/<robot>/recorder/alive) before tick 0")
     parser.add_argument("--result", default=env("CONCORD_RESULT") or None,
                         help="write the run's tips and final state here (JSON; env CONCORD_RESULT)")
     add_bus_arguments(parser)
@@ -340,7 +360,9 @@ def main(argv: list[str] | None = None) -> int:
             log.warning("starting without segments %s%s", missing, "" if plant.leader_alive else " and the leader")
             plant.event("start_incomplete", detail={"missing": missing, "leader": plant.leader_alive,
                                                     "claimed": sorted(plant.claims.snapshot()["reserved"])})
-        plant.event("start", detail={"segments": args.segments, "mode": args.mode, "ticks": ticks})
+        plant.event("start", detail={"segments": args.segments, "mode": args.mode, "ticks": ticks, "dt": args.dt,
+                                     "integrator": args.integrator if args.mode == "lockstep" else "euler",
+                                     "segment_length": args.segment_length, "init_bend": args.init_bend})
         log.info("start: %d segments, %s, %d ticks of %g s", args.segments, args.mode, ticks, args.dt)
         t0 = time.monotonic()
         if args.mode == "lockstep":
@@ -359,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
             "achieved_rate_hz": done / wall if wall > 0 else None,
             "deadline_misses": plant.deadline_misses, "stale_rounds": plant.stale_rounds,
             "rejected": plant.rejects.total, "rejected_by_reason": plant.rejects.by_reason,
-            "dt": args.dt,
+            "dt": args.dt, **latency_percentiles(plant.tick_seconds),
         }
         if args.result:
             Path(args.result).write_text(json.dumps({

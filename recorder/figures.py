@@ -198,7 +198,8 @@ def _shapes_figure(series: Any, tips: Array, waypoints: Array, snap_p: Array, sn
             curve = arcs[k].reshape(-1, 3)
             ax.plot(curve[:, h], curve[:, v], color=c, lw=2.0, solid_capstyle="round",
                     label=f"t = {snap_ticks[k] * dt:.4g} s" if count <= 12 else None)
-            ax.plot(joints[k][:, h], joints[k][:, v], color=c, lw=0.8, ls="--", marker="o", ms=2.5, alpha=0.8)
+            ax.plot(joints[k][:, h], joints[k][:, v], color=c, lw=0.8, ls="--", alpha=0.8,
+                    marker="o" if len(joints[k]) <= 101 else None, ms=2.5)
         if trajectory:
             s = _stride(len(tips))
             ax.plot(waypoints[:, h], waypoints[:, v], color="0.55", lw=2.5, alpha=0.5, marker="o", ms=3,

@@ -30,7 +30,7 @@ SCENE_TOPIC = "/scene"
 #: Default uncompressed chunk size: a chunk closes when it grows beyond this.
 CHUNK_SIZE = 128 * 1024
 #: Default age, in seconds, after which the open chunk is closed and written.
-FLUSH_INTERVAL = 0.2
+FLUSH_INTERVAL = 0.1
 #: MCAP profile string of concord files.
 PROFILE = "concord"
 

@@ -102,6 +102,7 @@ class McapFile:
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
+        """Map ``path``; raises :class:`McapReadError` if it is unreadable or not MCAP."""
         self.path = Path(path)
         try:
             with open(self.path, "rb") as f:
@@ -121,6 +122,7 @@ class McapFile:
         self.truncated_bytes = 0
         self.chunks = 0
         self.bad_chunks = 0
+        self.seen = 0
 
     # ---------------------------------------------------------------- records
 
@@ -179,6 +181,7 @@ class McapFile:
         size = self.size
         pos = len(MAGIC)
         self.complete = False
+        self.seen = 0
         rec, msg = _REC.unpack_from, _MSG.unpack_from
         channels = self.channels
         try:
@@ -200,6 +203,7 @@ class McapFile:
                         ib = p + 9
                         ie = ib + ilen
                         if iop == OP_MESSAGE:
+                            self.seen += 1
                             cid, seq, log_time, pub_time = msg(records, ib)
                             ch = channels.get(cid)
                             if ch is not None and (want is None or ch.kind in want):
@@ -210,6 +214,7 @@ class McapFile:
                             self._schema(memoryview(records)[ib:ie])
                         p = ie
                 elif op == OP_MESSAGE:
+                    self.seen += 1
                     cid, seq, log_time, pub_time = msg(buf, body_at)
                     ch = channels.get(cid)
                     if ch is not None and (want is None or ch.kind in want):

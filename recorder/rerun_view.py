@@ -130,12 +130,14 @@ class RerunView:
         self._levels: list[str] = []
         self._frames: dict[int, dict[int, tuple[list[float], list[float]]]] = {}
         self._newest_frame = -1
-        self._fill_p: dict[int, np.ndarray] = {}
-        self._fill_rel: dict[int, np.ndarray] = {}
+        self._fill_p: dict[int, list[float]] = {}
+        self._fill_rel: dict[int, list[float]] = {}
         self._waypoints: list[list[float]] | None = None
         self._active: int | None = None
         self._pending_terms: list[tuple[int, float, int]] = []
         self._static_done = False
+        self._newest: dict[tuple[str, int], int] = {}
+        self.duplicates = 0
         self.messages = 0
         self.logged_ticks = 0
 
@@ -153,21 +155,30 @@ class RerunView:
             if self.dt is None and tick > 0 and sim_time > 0:
                 self.dt = sim_time / tick
 
+    def _fresh(self, kind: str, index: int, tick: int) -> bool:
+        """Stage-0 samples only, each (kind, index) with rising ticks: re-sent copies are dropped."""
+        key = (kind, index)
+        if tick <= self._newest.get(key, -1):
+            self.duplicates += 1
+            return False
+        self._newest[key] = tick
+        return True
+
     def add(self, kind: str, msg: Any) -> None:
         """Feed one decoded message of ``kind`` (``sense``, ``tip``, ``term``, ``event``; others are ignored)."""
         self.messages += 1
         if kind == "sense":
-            if msg.stage:
+            if msg.stage or not self._fresh(kind, msg.index, msg.tick):
                 return
             tick, i = msg.tick, msg.index
             self._note_time(tick, msg.sim_time)
-            p = msg.p
+            p = list(msg.p)
             frame = self._frames.get(tick)
             if frame is None:
                 frame = self._frames[tick] = {}
                 if tick > self._newest_frame:
                     self._newest_frame = tick
-            frame[i] = (p, msg.rel)
+            frame[i] = (p, list(msg.rel))
             series = self._lengths.get(i)
             if series is None:
                 series = self._lengths[i] = _Series()
@@ -175,14 +186,14 @@ class RerunView:
             if i > self.segments:
                 self.segments = i
         elif kind == "tip":
-            if msg.stage:
+            if msg.stage or not self._fresh(kind, 0, msg.tick):
                 return
             self._note_time(msg.tick, msg.sim_time)
-            self._tip.add(msg.tick, msg.sim_time, msg.tip)
+            self._tip.add(msg.tick, msg.sim_time, list(msg.tip))
             if msg.segments > self.segments:
                 self.segments = msg.segments
         elif kind == "term":
-            if msg.stage:
+            if msg.stage or not self._fresh(kind, 0, msg.tick):
                 return
             t = self._time(msg.tick)
             self._error.add(msg.tick, t, msg.error)
@@ -274,30 +285,26 @@ class RerunView:
         if not ready:
             return
         n = self.segments
+        every = self.every
+        zero, eye = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        fill_p, fill_rel = self._fill_p, self._fill_rel
         for start in range(0, len(ready), BLOCK):
-            block = ready[start : start + BLOCK]
-            keep = [t for t in block if t % self.every == 0]
-            P = np.zeros((len(keep), n, 3))
-            REL = np.zeros((len(keep), n, 3, 3))
-            row = 0
-            for t in block:
-                frame = self._frames.pop(t)
-                for i, (p, rel) in frame.items():
+            keep: list[int] = []
+            rows_p: list[list[list[float]]] = []
+            rows_rel: list[list[list[float]]] = []
+            for t in ready[start : start + BLOCK]:
+                for i, (p, rel) in self._frames.pop(t).items():
                     if i <= n:
-                        self._fill_p[i] = np.array(p, dtype=float)
-                        self._fill_rel[i] = np.array(rel, dtype=float).reshape(3, 3)
-                if t % self.every:
+                        fill_p[i], fill_rel[i] = p, rel
+                if t % every:
                     continue
-                for i in range(1, n + 1):
-                    fp = self._fill_p.get(i)
-                    if fp is None:
-                        REL[row, i - 1] = np.eye(3)
-                    else:
-                        P[row, i - 1], REL[row, i - 1] = fp, self._fill_rel[i]
-                row += 1
-            if not keep:
-                continue
-            self._log_frames(keep, P, REL)
+                keep.append(t)
+                rows_p.append([fill_p.get(i, zero) for i in range(1, n + 1)])
+                rows_rel.append([fill_rel.get(i, eye) for i in range(1, n + 1)])
+            if keep:
+                P = np.array(rows_p, dtype=float).reshape(len(keep), n, 3)
+                REL = np.array(rows_rel, dtype=float).reshape(len(keep), n, 3, 3)
+                self._log_frames(keep, P, REL)
 
     def _log_frames(self, ticks: list[int], P: np.ndarray, REL: np.ndarray) -> None:
         T, n = P.shape[0], P.shape[1]

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from proc_helpers import Up, last_json, pid_alive, run_cli
 
 pytestmark = pytest.mark.slow
@@ -54,7 +53,7 @@ def test_asu_fifteen_agents_matches_simulation(tmp_path: Path) -> None:
 
 def test_process_count_and_no_orphans(tmp_path: Path) -> None:
     n = 4
-    with Up(["--segments", str(n), "--duration", "30", "--json"], tmp_path / "run") as up:
+    with Up(["--segments", str(n), "--duration", "30", "--json", "--no-record"], tmp_path / "run") as up:
         pids = up.wait_children(n + 2)
         assert set(pids) == {"plant", "leader", *(f"seg{i}" for i in range(1, n + 1))}
         assert all(pid_alive(p) for p in pids.values())

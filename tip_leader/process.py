@@ -9,6 +9,7 @@ so an RK4 plant's intermediate evaluations never move the target.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -43,6 +44,8 @@ class Leader:
         self.last_sent = 0.0
         self.resends = 0
         self.terms_sent = 0
+        self.announced = False  # the waypoint list goes out as an event with the first tip
+        self.last_tick, self.last_time = 0, 0.0
         self.pub_term = bus.publisher(self.keys.term(), express=True)
         self.pub_event = bus.publisher(self.keys.event())
         bus.subscribe(self.keys.tip(), self.inbox.feeder("tip"))
@@ -52,8 +55,30 @@ class Leader:
     def event(self, kind: str, tick: int, sim_time: float, detail: dict) -> None:
         self.pub_event(codec.encode_event(kind, "leader", tick=tick, sim_time=sim_time, detail=detail))
 
+    def announce_waypoints(self, tick: int, sim_time: float) -> None:
+        """Event ``waypoints``: the list being tracked, ``{"waypoints": [[x, y, z], ...], "gain", "gamma"}``.
+
+        A list too long for one event string goes out in parts; each part's ``start`` is its first index.
+        """
+        sw = self.switcher
+        pts = sw.waypoints.tolist()
+        step = len(pts)
+        while True:
+            parts = [pts[k : k + step] for k in range(0, len(pts), step)]
+            details = [{"waypoints": part, "start": k * step, "total": len(pts), "gain": self.gain, "gamma": sw.gamma}
+                       for k, part in enumerate(parts)]
+            if step == 1 or all(len(json.dumps(d, separators=(",", ":"))) <= codec.MAX_STRING for d in details):
+                break
+            step = max(1, step // 2)
+        for detail in details:
+            self.event("waypoints", tick, sim_time, detail)
+        self.announced = True
+
     def on_tip(self, msg) -> None:
         self.guard.check("plant", msg.tick, msg.stage)
+        self.last_tick, self.last_time = msg.tick, msg.sim_time
+        if not self.announced:
+            self.announce_waypoints(msg.tick, msg.sim_time)
         tip = np.array(msg.tip, dtype=float)
         R_end = np.array(msg.r_end, dtype=float).reshape(3, 3)
         sw = self.switcher
@@ -78,6 +103,7 @@ class Leader:
         gamma = msg.gamma if msg.gamma > 0 else self.switcher.gamma
         self.switcher = Switcher(points, gamma)
         self.event("target", 0, 0.0, {"waypoints": len(points), "gamma": gamma})
+        self.announce_waypoints(self.last_tick, self.last_time)
         self.log.info("new target: %d waypoint(s), gamma %g", len(points), gamma)
 
     def handle(self, kind: str, item) -> None:

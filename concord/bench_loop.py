@@ -1,0 +1,81 @@
+"""``concord bench loop``: ticks/s, tick latency, CPU and RSS of a real distributed run.
+
+Each size runs the plant, N agents and the leader as separate processes in
+lockstep (no recorder), then the in-process simulation of the same scenario,
+side by side in one invocation.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from concord.config import make_config
+from concord.launcher import Launch, Launcher
+from concord.sim import simulate
+
+TARGETS = {5: 1000.0, 15: 500.0}
+RSS_TARGET_MB = 60.0
+
+
+def _sim_ticks_per_s(cfg) -> float:
+    waypoints = cfg.waypoints()
+    t0 = time.perf_counter()
+    simulate(cfg, waypoints, record_chords=False, snapshots=2)
+    return cfg.ticks / (time.perf_counter() - t0)
+
+
+def bench_one(segments: int, mode: str, ticks: int, rate: float = 100.0) -> dict:
+    """One distributed run of ``ticks`` ticks, plus the in-process simulation of the same run."""
+    dt = 0.01
+    cfg = make_config(None, {"segments": segments, "duration": ticks * dt, "dt": dt, "mode": mode, "rate": rate})
+    with tempfile.TemporaryDirectory(prefix="concord-bench-") as tmp:
+        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp)))
+        summary, code = launcher.run()
+        if summary is None:
+            raise RuntimeError(f"the benchmark run failed (exit {code})")
+        stats = launcher.process_stats()
+    agents = [s for name, s in stats.items() if name.startswith("seg")]
+    plant = stats.get("plant", {})
+    row = {
+        "segments": segments,
+        "mode": mode,
+        "ticks": summary["ticks"],
+        "ticks_per_s": summary["ticks_per_s"],
+        "tick_p50_ms": plant.get("tick_p50_ms"),
+        "tick_p99_ms": plant.get("tick_p99_ms"),
+        "sim_ticks_per_s": _sim_ticks_per_s(cfg),
+        "processes": {name: {"cpu_s": s.get("cpu_s"), "max_rss_mb": s.get("max_rss_mb")} for name, s in stats.items()},
+        "agent_rss_mb_max": max((s.get("max_rss_mb", 0.0) for s in agents), default=None),
+        "agent_cpu_s_mean": sum(s.get("cpu_s", 0.0) for s in agents) / len(agents) if agents else None,
+        "stale_rounds": summary["stale_rounds"],
+    }
+    if mode == "lockstep":
+        target = TARGETS.get(segments)
+        row["target_ticks_per_s"] = target
+        row["meets_target"] = None if target is None else row["ticks_per_s"] >= target
+    row["meets_rss_target"] = row["agent_rss_mb_max"] is not None and row["agent_rss_mb_max"] < RSS_TARGET_MB
+    return row
+
+
+def bench_loop(segments: list[int], mode: str, ticks: int) -> dict:
+    """All sizes, one after another in this invocation."""
+    return {"benchmark": "loop", "rows": [bench_one(n, mode, ticks) for n in segments]}
+
+
+def format_bench_loop(result: dict) -> str:
+    lines = [
+        f"{'N':>4} {'mode':>9} {'ticks':>6} {'ticks/s':>9} {'p50 ms':>7} {'p99 ms':>7} {'sim ticks/s':>11}"
+        f" {'agent RSS MB':>12} {'agent CPU s':>11} {'plant CPU s':>11}",
+    ]
+    for r in result["rows"]:
+        plant_cpu = r["processes"].get("plant", {}).get("cpu_s") or 0.0
+        p50 = r["tick_p50_ms"] if r["tick_p50_ms"] is not None else float("nan")
+        p99 = r["tick_p99_ms"] if r["tick_p99_ms"] is not None else float("nan")
+        lines.append(
+            f"{r['segments']:>4} {r['mode']:>9} {r['ticks']:>6} {r['ticks_per_s']:>9.0f} {p50:>7.2f}"
+            f" {p99:>7.2f} {r['sim_ticks_per_s']:>11.0f} {r['agent_rss_mb_max'] or 0:>12.1f}"
+            f" {r['agent_cpu_s_mean'] or 0:>11.2f} {plant_cpu:>11.2f}"
+        )
+    return "\n".join(lines)

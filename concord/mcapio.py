@@ -1,0 +1,367 @@
+"""MCAP for the concord CLI: the in-process simulation recorded as a distributed run would be, and MCAP -> Series.
+
+:class:`SimRecorder` wraps the simulation's rates function.  Every evaluation
+(tick, stage) becomes the messages the processes would have sent for that bus
+round, encoded with :mod:`bus_config.codec` exactly as they encode them: the
+plant's ``tip`` and ``sense``, each agent's ``state``, the leader's ``term``
+and each agent's ``cmd``; plus the final ``tip`` and the leader's answer to it,
+and ``config``/``start``/``waypoints``/``waypoint``/``run_end`` events.  Log
+times are synthetic: the sim time in ns plus a running offset that keeps
+file order.
+
+:func:`read_run` reads any concord MCAP (also a truncated one) into arrays;
+:func:`series_from_mcap` turns that into the :class:`concord.series.Series`
+that :func:`recorder.figures.write_figures` draws.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus_config import codec
+from bus_config.keys import Keys
+from concord.config import RunConfig
+from concord.series import Series
+from plant.integrators import step
+from plant.kinematics import global_chords, relative_rotations, rotations_from_relative, tip_position
+from recorder.mcap_out import SCENE_TOPIC, McapLog
+from recorder.messages import decoded
+from recorder.scene import SCENE_SCHEMA, build_scene, scene_schema_bytes, waypoints_from_event
+from tip_leader.law import Switcher, error_norm, leader_term, tip_error
+
+Array = np.ndarray
+Rates = Callable[[Array, Array, int], tuple[Array, Array]]
+
+#: Event kinds that become markers in the figures (waypoint switches are drawn by the figures themselves).
+MARKER_KINDS = frozenset(("fault", "death", "stale", "join", "deadline_miss", "target", "start_incomplete",
+                          "rejoin", "restart", "handover"))
+
+
+# =============================================================================== sim -> MCAP
+
+
+class SimRecorder:
+    """Writes the bus traffic of an in-process run into an MCAP file (see the module docstring)."""
+
+    def __init__(self, path: str | os.PathLike[str], cfg: RunConfig, waypoints: Array, *, robot: str = "arm",
+                 scene_every: int = 10) -> None:
+        self.cfg, self.waypoints = cfg, np.asarray(waypoints, dtype=float)
+        self.keys = Keys(robot)
+        self.n = cfg.segments
+        self.log = McapLog(path, chunk_size=1024 * 1024, flush_interval=3600.0, library="concord-sim")
+        self.scene_every = scene_every
+        if scene_every > 0:
+            sid = self.log.foreign_schema_id(SCENE_SCHEMA, scene_schema_bytes())
+            self.scene = self.log.add_channel(SCENE_TOPIC, sid, {"derived": "concord sim"})
+        n = self.n
+        ch = self.log.channel
+        self.ch_tip, self.ch_term, self.ch_event = ch(self.keys.tip()), ch(self.keys.term()), ch(self.keys.event())
+        self.ch_sense = [ch(self.keys.sense(i)) for i in range(1, n + 1)]
+        self.ch_state = [ch(self.keys.state(i)) for i in range(1, n + 1)]
+        self.ch_cmd = [ch(self.keys.cmd(i)) for i in range(1, n + 1)]
+        self.consensus = cfg.controller == "consensus"
+        self.leader = "leader" if self.consensus else "centralized"
+        self.tick = -1
+        self._seq = 0
+        self._t_ns = 0
+
+    # ---------------------------------------------------------------- writing
+
+    def _put(self, channel: Any, data: bytes) -> None:
+        self._seq += 1
+        self.log.write(channel, data, self._t_ns + self._seq, self._t_ns)
+
+    def event(self, kind: str, source: str, tick: int, detail: Any, segment: int = 0) -> None:
+        t = tick * self.cfg.dt
+        self._put(self.ch_event, codec.encode_event(kind, source, tick=tick, sim_time=t, segment=segment,
+                                                    detail=detail))
+
+    def start(self, switcher: Switcher) -> None:
+        """The opening events: config, start, the leader's waypoint list."""
+        cfg = self.cfg
+        self.event("config", "sim", 0, {**cfg.to_dict(), "ticks": cfg.ticks, "initial_length": cfg.initial_length,
+                                        "source": "concord sim"})
+        self.event("start", "sim", 0, {"segments": cfg.segments, "mode": "lockstep", "ticks": cfg.ticks,
+                                       "dt": cfg.dt, "integrator": cfg.integrator,
+                                       "segment_length": cfg.segment_length, "init_bend": cfg.init_bend})
+        pts = switcher.waypoints.tolist()
+        self.event("waypoints", self.leader, 0, {"waypoints": pts, "start": 0, "total": len(pts), "gain": cfg.gain,
+                                                 "gamma": switcher.gamma})
+
+    def _leader(self, tick: int, stage: int, tip: Array, R_end: Array, switcher: Switcher, before: int) -> None:
+        """The leader's part of a round: switching event (stage 0) and the term, as tip_leader does it."""
+        t = tick * self.cfg.dt
+        if stage == 0 and switcher.reached > before:
+            switched = switcher.active != self._active
+            self._put(self.ch_event, codec.encode_event(
+                "waypoint", self.leader, tick=tick, sim_time=t,
+                detail={"reached": switcher.reached - 1, "next": switcher.active if switched else None,
+                        "of": len(switcher.waypoints)}))
+        if self.consensus:
+            error = tip_error(tip, switcher.target)
+            u = leader_term(R_end, error, self.cfg.gain)
+            self._put(self.ch_term, codec.encode_term(tick, stage, self.n, u, switcher.active, error_norm(error)))
+        self._active = switcher.active
+
+    def wrap(self, rates: Rates, switcher: Switcher) -> Rates:
+        """The simulation's rates function, recording every evaluation as one bus round."""
+        self.switcher = switcher
+        self._active = switcher.active
+        self.start(switcher)
+        n, dt = self.n, self.cfg.dt
+
+        def recorded(p: Array, R: Array, stage: int) -> tuple[Array, Array]:
+            if stage == 0:
+                self.tick += 1
+            k = self.tick
+            t = k * dt
+            self._t_ns = round(t * 1e9)
+            self._seq = 0
+            tip = tip_position(p, R)
+            rel = relative_rotations(R)
+            self._put(self.ch_tip, codec.encode_tip(k, stage, t, tip, R[n - 1], n, n))
+            for i in range(1, n + 1):
+                self._put(self.ch_sense[i - 1], codec.encode_sense(k, stage, i, t, p[i - 1], rel[i - 1],
+                                                                   i > 1, i < n, i == n))
+            if self.consensus:
+                for i in range(1, n + 1):
+                    self._put(self.ch_state[i - 1], codec.encode_state(k, stage, i, p[i - 1], rel[i - 1]))
+            before = switcher.reached
+            v, w = rates(p, R, stage)
+            self._leader(k, stage, tip, R[n - 1], switcher, before)
+            for i in range(1, n + 1):
+                self._put(self.ch_cmd[i - 1], codec.encode_cmd(k, stage, i, v[i - 1], w[i - 1]))
+            if stage == 0 and self.scene_every > 0 and k % self.scene_every == 0:
+                wp = switcher.waypoints
+                self._put(self.scene, build_scene(np.asarray(p), np.asarray(rel), t, tip, wp[switcher.active], wp))
+            return v, w
+
+        return recorded
+
+    def finish(self, p: Array, R: Array, status: str = "ok") -> None:
+        """The plant's final tip, the leader's answer to it, ``run_end``; then the MCAP summary."""
+        n = self.n
+        k = self.tick + 1
+        t = k * self.cfg.dt
+        self._t_ns, self._seq = round(t * 1e9), 0
+        tip = tip_position(p, R)
+        self._put(self.ch_tip, codec.encode_tip(k, 0, t, tip, R[n - 1], n, n))
+        sw = self.switcher
+        before = sw.reached
+        sw.update(tip)
+        self._leader(k, 0, tip, R[n - 1], sw, before)
+        self.event("run_end", "sim", k, {"status": status, "ticks": k})
+        self.log.close()
+
+
+def record_sim(cfg: RunConfig, waypoints: Array, path: str | os.PathLike[str], **kwargs: Any) -> Any:
+    """Run :func:`concord.sim.simulate` and write its bus traffic to ``path``; returns the SimResult."""
+    from concord.sim import simulate
+
+    rec = SimRecorder(path, cfg, waypoints)
+    try:
+        result = simulate(cfg, waypoints, wrap_rates=rec.wrap, **kwargs)
+    except BaseException:
+        rec.log.close()
+        raise
+    rec.finish(result.p_final, result.R_final)
+    return result
+
+
+# =============================================================================== MCAP -> arrays
+
+
+@dataclass
+class RunLog:
+    """What a concord MCAP says about a run, tick by tick (stage 0), with gaps filled forward."""
+
+    path: Path
+    segments: int
+    dt: float
+    gain: float
+    gamma: float
+    integrator: str
+    mode: str
+    ticks: Array  # (T+1,) 0..T
+    tips: Array  # (T+1, 3)
+    p: Array  # (T+1, N, 3) own chords
+    rel: Array  # (T+1, N, 3, 3)
+    R: Array  # (T+1, N, 3, 3) chained from rel
+    waypoints: Array  # (m, 3)
+    errors: Array  # (T+1,) |E| from the leader's term (NaN where none)
+    events: list[Any] = field(default_factory=list)  # decoded Event messages
+    config: dict[str, Any] = field(default_factory=dict)
+    complete: bool = True
+    messages: int = 0
+    final_from_cmds: bool = False
+
+
+def _json(detail: str) -> dict[str, Any]:
+    try:
+        out = json.loads(detail)
+    except ValueError:
+        return {}
+    return out if isinstance(out, dict) else {}
+
+
+def read_run(path: str | os.PathLike[str]) -> RunLog:
+    """Read a concord MCAP (complete or truncated) into a :class:`RunLog`; ValueError if it holds no run."""
+    path = Path(path)
+    stats: dict[str, Any] = {}
+    tips: dict[int, list[float]] = {}
+    tip_time: dict[int, float] = {}
+    senses: dict[int, dict[int, tuple[Any, Any]]] = {}
+    errors: dict[int, float] = {}
+    cmds: dict[int, dict[tuple[int, int], tuple[list[float], list[float]]]] = {}
+    events: list[Any] = []
+    segments = 0
+    newest_sense = -1
+    for ch, _log_time, msg in decoded(path, ("tip", "sense", "term", "event", "cmd"), stats=stats):
+        kind = ch.kind
+        if kind == "sense":
+            if msg.stage == 0:
+                senses.setdefault(msg.tick, {})[msg.index] = (msg.p, msg.rel)
+                if msg.tick > newest_sense:
+                    newest_sense = msg.tick
+                    for old in [t for t in cmds if t < newest_sense]:
+                        del cmds[old]
+                segments = max(segments, msg.index)
+        elif kind == "cmd":
+            if msg.tick >= newest_sense:
+                cmds.setdefault(msg.tick, {})[(msg.stage, msg.index)] = (list(msg.v), list(msg.omega))
+        elif kind == "tip":
+            if msg.stage == 0 and msg.tick not in tips:
+                tips[msg.tick] = list(msg.tip)
+                tip_time[msg.tick] = msg.sim_time
+            segments = max(segments, msg.segments)
+        elif kind == "term":
+            if msg.stage == 0 and msg.tick not in errors:
+                errors[msg.tick] = msg.error
+        elif kind == "event":
+            events.append(msg)
+    if not tips:
+        raise ValueError(f"{path}: no tip messages: not a concord run (or nothing survived)")
+    config: dict[str, Any] = {}
+    start: dict[str, Any] = {}
+    wp_list: list[list[float]] | None = None
+    gain = gamma = None
+    for ev in events:
+        if ev.kind == "config" and not config:
+            config = _json(ev.detail)
+        elif ev.kind == "start" and not start:
+            start = _json(ev.detail)
+        elif ev.kind == "waypoints":
+            wp_list = waypoints_from_event(ev.detail, wp_list)
+            d = _json(ev.detail)
+            gain = d.get("gain", gain)
+            gamma = d.get("gamma", gamma)
+    T = max(tips)
+    dt = start.get("dt") or config.get("dt")
+    if not dt:
+        later = [t for t in tip_time if t > 0]
+        dt = tip_time[later[0]] / later[0] if later else 1.0
+    gain = float(gain if gain is not None else config.get("gain", float("nan")))
+    gamma = float(gamma if gamma is not None else config.get("gamma", float("nan")))
+    integrator = str(start.get("integrator") or config.get("integrator") or "euler")
+    mode = str(start.get("mode") or config.get("mode") or "lockstep")
+    n = segments
+    ticks = np.arange(T + 1)
+    tip_arr = np.empty((T + 1, 3))
+    last = np.array(tips[min(tips)], dtype=float)
+    for k in range(T + 1):
+        v = tips.get(k)
+        if v is not None:
+            last = np.array(v, dtype=float)
+        tip_arr[k] = last
+    P = np.zeros((T + 1, n, 3))
+    REL = np.broadcast_to(np.eye(3), (T + 1, n, 3, 3)).copy()
+    fill_p: dict[int, Any] = {}
+    fill_rel: dict[int, Any] = {}
+    for k in range(T + 1):
+        frame = senses.get(k)
+        if frame:
+            for i, (p, rel) in frame.items():
+                if i <= n:
+                    fill_p[i], fill_rel[i] = p, rel
+        for i, p in fill_p.items():
+            P[k, i - 1] = p
+            REL[k, i - 1] = np.array(fill_rel[i], dtype=float).reshape(3, 3)
+    R = rotations_from_relative(REL)
+    final_from_cmds = False
+    last_sense = max(senses) if senses else -1
+    if mode == "lockstep" and 0 <= last_sense == T - 1 and len(senses[last_sense]) == n:
+        final = _integrate_final(P[last_sense], R[last_sense], cmds.get(last_sense, {}), n, integrator, float(dt))
+        if final is not None:
+            P[T], R[T] = final
+            REL[T] = relative_rotations(R[T])
+            final_from_cmds = True
+    if wp_list:
+        waypoints = np.array(wp_list, dtype=float).reshape(-1, 3)
+    elif config.get("target") is not None:
+        waypoints = np.array([config["target"]], dtype=float).reshape(-1, 3)
+    else:
+        waypoints = tip_arr[-1:].copy()
+    err = np.full(T + 1, np.nan)
+    for k, e in errors.items():
+        if k <= T:
+            err[k] = e
+    return RunLog(path, n, float(dt), gain, gamma, integrator, mode, ticks, tip_arr, P, REL, R, waypoints, err,
+                  events, config, bool(stats.get("complete")), int(stats.get("messages", 0)), final_from_cmds)
+
+
+def _integrate_final(p: Array, R: Array, cmds: dict[tuple[int, int], tuple[list[float], list[float]]], n: int,
+                     integrator: str, dt: float) -> tuple[Array, Array] | None:
+    """The plant's last step, re-run with the recorded commands of the last round (None if any is missing)."""
+    stages = {"euler": 1, "rk4": 4}.get(integrator, 1)
+    rates: dict[int, tuple[Array, Array]] = {}
+    for s in range(stages):
+        v, w = np.zeros((n, 3)), np.zeros((n, 3))
+        for i in range(1, n + 1):
+            c = cmds.get((s, i))
+            if c is None:
+                return None
+            v[i - 1], w[i - 1] = c
+        rates[s] = (v, w)
+    return step(integrator, p, R, dt, lambda _p, _R, s: rates[s])
+
+
+def _event_label(ev: Any) -> str | None:
+    if ev.kind in MARKER_KINDS or ev.kind.startswith("fault"):
+        if ev.kind == "join" and ev.tick == 0:
+            return None  # the start-up joins
+        who = f" seg{ev.segment}" if ev.segment else ""
+        d = _json(ev.detail)
+        what = d.get("spec") or d.get("fault") or d.get("type") or ""
+        return f"{ev.kind}{who}" + (f": {what}" if what else "")
+    return None
+
+
+def series_from_run(run: RunLog, snapshots: int = 8) -> Series:
+    """The figures' :class:`Series` of a :class:`RunLog`."""
+    T = len(run.ticks) - 1
+    snap_ticks = np.unique(np.linspace(0, T, max(snapshots, 2)).round().astype(int))
+    p_global = global_chords(run.p, run.R)
+    events: list[tuple[float, str]] = []
+    for ev in run.events:
+        label = _event_label(ev)
+        if label is not None:
+            events.append((ev.sim_time or ev.tick * run.dt, label))
+    series = Series(
+        dt=run.dt, gain=run.gain, gamma=run.gamma, tips=run.tips, waypoints=run.waypoints, p_global=p_global,
+        snap_ticks=snap_ticks, snap_p=run.p[snap_ticks].copy(), snap_R=run.R[snap_ticks].copy(), events=events,
+    )
+    if np.isfinite(run.errors).all():
+        series.errors = run.errors  # type: ignore[attr-defined]  # the leader's own |E|, which figures prefer
+    return series
+
+
+def series_from_mcap(path: str | os.PathLike[str], snapshots: int = 8) -> Series:
+    """Read a concord MCAP (complete or truncated) into the figures' :class:`Series`."""
+    return series_from_run(read_run(path), snapshots)

@@ -1,0 +1,252 @@
+"""``concord resim RUN.mcap --check``: re-run every agent's law on its recorded inputs, bit for bit.
+
+For each recorded ``cmd`` of agent i at round (tick, stage) the inputs are
+what agent i had for that round:
+
+* its own ``sense`` (``p_i``, ``rel_i`` and the flags ``has_prev``, ``has_next``, ``is_end``);
+* the ``state`` of each neighbour the sense flags as present (``has_prev``
+  means segment i-1, and only for i > 1; ``has_next`` segment i+1), as
+  :meth:`segment_agent.process.Agent.try_command` picks them; a neighbour with
+  a recorded ``death``/``stale`` event may also have been dropped from the sum;
+* with ``is_end``, the leader's ``term`` of the round addressed to segment i
+  (or none, if the leader was gone).
+
+A command whose inputs are not all on file (a truncated log, a message the
+recorder never got) is counted as unverifiable, not as a mismatch.
+
+:func:`segment_agent.law.segment_command` then has to give exactly the
+recorded ``v`` and ``omega`` (float64 bit patterns).  In realtime mode an
+agent works on the newest data it has, which the log cannot pin down (the
+recorder's receive order is not the agent's); the check then passes a command
+if the law gives it bit for bit for some choice among the few newest inputs
+recorded around it (or none yet, at the start).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recorder.mcap_read import McapFile
+from recorder.messages import parse
+from segment_agent.law import NeighbourMsg, segment_command
+
+Round = tuple[int, int]
+RECENT = 4  # realtime: the newest inputs of each kind tried per command
+
+
+@dataclass
+class AgentCheck:
+    """The outcome for one agent."""
+
+    index: int
+    checked: int = 0
+    mismatches: int = 0
+    unverifiable: int = 0
+    ticks: set[int] = field(default_factory=set)
+    first_mismatches: list[dict[str, Any]] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"index": self.index, "commands_checked": self.checked, "ticks_checked": len(self.ticks),
+                "mismatches": self.mismatches, "unverifiable": self.unverifiable,
+                "first_mismatches": self.first_mismatches}
+
+
+def _candidates(recent: tuple[Any, ...], extra: tuple[Any, ...], tick: int) -> tuple[Any, ...]:
+    """Distinct candidate messages, newest first, then None if none is older than ``tick`` (none received yet)."""
+    out: list[Any] = []
+    for m in (*recent, *extra):
+        if m is not None and all(m is not o for o in out):
+            out.append(m)
+    if not any(m.tick < tick for m in out):
+        out.append(None)
+    return tuple(out)
+
+
+def _bits(a: Any) -> list[int]:
+    return np.asarray(a, dtype=np.float64).reshape(-1).view(np.uint64).tolist()
+
+
+def _vec(field_: Any) -> np.ndarray:
+    return np.array(field_, dtype=float)
+
+
+def _mat(field_: Any) -> np.ndarray:
+    return np.array(field_, dtype=float).reshape(3, 3)
+
+
+class Resim:
+    """Collects a run's messages and checks every agent's commands."""
+
+    def __init__(self, path: str | os.PathLike[str], keep: int = 5) -> None:
+        self.path = Path(path)
+        self.keep = keep
+        self.mode = "lockstep"
+        self.agents: dict[int, AgentCheck] = {}
+        self.malformed = 0
+        self.messages = 0
+        self.complete = True
+        self.died: set[int] = set()  # segments with a recorded death/stale event
+
+    def _agent(self, i: int) -> AgentCheck:
+        a = self.agents.get(i)
+        if a is None:
+            a = self.agents[i] = AgentCheck(i)
+        return a
+
+    def run(self) -> dict[str, Any]:
+        """Read the file once and check; returns the report."""
+        # lockstep: inputs by round; realtime: the newest of each before the command
+        senses: dict[tuple[int, Round], Any] = {}
+        states: dict[tuple[int, Round], Any] = {}
+        terms: dict[tuple[int, Round], Any] = {}
+        recent_state: dict[int, deque[Any]] = {}
+        recent_term: dict[int, deque[Any]] = {}
+        newest_sense: dict[int, Any] = {}
+        pending: list[tuple[Any, Any, Any, Any, Any]] = []  # realtime: (cmd, sense, prevs, nexts, terms) snapshots
+        cmds: list[Any] = []
+        with McapFile(self.path) as f:
+            for ch, _lt, _pt, _seq, data in f.messages(("sense", "state", "cmd", "term", "event")):
+                kind = ch.kind
+                try:
+                    msg = parse(kind, data, ch.index)
+                except ValueError:
+                    self.malformed += 1
+                    continue
+                if kind == "event":
+                    if msg.kind in ("death", "stale") and msg.segment:
+                        self.died.add(msg.segment)
+                    if msg.kind == "start":
+                        try:
+                            self.mode = str(json.loads(msg.detail).get("mode", self.mode))
+                        except (ValueError, AttributeError):
+                            pass
+                    continue
+                rnd = (msg.tick, msg.stage)
+                if kind == "sense":
+                    senses.setdefault((msg.index, rnd), msg)
+                    newest_sense[msg.index] = msg
+                elif kind == "state":
+                    states.setdefault((msg.index, rnd), msg)
+                    recent_state.setdefault(msg.index, deque(maxlen=RECENT)).appendleft(msg)
+                elif kind == "term":
+                    terms.setdefault((msg.index, rnd), msg)
+                    recent_term.setdefault(msg.index, deque(maxlen=RECENT)).appendleft(msg)
+                else:
+                    cmds.append(msg)
+                    i = msg.index
+                    if self.mode == "realtime":
+                        pending.append((msg, newest_sense.get(i), tuple(recent_state.get(i - 1, ())),
+                                        tuple(recent_state.get(i + 1, ())), tuple(recent_term.get(i, ()))))
+            self.messages, self.complete = f.seen, f.complete
+        if self.mode == "realtime":
+            for cmd, _newest, prevs, nexts, terms_ in pending:
+                i, k = cmd.index, cmd.tick
+                # the newest inputs recorded before the command, and those of this round and the last one
+                # (the recorder may have received them in another order than the agent)
+                extra_p = tuple(states.get((i - 1, (t, 0))) for t in (k, k - 1))
+                extra_n = tuple(states.get((i + 1, (t, 0))) for t in (k, k - 1))
+                extra_t = tuple(terms.get((i, (t, 0))) for t in (k, k - 1))
+                self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p, k),
+                            _candidates(nexts, extra_n, k), _candidates(terms_, extra_t, k), realtime=True)
+        else:
+            for cmd in cmds:
+                i, rnd = cmd.index, (cmd.tick, cmd.stage)
+                self._check(cmd, senses.get((i, rnd)), (states.get((i - 1, rnd)),), (states.get((i + 1, rnd)),),
+                            (terms.get((i, rnd)),), realtime=False)
+        return self.report()
+
+    def _check(self, cmd: Any, sense: Any, prevs: tuple[Any, ...], nexts: tuple[Any, ...], terms: tuple[Any, ...],
+               *, realtime: bool) -> None:
+        """One command against the law; lockstep passes one candidate per input, realtime the recent ones.
+
+        An input the agent must have had but the file lacks (its sense; in lockstep the state of a present
+        neighbour that did not die; the term, unless the command matches without one) makes the command
+        unverifiable, not a mismatch: the recorder did not get it (e.g. the file ends there).
+        """
+        a = self._agent(cmd.index)
+        if sense is None:
+            a.unverifiable += 1
+            return
+        i = cmd.index
+        p, rel = _vec(sense.p), _mat(sense.rel)
+        want = (_bits(cmd.v), _bits(cmd.omega))
+        missing = False
+
+        def neighbours(j: int, present: bool, candidates: tuple[Any, ...]) -> list[NeighbourMsg | None]:
+            nonlocal missing
+            if not present:
+                return [None]
+            out: list[NeighbourMsg | None] = [None if st is None else NeighbourMsg(_vec(st.p), _mat(st.rel))
+                                              for st in candidates]
+            if not realtime:
+                if out == [None] and j not in self.died:
+                    missing = True
+                elif out[0] is not None and j in self.died:
+                    out.append(None)  # its token may have vanished for the agent although its state is on file
+            return out
+
+        prev_c = neighbours(i - 1, sense.has_prev and i > 1, prevs)
+        next_c = neighbours(i + 1, sense.has_next, nexts)
+        term_c = [None if t is None else _vec(t.u) for t in terms] if sense.is_end else [None]
+        first: tuple[np.ndarray, np.ndarray] | None = None
+        for prev in prev_c:
+            for nxt in next_c:
+                for u_term in term_c:
+                    v, w = segment_command(p, rel, prev, nxt, u_term)
+                    if (_bits(v), _bits(w)) == want:
+                        a.checked += 1
+                        a.ticks.add(cmd.tick)
+                        return
+                    first = first or (v, w)
+        if missing or (sense.is_end and not realtime and term_c == [None]):
+            a.unverifiable += 1
+            return
+        a.checked += 1
+        a.ticks.add(cmd.tick)
+        a.mismatches += 1
+        assert first is not None
+        self._note(a, cmd, "law output differs", v=first[0].tolist(), omega=first[1].tolist())
+
+    def _note(self, a: AgentCheck, cmd: Any, why: str, **extra: Any) -> None:
+        if len(a.first_mismatches) < self.keep:
+            a.first_mismatches.append({"tick": cmd.tick, "stage": cmd.stage, "why": why,
+                                       "recorded_v": list(cmd.v), "recorded_omega": list(cmd.omega), **extra})
+
+    def report(self) -> dict[str, Any]:
+        agents = [self.agents[i].as_dict() for i in sorted(self.agents)]
+        return {
+            "mcap": str(self.path), "mode": self.mode, "complete": self.complete, "messages": self.messages,
+            "agents": agents, "commands_checked": sum(a["commands_checked"] for a in agents),
+            "mismatches": sum(a["mismatches"] for a in agents), "malformed": self.malformed,
+            "unverifiable": sum(a["unverifiable"] for a in agents),
+            "exact": self.mode == "lockstep",
+        }
+
+
+def resim_check(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Check every agent's recorded commands against the law; see the module docstring."""
+    return Resim(path).run()
+
+
+def format_report(report: dict[str, Any]) -> Iterable[str]:
+    """Human-readable lines of a :func:`resim_check` report."""
+    yield (f"{report['mcap']}: {report['mode']} run, {report['messages']} messages"
+           f"{'' if report['complete'] else ' (truncated file)'}")
+    for a in report["agents"]:
+        yield (f"  seg{a['index']:<3} {a['ticks_checked']:7d} ticks  {a['commands_checked']:7d} commands  "
+               f"{a['mismatches']:5d} mismatches" + (f"  ({a['unverifiable']} without their inputs on file)"
+                                                     if a["unverifiable"] else ""))
+        for m in a["first_mismatches"][:1]:
+            yield f"         first: tick {m['tick']} stage {m['stage']}: {m['why']}"
+    verdict = "bit-exact" if report["mismatches"] == 0 else "MISMATCH"
+    if report["mode"] == "realtime" and report["mismatches"] == 0:
+        verdict += " (realtime: for some choice among the newest recorded inputs)"
+    yield f"{report['commands_checked']} commands checked, {report['mismatches']} mismatches: {verdict}"

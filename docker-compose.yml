@@ -1,0 +1,128 @@
+# concord as containers: one router, the plant, the tip leader, the recorder and
+# N segment agents that claim their index from the plant (--index auto).
+#
+#   docker-compose build
+#   docker-compose up -d --scale segment=5          # N = CONCORD_SEGMENTS (default 5) replicas
+#   docker-compose logs -f plant
+#   docker-compose down -v
+#
+# Every setting is an environment variable with a default (shell or .env file):
+# CONCORD_SEGMENTS, CONCORD_TARGET ("x,y,z"), CONCORD_GAIN, CONCORD_DURATION,
+# CONCORD_MODE (lockstep|realtime), ... see docs/compose.md.  Everything but the
+# router opens the client profile and connects to tcp/router:7447.  The
+# recording lands in ${CONCORD_RUNS:-./runs}/run.mcap, the plant's result in
+# plant_result.json next to it.  The Rerun web viewer is opt-in:
+#   CONCORD_EXTRAS=viz docker-compose build
+#   CONCORD_RERUN=rerun+http://viewer:9876/proxy docker-compose --profile viewer up -d --scale segment=5
+# Works with docker-compose 1.29 (compose v1) and docker compose v2.
+
+x-image: &image ${CONCORD_IMAGE:-concord:latest}
+
+x-bus: &bus
+  CONCORD_PROFILE: ${CONCORD_PROFILE:-client}
+  CONCORD_CONNECT: ${CONCORD_CONNECT:-tcp/router:7447}
+  CONCORD_ROBOT: ${CONCORD_ROBOT:-arm}
+  CONCORD_MODE: ${CONCORD_MODE:-lockstep}
+  CONCORD_LOG: ${CONCORD_LOG:-INFO}
+
+x-after-router: &after-router
+  router:
+    condition: service_healthy
+
+services:
+  router:
+    image: *image
+    build:
+      context: .
+      args:
+        BASE_IMAGE: ${CONCORD_BASE_IMAGE:-python:3.11-slim}
+        WHEELHOUSE: ${CONCORD_WHEELHOUSE:-}
+        EXTRAS: ${CONCORD_EXTRAS:-}
+    command: python -m bus_config.router --listen tcp/0.0.0.0:7447
+    environment:
+      CONCORD_LOG: ${CONCORD_LOG:-INFO}
+    # The bus is reachable from the host too (send a target, watch, record there).
+    ports:
+      - "${CONCORD_ROUTER_BIND:-127.0.0.1}:${CONCORD_ROUTER_PORT:-7447}:7447"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1).close()"]
+      interval: 1s
+      timeout: 3s
+      retries: 60
+
+  plant:
+    image: *image
+    # Waits until all N slots are held, the leader is up and the recorder records
+    # (or CONCORD_START_TIMEOUT s), then runs CONCORD_DURATION simulated seconds and exits.
+    command: python -m plant --wait-recorder
+    environment:
+      <<: *bus
+      CONCORD_SEGMENTS: ${CONCORD_SEGMENTS:-5}
+      CONCORD_SEGMENT_LENGTH: ${CONCORD_SEGMENT_LENGTH:-1.0}
+      CONCORD_INIT_BEND: ${CONCORD_INIT_BEND:-0.3}
+      CONCORD_DT: ${CONCORD_DT:-0.01}
+      CONCORD_DURATION: ${CONCORD_DURATION:-40}
+      CONCORD_INTEGRATOR: ${CONCORD_INTEGRATOR:-euler}
+      CONCORD_RATE: ${CONCORD_RATE:-100}
+      CONCORD_TIME_SCALE: ${CONCORD_TIME_SCALE:-1}
+      CONCORD_CMD_TIMEOUT: ${CONCORD_CMD_TIMEOUT:-2.0}
+      CONCORD_STALE: ${CONCORD_STALE:-0.1}
+      CONCORD_START_TIMEOUT: ${CONCORD_START_TIMEOUT:-60}
+      CONCORD_CLAIM_HOLD: ${CONCORD_CLAIM_HOLD:-5}
+      CONCORD_RESULT: /runs/plant_result.json
+    volumes:
+      - ${CONCORD_RUNS:-./runs}:/runs
+    depends_on: *after-router
+
+  leader:
+    image: *image
+    command: python -m tip_leader
+    environment:
+      <<: *bus
+      CONCORD_GAIN: ${CONCORD_GAIN:-0.764}
+      CONCORD_GAMMA: ${CONCORD_GAMMA:-0.01}
+      CONCORD_TARGET: ${CONCORD_TARGET:--1.5,3.5,0}
+      CONCORD_TRAJECTORY: ${CONCORD_TRAJECTORY:-}
+      CONCORD_ROBOT_LENGTH: ${CONCORD_ROBOT_LENGTH:-5}
+      CONCORD_SPACING: ${CONCORD_SPACING:-1.0}
+    depends_on: *after-router
+
+  segment:
+    image: *image
+    # Scale with --scale segment=N (N = CONCORD_SEGMENTS).  Each replica claims a
+    # free slot 1..N from the plant; a replacement reclaims a freed one.
+    command: python -m segment_agent
+    environment:
+      <<: *bus
+      SEGMENT_INDEX: auto
+      CONCORD_CLAIM_TIMEOUT: ${CONCORD_CLAIM_TIMEOUT:-0}
+    depends_on: *after-router
+
+  recorder:
+    image: *image
+    # Every bus message into /runs/run.mcap; with CONCORD_RERUN set (needs an image
+    # built with CONCORD_EXTRAS=viz) also live to that Rerun server.
+    command:
+      - sh
+      - -c
+      - exec python -m recorder --out /runs/run.mcap $${CONCORD_RERUN:+--rerun "$$CONCORD_RERUN"}
+    environment:
+      <<: *bus
+      CONCORD_RERUN: ${CONCORD_RERUN:-}
+    volumes:
+      - ${CONCORD_RUNS:-./runs}:/runs
+    depends_on: *after-router
+
+  viewer:
+    image: *image
+    profiles: ["viewer"]
+    # The Rerun web viewer: open http://localhost:9090/?url=rerun%2Bhttp://localhost:9876/proxy
+    command:
+      - sh
+      - -c
+      - exec "$$(python -c 'import os, rerun_cli; print(os.path.dirname(rerun_cli.__file__))')/rerun"
+        --serve-web --bind 0.0.0.0 --port 9876 --web-viewer-port 9090
+    stop_signal: SIGINT
+    ports:
+      - "${CONCORD_VIEWER_BIND:-127.0.0.1}:${CONCORD_VIEWER_PORT:-9090}:9090"
+      - "${CONCORD_VIEWER_BIND:-127.0.0.1}:${CONCORD_VIEWER_GRPC_PORT:-9876}:9876"

@@ -1,0 +1,67 @@
+"""docker-compose on a real Docker engine: N segment containers claim their slots, the run converges,
+a container kill keeps it going, a replacement reclaims the slot.  See tests/docker/run_compose_test.py.
+
+Skipped only when not root or when apt cannot install Docker; otherwise it installs and starts
+what it needs (docker.io, docker-compose, debootstrap, dockerd) and really runs.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "docker"))
+
+import run_compose_test as rct
+
+
+@pytest.mark.docker
+@pytest.mark.slow
+def test_compose_scale_kill_and_reclaim() -> None:
+    try:
+        out = rct.run(segments=5)
+    except rct.Skip as exc:
+        pytest.skip(str(exc))
+    print(json.dumps(out, indent=2, default=str))
+    res = out["results"]
+    assert res["slots"] == [1, 2, 3, 4, 5]
+    for phase in ("first", "second_with_one_killed", "third_after_reclaim"):
+        assert res[phase]["final_error"] < rct.TOL, (phase, res[phase])
+    assert res["leftover_containers"] == 0 and res["leftover_networks"] == 0
+
+
+def test_mcap_tail_reads_a_file_being_written(tmp_path: Path) -> None:
+    """The incremental reader returns every complete chunk and picks up the rest once it is written."""
+    from mcap.writer import CompressionType, Writer
+
+    from bus_config import codec, keys
+
+    path = tmp_path / "live.mcap"
+    f = open(path, "wb")  # kept open across the checks
+    w = Writer(f, chunk_size=512, compression=CompressionType.ZSTD)
+    w.start()
+    sid = w.register_schema("concord.v1.Tip", "protobuf", b"")
+    cid = w.register_channel(keys.tip(), "protobuf", sid)
+
+    def put(k: int) -> None:
+        tip = codec.encode_tip(k, 0, k * 0.01, [k, 0, 0], np.eye(3), 5, 5)
+        w.add_message(cid, log_time=k, publish_time=k, data=tip)
+
+    for k in range(200):
+        put(k)
+    f.flush()
+    rec = rct.Recording(path)
+    rec.poll()
+    first = len(rec.tips)
+    assert 0 < first < 200  # the open chunk is not on disk yet
+    for k in range(200, 300):
+        put(k)
+    w.finish()
+    f.close()
+    rec.poll()
+    assert [t for t, _ in rec.tips] == list(range(300))
+    assert rec.tips[-1][1] == (299.0, 0.0, 0.0)

@@ -1,0 +1,399 @@
+"""The recorder: real processes over real Zenoh on loopback, MCAP files read back independently."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from proc_helpers import Up, kill_all, pid_alive, read_pids, run_cli
+
+from bus_config import codec
+from bus_config.schema import MESSAGE_TYPES, file_descriptor_set_bytes
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+N = 5
+T = 200
+SCHEMA_OF = {"sense": "concord.v1.Sense", "state": "concord.v1.State", "cmd": "concord.v1.Cmd",
+             "term": "concord.v1.LeaderTerm", "tip": "concord.v1.Tip", "event": "concord.v1.Event"}
+
+
+def _kind(topic: str) -> str:
+    from bus_config.keys import parse
+
+    return parse(topic)[1]
+
+
+def _stats(log: Path) -> dict:
+    from bus_config.proc import parse_stats
+
+    return parse_stats(log.read_text(errors="replace")) or {}
+
+
+@pytest.fixture(scope="session")
+def rerun_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """A private HOME for the rerun CLI, with analytics off."""
+    home = tmp_path_factory.mktemp("rerun-home")
+    env = {**os.environ, "HOME": str(home), "XDG_CONFIG_HOME": str(home / ".config"),
+           "XDG_DATA_HOME": str(home / ".local"), "XDG_CACHE_HOME": str(home / ".cache")}
+    subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], env=env, capture_output=True, timeout=60)
+    return env
+
+
+@pytest.fixture(scope="module")
+def euler_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A lockstep ``concord up`` run of N = 5 segments for T = 200 ticks, recorded by default."""
+    run_dir = tmp_path_factory.mktemp("euler") / "run"
+    with Up(["--segments", str(N), "--duration", str(T * 0.01), "--json"], run_dir) as up:
+        code = up.wait(timeout=300)
+        assert code in (0, 1), up.stderr
+        summary = up.summary()
+    return {"summary": summary, "run_dir": run_dir, "mcap": Path(summary["mcap"])}
+
+
+# ================================================================================ counts
+
+
+def test_mcap_path_is_in_the_summary_and_default(euler_run: dict) -> None:
+    assert euler_run["mcap"] == euler_run["run_dir"] / "run.mcap"
+    assert euler_run["mcap"].stat().st_size > 0
+    assert euler_run["summary"]["ticks"] == T
+
+
+def test_per_channel_counts_and_schemas(euler_run: dict) -> None:
+    from mcap.reader import make_reader
+
+    from recorder.mcap_read import McapFile
+
+    path = euler_run["mcap"]
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+    fds = file_descriptor_set_bytes()
+    for ch in summary.channels.values():
+        if ch.topic == "/scene":
+            assert summary.schemas[ch.schema_id].name == "foxglove.SceneUpdate"
+            continue
+        kind = _kind(ch.topic)
+        schema = summary.schemas[ch.schema_id]
+        assert ch.message_encoding == "protobuf", ch.topic
+        assert (schema.encoding, schema.name, schema.data) == ("protobuf", SCHEMA_OF[kind], fds), ch.topic
+
+    # every message, by (kind, index) and round, read back with our own reader
+    rounds: dict[str, Counter] = {}
+    payloads: dict[tuple[str, tuple], set[bytes]] = {}
+    seq_ok = True
+    last_seq: dict[str, int] = {}
+    with McapFile(path) as mf:
+        for ch, _lt, _pt, seq, data in mf.messages():
+            seq_ok &= seq == last_seq.get(ch.topic, 0) + 1
+            last_seq[ch.topic] = seq
+            if ch.kind in ("sense", "state", "cmd", "term", "tip"):
+                msg = codec.decode(ch.kind, data, index=ch.index)
+                key = (msg.tick, msg.stage)
+                rounds.setdefault(ch.topic, Counter())[key] += 1
+                payloads.setdefault((ch.topic, key), set()).add(data)
+        assert mf.complete
+    assert seq_ok, "sequence numbers run 1, 2, ... per channel"
+    assert last_seq == counts, "our reader and the summary agree"
+
+    for i in range(1, N + 1):
+        for kind in ("sense", "cmd"):
+            topic = f"concord/arm/seg/{i}/{kind}"
+            assert counts[topic] == T, topic
+            assert set(rounds[topic]) == {(k, 0) for k in range(T)}, topic
+        topic = f"concord/arm/seg/{i}/state"
+        assert set(rounds[topic]) == {(k, 0) for k in range(T)}, topic
+        resends = _stats(euler_run["run_dir"] / "logs" / f"seg{i}.log")["state_resends"]
+        assert counts[topic] == T + resends, topic  # an agent re-sends a state when a round stalls
+    assert sum(counts[f"concord/arm/seg/{i}/sense"] for i in range(1, N + 1)) == N * T
+    assert sum(counts[f"concord/arm/seg/{i}/cmd"] for i in range(1, N + 1)) == N * T
+    assert counts["concord/arm/tip"] == T + 1
+    assert set(rounds["concord/arm/tip"]) == {(k, 0) for k in range(T + 1)}
+    term = "concord/arm/leader/term"
+    assert set(rounds[term]) == {(k, 0) for k in range(T + 1)}
+    # the leader re-sends its last term while no new tip comes; copies are byte-identical
+    extra = counts[term] - (T + 1)
+    assert extra >= 0
+    assert all(len(payloads[(term, key)]) == 1 for key in rounds[term])
+
+    rec_stats = _stats(euler_run["run_dir"] / "logs" / "recorder.log")
+    assert rec_stats["channels"] == {t: c for t, c in counts.items() if t != "/scene"}
+    assert rec_stats["malformed"] == 0
+    assert counts["/scene"] == rec_stats["scenes"] >= T // 10 - 1
+
+
+def test_times_and_events(euler_run: dict) -> None:
+    from recorder.mcap_read import McapFile
+
+    kinds = []
+    with McapFile(euler_run["mcap"]) as mf:
+        for ch, log_time, pub_time, _seq, data in mf.messages(("sense", "tip", "event")):
+            msg = codec.decode(ch.kind, data)
+            if ch.kind in ("sense", "tip"):
+                assert pub_time == round(msg.sim_time * 1e9)
+                assert log_time > 1.6e18  # receive time, ns since the epoch
+            else:
+                kinds.append(msg.kind)
+    assert {"config", "start", "waypoints", "run_end"} <= set(kinds)
+    with McapFile(euler_run["mcap"]) as mf:
+        events = [codec.decode("event", d) for _c, _l, _p, _s, d in mf.messages(("event",))]
+    config = json.loads(next(e.detail for e in events if e.kind == "config"))
+    assert (config["segments"], config["gain"], config["dt"]) == (N, 0.764, 0.01)
+    wp = json.loads(next(e.detail for e in events if e.kind == "waypoints"))
+    assert wp["waypoints"] == [[-1.5, 3.5, 0.0]] and wp["gain"] == 0.764
+
+
+def test_scene_channel_is_a_foxglove_scene(euler_run: dict) -> None:
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with open(euler_run["mcap"], "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        scenes = [m for _s, _c, _m, m in reader.iter_decoded_messages(topics=["/scene"])]
+    assert scenes
+    entity = scenes[-1].entities[0]
+    assert len(entity.lines) == N and all(len(line.points) == 16 for line in entity.lines)
+    assert len(entity.spheres) == 3  # waypoint, target, tip
+    tip = entity.spheres[-1].pose.position
+    assert math.hypot(tip.x, tip.y) > 0.0
+
+
+def test_the_recorder_waits_for_its_token_before_tick_zero(euler_run: dict) -> None:
+    """Every process's first round is on file: the plant waited for the recorder's token."""
+    from recorder.mcap_read import McapFile
+
+    first: dict[str, int] = {}
+    with McapFile(euler_run["mcap"]) as mf:
+        for ch, _lt, _pt, _seq, data in mf.messages(("sense", "state", "cmd", "tip", "term")):
+            if ch.topic not in first:
+                first[ch.topic] = codec.decode(ch.kind, data).tick
+    assert set(first.values()) == {0}
+    assert len(first) == 3 * N + 2
+    plant_argv = (euler_run["run_dir"] / "logs" / "plant.log").read_text()
+    assert "start:" in plant_argv
+
+
+# ================================================================================ independent decoding
+
+
+@pytest.fixture(scope="module")
+def rk4_live_run(tmp_path_factory: pytest.TempPathFactory, rerun_env: dict[str, str]) -> dict:
+    """An RK4 lockstep run streamed live to a headless ``rerun --port P --save`` server."""
+    from bus_config.session import free_port
+
+    base = tmp_path_factory.mktemp("rk4")
+    port = free_port()
+    live = base / "live.rrd"
+    server = subprocess.Popen([sys.executable, "-m", "rerun", "--port", str(port), "--save", str(live)],
+                              env=rerun_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        import socket
+
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.05)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        with Up(["--segments", str(N), "--duration", "2", "--integrator", "rk4", "--rerun", url, "--json"],
+                base / "run") as up:
+            code = up.wait(timeout=300)
+            assert code in (0, 1), up.stderr
+            summary = up.summary()
+        deadline = time.monotonic() + 10
+        size = -1
+        while time.monotonic() < deadline:  # until the server has written what it got
+            time.sleep(0.5)
+            if live.exists() and live.stat().st_size == size:
+                break
+            size = live.stat().st_size if live.exists() else -1
+    finally:
+        try:
+            os.killpg(server.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        server.wait(timeout=30)
+    return {"summary": summary, "mcap": Path(summary["mcap"]), "live": live, "base": base}
+
+
+def test_tip_decoded_with_the_generic_protobuf_decoder_is_exponential(rk4_live_run: dict) -> None:
+    """``|E(t)| = |E0| e^{-Kt}`` (eq. 24-26) from the tip channel, decoded by mcap_protobuf, not our classes."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with open(rk4_live_run["mcap"], "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        tips = {}
+        for schema, _ch, _m, msg in reader.iter_decoded_messages(topics=["concord/arm/tip"]):
+            assert schema.name == "concord.v1.Tip"
+            assert type(msg) is not MESSAGE_TYPES["tip"]  # built from the file's own FileDescriptorSet
+            if msg.stage == 0:
+                tips[msg.tick] = (msg.sim_time, list(msg.tip))
+    ticks = sorted(tips)
+    assert ticks == list(range(201))
+    t = np.array([tips[k][0] for k in ticks])
+    E = np.linalg.norm(np.array([tips[k][1] for k in ticks]) - np.array([-1.5, 3.5, 0.0]), axis=1)
+    worst = float(np.max(np.abs(E / (E[0] * np.exp(-0.764 * t)) - 1.0)))
+    assert worst < 1e-6, worst
+
+
+def _entities(rrd: Path) -> dict[str, int]:
+    from rerun.chunk import RrdReader
+
+    out: Counter = Counter()
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        out[chunk.entity_path] += 0 if chunk.is_static else chunk.num_rows
+    return dict(out)
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the server was killed, as a viewer would be
+def test_live_stream_has_the_entities_of_replay(rk4_live_run: dict, rerun_env: dict[str, str]) -> None:
+    replayed = rk4_live_run["base"] / "replay.rrd"
+    r = run_cli(["replay", str(rk4_live_run["mcap"]), "--save", str(replayed)], env=rerun_env)
+    assert r.returncode == 0, r.stderr
+    live, rep = _entities(rk4_live_run["live"]), _entities(replayed)
+    wanted = {"/robot/arcs", "/robot/links", "/robot/tip", "/robot/target", "/robot/waypoints", "/plots/error",
+              "/events", *(f"/plots/length/{i}" for i in range(1, N + 1))}
+    assert wanted <= set(rep)
+    assert {e for e in live if not e.startswith("/__")} == {e for e in rep if not e.startswith("/__")}
+    rows = {"/robot/arcs": 200, "/robot/links": 200, "/plots/length/3": 200, "/robot/tip": 201, "/plots/error": 201}
+    for e, n in rows.items():  # stage-0 rounds: senses of ticks 0..199; tips and terms of 0..200
+        assert live[e] == rep[e] == n, (e, live[e], rep[e])
+
+
+# ================================================================================ crash safety
+
+
+def test_sigkill_of_the_recorder_keeps_all_but_the_last_chunk(tmp_path: Path, rerun_env: dict[str, str]) -> None:
+    from bus_config.bus import Bus
+    from recorder.mcap_read import McapFile
+
+    run_dir = tmp_path / "run"
+    counts: Counter = Counter()
+    lock = threading.Lock()
+
+    def count(key: str, _payload: bytes) -> None:
+        with lock:
+            counts[key] += 1
+
+    with Up(["--segments", str(N), "--duration", "600", "--json"], run_dir) as up:
+        deadline = time.monotonic() + 60
+        while not (run_dir / "bus.json").exists():
+            assert time.monotonic() < deadline and up.proc.poll() is None, "no bus.json"
+            time.sleep(0.02)
+        endpoint = json.loads((run_dir / "bus.json").read_text())["endpoint"]
+        observer = Bus.open("peer", listen=[], connect=[endpoint], name="observer")
+        try:
+            observer.subscribe("concord/arm/**", count)
+            deadline = time.monotonic() + 240
+            while sum(counts.values()) < 17 * 100:  # the run is going
+                assert time.monotonic() < deadline and up.proc.poll() is None, dict(counts)
+                time.sleep(0.01)
+            time.sleep(5.0)  # a chunk closes every 0.1 s: after 5 s, one lost chunk is ~2 % of the messages
+            pids = read_pids(run_dir)
+            with lock:
+                os.kill(pids["recorder"], signal.SIGKILL)
+                before = dict(counts)
+            time.sleep(1.0)
+            assert up.proc.poll() is None and pid_alive(pids["plant"]), "the run goes on without its recorder"
+            with lock:
+                assert sum(counts.values()) > sum(before.values())
+            up.proc.send_signal(signal.SIGTERM)
+            code = up.wait(timeout=120)
+        finally:
+            observer.close()
+        assert code == 128 + signal.SIGTERM, up.stderr
+    pid = pids["recorder"]
+    assert not pid_alive(pid)
+    path = run_dir / "run.mcap"
+    with McapFile(path) as mf:
+        recorded = Counter(ch.topic for ch, *_ in mf.messages())
+        assert not mf.complete
+    # mcap's own stream reader agrees on what survived (it raises at the torn end, or at the missing footer)
+    from mcap.reader import NonSeekingReader
+
+    theirs: Counter = Counter()
+    with open(path, "rb") as f:
+        try:
+            for _s, ch, _m in NonSeekingReader(f).iter_messages(log_time_order=False):
+                theirs[ch.topic] += 1
+        except Exception:
+            pass
+    assert theirs == recorded
+    keys = [k for k in before if not k.endswith("/event")]
+    kept = sum(min(recorded[k], before[k]) for k in keys)
+    assert kept >= 0.95 * sum(before[k] for k in keys), (kept, sum(before.values()))
+    # the tools work on what is left
+    rrd = tmp_path / "cut.rrd"
+    r = run_cli(["replay", str(path), "--save", str(rrd), "--json"], env=rerun_env)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["complete"] is False
+    v = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], env=rerun_env,
+                       capture_output=True, text=True, timeout=120)
+    assert v.returncode == 0, v.stdout + v.stderr
+    r = run_cli(["report", str(path), "--out", str(tmp_path / "fig")], env=rerun_env)
+    assert r.returncode == 0, r.stderr
+    assert [p for p in r.stdout.split() if p.endswith(".png")]
+    r = run_cli(["resim", str(path), "--check"])
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+# ================================================================================ malformed payloads
+
+
+def test_malformed_payloads_are_recorded_verbatim_and_counted(tmp_path: Path) -> None:
+    from bus_config.bus import Bus
+    from bus_config.session import free_port
+    from recorder.mcap_read import McapFile
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "bad.mcap"
+    log = tmp_path / "recorder.log"
+    with open(log, "wb") as f:
+        rec = subprocess.Popen([sys.executable, "-m", "recorder", "--out", str(out), "--robot", "bad", "--listen", ep],
+                               stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
+    try:
+        bus = Bus.open("peer", listen=[], connect=[ep], robot="bad", name="test")
+        try:
+            seen = []
+            bus.watch_liveliness("concord/bad/recorder/alive", lambda _k, a: seen.append(a))
+            good = codec.encode_sense(3, 0, 2, 0.03, [1.0, 0.0, 0.0], np.eye(3), True, True)
+            garbage = [b"\xff\xff\xff", codec.encode_state(1, 0, 1, [1, 2, 3], np.eye(3))]  # bad bytes; index 1 != 2
+            pub_sense = bus.publisher(bus.keys.sense(2))
+            pub_state = bus.publisher(bus.keys.state(2))
+            deadline = time.monotonic() + 30
+            while not (seen and pub_sense.wait_matching(0.0) and pub_state.wait_matching(0.0)):
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            pub_sense(good)
+            pub_state(garbage[0])
+            pub_state(garbage[1])
+            time.sleep(0.5)
+        finally:
+            bus.close()
+        rec.send_signal(signal.SIGTERM)
+        assert rec.wait(timeout=60) == 0
+    finally:
+        kill_all([rec.pid])
+    stats = _stats(log)
+    assert stats["malformed"] == 2 and set(stats["malformed_by_reason"]) == {"parse", "index"}
+    with McapFile(out) as mf:
+        got = [(ch.topic, data) for ch, _l, _p, _s, data in mf.messages()]
+        assert mf.complete
+    assert got == [("concord/bad/seg/2/sense", good), ("concord/bad/seg/2/state", garbage[0]),
+                   ("concord/bad/seg/2/state", garbage[1])]

@@ -1,0 +1,195 @@
+"""``concord replay``: an MCAP into Rerun; values read back from the .rrd equal the MCAP's."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from proc_helpers import run_cli
+
+from bus_config import codec
+
+N = 5
+TICKS = 150
+
+
+@pytest.fixture(scope="module")
+def rerun_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """A private HOME for the rerun CLI, with analytics off."""
+    home = tmp_path_factory.mktemp("rerun-home")
+    env = {**os.environ, "HOME": str(home), "XDG_CONFIG_HOME": str(home / ".config"),
+           "XDG_DATA_HOME": str(home / ".local"), "XDG_CACHE_HOME": str(home / ".cache")}
+    subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], env=env, capture_output=True, timeout=60)
+    return env
+
+
+@pytest.fixture(scope="module")
+def sim_mcap(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``concord sim --record``: a 3D target, so that arcs leave the plane."""
+    path = tmp_path_factory.mktemp("sim") / "run.mcap"
+    r = run_cli(["sim", "--segments", str(N), "--target", "-1.5", "3", "1", "--duration", str(TICKS * 0.01),
+                 "--record", str(path), "--json"])
+    assert r.returncode in (0, 1), r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["mcap"] == str(path)
+    return path
+
+
+def _mcap_values(path: Path) -> dict:
+    """Tick-indexed values decoded straight from the MCAP (our schema classes, no rerun_view code)."""
+    from recorder.mcap_read import McapFile
+
+    tips, errors, senses = {}, {}, {}
+    with McapFile(path) as mf:
+        for ch, _l, _p, _s, data in mf.messages(("tip", "term", "sense")):
+            msg = codec.decode(ch.kind, data)
+            if msg.stage:
+                continue
+            if ch.kind == "tip":
+                tips[msg.tick] = list(msg.tip)
+            elif ch.kind == "term":
+                errors[msg.tick] = msg.error
+            else:
+                senses.setdefault(msg.tick, {})[msg.index] = (list(msg.p), list(msg.rel))
+    return {"tips": tips, "errors": errors, "senses": senses}
+
+
+def _rrd_columns(rrd: Path) -> dict[str, dict[int, object]]:
+    """entity -> {tick: component value} for the temporal chunks of an .rrd."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict[int, object]] = {}
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        if chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        names = rb.schema.names
+        if "tick" not in names:
+            continue
+        comp = next((n for n in names if n.split(":")[-1] in ("positions", "scalars", "strips", "text")), None)
+        if comp is None:
+            continue
+        col = out.setdefault(chunk.entity_path, {})
+        for t, v in zip(rb.column("tick").to_pylist(), rb.column(comp).to_pylist(), strict=True):
+            col[t] = v
+    return out
+
+
+def test_replay_rrd_verifies_and_holds_the_mcap_values(sim_mcap: Path, tmp_path: Path,
+                                                       rerun_env: dict[str, str]) -> None:
+    from plant.kinematics import arc_points, chord_lengths, global_chords, rotations_from_relative, segment_bases
+
+    rrd = tmp_path / "replay.rrd"
+    r = run_cli(["replay", str(sim_mcap), "--save", str(rrd), "--json"], env=rerun_env)
+    assert r.returncode == 0, r.stderr
+    stats = json.loads(r.stdout.strip().splitlines()[-1])
+    assert stats["complete"] and stats["ticks"] == TICKS
+    v = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], env=rerun_env,
+                       capture_output=True, text=True, timeout=120)
+    assert v.returncode == 0, v.stdout + v.stderr
+
+    ref = _mcap_values(sim_mcap)
+    cols = _rrd_columns(rrd)
+    for e in ("/robot/arcs", "/robot/links", "/robot/tip", "/robot/target", "/robot/waypoints", "/plots/error",
+              "/events", *(f"/plots/length/{i}" for i in range(1, N + 1))):
+        assert e in cols, e
+    # tip: float32 positions, one per tick 0..T
+    assert sorted(cols["/robot/tip"]) == list(range(TICKS + 1))
+    for k, pos in cols["/robot/tip"].items():
+        np.testing.assert_array_equal(np.float32(pos[0]), np.float32(ref["tips"][k]))
+    # error: float64, exactly the leader's |E|
+    assert cols["/plots/error"] == {k: [e] for k, e in ref["errors"].items()}
+    # lengths |p_i|: float64, exactly
+    for i in range(1, N + 1):
+        got = cols[f"/plots/length/{i}"]
+        assert sorted(got) == list(range(TICKS))
+        want = {k: float(chord_lengths(np.array(f[i][0]))) for k, f in ref["senses"].items()}
+        assert got == {k: [w] for k, w in want.items()}, i
+    # arcs: every segment's soft arc, chained from rel_i, as float32
+    ticks = sorted(ref["senses"])
+    P = np.array([[ref["senses"][k][i][0] for i in range(1, N + 1)] for k in ticks])
+    REL = np.array([[ref["senses"][k][i][1] for i in range(1, N + 1)] for k in ticks]).reshape(len(ticks), N, 3, 3)
+    R = rotations_from_relative(REL)
+    arcs = arc_points(P, R, 16)
+    assert sorted(cols["/robot/arcs"]) == ticks
+    for row, k in enumerate(ticks):
+        np.testing.assert_array_equal(np.array(cols["/robot/arcs"][k], dtype=np.float32), arcs[row].astype(np.float32))
+    assert np.abs(arcs[..., 2]).max() > 1e-3  # the 3D target bent the arcs out of the plane
+    bases = segment_bases(P, R)
+    links = np.stack((bases, bases + global_chords(P, R)), axis=-2)
+    k = ticks[-1]
+    np.testing.assert_array_equal(np.array(cols["/robot/links"][k], dtype=np.float32), links[-1].astype(np.float32))
+
+
+def test_rerun_cli_decodes_our_mcap_natively(sim_mcap: Path, tmp_path: Path, rerun_env: dict[str, str]) -> None:
+    """``rerun RUN.mcap --save x.rrd``: Rerun's own MCAP importer reads our protobuf channels field by field."""
+    from rerun.chunk import RrdReader
+
+    from bus_config.session import free_port
+
+    rrd = tmp_path / "native.rrd"
+    r = subprocess.run([sys.executable, "-m", "rerun", str(sim_mcap), "--port", str(free_port()), "--save", str(rrd)],
+                       env=rerun_env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    v = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], env=rerun_env,
+                       capture_output=True, text=True, timeout=120)
+    assert v.returncode == 0, v.stdout + v.stderr
+    tips = {}
+    entities = set()
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        entities.add(chunk.entity_path)
+        rb = chunk.to_record_batch()
+        if chunk.entity_path == "/concord/arm/tip" and "concord.v1.Tip:message" in rb.schema.names:
+            for row in rb.column("concord.v1.Tip:message").to_pylist():
+                for m in row:  # one decoded protobuf message per row, as a struct
+                    tips[(m.get("tick") or 0, m.get("stage") or 0)] = m["tip"]
+    assert {f"/concord/arm/seg/{i}/{k}" for i in range(1, N + 1) for k in ("sense", "state", "cmd")} <= entities
+    assert {"/concord/arm/tip", "/concord/arm/leader/term", "/concord/arm/event", "/scene"} <= entities
+    ref = _mcap_values(sim_mcap)["tips"]
+    assert {k: v for (k, s), v in tips.items() if s == 0} == ref
+
+
+def test_replay_of_a_truncated_file(sim_mcap: Path, tmp_path: Path, rerun_env: dict[str, str]) -> None:
+    """Cut a recorder-style file (small chunks) anywhere: every complete chunk is replayed."""
+    from recorder.mcap_out import McapLog
+    from recorder.mcap_read import McapFile
+
+    small = tmp_path / "small.mcap"
+    with McapFile(sim_mcap) as src, McapLog(small, chunk_size=4096) as dst:
+        n = 0
+        for ch, log_time, pub, _seq, data in src.messages():
+            if ch.kind is None:
+                continue
+            dst.write_topic(ch.topic, data, log_time, pub)
+            n += 1
+    size = small.stat().st_size
+    seen = []
+    for cut in (3 * size // 10, size // 2, 7 * size // 10):
+        part = tmp_path / f"cut{cut}.mcap"
+        with open(small, "rb") as f, open(part, "wb") as g:
+            g.write(f.read(cut))
+        with McapFile(part) as mf:
+            m = sum(1 for _ in mf.messages())
+            assert not mf.complete and mf.chunks > 0
+        seen.append(m)
+        rrd = tmp_path / f"cut{cut}.rrd"
+        r = run_cli(["replay", str(part), "--save", str(rrd), "--json"], env=rerun_env)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout.strip().splitlines()[-1])["messages"] == m
+    assert 0 < seen[0] < seen[1] < seen[2] < n
+    shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_replay_bad_input_is_one_line_exit_2(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap at all")
+    for args in (["replay", str(tmp_path / "missing.mcap")], ["replay", str(junk)], ["resim", str(junk)],
+                 ["report", str(junk), "--out", str(tmp_path / "o")]):
+        r = run_cli(args)
+        assert r.returncode == 2, (args, r.stdout, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr

@@ -1,0 +1,100 @@
+"""``concord resim --check``: every recorded command equals the law on the recorded inputs, bit for bit."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import pytest
+from proc_helpers import Up, run_cli
+
+from bus_config import codec
+from bus_config import concord_pb2 as pb
+
+
+def _report(r) -> dict:
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def asu_mcap(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The paper's 15-segment ASU scenario, recorded from the in-process simulation (first 60 s)."""
+    path = tmp_path_factory.mktemp("asu") / "asu.mcap"
+    r = run_cli(["sim", "scenarios/paper_asu.toml", "--duration", "60", "--record", str(path), "--json"])
+    assert r.returncode in (0, 1), r.stderr
+    return path
+
+
+def test_asu_fifteen_segments_zero_mismatches(asu_mcap: Path) -> None:
+    r = run_cli(["resim", str(asu_mcap), "--check", "--json"])
+    assert r.returncode == 0, r.stdout + r.stderr
+    rep = _report(r)
+    assert rep["mismatches"] == 0 and rep["mode"] == "lockstep"
+    assert [a["index"] for a in rep["agents"]] == list(range(1, 16))
+    assert all(a["ticks_checked"] == 1200 and a["mismatches"] == 0 for a in rep["agents"])
+    assert rep["commands_checked"] == 15 * 1200
+
+
+def _rewrite(src: Path, dst: Path, change) -> int:
+    """Copy an MCAP record for record with the low-level writer; ``change(topic, data)`` may alter a payload."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    changed = 0
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        w = Writer(g)
+        w.start(profile="concord", library="test-rewrite")
+        sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id], dict(c.metadata))
+                for cid, c in summary.channels.items()}
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            data = change(channel.topic, message.data)
+            changed += data != message.data
+            w.add_message(cids[channel.id], message.log_time, data, message.publish_time, message.sequence)
+        w.finish()
+    return changed
+
+
+def test_one_altered_command_is_reported(asu_mcap: Path, tmp_path: Path) -> None:
+    target = ("concord/arm/seg/7/cmd", 345)
+
+    def change(topic: str, data: bytes) -> bytes:
+        if topic != target[0]:
+            return data
+        msg = pb.Cmd.FromString(data)
+        if msg.tick != target[1]:
+            return data
+        bits = struct.unpack("<Q", struct.pack("<d", msg.omega[2]))[0] ^ 1  # one ulp
+        msg.omega[2] = struct.unpack("<d", struct.pack("<Q", bits))[0]
+        return codec.encode(msg)
+
+    bad = tmp_path / "altered.mcap"
+    assert _rewrite(asu_mcap, bad, change) == 1
+    r = run_cli(["resim", str(bad), "--check", "--json"])
+    assert r.returncode == 1, r.stdout + r.stderr
+    rep = _report(r)
+    assert rep["mismatches"] == 1
+    seg7 = rep["agents"][6]
+    assert seg7["index"] == 7 and seg7["mismatches"] == 1
+    assert seg7["first_mismatches"][0]["tick"] == target[1]
+    assert sum(a["mismatches"] for a in rep["agents"]) == 1
+    # without --check the report is the same but the exit code is 0
+    assert run_cli(["resim", str(bad)]).returncode == 0
+
+
+@pytest.mark.slow
+def test_real_distributed_run_zero_mismatches(tmp_path: Path) -> None:
+    """A short RK4 ``concord up`` run over Zenoh: four stages per tick, every one checked."""
+    with Up(["--segments", "4", "--duration", "1", "--integrator", "rk4", "--target", "-1", "2.5", "0.5", "--json"],
+            tmp_path / "run") as up:
+        code = up.wait(timeout=300)
+        assert code in (0, 1), up.stderr
+        mcap = up.summary()["mcap"]
+    r = run_cli(["resim", mcap, "--check", "--json"])
+    assert r.returncode == 0, r.stdout + r.stderr
+    rep = _report(r)
+    assert rep["mismatches"] == 0
+    assert [a["commands_checked"] for a in rep["agents"]] == [400] * 4
