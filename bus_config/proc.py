@@ -91,18 +91,22 @@ class Serial:
     def __init__(self, handle: Callable[[str, Any], None]) -> None:
         self._handle = handle
         self.lock = threading.Lock()
+        #: Notified after every handled item; wait on it with ``lock`` held.
+        self.wake = threading.Condition(self.lock)
 
     def put(self, kind: str, item: Any) -> None:
         with self.lock:
             self._handle(kind, item)
+            self.wake.notify_all()
 
     def feeder(self, kind: str) -> Callable[[str, bytes], None]:
         """A bus callback that handles ``(key, payload)`` as ``kind``."""
-        lock, handle = self.lock, self._handle
+        lock, handle, wake = self.lock, self._handle, self.wake
 
         def feed(key: str, payload: bytes) -> None:
             with lock:
                 handle(kind, (key, payload))
+                wake.notify_all()
 
         return feed
 

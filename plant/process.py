@@ -29,7 +29,7 @@ from bus_config.bus import Bus
 from bus_config.claim import ClaimBook, Slot, serve_claims
 from bus_config.codec import BadMessage, RejectCounter
 from bus_config.keys import seg_wildcard
-from bus_config.proc import Inbox, StopFlag, emit_stats, setup_logging
+from bus_config.proc import Serial, StopFlag, emit_stats, setup_logging
 from bus_config.session import add_bus_arguments
 from plant.integrators import step
 from plant.kinematics import initial_state, relative_rotations, tip_position
@@ -40,7 +40,7 @@ RECORDER_ALIVE = "recorder/alive"
 
 
 class Plant:
-    """The plant's state and bus traffic; every callback feeds one inbox."""
+    """The plant's state and bus traffic; callbacks are handled one at a time under one lock."""
 
     def __init__(self, bus: Bus, args: argparse.Namespace, log) -> None:
         self.bus, self.args, self.log = bus, args, log
@@ -48,7 +48,7 @@ class Plant:
         self.n = n
         self.keys = bus.keys
         self.p, self.R = initial_state(n, args.segment_length, args.init_bend)
-        self.inbox = Inbox()
+        self.inbox = Serial(self.handle)
         self.rejects = RejectCounter(log, name="plant rejected")
         self.live: set[int] = set()
         self.leader_alive = False
@@ -89,7 +89,7 @@ class Plant:
 
     def on_claim(self, claimer: str, slot: Slot | None) -> None:
         if slot is None:
-            self.log.info("claim by %s: no free slot", claimer)
+            self.log.debug("claim by %s: no free slot", claimer)  # it asks again every second or so
             return
         self.log.info("claim by %s: slot %d%s", claimer, slot.index, " (end)" if slot.is_end else "")
         self.event("claim", slot.index, {"claimer": claimer, "is_end": slot.is_end})
@@ -157,11 +157,10 @@ class Plant:
             self.rejects.reject(exc.reason, str(exc))
 
     def drain(self, timeout: float) -> None:
-        """Handle inbox items for up to ``timeout`` s (returns after the first item)."""
-        item = self.inbox.get(timeout)
-        while item is not None:
-            self.handle(*item)
-            item = self.inbox.get(0)
+        """Wait up to ``timeout`` s for the next handled bus input (handling runs on the bus threads)."""
+        if timeout > 0:
+            with self.inbox.lock:
+                self.inbox.wake.wait(timeout)
 
     # ------------------------------------------------------------------ sensors
 
@@ -179,28 +178,31 @@ class Plant:
 
     def lockstep_rates(self, p: np.ndarray, R: np.ndarray, stage: int) -> tuple[np.ndarray, np.ndarray]:
         """One bus round: publish the sensors, wait for every live agent's command."""
-        self.stage = stage
-        self.round_cmds = {}
-        expected = set(self.live)
+        lock, wake = self.inbox.lock, self.inbox.wake
+        with lock:
+            self.stage = stage
+            self.round_cmds = {}
+            expected = set(self.live)
         self.publish(p, R, stage, expected)
         deadline = time.monotonic() + self.args.cmd_timeout
-        while True:
-            waiting = (expected & self.live) - set(self.round_cmds)
-            if not waiting or self.stopped:
-                break
-            left = deadline - time.monotonic()
-            if left <= 0:
-                self.stale_rounds += 1
-                for i in sorted(waiting - self.silent):
-                    self.event("stale", i, {"detected_by": "cmd timeout", "timeout_s": self.args.cmd_timeout})
-                    self.log.warning("segment %d silent for %.2fs; holding it still", i, self.args.cmd_timeout)
-                self.silent |= waiting
-                break
-            self.drain(min(left, 0.05))
-        for i in self.round_cmds:
-            self.silent.discard(i)
+        with lock:
+            while True:
+                waiting = (expected & self.live) - set(self.round_cmds)
+                if not waiting or self.stopped:
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.stale_rounds += 1
+                    for i in sorted(waiting - self.silent):
+                        self.event("stale", i, {"detected_by": "cmd timeout", "timeout_s": self.args.cmd_timeout})
+                        self.log.warning("segment %d silent for %.2fs; holding it still", i, self.args.cmd_timeout)
+                    self.silent |= waiting
+                    break
+                wake.wait(min(left, 0.05))
+            cmds = dict(self.round_cmds)
+            self.silent -= set(cmds)
         v, w = np.zeros((self.n, 3)), np.zeros((self.n, 3))
-        for i, (vi, wi) in self.round_cmds.items():
+        for i, (vi, wi) in cmds.items():
             v[i - 1], w[i - 1] = vi, wi
         return v, w
 
@@ -247,8 +249,10 @@ class Plant:
                     next_t = time.monotonic()  # do not try to catch up a backlog
             now = time.monotonic()
             v, w = np.zeros((self.n, 3)), np.zeros((self.n, 3))
-            for i, (vi, wi, t_recv) in self.latest_cmds.items():
-                if i in self.live and now - t_recv <= stale:
+            with self.inbox.lock:
+                latest = [(i, c) for i, c in self.latest_cmds.items() if i in self.live]
+            for i, (vi, wi, t_recv) in latest:
+                if now - t_recv <= stale:
                     v[i - 1], w[i - 1] = vi, wi
             p, R = step("euler", self.p, self.R, self.dt, lambda *_, v=v, w=w: (v, w))
             if np.all(np.isfinite(p)) and np.all(np.isfinite(R)):
