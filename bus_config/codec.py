@@ -107,6 +107,11 @@ def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> 
             raise BadMessage("index", f"{kind}.index {i} outside 1..{max_index if max_index is not None else 'N'}")
         if index is not None and i != index:
             raise BadMessage("index", f"{kind}.index {i} but expected {index}")
+    if kind == "sense":
+        prev, nxt = msg.prev_index, msg.next_index
+        too_far = max_index is not None and nxt > max_index
+        if (prev and not prev < msg.index) or (nxt and (nxt <= msg.index or too_far)):
+            raise BadMessage("index", f"sense {msg.index}: neighbours {prev}/{nxt} out of order")
     if kind == "term" and msg.error < 0.0:
         raise BadMessage("value", f"term.error {msg.error!r} is negative")
     elif kind == "target":
@@ -231,10 +236,13 @@ def encode_sense(
     has_prev: bool,
     has_next: bool,
     is_end: bool = False,
+    prev_index: int = 0,
+    next_index: int = 0,
 ) -> bytes:
     """Sense (plant -> agent ``index``); ``rel`` is (3, 3) or 9 row-major values."""
     msg = pb.Sense(tick=tick, stage=stage, index=index, sim_time=float(sim_time),
-                   has_prev=bool(has_prev), has_next=bool(has_next), is_end=bool(is_end))
+                   has_prev=bool(has_prev), has_next=bool(has_next), is_end=bool(is_end),
+                   prev_index=prev_index, next_index=next_index)
     msg.p.extend(_flat(p, 3, "p"))
     msg.rel.extend(_flat(rel, 9, "rel"))
     return msg.SerializeToString()
@@ -320,23 +328,56 @@ class TickGuard:
 
     An older (tick, stage) is rejected as ``stale`` ("its tick is not from the
     past"); an equal one is a re-delivery, rejected as ``duplicate``.
+
+    Hostile input (all optional; the default guard has none of it):
+
+    * ``max_ahead``: a tick more than this many ticks past the source's newest is
+      rejected as ``future``, so that one forged far-future tick cannot make every
+      genuine message after it look stale;
+    * ``max_stage``: a stage above it is rejected as ``range``;
+    * ``resync_after``: once nothing from a source was accepted for this many
+      seconds, its next message is accepted whatever its tick (a restarted
+      plant, a reconnection, or recovery from a forged tick inside the window).
+
     Thread-safe.
     """
 
-    def __init__(self) -> None:
+    def __init__(
+        self,
+        *,
+        max_ahead: int | None = None,
+        max_stage: int | None = None,
+        resync_after: float | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self._newest: dict[Hashable, tuple[int, int]] = {}
+        self._accepted_at: dict[Hashable, float] = {}
         self._lock = threading.Lock()
+        self.max_ahead = max_ahead
+        self.max_stage = max_stage
+        self.resync_after = resync_after
+        self._clock = clock
 
     def check(self, source: Hashable, tick: int, stage: int = 0) -> None:
-        """Accept and remember (tick, stage), or raise BadMessage ``stale``/``duplicate``."""
+        """Accept and remember (tick, stage), or raise BadMessage ``stale``/``duplicate``/``future``/``range``."""
         now = (tick, stage)
+        if self.max_stage is not None and stage > self.max_stage:
+            raise BadMessage("range", f"{source}: stage {stage} above {self.max_stage}")
         with self._lock:
             last = self._newest.get(source)
-            if last is not None and now <= last:
+            if last is not None:
                 if now == last:
                     raise BadMessage("duplicate", f"{source}: tick {tick} stage {stage} seen already")
-                raise BadMessage("stale", f"{source}: tick {tick} stage {stage} older than {last[0]}/{last[1]}")
+                t = self._clock()
+                stalled = self.resync_after is not None and t - self._accepted_at[source] > self.resync_after
+                if not stalled:
+                    if now < last:
+                        raise BadMessage("stale",
+                                         f"{source}: tick {tick} stage {stage} older than {last[0]}/{last[1]}")
+                    if self.max_ahead is not None and tick - last[0] > self.max_ahead:
+                        raise BadMessage("future", f"{source}: tick {tick} more than {self.max_ahead} past {last[0]}")
             self._newest[source] = now
+            self._accepted_at[source] = self._clock()
 
     def accept(self, source: Hashable, tick: int, stage: int = 0) -> bool:
         """Like :meth:`check`, returning False instead of raising."""
@@ -356,8 +397,10 @@ class TickGuard:
         with self._lock:
             if source is None:
                 self._newest.clear()
+                self._accepted_at.clear()
             else:
                 self._newest.pop(source, None)
+                self._accepted_at.pop(source, None)
 
 
 class RejectCounter:

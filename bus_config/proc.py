@@ -17,6 +17,7 @@ STATS_PREFIX = "STATS "
 
 def setup_logging(name: str, level: str | None = None) -> logging.Logger:
     """Log to stderr as ``<name>: LEVEL message``; level from CONCORD_LOG (default INFO)."""
+    die_with_parent()
     level = (level or os.environ.get("CONCORD_LOG", "INFO")).upper()
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter(f"{name}: %(levelname)s %(message)s"))
@@ -111,6 +112,31 @@ class Serial:
         return feed
 
 
+def install_delay_hook(bus: Any, name: str) -> None:
+    """Fault injection: on SIGUSR1, set the bus's outgoing delay from ``$CONCORD_FAULT_DIR/<name>.delay``.
+
+    With no fault the hook is never called and publishing pays nothing.
+    """
+    fault_dir = os.environ.get("CONCORD_FAULT_DIR")
+    if not fault_dir:
+        return
+    log = logging.getLogger(name)
+
+    def on_usr1(_signum: int, _frame: object) -> None:
+        try:
+            seconds = float(open(os.path.join(fault_dir, f"{name}.delay")).read())
+        except (OSError, ValueError) as exc:
+            log.warning("delay fault: cannot read the delay (%s)", exc)
+            return
+        if not (seconds >= 0.0 and seconds < 3600.0):
+            log.warning("delay fault: %r s refused", seconds)
+            return
+        bus.set_delay(seconds)
+        log.warning("delay fault: outgoing messages held back %.3f s", seconds)
+
+    signal.signal(signal.SIGUSR1, on_usr1)
+
+
 def resource_usage() -> dict[str, float]:
     """CPU seconds used so far and peak resident memory of this process."""
     import resource
@@ -137,11 +163,20 @@ def parse_stats(text: str) -> dict[str, Any] | None:
 
 
 def die_with_parent() -> None:
-    """Ask the kernel to SIGTERM this process when its parent dies (Linux), so no orphan survives."""
+    """Started by a launcher (``CONCORD_PARENT_PID``): get SIGTERM when it dies, so no orphan survives.
+
+    Called by the child itself at start-up (Linux ``PR_SET_PDEATHSIG``); a launcher
+    that is already gone makes the child exit at once.
+    """
+    parent = os.environ.get("CONCORD_PARENT_PID")
+    if not parent:
+        return
     try:
         import ctypes
 
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
-        pass
+        return
+    if os.getppid() != int(parent):
+        sys.exit(0)

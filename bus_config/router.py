@@ -14,6 +14,8 @@ import argparse
 import os
 import sys
 
+import zenoh
+
 from bus_config.proc import StopFlag, setup_logging
 from bus_config.session import ENV_LISTEN, _endpoints_arg, _flatten, open_session
 
@@ -36,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     listen = _flatten(args.listen) or _flatten(os.environ.get(ENV_LISTEN) or None) or [DEFAULT_LISTEN]
     connect = _flatten(args.connect) or []
     log = setup_logging("router")
+    if os.environ.get("RUST_LOG"):  # zenoh's own log, on request: e.g. what the access control
+        zenoh.init_log_from_env_or("error")  # denies, RUST_LOG=zenoh::net::routing::interceptor=trace
     stop = StopFlag()
     try:
         session = open_session(args.profile, listen=listen, connect=connect)

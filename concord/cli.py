@@ -66,14 +66,36 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--time-scale", type=_float, dest="time_scale", help="realtime: simulated s per wall s")
     up.add_argument("--run-dir", help="where logs, PIDs and results go (default runs/<name>-<time>)")
     up.add_argument("--robot", default="arm", help="robot name: keys are concord/<robot>/...")
-    up.add_argument("--cmd-timeout", type=_float, default=2.0,
+    up.add_argument("--cmd-timeout", type=_float, default=1.0,
                     help="lockstep: hold an agent still after this many wall s of silence")
     up.add_argument("--stale", type=_float, default=0.1,
                     help="realtime: commands older than this many wall s count as zero")
+    up.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                    help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s (repeatable)")
+    up.add_argument("--repair", choices=("none", "bridge"),
+                    help="bridge: the two neighbours of a dead segment sum over each other")
     up.add_argument("--record", metavar="PATH", help="MCAP file the recorder writes (default <run-dir>/run.mcap)")
     up.add_argument("--no-record", action="store_true", dest="no_record", help="run without the recorder")
     up.add_argument("--rerun", metavar="TARGET",
                     help="stream live to Rerun: spawn, save:PATH or rerun+http://HOST:PORT/proxy")
+    up.add_argument("--topology", choices=("peer", "router"),
+                    help="peer (default): the plant listens; router: a router process, every process its client")
+    up.add_argument("--secure", action="store_true",
+                    help="router with authentication and access control, every process its own identity "
+                         "(fresh credentials in <run-dir>/creds unless --creds; docs/secure.md)")
+    up.add_argument("--creds", metavar="DIR", help="secure: use this 'concord creds' directory")
+    up.add_argument("--tls", action="store_true", help="secure: TLS links (a CA and router certificate, openssl)")
+
+    faults = sub.add_parser("faults", help="run a suite of fault-injection scenarios and tabulate them")
+    faults.add_argument("suite", nargs="?", help="a scenario TOML with [[faults]], or a directory of them")
+    faults.add_argument("--delay-margin", action="store_true",
+                        help="instead: bisect the uniform agent delay where convergence is lost (realtime)")
+    faults.add_argument("--run-root", help="where each run's directory goes (default: a temp dir)")
+    faults.add_argument("--json", action="store_true")
+
+    from concord.creds import add_parser as add_creds_parser
+
+    add_creds_parser(sub)
 
     report = sub.add_parser("report", help="the paper's figures as PNG")
     report.add_argument("run", help="a RUN.mcap, or a run directory (series.npz of 'concord sim --out', or run.mcap)")
@@ -105,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _overrides(args: argparse.Namespace) -> dict:
     keys = ("segments", "segment_length", "init_bend", "gain", "gamma", "dt", "duration", "target",
-            "trajectory", "spacing", "integrator", "controller", "mode", "rate", "time_scale")
+            "trajectory", "spacing", "integrator", "controller", "mode", "rate", "time_scale", "repair")
     out = {k: getattr(args, k, None) for k in keys}
     if out["target"] is not None and len(out["target"]) not in (2, 3):
         raise ConfigError("--target: expected X Y [Z]")
@@ -191,9 +213,23 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(f"--record: {record} is a directory")
     if args.rerun is not None:
         _check_rerun_target(args.rerun)
-    launcher = Launcher(cfg, waypoints, Launch(run_dir=run_dir, robot=robot, cmd_timeout=args.cmd_timeout,
+    from concord.faults import parse_faults
+
+    faults = parse_faults([*cfg.faults, *args.fault], cfg.segments)
+    secure, secure_info = {}, None
+    if args.secure or args.creds or args.tls:
+        from concord.creds import secure_launch
+
+        if args.topology == "peer":
+            raise ConfigError("--topology peer: a secure run needs the router topology")
+        secure, secure_info = secure_launch(run_dir, cfg.segments, robot, creds_dir=args.creds, tls=args.tls,
+                                            bridge=cfg.repair == "bridge")
+    elif args.topology == "router":
+        secure = {"topology": "router"}
+    launcher = Launcher(cfg, waypoints, Launch(**secure, run_dir=run_dir, robot=robot, cmd_timeout=args.cmd_timeout,
                                                stale=args.stale, progress=sys.stdout.isatty(),
-                                               record=record, rerun=args.rerun))
+                                               record=record, rerun=args.rerun, faults=faults,
+                                               bridge=cfg.repair == "bridge"))
     try:
         summary, code = launcher.run()
     except RuntimeError as exc:
@@ -202,10 +238,35 @@ def cmd_up(args: argparse.Namespace) -> int:
     if summary is None:
         print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
         return code
+    summary["topology"] = secure.get("topology", "peer")
+    if secure_info is not None:
+        summary["secure"] = secure_info
     _print_summary(summary, args.json)
     if code != 0:
         return code
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
+
+
+def cmd_faults(args: argparse.Namespace) -> int:
+    from concord.fault_suite import delay_margin, format_suite, run_suite
+
+    if args.delay_margin:
+        result = delay_margin(run_root=Path(args.run_root) if args.run_root else None)
+        for r in result["runs"]:
+            print(f"delay {r['sim_delay_s']:.3f} s (sim)  {'converges' if r['converged'] else 'DIVERGES'}"
+                  f"  final |E| {r['final_error']:.3g} cm")
+        print(f"measured margin {result['measured_margin_sim_s']} s; theory tau* = pi/(2 lambda_max) = "
+              f"{result['theory_tau_star_s']:.3f} s")
+        if args.json:
+            print(json.dumps(result))
+        return EXIT_OK
+    if not args.suite:
+        raise ConfigError("faults: give a suite file or directory, or --delay-margin")
+    result = run_suite(Path(args.suite), Path(args.run_root) if args.run_root else None)
+    print(format_suite(result), flush=True)
+    if args.json:
+        print(json.dumps(result, default=_json_default))
+    return EXIT_OK if all(r.get("converged") for r in result["runs"]) else EXIT_NOT_CONVERGED
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -336,8 +397,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"sim": cmd_sim, "up": cmd_up, "report": cmd_report, "bench": cmd_bench, "replay": cmd_replay,
-            "resim": cmd_resim}
+def cmd_creds(args: argparse.Namespace) -> int:
+    from concord.creds import cmd_creds as run
+
+    return run(args)
+
+
+COMMANDS = {"creds": cmd_creds,
+            "sim": cmd_sim, "up": cmd_up, "faults": cmd_faults, "report": cmd_report, "bench": cmd_bench,
+            "replay": cmd_replay, "resim": cmd_resim}
 
 
 def main(argv: list[str] | None = None) -> int:

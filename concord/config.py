@@ -43,6 +43,7 @@ class RunConfig:
     rate: float = 100.0
     time_scale: float = 1.0
     faults: list[str] = field(default_factory=list)
+    repair: str = "none"
 
     @property
     def ticks(self) -> int:
@@ -74,6 +75,7 @@ _CHOICES = {
     "integrator": ("euler", "rk4"),
     "controller": ("consensus", "centralized"),
     "mode": ("lockstep", "realtime"),
+    "repair": ("none", "bridge"),
 }
 
 

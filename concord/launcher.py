@@ -11,17 +11,19 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from bus_config.proc import die_with_parent, parse_stats
+from bus_config.proc import parse_stats
 from bus_config.session import free_port
 from concord.config import RunConfig
 from concord.metrics import build_summary
@@ -55,7 +57,17 @@ class Launch:
     progress: bool = False
     children: dict[str, Child] = field(default_factory=dict)
     record: Path | None = None  # the MCAP the recorder writes (None: no file)
+    faults: list = field(default_factory=list)  # concord.faults.Fault, fired during the run
+    bridge: bool = False  # repair: the neighbours of a dead segment sum over each other
     rerun: str | None = None  # the recorder's --rerun target (spawn, save:PATH, rerun+http://...)
+    # Bus topology. "peer": the plant listens, everyone connects to it (zenoh peers).
+    # "router": a router process (bus_config.router with router_profile) listens, every
+    # process connects to it as a client, with the profile of its identity in ``profiles``
+    # (child name -> profile; "operator" for the launcher's own sessions; missing: "client").
+    topology: str = "peer"
+    router_profile: str = "router"
+    profiles: dict[str, str] = field(default_factory=dict)
+    scheme: str = "tcp"  # link protocol of the endpoint: tcp, or tls (the profiles carry the certificates)
 
     @property
     def recording(self) -> bool:
@@ -88,19 +100,25 @@ class Launcher:
         self.run_dir = opts.run_dir
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"{opts.scheme}/127.0.0.1:{self.port}"
         self.children = opts.children
         self.interrupted: int | None = None
+        self.fault_dir = self.run_dir / "faults"
+        self.monitor = None
+        self.injector = None
+        self._drawn = 0.0
+        self.respawns: queue.SimpleQueue = queue.SimpleQueue()  # names to start again, on the main thread
 
     # ------------------------------------------------------------------ processes
 
     def spawn(self, name: str, module: str, args: list[str]) -> Child:
         argv = [sys.executable, "-m", module, *args]
         log_path = self.run_dir / "logs" / f"{name}.log"
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        with open(log_path, "wb") as log:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "CONCORD_FAULT_DIR": str(self.fault_dir),
+               "CONCORD_PARENT_PID": str(os.getpid())}
+        with open(log_path, "ab") as log:
             popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                     env=env, preexec_fn=die_with_parent)
+                                     env=env)
         child = Child(name, argv, popen, log_path)
         self.children[name] = child
         self.write_pids()
@@ -113,25 +131,49 @@ class Launcher:
         tmp.write_text(json.dumps(pids))
         tmp.replace(self.run_dir / "pids.json")
 
-    def bus_args(self) -> list[str]:
-        return ["--robot", self.opts.robot, "--connect", self.endpoint]
+    def bus_args(self, name: str = "") -> list[str]:
+        return ["--robot", self.opts.robot, "--connect", self.endpoint, *self.profile_args(name)]
+
+    def profile_args(self, name: str) -> list[str]:
+        """``--profile`` of child ``name`` in the router topology (none with peers: the default profile)."""
+        if self.opts.topology != "router":
+            return []
+        return ["--profile", self.opts.profiles.get(name, "client")]
+
+    @property
+    def monitor_profile(self) -> str:
+        """The profile of the launcher's own sessions (config event, progress bar, fault monitor)."""
+        return self.opts.profiles.get("operator", "client") if self.opts.topology == "router" else "peer"
+
+    def start_router(self) -> Child:
+        """The router topology's router (first up, last down); every process connects to it."""
+        router = self.spawn("router", "bus_config.router", ["--profile", self.opts.router_profile,
+                                                            "--listen", self.endpoint])
+        if not _wait_port(self.port, router.popen, 30.0):
+            raise RuntimeError(f"the router did not start listening on {self.endpoint}; see {router.log_path}")
+        return router
 
     def agent_args(self, i: int) -> list[str]:
-        return ["--index", str(i), "--mode", self.cfg.mode, *self.bus_args()]
+        return ["--index", str(i), "--mode", self.cfg.mode, *self.bus_args(f"seg{i}")]
 
     def start(self) -> None:
         cfg = self.cfg
         self.result_path = self.run_dir / "plant_result.json"
+        router = self.opts.topology == "router"
+        if router:
+            self.start_router()
         plant = self.spawn("plant", "plant", [
             "--segments", str(cfg.segments), "--segment-length", repr(cfg.segment_length),
             "--init-bend", repr(cfg.init_bend), "--dt", repr(cfg.dt), "--duration", repr(cfg.duration),
             "--integrator", cfg.integrator, "--mode", cfg.mode, "--rate", repr(cfg.rate),
             "--time-scale", repr(cfg.time_scale), "--cmd-timeout", repr(self.opts.cmd_timeout),
             "--stale", repr(self.opts.stale), "--start-timeout", repr(self.opts.start_timeout),
-            "--result", str(self.result_path), "--robot", self.opts.robot, "--listen", self.endpoint,
+            "--result", str(self.result_path), "--robot", self.opts.robot,
+            *(self.bus_args("plant") if router else ["--listen", self.endpoint]),
             *(["--wait-recorder"] if self.opts.recording else []),
+            *(["--bridge"] if self.opts.bridge else []),
         ])
-        if not _wait_port(self.port, plant.popen, 30.0):
+        if not router and not _wait_port(self.port, plant.popen, 30.0):
             raise RuntimeError(f"the plant did not start listening on {self.endpoint}; see {plant.log_path}")
         (self.run_dir / "bus.json").write_text(json.dumps({"endpoint": self.endpoint, "robot": self.opts.robot}))
         if self.opts.recording:
@@ -140,7 +182,7 @@ class Launcher:
         wp_path.write_text(json.dumps({"waypoints": self.waypoints.tolist()}))
         self.spawn("leader", "tip_leader", [
             "--gain", repr(cfg.gain), "--gamma", repr(cfg.gamma), "--trajectory", str(wp_path),
-            *self.bus_args(),
+            *self.bus_args("leader"),
         ])
         for i in range(1, cfg.segments + 1):
             self.spawn(f"seg{i}", "segment_agent", self.agent_args(i))
@@ -150,7 +192,7 @@ class Launcher:
         ready = self.run_dir / "recorder.ready"
         ready.unlink(missing_ok=True)
         args = ["--ready-file", str(ready), "--ignore-sigint", "--expect-segments", str(self.cfg.segments),
-                "--expect-leader", "--expect-timeout", repr(self.opts.start_timeout), *self.bus_args()]
+                "--expect-leader", "--expect-timeout", repr(self.opts.start_timeout), *self.bus_args("recorder")]
         if self.opts.record is not None:
             args += ["--out", str(self.opts.record)]
         if self.opts.rerun is not None:
@@ -172,21 +214,79 @@ class Launcher:
         detail = {**self.cfg.to_dict(), "robot": self.opts.robot, "cmd_timeout": self.opts.cmd_timeout,
                   "stale": self.opts.stale, "ticks": self.cfg.ticks, "initial_length": self.cfg.initial_length,
                   "record": str(self.opts.record) if self.opts.record else None, "source": "concord up"}
-        with Bus.open("peer", listen=[], connect=[self.endpoint], robot=self.opts.robot, name="launcher") as bus:
+        with Bus.open(self.monitor_profile, listen=[], connect=[self.endpoint], robot=self.opts.robot,
+                      name="launcher") as bus:
             pub = bus.publisher(bus.keys.event())
             pub.wait_matching(5.0)
             pub(codec.encode_event("config", "launcher", detail=detail))
 
+    def request_respawn(self, name: str) -> threading.Event:
+        """From the fault thread: have the main thread start ``name`` again; set when done.
+
+        Children are spawned from the main thread only: the kernel's parent-death
+        signal follows the thread that forked, and forking a threaded process is
+        safest there.
+        """
+        done = threading.Event()
+        self.respawns.put((name, done))
+        return done
+
+    def respawn(self, name: str) -> Child:
+        """Start a child again with its argv (a restarted leader resumes at the nearest waypoint)."""
+        old = self.children[name]
+        args = old.argv[3:]
+        if name == "leader" and "--resume" not in args:
+            args = [*args, "--resume"]
+        return self.spawn(name, old.argv[2], args)
+
+    def start_faults(self) -> None:
+        """The monitor session (sim time from the tip, fault events) and the fault thread."""
+        from bus_config import codec
+        from bus_config.bus import Bus
+        from concord.faults import Injector
+
+        bus = Bus.open(self.monitor_profile, listen=[], connect=[self.endpoint], robot=self.opts.robot,
+                       name="launcher")
+        self.monitor = bus
+        self.injector = Injector(self, self.opts.faults, self.cfg.dt if self.cfg.mode == "lockstep"
+                                 else self.cfg.time_scale / self.cfg.rate)
+        self.pub_event = bus.publisher(bus.keys.event())
+        injector = self.injector
+
+        def on_tip(_key: str, payload: bytes) -> None:
+            try:
+                msg = codec.decode("tip", payload)
+            except codec.BadMessage:
+                return
+            if msg.stage == 0:
+                injector.on_tip(msg.tick)
+
+        bus.subscribe(bus.keys.tip(), on_tip)
+        self.pub_event.wait_matching(5.0)
+        injector.start()
+
+    def log_event(self, kind: str, segment: int, detail: dict) -> None:
+        """Publish a launcher event (faults), so it lands in the MCAP and in Rerun."""
+        from bus_config import codec
+
+        if self.monitor is not None:
+            tick = round(max(self.injector.sim_time, 0.0) / self.injector.dt) if self.injector else 0
+            self.pub_event(codec.encode_event(kind, "launcher", tick=tick, sim_time=max(self.injector.sim_time, 0.0),
+                                              segment=segment, detail=detail))
+
     def stop_all(self, grace: float = 5.0) -> None:
         """SIGTERM every live child, then SIGKILL what is left after ``grace`` s; reap all.
 
-        The recorder goes last, once everyone else is gone, so that it files their last messages.
+        The recorder goes last, once everyone else is gone, so that it files their last messages;
+        a router (router topology) after it.
         """
-        recorder = self.children.get("recorder")
-        others = {name: c for name, c in self.children.items() if c is not recorder}
+        recorder, router = self.children.get("recorder"), self.children.get("router")
+        others = {name: c for name, c in self.children.items() if c is not recorder and c is not router}
         self._stop(others, grace)
         if recorder is not None:
             self._stop({"recorder": recorder}, max(grace, 60.0))
+        if router is not None:
+            self._stop({"router": router}, grace)
         self.write_pids()
 
     def _stop(self, children: dict[str, Child], grace: float) -> None:
@@ -215,9 +315,14 @@ class Launcher:
             if self.interrupted is not None:
                 return None
             try:
-                return plant.wait(timeout=0.2)
+                return plant.wait(timeout=0.02)
             except subprocess.TimeoutExpired:
-                if progress is not None:
+                while not self.respawns.empty():
+                    name, done = self.respawns.get()
+                    self.respawn(name)
+                    done.set()
+                if progress is not None and time.monotonic() - self._drawn > 0.2:
+                    self._drawn = time.monotonic()
                     progress()
 
     # ------------------------------------------------------------------ run
@@ -227,18 +332,25 @@ class Launcher:
         bar = None
         try:
             self.start()
-            bar = ProgressBar(self.endpoint, self.opts.robot, self.cfg) if self.opts.progress else None
+            if self.opts.faults:
+                self.start_faults()
+            bar = ProgressBar(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile) \
+                if self.opts.progress else None
             code = self.wait_plant(bar.draw if bar else None)
         finally:
             if bar is not None:
                 bar.close()
+            if self.injector is not None:
+                self.injector.stop()
+            if self.monitor is not None:
+                self.monitor.close()
             self.stop_all()
             for s, h in old.items():
                 signal.signal(s, h)
         if code is None:
             return None, 128 + (self.interrupted or signal.SIGINT)
         if not self.result_path.exists():
-            return None, EXIT_RUN_FAILED
+            return self.cut_short_summary(), EXIT_RUN_FAILED
         result = json.loads(self.result_path.read_text())
         return self.summary(result), code
 
@@ -249,6 +361,26 @@ class Launcher:
             if stats is not None:
                 out[name] = stats
         return out
+
+    def cut_short_summary(self) -> dict | None:
+        """The plant died: summarise what the recording holds, with status ``cut_short``."""
+        path = self.opts.record
+        if path is None or not Path(path).exists():
+            return None
+        from concord.mcapio import read_run
+
+        try:
+            run = read_run(path)
+        except Exception:
+            return None
+        if len(run.tips) == 0:
+            return None
+        result = {"status": "cut_short", "wall": float("nan"), "ticks_per_s": None, "deadline_misses": None,
+                  "stale_rounds": None, "achieved_rate_hz": None, "dt": run.dt, "tips": run.tips.tolist(),
+                  "p": run.p[-1].tolist(), "R": run.R[-1].tolist()}
+        summary = self.summary(result)
+        summary["wall_time"] = None
+        return summary
 
     def summary(self, result: dict) -> dict:
         cfg = self.cfg
@@ -267,6 +399,7 @@ class Launcher:
             "rejected_by_process": rejected,
             "run_dir": str(self.run_dir),
             "processes": {name: c.pid for name, c in self.children.items()},
+            "faults": self.injector.fired if self.injector is not None else [],
         }
         if cfg.mode == "realtime":
             extra["achieved_rate_hz"] = result["achieved_rate_hz"]
@@ -286,7 +419,7 @@ class Launcher:
 class ProgressBar:
     """A one-line progress display (sim time, waypoints, error) fed by a monitor session on the bus."""
 
-    def __init__(self, endpoint: str, robot: str, cfg: RunConfig) -> None:
+    def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer") -> None:
         from bus_config import codec
         from bus_config.bus import Bus
 
@@ -294,7 +427,7 @@ class ProgressBar:
         self.sim_time = 0.0
         self.error = float("nan")
         self.waypoint = 0
-        self.bus = Bus.open("peer", listen=[], connect=[endpoint], robot=robot, name="progress")
+        self.bus = Bus.open(profile, listen=[], connect=[endpoint], robot=robot, name="progress")
 
         def on_term(_key: str, payload: bytes) -> None:
             try:

@@ -149,17 +149,19 @@ class Resim:
         if self.mode == "realtime":
             for cmd, _newest, prevs, nexts, terms_ in pending:
                 i, k = cmd.index, cmd.tick
+                pj, nj = _links(senses.get((i, (k, cmd.stage))), i)
                 # the newest inputs recorded before the command, and those of this round and the last one
                 # (the recorder may have received them in another order than the agent)
-                extra_p = tuple(states.get((i - 1, (t, 0))) for t in (k, k - 1))
-                extra_n = tuple(states.get((i + 1, (t, 0))) for t in (k, k - 1))
+                extra_p = tuple(states.get((pj, (t, 0))) for t in (k, k - 1))
+                extra_n = tuple(states.get((nj, (t, 0))) for t in (k, k - 1))
                 extra_t = tuple(terms.get((i, (t, 0))) for t in (k, k - 1))
                 self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p, k),
                             _candidates(nexts, extra_n, k), _candidates(terms_, extra_t, k), realtime=True)
         else:
             for cmd in cmds:
                 i, rnd = cmd.index, (cmd.tick, cmd.stage)
-                self._check(cmd, senses.get((i, rnd)), (states.get((i - 1, rnd)),), (states.get((i + 1, rnd)),),
+                pj, nj = _links(senses.get((i, rnd)), i)
+                self._check(cmd, senses.get((i, rnd)), (states.get((pj, rnd)),), (states.get((nj, rnd)),),
                             (terms.get((i, rnd)),), realtime=False)
         return self.report()
 
@@ -193,8 +195,9 @@ class Resim:
                     out.append(None)  # its token may have vanished for the agent although its state is on file
             return out
 
-        prev_c = neighbours(i - 1, sense.has_prev and i > 1, prevs)
-        next_c = neighbours(i + 1, sense.has_next, nexts)
+        pj, nj = _links(sense, i)
+        prev_c = neighbours(pj, pj > 0, prevs)
+        next_c = neighbours(nj, nj > 0, nexts)
         term_c = [None if t is None else _vec(t.u) for t in terms] if sense.is_end else [None]
         first: tuple[np.ndarray, np.ndarray] | None = None
         for prev in prev_c:
@@ -250,3 +253,12 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
     if report["mode"] == "realtime" and report["mismatches"] == 0:
         verdict += " (realtime: for some choice among the newest recorded inputs)"
     yield f"{report['commands_checked']} commands checked, {report['mismatches']} mismatches: {verdict}"
+
+
+def _links(sense: Any, i: int) -> tuple[int, int]:
+    """The neighbours a sense names, as the agent reads them: (prev, next), 0 for none."""
+    if sense is None:
+        return i - 1, i + 1
+    prev = sense.prev_index or (i - 1 if sense.has_prev and i > 1 else 0)
+    nxt = sense.next_index or (i + 1 if sense.has_next else 0)
+    return (0 if prev == i else prev), (0 if nxt == i else nxt)

@@ -29,11 +29,13 @@ from bus_config.bus import Bus
 from bus_config.claim import ClaimBook, Slot, serve_claims
 from bus_config.codec import BadMessage, RejectCounter
 from bus_config.keys import seg_wildcard
-from bus_config.proc import Serial, StopFlag, emit_stats, setup_logging
+from bus_config.proc import Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
 from plant.integrators import step
 from plant.kinematics import initial_state, relative_rotations, tip_position
+from plant.topology import Links, chain_links, sensed_rotations
 
+ALONE = Links(0, 0, False)
 MAX_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as implausible
 LEADER_ALIVE = "leader/alive"
 RECORDER_ALIVE = "recorder/alive"
@@ -117,13 +119,19 @@ class Plant:
                 self.event("join", i)
             elif not alive and i in self.live:
                 self.live.discard(i)
+                self.silent.discard(i)
                 self.round_cmds.pop(i, None)
                 self.latest_cmds.pop(i, None)
                 self.event("death", i, {"detected_by": "liveliness"})
                 self.log.warning("segment %d died (liveliness token gone); holding it still", i)
             return
         if kind == "leader":
-            self.leader_alive = bool(item)
+            alive = bool(item)
+            if alive != self.leader_alive and self.tips:
+                self.event("leader_back" if alive else "leader_lost", 0, {"detected_by": "liveliness"})
+                if not alive:
+                    self.log.warning("the leader is gone; holding the robot still until it is back")
+            self.leader_alive = alive
             return
         if kind == "recorder":
             self.recorder_alive = self.recorder_alive or bool(item)  # only the start waits for it
@@ -164,15 +172,29 @@ class Plant:
 
     # ------------------------------------------------------------------ sensors
 
-    def publish(self, p: np.ndarray, R: np.ndarray, stage: int, live: set[int]) -> None:
-        """Play the sensors for round (tick, stage): the tip, then each live segment's sense."""
+    def publish(self, p: np.ndarray, R: np.ndarray, stage: int, active: set[int], silent: set[int]) -> None:
+        """Play the sensors for round (tick, stage): the tip, then each live segment's sense.
+
+        ``active`` segments sum over each other (``chain_links``); a ``silent`` one is
+        sensed alone, so that the command it sends when it wakes marks it rejoined.
+        """
         t = self.tick * self.dt
-        end = max(live) if live else self.n
+        links = chain_links(self.n, active, self.args.bridge)
+        end = max(active) if active else self.n
         self.pub_tip(codec.encode_tip(self.tick, stage, t, tip_position(p, R), R[end - 1], self.n, end))
-        rel = relative_rotations(R)
-        for i in sorted(live):
+        rel = sensed_rotations(R, relative_rotations(R), links)
+        for i in sorted(active | silent):
+            link = links.get(i, ALONE)
             self.pub_sense[i - 1](codec.encode_sense(
-                self.tick, stage, i, t, p[i - 1], rel[i - 1], (i - 1) in live, (i + 1) in live, i == end))
+                self.tick, stage, i, t, p[i - 1], rel[i - 1], link.prev > 0, link.next > 0, link.is_end,
+                link.prev, link.next))
+
+    def rejoin(self, indices: set[int]) -> None:
+        """Silent segments whose commands came back take part again from the next round."""
+        for i in sorted(indices & self.silent):
+            self.silent.discard(i)
+            self.event("rejoin", i, {"detected_by": "command"})
+            self.log.info("segment %d is back; it takes part from the next round", i)
 
     # ------------------------------------------------------------------ lockstep
 
@@ -182,8 +204,9 @@ class Plant:
         with lock:
             self.stage = stage
             self.round_cmds = {}
-            expected = set(self.live)
-        self.publish(p, R, stage, expected)
+            expected = self.live - self.silent
+            silent = self.live & self.silent
+        self.publish(p, R, stage, expected, silent)
         deadline = time.monotonic() + self.args.cmd_timeout
         with lock:
             while True:
@@ -199,8 +222,10 @@ class Plant:
                     self.silent |= waiting
                     break
                 wake.wait(min(left, 0.05))
-            cmds = dict(self.round_cmds)
-            self.silent -= set(cmds)
+            cmds = {i: c for i, c in self.round_cmds.items() if i in expected}
+            self.rejoin(set(self.round_cmds) - expected)
+            if not self.leader_alive:
+                cmds = {}  # no goal: hold still (consensus alone would move the tip by O(dt^2) per step)
         v, w = np.zeros((self.n, 3)), np.zeros((self.n, 3))
         for i, (vi, wi) in cmds.items():
             v[i - 1], w[i - 1] = vi, wi
@@ -222,7 +247,7 @@ class Plant:
                 self.rejects.reject("nonfinite", f"tick {k}: integration gave a non-finite state; held")
             self.p, self.R = p, R
         self.stage = 0
-        self.publish(p, R, 0, set())  # the final tip, for the leader and viewers
+        self.publish(p, R, 0, set(), set())  # the final tip only, for the leader and viewers
 
     # ------------------------------------------------------------------ realtime
 
@@ -233,7 +258,10 @@ class Plant:
         for k in range(ticks + 1):
             self.tick = k
             self.tips.append(tip_position(self.p, self.R).tolist())
-            self.publish(self.p, self.R, 0, set(self.live))
+            with self.inbox.lock:
+                self.mark_stale_realtime(time.monotonic(), stale)
+                active, silent = self.live - self.silent, self.live & self.silent
+            self.publish(self.p, self.R, 0, active, silent)
             if k == ticks or stop or self.stopped:
                 break
             next_t += period
@@ -250,13 +278,28 @@ class Plant:
             now = time.monotonic()
             v, w = np.zeros((self.n, 3)), np.zeros((self.n, 3))
             with self.inbox.lock:
-                latest = [(i, c) for i, c in self.latest_cmds.items() if i in self.live]
+                latest = [(i, c) for i, c in self.latest_cmds.items()
+                          if i in self.live and i not in self.silent and self.leader_alive]
             for i, (vi, wi, t_recv) in latest:
                 if now - t_recv <= stale:
                     v[i - 1], w[i - 1] = vi, wi
             p, R = step("euler", self.p, self.R, self.dt, lambda *_, v=v, w=w: (v, w))
             if np.all(np.isfinite(p)) and np.all(np.isfinite(R)):
                 self.p, self.R = p, R
+
+    def mark_stale_realtime(self, now: float, stale: float) -> None:
+        """Realtime staleness: a live agent whose newest command is older than ``stale`` s is silent."""
+        if self.tick * self.dt < 2 * stale * self.args.time_scale:
+            return  # the first commands are still on their way
+        for i in self.live:
+            cmd = self.latest_cmds.get(i)
+            fresh = cmd is not None and now - cmd[2] <= stale
+            if not fresh and i not in self.silent:
+                self.silent.add(i)
+                self.event("stale", i, {"detected_by": "command age", "stale_s": stale})
+                self.log.warning("segment %d: no command for %.2fs; holding it still", i, stale)
+            elif fresh and i in self.silent:
+                self.rejoin({i})
 
     # ------------------------------------------------------------------ start
 
@@ -320,6 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="--index auto: s a claimed slot stays reserved until the claimer's token appears")
     parser.add_argument("--wait-recorder", action="store_true",
                         help="also wait for the recorder's token (concord/<robot>/recorder/alive) before tick 0")
+    parser.add_argument("--bridge", action="store_true", default=env("CONCORD_REPAIR") == "bridge",
+                        help="neighbours of a dead segment sum over each other (repair: bridge)")
     parser.add_argument("--result", default=env("CONCORD_RESULT") or None,
                         help="write the run's tips and final state here (JSON; env CONCORD_RESULT)")
     add_bus_arguments(parser)
@@ -355,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"plant: error: {exc}", file=sys.stderr)
         return 2
+    install_delay_hook(bus, "plant")
     plant = Plant(bus, args, log)
     status = "ok"
     t0 = time.monotonic()

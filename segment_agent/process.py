@@ -24,7 +24,7 @@ from bus_config import codec
 from bus_config.bus import Bus
 from bus_config.claim import claim_slot, claimer_id
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
-from bus_config.proc import Serial, StopFlag, emit_stats, setup_logging
+from bus_config.proc import Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
 from segment_agent.law import NeighbourMsg, segment_command
 
@@ -44,7 +44,7 @@ class Agent:
         self.rejects = RejectCounter(log, name=f"seg{index} rejected")
         self.guard = TickGuard()
         self.neighbours = [j for j in (index - 1, index + 1) if j >= 1]
-        self.buffered: dict[int, dict[Round, NeighbourMsg]] = {j: {} for j in self.neighbours}
+        self.buffered: dict[int, dict[Round, NeighbourMsg]] = {}
         self.latest: dict[int, NeighbourMsg] = {}
         self.dead: set[int] = set()
         self.terms: dict[Round, np.ndarray] = {}
@@ -63,8 +63,7 @@ class Agent:
         self.pub_event = bus.publisher(self.keys.event())
         bus.subscribe(self.keys.sense(index), self.inbox.feeder("sense"))
         for j in self.neighbours:
-            bus.subscribe(self.keys.state(j), self.inbox.feeder("state"))
-            bus.watch_liveliness(self.keys.alive(j), self._on_liveliness)
+            self.add_neighbour(j)
         bus.watch_liveliness(f"concord/{bus.robot}/{LEADER_ALIVE}", self._on_leader)
         self.token = bus.declare_token(self.keys.alive(index))
 
@@ -77,6 +76,13 @@ class Agent:
         self.inbox.put("leader", alive)
 
     # --------------------------------------------------------------- main thread
+
+    def add_neighbour(self, j: int) -> None:
+        """Listen to segment j's state and token (i±1 from the start; across a gap when bridged)."""
+        if j not in self.buffered:
+            self.buffered[j] = {}
+            self.bus.subscribe(self.keys.state(j), self.inbox.feeder("state"))
+            self.bus.watch_liveliness(self.keys.alive(j), self._on_liveliness)
 
     def subscribe_term(self) -> None:
         """Become the receiver of the leader's term (the live end of the chain)."""
@@ -118,11 +124,16 @@ class Agent:
     def on_sense(self, msg) -> None:
         self.guard.check("plant", msg.tick, msg.stage)
         self.round = (msg.tick, msg.stage)
+        prev_j = msg.prev_index or (self.i - 1 if msg.has_prev and self.i > 1 else 0)
+        next_j = msg.next_index or (self.i + 1 if msg.has_next else 0)
+        for j in (prev_j, next_j):
+            if j and j != self.i:
+                self.add_neighbour(j)
         self.sense = (
             np.array(msg.p, dtype=float),
             np.array(msg.rel, dtype=float).reshape(3, 3),
-            msg.has_prev and self.i > 1,
-            msg.has_next,
+            prev_j if prev_j != self.i else 0,
+            next_j if next_j != self.i else 0,
             msg.is_end,
         )
         self.state_bytes = codec.encode_state(msg.tick, msg.stage, self.i, self.sense[0], self.sense[1])
@@ -168,23 +179,23 @@ class Agent:
         """Send the command for the current round once its inputs are in (lockstep) or at once (realtime)."""
         if self.sense is None or self.done_round == self.round:
             return
-        p, rel, has_prev, has_next, is_end = self.sense
+        p, rel, prev_j, next_j, is_end = self.sense
         lockstep = self.mode == "lockstep"
-        msgs: dict[int, NeighbourMsg | None] = {}
-        for j, present in ((self.i - 1, has_prev), (self.i + 1, has_next)):
-            if not present or j in self.dead:
-                msgs[j] = None
+        msgs: list[NeighbourMsg | None] = []
+        for j in (prev_j, next_j):
+            if not j or j in self.dead:
+                msgs.append(None)
                 continue
             nb = self.buffered[j].get(self.round) if lockstep else self.latest.get(j)
             if nb is None and lockstep:
                 return  # wait for this neighbour's state of this round
-            msgs[j] = nb
+            msgs.append(nb)
         term = None
         if is_end and self.leader_alive:
             term = self.terms.get(self.round) if lockstep else self.latest_term
             if term is None and lockstep:
                 return  # wait for the leader's term of this round
-        v, w = segment_command(p, rel, msgs[self.i - 1], msgs[self.i + 1], term)
+        v, w = segment_command(p, rel, msgs[0], msgs[1], term)
         self.pub_cmd(codec.encode_cmd(self.round[0], self.round[1], self.i, v, w))
         self.done_round = self.round
         self.commands += 1
@@ -270,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         bus.name = f"seg{slot.index}"
         log = setup_logging(f"seg{slot.index}")
         log.info("claimed slot %d%s as %s", slot.index, " (the end segment)" if slot.is_end else "", claimer)
+    install_delay_hook(bus, f"seg{args.index}")
     agent = Agent(bus, args.index, args.mode, log)
     if slot is not None and slot.is_end:
         with agent.inbox.lock:  # callbacks may already be running

@@ -20,7 +20,7 @@ import numpy as np
 from bus_config import codec
 from bus_config.bus import Bus
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
-from bus_config.proc import Inbox, StopFlag, emit_stats, setup_logging
+from bus_config.proc import Inbox, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
 from tip_leader.law import Switcher, error_norm, leader_term, tip_error
 from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_waypoints
@@ -32,8 +32,9 @@ MAX_RESENDS = 20  # per term; then the leader stays quiet until the next tip
 class Leader:
     """Switching state plus the bus around the pure eq. 5-9 functions."""
 
-    def __init__(self, bus: Bus, waypoints: np.ndarray, gain: float, gamma: float, log) -> None:
+    def __init__(self, bus: Bus, waypoints: np.ndarray, gain: float, gamma: float, log, resume: bool = False) -> None:
         self.bus, self.log = bus, log
+        self.resume = resume
         self.keys = bus.keys
         self.gain = gain
         self.switcher = Switcher(waypoints, gamma)
@@ -81,6 +82,10 @@ class Leader:
             self.announce_waypoints(msg.tick, msg.sim_time)
         tip = np.array(msg.tip, dtype=float)
         R_end = np.array(msg.r_end, dtype=float).reshape(3, 3)
+        if self.resume:
+            self.switcher = resume_nearest(self.switcher, tip)
+            self.resume = False
+            self.log.info("resumed at waypoint %d of %d", self.switcher.active + 1, len(self.switcher.waypoints))
         sw = self.switcher
         if msg.stage == 0:
             before = sw.reached
@@ -131,6 +136,12 @@ class Leader:
                 self.resends += 1
 
 
+def resume_nearest(switcher: Switcher, tip: np.ndarray) -> Switcher:
+    """A restarted leader takes up the waypoint nearest the tip (the ones before it count as reached)."""
+    nearest = int(np.argmin(np.linalg.norm(switcher.waypoints - tip, axis=1)))
+    return Switcher(switcher.waypoints, switcher.gamma, active=nearest, reached=nearest)
+
+
 def build_parser() -> argparse.ArgumentParser:
     env = os.environ.get
     parser = argparse.ArgumentParser(prog="python -m tip_leader", description=__doc__.splitlines()[0])
@@ -142,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="asu, or a .csv/.json waypoint file (overrides --target)")
     parser.add_argument("--robot-length", type=float, default=float(env("CONCORD_ROBOT_LENGTH", "5")),
                         help="size of built-in trajectories, cm")
+    parser.add_argument("--resume", action="store_true",
+                        help="after a restart: take up the waypoint nearest the tip instead of the first")
     parser.add_argument("--spacing", type=float, default=float(env("CONCORD_SPACING", "1.0")))
     add_bus_arguments(parser)
     return parser
@@ -172,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"tip_leader: error: {exc}", file=sys.stderr)
         return 2
-    leader = Leader(bus, waypoints, args.gain, args.gamma, log)
+    install_delay_hook(bus, "leader")
+    leader = Leader(bus, waypoints, args.gain, args.gamma, log, resume=args.resume)
     log.info("up: %d waypoint(s), K %g, gamma %g", len(waypoints), args.gain, args.gamma)
     try:
         leader.run(stop)

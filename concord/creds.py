@@ -1,0 +1,124 @@
+"""``concord creds`` and the set-up of ``concord up --secure``.
+
+``concord creds --segments N --out DIR`` writes a credentials directory
+(:func:`bus_config.secure.write_creds`): the router's ``user:password``
+dictionary, one client profile per identity (``seg1..segN``, ``plant``,
+``leader``, ``recorder``, ``viewer``, ``operator``) and the secure router
+profile with its access-control list.  It prints paths, never a password.
+
+``concord up --secure`` makes such a directory inside the run directory (or
+takes ``--creds DIR``), starts a router with the secure profile and every
+process as a client of it under its own identity (:func:`secure_launch`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from bus_config.keys import validate_robot
+from bus_config.secure import MAX_SEGMENTS, Creds, TlsError, identities, load_creds, write_creds
+from concord.config import ConfigError
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    """The ``creds`` subcommand (``sub`` is the CLI's subparsers object)."""
+    p = sub.add_parser("creds", help="credentials and the access-control list of a secure bus (see docs/secure.md)")
+    p.add_argument("--segments", type=int, required=True, help="number of segments N (identities seg1..segN)")
+    p.add_argument("--out", required=True, help="directory to write (created mode 0700; files 0600)")
+    p.add_argument("--robot", default="arm", help="robot name: the ACL covers concord/<robot>/...")
+    p.add_argument("--bridge", action="store_true",
+                   help="allow --repair bridge: segments may listen to any segment's state and token")
+    p.add_argument("--tls", action="store_true", help="also make a CA and a router certificate (needs openssl)")
+    p.add_argument("--tls-host", action="append", default=[], metavar="HOST",
+                   help="name or IP the router's certificate is valid for (repeatable; default localhost, 127.0.0.1)")
+    p.add_argument("--force", action="store_true", help="replace the credentials in an existing directory")
+    p.add_argument("--json", action="store_true", help="print the file paths as one JSON line last")
+    return p
+
+
+def _make(directory: Path, robot: str, segments: int, *, bridge: bool, tls: bool, hosts: list[str]) -> Creds:
+    try:
+        return write_creds(directory, robot, segments, bridge=bridge, tls=tls,
+                           tls_hosts=hosts or ("localhost", "127.0.0.1"))
+    except TlsError as exc:
+        raise ConfigError(f"--tls: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot write {directory} ({exc.strerror or exc})") from None
+
+
+def describe(creds: Creds) -> dict[str, Any]:
+    """Paths of a credentials directory, for people and for ``--json`` (no secret in it)."""
+    out: dict[str, Any] = {
+        "dir": str(creds.directory), "robot": creds.robot, "segments": creds.segments, "bridge": creds.bridge,
+        "router_profile": str(creds.router_profile), "dictionary": str(creds.dictionary),
+        "profiles": {name: str(creds.profile(name)) for name in identities(creds.segments)},
+        "tls": None,
+    }
+    if creds.tls is not None:
+        out["tls"] = {"ca": str(creds.tls.ca), "certificate": str(creds.tls.certificate),
+                      "private_key": str(creds.tls.private_key)}
+    return out
+
+
+def cmd_creds(args: argparse.Namespace) -> int:
+    """``concord creds``: write the directory, print where everything is."""
+    if not 1 <= args.segments <= MAX_SEGMENTS:
+        raise ConfigError(f"--segments: must be between 1 and {MAX_SEGMENTS}, got {args.segments}")
+    try:
+        robot = validate_robot(args.robot)
+    except ValueError as exc:
+        raise ConfigError(f"--robot: {exc}") from None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out: {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        raise ConfigError(f"--out: {out} is not empty (give --force to replace the credentials in it)")
+    creds = _make(out, robot, args.segments, bridge=args.bridge, tls=args.tls, hosts=args.tls_host)
+    scheme = creds.scheme
+    print(f"credentials for robot {robot!r}, {args.segments} segment(s), in {creds.directory} "
+          "(directory 0700, files 0600; no password is printed)")
+    print(f"router:  python -m bus_config.router --profile {creds.router_profile} --listen {scheme}/0.0.0.0:7447")
+    print(f"clients: --profile {creds.directory}/<identity>.json5 --connect {scheme}/<router host>:7447"
+          f"  (identities seg1..seg{args.segments}, plant, leader, recorder, viewer, operator)")
+    if args.json:
+        print(json.dumps(describe(creds)))
+    return 0
+
+
+def secure_launch(run_dir: Path, segments: int, robot: str, *, creds_dir: str | None = None, tls: bool = False,
+                  bridge: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``Launch`` fields of a secure run, and what its summary reports about it.
+
+    Without ``creds_dir`` fresh credentials go to ``<run_dir>/creds``; with it, the
+    directory must be for this robot, at least ``segments`` segments, and have TLS
+    files if ``tls`` is asked for.
+    """
+    if creds_dir is None:
+        creds = _make(run_dir / "creds", robot, segments, bridge=bridge, tls=tls, hosts=[])
+    else:
+        try:
+            creds = load_creds(creds_dir)
+        except ValueError as exc:
+            raise ConfigError(f"--creds: {exc}") from None
+        if creds.robot != robot:
+            raise ConfigError(f"--creds: {creds_dir} is for robot {creds.robot!r}, the run is for {robot!r}")
+        if creds.segments < segments:
+            raise ConfigError(f"--creds: {creds_dir} has identities for {creds.segments} segment(s), "
+                              f"the run has {segments}")
+        if tls and creds.tls is None:
+            raise ConfigError(f"--tls: {creds_dir} has no TLS files (make them with 'concord creds --tls')")
+        if bridge and not creds.bridge:
+            raise ConfigError(f"--repair bridge: {creds_dir} was made without --bridge; its ACL forbids it")
+    names = [*(f"seg{i}" for i in range(1, segments + 1)), "plant", "leader", "recorder", "operator"]
+    launch = {
+        "topology": "router",
+        "router_profile": str(creds.router_profile),
+        "profiles": {name: str(creds.profile(name)) for name in names},
+        "scheme": creds.scheme,
+    }
+    info = {"creds": str(creds.directory), "tls": creds.tls is not None, "access_control": "default deny",
+            "identities": len(identities(creds.segments))}
+    return launch, info

@@ -1,0 +1,216 @@
+"""``concord faults SUITE.toml|DIR``: run fault-injection scenarios and tabulate what the robot did.
+
+Each scenario is a normal scenario file with ``[[faults]]`` tables; a directory
+is run file by file in name order.  Every run is recorded, and its row is read
+back from the MCAP:
+
+* ``detection_ms``: wall time from the launcher's ``fault`` event to the first
+  detection event (``death``, ``stale``, ``leader_lost``) after it, both as the
+  recorder received them;
+* ``reconverge_s``: sim time from the first fault until the tip error last
+  left the gamma ball (``None`` if it ends outside);
+* ``max_error_after_fault``: the largest tip error from the first fault on (cm);
+* ``lost_ticks``: tip samples missing from the MCAP (ticks the plant ran, minus
+  distinct ticks recorded).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from bus_config import codec
+from concord.config import ConfigError, RunConfig, load_scenario, make_config
+from concord.faults import parse_faults
+from concord.launcher import Launch, Launcher
+from concord.metrics import replay_switching
+from recorder.mcap_read import read_messages
+
+DETECTIONS = ("death", "stale", "leader_lost")
+
+
+def suite_files(path: Path) -> list[Path]:
+    """The scenario files of a suite: one file, or every ``*.toml`` of a directory."""
+    if path.is_dir():
+        files = sorted(path.glob("*.toml"))
+        if not files:
+            raise ConfigError(f"faults: no .toml scenario in {path}")
+        return files
+    if not path.exists():
+        raise ConfigError(f"faults: {path} does not exist")
+    return [path]
+
+
+def load_suite(path: Path) -> list[tuple[Path, RunConfig]]:
+    """Every scenario of the suite, validated before anything runs."""
+    out = []
+    for file in suite_files(path):
+        data, _base = load_scenario(file)
+        cfg = make_config(data, {})
+        parse_faults(cfg.faults, cfg.segments)
+        out.append((file, cfg))
+    return out
+
+
+def _events(mcap: Path) -> list[tuple[int, object]]:
+    out = []
+    for _channel, log_time, _pub, _seq, data in read_messages(mcap, ["event"]):
+        try:
+            out.append((log_time, codec.decode("event", data)))
+        except codec.BadMessage:
+            continue
+    return out
+
+
+def _recorded_tip_ticks(mcap: Path) -> set[int]:
+    ticks = set()
+    for _channel, _log, _pub, _seq, data in read_messages(mcap, ["tip"]):
+        try:
+            msg = codec.decode("tip", data)
+        except codec.BadMessage:
+            continue
+        if msg.stage == 0:
+            ticks.add(msg.tick)
+    return ticks
+
+
+def analyse(cfg: RunConfig, summary: dict, mcap: Path, tips: np.ndarray, waypoints: np.ndarray) -> dict:
+    """One row of the table from a finished run."""
+    events = _events(mcap)
+    faults = [(t, e) for t, e in events if e.kind == "fault"]
+    detection_ms = None
+    fired = [f for f in summary.get("faults", []) if f.get("phase") == "start"]
+    t_fault = faults[0][1].sim_time if faults else (fired[0]["sim_time"] if fired else 0.0)
+    if faults:
+        t0 = faults[0][0]
+        later = [t for t, e in events if e.kind in DETECTIONS and t >= t0]
+        if later:
+            detection_ms = (min(later) - t0) / 1e6
+    errors = replay_switching(tips, waypoints, cfg.gamma).errors
+    dt = summary["dt"]
+    k_fault = min(len(errors) - 1, round(t_fault / dt))
+    after = errors[k_fault:]
+    outside = np.nonzero(after >= cfg.gamma)[0]
+    reconverge = None
+    if summary["converged"]:
+        reconverge = 0.0 if len(outside) == 0 else float((outside[-1] + 1) * dt)
+    recorded = _recorded_tip_ticks(mcap)
+    return {
+        "scenario": cfg.name,
+        "faults": ", ".join(cfg.faults),
+        "repair": cfg.repair,
+        "mode": cfg.mode,
+        "detection_ms": detection_ms,
+        "converged": summary["converged"],
+        "reconverge_s": reconverge,
+        "final_error": summary["final_error"],
+        "max_error_after_fault": float(after.max()) if len(after) else None,
+        "lost_ticks": (summary["ticks"] + 1) - len(recorded),
+        "status": summary.get("status"),
+        "final_lengths": summary["final_lengths"],
+    }
+
+
+def run_suite(path: Path, run_root: Path | None = None) -> dict:
+    """Run every scenario of the suite; return the rows."""
+    suite = load_suite(path)
+    root = Path(run_root) if run_root else Path(tempfile.mkdtemp(prefix="concord-faults-"))
+    rows = []
+    for file, cfg in suite:
+        run_dir = root / file.stem
+        record = run_dir / "run.mcap"
+        faults = parse_faults(cfg.faults, cfg.segments)
+        waypoints = cfg.waypoints(file.parent)
+        launcher = Launcher(cfg, waypoints, Launch(run_dir=run_dir, record=record, faults=faults,
+                                                   bridge=cfg.repair == "bridge", cmd_timeout=0.5))
+        summary, code = launcher.run()
+        if summary is None:
+            rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"failed (exit {code})"})
+            continue
+        tips = np.array(summary.pop("_tips"), dtype=float) if "_tips" in summary else _tips_of(launcher)
+        row = analyse(cfg, summary, record, tips, waypoints)
+        row["run_dir"] = str(run_dir)
+        rows.append(row)
+    return {"suite": str(path), "runs": rows}
+
+
+def _tips_of(launcher: Launcher) -> np.ndarray:
+    import json
+
+    if launcher.result_path.exists():
+        return np.array(json.loads(launcher.result_path.read_text())["tips"], dtype=float)
+    from concord.mcapio import read_run
+
+    return read_run(launcher.opts.record).tips
+
+
+def format_suite(result: dict) -> str:
+    head = f"{'scenario':<26} {'fault':<34} {'detect ms':>9} {'conv':>5} {'reconv s':>8} {'final |E|':>10}" \
+           f" {'max |E|':>8} {'lost':>5}"
+    lines = [head]
+    for r in result["runs"]:
+        if "converged" not in r:
+            lines.append(f"{r['scenario']:<26} {r['faults']:<34} {r['status']}")
+            continue
+        det = "-" if r["detection_ms"] is None else f"{r['detection_ms']:.1f}"
+        rec = "-" if r["reconverge_s"] is None else f"{r['reconverge_s']:.2f}"
+        lines.append(
+            f"{r['scenario']:<26} {r['faults'][:34]:<34} {det:>9} {'yes' if r['converged'] else 'NO':>5} {rec:>8}"
+            f" {r['final_error']:>10.2e} {r['max_error_after_fault']:>8.3f} {r['lost_ticks']:>5}"
+        )
+    return "\n".join(lines)
+
+
+def path_laplacian_lambda_max(n: int) -> float:
+    """Largest eigenvalue of the n-node path Laplacian, ``2 + 2 cos(pi / n)``."""
+    return 2.0 + 2.0 * float(np.cos(np.pi / n))
+
+
+def delay_margin_theory(n: int) -> float:
+    """``tau* = pi / (2 lambda_max(L))``: the delay beyond which ``xdot = -L x(t - tau)`` loses stability."""
+    return float(np.pi / (2.0 * path_laplacian_lambda_max(n)))
+
+
+def _delay_run(segments: int, wall_delay: float, time_scale: float, duration: float, run_dir: Path) -> dict:
+    specs = [f"delay:seg{i}={wall_delay * 1000:.1f}ms@0.5s+100000s" for i in range(1, segments + 1)]
+    cfg = make_config(None, {"segments": segments, "mode": "realtime", "rate": 100.0, "time_scale": time_scale,
+                             "duration": duration, "faults": specs, "name": f"delay_{wall_delay * 1000:.0f}ms"})
+    launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=run_dir, faults=parse_faults(specs, segments),
+                                                     stale=max(1.0, 4 * wall_delay)))
+    summary, code = launcher.run()
+    if summary is None:
+        raise RuntimeError(f"delay run failed (exit {code})")
+    # Converged: the error shrank a hundredfold; beyond the margin it oscillates and grows instead.
+    ok = summary["final_error"] < 0.01 * summary["initial_error"]
+    return {"wall_delay_s": wall_delay, "sim_delay_s": wall_delay * time_scale, "converged": ok,
+            "final_error": summary["final_error"]}
+
+
+def delay_margin(segments: int = 5, lo: float = 0.05, hi: float = 0.30, steps: int = 3,
+                 time_scale: float = 2.0, duration: float = 30.0, run_root: Path | None = None) -> dict:
+    """Bisect the uniform per-agent delay (realtime) at which convergence is lost.
+
+    Every agent's outgoing messages (state and command) are held back by the
+    same wall delay; in sim time that is ``delay * time_scale``.  The result
+    gives the bracketing runs and the theory's ``tau*`` side by side.
+    """
+    root = Path(run_root) if run_root else Path(tempfile.mkdtemp(prefix="concord-delay-"))
+    runs = [_delay_run(segments, d, time_scale, duration, root / f"d{k}") for k, d in enumerate((lo, hi))]
+    good, bad = (lo, hi) if runs[0]["converged"] and not runs[1]["converged"] else (None, None)
+    for k in range(steps if good is not None else 0):
+        mid = 0.5 * (good + bad)
+        run = _delay_run(segments, mid, time_scale, duration, root / f"m{k}")
+        runs.append(run)
+        good, bad = (mid, bad) if run["converged"] else (good, mid)
+    measured = None if good is None else 0.5 * (good + bad) * time_scale
+    return {
+        "segments": segments,
+        "time_scale": time_scale,
+        "runs": sorted(runs, key=lambda r: r["wall_delay_s"]),
+        "bracket_sim_s": None if good is None else [good * time_scale, bad * time_scale],
+        "measured_margin_sim_s": measured,
+        "theory_tau_star_s": delay_margin_theory(segments),
+        "lambda_max": path_laplacian_lambda_max(segments),
+    }

@@ -1,0 +1,186 @@
+"""Fault injection for ``concord up``: parse ``--fault`` specs and fire them during a run.
+
+Spec grammar (times are sim time; a ``w`` suffix makes them wall time since the start)::
+
+    kill:seg3@5s             SIGKILL
+    term:seg3@5s             SIGTERM
+    stop:seg3@5s+2s          SIGSTOP, then SIGCONT 2 s later
+    delay:seg3=50ms@5s+10s   hold back every outgoing message of that process 50 ms, for 10 s
+    restart:seg3@9s          start the process again (killing it first if it still runs)
+
+Targets are ``segN``, ``leader``, ``plant`` and ``recorder``.  Delays are injected in
+the process's own bus layer (``bus_config.bus.Bus.set_delay``), signalled with SIGUSR1
+and a file ``<fault dir>/<name>.delay``; a process with no delay set pays nothing.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from concord.config import ConfigError
+
+ACTIONS = ("kill", "term", "stop", "delay", "restart")
+_TIME = r"(\d+(?:\.\d+)?)(ms|s)?(w)?"
+_SPEC = re.compile(
+    rf"^(?P<action>[a-z]+):(?P<target>[a-z]+\d*)(?:=(?P<amount>\d+(?:\.\d+)?)(?P<unit>ms|s))?"
+    rf"@(?P<at>{_TIME})(?:\+(?P<dur>{_TIME}))?$"
+)
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One parsed fault: what, to whom, when (s) and for how long (s)."""
+
+    spec: str
+    action: str
+    target: str
+    at: float
+    wall: bool
+    duration: float | None = None
+    amount: float | None = None  # delay, s
+
+    @property
+    def segment(self) -> int:
+        return int(self.target[3:]) if self.target.startswith("seg") else 0
+
+
+def _seconds(text: str) -> tuple[float, bool]:
+    m = re.fullmatch(_TIME, text)
+    assert m is not None
+    value = float(m.group(1)) / (1000.0 if m.group(2) == "ms" else 1.0)
+    return value, m.group(3) == "w"
+
+
+def parse_fault(spec: str, segments: int | None = None) -> Fault:
+    """Parse one spec; ConfigError names what is wrong."""
+    m = _SPEC.match(spec.strip())
+    if m is None:
+        raise ConfigError(f"fault {spec!r}: expected ACTION:TARGET[=AMOUNT]@TIME[+DURATION], e.g. kill:seg3@5s")
+    action, target = m.group("action"), m.group("target")
+    if action not in ACTIONS:
+        raise ConfigError(f"fault {spec!r}: unknown action {action!r} (one of {', '.join(ACTIONS)})")
+    if not (re.fullmatch(r"seg[1-9]\d*", target) or target in ("leader", "plant", "recorder")):
+        raise ConfigError(f"fault {spec!r}: unknown target {target!r} (segN, leader, plant or recorder)")
+    if segments is not None and target.startswith("seg") and int(target[3:]) > segments:
+        raise ConfigError(f"fault {spec!r}: there is no segment {target[3:]} in a robot of {segments}")
+    at, wall = _seconds(m.group("at"))
+    duration = _seconds(m.group("dur"))[0] if m.group("dur") else None
+    amount = None
+    if m.group("amount"):
+        amount = float(m.group("amount")) / (1000.0 if m.group("unit") == "ms" else 1.0)
+    if action in ("stop", "delay") and duration is None:
+        raise ConfigError(f"fault {spec!r}: {action} needs a duration, e.g. @5s+2s")
+    if action == "delay" and not amount:
+        raise ConfigError(f"fault {spec!r}: delay needs an amount, e.g. delay:seg3=50ms@5s+10s")
+    if action != "delay" and amount is not None:
+        raise ConfigError(f"fault {spec!r}: only delay takes =AMOUNT")
+    if action == "restart" and target in ("plant", "recorder"):
+        raise ConfigError(f"fault {spec!r}: the {target} cannot be restarted within a run")
+    if not all(math.isfinite(x) for x in (at, duration or 0.0, amount or 0.0)):
+        raise ConfigError(f"fault {spec!r}: times must be finite")
+    return Fault(spec.strip(), action, target, at, wall, duration, amount)
+
+
+def parse_faults(specs: list[str], segments: int | None = None) -> list[Fault]:
+    return [parse_fault(s, segments) for s in specs]
+
+
+def write_delay(fault_dir: Path, name: str, seconds: float) -> None:
+    """The file a process reads on SIGUSR1 to learn its outgoing delay."""
+    fault_dir.mkdir(parents=True, exist_ok=True)
+    tmp = fault_dir / f"{name}.delay.tmp"
+    tmp.write_text(repr(seconds))
+    tmp.replace(fault_dir / f"{name}.delay")
+
+
+class Injector:
+    """Fires a run's faults at their sim or wall times, on its own thread.
+
+    ``launcher`` provides ``children`` (name -> Child), ``respawn(name)``,
+    ``fault_dir`` and a bus session (``monitor``) on which sim time is read from
+    the tip and every injection is published as an ``event``.
+    """
+
+    def __init__(self, launcher, faults: list[Fault], dt: float) -> None:
+        self.launcher, self.faults, self.dt = launcher, faults, dt
+        self.sim_time = -1.0
+        self.wall0: float | None = None
+        self.fired: list[dict] = []
+        self._stop = threading.Event()
+        self._pending = sorted(
+            [(f.at, f.wall, "start", f) for f in faults]
+            + [(f.at + f.duration, f.wall, "end", f) for f in faults if f.duration is not None],
+            key=lambda x: x[0],
+        )
+        self._thread = threading.Thread(target=self._run, name="faults", daemon=True)
+
+    def on_tip(self, tick: int) -> None:
+        """Sim time from the plant's tip sensor (called by the monitor)."""
+        if self.wall0 is None:
+            self.wall0 = time.monotonic()
+        self.sim_time = max(self.sim_time, tick * self.dt)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def _due(self, at: float, wall: bool) -> bool:
+        if self.wall0 is None:
+            return False
+        return (time.monotonic() - self.wall0 >= at) if wall else self.sim_time >= at
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.002) and self._pending:
+            while self._pending and self._due(self._pending[0][0], self._pending[0][1]):
+                _, _, phase, fault = self._pending.pop(0)
+                try:
+                    self._fire(fault, phase)
+                except Exception as exc:  # a fault on a process that is already gone
+                    self.launcher.log_event("fault_error", fault.segment, {"spec": fault.spec, "error": str(exc)})
+
+    def _fire(self, fault: Fault, phase: str) -> None:
+        child = self.launcher.children.get(fault.target)
+        pid = child.pid if child is not None else None
+        alive = child is not None and child.popen.poll() is None
+        action = fault.action
+        if phase == "start":
+            if action == "restart":
+                if alive:
+                    os.kill(pid, signal.SIGKILL)
+                    child.popen.wait()
+                if not self.launcher.request_respawn(fault.target).wait(30.0):
+                    raise RuntimeError(f"{fault.target} was not restarted")
+                pid = self.launcher.children[fault.target].pid
+            elif not alive:
+                raise ProcessLookupError(f"{fault.target} is not running")
+            elif action == "kill":
+                os.kill(pid, signal.SIGKILL)
+            elif action == "term":
+                os.kill(pid, signal.SIGTERM)
+            elif action == "stop":
+                os.kill(pid, signal.SIGSTOP)
+            elif action == "delay":
+                write_delay(self.launcher.fault_dir, fault.target, fault.amount)
+                os.kill(pid, signal.SIGUSR1)
+        else:
+            if not alive:
+                return
+            if action == "stop":
+                os.kill(pid, signal.SIGCONT)
+            elif action == "delay":
+                write_delay(self.launcher.fault_dir, fault.target, 0.0)
+                os.kill(pid, signal.SIGUSR1)
+        record = {"spec": fault.spec, "action": action, "phase": phase, "target": fault.target, "pid": pid,
+                  "sim_time": self.sim_time, "wall": time.time()}
+        self.fired.append(record)
+        self.launcher.log_event("fault" if phase == "start" else "fault_end", fault.segment, record)

@@ -1,0 +1,168 @@
+"""Fault injection: the shipped suite (real multi-process runs), read back from each run's MCAP."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from proc_helpers import last_json, run_cli
+
+from bus_config import codec
+from concord.config import ConfigError
+from concord.faults import parse_fault
+from concord.mcapio import read_run
+from recorder.mcap_read import read_messages
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parent.parent
+GAMMA = 0.01
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory) -> dict[str, dict]:
+    """``concord faults scenarios/faults --json``, once, rows by scenario name."""
+    root = tmp_path_factory.mktemp("faults")
+    r = subprocess.run([sys.executable, "-m", "concord", "faults", str(ROOT / "scenarios" / "faults"),
+                        "--run-root", str(root), "--json"], capture_output=True, text=True, timeout=1800, cwd=ROOT)
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    return {row["scenario"]: row for row in last_json(r.stdout)["runs"]}
+
+
+def _events(row: dict) -> list:
+    out = []
+    for _c, log_time, _p, _s, data in read_messages(Path(row["run_dir"]) / "run.mcap", ["event"]):
+        out.append((log_time, codec.decode("event", data)))
+    return out
+
+
+def test_kill_a_middle_agent(suite) -> None:
+    row = suite["kill_middle"]
+    assert row["converged"] and row["final_error"] < 10 * GAMMA
+    assert row["detection_ms"] is not None and row["detection_ms"] < 100.0
+    # The dead segment stays frozen: its last sensed chord and frame equal the plant's final ones.
+    run = read_run(Path(row["run_dir"]) / "run.mcap")
+    death = next(e for _t, e in _events(row) if e.kind == "death" and e.segment == 4)
+    k = death.tick - 1
+    gp_at_death = run.R[k, 3] @ run.p[k, 3]
+    summary = json.loads((Path(row["run_dir"]) / "plant_result.json").read_text())
+    gp_final = np.array(summary["R"])[3] @ np.array(summary["p"])[3]
+    assert np.allclose(gp_final, gp_at_death, rtol=0, atol=1e-12)
+
+
+def test_bridge_repairs_the_chain(suite) -> None:
+    split, bridged = suite["kill_middle"], suite["kill_middle_bridge"]
+    assert split["converged"] and bridged["converged"]
+    live = [0, 1, 2, 4, 5, 6]
+    bl = np.array(bridged["final_lengths"])[live]
+    sl = np.array(split["final_lengths"])[live]
+    # Bridged: one connected chain, every live chord agrees; split: two groups that differ.
+    assert np.ptp(bl) < 1e-3 * bl.mean()
+    assert np.ptp(sl) > 10 * np.ptp(bl)
+
+
+def test_freeze_and_resume(suite) -> None:
+    row = suite["freeze"]
+    kinds = [(e.kind, e.segment) for _t, e in _events(row)]
+    assert ("stale", 3) in kinds, "the freeze was not detected"
+    assert ("rejoin", 3) in kinds, "the agent did not rejoin"
+    assert kinds.index(("stale", 3)) < kinds.index(("rejoin", 3))
+    assert row["converged"]
+
+
+def test_kill_and_restart_rejoins_to_consensus(suite) -> None:
+    row = suite["kill_restart"]
+    kinds = [(e.kind, e.segment) for _t, e in _events(row)]
+    assert ("death", 3) in kinds
+    joins = [i for i, k in enumerate(kinds) if k == ("join", 3)]
+    assert joins and joins[-1] > kinds.index(("death", 3)), "no join after the death"
+    assert row["converged"]
+    lengths = np.array(row["final_lengths"])
+    assert np.ptp(lengths) < 1e-4 * lengths.mean()
+
+
+def test_kill_the_end_segment_fails_over(suite) -> None:
+    row = suite["kill_end"]
+    assert row["converged"]
+    run_dir = Path(row["run_dir"])
+    death = next(e for _t, e in _events(row) if e.kind == "death" and e.segment == 5)
+    after = [codec.decode("term", d).index for _c, _l, _p, _s, d in read_messages(run_dir / "run.mcap", ["term"])
+             if codec.decode("term", d).tick > death.tick + 1]
+    assert after and set(after) == {4}, set(after)
+
+
+def test_leader_dies_the_tip_holds_then_converges(suite) -> None:
+    row = suite["leader_restart"]
+    events = [e for _t, e in _events(row)]
+    lost = next(e for e in events if e.kind == "leader_lost")
+    back = next(e for e in events if e.kind == "leader_back")
+    run = read_run(Path(row["run_dir"]) / "run.mcap")
+    held = run.tips[lost.tick + 1 : back.tick + 1]
+    assert len(held) > 10
+    assert np.max(np.linalg.norm(held - held[0], axis=1)) < 1e-6
+    assert row["converged"]
+
+
+def test_delay_in_realtime_converges(suite) -> None:
+    row = suite["delay_realtime"]
+    assert row["mode"] == "realtime" and row["converged"]
+
+
+def test_kill_the_recorder_keeps_the_mcap_readable(suite, tmp_path: Path) -> None:
+    row = suite["kill_recorder"]
+    assert row["converged"]
+    mcap = Path(row["run_dir"]) / "run.mcap"
+    r = run_cli(["replay", str(mcap), "--save", str(tmp_path / "out.rrd")])
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out.rrd").stat().st_size > 0
+
+
+def test_every_fault_and_detection_is_an_event_in_mcap_and_rrd(suite, tmp_path: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    row = suite["kill_restart"]
+    kinds = {e.kind for _t, e in _events(row)}
+    assert {"fault", "death", "join"} <= kinds
+    out = tmp_path / "events.rrd"
+    r = run_cli(["replay", str(Path(row["run_dir"]) / "run.mcap"), "--save", str(out)])
+    assert r.returncode == 0, r.stderr
+    text = []
+    for chunk in RrdReader(str(out)).stream().to_chunks():
+        if chunk.entity_path.startswith("/events") or chunk.entity_path.startswith("events"):
+            text.append(str(chunk.to_record_batch().to_pydict()))
+    blob = " ".join(text)
+    for kind in ("fault", "death", "join"):
+        assert kind in blob, kind
+
+
+def test_fault_specs_parse_and_reject() -> None:
+    f = parse_fault("delay:seg3=50ms@5s+10s", 5)
+    assert (f.action, f.segment, f.amount, f.at, f.duration, f.wall) == ("delay", 3, 0.05, 5.0, 10.0, False)
+    assert parse_fault("stop:leader@2sw+1s").wall
+    for bad in ("kill:seg9@1s", "explode:seg1@1s", "stop:seg1@1s", "delay:seg1@1s+1s", "kill:seg1",
+                "restart:plant@1s", "kill:robot@1s"):
+        with pytest.raises(ConfigError):
+            parse_fault(bad, 5)
+
+
+def test_bad_fault_flag_exits_2() -> None:
+    r = run_cli(["up", "--fault", "kill:seg9@1s"])
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_delay_margin_against_consensus_theory(tmp_path: Path) -> None:
+    from concord.fault_suite import delay_margin, delay_margin_theory
+
+    assert delay_margin_theory(5) == pytest.approx(np.pi / (2 * (2 + 2 * np.cos(np.pi / 5))))
+    result = delay_margin(steps=2, run_root=tmp_path)
+    runs = result["runs"]
+    assert runs[0]["converged"] and not runs[-1]["converged"], runs
+    lo, hi = result["bracket_sim_s"]
+    assert lo < result["measured_margin_sim_s"] < hi
+    # Our loop delays the neighbours' states and the commands, not the own chord: the boundary
+    # need not equal tau*, but it is of its order.
+    assert result["theory_tau_star_s"] / 3 < result["measured_margin_sim_s"] < 3 * result["theory_tau_star_s"]
