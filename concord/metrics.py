@@ -62,11 +62,13 @@ def path_rmse(tips: Array, waypoints: Array, arrivals: list[int]) -> float | Non
     """RMS distance of the tip to the waypoint polyline, from the first arrival to the last.
 
     Counting stops at the last waypoint's arrival (or the end of the run), so
-    that holding still at the end does not dilute the figure.
+    that holding still at the end of a trajectory does not dilute the figure.
+    A single target (regulation) is counted from its arrival to the end.
     """
     if not arrivals:
         return None
-    end = arrivals[-1] if len(arrivals) == len(waypoints) else len(tips) - 1
+    done = len(arrivals) == len(waypoints) and len(waypoints) > 1
+    end = arrivals[-1] if done else len(tips) - 1
     d = point_to_polyline(tips[arrivals[0] : end + 1], waypoints)
     return float(np.sqrt(np.mean(d * d)))
 

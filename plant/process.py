@@ -172,18 +172,19 @@ class Plant:
 
     # ------------------------------------------------------------------ sensors
 
-    def publish(self, p: np.ndarray, R: np.ndarray, stage: int, active: set[int], silent: set[int]) -> None:
-        """Play the sensors for round (tick, stage): the tip, then each live segment's sense.
+    def publish(self, p: np.ndarray, R: np.ndarray, stage: int, active: set[int], senses: bool = True) -> None:
+        """Play the sensors for round (tick, stage): the tip, then every segment's sense.
 
-        ``active`` segments sum over each other (``chain_links``); a ``silent`` one is
-        sensed alone, so that the command it sends when it wakes marks it rejoined.
+        ``active`` segments sum over each other (``chain_links``); any other one
+        (silent, dead) is sensed alone: a silent agent's answer marks it rejoined,
+        and a dead one's sensor still reports its frozen chord to the recorder.
         """
         t = self.tick * self.dt
         links = chain_links(self.n, active, self.args.bridge)
         end = max(active) if active else self.n
         self.pub_tip(codec.encode_tip(self.tick, stage, t, tip_position(p, R), R[end - 1], self.n, end))
         rel = sensed_rotations(R, relative_rotations(R), links)
-        for i in sorted(active | silent):
+        for i in range(1, self.n + 1) if senses else ():
             link = links.get(i, ALONE)
             self.pub_sense[i - 1](codec.encode_sense(
                 self.tick, stage, i, t, p[i - 1], rel[i - 1], link.prev > 0, link.next > 0, link.is_end,
@@ -205,8 +206,7 @@ class Plant:
             self.stage = stage
             self.round_cmds = {}
             expected = self.live - self.silent
-            silent = self.live & self.silent
-        self.publish(p, R, stage, expected, silent)
+        self.publish(p, R, stage, expected)
         deadline = time.monotonic() + self.args.cmd_timeout
         with lock:
             while True:
@@ -247,7 +247,7 @@ class Plant:
                 self.rejects.reject("nonfinite", f"tick {k}: integration gave a non-finite state; held")
             self.p, self.R = p, R
         self.stage = 0
-        self.publish(p, R, 0, set(), set())  # the final tip only, for the leader and viewers
+        self.publish(p, R, 0, set(), senses=False)  # the final tip only, for the leader and viewers
 
     # ------------------------------------------------------------------ realtime
 
@@ -260,8 +260,8 @@ class Plant:
             self.tips.append(tip_position(self.p, self.R).tolist())
             with self.inbox.lock:
                 self.mark_stale_realtime(time.monotonic(), stale)
-                active, silent = self.live - self.silent, self.live & self.silent
-            self.publish(self.p, self.R, 0, active, silent)
+                active = self.live - self.silent
+            self.publish(self.p, self.R, 0, active)
             if k == ticks or stop or self.stopped:
                 break
             next_t += period

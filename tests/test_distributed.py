@@ -27,7 +27,7 @@ def test_lockstep_equals_in_process_simulation(tmp_path: Path) -> None:
     flags = ["--segments", "5", "--target", "-2", "2.5", "--duration", "6", "--json"]
     sim = run_cli(["sim", *flags])
     assert sim.returncode in (0, 1), sim.stderr
-    with Up([*flags], tmp_path / "run") as up:
+    with Up([*flags, "--cmd-timeout", "30"], tmp_path / "run") as up:
         code = up.wait(timeout=300)
         assert code in (0, 1), up.stderr
         dist = up.summary()
@@ -42,7 +42,7 @@ def test_lockstep_equals_in_process_simulation(tmp_path: Path) -> None:
 def test_asu_fifteen_agents_matches_simulation(tmp_path: Path) -> None:
     scenario = "scenarios/paper_asu.toml"
     sim = last_json(run_cli(["sim", scenario, "--json"]).stdout)
-    with Up([scenario, "--json"], tmp_path / "run") as up:
+    with Up([scenario, "--json", "--cmd-timeout", "30"], tmp_path / "run") as up:
         assert up.wait(timeout=1800) == 0, up.stderr
         dist = up.summary()
     assert dist["segments"] == 15

@@ -44,14 +44,16 @@ def test_kill_a_middle_agent(suite) -> None:
     row = suite["kill_middle"]
     assert row["converged"] and row["final_error"] < 10 * GAMMA
     assert row["detection_ms"] is not None and row["detection_ms"] < 100.0
-    # The dead segment stays frozen: its last sensed chord and frame equal the plant's final ones.
+    # The dead segment stays frozen: its sensor reports the same global chord from the death on,
+    # and the plant ends with that chord.
     run = read_run(Path(row["run_dir"]) / "run.mcap")
     death = next(e for _t, e in _events(row) if e.kind == "death" and e.segment == 4)
-    k = death.tick - 1
-    gp_at_death = run.R[k, 3] @ run.p[k, 3]
+    gp4 = np.einsum("kij,kj->ki", run.R[death.tick + 1 :, 3], run.p[death.tick + 1 :, 3])
+    assert len(gp4) > 100
+    assert np.abs(gp4 - gp4[0]).max() < 1e-12
     summary = json.loads((Path(row["run_dir"]) / "plant_result.json").read_text())
     gp_final = np.array(summary["R"])[3] @ np.array(summary["p"])[3]
-    assert np.allclose(gp_final, gp_at_death, rtol=0, atol=1e-12)
+    assert np.abs(gp_final - gp4[0]).max() < 1e-12
 
 
 def test_bridge_repairs_the_chain(suite) -> None:

@@ -260,6 +260,7 @@ class Recording:
         self.tip_topic = keys.tip(robot)
         self.event_topic = keys.event(robot)
         self.tips: list[tuple[int, tuple[float, float, float]]] = []  # (log_time ns, tip)
+        self.sim_times: list[float] = []  # the plant's sim time of each tip sample
         self.events: list[tuple[int, object]] = []  # (log_time ns, Event)
 
     def poll(self) -> None:
@@ -271,6 +272,7 @@ class Recording:
                     msg = codec.decode("tip", data)
                     if msg.stage == 0:
                         self.tips.append((log_time, tuple(msg.tip)))
+                        self.sim_times.append(msg.sim_time)
                 elif topic == self.event_topic:
                     self.events.append((log_time, codec.decode("event", data)))
             except codec.BadMessage:
@@ -283,8 +285,10 @@ class Recording:
                 return t, e
         return None
 
-    def errors_since(self, t0: int, target: tuple[float, float, float]) -> list[tuple[int, float]]:
-        return [(t, math.dist(tip, target)) for t, tip in self.tips if t >= t0]
+    def errors_since(self, t0: int, target: tuple[float, float, float]) -> list[tuple[int, float, float]]:
+        """``(log_time ns, |tip - target|, sim_time)`` of the tip samples received from ``t0`` on."""
+        return [(t, math.dist(tip, target), st) for (t, tip), st in zip(self.tips, self.sim_times, strict=True)
+                if t >= t0]
 
     def wait_event(self, kind: str, timeout: float, **kw) -> tuple[int, object]:
         deadline = time.monotonic() + timeout
@@ -299,7 +303,12 @@ class Recording:
 
     def wait_converged(self, target: tuple[float, float, float], since: int, timeout: float,
                        tol: float = TOL, hold: float = HOLD) -> dict:
-        """Wait until every tip sample of the last ``hold`` s (after ``since``) is within ``tol`` of ``target``."""
+        """Wait until every tip sample of the last ``hold`` wall s (after ``since``) is within ``tol`` of ``target``.
+
+        ``time_to_converge`` is in the plant's sim time (a loaded machine slows the
+        realtime plant's clock, not the law), from the first sample after ``since``
+        to the one from which on every sample is within ``tol``.
+        """
         t_start = time.monotonic()
         hold_ns = int(hold * 1e9)
         while time.monotonic() - t_start < timeout:
@@ -307,14 +316,15 @@ class Recording:
             errs = self.errors_since(since, target)
             if errs and errs[-1][0] - errs[0][0] >= hold_ns:
                 last = errs[-1][0]
-                window = [e for t, e in errs if t >= last - hold_ns]
+                window = [e for t, e, _ in errs if t >= last - hold_ns]
                 if max(window) < tol:
                     k = len(errs)
                     while k > 0 and errs[k - 1][1] < tol:
                         k -= 1
-                    first_in = errs[k][0]  # from here on every sample is within tol
+                    first_in = errs[k][2]  # from here on every sample is within tol
                     return {"initial_error": errs[0][1], "final_error": errs[-1][1],
-                            "time_to_converge": (first_in - since) / 1e9, "samples": len(errs),
+                            "time_to_converge": first_in - errs[0][2], "samples": len(errs),
+                            "wall_time": (errs[k][0] - errs[0][0]) / 1e9,
                             "eq26_time": math.log(errs[0][1] / tol) / GAIN}
             time.sleep(0.3)
         errs = self.errors_since(since, target)
@@ -503,8 +513,9 @@ def run(segments: int = 5, log: Log = _log, keep_runs: Path | None = None) -> di
     assert results["mcap_complete"], "the recorder did not finish its MCAP on docker-compose down (SIGTERM)"
     for phase in ("first", "second_with_one_killed", "third_after_reclaim"):
         r = results[phase]
-        # The tip error decays like eq. 26 with the compose default gain (delays cost a little).
-        assert r["time_to_converge"] < 2 * r["eq26_time"] + 3, (phase, r)
+        # In sim time the tip error decays like eq. 26 with the compose default gain: measured within
+        # 0.1 s of ln(|E0|/gamma)/K; the margin is for stale commands on a heavily loaded machine.
+        assert r["time_to_converge"] < 1.5 * r["eq26_time"] + 2, (phase, r)
     return {"timings": timings, "results": results}
 
 
