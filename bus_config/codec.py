@@ -356,7 +356,7 @@ class TickGuard:
         self.max_ahead = max_ahead
         self.max_stage = max_stage
         self.resync_after = resync_after
-        self._clock = clock
+        self.clock = clock
 
     def check(self, source: Hashable, tick: int, stage: int = 0) -> None:
         """Accept and remember (tick, stage), or raise BadMessage ``stale``/``duplicate``/``future``/``range``."""
@@ -368,7 +368,7 @@ class TickGuard:
             if last is not None:
                 if now == last:
                     raise BadMessage("duplicate", f"{source}: tick {tick} stage {stage} seen already")
-                t = self._clock()
+                t = self.clock()
                 stalled = self.resync_after is not None and t - self._accepted_at[source] > self.resync_after
                 if not stalled:
                     if now < last:
@@ -377,7 +377,7 @@ class TickGuard:
                     if self.max_ahead is not None and tick - last[0] > self.max_ahead:
                         raise BadMessage("future", f"{source}: tick {tick} more than {self.max_ahead} past {last[0]}")
             self._newest[source] = now
-            self._accepted_at[source] = self._clock()
+            self._accepted_at[source] = self.clock()
 
     def accept(self, source: Hashable, tick: int, stage: int = 0) -> bool:
         """Like :meth:`check`, returning False instead of raising."""

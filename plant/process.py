@@ -247,7 +247,7 @@ class Plant:
                 self.rejects.reject("nonfinite", f"tick {k}: integration gave a non-finite state; held")
             self.p, self.R = p, R
         self.stage = 0
-        self.publish(p, R, 0, set(), senses=False)  # the final tip only, for the leader and viewers
+        self.publish(p, R, 0, self.live - self.silent, senses=False)  # the final tip only
 
     # ------------------------------------------------------------------ realtime
 

@@ -1,0 +1,410 @@
+"""Hostile input: every decoder and every process's message handler, fed random and mutated payloads.
+
+The handlers are the real classes (``segment_agent.process.Agent``, ``plant.process.Plant``,
+``tip_leader.process.Leader``, ``recorder.process.Recorder``) on an in-memory stand-in for
+``bus_config.bus.Bus``.  The properties:
+
+* no exception escapes a decoder (only ``BadMessage``) or a handler;
+* whatever a process publishes decodes as valid: no NaN or infinity leaves it;
+* the plant's state stays finite (and its frames orthonormal) whatever commands arrive;
+* no poisoning: after a burst of hostile messages, genuine rounds are served again
+  (a forged far-future tick, a huge stage or an out-of-order neighbour cannot stall
+  a process for good), and a process's subscriptions stay bounded.
+
+``tests/fuzz_atheris.py`` drives the same handlers from atheris (coverage-guided) when it is
+installed; ``tests/test_secure.py`` fuzzes a running system over the bus.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fuzzing import KINDS, HypothesisSource, hostile, valid
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bus_config import codec, keys
+from bus_config.claim import decode_claim, decode_claim_reply, encode_claim, encode_claim_reply
+from bus_config.codec import BadMessage, TickGuard
+
+ROOT = Path(__file__).resolve().parents[1]
+LOG = logging.getLogger("fuzz")
+K = keys.Keys("arm")
+FUZZ = settings(max_examples=150, deadline=None, database=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+class FakeBus:
+    """What the process classes use of ``Bus``, in memory: publications are recorded, nothing is sent."""
+
+    def __init__(self, name: str = "") -> None:
+        self.robot, self.name, self.keys = "arm", name, K
+        self.declared_subscriptions: list[str] = []
+        self.declared_publishers: list[str] = []
+        self.declared_tokens: list[str] = []
+        self.declared_liveliness_watches: list[str] = []
+        self.declared_queryables: list[str] = []
+        self.published: list[tuple[str, bytes]] = []
+        self.subs: dict[str, Any] = {}
+        self.watches: dict[str, Any] = {}
+        self.on_publish = None  # (key, payload) -> None, called after recording
+
+    def publisher(self, key: str, *, express: bool = False):
+        self.declared_publishers.append(key)
+
+        def put(payload: bytes) -> None:
+            self.published.append((key, bytes(payload)))
+            if self.on_publish is not None:
+                self.on_publish(key, bytes(payload))
+
+        return put
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.published.append((key, bytes(payload)))
+
+    def subscribe(self, key: str, callback, *, pumped: bool | None = None) -> None:
+        self.declared_subscriptions.append(key)
+        self.subs[key] = callback
+
+    def watch_liveliness(self, key: str, callback) -> None:
+        self.declared_liveliness_watches.append(key)
+        self.watches[key] = callback
+
+    def declare_token(self, key: str) -> None:
+        self.declared_tokens.append(key)
+
+    def queryable(self, key: str, handler) -> None:
+        self.declared_queryables.append(key)
+
+    def get(self, *_args: Any, **_kw: Any) -> list:
+        return []
+
+    def close(self) -> None:
+        pass
+
+    def sent(self, kind: str) -> list[Any]:
+        """Every published message of ``kind``, decoded (fails the test if one is not valid)."""
+        out = []
+        for key, payload in self.published:
+            try:
+                k, _i, msg = codec.decode_key(key, payload)
+            except BadMessage:
+                continue
+            if k == kind:
+                out.append(msg)
+        return out
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def assert_published_valid(bus: FakeBus) -> None:
+    for key, payload in bus.published:
+        codec.decode_key(key, payload)  # BadMessage here: the process sent NaN, inf or garbage
+
+
+# ======================================================================= decoders
+
+
+@given(kind=st.sampled_from(KINDS), data=st.data())
+@FUZZ
+def test_decoders_raise_only_bad_message_and_return_only_valid(kind: str, data: st.DataObject) -> None:
+    src = HypothesisSource(data)
+    raw = hostile(src, kind, valid(kind), tick=10, n=3)
+    for idx, mx in ((None, None), (2, 3), (None, 3)):
+        try:
+            msg = codec.decode(kind, raw, index=idx, max_index=mx)
+        except BadMessage:
+            continue
+        for f in msg.DESCRIPTOR.fields:  # whatever passes is finite
+            if f.type == f.TYPE_DOUBLE:
+                values = list(getattr(msg, f.name)) if f.is_repeated else [getattr(msg, f.name)]
+                assert all(math.isfinite(x) for x in values), (kind, f.name)
+    key = K.sense(2) if kind == "sense" else None
+    if key is not None:
+        try:
+            codec.decode_key(key, raw, max_index=3, robot="arm")
+        except BadMessage:
+            pass
+
+
+@given(data=st.binary(max_size=300), claimer=st.text(max_size=20))
+@settings(max_examples=200, deadline=None, database=None)
+def test_claim_decoders_raise_only_bad_message(data: bytes, claimer: str) -> None:
+    for raw in (data, encode_claim("abc") + data, encode_claim_reply("abc", None, 1.0)[: len(data)]):
+        for fn in (decode_claim, lambda p: decode_claim_reply(p, claimer or "abc")):
+            try:
+                fn(raw)
+            except BadMessage:
+                pass
+
+
+def test_tick_guard_window_and_resync() -> None:
+    clock = Clock()
+    g = TickGuard(max_ahead=64, max_stage=3, resync_after=3.0, clock=clock)
+    g.check("p", 10)
+    for bad, why in ((75, "future"), (10, "duplicate"), (9, "stale")):
+        with pytest.raises(BadMessage) as err:
+            g.check("p", bad)
+        assert err.value.reason == why
+    with pytest.raises(BadMessage) as err:
+        g.check("p", 11, 4)
+    assert err.value.reason == "range"
+    g.check("p", 74)  # inside the window: accepted...
+    clock.t += 2.0
+    assert not g.accept("p", 11)  # ...so genuine ones look stale for a while,
+    clock.t += 1.5
+    assert g.accept("p", 12)  # but not for good: after 3 s without an accepted message, resync
+    assert g.newest("p") == (12, 0)
+    clock.t += 10.0
+    with pytest.raises(BadMessage):
+        g.check("p", 12)  # a duplicate stays a duplicate
+    g.reset("p")
+    g.check("p", 10**9)  # a forgotten source starts anywhere
+
+
+# ======================================================================= segment agent
+
+
+def make_agent(i: int, n: int = 3):
+    from segment_agent.process import Agent
+
+    bus = FakeBus(f"seg{i}")
+    agent = Agent(bus, i, "lockstep", LOG)
+    clock = Clock()
+    agent.guard.clock = clock
+    return agent, bus, clock
+
+
+def agent_round(agent, i: int, n: int, tick: int) -> None:
+    agent.handle("sense", (K.sense(i), valid("sense", tick=tick, index=i, n=n)))
+    for j in (i - 1, i + 1):
+        if 1 <= j <= n:
+            agent.handle("state", (K.state(j), valid("state", tick=tick, index=j, n=n)))
+    if i == n:
+        agent.handle("term", (K.term(), valid("term", tick=tick, index=i, n=n)))
+
+
+@pytest.mark.parametrize("i", [1, 2, 3])
+@given(data=st.data())
+@FUZZ
+def test_agent_survives_hostile_input_and_is_not_poisoned(i: int, data: st.DataObject) -> None:
+    n = 3
+    agent, bus, clock = make_agent(i, n)
+    agent_round(agent, i, n, 10)
+    assert [m.tick for m in bus.sent("cmd")] == [10]
+    src = HypothesisSource(data)
+    targets = [("sense", K.sense(i), i), ("state", K.state(min(i + 1, n + 1)), min(i + 1, n + 1)),
+               ("state", K.state(max(i - 1, 1)), max(i - 1, 1)), ("term", K.term(), n)]
+    for _ in range(data.draw(st.integers(1, 12))):
+        kind, key, idx = data.draw(st.sampled_from(targets))
+        raw = hostile(src, kind, valid(kind, tick=data.draw(st.sampled_from([10, 11, 12])), index=idx, n=n),
+                      tick=11, n=n)
+        agent.handle(kind, (key, raw))  # nothing may escape
+    assert_published_valid(bus)
+    served = []
+    for tick in range(11, 11 + 90):
+        clock.t += 0.05
+        before = len(bus.sent("cmd"))
+        agent_round(agent, i, n, tick)
+        if len(bus.sent("cmd")) > before and bus.sent("cmd")[-1].tick == tick:
+            served.append(tick)
+    assert served[-10:] == list(range(91, 101)), served[-12:]
+    assert len(bus.declared_subscriptions) <= 8, bus.declared_subscriptions
+    assert_published_valid(bus)
+
+
+def test_agent_rejects_far_future_ticks_and_huge_inputs() -> None:
+    agent, bus, _clock = make_agent(3)
+    agent_round(agent, 3, 3, 10)
+    agent.handle("sense", (K.sense(3), valid("sense", tick=10 + 10**6, index=3)))
+    agent.handle("state", (K.state(2), valid("state", tick=10 + 10**6, index=2)))
+    agent.handle("term", (K.term(), valid("term", tick=2**63, index=3)))
+    assert agent.rejects.by_reason.get("future", 0) == 3
+    agent_round(agent, 3, 3, 11)
+    assert [m.tick for m in bus.sent("cmd")] == [10, 11]
+    # a neighbour state so large that the law overflows: no NaN leaves the agent
+    agent.handle("sense", (K.sense(3), valid("sense", tick=12, index=3)))
+    agent.handle("state", (K.state(2), valid("state", tick=12, index=2, p=[1e308, -1e308, 1e308])))
+    agent.handle("term", (K.term(), valid("term", tick=12, index=3)))
+    assert_published_valid(bus)
+    assert agent.rejects.by_reason.get("nonfinite", 0) >= 1
+
+
+# ======================================================================= tip leader
+
+
+def make_leader():
+    from tip_leader.process import Leader
+
+    bus = FakeBus("leader")
+    leader = Leader(bus, np.array([[-1.5, 2.0, 0.0]]), 0.764, 0.01, LOG)
+    clock = Clock()
+    leader.guard.clock = clock
+    return leader, bus, clock
+
+
+@given(data=st.data())
+@FUZZ
+def test_leader_survives_hostile_input_and_is_not_poisoned(data: st.DataObject) -> None:
+    leader, bus, clock = make_leader()
+    leader.handle("tip", (K.tip(), valid("tip", tick=10)))
+    src = HypothesisSource(data)
+    for _ in range(data.draw(st.integers(1, 12))):
+        kind = data.draw(st.sampled_from(["tip", "tip", "target"]))
+        base = valid(kind, tick=data.draw(st.sampled_from([10, 11])), index=3,
+                     points=[[-1.5, 2.0, 0.0], [1.0, 2.0, 0.0]])
+        leader.handle(kind, (K.tip() if kind == "tip" else K.target(), hostile(src, kind, base, tick=11)))
+    assert_published_valid(bus)
+    served = []
+    for tick in range(11, 11 + 90):
+        clock.t += 0.05
+        before = len(bus.sent("term"))
+        leader.handle("tip", (K.tip(), valid("tip", tick=tick)))
+        if len(bus.sent("term")) > before and bus.sent("term")[-1].tick == tick:
+            served.append(tick)
+    assert served[-10:] == list(range(91, 101)), served[-12:]
+
+
+def test_leader_rejects_a_tip_whose_term_would_overflow() -> None:
+    leader, bus, _clock = make_leader()
+    leader.handle("tip", (K.tip(), valid("tip", tick=10, tip=[1e300, 1e300, 0.0])))
+    leader.handle("tip", (K.tip(), valid("tip", tick=11, tip=[1e308, -1e308, 1e308])))
+    assert_published_valid(bus)
+    assert bus.sent("term") == [] or all(math.isfinite(m.error) for m in bus.sent("term"))
+    leader.handle("tip", (K.tip(), valid("tip", tick=12)))
+    assert bus.sent("term")[-1].tick == 12
+
+
+# ======================================================================= plant
+
+
+def make_plant(mode: str = "lockstep", n: int = 3, extra: tuple[str, ...] = ()):
+    from plant.process import Plant, build_parser
+
+    args = build_parser().parse_args(["--segments", str(n), "--mode", mode, "--cmd-timeout", "0.05",
+                                      "--duration", "0.2", *extra])
+    bus = FakeBus("plant")
+    plant = Plant(bus, args, LOG)
+    for i in range(1, n + 1):
+        bus.watches[K.alive_all()](K.alive(i), True)
+    bus.watches["concord/arm/leader/alive"]("concord/arm/leader/alive", True)
+    return plant, bus
+
+
+class _Go:
+    def __bool__(self) -> bool:
+        return False
+
+
+@given(data=st.data())
+@settings(max_examples=40, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+def test_plant_state_stays_finite_under_hostile_commands(data: st.DataObject) -> None:
+    n = 3
+    plant, bus = make_plant(n=n)
+    feed = bus.subs[K.cmd_all()]
+    src = HypothesisSource(data)
+    burst = data.draw(st.integers(0, 6))
+
+    def on_publish(key: str, payload: bytes) -> None:
+        if not key.endswith("/sense"):
+            return
+        msg = codec.decode("sense", payload)
+        i = msg.index
+        for _ in range(burst):  # hostile commands first, for this very round
+            feed(K.cmd(i), hostile(src, "cmd", valid("cmd", tick=msg.tick, stage=msg.stage, index=i), tick=msg.tick))
+        feed(K.cmd(i), valid("cmd", tick=msg.tick, stage=msg.stage, index=i))
+
+    bus.on_publish = on_publish
+    plant.run_lockstep(20, _Go())
+    assert len(plant.tips) == 21
+    assert np.isfinite(plant.p).all() and np.isfinite(plant.R).all()
+    for R in plant.R:
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)
+    assert_published_valid(bus)
+
+
+@given(data=st.data())
+@FUZZ
+def test_plant_handler_realtime_keeps_only_sane_commands(data: st.DataObject) -> None:
+    from plant.process import MAX_RATE
+
+    plant, _bus = make_plant("realtime")
+    plant.tick = 50
+    src = HypothesisSource(data)
+    for _ in range(data.draw(st.integers(1, 20))):
+        i = data.draw(st.integers(1, 3))
+        kind = data.draw(st.sampled_from(["cmd", "cmd", "control"]))
+        key = K.cmd(i) if kind == "cmd" else K.control()
+        plant.handle(kind, (key, hostile(src, kind, valid(kind, tick=data.draw(st.sampled_from([49, 50, 51])),
+                                                          index=i), tick=50)))
+    for v, w, _t in plant.latest_cmds.values():
+        assert np.isfinite(v).all() and np.isfinite(w).all()
+        assert np.abs(v).max() <= MAX_RATE and np.abs(w).max() <= MAX_RATE
+
+
+def test_plant_realtime_rejects_future_and_reordered_commands() -> None:
+    plant, _bus = make_plant("realtime")
+    plant.tick = 50
+    plant.handle("cmd", (K.cmd(1), valid("cmd", tick=51, index=1)))
+    assert 1 not in plant.latest_cmds and plant.rejects.by_reason == {"future": 1}
+    plant.handle("cmd", (K.cmd(1), valid("cmd", tick=50, index=1)))
+    plant.handle("cmd", (K.cmd(1), valid("cmd", tick=48, index=1, v=[9.0, 9.0, 9.0])))
+    assert plant.latest_cmds[1][0].tolist() == [0.1, -0.2, 0.0]
+    assert plant.rejects.by_reason.get("stale") == 1
+
+
+def test_plant_lockstep_ignores_commands_of_dead_segments() -> None:
+    plant, bus = make_plant()
+    bus.watches[K.alive_all()](K.alive(2), False)
+    plant.handle("cmd", (K.cmd(2), valid("cmd", tick=0, index=2)))
+    assert 2 not in plant.round_cmds
+    assert plant.rejects.by_reason.get("not_live") == 1
+
+
+# ======================================================================= recorder
+
+
+@given(data=st.data())
+@settings(max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+def test_recorder_files_anything_and_survives(data: st.DataObject, tmp_path_factory: pytest.TempPathFactory) -> None:
+    from recorder.process import Recorder, build_parser
+
+    out = tmp_path_factory.mktemp("rec") / "r.mcap"
+    rec = Recorder(build_parser().parse_args(["--out", str(out), "--scene-every", "1"]), LOG)
+    src = HypothesisSource(data)
+    keyed = {"sense": K.sense(2), "state": K.state(2), "cmd": K.cmd(2), "term": K.term(), "tip": K.tip(),
+             "target": K.target(), "event": K.event(), "control": K.control()}
+    for tick in range(3):
+        for kind, key in keyed.items():
+            rec.handle(1_000_000 + tick, key, valid(kind, tick=tick, index=2))
+            rec.handle(1_000_000 + tick, key, hostile(src, kind, valid(kind, tick=tick, index=2), tick=tick))
+    big = 2**32 - 1  # the largest index a Sense can carry, and a tip claiming that many segments
+    rec.handle(1, K.sense(big), valid("sense", tick=5, index=big, n=big))
+    rec.handle(1, K.tip(), codec.encode_tip(5, 0, 0.05, [0, 1, 0], np.eye(3), big, big))
+    rec.handle(1, K.sense(2), valid("sense", tick=6, index=2))
+    rec.handle(1, "concord/arm/not/a/key", b"\xff")
+    rec.finish()
+    assert out.stat().st_size > 0
+
+
+# ======================================================================= atheris
+
+
+def test_atheris_harness_runs() -> None:
+    pytest.importorskip("atheris")
+    done = subprocess.run([sys.executable, str(ROOT / "tests" / "fuzz_atheris.py"), "-runs=3000", "-seed=1"],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
