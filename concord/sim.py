@@ -52,26 +52,30 @@ class SimResult:
         )
 
 
-def consensus_rates(switcher: Switcher, gain: float) -> Callable[[Array, Array, int], tuple[Array, Array]]:
+def consensus_rates(switcher: Switcher, gain: float, seen: list | None = None) -> Rates:
     """Rates of the whole decentralized system: leader (eq. 5-9) plus every segment (eq. 3-4)."""
 
     def rates(p: Array, R: Array, stage: int) -> tuple[Array, Array]:
         tip = tip_position(p, R)
         if stage == 0:
             switcher.update(tip)
+            if seen is not None:
+                seen[0] = tip
         term = leader_term(R[-1], tip_error(tip, switcher.target), gain)
         return chain_rates(p, relative_rotations(R), term)
 
     return rates
 
 
-def baseline_rates(switcher: Switcher, gain: float) -> Callable[[Array, Array, int], tuple[Array, Array]]:
+def baseline_rates(switcher: Switcher, gain: float, seen: list | None = None) -> Rates:
     """Rates of the centralized resolved-rate baseline on the same switching rule."""
 
     def rates(p: Array, R: Array, stage: int) -> tuple[Array, Array]:
         tip = tip_position(p, R)
         if stage == 0:
             switcher.update(tip)
+            if seen is not None:
+                seen[0] = tip
         return centralized_rates(p, R, tip_error(tip, switcher.target), gain)
 
     return rates
@@ -98,18 +102,22 @@ def simulate(
     snap_at = set(np.linspace(0, ticks, max(snapshots, 2)).round().astype(int).tolist())
     snaps: list[tuple[int, Array, Array]] = []
     make = consensus_rates if cfg.controller == "consensus" else baseline_rates
-    rates = make(switcher, cfg.gain)
+    seen: list = [None]  # the tip the leader saw at stage 0: the tip of this tick's state
+    rates = make(switcher, cfg.gain, seen)
     if wrap_rates is not None:
         rates = wrap_rates(rates, switcher)
     for k in range(ticks + 1):
-        tips[k] = tip_position(p, R)
         if chords is not None:
             chords[k] = global_chords(p, R)
         if k in snap_at:
             snaps.append((k, p.copy(), R.copy()))
+        if k == ticks:
+            tips[k] = tip_position(p, R)
+        else:
+            p, R = step(cfg.integrator, p, R, cfg.dt, rates)
+            tips[k] = seen[0]
         if progress is not None:
             progress(k, tips[k], switcher)
         if k == ticks:
             break
-        p, R = step(cfg.integrator, p, R, cfg.dt, rates)
     return SimResult(cfg, waypoints, tips, p, R, chords, snaps)
