@@ -3,8 +3,21 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).parent))
 os.environ.setdefault("CONCORD_LOG", "INFO")
+
+
+@pytest.fixture(scope="session")
+def rerun_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """A private HOME for the rerun CLI, with analytics off."""
+    home = tmp_path_factory.mktemp("rerun-home")
+    env = {**os.environ, "HOME": str(home), "XDG_CONFIG_HOME": str(home / ".config"),
+           "XDG_DATA_HOME": str(home / ".local"), "XDG_CACHE_HOME": str(home / ".cache")}
+    subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], env=env, capture_output=True, timeout=60)
+    return env

@@ -11,13 +11,14 @@ import sys
 import textwrap
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from spawn import wait_until
 
 from bus_config import codec, keys, schema
 from bus_config import concord_pb2 as pb
@@ -34,16 +35,6 @@ from bus_config.session import (
 
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("sense", "state", "cmd", "term", "tip", "target", "event", "control")
-
-
-def wait_until(pred: Callable[[], object], timeout: float = 5.0, poll: float = 0.002) -> bool:
-    """Poll ``pred`` until it is truthy or ``timeout`` passes."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(poll)
-    return bool(pred())
 
 
 def bits(a: object) -> list[int]:

@@ -41,16 +41,6 @@ def _stats(log: Path) -> dict:
     return parse_stats(log.read_text(errors="replace")) or {}
 
 
-@pytest.fixture(scope="session")
-def rerun_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    """A private HOME for the rerun CLI, with analytics off."""
-    home = tmp_path_factory.mktemp("rerun-home")
-    env = {**os.environ, "HOME": str(home), "XDG_CONFIG_HOME": str(home / ".config"),
-           "XDG_DATA_HOME": str(home / ".local"), "XDG_CACHE_HOME": str(home / ".cache")}
-    subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], env=env, capture_output=True, timeout=60)
-    return env
-
-
 @pytest.fixture(scope="module")
 def euler_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """A lockstep ``concord up`` run of N = 5 segments for T = 200 ticks, recorded by default."""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -17,16 +16,6 @@ from bus_config import codec
 
 N = 5
 TICKS = 150
-
-
-@pytest.fixture(scope="module")
-def rerun_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    """A private HOME for the rerun CLI, with analytics off."""
-    home = tmp_path_factory.mktemp("rerun-home")
-    env = {**os.environ, "HOME": str(home), "XDG_CONFIG_HOME": str(home / ".config"),
-           "XDG_DATA_HOME": str(home / ".local"), "XDG_CACHE_HOME": str(home / ".cache")}
-    subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], env=env, capture_output=True, timeout=60)
-    return env
 
 
 @pytest.fixture(scope="module")
