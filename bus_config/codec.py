@@ -33,6 +33,8 @@ MAX_STRING = 4096
 MAX_TARGET_POINTS = 100_000
 #: Payloads longer than this are rejected before parsing.
 MAX_PAYLOAD = 8 * MAX_TARGET_POINTS * 3 + 65536
+#: Highest integrator stage of a round: RK4's four evaluations are stages 0..3.
+MAX_STAGE = 3
 
 
 class BadMessage(ValueError):  # noqa: N818 - the name is part of the API

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_waypoints
+from tip_leader.trajectories import WaypointError, read_text_limited, resolve_trajectory, validate_waypoints
 
 MAX_SEGMENTS = 100_000
 MAX_TICKS = 100_000_000
@@ -65,7 +65,10 @@ class RunConfig:
             except WaypointError as exc:
                 raise ConfigError(str(exc)) from None
         assert self.target is not None
-        return validate_waypoints(np.array([self.target], dtype=float), "target")
+        try:
+            return validate_waypoints(np.array([self.target], dtype=float), "target")
+        except WaypointError as exc:  # e.g. a coordinate beyond the bound
+            raise ConfigError(str(exc)) from None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -147,21 +150,15 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
     """Read a scenario TOML file into a dict of RunConfig keys; unknown keys are errors."""
     path = Path(path)
     try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise ConfigError(f"scenario {path}: cannot read ({exc.strerror})") from None
-    if size > MAX_SCENARIO_BYTES:
-        raise ConfigError(f"scenario {path}: {size} bytes exceeds the limit of {MAX_SCENARIO_BYTES}")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:  # a directory, a permission problem, ...
-        raise ConfigError(f"scenario {path}: cannot read ({exc.strerror or exc.__class__.__name__})") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"scenario {path}: not valid TOML ({exc})") from None
+        text = read_text_limited(path, MAX_SCENARIO_BYTES)
+    except ValueError as exc:  # missing, a directory, a FIFO or device, too large, not UTF-8
+        raise ConfigError(f"scenario {path}: {exc}") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"scenario {path}: not valid TOML ({exc})") from None
+    except RecursionError:
+        raise ConfigError(f"scenario {path}: not valid TOML (nested too deeply)") from None
     faults = data.pop("faults", None)
     if faults is not None:
         if not isinstance(faults, list):

@@ -129,14 +129,14 @@ def run_suite(path: Path, run_root: Path | None = None) -> dict:
         if summary is None:
             rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"failed (exit {code})"})
             continue
-        tips = np.array(summary.pop("_tips"), dtype=float) if "_tips" in summary else _tips_of(launcher)
-        row = analyse(cfg, summary, record, tips, waypoints)
+        row = analyse(cfg, summary, record, _tips_of(launcher), waypoints)
         row["run_dir"] = str(run_dir)
         rows.append(row)
     return {"suite": str(path), "runs": rows}
 
 
 def _tips_of(launcher: Launcher) -> np.ndarray:
+    """Every tick's tip: the plant's result, or the recording if the plant died."""
     import json
 
     if launcher.result_path.exists():

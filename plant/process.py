@@ -61,6 +61,7 @@ class Plant:
         self.stage = 0
         self.round_cmds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.latest_cmds: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        self.cmd_ticks: dict[int, int] = {}  # realtime: the tick of each segment's newest command
         self.tips: list[list[float]] = []
         self.deadline_misses = 0
         self.tick_seconds: list[float] = []  # lockstep: wall time of each tick's bus rounds
@@ -159,7 +160,12 @@ class Plant:
                 if i in self.round_cmds:
                     raise BadMessage("duplicate", f"cmd {i} repeated")
                 self.round_cmds[i] = (v, w)
-            else:
+            else:  # an agent answers the sense of a tick: never a later one, and in order
+                if msg.tick > self.tick:
+                    raise BadMessage("future", f"cmd {i}: tick {msg.tick}, now {self.tick}")
+                if msg.tick <= self.cmd_ticks.get(i, -1):
+                    raise BadMessage("stale", f"cmd {i}: tick {msg.tick} not after {self.cmd_ticks[i]}")
+                self.cmd_ticks[i] = msg.tick
                 self.latest_cmds[i] = (v, w, time.monotonic())
         except BadMessage as exc:
             self.rejects.reject(exc.reason, str(exc))

@@ -46,6 +46,13 @@ VIEW_INTERVAL = 0.1  # s between live Rerun batches
 SETTLE = 0.1  # s of silence awaited after SIGTERM before the session closes
 MAX_SETTLE = 1.0
 TICK_MEMORY = 4096  # ticks whose sim time is remembered for the tick-only messages
+MAX_NS = 2**63 - 1  # MCAP times are uint64 ns; a hostile sim time (NaN, inf, negative, huge) falls back
+
+
+def _ns(seconds: float, fallback: int) -> int:
+    """``seconds`` as integer ns, or ``fallback`` when that is not a time an MCAP can hold."""
+    t = seconds * 1e9
+    return round(t) if 0.0 <= t <= MAX_NS else fallback  # NaN fails both comparisons
 
 
 def recorder_token(robot: str) -> str:
@@ -168,28 +175,31 @@ class Recorder:
                 self.malformed.reject(exc.reason, f"{key}: {exc}")
             if msg is not None:
                 if kind in SIM_TIMED:
-                    pub = round(msg.sim_time * 1e9)
+                    pub = _ns(msg.sim_time, log_time)
                     if msg.tick not in self.tick_ns:
                         self.tick_ns[msg.tick] = pub
-                        if self.dt is None and msg.tick > 0:
+                        if self.dt is None and msg.tick > 0 and 0.0 < msg.sim_time / msg.tick < 1e9:
                             self.dt = msg.sim_time / msg.tick
                         if len(self.tick_ns) > TICK_MEMORY:
                             self._forget_ticks()
                 elif kind in TICK_TIMED:
                     pub = self._tick_time(msg.tick, log_time)
                 elif kind == "event":
-                    pub = round(msg.sim_time * 1e9) if msg.sim_time else self._tick_time(msg.tick, log_time)
+                    pub = _ns(msg.sim_time, log_time) if msg.sim_time else self._tick_time(msg.tick, log_time)
         if self.mcap is not None:
             self.mcap.write(info, payload, log_time, pub)
         else:
             info.count += 1
         if msg is not None and kind in VIEW_KINDS:
-            if self.scene is not None:
-                scene = self.scene.add(kind, msg)
-                if scene is not None:
-                    self._write_scene(scene, log_time)
-            if self.view is not None:
-                self.view.add(kind, msg)
+            try:  # the drawings must never stop the recording, whatever a message holds
+                if self.scene is not None:
+                    scene = self.scene.add(kind, msg)
+                    if scene is not None:
+                        self._write_scene(scene, log_time)
+                if self.view is not None:
+                    self.view.add(kind, msg)
+            except Exception as exc:
+                self.malformed.reject("view", f"{key}: {type(exc).__name__}: {exc}")
 
     def _tick_time(self, tick: int, log_time: int) -> int:
         """The sim time of ``tick`` in ns: as the plant stamped it, else ``tick * dt``, else ``log_time``."""
@@ -198,7 +208,7 @@ class Recorder:
             return t
         if tick == 0:
             return 0
-        return round(tick * self.dt * 1e9) if self.dt is not None else log_time
+        return _ns(tick * self.dt, log_time) if self.dt is not None else log_time
 
     def _forget_ticks(self) -> None:
         keep = sorted(self.tick_ns)[-TICK_MEMORY // 2 :]
@@ -207,7 +217,7 @@ class Recorder:
     def _write_scene(self, scene: tuple[int, float, bytes], log_time: int) -> None:
         _tick, sim_time, data = scene
         assert self.mcap is not None and self.scene_channel is not None
-        self.mcap.write(self.scene_channel, data, log_time, round(sim_time * 1e9))
+        self.mcap.write(self.scene_channel, data, log_time, _ns(sim_time, log_time))
 
     def drain(self, limit: int = 20000) -> int:
         """Handle up to ``limit`` queued samples; returns how many."""

@@ -30,7 +30,7 @@ import numpy as np
 import rerun as rr
 
 from plant.kinematics import arc_points, chord_lengths, global_chords, rotations_from_relative, segment_bases
-from recorder.scene import waypoints_from_event
+from recorder.scene import MAX_SEGMENTS, MAX_SIM_TIME, waypoints_from_event
 
 APP_ID = "concord"
 ARCS = "robot/arcs"
@@ -106,6 +106,12 @@ class _Series:
         return out
 
 
+def _drawable(msg: Any) -> bool:
+    """A tick Rerun's int64 timeline holds and a sim time a duration holds (hostile messages have others)."""
+    sim_time = getattr(msg, "sim_time", 0.0)
+    return 0 <= getattr(msg, "tick", 0) < 2**62 and 0.0 <= sim_time < MAX_SIM_TIME
+
+
 class RerunView:
     """Turns decoded concord messages into Rerun columns.
 
@@ -167,8 +173,11 @@ class RerunView:
     def add(self, kind: str, msg: Any) -> None:
         """Feed one decoded message of ``kind`` (``sense``, ``tip``, ``term``, ``event``; others are ignored)."""
         self.messages += 1
+        if not _drawable(msg):
+            self.duplicates += 1  # counted with the re-sent copies: nothing to draw
+            return
         if kind == "sense":
-            if msg.stage or not self._fresh(kind, msg.index, msg.tick):
+            if msg.stage or not 1 <= msg.index <= MAX_SEGMENTS or not self._fresh(kind, msg.index, msg.tick):
                 return
             tick, i = msg.tick, msg.index
             self._note_time(tick, msg.sim_time)
@@ -190,7 +199,7 @@ class RerunView:
                 return
             self._note_time(msg.tick, msg.sim_time)
             self._tip.add(msg.tick, msg.sim_time, list(msg.tip))
-            if msg.segments > self.segments:
+            if MAX_SEGMENTS >= msg.segments > self.segments:
                 self.segments = msg.segments
         elif kind == "term":
             if msg.stage or not self._fresh(kind, 0, msg.tick):

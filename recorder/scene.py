@@ -22,6 +22,11 @@ from google.protobuf import descriptor_pb2
 
 from plant.kinematics import arc_points, rotations_from_relative
 
+#: Scenes (and the Rerun view) draw at most this many segments: a message claiming more is hostile.
+MAX_SEGMENTS = 100_000
+#: ... and only sim times a scene's timestamp can hold (s; about 3000 years).
+MAX_SIM_TIME = 1e11
+
 SCENE_SCHEMA = SceneUpdate.DESCRIPTOR.full_name
 FRAME_ID = "concord_base"
 CM = 0.01  # metres per cm
@@ -55,6 +60,10 @@ def waypoints_from_event(detail: str, current: list[list[float]] | None = None) 
     if start == 0 or current is None:
         return pts
     return current[:start] + pts
+
+
+def _finite(*values: float) -> bool:
+    return bool(np.isfinite(values).all())
 
 
 def _point(out: Any, xyz: np.ndarray) -> None:
@@ -126,7 +135,8 @@ class SceneBuilder:
     def add(self, kind: str, msg: Any) -> tuple[int, float, bytes] | None:
         """Feed one message; returns ``(tick, sim_time, SceneUpdate bytes)`` when a scene is due."""
         if kind == "sense":
-            if msg.stage != 0:
+            if (msg.stage != 0 or not 1 <= msg.index <= MAX_SEGMENTS or not 0.0 <= msg.sim_time < MAX_SIM_TIME
+                    or not _finite(*msg.p, *msg.rel)):
                 return None
             out = None
             if self.tick is not None and msg.tick != self.tick:
@@ -139,7 +149,7 @@ class SceneBuilder:
                 out = self._emit() or out
             return out
         if kind == "tip":
-            if msg.stage == 0:
+            if msg.stage == 0 and msg.segments <= MAX_SEGMENTS and _finite(*msg.tip):
                 self.tip = np.array(msg.tip, dtype=float)
                 self.segments = max(self.segments, int(msg.segments))
         elif kind == "term":

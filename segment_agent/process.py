@@ -31,6 +31,12 @@ from segment_agent.law import NeighbourMsg, segment_command
 Round = tuple[int, int]
 MAX_BUFFERED_ROUNDS = 64
 RESEND_AFTER = 0.05  # s a lockstep round may wait before this agent re-sends its state
+# Hostile input: how far a message's tick may run ahead (of its source's newest, and of this
+# agent's own round), how long a source may go without an accepted message before any tick
+# is taken again, and how many distinct neighbours (bridging) an agent ever listens to.
+MAX_AHEAD = 64
+RESYNC_AFTER = 3.0
+MAX_NEIGHBOURS = 64
 LEADER_ALIVE = "leader/alive"
 
 
@@ -42,7 +48,7 @@ class Agent:
         self.keys = bus.keys
         self.inbox = Serial(self.handle)
         self.rejects = RejectCounter(log, name=f"seg{index} rejected")
-        self.guard = TickGuard()
+        self.guard = TickGuard(max_ahead=MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=RESYNC_AFTER)
         self.neighbours = [j for j in (index - 1, index + 1) if j >= 1]
         self.buffered: dict[int, dict[Round, NeighbourMsg]] = {}
         self.latest: dict[int, NeighbourMsg] = {}
@@ -100,10 +106,12 @@ class Agent:
             key, alive = item
             j = int(key.rstrip("/").split("/")[-2])
             (self.dead.discard if alive else self.dead.add)(j)
+            self.guard.reset(("state", j))  # a restarted neighbour starts its ticks afresh
             self.try_command()
             return
         if kind == "leader":
             self.leader_alive = bool(item)
+            self.guard.reset("term")
             self.try_command()
             return
         key, payload = item
@@ -121,7 +129,19 @@ class Agent:
             if exc.reason != "duplicate":
                 self.rejects.reject(exc.reason, str(exc))
 
+    def check_ahead(self, what: str, tick: int) -> None:
+        """A neighbour's state or the leader's term may not run ahead of this agent's own round.
+
+        In lockstep nobody gets a round more than one ahead of a live agent; realtime allows jitter.
+        """
+        ahead = 1 if self.mode == "lockstep" else MAX_AHEAD
+        if self.round is not None and tick > self.round[0] + ahead:
+            raise BadMessage("future", f"{what}: tick {tick}, this agent is at {self.round[0]}")
+
     def on_sense(self, msg) -> None:
+        new = {j for j in (msg.prev_index, msg.next_index) if j and j not in self.buffered}
+        if len(self.buffered) + len(new) > MAX_NEIGHBOURS:
+            raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {MAX_NEIGHBOURS} in all")
         self.guard.check("plant", msg.tick, msg.stage)
         self.round = (msg.tick, msg.stage)
         prev_j = msg.prev_index or (self.i - 1 if msg.has_prev and self.i > 1 else 0)
@@ -145,6 +165,7 @@ class Agent:
         self.try_command()
 
     def on_state(self, j: int, msg) -> None:
+        self.check_ahead(f"state {j}", msg.tick)
         self.guard.check(("state", j), msg.tick, msg.stage)
         nb = NeighbourMsg(np.array(msg.p, dtype=float), np.array(msg.rel, dtype=float).reshape(3, 3))
         self.latest[j] = nb
@@ -158,6 +179,7 @@ class Agent:
     def on_term(self, msg) -> None:
         if msg.index != self.i:
             return  # meant for another segment (failover elsewhere)
+        self.check_ahead("term", msg.tick)
         self.guard.check("term", msg.tick, msg.stage)
         u = np.array(msg.u, dtype=float)
         self.latest_term = u
@@ -196,6 +218,9 @@ class Agent:
             if term is None and lockstep:
                 return  # wait for the leader's term of this round
         v, w = segment_command(p, rel, msgs[0], msgs[1], term)
+        if not (np.isfinite(v).all() and np.isfinite(w).all()):  # inputs so large the law overflows
+            self.rejects.reject("nonfinite", f"round {self.round}: the law overflowed; holding still")
+            v, w = np.zeros(3), np.zeros(3)
         self.pub_cmd(codec.encode_cmd(self.round[0], self.round[1], self.i, v, w))
         self.done_round = self.round
         self.commands += 1

@@ -19,7 +19,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from bus_config import codec
+from bus_config import codec, keys
+from bus_config.codec import BadMessage
 from bus_config.schema import MESSAGE_TYPES
 
 KINDS: tuple[str, ...] = tuple(MESSAGE_TYPES)
@@ -139,8 +140,8 @@ def edit_fields(src: Source, kind: str, raw: bytes, *, tick: int, n: int) -> byt
                     for _ in range(src.int(1, 40)):
                         field.append(0.25)
         elif what == 3 and "tick" in ints:  # future and past ticks
-            msg.tick = choice(src, [tick + 1, tick + 2, tick + 63, tick + 64, tick + 65, tick + 1000, tick + 10**6,
-                                    2**32, 2**63, 2**64 - 1, 0, max(tick - 1, 0)])
+            msg.tick = min(2**64 - 1, choice(src, [tick + 1, tick + 2, tick + 63, tick + 64, tick + 65, tick + 1000,
+                                                   tick + 10**6, 2**32, 2**63, 2**64 - 1, 0, max(tick - 1, 0)]))
         elif what == 4 and ints:  # indices, stages, counts
             name = choice(src, ints)
             low, top = _INT_RANGES[msg.DESCRIPTOR.fields_by_name[name].type]
@@ -183,3 +184,64 @@ def hostile(src: Source, kind: str, raw: bytes, *, tick: int = 10, n: int = 3,
     if op == 5:  # a re-sent copy
         return raw
     return edit_fields(src, kind, raw, tick=tick, n=n)
+
+
+class FakeBus:
+    """What the process classes use of ``Bus``, in memory: publications are recorded, nothing is sent."""
+
+    def __init__(self, name: str = "") -> None:
+        self.robot, self.name, self.keys = "arm", name, keys.Keys("arm")
+        self.declared_subscriptions: list[str] = []
+        self.declared_publishers: list[str] = []
+        self.declared_tokens: list[str] = []
+        self.declared_liveliness_watches: list[str] = []
+        self.declared_queryables: list[str] = []
+        self.published: list[tuple[str, bytes]] = []
+        self.subs: dict[str, Any] = {}
+        self.watches: dict[str, Any] = {}
+        self.on_publish = None  # (key, payload) -> None, called after recording
+
+    def publisher(self, key: str, *, express: bool = False):
+        self.declared_publishers.append(key)
+
+        def put(payload: bytes) -> None:
+            self.published.append((key, bytes(payload)))
+            if self.on_publish is not None:
+                self.on_publish(key, bytes(payload))
+
+        return put
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.published.append((key, bytes(payload)))
+
+    def subscribe(self, key: str, callback, *, pumped: bool | None = None) -> None:
+        self.declared_subscriptions.append(key)
+        self.subs[key] = callback
+
+    def watch_liveliness(self, key: str, callback) -> None:
+        self.declared_liveliness_watches.append(key)
+        self.watches[key] = callback
+
+    def declare_token(self, key: str) -> None:
+        self.declared_tokens.append(key)
+
+    def queryable(self, key: str, handler) -> None:
+        self.declared_queryables.append(key)
+
+    def get(self, *_args: Any, **_kw: Any) -> list:
+        return []
+
+    def close(self) -> None:
+        pass
+
+    def sent(self, kind: str) -> list[Any]:
+        """Every published message of ``kind``, decoded (fails the test if one is not valid)."""
+        out = []
+        for key, payload in self.published:
+            try:
+                k, _i, msg = codec.decode_key(key, payload)
+            except BadMessage:
+                continue
+            if k == kind:
+                out.append(msg)
+        return out

@@ -22,11 +22,10 @@ import math
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
-from fuzzing import KINDS, HypothesisSource, hostile, valid
+from fuzzing import KINDS, FakeBus, HypothesisSource, hostile, valid
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -36,70 +35,10 @@ from bus_config.codec import BadMessage, TickGuard
 
 ROOT = Path(__file__).resolve().parents[1]
 LOG = logging.getLogger("fuzz")
+LOG.setLevel(logging.ERROR)  # rejections are counted; their log lines would only slow the examples down
 K = keys.Keys("arm")
 FUZZ = settings(max_examples=150, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-
-
-class FakeBus:
-    """What the process classes use of ``Bus``, in memory: publications are recorded, nothing is sent."""
-
-    def __init__(self, name: str = "") -> None:
-        self.robot, self.name, self.keys = "arm", name, K
-        self.declared_subscriptions: list[str] = []
-        self.declared_publishers: list[str] = []
-        self.declared_tokens: list[str] = []
-        self.declared_liveliness_watches: list[str] = []
-        self.declared_queryables: list[str] = []
-        self.published: list[tuple[str, bytes]] = []
-        self.subs: dict[str, Any] = {}
-        self.watches: dict[str, Any] = {}
-        self.on_publish = None  # (key, payload) -> None, called after recording
-
-    def publisher(self, key: str, *, express: bool = False):
-        self.declared_publishers.append(key)
-
-        def put(payload: bytes) -> None:
-            self.published.append((key, bytes(payload)))
-            if self.on_publish is not None:
-                self.on_publish(key, bytes(payload))
-
-        return put
-
-    def put(self, key: str, payload: bytes) -> None:
-        self.published.append((key, bytes(payload)))
-
-    def subscribe(self, key: str, callback, *, pumped: bool | None = None) -> None:
-        self.declared_subscriptions.append(key)
-        self.subs[key] = callback
-
-    def watch_liveliness(self, key: str, callback) -> None:
-        self.declared_liveliness_watches.append(key)
-        self.watches[key] = callback
-
-    def declare_token(self, key: str) -> None:
-        self.declared_tokens.append(key)
-
-    def queryable(self, key: str, handler) -> None:
-        self.declared_queryables.append(key)
-
-    def get(self, *_args: Any, **_kw: Any) -> list:
-        return []
-
-    def close(self) -> None:
-        pass
-
-    def sent(self, kind: str) -> list[Any]:
-        """Every published message of ``kind``, decoded (fails the test if one is not valid)."""
-        out = []
-        for key, payload in self.published:
-            try:
-                k, _i, msg = codec.decode_key(key, payload)
-            except BadMessage:
-                continue
-            if k == kind:
-                out.append(msg)
-        return out
 
 
 class Clock:
@@ -215,13 +154,13 @@ def test_agent_survives_hostile_input_and_is_not_poisoned(i: int, data: st.DataO
         agent.handle(kind, (key, raw))  # nothing may escape
     assert_published_valid(bus)
     served = []
-    for tick in range(11, 11 + 90):
-        clock.t += 0.05
+    for tick in range(11, 11 + 50):  # genuine rounds, 0.1 s apart: a stalled source resyncs after 3 s
+        clock.t += 0.1
         before = len(bus.sent("cmd"))
         agent_round(agent, i, n, tick)
         if len(bus.sent("cmd")) > before and bus.sent("cmd")[-1].tick == tick:
             served.append(tick)
-    assert served[-10:] == list(range(91, 101)), served[-12:]
+    assert served[-10:] == list(range(51, 61)), served[-12:]
     assert len(bus.declared_subscriptions) <= 8, bus.declared_subscriptions
     assert_published_valid(bus)
 
@@ -237,7 +176,7 @@ def test_agent_rejects_far_future_ticks_and_huge_inputs() -> None:
     assert [m.tick for m in bus.sent("cmd")] == [10, 11]
     # a neighbour state so large that the law overflows: no NaN leaves the agent
     agent.handle("sense", (K.sense(3), valid("sense", tick=12, index=3)))
-    agent.handle("state", (K.state(2), valid("state", tick=12, index=2, p=[1e308, -1e308, 1e308])))
+    agent.handle("state", (K.state(2), valid("state", tick=12, index=2, p=[1.7e308, 1.7e308, 0.0])))
     agent.handle("term", (K.term(), valid("term", tick=12, index=3)))
     assert_published_valid(bus)
     assert agent.rejects.by_reason.get("nonfinite", 0) >= 1
@@ -269,13 +208,13 @@ def test_leader_survives_hostile_input_and_is_not_poisoned(data: st.DataObject) 
         leader.handle(kind, (K.tip() if kind == "tip" else K.target(), hostile(src, kind, base, tick=11)))
     assert_published_valid(bus)
     served = []
-    for tick in range(11, 11 + 90):
-        clock.t += 0.05
+    for tick in range(11, 11 + 50):
+        clock.t += 0.1
         before = len(bus.sent("term"))
         leader.handle("tip", (K.tip(), valid("tip", tick=tick)))
         if len(bus.sent("term")) > before and bus.sent("term")[-1].tick == tick:
             served.append(tick)
-    assert served[-10:] == list(range(91, 101)), served[-12:]
+    assert served[-10:] == list(range(51, 61)), served[-12:]
 
 
 def test_leader_rejects_a_tip_whose_term_would_overflow() -> None:
@@ -366,12 +305,28 @@ def test_plant_realtime_rejects_future_and_reordered_commands() -> None:
     assert plant.rejects.by_reason.get("stale") == 1
 
 
-def test_plant_lockstep_ignores_commands_of_dead_segments() -> None:
+def test_plant_lockstep_holds_dead_segments_still_whatever_they_are_sent() -> None:
     plant, bus = make_plant()
+    feed = bus.subs[K.cmd_all()]
     bus.watches[K.alive_all()](K.alive(2), False)
-    plant.handle("cmd", (K.cmd(2), valid("cmd", tick=0, index=2)))
-    assert 2 not in plant.round_cmds
-    assert plant.rejects.by_reason.get("not_live") == 1
+    p2, r2 = plant.p[1].copy(), plant.R[1].copy()
+
+    def on_publish(key: str, payload: bytes) -> None:
+        if key.endswith("/sense"):
+            msg = codec.decode("sense", payload)
+            for i in (1, 2, 3):  # a command for the dead segment 2 too, for the very round
+                feed(K.cmd(i), valid("cmd", tick=msg.tick, stage=msg.stage, index=i, v=[5.0, 5.0, 0.0]))
+
+    bus.on_publish = on_publish
+    plant.run_lockstep(5, _Go())
+    assert np.array_equal(plant.p[1], p2) and np.array_equal(plant.R[1], r2)
+    assert not np.array_equal(plant.p[0], initial_p(0))
+
+
+def initial_p(i: int) -> np.ndarray:
+    from plant.kinematics import initial_state
+
+    return initial_state(3, 1.0, 0.3)[0][i]
 
 
 # ======================================================================= recorder
@@ -398,6 +353,7 @@ def test_recorder_files_anything_and_survives(data: st.DataObject, tmp_path_fact
     rec.handle(1, "concord/arm/not/a/key", b"\xff")
     rec.finish()
     assert out.stat().st_size > 0
+    assert rec.malformed.by_reason.get("view", 0) == 0  # the scene copes by itself, the catch-all stays idle
 
 
 # ======================================================================= atheris
@@ -408,3 +364,28 @@ def test_atheris_harness_runs() -> None:
     done = subprocess.run([sys.executable, str(ROOT / "tests" / "fuzz_atheris.py"), "-runs=3000", "-seed=1"],
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+
+
+@given(data=st.data())
+@settings(max_examples=25, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+def test_rerun_view_draws_anything_it_is_fed(data: st.DataObject, tmp_path_factory: pytest.TempPathFactory) -> None:
+    """The live Rerun view (also ``concord replay`` of a hostile MCAP) copes with every message that parses."""
+    pytest.importorskip("rerun")
+    from recorder.messages import parse
+    from recorder.rerun_view import RerunView, close_stream, open_stream
+
+    rec = open_stream("save:" + str(tmp_path_factory.mktemp("rrd") / "v.rrd"))
+    view = RerunView(rec, every=1)
+    src = HypothesisSource(data)
+    for tick in range(4):
+        for kind in ("sense", "tip", "term", "event"):
+            good = valid(kind, tick=tick, index=2)
+            for raw in (good, hostile(src, kind, good, tick=tick)):
+                try:
+                    msg = parse(kind, raw, 2 if kind == "sense" else None)
+                except BadMessage:
+                    continue
+                view.add(kind, msg)
+        view.flush()
+    view.flush(final=True)
+    close_stream(rec)

@@ -27,6 +27,8 @@ from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_
 
 RESEND_AFTER = 0.05  # s without a new tip before the last term is sent again
 MAX_RESENDS = 20  # per term; then the leader stays quiet until the next tip
+MAX_AHEAD = 64  # hostile input: a tip tick this far past the newest is refused (see codec.TickGuard)
+RESYNC_AFTER = 3.0  # s without an accepted tip before any tick is taken again (a restarted plant)
 
 
 class Leader:
@@ -40,7 +42,7 @@ class Leader:
         self.switcher = Switcher(waypoints, gamma)
         self.inbox = Inbox()
         self.rejects = RejectCounter(log, name="leader rejected")
-        self.guard = TickGuard()
+        self.guard = TickGuard(max_ahead=MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=RESYNC_AFTER)
         self.last_term: bytes | None = None
         self.last_sent = 0.0
         self.resends = 0
@@ -97,7 +99,12 @@ class Leader:
         error = tip_error(tip, sw.target)
         u = leader_term(R_end, error, self.gain)
         end = msg.end_index or msg.segments
-        self.last_term = codec.encode_term(msg.tick, msg.stage, end, u, sw.active, error_norm(error))
+        if end < 1:
+            raise BadMessage("index", f"tip {msg.tick}: names no end segment (segments {msg.segments})")
+        norm = error_norm(error)
+        if not (np.isfinite(u).all() and math.isfinite(norm)):  # a tip so far off that the term overflows
+            raise BadMessage("nonfinite", f"tip {msg.tick}: the term overflows; none sent")
+        self.last_term = codec.encode_term(msg.tick, msg.stage, end, u, sw.active, norm)
         self.pub_term(self.last_term)
         self.last_sent = time.monotonic()
         self.resends = 0

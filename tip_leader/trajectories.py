@@ -7,6 +7,7 @@ import io
 import itertools
 import json
 import math
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,34 @@ BUILTIN = ("asu",)
 
 class WaypointError(ValueError):
     """A waypoint list or file that cannot be used; the message is one line."""
+
+
+def read_text_limited(path: str | Path, limit: int) -> str:
+    """The UTF-8 text of ``path``, a regular file of at most ``limit`` bytes; else ValueError (one line).
+
+    Never reads more than ``limit + 1`` bytes: a FIFO, a device (``/dev/zero``) or a
+    sparse 10 GB file is refused, not attempted.
+    """
+    path = Path(path)
+    try:
+        info = path.stat()
+    except OSError as exc:
+        raise ValueError(f"cannot read ({exc.strerror or type(exc).__name__})") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError("cannot read (not a regular file)")
+    if info.st_size > limit:
+        raise ValueError(f"{info.st_size} bytes exceeds the limit of {limit} bytes")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as exc:
+        raise ValueError(f"cannot read ({exc.strerror or type(exc).__name__})") from None
+    if len(data) > limit:
+        raise ValueError(f"more than the limit of {limit} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError("cannot read as UTF-8 text") from None
 
 
 def validate_waypoints(points: Array, source: str = "waypoints") -> Array:
@@ -68,6 +97,8 @@ def _rows_from_json(text: str, source: str) -> list:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise WaypointError(f"{source}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    except RecursionError:
+        raise WaypointError(f"{source}: invalid JSON (nested too deeply)") from None
     if isinstance(data, dict):
         if set(data) - {"waypoints"} or "waypoints" not in data:
             raise WaypointError(f"{source}: expected a list or an object with only a 'waypoints' key")
@@ -94,15 +125,9 @@ def load_waypoints(path: str | Path) -> Array:
     path = Path(path)
     source = str(path)
     try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise WaypointError(f"{source}: cannot read ({exc.strerror})") from None
-    if size > MAX_FILE_BYTES:
-        raise WaypointError(f"{source}: {size} bytes exceeds the limit of {MAX_FILE_BYTES} bytes")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise WaypointError(f"{source}: cannot read as UTF-8 text ({exc.__class__.__name__})") from None
+        text = read_text_limited(path, MAX_FILE_BYTES)
+    except ValueError as exc:
+        raise WaypointError(f"{source}: {exc}") from None
     if not text.strip():
         raise WaypointError(f"{source}: the file is empty")
     rows = _rows_from_json(text, source) if path.suffix.lower() == ".json" else _rows_from_csv(text, source)
