@@ -200,7 +200,8 @@ def rk4_live_run(tmp_path_factory: pytest.TempPathFactory, rerun_env: dict[str, 
                     break
             time.sleep(0.05)
         url = f"rerun+http://127.0.0.1:{port}/proxy"
-        with Up(["--segments", str(N), "--duration", "2", "--integrator", "rk4", "--rerun", url, "--json"],
+        with Up(["--segments", str(N), "--duration", "2", "--integrator", "rk4", "--rerun", url, "--json",
+                 "--cmd-timeout", "30"],
                 base / "run") as up:
             code = up.wait(timeout=300)
             assert code in (0, 1), up.stderr

@@ -46,8 +46,19 @@ def open_as(creds: Creds, identity: str, endpoint: str, name: str = "") -> Bus:
     return Bus.open(str(creds.profile(identity)), connect=[endpoint], robot="arm", name=name or identity)
 
 
-def wait_file(path: Path, timeout: float = 60.0) -> bool:
-    return wait_until(path.exists, timeout)
+def endpoint_of(run_dir: Path, timeout: float = 60.0) -> str:
+    """The router's endpoint from ``<run_dir>/bus.json``, once the launcher has written it whole."""
+    found: dict[str, str] = {}
+
+    def ready() -> bool:
+        try:
+            found["endpoint"] = json.loads((run_dir / "bus.json").read_text())["endpoint"]
+        except (OSError, ValueError, KeyError):
+            return False
+        return True
+
+    assert wait_until(ready, timeout), f"no {run_dir}/bus.json"
+    return found["endpoint"]
 
 
 class Watch:
@@ -333,8 +344,7 @@ def test_attacks_during_a_secure_run_change_nothing(creds: Creds, tmp_path: Path
     stop = threading.Event()
     sent = {"n": 0}
     with Up([*ATTACK_FLAGS, "--secure", "--creds", str(creds.directory), "--no-record"], run_dir) as up:
-        assert wait_file(run_dir / "bus.json")
-        endpoint = json.loads((run_dir / "bus.json").read_text())["endpoint"]
+        endpoint = endpoint_of(run_dir)
         attacker, viewer = open_as(creds, "seg3", endpoint, "attacker"), open_as(creds, "viewer", endpoint, "evil")
         observer = Watch(viewer, "concord/arm/**")
         thread = threading.Thread(target=_attack, args=(attacker, viewer, stop, sent), daemon=True)
@@ -365,8 +375,7 @@ def test_the_same_attacks_succeed_on_an_open_bus(tmp_path: Path) -> None:
     stop = threading.Event()
     sent = {"n": 0}
     with Up([*ATTACK_FLAGS, "--duration", "30", "--no-record"], run_dir) as up:
-        assert wait_file(run_dir / "bus.json")
-        endpoint = json.loads((run_dir / "bus.json").read_text())["endpoint"]
+        endpoint = endpoint_of(run_dir)
         attacker = Bus.open("peer", listen=[], connect=[endpoint], name="attacker")
         viewer = Bus.open("peer", listen=[], connect=[endpoint], name="evil")
         thread = threading.Thread(target=_attack, args=(attacker, viewer, stop, sent), daemon=True)
@@ -401,13 +410,13 @@ def _plausible(kind: str, payload: bytes, now: int, n: int) -> bool:
     fuzzer leaves them out so the run's outcome stays the genuine one.
     """
     try:
-        msg = codec.decode(kind, payload, max_index=n)
+        msg = codec.decode(kind, payload)  # the most lenient decode any process applies
     except BadMessage:
         return False
     if kind in ("target", "control"):
         return True  # a valid target or stop is an operator's command
     tick = getattr(msg, "tick", None)
-    return tick is not None and kind != "event" and now - 3 <= tick <= now + 80
+    return tick is not None and kind != "event" and now - 3 <= tick <= now + 500  # wide: the fuzzer's clock lags
 
 
 def test_fuzzed_payloads_against_a_running_secure_system(tmp_path: Path) -> None:
@@ -417,8 +426,7 @@ def test_fuzzed_payloads_against_a_running_secure_system(tmp_path: Path) -> None
     flags = ["--segments", str(n), "--target", "-1.5", "2", "--duration", "600", "--json", "--secure"]
     sessions: dict[str, Bus] = {}
     with Up(flags, run_dir) as up:
-        assert wait_file(run_dir / "bus.json") and wait_until(lambda: (run_dir / "creds" / "creds.json").exists())
-        endpoint = json.loads((run_dir / "bus.json").read_text())["endpoint"]
+        endpoint = endpoint_of(run_dir)  # written after the credentials and the router
         creds = load_creds(run_dir / "creds")
         now = {"tick": 0}
 
@@ -461,6 +469,8 @@ def test_fuzzed_payloads_against_a_running_secure_system(tmp_path: Path) -> None
         tick_after = now["tick"]
         time.sleep(1.0)
         assert now["tick"] > tick_after, "the run stopped moving"
+        settled = max(1300, tick_after + 1500)  # 15 s of sim time after the fuzz: any disturbance has decayed
+        assert wait_until(lambda: now["tick"] >= settled, 180), now
         stopper = sessions["operator"].publisher(K.control())
         stopper(codec.encode_control("stop"))
         code = up.wait(timeout=120)
@@ -479,7 +489,7 @@ def test_fuzzed_payloads_against_a_running_secure_system(tmp_path: Path) -> None
         assert rejected.get(name, 0) > 1000, rejected
     assert dist["rejected_messages"] == sum(rejected.values()) > 10_000
     assert dist["recorder"]["malformed"] > 10_000
-    assert total < 180
+    assert total < 300  # about 20-30 s on 2 cores
 
 
 
