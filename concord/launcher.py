@@ -175,7 +175,9 @@ class Launcher:
         ])
         if not router and not _wait_port(self.port, plant.popen, 30.0):
             raise RuntimeError(f"the plant did not start listening on {self.endpoint}; see {plant.log_path}")
-        (self.run_dir / "bus.json").write_text(json.dumps({"endpoint": self.endpoint, "robot": self.opts.robot}))
+        tmp = self.run_dir / "bus.json.tmp"
+        tmp.write_text(json.dumps({"endpoint": self.endpoint, "robot": self.opts.robot}))
+        tmp.replace(self.run_dir / "bus.json")
         if self.opts.recording:
             self.start_recorder()
         wp_path = self.run_dir / "waypoints.json"
