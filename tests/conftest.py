@@ -5,12 +5,15 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 os.environ.setdefault("CONCORD_LOG", "INFO")
+
+from spawn import Procs
 
 
 @pytest.fixture(scope="session")
@@ -21,3 +24,13 @@ def rerun_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
            "XDG_DATA_HOME": str(home / ".local"), "XDG_CACHE_HOME": str(home / ".cache")}
     subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], env=env, capture_output=True, timeout=60)
     return env
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    """Processes a test starts, stopped (by PID) at its end."""
+    p = Procs(tmp_path / "logs")
+    try:
+        yield p
+    finally:
+        p.stop_all()

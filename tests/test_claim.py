@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import signal
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -169,13 +168,6 @@ def test_agent_index_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
 # ======================================================================= real processes
 
 
-@pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Procs]:
-    p = Procs(tmp_path / "logs")
-    try:
-        yield p
-    finally:
-        p.stop_all()
 
 
 class Observer:

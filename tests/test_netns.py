@@ -97,13 +97,6 @@ def hosts() -> Iterator[Hosts]:
         h.remove()
 
 
-@pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Procs]:
-    p = Procs(tmp_path / "logs")
-    try:
-        yield p
-    finally:
-        p.stop_all()
 
 
 def claimed_slot(procs: Procs, name: str) -> int | None:

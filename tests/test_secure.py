@@ -87,6 +87,18 @@ class Watch:
 # ======================================================================= the ACL, as data
 
 
+
+def can_open(creds: Creds, endpoint: str, **over: object) -> bool:
+    """Whether the viewer's profile, with ``over`` changed, opens a session on ``endpoint``."""
+    cfg = build_config(str(creds.profile("viewer")), connect=[endpoint], extra={"connect/timeout_ms": 1500})
+    for key, value in over.items():
+        cfg.insert_json5(key, json.dumps(value))
+    try:
+        zenoh.open(cfg).close()
+    except zenoh.ZError:
+        return False
+    return True
+
 def test_acl_grants_follow_the_design() -> None:
     g = grants("arm", 5)
     p = "concord/arm"
@@ -156,15 +168,7 @@ def router(creds: Creds, tmp_path: Path) -> Iterator[str]:
 
 def test_wrong_password_or_unknown_user_cannot_connect(creds: Creds, router: str) -> None:
     def attempt(**over: object) -> bool:
-        cfg = build_config(str(creds.profile("viewer")), connect=[router],
-                           extra={"connect/timeout_ms": 1500})
-        for key, value in over.items():
-            cfg.insert_json5(key, json.dumps(value))
-        try:
-            zenoh.open(cfg).close()
-        except zenoh.ZError:
-            return False
-        return True
+        return can_open(creds, router, **over)
 
     assert attempt()  # the genuine login
     assert not attempt(**{"transport/auth/usrpwd/password": "not-the-password"})
@@ -508,14 +512,7 @@ def test_tls_links_authenticate_the_router_and_carry_the_run(tmp_path: Path) -> 
         assert procs.wait_log("router", "listening on", 30), procs.logs()
 
         def attempt(endpoint: str, **over: object) -> bool:
-            cfg = build_config(str(creds.profile("viewer")), connect=[endpoint], extra={"connect/timeout_ms": 1500})
-            for key, value in over.items():
-                cfg.insert_json5(key, json.dumps(value))
-            try:
-                zenoh.open(cfg).close()
-            except zenoh.ZError:
-                return False
-            return True
+            return can_open(creds, endpoint, **over)
 
         assert attempt(f"tls/127.0.0.1:{port}")
         assert not attempt(f"tcp/127.0.0.1:{port}", **{"transport/link/protocols": ["tcp"]})  # no plain TCP
