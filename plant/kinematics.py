@@ -203,87 +203,68 @@ def hat(w: Array) -> Array:
     )
 
 
+# exp_so3 evaluates a = sin(t)/t and b = (1 - cos t)/t^2 by their Taylor series while
+# t^2 < _SERIES_THETA2 (t < 0.1): the first omitted terms are below 3e-18, under half an
+# ulp of a and b, and the series has no cancellation near t = 0.  Beyond, the trig forms.
+_SERIES_THETA2 = 0.01
+_SIN_SERIES = (1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0)  # sin(t)/t in t^2
+_COS_SERIES = (0.5, -1.0 / 24.0, 1.0 / 720.0, -1.0 / 40320.0, 1.0 / 3628800.0)  # (1 - cos t)/t^2 in t^2
+
+
+def _horner(out: Array, t2: Array, coeffs: tuple[float, ...]) -> None:
+    """``out = c0 + t2 (c1 + t2 (c2 + ...))`` elementwise."""
+    np.multiply(t2, coeffs[-1], out=out)
+    for c in coeffs[-2:0:-1]:
+        out += c
+        out *= t2
+    out += coeffs[0]
+
+
 def exp_so3(w: Array) -> Array:
-    """SO(3) exponential map ``exp(hat(w))`` (Rodrigues), safe at ``w = 0``."""
+    """SO(3) exponential map ``exp(hat(w)) = I + a K + b K^2`` (Rodrigues), safe at ``w = 0``.
+
+    One set of elementwise formulas for any batch shape; a chain of at least
+    ``COMPONENT_MIN`` rotations is laid out component-major (see ``mat_buffer``).
+    """
     n = _chain_len((w,), (_VEC,))
     if n:
-        return _exp_so3_chain(w, n)
-    theta2 = dot(w, w)
-    theta = np.sqrt(theta2)
-    small = theta < _SMALL_ANGLE
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    k = hat(w)
-    eye = np.broadcast_to(np.eye(3), k.shape)
-    return eye + a[..., None, None] * k + b[..., None, None] * matmul(k, k)
-
-
-def _exp_so3_chain(w: Array, n: int) -> Array:
-    """``exp_so3`` for a chain, bit-identical to the general path entry by entry.
-
-    With ``K = hat(w)`` the general path forms ``(I + a K) + b K^2`` with ``K^2``
-    from ``matmul``; its zero entries only add signed zeros, so, with
-    ``s_k = w_k^2`` and ``q_jk = w_j w_k``: ``K^2_00 = (0 - s_2) - s_1``,
-    ``K^2_11 = (0 - s_2) - s_0``, ``K^2_22 = (0 - s_1) - s_0``, ``K^2_jk = q_jk``
-    off the diagonal; ``E_ii = 1 + b K^2_ii``; ``E_jk = (0 +- a w_l) + b q_jk``.
-    The leading ``0 +`` keeps the sign of every zero as the general path has it.
-    """
-    w0, w1, w2 = w[:, 0], w[:, 1], w[:, 2]
-    work = aligned((8,), n)  # rows are reused as soon as they are free: the step stays in cache
-    a, b, theta2, theta, tmp = work[:5]
-    S = work[5:]
-    s0, s1, s2 = S
-    np.multiply(w.T, w.T, out=S)
-    np.add(s0, s1, out=theta2)
-    theta2 += s2  # == dot(w, w)
-    np.sqrt(theta2, out=theta)
-    small = theta < _SMALL_ANGLE
-    if not small.any():  # np.where(small, 1.0, theta) is theta itself
-        np.sin(theta, out=a)
-        a /= theta
-        np.cos(theta, out=b)
-        np.subtract(1.0, b, out=b)
-        np.multiply(theta, theta, out=tmp)
-        b /= tmp
-    elif small.all():
-        np.divide(theta2, 6.0, out=a)
-        np.subtract(1.0, a, out=a)
-        np.divide(theta2, 24.0, out=b)
-        np.subtract(0.5, b, out=b)
+        out, work = mat_buffer(n), aligned((8,), n)
     else:
-        safe = np.where(small, 1.0, theta)
-        a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
-        b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    out = mat_buffer(n)
-    # Diagonal: E_ii = 1 + b K^2_ii.
-    np.subtract(0.0, s2, out=tmp)
-    np.subtract(tmp, s1, out=out[:, 0, 0])
-    np.subtract(tmp, s0, out=out[:, 1, 1])
-    np.subtract(0.0, s1, out=out[:, 2, 2])
-    np.subtract(out[:, 2, 2], s0, out=out[:, 2, 2])
-    for i in range(3):
-        e = out[:, i, i]
-        e *= b
-        e += 1.0
-    # Off the diagonal: b q_jk (rows 2-4, free now) and a w_l (rows 5-7).
-    Q = work[2:5]
-    q01, q02, q12 = Q
-    np.multiply(w0, w1, out=q01)
-    np.multiply(w0, w2, out=q02)
-    np.multiply(w1, w2, out=q12)
-    Q *= b
-    aw = S
-    np.multiply(a, w.T, out=aw)
-    for i, j, sign, k, bq in (  # (row, col, sign of a w_l, l, q_jk)
-        (0, 1, -1, 2, q01), (1, 0, 1, 2, q01),
-        (0, 2, 1, 1, q02), (2, 0, -1, 1, q02),
-        (1, 2, -1, 0, q12), (2, 1, 1, 0, q12),
-    ):
-        e = out[:, i, j]
-        (np.subtract if sign < 0 else np.add)(0.0, aw[k], out=e)
-        e += bq
+        batch = np.shape(w)[:-1]
+        out, work = np.empty((*batch, 3, 3)), np.empty((8, *batch))
+    _rodrigues_into(out, w[..., 0], w[..., 1], w[..., 2], [work[i, ...] for i in range(8)])
     return out
+
+
+def _rodrigues_into(out: Array, w0: Array, w1: Array, w2: Array, work: list[Array]) -> None:
+    """Entries of ``I + a K + b K^2`` with ``K = hat(w)`` and ``K^2 = w w^T - |w|^2 I``."""
+    s0, s1, s2, t2, a, b, q, aw = work
+    np.multiply(w0, w0, out=s0)
+    np.multiply(w1, w1, out=s1)
+    np.multiply(w2, w2, out=s2)
+    np.add(s0, s1, out=t2)
+    t2 += s2
+    small = t2 < _SERIES_THETA2
+    _horner(a, t2, _SIN_SERIES)
+    _horner(b, t2, _COS_SERIES)
+    if not small.all():
+        with np.errstate(divide="ignore", invalid="ignore"):
+            theta = np.sqrt(t2)
+            half = 0.5 * theta
+            sinc_half = np.sin(half) / half
+            np.copyto(a, np.sin(theta) / theta, where=~small)
+            np.copyto(b, 0.5 * (sinc_half * sinc_half), where=~small)
+    for i, (x, y) in enumerate(((s1, s2), (s0, s2), (s0, s1))):  # E_ii = 1 - b (|w|^2 - w_i^2)
+        np.add(x, y, out=q)
+        q *= b
+        np.subtract(1.0, q, out=out[..., i, i])
+    for i, j, w_l, a_sign in ((0, 1, w2, -1), (0, 2, w1, 1), (1, 2, w0, -1)):  # b w_i w_j +- a w_l
+        np.multiply((w0, w1)[i], (w1, w2)[j - 1], out=q)
+        q *= b
+        np.multiply(a, w_l, out=aw)
+        upper, lower = (np.add, np.subtract) if a_sign > 0 else (np.subtract, np.add)
+        upper(q, aw, out=out[..., i, j])
+        lower(q, aw, out=out[..., j, i])
 
 
 def rotz(theta: Array | float) -> Array:
@@ -346,8 +327,13 @@ def global_chords(p: Array, R: Array) -> Array:
 
 
 def tip_position(p: Array, R: Array) -> Array:
-    """Eq. 21: the tip is the sum of the global chords, base at the origin."""
-    return np.cumsum(global_chords(p, R), axis=-2)[..., -1, :]
+    """Eq. 21: the tip is the sum of the global chords, base at the origin.
+
+    Each component is one ``add.reduce`` over the chain (numpy's pairwise
+    summation), whose order depends on N only, not on the memory layout.
+    """
+    chords = global_chords(p, R)
+    return np.stack([np.add.reduce(chords[..., c], axis=-1) for c in range(3)], axis=-1)
 
 
 def segment_bases(p: Array, R: Array) -> Array:

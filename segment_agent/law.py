@@ -98,17 +98,18 @@ def consensus_input(
     next_: NeighbourMsg | None,
     leader_term: Array | None = None,
 ) -> Array:
-    """Eq. 3: ``u_i = -sum_j (p_i - iR_j p_j)`` plus the leader term at the end segment.
+    """Eq. 3: ``u_i = -sum_j (p_i - iR_j p_j) = sum_j (iR_j p_j - p_i)`` plus the leader term at the end.
 
     ``prev`` and ``next_`` are the live neighbours' messages (``None`` when
     absent or dead); ``leader_term`` is ``-R_N^T K E`` already in my frame.
+    Summation order: the predecessor's term, then the successor's, then the leader's.
     """
-    acc = np.zeros(3)
+    terms = []
     if prev is not None:
-        acc = acc + (p - from_prev(prev.p, rel))
+        terms.append(from_prev(prev.p, rel) - p)
     if next_ is not None:
-        acc = acc + (p - from_next(next_.p, next_.rel))
-    u = -acc
+        terms.append(from_next(next_.p, next_.rel) - p)
+    u = terms[0] + terms[1] if len(terms) == 2 else terms[0] if terms else np.zeros(3)
     if leader_term is not None:
         u = u + leader_term
     return u
@@ -173,46 +174,46 @@ def chain_inputs(
     ``term_index`` (default: the last segment).
     """
     n = p.shape[0]
+    k = n - 1 if term_index is None else term_index
     if _chain_len(p, rel) and rel.ndim == 3 and (live is None or live.shape == (n,)):
-        return _chain_inputs_chain(p, rel, leader_term, live, n - 1 if term_index is None else term_index)
+        return _chain_inputs_chain(p, rel, leader_term, live, k)
     live = np.ones(n, dtype=bool) if live is None else live
-    acc = np.zeros_like(p)
-    left_ok = live[1:] & live[:-1]
-    # Segment i (row i, i >= 1) and its predecessor i-1.
-    left = p[1:] - from_prev(p[:-1], rel[1:])
-    acc[1:] = np.where(left_ok[:, None], acc[1:] + left, acc[1:])
-    # Segment i (row i, i <= n-2) and its successor i+1.
-    right = p[:-1] - from_next(p[1:], rel[1:])
-    acc[:-1] = np.where(left_ok[:, None], acc[:-1] + right, acc[:-1])
-    u = -acc
+    link = (live[1:] & live[:-1])[:, None]  # link i joins rows i and i+1
+    from_left = from_prev(p[:-1], rel[1:]) - p[1:]  # rows 1..N-1
+    from_right = from_next(p[1:], rel[1:]) - p[:-1]  # rows 0..N-2
+    u = np.zeros_like(p)
+    u[1:] = np.where(link, from_left, u[1:])
+    has_left = np.concatenate(([[False]], link[:-1]))  # rows 0..N-2
+    u[:-1] = np.where(link & has_left, u[:-1] + from_right, np.where(link, from_right, u[:-1]))
     if leader_term is not None:
-        k = n - 1 if term_index is None else term_index
         u[k] = u[k] + leader_term
     return np.where(live[:, None], u, 0.0)
 
 
 def _chain_inputs_chain(p: Array, rel: Array, leader_term: Array | None, live: Array | None, k: int) -> Array:
-    """``chain_inputs`` three components per pass: ``u_i = -((0 + left_i) + right_i)`` (+ leader term).
+    """``chain_inputs`` three components per pass: ``u_i = from_left_i + from_right_i`` (+ leader term).
 
-    ``left_i = p_i - rel_i^T p_{i-1}`` (``from_prev``), ``right_i = p_i - rel_{i+1} p_{i+1}`` (``from_next``).
+    ``from_left_i = rel_i^T p_{i-1} - p_i`` (``from_prev``), ``from_right_i = rel_{i+1} p_{i+1} - p_i`` (``from_next``).
     """
     n = p.shape[0]
-    ok = None if live is None else live[1:] & live[:-1]
     r = rel[1:].transpose(1, 2, 0)  # r[a, b] is entry (a, b) of rel_2..rel_N
-    left, right, tmp = _aligned((3, 3), n - 1)  # (3, N-1) each: component c in row c
-    _sum3(left, r[0], p[:-1, 0], r[1], p[:-1, 1], r[2], p[:-1, 2], tmp)
-    np.subtract(p[1:].T, left, out=left)
-    _sum3(right, r[:, 0], p[1:, 0], r[:, 1], p[1:, 1], r[:, 2], p[1:, 2], tmp)
-    np.subtract(p[:-1].T, right, out=right)
+    from_left, from_right, tmp = _aligned((3, 3), n - 1)  # (3, N-1) each: component c in row c
+    _sum3(from_left, r[0], p[:-1, 0], r[1], p[:-1, 1], r[2], p[:-1, 2], tmp)
+    np.subtract(from_left, p[1:].T, out=from_left)
+    _sum3(from_right, r[:, 0], p[1:, 0], r[:, 1], p[1:, 1], r[:, 2], p[1:, 2], tmp)
+    np.subtract(from_right, p[:-1].T, out=from_right)
     acc = _aligned((3,), n)
-    acc[:, 0] = 0.0
-    np.add(0.0, left, out=acc[:, 1:])
-    if ok is None:
-        np.add(acc[:, :-1], right, out=acc[:, :-1])
+    if live is None:
+        acc[:, 0] = from_right[:, 0]
+        np.add(from_left[:, :-1], from_right[:, 1:], out=acc[:, 1:-1])
+        acc[:, -1] = from_left[:, -1]
     else:
-        np.copyto(acc[:, 1:], 0.0, where=~ok)
-        np.add(acc[:, :-1], right, out=acc[:, :-1], where=ok)
-    np.negative(acc, out=acc)
+        link = live[1:] & live[:-1]
+        has_left = np.concatenate(([False], link[:-1]))
+        acc[:] = 0.0
+        np.copyto(acc[:, 1:], from_left, where=link)
+        np.copyto(acc[:, :-1], from_right, where=link & ~has_left)
+        np.add(acc[:, :-1], from_right, out=acc[:, :-1], where=link & has_left)
     u = acc.T
     if leader_term is not None:
         u[k] = u[k] + leader_term
