@@ -222,6 +222,8 @@ def points(field: Iterable[float]) -> np.ndarray:
 
 
 def _flat(value: ArrayLike, n: int, what: str) -> list[float]:
+    if type(value) is list and len(value) == n and all(type(x) is float for x in value):
+        return value  # already n plain floats (e.g. from ndarray.tolist())
     a = np.asarray(value, dtype=np.float64)
     if a.size != n:
         raise ValueError(f"{what} needs {n} values, got shape {a.shape}")

@@ -7,10 +7,12 @@ side by side in one invocation.
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
 
+from concord.bench_bus import SINGLE_THREAD_RUNTIME, bus_floor, cpu_ceiling, messages_per_tick
 from concord.config import make_config
 from concord.launcher import Launch, Launcher
 from concord.sim import simulate
@@ -59,15 +61,25 @@ def bench_one(segments: int, mode: str, ticks: int, rate: float = 100.0) -> dict
     return row
 
 
-def bench_loop(segments: list[int], mode: str, ticks: int) -> dict:
-    """All sizes, one after another in this invocation."""
-    return {"benchmark": "loop", "rows": [bench_one(n, mode, ticks) for n in segments]}
+def bench_loop(segments: list[int], mode: str, ticks: int, floor_round_trips: int = 2000) -> dict:
+    """All sizes, one after another in this invocation, then the bus floor and each size's CPU ceiling."""
+    rows = [bench_one(n, mode, ticks) for n in segments]
+    floor = bus_floor(floor_round_trips)  # the runtime the processes use
+    single = bus_floor(floor_round_trips, SINGLE_THREAD_RUNTIME)  # side by side, for comparison
+    cores = os.cpu_count() or 1
+    floor["cores"] = single["cores"] = cores
+    for row in rows:
+        n = row["segments"]
+        row["messages_per_tick"] = messages_per_tick(n)
+        row["cpu_ceiling_ticks_per_s"] = cpu_ceiling(n, floor["cpu_per_message_us"] * 1e-6, cores)
+        row["cpu_ceiling_single_thread_runtime"] = cpu_ceiling(n, single["cpu_per_message_us"] * 1e-6, cores)
+    return {"benchmark": "loop", "rows": rows, "bus_floor": floor, "bus_floor_single_thread_runtime": single}
 
 
 def format_bench_loop(result: dict) -> str:
     lines = [
         f"{'N':>4} {'mode':>9} {'ticks':>6} {'ticks/s':>9} {'p50 ms':>7} {'p99 ms':>7} {'sim ticks/s':>11}"
-        f" {'agent RSS MB':>12} {'agent CPU s':>11} {'plant CPU s':>11}",
+        f" {'agent RSS MB':>12} {'agent CPU s':>11} {'plant CPU s':>11} {'ceiling':>8}",
     ]
     for r in result["rows"]:
         plant_cpu = r["processes"].get("plant", {}).get("cpu_s") or 0.0
@@ -76,6 +88,28 @@ def format_bench_loop(result: dict) -> str:
         lines.append(
             f"{r['segments']:>4} {r['mode']:>9} {r['ticks']:>6} {r['ticks_per_s']:>9.0f} {p50:>7.2f}"
             f" {p99:>7.2f} {r['sim_ticks_per_s']:>11.0f} {r['agent_rss_mb_max'] or 0:>12.1f}"
-            f" {r['agent_cpu_s_mean'] or 0:>11.2f} {plant_cpu:>11.2f}"
+            f" {r['agent_cpu_s_mean'] or 0:>11.2f} {plant_cpu:>11.2f} {r.get('cpu_ceiling_ticks_per_s', 0):>8.0f}"
         )
+    floor, single = result.get("bus_floor"), result.get("bus_floor_single_thread_runtime")
+    if floor:
+        lines.append(
+            f"bus floor (ping-pong of two processes, {floor['round_trips']} round trips): RTT {floor['rtt_us']:.0f} us,"
+            f" CPU {floor['cpu_per_message_us']:.0f} us per message (both ends)"
+        )
+    if single:
+        ceilings = " / ".join(f"{r['cpu_ceiling_single_thread_runtime']:.0f}" for r in result["rows"])
+        lines.append(
+            f"  same with ZENOH_RUNTIME on one thread: RTT {single['rtt_us']:.0f} us,"
+            f" CPU {single['cpu_per_message_us']:.0f} us per message; ceilings {ceilings} ticks/s"
+        )
+        lines.append(
+            f"ceiling = {floor['cores']} cores / (messages per tick x CPU per message), messages per tick ="
+            " (7N + 2) / 2: the most ticks/s the CPU allows if the processes did nothing but move messages"
+        )
+    for r in result["rows"]:
+        target = r.get("target_ticks_per_s")
+        if target:
+            verdict = "MET" if r["meets_target"] else "MISSED"
+            lines.append(f"target N = {r['segments']}: >= {target:.0f} ticks/s, measured {r['ticks_per_s']:.0f}"
+                         f" (CPU ceiling {r.get('cpu_ceiling_ticks_per_s', 0):.0f})  {verdict}")
     return "\n".join(lines)

@@ -35,6 +35,8 @@ from plant.integrators import step
 from plant.kinematics import initial_state, relative_rotations, tip_position
 from plant.topology import Links, chain_links, sensed_rotations
 
+Vec = tuple[float, ...]  # three finite floats of a validated command
+
 ALONE = Links(0, 0, False)
 MAX_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as implausible
 LEADER_ALIVE = "leader/alive"
@@ -59,8 +61,8 @@ class Plant:
         self.stopped = False
         self.tick = 0
         self.stage = 0
-        self.round_cmds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self.latest_cmds: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        self.round_cmds: dict[int, tuple[Vec, Vec]] = {}
+        self.latest_cmds: dict[int, tuple[Vec, Vec, float]] = {}
         self.cmd_ticks: dict[int, int] = {}  # realtime: the tick of each segment's newest command
         self.tips: list[list[float]] = []
         self.deadline_misses = 0
@@ -151,8 +153,8 @@ class Plant:
                     self.stopped = True
                 return
             _, i, msg = codec.decode_key(key, payload, max_index=self.n, robot=self.bus.robot)
-            v, w = np.array(msg.v, dtype=float), np.array(msg.omega, dtype=float)
-            if np.abs(v).max() > MAX_RATE or np.abs(w).max() > MAX_RATE:
+            v, w = tuple(msg.v), tuple(msg.omega)  # finite, 3 each (validated); arrays once per round
+            if max(map(abs, v)) > MAX_RATE or max(map(abs, w)) > MAX_RATE:
                 raise BadMessage("range", f"cmd {i}: rate beyond {MAX_RATE:g}")
             if self.args.mode == "lockstep":
                 if (msg.tick, msg.stage) != (self.tick, self.stage):
@@ -189,11 +191,14 @@ class Plant:
         links = chain_links(self.n, active, self.args.bridge)
         end = max(active) if active else self.n
         self.pub_tip(codec.encode_tip(self.tick, stage, t, tip_position(p, R), R[end - 1], self.n, end))
-        rel = sensed_rotations(R, relative_rotations(R), links)
-        for i in range(1, self.n + 1) if senses else ():
+        if not senses:
+            return
+        p_rows = p.tolist()  # plain floats once for all N senses (tolist keeps every bit)
+        rel_rows = sensed_rotations(R, relative_rotations(R), links).reshape(self.n, 9).tolist()
+        for i in range(1, self.n + 1):
             link = links.get(i, ALONE)
             self.pub_sense[i - 1](codec.encode_sense(
-                self.tick, stage, i, t, p[i - 1], rel[i - 1], link.prev > 0, link.next > 0, link.is_end,
+                self.tick, stage, i, t, p_rows[i - 1], rel_rows[i - 1], link.prev > 0, link.next > 0, link.is_end,
                 link.prev, link.next))
 
     def rejoin(self, indices: set[int]) -> None:
@@ -232,10 +237,7 @@ class Plant:
             self.rejoin(set(self.round_cmds) - expected)
             if not self.leader_alive:
                 cmds = {}  # no goal: hold still (consensus alone would move the tip by O(dt^2) per step)
-        v, w = np.zeros((self.n, 3)), np.zeros((self.n, 3))
-        for i, (vi, wi) in cmds.items():
-            v[i - 1], w[i - 1] = vi, wi
-        return v, w
+        return rates_array(self.n, cmds)
 
     def run_lockstep(self, ticks: int, stop: StopFlag) -> None:
         p, R = self.p, self.R
@@ -282,13 +284,10 @@ class Plant:
                 if time.monotonic() - next_t > period:
                     next_t = time.monotonic()  # do not try to catch up a backlog
             now = time.monotonic()
-            v, w = np.zeros((self.n, 3)), np.zeros((self.n, 3))
             with self.inbox.lock:
                 latest = [(i, c) for i, c in self.latest_cmds.items()
                           if i in self.live and i not in self.silent and self.leader_alive]
-            for i, (vi, wi, t_recv) in latest:
-                if now - t_recv <= stale:
-                    v[i - 1], w[i - 1] = vi, wi
+            v, w = rates_array(self.n, {i: (vi, wi) for i, (vi, wi, t_recv) in latest if now - t_recv <= stale})
             p, R = step("euler", self.p, self.R, self.dt, lambda *_, v=v, w=w: (v, w))
             if np.all(np.isfinite(p)) and np.all(np.isfinite(R)):
                 self.p, self.R = p, R
@@ -388,6 +387,16 @@ def _check(args: argparse.Namespace) -> str | None:
     if not math.isfinite(args.init_bend):
         return "--init-bend: must be finite"
     return None
+
+
+def rates_array(n: int, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[np.ndarray, np.ndarray]:
+    """The (N, 3) rates ``v`` and ``omega`` of one round; a segment without a command holds still."""
+    v, w = np.zeros((n, 3)), np.zeros((n, 3))
+    if cmds:
+        rows = np.array(list(cmds), dtype=np.intp) - 1
+        v[rows] = [c[0] for c in cmds.values()]
+        w[rows] = [c[1] for c in cmds.values()]
+    return v, w
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -156,7 +156,7 @@ class Agent:
             next_j if next_j != self.i else 0,
             msg.is_end,
         )
-        self.state_bytes = codec.encode_state(msg.tick, msg.stage, self.i, self.sense[0], self.sense[1])
+        self.state_bytes = codec.encode_state(msg.tick, msg.stage, self.i, list(msg.p), list(msg.rel))
         self.pub_state(self.state_bytes)
         self.state_sent = time.monotonic()
         if msg.is_end:

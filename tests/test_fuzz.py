@@ -301,7 +301,7 @@ def test_plant_realtime_rejects_future_and_reordered_commands() -> None:
     assert 1 not in plant.latest_cmds and plant.rejects.by_reason == {"future": 1}
     plant.handle("cmd", (K.cmd(1), valid("cmd", tick=50, index=1)))
     plant.handle("cmd", (K.cmd(1), valid("cmd", tick=48, index=1, v=[9.0, 9.0, 9.0])))
-    assert plant.latest_cmds[1][0].tolist() == [0.1, -0.2, 0.0]
+    assert list(plant.latest_cmds[1][0]) == [0.1, -0.2, 0.0]
     assert plant.rejects.by_reason.get("stale") == 1
 
 

@@ -146,6 +146,36 @@ def test_times_and_events(euler_run: dict) -> None:
     assert wp["waypoints"] == [[-1.5, 3.5, 0.0]] and wp["gain"] == 0.764
 
 
+def test_bench_message_count_is_that_of_a_recorded_run(euler_run: dict) -> None:
+    """``concord bench loop``'s CPU ceiling counts (7N + 2) / 2 messages per tick: check the count.
+
+    Puts of one round come from the recording (each put is recorded once); deliveries follow
+    from the keys each agent says it subscribed to (its ``join`` event), the plant's ``seg/*/cmd``
+    and the leader's ``tip``.
+    """
+    from concord.bench_bus import messages_per_tick
+    from recorder.mcap_read import McapFile
+
+    k = T // 2
+    puts: Counter = Counter()
+    agent_keys: dict[str, list[str]] = {}
+    with McapFile(euler_run["mcap"]) as mf:
+        for ch, _l, _p, _s, data in mf.messages(("sense", "state", "cmd", "term", "tip", "event")):
+            msg = codec.decode(ch.kind, data)
+            if ch.kind == "event":
+                if msg.kind in ("join", "subscriptions") and msg.source.startswith("seg"):
+                    agent_keys[msg.source] = json.loads(msg.detail)["keys"]
+            elif (msg.tick, msg.stage) == (k, 0):
+                puts[ch.topic] = 1  # a re-sent copy is not part of the round
+    assert len(agent_keys) == N
+    deliveries = sum(puts[key] for keys in agent_keys.values() for key in keys)  # senses, states, the term
+    deliveries += sum(puts[f"concord/arm/seg/{i}/cmd"] for i in range(1, N + 1))  # the plant's seg/*/cmd
+    deliveries += puts["concord/arm/tip"]  # the leader
+    assert sum(puts.values()) == 3 * N + 2
+    assert deliveries == 4 * N
+    assert messages_per_tick(N) == (sum(puts.values()) + deliveries) / 2
+
+
 def test_scene_channel_is_a_foxglove_scene(euler_run: dict) -> None:
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory

@@ -20,7 +20,7 @@ import numpy as np
 from bus_config import codec
 from bus_config.bus import Bus
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
-from bus_config.proc import Inbox, StopFlag, emit_stats, install_delay_hook, setup_logging
+from bus_config.proc import Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
 from tip_leader.law import Switcher, error_norm, leader_term, tip_error
 from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_waypoints
@@ -40,7 +40,7 @@ class Leader:
         self.keys = bus.keys
         self.gain = gain
         self.switcher = Switcher(waypoints, gamma)
-        self.inbox = Inbox()
+        self.inbox = Serial(self.handle)  # handled on the bus thread that delivers the tip: no hand-off
         self.rejects = RejectCounter(log, name="leader rejected")
         self.guard = TickGuard(max_ahead=MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=RESYNC_AFTER)
         self.last_term: bytes | None = None
@@ -131,16 +131,18 @@ class Leader:
                 self.rejects.reject(reason, str(exc))
 
     def run(self, stop: StopFlag) -> None:
-        while not stop:
-            item = self.inbox.get(RESEND_AFTER)
-            if item is not None:
-                self.handle(*item)
-            elif (self.last_term is not None and self.resends < MAX_RESENDS
-                  and time.monotonic() - self.last_sent > RESEND_AFTER):
-                # A new end segment may have subscribed after the term went out: send it again.
-                self.pub_term(self.last_term)
-                self.last_sent = time.monotonic()
-                self.resends += 1
+        """Everything happens in the bus callbacks; the main thread only resends a term nobody answered."""
+        while not stop.wait(RESEND_AFTER):
+            with self.inbox.lock:
+                self.resend_if_stuck()
+
+    def resend_if_stuck(self) -> None:
+        """A new end segment may have subscribed after the term went out: send it again."""
+        if (self.last_term is not None and self.resends < MAX_RESENDS
+                and time.monotonic() - self.last_sent > RESEND_AFTER):
+            self.pub_term(self.last_term)
+            self.last_sent = time.monotonic()
+            self.resends += 1
 
 
 def resume_nearest(switcher: Switcher, tip: np.ndarray) -> Switcher:
