@@ -14,6 +14,7 @@ realtime: the command is sent on every sense, from the newest data at hand.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -63,6 +64,8 @@ class Agent:
         self.state_bytes: bytes | None = None
         self.state_sent = 0.0
         self.resends = 0
+        self.answers = 0  # own states re-sent because a neighbour repeated its state (answer_repeat)
+        self.answered: dict[int, float] = {}
         self.commands = 0
         self.pub_state = bus.publisher(self.keys.state(index), express=True)
         self.pub_cmd = bus.publisher(self.keys.cmd(index), express=True)
@@ -166,7 +169,12 @@ class Agent:
 
     def on_state(self, j: int, msg) -> None:
         self.check_ahead(f"state {j}", msg.tick)
-        self.guard.check(("state", j), msg.tick, msg.stage)
+        try:
+            self.guard.check(("state", j), msg.tick, msg.stage)
+        except BadMessage as exc:
+            if exc.reason == "duplicate":
+                self.answer_repeat(j, (msg.tick, msg.stage))
+            raise
         nb = NeighbourMsg(np.array(msg.p, dtype=float), np.array(msg.rel, dtype=float).reshape(3, 3))
         self.latest[j] = nb
         if self.mode == "lockstep":
@@ -175,6 +183,20 @@ class Agent:
             if len(buf) > MAX_BUFFERED_ROUNDS:
                 buf.pop(min(buf))
             self.try_command()
+
+    def answer_repeat(self, j: int, round_: tuple[int, int]) -> None:
+        """Neighbour j repeats its state of my current round: it is still waiting, maybe for my state.
+
+        A state published before the link to a neighbour was up never reaches it,
+        and only the waiting side repeats itself; so send mine again, at most every
+        RESEND_AFTER s per neighbour (two waiting neighbours cannot flood each other).
+        """
+        now = time.monotonic()
+        if (self.mode == "lockstep" and round_ == self.round and self.state_bytes is not None
+                and now - self.answered.get(j, -math.inf) > RESEND_AFTER):
+            self.answered[j] = now
+            self.pub_state(self.state_bytes)
+            self.answers += 1
 
     def on_term(self, msg) -> None:
         if msg.index != self.i:
@@ -321,6 +343,7 @@ def main(argv: list[str] | None = None) -> int:
         agent.rejects.flush()
         emit_stats({
             "process": f"seg{args.index}", "commands": agent.commands, "state_resends": agent.resends,
+            "state_answers": agent.answers,
             "rejected": agent.rejects.total,
             "rejected_by_reason": agent.rejects.by_reason, "subscriptions": bus.declared_subscriptions,
             "wall": time.monotonic() - t0,

@@ -106,8 +106,9 @@ def test_per_channel_counts_and_schemas(euler_run: dict) -> None:
             assert set(rounds[topic]) == {(k, 0) for k in range(T)}, topic
         topic = f"concord/arm/seg/{i}/state"
         assert set(rounds[topic]) == {(k, 0) for k in range(T)}, topic
-        resends = _stats(euler_run["run_dir"] / "logs" / f"seg{i}.log")["state_resends"]
-        assert counts[topic] == T + resends, topic  # an agent re-sends a state when a round stalls
+        stats = _stats(euler_run["run_dir"] / "logs" / f"seg{i}.log")
+        resends = stats["state_resends"] + stats["state_answers"]
+        assert counts[topic] == T + resends, topic  # a state is sent again when a round stalls
     assert sum(counts[f"concord/arm/seg/{i}/sense"] for i in range(1, N + 1)) == N * T
     assert sum(counts[f"concord/arm/seg/{i}/cmd"] for i in range(1, N + 1)) == N * T
     assert counts["concord/arm/tip"] == T + 1

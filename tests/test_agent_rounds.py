@@ -1,0 +1,71 @@
+"""A lockstep round whose state message was lost: the waiting neighbour repeats itself, and is answered.
+
+A state published before the link to a neighbour is up never reaches that
+neighbour, which then waits in its round and re-sends its own state every
+RESEND_AFTER.  The agent that sees such a repeat of its current round sends
+its own state of that round again, at most once per RESEND_AFTER per neighbour.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from fuzzing import FakeBus, valid
+
+from bus_config import codec, keys
+
+K = keys.Keys("arm")
+LOG = logging.getLogger("agent-rounds")
+
+
+def _middle_agent_done_with_round_zero():
+    from segment_agent.process import Agent
+
+    bus = FakeBus("seg2")
+    agent = Agent(bus, 2, "lockstep", LOG)
+    agent.handle("sense", (K.sense(2), valid("sense", tick=0, index=2, n=3)))
+    for j in (1, 3):
+        agent.handle("state", (K.state(j), valid("state", tick=0, index=j, n=3)))
+    return agent, bus
+
+
+def _states(bus: FakeBus) -> list[bytes]:
+    return [payload for key, payload in bus.published if key == K.state(2)]
+
+
+def test_a_repeated_state_of_the_current_round_is_answered_with_mine() -> None:
+    from segment_agent.process import RESEND_AFTER
+
+    agent, bus = _middle_agent_done_with_round_zero()
+    assert [k for k, _ in bus.published].count(K.cmd(2)) == 1  # round 0 is done here
+    mine = _states(bus)
+    assert len(mine) == 1
+
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))  # 1 repeats: it still waits
+    assert _states(bus) == mine * 2  # my state of round 0 again, byte for byte
+    assert codec.decode("state", _states(bus)[-1], index=2).tick == 0
+
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))  # at once again: rate-limited
+    assert len(_states(bus)) == 2
+    agent.handle("state", (K.state(3), valid("state", tick=0, index=3, n=3)))  # the other neighbour has its own limit
+    assert len(_states(bus)) == 3
+
+    time.sleep(RESEND_AFTER * 1.5)
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))
+    assert len(_states(bus)) == 4
+    assert [k for k, _ in bus.published].count(K.cmd(2)) == 1  # answering never sends a second command
+    assert agent.answers == 3
+    assert agent.rejects.by_reason == {}  # a repeat is not a bad message
+
+
+def test_a_repeat_of_an_older_round_is_not_answered() -> None:
+    from segment_agent.process import RESEND_AFTER
+
+    agent, bus = _middle_agent_done_with_round_zero()
+    agent.handle("sense", (K.sense(2), valid("sense", tick=1, index=2, n=3)))  # round 1 begins
+    sent = len(_states(bus))
+    time.sleep(RESEND_AFTER * 1.5)
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))  # a late copy of round 0
+    assert len(_states(bus)) == sent
+    assert agent.answers == 0
