@@ -151,7 +151,7 @@ def test_bench_message_count_is_that_of_a_recorded_run(euler_run: dict) -> None:
     """``concord bench loop``'s CPU ceiling counts (7N + 2) / 2 messages per tick: check the count.
 
     Puts of one round come from the recording (each put is recorded once); deliveries follow
-    from the keys each agent says it subscribed to (its ``join`` event), the plant's ``seg/*/cmd``
+    from the keys each agent reports it subscribed to (its stats line), the plant's ``seg/*/cmd``
     and the leader's ``tip``.
     """
     from concord.bench_bus import messages_per_tick
@@ -159,16 +159,13 @@ def test_bench_message_count_is_that_of_a_recorded_run(euler_run: dict) -> None:
 
     k = T // 2
     puts: Counter = Counter()
-    agent_keys: dict[str, list[str]] = {}
     with McapFile(euler_run["mcap"]) as mf:
-        for ch, _l, _p, _s, data in mf.messages(("sense", "state", "cmd", "term", "tip", "event")):
+        for ch, _l, _p, _s, data in mf.messages(("sense", "state", "cmd", "term", "tip")):
             msg = codec.decode(ch.kind, data)
-            if ch.kind == "event":
-                if msg.kind in ("join", "subscriptions") and msg.source.startswith("seg"):
-                    agent_keys[msg.source] = json.loads(msg.detail)["keys"]
-            elif (msg.tick, msg.stage) == (k, 0):
+            if (msg.tick, msg.stage) == (k, 0):
                 puts[ch.topic] = 1  # a re-sent copy is not part of the round
-    assert len(agent_keys) == N
+    agent_keys = {i: _stats(euler_run["run_dir"] / "logs" / f"seg{i}.log")["subscriptions"] for i in range(1, N + 1)}
+    assert agent_keys[N][-1] == "concord/arm/leader/term" and len(agent_keys[1]) == 2
     deliveries = sum(puts[key] for keys in agent_keys.values() for key in keys)  # senses, states, the term
     deliveries += sum(puts[f"concord/arm/seg/{i}/cmd"] for i in range(1, N + 1))  # the plant's seg/*/cmd
     deliveries += puts["concord/arm/tip"]  # the leader
