@@ -89,25 +89,29 @@ class Serial:
     keeps the process logic single-threaded all the same.
     """
 
-    def __init__(self, handle: Callable[[str, Any], None]) -> None:
+    def __init__(self, handle: Callable[[str, Any], None], wakes: Callable[[str], bool] | None = None) -> None:
         self._handle = handle
+        self._wakes = wakes
         self.lock = threading.Lock()
-        #: Notified after every handled item; wait on it with ``lock`` held.
+        #: Notified after a handled item (of every item, or of those ``wakes(kind)`` approves);
+        #: wait on it with ``lock`` held.
         self.wake = threading.Condition(self.lock)
 
     def put(self, kind: str, item: Any) -> None:
         with self.lock:
             self._handle(kind, item)
-            self.wake.notify_all()
+            if self._wakes is None or self._wakes(kind):
+                self.wake.notify_all()
 
     def feeder(self, kind: str) -> Callable[[str, bytes], None]:
         """A bus callback that handles ``(key, payload)`` as ``kind``."""
-        lock, handle, wake = self.lock, self._handle, self.wake
+        lock, handle, wake, wakes = self.lock, self._handle, self.wake, self._wakes
 
         def feed(key: str, payload: bytes) -> None:
             with lock:
                 handle(kind, (key, payload))
-                wake.notify_all()
+                if wakes is None or wakes(kind):
+                    wake.notify_all()
 
         return feed
 

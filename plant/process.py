@@ -52,7 +52,8 @@ class Plant:
         self.n = n
         self.keys = bus.keys
         self.p, self.R = initial_state(n, args.segment_length, args.init_bend)
-        self.inbox = Serial(self.handle)
+        self.inbox = Serial(self.handle, self.wakes_main)
+        self.round_expected: set[int] = set()  # the agents the current lockstep round waits for
         self.rejects = RejectCounter(log, name="plant rejected")
         self.live: set[int] = set()
         self.leader_alive = False
@@ -172,6 +173,13 @@ class Plant:
         except BadMessage as exc:
             self.rejects.reject(exc.reason, str(exc))
 
+    def wakes_main(self, kind: str) -> bool:
+        """Whether the main thread must look now: after anything but a command, and after the command
+        that completes a lockstep round (not after each of the N commands)."""
+        if kind != "cmd":
+            return True
+        return self.args.mode == "lockstep" and not (self.round_expected & self.live) - self.round_cmds.keys()
+
     def drain(self, timeout: float) -> None:
         """Wait up to ``timeout`` s for the next handled bus input (handling runs on the bus threads)."""
         if timeout > 0:
@@ -216,7 +224,7 @@ class Plant:
         with lock:
             self.stage = stage
             self.round_cmds = {}
-            expected = self.live - self.silent
+            expected = self.round_expected = self.live - self.silent
         self.publish(p, R, stage, expected)
         deadline = time.monotonic() + self.args.cmd_timeout
         with lock:
