@@ -1,11 +1,10 @@
-"""Process plumbing shared by every concord process: logging, signals, an inbox, exit stats."""
+"""Process plumbing shared by every concord process: logging, signals, serial handling, exit stats."""
 
 from __future__ import annotations
 
 import json
 import logging
 import os
-import queue
 import signal
 import sys
 import threading
@@ -51,35 +50,6 @@ class StopFlag:
 
     def wait(self, timeout: float) -> bool:
         return self._event.wait(timeout)
-
-
-class Inbox:
-    """One FIFO that every zenoh callback of a process feeds; the main thread drains it.
-
-    Handling every message on one thread keeps the process logic free of locks
-    and lets a bad message be dropped in one place.
-    """
-
-    def __init__(self) -> None:
-        self._q: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-
-    def put(self, kind: str, item: Any) -> None:
-        self._q.put((kind, item))
-
-    def feeder(self, kind: str) -> Callable[[str, bytes], None]:
-        """A bus callback that files ``(key, payload)`` under ``kind``."""
-        put = self._q.put
-
-        def feed(key: str, payload: bytes) -> None:
-            put((kind, (key, payload)))
-
-        return feed
-
-    def get(self, timeout: float | None) -> tuple[str, Any] | None:
-        try:
-            return self._q.get(timeout=timeout) if timeout is None or timeout > 0 else self._q.get_nowait()
-        except queue.Empty:
-            return None
 
 
 class Serial:

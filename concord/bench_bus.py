@@ -1,10 +1,10 @@
 """The bus floor: what one message costs on this machine, from two processes in ping-pong.
 
-``python -m concord.bench_bus --role pong --listen EP`` answers every ping;
-``python -m concord.bench_bus --role ping --connect EP`` sends ``--round-trips``
-pings one after another.  Both open their session exactly as the concord
-processes do (``bus_config``: same profile, same zenoh runtime, pumped
-subscriptions) and print one JSON line: round trips, wall time and the CPU
+``python -m concord.bench_bus --role pong --endpoint EP`` listens on EP and answers
+every ping; ``python -m concord.bench_bus --role ping --endpoint EP`` connects to it and
+sends ``--round-trips`` pings one after another.  Both open their session as the
+concord processes do (``bus_config``: the peer profile, pumped subscriptions,
+express publishers) and print one JSON line: round trips, wall time and the CPU
 they spent during the measured window.  ``bus_floor`` runs the pair and
 derives the CPU per message, and from it the most ticks/s the CPU allows a
 lockstep loop of N agents (``cpu_ceiling``).
