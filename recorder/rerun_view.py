@@ -85,6 +85,14 @@ def _event_text(msg: Any) -> str:
     return f"[{msg.source}] {msg.kind}{seg}: {detail}" if detail else f"[{msg.source}] {msg.kind}{seg}"
 
 
+
+def _nanoseconds(seconds: list[float] | np.ndarray) -> np.ndarray:
+    """Sim times as whole nanoseconds, rounded as the MCAP's publish times are (``round(t * 1e9)``).
+
+    Float seconds would be truncated (8.19 s became 8189999999 ns).
+    """
+    return np.round(np.asarray(seconds, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+
 class _Series:
     """Column buffers of one entity: ticks, sim times and values."""
 
@@ -242,7 +250,7 @@ class RerunView:
     def _index(self, ticks: list[int] | np.ndarray, times: list[float] | np.ndarray) -> list[rr.TimeColumn]:
         return [
             rr.TimeColumn("tick", sequence=np.asarray(ticks, dtype=np.int64)),
-            rr.TimeColumn("sim_time", duration=np.asarray(times, dtype=np.float64)),
+            rr.TimeColumn("sim_time", duration=_nanoseconds(times)),
         ]
 
     def _static(self) -> None:

@@ -182,3 +182,13 @@ def test_replay_bad_input_is_one_line_exit_2(tmp_path: Path) -> None:
         r = run_cli(args)
         assert r.returncode == 2, (args, r.stdout, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+
+
+def test_sim_time_column_is_rounded_to_whole_nanoseconds() -> None:
+    """The Rerun ``sim_time`` timeline carries round(t * 1e9) ns, as the MCAP publish times do."""
+    from recorder.rerun_view import _nanoseconds
+
+    ticks = np.arange(0, 2000)
+    times = ticks * 0.01  # 819 * 0.01 = 8.190000000000001, 8.19 s truncates to 8189999999 ns
+    ns = _nanoseconds(times).astype(np.int64)
+    assert ns.tolist() == (ticks * 10_000_000).tolist()
