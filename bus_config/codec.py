@@ -14,16 +14,18 @@ import math
 import threading
 import time
 from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from google.protobuf.message import Message
 
 from bus_config import concord_pb2 as pb
 from bus_config import keys as _keys
 from bus_config.schema import MESSAGE_TYPES
 
-ArrayLike = Sequence[float] | np.ndarray
+if TYPE_CHECKING:  # numpy is imported where arrays are used: an agent's process never loads it (RSS)
+    import numpy as np
+
+    ArrayLike = Sequence[float] | np.ndarray
 
 #: Tolerance of the orthonormality and determinant checks on rotations.
 ROTATION_TOL = 1e-6
@@ -94,9 +96,10 @@ def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> 
         field = getattr(msg, name)
         if len(field) != n:
             raise BadMessage("size", f"{kind}.{name} has {len(field)} values, expected {n}")
-        for x in field:
-            if not _isfinite(x):
-                raise BadMessage("nonfinite", f"{kind}.{name} holds {x!r}")
+        if not _isfinite(sum(field)):  # a NaN or an inf among them, or a sum that overflows: look closer
+            for x in field:
+                if not _isfinite(x):
+                    raise BadMessage("nonfinite", f"{kind}.{name} holds {x!r}")
     for name in _SCALARS.get(kind, ()):
         x = getattr(msg, name)
         if not _isfinite(x):
@@ -120,7 +123,7 @@ def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> 
         n = len(msg.points)
         if n == 0 or n % 3 or n > 3 * MAX_TARGET_POINTS:
             raise BadMessage("size", f"target.points has {n} values, expected 3*k with 1 <= k <= {MAX_TARGET_POINTS}")
-        if not bool(np.isfinite(np.fromiter(msg.points, dtype=np.float64, count=n)).all()):
+        if not all(map(_isfinite, msg.points)):
             raise BadMessage("nonfinite", "target.points holds NaN or inf")
         if msg.gamma < 0.0:
             raise BadMessage("gamma", f"target.gamma {msg.gamma!r} is negative")
@@ -196,6 +199,8 @@ def decode_key(
 
 def vec3(field: Iterable[float]) -> np.ndarray:
     """A repeated double field of 3 values as a float64 array of shape (3,)."""
+    import numpy as np
+
     a = np.array(field, dtype=np.float64)
     if a.shape != (3,):
         raise BadMessage("size", f"expected 3 values, got shape {a.shape}")
@@ -204,6 +209,8 @@ def vec3(field: Iterable[float]) -> np.ndarray:
 
 def mat3(field: Iterable[float]) -> np.ndarray:
     """A repeated double field of 9 row-major values as a float64 (3, 3) array."""
+    import numpy as np
+
     a = np.array(field, dtype=np.float64)
     if a.shape != (9,):
         raise BadMessage("size", f"expected 9 values, got shape {a.shape}")
@@ -212,6 +219,8 @@ def mat3(field: Iterable[float]) -> np.ndarray:
 
 def points(field: Iterable[float]) -> np.ndarray:
     """Target.points as a float64 array of shape (M, 3)."""
+    import numpy as np
+
     a = np.array(field, dtype=np.float64)
     if a.ndim != 1 or a.size % 3:
         raise BadMessage("size", f"expected 3*M values, got shape {a.shape}")
@@ -222,8 +231,10 @@ def points(field: Iterable[float]) -> np.ndarray:
 
 
 def _flat(value: ArrayLike, n: int, what: str) -> list[float]:
-    if type(value) is list and len(value) == n and all(type(x) is float for x in value):
-        return value  # already n plain floats (e.g. from ndarray.tolist())
+    if type(value) is list and len(value) == n:
+        return value  # n numbers (e.g. from ndarray.tolist()); the protobuf field rejects non-numbers
+    import numpy as np
+
     a = np.asarray(value, dtype=np.float64)
     if a.size != n:
         raise ValueError(f"{what} needs {n} values, got shape {a.shape}")
@@ -289,6 +300,8 @@ def encode_tip(
 
 def encode_target(points: ArrayLike, gamma: float = 0.0) -> bytes:
     """Target: one point (3,) or waypoints (M, 3); ``gamma`` 0 keeps the leader's."""
+    import numpy as np
+
     a = np.asarray(points, dtype=np.float64)
     if a.size == 0 or a.size % 3 or a.size > 3 * MAX_TARGET_POINTS:
         raise ValueError(f"points needs 3*M values (1 <= M <= {MAX_TARGET_POINTS}), got shape {a.shape}")

@@ -5,7 +5,10 @@ Three measurements, each the best of a few repeats (wall clock, ``time.perf_coun
 * segment-steps per second of ``concord.sim.simulate`` (Euler, ``record_chords=False``)
   at N = 15, 1 000 and 10 000, each run long enough to last about a second;
 * the per-segment cost of the law (eq. 3-4): ``chain_rates`` over N segments divided by N,
-  at N = 15, 100, 1 000, 10 000, and one ``segment_command`` call (what one agent runs);
+  at N = 15, 100, 1 000, 10 000, one ``segment_command`` call (numpy) and one
+  ``segment_command_floats`` call (what one agent runs), and one whole agent round in
+  process (its sense and two neighbours' states decoded, the law, its state and command
+  encoded; the bus replaced by no-op publishers);
 * the cost of one control step, decentralized (leader term eq. 6 + ``chain_rates``) against
   the centralized resolved-rate baseline (``centralized_rates``, pseudo-inverse of the 3 x 6N
   tip Jacobian), timed side by side in one interleaved loop.
@@ -29,6 +32,7 @@ from concord.config import make_config
 from concord.sim import simulate
 from plant.kinematics import relative_rotations, tip_position, vec_buffer
 from segment_agent.law import NeighbourMsg, chain_rates, segment_command
+from segment_agent.local_law import segment_command_floats
 from tip_leader.law import leader_term, tip_error
 
 Array = np.ndarray
@@ -50,6 +54,8 @@ def bench_sim(quick: bool = False) -> dict:
     sim = [_sim_throughput(n, sim_seconds, repeats) for n in SIM_SIZES]
     law = [_law_cost(n, law_seconds, 3 if quick else 5) for n in LAW_SIZES]
     command_us = _segment_command_cost(law_seconds, 3 if quick else 5)
+    floats_us = _segment_command_floats_cost(law_seconds, 3 if quick else 5)
+    round_us = _agent_round_cost(law_seconds, 3 if quick else 5)
     control = [_control_step(n, law_seconds, 3 if quick else 5) for n in control_sizes]
     big = next(r for r in sim if r["segments"] == 10_000)
     base = next(r for r in law if r["segments"] == 1_000)
@@ -67,6 +73,8 @@ def bench_sim(quick: bool = False) -> dict:
         "sim": sim,
         "law": law,
         "segment_command_us": command_us,
+        "segment_command_floats_us": floats_us,
+        "agent_round_us": round_us,
         "control_step": control,
         "targets": {
             "sim_segment_steps_per_s_at_10000": {
@@ -98,7 +106,11 @@ def format_bench(result: dict) -> str:
     lines.append(f"  {'N':>7} {'per call us':>12} {'per segment ns':>15}")
     for r in result["law"]:
         lines.append(f"  {r['segments']:>7} {r['call_us']:>12.2f} {r['per_segment_ns']:>15.1f}")
-    lines.append(f"  segment_command (one agent, one segment): {result['segment_command_us']:.2f} us per call")
+    lines.append(f"  segment_command (one segment, numpy): {result['segment_command_us']:.2f} us per call")
+    floats_us = result["segment_command_floats_us"]
+    lines.append(f"  segment_command_floats (one segment, what an agent runs): {floats_us:.2f} us per call")
+    lines.append(f"  one agent round in process (decode sense + 2 states, law, encode state + cmd):"
+                 f" {result['agent_round_us']:.1f} us")
     lines.append("control step: decentralized (leader term + chain_rates) vs centralized (J^+, J is 3 x 6N)")
     lines.append(f"  {'N':>7} {'decentral us':>13} {'central us':>11} {'central/decentral':>18}")
     for r in result["control_step"]:
@@ -208,6 +220,82 @@ def _segment_command_cost(seconds: float, repeats: int) -> float:
         return segment_command(pi, reli, prev, nxt, None)
 
     return _best_of(call, _calls_for(call, seconds / repeats), repeats) * 1e6
+
+
+def _segment_command_floats_cost(seconds: float, repeats: int) -> float:
+    """``_segment_command_cost`` for the agents' plain-float law, microseconds per call."""
+    p, R = _random_chain(3, seed=3)
+    rel = relative_rotations(R).reshape(3, 9).tolist()
+    chords = p.tolist()
+    prev, nxt = (chords[0], rel[0]), (chords[2], rel[2])
+
+    def call() -> object:
+        return segment_command_floats(chords[1], rel[1], prev, nxt, None)
+
+    return _best_of(call, _calls_for(call, seconds / repeats), repeats) * 1e6
+
+
+class _NullBus:
+    """What ``segment_agent.process.Agent`` needs of a bus, with publishers that send nothing."""
+
+    def __init__(self) -> None:
+        from bus_config.keys import Keys
+
+        self.robot, self.keys = "bench", Keys("bench")
+        self.declared_subscriptions: list[str] = []
+        self.callbacks: dict[str, Callable[[str, bytes], None]] = {}
+
+    def publisher(self, key: str, express: bool = False) -> Callable[[bytes], None]:
+        return lambda payload: None
+
+    def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> None:
+        self.callbacks[str(key)] = callback
+        self.declared_subscriptions.append(str(key))
+
+    def watch_liveliness(self, key: str, on_change: object) -> None:
+        return None
+
+    def declare_token(self, key: str) -> None:
+        return None
+
+
+def _agent_round_cost(seconds: float, repeats: int) -> float:
+    """One lockstep round of a middle agent (segment 2 of 3) in process, microseconds per round."""
+    import logging
+
+    from bus_config import codec
+    from segment_agent.process import Agent
+
+    bus = _NullBus()
+    agent = Agent(bus, 2, "lockstep", logging.getLogger("concord.bench"))
+    p, R = _random_chain(3, seed=4)
+    rel = relative_rotations(R)
+    keys = bus.keys
+    feeds = [(bus.callbacks[str(keys.sense(2))], str(keys.sense(2)), "sense", 2),
+             (bus.callbacks[str(keys.state(1))], str(keys.state(1)), "state", 1),
+             (bus.callbacks[str(keys.state(3))], str(keys.state(3)), "state", 3)]
+    rounds = 400 if seconds < 0.1 else 4000
+    batches = []
+    for batch in range(repeats):
+        start = batch * rounds  # ticks keep rising from batch to batch
+        payloads = []
+        for k in range(start, start + rounds):
+            for feed, key, kind, i in feeds:
+                data = (codec.encode_sense(k, 0, i, k * 0.01, p[i - 1], rel[i - 1], True, True) if kind == "sense"
+                        else codec.encode_state(k, 0, i, p[i - 1], rel[i - 1]))
+                payloads.append((feed, key, data))
+        batches.append(payloads)
+    best = math.inf
+    for payloads in batches:
+        before = agent.commands
+        t0 = time.perf_counter()
+        for feed, key, data in payloads:
+            feed(key, data)
+        elapsed = time.perf_counter() - t0
+        if agent.commands - before != rounds:
+            raise RuntimeError(f"the agent sent {agent.commands - before} commands in {rounds} rounds")
+        best = min(best, elapsed / rounds)
+    return best * 1e6
 
 
 def _control_step(n: int, seconds: float, repeats: int) -> dict:

@@ -1,8 +1,9 @@
 """``concord bench loop``: ticks/s, tick latency, CPU and RSS of a real distributed run.
 
 Each size runs the plant, N agents and the leader as separate processes in
-lockstep (no recorder), then the in-process simulation of the same scenario,
-side by side in one invocation.
+lockstep (no recorder), then the in-process simulation of the same scenario
+and, in lockstep, the bare loop (``concord.bench_bare``: the same processes and
+messages, with none of concord's work), side by side in one invocation.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from concord.bench_bare import bare_loop
 from concord.bench_bus import SINGLE_THREAD_RUNTIME, bus_floor, cpu_ceiling, messages_per_tick
 from concord.config import make_config
 from concord.launcher import Launch, Launcher
@@ -54,6 +56,9 @@ def bench_one(segments: int, mode: str, ticks: int, rate: float = 100.0) -> dict
         "stale_rounds": summary["stale_rounds"],
     }
     if mode == "lockstep":
+        bare = bare_loop(segments, ticks)
+        row["bare_ticks_per_s"] = bare["ticks_per_s"]
+        row["ratio_to_bare"] = row["ticks_per_s"] / bare["ticks_per_s"]
         target = TARGETS.get(segments)
         row["target_ticks_per_s"] = target
         row["meets_target"] = None if target is None else row["ticks_per_s"] >= target
@@ -79,7 +84,7 @@ def bench_loop(segments: list[int], mode: str, ticks: int, floor_round_trips: in
 def format_bench_loop(result: dict) -> str:
     lines = [
         f"{'N':>4} {'mode':>9} {'ticks':>6} {'ticks/s':>9} {'p50 ms':>7} {'p99 ms':>7} {'sim ticks/s':>11}"
-        f" {'agent RSS MB':>12} {'agent CPU s':>11} {'plant CPU s':>11} {'ceiling':>8}",
+        f" {'agent RSS MB':>12} {'agent CPU s':>11} {'plant CPU s':>11} {'ceiling':>8} {'bare loop':>9}",
     ]
     for r in result["rows"]:
         plant_cpu = r["processes"].get("plant", {}).get("cpu_s") or 0.0
@@ -89,6 +94,7 @@ def format_bench_loop(result: dict) -> str:
             f"{r['segments']:>4} {r['mode']:>9} {r['ticks']:>6} {r['ticks_per_s']:>9.0f} {p50:>7.2f}"
             f" {p99:>7.2f} {r['sim_ticks_per_s']:>11.0f} {r['agent_rss_mb_max'] or 0:>12.1f}"
             f" {r['agent_cpu_s_mean'] or 0:>11.2f} {plant_cpu:>11.2f} {r.get('cpu_ceiling_ticks_per_s', 0):>8.0f}"
+            f" {r.get('bare_ticks_per_s', 0):>9.0f}"
         )
     floor, single = result.get("bus_floor"), result.get("bus_floor_single_thread_runtime")
     if floor:
@@ -106,10 +112,14 @@ def format_bench_loop(result: dict) -> str:
             f"ceiling = {floor['cores']} cores / (messages per tick x CPU per message), messages per tick ="
             " (7N + 2) / 2: the most ticks/s the CPU allows if the processes did nothing but move messages"
         )
+    if any("bare_ticks_per_s" in r for r in result["rows"]):
+        lines.append("bare loop = the same processes and messages with struct payloads and no validation, law or"
+                     " logging (concord.bench_bare), run right after each size")
     for r in result["rows"]:
         target = r.get("target_ticks_per_s")
         if target:
             verdict = "MET" if r["meets_target"] else "MISSED"
             lines.append(f"target N = {r['segments']}: >= {target:.0f} ticks/s, measured {r['ticks_per_s']:.0f}"
-                         f" (CPU ceiling {r.get('cpu_ceiling_ticks_per_s', 0):.0f})  {verdict}")
+                         f" (CPU ceiling {r.get('cpu_ceiling_ticks_per_s', 0):.0f},"
+                         f" bare loop {r.get('bare_ticks_per_s', 0):.0f})  {verdict}")
     return "\n".join(lines)

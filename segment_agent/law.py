@@ -2,7 +2,9 @@
 
 Each function works on a single segment (arrays of shape ``(3,)``) and on a
 whole chain (shape ``(N, 3)``) with the same floating-point operations, so the
-per-process agent and the vectorised simulation agree bit for bit.
+per-process agent and the vectorised simulation agree bit for bit.  The agent
+process itself runs ``segment_agent.local_law``, the same operations on plain
+floats (no numpy in its process).
 """
 
 from __future__ import annotations

@@ -19,15 +19,13 @@ import os
 import sys
 import time
 
-import numpy as np
-
 from bus_config import codec
 from bus_config.bus import Bus
 from bus_config.claim import claim_slot, claimer_id
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
 from bus_config.proc import Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
-from segment_agent.law import NeighbourMsg, segment_command
+from segment_agent.local_law import FloatMsg, segment_command_floats
 
 Round = tuple[int, int]
 MAX_BUFFERED_ROUNDS = 64
@@ -51,11 +49,11 @@ class Agent:
         self.rejects = RejectCounter(log, name=f"seg{index} rejected")
         self.guard = TickGuard(max_ahead=MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=RESYNC_AFTER)
         self.neighbours = [j for j in (index - 1, index + 1) if j >= 1]
-        self.buffered: dict[int, dict[Round, NeighbourMsg]] = {}
-        self.latest: dict[int, NeighbourMsg] = {}
+        self.buffered: dict[int, dict[Round, FloatMsg]] = {}
+        self.latest: dict[int, FloatMsg] = {}
         self.dead: set[int] = set()
-        self.terms: dict[Round, np.ndarray] = {}
-        self.latest_term: np.ndarray | None = None
+        self.terms: dict[Round, list[float]] = {}
+        self.latest_term: list[float] | None = None
         self.leader_alive = True
         self.term_subscribed = False
         self.round: Round | None = None
@@ -152,14 +150,9 @@ class Agent:
         for j in (prev_j, next_j):
             if j and j != self.i:
                 self.add_neighbour(j)
-        self.sense = (
-            np.array(msg.p, dtype=float),
-            np.array(msg.rel, dtype=float).reshape(3, 3),
-            prev_j if prev_j != self.i else 0,
-            next_j if next_j != self.i else 0,
-            msg.is_end,
-        )
-        self.state_bytes = codec.encode_state(msg.tick, msg.stage, self.i, list(msg.p), list(msg.rel))
+        p, rel = list(msg.p), list(msg.rel)  # plain floats (validated: 3 and 9, finite)
+        self.sense = (p, rel, prev_j if prev_j != self.i else 0, next_j if next_j != self.i else 0, msg.is_end)
+        self.state_bytes = codec.encode_state(msg.tick, msg.stage, self.i, p, rel)
         self.pub_state(self.state_bytes)
         self.state_sent = time.monotonic()
         if msg.is_end:
@@ -175,7 +168,7 @@ class Agent:
             if exc.reason == "duplicate":
                 self.answer_repeat(j, (msg.tick, msg.stage))
             raise
-        nb = NeighbourMsg(np.array(msg.p, dtype=float), np.array(msg.rel, dtype=float).reshape(3, 3))
+        nb = (list(msg.p), list(msg.rel))
         self.latest[j] = nb
         if self.mode == "lockstep":
             buf = self.buffered[j]
@@ -203,7 +196,7 @@ class Agent:
             return  # meant for another segment (failover elsewhere)
         self.check_ahead("term", msg.tick)
         self.guard.check("term", msg.tick, msg.stage)
-        u = np.array(msg.u, dtype=float)
+        u = list(msg.u)
         self.latest_term = u
         if self.mode == "lockstep":
             self.terms[(msg.tick, msg.stage)] = u
@@ -225,7 +218,7 @@ class Agent:
             return
         p, rel, prev_j, next_j, is_end = self.sense
         lockstep = self.mode == "lockstep"
-        msgs: list[NeighbourMsg | None] = []
+        msgs: list[FloatMsg | None] = []
         for j in (prev_j, next_j):
             if not j or j in self.dead:
                 msgs.append(None)
@@ -239,10 +232,10 @@ class Agent:
             term = self.terms.get(self.round) if lockstep else self.latest_term
             if term is None and lockstep:
                 return  # wait for the leader's term of this round
-        v, w = segment_command(p, rel, msgs[0], msgs[1], term)
-        if not (np.isfinite(v).all() and np.isfinite(w).all()):  # inputs so large the law overflows
+        v, w = segment_command_floats(p, rel, msgs[0], msgs[1], term)
+        if not all(map(math.isfinite, v + w)):  # inputs so large the law overflows
             self.rejects.reject("nonfinite", f"round {self.round}: the law overflowed; holding still")
-            v, w = np.zeros(3), np.zeros(3)
+            v, w = [0.0] * 3, [0.0] * 3
         self.pub_cmd(codec.encode_cmd(self.round[0], self.round[1], self.i, v, w))
         self.done_round = self.round
         self.commands += 1
@@ -346,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
             "state_answers": agent.answers,
             "rejected": agent.rejects.total,
             "rejected_by_reason": agent.rejects.by_reason, "subscriptions": bus.declared_subscriptions,
+            "numpy_loaded": "numpy" in sys.modules,  # never: it would cost the agent ~15 MB of RSS
             "wall": time.monotonic() - t0,
         })
         bus.close()

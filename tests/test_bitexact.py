@@ -28,6 +28,7 @@ from concord.sim import simulate
 from plant.integrators import euler_step, rk4_step
 from plant.kinematics import exp_so3, initial_state, matmul, matTmul, relative_rotations, tip_position
 from segment_agent.law import NeighbourMsg, chain_rates, segment_command
+from segment_agent.local_law import segment_command_floats
 from tip_leader.law import Switcher, leader_term, tip_error
 
 Array = np.ndarray
@@ -109,6 +110,36 @@ def test_chain_rates_equal_segment_command_with_dead_segments(n: int) -> None:
                 assert _same(w[i], ws[i]), i
             else:
                 assert not np.any(v[i]) and not np.any(w[i]), i
+
+
+@pytest.mark.parametrize("magnitude", [1e-300, 1e-8, 1.0, 1e3, 1e120, 1e200], ids=lambda m: f"{m:g}")
+def test_float_law_equals_numpy_law(magnitude: float) -> None:
+    """The agents' plain-float law gives segment_command's bits, for every mix of neighbours and term.
+
+    The magnitudes reach underflow and overflow (inf, then nan), whose bits must agree too.
+    """
+    rng = np.random.default_rng(int(-np.log10(magnitude) * 7) % 2**31)
+    for trial in range(40):
+        p, R, term = _random_chain(rng, 3)
+        p = p * magnitude * rng.uniform(0.5, 2.0)
+        rel = relative_rotations(R)
+        term = term * magnitude
+        for mask in range(8):
+            has_prev, has_next, has_term = mask & 1, mask & 2, mask & 4
+            prev = NeighbourMsg(p[0].copy(), rel[0].copy()) if has_prev else None
+            nxt = NeighbourMsg(p[2].copy(), rel[2].copy()) if has_next else None
+            lead = term if has_term else None
+            with np.errstate(all="ignore"):  # overflow is part of the comparison
+                v, w = segment_command(p[1].copy(), rel[1].copy(), prev, nxt, lead)
+            fv, fw = segment_command_floats(
+                p[1].tolist(), rel[1].reshape(9).tolist(),
+                (p[0].tolist(), rel[0].reshape(9).tolist()) if has_prev else None,
+                (p[2].tolist(), rel[2].reshape(9).tolist()) if has_next else None,
+                term.tolist() if has_term else None,
+            )
+            assert _same(v, fv), (trial, mask)
+            assert _same(w, fw), (trial, mask)
+            assert all(type(x) is float for x in fv + fw)
 
 
 @pytest.mark.parametrize("scales", [(0.0, 1e-8, 1e-3, 1.0), (1e-9,), (0.5,)], ids=["mixed", "tiny", "large"])

@@ -88,6 +88,7 @@ def test_agents_subscribe_only_to_local_keys(tmp_path: Path) -> None:
         if i == n:
             expected.add("concord/arm/leader/term")
         assert set(stats["subscriptions"]) == expected, i
+        assert stats["numpy_loaded"] is False, i  # the agent runs on plain floats (its RSS stays small)
 
 
 def _stats(log: Path) -> dict:

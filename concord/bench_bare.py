@@ -1,0 +1,231 @@
+"""The bare loop: the lockstep message graph of ``concord up`` with nothing else in it.
+
+A plant, N agents and a leader run as separate processes over zenoh, as in a
+real run, and move the same messages per tick: N senses and the tip from the
+plant, a state and a command from every agent, the term from the leader to
+agent N.  Payloads are fixed ``struct`` records and nothing is validated, no
+law is computed and nothing is logged.  Its ticks/s, measured in the same
+invocation as the real loop, is what this machine allows for that message
+graph; the real loop's ratio to it is the cost of everything concord adds.
+
+``python -m concord.bench_bare --role plant|agent|leader ...``; :func:`bare_loop`
+starts the whole set and returns the plant's figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+WARMUP_TICKS = 100
+RECORD = struct.Struct("<q12d")  # tick, then p (3) and a rotation (9): a sense, a state or the tip
+RATES = struct.Struct("<q6d")  # tick, v, omega: a command
+TERM = struct.Struct("<q3d")  # tick, u
+RESEND_S = 0.05  # tick 0 is re-sent until every process has answered (links come up one by one)
+START_TIMEOUT_S = 60.0
+
+
+def _cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _open(endpoint: str, listen: bool):
+    """A peer session on loopback, as bus_config's peer profile opens it."""
+    from bus_config.session import open_session
+
+    return open_session("peer", [endpoint] if listen else [], [] if listen else [endpoint])
+
+
+def _subscribe(session, key: str, on_payload) -> object:
+    """``on_payload(key, bytes)`` for every sample, delivered as concord's Bus delivers (same setting)."""
+    import zenoh
+
+    from bus_config.bus import PUMP_CAPACITY, PUMPED
+
+    if not PUMPED:
+        return session.declare_subscriber(key, lambda s: on_payload(str(s.key_expr), s.payload.to_bytes()))
+    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(PUMP_CAPACITY))
+
+    def pump() -> None:
+        try:
+            for sample in sub:
+                on_payload(str(sample.key_expr), sample.payload.to_bytes())
+        except Exception:  # undeclared at shutdown
+            return
+
+    threading.Thread(target=pump, daemon=True).start()
+    return sub
+
+
+def _publisher(session, key: str):
+    import zenoh
+
+    return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK).put
+
+
+def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
+    """The clock: tick k publishes the senses and the tip, then waits for all N commands of k."""
+    session = _open(endpoint, listen=True)
+    senses = [_publisher(session, f"bare/{i}/sense") for i in range(1, segments + 1)]
+    tip, quit_ = _publisher(session, "bare/tip"), _publisher(session, "bare/quit")
+    cond = threading.Condition()
+    current, cmds = [0], {}
+
+    def on_cmd(key: str, payload: bytes) -> None:
+        tick, *rates = RATES.unpack(payload)
+        with cond:
+            if tick == current[0]:
+                cmds[int(key.split("/")[1])] = rates
+                if len(cmds) == segments:
+                    cond.notify()
+
+    _subscribe(session, "bare/*/cmd", on_cmd)
+    p = [[0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] for _ in range(segments)]  # p, then R = I
+    total = WARMUP_TICKS + ticks
+    start, opened = (0.0, 0.0), time.perf_counter()
+    try:
+        for k in range(total):
+            if k == WARMUP_TICKS:
+                start = (time.perf_counter(), _cpu_s())
+            with cond:
+                current[0] = k
+                cmds.clear()
+            while True:
+                tip(RECORD.pack(k, *p[-1]))
+                for i in range(segments):
+                    senses[i](RECORD.pack(k, *p[i]))
+                with cond:
+                    if cond.wait_for(lambda: len(cmds) == segments, RESEND_S if k == 0 else 30.0):
+                        rates = dict(cmds)
+                        break
+                if k or time.perf_counter() - opened > START_TIMEOUT_S:
+                    raise RuntimeError(f"bare plant: tick {k} got {len(cmds)} of {segments} commands")
+            for i in range(segments):
+                row, v = p[i], rates[i + 1]
+                row[0] += 1e-3 * v[0]
+                row[1] += 1e-3 * v[1]
+                row[2] += 1e-3 * v[2]
+        seconds, cpu = time.perf_counter() - start[0], _cpu_s() - start[1]
+    finally:
+        for _ in range(3):
+            quit_(b"1")
+            time.sleep(0.05)
+        session.close()
+    return {"segments": segments, "ticks": ticks, "seconds": seconds, "ticks_per_s": ticks / seconds,
+            "plant_cpu_s": cpu}
+
+
+def run_agent(endpoint: str, segments: int, index: int) -> None:
+    """Sense k in, state k out; the neighbours' states (and at the end the term) of k in, command k out."""
+    session = _open(endpoint, listen=False)
+    state, cmd = _publisher(session, f"bare/{index}/state"), _publisher(session, f"bare/{index}/cmd")
+    neighbours = [j for j in (index - 1, index + 1) if 1 <= j <= segments]
+    lock, done = threading.Lock(), threading.Event()
+    mine: dict[int, tuple] = {}
+    inputs: dict[int, dict] = {}
+    needs = len(neighbours) + (index == segments)
+
+    def try_cmd(tick: int) -> None:
+        got, p = inputs.get(tick, {}), mine.get(tick)
+        if p is None or len(got) < needs:
+            return
+        u = [sum(x[c] for x in got.values()) - len(got) * p[c] for c in range(3)]
+        cmd(RATES.pack(tick, *u, 0.0, 0.0, 0.0))
+        for old in [t for t in inputs if t <= tick]:
+            del inputs[old]
+        mine.pop(tick - 1, None)
+
+    def on_sense(_key: str, payload: bytes) -> None:
+        tick, *values = RECORD.unpack(payload)
+        with lock:
+            mine[tick] = values
+            state(payload)
+            try_cmd(tick)
+
+    def on_input(key: str, payload: bytes) -> None:
+        source = key.split("/")[1]
+        tick, *values = (TERM if source == "term" else RECORD).unpack(payload)
+        with lock:
+            inputs.setdefault(tick, {})[source] = values
+            try_cmd(tick)
+
+    _subscribe(session, f"bare/{index}/sense", on_sense)
+    for j in neighbours:
+        _subscribe(session, f"bare/{j}/state", on_input)
+    if index == segments:
+        _subscribe(session, "bare/term/u", on_input)
+    _subscribe(session, "bare/quit", lambda _k, _p: done.set())
+    done.wait(600.0)
+    session.close()
+
+
+def run_leader(endpoint: str) -> None:
+    """The tip in, the term out (to the end agent)."""
+    session = _open(endpoint, listen=False)
+    term, done = _publisher(session, "bare/term/u"), threading.Event()
+
+    def on_tip(_key: str, payload: bytes) -> None:
+        tick, x, y, z, *_ = RECORD.unpack(payload)
+        term(TERM.pack(tick, -x, -y, -z))
+
+    _subscribe(session, "bare/tip", on_tip)
+    _subscribe(session, "bare/quit", lambda _k, _p: done.set())
+    done.wait(600.0)
+    session.close()
+
+
+def bare_loop(segments: int, ticks: int, timeout: float = 600.0) -> dict:
+    """Start the plant, N agents and the leader; the plant's figures (every child is reaped)."""
+    from bus_config.session import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    base = [sys.executable, "-m", "concord.bench_bare", "--endpoint", endpoint, "--segments", str(segments)]
+    plant = subprocess.Popen([*base, "--role", "plant", "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True)
+    others = [subprocess.Popen([*base, "--role", "agent", "--index", str(i)]) for i in range(1, segments + 1)]
+    others.append(subprocess.Popen([*base, "--role", "leader"]))
+    try:
+        out, _ = plant.communicate(timeout=timeout)
+        if plant.returncode == 0:
+            for proc in others:  # they leave on the plant's quit message
+                proc.wait(timeout=10.0)
+    finally:
+        for proc in [plant, *others]:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    if plant.returncode:
+        raise RuntimeError(f"the bare loop's plant failed (exit {plant.returncode})")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m concord.bench_bare", description=__doc__.splitlines()[0])
+    parser.add_argument("--role", choices=("plant", "agent", "leader"), required=True)
+    parser.add_argument("--endpoint", required=True)
+    parser.add_argument("--segments", type=int, required=True)
+    parser.add_argument("--ticks", type=int, default=1000)
+    parser.add_argument("--index", type=int, default=1)
+    args = parser.parse_args(argv)
+    if args.segments < 1 or args.ticks < 1 or not 1 <= args.index <= args.segments:
+        print("bench_bare: error: need --segments >= 1, --ticks >= 1 and 1 <= --index <= N", file=sys.stderr)
+        return 2
+    os.environ.setdefault("CONCORD_LOG", "WARNING")
+    if args.role == "plant":
+        print(json.dumps(run_plant(args.endpoint, args.segments, args.ticks)), flush=True)
+    elif args.role == "agent":
+        run_agent(args.endpoint, args.segments, args.index)
+    else:
+        run_leader(args.endpoint)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

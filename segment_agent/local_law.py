@@ -1,0 +1,56 @@
+"""Eq. 3-4 for one segment on plain Python floats: what an agent process runs.
+
+The operations and their order are those of ``segment_agent.law.segment_command``
+(numpy), so the bits are the same (tests/test_bitexact.py).  This module imports
+no numpy: an agent's process never loads it, which keeps its memory small.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+Floats = Sequence[float]
+#: A neighbour's ``(p_j, rel_j)`` as plain floats: 3 and 9 (row-major) values.
+FloatMsg = tuple[Floats, Floats]
+
+
+def segment_command_floats(
+    p: Floats,
+    rel: Floats,
+    prev: FloatMsg | None,
+    next_: FloatMsg | None,
+    leader_term: Floats | None = None,
+) -> tuple[list[float], list[float]]:
+    """Eq. 3 (``u_i``, plus the leader term at the end), then eq. 4 (``G^+ u_i``) for segment i.
+
+    ``p``: my chord (3 values); ``rel``: my relative rotation (9, row-major);
+    ``prev``/``next_``: the live neighbours' ``(p_j, rel_j)``, or None.  Returns
+    ``(v_i, omega_i)``.  Every product and sum is the one ``segment_command``
+    computes, in the same order, and a Python float rounds as a float64 does.
+    """
+    p0, p1, p2 = p
+    u0 = u1 = u2 = 0.0
+    have = False
+    if prev is not None:  # from_prev: rel_i^T p_{i-1} - p_i
+        q0, q1, q2 = prev[0]
+        u0 = rel[0] * q0 + rel[3] * q1 + rel[6] * q2 - p0
+        u1 = rel[1] * q0 + rel[4] * q1 + rel[7] * q2 - p1
+        u2 = rel[2] * q0 + rel[5] * q1 + rel[8] * q2 - p2
+        have = True
+    if next_ is not None:  # from_next: rel_{i+1} p_{i+1} - p_i
+        (n0, n1, n2), r = next_
+        t0 = r[0] * n0 + r[1] * n1 + r[2] * n2 - p0
+        t1 = r[3] * n0 + r[4] * n1 + r[5] * n2 - p1
+        t2 = r[6] * n0 + r[7] * n1 + r[8] * n2 - p2
+        if have:
+            u0, u1, u2 = u0 + t0, u1 + t1, u2 + t2
+        else:
+            u0, u1, u2 = t0, t1, t2
+    if leader_term is not None:
+        e0, e1, e2 = leader_term
+        u0, u1, u2 = u0 + e0, u1 + e1, u2 + e2
+    scale = 1.0 / (1.0 + (p0 * p0 + p1 * p1 + p2 * p2))  # eq. 4, as pinv_rates
+    pu = p0 * u0 + p1 * u1 + p2 * u2
+    v = [(u0 + p0 * pu) * scale, (u1 + p1 * pu) * scale, (u2 + p2 * pu) * scale]
+    w = [(p1 * u2 - p2 * u1) * scale, (p2 * u0 - p0 * u2) * scale, (p0 * u1 - p1 * u0) * scale]
+    return v, w

@@ -1,0 +1,55 @@
+"""The benchmarks' own machinery (figures are not asserted: speed lives in ``concord bench``).
+
+The bare loop of ``concord bench loop`` is a real run of its processes that ends cleanly, and
+``concord bench sim --quick`` produces every figure it promises.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+import concord.bench_bare as bench_bare
+
+
+def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.MonkeyPatch) -> None:
+    started: list[subprocess.Popen] = []
+    real_popen = subprocess.Popen
+
+    def recording_popen(*args, **kwargs):
+        proc = real_popen(*args, **kwargs)
+        started.append(proc)
+        return proc
+
+    monkeypatch.setattr(bench_bare.subprocess, "Popen", recording_popen)
+    result = bench_bare.bare_loop(3, 80, timeout=120.0)
+    assert result["segments"] == 3 and result["ticks"] == 80
+    assert result["seconds"] > 0 and result["ticks_per_s"] == pytest.approx(80 / result["seconds"])
+    assert len(started) == 3 + 2  # plant, 3 agents, leader
+    # Every process ended on its own (the agents and the leader on the plant's quit message), exit 0.
+    assert [proc.returncode for proc in started] == [0] * 5
+
+
+@pytest.mark.parametrize("argv", [
+    ["--role", "agent", "--endpoint", "tcp/127.0.0.1:1", "--segments", "0"],
+    ["--role", "agent", "--endpoint", "tcp/127.0.0.1:1", "--segments", "3", "--index", "4"],
+    ["--role", "plant", "--endpoint", "tcp/127.0.0.1:1", "--segments", "3", "--ticks", "0"],
+])
+def test_bare_loop_rejects_bad_arguments(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    assert bench_bare.main(argv) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_bench_sim_quick_reports_every_figure() -> None:
+    out = subprocess.run([sys.executable, "-m", "concord", "bench", "sim", "--quick", "--json"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert [r["segments"] for r in result["sim"]] == [15, 1_000, 10_000]
+    # The agent round harness raises unless every round produced exactly one command.
+    for key in ("segment_command_us", "segment_command_floats_us", "agent_round_us"):
+        assert result[key] > 0, key
+    assert set(result["targets"]) == {"sim_segment_steps_per_s_at_10000", "law_per_segment_cost_flat"}
