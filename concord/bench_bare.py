@@ -182,15 +182,24 @@ def run_leader(endpoint: str) -> None:
     session.close()
 
 
-def bare_loop(segments: int, ticks: int, timeout: float = 600.0) -> dict:
-    """Start the plant, N agents and the leader; the plant's figures (every child is reaped)."""
+def bare_loop(segments: int, ticks: int, timeout: float = 600.0, runtime: str | None = None) -> dict:
+    """Start the plant, N agents and the leader; the plant's figures (every child is reaped).
+
+    ``runtime``: a ``ZENOH_RUNTIME`` value for every process (None: zenoh's default).
+    """
     from bus_config.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     base = [sys.executable, "-m", "concord.bench_bare", "--endpoint", endpoint, "--segments", str(segments)]
-    plant = subprocess.Popen([*base, "--role", "plant", "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True)
-    others = [subprocess.Popen([*base, "--role", "agent", "--index", str(i)]) for i in range(1, segments + 1)]
-    others.append(subprocess.Popen([*base, "--role", "leader"]))
+    env = dict(os.environ)
+    env.pop("ZENOH_RUNTIME", None)
+    if runtime is not None:
+        env["ZENOH_RUNTIME"] = runtime
+    plant = subprocess.Popen([*base, "--role", "plant", "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True,
+                             env=env)
+    others = [subprocess.Popen([*base, "--role", "agent", "--index", str(i)], env=env)
+              for i in range(1, segments + 1)]
+    others.append(subprocess.Popen([*base, "--role", "leader"], env=env))
     try:
         out, _ = plant.communicate(timeout=timeout)
         if plant.returncode == 0:

@@ -59,6 +59,9 @@ def bench_one(segments: int, mode: str, ticks: int, rate: float = 100.0) -> dict
         bare = bare_loop(segments, ticks)
         row["bare_ticks_per_s"] = bare["ticks_per_s"]
         row["ratio_to_bare"] = row["ticks_per_s"] / bare["ticks_per_s"]
+        # The same bare loop on zenoh's runtime folded onto one thread: the cheapest setting measured.
+        row["bare_single_thread_runtime_ticks_per_s"] = bare_loop(segments, ticks, runtime=SINGLE_THREAD_RUNTIME)[
+            "ticks_per_s"]
         target = TARGETS.get(segments)
         row["target_ticks_per_s"] = target
         row["meets_target"] = None if target is None else row["ticks_per_s"] >= target
@@ -115,11 +118,14 @@ def format_bench_loop(result: dict) -> str:
     if any("bare_ticks_per_s" in r for r in result["rows"]):
         lines.append("bare loop = the same processes and messages with struct payloads and no validation, law or"
                      " logging (concord.bench_bare), run right after each size")
+        singles = " / ".join(f"{r.get('bare_single_thread_runtime_ticks_per_s', 0):.0f}" for r in result["rows"])
+        lines.append(f"  same with ZENOH_RUNTIME on one thread: {singles} ticks/s")
     for r in result["rows"]:
         target = r.get("target_ticks_per_s")
         if target:
             verdict = "MET" if r["meets_target"] else "MISSED"
             lines.append(f"target N = {r['segments']}: >= {target:.0f} ticks/s, measured {r['ticks_per_s']:.0f}"
                          f" (CPU ceiling {r.get('cpu_ceiling_ticks_per_s', 0):.0f},"
-                         f" bare loop {r.get('bare_ticks_per_s', 0):.0f})  {verdict}")
+                         f" bare loop {r.get('bare_ticks_per_s', 0):.0f},"
+                         f" {r.get('bare_single_thread_runtime_ticks_per_s', 0):.0f} on one thread)  {verdict}")
     return "\n".join(lines)

@@ -13,19 +13,26 @@ import sys
 import pytest
 
 import concord.bench_bare as bench_bare
+from concord.bench_bus import SINGLE_THREAD_RUNTIME
 
 
-def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("runtime", [None, SINGLE_THREAD_RUNTIME], ids=["default-runtime", "single-thread-runtime"])
+def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.MonkeyPatch,
+                                                            runtime: str | None) -> None:
+    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")  # the caller's value never leaks in
     started: list[subprocess.Popen] = []
+    runtimes: list[str | None] = []
     real_popen = subprocess.Popen
 
     def recording_popen(*args, **kwargs):
         proc = real_popen(*args, **kwargs)
         started.append(proc)
+        runtimes.append(kwargs["env"].get("ZENOH_RUNTIME"))
         return proc
 
     monkeypatch.setattr(bench_bare.subprocess, "Popen", recording_popen)
-    result = bench_bare.bare_loop(3, 80, timeout=120.0)
+    result = bench_bare.bare_loop(3, 80, timeout=120.0, runtime=runtime)
+    assert runtimes == [runtime] * 5
     assert result["segments"] == 3 and result["ticks"] == 80
     assert result["seconds"] > 0 and result["ticks_per_s"] == pytest.approx(80 / result["seconds"])
     assert len(started) == 3 + 2  # plant, 3 agents, leader
