@@ -3,8 +3,9 @@
 A plant, N agents and a leader run as separate processes over zenoh, as in a
 real run, and move the same messages per tick: N senses and the tip from the
 plant, a state and a command from every agent, the term from the leader to
-agent N.  Payloads are fixed ``struct`` records and nothing is validated, no
-law is computed and nothing is logged.  Its ticks/s, measured in the same
+agent N, through the same ``Bus`` (session, publishers, subscriptions).
+Payloads are fixed ``struct`` records and nothing is validated, no law is
+computed and nothing is logged.  Its ticks/s, measured in the same
 invocation as the real loop, is what this machine allows for that message
 graph; the real loop's ratio to it is the cost of everything concord adds.
 
@@ -17,12 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import struct
 import subprocess
 import sys
 import threading
 import time
+
+from concord.bench_bus import cpu_seconds, runtime_env
 
 WARMUP_TICKS = 100
 RECORD = struct.Struct("<q12d")  # tick, then p (3) and a rotation (9): a sense, a state or the tip
@@ -32,50 +34,18 @@ RESEND_S = 0.05  # tick 0 is re-sent until every process has answered (links com
 START_TIMEOUT_S = 60.0
 
 
-def _cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
+def _bus(endpoint: str, listen: bool, name: str):
+    """A peer session on loopback, opened and delivered as every concord process's (``bus_config.bus.Bus``)."""
+    from bus_config.bus import Bus
 
-
-def _open(endpoint: str, listen: bool):
-    """A peer session on loopback, as bus_config's peer profile opens it."""
-    from bus_config.session import open_session
-
-    return open_session("peer", [endpoint] if listen else [], [] if listen else [endpoint])
-
-
-def _subscribe(session, key: str, on_payload) -> object:
-    """``on_payload(key, bytes)`` for every sample, delivered as concord's Bus delivers (same setting)."""
-    import zenoh
-
-    from bus_config.bus import PUMP_CAPACITY, PUMPED
-
-    if not PUMPED:
-        return session.declare_subscriber(key, lambda s: on_payload(str(s.key_expr), s.payload.to_bytes()))
-    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(PUMP_CAPACITY))
-
-    def pump() -> None:
-        try:
-            for sample in sub:
-                on_payload(str(sample.key_expr), sample.payload.to_bytes())
-        except Exception:  # undeclared at shutdown
-            return
-
-    threading.Thread(target=pump, daemon=True).start()
-    return sub
-
-
-def _publisher(session, key: str):
-    import zenoh
-
-    return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK).put
+    return Bus.open("peer", [endpoint] if listen else [], [] if listen else [endpoint], robot="bench", name=name)
 
 
 def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
     """The clock: tick k publishes the senses and the tip, then waits for all N commands of k."""
-    session = _open(endpoint, listen=True)
-    senses = [_publisher(session, f"bare/{i}/sense") for i in range(1, segments + 1)]
-    tip, quit_ = _publisher(session, "bare/tip"), _publisher(session, "bare/quit")
+    bus = _bus(endpoint, True, "bare-plant")
+    senses = [bus.publisher(f"bare/{i}/sense", express=True) for i in range(1, segments + 1)]
+    tip, quit_ = bus.publisher("bare/tip", express=True), bus.publisher("bare/quit", express=True)
     cond = threading.Condition()
     current, cmds = [0], {}
 
@@ -87,14 +57,14 @@ def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
                 if len(cmds) == segments:
                     cond.notify()
 
-    _subscribe(session, "bare/*/cmd", on_cmd)
+    bus.subscribe("bare/*/cmd", on_cmd)
     p = [[0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] for _ in range(segments)]  # p, then R = I
     total = WARMUP_TICKS + ticks
     start, opened = (0.0, 0.0), time.perf_counter()
     try:
         for k in range(total):
             if k == WARMUP_TICKS:
-                start = (time.perf_counter(), _cpu_s())
+                start = (time.perf_counter(), cpu_seconds())
             with cond:
                 current[0] = k
                 cmds.clear()
@@ -113,20 +83,20 @@ def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
                 row[0] += 1e-3 * v[0]
                 row[1] += 1e-3 * v[1]
                 row[2] += 1e-3 * v[2]
-        seconds, cpu = time.perf_counter() - start[0], _cpu_s() - start[1]
+        seconds, cpu = time.perf_counter() - start[0], cpu_seconds() - start[1]
     finally:
         for _ in range(3):
             quit_(b"1")
             time.sleep(0.05)
-        session.close()
+        bus.close()
     return {"segments": segments, "ticks": ticks, "seconds": seconds, "ticks_per_s": ticks / seconds,
             "plant_cpu_s": cpu}
 
 
 def run_agent(endpoint: str, segments: int, index: int) -> None:
     """Sense k in, state k out; the neighbours' states (and at the end the term) of k in, command k out."""
-    session = _open(endpoint, listen=False)
-    state, cmd = _publisher(session, f"bare/{index}/state"), _publisher(session, f"bare/{index}/cmd")
+    bus = _bus(endpoint, False, f"bare-seg{index}")
+    state, cmd = bus.publisher(f"bare/{index}/state", express=True), bus.publisher(f"bare/{index}/cmd", express=True)
     neighbours = [j for j in (index - 1, index + 1) if 1 <= j <= segments]
     lock, done = threading.Lock(), threading.Event()
     mine: dict[int, tuple] = {}
@@ -157,29 +127,29 @@ def run_agent(endpoint: str, segments: int, index: int) -> None:
             inputs.setdefault(tick, {})[source] = values
             try_cmd(tick)
 
-    _subscribe(session, f"bare/{index}/sense", on_sense)
+    bus.subscribe(f"bare/{index}/sense", on_sense)
     for j in neighbours:
-        _subscribe(session, f"bare/{j}/state", on_input)
+        bus.subscribe(f"bare/{j}/state", on_input)
     if index == segments:
-        _subscribe(session, "bare/term/u", on_input)
-    _subscribe(session, "bare/quit", lambda _k, _p: done.set())
+        bus.subscribe("bare/term/u", on_input)
+    bus.subscribe("bare/quit", lambda _k, _p: done.set())
     done.wait(600.0)
-    session.close()
+    bus.close()
 
 
 def run_leader(endpoint: str) -> None:
     """The tip in, the term out (to the end agent)."""
-    session = _open(endpoint, listen=False)
-    term, done = _publisher(session, "bare/term/u"), threading.Event()
+    bus = _bus(endpoint, False, "bare-leader")
+    term, done = bus.publisher("bare/term/u", express=True), threading.Event()
 
     def on_tip(_key: str, payload: bytes) -> None:
         tick, x, y, z, *_ = RECORD.unpack(payload)
         term(TERM.pack(tick, -x, -y, -z))
 
-    _subscribe(session, "bare/tip", on_tip)
-    _subscribe(session, "bare/quit", lambda _k, _p: done.set())
+    bus.subscribe("bare/tip", on_tip)
+    bus.subscribe("bare/quit", lambda _k, _p: done.set())
     done.wait(600.0)
-    session.close()
+    bus.close()
 
 
 def bare_loop(segments: int, ticks: int, timeout: float = 600.0, runtime: str | None = None) -> dict:
@@ -191,10 +161,7 @@ def bare_loop(segments: int, ticks: int, timeout: float = 600.0, runtime: str | 
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     base = [sys.executable, "-m", "concord.bench_bare", "--endpoint", endpoint, "--segments", str(segments)]
-    env = dict(os.environ)
-    env.pop("ZENOH_RUNTIME", None)
-    if runtime is not None:
-        env["ZENOH_RUNTIME"] = runtime
+    env = runtime_env(runtime)
     plant = subprocess.Popen([*base, "--role", "plant", "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True,
                              env=env)
     others = [subprocess.Popen([*base, "--role", "agent", "--index", str(i)], env=env)

@@ -25,7 +25,8 @@ PAYLOAD = bytes(120)  # about the size of a State message
 WARMUP = 200
 
 
-def _cpu_s() -> float:
+def cpu_seconds() -> float:
+    """User plus system CPU of this process so far."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
 
@@ -60,9 +61,9 @@ def _run(role: str, endpoint: str, round_trips: int) -> dict:
     def on_message(_key: str, _payload: bytes) -> None:
         count[0] += 1
         if count[0] == WARMUP:
-            marks["start"] = (time.perf_counter(), _cpu_s())
+            marks["start"] = (time.perf_counter(), cpu_seconds())
         if count[0] == total:
-            marks["end"] = (time.perf_counter(), _cpu_s())
+            marks["end"] = (time.perf_counter(), cpu_seconds())
             done.set()
         if role == "pong" or count[0] < total:
             pub(PAYLOAD)
@@ -91,6 +92,15 @@ SINGLE_THREAD_RUNTIME = (
 )
 
 
+def runtime_env(runtime: str | None) -> dict[str, str]:
+    """This process's environment for a child, with ``ZENOH_RUNTIME`` set to ``runtime`` (None: unset)."""
+    env = dict(os.environ)
+    env.pop("ZENOH_RUNTIME", None)
+    if runtime is not None:
+        env["ZENOH_RUNTIME"] = runtime
+    return env
+
+
 def bus_floor(round_trips: int = 2000, runtime: str | None = None) -> dict:
     """Ping-pong between two fresh processes; RTT and CPU per message (both sides together).
 
@@ -100,10 +110,7 @@ def bus_floor(round_trips: int = 2000, runtime: str | None = None) -> dict:
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "concord.bench_bus", "--round-trips", str(round_trips), "--endpoint", endpoint]
-    env = dict(os.environ)
-    env.pop("ZENOH_RUNTIME", None)
-    if runtime is not None:
-        env["ZENOH_RUNTIME"] = runtime
+    env = runtime_env(runtime)
     procs = [subprocess.Popen([*cmd, "--role", role], stdout=subprocess.PIPE, text=True, env=env)
              for role in ("pong", "ping")]
     try:
