@@ -9,7 +9,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NoReturn
 
 STATS_PREFIX = "STATS "
 
@@ -134,6 +134,18 @@ def parse_stats(text: str) -> dict[str, Any] | None:
             except json.JSONDecodeError:
                 return None
     return None
+
+
+def exit_process(code: int) -> NoReturn:
+    """Leave with ``code`` once the process's sessions are closed and its output is written.
+
+    Skips the interpreter's teardown, which can abort (SIGABRT, "exception not
+    rethrown") when it meets the zenoh binding's native threads, and so hide the
+    exit code.  Use it only at the end of a ``__main__``: atexit hooks do not run.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def die_with_parent() -> None:

@@ -16,7 +16,7 @@ import sys
 
 import zenoh
 
-from bus_config.proc import StopFlag, setup_logging
+from bus_config.proc import StopFlag, exit_process, setup_logging
 from bus_config.session import ENV_LISTEN, _endpoints_arg, _flatten, open_session
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
@@ -60,4 +60,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

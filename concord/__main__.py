@@ -1,5 +1,3 @@
-import sys
+from concord.cli import entry
 
-from concord.cli import main
-
-sys.exit(main())
+entry()

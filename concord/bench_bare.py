@@ -24,6 +24,7 @@ import sys
 import threading
 import time
 
+from bus_config.proc import exit_process
 from concord.bench_bus import cpu_seconds, runtime_env
 
 WARMUP_TICKS = 100
@@ -204,4 +205,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -21,6 +21,8 @@ import sys
 import threading
 import time
 
+from bus_config.proc import exit_process
+
 PAYLOAD = bytes(120)  # about the size of a State message
 WARMUP = 200
 
@@ -152,6 +154,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    code = main()
-    sys.stdout.flush()
-    os._exit(code)
+    exit_process(main())

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from bus_config.proc import exit_process
+
 LOCKSTEP_N15_FALLBACK = 330.0  # ticks/s, ENVIRONMENT.md (a crude prototype) when not measured
 SEGMENTS = 15
 REPLAY_TARGET = 100_000.0  # messages/s
@@ -305,6 +307,6 @@ def format_bench_record(result: dict[str, Any]) -> str:
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "publish":
-        sys.exit(publish_main(sys.argv[2:]))
+        exit_process(publish_main(sys.argv[2:]))
     print("usage: python -m concord.bench_record publish --connect EP [--rate TICKS_PER_S]", file=sys.stderr)
     sys.exit(2)

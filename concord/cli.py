@@ -8,6 +8,7 @@ import math
 import sys
 from pathlib import Path
 
+from bus_config.proc import exit_process
 from concord.config import ConfigError, RunConfig, load_scenario, make_config
 
 EXIT_OK = 0
@@ -423,5 +424,10 @@ def main(argv: list[str] | None = None) -> int:
     return EXIT_BAD_INPUT
 
 
+def entry() -> None:
+    """The ``concord`` console script: :func:`main`, then leave without the interpreter's teardown."""
+    exit_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -1,11 +1,6 @@
-import os
-import sys
+"""``python -m plant``: see :mod:`plant.process`."""
 
+from bus_config.proc import exit_process
 from plant.process import main
 
-code = main()
-# The session is closed and the figures are out: leave without the interpreter's teardown,
-# which can abort in the zenoh binding's native threads and hide the exit code.
-sys.stdout.flush()
-sys.stderr.flush()
-os._exit(code)
+exit_process(main())

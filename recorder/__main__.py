@@ -1,7 +1,6 @@
 """``python -m recorder``: see :mod:`recorder.process`."""
 
-import sys
-
+from bus_config.proc import exit_process
 from recorder.process import main
 
-sys.exit(main())
+exit_process(main())

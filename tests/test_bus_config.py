@@ -742,3 +742,22 @@ def test_bus_close_is_idempotent_and_closes_session(plant: tuple[Bus, str]) -> N
     bus.close()
     bus.close()
     assert bus.closed and bus.session.is_closed()
+
+
+def test_exit_process_keeps_the_code_and_the_output(plant: tuple[Bus, str]) -> None:
+    """A process that still has zenoh threads leaves with its own code and all of its output."""
+    _, endpoint = plant
+    script = textwrap.dedent(f"""
+        import sys
+        from bus_config.bus import Bus
+        from bus_config.proc import exit_process
+        from bus_config.session import open_session
+        bus = Bus(open_session("peer", listen=[], connect=["{endpoint}"]), name="x")
+        bus.subscribe("concord/arm/tip", lambda k, p: None)
+        bus.close()
+        print("out", end="")
+        print("err", end="", file=sys.stderr)
+        exit_process(3)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert (done.returncode, done.stdout, done.stderr) == (3, "out", "err")
