@@ -6,7 +6,8 @@
 
 1. Docker: ``apt-get install -y docker.io docker-compose debootstrap`` if a tool is
    missing; start ``dockerd`` (log in /var/log/dockerd.log) unless ``docker info``
-   answers already.  The daemon is left running for the next run.
+   answers already.  A daemon this run started is stopped at the end, by its PID; one
+   that was running before is left alone.
 2. Images: the base ``concord-base:bookworm`` from Debian packages with debootstrap
    (only when that image does not exist yet: it is cached between runs); a wheelhouse
    of the core dependencies built on the host (cached under /var/cache/concord by a
@@ -115,22 +116,38 @@ def docker_ok() -> bool:
         return False
 
 
-def ensure_dockerd(log: Log = _log, timeout: float = 90.0) -> float:
-    """Start dockerd unless an engine answers; returns seconds spent."""
+def ensure_dockerd(log: Log = _log, timeout: float = 90.0) -> tuple[float, subprocess.Popen | None]:
+    """Start dockerd unless an engine answers: (seconds spent, the daemon this call started or None)."""
     if docker_ok():
-        return 0.0
+        return 0.0, None
     t0 = time.monotonic()
     log(f"starting dockerd (log {DOCKERD_LOG})")
     with open(DOCKERD_LOG, "ab") as out:
-        # Its own session: it outlives this process (and serves the next run).
-        subprocess.Popen(["dockerd"], stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                         start_new_session=True)
+        # Its own session: a Ctrl-C of the test reaches it only through stop_dockerd.
+        daemon = subprocess.Popen(["dockerd"], stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                  start_new_session=True)
     while time.monotonic() - t0 < timeout:
         if docker_ok():
-            return time.monotonic() - t0
+            return time.monotonic() - t0, daemon
+        if daemon.poll() is not None:
+            break
         time.sleep(0.5)
+    stop_dockerd(daemon, log)
     tail = DOCKERD_LOG.read_text(errors="replace")[-2000:] if DOCKERD_LOG.exists() else ""
     raise RuntimeError(f"dockerd did not answer within {timeout:.0f}s:\n{tail}")
+
+
+def stop_dockerd(daemon: subprocess.Popen | None, log: Log = _log, grace: float = 60.0) -> None:
+    """Stop a daemon that :func:`ensure_dockerd` started (SIGTERM to its PID, SIGKILL after ``grace`` s)."""
+    if daemon is None or daemon.poll() is not None:
+        return
+    log(f"stopping dockerd (PID {daemon.pid}), which this run started")
+    daemon.terminate()
+    try:
+        daemon.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        daemon.kill()
+        daemon.wait()
 
 
 # ============================================================================ 2. images
@@ -427,15 +444,33 @@ def send_target(port: int, target: tuple[float, float, float], robot: str = ROBO
 
 def run(segments: int = 5, log: Log = _log, keep_runs: Path | None = None) -> dict:
     """The whole test; returns timings and results (raises AssertionError on failure, Skip if it cannot run)."""
-    from bus_config.session import free_port
-
     timings: dict[str, float] = {}
     results: dict[str, object] = {"segments": segments}
     t_all = time.monotonic()
     timings["apt_install"] = ensure_tools(log)
-    timings["dockerd_start"] = ensure_dockerd(log)
-    timings["base_image"] = ensure_base_image(log)
-    timings["wheelhouse"] = ensure_wheelhouse(log)
+    timings["dockerd_start"], daemon = ensure_dockerd(log)
+    try:
+        timings["base_image"] = ensure_base_image(log)
+        timings["wheelhouse"] = ensure_wheelhouse(log)
+        _compose_run(segments, log, keep_runs, timings, results)
+    finally:
+        stop_dockerd(daemon, log)
+    results["dockerd_started_and_stopped"] = daemon is not None
+    timings["total"] = time.monotonic() - t_all
+    assert results["leftover_containers"] == 0 and results["leftover_networks"] == 0, results
+    assert results["mcap_complete"], "the recorder did not finish its MCAP on docker-compose down (SIGTERM)"
+    for phase in ("first", "second_with_one_killed", "third_after_reclaim"):
+        r = results[phase]
+        # In sim time the tip error decays like eq. 26 with the compose default gain: measured within
+        # 0.1 s of ln(|E0|/gamma)/K; the margin is for stale commands on a heavily loaded machine.
+        assert r["time_to_converge"] < 1.5 * r["eq26_time"] + 2, (phase, r)
+    return {"timings": timings, "results": results}
+
+
+def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict, results: dict) -> None:
+    """Steps 2 (the compose build) to 6 on an answering engine; fills ``timings`` and ``results``."""
+    from bus_config.session import free_port
+
     work = Path(tempfile.mkdtemp(prefix="concord-compose-"))
     runs = work / "runs"
     runs.mkdir()
@@ -508,15 +543,6 @@ def run(segments: int = 5, log: Log = _log, keep_runs: Path | None = None) -> di
                       check=False, timeout=60).stdout.decode().split()
         results["leftover_containers"] = len(leftovers)
         results["leftover_networks"] = len(networks)
-    timings["total"] = time.monotonic() - t_all
-    assert results["leftover_containers"] == 0 and results["leftover_networks"] == 0, results
-    assert results["mcap_complete"], "the recorder did not finish its MCAP on docker-compose down (SIGTERM)"
-    for phase in ("first", "second_with_one_killed", "third_after_reclaim"):
-        r = results[phase]
-        # In sim time the tip error decays like eq. 26 with the compose default gain: measured within
-        # 0.1 s of ln(|E0|/gamma)/K; the margin is for stale commands on a heavily loaded machine.
-        assert r["time_to_converge"] < 1.5 * r["eq26_time"] + 2, (phase, r)
-    return {"timings": timings, "results": results}
 
 
 def main(argv: list[str] | None = None) -> int:
