@@ -75,17 +75,13 @@ _isfinite = math.isfinite
 
 
 def _check_rotation(kind: str, name: str, r: Sequence[float]) -> None:
-    """Orthonormal rows and det +1 within ROTATION_TOL (pure Python: 9 numbers)."""
+    """Orthonormal rows and det +1 within ROTATION_TOL (pure Python: 9 numbers, written out)."""
     r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
     tol = ROTATION_TOL
-    rows = ((r0, r1, r2), (r3, r4, r5), (r6, r7, r8))
-    for a in range(3):
-        ra = rows[a]
-        for b in range(a, 3):
-            rb = rows[b]
-            dot = ra[0] * rb[0] + ra[1] * rb[1] + ra[2] * rb[2]
-            if abs(dot - (1.0 if a == b else 0.0)) > tol:
-                raise BadMessage("rotation", f"{kind}.{name} is not orthonormal")
+    if (abs(r0 * r0 + r1 * r1 + r2 * r2 - 1.0) > tol or abs(r0 * r3 + r1 * r4 + r2 * r5) > tol
+            or abs(r0 * r6 + r1 * r7 + r2 * r8) > tol or abs(r3 * r3 + r4 * r4 + r5 * r5 - 1.0) > tol
+            or abs(r3 * r6 + r4 * r7 + r5 * r8) > tol or abs(r6 * r6 + r7 * r7 + r8 * r8 - 1.0) > tol):
+        raise BadMessage("rotation", f"{kind}.{name} is not orthonormal")
     det = r0 * (r4 * r8 - r5 * r7) - r1 * (r3 * r8 - r5 * r6) + r2 * (r3 * r7 - r4 * r6)
     if abs(det - 1.0) > tol:
         raise BadMessage("rotation", f"{kind}.{name} has det {det:.9g}, not +1")

@@ -63,27 +63,33 @@ class Serial:
         self._handle = handle
         self._wakes = wakes
         self.lock = threading.Lock()
-        #: Notified after a handled item (of every item, or of those ``wakes(kind)`` approves);
-        #: wait on it with ``lock`` held.
+        #: With ``wakes``: notified after each handled item of a kind that ``wakes(kind)`` approves;
+        #: wait on it with ``lock`` held.  Without, nobody waits and nothing is notified.
         self.wake = threading.Condition(self.lock)
 
     def put(self, kind: str, item: Any) -> None:
         with self.lock:
             self._handle(kind, item)
-            if self._wakes is None or self._wakes(kind):
+            if self._wakes is not None and self._wakes(kind):
                 self.wake.notify_all()
 
     def feeder(self, kind: str) -> Callable[[str, bytes], None]:
         """A bus callback that handles ``(key, payload)`` as ``kind``."""
         lock, handle, wake, wakes = self.lock, self._handle, self.wake, self._wakes
+        if wakes is None:
+            def feed(key: str, payload: bytes) -> None:
+                with lock:
+                    handle(kind, (key, payload))
 
-        def feed(key: str, payload: bytes) -> None:
+            return feed
+
+        def feed_and_wake(key: str, payload: bytes) -> None:
             with lock:
                 handle(kind, (key, payload))
-                if wakes is None or wakes(kind):
+                if wakes(kind):
                     wake.notify_all()
 
-        return feed
+        return feed_and_wake
 
 
 def install_delay_hook(bus: Any, name: str) -> None:

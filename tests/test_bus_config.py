@@ -326,6 +326,47 @@ def test_decode_rotation_tolerance() -> None:
     assert reason("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], rot_z(0.1) * 1.001, 3)) == "rotation"
 
 
+def _is_rotation_reference(r: np.ndarray, tol: float) -> bool:
+    """The rule the codec checks, in numpy: R R^T = I entry by entry and det R = 1, each within tol."""
+    m = r.reshape(3, 3)
+    return bool(np.abs(m @ m.T - np.eye(3)).max() <= tol and abs(np.linalg.det(m) - 1.0) <= tol)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi),
+       st.lists(st.floats(-1.0, 1.0), min_size=9, max_size=9), st.sampled_from([0.0, 1e-8, 1e-7, 3e-7, 1e-6, 1e-5]),
+       st.booleans())
+def test_rotation_check_matches_its_definition(a, b, c, noise, scale, flip) -> None:
+    """Rotations perturbed around the tolerance: accepted exactly when the numpy reference accepts them."""
+    r = rot_z(a) @ np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]]) @ rot_z(c)
+    if flip:
+        r = r @ np.diag([1.0, 1.0, -1.0])  # a reflection: det -1
+    r = r.ravel() + scale * np.array(noise)
+    try:
+        codec.decode("state", codec.encode_state(1, 0, 2, [0.1, 0.0, 0.0], r))
+        accepted = True
+    except BadMessage as exc:
+        assert exc.reason == "rotation"
+        accepted = False
+    assert accepted == _is_rotation_reference(r, codec.ROTATION_TOL)
+
+
+@pytest.mark.parametrize("a, b", [(0, 1), (0, 2), (1, 2)])
+@pytest.mark.parametrize("factor", [0.5, 2.0])
+def test_rotation_check_sees_each_pair_of_rows(a: int, b: int, factor: float) -> None:
+    """Unit rows, det 1 - O(eps^2), and only rows a and b not orthogonal (dot = eps): rejected iff eps > tol."""
+    eps = factor * codec.ROTATION_TOL
+    m = np.eye(3)
+    m[b] = np.sqrt(1.0 - eps * eps) * np.eye(3)[b] + eps * np.eye(3)[a]
+    q = rot_z(0.4) @ np.array([[1, 0, 0], [0, np.cos(1.1), -np.sin(1.1)], [0, np.sin(1.1), np.cos(1.1)]])
+    r = m @ q  # right-multiplying by a rotation keeps every row norm, row dot product and the det
+    payload = codec.encode_state(1, 0, 2, [0.1, 0.0, 0.0], r)
+    if factor < 1.0:
+        assert codec.decode("state", payload).index == 2
+    else:
+        assert reason("state", payload) == "rotation"
+
+
 def test_decode_rejects_other_kinds() -> None:
     r = rot_z(0.1)
     assert reason("cmd", codec.encode_cmd(1, 0, 9, [0, 0, 0], [0, 0, 0]), max_index=8) == "index"
