@@ -76,20 +76,14 @@ class Serial:
     def feeder(self, kind: str) -> Callable[[str, bytes], None]:
         """A bus callback that handles ``(key, payload)`` as ``kind``."""
         lock, handle, wake, wakes = self.lock, self._handle, self.wake, self._wakes
-        if wakes is None:
-            def feed(key: str, payload: bytes) -> None:
-                with lock:
-                    handle(kind, (key, payload))
 
-            return feed
-
-        def feed_and_wake(key: str, payload: bytes) -> None:
+        def feed(key: str, payload: bytes) -> None:
             with lock:
                 handle(kind, (key, payload))
-                if wakes(kind):
+                if wakes is not None and wakes(kind):
                     wake.notify_all()
 
-        return feed_and_wake
+        return feed
 
 
 def install_delay_hook(bus: Any, name: str) -> None:
