@@ -143,8 +143,11 @@ def exit_process(code: int) -> NoReturn:
     rethrown") when it meets the zenoh binding's native threads, and so hide the
     exit code.  Use it only at the end of a ``__main__``: atexit hooks do not run.
     """
-    sys.stdout.flush()
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (``concord ... | head``) or a closed stream
+            pass
     os._exit(code)
 
 
