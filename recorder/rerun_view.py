@@ -85,13 +85,13 @@ def _event_text(msg: Any) -> str:
     return f"[{msg.source}] {msg.kind}{seg}: {detail}" if detail else f"[{msg.source}] {msg.kind}{seg}"
 
 
-
 def _nanoseconds(seconds: list[float] | np.ndarray) -> np.ndarray:
     """Sim times as whole nanoseconds, rounded as the MCAP's publish times are (``round(t * 1e9)``).
 
     Float seconds would be truncated (8.19 s became 8189999999 ns).
     """
     return np.round(np.asarray(seconds, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+
 
 class _Series:
     """Column buffers of one entity: ticks, sim times and values."""
