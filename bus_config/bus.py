@@ -168,6 +168,7 @@ class Bus:
         self._delayer: _Delayer | None = None
         self._delay = 0.0
         self._delay_lock = threading.Lock()
+        self._undeclared = False
         self._closed = False
 
     # ------------------------------------------------------------ construction helpers
@@ -381,11 +382,14 @@ class Bus:
         """Whether :meth:`close` ran."""
         return self._closed
 
-    def close(self, close_session: bool = True) -> None:
-        """Flush delayed puts, undeclare everything, then close the session (idempotent)."""
-        if self._closed:
+    def undeclare(self) -> None:
+        """Flush delayed puts and undeclare every subscriber, publisher, token and queryable (idempotent).
+
+        The session stays open, so a process can finish its files before :meth:`close` ends it.
+        """
+        if self._undeclared:
             return
-        self._closed = True
+        self._undeclared = True
         try:
             self.set_delay(0)
         except Exception as exc:
@@ -396,9 +400,15 @@ class Bus:
             except Exception:  # already undeclared, or the session is gone
                 pass
         self._entities.clear()
-        if close_session:
-            try:
-                self.session.close()
-            except Exception as exc:
-                self.log.warning("closing the zenoh session failed: %s", exc)
+
+    def close(self) -> None:
+        """:meth:`undeclare`, then close the session (idempotent)."""
+        self.undeclare()
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.session.close()
+        except Exception as exc:
+            self.log.warning("closing the zenoh session failed: %s", exc)
         self.callback_errors.flush()

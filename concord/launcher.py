@@ -401,6 +401,7 @@ class Launcher:
             "rejected_by_process": rejected,
             "run_dir": str(self.run_dir),
             "processes": {name: c.pid for name, c in self.children.items()},
+            "exit_codes": {name: c.popen.returncode for name, c in self.children.items()},
             "faults": self.injector.fired if self.injector is not None else [],
         }
         if cfg.mode == "realtime":
@@ -409,6 +410,10 @@ class Launcher:
         if "recorder" in stats:
             rs = stats["recorder"]
             extra["recorder"] = {k: rs.get(k) for k in ("messages", "channels", "malformed", "bytes", "max_backlog")}
+        elif "recorder" in self.children:
+            code = self.children["recorder"].popen.returncode
+            print(f"concord: warning: the recorder ended without its figures (exit {code}); the recording may be "
+                  f"incomplete; see {self.children['recorder'].log_path}", file=sys.stderr)
         return build_summary(
             segments=cfg.segments, gain=cfg.gain, dt=result["dt"], gamma=cfg.gamma,
             tips=np.array(result["tips"], dtype=float), waypoints=self.waypoints,

@@ -262,7 +262,7 @@ class Recorder:
             if not self.drain():
                 time.sleep(0.005)
         if self.bus is not None:
-            self.bus.close()
+            self.bus.undeclare()
         while self.drain():
             pass
 
@@ -369,11 +369,11 @@ def main(argv: list[str] | None = None) -> int:
         log.info("token declared: %s", recorder_token(bus.robot))
         rec.run(stop)
     finally:
-        if not bus.closed:
-            bus.close()
+        bus.undeclare()  # no sample arrives after this; the session closes once the file and figures are out
         try:
             rec.finish()
         finally:
             rec.malformed.flush()
             emit_stats(rec.stats(time.monotonic() - t0))
+            bus.close()
     return 0

@@ -785,6 +785,30 @@ def test_bus_close_is_idempotent_and_closes_session(plant: tuple[Bus, str]) -> N
     assert bus.closed and bus.session.is_closed()
 
 
+def test_undeclare_ends_delivery_but_keeps_the_session(plant: tuple[Bus, str]) -> None:
+    """After undeclare() no sample arrives and the token is gone, yet the session is open until close()."""
+    sender, endpoint = plant
+    bus = Bus(open_session("peer", listen=[], connect=[endpoint]), name="x")
+    got: list[bytes] = []
+    bus.subscribe(keys.tip(), lambda k, p: got.append(p))
+    bus.declare_token(keys.alive(1))
+    alive: list[bool] = []
+    sender.watch_liveliness(keys.alive(1), lambda k, a: alive.append(a))
+    pub = sender.publisher(keys.tip())
+    assert pub.wait_matching(5.0)
+    pub(b"before")
+    assert wait_until(lambda: got == [b"before"], 5.0)
+    bus.undeclare()
+    assert not bus.closed and not bus.session.is_closed()
+    assert wait_until(lambda: not pub.matching, 5.0)
+    assert wait_until(lambda: alive[-1:] == [False], 5.0)
+    pub(b"after")
+    time.sleep(0.3)
+    assert got == [b"before"]
+    bus.close()
+    assert bus.closed and bus.session.is_closed()
+
+
 def test_exit_process_keeps_the_code_and_the_output(plant: tuple[Bus, str]) -> None:
     """A process that still has zenoh threads leaves with its own code and all of its output."""
     _, endpoint = plant

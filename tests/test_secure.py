@@ -286,6 +286,8 @@ def test_secure_run_converges_like_the_open_one(secure_run) -> None:
     assert dist["topology"] == "router" and dist["secure"]["access_control"] == "default deny"
     assert set(dist["processes"]) == {"router", "plant", "leader", "recorder", "seg1", "seg2", "seg3"}
     assert dist["rejected_messages"] == 0 and dist["stale_rounds"] == 0
+    recorder_log = (run_dir / "logs" / "recorder.log").read_text()
+    assert dist["exit_codes"] == dict.fromkeys(dist["processes"], 0), recorder_log[-2000:]
     assert dist["recorder"]["messages"] > 3000  # the recorder, a client like everyone, got the traffic
     for name in ("plant", "leader", "recorder", "seg1", "seg3"):  # each logged in and ran to the end
         assert "STATS" in (run_dir / "logs" / f"{name}.log").read_text()
