@@ -74,8 +74,11 @@ _INDEXED = frozenset(("sense", "state", "cmd", "term"))
 _isfinite = math.isfinite
 
 
-def _check_rotation(kind: str, name: str, r: Sequence[float]) -> None:
-    """Orthonormal rows and det +1 within ROTATION_TOL (pure Python: 9 numbers, written out)."""
+def check_rotation(kind: str, name: str, r: Sequence[float]) -> None:
+    """Orthonormal rows and det +1 within ROTATION_TOL (pure Python: 9 numbers, written out).
+
+    Raises :class:`BadMessage`; the caller checks finiteness first (a NaN passes every comparison).
+    """
     r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
     tol = ROTATION_TOL
     if (abs(r0 * r0 + r1 * r1 + r2 * r2 - 1.0) > tol or abs(r0 * r3 + r1 * r4 + r2 * r5) > tol
@@ -101,7 +104,7 @@ def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> 
         if not _isfinite(x):
             raise BadMessage("nonfinite", f"{kind}.{name} is {x!r}")
     for name in _ROTATIONS.get(kind, ()):
-        _check_rotation(kind, name, getattr(msg, name))
+        check_rotation(kind, name, getattr(msg, name))
     if kind in _INDEXED:
         i = msg.index
         if i < 1 or (max_index is not None and i > max_index):

@@ -30,7 +30,7 @@ import numpy as np
 import rerun as rr
 
 from plant.kinematics import arc_points, chord_lengths, global_chords, rotations_from_relative, segment_bases
-from recorder.scene import MAX_SEGMENTS, MAX_SIM_TIME, waypoints_from_event
+from recorder.scene import MAX_SEGMENTS, MAX_SIM_TIME, drawable_chord, drawable_point, waypoints_from_event
 
 APP_ID = "concord"
 ARCS = "robot/arcs"
@@ -185,7 +185,8 @@ class RerunView:
             self.duplicates += 1  # counted with the re-sent copies: nothing to draw
             return
         if kind == "sense":
-            if msg.stage or not 1 <= msg.index <= MAX_SEGMENTS or not self._fresh(kind, msg.index, msg.tick):
+            if (msg.stage or not 1 <= msg.index <= MAX_SEGMENTS or not drawable_chord(msg.p, msg.rel)
+                    or not self._fresh(kind, msg.index, msg.tick)):
                 return
             tick, i = msg.tick, msg.index
             self._note_time(tick, msg.sim_time)
@@ -203,7 +204,7 @@ class RerunView:
             if i > self.segments:
                 self.segments = i
         elif kind == "tip":
-            if msg.stage or not self._fresh(kind, 0, msg.tick):
+            if msg.stage or not drawable_point(msg.tip) or not self._fresh(kind, 0, msg.tick):
                 return
             self._note_time(msg.tick, msg.sim_time)
             self._tip.add(msg.tick, msg.sim_time, list(msg.tip))

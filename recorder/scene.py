@@ -11,6 +11,8 @@ keeps its last one.  Positions are in metres (concord works in cm).
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -20,12 +22,15 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from google.protobuf import descriptor_pb2
 
+from bus_config.codec import BadMessage, check_rotation
 from plant.kinematics import arc_points, rotations_from_relative
 
 #: Scenes (and the Rerun view) draw at most this many segments: a message claiming more is hostile.
 MAX_SEGMENTS = 100_000
 #: ... and only sim times a scene's timestamp can hold (s; about 3000 years).
 MAX_SIM_TIME = 1e11
+#: ... and only chords and tips within this reach (cm): the arcs of larger ones overflow.
+MAX_COORDINATE = 1e9
 
 SCENE_SCHEMA = SceneUpdate.DESCRIPTOR.full_name
 FRAME_ID = "concord_base"
@@ -62,8 +67,20 @@ def waypoints_from_event(detail: str, current: list[list[float]] | None = None) 
     return current[:start] + pts
 
 
-def _finite(*values: float) -> bool:
-    return bool(np.isfinite(values).all())
+def drawable_point(xyz: Sequence[float]) -> bool:
+    """Finite and within MAX_COORDINATE (a hostile message may carry anything that parses)."""
+    return all(math.isfinite(x) and abs(x) <= MAX_COORDINATE for x in xyz)
+
+
+def drawable_chord(p: Sequence[float], rel: Sequence[float]) -> bool:
+    """A chord :func:`drawable_point` accepts and a finite rotation ``rel`` (codec.check_rotation)."""
+    if not (drawable_point(p) and all(map(math.isfinite, rel))):
+        return False
+    try:
+        check_rotation("sense", "rel", rel)
+    except BadMessage:
+        return False
+    return True
 
 
 def _point(out: Any, xyz: np.ndarray) -> None:
@@ -136,7 +153,7 @@ class SceneBuilder:
         """Feed one message; returns ``(tick, sim_time, SceneUpdate bytes)`` when a scene is due."""
         if kind == "sense":
             if (msg.stage != 0 or not 1 <= msg.index <= MAX_SEGMENTS or not 0.0 <= msg.sim_time < MAX_SIM_TIME
-                    or not _finite(*msg.p, *msg.rel)):
+                    or not drawable_chord(msg.p, msg.rel)):
                 return None
             out = None
             if self.tick is not None and msg.tick != self.tick:
@@ -149,7 +166,7 @@ class SceneBuilder:
                 out = self._emit() or out
             return out
         if kind == "tip":
-            if msg.stage == 0 and msg.segments <= MAX_SEGMENTS and _finite(*msg.tip):
+            if msg.stage == 0 and msg.segments <= MAX_SEGMENTS and drawable_point(msg.tip):
                 self.tip = np.array(msg.tip, dtype=float)
                 self.segments = max(self.segments, int(msg.segments))
         elif kind == "term":

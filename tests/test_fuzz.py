@@ -332,6 +332,20 @@ def initial_p(i: int) -> np.ndarray:
 # ======================================================================= recorder
 
 
+def test_scenes_draw_only_chords_that_are_a_robot() -> None:
+    from recorder.scene import MAX_COORDINATE, drawable_chord, drawable_point
+
+    eye = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
+    turn = [math.cos(0.3), -math.sin(0.3), 0, math.sin(0.3), math.cos(0.3), 0, 0, 0, 1.0]
+    assert drawable_chord([1.0, 2.0, 0.0], eye) and drawable_chord([-MAX_COORDINATE, 0.0, 0.0], turn)
+    assert not drawable_chord([2 * MAX_COORDINATE, 0.0, 0.0], eye)
+    assert not drawable_chord([1.0, math.nan, 0.0], eye)
+    assert not drawable_chord([1.0, 2.0, 0.0], [math.nan] * 9)  # NaN passes every comparison: checked first
+    assert not drawable_chord([1.0, 2.0, 0.0], [2.0, 0, 0, 0, 2.0, 0, 0, 0, 2.0])
+    assert not drawable_chord([1.0, 2.0, 0.0], [1.0, 0, 0, 0, 1.0, 0, 0, 0, -1.0])  # a reflection
+    assert drawable_point([0.0, 1e9, -1e9]) and not drawable_point([0.0, math.inf, 0.0])
+
+
 @given(data=st.data())
 @settings(max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 def test_recorder_files_anything_and_survives(data: st.DataObject, tmp_path_factory: pytest.TempPathFactory) -> None:
@@ -342,18 +356,31 @@ def test_recorder_files_anything_and_survives(data: st.DataObject, tmp_path_fact
     src = HypothesisSource(data)
     keyed = {"sense": K.sense(2), "state": K.state(2), "cmd": K.cmd(2), "term": K.term(), "tip": K.tip(),
              "target": K.target(), "event": K.event(), "control": K.control()}
-    for tick in range(3):
-        for kind, key in keyed.items():
-            rec.handle(1_000_000 + tick, key, valid(kind, tick=tick, index=2))
-            rec.handle(1_000_000 + tick, key, hostile(src, kind, valid(kind, tick=tick, index=2), tick=tick))
-    big = 2**32 - 1  # the largest index a Sense can carry, and a tip claiming that many segments
-    rec.handle(1, K.sense(big), valid("sense", tick=5, index=big, n=big))
-    rec.handle(1, K.tip(), codec.encode_tip(5, 0, 0.05, [0, 1, 0], np.eye(3), big, big))
-    rec.handle(1, K.sense(2), valid("sense", tick=6, index=2))
-    rec.handle(1, "concord/arm/not/a/key", b"\xff")
-    rec.finish()
+    with np.errstate(over="raise", invalid="raise"):  # an overflow or a NaN while drawing raises ("view")
+        for tick in range(3):
+            for kind, key in keyed.items():
+                rec.handle(1_000_000 + tick, key, valid(kind, tick=tick, index=2))
+                rec.handle(1_000_000 + tick, key, hostile(src, kind, valid(kind, tick=tick, index=2), tick=tick))
+        big = 2**32 - 1  # the largest index a Sense can carry, and a tip claiming that many segments
+        rec.handle(1, K.sense(big), valid("sense", tick=5, index=big, n=big))
+        rec.handle(1, K.tip(), codec.encode_tip(5, 0, 0.05, [0, 1, 0], np.eye(3), big, big))
+        rec.handle(1, K.sense(2), valid("sense", tick=6, index=2))
+        rec.handle(1, "concord/arm/not/a/key", b"\xff")
+        rec.finish()
     assert out.stat().st_size > 0
     assert rec.malformed.by_reason.get("view", 0) == 0  # the scene copes by itself, the catch-all stays idle
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with open(out, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        scenes = [m for _s, _c, _m, m in reader.iter_decoded_messages(topics=["/scene"])]
+    assert scenes  # the genuine ticks were drawn
+    for scene in scenes:
+        for entity in scene.entities:
+            xyz = [(q.x, q.y, q.z) for line in entity.lines for q in line.points]
+            xyz += [(s.pose.position.x, s.pose.position.y, s.pose.position.z) for s in entity.spheres]
+            assert np.isfinite(xyz).all()
 
 
 # ======================================================================= atheris
