@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -26,17 +27,30 @@ def setup_logging(name: str, level: str | None = None) -> logging.Logger:
     return logging.getLogger(name)
 
 
-class StopFlag:
-    """Set by SIGTERM or SIGINT; the main loop checks it and shuts down cleanly."""
+STOP_GRACE_S = 30.0  # after a stop signal, the kernel ends a process whose shutdown hangs this long
 
-    def __init__(self, on_stop: Callable[[], None] | None = None) -> None:
+
+class StopFlag:
+    """Set by SIGTERM or SIGINT; the main loop checks it and shuts down cleanly.
+
+    The first signal also arms a backstop: ``grace`` s later the kernel ends the
+    process with SIGALRM's default action, even if a native call (a zenoh close)
+    never returns.  A child whose launcher died gets SIGTERM (:func:`die_with_parent`)
+    and so cannot outlive it by more than ``grace``.  ``grace=None``: no backstop.
+    """
+
+    def __init__(self, on_stop: Callable[[], None] | None = None, grace: float | None = STOP_GRACE_S) -> None:
         self._event = threading.Event()
         self.signal: int | None = None
         self._on_stop = on_stop
+        self._grace = grace
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._handle)
 
     def _handle(self, signum: int, _frame: object) -> None:
+        if self.signal is None and self._grace is not None:
+            signal.signal(signal.SIGALRM, signal.SIG_DFL)
+            signal.alarm(max(1, math.ceil(self._grace)))
         self.signal = signum
         self._event.set()
         if self._on_stop is not None:

@@ -46,6 +46,7 @@ VIEW_INTERVAL = 0.1  # s between live Rerun batches
 SETTLE = 0.1  # s of silence awaited after SIGTERM before the session closes
 MAX_SETTLE = 1.0
 TICK_MEMORY = 4096  # ticks whose sim time is remembered for the tick-only messages
+STOP_GRACE_S = 120.0  # after SIGTERM, room to finish a long MCAP (the launcher waits 60 s) before the backstop
 MAX_NS = 2**63 - 1  # MCAP times are uint64 ns; a hostile sim time (NaN, inf, negative, huge) falls back
 
 
@@ -345,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recorder: error: {problem}", file=sys.stderr)
         return 2
     log = setup_logging("recorder")
-    stop = StopFlag()
+    stop = StopFlag(grace=STOP_GRACE_S)
     if args.ignore_sigint:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.setswitchinterval(0.0005)  # hand the GIL to the zenoh callback thread quickly

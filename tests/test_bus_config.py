@@ -809,6 +809,42 @@ def test_undeclare_ends_delivery_but_keeps_the_session(plant: tuple[Bus, str]) -
     assert bus.closed and bus.session.is_closed()
 
 
+_HUNG_SHUTDOWN = textwrap.dedent("""
+    import sys, threading
+    from bus_config.proc import StopFlag, exit_process
+    stop = StopFlag(grace=float(sys.argv[1]))
+    print("ready", flush=True)
+    stop.wait(60.0)
+    if sys.argv[2] == "hang":  # a shutdown stuck for good, as on a lock a dead callback holds
+        lock = threading.Lock()
+        lock.acquire()
+        lock.acquire()
+    exit_process(7)
+""")
+
+
+@pytest.mark.parametrize("shutdown", ["hang", "clean"])
+def test_a_shutdown_that_hangs_is_ended_after_the_grace(shutdown: str) -> None:
+    """After SIGTERM a shutdown stuck for good ends by SIGALRM once the grace is over; a clean one keeps its code."""
+    child = subprocess.Popen([sys.executable, "-c", _HUNG_SHUTDOWN, "1.0", shutdown], stdout=subprocess.PIPE,
+                             text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        signalled = time.monotonic()
+        child.send_signal(signal.SIGTERM)
+        code = child.wait(timeout=60)
+        after = time.monotonic() - signalled
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    if shutdown == "hang":
+        assert code == -signal.SIGALRM
+        assert after >= 0.9  # not before the grace
+    else:
+        assert code == 7
+
+
 def test_exit_process_keeps_the_code_and_the_output(plant: tuple[Bus, str]) -> None:
     """A process that still has zenoh threads leaves with its own code and all of its output."""
     _, endpoint = plant

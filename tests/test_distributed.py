@@ -76,6 +76,21 @@ def test_sigterm_stops_every_child(tmp_path: Path) -> None:
     assert not [name for name, pid in pids.items() if pid_alive(pid)]
 
 
+def test_no_child_outlives_a_killed_launcher(tmp_path: Path) -> None:
+    """SIGKILL of ``concord up`` itself: the kernel sends every child SIGTERM, and each one leaves."""
+    with Up(["--segments", "3", "--duration", "600"], tmp_path / "run") as up:
+        pids = up.wait_children(6)  # with the recorder
+        up.wait_log("plant", "start")
+        up.proc.kill()
+        up.wait(timeout=60)
+        deadline = time.monotonic() + 150  # beyond the recorder's backstop (bus_config.proc.StopFlag)
+        while time.monotonic() < deadline and any(pid_alive(p) for p in pids.values()):
+            time.sleep(0.1)
+        assert not [name for name, pid in pids.items() if pid_alive(pid)]
+    plant_log = (tmp_path / "run" / "logs" / "plant.log").read_text()
+    assert "STATS " in plant_log  # it stopped on the signal and closed, not by the backstop
+
+
 def test_agents_subscribe_only_to_local_keys(tmp_path: Path) -> None:
     n = 5
     with Up(["--segments", str(n), "--duration", "1", "--json"], tmp_path / "run") as up:
