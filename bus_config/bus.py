@@ -141,7 +141,9 @@ class Bus:
 
     Callbacks run on zenoh threads; exceptions raised by them are caught,
     counted in :attr:`callback_errors` (a RejectCounter keyed by key expression)
-    and logged at most once per second per key.
+    and logged at most once per second per key.  Once :meth:`undeclare` has
+    begun, a callback that fails (it published on an entity going away) is only
+    counted, in :attr:`shutdown_callback_errors`.
     """
 
     def __init__(
@@ -164,6 +166,7 @@ class Bus:
         self.declared_liveliness_watches: list[str] = []
         self.declared_queryables: list[str] = []
         self.callback_errors = RejectCounter(self.log, name=f"{name or 'bus'} callback errors")
+        self.shutdown_callback_errors = 0
         self._entities: list[Any] = []
         self._delayer: _Delayer | None = None
         self._delay = 0.0
@@ -204,6 +207,9 @@ class Bus:
     # ------------------------------------------------------------ errors
 
     def _callback_failed(self, key: str, exc: BaseException) -> None:
+        if self._undeclared:  # shutting down: publishers and the session are going away under the callback
+            self.shutdown_callback_errors += 1
+            return
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" at {tb[-1].filename}:{tb[-1].lineno}" if tb else ""
         try:

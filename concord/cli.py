@@ -154,9 +154,28 @@ def _print_summary(summary: dict, as_json: bool) -> None:
     ]
     if summary.get("rmse") is not None:
         lines.append(f"path RMSE {summary['rmse']:.6g} cm = {summary['rmse_pct_length']:.4g} % of length")
+    lines.extend(_run_lines(summary))
     print("\n".join(lines))
     if as_json:
         print(json.dumps(summary, allow_nan=False, default=_json_default))
+
+
+def _run_lines(summary: dict) -> list[str]:
+    """A distributed run's extras for the human summary: timing, status, faults, where its files are."""
+    lines = []
+    if summary.get("mode") == "realtime" and summary.get("achieved_rate_hz") is not None:
+        lines.append(f"realtime {summary['achieved_rate_hz']:.1f} Hz of {summary['rate_hz']:g} Hz, "
+                     f"{summary['deadline_misses']} deadline misses")
+    if summary.get("status") not in (None, "ok"):
+        lines.append(f"status {summary['status']}")
+    faults = [f for f in summary.get("faults") or [] if f.get("phase") == "start"]
+    if faults:
+        lines.append("faults " + ", ".join(f"{f['spec']} (sim {f['sim_time']:.2f} s)" for f in faults))
+    if summary.get("run_dir"):
+        lines.append(f"run {summary['run_dir']}" + (f"  recorded {summary['mcap']}" if summary.get("mcap") else ""))
+    elif summary.get("mcap"):
+        lines.append(f"recorded {summary['mcap']}")
+    return lines
 
 
 def _json_default(obj: object) -> object:
@@ -170,6 +189,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     cfg, base = config_from_args(args)
     waypoints = cfg.waypoints(base)
+    if cfg.faults:
+        from concord.faults import parse_faults
+
+        parse_faults(cfg.faults, cfg.segments)  # a bad spec is bad input here too
+        print(f"concord: note: sim injects no faults ({len(cfg.faults)} in the scenario); "
+              "'concord up' and 'concord faults' do", file=sys.stderr)
     if args.record:
         from concord.mcapio import record_sim
 
@@ -214,6 +239,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(f"--record: {record} is a directory")
     if args.rerun is not None:
         _check_rerun_target(args.rerun)
+        _require_rerun("--rerun")
     from concord.faults import parse_faults
 
     faults = parse_faults([*cfg.faults, *args.fault], cfg.segments)
@@ -279,6 +305,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     try:
         series = _read_report_input(Path(args.run), read_series)
         paths = write_figures(series, Path(args.out))
+    except ConfigError:
+        raise
     except FileNotFoundError as exc:
         print(f"concord: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -288,6 +316,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     for path in paths:
         print(path)
     return EXIT_OK
+
+
+RERUN_HINT = "the Rerun SDK is not installed: pip install 'concord[viz]' (or the dev extra)"
+
+
+def _require_rerun(what: str) -> None:
+    """``what`` needs the ``viz`` extra: fail up front, with the fix, if it is missing."""
+    from importlib.util import find_spec
+
+    if find_spec("rerun") is None:
+        raise ConfigError(f"{what}: {RERUN_HINT}")
 
 
 def _check_rerun_target(target: str) -> None:
@@ -308,8 +347,12 @@ def _read_report_input(path: Path, read_series):  # -> concord.series.Series
     """A run's Series from an MCAP file, a run directory's series.npz, or a run directory's run.mcap."""
     from concord.mcapio import series_from_mcap
 
+    if not path.exists():
+        raise ConfigError(f"{path}: no such file or directory")
     if path.is_file() and _is_mcap(path):
         return series_from_mcap(path)
+    if path.is_file() and path.suffix != ".npz":
+        raise ConfigError(f"{path}: not an MCAP file (give RUN.mcap, a run directory or its series.npz)")
     if path.is_dir() and not (path / "series.npz").exists() and (path / "run.mcap").exists():
         return series_from_mcap(path / "run.mcap")
     return read_series(path)
@@ -335,11 +378,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         target = "spawn"
     else:
         target = "save:" + (args.save or str(path.with_suffix(".rrd")))
-    try:
-        from recorder.replay import replay
-    except ImportError as exc:
-        print(f"concord: error: replay needs rerun-sdk ({exc})", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    _require_rerun("replay")
+    from recorder.replay import replay
+
     try:
         stats = replay(path, target, every=args.every)
     except (OSError, ValueError) as exc:

@@ -178,6 +178,8 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
         if key not in _TYPES:
             raise ConfigError(f"scenario {path}: unknown key {key!r}")
         _check_type(f"scenario {path}: {key}", key, value)
+    if "target" in data and "trajectory" in data:
+        raise ConfigError(f"scenario {path}: target and trajectory: give one, not both")
     return data, path.parent
 
 
@@ -196,6 +198,8 @@ def _check_type(label: str, key: str, value: object) -> None:
         raise ConfigError(f"{label}: expected a list of numbers")
     if key == "trajectory" and not isinstance(value, str):
         raise ConfigError(f"{label}: expected str, got {type(value).__name__}")
+    if key in _CHOICES and value not in _CHOICES[key]:
+        raise ConfigError(f"{label}: must be one of {', '.join(_CHOICES[key])}, got {value!r}")
 
 
 def make_config(scenario: dict | None, overrides: dict) -> RunConfig:

@@ -132,7 +132,7 @@ def run_suite(path: Path, run_root: Path | None = None) -> dict:
         row = analyse(cfg, summary, record, _tips_of(launcher), waypoints)
         row["run_dir"] = str(run_dir)
         rows.append(row)
-    return {"suite": str(path), "runs": rows}
+    return {"suite": str(path), "run_root": str(root), "runs": rows}
 
 
 def _tips_of(launcher: Launcher) -> np.ndarray:
@@ -160,6 +160,8 @@ def format_suite(result: dict) -> str:
             f"{r['scenario']:<26} {r['faults'][:34]:<34} {det:>9} {'yes' if r['converged'] else 'NO':>5} {rec:>8}"
             f" {r['final_error']:>10.2e} {r['max_error_after_fault']:>8.3f} {r['lost_ticks']:>5}"
         )
+    if result.get("run_root"):
+        lines.append(f"runs (logs and MCAP of each) in {result['run_root']}")
     return "\n".join(lines)
 
 

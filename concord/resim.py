@@ -19,7 +19,8 @@ recorded ``v`` and ``omega`` (float64 bit patterns).  In realtime mode an
 agent works on the newest data it has, which the log cannot pin down (the
 recorder's receive order is not the agent's); the check then passes a command
 if the law gives it bit for bit for some choice among the few newest inputs
-recorded around it (or none yet, at the start).
+recorded around it, or none of an input (not received yet, or its source
+dropped as dead).
 """
 
 from __future__ import annotations
@@ -59,14 +60,17 @@ class AgentCheck:
                 "first_mismatches": self.first_mismatches}
 
 
-def _candidates(recent: tuple[Any, ...], extra: tuple[Any, ...], tick: int) -> tuple[Any, ...]:
-    """Distinct candidate messages, newest first, then None if none is older than ``tick`` (none received yet)."""
+def _candidates(recent: tuple[Any, ...], extra: tuple[Any, ...]) -> tuple[Any, ...]:
+    """Distinct candidate messages, newest first, then None.
+
+    None: the agent may have had none yet although the recorder had one (it
+    got the term or state first), or may have dropped its source as dead.
+    """
     out: list[Any] = []
     for m in (*recent, *extra):
         if m is not None and all(m is not o for o in out):
             out.append(m)
-    if not any(m.tick < tick for m in out):
-        out.append(None)
+    out.append(None)
     return tuple(out)
 
 
@@ -155,8 +159,8 @@ class Resim:
                 extra_p = tuple(states.get((pj, (t, 0))) for t in (k, k - 1))
                 extra_n = tuple(states.get((nj, (t, 0))) for t in (k, k - 1))
                 extra_t = tuple(terms.get((i, (t, 0))) for t in (k, k - 1))
-                self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p, k),
-                            _candidates(nexts, extra_n, k), _candidates(terms_, extra_t, k), realtime=True)
+                self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p),
+                            _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True)
         else:
             for cmd in cmds:
                 i, rnd = cmd.index, (cmd.tick, cmd.stage)

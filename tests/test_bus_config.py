@@ -610,6 +610,34 @@ def test_callback_errors_are_caught_and_counted(plant: tuple[Bus, str], closer: 
     assert b.callback_errors.by_reason == {"callback concord/arm/event": 3}
 
 
+def test_a_callback_failing_in_the_shutdown_is_counted_not_logged(plant: tuple[Bus, str], closer: list) -> None:
+    """A callback still running when undeclare begins publishes on an undeclared publisher: shutdown noise."""
+    _, endpoint = plant
+    a = peer(closer, endpoint, "a")
+    b = peer(closer, endpoint, "b")
+    entered, release, done = threading.Event(), threading.Event(), threading.Event()
+    out = b.publisher(keys.tip())
+
+    def on_event(_key: str, _payload: bytes) -> None:
+        entered.set()
+        release.wait(10.0)
+        try:
+            out(b"late")  # undeclared by now: zenoh raises
+        finally:
+            done.set()
+
+    b.subscribe(keys.event(), on_event)
+    pub = a.publisher(keys.event())
+    assert pub.wait_matching()
+    pub(codec.encode_event("x", "a"))
+    assert entered.wait(10.0)
+    b.undeclare()
+    release.set()
+    assert done.wait(10.0)
+    assert wait_until(lambda: b.shutdown_callback_errors == 1)
+    assert b.callback_errors.total == 0
+
+
 def test_query_and_queryable(plant: tuple[Bus, str], closer: list) -> None:
     bus, endpoint = plant
     client = peer(closer, endpoint, "claimer")

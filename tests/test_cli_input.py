@@ -65,6 +65,13 @@ BAD_CASES = [
     ("scenario-dt-zero", {"s.toml": "dt = 0.0\n"}, ["s.toml"], ["dt"]),
     ("segments-not-int", {}, ["--segments", "5.5"], ["segments"]),
     ("target-one-coordinate", {}, ["--target", "1"], ["target"]),
+    # found by a new user's walk through the README
+    ("scenario-target-and-trajectory", {"s.toml": 'target = [1.0, 2.0]\ntrajectory = "asu"\n'}, ["s.toml"],
+     ["s.toml", "target and trajectory"]),
+    ("scenario-mode-unknown", {"s.toml": 'mode = "fast"\n'}, ["s.toml"], ["s.toml", "mode", "fast"]),
+    ("scenario-fault-malformed", {"s.toml": '[[faults]]\nspec = "kill:seg3@"\n'}, ["s.toml"], ["kill:seg3@"]),
+    ("scenario-fault-no-such-segment", {"s.toml": '[[faults]]\nspec = "kill:seg9@1s"\n'}, ["s.toml"],
+     ["segment 9"]),
 ]
 
 
@@ -83,6 +90,14 @@ def test_bad_input_exit_2_one_line(tmp_path: Path, files: dict, argv: list[str],
     for word in words:
         assert word in lines[0], (word, lines[0])
     assert proc.stdout.strip() == ""  # nothing ran
+
+
+def test_sim_says_it_injects_no_faults(tmp_path: Path) -> None:
+    _write(tmp_path / "s.toml", 'duration = 0.05\n[[faults]]\nspec = "kill:seg3@1s"\n')
+    proc = _run(["sim", "s.toml", "--json"], tmp_path)
+    assert proc.returncode in (0, 1), proc.stderr
+    assert "sim injects no faults (1 in the scenario)" in proc.stderr
+    assert _last_json(proc)["ticks"] == 5
 
 
 def test_bad_flag_in_json_mode_still_one_line(tmp_path: Path) -> None:
@@ -154,3 +169,19 @@ def test_json_summary_carries_the_contract(tmp_path: Path) -> None:
     assert s["mcap"] is None or isinstance(s["mcap"], str)
     assert s["final_error"] < s["initial_error"]
     assert isinstance(s["rmse"], float) and s["rmse_pct_length"] == pytest.approx(100 * s["rmse"] / 3.0)
+
+
+def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files() -> None:
+    from concord.cli import _run_lines
+
+    summary = {"mode": "realtime", "achieved_rate_hz": 99.94, "rate_hz": 100.0, "deadline_misses": 3,
+               "status": "cut_short", "run_dir": "runs/r", "mcap": "runs/r/run.mcap",
+               "faults": [{"spec": "kill:seg3@5s", "phase": "start", "sim_time": 5.004},
+                          {"spec": "stop:seg2@1s+2s", "phase": "end", "sim_time": 3.0}]}
+    assert _run_lines(summary) == [
+        "realtime 99.9 Hz of 100 Hz, 3 deadline misses",
+        "status cut_short",
+        "faults kill:seg3@5s (sim 5.00 s)",
+        "run runs/r  recorded runs/r/run.mcap",
+    ]
+    assert _run_lines({"mode": "lockstep", "status": "ok", "faults": [], "mcap": None}) == []

@@ -30,7 +30,10 @@ def suite(tmp_path_factory) -> dict[str, dict]:
     r = subprocess.run([sys.executable, "-m", "concord", "faults", str(ROOT / "scenarios" / "faults"),
                         "--run-root", str(root), "--json"], capture_output=True, text=True, timeout=1800, cwd=ROOT)
     assert r.returncode in (0, 1), r.stderr[-2000:]
-    return {row["scenario"]: row for row in last_json(r.stdout)["runs"]}
+    result = last_json(r.stdout)
+    assert result["run_root"] == str(root)  # and the table says where the runs are
+    assert f"runs (logs and MCAP of each) in {root}" in r.stdout.splitlines()[-2]
+    return {row["scenario"]: row for row in result["runs"]}
 
 
 def _events(row: dict) -> list:
@@ -168,3 +171,4 @@ def test_delay_margin_against_consensus_theory(tmp_path: Path) -> None:
     # Our loop delays the neighbours' states and the commands, not the own chord: the boundary
     # need not equal tau*, but it is of its order.
     assert result["theory_tau_star_s"] / 3 < result["measured_margin_sim_s"] < 3 * result["theory_tau_star_s"]
+

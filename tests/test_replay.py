@@ -184,6 +184,35 @@ def test_replay_bad_input_is_one_line_exit_2(tmp_path: Path) -> None:
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
 
 
+def test_report_names_what_is_wrong_with_its_input(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x80\x04 pickled, not an mcap")
+    for target, words in ((tmp_path / "missing.mcap", "no such file"), (junk, "not an MCAP file")):
+        r = run_cli(["report", str(target), "--out", str(tmp_path / "o")])
+        assert r.returncode == 2, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert r.stderr.startswith(f"concord: error: {target}: {words}"), r.stderr
+
+
+@pytest.mark.parametrize("argv", [["replay", "MCAP"], ["up", "--rerun", "save:live.rrd", "--duration", "1"]])
+def test_without_the_rerun_sdk_the_fix_is_named_before_anything_runs(
+        argv: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    """``replay`` and ``up --rerun`` need the viz extra: one line with the fix, exit 2, no process started."""
+    import importlib.util
+
+    from concord import cli
+
+    mcap = tmp_path / "run.mcap"
+    mcap.write_bytes(b"\x89MCAP0\r\n")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rerun" else real(name, *a))
+    monkeypatch.chdir(tmp_path)
+    assert cli.main([str(mcap) if a == "MCAP" else a for a in argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pip install 'concord[viz]'" in err[0], err
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "run.rrd").exists()
+
+
 def test_sim_time_column_is_rounded_to_whole_nanoseconds() -> None:
     """The Rerun ``sim_time`` timeline carries round(t * 1e9) ns, as the MCAP publish times do."""
     from recorder.rerun_view import _nanoseconds

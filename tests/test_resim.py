@@ -98,3 +98,45 @@ def test_real_distributed_run_zero_mismatches(tmp_path: Path) -> None:
     rep = _report(r)
     assert rep["mismatches"] == 0
     assert [a["commands_checked"] for a in rep["agents"]] == [400] * 4
+
+
+def test_realtime_command_made_before_the_first_term_checks_out() -> None:
+    """Realtime: the recorder got the leader's term of tick 0, the end agent had none yet at tick 1.
+
+    Its command, the law without a term, is no mismatch (before the fix it was: None was tried
+    only while no recorded term was older than the command).
+    """
+    import numpy as np
+
+    from concord.resim import Resim, _candidates
+    from recorder.messages import parse
+    from segment_agent.law import NeighbourMsg, segment_command
+
+    p, rel = [0.9, 0.3, 0.0], np.eye(3)
+    prev_p = [1.0, 0.1, 0.0]
+    sense = parse("sense", codec.encode_sense(1, 0, 2, 0.01, p, rel, True, False, True, 1, 0), 2)
+    state = parse("state", codec.encode_state(1, 0, 1, prev_p, rel), 1)
+    term = parse("term", codec.encode_term(0, 0, 2, [0.5, -0.2, 0.0]), None)
+    v, w = segment_command(np.array(p), rel, NeighbourMsg(np.array(prev_p), rel), None, None)
+    cmd = parse("cmd", codec.encode_cmd(1, 0, 2, v, w), 2)
+    resim = Resim("unused.mcap")
+    resim._check(cmd, sense, _candidates((state,), ()), (None,), _candidates((term,), ()), realtime=True)
+    assert (resim.agents[2].checked, resim.agents[2].mismatches) == (1, 0)
+    wrong = parse("cmd", codec.encode_cmd(1, 0, 2, v * 2.0, w), 2)  # and a command no choice explains
+    resim._check(wrong, sense, _candidates((state,), ()), (None,), _candidates((term,), ()), realtime=True)
+    assert (resim.agents[2].checked, resim.agents[2].mismatches) == (2, 1)
+
+
+@pytest.mark.slow
+def test_realtime_distributed_run_zero_mismatches(tmp_path: Path) -> None:
+    """A realtime ``concord up`` run: every command is the law on some of the newest recorded inputs."""
+    with Up(["--segments", "5", "--mode", "realtime", "--rate", "100", "--duration", "3", "--json"],
+            tmp_path / "run") as up:
+        code = up.wait(timeout=300)
+        assert code in (0, 1), up.stderr
+        mcap = up.summary()["mcap"]
+    r = run_cli(["resim", mcap, "--check", "--json"])
+    assert r.returncode == 0, r.stdout + r.stderr
+    rep = _report(r)
+    assert rep["mode"] == "realtime" and rep["mismatches"] == 0
+    assert all(a["commands_checked"] > 200 for a in rep["agents"]), rep["agents"]
