@@ -85,17 +85,22 @@ def test_one_altered_command_is_reported(asu_mcap: Path, tmp_path: Path) -> None
     assert run_cli(["resim", str(bad)]).returncode == 0
 
 
-@pytest.mark.slow
-def test_real_distributed_run_zero_mismatches(tmp_path: Path) -> None:
-    """A short RK4 ``concord up`` run over Zenoh: four stages per tick, every one checked."""
-    with Up(["--segments", "4", "--duration", "1", "--integrator", "rk4", "--target", "-1", "2.5", "0.5", "--json"],
-            tmp_path / "run") as up:
+def _resim_of_run(flags: list[str], run_dir: Path) -> dict:
+    """``concord up FLAGS``, then ``concord resim --check`` of its MCAP (which must pass): the report."""
+    with Up([*flags, "--json"], run_dir) as up:
         code = up.wait(timeout=300)
         assert code in (0, 1), up.stderr
         mcap = up.summary()["mcap"]
     r = run_cli(["resim", mcap, "--check", "--json"])
     assert r.returncode == 0, r.stdout + r.stderr
-    rep = _report(r)
+    return _report(r)
+
+
+@pytest.mark.slow
+def test_real_distributed_run_zero_mismatches(tmp_path: Path) -> None:
+    """A short RK4 ``concord up`` run over Zenoh: four stages per tick, every one checked."""
+    rep = _resim_of_run(["--segments", "4", "--duration", "1", "--integrator", "rk4", "--target", "-1", "2.5", "0.5"],
+                        tmp_path / "run")
     assert rep["mismatches"] == 0
     assert [a["commands_checked"] for a in rep["agents"]] == [400] * 4
 
@@ -130,13 +135,6 @@ def test_realtime_command_made_before_the_first_term_checks_out() -> None:
 @pytest.mark.slow
 def test_realtime_distributed_run_zero_mismatches(tmp_path: Path) -> None:
     """A realtime ``concord up`` run: every command is the law on some of the newest recorded inputs."""
-    with Up(["--segments", "5", "--mode", "realtime", "--rate", "100", "--duration", "3", "--json"],
-            tmp_path / "run") as up:
-        code = up.wait(timeout=300)
-        assert code in (0, 1), up.stderr
-        mcap = up.summary()["mcap"]
-    r = run_cli(["resim", mcap, "--check", "--json"])
-    assert r.returncode == 0, r.stdout + r.stderr
-    rep = _report(r)
+    rep = _resim_of_run(["--segments", "5", "--mode", "realtime", "--rate", "100", "--duration", "3"], tmp_path / "run")
     assert rep["mode"] == "realtime" and rep["mismatches"] == 0
     assert all(a["commands_checked"] > 200 for a in rep["agents"]), rep["agents"]
