@@ -101,9 +101,37 @@ def _times(series: Any, n: int) -> Array:
     return np.arange(n) * float(series.dt)
 
 
+MAX_EVENT_LABEL = 36  # characters of a merged label; beyond, the first label and a count of the rest
+
+
+def _join_labels(labels: list[str]) -> str:
+    joined = " / ".join(labels)
+    return joined if len(joined) <= MAX_EVENT_LABEL or len(labels) == 1 else f"{labels[0]} +{len(labels) - 1} more"
+
+
+def merge_close_events(events: list[tuple[float, str]], min_gap: float) -> list[tuple[float, str]]:
+    """Events less than ``min_gap`` s after the previous one share its line and label, in time order.
+
+    The label joins theirs with " / " while it stays short, else names the first and counts the rest.
+    """
+    merged: list[tuple[float, list[str]]] = []
+    last = -np.inf
+    for t, label in sorted(((float(t), str(label)) for t, label in events), key=lambda e: e[0]):
+        if merged and t - last < min_gap:
+            merged[-1][1].append(label)
+        else:
+            merged.append((t, [label]))
+        last = t
+    return [(t, _join_labels(labels)) for t, labels in merged]
+
+
 def _mark_events(ax: Axes, events: list[tuple[float, str]]) -> None:
-    """Eq.-free annotations: a vertical line per fault/event, labelled at the top of the axes."""
-    for k, (t, label) in enumerate(events):
+    """Eq.-free annotations: a vertical line per fault/event, labelled at the top of the axes.
+
+    Events closer than 2 % of the time axis share one line, so their labels do not overlap.
+    """
+    lo, hi = ax.get_xlim()
+    for k, (t, label) in enumerate(merge_close_events(events, 0.02 * (hi - lo))):
         ax.axvline(float(t), color="tab:red", lw=1.0, ls=":", alpha=0.9, label="event" if k == 0 else None)
         ax.annotate(
             str(label), xy=(float(t), 1.0), xycoords=("data", "axes fraction"), xytext=(3, -3),

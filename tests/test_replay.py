@@ -221,3 +221,17 @@ def test_sim_time_column_is_rounded_to_whole_nanoseconds() -> None:
     times = ticks * 0.01  # 819 * 0.01 = 8.190000000000001, 8.19 s truncates to 8189999999 ns
     ns = _nanoseconds(times).astype(np.int64)
     assert ns.tolist() == (ticks * 10_000_000).tolist()
+
+
+def test_report_events_close_in_time_share_one_label() -> None:
+    """A fault and the death it causes 4 ms later are one line on the plot, not two overlapping labels."""
+    from recorder.figures import merge_close_events
+
+    events = [(5.004, "death seg3"), (5.0, "fault seg3: kill"), (12.0, "rejoin seg3"), (12.5, "fault_end")]
+    assert merge_close_events(events, 0.2) == [(5.0, "fault seg3: kill / death seg3"), (12.0, "rejoin seg3"),
+                                               (12.5, "fault_end")]
+    assert merge_close_events(events, 1.0) == [(5.0, "fault seg3: kill / death seg3"),
+                                               (12.0, "rejoin seg3 / fault_end")]
+    assert merge_close_events([], 1.0) == []
+    many = [(1.0, "fault seg3: kill:seg3@1s"), (1.0, "fault seg2: stop:seg2@1s"), (1.01, "death seg3")]
+    assert merge_close_events(many, 0.1) == [(1.0, "fault seg3: kill:seg3@1s +2 more")]
