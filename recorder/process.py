@@ -27,6 +27,7 @@ import sys
 import threading
 import time
 from collections import deque
+from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 
@@ -336,6 +337,8 @@ def _check(args: argparse.Namespace) -> str | None:
         return "--scene-every must be >= 0 and --rerun-every >= 1"
     if args.out and Path(args.out).is_dir():
         return f"--out: {args.out} is a directory"
+    if args.rerun and find_spec("rerun") is None:
+        return "--rerun: the Rerun SDK is not installed (pip install 'concord[viz]'; an image built with EXTRAS=viz)"
     return None
 
 

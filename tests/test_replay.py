@@ -223,6 +223,18 @@ def test_sim_time_column_is_rounded_to_whole_nanoseconds() -> None:
     assert ns.tolist() == (ticks * 10_000_000).tolist()
 
 
+def test_recorder_without_the_rerun_sdk_refuses_rerun_at_once(monkeypatch: pytest.MonkeyPatch,
+                                                              capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
+    """``python -m recorder --rerun ...`` (as compose runs it) names the fix instead of a traceback in its log."""
+    import recorder.process as rp
+
+    monkeypatch.setattr(rp, "find_spec", lambda name, *a: None)
+    assert rp.main(["--rerun", "save:x.rrd", "--out", str(tmp_path / "r.mcap")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("recorder: error: --rerun: the Rerun SDK is not installed"), err
+    assert not (tmp_path / "r.mcap").exists()
+
+
 def test_report_events_close_in_time_share_one_label() -> None:
     """A fault and the death it causes 4 ms later are one line on the plot, not two overlapping labels."""
     from recorder.figures import merge_close_events
