@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import math
@@ -25,6 +26,27 @@ def setup_logging(name: str, level: str | None = None) -> logging.Logger:
     root.handlers[:] = [handler]
     root.setLevel(getattr(logging, level, logging.INFO))
     return logging.getLogger(name)
+
+
+class ProcessArgumentParser(argparse.ArgumentParser):
+    """A process's flags: bad input, on the command line or in the environment variable behind a
+    default, is one line on stderr and exit 2 (no usage dump, no traceback).
+
+    Defaults are given as strings (``os.environ.get(NAME, "1.0")``), so argparse converts them
+    with the flag's ``type`` like a command-line value; their ``choices`` are checked here too.
+    """
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def parse_args(self, args=None, namespace=None):  # type: ignore[override]
+        parsed = super().parse_args(args, namespace)
+        for action in self._actions:
+            value = getattr(parsed, action.dest, None)
+            if action.choices is not None and value is not None and value not in action.choices:
+                self.error(f"argument {'/'.join(action.option_strings)}: invalid choice: {value!r} "
+                           f"(choose from {', '.join(map(str, action.choices))})")
+        return parsed
 
 
 STOP_GRACE_S = 30.0  # after a stop signal, the kernel ends a process whose shutdown hangs this long

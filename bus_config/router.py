@@ -16,14 +16,14 @@ import sys
 
 import zenoh
 
-from bus_config.proc import StopFlag, exit_process, setup_logging
+from bus_config.proc import ProcessArgumentParser, StopFlag, exit_process, setup_logging
 from bus_config.session import ENV_LISTEN, _endpoints_arg, _flatten, open_session
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m bus_config.router", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m bus_config.router", description=__doc__.splitlines()[0])
     parser.add_argument("--profile", default="router", help="zenoh profile: router (default) or a .json5 path")
     parser.add_argument("--listen", action="append", type=_endpoints_arg, default=None,
                         help=f"endpoint(s) to listen on, comma-separated, repeatable "

@@ -29,7 +29,7 @@ from bus_config.bus import Bus
 from bus_config.claim import ClaimBook, Slot, serve_claims
 from bus_config.codec import BadMessage, RejectCounter
 from bus_config.keys import seg_wildcard
-from bus_config.proc import Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
+from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
 from plant.integrators import step
 from plant.kinematics import initial_state, relative_rotations, tip_position
@@ -356,23 +356,23 @@ def latency_percentiles(seconds: list[float]) -> dict[str, float | None]:
 
 def build_parser() -> argparse.ArgumentParser:
     env = os.environ.get
-    parser = argparse.ArgumentParser(prog="python -m plant", description=__doc__.splitlines()[0])
-    parser.add_argument("--segments", type=int, default=int(env("CONCORD_SEGMENTS", "5")))
-    parser.add_argument("--segment-length", type=float, default=float(env("CONCORD_SEGMENT_LENGTH", "1.0")))
-    parser.add_argument("--init-bend", type=float, default=float(env("CONCORD_INIT_BEND", "0.3")))
-    parser.add_argument("--dt", type=float, default=float(env("CONCORD_DT", "0.01")))
-    parser.add_argument("--duration", type=float, default=float(env("CONCORD_DURATION", "40")))
+    parser = ProcessArgumentParser(prog="python -m plant", description=__doc__.splitlines()[0])
+    parser.add_argument("--segments", type=int, default=env("CONCORD_SEGMENTS", "5"))
+    parser.add_argument("--segment-length", type=float, default=env("CONCORD_SEGMENT_LENGTH", "1.0"))
+    parser.add_argument("--init-bend", type=float, default=env("CONCORD_INIT_BEND", "0.3"))
+    parser.add_argument("--dt", type=float, default=env("CONCORD_DT", "0.01"))
+    parser.add_argument("--duration", type=float, default=env("CONCORD_DURATION", "40"))
     parser.add_argument("--integrator", choices=("euler", "rk4"), default=env("CONCORD_INTEGRATOR", "euler"))
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default=env("CONCORD_MODE", "lockstep"))
-    parser.add_argument("--rate", type=float, default=float(env("CONCORD_RATE", "100")), help="realtime Hz")
-    parser.add_argument("--time-scale", type=float, default=float(env("CONCORD_TIME_SCALE", "1")),
+    parser.add_argument("--rate", type=float, default=env("CONCORD_RATE", "100"), help="realtime Hz")
+    parser.add_argument("--time-scale", type=float, default=env("CONCORD_TIME_SCALE", "1"),
                         help="realtime: simulated s per wall s")
-    parser.add_argument("--cmd-timeout", type=float, default=float(env("CONCORD_CMD_TIMEOUT", "2.0")),
+    parser.add_argument("--cmd-timeout", type=float, default=env("CONCORD_CMD_TIMEOUT", "2.0"),
                         help="lockstep: hold a silent agent still after this many wall s")
-    parser.add_argument("--stale", type=float, default=float(env("CONCORD_STALE", "0.1")),
+    parser.add_argument("--stale", type=float, default=env("CONCORD_STALE", "0.1"),
                         help="realtime: a command older than this many wall s counts as zero")
-    parser.add_argument("--start-timeout", type=float, default=float(env("CONCORD_START_TIMEOUT", "30")))
-    parser.add_argument("--claim-hold", type=float, default=float(env("CONCORD_CLAIM_HOLD", "5")),
+    parser.add_argument("--start-timeout", type=float, default=env("CONCORD_START_TIMEOUT", "30"))
+    parser.add_argument("--claim-hold", type=float, default=env("CONCORD_CLAIM_HOLD", "5"),
                         help="--index auto: s a claimed slot stays reserved until the claimer's token appears")
     parser.add_argument("--wait-recorder", action="store_true",
                         help="also wait for the recorder's token (concord/<robot>/recorder/alive) before tick 0")

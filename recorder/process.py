@@ -33,7 +33,7 @@ from typing import Any
 
 from bus_config.bus import Bus
 from bus_config.codec import BadMessage, RejectCounter
-from bus_config.proc import StopFlag, emit_stats, setup_logging
+from bus_config.proc import ProcessArgumentParser, StopFlag, emit_stats, setup_logging
 from bus_config.session import add_bus_arguments
 from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL, SCENE_TOPIC, ChannelInfo, McapLog
 from recorder.messages import parse
@@ -303,7 +303,7 @@ class Recorder:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m recorder", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m recorder", description=__doc__.splitlines()[0])
     parser.add_argument("--out", help="MCAP file to write (RUN.mcap)")
     parser.add_argument("--rerun", help="stream live to Rerun: spawn, save:PATH or rerun+http://HOST:PORT/proxy")
     parser.add_argument("--rerun-every", type=int, default=1, help="draw arcs every k-th tick in Rerun")

@@ -23,7 +23,7 @@ from bus_config import codec
 from bus_config.bus import Bus
 from bus_config.claim import claim_slot, claimer_id
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
-from bus_config.proc import Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
+from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
 from segment_agent.local_law import FloatMsg, segment_command_floats
 
@@ -274,13 +274,13 @@ def _index_arg(text: str) -> int | str:
 
 def build_parser() -> argparse.ArgumentParser:
     env = os.environ.get
-    parser = argparse.ArgumentParser(prog="python -m segment_agent", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m segment_agent", description=__doc__.splitlines()[0])
     parser.add_argument(
         "--index", type=_index_arg, default=env("SEGMENT_INDEX") or None,
         help="this segment's index i (1..N, base to tip), or 'auto' to claim a free slot from the plant "
              "(env SEGMENT_INDEX)",
     )
-    parser.add_argument("--claim-timeout", type=float, default=float(env("CONCORD_CLAIM_TIMEOUT", "0")),
+    parser.add_argument("--claim-timeout", type=float, default=env("CONCORD_CLAIM_TIMEOUT", "0"),
                         help="--index auto: give up after this many s without a slot (0: keep asking; "
                              "env CONCORD_CLAIM_TIMEOUT)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default=os.environ.get("CONCORD_MODE", "lockstep"))

@@ -185,3 +185,25 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
         "run runs/r  recorded runs/r/run.mcap",
     ]
     assert _run_lines({"mode": "lockstep", "status": "ok", "faults": [], "mcap": None}) == []
+
+
+@pytest.mark.parametrize(("module", "env", "words"), [
+    ("tip_leader", {"CONCORD_TARGET": "foo"}, ["CONCORD_TARGET", "foo"]),
+    ("tip_leader", {"CONCORD_GAIN": "abc"}, ["--gain", "abc"]),
+    ("plant", {"CONCORD_DURATION": "x"}, ["--duration", "'x'"]),
+    ("plant", {"CONCORD_MODE": "fast"}, ["--mode", "fast"]),
+    ("plant", {"CONCORD_SEGMENTS": "5.5"}, ["--segments", "5.5"]),
+    ("segment_agent", {"CONCORD_MODE": "fast", "SEGMENT_INDEX": "1"}, ["--mode", "fast"]),
+    ("recorder", {}, ["--out"]),
+])
+def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
+        tmp_path: Path, module: str, env: dict, words: list[str]) -> None:
+    """As compose starts them: settings come from the environment, and a bad one is bad input, not a traceback."""
+    import os
+
+    proc = subprocess.run([sys.executable, "-m", module], cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                          env={**os.environ, **env})
+    assert proc.returncode == EXIT_BAD_INPUT, (proc.returncode, proc.stderr)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert all(w in lines[0] for w in words), lines[0]

@@ -20,7 +20,7 @@ import numpy as np
 from bus_config import codec
 from bus_config.bus import Bus
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
-from bus_config.proc import Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
+from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
 from tip_leader.law import Switcher, error_norm, leader_term, tip_error
 from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_waypoints
@@ -153,18 +153,18 @@ def resume_nearest(switcher: Switcher, tip: np.ndarray) -> Switcher:
 
 def build_parser() -> argparse.ArgumentParser:
     env = os.environ.get
-    parser = argparse.ArgumentParser(prog="python -m tip_leader", description=__doc__.splitlines()[0])
-    parser.add_argument("--gain", type=float, default=float(env("CONCORD_GAIN", "0.764")))
-    parser.add_argument("--gamma", type=float, default=float(env("CONCORD_GAMMA", "0.01")))
-    parser.add_argument("--target", type=float, nargs="+", metavar="X",
-                        default=[float(c) for c in env("CONCORD_TARGET", "-1.5,3.5,0").split(",")])
+    parser = ProcessArgumentParser(prog="python -m tip_leader", description=__doc__.splitlines()[0])
+    parser.add_argument("--gain", type=float, default=env("CONCORD_GAIN", "0.764"))
+    parser.add_argument("--gamma", type=float, default=env("CONCORD_GAMMA", "0.01"))
+    parser.add_argument("--target", type=float, nargs="+", metavar="X", default=None,
+                        help="X Y [Z] cm (env CONCORD_TARGET as X,Y[,Z]; default -1.5,3.5,0)")
     parser.add_argument("--trajectory", default=env("CONCORD_TRAJECTORY") or None,
                         help="asu, or a .csv/.json waypoint file (overrides --target)")
-    parser.add_argument("--robot-length", type=float, default=float(env("CONCORD_ROBOT_LENGTH", "5")),
+    parser.add_argument("--robot-length", type=float, default=env("CONCORD_ROBOT_LENGTH", "5"),
                         help="size of built-in trajectories, cm")
     parser.add_argument("--resume", action="store_true",
                         help="after a restart: take up the waypoint nearest the tip instead of the first")
-    parser.add_argument("--spacing", type=float, default=float(env("CONCORD_SPACING", "1.0")))
+    parser.add_argument("--spacing", type=float, default=env("CONCORD_SPACING", "1.0"))
     add_bus_arguments(parser)
     return parser
 
@@ -172,6 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
 def waypoints_from_args(args: argparse.Namespace) -> np.ndarray:
     if args.trajectory:
         return resolve_trajectory(args.trajectory, args.robot_length, args.spacing)
+    if args.target is None:
+        text = os.environ.get("CONCORD_TARGET", "-1.5,3.5,0")
+        try:
+            args.target = [float(c) for c in text.split(",")]
+        except ValueError:
+            raise WaypointError(f"CONCORD_TARGET: expected X,Y[,Z] numbers, got {text!r}") from None
     if len(args.target) not in (2, 3):
         raise WaypointError("--target: expected X Y [Z]")
     return validate_waypoints(np.array([args.target]), "--target")
