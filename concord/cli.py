@@ -160,6 +160,13 @@ def _print_summary(summary: dict, as_json: bool) -> None:
         print(json.dumps(summary, allow_nan=False, default=_json_default))
 
 
+def failed_children(summary: dict) -> dict[str, int]:
+    """The children of a distributed run that exited non-zero on their own (no fault targeted them)."""
+    targeted = {f.get("target") for f in summary.get("faults") or []}
+    return {name: code for name, code in (summary.get("exit_codes") or {}).items()
+            if code not in (0, None) and name not in targeted}
+
+
 def _run_lines(summary: dict) -> list[str]:
     """A distributed run's extras for the human summary: timing, status, faults, where its files are."""
     lines = []
@@ -268,6 +275,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     summary["topology"] = secure.get("topology", "peer")
     if secure_info is not None:
         summary["secure"] = secure_info
+    for name, child_code in (failed_children(summary) if code == 0 else {}).items():
+        print(f"concord: warning: {name} exited with code {child_code} (not by an injected fault); "
+              f"see {run_dir}/logs/{name}.log", file=sys.stderr)
     _print_summary(summary, args.json)
     if code != 0:
         return code
