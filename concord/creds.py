@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -33,16 +34,28 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="allow --repair bridge: segments may listen to any segment's state and token")
     p.add_argument("--tls", action="store_true", help="also make a CA and a router certificate (needs openssl)")
     p.add_argument("--tls-host", action="append", default=[], metavar="HOST",
-                   help="name or IP the router's certificate is valid for (repeatable; default localhost, 127.0.0.1)")
+                   help="with --tls: a further name or IP the router's certificate is valid for (repeatable; "
+                        "localhost and 127.0.0.1 are always in it)")
     p.add_argument("--force", action="store_true", help="replace the credentials in an existing directory")
     p.add_argument("--json", action="store_true", help="print the file paths as one JSON line last")
     return p
 
 
+DEFAULT_TLS_HOSTS = ("localhost", "127.0.0.1")
+_TLS_HOST = re.compile(r"[A-Za-z0-9*]([A-Za-z0-9.*-]{0,252})?|[0-9A-Fa-f:.]+")
+
+
+def tls_hosts(extra: list[str]) -> list[str]:
+    """The router certificate's names: localhost and 127.0.0.1, then each ``--tls-host`` (checked), once each."""
+    for host in extra:
+        if not _TLS_HOST.fullmatch(host):
+            raise ConfigError(f"--tls-host: {host!r} is not a host name or an IP address")
+    return list(dict.fromkeys([*DEFAULT_TLS_HOSTS, *extra]))
+
+
 def _make(directory: Path, robot: str, segments: int, *, bridge: bool, tls: bool, hosts: list[str]) -> Creds:
     try:
-        return write_creds(directory, robot, segments, bridge=bridge, tls=tls,
-                           tls_hosts=hosts or ("localhost", "127.0.0.1"))
+        return write_creds(directory, robot, segments, bridge=bridge, tls=tls, tls_hosts=tls_hosts(hosts))
     except TlsError as exc:
         raise ConfigError(f"--tls: {exc}") from None
     except OSError as exc:
@@ -71,6 +84,9 @@ def cmd_creds(args: argparse.Namespace) -> int:
         robot = validate_robot(args.robot)
     except ValueError as exc:
         raise ConfigError(f"--robot: {exc}") from None
+    if args.tls_host and not args.tls:
+        raise ConfigError("--tls-host: only with --tls (it names the router certificate's hosts)")
+    tls_hosts(args.tls_host)  # bad names fail before anything is written
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")

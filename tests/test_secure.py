@@ -10,6 +10,7 @@ import json
 import random
 import shutil
 import stat
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -144,6 +145,31 @@ def test_creds_command_writes_private_files_and_prints_no_password(tmp_path: Pat
     assert again.returncode == 2 and "not empty" in again.stderr and len(again.stderr.splitlines()) == 1
     bad = run_cli(["creds", "--segments", "0", "--out", str(tmp_path / "x")])
     assert bad.returncode == 2 and "--segments" in bad.stderr
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--tls", "--tls-host", ""], "--tls-host: '' is not a host name"),
+    (["--tls", "--tls-host", "a b"], "--tls-host: 'a b' is not a host name"),
+    (["--tls-host", "router.example"], "--tls-host: only with --tls"),
+])
+def test_creds_refuses_bad_tls_hosts_before_writing(tmp_path: Path, argv: list[str], words: str) -> None:
+    out = tmp_path / "creds"
+    done = run_cli(["creds", "--segments", "2", "--out", str(out), *argv])
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert words in done.stderr, done.stderr
+    assert not out.exists()
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the certificates")
+def test_tls_host_adds_to_the_default_names(tmp_path: Path) -> None:
+    out = tmp_path / "creds"
+    done = run_cli(["creds", "--segments", "2", "--out", str(out), "--tls", "--tls-host", "router.example",
+                    "--tls-host", "10.1.2.3"])
+    assert done.returncode == 0, done.stderr
+    text = subprocess.run(["openssl", "x509", "-in", str(out / "tls" / "router.pem"), "-noout", "-ext",
+                           "subjectAltName"], capture_output=True, text=True, check=True).stdout
+    names = {n.strip() for n in text.splitlines()[-1].split(",")}
+    assert names == {"DNS:localhost", "IP Address:127.0.0.1", "DNS:router.example", "IP Address:10.1.2.3"}, text
 
 
 # ======================================================================= a router of our own
