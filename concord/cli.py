@@ -175,6 +175,10 @@ def _run_lines(summary: dict) -> list[str]:
                      f"{summary['deadline_misses']} deadline misses")
     if summary.get("status") not in (None, "ok"):
         lines.append(f"status {summary['status']}")
+    secure = summary.get("secure")
+    if secure:
+        lines.append(f"secure bus: router with passwords and access control{', TLS' if secure.get('tls') else ''}"
+                     f" (credentials in {secure.get('creds')})")
     faults = [f for f in summary.get("faults") or [] if f.get("phase") == "start"]
     if faults:
         lines.append("faults " + ", ".join(f"{f['spec']} (sim {f['sim_time']:.2f} s)" for f in faults))

@@ -185,6 +185,8 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
         "run runs/r  recorded runs/r/run.mcap",
     ]
     assert _run_lines({"mode": "lockstep", "status": "ok", "faults": [], "mcap": None}) == []
+    assert _run_lines({"secure": {"creds": "runs/r/creds", "tls": True}}) == [
+        "secure bus: router with passwords and access control, TLS (credentials in runs/r/creds)"]
 
 
 @pytest.mark.parametrize(("module", "env", "words"), [
