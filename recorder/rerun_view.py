@@ -30,7 +30,7 @@ import numpy as np
 import rerun as rr
 
 from plant.kinematics import arc_points, chord_lengths, global_chords, rotations_from_relative, segment_bases
-from recorder.scene import MAX_SEGMENTS, MAX_SIM_TIME, drawable_chord, drawable_point, waypoints_from_event
+from recorder.scene import MAX_SEGMENTS, drawable_chord, drawable_point, waypoints_from_event
 
 APP_ID = "concord"
 ARCS = "robot/arcs"
@@ -85,6 +85,9 @@ def _event_text(msg: Any) -> str:
     return f"[{msg.source}] {msg.kind}{seg}: {detail}" if detail else f"[{msg.source}] {msg.kind}{seg}"
 
 
+MAX_TIMELINE_S = 9.0e9  # s: the sim_time timeline is int64 nanoseconds (2**63 ns is 9.22e9 s)
+
+
 def _nanoseconds(seconds: list[float] | np.ndarray) -> np.ndarray:
     """Sim times as whole nanoseconds, rounded as the MCAP's publish times are (``round(t * 1e9)``).
 
@@ -117,7 +120,7 @@ class _Series:
 def _drawable(msg: Any) -> bool:
     """A tick Rerun's int64 timeline holds and a sim time a duration holds (hostile messages have others)."""
     sim_time = getattr(msg, "sim_time", 0.0)
-    return 0 <= getattr(msg, "tick", 0) < 2**62 and 0.0 <= sim_time < MAX_SIM_TIME
+    return 0 <= getattr(msg, "tick", 0) < 2**62 and 0.0 <= sim_time < MAX_TIMELINE_S
 
 
 class RerunView:
@@ -158,10 +161,12 @@ class RerunView:
     # ---------------------------------------------------------------- input
 
     def _time(self, tick: int) -> float:
+        """The sim time of ``tick``: as a sense or tip gave it, else ``tick * dt`` if that is a duration."""
         t = self.time_of.get(tick)
         if t is not None:
             return t
-        return tick * self.dt if self.dt is not None else 0.0
+        t = tick * self.dt if self.dt is not None else 0.0
+        return t if 0.0 <= t < MAX_TIMELINE_S else 0.0  # hostile ticks and times would overflow the timeline
 
     def _note_time(self, tick: int, sim_time: float) -> None:
         if tick not in self.time_of:

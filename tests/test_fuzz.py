@@ -21,6 +21,7 @@ import logging
 import math
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -393,6 +394,26 @@ def test_atheris_harness_runs() -> None:
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
 
 
+def test_rerun_view_keeps_an_extrapolated_time_on_its_timeline(tmp_path: Path) -> None:
+    """A sense at tick 1 and 1e9 s makes dt 1e9; a term at tick 2**61 would sit at 2.3e27 s, beyond the
+    int64-nanosecond timeline: it is drawn at 0 s instead of making Rerun drop the whole batch."""
+    pytest.importorskip("rerun")
+    from recorder.messages import parse
+    from recorder.rerun_view import RerunView, close_stream, open_stream
+
+    rec = open_stream("save:" + str(tmp_path / "v.rrd"))
+    view = RerunView(rec, every=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        view.add("sense", parse("sense", codec.encode_sense(1, 0, 2, 1.0e9, [1.0, 0.0, 0.0], np.eye(3),
+                                                            True, False, True), 2))
+        view.add("term", parse("term", codec.encode_term(2**61, 0, 2, [0.1, 0.0, 0.0]), None))
+        view.flush(final=True)
+    close_stream(rec)
+    assert view._time(2**61) == 0.0 and view._time(3) == 3.0e9
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning", "error:send_columns")
 @given(data=st.data())
 @settings(max_examples=25, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 def test_rerun_view_draws_anything_it_is_fed(data: st.DataObject, tmp_path_factory: pytest.TempPathFactory) -> None:
