@@ -332,15 +332,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-RERUN_HINT = "the Rerun SDK is not installed: pip install 'concord[viz]' (or the dev extra)"
-
-
 def _require_rerun(what: str) -> None:
     """``what`` needs the ``viz`` extra: fail up front, with the fix, if it is missing."""
-    from importlib.util import find_spec
+    from recorder import RERUN_MISSING, rerun_missing
 
-    if find_spec("rerun") is None:
-        raise ConfigError(f"{what}: {RERUN_HINT}")
+    if rerun_missing():
+        raise ConfigError(f"{what}: {RERUN_MISSING}")
 
 
 def _check_rerun_target(target: str) -> None:

@@ -54,8 +54,9 @@ def tls_hosts(extra: list[str]) -> list[str]:
 
 
 def _make(directory: Path, robot: str, segments: int, *, bridge: bool, tls: bool, hosts: list[str]) -> Creds:
+    """``hosts``: the router certificate's names, from :func:`tls_hosts`."""
     try:
-        return write_creds(directory, robot, segments, bridge=bridge, tls=tls, tls_hosts=tls_hosts(hosts))
+        return write_creds(directory, robot, segments, bridge=bridge, tls=tls, tls_hosts=hosts)
     except TlsError as exc:
         raise ConfigError(f"--tls: {exc}") from None
     except OSError as exc:
@@ -86,13 +87,13 @@ def cmd_creds(args: argparse.Namespace) -> int:
         raise ConfigError(f"--robot: {exc}") from None
     if args.tls_host and not args.tls:
         raise ConfigError("--tls-host: only with --tls (it names the router certificate's hosts)")
-    tls_hosts(args.tls_host)  # bad names fail before anything is written
+    hosts = tls_hosts(args.tls_host)  # bad names fail before anything is written
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not args.force:
         raise ConfigError(f"--out: {out} is not empty (give --force to replace the credentials in it)")
-    creds = _make(out, robot, args.segments, bridge=args.bridge, tls=args.tls, hosts=args.tls_host)
+    creds = _make(out, robot, args.segments, bridge=args.bridge, tls=args.tls, hosts=hosts)
     scheme = creds.scheme
     print(f"credentials for robot {robot!r}, {args.segments} segment(s), in {creds.directory} "
           "(directory 0700, files 0600; no password is printed)")
@@ -113,7 +114,7 @@ def secure_launch(run_dir: Path, segments: int, robot: str, *, creds_dir: str | 
     files if ``tls`` is asked for.
     """
     if creds_dir is None:
-        creds = _make(run_dir / "creds", robot, segments, bridge=bridge, tls=tls, hosts=[])
+        creds = _make(run_dir / "creds", robot, segments, bridge=bridge, tls=tls, hosts=tls_hosts([]))
     else:
         try:
             creds = load_creds(creds_dir)

@@ -27,7 +27,6 @@ import sys
 import threading
 import time
 from collections import deque
-from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +34,7 @@ from bus_config.bus import Bus
 from bus_config.codec import BadMessage, RejectCounter
 from bus_config.proc import ProcessArgumentParser, StopFlag, emit_stats, setup_logging
 from bus_config.session import add_bus_arguments
+from recorder import RERUN_MISSING, rerun_missing
 from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL, SCENE_TOPIC, ChannelInfo, McapLog
 from recorder.messages import parse
 from recorder.scene import SCENE_SCHEMA, SceneBuilder, scene_schema_bytes
@@ -337,8 +337,8 @@ def _check(args: argparse.Namespace) -> str | None:
         return "--scene-every must be >= 0 and --rerun-every >= 1"
     if args.out and Path(args.out).is_dir():
         return f"--out: {args.out} is a directory"
-    if args.rerun and find_spec("rerun") is None:
-        return "--rerun: the Rerun SDK is not installed (pip install 'concord[viz]'; an image built with EXTRAS=viz)"
+    if args.rerun and rerun_missing():
+        return f"--rerun: {RERUN_MISSING}"
     return None
 
 

@@ -226,9 +226,12 @@ def test_sim_time_column_is_rounded_to_whole_nanoseconds() -> None:
 def test_recorder_without_the_rerun_sdk_refuses_rerun_at_once(monkeypatch: pytest.MonkeyPatch,
                                                               capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
     """``python -m recorder --rerun ...`` (as compose runs it) names the fix instead of a traceback in its log."""
+    import importlib.util
+
     import recorder.process as rp
 
-    monkeypatch.setattr(rp, "find_spec", lambda name, *a: None)
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rerun" else real(name, *a))
     assert rp.main(["--rerun", "save:x.rrd", "--out", str(tmp_path / "r.mcap")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("recorder: error: --rerun: the Rerun SDK is not installed"), err
