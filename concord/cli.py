@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -15,6 +16,7 @@ EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
 EXIT_BAD_INPUT = 2
 MAX_UP_SEGMENTS = 200
+MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
 
 
 class UsageError(Exception):
@@ -206,16 +208,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
         parse_faults(cfg.faults, cfg.segments)  # a bad spec is bad input here too
         print(f"concord: note: sim injects no faults ({len(cfg.faults)} in the scenario); "
               "'concord up' and 'concord faults' do", file=sys.stderr)
+    if args.out:
+        if cfg.segments * (cfg.ticks + 1) > MAX_SERIES_SEGMENT_TICKS:
+            raise ConfigError(f"--out: {cfg.segments} segments x {cfg.ticks + 1} ticks of chords is more than "
+                              f"{MAX_SERIES_SEGMENT_TICKS:.0e} (the series keeps every tick); shorten the run")
+        writable_dir("--out", Path(args.out))
+    keep_chords = bool(args.out)  # only series.npz needs every tick's chords
     if args.record:
         from concord.mcapio import record_sim
 
+        writable_file("--record", Path(args.record))
         try:
-            result = record_sim(cfg, waypoints, args.record)
+            result = record_sim(cfg, waypoints, args.record, record_chords=keep_chords)
         except OSError as exc:
             raise ConfigError(f"--record: cannot write {args.record} ({exc.strerror or exc})") from None
         summary = result.summary(mcap=str(args.record))
     else:
-        result = simulate(cfg, waypoints)
+        result = simulate(cfg, waypoints, record_chords=keep_chords)
         summary = result.summary()
     if args.out:
         from concord.series import write_series
@@ -242,18 +251,21 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(f"segments: at most {MAX_UP_SEGMENTS} for a distributed run (one process each)")
     if cfg.mode == "realtime" and cfg.integrator != "euler":
         raise ConfigError("integrator: realtime mode integrates with euler (zero-order hold)")
-    run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
+    if cfg.controller != "consensus":
+        raise ConfigError(f"controller: {cfg.controller} runs in one process only ('concord sim'); "
+                          "a distributed run is the consensus law")
     if args.no_record and args.record:
         raise ConfigError("--record and --no-record: give one, not both")
-    record = None if args.no_record else Path(args.record) if args.record else run_dir / "run.mcap"
-    if record is not None and record.is_dir():
-        raise ConfigError(f"--record: {record} is a directory")
     if args.rerun is not None:
         _check_rerun_target(args.rerun)
         _require_rerun("--rerun")
     from concord.faults import parse_faults
 
     faults = parse_faults([*cfg.faults, *args.fault], cfg.segments)
+    record = writable_file("--record", Path(args.record)) if args.record else None
+    run_dir = writable_dir("--run-dir", Path(args.run_dir) if args.run_dir else default_run_dir(cfg))
+    if record is None and not args.no_record:
+        record = run_dir / "run.mcap"
     secure, secure_info = {}, None
     if args.secure or args.creds or args.tls:
         from concord.creds import secure_launch
@@ -340,10 +352,47 @@ def _require_rerun(what: str) -> None:
         raise ConfigError(f"{what}: {RERUN_MISSING}")
 
 
-def _check_rerun_target(target: str) -> None:
+def _check_rerun_target(target: str, flag: str = "--rerun") -> None:
     if target != "spawn" and not target.startswith(("save:", "rerun://", "rerun+http://", "rerun+https://")) \
             and not target.endswith(".rrd"):
-        raise ConfigError(f"--rerun: {target!r}: use spawn, save:PATH or rerun+http://HOST:PORT/proxy")
+        raise ConfigError(f"{flag}: {target!r}: use spawn, save:PATH or rerun+http://HOST:PORT/proxy")
+    if target.startswith("save:") or (target.endswith(".rrd") and "://" not in target):
+        path = target.removeprefix("save:")
+        if not path:
+            raise ConfigError(f"{flag}: save:PATH needs a path")
+        writable_file(flag, Path(path))
+
+
+def writable_file(flag: str, path: Path) -> Path:
+    """Check, before anything runs, that ``path`` can be written as a file (making its parent directories).
+
+    A file that was not there before is removed again: only the check is left behind.
+    """
+    if path.is_dir():
+        raise ConfigError(f"{flag}: {path} is a directory")
+    existed = path.exists()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "ab"):
+            pass
+    except (OSError, ValueError) as exc:  # ValueError: an embedded NUL byte
+        raise ConfigError(f"{flag}: cannot write {path} ({getattr(exc, 'strerror', None) or exc})") from None
+    if not existed:
+        path.unlink(missing_ok=True)
+    return path
+
+
+def writable_dir(flag: str, path: Path) -> Path:
+    """Make the directory ``path`` (and its parents) now, or fail with one line naming the flag."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ConfigError(f"{flag}: {path} exists and is not a directory") from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{flag}: cannot make {path} ({getattr(exc, 'strerror', None) or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag}: cannot write in {path} (permission denied)")
+    return path
 
 
 def _is_mcap(path: Path) -> bool:
@@ -389,6 +438,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         target = "spawn"
     else:
         target = "save:" + (args.save or str(path.with_suffix(".rrd")))
+        _check_rerun_target(target, "--save")
     _require_rerun("replay")
     from recorder.replay import replay
 
@@ -401,6 +451,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
           f" -> {target} in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")
     if args.json:
         print(json.dumps(stats))
+    if not stats["messages"]:
+        print(f"concord: error: {args.mcap}: no concord messages to replay", file=sys.stderr)
+        return EXIT_BAD_INPUT
     return EXIT_OK
 
 

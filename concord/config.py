@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -14,6 +15,7 @@ from tip_leader.trajectories import WaypointError, read_text_limited, resolve_tr
 MAX_SEGMENTS = 100_000
 MAX_TICKS = 100_000_000
 MAX_SCENARIO_BYTES = 1024 * 1024
+_RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path
 
 
 class ConfigError(ValueError):
@@ -82,21 +84,30 @@ _CHOICES = {
 }
 
 
+def _brief(value: object) -> str:
+    """``value`` for an error message: at most 40 characters (a 400-digit integer stays one short line)."""
+    text = str(value)
+    return text if len(text) <= 40 else f"{text[:37]}..."
+
+
 def _finite(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{name}: expected a number, got {type(value).__name__}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer too large for a float
+        x = math.inf
     if not math.isfinite(x):
-        raise ConfigError(f"{name}: must be a finite number, got {value}")
+        raise ConfigError(f"{name}: must be a finite number, got {_brief(value)}")
     return x
 
 
 def _positive(name: str, value: object, upper: float | None = None) -> float:
     x = _finite(name, value)
     if x <= 0:
-        raise ConfigError(f"{name}: must be > 0, got {value}")
+        raise ConfigError(f"{name}: must be > 0, got {_brief(value)}")
     if upper is not None and x > upper:
-        raise ConfigError(f"{name}: must be <= {upper:g}, got {value}")
+        raise ConfigError(f"{name}: must be <= {upper:g}, got {_brief(value)}")
     return x
 
 
@@ -127,7 +138,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     for key, choices in _CHOICES.items():
         value = getattr(cfg, key)
         if value not in choices:
-            raise ConfigError(f"{key}: must be one of {', '.join(choices)}, got {value!r}")
+            raise ConfigError(f"{key}: must be one of {', '.join(choices)}, got {_brief(repr(value))}")
     if cfg.trajectory is None and cfg.target is None:
         raise ConfigError("target: give a target point or a trajectory")
     if cfg.target is not None:
@@ -138,6 +149,11 @@ def validate(cfg: RunConfig) -> RunConfig:
         raise ConfigError("trajectory: expected a name or a file path")
     if not isinstance(cfg.name, str) or not isinstance(cfg.description, str):
         raise ConfigError("name: expected a string")
+    if not _RUN_NAME.fullmatch(cfg.name):
+        raise ConfigError(
+            f"name: {cfg.name[:40]!r} is not a run name (1-64 letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit; it names the run's directory)"
+        )
     if not isinstance(cfg.faults, list) or not all(isinstance(f, str) for f in cfg.faults):
         raise ConfigError("faults: expected a list of fault specs")
     return cfg
@@ -159,6 +175,8 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
         raise ConfigError(f"scenario {path}: not valid TOML ({exc})") from None
     except RecursionError:
         raise ConfigError(f"scenario {path}: not valid TOML (nested too deeply)") from None
+    except ValueError as exc:  # e.g. an integer of more than 4300 digits
+        raise ConfigError(f"scenario {path}: not valid TOML ({exc})") from None
     faults = data.pop("faults", None)
     if faults is not None:
         if not isinstance(faults, list):
@@ -199,7 +217,7 @@ def _check_type(label: str, key: str, value: object) -> None:
     if key == "trajectory" and not isinstance(value, str):
         raise ConfigError(f"{label}: expected str, got {type(value).__name__}")
     if key in _CHOICES and value not in _CHOICES[key]:
-        raise ConfigError(f"{label}: must be one of {', '.join(_CHOICES[key])}, got {value!r}")
+        raise ConfigError(f"{label}: must be one of {', '.join(_CHOICES[key])}, got {_brief(repr(value))}")
 
 
 def make_config(scenario: dict | None, overrides: dict) -> RunConfig:

@@ -254,6 +254,8 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
         for m in a["first_mismatches"][:1]:
             yield f"         first: tick {m['tick']} stage {m['stage']}: {m['why']}"
     verdict = "bit-exact" if report["mismatches"] == 0 else "MISMATCH"
+    if not report["commands_checked"]:
+        verdict = "nothing to check (no agent command with its inputs on file)"
     if report["mode"] == "realtime" and report["mismatches"] == 0:
         verdict += " (realtime: for some choice among the newest recorded inputs)"
     yield f"{report['commands_checked']} commands checked, {report['mismatches']} mismatches: {verdict}"

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.axes import Axes
-from matplotlib.colors import Colormap
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import BoundaryNorm, Colormap, ListedColormap
 from matplotlib.figure import Figure
 
 from plant.kinematics import arc_points, segment_bases
@@ -152,6 +153,8 @@ def _lengths_figure(series: Any, p_global: Array, waypoints: Array, events: list
         colors = _segment_colors(n_seg)
         for i in range(n_seg):
             ax.plot(t, lengths[:, i], color=colors[i], lw=1.4, label=f"segment {i + 1}" if n_seg <= 10 else None)
+        if n_seg > 10:  # too many for the legend: a colour bar names the segments
+            _segment_colorbar(fig, ax, colors)
     else:
         ax.fill_between(t, lengths.min(axis=1), lengths.max(axis=1), color="tab:blue", alpha=0.25,
                         label=f"min-max over {n_seg} segments")
@@ -259,6 +262,15 @@ def _chain_end(p: Array, R: Array) -> Array:
 def _segment_colors(n: int) -> list[tuple[float, float, float, float]]:
     cmap = _colormap()
     return [cmap(0.1 + 0.8 * i / max(n - 1, 1)) for i in range(n)]
+
+
+def _segment_colorbar(fig: Figure, ax: Axes, colors: list) -> None:
+    """A discrete colour bar, one band per segment 1..N, in the colours of its lines."""
+    n = len(colors)
+    mappable = ScalarMappable(BoundaryNorm(np.arange(0.5, n + 1.5), n), ListedColormap(colors))
+    bar = fig.colorbar(mappable, ax=ax, pad=0.01, fraction=0.04)
+    bar.set_ticks(sorted({1, *range(5, n, 5), n}))
+    bar.set_label("segment i")
 
 
 def _colormap() -> Colormap:

@@ -72,6 +72,24 @@ BAD_CASES = [
     ("scenario-fault-malformed", {"s.toml": '[[faults]]\nspec = "kill:seg3@"\n'}, ["s.toml"], ["kill:seg3@"]),
     ("scenario-fault-no-such-segment", {"s.toml": '[[faults]]\nspec = "kill:seg9@1s"\n'}, ["s.toml"],
      ["segment 9"]),
+    # found by a walk through the scenario and waypoint inputs
+    ("asu-spacing-tiny", {}, ["--trajectory", "asu", "--spacing", "1e-300"], ["asu", "spacing", "limit"]),
+    ("asu-spacing-too-many", {}, ["--trajectory", "asu", "--spacing", "1e-4"], ["asu", "100000"]),
+    ("scenario-gain-400-digits", {"s.toml": f"gain = {'9' * 400}\n"}, ["s.toml"], ["gain", "finite"]),
+    ("scenario-target-400-digits", {"s.toml": f"target = [{'9' * 400}, 1]\n"}, ["s.toml"], ["target"]),
+    ("scenario-integer-5000-digits", {"s.toml": f"dt = {'9' * 5000}\n"}, ["s.toml"], ["s.toml", "TOML"]),
+    ("json-coordinate-400-digits", {"w.json": f"[[1{'0' * 400}, 2]]"}, ["--trajectory", "w.json"],
+     ["w.json", "waypoint 0"]),
+    ("json-integer-5000-digits", {"w.json": f"[[1{'0' * 5000}, 2]]"}, ["--trajectory", "w.json"],
+     ["w.json", "JSON"]),
+    ("csv-typo-in-first-row", {"t.csv": "l.5,3\n-1,3\n"}, ["--trajectory", "t.csv"], ["t.csv", "line 1"]),
+    ("scenario-name-a-path", {"s.toml": 'name = "../escaped"\n'}, ["s.toml"], ["name", "../escaped"]),
+    ("scenario-name-nul", {"s.toml": 'name = "a\\u0000b"\n'}, ["s.toml"], ["name"]),
+    ("scenario-name-empty", {"s.toml": 'name = ""\n'}, ["s.toml"], ["name"]),
+    ("out-is-a-file", {"afile": ""}, ["--out", "afile"], ["--out", "afile"]),
+    ("record-under-a-file", {"afile": ""}, ["--record", "afile/run.mcap"], ["--record", "afile"]),
+    ("out-series-too-large", {}, ["--segments", "100000", "--duration", "40", "--out", "series"],
+     ["--out", "100000 segments"]),
 ]
 
 
@@ -89,7 +107,59 @@ def test_bad_input_exit_2_one_line(tmp_path: Path, files: dict, argv: list[str],
     assert proc.stderr.strip() == lines[0]
     for word in words:
         assert word in lines[0], (word, lines[0])
+    assert len(lines[0]) < 400, lines[0]  # a 5000-digit input is not echoed back whole
     assert proc.stdout.strip() == ""  # nothing ran
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted({Path(n).parts[0] for n in files})  # nor wrote
+
+
+# `concord up` cases that must stop before any process starts or any run directory is made
+UP_BAD_CASES = [
+    ("run-dir-is-a-file", {"afile": ""}, ["--run-dir", "afile"], ["--run-dir", "afile"]),
+    ("record-under-a-file", {"afile": ""}, ["--record", "afile/run.mcap"], ["--record", "afile"]),
+    ("rerun-save-to-a-directory", {"adir/keep": ""}, ["--rerun", "save:adir"], ["--rerun", "adir"]),
+    ("centralized-controller", {"s.toml": 'controller = "centralized"\n'}, ["s.toml"], ["controller", "sim"]),
+    ("scenario-name-absolute", {"s.toml": 'name = "/tmp/elsewhere"\n'}, ["s.toml"], ["name"]),
+    ("asu-spacing-tiny", {}, ["--trajectory", "asu", "--spacing", "1e-300"], ["asu", "spacing"]),
+]
+
+
+@pytest.mark.parametrize(("files", "argv", "words"), [c[1:] for c in UP_BAD_CASES],
+                         ids=[c[0] for c in UP_BAD_CASES])
+def test_up_refuses_bad_input_before_anything_starts(tmp_path: Path, files: dict, argv: list[str],
+                                                     words: list[str]) -> None:
+    for name, text in files.items():
+        path = tmp_path / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _write(path, text)
+    proc = _run(["up", *argv, "--duration", "0.05"], tmp_path)
+    assert proc.returncode == EXIT_BAD_INPUT, (proc.returncode, proc.stderr)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    assert not (tmp_path / "runs").exists()  # no run directory was made, so no process was started
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted({Path(n).parts[0] for n in files})
+
+
+def test_replay_and_resim_of_an_mcap_without_messages(tmp_path: Path) -> None:
+    """An MCAP with no concord messages: replay says so (exit 2), resim says there is nothing to check."""
+    from mcap.writer import Writer
+
+    empty = tmp_path / "empty.mcap"
+    with open(empty, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        writer.finish()
+    (tmp_path / "adir").mkdir()
+    to_dir = _run(["replay", str(empty), "--save", "adir"], tmp_path)
+    assert to_dir.returncode == EXIT_BAD_INPUT and "--save" in to_dir.stderr and "adir" in to_dir.stderr, \
+        to_dir.stderr
+    replayed = _run(["replay", str(empty), "--save", "out.rrd"], tmp_path)
+    assert replayed.returncode == EXIT_BAD_INPUT, (replayed.returncode, replayed.stderr)
+    assert "no concord messages" in replayed.stderr and "Traceback" not in replayed.stderr
+    checked = _run(["resim", str(empty), "--check"], tmp_path)
+    assert checked.returncode == 1, (checked.returncode, checked.stderr)
+    assert "nothing to check" in checked.stdout and "bit-exact" not in checked.stdout, checked.stdout
 
 
 def test_sim_says_it_injects_no_faults(tmp_path: Path) -> None:

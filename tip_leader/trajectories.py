@@ -71,6 +71,13 @@ def validate_waypoints(points: Array, source: str = "waypoints") -> Array:
     return np.ascontiguousarray(pts)
 
 
+def _number_or_none(cell: str) -> float | None:
+    try:
+        return float(cell)
+    except ValueError:
+        return None
+
+
 def _rows_from_csv(text: str, source: str) -> list[list[float]]:
     rows: list[list[float]] = []
     header_allowed = True  # one header line, before any data (comments and blank lines may precede it)
@@ -78,13 +85,13 @@ def _rows_from_csv(text: str, source: str) -> list[list[float]]:
         cells = [c.strip() for c in row]
         if not cells or all(c == "" for c in cells) or cells[0].startswith("#"):
             continue
-        try:
-            rows.append([float(c) for c in cells])
-        except ValueError:
-            if not rows and header_allowed:  # a header line such as "x,y,z"
+        values = [_number_or_none(c) for c in cells]
+        if None in values:
+            if not rows and header_allowed and all(v is None for v in values):  # a header line such as "x,y,z"
                 header_allowed = False
                 continue
-            raise WaypointError(f"{source}: line {lineno}: not a number in {row!r}") from None
+            raise WaypointError(f"{source}: line {lineno}: not a number in {row!r}")
+        rows.append(values)
         if len(rows[-1]) not in (2, 3):
             raise WaypointError(f"{source}: line {lineno}: expected 2 or 3 values, got {len(rows[-1])}")
         if len(rows) > MAX_WAYPOINTS:
@@ -99,6 +106,8 @@ def _rows_from_json(text: str, source: str) -> list:
         raise WaypointError(f"{source}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
     except RecursionError:
         raise WaypointError(f"{source}: invalid JSON (nested too deeply)") from None
+    except ValueError as exc:  # e.g. an integer of more than 4300 digits
+        raise WaypointError(f"{source}: invalid JSON ({exc})") from None
     if isinstance(data, dict):
         if set(data) - {"waypoints"} or "waypoints" not in data:
             raise WaypointError(f"{source}: expected a list or an object with only a 'waypoints' key")
@@ -116,7 +125,10 @@ def _rows_from_json(text: str, source: str) -> list:
             raise WaypointError(f"{source}: waypoint {k}: expected 2 or 3 numbers")
         if not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in item):
             raise WaypointError(f"{source}: waypoint {k}: coordinates must be numbers")
-        rows.append([float(c) for c in item])
+        try:
+            rows.append([float(c) for c in item])
+        except OverflowError:  # an integer too large for a float
+            raise WaypointError(f"{source}: waypoint {k}: coordinates must lie within +-{MAX_COORD:g} cm") from None
     return rows
 
 
@@ -139,11 +151,22 @@ def load_waypoints(path: str | Path) -> Array:
     return validate_waypoints(np.array(rows, dtype=float), source)
 
 
-def densify(corners: Array, spacing: float) -> Array:
-    """Split every edge of a polyline into equal pieces no longer than ``spacing``."""
+def densify(corners: Array, spacing: float, source: str = "trajectory") -> Array:
+    """Split every edge of a polyline into equal pieces no longer than ``spacing``.
+
+    The count is checked against MAX_WAYPOINTS before any point is made, so a tiny
+    spacing is an error, not a hang.
+    """
+    edges = list(itertools.pairwise(corners))
+    ratios = [float(np.linalg.norm(b - a)) / spacing for a, b in edges]
+    total = 1.0 + sum(max(1.0, r) for r in ratios)
+    if not total <= MAX_WAYPOINTS:  # also inf, from a spacing of 1e-320
+        raise WaypointError(
+            f"{source}: spacing {spacing:g} cm gives {total:.3g} waypoints, more than the limit of {MAX_WAYPOINTS}"
+        )
+    counts = [max(1, math.ceil(r - 1e-9)) for r in ratios]
     out = [corners[0]]
-    for a, b in itertools.pairwise(corners):
-        pieces = max(1, math.ceil(float(np.linalg.norm(b - a)) / spacing - 1e-9))
+    for (a, b), pieces in zip(edges, counts, strict=True):
         for k in range(1, pieces + 1):
             out.append(a + (b - a) * (k / pieces))
     return np.array(out)
@@ -171,13 +194,13 @@ def asu_corners(robot_length: float) -> Array:
 
 def asu(robot_length: float, spacing: float = 1.0) -> Array:
     """The built-in "ASU" trajectory: its corners, densified to ``spacing`` cm."""
-    return densify(asu_corners(robot_length), spacing)
+    return densify(asu_corners(robot_length), spacing, "trajectory asu")
 
 
 def resolve_trajectory(name_or_path: str, robot_length: float, spacing: float) -> Array:
     """A built-in trajectory name, or a waypoint file path."""
     if name_or_path in BUILTIN:
-        return asu(robot_length, spacing)
+        return validate_waypoints(asu(robot_length, spacing), f"trajectory {name_or_path}")
     path = Path(name_or_path)
     if path.suffix.lower() not in (".csv", ".json"):
         raise WaypointError(
