@@ -374,8 +374,12 @@ class TickGuard:
         self.resync_after = resync_after
         self.clock = clock
 
-    def check(self, source: Hashable, tick: int, stage: int = 0) -> None:
-        """Accept and remember (tick, stage), or raise BadMessage ``stale``/``duplicate``/``future``/``range``."""
+    def check(self, source: Hashable, tick: int, stage: int = 0, vouched: bool = False) -> None:
+        """Accept and remember (tick, stage), or raise BadMessage ``stale``/``duplicate``/``future``/``range``.
+
+        ``vouched``: the caller has bounded the tick against a clock it trusts (an agent's own
+        round, from the plant), so a jump past ``max_ahead`` is genuine (e.g. after a freeze).
+        """
         now = (tick, stage)
         if self.max_stage is not None and stage > self.max_stage:
             raise BadMessage("range", f"{source}: stage {stage} above {self.max_stage}")
@@ -390,7 +394,7 @@ class TickGuard:
                     if now < last:
                         raise BadMessage("stale",
                                          f"{source}: tick {tick} stage {stage} older than {last[0]}/{last[1]}")
-                    if self.max_ahead is not None and tick - last[0] > self.max_ahead:
+                    if self.max_ahead is not None and tick - last[0] > self.max_ahead and not vouched:
                         raise BadMessage("future", f"{source}: tick {tick} more than {self.max_ahead} past {last[0]}")
             self._newest[source] = now
             self._accepted_at[source] = self.clock()

@@ -291,6 +291,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     summary["topology"] = secure.get("topology", "peer")
     if secure_info is not None:
         summary["secure"] = secure_info
+    for miss in summary.get("faults_not_fired") or []:
+        print(f"concord: warning: fault {miss['spec']} ({miss['phase']}) did not happen: {miss['reason']}",
+              file=sys.stderr)
     for name, child_code in (failed_children(summary) if code == 0 else {}).items():
         print(f"concord: warning: {name} exited with code {child_code} (not by an injected fault); "
               f"see {run_dir}/logs/{name}.log", file=sys.stderr)
@@ -301,6 +304,18 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
+    from concord.fault_suite import SuiteInterruptedError, format_suite
+
+    try:
+        return _run_faults(args)
+    except SuiteInterruptedError as exc:  # the first Ctrl-C ends the whole suite, not just its current run
+        if exc.partial is not None:
+            print(format_suite(exc.partial), flush=True)
+        print(f"concord: faults: {exc}; the runs so far are above", file=sys.stderr)
+        return exc.code
+
+
+def _run_faults(args: argparse.Namespace) -> int:
     from concord.fault_suite import delay_margin, format_suite, run_suite
 
     if args.delay_margin:

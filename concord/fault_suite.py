@@ -113,6 +113,14 @@ def analyse(cfg: RunConfig, summary: dict, mcap: Path, tips: np.ndarray, waypoin
     }
 
 
+class SuiteInterruptedError(Exception):
+    """Ctrl-C or SIGTERM during a suite's run: the suite stops there; ``code`` is 128 + signal."""
+
+    def __init__(self, code: int, partial: dict | None = None) -> None:
+        super().__init__(f"interrupted (exit {code})")
+        self.code, self.partial = code, partial
+
+
 def run_suite(path: Path, run_root: Path | None = None) -> dict:
     """Run every scenario of the suite; return the rows."""
     suite = load_suite(path)
@@ -128,6 +136,8 @@ def run_suite(path: Path, run_root: Path | None = None) -> dict:
         summary, code = launcher.run()
         if summary is None:
             rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"failed (exit {code})"})
+            if launcher.interrupted is not None:
+                raise SuiteInterruptedError(code, {"suite": str(path), "run_root": str(root), "runs": rows})
             continue
         row = analyse(cfg, summary, record, _tips_of(launcher), waypoints)
         row["run_dir"] = str(run_dir)
@@ -182,6 +192,8 @@ def _delay_run(segments: int, wall_delay: float, time_scale: float, duration: fl
     launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=run_dir, faults=parse_faults(specs, segments),
                                                      stale=max(1.0, 4 * wall_delay)))
     summary, code = launcher.run()
+    if summary is None and launcher.interrupted is not None:
+        raise SuiteInterruptedError(code)
     if summary is None:
         raise RuntimeError(f"delay run failed (exit {code})")
     # Converged: the error shrank a hundredfold; beyond the margin it oscillates and grows instead.

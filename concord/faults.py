@@ -1,10 +1,11 @@
 """Fault injection for ``concord up``: parse ``--fault`` specs and fire them during a run.
 
-Spec grammar (times are sim time; a ``w`` suffix makes them wall time since the start)::
+Spec grammar (times are sim time; a ``w`` suffix makes them wall time: the start time since
+the first tip, the duration since the fault began)::
 
     kill:seg3@5s             SIGKILL
     term:seg3@5s             SIGTERM
-    stop:seg3@5s+2s          SIGSTOP, then SIGCONT 2 s later
+    stop:seg3@5s+2s          SIGSTOP, then SIGCONT 2 s later (stop:plant needs +2sw: sim time stops with it)
     delay:seg3=50ms@5s+10s   hold back every outgoing message of that process 50 ms, for 10 s
     restart:seg3@9s          start the process again (killing it first if it still runs)
 
@@ -27,7 +28,7 @@ from pathlib import Path
 from concord.config import ConfigError
 
 ACTIONS = ("kill", "term", "stop", "delay", "restart")
-_TIME = r"(\d+(?:\.\d+)?)(ms|s)?(w)?"
+_TIME = r"(\d+(?:\.\d+)?)(ms|s)(w)?"
 _SPEC = re.compile(
     rf"^(?P<action>[a-z]+):(?P<target>[a-z]+\d*)(?:=(?P<amount>\d+(?:\.\d+)?)(?P<unit>ms|s))?"
     rf"@(?P<at>{_TIME})(?:\+(?P<dur>{_TIME}))?$"
@@ -45,6 +46,7 @@ class Fault:
     wall: bool
     duration: float | None = None
     amount: float | None = None  # delay, s
+    duration_wall: bool = False  # the duration counts wall time from the fault's start
 
     @property
     def segment(self) -> int:
@@ -71,12 +73,17 @@ def parse_fault(spec: str, segments: int | None = None) -> Fault:
     if segments is not None and target.startswith("seg") and int(target[3:]) > segments:
         raise ConfigError(f"fault {spec!r}: there is no segment {target[3:]} in a robot of {segments}")
     at, wall = _seconds(m.group("at"))
-    duration = _seconds(m.group("dur"))[0] if m.group("dur") else None
+    duration, duration_wall = _seconds(m.group("dur")) if m.group("dur") else (None, False)
     amount = None
     if m.group("amount"):
         amount = float(m.group("amount")) / (1000.0 if m.group("unit") == "ms" else 1.0)
     if action in ("stop", "delay") and duration is None:
         raise ConfigError(f"fault {spec!r}: {action} needs a duration, e.g. @5s+2s")
+    if action not in ("stop", "delay") and duration is not None:
+        raise ConfigError(f"fault {spec!r}: only stop and delay take +DURATION")
+    if action == "stop" and target == "plant" and not duration_wall:
+        raise ConfigError(f"fault {spec!r}: sim time stops with the plant; give the duration in wall time, "
+                          f"e.g. +{m.group('dur')}w")
     if action == "delay" and not amount:
         raise ConfigError(f"fault {spec!r}: delay needs an amount, e.g. delay:seg3=50ms@5s+10s")
     if action != "delay" and amount is not None:
@@ -85,7 +92,7 @@ def parse_fault(spec: str, segments: int | None = None) -> Fault:
         raise ConfigError(f"fault {spec!r}: the {target} cannot be restarted within a run")
     if not all(math.isfinite(x) for x in (at, duration or 0.0, amount or 0.0)):
         raise ConfigError(f"fault {spec!r}: times must be finite")
-    return Fault(spec.strip(), action, target, at, wall, duration, amount)
+    return Fault(spec.strip(), action, target, at, wall, duration, amount, duration_wall)
 
 
 def parse_faults(specs: list[str], segments: int | None = None) -> list[Fault]:
@@ -113,12 +120,11 @@ class Injector:
         self.sim_time = -1.0
         self.wall0: float | None = None
         self.fired: list[dict] = []
+        self.errors: list[dict] = []
         self._stop = threading.Event()
-        self._pending = sorted(
-            [(f.at, f.wall, "start", f) for f in faults]
-            + [(f.at + f.duration, f.wall, "end", f) for f in faults if f.duration is not None],
-            key=lambda x: x[0],
-        )
+        # (when, clock, phase, fault); clock: "sim" s, "wall" s since the first tip, or "mono" (time.monotonic)
+        self._pending: list[tuple[float, str, str, Fault]] = [
+            (f.at, "wall" if f.wall else "sim", "start", f) for f in faults]
         self._thread = threading.Thread(target=self._run, name="faults", daemon=True)
 
     def on_tip(self, tick: int) -> None:
@@ -134,19 +140,39 @@ class Injector:
         self._stop.set()
         self._thread.join(timeout=5.0)
 
-    def _due(self, at: float, wall: bool) -> bool:
+    @property
+    def unfired(self) -> list[dict]:
+        """Faults that did not happen: their time never came, or their target was gone."""
+        late = [{"spec": f.spec, "phase": phase, "reason": "the run ended first"}
+                for _, _, phase, f in self._pending if phase == "start"]
+        return late + self.errors
+
+    def _due(self, when: float, clock: str) -> bool:
+        if clock == "mono":
+            return time.monotonic() >= when
         if self.wall0 is None:
             return False
-        return (time.monotonic() - self.wall0 >= at) if wall else self.sim_time >= at
+        return (time.monotonic() - self.wall0 >= when) if clock == "wall" else self.sim_time >= when
+
+    def _end_of(self, fault: Fault) -> tuple[float, str]:
+        """When a fault that began now ends: a wall duration from now, a sim one from its start time."""
+        if fault.duration_wall:
+            return time.monotonic() + fault.duration, "mono"
+        return self.sim_time + fault.duration, "sim"
 
     def _run(self) -> None:
         while not self._stop.wait(0.002) and self._pending:
-            while self._pending and self._due(self._pending[0][0], self._pending[0][1]):
-                _, _, phase, fault = self._pending.pop(0)
+            for entry in [e for e in self._pending if self._due(e[0], e[1])]:
+                self._pending.remove(entry)
+                _, _, phase, fault = entry
                 try:
                     self._fire(fault, phase)
                 except Exception as exc:  # a fault on a process that is already gone
+                    self.errors.append({"spec": fault.spec, "phase": phase, "reason": str(exc)})
                     self.launcher.log_event("fault_error", fault.segment, {"spec": fault.spec, "error": str(exc)})
+                    continue
+                if phase == "start" and fault.duration is not None:
+                    self._pending.append((*self._end_of(fault), "end", fault))
 
     def _fire(self, fault: Fault, phase: str) -> None:
         child = self.launcher.children.get(fault.target)

@@ -264,7 +264,8 @@ class Launcher:
                 injector.on_tip(msg.tick)
 
         bus.subscribe(bus.keys.tip(), on_tip)
-        self.pub_event.wait_matching(5.0)
+        if self.opts.recording:  # the recorder is up (start_recorder waited): let it see the first fault
+            self.pub_event.wait_matching(5.0)
         injector.start()
 
     def log_event(self, kind: str, segment: int, detail: dict) -> None:
@@ -403,6 +404,7 @@ class Launcher:
             "processes": {name: c.pid for name, c in self.children.items()},
             "exit_codes": {name: c.popen.returncode for name, c in self.children.items()},
             "faults": self.injector.fired if self.injector is not None else [],
+            "faults_not_fired": self.injector.unfired if self.injector is not None else [],
         }
         if cfg.mode == "realtime":
             extra["achieved_rate_hz"] = result["achieved_rate_hz"]

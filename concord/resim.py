@@ -98,6 +98,8 @@ class Resim:
         self.messages = 0
         self.complete = True
         self.died: set[int] = set()  # segments with a recorded death/stale event
+        self.leader_lost = False  # a recorded leader_lost event: an end agent may have gone without a term
+        self.stopped_at: int | None = None  # the last tick of a run stopped by a signal
 
     def _agent(self, i: int) -> AgentCheck:
         a = self.agents.get(i)
@@ -127,6 +129,10 @@ class Resim:
                 if kind == "event":
                     if msg.kind in ("death", "stale") and msg.segment:
                         self.died.add(msg.segment)
+                    if msg.kind == "leader_lost":
+                        self.leader_lost = True
+                    if msg.kind == "run_end":
+                        self.stopped_at = _stopped_at(msg.detail)
                     if msg.kind == "start":
                         try:
                             self.mode = str(json.loads(msg.detail).get("mode", self.mode))
@@ -203,6 +209,9 @@ class Resim:
         prev_c = neighbours(pj, pj > 0, prevs)
         next_c = neighbours(nj, nj > 0, nexts)
         term_c = [None if t is None else _vec(t.u) for t in terms] if sense.is_end else [None]
+        if sense.is_end and not realtime and self._may_lack_term(cmd.tick) \
+                and all(t is not None for t in term_c):
+            term_c.append(None)  # the leader's token was gone for the agent although its term is on file
         first: tuple[np.ndarray, np.ndarray] | None = None
         for prev in prev_c:
             for nxt in next_c:
@@ -213,7 +222,7 @@ class Resim:
                         a.ticks.add(cmd.tick)
                         return
                     first = first or (v, w)
-        if missing or (sense.is_end and not realtime and term_c == [None]):
+        if missing or (sense.is_end and not realtime and all(t is None for t in term_c)):
             a.unverifiable += 1
             return
         a.checked += 1
@@ -221,6 +230,14 @@ class Resim:
         a.mismatches += 1
         assert first is not None
         self._note(a, cmd, "law output differs", v=first[0].tolist(), omega=first[1].tolist())
+
+    def _may_lack_term(self, tick: int) -> bool:
+        """Lockstep: whether an end agent may have acted without the leader's term at ``tick``.
+
+        It does so while the leader's liveliness token is gone: after a leader was lost, or in
+        the last rounds of a run that a signal stopped (the leader may have left first).
+        """
+        return self.leader_lost or (self.stopped_at is not None and tick >= self.stopped_at - 1)
 
     def _note(self, a: AgentCheck, cmd: Any, why: str, **extra: Any) -> None:
         if len(a.first_mismatches) < self.keep:
@@ -259,6 +276,15 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
     if report["mode"] == "realtime" and report["mismatches"] == 0:
         verdict += " (realtime: for some choice among the newest recorded inputs)"
     yield f"{report['commands_checked']} commands checked, {report['mismatches']} mismatches: {verdict}"
+
+
+def _stopped_at(detail: str) -> int | None:
+    """The last tick of a ``run_end`` event whose status is not ok (a signal stopped the run)."""
+    try:
+        info = json.loads(detail)
+        return None if info.get("status") == "ok" else int(info["ticks"])
+    except (ValueError, TypeError, KeyError, AttributeError):
+        return None
 
 
 def _links(sense: Any, i: int) -> tuple[int, int]:

@@ -65,6 +65,8 @@ class Plant:
         self.round_cmds: dict[int, tuple[Vec, Vec]] = {}
         self.latest_cmds: dict[int, tuple[Vec, Vec, float]] = {}
         self.cmd_ticks: dict[int, int] = {}  # realtime: the tick of each segment's newest command
+        # realtime: a command more ticks old than --stale s of periods answers a sense long gone
+        self.max_cmd_lag = max(2, math.ceil(args.stale * args.rate))
         self.tips: list[list[float]] = []
         self.deadline_misses = 0
         self.tick_seconds: list[float] = []  # lockstep: wall time of each tick's bus rounds
@@ -168,6 +170,8 @@ class Plant:
                     raise BadMessage("future", f"cmd {i}: tick {msg.tick}, now {self.tick}")
                 if msg.tick <= self.cmd_ticks.get(i, -1):
                     raise BadMessage("stale", f"cmd {i}: tick {msg.tick} not after {self.cmd_ticks[i]}")
+                if self.tick - msg.tick > self.max_cmd_lag:  # an agent working off a backlog (after a freeze)
+                    raise BadMessage("stale", f"cmd {i}: tick {msg.tick} is {self.tick - msg.tick} ticks old")
                 self.cmd_ticks[i] = msg.tick
                 self.latest_cmds[i] = (v, w, time.monotonic())
         except BadMessage as exc:

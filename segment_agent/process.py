@@ -160,10 +160,15 @@ class Agent:
         self.purge()
         self.try_command()
 
+    def vouched(self, tick: int) -> bool:
+        """A neighbour's tick at this agent's own round (check_ahead bounds it above): genuine, however far
+        it jumped from that neighbour's last one (both were frozen, or their messages dropped meanwhile)."""
+        return self.round is not None and tick >= self.round[0] - 1
+
     def on_state(self, j: int, msg) -> None:
         self.check_ahead(f"state {j}", msg.tick)
         try:
-            self.guard.check(("state", j), msg.tick, msg.stage)
+            self.guard.check(("state", j), msg.tick, msg.stage, vouched=self.vouched(msg.tick))
         except BadMessage as exc:
             if exc.reason == "duplicate":
                 self.answer_repeat(j, (msg.tick, msg.stage))
@@ -195,7 +200,7 @@ class Agent:
         if msg.index != self.i:
             return  # meant for another segment (failover elsewhere)
         self.check_ahead("term", msg.tick)
-        self.guard.check("term", msg.tick, msg.stage)
+        self.guard.check("term", msg.tick, msg.stage, vouched=self.vouched(msg.tick))
         u = list(msg.u)
         self.latest_term = u
         if self.mode == "lockstep":

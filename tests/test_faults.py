@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from proc_helpers import last_json, run_cli
+from proc_helpers import Up, kill_all, last_json, pid_alive, read_pids, run_cli
 
 from bus_config import codec
 from concord.config import ConfigError
@@ -72,11 +74,37 @@ def test_bridge_repairs_the_chain(suite) -> None:
 
 def test_freeze_and_resume(suite) -> None:
     row = suite["freeze"]
-    kinds = [(e.kind, e.segment) for _t, e in _events(row)]
+    events = _events(row)
+    kinds = [(e.kind, e.segment) for _t, e in events]
     assert ("stale", 3) in kinds, "the freeze was not detected"
     assert ("rejoin", 3) in kinds, "the agent did not rejoin"
     assert kinds.index(("stale", 3)) < kinds.index(("rejoin", 3))
+    # Once back, the agent stays: one stale and one rejoin (its neighbours' states, which jumped
+    # ahead while it was stopped, are taken at once, not refused as forged for seconds).
+    assert kinds.count(("stale", 3)) == 1 and kinds.count(("rejoin", 3)) == 1, kinds
+    # "+2sw": the SIGSTOP lasts 2 s of wall time (the launcher's fault events carry the wall clock).
+    start = next(json.loads(e.detail) for _t, e in events if e.kind == "fault")
+    end = next(json.loads(e.detail) for _t, e in events if e.kind == "fault_end")
+    assert 2.0 <= end["wall"] - start["wall"] < 3.0, (start, end)
+    # From the round after the rejoin every segment follows the law again: |E| only shrinks.
+    rejoin = next(e.tick for _t, e in events if (e.kind, e.segment) == ("rejoin", 3))
+    run = read_run(Path(row["run_dir"]) / "run.mcap")
+    errors = np.linalg.norm(run.tips[rejoin + 1 :] - np.array([-1.5, 3.5, 0.0]), axis=1)
+    assert np.all(np.diff(errors) <= 1e-12), np.diff(errors).max()
     assert row["converged"]
+
+
+def test_every_lockstep_run_of_the_suite_resimulates_bit_exact(suite) -> None:
+    """resim on faulted runs: kills, a freeze, a leader that died and came back (its end agent acts
+    without a term while the leader's token is gone, though the new leader's term may be on file)."""
+    from concord.resim import resim_check
+
+    for name, row in suite.items():
+        if row.get("mode") == "realtime" or "run_dir" not in row:
+            continue
+        report = resim_check(Path(row["run_dir"]) / "run.mcap")
+        assert report["commands_checked"] > 1000, (name, report["commands_checked"])
+        assert report["mismatches"] == 0, (name, [a["first_mismatches"] for a in report["agents"]])
 
 
 def test_kill_and_restart_rejoins_to_consensus(suite) -> None:
@@ -147,11 +175,64 @@ def test_every_fault_and_detection_is_an_event_in_mcap_and_rrd(suite, tmp_path: 
 def test_fault_specs_parse_and_reject() -> None:
     f = parse_fault("delay:seg3=50ms@5s+10s", 5)
     assert (f.action, f.segment, f.amount, f.at, f.duration, f.wall) == ("delay", 3, 0.05, 5.0, 10.0, False)
+    assert not f.duration_wall
     assert parse_fault("stop:leader@2sw+1s").wall
+    frozen = parse_fault("stop:seg3@3s+2sw", 5)
+    assert (frozen.wall, frozen.duration, frozen.duration_wall) == (False, 2.0, True)
+    assert parse_fault("stop:plant@3s+500msw").duration_wall
     for bad in ("kill:seg9@1s", "explode:seg1@1s", "stop:seg1@1s", "delay:seg1@1s+1s", "kill:seg1",
-                "restart:plant@1s", "kill:robot@1s"):
+                "restart:plant@1s", "kill:robot@1s",
+                "kill:seg3@1s+2s", "term:seg3@1s+2s", "restart:seg3@1s+2s",  # a duration means nothing there
+                "kill:seg3@5", "stop:seg3@5s+2",  # times need a unit
+                "stop:plant@3s+2s"):  # sim time stops with the plant: its SIGCONT would never come
         with pytest.raises(ConfigError):
             parse_fault(bad, 5)
+
+
+def test_faults_fire_on_time_without_a_recorder_and_a_missed_one_is_reported(tmp_path: Path) -> None:
+    """--no-record: no recorder to wait for, and the kill still fires at its sim time; a fault
+    timed after the run's end is reported (summary and stderr), not dropped in silence."""
+    with Up(["--segments", "5", "--duration", "20", "--no-record", "--json",
+             "--fault", "kill:seg3@2s", "--fault", "kill:seg2@50s"], tmp_path / "run") as up:
+        code = up.wait(timeout=300)
+        assert code == 0, up.stderr[-2000:]
+        summary = up.summary()
+    fired = [f for f in summary["faults"] if f["phase"] == "start"]
+    assert [f["spec"] for f in fired] == ["kill:seg3@2s"]
+    assert 2.0 <= fired[0]["sim_time"] < 2.5, fired
+    assert summary["exit_codes"]["seg3"] == -9 and summary["exit_codes"]["seg2"] == 0
+    assert summary["faults_not_fired"] == [{"spec": "kill:seg2@50s", "phase": "start",
+                                            "reason": "the run ended first"}]
+    assert "fault kill:seg2@50s (start) did not happen: the run ended first" in up.stderr
+
+
+def test_ctrl_c_stops_the_whole_fault_suite(tmp_path: Path) -> None:
+    """One SIGINT ends `concord faults`: the current run stops, no later one starts, exit 130."""
+    root = tmp_path / "suite"
+    proc = subprocess.Popen([sys.executable, "-m", "concord", "faults", str(ROOT / "scenarios" / "faults"),
+                             "--run-root", str(root)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=ROOT)
+    seen: dict[str, int] = {}
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(seen) < 5:  # the first run's plant, recorder, agents
+            for run_dir in root.glob("*"):
+                seen.update(read_pids(run_dir))
+            time.sleep(0.1)
+        assert len(seen) >= 5, seen
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for run_dir in root.glob("*"):
+            seen.update(read_pids(run_dir))
+        kill_all(seen)
+    assert proc.returncode == 128 + signal.SIGINT, (proc.returncode, err[-2000:])
+    assert [p.name for p in root.iterdir()] == ["01_kill_middle"]  # no later scenario was started
+    assert "interrupted (exit 130)" in err and "failed (exit 130)" in out  # the partial table is printed
+    assert not any(pid_alive(pid) for pid in seen.values())
 
 
 def test_bad_fault_flag_exits_2() -> None:
