@@ -155,7 +155,7 @@ class Injector:
         return (time.monotonic() - self.wall0 >= when) if clock == "wall" else self.sim_time >= when
 
     def _end_of(self, fault: Fault) -> tuple[float, str]:
-        """When a fault that began now ends: a wall duration from now, a sim one from its start time."""
+        """When a fault that began now ends: a wall duration from now, a sim one from the sim time now."""
         if fault.duration_wall:
             return time.monotonic() + fault.duration, "mono"
         return self.sim_time + fault.duration, "sim"

@@ -138,3 +138,13 @@ def test_realtime_distributed_run_zero_mismatches(tmp_path: Path) -> None:
     rep = _resim_of_run(["--segments", "5", "--mode", "realtime", "--rate", "100", "--duration", "3"], tmp_path / "run")
     assert rep["mode"] == "realtime" and rep["mismatches"] == 0
     assert all(a["commands_checked"] > 200 for a in rep["agents"]), rep["agents"]
+
+
+def test_a_run_stopped_by_a_signal_is_known_by_its_last_tick() -> None:
+    """resim allows an end agent's last rounds without a term only in a run a signal stopped."""
+    from concord.resim import _stopped_at
+
+    assert _stopped_at('{"status":"stopped","ticks":2341}') == 2341
+    assert _stopped_at('{"status":"ok","ticks":3000}') is None
+    for hostile in ("", "[]", '{"status":"stopped"}', '{"status":"stopped","ticks":"x"}', "not json"):
+        assert _stopped_at(hostile) is None, hostile
