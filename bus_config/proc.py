@@ -24,8 +24,15 @@ def setup_logging(name: str, level: str | None = None) -> logging.Logger:
     handler.setFormatter(logging.Formatter(f"{name}: %(levelname)s %(message)s"))
     root = logging.getLogger()
     root.handlers[:] = [handler]
-    root.setLevel(getattr(logging, level, logging.INFO))
-    return logging.getLogger(name)
+    known = level in LOG_LEVELS
+    root.setLevel(getattr(logging, level) if known else logging.INFO)
+    log = logging.getLogger(name)
+    if not known:
+        log.warning("CONCORD_LOG=%s is not a level (%s); logging at INFO", level[:20], ", ".join(LOG_LEVELS))
+    return log
+
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
 class ProcessArgumentParser(argparse.ArgumentParser):

@@ -135,8 +135,19 @@ def open_session(
     an empty list means none.  ``extra``: zenoh config paths to values, e.g.
     ``{"transport/link/tx/lease": 1000}``.  Bad profiles raise ValueError.
     Close the session explicitly (``session.close()`` or ``Bus.close()``).
+    A session zenoh cannot open (an endpoint taken or malformed, no router to reach) raises
+    BusUnavailableError, a ValueError: the process reports it in one line and exits 2.
     """
-    return zenoh.open(build_config(profile, listen, connect, extra))
+    config = build_config(profile, listen, connect, extra)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        reason = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", " ".join(str(exc).split()))[:240]  # not the Rust source line
+        raise BusUnavailableError(f"cannot open the bus ({reason})") from None
+
+
+class BusUnavailableError(ValueError):
+    """zenoh could not open the session the process was configured for."""
 
 
 def _robot_arg(value: str) -> str:

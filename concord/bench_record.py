@@ -7,7 +7,7 @@
   Published and recorded counts are compared per run; the sustained rate is the
   highest one with zero loss.  The rates tried are multiples of the fastest
   lockstep run at N = 15 (measured with ``concord up --no-record`` unless
-  ``quick``; then the 330 ticks/s of ENVIRONMENT.md), and "as fast as the
+  ``quick``; then the 330 ticks/s a crude prototype reached), and "as fast as the
   publisher can".
 * **Bytes per message** of the MCAP files (zstd chunks, with the ``/scene`` channel).
 * **Replay speed**: MCAP messages per second into an ``.rrd`` file (``concord replay``), on a
@@ -33,7 +33,7 @@ import numpy as np
 
 from bus_config.proc import exit_process
 
-LOCKSTEP_N15_FALLBACK = 330.0  # ticks/s, ENVIRONMENT.md (a crude prototype) when not measured
+LOCKSTEP_N15_FALLBACK = 330.0  # ticks/s, a crude prototype's figure, when not measured
 SEGMENTS = 15
 REPLAY_TARGET = 100_000.0  # messages/s
 
@@ -154,11 +154,11 @@ def _lockstep_run(record: bool, duration: float = 5.0) -> dict[str, Any] | None:
 def _lockstep_rate(quick: bool) -> tuple[float, str, dict[str, Any] | None, dict[str, Any] | None]:
     """Ticks/s of the fastest lockstep run at N = 15 (no recorder), and the same run recorded."""
     if quick:
-        return LOCKSTEP_N15_FALLBACK, "ENVIRONMENT.md prototype figure (quick)", None, None
+        return LOCKSTEP_N15_FALLBACK, "a crude prototype's figure (quick)", None, None
     bare = _lockstep_run(False)
     recorded = _lockstep_run(True)
     if bare is None:
-        return LOCKSTEP_N15_FALLBACK, "ENVIRONMENT.md prototype figure (measurement failed)", None, recorded
+        return LOCKSTEP_N15_FALLBACK, "a crude prototype's figure (measurement failed)", None, recorded
     return float(bare["ticks_per_s"]), "measured: concord up --segments 15 --no-record", bare, recorded
 
 

@@ -120,9 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks (figures and JSON, not tests)")
     bench.add_argument("what", choices=("sim", "record", "loop"))
-    bench.add_argument("--segments", type=int, nargs="+", default=[5, 15, 50], help="loop: sizes N")
+    bench.add_argument("--segments", type=int, nargs="+", help="loop: sizes N (default 5 15 50; --quick: 5)")
     bench.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="loop: timing mode")
-    bench.add_argument("--ticks", type=int, default=2000, help="loop: ticks per size")
+    bench.add_argument("--ticks", type=int, help="loop: ticks per size (default 2000; --quick: 300)")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
     return parser
@@ -494,9 +494,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "loop":
         from concord.bench_loop import bench_loop, format_bench_loop
 
-        if args.ticks < 1 or any(not 1 <= n <= MAX_UP_SEGMENTS for n in args.segments):
+        sizes = args.segments or ([5] if args.quick else [5, 15, 50])
+        ticks = args.ticks if args.ticks is not None else 300 if args.quick else 2000
+        if ticks < 1 or any(not 1 <= n <= MAX_UP_SEGMENTS for n in sizes):
             raise ConfigError(f"--ticks must be >= 1 and --segments between 1 and {MAX_UP_SEGMENTS}")
-        result = bench_loop(args.segments, args.mode, args.ticks)
+        result = bench_loop(sizes, args.mode, ticks)
         print(format_bench_loop(result), flush=True)
         if args.json:
             print(json.dumps(result))

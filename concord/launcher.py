@@ -277,7 +277,7 @@ class Launcher:
             self.pub_event(codec.encode_event(kind, "launcher", tick=tick, sim_time=max(self.injector.sim_time, 0.0),
                                               segment=segment, detail=detail))
 
-    def stop_all(self, grace: float = 5.0) -> None:
+    def stop_all(self, grace: float = 10.0) -> None:
         """SIGTERM every live child, then SIGKILL what is left after ``grace`` s; reap all.
 
         The recorder goes last, once everyone else is gone, so that it files their last messages;

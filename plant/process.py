@@ -66,7 +66,7 @@ class Plant:
         self.latest_cmds: dict[int, tuple[Vec, Vec, float]] = {}
         self.cmd_ticks: dict[int, int] = {}  # realtime: the tick of each segment's newest command
         # realtime: a command more ticks old than --stale s of periods answers a sense long gone
-        self.max_cmd_lag = max(2, math.ceil(args.stale * args.rate))
+        self.max_cmd_lag = math.ceil(realtime_stale(args.stale, args.rate) * args.rate)
         self.tips: list[list[float]] = []
         self.deadline_misses = 0
         self.tick_seconds: list[float] = []  # lockstep: wall time of each tick's bus rounds
@@ -118,6 +118,9 @@ class Plant:
             except ValueError:
                 return
             if not 1 <= i <= self.n:
+                if alive:  # an agent started with an index this robot does not have: say so, once per index
+                    self.rejects.reject("index", f"an agent holds seg/{i}/alive, but this robot has "
+                                                 f"{self.n} segments; it gets no sense")
                 return
             if alive and i not in self.live:
                 self.live.add(i)
@@ -163,7 +166,7 @@ class Plant:
                 if (msg.tick, msg.stage) != (self.tick, self.stage):
                     raise BadMessage("stale", f"cmd {i}: round {msg.tick}/{msg.stage}, now {self.tick}/{self.stage}")
                 if i in self.round_cmds:
-                    raise BadMessage("duplicate", f"cmd {i} repeated")
+                    raise BadMessage("duplicate", f"cmd {i} repeated (two agents started with index {i}?)")
                 self.round_cmds[i] = (v, w)
             else:  # an agent answers the sense of a tick: never a later one, and in order
                 if msg.tick > self.tick:
@@ -234,11 +237,15 @@ class Plant:
         with lock:
             while True:
                 waiting = (expected & self.live) - set(self.round_cmds)
-                if not waiting or self.stopped:
+                # Every live agent silent: the clock waits for one to answer (up to the timeout), so that
+                # sim time does not run out while nobody controls the robot and nobody could rejoin.
+                idle = not expected and bool(self.live & self.silent) and not self.round_cmds
+                if not (waiting or idle) or self.stopped:
                     break
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    self.stale_rounds += 1
+                    if waiting:
+                        self.stale_rounds += 1
                     for i in sorted(waiting - self.silent):
                         self.event("stale", i, {"detected_by": "cmd timeout", "timeout_s": self.args.cmd_timeout})
                         self.log.warning("segment %d silent for %.2fs; holding it still", i, self.args.cmd_timeout)
@@ -273,7 +280,10 @@ class Plant:
 
     def run_realtime(self, ticks: int, stop: StopFlag) -> None:
         period = 1.0 / self.args.rate
-        stale = self.args.stale
+        stale = realtime_stale(self.args.stale, self.args.rate)
+        if stale > self.args.stale:
+            self.log.info("--stale %g s is shorter than this rate allows; commands count as stale after %g s",
+                          self.args.stale, stale)
         next_t = time.monotonic()
         for k in range(ticks + 1):
             self.tick = k
@@ -396,9 +406,22 @@ def _check(args: argparse.Namespace) -> str | None:
             return f"--{name.replace('_', '-')}: must be a finite number > 0"
     if not 1 <= args.segments <= 100_000:
         return "--segments: must be between 1 and 100000"
+    if os.environ.get("CONCORD_REPAIR", "none") not in ("none", "bridge", ""):
+        return f"CONCORD_REPAIR: must be none or bridge, got {os.environ['CONCORD_REPAIR'][:20]!r}"
+    if args.result and (Path(args.result).is_dir() or not Path(args.result).parent.is_dir()):
+        return f"--result: cannot write {args.result} (a directory, or in a directory that does not exist)"
     if not math.isfinite(args.init_bend):
         return "--init-bend: must be finite"
     return None
+
+
+def realtime_stale(stale: float, rate: float) -> float:
+    """The realtime staleness limit: ``stale`` s, but never under 2.5 periods.
+
+    A command is held a whole period before the next one comes, so a limit under
+    one period would hold every segment still at low rates (1 Hz with the 0.1 s default).
+    """
+    return max(stale, 2.5 / rate)
 
 
 def rates_array(n: int, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[np.ndarray, np.ndarray]:
@@ -460,11 +483,16 @@ def main(argv: list[str] | None = None) -> int:
             "rejected": plant.rejects.total, "rejected_by_reason": plant.rejects.by_reason,
             "dt": args.dt, **latency_percentiles(plant.tick_seconds),
         }
-        if args.result:
-            Path(args.result).write_text(json.dumps({
-                **stats, "tips": plant.tips, "p": plant.p.tolist(), "R": plant.R.tolist(),
-            }))
-        plant.rejects.flush()
-        emit_stats(stats)
-        bus.close()
+        try:
+            if args.result:
+                Path(args.result).write_text(json.dumps({
+                    **stats, "tips": plant.tips, "p": plant.p.tolist(), "R": plant.R.tolist(),
+                }))
+        except OSError as exc:
+            log.error("cannot write the result %s (%s)", args.result, exc.strerror or exc)
+            status = "no result"
+        finally:
+            plant.rejects.flush()
+            emit_stats(stats)
+            bus.close()
     return 0 if status == "ok" else 3

@@ -36,6 +36,7 @@ RESEND_AFTER = 0.05  # s a lockstep round may wait before this agent re-sends it
 MAX_AHEAD = 64
 RESYNC_AFTER = 3.0
 MAX_NEIGHBOURS = 64
+MAX_INDEX = 100_000  # the plant's largest robot
 LEADER_ALIVE = "leader/alive"
 
 
@@ -272,8 +273,8 @@ def _index_arg(text: str) -> int | str:
         index = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number >= 1 or 'auto', got {text!r}") from None
-    if index < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1 (or 'auto'), got {index}")
+    if not 1 <= index <= MAX_INDEX:
+        raise argparse.ArgumentTypeError(f"must be between 1 and {MAX_INDEX} (or 'auto'), got {text.strip()[:20]}")
     return index
 
 

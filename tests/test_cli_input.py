@@ -267,6 +267,11 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
     ("plant", {"CONCORD_SEGMENTS": "5.5"}, ["--segments", "5.5"]),
     ("segment_agent", {"CONCORD_MODE": "fast", "SEGMENT_INDEX": "1"}, ["--mode", "fast"]),
     ("recorder", {}, ["--out"]),
+    # found by a walk through the processes started by hand
+    ("plant", {"CONCORD_RESULT": "/nonexistent/result.json"}, ["--result", "/nonexistent/result.json"]),
+    ("plant", {"CONCORD_REPAIR": "brdge"}, ["CONCORD_REPAIR", "brdge"]),
+    ("plant", {"CONCORD_LISTEN": "tcp/127.0.0.1:notaport"}, ["cannot open the bus", "port"]),
+    ("segment_agent", {"SEGMENT_INDEX": "4294967296"}, ["--index", "4294967296"]),
 ])
 def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
         tmp_path: Path, module: str, env: dict, words: list[str]) -> None:
@@ -279,3 +284,20 @@ def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert all(w in lines[0] for w in words), lines[0]
+
+
+def test_a_process_that_cannot_reach_its_router_says_so_in_one_line(tmp_path: Path) -> None:
+    """A client with no router to connect to: one line naming the bus, exit 2, not zenoh's traceback."""
+    import os
+    import socket
+
+    with socket.socket() as s:  # a free port that nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.run([sys.executable, "-m", "segment_agent", "--index", "1", "--profile", "client",
+                           "--connect", f"tcp/127.0.0.1:{port}"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=120, env=os.environ.copy())
+    assert proc.returncode == EXIT_BAD_INPUT, (proc.returncode, proc.stderr)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "cannot open the bus" in lines[0] and str(port) in lines[0], proc.stderr
+    assert ".rs:" not in lines[0]  # zenoh's Rust source location is left out

@@ -253,3 +253,34 @@ def test_delay_margin_against_consensus_theory(tmp_path: Path) -> None:
     # need not equal tau*, but it is of its order.
     assert result["theory_tau_star_s"] / 3 < result["measured_margin_sim_s"] < 3 * result["theory_tau_star_s"]
 
+
+
+def test_every_agent_frozen_the_clock_waits_and_all_rejoin(tmp_path: Path) -> None:
+    """Lockstep with every agent stopped at once: the plant (the clock) waits a --cmd-timeout per round
+    for an answer instead of running out the sim time with nobody, so all three rejoin and it converges."""
+    run_dir = tmp_path / "run"
+    with Up(["--segments", "3", "--duration", "10", "--no-record", "--json",
+             *[a for i in (1, 2, 3) for a in ("--fault", f"stop:seg{i}@1s+3sw")]], run_dir) as up:
+        code = up.wait(timeout=300)
+        assert code == 0, up.stderr[-2000:]
+        summary = up.summary()
+    assert summary["converged"]
+    plant_log = (run_dir / "logs" / "plant.log").read_text()
+    for i in (1, 2, 3):
+        assert f"segment {i} is back" in plant_log, plant_log[-2000:]
+    ends = [f for f in summary["faults"] if f["phase"] == "end"]
+    assert len(ends) == 3 and all(f["sim_time"] < 5.0 for f in ends), ends  # sim time waited for them
+
+
+def test_realtime_at_a_rate_below_one_over_stale_still_moves(tmp_path: Path) -> None:
+    """5 Hz with the default --stale 0.1 s: each command is held a 0.2 s period, and still counts."""
+    run_dir = tmp_path / "run"
+    with Up(["--segments", "3", "--duration", "4", "--mode", "realtime", "--rate", "5", "--no-record", "--json"],
+            run_dir) as up:
+        code = up.wait(timeout=300)
+        summary = up.summary()
+    assert code in (0, 1), up.stderr[-2000:]
+    plant_log = (run_dir / "logs" / "plant.log").read_text()
+    assert "holding it still" not in plant_log, plant_log[-2000:]  # no segment was taken for stale
+    # 20 ticks of 0.2 s: |E| falls about as (1 - K dt)^20 = 0.04 would; held still it would not fall at all.
+    assert summary["final_error"] < 0.2 * summary["initial_error"], summary["final_error"]

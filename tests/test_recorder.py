@@ -107,6 +107,7 @@ def test_per_channel_counts_and_schemas(euler_run: dict) -> None:
         topic = f"concord/arm/seg/{i}/state"
         assert set(rounds[topic]) == {(k, 0) for k in range(T)}, topic
         stats = _stats(euler_run["run_dir"] / "logs" / f"seg{i}.log")
+        assert "state_resends" in stats, (f"seg{i} left no closing figures", euler_run["summary"]["exit_codes"])
         resends = stats["state_resends"] + stats["state_answers"]
         assert counts[topic] == T + resends, topic  # a state is sent again when a round stalls
     assert sum(counts[f"concord/arm/seg/{i}/sense"] for i in range(1, N + 1)) == N * T
