@@ -456,14 +456,15 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     try:
         missing = plant.wait_for_agents(args.start_timeout, stop)
-        if missing or not plant.leader_alive:
+        if (missing or not plant.leader_alive) and not stop:  # (stopped while it waited: it starts nothing)
             log.warning("starting without segments %s%s", missing, "" if plant.leader_alive else " and the leader")
             plant.event("start_incomplete", detail={"missing": missing, "leader": plant.leader_alive,
                                                     "claimed": sorted(plant.claims.snapshot()["reserved"])})
         plant.event("start", detail={"segments": args.segments, "mode": args.mode, "ticks": ticks, "dt": args.dt,
                                      "integrator": args.integrator if args.mode == "lockstep" else "euler",
                                      "segment_length": args.segment_length, "init_bend": args.init_bend})
-        log.info("start: %d segments, %s, %d ticks of %g s", args.segments, args.mode, ticks, args.dt)
+        if not stop:
+            log.info("start: %d segments, %s, %d ticks of %g s", args.segments, args.mode, ticks, args.dt)
         t0 = time.monotonic()
         if args.mode == "lockstep":
             plant.run_lockstep(ticks, stop)

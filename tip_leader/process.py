@@ -172,15 +172,17 @@ def build_parser() -> argparse.ArgumentParser:
 def waypoints_from_args(args: argparse.Namespace) -> np.ndarray:
     if args.trajectory:
         return resolve_trajectory(args.trajectory, args.robot_length, args.spacing)
+    source = "--target"
     if args.target is None:
         text = os.environ.get("CONCORD_TARGET", "-1.5,3.5,0")
+        source = "CONCORD_TARGET"
         try:
             args.target = [float(c) for c in text.split(",")]
         except ValueError:
-            raise WaypointError(f"CONCORD_TARGET: expected X,Y[,Z] numbers, got {text!r}") from None
+            raise WaypointError(f"CONCORD_TARGET: expected X,Y[,Z] numbers, got {text[:40]!r}") from None
     if len(args.target) not in (2, 3):
-        raise WaypointError("--target: expected X Y [Z]")
-    return validate_waypoints(np.array([args.target]), "--target")
+        raise WaypointError(f"{source}: expected X Y [Z]" if source == "--target" else f"{source}: expected X,Y[,Z]")
+    return validate_waypoints(np.array([args.target]), source)
 
 
 def main(argv: list[str] | None = None) -> int:
