@@ -353,7 +353,9 @@ class TickGuard:
     * ``max_stage``: a stage above it is rejected as ``range``;
     * ``resync_after``: once nothing from a source was accepted for this many
       seconds, its next message is accepted whatever its tick (a restarted
-      plant, a reconnection, or recovery from a forged tick inside the window).
+      plant, a reconnection, or recovery from a forged tick inside the window);
+    * ``restart_after``: the same, sooner, for round (0, 0) only: a source that
+      starts a new run (a plant started again) after this many quiet seconds.
 
     Thread-safe.
     """
@@ -364,6 +366,7 @@ class TickGuard:
         max_ahead: int | None = None,
         max_stage: int | None = None,
         resync_after: float | None = None,
+        restart_after: float | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self._newest: dict[Hashable, tuple[int, int]] = {}
@@ -372,6 +375,7 @@ class TickGuard:
         self.max_ahead = max_ahead
         self.max_stage = max_stage
         self.resync_after = resync_after
+        self.restart_after = restart_after
         self.clock = clock
 
     def check(self, source: Hashable, tick: int, stage: int = 0, vouched: bool = False) -> None:
@@ -389,7 +393,10 @@ class TickGuard:
                 if now == last:
                     raise BadMessage("duplicate", f"{source}: tick {tick} stage {stage} seen already")
                 t = self.clock()
-                stalled = self.resync_after is not None and t - self._accepted_at[source] > self.resync_after
+                quiet = t - self._accepted_at[source]
+                stalled = self.resync_after is not None and quiet > self.resync_after
+                # a new run of the source: its first round, after a pause no running source makes
+                stalled |= self.restart_after is not None and now == (0, 0) and quiet > self.restart_after
                 if not stalled:
                     if now < last:
                         raise BadMessage("stale",

@@ -35,6 +35,7 @@ RESEND_AFTER = 0.05  # s a lockstep round may wait before this agent re-sends it
 # is taken again, and how many distinct neighbours (bridging) an agent ever listens to.
 MAX_AHEAD = 64
 RESYNC_AFTER = 3.0
+RESTART_AFTER = 0.1  # s without a sense before one of round (0, 0) starts a new run (a plant started again)
 MAX_NEIGHBOURS = 64
 MAX_INDEX = 100_000  # the plant's largest robot
 LEADER_ALIVE = "leader/alive"
@@ -48,7 +49,8 @@ class Agent:
         self.keys = bus.keys
         self.inbox = Serial(self.handle)
         self.rejects = RejectCounter(log, name=f"seg{index} rejected")
-        self.guard = TickGuard(max_ahead=MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=RESYNC_AFTER)
+        self.guard = TickGuard(max_ahead=MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=RESYNC_AFTER,
+                               restart_after=RESTART_AFTER)
         self.neighbours = [j for j in (index - 1, index + 1) if j >= 1]
         self.buffered: dict[int, dict[Round, FloatMsg]] = {}
         self.latest: dict[int, FloatMsg] = {}
@@ -131,6 +133,18 @@ class Agent:
             if exc.reason != "duplicate":
                 self.rejects.reject(exc.reason, str(exc))
 
+    def new_run(self) -> None:
+        """A plant started a new run (round 0 after a pause): forget the old run's rounds and ticks."""
+        self.log.info("a new run (round 0 after round %s)", self.round)
+        for source in [("state", j) for j in self.buffered] + ["term"]:
+            self.guard.reset(source)
+        for buf in self.buffered.values():
+            buf.clear()
+        self.terms.clear()
+        self.latest.clear()
+        self.latest_term = None
+        self.done_round = None
+
     def check_ahead(self, what: str, tick: int) -> None:
         """A neighbour's state or the leader's term may not run ahead of this agent's own round.
 
@@ -145,6 +159,8 @@ class Agent:
         if len(self.buffered) + len(new) > MAX_NEIGHBOURS:
             raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {MAX_NEIGHBOURS} in all")
         self.guard.check("plant", msg.tick, msg.stage)
+        if (msg.tick, msg.stage) == (0, 0) and self.round is not None and self.round > (0, 0):
+            self.new_run()
         self.round = (msg.tick, msg.stage)
         prev_j = msg.prev_index or (self.i - 1 if msg.has_prev and self.i > 1 else 0)
         next_j = msg.next_index or (self.i + 1 if msg.has_next else 0)

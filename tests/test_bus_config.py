@@ -464,6 +464,26 @@ def test_tick_guard() -> None:
     assert g.newest("seg2") is None
 
 
+def test_tick_guard_takes_round_zero_after_a_pause_as_a_new_run_and_vouched_jumps() -> None:
+    now = [0.0]
+    g = TickGuard(max_ahead=64, resync_after=3.0, restart_after=0.1, clock=lambda: now[0])
+    g.check("plant", 299, 0)
+    now[0] += 0.05
+    with pytest.raises(BadMessage):  # too soon: a running source does not start over
+        g.check("plant", 0, 0)
+    now[0] += 0.2
+    with pytest.raises(BadMessage):  # after the pause only round (0, 0) starts a new run
+        g.check("plant", 1, 0)
+    g.check("plant", 0, 0)
+    assert g.newest("plant") == (0, 0)
+    g.check("plant", 1, 0)
+    with pytest.raises(BadMessage) as far:
+        g.check("plant", 500, 0)
+    assert far.value.reason == "future"
+    g.check("plant", 500, 0, vouched=True)  # bounded by the caller's own clock: a genuine jump
+    assert g.newest("plant") == (500, 0)
+
+
 def test_reject_counter_rate_limits(caplog: pytest.LogCaptureFixture) -> None:
     now = [100.0]
     logger = logging.getLogger("test.reject")

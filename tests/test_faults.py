@@ -284,3 +284,25 @@ def test_realtime_at_a_rate_below_one_over_stale_still_moves(tmp_path: Path) -> 
     assert "holding it still" not in plant_log, plant_log[-2000:]  # no segment was taken for stale
     # 20 ticks of 0.2 s: |E| falls about as (1 - K dt)^20 = 0.04 would; held still it would not fall at all.
     assert summary["final_error"] < 0.2 * summary["initial_error"], summary["final_error"]
+
+
+def test_a_plant_started_again_runs_with_the_same_agents_and_leader(procs, tmp_path: Path) -> None:
+    """Compose keeps agents and leader up between plant runs: a second plant on the same endpoint right
+    after the first is a new run for them (round 0 after a pause), not a stale message, and gives the
+    same result bit for bit."""
+    from bus_config.session import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    plant_args = ["--segments", "3", "--duration", "1.0", "--listen", endpoint, "--start-timeout", "30"]
+    procs.module("plant1", "plant", *plant_args, "--result", str(tmp_path / "r1.json"))
+    for i in (1, 2, 3):
+        procs.module(f"seg{i}", "segment_agent", "--index", str(i), "--connect", endpoint)
+    procs.module("leader", "tip_leader", "--connect", endpoint)
+    assert procs.procs["plant1"].wait(timeout=120) == 0, procs.logs()
+    procs.module("plant2", "plant", *plant_args, "--result", str(tmp_path / "r2.json"))
+    assert procs.procs["plant2"].wait(timeout=120) == 0, procs.logs()
+    first, second = (json.loads((tmp_path / f"r{k}.json").read_text()) for k in (1, 2))
+    assert second["rejected"] == 0 and second["stale_rounds"] == 0, procs.log("plant2")
+    assert second["tips"] == first["tips"] and second["p"] == first["p"]  # the same run again, bit for bit
+    assert second["tips"][-1] != second["tips"][0]  # and the robot moved
+    assert "a new run" in procs.log("leader") and "a new run" in procs.log("seg2"), procs.logs()

@@ -29,6 +29,7 @@ RESEND_AFTER = 0.05  # s without a new tip before the last term is sent again
 MAX_RESENDS = 20  # per term; then the leader stays quiet until the next tip
 MAX_AHEAD = 64  # hostile input: a tip tick this far past the newest is refused (see codec.TickGuard)
 RESYNC_AFTER = 3.0  # s without an accepted tip before any tick is taken again (a restarted plant)
+RESTART_AFTER = 0.1  # s without an accepted tip before a tip of round (0, 0) starts a new run
 
 
 class Leader:
@@ -42,7 +43,8 @@ class Leader:
         self.switcher = Switcher(waypoints, gamma)
         self.inbox = Serial(self.handle)  # handled on the bus thread that delivers the tip: no hand-off
         self.rejects = RejectCounter(log, name="leader rejected")
-        self.guard = TickGuard(max_ahead=MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=RESYNC_AFTER)
+        self.guard = TickGuard(max_ahead=MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=RESYNC_AFTER,
+                               restart_after=RESTART_AFTER)
         self.last_term: bytes | None = None
         self.last_sent = 0.0
         self.resends = 0
@@ -79,6 +81,10 @@ class Leader:
 
     def on_tip(self, msg) -> None:
         self.guard.check("plant", msg.tick, msg.stage)
+        if (msg.tick, msg.stage) == (0, 0) and self.last_tick > 0:  # a plant started a new run: start over
+            self.switcher = Switcher(self.switcher.waypoints, self.switcher.gamma)
+            self.announced = False
+            self.log.info("a new run (tick 0 after tick %d): from the first waypoint again", self.last_tick)
         self.last_tick, self.last_time = msg.tick, msg.sim_time
         if not self.announced:
             self.announce_waypoints(msg.tick, msg.sim_time)
