@@ -138,9 +138,9 @@ class Agent:
         self.log.info("a new run (round 0 after round %s)", self.round)
         for source in [("state", j) for j in self.buffered] + ["term"]:
             self.guard.reset(source)
-        for buf in self.buffered.values():
-            buf.clear()
-        self.terms.clear()
+        for buf in [*self.buffered.values(), self.terms]:  # the new run's round 0 may be in already
+            for old in [k for k in buf if k > (0, 0)]:
+                del buf[old]
         self.latest.clear()
         self.latest_term = None
         self.done_round = None
