@@ -41,6 +41,7 @@ from segment_agent.law import NeighbourMsg, segment_command
 
 Round = tuple[int, int]
 RECENT = 4  # realtime: the newest inputs of each kind tried per command
+REALTIME_LAG_TICKS = 8  # realtime: also the inputs of this round and the 8 before it (a neighbour held up)
 
 
 @dataclass
@@ -160,11 +161,13 @@ class Resim:
             for cmd, _newest, prevs, nexts, terms_ in pending:
                 i, k = cmd.index, cmd.tick
                 pj, nj = _links(senses.get((i, (k, cmd.stage))), i)
-                # the newest inputs recorded before the command, and those of this round and the last one
-                # (the recorder may have received them in another order than the agent)
-                extra_p = tuple(states.get((pj, (t, 0))) for t in (k, k - 1))
-                extra_n = tuple(states.get((nj, (t, 0))) for t in (k, k - 1))
-                extra_t = tuple(terms.get((i, (t, 0))) for t in (k, k - 1))
+                # the newest inputs recorded before the command, and those of this round and the last few
+                # (the recorder may have received them in another order than the agent, and a neighbour
+                # held up for a moment leaves the agent with its state of some ticks ago)
+                back = range(k, k - REALTIME_LAG_TICKS - 1, -1)
+                extra_p = tuple(states.get((pj, (t, 0))) for t in back)
+                extra_n = tuple(states.get((nj, (t, 0))) for t in back)
+                extra_t = tuple(terms.get((i, (t, 0))) for t in back)
                 self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p),
                             _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True)
         else:
