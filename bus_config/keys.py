@@ -25,6 +25,7 @@ from google.protobuf.message import Message
 
 PREFIX = "concord"
 DEFAULT_ROBOT = "arm"
+MAX_SEGMENTS = 100_000  # the largest robot: segment indices run 1..MAX_SEGMENTS
 
 #: Kinds that live under ``seg/<i>/`` and carry a segment index.
 SEGMENT_KINDS: tuple[str, ...] = ("sense", "state", "cmd", "alive")

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bus_config.keys import MAX_SEGMENTS
 from tip_leader.trajectories import WaypointError, read_text_limited, resolve_trajectory, validate_waypoints
 
-MAX_SEGMENTS = 100_000
 MAX_TICKS = 100_000_000
 MAX_SCENARIO_BYTES = 1024 * 1024
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path

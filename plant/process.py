@@ -28,7 +28,7 @@ from bus_config import codec
 from bus_config.bus import Bus
 from bus_config.claim import ClaimBook, Slot, serve_claims
 from bus_config.codec import BadMessage, RejectCounter
-from bus_config.keys import seg_wildcard
+from bus_config.keys import MAX_SEGMENTS, seg_wildcard
 from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
 from plant.integrators import step
@@ -404,8 +404,8 @@ def _check(args: argparse.Namespace) -> str | None:
         value = getattr(args, name)
         if not math.isfinite(value) or value <= 0:
             return f"--{name.replace('_', '-')}: must be a finite number > 0"
-    if not 1 <= args.segments <= 100_000:
-        return "--segments: must be between 1 and 100000"
+    if not 1 <= args.segments <= MAX_SEGMENTS:
+        return f"--segments: must be between 1 and {MAX_SEGMENTS}"
     if os.environ.get("CONCORD_REPAIR", "none") not in ("none", "bridge", ""):
         return f"CONCORD_REPAIR: must be none or bridge, got {os.environ['CONCORD_REPAIR'][:20]!r}"
     if args.result and (Path(args.result).is_dir() or not Path(args.result).parent.is_dir()):

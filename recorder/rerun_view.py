@@ -29,8 +29,9 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
+from bus_config.keys import MAX_SEGMENTS
 from plant.kinematics import arc_points, chord_lengths, global_chords, rotations_from_relative, segment_bases
-from recorder.scene import MAX_SEGMENTS, drawable_chord, drawable_point, waypoints_from_event
+from recorder.scene import drawable_chord, drawable_point, waypoints_from_event
 
 APP_ID = "concord"
 ARCS = "robot/arcs"

@@ -23,11 +23,10 @@ from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from google.protobuf import descriptor_pb2
 
 from bus_config.codec import BadMessage, check_rotation
+from bus_config.keys import MAX_SEGMENTS  # scenes (and the Rerun view) draw no more: a message claiming more is hostile
 from plant.kinematics import arc_points, rotations_from_relative
 
-#: Scenes (and the Rerun view) draw at most this many segments: a message claiming more is hostile.
-MAX_SEGMENTS = 100_000
-#: ... and only sim times a scene's timestamp can hold (s; about 3000 years).
+#: Scenes draw only sim times a scene's timestamp can hold (s; about 3000 years).
 MAX_SIM_TIME = 1e11
 #: ... and only chords and tips within this reach (cm): the arcs of larger ones overflow.
 MAX_COORDINATE = 1e9

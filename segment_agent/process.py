@@ -23,6 +23,7 @@ from bus_config import codec
 from bus_config.bus import Bus
 from bus_config.claim import claim_slot, claimer_id
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
+from bus_config.keys import MAX_SEGMENTS
 from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
 from segment_agent.local_law import FloatMsg, segment_command_floats
@@ -37,7 +38,6 @@ MAX_AHEAD = 64
 RESYNC_AFTER = 3.0
 RESTART_AFTER = 0.1  # s without a sense before one of round (0, 0) starts a new run (a plant started again)
 MAX_NEIGHBOURS = 64
-MAX_INDEX = 100_000  # the plant's largest robot
 LEADER_ALIVE = "leader/alive"
 
 
@@ -289,8 +289,8 @@ def _index_arg(text: str) -> int | str:
         index = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number >= 1 or 'auto', got {text!r}") from None
-    if not 1 <= index <= MAX_INDEX:
-        raise argparse.ArgumentTypeError(f"must be between 1 and {MAX_INDEX} (or 'auto'), got {text.strip()[:20]}")
+    if not 1 <= index <= MAX_SEGMENTS:
+        raise argparse.ArgumentTypeError(f"must be between 1 and {MAX_SEGMENTS} (or 'auto'), got {text.strip()[:20]}")
     return index
 
 
