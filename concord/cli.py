@@ -371,8 +371,10 @@ def _check_rerun_target(target: str, flag: str = "--rerun") -> None:
     if target != "spawn" and not target.startswith(("save:", "rerun://", "rerun+http://", "rerun+https://")) \
             and not target.endswith(".rrd"):
         raise ConfigError(f"{flag}: {target!r}: use spawn, save:PATH or rerun+http://HOST:PORT/proxy")
-    if target.startswith("save:") or (target.endswith(".rrd") and "://" not in target):
-        path = target.removeprefix("save:")
+    from recorder import rerun_save_path
+
+    path = rerun_save_path(target)
+    if path is not None:
         if not path:
             raise ConfigError(f"{flag}: save:PATH needs a path")
         writable_file(flag, Path(path))

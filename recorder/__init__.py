@@ -5,6 +5,13 @@ import importlib.util
 RERUN_MISSING = "the Rerun SDK is not installed: pip install 'concord[viz]' (or the dev extra; an image: EXTRAS=viz)"
 
 
+def rerun_save_path(target: str) -> str | None:
+    """The file a Rerun target saves to (``save:PATH`` or a plain ``PATH.rrd``), or None for a viewer or URL."""
+    if target.startswith("save:"):
+        return target.removeprefix("save:")
+    return target if target.endswith(".rrd") and "://" not in target else None
+
+
 def rerun_missing() -> bool:
     """Whether the ``viz`` extra (rerun-sdk), which live streaming and replay need, is absent."""
     return importlib.util.find_spec("rerun") is None

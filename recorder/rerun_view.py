@@ -31,6 +31,7 @@ import rerun as rr
 
 from bus_config.keys import MAX_SEGMENTS
 from plant.kinematics import arc_points, chord_lengths, global_chords, rotations_from_relative, segment_bases
+from recorder import rerun_save_path
 from recorder.scene import drawable_chord, drawable_point, waypoints_from_event
 
 APP_ID = "concord"
@@ -53,8 +54,7 @@ def open_stream(target: str, application_id: str = APP_ID, recording_id: str | N
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     if target == "spawn":
         rec.spawn()
-    elif target.startswith("save:") or target.endswith(".rrd"):
-        path = target[5:] if target.startswith("save:") else target
+    elif (path := rerun_save_path(target)) is not None:
         if not path:
             raise ValueError("--rerun save:PATH needs a path")
         Path(path).parent.mkdir(parents=True, exist_ok=True)
