@@ -41,6 +41,28 @@ def _write(path: Path, text: str) -> Path:
     return path
 
 
+def _make_files(root: Path, files: dict[str, str]) -> None:
+    for name, text in files.items():
+        path = root / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _write(path, text)
+
+
+def _one_error_line(proc: subprocess.CompletedProcess, words: list[str]) -> str:
+    """Exit 2 with exactly one stderr line, no traceback, naming every word; the line."""
+    assert proc.returncode == EXIT_BAD_INPUT, (proc.returncode, proc.stderr)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    return lines[0]
+
+
+def _wrote_nothing(root: Path, files: dict[str, str]) -> bool:
+    """Only the test's own input files are in ``root``."""
+    return sorted(p.name for p in root.iterdir()) == sorted({Path(n).parts[0] for n in files})
+
+
 # Each case: (id, files to create {name: text}, argv after "sim", words that must appear in the stderr line)
 BAD_CASES = [
     ("segments-zero", {}, ["--segments", "0"], ["segments"]),
@@ -95,21 +117,13 @@ BAD_CASES = [
 
 @pytest.mark.parametrize(("files", "argv", "words"), [c[1:] for c in BAD_CASES], ids=[c[0] for c in BAD_CASES])
 def test_bad_input_exit_2_one_line(tmp_path: Path, files: dict, argv: list[str], words: list[str]) -> None:
-    for name, text in files.items():
-        path = tmp_path / name
-        path.parent.mkdir(parents=True, exist_ok=True)
-        _write(path, text)
+    _make_files(tmp_path, files)
     proc = _run(["sim", *argv, "--duration", "0.05"] if "--duration" not in argv else ["sim", *argv], tmp_path)
-    assert "Traceback" not in proc.stderr, proc.stderr
-    assert proc.returncode == EXIT_BAD_INPUT, (proc.returncode, proc.stderr)
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1, proc.stderr
-    assert proc.stderr.strip() == lines[0]
-    for word in words:
-        assert word in lines[0], (word, lines[0])
-    assert len(lines[0]) < 400, lines[0]  # a 5000-digit input is not echoed back whole
+    line = _one_error_line(proc, words)
+    assert proc.stderr.strip() == line
+    assert len(line) < 400, line  # a 5000-digit input is not echoed back whole
     assert proc.stdout.strip() == ""  # nothing ran
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted({Path(n).parts[0] for n in files})  # nor wrote
+    assert _wrote_nothing(tmp_path, files)  # nor wrote
 
 
 # `concord up` cases that must stop before any process starts or any run directory is made
@@ -127,18 +141,11 @@ UP_BAD_CASES = [
                          ids=[c[0] for c in UP_BAD_CASES])
 def test_up_refuses_bad_input_before_anything_starts(tmp_path: Path, files: dict, argv: list[str],
                                                      words: list[str]) -> None:
-    for name, text in files.items():
-        path = tmp_path / name
-        path.parent.mkdir(parents=True, exist_ok=True)
-        _write(path, text)
+    _make_files(tmp_path, files)
     proc = _run(["up", *argv, "--duration", "0.05"], tmp_path)
-    assert proc.returncode == EXIT_BAD_INPUT, (proc.returncode, proc.stderr)
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
-    for word in words:
-        assert word in lines[0], (word, lines[0])
+    _one_error_line(proc, words)
     assert not (tmp_path / "runs").exists()  # no run directory was made, so no process was started
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted({Path(n).parts[0] for n in files})
+    assert _wrote_nothing(tmp_path, files)
 
 
 def test_replay_and_resim_of_an_mcap_without_messages(tmp_path: Path) -> None:
@@ -280,24 +287,16 @@ def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
 
     proc = subprocess.run([sys.executable, "-m", module], cwd=tmp_path, capture_output=True, text=True, timeout=60,
                           env={**os.environ, **env})
-    assert proc.returncode == EXIT_BAD_INPUT, (proc.returncode, proc.stderr)
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
-    assert all(w in lines[0] for w in words), lines[0]
+    _one_error_line(proc, words)
 
 
 def test_a_process_that_cannot_reach_its_router_says_so_in_one_line(tmp_path: Path) -> None:
     """A client with no router to connect to: one line naming the bus, exit 2, not zenoh's traceback."""
-    import os
-    import socket
+    from bus_config.session import free_port
 
-    with socket.socket() as s:  # a free port that nobody listens on
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()  # nobody listens on it
     proc = subprocess.run([sys.executable, "-m", "segment_agent", "--index", "1", "--profile", "client",
                            "--connect", f"tcp/127.0.0.1:{port}"], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=120, env=os.environ.copy())
-    assert proc.returncode == EXIT_BAD_INPUT, (proc.returncode, proc.stderr)
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "cannot open the bus" in lines[0] and str(port) in lines[0], proc.stderr
-    assert ".rs:" not in lines[0]  # zenoh's Rust source location is left out
+                          timeout=120)
+    line = _one_error_line(proc, ["cannot open the bus", str(port)])
+    assert ".rs:" not in line  # zenoh's Rust source location is left out
