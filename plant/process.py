@@ -210,11 +210,12 @@ class Plant:
             return
         p_rows = p.tolist()  # plain floats once for all N senses (tolist keeps every bit)
         rel_rows = sensed_rotations(R, relative_rotations(R), links).reshape(self.n, 9).tolist()
+        realtime = self.args.mode == "realtime"
         for i in range(1, self.n + 1):
             link = links.get(i, ALONE)
             self.pub_sense[i - 1](codec.encode_sense(
                 self.tick, stage, i, t, p_rows[i - 1], rel_rows[i - 1], link.prev > 0, link.next > 0, link.is_end,
-                link.prev, link.next))
+                link.prev, link.next, realtime))
 
     def rejoin(self, indices: set[int]) -> None:
         """Silent segments whose commands came back take part again from the next round."""

@@ -159,6 +159,7 @@ class Agent:
         if len(self.buffered) + len(new) > MAX_NEIGHBOURS:
             raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {MAX_NEIGHBOURS} in all")
         self.guard.check("plant", msg.tick, msg.stage)
+        self.follow_mode("realtime" if msg.realtime else "lockstep")
         if (msg.tick, msg.stage) == (0, 0) and self.round is not None and self.round > (0, 0):
             self.new_run()
         self.round = (msg.tick, msg.stage)
@@ -176,6 +177,14 @@ class Agent:
             self.subscribe_term()
         self.purge()
         self.try_command()
+
+    def follow_mode(self, mode: str) -> None:
+        """The plant is the clock: take its timing mode (a realtime agent under a lockstep plant would
+        answer each sense with the neighbours' states of the round before)."""
+        if mode != self.mode:
+            self.log.warning("the plant runs %s; this agent follows it (it was %s)", mode, self.mode)
+            self.mode = mode
+            self.event("mode", {"mode": mode})
 
     def vouched(self, tick: int) -> bool:
         """A neighbour's tick at this agent's own round (check_ahead bounds it above): genuine, however far
@@ -305,7 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--claim-timeout", type=float, default=env("CONCORD_CLAIM_TIMEOUT", "0"),
                         help="--index auto: give up after this many s without a slot (0: keep asking; "
                              "env CONCORD_CLAIM_TIMEOUT)")
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=os.environ.get("CONCORD_MODE", "lockstep"))
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=os.environ.get("CONCORD_MODE", "lockstep"),
+                        help="the timing mode to expect (env CONCORD_MODE); the agent follows the mode the plant's "
+                             "senses carry, and logs a change")
     add_bus_arguments(parser)
     return parser
 

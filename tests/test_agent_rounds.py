@@ -69,3 +69,30 @@ def test_a_repeat_of_an_older_round_is_not_answered() -> None:
     agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))  # a late copy of round 0
     assert len(_states(bus)) == sent
     assert agent.answers == 0
+
+
+def _cmds(bus: FakeBus) -> list[bytes]:
+    return [payload for key, payload in bus.published if key == K.cmd(2)]
+
+
+def test_an_agent_follows_the_timing_mode_its_senses_carry() -> None:
+    """The plant is the clock: an agent started in the other mode takes the plant's, both ways round."""
+    from segment_agent.process import Agent
+
+    bus = FakeBus("seg2")
+    agent = Agent(bus, 2, "realtime", LOG)  # a realtime agent under a lockstep plant
+    agent.handle("sense", (K.sense(2), valid("sense", tick=0, index=2, n=3)))
+    assert agent.mode == "lockstep"
+    assert _cmds(bus) == []  # it waits for its neighbours' states of round 0, as lockstep must
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))
+    assert _cmds(bus) == []
+    agent.handle("state", (K.state(3), valid("state", tick=0, index=3, n=3)))
+    assert len(_cmds(bus)) == 1
+
+    bus = FakeBus("seg2")
+    agent = Agent(bus, 2, "lockstep", LOG)  # a lockstep agent under a realtime plant
+    agent.handle("sense", (K.sense(2), valid("sense", tick=0, index=2, n=3, realtime=True)))
+    assert agent.mode == "realtime"
+    assert len(_cmds(bus)) == 1  # at once, from the newest data at hand
+    modes = [codec.decode("event", payload) for key, payload in bus.published if key == K.event()]
+    assert [e.kind for e in modes if e.kind == "mode"] == ["mode"]
