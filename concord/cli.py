@@ -35,6 +35,13 @@ def _float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
 
 
+def _path(text: str) -> str:
+    """A path flag's value: an empty one is refused (it would quietly mean "none" or "here")."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("needs a path, got an empty one")
+    return text
+
+
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", nargs="?", help="scenario TOML file")
     p.add_argument("--segments", type=int, help="number of segments N")
@@ -58,8 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("sim", help="in-process simulation, no bus")
     _add_run_flags(sim)
     sim.add_argument("--controller", choices=("consensus", "centralized"))
-    sim.add_argument("--out", help="write the run's series (series.npz, summary.json) to this directory")
-    sim.add_argument("--record", metavar="PATH",
+    sim.add_argument("--out", type=_path, help="write the run's series (series.npz, summary.json) to this directory")
+    sim.add_argument("--record", type=_path, metavar="PATH",
                      help="write the run's bus traffic to this MCAP file (the channels of 'concord up')")
 
     up = sub.add_parser("up", help="plant + N agents + leader, each its own OS process, over Zenoh")
@@ -67,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--mode", choices=("lockstep", "realtime"))
     up.add_argument("--rate", type=_float, help="realtime: plant rate, Hz")
     up.add_argument("--time-scale", type=_float, dest="time_scale", help="realtime: simulated s per wall s")
-    up.add_argument("--run-dir", help="where logs, PIDs and results go (default runs/<name>-<time>)")
+    up.add_argument("--run-dir", type=_path, help="where logs, PIDs and results go (default runs/<name>-<time>)")
     up.add_argument("--robot", default="arm", help="robot name: keys are concord/<robot>/...")
     up.add_argument("--cmd-timeout", type=_float, default=1.0,
                     help="lockstep: hold an agent still after this many wall s of silence")
@@ -77,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s (repeatable)")
     up.add_argument("--repair", choices=("none", "bridge"),
                     help="bridge: the two neighbours of a dead segment sum over each other")
-    up.add_argument("--record", metavar="PATH", help="MCAP file the recorder writes (default <run-dir>/run.mcap)")
+    up.add_argument("--record", type=_path, metavar="PATH",
+                    help="MCAP file the recorder writes (default <run-dir>/run.mcap)")
     up.add_argument("--no-record", action="store_true", dest="no_record", help="run without the recorder")
     up.add_argument("--rerun", metavar="TARGET",
                     help="stream live to Rerun: spawn, save:PATH or rerun+http://HOST:PORT/proxy")
@@ -86,14 +94,14 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--secure", action="store_true",
                     help="router with authentication and access control, every process its own identity "
                          "(fresh credentials in <run-dir>/creds unless --creds; docs/secure.md)")
-    up.add_argument("--creds", metavar="DIR", help="secure: use this 'concord creds' directory")
+    up.add_argument("--creds", type=_path, metavar="DIR", help="secure: use this 'concord creds' directory")
     up.add_argument("--tls", action="store_true", help="secure: TLS links (a CA and router certificate, openssl)")
 
     faults = sub.add_parser("faults", help="run a suite of fault-injection scenarios and tabulate them")
     faults.add_argument("suite", nargs="?", help="a scenario TOML with [[faults]], or a directory of them")
     faults.add_argument("--delay-margin", action="store_true",
                         help="instead: bisect the uniform agent delay where convergence is lost (realtime)")
-    faults.add_argument("--run-root", help="where each run's directory goes (default: a temp dir)")
+    faults.add_argument("--run-root", type=_path, help="where each run's directory goes (default: a temp dir)")
     faults.add_argument("--json", action="store_true")
 
     from concord.creds import add_parser as add_creds_parser
@@ -102,12 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     report = sub.add_parser("report", help="the paper's figures as PNG")
     report.add_argument("run", help="a RUN.mcap, or a run directory (series.npz of 'concord sim --out', or run.mcap)")
-    report.add_argument("--out", required=True, help="directory for the PNG files")
+    report.add_argument("--out", type=_path, required=True, help="directory for the PNG files")
 
     replay = sub.add_parser("replay", help="an MCAP of a run into Rerun (also a truncated one)")
     replay.add_argument("mcap", help="RUN.mcap")
     where = replay.add_mutually_exclusive_group()
-    where.add_argument("--save", metavar="OUT.rrd", help="write an .rrd file (default: RUN.rrd next to the MCAP)")
+    where.add_argument("--save", type=_path, metavar="OUT.rrd",
+                       help="write an .rrd file (default: RUN.rrd next to the MCAP)")
     where.add_argument("--connect", metavar="URL", help="send to a Rerun viewer/server, rerun+http://HOST:PORT/proxy")
     where.add_argument("--spawn", action="store_true", help="start a Rerun viewer")
     replay.add_argument("--every", type=int, default=1, help="draw the arcs every k-th tick")
@@ -217,7 +226,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.record:
         from concord.mcapio import record_sim
 
-        writable_file("--record", Path(args.record))
+        writable_file("--record", args.record)
         try:
             result = record_sim(cfg, waypoints, args.record, record_chords=keep_chords)
         except OSError as exc:
@@ -256,16 +265,23 @@ def cmd_up(args: argparse.Namespace) -> int:
                           "a distributed run is the consensus law")
     if args.no_record and args.record:
         raise ConfigError("--record and --no-record: give one, not both")
+    rerun_file = None
     if args.rerun is not None:
-        _check_rerun_target(args.rerun)
+        rerun_file = _check_rerun_target(args.rerun)
         _require_rerun("--rerun")
     from concord.faults import parse_faults
 
     faults = parse_faults([*cfg.faults, *args.fault], cfg.segments)
-    record = writable_file("--record", Path(args.record)) if args.record else None
-    run_dir = writable_dir("--run-dir", Path(args.run_dir) if args.run_dir else default_run_dir(cfg))
+    record = writable_file("--record", args.record) if args.record else None
+    run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
+    if (run_dir / "pids.json").exists():
+        raise ConfigError(f"--run-dir: {run_dir} holds an earlier run (its pids.json); give a new directory, "
+                          "or remove that one first")
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
+    if record is not None and rerun_file is not None and _same_file(record, rerun_file):
+        raise ConfigError(f"--rerun: {args.rerun} is the MCAP the recorder writes; save the stream elsewhere")
+    writable_dir("--run-dir", run_dir)
     secure, secure_info = {}, None
     if args.secure or args.creds or args.tls:
         from concord.creds import secure_launch
@@ -343,9 +359,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     from concord.series import read_series
     from recorder.figures import write_figures
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out: {out} exists and is not a directory")
     try:
         series = _read_report_input(Path(args.run), read_series)
-        paths = write_figures(series, Path(args.out))
+        paths = write_figures(series, writable_dir("--out", out))
     except ConfigError:
         raise
     except FileNotFoundError as exc:
@@ -367,7 +386,14 @@ def _require_rerun(what: str) -> None:
         raise ConfigError(f"{what}: {RERUN_MISSING}")
 
 
-def _check_rerun_target(target: str, flag: str = "--rerun") -> None:
+RERUN_GRPC_PORT = 9876  # the port of a rerun+http:// URL that names none
+
+
+def _check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
+    """Check a Rerun target before anything runs; returns the file it saves to, if it is one.
+
+    A URL must answer now: a viewer that is not there costs a stream some 10 s of retries, then fails.
+    """
     if target != "spawn" and not target.startswith(("save:", "rerun://", "rerun+http://", "rerun+https://")) \
             and not target.endswith(".rrd"):
         raise ConfigError(f"{flag}: {target!r}: use spawn, save:PATH or rerun+http://HOST:PORT/proxy")
@@ -377,26 +403,65 @@ def _check_rerun_target(target: str, flag: str = "--rerun") -> None:
     if path is not None:
         if not path:
             raise ConfigError(f"{flag}: save:PATH needs a path")
-        writable_file(flag, Path(path))
+        return writable_file(flag, path)
+    if "://" in target:
+        _check_answers(flag, target)
+    return None
 
 
-def writable_file(flag: str, path: Path) -> Path:
+def _check_answers(flag: str, url: str) -> None:
+    """Something accepts TCP connections at ``url``'s host and port, or one line naming ``flag``."""
+    import socket
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url)
+        host, port = parts.hostname, parts.port or RERUN_GRPC_PORT
+    except ValueError as exc:
+        raise ConfigError(f"{flag}: {url!r}: {exc}") from None
+    if not host:
+        raise ConfigError(f"{flag}: {url!r} names no host")
+    try:
+        socket.create_connection((host, port), timeout=2.0).close()
+    except OSError as exc:
+        raise ConfigError(f"{flag}: nothing answers at {host}:{port} ({exc.strerror or exc}); "
+                          "is the Rerun viewer or server running?") from None
+
+
+def writable_file(flag: str, path: str | Path) -> Path:
     """Check, before anything runs, that ``path`` can be written as a file (making its parent directories).
 
-    A file that was not there before is removed again: only the check is left behind.
+    A file or directory that was not there before is removed again: nothing is left of the check
+    (the writers make their own directories).
     """
-    if path.is_dir():
-        raise ConfigError(f"{flag}: {path} is a directory")
+    text = os.fspath(path)
+    path = Path(text)
+    if path.is_dir() or text.endswith(os.sep):
+        raise ConfigError(f"{flag}: {text} is a directory")
     existed = path.exists()
+    made = [d for d in path.parents if not d.exists()]  # deepest first
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "ab"):
             pass
+    except (FileExistsError, NotADirectoryError):
+        raise ConfigError(f"{flag}: cannot write {text} (a directory on its way is a file)") from None
     except (OSError, ValueError) as exc:  # ValueError: an embedded NUL byte
-        raise ConfigError(f"{flag}: cannot write {path} ({getattr(exc, 'strerror', None) or exc})") from None
-    if not existed:
-        path.unlink(missing_ok=True)
+        raise ConfigError(f"{flag}: cannot write {text} ({getattr(exc, 'strerror', None) or exc})") from None
+    finally:
+        if not existed and path.is_file():
+            path.unlink()
+        for d in made:
+            try:
+                d.rmdir()
+            except OSError:
+                pass
     return path
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether two paths name one file (both may not exist yet)."""
+    return a.resolve() == b.resolve()
 
 
 def writable_dir(flag: str, path: Path) -> Path:
@@ -422,17 +487,29 @@ def _is_mcap(path: Path) -> bool:
 
 def _read_report_input(path: Path, read_series):  # -> concord.series.Series
     """A run's Series from an MCAP file, a run directory's series.npz, or a run directory's run.mcap."""
-    from concord.mcapio import series_from_mcap
-
     if not path.exists():
         raise ConfigError(f"{path}: no such file or directory")
     if path.is_file() and _is_mcap(path):
-        return series_from_mcap(path)
+        return _series_of_mcap(path)
     if path.is_file() and path.suffix != ".npz":
         raise ConfigError(f"{path}: not an MCAP file (give RUN.mcap, a run directory or its series.npz)")
-    if path.is_dir() and not (path / "series.npz").exists() and (path / "run.mcap").exists():
-        return series_from_mcap(path / "run.mcap")
+    if path.is_dir() and not (path / "series.npz").exists():
+        if (path / "run.mcap").exists():
+            return _series_of_mcap(path / "run.mcap")
+        raise ConfigError(f"{path}: holds neither series.npz ('concord sim --out') nor run.mcap ('concord up'); "
+                          "give the MCAP file itself if the run was recorded elsewhere")
     return read_series(path)
+
+
+def _series_of_mcap(path: Path):  # -> concord.series.Series
+    """The figures' series of a recorded run; a note on stderr when the file was not read whole."""
+    from concord.mcapio import read_run, series_from_run
+    from recorder.mcap_read import damage_note
+
+    run = read_run(path)
+    if note := damage_note(run.complete, run.bad_chunks):
+        print(f"concord: note: {path}: {note}; the figures show what was read", file=sys.stderr)
+    return series_from_run(run)
 
 
 def _mcap_arg(text: str) -> Path:
@@ -448,30 +525,60 @@ def cmd_replay(args: argparse.Namespace) -> int:
     path = _mcap_arg(args.mcap)
     if args.every < 1:
         raise ConfigError("--every: must be >= 1")
-    if args.connect:
-        _check_rerun_target(args.connect)
+    out = None
+    if args.connect is not None:
+        _check_rerun_target(args.connect, "--connect")
         target = args.connect
     elif args.spawn:
         target = "spawn"
     else:
-        target = "save:" + (args.save or str(path.with_suffix(".rrd")))
-        _check_rerun_target(target, "--save")
+        out = _check_rerun_target("save:" + (args.save or str(path.with_suffix(".rrd"))), "--save")
+        assert out is not None
+        if _same_file(out, path):
+            raise ConfigError(f"--save: {out} is the MCAP being replayed; name another file"
+                              + ("" if args.save else " with --save"))
+        target = f"save:{out}"
     _require_rerun("replay")
     from recorder.replay import replay
 
+    # An .rrd is written beside its name and moved there only once the replay is whole: a failed or
+    # interrupted replay leaves an existing file as it was, and no stub.
+    partial = None if out is None else out.with_name(f".{out.name}.partial-{os.getpid()}")
     try:
-        stats = replay(path, target, every=args.every)
-    except (OSError, ValueError) as exc:
+        stats = replay(path, target if partial is None else f"save:{partial}", every=args.every)
+    except (OSError, ValueError, RuntimeError) as exc:  # RuntimeError: the viewer went away mid-stream
+        _discard(partial)
         print(f"concord: error: {args.mcap}: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(f"{stats['messages']} messages ({stats['ticks']} ticks{'' if stats['complete'] else ', truncated file'})"
-          f" -> {target} in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")
+    except BaseException:
+        _discard(partial)
+        raise
+    if not stats["decoded"]:
+        _discard(partial)
+        print(f"concord: error: {args.mcap}: not a concord run (no concord messages in its "
+              f"{stats['messages']} records)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if partial is not None:
+        os.replace(partial, out)
+    stats["target"] = target
+    print(f"{stats['decoded']} messages ({stats['ticks']} ticks{_damage(stats)}) -> {target} "
+          f"in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")
     if args.json:
         print(json.dumps(stats))
-    if not stats["messages"]:
-        print(f"concord: error: {args.mcap}: no concord messages to replay", file=sys.stderr)
-        return EXIT_BAD_INPUT
     return EXIT_OK
+
+
+def _discard(path: Path | None) -> None:
+    if path is not None:
+        path.unlink(missing_ok=True)
+
+
+def _damage(stats: dict) -> str:
+    """``, truncated file`` and/or ``, N damaged chunks skipped`` for a file that was not read whole."""
+    from recorder.mcap_read import damage_note
+
+    note = damage_note(bool(stats.get("complete")), int(stats.get("bad_chunks", 0)))
+    return f", {note}" if note else ""
 
 
 def cmd_resim(args: argparse.Namespace) -> int:

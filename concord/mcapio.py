@@ -201,6 +201,7 @@ class RunLog:
     complete: bool = True
     messages: int = 0
     final_from_cmds: bool = False
+    bad_chunks: int = 0  # damaged chunks skipped in reading
 
 
 def _json(detail: str) -> dict[str, Any]:
@@ -313,7 +314,8 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
         if k <= T:
             err[k] = e
     return RunLog(path, n, float(dt), gain, gamma, integrator, mode, ticks, tip_arr, P, REL, R, waypoints, err,
-                  events, config, bool(stats.get("complete")), int(stats.get("messages", 0)), final_from_cmds)
+                  events, config, bool(stats.get("complete")), int(stats.get("messages", 0)), final_from_cmds,
+                  int(stats.get("bad_chunks", 0)))
 
 
 def _integrate_final(p: Array, R: Array, cmds: dict[tuple[int, int], tuple[list[float], list[float]]], n: int,

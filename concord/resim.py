@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from recorder.mcap_read import McapFile
+from recorder.mcap_read import McapFile, damage_note
 from recorder.messages import parse
 from segment_agent.law import NeighbourMsg, segment_command
 
@@ -98,6 +98,8 @@ class Resim:
         self.malformed = 0
         self.messages = 0
         self.complete = True
+        self.bad_chunks = 0
+        self.concord_messages = 0
         self.died: set[int] = set()  # segments with a recorded death/stale event
         self.leader_lost = False  # a recorded leader_lost event: an end agent may have gone without a term
         self.stopped_at: int | None = None  # the last tick of a run stopped by a signal
@@ -127,6 +129,7 @@ class Resim:
                 except ValueError:
                     self.malformed += 1
                     continue
+                self.concord_messages += 1
                 if kind == "event":
                     if msg.kind in ("death", "stale") and msg.segment:
                         self.died.add(msg.segment)
@@ -156,7 +159,10 @@ class Resim:
                     if self.mode == "realtime":
                         pending.append((msg, newest_sense.get(i), tuple(recent_state.get(i - 1, ())),
                                         tuple(recent_state.get(i + 1, ())), tuple(recent_term.get(i, ()))))
-            self.messages, self.complete = f.seen, f.complete
+            self.messages, self.complete, self.bad_chunks = f.seen, f.complete, f.bad_chunks
+        if not self.concord_messages:
+            raise ValueError(f"not a concord run (no concord sense, state, command, term or event in its "
+                             f"{self.messages} records)")
         if self.mode == "realtime":
             for cmd, _newest, prevs, nexts, terms_ in pending:
                 i, k = cmd.index, cmd.tick
@@ -251,6 +257,7 @@ class Resim:
         agents = [self.agents[i].as_dict() for i in sorted(self.agents)]
         return {
             "mcap": str(self.path), "mode": self.mode, "complete": self.complete, "messages": self.messages,
+            "bad_chunks": self.bad_chunks,
             "agents": agents, "commands_checked": sum(a["commands_checked"] for a in agents),
             "mismatches": sum(a["mismatches"] for a in agents), "malformed": self.malformed,
             "unverifiable": sum(a["unverifiable"] for a in agents),
@@ -265,8 +272,8 @@ def resim_check(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 def format_report(report: dict[str, Any]) -> Iterable[str]:
     """Human-readable lines of a :func:`resim_check` report."""
-    yield (f"{report['mcap']}: {report['mode']} run, {report['messages']} messages"
-           f"{'' if report['complete'] else ' (truncated file)'}")
+    note = damage_note(report["complete"], report.get("bad_chunks", 0))
+    yield f"{report['mcap']}: {report['mode']} run, {report['messages']} messages" + (f" ({note})" if note else "")
     for a in report["agents"]:
         yield (f"  seg{a['index']:<3} {a['ticks_checked']:7d} ticks  {a['commands_checked']:7d} commands  "
                f"{a['mismatches']:5d} mismatches" + (f"  ({a['unverifiable']} without their inputs on file)"

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,7 +57,13 @@ def read_series(run: Path) -> Series:
     path = run / "series.npz" if run.is_dir() else run
     if not path.exists():
         raise FileNotFoundError(f"{path}: no series.npz (write one with 'concord sim --out DIR')")
-    z = np.load(path)
+    try:
+        return _series_of(np.load(path))
+    except (ValueError, KeyError, OSError, zipfile.BadZipFile) as exc:  # pickled objects, a missing array, not a zip
+        raise ValueError(f"{path}: not a series.npz of 'concord sim --out' ({type(exc).__name__})") from None
+
+
+def _series_of(z: np.lib.npyio.NpzFile) -> Series:
     return Series(
         dt=float(z["dt"]),
         gain=float(z["gain"]),

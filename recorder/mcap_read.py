@@ -5,7 +5,9 @@ and loose messages), decompresses each chunk, checks its CRC and yields the
 messages in file order.  It stops at the data-end record of a complete file,
 or at the first torn or unreadable record of a truncated one (a recorder
 killed with SIGKILL), so every complete chunk is read and the unfinished one
-is dropped.  ``complete`` tells which case it was.
+is dropped.  ``complete`` tells which case it was.  A whole chunk record whose
+contents are damaged (bad CRC, does not decompress) is skipped and counted in
+``bad_chunks``; reading goes on after it.
 
 Messages come out as ``(channel, log_time, publish_time, sequence, data)``
 tuples; the ``kinds`` filter skips other channels without copying their data.
@@ -193,9 +195,10 @@ class McapFile:
                     break  # torn record at the end
                 if op == OP_CHUNK:
                     records = self._chunk_records(view[body_at:end])
-                    if records is None:
+                    if records is None:  # damaged inside; its length still says where the next record is
                         self.bad_chunks += 1
-                        break
+                        pos = end
+                        continue
                     self.chunks += 1
                     p, n = 0, len(records)
                     while p + 9 <= n:
@@ -253,6 +256,14 @@ class McapFile:
 
     def __exit__(self, *_exc: object) -> None:
         self.close()
+
+
+def damage_note(complete: bool, bad_chunks: int) -> str:
+    """What a reader should know of a file it did not read whole ("" for a sound one)."""
+    parts = [] if complete else ["truncated file"]
+    if bad_chunks:
+        parts.append(f"{bad_chunks} damaged chunk{'s' if bad_chunks > 1 else ''} skipped")
+    return ", ".join(parts)
 
 
 def read_messages(path: str | os.PathLike[str], kinds: Iterable[str] | None = None) -> Iterator[RawMessage]:

@@ -60,7 +60,7 @@ def decoded(
     """``(channel, log_time, message)`` for every well-formed concord message of ``path``.
 
     Malformed payloads are skipped and counted in ``stats["malformed"]``;
-    ``stats`` also receives ``messages`` (all records seen), ``complete`` and ``chunks``.
+    ``stats`` also receives ``messages`` (all records seen), ``complete``, ``chunks`` and ``bad_chunks``.
     """
     with McapFile(path) as f:
         bad = 0
@@ -78,4 +78,4 @@ def decoded(
         finally:
             if stats is not None:
                 stats.update(messages=f.seen, malformed=bad, complete=f.complete, chunks=f.chunks,
-                             truncated_bytes=f.truncated_bytes)
+                             bad_chunks=f.bad_chunks, truncated_bytes=f.truncated_bytes)

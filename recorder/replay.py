@@ -26,7 +26,7 @@ def replay(
     """Log ``path`` to ``target`` (``save:OUT.rrd``, ``OUT.rrd``, ``rerun+http://...``, ``spawn``).
 
     Returns ``messages`` (records in the file), ``decoded``, ``seconds``,
-    ``messages_per_s``, ``complete`` and ``ticks``.
+    ``messages_per_s``, ``complete``, ``bad_chunks`` and ``ticks``.
     """
     t0 = time.perf_counter()
     stats: dict[str, Any] = {}
@@ -46,6 +46,7 @@ def replay(
     return {
         "mcap": str(path), "target": target, "messages": messages, "decoded": n,
         "malformed": stats.get("malformed", 0), "complete": bool(stats.get("complete")),
+        "bad_chunks": stats.get("bad_chunks", 0),
         "chunks": stats.get("chunks", 0), "ticks": view.logged_ticks, "seconds": seconds,
         "messages_per_s": messages / seconds if seconds > 0 else None,
     }

@@ -112,6 +112,11 @@ BAD_CASES = [
     ("record-under-a-file", {"afile": ""}, ["--record", "afile/run.mcap"], ["--record", "afile"]),
     ("out-series-too-large", {}, ["--segments", "100000", "--duration", "40", "--out", "series"],
      ["--out", "100000 segments"]),
+    # found by a walk through recording and replay
+    ("record-empty-path", {}, ["--record", ""], ["--record", "empty"]),
+    ("out-empty-path", {}, ["--out", ""], ["--out", "empty"]),
+    ("record-trailing-slash", {}, ["--record", "newdir/"], ["--record", "newdir/", "directory"]),
+    ("record-under-a-file-says-so", {"afile": ""}, ["--record", "afile/x/run.mcap"], ["--record", "is a file"]),
 ]
 
 
@@ -134,6 +139,17 @@ UP_BAD_CASES = [
     ("centralized-controller", {"s.toml": 'controller = "centralized"\n'}, ["s.toml"], ["controller", "sim"]),
     ("scenario-name-absolute", {"s.toml": 'name = "/tmp/elsewhere"\n'}, ["s.toml"], ["name"]),
     ("asu-spacing-tiny", {}, ["--trajectory", "asu", "--spacing", "1e-300"], ["asu", "spacing"]),
+    # found by a walk through recording and replay
+    ("rerun-save-onto-the-recording", {}, ["--record", "rec.mcap", "--rerun", "save:./rec.mcap"],
+     ["--rerun", "the MCAP the recorder writes"]),
+    ("rerun-save-onto-the-default-recording", {}, ["--run-dir", "r", "--rerun", "save:r/run.mcap"],
+     ["--rerun", "r/run.mcap"]),
+    ("rerun-save-trailing-slash", {}, ["--rerun", "save:newdir/"], ["--rerun", "directory"]),
+    ("rerun-url-nobody-answers", {}, ["--rerun", "rerun+http://127.0.0.1:1/proxy"],
+     ["--rerun", "nothing answers at 127.0.0.1:1"]),
+    ("run-dir-holds-an-earlier-run", {"old/pids.json": "{}", "old/run.mcap": "an earlier run"},
+     ["--run-dir", "old"], ["--run-dir", "earlier run"]),
+    ("run-dir-empty-path", {}, ["--run-dir", ""], ["--run-dir", "empty"]),
 ]
 
 
@@ -148,25 +164,76 @@ def test_up_refuses_bad_input_before_anything_starts(tmp_path: Path, files: dict
     assert _wrote_nothing(tmp_path, files)
 
 
-def test_replay_and_resim_of_an_mcap_without_messages(tmp_path: Path) -> None:
-    """An MCAP with no concord messages: replay says so (exit 2), resim says there is nothing to check."""
+def _foreign_mcap(path: Path, messages: int) -> Path:
+    """An MCAP another tool wrote: one JSON channel ``/imu`` (no messages when ``messages`` is 0)."""
     from mcap.writer import Writer
 
-    empty = tmp_path / "empty.mcap"
-    with open(empty, "wb") as f:
+    with open(path, "wb") as f:
         writer = Writer(f)
         writer.start()
+        schema = writer.register_schema("imu", "jsonschema", b"{}")
+        channel = writer.register_channel("/imu", "json", schema)
+        for k in range(messages):
+            writer.add_message(channel, log_time=k, publish_time=k, data=b'{"ax": 0.1}')
         writer.finish()
-    (tmp_path / "adir").mkdir()
-    to_dir = _run(["replay", str(empty), "--save", "adir"], tmp_path)
-    assert to_dir.returncode == EXIT_BAD_INPUT and "--save" in to_dir.stderr and "adir" in to_dir.stderr, \
-        to_dir.stderr
-    replayed = _run(["replay", str(empty), "--save", "out.rrd"], tmp_path)
-    assert replayed.returncode == EXIT_BAD_INPUT, (replayed.returncode, replayed.stderr)
-    assert "no concord messages" in replayed.stderr and "Traceback" not in replayed.stderr
-    checked = _run(["resim", str(empty), "--check"], tmp_path)
-    assert checked.returncode == 1, (checked.returncode, checked.stderr)
-    assert "nothing to check" in checked.stdout and "bit-exact" not in checked.stdout, checked.stdout
+    return path
+
+
+@pytest.mark.parametrize("messages", [0, 100], ids=["empty", "foreign"])
+def test_replay_resim_and_report_refuse_an_mcap_that_holds_no_concord_run(tmp_path: Path, messages: int) -> None:
+    """Exit 2, one line, and an existing output left as it was (no stub, no partial file)."""
+    mcap = _foreign_mcap(tmp_path / "other.mcap", messages)
+    (tmp_path / "out.rrd").write_bytes(b"an earlier replay")
+    files = {"other.mcap": "", "out.rrd": ""}
+    _one_error_line(_run(["replay", "other.mcap", "--save", "out.rrd"], tmp_path), ["other.mcap", "not a concord run"])
+    assert (tmp_path / "out.rrd").read_bytes() == b"an earlier replay"
+    _one_error_line(_run(["replay", "other.mcap"], tmp_path), ["not a concord run"])  # would be other.rrd
+    _one_error_line(_run(["resim", "other.mcap", "--check"], tmp_path), ["other.mcap", "not a concord run"])
+    _one_error_line(_run(["report", "other.mcap", "--out", "figs"], tmp_path), ["other.mcap", "not a concord run"])
+    assert mcap.stat().st_size > 0 and _wrote_nothing(tmp_path, files)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """The bytes of a small recorded in-process run."""
+    path = tmp_path_factory.mktemp("small") / "run.mcap"
+    done = _run(["sim", "--segments", "3", "--duration", "0.2", "--record", str(path)], path.parent)
+    assert done.returncode in (0, 1), done.stderr
+    return path.read_bytes()
+
+
+@pytest.mark.parametrize(("name", "argv", "words"), [
+    ("run.mcap", ["--save", "run.mcap"], ["--save", "run.mcap", "being replayed"]),
+    ("run.mcap", ["--save", "./run.mcap"], ["--save", "being replayed"]),
+    ("run.rrd", [], ["--save", "run.rrd", "being replayed", "name another file with --save"]),
+    ("run.mcap", ["--save", "newdir/"], ["--save", "newdir/", "directory"]),
+    ("run.mcap", ["--save", ""], ["--save", "empty"]),
+    ("run.mcap", ["--connect", "rerun+http://127.0.0.1:1/proxy"], ["--connect", "nothing answers at 127.0.0.1:1"]),
+    ("run.mcap", ["--connect", "http://x"], ["--connect", "http://x"]),
+], ids=["save-onto-input", "save-onto-input-relative", "default-onto-input", "save-trailing-slash",
+        "save-empty", "connect-nobody-answers", "connect-not-a-rerun-url"])
+def test_replay_refuses_an_output_it_cannot_or_must_not_write(tmp_path: Path, small_run: bytes, name: str,
+                                                              argv: list[str], words: list[str]) -> None:
+    (tmp_path / name).write_bytes(small_run)
+    _one_error_line(_run(["replay", name, *argv], tmp_path), words)
+    assert (tmp_path / name).read_bytes() == small_run  # the recording is untouched
+    assert _wrote_nothing(tmp_path, {name: ""})
+
+
+def test_report_names_its_out_flag_and_a_run_dir_without_a_run(tmp_path: Path, small_run: bytes) -> None:
+    (tmp_path / "run.mcap").write_bytes(small_run)
+    (tmp_path / "afile").write_text("")
+    (tmp_path / "empty_run").mkdir()
+    _one_error_line(_run(["report", "run.mcap", "--out", "afile"], tmp_path), ["--out", "afile", "not a directory"])
+    _one_error_line(_run(["report", "empty_run", "--out", "figs"], tmp_path),
+                    ["empty_run", "neither series.npz", "nor run.mcap"])
+    np_file = tmp_path / "other.npz"
+    import numpy as np
+
+    np.savez(np_file, something=np.arange(3))
+    _one_error_line(_run(["report", "other.npz", "--out", "figs"], tmp_path),
+                    ["other.npz", "not a series.npz"])
+    assert not (tmp_path / "figs").exists()
 
 
 def test_sim_says_it_injects_no_faults(tmp_path: Path) -> None:

@@ -143,19 +143,27 @@ def test_rerun_cli_decodes_our_mcap_natively(sim_mcap: Path, tmp_path: Path, rer
     assert {k: v for (k, s), v in tips.items() if s == 0} == ref
 
 
-def test_replay_of_a_truncated_file(sim_mcap: Path, tmp_path: Path, rerun_env: dict[str, str]) -> None:
-    """Cut a recorder-style file (small chunks) anywhere: every complete chunk is replayed."""
+def _small_chunks(src_path: Path, path: Path) -> int:
+    """Rewrite a run as the recorder does (4 KB chunks); returns its message count."""
     from recorder.mcap_out import McapLog
     from recorder.mcap_read import McapFile
 
-    small = tmp_path / "small.mcap"
-    with McapFile(sim_mcap) as src, McapLog(small, chunk_size=4096) as dst:
+    with McapFile(src_path) as src, McapLog(path, chunk_size=4096) as dst:
         n = 0
         for ch, log_time, pub, _seq, data in src.messages():
             if ch.kind is None:
                 continue
             dst.write_topic(ch.topic, data, log_time, pub)
             n += 1
+    return n
+
+
+def test_replay_of_a_truncated_file(sim_mcap: Path, tmp_path: Path, rerun_env: dict[str, str]) -> None:
+    """Cut a recorder-style file (small chunks) anywhere: every complete chunk is replayed."""
+    from recorder.mcap_read import McapFile
+
+    small = tmp_path / "small.mcap"
+    n = _small_chunks(sim_mcap, small)
     size = small.stat().st_size
     seen = []
     for cut in (3 * size // 10, size // 2, 7 * size // 10):
@@ -169,9 +177,61 @@ def test_replay_of_a_truncated_file(sim_mcap: Path, tmp_path: Path, rerun_env: d
         rrd = tmp_path / f"cut{cut}.rrd"
         r = run_cli(["replay", str(part), "--save", str(rrd), "--json"], env=rerun_env)
         assert r.returncode == 0, r.stderr
+        assert "truncated file" in r.stdout
         assert json.loads(r.stdout.strip().splitlines()[-1])["messages"] == m
     assert 0 < seen[0] < seen[1] < seen[2] < n
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def _chunk_bodies(data: bytes) -> list[tuple[int, int]]:
+    """(start, end) of the body of every top-level chunk record of an MCAP file, in file order."""
+    import struct
+
+    pos, out = 8, []
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            out.append((pos + 9, pos + 9 + length))
+        if op == 0x0F:  # data end
+            break
+        pos += 9 + length
+    return out
+
+
+def test_a_damaged_chunk_inside_a_whole_file_is_skipped_and_named(sim_mcap: Path, tmp_path: Path,
+                                                                  rerun_env: dict[str, str]) -> None:
+    """One flipped byte inside a middle chunk: the chunks after it are still read, and every reader says
+    a chunk was skipped (it used to stop there and call the file truncated)."""
+    from recorder.mcap_read import McapFile
+
+    small = tmp_path / "small.mcap"
+    _small_chunks(sim_mcap, small)
+    data = bytearray(small.read_bytes())
+    bodies = _chunk_bodies(data)
+    assert len(bodies) > 4
+    start, end = bodies[len(bodies) // 2]
+    data[(start + end) // 2] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with McapFile(bad) as mf:
+        tip_ticks = {codec.decode("tip", m[4]).tick for m in mf.messages(("tip",))}
+        assert mf.complete and mf.bad_chunks == 1 and mf.chunks == len(bodies) - 1
+    assert TICKS in tip_ticks and 0 in tip_ticks  # the first and the last chunks are read
+    assert len(tip_ticks) < TICKS + 1  # the damaged one's ticks are not
+
+    r = run_cli(["replay", str(bad), "--save", str(tmp_path / "bad.rrd"), "--json"], env=rerun_env)
+    assert r.returncode == 0, r.stderr
+    assert "1 damaged chunk skipped" in r.stdout and "truncated" not in r.stdout, r.stdout
+    stats = json.loads(r.stdout.strip().splitlines()[-1])
+    assert stats["complete"] and stats["bad_chunks"] == 1
+    r = run_cli(["resim", str(bad), "--check", "--json"])
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "1 damaged chunk skipped" in r.stdout.splitlines()[0], r.stdout
+    report = json.loads(r.stdout.strip().splitlines()[-1])
+    assert report["bad_chunks"] == 1 and report["mismatches"] == 0 and report["commands_checked"] > 0
+    r = run_cli(["report", str(bad), "--out", str(tmp_path / "figs")])
+    assert r.returncode == 0, r.stderr
+    assert "1 damaged chunk skipped" in r.stderr, r.stderr
 
 
 def test_replay_bad_input_is_one_line_exit_2(tmp_path: Path) -> None:
