@@ -11,6 +11,7 @@ from pathlib import Path
 
 from bus_config.proc import exit_process
 from concord.config import ConfigError, RunConfig, load_scenario, make_config
+from concord.outputs import check_rerun_target, path_arg, same_file, writable_dir, writable_file
 
 EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
@@ -33,13 +34,6 @@ def _float(text: str) -> float:
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-
-
-def _path(text: str) -> str:
-    """A path flag's value: an empty one is refused (it would quietly mean "none" or "here")."""
-    if not text.strip():
-        raise argparse.ArgumentTypeError("needs a path, got an empty one")
-    return text
 
 
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
@@ -65,8 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("sim", help="in-process simulation, no bus")
     _add_run_flags(sim)
     sim.add_argument("--controller", choices=("consensus", "centralized"))
-    sim.add_argument("--out", type=_path, help="write the run's series (series.npz, summary.json) to this directory")
-    sim.add_argument("--record", type=_path, metavar="PATH",
+    sim.add_argument("--out", type=path_arg, help="write the run's series (series.npz, summary.json) to this directory")
+    sim.add_argument("--record", type=path_arg, metavar="PATH",
                      help="write the run's bus traffic to this MCAP file (the channels of 'concord up')")
 
     up = sub.add_parser("up", help="plant + N agents + leader, each its own OS process, over Zenoh")
@@ -74,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--mode", choices=("lockstep", "realtime"))
     up.add_argument("--rate", type=_float, help="realtime: plant rate, Hz")
     up.add_argument("--time-scale", type=_float, dest="time_scale", help="realtime: simulated s per wall s")
-    up.add_argument("--run-dir", type=_path, help="where logs, PIDs and results go (default runs/<name>-<time>)")
+    up.add_argument("--run-dir", type=path_arg, help="where logs, PIDs and results go (default runs/<name>-<time>)")
     up.add_argument("--robot", default="arm", help="robot name: keys are concord/<robot>/...")
     up.add_argument("--cmd-timeout", type=_float, default=1.0,
                     help="lockstep: hold an agent still after this many wall s of silence")
@@ -84,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s (repeatable)")
     up.add_argument("--repair", choices=("none", "bridge"),
                     help="bridge: the two neighbours of a dead segment sum over each other")
-    up.add_argument("--record", type=_path, metavar="PATH",
+    up.add_argument("--record", type=path_arg, metavar="PATH",
                     help="MCAP file the recorder writes (default <run-dir>/run.mcap)")
     up.add_argument("--no-record", action="store_true", dest="no_record", help="run without the recorder")
     up.add_argument("--rerun", metavar="TARGET",
@@ -94,14 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--secure", action="store_true",
                     help="router with authentication and access control, every process its own identity "
                          "(fresh credentials in <run-dir>/creds unless --creds; docs/secure.md)")
-    up.add_argument("--creds", type=_path, metavar="DIR", help="secure: use this 'concord creds' directory")
+    up.add_argument("--creds", type=path_arg, metavar="DIR", help="secure: use this 'concord creds' directory")
     up.add_argument("--tls", action="store_true", help="secure: TLS links (a CA and router certificate, openssl)")
 
     faults = sub.add_parser("faults", help="run a suite of fault-injection scenarios and tabulate them")
     faults.add_argument("suite", nargs="?", help="a scenario TOML with [[faults]], or a directory of them")
     faults.add_argument("--delay-margin", action="store_true",
                         help="instead: bisect the uniform agent delay where convergence is lost (realtime)")
-    faults.add_argument("--run-root", type=_path, help="where each run's directory goes (default: a temp dir)")
+    faults.add_argument("--run-root", type=path_arg, help="where each run's directory goes (default: a temp dir)")
     faults.add_argument("--json", action="store_true")
 
     from concord.creds import add_parser as add_creds_parser
@@ -110,12 +104,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     report = sub.add_parser("report", help="the paper's figures as PNG")
     report.add_argument("run", help="a RUN.mcap, or a run directory (series.npz of 'concord sim --out', or run.mcap)")
-    report.add_argument("--out", type=_path, required=True, help="directory for the PNG files")
+    report.add_argument("--out", type=path_arg, required=True, help="directory for the PNG files")
 
     replay = sub.add_parser("replay", help="an MCAP of a run into Rerun (also a truncated one)")
     replay.add_argument("mcap", help="RUN.mcap")
     where = replay.add_mutually_exclusive_group()
-    where.add_argument("--save", type=_path, metavar="OUT.rrd",
+    where.add_argument("--save", type=path_arg, metavar="OUT.rrd",
                        help="write an .rrd file (default: RUN.rrd next to the MCAP)")
     where.add_argument("--connect", metavar="URL", help="send to a Rerun viewer/server, rerun+http://HOST:PORT/proxy")
     where.add_argument("--spawn", action="store_true", help="start a Rerun viewer")
@@ -267,7 +261,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError("--record and --no-record: give one, not both")
     rerun_file = None
     if args.rerun is not None:
-        rerun_file = _check_rerun_target(args.rerun)
+        rerun_file = check_rerun_target(args.rerun)
         _require_rerun("--rerun")
     from concord.faults import parse_faults
 
@@ -279,7 +273,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                           "or remove that one first")
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
-    if record is not None and rerun_file is not None and _same_file(record, rerun_file):
+    if record is not None and rerun_file is not None and same_file(record, rerun_file):
         raise ConfigError(f"--rerun: {args.rerun} is the MCAP the recorder writes; save the stream elsewhere")
     writable_dir("--run-dir", run_dir)
     secure, secure_info = {}, None
@@ -386,97 +380,6 @@ def _require_rerun(what: str) -> None:
         raise ConfigError(f"{what}: {RERUN_MISSING}")
 
 
-RERUN_GRPC_PORT = 9876  # the port of a rerun+http:// URL that names none
-
-
-def _check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
-    """Check a Rerun target before anything runs; returns the file it saves to, if it is one.
-
-    A URL must answer now: a viewer that is not there costs a stream some 10 s of retries, then fails.
-    """
-    if target != "spawn" and not target.startswith(("save:", "rerun://", "rerun+http://", "rerun+https://")) \
-            and not target.endswith(".rrd"):
-        raise ConfigError(f"{flag}: {target!r}: use spawn, save:PATH or rerun+http://HOST:PORT/proxy")
-    from recorder import rerun_save_path
-
-    path = rerun_save_path(target)
-    if path is not None:
-        if not path:
-            raise ConfigError(f"{flag}: save:PATH needs a path")
-        return writable_file(flag, path)
-    if "://" in target:
-        _check_answers(flag, target)
-    return None
-
-
-def _check_answers(flag: str, url: str) -> None:
-    """Something accepts TCP connections at ``url``'s host and port, or one line naming ``flag``."""
-    import socket
-    from urllib.parse import urlsplit
-
-    try:
-        parts = urlsplit(url)
-        host, port = parts.hostname, parts.port or RERUN_GRPC_PORT
-    except ValueError as exc:
-        raise ConfigError(f"{flag}: {url!r}: {exc}") from None
-    if not host:
-        raise ConfigError(f"{flag}: {url!r} names no host")
-    try:
-        socket.create_connection((host, port), timeout=2.0).close()
-    except OSError as exc:
-        raise ConfigError(f"{flag}: nothing answers at {host}:{port} ({exc.strerror or exc}); "
-                          "is the Rerun viewer or server running?") from None
-
-
-def writable_file(flag: str, path: str | Path) -> Path:
-    """Check, before anything runs, that ``path`` can be written as a file (making its parent directories).
-
-    A file or directory that was not there before is removed again: nothing is left of the check
-    (the writers make their own directories).
-    """
-    text = os.fspath(path)
-    path = Path(text)
-    if path.is_dir() or text.endswith(os.sep):
-        raise ConfigError(f"{flag}: {text} is a directory")
-    existed = path.exists()
-    made = [d for d in path.parents if not d.exists()]  # deepest first
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "ab"):
-            pass
-    except (FileExistsError, NotADirectoryError):
-        raise ConfigError(f"{flag}: cannot write {text} (a directory on its way is a file)") from None
-    except (OSError, ValueError) as exc:  # ValueError: an embedded NUL byte
-        raise ConfigError(f"{flag}: cannot write {text} ({getattr(exc, 'strerror', None) or exc})") from None
-    finally:
-        if not existed and path.is_file():
-            path.unlink()
-        for d in made:
-            try:
-                d.rmdir()
-            except OSError:
-                pass
-    return path
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    """Whether two paths name one file (both may not exist yet)."""
-    return a.resolve() == b.resolve()
-
-
-def writable_dir(flag: str, path: Path) -> Path:
-    """Make the directory ``path`` (and its parents) now, or fail with one line naming the flag."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise ConfigError(f"{flag}: {path} exists and is not a directory") from None
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{flag}: cannot make {path} ({getattr(exc, 'strerror', None) or exc})") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise ConfigError(f"{flag}: cannot write in {path} (permission denied)")
-    return path
-
-
 def _is_mcap(path: Path) -> bool:
     try:
         with open(path, "rb") as f:
@@ -527,14 +430,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise ConfigError("--every: must be >= 1")
     out = None
     if args.connect is not None:
-        _check_rerun_target(args.connect, "--connect")
+        check_rerun_target(args.connect, "--connect")
         target = args.connect
     elif args.spawn:
         target = "spawn"
     else:
-        out = _check_rerun_target("save:" + (args.save or str(path.with_suffix(".rrd"))), "--save")
+        out = check_rerun_target("save:" + (args.save or str(path.with_suffix(".rrd"))), "--save")
         assert out is not None
-        if _same_file(out, path):
+        if same_file(out, path):
             raise ConfigError(f"--save: {out} is the MCAP being replayed; name another file"
                               + ("" if args.save else " with --save"))
         target = f"save:{out}"

@@ -1,0 +1,106 @@
+"""Output paths and Rerun targets, checked before anything runs: one line naming the flag, or nothing left."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+from pathlib import Path
+from urllib.parse import urlsplit
+
+from concord.config import ConfigError
+
+
+def path_arg(text: str) -> str:
+    """A path flag's value: an empty one is refused (it would quietly mean "none" or "here")."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("needs a path, got an empty one")
+    return text
+
+
+RERUN_GRPC_PORT = 9876  # the port of a rerun+http:// URL that names none
+
+
+def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
+    """Check a Rerun target before anything runs; returns the file it saves to, if it is one.
+
+    A URL must answer now: a viewer that is not there costs a stream some 10 s of retries, then fails.
+    """
+    if target != "spawn" and not target.startswith(("save:", "rerun://", "rerun+http://", "rerun+https://")) \
+            and not target.endswith(".rrd"):
+        raise ConfigError(f"{flag}: {target!r}: use spawn, save:PATH or rerun+http://HOST:PORT/proxy")
+    from recorder import rerun_save_path
+
+    path = rerun_save_path(target)
+    if path is not None:
+        if not path:
+            raise ConfigError(f"{flag}: save:PATH needs a path")
+        return writable_file(flag, path)
+    if "://" in target:
+        check_answers(flag, target)
+    return None
+
+
+def check_answers(flag: str, url: str) -> None:
+    """Something accepts TCP connections at ``url``'s host and port, or one line naming ``flag``."""
+    try:
+        parts = urlsplit(url)
+        host, port = parts.hostname, parts.port or RERUN_GRPC_PORT
+    except ValueError as exc:
+        raise ConfigError(f"{flag}: {url!r}: {exc}") from None
+    if not host:
+        raise ConfigError(f"{flag}: {url!r} names no host")
+    try:
+        socket.create_connection((host, port), timeout=2.0).close()
+    except OSError as exc:
+        raise ConfigError(f"{flag}: nothing answers at {host}:{port} ({exc.strerror or exc}); "
+                          "is the Rerun viewer or server running?") from None
+
+
+def writable_file(flag: str, path: str | Path) -> Path:
+    """Check, before anything runs, that ``path`` can be written as a file (making its parent directories).
+
+    A file or directory that was not there before is removed again: nothing is left of the check
+    (the writers make their own directories).
+    """
+    text = os.fspath(path)
+    path = Path(text)
+    if path.is_dir() or text.endswith(os.sep):
+        raise ConfigError(f"{flag}: {text} is a directory")
+    existed = path.exists()
+    made = [d for d in path.parents if not d.exists()]  # deepest first
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "ab"):
+            pass
+    except (FileExistsError, NotADirectoryError):
+        raise ConfigError(f"{flag}: cannot write {text} (a directory on its way is a file)") from None
+    except (OSError, ValueError) as exc:  # ValueError: an embedded NUL byte
+        raise ConfigError(f"{flag}: cannot write {text} ({getattr(exc, 'strerror', None) or exc})") from None
+    finally:
+        if not existed and path.is_file():
+            path.unlink()
+        for d in made:
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+    return path
+
+
+def same_file(a: Path, b: Path) -> bool:
+    """Whether two paths name one file (both may not exist yet)."""
+    return a.resolve() == b.resolve()
+
+
+def writable_dir(flag: str, path: Path) -> Path:
+    """Make the directory ``path`` (and its parents) now, or fail with one line naming the flag."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ConfigError(f"{flag}: {path} exists and is not a directory") from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{flag}: cannot make {path} ({getattr(exc, 'strerror', None) or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag}: cannot write in {path} (permission denied)")
+    return path
