@@ -114,6 +114,7 @@ def grants(robot: str, segments: int, *, bridge: bool = False) -> dict[str, Gran
         put=(f"{p}/leader/term", f"{p}/event"),
         sub=(f"{p}/tip", f"{p}/target"),
         tokens=(f"{p}/leader/alive",),
+        watch=(f"{p}/recorder/alive",),
     )
     out["recorder"] = Grants(sub=(f"{p}/**",), tokens=(f"{p}/recorder/alive",), watch=(f"{p}/**",))
     out["viewer"] = Grants(sub=(f"{p}/**",), watch=(f"{p}/**",))

@@ -48,7 +48,7 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target", type=_float, nargs="+", metavar="X", help="point target: X Y [Z], cm")
     p.add_argument("--trajectory", help="asu, or a .csv/.json waypoint file")
     p.add_argument("--spacing", type=_float, help="waypoint spacing of built-in trajectories, cm")
-    p.add_argument("--integrator", choices=("euler", "rk4"))
+    p.add_argument("--integrator", choices=("euler", "rk4"), help="euler (default, as the paper) or rk4")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line last")
 
 
@@ -58,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser("sim", help="in-process simulation, no bus")
     _add_run_flags(sim)
-    sim.add_argument("--controller", choices=("consensus", "centralized"))
+    sim.add_argument("--controller", choices=("consensus", "centralized"),
+                     help="consensus (eq. 3-5, default) or the centralized minimum-norm baseline")
     sim.add_argument("--out", type=path_arg, help="write the run's series (series.npz, summary.json) to this directory")
     sim.add_argument("--record", type=path_arg, metavar="PATH",
                      help="write the run's bus traffic to this MCAP file (the channels of 'concord up')")
@@ -68,7 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--mode", choices=("lockstep", "realtime"))
     up.add_argument("--rate", type=_float, help="realtime: plant rate, Hz")
     up.add_argument("--time-scale", type=_float, dest="time_scale", help="realtime: simulated s per wall s")
-    up.add_argument("--run-dir", type=path_arg, help="where logs, PIDs and results go (default runs/<name>-<time>)")
+    up.add_argument("--run-dir", type=path_arg,
+                    help="where logs, PIDs and results go (default runs/<name>-<time>-<pid>)")
     up.add_argument("--robot", default="arm", help="robot name: keys are concord/<robot>/...")
     up.add_argument("--cmd-timeout", type=_float, default=1.0,
                     help="lockstep: hold an agent still after this many wall s of silence")
@@ -96,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     faults.add_argument("--delay-margin", action="store_true",
                         help="instead: bisect the uniform agent delay where convergence is lost (realtime)")
     faults.add_argument("--run-root", type=path_arg, help="where each run's directory goes (default: a temp dir)")
-    faults.add_argument("--json", action="store_true")
+    faults.add_argument("--json", action="store_true", help="print the results as one JSON line last")
 
     from concord.creds import add_parser as add_creds_parser
 
@@ -321,6 +323,8 @@ def cmd_faults(args: argparse.Namespace) -> int:
     except SuiteInterruptedError as exc:  # the first Ctrl-C ends the whole suite, not just its current run
         if exc.partial is not None:
             print(format_suite(exc.partial), flush=True)
+            if args.json:  # a script reading the last line gets the runs so far too
+                print(json.dumps({**exc.partial, "interrupted": True}, default=_json_default), flush=True)
         print(f"concord: faults: {exc}; the runs so far are above", file=sys.stderr)
         return exc.code
 
@@ -464,8 +468,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if partial is not None:
         os.replace(partial, out)
     stats["target"] = target
-    print(f"{stats['decoded']} messages ({stats['ticks']} ticks{_damage(stats)}) -> {target} "
-          f"in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")
+    print(f"{stats['decoded']} of {stats['messages']} messages drawn ({stats['ticks']} ticks{_damage(stats)}) "
+          f"-> {target} in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")
     if args.json:
         print(json.dumps(stats))
     return EXIT_OK

@@ -231,4 +231,9 @@ def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
         for key, value in source.items():
             if value is not None:
                 setattr(cfg, key, value)
-    return validate(cfg)
+    cfg = validate(cfg)
+    dt_given = any(source.get("dt") is not None for source in (scenario or {}, overrides))
+    if cfg.mode == "realtime" and dt_given and not math.isclose(cfg.dt, cfg.time_scale / cfg.rate, rel_tol=1e-9):
+        raise ConfigError(f"dt: a realtime run steps time_scale / rate = {cfg.time_scale / cfg.rate:g} s, "
+                          f"not {cfg.dt:g}; set rate or time_scale instead")
+    return cfg

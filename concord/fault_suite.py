@@ -135,7 +135,8 @@ def run_suite(path: Path, run_root: Path | None = None) -> dict:
                                                    bridge=cfg.repair == "bridge", cmd_timeout=0.5))
         summary, code = launcher.run()
         if summary is None:
-            rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"failed (exit {code})"})
+            rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"failed (exit {code})",
+                         "run_dir": str(run_dir)})
             if launcher.interrupted is not None:
                 raise SuiteInterruptedError(code, {"suite": str(path), "run_root": str(root), "runs": rows})
             continue

@@ -369,24 +369,32 @@ def latency_percentiles(seconds: list[float]) -> dict[str, float | None]:
     return {"tick_p50_ms": float(np.percentile(ms, 50)), "tick_p99_ms": float(np.percentile(ms, 99))}
 
 
+#: The plant's run flags: flag, type (or choices), environment variable, default, help.
+_FLAGS: tuple[tuple[str, type | tuple[str, ...], str, str, str], ...] = (
+    ("--segments", int, "CONCORD_SEGMENTS", "5", "N, the segments it integrates"),
+    ("--segment-length", float, "CONCORD_SEGMENT_LENGTH", "1.0", "arc length of each segment at the start, cm"),
+    ("--init-bend", float, "CONCORD_INIT_BEND", "0.3", "bend angle of each segment at the start, rad"),
+    ("--dt", float, "CONCORD_DT", "0.01", "lockstep: step, simulated s (realtime steps time-scale / rate)"),
+    ("--duration", float, "CONCORD_DURATION", "40", "simulated s to run"),
+    ("--integrator", ("euler", "rk4"), "CONCORD_INTEGRATOR", "euler", "lockstep integrator (realtime is euler)"),
+    ("--mode", ("lockstep", "realtime"), "CONCORD_MODE", "lockstep",
+     "lockstep: the plant is the clock; realtime: a fixed wall-clock period (agents follow)"),
+    ("--rate", float, "CONCORD_RATE", "100", "realtime: Hz"),
+    ("--time-scale", float, "CONCORD_TIME_SCALE", "1", "realtime: simulated s per wall s"),
+    ("--cmd-timeout", float, "CONCORD_CMD_TIMEOUT", "2.0", "lockstep: hold a silent agent still after this many s"),
+    ("--stale", float, "CONCORD_STALE", "0.1", "realtime: a command older than this many wall s counts as zero"),
+    ("--start-timeout", float, "CONCORD_START_TIMEOUT", "30",
+     "wall s to wait for every agent and the leader before tick 0"),
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     env = os.environ.get
-    parser = ProcessArgumentParser(prog="python -m plant", description=__doc__.splitlines()[0])
-    parser.add_argument("--segments", type=int, default=env("CONCORD_SEGMENTS", "5"))
-    parser.add_argument("--segment-length", type=float, default=env("CONCORD_SEGMENT_LENGTH", "1.0"))
-    parser.add_argument("--init-bend", type=float, default=env("CONCORD_INIT_BEND", "0.3"))
-    parser.add_argument("--dt", type=float, default=env("CONCORD_DT", "0.01"))
-    parser.add_argument("--duration", type=float, default=env("CONCORD_DURATION", "40"))
-    parser.add_argument("--integrator", choices=("euler", "rk4"), default=env("CONCORD_INTEGRATOR", "euler"))
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=env("CONCORD_MODE", "lockstep"))
-    parser.add_argument("--rate", type=float, default=env("CONCORD_RATE", "100"), help="realtime Hz")
-    parser.add_argument("--time-scale", type=float, default=env("CONCORD_TIME_SCALE", "1"),
-                        help="realtime: simulated s per wall s")
-    parser.add_argument("--cmd-timeout", type=float, default=env("CONCORD_CMD_TIMEOUT", "2.0"),
-                        help="lockstep: hold a silent agent still after this many wall s")
-    parser.add_argument("--stale", type=float, default=env("CONCORD_STALE", "0.1"),
-                        help="realtime: a command older than this many wall s counts as zero")
-    parser.add_argument("--start-timeout", type=float, default=env("CONCORD_START_TIMEOUT", "30"))
+    parser = ProcessArgumentParser(prog="python -m plant", description=__doc__.splitlines()[0],
+                                   formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for flag, kind, var, default, text in _FLAGS:
+        extra = {"choices": kind} if isinstance(kind, tuple) else {"type": kind}
+        parser.add_argument(flag, default=env(var, default), help=f"{text} (env {var})", **extra)
     parser.add_argument("--claim-hold", type=float, default=env("CONCORD_CLAIM_HOLD", "5"),
                         help="--index auto: s a claimed slot stays reserved until the claimer's token appears")
     parser.add_argument("--wait-recorder", action="store_true",
@@ -457,6 +465,11 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     try:
         missing = plant.wait_for_agents(args.start_timeout, stop)
+        if not plant.live and not stop:  # nobody to control the robot: no run at all
+            status = "no_agents"
+            log.error("no segment agent joined within %g s; is every process on this bus? (give this plant "
+                      "--listen ENDPOINT and the others --connect ENDPOINT)", args.start_timeout)
+            return 3
         if (missing or not plant.leader_alive) and not stop:  # (stopped while it waited: it starts nothing)
             log.warning("starting without segments %s%s", missing, "" if plant.leader_alive else " and the leader")
             plant.event("start_incomplete", detail={"missing": missing, "leader": plant.leader_alive,
@@ -475,7 +488,7 @@ def main(argv: list[str] | None = None) -> int:
             status = "stopped"
     finally:
         wall = time.monotonic() - t0
-        done = len(plant.tips) - 1
+        done = max(len(plant.tips) - 1, 0)
         plant.event("run_end", detail={"status": status, "ticks": done})
         stats = {
             "process": "plant", "status": status, "ticks": done, "wall": wall,

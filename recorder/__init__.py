@@ -2,7 +2,8 @@
 
 import importlib.util
 
-RERUN_MISSING = "the Rerun SDK is not installed: pip install 'concord[viz]' (or the dev extra; an image: EXTRAS=viz)"
+RERUN_MISSING = ("the Rerun SDK is not installed: pip install \".[viz]\" in the repository (or the dev extra; "
+                 "an image: EXTRAS=viz)")
 
 
 def rerun_save_path(target: str) -> str | None:

@@ -15,6 +15,7 @@ Lengths are cm, times s.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -179,25 +180,27 @@ def _error_figure(series: Any, errors: Array, switches: list[int], events: list,
     starts = [0, *switches]
     ends = [*switches, n]
     closed = np.empty(n)
+    known = math.isfinite(gain) and math.isfinite(gamma)  # a file without the leader's announcement lacks them
     for a, b in zip(starts, ends, strict=True):
-        closed[a:b] = errors[a] * np.exp(-gain * (t_all[a:b] - t_all[a]))
+        closed[a:b] = errors[a] * np.exp(-gain * (t_all[a:b] - t_all[a])) if known else np.nan
     s = _stride(n)
     t = t_all[::s]
     fig = Figure(figsize=(8, 4.5), dpi=DPI, layout="constrained")
     ax = fig.add_subplot()
     ax.semilogy(t, np.maximum(errors[::s], _FLOOR), color="tab:blue", lw=1.6, label=r"$|E(t)|$ simulated")
     label = r"$|E_0|\,e^{-Kt}$ (eq. 26)" if not switches else r"$|E_l|\,e^{-K(t-t_l)}$ per waypoint (eq. 26, 37)"
-    ax.semilogy(t, np.maximum(closed[::s], _FLOOR), color="tab:orange", ls="--", lw=1.3, label=label)
-    ax.axhline(gamma, color="tab:green", ls="-.", lw=1.0, label=rf"$\gamma$ = {gamma:g} cm")
+    if known:
+        ax.semilogy(t, np.maximum(closed[::s], _FLOOR), color="tab:orange", ls="--", lw=1.3, label=label)
+        ax.axhline(gamma, color="tab:green", ls="-.", lw=1.0, label=rf"$\gamma$ = {gamma:g} cm")
     for k, tick in enumerate(switches):
         ax.axvline(tick * dt, color="0.6", lw=0.6, alpha=0.6, label="waypoint switch" if k == 0 else None)
-    if not switches and errors[0] > gamma:
+    if known and not switches and errors[0] > gamma:
         dwell = dwell_time(gain, gamma, float(errors[0]))
         ax.axvline(dwell, color="tab:green", ls=":", lw=1.0, label=f"dwell time T = {dwell:.3g} s (eq. 37)")
     _mark_events(ax, events)
     lo = max(_FLOOR, float(np.min(np.maximum(errors, _FLOOR))) / 3.0)
-    hi = float(np.max(np.maximum(errors, closed))) * 3.0
-    ax.set_ylim(lo, max(hi, gamma * 3.0))
+    hi = float(np.nanmax(np.maximum(errors, np.nan_to_num(closed)))) * 3.0
+    ax.set_ylim(lo, max(hi, gamma * 3.0) if known else hi)
     ax.set_xlim(t[0], t[-1] if len(t) > 1 else t[0] + dt)
     ax.set_xlabel("time t [s]")
     ax.set_ylabel(r"tip error $|E|$ [cm]")

@@ -150,6 +150,9 @@ UP_BAD_CASES = [
     ("run-dir-holds-an-earlier-run", {"old/pids.json": "{}", "old/run.mcap": "an earlier run"},
      ["--run-dir", "old"], ["--run-dir", "earlier run"]),
     ("run-dir-empty-path", {}, ["--run-dir", ""], ["--run-dir", "empty"]),
+    # found by a walk through the documentation
+    ("realtime-dt-that-would-be-ignored", {}, ["--mode", "realtime", "--rate", "100", "--time-scale", "2", "--dt",
+                                               "0.01"], ["dt", "time_scale / rate = 0.02"]),
 ]
 
 
@@ -367,3 +370,19 @@ def test_a_process_that_cannot_reach_its_router_says_so_in_one_line(tmp_path: Pa
                           timeout=120)
     line = _one_error_line(proc, ["cannot open the bus", str(port)])
     assert ".rs:" not in line  # zenoh's Rust source location is left out
+
+
+def test_a_plant_nobody_joins_runs_nothing_and_says_why(tmp_path: Path) -> None:
+    """A plant alone on its bus (the others not pointed at it): no run, exit 3, and the line names the fix.
+    It used to run every tick with nobody in control and report ``ok``."""
+    from bus_config.session import free_port
+
+    result = tmp_path / "result.json"
+    done = subprocess.run([sys.executable, "-m", "plant", "--segments", "2", "--start-timeout", "1", "--listen",
+                           f"tcp/127.0.0.1:{free_port()}", "--result", str(result)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 3, done.stderr
+    assert "no segment agent joined within 1 s" in done.stderr and "--connect" in done.stderr, done.stderr
+    assert "start:" not in done.stderr and "Traceback" not in done.stderr
+    saved = json.loads(result.read_text())
+    assert saved["status"] == "no_agents" and saved["ticks"] == 0 and saved["tips"] == []

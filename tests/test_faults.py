@@ -210,8 +210,8 @@ def test_ctrl_c_stops_the_whole_fault_suite(tmp_path: Path) -> None:
     """One SIGINT ends `concord faults`: the current run stops, no later one starts, exit 130."""
     root = tmp_path / "suite"
     proc = subprocess.Popen([sys.executable, "-m", "concord", "faults", str(ROOT / "scenarios" / "faults"),
-                             "--run-root", str(root)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=ROOT)
+                             "--run-root", str(root), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=ROOT)
     seen: dict[str, int] = {}
     try:
         deadline = time.monotonic() + 120
@@ -232,6 +232,8 @@ def test_ctrl_c_stops_the_whole_fault_suite(tmp_path: Path) -> None:
     assert proc.returncode == 128 + signal.SIGINT, (proc.returncode, err[-2000:])
     assert [p.name for p in root.iterdir()] == ["01_kill_middle"]  # no later scenario was started
     assert "interrupted (exit 130)" in err and "failed (exit 130)" in out  # the partial table is printed
+    partial = json.loads(out.strip().splitlines()[-1])  # and, with --json, the runs so far as the last line
+    assert partial["interrupted"] and [r["run_dir"] for r in partial["runs"]] == [str(root / "01_kill_middle")]
     assert not any(pid_alive(pid) for pid in seen.values())
 
 

@@ -417,3 +417,33 @@ def test_malformed_payloads_are_recorded_verbatim_and_counted(tmp_path: Path) ->
         assert mf.complete
     assert got == [("concord/bad/seg/2/sense", good), ("concord/bad/seg/2/state", garbage[0]),
                    ("concord/bad/seg/2/state", garbage[1])]
+
+
+def test_a_recorder_that_joins_a_running_system_learns_gain_gamma_and_waypoints(procs, tmp_path: Path) -> None:
+    """Processes started by hand, the recorder last (after tick 0): the leader announces its K, gamma and
+    waypoints again when the recorder's token appears, so the file holds them and `concord report` draws
+    the run (it failed on NaN axis limits when they were missing)."""
+    from bus_config.session import free_port
+    from concord.mcapio import read_run
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    mcap = tmp_path / "late.mcap"
+    procs.module("plant", "plant", "--segments", "2", "--duration", "40", "--listen", endpoint)
+    for i in (1, 2):
+        procs.module(f"seg{i}", "segment_agent", "--index", str(i), "--connect", endpoint)
+    procs.module("leader", "tip_leader", "--connect", endpoint, "--gain", "0.5", "--gamma", "0.02",
+                 "--target", "-1", "1.5")
+    assert procs.wait_log("plant", "start:", timeout=60), procs.logs()
+    procs.module("recorder", "recorder", "--connect", endpoint, "--out", str(mcap))
+    assert procs.procs["plant"].wait(timeout=300) == 0, procs.logs()
+    procs.kill("recorder", signal.SIGTERM)
+    from recorder.mcap_read import read_messages
+
+    first_tip = min(codec.decode("tip", m[4]).tick for m in read_messages(mcap, ("tip",)))
+    assert first_tip > 0, "the recorder was meant to join after tick 0"
+    run = read_run(mcap)
+    assert (run.gain, run.gamma) == (0.5, 0.02)
+    np.testing.assert_array_equal(run.waypoints, [[-1.0, 1.5, 0.0]])
+    figs = run_cli(["report", str(mcap), "--out", str(tmp_path / "figs")])
+    assert figs.returncode == 0, figs.stderr
+    assert {p.name for p in (tmp_path / "figs").iterdir()} >= {"error.png", "lengths.png"}

@@ -269,7 +269,7 @@ def test_without_the_rerun_sdk_the_fix_is_named_before_anything_runs(
     monkeypatch.chdir(tmp_path)
     assert cli.main([str(mcap) if a == "MCAP" else a for a in argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "pip install 'concord[viz]'" in err[0], err
+    assert len(err) == 1 and "pip install \".[viz]\" in the repository" in err[0], err
     assert not (tmp_path / "runs").exists() and not (tmp_path / "run.rrd").exists()
 
 
@@ -310,3 +310,15 @@ def test_report_events_close_in_time_share_one_label() -> None:
     assert merge_close_events([], 1.0) == []
     many = [(1.0, "fault seg3: kill:seg3@1s"), (1.0, "fault seg2: stop:seg2@1s"), (1.01, "death seg3")]
     assert merge_close_events(many, 0.1) == [(1.0, "fault seg3: kill:seg3@1s +2 more")]
+
+
+def test_report_draws_a_recording_that_never_heard_the_gain(sim_mcap: Path, tmp_path: Path) -> None:
+    """A recording without the leader's announcement (K and gamma unknown, NaN): the figures are still
+    drawn, without the closed-form curve (matplotlib refused NaN axis limits before)."""
+    from concord.mcapio import read_run, series_from_run
+    from recorder.figures import write_figures
+
+    series = series_from_run(read_run(sim_mcap))
+    series.gain = series.gamma = float("nan")
+    written = write_figures(series, tmp_path / "figs")
+    assert {p.name for p in written} >= {"error.png", "lengths.png"} and all(p.stat().st_size > 0 for p in written)

@@ -19,13 +19,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from concord import theory
 from concord.centralized import centralized_rates
-from concord.config import RunConfig, load_scenario, make_config
+from concord.config import RunConfig
 from concord.metrics import point_to_polyline, replay_switching
-from concord.sim import SimResult, simulate
+from concord.sim import SimResult
 from plant.kinematics import initial_state, relative_rotations, tip_position
 from segment_agent.law import chain_rates, g_matrix, pinv_matrix, pinv_rates
-from tip_leader.law import dwell_time, leader_term
+from tip_leader.law import leader_term
 from tip_leader.trajectories import asu
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,13 +47,7 @@ def _run_cli(*args: str, timeout: float = 120.0) -> tuple[int, dict]:
     return proc.returncode, json.loads(lines[-1])
 
 
-def _scenario(name: str, **overrides: object) -> RunConfig:
-    data, _ = load_scenario(SCENARIOS / name)
-    return make_config(data, dict(overrides))
-
-
-def _run(cfg: RunConfig, waypoints: np.ndarray | None = None) -> SimResult:
-    return simulate(cfg, cfg.waypoints() if waypoints is None else waypoints, snapshots=2)
+_scenario, _run = theory.scenario, theory.run
 
 
 def _error_norms(res: SimResult, target: np.ndarray) -> np.ndarray:
@@ -61,13 +56,11 @@ def _error_norms(res: SimResult, target: np.ndarray) -> np.ndarray:
 
 def _assert_exponential(E: np.ndarray, gain: float, dt: float, rel: float) -> int:
     """|E_k| = |E_0| e^{-K k dt} to relative ``rel`` while |E| > 1e-8 |E_0|; returns the samples checked."""
-    t = np.arange(len(E)) * dt
-    keep = E > 1e-8 * E[0]
-    assert keep[: int(1.0 / dt)].all()  # at least the first second is meaningful
-    model = E[0] * np.exp(-gain * t[keep])
-    worst = float(np.max(np.abs(E[keep] / model - 1.0)))
+    assert theory.EXP_WINDOW == 1e-8
+    assert (E[: int(1.0 / dt)] > theory.EXP_WINDOW * E[0]).all()  # at least the first second is meaningful
+    worst, checked = theory.exponential_deviation(E, gain, dt)
     assert worst < rel, worst
-    return int(keep.sum())
+    return checked
 
 
 def _rotation(axis_angle: np.ndarray) -> np.ndarray:
@@ -162,9 +155,7 @@ def test_2_tip_error_euler_is_first_order_in_dt(gain: float) -> None:
     for dt in (0.01, 0.005):
         cfg = RunConfig(gain=gain, dt=dt, duration=10.0, integrator="euler")
         res = _run(cfg)
-        E = _error_norms(res, np.array(cfg.target))
-        k = np.arange(len(E))
-        dev = float(np.max(np.abs(E - E[0] * (1.0 - gain * dt) ** k)) / E[0])
+        dev = theory.discrete_rate_deviation(_error_norms(res, np.array(cfg.target)), gain, dt)
         assert dev < 0.01 * dt, (dt, dev)
         devs.append(dev)
     assert 1.7 <= devs[0] / devs[1] <= 2.3, devs
@@ -205,34 +196,30 @@ def test_4_lambda2_closed_form_and_measured_rate(fast_rk4: SimResult) -> None:
     lap[0, 0] = lap[-1, -1] = 1.0
     eig = np.linalg.eigvalsh(lap)
     np.testing.assert_allclose(eig, [2.0 - 2.0 * math.cos(k * math.pi / n) for k in range(n)], atol=1e-12)
-    assert abs(eig[1] - LAMBDA2_N5) < 1e-12
+    assert abs(eig[1] - LAMBDA2_N5) < 1e-12 and theory.path_laplacian_lambda2(n) == LAMBDA2_N5
     assert abs(LAMBDA2_N5 - 0.382) < 1e-3
 
     cfg = fast_rk4.config
     dev = np.linalg.norm(fast_rk4.p_global - np.array(cfg.target) / n, axis=2).max(axis=1)
-    t = np.arange(len(dev)) * cfg.dt
-    window = (dev < 1e-3) & (dev > 1e-9)
-    assert window.sum() > 1000  # a long window, well resolved
-    assert np.all(np.diff(np.nonzero(window)[0]) == 1)  # one contiguous late-time window
-    slope = np.polyfit(t[window], np.log(dev[window]), 1)[0]
-    assert abs(-slope - LAMBDA2_N5) < 0.01 * LAMBDA2_N5, slope
+    low, high = theory.CONSENSUS_WINDOW
+    assert np.all(np.diff(np.nonzero((dev < high) & (dev > low))[0]) == 1)  # one contiguous late-time window
+    rate, samples = theory.consensus_rate(fast_rk4)
+    assert samples > 1000  # a long window, well resolved
+    assert abs(rate - LAMBDA2_N5) < 0.01 * LAMBDA2_N5, rate
 
 
 # ---------------------------------------------------------------- 5. dwell time (eq. 37)
 
 
 def test_5_dwell_time_per_waypoint() -> None:
-    waypoints = np.array([[-1.5, 3.5, 0.0], [0.5, 3.8, 0.0], [1.5, 2.0, 0.0], [-0.5, 2.5, 0.0]])
-    cfg = RunConfig(integrator="rk4", dt=0.01, duration=40.0, gain=0.764, gamma=0.01, segments=5)
+    waypoints, cfg = theory.DWELL_WAYPOINTS, theory.DWELL_CONFIG
     res = _run(cfg, waypoints)
-    hist = replay_switching(res.tips, waypoints, cfg.gamma)
-    assert len(hist.arrivals) == len(waypoints)
-    assert len(hist.switch_errors) == len(waypoints) - 1
-    for j in range(1, len(waypoints)):
-        e_l = hist.switch_errors[j - 1]
+    dwells = theory.dwell_times(res, waypoints)
+    assert len(replay_switching(res.tips, waypoints, cfg.gamma).arrivals) == len(waypoints)  # every one reached
+    assert len(dwells) == len(waypoints) - 1
+    for j, d in enumerate(dwells):
+        e_l, measured, predicted = d["error_at_switch"], d["measured"], d["predicted"]
         assert e_l > 1.0  # "a few cm apart": a dwell of several seconds
-        measured = (hist.arrivals[j] - hist.arrivals[j - 1]) * cfg.dt
-        predicted = dwell_time(cfg.gain, cfg.gamma, e_l)
         assert abs(predicted - math.log(e_l / cfg.gamma) / cfg.gain) < 1e-12
         assert abs(measured - predicted) <= cfg.dt + 1e-9, (j, measured, predicted)
         assert measured >= predicted - 1e-6  # never arrives before the law allows
@@ -370,3 +357,19 @@ def test_8_centralized_is_the_minimum_norm_solution(seed: int) -> None:
     assert n_cent < n_cons
     # minimum norm <=> q_cent is orthogonal to the null space of J: |q_cons|^2 = |q_cent|^2 + |q_cons - q_cent|^2
     assert abs(n_cons**2 - n_cent**2 - np.linalg.norm(q_cons - q_cent) ** 2) < 1e-10 * n_cons**2
+
+
+def test_the_readme_theory_figures_command_prints_what_these_tests_check() -> None:
+    """``python -m concord.theory --json`` (the README's command for these rows) reports the same bounds."""
+    proc = subprocess.run([sys.executable, "-m", "concord.theory", "--json"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    f = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(proc.stdout.strip().splitlines()) == 5  # four lines of figures, then the JSON
+    assert set(f["exponential_max_rel_deviation_rk4"]) == {"K=0.764", "K=0.0382", "3D target (2,2,2)"}
+    assert max(f["exponential_max_rel_deviation_rk4"].values()) < 1e-6
+    assert all(dev < 0.01 * float(k.removeprefix("dt="))
+               for k, dev in f["euler_discrete_rate_deviation_k0.764"].items())
+    assert abs(f["consensus_rate_k0.764"] - LAMBDA2_N5) < 0.01 * LAMBDA2_N5
+    assert len(f["dwell_times_s"]) == 3
+    assert all(abs(d["measured"] - d["predicted"]) <= 0.01 + 1e-9 for d in f["dwell_times_s"])

@@ -55,6 +55,7 @@ class Leader:
         self.pub_event = bus.publisher(self.keys.event())
         bus.subscribe(self.keys.tip(), self.inbox.feeder("tip"))
         bus.subscribe(self.keys.target(), self.inbox.feeder("target"))
+        bus.watch_liveliness(f"concord/{bus.robot}/recorder/alive", lambda _k, alive: self.inbox.put("recorder", alive))
         self.token = bus.declare_token(f"concord/{bus.robot}/leader/alive")
 
     def event(self, kind: str, tick: int, sim_time: float, detail: dict) -> None:
@@ -125,6 +126,10 @@ class Leader:
         self.log.info("new target: %d waypoint(s), gamma %g", len(points), gamma)
 
     def handle(self, kind: str, item) -> None:
+        if kind == "recorder":
+            if item and self.announced:  # a recorder that came after the announcement: tell it K, gamma, waypoints
+                self.announce_waypoints(self.last_tick, self.last_time)
+            return
         _key, payload = item
         try:
             if kind == "tip":

@@ -177,7 +177,7 @@ def asu_corners(robot_length: float) -> Array:
 
     The letters are 0.25 of the robot's length high and 0.18 wide, 0.07 apart,
     centred on x = 0 with their baseline at y = 0.42 of the length: all within
-    reach, about 0.75 of the length from the base at the farthest.
+    reach, about 0.751 of the length from the base at the farthest.
     """
     h, w, gap = 0.25 * robot_length, 0.18 * robot_length, 0.07 * robot_length
     x0 = -(3 * w + 2 * gap) / 2.0
