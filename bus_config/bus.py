@@ -388,14 +388,28 @@ class Bus:
         """Whether :meth:`close` ran."""
         return self._closed
 
-    def undeclare(self) -> None:
+    def undeclare(self, timeout: float | None = None) -> bool:
         """Flush delayed puts and undeclare every subscriber, publisher, token and queryable (idempotent).
 
         The session stays open, so a process can finish its files before :meth:`close` ends it.
+        With ``timeout``, give up waiting after that many s (the undeclaring goes on in the
+        background) and return False: a process with files to finish must not hang on zenoh.
         """
         if self._undeclared:
-            return
+            return True
         self._undeclared = True
+        if timeout is None:
+            self._undeclare_all()
+            return True
+        worker = threading.Thread(target=self._undeclare_all, name="concord-bus-undeclare", daemon=True)
+        worker.start()
+        worker.join(timeout)
+        if worker.is_alive():
+            self.log.warning("undeclaring the bus entities took over %g s; going on without waiting", timeout)
+            return False
+        return True
+
+    def _undeclare_all(self) -> None:
         try:
             self.set_delay(0)
         except Exception as exc:

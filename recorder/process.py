@@ -46,6 +46,7 @@ TICK_TIMED = frozenset(("state", "cmd", "term"))
 VIEW_INTERVAL = 0.1  # s between live Rerun batches
 SETTLE = 0.1  # s of silence awaited after SIGTERM before the session closes
 MAX_SETTLE = 1.0
+UNDECLARE_TIMEOUT = 5.0  # s; a stuck undeclare once cost a run its MCAP summary and the recorder's figures
 TICK_MEMORY = 4096  # ticks whose sim time is remembered for the tick-only messages
 STOP_GRACE_S = 120.0  # after SIGTERM, room to finish a long MCAP (the launcher waits 60 s) before the backstop
 MAX_NS = 2**63 - 1  # MCAP times are uint64 ns; a hostile sim time (NaN, inf, negative, huge) falls back
@@ -264,7 +265,7 @@ class Recorder:
             if not self.drain():
                 time.sleep(0.005)
         if self.bus is not None:
-            self.bus.undeclare()
+            self.bus.undeclare(timeout=UNDECLARE_TIMEOUT)  # the file must be finished even if zenoh hangs
         while self.drain():
             pass
 
@@ -373,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("token declared: %s", recorder_token(bus.robot))
         rec.run(stop)
     finally:
-        bus.undeclare()  # no sample arrives after this; the session closes once the file and figures are out
+        bus.undeclare(timeout=UNDECLARE_TIMEOUT)  # no sample after this; the session closes once the files are out
         try:
             rec.finish()
         finally:

@@ -857,6 +857,35 @@ def test_undeclare_ends_delivery_but_keeps_the_session(plant: tuple[Bus, str]) -
     assert bus.closed and bus.session.is_closed()
 
 
+
+def test_undeclare_with_a_timeout_does_not_wait_for_a_stuck_entity() -> None:
+    """A recorder must finish its MCAP even if zenoh never returns from an undeclare (a CI run lost a
+    recording's summary that way): undeclare(timeout) gives up waiting, and the rest still happens."""
+    release = threading.Event()
+    undeclared: list[str] = []
+
+    class Entity:
+        def __init__(self, name: str, stuck: bool) -> None:
+            self.name, self.stuck = name, stuck
+
+        def undeclare(self) -> None:
+            if self.stuck:
+                release.wait(30.0)
+            undeclared.append(self.name)
+
+    bus = Bus(session=None, name="t")  # type: ignore[arg-type]  # undeclare never touches the session
+    bus._entities.extend([Entity("first", False), Entity("stuck", True)])  # undeclared last to first
+    t0 = time.monotonic()
+    assert bus.undeclare(timeout=0.2) is False
+    assert time.monotonic() - t0 < 5.0 and undeclared == []
+    assert bus.undeclare(timeout=0.2) is True  # idempotent: the first call owns the undeclaring
+    release.set()
+    assert wait_until(lambda: undeclared == ["stuck", "first"], 5.0)
+    fast = Bus(session=None, name="u")  # type: ignore[arg-type]
+    fast._entities.append(Entity("one", False))
+    assert fast.undeclare(timeout=5.0) is True and undeclared[-1] == "one"
+
+
 _HUNG_SHUTDOWN = textwrap.dedent("""
     import sys, threading
     from bus_config.proc import StopFlag, exit_process
