@@ -82,8 +82,8 @@ class Plant:
         serve_claims(bus, self.claims, on_claim=lambda c, slot: self.inbox.put("claim", (c, slot)),
                      on_reject=lambda exc: self.inbox.put("claim_bad", exc))
         bus.watch_liveliness(f"concord/{bus.robot}/{LEADER_ALIVE}", lambda k, a: self.inbox.put("leader", a))
-        if getattr(args, "wait_recorder", False):
-            bus.watch_liveliness(f"concord/{bus.robot}/{RECORDER_ALIVE}", lambda k, a: self.inbox.put("recorder", a))
+        self.start_detail: dict | None = None  # the run's set-up, once tick 0 is near
+        bus.watch_liveliness(f"concord/{bus.robot}/{RECORDER_ALIVE}", lambda k, a: self.inbox.put("recorder", a))
 
     # ------------------------------------------------------------------ bus input
 
@@ -144,6 +144,8 @@ class Plant:
             return
         if kind == "recorder":
             self.recorder_alive = self.recorder_alive or bool(item)  # only the start waits for it
+            if item and self.start_detail is not None:  # a recorder that joined after the start: tell it the set-up
+                self.event("start", detail={**self.start_detail, "repeated": True})
             return
         if kind == "claim":
             self.on_claim(*item)
@@ -474,9 +476,12 @@ def main(argv: list[str] | None = None) -> int:
             log.warning("starting without segments %s%s", missing, "" if plant.leader_alive else " and the leader")
             plant.event("start_incomplete", detail={"missing": missing, "leader": plant.leader_alive,
                                                     "claimed": sorted(plant.claims.snapshot()["reserved"])})
-        plant.event("start", detail={"segments": args.segments, "mode": args.mode, "ticks": ticks, "dt": args.dt,
-                                     "integrator": args.integrator if args.mode == "lockstep" else "euler",
-                                     "segment_length": args.segment_length, "init_bend": args.init_bend})
+        start = {"segments": args.segments, "mode": args.mode, "ticks": ticks, "dt": args.dt,
+                 "integrator": args.integrator if args.mode == "lockstep" else "euler",
+                 "segment_length": args.segment_length, "init_bend": args.init_bend}
+        with plant.inbox.lock:
+            plant.start_detail = start
+            plant.event("start", detail=start)
         if not stop:
             log.info("start: %d segments, %s, %d ticks of %g s", args.segments, args.mode, ticks, args.dt)
         t0 = time.monotonic()

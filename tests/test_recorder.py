@@ -421,8 +421,8 @@ def test_malformed_payloads_are_recorded_verbatim_and_counted(tmp_path: Path) ->
 
 def test_a_recorder_that_joins_a_running_system_learns_gain_gamma_and_waypoints(procs, tmp_path: Path) -> None:
     """Processes started by hand, the recorder last (after tick 0): the leader announces its K, gamma and
-    waypoints again when the recorder's token appears, so the file holds them and `concord report` draws
-    the run (it failed on NaN axis limits when they were missing)."""
+    waypoints again when the recorder's token appears, and the plant its set-up, so the file holds them
+    and `concord report` draws the run (it failed on NaN axis limits when they were missing)."""
     from bus_config.session import free_port
     from concord.mcapio import read_run
 
@@ -441,8 +441,11 @@ def test_a_recorder_that_joins_a_running_system_learns_gain_gamma_and_waypoints(
 
     first_tip = min(codec.decode("tip", m[4]).tick for m in read_messages(mcap, ("tip",)))
     assert first_tip > 0, "the recorder was meant to join after tick 0"
+    starts = [json.loads(e.detail) for e in (codec.decode("event", m[4]) for m in read_messages(mcap, ("event",)))
+              if e.kind == "start"]
+    assert len(starts) == 1 and starts[0]["repeated"] and starts[0]["dt"] == 0.01  # the plant told it too
     run = read_run(mcap)
-    assert (run.gain, run.gamma) == (0.5, 0.02)
+    assert (run.gain, run.gamma) == (0.5, 0.02) and run.dt == 0.01 and run.mode == "lockstep"
     np.testing.assert_array_equal(run.waypoints, [[-1.0, 1.5, 0.0]])
     figs = run_cli(["report", str(mcap), "--out", str(tmp_path / "figs")])
     assert figs.returncode == 0, figs.stderr
