@@ -164,7 +164,7 @@ def _print_summary(summary: dict, as_json: bool) -> None:
     lines.extend(_run_lines(summary))
     print("\n".join(lines))
     if as_json:
-        print(json.dumps(summary, allow_nan=False, default=_json_default))
+        print(json.dumps(_nonfinite_as_null(summary), allow_nan=False, default=_json_default))
 
 
 def failed_children(summary: dict) -> dict[str, int]:
@@ -194,6 +194,19 @@ def _run_lines(summary: dict) -> list[str]:
     elif summary.get("mcap"):
         lines.append(f"recorded {summary['mcap']}")
     return lines
+
+
+def _nonfinite_as_null(obj: object) -> object:
+    """The summary with every NaN or infinity as None: strict JSON has no such numbers."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _nonfinite_as_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nonfinite_as_null(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return _nonfinite_as_null(obj.tolist())
+    return obj
 
 
 def _json_default(obj: object) -> object:

@@ -111,6 +111,27 @@ def _positive(name: str, value: object, upper: float | None = None) -> float:
     return x
 
 
+#: the stability bound of ``x' = -a x`` stepped at dt: ``a dt`` must stay below it (real-axis stability limit)
+STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
+
+
+def path_lambda_max(n: int) -> float:
+    """The largest eigenvalue of the path graph's Laplacian, ``2 - 2 cos(pi (n-1) / n)`` (0 for one segment)."""
+    return 2.0 - 2.0 * math.cos(math.pi * (n - 1) / n) if n > 1 else 0.0
+
+
+def _check_stable(cfg: RunConfig) -> None:
+    """The discrete law must decay: the tip error (rate K, eq. 24) and the consensus (rates up to
+    ``lambda_max`` of the Laplacian, eq. 33) each need ``rate x dt`` below the integrator's bound."""
+    limit = STABLE_STEP.get(cfg.integrator)
+    if limit is None:
+        return  # an unknown integrator is named by the choices check
+    fastest, what = max((cfg.gain, "gain K"), (path_lambda_max(cfg.segments), "lambda_max of the consensus"))
+    if fastest * cfg.dt >= limit:
+        raise ConfigError(f"dt: {what} = {fastest:g} 1/s times dt = {cfg.dt:g} s is {fastest * cfg.dt:g}, not below "
+                          f"{limit:g} ({cfg.integrator}): the discrete law would diverge; lower dt or the gain")
+
+
 def validate(cfg: RunConfig) -> RunConfig:
     """Check every field; raise ConfigError naming the first bad one."""
     if isinstance(cfg.segments, bool) or not isinstance(cfg.segments, int):
@@ -128,6 +149,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     cfg.spacing = _positive("spacing", cfg.spacing)
     cfg.rate = _positive("rate", cfg.rate, 100_000.0)
     cfg.time_scale = _positive("time_scale", cfg.time_scale, 1.0e4)
+    _check_stable(cfg)
     steps = cfg.duration / cfg.dt
     if not math.isfinite(steps) or steps > MAX_TICKS + 1:  # guard before cfg.ticks rounds to int
         raise ConfigError(f"duration: {cfg.duration:g} s at dt={cfg.dt:g} s exceeds the limit of {MAX_TICKS} steps")
@@ -232,8 +254,12 @@ def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
             if value is not None:
                 setattr(cfg, key, value)
     cfg = validate(cfg)
-    dt_given = any(source.get("dt") is not None for source in (scenario or {}, overrides))
-    if cfg.mode == "realtime" and dt_given and not math.isclose(cfg.dt, cfg.time_scale / cfg.rate, rel_tol=1e-9):
-        raise ConfigError(f"dt: a realtime run steps time_scale / rate = {cfg.time_scale / cfg.rate:g} s, "
-                          f"not {cfg.dt:g}; set rate or time_scale instead")
+    if cfg.mode == "realtime":  # the step is one period of simulated time: time_scale / rate
+        step = cfg.time_scale / cfg.rate
+        dt_given = any(source.get("dt") is not None for source in (scenario or {}, overrides))
+        if dt_given and not math.isclose(cfg.dt, step, rel_tol=1e-9):
+            raise ConfigError(f"dt: a realtime run steps time_scale / rate = {step:g} s, "
+                              f"not {cfg.dt:g}; set rate or time_scale instead")
+        cfg.dt = step
+        cfg = validate(cfg)
     return cfg

@@ -88,11 +88,40 @@ def parse_fault(spec: str, segments: int | None = None) -> Fault:
         raise ConfigError(f"fault {spec!r}: delay needs an amount, e.g. delay:seg3=50ms@5s+10s")
     if action != "delay" and amount is not None:
         raise ConfigError(f"fault {spec!r}: only delay takes =AMOUNT")
+    if action == "delay" and target == "recorder":
+        raise ConfigError(f"fault {spec!r}: the recorder publishes nothing to delay (delay a segN, the leader or "
+                          "the plant)")
     if action == "restart" and target in ("plant", "recorder"):
         raise ConfigError(f"fault {spec!r}: the {target} cannot be restarted within a run")
     if not all(math.isfinite(x) for x in (at, duration or 0.0, amount or 0.0)):
         raise ConfigError(f"fault {spec!r}: times must be finite")
     return Fault(spec.strip(), action, target, at, wall, duration, amount, duration_wall)
+
+
+HOOK_WAIT = 10.0  # s a process (just restarted) may take to install its delay hook
+
+
+def catches(pid: int, sig: int) -> bool:
+    """Whether process ``pid`` has a handler for ``sig`` (``SigCgt`` of /proc/<pid>/status)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("SigCgt:"):
+                    return bool(int(line.split()[1], 16) >> (sig - 1) & 1)
+    except OSError:
+        return False
+    return False
+
+
+def _signal_when_caught(pid: int, sig: int, name: str, wait: float = HOOK_WAIT) -> None:
+    """Send ``sig`` once ``pid`` handles it: its default action (SIGUSR1: terminate) would kill a process
+    that has not installed its hook yet, such as one restarted a moment ago."""
+    deadline = time.monotonic() + wait
+    while not catches(pid, sig):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{name} did not install its delay hook within {wait:g} s")
+        time.sleep(0.01)
+    os.kill(pid, sig)
 
 
 def parse_faults(specs: list[str], segments: int | None = None) -> list[Fault]:
@@ -197,7 +226,7 @@ class Injector:
                 os.kill(pid, signal.SIGSTOP)
             elif action == "delay":
                 write_delay(self.launcher.fault_dir, fault.target, fault.amount)
-                os.kill(pid, signal.SIGUSR1)
+                _signal_when_caught(pid, signal.SIGUSR1, fault.target)
         else:
             if not alive:
                 return
@@ -205,7 +234,7 @@ class Injector:
                 os.kill(pid, signal.SIGCONT)
             elif action == "delay":
                 write_delay(self.launcher.fault_dir, fault.target, 0.0)
-                os.kill(pid, signal.SIGUSR1)
+                _signal_when_caught(pid, signal.SIGUSR1, fault.target)
         record = {"spec": fault.spec, "action": action, "phase": phase, "target": fault.target, "pid": pid,
                   "sim_time": self.sim_time, "wall": time.time()}
         self.fired.append(record)

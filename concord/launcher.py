@@ -250,8 +250,7 @@ class Launcher:
         bus = Bus.open(self.monitor_profile, listen=[], connect=[self.endpoint], robot=self.opts.robot,
                        name="launcher")
         self.monitor = bus
-        self.injector = Injector(self, self.opts.faults, self.cfg.dt if self.cfg.mode == "lockstep"
-                                 else self.cfg.time_scale / self.cfg.rate)
+        self.injector = Injector(self, self.opts.faults, self.cfg.dt)  # realtime: time_scale / rate (make_config)
         self.pub_event = bus.publisher(bus.keys.event())
         injector = self.injector
 

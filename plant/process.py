@@ -39,6 +39,7 @@ Vec = tuple[float, ...]  # three finite floats of a validated command
 
 ALONE = Links(0, 0, False)
 MAX_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as implausible
+SELF_PAUSE = 0.5  # s: a 50 ms wait that took longer than this means the plant itself was paused
 LEADER_ALIVE = "leader/alive"
 RECORDER_ALIVE = "recorder/alive"
 
@@ -236,7 +237,8 @@ class Plant:
             self.round_cmds = {}
             expected = self.round_expected = self.live - self.silent
         self.publish(p, R, stage, expected)
-        deadline = time.monotonic() + self.args.cmd_timeout
+        last = time.monotonic()
+        deadline = last + self.args.cmd_timeout
         with lock:
             while True:
                 waiting = (expected & self.live) - set(self.round_cmds)
@@ -245,7 +247,11 @@ class Plant:
                 idle = not expected and bool(self.live & self.silent) and not self.round_cmds
                 if not (waiting or idle) or self.stopped:
                     break
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                if now - last > SELF_PAUSE:  # this process was stopped or not scheduled: not the agents' silence
+                    deadline += now - last
+                last = now
+                left = deadline - now
                 if left <= 0:
                     if waiting:
                         self.stale_rounds += 1

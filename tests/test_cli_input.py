@@ -117,6 +117,10 @@ BAD_CASES = [
     ("out-empty-path", {}, ["--out", ""], ["--out", "empty"]),
     ("record-trailing-slash", {}, ["--record", "newdir/"], ["--record", "newdir/", "directory"]),
     ("record-under-a-file-says-so", {"afile": ""}, ["--record", "afile/x/run.mcap"], ["--record", "is a file"]),
+    # found by a walk through the CLI's edges: the discrete law must be stable (it ran to NaN, then a traceback)
+    ("gain-times-dt-diverges", {}, ["--gain", "1000"], ["gain K = 1000", "10", "diverge"]),
+    ("dt-too-large-for-the-consensus", {}, ["--dt", "0.6", "--duration", "10"], ["lambda_max", "diverge"]),
+    ("rk4-has-a-wider-bound", {}, ["--gain", "300", "--integrator", "rk4"], ["2.785", "rk4"]),
 ]
 
 
@@ -151,6 +155,7 @@ UP_BAD_CASES = [
      ["--run-dir", "old"], ["--run-dir", "earlier run"]),
     ("run-dir-empty-path", {}, ["--run-dir", ""], ["--run-dir", "empty"]),
     # found by a walk through the documentation
+    ("realtime-step-too-long", {}, ["--mode", "realtime", "--rate", "0.1"], ["dt = 10 s", "diverge"]),
     ("realtime-dt-that-would-be-ignored", {}, ["--mode", "realtime", "--rate", "100", "--time-scale", "2", "--dt",
                                                "0.01"], ["dt", "time_scale / rate = 0.02"]),
 ]
@@ -386,3 +391,17 @@ def test_a_plant_nobody_joins_runs_nothing_and_says_why(tmp_path: Path) -> None:
     assert "start:" not in done.stderr and "Traceback" not in done.stderr
     saved = json.loads(result.read_text())
     assert saved["status"] == "no_agents" and saved["ticks"] == 0 and saved["tips"] == []
+
+
+def test_a_realtime_scenario_steps_time_scale_over_rate_in_sim_as_in_up(tmp_path: Path) -> None:
+    """The realtime step is one period of simulated time; sim used the default dt and ran twice the ticks."""
+    _write(tmp_path / "rt.toml", 'mode = "realtime"\nrate = 50.0\nduration = 4.0\n')
+    s = _last_json(_run(["sim", "rt.toml", "--json"], tmp_path))
+    assert s["dt"] == 0.02 and s["ticks"] == 200
+
+
+def test_the_json_summary_has_null_for_a_number_that_is_not_finite() -> None:
+    from concord.cli import _nonfinite_as_null
+
+    assert _nonfinite_as_null({"e": float("nan"), "l": [1.0, float("inf")], "n": 3}) == {"e": None, "l": [1.0, None],
+                                                                                           "n": 3}

@@ -308,3 +308,53 @@ def test_a_plant_started_again_runs_with_the_same_agents_and_leader(procs, tmp_p
     assert second["tips"] == first["tips"] and second["p"] == first["p"]  # the same run again, bit for bit
     assert second["tips"][-1] != second["tips"][0]  # and the robot moved
     assert "a new run" in procs.log("leader") and "a new run" in procs.log("seg2"), procs.logs()
+
+
+def test_a_delay_waits_for_the_hook_of_a_process_that_just_started(tmp_path: Path) -> None:
+    """SIGUSR1's default action ends a process: a delay sent to an agent restarted a moment ago killed it.
+    The injector now signals only once the process handles SIGUSR1 (and the recorder takes no delay)."""
+    from concord.faults import _signal_when_caught, catches
+
+    with pytest.raises(ConfigError, match="recorder publishes nothing"):
+        parse_fault("delay:recorder=20ms@1s+1s")
+    late_hook = ("import signal, sys, time\n"
+                 "time.sleep(0.5)\n"
+                 "got = []\n"
+                 "signal.signal(signal.SIGUSR1, lambda *a: got.append(1))\n"
+                 "print('hooked', flush=True)\n"
+                 "deadline = time.monotonic() + 20\n"
+                 "while not got and time.monotonic() < deadline:\n"
+                 "    time.sleep(0.01)\n"
+                 "sys.exit(0 if got else 5)\n")
+    proc = subprocess.Popen([sys.executable, "-c", late_hook], stdout=subprocess.PIPE, text=True)
+    try:
+        assert not catches(proc.pid, signal.SIGUSR1)  # not yet: a signal now would end it
+        _signal_when_caught(proc.pid, signal.SIGUSR1, "late", wait=15.0)
+        assert proc.wait(timeout=30) == 0  # it lived, and its handler ran
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    never = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        with pytest.raises(RuntimeError, match="did not install its delay hook"):
+            _signal_when_caught(never.pid, signal.SIGUSR1, "never", wait=0.5)
+        assert never.poll() is None  # and it was not signalled
+    finally:
+        never.kill()
+        never.wait()
+
+
+def test_a_frozen_plant_changes_nothing_in_lockstep(tmp_path: Path) -> None:
+    """The plant is the clock: while it is stopped nobody is late, so on SIGCONT it must not hold agents
+    still for a silence that was its own (it did, and the run drifted from the simulation)."""
+    flags = ["--segments", "3", "--duration", "3"]
+    sim = last_json(run_cli(["sim", *flags, "--json"]).stdout)
+    run_dir = tmp_path / "run"
+    done = run_cli(["up", *flags, "--json", "--no-record", "--cmd-timeout", "0.5", "--fault", "stop:plant@1s+1.5sw",
+                    "--run-dir", str(run_dir)])
+    assert done.returncode == (0 if sim["converged"] else 1), done.stderr[-2000:]
+    up = last_json(done.stdout)
+    assert [f["phase"] for f in up["faults"]] == ["start", "end"]  # it was frozen, and for longer than the timeout
+    assert up["stale_rounds"] == 0, (run_dir / "logs" / "plant.log").read_text()[-2000:]
+    assert up["final_p_global"] == sim["final_p_global"] and up["final_error"] == sim["final_error"]
