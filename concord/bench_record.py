@@ -195,8 +195,8 @@ def _trial(tmp: Path, name: str, ticks: int, rate: float) -> dict[str, Any]:
     recorded = sum(c for topic, c in counts.items() if topic.startswith("concord/"))
     published = int(pstats.get("published", 0))
     messages = sum(counts.values())
-    rate = pstats.get("messages_per_s") or 0.0
-    lag = (rstats.get("max_backlog") or 0) / rate if rate else None
+    sent_per_s = pstats.get("messages_per_s") or 0.0
+    lag = (rstats.get("max_backlog") or 0) / sent_per_s if sent_per_s else None
     return {
         "name": name, "target_ticks_per_s": rate or None, "ticks": ticks, "published": published,
         "recorded": recorded, "lost": published - recorded, "complete_file": complete,

@@ -6,17 +6,24 @@ import argparse
 import json
 import math
 import os
+import shutil
 import sys
 from pathlib import Path
 
 from bus_config.proc import exit_process
-from concord.config import ConfigError, RunConfig, load_scenario, make_config
+from concord.config import (
+    MAX_DISTRIBUTED_SEGMENTS,
+    ConfigError,
+    RunConfig,
+    check_distributed,
+    load_scenario,
+    make_config,
+)
 from concord.outputs import check_rerun_target, path_arg, same_file, writable_dir, writable_file
 
 EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
 EXIT_BAD_INPUT = 2
-MAX_UP_SEGMENTS = 200
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
 
 
@@ -265,13 +272,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     for name in ("cmd_timeout", "stale"):
         if not (math.isfinite(getattr(args, name)) and getattr(args, name) > 0):
             raise ConfigError(f"--{name.replace('_', '-')}: must be a finite number > 0")
-    if cfg.segments > MAX_UP_SEGMENTS:
-        raise ConfigError(f"segments: at most {MAX_UP_SEGMENTS} for a distributed run (one process each)")
-    if cfg.mode == "realtime" and cfg.integrator != "euler":
-        raise ConfigError("integrator: realtime mode integrates with euler (zero-order hold)")
-    if cfg.controller != "consensus":
-        raise ConfigError(f"controller: {cfg.controller} runs in one process only ('concord sim'); "
-                          "a distributed run is the consensus law")
+    check_distributed(cfg)
     if args.no_record and args.record:
         raise ConfigError("--record and --no-record: give one, not both")
     rerun_file = None
@@ -290,15 +291,22 @@ def cmd_up(args: argparse.Namespace) -> int:
         record = run_dir / "run.mcap"
     if record is not None and rerun_file is not None and same_file(record, rerun_file):
         raise ConfigError(f"--rerun: {args.rerun} is the MCAP the recorder writes; save the stream elsewhere")
+    secure_run = bool(args.secure or args.creds or args.tls)
+    if secure_run and args.topology == "peer":
+        raise ConfigError("--topology peer: a secure run needs the router topology")
+    made_run_dir = not run_dir.exists()
     writable_dir("--run-dir", run_dir)
     secure, secure_info = {}, None
-    if args.secure or args.creds or args.tls:
+    if secure_run:
         from concord.creds import secure_launch
 
-        if args.topology == "peer":
-            raise ConfigError("--topology peer: a secure run needs the router topology")
-        secure, secure_info = secure_launch(run_dir, cfg.segments, robot, creds_dir=args.creds, tls=args.tls,
-                                            bridge=cfg.repair == "bridge")
+        try:
+            secure, secure_info = secure_launch(run_dir, cfg.segments, robot, creds_dir=args.creds, tls=args.tls,
+                                                bridge=cfg.repair == "bridge")
+        except ConfigError:
+            if made_run_dir:  # refused before anything ran: leave nothing behind
+                shutil.rmtree(run_dir, ignore_errors=True)
+            raise
     elif args.topology == "router":
         secure = {"topology": "router"}
     launcher = Launcher(cfg, waypoints, Launch(**secure, run_dir=run_dir, robot=robot, cmd_timeout=args.cmd_timeout,
@@ -312,6 +320,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         return 3
     if summary is None:
         print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
+        if args.json:  # a script reading the last line learns how it ended
+            print(json.dumps({"status": "ended_early", "exit": code, "run_dir": str(run_dir)}), flush=True)
         return code
     summary["topology"] = secure.get("topology", "peer")
     if secure_info is not None:
@@ -346,7 +356,7 @@ def _run_faults(args: argparse.Namespace) -> int:
     from concord.fault_suite import delay_margin, format_suite, run_suite
 
     if args.delay_margin:
-        result = delay_margin(run_root=Path(args.run_root) if args.run_root else None)
+        result = delay_margin(run_root=writable_dir("--run-root", Path(args.run_root)) if args.run_root else None)
         for r in result["runs"]:
             print(f"delay {r['sim_delay_s']:.3f} s (sim)  {'converges' if r['converged'] else 'DIVERGES'}"
                   f"  final |E| {r['final_error']:.3g} cm")
@@ -357,7 +367,7 @@ def _run_faults(args: argparse.Namespace) -> int:
         return EXIT_OK
     if not args.suite:
         raise ConfigError("faults: give a suite file or directory, or --delay-margin")
-    result = run_suite(Path(args.suite), Path(args.run_root) if args.run_root else None)
+    result = run_suite(Path(args.suite), writable_dir("--run-root", Path(args.run_root)) if args.run_root else None)
     print(format_suite(result), flush=True)
     if args.json:
         print(json.dumps(result, default=_json_default))
@@ -525,8 +535,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         sizes = args.segments or ([5] if args.quick else [5, 15, 50])
         ticks = args.ticks if args.ticks is not None else 300 if args.quick else 2000
-        if ticks < 1 or any(not 1 <= n <= MAX_UP_SEGMENTS for n in sizes):
-            raise ConfigError(f"--ticks must be >= 1 and --segments between 1 and {MAX_UP_SEGMENTS}")
+        if ticks < 1 or any(not 1 <= n <= MAX_DISTRIBUTED_SEGMENTS for n in sizes):
+            raise ConfigError(f"--ticks must be >= 1 and --segments between 1 and {MAX_DISTRIBUTED_SEGMENTS}")
         result = bench_loop(sizes, args.mode, ticks)
         print(format_bench_loop(result), flush=True)
         if args.json:

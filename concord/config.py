@@ -263,3 +263,19 @@ def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
         cfg.dt = step
         cfg = validate(cfg)
     return cfg
+
+
+MAX_DISTRIBUTED_SEGMENTS = 200  # one OS process per segment
+
+
+def check_distributed(cfg: RunConfig) -> RunConfig:
+    """What a distributed run (``concord up``, ``concord faults``) needs beyond :func:`validate`."""
+    if cfg.segments > MAX_DISTRIBUTED_SEGMENTS:
+        raise ConfigError(f"segments: at most {MAX_DISTRIBUTED_SEGMENTS} for a distributed run (one process each)")
+    if cfg.mode == "realtime" and cfg.integrator != "euler":
+        raise ConfigError("integrator: realtime mode integrates with euler (zero-order hold)")
+    if cfg.controller != "consensus":
+        raise ConfigError(f"controller: {cfg.controller} runs in one process only ('concord sim'); "
+                          "a distributed run is the consensus law")
+    return cfg
+

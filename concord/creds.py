@@ -22,13 +22,14 @@ from typing import Any
 from bus_config.keys import validate_robot
 from bus_config.secure import MAX_SEGMENTS, Creds, TlsError, identities, load_creds, write_creds
 from concord.config import ConfigError
+from concord.outputs import path_arg
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     """The ``creds`` subcommand (``sub`` is the CLI's subparsers object)."""
     p = sub.add_parser("creds", help="credentials and the access-control list of a secure bus (see docs/secure.md)")
     p.add_argument("--segments", type=int, required=True, help="number of segments N (identities seg1..segN)")
-    p.add_argument("--out", required=True, help="directory to write (created mode 0700; files 0600)")
+    p.add_argument("--out", type=path_arg, required=True, help="directory to write (created mode 0700; files 0600)")
     p.add_argument("--robot", default="arm", help="robot name: the ACL covers concord/<robot>/...")
     p.add_argument("--bridge", action="store_true",
                    help="allow --repair bridge: segments may listen to any segment's state and token")

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from bus_config import codec
-from concord.config import ConfigError, RunConfig, load_scenario, make_config
+from concord.config import ConfigError, RunConfig, check_distributed, load_scenario, make_config
 from concord.faults import parse_faults
 from concord.launcher import Launch, Launcher
 from concord.metrics import replay_switching
@@ -48,7 +48,10 @@ def load_suite(path: Path) -> list[tuple[Path, RunConfig]]:
     out = []
     for file in suite_files(path):
         data, _base = load_scenario(file)
-        cfg = make_config(data, {})
+        try:
+            cfg = check_distributed(make_config(data, {}))
+        except ConfigError as exc:
+            raise ConfigError(f"{file}: {exc}") from None
         parse_faults(cfg.faults, cfg.segments)
         out.append((file, cfg))
     return out
@@ -124,6 +127,10 @@ class SuiteInterruptedError(Exception):
 def run_suite(path: Path, run_root: Path | None = None) -> dict:
     """Run every scenario of the suite; return the rows."""
     suite = load_suite(path)
+    if run_root is not None:
+        earlier = [str(Path(run_root) / f.stem) for f, _ in suite if (Path(run_root) / f.stem / "pids.json").exists()]
+        if earlier:
+            raise ConfigError(f"--run-root: {earlier[0]} holds an earlier run; give a new directory")
     root = Path(run_root) if run_root else Path(tempfile.mkdtemp(prefix="concord-faults-"))
     rows = []
     for file, cfg in suite:

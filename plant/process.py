@@ -300,6 +300,8 @@ class Plant:
             with self.inbox.lock:
                 self.mark_stale_realtime(time.monotonic(), stale)
                 active = self.live - self.silent
+                if self.live & self.silent:  # a tick with some live segment held still (as in lockstep)
+                    self.stale_rounds += 1
             self.publish(self.p, self.R, 0, active)
             if k == ticks or stop or self.stopped:
                 break

@@ -155,6 +155,7 @@ UP_BAD_CASES = [
      ["--run-dir", "old"], ["--run-dir", "earlier run"]),
     ("run-dir-empty-path", {}, ["--run-dir", ""], ["--run-dir", "empty"]),
     # found by a walk through the documentation
+    ("secure-on-the-peer-topology", {}, ["--secure", "--topology", "peer"], ["--topology peer", "router"]),
     ("realtime-step-too-long", {}, ["--mode", "realtime", "--rate", "0.1"], ["dt = 10 s", "diverge"]),
     ("realtime-dt-that-would-be-ignored", {}, ["--mode", "realtime", "--rate", "100", "--time-scale", "2", "--dt",
                                                "0.01"], ["dt", "time_scale / rate = 0.02"]),
@@ -405,3 +406,20 @@ def test_the_json_summary_has_null_for_a_number_that_is_not_finite() -> None:
 
     assert _nonfinite_as_null({"e": float("nan"), "l": [1.0, float("inf")], "n": 3}) == {"e": None, "l": [1.0, None],
                                                                                            "n": 3}
+
+
+@pytest.mark.parametrize(("files", "argv", "words"), [
+    ({"afile": ""}, ["suite.toml", "--run-root", "afile"], ["--run-root", "afile"]),
+    ({}, ["suite.toml", "--run-root", ""], ["--run-root", "empty"]),
+    ({"c.toml": 'controller = "centralized"\n[[faults]]\nspec = "kill:seg3@1s"\n'}, ["c.toml"],
+     ["c.toml", "controller", "sim"]),
+    ({"r.toml": 'mode = "realtime"\nintegrator = "rk4"\n[[faults]]\nspec = "kill:seg3@1s"\n'}, ["r.toml"],
+     ["r.toml", "integrator", "euler"]),
+    ({"s.toml": '[[faults]]\nspec = "kill:seg3@1s"\n', "root/s/pids.json": "{}"}, ["s.toml", "--run-root", "root"],
+     ["--run-root", "earlier run"]),
+], ids=["run-root-a-file", "run-root-empty", "centralized", "realtime-rk4", "run-root-holds-a-run"])
+def test_faults_refuses_what_up_refuses(tmp_path: Path, files: dict, argv: list[str], words: list[str]) -> None:
+    _make_files(tmp_path, files)
+    if argv[0] == "suite.toml" and not (tmp_path / "suite.toml").exists():
+        _write(tmp_path / "suite.toml", '[[faults]]\nspec = "kill:seg3@1s"\n')
+    _one_error_line(_run(["faults", *argv], tmp_path), words)

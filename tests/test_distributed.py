@@ -67,13 +67,14 @@ def test_process_count_and_no_orphans(tmp_path: Path) -> None:
 
 
 def test_sigterm_stops_every_child(tmp_path: Path) -> None:
-    with Up(["--segments", "3", "--duration", "600"], tmp_path / "run") as up:
+    with Up(["--segments", "3", "--duration", "600", "--json"], tmp_path / "run") as up:
         pids = up.wait_children(5)
         up.wait_log("plant", "start")
         up.proc.send_signal(signal.SIGTERM)
         code = up.wait(timeout=60)
     assert code == 128 + signal.SIGTERM
     assert not [name for name, pid in pids.items() if pid_alive(pid)]
+    assert up.summary() == {"status": "ended_early", "exit": code, "run_dir": str(tmp_path / "run")}  # --json
 
 
 def test_no_child_outlives_a_killed_launcher(tmp_path: Path) -> None:

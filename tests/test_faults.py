@@ -358,3 +358,14 @@ def test_a_frozen_plant_changes_nothing_in_lockstep(tmp_path: Path) -> None:
     assert [f["phase"] for f in up["faults"]] == ["start", "end"]  # it was frozen, and for longer than the timeout
     assert up["stale_rounds"] == 0, (run_dir / "logs" / "plant.log").read_text()[-2000:]
     assert up["final_p_global"] == sim["final_p_global"] and up["final_error"] == sim["final_error"]
+
+
+def test_realtime_counts_the_ticks_a_frozen_agent_is_held_still(tmp_path: Path) -> None:
+    """stale_rounds counted only lockstep rounds; a realtime freeze of 1 s at 50 Hz holds seg2 for tens of ticks."""
+    done = run_cli(["up", "--segments", "3", "--mode", "realtime", "--rate", "50", "--duration", "4", "--no-record",
+                    "--json", "--fault", "stop:seg2@1s+1sw", "--run-dir", str(tmp_path / "run")])
+    assert done.returncode in (0, 1), done.stderr[-2000:]
+    up = last_json(done.stdout)
+    assert [f["phase"] for f in up["faults"]] == ["start", "end"]
+    held = up["stale_rounds"]
+    assert 10 <= held <= up["ticks"], (held, up["ticks"])  # about 1 s of 50 Hz ticks, less the stale limit
