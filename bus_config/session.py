@@ -91,6 +91,24 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
 
 
+_SECRET_RE = re.compile(r"password|usrpwd|private_key", re.IGNORECASE)
+
+
+def _profile_error(exc: BaseException, text: str) -> str:
+    """Why a profile does not parse; for a file with credentials only where, never the text it quotes."""
+    message = _one_line(exc)
+    if not _SECRET_RE.search(text):
+        return message
+    where = re.search(r"line:? ?\d+(,? column:? ?\d+)?", message)
+    place = f" at {where.group(0)}" if where else ""
+    return f"does not parse{place} (its text is not shown: the file holds credentials)"
+
+
+def strip_rust_location(message: str) -> str:
+    """A zenoh error without the Rust source locations it carries (``at /root/.cargo/...rs:61``)."""
+    return re.sub(r"\s*\bat \S+\.rs:\d+\.?", "", " ".join(message.split()))
+
+
 def build_config(
     profile: str | os.PathLike[str] | None = None,
     listen: str | Iterable[str] | None = None,
@@ -99,10 +117,11 @@ def build_config(
 ) -> zenoh.Config:
     """The zenoh.Config :func:`open_session` would use (see there for the arguments)."""
     path = profile_path(profile)
+    text = path.read_text(encoding="utf-8")
     try:
-        config = zenoh.Config.from_json5(path.read_text(encoding="utf-8"))
+        config = zenoh.Config.from_json5(text)
     except Exception as exc:
-        raise ValueError(f"bad zenoh profile {path}: {_one_line(exc)}") from None
+        raise ValueError(f"bad zenoh profile {path}: {_profile_error(exc, text)}") from None
     listen_eps = split_endpoints(os.environ.get(ENV_LISTEN) if listen is None else listen)
     connect_eps = split_endpoints(os.environ.get(ENV_CONNECT) if connect is None else connect)
     if listen_eps:
@@ -142,7 +161,7 @@ def open_session(
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:
-        reason = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", " ".join(str(exc).split()))[:240]  # not the Rust source line
+        reason = strip_rust_location(str(exc))[:240]
         raise BusUnavailableError(f"cannot open the bus ({reason})") from None
 
 

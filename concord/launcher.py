@@ -75,6 +75,17 @@ class Launch:
         return self.record is not None or self.rerun is not None
 
 
+#: CONCORD_* variables a child may inherit: logging and an experiment switch, never a run or bus setting
+INHERITED_SETTINGS = frozenset(("CONCORD_LOG", "CONCORD_SUBSCRIBE"))
+
+
+def child_environment() -> dict[str, str]:
+    """The launcher's environment without the CONCORD_* settings a process would take as defaults:
+    every setting of a launched run comes from the run's flags, not from the shell (a
+    CONCORD_PROFILE=client exported for remote agents broke the local run)."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("CONCORD_") or k in INHERITED_SETTINGS}
+
+
 def default_run_dir(cfg: RunConfig) -> Path:
     return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
@@ -108,13 +119,14 @@ class Launcher:
         self.injector = None
         self._drawn = 0.0
         self.respawns: queue.SimpleQueue = queue.SimpleQueue()  # names to start again, on the main thread
+        self.bus_lost = False  # the router died during the run
 
     # ------------------------------------------------------------------ processes
 
     def spawn(self, name: str, module: str, args: list[str]) -> Child:
         argv = [sys.executable, "-m", module, *args]
         log_path = self.run_dir / "logs" / f"{name}.log"
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "CONCORD_FAULT_DIR": str(self.fault_dir),
+        env = {**child_environment(), "PYTHONUNBUFFERED": "1", "CONCORD_FAULT_DIR": str(self.fault_dir),
                "CONCORD_PARENT_PID": str(os.getpid())}
         with open(log_path, "ab") as log:
             popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
@@ -313,9 +325,13 @@ class Launcher:
     def wait_plant(self, progress=None) -> int | None:
         """Wait for the plant to end the run; None if interrupted."""
         plant = self.children["plant"].popen
+        router = self.children.get("router")
         while True:
             if self.interrupted is not None:
                 return None
+            if router is not None and not self.bus_lost and router.popen.poll() is not None:
+                self.bus_lost = True  # every process talks through it: stop the plant, the run is over
+                plant.terminate()
             try:
                 return plant.wait(timeout=0.02)
             except subprocess.TimeoutExpired:
@@ -354,7 +370,12 @@ class Launcher:
         if not self.result_path.exists():
             return self.cut_short_summary(), EXIT_RUN_FAILED
         result = json.loads(self.result_path.read_text())
-        return self.summary(result), code
+        summary = self.summary(result)
+        if self.bus_lost:  # the router died: the run did not happen as the plant reports it
+            summary["status"], summary["router_died"] = "cut_short", True
+            print("concord: the router died before the plant was done: the run is cut short", file=sys.stderr)
+            return summary, EXIT_RUN_FAILED
+        return summary, code
 
     def process_stats(self) -> dict[str, dict]:
         out = {}

@@ -939,3 +939,51 @@ def test_exit_process_keeps_the_code_and_the_output(plant: tuple[Bus, str]) -> N
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert (done.returncode, done.stdout, done.stderr) == (3, "out", "err")
+
+
+def test_the_router_takes_a_profile_file_from_the_environment_and_says_whether_it_is_secure(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """CONCORD_PROFILE=DIR/router.json5 used to be ignored: the router came up open, and said nothing."""
+    from bus_config.router import describe_security, router_profile_from_env
+    from bus_config.secure import access_control, dump_profile, router_profile
+    from bus_config.session import build_config
+
+    monkeypatch.delenv("CONCORD_PROFILE", raising=False)
+    assert router_profile_from_env() == "router"
+    monkeypatch.setenv("CONCORD_PROFILE", "client")  # compose's setting for everyone else
+    assert router_profile_from_env() == "router"
+    secure = tmp_path / "router.json5"
+    (tmp_path / "dictionary.txt").write_text("seg1:pw\n")
+    secure.write_text(dump_profile(router_profile(str(tmp_path / "dictionary.txt"), access_control("arm", 2)), "x"))
+    monkeypatch.setenv("CONCORD_PROFILE", str(secure))
+    assert router_profile_from_env() == str(secure)
+    assert describe_security(build_config(str(secure), listen=[], connect=[])) == \
+        "authentication on, access control on"
+    assert describe_security(build_config("router", listen=[], connect=[])) == \
+        "authentication off, access control off"
+
+
+def test_a_profile_with_credentials_that_does_not_parse_is_not_quoted(tmp_path: Path) -> None:
+    from bus_config.session import build_config
+
+    broken = tmp_path / "seg1.json5"
+    broken.write_text('{\n  mode: "client",\n  transport: {auth: {usrpwd: {user: "seg1", password: "s3cretpw}}}\n}\n')
+    with pytest.raises(ValueError) as info:
+        build_config(str(broken), listen=[], connect=["tcp/127.0.0.1:7447"])
+    assert "s3cretpw" not in str(info.value) and "holds credentials" in str(info.value)
+    plain = tmp_path / "plain.json5"
+    plain.write_text('{ mode: "peer", oops }\n')
+    with pytest.raises(ValueError, match="bad zenoh profile"):
+        build_config(str(plain))
+
+
+def test_a_launched_run_takes_no_setting_from_the_shell(monkeypatch: pytest.MonkeyPatch) -> None:
+    """CONCORD_PROFILE=client exported for remote agents broke a local `concord up`; CONCORD_REPAIR bridged."""
+    from concord.launcher import child_environment
+
+    for name, value in (("CONCORD_PROFILE", "client"), ("CONCORD_REPAIR", "bridge"), ("CONCORD_LOG", "DEBUG"),
+                        ("CONCORD_LISTEN", "tcp/127.0.0.1:1"), ("PATH_KEEP_ME", "1")):
+        monkeypatch.setenv(name, value)
+    env = child_environment()
+    assert "CONCORD_PROFILE" not in env and "CONCORD_REPAIR" not in env and "CONCORD_LISTEN" not in env
+    assert env["CONCORD_LOG"] == "DEBUG" and env["PATH_KEEP_ME"] == "1"

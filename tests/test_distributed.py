@@ -179,3 +179,19 @@ def test_bad_up_flags_exit_2_with_one_line() -> None:
         r = run_cli(["up", *flags])
         assert r.returncode == 2, flags
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_router_that_dies_mid_run_cuts_the_run_short(tmp_path: Path) -> None:
+    """Every process talks through the router: when it dies the run is over (exit 3, cut_short). The plant
+    used to run out its ticks alone and report ok, and the summary could even say converged."""
+    run_dir = tmp_path / "run"
+    with Up(["--topology", "router", "--segments", "3", "--duration", "600", "--no-record", "--json"], run_dir) as up:
+        pids = up.wait_children(6)  # the router, the plant, three agents and the leader
+        up.wait_log("plant", "start")
+        os.kill(pids["router"], signal.SIGKILL)
+        code = up.wait(timeout=120)
+    assert code == 3, up.stderr[-2000:]
+    summary = up.summary()
+    assert summary["status"] == "cut_short" and summary["router_died"] and summary["ticks"] < 60_000
+    assert "the router died" in up.stderr
+    assert not [name for name, pid in pids.items() if pid_alive(pid)]
