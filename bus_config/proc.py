@@ -117,6 +117,20 @@ class Serial:
             if self._wakes is not None and self._wakes(kind):
                 self.wake.notify_all()
 
+    def run_if_free(self, fn: Callable[[], Any], timeout: float) -> bool:
+        """Run ``fn`` under the lock if it can be had within ``timeout`` s; False if not.
+
+        A main thread's periodic chore uses this, so that a callback stuck in zenoh while it holds
+        the lock cannot keep the main thread from seeing a stop signal and leaving cleanly.
+        """
+        if not self.lock.acquire(timeout=timeout):
+            return False
+        try:
+            fn()
+        finally:
+            self.lock.release()
+        return True
+
     def feeder(self, kind: str) -> Callable[[str, bytes], None]:
         """A bus callback that handles ``(key, payload)`` as ``kind``."""
         lock, handle, wake, wakes = self.lock, self._handle, self.wake, self._wakes

@@ -392,4 +392,28 @@ def load_creds(directory: str | os.PathLike[str]) -> Creds:
                if not p.is_file()]
     if missing:
         raise ValueError(f"{d}: missing {', '.join(str(p.name) for p in missing)}")
+    for profile in (creds.router_profile, *(creds.profile(n) for n in identities(segments))):
+        elsewhere = [f for f in _absolute_paths(profile) if not Path(f).resolve().is_relative_to(d)]
+        if elsewhere:
+            raise ValueError(f"{d}: {profile.name} names {elsewhere[0]}, outside this directory (credentials "
+                             "were moved or copied); make them here with 'concord creds --out DIR'")
     return creds
+
+
+def _absolute_paths(profile: Path) -> list[str]:
+    """The absolute file paths a generated profile names (its ``//`` comment lines are skipped)."""
+    text = "".join(line for line in profile.read_text(encoding="utf-8").splitlines(keepends=True)
+                   if not line.lstrip().startswith("//"))
+    try:
+        config = json.loads(text)
+    except ValueError:
+        return []  # not one this project wrote: zenoh reports it when the session opens
+
+    def walk(value: object) -> list[str]:
+        if isinstance(value, dict):
+            return [p for v in value.values() for p in walk(v)]
+        if isinstance(value, list):
+            return [p for v in value for p in walk(v)]
+        return [value] if isinstance(value, str) and value.startswith("/") else []
+
+    return walk(config)

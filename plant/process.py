@@ -127,6 +127,8 @@ class Plant:
                 self.live.add(i)
                 self.silent.discard(i)
                 self.event("join", i)
+                if self.tips:  # after the start: a return (a restarted agent, or one that came late)
+                    self.log.info("segment %d joined (liveliness token); it takes part from the next round", i)
             elif not alive and i in self.live:
                 self.live.discard(i)
                 self.silent.discard(i)
@@ -141,6 +143,8 @@ class Plant:
                 self.event("leader_back" if alive else "leader_lost", 0, {"detected_by": "liveliness"})
                 if not alive:
                     self.log.warning("the leader is gone; holding the robot still until it is back")
+                else:
+                    self.log.info("the leader is back")
             self.leader_alive = alive
             return
         if kind == "recorder":

@@ -25,7 +25,7 @@ from bus_config.claim import claim_slot, claimer_id
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
 from bus_config.keys import MAX_SEGMENTS
 from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
-from bus_config.session import add_bus_arguments
+from bus_config.session import add_bus_arguments, profile_path
 from segment_agent.local_law import FloatMsg, segment_command_floats
 
 Round = tuple[int, int]
@@ -276,8 +276,7 @@ class Agent:
         with self.inbox.lock:
             self.event("join", {"keys": self.bus.declared_subscriptions, "pid": os.getpid()})
         while not stop.wait(RESEND_AFTER):
-            with self.inbox.lock:
-                self.resend_if_stuck()
+            self.inbox.run_if_free(self.resend_if_stuck, RESEND_AFTER)
 
     def resend_if_stuck(self) -> None:
         """A neighbour that joined the mesh late may have missed this round's state: send it again.
@@ -289,6 +288,14 @@ class Agent:
             self.pub_state(self.state_bytes)
             self.state_sent = time.monotonic()
             self.resends += 1
+
+
+def _secure_profile(profile: str) -> bool:
+    """Whether a bus profile logs in with a user name and password (the secure bus)."""
+    try:
+        return "usrpwd" in profile_path(profile).read_text(encoding="utf-8")
+    except (OSError, ValueError):
+        return False  # an unknown profile is reported when the session opens
 
 
 def _index_arg(text: str) -> int | str:
@@ -331,6 +338,10 @@ def main(argv: list[str] | None = None) -> int:
         print("segment_agent: error: --claim-timeout: must be a finite number >= 0", file=sys.stderr)
         return 2
     auto = args.index == "auto"
+    if auto and _secure_profile(args.profile):
+        print("segment_agent: error: --index auto: on a secure bus an agent's credentials fix its index; "
+              "give --index N", file=sys.stderr)
+        return 2
     log = setup_logging("seg?" if auto else f"seg{args.index}")
     stop = StopFlag()
     try:

@@ -987,3 +987,20 @@ def test_a_launched_run_takes_no_setting_from_the_shell(monkeypatch: pytest.Monk
     env = child_environment()
     assert "CONCORD_PROFILE" not in env and "CONCORD_REPAIR" not in env and "CONCORD_LISTEN" not in env
     assert env["CONCORD_LOG"] == "DEBUG" and env["PATH_KEEP_ME"] == "1"
+
+
+def test_a_main_thread_chore_does_not_wait_forever_for_a_stuck_callback() -> None:
+    """An agent's main thread took the inbox lock every 50 ms; a callback stuck in zenoh with the lock held
+    kept it from seeing SIGTERM (killed after 10 s, no figures). Serial.run_if_free gives up instead."""
+    from bus_config.proc import Serial
+
+    inbox = Serial(lambda kind, item: None)
+    ran: list[int] = []
+    assert inbox.run_if_free(lambda: ran.append(1), 0.1) and ran == [1]
+    inbox.lock.acquire()  # a callback holds it
+    try:
+        t0 = time.monotonic()
+        assert inbox.run_if_free(lambda: ran.append(2), 0.1) is False
+        assert time.monotonic() - t0 < 5.0 and ran == [1]
+    finally:
+        inbox.lock.release()

@@ -557,3 +557,19 @@ def test_tls_links_authenticate_the_router_and_carry_the_run(tmp_path: Path) -> 
     assert json.loads((tmp_path / "run" / "bus.json").read_text())["endpoint"].startswith("tls/")
     for key in CONTRACT:
         assert _rel_equal(dist[key], sim[key]), key
+
+
+def test_credentials_that_were_moved_are_refused_up_front(tmp_path: Path) -> None:
+    """The profiles name their files by absolute path: a copied directory's router read the original's
+    dictionary, and every client timed out after 10 s. load_creds now names the stray path."""
+    import shutil as _shutil
+
+    write_creds(tmp_path / "a", "arm", 2)
+    _shutil.copytree(tmp_path / "a", tmp_path / "b")
+    with pytest.raises(ValueError, match=r"router.json5 names .*/a/dictionary.txt, outside this directory"):
+        load_creds(tmp_path / "b")
+    assert load_creds(tmp_path / "a").segments == 2
+    done = run_cli(["up", "--creds", str(tmp_path / "b"), "--segments", "2", "--duration", "0.1",
+                    "--run-dir", str(tmp_path / "run")])
+    assert done.returncode == 2 and "outside this directory" in done.stderr, done.stderr
+    assert not (tmp_path / "run").exists()  # refused before anything ran

@@ -144,8 +144,7 @@ class Leader:
     def run(self, stop: StopFlag) -> None:
         """Everything happens in the bus callbacks; the main thread only resends a term nobody answered."""
         while not stop.wait(RESEND_AFTER):
-            with self.inbox.lock:
-                self.resend_if_stuck()
+            self.inbox.run_if_free(self.resend_if_stuck, RESEND_AFTER)
 
     def resend_if_stuck(self) -> None:
         """A new end segment may have subscribed after the term went out: send it again."""
