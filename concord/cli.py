@@ -24,6 +24,8 @@ from concord.outputs import check_rerun_target, path_arg, same_file, writable_di
 EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
 EXIT_BAD_INPUT = 2
+CMD_TIMEOUT = 1.0  # s, lockstep: an agent silent this long is held still for the round
+STALE = 0.1  # s, realtime: a command this old counts as zero
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
 
 
@@ -79,10 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--run-dir", type=path_arg,
                     help="where logs, PIDs and results go (default runs/<name>-<time>-<pid>)")
     up.add_argument("--robot", default="arm", help="robot name: keys are concord/<robot>/...")
-    up.add_argument("--cmd-timeout", type=_float, default=1.0,
-                    help="lockstep: hold an agent still after this many wall s of silence")
-    up.add_argument("--stale", type=_float, default=0.1,
-                    help="realtime: commands older than this many wall s count as zero")
+    up.add_argument("--cmd-timeout", type=_float, default=None,
+                    help=f"lockstep: hold an agent still after this many wall s of silence (default {CMD_TIMEOUT:g})")
+    up.add_argument("--stale", type=_float, default=None,
+                    help=f"realtime: commands older than this many wall s count as zero (default {STALE:g})")
     up.add_argument("--fault", action="append", default=[], metavar="SPEC",
                     help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s (repeatable)")
     up.add_argument("--repair", choices=("none", "bridge"),
@@ -259,6 +261,19 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
 
+#: flags of ``concord up`` that only one timing mode uses
+MODE_FLAGS = {"lockstep": ("cmd_timeout",), "realtime": ("rate", "time_scale", "stale")}
+
+
+def _note_flags_of_the_other_mode(args: argparse.Namespace, mode: str) -> None:
+    """A note on stderr for each given flag that the run's timing mode does not use."""
+    for other, names in MODE_FLAGS.items():
+        given = [f"--{n.replace('_', '-')}" for n in names if other != mode and getattr(args, n, None) is not None]
+        if given:
+            verb = "applies" if len(given) == 1 else "apply"
+            print(f"concord: note: {', '.join(given)} only {verb} in {other} mode; this run is {mode}", file=sys.stderr)
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     from bus_config.keys import validate_robot
     from concord.launcher import Launch, Launcher, default_run_dir
@@ -270,9 +285,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(f"--robot: {exc}") from None
     for name in ("cmd_timeout", "stale"):
-        if not (math.isfinite(getattr(args, name)) and getattr(args, name) > 0):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value > 0):
             raise ConfigError(f"--{name.replace('_', '-')}: must be a finite number > 0")
     check_distributed(cfg)
+    _note_flags_of_the_other_mode(args, cfg.mode)
+    args.cmd_timeout = CMD_TIMEOUT if args.cmd_timeout is None else args.cmd_timeout
+    args.stale = STALE if args.stale is None else args.stale
     if args.no_record and args.record:
         raise ConfigError("--record and --no-record: give one, not both")
     rerun_file = None

@@ -16,6 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -106,6 +109,16 @@ def cmd_creds(args: argparse.Namespace) -> int:
     return 0
 
 
+def _expired(certificate: Path, within: int = 0) -> bool:
+    """Whether a PEM certificate's notAfter is passed (or comes within ``within`` s); False if openssl is
+    missing (zenoh will refuse it then)."""
+    if shutil.which("openssl") is None:
+        return False
+    done = subprocess.run(["openssl", "x509", "-checkend", str(within), "-noout", "-in", str(certificate)],
+                          capture_output=True, timeout=30)
+    return done.returncode == 1 and b"will expire" in done.stdout
+
+
 def secure_launch(run_dir: Path, segments: int, robot: str, *, creds_dir: str | None = None, tls: bool = False,
                   bridge: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
     """The ``Launch`` fields of a secure run, and what its summary reports about it.
@@ -130,6 +143,14 @@ def secure_launch(run_dir: Path, segments: int, robot: str, *, creds_dir: str | 
             raise ConfigError(f"--tls: {creds_dir} has no TLS files (make them with 'concord creds --tls')")
         if bridge and not creds.bridge:
             raise ConfigError(f"--repair bridge: {creds_dir} was made without --bridge; its ACL forbids it")
+        if creds.tls is not None and _expired(creds.tls.certificate):
+            raise ConfigError(f"--tls: the router certificate in {creds_dir} has expired (make new credentials "
+                              "with 'concord creds --tls')")
+        readable = [p.name for p in [creds.directory, *creds.directory.rglob("*")] if p.stat().st_mode & 0o077]
+        if readable:
+            print(f"concord: warning: --creds: {creds_dir}: {', '.join(readable[:3])}"
+                  f"{' ...' if len(readable) > 3 else ''} can be read by other users (concord creds writes "
+                  "0700/0600)", file=sys.stderr)
     names = [*(f"seg{i}" for i in range(1, segments + 1)), "plant", "leader", "recorder", "operator"]
     launch = {
         "topology": "router",

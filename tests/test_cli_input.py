@@ -423,3 +423,18 @@ def test_faults_refuses_what_up_refuses(tmp_path: Path, files: dict, argv: list[
     if argv[0] == "suite.toml" and not (tmp_path / "suite.toml").exists():
         _write(tmp_path / "suite.toml", '[[faults]]\nspec = "kill:seg3@1s"\n')
     _one_error_line(_run(["faults", *argv], tmp_path), words)
+
+
+def test_up_notes_flags_that_its_timing_mode_does_not_use(capsys: pytest.CaptureFixture) -> None:
+    """--rate in lockstep, or --cmd-timeout in realtime, used to be dropped without a word."""
+    from concord.cli import _note_flags_of_the_other_mode, build_parser
+
+    def note(argv: list[str], mode: str) -> str:
+        _note_flags_of_the_other_mode(build_parser().parse_args(["up", *argv]), mode)
+        return capsys.readouterr().err.strip()
+
+    assert note(["--rate", "50", "--time-scale", "2"], "lockstep") == \
+        "concord: note: --rate, --time-scale only apply in realtime mode; this run is lockstep"
+    assert note(["--cmd-timeout", "3"], "realtime") == \
+        "concord: note: --cmd-timeout only applies in lockstep mode; this run is realtime"
+    assert note(["--cmd-timeout", "3", "--segments", "3"], "lockstep") == ""

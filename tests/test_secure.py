@@ -573,3 +573,20 @@ def test_credentials_that_were_moved_are_refused_up_front(tmp_path: Path) -> Non
                     "--run-dir", str(tmp_path / "run")])
     assert done.returncode == 2 and "outside this directory" in done.stderr, done.stderr
     assert not (tmp_path / "run").exists()  # refused before anything ran
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the certificates")
+def test_secure_launch_checks_the_certificate_date_and_warns_of_readable_credentials(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from concord.creds import _expired, secure_launch
+
+    creds = write_creds(tmp_path / "c", "arm", 2, tls=True)
+    assert creds.tls is not None
+    assert not _expired(creds.tls.certificate)  # fresh
+    assert _expired(creds.tls.certificate, within=100 * 365 * 86400)  # but not good for a hundred years
+    secure_launch(tmp_path / "run", 2, "arm", creds_dir=str(creds.directory), tls=True)
+    assert "can be read by other users" not in capsys.readouterr().err
+    (creds.directory / "dictionary.txt").chmod(0o644)
+    secure_launch(tmp_path / "run", 2, "arm", creds_dir=str(creds.directory), tls=True)
+    err = capsys.readouterr().err
+    assert "dictionary.txt" in err and "can be read by other users" in err
