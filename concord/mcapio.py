@@ -10,7 +10,7 @@ times are synthetic: the sim time in ns plus a running offset that keeps
 file order.
 
 :func:`read_run` reads any concord MCAP (also a truncated one) into arrays;
-:func:`series_from_mcap` turns that into the :class:`concord.series.Series`
+:func:`series_from_run` turns that into the :class:`concord.series.Series`
 that :func:`recorder.figures.write_figures` draws.
 """
 
@@ -363,7 +363,3 @@ def series_from_run(run: RunLog, snapshots: int = 8) -> Series:
         series.errors = run.errors  # type: ignore[attr-defined]  # the leader's own |E|, which figures prefer
     return series
 
-
-def series_from_mcap(path: str | os.PathLike[str], snapshots: int = 8) -> Series:
-    """Read a concord MCAP (complete or truncated) into the figures' :class:`Series`."""
-    return series_from_run(read_run(path), snapshots)
