@@ -115,9 +115,9 @@ def _positive(name: str, value: object, upper: float | None = None) -> float:
 STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
 
 
-def path_lambda_max(n: int) -> float:
-    """The largest eigenvalue of the path graph's Laplacian, ``2 - 2 cos(pi (n-1) / n)`` (0 for one segment)."""
-    return 2.0 - 2.0 * math.cos(math.pi * (n - 1) / n) if n > 1 else 0.0
+def path_laplacian_lambda_max(n: int) -> float:
+    """The largest eigenvalue of the n-node path Laplacian, ``2 + 2 cos(pi / n)`` (0 for one segment)."""
+    return 2.0 + 2.0 * math.cos(math.pi / n)
 
 
 def _check_stable(cfg: RunConfig) -> None:
@@ -126,7 +126,7 @@ def _check_stable(cfg: RunConfig) -> None:
     limit = STABLE_STEP.get(cfg.integrator)
     if limit is None:
         return  # an unknown integrator is named by the choices check
-    fastest, what = max((cfg.gain, "gain K"), (path_lambda_max(cfg.segments), "lambda_max of the consensus"))
+    fastest, what = max((cfg.gain, "gain K"), (path_laplacian_lambda_max(cfg.segments), "lambda_max of the consensus"))
     if fastest * cfg.dt >= limit:
         raise ConfigError(f"dt: {what} = {fastest:g} 1/s times dt = {cfg.dt:g} s is {fastest * cfg.dt:g}, not below "
                           f"{limit:g} ({cfg.integrator}): the discrete law would diverge; lower dt or the gain")

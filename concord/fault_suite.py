@@ -22,7 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from bus_config import codec
-from concord.config import ConfigError, RunConfig, check_distributed, load_scenario, make_config
+from concord.config import (
+    ConfigError,
+    RunConfig,
+    check_distributed,
+    load_scenario,
+    make_config,
+    path_laplacian_lambda_max,
+)
 from concord.faults import parse_faults
 from concord.launcher import Launch, Launcher
 from concord.metrics import replay_switching
@@ -181,11 +188,6 @@ def format_suite(result: dict) -> str:
     if result.get("run_root"):
         lines.append(f"runs (logs and MCAP of each) in {result['run_root']}")
     return "\n".join(lines)
-
-
-def path_laplacian_lambda_max(n: int) -> float:
-    """Largest eigenvalue of the n-node path Laplacian, ``2 + 2 cos(pi / n)``."""
-    return 2.0 + 2.0 * float(np.cos(np.pi / n))
 
 
 def delay_margin_theory(n: int) -> float:
