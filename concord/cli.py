@@ -276,7 +276,7 @@ def _note_flags_of_the_other_mode(args: argparse.Namespace, mode: str) -> None:
 
 def cmd_up(args: argparse.Namespace) -> int:
     from bus_config.keys import validate_robot
-    from concord.launcher import Launch, Launcher, default_run_dir
+    from concord.launcher import Launch, Launcher, default_run_dir, holds_a_run
 
     cfg, base = config_from_args(args)
     waypoints = cfg.waypoints(base)
@@ -303,7 +303,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     faults = parse_faults([*cfg.faults, *args.fault], cfg.segments)
     record = writable_file("--record", args.record) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
-    if (run_dir / "pids.json").exists():
+    if holds_a_run(run_dir):
         raise ConfigError(f"--run-dir: {run_dir} holds an earlier run (its pids.json); give a new directory, "
                           "or remove that one first")
     if record is None and not args.no_record:

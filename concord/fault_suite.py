@@ -31,7 +31,7 @@ from concord.config import (
     path_laplacian_lambda_max,
 )
 from concord.faults import parse_faults
-from concord.launcher import Launch, Launcher
+from concord.launcher import Launch, Launcher, holds_a_run
 from concord.metrics import replay_switching
 from recorder.mcap_read import read_messages
 
@@ -135,7 +135,7 @@ def run_suite(path: Path, run_root: Path | None = None) -> dict:
     """Run every scenario of the suite; return the rows."""
     suite = load_suite(path)
     if run_root is not None:
-        earlier = [str(Path(run_root) / f.stem) for f, _ in suite if (Path(run_root) / f.stem / "pids.json").exists()]
+        earlier = [str(Path(run_root) / f.stem) for f, _ in suite if holds_a_run(Path(run_root) / f.stem)]
         if earlier:
             raise ConfigError(f"--run-root: {earlier[0]} holds an earlier run; give a new directory")
     root = Path(run_root) if run_root else Path(tempfile.mkdtemp(prefix="concord-faults-"))

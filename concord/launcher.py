@@ -86,6 +86,14 @@ def child_environment() -> dict[str, str]:
     return {k: v for k, v in os.environ.items() if not k.startswith("CONCORD_") or k in INHERITED_SETTINGS}
 
 
+PIDS_FILE = "pids.json"  # every child's PID, written at the start of a run and kept after it
+
+
+def holds_a_run(run_dir: Path) -> bool:
+    """Whether ``run_dir`` already holds a run (its PID file): a new one would overwrite its files."""
+    return (run_dir / PIDS_FILE).exists()
+
+
 def default_run_dir(cfg: RunConfig) -> Path:
     return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
@@ -139,9 +147,9 @@ class Launcher:
     def write_pids(self) -> None:
         """Every child started so far, name -> PID (restarted children keep their newest PID)."""
         pids = {name: c.pid for name, c in self.children.items()}
-        tmp = self.run_dir / "pids.json.tmp"
+        tmp = self.run_dir / f"{PIDS_FILE}.tmp"
         tmp.write_text(json.dumps(pids))
-        tmp.replace(self.run_dir / "pids.json")
+        tmp.replace(self.run_dir / PIDS_FILE)
 
     def bus_args(self, name: str = "") -> list[str]:
         return ["--robot", self.opts.robot, "--connect", self.endpoint, *self.profile_args(name)]
