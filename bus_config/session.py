@@ -109,6 +109,16 @@ def strip_rust_location(message: str) -> str:
     return re.sub(r"\s*\bat \S+\.rs:\d+\.?", "", " ".join(message.split()))
 
 
+def _endpoints_or_env(given: str | Iterable[str] | None, var: str) -> list[str]:
+    """``given`` endpoints, or those of ``$var`` when none are given; a bad variable is named."""
+    if given is not None:
+        return split_endpoints(given)
+    try:
+        return split_endpoints(os.environ.get(var))
+    except ValueError as exc:
+        raise ValueError(f"{var} (environment): {exc}") from None
+
+
 def build_config(
     profile: str | os.PathLike[str] | None = None,
     listen: str | Iterable[str] | None = None,
@@ -122,8 +132,8 @@ def build_config(
         config = zenoh.Config.from_json5(text)
     except Exception as exc:
         raise ValueError(f"bad zenoh profile {path}: {_profile_error(exc, text)}") from None
-    listen_eps = split_endpoints(os.environ.get(ENV_LISTEN) if listen is None else listen)
-    connect_eps = split_endpoints(os.environ.get(ENV_CONNECT) if connect is None else connect)
+    listen_eps = _endpoints_or_env(listen, ENV_LISTEN)
+    connect_eps = _endpoints_or_env(connect, ENV_CONNECT)
     if listen_eps:
         config.insert_json5("listen/endpoints", json.dumps(listen_eps))
     if connect_eps:
@@ -186,9 +196,10 @@ def _endpoints_arg(value: str) -> list[str]:
 def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add ``--profile --listen --connect --robot`` (defaults from the CONCORD_* variables)."""
     group = parser.add_argument_group("bus")
+    env = getattr(parser, "env", None) or (lambda _flag, var, default: os.environ.get(var) or default)
     group.add_argument(
         "--profile",
-        default=os.environ.get(ENV_PROFILE) or DEFAULT_PROFILE,
+        default=env("--profile", ENV_PROFILE, DEFAULT_PROFILE),
         help=f"zenoh profile: {', '.join(PROFILES)} or a .json5 path (env {ENV_PROFILE}; default %(default)s)",
     )
     group.add_argument(
@@ -208,7 +219,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     group.add_argument(
         "--robot",
         type=_robot_arg,
-        default=os.environ.get(ENV_ROBOT) or DEFAULT_ROBOT,
+        default=env("--robot", ENV_ROBOT, DEFAULT_ROBOT),
         help=f"robot name, the key prefix concord/<robot>/ (env {ENV_ROBOT}; default %(default)s)",
     )
     return parser

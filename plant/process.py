@@ -20,6 +20,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -402,39 +403,40 @@ _FLAGS: tuple[tuple[str, type | tuple[str, ...], str, str, str], ...] = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> ProcessArgumentParser:
     env = os.environ.get
     parser = ProcessArgumentParser(prog="python -m plant", description=__doc__.splitlines()[0],
                                    formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for flag, kind, var, default, text in _FLAGS:
         extra = {"choices": kind} if isinstance(kind, tuple) else {"type": kind}
-        parser.add_argument(flag, default=env(var, default), help=f"{text} (env {var})", **extra)
-    parser.add_argument("--claim-hold", type=float, default=env("CONCORD_CLAIM_HOLD", "5"),
+        parser.add_argument(flag, default=parser.env(flag, var, default), help=f"{text} (env {var})", **extra)
+    parser.add_argument("--claim-hold", type=float, default=parser.env("--claim-hold", "CONCORD_CLAIM_HOLD", "5"),
                         help="--index auto: s a claimed slot stays reserved until the claimer's token appears")
     parser.add_argument("--wait-recorder", action="store_true",
                         help="also wait for the recorder's token (concord/<robot>/recorder/alive) before tick 0")
     parser.add_argument("--bridge", action="store_true", default=env("CONCORD_REPAIR") == "bridge",
                         help="neighbours of a dead segment sum over each other (repair: bridge)")
-    parser.add_argument("--result", default=env("CONCORD_RESULT") or None,
+    parser.add_argument("--result", default=parser.env("--result", "CONCORD_RESULT"),
                         help="write the run's tips and final state here (JSON; env CONCORD_RESULT)")
     add_bus_arguments(parser)
     return parser
 
 
-def _check(args: argparse.Namespace) -> str | None:
+def _check(args: argparse.Namespace, origin: Callable[[str], str] = str) -> str | None:
+    """The first problem with the run flags, naming each value as ``origin`` does (a flag or its variable)."""
     for name in ("segment_length", "dt", "duration", "rate", "time_scale", "cmd_timeout", "stale", "start_timeout",
                  "claim_hold"):
         value = getattr(args, name)
         if not math.isfinite(value) or value <= 0:
-            return f"--{name.replace('_', '-')}: must be a finite number > 0"
+            return f"{origin('--' + name.replace('_', '-'))}: must be a finite number > 0"
     if not 1 <= args.segments <= MAX_SEGMENTS:
-        return f"--segments: must be between 1 and {MAX_SEGMENTS}"
+        return f"{origin('--segments')}: must be between 1 and {MAX_SEGMENTS}"
     if os.environ.get("CONCORD_REPAIR", "none") not in ("none", "bridge", ""):
         return f"CONCORD_REPAIR: must be none or bridge, got {os.environ['CONCORD_REPAIR'][:20]!r}"
     if args.result and (Path(args.result).is_dir() or not Path(args.result).parent.is_dir()):
-        return f"--result: cannot write {args.result} (a directory, or in a directory that does not exist)"
+        return f"{origin('--result')}: cannot write {args.result} (a directory, or in a directory that does not exist)"
     if not math.isfinite(args.init_bend):
-        return "--init-bend: must be finite"
+        return f"{origin('--init-bend')}: must be finite"
     return None
 
 
@@ -458,8 +460,9 @@ def rates_array(n: int, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[np.ndarray, n
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    problem = _check(args)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    problem = _check(args, parser.origin)
     if problem:
         print(f"plant: error: {problem}", file=sys.stderr)
         return 2

@@ -310,18 +310,18 @@ def _index_arg(text: str) -> int | str:
     return index
 
 
-def build_parser() -> argparse.ArgumentParser:
-    env = os.environ.get
+def build_parser() -> ProcessArgumentParser:
     parser = ProcessArgumentParser(prog="python -m segment_agent", description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--index", type=_index_arg, default=env("SEGMENT_INDEX") or None,
+        "--index", type=_index_arg, default=parser.env("--index", "SEGMENT_INDEX"),
         help="this segment's index i (1..N, base to tip), or 'auto' to claim a free slot from the plant "
              "(env SEGMENT_INDEX)",
     )
-    parser.add_argument("--claim-timeout", type=float, default=env("CONCORD_CLAIM_TIMEOUT", "0"),
+    env = parser.env
+    parser.add_argument("--claim-timeout", type=float, default=env("--claim-timeout", "CONCORD_CLAIM_TIMEOUT", "0"),
                         help="--index auto: give up after this many s without a slot (0: keep asking; "
                              "env CONCORD_CLAIM_TIMEOUT)")
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=os.environ.get("CONCORD_MODE", "lockstep"),
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=env("--mode", "CONCORD_MODE", "lockstep"),
                         help="the timing mode to expect (env CONCORD_MODE); the agent follows the mode the plant's "
                              "senses carry, and logs a change")
     add_bus_arguments(parser)
@@ -329,13 +329,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.index is None:
         print("segment_agent: error: --index: required (a number >= 1 or 'auto'; env SEGMENT_INDEX)",
               file=sys.stderr)
         return 2
     if not (args.claim_timeout >= 0 and args.claim_timeout != float("inf")):
-        print("segment_agent: error: --claim-timeout: must be a finite number >= 0", file=sys.stderr)
+        print(f"segment_agent: error: {parser.origin('--claim-timeout')}: must be a finite number >= 0",
+              file=sys.stderr)
         return 2
     auto = args.index == "auto"
     if auto and _secure_profile(args.profile):

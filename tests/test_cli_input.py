@@ -355,6 +355,15 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
     ("plant", {"CONCORD_REPAIR": "brdge"}, ["CONCORD_REPAIR", "brdge"]),
     ("plant", {"CONCORD_LISTEN": "tcp/127.0.0.1:notaport"}, ["cannot open the bus", "port"]),
     ("segment_agent", {"SEGMENT_INDEX": "4294967296"}, ["--index", "4294967296"]),
+    # the line names the variable the bad value came from, not only the flag behind it
+    ("tip_leader", {"CONCORD_GAIN": "-1"}, ["CONCORD_GAIN='-1'", "--gain", "> 0"]),
+    ("plant", {"CONCORD_DT": "nan"}, ["CONCORD_DT='nan'", "--dt", "> 0"]),
+    ("plant", {"CONCORD_SEGMENTS": "0"}, ["CONCORD_SEGMENTS='0'", "--segments"]),
+    ("plant", {"CONCORD_INTEGRATOR": "rk5"}, ["CONCORD_INTEGRATOR='rk5'", "--integrator", "rk4"]),
+    ("segment_agent", {"SEGMENT_INDEX": "0"}, ["SEGMENT_INDEX='0'", "--index"]),
+    ("segment_agent", {"SEGMENT_INDEX": "1", "CONCORD_CLAIM_TIMEOUT": "-1"}, ["CONCORD_CLAIM_TIMEOUT='-1'"]),
+    ("recorder", {"CONCORD_ROBOT": "a/b"}, ["CONCORD_ROBOT='a/b'", "--robot"]),
+    ("plant", {"CONCORD_CONNECT": "garbage"}, ["CONCORD_CONNECT", "garbage"]),
 ])
 def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
         tmp_path: Path, module: str, env: dict, words: list[str]) -> None:
@@ -364,6 +373,16 @@ def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
     proc = subprocess.run([sys.executable, "-m", module], cwd=tmp_path, capture_output=True, text=True, timeout=60,
                           env={**os.environ, **env})
     _one_error_line(proc, words)
+
+
+def test_a_flag_on_the_command_line_is_named_even_when_its_variable_is_set(tmp_path: Path) -> None:
+    """The command line wins over the environment, and so does its name in the error."""
+    import os
+
+    proc = subprocess.run([sys.executable, "-m", "plant", "--dt=0"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=60, env={**os.environ, "CONCORD_DT": "abc"})
+    line = _one_error_line(proc, ["--dt", "> 0"])
+    assert "CONCORD_DT" not in line
 
 
 def test_a_process_that_cannot_reach_its_router_says_so_in_one_line(tmp_path: Path) -> None:

@@ -161,20 +161,20 @@ def resume_nearest(switcher: Switcher, tip: np.ndarray) -> Switcher:
     return Switcher(switcher.waypoints, switcher.gamma, active=nearest, reached=nearest)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    env = os.environ.get
+def build_parser() -> ProcessArgumentParser:
     parser = ProcessArgumentParser(prog="python -m tip_leader", description=__doc__.splitlines()[0])
-    parser.add_argument("--gain", type=float, default=env("CONCORD_GAIN", "0.764"))
-    parser.add_argument("--gamma", type=float, default=env("CONCORD_GAMMA", "0.01"))
+    env = parser.env
+    parser.add_argument("--gain", type=float, default=env("--gain", "CONCORD_GAIN", "0.764"))
+    parser.add_argument("--gamma", type=float, default=env("--gamma", "CONCORD_GAMMA", "0.01"))
     parser.add_argument("--target", type=float, nargs="+", metavar="X", default=None,
                         help="X Y [Z] cm (env CONCORD_TARGET as X,Y[,Z]; default -1.5,3.5,0)")
-    parser.add_argument("--trajectory", default=env("CONCORD_TRAJECTORY") or None,
+    parser.add_argument("--trajectory", default=env("--trajectory", "CONCORD_TRAJECTORY"),
                         help="asu, or a .csv/.json waypoint file (overrides --target)")
-    parser.add_argument("--robot-length", type=float, default=env("CONCORD_ROBOT_LENGTH", "5"),
+    parser.add_argument("--robot-length", type=float, default=env("--robot-length", "CONCORD_ROBOT_LENGTH", "5"),
                         help="size of built-in trajectories, cm")
     parser.add_argument("--resume", action="store_true",
                         help="after a restart: take up the waypoint nearest the tip instead of the first")
-    parser.add_argument("--spacing", type=float, default=env("CONCORD_SPACING", "1.0"))
+    parser.add_argument("--spacing", type=float, default=env("--spacing", "CONCORD_SPACING", "1.0"))
     add_bus_arguments(parser)
     return parser
 
@@ -196,11 +196,12 @@ def waypoints_from_args(args: argparse.Namespace) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
         for name in ("gain", "gamma", "robot_length", "spacing"):
             if not (math.isfinite(getattr(args, name)) and getattr(args, name) > 0):
-                raise WaypointError(f"--{name.replace('_', '-')}: must be a finite number > 0")
+                raise WaypointError(f"{parser.origin('--' + name.replace('_', '-'))}: must be a finite number > 0")
         waypoints = waypoints_from_args(args)
     except WaypointError as exc:
         print(f"tip_leader: error: {exc}", file=sys.stderr)
