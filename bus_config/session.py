@@ -172,7 +172,21 @@ def open_session(
         return zenoh.open(config)
     except zenoh.ZError as exc:
         reason = strip_rust_location(str(exc))[:240]
-        raise BusUnavailableError(f"cannot open the bus ({reason})") from None
+        hint = LOGIN_HINT if profile_logs_in(profile) else ""
+        raise BusUnavailableError(f"cannot open the bus ({reason}){hint}") from None
+
+
+#: zenoh reports a refused login as a router it could not reach; a profile that logs in says so.
+LOGIN_HINT = ("; this profile logs in, and a wrong password, an unknown user or a router certificate "
+              "from another CA look the same")
+
+
+def profile_logs_in(profile: str | os.PathLike[str] | None) -> bool:
+    """Whether a bus profile logs in with a user name and password (the secure bus)."""
+    try:
+        return "usrpwd" in profile_path(profile).read_text(encoding="utf-8")
+    except (OSError, ValueError):
+        return False  # an unknown profile is reported when the session opens
 
 
 class BusUnavailableError(ValueError):

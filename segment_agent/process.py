@@ -25,7 +25,7 @@ from bus_config.claim import claim_slot, claimer_id
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
 from bus_config.keys import MAX_SEGMENTS
 from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
-from bus_config.session import add_bus_arguments, profile_path
+from bus_config.session import add_bus_arguments, profile_logs_in
 from segment_agent.local_law import FloatMsg, segment_command_floats
 
 Round = tuple[int, int]
@@ -290,14 +290,6 @@ class Agent:
             self.resends += 1
 
 
-def _secure_profile(profile: str) -> bool:
-    """Whether a bus profile logs in with a user name and password (the secure bus)."""
-    try:
-        return "usrpwd" in profile_path(profile).read_text(encoding="utf-8")
-    except (OSError, ValueError):
-        return False  # an unknown profile is reported when the session opens
-
-
 def _index_arg(text: str) -> int | str:
     if text.strip().lower() == "auto":
         return "auto"
@@ -340,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     auto = args.index == "auto"
-    if auto and _secure_profile(args.profile):
+    if auto and profile_logs_in(args.profile):
         print("segment_agent: error: --index auto: on a secure bus an agent's credentials fix its index; "
               "give --index N", file=sys.stderr)
         return 2

@@ -26,7 +26,7 @@ from bus_config import codec, keys
 from bus_config.bus import Bus
 from bus_config.codec import BadMessage
 from bus_config.secure import Creds, access_control, grants, identities, load_creds, write_creds
-from bus_config.session import build_config, free_port
+from bus_config.session import LOGIN_HINT, BusUnavailableError, build_config, free_port, open_session
 
 pytestmark = pytest.mark.slow
 
@@ -202,6 +202,28 @@ def test_wrong_password_or_unknown_user_cannot_connect(creds: Creds, router: str
     seg3 = creds.dictionary.read_text().splitlines()[2].split(":", 1)[1]
     assert not attempt(**{"transport/auth/usrpwd/password": seg3})  # another identity's password
     assert not attempt(**{"transport/auth/usrpwd/user": None, "transport/auth/usrpwd/password": None})
+
+
+def test_a_login_that_fails_says_a_refused_login_looks_like_no_router(creds: Creds, router: str) -> None:
+    """zenoh gives one error for a refused login and an absent router: the line says which causes fit."""
+    nobody = f"tcp/127.0.0.1:{free_port()}"
+    with pytest.raises(BusUnavailableError) as refused:
+        open_session(str(creds.profile("viewer")), connect=[nobody], extra={"connect/timeout_ms": 1500})
+    assert str(refused.value).startswith("cannot open the bus") and str(refused.value).endswith(LOGIN_HINT)
+    with pytest.raises(BusUnavailableError) as open_bus:  # no login in the profile: no such hint
+        open_session("client", connect=[nobody], extra={"connect/timeout_ms": 1500})
+    assert LOGIN_HINT not in str(open_bus.value)
+
+
+def test_an_agent_on_the_secure_bus_takes_its_index_from_its_credentials_not_a_claim(creds: Creds) -> None:
+    """``--index auto`` with a profile that logs in is refused before any bus is opened."""
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "segment_agent", "--index", "auto", "--profile",
+                           str(creds.profile("seg3"))], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "segment_agent: error: --index auto: on a secure bus an agent's credentials fix its index; give --index N"]
 
 
 def test_identities_reach_exactly_their_keys(creds: Creds, router: str) -> None:
