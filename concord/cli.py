@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", type=path_arg, required=True, help="directory for the PNG files")
 
     replay = sub.add_parser("replay", help="an MCAP of a run into Rerun (also a truncated one)")
-    replay.add_argument("mcap", help="RUN.mcap")
+    replay.add_argument("mcap", help="RUN.mcap, or a run directory (its run.mcap)")
     where = replay.add_mutually_exclusive_group()
     where.add_argument("--save", type=path_arg, metavar="OUT.rrd",
                        help="write an .rrd file (default: RUN.rrd next to the MCAP)")
@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--json", action="store_true", help="print the replay statistics as one JSON line last")
 
     resim = sub.add_parser("resim", help="re-run every agent's law on its recorded inputs; compare bit for bit")
-    resim.add_argument("mcap", help="RUN.mcap")
+    resim.add_argument("mcap", help="RUN.mcap, or a run directory (its run.mcap)")
     resim.add_argument("--check", action="store_true", help="exit 1 if any recorded command differs from the law")
     resim.add_argument("--json", action="store_true", help="print the report as one JSON line last")
 
@@ -154,11 +154,14 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 
 def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
-    """Defaults, then the scenario file, then the flags."""
+    """Defaults, then the scenario file, then the flags; ``args.scenario_keys`` keeps the file's keys."""
     scenario, base = (None, None)
     if args.scenario:
         scenario, base = load_scenario(args.scenario)
-    return make_config(scenario, _overrides(args)), base
+    args.scenario_keys = sorted(scenario or {})
+    cfg = make_config(scenario, _overrides(args))
+    _note_settings_of_the_other_mode(args, cfg.mode)
+    return cfg, base
 
 
 def _print_summary(summary: dict, as_json: bool) -> None:
@@ -187,8 +190,10 @@ def _run_lines(summary: dict) -> list[str]:
     """A distributed run's extras for the human summary: timing, status, faults, where its files are."""
     lines = []
     if summary.get("mode") == "realtime" and summary.get("achieved_rate_hz") is not None:
+        stale = summary.get("stale_rounds") or 0
         lines.append(f"realtime {summary['achieved_rate_hz']:.1f} Hz of {summary['rate_hz']:g} Hz, "
-                     f"{summary['deadline_misses']} deadline misses")
+                     f"{summary['deadline_misses']} deadline misses"
+                     + (f", {stale} ticks with a segment held still (stale)" if stale else ""))
     if summary.get("status") not in (None, "ok"):
         lines.append(f"status {summary['status']}")
     secure = summary.get("secure")
@@ -261,14 +266,18 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
 
-#: flags of ``concord up`` that only one timing mode uses
+#: flags of ``concord up`` (and scenario keys) that only one timing mode uses
 MODE_FLAGS = {"lockstep": ("cmd_timeout",), "realtime": ("rate", "time_scale", "stale")}
 
 
-def _note_flags_of_the_other_mode(args: argparse.Namespace, mode: str) -> None:
-    """A note on stderr for each given flag that the run's timing mode does not use."""
+def _note_settings_of_the_other_mode(args: argparse.Namespace, mode: str) -> None:
+    """A note on stderr for each given flag or scenario key that the run's timing mode does not use."""
+    keys = getattr(args, "scenario_keys", [])
     for other, names in MODE_FLAGS.items():
-        given = [f"--{n.replace('_', '-')}" for n in names if other != mode and getattr(args, n, None) is not None]
+        if other == mode:
+            continue
+        given = [f"--{n.replace('_', '-')}" for n in names if getattr(args, n, None) is not None]
+        given += [f"{n} ({args.scenario})" for n in names if n in keys and getattr(args, n, None) is None]
         if given:
             verb = "applies" if len(given) == 1 else "apply"
             print(f"concord: note: {', '.join(given)} only {verb} in {other} mode; this run is {mode}", file=sys.stderr)
@@ -289,7 +298,6 @@ def cmd_up(args: argparse.Namespace) -> int:
         if value is not None and not (math.isfinite(value) and value > 0):
             raise ConfigError(f"--{name.replace('_', '-')}: must be a finite number > 0")
     check_distributed(cfg)
-    _note_flags_of_the_other_mode(args, cfg.mode)
     args.cmd_timeout = CMD_TIMEOUT if args.cmd_timeout is None else args.cmd_timeout
     args.stale = STALE if args.stale is None else args.stale
     if args.no_record and args.record:
@@ -462,7 +470,12 @@ def _series_of_mcap(path: Path):  # -> concord.series.Series
 
 
 def _mcap_arg(text: str) -> Path:
+    """An MCAP file given by name, or the ``run.mcap`` of a run directory (as ``concord up`` makes them)."""
     path = Path(text)
+    if path.is_dir():
+        if not (path / "run.mcap").is_file():
+            raise ConfigError(f"{text}: a directory with no run.mcap in it")
+        path = path / "run.mcap"
     if not path.is_file():
         raise ConfigError(f"{text}: no such MCAP file")
     if not _is_mcap(path):
@@ -604,9 +617,19 @@ def main(argv: list[str] | None = None) -> int:
     return EXIT_BAD_INPUT
 
 
+EXIT_BROKEN_PIPE = 128 + 13  # as a process ended by SIGPIPE
+
+
 def entry() -> None:
-    """The ``concord`` console script: :func:`main`, then leave without the interpreter's teardown."""
-    exit_process(main())
+    """The ``concord`` console script: :func:`main`, then leave without the interpreter's teardown.
+
+    A reader that leaves early (``concord sim | head -2``) ends the output quietly, not in a traceback.
+    """
+    try:
+        code = main()
+    except BrokenPipeError:
+        code = EXIT_BROKEN_PIPE
+    exit_process(code)
 
 
 if __name__ == "__main__":

@@ -113,6 +113,8 @@ def _positive(name: str, value: object, upper: float | None = None) -> float:
 
 #: the stability bound of ``x' = -a x`` stepped at dt: ``a dt`` must stay below it (real-axis stability limit)
 STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
+MAX_RATE = 100_000.0  # Hz, the step of an in-process realtime scenario included
+MAX_TIME_SCALE = 1.0e4
 
 
 def path_laplacian_lambda_max(n: int) -> float:
@@ -128,8 +130,9 @@ def _check_stable(cfg: RunConfig) -> None:
         return  # an unknown integrator is named by the choices check
     fastest, what = max((cfg.gain, "gain K"), (path_laplacian_lambda_max(cfg.segments), "lambda_max of the consensus"))
     if fastest * cfg.dt >= limit:
+        fix = "raise rate, lower time_scale or the gain" if cfg.mode == "realtime" else "lower dt or the gain"
         raise ConfigError(f"dt: {what} = {fastest:g} 1/s times dt = {cfg.dt:g} s is {fastest * cfg.dt:g}, not below "
-                          f"{limit:g} ({cfg.integrator}): the discrete law would diverge; lower dt or the gain")
+                          f"{limit:g} ({cfg.integrator}): the discrete law would diverge; {fix}")
 
 
 def validate(cfg: RunConfig) -> RunConfig:
@@ -147,8 +150,10 @@ def validate(cfg: RunConfig) -> RunConfig:
     cfg.dt = _positive("dt", cfg.dt, 10.0)
     cfg.duration = _positive("duration", cfg.duration)
     cfg.spacing = _positive("spacing", cfg.spacing)
-    cfg.rate = _positive("rate", cfg.rate, 100_000.0)
-    cfg.time_scale = _positive("time_scale", cfg.time_scale, 1.0e4)
+    cfg.rate = _positive("rate", cfg.rate, MAX_RATE)
+    cfg.time_scale = _positive("time_scale", cfg.time_scale, MAX_TIME_SCALE)
+    if cfg.mode == "realtime" and cfg.integrator != "euler":
+        raise ConfigError("integrator: realtime mode integrates with euler (zero-order hold)")
     _check_stable(cfg)
     steps = cfg.duration / cfg.dt
     if not math.isfinite(steps) or steps > MAX_TICKS + 1:  # guard before cfg.ticks rounds to int
@@ -253,27 +258,30 @@ def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
         for key, value in source.items():
             if value is not None:
                 setattr(cfg, key, value)
-    cfg = validate(cfg)
     if cfg.mode == "realtime":  # the step is one period of simulated time: time_scale / rate
+        cfg.rate = _positive("rate", cfg.rate, MAX_RATE)
+        cfg.time_scale = _positive("time_scale", cfg.time_scale, MAX_TIME_SCALE)
+        cfg.dt = _positive("dt", cfg.dt, 10.0)
         step = cfg.time_scale / cfg.rate
         dt_given = any(source.get("dt") is not None for source in (scenario or {}, overrides))
         if dt_given and not math.isclose(cfg.dt, step, rel_tol=1e-9):
             raise ConfigError(f"dt: a realtime run steps time_scale / rate = {step:g} s, "
                               f"not {cfg.dt:g}; set rate or time_scale instead")
         cfg.dt = step
-        cfg = validate(cfg)
-    return cfg
+    return validate(cfg)
 
 
 MAX_DISTRIBUTED_SEGMENTS = 200  # one OS process per segment
+MAX_REALTIME_RATE = 1000.0  # Hz: a realtime plant's period must leave room for a bus round
 
 
 def check_distributed(cfg: RunConfig) -> RunConfig:
     """What a distributed run (``concord up``, ``concord faults``) needs beyond :func:`validate`."""
     if cfg.segments > MAX_DISTRIBUTED_SEGMENTS:
         raise ConfigError(f"segments: at most {MAX_DISTRIBUTED_SEGMENTS} for a distributed run (one process each)")
-    if cfg.mode == "realtime" and cfg.integrator != "euler":
-        raise ConfigError("integrator: realtime mode integrates with euler (zero-order hold)")
+    if cfg.mode == "realtime" and cfg.rate > MAX_REALTIME_RATE:
+        raise ConfigError(f"rate: at most {MAX_REALTIME_RATE:g} Hz for a distributed realtime run, got {cfg.rate:g}: "
+                          "one bus round of a tick takes milliseconds here (for a finer step, lockstep)")
     if cfg.controller != "consensus":
         raise ConfigError(f"controller: {cfg.controller} runs in one process only ('concord sim'); "
                           "a distributed run is the consensus law")

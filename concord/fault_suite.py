@@ -16,8 +16,10 @@ back from the MCAP:
 
 from __future__ import annotations
 
+import json
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -35,7 +37,7 @@ from concord.launcher import Launch, Launcher, holds_a_run
 from concord.metrics import replay_switching
 from recorder.mcap_read import read_messages
 
-DETECTIONS = ("death", "stale", "leader_lost")
+DETECTION_SLACK_NS = 250_000_000  # a detection sent just before the fault ended may be logged just after
 
 
 def suite_files(path: Path) -> list[Path]:
@@ -86,18 +88,46 @@ def _recorded_tip_ticks(mcap: Path) -> set[int]:
     return ticks
 
 
+def first_detection_ms(events: list[tuple[int, Any]]) -> float | None:
+    """ms from the first fault to its detection, from the recorded events ``(log_time_ns, event)``.
+
+    A detection is a ``death`` or ``stale`` event of the faulted segment (``leader_lost`` for the
+    leader), logged between the fault's start and ``DETECTION_SLACK_NS`` after its end (a kill has
+    no end).  Anything else, such as another segment held still under load, is no detection of it.
+    """
+    starts = [(t, e) for t, e in events if e.kind == "fault"]
+    if not starts:
+        return None
+    t0, fault = starts[0]
+    detail = _detail(fault)
+    ends = [t for t, e in events if e.kind == "fault_end" and t >= t0 and _detail(e).get("spec") == detail.get("spec")]
+    t_end = ends[0] + DETECTION_SLACK_NS if ends else float("inf")
+    if detail.get("target") == "leader":
+        def detects(e: Any) -> bool:
+            return e.kind == "leader_lost"
+    else:
+        def detects(e: Any) -> bool:
+            return e.kind in ("death", "stale") and fault.segment > 0 and e.segment == fault.segment
+    hits = [t for t, e in events if t0 <= t <= t_end and detects(e)]
+    return (min(hits) - t0) / 1e6 if hits else None
+
+
+def _detail(event: Any) -> dict[str, Any]:
+    """An event's JSON detail as a dict (empty if it is none)."""
+    try:
+        detail = json.loads(event.detail)
+    except (ValueError, TypeError):
+        return {}
+    return detail if isinstance(detail, dict) else {}
+
+
 def analyse(cfg: RunConfig, summary: dict, mcap: Path, tips: np.ndarray, waypoints: np.ndarray) -> dict:
     """One row of the table from a finished run."""
     events = _events(mcap)
     faults = [(t, e) for t, e in events if e.kind == "fault"]
-    detection_ms = None
     fired = [f for f in summary.get("faults", []) if f.get("phase") == "start"]
     t_fault = faults[0][1].sim_time if faults else (fired[0]["sim_time"] if fired else 0.0)
-    if faults:
-        t0 = faults[0][0]
-        later = [t for t, e in events if e.kind in DETECTIONS and t >= t0]
-        if later:
-            detection_ms = (min(later) - t0) / 1e6
+    detection_ms = first_detection_ms(events)
     errors = replay_switching(tips, waypoints, cfg.gamma).errors
     dt = summary["dt"]
     k_fault = min(len(errors) - 1, round(t_fault / dt))

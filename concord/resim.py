@@ -18,9 +18,10 @@ recorder never got) is counted as unverifiable, not as a mismatch.
 recorded ``v`` and ``omega`` (float64 bit patterns).  In realtime mode an
 agent works on the newest data it has, which the log cannot pin down (the
 recorder's receive order is not the agent's); the check then passes a command
-if the law gives it bit for bit for some choice among the few newest inputs
-recorded around it, or none of an input (not received yet, or its source
-dropped as dead).
+if the law gives it bit for bit for some choice among the newest inputs recorded
+before it and those of the ticks around its own (``REALTIME_LAG_TICKS`` before to
+``REALTIME_AHEAD_TICKS`` after: a neighbour held up, an agent fallen behind), or
+none of an input (not received yet, or its source dropped as dead).
 """
 
 from __future__ import annotations
@@ -41,7 +42,10 @@ from segment_agent.law import NeighbourMsg, segment_command
 
 Round = tuple[int, int]
 RECENT = 4  # realtime: the newest inputs of each kind tried per command
-REALTIME_LAG_TICKS = 8  # realtime: also the inputs of this round and the 8 before it (a neighbour held up)
+# realtime: also the inputs of the ticks around the command's own: a neighbour held up leaves the agent with
+# its state of some ticks ago, and an agent that fell behind answers its sense with newer states in hand
+REALTIME_LAG_TICKS = 32
+REALTIME_AHEAD_TICKS = 32
 
 
 @dataclass
@@ -73,6 +77,18 @@ def _candidates(recent: tuple[Any, ...], extra: tuple[Any, ...]) -> tuple[Any, .
             out.append(m)
     out.append(None)
     return tuple(out)
+
+
+def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tuple[Any, ...]:
+    """Realtime: the messages of ``index`` recorded for the ticks around ``tick``, nearest first
+    (``tick``, the one before, the one after, ...), from ``REALTIME_LAG_TICKS`` before it to
+    ``REALTIME_AHEAD_TICKS`` after it."""
+    out = []
+    for step in range(max(REALTIME_LAG_TICKS, REALTIME_AHEAD_TICKS) + 1):
+        for t in (tick - step, tick + step) if step else (tick,):
+            if -REALTIME_LAG_TICKS <= t - tick <= REALTIME_AHEAD_TICKS:
+                out.append(by_round.get((index, (t, 0))))
+    return tuple(m for m in out if m is not None)
 
 
 def _bits(a: Any) -> list[int]:
@@ -167,13 +183,11 @@ class Resim:
             for cmd, _newest, prevs, nexts, terms_ in pending:
                 i, k = cmd.index, cmd.tick
                 pj, nj = _links(senses.get((i, (k, cmd.stage))), i)
-                # the newest inputs recorded before the command, and those of this round and the last few
-                # (the recorder may have received them in another order than the agent, and a neighbour
-                # held up for a moment leaves the agent with its state of some ticks ago)
-                back = range(k, k - REALTIME_LAG_TICKS - 1, -1)
-                extra_p = tuple(states.get((pj, (t, 0))) for t in back)
-                extra_n = tuple(states.get((nj, (t, 0))) for t in back)
-                extra_t = tuple(terms.get((i, (t, 0))) for t in back)
+                # the newest inputs recorded before the command, and those of the ticks around its own
+                # (the recorder may have received them in another order than the agent)
+                extra_p = around(states, pj, k)
+                extra_n = around(states, nj, k)
+                extra_t = around(terms, i, k)
                 self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p),
                             _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True)
         else:
@@ -201,12 +215,21 @@ class Resim:
         want = (_bits(cmd.v), _bits(cmd.omega))
         missing = False
 
-        def neighbours(j: int, present: bool, candidates: tuple[Any, ...]) -> list[NeighbourMsg | None]:
+        made: dict[int, NeighbourMsg] = {}
+
+        def as_neighbour(st: Any) -> NeighbourMsg | None:
+            """A recorded state as the law takes it (converted once, when first tried)."""
+            if st is None:
+                return None
+            if id(st) not in made:
+                made[id(st)] = NeighbourMsg(_vec(st.p), _mat(st.rel))
+            return made[id(st)]
+
+        def neighbours(j: int, present: bool, candidates: tuple[Any, ...]) -> list[Any]:
             nonlocal missing
             if not present:
                 return [None]
-            out: list[NeighbourMsg | None] = [None if st is None else NeighbourMsg(_vec(st.p), _mat(st.rel))
-                                              for st in candidates]
+            out = list(candidates)
             if not realtime:
                 if out == [None] and j not in self.died:
                     missing = True
@@ -225,7 +248,7 @@ class Resim:
         for prev in prev_c:
             for nxt in next_c:
                 for u_term in term_c:
-                    v, w = segment_command(p, rel, prev, nxt, u_term)
+                    v, w = segment_command(p, rel, as_neighbour(prev), as_neighbour(nxt), u_term)
                     if (_bits(v), _bits(w)) == want:
                         a.checked += 1
                         a.ticks.add(cmd.tick)
@@ -238,7 +261,9 @@ class Resim:
         a.ticks.add(cmd.tick)
         a.mismatches += 1
         assert first is not None
-        self._note(a, cmd, "law output differs", v=first[0].tolist(), omega=first[1].tolist())
+        why = "law output differs" + (f" for every input recorded from tick {cmd.tick - REALTIME_LAG_TICKS} to "
+                                      f"{cmd.tick + REALTIME_AHEAD_TICKS}" if realtime else "")
+        self._note(a, cmd, why, v=first[0].tolist(), omega=first[1].tolist())
 
     def _may_lack_term(self, tick: int) -> bool:
         """Lockstep: whether an end agent may have acted without the leader's term at ``tick``.
@@ -284,7 +309,8 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
     if not report["commands_checked"]:
         verdict = "nothing to check (no agent command with its inputs on file)"
     if report["mode"] == "realtime" and report["mismatches"] == 0:
-        verdict += " (realtime: for some choice among the newest recorded inputs)"
+        verdict += (f" (realtime: for some choice among the inputs recorded from {REALTIME_LAG_TICKS} ticks "
+                    f"before each command to {REALTIME_AHEAD_TICKS} after)")
     yield f"{report['commands_checked']} commands checked, {report['mismatches']} mismatches: {verdict}"
 
 

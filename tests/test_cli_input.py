@@ -121,6 +121,11 @@ BAD_CASES = [
     ("gain-times-dt-diverges", {}, ["--gain", "1000"], ["gain K = 1000", "10", "diverge"]),
     ("dt-too-large-for-the-consensus", {}, ["--dt", "0.6", "--duration", "10"], ["lambda_max", "diverge"]),
     ("rk4-has-a-wider-bound", {}, ["--gain", "300", "--integrator", "rk4"], ["2.785", "rk4"]),
+    # found by a walk through realtime: sim ran what up refuses, and the fix named a dt realtime does not take
+    ("realtime-scenario-rk4", {"s.toml": 'mode = "realtime"\nintegrator = "rk4"\n'}, ["s.toml"],
+     ["integrator", "euler"]),
+    ("realtime-step-unstable", {"s.toml": 'mode = "realtime"\nrate = 10\ngain = 30\n'}, ["s.toml"],
+     ["dt = 0.1 s", "raise rate, lower time_scale"]),
 ]
 
 
@@ -157,6 +162,8 @@ UP_BAD_CASES = [
     # found by a walk through the documentation
     ("secure-on-the-peer-topology", {}, ["--secure", "--topology", "peer"], ["--topology peer", "router"]),
     ("realtime-step-too-long", {}, ["--mode", "realtime", "--rate", "0.1"], ["dt = 10 s", "diverge"]),
+    ("realtime-rate-beyond-a-bus-round", {}, ["--mode", "realtime", "--rate", "100000", "--duration", "1"],
+     ["rate", "at most 1000 Hz", "100000"]),
     ("realtime-dt-that-would-be-ignored", {}, ["--mode", "realtime", "--rate", "100", "--time-scale", "2", "--dt",
                                                "0.01"], ["dt", "time_scale / rate = 0.02"]),
 ]
@@ -227,6 +234,20 @@ def test_replay_refuses_an_output_it_cannot_or_must_not_write(tmp_path: Path, sm
     _one_error_line(_run(["replay", name, *argv], tmp_path), words)
     assert (tmp_path / name).read_bytes() == small_run  # the recording is untouched
     assert _wrote_nothing(tmp_path, {name: ""})
+
+
+def test_resim_and_replay_take_a_run_directory_as_report_does(tmp_path: Path, small_run: bytes) -> None:
+    """``concord resim runs/X`` used to say "no such MCAP file" of a directory that holds one."""
+    (tmp_path / "run1").mkdir()
+    (tmp_path / "run1" / "run.mcap").write_bytes(small_run)
+    (tmp_path / "empty_run").mkdir()
+    checked = _run(["resim", "run1", "--check", "--json"], tmp_path)
+    assert checked.returncode == 0, checked.stderr
+    assert json.loads(checked.stdout.splitlines()[-1])["mcap"] == str(Path("run1") / "run.mcap")
+    replayed = _run(["replay", "run1"], tmp_path)
+    assert replayed.returncode == 0 and (tmp_path / "run1" / "run.rrd").stat().st_size > 0, replayed.stderr
+    for command in ("resim", "replay"):
+        _one_error_line(_run([command, "empty_run"], tmp_path), ["empty_run", "no run.mcap"])
 
 
 def test_report_names_its_out_flag_and_a_run_dir_without_a_run(tmp_path: Path, small_run: bytes) -> None:
@@ -338,6 +359,8 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
         "run runs/r  recorded runs/r/run.mcap",
     ]
     assert _run_lines({"mode": "lockstep", "status": "ok", "faults": [], "mcap": None}) == []
+    assert _run_lines({**summary, "stale_rounds": 32, "faults": [], "status": "ok", "mcap": None})[0] == \
+        "realtime 99.9 Hz of 100 Hz, 3 deadline misses, 32 ticks with a segment held still (stale)"
     assert _run_lines({"secure": {"creds": "runs/r/creds", "tls": True}}) == [
         "secure bus: router with passwords and access control, TLS (credentials in runs/r/creds)"]
 
@@ -373,6 +396,16 @@ def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
     proc = subprocess.run([sys.executable, "-m", module], cwd=tmp_path, capture_output=True, text=True, timeout=60,
                           env={**os.environ, **env})
     _one_error_line(proc, words)
+
+
+def test_a_reader_that_leaves_early_ends_the_output_without_a_traceback(tmp_path: Path) -> None:
+    """``concord sim | head -2`` sometimes ended in a BrokenPipeError traceback."""
+    proc = subprocess.Popen([sys.executable, "-m", "concord", "sim", "--duration", "0.5", "--json"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader is gone before the summary is printed
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err
 
 
 def test_a_flag_on_the_command_line_is_named_even_when_its_variable_is_set(tmp_path: Path) -> None:
@@ -444,12 +477,44 @@ def test_faults_refuses_what_up_refuses(tmp_path: Path, files: dict, argv: list[
     _one_error_line(_run(["faults", *argv], tmp_path), words)
 
 
+def test_a_realtime_scenario_is_checked_at_its_own_step(tmp_path: Path) -> None:
+    """K = 300 is unstable at the default dt = 0.01 s but not at a 1 kHz realtime step (0.001 s): the
+    check used to run first at the dt the realtime run never takes."""
+    _write(tmp_path / "s.toml", 'mode = "realtime"\nrate = 1000\ngain = 300\n')
+    proc = _run(["sim", "s.toml", "--duration", "0.05", "--json"], tmp_path)
+    assert proc.returncode in (0, 1), proc.stderr
+    assert json.loads(proc.stdout.splitlines()[-1])["dt"] == 0.001
+
+
+@pytest.mark.parametrize("command", ["sim", "up"])
+def test_a_scenario_key_of_the_other_timing_mode_is_noted_like_its_flag(tmp_path: Path, command: str) -> None:
+    """``rate = 50`` in a lockstep scenario was dropped without a word (the flag got a note)."""
+    from concord.cli import build_parser, config_from_args
+
+    _write(tmp_path / "s.toml", 'mode = "lockstep"\nrate = 50\ntime_scale = 2\n')
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        config_from_args(build_parser().parse_args([command, str(tmp_path / "s.toml")]))
+        config_from_args(build_parser().parse_args([command, str(tmp_path / "s.toml"), "--rate", "60"]
+                                                   if command == "up" else [command, str(tmp_path / "s.toml")]))
+    lines = err.getvalue().strip().splitlines()
+    s_toml = tmp_path / "s.toml"
+    assert lines[0] == (f"concord: note: rate ({s_toml}), time_scale ({s_toml}) only apply in realtime mode; "
+                        "this run is lockstep")
+    if command == "up":  # a flag that overrides the key is named as the flag
+        assert lines[1] == (f"concord: note: --rate, time_scale ({s_toml}) only apply in realtime mode; "
+                            "this run is lockstep")
+
+
 def test_up_notes_flags_that_its_timing_mode_does_not_use(capsys: pytest.CaptureFixture) -> None:
     """--rate in lockstep, or --cmd-timeout in realtime, used to be dropped without a word."""
-    from concord.cli import _note_flags_of_the_other_mode, build_parser
+    from concord.cli import _note_settings_of_the_other_mode, build_parser
 
     def note(argv: list[str], mode: str) -> str:
-        _note_flags_of_the_other_mode(build_parser().parse_args(["up", *argv]), mode)
+        _note_settings_of_the_other_mode(build_parser().parse_args(["up", *argv]), mode)
         return capsys.readouterr().err.strip()
 
     assert note(["--rate", "50", "--time-scale", "2"], "lockstep") == \

@@ -45,6 +45,35 @@ def _events(row: dict) -> list:
     return out
 
 
+def test_detection_is_of_the_faulted_process_within_the_fault() -> None:
+    """A walk saw "detect 10680 ms" for a 50 ms delay nothing detects: the first stale event of any
+    segment, long after the fault, had been taken for its detection."""
+    from types import SimpleNamespace as Ev
+
+    from concord.fault_suite import DETECTION_SLACK_NS, first_detection_ms
+
+    ms = 1_000_000
+
+    def fault(kind: str, spec: str, target: str, segment: int) -> Ev:
+        return Ev(kind=kind, segment=segment, detail=json.dumps({"spec": spec, "target": target}))
+
+    delay = [(1000 * ms, fault("fault", "delay:seg3@1s+2s=50ms", "seg3", 3)),
+             (3000 * ms, fault("fault_end", "delay:seg3@1s+2s=50ms", "seg3", 3)),
+             (2000 * ms, Ev(kind="stale", segment=1, detail="")),  # another segment, under load
+             (3000 * ms + DETECTION_SLACK_NS + 1, Ev(kind="stale", segment=3, detail=""))]  # after it ended
+    assert first_detection_ms(delay) is None
+    delay.append((2500 * ms, Ev(kind="stale", segment=3, detail="")))
+    assert first_detection_ms(delay) == 1500.0
+    kill = [(5000 * ms, fault("fault", "kill:seg4@5s", "seg4", 4)), (4000 * ms, Ev(kind="death", segment=4, detail="")),
+            (5040 * ms, Ev(kind="death", segment=4, detail=""))]  # a kill has no end
+    assert first_detection_ms(kill) == 40.0
+    leader = [(1000 * ms, fault("fault", "kill:leader@1s", "leader", 0)),
+              (1100 * ms, Ev(kind="death", segment=2, detail="")), (1900 * ms, Ev(kind="leader_lost", segment=0,
+                                                                                  detail=""))]
+    assert first_detection_ms(leader) == 900.0
+    assert first_detection_ms([(0, Ev(kind="stale", segment=1, detail=""))]) is None  # no fault at all
+
+
 def test_kill_a_middle_agent(suite) -> None:
     row = suite["kill_middle"]
     assert row["converged"] and row["final_error"] < 10 * GAMMA

@@ -132,6 +132,55 @@ def test_realtime_command_made_before_the_first_term_checks_out() -> None:
     assert (resim.agents[2].checked, resim.agents[2].mismatches) == (2, 1)
 
 
+def test_realtime_inputs_around_a_command_nearest_first_within_the_window() -> None:
+    """An agent that fell behind answers an old sense with newer neighbour states in hand: the check
+    tries the states of the ticks after the command's as well as before, nearest first."""
+    from concord.resim import REALTIME_AHEAD_TICKS, REALTIME_LAG_TICKS, around
+
+    by_round = {(3, (t, 0)): f"state {t}" for t in range(0, 200)}
+    by_round[(4, (100, 0))] = "another segment's"
+    got = around(by_round, 3, 100)
+    assert got[:5] == ("state 100", "state 99", "state 101", "state 98", "state 102")
+    assert set(got) == {f"state {t}" for t in range(100 - REALTIME_LAG_TICKS, 100 + REALTIME_AHEAD_TICKS + 1)}
+    assert len(got) == REALTIME_LAG_TICKS + REALTIME_AHEAD_TICKS + 1
+    assert around(by_round, 3, 2)[:3] == ("state 2", "state 1", "state 3")  # nothing before tick 0 on file
+    assert around(by_round, 5, 100) == ()
+
+
+def test_realtime_command_from_newer_neighbour_states_checks_out(tmp_path: Path) -> None:
+    """Seg 2's command of tick 10 came from its neighbours' states of ticks 27 and 18, recorded before it
+    along with newer ones (a walk found such commands counted as mismatches in a loaded 200 Hz run)."""
+    import numpy as np
+
+    from bus_config import keys
+    from concord.resim import Resim
+    from recorder.mcap_out import McapLog
+    from segment_agent.law import NeighbourMsg, segment_command
+
+    rel = np.eye(3)
+    p_of = {j: [0.9 + 0.01 * j, 0.1 * j, 0.0] for j in (1, 2, 3)}
+    ticks_p, ticks_n = 27, 18
+    prev_p, next_p = [1.0, 0.2, 0.0], [0.8, -0.1, 0.0]
+    v, w = segment_command(np.array(p_of[2]), rel, NeighbourMsg(np.array(prev_p), rel),
+                           NeighbourMsg(np.array(next_p), rel), None)
+    records = [(keys.event(), codec.encode_event("start", "plant", detail={"mode": "realtime"})),
+               (keys.sense("arm", 2), codec.encode_sense(10, 0, 2, 0.1, p_of[2], rel, True, True, False, 1, 3))]
+    for t in range(0, 40):  # both neighbours well ahead; the one the agent used is among many newer ones
+        records.append((keys.state("arm", 1), codec.encode_state(t, 0, 1, prev_p if t == ticks_p else
+                                                                 [1.0, 0.0, 0.1 * t], rel)))
+        records.append((keys.state("arm", 3), codec.encode_state(t, 0, 3, next_p if t == ticks_n else
+                                                                 [0.7, 0.0, 0.1 * t], rel)))
+    records.append((keys.cmd("arm", 2), codec.encode_cmd(10, 0, 2, v, w)))
+    path = tmp_path / "behind.mcap"
+    log = McapLog(path)
+    for n, (key, payload) in enumerate(records):
+        log.write_topic(key, payload, log_time=n + 1)
+    log.close()
+    rep = Resim(path).run()
+    assert rep["mode"] == "realtime" and rep["agents"][0]["index"] == 2
+    assert (rep["commands_checked"], rep["mismatches"]) == (1, 0), rep
+
+
 @pytest.mark.slow
 def test_realtime_distributed_run_zero_mismatches(tmp_path: Path) -> None:
     """A realtime ``concord up`` run: every command is the law on some of the newest recorded inputs."""
