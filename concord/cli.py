@@ -19,11 +19,12 @@ from concord.config import (
     load_scenario,
     make_config,
 )
-from concord.outputs import check_rerun_target, path_arg, same_file, writable_dir, writable_file
+from concord.outputs import RERUN_URL_SCHEMES, check_rerun_target, path_arg, same_file, writable_dir, writable_file
 
 EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
 EXIT_BAD_INPUT = 2
+EXIT_OUTPUT_FAILED = 3  # replay: the Rerun viewer, server or file did not take the whole stream
 CMD_TIMEOUT = 1.0  # s, lockstep: an agent silent this long is held still for the round
 STALE = 0.1  # s, realtime: a command this old counts as zero
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
@@ -489,6 +490,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise ConfigError("--every: must be >= 1")
     out = None
     if args.connect is not None:
+        if not args.connect.startswith(RERUN_URL_SCHEMES):
+            raise ConfigError(f"--connect: {args.connect!r}: give a rerun+http://HOST:PORT/proxy URL "
+                              "(--spawn starts a viewer, --save writes a file)")
         check_rerun_target(args.connect, "--connect")
         target = args.connect
     elif args.spawn:
@@ -506,8 +510,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     # An .rrd is written beside its name and moved there only once the replay is whole: a failed or
     # interrupted replay leaves an existing file as it was, and no stub.
     partial = None if out is None else out.with_name(f".{out.name}.partial-{os.getpid()}")
+    from recorder.rerun_view import StreamNotClosedError
+
     try:
         stats = replay(path, target if partial is None else f"save:{partial}", every=args.every)
+    except StreamNotClosedError as exc:  # the viewer or server stopped taking the stream
+        _discard(partial)
+        where = "--save" if out is not None else "--spawn" if args.spawn else f"--connect {target}"
+        print(f"concord: error: {where}: {exc}", file=sys.stderr)
+        return EXIT_OUTPUT_FAILED
     except (OSError, ValueError, RuntimeError) as exc:  # RuntimeError: the viewer went away mid-stream
         _discard(partial)
         print(f"concord: error: {args.mcap}: {' '.join(str(exc).split())}", file=sys.stderr)

@@ -439,7 +439,12 @@ class Launcher:
             extra["rate_hz"] = cfg.rate
         if "recorder" in stats:
             rs = stats["recorder"]
-            extra["recorder"] = {k: rs.get(k) for k in ("messages", "channels", "malformed", "bytes", "max_backlog")}
+            extra["recorder"] = {k: rs.get(k) for k in ("messages", "channels", "malformed", "bytes", "max_backlog",
+                                                        "rerun_error")}
+            if rs.get("rerun_error"):
+                kept = "; the MCAP is whole (concord replay draws it)" if self.opts.record else ""
+                print(f"concord: warning: the live Rerun stream ({self.opts.rerun}) failed: {rs['rerun_error']}"
+                      f"{kept}", file=sys.stderr)
         elif "recorder" in self.children:
             code = self.children["recorder"].popen.returncode
             print(f"concord: warning: the recorder ended without its figures (exit {code}); the recording may be "

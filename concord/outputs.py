@@ -19,6 +19,7 @@ def path_arg(text: str) -> str:
 
 
 RERUN_GRPC_PORT = 9876  # the port of a rerun+http:// URL that names none
+RERUN_URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
 def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
@@ -26,7 +27,7 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
 
     A URL must answer now: a viewer that is not there costs a stream some 10 s of retries, then fails.
     """
-    if target != "spawn" and not target.startswith(("save:", "rerun://", "rerun+http://", "rerun+https://")) \
+    if target != "spawn" and not target.startswith(("save:", *RERUN_URL_SCHEMES)) \
             and not target.endswith(".rrd"):
         raise ConfigError(f"{flag}: {target!r}: use spawn, save:PATH or rerun+http://HOST:PORT/proxy")
     from recorder import rerun_save_path
@@ -37,6 +38,8 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
             raise ConfigError(f"{flag}: save:PATH needs a path")
         return writable_file(flag, path)
     if "://" in target:
+        if urlsplit(target).path.rstrip("/") != "/proxy":  # the SDK refuses any other path, in the recorder
+            raise ConfigError(f"{flag}: {target!r}: a Rerun URL ends in /proxy, e.g. rerun+http://127.0.0.1:9876/proxy")
         check_answers(flag, target)
     return None
 

@@ -81,6 +81,7 @@ class Recorder:
             self.scene_channel = self.mcap.add_channel(SCENE_TOPIC, sid, {"derived": "recorder"})
         self.view: Any = None
         self.rerun_stream: Any = None
+        self.rerun_error: str | None = None  # what went wrong with the live stream, for the run's summary
         if args.rerun:
             from recorder.rerun_view import RerunView, open_stream
 
@@ -251,7 +252,8 @@ class Recorder:
             try:
                 self.view.flush(final=final)
             except Exception as exc:  # a viewer problem must never stop the recording
-                self.log.warning("rerun streaming failed, continuing without it: %s", exc)
+                self.rerun_error = " ".join(str(exc).split())
+                self.log.warning("rerun streaming failed, continuing without it: %s", self.rerun_error)
                 self.view = None
 
     def run(self, stop: StopFlag) -> None:
@@ -276,15 +278,16 @@ class Recorder:
             if scene is not None:
                 self._write_scene(scene, time.time_ns())
         self.housekeeping(final=True)
+        if self.mcap is not None:  # the file first: a viewer problem must never cost the recording
+            self.mcap.close()
         if self.rerun_stream is not None:
             from recorder.rerun_view import close_stream
 
             try:
                 close_stream(self.rerun_stream)
             except Exception as exc:
-                self.log.warning("closing the rerun stream failed: %s", exc)
-        if self.mcap is not None:
-            self.mcap.close()
+                self.rerun_error = " ".join(str(exc).split())
+                self.log.warning("closing the rerun stream failed: %s", self.rerun_error)
 
     def stats(self, wall: float) -> dict[str, Any]:
         counts = {key: info.count for key, info in sorted(self.channels.items())}
@@ -293,7 +296,7 @@ class Recorder:
             "messages": sum(counts.values()), "channels": counts,
             "malformed": self.malformed.total, "malformed_by_reason": self.malformed.by_reason,
             "unknown_keys": self.unknown, "max_backlog": self.max_backlog, "wall": wall,
-            "rerun": self.args.rerun,
+            "rerun": self.args.rerun, "rerun_error": self.rerun_error,
         }
         if self.mcap is not None:
             out["bytes"] = self.mcap.bytes_written

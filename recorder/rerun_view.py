@@ -22,6 +22,9 @@ replays an MCAP at hundreds of thousands of messages per second.
 from __future__ import annotations
 
 import json
+import os
+import sys
+import threading
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -49,10 +52,20 @@ WARN_KINDS = frozenset(("fault", "death", "stale", "deadline_miss", "start_incom
 BLOCK = 2048
 
 
+def _viewer_on_path() -> None:
+    """``spawn`` looks the ``rerun`` viewer up on PATH: put this interpreter's scripts directory there too,
+    so that ``.venv/bin/concord up --rerun spawn`` finds ``.venv/bin/rerun`` without an activated venv."""
+    scripts = os.path.dirname(sys.executable)
+    paths = os.environ.get("PATH", "").split(os.pathsep)
+    if scripts not in paths:
+        os.environ["PATH"] = os.pathsep.join([*paths, scripts]) if paths != [""] else scripts
+
+
 def open_stream(target: str, application_id: str = APP_ID, recording_id: str | None = None) -> rr.RecordingStream:
     """A recording stream to ``spawn`` (a viewer), ``save:PATH`` / ``PATH.rrd``, or a ``rerun+http://`` URL."""
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     if target == "spawn":
+        _viewer_on_path()
         rec.spawn()
     elif (path := rerun_save_path(target)) is not None:
         if not path:
@@ -66,12 +79,39 @@ def open_stream(target: str, application_id: str = APP_ID, recording_id: str | N
     return rec
 
 
-def close_stream(rec: rr.RecordingStream) -> None:
-    """Flush and disconnect (an .rrd sink writes its footer)."""
-    try:
-        rec.flush()
-    finally:
-        rec.disconnect()
+CLOSE_TIMEOUT = 10.0  # s a stream may take to deliver its last batch and close
+
+
+class StreamNotClosedError(RuntimeError):
+    """The stream's sink did not take its last data in time (a viewer or server that stopped reading)."""
+
+
+def close_stream(rec: rr.RecordingStream, timeout: float = CLOSE_TIMEOUT) -> None:
+    """Flush and disconnect (an .rrd sink writes its footer), in at most about ``timeout`` s.
+
+    A gRPC peer that accepts the connection but never reads would hold a plain ``flush()``
+    forever; the close runs on a daemon thread instead, and StreamNotClosedError says it did not end
+    (the process's exit ends the thread).
+    """
+    done = threading.Event()
+    failed: list[BaseException] = []
+
+    def close() -> None:
+        try:
+            rec.flush(timeout_sec=timeout)
+        except Exception as exc:  # the flush timed out, or the sink failed
+            failed.append(exc)
+        try:
+            rec.disconnect()
+        except Exception as exc:
+            failed.append(exc)
+        done.set()
+
+    threading.Thread(target=close, name="rerun close", daemon=True).start()
+    if not done.wait(timeout + 2.0):
+        raise StreamNotClosedError(f"the Rerun stream did not close within {timeout + 2.0:g} s")
+    if failed:
+        raise StreamNotClosedError(f"the Rerun stream did not take its last data: {' '.join(str(failed[0]).split())}")
 
 
 def _event_text(msg: Any) -> str:

@@ -154,6 +154,7 @@ UP_BAD_CASES = [
     ("rerun-save-onto-the-default-recording", {}, ["--run-dir", "r", "--rerun", "save:r/run.mcap"],
      ["--rerun", "r/run.mcap"]),
     ("rerun-save-trailing-slash", {}, ["--rerun", "save:newdir/"], ["--rerun", "directory"]),
+    ("rerun-url-without-proxy", {}, ["--rerun", "rerun+http://127.0.0.1:9876"], ["--rerun", "ends in /proxy"]),
     ("rerun-url-nobody-answers", {}, ["--rerun", "rerun+http://127.0.0.1:1/proxy"],
      ["--rerun", "nothing answers at 127.0.0.1:1"]),
     ("run-dir-holds-an-earlier-run", {"old/pids.json": "{}", "old/run.mcap": "an earlier run"},

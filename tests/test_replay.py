@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -322,3 +323,78 @@ def test_report_draws_a_recording_that_never_heard_the_gain(sim_mcap: Path, tmp_
     series.gain = series.gamma = float("nan")
     written = write_figures(series, tmp_path / "figs")
     assert {p.name for p in written} >= {"error.png", "lengths.png"} and all(p.stat().st_size > 0 for p in written)
+
+
+@pytest.fixture
+def mute_server() -> Iterator[str]:
+    """A Rerun URL whose port accepts connections and never reads or answers (a hung viewer)."""
+    import socket
+    import threading
+
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(16)
+    held: list[socket.socket] = []
+
+    def accept() -> None:
+        while True:
+            try:
+                held.append(listener.accept()[0])
+            except OSError:  # closed at the end of the test
+                return
+
+    threading.Thread(target=accept, daemon=True).start()
+    try:
+        yield f"rerun+http://127.0.0.1:{listener.getsockname()[1]}/proxy"
+    finally:
+        listener.close()
+        for conn in held:
+            conn.close()
+
+
+def test_a_hung_viewer_costs_neither_the_recording_nor_the_run(tmp_path: Path, mute_server: str,
+                                                               rerun_env: dict[str, str]) -> None:
+    """The recorder closed its live stream before its MCAP, with no time limit: against a viewer that
+    accepts and never reads, a 2 s run took 60 s, the launcher killed the recorder, and the MCAP was
+    truncated. Now the file is whole, the run says the stream failed, and replay gives up in bounded time."""
+    from recorder.mcap_read import McapFile
+
+    run_dir = tmp_path / "run"
+    up = run_cli(["up", "--segments", "3", "--duration", "1", "--run-dir", str(run_dir), "--rerun", mute_server],
+                 timeout=180, env=rerun_env)
+    assert up.returncode in (0, 1), up.stderr[-2000:]
+    assert f"the live Rerun stream ({mute_server}) failed" in up.stderr and "the MCAP is whole" in up.stderr
+    with McapFile(run_dir / "run.mcap") as f:
+        assert sum(1 for _ in f.messages(("tip",))) == 101
+        assert f.complete
+    replayed = run_cli(["replay", str(run_dir), "--connect", mute_server], timeout=120, env=rerun_env)
+    assert replayed.returncode == 3, replayed.stderr[-2000:]
+    assert f"concord: error: --connect {mute_server}: the Rerun stream did not" in replayed.stderr
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--connect", "rerun+http://127.0.0.1:9876"], ["--connect", "ends in /proxy"]),
+    (["--connect", "spawn"], ["--connect", "'spawn'", "--spawn starts a viewer"]),
+    (["--connect", "save:x.rrd"], ["--connect", "--save writes a file"]),
+])
+def test_replay_connect_takes_a_rerun_url_only(sim_mcap: Path, tmp_path: Path, argv: list[str],
+                                               words: list[str]) -> None:
+    r = run_cli(["replay", str(sim_mcap), *argv])
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert all(w in r.stderr for w in words), r.stderr
+    assert not (Path.cwd() / "x.rrd").exists()
+
+
+def test_spawn_finds_the_viewer_beside_the_interpreter(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``.venv/bin/concord up --rerun spawn`` (no activated venv) failed: the viewer, .venv/bin/rerun,
+    was not on PATH."""
+    import os
+
+    from recorder.rerun_view import _viewer_on_path
+
+    monkeypatch.setenv("PATH", "/usr/bin:/bin")
+    _viewer_on_path()
+    assert os.environ["PATH"].split(os.pathsep) == ["/usr/bin", "/bin", os.path.dirname(sys.executable)]
+    _viewer_on_path()  # once only
+    assert os.environ["PATH"].split(os.pathsep).count(os.path.dirname(sys.executable)) == 1
+    assert (Path(sys.executable).parent / "rerun").exists()  # the viewer the SDK then finds
