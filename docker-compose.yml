@@ -45,7 +45,8 @@ services:
     ports:
       - "${CONCORD_ROUTER_BIND:-127.0.0.1}:${CONCORD_ROUTER_PORT:-7447}:7447"
     healthcheck:
-      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1).close()"]
+      # -S -I: no site packages, so the check that runs every second for the whole run costs little CPU
+      test: ["CMD", "python", "-S", "-I", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1).close()"]
       interval: 1s
       timeout: 3s
       retries: 60
@@ -123,6 +124,7 @@ services:
       - exec "$$(python -c 'import os, rerun_cli; print(os.path.dirname(rerun_cli.__file__))')/rerun"
         --serve-web --bind 0.0.0.0 --port 9876 --web-viewer-port 9090
     stop_signal: SIGINT
+    init: true  # the viewer as PID 1 would ignore SIGINT, and docker-compose down would kill it after 10 s
     ports:
       - "${CONCORD_VIEWER_BIND:-127.0.0.1}:${CONCORD_VIEWER_PORT:-9090}:9090"
       - "${CONCORD_VIEWER_BIND:-127.0.0.1}:${CONCORD_VIEWER_GRPC_PORT:-9876}:9876"

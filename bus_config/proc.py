@@ -85,6 +85,26 @@ class ProcessArgumentParser(argparse.ArgumentParser):
         return parsed
 
 
+def keep_earlier(path: str | os.PathLike[str]) -> str | None:
+    """A file of an earlier run at ``path`` is moved aside, not written over; returns where it went.
+
+    ``run.mcap`` becomes ``run.<its mtime, YYYYmmdd-HHMMSS>.mcap`` (with ``-2``, ``-3``, ... if taken):
+    a second ``docker-compose up`` on the same runs directory used to replace the first run's files.
+    """
+    import time
+
+    if not os.path.isfile(path) or os.path.getsize(path) == 0:
+        return None
+    stem, ext = os.path.splitext(os.fspath(path))
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(os.path.getmtime(path)))
+    target, n = f"{stem}.{stamp}{ext}", 1
+    while os.path.exists(target):
+        n += 1
+        target = f"{stem}.{stamp}-{n}{ext}"
+    os.rename(path, target)
+    return target
+
+
 STOP_GRACE_S = 30.0  # after a stop signal, the kernel ends a process whose shutdown hangs this long
 
 

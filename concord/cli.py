@@ -162,6 +162,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     args.scenario_keys = sorted(scenario or {})
     cfg = make_config(scenario, _overrides(args))
     _note_settings_of_the_other_mode(args, cfg.mode)
+    if not math.isclose(cfg.ticks * cfg.dt, cfg.duration, rel_tol=1e-9):
+        print(f"concord: note: duration {cfg.duration:g} s is {cfg.duration / cfg.dt:.4g} steps of {cfg.dt:g} s; "
+              f"the run takes {cfg.ticks} ({cfg.ticks * cfg.dt:g} s)", file=sys.stderr)
     return cfg, base
 
 

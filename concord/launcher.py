@@ -27,6 +27,7 @@ from bus_config.proc import parse_stats
 from bus_config.session import free_port
 from concord.config import RunConfig
 from concord.metrics import build_summary
+from plant.process import realtime_stale
 
 EXIT_RUN_FAILED = 3
 
@@ -375,6 +376,8 @@ class Launcher:
                 signal.signal(s, h)
         if code is None:
             return None, 128 + (self.interrupted or signal.SIGINT)
+        if code >= 128:  # the plant was stopped by a signal (a fault): the run is cut short
+            code = EXIT_RUN_FAILED
         if not self.result_path.exists():
             return self.cut_short_summary(), EXIT_RUN_FAILED
         result = json.loads(self.result_path.read_text())
@@ -437,6 +440,8 @@ class Launcher:
         if cfg.mode == "realtime":
             extra["achieved_rate_hz"] = result["achieved_rate_hz"]
             extra["rate_hz"] = cfg.rate
+            extra["time_scale"] = cfg.time_scale
+            extra["stale_s"] = realtime_stale(self.opts.stale, cfg.rate)  # as the plant applies it
         if "recorder" in stats:
             rs = stats["recorder"]
             extra["recorder"] = {k: rs.get(k) for k in ("messages", "channels", "malformed", "bytes", "max_backlog",

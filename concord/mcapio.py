@@ -146,13 +146,17 @@ class SimRecorder:
         return recorded
 
     def finish(self, p: Array, R: Array, status: str = "ok") -> None:
-        """The plant's final tip, the leader's answer to it, ``run_end``; then the MCAP summary."""
+        """The plant's final tip and senses, the leader's answer to it, ``run_end``; then the MCAP summary."""
         n = self.n
         k = self.tick + 1
         t = k * self.cfg.dt
         self._t_ns, self._seq = round(t * 1e9), 0
         tip = tip_position(p, R)
         self._put(self.ch_tip, codec.encode_tip(k, 0, t, tip, R[n - 1], n, n))
+        rel = relative_rotations(R)
+        for i in range(1, n + 1):  # the last configuration, for the record (as the plant senses it)
+            self._put(self.ch_sense[i - 1], codec.encode_sense(k, 0, i, t, p[i - 1], rel[i - 1], i > 1, i < n, i == n,
+                                                               final=True))
         sw = self.switcher
         before = sw.reached
         sw.update(tip)

@@ -30,7 +30,15 @@ from bus_config.bus import Bus
 from bus_config.claim import ClaimBook, Slot, serve_claims
 from bus_config.codec import BadMessage, RejectCounter
 from bus_config.keys import MAX_SEGMENTS, seg_wildcard
-from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
+from bus_config.proc import (
+    ProcessArgumentParser,
+    Serial,
+    StopFlag,
+    emit_stats,
+    install_delay_hook,
+    keep_earlier,
+    setup_logging,
+)
 from bus_config.session import add_bus_arguments
 from plant.integrators import step
 from plant.kinematics import initial_state, relative_rotations, tip_position
@@ -203,8 +211,10 @@ class Plant:
 
     # ------------------------------------------------------------------ sensors
 
-    def publish(self, p: np.ndarray, R: np.ndarray, stage: int, active: set[int], senses: bool = True) -> None:
+    def publish(self, p: np.ndarray, R: np.ndarray, stage: int, active: set[int], final: bool = False) -> None:
         """Play the sensors for round (tick, stage): the tip, then every segment's sense.
+
+        ``final``: the run's last configuration, sensed for the record; the agents do not answer it.
 
         ``active`` segments sum over each other (``chain_links``); any other one
         (silent, dead) is sensed alone: a silent agent's answer marks it rejoined,
@@ -214,8 +224,6 @@ class Plant:
         links = chain_links(self.n, active, self.args.bridge)
         end = max(active) if active else self.n
         self.pub_tip(codec.encode_tip(self.tick, stage, t, tip_position(p, R), R[end - 1], self.n, end))
-        if not senses:
-            return
         p_rows = p.tolist()  # plain floats once for all N senses (tolist keeps every bit)
         rel_rows = sensed_rotations(R, relative_rotations(R), links).reshape(self.n, 9).tolist()
         realtime = self.args.mode == "realtime"
@@ -223,7 +231,7 @@ class Plant:
             link = links.get(i, ALONE)
             self.pub_sense[i - 1](codec.encode_sense(
                 self.tick, stage, i, t, p_rows[i - 1], rel_rows[i - 1], link.prev > 0, link.next > 0, link.is_end,
-                link.prev, link.next, realtime))
+                link.prev, link.next, realtime, final))
 
     def rejoin(self, indices: set[int]) -> None:
         """Silent segments whose commands came back take part again from the next round."""
@@ -288,7 +296,7 @@ class Plant:
                 self.rejects.reject("nonfinite", f"tick {k}: integration gave a non-finite state; held")
             self.p, self.R = p, R
         self.stage = 0
-        self.publish(p, R, 0, self.live - self.silent, senses=False)  # the final tip only
+        self.publish(p, R, 0, self.live - self.silent, final=True)  # the last configuration, for the record
 
     # ------------------------------------------------------------------ realtime
 
@@ -307,7 +315,7 @@ class Plant:
                 active = self.live - self.silent
                 if self.live & self.silent:  # a tick with some live segment held still (as in lockstep)
                     self.stale_rounds += 1
-            self.publish(self.p, self.R, 0, active)
+            self.publish(self.p, self.R, 0, active, final=k == ticks)
             if k == ticks or stop or self.stopped:
                 break
             next_t += period
@@ -440,6 +448,14 @@ def _check(args: argparse.Namespace, origin: Callable[[str], str] = str) -> str 
     return None
 
 
+def _no_agents_hint(args: argparse.Namespace) -> str:
+    """What to check when no agent came: the by-hand recipe on a peer bus, the agents' router otherwise."""
+    if args.profile == "peer":
+        return "is every process on this bus? (give this plant --listen ENDPOINT and the others --connect ENDPOINT)"
+    return ("did any agent start, on the same router? (under compose: docker-compose up --scale segment=N; "
+            "every agent needs the router's endpoint, CONCORD_CONNECT)")
+
+
 def realtime_stale(stale: float, rate: float) -> float:
     """The realtime staleness limit: ``stale`` s, but never under 2.5 periods.
 
@@ -484,8 +500,7 @@ def main(argv: list[str] | None = None) -> int:
         missing = plant.wait_for_agents(args.start_timeout, stop)
         if not plant.live and not stop:  # nobody to control the robot: no run at all
             status = "no_agents"
-            log.error("no segment agent joined within %g s; is every process on this bus? (give this plant "
-                      "--listen ENDPOINT and the others --connect ENDPOINT)", args.start_timeout)
+            log.error("no segment agent joined within %g s; %s", args.start_timeout, _no_agents_hint(args))
             return 3
         if (missing or not plant.leader_alive) and not stop:  # (stopped while it waited: it starts nothing)
             log.warning("starting without segments %s%s", missing, "" if plant.leader_alive else " and the leader")
@@ -520,6 +535,8 @@ def main(argv: list[str] | None = None) -> int:
         }
         try:
             if args.result:
+                if kept := keep_earlier(args.result):
+                    log.warning("%s held an earlier run's result: kept as %s", args.result, kept)
                 Path(args.result).write_text(json.dumps({
                     **stats, "tips": plant.tips, "p": plant.p.tolist(), "R": plant.R.tolist(),
                 }))
@@ -530,4 +547,6 @@ def main(argv: list[str] | None = None) -> int:
             plant.rejects.flush()
             emit_stats(stats)
             bus.close()
+    if status == "stopped" and stop.signal is not None:
+        return 128 + stop.signal  # a stop asked for (docker-compose down, Ctrl-C) is no failed run
     return 0 if status == "ok" else 3

@@ -32,7 +32,7 @@ from typing import Any
 
 from bus_config.bus import Bus
 from bus_config.codec import BadMessage, RejectCounter
-from bus_config.proc import ProcessArgumentParser, StopFlag, emit_stats, setup_logging
+from bus_config.proc import ProcessArgumentParser, StopFlag, emit_stats, keep_earlier, setup_logging
 from bus_config.session import add_bus_arguments
 from recorder import RERUN_MISSING, rerun_missing
 from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL, SCENE_TOPIC, ChannelInfo, McapLog
@@ -71,6 +71,9 @@ class Recorder:
         self.queue: deque[tuple[int, str, bytes]] = deque()
         self.mcap: McapLog | None = None
         if args.out:
+            kept = keep_earlier(args.out)
+            if kept:
+                log.warning("%s held an earlier recording: kept as %s", args.out, kept)
             self.mcap = McapLog(args.out, chunk_size=args.chunk_size, flush_interval=args.flush_interval,
                                 compression=args.compression)
         self.scene: SceneBuilder | None = None

@@ -269,12 +269,22 @@ class RerunView:
             t = msg.sim_time or self._time(msg.tick)
             self._events.add(msg.tick, t, _event_text(msg))
             self._levels.append("WARN" if msg.kind in WARN_KINDS else "INFO")
-            if msg.kind == "waypoints":
+            if msg.kind == "waypoints" and not self._known_waypoints(msg.detail):
                 self._waypoints = waypoints_from_event(msg.detail, self._waypoints)
                 if self._waypoints:
                     self._waypoint_rows.add(msg.tick, t, [list(w) for w in self._waypoints])
                     self._active = None  # a new list: log the target again
                     self._resolve_targets()
+
+    def _known_waypoints(self, detail: str) -> bool:
+        """A leader's repeat of waypoints already drawn (for a recorder that came late): nothing new to log."""
+        try:
+            d = json.loads(detail)
+            start, pts = int(d.get("start", 0)), [[float(c) for c in w] for w in d["waypoints"]]
+        except (ValueError, KeyError, TypeError, AttributeError):
+            return False
+        known = self._waypoints
+        return bool(d.get("repeated")) and known is not None and known[start:start + len(pts)] == pts
 
     def add_all(self, messages: Iterable[tuple[str, Any]]) -> None:
         """:meth:`add` for ``(kind, message)`` pairs."""

@@ -38,6 +38,7 @@ MAX_AHEAD = 64
 RESYNC_AFTER = 3.0
 RESTART_AFTER = 0.1  # s without a sense before one of round (0, 0) starts a new run (a plant started again)
 MAX_NEIGHBOURS = 64
+JOIN_WAIT = 10.0  # s the join event waits for a recorder's subscription to be known
 LEADER_ALIVE = "leader/alive"
 
 
@@ -155,6 +156,8 @@ class Agent:
             raise BadMessage("future", f"{what}: tick {tick}, this agent is at {self.round[0]}")
 
     def on_sense(self, msg) -> None:
+        if msg.final:  # the run's last configuration, for the record: no round to answer
+            return
         new = {j for j in (msg.prev_index, msg.next_index) if j and j not in self.buffered}
         if len(self.buffered) + len(new) > MAX_NEIGHBOURS:
             raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {MAX_NEIGHBOURS} in all")
@@ -272,11 +275,18 @@ class Agent:
         self.commands += 1
 
     def run(self, stop: StopFlag) -> None:
-        """Everything happens in the bus callbacks; the main thread only waits for a signal."""
-        with self.inbox.lock:
-            self.event("join", {"keys": self.bus.declared_subscriptions, "pid": os.getpid()})
+        """Everything happens in the bus callbacks; the main thread announces the join, then waits for a signal."""
+        join_by = time.monotonic() + JOIN_WAIT
+        joined = False
         while not stop.wait(RESEND_AFTER):
+            if not joined and (self.pub_event.matching or time.monotonic() > join_by):
+                joined = self.inbox.run_if_free(self.announce_join, RESEND_AFTER)
             self.inbox.run_if_free(self.resend_if_stuck, RESEND_AFTER)
+
+    def announce_join(self) -> None:
+        """The ``join`` event, once a recorder's subscription is known (sent at once, it was lost now and
+        then: the mesh had not reached the recorder yet), or after ``JOIN_WAIT`` s with none."""
+        self.event("join", {"keys": self.bus.declared_subscriptions, "pid": os.getpid()})
 
     def resend_if_stuck(self) -> None:
         """A neighbour that joined the mesh late may have missed this round's state: send it again.

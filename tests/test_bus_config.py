@@ -1004,3 +1004,25 @@ def test_a_main_thread_chore_does_not_wait_forever_for_a_stuck_callback() -> Non
         assert time.monotonic() - t0 < 5.0 and ran == [1]
     finally:
         inbox.lock.release()
+
+
+def test_an_earlier_run_s_file_is_kept_aside_not_written_over(tmp_path: Path) -> None:
+    """A second ``docker-compose up`` on the same runs directory replaced the first run's recording."""
+    import os
+    import time
+
+    from bus_config.proc import keep_earlier
+
+    run = tmp_path / "run.mcap"
+    assert keep_earlier(run) is None  # nothing there
+    run.write_bytes(b"")
+    assert keep_earlier(run) is None and run.exists()  # an empty file holds no run
+    run.write_bytes(b"first run")
+    stamp = time.mktime((2026, 12, 14, 1, 2, 3, 0, 0, -1))
+    os.utime(run, (stamp, stamp))
+    first = keep_earlier(run)
+    assert first == str(tmp_path / "run.20261214-010203.mcap") and not run.exists()
+    run.write_bytes(b"second run")
+    os.utime(run, (stamp, stamp))
+    assert keep_earlier(run) == str(tmp_path / "run.20261214-010203-2.mcap")
+    assert sorted(p.read_bytes() for p in tmp_path.iterdir()) == [b"first run", b"second run"]

@@ -447,6 +447,26 @@ def test_a_plant_nobody_joins_runs_nothing_and_says_why(tmp_path: Path) -> None:
     assert saved["status"] == "no_agents" and saved["ticks"] == 0 and saved["tips"] == []
 
 
+def test_a_plant_asked_to_stop_exits_128_plus_the_signal_not_the_failed_run_code(tmp_path: Path) -> None:
+    """``docker-compose down`` stops the plant with SIGTERM: that is no failed run (exit 3), as it showed."""
+    import signal
+    import time
+
+    from bus_config.session import free_port
+
+    plant = subprocess.Popen([sys.executable, "-m", "plant", "--segments", "2", "--listen",
+                              f"tcp/127.0.0.1:{free_port()}", "--result", str(tmp_path / "r.json")], cwd=ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(3.0)  # its bus is open, it waits for agents
+        plant.send_signal(signal.SIGTERM)
+        _out, err = plant.communicate(timeout=60)
+    finally:
+        plant.kill()
+    assert plant.returncode == 128 + signal.SIGTERM, err
+    assert json.loads((tmp_path / "r.json").read_text())["status"] == "stopped"
+
+
 def test_a_realtime_scenario_steps_time_scale_over_rate_in_sim_as_in_up(tmp_path: Path) -> None:
     """The realtime step is one period of simulated time; sim used the default dt and ran twice the ticks."""
     _write(tmp_path / "rt.toml", 'mode = "realtime"\nrate = 50.0\nduration = 4.0\n')
@@ -476,6 +496,16 @@ def test_faults_refuses_what_up_refuses(tmp_path: Path, files: dict, argv: list[
     if argv[0] == "suite.toml" and not (tmp_path / "suite.toml").exists():
         _write(tmp_path / "suite.toml", '[[faults]]\nspec = "kill:seg3@1s"\n')
     _one_error_line(_run(["faults", *argv], tmp_path), words)
+
+
+def test_a_duration_that_is_no_whole_number_of_steps_is_noted(tmp_path: Path) -> None:
+    """``--duration 0.006`` ran one tick of 0.01 s without a word."""
+    proc = _run(["sim", "--duration", "0.006", "--json"], tmp_path)
+    assert proc.returncode in (0, 1), proc.stderr
+    assert "concord: note: duration 0.006 s is 0.6 steps of 0.01 s; the run takes 1 (0.01 s)" in proc.stderr
+    assert json.loads(proc.stdout.splitlines()[-1])["ticks"] == 1
+    whole = _run(["sim", "--duration", "0.3", "--json"], tmp_path)  # 0.3 / 0.01 is 29.999...: no note
+    assert "note: duration" not in whole.stderr, whole.stderr
 
 
 def test_a_realtime_scenario_is_checked_at_its_own_step(tmp_path: Path) -> None:

@@ -120,6 +120,7 @@ def test_realtime_converges_and_reports_rate(tmp_path: Path) -> None:
     assert s["mode"] == "realtime"
     assert 80 <= s["achieved_rate_hz"] <= 101
     assert isinstance(s["deadline_misses"], int)
+    assert (s["rate_hz"], s["time_scale"], s["stale_s"], s["dt"]) == (100.0, 1.0, 0.1, 0.01)  # what the run used
 
 
 def test_sigkill_of_an_agent_does_not_hang_the_run(tmp_path: Path) -> None:

@@ -61,6 +61,22 @@ def test_mcap_path_is_in_the_summary_and_default(euler_run: dict) -> None:
     assert euler_run["summary"]["ticks"] == T
 
 
+def test_every_agent_s_own_join_is_recorded_with_its_keys(euler_run: dict) -> None:
+    """Each agent announces its join (its pid and subscriptions) once the recorder can hear it: sent at
+    once, some were lost (the mesh had not reached the recorder yet)."""
+    from recorder.mcap_read import McapFile
+
+    joins = {}
+    with McapFile(euler_run["mcap"]) as mf:
+        for _ch, _lt, _pt, _seq, data in mf.messages(("event",)):
+            event = codec.decode("event", data)
+            if event.kind == "join" and event.source.startswith("seg"):
+                joins[event.source] = json.loads(event.detail)
+    assert sorted(joins) == sorted(f"seg{i}" for i in range(1, N + 1))
+    assert all(f"concord/arm/seg/{i}/sense" in joins[f"seg{i}"]["keys"] for i in range(1, N + 1))
+    assert joins["seg1"]["pid"] == euler_run["summary"]["processes"]["seg1"]
+
+
 def test_per_channel_counts_and_schemas(euler_run: dict) -> None:
     from mcap.reader import make_reader
 
@@ -100,17 +116,19 @@ def test_per_channel_counts_and_schemas(euler_run: dict) -> None:
     assert last_seq == counts, "our reader and the summary agree"
 
     for i in range(1, N + 1):
-        for kind in ("sense", "cmd"):
+        # a sense for every tick, the last configuration (tick T, marked final) included; a command
+        # for every tick but the last: the agents do not answer the final sense
+        for kind, ticks in (("sense", T + 1), ("cmd", T)):
             topic = f"concord/arm/seg/{i}/{kind}"
-            assert counts[topic] == T, topic
-            assert set(rounds[topic]) == {(k, 0) for k in range(T)}, topic
+            assert counts[topic] == ticks, topic
+            assert set(rounds[topic]) == {(k, 0) for k in range(ticks)}, topic
         topic = f"concord/arm/seg/{i}/state"
         assert set(rounds[topic]) == {(k, 0) for k in range(T)}, topic
         stats = _stats(euler_run["run_dir"] / "logs" / f"seg{i}.log")
         assert "state_resends" in stats, (f"seg{i} left no closing figures", euler_run["summary"]["exit_codes"])
         resends = stats["state_resends"] + stats["state_answers"]
         assert counts[topic] == T + resends, topic  # a state is sent again when a round stalls
-    assert sum(counts[f"concord/arm/seg/{i}/sense"] for i in range(1, N + 1)) == N * T
+    assert sum(counts[f"concord/arm/seg/{i}/sense"] for i in range(1, N + 1)) == N * (T + 1)
     assert sum(counts[f"concord/arm/seg/{i}/cmd"] for i in range(1, N + 1)) == N * T
     assert counts["concord/arm/tip"] == T + 1
     assert set(rounds["concord/arm/tip"]) == {(k, 0) for k in range(T + 1)}
@@ -291,8 +309,8 @@ def test_live_stream_has_the_entities_of_replay(rk4_live_run: dict, rerun_env: d
               "/events", *(f"/plots/length/{i}" for i in range(1, N + 1))}
     assert wanted <= set(rep)
     assert {e for e in live if not e.startswith("/__")} == {e for e in rep if not e.startswith("/__")}
-    rows = {"/robot/arcs": 200, "/robot/links": 200, "/plots/length/3": 200, "/robot/tip": 201, "/plots/error": 201}
-    for e, n in rows.items():  # stage-0 rounds: senses of ticks 0..199; tips and terms of 0..200
+    rows = {"/robot/arcs": 201, "/robot/links": 201, "/plots/length/3": 201, "/robot/tip": 201, "/plots/error": 201}
+    for e, n in rows.items():  # stage-0 rounds 0..200: the last configuration is drawn with the final tip
         assert live[e] == rep[e] == n, (e, live[e], rep[e])
 
 

@@ -78,7 +78,7 @@ def test_replay_rrd_verifies_and_holds_the_mcap_values(sim_mcap: Path, tmp_path:
     r = run_cli(["replay", str(sim_mcap), "--save", str(rrd), "--json"], env=rerun_env)
     assert r.returncode == 0, r.stderr
     stats = json.loads(r.stdout.strip().splitlines()[-1])
-    assert stats["complete"] and stats["ticks"] == TICKS
+    assert stats["complete"] and stats["ticks"] == TICKS + 1  # ticks 0..T drawn: the final configuration too
     v = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], env=rerun_env,
                        capture_output=True, text=True, timeout=120)
     assert v.returncode == 0, v.stdout + v.stderr
@@ -97,7 +97,7 @@ def test_replay_rrd_verifies_and_holds_the_mcap_values(sim_mcap: Path, tmp_path:
     # lengths |p_i|: float64, exactly
     for i in range(1, N + 1):
         got = cols[f"/plots/length/{i}"]
-        assert sorted(got) == list(range(TICKS))
+        assert sorted(got) == list(range(TICKS + 1))
         want = {k: float(chord_lengths(np.array(f[i][0]))) for k, f in ref["senses"].items()}
         assert got == {k: [w] for k, w in want.items()}, i
     # arcs: every segment's soft arc, chained from rel_i, as float32
@@ -106,7 +106,7 @@ def test_replay_rrd_verifies_and_holds_the_mcap_values(sim_mcap: Path, tmp_path:
     REL = np.array([[ref["senses"][k][i][1] for i in range(1, N + 1)] for k in ticks]).reshape(len(ticks), N, 3, 3)
     R = rotations_from_relative(REL)
     arcs = arc_points(P, R, 16)
-    assert sorted(cols["/robot/arcs"]) == ticks
+    assert sorted(cols["/robot/arcs"]) == ticks == list(range(TICKS + 1))  # the last configuration is drawn
     for row, k in enumerate(ticks):
         np.testing.assert_array_equal(np.array(cols["/robot/arcs"][k], dtype=np.float32), arcs[row].astype(np.float32))
     assert np.abs(arcs[..., 2]).max() > 1e-3  # the 3D target bent the arcs out of the plane
@@ -114,6 +114,7 @@ def test_replay_rrd_verifies_and_holds_the_mcap_values(sim_mcap: Path, tmp_path:
     links = np.stack((bases, bases + global_chords(P, R)), axis=-2)
     k = ticks[-1]
     np.testing.assert_array_equal(np.array(cols["/robot/links"][k], dtype=np.float32), links[-1].astype(np.float32))
+    np.testing.assert_allclose(links[-1, -1, 1], ref["tips"][TICKS], rtol=0, atol=1e-12)  # it ends at the final tip
 
 
 def test_rerun_cli_decodes_our_mcap_natively(sim_mcap: Path, tmp_path: Path, rerun_env: dict[str, str]) -> None:
@@ -398,3 +399,26 @@ def test_spawn_finds_the_viewer_beside_the_interpreter(monkeypatch: pytest.Monke
     _viewer_on_path()  # once only
     assert os.environ["PATH"].split(os.pathsep).count(os.path.dirname(sys.executable)) == 1
     assert (Path(sys.executable).parent / "rerun").exists()  # the viewer the SDK then finds
+
+
+def test_a_repeated_waypoint_announcement_is_not_drawn_twice(tmp_path: Path) -> None:
+    """The leader repeats its waypoints for a recorder that joins late; one that joined in time got
+    them twice, and the view logged them (and the target) twice at tick 0."""
+    pytest.importorskip("rerun")
+    from recorder.messages import parse
+    from recorder.rerun_view import RerunView, close_stream, open_stream
+
+    def waypoints(points: list, **extra: object) -> object:
+        return parse("event", codec.encode_event("waypoints", "leader", detail={"waypoints": points, **extra}), None)
+
+    rec = open_stream("save:" + str(tmp_path / "w.rrd"))
+    view = RerunView(rec)
+    view.add("event", waypoints([[1.0, 2.0, 0.0], [0.0, 3.0, 0.0]]))
+    view.add("event", waypoints([[0.0, 3.0, 0.0]], start=1, repeated=True))  # a part of the same list
+    view.add("event", waypoints([[1.0, 2.0, 0.0], [0.0, 3.0, 0.0]], repeated=True))
+    assert len(view._waypoint_rows.ticks) == 1
+    view.add("event", waypoints([[5.0, 5.0, 0.0]], repeated=True))  # not the list drawn: drawn
+    view.add("event", waypoints([[5.0, 5.0, 0.0]]))  # a new target (not a repeat) with the same points: drawn
+    assert len(view._waypoint_rows.ticks) == 3
+    view.flush(final=True)
+    close_stream(rec)

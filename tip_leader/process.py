@@ -61,18 +61,19 @@ class Leader:
     def event(self, kind: str, tick: int, sim_time: float, detail: dict) -> None:
         self.pub_event(codec.encode_event(kind, "leader", tick=tick, sim_time=sim_time, detail=detail))
 
-    def announce_waypoints(self, tick: int, sim_time: float) -> None:
+    def announce_waypoints(self, tick: int, sim_time: float, repeated: bool = False) -> None:
         """Event ``waypoints``: the list being tracked, ``{"waypoints": [[x, y, z], ...], "gain", "gamma"}``.
 
         A list too long for one event string goes out in parts; each part's ``start`` is its first index.
+        ``repeated``: the same list again, for a recorder that came after it (``"repeated": true``).
         """
         sw = self.switcher
         pts = sw.waypoints.tolist()
         step = len(pts)
         while True:
             parts = [pts[k : k + step] for k in range(0, len(pts), step)]
-            details = [{"waypoints": part, "start": k * step, "total": len(pts), "gain": self.gain, "gamma": sw.gamma}
-                       for k, part in enumerate(parts)]
+            details = [{"waypoints": part, "start": k * step, "total": len(pts), "gain": self.gain, "gamma": sw.gamma,
+                        **({"repeated": True} if repeated else {})} for k, part in enumerate(parts)]
             if step == 1 or all(len(json.dumps(d, separators=(",", ":"))) <= codec.MAX_STRING for d in details):
                 break
             step = max(1, step // 2)
@@ -128,7 +129,7 @@ class Leader:
     def handle(self, kind: str, item) -> None:
         if kind == "recorder":
             if item and self.announced:  # a recorder that came after the announcement: tell it K, gamma, waypoints
-                self.announce_waypoints(self.last_tick, self.last_time)
+                self.announce_waypoints(self.last_tick, self.last_time, repeated=True)
             return
         _key, payload = item
         try:

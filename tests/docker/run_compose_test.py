@@ -543,6 +543,8 @@ def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict,
                       check=False, timeout=60).stdout.decode().split()
         results["leftover_containers"] = len(leftovers)
         results["leftover_networks"] = len(networks)
+        # each build of the test image leaves the one it replaced untagged (some 500 MB a run)
+        sh(["docker", "image", "prune", "-f"], check=False, timeout=300)
 
 
 def main(argv: list[str] | None = None) -> int:
