@@ -11,6 +11,7 @@ import re
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
@@ -64,12 +65,11 @@ class ProcessArgumentParser(argparse.ArgumentParser):
         return f"{var}={os.environ[var][:40]!r} (environment, for {flag})"
 
     def error(self, message: str) -> NoReturn:
-        flags = re.match(r"argument ([-\w/]+): ", message)
-        if flags:
-            named = [self.origin(f) for f in flags.group(1).split("/")]
-            changed = [n for n, f in zip(named, flags.group(1).split("/"), strict=True) if n != f]
-            if changed:
-                message = f"{changed[0]}: {message[flags.end():]}"
+        named = re.match(r"argument ([-\w/]+): ", message)  # argparse names a flag as "-x/--xx"
+        for flag in named.group(1).split("/") if named else ():
+            if self.origin(flag) != flag:  # the bad value came from the environment
+                message = f"{self.origin(flag)}: {message[named.end():]}"
+                break
         self.exit(2, f"{self.prog}: error: {message}\n")
 
     def parse_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
@@ -91,8 +91,6 @@ def keep_earlier(path: str | os.PathLike[str]) -> str | None:
     ``run.mcap`` becomes ``run.<its mtime, YYYYmmdd-HHMMSS>.mcap`` (with ``-2``, ``-3``, ... if taken):
     a second ``docker-compose up`` on the same runs directory used to replace the first run's files.
     """
-    import time
-
     if not os.path.isfile(path) or os.path.getsize(path) == 0:
         return None
     stem, ext = os.path.splitext(os.fspath(path))

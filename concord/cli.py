@@ -25,6 +25,7 @@ EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
 EXIT_BAD_INPUT = 2
 EXIT_OUTPUT_FAILED = 3  # replay: the Rerun viewer, server or file did not take the whole stream
+EXIT_BROKEN_PIPE = 128 + 13  # the reader of stdout left early, as for a process that SIGPIPE ends
 CMD_TIMEOUT = 1.0  # s, lockstep: an agent silent this long is held still for the round
 STALE = 0.1  # s, realtime: a command this old counts as zero
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
@@ -629,9 +630,6 @@ def main(argv: list[str] | None = None) -> int:
         print("concord: interrupted", file=sys.stderr)
         return 130
     return EXIT_BAD_INPUT
-
-
-EXIT_BROKEN_PIPE = 128 + 13  # as a process ended by SIGPIPE
 
 
 def entry() -> None:
