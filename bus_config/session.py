@@ -68,8 +68,24 @@ def split_endpoints(value: str | Iterable[str] | None) -> list[str]:
                 continue
             if not _ENDPOINT_RE.fullmatch(ep):
                 raise ValueError(f"bad zenoh endpoint {ep!r}: expected <proto>/<address>, e.g. tcp/127.0.0.1:7447")
+            if not _port_ok(ep):  # zenoh takes a bad port to --connect and then retries it forever
+                raise ValueError(f"bad zenoh endpoint {ep!r}: the port must be a number from 0 to 65535")
             out.append(ep)
     return out
+
+
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def _port_ok(endpoint: str) -> bool:
+    """An IP endpoint (``tcp/HOST:PORT``, maybe with ``#config`` or ``?metadata``) names a port in 0..65535
+    (0: any free one, to listen on)."""
+    proto, _, address = endpoint.partition("/")
+    if proto not in _IP_PROTOCOLS:
+        return True
+    host_port = re.split(r"[#?]", address, maxsplit=1)[0]
+    _host, colon, port = host_port.rpartition(":")
+    return bool(colon) and port.isdigit() and int(port) <= 65535
 
 
 def profile_path(profile: str | os.PathLike[str] | None = None) -> Path:

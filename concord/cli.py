@@ -242,7 +242,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if cfg.faults:
         from concord.faults import parse_faults
 
-        parse_faults(cfg.faults, cfg.segments)  # a bad spec is bad input here too
+        parse_faults(cfg.faults, cfg.segments, cfg.duration)  # a bad spec is bad input here too
         print(f"concord: note: sim injects no faults ({len(cfg.faults)} in the scenario); "
               "'concord up' and 'concord faults' do", file=sys.stderr)
     if args.out:
@@ -313,7 +313,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         _require_rerun("--rerun")
     from concord.faults import parse_faults
 
-    faults = parse_faults([*cfg.faults, *args.fault], cfg.segments)
+    faults = parse_faults([*cfg.faults, *args.fault], cfg.segments, cfg.duration)
     record = writable_file("--record", args.record) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
     if holds_a_run(run_dir):
@@ -361,6 +361,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     for miss in summary.get("faults_not_fired") or []:
         print(f"concord: warning: fault {miss['spec']} ({miss['phase']}) did not happen: {miss['reason']}",
               file=sys.stderr)
+    for fault in summary.get("faults") or []:
+        if fault.get("target") == "recorder" and fault.get("action") in ("kill", "term") \
+                and fault.get("phase") == "start":
+            print(f"concord: note: fault {fault['spec']} ended the recorder at sim {fault['sim_time']:.2f} s: "
+                  "the recording ends there", file=sys.stderr)
     for name, child_code in (failed_children(summary) if code == 0 else {}).items():
         print(f"concord: warning: {name} exited with code {child_code} (not by an injected fault); "
               f"see {run_dir}/logs/{name}.log", file=sys.stderr)

@@ -59,9 +59,9 @@ def load_suite(path: Path) -> list[tuple[Path, RunConfig]]:
         data, _base = load_scenario(file)
         try:
             cfg = check_distributed(make_config(data, {}))
+            parse_faults(cfg.faults, cfg.segments, cfg.duration)
         except ConfigError as exc:
             raise ConfigError(f"{file}: {exc}") from None
-        parse_faults(cfg.faults, cfg.segments)
         out.append((file, cfg))
     return out
 
@@ -126,15 +126,16 @@ def analyse(cfg: RunConfig, summary: dict, mcap: Path, tips: np.ndarray, waypoin
     events = _events(mcap)
     faults = [(t, e) for t, e in events if e.kind == "fault"]
     fired = [f for f in summary.get("faults", []) if f.get("phase") == "start"]
-    t_fault = faults[0][1].sim_time if faults else (fired[0]["sim_time"] if fired else 0.0)
+    t_fault = faults[0][1].sim_time if faults else (fired[0]["sim_time"] if fired else None)
     detection_ms = first_detection_ms(events)
+    not_fired = [f"{m['spec']} ({m['phase']}): {m['reason']}" for m in summary.get("faults_not_fired") or []]
     errors = replay_switching(tips, waypoints, cfg.gamma).errors
     dt = summary["dt"]
-    k_fault = min(len(errors) - 1, round(t_fault / dt))
-    after = errors[k_fault:]
+    # nothing fired: no "after the fault" (the whole run would count as after it)
+    after = errors[min(len(errors) - 1, round(t_fault / dt)):] if t_fault is not None else errors[:0]
     outside = np.nonzero(after >= cfg.gamma)[0]
     reconverge = None
-    if summary["converged"]:
+    if summary["converged"] and t_fault is not None:
         reconverge = 0.0 if len(outside) == 0 else float((outside[-1] + 1) * dt)
     recorded = _recorded_tip_ticks(mcap)
     return {
@@ -150,6 +151,7 @@ def analyse(cfg: RunConfig, summary: dict, mcap: Path, tips: np.ndarray, waypoin
         "lost_ticks": (summary["ticks"] + 1) - len(recorded),
         "status": summary.get("status"),
         "final_lengths": summary["final_lengths"],
+        "not_fired": not_fired,
     }
 
 
@@ -173,7 +175,7 @@ def run_suite(path: Path, run_root: Path | None = None) -> dict:
     for file, cfg in suite:
         run_dir = root / file.stem
         record = run_dir / "run.mcap"
-        faults = parse_faults(cfg.faults, cfg.segments)
+        faults = parse_faults(cfg.faults, cfg.segments, cfg.duration)
         waypoints = cfg.waypoints(file.parent)
         launcher = Launcher(cfg, waypoints, Launch(run_dir=run_dir, record=record, faults=faults,
                                                    bridge=cfg.repair == "bridge", cmd_timeout=0.5))
@@ -203,7 +205,7 @@ def _tips_of(launcher: Launcher) -> np.ndarray:
 
 def format_suite(result: dict) -> str:
     head = f"{'scenario':<26} {'fault':<34} {'detect ms':>9} {'conv':>5} {'reconv s':>8} {'final |E|':>10}" \
-           f" {'max |E|':>8} {'lost':>5}"
+           f" {'max |E|':>8} {'lost':>5}  status"
     lines = [head]
     for r in result["runs"]:
         if "converged" not in r:
@@ -211,10 +213,14 @@ def format_suite(result: dict) -> str:
             continue
         det = "-" if r["detection_ms"] is None else f"{r['detection_ms']:.1f}"
         rec = "-" if r["reconverge_s"] is None else f"{r['reconverge_s']:.2f}"
+        worst = "-" if r["max_error_after_fault"] is None else f"{r['max_error_after_fault']:.3f}"
         lines.append(
             f"{r['scenario']:<26} {r['faults'][:34]:<34} {det:>9} {'yes' if r['converged'] else 'NO':>5} {rec:>8}"
-            f" {r['final_error']:>10.2e} {r['max_error_after_fault']:>8.3f} {r['lost_ticks']:>5}"
+            f" {r['final_error']:>10.2e} {worst:>8} {r['lost_ticks']:>5}  {r.get('status') or 'ok'}"
         )
+        lines.extend(f"  {r['scenario']}: fault {miss} did not happen" for miss in r.get("not_fired") or [])
+    lines.append("detect ms: from the first fault to a death or stale event of its own target "
+                 "(leader_lost for the leader)")
     if result.get("run_root"):
         lines.append(f"runs (logs and MCAP of each) in {result['run_root']}")
     return "\n".join(lines)

@@ -63,6 +63,8 @@ def _seconds(text: str) -> tuple[float, bool]:
 def parse_fault(spec: str, segments: int | None = None) -> Fault:
     """Parse one spec; ConfigError names what is wrong."""
     m = _SPEC.match(spec.strip())
+    if m is None and re.search(r"[@+=]-", spec):
+        raise ConfigError(f"fault {spec!r}: a time, duration or amount cannot be negative")
     if m is None:
         raise ConfigError(f"fault {spec!r}: expected ACTION:TARGET[=AMOUNT]@TIME[+DURATION], e.g. kill:seg3@5s")
     action, target = m.group("action"), m.group("target")
@@ -81,6 +83,8 @@ def parse_fault(spec: str, segments: int | None = None) -> Fault:
         raise ConfigError(f"fault {spec!r}: {action} needs a duration, e.g. @5s+2s")
     if action not in ("stop", "delay") and duration is not None:
         raise ConfigError(f"fault {spec!r}: only stop and delay take +DURATION")
+    if duration == 0.0:
+        raise ConfigError(f"fault {spec!r}: a {action} of no duration does nothing; give +DURATION > 0")
     if action == "stop" and target == "plant" and not duration_wall:
         raise ConfigError(f"fault {spec!r}: sim time stops with the plant; give the duration in wall time, "
                           f"e.g. +{m.group('dur')}w")
@@ -124,8 +128,14 @@ def _signal_when_caught(pid: int, sig: int, name: str, wait: float = HOOK_WAIT) 
     os.kill(pid, sig)
 
 
-def parse_faults(specs: list[str], segments: int | None = None) -> list[Fault]:
-    return [parse_fault(s, segments) for s in specs]
+def parse_faults(specs: list[str], segments: int | None = None, duration: float | None = None) -> list[Fault]:
+    """Parse every spec; with the run's ``duration`` (sim s), a fault timed in sim time at or after the
+    end is refused (one in wall time may still miss the run: it is reported in ``faults_not_fired``)."""
+    faults = [parse_fault(s, segments) for s in specs]
+    for f in faults:
+        if duration is not None and not f.wall and f.at >= duration:
+            raise ConfigError(f"fault {f.spec!r}: at {f.at:g} s of sim time, but the run ends at {duration:g} s")
+    return faults
 
 
 def write_delay(fault_dir: Path, name: str, seconds: float) -> None:

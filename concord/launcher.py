@@ -52,7 +52,7 @@ class Launch:
 
     run_dir: Path
     robot: str = "arm"
-    cmd_timeout: float = 2.0
+    cmd_timeout: float = 1.0
     stale: float = 0.1
     start_timeout: float = 60.0
     progress: bool = False

@@ -404,7 +404,7 @@ _FLAGS: tuple[tuple[str, type | tuple[str, ...], str, str, str], ...] = (
      "lockstep: the plant is the clock; realtime: a fixed wall-clock period (agents follow)"),
     ("--rate", float, "CONCORD_RATE", "100", "realtime: Hz"),
     ("--time-scale", float, "CONCORD_TIME_SCALE", "1", "realtime: simulated s per wall s"),
-    ("--cmd-timeout", float, "CONCORD_CMD_TIMEOUT", "2.0", "lockstep: hold a silent agent still after this many s"),
+    ("--cmd-timeout", float, "CONCORD_CMD_TIMEOUT", "1.0", "lockstep: hold a silent agent still after this many s"),
     ("--stale", float, "CONCORD_STALE", "0.1", "realtime: a command older than this many wall s counts as zero"),
     ("--start-timeout", float, "CONCORD_START_TIMEOUT", "30",
      "wall s to wait for every agent and the leader before tick 0"),

@@ -377,7 +377,10 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
     # found by a walk through the processes started by hand
     ("plant", {"CONCORD_RESULT": "/nonexistent/result.json"}, ["--result", "/nonexistent/result.json"]),
     ("plant", {"CONCORD_REPAIR": "brdge"}, ["CONCORD_REPAIR", "brdge"]),
-    ("plant", {"CONCORD_LISTEN": "tcp/127.0.0.1:notaport"}, ["cannot open the bus", "port"]),
+    ("plant", {"CONCORD_LISTEN": "tcp/127.0.0.1:notaport"}, ["CONCORD_LISTEN", "port must be a number"]),
+    # found by a walk through the processes by hand: zenoh took a bad port to connect to, and retried it forever
+    ("plant", {"CONCORD_CONNECT": "tcp/127.0.0.1:99999"}, ["CONCORD_CONNECT", "99999", "0 to 65535"]),
+    ("tip_leader", {"CONCORD_CONNECT": "tcp/127.0.0.1"}, ["CONCORD_CONNECT", "port"]),
     ("segment_agent", {"SEGMENT_INDEX": "4294967296"}, ["--index", "4294967296"]),
     # the line names the variable the bad value came from, not only the flag behind it
     ("tip_leader", {"CONCORD_GAIN": "-1"}, ["CONCORD_GAIN='-1'", "--gain", "> 0"]),

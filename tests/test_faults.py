@@ -216,13 +216,45 @@ def test_fault_specs_parse_and_reject() -> None:
                 "stop:plant@3s+2s"):  # sim time stops with the plant: its SIGCONT would never come
         with pytest.raises(ConfigError):
             parse_fault(bad, 5)
+    # found by a walk through the faults: each of these says what is wrong, not just the grammar
+    for bad, words in (("stop:seg3@3s+-2s", "negative"), ("delay:seg3=-50ms@1s+1s", "negative"),
+                       ("kill:seg3@-1s", "negative"), ("stop:seg3@3s+0s", "no duration")):
+        with pytest.raises(ConfigError, match=words):
+            parse_fault(bad, 5)
+    from concord.faults import parse_faults
+
+    with pytest.raises(ConfigError, match="at 30 s of sim time, but the run ends at 8 s"):
+        parse_faults(["kill:seg2@1s", "kill:seg3@30s"], 5, duration=8.0)
+    assert len(parse_faults(["kill:seg3@30sw"], 5, duration=8.0)) == 1  # wall time: it may still come
+
+
+def test_a_fault_that_ends_the_recorder_says_the_recording_ends_there(tmp_path: Path) -> None:
+    """``term:recorder`` cut the recording short with every exit code 0 and nothing on stderr."""
+    with Up(["--segments", "3", "--duration", "3", "--json", "--fault", "term:recorder@1s"], tmp_path / "run") as up:
+        assert up.wait(timeout=300) in (0, 1), up.stderr[-2000:]
+    assert "fault term:recorder@1s ended the recorder at sim 1." in up.stderr
+    assert "the recording ends there" in up.stderr
+
+
+def test_the_suite_table_names_a_fault_that_did_not_happen_and_the_run_status() -> None:
+    from concord.fault_suite import format_suite
+
+    row = {"scenario": "late", "faults": "stop:seg3@7s+5sw", "detection_ms": None, "converged": True,
+           "reconverge_s": None, "final_error": 1e-3, "max_error_after_fault": None, "lost_ticks": 0,
+           "status": "ok", "not_fired": ["stop:seg3@7s+5sw (end): the run ended first"]}
+    lines = format_suite({"runs": [row, {**row, "scenario": "cut", "not_fired": [], "status": "cut_short",
+                                         "max_error_after_fault": 4.8}]}).splitlines()
+    assert lines[1].split()[-4:] == ["1.00e-03", "-", "0", "ok"]
+    assert lines[2] == "  late: fault stop:seg3@7s+5sw (end): the run ended first did not happen"
+    assert lines[3].split()[-3:] == ["4.800", "0", "cut_short"]
+    assert lines[-1].startswith("detect ms: from the first fault to a death or stale event of its own target")
 
 
 def test_faults_fire_on_time_without_a_recorder_and_a_missed_one_is_reported(tmp_path: Path) -> None:
     """--no-record: no recorder to wait for, and the kill still fires at its sim time; a fault
     timed after the run's end is reported (summary and stderr), not dropped in silence."""
     with Up(["--segments", "5", "--duration", "20", "--no-record", "--json",
-             "--fault", "kill:seg3@2s", "--fault", "kill:seg2@50s"], tmp_path / "run") as up:
+             "--fault", "kill:seg3@2s", "--fault", "kill:seg2@500sw"], tmp_path / "run") as up:
         code = up.wait(timeout=300)
         assert code == 0, up.stderr[-2000:]
         summary = up.summary()
@@ -230,9 +262,9 @@ def test_faults_fire_on_time_without_a_recorder_and_a_missed_one_is_reported(tmp
     assert [f["spec"] for f in fired] == ["kill:seg3@2s"]
     assert 2.0 <= fired[0]["sim_time"] < 2.5, fired
     assert summary["exit_codes"]["seg3"] == -9 and summary["exit_codes"]["seg2"] == 0
-    assert summary["faults_not_fired"] == [{"spec": "kill:seg2@50s", "phase": "start",
+    assert summary["faults_not_fired"] == [{"spec": "kill:seg2@500sw", "phase": "start",
                                             "reason": "the run ended first"}]
-    assert "fault kill:seg2@50s (start) did not happen: the run ended first" in up.stderr
+    assert "fault kill:seg2@500sw (start) did not happen: the run ended first" in up.stderr
 
 
 def test_ctrl_c_stops_the_whole_fault_suite(tmp_path: Path) -> None:

@@ -165,17 +165,21 @@ def resume_nearest(switcher: Switcher, tip: np.ndarray) -> Switcher:
 def build_parser() -> ProcessArgumentParser:
     parser = ProcessArgumentParser(prog="python -m tip_leader", description=__doc__.splitlines()[0])
     env = parser.env
-    parser.add_argument("--gain", type=float, default=env("--gain", "CONCORD_GAIN", "0.764"))
-    parser.add_argument("--gamma", type=float, default=env("--gamma", "CONCORD_GAMMA", "0.01"))
+    parser.add_argument("--gain", type=float, default=env("--gain", "CONCORD_GAIN", "0.764"),
+                        help="K of Edot = -K E, 1/s (env CONCORD_GAIN; default %(default)s)")
+    parser.add_argument("--gamma", type=float, default=env("--gamma", "CONCORD_GAMMA", "0.01"),
+                        help="switch to the next waypoint once |E| < gamma, cm (eq. 7-9; env CONCORD_GAMMA; "
+                             "default %(default)s)")
     parser.add_argument("--target", type=float, nargs="+", metavar="X", default=None,
                         help="X Y [Z] cm (env CONCORD_TARGET as X,Y[,Z]; default -1.5,3.5,0)")
     parser.add_argument("--trajectory", default=env("--trajectory", "CONCORD_TRAJECTORY"),
-                        help="asu, or a .csv/.json waypoint file (overrides --target)")
+                        help="asu, or a .csv/.json waypoint file (overrides --target; env CONCORD_TRAJECTORY)")
     parser.add_argument("--robot-length", type=float, default=env("--robot-length", "CONCORD_ROBOT_LENGTH", "5"),
-                        help="size of built-in trajectories, cm")
+                        help="size of built-in trajectories, cm (env CONCORD_ROBOT_LENGTH; default %(default)s)")
     parser.add_argument("--resume", action="store_true",
                         help="after a restart: take up the waypoint nearest the tip instead of the first")
-    parser.add_argument("--spacing", type=float, default=env("--spacing", "CONCORD_SPACING", "1.0"))
+    parser.add_argument("--spacing", type=float, default=env("--spacing", "CONCORD_SPACING", "1.0"),
+                        help="waypoint spacing of built-in trajectories, cm (env CONCORD_SPACING; default %(default)s)")
     add_bus_arguments(parser)
     return parser
 
