@@ -268,11 +268,13 @@ def test_report_names_its_out_flag_and_a_run_dir_without_a_run(tmp_path: Path, s
 
 
 def test_sim_says_it_injects_no_faults(tmp_path: Path) -> None:
-    _write(tmp_path / "s.toml", 'duration = 0.05\n[[faults]]\nspec = "kill:seg3@1s"\n')
+    _write(tmp_path / "s.toml", 'duration = 0.05\n[[faults]]\nspec = "kill:seg3@0.02s"\n')
     proc = _run(["sim", "s.toml", "--json"], tmp_path)
     assert proc.returncode in (0, 1), proc.stderr
     assert "sim injects no faults (1 in the scenario)" in proc.stderr
     assert _last_json(proc)["ticks"] == 5
+    _write(tmp_path / "late.toml", 'duration = 0.05\n[[faults]]\nspec = "kill:seg3@1s"\n')  # as up would
+    _one_error_line(_run(["sim", "late.toml"], tmp_path), ["kill:seg3@1s", "the run ends at 0.05 s"])
 
 
 def test_bad_flag_in_json_mode_still_one_line(tmp_path: Path) -> None:
