@@ -115,6 +115,7 @@ def _positive(name: str, value: object, upper: float | None = None) -> float:
 STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
 MAX_RATE = 100_000.0  # Hz, the step of an in-process realtime scenario included
 MAX_TIME_SCALE = 1.0e4
+MAX_DT = 10.0  # s
 
 
 def path_laplacian_lambda_max(n: int) -> float:
@@ -147,7 +148,7 @@ def validate(cfg: RunConfig) -> RunConfig:
         raise ConfigError(f"init_bend: must lie in (-2 pi, 2 pi), got {cfg.init_bend}")
     cfg.gain = _positive("gain", cfg.gain, 1.0e3)
     cfg.gamma = _positive("gamma", cfg.gamma)
-    cfg.dt = _positive("dt", cfg.dt, 10.0)
+    cfg.dt = _positive("dt", cfg.dt, MAX_DT)
     cfg.duration = _positive("duration", cfg.duration)
     cfg.spacing = _positive("spacing", cfg.spacing)
     cfg.rate = _positive("rate", cfg.rate, MAX_RATE)
@@ -261,7 +262,7 @@ def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
     if cfg.mode == "realtime":  # the step is one period of simulated time: time_scale / rate
         cfg.rate = _positive("rate", cfg.rate, MAX_RATE)
         cfg.time_scale = _positive("time_scale", cfg.time_scale, MAX_TIME_SCALE)
-        cfg.dt = _positive("dt", cfg.dt, 10.0)
+        cfg.dt = _positive("dt", cfg.dt, MAX_DT)
         step = cfg.time_scale / cfg.rate
         dt_given = any(source.get("dt") is not None for source in (scenario or {}, overrides))
         if dt_given and not math.isclose(cfg.dt, step, rel_tol=1e-9):

@@ -124,12 +124,7 @@ class SimRecorder:
             t = k * dt
             self._t_ns = round(t * 1e9)
             self._seq = 0
-            tip = tip_position(p, R)
-            rel = relative_rotations(R)
-            self._put(self.ch_tip, codec.encode_tip(k, stage, t, tip, R[n - 1], n, n))
-            for i in range(1, n + 1):
-                self._put(self.ch_sense[i - 1], codec.encode_sense(k, stage, i, t, p[i - 1], rel[i - 1],
-                                                                   i > 1, i < n, i == n))
+            tip, rel = self._sensors(k, stage, t, p, R)
             if self.consensus:
                 for i in range(1, n + 1):
                     self._put(self.ch_state[i - 1], codec.encode_state(k, stage, i, p[i - 1], rel[i - 1]))
@@ -145,18 +140,25 @@ class SimRecorder:
 
         return recorded
 
+    def _sensors(self, k: int, stage: int, t: float, p: Array, R: Array, final: bool = False) -> tuple[Array, Array]:
+        """The plant's sensors for round (k, stage): the tip, then every segment's sense; returns the tip
+        and the relative rotations."""
+        n = self.n
+        tip = tip_position(p, R)
+        rel = relative_rotations(R)
+        self._put(self.ch_tip, codec.encode_tip(k, stage, t, tip, R[n - 1], n, n))
+        for i in range(1, n + 1):
+            self._put(self.ch_sense[i - 1], codec.encode_sense(k, stage, i, t, p[i - 1], rel[i - 1], i > 1, i < n,
+                                                               i == n, final=final))
+        return tip, rel
+
     def finish(self, p: Array, R: Array, status: str = "ok") -> None:
         """The plant's final tip and senses, the leader's answer to it, ``run_end``; then the MCAP summary."""
         n = self.n
         k = self.tick + 1
         t = k * self.cfg.dt
         self._t_ns, self._seq = round(t * 1e9), 0
-        tip = tip_position(p, R)
-        self._put(self.ch_tip, codec.encode_tip(k, 0, t, tip, R[n - 1], n, n))
-        rel = relative_rotations(R)
-        for i in range(1, n + 1):  # the last configuration, for the record (as the plant senses it)
-            self._put(self.ch_sense[i - 1], codec.encode_sense(k, 0, i, t, p[i - 1], rel[i - 1], i > 1, i < n, i == n,
-                                                               final=True))
+        tip, _rel = self._sensors(k, 0, t, p, R, final=True)  # the last configuration, for the record
         sw = self.switcher
         before = sw.reached
         sw.update(tip)

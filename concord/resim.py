@@ -79,16 +79,16 @@ def _candidates(recent: tuple[Any, ...], extra: tuple[Any, ...]) -> tuple[Any, .
     return tuple(out)
 
 
+#: tick offsets of :func:`around`, nearest first: 0, -1, +1, -2, +2, ...
+AROUND = tuple(sorted(range(-REALTIME_LAG_TICKS, REALTIME_AHEAD_TICKS + 1), key=lambda d: (abs(d), d > 0)))
+
+
 def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tuple[Any, ...]:
     """Realtime: the messages of ``index`` recorded for the ticks around ``tick``, nearest first
     (``tick``, the one before, the one after, ...), from ``REALTIME_LAG_TICKS`` before it to
     ``REALTIME_AHEAD_TICKS`` after it."""
-    out = []
-    for step in range(max(REALTIME_LAG_TICKS, REALTIME_AHEAD_TICKS) + 1):
-        for t in (tick - step, tick + step) if step else (tick,):
-            if -REALTIME_LAG_TICKS <= t - tick <= REALTIME_AHEAD_TICKS:
-                out.append(by_round.get((index, (t, 0))))
-    return tuple(m for m in out if m is not None)
+    found = (by_round.get((index, (tick + d, 0))) for d in AROUND)
+    return tuple(m for m in found if m is not None)
 
 
 def _bits(a: Any) -> list[int]:

@@ -255,8 +255,7 @@ class Recorder:
             try:
                 self.view.flush(final=final)
             except Exception as exc:  # a viewer problem must never stop the recording
-                self.rerun_error = " ".join(str(exc).split())
-                self.log.warning("rerun streaming failed, continuing without it: %s", self.rerun_error)
+                self._rerun_failed("rerun streaming failed, continuing without it", exc)
                 self.view = None
 
     def run(self, stop: StopFlag) -> None:
@@ -289,8 +288,12 @@ class Recorder:
             try:
                 close_stream(self.rerun_stream)
             except Exception as exc:
-                self.rerun_error = " ".join(str(exc).split())
-                self.log.warning("closing the rerun stream failed: %s", self.rerun_error)
+                self._rerun_failed("closing the rerun stream failed", exc)
+
+    def _rerun_failed(self, what: str, exc: BaseException) -> None:
+        """Log a live-stream failure and keep it, on one line, for the run's summary."""
+        self.rerun_error = " ".join(str(exc).split())
+        self.log.warning("%s: %s", what, self.rerun_error)
 
     def stats(self, wall: float) -> dict[str, Any]:
         counts = {key: info.count for key, info in sorted(self.channels.items())}
