@@ -137,9 +137,9 @@ class Launcher:
         log_path = self.run_dir / "logs" / f"{name}.log"
         env = {**child_environment(), "PYTHONUNBUFFERED": "1", "CONCORD_FAULT_DIR": str(self.fault_dir),
                "CONCORD_PARENT_PID": str(os.getpid())}
-        with open(log_path, "ab") as log:
+        with open(log_path, "ab") as log:  # a group of its own: a terminal's Ctrl-C reaches the launcher only,
             popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                     env=env)
+                                     env=env, process_group=0)  # which stops the children in order (stop_all)
         child = Child(name, argv, popen, log_path)
         self.children[name] = child
         self.write_pids()
@@ -300,11 +300,14 @@ class Launcher:
     def stop_all(self, grace: float = 10.0) -> None:
         """SIGTERM every live child, then SIGKILL what is left after ``grace`` s; reap all.
 
-        The recorder goes last, once everyone else is gone, so that it files their last messages;
-        a router (router topology) after it.
+        The plant goes first, so that no agent or leader is gone while it still steps (a segment it
+        would hold still for its last step); the recorder goes last, once everyone else is gone, so
+        that it files their last messages; a router (router topology) after it.
         """
-        recorder, router = self.children.get("recorder"), self.children.get("router")
-        others = {name: c for name, c in self.children.items() if c is not recorder and c is not router}
+        plant, recorder, router = (self.children.get(name) for name in ("plant", "recorder", "router"))
+        if plant is not None:
+            self._stop({"plant": plant}, grace)
+        others = {name: c for name, c in self.children.items() if c not in (plant, recorder, router)}
         self._stop(others, grace)
         if recorder is not None:
             self._stop({"recorder": recorder}, max(grace, 60.0))
@@ -452,8 +455,8 @@ class Launcher:
                       f"{kept}", file=sys.stderr)
         elif "recorder" in self.children:
             code = self.children["recorder"].popen.returncode
-            print(f"concord: warning: the recorder ended without its figures (exit {code}); the recording may be "
-                  f"incomplete; see {self.children['recorder'].log_path}", file=sys.stderr)
+            print(f"concord: warning: the recorder ended without its closing counts (exit {code}); the recording "
+                  f"may be incomplete; see {self.children['recorder'].log_path}", file=sys.stderr)
         return build_summary(
             segments=cfg.segments, gain=cfg.gain, dt=result["dt"], gamma=cfg.gamma,
             tips=np.array(result["tips"], dtype=float), waypoints=self.waypoints,

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -208,6 +208,7 @@ class RunLog:
     messages: int = 0
     final_from_cmds: bool = False
     bad_chunks: int = 0  # damaged chunks skipped in reading
+    unrecorded: Array | None = None  # (T+1,) bool: ticks whose tip or senses were not read (filled forward)
 
 
 def _json(detail: str) -> dict[str, Any]:
@@ -319,9 +320,22 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
     for k, e in errors.items():
         if k <= T:
             err[k] = e
+    unrecorded = unrecorded_ticks(T, tips, senses, final_from_cmds)
     return RunLog(path, n, float(dt), gain, gamma, integrator, mode, ticks, tip_arr, P, REL, R, waypoints, err,
                   events, config, bool(stats.get("complete")), int(stats.get("messages", 0)), final_from_cmds,
-                  int(stats.get("bad_chunks", 0)))
+                  int(stats.get("bad_chunks", 0)), unrecorded)
+
+
+def unrecorded_ticks(last: int, tips: Mapping[int, Any], senses: Mapping[int, Any], final_from_cmds: bool) -> Array:
+    """``(last+1,)`` bool: the ticks 0..last with no tip or no sense read (a lost or damaged chunk).
+
+    The last tick of a recording without the plant's final senses counts as read when it was
+    re-integrated from the last round's commands (``final_from_cmds``).
+    """
+    out = np.ones(last + 1, dtype=bool)
+    for k in range(last + 1):
+        out[k] = k not in tips or not (senses.get(k) or (k == last and final_from_cmds))
+    return out
 
 
 def _integrate_final(p: Array, R: Array, cmds: dict[tuple[int, int], tuple[list[float], list[float]]], n: int,
@@ -364,6 +378,7 @@ def series_from_run(run: RunLog, snapshots: int = 8) -> Series:
     series = Series(
         dt=run.dt, gain=run.gain, gamma=run.gamma, tips=run.tips, waypoints=run.waypoints, p_global=p_global,
         snap_ticks=snap_ticks, snap_p=run.p[snap_ticks].copy(), snap_R=run.R[snap_ticks].copy(), events=events,
+        controller=str(run.config.get("controller") or "consensus"), unrecorded=run.unrecorded,
     )
     if np.isfinite(run.errors).all():
         series.errors = run.errors  # type: ignore[attr-defined]  # the leader's own |E|, which figures prefer

@@ -112,6 +112,7 @@ def build_summary(
         "final_lengths": chord_lengths(p_final).tolist(),
         "final_p_global": global_chords(p_final, R_final).tolist(),
         "final_tip": tips[-1].tolist(),
+        "final_target": waypoints[-1].tolist(),  # the point target, or a trajectory's last waypoint
         "final_arc_lengths": arc_len.tolist(),
         "final_bends": bend.tolist(),
         "max_junction_angle": float(junction_angles(p_final, R_final).max()) if segments > 1 else 0.0,

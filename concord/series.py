@@ -31,6 +31,8 @@ class Series:
     snap_p: Array
     snap_R: Array
     events: list[tuple[float, str]]
+    controller: str = "consensus"  # or "centralized" (concord sim --controller)
+    unrecorded: Array | None = None  # (T+1,) bool: ticks a damaged recording lost (their values filled forward)
 
 
 def write_series(out: Path, result, summary: dict) -> None:  # result: concord.sim.SimResult
@@ -48,6 +50,7 @@ def write_series(out: Path, result, summary: dict) -> None:  # result: concord.s
         snap_ticks=np.array([s[0] for s in result.snapshots]),
         snap_p=np.array([s[1] for s in result.snapshots]),
         snap_R=np.array([s[2] for s in result.snapshots]),
+        controller=np.array(cfg.controller),
     )
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
 
@@ -75,4 +78,5 @@ def _series_of(z: np.lib.npyio.NpzFile) -> Series:
         snap_p=z["snap_p"],
         snap_R=z["snap_R"],
         events=[],
+        controller=str(z["controller"]) if "controller" in z.files else "consensus",
     )

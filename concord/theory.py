@@ -88,7 +88,7 @@ def dwell_times(res: SimResult, waypoints: np.ndarray) -> list[dict[str, float]]
 def figures() -> dict[str, object]:
     """Every figure of the README's theory rows."""
     fast = run(scenario("paper_regulation_k0.764.toml", integrator="rk4"))
-    slow = run(scenario("paper_regulation_k0.0382.toml", integrator="rk4", duration=40.0))
+    slow = run(scenario("paper_regulation_k0.0382.toml", integrator="rk4"))  # the whole 250 s
     target_3d = run(scenario("paper_regulation_k0.764.toml", integrator="rk4", target=[2.0, 2.0, 2.0]))
     exp = {name: exponential_deviation(error_norms(r), r.config.gain, r.config.dt)[0]
            for name, r in (("K=0.764", fast), ("K=0.0382", slow), ("3D target (2,2,2)", target_3d))}

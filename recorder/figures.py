@@ -9,8 +9,10 @@
 
 The series is duck-typed (``concord.series.Series`` has every field): ``dt``, ``gain``,
 ``gamma``, ``tips``, ``waypoints``, ``p_global``, ``snap_ticks``, ``snap_p``, ``snap_R``,
-``events`` (list of ``(time_s, label)``) and optionally ``errors`` (``|E|`` per tick).
-Lengths are cm, times s.
+``events`` (list of ``(time_s, label)``) and optionally ``errors`` (``|E|`` per tick),
+``controller`` (``"consensus"`` unless said) and ``unrecorded`` (a bool per tick: the ticks
+a damaged recording lost, drawn as gaps in a grey band rather than as the values filled
+forward).  Lengths are cm, times s.
 """
 
 from __future__ import annotations
@@ -52,17 +54,47 @@ def write_figures(series: Any, out: Path) -> list[Path]:
     if waypoints.ndim != 2 or waypoints.shape[1] != 3 or len(waypoints) == 0:
         raise ValueError("series: waypoints must be a non-empty (m, 3) array")
     errors, _active, switches = tip_errors(series, tips, waypoints)
+    lost = unrecorded_mask(series, len(tips))
+    errors = np.where(lost, np.nan, errors)
     events = list(getattr(series, "events", None) or [])
     written: list[Path] = []
     p_global = _array_or_none(getattr(series, "p_global", None))
     if p_global is not None and p_global.ndim == 3 and len(p_global) == len(tips):
+        p_global = np.where(lost[:, None, None], np.nan, p_global)
         written.append(_lengths_figure(series, p_global, waypoints, events, out / "lengths.png"))
     written.append(_error_figure(series, errors, switches, events, out / "error.png"))
     snap_p = _array_or_none(getattr(series, "snap_p", None))
     snap_R = _array_or_none(getattr(series, "snap_R", None))
     if snap_p is not None and snap_R is not None and snap_p.ndim == 3 and len(snap_p) > 0:
-        written.append(_shapes_figure(series, tips, waypoints, snap_p, snap_R, out / "shapes.png"))
+        path_tips = np.where(lost[:, None], np.nan, tips)
+        written.append(_shapes_figure(series, path_tips, waypoints, snap_p, snap_R, out / "shapes.png"))
     return written
+
+
+def unrecorded_mask(series: Any, n: int) -> Array:
+    """``(n,)`` bool: the ticks the series marks as lost from its recording (none if it does not say)."""
+    mask = _array_or_none(getattr(series, "unrecorded", None))
+    if mask is None or mask.shape != (n,):
+        return np.zeros(n, dtype=bool)
+    return mask.astype(bool)
+
+
+def lost_spans(lost: Array) -> list[tuple[int, int]]:
+    """The runs of True in ``lost`` as half-open tick ranges ``[a, b)``, in order."""
+    edges = np.diff(np.concatenate(([0], lost.astype(np.int8), [0])))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(), strict=True))
+
+
+def _shade_lost(ax: Axes, series: Any, n: int) -> None:
+    """A grey band over each stretch of ticks the recording lost."""
+    dt = float(series.dt)
+    for k, (a, b) in enumerate(lost_spans(unrecorded_mask(series, n))):
+        ax.axvspan((a - 0.5) * dt, (b - 0.5) * dt, color="0.85", zorder=0,
+                   label="not in the recording" if k == 0 else None)
+
+
+def _is_consensus(series: Any) -> bool:
+    return str(getattr(series, "controller", "consensus") or "consensus") == "consensus"
 
 
 def tip_errors(series: Any, tips: Array, waypoints: Array) -> tuple[Array, Array, list[int]]:
@@ -148,6 +180,7 @@ def _lengths_figure(series: Any, p_global: Array, waypoints: Array, events: list
     t = _times(series, n_ticks)[::s]
     lengths = np.sqrt(np.sum(p_global[::s] ** 2, axis=2))  # (T', N)
     consensus = float(np.linalg.norm(waypoints[-1])) / n_seg
+    recorded_rows = np.isfinite(lengths).any(axis=1)
     fig = Figure(figsize=(8, 4.5), dpi=DPI, layout="constrained")
     ax = fig.add_subplot()
     if n_seg <= MAX_SEGMENT_LINES:
@@ -157,17 +190,26 @@ def _lengths_figure(series: Any, p_global: Array, waypoints: Array, events: list
         if n_seg > 10:  # too many for the legend: a colour bar names the segments
             _segment_colorbar(fig, ax, colors)
     else:
-        ax.fill_between(t, lengths.min(axis=1), lengths.max(axis=1), color="tab:blue", alpha=0.25,
-                        label=f"min-max over {n_seg} segments")
-        ax.plot(t, lengths.mean(axis=1), color="tab:blue", lw=1.4, label="mean")
-    ax.axhline(consensus, color="k", ls="--", lw=1.2, label=rf"consensus $|p_d|/N$ = {consensus:.4g} cm")
+        low, high, mean = np.full(len(t), np.nan), np.full(len(t), np.nan), np.full(len(t), np.nan)
+        low[recorded_rows], high[recorded_rows] = lengths[recorded_rows].min(axis=1), lengths[recorded_rows].max(axis=1)
+        mean[recorded_rows] = lengths[recorded_rows].mean(axis=1)
+        ax.fill_between(t, low, high, color="tab:blue", alpha=0.25, label=f"min-max over {n_seg} segments")
+        ax.plot(t, mean, color="tab:blue", lw=1.4, label="mean")
+    if _is_consensus(series):
+        which = " (last waypoint)" if len(waypoints) > 1 else ""
+        ax.axhline(consensus, color="k", ls="--", lw=1.2,
+                   label=rf"consensus $|p_d|/N${which} = {consensus:.4g} cm")
+    _shade_lost(ax, series, n_ticks)
     _mark_events(ax, events)
     ax.set_xlabel("time t [s]")
     ax.set_ylabel(r"prismatic length $|{}^Gp_i|$ [cm]")
-    ax.set_title(f"Segment lengths, N = {n_seg}, K = {float(series.gain):g} 1/s")
+    ax.set_title(f"Segment lengths, N = {n_seg}, K = {float(series.gain):g} 1/s{_controller_note(series)}")
     ax.set_xlim(t[0], t[-1] if len(t) > 1 else t[0] + float(series.dt))
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8, ncols=2 if n_seg > 5 else 1)
+    if n_seg <= 10:  # one entry per segment: outside the axes, where it hides no line
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    else:  # a colour bar names the segments; the few entries left fit inside
+        ax.legend(loc="best", fontsize=8)
     fig.savefig(path)
     return path
 
@@ -196,20 +238,27 @@ def _error_figure(series: Any, errors: Array, switches: list[int], events: list,
         ax.axvline(tick * dt, color="0.6", lw=0.6, alpha=0.6, label="waypoint switch" if k == 0 else None)
     if known and not switches and errors[0] > gamma:
         dwell = dwell_time(gain, gamma, float(errors[0]))
-        ax.axvline(dwell, color="tab:green", ls=":", lw=1.0, label=f"dwell time T = {dwell:.3g} s (eq. 37)")
+        if dwell <= t_all[-1]:  # off the axis on a shorter run: no legend entry for a line not drawn
+            ax.axvline(dwell, color="tab:green", ls=":", lw=1.0, label=f"dwell time T = {dwell:.3g} s (eq. 37)")
+    _shade_lost(ax, series, n)
     _mark_events(ax, events)
-    lo = max(_FLOOR, float(np.min(np.maximum(errors, _FLOOR))) / 3.0)
-    hi = float(np.nanmax(np.maximum(errors, np.nan_to_num(closed)))) * 3.0
+    seen = errors[np.isfinite(errors)]
+    lo = max(_FLOOR, float(np.min(np.maximum(seen, _FLOOR))) / 3.0) if len(seen) else _FLOOR
+    hi = max(float(np.max(seen)) if len(seen) else _FLOOR, float(np.nanmax(np.nan_to_num(closed)))) * 3.0
     ax.set_ylim(lo, max(hi, gamma * 3.0) if known else hi)
     ax.set_xlim(t[0], t[-1] if len(t) > 1 else t[0] + dt)
     ax.set_xlabel("time t [s]")
     ax.set_ylabel(r"tip error $|E|$ [cm]")
     what = "regulation" if not switches and len(series.waypoints) == 1 else f"{len(series.waypoints)} waypoints"
-    ax.set_title(f"Tip error ({what}), K = {gain:g} 1/s")
+    ax.set_title(f"Tip error ({what}), K = {gain:g} 1/s{_controller_note(series)}")
     ax.grid(True, which="major", alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.savefig(path)
     return path
+
+
+def _controller_note(series: Any) -> str:
+    return "" if _is_consensus(series) else f", {series.controller} controller"
 
 
 def _shapes_figure(series: Any, tips: Array, waypoints: Array, snap_p: Array, snap_R: Array, path: Path) -> Path:
@@ -219,7 +268,7 @@ def _shapes_figure(series: Any, tips: Array, waypoints: Array, snap_p: Array, sn
     arcs = [arc_points(p, R) for p, R in zip(snap_p, snap_R, strict=True)]  # (N, samples, 3) each
     joints = [np.vstack((segment_bases(p, R), _chain_end(p, R))) for p, R in zip(snap_p, snap_R, strict=True)]
     trajectory = len(waypoints) > 1
-    spread_z = max(np.ptp(tips[:, 2]), np.ptp(waypoints[:, 2]), max(np.ptp(a[..., 2]) for a in arcs))
+    spread_z = max(_spread(tips[:, 2]), _spread(waypoints[:, 2]), max(_spread(a[..., 2]) for a in arcs))
     is_3d = bool(spread_z > 1e-9 or np.any(np.abs(waypoints[:, 2]) > 1e-12))
     views = [(0, 1, "y")] + ([(0, 2, "z")] if is_3d else [])
     fig = Figure(figsize=(7.5 * len(views), 6.5), dpi=DPI, layout="constrained")
@@ -251,9 +300,16 @@ def _shapes_figure(series: Any, tips: Array, waypoints: Array, snap_p: Array, sn
     axes[0].legend(loc="best", fontsize=8)
     n_seg = snap_p.shape[1]
     kind = f"trajectory, {len(waypoints)} waypoints" if trajectory else "regulation"
-    fig.suptitle(f"Configurations: {n_seg} segments, {kind}, K = {float(series.gain):g} 1/s (soft arcs solid)")
+    fig.suptitle(f"Configurations: {n_seg} segments, {kind}, K = {float(series.gain):g} 1/s"
+                 f"{_controller_note(series)} (soft arcs solid)")
     fig.savefig(path)
     return path
+
+
+def _spread(values: Array) -> float:
+    """Peak to peak of the finite values (0 if none)."""
+    finite = values[np.isfinite(values)]
+    return float(np.ptp(finite)) if len(finite) else 0.0
 
 
 def _chain_end(p: Array, R: Array) -> Array:

@@ -53,10 +53,12 @@ def run_cli(args: list[str], timeout: float = 600, env: dict | None = None) -> s
 class Up:
     """``concord up`` started in the background; stopped and cleaned up by PID on exit."""
 
-    def __init__(self, args: list[str], run_dir: Path) -> None:
+    def __init__(self, args: list[str], run_dir: Path, *, own_group: bool = False) -> None:
+        """``own_group``: in a process group of its own, as a shell runs a foreground job."""
         self.run_dir = run_dir
         self.proc = subprocess.Popen([*CONCORD, "up", *args, "--run-dir", str(run_dir)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     process_group=0 if own_group else None)
         self.stdout = ""
         self.stderr = ""
 

@@ -126,6 +126,15 @@ BAD_CASES = [
      ["integrator", "euler"]),
     ("realtime-step-unstable", {"s.toml": 'mode = "realtime"\nrate = 10\ngain = 30\n'}, ["s.toml"],
      ["dt = 0.1 s", "raise rate, lower time_scale"]),
+    # found by a walk through spatial runs: a first row of no numbers was taken for a header and dropped
+    ("csv-first-row-other-delimiter", {"d.csv": "2;2;2\n1,1,1\n"}, ["--trajectory", "d.csv"], ["d.csv", "line 1"]),
+    ("csv-space-separated", {"s.csv": "2 2 2\n"}, ["--trajectory", "s.csv"], ["s.csv", "line 1"]),
+    ("csv-rows-mix-widths", {"m.csv": "x,y\n1,2\n1,2,3\n"}, ["--trajectory", "m.csv"], ["m.csv", "line 3"]),
+    ("json-rows-mix-widths", {"m.json": "[[1, 2], [1, 2, 3]]"}, ["--trajectory", "m.json"], ["m.json", "waypoint 1"]),
+    ("target-farther-than-the-limit", {}, ["--target", "900000", "900000", "900000"],
+     ["target", "1e+06 cm from the base"]),
+    ("csv-waypoint-farther-than-the-limit", {"f.csv": "1,1\n800000,800000\n"}, ["--trajectory", "f.csv"],
+     ["f.csv", "waypoint 1", "from the base"]),
 ]
 
 

@@ -9,6 +9,7 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from proc_helpers import Up, last_json, pid_alive, run_cli
 
@@ -75,6 +76,28 @@ def test_sigterm_stops_every_child(tmp_path: Path) -> None:
     assert code == 128 + signal.SIGTERM
     assert not [name for name, pid in pids.items() if pid_alive(pid)]
     assert up.summary() == {"status": "ended_early", "exit": code, "run_dir": str(tmp_path / "run")}  # --json
+
+
+def test_ctrl_c_in_a_terminal_stops_the_plant_before_any_agent(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C signals the whole foreground process group. The children were in it: agents
+    died while the plant still stepped, which held their segments still and bent the tip away at the end
+    of the record. Now each child has its own group; the launcher stops the plant first."""
+    from concord.mcapio import read_run
+
+    with Up(["--segments", "5", "--duration", "600", "--json"], tmp_path / "run", own_group=True) as up:
+        pids = up.wait_children(7)  # with the recorder
+        up.wait_log("plant", "start")
+        assert {os.getpgid(p) for p in pids.values()}.isdisjoint({up.proc.pid})
+        time.sleep(2.0)
+        os.killpg(up.proc.pid, signal.SIGINT)  # what the terminal does on Ctrl-C
+        code = up.wait(timeout=120)
+    assert code == 128 + signal.SIGINT, up.stderr
+    assert not [name for name, pid in pids.items() if pid_alive(pid)]
+    run = read_run(tmp_path / "run" / "run.mcap")
+    assert len(run.ticks) > 100
+    assert not [e for e in run.events if e.kind == "death"]  # the plant never held a segment
+    errors = run.errors[np.isfinite(run.errors)]
+    assert (np.diff(errors[-20:]) < 0).all(), errors[-20:]  # |E| fell every tick to the last one
 
 
 def test_no_child_outlives_a_killed_launcher(tmp_path: Path) -> None:

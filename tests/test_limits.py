@@ -87,7 +87,7 @@ def test_devices_fifos_and_deep_nesting_are_refused(tmp_path: Path) -> None:
                         ([str(deep_toml)], ["nested too deeply"]),
                         ([str(fifo.with_suffix(".toml"))], ["cannot read"]),
                         (["--trajectory", str(many)], ["100000 waypoints"]),
-                        (["--target", "1e300", "0"], ["+-1e+06"])):
+                        (["--target", "1e300", "0"], ["1e+06 cm from the base"])):
         _refused(run_cli(["sim", *args], timeout=60), *words)
 
 

@@ -200,12 +200,8 @@ def _chunk_bodies(data: bytes) -> list[tuple[int, int]]:
     return out
 
 
-def test_a_damaged_chunk_inside_a_whole_file_is_skipped_and_named(sim_mcap: Path, tmp_path: Path,
-                                                                  rerun_env: dict[str, str]) -> None:
-    """One flipped byte inside a middle chunk: the chunks after it are still read, and every reader says
-    a chunk was skipped (it used to stop there and call the file truncated)."""
-    from recorder.mcap_read import McapFile
-
+def _damaged_copy(sim_mcap: Path, tmp_path: Path) -> tuple[Path, list[tuple[int, int]]]:
+    """``sim_mcap`` rewritten in small chunks, one byte flipped inside the middle one; and the chunk bodies."""
     small = tmp_path / "small.mcap"
     _small_chunks(sim_mcap, small)
     data = bytearray(small.read_bytes())
@@ -215,6 +211,16 @@ def test_a_damaged_chunk_inside_a_whole_file_is_skipped_and_named(sim_mcap: Path
     data[(start + end) // 2] ^= 0xFF
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
+    return bad, bodies
+
+
+def test_a_damaged_chunk_inside_a_whole_file_is_skipped_and_named(sim_mcap: Path, tmp_path: Path,
+                                                                  rerun_env: dict[str, str]) -> None:
+    """One flipped byte inside a middle chunk: the chunks after it are still read, and every reader says
+    a chunk was skipped (it used to stop there and call the file truncated)."""
+    from recorder.mcap_read import McapFile
+
+    bad, bodies = _damaged_copy(sim_mcap, tmp_path)
     with McapFile(bad) as mf:
         tip_ticks = {codec.decode("tip", m[4]).tick for m in mf.messages(("tip",))}
         assert mf.complete and mf.bad_chunks == 1 and mf.chunks == len(bodies) - 1
@@ -312,6 +318,66 @@ def test_report_events_close_in_time_share_one_label() -> None:
     assert merge_close_events([], 1.0) == []
     many = [(1.0, "fault seg3: kill:seg3@1s"), (1.0, "fault seg2: stop:seg2@1s"), (1.01, "death seg3")]
     assert merge_close_events(many, 0.1) == [(1.0, "fault seg3: kill:seg3@1s +2 more")]
+
+
+def test_report_draws_the_ticks_a_damaged_chunk_lost_as_a_gap(sim_mcap: Path, tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """The reader fills a lost stretch forward (resim and replay need a value per tick); the figures drew
+    that as a robot standing still. Now the curves break there, over a grey band named in the legend."""
+    from matplotlib.figure import Figure
+
+    from concord.mcapio import read_run, series_from_run
+    from recorder.figures import write_figures
+    from recorder.mcap_read import McapFile
+
+    bad, _bodies = _damaged_copy(sim_mcap, tmp_path)
+    with McapFile(bad) as mf:
+        tip_ticks = {codec.decode("tip", m[4]).tick for m in mf.messages(("tip",))}
+    run = read_run(bad)
+    lost = np.flatnonzero(run.unrecorded)
+    assert set(range(TICKS + 1)) - tip_ticks <= set(lost.tolist()) and len(lost) > 0
+    assert not run.unrecorded[0] and not run.unrecorded[TICKS]
+    assert not read_run(sim_mcap).unrecorded.any()  # the whole file lost nothing
+
+    drawn: dict[str, Figure] = {}
+    monkeypatch.setattr(Figure, "savefig", lambda fig, path, *a, **k: drawn.__setitem__(Path(path).name, fig))
+    write_figures(series_from_run(run), tmp_path / "figs")
+    error_ax, lengths_ax = drawn["error.png"].axes[0], drawn["lengths.png"].axes[0]
+    for line in (error_ax.lines[0], *lengths_ax.lines[:N]):  # |E| and the N lengths: NaN exactly where lost
+        y = np.asarray(line.get_ydata(), dtype=float)
+        assert len(y) == TICKS + 1, line.get_label()
+        assert np.isnan(y[lost]).all() and np.isfinite(np.delete(y, lost)).all(), line.get_label()
+    for ax in (error_ax, lengths_ax):
+        assert "not in the recording" in [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+def test_lost_ticks_are_grouped_into_spans() -> None:
+    from recorder.figures import lost_spans
+
+    assert lost_spans(np.array([False, True, True, False, True])) == [(1, 3), (4, 5)]
+    assert lost_spans(np.array([True, False])) == [(0, 1)]
+    assert lost_spans(np.zeros(4, dtype=bool)) == []
+
+
+def test_report_names_a_centralized_run_and_draws_no_consensus_value(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """|p_d|/N is where the consensus law drives the lengths (eq. 33); the centralized controller does not."""
+    from matplotlib.figure import Figure
+
+    r = run_cli(["sim", "--controller", "centralized", "--duration", "1", "--out", str(tmp_path / "c")])
+    assert r.returncode in (0, 1), r.stderr
+    drawn: dict[str, Figure] = {}
+    monkeypatch.setattr(Figure, "savefig", lambda fig, path, *a, **k: drawn.__setitem__(Path(path).name, fig))
+    from concord.series import read_series
+    from recorder.figures import write_figures
+
+    series = read_series(tmp_path / "c")
+    assert series.controller == "centralized"
+    write_figures(series, tmp_path / "figs")
+    lengths_ax = drawn["lengths.png"].axes[0]
+    assert "centralized controller" in lengths_ax.get_title()
+    assert not any("consensus" in t.get_text() for t in lengths_ax.get_legend().get_texts())
+    assert "centralized controller" in drawn["error.png"].axes[0].get_title()
 
 
 def test_report_draws_a_recording_that_never_heard_the_gain(sim_mcap: Path, tmp_path: Path) -> None:

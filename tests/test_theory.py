@@ -240,6 +240,8 @@ def test_6_asu_tracking_via_cli(tmp_path: Path) -> None:
     assert s["rmse_pct_length"] <= 0.16
     assert abs(s["rmse_pct_length"] - 100.0 * s["rmse"] / 15.0) < 1e-12
     assert s["rmse"] <= gamma  # geometric bound
+    np.testing.assert_allclose(s["final_target"], expected[-1], atol=1e-12)  # the last waypoint
+    assert abs(np.linalg.norm(np.subtract(s["final_tip"], s["final_target"])) - s["final_error"]) < 1e-12
 
     z = np.load(tmp_path / "series.npz")
     tips, wps = z["tips"], z["waypoints"]

@@ -64,8 +64,11 @@ def validate_waypoints(points: Array, source: str = "waypoints") -> Array:
         raise WaypointError(f"{source}: {pts.shape[0]} waypoints exceeds the limit of {MAX_WAYPOINTS}")
     if not np.all(np.isfinite(pts)):
         raise WaypointError(f"{source}: coordinates must be finite numbers")
-    if np.any(np.abs(pts) > MAX_COORD):
-        raise WaypointError(f"{source}: coordinates must lie within +-{MAX_COORD:g} cm")
+    big = np.abs(pts) > MAX_COORD  # far whatever the rest; and it keeps the norm below from overflowing
+    far = np.flatnonzero(big.any(axis=1) | (np.linalg.norm(np.where(big, 0.0, pts), axis=1) > MAX_COORD))
+    if len(far):
+        where = f"waypoint {far[0]}" if pts.shape[0] > 1 else "the point"
+        raise WaypointError(f"{source}: {where} lies farther than {MAX_COORD:g} cm from the base")
     if pts.shape[1] == 2:
         pts = np.hstack((pts, np.zeros((pts.shape[0], 1))))
     return np.ascontiguousarray(pts)
@@ -78,6 +81,11 @@ def _number_or_none(cell: str) -> float | None:
         return None
 
 
+def is_header_cell(cell: str) -> bool:
+    """A column name such as ``x`` or ``y_cm``: it begins with a letter or ``_`` (``2;2;2`` does not)."""
+    return cell[:1].isalpha() or cell[:1] == "_"
+
+
 def _rows_from_csv(text: str, source: str) -> list[list[float]]:
     rows: list[list[float]] = []
     header_allowed = True  # one header line, before any data (comments and blank lines may precede it)
@@ -87,13 +95,16 @@ def _rows_from_csv(text: str, source: str) -> list[list[float]]:
             continue
         values = [_number_or_none(c) for c in cells]
         if None in values:
-            if not rows and header_allowed and all(v is None for v in values):  # a header line such as "x,y,z"
+            if not rows and header_allowed and all(map(is_header_cell, cells)):  # a header line such as "x,y,z"
                 header_allowed = False
                 continue
             raise WaypointError(f"{source}: line {lineno}: not a number in {row!r}")
         rows.append(values)
         if len(rows[-1]) not in (2, 3):
             raise WaypointError(f"{source}: line {lineno}: expected 2 or 3 values, got {len(rows[-1])}")
+        if len(rows[-1]) != len(rows[0]):
+            raise WaypointError(f"{source}: line {lineno}: {len(rows[-1])} values where the first row has "
+                                f"{len(rows[0])}")
         if len(rows) > MAX_WAYPOINTS:
             raise WaypointError(f"{source}: more than {MAX_WAYPOINTS} waypoints")
     return rows
@@ -123,12 +134,15 @@ def _rows_from_json(text: str, source: str) -> list:
                 raise WaypointError(f"{source}: waypoint {k}: missing {exc.args[0]!r}") from None
         if not isinstance(item, list) or len(item) not in (2, 3):
             raise WaypointError(f"{source}: waypoint {k}: expected 2 or 3 numbers")
+        if rows and len(item) != len(rows[0]):
+            raise WaypointError(f"{source}: waypoint {k}: {len(item)} coordinates where waypoint 0 has "
+                                f"{len(rows[0])}")
         if not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in item):
             raise WaypointError(f"{source}: waypoint {k}: coordinates must be numbers")
         try:
             rows.append([float(c) for c in item])
         except OverflowError:  # an integer too large for a float
-            raise WaypointError(f"{source}: waypoint {k}: coordinates must lie within +-{MAX_COORD:g} cm") from None
+            raise WaypointError(f"{source}: waypoint {k} lies farther than {MAX_COORD:g} cm from the base") from None
     return rows
 
 
@@ -145,9 +159,6 @@ def load_waypoints(path: str | Path) -> Array:
     rows = _rows_from_json(text, source) if path.suffix.lower() == ".json" else _rows_from_csv(text, source)
     if not rows:
         raise WaypointError(f"{source}: no waypoints")
-    widths = {len(r) for r in rows}
-    if len(widths) > 1:
-        raise WaypointError(f"{source}: rows mix 2 and 3 coordinates")
     return validate_waypoints(np.array(rows, dtype=float), source)
 
 
