@@ -264,9 +264,9 @@ def encode_sense(
     return msg.SerializeToString()
 
 
-def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike) -> bytes:
-    """State (agent ``index`` -> neighbours)."""
-    msg = pb.State(tick=tick, stage=stage, index=index)
+def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike, waiting: bool = False) -> bytes:
+    """State (agent ``index`` -> neighbours); ``waiting`` marks a re-send of a round the sender is stuck in."""
+    msg = pb.State(tick=tick, stage=stage, index=index, waiting=waiting)
     msg.p.extend(_flat(p, 3, "p"))
     msg.rel.extend(_flat(rel, 9, "rel"))
     return msg.SerializeToString()

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
+import fcntl
 import json
 import logging
 import math
@@ -93,6 +96,8 @@ def keep_earlier(path: str | os.PathLike[str]) -> str | None:
     """
     if not os.path.isfile(path) or os.path.getsize(path) == 0:
         return None
+    if in_use(path):  # a live run's file: moving it would leave that run writing under another name
+        raise OSError(errno.EBUSY, "another process is writing it", os.fspath(path))
     stem, ext = os.path.splitext(os.fspath(path))
     stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(os.path.getmtime(path)))
     target, n = f"{stem}.{stamp}{ext}", 1
@@ -101,6 +106,44 @@ def keep_earlier(path: str | os.PathLike[str]) -> str | None:
         target = f"{stem}.{stamp}-{n}{ext}"
     os.rename(path, target)
     return target
+
+
+def hold_lock(fd: int) -> None:
+    """Hold an exclusive advisory lock on the open file ``fd`` until it is closed (see :func:`in_use`)."""
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def in_use(path: str | os.PathLike[str]) -> bool:
+    """Whether another process holds :func:`hold_lock` on the file at ``path`` (a recorder writing it)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+    return False
+
+
+def write_atomically(path: str | os.PathLike[str], text: str) -> None:
+    """``path`` holds ``text`` whole or is as it was: written beside it, then renamed over it.
+
+    Raises OSError (a full disk, say) with nothing half-written left behind.
+    """
+    tmp = f"{os.fspath(path)}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 STOP_GRACE_S = 30.0  # after a stop signal, the kernel ends a process whose shutdown hangs this long

@@ -1,3 +1,3 @@
-from concord.cli import entry
+from concord.entry import entry
 
 entry()

@@ -10,7 +10,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from bus_config.proc import exit_process
+from bus_config.proc import exit_process, in_use
 from concord.config import (
     MAX_DISTRIBUTED_SEGMENTS,
     ConfigError,
@@ -19,14 +19,16 @@ from concord.config import (
     load_scenario,
     make_config,
 )
+from concord.launcher import PEER_MAX_SEGMENTS
 from concord.outputs import RERUN_URL_SCHEMES, check_rerun_target, path_arg, same_file, writable_dir, writable_file
 
 EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
 EXIT_BAD_INPUT = 2
-EXIT_OUTPUT_FAILED = 3  # replay: the Rerun viewer, server or file did not take the whole stream
+EXIT_OUTPUT_FAILED = 3  # replay: the Rerun viewer, server or file did not take the whole stream; up: the MCAP
 EXIT_BROKEN_PIPE = 128 + 13  # the reader of stdout left early, as for a process that SIGPIPE ends
 CMD_TIMEOUT = 1.0  # s, lockstep: an agent silent this long is held still for the round
+START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader before it starts
 STALE = 0.1  # s, realtime: a command this old counts as zero
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
 
@@ -85,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--robot", default="arm", help="robot name: keys are concord/<robot>/...")
     up.add_argument("--cmd-timeout", type=_float, default=None,
                     help=f"lockstep: hold an agent still after this many wall s of silence (default {CMD_TIMEOUT:g})")
+    up.add_argument("--start-timeout", type=_float, default=None,
+                    help=f"wall s to wait for every agent and the leader to join before the run starts with those "
+                         f"present (default {START_TIMEOUT:g})")
     up.add_argument("--stale", type=_float, default=None,
                     help=f"realtime: commands older than this many wall s count as zero (default {STALE:g})")
     up.add_argument("--fault", action="append", default=[], metavar="SPEC",
@@ -97,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--rerun", metavar="TARGET",
                     help="stream live to Rerun: spawn, save:PATH or rerun+http://HOST:PORT/proxy")
     up.add_argument("--topology", choices=("peer", "router"),
-                    help="peer (default): the plant listens; router: a router process, every process its client")
+                    help=f"peer: the plant listens, every process a zenoh peer; router: a router process, every "
+                         f"process its client (default: peer up to {PEER_MAX_SEGMENTS} segments, router above)")
     up.add_argument("--secure", action="store_true",
                     help="router with authentication and access control, every process its own identity "
                          "(fresh credentials in <run-dir>/creds unless --creds; docs/secure.md)")
@@ -199,6 +205,16 @@ def _run_lines(summary: dict) -> list[str]:
         lines.append(f"realtime {summary['achieved_rate_hz']:.1f} Hz of {summary['rate_hz']:g} Hz, "
                      f"{summary['deadline_misses']} deadline misses"
                      + (f", {stale} ticks with a segment held still (stale)" if stale else ""))
+    stale, ticks = summary.get("stale_rounds") or 0, summary.get("ticks")
+    if summary.get("mode") == "lockstep" and stale:
+        lines.append(f"{stale} of {ticks} rounds held a silent segment still (no command within --cmd-timeout "
+                     f"{summary.get('cmd_timeout')} s), so this run differs from 'concord sim'; on a slow machine, "
+                     "raise --cmd-timeout")
+    if summary.get("start_missing") or summary.get("start_without_leader"):
+        who = [f"segments {summary.get('start_missing')}"] if summary.get("start_missing") else []
+        who += ["the leader"] if summary.get("start_without_leader") else []
+        lines.append(f"started without {' and '.join(who)}: not up within --start-timeout "
+                     f"{summary.get('start_timeout'):g} s")
     if summary.get("status") not in (None, "ok"):
         lines.append(f"status {summary['status']}")
     secure = summary.get("secure")
@@ -290,7 +306,7 @@ def _note_settings_of_the_other_mode(args: argparse.Namespace, mode: str) -> Non
 
 def cmd_up(args: argparse.Namespace) -> int:
     from bus_config.keys import validate_robot
-    from concord.launcher import Launch, Launcher, default_run_dir, holds_a_run
+    from concord.launcher import Launch, Launcher, claim_run_dir, default_run_dir, default_topology, holds_a_run
 
     cfg, base = config_from_args(args)
     waypoints = cfg.waypoints(base)
@@ -298,13 +314,14 @@ def cmd_up(args: argparse.Namespace) -> int:
         robot = validate_robot(args.robot)
     except ValueError as exc:
         raise ConfigError(f"--robot: {exc}") from None
-    for name in ("cmd_timeout", "stale"):
+    for name in ("cmd_timeout", "stale", "start_timeout"):
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and value > 0):
             raise ConfigError(f"--{name.replace('_', '-')}: must be a finite number > 0")
     check_distributed(cfg)
     args.cmd_timeout = CMD_TIMEOUT if args.cmd_timeout is None else args.cmd_timeout
     args.stale = STALE if args.stale is None else args.stale
+    args.start_timeout = START_TIMEOUT if args.start_timeout is None else args.start_timeout
     if args.no_record and args.record:
         raise ConfigError("--record and --no-record: give one, not both")
     rerun_file = None
@@ -321,11 +338,17 @@ def cmd_up(args: argparse.Namespace) -> int:
                           "or remove that one first")
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
+    if record is not None and in_use(record):
+        raise ConfigError(f"--record: {record}: another recorder is writing it; give another path")
     if record is not None and rerun_file is not None and same_file(record, rerun_file):
         raise ConfigError(f"--rerun: {args.rerun} is the MCAP the recorder writes; save the stream elsewhere")
     secure_run = bool(args.secure or args.creds or args.tls)
     if secure_run and args.topology == "peer":
         raise ConfigError("--topology peer: a secure run needs the router topology")
+    topology = args.topology or default_topology(cfg.segments)
+    if args.topology is None and topology == "router" and not secure_run:
+        print(f"concord: note: {cfg.segments} segments: the router topology (a mesh of {cfg.segments + 2} zenoh "
+              "peers, each linked to every other, stalls here); --topology peer to insist", file=sys.stderr)
     made_run_dir = not run_dir.exists()
     writable_dir("--run-dir", run_dir)
     secure, secure_info = {}, None
@@ -339,9 +362,13 @@ def cmd_up(args: argparse.Namespace) -> int:
             if made_run_dir:  # refused before anything ran: leave nothing behind
                 shutil.rmtree(run_dir, ignore_errors=True)
             raise
-    elif args.topology == "router":
+    elif topology == "router":
         secure = {"topology": "router"}
+    if not claim_run_dir(run_dir):
+        raise ConfigError(f"--run-dir: {run_dir} was taken by another run just now (its pids.json); "
+                          "give a new directory")
     launcher = Launcher(cfg, waypoints, Launch(**secure, run_dir=run_dir, robot=robot, cmd_timeout=args.cmd_timeout,
+                                               start_timeout=args.start_timeout,
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge"))
@@ -349,6 +376,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         summary, code = launcher.run()
     except RuntimeError as exc:
         print(f"concord: {exc}", file=sys.stderr)
+        return 3
+    except OSError as exc:  # the run directory cannot take a log or pids.json (a full disk)
+        print(f"concord: error: cannot write {exc.filename or run_dir}: {exc.strerror or exc}; "
+              "the run is stopped", file=sys.stderr)
         return 3
     if summary is None:
         print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
@@ -367,11 +398,17 @@ def cmd_up(args: argparse.Namespace) -> int:
             print(f"concord: note: fault {fault['spec']} ended the recorder at sim {fault['sim_time']:.2f} s: "
                   "the recording ends there", file=sys.stderr)
     for name, child_code in (failed_children(summary) if code == 0 else {}).items():
-        print(f"concord: warning: {name} exited with code {child_code} (not by an injected fault); "
-              f"see {run_dir}/logs/{name}.log", file=sys.stderr)
+        how = ("did not leave after SIGTERM and was killed" if name in (summary.get("killed_after_grace") or [])
+               else f"exited with code {child_code} (not by an injected fault)")
+        print(f"concord: warning: {name} {how}; see {run_dir}/logs/{name}.log", file=sys.stderr)
+    if summary.get("recording_error"):
+        print(f"concord: error: the recording stopped early: cannot write {summary['recording_error']}; "
+              "the file keeps what was written before (concord report and replay read it)", file=sys.stderr)
     _print_summary(summary, args.json)
     if code != 0:
         return code
+    if summary.get("recording_error"):
+        return EXIT_OUTPUT_FAILED
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
 
@@ -631,9 +668,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"concord: error: {exc}", file=sys.stderr)
     except ConfigError as exc:
         print(f"concord: error: {exc}", file=sys.stderr)
-    except KeyboardInterrupt:
-        print("concord: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:  # before a launcher took the signals over (concord.entry)
+        from concord.entry import stopped_early
+
+        return stopped_early(stop, sys.argv[1:] if argv is None else argv)
     return EXIT_BAD_INPUT
 
 

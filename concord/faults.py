@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from bus_config.proc import write_atomically
 from concord.config import ConfigError
 
 ACTIONS = ("kill", "term", "stop", "delay", "restart")
@@ -141,9 +142,7 @@ def parse_faults(specs: list[str], segments: int | None = None, duration: float 
 def write_delay(fault_dir: Path, name: str, seconds: float) -> None:
     """The file a process reads on SIGUSR1 to learn its outgoing delay."""
     fault_dir.mkdir(parents=True, exist_ok=True)
-    tmp = fault_dir / f"{name}.delay.tmp"
-    tmp.write_text(repr(seconds))
-    tmp.replace(fault_dir / f"{name}.delay")
+    write_atomically(fault_dir / f"{name}.delay", repr(seconds))
 
 
 class Injector:

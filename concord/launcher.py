@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_config.proc import parse_stats
+from bus_config.proc import parse_stats, write_atomically
 from bus_config.session import free_port
 from concord.config import RunConfig
 from concord.metrics import build_summary
@@ -40,10 +40,24 @@ class Child:
     argv: list[str]
     popen: subprocess.Popen
     log_path: Path
+    killed_after_grace: bool = False  # it did not leave after SIGTERM: stop_all killed it
 
     @property
     def pid(self) -> int:
         return self.popen.pid
+
+
+#: Above this many segments ``concord up`` takes the router topology unless told: in a mesh of N + 2
+#: zenoh peers every process links to every other; on this 2-core machine N = 50 ran faster as peers
+#: (54 against 35 ticks/s), N = 70 slower (11 against 17), and at N = 100 the mesh stalled (rounds of
+#: 15 s, liveliness tokens lapsing) where the router ran 11 ticks/s.
+PEER_MAX_SEGMENTS = 60
+START_RELAY_EVERY = 5.0  # s between the plant's "waiting ... for" lines passed on while it starts
+
+
+def default_topology(segments: int) -> str:
+    """``peer`` up to PEER_MAX_SEGMENTS segments, ``router`` above."""
+    return "peer" if segments <= PEER_MAX_SEGMENTS else "router"
 
 
 @dataclass
@@ -95,6 +109,21 @@ def holds_a_run(run_dir: Path) -> bool:
     return (run_dir / PIDS_FILE).exists()
 
 
+def claim_run_dir(run_dir: Path) -> bool:
+    """Take ``run_dir`` for a run by creating its PID file, atomically; False if a run holds it already.
+
+    Two ``concord up`` started at once with one ``--run-dir`` both passed :func:`holds_a_run` and
+    then shared its logs and results; only one of them can create the file.
+    """
+    try:
+        fd = os.open(run_dir / PIDS_FILE, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        f.write("{}")
+    return True
+
+
 def default_run_dir(cfg: RunConfig) -> Path:
     return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
@@ -129,6 +158,11 @@ class Launcher:
         self._drawn = 0.0
         self.respawns: queue.SimpleQueue = queue.SimpleQueue()  # names to start again, on the main thread
         self.bus_lost = False  # the router died during the run
+        self._plant_started = False  # its log says "start:" (relay_start_wait)
+        self._relay_next = time.monotonic() + START_RELAY_EVERY
+        self._relayed = ""
+        self.stopping = False  # stop_all has begun: a stop signal now hurries it (hurry)
+        self.hurry = False  # a second stop signal: kill what is left instead of waiting out its grace
 
     # ------------------------------------------------------------------ processes
 
@@ -147,10 +181,7 @@ class Launcher:
 
     def write_pids(self) -> None:
         """Every child started so far, name -> PID (restarted children keep their newest PID)."""
-        pids = {name: c.pid for name, c in self.children.items()}
-        tmp = self.run_dir / f"{PIDS_FILE}.tmp"
-        tmp.write_text(json.dumps(pids))
-        tmp.replace(self.run_dir / PIDS_FILE)
+        write_atomically(self.run_dir / PIDS_FILE, json.dumps({name: c.pid for name, c in self.children.items()}))
 
     def bus_args(self, name: str = "") -> list[str]:
         return ["--robot", self.opts.robot, "--connect", self.endpoint, *self.profile_args(name)]
@@ -196,9 +227,7 @@ class Launcher:
         ])
         if not router and not _wait_port(self.port, plant.popen, 30.0):
             raise RuntimeError(f"the plant did not start listening on {self.endpoint}; see {plant.log_path}")
-        tmp = self.run_dir / "bus.json.tmp"
-        tmp.write_text(json.dumps({"endpoint": self.endpoint, "robot": self.opts.robot}))
-        tmp.replace(self.run_dir / "bus.json")
+        write_atomically(self.run_dir / "bus.json", json.dumps({"endpoint": self.endpoint, "robot": self.opts.robot}))
         if self.opts.recording:
             self.start_recorder()
         wp_path = self.run_dir / "waypoints.json"
@@ -304,6 +333,7 @@ class Launcher:
         would hold still for its last step); the recorder goes last, once everyone else is gone, so
         that it files their last messages; a router (router topology) after it.
         """
+        self.stopping = True
         plant, recorder, router = (self.children.get(name) for name in ("plant", "recorder", "router"))
         if plant is not None:
             self._stop({"plant": plant}, grace)
@@ -313,9 +343,13 @@ class Launcher:
             self._stop({"recorder": recorder}, max(grace, 60.0))
         if router is not None:
             self._stop({"router": router}, grace)
-        self.write_pids()
+        try:
+            self.write_pids()
+        except OSError:  # a full disk: the children are gone all the same, and the run says why it failed
+            pass
 
     def _stop(self, children: dict[str, Child], grace: float) -> None:
+        """SIGTERM each, then SIGKILL any left after ``grace`` s, or at once on a second stop signal."""
         for c in children.values():
             if c.popen.poll() is None:
                 try:
@@ -325,14 +359,36 @@ class Launcher:
                     pass
         deadline = time.monotonic() + grace
         for c in children.values():
-            try:
-                c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
+            while c.popen.poll() is None and not self.hurry and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if c.popen.poll() is None:
+                c.killed_after_grace = True
                 c.popen.kill()
                 c.popen.wait()
 
     def _on_signal(self, signum: int, _frame: object) -> None:
-        self.interrupted = signum
+        """The first stop signal ends the run in order; one more kills whatever is still closing."""
+        if self.interrupted is not None:
+            self.hurry = True
+        self.interrupted = self.interrupted or signum
+
+    def relay_start_wait(self) -> None:
+        """Until the plant starts, pass on its 'waiting ... for' lines (every 5 s): a large N takes a while."""
+        now = time.monotonic()
+        if self._plant_started or now < self._relay_next:
+            return
+        self._relay_next = now + START_RELAY_EVERY
+        try:
+            text = self.children["plant"].log_path.read_text(errors="replace")
+        except OSError:
+            return
+        if "INFO start:" in text:
+            self._plant_started = True
+            return
+        waiting = [ln for ln in text.splitlines() if ": INFO waiting " in ln]
+        if waiting and waiting[-1] != self._relayed:
+            self._relayed = waiting[-1]
+            print(f"concord: plant {waiting[-1].split(': INFO ', 1)[1]}", file=sys.stderr, flush=True)
 
     def wait_plant(self, progress=None) -> int | None:
         """Wait for the plant to end the run; None if interrupted."""
@@ -351,6 +407,7 @@ class Launcher:
                     name, done = self.respawns.get()
                     self.respawn(name)
                     done.set()
+                self.relay_start_wait()
                 if progress is not None and time.monotonic() - self._drawn > 0.2:
                     self._drawn = time.monotonic()
                     progress()
@@ -384,7 +441,13 @@ class Launcher:
         if not self.result_path.exists():
             return self.cut_short_summary(), EXIT_RUN_FAILED
         result = json.loads(self.result_path.read_text())
+        if not result.get("tips"):  # no agent came: the plant ran nothing
+            why = (f"no segment agent joined within --start-timeout {self.opts.start_timeout:g} s"
+                   if result.get("status") == "no_agents" else f"status {result.get('status')}")
+            raise RuntimeError(f"the plant ran no tick: {why}; see {self.children['plant'].log_path}")
         summary = self.summary(result)
+        if self.interrupted is not None:  # while the run closed: the result stands, the exit says it was stopped
+            code = 128 + self.interrupted
         if self.bus_lost:  # the router died: the run did not happen as the plant reports it
             summary["status"], summary["router_died"] = "cut_short", True
             print("concord: the router died before the plant was done: the run is cut short", file=sys.stderr)
@@ -437,9 +500,16 @@ class Launcher:
             "run_dir": str(self.run_dir),
             "processes": {name: c.pid for name, c in self.children.items()},
             "exit_codes": {name: c.popen.returncode for name, c in self.children.items()},
+            "killed_after_grace": [name for name, c in self.children.items() if c.killed_after_grace],
             "faults": self.injector.fired if self.injector is not None else [],
             "faults_not_fired": self.injector.unfired if self.injector is not None else [],
         }
+        if cfg.mode == "lockstep":
+            extra["cmd_timeout"] = self.opts.cmd_timeout
+        if result.get("start_missing") or result.get("start_without_leader"):
+            extra["start_missing"] = list(result.get("start_missing") or [])  # held still from the start
+            extra["start_without_leader"] = bool(result.get("start_without_leader"))
+            extra["start_timeout"] = self.opts.start_timeout
         if cfg.mode == "realtime":
             extra["achieved_rate_hz"] = result["achieved_rate_hz"]
             extra["rate_hz"] = cfg.rate
@@ -448,7 +518,9 @@ class Launcher:
         if "recorder" in stats:
             rs = stats["recorder"]
             extra["recorder"] = {k: rs.get(k) for k in ("messages", "channels", "malformed", "bytes", "max_backlog",
-                                                        "rerun_error")}
+                                                        "rerun_error", "file_error")}
+            if rs.get("file_error"):
+                extra["recording_error"] = rs["file_error"]
             if rs.get("rerun_error"):
                 kept = "; the MCAP is whole (concord replay draws it)" if self.opts.record else ""
                 print(f"concord: warning: the live Rerun stream ({self.opts.rerun}) failed: {rs['rerun_error']}"

@@ -38,6 +38,7 @@ from bus_config.proc import (
     install_delay_hook,
     keep_earlier,
     setup_logging,
+    write_atomically,
 )
 from bus_config.session import add_bus_arguments
 from plant.integrators import step
@@ -51,6 +52,13 @@ MAX_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as impla
 SELF_PAUSE = 0.5  # s: a 50 ms wait that took longer than this means the plant itself was paused
 LEADER_ALIVE = "leader/alive"
 RECORDER_ALIVE = "recorder/alive"
+
+
+def _brief_list(items: list[int], most: int = 12) -> str:
+    """``[1, 2, 3]``, or the first ``most`` and a count of the rest."""
+    if len(items) <= most:
+        return str(items)
+    return f"[{', '.join(map(str, items[:most]))}, ... {len(items) - most} more]"
 
 
 class Plant:
@@ -358,6 +366,16 @@ class Plant:
         """Slots 1..N that no agent's liveliness token holds right now."""
         return sorted(set(range(1, self.n + 1)) - self.live)
 
+    def waiting_line(self, waited: float) -> str:
+        """What the start still waits for: ``waiting 5s for segments [...] (...), the leader, the recorder``."""
+        missing = self.missing()
+        reserved = self.claims.snapshot()["reserved"]
+        what = [f"{len(missing)} of {self.n} segments {_brief_list(missing)}"
+                + (f" ({sorted(reserved)} claimed, token pending)" if reserved else "")] if missing else []
+        what += [] if self.leader_alive else ["the leader"]
+        what += [] if self.recorder_alive else ["the recorder"]
+        return f"waiting {waited:.0f}s for {', '.join(what) or 'nothing'}"
+
     def wait_for_agents(self, timeout: float, stop: StopFlag, report_every: float = 5.0) -> list[int]:
         """Wait until every slot 1..N is held by a token and the leader is up; return the missing slots.
 
@@ -377,10 +395,7 @@ class Plant:
                 break
             if now >= next_report:
                 next_report = now + report_every
-                reserved = self.claims.snapshot()["reserved"]
-                self.log.info("waiting %.0fs: slots %s missing%s%s", now - start, self.missing(),
-                              f" ({sorted(reserved)} claimed, token pending)" if reserved else "",
-                              "" if self.leader_alive else "; leader not up")
+                self.log.info("%s", self.waiting_line(now - start))
         return self.missing()
 
 
@@ -496,6 +511,7 @@ def main(argv: list[str] | None = None) -> int:
     plant = Plant(bus, args, log)
     status = "ok"
     t0 = time.monotonic()
+    missing: list[int] = []
     try:
         missing = plant.wait_for_agents(args.start_timeout, stop)
         if not plant.live and not stop:  # nobody to control the robot: no run at all
@@ -531,13 +547,14 @@ def main(argv: list[str] | None = None) -> int:
             "achieved_rate_hz": done / wall if wall > 0 else None,
             "deadline_misses": plant.deadline_misses, "stale_rounds": plant.stale_rounds,
             "rejected": plant.rejects.total, "rejected_by_reason": plant.rejects.by_reason,
-            "dt": args.dt, **latency_percentiles(plant.tick_seconds),
+            "dt": args.dt, "start_missing": missing, "start_without_leader": not plant.leader_alive and done > 0,
+            **latency_percentiles(plant.tick_seconds),
         }
         try:
             if args.result:
                 if kept := keep_earlier(args.result):
                     log.warning("%s held an earlier run's result: kept as %s", args.result, kept)
-                Path(args.result).write_text(json.dumps({
+                write_atomically(Path(args.result), json.dumps({
                     **stats, "tips": plant.tips, "p": plant.p.tolist(), "R": plant.R.tolist(),
                 }))
         except OSError as exc:

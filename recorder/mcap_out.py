@@ -23,6 +23,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from bus_config import keys as _keys
+from bus_config.proc import hold_lock
 from bus_config.schema import MESSAGE_TYPES, file_descriptor_set_bytes, schema_name
 
 #: Topic of the derived Foxglove scene.
@@ -35,6 +36,10 @@ FLUSH_INTERVAL = 0.1
 PROFILE = "concord"
 
 
+class FileInUseError(OSError):
+    """The MCAP path is locked by another process writing it."""
+
+
 class _Sink:
     """An unbuffered, append-only file with ``tell``: what the mcap Writer writes is in the OS at once.
 
@@ -42,7 +47,15 @@ class _Sink:
     """
 
     def __init__(self, path: Path) -> None:
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+        try:  # held while it is written: another writer refuses the path (bus_config.proc.in_use)
+            hold_lock(self._fd)
+        except BlockingIOError:
+            os.close(self._fd)
+            raise FileInUseError(f"{path}: another recorder is writing it") from None
+        except OSError:
+            pass  # a file system without locks still records
+        os.ftruncate(self._fd, 0)
         self._pos = 0
 
     def write(self, data: bytes | bytearray | memoryview) -> int:
@@ -208,6 +221,11 @@ class McapLog:
             self._writer.finish()
         finally:
             self._sink.close()
+
+    def abandon(self) -> None:
+        """Close the file as it stands, writing nothing more (after a failed write: a full disk)."""
+        self.closed = True
+        self._sink.close()
 
     def __enter__(self) -> McapLog:
         return self

@@ -85,6 +85,7 @@ class Recorder:
         self.view: Any = None
         self.rerun_stream: Any = None
         self.rerun_error: str | None = None  # what went wrong with the live stream, for the run's summary
+        self.file_error: str | None = None  # why the MCAP stopped early (a full disk), for the run's summary
         if args.rerun:
             from recorder.rerun_view import RerunView, open_stream
 
@@ -194,7 +195,10 @@ class Recorder:
                 elif kind == "event":
                     pub = _ns(msg.sim_time, log_time) if msg.sim_time else self._tick_time(msg.tick, log_time)
         if self.mcap is not None:
-            self.mcap.write(info, payload, log_time, pub)
+            try:
+                self.mcap.write(info, payload, log_time, pub)
+            except OSError as exc:  # (the sample is counted: write counts before it writes)
+                self._file_failed(exc)
         else:
             info.count += 1
         if msg is not None and kind in VIEW_KINDS:
@@ -223,8 +227,12 @@ class Recorder:
 
     def _write_scene(self, scene: tuple[int, float, bytes], log_time: int) -> None:
         _tick, sim_time, data = scene
-        assert self.mcap is not None and self.scene_channel is not None
-        self.mcap.write(self.scene_channel, data, log_time, _ns(sim_time, log_time))
+        if self.mcap is None or self.scene_channel is None:  # the file failed meanwhile
+            return
+        try:
+            self.mcap.write(self.scene_channel, data, log_time, _ns(sim_time, log_time))
+        except OSError as exc:
+            self._file_failed(exc)
 
     def drain(self, limit: int = 20000) -> int:
         """Handle up to ``limit`` queued samples; returns how many."""
@@ -249,7 +257,10 @@ class Recorder:
     def housekeeping(self, final: bool = False) -> None:
         """Close old chunks; send the live Rerun batch."""
         if self.mcap is not None:
-            self.mcap.maybe_flush()
+            try:
+                self.mcap.maybe_flush()
+            except OSError as exc:
+                self._file_failed(exc)
         if self.view is not None and (final or time.monotonic() >= self._next_view):
             self._next_view = time.monotonic() + VIEW_INTERVAL
             try:
@@ -281,7 +292,10 @@ class Recorder:
                 self._write_scene(scene, time.time_ns())
         self.housekeeping(final=True)
         if self.mcap is not None:  # the file first: a viewer problem must never cost the recording
-            self.mcap.close()
+            try:
+                self.mcap.close()
+            except OSError as exc:
+                self._file_failed(exc)
         if self.rerun_stream is not None:
             from recorder.rerun_view import close_stream
 
@@ -289,6 +303,15 @@ class Recorder:
                 close_stream(self.rerun_stream)
             except Exception as exc:
                 self._rerun_failed("closing the rerun stream failed", exc)
+
+    def _file_failed(self, exc: OSError) -> None:
+        """The MCAP cannot be written (a full disk): stop writing it, keep counting, say so once."""
+        self.file_error = f"{self.args.out}: {exc.strerror or exc}"
+        self.log.error("cannot write %s; the recording stops here (the file keeps the chunks written before)",
+                       self.file_error)
+        if self.mcap is not None:
+            self.mcap.abandon()
+            self.mcap = None
 
     def _rerun_failed(self, what: str, exc: BaseException) -> None:
         """Log a live-stream failure and keep it, on one line, for the run's summary."""
@@ -302,7 +325,7 @@ class Recorder:
             "messages": sum(counts.values()), "channels": counts,
             "malformed": self.malformed.total, "malformed_by_reason": self.malformed.by_reason,
             "unknown_keys": self.unknown, "max_backlog": self.max_backlog, "wall": wall,
-            "rerun": self.args.rerun, "rerun_error": self.rerun_error,
+            "rerun": self.args.rerun, "rerun_error": self.rerun_error, "file_error": self.file_error,
         }
         if self.mcap is not None:
             out["bytes"] = self.mcap.bytes_written
@@ -365,7 +388,10 @@ def main(argv: list[str] | None = None) -> int:
     sys.setswitchinterval(0.0005)  # hand the GIL to the zenoh callback thread quickly
     try:
         rec = Recorder(args, log)
-    except (OSError, ValueError) as exc:
+    except OSError as exc:
+        print(f"recorder: error: {exc.filename + ': ' if exc.filename else ''}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
         print(f"recorder: error: {exc}", file=sys.stderr)
         return 2
     try:
@@ -390,4 +416,4 @@ def main(argv: list[str] | None = None) -> int:
             rec.malformed.flush()
             emit_stats(rec.stats(time.monotonic() - t0))
             bus.close()
-    return 0
+    return 3 if rec.file_error else 0

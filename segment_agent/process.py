@@ -31,6 +31,7 @@ from segment_agent.local_law import FloatMsg, segment_command_floats
 Round = tuple[int, int]
 MAX_BUFFERED_ROUNDS = 64
 RESEND_AFTER = 0.05  # s a lockstep round may wait before this agent re-sends its state
+MAX_RESEND_GAP = 1.0  # s: the wait doubles after each re-send in one round, up to this
 # Hostile input: how far a message's tick may run ahead (of its source's newest, and of this
 # agent's own round), how long a source may go without an accepted message before any tick
 # is taken again, and how many distinct neighbours (bridging) an agent ever listens to.
@@ -65,6 +66,7 @@ class Agent:
         self.done_round: Round | None = None
         self.state_bytes: bytes | None = None
         self.state_sent = 0.0
+        self.resend_gap = RESEND_AFTER  # s to wait before the next re-send of this round's state
         self.resends = 0
         self.answers = 0  # own states re-sent because a neighbour repeated its state (answer_repeat)
         self.answered: dict[int, float] = {}
@@ -176,6 +178,7 @@ class Agent:
         self.state_bytes = codec.encode_state(msg.tick, msg.stage, self.i, p, rel)
         self.pub_state(self.state_bytes)
         self.state_sent = time.monotonic()
+        self.resend_gap = RESEND_AFTER
         if msg.is_end:
             self.subscribe_term()
         self.purge()
@@ -199,9 +202,11 @@ class Agent:
         try:
             self.guard.check(("state", j), msg.tick, msg.stage, vouched=self.vouched(msg.tick))
         except BadMessage as exc:
-            if exc.reason == "duplicate":
+            if exc.reason == "duplicate" and msg.waiting:
                 self.answer_repeat(j, (msg.tick, msg.stage))
             raise
+        if msg.waiting:  # its first copy was lost: it may lack mine as well
+            self.answer_repeat(j, (msg.tick, msg.stage))
         nb = (list(msg.p), list(msg.rel))
         self.latest[j] = nb
         if self.mode == "lockstep":
@@ -212,11 +217,13 @@ class Agent:
             self.try_command()
 
     def answer_repeat(self, j: int, round_: tuple[int, int]) -> None:
-        """Neighbour j repeats its state of my current round: it is still waiting, maybe for my state.
+        """Neighbour j re-sent its state of my current round, marked ``waiting``: it is still stuck, maybe for mine.
 
         A state published before the link to a neighbour was up never reaches it,
-        and only the waiting side repeats itself; so send mine again, at most every
-        RESEND_AFTER s per neighbour (two waiting neighbours cannot flood each other).
+        and only the waiting side repeats itself; so send mine again, unmarked, at most
+        every RESEND_AFTER s per neighbour. An answer is not marked, so it is never
+        answered: two neighbours in a stalled round do not keep answering each other
+        (at N = 100 that ping-pong took every core).
         """
         now = time.monotonic()
         if (self.mode == "lockstep" and round_ == self.round and self.state_bytes is not None
@@ -289,14 +296,19 @@ class Agent:
         self.event("join", {"keys": self.bus.declared_subscriptions, "pid": os.getpid()})
 
     def resend_if_stuck(self) -> None:
-        """A neighbour that joined the mesh late may have missed this round's state: send it again.
+        """A neighbour that joined the mesh late may have missed this round's state: send it again, marked
+        ``waiting`` so that a neighbour whose state this agent lacks answers with it.
 
-        Receivers drop the copy as a duplicate if they had it already.
+        Receivers drop the copy as a duplicate if they had it already. The wait doubles after
+        each re-send of a round (up to MAX_RESEND_GAP): a round that is slow, not lost, costs a
+        few re-sends, not one every RESEND_AFTER.
         """
-        if (self.mode == "lockstep" and self.state_bytes is not None and self.done_round != self.round
-                and time.monotonic() - self.state_sent > RESEND_AFTER):
-            self.pub_state(self.state_bytes)
+        if (self.mode == "lockstep" and self.state_bytes is not None and self.sense is not None
+                and self.done_round != self.round and time.monotonic() - self.state_sent > self.resend_gap):
+            p, rel = self.sense[0], self.sense[1]
+            self.pub_state(codec.encode_state(self.round[0], self.round[1], self.i, p, rel, waiting=True))
             self.state_sent = time.monotonic()
+            self.resend_gap = min(2.0 * self.resend_gap, MAX_RESEND_GAP)
             self.resends += 1
 
 

@@ -78,7 +78,7 @@ def valid(kind: str, *, tick: int = 10, stage: int = 0, index: int = 2, n: int =
                                   over.get("has_prev", index > 1), over.get("has_next", index < n),
                                   over.get("is_end", index == n), realtime=over.get("realtime", False))
     if kind == "state":
-        return codec.encode_state(tick, stage, index, over.get("p", [0.9, 0.2, 0.0]), r)
+        return codec.encode_state(tick, stage, index, over.get("p", [0.9, 0.2, 0.0]), r, over.get("waiting", False))
     if kind == "cmd":
         return codec.encode_cmd(tick, stage, index, over.get("v", [0.1, -0.2, 0.0]), over.get("w", [0.0, 0.0, 0.3]))
     if kind == "term":

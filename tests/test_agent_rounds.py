@@ -1,9 +1,11 @@
 """A lockstep round whose state message was lost: the waiting neighbour repeats itself, and is answered.
 
 A state published before the link to a neighbour is up never reaches that
-neighbour, which then waits in its round and re-sends its own state every
-RESEND_AFTER.  The agent that sees such a repeat of its current round sends
-its own state of that round again, at most once per RESEND_AFTER per neighbour.
+neighbour, which then waits in its round and re-sends its own state, marked
+``waiting``, after RESEND_AFTER and then after twice as long each time.  The
+agent that sees such a re-send of its current round sends its own state of that
+round again, unmarked, at most once per RESEND_AFTER per neighbour; an unmarked
+copy (an answer) is never answered.
 """
 
 from __future__ import annotations
@@ -42,21 +44,67 @@ def test_a_repeated_state_of_the_current_round_is_answered_with_mine() -> None:
     mine = _states(bus)
     assert len(mine) == 1
 
-    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))  # 1 repeats: it still waits
-    assert _states(bus) == mine * 2  # my state of round 0 again, byte for byte
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3, waiting=True)))  # 1 still waits
+    assert _states(bus) == mine * 2  # my state of round 0 again, byte for byte (unmarked)
     assert codec.decode("state", _states(bus)[-1], index=2).tick == 0
 
-    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))  # at once again: rate-limited
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3, waiting=True)))  # at once: rate-limited
     assert len(_states(bus)) == 2
-    agent.handle("state", (K.state(3), valid("state", tick=0, index=3, n=3)))  # the other neighbour has its own limit
+    agent.handle("state", (K.state(3), valid("state", tick=0, index=3, n=3, waiting=True)))  # its own limit
     assert len(_states(bus)) == 3
 
     time.sleep(RESEND_AFTER * 1.5)
-    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3, waiting=True)))
     assert len(_states(bus)) == 4
     assert [k for k, _ in bus.published].count(K.cmd(2)) == 1  # answering never sends a second command
     assert agent.answers == 3
     assert agent.rejects.by_reason == {}  # a repeat is not a bad message
+
+
+def test_an_answer_is_not_answered() -> None:
+    """An unmarked copy of the current round is a neighbour's answer, not a neighbour that waits: answering it
+    made two agents in a stalled round send each other their states every RESEND_AFTER (N = 100 collapsed)."""
+    from segment_agent.process import RESEND_AFTER
+
+    agent, bus = _middle_agent_done_with_round_zero()
+    sent = len(_states(bus))
+    for _ in range(3):
+        time.sleep(RESEND_AFTER * 1.5)
+        agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))
+    assert len(_states(bus)) == sent and agent.answers == 0
+
+
+def test_a_first_copy_marked_waiting_is_answered_too() -> None:
+    """The neighbour's first copy was lost and its re-send is the first to arrive: it may lack mine as well."""
+    from segment_agent.process import Agent
+
+    bus = FakeBus("seg2")
+    agent = Agent(bus, 2, "lockstep", LOG)
+    agent.handle("sense", (K.sense(2), valid("sense", tick=0, index=2, n=3)))
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3, waiting=True)))
+    assert len(_states(bus)) == 2 and agent.answers == 1
+
+
+def test_a_stuck_agent_re_sends_marked_and_ever_less_often() -> None:
+    """resend_if_stuck: the re-sent state is marked ``waiting``, and the wait doubles (capped) within a round."""
+    from segment_agent.process import MAX_RESEND_GAP, RESEND_AFTER, Agent
+
+    bus = FakeBus("seg2")
+    agent = Agent(bus, 2, "lockstep", LOG)
+    agent.handle("sense", (K.sense(2), valid("sense", tick=0, index=2, n=3)))  # waits for 1 and 3
+    agent.resend_if_stuck()
+    assert len(_states(bus)) == 1  # not yet: RESEND_AFTER has not passed
+    gaps = []
+    for _ in range(6):
+        agent.state_sent -= agent.resend_gap + 1e-3  # as if that long had passed
+        gaps.append(agent.resend_gap)
+        agent.resend_if_stuck()
+    resent = [codec.decode("state", b, index=2) for b in _states(bus)[1:]]
+    assert len(resent) == 6 and all(m.waiting and m.tick == 0 for m in resent)
+    assert not codec.decode("state", _states(bus)[0], index=2).waiting  # the round's first copy is not marked
+    assert gaps == [min(RESEND_AFTER * 2**k, MAX_RESEND_GAP) for k in range(6)]
+    agent.handle("sense", (K.sense(2), valid("sense", tick=1, index=2, n=3)))  # a new round starts afresh
+    assert agent.resend_gap == RESEND_AFTER
 
 
 def test_a_repeat_of_an_older_round_is_not_answered() -> None:
@@ -66,7 +114,7 @@ def test_a_repeat_of_an_older_round_is_not_answered() -> None:
     agent.handle("sense", (K.sense(2), valid("sense", tick=1, index=2, n=3)))  # round 1 begins
     sent = len(_states(bus))
     time.sleep(RESEND_AFTER * 1.5)
-    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3)))  # a late copy of round 0
+    agent.handle("state", (K.state(1), valid("state", tick=0, index=1, n=3, waiting=True)))  # a late copy of round 0
     assert len(_states(bus)) == sent
     assert agent.answers == 0
 

@@ -461,6 +461,43 @@ def test_a_plant_nobody_joins_runs_nothing_and_says_why(tmp_path: Path) -> None:
     assert saved["status"] == "no_agents" and saved["ticks"] == 0 and saved["tips"] == []
 
 
+def test_a_plant_that_starts_without_some_agents_says_which(tmp_path: Path) -> None:
+    """Agent 1 of 2 and no leader: the plant starts after --start-timeout with segment 2 held still, and its
+    result names what was missing (``concord up`` printed ``ok`` and nothing about it)."""
+    from bus_config.session import free_port
+    from concord.cli import _run_lines
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    result = tmp_path / "result.json"
+    plant = subprocess.Popen([sys.executable, "-m", "plant", "--segments", "2", "--start-timeout", "2", "--duration",
+                              "0.05", "--cmd-timeout", "0.2", "--listen", endpoint, "--result", str(result)], cwd=ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    agent = subprocess.Popen([sys.executable, "-m", "segment_agent", "--index", "1", "--connect", endpoint], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _out, err = plant.communicate(timeout=120)
+    finally:
+        for p in (plant, agent):
+            p.kill()
+            p.wait()
+    assert plant.returncode == 0, err
+    assert "starting without segments [2] and the leader" in err, err
+    saved = json.loads(result.read_text())
+    assert saved["start_missing"] == [2] and saved["start_without_leader"] is True and saved["ticks"] == 5
+    lines = _run_lines({"mode": "lockstep", "ticks": 5, "stale_rounds": 0, "start_missing": [2],
+                        "start_without_leader": True, "start_timeout": 60.0})
+    assert "started without segments [2] and the leader: not up within --start-timeout 60 s" in lines, lines
+
+
+def test_a_lockstep_summary_says_when_rounds_held_a_silent_segment() -> None:
+    from concord.cli import _run_lines
+
+    lines = _run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 199, "cmd_timeout": 0.003})
+    assert any(ln.startswith("199 of 300 rounds held a silent segment still") and "differs from 'concord sim'" in ln
+               for ln in lines), lines
+    assert not any("held" in ln for ln in _run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 0}))
+
+
 def test_a_plant_asked_to_stop_exits_128_plus_the_signal_not_the_failed_run_code(tmp_path: Path) -> None:
     """``docker-compose down`` stops the plant with SIGTERM: that is no failed run (exit 3), as it showed."""
     import signal

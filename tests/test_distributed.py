@@ -115,6 +115,26 @@ def test_no_child_outlives_a_killed_launcher(tmp_path: Path) -> None:
     assert "STATS " in plant_log  # it stopped on the signal and closed, not by the backstop
 
 
+def test_a_frozen_agent_does_not_outlive_a_killed_launcher(tmp_path: Path) -> None:
+    """A stopped (SIGSTOP) agent cannot act on the SIGTERM its launcher's death sends: it stayed, stopped, as
+    long as the caller's shell. In a process group of its own it is orphaned when the launcher dies, and the
+    kernel then sends it SIGHUP and SIGCONT."""
+    with Up(["--segments", "3", "--duration", "600", "--no-record", "--fault", "stop:seg2@0.3s+600sw"],
+            tmp_path / "run") as up:
+        pids = up.wait_children(5)
+        up.wait_log("plant", "start")
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and "T" not in Path(f"/proc/{pids['seg2']}/stat").read_text().split()[2]:
+            time.sleep(0.05)
+        assert Path(f"/proc/{pids['seg2']}/stat").read_text().split()[2] == "T"  # frozen
+        up.proc.kill()
+        up.wait(timeout=60)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and any(pid_alive(p) for p in pids.values()):
+            time.sleep(0.1)
+        assert not [name for name, pid in pids.items() if pid_alive(pid)]
+
+
 def test_agents_subscribe_only_to_local_keys(tmp_path: Path) -> None:
     n = 5
     with Up(["--segments", str(n), "--duration", "1", "--json"], tmp_path / "run") as up:
@@ -203,6 +223,25 @@ def test_bad_up_flags_exit_2_with_one_line() -> None:
         r = run_cli(["up", *flags])
         assert r.returncode == 2, flags
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+
+
+def test_two_runs_started_at_once_on_one_run_dir_do_not_share_it(tmp_path: Path) -> None:
+    """Both passed the 'holds an earlier run' check and then wrote into one directory. The PID file is now
+    created exclusively: one run takes the directory, the other is refused (exit 2, one line)."""
+    from concord.launcher import claim_run_dir
+
+    assert claim_run_dir(tmp_path) and not claim_run_dir(tmp_path)
+    run_dir = tmp_path / "shared"
+    ups = [Up(["--segments", "2", "--duration", "0.2", "--no-record"], run_dir) for _ in range(2)]
+    try:
+        codes = sorted(up.wait(timeout=180) for up in ups)
+    finally:
+        for up in ups:
+            up.__exit__(None, None, None)
+    assert codes[0] in (0, 1) and codes[1] == 2, codes
+    refused = next(up for up in ups if up.proc.returncode == 2)
+    lines = refused.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--run-dir" in lines[0] and "Traceback" not in refused.stderr, refused.stderr
 
 
 def test_a_router_that_dies_mid_run_cuts_the_run_short(tmp_path: Path) -> None:

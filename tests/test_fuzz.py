@@ -437,3 +437,71 @@ def test_rerun_view_draws_anything_it_is_fed(data: st.DataObject, tmp_path_facto
         view.flush()
     view.flush(final=True)
     close_stream(rec)
+
+
+def test_a_recorder_whose_disk_fills_keeps_what_it_wrote_and_says_why(tmp_path: Path) -> None:
+    """ENOSPC in mid-run: the recorder crashed with a traceback and ``concord up`` said ``recorded``. Now it
+    stops writing, keeps counting, names the failure in its stats (the launcher then exits 3), and the
+    chunks written before read back."""
+    import errno
+
+    from recorder.mcap_read import McapFile
+    from recorder.process import Recorder, build_parser
+
+    out = tmp_path / "r.mcap"
+    rec = Recorder(build_parser().parse_args(["--out", str(out), "--chunk-size", "2048"]), LOG)
+    assert rec.mcap is not None
+    sink, written = rec.mcap._sink, []
+    real_write = sink.write
+
+    def write_until_full(data) -> int:
+        if len(written) >= 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        written.append(len(data))
+        return real_write(data)
+
+    sink.write = write_until_full
+    for tick in range(200):
+        rec.handle(1_000_000 + tick, K.tip(), valid("tip", tick=tick))
+        rec.housekeeping()
+    rec.finish()  # no exception: the summary section cannot be written, the file is closed as it stands
+    stats = rec.stats(1.0)
+    assert stats["file_error"] == f"{out}: No space left on device", stats
+    assert stats["channels"][K.tip()] == 200  # every sample still counted
+    with McapFile(out) as mf:
+        ticks = [codec.decode("tip", m[4]).tick for m in mf.messages(("tip",))]
+        assert not mf.complete
+    assert ticks and ticks == list(range(len(ticks))) and len(ticks) < 200
+
+
+def test_an_mcap_being_written_is_neither_truncated_nor_moved_by_another_run(tmp_path: Path) -> None:
+    """A second run with the same --record path renamed the first run's live file (which it kept writing
+    under the new name) and the first run's summary named a file that held the other run."""
+    import errno
+
+    from bus_config.proc import in_use, keep_earlier
+    from recorder.mcap_out import FileInUseError, McapLog
+
+    path = tmp_path / "shared.mcap"
+    live = McapLog(path)
+    live.write_topic(K.tip(), valid("tip", tick=0), 1)
+    live.flush()
+    size = path.stat().st_size
+    try:
+        assert in_use(path)
+        with pytest.raises(FileInUseError):
+            McapLog(path)
+        with pytest.raises(OSError) as moved:
+            keep_earlier(path)
+        assert moved.value.errno == errno.EBUSY
+        assert path.stat().st_size == size  # not truncated by the refused writer
+        done = subprocess.run([sys.executable, "-m", "concord", "up", "--record", str(path), "--run-dir",
+                               str(tmp_path / "run")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2, done.stderr
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and "another recorder is writing it" in lines[0], done.stderr
+        assert not (tmp_path / "run").exists()
+    finally:
+        live.close()
+    assert not in_use(path)
+    assert keep_earlier(path) is not None  # a finished recording is kept aside as before

@@ -1,0 +1,44 @@
+"""The ``concord`` console script's first code: a stop signal is an orderly exit from the first instant.
+
+Importing the CLI (numpy, protobuf, the launcher) takes a good part of a second; a Ctrl-C in that time
+printed a traceback, and a SIGTERM ended the process with no word. Both are handled here before those
+imports, and until the launcher installs its own handlers.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+
+
+class EarlyStop(KeyboardInterrupt):
+    """A stop signal before any run started; ``signum`` says which."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_early_stop(signum: int, _frame: object) -> None:
+    raise EarlyStop(signum)
+
+
+def stopped_early(stop: KeyboardInterrupt, argv: list[str]) -> int:
+    """Exit code 128 + the signal, with the ``ended_early`` line that ``up --json`` promises."""
+    code = 128 + getattr(stop, "signum", signal.SIGINT)
+    print("concord: interrupted before the run started", file=sys.stderr)
+    if argv[:1] == ["up"] and "--json" in argv:
+        print(json.dumps({"status": "ended_early", "exit": code, "run_dir": None}), flush=True)
+    return code
+
+
+def entry() -> None:
+    """Install the early handlers, import the CLI, run it."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _raise_early_stop)
+    try:
+        from concord.cli import entry as cli_entry
+    except KeyboardInterrupt as stop:
+        raise SystemExit(stopped_early(stop, sys.argv[1:])) from None
+    cli_entry()
