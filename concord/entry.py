@@ -13,7 +13,7 @@ import sys
 
 
 class EarlyStop(KeyboardInterrupt):
-    """A stop signal before any run started; ``signum`` says which."""
+    """A stop signal (SIGINT or SIGTERM) outside a launcher's own handlers; ``signum`` says which."""
 
     def __init__(self, signum: int) -> None:
         super().__init__(signum)
@@ -27,7 +27,7 @@ def _raise_early_stop(signum: int, _frame: object) -> None:
 def stopped_early(stop: KeyboardInterrupt, argv: list[str]) -> int:
     """Exit code 128 + the signal, with the ``ended_early`` line that ``up --json`` promises."""
     code = 128 + getattr(stop, "signum", signal.SIGINT)
-    print("concord: interrupted before the run started", file=sys.stderr)
+    print("concord: interrupted", file=sys.stderr)
     if argv[:1] == ["up"] and "--json" in argv:
         print(json.dumps({"status": "ended_early", "exit": code, "run_dir": None}), flush=True)
     return code

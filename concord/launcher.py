@@ -161,7 +161,6 @@ class Launcher:
         self._plant_started = False  # its log says "start:" (relay_start_wait)
         self._relay_next = time.monotonic() + START_RELAY_EVERY
         self._relayed = ""
-        self.stopping = False  # stop_all has begun: a stop signal now hurries it (hurry)
         self.hurry = False  # a second stop signal: kill what is left instead of waiting out its grace
 
     # ------------------------------------------------------------------ processes
@@ -333,7 +332,6 @@ class Launcher:
         would hold still for its last step); the recorder goes last, once everyone else is gone, so
         that it files their last messages; a router (router topology) after it.
         """
-        self.stopping = True
         plant, recorder, router = (self.children.get(name) for name in ("plant", "recorder", "router"))
         if plant is not None:
             self._stop({"plant": plant}, grace)

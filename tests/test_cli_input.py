@@ -604,3 +604,38 @@ def test_up_notes_flags_that_its_timing_mode_does_not_use(capsys: pytest.Capture
     assert note(["--cmd-timeout", "3"], "realtime") == \
         "concord: note: --cmd-timeout only applies in lockstep mode; this run is realtime"
     assert note(["--cmd-timeout", "3", "--segments", "3"], "lockstep") == ""
+
+
+def test_a_stop_signal_before_the_launcher_takes_over_is_an_orderly_exit(monkeypatch, capsys) -> None:
+    """Ctrl-C while the CLI imported printed a traceback, and SIGTERM ended it silently: concord.entry turns
+    both into EarlyStop, and an interrupted ``up --json`` still ends with its ``ended_early`` line."""
+    import signal
+
+    from concord import cli
+    from concord.entry import EarlyStop, _raise_early_stop
+
+    with pytest.raises(EarlyStop) as raised:
+        _raise_early_stop(signal.SIGTERM, None)
+    assert raised.value.signum == signal.SIGTERM and isinstance(raised.value, KeyboardInterrupt)
+
+    def stopped(_args):
+        raise EarlyStop(signal.SIGTERM)
+
+    monkeypatch.setitem(cli.COMMANDS, "up", stopped)
+    assert cli.main(["up", "--json"]) == 128 + signal.SIGTERM
+    out, err = capsys.readouterr()
+    assert json.loads(out.strip().splitlines()[-1]) == {"status": "ended_early", "exit": 143, "run_dir": None}
+    assert err.strip() == "concord: interrupted"
+    monkeypatch.setitem(cli.COMMANDS, "sim", lambda _a: (_ for _ in ()).throw(KeyboardInterrupt()))
+    assert cli.main(["sim"]) == 128 + signal.SIGINT  # a plain Ctrl-C: no JSON line outside up
+    assert capsys.readouterr().out == ""
+
+
+def test_up_takes_the_router_topology_above_the_peer_limit() -> None:
+    """A full mesh of N + 2 zenoh peers stalled at N = 100 here: above PEER_MAX_SEGMENTS, up starts a router."""
+    from concord.launcher import PEER_MAX_SEGMENTS, default_topology
+
+    assert default_topology(1) == default_topology(PEER_MAX_SEGMENTS) == "peer"
+    assert default_topology(PEER_MAX_SEGMENTS + 1) == default_topology(200) == "router"
+    readme = (ROOT / "README.md").read_text()
+    assert f"Up to {PEER_MAX_SEGMENTS} segments" in readme and f"above {PEER_MAX_SEGMENTS} it starts a router" in readme

@@ -258,3 +258,38 @@ def test_a_router_that_dies_mid_run_cuts_the_run_short(tmp_path: Path) -> None:
     assert summary["status"] == "cut_short" and summary["router_died"] and summary["ticks"] < 60_000
     assert "the router died" in up.stderr
     assert not [name for name, pid in pids.items() if pid_alive(pid)]
+
+
+def test_a_second_stop_signal_kills_what_is_still_closing(tmp_path: Path) -> None:
+    """The first signal ends the run in order, with each child's grace; a second one does not wait it out."""
+    import subprocess
+    import sys
+
+    from concord.config import RunConfig
+    from concord.launcher import Child, Launch, Launcher
+
+    launcher = Launcher(RunConfig(), np.zeros((1, 3)), Launch(run_dir=tmp_path / "run"))
+    stubborn = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('up', flush=True); " \
+               "time.sleep(120)"
+
+    def start(name: str) -> Child:
+        popen = subprocess.Popen([sys.executable, "-c", stubborn], stdout=subprocess.PIPE, text=True)
+        assert popen.stdout is not None and popen.stdout.readline() == "up\n"  # its SIGTERM is ignored now
+        return Child(name, [], popen, tmp_path / f"{name}.log")
+
+    first, second = start("a"), start("b")
+    try:
+        launcher._on_signal(signal.SIGINT, None)
+        assert launcher.interrupted == signal.SIGINT and not launcher.hurry
+        t0 = time.monotonic()
+        launcher._stop({"a": first}, grace=0.5)  # the first signal: its grace, then SIGKILL
+        assert 0.4 < time.monotonic() - t0 < 30 and first.killed_after_grace and first.popen.returncode == -9
+        launcher._on_signal(signal.SIGINT, None)  # a second Ctrl-C
+        assert launcher.hurry
+        t0 = time.monotonic()
+        launcher._stop({"b": second}, grace=60.0)
+        assert time.monotonic() - t0 < 30 and second.killed_after_grace
+    finally:
+        for c in (first, second):
+            c.popen.kill()
+            c.popen.wait()
