@@ -512,8 +512,10 @@ def main(argv: list[str] | None = None) -> int:
     status = "ok"
     t0 = time.monotonic()
     missing: list[int] = []
+    leader_at_start = True
     try:
         missing = plant.wait_for_agents(args.start_timeout, stop)
+        leader_at_start = plant.leader_alive or bool(stop)
         if not plant.live and not stop:  # nobody to control the robot: no run at all
             status = "no_agents"
             log.error("no segment agent joined within %g s; %s", args.start_timeout, _no_agents_hint(args))
@@ -547,7 +549,7 @@ def main(argv: list[str] | None = None) -> int:
             "achieved_rate_hz": done / wall if wall > 0 else None,
             "deadline_misses": plant.deadline_misses, "stale_rounds": plant.stale_rounds,
             "rejected": plant.rejects.total, "rejected_by_reason": plant.rejects.by_reason,
-            "dt": args.dt, "start_missing": missing, "start_without_leader": not plant.leader_alive and done > 0,
+            "dt": args.dt, "start_missing": missing, "start_without_leader": not leader_at_start,
             **latency_percentiles(plant.tick_seconds),
         }
         try:
