@@ -26,6 +26,7 @@ EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
 EXIT_BAD_INPUT = 2
 EXIT_OUTPUT_FAILED = 3  # replay: the Rerun viewer, server or file did not take the whole stream; up: the MCAP
+EXIT_RUN_FAILED = 3
 EXIT_BROKEN_PIPE = 128 + 13  # the reader of stdout left early, as for a process that SIGPIPE ends
 CMD_TIMEOUT = 1.0  # s, lockstep: an agent silent this long is held still for the round
 START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader before it starts
@@ -215,6 +216,8 @@ def _run_lines(summary: dict) -> list[str]:
         who += ["the leader"] if summary.get("start_without_leader") else []
         lines.append(f"started without {' and '.join(who)}: not up within --start-timeout "
                      f"{summary.get('start_timeout'):g} s")
+    if summary.get("topology") == "router" and not summary.get("secure"):
+        lines.append("bus: router topology (a router process, every other process its client)")
     if summary.get("status") not in (None, "ok"):
         lines.append(f"status {summary['status']}")
     secure = summary.get("secure")
@@ -304,9 +307,25 @@ def _note_settings_of_the_other_mode(args: argparse.Namespace, mode: str) -> Non
             print(f"concord: note: {', '.join(given)} only {verb} in {other} mode; this run is {mode}", file=sys.stderr)
 
 
+def _up_failed(args: argparse.Namespace, run_dir: Path, line: str, code: int) -> int:
+    """A run that could not happen: one line on stderr and, with ``--json``, a last line that says so."""
+    print(f"concord: {line}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"status": "failed", "exit": code, "run_dir": str(run_dir)}), flush=True)
+    return code
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     from bus_config.keys import validate_robot
-    from concord.launcher import Launch, Launcher, claim_run_dir, default_run_dir, default_topology, holds_a_run
+    from concord.launcher import (
+        Launch,
+        Launcher,
+        RecordPathInUseError,
+        claim_run_dir,
+        default_run_dir,
+        default_topology,
+        holds_a_run,
+    )
 
     cfg, base = config_from_args(args)
     waypoints = cfg.waypoints(base)
@@ -334,8 +353,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     record = writable_file("--record", args.record) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
     if holds_a_run(run_dir):
-        raise ConfigError(f"--run-dir: {run_dir} holds an earlier run (its pids.json); give a new directory, "
-                          "or remove that one first")
+        raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going (its pids.json); give a new "
+                          "directory, or remove that one first")
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
     if record is not None and in_use(record):
@@ -374,13 +393,16 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                bridge=cfg.repair == "bridge"))
     try:
         summary, code = launcher.run()
+    except RecordPathInUseError as exc:
+        return _up_failed(args, run_dir, f"error: {exc}", EXIT_BAD_INPUT)
     except RuntimeError as exc:
-        print(f"concord: {exc}", file=sys.stderr)
-        return 3
+        return _up_failed(args, run_dir, str(exc), EXIT_RUN_FAILED)
     except OSError as exc:  # the run directory cannot take a log or pids.json (a full disk)
-        print(f"concord: error: cannot write {exc.filename or run_dir}: {exc.strerror or exc}; "
-              "the run is stopped", file=sys.stderr)
-        return 3
+        return _up_failed(args, run_dir, f"error: cannot write {exc.filename or run_dir}: {exc.strerror or exc}; "
+                          "the run is stopped", EXIT_RUN_FAILED)
+    if launcher.hurry:
+        print("concord: a second stop signal killed what was still closing; the recording may lack its last "
+              "chunk (concord report and replay read the rest)", file=sys.stderr)
     if summary is None:
         print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
         if args.json:  # a script reading the last line learns how it ended

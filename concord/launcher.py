@@ -55,6 +55,20 @@ PEER_MAX_SEGMENTS = 60
 START_RELAY_EVERY = 5.0  # s between the plant's "waiting ... for" lines passed on while it starts
 
 
+class RecordPathInUseError(Exception):
+    """The recorder refused its MCAP path: another recorder writes it (bad input, exit 2)."""
+
+
+def _error_line(log_path: Path, prefix: str) -> str | None:
+    """The text after ``prefix`` on the last line of a child's log that has it."""
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    found = [ln.split(prefix, 1)[1] for ln in lines if prefix in ln]
+    return found[-1].strip() if found else None
+
+
 def default_topology(segments: int) -> str:
     """``peer`` up to PEER_MAX_SEGMENTS segments, ``router`` above."""
     return "peer" if segments <= PEER_MAX_SEGMENTS else "router"
@@ -252,7 +266,10 @@ class Launcher:
         deadline = time.monotonic() + timeout
         while not ready.exists():
             if rec.popen.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the recorder did not start; see {rec.log_path}")
+                why = _error_line(rec.log_path, "recorder: error: ")
+                if why and "another process is writing it" in why:  # a run that started at the same moment
+                    raise RecordPathInUseError(f"--record: {why}; give another path")
+                raise RuntimeError(f"the recorder did not start{': ' + why if why else ''}; see {rec.log_path}")
             time.sleep(0.02)
         self.announce_config()
         return rec

@@ -293,3 +293,20 @@ def test_a_second_stop_signal_kills_what_is_still_closing(tmp_path: Path) -> Non
         for c in (first, second):
             c.popen.kill()
             c.popen.wait()
+
+
+def test_a_run_that_cannot_happen_ends_json_with_a_failed_line(tmp_path: Path) -> None:
+    """No agent can start within 1 ms: the plant runs no tick. One line on stderr, exit 3, and under --json a
+    last stdout line that says so (stdout was empty; the summary used to crash on the empty result)."""
+    from concord.launcher import _error_line
+
+    with Up(["--segments", "3", "--start-timeout", "0.001", "--json", "--no-record"], tmp_path / "run") as up:
+        code = up.wait(timeout=120)
+    assert code == 3, up.stderr
+    assert up.summary() == {"status": "failed", "exit": 3, "run_dir": str(tmp_path / "run")}
+    lines = up.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no segment agent joined within --start-timeout 0.001 s" in lines[0], up.stderr
+    log = tmp_path / "r.log"
+    log.write_text("recorder: INFO x\nrecorder: error: /a/b.mcap: another process is writing it\n")
+    assert _error_line(log, "recorder: error: ") == "/a/b.mcap: another process is writing it"
+    assert _error_line(tmp_path / "missing.log", "recorder: error: ") is None
