@@ -46,7 +46,10 @@ TICK_TIMED = frozenset(("state", "cmd", "term"))
 VIEW_INTERVAL = 0.1  # s between live Rerun batches
 SETTLE = 0.1  # s of silence awaited after SIGTERM before the session closes
 MAX_SETTLE = 1.0
-UNDECLARE_TIMEOUT = 5.0  # s; a stuck undeclare once cost a run its MCAP summary and the recorder's figures
+# s; a stuck undeclare once cost a run its MCAP summary and the recorder's figures. Short: docker-compose
+# down stops the router beside the recorder and gives each container 5 s before SIGKILL (the compose test
+# once found the MCAP unfinished), and settling takes up to MAX_SETTLE before it.
+UNDECLARE_TIMEOUT = 1.0
 TICK_MEMORY = 4096  # ticks whose sim time is remembered for the tick-only messages
 STOP_GRACE_S = 120.0  # after SIGTERM, room to finish a long MCAP (the launcher waits 60 s) before the backstop
 MAX_NS = 2**63 - 1  # MCAP times are uint64 ns; a hostile sim time (NaN, inf, negative, huge) falls back

@@ -167,7 +167,7 @@ UP_BAD_CASES = [
     ("rerun-url-nobody-answers", {}, ["--rerun", "rerun+http://127.0.0.1:1/proxy"],
      ["--rerun", "nothing answers at 127.0.0.1:1"]),
     ("run-dir-holds-an-earlier-run", {"old/pids.json": "{}", "old/run.mcap": "an earlier run"},
-     ["--run-dir", "old"], ["--run-dir", "earlier run"]),
+     ["--run-dir", "old"], ["--run-dir", "holds a run, earlier or still going"]),
     ("run-dir-empty-path", {}, ["--run-dir", ""], ["--run-dir", "empty"]),
     # found by a walk through the documentation
     ("secure-on-the-peer-topology", {}, ["--secure", "--topology", "peer"], ["--topology peer", "router"]),
