@@ -105,5 +105,14 @@ def writable_dir(flag: str, path: Path) -> Path:
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{flag}: cannot make {path} ({getattr(exc, 'strerror', None) or exc})") from None
     if not os.access(path, os.W_OK | os.X_OK):
-        raise ConfigError(f"{flag}: cannot write in {path} (permission denied)")
+        why = "read-only file system" if read_only(path) else "permission denied"
+        raise ConfigError(f"{flag}: cannot write in {path} ({why})")
     return path
+
+
+def read_only(path: Path) -> bool:
+    """Whether ``path`` lies on a file system mounted read-only."""
+    try:
+        return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False

@@ -639,3 +639,23 @@ def test_up_takes_the_router_topology_above_the_peer_limit() -> None:
     assert default_topology(PEER_MAX_SEGMENTS + 1) == default_topology(200) == "router"
     readme = (ROOT / "README.md").read_text()
     assert f"Up to {PEER_MAX_SEGMENTS} segments" in readme and f"above {PEER_MAX_SEGMENTS} it starts a router" in readme
+
+
+def test_a_run_dir_on_a_read_only_mount_says_so(tmp_path: Path) -> None:
+    """It said 'permission denied', which sends a user after the wrong fix (as root even that is false)."""
+    import os
+
+    if os.geteuid() != 0:
+        pytest.skip("a read-only bind mount needs root")
+    src, mnt = tmp_path / "src", tmp_path / "mnt"
+    src.mkdir()
+    mnt.mkdir()
+    if subprocess.run(["mount", "--bind", str(src), str(mnt)], capture_output=True).returncode != 0:
+        pytest.skip("no bind mounts here")
+    try:
+        if subprocess.run(["mount", "-o", "remount,bind,ro", str(mnt)], capture_output=True).returncode != 0:
+            pytest.skip("no read-only remount here")
+        r = _run(["up", "--run-dir", str(mnt), "--duration", "0.1"], tmp_path)
+        _one_error_line(r, ["--run-dir", "read-only file system"])
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
