@@ -19,7 +19,8 @@ from concord.config import (
     load_scenario,
     make_config,
 )
-from concord.launcher import PEER_MAX_SEGMENTS
+from concord.entry import print_run_end, stopped_early
+from concord.launcher import CMD_TIMEOUT, PEER_MAX_SEGMENTS, START_TIMEOUT
 from concord.outputs import RERUN_URL_SCHEMES, check_rerun_target, path_arg, same_file, writable_dir, writable_file
 
 EXIT_OK = 0
@@ -28,8 +29,6 @@ EXIT_BAD_INPUT = 2
 EXIT_OUTPUT_FAILED = 3  # replay: the Rerun viewer, server or file did not take the whole stream; up: the MCAP
 EXIT_RUN_FAILED = 3
 EXIT_BROKEN_PIPE = 128 + 13  # the reader of stdout left early, as for a process that SIGPIPE ends
-CMD_TIMEOUT = 1.0  # s, lockstep: an agent silent this long is held still for the round
-START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader before it starts
 STALE = 0.1  # s, realtime: a command this old counts as zero
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
 
@@ -201,12 +200,11 @@ def failed_children(summary: dict) -> dict[str, int]:
 def _run_lines(summary: dict) -> list[str]:
     """A distributed run's extras for the human summary: timing, status, faults, where its files are."""
     lines = []
+    stale, ticks = summary.get("stale_rounds") or 0, summary.get("ticks")
     if summary.get("mode") == "realtime" and summary.get("achieved_rate_hz") is not None:
-        stale = summary.get("stale_rounds") or 0
         lines.append(f"realtime {summary['achieved_rate_hz']:.1f} Hz of {summary['rate_hz']:g} Hz, "
                      f"{summary['deadline_misses']} deadline misses"
                      + (f", {stale} ticks with a segment held still (stale)" if stale else ""))
-    stale, ticks = summary.get("stale_rounds") or 0, summary.get("ticks")
     if summary.get("mode") == "lockstep" and stale:
         lines.append(f"{stale} of {ticks} rounds held a silent segment still (no command within --cmd-timeout "
                      f"{summary.get('cmd_timeout')} s), so this run differs from 'concord sim'; on a slow machine, "
@@ -311,7 +309,7 @@ def _up_failed(args: argparse.Namespace, run_dir: Path, line: str, code: int) ->
     """A run that could not happen: one line on stderr and, with ``--json``, a last line that says so."""
     print(f"concord: {line}", file=sys.stderr)
     if args.json:
-        print(json.dumps({"status": "failed", "exit": code, "run_dir": str(run_dir)}), flush=True)
+        print_run_end("failed", code, run_dir)
     return code
 
 
@@ -406,7 +404,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if summary is None:
         print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
         if args.json:  # a script reading the last line learns how it ended
-            print(json.dumps({"status": "ended_early", "exit": code, "run_dir": str(run_dir)}), flush=True)
+            print_run_end("ended_early", code, run_dir)
         return code
     summary["topology"] = secure.get("topology", "peer")
     if secure_info is not None:
@@ -691,8 +689,6 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"concord: error: {exc}", file=sys.stderr)
     except KeyboardInterrupt as stop:  # before a launcher took the signals over (concord.entry)
-        from concord.entry import stopped_early
-
         return stopped_early(stop, sys.argv[1:] if argv is None else argv)
     return EXIT_BAD_INPUT
 

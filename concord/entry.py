@@ -24,12 +24,18 @@ def _raise_early_stop(signum: int, _frame: object) -> None:
     raise EarlyStop(signum)
 
 
+def print_run_end(status: str, code: int, run_dir: object | None) -> None:
+    """The last stdout line of an ``up --json`` that has no summary: how it ended, and where its files are."""
+    print(json.dumps({"status": status, "exit": code, "run_dir": None if run_dir is None else str(run_dir)}),
+          flush=True)
+
+
 def stopped_early(stop: KeyboardInterrupt, argv: list[str]) -> int:
     """Exit code 128 + the signal, with the ``ended_early`` line that ``up --json`` promises."""
     code = 128 + getattr(stop, "signum", signal.SIGINT)
     print("concord: interrupted", file=sys.stderr)
     if argv[:1] == ["up"] and "--json" in argv:
-        print(json.dumps({"status": "ended_early", "exit": code, "run_dir": None}), flush=True)
+        print_run_end("ended_early", code, None)
     return code
 
 

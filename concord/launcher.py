@@ -52,6 +52,8 @@ class Child:
 #: (54 against 35 ticks/s), N = 70 slower (11 against 17), and at N = 100 the mesh stalled (rounds of
 #: 15 s, liveliness tokens lapsing) where the router ran 11 ticks/s.
 PEER_MAX_SEGMENTS = 60
+CMD_TIMEOUT = 1.0  # s, lockstep: an agent silent this long is held still for the round
+START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader before it starts
 START_RELAY_EVERY = 5.0  # s between the plant's "waiting ... for" lines passed on while it starts
 
 
@@ -80,9 +82,9 @@ class Launch:
 
     run_dir: Path
     robot: str = "arm"
-    cmd_timeout: float = 1.0
+    cmd_timeout: float = CMD_TIMEOUT
     stale: float = 0.1
-    start_timeout: float = 60.0
+    start_timeout: float = START_TIMEOUT
     progress: bool = False
     children: dict[str, Child] = field(default_factory=dict)
     record: Path | None = None  # the MCAP the recorder writes (None: no file)
