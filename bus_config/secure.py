@@ -45,6 +45,7 @@ from typing import Any
 import zenoh
 
 from bus_config.keys import PREFIX, validate_index, validate_robot
+from bus_config.session import parse_profile
 
 #: Identities besides the segments: the plant, the tip leader, the recorder, a read-only
 #: viewer, and the operator (the launcher's own sessions: config and fault events, the
@@ -393,6 +394,7 @@ def load_creds(directory: str | os.PathLike[str]) -> Creds:
     if missing:
         raise ValueError(f"{d}: missing {', '.join(str(p.name) for p in missing)}")
     for profile in (creds.router_profile, *(creds.profile(n) for n in identities(segments))):
+        parse_profile(profile)  # a damaged profile is bad input now, not a process that dies at start
         elsewhere = [f for f in _absolute_paths(profile) if not Path(f).resolve().is_relative_to(d)]
         if elsewhere:
             raise ValueError(f"{d}: {profile.name} names {elsewhere[0]}, outside this directory (credentials "

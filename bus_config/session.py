@@ -98,6 +98,8 @@ def profile_path(profile: str | os.PathLike[str] | None = None) -> Path:
     path = Path(text)
     if path.is_file():
         return path
+    if path.is_dir():
+        raise ValueError(f"zenoh profile {text}: a directory, not a .json5 file")
     if path.suffix in (".json5", ".json") or os.sep in text:
         raise ValueError(f"zenoh profile file not found: {text}")
     raise ValueError(f"unknown zenoh profile {text!r}: use one of {', '.join(PROFILES)} or a .json5 file path")
@@ -135,6 +137,18 @@ def _endpoints_or_env(given: str | Iterable[str] | None, var: str) -> list[str]:
         raise ValueError(f"{var} (environment): {exc}") from None
 
 
+def parse_profile(path: Path) -> zenoh.Config:
+    """A profile file as zenoh reads it; ValueError ``bad zenoh profile PATH: why`` (no secret quoted)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"bad zenoh profile {path}: unreadable ({getattr(exc, 'strerror', None) or exc})") from None
+    try:
+        return zenoh.Config.from_json5(text)
+    except Exception as exc:
+        raise ValueError(f"bad zenoh profile {path}: {_profile_error(exc, text)}") from None
+
+
 def build_config(
     profile: str | os.PathLike[str] | None = None,
     listen: str | Iterable[str] | None = None,
@@ -143,11 +157,7 @@ def build_config(
 ) -> zenoh.Config:
     """The zenoh.Config :func:`open_session` would use (see there for the arguments)."""
     path = profile_path(profile)
-    text = path.read_text(encoding="utf-8")
-    try:
-        config = zenoh.Config.from_json5(text)
-    except Exception as exc:
-        raise ValueError(f"bad zenoh profile {path}: {_profile_error(exc, text)}") from None
+    config = parse_profile(path)
     listen_eps = _endpoints_or_env(listen, ENV_LISTEN)
     connect_eps = _endpoints_or_env(connect, ENV_CONNECT)
     if listen_eps:
@@ -203,6 +213,17 @@ def profile_logs_in(profile: str | os.PathLike[str] | None) -> bool:
         return "usrpwd" in profile_path(profile).read_text(encoding="utf-8")
     except (OSError, ValueError):
         return False  # an unknown profile is reported when the session opens
+
+
+def profile_user(profile: str | os.PathLike[str] | None) -> str | None:
+    """The user name a bus profile logs in as (``transport/auth/usrpwd/user``), or None."""
+    if not profile_logs_in(profile):
+        return None
+    try:
+        user = json.loads(parse_profile(profile_path(profile)).get_json("transport/auth/usrpwd/user") or "null")
+    except (OSError, ValueError):
+        return None  # reported when the session opens
+    return user if isinstance(user, str) else None
 
 
 class BusUnavailableError(ValueError):

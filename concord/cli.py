@@ -318,7 +318,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from concord.launcher import (
         Launch,
         Launcher,
-        RecordPathInUseError,
+        StartRefusedError,
         claim_run_dir,
         default_run_dir,
         default_topology,
@@ -347,7 +347,11 @@ def cmd_up(args: argparse.Namespace) -> int:
         _require_rerun("--rerun")
     from concord.faults import parse_faults
 
-    faults = parse_faults([*cfg.faults, *args.fault], cfg.segments, cfg.duration)
+    try:
+        faults = parse_faults(cfg.faults, cfg.segments, cfg.duration)
+    except ConfigError as exc:  # the scenario file's [[faults]]: name the file, as its other errors do
+        raise ConfigError(f"scenario {args.scenario}: faults: {exc}") from None
+    faults += parse_faults(args.fault, cfg.segments, cfg.duration)
     record = writable_file("--record", args.record) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
     if holds_a_run(run_dir):
@@ -364,7 +368,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError("--topology peer: a secure run needs the router topology")
     topology = args.topology or default_topology(cfg.segments)
     if args.topology is None and topology == "router" and not secure_run:
-        print(f"concord: note: {cfg.segments} segments: the router topology (a mesh of {cfg.segments + 2} zenoh "
+        peers = cfg.segments + 2 + (not args.no_record)  # the plant, the agents, the leader (and the recorder)
+        print(f"concord: note: {cfg.segments} segments: the router topology (a mesh of {peers} zenoh "
               "peers, each linked to every other, stalls here); --topology peer to insist", file=sys.stderr)
     made_run_dir = not run_dir.exists()
     writable_dir("--run-dir", run_dir)
@@ -391,7 +396,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                bridge=cfg.repair == "bridge"))
     try:
         summary, code = launcher.run()
-    except RecordPathInUseError as exc:
+    except StartRefusedError as exc:  # the recorder's path in use, a child that refused its profile
         return _up_failed(args, run_dir, f"error: {exc}", EXIT_BAD_INPUT)
     except RuntimeError as exc:
         return _up_failed(args, run_dir, str(exc), EXIT_RUN_FAILED)
@@ -402,9 +407,13 @@ def cmd_up(args: argparse.Namespace) -> int:
         print("concord: a second stop signal killed what was still closing; the recording may lack its last "
               "chunk (concord report and replay read the rest)", file=sys.stderr)
     if summary is None:
-        print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
+        if launcher.interrupted is None:  # the plant died (a fault) and no recording tells what it did
+            print(f"concord: the plant died before the run was done; no recording to summarise (exit {code}); "
+                  f"logs in {run_dir}/logs", file=sys.stderr)
+        else:
+            print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
         if args.json:  # a script reading the last line learns how it ended
-            print_run_end("ended_early", code, run_dir)
+            print_run_end("ended_early" if launcher.interrupted is not None else "cut_short", code, run_dir)
         return code
     summary["topology"] = secure.get("topology", "peer")
     if secure_info is not None:
@@ -533,6 +542,9 @@ def _series_of_mcap(path: Path):  # -> concord.series.Series
     run = read_run(path)
     if note := damage_note(run.complete, run.bad_chunks):
         print(f"concord: note: {path}: {note}; the figures show what was read", file=sys.stderr)
+    if run.runs_in_file > 1:
+        print(f"concord: note: {path} holds {run.runs_in_file} runs (a recorder that outlived its plant recorded "
+              "the next one too); the figures are of the last one", file=sys.stderr)
     return series_from_run(run)
 
 

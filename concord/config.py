@@ -268,6 +268,9 @@ def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
         if dt_given and not math.isclose(cfg.dt, step, rel_tol=1e-9):
             raise ConfigError(f"dt: a realtime run steps time_scale / rate = {step:g} s, "
                               f"not {cfg.dt:g}; set rate or time_scale instead")
+        if not step <= MAX_DT:
+            raise ConfigError(f"rate: time_scale / rate is the realtime step, at most {MAX_DT:g} s; rate "
+                              f"{cfg.rate:g} Hz with time_scale {cfg.time_scale:g} gives {step:g} s")
         cfg.dt = step
     return validate(cfg)
 

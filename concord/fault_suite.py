@@ -150,6 +150,8 @@ def analyse(cfg: RunConfig, summary: dict, mcap: Path, tips: np.ndarray, waypoin
         "max_error_after_fault": float(after.max()) if len(after) else None,
         "lost_ticks": (summary["ticks"] + 1) - len(recorded),
         "status": summary.get("status"),
+        "stale_rounds": summary.get("stale_rounds"),
+        "replaced_processes": summary.get("replaced_processes", []),
         "final_lengths": summary["final_lengths"],
         "not_fired": not_fired,
     }
@@ -181,7 +183,8 @@ def run_suite(path: Path, run_root: Path | None = None) -> dict:
                                                    bridge=cfg.repair == "bridge", cmd_timeout=0.5))
         summary, code = launcher.run()
         if summary is None:
-            rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"failed (exit {code})",
+            how = "interrupted" if launcher.interrupted is not None else "failed"
+            rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"{how} (exit {code})",
                          "run_dir": str(run_dir)})
             if launcher.interrupted is not None:
                 raise SuiteInterruptedError(code, {"suite": str(path), "run_root": str(root), "runs": rows})

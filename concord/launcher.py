@@ -29,6 +29,7 @@ from concord.config import RunConfig
 from concord.metrics import build_summary
 from plant.process import realtime_stale
 
+EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 3
 
 
@@ -57,7 +58,11 @@ START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader before 
 START_RELAY_EVERY = 5.0  # s between the plant's "waiting ... for" lines passed on while it starts
 
 
-class RecordPathInUseError(Exception):
+class StartRefusedError(Exception):
+    """A child refused its input while the run started (it exited 2): the run is bad input, exit 2."""
+
+
+class RecordPathInUseError(StartRefusedError):
     """The recorder refused its MCAP path: another recorder writes it (bad input, exit 2)."""
 
 
@@ -69,6 +74,15 @@ def _error_line(log_path: Path, prefix: str) -> str | None:
         return None
     found = [ln.split(prefix, 1)[1] for ln in lines if prefix in ln]
     return found[-1].strip() if found else None
+
+
+def _last_line(log_path: Path) -> str | None:
+    """A child log's last non-empty line (its one-line error, when it refused its input)."""
+    try:
+        lines = [ln.strip() for ln in log_path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return None
+    return lines[-1][:300] if lines else None
 
 
 def default_topology(segments: int) -> str:
@@ -167,6 +181,7 @@ class Launcher:
         self.port = free_port()
         self.endpoint = f"{opts.scheme}/127.0.0.1:{self.port}"
         self.children = opts.children
+        self.replaced: list[Child] = []  # children a restart fault replaced (their log goes on in the same file)
         self.interrupted: int | None = None
         self.fault_dir = self.run_dir / "faults"
         self.monitor = None
@@ -190,6 +205,8 @@ class Launcher:
             popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                      env=env, process_group=0)  # which stops the children in order (stop_all)
         child = Child(name, argv, popen, log_path)
+        if name in self.children:  # a restart: the summary still names the process it replaced
+            self.replaced.append(self.children[name])
         self.children[name] = child
         self.write_pids()
         return child
@@ -407,6 +424,17 @@ class Launcher:
             self._relayed = waiting[-1]
             print(f"concord: plant {waiting[-1].split(': INFO ', 1)[1]}", file=sys.stderr, flush=True)
 
+    def check_refusals(self) -> None:
+        """Before the plant starts, a child that exits 2 refused its input (a profile zenoh rejects, a wrong
+        password): stop the start at once (the plant would wait --start-timeout for it) and say why."""
+        if self._plant_started:
+            return
+        for name, child in self.children.items():
+            if name != "plant" and child.popen.poll() == EXIT_BAD_INPUT:
+                why = _last_line(child.log_path)
+                raise StartRefusedError(f"{name} refused its input at the start (exit 2){': ' + why if why else ''}; "
+                                        f"see {child.log_path}")
+
     def wait_plant(self, progress=None) -> int | None:
         """Wait for the plant to end the run; None if interrupted."""
         plant = self.children["plant"].popen
@@ -425,6 +453,7 @@ class Launcher:
                     self.respawn(name)
                     done.set()
                 self.relay_start_wait()
+                self.check_refusals()
                 if progress is not None and time.monotonic() - self._drawn > 0.2:
                     self._drawn = time.monotonic()
                     progress()
@@ -518,6 +547,8 @@ class Launcher:
             "processes": {name: c.pid for name, c in self.children.items()},
             "exit_codes": {name: c.popen.returncode for name, c in self.children.items()},
             "killed_after_grace": [name for name, c in self.children.items() if c.killed_after_grace],
+            # processes a restart fault replaced: name, PID and how each ended (-9: SIGKILL)
+            "replaced_processes": [{"name": c.name, "pid": c.pid, "exit_code": c.popen.poll()} for c in self.replaced],
             "faults": self.injector.fired if self.injector is not None else [],
             "faults_not_fired": self.injector.unfired if self.injector is not None else [],
         }

@@ -209,6 +209,7 @@ class RunLog:
     final_from_cmds: bool = False
     bad_chunks: int = 0  # damaged chunks skipped in reading
     unrecorded: Array | None = None  # (T+1,) bool: ticks whose tip or senses were not read (filled forward)
+    runs_in_file: int = 1  # plant runs the file holds (a recorder that outlived its plant); this is the last
 
 
 def _json(detail: str) -> dict[str, Any]:
@@ -231,8 +232,15 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
     events: list[Any] = []
     segments = 0
     newest_sense = -1
+    runs = 1
     for ch, _log_time, msg in decoded(path, ("tip", "sense", "term", "event", "cmd"), stats=stats):
         kind = ch.kind
+        if kind == "event" and msg.kind == "start" and tips and not _json(msg.detail).get("repeated"):
+            # A plant started another run on the bus this recorder still listened to: keep the last run.
+            runs += 1
+            tips, tip_time, senses, errors, cmds = {}, {}, {}, {}, {}
+            events = [ev for ev in events if ev.kind == "config"][-1:]
+            segments, newest_sense = 0, -1
         if kind == "sense":
             if msg.stage == 0:
                 senses.setdefault(msg.tick, {})[msg.index] = (msg.p, msg.rel)
@@ -323,7 +331,7 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
     unrecorded = unrecorded_ticks(T, tips, senses, final_from_cmds)
     return RunLog(path, n, float(dt), gain, gamma, integrator, mode, ticks, tip_arr, P, REL, R, waypoints, err,
                   events, config, bool(stats.get("complete")), int(stats.get("messages", 0)), final_from_cmds,
-                  int(stats.get("bad_chunks", 0)), unrecorded)
+                  int(stats.get("bad_chunks", 0)), unrecorded, runs)
 
 
 def unrecorded_ticks(last: int, tips: Mapping[int, Any], senses: Mapping[int, Any], final_from_cmds: bool) -> Array:

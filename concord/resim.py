@@ -119,6 +119,27 @@ class Resim:
         self.died: set[int] = set()  # segments with a recorded death/stale event
         self.leader_lost = False  # a recorded leader_lost event: an end agent may have gone without a term
         self.stopped_at: int | None = None  # the last tick of a run stopped by a signal
+        self.runs = 1  # plant runs in the file (a recorder that outlived its plant records the next one too)
+
+    def _check_run(self, senses: dict, states: dict, terms: dict, pending: list, cmds: list) -> None:
+        """Check one run's commands against the inputs recorded for them."""
+        if self.mode == "realtime":
+            for cmd, _newest, prevs, nexts, terms_ in pending:
+                i, k = cmd.index, cmd.tick
+                pj, nj = _links(senses.get((i, (k, cmd.stage))), i)
+                # the newest inputs recorded before the command, and those of the ticks around its own
+                # (the recorder may have received them in another order than the agent)
+                extra_p = around(states, pj, k)
+                extra_n = around(states, nj, k)
+                extra_t = around(terms, i, k)
+                self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p),
+                            _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True)
+        else:
+            for cmd in cmds:
+                i, rnd = cmd.index, (cmd.tick, cmd.stage)
+                pj, nj = _links(senses.get((i, rnd)), i)
+                self._check(cmd, senses.get((i, rnd)), (states.get((pj, rnd)),), (states.get((nj, rnd)),),
+                            (terms.get((i, rnd)),), realtime=False)
 
     def _agent(self, i: int) -> AgentCheck:
         a = self.agents.get(i)
@@ -155,9 +176,20 @@ class Resim:
                         self.stopped_at = _stopped_at(msg.detail)
                     if msg.kind == "start":
                         try:
-                            self.mode = str(json.loads(msg.detail).get("mode", self.mode))
-                        except (ValueError, AttributeError):
-                            pass
+                            detail = json.loads(msg.detail)
+                        except ValueError:
+                            detail = {}
+                        if not isinstance(detail, dict):
+                            detail = {}
+                        if (senses or cmds) and not detail.get("repeated"):
+                            # another plant run on the bus this recorder still listened to: check the
+                            # run before with its own inputs, then start afresh
+                            self._check_run(senses, states, terms, pending, cmds)
+                            for store in (senses, states, terms, recent_state, recent_term, newest_sense):
+                                store.clear()
+                            pending, cmds = [], []
+                            self.runs += 1
+                        self.mode = str(detail.get("mode", self.mode))
                     continue
                 rnd = (msg.tick, msg.stage)
                 if kind == "sense":
@@ -179,23 +211,7 @@ class Resim:
         if not self.concord_messages:
             raise ValueError(f"not a concord run (no concord sense, state, command, term or event in its "
                              f"{self.messages} records)")
-        if self.mode == "realtime":
-            for cmd, _newest, prevs, nexts, terms_ in pending:
-                i, k = cmd.index, cmd.tick
-                pj, nj = _links(senses.get((i, (k, cmd.stage))), i)
-                # the newest inputs recorded before the command, and those of the ticks around its own
-                # (the recorder may have received them in another order than the agent)
-                extra_p = around(states, pj, k)
-                extra_n = around(states, nj, k)
-                extra_t = around(terms, i, k)
-                self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p),
-                            _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True)
-        else:
-            for cmd in cmds:
-                i, rnd = cmd.index, (cmd.tick, cmd.stage)
-                pj, nj = _links(senses.get((i, rnd)), i)
-                self._check(cmd, senses.get((i, rnd)), (states.get((pj, rnd)),), (states.get((nj, rnd)),),
-                            (terms.get((i, rnd)),), realtime=False)
+        self._check_run(senses, states, terms, pending, cmds)
         return self.report()
 
     def _check(self, cmd: Any, sense: Any, prevs: tuple[Any, ...], nexts: tuple[Any, ...], terms: tuple[Any, ...],
@@ -286,7 +302,7 @@ class Resim:
             "agents": agents, "commands_checked": sum(a["commands_checked"] for a in agents),
             "mismatches": sum(a["mismatches"] for a in agents), "malformed": self.malformed,
             "unverifiable": sum(a["unverifiable"] for a in agents),
-            "exact": self.mode == "lockstep",
+            "exact": self.mode == "lockstep", "runs": self.runs,
         }
 
 
@@ -299,6 +315,9 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
     """Human-readable lines of a :func:`resim_check` report."""
     note = damage_note(report["complete"], report.get("bad_chunks", 0))
     yield f"{report['mcap']}: {report['mode']} run, {report['messages']} messages" + (f" ({note})" if note else "")
+    if report.get("runs", 1) > 1:
+        yield (f"  it holds {report['runs']} runs (a recorder that outlived its plant recorded the next one too); "
+               "each run's commands are checked against that run's inputs")
     for a in report["agents"]:
         yield (f"  seg{a['index']:<3} {a['ticks_checked']:7d} ticks  {a['commands_checked']:7d} commands  "
                f"{a['mismatches']:5d} mismatches" + (f"  ({a['unverifiable']} without their inputs on file)"

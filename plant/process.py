@@ -41,6 +41,7 @@ from bus_config.proc import (
     write_atomically,
 )
 from bus_config.session import add_bus_arguments
+from plant import rows
 from plant.integrators import step
 from plant.kinematics import initial_state, relative_rotations, tip_position
 from plant.topology import Links, chain_links, sensed_rotations
@@ -52,6 +53,10 @@ MAX_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as impla
 SELF_PAUSE = 0.5  # s: a 50 ms wait that took longer than this means the plant itself was paused
 LEADER_ALIVE = "leader/alive"
 RECORDER_ALIVE = "recorder/alive"
+# Lockstep Euler on chains up to this many segments steps on float rows (plant.rows: numpy's bits,
+# without numpy's per-call cost, which is most of a short chain's tick); longer chains on numpy.
+ROWS_MAX = 24
+ZERO: Vec = (0.0, 0.0, 0.0)
 
 
 def _brief_list(items: list[int], most: int = 12) -> str:
@@ -88,7 +93,10 @@ class Plant:
         self.tips: list[list[float]] = []
         self.deadline_misses = 0
         self.tick_seconds: list[float] = []  # lockstep: wall time of each tick's bus rounds
-        self.stale_rounds = 0
+        self.stale_rounds = 0  # ticks in which some live segment was held still as silent
+        self.held_this_tick = False
+        self._links_key: frozenset[int] | None = None
+        self._links: dict[int, Links] = {}
         self.pub_sense = [bus.publisher(self.keys.sense(i), express=True) for i in range(1, n + 1)]
         self.pub_tip = bus.publisher(self.keys.tip(), express=True)
         self.pub_event = bus.publisher(self.keys.event())
@@ -220,7 +228,7 @@ class Plant:
     # ------------------------------------------------------------------ sensors
 
     def publish(self, p: np.ndarray, R: np.ndarray, stage: int, active: set[int], final: bool = False) -> None:
-        """Play the sensors for round (tick, stage): the tip, then every segment's sense.
+        """Play the sensors for round (tick, stage), the tip first, from the state as arrays.
 
         ``final``: the run's last configuration, sensed for the record; the agents do not answer it.
 
@@ -228,12 +236,30 @@ class Plant:
         (silent, dead) is sensed alone: a silent agent's answer marks it rejoined,
         and a dead one's sensor still reports its frozen chord to the recorder.
         """
-        t = self.tick * self.dt
-        links = chain_links(self.n, active, self.args.bridge)
-        end = max(active) if active else self.n
-        self.pub_tip(codec.encode_tip(self.tick, stage, t, tip_position(p, R), R[end - 1], self.n, end))
-        p_rows = p.tolist()  # plain floats once for all N senses (tolist keeps every bit)
+        links = self.links(active)
         rel_rows = sensed_rotations(R, relative_rotations(R), links).reshape(self.n, 9).tolist()
+        end = max(active) if active else self.n
+        self.play(tip_position(p, R).tolist(), end, R[end - 1], p.tolist(), rel_rows, links, stage, final)
+
+    def publish_rows(self, p_rows: list[list[float]], r_rows: list[list[float]], tip: list[float], stage: int,
+                     active: set[int], final: bool = False) -> None:
+        """:meth:`publish` from the state as float rows (:mod:`plant.rows`), its tip computed already."""
+        links = self.links(active)
+        end = max(active) if active else self.n
+        self.play(tip, end, r_rows[end - 1], p_rows, rows.sensed(r_rows, links), links, stage, final)
+
+    def links(self, active: set[int]) -> dict[int, Links]:
+        """``chain_links`` of the active set, kept while the set stays the same."""
+        key = frozenset(active)
+        if self._links_key != key:
+            self._links_key, self._links = key, chain_links(self.n, active, self.args.bridge)
+        return self._links
+
+    def play(self, tip: list[float], end: int, r_end, p_rows: list[list[float]], rel_rows: list[list[float]],
+             links: dict[int, Links], stage: int, final: bool) -> None:
+        """Publish the tip (with the frame of the live end segment ``end``), then every segment's sense."""
+        t = self.tick * self.dt
+        self.pub_tip(codec.encode_tip(self.tick, stage, t, tip, r_end, self.n, end))
         realtime = self.args.mode == "realtime"
         for i in range(1, self.n + 1):
             link = links.get(i, ALONE)
@@ -251,13 +277,17 @@ class Plant:
     # ------------------------------------------------------------------ lockstep
 
     def lockstep_rates(self, p: np.ndarray, R: np.ndarray, stage: int) -> tuple[np.ndarray, np.ndarray]:
-        """One bus round: publish the sensors, wait for every live agent's command."""
+        """One bus round from the state as arrays: the (N, 3) rates ``v`` and ``omega``."""
+        return rates_array(self.n, self.lockstep_round(stage, lambda expected: self.publish(p, R, stage, expected)))
+
+    def lockstep_round(self, stage: int, publish: Callable[[set[int]], None]) -> dict[int, tuple[Vec, Vec]]:
+        """One bus round: ``publish(expected)`` plays the sensors; then wait for every live agent's command."""
         lock, wake = self.inbox.lock, self.inbox.wake
         with lock:
             self.stage = stage
             self.round_cmds = {}
             expected = self.round_expected = self.live - self.silent
-        self.publish(p, R, stage, expected)
+        publish(expected)
         last = time.monotonic()
         deadline = last + self.args.cmd_timeout
         with lock:
@@ -274,21 +304,31 @@ class Plant:
                 last = now
                 left = deadline - now
                 if left <= 0:
-                    if waiting:
-                        self.stale_rounds += 1
+                    links = self.links(expected)
                     for i in sorted(waiting - self.silent):
-                        self.event("stale", i, {"detected_by": "cmd timeout", "timeout_s": self.args.cmd_timeout})
-                        self.log.warning("segment %d silent for %.2fs; holding it still", i, self.args.cmd_timeout)
+                        # A neighbour silent too: i may only be waiting for its state (lockstep), so both go
+                        # still for this round, and i rejoins at the next one, which it plays without it.
+                        link = links.get(i, ALONE)
+                        also = [j for j in (link.prev, link.next) if j and j in waiting]
+                        self.event("stale", i, {"detected_by": "cmd timeout", "timeout_s": self.args.cmd_timeout,
+                                                **({"neighbours_silent": also} if also else {})})
+                        self.log.warning("segment %d silent for %.2fs; holding it still%s", i, self.args.cmd_timeout,
+                                         f" (neighbour {' and '.join(map(str, also))} silent too: it may be waiting "
+                                         "for its state)" if also else "")
                     self.silent |= waiting
                     break
                 wake.wait(min(left, 0.05))
             cmds = {i: c for i, c in self.round_cmds.items() if i in expected}
+            self.held_this_tick |= bool(self.live & self.silent)  # a live segment held still (stale_rounds)
             self.rejoin(set(self.round_cmds) - expected)
             if not self.leader_alive:
                 cmds = {}  # no goal: hold still (consensus alone would move the tip by O(dt^2) per step)
-        return rates_array(self.n, cmds)
+        return cmds
 
     def run_lockstep(self, ticks: int, stop: StopFlag) -> None:
+        if self.args.integrator == "euler" and self.n <= ROWS_MAX:
+            self.run_lockstep_rows(ticks, stop)
+            return
         p, R = self.p, self.R
         for k in range(ticks + 1):
             self.tick = k
@@ -296,8 +336,10 @@ class Plant:
             if k == ticks or stop or self.stopped:
                 break
             t_start = time.perf_counter()
+            self.held_this_tick = False
             p_new, R_new = step(self.args.integrator, p, R, self.dt, self.lockstep_rates)
             self.tick_seconds.append(time.perf_counter() - t_start)
+            self.stale_rounds += self.held_this_tick
             if np.all(np.isfinite(p_new)) and np.all(np.isfinite(R_new)):
                 p, R = p_new, R_new
             else:
@@ -305,6 +347,40 @@ class Plant:
             self.p, self.R = p, R
         self.stage = 0
         self.publish(p, R, 0, self.live - self.silent, final=True)  # the last configuration, for the record
+
+    def run_lockstep_rows(self, ticks: int, stop: StopFlag) -> None:
+        """:meth:`run_lockstep` for Euler on a short chain: the state as float rows, numpy's bits
+        (``plant.rows``); a step that turns a segment by 0.1 rad or more is numpy's."""
+        n = self.n
+        p_rows, r_rows = self.p.tolist(), self.R.reshape(n, 9).tolist()
+        try:
+            for k in range(ticks + 1):
+                self.tick = k
+                tip = rows.tip(p_rows, r_rows)
+                self.tips.append(tip)
+                if k == ticks or stop or self.stopped:
+                    break
+                t_start = time.perf_counter()
+                self.held_this_tick = False
+                cmds = self.lockstep_round(
+                    0, lambda expected, p=p_rows, r=r_rows, t=tip: self.publish_rows(p, r, t, 0, expected))
+                v_rows = [cmds[i][0] if i in cmds else ZERO for i in range(1, n + 1)]
+                w_rows = [cmds[i][1] if i in cmds else ZERO for i in range(1, n + 1)]
+                stepped = rows.euler(p_rows, r_rows, self.dt, v_rows, w_rows)
+                if stepped is None:
+                    p_new, R_new = step("euler", np.array(p_rows), np.array(r_rows).reshape(n, 3, 3), self.dt,
+                                        lambda *_, v=v_rows, w=w_rows: (np.array(v), np.array(w)))
+                    stepped = p_new.tolist(), R_new.reshape(n, 9).tolist()
+                self.tick_seconds.append(time.perf_counter() - t_start)
+                self.stale_rounds += self.held_this_tick
+                if rows.all_finite(stepped[0]) and rows.all_finite(stepped[1]):
+                    p_rows, r_rows = stepped
+                else:
+                    self.rejects.reject("nonfinite", f"tick {k}: integration gave a non-finite state; held")
+        finally:
+            self.p, self.R = np.array(p_rows), np.array(r_rows).reshape(n, 3, 3)
+        self.stage = 0
+        self.publish_rows(p_rows, r_rows, tip, 0, self.live - self.silent, final=True)  # for the record
 
     # ------------------------------------------------------------------ realtime
 

@@ -25,7 +25,7 @@ from bus_config.claim import claim_slot, claimer_id
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
 from bus_config.keys import MAX_SEGMENTS
 from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
-from bus_config.session import add_bus_arguments, profile_logs_in
+from bus_config.session import add_bus_arguments, profile_logs_in, profile_user
 from segment_agent.local_law import FloatMsg, segment_command_floats
 
 Round = tuple[int, int]
@@ -40,6 +40,7 @@ RESYNC_AFTER = 3.0
 RESTART_AFTER = 0.1  # s without a sense before one of round (0, 0) starts a new run (a plant started again)
 MAX_NEIGHBOURS = 64
 JOIN_WAIT = 10.0  # s the join event waits for a recorder's subscription to be known
+NO_SENSE_WARNING = 10.0  # s without a first sense before the agent says it hears no plant
 LEADER_ALIVE = "leader/alive"
 
 
@@ -284,8 +285,14 @@ class Agent:
     def run(self, stop: StopFlag) -> None:
         """Everything happens in the bus callbacks; the main thread announces the join, then waits for a signal."""
         join_by = time.monotonic() + JOIN_WAIT
+        quiet_by = time.monotonic() + NO_SENSE_WARNING
         joined = False
         while not stop.wait(RESEND_AFTER):
+            if quiet_by is not None and time.monotonic() > quiet_by:
+                quiet_by = None
+                if self.sense is None:
+                    self.log.warning("no sense from the plant within %g s: is the plant up, and this process on its "
+                                     "bus (--connect, --profile)?", NO_SENSE_WARNING)
             if not joined and (self.pub_event.matching or time.monotonic() > join_by):
                 joined = self.inbox.run_if_free(self.announce_join, RESEND_AFTER)
             self.inbox.run_if_free(self.resend_if_stuck, RESEND_AFTER)
@@ -357,6 +364,11 @@ def main(argv: list[str] | None = None) -> int:
     if auto and profile_logs_in(args.profile):
         print("segment_agent: error: --index auto: on a secure bus an agent's credentials fix its index; "
               "give --index N", file=sys.stderr)
+        return 2
+    user = None if auto else profile_user(args.profile)
+    if user is not None and user.startswith("seg") and user != f"seg{args.index}":
+        print(f"segment_agent: error: --index {args.index}: the profile logs in as {user}, whom the bus grants "
+              f"only segment {user[3:]}'s keys; give --index {user[3:]} or that segment's profile", file=sys.stderr)
         return 2
     log = setup_logging("seg?" if auto else f"seg{args.index}")
     stop = StopFlag()

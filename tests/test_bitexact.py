@@ -234,3 +234,31 @@ def test_fast_paths_equal_plain_formulas(n: int, integrator: str, monkeypatch: p
     assert _same(fast.p_global, plain.p_global)
     assert _same(fast.p_final, plain.p_final)
     assert _same(fast.R_final, plain.R_final)
+
+
+@pytest.mark.parametrize("magnitude", [1e-300, 1e-6, 1.0, 1e150, 1e300])
+def test_leader_floats_equal_numpy_leader(magnitude: float) -> None:
+    """The leader process's plain-float eq. 5-6 and |E| give the numpy law's bits (overflow included)."""
+    from tip_leader.law import error_norm, error_norm_floats, leader_term_floats, tip_error_floats
+
+    rng = np.random.default_rng(int(np.log10(magnitude)) % 2**31)
+    for _ in range(50):
+        tip, target = rng.normal(size=3) * magnitude, rng.normal(size=3) * magnitude
+        R_end = _random_rotations(rng, 1)[0]
+        gain = float(rng.uniform(0.01, 2.0))
+        with np.errstate(all="ignore"):
+            error = tip_error(tip, target)
+            u, norm = leader_term(R_end, error, gain), error_norm(error)
+        fe = tip_error_floats(tip.tolist(), target.tolist())
+        assert _same(error, fe)
+        assert _same(u, leader_term_floats(R_end.reshape(9).tolist(), fe, gain))
+        assert _same(np.float64(norm), np.float64(error_norm_floats(fe)))
+
+
+def test_switcher_takes_floats_and_arrays_alike() -> None:
+    """Eq. 7-9's switch sees the same |E| from a tip as an array (the simulation) or as floats (the leader)."""
+    waypoints = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    for tip in ([1.0, 0.005, 0.0], np.array([1.0, 0.005, 0.0])):
+        sw = Switcher(waypoints, 0.01)
+        assert sw.update(tip) and (sw.active, sw.reached) == (1, 1)
+        assert not sw.update(tip)

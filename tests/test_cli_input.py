@@ -176,6 +176,10 @@ UP_BAD_CASES = [
      ["rate", "at most 1000 Hz", "100000"]),
     ("realtime-dt-that-would-be-ignored", {}, ["--mode", "realtime", "--rate", "100", "--time-scale", "2", "--dt",
                                                "0.01"], ["dt", "time_scale / rate = 0.02"]),
+    ("scenario-fault-spec-names-the-file", {"s.toml": 'faults = ["explode:seg3@1s"]\n'}, ["s.toml"],
+     ["scenario", "s.toml", "explode"]),
+    ("realtime-rate-so-low-the-step-is-huge", {}, ["--mode", "realtime", "--rate", "1e-9"],
+     ["rate", "1e-09 Hz", "at most 10 s"]),
 ]
 
 

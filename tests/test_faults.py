@@ -117,6 +117,10 @@ def test_freeze_and_resume(suite) -> None:
     assert 2.0 <= end["wall"] - start["wall"] < 3.0, (start, end)
     # From the round after the rejoin every segment follows the law again: |E| only shrinks.
     rejoin = next(e.tick for _t, e in events if (e.kind, e.segment) == ("rejoin", 3))
+    # stale_rounds counts every tick seg3 was held still, from its stale round to its rejoin round.
+    stale = next(e.tick for _t, e in events if (e.kind, e.segment) == ("stale", 3))
+    assert rejoin - stale > 10  # 2 s of wall time frozen, 0.5 s of timeout: many ticks without it
+    assert rejoin - stale + 1 <= row["stale_rounds"] <= rejoin + 1, (row["stale_rounds"], stale, rejoin)
     run = read_run(Path(row["run_dir"]) / "run.mcap")
     errors = np.linalg.norm(run.tips[rejoin + 1 :] - np.array([-1.5, 3.5, 0.0]), axis=1)
     assert np.all(np.diff(errors) <= 1e-12), np.diff(errors).max()
@@ -142,6 +146,8 @@ def test_kill_and_restart_rejoins_to_consensus(suite) -> None:
     assert ("death", 3) in kinds
     joins = [i for i, k in enumerate(kinds) if k == ("join", 3)]
     assert joins and joins[-1] > kinds.index(("death", 3)), "no join after the death"
+    # the summary still names the killed process the restart replaced, and how it ended
+    assert [(p["name"], p["exit_code"]) for p in row["replaced_processes"]] == [("seg3", -9)], row
     assert row["converged"]
     lengths = np.array(row["final_lengths"])
     assert np.ptp(lengths) < 1e-4 * lengths.mean()
@@ -292,7 +298,7 @@ def test_ctrl_c_stops_the_whole_fault_suite(tmp_path: Path) -> None:
         kill_all(seen)
     assert proc.returncode == 128 + signal.SIGINT, (proc.returncode, err[-2000:])
     assert [p.name for p in root.iterdir()] == ["01_kill_middle"]  # no later scenario was started
-    assert "interrupted (exit 130)" in err and "failed (exit 130)" in out  # the partial table is printed
+    assert "interrupted (exit 130)" in err and "interrupted (exit 130)" in out  # the partial table is printed
     partial = json.loads(out.strip().splitlines()[-1])  # and, with --json, the runs so far as the last line
     assert partial["interrupted"] and [r["run_dir"] for r in partial["runs"]] == [str(root / "01_kill_middle")]
     assert not any(pid_alive(pid) for pid in seen.values())
@@ -354,21 +360,34 @@ def test_a_plant_started_again_runs_with_the_same_agents_and_leader(procs, tmp_p
     after the first is a new run for them (round 0 after a pause), not a stale message, and gives the
     same result bit for bit."""
     from bus_config.session import free_port
+    from concord.mcapio import read_run
+    from concord.resim import resim_check
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    plant_args = ["--segments", "3", "--duration", "1.0", "--listen", endpoint, "--start-timeout", "30"]
-    procs.module("plant1", "plant", *plant_args, "--result", str(tmp_path / "r1.json"))
+    plant_args = ["--segments", "3", "--listen", endpoint, "--start-timeout", "30", "--wait-recorder"]
+    procs.module("plant1", "plant", *plant_args, "--duration", "1.0", "--result", str(tmp_path / "r1.json"))
     for i in (1, 2, 3):
         procs.module(f"seg{i}", "segment_agent", "--index", str(i), "--connect", endpoint)
     procs.module("leader", "tip_leader", "--connect", endpoint)
+    mcap = tmp_path / "both.mcap"
+    procs.module("recorder", "recorder", "--out", str(mcap), "--connect", endpoint)
     assert procs.procs["plant1"].wait(timeout=120) == 0, procs.logs()
-    procs.module("plant2", "plant", *plant_args, "--result", str(tmp_path / "r2.json"))
+    procs.module("plant2", "plant", *plant_args, "--duration", "0.5", "--result", str(tmp_path / "r2.json"))
     assert procs.procs["plant2"].wait(timeout=120) == 0, procs.logs()
     first, second = (json.loads((tmp_path / f"r{k}.json").read_text()) for k in (1, 2))
     assert second["rejected"] == 0 and second["stale_rounds"] == 0, procs.log("plant2")
-    assert second["tips"] == first["tips"] and second["p"] == first["p"]  # the same run again, bit for bit
+    # the same run again, bit for bit (for the half as long)
+    assert len(second["tips"]) == 51 and second["tips"] == first["tips"][:51]
     assert second["tips"][-1] != second["tips"][0]  # and the robot moved
     assert "a new run" in procs.log("leader") and "a new run" in procs.log("seg2"), procs.logs()
+    # The recorder heard both runs in one file: read as the last one, and re-simulated run by run.
+    procs.kill("recorder", signal.SIGINT)
+    assert procs.procs["recorder"].wait(timeout=60) == 0, procs.log("recorder")
+    run = read_run(mcap)
+    assert run.runs_in_file == 2 and run.tips.tolist() == second["tips"]
+    check = resim_check(mcap)
+    assert check["runs"] == 2 and check["mismatches"] == 0, check
+    assert check["commands_checked"] == 3 * (100 + 50), check
 
 
 def test_a_delay_waits_for_the_hook_of_a_process_that_just_started(tmp_path: Path) -> None:
@@ -430,3 +449,13 @@ def test_realtime_counts_the_ticks_a_frozen_agent_is_held_still(tmp_path: Path) 
     assert [f["phase"] for f in up["faults"]] == ["start", "end"]
     held = up["stale_rounds"]
     assert 10 <= held <= up["ticks"], (held, up["ticks"])  # about 1 s of 50 Hz ticks, less the stale limit
+
+
+def test_a_killed_plant_without_a_recording_ends_cut_short(tmp_path: Path) -> None:
+    """The plant dies and nothing was recorded: exit 3 and a last line that says the run was cut short
+    (ended_early is for a run someone stopped)."""
+    done = run_cli(["up", "--segments", "3", "--duration", "60", "--no-record", "--json",
+                    "--fault", "kill:plant@1s", "--run-dir", str(tmp_path / "run")])
+    assert done.returncode == 3, done.stderr[-2000:]
+    assert last_json(done.stdout)["status"] == "cut_short", done.stdout[-500:]
+    assert "the plant died" in done.stderr

@@ -612,3 +612,52 @@ def test_secure_launch_checks_the_certificate_date_and_warns_of_readable_credent
     secure_launch(tmp_path / "run", 2, "arm", creds_dir=str(creds.directory), tls=True)
     err = capsys.readouterr().err
     assert "dictionary.txt" in err and "can be read by other users" in err
+
+
+def test_a_damaged_profile_in_creds_is_bad_input_up_front(tmp_path: Path) -> None:
+    """A client profile or the router's that zenoh cannot read is named at once, exit 2 (an agent used to
+    die at its start while the run went on without it, 'converged', exit 0)."""
+    write_creds(tmp_path / "c", "arm", 3)
+    seg2 = tmp_path / "c" / "seg2.json5"
+    seg2.write_text(seg2.read_text()[:100])
+    with pytest.raises(ValueError, match=r"bad zenoh profile .*seg2.json5"):
+        load_creds(tmp_path / "c")
+    done = run_cli(["up", "--creds", str(tmp_path / "c"), "--segments", "3", "--duration", "0.1",
+                    "--run-dir", str(tmp_path / "run")])
+    assert done.returncode == 2 and "seg2.json5" in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+    (tmp_path / "c" / "router.json5").write_text("")
+    with pytest.raises(ValueError, match=r"bad zenoh profile .*router.json5"):
+        load_creds(tmp_path / "c")
+
+
+def test_an_agent_whose_login_is_refused_at_the_start_fails_the_run_with_exit_2(tmp_path: Path) -> None:
+    """A wrong password: the agent exits 2 after its connect timeout; up stops the start there and says
+    which process refused what, instead of waiting --start-timeout and running without it."""
+    creds = write_creds(tmp_path / "c", "arm", 3)
+    profile = creds.profile("seg3")
+    text = profile.read_text()
+    password = json.loads("".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("//")))[
+        "transport"]["auth"]["usrpwd"]["password"]
+    profile.write_text(text.replace(password, "not-" + password))
+    run_dir = tmp_path / "run"
+    t0 = time.monotonic()
+    done = run_cli(["up", "--creds", str(creds.directory), "--segments", "3", "--duration", "5", "--no-record",
+                    "--json", "--run-dir", str(run_dir)])
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "seg3 refused its input at the start" in done.stderr, done.stderr[-2000:]
+    assert time.monotonic() - t0 < 50  # not the 60 s start timeout
+    assert last_json(done.stdout)["status"] == "failed"
+    for pid in read_pids(run_dir).values():
+        assert not pid_alive(pid)
+
+
+def test_an_agent_given_another_segments_credentials_is_refused(creds: Creds) -> None:
+    """seg2's profile with --index 3 would be denied every key by the access control: refused up front."""
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "segment_agent", "--index", "3", "--profile",
+                           str(creds.profile("seg2"))], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert "logs in as seg2" in proc.stderr and "--index 2" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +25,26 @@ def leader_term(R_end: Array, error: Array, gain: float) -> Array:
 def error_norm(error: Array) -> float:
     """Euclidean norm of the tip error, in a fixed summation order."""
     return float(np.sqrt(error[0] * error[0] + error[1] * error[1] + error[2] * error[2]))
+
+
+# The same three on plain floats, for the leader process: the same operations in the same order,
+# so the same bits (tests/test_bitexact.py), without numpy's per-call cost on 3-vectors.
+
+
+def tip_error_floats(tip: Sequence[float], target: Sequence[float]) -> list[float]:
+    """Eq. 5 on floats (``tip_error``)."""
+    return [tip[0] - target[0], tip[1] - target[1], tip[2] - target[2]]
+
+
+def leader_term_floats(r_end: Sequence[float], error: Sequence[float], gain: float) -> list[float]:
+    """Eq. 6 on floats (``leader_term``); ``r_end`` is ``R_N``'s nine entries, row-major."""
+    k0, k1, k2 = gain * error[0], gain * error[1], gain * error[2]
+    return [-(r_end[j] * k0 + r_end[3 + j] * k1 + r_end[6 + j] * k2) for j in range(3)]
+
+
+def error_norm_floats(error: Sequence[float]) -> float:
+    """``error_norm`` on floats."""
+    return math.sqrt(error[0] * error[0] + error[1] * error[1] + error[2] * error[2])
 
 
 def dwell_time(gain: float, gamma: float, error_at_switch: float) -> float:
@@ -51,14 +73,19 @@ class Switcher:
         return self.waypoints[self.active]
 
     @property
+    def target_floats(self) -> list[float]:
+        """The active waypoint as three floats."""
+        return self.waypoints[self.active].tolist()
+
+    @property
     def done(self) -> bool:
         return self.reached >= len(self.waypoints)
 
-    def update(self, tip: Array) -> bool:
-        """Feed one tip sample; return True when the active waypoint changes."""
+    def update(self, tip: Array | Sequence[float]) -> bool:
+        """Feed one tip sample (an array or three floats); return True when the active waypoint changes."""
         if self.done:
             return False
-        if error_norm(tip_error(tip, self.target)) < self.gamma:
+        if error_norm_floats(tip_error_floats(tip, self.target_floats)) < self.gamma:
             self.reached += 1
             if self.active + 1 < len(self.waypoints):
                 self.active += 1

@@ -22,7 +22,7 @@ from bus_config.bus import Bus
 from bus_config.codec import BadMessage, RejectCounter, TickGuard
 from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
 from bus_config.session import add_bus_arguments
-from tip_leader.law import Switcher, error_norm, leader_term, tip_error
+from tip_leader.law import Switcher, error_norm_floats, leader_term_floats, tip_error_floats
 from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_waypoints
 
 RESEND_AFTER = 0.05  # s without a new tip before the last term is sent again
@@ -90,10 +90,9 @@ class Leader:
         self.last_tick, self.last_time = msg.tick, msg.sim_time
         if not self.announced:
             self.announce_waypoints(msg.tick, msg.sim_time)
-        tip = np.array(msg.tip, dtype=float)
-        R_end = np.array(msg.r_end, dtype=float).reshape(3, 3)
+        tip, r_end = list(msg.tip), list(msg.r_end)  # plain floats (validated: 3 and 9, finite)
         if self.resume:
-            self.switcher = resume_nearest(self.switcher, tip)
+            self.switcher = resume_nearest(self.switcher, np.array(tip))
             self.resume = False
             self.log.info("resumed at waypoint %d of %d", self.switcher.active + 1, len(self.switcher.waypoints))
         sw = self.switcher
@@ -104,13 +103,13 @@ class Leader:
                 self.event("waypoint", msg.tick, msg.sim_time,
                            {"reached": sw.reached - 1, "next": sw.active if switched else None,
                             "of": len(sw.waypoints)})
-        error = tip_error(tip, sw.target)
-        u = leader_term(R_end, error, self.gain)
+        error = tip_error_floats(tip, sw.target_floats)
+        u = leader_term_floats(r_end, error, self.gain)
         end = msg.end_index or msg.segments
         if end < 1:
             raise BadMessage("index", f"tip {msg.tick}: names no end segment (segments {msg.segments})")
-        norm = error_norm(error)
-        if not (np.isfinite(u).all() and math.isfinite(norm)):  # a tip so far off that the term overflows
+        norm = error_norm_floats(error)
+        if not (all(map(math.isfinite, u)) and math.isfinite(norm)):  # a tip so far off that the term overflows
             raise BadMessage("nonfinite", f"tip {msg.tick}: the term overflows; none sent")
         self.last_term = codec.encode_term(msg.tick, msg.stage, end, u, sw.active, norm)
         self.pub_term(self.last_term)

@@ -1,0 +1,111 @@
+"""``plant.rows`` (the plant's per-tick kinematics on float rows) equals the numpy kinematics bit for bit.
+
+Equality is on the bytes of float64 values, so the sign of a zero counts.
+Chains cover every branch of numpy's pairwise summation (under 8, one block
+of 8..128, the recursive split above 128) and steps of every size: a turn of
+0.1 rad or more in one step is numpy's (``rows.euler`` says None).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plant import rows
+from plant.integrators import euler_step
+from plant.kinematics import COMPONENT_MIN, exp_so3, initial_state, relative_rotations, tip_position
+from plant.topology import chain_links, sensed_rotations
+
+SIZES = [1, 2, 5, 7, 8, 9, 15, 16, 17, 50, 127]
+
+
+def _bits(values) -> bytes:
+    return np.asarray(values, dtype=np.float64).tobytes()
+
+
+def _random_chain(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    p = rng.standard_normal((n, 3)) * 10.0 ** rng.integers(-3, 3, size=(n, 1))
+    R = exp_so3(rng.standard_normal((n, 3)) * 2.0)
+    return p, R
+
+
+def _as_rows(p: np.ndarray, R: np.ndarray) -> tuple[list, list]:
+    return p.tolist(), R.reshape(len(p), 9).tolist()
+
+
+@pytest.mark.parametrize("n", [*SIZES, 128, 129, 200, 300])
+def test_pairwise_sum_is_numpys(n: int) -> None:
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        column = (rng.standard_normal((n, 3)) * 10.0 ** rng.integers(-8, 8, size=(n, 3)))[:, 1]
+        assert _bits(rows.pairwise_sum(column.tolist())) == _bits(np.add.reduce(column, axis=-1))
+    zeros = np.full((n, 3), -0.0)[:, 1]  # a column of the (N, 3) chords, as tip_position sums it
+    assert _bits(rows.pairwise_sum(zeros.tolist())) == _bits(np.add.reduce(zeros, axis=-1))
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_tip_and_relative_rotations_are_numpys(n: int) -> None:
+    rng = np.random.default_rng(100 + n)
+    for _ in range(5):
+        p, R = _random_chain(n, rng)
+        p_rows, r_rows = _as_rows(p, R)
+        assert _bits(rows.tip(p_rows, r_rows)) == _bits(tip_position(p, R))
+        assert _bits(rows.relative(r_rows)) == _bits(relative_rotations(R))
+
+
+def test_bridged_sensed_rotation_is_numpys() -> None:
+    p, R = _random_chain(6, np.random.default_rng(7))
+    active = {1, 2, 5, 6}
+    links = chain_links(6, active, bridge=True)
+    want = sensed_rotations(R, relative_rotations(R), links)
+    _, r_rows = _as_rows(p, R)
+    assert _bits(rows.sensed(r_rows, links)) == _bits(want)
+
+
+@pytest.mark.parametrize("n", SIZES)
+@pytest.mark.parametrize("turn", [0.0, 1e-12, 1e-3, 0.05])
+def test_euler_step_is_numpys(n: int, turn: float) -> None:
+    """Every turn below the series' reach (|w dt| < 0.1) is stepped on rows, with numpy's bits."""
+    rng = np.random.default_rng(1000 + n)
+    dt = 0.01
+    for _ in range(5):
+        p, R = _random_chain(n, rng)
+        v = rng.standard_normal((n, 3))
+        w = rng.standard_normal((n, 3))
+        w *= turn / dt / np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-300)
+        v[rng.integers(n)] = 0.0  # a segment held still
+        w[rng.integers(n)] = 0.0
+        want_p, want_R = euler_step(p, R, dt, lambda *_, v=v, w=w: (v, w))
+        got = rows.euler(*_as_rows(p, R), dt, v.tolist(), w.tolist())
+        assert got is not None
+        assert _bits(got[0]) == _bits(want_p)
+        assert _bits(got[1]) == _bits(want_R.reshape(n, 9))
+
+
+def test_a_large_turn_is_left_to_numpy() -> None:
+    p, R = _random_chain(3, np.random.default_rng(3))
+    w = [[0.0, 0.0, 0.0], [0.0, 0.0, 10.0], [0.0, 0.0, 0.0]]  # 0.1 rad in a step of 0.01 s
+    assert rows.euler(*_as_rows(p, R), 0.01, [[0.0] * 3] * 3, w) is None
+    assert rows.euler(*_as_rows(p, R), 0.01, [[0.0] * 3] * 3, [[float("nan")] * 3] * 3) is None
+
+
+def test_the_default_start_is_stepped_on_rows() -> None:
+    p, R = initial_state(5, 1.0, 0.3)
+    got = rows.euler(*_as_rows(p, R), 0.01, [[0.1, 0.2, 0.0]] * 5, [[0.0, 0.0, 0.3]] * 5)
+    want_p, want_R = euler_step(p, R, 0.01, lambda *_: (np.tile([0.1, 0.2, 0.0], (5, 1)),
+                                                          np.tile([0.0, 0.0, 0.3], (5, 1))))
+    assert got is not None and _bits(got[0]) == _bits(want_p) and _bits(got[1]) == _bits(want_R.reshape(5, 9))
+
+
+def test_all_finite() -> None:
+    assert rows.all_finite([[1.0, 2.0], [3.0]])
+    assert rows.all_finite([[1e308, 1e308]])  # finite values whose sum overflows
+    assert not rows.all_finite([[1.0, float("nan")]])
+    assert not rows.all_finite([[float("inf"), -float("inf")]])
+
+
+def test_rows_cover_only_the_broadcasting_path() -> None:
+    """The plant takes rows only for chains the numpy kinematics runs on its broadcasting path."""
+    from plant.process import ROWS_MAX
+
+    assert ROWS_MAX < COMPONENT_MIN
