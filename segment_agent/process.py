@@ -291,8 +291,8 @@ class Agent:
             if quiet_by is not None and time.monotonic() > quiet_by:
                 quiet_by = None
                 if self.sense is None:
-                    self.log.warning("no sense from the plant within %g s: is the plant up, and this process on its "
-                                     "bus (--connect, --profile)?", NO_SENSE_WARNING)
+                    self.log.warning("no sense from the plant within %g s (a plant waits for every agent before its "
+                                     "first tick; if none is up, check --connect and --profile)", NO_SENSE_WARNING)
             if not joined and (self.pub_event.matching or time.monotonic() > join_by):
                 joined = self.inbox.run_if_free(self.announce_join, RESEND_AFTER)
             self.inbox.run_if_free(self.resend_if_stuck, RESEND_AFTER)

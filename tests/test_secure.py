@@ -661,3 +661,17 @@ def test_an_agent_given_another_segments_credentials_is_refused(creds: Creds) ->
     assert proc.returncode == 2, proc.stderr
     assert "logs in as seg2" in proc.stderr and "--index 2" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_an_agent_that_hears_no_plant_says_so(tmp_path: Path) -> None:
+    """An agent with no --profile against the secure router is a peer the router never links: it opens,
+    hears nothing, and after 10 s its log says so (docs/secure.md) instead of waiting in silence."""
+    from bus_config.session import free_port
+
+    procs = Procs(tmp_path / "logs")
+    try:
+        procs.module("seg1", "segment_agent", "--index", "1", "--connect", f"tcp/127.0.0.1:{free_port()}")
+        assert procs.wait_log("seg1", "no sense from the plant within 10 s", timeout=40), procs.log("seg1")
+        assert procs.procs["seg1"].poll() is None  # it keeps waiting for a plant
+    finally:
+        procs.stop_all()
