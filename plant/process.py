@@ -326,61 +326,55 @@ class Plant:
         return cmds
 
     def run_lockstep(self, ticks: int, stop: StopFlag) -> None:
-        if self.args.integrator == "euler" and self.n <= ROWS_MAX:
-            self.run_lockstep_rows(ticks, stop)
-            return
-        p, R = self.p, self.R
-        for k in range(ticks + 1):
-            self.tick = k
-            self.tips.append(tip_position(p, R).tolist())
-            if k == ticks or stop or self.stopped:
-                break
-            t_start = time.perf_counter()
-            self.held_this_tick = False
-            p_new, R_new = step(self.args.integrator, p, R, self.dt, self.lockstep_rates)
-            self.tick_seconds.append(time.perf_counter() - t_start)
-            self.stale_rounds += self.held_this_tick
-            if np.all(np.isfinite(p_new)) and np.all(np.isfinite(R_new)):
-                p, R = p_new, R_new
-            else:
-                self.rejects.reject("nonfinite", f"tick {k}: integration gave a non-finite state; held")
-            self.p, self.R = p, R
-        self.stage = 0
-        self.publish(p, R, 0, self.live - self.silent, final=True)  # the last configuration, for the record
+        """The lockstep clock: one step a tick, each from the bus rounds of its integrator's stages.
 
-    def run_lockstep_rows(self, ticks: int, stop: StopFlag) -> None:
-        """:meth:`run_lockstep` for Euler on a short chain: the state as float rows, numpy's bits
-        (``plant.rows``); a step that turns a segment by 0.1 rad or more is numpy's."""
+        Euler on a chain of up to ROWS_MAX segments keeps the state as float rows (``plant.rows``,
+        numpy's bits without numpy's per-call cost); any other run keeps it as arrays.
+        """
         n = self.n
-        p_rows, r_rows = self.p.tolist(), self.R.reshape(n, 9).tolist()
+        on_rows = self.args.integrator == "euler" and n <= ROWS_MAX
+        state = (self.p.tolist(), self.R.reshape(n, 9).tolist()) if on_rows else (self.p, self.R)
+        advance = self._advance_rows if on_rows else self._advance_arrays
         try:
             for k in range(ticks + 1):
                 self.tick = k
-                tip = rows.tip(p_rows, r_rows)
+                tip = rows.tip(*state) if on_rows else tip_position(*state).tolist()
                 self.tips.append(tip)
                 if k == ticks or stop or self.stopped:
                     break
                 t_start = time.perf_counter()
                 self.held_this_tick = False
-                cmds = self.lockstep_round(
-                    0, lambda expected, p=p_rows, r=r_rows, t=tip: self.publish_rows(p, r, t, 0, expected))
-                v_rows = [cmds[i][0] if i in cmds else ZERO for i in range(1, n + 1)]
-                w_rows = [cmds[i][1] if i in cmds else ZERO for i in range(1, n + 1)]
-                stepped = rows.euler(p_rows, r_rows, self.dt, v_rows, w_rows)
-                if stepped is None:
-                    p_new, R_new = step("euler", np.array(p_rows), np.array(r_rows).reshape(n, 3, 3), self.dt,
-                                        lambda *_, v=v_rows, w=w_rows: (np.array(v), np.array(w)))
-                    stepped = p_new.tolist(), R_new.reshape(n, 9).tolist()
+                stepped, finite = advance(state, tip)
                 self.tick_seconds.append(time.perf_counter() - t_start)
                 self.stale_rounds += self.held_this_tick
-                if rows.all_finite(stepped[0]) and rows.all_finite(stepped[1]):
-                    p_rows, r_rows = stepped
+                if finite:
+                    state = stepped
                 else:
                     self.rejects.reject("nonfinite", f"tick {k}: integration gave a non-finite state; held")
         finally:
-            self.p, self.R = np.array(p_rows), np.array(r_rows).reshape(n, 3, 3)
+            self.p, self.R = (np.array(state[0]), np.array(state[1]).reshape(n, 3, 3)) if on_rows else state
         self.stage = 0
-        self.publish_rows(p_rows, r_rows, tip, 0, self.live - self.silent, final=True)  # for the record
+        self.publish(self.p, self.R, 0, self.live - self.silent, final=True)  # the last configuration, for the record
+
+    def _advance_arrays(self, state: tuple[np.ndarray, np.ndarray], _tip: list[float]) -> tuple[tuple, bool]:
+        """One step of the run's integrator on arrays (a bus round per stage), and whether it is finite."""
+        p, R = step(self.args.integrator, *state, self.dt, self.lockstep_rates)
+        return (p, R), bool(np.all(np.isfinite(p)) and np.all(np.isfinite(R)))
+
+    def _advance_rows(self, state: tuple[list, list], tip: list[float]) -> tuple[tuple, bool]:
+        """One Euler step on float rows (one bus round), and whether it is finite; a step that turns a
+        segment by 0.1 rad or more is numpy's."""
+        p_rows, r_rows = state
+        n = self.n
+        cmds = self.lockstep_round(0, lambda expected: self.publish_rows(p_rows, r_rows, tip, 0, expected))
+        v_rows = [cmds[i][0] if i in cmds else ZERO for i in range(1, n + 1)]
+        w_rows = [cmds[i][1] if i in cmds else ZERO for i in range(1, n + 1)]
+        stepped = rows.euler(p_rows, r_rows, self.dt, v_rows, w_rows)
+        if stepped is None:
+            p, R = step("euler", np.array(p_rows), np.array(r_rows).reshape(n, 3, 3), self.dt,
+                        lambda *_: (np.array(v_rows), np.array(w_rows)))
+            stepped = p.tolist(), R.reshape(n, 9).tolist()
+        return stepped, rows.all_finite(stepped[0]) and rows.all_finite(stepped[1])
 
     # ------------------------------------------------------------------ realtime
 
