@@ -206,9 +206,10 @@ def _run_lines(summary: dict) -> list[str]:
                      f"{summary['deadline_misses']} deadline misses"
                      + (f", {stale} ticks with a segment held still (stale)" if stale else ""))
     if summary.get("mode") == "lockstep" and stale:
-        lines.append(f"{stale} of {ticks} rounds held a silent segment still (no command within --cmd-timeout "
-                     f"{summary.get('cmd_timeout')} s), so this run differs from 'concord sim'; on a slow machine, "
-                     "raise --cmd-timeout")
+        faulted = any(f.get("phase") == "start" for f in summary.get("faults") or [])
+        lines.append(f"{stale} of {ticks} ticks held a silent segment still (no command within --cmd-timeout "
+                     f"{summary.get('cmd_timeout')} s), so this run differs from 'concord sim'"
+                     + ("" if faulted else "; on a slow machine, raise --cmd-timeout"))
     if summary.get("start_missing") or summary.get("start_without_leader"):
         who = [f"segments {summary.get('start_missing')}"] if summary.get("start_missing") else []
         who += ["the leader"] if summary.get("start_without_leader") else []

@@ -233,13 +233,20 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
     segments = 0
     newest_sense = -1
     runs = 1
+    since_data: list[Any] = []  # the events since the newest message of a later tick than 0
     for ch, _log_time, msg in decoded(path, ("tip", "sense", "term", "event", "cmd"), stats=stats):
         kind = ch.kind
-        if kind == "event" and msg.kind == "start" and tips and not _json(msg.detail).get("repeated"):
-            # A plant started another run on the bus this recorder still listened to: keep the last run.
+        if kind == "event":
+            since_data.append(msg)
+        elif msg.tick > 0:
+            since_data = []
+        elif kind == "tip" and msg.stage == 0 and tips and max(tips) > 0:
+            # Tick 0 again: a plant started another run on the bus this recorder still listened to.
+            # Keep the last run, with the events that came since the run before sent its last tick
+            # (the new run's start and waypoints; a start may also come just after its tick 0).
             runs += 1
             tips, tip_time, senses, errors, cmds = {}, {}, {}, {}, {}
-            events = [ev for ev in events if ev.kind == "config"][-1:]
+            events = [ev for ev in since_data if ev.kind != "run_end"]
             segments, newest_sense = 0, -1
         if kind == "sense":
             if msg.stage == 0:

@@ -46,6 +46,7 @@ RECENT = 4  # realtime: the newest inputs of each kind tried per command
 # its state of some ticks ago, and an agent that fell behind answers its sense with newer states in hand
 REALTIME_LAG_TICKS = 32
 REALTIME_AHEAD_TICKS = 32
+START_SKEW_TICKS = 50  # a start event after more ticks than this of a run opens the next run
 
 
 @dataclass
@@ -158,6 +159,8 @@ class Resim:
         newest_sense: dict[int, Any] = {}
         pending: list[tuple[Any, Any, Any, Any, Any]] = []  # realtime: (cmd, sense, prevs, nexts, terms) snapshots
         cmds: list[Any] = []
+        newest_tick = -1  # of this run's senses so far
+        next_mode: str | None = None  # from a start event of the next run
         with McapFile(self.path) as f:
             for ch, _lt, _pt, _seq, data in f.messages(("sense", "state", "cmd", "term", "event")):
                 kind = ch.kind
@@ -179,18 +182,26 @@ class Resim:
                             detail = json.loads(msg.detail)
                         except ValueError:
                             detail = {}
-                        if not isinstance(detail, dict):
-                            detail = {}
-                        if (senses or cmds) and not detail.get("repeated"):
-                            # another plant run on the bus this recorder still listened to: check the
-                            # run before with its own inputs, then start afresh
-                            self._check_run(senses, states, terms, pending, cmds)
-                            for store in (senses, states, terms, recent_state, recent_term, newest_sense):
-                                store.clear()
-                            pending, cmds = [], []
-                            self.runs += 1
-                        self.mode = str(detail.get("mode", self.mode))
+                        mode = str(detail.get("mode", self.mode)) if isinstance(detail, dict) else self.mode
+                        if newest_tick > START_SKEW_TICKS:
+                            next_mode = mode  # the start of a next run, before its tick 0
+                        else:
+                            self.mode = mode  # this run's (its start may come just after its first messages)
                     continue
+                if kind == "sense" and msg.tick == 0 and msg.stage == 0 and newest_tick > 0:
+                    # The plant's sense of tick 0 again (its messages come in order, the agents' may
+                    # not): a plant started another run on the bus this recorder still listened to.
+                    # Check the run before against its own inputs, then start afresh.
+                    self._check_run(senses, states, terms, pending, cmds)
+                    for store in (senses, states, terms, recent_state, recent_term, newest_sense):
+                        store.clear()
+                    pending, cmds = [], []
+                    self.runs += 1
+                    newest_tick = 0
+                    if next_mode is not None:
+                        self.mode, next_mode = next_mode, None
+                if kind == "sense":
+                    newest_tick = max(newest_tick, msg.tick)
                 rnd = (msg.tick, msg.stage)
                 if kind == "sense":
                     senses.setdefault((msg.index, rnd), msg)

@@ -138,8 +138,9 @@ class Agent:
                 self.rejects.reject(exc.reason, str(exc))
 
     def new_run(self) -> None:
-        """A plant started a new run (round 0 after a pause): forget the old run's rounds and ticks."""
-        self.log.info("a new run (round 0 after round %s)", self.round)
+        """A plant started a new run (round 0 after a pause, or the first): forget the old run's rounds and ticks."""
+        if self.round is not None:
+            self.log.info("a new run (round 0 after round %s)", self.round)
         for source in [("state", j) for j in self.buffered] + ["term"]:
             self.guard.reset(source)
         for buf in [*self.buffered.values(), self.terms]:  # the new run's round 0 may be in already
@@ -166,7 +167,9 @@ class Agent:
             raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {MAX_NEIGHBOURS} in all")
         self.guard.check("plant", msg.tick, msg.stage)
         self.follow_mode("realtime" if msg.realtime else "lockstep")
-        if (msg.tick, msg.stage) == (0, 0) and self.round is not None and self.round > (0, 0):
+        if (msg.tick, msg.stage) == (0, 0) and (self.round is None or self.round > (0, 0)):
+            # round 0 after a pause, or this agent's first round: what it heard before is no run of its
+            # own (an agent beyond a shorter robot hears its neighbour's whole run, ticks and all)
             self.new_run()
         self.round = (msg.tick, msg.stage)
         prev_j = msg.prev_index or (self.i - 1 if msg.has_prev and self.i > 1 else 0)

@@ -497,8 +497,12 @@ def test_a_lockstep_summary_says_when_rounds_held_a_silent_segment() -> None:
     from concord.cli import _run_lines
 
     lines = _run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 199, "cmd_timeout": 0.003})
-    assert any(ln.startswith("199 of 300 rounds held a silent segment still") and "differs from 'concord sim'" in ln
-               for ln in lines), lines
+    assert any(ln.startswith("199 of 300 ticks held a silent segment still") and "differs from 'concord sim'" in ln
+               and ln.endswith("raise --cmd-timeout") for ln in lines), lines
+    faulted = _run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 199, "cmd_timeout": 1.0,
+                          "faults": [{"spec": "stop:seg2@1s+2sw", "phase": "start", "sim_time": 1.0}]})
+    held = [ln for ln in faulted if "held a silent segment" in ln]
+    assert held and "raise --cmd-timeout" not in held[0], faulted  # a freeze someone asked for: no advice
     assert not any("held" in ln for ln in _run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 0}))
 
 

@@ -459,3 +459,29 @@ def test_a_killed_plant_without_a_recording_ends_cut_short(tmp_path: Path) -> No
     assert done.returncode == 3, done.stderr[-2000:]
     assert last_json(done.stdout)["status"] == "cut_short", done.stdout[-500:]
     assert "the plant died" in done.stderr
+
+
+def test_an_agent_beyond_a_shorter_robot_joins_the_next_longer_run_cleanly(procs, tmp_path: Path) -> None:
+    """A walk: agents 1-3 up, a 2-segment plant run of 100 ticks, then a 3-segment one. Agent 3 had heard
+    agent 2's whole first run and took its tick 0 of the second for stale: every round of the second run
+    waited out the command timeout. Its first round now forgets what it heard before."""
+    from bus_config.session import free_port
+    from concord.config import make_config
+    from concord.sim import simulate
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--listen", endpoint, "--start-timeout", "30", "--cmd-timeout", "1.0"]
+    procs.module("plant1", "plant", "--segments", "2", "--duration", "1.0", *common,
+                 "--result", str(tmp_path / "r1.json"))
+    for i in (1, 2, 3):
+        procs.module(f"seg{i}", "segment_agent", "--index", str(i), "--connect", endpoint)
+    procs.module("leader", "tip_leader", "--connect", endpoint)
+    assert procs.procs["plant1"].wait(timeout=120) == 0, procs.logs()
+    procs.module("plant2", "plant", "--segments", "3", "--duration", "0.5", *common,
+                 "--result", str(tmp_path / "r2.json"))
+    assert procs.procs["plant2"].wait(timeout=120) == 0, procs.logs()
+    second = json.loads((tmp_path / "r2.json").read_text())
+    assert second["stale_rounds"] == 0 and second["rejected"] == 0, procs.log("plant2")[-2000:]
+    cfg = make_config(None, {"segments": 3, "duration": 0.5})
+    want = simulate(cfg, cfg.waypoints())
+    assert np.array_equal(np.array(second["tips"]), want.tips), "the second run is not the in-process one"

@@ -197,3 +197,66 @@ def test_a_run_stopped_by_a_signal_is_known_by_its_last_tick() -> None:
     assert _stopped_at('{"status":"ok","ticks":3000}') is None
     for hostile in ("", "[]", '{"status":"stopped"}', '{"status":"stopped","ticks":"x"}', "not json"):
         assert _stopped_at(hostile) is None, hostile
+
+
+def _records(src: Path) -> list:
+    """Every record of an MCAP as (topic, schema, encoding, metadata, log_time, data), in file order."""
+    from mcap.reader import make_reader
+
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        out = [(c.topic, s, c.message_encoding, dict(c.metadata), m.log_time, m.data)
+               for s, c, m in reader.iter_messages(log_time_order=False)]
+    return out
+
+
+def _write(dst: Path, records: list) -> None:
+    """One MCAP of the records, in the order given; channels by topic."""
+    from mcap.writer import Writer
+
+    with open(dst, "wb") as g:
+        w = Writer(g)
+        w.start(profile="concord", library="test-rewrite")
+        schemas: dict[str, int] = {}
+        channels: dict[str, int] = {}
+        for seq, (topic, schema, encoding, meta, log_time, data) in enumerate(records):
+            if topic not in channels:
+                if schema.name not in schemas:
+                    schemas[schema.name] = w.register_schema(schema.name, schema.encoding, schema.data)
+                channels[topic] = w.register_channel(topic, encoding, schemas[schema.name], meta)
+            w.add_message(channels[topic], log_time, data, log_time, seq)
+        w.finish()
+
+
+def _start_after_first_cmd(records: list) -> list:
+    """The plant's start event moved after the run's first command (the recorder may hear it late)."""
+    start = next(r for r in records if r[0].endswith("/event") and codec.decode("event", r[5]).kind == "start")
+    rest = [r for r in records if r is not start]
+    first_cmd = next(k for k, r in enumerate(rest) if r[0].endswith("/cmd"))
+    return [*rest[: first_cmd + 1], start, *rest[first_cmd + 1 :]]
+
+
+def test_a_late_start_event_is_one_run_and_two_runs_are_two(tmp_path: Path) -> None:
+    """A walk saw resim call one run two: its tick-0 term, state and command reached the file before the
+    plant's start event. Runs part where the plant's tick 0 comes again, in resim and in read_run alike."""
+    from concord.mcapio import read_run
+    from concord.resim import resim_check
+
+    for name, extra in (("a", ["--duration", "1"]), ("b", ["--duration", "0.5", "--init-bend", "0.5"])):
+        r = run_cli(["sim", "--segments", "3", *extra, "--record", str(tmp_path / f"{name}.mcap")])
+        assert r.returncode in (0, 1), r.stderr
+    first, second = (_records(tmp_path / f"{name}.mcap") for name in "ab")
+    late = tmp_path / "late.mcap"
+    _write(late, _start_after_first_cmd(first))
+    one = resim_check(late)
+    assert one["runs"] == 1 and one["mismatches"] == 0 and one["unverifiable"] == 0, one
+    assert read_run(late).runs_in_file == 1
+    offset = first[-1][4] + 1_000_000_000
+    both = tmp_path / "both.mcap"
+    _write(both, first + _start_after_first_cmd([(*r[:4], r[4] + offset, r[5]) for r in second]))
+    two = resim_check(both)
+    assert two["runs"] == 2 and two["mismatches"] == 0 and two["unverifiable"] == 0, two
+    assert two["commands_checked"] == 3 * (100 + 50)
+    run, alone = read_run(both), read_run(tmp_path / "b.mcap")
+    assert run.runs_in_file == 2 and run.tips.tolist() == alone.tips.tolist()
+    assert [e.kind for e in run.events if e.kind == "start"] == ["start"]
