@@ -1,5 +1,5 @@
 # One image for every concord service; docker-compose.yml picks the process:
-#   python -m plant | segment_agent | tip_leader | recorder | bus_config.router
+#   python -m plant | segment_agent | tip_leader | recorder | bus_config.transport.router
 #
 # With Docker Hub:
 #   docker build -t concord .
@@ -38,7 +38,7 @@ RUN set -eu; \
 COPY . /src
 RUN /opt/concord/bin/pip install --no-index --no-deps --no-build-isolation /src \
     && /opt/concord/bin/python -c "import plant.process, segment_agent.process, tip_leader.process, \
-recorder.process, bus_config.router, concord.cli"
+recorder.process, bus_config.transport.router, concord.cli"
 
 FROM ${BASE_IMAGE}
 COPY --from=build /opt/concord /opt/concord

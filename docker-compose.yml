@@ -38,7 +38,7 @@ services:
         BASE_IMAGE: ${CONCORD_BASE_IMAGE:-python:3.11-slim}
         WHEELHOUSE: ${CONCORD_WHEELHOUSE:-}
         EXTRAS: ${CONCORD_EXTRAS:-}
-    command: python -m bus_config.router --listen tcp/0.0.0.0:7447
+    command: python -m bus_config.transport.router --listen tcp/0.0.0.0:7447
     environment:
       CONCORD_LOG: ${CONCORD_LOG:-INFO}
     # The bus is reachable from the host too (send a target, watch, record there).

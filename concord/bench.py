@@ -239,7 +239,7 @@ class _NullBus:
     """What ``segment_agent.process.Agent`` needs of a bus, with publishers that send nothing."""
 
     def __init__(self) -> None:
-        from bus_config.keys import Keys
+        from bus_config.wire.keys import Keys
 
         self.robot, self.keys = "bench", Keys("bench")
         self.declared_subscriptions: list[str] = []
@@ -263,7 +263,7 @@ def _agent_round_cost(seconds: float, repeats: int) -> float:
     """One lockstep round of a middle agent (segment 2 of 3) in process, microseconds per round."""
     import logging
 
-    from bus_config import codec
+    from bus_config.wire import codec
     from segment_agent.process import Agent
 
     bus = _NullBus()

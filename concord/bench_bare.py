@@ -24,7 +24,7 @@ import sys
 import threading
 import time
 
-from bus_config.proc import exit_process
+from bus_config.node.proc import exit_process
 from concord.bench_bus import cpu_seconds, runtime_env
 
 WARMUP_TICKS = 100
@@ -36,8 +36,8 @@ START_TIMEOUT_S = 60.0
 
 
 def _bus(endpoint: str, listen: bool, name: str):
-    """A peer session on loopback, opened and delivered as every concord process's (``bus_config.bus.Bus``)."""
-    from bus_config.bus import Bus
+    """A peer session on loopback, opened and delivered as every concord process's (``transport.bus.Bus``)."""
+    from bus_config.transport.bus import Bus
 
     return Bus.open("peer", [endpoint] if listen else [], [] if listen else [endpoint], robot="bench", name=name)
 
@@ -158,7 +158,7 @@ def bare_loop(segments: int, ticks: int, timeout: float = 600.0, runtime: str | 
 
     ``runtime``: a ``ZENOH_RUNTIME`` value for every process (None: zenoh's default).
     """
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     base = [sys.executable, "-m", "concord.bench_bare", "--endpoint", endpoint, "--segments", str(segments)]

@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 
-from bus_config.proc import exit_process
+from bus_config.node.proc import exit_process
 
 PAYLOAD = bytes(120)  # about the size of a State message
 WARMUP = 200
@@ -49,7 +49,7 @@ def cpu_ceiling(segments: int, cpu_per_message_s: float, cores: int) -> float:
 
 
 def _run(role: str, endpoint: str, round_trips: int) -> dict:
-    from bus_config.bus import Bus
+    from bus_config.transport.bus import Bus
 
     listen, connect = ([endpoint], []) if role == "pong" else ([], [endpoint])
     bus = Bus.open("peer", listen=listen, connect=connect, robot="bench", name=f"bench-{role}")
@@ -108,7 +108,7 @@ def bus_floor(round_trips: int = 2000, runtime: str | None = None) -> dict:
 
     ``runtime``: a ``ZENOH_RUNTIME`` value for both processes (None: zenoh's default).
     """
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "concord.bench_bus", "--round-trips", str(round_trips), "--endpoint", endpoint]

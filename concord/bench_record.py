@@ -2,7 +2,7 @@
 
 * **Recorder throughput.**  A separate publisher process sends the traffic of a
   lockstep run of N = 15 segments (per tick: ``tip``, N ``sense``, N ``state``,
-  ``term``, N ``cmd``; real payloads from :mod:`bus_config.codec`) at a given
+  ``term``, N ``cmd``; real payloads from :mod:`bus_config.wire.codec`) at a given
   tick rate, over real Zenoh on loopback, to a ``python -m recorder`` process.
   Published and recorded counts are compared per run; the sustained rate is the
   highest one with zero loss.  The rates tried are multiples of the fastest
@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from bus_config.proc import exit_process
+from bus_config.node.proc import exit_process
 
 LOCKSTEP_N15_FALLBACK = 330.0  # ticks/s, a crude prototype's figure, when not measured
 SEGMENTS = 15
@@ -43,7 +43,7 @@ REPLAY_TARGET = 100_000.0  # messages/s
 
 def _round_payloads(n: int, ticks: int) -> list[list[tuple[int, bytes]]]:
     """Per tick, ``(key slot, payload)`` in the order a lockstep round sends them."""
-    from bus_config import codec
+    from bus_config.wire import codec
     from plant.kinematics import initial_state, relative_rotations, tip_position
 
     p, R = initial_state(n, 1.0, 0.3)
@@ -67,8 +67,8 @@ def _round_payloads(n: int, ticks: int) -> list[list[tuple[int, bytes]]]:
 
 def publish_main(argv: list[str] | None = None) -> int:
     """The publisher: lockstep-shaped traffic at ``--rate`` ticks/s (0: flat out); STATS on stderr."""
-    from bus_config.bus import Bus
-    from bus_config.proc import emit_stats
+    from bus_config.node.proc import emit_stats
+    from bus_config.transport.bus import Bus
 
     ap = argparse.ArgumentParser(prog="python -m concord.bench_record publish")
     ap.add_argument("--connect", required=True)
@@ -164,8 +164,8 @@ def _lockstep_rate(quick: bool) -> tuple[float, str, dict[str, Any] | None, dict
 
 def _trial(tmp: Path, name: str, ticks: int, rate: float) -> dict[str, Any]:
     """One recorder run against one publisher run."""
-    from bus_config.proc import parse_stats
-    from bus_config.session import free_port
+    from bus_config.node.proc import parse_stats
+    from bus_config.transport.session import free_port
     from recorder.mcap_read import McapFile
 
     port = free_port()

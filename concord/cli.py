@@ -10,7 +10,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from bus_config.proc import exit_process, in_use
+from bus_config.node.files import in_use
+from bus_config.node.proc import exit_process
 from concord.config import (
     MAX_DISTRIBUTED_SEGMENTS,
     ConfigError,
@@ -315,7 +316,7 @@ def _up_failed(args: argparse.Namespace, run_dir: Path, line: str, code: int) ->
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from bus_config.keys import validate_robot
+    from bus_config.wire.keys import validate_robot
     from concord.launcher import (
         Launch,
         Launcher,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_config.keys import MAX_SEGMENTS
+from bus_config.wire.keys import MAX_SEGMENTS
 from tip_leader.trajectories import WaypointError, read_text_limited, resolve_trajectory, validate_waypoints
 
 MAX_TICKS = 100_000_000

@@ -1,7 +1,7 @@
 """``concord creds`` and the set-up of ``concord up --secure``.
 
 ``concord creds --segments N --out DIR`` writes a credentials directory
-(:func:`bus_config.secure.write_creds`): the router's ``user:password``
+(:func:`bus_config.transport.secure.write_creds`): the router's ``user:password``
 dictionary, one client profile per identity (``seg1..segN``, ``plant``,
 ``leader``, ``recorder``, ``viewer``, ``operator``) and the secure router
 profile with its access-control list.  It prints paths, never a password.
@@ -22,8 +22,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from bus_config.keys import validate_robot
-from bus_config.secure import MAX_SEGMENTS, Creds, TlsError, identities, load_creds, write_creds
+from bus_config.transport.secure import MAX_SEGMENTS, Creds, TlsError, identities, load_creds, write_creds
+from bus_config.wire.keys import validate_robot
 from concord.config import ConfigError
 from concord.outputs import path_arg
 
@@ -101,7 +101,8 @@ def cmd_creds(args: argparse.Namespace) -> int:
     scheme = creds.scheme
     print(f"credentials for robot {robot!r}, {args.segments} segment(s), in {creds.directory} "
           "(directory 0700, files 0600; no password is printed)")
-    print(f"router:  python -m bus_config.router --profile {creds.router_profile} --listen {scheme}/0.0.0.0:7447")
+    print(f"router:  python -m bus_config.transport.router --profile {creds.router_profile} "
+          f"--listen {scheme}/0.0.0.0:7447")
     print(f"clients: --profile {creds.directory}/<identity>.json5 --connect {scheme}/<router host>:7447"
           f"  (identities seg1..seg{args.segments}, plant, leader, recorder, viewer, operator)")
     if args.json:

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from bus_config import codec
+from bus_config.wire import codec
 from concord.config import (
     ConfigError,
     RunConfig,

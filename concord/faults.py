@@ -10,7 +10,7 @@ the first tip, the duration since the fault began)::
     restart:seg3@9s          start the process again (killing it first if it still runs)
 
 Targets are ``segN``, ``leader``, ``plant`` and ``recorder``.  Delays are injected in
-the process's own bus layer (``bus_config.bus.Bus.set_delay``), signalled with SIGUSR1
+the process's own bus layer (``bus_config.transport.bus.Bus.set_delay``), signalled with SIGUSR1
 and a file ``<fault dir>/<name>.delay``; a process with no delay set pays nothing.
 """
 
@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from bus_config.proc import write_atomically
+from bus_config.node.files import write_atomically
 from concord.config import ConfigError
 
 ACTIONS = ("kill", "term", "stop", "delay", "restart")

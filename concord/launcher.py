@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_config.proc import parse_stats, write_atomically
-from bus_config.session import free_port
+from bus_config.node.files import write_atomically
+from bus_config.node.proc import parse_stats
+from bus_config.transport.session import free_port
 from concord.config import RunConfig
 from concord.metrics import build_summary
 from plant.process import realtime_stale
@@ -106,7 +107,7 @@ class Launch:
     bridge: bool = False  # repair: the neighbours of a dead segment sum over each other
     rerun: str | None = None  # the recorder's --rerun target (spawn, save:PATH, rerun+http://...)
     # Bus topology. "peer": the plant listens, everyone connects to it (zenoh peers).
-    # "router": a router process (bus_config.router with router_profile) listens, every
+    # "router": a router process (bus_config.transport.router with router_profile) listens, every
     # process connects to it as a client, with the profile of its identity in ``profiles``
     # (child name -> profile; "operator" for the launcher's own sessions; missing: "client").
     topology: str = "peer"
@@ -231,7 +232,7 @@ class Launcher:
 
     def start_router(self) -> Child:
         """The router topology's router (first up, last down); every process connects to it."""
-        router = self.spawn("router", "bus_config.router", ["--profile", self.opts.router_profile,
+        router = self.spawn("router", "bus_config.transport.router", ["--profile", self.opts.router_profile,
                                                             "--listen", self.endpoint])
         if not _wait_port(self.port, router.popen, 30.0):
             raise RuntimeError(f"the router did not start listening on {self.endpoint}; see {router.log_path}")
@@ -295,8 +296,8 @@ class Launcher:
 
     def announce_config(self) -> None:
         """Publish the run configuration as an ``event`` of kind ``config`` (the recorder files it)."""
-        from bus_config import codec
-        from bus_config.bus import Bus
+        from bus_config.transport.bus import Bus
+        from bus_config.wire import codec
 
         detail = {**self.cfg.to_dict(), "robot": self.opts.robot, "cmd_timeout": self.opts.cmd_timeout,
                   "stale": self.opts.stale, "ticks": self.cfg.ticks, "initial_length": self.cfg.initial_length,
@@ -328,8 +329,8 @@ class Launcher:
 
     def start_faults(self) -> None:
         """The monitor session (sim time from the tip, fault events) and the fault thread."""
-        from bus_config import codec
-        from bus_config.bus import Bus
+        from bus_config.transport.bus import Bus
+        from bus_config.wire import codec
         from concord.faults import Injector
 
         bus = Bus.open(self.monitor_profile, listen=[], connect=[self.endpoint], robot=self.opts.robot,
@@ -354,7 +355,7 @@ class Launcher:
 
     def log_event(self, kind: str, segment: int, detail: dict) -> None:
         """Publish a launcher event (faults), so it lands in the MCAP and in Rerun."""
-        from bus_config import codec
+        from bus_config.wire import codec
 
         if self.monitor is not None:
             tick = round(max(self.injector.sim_time, 0.0) / self.injector.dt) if self.injector else 0
@@ -590,8 +591,8 @@ class ProgressBar:
     """A one-line progress display (sim time, waypoints, error) fed by a monitor session on the bus."""
 
     def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer") -> None:
-        from bus_config import codec
-        from bus_config.bus import Bus
+        from bus_config.transport.bus import Bus
+        from bus_config.wire import codec
 
         self.cfg = cfg
         self.sim_time = 0.0

@@ -2,7 +2,7 @@
 
 :class:`SimRecorder` wraps the simulation's rates function.  Every evaluation
 (tick, stage) becomes the messages the processes would have sent for that bus
-round, encoded with :mod:`bus_config.codec` exactly as they encode them: the
+round, encoded with :mod:`bus_config.wire.codec` exactly as they encode them: the
 plant's ``tip`` and ``sense``, each agent's ``state``, the leader's ``term``
 and each agent's ``cmd``; plus the final ``tip`` and the leader's answer to it,
 and ``config``/``start``/``waypoints``/``waypoint``/``run_end`` events.  Log
@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from bus_config import codec
-from bus_config.keys import Keys
+from bus_config.wire import codec
+from bus_config.wire.keys import Keys
 from concord.config import RunConfig
 from concord.series import Series
 from plant.integrators import step

@@ -25,22 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_config import codec
-from bus_config.bus import Bus
-from bus_config.claim import ClaimBook, Slot, serve_claims
-from bus_config.codec import BadMessage, RejectCounter
-from bus_config.keys import MAX_SEGMENTS, seg_wildcard
-from bus_config.proc import (
-    ProcessArgumentParser,
-    Serial,
-    StopFlag,
-    emit_stats,
-    install_delay_hook,
-    keep_earlier,
-    setup_logging,
-    write_atomically,
-)
-from bus_config.session import add_bus_arguments
+from bus_config.node.args import ProcessArgumentParser
+from bus_config.node.files import keep_earlier, write_atomically
+from bus_config.node.guards import RejectCounter
+from bus_config.node.logs import setup_logging
+from bus_config.node.proc import Serial, StopFlag, emit_stats, install_delay_hook
+from bus_config.transport.bus import Bus
+from bus_config.transport.claim import ClaimBook, Slot, serve_claims
+from bus_config.transport.session import add_bus_arguments
+from bus_config.wire import codec
+from bus_config.wire.codec import BadMessage
+from bus_config.wire.keys import MAX_SEGMENTS, seg_wildcard
 from plant import rows
 from plant.integrators import step
 from plant.kinematics import initial_state, relative_rotations, tip_position

@@ -1,6 +1,6 @@
 """``python -m recorder``: see :mod:`recorder.process`."""
 
-from bus_config.proc import exit_process
+from bus_config.node.proc import exit_process
 from recorder.process import main
 
 exit_process(main())

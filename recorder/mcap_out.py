@@ -22,9 +22,9 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from bus_config import keys as _keys
-from bus_config.proc import hold_lock
-from bus_config.schema import MESSAGE_TYPES, file_descriptor_set_bytes, schema_name
+from bus_config.node.files import hold_lock
+from bus_config.wire import keys as _keys
+from bus_config.wire.schema import MESSAGE_TYPES, file_descriptor_set_bytes, schema_name
 
 #: Topic of the derived Foxglove scene.
 SCENE_TOPIC = "/scene"
@@ -48,7 +48,7 @@ class _Sink:
 
     def __init__(self, path: Path) -> None:
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
-        try:  # held while it is written: another writer refuses the path (bus_config.proc.in_use)
+        try:  # held while it is written: another writer refuses the path (bus_config.node.files.in_use)
             hold_lock(self._fd)
         except BlockingIOError:
             os.close(self._fd)

@@ -23,7 +23,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bus_config import keys as _keys
+from bus_config.wire import keys as _keys
 
 MAGIC = b"\x89MCAP0\r\n"
 

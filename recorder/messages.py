@@ -3,7 +3,7 @@
 :func:`parse` checks what a recorder must know to file a message: that it
 parses as its kind's protobuf type, that its fixed-size vectors have their
 sizes, and that a segment index agrees with the key.  The full semantic check
-(finite values, orthonormal rotations) is :func:`bus_config.codec.decode`;
+(finite values, orthonormal rotations) is :func:`bus_config.wire.codec.decode`;
 ``validate="full"`` selects it.
 """
 
@@ -13,9 +13,9 @@ import os
 from collections.abc import Iterable, Iterator
 from typing import Any
 
-from bus_config import codec
-from bus_config.codec import BadMessage
-from bus_config.schema import MESSAGE_TYPES
+from bus_config.wire import codec
+from bus_config.wire.codec import BadMessage
+from bus_config.wire.schema import MESSAGE_TYPES
 from recorder.mcap_read import McapChannel, McapFile
 
 _SIZES: dict[str, tuple[tuple[str, int], ...]] = {
@@ -32,7 +32,7 @@ _FROM = {kind: cls.FromString for kind, cls in MESSAGE_TYPES.items()}
 def parse(kind: str, data: bytes, index: int | None = None, validate: str = "parse") -> Any:
     """The message of ``kind`` in ``data``; raises :class:`BadMessage` if it is malformed.
 
-    ``validate="full"`` applies :func:`bus_config.codec.decode` instead.
+    ``validate="full"`` applies :func:`bus_config.wire.codec.decode` instead.
     """
     if validate == "full":
         return codec.decode(kind, data, index=index)

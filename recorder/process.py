@@ -30,10 +30,14 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from bus_config.bus import Bus
-from bus_config.codec import BadMessage, RejectCounter
-from bus_config.proc import ProcessArgumentParser, StopFlag, emit_stats, keep_earlier, setup_logging
-from bus_config.session import add_bus_arguments
+from bus_config.node.args import ProcessArgumentParser
+from bus_config.node.files import keep_earlier
+from bus_config.node.guards import RejectCounter
+from bus_config.node.logs import setup_logging
+from bus_config.node.proc import StopFlag, emit_stats
+from bus_config.transport.bus import Bus
+from bus_config.transport.session import add_bus_arguments
+from bus_config.wire.codec import BadMessage
 from recorder import RERUN_MISSING, rerun_missing
 from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL, SCENE_TOPIC, ChannelInfo, McapLog
 from recorder.messages import parse
@@ -159,7 +163,7 @@ class Recorder:
         if self.mcap is not None:
             info = self.mcap.channel(key)
         else:
-            from bus_config.keys import parse as parse_key
+            from bus_config.wire.keys import parse as parse_key
 
             try:
                 _r, kind, index = parse_key(key)

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from bus_config.keys import MAX_SEGMENTS
+from bus_config.wire.keys import MAX_SEGMENTS
 from plant.kinematics import arc_points, chord_lengths, global_chords, rotations_from_relative, segment_bases
 from recorder import rerun_save_path
 from recorder.scene import drawable_chord, drawable_point, waypoints_from_event

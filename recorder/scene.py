@@ -22,8 +22,10 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from google.protobuf import descriptor_pb2
 
-from bus_config.codec import BadMessage, check_rotation
-from bus_config.keys import MAX_SEGMENTS  # scenes (and the Rerun view) draw no more: a message claiming more is hostile
+from bus_config.wire.codec import BadMessage, check_rotation
+from bus_config.wire.keys import (
+    MAX_SEGMENTS,  # scenes (and the Rerun view) draw no more: a message claiming more is hostile
+)
 from plant.kinematics import arc_points, rotations_from_relative
 
 #: Scenes draw only sim times a scene's timestamp can hold (s; about 3000 years).

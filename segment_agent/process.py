@@ -19,13 +19,16 @@ import os
 import sys
 import time
 
-from bus_config import codec
-from bus_config.bus import Bus
-from bus_config.claim import claim_slot, claimer_id
-from bus_config.codec import BadMessage, RejectCounter, TickGuard
-from bus_config.keys import MAX_SEGMENTS
-from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
-from bus_config.session import add_bus_arguments, profile_logs_in, profile_user
+from bus_config.node.args import ProcessArgumentParser
+from bus_config.node.guards import RejectCounter, TickGuard
+from bus_config.node.logs import setup_logging
+from bus_config.node.proc import Serial, StopFlag, emit_stats, install_delay_hook
+from bus_config.transport.bus import Bus
+from bus_config.transport.claim import claim_slot, claimer_id
+from bus_config.transport.session import add_bus_arguments, profile_logs_in, profile_user
+from bus_config.wire import codec
+from bus_config.wire.codec import BadMessage
+from bus_config.wire.keys import MAX_SEGMENTS
 from segment_agent.local_law import FloatMsg, segment_command_floats
 
 Round = tuple[int, int]

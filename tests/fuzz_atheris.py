@@ -27,8 +27,8 @@ with atheris.instrument_imports():
     import numpy as np
     from fuzzing import KINDS, FakeBus, hostile, valid
 
-    from bus_config import codec, keys
-    from bus_config.codec import BadMessage
+    from bus_config.wire import codec, keys
+    from bus_config.wire.codec import BadMessage
     from plant.process import Plant
     from plant.process import build_parser as plant_parser
     from recorder.process import Recorder

@@ -19,9 +19,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from bus_config import codec, keys
-from bus_config.codec import BadMessage
-from bus_config.schema import MESSAGE_TYPES
+from bus_config.wire import codec, keys
+from bus_config.wire.codec import BadMessage
+from bus_config.wire.schema import MESSAGE_TYPES
 
 KINDS: tuple[str, ...] = tuple(MESSAGE_TYPES)
 SPECIAL_DOUBLES = (math.nan, -math.nan, math.inf, -math.inf, 1e308, -1e308, 1.7976931348623157e308, 5e-324, -0.0,

@@ -15,7 +15,7 @@ import time
 
 from fuzzing import FakeBus, valid
 
-from bus_config import codec, keys
+from bus_config.wire import codec, keys
 
 K = keys.Keys("arm")
 LOG = logging.getLogger("agent-rounds")

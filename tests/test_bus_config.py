@@ -20,11 +20,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from spawn import wait_until
 
-from bus_config import codec, keys, schema
-from bus_config import concord_pb2 as pb
-from bus_config.bus import Bus
-from bus_config.codec import BadMessage, RejectCounter, TickGuard
-from bus_config.session import (
+from bus_config.node.guards import RejectCounter, TickGuard
+from bus_config.transport.bus import Bus
+from bus_config.transport.session import (
     add_bus_arguments,
     build_config,
     free_port,
@@ -32,6 +30,9 @@ from bus_config.session import (
     robot_from_env,
     session_from_args,
 )
+from bus_config.wire import codec, keys, schema
+from bus_config.wire import concord_pb2 as pb
+from bus_config.wire.codec import BadMessage
 
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("sense", "state", "cmd", "term", "tip", "target", "event", "control")
@@ -47,13 +48,13 @@ def bits(a: object) -> list[int]:
 
 def test_generated_module_is_current() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "bus_config.gen", "--check"], cwd=ROOT, capture_output=True, text=True, timeout=60
+        [sys.executable, "-m", "bus_config.wire.gen", "--check"], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
 def test_gen_check_detects_a_stale_module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from bus_config import gen
+    from bus_config.wire import gen
 
     stale = tmp_path / "concord_pb2.py"
     stale.write_bytes(gen.MODULE.read_bytes() + b"# edited by hand\n")
@@ -81,7 +82,8 @@ def test_schema_descriptor_set_and_message_types() -> None:
 
 def test_bus_config_imports_no_project_math_packages() -> None:
     code = (
-        "import sys, bus_config.bus, bus_config.codec, bus_config.session, bus_config.schema\n"
+        "import sys, bus_config.transport.bus, bus_config.wire.codec, bus_config.transport.session\n"
+        "import bus_config.wire.schema\n"
         "bad = [m for m in ('plant', 'segment_agent', 'tip_leader', 'concord', 'recorder') if m in sys.modules]\n"
         "assert not bad, bad\n"
     )
@@ -685,8 +687,8 @@ def test_liveliness_token_put_and_delete_on_close(plant: tuple[Bus, str], closer
 CHILD = textwrap.dedent(
     """
     import sys, time
-    from bus_config import codec, keys
-    from bus_config.bus import Bus
+    from bus_config.wire import codec, keys
+    from bus_config.transport.bus import Bus
     bus = Bus.open("peer", listen=[], connect=[sys.argv[1]], name="child")
     bus.declare_token(keys.alive(7))
     pub = bus.publisher(keys.event())
@@ -888,7 +890,7 @@ def test_undeclare_with_a_timeout_does_not_wait_for_a_stuck_entity() -> None:
 
 _HUNG_SHUTDOWN = textwrap.dedent("""
     import sys, threading
-    from bus_config.proc import StopFlag, exit_process
+    from bus_config.node.proc import StopFlag, exit_process
     stop = StopFlag(grace=float(sys.argv[1]))
     print("ready", flush=True)
     stop.wait(60.0)
@@ -927,9 +929,9 @@ def test_exit_process_keeps_the_code_and_the_output(plant: tuple[Bus, str]) -> N
     _, endpoint = plant
     script = textwrap.dedent(f"""
         import sys
-        from bus_config.bus import Bus
-        from bus_config.proc import exit_process
-        from bus_config.session import open_session
+        from bus_config.transport.bus import Bus
+        from bus_config.node.proc import exit_process
+        from bus_config.transport.session import open_session
         bus = Bus(open_session("peer", listen=[], connect=["{endpoint}"]), name="x")
         bus.subscribe("concord/arm/tip", lambda k, p: None)
         bus.close()
@@ -944,9 +946,9 @@ def test_exit_process_keeps_the_code_and_the_output(plant: tuple[Bus, str]) -> N
 def test_the_router_takes_a_profile_file_from_the_environment_and_says_whether_it_is_secure(
         monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """CONCORD_PROFILE=DIR/router.json5 used to be ignored: the router came up open, and said nothing."""
-    from bus_config.router import describe_security, router_profile_from_env
-    from bus_config.secure import access_control, dump_profile, router_profile
-    from bus_config.session import build_config
+    from bus_config.transport.router import describe_security, router_profile_from_env
+    from bus_config.transport.secure import access_control, dump_profile, router_profile
+    from bus_config.transport.session import build_config
 
     monkeypatch.delenv("CONCORD_PROFILE", raising=False)
     assert router_profile_from_env() == "router"
@@ -964,7 +966,7 @@ def test_the_router_takes_a_profile_file_from_the_environment_and_says_whether_i
 
 
 def test_a_profile_with_credentials_that_does_not_parse_is_not_quoted(tmp_path: Path) -> None:
-    from bus_config.session import build_config
+    from bus_config.transport.session import build_config
 
     broken = tmp_path / "seg1.json5"
     broken.write_text('{\n  mode: "client",\n  transport: {auth: {usrpwd: {user: "seg1", password: "s3cretpw}}}\n}\n')
@@ -992,7 +994,7 @@ def test_a_launched_run_takes_no_setting_from_the_shell(monkeypatch: pytest.Monk
 def test_a_main_thread_chore_does_not_wait_forever_for_a_stuck_callback() -> None:
     """An agent's main thread took the inbox lock every 50 ms; a callback stuck in zenoh with the lock held
     kept it from seeing SIGTERM (killed after 10 s, no figures). Serial.run_if_free gives up instead."""
-    from bus_config.proc import Serial
+    from bus_config.node.proc import Serial
 
     inbox = Serial(lambda kind, item: None)
     ran: list[int] = []
@@ -1011,7 +1013,7 @@ def test_an_earlier_run_s_file_is_kept_aside_not_written_over(tmp_path: Path) ->
     import os
     import time
 
-    from bus_config.proc import keep_earlier
+    from bus_config.node.files import keep_earlier
 
     run = tmp_path / "run.mcap"
     assert keep_earlier(run) is None  # nothing there

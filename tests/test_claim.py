@@ -10,9 +10,8 @@ from pathlib import Path
 import pytest
 from spawn import Procs, wait_until
 
-from bus_config import codec, keys
-from bus_config.bus import Bus
-from bus_config.claim import (
+from bus_config.transport.bus import Bus
+from bus_config.transport.claim import (
     ClaimBook,
     Reservation,
     Slot,
@@ -23,8 +22,9 @@ from bus_config.claim import (
     encode_claim,
     encode_claim_reply,
 )
-from bus_config.codec import BadMessage
-from bus_config.session import free_port
+from bus_config.transport.session import free_port
+from bus_config.wire import codec, keys
+from bus_config.wire.codec import BadMessage
 
 # ======================================================================= the pure rule
 

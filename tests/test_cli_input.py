@@ -439,7 +439,7 @@ def test_a_flag_on_the_command_line_is_named_even_when_its_variable_is_set(tmp_p
 
 def test_a_process_that_cannot_reach_its_router_says_so_in_one_line(tmp_path: Path) -> None:
     """A client with no router to connect to: one line naming the bus, exit 2, not zenoh's traceback."""
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
 
     port = free_port()  # nobody listens on it
     proc = subprocess.run([sys.executable, "-m", "segment_agent", "--index", "1", "--profile", "client",
@@ -452,7 +452,7 @@ def test_a_process_that_cannot_reach_its_router_says_so_in_one_line(tmp_path: Pa
 def test_a_plant_nobody_joins_runs_nothing_and_says_why(tmp_path: Path) -> None:
     """A plant alone on its bus (the others not pointed at it): no run, exit 3, and the line names the fix.
     It used to run every tick with nobody in control and report ``ok``."""
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
 
     result = tmp_path / "result.json"
     done = subprocess.run([sys.executable, "-m", "plant", "--segments", "2", "--start-timeout", "1", "--listen",
@@ -468,7 +468,7 @@ def test_a_plant_nobody_joins_runs_nothing_and_says_why(tmp_path: Path) -> None:
 def test_a_plant_that_starts_without_some_agents_says_which(tmp_path: Path) -> None:
     """Agent 1 of 2 and no leader: the plant starts after --start-timeout with segment 2 held still, and its
     result names what was missing (``concord up`` printed ``ok`` and nothing about it)."""
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
     from concord.cli import _run_lines
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -511,7 +511,7 @@ def test_a_plant_asked_to_stop_exits_128_plus_the_signal_not_the_failed_run_code
     import signal
     import time
 
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
 
     plant = subprocess.Popen([sys.executable, "-m", "plant", "--segments", "2", "--listen",
                               f"tcp/127.0.0.1:{free_port()}", "--result", str(tmp_path / "r.json")], cwd=ROOT,

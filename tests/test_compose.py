@@ -38,7 +38,7 @@ def test_mcap_tail_reads_a_file_being_written(tmp_path: Path) -> None:
     """The incremental reader returns every complete chunk and picks up the rest once it is written."""
     from mcap.writer import CompressionType, Writer
 
-    from bus_config import codec, keys
+    from bus_config.wire import codec, keys
 
     path = tmp_path / "live.mcap"
     f = open(path, "wb")  # kept open across the checks

@@ -107,7 +107,7 @@ def test_no_child_outlives_a_killed_launcher(tmp_path: Path) -> None:
         up.wait_log("plant", "start")
         up.proc.kill()
         up.wait(timeout=60)
-        deadline = time.monotonic() + 150  # beyond the recorder's backstop (bus_config.proc.StopFlag)
+        deadline = time.monotonic() + 150  # beyond the recorder's backstop (bus_config.node.proc.StopFlag)
         while time.monotonic() < deadline and any(pid_alive(p) for p in pids.values()):
             time.sleep(0.1)
         assert not [name for name, pid in pids.items() if pid_alive(pid)]
@@ -186,7 +186,7 @@ def test_sigkill_of_an_agent_does_not_hang_the_run(tmp_path: Path) -> None:
 
 
 def test_garbage_on_every_key_is_counted_and_dropped(tmp_path: Path) -> None:
-    from bus_config.session import open_session
+    from bus_config.transport.session import open_session
 
     n = 4
     run_dir = tmp_path / "run"

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from proc_helpers import Up, kill_all, last_json, pid_alive, read_pids, run_cli
 
-from bus_config import codec
+from bus_config.wire import codec
 from concord.config import ConfigError
 from concord.faults import parse_fault
 from concord.mcapio import read_run
@@ -359,7 +359,7 @@ def test_a_plant_started_again_runs_with_the_same_agents_and_leader(procs, tmp_p
     """Compose keeps agents and leader up between plant runs: a second plant on the same endpoint right
     after the first is a new run for them (round 0 after a pause), not a stale message, and gives the
     same result bit for bit."""
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
     from concord.mcapio import read_run
     from concord.resim import resim_check
 
@@ -465,7 +465,7 @@ def test_an_agent_beyond_a_shorter_robot_joins_the_next_longer_run_cleanly(procs
     """A walk: agents 1-3 up, a 2-segment plant run of 100 ticks, then a 3-segment one. Agent 3 had heard
     agent 2's whole first run and took its tick 0 of the second for stale: every round of the second run
     waited out the command timeout. Its first round now forgets what it heard before."""
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
     from concord.config import make_config
     from concord.sim import simulate
 

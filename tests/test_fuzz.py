@@ -2,7 +2,7 @@
 
 The handlers are the real classes (``segment_agent.process.Agent``, ``plant.process.Plant``,
 ``tip_leader.process.Leader``, ``recorder.process.Recorder``) on an in-memory stand-in for
-``bus_config.bus.Bus``.  The properties:
+``bus_config.transport.bus.Bus``.  The properties:
 
 * no exception escapes a decoder (only ``BadMessage``) or a handler;
 * whatever a process publishes decodes as valid: no NaN or infinity leaves it;
@@ -30,9 +30,10 @@ from fuzzing import KINDS, FakeBus, HypothesisSource, hostile, valid
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus_config import codec, keys
-from bus_config.claim import decode_claim, decode_claim_reply, encode_claim, encode_claim_reply
-from bus_config.codec import BadMessage, TickGuard
+from bus_config.node.guards import TickGuard
+from bus_config.transport.claim import decode_claim, decode_claim_reply, encode_claim, encode_claim_reply
+from bus_config.wire import codec, keys
+from bus_config.wire.codec import BadMessage
 
 ROOT = Path(__file__).resolve().parents[1]
 LOG = logging.getLogger("fuzz")
@@ -479,7 +480,7 @@ def test_an_mcap_being_written_is_neither_truncated_nor_moved_by_another_run(tmp
     under the new name) and the first run's summary named a file that held the other run."""
     import errno
 
-    from bus_config.proc import in_use, keep_earlier
+    from bus_config.node.files import in_use, keep_earlier
     from recorder.mcap_out import FileInUseError, McapLog
 
     path = tmp_path / "shared.mcap"

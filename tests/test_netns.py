@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from spawn import Procs, wait_until
 
-from bus_config.session import free_port
+from bus_config.transport.session import free_port
 from concord.config import make_config
 from concord.metrics import build_summary
 from concord.sim import simulate
@@ -112,7 +112,7 @@ def test_agents_on_two_network_namespaces_equal_sim(hosts: Hosts, procs: Procs, 
     ns_a, ns_b = hosts.namespaces
     port = free_port()
     listen = [f"tcp/127.0.0.1:{port}"] + [f"tcp/{hosts.addr[ns][0]}:{port}" for ns in (ns_a, ns_b)]
-    procs.module("router", "bus_config.router", "--listen", ",".join(listen))
+    procs.module("router", "bus_config.transport.router", "--listen", ",".join(listen))
     assert procs.wait_log("router", "up: zid"), procs.logs()
 
     local = ["--profile", "client", "--connect", f"tcp/127.0.0.1:{port}"]

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from proc_helpers import Up, kill_all, pid_alive, read_pids, run_cli
 
-from bus_config import codec
-from bus_config.schema import MESSAGE_TYPES, file_descriptor_set_bytes
+from bus_config.wire import codec
+from bus_config.wire.schema import MESSAGE_TYPES, file_descriptor_set_bytes
 
 pytestmark = pytest.mark.slow
 
@@ -30,13 +30,13 @@ SCHEMA_OF = {"sense": "concord.v1.Sense", "state": "concord.v1.State", "cmd": "c
 
 
 def _kind(topic: str) -> str:
-    from bus_config.keys import parse
+    from bus_config.wire.keys import parse
 
     return parse(topic)[1]
 
 
 def _stats(log: Path) -> dict:
-    from bus_config.proc import parse_stats
+    from bus_config.node.proc import parse_stats
 
     return parse_stats(log.read_text(errors="replace")) or {}
 
@@ -229,7 +229,7 @@ def test_the_recorder_waits_for_its_token_before_tick_zero(euler_run: dict) -> N
 @pytest.fixture(scope="module")
 def rk4_live_run(tmp_path_factory: pytest.TempPathFactory, rerun_env: dict[str, str]) -> dict:
     """An RK4 lockstep run streamed live to a headless ``rerun --port P --save`` server."""
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
 
     base = tmp_path_factory.mktemp("rk4")
     port = free_port()
@@ -318,7 +318,7 @@ def test_live_stream_has_the_entities_of_replay(rk4_live_run: dict, rerun_env: d
 
 
 def test_sigkill_of_the_recorder_keeps_all_but_the_last_chunk(tmp_path: Path, rerun_env: dict[str, str]) -> None:
-    from bus_config.bus import Bus
+    from bus_config.transport.bus import Bus
     from recorder.mcap_read import McapFile
 
     run_dir = tmp_path / "run"
@@ -395,8 +395,8 @@ def test_sigkill_of_the_recorder_keeps_all_but_the_last_chunk(tmp_path: Path, re
 
 
 def test_malformed_payloads_are_recorded_verbatim_and_counted(tmp_path: Path) -> None:
-    from bus_config.bus import Bus
-    from bus_config.session import free_port
+    from bus_config.transport.bus import Bus
+    from bus_config.transport.session import free_port
     from recorder.mcap_read import McapFile
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -441,7 +441,7 @@ def test_a_recorder_that_joins_a_running_system_learns_gain_gamma_and_waypoints(
     """Processes started by hand, the recorder last (after tick 0): the leader announces its K, gamma and
     waypoints again when the recorder's token appears, and the plant its set-up, so the file holds them
     and `concord report` draws the run (it failed on NaN axis limits when they were missing)."""
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
     from concord.mcapio import read_run
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from proc_helpers import run_cli
 
-from bus_config import codec
+from bus_config.wire import codec
 
 N = 5
 TICKS = 150
@@ -121,7 +121,7 @@ def test_rerun_cli_decodes_our_mcap_natively(sim_mcap: Path, tmp_path: Path, rer
     """``rerun RUN.mcap --save x.rrd``: Rerun's own MCAP importer reads our protobuf channels field by field."""
     from rerun.chunk import RrdReader
 
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
 
     rrd = tmp_path / "native.rrd"
     r = subprocess.run([sys.executable, "-m", "rerun", str(sim_mcap), "--port", str(free_port()), "--save", str(rrd)],

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 from proc_helpers import Up, run_cli
 
-from bus_config import codec
-from bus_config import concord_pb2 as pb
+from bus_config.wire import codec
+from bus_config.wire import concord_pb2 as pb
 
 
 def _report(r) -> dict:
@@ -152,7 +152,7 @@ def test_realtime_command_from_newer_neighbour_states_checks_out(tmp_path: Path)
     along with newer ones (a walk found such commands counted as mismatches in a loaded 200 Hz run)."""
     import numpy as np
 
-    from bus_config import keys
+    from bus_config.wire import keys
     from concord.resim import Resim
     from recorder.mcap_out import McapLog
     from segment_agent.law import NeighbourMsg, segment_command

@@ -22,11 +22,11 @@ from fuzzing import RandomSource, hostile, valid
 from proc_helpers import Up, last_json, pid_alive, read_pids, run_cli
 from spawn import Procs, wait_until
 
-from bus_config import codec, keys
-from bus_config.bus import Bus
-from bus_config.codec import BadMessage
-from bus_config.secure import Creds, access_control, grants, identities, load_creds, write_creds
-from bus_config.session import LOGIN_HINT, BusUnavailableError, build_config, free_port, open_session
+from bus_config.transport.bus import Bus
+from bus_config.transport.secure import Creds, access_control, grants, identities, load_creds, write_creds
+from bus_config.transport.session import LOGIN_HINT, BusUnavailableError, build_config, free_port, open_session
+from bus_config.wire import codec, keys
+from bus_config.wire.codec import BadMessage
 
 pytestmark = pytest.mark.slow
 
@@ -184,7 +184,7 @@ def creds(tmp_path_factory: pytest.TempPathFactory) -> Creds:
 def router(creds: Creds, tmp_path: Path) -> Iterator[str]:
     procs = Procs(tmp_path / "logs")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs.module("router", "bus_config.router", "--profile", str(creds.router_profile), "--listen", endpoint)
+    procs.module("router", "bus_config.transport.router", "--profile", str(creds.router_profile), "--listen", endpoint)
     try:
         assert procs.wait_log("router", "listening on", 30), procs.logs()
         yield endpoint
@@ -556,7 +556,7 @@ def test_tls_links_authenticate_the_router_and_carry_the_run(tmp_path: Path) -> 
     assert creds.tls is not None and not (creds.directory / "tls" / "ca.key").exists()  # the CA key is gone
     procs = Procs(tmp_path / "logs")
     port = free_port()
-    procs.module("router", "bus_config.router", "--profile", str(creds.router_profile), "--listen",
+    procs.module("router", "bus_config.transport.router", "--profile", str(creds.router_profile), "--listen",
                  f"tls/127.0.0.1:{port}")
     try:
         assert procs.wait_log("router", "listening on", 30), procs.logs()
@@ -666,7 +666,7 @@ def test_an_agent_given_another_segments_credentials_is_refused(creds: Creds) ->
 def test_an_agent_that_hears_no_plant_says_so(tmp_path: Path) -> None:
     """An agent with no --profile against the secure router is a peer the router never links: it opens,
     hears nothing, and after 10 s its log says so (docs/secure.md) instead of waiting in silence."""
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
 
     procs = Procs(tmp_path / "logs")
     try:

@@ -17,11 +17,14 @@ import time
 
 import numpy as np
 
-from bus_config import codec
-from bus_config.bus import Bus
-from bus_config.codec import BadMessage, RejectCounter, TickGuard
-from bus_config.proc import ProcessArgumentParser, Serial, StopFlag, emit_stats, install_delay_hook, setup_logging
-from bus_config.session import add_bus_arguments
+from bus_config.node.args import ProcessArgumentParser
+from bus_config.node.guards import RejectCounter, TickGuard
+from bus_config.node.logs import setup_logging
+from bus_config.node.proc import Serial, StopFlag, emit_stats, install_delay_hook
+from bus_config.transport.bus import Bus
+from bus_config.transport.session import add_bus_arguments
+from bus_config.wire import codec
+from bus_config.wire.codec import BadMessage
 from tip_leader.law import Switcher, error_norm_floats, leader_term_floats, tip_error_floats
 from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_waypoints
 

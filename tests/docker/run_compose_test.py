@@ -16,7 +16,7 @@
 3. ``docker-compose up -d --scale segment=N`` in realtime mode with a point target.
 4. Convergence is read from the recorder's MCAP in the mounted runs directory while
    it is being written (an incremental non-seeking read that stops at the torn last
-   chunk), the tip channel decoded with ``bus_config.codec``.
+   chunk), the tip channel decoded with ``bus_config.wire.codec``.
 5. One segment container is killed (``docker kill``: SIGKILL, like a process kill).
    A second target is then sent to ``concord/<robot>/target`` from the host through
    the router's published port, and the remaining N-1 agents must bring the tip
@@ -271,7 +271,7 @@ class Recording:
     """Tip samples and events of one robot from a :class:`McapTail`."""
 
     def __init__(self, path: Path, robot: str = ROBOT) -> None:
-        from bus_config import keys
+        from bus_config.wire import keys
 
         self.tail = McapTail(path)
         self.tip_topic = keys.tip(robot)
@@ -281,7 +281,7 @@ class Recording:
         self.events: list[tuple[int, object]] = []  # (log_time ns, Event)
 
     def poll(self) -> None:
-        from bus_config import codec
+        from bus_config.wire import codec
 
         for topic, log_time, data in self.tail.poll():
             try:
@@ -428,8 +428,8 @@ class Compose:
 
 def send_target(port: int, target: tuple[float, float, float], robot: str = ROBOT) -> None:
     """Publish a point target on ``concord/<robot>/target`` through the router's published port."""
-    from bus_config import codec, keys
-    from bus_config.bus import Bus
+    from bus_config.transport.bus import Bus
+    from bus_config.wire import codec, keys
 
     bus = Bus.open("client", connect=[f"tcp/127.0.0.1:{port}"], robot=robot, name="compose-test")
     try:
@@ -469,7 +469,7 @@ def run(segments: int = 5, log: Log = _log, keep_runs: Path | None = None) -> di
 
 def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict, results: dict) -> None:
     """Steps 2 (the compose build) to 6 on an answering engine; fills ``timings`` and ``results``."""
-    from bus_config.session import free_port
+    from bus_config.transport.session import free_port
 
     work = Path(tempfile.mkdtemp(prefix="concord-compose-"))
     runs = work / "runs"

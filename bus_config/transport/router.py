@@ -1,4 +1,4 @@
-"""A Zenoh router in a Python process: ``python -m bus_config.router --listen tcp/0.0.0.0:7447``.
+"""A Zenoh router in a Python process: ``python -m bus_config.transport.router --listen tcp/0.0.0.0:7447``.
 
 For deployments where every other process opens the client profile and
 connects here (docker compose, several hosts).  It opens a session with the
@@ -19,14 +19,24 @@ import sys
 
 import zenoh
 
-from bus_config.proc import ProcessArgumentParser, StopFlag, exit_process, setup_logging
-from bus_config.session import ENV_LISTEN, ENV_PROFILE, PROFILES, _endpoints_arg, _flatten, build_config, open_session
+from bus_config.node.args import ProcessArgumentParser
+from bus_config.node.logs import setup_logging
+from bus_config.node.proc import StopFlag, exit_process
+from bus_config.transport.session import (
+    ENV_LISTEN,
+    ENV_PROFILE,
+    PROFILES,
+    _endpoints_arg,
+    _flatten,
+    build_config,
+    open_session,
+)
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = ProcessArgumentParser(prog="python -m bus_config.router", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m bus_config.transport.router", description=__doc__.splitlines()[0])
     parser.add_argument("--profile", default=None,
                         help=f"zenoh profile: router (default) or a .json5 path (env {ENV_PROFILE} if it names a file)")
     parser.add_argument("--listen", action="append", type=_endpoints_arg, default=None,

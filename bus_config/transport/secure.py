@@ -1,6 +1,6 @@
 """The secure bus: identities, their grants, the access-control list and the profiles that carry them.
 
-A secure deployment has one Zenoh router (``python -m bus_config.router
+A secure deployment has one Zenoh router (``python -m bus_config.transport.router
 --profile DIR/router.json5``) and every process connects to it as a client
 with its own identity (a usrpwd user).  The router authenticates each client
 against a ``user:password`` dictionary and filters every message with an
@@ -44,8 +44,8 @@ from typing import Any
 
 import zenoh
 
-from bus_config.keys import PREFIX, validate_index, validate_robot
-from bus_config.session import parse_profile
+from bus_config.transport.session import parse_profile
+from bus_config.wire.keys import PREFIX, validate_index, validate_robot
 
 #: Identities besides the segments: the plant, the tip leader, the recorder, a read-only
 #: viewer, and the operator (the launcher's own sessions: config and fault events, the
@@ -364,7 +364,7 @@ def write_creds(directory: str | os.PathLike[str], robot: str, segments: int, *,
     write_private(d / ROUTER_PROFILE, dump_profile(
         router_profile(d / DICTIONARY, acl, tls_files),
         f"concord secure router profile: robot {robot!r}, {segments} segments{', bridge' if bridge else ''}.\n"
-        "Use: python -m bus_config.router --profile THIS_FILE --listen <proto>/<host>:<port>\n"
+        "Use: python -m bus_config.transport.router --profile THIS_FILE --listen <proto>/<host>:<port>\n"
         "usrpwd authentication against the dictionary; access control, default deny.",
     ))
     manifest = {"robot": robot, "segments": segments, "bridge": bridge, "tls": tls_files is not None,

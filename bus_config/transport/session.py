@@ -29,7 +29,7 @@ from typing import Any
 
 import zenoh
 
-from bus_config.keys import DEFAULT_ROBOT, validate_robot
+from bus_config.wire.keys import DEFAULT_ROBOT, validate_robot
 
 PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
 PROFILES: tuple[str, ...] = ("peer", "client", "router")

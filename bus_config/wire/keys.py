@@ -200,7 +200,7 @@ def parse(key: str) -> tuple[str, str, int | None]:
 
 def kind_of_message(kind: str) -> type[Message]:
     """The protobuf class that travels on keys of ``kind`` (ValueError for ``alive``/unknown)."""
-    from bus_config.schema import MESSAGE_TYPES
+    from bus_config.wire.schema import MESSAGE_TYPES
 
     try:
         return MESSAGE_TYPES[kind]

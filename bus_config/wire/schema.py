@@ -5,12 +5,12 @@ from __future__ import annotations
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import Message
 
-from bus_config import concord_pb2
+from bus_config.wire import concord_pb2
 
 #: Proto package of every concord message.
 PACKAGE = "concord.v1"
 
-#: Key kind (see :mod:`bus_config.keys`) -> protobuf message class.
+#: Key kind (see :mod:`bus_config.wire.keys`) -> protobuf message class.
 MESSAGE_TYPES: dict[str, type[Message]] = {
     "sense": concord_pb2.Sense,
     "state": concord_pb2.State,

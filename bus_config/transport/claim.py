@@ -35,8 +35,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from bus_config import concord_pb2 as pb
-from bus_config.codec import BadMessage
+from bus_config.wire import concord_pb2 as pb
+from bus_config.wire.codec import BadMessage
 
 #: Seconds a slot stays reserved for a claimer whose liveliness token has not appeared yet.
 DEFAULT_HOLD = 5.0
@@ -206,7 +206,7 @@ def serve_claims(
     on_claim: Callable[[str, Slot | None], None] | None = None,
     on_reject: Callable[[BadMessage], None] | None = None,
 ) -> Any:
-    """Declare the plant's claim queryable on ``concord/<robot>/claim`` (``bus`` is a :class:`~bus_config.bus.Bus`).
+    """Declare the plant's claim queryable on ``concord/<robot>/claim`` (``bus``: a transport ``Bus``).
 
     ``on_claim(claimer, slot)`` is called after each answered claim (on a zenoh thread).
     """

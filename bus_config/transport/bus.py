@@ -15,9 +15,9 @@ from typing import Any
 
 import zenoh
 
-from bus_config.codec import RejectCounter
-from bus_config.keys import DEFAULT_ROBOT, Keys, validate_robot
-from bus_config.session import open_session, session_from_args
+from bus_config.node.guards import RejectCounter
+from bus_config.transport.session import open_session, session_from_args
+from bus_config.wire.keys import DEFAULT_ROBOT, Keys, validate_robot
 
 Payload = bytes | bytearray | memoryview
 SampleCallback = Callable[[str, bytes], Any]
@@ -187,12 +187,12 @@ class Bus:
         name: str = "",
         extra: Mapping[str, Any] | None = None,
     ) -> Bus:
-        """Open a session (:func:`bus_config.session.open_session`) and wrap it."""
+        """Open a session (:func:`bus_config.transport.session.open_session`) and wrap it."""
         return cls(open_session(profile, listen, connect, extra), robot, name)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, name: str = "", extra: Mapping[str, Any] | None = None) -> Bus:
-        """Open the session given by :func:`bus_config.session.add_bus_arguments` arguments."""
+        """Open the session given by :func:`bus_config.transport.session.add_bus_arguments` arguments."""
         return cls(session_from_args(args, extra), getattr(args, "robot", DEFAULT_ROBOT), name)
 
     def __enter__(self) -> Bus:

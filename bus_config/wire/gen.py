@@ -1,7 +1,7 @@
-"""Regenerate ``bus_config/concord_pb2.py`` from ``concord.proto``.
+"""Regenerate ``bus_config/wire/concord_pb2.py`` from ``concord.proto``.
 
-    python -m bus_config.gen           # rewrite the committed module
-    python -m bus_config.gen --check   # exit 1 if the committed module is stale
+    python -m bus_config.wire.gen           # rewrite the committed module
+    python -m bus_config.wire.gen --check   # exit 1 if the committed module is stale
 
 protoc always runs with ``-I <bus_config dir>`` on the bare file name
 ``concord.proto``, so no absolute path leaks into the output and the bytes
@@ -63,14 +63,14 @@ def check() -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
-    parser = argparse.ArgumentParser(prog="python -m bus_config.gen", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m bus_config.wire.gen", description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="only verify that concord_pb2.py is current")
     args = parser.parse_args(argv)
     if args.check:
         if check():
-            print("bus_config/concord_pb2.py is current")
+            print("bus_config/wire/concord_pb2.py is current")
             return 0
-        print("bus_config/concord_pb2.py is stale: run python -m bus_config.gen", file=sys.stderr)
+        print("bus_config/wire/concord_pb2.py is stale: run python -m bus_config.wire.gen", file=sys.stderr)
         return 1
     with tempfile.TemporaryDirectory() as tmp:
         fresh = generate(Path(tmp)).read_bytes()

@@ -1,0 +1,1 @@
+"""The node runtime every process shares: flags, logging, files, guards, the sans-IO core contract."""

@@ -1,0 +1,58 @@
+"""A process's command-line flags: bad input, typed or from the environment, is one line and exit 2."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+from collections.abc import Sequence
+from typing import Any, NoReturn
+
+
+class ProcessArgumentParser(argparse.ArgumentParser):
+    """A process's flags: bad input, on the command line or in the environment variable behind a
+    default, is one line on stderr and exit 2 (no usage dump, no traceback).
+
+    Defaults are given as strings (:meth:`env`), so argparse converts them with the flag's
+    ``type`` like a command-line value; their ``choices`` are checked here too.  An error in a
+    value that came from the environment names the variable (:meth:`origin`), not only the flag.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.env_of: dict[str, str] = {}  # flag -> the environment variable behind its default
+        self._given: list[str] = []  # the command line's option words, as typed (maybe abbreviated)
+
+    def env(self, flag: str, var: str, default: str | None = None) -> str | None:
+        """The default of ``flag``: ``$var`` if set and not empty, else ``default``."""
+        self.env_of[flag] = var
+        return os.environ.get(var) or default
+
+    def origin(self, flag: str) -> str:
+        """How an error names ``flag``'s value: the flag, or the variable it came from."""
+        var = self.env_of.get(flag)
+        typed = any(flag.startswith(word) for word in self._given)
+        if var is None or typed or not os.environ.get(var):
+            return flag
+        return f"{var}={os.environ[var][:40]!r} (environment, for {flag})"
+
+    def error(self, message: str) -> NoReturn:
+        named = re.match(r"argument ([-\w/]+): ", message)  # argparse names a flag as "-x/--xx"
+        for flag in named.group(1).split("/") if named else ():
+            if self.origin(flag) != flag:  # the bad value came from the environment
+                message = f"{self.origin(flag)}: {message[named.end():]}"
+                break
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def parse_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
+                   namespace: argparse.Namespace | None = None) -> argparse.Namespace:
+        words = list(sys.argv[1:] if args is None else args)
+        self._given = [w.split("=", 1)[0] for w in words if w.startswith("--") and len(w) > 2]
+        parsed = super().parse_args(words, namespace)
+        for action in self._actions:
+            value = getattr(parsed, action.dest, None)
+            if action.choices is not None and value is not None and value not in action.choices:
+                self.error(f"argument {'/'.join(action.option_strings)}: invalid choice: {value!r} "
+                           f"(choose from {', '.join(map(str, action.choices))})")
+        return parsed

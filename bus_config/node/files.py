@@ -1,0 +1,64 @@
+"""Files a run writes: atomically, never over an earlier run's, locked while written."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import os
+import time
+
+
+def keep_earlier(path: str | os.PathLike[str]) -> str | None:
+    """A file of an earlier run at ``path`` is moved aside, not written over; returns where it went.
+
+    ``run.mcap`` becomes ``run.<its mtime, YYYYmmdd-HHMMSS>.mcap`` (with ``-2``, ``-3``, ... if taken):
+    a second ``docker-compose up`` on the same runs directory used to replace the first run's files.
+    """
+    if not os.path.isfile(path) or os.path.getsize(path) == 0:
+        return None
+    if in_use(path):  # a live run's file: moving it would leave that run writing under another name
+        raise OSError(errno.EBUSY, "another process is writing it", os.fspath(path))
+    stem, ext = os.path.splitext(os.fspath(path))
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(os.path.getmtime(path)))
+    target, n = f"{stem}.{stamp}{ext}", 1
+    while os.path.exists(target):
+        n += 1
+        target = f"{stem}.{stamp}-{n}{ext}"
+    os.rename(path, target)
+    return target
+
+def hold_lock(fd: int) -> None:
+    """Hold an exclusive advisory lock on the open file ``fd`` until it is closed (see :func:`in_use`)."""
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+def in_use(path: str | os.PathLike[str]) -> bool:
+    """Whether another process holds :func:`hold_lock` on the file at ``path`` (a recorder writing it)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+    return False
+
+def write_atomically(path: str | os.PathLike[str], text: str) -> None:
+    """``path`` holds ``text`` whole or is as it was: written beside it, then renamed over it.
+
+    Raises OSError (a full disk, say) with nothing half-written left behind.
+    """
+    tmp = f"{os.fspath(path)}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise

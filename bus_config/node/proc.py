@@ -1,0 +1,161 @@
+"""Process plumbing: stop signals, serial handling of bus callbacks, exit figures, a clean exit."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any, NoReturn
+
+STOP_GRACE_S = 30.0  # after a stop signal, the kernel ends a process whose shutdown hangs this long
+
+
+class StopFlag:
+    """Set by SIGTERM or SIGINT; the main loop checks it and shuts down cleanly.
+
+    The first signal also arms a backstop: ``grace`` s later the kernel ends the
+    process with SIGALRM's default action, even if a native call (a zenoh close)
+    never returns.  A child whose launcher died gets SIGTERM (:func:`die_with_parent`)
+    and so cannot outlive it by more than ``grace``.  ``grace=None``: no backstop.
+    """
+
+    def __init__(self, on_stop: Callable[[], None] | None = None, grace: float | None = STOP_GRACE_S) -> None:
+        self._event = threading.Event()
+        self.signal: int | None = None
+        self._on_stop = on_stop
+        self._grace = grace
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        if self.signal is None and self._grace is not None:
+            signal.signal(signal.SIGALRM, signal.SIG_DFL)
+            signal.alarm(max(1, math.ceil(self._grace)))
+        self.signal = signum
+        self._event.set()
+        if self._on_stop is not None:
+            self._on_stop()
+
+    def set(self) -> None:
+        self._event.set()
+
+    def __bool__(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._event.wait(timeout)
+
+
+class Serial:
+    """Run bus callbacks one at a time, right on the zenoh thread that delivered them.
+
+    The hot path of a lockstep round then costs no thread hand-off; the lock
+    keeps the process logic single-threaded all the same.
+    """
+
+    def __init__(self, handle: Callable[[str, Any], None], wakes: Callable[[str], bool] | None = None) -> None:
+        self._handle = handle
+        self._wakes = wakes
+        self.lock = threading.Lock()
+        #: With ``wakes``: notified after each handled item of a kind that ``wakes(kind)`` approves;
+        #: wait on it with ``lock`` held.  Without, nobody waits and nothing is notified.
+        self.wake = threading.Condition(self.lock)
+
+    def put(self, kind: str, item: Any) -> None:
+        with self.lock:
+            self._handle(kind, item)
+            if self._wakes is not None and self._wakes(kind):
+                self.wake.notify_all()
+
+    def run_if_free(self, fn: Callable[[], Any], timeout: float) -> bool:
+        """Run ``fn`` under the lock if it can be had within ``timeout`` s; False if not.
+
+        A main thread's periodic chore uses this, so that a callback stuck in zenoh while it holds
+        the lock cannot keep the main thread from seeing a stop signal and leaving cleanly.
+        """
+        if not self.lock.acquire(timeout=timeout):
+            return False
+        try:
+            fn()
+        finally:
+            self.lock.release()
+        return True
+
+    def feeder(self, kind: str) -> Callable[[str, bytes], None]:
+        """A bus callback that handles ``(key, payload)`` as ``kind``."""
+        lock, handle, wake, wakes = self.lock, self._handle, self.wake, self._wakes
+
+        def feed(key: str, payload: bytes) -> None:
+            with lock:
+                handle(kind, (key, payload))
+                if wakes is not None and wakes(kind):
+                    wake.notify_all()
+
+        return feed
+
+def install_delay_hook(bus: Any, name: str) -> None:
+    """Fault injection: on SIGUSR1, set the bus's outgoing delay from ``$CONCORD_FAULT_DIR/<name>.delay``.
+
+    With no fault the hook is never called and publishing pays nothing.
+    """
+    fault_dir = os.environ.get("CONCORD_FAULT_DIR")
+    if not fault_dir:
+        return
+    log = logging.getLogger(name)
+
+    def on_usr1(_signum: int, _frame: object) -> None:
+        try:
+            seconds = float(open(os.path.join(fault_dir, f"{name}.delay")).read())
+        except (OSError, ValueError) as exc:
+            log.warning("delay fault: cannot read the delay (%s)", exc)
+            return
+        if not (seconds >= 0.0 and seconds < 3600.0):
+            log.warning("delay fault: %r s refused", seconds)
+            return
+        bus.set_delay(seconds)
+        log.warning("delay fault: outgoing messages held back %.3f s", seconds)
+
+    signal.signal(signal.SIGUSR1, on_usr1)
+
+def resource_usage() -> dict[str, float]:
+    """CPU seconds used so far and peak resident memory of this process."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return {"cpu_s": ru.ru_utime + ru.ru_stime, "max_rss_mb": ru.ru_maxrss / 1024.0}
+
+def emit_stats(stats: dict[str, Any]) -> None:
+    """Print the process's closing figures, with its CPU and peak RSS, as one ``STATS {json}`` line."""
+    stats = {**stats, **resource_usage()}
+    print(STATS_PREFIX + json.dumps(stats, sort_keys=True, default=str), file=sys.stderr, flush=True)
+
+def parse_stats(text: str) -> dict[str, Any] | None:
+    """The last ``STATS`` line of a process's stderr, if any."""
+    for line in reversed(text.splitlines()):
+        if line.startswith(STATS_PREFIX):
+            try:
+                return json.loads(line[len(STATS_PREFIX):])
+            except json.JSONDecodeError:
+                return None
+    return None
+
+STATS_PREFIX = "STATS "
+
+def exit_process(code: int) -> NoReturn:
+    """Leave with ``code`` once the process's sessions are closed and its output is written.
+
+    Skips the interpreter's teardown, which can abort (SIGABRT, "exception not
+    rethrown") when it meets the zenoh binding's native threads, and so hide the
+    exit code.  Use it only at the end of a ``__main__``: atexit hooks do not run.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (``concord ... | head``) or a closed stream
+            pass
+    os._exit(code)

@@ -1,0 +1,1 @@
+"""Transports: zenoh sessions and profiles, the Bus wrapper, the router, the secure bus, slot claims."""

@@ -1,0 +1,1 @@
+"""The wire: key expressions, the protobuf schema, and the codec that validates every payload."""
