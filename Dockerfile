@@ -38,7 +38,7 @@ RUN set -eu; \
 COPY . /src
 RUN /opt/concord/bin/pip install --no-index --no-deps --no-build-isolation /src \
     && /opt/concord/bin/python -c "import plant.process, segment_agent.process, tip_leader.process, \
-recorder.process, bus_config.transport.router, concord.cli"
+recorder.process, bus_config.transport.router, concord.cli.main"
 
 FROM ${BASE_IMAGE}
 COPY --from=build /opt/concord /opt/concord

@@ -1,3 +1,3 @@
-from concord.entry import entry
+from concord.cli.entry import entry
 
 entry()

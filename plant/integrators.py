@@ -8,7 +8,7 @@ distributed plant can run one bus round per evaluation.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 
 import numpy as np
 
@@ -16,6 +16,7 @@ from plant.kinematics import COMPONENT_MIN, cross, exp_so3, matmul, vec_buffer
 
 Array = np.ndarray
 Rates = Callable[[Array, Array, int], tuple[Array, Array]]
+Stages = Generator[tuple[Array, Array, int], tuple[Array, Array], tuple[Array, Array]]
 
 STAGES = {"euler": 1, "rk4": 4}
 
@@ -31,9 +32,9 @@ def add_scaled(p: Array, c: float, v: Array) -> Array:
     return out
 
 
-def euler_step(p: Array, R: Array, dt: float, rates: Rates) -> tuple[Array, Array]:
+def euler_stages(p: Array, R: Array, dt: float) -> Stages:
     """Explicit Euler on ``R^3 x SO(3)`` (Lie-Euler for the frames): ``p += v dt``, ``R <- R exp(hat(w) dt)``."""
-    v, w = rates(p, R, 0)
+    v, w = yield p, R, 0
     return add_scaled(p, dt, v), matmul(R, exp_so3(w * dt))
 
 
@@ -47,28 +48,45 @@ def dexp_inv(sigma: Array, w: Array) -> Array:
     return w + 0.5 * sw + cross(sigma, sw) / 12.0
 
 
-def rk4_step(p: Array, R: Array, dt: float, rates: Rates) -> tuple[Array, Array]:
+def rk4_stages(p: Array, R: Array, dt: float) -> Stages:
     """Classical RK4 in Munthe-Kaas form (RKMK4) for the frames."""
-    v1, w1 = rates(p, R, 0)
+    v1, w1 = yield p, R, 0
     s1 = w1
     sig = 0.5 * dt * s1
-    v2, w2 = rates(add_scaled(p, 0.5 * dt, v1), matmul(R, exp_so3(sig)), 1)
+    v2, w2 = yield add_scaled(p, 0.5 * dt, v1), matmul(R, exp_so3(sig)), 1
     s2 = dexp_inv(sig, w2)
     sig = 0.5 * dt * s2
-    v3, w3 = rates(add_scaled(p, 0.5 * dt, v2), matmul(R, exp_so3(sig)), 2)
+    v3, w3 = yield add_scaled(p, 0.5 * dt, v2), matmul(R, exp_so3(sig)), 2
     s3 = dexp_inv(sig, w3)
     sig = dt * s3
-    v4, w4 = rates(add_scaled(p, dt, v3), matmul(R, exp_so3(sig)), 3)
+    v4, w4 = yield add_scaled(p, dt, v3), matmul(R, exp_so3(sig)), 3
     s4 = dexp_inv(sig, w4)
     p_next = add_scaled(p, dt / 6.0, v1 + 2.0 * v2 + 2.0 * v3 + v4)
     sig = (dt / 6.0) * (s1 + 2.0 * s2 + 2.0 * s3 + s4)
     return p_next, matmul(R, exp_so3(sig))
 
 
+STAGED = {"euler": euler_stages, "rk4": rk4_stages}
+
+
+def stages(integrator: str, p: Array, R: Array, dt: float) -> Stages:
+    """One step of the named integrator (``euler`` or ``rk4``) as a generator: it yields each evaluation's
+    ``(p, R, stage)``, takes that evaluation's rates ``(v, omega)``, and returns the stepped ``(p, R)``.
+
+    A distributed plant runs one bus round per evaluation between two of its ``send`` calls.
+    """
+    try:
+        return STAGED[integrator](p, R, dt)
+    except KeyError:
+        raise ValueError(f"unknown integrator {integrator!r}") from None
+
+
 def step(integrator: str, p: Array, R: Array, dt: float, rates: Rates) -> tuple[Array, Array]:
-    """One step of the named integrator (``euler`` or ``rk4``)."""
-    if integrator == "euler":
-        return euler_step(p, R, dt, rates)
-    if integrator == "rk4":
-        return rk4_step(p, R, dt, rates)
-    raise ValueError(f"unknown integrator {integrator!r}")
+    """One step of the named integrator, the rates of each evaluation from ``rates(p, R, stage)``."""
+    run = stages(integrator, p, R, dt)
+    evaluation = next(run)
+    while True:
+        try:
+            evaluation = run.send(rates(*evaluation))
+        except StopIteration as finished:
+            return finished.value

@@ -2,7 +2,7 @@
 
 For a short chain, numpy's per-call overhead is most of the cost of a tick.
 These functions do, on Python floats, exactly the floating-point operations
-of :mod:`plant.kinematics` and :func:`plant.integrators.euler_step` for chains
+of :mod:`plant.kinematics` and :func:`plant.integrators.euler_stages` for chains
 under ``COMPONENT_MIN`` (the broadcasting path), in the same order, so they
 give the same bits; ``tests/test_rows.py`` checks that against the numpy
 functions.  A chord is a row ``[x, y, z]``; a frame is a row of its nine
@@ -121,7 +121,7 @@ def exp_small(w0: float, w1: float, w2: float) -> Row | None:
 
 def euler(p_rows: list[Row], r_rows: list[Row], dt: float, v_rows: list[Row], w_rows: list[Row]
           ) -> tuple[list[Row], list[Row]] | None:
-    """One explicit Euler step, ``p += v dt`` and ``R <- R exp(hat(w dt))`` (``integrators.euler_step``).
+    """One explicit Euler step, ``p += v dt`` and ``R <- R exp(hat(w dt))`` (``integrators.euler_stages``).
 
     None if some segment turns by 0.1 rad or more in the step (numpy takes that step).
     """

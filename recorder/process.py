@@ -1,21 +1,11 @@
-"""The recorder process: every bus message of one robot into MCAP, optionally live to Rerun.
+"""``python -m recorder``: every bus message of one robot into MCAP, optionally live to Rerun.
 
-It subscribes to ``concord/<robot>/**`` and then declares the liveliness
-token ``concord/<robot>/recorder/alive`` (with ``--expect-segments N
---expect-leader``: once it has seen the tokens of agents 1..N and the leader,
-i.e. once every publisher knows of its subscription).  A plant started with
-``--wait-recorder`` waits for that token before tick 0.  The zenoh callback
-only stamps the receive time and queues the sample; the main thread writes:
-
-* every payload verbatim, one MCAP channel per key, protobuf schema of its kind;
-  log_time = receive time, publish_time = the message's sim time (or its
-  tick's), sequence = per-channel count;
-* every ``--scene-every``-th tick a ``foxglove.SceneUpdate`` on ``/scene``;
-* with ``--rerun``, the entities of :mod:`recorder.rerun_view`.
-
-Chunks close every ``--flush-interval`` s, so a SIGKILL loses at most that
-much; SIGTERM drains the queue and writes the summary.  A malformed payload is
-recorded all the same, and counted.
+The bookkeeping is :class:`recorder.core.RecorderCore` (what it subscribes to,
+when it declares ``concord/<robot>/recorder/alive``, how each message is
+filed), the writing :class:`recorder.recording.Recording`.  The zenoh
+callback only stamps the receive time and queues the sample; the main thread
+files and writes.  Chunks close every ``--flush-interval`` s, so a SIGKILL
+loses at most that much; SIGTERM drains the queue and writes the summary.
 """
 
 from __future__ import annotations
@@ -31,22 +21,17 @@ from pathlib import Path
 from typing import Any
 
 from bus_config.node.args import ProcessArgumentParser
+from bus_config.node.core import Outputs, Subscribe, Token, Watch
 from bus_config.node.files import keep_earlier
-from bus_config.node.guards import RejectCounter
 from bus_config.node.logs import setup_logging
 from bus_config.node.proc import StopFlag, emit_stats
 from bus_config.transport.bus import Bus
 from bus_config.transport.session import add_bus_arguments
-from bus_config.wire.codec import BadMessage
 from recorder import RERUN_MISSING, rerun_missing
-from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL, SCENE_TOPIC, ChannelInfo, McapLog
-from recorder.messages import parse
-from recorder.scene import SCENE_SCHEMA, SceneBuilder, scene_schema_bytes
+from recorder.core import RecorderCore
+from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL
+from recorder.recording import Recording
 
-RECORDER_ALIVE = "recorder/alive"
-VIEW_KINDS = frozenset(("sense", "tip", "term", "event"))
-SIM_TIMED = frozenset(("sense", "tip"))
-TICK_TIMED = frozenset(("state", "cmd", "term"))
 VIEW_INTERVAL = 0.1  # s between live Rerun batches
 SETTLE = 0.1  # s of silence awaited after SIGTERM before the session closes
 MAX_SETTLE = 1.0
@@ -54,227 +39,92 @@ MAX_SETTLE = 1.0
 # down stops the router beside the recorder and gives each container 5 s before SIGKILL (the compose test
 # once found the MCAP unfinished), and settling takes up to MAX_SETTLE before it.
 UNDECLARE_TIMEOUT = 1.0
-TICK_MEMORY = 4096  # ticks whose sim time is remembered for the tick-only messages
 STOP_GRACE_S = 120.0  # after SIGTERM, room to finish a long MCAP (the launcher waits 60 s) before the backstop
-MAX_NS = 2**63 - 1  # MCAP times are uint64 ns; a hostile sim time (NaN, inf, negative, huge) falls back
-
-
-def _ns(seconds: float, fallback: int) -> int:
-    """``seconds`` as integer ns, or ``fallback`` when that is not a time an MCAP can hold."""
-    t = seconds * 1e9
-    return round(t) if 0.0 <= t <= MAX_NS else fallback  # NaN fails both comparisons
-
-
-def recorder_token(robot: str) -> str:
-    """``concord/<robot>/recorder/alive``."""
-    return f"concord/{robot}/{RECORDER_ALIVE}"
 
 
 class Recorder:
-    """Queue on the zenoh thread, MCAP / scene / Rerun on the main thread."""
+    """The queue on the zenoh thread; filing, the MCAP, the scene and Rerun on the main thread."""
 
-    def __init__(self, args: argparse.Namespace, log: Any) -> None:
-        self.args, self.log = args, log
+    def __init__(self, args: argparse.Namespace, core: RecorderCore, log: Any) -> None:
+        self.args, self.core, self.log = args, core, log
         self.queue: deque[tuple[int, str, bytes]] = deque()
-        self.mcap: McapLog | None = None
         if args.out:
             kept = keep_earlier(args.out)
             if kept:
                 log.warning("%s held an earlier recording: kept as %s", args.out, kept)
-            self.mcap = McapLog(args.out, chunk_size=args.chunk_size, flush_interval=args.flush_interval,
-                                compression=args.compression)
-        self.scene: SceneBuilder | None = None
-        self.scene_channel: ChannelInfo | None = None
-        if self.mcap is not None and args.scene_every > 0:
-            self.scene = SceneBuilder(args.scene_every)
-            sid = self.mcap.foreign_schema_id(SCENE_SCHEMA, scene_schema_bytes())
-            self.scene_channel = self.mcap.add_channel(SCENE_TOPIC, sid, {"derived": "recorder"})
-        self.view: Any = None
-        self.rerun_stream: Any = None
-        self.rerun_error: str | None = None  # what went wrong with the live stream, for the run's summary
-        self.file_error: str | None = None  # why the MCAP stopped early (a full disk), for the run's summary
+        view = stream = None
         if args.rerun:
             from recorder.rerun_view import RerunView, open_stream
 
-            self.rerun_stream = open_stream(args.rerun)
-            self.view = RerunView(self.rerun_stream, every=args.rerun_every)
-        self.channels: dict[str, ChannelInfo] = {}
-        self.counts: dict[str, int] = {}
-        self.malformed = RejectCounter(log, name="recorder: malformed (recorded anyway)")
-        self.unknown = 0
-        self.tick_ns: dict[int, int] = {}
-        self.dt: float | None = None
+            stream = open_stream(args.rerun)
+            view = RerunView(stream, every=args.rerun_every)
+        self.rerun_stream = stream
+        self.recording = Recording(args.out, scene_every=args.scene_every, chunk_size=args.chunk_size,
+                                   flush_interval=args.flush_interval, compression=args.compression, view=view,
+                                   log=log, malformed=core.malformed)
+        self.lock = threading.Lock()  # the core's liveliness input (zenoh thread) against its timer (main thread)
         self.max_backlog = 0
         self.last_rx = time.monotonic()
         self.received = 0
         self.bus: Bus | None = None
         self._next_view = time.monotonic() + VIEW_INTERVAL
 
-    # ------------------------------------------------------------------ zenoh thread
-
     def attach(self, bus: Bus) -> None:
-        """Subscribe to the robot's keys (the token follows in :meth:`await_peers`)."""
+        """Subscribe to the robot's keys and watch for the peers the core expects (its token follows)."""
         self.bus = bus
-        append, now = self.queue.append, time.time_ns
+        with self.lock:
+            self._apply(self.core.start(time.monotonic()))
 
-        def on_sample(key: str, payload: bytes) -> None:
-            append((now(), key, payload))
-
-        bus.subscribe(bus.keys.all(), on_sample)
-
-    def await_peers(self, segments: int, leader: bool, timeout: float, stop: StopFlag) -> list[str]:
-        """Declare the token once the liveliness tokens of agents 1..``segments`` (and the leader) are seen.
-
-        Peers route peer to peer: a token seen here came over a link to its owner, and that link carried
-        this recorder's subscription to the owner too.  So a plant that waits for this token starts
-        tick 0 only when every publisher knows the recorder.  Returns what was still missing at the timeout.
-        """
+    def _apply(self, outs: Outputs) -> None:
         assert self.bus is not None
-        seen: set[str] = set()
-        lock = threading.Lock()
+        append, now_ns = self.queue.append, time.time_ns
+        for out in outs:
+            if type(out) is Subscribe:
+                self.bus.subscribe(out.key, lambda key, payload: append((now_ns(), key, payload)))
+            elif type(out) is Watch:
+                self.bus.watch_liveliness(out.key, self._on_token)
+            elif type(out) is Token:
+                self.bus.declare_token(out.key)
+                self.log.info("token declared: %s", out.key)
 
-        def on_token(key: str, alive: bool) -> None:
-            with lock:
-                (seen.add if alive else seen.discard)(key)
+    def _on_token(self, key: str, alive: bool) -> None:
+        with self.lock:
+            self._apply(self.core.on_liveliness(key, alive, time.monotonic()))
 
-        want = {self.bus.keys.alive(i) for i in range(1, segments + 1)}
-        if leader:
-            want.add(f"concord/{self.bus.robot}/leader/alive")
-        if want:
-            self.bus.watch_liveliness(f"concord/{self.bus.robot}/**", on_token)
-        deadline = time.monotonic() + timeout
-        missing: set[str] = set()
-        while not stop:
-            with lock:
-                missing = want - seen
-            if not missing or time.monotonic() > deadline:
-                break
-            if not self.drain():
-                stop.wait(0.005)
-            self.housekeeping()
-        if missing:
-            self.log.warning("declaring the recorder token without having seen %s", sorted(missing))
-        self.bus.declare_token(recorder_token(self.bus.robot))
-        return sorted(missing)
-
-    # ------------------------------------------------------------------ main thread
-
-    def _channel(self, key: str) -> ChannelInfo:
-        if self.mcap is not None:
-            info = self.mcap.channel(key)
-        else:
-            from bus_config.wire.keys import parse as parse_key
-
-            try:
-                _r, kind, index = parse_key(key)
-            except ValueError:
-                kind, index = None, None
-            info = ChannelInfo(len(self.channels) + 1, key, kind, index)
-        if info.kind is None:
-            self.log.warning("recording %s without a schema: not a concord message key", key)
-        self.channels[key] = info
-        return info
-
-    def handle(self, log_time: int, key: str, payload: bytes) -> None:
-        """File one received sample."""
-        info = self.channels.get(key) or self._channel(key)
-        kind = info.kind
-        pub = log_time
-        msg = None
-        if kind is None:
-            self.unknown += 1
-        else:
-            try:
-                msg = parse(kind, payload, info.index, self.args.validate)
-            except BadMessage as exc:
-                self.malformed.reject(exc.reason, f"{key}: {exc}")
-            if msg is not None:
-                if kind in SIM_TIMED:
-                    pub = _ns(msg.sim_time, log_time)
-                    if msg.tick not in self.tick_ns:
-                        self.tick_ns[msg.tick] = pub
-                        if self.dt is None and msg.tick > 0 and 0.0 < msg.sim_time / msg.tick < 1e9:
-                            self.dt = msg.sim_time / msg.tick
-                        if len(self.tick_ns) > TICK_MEMORY:
-                            self._forget_ticks()
-                elif kind in TICK_TIMED:
-                    pub = self._tick_time(msg.tick, log_time)
-                elif kind == "event":
-                    pub = _ns(msg.sim_time, log_time) if msg.sim_time else self._tick_time(msg.tick, log_time)
-        if self.mcap is not None:
-            try:
-                self.mcap.write(info, payload, log_time, pub)
-            except OSError as exc:  # (the sample is counted: write counts before it writes)
-                self._file_failed(exc)
-        else:
-            info.count += 1
-        if msg is not None and kind in VIEW_KINDS:
-            try:  # the drawings must never stop the recording, whatever a message holds
-                if self.scene is not None:
-                    scene = self.scene.add(kind, msg)
-                    if scene is not None:
-                        self._write_scene(scene, log_time)
-                if self.view is not None:
-                    self.view.add(kind, msg)
-            except Exception as exc:
-                self.malformed.reject("view", f"{key}: {type(exc).__name__}: {exc}")
-
-    def _tick_time(self, tick: int, log_time: int) -> int:
-        """The sim time of ``tick`` in ns: as the plant stamped it, else ``tick * dt``, else ``log_time``."""
-        t = self.tick_ns.get(tick)
-        if t is not None:
-            return t
-        if tick == 0:
-            return 0
-        return _ns(tick * self.dt, log_time) if self.dt is not None else log_time
-
-    def _forget_ticks(self) -> None:
-        keep = sorted(self.tick_ns)[-TICK_MEMORY // 2 :]
-        self.tick_ns = {t: self.tick_ns[t] for t in keep}
-
-    def _write_scene(self, scene: tuple[int, float, bytes], log_time: int) -> None:
-        _tick, sim_time, data = scene
-        if self.mcap is None or self.scene_channel is None:  # the file failed meanwhile
-            return
-        try:
-            self.mcap.write(self.scene_channel, data, log_time, _ns(sim_time, log_time))
-        except OSError as exc:
-            self._file_failed(exc)
+    def _timer(self) -> None:
+        due = self.core.timer
+        if due is not None and time.monotonic() >= due:
+            with self.lock:
+                self._apply(self.core.on_timer(time.monotonic()))
 
     def drain(self, limit: int = 20000) -> int:
-        """Handle up to ``limit`` queued samples; returns how many."""
+        """File and write up to ``limit`` queued samples; returns how many."""
         q = self.queue
         backlog = len(q)
         if backlog > self.max_backlog:
             self.max_backlog = backlog
         n = 0
-        pop, handle = q.popleft, self.handle
+        pop, file, write = q.popleft, self.core.file, self.recording.write
+        now = time.monotonic()
         while n < limit:
             try:
-                item = pop()
+                log_time, key, payload = pop()
             except IndexError:
                 break
-            handle(*item)
+            write(file(key, payload, log_time, now), now)
             n += 1
         if n:
             self.received += n
             self.last_rx = time.monotonic()
         return n
 
-    def housekeeping(self, final: bool = False) -> None:
-        """Close old chunks; send the live Rerun batch."""
-        if self.mcap is not None:
-            try:
-                self.mcap.maybe_flush()
-            except OSError as exc:
-                self._file_failed(exc)
-        if self.view is not None and (final or time.monotonic() >= self._next_view):
+    def housekeeping(self) -> None:
+        """Close old chunks; send the live Rerun batch; the core's timer."""
+        self.recording.flush_due()
+        if self.recording.view is not None and time.monotonic() >= self._next_view:
             self._next_view = time.monotonic() + VIEW_INTERVAL
-            try:
-                self.view.flush(final=final)
-            except Exception as exc:  # a viewer problem must never stop the recording
-                self._rerun_failed("rerun streaming failed, continuing without it", exc)
-                self.view = None
+            self.recording.flush_view()
+        self._timer()
 
     def run(self, stop: StopFlag) -> None:
         """Write until SIGTERM/SIGINT, then settle, unsubscribe and drain."""
@@ -292,54 +142,20 @@ class Recorder:
             pass
 
     def finish(self) -> None:
-        """Last scene, last Rerun batch, MCAP summary."""
-        if self.scene is not None and self.mcap is not None:
-            scene = self.scene.finish()
-            if scene is not None:
-                self._write_scene(scene, time.time_ns())
-        self.housekeeping(final=True)
-        if self.mcap is not None:  # the file first: a viewer problem must never cost the recording
-            try:
-                self.mcap.close()
-            except OSError as exc:
-                self._file_failed(exc)
+        """The last scene, the last Rerun batch, the MCAP summary; then the stream."""
+        self.recording.finish(time.time_ns())
         if self.rerun_stream is not None:
             from recorder.rerun_view import close_stream
 
             try:
                 close_stream(self.rerun_stream)
             except Exception as exc:
-                self._rerun_failed("closing the rerun stream failed", exc)
-
-    def _file_failed(self, exc: OSError) -> None:
-        """The MCAP cannot be written (a full disk): stop writing it, keep counting, say so once."""
-        self.file_error = f"{self.args.out}: {exc.strerror or exc}"
-        self.log.error("cannot write %s; the recording stops here (the file keeps the chunks written before)",
-                       self.file_error)
-        if self.mcap is not None:
-            self.mcap.abandon()
-            self.mcap = None
-
-    def _rerun_failed(self, what: str, exc: BaseException) -> None:
-        """Log a live-stream failure and keep it, on one line, for the run's summary."""
-        self.rerun_error = " ".join(str(exc).split())
-        self.log.warning("%s: %s", what, self.rerun_error)
+                self.recording.rerun_failed("closing the rerun stream failed", exc)
 
     def stats(self, wall: float) -> dict[str, Any]:
-        counts = {key: info.count for key, info in sorted(self.channels.items())}
-        out: dict[str, Any] = {
-            "process": "recorder", "out": str(self.args.out) if self.args.out else None,
-            "messages": sum(counts.values()), "channels": counts,
-            "malformed": self.malformed.total, "malformed_by_reason": self.malformed.by_reason,
-            "unknown_keys": self.unknown, "max_backlog": self.max_backlog, "wall": wall,
-            "rerun": self.args.rerun, "rerun_error": self.rerun_error, "file_error": self.file_error,
-        }
-        if self.mcap is not None:
-            out["bytes"] = self.mcap.bytes_written
-            out["chunk_flushes"] = self.mcap.flushes
-        if self.scene is not None and self.scene_channel is not None:
-            out["scenes"] = self.scene_channel.count
-        return out
+        return {"process": "recorder", "out": str(self.args.out) if self.args.out else None,
+                **self.recording.stats(), **self.core.stats(), "max_backlog": self.max_backlog, "wall": wall,
+                "rerun": self.args.rerun}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -393,13 +209,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.ignore_sigint:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.setswitchinterval(0.0005)  # hand the GIL to the zenoh callback thread quickly
-    try:
-        rec = Recorder(args, log)
-    except OSError as exc:
-        print(f"recorder: error: {exc.filename + ': ' if exc.filename else ''}{exc.strerror or exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:
-        print(f"recorder: error: {exc}", file=sys.stderr)
+    core = RecorderCore(args.robot, expect_segments=args.expect_segments, expect_leader=args.expect_leader,
+                        expect_timeout=args.expect_timeout, validate=args.validate, log=log)
+    try:  # the file first: a path another recorder writes is refused before any bus is opened
+        rec = Recorder(args, core, log)
+    except (OSError, ValueError) as exc:
+        where = f"{exc.filename}: " if isinstance(exc, OSError) and exc.filename else ""
+        what = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        print(f"recorder: error: {where}{what}", file=sys.stderr)
         return 2
     try:
         bus = Bus.from_args(args, name="recorder")
@@ -412,15 +229,13 @@ def main(argv: list[str] | None = None) -> int:
         log.info("subscribed: recording %s to %s", bus.keys.all(), args.out or "(no file)")
         if args.ready_file:
             Path(args.ready_file).write_text(str(os.getpid()))
-        rec.await_peers(args.expect_segments, args.expect_leader, args.expect_timeout, stop)
-        log.info("token declared: %s", recorder_token(bus.robot))
         rec.run(stop)
     finally:
         bus.undeclare(timeout=UNDECLARE_TIMEOUT)  # no sample after this; the session closes once the files are out
         try:
             rec.finish()
         finally:
-            rec.malformed.flush()
+            core.malformed.flush()
             emit_stats(rec.stats(time.monotonic() - t0))
             bus.close()
-    return 3 if rec.file_error else 0
+    return 3 if rec.recording.file_error else 0

@@ -12,8 +12,8 @@ import sys
 
 import pytest
 
-import concord.bench_bare as bench_bare
-from concord.bench_bus import SINGLE_THREAD_RUNTIME
+import concord.bench.bare as bench_bare
+from concord.bench.bus import SINGLE_THREAD_RUNTIME
 
 
 @pytest.mark.parametrize("runtime", [None, SINGLE_THREAD_RUNTIME], ids=["default-runtime", "single-thread-runtime"])

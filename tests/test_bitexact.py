@@ -24,8 +24,8 @@ import plant.integrators
 import plant.kinematics
 import segment_agent.law
 from concord.config import make_config
-from concord.sim import simulate
-from plant.integrators import euler_step, rk4_step
+from concord.sim.vectorised import simulate
+from plant.integrators import step
 from plant.kinematics import exp_so3, initial_state, matmul, matTmul, relative_rotations, tip_position
 from segment_agent.law import NeighbourMsg, chain_rates, segment_command
 from segment_agent.local_law import segment_command_floats
@@ -185,11 +185,11 @@ def _reference_run(
             break
         if integrator == "euler":
             v, w = rates(p, R, 0)
-            rows = [euler_step(p[i].copy(), R[i].copy(), dt, lambda *_, vi=v[i], wi=w[i]: (vi, wi)) for i in range(n)]
+            rows = [step("euler", p[i].copy(), R[i].copy(), dt, lambda *_, vi=v[i], wi=w[i]: (vi, wi)) for i in range(n)]
             p = np.array([r[0] for r in rows])
             R = np.array([r[1] for r in rows])
         else:
-            p, R = rk4_step(p, R, dt, rates)
+            p, R = step("rk4", p, R, dt, rates)
     return tips, p, R
 
 

@@ -981,7 +981,7 @@ def test_a_profile_with_credentials_that_does_not_parse_is_not_quoted(tmp_path: 
 
 def test_a_launched_run_takes_no_setting_from_the_shell(monkeypatch: pytest.MonkeyPatch) -> None:
     """CONCORD_PROFILE=client exported for remote agents broke a local `concord up`; CONCORD_REPAIR bridged."""
-    from concord.launcher import child_environment
+    from concord.launch.launcher import child_environment
 
     for name, value in (("CONCORD_PROFILE", "client"), ("CONCORD_REPAIR", "bridge"), ("CONCORD_LOG", "DEBUG"),
                         ("CONCORD_LISTEN", "tcp/127.0.0.1:1"), ("PATH_KEEP_ME", "1")):

@@ -362,7 +362,7 @@ def test_json_summary_carries_the_contract(tmp_path: Path) -> None:
 
 
 def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files() -> None:
-    from concord.cli import _run_lines
+    from concord.cli.main import _run_lines
 
     summary = {"mode": "realtime", "achieved_rate_hz": 99.94, "rate_hz": 100.0, "deadline_misses": 3,
                "status": "cut_short", "run_dir": "runs/r", "mcap": "runs/r/run.mcap",
@@ -469,7 +469,7 @@ def test_a_plant_that_starts_without_some_agents_says_which(tmp_path: Path) -> N
     """Agent 1 of 2 and no leader: the plant starts after --start-timeout with segment 2 held still, and its
     result names what was missing (``concord up`` printed ``ok`` and nothing about it)."""
     from bus_config.transport.session import free_port
-    from concord.cli import _run_lines
+    from concord.cli.main import _run_lines
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     result = tmp_path / "result.json"
@@ -494,7 +494,7 @@ def test_a_plant_that_starts_without_some_agents_says_which(tmp_path: Path) -> N
 
 
 def test_a_lockstep_summary_says_when_rounds_held_a_silent_segment() -> None:
-    from concord.cli import _run_lines
+    from concord.cli.main import _run_lines
 
     lines = _run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 199, "cmd_timeout": 0.003})
     assert any(ln.startswith("199 of 300 ticks held a silent segment still") and "differs from 'concord sim'" in ln
@@ -534,7 +534,7 @@ def test_a_realtime_scenario_steps_time_scale_over_rate_in_sim_as_in_up(tmp_path
 
 
 def test_the_json_summary_has_null_for_a_number_that_is_not_finite() -> None:
-    from concord.cli import _nonfinite_as_null
+    from concord.cli.main import _nonfinite_as_null
 
     assert _nonfinite_as_null({"e": float("nan"), "l": [1.0, float("inf")], "n": 3}) == {"e": None, "l": [1.0, None],
                                                                                            "n": 3}
@@ -579,7 +579,7 @@ def test_a_realtime_scenario_is_checked_at_its_own_step(tmp_path: Path) -> None:
 @pytest.mark.parametrize("command", ["sim", "up"])
 def test_a_scenario_key_of_the_other_timing_mode_is_noted_like_its_flag(tmp_path: Path, command: str) -> None:
     """``rate = 50`` in a lockstep scenario was dropped without a word (the flag got a note)."""
-    from concord.cli import build_parser, config_from_args
+    from concord.cli.main import build_parser, config_from_args
 
     _write(tmp_path / "s.toml", 'mode = "lockstep"\nrate = 50\ntime_scale = 2\n')
     import contextlib
@@ -601,7 +601,7 @@ def test_a_scenario_key_of_the_other_timing_mode_is_noted_like_its_flag(tmp_path
 
 def test_up_notes_flags_that_its_timing_mode_does_not_use(capsys: pytest.CaptureFixture) -> None:
     """--rate in lockstep, or --cmd-timeout in realtime, used to be dropped without a word."""
-    from concord.cli import _note_settings_of_the_other_mode, build_parser
+    from concord.cli.main import _note_settings_of_the_other_mode, build_parser
 
     def note(argv: list[str], mode: str) -> str:
         _note_settings_of_the_other_mode(build_parser().parse_args(["up", *argv]), mode)
@@ -615,12 +615,12 @@ def test_up_notes_flags_that_its_timing_mode_does_not_use(capsys: pytest.Capture
 
 
 def test_a_stop_signal_before_the_launcher_takes_over_is_an_orderly_exit(monkeypatch, capsys) -> None:
-    """Ctrl-C while the CLI imported printed a traceback, and SIGTERM ended it silently: concord.entry turns
+    """Ctrl-C while the CLI imported printed a traceback, and SIGTERM ended it silently: concord.cli.entry turns
     both into EarlyStop, and an interrupted ``up --json`` still ends with its ``ended_early`` line."""
     import signal
 
-    from concord import cli
-    from concord.entry import EarlyStop, _raise_early_stop
+    from concord.cli import main as cli
+    from concord.cli.entry import EarlyStop, _raise_early_stop
 
     with pytest.raises(EarlyStop) as raised:
         _raise_early_stop(signal.SIGTERM, None)
@@ -641,7 +641,7 @@ def test_a_stop_signal_before_the_launcher_takes_over_is_an_orderly_exit(monkeyp
 
 def test_up_takes_the_router_topology_above_the_peer_limit() -> None:
     """A full mesh of N + 2 zenoh peers stalled at N = 100 here: above PEER_MAX_SEGMENTS, up starts a router."""
-    from concord.launcher import PEER_MAX_SEGMENTS, default_topology
+    from concord.launch.launcher import PEER_MAX_SEGMENTS, default_topology
 
     assert default_topology(1) == default_topology(PEER_MAX_SEGMENTS) == "peer"
     assert default_topology(PEER_MAX_SEGMENTS + 1) == default_topology(200) == "router"

@@ -82,7 +82,7 @@ def test_ctrl_c_in_a_terminal_stops_the_plant_before_any_agent(tmp_path: Path) -
     """A terminal's Ctrl-C signals the whole foreground process group. The children were in it: agents
     died while the plant still stepped, which held their segments still and bent the tip away at the end
     of the record. Now each child has its own group; the launcher stops the plant first."""
-    from concord.mcapio import read_run
+    from concord.analysis.runlog import read_run
 
     with Up(["--segments", "5", "--duration", "600", "--json"], tmp_path / "run", own_group=True) as up:
         pids = up.wait_children(7)  # with the recorder
@@ -228,7 +228,7 @@ def test_bad_up_flags_exit_2_with_one_line() -> None:
 def test_two_runs_started_at_once_on_one_run_dir_do_not_share_it(tmp_path: Path) -> None:
     """Both passed the 'holds an earlier run' check and then wrote into one directory. The PID file is now
     created exclusively: one run takes the directory, the other is refused (exit 2, one line)."""
-    from concord.launcher import claim_run_dir
+    from concord.launch.launcher import claim_run_dir
 
     assert claim_run_dir(tmp_path) and not claim_run_dir(tmp_path)
     run_dir = tmp_path / "shared"
@@ -266,7 +266,7 @@ def test_a_second_stop_signal_kills_what_is_still_closing(tmp_path: Path) -> Non
     import sys
 
     from concord.config import RunConfig
-    from concord.launcher import Child, Launch, Launcher
+    from concord.launch.launcher import Child, Launch, Launcher
 
     launcher = Launcher(RunConfig(), np.zeros((1, 3)), Launch(run_dir=tmp_path / "run"))
     stubborn = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('up', flush=True); " \
@@ -298,7 +298,7 @@ def test_a_second_stop_signal_kills_what_is_still_closing(tmp_path: Path) -> Non
 def test_a_run_that_cannot_happen_ends_json_with_a_failed_line(tmp_path: Path) -> None:
     """No agent can start within 1 ms: the plant runs no tick. One line on stderr, exit 3, and under --json a
     last stdout line that says so (stdout was empty; the summary used to crash on the empty result)."""
-    from concord.launcher import _error_line
+    from concord.launch.launcher import _error_line
 
     with Up(["--segments", "3", "--start-timeout", "0.001", "--json", "--no-record"], tmp_path / "run") as up:
         code = up.wait(timeout=120)

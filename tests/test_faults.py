@@ -15,8 +15,8 @@ from proc_helpers import Up, kill_all, last_json, pid_alive, read_pids, run_cli
 
 from bus_config.wire import codec
 from concord.config import ConfigError
-from concord.faults import parse_fault
-from concord.mcapio import read_run
+from concord.faults.inject import parse_fault
+from concord.analysis.runlog import read_run
 from recorder.mcap_read import read_messages
 
 pytestmark = pytest.mark.slow
@@ -50,7 +50,7 @@ def test_detection_is_of_the_faulted_process_within_the_fault() -> None:
     segment, long after the fault, had been taken for its detection."""
     from types import SimpleNamespace as Ev
 
-    from concord.fault_suite import DETECTION_SLACK_NS, first_detection_ms
+    from concord.faults.suite import DETECTION_SLACK_NS, first_detection_ms
 
     ms = 1_000_000
 
@@ -130,7 +130,7 @@ def test_freeze_and_resume(suite) -> None:
 def test_every_lockstep_run_of_the_suite_resimulates_bit_exact(suite) -> None:
     """resim on faulted runs: kills, a freeze, a leader that died and came back (its end agent acts
     without a term while the leader's token is gone, though the new leader's term may be on file)."""
-    from concord.resim import resim_check
+    from concord.analysis.resim import resim_check
 
     for name, row in suite.items():
         if row.get("mode") == "realtime" or "run_dir" not in row:
@@ -227,7 +227,7 @@ def test_fault_specs_parse_and_reject() -> None:
                        ("kill:seg3@-1s", "negative"), ("stop:seg3@3s+0s", "no duration")):
         with pytest.raises(ConfigError, match=words):
             parse_fault(bad, 5)
-    from concord.faults import parse_faults
+    from concord.faults.inject import parse_faults
 
     with pytest.raises(ConfigError, match="at 30 s of sim time, but the run ends at 8 s"):
         parse_faults(["kill:seg2@1s", "kill:seg3@30s"], 5, duration=8.0)
@@ -243,7 +243,7 @@ def test_a_fault_that_ends_the_recorder_says_the_recording_ends_there(tmp_path: 
 
 
 def test_the_suite_table_names_a_fault_that_did_not_happen_and_the_run_status() -> None:
-    from concord.fault_suite import format_suite
+    from concord.faults.suite import format_suite
 
     row = {"scenario": "late", "faults": "stop:seg3@7s+5sw", "detection_ms": None, "converged": True,
            "reconverge_s": None, "final_error": 1e-3, "max_error_after_fault": None, "lost_ticks": 0,
@@ -310,7 +310,7 @@ def test_bad_fault_flag_exits_2() -> None:
 
 
 def test_delay_margin_against_consensus_theory(tmp_path: Path) -> None:
-    from concord.fault_suite import delay_margin, delay_margin_theory
+    from concord.faults.suite import delay_margin, delay_margin_theory
 
     assert delay_margin_theory(5) == pytest.approx(np.pi / (2 * (2 + 2 * np.cos(np.pi / 5))))
     result = delay_margin(steps=2, run_root=tmp_path)
@@ -360,8 +360,8 @@ def test_a_plant_started_again_runs_with_the_same_agents_and_leader(procs, tmp_p
     after the first is a new run for them (round 0 after a pause), not a stale message, and gives the
     same result bit for bit."""
     from bus_config.transport.session import free_port
-    from concord.mcapio import read_run
-    from concord.resim import resim_check
+    from concord.analysis.runlog import read_run
+    from concord.analysis.resim import resim_check
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     plant_args = ["--segments", "3", "--listen", endpoint, "--start-timeout", "30", "--wait-recorder"]
@@ -393,7 +393,7 @@ def test_a_plant_started_again_runs_with_the_same_agents_and_leader(procs, tmp_p
 def test_a_delay_waits_for_the_hook_of_a_process_that_just_started(tmp_path: Path) -> None:
     """SIGUSR1's default action ends a process: a delay sent to an agent restarted a moment ago killed it.
     The injector now signals only once the process handles SIGUSR1 (and the recorder takes no delay)."""
-    from concord.faults import _signal_when_caught, catches
+    from concord.faults.inject import _signal_when_caught, catches
 
     with pytest.raises(ConfigError, match="recorder publishes nothing"):
         parse_fault("delay:recorder=20ms@1s+1s")
@@ -467,7 +467,7 @@ def test_an_agent_beyond_a_shorter_robot_joins_the_next_longer_run_cleanly(procs
     waited out the command timeout. Its first round now forgets what it heard before."""
     from bus_config.transport.session import free_port
     from concord.config import make_config
-    from concord.sim import simulate
+    from concord.sim.vectorised import simulate
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     common = ["--listen", endpoint, "--start-timeout", "30", "--cmd-timeout", "1.0"]

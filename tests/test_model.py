@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from concord.config import RunConfig
-from concord.sim import simulate
-from plant.integrators import euler_step, rk4_step
+from concord.sim.vectorised import simulate
+from plant.integrators import step
 from plant.kinematics import (
     arc_points,
     arc_to_chord,
@@ -292,7 +292,7 @@ def test_rk4_exact_for_constant_body_rates() -> None:
     dt, steps = 0.05, 40
     p, R = p0, R0
     for _ in range(steps):
-        p, R = rk4_step(p, R, dt, rates)
+        p, R = step("rk4", p, R, dt, rates)
     assert calls[:4] == [0, 1, 2, 3]
     T = dt * steps
     np.testing.assert_allclose(p, p0 + v * T, rtol=0, atol=1e-12)
@@ -301,7 +301,7 @@ def test_rk4_exact_for_constant_body_rates() -> None:
     # Lie-Euler is exact for this ODE as well
     p, R = p0, R0
     for _ in range(steps):
-        p, R = euler_step(p, R, dt, rates)
+        p, R = step("euler", p, R, dt, rates)
     np.testing.assert_allclose(p, p0 + v * T, rtol=0, atol=1e-12)
     for i in range(n):
         np.testing.assert_allclose(R[i], R0[i] @ _expm_series(_hat(w[i]) * T), rtol=0, atol=1e-12)

@@ -28,8 +28,8 @@ from spawn import Procs, wait_until
 
 from bus_config.transport.session import free_port
 from concord.config import make_config
-from concord.metrics import build_summary
-from concord.sim import simulate
+from concord.analysis.metrics import build_summary
+from concord.sim.vectorised import simulate
 
 pytestmark = pytest.mark.slow
 

@@ -173,7 +173,7 @@ def test_bench_message_count_is_that_of_a_recorded_run(euler_run: dict) -> None:
     from the keys each agent reports it subscribed to (its stats line), the plant's ``seg/*/cmd``
     and the leader's ``tip``.
     """
-    from concord.bench_bus import messages_per_tick
+    from concord.bench.bus import messages_per_tick
     from recorder.mcap_read import McapFile
 
     k = T // 2
@@ -442,7 +442,7 @@ def test_a_recorder_that_joins_a_running_system_learns_gain_gamma_and_waypoints(
     waypoints again when the recorder's token appears, and the plant its set-up, so the file holds them
     and `concord report` draws the run (it failed on NaN axis limits when they were missing)."""
     from bus_config.transport.session import free_port
-    from concord.mcapio import read_run
+    from concord.analysis.runlog import read_run
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     mcap = tmp_path / "late.mcap"

@@ -268,7 +268,7 @@ def test_without_the_rerun_sdk_the_fix_is_named_before_anything_runs(
     """``replay`` and ``up --rerun`` need the viz extra: one line with the fix, exit 2, no process started."""
     import importlib.util
 
-    from concord import cli
+    from concord.cli import main as cli
 
     mcap = tmp_path / "run.mcap"
     mcap.write_bytes(b"\x89MCAP0\r\n")
@@ -326,7 +326,7 @@ def test_report_draws_the_ticks_a_damaged_chunk_lost_as_a_gap(sim_mcap: Path, tm
     that as a robot standing still. Now the curves break there, over a grey band named in the legend."""
     from matplotlib.figure import Figure
 
-    from concord.mcapio import read_run, series_from_run
+    from concord.analysis.runlog import read_run, series_from_run
     from recorder.figures import write_figures
     from recorder.mcap_read import McapFile
 
@@ -368,7 +368,7 @@ def test_report_names_a_centralized_run_and_draws_no_consensus_value(tmp_path: P
     assert r.returncode in (0, 1), r.stderr
     drawn: dict[str, Figure] = {}
     monkeypatch.setattr(Figure, "savefig", lambda fig, path, *a, **k: drawn.__setitem__(Path(path).name, fig))
-    from concord.series import read_series
+    from concord.analysis.series import read_series
     from recorder.figures import write_figures
 
     series = read_series(tmp_path / "c")
@@ -383,7 +383,7 @@ def test_report_names_a_centralized_run_and_draws_no_consensus_value(tmp_path: P
 def test_report_draws_a_recording_that_never_heard_the_gain(sim_mcap: Path, tmp_path: Path) -> None:
     """A recording without the leader's announcement (K and gamma unknown, NaN): the figures are still
     drawn, without the closed-form curve (matplotlib refused NaN axis limits before)."""
-    from concord.mcapio import read_run, series_from_run
+    from concord.analysis.runlog import read_run, series_from_run
     from recorder.figures import write_figures
 
     series = series_from_run(read_run(sim_mcap))

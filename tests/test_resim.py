@@ -113,7 +113,7 @@ def test_realtime_command_made_before_the_first_term_checks_out() -> None:
     """
     import numpy as np
 
-    from concord.resim import Resim, _candidates
+    from concord.analysis.resim import Resim, _candidates
     from recorder.messages import parse
     from segment_agent.law import NeighbourMsg, segment_command
 
@@ -135,7 +135,7 @@ def test_realtime_command_made_before_the_first_term_checks_out() -> None:
 def test_realtime_inputs_around_a_command_nearest_first_within_the_window() -> None:
     """An agent that fell behind answers an old sense with newer neighbour states in hand: the check
     tries the states of the ticks after the command's as well as before, nearest first."""
-    from concord.resim import REALTIME_AHEAD_TICKS, REALTIME_LAG_TICKS, around
+    from concord.analysis.resim import REALTIME_AHEAD_TICKS, REALTIME_LAG_TICKS, around
 
     by_round = {(3, (t, 0)): f"state {t}" for t in range(0, 200)}
     by_round[(4, (100, 0))] = "another segment's"
@@ -153,7 +153,7 @@ def test_realtime_command_from_newer_neighbour_states_checks_out(tmp_path: Path)
     import numpy as np
 
     from bus_config.wire import keys
-    from concord.resim import Resim
+    from concord.analysis.resim import Resim
     from recorder.mcap_out import McapLog
     from segment_agent.law import NeighbourMsg, segment_command
 
@@ -191,7 +191,7 @@ def test_realtime_distributed_run_zero_mismatches(tmp_path: Path) -> None:
 
 def test_a_run_stopped_by_a_signal_is_known_by_its_last_tick() -> None:
     """resim allows an end agent's last rounds without a term only in a run a signal stopped."""
-    from concord.resim import _stopped_at
+    from concord.analysis.resim import _stopped_at
 
     assert _stopped_at('{"status":"stopped","ticks":2341}') == 2341
     assert _stopped_at('{"status":"ok","ticks":3000}') is None
@@ -239,8 +239,8 @@ def _start_after_first_cmd(records: list) -> list:
 def test_a_late_start_event_is_one_run_and_two_runs_are_two(tmp_path: Path) -> None:
     """A walk saw resim call one run two: its tick-0 term, state and command reached the file before the
     plant's start event. Runs part where the plant's tick 0 comes again, in resim and in read_run alike."""
-    from concord.mcapio import read_run
-    from concord.resim import resim_check
+    from concord.analysis.runlog import read_run
+    from concord.analysis.resim import resim_check
 
     for name, extra in (("a", ["--duration", "1"]), ("b", ["--duration", "0.5", "--init-bend", "0.5"])):
         r = run_cli(["sim", "--segments", "3", *extra, "--record", str(tmp_path / f"{name}.mcap")])

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from plant import rows
-from plant.integrators import euler_step
+from plant.integrators import step
 from plant.kinematics import COMPONENT_MIN, exp_so3, initial_state, relative_rotations, tip_position
 from plant.topology import chain_links, sensed_rotations
 
@@ -75,7 +75,7 @@ def test_euler_step_is_numpys(n: int, turn: float) -> None:
         w *= turn / dt / np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-300)
         v[rng.integers(n)] = 0.0  # a segment held still
         w[rng.integers(n)] = 0.0
-        want_p, want_R = euler_step(p, R, dt, lambda *_, v=v, w=w: (v, w))
+        want_p, want_R = step("euler", p, R, dt, lambda *_, v=v, w=w: (v, w))
         got = rows.euler(*_as_rows(p, R), dt, v.tolist(), w.tolist())
         assert got is not None
         assert _bits(got[0]) == _bits(want_p)
@@ -92,7 +92,7 @@ def test_a_large_turn_is_left_to_numpy() -> None:
 def test_the_default_start_is_stepped_on_rows() -> None:
     p, R = initial_state(5, 1.0, 0.3)
     got = rows.euler(*_as_rows(p, R), 0.01, [[0.1, 0.2, 0.0]] * 5, [[0.0, 0.0, 0.3]] * 5)
-    want_p, want_R = euler_step(p, R, 0.01, lambda *_: (np.tile([0.1, 0.2, 0.0], (5, 1)),
+    want_p, want_R = step("euler", p, R, 0.01, lambda *_: (np.tile([0.1, 0.2, 0.0], (5, 1)),
                                                           np.tile([0.0, 0.0, 0.3], (5, 1))))
     assert got is not None and _bits(got[0]) == _bits(want_p) and _bits(got[1]) == _bits(want_R.reshape(5, 9))
 

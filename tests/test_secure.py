@@ -600,7 +600,7 @@ def test_credentials_that_were_moved_are_refused_up_front(tmp_path: Path) -> Non
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the certificates")
 def test_secure_launch_checks_the_certificate_date_and_warns_of_readable_credentials(
         tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    from concord.creds import _expired, secure_launch
+    from concord.cli.creds import _expired, secure_launch
 
     creds = write_creds(tmp_path / "c", "arm", 2, tls=True)
     assert creds.tls is not None

@@ -19,11 +19,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from concord import theory
-from concord.centralized import centralized_rates
+from concord.analysis import theory
+from concord.sim.centralized import centralized_rates
 from concord.config import RunConfig
-from concord.metrics import point_to_polyline, replay_switching
-from concord.sim import SimResult
+from concord.analysis.metrics import point_to_polyline, replay_switching
+from concord.sim.vectorised import SimResult
 from plant.kinematics import initial_state, relative_rotations, tip_position
 from segment_agent.law import chain_rates, g_matrix, pinv_matrix, pinv_rates
 from tip_leader.law import leader_term
@@ -362,8 +362,8 @@ def test_8_centralized_is_the_minimum_norm_solution(seed: int) -> None:
 
 
 def test_the_readme_theory_figures_command_prints_what_these_tests_check() -> None:
-    """``python -m concord.theory --json`` (the README's command for these rows) reports the same bounds."""
-    proc = subprocess.run([sys.executable, "-m", "concord.theory", "--json"], cwd=ROOT, capture_output=True,
+    """``python -m concord.analysis.theory --json`` (the README's command for these rows) reports the same bounds."""
+    proc = subprocess.run([sys.executable, "-m", "concord.analysis.theory", "--json"], cwd=ROOT, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     f = json.loads(proc.stdout.strip().splitlines()[-1])

@@ -9,6 +9,8 @@ import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
+from bus_config.defaults import RUN_PARAMS, param_problem
+
 
 class ProcessArgumentParser(argparse.ArgumentParser):
     """A process's flags: bad input, on the command line or in the environment variable behind a
@@ -28,6 +30,23 @@ class ProcessArgumentParser(argparse.ArgumentParser):
         """The default of ``flag``: ``$var`` if set and not empty, else ``default``."""
         self.env_of[flag] = var
         return os.environ.get(var) or default
+
+    def add_params(self, *names: str) -> None:
+        """The run parameters ``names`` as flags, each with its environment variable and default
+        (``bus_config.defaults.RUN_PARAMS``, the one table behind every process and scenario)."""
+        for name in names:
+            param = RUN_PARAMS[name]
+            kind = {"choices": param.choices} if param.choices else {"type": type(param.default)}
+            self.add_argument(param.flag, default=self.env(param.flag, param.env, str(param.default)),
+                              help=f"{param.help} (env {param.env}; default %(default)s)", **kind)
+
+    def check_params(self, args: argparse.Namespace, *names: str) -> str | None:
+        """The first bad run parameter among ``names``, as one line naming the flag or its variable."""
+        for name in names:
+            problem = param_problem(name, getattr(args, name))
+            if problem:
+                return f"{self.origin(RUN_PARAMS[name].flag)}: {problem}"
+        return None
 
     def origin(self, flag: str) -> str:
         """How an error names ``flag``'s value: the flag, or the variable it came from."""

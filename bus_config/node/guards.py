@@ -1,12 +1,14 @@
-"""Protocol guards every node applies to its input: tick order per source, and rejections counted and
-logged at most once a second per reason."""
+"""Protocol guards every node core applies to its input: tick order per source, and rejections counted and
+logged at most once a second per reason.
+
+Both are plain state: the caller passes the current time, and the node runtime
+that feeds a core serialises every call (docs/design.md, "Cores").
+"""
 
 from __future__ import annotations
 
 import logging
-import threading
-import time
-from collections.abc import Callable, Hashable
+from collections.abc import Hashable
 
 from bus_config.wire.codec import BadMessage
 
@@ -28,8 +30,6 @@ class TickGuard:
       plant, a reconnection, or recovery from a forged tick inside the window);
     * ``restart_after``: the same, sooner, for round (0, 0) only: a source that
       starts a new run (a plant started again) after this many quiet seconds.
-
-    Thread-safe.
     """
 
     def __init__(
@@ -39,132 +39,102 @@ class TickGuard:
         max_stage: int | None = None,
         resync_after: float | None = None,
         restart_after: float | None = None,
-        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self._newest: dict[Hashable, tuple[int, int]] = {}
         self._accepted_at: dict[Hashable, float] = {}
-        self._lock = threading.Lock()
         self.max_ahead = max_ahead
         self.max_stage = max_stage
         self.resync_after = resync_after
         self.restart_after = restart_after
-        self.clock = clock
 
-    def check(self, source: Hashable, tick: int, stage: int = 0, vouched: bool = False) -> None:
-        """Accept and remember (tick, stage), or raise BadMessage ``stale``/``duplicate``/``future``/``range``.
+    def check(self, source: Hashable, tick: int, stage: int, now: float, vouched: bool = False) -> None:
+        """Accept and remember (tick, stage) at time ``now``, or raise BadMessage ``stale``, ``duplicate``,
+        ``future`` or ``range``.
 
         ``vouched``: the caller has bounded the tick against a clock it trusts (an agent's own
         round, from the plant), so a jump past ``max_ahead`` is genuine (e.g. after a freeze).
         """
-        now = (tick, stage)
+        here = (tick, stage)
         if self.max_stage is not None and stage > self.max_stage:
             raise BadMessage("range", f"{source}: stage {stage} above {self.max_stage}")
-        with self._lock:
-            last = self._newest.get(source)
-            if last is not None:
-                if now == last:
-                    raise BadMessage("duplicate", f"{source}: tick {tick} stage {stage} seen already")
-                t = self.clock()
-                quiet = t - self._accepted_at[source]
-                stalled = self.resync_after is not None and quiet > self.resync_after
-                # a new run of the source: its first round, after a pause no running source makes
-                stalled |= self.restart_after is not None and now == (0, 0) and quiet > self.restart_after
-                if not stalled:
-                    if now < last:
-                        raise BadMessage("stale",
-                                         f"{source}: tick {tick} stage {stage} older than {last[0]}/{last[1]}")
-                    if self.max_ahead is not None and tick - last[0] > self.max_ahead and not vouched:
-                        raise BadMessage("future", f"{source}: tick {tick} more than {self.max_ahead} past {last[0]}")
-            self._newest[source] = now
-            self._accepted_at[source] = self.clock()
+        last = self._newest.get(source)
+        if last is not None:
+            if here == last:
+                raise BadMessage("duplicate", f"{source}: tick {tick} stage {stage} seen already")
+            quiet = now - self._accepted_at[source]
+            stalled = self.resync_after is not None and quiet > self.resync_after
+            # a new run of the source: its first round, after a pause no running source makes
+            stalled |= self.restart_after is not None and here == (0, 0) and quiet > self.restart_after
+            if not stalled:
+                if here < last:
+                    raise BadMessage("stale", f"{source}: tick {tick} stage {stage} older than {last[0]}/{last[1]}")
+                if self.max_ahead is not None and tick - last[0] > self.max_ahead and not vouched:
+                    raise BadMessage("future", f"{source}: tick {tick} more than {self.max_ahead} past {last[0]}")
+        self._newest[source] = here
+        self._accepted_at[source] = now
 
-    def accept(self, source: Hashable, tick: int, stage: int = 0) -> bool:
+    def accept(self, source: Hashable, tick: int, stage: int, now: float) -> bool:
         """Like :meth:`check`, returning False instead of raising."""
         try:
-            self.check(source, tick, stage)
+            self.check(source, tick, stage, now)
         except BadMessage:
             return False
         return True
 
     def newest(self, source: Hashable) -> tuple[int, int] | None:
         """The newest accepted (tick, stage) of ``source``."""
-        with self._lock:
-            return self._newest.get(source)
+        return self._newest.get(source)
 
     def reset(self, source: Hashable | None = None) -> None:
         """Forget one source (e.g. after it rejoined) or, with None, all."""
-        with self._lock:
-            if source is None:
-                self._newest.clear()
-                self._accepted_at.clear()
-            else:
-                self._newest.pop(source, None)
-                self._accepted_at.pop(source, None)
+        if source is None:
+            self._newest.clear()
+            self._accepted_at.clear()
+        else:
+            self._newest.pop(source, None)
+            self._accepted_at.pop(source, None)
 
 
 class RejectCounter:
-    """Counts rejected messages per reason; logs each reason at most once per ``interval``.
+    """Counts rejected messages per reason; logs each reason at most once per ``interval`` s.
 
     Each log line carries the count since that reason's previous log line.
-    Thread-safe.
     """
 
-    def __init__(
-        self,
-        logger: logging.Logger | None = None,
-        *,
-        interval: float = 1.0,
-        clock: Callable[[], float] = time.monotonic,
-        name: str = "",
-    ) -> None:
+    def __init__(self, logger: logging.Logger | None = None, *, interval: float = 1.0, name: str = "") -> None:
         self.logger = logger if logger is not None else logging.getLogger("concord.reject")
         self.interval = interval
         self.name = name
-        self._clock = clock
-        self._lock = threading.Lock()
-        self._counts: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
         self._pending: dict[str, int] = {}
         self._last_detail: dict[str, str] = {}
         self._last_log: dict[str, float] = {}
-        self._total = 0
-
-    @property
-    def total(self) -> int:
-        """All rejections so far."""
-        return self._total
+        self.total = 0
 
     @property
     def by_reason(self) -> dict[str, int]:
         """A copy of the counts per reason."""
-        with self._lock:
-            return dict(self._counts)
+        return dict(self.counts)
 
-    def reject(self, reason: str | BaseException, detail: str = "") -> None:
-        """Count one rejection (a reason string or a BadMessage / other exception)."""
+    def reject(self, reason: str | BaseException, detail: str, now: float) -> None:
+        """Count one rejection at time ``now`` (a reason string, or a BadMessage or other exception)."""
         if isinstance(reason, BadMessage):
             reason, detail = reason.reason, detail or str(reason)
         elif isinstance(reason, BaseException):
             reason, detail = type(reason).__name__, detail or str(reason)
-        now = self._clock()
-        with self._lock:
-            self._total += 1
-            self._counts[reason] = self._counts.get(reason, 0) + 1
-            self._pending[reason] = self._pending.get(reason, 0) + 1
-            self._last_detail[reason] = detail
-            last = self._last_log.get(reason)
-            if last is not None and now - last < self.interval:
-                return
-            self._last_log[reason] = now
-            count = self._pending.pop(reason)
-        self._log(reason, count, detail)
+        self.total += 1
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        self._pending[reason] = self._pending.get(reason, 0) + 1
+        self._last_detail[reason] = detail
+        last = self._last_log.get(reason)
+        if last is not None and now - last < self.interval:
+            return
+        self._last_log[reason] = now
+        self._log(reason, self._pending.pop(reason), detail)
 
     def flush(self) -> None:
         """Log every reason that has unlogged rejections (e.g. at shutdown)."""
-        with self._lock:
-            pending, self._pending = self._pending, {}
-            now = self._clock()
-            for reason in pending:
-                self._last_log[reason] = now
+        pending, self._pending = self._pending, {}
         for reason, count in pending.items():
             self._log(reason, count, self._last_detail.get(reason, ""))
 

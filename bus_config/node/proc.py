@@ -1,9 +1,8 @@
-"""Process plumbing: stop signals, serial handling of bus callbacks, exit figures, a clean exit."""
+"""Process plumbing: stop signals, exit figures, a clean exit."""
 
 from __future__ import annotations
 
 import json
-import logging
 import math
 import os
 import signal
@@ -50,77 +49,6 @@ class StopFlag:
     def wait(self, timeout: float) -> bool:
         return self._event.wait(timeout)
 
-
-class Serial:
-    """Run bus callbacks one at a time, right on the zenoh thread that delivered them.
-
-    The hot path of a lockstep round then costs no thread hand-off; the lock
-    keeps the process logic single-threaded all the same.
-    """
-
-    def __init__(self, handle: Callable[[str, Any], None], wakes: Callable[[str], bool] | None = None) -> None:
-        self._handle = handle
-        self._wakes = wakes
-        self.lock = threading.Lock()
-        #: With ``wakes``: notified after each handled item of a kind that ``wakes(kind)`` approves;
-        #: wait on it with ``lock`` held.  Without, nobody waits and nothing is notified.
-        self.wake = threading.Condition(self.lock)
-
-    def put(self, kind: str, item: Any) -> None:
-        with self.lock:
-            self._handle(kind, item)
-            if self._wakes is not None and self._wakes(kind):
-                self.wake.notify_all()
-
-    def run_if_free(self, fn: Callable[[], Any], timeout: float) -> bool:
-        """Run ``fn`` under the lock if it can be had within ``timeout`` s; False if not.
-
-        A main thread's periodic chore uses this, so that a callback stuck in zenoh while it holds
-        the lock cannot keep the main thread from seeing a stop signal and leaving cleanly.
-        """
-        if not self.lock.acquire(timeout=timeout):
-            return False
-        try:
-            fn()
-        finally:
-            self.lock.release()
-        return True
-
-    def feeder(self, kind: str) -> Callable[[str, bytes], None]:
-        """A bus callback that handles ``(key, payload)`` as ``kind``."""
-        lock, handle, wake, wakes = self.lock, self._handle, self.wake, self._wakes
-
-        def feed(key: str, payload: bytes) -> None:
-            with lock:
-                handle(kind, (key, payload))
-                if wakes is not None and wakes(kind):
-                    wake.notify_all()
-
-        return feed
-
-def install_delay_hook(bus: Any, name: str) -> None:
-    """Fault injection: on SIGUSR1, set the bus's outgoing delay from ``$CONCORD_FAULT_DIR/<name>.delay``.
-
-    With no fault the hook is never called and publishing pays nothing.
-    """
-    fault_dir = os.environ.get("CONCORD_FAULT_DIR")
-    if not fault_dir:
-        return
-    log = logging.getLogger(name)
-
-    def on_usr1(_signum: int, _frame: object) -> None:
-        try:
-            seconds = float(open(os.path.join(fault_dir, f"{name}.delay")).read())
-        except (OSError, ValueError) as exc:
-            log.warning("delay fault: cannot read the delay (%s)", exc)
-            return
-        if not (seconds >= 0.0 and seconds < 3600.0):
-            log.warning("delay fault: %r s refused", seconds)
-            return
-        bus.set_delay(seconds)
-        log.warning("delay fault: outgoing messages held back %.3f s", seconds)
-
-    signal.signal(signal.SIGUSR1, on_usr1)
 
 def resource_usage() -> dict[str, float]:
     """CPU seconds used so far and peak resident memory of this process."""

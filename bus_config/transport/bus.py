@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import os
 import threading
 import time
 import traceback
-from collections import deque
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -34,20 +32,16 @@ PUMP_CAPACITY = 4096
 class BusPublisher:
     """A declared publisher (reliable, congestion control BLOCK); call it with the payload."""
 
-    __slots__ = ("_bus", "_pub", "_put", "key")
+    __slots__ = ("_pub", "_put", "key")
 
-    def __init__(self, bus: Bus, publisher: zenoh.Publisher, key: str) -> None:
-        self._bus = bus
+    def __init__(self, publisher: zenoh.Publisher, key: str) -> None:
         self._pub = publisher
         self._put = publisher.put
         self.key = key
 
     def __call__(self, payload: Payload) -> None:
-        """Publish ``payload`` (held back when the bus has an outgoing delay)."""
-        if self._bus._delayer is None:
-            self._put(payload)
-        else:
-            self._bus._delayer.submit(self._put, payload)
+        """Publish ``payload``."""
+        self._put(payload)
 
     def __repr__(self) -> str:
         return f"BusPublisher({self.key!r})"
@@ -65,75 +59,6 @@ class BusPublisher:
                 return False
             time.sleep(poll)
         return True
-
-
-class _Delayer:
-    """One background thread that sends queued payloads ``delay`` seconds late, in order."""
-
-    def __init__(self, delay: float, on_error: Callable[[str, BaseException], None]) -> None:
-        self.delay = delay
-        self._on_error = on_error
-        self._cond = threading.Condition()
-        self._queue: deque[tuple[float, Callable[[Payload], Any], Payload]] = deque()
-        self._last_due = 0.0
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name="concord-bus-delay", daemon=True)
-        self._thread.start()
-
-    def _send(self, send: Callable[[Payload], Any], payload: Payload) -> None:
-        try:
-            send(payload)
-        except Exception as exc:  # a closed session must not kill the thread
-            self._on_error("delayed put", exc)
-
-    def submit(self, send: Callable[[Payload], Any], payload: Payload) -> None:
-        """Queue one send, due ``delay`` from now but never before an earlier one."""
-        with self._cond:
-            if self._closed:  # the delay was switched off meanwhile: flushed already
-                self._send(send, payload)
-                return
-            due = max(time.monotonic() + self.delay, self._last_due)
-            self._last_due = due
-            self._queue.append((due, send, payload))
-            if len(self._queue) == 1:
-                self._cond.notify()
-
-    def set_delay(self, delay: float) -> None:
-        """Change the delay of later sends (queued ones keep their due time)."""
-        with self._cond:
-            self.delay = delay
-
-    def pending(self) -> int:
-        """Number of queued sends."""
-        with self._cond:
-            return len(self._queue)
-
-    def _run(self) -> None:
-        with self._cond:
-            while True:
-                if self._closed:
-                    return
-                if not self._queue:
-                    self._cond.wait()
-                    continue
-                due, send, payload = self._queue[0]
-                wait = due - time.monotonic()
-                if wait > 0:
-                    self._cond.wait(wait)
-                    continue
-                self._queue.popleft()
-                self._send(send, payload)  # under the lock: order is kept against close()
-
-    def close(self) -> None:
-        """Send everything still queued, in order, now; stop the thread."""
-        with self._cond:
-            self._closed = True
-            while self._queue:
-                _, send, payload = self._queue.popleft()
-                self._send(send, payload)
-            self._cond.notify_all()
-        if threading.current_thread() is not self._thread:
-            self._thread.join(timeout=5.0)
 
 
 class Bus:
@@ -168,11 +93,10 @@ class Bus:
         self.callback_errors = RejectCounter(self.log, name=f"{name or 'bus'} callback errors")
         self.shutdown_callback_errors = 0
         self._entities: list[Any] = []
-        self._delayer: _Delayer | None = None
-        self._delay = 0.0
-        self._delay_lock = threading.Lock()
         self._undeclared = False
         self._closed = False
+        #: called (in order) before the entities are undeclared
+        self.before_undeclare: list[Callable[[], Any]] = []
 
     # ------------------------------------------------------------ construction helpers
 
@@ -226,15 +150,11 @@ class Bus:
         )
         self._entities.append(pub)
         self.declared_publishers.append(str(key))
-        return BusPublisher(self, pub, str(key))
+        return BusPublisher(pub, str(key))
 
     def put(self, key: str, payload: Payload) -> None:
-        """One-off put on ``key`` (congestion control BLOCK); subject to the outgoing delay."""
-        if self._delayer is None:
-            self.session.put(key, payload, congestion_control=_BLOCK)
-        else:
-            session = self.session
-            self._delayer.submit(lambda p: session.put(key, p, congestion_control=_BLOCK), payload)
+        """One-off put on ``key`` (congestion control BLOCK)."""
+        self.session.put(key, payload, congestion_control=_BLOCK)
 
     # ------------------------------------------------------------ subscribing
 
@@ -349,38 +269,6 @@ class Bus:
         self.declared_queryables.append(key)
         return queryable
 
-    # ------------------------------------------------------------ fault injection
-
-    @property
-    def delay(self) -> float:
-        """The current outgoing delay in seconds (0 = none)."""
-        return self._delay
-
-    def set_delay(self, seconds: float) -> None:
-        """Hold every outgoing put back ``seconds`` (order kept); 0 flushes the queue in order.
-
-        With 0 (the default) puts go straight to zenoh: no queue, no thread.
-        """
-        seconds = float(seconds)
-        if not math.isfinite(seconds) or seconds < 0:
-            raise ValueError(f"delay must be a finite number >= 0, got {seconds!r}")
-        with self._delay_lock:
-            delayer = self._delayer
-            if seconds > 0:
-                if delayer is None:
-                    self._delayer = _Delayer(seconds, self._callback_failed)
-                else:
-                    delayer.set_delay(seconds)
-            elif delayer is not None:
-                delayer.close()  # sends the backlog in order before direct puts resume
-                self._delayer = None
-            self._delay = seconds
-
-    def pending_delayed(self) -> int:
-        """Puts currently held back by the delay."""
-        delayer = self._delayer
-        return 0 if delayer is None else delayer.pending()
-
     # ------------------------------------------------------------ shutdown
 
     @property
@@ -389,7 +277,7 @@ class Bus:
         return self._closed
 
     def undeclare(self, timeout: float | None = None) -> bool:
-        """Flush delayed puts and undeclare every subscriber, publisher, token and queryable (idempotent).
+        """Run the ``before_undeclare`` hooks, then undeclare every entity (subscribers, publishers, tokens, ...).
 
         The session stays open, so a process can finish its files before :meth:`close` ends it.
         With ``timeout``, give up waiting after that many s (the undeclaring goes on in the
@@ -410,10 +298,11 @@ class Bus:
         return True
 
     def _undeclare_all(self) -> None:
-        try:
-            self.set_delay(0)
-        except Exception as exc:
-            self.log.warning("flushing delayed puts failed: %s", exc)
+        for hook in self.before_undeclare:  # e.g. a delay fault's queue, sent first
+            try:
+                hook()
+            except Exception as exc:
+                self.log.warning("before undeclaring: %s", exc)
         for entity in reversed(self._entities):
             try:
                 entity.undeclare()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from google.protobuf.message import Message
@@ -333,3 +334,63 @@ def encode_control(command: str) -> bytes:
 def encode(msg: Message) -> bytes:
     """Serialize any concord message."""
     return msg.SerializeToString()
+
+
+# --------------------------------------------------------------------------- claims (queries, not publications)
+
+#: Longest accepted claimer id, in characters.
+MAX_CLAIMER = 256
+MAX_CLAIM_PAYLOAD = 4096
+
+
+@dataclass(frozen=True)
+class Slot:
+    """What a claimer is told: its index and whether it is the end segment."""
+
+    index: int
+    is_end: bool
+
+
+def _check_claimer(claimer: str) -> str:
+    if not claimer or len(claimer) > MAX_CLAIMER:
+        raise BadMessage("claimer", f"claimer id must be 1-{MAX_CLAIMER} characters")
+    return claimer
+
+
+def _parse(cls: type, payload: bytes | bytearray | memoryview | None, what: str) -> Any:
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise BadMessage("parse", f"{what}: no payload")
+    if len(payload) > MAX_CLAIM_PAYLOAD:
+        raise BadMessage("size", f"{what} of {len(payload)} bytes is too large")
+    msg = cls()
+    try:
+        msg.ParseFromString(bytes(payload))
+    except Exception as exc:  # any parse failure means "bad message"
+        raise BadMessage("parse", f"{what}: {type(exc).__name__}") from None
+    return msg
+
+
+def encode_claim(claimer: str) -> bytes:
+    """The query payload of a claim."""
+    return pb.Claim(claimer=_check_claimer(claimer)).SerializeToString()
+
+
+def decode_claim(payload: bytes | bytearray | memoryview | None) -> str:
+    """The claimer id of a claim query; raises :class:`BadMessage` only."""
+    return _check_claimer(_parse(pb.Claim, payload, "claim").claimer)
+
+
+def encode_claim_reply(claimer: str, slot: Slot | None, hold: float) -> bytes:
+    """The plant's reply: the reserved slot, or index 0 when none is free."""
+    return pb.ClaimReply(claimer=claimer, index=slot.index if slot else 0,
+                         is_end=bool(slot and slot.is_end), hold=hold).SerializeToString()
+
+
+def decode_claim_reply(payload: bytes | bytearray | memoryview, claimer: str) -> Slot | None:
+    """The slot in a reply meant for ``claimer`` (None: none free); raises :class:`BadMessage` only."""
+    msg = _parse(pb.ClaimReply, payload, "claim reply")
+    if msg.claimer != claimer:
+        raise BadMessage("claimer", f"reply for {msg.claimer!r}, not {claimer!r}")
+    if msg.index == 0:
+        return None
+    return Slot(int(msg.index), bool(msg.is_end))

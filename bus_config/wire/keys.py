@@ -1,4 +1,4 @@
-"""Zenoh key expressions of the concord bus.
+"""Zenoh key expressions of the concord bus: every key is built here, by :class:`Keys` (docs/design.md, "Keys").
 
 Every key starts with ``concord/<robot>/``; segment indices run 1..N::
 
@@ -7,25 +7,25 @@ Every key starts with ``concord/<robot>/``; segment indices run 1..N::
     concord/<robot>/seg/<i>/cmd       agent i -> plant          Cmd
     concord/<robot>/seg/<i>/alive     liveliness token of agent i
     concord/<robot>/leader/term       leader -> end segment     LeaderTerm
+    concord/<robot>/leader/alive      liveliness token of the leader
+    concord/<robot>/recorder/alive    liveliness token of a recorder
     concord/<robot>/tip               plant -> leader, viewers  Tip
     concord/<robot>/target            anyone -> leader          Target
     concord/<robot>/event             anyone -> recorder        Event
     concord/<robot>/control           launcher -> plant         Control
     concord/<robot>/claim             agent -> plant (query)    Claim, reply ClaimReply
-
-Per-segment builders accept ``sense(robot, i)`` or, with the default robot,
-``sense(i)``.  :class:`Keys` binds a robot name once.
 """
 
 from __future__ import annotations
 
 import re
 
-from google.protobuf.message import Message
+from bus_config.defaults import MAX_SEGMENTS, ROBOT
 
 PREFIX = "concord"
-DEFAULT_ROBOT = "arm"
-MAX_SEGMENTS = 100_000  # the largest robot: segment indices run 1..MAX_SEGMENTS
+DEFAULT_ROBOT = ROBOT
+__all__ = ["DEFAULT_ROBOT", "KINDS", "MAX_SEGMENTS", "PREFIX", "ROBOT_KINDS", "SEGMENT_KINDS", "Keys", "parse",
+           "validate_index", "validate_robot"]
 
 #: Kinds that live under ``seg/<i>/`` and carry a segment index.
 SEGMENT_KINDS: tuple[str, ...] = ("sense", "state", "cmd", "alive")
@@ -59,128 +59,100 @@ def validate_index(index: int) -> int:
     return index
 
 
-def _robot_and_index(robot: str | int, i: int | None) -> tuple[str, int]:
-    if i is None:
-        if isinstance(robot, str):
-            raise TypeError("a segment index is required")
-        return DEFAULT_ROBOT, validate_index(robot)
-    if not isinstance(robot, str):
-        raise TypeError(f"robot must be a str, got {type(robot).__name__}")
-    return validate_robot(robot), validate_index(i)
+class Keys:
+    """The keys of one robot: ``Keys("arm").sense(3) == "concord/arm/seg/3/sense"``."""
 
+    __slots__ = ("robot", "root")
 
-def _seg(kind: str, robot: str | int, i: int | None) -> str:
-    r, idx = _robot_and_index(robot, i)
-    return f"{PREFIX}/{r}/seg/{idx}/{kind}"
+    def __init__(self, robot: str = DEFAULT_ROBOT) -> None:
+        self.robot = validate_robot(robot)
+        self.root = f"{PREFIX}/{self.robot}"
 
+    def __repr__(self) -> str:
+        return f"Keys({self.robot!r})"
 
-def _root(robot: str) -> str:
-    return f"{PREFIX}/{validate_robot(robot)}"
+    def _seg(self, kind: str, i: int) -> str:
+        return f"{self.root}/seg/{validate_index(i)}/{kind}"
 
+    def sense(self, i: int) -> str:
+        """``seg/<i>/sense``: plant -> agent i."""
+        return self._seg("sense", i)
 
-def sense(robot: str | int, i: int | None = None) -> str:
-    """``concord/<robot>/seg/<i>/sense``."""
-    return _seg("sense", robot, i)
+    def state(self, i: int) -> str:
+        """``seg/<i>/state``: agent i -> its neighbours."""
+        return self._seg("state", i)
 
+    def cmd(self, i: int) -> str:
+        """``seg/<i>/cmd``: agent i -> plant."""
+        return self._seg("cmd", i)
 
-def state(robot: str | int, i: int | None = None) -> str:
-    """``concord/<robot>/seg/<i>/state``."""
-    return _seg("state", robot, i)
+    def alive(self, i: int) -> str:
+        """``seg/<i>/alive``: agent i's liveliness token."""
+        return self._seg("alive", i)
 
+    def seg_all(self, kind: str) -> str:
+        """``seg/*/<kind>``, every segment's key of a segment kind."""
+        if kind not in SEGMENT_KINDS:
+            raise ValueError(f"{kind!r} is not a segment kind {SEGMENT_KINDS}")
+        return f"{self.root}/seg/*/{kind}"
 
-def cmd(robot: str | int, i: int | None = None) -> str:
-    """``concord/<robot>/seg/<i>/cmd``."""
-    return _seg("cmd", robot, i)
+    def term(self) -> str:
+        """``leader/term``: leader -> the live end segment."""
+        return f"{self.root}/leader/term"
 
+    def leader_alive(self) -> str:
+        """``leader/alive``: the leader's liveliness token."""
+        return f"{self.root}/leader/alive"
 
-def alive(robot: str | int, i: int | None = None) -> str:
-    """``concord/<robot>/seg/<i>/alive`` (a liveliness token, no payload)."""
-    return _seg("alive", robot, i)
+    def recorder_alive(self) -> str:
+        """``recorder/alive``: a recorder's liveliness token (once every publisher knows its subscription)."""
+        return f"{self.root}/recorder/alive"
 
+    def tip(self) -> str:
+        """``tip``: plant -> leader, viewers."""
+        return f"{self.root}/tip"
 
-def term(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/leader/term``."""
-    return f"{_root(robot)}/leader/term"
+    def target(self) -> str:
+        """``target``: anyone -> leader."""
+        return f"{self.root}/target"
 
+    def event(self) -> str:
+        """``event``: faults, joins, deaths, waypoint switches."""
+        return f"{self.root}/event"
 
-def tip(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/tip``."""
-    return f"{_root(robot)}/tip"
+    def control(self) -> str:
+        """``control``: launcher or operator -> plant."""
+        return f"{self.root}/control"
 
+    def claim(self) -> str:
+        """``claim``: the plant's queryable that hands out segment slots (``--index auto``).
 
-def target(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/target``."""
-    return f"{_root(robot)}/target"
+        Not a message kind: queries are not publications, so it is not in :data:`ROBOT_KINDS`.
+        """
+        return f"{self.root}/claim"
 
+    def all(self) -> str:
+        """``**``: everything of one robot (recorder, viewers)."""
+        return f"{self.root}/**"
 
-def event(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/event``."""
-    return f"{_root(robot)}/event"
-
-
-def control(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/control``."""
-    return f"{_root(robot)}/control"
-
-
-def claim(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/claim``: the plant's queryable that hands out segment slots (``--index auto``).
-
-    Not a message kind: queries are not publications, so it is not in :data:`ROBOT_KINDS`.
-    """
-    return f"{_root(robot)}/claim"
-
-
-def all(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/**``: everything of one robot (recorder, viewers)."""
-    return f"{_root(robot)}/**"
-
-
-def seg_wildcard(kind: str, robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/seg/*/<kind>`` for a segment kind."""
-    if kind not in SEGMENT_KINDS:
-        raise ValueError(f"{kind!r} is not a segment kind {SEGMENT_KINDS}")
-    return f"{_root(robot)}/seg/*/{kind}"
-
-
-def sense_all(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/seg/*/sense``."""
-    return seg_wildcard("sense", robot)
-
-
-def state_all(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/seg/*/state``."""
-    return seg_wildcard("state", robot)
-
-
-def cmd_all(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/seg/*/cmd`` (the plant listens here)."""
-    return seg_wildcard("cmd", robot)
-
-
-def alive_all(robot: str = DEFAULT_ROBOT) -> str:
-    """``concord/<robot>/seg/*/alive`` (liveliness of every agent)."""
-    return seg_wildcard("alive", robot)
-
-
-def key_for(kind: str, robot: str = DEFAULT_ROBOT, index: int | None = None) -> str:
-    """Build the key of ``kind``; ``index`` is required for segment kinds only."""
-    if kind in SEGMENT_KINDS:
-        if index is None:
-            raise ValueError(f"kind {kind!r} needs a segment index")
-        return _seg(kind, robot, index)
-    if kind in ROBOT_KINDS:
-        if index is not None:
-            raise ValueError(f"kind {kind!r} takes no segment index")
-        return f"{_root(robot)}/{ROBOT_KINDS[kind]}"
-    raise ValueError(f"unknown kind {kind!r}; known: {KINDS}")
+    def of(self, kind: str, index: int | None = None) -> str:
+        """The key of ``kind``; ``index`` is required for segment kinds only."""
+        if kind in SEGMENT_KINDS:
+            if index is None:
+                raise ValueError(f"kind {kind!r} needs a segment index")
+            return self._seg(kind, index)
+        if kind in ROBOT_KINDS:
+            if index is not None:
+                raise ValueError(f"kind {kind!r} takes no segment index")
+            return f"{self.root}/{ROBOT_KINDS[kind]}"
+        raise ValueError(f"unknown kind {kind!r}; known: {KINDS}")
 
 
 def parse(key: str) -> tuple[str, str, int | None]:
     """Split a concrete concord key into ``(robot, kind, index or None)``.
 
-    Raises ValueError for anything that is not exactly a key built by this
-    module (foreign prefixes, wildcards, bad robot names, index 0, leading zeros).
+    Raises ValueError for anything that is not exactly a key :class:`Keys` builds for a
+    message (foreign prefixes, wildcards, bad robot names, index 0, leading zeros).
     """
     if not isinstance(key, str):
         raise ValueError(f"not a key: {key!r}")
@@ -196,85 +168,3 @@ def parse(key: str) -> tuple[str, str, int | None]:
     if kind is None:
         raise ValueError(f"unknown concord key: {key!r}")
     return robot, kind, None
-
-
-def kind_of_message(kind: str) -> type[Message]:
-    """The protobuf class that travels on keys of ``kind`` (ValueError for ``alive``/unknown)."""
-    from bus_config.wire.schema import MESSAGE_TYPES
-
-    try:
-        return MESSAGE_TYPES[kind]
-    except KeyError:
-        raise ValueError(f"no message travels on kind {kind!r}") from None
-
-
-class Keys:
-    """Key builders bound to one robot name: ``Keys("arm").sense(3)``."""
-
-    __slots__ = ("robot",)
-
-    def __init__(self, robot: str = DEFAULT_ROBOT) -> None:
-        self.robot = validate_robot(robot)
-
-    def __repr__(self) -> str:
-        return f"Keys({self.robot!r})"
-
-    def sense(self, i: int) -> str:
-        """Sense key of segment ``i``."""
-        return sense(self.robot, i)
-
-    def state(self, i: int) -> str:
-        """State key of segment ``i``."""
-        return state(self.robot, i)
-
-    def cmd(self, i: int) -> str:
-        """Cmd key of segment ``i``."""
-        return cmd(self.robot, i)
-
-    def alive(self, i: int) -> str:
-        """Liveliness key of segment ``i``."""
-        return alive(self.robot, i)
-
-    def term(self) -> str:
-        """Leader term key."""
-        return term(self.robot)
-
-    def tip(self) -> str:
-        """Tip key."""
-        return tip(self.robot)
-
-    def target(self) -> str:
-        """Target key."""
-        return target(self.robot)
-
-    def event(self) -> str:
-        """Event key."""
-        return event(self.robot)
-
-    def control(self) -> str:
-        """Control key."""
-        return control(self.robot)
-
-    def claim(self) -> str:
-        """Claim queryable key."""
-        return claim(self.robot)
-
-    def all(self) -> str:
-        """``concord/<robot>/**``."""
-        return all(self.robot)
-
-    def sense_all(self) -> str:
-        """``seg/*/sense``."""
-        return sense_all(self.robot)
-
-    def state_all(self) -> str:
-        """``seg/*/state``."""
-        return state_all(self.robot)
-
-    def cmd_all(self) -> str:
-        """``seg/*/cmd``."""
-        return cmd_all(self.robot)
-
-    def alive_all(self) -> str:
-        """``seg/*/alive``."""
-        return alive_all(self.robot)

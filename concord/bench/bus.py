@@ -1,7 +1,7 @@
 """The bus floor: what one message costs on this machine, from two processes in ping-pong.
 
-``python -m concord.bench_bus --role pong --endpoint EP`` listens on EP and answers
-every ping; ``python -m concord.bench_bus --role ping --endpoint EP`` connects to it and
+``python -m concord.bench.bus --role pong --endpoint EP`` listens on EP and answers
+every ping; ``python -m concord.bench.bus --role ping --endpoint EP`` connects to it and
 sends ``--round-trips`` pings one after another.  Both open their session as the
 concord processes do (``bus_config``: the peer profile, pumped subscriptions,
 express publishers) and print one JSON line: round trips, wall time and the CPU
@@ -111,7 +111,7 @@ def bus_floor(round_trips: int = 2000, runtime: str | None = None) -> dict:
     from bus_config.transport.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "concord.bench_bus", "--round-trips", str(round_trips), "--endpoint", endpoint]
+    cmd = [sys.executable, "-m", "concord.bench.bus", "--round-trips", str(round_trips), "--endpoint", endpoint]
     env = runtime_env(runtime)
     procs = [subprocess.Popen([*cmd, "--role", role], stdout=subprocess.PIPE, text=True, env=env)
              for role in ("pong", "ping")]
@@ -136,7 +136,7 @@ def bus_floor(round_trips: int = 2000, runtime: str | None = None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m concord.bench_bus", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m concord.bench.bus", description=__doc__.splitlines()[0])
     parser.add_argument("--role", choices=("ping", "pong"), required=True)
     parser.add_argument("--endpoint", required=True, help="tcp/127.0.0.1:PORT (pong listens, ping connects)")
     parser.add_argument("--round-trips", type=int, default=2000)

@@ -12,6 +12,8 @@ from pathlib import Path
 
 from bus_config.node.files import in_use
 from bus_config.node.proc import exit_process
+from concord.cli.entry import print_run_end, stopped_early
+from concord.cli.outputs import RERUN_URL_SCHEMES, check_rerun_target, path_arg, same_file, writable_dir, writable_file
 from concord.config import (
     MAX_DISTRIBUTED_SEGMENTS,
     ConfigError,
@@ -20,9 +22,7 @@ from concord.config import (
     load_scenario,
     make_config,
 )
-from concord.entry import print_run_end, stopped_early
-from concord.launcher import CMD_TIMEOUT, PEER_MAX_SEGMENTS, START_TIMEOUT
-from concord.outputs import RERUN_URL_SCHEMES, check_rerun_target, path_arg, same_file, writable_dir, writable_file
+from concord.launch.launcher import CMD_TIMEOUT, PEER_MAX_SEGMENTS, START_TIMEOUT
 
 EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     faults.add_argument("--run-root", type=path_arg, help="where each run's directory goes (default: a temp dir)")
     faults.add_argument("--json", action="store_true", help="print the results as one JSON line last")
 
-    from concord.creds import add_parser as add_creds_parser
+    from concord.cli.creds import add_parser as add_creds_parser
 
     add_creds_parser(sub)
 
@@ -254,12 +254,12 @@ def _json_default(obj: object) -> object:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from concord.sim import simulate
+    from concord.sim.vectorised import simulate
 
     cfg, base = config_from_args(args)
     waypoints = cfg.waypoints(base)
     if cfg.faults:
-        from concord.faults import parse_faults
+        from concord.faults.inject import parse_faults
 
         parse_faults(cfg.faults, cfg.segments, cfg.duration)  # a bad spec is bad input here too
         print(f"concord: note: sim injects no faults ({len(cfg.faults)} in the scenario); "
@@ -270,21 +270,29 @@ def cmd_sim(args: argparse.Namespace) -> int:
                               f"{MAX_SERIES_SEGMENT_TICKS:.0e} (the series keeps every tick); shorten the run")
         writable_dir("--out", Path(args.out))
     keep_chords = bool(args.out)  # only series.npz needs every tick's chords
+    result = None
     if args.record:
-        from concord.mcapio import record_sim
+        if cfg.controller != "consensus":
+            raise ConfigError("--record: a recording is the bus traffic of the distributed protocol, and the "
+                              "centralized baseline has no bus; record a consensus run (or give --out)")
+        from concord.sim.loopback import LoopbackRun
 
         writable_file("--record", args.record)
+        lockstep = RunConfig(**{**cfg.to_dict(), "mode": "lockstep"})  # sim steps realtime's dt in lockstep
         try:
-            result = record_sim(cfg, waypoints, args.record, record_chords=keep_chords)
+            run = LoopbackRun(lockstep, waypoints, record=args.record)
+            summary = run.summary(run.run(), mcap=str(args.record))
         except OSError as exc:
             raise ConfigError(f"--record: cannot write {args.record} ({exc.strerror or exc})") from None
-        summary = result.summary(mcap=str(args.record))
+        if args.out:
+            result = simulate(cfg, waypoints, record_chords=True)
     else:
         result = simulate(cfg, waypoints, record_chords=keep_chords)
         summary = result.summary()
     if args.out:
-        from concord.series import write_series
+        from concord.analysis.series import write_series
 
+        assert result is not None
         write_series(Path(args.out), result, summary)
     _print_summary(summary, args.json)
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
@@ -317,7 +325,7 @@ def _up_failed(args: argparse.Namespace, run_dir: Path, line: str, code: int) ->
 
 def cmd_up(args: argparse.Namespace) -> int:
     from bus_config.wire.keys import validate_robot
-    from concord.launcher import (
+    from concord.launch.launcher import (
         Launch,
         Launcher,
         StartRefusedError,
@@ -347,7 +355,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.rerun is not None:
         rerun_file = check_rerun_target(args.rerun)
         _require_rerun("--rerun")
-    from concord.faults import parse_faults
+    from concord.faults.inject import parse_faults
 
     try:
         faults = parse_faults(cfg.faults, cfg.segments, cfg.duration)
@@ -377,7 +385,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     writable_dir("--run-dir", run_dir)
     secure, secure_info = {}, None
     if secure_run:
-        from concord.creds import secure_launch
+        from concord.cli.creds import secure_launch
 
         try:
             secure, secure_info = secure_launch(run_dir, cfg.segments, robot, creds_dir=args.creds, tls=args.tls,
@@ -444,7 +452,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
-    from concord.fault_suite import SuiteInterruptedError, format_suite
+    from concord.faults.suite import SuiteInterruptedError, format_suite
 
     try:
         return _run_faults(args)
@@ -458,7 +466,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def _run_faults(args: argparse.Namespace) -> int:
-    from concord.fault_suite import delay_margin, format_suite, run_suite
+    from concord.faults.suite import delay_margin, format_suite, run_suite
 
     if args.delay_margin:
         result = delay_margin(run_root=writable_dir("--run-root", Path(args.run_root)) if args.run_root else None)
@@ -482,7 +490,7 @@ def _run_faults(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from zipfile import BadZipFile
 
-    from concord.series import read_series
+    from concord.analysis.series import read_series
     from recorder.figures import write_figures
 
     out = Path(args.out)
@@ -538,7 +546,7 @@ def _read_report_input(path: Path, read_series):  # -> concord.series.Series
 
 def _series_of_mcap(path: Path):  # -> concord.series.Series
     """The figures' series of a recorded run; a note on stderr when the file was not read whole."""
-    from concord.mcapio import read_run, series_from_run
+    from concord.analysis.runlog import read_run, series_from_run
     from recorder.mcap_read import damage_note
 
     run = read_run(path)
@@ -635,7 +643,7 @@ def _damage(stats: dict) -> str:
 
 
 def cmd_resim(args: argparse.Namespace) -> int:
-    from concord.resim import format_report, resim_check
+    from concord.analysis.resim import format_report, resim_check
 
     path = _mcap_arg(args.mcap)
     try:
@@ -654,7 +662,7 @@ def cmd_resim(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "loop":
-        from concord.bench_loop import bench_loop, format_bench_loop
+        from concord.bench.loop import bench_loop, format_bench_loop
 
         sizes = args.segments or ([5] if args.quick else [5, 15, 50])
         ticks = args.ticks if args.ticks is not None else 300 if args.quick else 2000
@@ -666,14 +674,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print(json.dumps(result))
         return EXIT_OK
     if args.what == "record":
-        from concord.bench_record import bench_record, format_bench_record
+        from concord.bench.record import bench_record, format_bench_record
 
         result = bench_record(quick=args.quick)
         print(format_bench_record(result), flush=True)
         if args.json:
             print(json.dumps(result))
         return EXIT_OK
-    from concord.bench import bench_sim, format_bench
+    from concord.bench.sim import bench_sim, format_bench
 
     result = bench_sim(quick=args.quick)
     print(format_bench(result), flush=True)
@@ -683,7 +691,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_creds(args: argparse.Namespace) -> int:
-    from concord.creds import cmd_creds as run
+    from concord.cli.creds import cmd_creds as run
 
     return run(args)
 
@@ -702,7 +710,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"concord: error: {exc}", file=sys.stderr)
     except ConfigError as exc:
         print(f"concord: error: {exc}", file=sys.stderr)
-    except KeyboardInterrupt as stop:  # before a launcher took the signals over (concord.entry)
+    except KeyboardInterrupt as stop:  # before a launcher took the signals over (concord.cli.entry)
         return stopped_early(stop, sys.argv[1:] if argv is None else argv)
     return EXIT_BAD_INPUT
 

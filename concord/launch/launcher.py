@@ -23,12 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
+from bus_config.defaults import realtime_stale
 from bus_config.node.files import write_atomically
 from bus_config.node.proc import parse_stats
 from bus_config.transport.session import free_port
+from concord.analysis.metrics import build_summary
 from concord.config import RunConfig
-from concord.metrics import build_summary
-from plant.process import realtime_stale
 
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 3
@@ -331,7 +331,7 @@ class Launcher:
         """The monitor session (sim time from the tip, fault events) and the fault thread."""
         from bus_config.transport.bus import Bus
         from bus_config.wire import codec
-        from concord.faults import Injector
+        from concord.faults.inject import Injector
 
         bus = Bus.open(self.monitor_profile, listen=[], connect=[self.endpoint], robot=self.opts.robot,
                        name="launcher")
@@ -514,7 +514,7 @@ class Launcher:
         path = self.opts.record
         if path is None or not Path(path).exists():
             return None
-        from concord.mcapio import read_run
+        from concord.analysis.runlog import read_run
 
         try:
             run = read_run(path)

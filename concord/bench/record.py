@@ -13,7 +13,7 @@
 * **Replay speed**: MCAP messages per second into an ``.rrd`` file (``concord replay``), on a
   recorded simulation of N = 15 for 6 000 ticks (282 k messages; 2 000 ticks with ``quick``).
 
-``python -m concord.bench_record publish ...`` is the publisher process.
+``python -m concord.bench.record publish ...`` is the publisher process.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def publish_main(argv: list[str] | None = None) -> int:
     from bus_config.node.proc import emit_stats
     from bus_config.transport.bus import Bus
 
-    ap = argparse.ArgumentParser(prog="python -m concord.bench_record publish")
+    ap = argparse.ArgumentParser(prog="python -m concord.bench.record publish")
     ap.add_argument("--connect", required=True)
     ap.add_argument("--robot", default="bench")
     ap.add_argument("--segments", type=int, default=SEGMENTS)
@@ -176,7 +176,7 @@ def _trial(tmp: Path, name: str, ticks: int, rate: float) -> dict[str, Any]:
         rec = subprocess.Popen([*_python(), "-m", "recorder", "--out", str(out), "--robot", "bench", "--listen", ep],
                                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     try:
-        pub = subprocess.run([*_python(), "-m", "concord.bench_record", "publish", "--connect", ep, "--segments",
+        pub = subprocess.run([*_python(), "-m", "concord.bench.record", "publish", "--connect", ep, "--segments",
                               str(SEGMENTS), "--ticks", str(ticks), "--rate", repr(rate)],
                              capture_output=True, text=True, timeout=600)
         t_end = time.monotonic()
@@ -257,8 +257,8 @@ def bench_record(quick: bool = False) -> dict[str, Any]:
 
 def _replay_input(path: Path, ticks: int) -> Path:
     """A long N = 15 run to replay: ``concord sim --record`` of ``ticks`` ticks (47 messages each, plus /scene)."""
+    from concord.analysis.runlog import record_sim
     from concord.config import make_config
-    from concord.mcapio import record_sim
 
     cfg = make_config(None, {"segments": SEGMENTS, "duration": ticks * 0.01, "target": [-4.0, 9.0, 1.0]})
     record_sim(cfg, cfg.waypoints(None), path)
@@ -308,5 +308,5 @@ def format_bench_record(result: dict[str, Any]) -> str:
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "publish":
         exit_process(publish_main(sys.argv[2:]))
-    print("usage: python -m concord.bench_record publish --connect EP [--rate TICKS_PER_S]", file=sys.stderr)
+    print("usage: python -m concord.bench.record publish --connect EP [--rate TICKS_PER_S]", file=sys.stderr)
     sys.exit(2)

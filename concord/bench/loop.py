@@ -2,7 +2,7 @@
 
 Each size runs the plant, N agents and the leader as separate processes in
 lockstep (no recorder), then the in-process simulation of the same scenario
-and, in lockstep, the bare loop (``concord.bench_bare``: the same processes and
+and, in lockstep, the bare loop (``concord.bench.bare``: the same processes and
 messages, with none of concord's work), side by side in one invocation.
 """
 
@@ -13,11 +13,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from concord.bench_bare import bare_loop
-from concord.bench_bus import SINGLE_THREAD_RUNTIME, bus_floor, cpu_ceiling, messages_per_tick
+from concord.bench.bare import bare_loop
+from concord.bench.bus import SINGLE_THREAD_RUNTIME, bus_floor, cpu_ceiling, messages_per_tick
 from concord.config import make_config
-from concord.launcher import Launch, Launcher
-from concord.sim import simulate
+from concord.launch.launcher import Launch, Launcher
+from concord.sim.vectorised import simulate
 
 TARGETS = {5: 1000.0, 15: 500.0}
 RSS_TARGET_MB = 60.0
@@ -117,7 +117,7 @@ def format_bench_loop(result: dict) -> str:
         )
     if any("bare_ticks_per_s" in r for r in result["rows"]):
         lines.append("bare loop = the same processes and messages with struct payloads and no validation, law or"
-                     " logging (concord.bench_bare), run right after each size")
+                     " logging (concord.bench.bare), run right after each size")
         singles = " / ".join(f"{r.get('bare_single_thread_runtime_ticks_per_s', 0):.0f}" for r in result["rows"])
         lines.append(f"  same with ZENOH_RUNTIME on one thread: {singles} ticks/s")
     for r in result["rows"]:

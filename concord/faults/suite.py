@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from bus_config.wire import codec
+from concord.analysis.metrics import replay_switching
 from concord.config import (
     ConfigError,
     RunConfig,
@@ -32,9 +33,8 @@ from concord.config import (
     make_config,
     path_laplacian_lambda_max,
 )
-from concord.faults import parse_faults
-from concord.launcher import Launch, Launcher, holds_a_run
-from concord.metrics import replay_switching
+from concord.faults.inject import parse_faults
+from concord.launch.launcher import Launch, Launcher, holds_a_run
 from recorder.mcap_read import read_messages
 
 DETECTION_SLACK_NS = 250_000_000  # a detection sent just before the fault ended may be logged just after
@@ -201,7 +201,7 @@ def _tips_of(launcher: Launcher) -> np.ndarray:
 
     if launcher.result_path.exists():
         return np.array(json.loads(launcher.result_path.read_text())["tips"], dtype=float)
-    from concord.mcapio import read_run
+    from concord.analysis.runlog import read_run
 
     return read_run(launcher.opts.record).tips
 

@@ -1,6 +1,6 @@
 """The paper's closed forms measured on the simulation: the figures of the README's theory rows.
 
-``python -m concord.theory [--json]`` prints them; ``tests/test_theory.py`` asserts them against
+``python -m concord.analysis.theory [--json]`` prints them; ``tests/test_theory.py`` asserts them against
 the closed forms with the same functions:
 
 - eq. 24/26: ``|E(t)| = |E0| e^{-Kt}`` (RK4), and Euler's discrete rate ``(1 - K dt)^k``;
@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from concord.analysis.metrics import replay_switching
 from concord.config import RunConfig, load_scenario, make_config
-from concord.metrics import replay_switching
-from concord.sim import SimResult, simulate
+from concord.sim.vectorised import SimResult, simulate
 from tip_leader.law import dwell_time
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -113,7 +113,7 @@ def format_figures(f: dict) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m concord.theory", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m concord.analysis.theory", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print the figures as one JSON line last")
     args = parser.parse_args(argv)
     f = figures()

@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from concord.centralized import centralized_rates
+from concord.analysis.metrics import build_summary
 from concord.config import RunConfig
-from concord.metrics import build_summary
+from concord.sim.centralized import centralized_rates
 from plant.integrators import step
 from plant.kinematics import global_chords, initial_state, relative_rotations, tip_position
 from segment_agent.law import chain_rates

@@ -24,8 +24,8 @@ from typing import Any
 
 from bus_config.transport.secure import MAX_SEGMENTS, Creds, TlsError, identities, load_creds, write_creds
 from bus_config.wire.keys import validate_robot
+from concord.cli.outputs import path_arg
 from concord.config import ConfigError
-from concord.outputs import path_arg
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:

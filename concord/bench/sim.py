@@ -27,9 +27,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from concord.centralized import centralized_rates
 from concord.config import make_config
-from concord.sim import simulate
+from concord.sim.centralized import centralized_rates
+from concord.sim.vectorised import simulate
 from plant.kinematics import relative_rotations, tip_position, vec_buffer
 from segment_agent.law import NeighbourMsg, chain_rates, segment_command
 from segment_agent.local_law import segment_command_floats
@@ -267,7 +267,7 @@ def _agent_round_cost(seconds: float, repeats: int) -> float:
     from segment_agent.process import Agent
 
     bus = _NullBus()
-    agent = Agent(bus, 2, "lockstep", logging.getLogger("concord.bench"))
+    agent = Agent(bus, 2, "lockstep", logging.getLogger("concord.bench.sim"))
     p, R = _random_chain(3, seed=4)
     rel = relative_rotations(R)
     keys = bus.keys

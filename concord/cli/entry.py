@@ -44,7 +44,7 @@ def entry() -> None:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, _raise_early_stop)
     try:
-        from concord.cli import entry as cli_entry
+        from concord.cli.main import entry as cli_entry
     except KeyboardInterrupt as stop:
         raise SystemExit(stopped_early(stop, sys.argv[1:])) from None
     cli_entry()

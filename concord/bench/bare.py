@@ -9,7 +9,7 @@ computed and nothing is logged.  Its ticks/s, measured in the same
 invocation as the real loop, is what this machine allows for that message
 graph; the real loop's ratio to it is the cost of everything concord adds.
 
-``python -m concord.bench_bare --role plant|agent|leader ...``; :func:`bare_loop`
+``python -m concord.bench.bare --role plant|agent|leader ...``; :func:`bare_loop`
 starts the whole set and returns the plant's figures.
 """
 
@@ -25,7 +25,7 @@ import threading
 import time
 
 from bus_config.node.proc import exit_process
-from concord.bench_bus import cpu_seconds, runtime_env
+from concord.bench.bus import cpu_seconds, runtime_env
 
 WARMUP_TICKS = 100
 RECORD = struct.Struct("<q12d")  # tick, then p (3) and a rotation (9): a sense, a state or the tip
@@ -161,7 +161,7 @@ def bare_loop(segments: int, ticks: int, timeout: float = 600.0, runtime: str | 
     from bus_config.transport.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    base = [sys.executable, "-m", "concord.bench_bare", "--endpoint", endpoint, "--segments", str(segments)]
+    base = [sys.executable, "-m", "concord.bench.bare", "--endpoint", endpoint, "--segments", str(segments)]
     env = runtime_env(runtime)
     plant = subprocess.Popen([*base, "--role", "plant", "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True,
                              env=env)
@@ -184,7 +184,7 @@ def bare_loop(segments: int, ticks: int, timeout: float = 600.0, runtime: str | 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m concord.bench_bare", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m concord.bench.bare", description=__doc__.splitlines()[0])
     parser.add_argument("--role", choices=("plant", "agent", "leader"), required=True)
     parser.add_argument("--endpoint", required=True)
     parser.add_argument("--segments", type=int, required=True)

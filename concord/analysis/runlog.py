@@ -1,13 +1,4 @@
-"""MCAP for the concord CLI: the in-process simulation recorded as a distributed run would be, and MCAP -> Series.
-
-:class:`SimRecorder` wraps the simulation's rates function.  Every evaluation
-(tick, stage) becomes the messages the processes would have sent for that bus
-round, encoded with :mod:`bus_config.wire.codec` exactly as they encode them: the
-plant's ``tip`` and ``sense``, each agent's ``state``, the leader's ``term``
-and each agent's ``cmd``; plus the final ``tip`` and the leader's answer to it,
-and ``config``/``start``/``waypoints``/``waypoint``/``run_end`` events.  Log
-times are synthetic: the sim time in ns plus a running offset that keeps
-file order.
+"""A concord MCAP read back into arrays: :func:`read_run`; and into the series the figures draw.
 
 :func:`read_run` reads any concord MCAP (also a truncated one) into arrays;
 :func:`series_from_run` turns that into the :class:`concord.series.Series`
@@ -25,16 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from bus_config.wire import codec
-from bus_config.wire.keys import Keys
-from concord.config import RunConfig
-from concord.series import Series
+from concord.analysis.series import Series
 from plant.integrators import step
-from plant.kinematics import global_chords, relative_rotations, rotations_from_relative, tip_position
-from recorder.mcap_out import SCENE_TOPIC, McapLog
+from plant.kinematics import global_chords, relative_rotations, rotations_from_relative
 from recorder.messages import decoded
-from recorder.scene import SCENE_SCHEMA, build_scene, scene_schema_bytes, waypoints_from_event
-from tip_leader.law import Switcher, error_norm, leader_term, tip_error
+from recorder.scene import waypoints_from_event
 
 Array = np.ndarray
 Rates = Callable[[Array, Array, int], tuple[Array, Array]]
@@ -42,143 +28,6 @@ Rates = Callable[[Array, Array, int], tuple[Array, Array]]
 #: Event kinds that become markers in the figures (waypoint switches are drawn by the figures themselves).
 MARKER_KINDS = frozenset(("fault", "death", "stale", "join", "deadline_miss", "target", "start_incomplete",
                           "rejoin", "restart", "handover"))
-
-
-# =============================================================================== sim -> MCAP
-
-
-class SimRecorder:
-    """Writes the bus traffic of an in-process run into an MCAP file (see the module docstring)."""
-
-    def __init__(self, path: str | os.PathLike[str], cfg: RunConfig, waypoints: Array, *, robot: str = "arm",
-                 scene_every: int = 10) -> None:
-        self.cfg, self.waypoints = cfg, np.asarray(waypoints, dtype=float)
-        self.keys = Keys(robot)
-        self.n = cfg.segments
-        self.log = McapLog(path, chunk_size=1024 * 1024, flush_interval=3600.0, library="concord-sim")
-        self.scene_every = scene_every
-        if scene_every > 0:
-            sid = self.log.foreign_schema_id(SCENE_SCHEMA, scene_schema_bytes())
-            self.scene = self.log.add_channel(SCENE_TOPIC, sid, {"derived": "concord sim"})
-        n = self.n
-        ch = self.log.channel
-        self.ch_tip, self.ch_term, self.ch_event = ch(self.keys.tip()), ch(self.keys.term()), ch(self.keys.event())
-        self.ch_sense = [ch(self.keys.sense(i)) for i in range(1, n + 1)]
-        self.ch_state = [ch(self.keys.state(i)) for i in range(1, n + 1)]
-        self.ch_cmd = [ch(self.keys.cmd(i)) for i in range(1, n + 1)]
-        self.consensus = cfg.controller == "consensus"
-        self.leader = "leader" if self.consensus else "centralized"
-        self.tick = -1
-        self._seq = 0
-        self._t_ns = 0
-
-    # ---------------------------------------------------------------- writing
-
-    def _put(self, channel: Any, data: bytes) -> None:
-        self._seq += 1
-        self.log.write(channel, data, self._t_ns + self._seq, self._t_ns)
-
-    def event(self, kind: str, source: str, tick: int, detail: Any, segment: int = 0) -> None:
-        t = tick * self.cfg.dt
-        self._put(self.ch_event, codec.encode_event(kind, source, tick=tick, sim_time=t, segment=segment,
-                                                    detail=detail))
-
-    def start(self, switcher: Switcher) -> None:
-        """The opening events: config, start, the leader's waypoint list."""
-        cfg = self.cfg
-        self.event("config", "sim", 0, {**cfg.to_dict(), "ticks": cfg.ticks, "initial_length": cfg.initial_length,
-                                        "source": "concord sim"})
-        self.event("start", "sim", 0, {"segments": cfg.segments, "mode": "lockstep", "ticks": cfg.ticks,
-                                       "dt": cfg.dt, "integrator": cfg.integrator,
-                                       "segment_length": cfg.segment_length, "init_bend": cfg.init_bend})
-        pts = switcher.waypoints.tolist()
-        self.event("waypoints", self.leader, 0, {"waypoints": pts, "start": 0, "total": len(pts), "gain": cfg.gain,
-                                                 "gamma": switcher.gamma})
-
-    def _leader(self, tick: int, stage: int, tip: Array, R_end: Array, switcher: Switcher, before: int) -> None:
-        """The leader's part of a round: switching event (stage 0) and the term, as tip_leader does it."""
-        t = tick * self.cfg.dt
-        if stage == 0 and switcher.reached > before:
-            switched = switcher.active != self._active
-            self._put(self.ch_event, codec.encode_event(
-                "waypoint", self.leader, tick=tick, sim_time=t,
-                detail={"reached": switcher.reached - 1, "next": switcher.active if switched else None,
-                        "of": len(switcher.waypoints)}))
-        if self.consensus:
-            error = tip_error(tip, switcher.target)
-            u = leader_term(R_end, error, self.cfg.gain)
-            self._put(self.ch_term, codec.encode_term(tick, stage, self.n, u, switcher.active, error_norm(error)))
-        self._active = switcher.active
-
-    def wrap(self, rates: Rates, switcher: Switcher) -> Rates:
-        """The simulation's rates function, recording every evaluation as one bus round."""
-        self.switcher = switcher
-        self._active = switcher.active
-        self.start(switcher)
-        n, dt = self.n, self.cfg.dt
-
-        def recorded(p: Array, R: Array, stage: int) -> tuple[Array, Array]:
-            if stage == 0:
-                self.tick += 1
-            k = self.tick
-            t = k * dt
-            self._t_ns = round(t * 1e9)
-            self._seq = 0
-            tip, rel = self._sensors(k, stage, t, p, R)
-            if self.consensus:
-                for i in range(1, n + 1):
-                    self._put(self.ch_state[i - 1], codec.encode_state(k, stage, i, p[i - 1], rel[i - 1]))
-            before = switcher.reached
-            v, w = rates(p, R, stage)
-            self._leader(k, stage, tip, R[n - 1], switcher, before)
-            for i in range(1, n + 1):
-                self._put(self.ch_cmd[i - 1], codec.encode_cmd(k, stage, i, v[i - 1], w[i - 1]))
-            if stage == 0 and self.scene_every > 0 and k % self.scene_every == 0:
-                wp = switcher.waypoints
-                self._put(self.scene, build_scene(np.asarray(p), np.asarray(rel), t, tip, wp[switcher.active], wp))
-            return v, w
-
-        return recorded
-
-    def _sensors(self, k: int, stage: int, t: float, p: Array, R: Array, final: bool = False) -> tuple[Array, Array]:
-        """The plant's sensors for round (k, stage): the tip, then every segment's sense; returns the tip
-        and the relative rotations."""
-        n = self.n
-        tip = tip_position(p, R)
-        rel = relative_rotations(R)
-        self._put(self.ch_tip, codec.encode_tip(k, stage, t, tip, R[n - 1], n, n))
-        for i in range(1, n + 1):
-            self._put(self.ch_sense[i - 1], codec.encode_sense(k, stage, i, t, p[i - 1], rel[i - 1], i > 1, i < n,
-                                                               i == n, final=final))
-        return tip, rel
-
-    def finish(self, p: Array, R: Array, status: str = "ok") -> None:
-        """The plant's final tip and senses, the leader's answer to it, ``run_end``; then the MCAP summary."""
-        n = self.n
-        k = self.tick + 1
-        t = k * self.cfg.dt
-        self._t_ns, self._seq = round(t * 1e9), 0
-        tip, _rel = self._sensors(k, 0, t, p, R, final=True)  # the last configuration, for the record
-        sw = self.switcher
-        before = sw.reached
-        sw.update(tip)
-        self._leader(k, 0, tip, R[n - 1], sw, before)
-        self.event("run_end", "sim", k, {"status": status, "ticks": k})
-        self.log.close()
-
-
-def record_sim(cfg: RunConfig, waypoints: Array, path: str | os.PathLike[str], **kwargs: Any) -> Any:
-    """Run :func:`concord.sim.simulate` and write its bus traffic to ``path``; returns the SimResult."""
-    from concord.sim import simulate
-
-    rec = SimRecorder(path, cfg, waypoints)
-    try:
-        result = simulate(cfg, waypoints, wrap_rates=rec.wrap, **kwargs)
-    except BaseException:
-        rec.log.close()
-        raise
-    rec.finish(result.p_final, result.R_final)
-    return result
 
 
 # =============================================================================== MCAP -> arrays

@@ -1,0 +1,169 @@
+"""Every default, limit, timeout and exit code of concord, in one place (docs/design.md, "Defaults").
+
+The run's parameters are a table (:data:`RUN_PARAMS`): the scenario keys and
+``concord sim``/``up`` flags (``concord.config.RunConfig``), the processes'
+flags and their ``CONCORD_*`` environment variables, and docker-compose's
+settings are all read from it, so a default exists once.  The protocol's
+timing constants follow; the processes and the cores import them from here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+# ------------------------------------------------------------------ the robot and the run
+
+
+@dataclass(frozen=True)
+class Param:
+    """One run parameter: its scenario key (``name``), default, environment variable and meaning."""
+
+    name: str
+    default: Any
+    env: str
+    help: str
+    choices: tuple[str, ...] = ()
+
+    @property
+    def flag(self) -> str:
+        """``--segment-length`` for ``segment_length``."""
+        return "--" + self.name.replace("_", "-")
+
+
+ROBOT = "arm"
+SEGMENTS = 5
+SEGMENT_LENGTH = 1.0  # cm
+INIT_BEND = 0.3  # rad
+GAIN = 0.764  # K, 1/s (the paper's fast case, 2 lambda_2 for N = 5)
+GAMMA = 0.01  # cm
+DT = 0.01  # s
+DURATION = 40.0  # s of simulated time
+TARGET = (-1.5, 3.5, 0.0)  # cm
+SPACING = 1.0  # cm between the waypoints of a built-in trajectory
+INTEGRATOR = "euler"
+MODE = "lockstep"
+RATE = 100.0  # Hz, realtime
+TIME_SCALE = 1.0  # simulated s per wall s, realtime
+CMD_TIMEOUT = 1.0  # s, lockstep: a live agent silent this long is held still for the round
+STALE = 0.1  # s, realtime: a command older than this counts as zero (never under STALE_PERIODS periods)
+START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader (and the recorder) before tick 0
+CLAIM_HOLD = 5.0  # s a slot claimed by an --index auto agent stays reserved until its token appears
+
+RUN_PARAMS: dict[str, Param] = {p.name: p for p in (
+    Param("segments", SEGMENTS, "CONCORD_SEGMENTS", "N, the number of segments"),
+    Param("segment_length", SEGMENT_LENGTH, "CONCORD_SEGMENT_LENGTH", "arc length of each segment at the start, cm"),
+    Param("init_bend", INIT_BEND, "CONCORD_INIT_BEND", "bend angle of each segment at the start, rad"),
+    Param("gain", GAIN, "CONCORD_GAIN", "K of Edot = -K E, 1/s"),
+    Param("gamma", GAMMA, "CONCORD_GAMMA", "switch to the next waypoint once |E| < gamma, cm (eq. 7-9)"),
+    Param("dt", DT, "CONCORD_DT", "lockstep step, simulated s (realtime steps time-scale / rate)"),
+    Param("duration", DURATION, "CONCORD_DURATION", "simulated s to run"),
+    Param("spacing", SPACING, "CONCORD_SPACING", "waypoint spacing of built-in trajectories, cm"),
+    Param("integrator", INTEGRATOR, "CONCORD_INTEGRATOR", "lockstep integrator (realtime is euler)",
+          ("euler", "rk4")),
+    Param("mode", MODE, "CONCORD_MODE", "lockstep: the plant is the clock; realtime: a fixed wall-clock period",
+          ("lockstep", "realtime")),
+    Param("rate", RATE, "CONCORD_RATE", "realtime: plant rate, Hz"),
+    Param("time_scale", TIME_SCALE, "CONCORD_TIME_SCALE", "realtime: simulated s per wall s"),
+    Param("cmd_timeout", CMD_TIMEOUT, "CONCORD_CMD_TIMEOUT", "lockstep: hold a silent agent still after this many s"),
+    Param("stale", STALE, "CONCORD_STALE", "realtime: a command older than this many wall s counts as zero"),
+    Param("start_timeout", START_TIMEOUT, "CONCORD_START_TIMEOUT",
+          "wall s to wait for every agent and the leader before tick 0"),
+    Param("claim_hold", CLAIM_HOLD, "CONCORD_CLAIM_HOLD",
+          "--index auto: s a claimed slot stays reserved until the claimer's token appears"),
+)}
+
+# ------------------------------------------------------------------ limits
+
+MAX_SEGMENTS = 100_000  # segment indices run 1..MAX_SEGMENTS
+MAX_DISTRIBUTED_SEGMENTS = 200  # one OS process per segment
+PEER_MAX_SEGMENTS = 60  # above this, concord up takes the router topology (a peer mesh of N + 3 stalls)
+MAX_TICKS = 100_000_000
+MAX_DT = 10.0  # s
+MAX_GAIN = 1.0e3  # 1/s
+MAX_SEGMENT_LENGTH = 1.0e4  # cm
+MAX_RATE = 100_000.0  # Hz, an in-process realtime scenario's step included
+MAX_REALTIME_RATE = 1000.0  # Hz: a distributed realtime plant's period must leave room for a bus round
+MAX_TIME_SCALE = 1.0e4
+MAX_COORD = 1.0e6  # cm from the base: waypoints and targets
+MAX_WAYPOINTS = 100_000
+MAX_CMD_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as implausible
+#: the stability bound of ``x' = -a x`` stepped at dt: ``a dt`` must stay below it (real-axis stability limit)
+STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
+STALE_PERIODS = 2.5  # realtime: a command is never stale sooner than this many periods
+
+# ------------------------------------------------------------------ the protocol's timing
+
+RESEND_AFTER = 0.05  # s a lockstep round may wait before an agent re-sends its state (the leader its term)
+MAX_RESEND_GAP = 1.0  # s: an agent's wait doubles after each re-send in one round, up to this
+LEADER_MAX_RESENDS = 20  # per term; then the leader stays quiet until the next tip
+MAX_AHEAD = 64  # hostile input: a tick this far past a source's newest is refused (node.guards.TickGuard)
+RESYNC_AFTER = 3.0  # s without an accepted message before a source's ticks are taken afresh (a restarted plant)
+RESTART_AFTER = 0.1  # s without a message before one of round (0, 0) starts a new run
+MAX_BUFFERED_ROUNDS = 64  # lockstep rounds an agent buffers ahead per neighbour
+MAX_NEIGHBOURS = 64  # distinct neighbours (bridging) an agent ever listens to
+JOIN_WAIT = 10.0  # s an agent's join event waits for a recorder's subscription to be known
+NO_SENSE_WARNING = 10.0  # s without a first sense before an agent says it hears no plant
+POLL = 0.05  # s: a waiting plant looks at the clock at least this often
+SELF_PAUSE = 0.5  # s: a poll that came this much late means the plant itself was paused, not its agents
+START_REPORT_EVERY = 5.0  # s between the plant's "waiting ... for" lines while it starts
+ROWS_MAX = 24  # lockstep Euler on chains up to this many segments steps on float rows (plant.rows)
+
+# ------------------------------------------------------------------ exit codes
+
+EXIT_OK = 0  # converged
+EXIT_NOT_CONVERGED = 1
+EXIT_BAD_INPUT = 2
+EXIT_RUN_FAILED = 3  # the run, a child or an output failed
+EXIT_SIGNAL = 128  # + the signal that stopped it
+EXIT_BROKEN_PIPE = EXIT_SIGNAL + 13  # the reader of stdout left early, as for a process that SIGPIPE ends
+
+
+def param_problem(name: str, value: Any) -> str | None:
+    """What is wrong with run parameter ``name`` = ``value`` on its own (None: nothing); the reason only.
+
+    The one rule per parameter that a scenario (``concord.config``) and a process's flags both apply.
+    """
+    param = RUN_PARAMS[name]
+    if param.choices:
+        return None if value in param.choices else f"must be one of {', '.join(param.choices)}"
+    if name == "segments":
+        if isinstance(value, bool) or not isinstance(value, int):
+            return "expected an integer"
+        return None if 1 <= value <= MAX_SEGMENTS else f"must be between 1 and {MAX_SEGMENTS}"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return "expected a number"
+    try:
+        x = float(value)
+    except OverflowError:  # an integer too large for a float
+        x = math.inf
+    if not math.isfinite(x):
+        return "must be a finite number"
+    if name == "init_bend":
+        return None if abs(x) < 2 * math.pi else "must lie in (-2 pi, 2 pi)"
+    upper = _UPPER.get(name)
+    if x <= 0:
+        return "must be a finite number > 0"
+    if upper is not None and x > upper:
+        return f"must be <= {upper:g}"
+    return None
+
+
+#: run parameters with an upper bound (the rest need only be finite and > 0)
+_UPPER = {"segment_length": MAX_SEGMENT_LENGTH, "gain": MAX_GAIN, "dt": MAX_DT, "rate": MAX_RATE,
+          "time_scale": MAX_TIME_SCALE}
+
+
+def path_laplacian_lambda_max(n: int) -> float:
+    """The largest eigenvalue of the n-node path Laplacian, ``2 + 2 cos(pi / n)`` (0 for one segment)."""
+    return 2.0 + 2.0 * math.cos(math.pi / n) if n > 1 else 0.0
+
+
+def realtime_stale(stale: float, rate: float) -> float:
+    """The realtime staleness limit: ``stale`` s, but never under ``STALE_PERIODS`` periods.
+
+    A command is held a whole period before the next one comes, so a limit under
+    one period would hold every segment still at low rates (1 Hz with the 0.1 s default).
+    """
+    return max(stale, STALE_PERIODS / rate)

@@ -1,0 +1,158 @@
+"""A node core on a zenoh bus: the thin adapter every process runs (docs/design.md, "Processes").
+
+:class:`NodeRuntime` declares what the core asks for (subscriptions, liveliness
+watches and tokens, queryables), feeds it every input with the time on the
+process's monotonic clock, and publishes what it returns.  Inputs arrive on
+zenoh's and the subscriptions' threads; one lock makes the core see one input
+at a time, and the thread that delivered an input publishes the core's answer
+at once (a lockstep round costs no hand-off to another thread).  The main
+thread fires the core's timer, checks for subscribers a core waits to know of
+(:class:`~bus_config.node.core.Notify`), and passes a stop signal on.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from bus_config.node.core import Notify, Outputs, Publish, Serve, Subscribe, Token, Watch
+from bus_config.node.proc import StopFlag
+from bus_config.wire.keys import parse
+
+SLICE = 0.05  # s: the main thread looks at the timer, matches and the stop flag at least this often
+#: kinds published with zenoh's express flag (no batching): the control loop's messages
+EXPRESS = frozenset(("sense", "state", "cmd", "term", "tip"))
+
+Send = Callable[[bytes], Any]
+
+
+def _express(key: str) -> bool:
+    try:
+        return parse(key)[1] in EXPRESS
+    except ValueError:
+        return False
+
+
+class NodeRuntime:
+    """Runs ``core`` on ``bus`` (a :class:`bus_config.transport.bus.Bus`) until the core is done or stopped."""
+
+    def __init__(self, bus: Any, core: Any, log: logging.Logger | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus, self.core, self.clock = bus, core, clock
+        self.log = log or logging.getLogger(bus.name or "node")
+        self.lock = threading.Lock()
+        self.pubs: dict[str, Send] = {}
+        self._raw: dict[str, Any] = {}  # key -> the bus's own publisher (its matching status)
+        self._wrap: Callable[[Send, str], Send] | None = None
+        self.notify: set[str] = set()
+
+    # ------------------------------------------------------------------ outputs
+
+    def _publisher(self, key: str) -> Send:
+        pub = self.bus.publisher(key, express=_express(key))
+        self._raw[key] = pub
+        send: Send = pub if self._wrap is None else self._wrap(pub, key)
+        self.pubs[key] = send
+        return send
+
+    def wrap_publishers(self, wrap: Callable[[Send, str], Send]) -> None:
+        """Route every publication, now and later, through ``wrap(send, key)`` (a fault run's delay)."""
+        with self.lock:
+            self._wrap = wrap
+            for key, pub in self._raw.items():
+                self.pubs[key] = wrap(pub, key)
+
+    def apply(self, outs: Outputs) -> None:
+        """Carry out a core's outputs (the caller holds :attr:`lock`)."""
+        pubs = self.pubs
+        for out in outs:
+            if type(out) is Publish:
+                send = pubs.get(out.key)
+                (send or self._publisher(out.key))(out.payload)
+            elif type(out) is Subscribe:
+                self.bus.subscribe(out.key, self.on_message)
+            elif type(out) is Watch:
+                self.bus.watch_liveliness(out.key, self.on_liveliness)
+            elif type(out) is Token:
+                self.bus.declare_token(out.key)
+            elif type(out) is Serve:
+                self.bus.queryable(out.key, self.on_query)
+            elif type(out) is Notify:
+                if out.key not in self.pubs:
+                    self._publisher(out.key)
+                self.notify.add(out.key)
+            else:
+                raise TypeError(f"not a core output: {out!r}")
+
+    # ------------------------------------------------------------------ inputs (bus threads)
+
+    def on_message(self, key: str, payload: bytes) -> None:
+        with self.lock:
+            self.apply(self.core.on_message(key, payload, self.clock()))
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        with self.lock:
+            self.apply(self.core.on_liveliness(key, alive, self.clock()))
+
+    def on_query(self, key: str, payload: bytes | None) -> bytes | None:
+        with self.lock:
+            reply, outs = self.core.on_query(key, payload, self.clock())
+            self.apply(outs)
+        return reply
+
+    # ------------------------------------------------------------------ the main thread
+
+    def call(self, method: str, timeout: float | None = None) -> bool:
+        """Feed the core ``method`` (``start``, ``on_timer``, ``on_stop``) under the lock; False if the lock
+        could not be had within ``timeout`` s (a callback stuck in zenoh must not keep the main thread
+        from a stop signal)."""
+        if not self.lock.acquire(timeout=-1 if timeout is None else timeout):
+            return False
+        try:
+            self.apply(getattr(self.core, method)(self.clock()))
+        finally:
+            self.lock.release()
+        return True
+
+    def run(self, stop: StopFlag, *, every: Callable[[], None] | None = None, started: bool = False) -> None:
+        """Start the core (unless ``started``), then fire its timers until it is done; a stop signal goes
+        to its ``on_stop``.
+
+        ``every()``: called under the lock on each pass of the main thread (at least every SLICE s).
+        """
+        if not started:
+            self.call("start")
+        stopping = False
+        core = self.core
+        while not core.done:
+            if stop and not stopping:
+                stopping = self.call("on_stop", SLICE)
+                continue
+            now = self.clock()
+            due = core.timer
+            if due is not None and now >= due:
+                self.call("on_timer", SLICE)
+                continue
+            if self.notify:
+                self._check_matches()
+            if every is not None and self.lock.acquire(timeout=SLICE):
+                try:
+                    every()
+                finally:
+                    self.lock.release()
+            wait = SLICE if due is None else min(SLICE, due - now)
+            if wait > 0:
+                stop.wait(wait)
+
+    def _check_matches(self) -> None:
+        for key in sorted(self.notify):
+            pub = self._raw.get(key)
+            if pub is not None and pub.matching and self.lock.acquire(timeout=SLICE):
+                try:
+                    self.notify.discard(key)
+                    self.apply(self.core.on_matched(key, self.clock()))
+                finally:
+                    self.lock.release()

@@ -1,0 +1,1 @@
+"""``concord bench``: figures and JSON, not tests (docs/results.md)."""

@@ -1,0 +1,1 @@
+"""Fault runs: kill, freeze, delay or restart a process by spec; the fault suite; the delay margin."""

@@ -1,0 +1,1 @@
+"""``concord up``: the processes of one distributed run, started, watched and stopped by PID."""

@@ -1,0 +1,117 @@
+"""Every core of a distributed run in one process, on the loopback bus (docs/design.md, "Loopback").
+
+:class:`LoopbackRun` puts the plant, N segment agents, the leader and
+optionally a recorder on one :class:`bus_config.transport.loopback.Loopback`,
+the same cores the processes run, fed the same bytes.  ``concord sim
+--record`` records through it, the unit tests run the protocol on it (faults
+included, on the virtual clock), and a lockstep run on it equals ``concord
+sim`` bit for bit.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bus_config import defaults as D
+from bus_config.transport.loopback import Loopback
+from bus_config.wire import codec
+from bus_config.wire.keys import Keys
+from concord.analysis.metrics import build_summary
+from concord.config import RunConfig
+from plant.core import PlantCore, PlantSettings
+from segment_agent.core import AgentCore
+from tip_leader.core import LeaderCore
+
+QUIET = logging.getLogger("concord.loopback")
+
+
+def plant_settings(cfg: RunConfig, *, wait_recorder: bool = False, robot: str = D.ROBOT,
+                   **timing: Any) -> PlantSettings:
+    """The plant's settings of run ``cfg`` (``timing``: ``cmd_timeout``, ``stale``, ``start_timeout``)."""
+    return PlantSettings(segments=cfg.segments, segment_length=cfg.segment_length, init_bend=cfg.init_bend,
+                         dt=cfg.dt, duration=cfg.duration, integrator=cfg.integrator, mode=cfg.mode, rate=cfg.rate,
+                         time_scale=cfg.time_scale, wait_recorder=wait_recorder, bridge=cfg.repair == "bridge",
+                         robot=robot, **timing)
+
+
+@dataclass
+class LoopbackRun:
+    """The cores of one run on one loopback bus; :meth:`run` plays it to the plant's end."""
+
+    cfg: RunConfig
+    waypoints: np.ndarray
+    record: str | os.PathLike[str] | None = None
+    robot: str = D.ROBOT
+    latency: float = 0.0
+    timing: dict[str, float] = field(default_factory=dict)  # cmd_timeout, stale, start_timeout
+    log: logging.Logger = QUIET
+
+    def __post_init__(self) -> None:
+        cfg = self.cfg
+        self.keys = Keys(self.robot)
+        self.bus = Loopback(latency=self.latency)
+        self.recorder: Any = None
+        if self.record is not None:
+            from recorder.recording import RecordingNode
+
+            self.recorder = RecordingNode(self.record, robot=self.robot, log=self.log)
+            self.bus.add("recorder", self.recorder)
+        self.plant = PlantCore(plant_settings(cfg, wait_recorder=False, robot=self.robot, **self.timing),
+                               log=self.log)
+        self.leader = LeaderCore(self.waypoints, cfg.gain, cfg.gamma, robot=self.robot, log=self.log)
+        self.agents = {i: AgentCore(i, cfg.mode, robot=self.robot, log=self.log) for i in range(1, cfg.segments + 1)}
+        self._tick_actions: dict[int, list[Callable[[], None]]] = {}
+        self.bus.taps.append(self._on_tap)
+        if self.recorder is not None:
+            self.announce_config()
+        self.bus.add("plant", self.plant)
+        self.bus.add("leader", self.leader)
+        for i, agent in self.agents.items():
+            self.bus.add(f"seg{i}", agent)
+
+    def announce_config(self) -> None:
+        """The run's configuration as an ``event`` of kind ``config``, as ``concord up`` announces it."""
+        cfg = self.cfg
+        detail = {**cfg.to_dict(), "robot": self.robot, "ticks": cfg.ticks, "initial_length": cfg.initial_length,
+                  "source": "concord sim"}
+        self.bus.publish(self.keys.event(), codec.encode_event("config", "sim", detail=detail), sender="sim")
+
+    # ------------------------------------------------------------------ faults, by tick
+
+    def on_tick(self, tick: int, action: Callable[[], None]) -> None:
+        """Call ``action()`` when the plant's tip of ``tick`` (stage 0) goes out."""
+        self._tick_actions.setdefault(tick, []).append(action)
+
+    def _on_tap(self, _t: float, _sender: str, key: str, payload: bytes) -> None:
+        if not self._tick_actions or key != self.keys.tip():
+            return
+        msg = codec.decode("tip", payload)
+        if msg.stage == 0:
+            for action in self._tick_actions.pop(msg.tick, ()):
+                action()
+
+    # ------------------------------------------------------------------ running
+
+    def run(self, max_events: int | None = None) -> dict:
+        """Until the plant's run is over, then what it sent last is delivered; returns the plant's result."""
+        bus = self.bus
+        bus.run(done=lambda: self.plant.done, max_events=max_events)
+        bus.run(until=bus.now)  # the last senses, run_end and the leader's answer to the last tip
+        if self.recorder is not None:
+            self.recorder.close()
+        return self.plant.result()
+
+    def summary(self, result: dict, mcap: str | None = None) -> dict:
+        """The ``--json`` summary of the run (as ``concord sim`` gives it)."""
+        cfg = self.cfg
+        return build_summary(segments=cfg.segments, gain=cfg.gain, dt=result["dt"], gamma=cfg.gamma,
+                             tips=np.array(result["tips"], dtype=float), waypoints=self.waypoints,
+                             p_final=np.array(result["p"], dtype=float), R_final=np.array(result["R"], dtype=float),
+                             initial_length=cfg.initial_length, mcap=mcap,
+                             extra={"controller": cfg.controller, "integrator": cfg.integrator})

@@ -1,0 +1,591 @@
+"""The plant's protocol as a sans-IO state machine: the robot's true state, its sensors, and the clock
+(docs/design.md, "Plant").
+
+It integrates the commands ``(v_i, omega_i)`` it hears on ``seg/*/cmd`` and
+plays every segment's sensor (``seg/<i>/sense``: ``p_i`` and ``rel_i``) and the
+tip localisation sensor (``tip``).  A hardware bridge could take its place.
+
+Start: it waits until every slot 1..N is held by an agent's token, the leader
+is up and (with ``wait_recorder``) a recorder records, or ``start_timeout`` s;
+then it runs with those present, holding the others still.
+lockstep: one bus round per integrator evaluation; the round closes when every
+live agent's command is in (a token that vanishes drops its agent; an agent
+silent for ``cmd_timeout`` s is held still from that round until its commands
+come back).  The round that completes a step starts the next at once.
+realtime: a fixed period (the core's timer), a zero-order hold of each
+segment's newest command, and commands older than ``stale`` s count as zero.
+Dead or silent segments are held still, and so is the whole robot while the
+leader is gone.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bus_config import defaults as D
+from bus_config.node.core import CoreBase, Outputs, Publish, Serve, Subscribe, Watch
+from bus_config.node.guards import RejectCounter
+from bus_config.wire import codec
+from bus_config.wire.codec import BadMessage, decode_claim, encode_claim_reply
+from bus_config.wire.keys import Keys
+from plant import rows
+from plant.claims import ClaimBook
+from plant.integrators import Stages, stages, step
+from plant.kinematics import initial_state, relative_rotations, tip_position
+from plant.topology import Links, chain_links, sensed_rotations
+
+Vec = tuple[float, ...]  # three finite floats of a validated command
+ALONE = Links(0, 0, False)
+ZERO: Vec = (0.0, 0.0, 0.0)
+
+
+@dataclass
+class PlantSettings:
+    """What a plant run needs (the plant's flags; ``concord.config.RunConfig`` for a launched run)."""
+
+    segments: int = D.SEGMENTS
+    segment_length: float = D.SEGMENT_LENGTH
+    init_bend: float = D.INIT_BEND
+    dt: float = D.DT
+    duration: float = D.DURATION
+    integrator: str = D.INTEGRATOR
+    mode: str = D.MODE
+    rate: float = D.RATE
+    time_scale: float = D.TIME_SCALE
+    cmd_timeout: float = D.CMD_TIMEOUT
+    stale: float = D.STALE
+    start_timeout: float = D.START_TIMEOUT
+    claim_hold: float = D.CLAIM_HOLD
+    wait_recorder: bool = False
+    bridge: bool = False
+    robot: str = D.ROBOT
+
+    @property
+    def step(self) -> float:
+        """Simulated s per tick: ``dt``, or one period ``time_scale / rate`` in realtime."""
+        return self.time_scale / self.rate if self.mode == "realtime" else self.dt
+
+    @property
+    def ticks(self) -> int:
+        return round(self.duration / self.step)
+
+
+def brief_list(items: list[int], most: int = 12) -> str:
+    """``[1, 2, 3]``, or the first ``most`` and a count of the rest."""
+    if len(items) <= most:
+        return str(items)
+    return f"[{', '.join(map(str, items[:most]))}, ... {len(items) - most} more]"
+
+
+def rates_array(n: int, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[np.ndarray, np.ndarray]:
+    """The (N, 3) rates ``v`` and ``omega`` of one round; a segment without a command holds still."""
+    v, w = np.zeros((n, 3)), np.zeros((n, 3))
+    if cmds:
+        idx = np.array(list(cmds), dtype=np.intp) - 1
+        v[idx] = [c[0] for c in cmds.values()]
+        w[idx] = [c[1] for c in cmds.values()]
+    return v, w
+
+
+def latency_percentiles(seconds: list[float]) -> dict[str, float | None]:
+    """p50 and p99 of the lockstep tick latency, in ms."""
+    if not seconds:
+        return {"tick_p50_ms": None, "tick_p99_ms": None}
+    ms = np.array(seconds) * 1e3
+    return {"tick_p50_ms": float(np.percentile(ms, 50)), "tick_p99_ms": float(np.percentile(ms, 99))}
+
+
+class PlantCore(CoreBase):
+    """The plant: true state, sensors, the lockstep barrier or the realtime period (see the module docstring)."""
+
+    def __init__(self, settings: PlantSettings, *, log: logging.Logger | None = None,
+                 no_agents_hint: str = "is every process on this bus?") -> None:
+        s = self.s = settings
+        self.log = log or logging.getLogger("plant")
+        self.no_agents_hint = no_agents_hint
+        n = self.n = s.segments
+        self.dt = s.step
+        self.ticks = s.ticks
+        self.keys = k = Keys(s.robot)
+        self.k_cmd_all, self.k_control, self.k_event, self.k_tip = k.seg_all("cmd"), k.control(), k.event(), k.tip()
+        self.k_alive_all, self.k_leader, self.k_recorder = k.seg_all("alive"), k.leader_alive(), k.recorder_alive()
+        self.k_sense = [k.sense(i) for i in range(1, n + 1)]
+        self.p, self.R = initial_state(n, s.segment_length, s.init_bend)
+        self.rejects = RejectCounter(self.log, name="plant rejected")
+        self.claims = ClaimBook(n, s.claim_hold)
+        self.live: set[int] = set()
+        self.leader_alive = False
+        self.recorder_alive = not s.wait_recorder  # True: nobody to wait for
+        self.silent: set[int] = set()
+        self.phase = "waiting"  # then "running", then "done"
+        self.status = "ok"
+        self.stopped = False  # a control "stop": end at once
+        self.stop_asked = False  # a signal: end after this step
+        self.tick = 0
+        self.stage = 0
+        self.tips: list[list[float]] = []
+        self.deadline_misses = 0
+        self.tick_seconds: list[float] = []  # lockstep: the time of each tick's bus rounds
+        self.stale_rounds = 0  # ticks in which some live segment was held still as silent
+        self.start_missing: list[int] = []
+        self.leader_at_start = True
+        self.start_detail: dict | None = None  # the run's set-up, once tick 0 is near
+        self.t_start = self.t_end = 0.0
+        self._links_key: frozenset[int] | None = None
+        self._links: dict[int, Links] = {}
+        # the start wait
+        self.start_by = self.report_at = self.waited_from = 0.0
+        # lockstep rounds
+        self.on_rows = s.integrator == "euler" and n <= D.ROWS_MAX and s.mode == "lockstep"
+        self.state: tuple[Any, Any] = (self.p, self.R)
+        self.expected: set[int] = set()
+        self.round_cmds: dict[int, tuple[Vec, Vec]] = {}
+        self.round_open = False
+        self.deadline = self.last_poll = self.tick_started = 0.0
+        self.held_this_tick = False
+        self.stepper: Stages | None = None
+        self.tip_now: list[float] = []
+        # realtime
+        self.latest_cmds: dict[int, tuple[Vec, Vec, float]] = {}
+        self.cmd_ticks: dict[int, int] = {}  # the tick of each segment's newest command
+        self.period = 1.0 / s.rate
+        self.stale = D.realtime_stale(s.stale, s.rate)
+        self.max_cmd_lag = math.ceil(self.stale * s.rate)  # a command more ticks old answers a sense long gone
+        self.next_t = 0.0
+
+    # ------------------------------------------------------------------ declarations and events
+
+    def start(self, now: float) -> Outputs:
+        self.start_by, self.waited_from = now + self.s.start_timeout, now
+        self.report_at = now + D.START_REPORT_EVERY
+        self.timer = min(self.start_by, self.report_at)
+        return [Subscribe(self.k_cmd_all), Subscribe(self.k_control), Watch(self.k_alive_all),
+                Serve(self.keys.claim()), Watch(self.k_leader), Watch(self.k_recorder)]
+
+    def _event(self, kind: str, segment: int = 0, detail: object = "") -> Publish:
+        return Publish(self.k_event, codec.encode_event(kind, "plant", tick=self.tick, sim_time=self.tick * self.dt,
+                                                        segment=segment, detail=detail))
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_liveliness(self, key: str, alive: bool, now: float) -> Outputs:
+        if key == self.k_leader:
+            outs: Outputs = []
+            if alive != self.leader_alive and self.tips:
+                outs.append(self._event("leader_back" if alive else "leader_lost", 0, {"detected_by": "liveliness"}))
+                if alive:
+                    self.log.info("the leader is back")
+                else:
+                    self.log.warning("the leader is gone; holding the robot still until it is back")
+            self.leader_alive = alive
+            return outs + self._progress(now)
+        if key == self.k_recorder:
+            self.recorder_alive = self.recorder_alive or alive  # only the start waits for it
+            outs = []
+            if alive and self.start_detail is not None:  # a recorder that joined after the start: tell it the set-up
+                outs.append(self._event("start", detail={**self.start_detail, "repeated": True}))
+            return outs + self._progress(now)
+        try:
+            i = int(key.split("/")[-2])
+        except (ValueError, IndexError):
+            return []
+        self.claims.token(i, alive)
+        if not 1 <= i <= self.n:
+            if alive:  # an agent started with an index this robot does not have: say so, once per index
+                self.rejects.reject("index", f"an agent holds seg/{i}/alive, but this robot has {self.n} segments; "
+                                             "it gets no sense", now)
+            return []
+        outs = []
+        if alive and i not in self.live:
+            self.live.add(i)
+            self.silent.discard(i)
+            outs.append(self._event("join", i))
+            if self.tips:  # after the start: a return (a restarted agent, or one that came late)
+                self.log.info("segment %d joined (liveliness token); it takes part from the next round", i)
+        elif not alive and i in self.live:
+            self.live.discard(i)
+            self.silent.discard(i)
+            self.round_cmds.pop(i, None)
+            self.latest_cmds.pop(i, None)
+            outs.append(self._event("death", i, {"detected_by": "liveliness"}))
+            self.log.warning("segment %d died (liveliness token gone); holding it still", i)
+        return outs + self._progress(now)
+
+    def on_query(self, key: str, payload: bytes | None, now: float) -> tuple[bytes | None, Outputs]:
+        """A claim (``--index auto``): reserve a free slot for the claimer."""
+        try:
+            claimer = decode_claim(payload)
+        except BadMessage as exc:
+            self.rejects.reject(exc.reason, f"claim query: {exc}", now)
+            return None, []
+        slot = self.claims.claim(claimer, now)
+        outs: Outputs = []
+        if slot is None:
+            self.log.debug("claim by %s: no free slot", claimer)  # it asks again every second or so
+        else:
+            self.log.info("claim by %s: slot %d%s", claimer, slot.index, " (end)" if slot.is_end else "")
+            outs.append(self._event("claim", slot.index, {"claimer": claimer, "is_end": slot.is_end}))
+        return encode_claim_reply(claimer, slot, self.claims.hold), outs
+
+    def on_message(self, key: str, payload: bytes, now: float) -> Outputs:
+        try:
+            if key == self.k_control:
+                if codec.decode("control", payload).command == "stop":
+                    self.stopped = True
+                    return self._progress(now)
+                return []
+            _, i, msg = codec.decode_key(key, payload, max_index=self.n, robot=self.s.robot)
+            if _ != "cmd":
+                raise BadMessage("key", f"{_} on the plant's command subscription")
+            v, w = tuple(msg.v), tuple(msg.omega)  # finite, 3 each (validated); arrays once per round
+            if max(map(abs, v)) > D.MAX_CMD_RATE or max(map(abs, w)) > D.MAX_CMD_RATE:
+                raise BadMessage("range", f"cmd {i}: rate beyond {D.MAX_CMD_RATE:g}")
+            if self.s.mode == "lockstep":
+                if (msg.tick, msg.stage) != (self.tick, self.stage):
+                    why = "future" if (msg.tick, msg.stage) > (self.tick, self.stage) else "stale"
+                    raise BadMessage(why, f"cmd {i}: round {msg.tick}/{msg.stage}, now {self.tick}/{self.stage}")
+                if i in self.round_cmds:
+                    raise BadMessage("duplicate", f"cmd {i} repeated (two agents started with index {i}?)")
+                self.round_cmds[i] = (v, w)
+                if self.round_open and not (self.expected & self.live) - self.round_cmds.keys():
+                    return self._close_round(now)
+                return []
+            # realtime: an agent answers the sense of a tick: never a later one, and in order
+            if msg.tick > self.tick:
+                raise BadMessage("future", f"cmd {i}: tick {msg.tick}, now {self.tick}")
+            if msg.tick <= self.cmd_ticks.get(i, -1):
+                raise BadMessage("stale", f"cmd {i}: tick {msg.tick} not after {self.cmd_ticks[i]}")
+            if self.tick - msg.tick > self.max_cmd_lag:  # an agent working off a backlog (after a freeze)
+                raise BadMessage("stale", f"cmd {i}: tick {msg.tick} is {self.tick - msg.tick} ticks old")
+            self.cmd_ticks[i] = msg.tick
+            self.latest_cmds[i] = (v, w, now)
+        except BadMessage as exc:
+            self.rejects.reject(exc.reason, str(exc), now)
+        return []
+
+    def on_timer(self, now: float) -> Outputs:
+        if self.phase == "waiting":
+            if now >= self.report_at:
+                self.report_at = now + D.START_REPORT_EVERY
+                self.log.info("%s", self.waiting_line(now - self.waited_from, now))
+            self.timer = min(self.start_by, self.report_at)
+            return self._progress(now)
+        if self.phase != "running":
+            return []
+        if self.s.mode == "realtime":
+            return self._realtime_tick(now) if now >= self.next_t else []
+        if not self.round_open:
+            return []
+        if now - self.last_poll > D.SELF_PAUSE:  # this process was stopped or not scheduled: not the agents' silence
+            self.deadline += now - self.last_poll
+        self.last_poll = now
+        if now < self.deadline:
+            self.timer = min(self.deadline, now + D.POLL)
+            return []
+        return self._time_out(now)
+
+    def on_stop(self, now: float) -> Outputs:
+        self.stop_asked = True
+        return self._progress(now)
+
+    # ------------------------------------------------------------------ the start
+
+    def missing(self) -> list[int]:
+        """Slots 1..N that no agent's liveliness token holds right now."""
+        return sorted(set(range(1, self.n + 1)) - self.live)
+
+    def waiting_line(self, waited: float, now: float) -> str:
+        """What the start still waits for: ``waiting 5s for segments [...] (...), the leader, the recorder``."""
+        missing = self.missing()
+        reserved = self.claims.snapshot(now)["reserved"]
+        what = [f"{len(missing)} of {self.n} segments {brief_list(missing)}"
+                + (f" ({sorted(reserved)} claimed, token pending)" if reserved else "")] if missing else []
+        what += [] if self.leader_alive else ["the leader"]
+        what += [] if self.recorder_alive else ["the recorder"]
+        return f"waiting {waited:.0f}s for {', '.join(what) or 'nothing'}"
+
+    def _progress(self, now: float) -> Outputs:
+        """Whatever an input lets happen now: the start, a round that closes, the end."""
+        if self.phase == "waiting":
+            everyone = len(self.live) == self.n and self.leader_alive and self.recorder_alive
+            if everyone or now >= self.start_by or self.stop_asked:
+                return self._begin(now)
+            return []
+        if self.phase == "running" and self.s.mode == "lockstep" and self.round_open:
+            waiting = (self.expected & self.live) - self.round_cmds.keys()
+            # Every live agent silent: the clock waits for one to answer (up to the timeout), so that
+            # sim time does not run out while nobody controls the robot and nobody could rejoin.
+            idle = not self.expected and bool(self.live & self.silent) and not self.round_cmds
+            if not (waiting or idle) or self.stopped:
+                return self._close_round(now)
+        return []
+
+    def _begin(self, now: float) -> Outputs:
+        """Leave the start wait: no run with nobody to control the robot, else tick 0."""
+        outs: Outputs = []
+        stopping = self.stop_asked
+        self.start_missing = [] if stopping else self.missing()
+        self.leader_at_start = self.leader_alive or stopping
+        if not self.live and not stopping:
+            self.status = "no_agents"
+            self.log.error("no segment agent joined within %g s; %s", self.s.start_timeout, self.no_agents_hint)
+            return self._end(now, outs, final=False)
+        if (self.start_missing or not self.leader_alive) and not stopping:
+            self.log.warning("starting without segments %s%s", self.start_missing,
+                             "" if self.leader_alive else " and the leader")
+            outs.append(self._event("start_incomplete", detail={
+                "missing": self.start_missing, "leader": self.leader_alive,
+                "claimed": sorted(self.claims.snapshot(now)["reserved"])}))
+        s = self.s
+        self.start_detail = {"segments": s.segments, "mode": s.mode, "ticks": self.ticks, "dt": self.dt,
+                             "integrator": s.integrator if s.mode == "lockstep" else "euler",
+                             "segment_length": s.segment_length, "init_bend": s.init_bend}
+        outs.append(self._event("start", detail=self.start_detail))
+        if not stopping:
+            self.log.info("start: %d segments, %s, %d ticks of %g s", s.segments, s.mode, self.ticks, self.dt)
+        self.phase = "running"
+        self.t_start = now
+        if s.mode == "realtime":
+            if self.stale > s.stale:
+                self.log.info("--stale %g s is shorter than this rate allows; commands count as stale after %g s",
+                              s.stale, self.stale)
+            self.next_t = now
+            return outs + self._realtime_publish(now)
+        if self.on_rows:
+            self.state = (self.p.tolist(), self.R.reshape(self.n, 9).tolist())
+        return outs + self._begin_tick(now)
+
+    def _end(self, now: float, outs: Outputs, final: bool = True) -> Outputs:
+        """The run is over: (lockstep) the last configuration for the record, then ``run_end``."""
+        if self.s.mode == "lockstep" and self.phase == "running":
+            if self.on_rows:
+                p_rows, r_rows = self.state
+                self.p, self.R = np.array(p_rows), np.array(r_rows).reshape(self.n, 3, 3)
+            else:
+                self.p, self.R = self.state
+            self.stage = 0
+            if final:
+                outs += self._publish(self.p, self.R, 0, self.live - self.silent, final=True)
+        if self.status == "ok" and (self.stopped or self.stop_asked):
+            self.status = "stopped"
+        self.t_end = now
+        self.phase = "done"
+        self.done = True
+        self.timer = None
+        self.round_open = False
+        outs.append(self._event("run_end", detail={"status": self.status, "ticks": self.done_ticks}))
+        return outs
+
+    @property
+    def done_ticks(self) -> int:
+        return max(len(self.tips) - 1, 0)
+
+    # ------------------------------------------------------------------ sensors
+
+    def links(self, active: set[int]) -> dict[int, Links]:
+        """``chain_links`` of the active set, kept while the set stays the same."""
+        key = frozenset(active)
+        if self._links_key != key:
+            self._links_key, self._links = key, chain_links(self.n, active, self.s.bridge)
+        return self._links
+
+    def _publish(self, p: np.ndarray, R: np.ndarray, stage: int, active: set[int], final: bool = False) -> Outputs:
+        """The sensors of round (tick, stage), the tip first, from the state as arrays.
+
+        ``final``: the run's last configuration, sensed for the record; the agents do not answer it.
+        ``active`` segments sum over each other (``chain_links``); any other one (silent, dead) is
+        sensed alone: a silent agent's answer marks it rejoined, and a dead one's sensor still
+        reports its frozen chord to the recorder.
+        """
+        links = self.links(active)
+        rel_rows = sensed_rotations(R, relative_rotations(R), links).reshape(self.n, 9).tolist()
+        end = max(active) if active else self.n
+        return self._play(tip_position(p, R).tolist(), end, R[end - 1], p.tolist(), rel_rows, links, stage, final)
+
+    def _publish_rows(self, p_rows: list[list[float]], r_rows: list[list[float]], tip: list[float], stage: int,
+                      active: set[int]) -> Outputs:
+        """:meth:`_publish` from the state as float rows (:mod:`plant.rows`), its tip computed already."""
+        links = self.links(active)
+        end = max(active) if active else self.n
+        return self._play(tip, end, r_rows[end - 1], p_rows, rows.sensed(r_rows, links), links, stage, False)
+
+    def _play(self, tip: list[float], end: int, r_end: Any, p_rows: list[list[float]], rel_rows: list[list[float]],
+              links: dict[int, Links], stage: int, final: bool) -> Outputs:
+        """The tip (with the frame of the live end segment ``end``), then every segment's sense."""
+        t = self.tick * self.dt
+        tick = self.tick
+        outs: Outputs = [Publish(self.k_tip, codec.encode_tip(tick, stage, t, tip, r_end, self.n, end))]
+        realtime = self.s.mode == "realtime"
+        encode, keys = codec.encode_sense, self.k_sense
+        for i in range(1, self.n + 1):
+            link = links.get(i, ALONE)
+            outs.append(Publish(keys[i - 1], encode(tick, stage, i, t, p_rows[i - 1], rel_rows[i - 1], link.prev > 0,
+                                                    link.next > 0, link.is_end, link.prev, link.next, realtime,
+                                                    final)))
+        return outs
+
+    def _rejoin(self, indices: set[int]) -> Outputs:
+        """Silent segments whose commands came back take part again from the next round."""
+        outs: Outputs = []
+        for i in sorted(indices & self.silent):
+            self.silent.discard(i)
+            outs.append(self._event("rejoin", i, {"detected_by": "command"}))
+            self.log.info("segment %d is back; it takes part from the next round", i)
+        return outs
+
+    # ------------------------------------------------------------------ lockstep
+
+    def _begin_tick(self, now: float) -> Outputs:
+        """Tick k: note the tip; unless the run ends here, open the first round of the step."""
+        state = self.state
+        self.tip_now = rows.tip(*state) if self.on_rows else tip_position(*state).tolist()
+        self.tips.append(self.tip_now)
+        if self.tick == self.ticks or self.stop_asked or self.stopped:
+            return self._end(now, [])
+        self.tick_started = now
+        self.held_this_tick = False
+        if self.on_rows:
+            return self._open_round(0, now, lambda active: self._publish_rows(*state, self.tip_now, 0, active))
+        self.stepper = stages(self.s.integrator, *state, self.dt)
+        p, R, stage = next(self.stepper)
+        return self._open_round(stage, now, lambda active: self._publish(p, R, stage, active))
+
+    def _open_round(self, stage: int, now: float, publish: Any) -> Outputs:
+        """One bus round: play the sensors to the segments expected, then wait for their commands."""
+        self.stage = stage
+        self.round_cmds = {}
+        self.expected = self.live - self.silent
+        self.round_open = True
+        outs = publish(self.expected)
+        self.last_poll = now
+        self.deadline = now + self.s.cmd_timeout
+        self.timer = min(self.deadline, now + D.POLL)
+        return outs + self._progress(now)
+
+    def _time_out(self, now: float) -> Outputs:
+        """No command from some live agents within ``cmd_timeout``: hold them still from this round."""
+        waiting = (self.expected & self.live) - self.round_cmds.keys()
+        outs: Outputs = []
+        links = self.links(self.expected)
+        for i in sorted(waiting - self.silent):
+            # A neighbour silent too: i may only be waiting for its state (lockstep), so both go
+            # still for this round, and i rejoins at the next one, which it plays without it.
+            link = links.get(i, ALONE)
+            also = [j for j in (link.prev, link.next) if j and j in waiting]
+            outs.append(self._event("stale", i, {"detected_by": "cmd timeout", "timeout_s": self.s.cmd_timeout,
+                                                 **({"neighbours_silent": also} if also else {})}))
+            self.log.warning("segment %d silent for %.2fs; holding it still%s", i, self.s.cmd_timeout,
+                             f" (neighbour {' and '.join(map(str, also))} silent too: it may be waiting "
+                             "for its state)" if also else "")
+        self.silent |= waiting
+        return outs + self._close_round(now)
+
+    def _close_round(self, now: float) -> Outputs:
+        """The round's commands are in (or timed out): the next stage's round, or the step and the next tick."""
+        self.round_open = False
+        cmds = {i: c for i, c in self.round_cmds.items() if i in self.expected}
+        self.held_this_tick |= bool(self.live & self.silent)  # a live segment held still (stale_rounds)
+        outs = self._rejoin(set(self.round_cmds) - self.expected)
+        if not self.leader_alive:
+            cmds = {}  # no goal: hold still (consensus alone would move the tip by O(dt^2) per step)
+        n = self.n
+        if self.on_rows:
+            p_rows, r_rows = self.state
+            v_rows = [cmds[i][0] if i in cmds else ZERO for i in range(1, n + 1)]
+            w_rows = [cmds[i][1] if i in cmds else ZERO for i in range(1, n + 1)]
+            stepped = rows.euler(p_rows, r_rows, self.dt, v_rows, w_rows)
+            if stepped is None:  # a step that turns a segment by 0.1 rad or more is numpy's
+                p, R = step("euler", np.array(p_rows), np.array(r_rows).reshape(n, 3, 3), self.dt,
+                            lambda *_: (np.array(v_rows), np.array(w_rows)))
+                stepped = p.tolist(), R.reshape(n, 9).tolist()
+            finite = rows.all_finite(stepped[0]) and rows.all_finite(stepped[1])
+        else:
+            assert self.stepper is not None
+            try:
+                p_s, R_s, stage = self.stepper.send(rates_array(n, cmds))
+            except StopIteration as finished:
+                stepped = finished.value
+                finite = bool(np.all(np.isfinite(stepped[0])) and np.all(np.isfinite(stepped[1])))
+            else:
+                return outs + self._open_round(stage, now, lambda active: self._publish(p_s, R_s, stage, active))
+        self.tick_seconds.append(now - self.tick_started)
+        self.stale_rounds += self.held_this_tick
+        if finite:
+            self.state = stepped
+        else:
+            self.rejects.reject("nonfinite", f"tick {self.tick}: integration gave a non-finite state; held", now)
+        self.tick += 1
+        return outs + self._begin_tick(now)
+
+    # ------------------------------------------------------------------ realtime
+
+    def _realtime_publish(self, now: float) -> Outputs:
+        """Tick k of a realtime run: note the tip, mark stale segments, play the sensors; the run may end here."""
+        self.tips.append(tip_position(self.p, self.R).tolist())
+        outs = self._mark_stale_realtime(now)
+        active = self.live - self.silent
+        if self.live & self.silent:  # a tick with some live segment held still (as in lockstep)
+            self.stale_rounds += 1
+        last = self.tick == self.ticks
+        outs += self._publish(self.p, self.R, 0, active, final=last)
+        if last or self.stop_asked or self.stopped:
+            return self._end(now, outs)
+        self.next_t += self.period
+        self.timer = self.next_t
+        return outs
+
+    def _realtime_tick(self, now: float) -> Outputs:
+        """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
+        late = now - self.next_t
+        if late > 0.5 * self.period:
+            self.deadline_misses += 1
+            if late > self.period:
+                self.next_t = now  # do not try to catch up a backlog
+        cmds = {i: (v, w) for i, (v, w, t_recv) in self.latest_cmds.items()
+                if i in self.live and i not in self.silent and self.leader_alive and now - t_recv <= self.stale}
+        v, w = rates_array(self.n, cmds)
+        p, R = step("euler", self.p, self.R, self.dt, lambda *_: (v, w))
+        if np.all(np.isfinite(p)) and np.all(np.isfinite(R)):
+            self.p, self.R = p, R
+        self.tick += 1
+        return self._realtime_publish(now)
+
+    def _mark_stale_realtime(self, now: float) -> Outputs:
+        """Realtime staleness: a live agent whose newest command is older than ``stale`` s is silent."""
+        if self.tick * self.dt < 2 * self.stale * self.s.time_scale:
+            return []  # the first commands are still on their way
+        outs: Outputs = []
+        for i in sorted(self.live):
+            cmd = self.latest_cmds.get(i)
+            fresh = cmd is not None and now - cmd[2] <= self.stale
+            if not fresh and i not in self.silent:
+                self.silent.add(i)
+                outs.append(self._event("stale", i, {"detected_by": "command age", "stale_s": self.stale}))
+                self.log.warning("segment %d: no command for %.2fs; holding it still", i, self.stale)
+            elif fresh and i in self.silent:
+                outs += self._rejoin({i})
+        return outs
+
+    # ------------------------------------------------------------------ the result
+
+    def stats(self) -> dict:
+        wall = self.t_end - self.t_start if self.t_end else 0.0
+        done = self.done_ticks
+        return {
+            "process": "plant", "status": self.status, "ticks": done, "wall": wall,
+            "ticks_per_s": done / wall if wall > 0 else None,
+            "achieved_rate_hz": done / wall if wall > 0 else None,
+            "deadline_misses": self.deadline_misses, "stale_rounds": self.stale_rounds,
+            "rejected": self.rejects.total, "rejected_by_reason": self.rejects.by_reason,
+            "dt": self.dt, "start_missing": self.start_missing, "start_without_leader": not self.leader_at_start,
+            **latency_percentiles(self.tick_seconds),
+        }
+
+    def result(self) -> dict:
+        """The run's figures, every tick's tip and the final state (``plant_result.json``)."""
+        return {**self.stats(), "tips": self.tips, "p": np.asarray(self.p).tolist(), "R": np.asarray(self.R).tolist()}

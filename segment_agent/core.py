@@ -1,0 +1,369 @@
+"""Segment i's protocol as a sans-IO state machine: eq. 3-4 from local data only (docs/design.md, "Agent").
+
+It hears its own ``sense``, its two neighbours' ``state`` and, once it is the
+live end of the chain, ``leader/term``; it publishes ``state`` and ``cmd`` and
+holds the liveliness token ``seg/<i>/alive``.  It knows nothing of N, of
+other segments' frames, or of the target.
+
+lockstep: the command for round (tick, stage) goes out once the neighbours'
+states (and, at the end, the leader's term) of that round are in; a neighbour
+whose token vanishes is left out of the sum.  A state that never arrived is
+recovered: the waiting agent re-sends its own, marked ``waiting``, after
+RESEND_AFTER and then ever less often, and a neighbour that sees such a
+re-send of its current round answers with its own state once.
+realtime: the command goes out on every sense, from the newest data at hand.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+from bus_config import defaults as D
+from bus_config.node.core import CoreBase, Notify, Outputs, Publish, Subscribe, Token, Watch
+from bus_config.node.guards import RejectCounter, TickGuard
+from bus_config.wire import codec
+from bus_config.wire.codec import BadMessage
+from bus_config.wire.keys import Keys
+from segment_agent.local_law import FloatMsg, segment_command_floats
+
+Round = tuple[int, int]
+
+
+class AgentCore(CoreBase):
+    """Segment ``index``'s rounds, neighbours and re-sends around the pure law (``segment_command_floats``)."""
+
+    def __init__(self, index: int, mode: str = D.MODE, *, robot: str = D.ROBOT, end: bool = False, pid: int = 0,
+                 log: logging.Logger | None = None) -> None:
+        self.i, self.mode, self.pid = index, mode, pid
+        self.log = log or logging.getLogger(f"seg{index}")
+        self.keys = Keys(robot)
+        self.k_sense, self.k_state, self.k_cmd = self.keys.sense(index), self.keys.state(index), self.keys.cmd(index)
+        self.k_event, self.k_term, self.k_leader = self.keys.event(), self.keys.term(), self.keys.leader_alive()
+        self.rejects = RejectCounter(self.log, name=f"seg{index} rejected")
+        self.guard = TickGuard(max_ahead=D.MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=D.RESYNC_AFTER,
+                               restart_after=D.RESTART_AFTER)
+        self.subscriptions: list[str] = []
+        self.state_keys: dict[str, int] = {}  # a neighbour's state key -> its index
+        self.alive_keys: dict[str, int] = {}  # a neighbour's token -> its index
+        self.buffered: dict[int, dict[Round, FloatMsg]] = {}
+        self.latest: dict[int, FloatMsg] = {}
+        self.dead: set[int] = set()
+        self.terms: dict[Round, list[float]] = {}
+        self.latest_term: list[float] | None = None
+        self.leader_alive = True
+        self.term_subscribed = False
+        self.end_at_start = end
+        self.round: Round | None = None
+        self.sense: tuple[list[float], list[float], int, int, bool] | None = None
+        self.done_round: Round | None = None
+        self.state_bytes: bytes | None = None
+        self.state_sent = 0.0
+        self.resend_gap = D.RESEND_AFTER  # s to wait before the next re-send of this round's state
+        self.resends = 0
+        self.answers = 0  # own states re-sent because a neighbour repeated its state (answer_repeat)
+        self.answered: dict[int, float] = {}
+        self.commands = 0
+        self.joined = False
+        self.join_by = self.quiet_by = 0.0
+
+    # ------------------------------------------------------------------ start and declarations
+
+    def start(self, now: float) -> Outputs:
+        outs: Outputs = [self._subscribe(self.k_sense)]
+        for j in (self.i - 1, self.i + 1):
+            if j >= 1:
+                outs += self._add_neighbour(j)
+        outs += [Watch(self.k_leader), Token(self.keys.alive(self.i)), Notify(self.k_event)]
+        if self.end_at_start:  # a claimed end slot: the first round need not wait for a term re-send
+            outs += self._subscribe_term(now)
+        self.join_by, self.quiet_by = now + D.JOIN_WAIT, now + D.NO_SENSE_WARNING
+        self._set_timer()
+        return outs
+
+    def _subscribe(self, key: str) -> Subscribe:
+        self.subscriptions.append(key)
+        return Subscribe(key)
+
+    def _add_neighbour(self, j: int) -> Outputs:
+        """Listen to segment j's state and token (i±1 from the start; across a gap when bridged)."""
+        if j in self.buffered:
+            return []
+        self.buffered[j] = {}
+        key = self.keys.state(j)
+        self.state_keys[key] = j
+        self.alive_keys[self.keys.alive(j)] = j
+        return [self._subscribe(key), Watch(self.keys.alive(j))]
+
+    def _subscribe_term(self, now: float) -> Outputs:
+        """Become the receiver of the leader's term (the live end of the chain)."""
+        if self.term_subscribed:
+            return []
+        self.term_subscribed = True
+        sub = self._subscribe(self.k_term)
+        return [sub, self._event("subscriptions", {"keys": list(self.subscriptions)})]
+
+    def _event(self, kind: str, detail: dict) -> Publish:
+        tick = self.round[0] if self.round else 0
+        return Publish(self.k_event, codec.encode_event(kind, f"seg{self.i}", tick=tick, segment=self.i,
+                                                        detail=detail))
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_liveliness(self, key: str, alive: bool, now: float) -> Outputs:
+        if key == self.k_leader:
+            self.leader_alive = alive
+            self.guard.reset("term")
+            return self._try_command(now)
+        j = self.alive_keys.get(key)
+        if j is None:
+            return []
+        (self.dead.discard if alive else self.dead.add)(j)
+        self.guard.reset(("state", j))  # a restarted neighbour starts its ticks afresh
+        return self._try_command(now)
+
+    def on_message(self, key: str, payload: bytes, now: float) -> Outputs:
+        try:
+            if key == self.k_sense:
+                return self._on_sense(codec.decode("sense", payload, index=self.i), now)
+            j = self.state_keys.get(key)
+            if j is not None:
+                outs = self._on_state(j, codec.decode("state", payload, index=j), now)
+            elif key == self.k_term:
+                outs = self._on_term(codec.decode("term", payload), now)
+            else:
+                raise BadMessage("key", f"nothing of this agent's arrives on {key[:80]}")
+        except BadMessage as exc:
+            if exc.reason != "duplicate":
+                self.rejects.reject(exc.reason, str(exc), now)
+            return []
+        self._set_timer()
+        return outs
+
+    def on_matched(self, key: str, now: float) -> Outputs:
+        if key == self.k_event and not self.joined:
+            return self._announce_join()
+        return []
+
+    def on_timer(self, now: float) -> Outputs:
+        outs: Outputs = []
+        if self.quiet_by and now >= self.quiet_by:
+            self.quiet_by = 0.0
+            if self.sense is None:
+                self.log.warning("no sense from the plant within %g s (a plant waits for every agent before its "
+                                 "first tick; if none is up, check --connect and --profile)", D.NO_SENSE_WARNING)
+        if not self.joined and now >= self.join_by:
+            outs += self._announce_join()
+        if self._stuck() and now >= self.state_sent + self.resend_gap:
+            outs += self._resend(now)
+        self._set_timer()
+        return outs
+
+    def on_stop(self, now: float) -> Outputs:
+        self.done = True
+        return []
+
+    # ------------------------------------------------------------------ the protocol
+
+    def _new_run(self) -> None:
+        """A plant started a new run (round 0 after a pause, or the first): forget the old run's rounds and ticks."""
+        if self.round is not None:
+            self.log.info("a new run (round 0 after round %s)", self.round)
+        for source in [("state", j) for j in self.buffered] + ["term"]:
+            self.guard.reset(source)
+        for buf in [*self.buffered.values(), self.terms]:  # the new run's round 0 may be in already
+            for old in [k for k in buf if k > (0, 0)]:
+                del buf[old]
+        self.latest.clear()
+        self.latest_term = None
+        self.done_round = None
+
+    def _check_ahead(self, what: str, tick: int) -> None:
+        """A neighbour's state or the leader's term may not run ahead of this agent's own round.
+
+        In lockstep nobody gets a round more than one ahead of a live agent; realtime allows jitter.
+        """
+        ahead = 1 if self.mode == "lockstep" else D.MAX_AHEAD
+        if self.round is not None and tick > self.round[0] + ahead:
+            raise BadMessage("future", f"{what}: tick {tick}, this agent is at {self.round[0]}")
+
+    def _on_sense(self, msg: Any, now: float) -> Outputs:
+        if msg.final:  # the run's last configuration, for the record: no round to answer
+            return []
+        new = {j for j in (msg.prev_index, msg.next_index) if j and j not in self.buffered}
+        if len(self.buffered) + len(new) > D.MAX_NEIGHBOURS:
+            raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {D.MAX_NEIGHBOURS} in all")
+        self.guard.check("plant", msg.tick, msg.stage, now)
+        outs = self._follow_mode("realtime" if msg.realtime else "lockstep")
+        if (msg.tick, msg.stage) == (0, 0) and (self.round is None or self.round > (0, 0)):
+            # round 0 after a pause, or this agent's first round: what it heard before is no run of its
+            # own (an agent beyond a shorter robot hears its neighbour's whole run, ticks and all)
+            self._new_run()
+        self.round = (msg.tick, msg.stage)
+        i = self.i
+        prev_j = msg.prev_index or (i - 1 if msg.has_prev and i > 1 else 0)
+        next_j = msg.next_index or (i + 1 if msg.has_next else 0)
+        for j in (prev_j, next_j):
+            if j and j != i:
+                outs += self._add_neighbour(j)
+        p, rel = list(msg.p), list(msg.rel)  # plain floats (validated: 3 and 9, finite)
+        self.sense = (p, rel, prev_j if prev_j != i else 0, next_j if next_j != i else 0, msg.is_end)
+        self.state_bytes = codec.encode_state(msg.tick, msg.stage, i, p, rel)
+        outs.append(Publish(self.k_state, self.state_bytes))
+        self.state_sent = now
+        self.resend_gap = D.RESEND_AFTER
+        if msg.is_end:
+            outs += self._subscribe_term(now)
+        self._purge()
+        outs += self._try_command(now)
+        self._set_timer()
+        return outs
+
+    def _follow_mode(self, mode: str) -> Outputs:
+        """The plant is the clock: take its timing mode (a realtime agent under a lockstep plant would
+        answer each sense with the neighbours' states of the round before)."""
+        if mode == self.mode:
+            return []
+        self.log.warning("the plant runs %s; this agent follows it (it was %s)", mode, self.mode)
+        self.mode = mode
+        return [self._event("mode", {"mode": mode})]
+
+    def _vouched(self, tick: int) -> bool:
+        """A neighbour's tick at this agent's own round (``_check_ahead`` bounds it above): genuine, however far
+        it jumped from that neighbour's last one (both were frozen, or their messages dropped meanwhile)."""
+        return self.round is not None and tick >= self.round[0] - 1
+
+    def _on_state(self, j: int, msg: Any, now: float) -> Outputs:
+        self._check_ahead(f"state {j}", msg.tick)
+        try:
+            self.guard.check(("state", j), msg.tick, msg.stage, now, vouched=self._vouched(msg.tick))
+        except BadMessage as exc:
+            if exc.reason != "duplicate":
+                raise
+            return self._answer_repeat(j, (msg.tick, msg.stage), now) if msg.waiting else []  # it still waits
+        # a first copy marked waiting: its first copy was lost, and it may lack mine as well
+        outs = self._answer_repeat(j, (msg.tick, msg.stage), now) if msg.waiting else []
+        nb = (list(msg.p), list(msg.rel))
+        self.latest[j] = nb
+        if self.mode == "lockstep":
+            buf = self.buffered[j]
+            buf[(msg.tick, msg.stage)] = nb
+            if len(buf) > D.MAX_BUFFERED_ROUNDS:
+                buf.pop(min(buf))
+            outs += self._try_command(now)
+        return outs
+
+    def _answer_repeat(self, j: int, round_: Round, now: float) -> Outputs:
+        """Neighbour j re-sent its state of my current round, marked ``waiting``: it is still stuck, maybe for mine.
+
+        A state published before the link to a neighbour was up never reaches it,
+        and only the waiting side repeats itself; so send mine again, unmarked, at most
+        every RESEND_AFTER s per neighbour.  An answer is not marked, so it is never
+        answered: two neighbours in a stalled round do not keep answering each other
+        (at N = 100 that ping-pong took every core).
+        """
+        if (self.mode == "lockstep" and round_ == self.round and self.state_bytes is not None
+                and now - self.answered.get(j, -math.inf) > D.RESEND_AFTER):
+            self.answered[j] = now
+            self.answers += 1
+            return [Publish(self.k_state, self.state_bytes)]
+        return []
+
+    def _on_term(self, msg: Any, now: float) -> Outputs:
+        if msg.index != self.i:
+            return []  # meant for another segment (failover elsewhere)
+        self._check_ahead("term", msg.tick)
+        self.guard.check("term", msg.tick, msg.stage, now, vouched=self._vouched(msg.tick))
+        u = list(msg.u)
+        self.latest_term = u
+        if self.mode != "lockstep":
+            return []
+        self.terms[(msg.tick, msg.stage)] = u
+        if len(self.terms) > D.MAX_BUFFERED_ROUNDS:
+            self.terms.pop(min(self.terms))
+        return self._try_command(now)
+
+    def _purge(self) -> None:
+        r = self.round
+        for buf in self.buffered.values():
+            for old in [k for k in buf if k < r]:
+                del buf[old]
+        for old in [k for k in self.terms if k < r]:
+            del self.terms[old]
+
+    def inputs(self) -> tuple[FloatMsg | None, FloatMsg | None, list[float] | None] | None:
+        """The current round's neighbour states and leader term, as the law takes them; None while one is
+        missing (lockstep; realtime takes the newest at hand)."""
+        assert self.sense is not None and self.round is not None
+        _p, _rel, prev_j, next_j, is_end = self.sense
+        lockstep = self.mode == "lockstep"
+        msgs: list[FloatMsg | None] = []
+        for j in (prev_j, next_j):
+            if not j or j in self.dead:
+                msgs.append(None)
+                continue
+            nb = self.buffered[j].get(self.round) if lockstep else self.latest.get(j)
+            if nb is None and lockstep:
+                return None  # wait for this neighbour's state of this round
+            msgs.append(nb)
+        term = None
+        if is_end and self.leader_alive:
+            term = self.terms.get(self.round) if lockstep else self.latest_term
+            if term is None and lockstep:
+                return None  # wait for the leader's term of this round
+        return msgs[0], msgs[1], term
+
+    def _try_command(self, now: float) -> Outputs:
+        """The command of the current round once its inputs are in (lockstep) or at once (realtime)."""
+        if self.sense is None or self.done_round == self.round:
+            return []
+        have = self.inputs()
+        if have is None:
+            return []
+        p, rel = self.sense[0], self.sense[1]
+        v, w = segment_command_floats(p, rel, *have)
+        round_ = self.round
+        assert round_ is not None
+        if not all(map(math.isfinite, v + w)):  # inputs so large the law overflows
+            self.rejects.reject("nonfinite", f"round {round_}: the law overflowed; holding still", now)
+            v, w = [0.0] * 3, [0.0] * 3
+        self.done_round = round_
+        self.commands += 1
+        return [Publish(self.k_cmd, codec.encode_cmd(round_[0], round_[1], self.i, v, w))]
+
+    def _stuck(self) -> bool:
+        return (self.mode == "lockstep" and self.state_bytes is not None and self.sense is not None
+                and self.done_round != self.round)
+
+    def _resend(self, now: float) -> Outputs:
+        """A neighbour that joined the mesh late may have missed this round's state: send it again, marked
+        ``waiting``, so that a neighbour whose state this agent lacks answers with it.
+
+        Receivers drop the copy as a duplicate if they had it already.  The wait doubles after
+        each re-send of a round (up to MAX_RESEND_GAP): a round that is slow, not lost, costs a
+        few re-sends, not one every RESEND_AFTER.
+        """
+        assert self.sense is not None and self.round is not None
+        p, rel = self.sense[0], self.sense[1]
+        self.state_sent = now
+        self.resend_gap = min(2.0 * self.resend_gap, D.MAX_RESEND_GAP)
+        self.resends += 1
+        return [Publish(self.k_state, codec.encode_state(self.round[0], self.round[1], self.i, p, rel, waiting=True))]
+
+    def _announce_join(self) -> Outputs:
+        """The ``join`` event, once a recorder's subscription is known (sent at once, it was lost now and
+        then: the mesh had not reached the recorder yet), or after ``JOIN_WAIT`` s with none."""
+        self.joined = True
+        self._set_timer()
+        return [self._event("join", {"keys": list(self.subscriptions), "pid": self.pid})]
+
+    def _set_timer(self) -> None:
+        times = [t for t in (self.quiet_by or None, None if self.joined else self.join_by,
+                             self.state_sent + self.resend_gap if self._stuck() else None) if t]
+        self.timer = min(times) if times else None
+
+    def stats(self) -> dict:
+        return {"process": f"seg{self.i}", "commands": self.commands, "state_resends": self.resends,
+                "state_answers": self.answers, "rejected": self.rejects.total,
+                "rejected_by_reason": self.rejects.by_reason, "subscriptions": list(self.subscriptions)}

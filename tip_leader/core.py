@@ -1,0 +1,163 @@
+"""The tip leader's protocol as a sans-IO state machine: eq. 5-9 on the tip sensor (docs/design.md, "Leader").
+
+It hears ``tip`` and ``target``, publishes the end segment's term on
+``leader/term`` and waypoint switches on ``event``, and holds the liveliness
+token ``leader/alive``.  It is the only node that knows the target.
+Switching (eq. 7-9) happens on stage-0 samples only, so an RK4 plant's
+intermediate evaluations never move the target.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from typing import Any
+
+import numpy as np
+
+from bus_config import defaults as D
+from bus_config.node.core import CoreBase, Outputs, Publish, Subscribe, Token, Watch
+from bus_config.node.guards import RejectCounter, TickGuard
+from bus_config.wire import codec
+from bus_config.wire.codec import BadMessage
+from bus_config.wire.keys import Keys
+from tip_leader.law import Switcher, error_norm_floats, leader_term_floats, tip_error_floats
+from tip_leader.trajectories import WaypointError, validate_waypoints
+
+
+def resume_nearest(switcher: Switcher, tip: np.ndarray) -> Switcher:
+    """A restarted leader takes up the waypoint nearest the tip (the ones before it count as reached)."""
+    nearest = int(np.argmin(np.linalg.norm(switcher.waypoints - tip, axis=1)))
+    return Switcher(switcher.waypoints, switcher.gamma, active=nearest, reached=nearest)
+
+
+class LeaderCore(CoreBase):
+    """Switching state and term re-sends around the pure eq. 5-9 functions."""
+
+    def __init__(self, waypoints: np.ndarray, gain: float, gamma: float, *, robot: str = D.ROBOT,
+                 resume: bool = False, log: logging.Logger | None = None) -> None:
+        self.log = log or logging.getLogger("leader")
+        self.resume = resume
+        self.keys = Keys(robot)
+        self.k_tip, self.k_target, self.k_term = self.keys.tip(), self.keys.target(), self.keys.term()
+        self.k_event, self.k_recorder = self.keys.event(), self.keys.recorder_alive()
+        self.gain = gain
+        self.switcher = Switcher(waypoints, gamma)
+        self.rejects = RejectCounter(self.log, name="leader rejected")
+        self.guard = TickGuard(max_ahead=D.MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=D.RESYNC_AFTER,
+                               restart_after=D.RESTART_AFTER)
+        self.last_term: bytes | None = None
+        self.last_sent = 0.0
+        self.resends = 0
+        self.terms_sent = 0
+        self.announced = False  # the waypoint list goes out as an event with the first tip
+        self.last_tick, self.last_time = 0, 0.0
+
+    def start(self, now: float) -> Outputs:
+        return [Subscribe(self.k_tip), Subscribe(self.k_target), Watch(self.k_recorder),
+                Token(self.keys.leader_alive())]
+
+    def _event(self, kind: str, tick: int, sim_time: float, detail: dict) -> Publish:
+        return Publish(self.k_event, codec.encode_event(kind, "leader", tick=tick, sim_time=sim_time, detail=detail))
+
+    def _announce_waypoints(self, tick: int, sim_time: float, repeated: bool = False) -> Outputs:
+        """Event ``waypoints``: the list being tracked, ``{"waypoints": [[x, y, z], ...], "gain", "gamma"}``.
+
+        A list too long for one event string goes out in parts; each part's ``start`` is its first index.
+        ``repeated``: the same list again, for a recorder that came after it (``"repeated": true``).
+        """
+        sw = self.switcher
+        pts = sw.waypoints.tolist()
+        step = len(pts)
+        while True:
+            parts = [pts[k : k + step] for k in range(0, len(pts), step)]
+            details = [{"waypoints": part, "start": k * step, "total": len(pts), "gain": self.gain, "gamma": sw.gamma,
+                        **({"repeated": True} if repeated else {})} for k, part in enumerate(parts)]
+            if step == 1 or all(len(json.dumps(d, separators=(",", ":"))) <= codec.MAX_STRING for d in details):
+                break
+            step = max(1, step // 2)
+        self.announced = True
+        return [self._event("waypoints", tick, sim_time, detail) for detail in details]
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_liveliness(self, key: str, alive: bool, now: float) -> Outputs:
+        if key == self.k_recorder and alive and self.announced:
+            # a recorder that came after the announcement: tell it K, gamma and the waypoints
+            return self._announce_waypoints(self.last_tick, self.last_time, repeated=True)
+        return []
+
+    def on_message(self, key: str, payload: bytes, now: float) -> Outputs:
+        try:
+            if key == self.k_tip:
+                return self._on_tip(codec.decode("tip", payload), now)
+            if key == self.k_target:
+                return self._on_target(codec.decode("target", payload))
+            raise BadMessage("key", f"nothing of the leader's arrives on {key[:80]}")
+        except (BadMessage, WaypointError) as exc:
+            reason = exc.reason if isinstance(exc, BadMessage) else "target"
+            if reason != "duplicate":
+                self.rejects.reject(reason, str(exc), now)
+            return []
+
+    def _on_tip(self, msg: Any, now: float) -> Outputs:
+        self.guard.check("plant", msg.tick, msg.stage, now)
+        outs: Outputs = []
+        if (msg.tick, msg.stage) == (0, 0) and self.last_tick > 0:  # a plant started a new run: start over
+            self.switcher = Switcher(self.switcher.waypoints, self.switcher.gamma)
+            self.announced = False
+            self.log.info("a new run (tick 0 after tick %d): from the first waypoint again", self.last_tick)
+        self.last_tick, self.last_time = msg.tick, msg.sim_time
+        if not self.announced:
+            outs += self._announce_waypoints(msg.tick, msg.sim_time)
+        tip, r_end = list(msg.tip), list(msg.r_end)  # plain floats (validated: 3 and 9, finite)
+        if self.resume:
+            self.switcher = resume_nearest(self.switcher, np.array(tip))
+            self.resume = False
+            self.log.info("resumed at waypoint %d of %d", self.switcher.active + 1, len(self.switcher.waypoints))
+        sw = self.switcher
+        if msg.stage == 0:
+            before = sw.reached
+            switched = sw.update(tip)
+            if sw.reached > before:
+                outs.append(self._event("waypoint", msg.tick, msg.sim_time,
+                                        {"reached": sw.reached - 1, "next": sw.active if switched else None,
+                                         "of": len(sw.waypoints)}))
+        error = tip_error_floats(tip, sw.target_floats)
+        u = leader_term_floats(r_end, error, self.gain)
+        end = msg.end_index or msg.segments
+        if end < 1:
+            raise BadMessage("index", f"tip {msg.tick}: names no end segment (segments {msg.segments})")
+        norm = error_norm_floats(error)
+        if not (all(map(math.isfinite, u)) and math.isfinite(norm)):  # a tip so far off that the term overflows
+            raise BadMessage("nonfinite", f"tip {msg.tick}: the term overflows; none sent")
+        self.last_term = codec.encode_term(msg.tick, msg.stage, end, u, sw.active, norm)
+        outs.append(Publish(self.k_term, self.last_term))
+        self.last_sent = now
+        self.resends = 0
+        self.terms_sent += 1
+        self.timer = now + D.RESEND_AFTER
+        return outs
+
+    def _on_target(self, msg: Any) -> Outputs:
+        points = validate_waypoints(np.array(msg.points, dtype=float).reshape(-1, 3), "target message")
+        gamma = msg.gamma if msg.gamma > 0 else self.switcher.gamma
+        self.switcher = Switcher(points, gamma)
+        self.log.info("new target: %d waypoint(s), gamma %g", len(points), gamma)
+        return [self._event("target", 0, 0.0, {"waypoints": len(points), "gamma": gamma}),
+                *self._announce_waypoints(self.last_tick, self.last_time)]
+
+    def on_timer(self, now: float) -> Outputs:
+        """A new end segment may have subscribed after the term went out: send it again."""
+        self.timer = None
+        if self.last_term is None or self.resends >= D.LEADER_MAX_RESENDS or now - self.last_sent < D.RESEND_AFTER:
+            return []
+        self.last_sent = now
+        self.resends += 1
+        self.timer = now + D.RESEND_AFTER
+        return [Publish(self.k_term, self.last_term)]
+
+    def stats(self) -> dict:
+        return {"process": "leader", "terms": self.terms_sent, "rejected": self.rejects.total,
+                "rejected_by_reason": self.rejects.by_reason, "waypoints_reached": self.switcher.reached}
