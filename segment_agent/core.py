@@ -74,7 +74,7 @@ class AgentCore(CoreBase):
         outs: Outputs = [self._subscribe(self.k_sense)]
         for j in (self.i - 1, self.i + 1):
             if j >= 1:
-                outs += self._add_neighbour(j)
+                outs += self.listen_to(j)
         outs += [Watch(self.k_leader), Token(self.keys.alive(self.i)), Notify(self.k_event)]
         if self.end_at_start:  # a claimed end slot: the first round need not wait for a term re-send
             outs += self._subscribe_term(now)
@@ -86,7 +86,7 @@ class AgentCore(CoreBase):
         self.subscriptions.append(key)
         return Subscribe(key)
 
-    def _add_neighbour(self, j: int) -> Outputs:
+    def listen_to(self, j: int) -> Outputs:
         """Listen to segment j's state and token (i±1 from the start; across a gap when bridged)."""
         if j in self.buffered:
             return []
@@ -206,7 +206,7 @@ class AgentCore(CoreBase):
         next_j = msg.next_index or (i + 1 if msg.has_next else 0)
         for j in (prev_j, next_j):
             if j and j != i:
-                outs += self._add_neighbour(j)
+                outs += self.listen_to(j)
         p, rel = list(msg.p), list(msg.rel)  # plain floats (validated: 3 and 9, finite)
         self.sense = (p, rel, prev_j if prev_j != i else 0, next_j if next_j != i else 0, msg.is_end)
         self.state_bytes = codec.encode_state(msg.tick, msg.stage, i, p, rel)

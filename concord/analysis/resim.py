@@ -1,21 +1,22 @@
-"""``concord resim RUN.mcap --check``: re-run every agent's law on its recorded inputs, bit for bit.
+"""``concord resim RUN.mcap --check``: replay every agent's recorded inputs through its core, bit for bit.
 
-For each recorded ``cmd`` of agent i at round (tick, stage) the inputs are
+For each recorded ``cmd`` of agent i at round (tick, stage) that the plant
+would take (it decodes, and it is the first of its round), the inputs are
 what agent i had for that round:
 
-* its own ``sense`` (``p_i``, ``rel_i`` and the flags ``has_prev``, ``has_next``, ``is_end``);
-* the ``state`` of each neighbour the sense flags as present (``has_prev``
-  means segment i-1, and only for i > 1; ``has_next`` segment i+1), as
-  :meth:`segment_agent.process.Agent.try_command` picks them; a neighbour with
-  a recorded ``death``/``stale`` event may also have been dropped from the sum;
+* its own ``sense`` (``p_i``, ``rel_i`` and the neighbours it names);
+* the ``state`` of each neighbour the sense names; a neighbour with a
+  recorded ``death``/``stale`` event may also have been dropped from the sum;
 * with ``is_end``, the leader's ``term`` of the round addressed to segment i
   (or none, if the leader was gone).
 
-A command whose inputs are not all on file (a truncated log, a message the
-recorder never got) is counted as unverifiable, not as a mismatch.
-
-:func:`segment_agent.law.segment_command` then has to give exactly the
-recorded ``v`` and ``omega`` (float64 bit patterns).  In realtime mode an
+Each candidate set of inputs is fed, as the recorded bytes, to a fresh
+:class:`segment_agent.core.AgentCore` (the code the agent ran: its
+validation, its choice of inputs, the law and the encoding), and the command
+it sends has to be the recorded payload, byte for byte.  A message the agent
+would have refused (malformed, NaN, from the wrong index) is no input.  A
+command whose inputs are not all on file (a truncated log, a message the
+recorder never got) is counted as unverifiable, not as a mismatch.  In realtime mode an
 agent works on the newest data it has, which the log cannot pin down (the
 recorder's receive order is not the agent's); the check then passes a command
 if the law gives it bit for bit for some choice among the newest inputs recorded
@@ -27,6 +28,7 @@ none of an input (not received yet, or its source dropped as dead).
 from __future__ import annotations
 
 import json
+import logging
 import os
 from collections import deque
 from collections.abc import Iterable
@@ -34,11 +36,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from bus_config import defaults as D
+from bus_config.node.core import Publish
+from bus_config.wire import codec
 from recorder.mcap_read import McapFile, damage_note
 from recorder.messages import parse
-from segment_agent.law import NeighbourMsg, segment_command
+from segment_agent.core import AgentCore
+
+QUIET = logging.getLogger("concord.resim")
+QUIET.addHandler(logging.NullHandler())
+QUIET.propagate = False
 
 Round = tuple[int, int]
 RECENT = 4  # realtime: the newest inputs of each kind tried per command
@@ -92,18 +99,6 @@ def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tup
     return tuple(m for m in found if m is not None)
 
 
-def _bits(a: Any) -> list[int]:
-    return np.asarray(a, dtype=np.float64).reshape(-1).view(np.uint64).tolist()
-
-
-def _vec(field_: Any) -> np.ndarray:
-    return np.array(field_, dtype=float)
-
-
-def _mat(field_: Any) -> np.ndarray:
-    return np.array(field_, dtype=float).reshape(3, 3)
-
-
 class Resim:
     """Collects a run's messages and checks every agent's commands."""
 
@@ -121,6 +116,34 @@ class Resim:
         self.leader_lost = False  # a recorded leader_lost event: an end agent may have gone without a term
         self.stopped_at: int | None = None  # the last tick of a run stopped by a signal
         self.runs = 1  # plant runs in the file (a recorder that outlived its plant records the next one too)
+        self.refused = 0  # well-formed messages their receiver refuses (values, indices, a repeated command)
+        self.raw: dict[int, bytes] = {}  # id of a kept message -> its payload, as recorded
+        self.robot = "arm"
+        self.cmd_rounds: set[tuple[int, Round]] = set()  # lockstep: the rounds of each agent's command so far
+        self.cmd_ticks: dict[int, int] = {}  # realtime: each agent's newest command tick
+
+    def _accepted(self, kind: str, data: bytes, index: int | None, msg: Any) -> bool:
+        """Whether the message's receiver takes it: the agents' and the plant's validation
+        (``bus_config.wire.codec.decode``), the plant's bound on rates, and one command per round
+        (lockstep) or newer ticks only (realtime), as ``plant.core.PlantCore`` takes them."""
+        try:
+            codec.decode(kind, data, index=None if kind == "term" else index)
+        except codec.BadMessage:
+            return False
+        if kind != "cmd":
+            return True
+        if max(map(abs, (*msg.v, *msg.omega))) > D.MAX_CMD_RATE:
+            return False
+        if self.mode == "realtime":
+            if msg.tick <= self.cmd_ticks.get(msg.index, -1):
+                return False
+            self.cmd_ticks[msg.index] = msg.tick
+            return True
+        here = (msg.index, (msg.tick, msg.stage))
+        if here in self.cmd_rounds:
+            return False
+        self.cmd_rounds.add(here)
+        return True
 
     def _check_run(self, senses: dict, states: dict, terms: dict, pending: list, cmds: list) -> None:
         """Check one run's commands against the inputs recorded for them."""
@@ -170,6 +193,12 @@ class Resim:
                     self.malformed += 1
                     continue
                 self.concord_messages += 1
+                if kind != "event":
+                    if not self._accepted(kind, data, ch.index, msg):
+                        self.refused += 1  # its receiver refuses it: no input, no command to check
+                        continue
+                    self.raw[id(msg)] = data
+                    self.robot = ch.robot or self.robot
                 if kind == "event":
                     if msg.kind in ("death", "stale") and msg.segment:
                         self.died.add(msg.segment)
@@ -189,6 +218,7 @@ class Resim:
                             self.mode = mode  # this run's (its start may come just after its first messages)
                     continue
                 if kind == "sense" and msg.tick == 0 and msg.stage == 0 and newest_tick > 0:
+                    self.cmd_rounds.clear()
                     # The plant's sense of tick 0 again (its messages come in order, the agents' may
                     # not): a plant started another run on the bus this recorder still listened to.
                     # Check the run before against its own inputs, then start afresh.
@@ -227,7 +257,7 @@ class Resim:
 
     def _check(self, cmd: Any, sense: Any, prevs: tuple[Any, ...], nexts: tuple[Any, ...], terms: tuple[Any, ...],
                *, realtime: bool) -> None:
-        """One command against the law; lockstep passes one candidate per input, realtime the recent ones.
+        """One command against the agent's core; lockstep passes one candidate per input, realtime the recent ones.
 
         An input the agent must have had but the file lacks (its sense; in lockstep the state of a present
         neighbour that did not die; the term, unless the command matches without one) makes the command
@@ -238,19 +268,8 @@ class Resim:
             a.unverifiable += 1
             return
         i = cmd.index
-        p, rel = _vec(sense.p), _mat(sense.rel)
-        want = (_bits(cmd.v), _bits(cmd.omega))
+        want = self.raw[id(cmd)]
         missing = False
-
-        made: dict[int, NeighbourMsg] = {}
-
-        def as_neighbour(st: Any) -> NeighbourMsg | None:
-            """A recorded state as the law takes it (converted once, when first tried)."""
-            if st is None:
-                return None
-            if id(st) not in made:
-                made[id(st)] = NeighbourMsg(_vec(st.p), _mat(st.rel))
-            return made[id(st)]
 
         def neighbours(j: int, present: bool, candidates: tuple[Any, ...]) -> list[Any]:
             nonlocal missing
@@ -267,30 +286,66 @@ class Resim:
         pj, nj = _links(sense, i)
         prev_c = neighbours(pj, pj > 0, prevs)
         next_c = neighbours(nj, nj > 0, nexts)
-        term_c = [None if t is None else _vec(t.u) for t in terms] if sense.is_end else [None]
+        term_c = list(terms) if sense.is_end else [None]
         if sense.is_end and not realtime and self._may_lack_term(cmd.tick) \
                 and all(t is not None for t in term_c):
             term_c.append(None)  # the leader's token was gone for the agent although its term is on file
-        first: tuple[np.ndarray, np.ndarray] | None = None
+        first: bytes | None = None
         for prev in prev_c:
             for nxt in next_c:
-                for u_term in term_c:
-                    v, w = segment_command(p, rel, as_neighbour(prev), as_neighbour(nxt), u_term)
-                    if (_bits(v), _bits(w)) == want:
+                for term in term_c:
+                    got = self._replay(i, sense, pj, prev, nj, nxt, term, realtime)
+                    if got == want:
                         a.checked += 1
                         a.ticks.add(cmd.tick)
                         return
-                    first = first or (v, w)
+                    first = first or got
         if missing or (sense.is_end and not realtime and all(t is None for t in term_c)):
             a.unverifiable += 1
             return
         a.checked += 1
         a.ticks.add(cmd.tick)
         a.mismatches += 1
-        assert first is not None
-        why = "law output differs" + (f" for every input recorded from tick {cmd.tick - REALTIME_LAG_TICKS} to "
-                                      f"{cmd.tick + REALTIME_AHEAD_TICKS}" if realtime else "")
-        self._note(a, cmd, why, v=first[0].tolist(), omega=first[1].tolist())
+        why = "the agent's core sends another command" + (
+            f" for every input recorded from tick {cmd.tick - REALTIME_LAG_TICKS} to "
+            f"{cmd.tick + REALTIME_AHEAD_TICKS}" if realtime else "")
+        replayed = codec.decode("cmd", first) if first else None
+        self._note(a, cmd, why, v=list(replayed.v) if replayed else None,
+                   omega=list(replayed.omega) if replayed else None)
+
+    def _replay(self, i: int, sense: Any, pj: int, prev: Any, nj: int, nxt: Any, term: Any,
+                realtime: bool) -> bytes | None:
+        """The command a fresh core of agent ``i`` sends for this sense and these inputs (None: none).
+
+        A None input is one the agent did not have: in lockstep a neighbour it dropped as dead or a leader
+        gone (its token vanished), in realtime one not received yet.
+        """
+        core = AgentCore(i, "realtime" if realtime else "lockstep", robot=self.robot, log=QUIET)
+        core.start(0.0)
+        keys = core.keys
+        outs: list[Any] = []
+        for j in (pj, nj):
+            if j:
+                core.listen_to(j)
+        sense_in = (keys.sense(i), self.raw[id(sense)], 0.0)
+        if not realtime:  # lockstep: the command goes out once the round's inputs are in
+            outs += core.on_message(*sense_in)
+        for j, state in ((pj, prev), (nj, nxt)):
+            if not j:
+                continue
+            if state is not None:
+                outs += core.on_message(keys.state(j), self.raw[id(state)], 0.0)
+            elif not realtime:
+                outs += core.on_liveliness(keys.alive(j), False, 0.0)
+        if term is not None:
+            outs += core.on_message(keys.term(), self.raw[id(term)], 0.0)
+        elif sense.is_end and not realtime:
+            outs += core.on_liveliness(keys.leader_alive(), False, 0.0)
+        if realtime:  # realtime: the sense sends the command from the newest inputs at hand
+            outs += core.on_message(*sense_in)
+        cmd_key = keys.cmd(i)
+        sent = [out.payload for out in outs if type(out) is Publish and out.key == cmd_key]
+        return sent[-1] if sent else None
 
     def _may_lack_term(self, tick: int) -> bool:
         """Lockstep: whether an end agent may have acted without the leader's term at ``tick``.
@@ -312,7 +367,7 @@ class Resim:
             "bad_chunks": self.bad_chunks,
             "agents": agents, "commands_checked": sum(a["commands_checked"] for a in agents),
             "mismatches": sum(a["mismatches"] for a in agents), "malformed": self.malformed,
-            "unverifiable": sum(a["unverifiable"] for a in agents),
+            "unverifiable": sum(a["unverifiable"] for a in agents), "refused": self.refused,
             "exact": self.mode == "lockstep", "runs": self.runs,
         }
 

@@ -235,45 +235,19 @@ def _segment_command_floats_cost(seconds: float, repeats: int) -> float:
     return _best_of(call, _calls_for(call, seconds / repeats), repeats) * 1e6
 
 
-class _NullBus:
-    """What ``segment_agent.process.Agent`` needs of a bus, with publishers that send nothing."""
-
-    def __init__(self) -> None:
-        from bus_config.wire.keys import Keys
-
-        self.robot, self.keys = "bench", Keys("bench")
-        self.declared_subscriptions: list[str] = []
-        self.callbacks: dict[str, Callable[[str, bytes], None]] = {}
-
-    def publisher(self, key: str, express: bool = False) -> Callable[[bytes], None]:
-        return lambda payload: None
-
-    def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> None:
-        self.callbacks[str(key)] = callback
-        self.declared_subscriptions.append(str(key))
-
-    def watch_liveliness(self, key: str, on_change: object) -> None:
-        return None
-
-    def declare_token(self, key: str) -> None:
-        return None
-
-
 def _agent_round_cost(seconds: float, repeats: int) -> float:
-    """One lockstep round of a middle agent (segment 2 of 3) in process, microseconds per round."""
-    import logging
-
+    """One lockstep round of a middle agent's core (segment 2 of 3) in process, microseconds per round:
+    decode and check the sense and two states, the law, encode the state and the command."""
     from bus_config.wire import codec
-    from segment_agent.process import Agent
+    from segment_agent.core import AgentCore
 
-    bus = _NullBus()
-    agent = Agent(bus, 2, "lockstep", logging.getLogger("concord.bench.sim"))
+    agent = AgentCore(2, "lockstep", robot="bench")
+    agent.start(0.0)
     p, R = _random_chain(3, seed=4)
     rel = relative_rotations(R)
-    keys = bus.keys
-    feeds = [(bus.callbacks[str(keys.sense(2))], str(keys.sense(2)), "sense", 2),
-             (bus.callbacks[str(keys.state(1))], str(keys.state(1)), "state", 1),
-             (bus.callbacks[str(keys.state(3))], str(keys.state(3)), "state", 3)]
+    keys = agent.keys
+    feed = agent.on_message
+    feeds = [(feed, keys.sense(2), "sense", 2), (feed, keys.state(1), "state", 1), (feed, keys.state(3), "state", 3)]
     rounds = 400 if seconds < 0.1 else 4000
     batches = []
     for batch in range(repeats):
@@ -290,7 +264,7 @@ def _agent_round_cost(seconds: float, repeats: int) -> float:
         before = agent.commands
         t0 = time.perf_counter()
         for feed, key, data in payloads:
-            feed(key, data)
+            feed(key, data, 0.0)
         elapsed = time.perf_counter() - t0
         if agent.commands - before != rounds:
             raise RuntimeError(f"the agent sent {agent.commands - before} commands in {rounds} rounds")

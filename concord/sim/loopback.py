@@ -29,6 +29,8 @@ from segment_agent.core import AgentCore
 from tip_leader.core import LeaderCore
 
 QUIET = logging.getLogger("concord.loopback")
+QUIET.addHandler(logging.NullHandler())
+QUIET.propagate = False
 
 
 def plant_settings(cfg: RunConfig, *, wait_recorder: bool = False, robot: str = D.ROBOT,
