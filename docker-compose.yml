@@ -6,9 +6,10 @@
 #   docker-compose logs -f plant
 #   docker-compose down -v
 #
-# Every setting is an environment variable with a default (shell or .env file):
-# CONCORD_SEGMENTS, CONCORD_TARGET ("x,y,z"), CONCORD_GAIN, CONCORD_DURATION,
-# CONCORD_MODE (lockstep|realtime), ... see docs/compose.md.  Everything but the
+# Every setting is an environment variable (shell or .env file): CONCORD_SEGMENTS,
+# CONCORD_TARGET ("x,y,z"), CONCORD_GAIN, CONCORD_DURATION, CONCORD_MODE
+# (lockstep|realtime), ... see docs/compose.md.  Unset or empty, a setting takes
+# the process's default, the one every run takes (bus_config/defaults.py).  Everything but the
 # router opens the client profile and connects to tcp/router:7447.  The
 # recording lands in ${CONCORD_RUNS:-./runs}/run.mcap, the plant's result in
 # plant_result.json next to it.  The Rerun web viewer is opt-in:
@@ -21,8 +22,8 @@ x-image: &image ${CONCORD_IMAGE:-concord:latest}
 x-bus: &bus
   CONCORD_PROFILE: ${CONCORD_PROFILE:-client}
   CONCORD_CONNECT: ${CONCORD_CONNECT:-tcp/router:7447}
-  CONCORD_ROBOT: ${CONCORD_ROBOT:-arm}
-  CONCORD_MODE: ${CONCORD_MODE:-lockstep}
+  CONCORD_ROBOT: ${CONCORD_ROBOT:-}
+  CONCORD_MODE: ${CONCORD_MODE:-}
   CONCORD_LOG: ${CONCORD_LOG:-INFO}
 
 x-after-router: &after-router
@@ -58,18 +59,18 @@ services:
     command: python -m plant --wait-recorder
     environment:
       <<: *bus
-      CONCORD_SEGMENTS: ${CONCORD_SEGMENTS:-5}
-      CONCORD_SEGMENT_LENGTH: ${CONCORD_SEGMENT_LENGTH:-1.0}
-      CONCORD_INIT_BEND: ${CONCORD_INIT_BEND:-0.3}
-      CONCORD_DT: ${CONCORD_DT:-0.01}
-      CONCORD_DURATION: ${CONCORD_DURATION:-40}
-      CONCORD_INTEGRATOR: ${CONCORD_INTEGRATOR:-euler}
-      CONCORD_RATE: ${CONCORD_RATE:-100}
-      CONCORD_TIME_SCALE: ${CONCORD_TIME_SCALE:-1}
-      CONCORD_CMD_TIMEOUT: ${CONCORD_CMD_TIMEOUT:-1.0}
-      CONCORD_STALE: ${CONCORD_STALE:-0.1}
-      CONCORD_START_TIMEOUT: ${CONCORD_START_TIMEOUT:-60}
-      CONCORD_CLAIM_HOLD: ${CONCORD_CLAIM_HOLD:-5}
+      CONCORD_SEGMENTS: ${CONCORD_SEGMENTS:-}
+      CONCORD_SEGMENT_LENGTH: ${CONCORD_SEGMENT_LENGTH:-}
+      CONCORD_INIT_BEND: ${CONCORD_INIT_BEND:-}
+      CONCORD_DT: ${CONCORD_DT:-}
+      CONCORD_DURATION: ${CONCORD_DURATION:-}
+      CONCORD_INTEGRATOR: ${CONCORD_INTEGRATOR:-}
+      CONCORD_RATE: ${CONCORD_RATE:-}
+      CONCORD_TIME_SCALE: ${CONCORD_TIME_SCALE:-}
+      CONCORD_CMD_TIMEOUT: ${CONCORD_CMD_TIMEOUT:-}
+      CONCORD_STALE: ${CONCORD_STALE:-}
+      CONCORD_START_TIMEOUT: ${CONCORD_START_TIMEOUT:-}
+      CONCORD_CLAIM_HOLD: ${CONCORD_CLAIM_HOLD:-}
       CONCORD_RESULT: /runs/plant_result.json
     volumes:
       - ${CONCORD_RUNS:-./runs}:/runs
@@ -80,12 +81,14 @@ services:
     command: python -m tip_leader
     environment:
       <<: *bus
-      CONCORD_GAIN: ${CONCORD_GAIN:-0.764}
-      CONCORD_GAMMA: ${CONCORD_GAMMA:-0.01}
-      CONCORD_TARGET: ${CONCORD_TARGET:--1.5,3.5,0}
+      CONCORD_GAIN: ${CONCORD_GAIN:-}
+      CONCORD_GAMMA: ${CONCORD_GAMMA:-}
+      CONCORD_TARGET: ${CONCORD_TARGET:-}
       CONCORD_TRAJECTORY: ${CONCORD_TRAJECTORY:-}
-      CONCORD_ROBOT_LENGTH: ${CONCORD_ROBOT_LENGTH:-5}
-      CONCORD_SPACING: ${CONCORD_SPACING:-1.0}
+      CONCORD_ROBOT_LENGTH: ${CONCORD_ROBOT_LENGTH:-}
+      CONCORD_SEGMENTS: ${CONCORD_SEGMENTS:-}  # the size of a built-in trajectory: segments x segment length
+      CONCORD_SEGMENT_LENGTH: ${CONCORD_SEGMENT_LENGTH:-}
+      CONCORD_SPACING: ${CONCORD_SPACING:-}
     depends_on: *after-router
 
   segment:

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_config.wire.keys import MAX_SEGMENTS
+from bus_config import defaults as D
+from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
 from tip_leader.trajectories import WaypointError, read_text_limited, resolve_trajectory, validate_waypoints
 
-MAX_TICKS = 100_000_000
 MAX_SCENARIO_BYTES = 1024 * 1024
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path
 
@@ -28,22 +28,22 @@ class RunConfig:
 
     name: str = "default"
     description: str = ""
-    segments: int = 5
-    segment_length: float = 1.0
-    init_bend: float = 0.3
-    gain: float = 0.764
-    gamma: float = 0.01
-    dt: float = 0.01
-    duration: float = 40.0
-    target: list[float] | None = field(default_factory=lambda: [-1.5, 3.5, 0.0])
+    segments: int = D.SEGMENTS
+    segment_length: float = D.SEGMENT_LENGTH
+    init_bend: float = D.INIT_BEND
+    gain: float = D.GAIN
+    gamma: float = D.GAMMA
+    dt: float = D.DT
+    duration: float = D.DURATION
+    target: list[float] | None = field(default_factory=lambda: list(D.TARGET))
     trajectory: str | None = None
-    spacing: float = 1.0
-    integrator: str = "euler"
+    spacing: float = D.SPACING
+    integrator: str = D.INTEGRATOR
     controller: str = "consensus"
     # distributed run
-    mode: str = "lockstep"
-    rate: float = 100.0
-    time_scale: float = 1.0
+    mode: str = D.MODE
+    rate: float = D.RATE
+    time_scale: float = D.TIME_SCALE
     faults: list[str] = field(default_factory=list)
     repair: str = "none"
 
@@ -77,9 +77,9 @@ class RunConfig:
 
 
 _CHOICES = {
-    "integrator": ("euler", "rk4"),
+    "integrator": D.RUN_PARAMS["integrator"].choices,
     "controller": ("consensus", "centralized"),
-    "mode": ("lockstep", "realtime"),
+    "mode": D.RUN_PARAMS["mode"].choices,
     "repair": ("none", "bridge"),
 }
 
@@ -88,6 +88,14 @@ def _brief(value: object) -> str:
     """``value`` for an error message: at most 40 characters (a 400-digit integer stays one short line)."""
     text = str(value)
     return text if len(text) <= 40 else f"{text[:37]}..."
+
+
+def _param(name: str, value: object) -> float:
+    """Run parameter ``name`` as a float, checked by its one rule (``bus_config.defaults.param_problem``)."""
+    problem = param_problem(name, value)
+    if problem:
+        raise ConfigError(f"{name}: {problem}, got {_brief(value)}")
+    return float(value)  # type: ignore[arg-type]
 
 
 def _finite(name: str, value: object) -> float:
@@ -102,25 +110,7 @@ def _finite(name: str, value: object) -> float:
     return x
 
 
-def _positive(name: str, value: object, upper: float | None = None) -> float:
-    x = _finite(name, value)
-    if x <= 0:
-        raise ConfigError(f"{name}: must be > 0, got {_brief(value)}")
-    if upper is not None and x > upper:
-        raise ConfigError(f"{name}: must be <= {upper:g}, got {_brief(value)}")
-    return x
-
-
-#: the stability bound of ``x' = -a x`` stepped at dt: ``a dt`` must stay below it (real-axis stability limit)
-STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
-MAX_RATE = 100_000.0  # Hz, the step of an in-process realtime scenario included
-MAX_TIME_SCALE = 1.0e4
-MAX_DT = 10.0  # s
-
-
-def path_laplacian_lambda_max(n: int) -> float:
-    """The largest eigenvalue of the n-node path Laplacian, ``2 + 2 cos(pi / n)`` (0 for one segment)."""
-    return 2.0 + 2.0 * math.cos(math.pi / n)
+STABLE_STEP = D.STABLE_STEP
 
 
 def _check_stable(cfg: RunConfig) -> None:
@@ -138,21 +128,11 @@ def _check_stable(cfg: RunConfig) -> None:
 
 def validate(cfg: RunConfig) -> RunConfig:
     """Check every field; raise ConfigError naming the first bad one."""
-    if isinstance(cfg.segments, bool) or not isinstance(cfg.segments, int):
-        raise ConfigError(f"segments: expected an integer, got {cfg.segments!r}")
-    if not 1 <= cfg.segments <= MAX_SEGMENTS:
-        raise ConfigError(f"segments: must be between 1 and {MAX_SEGMENTS}, got {cfg.segments}")
-    cfg.segment_length = _positive("segment_length", cfg.segment_length, 1.0e4)
-    cfg.init_bend = _finite("init_bend", cfg.init_bend)
-    if abs(cfg.init_bend) >= 2 * math.pi:
-        raise ConfigError(f"init_bend: must lie in (-2 pi, 2 pi), got {cfg.init_bend}")
-    cfg.gain = _positive("gain", cfg.gain, 1.0e3)
-    cfg.gamma = _positive("gamma", cfg.gamma)
-    cfg.dt = _positive("dt", cfg.dt, MAX_DT)
-    cfg.duration = _positive("duration", cfg.duration)
-    cfg.spacing = _positive("spacing", cfg.spacing)
-    cfg.rate = _positive("rate", cfg.rate, MAX_RATE)
-    cfg.time_scale = _positive("time_scale", cfg.time_scale, MAX_TIME_SCALE)
+    problem = param_problem("segments", cfg.segments)
+    if problem:
+        raise ConfigError(f"segments: {problem}, got {_brief(repr(cfg.segments))}")
+    for name in ("segment_length", "init_bend", "gain", "gamma", "dt", "duration", "spacing", "rate", "time_scale"):
+        setattr(cfg, name, _param(name, getattr(cfg, name)))
     if cfg.mode == "realtime" and cfg.integrator != "euler":
         raise ConfigError("integrator: realtime mode integrates with euler (zero-order hold)")
     _check_stable(cfg)
@@ -260,9 +240,9 @@ def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
             if value is not None:
                 setattr(cfg, key, value)
     if cfg.mode == "realtime":  # the step is one period of simulated time: time_scale / rate
-        cfg.rate = _positive("rate", cfg.rate, MAX_RATE)
-        cfg.time_scale = _positive("time_scale", cfg.time_scale, MAX_TIME_SCALE)
-        cfg.dt = _positive("dt", cfg.dt, MAX_DT)
+        cfg.rate = _param("rate", cfg.rate)
+        cfg.time_scale = _param("time_scale", cfg.time_scale)
+        cfg.dt = _param("dt", cfg.dt)
         step = cfg.time_scale / cfg.rate
         dt_given = any(source.get("dt") is not None for source in (scenario or {}, overrides))
         if dt_given and not math.isclose(cfg.dt, step, rel_tol=1e-9):
@@ -275,8 +255,8 @@ def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
     return validate(cfg)
 
 
-MAX_DISTRIBUTED_SEGMENTS = 200  # one OS process per segment
-MAX_REALTIME_RATE = 1000.0  # Hz: a realtime plant's period must leave room for a bus round
+MAX_DISTRIBUTED_SEGMENTS = D.MAX_DISTRIBUTED_SEGMENTS
+MAX_REALTIME_RATE = D.MAX_REALTIME_RATE
 
 
 def check_distributed(cfg: RunConfig) -> RunConfig:

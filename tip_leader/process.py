@@ -33,9 +33,10 @@ def build_parser() -> ProcessArgumentParser:
                         help=f"X Y [Z] cm (env CONCORD_TARGET as X,Y[,Z]; default {target})")
     parser.add_argument("--trajectory", default=env("--trajectory", "CONCORD_TRAJECTORY"),
                         help="asu, or a .csv/.json waypoint file (overrides --target; env CONCORD_TRAJECTORY)")
-    parser.add_argument("--robot-length", type=float,
-                        default=env("--robot-length", "CONCORD_ROBOT_LENGTH", str(D.SEGMENTS * D.SEGMENT_LENGTH)),
-                        help="size of built-in trajectories, cm (env CONCORD_ROBOT_LENGTH; default %(default)s)")
+    parser.add_argument("--robot-length", type=float, default=env("--robot-length", "CONCORD_ROBOT_LENGTH"),
+                        help="size of built-in trajectories, cm (env CONCORD_ROBOT_LENGTH; default: segments x "
+                             "segment length from CONCORD_SEGMENTS and CONCORD_SEGMENT_LENGTH, "
+                             f"{D.SEGMENTS} x {D.SEGMENT_LENGTH:g})")
     parser.add_argument("--resume", action="store_true",
                         help="after a restart: take up the waypoint nearest the tip instead of the first")
     parser.add_params("spacing")
@@ -66,6 +67,13 @@ def main(argv: list[str] | None = None) -> int:
         problem = parser.check_params(args, "gain", "gamma", "spacing")
         if problem:
             raise WaypointError(problem)
+        if args.robot_length is None:  # the robot's own length, as the plant of the same settings has it
+            try:
+                args.robot_length = (int(os.environ.get("CONCORD_SEGMENTS") or D.SEGMENTS)
+                                     * float(os.environ.get("CONCORD_SEGMENT_LENGTH") or D.SEGMENT_LENGTH))
+            except ValueError:
+                raise WaypointError("CONCORD_SEGMENTS, CONCORD_SEGMENT_LENGTH: expected numbers (they size "
+                                    "the built-in trajectory)") from None
         if not (0 < args.robot_length < float("inf")):
             raise WaypointError(f"{parser.origin('--robot-length')}: must be a finite number > 0")
         waypoints = waypoints_from_args(args)

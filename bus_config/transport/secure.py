@@ -45,7 +45,7 @@ from typing import Any
 import zenoh
 
 from bus_config.transport.session import parse_profile
-from bus_config.wire.keys import PREFIX, validate_index, validate_robot
+from bus_config.wire.keys import Keys, validate_index, validate_robot
 
 #: Identities besides the segments: the plant, the tip leader, the recorder, a read-only
 #: viewer, and the operator (the launcher's own sessions: config and fault events, the
@@ -91,37 +91,36 @@ def grants(robot: str, segments: int, *, bridge: bool = False) -> dict[str, Gran
     a gap are not known in advance.  Segments send no ``event`` and no claim
     query: in a secure run the credentials fix the index (no ``--index auto``).
     """
-    validate_robot(robot)
     validate_index(segments)
-    p = f"{PREFIX}/{robot}"
+    k = Keys(robot)
     out: dict[str, Grants] = {}
     for i in range(1, segments + 1):
         nbrs = [j for j in (i - 1, i + 1) if 1 <= j <= segments]
-        states = [f"{p}/seg/*/state"] if bridge else [f"{p}/seg/{j}/state" for j in nbrs]
-        alive = [f"{p}/seg/*/alive"] if bridge else [f"{p}/seg/{j}/alive" for j in nbrs]
+        states = [k.seg_all("state")] if bridge else [k.state(j) for j in nbrs]
+        alive = [k.seg_all("alive")] if bridge else [k.alive(j) for j in nbrs]
         out[f"seg{i}"] = Grants(
-            put=(f"{p}/seg/{i}/state", f"{p}/seg/{i}/cmd"),
-            sub=(f"{p}/seg/{i}/sense", *states, f"{p}/leader/term"),
-            tokens=(f"{p}/seg/{i}/alive",),
-            watch=(*alive, f"{p}/leader/alive"),
+            put=(k.state(i), k.cmd(i)),
+            sub=(k.sense(i), *states, k.term()),
+            tokens=(k.alive(i),),
+            watch=(*alive, k.leader_alive()),
         )
     out["plant"] = Grants(
-        put=(*(f"{p}/seg/{i}/sense" for i in range(1, segments + 1)), f"{p}/tip", f"{p}/event"),
-        sub=(f"{p}/seg/*/cmd", f"{p}/control"),
-        watch=(f"{p}/seg/*/alive", f"{p}/leader/alive", f"{p}/recorder/alive"),
-        serve=(f"{p}/claim",),
+        put=(*(k.sense(i) for i in range(1, segments + 1)), k.tip(), k.event()),
+        sub=(k.seg_all("cmd"), k.control()),
+        watch=(k.seg_all("alive"), k.leader_alive(), k.recorder_alive()),
+        serve=(k.claim(),),
     )
     out["leader"] = Grants(
-        put=(f"{p}/leader/term", f"{p}/event"),
-        sub=(f"{p}/tip", f"{p}/target"),
-        tokens=(f"{p}/leader/alive",),
-        watch=(f"{p}/recorder/alive",),
+        put=(k.term(), k.event()),
+        sub=(k.tip(), k.target()),
+        tokens=(k.leader_alive(),),
+        watch=(k.recorder_alive(),),
     )
-    out["recorder"] = Grants(sub=(f"{p}/**",), tokens=(f"{p}/recorder/alive",), watch=(f"{p}/**",))
-    out["viewer"] = Grants(sub=(f"{p}/**",), watch=(f"{p}/**",))
+    out["recorder"] = Grants(sub=(k.all(),), tokens=(k.recorder_alive(),), watch=(k.all(),))
+    out["viewer"] = Grants(sub=(k.all(),), watch=(k.all(),))
     out["operator"] = Grants(
-        put=(f"{p}/event", f"{p}/target", f"{p}/control"),
-        sub=(f"{p}/tip", f"{p}/leader/term"),
+        put=(k.event(), k.target(), k.control()),
+        sub=(k.tip(), k.term()),
     )
     return out
 

@@ -10,6 +10,17 @@ import shutil
 import sys
 from pathlib import Path
 
+from bus_config.defaults import (
+    CMD_TIMEOUT,
+    EXIT_BAD_INPUT,
+    EXIT_BROKEN_PIPE,
+    EXIT_NOT_CONVERGED,
+    EXIT_OK,
+    EXIT_RUN_FAILED,
+    PEER_MAX_SEGMENTS,
+    STALE,
+    START_TIMEOUT,
+)
 from bus_config.node.files import in_use
 from bus_config.node.proc import exit_process
 from concord.cli.entry import print_run_end, stopped_early
@@ -22,15 +33,8 @@ from concord.config import (
     load_scenario,
     make_config,
 )
-from concord.launch.launcher import CMD_TIMEOUT, PEER_MAX_SEGMENTS, START_TIMEOUT
 
-EXIT_OK = 0
-EXIT_NOT_CONVERGED = 1
-EXIT_BAD_INPUT = 2
-EXIT_OUTPUT_FAILED = 3  # replay: the Rerun viewer, server or file did not take the whole stream; up: the MCAP
-EXIT_RUN_FAILED = 3
-EXIT_BROKEN_PIPE = 128 + 13  # the reader of stdout left early, as for a process that SIGPIPE ends
-STALE = 0.1  # s, realtime: a command this old counts as zero
+EXIT_OUTPUT_FAILED = EXIT_RUN_FAILED  # replay: the viewer, server or file did not take the whole stream
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
 
 

@@ -23,15 +23,20 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_config.defaults import realtime_stale
+from bus_config import defaults as D
+from bus_config.defaults import (
+    CMD_TIMEOUT,
+    EXIT_BAD_INPUT,
+    EXIT_RUN_FAILED,
+    PEER_MAX_SEGMENTS,
+    START_TIMEOUT,
+    realtime_stale,
+)
 from bus_config.node.files import write_atomically
 from bus_config.node.proc import parse_stats
 from bus_config.transport.session import free_port
 from concord.analysis.metrics import build_summary
 from concord.config import RunConfig
-
-EXIT_BAD_INPUT = 2
-EXIT_RUN_FAILED = 3
 
 
 @dataclass
@@ -49,14 +54,7 @@ class Child:
         return self.popen.pid
 
 
-#: Above this many segments ``concord up`` takes the router topology unless told: in a mesh of N + 2
-#: zenoh peers every process links to every other; on this 2-core machine N = 50 ran faster as peers
-#: (54 against 35 ticks/s), N = 70 slower (11 against 17), and at N = 100 the mesh stalled (rounds of
-#: 15 s, liveliness tokens lapsing) where the router ran 11 ticks/s.
-PEER_MAX_SEGMENTS = 60
-CMD_TIMEOUT = 1.0  # s, lockstep: an agent silent this long is held still for the round
-START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader before it starts
-START_RELAY_EVERY = 5.0  # s between the plant's "waiting ... for" lines passed on while it starts
+START_RELAY_EVERY = D.START_REPORT_EVERY  # s between the plant's "waiting ... for" lines passed on while it starts
 
 
 class StartRefusedError(Exception):
@@ -96,9 +94,9 @@ class Launch:
     """What ``concord up`` needs beyond the run configuration."""
 
     run_dir: Path
-    robot: str = "arm"
+    robot: str = D.ROBOT
     cmd_timeout: float = CMD_TIMEOUT
-    stale: float = 0.1
+    stale: float = D.STALE
     start_timeout: float = START_TIMEOUT
     progress: bool = False
     children: dict[str, Child] = field(default_factory=dict)
