@@ -1,4 +1,9 @@
-"""Test set-up: the helpers module beside the tests is importable; HOME is private for Rerun."""
+"""Test set-up for both lanes: the helpers in tests/support are importable; HOME is private for Rerun.
+
+``tests/unit``: the unit lane, every core in one process on the loopback bus, no process started
+(tests/unit/conftest.py enforces it).  ``tests/system``: spawned processes on real zenoh.
+``tests/docker``: docker-compose on a real engine.  ``python -m pytest`` runs all three.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent / "support"))
 os.environ.setdefault("CONCORD_LOG", "INFO")
 
 from spawn import Procs

@@ -5,9 +5,9 @@ on and its bytes), a liveliness change, a query, a timer, or a stop request,
 each with the current time passed in; its outputs are a list of
 :data:`Output` values: messages to publish and the bus entities to declare.
 Its next timer is :attr:`CoreBase.timer` (absolute, on the caller's clock, or
-None).  A core imports no zenoh, reads no clock and starts no thread: a
-process adapter (:mod:`bus_config.node.runtime`) feeds it from a zenoh
-session, and :mod:`bus_config.transport.loopback` feeds every core of a run
+None).  A core imports no bus library, reads no clock and starts no thread:
+a process adapter (:mod:`bus_config.node.runtime`) feeds it from the real
+bus, and :mod:`bus_config.transport.loopback` feeds every core of a run
 in one process on a virtual clock.
 """
 

@@ -1,6 +1,6 @@
 """The loopback bus: every node core of a run in one process, on a virtual clock (docs/design.md, "Loopback").
 
-It stands in for zenoh with the semantics the cores rely on: a publication
+It stands in for the real bus with the semantics the cores rely on: a publication
 reaches every subscription whose key expression matches (``*`` one chunk,
 ``**`` any number), the sender's own included; liveliness watchers learn of
 the tokens that exist when they start watching and of every later change; a
@@ -257,7 +257,7 @@ class Loopback:
         self._push(self.now + self.latency, "live", (token, alive, None))
 
     def _route(self, key: str) -> list[Node]:
-        """The nodes a publication on ``key`` reaches, once per matching subscription (as zenoh delivers it)."""
+        """The nodes a publication on ``key`` reaches, once per matching subscription (as the real bus delivers it)."""
         route = self._routes.get(key)
         if route is None:
             route = self._routes[key] = [node for node in self.nodes.values() for expr in node.subs

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "docker"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import run_compose_test as rct
 
