@@ -1,4 +1,4 @@
-"""The ``concord`` command line: sim, up, replay, report, resim, bench (see DESIGN section 4)."""
+"""The ``concord`` command line: sim, up, faults, report, replay, resim, bench, creds (docs/design.md)."""
 
 from __future__ import annotations
 

@@ -4,10 +4,8 @@
 
 (``tests/test_compose.py`` runs the same :func:`run`.)  Steps:
 
-1. Docker: ``apt-get install -y docker.io docker-compose debootstrap`` if a tool is
-   missing; start ``dockerd`` (log in /var/log/dockerd.log) unless ``docker info``
-   answers already.  A daemon this run started is stopped at the end, by its PID; one
-   that was running before is left alone.
+1. Docker: an engine must answer ``docker info``; the test installs and starts nothing
+   (``.ci/provision-docker start`` provisions one; without it the test is skipped, saying so).
 2. Images: the base ``concord-base:bookworm`` from Debian packages with debootstrap
    (only when that image does not exist yet: it is cached between runs); a wheelhouse
    of the core dependencies built on the host (cached under /var/cache/concord by a
@@ -53,8 +51,6 @@ if str(ROOT) not in sys.path:
 BASE_IMAGE = "concord-base:bookworm"
 IMAGE = "concord:compose-test"
 CACHE = Path(os.environ.get("CONCORD_DOCKER_CACHE", "/var/cache/concord"))
-DOCKERD_LOG = Path("/var/log/dockerd.log")
-APT_PACKAGES = ("docker.io", "docker-compose", "debootstrap")
 TARGETS = ((-1.5, 3.5, 0.0), (-1.0, 3.8, 0.0), (-2.0, 3.0, 0.0))
 TOL = 0.01  # cm: the leader's gamma; "converged" = every tip sample of the last HOLD s within it
 GAIN = 0.764  # the compose default K: |E(t)| = |E0| exp(-K t) (eq. 26)
@@ -85,28 +81,12 @@ def sh(cmd: list[str], *, check: bool = True, timeout: float = 1800, env: dict |
 # ============================================================================ 1. the engine
 
 
-def ensure_tools(log: Log = _log) -> float:
-    """Install docker.io, docker-compose and debootstrap with apt if one is missing; returns seconds spent."""
-    if os.geteuid() != 0:
-        raise Skip("the compose test needs root (apt-get, dockerd, debootstrap)")
-    missing = [tool for tool in ("dockerd", "docker-compose", "debootstrap") if shutil.which(tool) is None]
-    if not missing:
-        return 0.0
-    t0 = time.monotonic()
-    log(f"installing {' '.join(APT_PACKAGES)} (missing: {' '.join(missing)})")
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    for cmd in (["apt-get", "update"], ["apt-get", "install", "-y", *APT_PACKAGES]):
-        try:
-            proc = sh(cmd, check=False, env=env, timeout=1800)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            raise Skip(f"apt cannot install Docker: {' '.join(cmd)}: {exc}") from None
-        if proc.returncode != 0:
-            tail = (proc.stdout + proc.stderr).decode(errors="replace").strip().splitlines()[-3:]
-            raise Skip(f"apt cannot install Docker: {' '.join(cmd)} exited {proc.returncode}: {' | '.join(tail)}")
-    still = [tool for tool in ("dockerd", "docker-compose", "debootstrap") if shutil.which(tool) is None]
-    if still:
-        raise Skip(f"apt installed {' '.join(APT_PACKAGES)} but {' '.join(still)} is still not on PATH")
-    return time.monotonic() - t0
+def require_engine() -> None:
+    """The test uses an engine and never installs one: without it, the reason to skip, in one line."""
+    if shutil.which("docker") is None or shutil.which("docker-compose") is None:
+        raise Skip("no docker / docker-compose on PATH (.ci/provision-docker start installs and starts them)")
+    if not docker_ok():
+        raise Skip("no Docker engine answers `docker info` (.ci/provision-docker start starts one)")
 
 
 def docker_ok() -> bool:
@@ -114,40 +94,6 @@ def docker_ok() -> bool:
         return sh(["docker", "info"], check=False, timeout=30).returncode == 0
     except (OSError, subprocess.TimeoutExpired):
         return False
-
-
-def ensure_dockerd(log: Log = _log, timeout: float = 90.0) -> tuple[float, subprocess.Popen | None]:
-    """Start dockerd unless an engine answers: (seconds spent, the daemon this call started or None)."""
-    if docker_ok():
-        return 0.0, None
-    t0 = time.monotonic()
-    log(f"starting dockerd (log {DOCKERD_LOG})")
-    with open(DOCKERD_LOG, "ab") as out:
-        # Its own session: a Ctrl-C of the test reaches it only through stop_dockerd.
-        daemon = subprocess.Popen(["dockerd"], stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                  start_new_session=True)
-    while time.monotonic() - t0 < timeout:
-        if docker_ok():
-            return time.monotonic() - t0, daemon
-        if daemon.poll() is not None:
-            break
-        time.sleep(0.5)
-    stop_dockerd(daemon, log)
-    tail = DOCKERD_LOG.read_text(errors="replace")[-2000:] if DOCKERD_LOG.exists() else ""
-    raise RuntimeError(f"dockerd did not answer within {timeout:.0f}s:\n{tail}")
-
-
-def stop_dockerd(daemon: subprocess.Popen | None, log: Log = _log, grace: float = 60.0) -> None:
-    """Stop a daemon that :func:`ensure_dockerd` started (SIGTERM to its PID, SIGKILL after ``grace`` s)."""
-    if daemon is None or daemon.poll() is not None:
-        return
-    log(f"stopping dockerd (PID {daemon.pid}), which this run started")
-    daemon.terminate()
-    try:
-        daemon.wait(timeout=grace)
-    except subprocess.TimeoutExpired:
-        daemon.kill()
-        daemon.wait()
 
 
 # ============================================================================ 2. images
@@ -161,6 +107,8 @@ def ensure_base_image(log: Log = _log) -> float:
     """``concord-base:bookworm`` from debootstrap, unless it exists; returns seconds spent."""
     if image_exists(BASE_IMAGE):
         return 0.0
+    if shutil.which("debootstrap") is None:
+        raise Skip(f"no {BASE_IMAGE} image and no debootstrap to build it (.ci/provision-docker start builds it)")
     t0 = time.monotonic()
     rootfs = Path(tempfile.mkdtemp(prefix="concord-rootfs-", dir="/var/tmp"))
     try:
@@ -447,15 +395,10 @@ def run(segments: int = 5, log: Log = _log, keep_runs: Path | None = None) -> di
     timings: dict[str, float] = {}
     results: dict[str, object] = {"segments": segments}
     t_all = time.monotonic()
-    timings["apt_install"] = ensure_tools(log)
-    timings["dockerd_start"], daemon = ensure_dockerd(log)
-    try:
-        timings["base_image"] = ensure_base_image(log)
-        timings["wheelhouse"] = ensure_wheelhouse(log)
-        _compose_run(segments, log, keep_runs, timings, results)
-    finally:
-        stop_dockerd(daemon, log)
-    results["dockerd_started_and_stopped"] = daemon is not None
+    require_engine()
+    timings["base_image"] = ensure_base_image(log)
+    timings["wheelhouse"] = ensure_wheelhouse(log)
+    _compose_run(segments, log, keep_runs, timings, results)
     timings["total"] = time.monotonic() - t_all
     assert results["leftover_containers"] == 0 and results["leftover_networks"] == 0, results
     assert results["mcap_complete"], "the recorder did not finish its MCAP on docker-compose down (SIGTERM)"

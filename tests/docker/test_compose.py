@@ -1,8 +1,8 @@
 """docker-compose on a real Docker engine: N segment containers claim their slots, the run converges,
 a container kill keeps it going, a replacement reclaims the slot.  See tests/docker/run_compose_test.py.
 
-Skipped only when not root or when apt cannot install Docker; otherwise it installs and starts
-what it needs (docker.io, docker-compose, debootstrap, dockerd) and really runs.
+Skipped, with its reason, when no Docker engine answers; it installs and starts nothing (.ci/run
+provisions the engine with .ci/provision-docker).
 """
 
 from __future__ import annotations
