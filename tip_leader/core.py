@@ -150,8 +150,12 @@ class LeaderCore(CoreBase):
 
     def on_timer(self, now: float) -> Outputs:
         """A new end segment may have subscribed after the term went out: send it again."""
-        self.timer = None
-        if self.last_term is None or self.resends >= D.LEADER_MAX_RESENDS or now - self.last_sent < D.RESEND_AFTER:
+        if self.last_term is None or self.resends >= D.LEADER_MAX_RESENDS:
+            self.timer = None
+            return []
+        due = self.last_sent + D.RESEND_AFTER  # the timer's own sum: ``now - last_sent`` can round below
+        if now < due:  # RESEND_AFTER at the due time itself, which ended the re-sends for good
+            self.timer = due
             return []
         self.last_sent = now
         self.resends += 1

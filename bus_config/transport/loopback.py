@@ -89,6 +89,7 @@ class Loopback:
         self.nodes[name] = node
         self._routes.clear()
         self._apply(node, core.start(self.now))
+        self._schedule_timer(node)  # a timer set by start (a plant's start wait, a recorder's expect timeout)
         return node
 
     def kill(self, name: str) -> None:
@@ -168,6 +169,8 @@ class Loopback:
             if until is not None and t > until:
                 break
             _t, _seq, what, args = heapq.heappop(heap)
+            if what == "timer" and args[0].timer_at != args[1]:
+                continue  # replaced since: no event, and the clock does not move for it
             if t > self.now:
                 self.now = t
             handled += 1
@@ -177,9 +180,11 @@ class Loopback:
                 self._deliver_liveliness(*args)
             elif what == "call":
                 args[0]()
-            else:  # a timer, unless it was replaced since
-                node, at = args
-                if node.alive and not node.frozen and node.timer_at == at:
+            else:  # a timer
+                node = args[0]
+                if node.frozen:  # it comes due while the node is stopped: thaw schedules it again
+                    node.timer_at = None
+                elif node.alive:
                     node.timer_at = None
                     self._call(node, "on_timer")
         if until is not None and (not heap or heap[0][0] > until) and until > self.now:

@@ -1,0 +1,473 @@
+"""The plant's protocol (plant/core.py) driven input by input with explicit times: the start wait, the lockstep
+barrier and its timeouts, stops, the leader's absence, and the realtime period with its deadline misses."""
+
+from __future__ import annotations
+
+import json
+import logging
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bus_config import defaults as D
+from bus_config.node.core import Outputs, Publish
+from bus_config.wire import codec
+from bus_config.wire.keys import Keys
+from plant.core import PlantCore, PlantSettings
+from plant.integrators import step
+from plant.kinematics import initial_state, tip_position
+
+K = Keys("arm")
+V = {1: [0.1, -0.2, 0.05], 2: [0.0, 0.3, -0.1], 3: [-0.2, 0.1, 0.2]}
+W = {1: [0.0, 0.1, 0.2], 2: [0.3, 0.0, -0.1], 3: [0.05, -0.2, 0.1]}
+
+
+class Plant:
+    """A plant core and every output it gave, fed with explicit times."""
+
+    def __init__(self, now: float = 0.0, **settings: Any) -> None:
+        base = {"segments": 3, "dt": 0.01, "duration": 0.05, "cmd_timeout": 1.0, "start_timeout": 10.0}
+        self.s = PlantSettings(**{**base, **settings})
+        self.core = PlantCore(self.s, log=logging.getLogger("test.plant"))
+        self.outs: Outputs = list(self.core.start(now))
+        self.mark = 0  # outputs before this index are old news
+
+    def _take(self, outs: Outputs) -> Outputs:
+        self.outs += outs
+        return outs
+
+    def live(self, key: str, alive: bool, now: float) -> Outputs:
+        return self._take(self.core.on_liveliness(key, alive, now))
+
+    def up(self, now: float = 0.0, segments: tuple[int, ...] | None = None, leader: bool = True) -> Outputs:
+        outs: Outputs = []
+        for i in segments if segments is not None else range(1, self.s.segments + 1):
+            outs += self.live(K.alive(i), True, now)
+        if leader:
+            outs += self.live(K.leader_alive(), True, now)
+        return outs
+
+    def cmd(self, i: int, now: float, tick: int | None = None, stage: int | None = None,
+            v: list[float] | None = None, w: list[float] | None = None) -> Outputs:
+        tick = self.core.tick if tick is None else tick
+        stage = self.core.stage if stage is None else stage
+        payload = codec.encode_cmd(tick, stage, i, v if v is not None else V[i], w if w is not None else W[i])
+        return self._take(self.core.on_message(K.cmd(i), payload, now))
+
+    def answer(self, now: float, who: tuple[int, ...] | None = None) -> Outputs:
+        """Every segment in ``who`` (all) commands its fixed rates for the current round."""
+        outs: Outputs = []
+        for i in who if who is not None else range(1, self.s.segments + 1):
+            outs += self.cmd(i, now)
+        return outs
+
+    def timer(self, now: float) -> Outputs:
+        return self._take(self.core.on_timer(now))
+
+    def poll_until(self, end: float) -> Outputs:
+        """Fire the timer as a runtime does, at its time, until ``end`` (or until none is set)."""
+        outs: Outputs = []
+        while self.core.timer is not None and self.core.timer <= end:
+            outs += self.timer(self.core.timer)
+        return outs
+
+
+def decoded(outs: Outputs, kind: str) -> list[Any]:
+    found = []
+    for o in outs:
+        if type(o) is Publish:
+            k, _i, msg = codec.decode_key(o.key, o.payload)
+            if k == kind:
+                found.append(msg)
+    return found
+
+
+def events(outs: Outputs, kind: str | None = None) -> list[Any]:
+    return [e for e in decoded(outs, "event") if kind is None or e.kind == kind]
+
+
+def rounds(outs: Outputs) -> list[tuple[int, int]]:
+    return [(m.tick, m.stage) for m in decoded(outs, "tip")]
+
+
+def state(core: PlantCore) -> tuple[np.ndarray, np.ndarray]:
+    """The plant's current (p, R) as arrays, whichever form it keeps them in."""
+    p, R = core.state
+    return np.array(p, dtype=float), np.array(R, dtype=float).reshape(core.n, 3, 3)
+
+
+def rates(cmds: dict[int, tuple[list[float], list[float]]], n: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    v, w = np.zeros((n, 3)), np.zeros((n, 3))
+    for i, (vi, wi) in cmds.items():
+        v[i - 1], w[i - 1] = vi, wi
+    return v, w
+
+
+# ------------------------------------------------------------------ the start
+
+
+def test_the_run_starts_once_every_segment_and_the_leader_are_up() -> None:
+    plant = Plant()
+    outs = plant.up(0.5, leader=False)
+    assert [(e.kind, e.segment) for e in events(outs)] == [("join", 1), ("join", 2), ("join", 3)]
+    assert len(outs) == 3 and plant.core.phase == "waiting"  # no sense before the leader is up
+    outs = plant.live(K.leader_alive(), True, 1.0)
+    (start,) = events(outs, "start")
+    assert json.loads(start.detail) == {"segments": 3, "mode": "lockstep", "ticks": 5, "dt": 0.01,
+                                        "integrator": "euler", "segment_length": D.SEGMENT_LENGTH,
+                                        "init_bend": D.INIT_BEND}
+    assert events(outs, "start_incomplete") == [] and rounds(outs) == [(0, 0)]
+    senses = decoded(outs, "sense")
+    assert [(s.index, s.prev_index, s.next_index, s.is_end) for s in senses] == [(1, 0, 2, False), (2, 1, 3, False),
+                                                                                 (3, 2, 0, True)]
+    p0, R0 = initial_state(3, D.SEGMENT_LENGTH, D.INIT_BEND)
+    (tip,) = decoded(outs, "tip")
+    assert list(tip.tip) == tip_position(p0, R0).tolist() and tip.end_index == 3
+    assert plant.core.stats()["start_missing"] == [] and not plant.core.stats()["start_without_leader"]
+
+
+def test_the_start_waits_start_timeout_then_runs_with_those_present(caplog: pytest.LogCaptureFixture) -> None:
+    plant = Plant()
+    plant.up(1.0, segments=(1, 3), leader=False)
+    assert plant.core.timer == D.START_REPORT_EVERY
+    with caplog.at_level(logging.INFO, logger="test.plant"):
+        assert plant.timer(D.START_REPORT_EVERY) == []
+    assert "waiting 5s for 1 of 3 segments [2], the leader" in caplog.text
+    assert plant.core.timer == 10.0  # the start timeout comes before the next report
+    outs = plant.timer(10.0)
+    (incomplete,) = events(outs, "start_incomplete")
+    assert json.loads(incomplete.detail) == {"missing": [2], "leader": False, "claimed": []}
+    assert rounds(outs) == [(0, 0)]
+    senses = {s.index: s for s in decoded(outs, "sense")}
+    assert (senses[1].next_index, senses[3].prev_index) == (0, 0)  # 2 is missing: the chain is split there
+    stats = plant.core.stats()
+    assert stats["start_missing"] == [2] and stats["start_without_leader"]
+
+
+def test_no_agent_at_all_is_no_run() -> None:
+    plant = Plant()
+    plant.live(K.leader_alive(), True, 0.0)
+    outs = plant.poll_until(10.0)
+    assert plant.core.done and plant.core.status == "no_agents" and plant.core.tips == []
+    (end,) = events(outs, "run_end")
+    assert json.loads(end.detail) == {"status": "no_agents", "ticks": 0}
+    assert decoded(outs, "sense") == []  # nothing sensed, not even a final configuration
+
+
+def test_a_plant_that_waits_for_the_recorder_starts_with_it() -> None:
+    plant = Plant(wait_recorder=True)
+    plant.up(0.0)
+    assert plant.core.phase == "waiting"
+    outs = plant.live(K.recorder_alive(), True, 0.2)
+    assert rounds(outs) == [(0, 0)]
+    (repeat,) = events(plant.live(K.recorder_alive(), True, 0.3), "start")  # a recorder that came after it
+    assert json.loads(repeat.detail)["repeated"] is True
+
+
+def test_a_token_of_an_index_the_robot_lacks_is_rejected_and_sensed_never() -> None:
+    plant = Plant()
+    assert plant.live(K.alive(4), True, 0.0) == []
+    assert plant.core.rejects.by_reason == {"index": 1} and 4 not in plant.core.live
+
+
+def test_a_stop_while_waiting_ends_the_run_at_tick_0() -> None:
+    plant = Plant()
+    plant.up(0.0, segments=(1,))
+    outs = plant._take(plant.core.on_stop(1.0))
+    assert plant.core.done and plant.core.status == "stopped"
+    assert events(outs, "start_incomplete") == [] and plant.core.tips and plant.core.done_ticks == 0
+
+
+def test_a_claim_reserves_the_lowest_free_slot() -> None:
+    plant = Plant()
+    plant.up(0.0, segments=(1,), leader=False)
+    reply, outs = plant.core.on_query(K.claim(), codec.encode_claim("host-1"), 0.5)
+    assert codec.decode_claim_reply(reply, "host-1") == codec.Slot(2, False)
+    (claim,) = events(outs, "claim")
+    assert claim.segment == 2 and json.loads(claim.detail) == {"claimer": "host-1", "is_end": False}
+    assert plant.core.on_query(K.claim(), b"\xff", 0.5) == (None, [])
+    assert plant.core.rejects.total == 1
+
+
+# ------------------------------------------------------------------ the lockstep barrier
+
+
+def running(**settings: Any) -> Plant:
+    plant = Plant(**settings)
+    plant.up(0.0)
+    return plant
+
+
+def test_the_round_closes_on_the_last_live_command_with_an_euler_step() -> None:
+    plant = running()
+    p0, R0 = state(plant.core)
+    assert rounds(plant.answer(0.0, (1, 2))) == []  # 3 is still missing
+    outs = plant.cmd(3, 0.0)
+    assert rounds(outs) == [(1, 0)]
+    v, w = rates({i: (V[i], W[i]) for i in (1, 2, 3)})
+    p1, R1 = state(plant.core)
+    assert np.array_equal(p1, p0 + 0.01 * v)  # p += v dt, exactly
+    p_ref, R_ref = step("euler", p0, R0, 0.01, lambda *_: (v, w))
+    assert np.array_equal(p1, p_ref) and np.array_equal(R1, R_ref)
+    (tip,) = decoded(outs, "tip")
+    assert list(tip.tip) == tip_position(p1, R1).tolist()
+    assert plant.core.tick_seconds == [0.0]
+
+
+def test_a_whole_run_ends_with_the_final_configuration_and_run_end() -> None:
+    plant = running()
+    for _ in range(5):
+        outs = plant.answer(0.0)
+    finals = decoded(outs, "sense")
+    assert len(finals) == 3 and all(s.final and s.tick == 5 for s in finals)
+    (end,) = events(outs, "run_end")
+    assert json.loads(end.detail) == {"status": "ok", "ticks": 5}
+    result = plant.core.result()
+    assert plant.core.done and len(result["tips"]) == 6 and result["status"] == "ok"
+    assert result["tips"][-1] == tip_position(np.array(result["p"]), np.array(result["R"])).tolist()
+
+
+def test_a_death_closes_the_round_and_the_dead_segment_is_held_still() -> None:
+    plant = running()
+    p0, _ = state(plant.core)
+    plant.answer(0.0, (1, 2))
+    outs = plant.live(K.alive(3), False, 0.1)
+    (death,) = events(outs, "death")
+    assert death.segment == 3 and json.loads(death.detail) == {"detected_by": "liveliness"}
+    assert rounds(outs) == [(1, 0)]
+    p1, _ = state(plant.core)
+    assert np.array_equal(p1[2], p0[2]) and not np.array_equal(p1[:2], p0[:2])
+    senses = {s.index: s for s in decoded(outs, "sense")}
+    assert senses[2].is_end and senses[2].next_index == 0  # 2 is the live end now
+    assert not senses[3].is_end and (senses[3].prev_index, senses[3].next_index) == (0, 0)  # sensed alone
+    (tip,) = decoded(outs, "tip")
+    assert tip.end_index == 2
+
+
+def test_a_command_of_another_round_is_refused_stale_or_future_and_a_duplicate_too() -> None:
+    plant = running()
+    plant.answer(0.0)  # round (1, 0) is open
+    plant.cmd(1, 0.0, tick=0)
+    plant.cmd(1, 0.0, tick=2)
+    plant.cmd(1, 0.0, tick=1, stage=1)  # a later stage of this tick is a later round
+    plant.cmd(2, 0.0)
+    plant.cmd(2, 0.0)
+    assert plant.core.rejects.by_reason == {"stale": 1, "future": 2, "duplicate": 1}
+    plant.cmd(3, 0.0, v=[2 * D.MAX_CMD_RATE, 0.0, 0.0])
+    assert plant.core.rejects.by_reason["range"] == 1
+    assert plant.core.tick == 1  # none of them counted: 1 and 3 are still awaited
+    assert rounds(plant.answer(0.0, (1, 3))) == [(2, 0)]
+
+
+def test_a_silent_agent_is_timed_out_after_cmd_timeout_and_held_still() -> None:
+    plant = running()
+    p0, _ = state(plant.core)
+    plant.answer(0.0, (1, 3))
+    assert plant.poll_until(0.999) == [] and plant.core.tick == 0  # polls, no timeout yet
+    outs = plant.poll_until(1.0)
+    (stale,) = events(outs, "stale")
+    assert stale.segment == 2 and json.loads(stale.detail) == {"detected_by": "cmd timeout", "timeout_s": 1.0}
+    assert rounds(outs) == [(1, 0)] and plant.core.silent == {2}
+    p1, _ = state(plant.core)
+    assert np.array_equal(p1[1], p0[1])
+    senses = {s.index: s for s in decoded(outs, "sense")}
+    assert (senses[2].prev_index, senses[2].next_index, senses[2].is_end) == (0, 0, False)  # sensed alone
+    assert senses[1].next_index == 0 and senses[3].prev_index == 0
+
+
+def test_a_silent_neighbour_too_is_named_on_the_stale_events() -> None:
+    plant = running()
+    plant.answer(0.0, (1,))
+    outs = plant.poll_until(1.0)
+    details = {e.segment: json.loads(e.detail) for e in events(outs, "stale")}
+    assert details == {2: {"detected_by": "cmd timeout", "timeout_s": 1.0, "neighbours_silent": [3]},
+                       3: {"detected_by": "cmd timeout", "timeout_s": 1.0, "neighbours_silent": [2]}}
+
+
+def test_a_silent_agent_rejoins_with_a_command_of_the_current_round() -> None:
+    plant = running()
+    plant.answer(0.0, (1, 3))
+    plant.poll_until(1.0)  # 2 is silent from round (1, 0)
+    assert plant.cmd(2, 1.0) == []  # a command of the current round, though not expected: noted
+    outs = plant.answer(1.0, (1, 3))
+    (rejoin,) = events(outs, "rejoin")
+    assert rejoin.segment == 2 and json.loads(rejoin.detail) == {"detected_by": "command"}
+    assert plant.core.silent == set() and plant.core.expected == {1, 2, 3}
+    p_before, _ = state(plant.core)
+    assert rounds(plant.answer(1.0)) == [(3, 0)]  # the next round waits for 2 again and takes its command
+    p_after, _ = state(plant.core)
+    assert np.array_equal(p_after[1], p_before[1] + 0.01 * np.array(V[2]))
+    assert plant.core.stale_rounds == 2  # ticks 0 and 1 held a live segment still
+
+
+def test_every_live_agent_silent_makes_the_clock_wait_a_timeout_per_round() -> None:
+    plant = running()
+    plant.poll_until(1.0)  # nobody answered round 0: all three silent
+    assert plant.core.silent == {1, 2, 3} and plant.core.tick == 1
+    plant.poll_until(1.999)
+    assert plant.core.tick == 1  # the idle round waits for one of them
+    plant.poll_until(2.0)
+    assert plant.core.tick == 2  # then goes on, holding everyone still
+    outs = plant.cmd(2, 2.5)  # one answers: the idle round closes at once
+    assert rounds(outs) == [(3, 0)] and [e.segment for e in events(outs, "rejoin")] == [2]
+
+
+def test_a_late_timer_after_the_plant_itself_paused_extends_the_deadline() -> None:
+    """A poll SELF_PAUSE late means the plant was stopped (not scheduled): its agents were not silent."""
+    plant = running()
+    plant.answer(0.0, (1, 3))
+    plant.timer(0.05)
+    assert plant.timer(0.05 + D.SELF_PAUSE + 0.9) == []  # 1.45 s: past cmd_timeout, but the pause does not count
+    assert plant.core.tick == 0 and plant.core.deadline == pytest.approx(1.0 + D.SELF_PAUSE + 0.9, rel=1e-12)
+    plant.poll_until(1.0 + D.SELF_PAUSE + 0.9 - 1e-9)
+    assert plant.core.tick == 0
+    (stale,) = events(plant.poll_until(3.0), "stale")
+    assert stale.segment == 2
+
+
+def test_a_control_stop_ends_the_run_at_once() -> None:
+    plant = running()
+    plant.answer(0.0)
+    plant.answer(0.0, (1,))
+    outs = plant._take(plant.core.on_message(K.control(), codec.encode_control("stop"), 0.1))
+    assert plant.core.done and plant.core.status == "stopped" and plant.core.done_ticks == 2
+    assert json.loads(events(outs, "run_end")[0].detail) == {"status": "stopped", "ticks": 2}
+    assert all(s.final for s in decoded(outs, "sense"))
+    assert plant._take(plant.core.on_message(K.control(), codec.encode_control("noop"), 0.2)) == []
+
+
+def test_a_stop_signal_ends_the_run_after_the_whole_step() -> None:
+    plant = running(integrator="rk4")
+    plant.answer(0.0)  # stage 0 of tick 0
+    assert plant._take(plant.core.on_stop(0.1)) == [] and not plant.core.done  # mid-step: the step goes on
+    for stage in (1, 2):
+        assert rounds(plant.answer(0.1)) == [(0, stage + 1)]
+    outs = plant.answer(0.1)  # stage 3: the step is whole
+    assert plant.core.done and plant.core.status == "stopped" and plant.core.done_ticks == 1
+    assert [e.kind for e in events(outs)] == ["run_end"]
+
+
+def test_while_the_leader_is_gone_the_robot_is_held_exactly_still() -> None:
+    plant = running()
+    plant.answer(0.0)
+    held = state(plant.core)
+    (lost,) = events(plant.live(K.leader_alive(), False, 0.1), "leader_lost")
+    assert json.loads(lost.detail) == {"detected_by": "liveliness"}
+    for _ in range(2):
+        plant.answer(0.1)  # the agents still answer (without a term)
+        p, R = state(plant.core)
+        assert np.array_equal(p, held[0]) and np.array_equal(R, held[1])
+    assert events(plant.live(K.leader_alive(), True, 0.2), "leader_back")
+    plant.answer(0.2)
+    assert not np.array_equal(state(plant.core)[0], held[0])
+
+
+def test_rk4_plays_four_rounds_per_tick_and_steps_as_the_integrator() -> None:
+    plant = running(integrator="rk4")
+    p0, R0 = state(plant.core)
+    seen = rounds(plant.outs)
+    for _ in range(8):
+        seen += rounds(plant.answer(0.0))
+    assert seen == [(t, s) for t in range(3) for s in range(4)][:9]
+    v, w = rates({i: (V[i], W[i]) for i in (1, 2, 3)})
+    p1, R1 = step("rk4", p0, R0, 0.01, lambda *_: (v, w))
+    p2, R2 = step("rk4", p1, R1, 0.01, lambda *_: (v, w))
+    assert all(np.array_equal(a, b) for a, b in zip(state(plant.core), (p2, R2), strict=True))
+
+
+# ------------------------------------------------------------------ realtime
+
+
+def realtime(**settings: Any) -> Plant:
+    plant = Plant(mode="realtime", rate=100.0, duration=0.2, stale=0.03, **settings)
+    plant.up(0.0)
+    return plant
+
+
+def tick(plant: Plant, late: float = 0.0) -> float:
+    """Fire the realtime plant's period timer ``late`` s after it is due; the time it fired."""
+    due = plant.core.timer
+    assert due is not None
+    plant.timer(due + late)
+    return due + late
+
+
+def test_realtime_ticks_on_the_period_timer_and_holds_each_newest_command() -> None:
+    plant = realtime()
+    assert plant.core.dt == 0.01 and plant.core.ticks == 20 and plant.core.timer == 0.01
+    p0 = plant.core.p.copy()
+    plant.cmd(1, 0.001, tick=0)  # answers tick 0's sense
+    assert plant.timer(0.0099) == [] and plant.core.tick == 0  # early: nothing
+    tick(plant)
+    tick(plant)  # no newer command: the same one, held
+    assert plant.core.tick == 2
+    expected = p0[0] + 0.01 * np.array(V[1]) + 0.01 * np.array(V[1])
+    assert np.array_equal(plant.core.p[0], expected) and np.array_equal(plant.core.p[1:], p0[1:])
+    assert plant.core.deadline_misses == 0
+
+
+def test_realtime_commands_older_than_stale_count_as_zero() -> None:
+    plant = realtime()
+    p0 = plant.core.p.copy()
+    plant.cmd(1, 0.005, tick=0)
+    for _ in range(3):
+        tick(plant)  # at 0.01, 0.02, 0.03 it is 0.005, 0.015, 0.025 s old: fresh, held
+    moved = plant.core.p.copy()
+    assert np.array_equal(moved[0], p0[0] + 0.01 * np.array(V[1]) + 0.01 * np.array(V[1]) + 0.01 * np.array(V[1]))
+    tick(plant)  # 0.035 s old now, beyond stale (0.03 s): zero
+    assert np.array_equal(plant.core.p, moved)
+
+
+def test_realtime_marks_an_agent_stale_once_the_first_commands_had_time() -> None:
+    plant = realtime()
+    outs: Outputs = []
+    for k in range(1, 8):
+        for i in (1, 2):
+            plant.cmd(i, plant.core.timer - 0.005, tick=k - 1)
+        outs += plant.core.on_timer(plant.core.timer)
+    stale = events(outs, "stale")
+    assert [(e.segment, e.tick) for e in stale] == [(3, 6)]  # from 2 * stale of sim time on, not before
+    assert json.loads(stale[0].detail) == {"detected_by": "command age", "stale_s": 0.03}
+    plant.cmd(3, plant.core.timer - 0.005, tick=7)
+    outs = plant.core.on_timer(plant.core.timer)
+    assert [e.segment for e in events(outs, "rejoin")] == [3] and plant.core.stale_rounds == 2
+    assert plant.core.rejects.total == 0
+
+
+def test_realtime_refuses_commands_of_the_future_out_of_order_or_too_old() -> None:
+    plant = realtime()
+    for _ in range(5):
+        tick(plant)
+    now = plant.core.timer - 0.005
+    plant.cmd(1, now, tick=6)  # a tick not sensed yet
+    plant.cmd(1, now, tick=4)
+    plant.cmd(1, now, tick=3)  # not after 4
+    plant.cmd(2, now, tick=5 - plant.core.max_cmd_lag - 1)  # a backlog's
+    assert plant.core.rejects.by_reason == {"future": 1, "stale": 2}
+
+
+def test_deadline_misses_are_counted_exactly_for_a_late_timer() -> None:
+    """A tick handled more than half a period late is a miss; more than a period late, the schedule restarts."""
+    plant = realtime()
+    period = 0.01
+    tick(plant)  # on time
+    due = plant.core.timer
+    tick(plant, 0.6 * period)  # 0.6 period late: a miss, the schedule kept
+    assert plant.core.deadline_misses == 1 and plant.core.timer == due + period
+    tick(plant, 0.4 * period)  # 0.4 period late: no miss
+    assert plant.core.deadline_misses == 1
+    fired = tick(plant, 3.5 * period)  # stalled 3.5 periods: one miss, and no burst to catch up
+    assert plant.core.deadline_misses == 2 and plant.core.timer == fired + period
+    for _ in range(3):
+        tick(plant)
+    assert plant.core.deadline_misses == 2 and plant.core.tick == 7
+    assert plant.core.stats()["deadline_misses"] == 2
+
+
+def test_realtime_ends_after_its_ticks_with_a_final_sense() -> None:
+    plant = realtime()
+    outs = plant.poll_until(1.0)
+    assert plant.core.done and plant.core.done_ticks == 20
+    assert all(s.final and s.realtime for s in decoded(outs, "sense")[-3:])
+    assert json.loads(events(outs, "run_end")[0].detail) == {"status": "ok", "ticks": 20}

@@ -1,0 +1,213 @@
+"""The tip leader's protocol (tip_leader/core.py) driven tip by tip with explicit times: the term of eq. 6,
+the switching of eq. 7-9 on stage 0 only, term re-sends, new runs, resuming at the nearest waypoint, targets."""
+
+from __future__ import annotations
+
+import json
+import logging
+from typing import Any
+
+import numpy as np
+import pytest
+from fuzzing import rot_z
+
+from bus_config import defaults as D
+from bus_config.node.core import Outputs, Publish, Subscribe, Token, Watch
+from bus_config.wire import codec
+from bus_config.wire.keys import Keys
+from tip_leader.core import LeaderCore
+
+K = Keys("arm")
+GAIN, GAMMA = 0.764, 0.01
+WAYPOINTS = np.array([[1.0, 2.0, 0.5], [-1.0, 3.0, 0.0], [0.5, 3.5, -0.5], [2.0, 1.0, 1.0]])
+R_END = rot_z(0.7) @ np.array([[1.0, 0.0, 0.0], [0.0, np.cos(0.4), -np.sin(0.4)], [0.0, np.sin(0.4), np.cos(0.4)]])
+
+
+def tip(tick: int, at: np.ndarray | list[float], stage: int = 0, end: int = 5, segments: int = 5,
+        r_end: np.ndarray = R_END) -> bytes:
+    return codec.encode_tip(tick, stage, tick * 0.01, at, r_end, segments, end)
+
+
+def terms(outs: Outputs) -> list[Any]:
+    return [codec.decode("term", o.payload) for o in outs if type(o) is Publish and o.key == K.term()]
+
+
+def events(outs: Outputs, kind: str | None = None) -> list[Any]:
+    found = [codec.decode("event", o.payload) for o in outs if type(o) is Publish and o.key == K.event()]
+    return [e for e in found if kind is None or e.kind == kind]
+
+
+def leader(waypoints: np.ndarray = WAYPOINTS, **kw: Any) -> LeaderCore:
+    core = LeaderCore(waypoints, GAIN, GAMMA, log=logging.getLogger("test.leader"), **kw)
+    core.start(0.0)
+    return core
+
+
+def paper_term(tip_at: np.ndarray, target: np.ndarray, r_end: np.ndarray = R_END) -> np.ndarray:
+    """Eq. 6 by numpy's matrix product: ``u_N = -R_N^T K E`` with ``E = tip - target`` (eq. 5)."""
+    return -(r_end.T @ (GAIN * (np.asarray(tip_at) - target)))
+
+
+def test_start_declares_its_subscriptions_and_token() -> None:
+    core = LeaderCore(WAYPOINTS, GAIN, GAMMA)
+    assert core.start(0.0) == [Subscribe(K.tip()), Subscribe(K.target()), Watch(K.recorder_alive()),
+                               Token(K.leader_alive())]
+
+
+def test_the_term_is_minus_r_end_transposed_k_e_for_the_live_end_segment() -> None:
+    core = leader()
+    at = np.array([0.3, 2.4, 0.9])
+    (term,) = terms(core.on_message(K.tip(), tip(0, at, end=3), 0.0))
+    assert term.index == 3  # the live end the tip names, not N
+    assert np.allclose(term.u, paper_term(at, WAYPOINTS[0]), rtol=0, atol=4 * np.finfo(float).eps * GAIN * 3)
+    assert term.waypoint == 0 and term.error == pytest.approx(np.linalg.norm(at - WAYPOINTS[0]), rel=1e-15)
+    assert (term.tick, term.stage) == (0, 0)
+    (term,) = terms(core.on_message(K.tip(), tip(0, at, stage=2, end=0, segments=4), 0.0))
+    assert term.index == 4 and term.stage == 2  # no end named: the last segment
+
+
+def test_switching_happens_on_stage_0_only() -> None:
+    """Eq. 7-9: an RK4 plant's intermediate evaluation inside the gamma ball moves no target."""
+    core = leader()
+    near = WAYPOINTS[0] + np.array([GAMMA / 2, 0.0, 0.0])
+    outs = core.on_message(K.tip(), tip(0, near, stage=1), 0.0)
+    assert core.switcher.active == 0 and events(outs, "waypoint") == []
+    (term,) = terms(outs)
+    assert np.allclose(term.u, paper_term(near, WAYPOINTS[0]), rtol=0, atol=1e-16)
+
+    outs = core.on_message(K.tip(), tip(1, near, stage=0), 0.01)
+    assert core.switcher.active == 1 and core.switcher.reached == 1
+    (switch,) = events(outs, "waypoint")
+    assert json.loads(switch.detail) == {"reached": 0, "next": 1, "of": 4} and switch.tick == 1
+    (term,) = terms(outs)  # this very tick's term is already toward the next waypoint
+    assert term.waypoint == 1
+    assert np.allclose(term.u, paper_term(near, WAYPOINTS[1]), rtol=0, atol=8 * np.finfo(float).eps)
+
+
+def test_a_tip_just_outside_the_ball_does_not_switch() -> None:
+    core = leader()
+    core.on_message(K.tip(), tip(0, WAYPOINTS[0] + np.array([0.0, 0.0, GAMMA * 1.01])), 0.0)
+    assert core.switcher.active == 0
+
+
+def test_the_last_waypoint_is_held_after_it_is_reached() -> None:
+    core = leader(WAYPOINTS[:1])
+    outs = core.on_message(K.tip(), tip(0, WAYPOINTS[0]), 0.0)
+    (switch,) = events(outs, "waypoint")
+    assert json.loads(switch.detail)["next"] is None and core.switcher.active == 0 and core.switcher.done
+
+
+def test_the_waypoints_are_announced_with_the_first_tip_and_again_to_a_late_recorder() -> None:
+    core = leader()
+    assert core.on_liveliness(K.recorder_alive(), True, 0.0) == []  # nothing announced yet
+    (announce,) = events(core.on_message(K.tip(), tip(0, [0.0, 0.0, 5.0]), 0.0), "waypoints")
+    detail = json.loads(announce.detail)
+    assert detail["waypoints"] == WAYPOINTS.tolist() and detail["gain"] == GAIN and detail["gamma"] == GAMMA
+    assert events(core.on_message(K.tip(), tip(1, [0.0, 0.0, 5.0]), 0.01), "waypoints") == []
+    (again,) = events(core.on_liveliness(K.recorder_alive(), True, 0.02), "waypoints")
+    assert json.loads(again.detail)["repeated"] is True and again.tick == 1
+
+
+def test_a_long_waypoint_list_is_announced_in_parts_that_fit_an_event() -> None:
+    many = np.column_stack([np.linspace(-3, 3, 400), np.linspace(1, 4, 400), np.zeros(400)])
+    core = leader(many)
+    parts = [json.loads(e.detail) for e in events(core.on_message(K.tip(), tip(0, [0.0, 0.0, 5.0]), 0.0))]
+    assert len(parts) > 1 and all(len(json.dumps(p, separators=(",", ":"))) <= codec.MAX_STRING for p in parts)
+    assert [point for p in parts for point in p["waypoints"]] == many.tolist()
+    assert [p["start"] for p in parts] == [sum(len(q["waypoints"]) for q in parts[:k]) for k in range(len(parts))]
+
+
+# ------------------------------------------------------------------ re-sends
+
+
+def test_the_term_is_re_sent_on_the_timer_at_most_leader_max_resends_times() -> None:
+    core = leader()
+    (first,) = [o for o in core.on_message(K.tip(), tip(3, [0.0, 0.0, 5.0]), 0.3) if o.key == K.term()]
+    assert core.timer == 0.3 + D.RESEND_AFTER
+    assert core.on_timer(0.3 + D.RESEND_AFTER / 2) == [] and core.timer == 0.3 + D.RESEND_AFTER  # early: wait on
+    sent = []
+    while core.timer is not None:
+        due = core.timer
+        sent += core.on_timer(due)
+        assert core.timer is None or core.timer == due + D.RESEND_AFTER
+    assert sent == [first] * D.LEADER_MAX_RESENDS  # byte for byte the same term, then quiet
+    assert core.resends == D.LEADER_MAX_RESENDS
+    core.on_message(K.tip(), tip(4, [0.0, 0.0, 5.0]), 5.0)  # a new tip: a new term, and re-sends afresh
+    assert core.resends == 0 and len(core.on_timer(5.0 + D.RESEND_AFTER)) == 1
+
+
+def test_no_term_no_re_send() -> None:
+    core = leader()
+    assert core.timer is None and core.on_timer(1.0) == []
+
+
+# ------------------------------------------------------------------ runs, resume, targets
+
+
+def test_tick_zero_after_a_later_tick_starts_a_new_run_from_the_first_waypoint() -> None:
+    core = leader()
+    core.on_message(K.tip(), tip(0, WAYPOINTS[0]), 0.0)
+    core.on_message(K.tip(), tip(5, WAYPOINTS[1]), 0.05)
+    assert core.switcher.active == 2
+    outs = core.on_message(K.tip(), tip(0, WAYPOINTS[2] + 1.0), 0.05 + 2 * D.RESTART_AFTER)  # a plant started again
+    assert core.switcher.active == 0 and core.switcher.reached == 0
+    assert len(events(outs, "waypoints")) == 1  # announced again, for the new run's recording
+    (term,) = terms(outs)
+    assert term.waypoint == 0 and core.rejects.total == 0
+
+
+def test_a_tick_zero_without_a_pause_is_a_stale_replay() -> None:
+    core = leader()
+    core.on_message(K.tip(), tip(0, WAYPOINTS[0]), 0.0)
+    core.on_message(K.tip(), tip(5, WAYPOINTS[1]), 0.05)
+    assert terms(core.on_message(K.tip(), tip(0, [0.0, 0.0, 5.0]), 0.06)) == []
+    assert core.switcher.active == 2 and core.rejects.by_reason == {"stale": 1}
+
+
+@pytest.mark.parametrize("nearest", [0, 2, 3])
+def test_a_resumed_leader_takes_up_the_waypoint_nearest_the_tip(nearest: int) -> None:
+    core = leader(resume=True)
+    at = WAYPOINTS[nearest] + np.array([0.2, -0.1, 0.05])  # nearest that one, outside its ball
+    assert int(np.argmin(np.linalg.norm(WAYPOINTS - at, axis=1))) == nearest
+    (term,) = terms(core.on_message(K.tip(), tip(40, at), 4.0))
+    assert core.switcher.active == nearest and core.switcher.reached == nearest  # those before count as reached
+    assert term.waypoint == nearest
+    assert np.allclose(term.u, paper_term(at, WAYPOINTS[nearest]), rtol=0, atol=1e-15)
+    other = (nearest + 1) % len(WAYPOINTS)
+    core.on_message(K.tip(), tip(41, WAYPOINTS[other] + 0.1), 4.01)  # only the first tip resumes
+    assert core.switcher.active == nearest
+
+
+def test_a_target_message_replaces_the_waypoints() -> None:
+    core = leader()
+    core.on_message(K.tip(), tip(7, [0.0, 0.0, 5.0]), 0.0)
+    new = [[0.5, 0.5, 3.0], [1.0, 1.0, 2.0]]
+    outs = core.on_message(K.target(), codec.encode_target(new, 0.05), 0.1)
+    (target,) = events(outs, "target")
+    assert json.loads(target.detail) == {"waypoints": 2, "gamma": 0.05}
+    (announce,) = events(outs, "waypoints")
+    assert json.loads(announce.detail)["waypoints"] == new and announce.tick == 7
+    at = np.array([0.0, 0.0, 5.0])
+    (term,) = terms(core.on_message(K.tip(), tip(8, at), 0.2))
+    assert np.allclose(term.u, paper_term(at, np.array(new[0])), rtol=0, atol=1e-15)
+    core.on_message(K.target(), codec.encode_target([1.0, 2.0, 3.0]), 0.3)  # gamma 0: the leader's is kept
+    assert core.switcher.gamma == 0.05 and core.switcher.waypoints.tolist() == [[1.0, 2.0, 3.0]]
+
+
+def test_a_target_beyond_the_workspace_bound_is_rejected_as_target() -> None:
+    core = leader()
+    assert core.on_message(K.target(), codec.encode_target([2 * D.MAX_COORD, 0.0, 0.0]), 0.0) == []
+    assert core.rejects.by_reason == {"target": 1} and core.switcher.waypoints.tolist() == WAYPOINTS.tolist()
+
+
+def test_a_term_that_overflows_is_not_sent() -> None:
+    core = LeaderCore(WAYPOINTS, D.MAX_GAIN, GAMMA)
+    core.start(0.0)
+    assert terms(core.on_message(K.tip(), tip(0, [1e306, 1e306, 1e306]), 0.0)) == []
+    assert core.rejects.by_reason == {"nonfinite": 1}
+
+
+def test_a_message_on_another_key_is_rejected_as_key() -> None:
+    core = leader()
+    core.on_message(K.state(2), b"", 0.0)
+    assert core.rejects.by_reason == {"key": 1}
