@@ -222,8 +222,8 @@ class Recording:
         from bus_config.wire import keys
 
         self.tail = McapTail(path)
-        self.tip_topic = keys.tip(robot)
-        self.event_topic = keys.event(robot)
+        self.tip_topic = keys.Keys(robot).tip()
+        self.event_topic = keys.Keys(robot).event()
         self.tips: list[tuple[int, tuple[float, float, float]]] = []  # (log_time ns, tip)
         self.sim_times: list[float] = []  # the plant's sim time of each tip sample
         self.events: list[tuple[int, object]] = []  # (log_time ns, Event)
@@ -381,7 +381,7 @@ def send_target(port: int, target: tuple[float, float, float], robot: str = ROBO
 
     bus = Bus.open("client", connect=[f"tcp/127.0.0.1:{port}"], robot=robot, name="compose-test")
     try:
-        pub = bus.publisher(keys.target(robot))
+        pub = bus.publisher(keys.Keys(robot).target())
         if not pub.wait_matching(10.0):
             raise AssertionError("no subscriber of the target key (the leader) is reachable through the router")
         pub(codec.encode_target([target]))
