@@ -4,7 +4,7 @@ For a short chain, numpy's per-call overhead is most of the cost of a tick.
 These functions do, on Python floats, exactly the floating-point operations
 of :mod:`plant.kinematics` and :func:`plant.integrators.euler_stages` for chains
 under ``COMPONENT_MIN`` (the broadcasting path), in the same order, so they
-give the same bits; ``tests/test_rows.py`` checks that against the numpy
+give the same bits; ``tests/unit/plant/test_rows.py`` checks that against the numpy
 functions.  A chord is a row ``[x, y, z]``; a frame is a row of its nine
 entries, row-major.
 """

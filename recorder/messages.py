@@ -56,10 +56,12 @@ def decoded(
     kinds: Iterable[str] | None = None,
     *,
     stats: dict[str, Any] | None = None,
+    validate: str = "parse",
 ) -> Iterator[tuple[McapChannel, int, Any]]:
     """``(channel, log_time, message)`` for every well-formed concord message of ``path``.
 
-    Malformed payloads are skipped and counted in ``stats["malformed"]``;
+    Malformed payloads are skipped and counted in ``stats["malformed"]``; with ``validate="full"`` so is
+    every message its receiver would refuse (NaN, a rotation that is none: :func:`bus_config.wire.codec.decode`).
     ``stats`` also receives ``messages`` (all records seen), ``complete``, ``chunks`` and ``bad_chunks``.
     """
     with McapFile(path) as f:
@@ -70,7 +72,7 @@ def decoded(
                 if kind is None or kind not in _FROM:
                     continue
                 try:
-                    msg = parse(kind, data, ch.index)
+                    msg = parse(kind, data, ch.index, validate)
                 except BadMessage:
                     bad += 1
                     continue

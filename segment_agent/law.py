@@ -19,7 +19,7 @@ Array = np.ndarray
 # Chains of at least this many segments take the component-major path: every
 # component is one contiguous run over the chain (results are (N, 3) views of
 # (3, N) buffers).  The elementwise operations and their order are those of the
-# per-segment functions, so the bits are the same (tests/test_bitexact.py).
+# per-segment functions, so the bits are the same (tests/unit/segment_agent/test_law.py).
 COMPONENT_MIN = 128
 
 

@@ -1,7 +1,7 @@
 """Eq. 3-4 for one segment on plain Python floats: what an agent process runs.
 
 The operations and their order are those of ``segment_agent.law.segment_command``
-(numpy), so the bits are the same (tests/test_bitexact.py).  This module imports
+(numpy), so the bits are the same (tests/unit/segment_agent/test_law.py).  This module imports
 no numpy: an agent's process never loads it, which keeps its memory small.
 """
 

@@ -28,7 +28,7 @@ def error_norm(error: Array) -> float:
 
 
 # The same three on plain floats, for the leader process: the same operations in the same order,
-# so the same bits (tests/test_bitexact.py), without numpy's per-call cost on 3-vectors.
+# so the same bits (tests/unit/tip_leader/test_law.py), without numpy's per-call cost on 3-vectors.
 
 
 def tip_error_floats(tip: Sequence[float], target: Sequence[float]) -> list[float]:

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from bus_config.defaults import MAX_CMD_RATE
 from concord.analysis.series import Series
 from plant.integrators import step
 from plant.kinematics import global_chords, relative_rotations, rotations_from_relative
@@ -70,7 +71,12 @@ def _json(detail: str) -> dict[str, Any]:
 
 
 def read_run(path: str | os.PathLike[str]) -> RunLog:
-    """Read a concord MCAP (complete or truncated) into a :class:`RunLog`; ValueError if it holds no run."""
+    """Read a concord MCAP (complete or truncated) into a :class:`RunLog`; ValueError if it holds no run.
+
+    What the run's receivers would refuse is not the run: a message that fails their validation (NaN, a
+    frame that is no rotation), a command beyond the plant's bound on rates, and any repeat of a round
+    (the first sense, tip, term or command of a round is the one its receiver took).
+    """
     path = Path(path)
     stats: dict[str, Any] = {}
     tips: dict[int, list[float]] = {}
@@ -83,7 +89,7 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
     newest_sense = -1
     runs = 1
     since_data: list[Any] = []  # the events since the newest message of a later tick than 0
-    for ch, _log_time, msg in decoded(path, ("tip", "sense", "term", "event", "cmd"), stats=stats):
+    for ch, _log_time, msg in decoded(path, ("tip", "sense", "term", "event", "cmd"), stats=stats, validate="full"):
         kind = ch.kind
         if kind == "event":
             since_data.append(msg)
@@ -99,15 +105,15 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
             segments, newest_sense = 0, -1
         if kind == "sense":
             if msg.stage == 0:
-                senses.setdefault(msg.tick, {})[msg.index] = (msg.p, msg.rel)
+                senses.setdefault(msg.tick, {}).setdefault(msg.index, (msg.p, msg.rel))
                 if msg.tick > newest_sense:
                     newest_sense = msg.tick
                     for old in [t for t in cmds if t < newest_sense]:
                         del cmds[old]
                 segments = max(segments, msg.index)
         elif kind == "cmd":
-            if msg.tick >= newest_sense:
-                cmds.setdefault(msg.tick, {})[(msg.stage, msg.index)] = (list(msg.v), list(msg.omega))
+            if msg.tick >= newest_sense and max(map(abs, (*msg.v, *msg.omega))) <= MAX_CMD_RATE:
+                cmds.setdefault(msg.tick, {}).setdefault((msg.stage, msg.index), (list(msg.v), list(msg.omega)))
         elif kind == "tip":
             if msg.stage == 0 and msg.tick not in tips:
                 tips[msg.tick] = list(msg.tip)

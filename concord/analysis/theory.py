@@ -1,6 +1,6 @@
 """The paper's closed forms measured on the simulation: the figures of the README's theory rows.
 
-``python -m concord.analysis.theory [--json]`` prints them; ``tests/test_theory.py`` asserts them against
+``python -m concord.analysis.theory [--json]`` prints them; ``tests/unit/concord/test_theory.py`` asserts them against
 the closed forms with the same functions:
 
 - eq. 24/26: ``|E(t)| = |E0| e^{-Kt}`` (RK4), and Euler's discrete rate ``(1 - K dt)^k``;
@@ -22,7 +22,7 @@ from concord.config import RunConfig, load_scenario, make_config
 from concord.sim.vectorised import SimResult, simulate
 from tip_leader.law import dwell_time
 
-SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 EXP_WINDOW = 1e-8  # |E| is compared with the exponential while |E| > EXP_WINDOW |E0| (below, round-off rules)
 CONSENSUS_WINDOW = (1e-9, 1e-3)  # cm: the late, linear regime of the consensus error
 #: four waypoints a few cm apart (eq. 37 is checked for each of the three switches)

@@ -89,6 +89,17 @@ def test_a_large_turn_is_left_to_numpy() -> None:
     assert rows.euler(*_as_rows(p, R), 0.01, [[0.0] * 3] * 3, [[float("nan")] * 3] * 3) is None
 
 
+def test_series_exp_is_the_rotation_it_approximates() -> None:
+    """``exp_small`` (Taylor series to t^8) is a rotation about w by |w|, to round-off, up to its reach."""
+    for w in ([0.0, 0.0, 0.0], [0.05, -0.03, 0.07], [0.0, 0.0, 0.0999], [1e-9, 0.0, -2e-9]):
+        e = np.array(rows.exp_small(*w)).reshape(3, 3)
+        th = float(np.linalg.norm(w))
+        np.testing.assert_allclose(e.T @ e, np.eye(3), rtol=0, atol=8 * np.finfo(float).eps)
+        np.testing.assert_allclose(e @ w, w, rtol=0, atol=8 * np.finfo(float).eps * max(th, 1e-300))
+        assert abs(np.trace(e) - (1.0 + 2.0 * np.cos(th))) <= 8 * np.finfo(float).eps
+    assert rows.exp_small(0.0, 0.0, 0.1) is None  # |w|^2 = 0.01: beyond the series' reach
+
+
 def test_the_default_start_is_stepped_on_rows() -> None:
     p, R = initial_state(5, 1.0, 0.3)
     got = rows.euler(*_as_rows(p, R), 0.01, [[0.1, 0.2, 0.0]] * 5, [[0.0, 0.0, 0.3]] * 5)
@@ -99,13 +110,15 @@ def test_the_default_start_is_stepped_on_rows() -> None:
 
 def test_all_finite() -> None:
     assert rows.all_finite([[1.0, 2.0], [3.0]])
+    assert rows.all_finite([[1e308, -1e308, 1e308], [1e308]])  # the sum overflows; every value is finite
     assert rows.all_finite([[1e308, 1e308]])  # finite values whose sum overflows
     assert not rows.all_finite([[1.0, float("nan")]])
     assert not rows.all_finite([[float("inf"), -float("inf")]])
 
 
 def test_rows_cover_only_the_broadcasting_path() -> None:
-    """The plant takes rows only for chains the numpy kinematics runs on its broadcasting path."""
-    from plant.process import ROWS_MAX
+    """The plant takes rows only for chains the numpy kinematics runs on its broadcasting path: the rows
+    copy that path's order of operations, not the component-major one."""
+    from bus_config.defaults import ROWS_MAX
 
     assert ROWS_MAX < COMPONENT_MIN

@@ -1,9 +1,14 @@
-"""The recorder: real processes over real Zenoh on loopback, MCAP files read back independently."""
+"""The recorder as a process: real processes over real zenoh on loopback, MCAP files read back independently.
+
+What the recorder's core and file writer do is checked in process (tests/unit/recorder/test_mcap.py); here
+is what needs the processes: the token the plant waits for, the re-sent messages of a real bus, receive
+times, a live Rerun server, a recorder killed with SIGKILL, a recorder that joins a running system.
+Bounds on time hold on a loaded machine: runs are waited for by their ticks on the bus, not by seconds.
+"""
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import subprocess
@@ -15,16 +20,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from proc_helpers import Up, kill_all, pid_alive, read_pids, run_cli
+from proc_helpers import TipWatch, Up, endpoint_of, kill_all, pid_alive, read_pids, run_cli, wait_port
+from spawn import wait_until
 
+from bus_config import defaults as D
 from bus_config.wire import codec
+from bus_config.wire.keys import Keys
 from bus_config.wire.schema import MESSAGE_TYPES, file_descriptor_set_bytes
+from concord.config import RunConfig
+from concord.sim.vectorised import simulate
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 N = 5
 T = 200
+KEYS = Keys("arm")
 SCHEMA_OF = {"sense": "concord.v1.Sense", "state": "concord.v1.State", "cmd": "concord.v1.Cmd",
              "term": "concord.v1.LeaderTerm", "tip": "concord.v1.Tip", "event": "concord.v1.Event"}
 
@@ -52,13 +63,29 @@ def euler_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return {"summary": summary, "run_dir": run_dir, "mcap": Path(summary["mcap"])}
 
 
-# ================================================================================ counts
+# ================================================================================ a recorded run
 
 
 def test_mcap_path_is_in_the_summary_and_default(euler_run: dict) -> None:
     assert euler_run["mcap"] == euler_run["run_dir"] / "run.mcap"
     assert euler_run["mcap"].stat().st_size > 0
     assert euler_run["summary"]["ticks"] == T
+
+
+def test_the_recording_is_the_run_bit_for_bit(euler_run: dict) -> None:
+    """Lockstep over zenoh equals ``concord sim``: the recorded tips are the simulation's, byte for byte, and the
+    leader's recorded |E| of the last tick is |tip_T - target| of them."""
+    from recorder.mcap_read import McapFile
+
+    cfg = RunConfig(segments=N, duration=T * 0.01)
+    sim = simulate(cfg, cfg.waypoints(), record_chords=False)
+    tips, errors = {}, {}
+    with McapFile(euler_run["mcap"]) as mf:
+        for ch, _l, _p, _s, data in mf.messages(("tip", "term")):
+            msg = codec.decode(ch.kind, data)
+            (tips if ch.kind == "tip" else errors).setdefault(msg.tick, msg.tip if ch.kind == "tip" else msg.error)
+    assert np.array([tips[k] for k in range(T + 1)]).tobytes() == sim.tips.tobytes()
+    assert errors[T] == pytest.approx(np.linalg.norm(sim.tips[T] - cfg.target), rel=4 * np.finfo(float).eps)
 
 
 def test_every_agent_s_own_join_is_recorded_with_its_keys(euler_run: dict) -> None:
@@ -73,11 +100,14 @@ def test_every_agent_s_own_join_is_recorded_with_its_keys(euler_run: dict) -> No
             if event.kind == "join" and event.source.startswith("seg"):
                 joins[event.source] = json.loads(event.detail)
     assert sorted(joins) == sorted(f"seg{i}" for i in range(1, N + 1))
-    assert all(f"concord/arm/seg/{i}/sense" in joins[f"seg{i}"]["keys"] for i in range(1, N + 1))
+    assert all(KEYS.sense(i) in joins[f"seg{i}"]["keys"] for i in range(1, N + 1))
     assert joins["seg1"]["pid"] == euler_run["summary"]["processes"]["seg1"]
 
 
-def test_per_channel_counts_and_schemas(euler_run: dict) -> None:
+def test_per_channel_counts_with_the_resends_of_a_real_bus(euler_run: dict) -> None:
+    """Every round of every kind is on file; a channel has more only by the re-sends its sender counted (a
+    state re-sent when a round stalls, the leader's last term re-sent while no tip comes), and a re-sent copy
+    is the same bytes."""
     from mcap.reader import make_reader
 
     from recorder.mcap_read import McapFile
@@ -92,19 +122,16 @@ def test_per_channel_counts_and_schemas(euler_run: dict) -> None:
         if ch.topic == "/scene":
             assert summary.schemas[ch.schema_id].name == "foxglove.SceneUpdate"
             continue
-        kind = _kind(ch.topic)
         schema = summary.schemas[ch.schema_id]
         assert ch.message_encoding == "protobuf", ch.topic
-        assert (schema.encoding, schema.name, schema.data) == ("protobuf", SCHEMA_OF[kind], fds), ch.topic
+        assert (schema.encoding, schema.name, schema.data) == ("protobuf", SCHEMA_OF[_kind(ch.topic)], fds), ch.topic
 
-    # every message, by (kind, index) and round, read back with our own reader
     rounds: dict[str, Counter] = {}
     payloads: dict[tuple[str, tuple], set[bytes]] = {}
-    seq_ok = True
     last_seq: dict[str, int] = {}
     with McapFile(path) as mf:
         for ch, _lt, _pt, seq, data in mf.messages():
-            seq_ok &= seq == last_seq.get(ch.topic, 0) + 1
+            assert seq == last_seq.get(ch.topic, 0) + 1, ch.topic  # sequence numbers run 1, 2, ... per channel
             last_seq[ch.topic] = seq
             if ch.kind in ("sense", "state", "cmd", "term", "tip"):
                 msg = codec.decode(ch.kind, data, index=ch.index)
@@ -112,54 +139,45 @@ def test_per_channel_counts_and_schemas(euler_run: dict) -> None:
                 rounds.setdefault(ch.topic, Counter())[key] += 1
                 payloads.setdefault((ch.topic, key), set()).add(data)
         assert mf.complete
-    assert seq_ok, "sequence numbers run 1, 2, ... per channel"
     assert last_seq == counts, "our reader and the summary agree"
-
     for i in range(1, N + 1):
-        # a sense for every tick, the last configuration (tick T, marked final) included; a command
-        # for every tick but the last: the agents do not answer the final sense
+        # a sense for every tick, the last (tick T, marked final) included; a command for every tick but the
+        # last: the agents do not answer the final sense
         for kind, ticks in (("sense", T + 1), ("cmd", T)):
-            topic = f"concord/arm/seg/{i}/{kind}"
-            assert counts[topic] == ticks, topic
-            assert set(rounds[topic]) == {(k, 0) for k in range(ticks)}, topic
-        topic = f"concord/arm/seg/{i}/state"
+            topic = KEYS.of(kind, i)
+            assert counts[topic] == ticks and set(rounds[topic]) == {(k, 0) for k in range(ticks)}, topic
+        topic = KEYS.state(i)
         assert set(rounds[topic]) == {(k, 0) for k in range(T)}, topic
         stats = _stats(euler_run["run_dir"] / "logs" / f"seg{i}.log")
         assert "state_resends" in stats, (f"seg{i} left no closing figures", euler_run["summary"]["exit_codes"])
-        resends = stats["state_resends"] + stats["state_answers"]
-        assert counts[topic] == T + resends, topic  # a state is sent again when a round stalls
-    assert sum(counts[f"concord/arm/seg/{i}/sense"] for i in range(1, N + 1)) == N * (T + 1)
-    assert sum(counts[f"concord/arm/seg/{i}/cmd"] for i in range(1, N + 1)) == N * T
-    assert counts["concord/arm/tip"] == T + 1
-    assert set(rounds["concord/arm/tip"]) == {(k, 0) for k in range(T + 1)}
-    term = "concord/arm/leader/term"
+        assert counts[topic] == T + stats["state_resends"] + stats["state_answers"], topic
+    assert counts[KEYS.tip()] == T + 1 and set(rounds[KEYS.tip()]) == {(k, 0) for k in range(T + 1)}
+    term = KEYS.term()
     assert set(rounds[term]) == {(k, 0) for k in range(T + 1)}
-    # the leader re-sends its last term while no new tip comes; copies are byte-identical
-    extra = counts[term] - (T + 1)
-    assert extra >= 0
+    # the leader re-sends its last term while no new tip comes, at most LEADER_MAX_RESENDS times, the same bytes
+    assert max(rounds[term].values()) <= 1 + D.LEADER_MAX_RESENDS
     assert all(len(payloads[(term, key)]) == 1 for key in rounds[term])
 
     rec_stats = _stats(euler_run["run_dir"] / "logs" / "recorder.log")
     assert rec_stats["channels"] == {t: c for t, c in counts.items() if t != "/scene"}
     assert rec_stats["malformed"] == 0
-    assert counts["/scene"] == rec_stats["scenes"] >= T // 10 - 1
+    assert counts["/scene"] == rec_stats["scenes"] == len(range(0, T + 1, 10))  # every 10th tick, 0..T
 
 
-def test_times_and_events(euler_run: dict) -> None:
+def test_times_are_receive_times_and_sim_times(euler_run: dict) -> None:
+    """log_time is when the recorder got the message (ns since the epoch, during the run); publish_time the
+    message's sim time."""
     from recorder.mcap_read import McapFile
 
-    kinds = []
+    started = euler_run["mcap"].stat().st_mtime_ns - 600 * 10**9  # the run took less than 10 minutes
     with McapFile(euler_run["mcap"]) as mf:
-        for ch, log_time, pub_time, _seq, data in mf.messages(("sense", "tip", "event")):
+        for ch, log_time, pub_time, _seq, data in mf.messages(("sense", "tip")):
             msg = codec.decode(ch.kind, data)
-            if ch.kind in ("sense", "tip"):
-                assert pub_time == round(msg.sim_time * 1e9)
-                assert log_time > 1.6e18  # receive time, ns since the epoch
-            else:
-                kinds.append(msg.kind)
-    assert {"config", "start", "waypoints", "run_end"} <= set(kinds)
+            assert pub_time == round(msg.sim_time * 1e9)
+            assert started < log_time <= euler_run["mcap"].stat().st_mtime_ns
     with McapFile(euler_run["mcap"]) as mf:
         events = [codec.decode("event", d) for _c, _l, _p, _s, d in mf.messages(("event",))]
+    assert {"config", "start", "waypoints", "run_end"} <= {e.kind for e in events}
     config = json.loads(next(e.detail for e in events if e.kind == "config"))
     assert (config["segments"], config["gain"], config["dt"]) == (N, 0.764, 0.01)
     wp = json.loads(next(e.detail for e in events if e.kind == "waypoints"))
@@ -169,9 +187,8 @@ def test_times_and_events(euler_run: dict) -> None:
 def test_bench_message_count_is_that_of_a_recorded_run(euler_run: dict) -> None:
     """``concord bench loop``'s CPU ceiling counts (7N + 2) / 2 messages per tick: check the count.
 
-    Puts of one round come from the recording (each put is recorded once); deliveries follow
-    from the keys each agent reports it subscribed to (its stats line), the plant's ``seg/*/cmd``
-    and the leader's ``tip``.
+    Puts of one round come from the recording (each put is recorded once); deliveries follow from the keys
+    each agent reports it subscribed to (its stats line), the plant's ``seg/*/cmd`` and the leader's ``tip``.
     """
     from concord.bench.bus import messages_per_tick
     from recorder.mcap_read import McapFile
@@ -184,28 +201,13 @@ def test_bench_message_count_is_that_of_a_recorded_run(euler_run: dict) -> None:
             if (msg.tick, msg.stage) == (k, 0):
                 puts[ch.topic] = 1  # a re-sent copy is not part of the round
     agent_keys = {i: _stats(euler_run["run_dir"] / "logs" / f"seg{i}.log")["subscriptions"] for i in range(1, N + 1)}
-    assert agent_keys[N][-1] == "concord/arm/leader/term" and len(agent_keys[1]) == 2
+    assert agent_keys[N][-1] == KEYS.term() and len(agent_keys[1]) == 2
     deliveries = sum(puts[key] for keys in agent_keys.values() for key in keys)  # senses, states, the term
-    deliveries += sum(puts[f"concord/arm/seg/{i}/cmd"] for i in range(1, N + 1))  # the plant's seg/*/cmd
-    deliveries += puts["concord/arm/tip"]  # the leader
+    deliveries += sum(puts[KEYS.cmd(i)] for i in range(1, N + 1))  # the plant's seg/*/cmd
+    deliveries += puts[KEYS.tip()]  # the leader
     assert sum(puts.values()) == 3 * N + 2
     assert deliveries == 4 * N
     assert messages_per_tick(N) == (sum(puts.values()) + deliveries) / 2
-
-
-def test_scene_channel_is_a_foxglove_scene(euler_run: dict) -> None:
-    from mcap.reader import make_reader
-    from mcap_protobuf.decoder import DecoderFactory
-
-    with open(euler_run["mcap"], "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        scenes = [m for _s, _c, _m, m in reader.iter_decoded_messages(topics=["/scene"])]
-    assert scenes
-    entity = scenes[-1].entities[0]
-    assert len(entity.lines) == N and all(len(line.points) == 16 for line in entity.lines)
-    assert len(entity.spheres) == 3  # waypoint, target, tip
-    tip = entity.spheres[-1].pose.position
-    assert math.hypot(tip.x, tip.y) > 0.0
 
 
 def test_the_recorder_waits_for_its_token_before_tick_zero(euler_run: dict) -> None:
@@ -219,11 +221,10 @@ def test_the_recorder_waits_for_its_token_before_tick_zero(euler_run: dict) -> N
                 first[ch.topic] = codec.decode(ch.kind, data).tick
     assert set(first.values()) == {0}
     assert len(first) == 3 * N + 2
-    plant_argv = (euler_run["run_dir"] / "logs" / "plant.log").read_text()
-    assert "start:" in plant_argv
+    assert "start:" in (euler_run["run_dir"] / "logs" / "plant.log").read_text()
 
 
-# ================================================================================ independent decoding
+# ================================================================================ a live Rerun server
 
 
 @pytest.fixture(scope="module")
@@ -238,24 +239,15 @@ def rk4_live_run(tmp_path_factory: pytest.TempPathFactory, rerun_env: dict[str, 
                               env=rerun_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True)
     try:
-        deadline = time.monotonic() + 30
-        import socket
-
-        while time.monotonic() < deadline:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.05)
+        wait_port(port, timeout=60)
         url = f"rerun+http://127.0.0.1:{port}/proxy"
         with Up(["--segments", str(N), "--duration", "2", "--integrator", "rk4", "--rerun", url, "--json",
-                 "--cmd-timeout", "30"],
-                base / "run") as up:
+                 "--cmd-timeout", "30"], base / "run") as up:
             code = up.wait(timeout=300)
             assert code in (0, 1), up.stderr
             summary = up.summary()
-        deadline = time.monotonic() + 10
         size = -1
-        while time.monotonic() < deadline:  # until the server has written what it got
+        for _ in range(40):  # until the server has written what it got (its file stops growing)
             time.sleep(0.5)
             if live.exists() and live.stat().st_size == size:
                 break
@@ -269,25 +261,24 @@ def rk4_live_run(tmp_path_factory: pytest.TempPathFactory, rerun_env: dict[str, 
     return {"summary": summary, "mcap": Path(summary["mcap"]), "live": live, "base": base}
 
 
-def test_tip_decoded_with_the_generic_protobuf_decoder_is_exponential(rk4_live_run: dict) -> None:
-    """``|E(t)| = |E0| e^{-Kt}`` (eq. 24-26) from the tip channel, decoded by mcap_protobuf, not our classes."""
+def test_tips_decoded_generically_are_the_rk4_simulation(rk4_live_run: dict) -> None:
+    """The tip channel decoded by mcap_protobuf from the file's own FileDescriptorSet, not our classes: the
+    RK4 simulation's tips bit for bit (whose |E| is |E0| e^{-Kt} to RK4's order: tests/unit/concord)."""
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
     with open(rk4_live_run["mcap"], "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         tips = {}
-        for schema, _ch, _m, msg in reader.iter_decoded_messages(topics=["concord/arm/tip"]):
+        for schema, _ch, _m, msg in reader.iter_decoded_messages(topics=[KEYS.tip()]):
             assert schema.name == "concord.v1.Tip"
-            assert type(msg) is not MESSAGE_TYPES["tip"]  # built from the file's own FileDescriptorSet
+            assert type(msg) is not MESSAGE_TYPES["tip"]
             if msg.stage == 0:
-                tips[msg.tick] = (msg.sim_time, list(msg.tip))
-    ticks = sorted(tips)
-    assert ticks == list(range(201))
-    t = np.array([tips[k][0] for k in ticks])
-    E = np.linalg.norm(np.array([tips[k][1] for k in ticks]) - np.array([-1.5, 3.5, 0.0]), axis=1)
-    worst = float(np.max(np.abs(E / (E[0] * np.exp(-0.764 * t)) - 1.0)))
-    assert worst < 1e-6, worst
+                tips[msg.tick] = list(msg.tip)
+    cfg = RunConfig(segments=N, duration=2.0, integrator="rk4")
+    sim = simulate(cfg, cfg.waypoints(), record_chords=False)
+    assert sorted(tips) == list(range(201))
+    assert np.array([tips[k] for k in range(201)]).tobytes() == sim.tips.tobytes()
 
 
 def _entities(rrd: Path) -> dict[str, int]:
@@ -317,47 +308,55 @@ def test_live_stream_has_the_entities_of_replay(rk4_live_run: dict, rerun_env: d
 # ================================================================================ crash safety
 
 
-def test_sigkill_of_the_recorder_keeps_all_but_the_last_chunk(tmp_path: Path, rerun_env: dict[str, str]) -> None:
+def _loss_bound(rate: float, smallest: int) -> float:
+    """What a SIGKILLed recorder may lose: its open chunk, at most CHUNK_SIZE bytes of records (each the
+    payload plus 31 bytes of record and message headers) and at most FLUSH_INTERVAL s old (``maybe_flush``
+    closes it then), plus what it had received and not filed yet, at most a flush interval's worth at
+    ``rate`` (its loop files the queue between two flush checks)."""
+    from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL
+
+    open_chunk = min(CHUNK_SIZE / (smallest + 31) + 1, rate * FLUSH_INTERVAL)
+    return open_chunk + rate * FLUSH_INTERVAL
+
+
+def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, rerun_env: dict[str, str]) -> None:
     from bus_config.transport.bus import Bus
     from recorder.mcap_read import McapFile
 
     run_dir = tmp_path / "run"
     counts: Counter = Counter()
+    smallest = [10**9]
     lock = threading.Lock()
 
-    def count(key: str, _payload: bytes) -> None:
+    def count(key: str, payload: bytes) -> None:
         with lock:
             counts[key] += 1
+            smallest[0] = min(smallest[0], len(payload))
 
     with Up(["--segments", str(N), "--duration", "600", "--json"], run_dir) as up:
-        deadline = time.monotonic() + 60
-        while not (run_dir / "bus.json").exists():
-            assert time.monotonic() < deadline and up.proc.poll() is None, "no bus.json"
-            time.sleep(0.02)
-        endpoint = json.loads((run_dir / "bus.json").read_text())["endpoint"]
-        observer = Bus.open("peer", listen=[], connect=[endpoint], name="observer")
+        observer = Bus.open("peer", listen=[], connect=[endpoint_of(run_dir)], name="observer")
         try:
             observer.subscribe("concord/arm/**", count)
-            deadline = time.monotonic() + 240
-            while sum(counts.values()) < 17 * 100:  # the run is going
-                assert time.monotonic() < deadline and up.proc.poll() is None, dict(counts)
-                time.sleep(0.01)
-            time.sleep(5.0)  # a chunk closes every 0.1 s: after 5 s, one lost chunk is ~2 % of the messages
+            with TipWatch(endpoint_of(run_dir)) as watch:
+                watch.wait_tick(100, timeout=240)  # the run is going
+                with lock:
+                    n0, t0 = sum(counts.values()), time.monotonic()
+                watch.wait_tick(watch.tick + 300, timeout=240)
             pids = read_pids(run_dir)
             with lock:
                 os.kill(pids["recorder"], signal.SIGKILL)
                 before = dict(counts)
-            time.sleep(1.0)
-            assert up.proc.poll() is None and pid_alive(pids["plant"]), "the run goes on without its recorder"
-            with lock:
-                assert sum(counts.values()) > sum(before.values())
+                rate = (sum(before.values()) - n0) / (time.monotonic() - t0)
+            with TipWatch(endpoint_of(run_dir)) as watch:
+                seen = watch.tick
+                watch.wait_tick(seen + 50, timeout=120)  # the run goes on without its recorder
+            assert up.proc.poll() is None and pid_alive(pids["plant"])
             up.proc.send_signal(signal.SIGTERM)
             code = up.wait(timeout=120)
         finally:
             observer.close()
         assert code == 128 + signal.SIGTERM, up.stderr
-    pid = pids["recorder"]
-    assert not pid_alive(pid)
+    assert not pid_alive(pids["recorder"])
     path = run_dir / "run.mcap"
     with McapFile(path) as mf:
         recorded = Counter(ch.topic for ch, *_ in mf.messages())
@@ -374,8 +373,8 @@ def test_sigkill_of_the_recorder_keeps_all_but_the_last_chunk(tmp_path: Path, re
             pass
     assert theirs == recorded
     keys = [k for k in before if not k.endswith("/event")]
-    kept = sum(min(recorded[k], before[k]) for k in keys)
-    assert kept >= 0.95 * sum(before[k] for k in keys), (kept, sum(before.values()))
+    lost = sum(max(0, before[k] - recorded[k]) for k in keys)
+    assert lost <= _loss_bound(rate, smallest[0]), (lost, rate, smallest[0])
     # the tools work on what is left
     rrd = tmp_path / "cut.rrd"
     r = run_cli(["replay", str(path), "--save", str(rrd), "--json"], env=rerun_env)
@@ -391,7 +390,7 @@ def test_sigkill_of_the_recorder_keeps_all_but_the_last_chunk(tmp_path: Path, re
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-# ================================================================================ malformed payloads
+# ================================================================================ the recorder process alone
 
 
 def test_malformed_payloads_are_recorded_verbatim_and_counted(tmp_path: Path) -> None:
@@ -414,14 +413,19 @@ def test_malformed_payloads_are_recorded_verbatim_and_counted(tmp_path: Path) ->
             garbage = [b"\xff\xff\xff", codec.encode_state(1, 0, 1, [1, 2, 3], np.eye(3))]  # bad bytes; index 1 != 2
             pub_sense = bus.publisher(bus.keys.sense(2))
             pub_state = bus.publisher(bus.keys.state(2))
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + 60
             while not (seen and pub_sense.wait_matching(0.0) and pub_state.wait_matching(0.0)):
-                assert time.monotonic() < deadline
+                assert time.monotonic() < deadline, "the recorder never matched"
                 time.sleep(0.01)
             pub_sense(good)
             pub_state(garbage[0])
             pub_state(garbage[1])
-            time.sleep(0.5)
+
+            def filed() -> bool:  # the recorder closes a chunk once it is FLUSH_INTERVAL old: then it is on disk
+                with McapFile(out) as mf:
+                    return sum(1 for _ in mf.messages()) == 3
+
+            assert wait_until(filed, timeout=60), "the recorder did not file the three messages"
         finally:
             bus.close()
         rec.send_signal(signal.SIGTERM)
@@ -440,9 +444,10 @@ def test_malformed_payloads_are_recorded_verbatim_and_counted(tmp_path: Path) ->
 def test_a_recorder_that_joins_a_running_system_learns_gain_gamma_and_waypoints(procs, tmp_path: Path) -> None:
     """Processes started by hand, the recorder last (after tick 0): the leader announces its K, gamma and
     waypoints again when the recorder's token appears, and the plant its set-up, so the file holds them
-    and `concord report` draws the run (it failed on NaN axis limits when they were missing)."""
+    and ``concord report`` draws the run."""
     from bus_config.transport.session import free_port
     from concord.analysis.runlog import read_run
+    from recorder.mcap_read import read_messages
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     mcap = tmp_path / "late.mcap"
@@ -452,11 +457,11 @@ def test_a_recorder_that_joins_a_running_system_learns_gain_gamma_and_waypoints(
     procs.module("leader", "tip_leader", "--connect", endpoint, "--gain", "0.5", "--gamma", "0.02",
                  "--target", "-1", "1.5")
     assert procs.wait_log("plant", "start:", timeout=60), procs.logs()
+    with TipWatch(endpoint) as watch:
+        watch.wait_tick(10, timeout=120)  # the run is past tick 0 before the recorder starts
     procs.module("recorder", "recorder", "--connect", endpoint, "--out", str(mcap))
     assert procs.procs["plant"].wait(timeout=300) == 0, procs.logs()
     procs.kill("recorder", signal.SIGTERM)
-    from recorder.mcap_read import read_messages
-
     first_tip = min(codec.decode("tip", m[4]).tick for m in read_messages(mcap, ("tip",)))
     assert first_tip > 0, "the recorder was meant to join after tick 0"
     starts = [json.loads(e.detail) for e in (codec.decode("event", m[4]) for m in read_messages(mcap, ("event",)))

@@ -1,0 +1,377 @@
+"""``concord resim --check``: every recorded command is the agent's core on the recorded inputs, byte for byte.
+
+Recordings are made in process (the cores on the loopback bus with a recorder, lockstep and realtime);
+altered and hostile copies are written with the ``mcap`` package's own writer (tests/support/recordings.py).
+A check that passes must also fail: one ulp in a command, a part in 1e9 in one input (a sense, a state or a
+term) must show as mismatches of exactly the agents that used it; and messages the receivers refuse (NaN,
+forged duplicates, absurd rates) must be counted as refused, never as mismatches.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from recordings import Recorded, damaged_copy, record, records, rewrite, write
+
+from bus_config import defaults as D
+from bus_config.wire import codec
+from bus_config.wire import concord_pb2 as pb
+from bus_config.wire.keys import Keys
+from concord.analysis.resim import (
+    REALTIME_AHEAD_TICKS,
+    REALTIME_LAG_TICKS,
+    Resim,
+    _candidates,
+    _stopped_at,
+    around,
+    format_report,
+    resim_check,
+)
+from concord.analysis.runlog import read_run
+from concord.cli.main import main
+from recorder.mcap_out import McapLog
+from recorder.messages import parse
+from segment_agent.law import NeighbourMsg, segment_command
+
+KEYS = Keys("arm")
+N = 5
+T = 100
+
+
+@pytest.fixture(scope="module")
+def lockstep(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
+    """N = 5, 100 ticks, a 3D target (every input component matters), recorded in lockstep."""
+    return record(tmp_path_factory.mktemp("lockstep") / "run.mcap", segments=N, duration=T * 0.01,
+                  target=[-1.5, 3.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def realtime(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
+    """N = 3 in realtime at 100 Hz for 1 s on the loopback's virtual clock (1 ms latency per message)."""
+    from concord.config import make_config
+    from concord.sim.loopback import LoopbackRun
+
+    path = tmp_path_factory.mktemp("realtime") / "run.mcap"
+    cfg = make_config(None, {"segments": 3, "duration": 1.0, "mode": "realtime", "rate": 100.0})
+    run = LoopbackRun(cfg, cfg.waypoints(), record=path, latency=0.001)
+    return Recorded(path, cfg, cfg.waypoints(), run.run(), {})
+
+
+def _cli(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, list[str], str]:
+    code = main(["resim", *argv])
+    out = capsys.readouterr()
+    return code, out.out.strip().splitlines(), out.err
+
+
+def _ulp(x: float) -> float:
+    """The next float after ``x`` (one ulp away)."""
+    return struct.unpack("<d", struct.pack("<Q", struct.unpack("<Q", struct.pack("<d", x))[0] ^ 1))[0]
+
+
+# ---------------------------------------------------------------- a faithful recording checks out
+
+
+def test_fifteen_segments_zero_mismatches(tmp_path: Path) -> None:
+    """The paper's 15-segment ASU scenario, its first 10 s (200 ticks): every command of every agent checks."""
+    run = record(tmp_path / "asu.mcap", segments=15, gain=0.25, gamma=0.01, dt=0.05, duration=10.0,
+                 trajectory="asu", spacing=1.0)
+    rep = resim_check(run.path)
+    assert (rep["mode"], rep["runs"], rep["complete"], rep["exact"]) == ("lockstep", 1, True, True)
+    assert [a["index"] for a in rep["agents"]] == list(range(1, 16))
+    assert all(a["ticks_checked"] == 200 and a["commands_checked"] == 200 and a["mismatches"] == 0
+               for a in rep["agents"])
+    assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"], rep["refused"], rep["malformed"]) \
+        == (15 * 200, 0, 0, 0, 0)
+
+
+def test_realtime_recording_zero_mismatches(realtime: Recorded) -> None:
+    rep = resim_check(realtime.path)
+    assert rep["mode"] == "realtime" and not rep["exact"]
+    assert rep["mismatches"] == 0 and rep["unverifiable"] == 0
+    assert [a["commands_checked"] for a in rep["agents"]] == [100] * 3  # every tick of every agent
+
+
+def test_cli_report_and_exit_codes(lockstep: Recorded, capsys: pytest.CaptureFixture) -> None:
+    code, lines, _err = _cli(capsys, str(lockstep.path), "--check", "--json")
+    assert code == 0
+    rep = json.loads(lines[-1])
+    assert rep == resim_check(lockstep.path) | {"mcap": str(lockstep.path)}
+    assert lines[:-1] == list(format_report(rep))
+    assert lines[-2] == f"{N * T} commands checked, 0 mismatches: bit-exact"
+    assert lines[0] == f"{lockstep.path}: lockstep run, {rep['messages']} messages"
+
+
+# ---------------------------------------------------------------- an altered file fails
+
+
+def _altered(src: Path, dst: Path, kind: str, index: int | None, tick: int, edit) -> None:
+    """``src`` with the stage-0 message of ``kind`` (and ``index``) at ``tick`` re-encoded after ``edit(msg)``."""
+    key = KEYS.term() if kind == "term" else KEYS.of(kind, index)
+
+    def change(topic: str, data: bytes) -> bytes:
+        if topic != key:
+            return data
+        msg = pb.LeaderTerm.FromString(data) if kind == "term" else type(codec.decode(kind, data))()
+        msg.ParseFromString(data)
+        if (msg.tick, msg.stage) != (tick, 0):
+            return data
+        edit(msg)
+        return codec.encode(msg)
+
+    assert rewrite(src, dst, change) == 1
+
+
+def test_one_altered_command_is_reported(lockstep: Recorded, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """One ulp in one command's omega_z: one mismatch, at that agent and tick; --check exits 1."""
+    bad = tmp_path / "altered.mcap"
+
+    def edit(msg: pb.Cmd) -> None:
+        msg.omega[2] = _ulp(msg.omega[2])
+
+    _altered(lockstep.path, bad, "cmd", 3, 45, edit)
+    code, lines, _ = _cli(capsys, str(bad), "--check", "--json")
+    assert code == 1
+    rep = json.loads(lines[-1])
+    assert rep["mismatches"] == 1 and rep["commands_checked"] == N * T
+    seg3 = rep["agents"][2]
+    assert seg3["index"] == 3 and seg3["mismatches"] == 1 and seg3["first_mismatches"][0]["tick"] == 45
+    assert "MISMATCH" in lines[-2]
+    assert _cli(capsys, str(bad))[0] == 0  # without --check the exit code is 0
+
+
+def _nudge(values, k: int) -> None:
+    """Change one float of a repeated field by a part in 1e9."""
+    values[k] = values[k] * (1.0 + 1e-9) + 1e-12
+
+
+@pytest.mark.parametrize(("kind", "index", "edit", "users"), [
+    ("sense", 2, lambda m: _nudge(m.p, 0), [2]),  # an agent's own sense: its own command
+    ("state", 3, lambda m: _nudge(m.p, 2), [2, 4]),  # a state: both neighbours' commands
+    ("state", 1, lambda m: _nudge(m.p, 1), [2]),  # the first segment's: its one neighbour's
+    ("term", None, lambda m: _nudge(m.u, 1), [N]),  # the leader's term: the end segment's
+], ids=["sense", "state", "first-state", "term"])
+def test_an_altered_input_is_reported(lockstep: Recorded, tmp_path: Path, kind: str, index: int | None, edit,
+                                      users: list[int]) -> None:
+    """One float of one recorded input changed: the commands made from it no longer follow, and only those."""
+    bad = tmp_path / f"{kind}.mcap"
+    _altered(lockstep.path, bad, kind, index, 40, edit)
+    rep = resim_check(bad)
+    assert rep["mismatches"] == len(users) and rep["refused"] == 0 and rep["unverifiable"] == 0
+    for a in rep["agents"]:
+        want = 1 if a["index"] in users else 0
+        assert a["mismatches"] == want, a
+        if want:
+            assert [m["tick"] for m in a["first_mismatches"]] == [40]
+
+
+def test_an_altered_input_is_reported_in_realtime(realtime: Recorded, tmp_path: Path) -> None:
+    """Realtime: a command may come from any of the inputs of 32 ticks around; with one state altered, the
+    commands that used it follow from no choice: mismatches, at its neighbours (1 and 3) only."""
+    bad = tmp_path / "state.mcap"
+    _altered(realtime.path, bad, "state", 2, 50, lambda m: _nudge(m.p, 0))
+    rep = resim_check(bad)
+    assert rep["mode"] == "realtime" and rep["mismatches"] >= 1
+    assert {a["index"] for a in rep["agents"] if a["mismatches"]} <= {1, 3}
+    ticks = [m["tick"] for a in rep["agents"] for m in a["first_mismatches"]]
+    assert all(50 <= t <= 50 + REALTIME_AHEAD_TICKS for t in ticks), ticks
+
+
+# ---------------------------------------------------------------- hostile messages are refused, not mismatches
+
+
+def _hostile_records(src: Path) -> tuple[list, int]:
+    """``src`` with a rogue peer's messages slipped in: NaN inputs before the genuine ones, a NaN command and
+    one of absurd rates before the genuine one, and a forged second command of a round after it.  Returns the
+    records and how many of them a receiver refuses."""
+    recs = records(src)
+    schema_of = {r[0]: r for r in recs}
+    nan = float("nan")
+    rel = np.eye(3)
+    forged: dict[tuple[str, int], bytes] = {  # (topic, tick) -> payload, placed before that round's genuine one
+        (KEYS.state(3), 40): codec.encode_state(40, 0, 3, [nan, 0.0, 0.0], rel),
+        (KEYS.sense(2), 41): codec.encode_sense(41, 0, 2, 0.41, [1.0, nan, 0.0], rel, True, True),
+        (KEYS.term(), 42): codec.encode_term(42, 0, N, [nan, 0.0, 0.0], 0, 1.0),
+        (KEYS.cmd(4), 43): codec.encode_cmd(43, 0, 4, [nan, 0.0, 0.0], [0.0, 0.0, 0.0]),
+        (KEYS.cmd(2), 44): codec.encode_cmd(44, 0, 2, [2 * D.MAX_CMD_RATE, 0.0, 0.0], [0.0, 0.0, 0.0]),
+        (KEYS.tip(), 45): codec.encode_tip(45, 0, 0.45, [nan, nan, nan], rel, N),
+    }
+    after = {(KEYS.cmd(1), 46): codec.encode_cmd(46, 0, 1, [0.5, 0.5, 0.0], [0.0, 0.0, 0.1])}  # a second cmd
+    out = []
+    for rec in recs:
+        topic, data = rec[0], rec[5]
+        kind = topic.rsplit("/", 1)[-1]
+        if kind in ("state", "sense", "term", "cmd", "tip"):
+            tick = codec.decode(kind, data).tick
+            if (topic, tick) in forged:
+                out.append((*schema_of[topic][:4], rec[4], forged.pop((topic, tick))))
+            out.append(rec)
+            if (topic, tick) in after:
+                out.append((*schema_of[topic][:4], rec[4], after.pop((topic, tick))))
+        else:
+            out.append(rec)
+    assert not forged and not after
+    return out, 6  # the tip is no input of resim's
+
+
+def test_hostile_messages_are_refused_not_mismatches(lockstep: Recorded, tmp_path: Path) -> None:
+    """A rogue peer's NaN inputs and commands, an absurd rate and a forged repeat of a round: every agent and
+    the plant refuse them, so resim refuses them too; every genuine command still checks out."""
+    bad = tmp_path / "hostile.mcap"
+    recs, refused = _hostile_records(lockstep.path)
+    write(bad, recs)
+    rep = resim_check(bad)
+    assert (rep["mismatches"], rep["unverifiable"], rep["refused"]) == (0, 0, refused)
+    assert rep["commands_checked"] == N * T
+
+
+def test_report_of_a_hostile_file_draws_without_numpy_warnings(lockstep: Recorded, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture) -> None:
+    """``concord report`` on it: the refused messages are not read as the run (a NaN tip would be drawn)."""
+    bad = tmp_path / "hostile.mcap"
+    write(bad, _hostile_records(lockstep.path)[0])
+    run, clean = read_run(bad), read_run(lockstep.path)
+    assert np.array_equal(run.tips, clean.tips) and np.array_equal(run.p, clean.p)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy "invalid value" RuntimeWarning fails the test
+        assert main(["report", str(bad), "--out", str(tmp_path / "figs")]) == 0
+    out = capsys.readouterr()
+    assert "invalid value" not in out.err and "RuntimeWarning" not in out.err
+    assert {Path(p).name for p in out.out.split()} >= {"error.png", "lengths.png"}
+
+
+# ---------------------------------------------------------------- damaged and cut files
+
+
+def test_a_damaged_chunk_costs_checks_not_mismatches(lockstep: Recorded, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture) -> None:
+    bad, _bodies = damaged_copy(lockstep.path, tmp_path)
+    code, lines, _ = _cli(capsys, str(bad), "--check", "--json")
+    assert code == 0
+    rep = json.loads(lines[-1])
+    assert rep["bad_chunks"] == 1 and rep["complete"] and rep["mismatches"] == 0
+    assert 0 < rep["commands_checked"] < N * T  # the damaged chunk's commands are not on file
+    assert "1 damaged chunk skipped" in lines[0]
+
+
+def test_bad_input_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap at all")
+    for target in (junk, tmp_path / "missing.mcap", tmp_path):
+        code, lines, err = _cli(capsys, str(target))
+        assert code == 2 and lines == [], target
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+# ---------------------------------------------------------------- realtime: which inputs a command may come from
+
+
+def test_realtime_command_made_before_the_first_term_checks_out() -> None:
+    """Realtime: the recorder got the leader's term of tick 0, the end agent had none yet at tick 1.
+
+    Its command, the law without a term, is no mismatch; a command no choice explains is one."""
+    p, rel = [0.9, 0.3, 0.0], np.eye(3)
+    prev_p = [1.0, 0.1, 0.0]
+    sense_bytes = codec.encode_sense(1, 0, 2, 0.01, p, rel, True, False, True, 1, 0, realtime=True)
+    state_bytes = codec.encode_state(1, 0, 1, prev_p, rel)
+    term_bytes = codec.encode_term(0, 0, 2, [0.5, -0.2, 0.0])
+    v, w = segment_command(np.array(p), rel, NeighbourMsg(np.array(prev_p), rel), None, None)
+    resim = Resim("unused.mcap")
+    sense, state, term = parse("sense", sense_bytes, 2), parse("state", state_bytes, 1), parse("term", term_bytes)
+    for msg, data in ((sense, sense_bytes), (state, state_bytes), (term, term_bytes)):
+        resim.raw[id(msg)] = data
+    for cmd_v, want in ((v, (1, 0)), (v * 2.0, (2, 1))):
+        data = codec.encode_cmd(1, 0, 2, cmd_v, w)
+        cmd = parse("cmd", data, 2)
+        resim.raw[id(cmd)] = data
+        resim._check(cmd, sense, _candidates((state,), ()), (None,), _candidates((term,), ()), realtime=True)
+        assert (resim.agents[2].checked, resim.agents[2].mismatches) == want
+
+
+def test_realtime_inputs_around_a_command_nearest_first_within_the_window() -> None:
+    """An agent that fell behind answers an old sense with newer neighbour states in hand: the check
+    tries the states of the ticks after the command's as well as before, nearest first."""
+    by_round = {(3, (t, 0)): f"state {t}" for t in range(0, 200)}
+    by_round[(4, (100, 0))] = "another segment's"
+    got = around(by_round, 3, 100)
+    assert got[:5] == ("state 100", "state 99", "state 101", "state 98", "state 102")
+    assert set(got) == {f"state {t}" for t in range(100 - REALTIME_LAG_TICKS, 100 + REALTIME_AHEAD_TICKS + 1)}
+    assert len(got) == REALTIME_LAG_TICKS + REALTIME_AHEAD_TICKS + 1
+    assert around(by_round, 3, 2)[:3] == ("state 2", "state 1", "state 3")  # nothing before tick 0 on file
+    assert around(by_round, 5, 100) == ()
+
+
+def test_realtime_command_from_newer_neighbour_states_checks_out(tmp_path: Path) -> None:
+    """Seg 2's command of tick 10 came from its neighbours' states of ticks 27 and 18, recorded before it
+    along with newer ones (such commands were counted as mismatches in a loaded 200 Hz run)."""
+    rel = np.eye(3)
+    p2 = [0.92, 0.2, 0.0]
+    prev_p, next_p = [1.0, 0.2, 0.0], [0.8, -0.1, 0.0]
+    v, w = segment_command(np.array(p2), rel, NeighbourMsg(np.array(prev_p), rel), NeighbourMsg(np.array(next_p), rel),
+                           None)
+    recs = [(KEYS.event(), codec.encode_event("start", "plant", detail={"mode": "realtime"})),
+            (KEYS.sense(2), codec.encode_sense(10, 0, 2, 0.1, p2, rel, True, True, False, 1, 3, realtime=True))]
+    for t in range(0, 40):  # both neighbours well ahead; the one the agent used is among many newer ones
+        recs.append((KEYS.state(1), codec.encode_state(t, 0, 1, prev_p if t == 27 else [1.0, 0.0, 0.1 * t], rel)))
+        recs.append((KEYS.state(3), codec.encode_state(t, 0, 3, next_p if t == 18 else [0.7, 0.0, 0.1 * t], rel)))
+    recs.append((KEYS.cmd(2), codec.encode_cmd(10, 0, 2, v, w)))
+    path = tmp_path / "behind.mcap"
+    log = McapLog(path)
+    for n, (key, payload) in enumerate(recs):
+        log.write_topic(key, payload, log_time=n + 1)
+    log.close()
+    rep = Resim(path).run()
+    assert rep["mode"] == "realtime" and rep["agents"][0]["index"] == 2
+    assert (rep["commands_checked"], rep["mismatches"]) == (1, 0), rep
+    # and with the one state it came from gone, no choice explains it
+    log = McapLog(path)
+    for n, (key, payload) in enumerate(recs):
+        if not (key == KEYS.state(1) and codec.decode("state", payload).tick == 27):
+            log.write_topic(key, payload, log_time=n + 1)
+    log.close()
+    assert Resim(path).run()["mismatches"] == 1
+
+
+def test_a_run_stopped_by_a_signal_is_known_by_its_last_tick() -> None:
+    """resim allows an end agent's last rounds without a term only in a run a signal stopped."""
+    assert _stopped_at('{"status":"stopped","ticks":2341}') == 2341
+    assert _stopped_at('{"status":"ok","ticks":3000}') is None
+    for hostile in ("", "[]", '{"status":"stopped"}', '{"status":"stopped","ticks":"x"}', "not json"):
+        assert _stopped_at(hostile) is None, hostile
+
+
+# ---------------------------------------------------------------- runs in one file
+
+
+def _start_after_first_cmd(recs: list) -> list:
+    """The plant's start event moved after the run's first command (the recorder may hear it late)."""
+    start = next(r for r in recs if r[0].endswith("/event") and codec.decode("event", r[5]).kind == "start")
+    rest = [r for r in recs if r is not start]
+    first_cmd = next(k for k, r in enumerate(rest) if r[0].endswith("/cmd"))
+    return [*rest[: first_cmd + 1], start, *rest[first_cmd + 1 :]]
+
+
+def test_a_late_start_event_is_one_run_and_two_runs_are_two(tmp_path: Path) -> None:
+    """A start event heard after the run's tick-0 messages is still one run; runs part where the plant's
+    tick 0 comes again, in resim and in read_run alike."""
+    a = record(tmp_path / "a.mcap", segments=3, duration=1.0)
+    b = record(tmp_path / "b.mcap", segments=3, duration=0.5, init_bend=0.5)
+    first, second = records(a.path), records(b.path)
+    late = tmp_path / "late.mcap"
+    write(late, _start_after_first_cmd(first))
+    one = resim_check(late)
+    assert (one["runs"], one["mismatches"], one["unverifiable"], one["commands_checked"]) == (1, 0, 0, 3 * 100)
+    assert read_run(late).runs_in_file == 1
+    offset = first[-1][4] + 1_000_000_000
+    both = tmp_path / "both.mcap"
+    write(both, first + _start_after_first_cmd([(*r[:4], r[4] + offset, r[5]) for r in second]))
+    two = resim_check(both)
+    assert (two["runs"], two["mismatches"], two["unverifiable"]) == (2, 0, 0)
+    assert two["commands_checked"] == 3 * (100 + 50)
+    run, alone = read_run(both), read_run(b.path)
+    assert run.runs_in_file == 2 and np.array_equal(run.tips, alone.tips)
+    assert [e.kind for e in run.events if e.kind == "start"] == ["start"]

@@ -1,0 +1,277 @@
+"""The recording: what the recorder's core and ``recorder/recording.py`` write, read back independently.
+
+The runs are recorded in process (the cores on the loopback bus with a :class:`RecordingNode`, the same
+core and file writer as the recorder process); the files are read with the ``mcap`` package's own readers
+and ``mcap_protobuf``'s generic decoder (built from the file's FileDescriptorSet) as well as with
+``recorder.mcap_read``.  Cut and damaged copies stand for a recorder killed mid-chunk and a bad disk.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from recordings import Recorded, chunk_bodies, cut, damaged_copy, record, small_chunks
+
+from bus_config.transport.loopback import Loopback
+from bus_config.wire import codec
+from bus_config.wire.keys import Keys
+from bus_config.wire.schema import MESSAGE_TYPES, file_descriptor_set_bytes
+from concord.config import RunConfig
+from concord.sim.vectorised import simulate
+from recorder.mcap_read import McapFile, McapReadError
+from recorder.recording import RecordingNode
+
+N = 5
+T = 150
+TARGET = [-1.5, 3.0, 1.0]
+SCHEMA_OF = {"sense": "concord.v1.Sense", "state": "concord.v1.State", "cmd": "concord.v1.Cmd",
+             "term": "concord.v1.LeaderTerm", "tip": "concord.v1.Tip", "event": "concord.v1.Event"}
+KEYS = Keys("arm")
+
+
+@pytest.fixture(scope="module")
+def euler_run(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
+    """A lockstep run of N = 5 segments for T = 150 ticks (Euler, dt 0.01), 3D target, recorded."""
+    return record(tmp_path_factory.mktemp("euler") / "run.mcap", segments=N, duration=T * 0.01, target=TARGET)
+
+
+def _summary(path: Path):
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary()
+
+
+# ---------------------------------------------------------------- what is on file
+
+
+def test_per_channel_counts_schemas_and_sequences(euler_run: Recorded) -> None:
+    """One channel per key with its kind's protobuf schema; every round of every kind once; sequence
+    numbers 1, 2, ... per channel; the summary's statistics, our reader and the recorder's counts agree."""
+    summary = _summary(euler_run.path)
+    assert summary is not None and summary.statistics is not None
+    counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+    fds = file_descriptor_set_bytes()
+    for ch in summary.channels.values():
+        schema = summary.schemas[ch.schema_id]
+        if ch.topic == "/scene":
+            assert schema.name == "foxglove.SceneUpdate"
+            continue
+        kind = ch.topic.rsplit("/", 1)[-1] if "/seg/" in ch.topic else {"concord/arm/tip": "tip",
+                                                                         "concord/arm/leader/term": "term",
+                                                                         "concord/arm/event": "event"}[ch.topic]
+        assert ch.message_encoding == "protobuf", ch.topic
+        assert (schema.encoding, schema.name, schema.data) == ("protobuf", SCHEMA_OF[kind], fds), ch.topic
+
+    rounds: dict[str, Counter] = {}
+    last_seq: dict[str, int] = {}
+    with McapFile(euler_run.path) as mf:
+        for ch, _lt, _pt, seq, data in mf.messages():
+            assert seq == last_seq.get(ch.topic, 0) + 1, ch.topic
+            last_seq[ch.topic] = seq
+            if ch.kind in ("sense", "state", "cmd", "term", "tip"):
+                msg = codec.decode(ch.kind, data, index=ch.index)
+                rounds.setdefault(ch.topic, Counter())[(msg.tick, msg.stage)] += 1
+        assert mf.complete and mf.bad_chunks == 0
+    assert last_seq == counts  # our reader and the summary agree
+    # the plant senses ticks 0..T (T marked final); the agents answer 0..T-1 with a state and a command; the
+    # leader answers every tip 0..T with a term.  On the loopback nothing is lost, so nothing is re-sent.
+    want = {"sense": T + 1, "state": T, "cmd": T}
+    for i in range(1, N + 1):
+        for kind, ticks in want.items():
+            topic = KEYS.of(kind, i)
+            assert rounds[topic] == Counter({(k, 0): 1 for k in range(ticks)}), topic
+    assert rounds[KEYS.tip()] == Counter({(k, 0): 1 for k in range(T + 1)})
+    assert rounds[KEYS.term()] == Counter({(k, 0): 1 for k in range(T + 1)})
+    assert len(counts) == 3 * N + 4  # senses, states, commands, tip, term, events and the scene
+    stats = euler_run.stats
+    assert stats["malformed"] == 0 and stats["file_error"] is None
+    assert stats["channels"] == {t: c for t, c in counts.items() if t != "/scene"}
+    # a scene every 10th tick, from tick 0 to T (T = 150 is one of them)
+    assert counts["/scene"] == stats["scenes"] == len(range(0, T + 1, 10))
+
+
+def test_the_recording_is_the_simulation(euler_run: Recorded) -> None:
+    """Lockstep on the loopback equals ``concord sim``: the recorded tips are the simulation's, bit for bit."""
+    cfg = RunConfig(segments=N, duration=T * 0.01, target=TARGET)
+    sim = simulate(cfg, cfg.waypoints(), record_chords=False)
+    tips = {}
+    with McapFile(euler_run.path) as mf:
+        for _ch, _lt, _pt, _seq, data in mf.messages(("tip",)):
+            msg = codec.decode("tip", data)
+            tips[msg.tick] = list(msg.tip)
+    assert np.array([tips[k] for k in range(T + 1)]).tobytes() == sim.tips.tobytes()
+
+
+def test_publish_times_are_sim_times_and_log_times_increase(euler_run: Recorded) -> None:
+    last = -1
+    with McapFile(euler_run.path) as mf:
+        for ch, log_time, pub_time, _seq, data in mf.messages():
+            if ch.topic == "/scene":  # drawn from the sense just filed, at its time
+                assert log_time == last
+                continue
+            assert log_time > last  # the loopback recorder keeps its log times strictly increasing
+            last = log_time
+            if ch.kind in ("sense", "tip"):
+                msg = codec.decode(ch.kind, data)
+                assert pub_time == round(msg.sim_time * 1e9) == round(msg.tick * 0.01 * 1e9)
+            elif ch.kind in ("state", "cmd", "term"):  # no sim time of their own: their tick's
+                msg = codec.decode(ch.kind, data)
+                assert pub_time == round(msg.tick * 0.01 * 1e9)
+
+
+def test_events_announce_the_run(euler_run: Recorded) -> None:
+    with McapFile(euler_run.path) as mf:
+        events = [codec.decode("event", d) for _c, _l, _p, _s, d in mf.messages(("event",))]
+    kinds = [e.kind for e in events]
+    assert {"config", "start", "waypoints", "run_end"} <= set(kinds) and kinds[-1] == "run_end"
+    config = json.loads(next(e.detail for e in events if e.kind == "config"))
+    assert (config["segments"], config["gain"], config["dt"], config["ticks"]) == (N, 0.764, 0.01, T)
+    wp = json.loads(next(e.detail for e in events if e.kind == "waypoints"))
+    assert wp["waypoints"] == [TARGET] and (wp["gain"], wp["gamma"]) == (0.764, 0.01)
+    start = json.loads(next(e.detail for e in events if e.kind == "start"))
+    assert (start["dt"], start["integrator"], start["mode"]) == (0.01, "euler", "lockstep")
+    assert json.loads(events[-1].detail) == {"status": "ok", "ticks": T}
+    joins = {e.source: json.loads(e.detail) for e in events if e.kind == "join" and e.source.startswith("seg")}
+    assert sorted(joins) == [f"seg{i}" for i in range(1, N + 1)]
+    assert all(KEYS.sense(i) in joins[f"seg{i}"]["keys"] for i in range(1, N + 1))
+
+
+def test_tips_decoded_generically_follow_the_law(euler_run: Recorded) -> None:
+    """The tip channel decoded by ``mcap_protobuf`` (classes built from the file's own descriptors): the
+    leader's recorded |E| is |tip - target| of those tips, and Euler's |E_k| = |E0| (1 - K dt)^k holds to
+    first order in dt (the run at dt/2, not recorded, halves the deviation)."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from concord.analysis.theory import discrete_rate_deviation
+
+    tips, errors = {}, {}
+    with open(euler_run.path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, _ch, _m, msg in reader.iter_decoded_messages(topics=[KEYS.tip(), KEYS.term()]):
+            assert type(msg) not in MESSAGE_TYPES.values()
+            if schema.name == "concord.v1.Tip":
+                tips[msg.tick] = np.array(msg.tip)
+            else:
+                errors[msg.tick] = msg.error
+    assert sorted(tips) == sorted(errors) == list(range(T + 1))
+    E = np.array([np.linalg.norm(tips[k] - TARGET) for k in range(T + 1)])
+    np.testing.assert_allclose([errors[k] for k in range(T + 1)], E, rtol=4 * np.finfo(float).eps)
+    dev = discrete_rate_deviation(E, 0.764, 0.01)
+    half = simulate(RunConfig(segments=N, duration=T * 0.01, dt=0.005, target=TARGET), np.array([TARGET]))
+    dev_half = discrete_rate_deviation(np.linalg.norm(half.tips - TARGET, axis=1), 0.764, 0.005)
+    assert 2 ** 0.5 < dev / dev_half < 2 ** 1.5  # first order: an observed order within 1/2 of 1
+
+
+def test_scene_channel_is_a_foxglove_scene_of_the_robot(euler_run: Recorded) -> None:
+    """Every 10th tick a SceneUpdate (metres): N arcs of 16 points chained base to tip, the waypoint,
+    target and tip spheres; the last arc ends at the recorded tip (eq. 21), the first starts at the base."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with McapFile(euler_run.path) as mf:
+        tips = {m.tick: np.array(m.tip) for m in (codec.decode("tip", r[4]) for r in mf.messages(("tip",)))}
+    with open(euler_run.path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        scenes = [m for _s, _c, _m, m in reader.iter_decoded_messages(topics=["/scene"])]
+    assert len(scenes) == len(range(0, T + 1, 10))
+    for scene in scenes[1:]:  # from tick 10 on the leader's waypoints are known
+        entity = scene.entities[0]
+        tick = round((entity.timestamp.seconds + entity.timestamp.nanos * 1e-9) / 0.01)
+        assert len(entity.lines) == N and all(len(line.points) == 16 for line in entity.lines)
+        pts = [np.array([[q.x, q.y, q.z] for q in line.points]) / 0.01 for line in entity.lines]
+        np.testing.assert_allclose(pts[0][0], 0.0, atol=1e-12)
+        for a, b in itertools.pairwise(pts):
+            np.testing.assert_allclose(a[-1], b[0], atol=1e-12)  # one arc starts where the one before ends
+        np.testing.assert_allclose(pts[-1][-1], tips[tick], atol=1e-12)
+        assert len(entity.spheres) == 3  # waypoint, target, tip
+        positions = [np.array([s.pose.position.x, s.pose.position.y, s.pose.position.z]) / 0.01
+                     for s in entity.spheres]
+        np.testing.assert_allclose(positions[0], TARGET, atol=1e-12)
+        np.testing.assert_allclose(positions[1], TARGET, atol=1e-12)
+        np.testing.assert_allclose(positions[2], tips[tick], atol=1e-12)
+
+
+# ---------------------------------------------------------------- malformed payloads
+
+
+def test_malformed_payloads_are_recorded_verbatim_and_counted(tmp_path: Path) -> None:
+    """A recorder files what it hears, byte for byte, and counts what does not parse or names another index."""
+    out = tmp_path / "bad.mcap"
+    bus = Loopback()
+    node = RecordingNode(out, robot="bad")
+    bus.add("recorder", node)
+    keys = Keys("bad")
+    good = codec.encode_sense(3, 0, 2, 0.03, [1.0, 0.0, 0.0], np.eye(3), True, True)
+    garbage = [b"\xff\xff\xff", codec.encode_state(1, 0, 1, [1, 2, 3], np.eye(3))]  # bad bytes; index 1 on seg 2
+    for key, payload in ((keys.sense(2), good), (keys.state(2), garbage[0]), (keys.state(2), garbage[1])):
+        bus.publish(key, payload, sender="test")
+    bus.run(until=1.0)
+    node.close()
+    assert node.malformed.total == 2 and set(node.malformed.by_reason) == {"parse", "index"}
+    with McapFile(out) as mf:
+        got = [(ch.topic, data) for ch, _l, _p, _s, data in mf.messages()]
+        assert mf.complete
+    assert got == [(keys.sense(2), good), (keys.state(2), garbage[0]), (keys.state(2), garbage[1])]
+
+
+# ---------------------------------------------------------------- what survives a killed or damaged file
+
+
+def _theirs(path: Path) -> Counter:
+    """Messages per topic as mcap's own stream reader reads them (it raises at a torn end or no footer)."""
+    from mcap.reader import NonSeekingReader
+
+    out: Counter = Counter()
+    with open(path, "rb") as f:
+        try:
+            for _s, ch, _m in NonSeekingReader(f).iter_messages(log_time_order=False):
+                out[ch.topic] += 1
+        except Exception:
+            pass
+    return out
+
+
+def test_a_cut_file_keeps_every_whole_chunk(euler_run: Recorded, tmp_path: Path) -> None:
+    """Cut a recorder-style file (small chunks) anywhere: the reader yields every message of the chunks
+    that are whole, as mcap's own reader does, and says the file is not complete."""
+    small = tmp_path / "small.mcap"
+    total = small_chunks(euler_run.path, small)
+    data = small.read_bytes()
+    bodies = chunk_bodies(data)
+    seen = []
+    for fraction in (0.3, 0.5, 0.7):
+        part = cut(small, tmp_path / f"cut{fraction}.mcap", int(fraction * len(data)))
+        with McapFile(part) as mf:
+            ours = Counter(ch.topic for ch, *_ in mf.messages())
+            assert not mf.complete and mf.truncated_bytes > 0
+            whole = sum(1 for _s, end in bodies if end <= int(fraction * len(data)))
+            assert mf.chunks == whole
+        assert ours == _theirs(part)
+        seen.append(sum(ours.values()))
+    assert 0 < seen[0] < seen[1] < seen[2] < total
+
+
+def test_a_damaged_chunk_is_skipped_and_counted(euler_run: Recorded, tmp_path: Path) -> None:
+    """One flipped byte inside a middle chunk (its CRC fails): the chunks after it are still read."""
+    bad, bodies = damaged_copy(euler_run.path, tmp_path)
+    with McapFile(bad) as mf:
+        tip_ticks = {codec.decode("tip", m[4]).tick for m in mf.messages(("tip",))}
+        assert mf.complete and mf.bad_chunks == 1 and mf.chunks == len(bodies) - 1
+    assert 0 in tip_ticks and T in tip_ticks  # the first and the last chunks are read
+    assert len(tip_ticks) < T + 1  # the damaged one's ticks are not
+
+
+def test_not_an_mcap_file_is_named(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap at all")
+    with pytest.raises(McapReadError, match="not an MCAP file"):
+        McapFile(junk)
+    with pytest.raises(McapReadError, match="cannot read"):
+        McapFile(tmp_path / "missing.mcap")
