@@ -488,7 +488,8 @@ class PlantCore(CoreBase):
     def _close_round(self, now: float) -> Outputs:
         """The round's commands are in (or timed out): the next stage's round, or the step and the next tick."""
         self.round_open = False
-        cmds = {i: c for i, c in self.round_cmds.items() if i in self.expected}
+        held = self.expected & self.live  # an agent whose token vanished in the round is held still
+        cmds = {i: c for i, c in self.round_cmds.items() if i in held}
         self.held_this_tick |= bool(self.live & self.silent)  # a live segment held still (stale_rounds)
         outs = self._rejoin(set(self.round_cmds) - self.expected)
         if not self.leader_alive:

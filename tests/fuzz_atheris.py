@@ -1,45 +1,50 @@
-"""Coverage-guided fuzzing of the decoders and the process handlers with atheris (libFuzzer).
+"""Coverage-guided fuzzing of the decoders and the node cores with atheris (libFuzzer).
 
     python tests/fuzz_atheris.py -runs=100000          # or -max_total_time=600, and a corpus dir
 
-Each input picks a kind, a segment index and a round from its first bytes, then either
-uses the rest as the payload or mutates a valid encoding with it (``fuzzing.hostile``),
-and feeds the result to ``codec.decode`` and to long-lived instances of the segment
-agent, the plant, the tip leader and the recorder on in-memory buses.  A crash is any
-exception other than ``BadMessage`` from a decoder, any exception from a handler, a
-published payload that does not decode, or a non-finite plant state.  atheris is optional
-(``pip install atheris``); ``tests/test_fuzz.py`` runs this for a few thousand inputs when
-it is installed.
+Each input picks a kind, a segment index and a round from its first bytes, then either uses
+the rest as the payload or mutates a valid encoding with it (``fuzzing.hostile``), and feeds
+the result to ``codec.decode`` and to long-lived cores: three segment agents, a lockstep and a
+realtime plant, the tip leader and the recorder (``core.on_message(key, payload, now)`` through
+``fuzzing.Driver``; the lockstep plant also runs a round with the input among its commands).
+A crash is any exception other than ``BadMessage`` from a decoder, any exception from a core,
+a publication that does not decode, or a plant state that is not finite or not orthonormal.
+tests/system/test_atheris.py runs it for a fixed number of inputs (atheris is in the ``dev``
+extra); ``CONCORD_FUZZ_SELF_TEST=1`` plants a core that publishes a NaN, to show a crash is seen.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import atheris
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent / "support"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 with atheris.instrument_imports():
     import numpy as np
-    from fuzzing import KINDS, FakeBus, hostile, valid
+    from fuzzing import KINDS, Driver, hostile, valid
 
-    from bus_config.wire import codec, keys
+    from bus_config.node.core import Publish
+    from bus_config.wire import codec
     from bus_config.wire.codec import BadMessage
-    from plant.process import Plant
-    from plant.process import build_parser as plant_parser
-    from recorder.process import Recorder
-    from recorder.process import build_parser as recorder_parser
-    from segment_agent.process import Agent
-    from tip_leader.process import Leader
+    from bus_config.wire.keys import Keys
+    from plant.core import PlantCore, PlantSettings
+    from recorder.core import RecorderCore
+    from segment_agent.core import AgentCore
+    from tip_leader.core import LeaderCore
 
 LOG = logging.getLogger("atheris")
 LOG.setLevel(logging.CRITICAL)
-K = keys.Keys("arm")
+K = Keys("arm")
 N = 3
+REBUILD_EVERY = 5000  # inputs; long-lived cores accumulate state that a fresh one would not have
+SELF_TEST = os.environ.get("CONCORD_FUZZ_SELF_TEST") == "1"
 
 
 class AtherisSource:
@@ -55,27 +60,35 @@ class AtherisSource:
         return self.fdp.ConsumeBytes(n)
 
 
+class PoisonedAgent(AgentCore):
+    """The self-test: an agent whose states carry a NaN (a bug the harness must report)."""
+
+    def on_message(self, key: str, payload: bytes, now: float) -> list[Any]:
+        outs = super().on_message(key, payload, now)
+        return [Publish(o.key, codec.encode_state(1, 0, self.i, [float("nan")] * 3, np.eye(3)))
+                if isinstance(o, Publish) and o.key.endswith("/state") else o for o in outs]
+
+
+def plant(mode: str) -> Driver:
+    settings = PlantSettings(segments=N, mode=mode, duration=1e6, cmd_timeout=0.05, start_timeout=60.0)
+    d = Driver(PlantCore(settings, log=LOG))
+    for i in range(1, N + 1):
+        d.liveliness(K.alive(i), True)
+    d.liveliness(K.leader_alive(), True)
+    return d
+
+
 class World:
-    """One instance of every handler, rebuilt every few thousand inputs."""
+    """One of every core, rebuilt every REBUILD_EVERY inputs."""
 
     def __init__(self) -> None:
         self.count = 0
-        self.agents = {i: Agent(FakeBus(f"seg{i}"), i, "lockstep", LOG) for i in range(1, N + 1)}
-        self.leader = Leader(FakeBus("leader"), np.array([[-1.5, 2.0, 0.0]]), 0.764, 0.01, LOG)
-        self.plant = {}
-        for mode in ("lockstep", "realtime"):
-            bus = FakeBus("plant")
-            plant = Plant(bus, plant_parser().parse_args(["--segments", str(N), "--mode", mode]), LOG)
-            for i in range(1, N + 1):
-                bus.watches[K.alive_all()](K.alive(i), True)
-            self.plant[mode] = plant
-        self.recorder = Recorder(recorder_parser().parse_args([]), LOG)  # no file: parse, timing, counting
-        self.buses = [a.bus for a in self.agents.values()] + [self.leader.bus] + [p.bus for p in self.plant.values()]
-
-
-class Go:
-    def __bool__(self) -> bool:
-        return False
+        agent = PoisonedAgent if SELF_TEST else AgentCore
+        self.agents = {i: Driver(agent(i, "lockstep", log=LOG)) for i in range(1, N + 1)}
+        self.leader = Driver(LeaderCore(np.array([[-1.5, 2.0, 0.0]]), 0.764, 0.01, log=LOG))
+        self.plants = {mode: plant(mode) for mode in ("lockstep", "realtime")}
+        self.recorder = RecorderCore(log=LOG)  # filing only: parse, classify, time
+        self.drivers = [*self.agents.values(), self.leader, *self.plants.values()]
 
 
 WORLD = World()
@@ -84,13 +97,34 @@ KEYED = {"sense": K.sense, "state": K.state, "cmd": K.cmd, "term": lambda _i: K.
 
 
 def check(world: World) -> None:
-    for bus in world.buses:
-        for key, payload in bus.published:
-            codec.decode_key(key, payload)  # raises (a crash) if a process sent something invalid
-        bus.published.clear()
-    for plant in world.plant.values():
-        if not (np.isfinite(plant.p).all() and np.isfinite(plant.R).all()):
+    """Every publication decodes; every plant state is finite with orthonormal frames."""
+    for d in world.drivers:
+        d.decoded()  # AssertionError (a crash) if a core sent something invalid
+        d.published.clear()
+    for d in world.plants.values():
+        state = d.core.state if d.core.s.mode == "lockstep" else (d.core.p, d.core.R)
+        p = np.asarray(state[0], dtype=float)
+        R = np.asarray(state[1], dtype=float).reshape(-1, 3, 3)
+        if not (np.isfinite(p).all() and np.isfinite(R).all()):
             raise AssertionError("the plant state is not finite")
+        # a few ulps per step (tests/unit/bus_config/test_fuzz_cores.py): far below this in REBUILD_EVERY steps
+        if np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max() > 1e-9:
+            raise AssertionError("a plant frame is not orthonormal")
+
+
+def lockstep_round(d: Driver, key: str, raw: bytes, kind: str, index: int) -> None:
+    """Answer the plant's open round (the fuzzed command first), so that it steps."""
+    core = d.core
+    if core.done or not core.round_open:
+        return
+    tick, stage = core.tick, core.stage
+    if kind == "cmd":
+        d.message(key, raw)
+    for i in sorted(core.expected):
+        if core.round_open and (core.tick, core.stage) == (tick, stage):
+            d.message(K.cmd(i), valid("cmd", tick=tick, stage=stage, index=i))
+    if core.round_open and (core.tick, core.stage) == (tick, stage):
+        d.timer()
 
 
 def one_input(data: bytes) -> None:
@@ -109,32 +143,21 @@ def one_input(data: bytes) -> None:
     key = KEYED[kind](index)
     world = WORLD
     if kind in ("sense", "state", "term"):
-        for agent in world.agents.values():
-            agent.handle(kind, (key, raw))
-            agent.handle(kind, (key, base))  # the genuine message of that round too
+        for d in world.agents.values():
+            d.message(key, raw, 0.01)
+            d.message(key, base)  # the genuine message of that round too
     if kind in ("tip", "target"):
-        world.leader.handle(kind, (key, raw))
+        world.leader.message(key, raw, 0.01)
     if kind in ("cmd", "control") and not (kind == "control" and b"stop" in raw):
-        realtime = world.plant["realtime"]
-        realtime.tick = tick
-        realtime.handle(kind, (key, raw))
-        realtime.handle(kind, (key, base))
-        lockstep = world.plant["lockstep"]
-        feed = lockstep.bus.subs[K.cmd_all()]
-
-        def on_publish(pkey: str, payload: bytes) -> None:  # the round's commands: the fuzzed one first
-            if pkey.endswith("/sense"):
-                msg = codec.decode("sense", payload)
-                if msg.index == index and kind == "cmd":
-                    feed(key, raw)
-                feed(K.cmd(msg.index), valid("cmd", tick=msg.tick, stage=msg.stage, index=msg.index))
-
-        lockstep.bus.on_publish = on_publish
-        lockstep.run_lockstep(1, Go())
-    world.recorder.handle(1_000_000_000, key, raw)
+        realtime = world.plants["realtime"]
+        realtime.core.tick = tick
+        realtime.message(key, raw, 0.01)
+        realtime.message(key, base)
+        lockstep_round(world.plants["lockstep"], key, raw, kind, index)
+    world.recorder.file(key, raw, 1_000_000_000, 0.0)
     check(world)
     world.count += 1
-    if world.count >= 5000:
+    if world.count >= REBUILD_EVERY:
         WORLD = World()
 
 

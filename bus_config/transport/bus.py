@@ -137,7 +137,7 @@ class Bus:
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" at {tb[-1].filename}:{tb[-1].lineno}" if tb else ""
         try:
-            self.callback_errors.reject(f"callback {key}", f"{type(exc).__name__}: {exc}{where}")
+            self.callback_errors.reject(f"callback {key}", f"{type(exc).__name__}: {exc}{where}", time.monotonic())
         except Exception:  # logging must not raise into zenoh either
             pass
 

@@ -30,6 +30,7 @@ import os
 import secrets
 import socket
 import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from bus_config.wire.codec import BadMessage, Slot, decode_claim_reply, encode_claim
@@ -56,16 +57,18 @@ def claim_slot(
     query_timeout: float = 1.0,
     retry: tuple[float, float] = (0.1, 1.0),
     log: logging.Logger | None = None,
+    clock: Callable[[], float] = time.monotonic,
 ) -> Slot | None:
     """Ask the plant for a slot until one is given; None on ``stop`` or after ``timeout`` s (0: no limit).
 
     Retries with a delay that doubles from ``retry[0]`` to ``retry[1]`` s while
-    the plant does not answer (not up yet) or has no free slot.
+    the plant does not answer (not up yet) or has no free slot.  ``clock`` measures ``timeout``;
+    the waits between queries are ``stop.wait`` (``time.sleep`` without ``stop``).
     """
     log = log or logging.getLogger("concord.claim")
     key = bus.keys.claim()
     request = encode_claim(claimer)
-    deadline = time.monotonic() + timeout if timeout > 0 else None
+    deadline = clock() + timeout if timeout > 0 else None
     delay = retry[0]
     last_reason = ""
     while not stop:
@@ -82,7 +85,7 @@ def claim_slot(
         if reason != last_reason:
             log.info("claim %s: %s; asking again", claimer, reason)
             last_reason = reason
-        if deadline is not None and time.monotonic() >= deadline:
+        if deadline is not None and clock() >= deadline:
             return None
         if stop is None:
             time.sleep(delay)

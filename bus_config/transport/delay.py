@@ -11,6 +11,7 @@ of this is installed, and a publication is a plain zenoh put.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import signal
 import threading
@@ -25,17 +26,25 @@ MAX_DELAY = 3600.0  # s
 
 
 class Delayer:
-    """One background thread that sends queued payloads ``delay`` seconds late, in order."""
+    """Sends queued payloads ``delay`` seconds late, in order: from a background thread, or by :meth:`send_due`.
 
-    def __init__(self, delay: float, on_error: Callable[[str, BaseException], None]) -> None:
+    ``clock``: the time :meth:`submit` stamps and :meth:`send_due` compares against (monotonic s).
+    ``threaded=False`` starts no thread: the caller calls :meth:`send_due` (a test on its own clock).
+    """
+
+    def __init__(self, delay: float, on_error: Callable[[str, BaseException], None], *,
+                 clock: Callable[[], float] = time.monotonic, threaded: bool = True) -> None:
         self.delay = delay
         self._on_error = on_error
+        self._clock = clock
         self._cond = threading.Condition()
         self._queue: deque[tuple[float, Callable[[Payload], Any], Payload]] = deque()
-        self._last_due = 0.0
+        self._last_due = -math.inf
         self._closed = False
-        self._thread = threading.Thread(target=self._run, name="concord-bus-delay", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._thread = threading.Thread(target=self._run, name="concord-bus-delay", daemon=True)
+            self._thread.start()
 
     def _send(self, send: Callable[[Payload], Any], payload: Payload) -> None:
         try:
@@ -49,7 +58,7 @@ class Delayer:
             if self._closed or (self.delay == 0.0 and not self._queue):  # no delay (any more): send now
                 self._send(send, payload)
                 return
-            due = max(time.monotonic() + self.delay, self._last_due)
+            due = max(self._clock() + self.delay, self._last_due)
             self._last_due = due
             self._queue.append((due, send, payload))
             if len(self._queue) == 1:
@@ -65,21 +74,26 @@ class Delayer:
         with self._cond:
             return len(self._queue)
 
+    def send_due(self) -> float | None:
+        """Send every queued payload whose time has come, in order; the due time of the next (None: none queued)."""
+        with self._cond:
+            return self._send_due_locked()
+
+    def _send_due_locked(self) -> float | None:
+        queue = self._queue
+        while queue:
+            due = queue[0][0]
+            if due > self._clock():
+                return due
+            _, send, payload = queue.popleft()
+            self._send(send, payload)  # under the lock: order is kept against close()
+        return None
+
     def _run(self) -> None:
         with self._cond:
-            while True:
-                if self._closed:
-                    return
-                if not self._queue:
-                    self._cond.wait()
-                    continue
-                due, send, payload = self._queue[0]
-                wait = due - time.monotonic()
-                if wait > 0:
-                    self._cond.wait(wait)
-                    continue
-                self._queue.popleft()
-                self._send(send, payload)  # under the lock: order is kept against close()
+            while not self._closed:
+                due = self._send_due_locked()
+                self._cond.wait(None if due is None else max(due - self._clock(), 0.0))
 
     def close(self) -> None:
         """Send everything still queued, in order, now; stop the thread."""
@@ -89,9 +103,8 @@ class Delayer:
                 _, send, payload = self._queue.popleft()
                 self._send(send, payload)
             self._cond.notify_all()
-        if threading.current_thread() is not self._thread:
+        if self._thread is not None and threading.current_thread() is not self._thread:
             self._thread.join(timeout=5.0)
-
 
 
 class Delayed:
@@ -116,23 +129,31 @@ def install_delay_hook(runtime: Any, name: str, log: logging.Logger | None = Non
         return
     log = log or logging.getLogger(name)
     state: dict[str, Delayer] = {}
+    busy = threading.Lock()  # one change at a time
+
+    def apply() -> None:
+        with busy:
+            try:
+                with open(os.path.join(fault_dir, f"{name}.delay")) as f:
+                    seconds = float(f.read())
+            except (OSError, ValueError) as exc:
+                log.warning("delay fault: cannot read the delay (%s)", exc)
+                return
+            if not (seconds >= 0.0 and seconds < MAX_DELAY):
+                log.warning("delay fault: %r s refused", seconds)
+                return
+            delayer = state.get("delayer")
+            if seconds > 0 and delayer is None:
+                delayer = state["delayer"] = Delayer(seconds, lambda what, exc: log.warning("%s failed: %s", what, exc))
+                runtime.wrap_publishers(lambda send, key: Delayed(send, key, delayer))
+                runtime.bus.before_undeclare.append(delayer.close)
+            elif delayer is not None:
+                delayer.set_delay(seconds)
+            log.warning("delay fault: outgoing messages held back %.3f s", seconds)
 
     def on_usr1(_signum: int, _frame: object) -> None:
-        try:
-            seconds = float(open(os.path.join(fault_dir, f"{name}.delay")).read())
-        except (OSError, ValueError) as exc:
-            log.warning("delay fault: cannot read the delay (%s)", exc)
-            return
-        if not (seconds >= 0.0 and seconds < MAX_DELAY):
-            log.warning("delay fault: %r s refused", seconds)
-            return
-        delayer = state.get("delayer")
-        if seconds > 0 and delayer is None:
-            delayer = state["delayer"] = Delayer(seconds, lambda what, exc: log.warning("%s failed: %s", what, exc))
-            runtime.wrap_publishers(lambda send, key: Delayed(send, key, delayer))
-            runtime.bus.before_undeclare.append(delayer.close)
-        elif delayer is not None:
-            delayer.set_delay(seconds)
-        log.warning("delay fault: outgoing messages held back %.3f s", seconds)
+        # The handler runs on the main thread, which may hold the runtime's lock (a timer being fired):
+        # wrapping the publishers takes that lock, so it is done on a thread of its own.
+        threading.Thread(target=apply, name="concord-delay-fault", daemon=True).start()
 
     signal.signal(signal.SIGUSR1, on_usr1)

@@ -58,6 +58,7 @@ class Node:
     alive: bool = True
     frozen: bool = False
     delay: float = 0.0
+    last_due: float = -1.0  # the due time of its latest publication: a later one never overtakes it
     backlog: deque = field(default_factory=deque)  # inputs that arrived while frozen, in order
     timer_at: float | None = None
     published: int = 0
@@ -227,7 +228,9 @@ class Loopback:
         for out in outs:
             if type(out) is Publish:
                 node.published += 1
-                self._push(self.now + self.latency + node.delay, "msg", (node.name, out.key, out.payload))
+                due = max(self.now + self.latency + node.delay, node.last_due)
+                node.last_due = due
+                self._push(due, "msg", (node.name, out.key, out.payload))
             elif type(out) is Subscribe:
                 node.subs.append(out.key)
                 self._routes.clear()

@@ -24,8 +24,8 @@ from bus_config.defaults import MAX_SEGMENTS, ROBOT
 
 PREFIX = "concord"
 DEFAULT_ROBOT = ROBOT
-__all__ = ["DEFAULT_ROBOT", "KINDS", "MAX_SEGMENTS", "PREFIX", "ROBOT_KINDS", "SEGMENT_KINDS", "Keys", "parse",
-           "validate_index", "validate_robot"]
+__all__ = ["DEFAULT_ROBOT", "KINDS", "MAX_INDEX", "MAX_SEGMENTS", "PREFIX", "ROBOT_KINDS", "SEGMENT_KINDS", "Keys",
+           "parse", "validate_index", "validate_robot"]
 
 #: Kinds that live under ``seg/<i>/`` and carry a segment index.
 SEGMENT_KINDS: tuple[str, ...] = ("sense", "state", "cmd", "alive")
@@ -40,6 +40,9 @@ ROBOT_KINDS: dict[str, str] = {
 #: Every kind a concrete key can have.
 KINDS: tuple[str, ...] = SEGMENT_KINDS + tuple(ROBOT_KINDS)
 
+#: Highest index a key can name: indices travel as uint32 (Sense.index), and :func:`parse` takes no more.
+MAX_INDEX = 2**32 - 1
+
 _ROBOT_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _INDEX_RE = re.compile(r"[1-9][0-9]{0,9}")
 _SUFFIX_TO_KIND = {suffix: kind for kind, suffix in ROBOT_KINDS.items()}
@@ -53,9 +56,9 @@ def validate_robot(robot: str) -> str:
 
 
 def validate_index(index: int) -> int:
-    """Return ``index`` if it is an int >= 1; else raise ValueError."""
-    if isinstance(index, bool) or not isinstance(index, int) or index < 1:
-        raise ValueError(f"invalid segment index {index!r}: must be an int >= 1")
+    """Return ``index`` if it is an int in 1..MAX_INDEX; else raise ValueError."""
+    if isinstance(index, bool) or not isinstance(index, int) or not 1 <= index <= MAX_INDEX:
+        raise ValueError(f"invalid segment index {index!r}: must be an int in 1..{MAX_INDEX}")
     return index
 
 
@@ -161,7 +164,7 @@ def parse(key: str) -> tuple[str, str, int | None]:
         raise ValueError(f"not a concord key: {key!r}")
     robot, rest = parts[1], parts[2:]
     if len(rest) == 3 and rest[0] == "seg" and rest[2] in SEGMENT_KINDS:
-        if not _INDEX_RE.fullmatch(rest[1]):
+        if not _INDEX_RE.fullmatch(rest[1]) or int(rest[1]) > MAX_INDEX:
             raise ValueError(f"bad segment index in key {key!r}")
         return robot, rest[2], int(rest[1])
     kind = _SUFFIX_TO_KIND.get("/".join(rest))

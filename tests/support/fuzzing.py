@@ -7,7 +7,8 @@ kinds, trailing garbage, re-sent copies, and field-level edits of a parsed copy
 indices, future and past ticks, huge stages, flipped flags, over-long strings,
 perturbed rotations).  The randomness comes from a :class:`Source`: Python's
 ``random`` (the live fuzzer), a hypothesis ``data`` object (the unit tests) or
-an atheris ``FuzzedDataProvider`` (``tests/fuzz_atheris.py``).
+an atheris ``FuzzedDataProvider`` (``tests/fuzz_atheris.py``).  :class:`Driver` feeds
+one node core by hand and checks what it publishes.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from bus_config.wire import codec, keys
+from bus_config.node.core import Publish, Subscribe
+from bus_config.wire import codec
 from bus_config.wire.codec import BadMessage
 from bus_config.wire.schema import MESSAGE_TYPES
 
@@ -186,62 +188,59 @@ def hostile(src: Source, kind: str, raw: bytes, *, tick: int = 10, n: int = 3,
     return edit_fields(src, kind, raw, tick=tick, n=n)
 
 
-class FakeBus:
-    """What the process classes use of ``Bus``, in memory: publications are recorded, nothing is sent."""
+class Driver:
+    """One node core fed by hand, with no bus: what it publishes and declares is recorded.
 
-    def __init__(self, name: str = "") -> None:
-        self.robot, self.name, self.keys = "arm", name, keys.Keys("arm")
-        self.declared_subscriptions: list[str] = []
-        self.declared_publishers: list[str] = []
-        self.declared_tokens: list[str] = []
-        self.declared_liveliness_watches: list[str] = []
-        self.declared_queryables: list[str] = []
+    ``now`` is the core's clock; :meth:`message` and :meth:`liveliness` may advance it first.
+    """
+
+    def __init__(self, core: Any, now: float = 1000.0) -> None:
+        self.core, self.now = core, now
         self.published: list[tuple[str, bytes]] = []
-        self.subs: dict[str, Any] = {}
-        self.watches: dict[str, Any] = {}
-        self.on_publish = None  # (key, payload) -> None, called after recording
+        self.subscriptions: list[str] = []
+        self.declared: list[Any] = []
+        self.apply(core.start(now))
 
-    def publisher(self, key: str, *, express: bool = False):
-        self.declared_publishers.append(key)
+    def apply(self, outs: list[Any]) -> list[Publish]:
+        """Record a core's outputs; its publications, in order."""
+        pubs = []
+        for out in outs:
+            if isinstance(out, Publish):
+                self.published.append((out.key, bytes(out.payload)))
+                pubs.append(out)
+            else:
+                self.declared.append(out)
+                if isinstance(out, Subscribe):
+                    self.subscriptions.append(out.key)
+        return pubs
 
-        def put(payload: bytes) -> None:
-            self.published.append((key, bytes(payload)))
-            if self.on_publish is not None:
-                self.on_publish(key, bytes(payload))
+    def message(self, key: str, payload: bytes, after: float = 0.0) -> list[Publish]:
+        """``after`` s from the last input, ``payload`` arrives on ``key``."""
+        self.now += after
+        return self.apply(self.core.on_message(key, payload, self.now))
 
-        return put
+    def liveliness(self, key: str, alive: bool, after: float = 0.0) -> list[Publish]:
+        self.now += after
+        return self.apply(self.core.on_liveliness(key, alive, self.now))
 
-    def put(self, key: str, payload: bytes) -> None:
-        self.published.append((key, bytes(payload)))
-
-    def subscribe(self, key: str, callback, *, pumped: bool | None = None) -> None:
-        self.declared_subscriptions.append(key)
-        self.subs[key] = callback
-
-    def watch_liveliness(self, key: str, callback) -> None:
-        self.declared_liveliness_watches.append(key)
-        self.watches[key] = callback
-
-    def declare_token(self, key: str) -> None:
-        self.declared_tokens.append(key)
-
-    def queryable(self, key: str, handler) -> None:
-        self.declared_queryables.append(key)
-
-    def get(self, *_args: Any, **_kw: Any) -> list:
-        return []
-
-    def close(self) -> None:
-        pass
+    def timer(self) -> list[Publish]:
+        """The core's timer fires (the clock jumps to it, never back); nothing if it has none."""
+        if self.core.timer is None:
+            return []
+        self.now = max(self.now, self.core.timer)
+        return self.apply(self.core.on_timer(self.now))
 
     def sent(self, kind: str) -> list[Any]:
-        """Every published message of ``kind``, decoded (fails the test if one is not valid)."""
+        """Every published message of ``kind``, decoded; a publication that does not decode fails the test."""
+        return [msg for k, msg in self.decoded() if k == kind]
+
+    def decoded(self, max_index: int | None = None) -> list[tuple[str, Any]]:
+        """Every publication as ``(kind, message)``; AssertionError if one is not valid (NaN, inf, garbage)."""
         out = []
         for key, payload in self.published:
             try:
-                k, _i, msg = codec.decode_key(key, payload)
-            except BadMessage:
-                continue
-            if k == kind:
-                out.append(msg)
+                kind, _i, msg = codec.decode_key(key, payload, max_index=max_index)
+            except BadMessage as exc:
+                raise AssertionError(f"{type(self.core).__name__} published an invalid {key}: {exc}") from None
+            out.append((kind, msg))
         return out

@@ -1,0 +1,108 @@
+"""The protocol guards (bus_config/node/guards.py), with the time passed in: tick order per source and
+rejections counted and logged at most once per interval per reason."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+from bus_config.node.guards import RejectCounter, TickGuard
+from bus_config.wire.codec import BadMessage
+
+
+def why(guard: TickGuard, source: str, tick: int, stage: int, now: float, vouched: bool = False) -> str:
+    with pytest.raises(BadMessage) as info:
+        guard.check(source, tick, stage, now, vouched)
+    return info.value.reason
+
+
+def test_ticks_must_rise_per_source() -> None:
+    g = TickGuard()
+    g.check("seg1", 5, 0, 0.0)
+    g.check("seg1", 5, 1, 0.0)  # a later stage of the same tick
+    g.check("seg2", 1, 0, 0.0)  # sources are independent
+    assert why(g, "seg1", 5, 1, 0.0) == "duplicate"
+    assert why(g, "seg1", 5, 0, 0.0) == "stale"
+    assert why(g, "seg1", 4, 3, 0.0) == "stale"  # an older tick, whatever its stage
+    assert not g.accept("seg1", 4, 3, 0.0)
+    assert g.accept("seg1", 6, 0, 0.0)
+    assert g.accept("seg1", 10**12, 0, 0.0)  # the default guard has no window
+    assert g.newest("seg1") == (10**12, 0) and g.newest("seg2") == (1, 0) and g.newest("seg3") is None
+    g.reset("seg1")
+    assert g.accept("seg1", 1, 0, 0.0)
+    g.reset()
+    assert g.newest("seg1") is None and g.newest("seg2") is None
+
+
+def test_the_window_against_forged_far_future_ticks() -> None:
+    g = TickGuard(max_ahead=64, max_stage=3)
+    g.check("p", 10, 0, 0.0)
+    assert why(g, "p", 75, 0, 0.0) == "future"  # 65 past the newest
+    g.check("p", 74, 0, 0.0)  # 64 past: inside the window
+    assert why(g, "p", 74 + 65, 0, 0.0) == "future"
+    g.check("p", 74 + 65, 0, 0.0, vouched=True)  # bounded by the caller's own clock: a genuine jump
+    assert g.newest("p") == (139, 0)
+    assert why(g, "p", 140, 4, 0.0) == "range"
+    g.check("p", 140, 3, 0.0)
+    fresh = TickGuard(max_ahead=64)
+    fresh.check("q", 2**64 - 1, 0, 0.0)  # a source's first message sets where it is: nothing to be ahead of
+
+
+def test_resync_after_a_quiet_spell_but_duplicates_stay_duplicates() -> None:
+    g = TickGuard(max_ahead=64, max_stage=3, resync_after=3.0)
+    g.check("p", 10, 0, 1000.0)
+    g.check("p", 74, 0, 1000.0)  # a forged tick inside the window: accepted...
+    assert not g.accept("p", 11, 0, 1002.0)  # ...so genuine ones look stale for a while,
+    assert not g.accept("p", 12, 0, 1003.0)  # (3 s since the last accepted one: not more than 3 s)
+    assert g.accept("p", 12, 0, 1003.5)  # but not for good: after 3 s without an accepted message, resync
+    assert g.newest("p") == (12, 0)
+    assert why(g, "p", 12, 0, 1010.0) == "duplicate"  # a duplicate stays a duplicate, however late
+    assert g.accept("p", 10**9, 0, 1020.0)  # quiet long enough: any tick, the window too
+    assert why(g, "p", 10**9 + 1, 4, 1100.0) == "range"  # a stage out of range never passes
+
+
+def test_round_zero_after_a_short_pause_starts_a_new_run() -> None:
+    g = TickGuard(max_ahead=64, resync_after=3.0, restart_after=0.125)  # binary fractions: exact differences
+    g.check("plant", 299, 0, 0.0)
+    assert why(g, "plant", 0, 0, 0.0625) == "stale"  # too soon: a running source does not start over
+    assert why(g, "plant", 0, 0, 0.125) == "stale"  # 0.125 s quiet is not more than 0.125 s
+    assert why(g, "plant", 1, 0, 0.25) == "stale"  # after the pause only round (0, 0) starts a new run
+    assert why(g, "plant", 0, 1, 0.25) == "stale"
+    g.check("plant", 0, 0, 0.25)
+    assert g.newest("plant") == (0, 0)
+    g.check("plant", 1, 0, 0.25)
+    assert why(g, "plant", 500, 0, 0.25) == "future"
+    g.check("plant", 500, 0, 0.25, vouched=True)
+    assert g.newest("plant") == (500, 0)
+
+
+def test_reject_counter_counts_everything_and_logs_each_reason_once_per_interval(
+        caplog: pytest.LogCaptureFixture) -> None:
+    logger = logging.getLogger("test.reject")
+    rc = RejectCounter(logger, interval=1.0, name="seg2 rejected")
+    with caplog.at_level(logging.WARNING, logger="test.reject"):
+        for _ in range(5):
+            rc.reject("size", "p has 2 values", 100.0)
+        rc.reject(BadMessage("nonfinite", "p holds nan"), "", 100.0)
+        assert [r.getMessage() for r in caplog.records] == [
+            "seg2 rejected: rejected 1 message(s) [size] since last report; last: p has 2 values",
+            "seg2 rejected: rejected 1 message(s) [nonfinite] since last report; last: nonfinite: p holds nan"]
+        rc.reject("size", "x", 100.5)
+        assert len(caplog.records) == 2  # within the interval: counted, not logged
+        rc.reject("size", "last one", 101.0)  # an interval after the last line: logged, with the count since
+        assert len(caplog.records) == 3
+        assert "rejected 6 message(s) [size]" in caplog.records[-1].getMessage()
+        assert caplog.records[-1].getMessage().endswith("last: last one")
+        rc.reject("size", "pending", 101.2)
+        rc.reject(ValueError("odd"), "", 101.2)  # another exception: named by its type
+        assert len(caplog.records) == 4
+        rc.flush()
+        assert "rejected 1 message(s) [size]" in caplog.records[-1].getMessage()
+        assert caplog.records[-1].getMessage().endswith("last: pending")
+        rc.flush()
+        assert len(caplog.records) == 5  # nothing pending: nothing more
+    assert rc.total == 10
+    assert rc.by_reason == {"size": 8, "nonfinite": 1, "ValueError": 1}
+    rc.by_reason["size"] = 0  # a copy
+    assert rc.counts["size"] == 8

@@ -1,0 +1,111 @@
+"""What keeps a process's main thread and its shutdown from hanging on a stuck callback or a stuck zenoh call:
+NodeRuntime.call's lock timeout (bus_config/node/runtime.py) and Bus.undeclare's timeout
+(bus_config/transport/bus.py), both with in-memory stand-ins (no session is opened)."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from spawn import wait_until
+
+from bus_config.node.core import CoreBase, Outputs
+from bus_config.node.runtime import NodeRuntime
+from bus_config.transport.bus import Bus
+
+
+class Counting(CoreBase):
+    def __init__(self) -> None:
+        self.timers = 0
+
+    def on_timer(self, now: float) -> Outputs:
+        self.timers += 1
+        return []
+
+
+class NoBus:
+    name = "t"
+
+    def publisher(self, key: str, *, express: bool = False) -> Any:
+        raise AssertionError("nothing is published here")
+
+
+def test_a_main_thread_chore_does_not_wait_forever_for_a_stuck_callback() -> None:
+    """An agent's main thread took the inbox lock every 50 ms; a callback stuck in zenoh with the lock held
+    kept it from seeing SIGTERM (killed after 10 s, no figures). NodeRuntime.call gives up instead."""
+    core = Counting()
+    runtime = NodeRuntime(NoBus(), core, clock=lambda: 0.0)
+    assert runtime.call("on_timer", 0.1) is True and core.timers == 1
+    runtime.lock.acquire()  # a callback holds it
+    try:
+        assert runtime.call("on_timer", 0.1) is False
+        assert core.timers == 1  # the core was not fed
+    finally:
+        runtime.lock.release()
+    assert runtime.call("on_timer", 0.1) is True and core.timers == 2
+
+
+def test_undeclare_with_a_timeout_does_not_wait_for_a_stuck_entity() -> None:
+    """A recorder must finish its MCAP even if zenoh never returns from an undeclare (a CI run lost a
+    recording's summary that way): undeclare(timeout) gives up waiting, and the rest still happens."""
+    release = threading.Event()
+    undeclared: list[str] = []
+    hooks: list[str] = []
+
+    class Entity:
+        def __init__(self, name: str, stuck: bool) -> None:
+            self.name, self.stuck = name, stuck
+
+        def undeclare(self) -> None:
+            if self.stuck:
+                release.wait(60.0)
+            undeclared.append(self.name)
+
+    bus = Bus(session=None, name="t")  # type: ignore[arg-type]  # undeclare never touches the session
+    bus.before_undeclare.append(lambda: hooks.append("delay backlog sent"))
+    bus._entities.extend([Entity("first", False), Entity("stuck", True)])  # undeclared last to first
+    try:
+        assert bus.undeclare(timeout=0.2) is False
+        assert undeclared == [] and hooks == ["delay backlog sent"]  # the hooks ran first
+        assert bus.undeclare(timeout=0.2) is True  # idempotent: the first call owns the undeclaring
+    finally:
+        release.set()
+    assert wait_until(lambda: undeclared == ["stuck", "first"], 30.0)
+    fast = Bus(session=None, name="u")  # type: ignore[arg-type]
+    fast._entities.append(Entity("one", False))
+    assert fast.undeclare(timeout=30.0) is True and undeclared[-1] == "one"
+
+
+def test_a_failing_hook_or_entity_does_not_stop_the_undeclaring() -> None:
+    done: list[str] = []
+
+    class Broken:
+        def undeclare(self) -> None:
+            raise RuntimeError("already undeclared")
+
+    class Fine:
+        def undeclare(self) -> None:
+            done.append("fine")
+
+    def bad_hook() -> None:
+        raise OSError("disk")
+
+    bus = Bus(session=None, name="v")  # type: ignore[arg-type]
+    bus.before_undeclare.extend([bad_hook, lambda: done.append("hook")])
+    bus._entities.extend([Fine(), Broken()])
+    assert bus.undeclare() is True
+    assert done == ["hook", "fine"] and bus._entities == []
+
+
+def test_a_failing_callback_is_counted_and_once_shutting_down_only_counted() -> None:
+    """The count is what a process's figures report (it once stayed 0: the counter's call raised, unseen)."""
+    bus = Bus(session=None, name="w")  # type: ignore[arg-type]
+    for _ in range(3):
+        try:
+            raise RuntimeError("boom")
+        except RuntimeError as exc:
+            bus._callback_failed("concord/arm/event", exc)
+    assert bus.callback_errors.by_reason == {"callback concord/arm/event": 3}
+    assert bus.undeclare() is True
+    bus._callback_failed("concord/arm/event", RuntimeError("late"))
+    assert bus.callback_errors.total == 3 and bus.shutdown_callback_errors == 1

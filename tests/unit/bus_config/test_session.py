@@ -1,0 +1,153 @@
+"""Profiles and session settings (bus_config/transport/session.py, router.py): the zenoh configuration a process
+would open, built and checked without opening it.  Sessions over real zenoh are tests/system/test_bus.py."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pytest
+
+from bus_config.transport.session import (
+    add_bus_arguments,
+    build_config,
+    profile_path,
+    profile_user,
+    robot_from_env,
+    split_endpoints,
+    strip_rust_location,
+)
+
+
+@pytest.fixture(autouse=True)
+def no_bus_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    for var in ("CONCORD_PROFILE", "CONCORD_LISTEN", "CONCORD_CONNECT", "CONCORD_ROBOT", "CONCORD_REPAIR"):
+        monkeypatch.delenv(var, raising=False)
+
+
+def setting(config: object, path: str) -> object:
+    return json.loads(config.get_json(path))  # type: ignore[attr-defined]
+
+
+def test_the_built_in_profiles() -> None:
+    cfg = build_config("peer", listen=[], connect=[])
+    assert setting(cfg, "mode") == "peer"
+    assert setting(cfg, "scouting/multicast/enabled") is False  # peers on loopback find each other by gossip
+    assert setting(cfg, "scouting/gossip/enabled") is True
+    assert setting(build_config("router", listen=["tcp/127.0.0.1:1"]), "mode") == "router"
+    client = build_config("client", connect=["tcp/127.0.0.1:7447"])
+    assert setting(client, "mode") == "client" and setting(client, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert profile_path(None) == profile_path("peer")  # the default
+
+
+def test_settings_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CONCORD_PROFILE", "client")
+    monkeypatch.setenv("CONCORD_CONNECT", "tcp/127.0.0.1:7001, tcp/127.0.0.1:7002")
+    monkeypatch.setenv("CONCORD_LISTEN", "tcp/127.0.0.1:7009")
+    monkeypatch.setenv("CONCORD_ROBOT", "r7")
+    cfg = build_config()
+    assert setting(cfg, "mode") == "client"
+    assert setting(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7001", "tcp/127.0.0.1:7002"]
+    assert setting(cfg, "listen/endpoints") == ["tcp/127.0.0.1:7009"]
+    assert setting(build_config(connect=["tcp/127.0.0.1:7003"]), "connect/endpoints") == ["tcp/127.0.0.1:7003"]
+    assert robot_from_env() == "r7"
+    parser = add_bus_arguments(argparse.ArgumentParser())
+    args = parser.parse_args(["--listen", "tcp/127.0.0.1:7003", "--connect", "tcp/127.0.0.1:7004,tcp/127.0.0.1:7005"])
+    assert (args.profile, args.robot) == ("client", "r7")
+    assert args.connect == [["tcp/127.0.0.1:7004", "tcp/127.0.0.1:7005"]]
+    monkeypatch.setenv("CONCORD_ROBOT", "bad/robot")
+    with pytest.raises(ValueError):
+        robot_from_env()
+    monkeypatch.setenv("CONCORD_CONNECT", "127.0.0.1:7001")
+    with pytest.raises(ValueError, match="CONCORD_CONNECT \\(environment\\): bad zenoh endpoint"):
+        build_config()
+
+
+def test_bad_profiles(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown zenoh profile 'bogus'"):
+        build_config("bogus")
+    with pytest.raises(ValueError, match="not found"):
+        build_config(str(tmp_path / "missing.json5"))
+    with pytest.raises(ValueError, match="a directory"):
+        build_config(str(tmp_path))
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'nonsense' }")
+    with pytest.raises(ValueError, match=r"bad zenoh profile .*nonsense") as info:
+        build_config(str(bad))
+    assert "\n" not in str(info.value)
+    broken = tmp_path / "broken.json5"
+    broken.write_text("{ mode: ")
+    with pytest.raises(ValueError, match="bad zenoh profile") as info:
+        build_config(str(broken))
+    assert "\n" not in str(info.value)
+    with pytest.raises(ValueError, match="connect endpoint"):
+        build_config("client", connect=[])
+    with pytest.raises(ValueError, match="bad zenoh setting"):
+        build_config("peer", listen=[], connect=[], extra={"transport/link/tx/lease": "not a number"})
+
+
+@pytest.mark.parametrize("endpoint", ["127.0.0.1:7447", "tcp/127.0.0.1", "tcp/127.0.0.1:70000", "tcp/host:port",
+                                      "TCP/127.0.0.1:1", "tcp/ 1"])
+def test_bad_endpoints(endpoint: str) -> None:
+    with pytest.raises(ValueError, match="bad zenoh endpoint"):
+        split_endpoints(endpoint)
+
+
+def test_good_endpoints() -> None:
+    assert split_endpoints(" tcp/127.0.0.1:0 ,,udp/[::1]:65535 ") == ["tcp/127.0.0.1:0", "udp/[::1]:65535"]
+    assert split_endpoints(["tcp/a:1,tcp/b:2", "unixsock-stream/tmp/x"]) == ["tcp/a:1", "tcp/b:2",
+                                                                              "unixsock-stream/tmp/x"]
+    assert split_endpoints("tcp/127.0.0.1:7447#iface=lo") == ["tcp/127.0.0.1:7447#iface=lo"]
+    assert split_endpoints(None) == [] and split_endpoints("") == []
+
+
+def test_a_profile_with_credentials_that_does_not_parse_is_not_quoted(tmp_path: Path) -> None:
+    broken = tmp_path / "seg1.json5"
+    broken.write_text('{\n  mode: "client",\n  transport: {auth: {usrpwd: {user: "seg1", password: "s3cretpw}}}\n}\n')
+    with pytest.raises(ValueError) as info:
+        build_config(str(broken), listen=[], connect=["tcp/127.0.0.1:7447"])
+    assert "s3cretpw" not in str(info.value) and "holds credentials" in str(info.value)
+    assert profile_user(str(broken)) is None
+    plain = tmp_path / "plain.json5"
+    plain.write_text('{ mode: "peer", oops }\n')
+    with pytest.raises(ValueError, match="bad zenoh profile"):
+        build_config(str(plain))
+
+
+def test_rust_locations_are_dropped_from_zenoh_errors() -> None:
+    assert strip_rust_location("Can not create a new TCP listener at /root/.cargo/x/y.rs:61.  bound") == \
+        "Can not create a new TCP listener bound"
+
+
+def test_the_router_takes_a_profile_file_from_the_environment_and_says_whether_it_is_secure(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """CONCORD_PROFILE=DIR/router.json5 used to be ignored: the router came up open, and said nothing."""
+    from bus_config.transport.router import describe_security, router_profile_from_env
+    from bus_config.transport.secure import access_control, dump_profile, router_profile
+
+    assert router_profile_from_env() == "router"
+    monkeypatch.setenv("CONCORD_PROFILE", "client")  # compose's setting for everyone else
+    assert router_profile_from_env() == "router"
+    secure = tmp_path / "router.json5"
+    (tmp_path / "dictionary.txt").write_text("seg1:pw\n")
+    secure.write_text(dump_profile(router_profile(str(tmp_path / "dictionary.txt"), access_control("arm", 2)), "x"))
+    monkeypatch.setenv("CONCORD_PROFILE", str(secure))
+    assert router_profile_from_env() == str(secure)
+    assert describe_security(build_config(str(secure), listen=[], connect=[])) == \
+        "authentication on, access control on"
+    assert describe_security(build_config("router", listen=[], connect=[])) == \
+        "authentication off, access control off"
+
+
+def test_a_launched_run_takes_no_bus_setting_from_the_shell(monkeypatch: pytest.MonkeyPatch) -> None:
+    """CONCORD_PROFILE=client exported for remote agents broke a local `concord up`; CONCORD_REPAIR bridged."""
+    from concord.launch.launcher import child_environment
+
+    for name, value in (("CONCORD_PROFILE", "client"), ("CONCORD_REPAIR", "bridge"), ("CONCORD_LOG", "DEBUG"),
+                        ("CONCORD_LISTEN", "tcp/127.0.0.1:1"), ("CONCORD_CONNECT", "tcp/127.0.0.1:2"),
+                        ("PATH_KEEP_ME", "1")):
+        monkeypatch.setenv(name, value)
+    env = child_environment()
+    assert not {"CONCORD_PROFILE", "CONCORD_REPAIR", "CONCORD_LISTEN", "CONCORD_CONNECT"} & set(env)
+    assert env["CONCORD_LOG"] == "DEBUG" and env["PATH_KEEP_ME"] == "1"
