@@ -50,6 +50,8 @@ CMD_TIMEOUT = 1.0  # s, lockstep: a live agent silent this long is held still fo
 STALE = 0.1  # s, realtime: a command older than this counts as zero (never under STALE_PERIODS periods)
 START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader (and the recorder) before tick 0
 CLAIM_HOLD = 5.0  # s a slot claimed by an --index auto agent stays reserved until its token appears
+SHAPE = "free"  # free: the paper's law; continuous: tangent continuity through each segment's null space
+SHAPE_GAIN = 5.0  # k_s, 1/s, of shape continuity (stable while dt k_s lambda_max(M M^T) < 2)
 
 RUN_PARAMS: dict[str, Param] = {p.name: p for p in (
     Param("segments", SEGMENTS, "CONCORD_SEGMENTS", "N, the number of segments"),
@@ -72,6 +74,9 @@ RUN_PARAMS: dict[str, Param] = {p.name: p for p in (
           "wall s to wait for every agent and the leader before tick 0"),
     Param("claim_hold", CLAIM_HOLD, "CONCORD_CLAIM_HOLD",
           "--index auto: s a claimed slot stays reserved until the claimer's token appears"),
+    Param("shape", SHAPE, "CONCORD_SHAPE", "free: the paper's law; continuous: tangent continuity through each "
+          "segment's null space", ("free", "continuous")),
+    Param("shape_gain", SHAPE_GAIN, "CONCORD_SHAPE_GAIN", "k_s of shape continuity, 1/s"),
 )}
 
 # ------------------------------------------------------------------ limits

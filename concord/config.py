@@ -12,6 +12,7 @@ import numpy as np
 
 from bus_config import defaults as D
 from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
+from segment_agent.shape import null_stability_bound
 from tip_leader.trajectories import WaypointError, read_text_limited, resolve_trajectory, validate_waypoints
 
 MAX_SCENARIO_BYTES = 1024 * 1024
@@ -46,6 +47,11 @@ class RunConfig:
     time_scale: float = D.TIME_SCALE
     faults: list[str] = field(default_factory=list)
     repair: str = "none"
+    # the robot and its shape
+    shape: str = D.SHAPE
+    shape_gain: float = D.SHAPE_GAIN
+    robot: str | None = None  # a robot description file (robots/NAME.toml), or None: equal arcs, no limits
+    clamped_base: bool = True
 
     @property
     def ticks(self) -> int:
@@ -77,6 +83,7 @@ class RunConfig:
 
 
 _CHOICES = {
+    "shape": D.RUN_PARAMS["shape"].choices,
     "integrator": D.RUN_PARAMS["integrator"].choices,
     "controller": ("consensus", "centralized"),
     "mode": D.RUN_PARAMS["mode"].choices,
@@ -126,16 +133,30 @@ def _check_stable(cfg: RunConfig) -> None:
                           f"{limit:g} ({cfg.integrator}): the discrete law would diverge; {fix}")
 
 
+def _check_shape_stable(cfg: RunConfig) -> None:
+    """Shape continuity's null-space rule decays its junction mismatches at ``k_s M M^T``: an Euler step of it
+    is stable for ``dt k_s lambda_max(M M^T) < 2`` (segment_agent/shape.py)."""
+    if cfg.shape != "continuous":
+        return
+    lam = null_stability_bound(cfg.segments, cfg.clamped_base)
+    if cfg.dt * cfg.shape_gain * lam >= 2.0:
+        raise ConfigError(f"shape_gain: k_s = {cfg.shape_gain:g} 1/s at dt = {cfg.dt:g} s gives dt k_s lambda_max = "
+                          f"{cfg.dt * cfg.shape_gain * lam:.4g} (lambda_max(M M^T) = {lam:.4g}), not below 2: the "
+                          f"junctions would not settle; give a shape_gain below {2.0 / (cfg.dt * lam):.4g}")
+
+
 def validate(cfg: RunConfig) -> RunConfig:
     """Check every field; raise ConfigError naming the first bad one."""
     problem = param_problem("segments", cfg.segments)
     if problem:
         raise ConfigError(f"segments: {problem}, got {_brief(repr(cfg.segments))}")
-    for name in ("segment_length", "init_bend", "gain", "gamma", "dt", "duration", "spacing", "rate", "time_scale"):
+    for name in ("segment_length", "init_bend", "gain", "gamma", "dt", "duration", "spacing", "rate", "time_scale",
+                 "shape_gain"):
         setattr(cfg, name, _param(name, getattr(cfg, name)))
     if cfg.mode == "realtime" and cfg.integrator != "euler":
         raise ConfigError("integrator: realtime mode integrates with euler (zero-order hold)")
     _check_stable(cfg)
+    _check_shape_stable(cfg)
     steps = cfg.duration / cfg.dt
     if not math.isfinite(steps) or steps > MAX_TICKS + 1:  # guard before cfg.ticks rounds to int
         raise ConfigError(f"duration: {cfg.duration:g} s at dt={cfg.dt:g} s exceeds the limit of {MAX_TICKS} steps")

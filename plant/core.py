@@ -36,7 +36,7 @@ from bus_config.wire.keys import Keys
 from plant import rows
 from plant.claims import ClaimBook
 from plant.integrators import Stages, stages, step
-from plant.kinematics import initial_state, relative_rotations, tip_position
+from plant.kinematics import initial_state, null_turn, relative_rotations, tip_position
 from plant.topology import Links, chain_links, sensed_rotations
 
 Vec = tuple[float, ...]  # three finite floats of a validated command
@@ -145,6 +145,7 @@ class PlantCore(CoreBase):
         self.state: tuple[Any, Any] = (self.p, self.R)
         self.expected: set[int] = set()
         self.round_cmds: dict[int, tuple[Vec, Vec]] = {}
+        self.turns: dict[int, Vec] = {}  # the step's null-space turns (shape continuity), from its stage-0 commands
         self.round_open = False
         self.deadline = self.last_poll = self.tick_started = 0.0
         self.held_this_tick = False
@@ -152,6 +153,7 @@ class PlantCore(CoreBase):
         self.tip_now: list[float] = []
         # realtime
         self.latest_cmds: dict[int, tuple[Vec, Vec, float]] = {}
+        self.latest_turns: dict[int, Vec] = {}
         self.cmd_ticks: dict[int, int] = {}  # the tick of each segment's newest command
         self.period = 1.0 / s.rate
         self.stale = D.realtime_stale(s.stale, s.rate)
@@ -243,7 +245,8 @@ class PlantCore(CoreBase):
             if _ != "cmd":
                 raise BadMessage("key", f"{_} on the plant's command subscription")
             v, w = tuple(msg.v), tuple(msg.omega)  # finite, 3 each (validated); arrays once per round
-            if max(map(abs, v)) > D.MAX_CMD_RATE or max(map(abs, w)) > D.MAX_CMD_RATE:
+            turn = tuple(msg.null_omega)  # none, or 3 finite values (validated)
+            if max(map(abs, v + w + turn)) > D.MAX_CMD_RATE:
                 raise BadMessage("range", f"cmd {i}: rate beyond {D.MAX_CMD_RATE:g}")
             if self.s.mode == "lockstep":
                 if (msg.tick, msg.stage) != (self.tick, self.stage):
@@ -252,6 +255,8 @@ class PlantCore(CoreBase):
                 if i in self.round_cmds:
                     raise BadMessage("duplicate", f"cmd {i} repeated (two agents started with index {i}?)")
                 self.round_cmds[i] = (v, w)
+                if turn and msg.stage == 0:
+                    self.turns[i] = turn
                 if self.round_open and not (self.expected & self.live) - self.round_cmds.keys():
                     return self._close_round(now)
                 return []
@@ -264,6 +269,10 @@ class PlantCore(CoreBase):
                 raise BadMessage("stale", f"cmd {i}: tick {msg.tick} is {self.tick - msg.tick} ticks old")
             self.cmd_ticks[i] = msg.tick
             self.latest_cmds[i] = (v, w, now)
+            if turn:
+                self.latest_turns[i] = turn
+            else:
+                self.latest_turns.pop(i, None)
         except BadMessage as exc:
             self.rejects.reject(exc.reason, str(exc), now)
         return []
@@ -449,6 +458,7 @@ class PlantCore(CoreBase):
             return self._end(now, [])
         self.tick_started = now
         self.held_this_tick = False
+        self.turns = {}
         if self.on_rows:
             return self._open_round(0, now, lambda active: self._publish_rows(*state, self.tip_now, 0, active))
         self.stepper = stages(self.s.integrator, *state, self.dt)
@@ -490,10 +500,13 @@ class PlantCore(CoreBase):
         self.round_open = False
         held = self.expected & self.live  # an agent whose token vanished in the round is held still
         cmds = {i: c for i, c in self.round_cmds.items() if i in held}
+        if self.stage == 0:
+            self.turns = {i: w for i, w in self.turns.items() if i in held}
         self.held_this_tick |= bool(self.live & self.silent)  # a live segment held still (stale_rounds)
         outs = self._rejoin(set(self.round_cmds) - self.expected)
         if not self.leader_alive:
             cmds = {}  # no goal: hold still (consensus alone would move the tip by O(dt^2) per step)
+            self.turns = {}
         n = self.n
         if self.on_rows:
             p_rows, r_rows = self.state
@@ -514,6 +527,9 @@ class PlantCore(CoreBase):
                 finite = bool(np.all(np.isfinite(stepped[0])) and np.all(np.isfinite(stepped[1])))
             else:
                 return outs + self._open_round(stage, now, lambda active: self._publish(p_s, R_s, stage, active))
+        if self.turns and finite:
+            stepped = self._turned(stepped)
+            finite = bool(np.isfinite(np.asarray(stepped[0])).all() and np.isfinite(np.asarray(stepped[1])).all())
         self.tick_seconds.append(now - self.tick_started)
         self.stale_rounds += self.held_this_tick
         if finite:
@@ -522,6 +538,17 @@ class PlantCore(CoreBase):
             self.rejects.reject("nonfinite", f"tick {self.tick}: integration gave a non-finite state; held", now)
         self.tick += 1
         return outs + self._begin_tick(now)
+
+    def _turned(self, state: tuple[Any, Any]) -> tuple[Any, Any]:
+        """The step's null-space turns applied exactly (``plant.kinematics.null_turn``), on rows or arrays."""
+        n = self.n
+        turns = np.zeros((n, 3))
+        for i, w in self.turns.items():
+            turns[i - 1] = w
+        if self.on_rows:
+            p, R = null_turn(np.array(state[0]), np.array(state[1]).reshape(n, 3, 3), turns, self.dt)
+            return p.tolist(), R.reshape(n, 9).tolist()
+        return null_turn(state[0], state[1], turns, self.dt)
 
     # ------------------------------------------------------------------ realtime
 
@@ -551,6 +578,9 @@ class PlantCore(CoreBase):
                 if i in self.live and i not in self.silent and self.leader_alive and now - t_recv <= self.stale}
         v, w = rates_array(self.n, cmds)
         p, R = step("euler", self.p, self.R, self.dt, lambda *_: (v, w))
+        self.turns = {i: t for i, t in self.latest_turns.items() if i in cmds}
+        if self.turns:
+            p, R = self._turned((p, R))
         if np.all(np.isfinite(p)) and np.all(np.isfinite(R)):
             self.p, self.R = p, R
         self.tick += 1

@@ -412,3 +412,10 @@ def _tilt_to_chord(p: Array) -> Array:
         (np.stack((o, z, z), axis=-1), np.stack((z, c, -s), axis=-1), np.stack((z, s, c), axis=-1)),
         axis=-2,
     )
+
+
+def null_turn(p: Array, R: Array, turns: Array, dt: float) -> tuple[Array, Array]:
+    """Shape continuity's null-space motion, exactly: frame i turned by ``exp(hat(w_i dt))`` and its chord by
+    the inverse, so that every global chord ``R_i p_i`` is unchanged (segment_agent/shape.py)."""
+    step = turns * dt
+    return matvec(exp_so3(-step), p), matmul(R, exp_so3(step))

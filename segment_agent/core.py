@@ -27,6 +27,7 @@ from bus_config.wire import codec
 from bus_config.wire.codec import BadMessage
 from bus_config.wire.keys import Keys
 from segment_agent.local_law import FloatMsg, segment_command_floats
+from segment_agent.shape import base_mismatch, junction_mismatch, null_rate
 
 Round = tuple[int, int]
 
@@ -35,8 +36,9 @@ class AgentCore(CoreBase):
     """Segment ``index``'s rounds, neighbours and re-sends around the pure law (``segment_command_floats``)."""
 
     def __init__(self, index: int, mode: str = D.MODE, *, robot: str = D.ROBOT, end: bool = False, pid: int = 0,
-                 log: logging.Logger | None = None) -> None:
+                 shape_gain: float = 0.0, clamped_base: bool = True, log: logging.Logger | None = None) -> None:
         self.i, self.mode, self.pid = index, mode, pid
+        self.shape_gain, self.clamped_base = shape_gain, clamped_base  # shape continuity (0: free shapes)
         self.log = log or logging.getLogger(f"seg{index}")
         self.keys = Keys(robot)
         self.k_sense, self.k_state, self.k_cmd = self.keys.sense(index), self.keys.state(index), self.keys.cmd(index)
@@ -328,9 +330,27 @@ class AgentCore(CoreBase):
         if not all(map(math.isfinite, v + w)):  # inputs so large the law overflows
             self.rejects.reject("nonfinite", f"round {round_}: the law overflowed; holding still", now)
             v, w = [0.0] * 3, [0.0] * 3
+        null = self._null_turn(have) if self.shape_gain and round_[1] == 0 else None
         self.done_round = round_
         self.commands += 1
-        return [Publish(self.k_cmd, codec.encode_cmd(round_[0], round_[1], self.i, v, w))]
+        return [Publish(self.k_cmd, codec.encode_cmd(round_[0], round_[1], self.i, v, w, null))]
+
+    def _null_turn(self, have: tuple[FloatMsg | None, FloatMsg | None, list[float] | None]) -> list[float] | None:
+        """Shape continuity: ``omega_i = -k_s (delta_{i-1} - D delta_i)`` from the junctions this segment shares
+        with its adjacent neighbours (and a clamped base), in its null space (segment_agent/shape.py)."""
+        assert self.sense is not None
+        p, rel, prev_j, next_j, _end = self.sense
+        prev, nxt, _term = have
+        i = self.i
+        if i == 1:
+            before = base_mismatch(rel) if self.clamped_base else None
+        else:
+            before = junction_mismatch(prev[0], rel) if prev is not None and prev_j == i - 1 else None
+        after = junction_mismatch(p, nxt[1]) if nxt is not None and next_j == i + 1 else None
+        if before is None and after is None:
+            return None
+        turn = null_rate(self.shape_gain, before, after)
+        return turn if all(map(math.isfinite, turn)) else None
 
     def _stuck(self) -> bool:
         return (self.mode == "lockstep" and self.state_bytes is not None and self.sense is not None

@@ -114,6 +114,11 @@ def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> 
         too_far = max_index is not None and nxt > max_index
         if (prev and not prev < msg.index) or (nxt and (nxt <= msg.index or too_far)):
             raise BadMessage("index", f"sense {msg.index}: neighbours {prev}/{nxt} out of order")
+    if kind == "cmd" and len(msg.null_omega):
+        if len(msg.null_omega) != 3:
+            raise BadMessage("size", f"cmd.null_omega has {len(msg.null_omega)} values, expected 0 or 3")
+        if not all(map(_isfinite, msg.null_omega)):
+            raise BadMessage("nonfinite", "cmd.null_omega holds NaN or inf")
     if kind == "term" and msg.error < 0.0:
         raise BadMessage("value", f"term.error {msg.error!r} is negative")
     elif kind == "target":
@@ -270,11 +275,14 @@ def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike
     return msg.SerializeToString()
 
 
-def encode_cmd(tick: int, stage: int, index: int, v: ArrayLike, omega: ArrayLike) -> bytes:
-    """Cmd (agent ``index`` -> plant)."""
+def encode_cmd(tick: int, stage: int, index: int, v: ArrayLike, omega: ArrayLike,
+               null_omega: ArrayLike | None = None) -> bytes:
+    """Cmd (agent ``index`` -> plant); ``null_omega``: the shape term's null-space turn, or None."""
     msg = pb.Cmd(tick=tick, stage=stage, index=index)
     msg.v.extend(_flat(v, 3, "v"))
     msg.omega.extend(_flat(omega, 3, "omega"))
+    if null_omega is not None:
+        msg.null_omega.extend(_flat(null_omega, 3, "null_omega"))
     return msg.SerializeToString()
 
 

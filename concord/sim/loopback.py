@@ -67,7 +67,7 @@ class LoopbackRun:
         self.plant = PlantCore(plant_settings(cfg, wait_recorder=False, robot=self.robot, **self.timing),
                                log=self.log)
         self.leader = LeaderCore(self.waypoints, cfg.gain, cfg.gamma, robot=self.robot, log=self.log)
-        self.agents = {i: AgentCore(i, cfg.mode, robot=self.robot, log=self.log) for i in range(1, cfg.segments + 1)}
+        self.agents = {i: self.agent(i) for i in range(1, cfg.segments + 1)}
         self._tick_actions: dict[int, list[Callable[[], None]]] = {}
         self.bus.taps.append(self._on_tap)
         if self.recorder is not None:
@@ -76,6 +76,12 @@ class LoopbackRun:
         self.bus.add("leader", self.leader)
         for i, agent in self.agents.items():
             self.bus.add(f"seg{i}", agent)
+
+    def agent(self, i: int) -> AgentCore:
+        """Segment ``i``'s core as the run's settings make it (a restart makes another the same way)."""
+        cfg = self.cfg
+        return AgentCore(i, cfg.mode, robot=self.robot, log=self.log, clamped_base=cfg.clamped_base,
+                         shape_gain=cfg.shape_gain if cfg.shape == "continuous" else 0.0)
 
     def announce_config(self) -> None:
         """The run's configuration as an ``event`` of kind ``config``, as ``concord up`` announces it."""

@@ -15,8 +15,9 @@ from concord.analysis.metrics import build_summary
 from concord.config import RunConfig
 from concord.sim.centralized import centralized_rates
 from plant.integrators import step
-from plant.kinematics import global_chords, initial_state, relative_rotations, tip_position
+from plant.kinematics import global_chords, initial_state, null_turn, relative_rotations, tip_position
 from segment_agent.law import chain_rates
+from segment_agent.shape import chain_null_turns
 from tip_leader.law import Switcher, leader_term, tip_error
 
 Array = np.ndarray
@@ -52,17 +53,27 @@ class SimResult:
         )
 
 
-def consensus_rates(switcher: Switcher, gain: float, seen: list | None = None) -> Rates:
-    """Rates of the whole decentralized system: leader (eq. 5-9) plus every segment (eq. 3-4)."""
+def consensus_rates(switcher: Switcher, gain: float, seen: list | None = None,
+                    shape: tuple[float, bool] | None = None, turns: list | None = None) -> Rates:
+    """Rates of the whole decentralized system: leader (eq. 5-9) plus every segment (eq. 3-4).
+
+    ``shape``: ``(k_s, clamped base)`` of shape continuity; each stage-0 evaluation then puts every
+    segment's null-space turn, as its agent computes it, into ``turns[0]`` (an (N, 3) array).
+    """
 
     def rates(p: Array, R: Array, stage: int) -> tuple[Array, Array]:
         tip = tip_position(p, R)
+        rel = relative_rotations(R)
         if stage == 0:
             switcher.update(tip)
             if seen is not None:
                 seen[0] = tip
+            if shape is not None and turns is not None:
+                n = p.shape[0]
+                each = chain_null_turns(p.tolist(), rel.reshape(n, 9).tolist(), shape[0], shape[1])
+                turns[0] = np.array([w if w is not None else (0.0, 0.0, 0.0) for w in each])
         term = leader_term(R[-1], tip_error(tip, switcher.target), gain)
-        return chain_rates(p, relative_rotations(R), term)
+        return chain_rates(p, rel, term)
 
     return rates
 
@@ -101,9 +112,14 @@ def simulate(
     chords = np.empty((ticks + 1, cfg.segments, 3)) if record_chords else None
     snap_at = set(np.linspace(0, ticks, max(snapshots, 2)).round().astype(int).tolist())
     snaps: list[tuple[int, Array, Array]] = []
-    make = consensus_rates if cfg.controller == "consensus" else baseline_rates
     seen: list = [None]  # the tip the leader saw at stage 0: the tip of this tick's state
-    rates = make(switcher, cfg.gain, seen)
+    turns: list = [None]  # shape continuity: this step's null-space turns
+    continuous = cfg.shape == "continuous" and cfg.controller == "consensus"
+    if cfg.controller == "consensus":
+        rates = consensus_rates(switcher, cfg.gain, seen, (cfg.shape_gain, cfg.clamped_base) if continuous else None,
+                                turns)
+    else:
+        rates = baseline_rates(switcher, cfg.gain, seen)
     if wrap_rates is not None:
         rates = wrap_rates(rates, switcher)
     for k in range(ticks + 1):
@@ -115,6 +131,8 @@ def simulate(
             tips[k] = tip_position(p, R)
         else:
             p, R = step(cfg.integrator, p, R, cfg.dt, rates)
+            if continuous:
+                p, R = null_turn(p, R, turns[0], cfg.dt)
             tips[k] = seen[0]
         if progress is not None:
             progress(k, tips[k], switcher)
