@@ -36,6 +36,7 @@ from concord.config import (
 
 EXIT_OUTPUT_FAILED = EXIT_RUN_FAILED  # replay: the viewer, server or file did not take the whole stream
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
+MAX_BISECTION_STEPS = 12  # --delay-margin --steps: 12 halvings take the bracket below 0.1 ms
 
 
 class UsageError(Exception):
@@ -119,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     faults.add_argument("suite", nargs="?", help="a scenario TOML with [[faults]], or a directory of them")
     faults.add_argument("--delay-margin", action="store_true",
                         help="instead: bisect the uniform agent delay where convergence is lost (realtime)")
+    faults.add_argument("--steps", type=int, default=None,
+                        help="--delay-margin: bisection steps (default: until the bracket is within 5 %% of it)")
     faults.add_argument("--run-root", type=path_arg, help="where each run's directory goes (default: a temp dir)")
     faults.add_argument("--json", action="store_true", help="print the results as one JSON line last")
 
@@ -470,15 +473,16 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def _run_faults(args: argparse.Namespace) -> int:
-    from concord.faults.suite import delay_margin, format_suite, run_suite
+    from concord.faults.suite import delay_margin, format_delay_margin, format_suite, run_suite
 
+    if args.steps is not None and not (args.delay_margin and 0 <= args.steps <= MAX_BISECTION_STEPS):
+        raise ConfigError(f"--steps: only with --delay-margin, and between 0 and {MAX_BISECTION_STEPS}")
     if args.delay_margin:
-        result = delay_margin(run_root=writable_dir("--run-root", Path(args.run_root)) if args.run_root else None)
-        for r in result["runs"]:
-            print(f"delay {r['sim_delay_s']:.3f} s (sim)  {'converges' if r['converged'] else 'DIVERGES'}"
-                  f"  final |E| {r['final_error']:.3g} cm")
-        print(f"measured margin {result['measured_margin_sim_s']} s; theory tau* = pi/(2 lambda_max) = "
-              f"{result['theory_tau_star_s']:.3f} s")
+        if args.suite:
+            raise ConfigError("--delay-margin runs its own scenario; give no suite")
+        root = writable_dir("--run-root", Path(args.run_root)) if args.run_root else None
+        result = delay_margin(steps=args.steps, run_root=root)
+        print("\n".join(format_delay_margin(result)))
         if args.json:
             print(json.dumps(result))
         return EXIT_OK

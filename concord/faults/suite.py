@@ -12,12 +12,21 @@ back from the MCAP:
 * ``max_error_after_fault``: the largest tip error from the first fault on (cm);
 * ``lost_ticks``: tip samples missing from the MCAP (ticks the plant ran, minus
   distinct ticks recorded).
+
+``concord faults --delay-margin`` bisects the wall delay of every agent's outgoing
+messages (realtime) until the bracket is within ``precision`` (5 %) of its lower end,
+and gives beside it the margin of the loop's characteristic equation
+(:mod:`concord.faults.margin`) and the consensus theory's ``tau* = pi / (2 lambda_max)``.
+A run converges if its tip error's envelope still shrinks in its last quarter
+(:func:`delay_decays`); :func:`loopback_delay_run` is the same run on the loopback bus.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +43,7 @@ from concord.config import (
     path_laplacian_lambda_max,
 )
 from concord.faults.inject import parse_faults
+from concord.faults.margin import model_margin
 from concord.launch.launcher import Launch, Launcher, holds_a_run
 from recorder.mcap_read import read_messages
 
@@ -234,10 +244,47 @@ def delay_margin_theory(n: int) -> float:
     return float(np.pi / (2.0 * path_laplacian_lambda_max(n)))
 
 
-def _delay_run(segments: int, wall_delay: float, time_scale: float, duration: float, run_dir: Path) -> dict:
-    specs = [f"delay:seg{i}={wall_delay * 1000:.1f}ms@0.5s+100000s" for i in range(1, segments + 1)]
-    cfg = make_config(None, {"segments": segments, "mode": "realtime", "rate": 100.0, "time_scale": time_scale,
-                             "duration": duration, "faults": specs, "name": f"delay_{wall_delay * 1000:.0f}ms"})
+ROUNDOFF = 1e-12  # |E| / |E0| this small is round-off: converged, whatever its last wiggles do
+DECAY = 0.95  # a quarter's envelope must shrink at least this much: an oscillation that holds its size is no decay
+
+
+def delay_decays(errors: np.ndarray) -> tuple[bool, float]:
+    """Whether a delayed run converges, and the ratio it is judged by.
+
+    Inside its margin the linear loop decays geometrically once the start's transient is gone, beyond it
+    a root outside the unit circle grows: the run converges if its last quarter's largest error is below
+    the quarter's before by DECAY (the ratio, ``rho^(ticks / 4)`` of the dominant root; DECAY moves the
+    boundary by a root modulus of ``1 - 0.05 / (ticks / 4)`` at most), or the error is at round-off.
+    """
+    e = np.asarray(errors, dtype=float)
+    q = len(e) // 4
+    if q == 0 or not np.all(np.isfinite(e)):
+        return False, math.nan
+    ratio = float(e[3 * q :].max() / e[2 * q : 3 * q].max()) if e[2 * q : 3 * q].max() > 0 else 0.0
+    return bool(e[-1] <= ROUNDOFF * e[0] or ratio < DECAY), ratio
+
+
+def _delay_config(segments: int, time_scale: float, duration: float, rate: float, specs: list[str],
+                  wall_delay: float) -> RunConfig:
+    return make_config(None, {"segments": segments, "mode": "realtime", "rate": rate, "time_scale": time_scale,
+                              "duration": duration, "faults": specs, "name": f"delay_{wall_delay * 1000:.0f}ms"})
+
+
+def _delay_row(cfg: RunConfig, wall_delay: float, tips: np.ndarray, final_error: float) -> dict:
+    errors = np.linalg.norm(tips - cfg.waypoints()[-1], axis=1)
+    ok, ratio = delay_decays(errors)
+    return {"wall_delay_s": wall_delay, "sim_delay_s": wall_delay * cfg.time_scale, "converged": ok,
+            "envelope_ratio": ratio, "final_error": final_error}
+
+
+DELAY_AT = 0.5  # s of sim time: when every agent's delay begins (the start's first commands are in)
+
+
+def process_delay_run(segments: int, wall_delay: float, time_scale: float, duration: float, rate: float,
+                      run_dir: Path) -> dict:
+    """One realtime run of processes with every agent's outgoing messages held back ``wall_delay`` s."""
+    specs = [f"delay:seg{i}={wall_delay * 1000:.1f}ms@{DELAY_AT:g}s+100000s" for i in range(1, segments + 1)]
+    cfg = _delay_config(segments, time_scale, duration, rate, specs, wall_delay)
     launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=run_dir, faults=parse_faults(specs, segments),
                                                      stale=max(1.0, 4 * wall_delay)))
     summary, code = launcher.run()
@@ -245,35 +292,96 @@ def _delay_run(segments: int, wall_delay: float, time_scale: float, duration: fl
         raise SuiteInterruptedError(code)
     if summary is None:
         raise RuntimeError(f"delay run failed (exit {code})")
-    # Converged: the error shrank a hundredfold; beyond the margin it oscillates and grows instead.
-    ok = summary["final_error"] < 0.01 * summary["initial_error"]
-    return {"wall_delay_s": wall_delay, "sim_delay_s": wall_delay * time_scale, "converged": ok,
-            "final_error": summary["final_error"]}
+    return {**_delay_row(cfg, wall_delay, _tips_of(launcher), summary["final_error"]), "run_dir": str(run_dir),
+            "deadline_misses": summary.get("deadline_misses")}
 
 
-def delay_margin(segments: int = 5, lo: float = 0.05, hi: float = 0.30, steps: int = 3,
-                 time_scale: float = 2.0, duration: float = 30.0, run_root: Path | None = None) -> dict:
-    """Bisect the uniform per-agent delay (realtime) at which convergence is lost.
+def loopback_delay_run(segments: int, wall_delay: float, time_scale: float, duration: float, rate: float,
+                       run_dir: Path | None = None) -> dict:
+    """The same run on the loopback bus (the cores in one process, the virtual clock): deterministic."""
+    from concord.sim.loopback import LoopbackRun
 
-    Every agent's outgoing messages (state and command) are held back by the
-    same wall delay; in sim time that is ``delay * time_scale``.  The result
-    gives the bracketing runs and the theory's ``tau*`` side by side.
+    cfg = _delay_config(segments, time_scale, duration, rate, [], wall_delay)
+    run = LoopbackRun(cfg, cfg.waypoints(), timing={"stale": max(1.0, 4 * wall_delay)})
+
+    def delay_every_agent() -> None:
+        for i in range(1, segments + 1):
+            run.bus.set_delay(f"seg{i}", wall_delay)
+
+    run.on_tick(round(DELAY_AT / cfg.dt), delay_every_agent)
+    result = run.run()
+    tips = np.array(result["tips"], dtype=float)
+    return _delay_row(cfg, wall_delay, tips, float(np.linalg.norm(tips[-1] - cfg.waypoints()[-1])))
+
+
+def bisect_delay(run: Callable[[float, str], dict], lo: float, hi: float, precision: float,
+                 steps: int | None = None) -> tuple[list[dict], float | None, float | None]:
+    """Bisect the wall delay between ``lo`` (must converge) and ``hi`` (must not): the runs and the bracket.
+
+    It stops after ``steps`` bisections, or (``steps`` None) once the bracket is narrower than ``precision``
+    times its lower end.  ``run(delay, tag)`` returns a row with ``converged``.
     """
-    root = Path(run_root) if run_root else Path(tempfile.mkdtemp(prefix="concord-delay-"))
-    runs = [_delay_run(segments, d, time_scale, duration, root / f"d{k}") for k, d in enumerate((lo, hi))]
-    good, bad = (lo, hi) if runs[0]["converged"] and not runs[1]["converged"] else (None, None)
-    for k in range(steps if good is not None else 0):
+    runs = [run(lo, "d0"), run(hi, "d1")]
+    if not runs[0]["converged"] or runs[1]["converged"]:
+        return runs, None, None
+    good, bad = lo, hi
+    k = 0
+    while (k < steps) if steps is not None else (bad - good > precision * good):
         mid = 0.5 * (good + bad)
-        run = _delay_run(segments, mid, time_scale, duration, root / f"m{k}")
-        runs.append(run)
-        good, bad = (mid, bad) if run["converged"] else (good, mid)
-    measured = None if good is None else 0.5 * (good + bad) * time_scale
+        row = run(mid, f"m{k}")
+        runs.append(row)
+        good, bad = (mid, bad) if row["converged"] else (good, mid)
+        k += 1
+    return runs, good, bad
+
+
+def delay_margin(segments: int = 5, lo: float = 0.05, hi: float = 0.30, steps: int | None = None,
+                 precision: float = 0.05, time_scale: float = 2.0, duration: float = 30.0, rate: float = 100.0,
+                 run_root: Path | None = None, loopback: bool = False) -> dict:
+    """Bisect the uniform per-agent wall delay (realtime) at which convergence is lost, beside the margin
+    of the loop's characteristic equation (:mod:`concord.faults.margin`) and the theory's ``tau*``.
+
+    Every agent's outgoing messages (state and command) are held back by the same wall delay; in sim
+    time that is ``delay * time_scale``.  ``loopback``: the runs on the loopback bus instead of processes.
+    """
+    root = Path(run_root) if run_root else None
+    if root is None and not loopback:
+        root = Path(tempfile.mkdtemp(prefix="concord-delay-"))
+
+    def run(delay: float, tag: str) -> dict:
+        if loopback:
+            return loopback_delay_run(segments, delay, time_scale, duration, rate)
+        assert root is not None
+        return process_delay_run(segments, delay, time_scale, duration, rate, root / tag)
+
+    runs, good, bad = bisect_delay(run, lo, hi, precision, steps)
+    cfg = make_config(None, {"segments": segments})
+    model = model_margin(segments, rate, time_scale, cfg.gain, cfg.waypoints()[-1])
     return {
         "segments": segments,
         "time_scale": time_scale,
+        "rate_hz": rate,
         "runs": sorted(runs, key=lambda r: r["wall_delay_s"]),
+        "bracket_wall_s": None if good is None else [good, bad],
         "bracket_sim_s": None if good is None else [good * time_scale, bad * time_scale],
-        "measured_margin_sim_s": measured,
+        "measured_margin_sim_s": None if good is None else 0.5 * (good + bad) * time_scale,
+        "model": model,
+        "model_margin_sim_s": model["sim_s"],
         "theory_tau_star_s": delay_margin_theory(segments),
         "lambda_max": path_laplacian_lambda_max(segments),
     }
+
+
+def format_delay_margin(result: dict) -> list[str]:
+    """The human lines of ``concord faults --delay-margin``: each run, the bracket, the model and ``tau*``."""
+    lines = [f"delay {r['sim_delay_s']:.4f} s (sim)  {'converges' if r['converged'] else 'DIVERGES'}"
+             f"  late |E| ratio {r['envelope_ratio']:.3g}  final |E| {r['final_error']:.3g} cm" for r in result["runs"]]
+    bracket = result["bracket_sim_s"]
+    measured = "none (the first delay did not converge, or the last did)" if bracket is None else \
+        f"between {bracket[0]:.4f} and {bracket[1]:.4f} s"
+    model = result["model"]
+    lines += [f"measured margin (sim): {measured}",
+              f"characteristic equation: {model['sim_s']:.4f} s (first unstable at {model['ticks']} ticks of "
+              f"command lag; root moduli {model['radius_below']:.5f} below it, {model['radius_at']:.5f} at it)",
+              f"theory tau* = pi / (2 lambda_max) = {result['theory_tau_star_s']:.4f} s (every term delayed alike)"]
+    return lines

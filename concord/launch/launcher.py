@@ -257,6 +257,8 @@ class Launcher:
             *(["--bridge"] if self.opts.bridge else []),
         ])
         if not router and not _wait_port(self.port, plant.popen, 30.0):
+            if plant.popen.poll() is not None and self.result_path.exists():
+                return  # it listened and ended before we looked (a start timeout shorter than a poll): see its result
             raise RuntimeError(f"the plant did not start listening on {self.endpoint}; see {plant.log_path}")
         write_atomically(self.run_dir / "bus.json", json.dumps({"endpoint": self.endpoint, "robot": self.opts.robot}))
         if self.opts.recording:
@@ -464,10 +466,11 @@ class Launcher:
         bar = None
         try:
             self.start()
-            if self.opts.faults:
+            running = self.children["plant"].popen.poll() is None  # no bus to join once it has ended
+            if self.opts.faults and running:
                 self.start_faults()
             bar = ProgressBar(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile) \
-                if self.opts.progress else None
+                if self.opts.progress and running else None
             code = self.wait_plant(bar.draw if bar else None)
         finally:
             if bar is not None:

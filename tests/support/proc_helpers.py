@@ -98,3 +98,84 @@ class Up:
             self.proc.kill()
             self.proc.communicate()
         kill_all(read_pids(self.run_dir))
+
+
+def endpoint_of(run_dir: Path, timeout: float = 60.0) -> str:
+    """The bus endpoint from ``<run_dir>/bus.json``, once the launcher has written it whole."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            return json.loads((run_dir / "bus.json").read_text())["endpoint"]
+        except (OSError, ValueError, KeyError):
+            time.sleep(0.05)
+    raise AssertionError(f"no {run_dir}/bus.json within {timeout:g} s")
+
+
+def wait_port(port: int, timeout: float = 60.0, host: str = "127.0.0.1") -> None:
+    """Until something accepts TCP connections on ``port`` (a process's bus is open)."""
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            s.settimeout(0.5)
+            if s.connect_ex((host, port)) == 0:
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"nothing listens on {host}:{port} after {timeout:g} s")
+
+
+def require_tool(tool: str, why: str) -> str:
+    """The path of ``tool``; a loud failure (not a skip) where it is missing: CI must not pass by skipping."""
+    import shutil
+
+    import pytest
+
+    path = shutil.which(tool)
+    if path is None:
+        pytest.fail(f"{tool} is missing on this machine; {why} (install it: apt-get install {tool})")
+    return path
+
+
+def require_root(why: str) -> None:
+    """Skip unless root (the prerequisite is absent, not broken); as root every tool must be there."""
+    import pytest
+
+    if os.geteuid() != 0:
+        pytest.skip(f"not root: {why}")
+
+
+class TipWatch:
+    """A bus session that follows the plant's tip ticks (how far a run has come), for waiting on it."""
+
+    def __init__(self, endpoint: str, profile: str = "peer", robot: str = "arm") -> None:
+        from bus_config.transport.bus import Bus
+        from bus_config.wire import codec
+
+        self.tick = -1
+        self.bus = Bus.open(profile, listen=[], connect=[endpoint], robot=robot, name="test-watch")
+
+        def on_tip(_key: str, payload: bytes) -> None:
+            try:
+                msg = codec.decode("tip", payload)
+            except codec.BadMessage:
+                return
+            self.tick = max(self.tick, msg.tick)
+
+        self.bus.subscribe(self.bus.keys.tip(), on_tip)
+
+    def wait_tick(self, tick: int, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while self.tick < tick:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the run did not reach tick {tick} within {timeout:g} s (at {self.tick})")
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        self.bus.close()
+
+    def __enter__(self) -> TipWatch:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()

@@ -95,6 +95,8 @@ def message_rules(kind: str, msg: Message, index: int | None, max_index: int | N
     for name, n in SIZES.get(kind, {}).items():
         if len(getattr(msg, name)) != n:
             broken.add("size")
+    if kind == "cmd" and len(msg.null_omega) not in (0, 3):  # the shape term: none, or a 3-vector
+        broken.add("size")
     for f in msg.DESCRIPTOR.fields:  # every double of every message
         if f.type == f.TYPE_DOUBLE:
             values = list(getattr(msg, f.name)) if f.is_repeated else [getattr(msg, f.name)]

@@ -1,0 +1,62 @@
+"""The benchmarks' own machinery as real processes (figures are not asserted: speed and latency are what
+``concord bench`` reports, docs/bench_loop.md and docs/bench_sim.md).
+
+The bare loop of ``concord bench loop`` is a real run of its processes that ends cleanly, and
+``concord bench sim --quick`` produces every figure it promises.  Their bad arguments:
+tests/unit/concord/test_cli_input.py.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+import concord.bench.bare as bench_bare
+from concord.bench.bus import SINGLE_THREAD_RUNTIME
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.parametrize("runtime", [None, SINGLE_THREAD_RUNTIME], ids=["default-runtime", "single-thread-runtime"])
+def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.MonkeyPatch,
+                                                            runtime: str | None) -> None:
+    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")  # the caller's value never leaks in
+    started: list[subprocess.Popen] = []
+    runtimes: list[str | None] = []
+    real_popen = subprocess.Popen
+
+    def recording_popen(*args, **kwargs):
+        proc = real_popen(*args, **kwargs)
+        started.append(proc)
+        runtimes.append(kwargs["env"].get("ZENOH_RUNTIME"))
+        return proc
+
+    monkeypatch.setattr(bench_bare.subprocess, "Popen", recording_popen)
+    try:
+        result = bench_bare.bare_loop(3, 80, timeout=600.0, runtime=runtime)
+    finally:
+        for proc in started:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert runtimes == [runtime] * 5
+    assert result["segments"] == 3 and result["ticks"] == 80
+    assert result["seconds"] > 0 and result["ticks_per_s"] == pytest.approx(80 / result["seconds"], rel=1e-12)
+    assert len(started) == 3 + 2  # plant, 3 agents, leader
+    # Every process ended on its own (the agents and the leader on the plant's quit message), exit 0.
+    assert [proc.returncode for proc in started] == [0] * 5
+
+
+def test_bench_sim_quick_reports_every_figure() -> None:
+    out = subprocess.run([sys.executable, "-m", "concord", "bench", "sim", "--quick", "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert [r["segments"] for r in result["sim"]] == [15, 1_000, 10_000]
+    # The agent round harness raises unless every round produced exactly one command.
+    for key in ("segment_command_us", "segment_command_floats_us", "agent_round_us"):
+        assert result[key] > 0, key
+    assert set(result["targets"]) == {"sim_segment_steps_per_s_at_10000", "law_per_segment_cost_flat"}

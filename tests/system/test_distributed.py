@@ -1,0 +1,364 @@
+"""The distributed runtime: plant, N agents and the leader as real processes over real zenoh on loopback.
+
+Every bound on time here holds on a loaded machine: a run waits for ticks on the bus, not for seconds; rates are
+checked against what the plant's clock implies (it never runs ahead of its period), not against a figure.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from proc_helpers import TipWatch, Up, endpoint_of, last_json, pid_alive, run_cli
+
+from bus_config.wire import codec
+from bus_config.wire.keys import Keys
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[2]
+
+CONTRACT = ("final_error", "final_lengths", "final_p_global", "final_tip", "initial_error")
+
+
+def test_lockstep_equals_in_process_simulation(tmp_path: Path) -> None:
+    flags = ["--segments", "5", "--target", "-2", "2.5", "--duration", "6", "--json"]
+    sim = run_cli(["sim", *flags])
+    assert sim.returncode in (0, 1), sim.stderr
+    with Up([*flags, "--cmd-timeout", "30"], tmp_path / "run") as up:
+        code = up.wait(timeout=300)
+        assert code in (0, 1), up.stderr
+        dist = up.summary()
+    ref = last_json(sim.stdout)
+    assert dist["ticks"] == ref["ticks"] == 600
+    for key in CONTRACT:
+        assert dist[key] == ref[key], key  # bit for bit
+    assert dist["stale_rounds"] == 0
+    assert dist["rejected_messages"] == 0
+
+
+def test_asu_fifteen_agents_match_the_simulation(tmp_path: Path) -> None:
+    """The paper's 15-segment ASU scenario, its first 100 s (the first waypoints; the whole 920 s is
+    ``concord up scenarios/paper_asu.toml``): the same arrivals, RMSE and final state, bit for bit."""
+    flags = [str(ROOT / "scenarios" / "paper_asu.toml"), "--duration", "100", "--json"]
+    sim = last_json(run_cli(["sim", *flags]).stdout)
+    with Up([*flags, "--cmd-timeout", "30", "--no-record"], tmp_path / "run") as up:
+        assert up.wait(timeout=900) in (0, 1), up.stderr[-3000:]
+        dist = up.summary()
+    assert dist["segments"] == 15 and dist["ticks"] == sim["ticks"] == 2000
+    assert dist["waypoints_reached"] == sim["waypoints_reached"] > 1
+    assert dist["arrival_ticks"] == sim["arrival_ticks"]
+    assert dist["rmse"] == sim["rmse"]
+    for key in CONTRACT:
+        assert dist[key] == sim[key], key
+    assert dist["stale_rounds"] == 0
+
+
+def test_process_count_and_no_orphans(tmp_path: Path) -> None:
+    n = 4
+    with Up(["--segments", str(n), "--duration", "30", "--json", "--no-record"], tmp_path / "run") as up:
+        pids = up.wait_children(n + 2)
+        assert set(pids) == {"plant", "leader", *(f"seg{i}" for i in range(1, n + 1))}
+        assert all(pid_alive(p) for p in pids.values())
+        for name, pid in pids.items():
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            module = {"plant": b"plant", "leader": b"tip_leader"}.get(name, b"segment_agent")
+            assert module in cmdline, (name, cmdline)
+        assert up.wait(timeout=300) in (0, 1)
+    # the launcher has reaped every child before it exits: none is left, not even as a zombie
+    assert not [name for name, pid in pids.items() if pid_alive(pid)]
+
+
+def test_sigterm_stops_every_child(tmp_path: Path) -> None:
+    with Up(["--segments", "3", "--duration", "600", "--json"], tmp_path / "run") as up:
+        pids = up.wait_children(5)
+        up.wait_log("plant", "start")
+        up.proc.send_signal(signal.SIGTERM)
+        code = up.wait(timeout=60)
+    assert code == 128 + signal.SIGTERM
+    assert not [name for name, pid in pids.items() if pid_alive(pid)]
+    assert up.summary() == {"status": "ended_early", "exit": code, "run_dir": str(tmp_path / "run")}  # --json
+
+
+def test_ctrl_c_in_a_terminal_stops_the_plant_before_any_agent(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C signals the whole foreground process group. The children were in it: agents
+    died while the plant still stepped, which held their segments still and bent the tip away at the end
+    of the record. Now each child has its own group; the launcher stops the plant first."""
+    from concord.analysis.runlog import read_run
+
+    run_dir = tmp_path / "run"
+    with Up(["--segments", "5", "--duration", "600", "--json"], run_dir, own_group=True) as up:
+        pids = up.wait_children(7)  # with the recorder
+        assert {os.getpgid(p) for p in pids.values()}.isdisjoint({up.proc.pid})
+        with TipWatch(endpoint_of(run_dir)) as watch:
+            watch.wait_tick(300)  # well into the run (not a wall time: a loaded machine runs slowly)
+        os.killpg(up.proc.pid, signal.SIGINT)  # what the terminal does on Ctrl-C
+        code = up.wait(timeout=120)
+    assert code == 128 + signal.SIGINT, up.stderr
+    assert not [name for name, pid in pids.items() if pid_alive(pid)]
+    run = read_run(run_dir / "run.mcap")
+    assert len(run.ticks) > 300
+    assert not [e for e in run.events if e.kind == "death"]  # the plant never held a segment
+    errors = run.errors[np.isfinite(run.errors)]
+    assert (np.diff(errors[-20:]) < 0).all(), errors[-20:]  # |E| fell every tick to the last one
+
+
+def test_no_child_outlives_a_killed_launcher(tmp_path: Path) -> None:
+    """SIGKILL of ``concord up`` itself: the kernel sends every child SIGTERM, and each one leaves."""
+    with Up(["--segments", "3", "--duration", "600"], tmp_path / "run") as up:
+        pids = up.wait_children(6)  # with the recorder
+        up.wait_log("plant", "start")
+        up.proc.kill()
+        up.wait(timeout=60)
+        deadline = time.monotonic() + 150  # beyond the recorder's backstop (bus_config.node.proc.StopFlag)
+        while time.monotonic() < deadline and any(pid_alive(p) for p in pids.values()):
+            time.sleep(0.1)
+        assert not [name for name, pid in pids.items() if pid_alive(pid)]
+    plant_log = (tmp_path / "run" / "logs" / "plant.log").read_text()
+    assert "STATS " in plant_log  # it stopped on the signal and closed, not by the backstop
+
+
+def test_a_frozen_agent_does_not_outlive_a_killed_launcher(tmp_path: Path) -> None:
+    """A stopped (SIGSTOP) agent cannot act on the SIGTERM its launcher's death sends: it stayed, stopped, as
+    long as the caller's shell. In a process group of its own it is orphaned when the launcher dies, and the
+    kernel then sends it SIGHUP and SIGCONT."""
+    with Up(["--segments", "3", "--duration", "600", "--no-record", "--fault", "stop:seg2@0.3s+600sw"],
+            tmp_path / "run") as up:
+        pids = up.wait_children(5)
+        up.wait_log("plant", "start")
+        stat = Path(f"/proc/{pids['seg2']}/stat")
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and stat.read_text().rsplit(")", 1)[1].split()[0] != "T":
+            time.sleep(0.05)
+        assert stat.read_text().rsplit(")", 1)[1].split()[0] == "T"  # frozen
+        up.proc.kill()
+        up.wait(timeout=60)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and any(pid_alive(p) for p in pids.values()):
+            time.sleep(0.1)
+        assert not [name for name, pid in pids.items() if pid_alive(pid)]
+
+
+def _stats(log: Path) -> dict:
+    line = [x for x in log.read_text().splitlines() if x.startswith("STATS ")][-1]
+    return json.loads(line[6:])
+
+
+def test_agents_subscribe_only_to_local_keys(tmp_path: Path) -> None:
+    n = 5
+    with Up(["--segments", str(n), "--duration", "1", "--json"], tmp_path / "run") as up:
+        up.wait(timeout=300)
+    for i in range(1, n + 1):
+        stats = _stats(tmp_path / "run" / "logs" / f"seg{i}.log")
+        expected = {f"concord/arm/seg/{i}/sense", f"concord/arm/seg/{i + 1}/state"}
+        if i > 1:
+            expected.add(f"concord/arm/seg/{i - 1}/state")
+        if i == n:
+            expected.add("concord/arm/leader/term")
+        assert set(stats["subscriptions"]) == expected, i
+        assert stats["numpy_loaded"] is False, i  # the agent runs on plain floats (its RSS stays small)
+
+
+def test_realtime_converges_and_reports_the_rate_its_clock_allows(tmp_path: Path) -> None:
+    """The plant steps when its period is due, never before: the achieved rate is at most the requested one;
+    with no deadline miss every tick came within half a period of its time, so the run took its ticks' periods
+    and half a period at most."""
+    with Up(["--mode", "realtime", "--rate", "100", "--duration", "15", "--json"], tmp_path / "run") as up:
+        assert up.wait(timeout=300) == 0, up.stderr
+        s = up.summary()
+    assert s["converged"], s["final_error"]
+    assert s["mode"] == "realtime" and s["ticks"] == 1500
+    assert (s["rate_hz"], s["time_scale"], s["stale_s"], s["dt"]) == (100.0, 1.0, 0.1, 0.01)  # what the run used
+    assert 0 < s["achieved_rate_hz"] <= s["rate_hz"]
+    if s["deadline_misses"] == 0:
+        assert s["achieved_rate_hz"] >= s["rate_hz"] * s["ticks"] / (s["ticks"] + 0.5), s["achieved_rate_hz"]
+
+
+def test_realtime_at_a_rate_the_loop_cannot_hold_counts_its_misses(tmp_path: Path) -> None:
+    """1 kHz with 10 agents: each tick's messages (11 senses out, 10 commands in, on 12 processes) take more
+    than 1 ms of two cores, so ticks come late: misses are counted and the rate achieved falls short."""
+    with Up(["--mode", "realtime", "--rate", "1000", "--segments", "10", "--duration", "2", "--json", "--no-record"],
+            tmp_path / "run") as up:
+        assert up.wait(timeout=300) in (0, 1), up.stderr[-2000:]
+        s = up.summary()
+    assert s["ticks"] == 2000 and s["status"] == "ok"
+    assert s["deadline_misses"] > 0
+    assert s["achieved_rate_hz"] < s["rate_hz"]
+
+
+def test_sigkill_of_an_agent_does_not_hang_the_run(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    with Up(["--segments", "5", "--duration", "15", "--json", "--no-record"], run_dir) as up:
+        pids = up.wait_children(7)
+        with TipWatch(endpoint_of(run_dir)) as watch:
+            watch.wait_tick(100)
+        os.kill(pids["seg3"], signal.SIGKILL)
+        code = up.wait(timeout=300)
+        s = up.summary()
+    assert code in (0, 1)
+    assert s["status"] == "ok" and s["ticks"] == 1500
+    plant_log = (run_dir / "logs" / "plant.log").read_text()
+    assert "segment 3 died" in plant_log
+    # no injected fault killed it: the launcher says so on stderr, and only of seg3
+    warnings = [ln for ln in up.stderr.splitlines() if ln.startswith("concord: warning:")]
+    assert warnings == [f"concord: warning: seg3 exited with code -9 (not by an injected fault); "
+                        f"see {run_dir}/logs/seg3.log"], up.stderr
+    assert s["converged"], s["final_error"]
+
+
+def test_garbage_on_every_key_is_counted_and_dropped(tmp_path: Path) -> None:
+    """1000 random payloads on every key of the robot, each publisher matched first (reliable, blocking: every
+    one is delivered).  Each payload the codec cannot decode is one its receiver rejects; the rest (a garbage
+    tick of a valid message) it may reject too."""
+    from bus_config.transport.bus import Bus
+
+    n, per_key = 4, 1000
+    k = Keys("arm")
+    run_dir = tmp_path / "run"
+    rng = random.Random(7)
+    kinds = {k.sense(i): "sense" for i in range(1, n + 1)} | {k.state(i): "state" for i in range(1, n + 1)} | \
+        {k.cmd(i): "cmd" for i in range(1, n + 1)} | {k.term(): "term", k.tip(): "tip", k.target(): "target"}
+    garbage = {key: [bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 120))) for _ in range(per_key)]
+               for key in kinds}
+
+    def undecodable(key: str) -> int:
+        bad = 0
+        for payload in garbage[key]:
+            try:
+                codec.decode(kinds[key], payload)
+            except codec.BadMessage:
+                bad += 1
+        return bad
+
+    with Up(["--segments", str(n), "--duration", "20", "--json", "--no-record"], run_dir) as up:
+        pids = up.wait_children(n + 2)
+        up.wait_log("plant", "start")
+        bus = Bus.open("peer", listen=[], connect=[endpoint_of(run_dir)], robot="arm", name="garbage")
+        try:
+            pubs = {key: bus.publisher(key) for key in garbage}
+            assert all(pub.wait_matching(30.0) for pub in pubs.values()), [key for key, p in pubs.items()
+                                                                          if not p.matching]
+            for round_ in range(per_key):
+                for key, pub in pubs.items():
+                    pub(garbage[key][round_])
+            assert all(pid_alive(p) for p in pids.values()), "a process died of garbage"
+        finally:
+            bus.close()
+        code = up.wait(timeout=300)
+        s = up.summary()
+    assert code == 0 and s["converged"], s["final_error"]
+    rejected = s["rejected_by_process"]
+    assert rejected["plant"] >= sum(undecodable(k.cmd(i)) for i in range(1, n + 1))  # only the plant hears cmd
+    assert rejected["leader"] >= undecodable(k.tip()) + undecodable(k.target())
+    for i in range(1, n + 1):
+        assert rejected[f"seg{i}"] >= undecodable(k.sense(i)), i  # only agent i hears its sense
+    # every state key is heard by at least one neighbour (the matched one), the term by the end agent
+    assert sum(rejected[f"seg{i}"] for i in range(1, n + 1)) >= sum(
+        undecodable(k.sense(i)) + undecodable(k.state(i)) for i in range(1, n + 1)) + undecodable(k.term())
+    assert min(undecodable(key) for key in garbage) > 0.9 * per_key  # the garbage is garbage
+
+
+def test_two_runs_started_at_once_on_one_run_dir_do_not_share_it(tmp_path: Path) -> None:
+    """Both passed the 'holds an earlier run' check and then wrote into one directory. The PID file is now
+    created exclusively: one run takes the directory, the other is refused (exit 2, one line)."""
+    from concord.launch.launcher import claim_run_dir
+
+    assert claim_run_dir(tmp_path) and not claim_run_dir(tmp_path)
+    run_dir = tmp_path / "shared"
+    ups = [Up(["--segments", "2", "--duration", "0.2", "--no-record"], run_dir) for _ in range(2)]
+    try:
+        codes = sorted(up.wait(timeout=180) for up in ups)
+    finally:
+        for up in ups:
+            up.__exit__(None, None, None)
+    assert codes[0] in (0, 1) and codes[1] == 2, codes
+    refused = next(up for up in ups if up.proc.returncode == 2)
+    lines = refused.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--run-dir" in lines[0] and "Traceback" not in refused.stderr, refused.stderr
+
+
+def test_a_router_that_dies_mid_run_cuts_the_run_short(tmp_path: Path) -> None:
+    """Every process talks through the router: when it dies the run is over (exit 3, cut_short). The plant
+    used to run out its ticks alone and report ok, and the summary could even say converged."""
+    run_dir = tmp_path / "run"
+    with Up(["--topology", "router", "--segments", "3", "--duration", "600", "--no-record", "--json"], run_dir) as up:
+        pids = up.wait_children(6)  # the router, the plant, three agents and the leader
+        up.wait_log("plant", "start")
+        os.kill(pids["router"], signal.SIGKILL)
+        code = up.wait(timeout=120)
+    assert code == 3, up.stderr[-2000:]
+    summary = up.summary()
+    assert summary["status"] == "cut_short" and summary["router_died"] and summary["ticks"] < 60_000
+    assert "the router died" in up.stderr
+    assert not [name for name, pid in pids.items() if pid_alive(pid)]
+
+
+def test_a_router_topology_run_above_the_peer_limit_equals_the_simulation(tmp_path: Path) -> None:
+    """61 segments: concord up takes the router topology (a peer mesh of 64 processes stalls), and a short
+    lockstep run through it equals the in-process simulation bit for bit."""
+    flags = ["--segments", "61", "--duration", "0.05", "--json"]
+    sim = last_json(run_cli(["sim", *flags]).stdout)
+    with Up([*flags, "--no-record", "--cmd-timeout", "60", "--start-timeout", "600"], tmp_path / "run") as up:
+        assert up.wait(timeout=900) in (0, 1), up.stderr[-3000:]
+        dist = up.summary()
+    assert "61 segments: the router topology" in up.stderr
+    assert dist["topology"] == "router" and "router" in dist["processes"] and len(dist["processes"]) == 61 + 3
+    assert dist["ticks"] == sim["ticks"] == 5 and dist["stale_rounds"] == 0 and not dist.get("start_missing")
+    for key in CONTRACT:
+        assert dist[key] == sim[key], key
+
+
+def test_a_second_stop_signal_kills_what_is_still_closing(tmp_path: Path) -> None:
+    """The first signal ends the run in order, with each child's grace; a second one does not wait it out."""
+    from concord.config import RunConfig
+    from concord.launch.launcher import Child, Launch, Launcher
+
+    launcher = Launcher(RunConfig(), np.zeros((1, 3)), Launch(run_dir=tmp_path / "run"))
+    stubborn = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('up', flush=True); " \
+               "time.sleep(120)"
+
+    def start(name: str) -> Child:
+        popen = subprocess.Popen([sys.executable, "-c", stubborn], stdout=subprocess.PIPE, text=True)
+        assert popen.stdout is not None and popen.stdout.readline() == "up\n"  # its SIGTERM is ignored now
+        return Child(name, [], popen, tmp_path / f"{name}.log")
+
+    first, second = start("a"), start("b")
+    try:
+        launcher._on_signal(signal.SIGINT, None)
+        assert launcher.interrupted == signal.SIGINT and not launcher.hurry
+        t0 = time.monotonic()
+        launcher._stop({"a": first}, grace=0.5)  # the first signal: its grace, then SIGKILL
+        assert time.monotonic() - t0 >= 0.5 and first.killed_after_grace and first.popen.returncode == -9
+        launcher._on_signal(signal.SIGINT, None)  # a second Ctrl-C
+        assert launcher.hurry
+        t0 = time.monotonic()
+        launcher._stop({"b": second}, grace=600.0)
+        assert time.monotonic() - t0 < 300 and second.killed_after_grace  # not its 600 s grace
+    finally:
+        for c in (first, second):
+            c.popen.kill()
+            c.popen.wait()
+
+
+def test_a_run_that_cannot_happen_ends_json_with_a_failed_line(tmp_path: Path) -> None:
+    """No agent can start within 1 ms: the plant runs no tick. One line on stderr, exit 3, and under --json a
+    last stdout line that says so (stdout was empty; the summary used to crash on the empty result)."""
+    from concord.launch.launcher import _error_line
+
+    with Up(["--segments", "3", "--start-timeout", "0.001", "--json", "--no-record"], tmp_path / "run") as up:
+        code = up.wait(timeout=120)
+    assert code == 3, up.stderr
+    assert up.summary() == {"status": "failed", "exit": 3, "run_dir": str(tmp_path / "run")}
+    lines = up.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no segment agent joined within --start-timeout 0.001 s" in lines[0], up.stderr
+    log = tmp_path / "r.log"
+    log.write_text("recorder: INFO x\nrecorder: error: /a/b.mcap: another process is writing it\n")
+    assert _error_line(log, "recorder: error: ") == "/a/b.mcap: another process is writing it"
+    assert _error_line(tmp_path / "missing.log", "recorder: error: ") is None

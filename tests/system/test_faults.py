@@ -1,0 +1,554 @@
+"""Fault injection with real processes: the shipped suite (read back from each run's MCAP), faults fired by
+``concord up``, the delay margin of real processes against the loop's characteristic equation.
+
+The protocol's fault logic runs on the virtual clock in the unit lane (tests/unit); here every bound on time
+holds on a loaded machine, and the robot's motion is checked against the law itself: in lockstep every tick's
+global input sums to ``sum_i R_i u_i = -K E`` (eq. 5-6, the consensus terms cancelling in pairs), read from the
+recorded states, except in the round a fault cut into and while the leader is gone (the robot then holds still).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from proc_helpers import Up, kill_all, last_json, pid_alive, read_pids, run_cli
+
+from bus_config.wire import codec
+from concord.analysis.runlog import RunLog, read_run
+from concord.config import ConfigError, make_config
+from concord.faults.inject import parse_fault
+from concord.faults.margin import Lags, model_margin, root_radius, rotation_coupling
+from recorder.mcap_read import read_messages
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+GAIN = 0.764
+EPS = float(np.finfo(float).eps)
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
+    """``concord faults scenarios/faults --json``, once, rows by scenario name."""
+    root = tmp_path_factory.mktemp("faults")
+    r = subprocess.run([sys.executable, "-m", "concord", "faults", str(ROOT / "scenarios" / "faults"),
+                        "--run-root", str(root), "--json"], capture_output=True, text=True, timeout=1800, cwd=ROOT)
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    result = last_json(r.stdout)
+    assert result["run_root"] == str(root)  # and the table says where the runs are
+    assert f"runs (logs and MCAP of each) in {root}" in r.stdout.splitlines()[-2]
+    return {row["scenario"]: row for row in result["runs"]}
+
+
+def _events(row: dict) -> list:
+    out = []
+    for _c, log_time, _p, _s, data in read_messages(Path(row["run_dir"]) / "run.mcap", ["event"]):
+        out.append((log_time, codec.decode("event", data)))
+    return out
+
+
+def _run(row: dict) -> RunLog:
+    return read_run(Path(row["run_dir"]) / "run.mcap")
+
+
+def global_frames(run: RunLog) -> np.ndarray:
+    """Every tick's frames ``R_i = R_prev rel_i`` from the recorded senses, ``prev`` the predecessor each sense
+    names (across a bridged gap, the live one: plant.topology.sensed_rotations), else i - 1."""
+    prev = np.tile(np.arange(run.segments), (len(run.ticks), 1))  # 0-based index of the predecessor + 1
+    named: dict[int, int] = {}
+    by_tick: dict[int, dict[int, int]] = {}
+    for _c, _l, _p, _s, data in read_messages(run.path, ["sense"]):
+        msg = codec.decode("sense", data)
+        if msg.stage == 0 and msg.tick < len(run.ticks):
+            by_tick.setdefault(msg.tick, {})[msg.index] = msg.prev_index
+    for k in range(len(run.ticks)):
+        named.update(by_tick.get(k, {}))
+        for i, p in named.items():
+            if p:
+                prev[k, i - 1] = p
+    R = np.empty_like(run.rel)
+    for i in range(run.segments):
+        for k in range(len(run.ticks)):
+            p = prev[k, i]
+            R[k, i] = run.rel[k, i] if p == 0 else R[k, p - 1] @ run.rel[k, i]
+    return R
+
+
+def law_residual(run: RunLog) -> tuple[np.ndarray, np.ndarray]:
+    """Per tick k, ``|sum_i R_i u_i + K E_k|`` with ``u_i = v_i + omega_i x p_i`` (``G G^+ u = u``, eq. 4) and the
+    rates read back from the recorded states (``p += dt v``, ``R <- R exp(dt omega)``); and its round-off bound:
+    a difference of two ticks' chords over dt and a few products per segment, summed over N."""
+    R = global_frames(run)
+    step = np.einsum("knji,knjl->knil", R[:-1], R[1:])  # R_k^T R_{k+1} = exp(dt omega)
+    angle = np.arccos(np.clip((np.trace(step, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0))
+    axis = np.stack([step[..., 2, 1] - step[..., 1, 2], step[..., 0, 2] - step[..., 2, 0],
+                     step[..., 1, 0] - step[..., 0, 1]], axis=-1)
+    scale = np.where(angle > 1e-8, angle / (2 * np.sin(np.maximum(angle, 1e-300))), 0.5)
+    omega = axis * scale[..., None] / run.dt
+    v = (run.p[1:] - run.p[:-1]) / run.dt
+    u_global = np.einsum("knij,knj->kni", R[:-1], v + np.cross(omega, run.p[:-1]))
+    error = run.tips[:-1] - run.waypoints[-1]
+    residual = np.linalg.norm(u_global.sum(axis=1) + run.gain * error, axis=1)
+    bound = 16 * run.segments * EPS * float(np.abs(run.p).max()) / run.dt
+    return residual, np.full_like(residual, bound)
+
+
+def ticks_off_the_law(run: RunLog) -> list[int]:
+    residual, bound = law_residual(run)
+    return [int(k) for k in np.nonzero(residual > bound)[0]]
+
+
+def test_kill_a_middle_agent(suite) -> None:
+    row = suite["kill_middle"]
+    assert row["converged"]
+    # detected by the closed link, not by a lapsed lease (zenoh's default lease, 10 s, under any load)
+    lease_ms = json.loads(zenoh.Config().get_json("transport/link/tx/lease"))
+    assert row["detection_ms"] is not None and row["detection_ms"] < lease_ms, (row["detection_ms"], lease_ms)
+    run = _run(row)
+    death = next(e for _t, e in _events(row) if e.kind == "death" and e.segment == 4)
+    # the law at every tick but the round of the kill (a neighbour may have summed over the state of that round)
+    assert set(ticks_off_the_law(run)) <= {death.tick}
+    # The dead segment stays frozen: its sensor reports the same global chord from the death on,
+    # and the plant ends with that chord.
+    gp4 = np.einsum("kij,kj->ki", run.R[death.tick + 1 :, 3], run.p[death.tick + 1 :, 3])
+    assert len(gp4) > 100
+    assert np.abs(gp4 - gp4[0]).max() < 1e-12
+    summary = json.loads((Path(row["run_dir"]) / "plant_result.json").read_text())
+    gp_final = np.array(summary["R"])[3] @ np.array(summary["p"])[3]
+    assert np.abs(gp_final - gp4[0]).max() < 1e-12
+
+
+def test_bridge_repairs_the_chain(suite) -> None:
+    split, bridged = suite["kill_middle"], suite["kill_middle_bridge"]
+    assert split["converged"] and bridged["converged"]
+    death = next(e for _t, e in _events(bridged) if e.kind == "death" and e.segment == 4)
+    assert set(ticks_off_the_law(_run(bridged))) <= {death.tick}  # summing across the gap keeps the law
+    live = [0, 1, 2, 4, 5, 6]
+    bl = np.array(bridged["final_lengths"])[live]
+    sl = np.array(split["final_lengths"])[live]
+    # Bridged: one connected chain, every live chord agrees; split: two groups that differ.
+    assert np.ptp(bl) < 1e-3 * bl.mean()
+    assert np.ptp(sl) > 10 * np.ptp(bl)
+
+
+@pytest.mark.xfail(strict=True, reason="concord/analysis/runlog.py read_run chains each sensed rel_i onto R_{i-1}; "
+                   "across a bridged gap the plant senses rel_i relative to the live predecessor "
+                   "(plant.topology.sensed_rotations), so RunLog.R is wrong beyond the gap")
+def test_a_bridged_runs_recorded_frames_are_the_plants(suite) -> None:
+    """The frames read back from a bridged run's MCAP are the plant's own (its result's final R), as they are
+    for an unbridged one; global_frames above reads them right."""
+    for name in ("kill_middle", "kill_middle_bridge"):
+        row = suite[name]
+        true_R = np.array(json.loads((Path(row["run_dir"]) / "plant_result.json").read_text())["R"])
+        run = _run(row)
+        assert np.abs(global_frames(run)[-1] - true_R).max() < 1e-12, name
+        assert np.abs(run.R[-1] - true_R).max() < 1e-12, name
+
+
+def test_freeze_and_resume(suite) -> None:
+    """The flaky check here was that |E| shrinks at every tick after the rejoin: it rose by 1.6e-6 once.
+    That is no protocol fault: Lie-Euler adds ``dt^2 (omega x v + ...)`` to each step, and the rejoining
+    segment's large consensus rates make it larger than ``K dt |E|`` for a few ticks.  What the protocol
+    owes is the law, every tick from the rejoin on, with the rejoined segment moving again."""
+    row = suite["freeze"]
+    events = _events(row)
+    kinds = [(e.kind, e.segment) for _t, e in events]
+    assert ("stale", 3) in kinds, "the freeze was not detected"
+    assert ("rejoin", 3) in kinds, "the agent did not rejoin"
+    assert kinds.index(("stale", 3)) < kinds.index(("rejoin", 3))
+    # Once back, the agent stays: one stale and one rejoin (its neighbours' states, which jumped
+    # ahead while it was stopped, are taken at once, not refused as forged for seconds).
+    assert kinds.count(("stale", 3)) == 1 and kinds.count(("rejoin", 3)) == 1, kinds
+    # "+2sw": the SIGSTOP lasts 2 s of wall time (the launcher's fault events carry the wall clock); in sim
+    # time it would have been over in a few hundred ms, the rounds going on without the frozen agent.
+    start = next(json.loads(e.detail) for _t, e in events if e.kind == "fault")
+    end = next(json.loads(e.detail) for _t, e in events if e.kind == "fault_end")
+    assert 2.0 <= end["wall"] - start["wall"] < 2.0 + 30.0, (start, end)
+    stale = next(e.tick for _t, e in events if (e.kind, e.segment) == ("stale", 3))
+    rejoin = next(e.tick for _t, e in events if (e.kind, e.segment) == ("rejoin", 3))
+    thawed = next(e.tick for _t, e in events if e.kind == "fault_end")
+    assert stale <= thawed <= rejoin
+    # stale_rounds counts every tick seg3 (and a neighbour caught waiting for it) was held still
+    assert rejoin - stale + 1 <= row["stale_rounds"] <= rejoin + 1, (row["stale_rounds"], stale, rejoin)
+    run = _run(row)
+    assert set(ticks_off_the_law(run)) <= {stale}  # the round the freeze cut into; never after the rejoin
+    moved = np.abs(run.p[rejoin + 2 :, 2] - run.p[rejoin + 1, 2]).max()
+    assert np.all(run.p[stale + 1 : rejoin, 2] == run.p[stale + 1, 2]) and moved > 0  # held, then moving again
+    assert row["converged"]
+
+
+def test_every_lockstep_run_of_the_suite_resimulates_bit_exact(suite) -> None:
+    """resim on faulted runs: kills, a freeze, a leader that died and came back (its end agent acts
+    without a term while the leader's token is gone, though the new leader's term may be on file)."""
+    from concord.analysis.resim import resim_check
+
+    for name, row in suite.items():
+        if row.get("mode") == "realtime" or "run_dir" not in row:
+            continue
+        report = resim_check(Path(row["run_dir"]) / "run.mcap")
+        assert report["commands_checked"] > 1000, (name, report["commands_checked"])
+        assert report["mismatches"] == 0, (name, [a["first_mismatches"] for a in report["agents"]])
+
+
+def test_kill_and_restart_rejoins_to_consensus(suite) -> None:
+    row = suite["kill_restart"]
+    kinds = [(e.kind, e.segment) for _t, e in _events(row)]
+    assert ("death", 3) in kinds
+    joins = [i for i, k in enumerate(kinds) if k == ("join", 3)]
+    assert joins and joins[-1] > kinds.index(("death", 3)), "no join after the death"
+    # the summary still names the killed process the restart replaced, and how it ended
+    assert [(p["name"], p["exit_code"]) for p in row["replaced_processes"]] == [("seg3", -9)], row
+    assert row["converged"]
+    run = _run(row)
+    death = next(e.tick for _t, e in _events(row) if (e.kind, e.segment) == ("death", 3))
+    assert set(ticks_off_the_law(run)) <= {death}  # the kill's round; the new agent takes part from the next one
+    lengths = np.array(row["final_lengths"])
+    assert np.ptp(lengths) < 1e-4 * lengths.mean()
+
+
+def test_kill_the_end_segment_fails_over(suite) -> None:
+    row = suite["kill_end"]
+    assert row["converged"]
+    run_dir = Path(row["run_dir"])
+    death = next(e for _t, e in _events(row) if e.kind == "death" and e.segment == 5)
+    after = [codec.decode("term", d).index for _c, _l, _p, _s, d in read_messages(run_dir / "run.mcap", ["term"])
+             if codec.decode("term", d).tick > death.tick + 1]
+    assert after and set(after) == {4}, set(after)
+    assert set(ticks_off_the_law(_run(row))) <= {death.tick}  # segment 4 takes the term at once
+
+
+def test_leader_dies_the_tip_holds_then_converges(suite) -> None:
+    """While the leader is gone the plant holds every segment still: the tip does not move by one bit."""
+    row = suite["leader_restart"]
+    events = [e for _t, e in _events(row)]
+    lost = next(e for e in events if e.kind == "leader_lost")
+    back = next(e for e in events if e.kind == "leader_back")
+    run = _run(row)
+    held = run.tips[lost.tick : back.tick + 1]
+    assert len(held) > 10
+    assert np.array_equal(held, np.broadcast_to(held[0], held.shape))  # exactly still
+    assert not np.array_equal(run.tips[back.tick + 1], held[0])  # and it moves again
+    off = set(ticks_off_the_law(run))
+    assert set(range(lost.tick, back.tick)) <= off <= set(range(lost.tick - 1, back.tick + 2))  # held: no term
+    assert row["converged"]
+
+
+def test_delay_in_realtime_is_inside_the_loops_margin_and_converges(suite) -> None:
+    """50 ms on one agent's messages at 100 Hz: inside the margin the characteristic equation gives for every
+    agent delayed alike (so inside it for one), and the run converges, as the roots say it must."""
+    row = suite["delay_realtime"]
+    spec = parse_fault("delay:seg3=50ms@3s+10s", 5)
+    margin = model_margin(5, 100.0, 1.0, GAIN, np.array([-1.5, 3.5, 0.0]))
+    assert spec.amount is not None and spec.amount < margin["wall_s"]
+    assert row["mode"] == "realtime" and row["converged"] and row["final_error"] < make_config(None, {}).gamma
+
+
+def test_kill_the_recorder_keeps_the_mcap_readable(suite, tmp_path: Path) -> None:
+    row = suite["kill_recorder"]
+    assert row["converged"]
+    mcap = Path(row["run_dir"]) / "run.mcap"
+    r = run_cli(["replay", str(mcap), "--save", str(tmp_path / "out.rrd")])
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out.rrd").stat().st_size > 0
+
+
+def test_every_fault_and_detection_is_an_event_in_mcap_and_rrd(suite, tmp_path: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    row = suite["kill_restart"]
+    kinds = {e.kind for _t, e in _events(row)}
+    assert {"fault", "death", "join"} <= kinds
+    out = tmp_path / "events.rrd"
+    r = run_cli(["replay", str(Path(row["run_dir"]) / "run.mcap"), "--save", str(out)])
+    assert r.returncode == 0, r.stderr
+    text = []
+    for chunk in RrdReader(str(out)).stream().to_chunks():
+        if chunk.entity_path.startswith("/events") or chunk.entity_path.startswith("events"):
+            text.append(str(chunk.to_record_batch().to_pydict()))
+    blob = " ".join(text)
+    for kind in ("fault", "death", "join"):
+        assert kind in blob, kind
+
+
+# ----------------------------------------------------------------------------- faults fired by concord up
+
+
+def test_a_fault_that_ends_the_recorder_says_the_recording_ends_there(tmp_path: Path) -> None:
+    """``term:recorder`` cut the recording short with every exit code 0 and nothing on stderr."""
+    with Up(["--segments", "3", "--duration", "3", "--json", "--fault", "term:recorder@1s"], tmp_path / "run") as up:
+        assert up.wait(timeout=300) in (0, 1), up.stderr[-2000:]
+    assert "fault term:recorder@1s ended the recorder at sim 1." in up.stderr
+    assert "the recording ends there" in up.stderr
+
+
+def test_faults_fire_in_sim_time_without_a_recorder_and_a_missed_one_is_reported(tmp_path: Path) -> None:
+    """--no-record: no recorder to wait for, and the kill still fires, at its sim time or after it (the fault
+    thread reads sim time off the tip: a loaded machine may fire later, never earlier); a fault timed after
+    the run's end is reported (summary and stderr), not dropped in silence."""
+    with Up(["--segments", "5", "--duration", "20", "--no-record", "--json",
+             "--fault", "kill:seg3@2s", "--fault", "kill:seg2@500sw"], tmp_path / "run") as up:
+        code = up.wait(timeout=300)
+        assert code == 0, up.stderr[-2000:]
+        summary = up.summary()
+    fired = [f for f in summary["faults"] if f["phase"] == "start"]
+    assert [f["spec"] for f in fired] == ["kill:seg3@2s"]
+    assert 2.0 <= fired[0]["sim_time"] < 20.0, fired
+    assert summary["exit_codes"]["seg3"] == -9 and summary["exit_codes"]["seg2"] == 0
+    assert summary["faults_not_fired"] == [{"spec": "kill:seg2@500sw", "phase": "start",
+                                            "reason": "the run ended first"}]
+    assert "fault kill:seg2@500sw (start) did not happen: the run ended first" in up.stderr
+    assert "segment 3 died" in (tmp_path / "run" / "logs" / "plant.log").read_text()
+
+
+def test_ctrl_c_stops_the_whole_fault_suite(tmp_path: Path) -> None:
+    """One SIGINT ends `concord faults`: the current run stops, no later one starts, exit 130."""
+    root = tmp_path / "suite"
+    proc = subprocess.Popen([sys.executable, "-m", "concord", "faults", str(ROOT / "scenarios" / "faults"),
+                             "--run-root", str(root), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=ROOT)
+    seen: dict[str, int] = {}
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and len(seen) < 5:  # the first run's plant, recorder, agents
+            for run_dir in root.glob("*"):
+                seen.update(read_pids(run_dir))
+            time.sleep(0.1)
+        assert len(seen) >= 5, seen
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for run_dir in root.glob("*"):
+            seen.update(read_pids(run_dir))
+        kill_all(seen)
+    assert proc.returncode == 128 + signal.SIGINT, (proc.returncode, err[-2000:])
+    assert [p.name for p in root.iterdir()] == ["01_kill_middle"]  # no later scenario was started
+    assert "interrupted (exit 130)" in err and "interrupted (exit 130)" in out  # the partial table is printed
+    partial = json.loads(out.strip().splitlines()[-1])  # and, with --json, the runs so far as the last line
+    assert partial["interrupted"] and [r["run_dir"] for r in partial["runs"]] == [str(root / "01_kill_middle")]
+    assert not any(pid_alive(pid) for pid in seen.values())
+
+
+def test_every_agent_frozen_the_clock_waits_and_all_rejoin(tmp_path: Path) -> None:
+    """Lockstep with every agent stopped at once: the plant (the clock) waits a --cmd-timeout per round
+    for an answer instead of running out the sim time with nobody, so all three rejoin and it converges."""
+    run_dir = tmp_path / "run"
+    with Up(["--segments", "3", "--duration", "10", "--no-record", "--json",
+             *[a for i in (1, 2, 3) for a in ("--fault", f"stop:seg{i}@1s+3sw")]], run_dir) as up:
+        code = up.wait(timeout=300)
+        assert code == 0, up.stderr[-2000:]
+        summary = up.summary()
+    assert summary["converged"]
+    plant_log = (run_dir / "logs" / "plant.log").read_text()
+    for i in (1, 2, 3):
+        assert f"segment {i} is back" in plant_log, plant_log[-2000:]
+    ends = [f for f in summary["faults"] if f["phase"] == "end"]
+    # 3 s of wall time at one tick per 1 s timeout while nobody answers: far from the 4 s of sim time left
+    # over had the clock run on without them
+    assert len(ends) == 3 and all(f["sim_time"] < 5.0 for f in ends), ends
+
+
+def test_realtime_at_a_rate_below_one_over_stale_still_moves(tmp_path: Path) -> None:
+    """5 Hz with the default --stale 0.1 s: each command is held a 0.2 s period, and still counts.
+
+    The tip error falls as the loop's roots say (concord.faults.margin, lags of an undelayed realtime loop: a
+    neighbour's state and the term of the tick before): tick 0's commands have neither (E_1 = E_0), then no
+    root is slower than the largest modulus rho and none faster than the tip's own ``z^2 - z + h K = 0``."""
+    run_dir = tmp_path / "run"
+    with Up(["--segments", "3", "--duration", "4", "--mode", "realtime", "--rate", "5", "--no-record", "--json"],
+            run_dir) as up:
+        code = up.wait(timeout=300)
+        summary = up.summary()
+    assert code in (0, 1), up.stderr[-2000:]
+    plant_log = (run_dir / "logs" / "plant.log").read_text()
+    assert "holding it still" not in plant_log, plant_log[-2000:]  # no segment was taken for stale
+    h, ticks = summary["dt"], summary["ticks"]
+    assert (h, ticks) == (0.2, 20)
+    rho = root_radius(3, h, GAIN, Lags(cmd=0, state=1, term=1), rotation_coupling(np.array([-1.5, 3.5, 0.0]), 3))
+    fastest = (1 + math.sqrt(1 - 4 * h * GAIN)) / 2
+    ratio = summary["final_error"] / summary["initial_error"]
+    assert fastest ** (ticks - 1) < ratio < rho ** (ticks - 1), (fastest ** (ticks - 1), ratio, rho ** (ticks - 1))
+
+
+def test_realtime_counts_the_ticks_a_frozen_agent_is_held_still(tmp_path: Path) -> None:
+    """stale_rounds counted only lockstep rounds; a realtime freeze of 1 s at 50 Hz holds seg2 from the tick its
+    newest command grew stale to the tick it was back: the summary counts exactly those ticks."""
+    run_dir = tmp_path / "run"
+    done = run_cli(["up", "--segments", "3", "--mode", "realtime", "--rate", "50", "--duration", "4", "--json",
+                    "--fault", "stop:seg2@1s+1sw", "--run-dir", str(run_dir)])
+    assert done.returncode in (0, 1), done.stderr[-2000:]
+    up = last_json(done.stdout)
+    assert [f["phase"] for f in up["faults"]] == ["start", "end"]
+    events = read_run(run_dir / "run.mcap").events
+    stale = [e.tick for e in events if (e.kind, e.segment) == ("stale", 2)]
+    back = [e.tick for e in events if (e.kind, e.segment) == ("rejoin", 2)]
+    held: set[int] = set()  # a loaded machine may hold another segment still too: a tick counts once
+    for i in (1, 2, 3):
+        starts = [e.tick for e in events if (e.kind, e.segment) == ("stale", i)]
+        ends = [e.tick for e in events if (e.kind, e.segment) == ("rejoin", i)] + [up["ticks"] + 1]
+        for s, b in zip(starts, ends, strict=False):
+            held |= set(range(s, b))  # held from its stale tick to the tick before its rejoin
+    assert up["stale_rounds"] == len(held) >= back[0] - stale[0] > 0, (up["stale_rounds"], sorted(held))
+    fault = next(e.tick for e in events if e.kind == "fault")
+    thawed = next(e.tick for e in events if e.kind == "fault_end")
+    assert fault <= stale[0] <= thawed <= back[0] and len(stale) == len(back)
+
+
+def test_a_plant_started_again_runs_with_the_same_agents_and_leader(procs, tmp_path: Path) -> None:
+    """Compose keeps agents and leader up between plant runs: a second plant on the same endpoint right
+    after the first is a new run for them (round 0 after a pause), not a stale message, and gives the
+    same result bit for bit.
+
+    The recorder is started as ``concord up`` starts it, expecting the agents' and the leader's tokens: it
+    declares its own (which the plant waits for) only once each of them has linked to it.  Started plainly,
+    it was now and then not yet linked to an agent at tick 0, and that agent's first command was not on file
+    (449 commands checked of 450)."""
+    from bus_config.transport.session import free_port
+    from concord.analysis.resim import resim_check
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    plant_args = ["--segments", "3", "--listen", endpoint, "--start-timeout", "120", "--wait-recorder"]
+    procs.module("plant1", "plant", *plant_args, "--duration", "1.0", "--result", str(tmp_path / "r1.json"))
+    mcap = tmp_path / "both.mcap"
+    procs.module("recorder", "recorder", "--out", str(mcap), "--connect", endpoint, "--expect-segments", "3",
+                 "--expect-leader", "--expect-timeout", "120")
+    for i in (1, 2, 3):
+        procs.module(f"seg{i}", "segment_agent", "--index", str(i), "--connect", endpoint)
+    procs.module("leader", "tip_leader", "--connect", endpoint)
+    assert procs.procs["plant1"].wait(timeout=300) == 0, procs.logs()
+    procs.module("plant2", "plant", *plant_args, "--duration", "0.5", "--result", str(tmp_path / "r2.json"))
+    assert procs.procs["plant2"].wait(timeout=300) == 0, procs.logs()
+    first, second = (json.loads((tmp_path / f"r{k}.json").read_text()) for k in (1, 2))
+    assert second["rejected"] == 0 and second["stale_rounds"] == 0, procs.log("plant2")
+    # the same run again, bit for bit (for the half as long)
+    assert len(second["tips"]) == 51 and second["tips"] == first["tips"][:51]
+    assert second["tips"][-1] != second["tips"][0]  # and the robot moved
+    assert "a new run" in procs.log("leader") and "a new run" in procs.log("seg2"), procs.logs()
+    # The recorder heard both runs in one file: read as the last one, and re-simulated run by run.
+    procs.kill("recorder", signal.SIGINT)
+    assert procs.procs["recorder"].wait(timeout=60) == 0, procs.log("recorder")
+    run = read_run(mcap)
+    assert run.runs_in_file == 2 and run.tips.tolist() == second["tips"]
+    check = resim_check(mcap)
+    assert check["runs"] == 2 and check["mismatches"] == 0, check
+    assert check["commands_checked"] == 3 * (100 + 50), check
+
+
+def test_a_delay_waits_for_the_hook_of_a_process_that_just_started(tmp_path: Path) -> None:
+    """SIGUSR1's default action ends a process: a delay sent to an agent restarted a moment ago killed it.
+    The injector now signals only once the process handles SIGUSR1 (and the recorder takes no delay).
+    The child installs its handler only when told to (a line on stdin), so the test never races it."""
+    from concord.faults.inject import _signal_when_caught, catches
+
+    with pytest.raises(ConfigError, match="recorder publishes nothing"):
+        parse_fault("delay:recorder=20ms@1s+1s")
+    late_hook = ("import signal, sys, time\n"
+                 "sys.stdin.readline()\n"
+                 "got = []\n"
+                 "signal.signal(signal.SIGUSR1, lambda *a: got.append(1))\n"
+                 "deadline = time.monotonic() + 120\n"
+                 "while not got and time.monotonic() < deadline:\n"
+                 "    time.sleep(0.01)\n"
+                 "sys.exit(0 if got else 5)\n")
+    proc = subprocess.Popen([sys.executable, "-c", late_hook], stdin=subprocess.PIPE, text=True)
+    try:
+        assert not catches(proc.pid, signal.SIGUSR1)  # not yet: a signal now would end it
+        assert proc.stdin is not None
+        proc.stdin.write("hook\n")
+        proc.stdin.flush()
+        _signal_when_caught(proc.pid, signal.SIGUSR1, "late", wait=120.0)
+        assert proc.wait(timeout=120) == 0  # it lived, and its handler ran
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    never = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        with pytest.raises(RuntimeError, match="did not install its delay hook"):
+            _signal_when_caught(never.pid, signal.SIGUSR1, "never", wait=0.5)
+        assert never.poll() is None  # and it was not signalled
+    finally:
+        never.kill()
+        never.wait()
+
+
+def test_a_frozen_plant_changes_nothing_in_lockstep(tmp_path: Path) -> None:
+    """The plant is the clock: while it is stopped nobody is late, so on SIGCONT it must not hold agents
+    still for a silence that was its own (it did, and the run drifted from the simulation)."""
+    flags = ["--segments", "3", "--duration", "3"]
+    sim = last_json(run_cli(["sim", *flags, "--json"]).stdout)
+    run_dir = tmp_path / "run"
+    done = run_cli(["up", *flags, "--json", "--no-record", "--cmd-timeout", "0.5", "--fault", "stop:plant@1s+1.5sw",
+                    "--run-dir", str(run_dir)])
+    assert done.returncode == (0 if sim["converged"] else 1), done.stderr[-2000:]
+    up = last_json(done.stdout)
+    assert [f["phase"] for f in up["faults"]] == ["start", "end"]  # it was frozen, and for longer than the timeout
+    assert up["stale_rounds"] == 0, (run_dir / "logs" / "plant.log").read_text()[-2000:]
+    assert up["final_p_global"] == sim["final_p_global"] and up["final_error"] == sim["final_error"]
+
+
+def test_a_killed_plant_without_a_recording_ends_cut_short(tmp_path: Path) -> None:
+    """The plant dies and nothing was recorded: exit 3 and a last line that says the run was cut short
+    (ended_early is for a run someone stopped)."""
+    done = run_cli(["up", "--segments", "3", "--duration", "60", "--no-record", "--json",
+                    "--fault", "kill:plant@1s", "--run-dir", str(tmp_path / "run")])
+    assert done.returncode == 3, done.stderr[-2000:]
+    assert last_json(done.stdout)["status"] == "cut_short", done.stdout[-500:]
+    assert "the plant died" in done.stderr
+
+
+def test_an_agent_beyond_a_shorter_robot_joins_the_next_longer_run_cleanly(procs, tmp_path: Path) -> None:
+    """A walk: agents 1-3 up, a 2-segment plant run of 100 ticks, then a 3-segment one. Agent 3 had heard
+    agent 2's whole first run and took its tick 0 of the second for stale: every round of the second run
+    waited out the command timeout. Its first round now forgets what it heard before."""
+    from bus_config.transport.session import free_port
+    from concord.sim.vectorised import simulate
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--listen", endpoint, "--start-timeout", "120", "--cmd-timeout", "1.0"]
+    procs.module("plant1", "plant", "--segments", "2", "--duration", "1.0", *common,
+                 "--result", str(tmp_path / "r1.json"))
+    for i in (1, 2, 3):
+        procs.module(f"seg{i}", "segment_agent", "--index", str(i), "--connect", endpoint)
+    procs.module("leader", "tip_leader", "--connect", endpoint)
+    assert procs.procs["plant1"].wait(timeout=300) == 0, procs.logs()
+    procs.module("plant2", "plant", "--segments", "3", "--duration", "0.5", *common,
+                 "--result", str(tmp_path / "r2.json"))
+    assert procs.procs["plant2"].wait(timeout=300) == 0, procs.logs()
+    second = json.loads((tmp_path / "r2.json").read_text())
+    assert second["stale_rounds"] == 0 and second["rejected"] == 0, procs.log("plant2")[-2000:]
+    cfg = make_config(None, {"segments": 3, "duration": 0.5})
+    want = simulate(cfg, cfg.waypoints())
+    assert np.array_equal(np.array(second["tips"]), want.tips), "the second run is not the in-process one"
+
+
+# ----------------------------------------------------------------------------- the delay margin of processes
+
+
+def test_the_process_bisection_brackets_the_characteristic_equations_margin(tmp_path: Path) -> None:
+    """``concord faults --delay-margin`` with two bisection steps (four realtime runs of processes): the
+    margin the characteristic equation gives lies in the bracket, or within one bisection step of it (a
+    loaded machine's timing may shift a run's lags by a tick near the boundary).  tau* is printed beside it
+    as the theory's comparison (every term delayed alike)."""
+    done = run_cli(["faults", "--delay-margin", "--steps", "2", "--run-root", str(tmp_path), "--json"], timeout=1200)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = last_json(done.stdout)
+    runs = result["runs"]
+    assert len(runs) == 4 and runs[0]["converged"] and not runs[-1]["converged"], runs
+    good, bad = result["bracket_sim_s"]
+    step = bad - good
+    model = result["model"]["sim_s"]
+    assert good - step <= model <= bad + step, (good, bad, model)
+    assert result["model"] == model_margin(5, 100.0, 2.0, GAIN, np.array([-1.5, 3.5, 0.0]))
+    assert f"theory tau* = pi / (2 lambda_max) = {result['theory_tau_star_s']:.4f} s" in done.stdout

@@ -1,0 +1,666 @@
+"""The CLI contract (docs/design.md, "Command line"), in process: bad input gets exit 2 and one line naming the
+field, before anything runs or is written; good input runs and its summary carries the theory's numbers.
+
+Each command is ``concord.cli.main.main(argv)`` (the processes' ``main`` for their flags) with the output
+captured; nothing here starts a process or opens a bus (tests/unit/conftest.py), so a bad ``up`` that got as
+far as starting one fails loudly.  One real process per command family: tests/system/test_cli_input.py.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+from collections.abc import Callable
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from concord.cli import main as cli
+
+ROOT = Path(__file__).resolve().parents[3]
+SCENARIOS = ROOT / "scenarios"
+EXIT_BAD_INPUT = 2
+GAMMA, GAIN = 0.01, 0.764
+RK4_REL = 1e-8  # RK4's global relative error of |E| = |E0| e^{-K t} at dt <= 0.02 s over these runs (O(dt^4))
+
+CONTRACT = (
+    "segments", "gain", "dt", "ticks", "sim_time", "initial_error", "final_error", "converged",
+    "waypoints", "waypoints_reached", "rmse", "rmse_pct_length", "initial_length",
+    "final_lengths", "final_p_global", "mcap",
+)
+
+
+class Ran(SimpleNamespace):
+    code: int
+    out: str
+    err: str
+
+
+def run_main(argv: list[str], capsys: pytest.CaptureFixture[str],
+             entry: Callable[[list[str]], int | None] = cli.main) -> Ran:
+    """``entry(argv)``: its exit code (returned, or raised as SystemExit) and what it printed."""
+    capsys.readouterr()
+    try:
+        code = entry(argv)
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    out, err = capsys.readouterr()
+    return Ran(code=code, out=out, err=err)
+
+
+def last_json(ran: Ran) -> dict:
+    lines = [ln for ln in ran.out.splitlines() if ln.strip()]
+    assert lines, ran.err
+    return json.loads(lines[-1])
+
+
+def one_error_line(ran: Ran, words: list[str]) -> str:
+    """Exit 2 with exactly one stderr line, no traceback, naming every word; the line."""
+    assert ran.code == EXIT_BAD_INPUT, (ran.code, ran.err)
+    lines = [ln for ln in ran.err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in ran.err, ran.err
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    return lines[0]
+
+
+def make_files(root: Path, files: dict[str, str]) -> None:
+    for name, text in files.items():
+        path = root / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text, encoding="utf-8")
+
+
+def wrote_nothing(root: Path, files: dict[str, str]) -> bool:
+    """Only the test's own input files are in ``root``."""
+    return sorted(p.name for p in root.iterdir()) == sorted({Path(n).parts[0] for n in files})
+
+
+@pytest.fixture
+def here(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A fresh working directory, as a shell's."""
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+# Each case: (id, files to create {name: text}, argv after "sim", words that must appear in the stderr line)
+BAD_CASES = [
+    ("segments-zero", {}, ["--segments", "0"], ["segments"]),
+    ("gain-negative", {}, ["--gain", "-1"], ["gain"]),
+    ("dt-zero", {}, ["--dt", "0"], ["dt"]),
+    ("gamma-zero", {}, ["--gamma", "0"], ["gamma"]),
+    ("target-nan", {}, ["--target", "nan", "1"], ["target"]),
+    ("trajectory-unknown", {}, ["--trajectory", "nosuch"], ["trajectory", "nosuch"]),
+    ("csv-malformed", {"bad.csv": "x,y\n1,2\n3,abc\n"}, ["--trajectory", "bad.csv"], ["bad.csv", "line 3"]),
+    ("csv-two-headers", {"h.csv": "# wp\nx,y\nfoo,bar\n1,2\n"}, ["--trajectory", "h.csv"], ["h.csv", "line 3"]),
+    ("csv-empty", {"empty.csv": ""}, ["--trajectory", "empty.csv"], ["empty.csv", "empty"]),
+    ("json-string-coord", {"str.json": '[[1.0, 2.0], [1.5, "2"]]'}, ["--trajectory", "str.json"],
+     ["str.json", "waypoint 1"]),
+    ("scenario-unknown-key", {"s.toml": "segments = 5\nsegmants = 6\n"}, ["s.toml"], ["segmants"]),
+    ("scenario-wrong-type", {"s.toml": 'segments = "five"\n'}, ["s.toml"], ["segments"]),
+    ("scenario-not-toml", {"s.toml": "segments = 5\nthis is [ not toml\n"}, ["s.toml"], ["s.toml", "TOML"]),
+    ("scenario-missing", {}, ["nosuch.toml"], ["nosuch.toml"]),
+    ("segments-huge", {}, ["--segments", "1000000000"], ["segments"]),
+    ("scenario-is-directory", {"dir.toml/keep": ""}, ["dir.toml"], ["dir.toml"]),
+    ("duration-over-dt-overflows", {}, ["--dt", "1e-300", "--duration", "1e10"], ["duration"]),
+    ("scenario-dt-zero", {"s.toml": "dt = 0.0\n"}, ["s.toml"], ["dt"]),
+    ("segments-not-int", {}, ["--segments", "5.5"], ["segments"]),
+    ("target-one-coordinate", {}, ["--target", "1"], ["target"]),
+    ("scenario-target-and-trajectory", {"s.toml": 'target = [1.0, 2.0]\ntrajectory = "asu"\n'}, ["s.toml"],
+     ["s.toml", "target and trajectory"]),
+    ("scenario-mode-unknown", {"s.toml": 'mode = "fast"\n'}, ["s.toml"], ["s.toml", "mode", "fast"]),
+    ("scenario-fault-malformed", {"s.toml": '[[faults]]\nspec = "kill:seg3@"\n'}, ["s.toml"], ["kill:seg3@"]),
+    ("scenario-fault-no-such-segment", {"s.toml": '[[faults]]\nspec = "kill:seg9@1s"\n'}, ["s.toml"],
+     ["segment 9"]),
+    ("asu-spacing-tiny", {}, ["--trajectory", "asu", "--spacing", "1e-300"], ["asu", "spacing", "limit"]),
+    ("asu-spacing-too-many", {}, ["--trajectory", "asu", "--spacing", "1e-4"], ["asu", "100000"]),
+    ("scenario-gain-400-digits", {"s.toml": f"gain = {'9' * 400}\n"}, ["s.toml"], ["gain", "finite"]),
+    ("scenario-target-400-digits", {"s.toml": f"target = [{'9' * 400}, 1]\n"}, ["s.toml"], ["target"]),
+    ("scenario-integer-5000-digits", {"s.toml": f"dt = {'9' * 5000}\n"}, ["s.toml"], ["s.toml", "TOML"]),
+    ("json-coordinate-400-digits", {"w.json": f"[[1{'0' * 400}, 2]]"}, ["--trajectory", "w.json"],
+     ["w.json", "waypoint 0"]),
+    ("json-integer-5000-digits", {"w.json": f"[[1{'0' * 5000}, 2]]"}, ["--trajectory", "w.json"],
+     ["w.json", "JSON"]),
+    ("csv-typo-in-first-row", {"t.csv": "l.5,3\n-1,3\n"}, ["--trajectory", "t.csv"], ["t.csv", "line 1"]),
+    ("scenario-name-a-path", {"s.toml": 'name = "../escaped"\n'}, ["s.toml"], ["name", "../escaped"]),
+    ("scenario-name-nul", {"s.toml": 'name = "a\\u0000b"\n'}, ["s.toml"], ["name"]),
+    ("scenario-name-empty", {"s.toml": 'name = ""\n'}, ["s.toml"], ["name"]),
+    ("out-is-a-file", {"afile": ""}, ["--out", "afile"], ["--out", "afile"]),
+    ("record-under-a-file", {"afile": ""}, ["--record", "afile/run.mcap"], ["--record", "afile"]),
+    ("out-series-too-large", {}, ["--segments", "100000", "--duration", "40", "--out", "series"],
+     ["--out", "100000 segments"]),
+    ("record-empty-path", {}, ["--record", ""], ["--record", "empty"]),
+    ("out-empty-path", {}, ["--out", ""], ["--out", "empty"]),
+    ("record-trailing-slash", {}, ["--record", "newdir/"], ["--record", "newdir/", "directory"]),
+    ("record-under-a-file-says-so", {"afile": ""}, ["--record", "afile/x/run.mcap"], ["--record", "is a file"]),
+    ("record-the-centralized-baseline", {}, ["--controller", "centralized", "--record", "run.mcap"],
+     ["--record", "centralized", "no bus"]),
+    ("gain-times-dt-diverges", {}, ["--gain", "1000"], ["gain K = 1000", "10", "diverge"]),
+    ("dt-too-large-for-the-consensus", {}, ["--dt", "0.6", "--duration", "10"], ["lambda_max", "diverge"]),
+    ("rk4-has-a-wider-bound", {}, ["--gain", "300", "--integrator", "rk4"], ["2.785", "rk4"]),
+    ("realtime-scenario-rk4", {"s.toml": 'mode = "realtime"\nintegrator = "rk4"\n'}, ["s.toml"],
+     ["integrator", "euler"]),
+    ("realtime-step-unstable", {"s.toml": 'mode = "realtime"\nrate = 10\ngain = 30\n'}, ["s.toml"],
+     ["dt = 0.1 s", "raise rate, lower time_scale"]),
+    ("csv-first-row-other-delimiter", {"d.csv": "2;2;2\n1,1,1\n"}, ["--trajectory", "d.csv"], ["d.csv", "line 1"]),
+    ("csv-space-separated", {"s.csv": "2 2 2\n"}, ["--trajectory", "s.csv"], ["s.csv", "line 1"]),
+    ("csv-rows-mix-widths", {"m.csv": "x,y\n1,2\n1,2,3\n"}, ["--trajectory", "m.csv"], ["m.csv", "line 3"]),
+    ("json-rows-mix-widths", {"m.json": "[[1, 2], [1, 2, 3]]"}, ["--trajectory", "m.json"], ["m.json", "waypoint 1"]),
+    ("target-farther-than-the-limit", {}, ["--target", "900000", "900000", "900000"],
+     ["target", "1e+06 cm from the base"]),
+    ("csv-waypoint-farther-than-the-limit", {"f.csv": "1,1\n800000,800000\n"}, ["--trajectory", "f.csv"],
+     ["f.csv", "waypoint 1", "from the base"]),
+    ("gamma-negative-with-json", {}, ["--gamma", "-0.5", "--json"], ["gamma"]),
+]
+
+
+@pytest.mark.parametrize(("files", "argv", "words"), [c[1:] for c in BAD_CASES], ids=[c[0] for c in BAD_CASES])
+def test_sim_refuses_bad_input_with_exit_2_and_one_line(here: Path, capsys: pytest.CaptureFixture[str], files: dict,
+                                                        argv: list[str], words: list[str]) -> None:
+    make_files(here, files)
+    ran = run_main(["sim", *argv] if "--duration" in argv else ["sim", *argv, "--duration", "0.05"], capsys)
+    line = one_error_line(ran, words)
+    assert ran.err.strip() == line
+    assert len(line) < 400, line  # a 5000-digit input is not echoed back whole
+    assert ran.out.strip() == ""  # nothing ran
+    assert wrote_nothing(here, files)  # nor wrote
+
+
+# `concord up` cases that must stop before any process starts or any run directory is made
+UP_BAD_CASES = [
+    ("segments-zero", {}, ["--segments", "0"], ["segments"]),
+    ("mode-unknown", {}, ["--mode", "warp"], ["--mode", "warp"]),
+    ("rate-negative", {}, ["--rate", "-5"], ["rate"]),
+    ("segments-beyond-one-process-each", {}, ["--segments", "500"], ["segments", "at most 200"]),
+    ("fault-no-such-segment", {}, ["--fault", "kill:seg9@1s"], ["kill:seg9@1s", "segment 9"]),
+    ("run-dir-is-a-file", {"afile": ""}, ["--run-dir", "afile"], ["--run-dir", "afile"]),
+    ("record-under-a-file", {"afile": ""}, ["--record", "afile/run.mcap"], ["--record", "afile"]),
+    ("rerun-save-to-a-directory", {"adir/keep": ""}, ["--rerun", "save:adir"], ["--rerun", "adir"]),
+    ("centralized-controller", {"s.toml": 'controller = "centralized"\n'}, ["s.toml"], ["controller", "sim"]),
+    ("scenario-name-absolute", {"s.toml": 'name = "/tmp/elsewhere"\n'}, ["s.toml"], ["name"]),
+    ("asu-spacing-tiny", {}, ["--trajectory", "asu", "--spacing", "1e-300"], ["asu", "spacing"]),
+    ("rerun-save-onto-the-recording", {}, ["--record", "rec.mcap", "--rerun", "save:./rec.mcap"],
+     ["--rerun", "the MCAP the recorder writes"]),
+    ("rerun-save-onto-the-default-recording", {}, ["--run-dir", "r", "--rerun", "save:r/run.mcap"],
+     ["--rerun", "r/run.mcap"]),
+    ("rerun-save-trailing-slash", {}, ["--rerun", "save:newdir/"], ["--rerun", "directory"]),
+    ("rerun-url-without-proxy", {}, ["--rerun", "rerun+http://127.0.0.1:9876"], ["--rerun", "ends in /proxy"]),
+    ("rerun-url-nobody-answers", {}, ["--rerun", "rerun+http://127.0.0.1:1/proxy"],
+     ["--rerun", "nothing answers at 127.0.0.1:1"]),
+    ("run-dir-holds-an-earlier-run", {"old/pids.json": "{}", "old/run.mcap": "an earlier run"},
+     ["--run-dir", "old"], ["--run-dir", "holds a run, earlier or still going"]),
+    ("run-dir-empty-path", {}, ["--run-dir", ""], ["--run-dir", "empty"]),
+    ("secure-on-the-peer-topology", {}, ["--secure", "--topology", "peer"], ["--topology peer", "router"]),
+    ("realtime-step-too-long", {}, ["--mode", "realtime", "--rate", "0.1"], ["dt = 10 s", "diverge"]),
+    ("realtime-rate-beyond-a-bus-round", {}, ["--mode", "realtime", "--rate", "100000", "--duration", "1"],
+     ["rate", "at most 1000 Hz", "100000"]),
+    ("realtime-dt-that-would-be-ignored", {}, ["--mode", "realtime", "--rate", "100", "--time-scale", "2", "--dt",
+                                               "0.01"], ["dt", "time_scale / rate = 0.02"]),
+    ("scenario-fault-spec-names-the-file", {"s.toml": 'faults = ["explode:seg3@1s"]\n'}, ["s.toml"],
+     ["scenario", "s.toml", "explode"]),
+    ("realtime-rate-so-low-the-step-is-huge", {}, ["--mode", "realtime", "--rate", "1e-9"],
+     ["rate", "1e-09 Hz", "at most 10 s"]),
+    ("start-timeout-zero", {}, ["--start-timeout", "0"], ["--start-timeout", "> 0"]),
+    ("record-and-no-record", {}, ["--record", "a.mcap", "--no-record"], ["--record and --no-record"]),
+]
+
+
+@pytest.mark.parametrize(("files", "argv", "words"), [c[1:] for c in UP_BAD_CASES],
+                         ids=[c[0] for c in UP_BAD_CASES])
+def test_up_refuses_bad_input_before_anything_starts(here: Path, capsys: pytest.CaptureFixture[str], files: dict,
+                                                     argv: list[str], words: list[str]) -> None:
+    """A process started here would raise (the unit lane's guard): every refusal comes before any."""
+    make_files(here, files)
+    one_error_line(run_main(["up", *argv] if "--duration" in argv else ["up", *argv, "--duration", "0.05"], capsys),
+                   words)
+    assert not (here / "runs").exists()  # no run directory was made
+    assert wrote_nothing(here, files)
+
+
+@pytest.mark.parametrize(("files", "argv", "words"), [
+    ({"afile": ""}, ["suite.toml", "--run-root", "afile"], ["--run-root", "afile"]),
+    ({}, ["suite.toml", "--run-root", ""], ["--run-root", "empty"]),
+    ({"c.toml": 'controller = "centralized"\n[[faults]]\nspec = "kill:seg3@1s"\n'}, ["c.toml"],
+     ["c.toml", "controller", "sim"]),
+    ({"r.toml": 'mode = "realtime"\nintegrator = "rk4"\n[[faults]]\nspec = "kill:seg3@1s"\n'}, ["r.toml"],
+     ["r.toml", "integrator", "euler"]),
+    ({"s.toml": '[[faults]]\nspec = "kill:seg3@1s"\n', "root/s/pids.json": "{}"}, ["s.toml", "--run-root", "root"],
+     ["--run-root", "earlier run"]),
+    ({}, ["suite.toml", "--steps", "2"], ["--steps", "only with --delay-margin"]),
+    ({}, ["--delay-margin", "--steps", "-1"], ["--steps", "between 0 and"]),
+    ({}, ["--delay-margin", "suite.toml"], ["--delay-margin", "no suite"]),
+    ({}, [], ["give a suite file or directory, or --delay-margin"]),
+], ids=["run-root-a-file", "run-root-empty", "centralized", "realtime-rk4", "run-root-holds-a-run",
+        "steps-without-margin", "steps-negative", "margin-and-suite", "nothing-to-run"])
+def test_faults_refuses_what_up_refuses(here: Path, capsys: pytest.CaptureFixture[str], files: dict,
+                                        argv: list[str], words: list[str]) -> None:
+    make_files(here, {"suite.toml": '[[faults]]\nspec = "kill:seg3@1s"\n', **files})
+    one_error_line(run_main(["faults", *argv], capsys), words)
+    assert not (here / "runs").exists()
+
+
+def _foreign_mcap(path: Path, messages: int) -> Path:
+    """An MCAP another tool wrote: one JSON channel ``/imu`` (no messages when ``messages`` is 0)."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        schema = writer.register_schema("imu", "jsonschema", b"{}")
+        channel = writer.register_channel("/imu", "json", schema)
+        for k in range(messages):
+            writer.add_message(channel, log_time=k, publish_time=k, data=b'{"ax": 0.1}')
+        writer.finish()
+    return path
+
+
+@pytest.mark.parametrize("messages", [0, 100], ids=["empty", "foreign"])
+def test_replay_resim_and_report_refuse_an_mcap_that_holds_no_concord_run(here: Path, capsys: pytest.CaptureFixture,
+                                                                          messages: int) -> None:
+    """Exit 2, one line, and an existing output left as it was (no stub, no partial file)."""
+    mcap = _foreign_mcap(here / "other.mcap", messages)
+    (here / "out.rrd").write_bytes(b"an earlier replay")
+    one_error_line(run_main(["replay", "other.mcap", "--save", "out.rrd"], capsys), ["other.mcap", "not a concord run"])
+    assert (here / "out.rrd").read_bytes() == b"an earlier replay"
+    one_error_line(run_main(["replay", "other.mcap"], capsys), ["not a concord run"])  # would be other.rrd
+    one_error_line(run_main(["resim", "other.mcap", "--check"], capsys), ["other.mcap", "not a concord run"])
+    one_error_line(run_main(["report", "other.mcap", "--out", "figs"], capsys), ["other.mcap", "not a concord run"])
+    assert mcap.stat().st_size > 0 and wrote_nothing(here, {"other.mcap": "", "out.rrd": ""})
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """The bytes of a small recorded in-process run (``concord sim --record``, the cores on the loopback)."""
+    path = tmp_path_factory.mktemp("small") / "run.mcap"
+    assert cli.main(["sim", "--segments", "3", "--duration", "0.2", "--record", str(path)]) in (0, 1)
+    return path.read_bytes()
+
+
+@pytest.mark.parametrize(("name", "argv", "words"), [
+    ("run.mcap", ["--save", "run.mcap"], ["--save", "run.mcap", "being replayed"]),
+    ("run.mcap", ["--save", "./run.mcap"], ["--save", "being replayed"]),
+    ("run.rrd", [], ["--save", "run.rrd", "being replayed", "name another file with --save"]),
+    ("run.mcap", ["--save", "newdir/"], ["--save", "newdir/", "directory"]),
+    ("run.mcap", ["--save", ""], ["--save", "empty"]),
+    ("run.mcap", ["--connect", "rerun+http://127.0.0.1:1/proxy"], ["--connect", "nothing answers at 127.0.0.1:1"]),
+    ("run.mcap", ["--connect", "http://x"], ["--connect", "http://x"]),
+    ("run.mcap", ["--every", "0"], ["--every", ">= 1"]),
+], ids=["save-onto-input", "save-onto-input-relative", "default-onto-input", "save-trailing-slash",
+        "save-empty", "connect-nobody-answers", "connect-not-a-rerun-url", "every-zero"])
+def test_replay_refuses_an_output_it_cannot_or_must_not_write(here: Path, capsys: pytest.CaptureFixture,
+                                                              small_run: bytes, name: str, argv: list[str],
+                                                              words: list[str]) -> None:
+    (here / name).write_bytes(small_run)
+    one_error_line(run_main(["replay", name, *argv], capsys), words)
+    assert (here / name).read_bytes() == small_run  # the recording is untouched
+    assert wrote_nothing(here, {name: ""})
+
+
+def test_resim_and_replay_take_a_run_directory_as_report_does(here: Path, capsys: pytest.CaptureFixture,
+                                                              small_run: bytes) -> None:
+    """``concord resim runs/X`` used to say "no such MCAP file" of a directory that holds one."""
+    (here / "run1").mkdir()
+    (here / "run1" / "run.mcap").write_bytes(small_run)
+    (here / "empty_run").mkdir()
+    checked = run_main(["resim", "run1", "--check", "--json"], capsys)
+    assert checked.code == 0, checked.err
+    report = last_json(checked)
+    assert report["mcap"] == str(Path("run1") / "run.mcap")
+    assert report["mismatches"] == 0 and report["commands_checked"] == 3 * 20  # 3 agents, 20 ticks of 0.01 s
+    replayed = run_main(["replay", "run1"], capsys)
+    assert replayed.code == 0 and (here / "run1" / "run.rrd").stat().st_size > 0, replayed.err
+    for command in ("resim", "replay"):
+        one_error_line(run_main([command, "empty_run"], capsys), ["empty_run", "no run.mcap"])
+
+
+def test_report_names_its_out_flag_and_a_run_dir_without_a_run(here: Path, capsys: pytest.CaptureFixture,
+                                                               small_run: bytes) -> None:
+    (here / "run.mcap").write_bytes(small_run)
+    (here / "afile").write_text("")
+    (here / "empty_run").mkdir()
+    one_error_line(run_main(["report", "run.mcap", "--out", "afile"], capsys), ["--out", "afile", "not a directory"])
+    one_error_line(run_main(["report", "empty_run", "--out", "figs"], capsys),
+                   ["empty_run", "neither series.npz", "nor run.mcap"])
+    np.savez(here / "other.npz", something=np.arange(3))
+    one_error_line(run_main(["report", "other.npz", "--out", "figs"], capsys), ["other.npz", "not a series.npz"])
+    assert not (here / "figs").exists()
+
+
+def test_sim_says_it_injects_no_faults(here: Path, capsys: pytest.CaptureFixture) -> None:
+    (here / "s.toml").write_text('duration = 0.05\n[[faults]]\nspec = "kill:seg3@0.02s"\n')
+    ran = run_main(["sim", "s.toml", "--json"], capsys)
+    assert ran.code in (0, 1), ran.err
+    assert "sim injects no faults (1 in the scenario)" in ran.err
+    assert last_json(ran)["ticks"] == 5
+    (here / "late.toml").write_text('duration = 0.05\n[[faults]]\nspec = "kill:seg3@1s"\n')  # as up would
+    one_error_line(run_main(["sim", "late.toml"], capsys), ["kill:seg3@1s", "the run ends at 0.05 s"])
+
+
+# ----------------------------------------------------------------------------- good input, with the theory's numbers
+
+WAYPOINTS = [[-1.5, 3.5], [-1.0, 3.7], [-0.6, 3.3]]
+RK4_RUN = ["--duration", "20", "--dt", "0.02", "--integrator", "rk4", "--json"]
+
+
+def assert_reached_and_decayed_since(summary: dict, waypoints: list[list[float]]) -> None:
+    """Every waypoint reached, and the last one's error decayed as ``|E| = |E_a| e^{-K t}`` (eq. 24, RK4) since its
+    arrival tick a: ``|E_a|`` is below gamma and above gamma e^{-K dt} (the tick before was not below it)."""
+    assert summary["converged"] is True
+    assert summary["waypoints"] == summary["waypoints_reached"] == len(waypoints)
+    dt, ticks, arrival = summary["dt"], summary["ticks"], summary["arrival_ticks"][-1]
+    hi = GAMMA * math.exp(-GAIN * dt * (ticks - arrival)) * (1 + RK4_REL)
+    lo = GAMMA * math.exp(-GAIN * dt * (ticks - arrival + 1)) * (1 - RK4_REL)
+    assert lo <= summary["final_error"] <= hi, (lo, summary["final_error"], hi)
+    # the tip is the sum of the global chords: the summary's chords and its error agree to round-off
+    tip = np.sum(summary["final_p_global"], axis=0)
+    last = np.array([*waypoints[-1], 0.0][:3])
+    assert abs(np.linalg.norm(tip - last) - summary["final_error"]) < 1e-12
+
+
+def test_valid_csv_waypoints_run_and_converge(here: Path, capsys: pytest.CaptureFixture) -> None:
+    text = "# a comment\nx,y\n" + "\n".join(f"{x},{y}" for x, y in WAYPOINTS) + "\n"
+    (here / "wp.csv").write_text(text)
+    ran = run_main(["sim", "--trajectory", "wp.csv", *RK4_RUN], capsys)
+    assert ran.code == 0, ran.err
+    assert_reached_and_decayed_since(last_json(ran), WAYPOINTS)
+
+
+def test_valid_json_waypoints_run_and_converge(here: Path, capsys: pytest.CaptureFixture) -> None:
+    wps3 = [[x, y, 0.1 * k] for k, (x, y) in enumerate(WAYPOINTS)]
+    (here / "wp.json").write_text(json.dumps({"waypoints": wps3}))
+    ran = run_main(["sim", "--trajectory", "wp.json", *RK4_RUN], capsys)
+    assert ran.code == 0, ran.err
+    assert_reached_and_decayed_since(last_json(ran), wps3)
+
+
+def test_flag_overrides_scenario_key(here: Path, capsys: pytest.CaptureFixture) -> None:
+    scen = str(SCENARIOS / "paper_regulation_k0.764.toml")
+    flags = ["--duration", "0.5", "--integrator", "rk4", "--json"]
+    base = last_json(run_main(["sim", scen, *flags], capsys))
+    over = last_json(run_main(["sim", scen, *flags, "--gain", "1.5", "--segments", "4"], capsys))
+    assert base["gain"] == 0.764 and base["segments"] == 5
+    assert over["gain"] == 1.5 and over["segments"] == 4
+    assert len(over["final_lengths"]) == 4
+    assert base["ticks"] == over["ticks"] == 50  # the scenario's dt (0.01) still applies
+    for s in (base, over):  # |E| = |E0| e^{-K t}, each with its own gain
+        assert s["final_error"] == pytest.approx(s["initial_error"] * math.exp(-s["gain"] * 0.5), rel=RK4_REL)
+
+
+def test_json_summary_carries_the_contract(here: Path, capsys: pytest.CaptureFixture) -> None:
+    ran = run_main(["sim", "--segments", "3", "--target", "1.0", "2.0", "--duration", "15", "--dt", "0.02",
+                    "--integrator", "rk4", "--json"], capsys)
+    assert ran.code == 0, ran.err
+    s = last_json(ran)
+    missing = [k for k in CONTRACT if k not in s]
+    assert not missing, missing
+    assert s["segments"] == 3 and s["gain"] == 0.764 and s["dt"] == 0.02
+    assert s["ticks"] == 750 and s["sim_time"] == pytest.approx(15.0, rel=1e-12)
+    assert s["converged"] is True and s["waypoints"] == 1 and s["waypoints_reached"] == 1
+    assert s["initial_length"] == 3.0
+    assert len(s["final_lengths"]) == 3
+    assert len(s["final_p_global"]) == 3 and all(len(r) == 3 for r in s["final_p_global"])
+    assert s["mcap"] is None
+    assert s["final_error"] == pytest.approx(s["initial_error"] * math.exp(-GAIN * 15.0), rel=RK4_REL)
+    assert isinstance(s["rmse"], float) and s["rmse_pct_length"] == pytest.approx(100 * s["rmse"] / 3.0)
+
+
+def test_a_realtime_scenario_steps_time_scale_over_rate_in_sim_as_in_up(here: Path, capsys) -> None:
+    """The realtime step is one period of simulated time; sim used the default dt and ran twice the ticks."""
+    (here / "rt.toml").write_text('mode = "realtime"\nrate = 50.0\nduration = 4.0\n')
+    s = last_json(run_main(["sim", "rt.toml", "--json"], capsys))
+    assert s["dt"] == 0.02 and s["ticks"] == 200
+
+
+def test_a_duration_that_is_no_whole_number_of_steps_is_noted(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """``--duration 0.006`` ran one tick of 0.01 s without a word."""
+    ran = run_main(["sim", "--duration", "0.006", "--json"], capsys)
+    assert ran.code in (0, 1), ran.err
+    assert "concord: note: duration 0.006 s is 0.6 steps of 0.01 s; the run takes 1 (0.01 s)" in ran.err
+    assert last_json(ran)["ticks"] == 1
+    whole = run_main(["sim", "--duration", "0.3", "--json"], capsys)  # 0.3 / 0.01 is 29.999...: no note
+    assert "note: duration" not in whole.err, whole.err
+
+
+def test_a_realtime_scenario_is_checked_at_its_own_step(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """K = 300 is unstable at the default dt = 0.01 s but not at a 1 kHz realtime step (0.001 s): the
+    check used to run first at the dt the realtime run never takes."""
+    (here / "s.toml").write_text('mode = "realtime"\nrate = 1000\ngain = 300\n')
+    ran = run_main(["sim", "s.toml", "--duration", "0.05", "--json"], capsys)
+    assert ran.code in (0, 1), ran.err
+    assert last_json(ran)["dt"] == 0.001
+
+
+@pytest.mark.parametrize("command", ["sim", "up"])
+def test_a_scenario_key_of_the_other_timing_mode_is_noted_like_its_flag(tmp_path: Path, capsys, command: str) -> None:
+    """``rate = 50`` in a lockstep scenario was dropped without a word (the flag got a note)."""
+    s_toml = tmp_path / "s.toml"
+    s_toml.write_text('mode = "lockstep"\nrate = 50\ntime_scale = 2\n')
+    capsys.readouterr()
+    cli.config_from_args(cli.build_parser().parse_args([command, str(s_toml)]))
+    cli.config_from_args(cli.build_parser().parse_args([command, str(s_toml), "--rate", "60"]
+                                                       if command == "up" else [command, str(s_toml)]))
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[0] == (f"concord: note: rate ({s_toml}), time_scale ({s_toml}) only apply in realtime mode; "
+                        "this run is lockstep")
+    if command == "up":  # a flag that overrides the key is named as the flag
+        assert lines[1] == (f"concord: note: --rate, time_scale ({s_toml}) only apply in realtime mode; "
+                            "this run is lockstep")
+
+
+def test_up_notes_flags_that_its_timing_mode_does_not_use(capsys: pytest.CaptureFixture) -> None:
+    """--rate in lockstep, or --cmd-timeout in realtime, used to be dropped without a word."""
+
+    def note(argv: list[str], mode: str) -> str:
+        cli._note_settings_of_the_other_mode(cli.build_parser().parse_args(["up", *argv]), mode)
+        return capsys.readouterr().err.strip()
+
+    assert note(["--rate", "50", "--time-scale", "2"], "lockstep") == \
+        "concord: note: --rate, --time-scale only apply in realtime mode; this run is lockstep"
+    assert note(["--cmd-timeout", "3"], "realtime") == \
+        "concord: note: --cmd-timeout only applies in lockstep mode; this run is realtime"
+    assert note(["--cmd-timeout", "3", "--segments", "3"], "lockstep") == ""
+
+
+def test_a_stop_signal_before_the_launcher_takes_over_is_an_orderly_exit(monkeypatch, capsys) -> None:
+    """Ctrl-C while the CLI imported printed a traceback, and SIGTERM ended it silently: concord.cli.entry turns
+    both into EarlyStop, and an interrupted ``up --json`` still ends with its ``ended_early`` line."""
+    from concord.cli.entry import EarlyStop, _raise_early_stop
+
+    with pytest.raises(EarlyStop) as raised:
+        _raise_early_stop(signal.SIGTERM, None)
+    assert raised.value.signum == signal.SIGTERM and isinstance(raised.value, KeyboardInterrupt)
+
+    def stopped(_args: object) -> int:
+        raise EarlyStop(signal.SIGTERM)
+
+    monkeypatch.setitem(cli.COMMANDS, "up", stopped)
+    assert cli.main(["up", "--json"]) == 128 + signal.SIGTERM
+    out, err = capsys.readouterr()
+    assert json.loads(out.strip().splitlines()[-1]) == {"status": "ended_early", "exit": 143, "run_dir": None}
+    assert err.strip() == "concord: interrupted"
+    monkeypatch.setitem(cli.COMMANDS, "sim", lambda _a: (_ for _ in ()).throw(KeyboardInterrupt()))
+    assert cli.main(["sim"]) == 128 + signal.SIGINT  # a plain Ctrl-C: no JSON line outside up
+    assert capsys.readouterr().out == ""
+
+
+def test_up_takes_the_router_topology_above_the_peer_limit() -> None:
+    """A full mesh of N + 2 zenoh peers stalled at N = 100 here: above PEER_MAX_SEGMENTS, up starts a router."""
+    from concord.launch.launcher import PEER_MAX_SEGMENTS, default_topology
+
+    assert default_topology(1) == default_topology(PEER_MAX_SEGMENTS) == "peer"
+    assert default_topology(PEER_MAX_SEGMENTS + 1) == default_topology(200) == "router"
+    design = " ".join((ROOT / "docs" / "design.md").read_text().split())
+    assert f"`PEER_MAX_SEGMENTS` ({PEER_MAX_SEGMENTS}) segments `concord up` runs them so, above it a router" in design
+
+
+# ----------------------------------------------------------------------------- the human summary of a distributed run
+
+
+def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files() -> None:
+    summary = {"mode": "realtime", "achieved_rate_hz": 99.94, "rate_hz": 100.0, "deadline_misses": 3,
+               "status": "cut_short", "run_dir": "runs/r", "mcap": "runs/r/run.mcap",
+               "faults": [{"spec": "kill:seg3@5s", "phase": "start", "sim_time": 5.004},
+                          {"spec": "stop:seg2@1s+2s", "phase": "end", "sim_time": 3.0}]}
+    assert cli._run_lines(summary) == [
+        "realtime 99.9 Hz of 100 Hz, 3 deadline misses",
+        "status cut_short",
+        "faults kill:seg3@5s (sim 5.00 s)",
+        "run runs/r  recorded runs/r/run.mcap",
+    ]
+    assert cli._run_lines({"mode": "lockstep", "status": "ok", "faults": [], "mcap": None}) == []
+    assert cli._run_lines({**summary, "stale_rounds": 32, "faults": [], "status": "ok", "mcap": None})[0] == \
+        "realtime 99.9 Hz of 100 Hz, 3 deadline misses, 32 ticks with a segment held still (stale)"
+    assert cli._run_lines({"secure": {"creds": "runs/r/creds", "tls": True}}) == [
+        "secure bus: router with passwords and access control, TLS (credentials in runs/r/creds)"]
+    assert cli._run_lines({"topology": "router"}) == [
+        "bus: router topology (a router process, every other process its client)"]
+
+
+def test_a_lockstep_summary_says_when_rounds_held_a_silent_segment() -> None:
+    lines = cli._run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 199, "cmd_timeout": 0.003})
+    assert any(ln.startswith("199 of 300 ticks held a silent segment still") and "differs from 'concord sim'" in ln
+               and ln.endswith("raise --cmd-timeout") for ln in lines), lines
+    faulted = cli._run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 199, "cmd_timeout": 1.0,
+                              "faults": [{"spec": "stop:seg2@1s+2sw", "phase": "start", "sim_time": 1.0}]})
+    held = [ln for ln in faulted if "held a silent segment" in ln]
+    assert held and "raise --cmd-timeout" not in held[0], faulted  # a freeze someone asked for: no advice
+    assert not any("held" in ln for ln in cli._run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 0}))
+
+
+def test_a_summary_names_what_the_run_started_without() -> None:
+    lines = cli._run_lines({"mode": "lockstep", "ticks": 5, "stale_rounds": 0, "start_missing": [2],
+                            "start_without_leader": True, "start_timeout": 60.0})
+    assert "started without segments [2] and the leader: not up within --start-timeout 60 s" in lines, lines
+
+
+def test_the_json_summary_has_null_for_a_number_that_is_not_finite() -> None:
+    assert cli._nonfinite_as_null({"e": float("nan"), "l": [1.0, float("inf")], "n": 3}) == {
+        "e": None, "l": [1.0, None], "n": 3}
+
+
+def test_the_suite_table_names_a_fault_that_did_not_happen_and_the_run_status() -> None:
+    from concord.faults.suite import format_suite
+
+    row = {"scenario": "late", "faults": "stop:seg3@7s+5sw", "detection_ms": None, "converged": True,
+           "reconverge_s": None, "final_error": 1e-3, "max_error_after_fault": None, "lost_ticks": 0,
+           "status": "ok", "not_fired": ["stop:seg3@7s+5sw (end): the run ended first"]}
+    lines = format_suite({"runs": [row, {**row, "scenario": "cut", "not_fired": [], "status": "cut_short",
+                                         "max_error_after_fault": 4.8}]}).splitlines()
+    assert lines[1].split()[-4:] == ["1.00e-03", "-", "0", "ok"]
+    assert lines[2] == "  late: fault stop:seg3@7s+5sw (end): the run ended first did not happen"
+    assert lines[3].split()[-3:] == ["4.800", "0", "cut_short"]
+    assert lines[-1].startswith("detect ms: from the first fault to a death or stale event of its own target")
+
+
+def test_detection_is_of_the_faulted_process_within_the_fault() -> None:
+    """A walk saw "detect 10680 ms" for a 50 ms delay nothing detects: the first stale event of any
+    segment, long after the fault, had been taken for its detection."""
+    from concord.faults.suite import DETECTION_SLACK_NS, first_detection_ms
+
+    ms = 1_000_000
+
+    def fault(kind: str, spec: str, target: str, segment: int) -> SimpleNamespace:
+        return SimpleNamespace(kind=kind, segment=segment, detail=json.dumps({"spec": spec, "target": target}))
+
+    def ev(kind: str, segment: int) -> SimpleNamespace:
+        return SimpleNamespace(kind=kind, segment=segment, detail="")
+
+    delay = [(1000 * ms, fault("fault", "delay:seg3@1s+2s=50ms", "seg3", 3)),
+             (3000 * ms, fault("fault_end", "delay:seg3@1s+2s=50ms", "seg3", 3)),
+             (2000 * ms, ev("stale", 1)),  # another segment, under load
+             (3000 * ms + DETECTION_SLACK_NS + 1, ev("stale", 3))]  # after it ended
+    assert first_detection_ms(delay) is None
+    delay.append((2500 * ms, ev("stale", 3)))
+    assert first_detection_ms(delay) == 1500.0
+    kill = [(5000 * ms, fault("fault", "kill:seg4@5s", "seg4", 4)), (4000 * ms, ev("death", 4)),
+            (5040 * ms, ev("death", 4))]  # a kill has no end
+    assert first_detection_ms(kill) == 40.0
+    leader = [(1000 * ms, fault("fault", "kill:leader@1s", "leader", 0)), (1100 * ms, ev("death", 2)),
+              (1900 * ms, ev("leader_lost", 0))]
+    assert first_detection_ms(leader) == 900.0
+    assert first_detection_ms([(0, ev("stale", 1))]) is None  # no fault at all
+
+
+def test_the_delay_margin_lines_name_the_bracket_the_model_and_tau_star() -> None:
+    from concord.faults.suite import format_delay_margin
+
+    row = {"sim_delay_s": 0.1, "converged": True, "envelope_ratio": 0.3, "final_error": 1e-4}
+    result = {"runs": [row, {**row, "sim_delay_s": 0.6, "converged": False, "envelope_ratio": 4.0}],
+              "bracket_sim_s": [0.3375, 0.35], "theory_tau_star_s": 0.4342,
+              "model": {"sim_s": 0.34, "ticks": 17, "radius_below": 0.99950, "radius_at": 1.00085}}
+    lines = format_delay_margin(result)
+    assert lines[0].startswith("delay 0.1000 s (sim)  converges") and "DIVERGES" in lines[1]
+    assert lines[2] == "measured margin (sim): between 0.3375 and 0.3500 s"
+    assert lines[3].startswith("characteristic equation: 0.3400 s (first unstable at 17 ticks")
+    assert lines[4] == "theory tau* = pi / (2 lambda_max) = 0.4342 s (every term delayed alike)"
+    assert format_delay_margin({**result, "bracket_sim_s": None})[2].startswith("measured margin (sim): none")
+
+
+# ----------------------------------------------------------------------------- the processes' flags, in process
+
+
+def _process_main(module: str) -> Callable[[list[str]], int | None]:
+    import importlib
+
+    return importlib.import_module(f"{module}.process").main
+
+
+@pytest.mark.parametrize(("module", "env", "words"), [
+    ("tip_leader", {"CONCORD_TARGET": "foo"}, ["CONCORD_TARGET", "foo"]),
+    ("tip_leader", {"CONCORD_GAIN": "abc"}, ["--gain", "abc"]),
+    ("plant", {"CONCORD_DURATION": "x"}, ["--duration", "'x'"]),
+    ("plant", {"CONCORD_MODE": "fast"}, ["--mode", "fast"]),
+    ("plant", {"CONCORD_SEGMENTS": "5.5"}, ["--segments", "5.5"]),
+    ("segment_agent", {"CONCORD_MODE": "fast", "SEGMENT_INDEX": "1"}, ["--mode", "fast"]),
+    ("recorder", {}, ["--out"]),
+    ("plant", {"CONCORD_RESULT": "/nonexistent/result.json"}, ["--result", "/nonexistent/result.json"]),
+    ("plant", {"CONCORD_REPAIR": "brdge"}, ["CONCORD_REPAIR", "brdge"]),
+    ("plant", {"CONCORD_LISTEN": "tcp/127.0.0.1:notaport"}, ["CONCORD_LISTEN", "port must be a number"]),
+    ("plant", {"CONCORD_CONNECT": "tcp/127.0.0.1:99999"}, ["CONCORD_CONNECT", "99999", "0 to 65535"]),
+    ("tip_leader", {"CONCORD_CONNECT": "tcp/127.0.0.1"}, ["CONCORD_CONNECT", "port"]),
+    ("segment_agent", {"SEGMENT_INDEX": "4294967296"}, ["--index", "4294967296"]),
+    ("tip_leader", {"CONCORD_GAIN": "-1"}, ["CONCORD_GAIN='-1'", "--gain", "> 0"]),
+    ("plant", {"CONCORD_DT": "nan"}, ["CONCORD_DT='nan'", "--dt", "must be a finite number"]),
+    ("plant", {"CONCORD_SEGMENTS": "0"}, ["CONCORD_SEGMENTS='0'", "--segments"]),
+    ("plant", {"CONCORD_INTEGRATOR": "rk5"}, ["CONCORD_INTEGRATOR='rk5'", "--integrator", "rk4"]),
+    ("segment_agent", {"SEGMENT_INDEX": "0"}, ["SEGMENT_INDEX='0'", "--index"]),
+    ("segment_agent", {"SEGMENT_INDEX": "1", "CONCORD_CLAIM_TIMEOUT": "-1"}, ["CONCORD_CLAIM_TIMEOUT='-1'"]),
+    ("recorder", {"CONCORD_ROBOT": "a/b"}, ["CONCORD_ROBOT='a/b'", "--robot"]),
+    ("plant", {"CONCORD_CONNECT": "garbage"}, ["CONCORD_CONNECT", "garbage"]),
+])
+def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
+        here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, module: str, env: dict,
+        words: list[str]) -> None:
+    """As compose starts them: settings come from the environment, and a bad one is bad input, not a traceback
+    (and refused before the process opens its bus: the unit lane would refuse that)."""
+    for var, value in env.items():
+        monkeypatch.setenv(var, value)
+    one_error_line(run_main([], capsys, _process_main(module)), words)
+
+
+def test_a_flag_on_the_command_line_is_named_even_when_its_variable_is_set(here: Path, monkeypatch, capsys) -> None:
+    """The command line wins over the environment, and so does its name in the error."""
+    monkeypatch.setenv("CONCORD_DT", "abc")
+    line = one_error_line(run_main(["--dt=0"], capsys, _process_main("plant")), ["--dt", "> 0"])
+    assert "CONCORD_DT" not in line
+
+
+@pytest.mark.parametrize("argv", [
+    ["--role", "agent", "--endpoint", "tcp/127.0.0.1:1", "--segments", "0"],
+    ["--role", "agent", "--endpoint", "tcp/127.0.0.1:1", "--segments", "3", "--index", "4"],
+    ["--role", "plant", "--endpoint", "tcp/127.0.0.1:1", "--segments", "3", "--ticks", "0"],
+])
+def test_the_bare_loops_processes_refuse_bad_arguments(argv: list[str], capsys: pytest.CaptureFixture) -> None:
+    import concord.bench.bare as bench_bare
+
+    ran = run_main(argv, capsys, bench_bare.main)
+    assert ran.code == EXIT_BAD_INPUT and ran.err.count("\n") == 1, ran.err
+
+
+@pytest.mark.parametrize("argv", [["loop", "--ticks", "0"], ["loop", "--segments", "0"],
+                                  ["loop", "--segments", "201"]])
+def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], capsys: pytest.CaptureFixture) -> None:
+    one_error_line(run_main(["bench", *argv], capsys), ["--ticks must be >= 1", "--segments between 1 and 200"])

@@ -1,0 +1,205 @@
+"""A run's configuration beyond its scenario, in process: fault specs, and the secure bus's identities, access
+control and credential files (docs/secure.md).  What needs openssl or a router: tests/system/test_secure.py."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import stat
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from bus_config.transport.secure import access_control, grants, identities, load_creds, write_creds
+from concord.cli.main import main as concord_main
+from concord.config import ConfigError
+from concord.faults.inject import parse_fault, parse_faults
+from segment_agent.process import main as agent_main
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def run(entry: Callable[[list[str]], int | None], argv: list[str], capsys: pytest.CaptureFixture[str]):
+    capsys.readouterr()
+    try:
+        code = entry(argv)
+    except SystemExit as exc:
+        code = exc.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+# ----------------------------------------------------------------------------- fault specs
+
+
+def test_fault_specs_parse() -> None:
+    f = parse_fault("delay:seg3=50ms@5s+10s", 5)
+    assert (f.action, f.segment, f.amount, f.at, f.duration, f.wall) == ("delay", 3, 0.05, 5.0, 10.0, False)
+    assert not f.duration_wall
+    assert parse_fault("stop:leader@2sw+1s").wall
+    frozen = parse_fault("stop:seg3@3s+2sw", 5)
+    assert (frozen.wall, frozen.duration, frozen.duration_wall) == (False, 2.0, True)
+    assert parse_fault("stop:plant@3s+500msw").duration_wall
+    assert parse_fault("kill:leader@1s").segment == 0 and parse_fault("restart:seg12@9s").segment == 12
+
+
+@pytest.mark.parametrize("bad", [
+    "kill:seg9@1s", "explode:seg1@1s", "stop:seg1@1s", "delay:seg1@1s+1s", "kill:seg1", "restart:plant@1s",
+    "kill:robot@1s",
+    "kill:seg3@1s+2s", "term:seg3@1s+2s", "restart:seg3@1s+2s",  # a duration means nothing there
+    "kill:seg3@5", "stop:seg3@5s+2",  # times need a unit
+    "stop:plant@3s+2s",  # sim time stops with the plant: its SIGCONT would never come
+    "restart:recorder@1s", "delay:seg0=1ms@1s+1s",
+])
+def test_fault_specs_that_cannot_happen_are_refused(bad: str) -> None:
+    with pytest.raises(ConfigError, match="fault"):
+        parse_fault(bad, 5)
+
+
+@pytest.mark.parametrize(("bad", "words"), [
+    ("stop:seg3@3s+-2s", "negative"), ("delay:seg3=-50ms@1s+1s", "negative"), ("kill:seg3@-1s", "negative"),
+    ("stop:seg3@3s+0s", "no duration"), ("delay:recorder=20ms@1s+1s", "recorder publishes nothing"),
+    ("kill:seg9@1s", "no segment 9"), ("explode:seg1@1s", "unknown action"),
+])
+def test_a_refused_fault_spec_says_what_is_wrong(bad: str, words: str) -> None:
+    """Found by a walk through the faults: each of these says what is wrong, not just the grammar."""
+    with pytest.raises(ConfigError, match=words):
+        parse_fault(bad, 5)
+
+
+def test_a_fault_after_the_run_is_refused_unless_it_is_in_wall_time() -> None:
+    with pytest.raises(ConfigError, match="at 30 s of sim time, but the run ends at 8 s"):
+        parse_faults(["kill:seg2@1s", "kill:seg3@30s"], 5, duration=8.0)
+    assert len(parse_faults(["kill:seg3@30sw"], 5, duration=8.0)) == 1  # wall time: it may still come
+
+
+# ----------------------------------------------------------------------------- the secure bus's configuration
+
+
+def test_acl_grants_follow_the_design() -> None:
+    g = grants("arm", 5)
+    p = "concord/arm"
+    assert g["seg3"].put == (f"{p}/seg/3/state", f"{p}/seg/3/cmd")
+    assert set(g["seg3"].sub) == {f"{p}/seg/3/sense", f"{p}/seg/2/state", f"{p}/seg/4/state", f"{p}/leader/term"}
+    assert g["seg3"].tokens == (f"{p}/seg/3/alive",)
+    assert set(g["seg1"].sub) == {f"{p}/seg/1/sense", f"{p}/seg/2/state", f"{p}/leader/term"}
+    assert set(g["plant"].put) == {f"{p}/seg/{i}/sense" for i in range(1, 6)} | {f"{p}/tip", f"{p}/event"}
+    assert set(g["leader"].put) == {f"{p}/leader/term", f"{p}/event"} and g["leader"].tokens == (f"{p}/leader/alive",)
+    assert g["viewer"].put == () and g["viewer"].tokens == () and g["recorder"].put == ()
+    assert grants("arm", 5, bridge=True)["seg3"].sub[1] == f"{p}/seg/*/state"
+    acl = access_control("arm", 5)
+    assert acl["default_permission"] == "deny" and acl["enabled"] is True
+    assert {s["id"] for s in acl["subjects"]} == set(identities(5))
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert all(r["permission"] == "allow" for r in rules.values())
+    # writer-side filtering: segment 3's publishers learn of the recorder's and its neighbours' subscriptions
+    assert rules["seg3.put-match"]["key_exprs"] == [f"{p}/**", f"{p}/seg/*/cmd", f"{p}/seg/3/state"]
+    for policy in acl["policies"]:
+        assert set(policy["rules"]) <= set(rules) and policy["subjects"] == [policy["id"]]
+
+
+def test_shipped_example_profile_is_what_the_generator_writes() -> None:
+    text = (ROOT / "bus_config" / "transport" / "profiles" / "secure-router.json5").read_text()
+    shipped = json.loads("".join(ln for ln in text.splitlines(keepends=True) if not ln.lstrip().startswith("//")))
+    assert shipped["access_control"] == access_control("arm", 5)
+    assert shipped["transport"]["auth"]["usrpwd"]["dictionary_file"] == "dictionary.txt"
+
+
+def test_creds_command_writes_private_files_and_prints_no_password(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "creds"
+    code, stdout, stderr = run(concord_main, ["creds", "--segments", "3", "--out", str(out), "--json"], capsys)
+    assert code == 0, stderr
+    info = json.loads(stdout.strip().splitlines()[-1])
+    assert set(info["profiles"]) == {"seg1", "seg2", "seg3", "plant", "leader", "recorder", "viewer", "operator"}
+    assert stat.S_IMODE(out.stat().st_mode) == 0o700
+    for path in out.rglob("*"):
+        assert stat.S_IMODE(path.stat().st_mode) == (0o700 if path.is_dir() else 0o600), path
+    passwords = [line.split(":", 1)[1] for line in (out / "dictionary.txt").read_text().splitlines()]
+    assert len(passwords) == 8 and len(set(passwords)) == 8 and all(len(pw) >= 32 for pw in passwords)
+    assert not [pw for pw in passwords if pw in stdout or pw in stderr]
+    code, _out, stderr = run(concord_main, ["creds", "--segments", "3", "--out", str(out)], capsys)
+    assert code == 2 and "not empty" in one_line(stderr)
+    code, _out, stderr = run(concord_main, ["creds", "--segments", "0", "--out", str(tmp_path / "x")], capsys)
+    assert code == 2 and "--segments" in one_line(stderr) and not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--tls", "--tls-host", ""], "--tls-host: '' is not a host name"),
+    (["--tls", "--tls-host", "a b"], "--tls-host: 'a b' is not a host name"),
+    (["--tls-host", "router.example"], "--tls-host: only with --tls"),
+])
+def test_creds_refuses_bad_tls_hosts_before_writing(tmp_path: Path, capsys, argv: list[str], words: str) -> None:
+    out = tmp_path / "creds"
+    code, _out, stderr = run(concord_main, ["creds", "--segments", "2", "--out", str(out), *argv], capsys)
+    assert code == 2 and words in one_line(stderr), stderr
+    assert not out.exists()
+
+
+def test_credentials_that_were_moved_are_refused_up_front(tmp_path: Path, capsys) -> None:
+    """The profiles name their files by absolute path: a copied directory's router read the original's
+    dictionary, and every client timed out after 10 s. load_creds now names the stray path."""
+    write_creds(tmp_path / "a", "arm", 2)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    with pytest.raises(ValueError, match=r"router.json5 names .*/a/dictionary.txt, outside this directory"):
+        load_creds(tmp_path / "b")
+    assert load_creds(tmp_path / "a").segments == 2
+    code, _out, stderr = run(concord_main, ["up", "--creds", str(tmp_path / "b"), "--segments", "2", "--duration",
+                                            "0.1", "--run-dir", str(tmp_path / "run")], capsys)
+    assert code == 2 and "outside this directory" in one_line(stderr)
+    assert not (tmp_path / "run").exists()  # refused before anything ran
+
+
+def test_a_damaged_profile_in_creds_is_bad_input_up_front(tmp_path: Path, capsys) -> None:
+    """A client profile or the router's that zenoh cannot read is named at once, exit 2 (an agent used to
+    die at its start while the run went on without it, 'converged', exit 0)."""
+    write_creds(tmp_path / "c", "arm", 3)
+    seg2 = tmp_path / "c" / "seg2.json5"
+    seg2.write_text(seg2.read_text()[:100])
+    with pytest.raises(ValueError, match=r"bad zenoh profile .*seg2.json5"):
+        load_creds(tmp_path / "c")
+    code, _out, stderr = run(concord_main, ["up", "--creds", str(tmp_path / "c"), "--segments", "3", "--duration",
+                                            "0.1", "--run-dir", str(tmp_path / "run")], capsys)
+    assert code == 2 and "seg2.json5" in one_line(stderr)
+    assert not (tmp_path / "run").exists()
+    (tmp_path / "c" / "router.json5").write_text("")
+    with pytest.raises(ValueError, match=r"bad zenoh profile .*router.json5"):
+        load_creds(tmp_path / "c")
+
+
+def test_up_secure_with_given_creds_checks_them(tmp_path: Path, capsys) -> None:
+    creds = write_creds(tmp_path / "c", "arm", 2)
+    code, _out, stderr = run(concord_main, ["up", "--segments", "3", "--secure", "--creds", str(creds.directory),
+                                            "--duration", "1", "--run-dir", str(tmp_path / "r")], capsys)
+    assert code == 2 and "--creds" in one_line(stderr) and "2 segment" in stderr
+    code, _out, stderr = run(concord_main, ["up", "--segments", "2", "--robot", "leg", "--creds",
+                                            str(creds.directory), "--duration", "1", "--run-dir",
+                                            str(tmp_path / "r2")], capsys)
+    assert code == 2 and "robot" in one_line(stderr)
+    assert load_creds(creds.directory).segments == 2
+    assert not (tmp_path / "r").exists() and not (tmp_path / "r2").exists()
+
+
+def test_an_agent_on_the_secure_bus_takes_its_index_from_its_credentials_not_a_claim(tmp_path: Path,
+                                                                                      capsys) -> None:
+    """``--index auto`` with a profile that logs in is refused before any bus is opened."""
+    creds = write_creds(tmp_path / "c", "arm", 3)
+    code, _out, stderr = run(agent_main, ["--index", "auto", "--profile", str(creds.profile("seg3"))], capsys)
+    assert code == 2
+    assert one_line(stderr) == ("segment_agent: error: --index auto: on a secure bus an agent's credentials fix "
+                                "its index; give --index N")
+
+
+def test_an_agent_given_another_segments_credentials_is_refused(tmp_path: Path, capsys) -> None:
+    """seg2's profile with --index 3 would be denied every key by the access control: refused up front."""
+    creds = write_creds(tmp_path / "c", "arm", 3)
+    code, _out, stderr = run(agent_main, ["--index", "3", "--profile", str(creds.profile("seg2"))], capsys)
+    assert code == 2
+    line = one_line(stderr)
+    assert "logs in as seg2" in line and "--index 2" in line
