@@ -19,7 +19,7 @@ import numpy as np
 from bus_config.defaults import MAX_CMD_RATE
 from concord.analysis.series import Series
 from plant.integrators import step
-from plant.kinematics import global_chords, relative_rotations, rotations_from_relative
+from plant.kinematics import global_chords, matmul, relative_rotations, rotations_from_relative
 from recorder.messages import decoded
 from recorder.scene import waypoints_from_event
 
@@ -60,6 +60,24 @@ class RunLog:
     bad_chunks: int = 0  # damaged chunks skipped in reading
     unrecorded: Array | None = None  # (T+1,) bool: ticks whose tip or senses were not read (filled forward)
     runs_in_file: int = 1  # plant runs the file holds (a recorder that outlived its plant); this is the last
+
+
+def chain_frames(rel: Array, prev: Array) -> Array:
+    """Global frames from sensed rotations: ``R_i = R_prev rel_i``, ``prev`` the predecessor each sense names
+    (across a bridged gap the live one before it, plant.topology.sensed_rotations; 0: the base).
+
+    ``rel`` is (T, N, 3, 3) and ``prev`` (T, N), 1-based; without bridging this is ``rotations_from_relative``."""
+    if np.array_equal(prev, np.broadcast_to(np.arange(rel.shape[1]), prev.shape)):
+        return rotations_from_relative(rel)
+    R = np.empty_like(rel)
+    for i in range(rel.shape[1]):
+        before = prev[:, i]
+        R[:, i] = rel[:, i]
+        chained = before > 0
+        if chained.any():
+            rows = np.nonzero(chained)[0]
+            R[rows, i] = matmul(R[rows, before[rows] - 1], rel[rows, i])
+    return R
 
 
 def _json(detail: str) -> dict[str, Any]:
@@ -105,7 +123,7 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
             segments, newest_sense = 0, -1
         if kind == "sense":
             if msg.stage == 0:
-                senses.setdefault(msg.tick, {}).setdefault(msg.index, (msg.p, msg.rel))
+                senses.setdefault(msg.tick, {}).setdefault(msg.index, (msg.p, msg.rel, msg.prev_index))
                 if msg.tick > newest_sense:
                     newest_sense = msg.tick
                     for old in [t for t in cmds if t < newest_sense]:
@@ -160,18 +178,22 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
         tip_arr[k] = last
     P = np.zeros((T + 1, n, 3))
     REL = np.broadcast_to(np.eye(3), (T + 1, n, 3, 3)).copy()
+    PREV = np.tile(np.arange(n), (T + 1, 1))  # each sense's predecessor (1-based; 0: the base)
     fill_p: dict[int, Any] = {}
     fill_rel: dict[int, Any] = {}
+    fill_prev: dict[int, int] = {}
     for k in range(T + 1):
         frame = senses.get(k)
         if frame:
-            for i, (p, rel) in frame.items():
+            for i, (p, rel, prev) in frame.items():
                 if i <= n:
                     fill_p[i], fill_rel[i] = p, rel
+                    fill_prev[i] = prev if 0 < prev < i else i - 1
         for i, p in fill_p.items():
             P[k, i - 1] = p
             REL[k, i - 1] = np.array(fill_rel[i], dtype=float).reshape(3, 3)
-    R = rotations_from_relative(REL)
+            PREV[k, i - 1] = fill_prev[i]
+    R = chain_frames(REL, PREV)
     final_from_cmds = False
     last_sense = max(senses) if senses else -1
     if mode == "lockstep" and 0 <= last_sense == T - 1 and len(senses[last_sense]) == n:

@@ -140,9 +140,6 @@ def test_bridge_repairs_the_chain(suite) -> None:
     assert np.ptp(sl) > 10 * np.ptp(bl)
 
 
-@pytest.mark.xfail(strict=True, reason="concord/analysis/runlog.py read_run chains each sensed rel_i onto R_{i-1}; "
-                   "across a bridged gap the plant senses rel_i relative to the live predecessor "
-                   "(plant.topology.sensed_rotations), so RunLog.R is wrong beyond the gap")
 def test_a_bridged_runs_recorded_frames_are_the_plants(suite) -> None:
     """The frames read back from a bridged run's MCAP are the plant's own (its result's final R), as they are
     for an unbridged one; global_frames above reads them right."""

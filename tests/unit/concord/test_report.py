@@ -72,6 +72,25 @@ def _with_forged_last_commands(recs: list) -> list:
     return out
 
 
+def test_read_run_of_a_bridged_run_chains_each_frame_onto_the_predecessor_its_sense_names(tmp_path: Path) -> None:
+    """Across a bridged gap the plant senses ``rel_i`` relative to the live segment before the gap
+    (plant.topology.sensed_rotations): chained onto ``R_{i-1}`` the frames beyond the gap came out wrong."""
+    from concord.config import make_config
+    from concord.sim.loopback import LoopbackRun
+
+    cfg = make_config(None, {"segments": 6, "duration": 2.0, "repair": "bridge"})
+    run = LoopbackRun(cfg, cfg.waypoints(), record=tmp_path / "bridged.mcap")
+    run.on_tick(50, lambda: run.bus.kill("seg3"))
+    result = run.run()
+    log = read_run(tmp_path / "bridged.mcap")
+    true_R = np.array(result["R"])
+    assert np.abs(log.R[-1] - true_R).max() < 1e-13  # frames chained in another order: round-off only
+    assert np.array_equal(log.p[-1], np.array(result["p"]))
+    beyond = log.R[-1, 3:]  # seg4..seg6, past the gap: chained the old way they are another rotation
+    naive = log.R[-1, 2] @ log.rel[-1, 3]  # onto the dead seg3, which stopped turning when it died
+    assert np.abs(naive - true_R[3]).max() > 1e-3 and np.abs(beyond[0] - true_R[3]).max() < 1e-13
+
+
 def test_read_run_integrates_the_last_step_from_the_last_commands(run3d: Recorded, tmp_path: Path) -> None:
     """A file without the plant's final senses: the last configuration is the plant's step, made again from the
     last round's recorded commands (Lie-Euler), equal to the plant's to round-off; the commands the plant
