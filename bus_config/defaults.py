@@ -50,7 +50,7 @@ CMD_TIMEOUT = 1.0  # s, lockstep: a live agent silent this long is held still fo
 STALE = 0.1  # s, realtime: a command older than this counts as zero (never under STALE_PERIODS periods)
 START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader (and the recorder) before tick 0
 CLAIM_HOLD = 5.0  # s a slot claimed by an --index auto agent stays reserved until its token appears
-SHAPE = "free"  # free: the paper's law; continuous: tangent continuity through each segment's null space
+SHAPE = "continuous"  # continuous: tangent continuity through each segment's null space; free: the paper's law as is
 SHAPE_GAIN = 5.0  # k_s, 1/s, of shape continuity (stable while dt k_s lambda_max(M M^T) < 2)
 
 RUN_PARAMS: dict[str, Param] = {p.name: p for p in (

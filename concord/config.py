@@ -12,6 +12,9 @@ import numpy as np
 
 from bus_config import defaults as D
 from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
+from plant.robot import Robot
+from plant.robot import from_mapping as robot_from_mapping
+from plant.robot import load as load_robot
 from segment_agent.shape import null_stability_bound
 from tip_leader.trajectories import WaypointError, read_text_limited, resolve_trajectory, validate_waypoints
 
@@ -50,7 +53,11 @@ class RunConfig:
     # the robot and its shape
     shape: str = D.SHAPE
     shape_gain: float = D.SHAPE_GAIN
-    robot: str | None = None  # a robot description file (robots/NAME.toml), or None: equal arcs, no limits
+    robot: str | dict | None = None  # a robot description: a file (robots/NAME.toml) or a [robot] table
+    # what the description says (plant/robot.py); without one: equal arcs of segment_length, no limits
+    lengths: list[float] | None = None  # each segment's arc length at the start, cm
+    length_limits: list[list[float]] | None = None  # each segment's [L_min, L_max] of its chord, cm
+    bend_limit: float | None = None  # rad
     clamped_base: bool = True
 
     @property
@@ -59,7 +66,16 @@ class RunConfig:
 
     @property
     def initial_length(self) -> float:
-        return self.segments * self.segment_length
+        return float(sum(self.start_lengths()))
+
+    def start_lengths(self) -> list[float]:
+        """Every segment's arc length at the start."""
+        return list(self.lengths) if self.lengths is not None else [self.segment_length] * self.segments
+
+    def robot_model(self) -> Robot:
+        """The robot the run drives (plant/robot.py)."""
+        limits = tuple((float(lo), float(hi)) for lo, hi in self.length_limits) if self.length_limits else None
+        return Robot(tuple(self.start_lengths()), limits, self.bend_limit, self.clamped_base)
 
     def waypoints(self, base_dir: Path | None = None) -> np.ndarray:
         """The leader's waypoint list: the point target, or the trajectory's points."""
@@ -243,14 +259,41 @@ def _check_type(label: str, key: str, value: object) -> None:
         isinstance(value, list) and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in value)
     ):
         raise ConfigError(f"{label}: expected a list of numbers")
+    if key == "robot" and not isinstance(value, (str, dict)):
+        raise ConfigError(f"{label}: expected a file name or a [robot] table, got {type(value).__name__}")
+    if key in ("lengths", "length_limits", "bend_limit", "clamped_base"):
+        raise ConfigError(f"{label}: set by a robot description (robot = \"robots/NAME.toml\" or a [robot] table)")
     if key == "trajectory" and not isinstance(value, str):
         raise ConfigError(f"{label}: expected str, got {type(value).__name__}")
     if key in _CHOICES and value not in _CHOICES[key]:
         raise ConfigError(f"{label}: must be one of {', '.join(_CHOICES[key])}, got {_brief(repr(value))}")
 
 
-def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
-    """Defaults, then the scenario's keys, then the CLI flags that were given."""
+def read_robot(ref: str | dict, base_dir: Path | None, segments: int | None) -> Robot:
+    """A robot description from a file or a ``[robot]`` table; ConfigError naming the field otherwise.
+    ``segments``: the count the run was given, if it was."""
+    try:
+        if isinstance(ref, dict):
+            return robot_from_mapping(ref, segments, "robot")
+        path = Path(ref)
+        if not path.is_absolute() and base_dir is not None and (base_dir / path).exists():
+            path = base_dir / path
+        return load_robot(path, segments)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def apply_robot(cfg: RunConfig, robot: Robot) -> None:
+    """The description's lengths, limits and base onto the run."""
+    cfg.segments = robot.segments
+    cfg.lengths = list(robot.lengths)
+    cfg.length_limits = [list(pair) for pair in robot.length_limits] if robot.length_limits else None
+    cfg.bend_limit = robot.bend_limit
+    cfg.clamped_base = robot.clamped_base
+
+
+def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = None) -> RunConfig:
+    """Defaults, then the scenario's keys, then the CLI flags that were given; then the robot description."""
     cfg = RunConfig()
     for source in (scenario or {}, overrides):
         if "target" in source and source["target"] is not None:
@@ -260,6 +303,9 @@ def make_config(scenario: dict | None, overrides: dict) -> RunConfig:
         for key, value in source.items():
             if value is not None:
                 setattr(cfg, key, value)
+    if cfg.robot is not None:
+        given = any(source.get("segments") is not None for source in (scenario or {}, overrides))
+        apply_robot(cfg, read_robot(cfg.robot, base_dir, cfg.segments if given else None))
     if cfg.mode == "realtime":  # the step is one period of simulated time: time_scale / rate
         cfg.rate = _param("rate", cfg.rate)
         cfg.time_scale = _param("time_scale", cfg.time_scale)

@@ -37,6 +37,7 @@ from plant import rows
 from plant.claims import ClaimBook
 from plant.integrators import Stages, stages, step
 from plant.kinematics import initial_state, null_turn, relative_rotations, tip_position
+from plant.robot import Robot, ShapeWatch
 from plant.topology import Links, chain_links, sensed_rotations
 
 Vec = tuple[float, ...]  # three finite floats of a validated command
@@ -64,6 +65,14 @@ class PlantSettings:
     wait_recorder: bool = False
     bridge: bool = False
     robot: str = D.ROBOT
+    lengths: tuple[float, ...] | None = None  # each arc's start length (a robot description's), else segment_length
+    length_limits: tuple[tuple[float, float], ...] | None = None  # each chord's (L_min, L_max), cm
+    bend_limit: float | None = None  # rad
+
+    def robot_model(self) -> Robot:
+        """The robot this plant is (plant/robot.py): its start lengths and limits."""
+        lengths = self.lengths or tuple([self.segment_length] * self.segments)
+        return Robot(tuple(lengths), self.length_limits, self.bend_limit)
 
     @property
     def step(self) -> float:
@@ -115,7 +124,8 @@ class PlantCore(CoreBase):
         self.k_cmd_all, self.k_control, self.k_event, self.k_tip = k.seg_all("cmd"), k.control(), k.event(), k.tip()
         self.k_alive_all, self.k_leader, self.k_recorder = k.seg_all("alive"), k.leader_alive(), k.recorder_alive()
         self.k_sense = [k.sense(i) for i in range(1, n + 1)]
-        self.p, self.R = initial_state(n, s.segment_length, s.init_bend)
+        self.p, self.R = initial_state(n, np.array(s.lengths) if s.lengths else s.segment_length, s.init_bend)
+        self.shape = ShapeWatch(s.robot_model())  # the extremes reached and the limits broken
         self.rejects = RejectCounter(self.log, name="plant rejected")
         self.claims = ClaimBook(n, s.claim_hold)
         self.live: set[int] = set()
@@ -454,16 +464,23 @@ class PlantCore(CoreBase):
         state = self.state
         self.tip_now = rows.tip(*state) if self.on_rows else tip_position(*state).tolist()
         self.tips.append(self.tip_now)
+        outs = self._watch(*((np.array(state[0]), np.array(state[1]).reshape(self.n, 3, 3)) if self.on_rows
+                             else state))
         if self.tick == self.ticks or self.stop_asked or self.stopped:
-            return self._end(now, [])
+            return self._end(now, outs)
         self.tick_started = now
         self.held_this_tick = False
         self.turns = {}
         if self.on_rows:
-            return self._open_round(0, now, lambda active: self._publish_rows(*state, self.tip_now, 0, active))
+            return outs + self._open_round(0, now, lambda active: self._publish_rows(*state, self.tip_now, 0, active))
         self.stepper = stages(self.s.integrator, *state, self.dt)
         p, R, stage = next(self.stepper)
-        return self._open_round(stage, now, lambda active: self._publish(p, R, stage, active))
+        return outs + self._open_round(stage, now, lambda active: self._publish(p, R, stage, active))
+
+    def _watch(self, p: np.ndarray, R: np.ndarray) -> Outputs:
+        """This tick's shape against the robot's limits: an event for each limit a segment breaks."""
+        return [self._event("limit", seg, {"limit": what, "value": value, "bound": bound})
+                for seg, what, value, bound in self.shape.observe(p, R, self.tick)]
 
     def _open_round(self, stage: int, now: float, publish: Any) -> Outputs:
         """One bus round: play the sensors to the segments expected, then wait for their commands."""
@@ -555,7 +572,7 @@ class PlantCore(CoreBase):
     def _realtime_publish(self, now: float) -> Outputs:
         """Tick k of a realtime run: note the tip, mark stale segments, play the sensors; the run may end here."""
         self.tips.append(tip_position(self.p, self.R).tolist())
-        outs = self._mark_stale_realtime(now)
+        outs = self._watch(self.p, self.R) + self._mark_stale_realtime(now)
         active = self.live - self.silent
         if self.live & self.silent:  # a tick with some live segment held still (as in lockstep)
             self.stale_rounds += 1
@@ -614,7 +631,7 @@ class PlantCore(CoreBase):
             "deadline_misses": self.deadline_misses, "stale_rounds": self.stale_rounds,
             "rejected": self.rejects.total, "rejected_by_reason": self.rejects.by_reason,
             "dt": self.dt, "start_missing": self.start_missing, "start_without_leader": not self.leader_at_start,
-            **latency_percentiles(self.tick_seconds),
+            **latency_percentiles(self.tick_seconds), **self.shape.summary(),
         }
 
     def result(self) -> dict:

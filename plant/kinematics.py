@@ -314,10 +314,12 @@ def _bend_offset(p: Array) -> Array:
     return np.where(p[..., 2] == 0.0, p[..., 1], np.hypot(p[..., 1], p[..., 2]))
 
 
-def initial_state(segments: int, segment_length: float, init_bend: float) -> tuple[Array, Array]:
-    """Tangent-continuous PCC start: every arc ``(L, a0)``, ``theta_{i+1} = theta_i + a0``."""
+def initial_state(segments: int, segment_length: float | Array, init_bend: float) -> tuple[Array, Array]:
+    """Tangent-continuous PCC start: every arc ``(L_i, a0)`` (one length, or one per segment),
+    ``theta_{i+1} = theta_i + a0``."""
     theta = init_bend * np.arange(segments, dtype=float)
-    p = arc_to_chord(np.full(segments, segment_length), np.full(segments, init_bend))
+    lengths = np.broadcast_to(np.asarray(segment_length, dtype=float), (segments,))
+    p = arc_to_chord(np.array(lengths), np.full(segments, init_bend))
     return p, rotz(theta)
 
 

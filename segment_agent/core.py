@@ -75,7 +75,7 @@ class AgentCore(CoreBase):
     def start(self, now: float) -> Outputs:
         outs: Outputs = [self._subscribe(self.k_sense)]
         for j in (self.i - 1, self.i + 1):
-            if j >= 1:
+            if j >= 1 and not (self.end_at_start and j > self.i):  # the end segment has no successor to hear
                 outs += self.listen_to(j)
         outs += [Watch(self.k_leader), Token(self.keys.alive(self.i)), Notify(self.k_event)]
         if self.end_at_start:  # a claimed end slot: the first round need not wait for a term re-send
@@ -376,7 +376,8 @@ class AgentCore(CoreBase):
         then: the mesh had not reached the recorder yet), or after ``JOIN_WAIT`` s with none."""
         self.joined = True
         self._set_timer()
-        return [self._event("join", {"keys": list(self.subscriptions), "pid": self.pid})]
+        return [self._event("join", {"keys": list(self.subscriptions), "pid": self.pid, "shape_gain": self.shape_gain,
+                                     "clamped_base": self.clamped_base})]
 
     def _set_timer(self) -> None:
         times = [t for t in (self.quiet_by or None, None if self.joined else self.join_by,

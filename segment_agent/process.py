@@ -49,6 +49,12 @@ def build_parser() -> ProcessArgumentParser:
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default=env("--mode", "CONCORD_MODE", D.MODE),
                         help="the timing mode to expect (env CONCORD_MODE); the agent follows the mode the plant's "
                              "senses carry, and logs a change")
+    parser.add_params("shape", "shape_gain")
+    parser.add_argument("--free-base", action="store_true", default=os.environ.get("CONCORD_BASE") == "free",
+                        help="shape continuity: the base is not clamped (segment 1's frame may turn; env CONCORD_BASE)")
+    parser.add_argument("--end", action="store_true",
+                        help="this is the end segment of the robot (it listens for no segment after it, and to the "
+                             "leader's term from the start); a launcher that knows N says so")
     add_bus_arguments(parser)
     return parser
 
@@ -57,6 +63,9 @@ def _refused(args: argparse.Namespace, parser: ProcessArgumentParser) -> str | N
     """What is wrong with the flags, as one line; None when they are fine."""
     if args.index is None:
         return "--index: required (a number >= 1 or 'auto'; env SEGMENT_INDEX)"
+    problem = parser.check_params(args, "shape", "shape_gain")
+    if problem:
+        return problem
     if not (args.claim_timeout >= 0 and args.claim_timeout != float("inf")):
         return f"{parser.origin('--claim-timeout')}: must be a finite number >= 0"
     if args.index == "auto":
@@ -85,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"segment_agent: error: {exc}", file=sys.stderr)
         return 2
-    end = False
+    end = args.end
     if auto:
         claimer = claimer_id()
         log.info("claiming a slot as %s", claimer)
@@ -102,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
         bus.name = f"seg{slot.index}"
         log = setup_logging(f"seg{slot.index}")
         log.info("claimed slot %d%s as %s", slot.index, " (the end segment)" if slot.is_end else "", claimer)
-    core = AgentCore(args.index, args.mode, robot=bus.robot, end=end, pid=os.getpid(), log=log)
+    core = AgentCore(args.index, args.mode, robot=bus.robot, end=end, pid=os.getpid(), log=log,
+                     shape_gain=args.shape_gain if args.shape == "continuous" else 0.0, clamped_base=not args.free_base)
     runtime = NodeRuntime(bus, core, log)
     install_delay_hook(runtime, f"seg{args.index}", log)
     t0 = time.monotonic()

@@ -121,6 +121,23 @@ class Resim:
         self.robot = "arm"
         self.cmd_rounds: set[tuple[int, Round]] = set()  # lockstep: the rounds of each agent's command so far
         self.cmd_ticks: dict[int, int] = {}  # realtime: each agent's newest command tick
+        self.shape: dict[int, tuple[float, bool]] = {}  # segment (0: the run's) -> its shape gain and base clamp
+
+    def _note_shape(self, event: Any) -> None:
+        """The shape term an agent ran (its ``join`` event), or the run's (its ``config`` event: key 0)."""
+        try:
+            detail = json.loads(event.detail)
+        except ValueError:
+            return
+        if not isinstance(detail, dict):
+            return
+        if event.kind == "config":
+            gain = detail.get("shape_gain", 0.0) if detail.get("shape") == "continuous" else 0.0
+            key = 0
+        else:
+            gain, key = detail.get("shape_gain", 0.0), event.segment
+        if isinstance(gain, (int, float)) and not isinstance(gain, bool) and gain >= 0:
+            self.shape[key] = (float(gain), bool(detail.get("clamped_base", True)))
 
     def _accepted(self, kind: str, data: bytes, index: int | None, msg: Any) -> bool:
         """Whether the message's receiver takes it: the agents' and the plant's validation
@@ -206,6 +223,8 @@ class Resim:
                         self.leader_lost = True
                     if msg.kind == "run_end":
                         self.stopped_at = _stopped_at(msg.detail)
+                    if msg.kind in ("join", "config"):
+                        self._note_shape(msg)
                     if msg.kind == "start":
                         try:
                             detail = json.loads(msg.detail)
@@ -320,7 +339,9 @@ class Resim:
         A None input is one the agent did not have: in lockstep a neighbour it dropped as dead or a leader
         gone (its token vanished), in realtime one not received yet.
         """
-        core = AgentCore(i, "realtime" if realtime else "lockstep", robot=self.robot, log=QUIET)
+        gain, clamped = self.shape.get(i, self.shape.get(0, (0.0, True)))
+        core = AgentCore(i, "realtime" if realtime else "lockstep", robot=self.robot, log=QUIET, shape_gain=gain,
+                         clamped_base=clamped)
         core.start(0.0)
         keys = core.keys
         outs: list[Any] = []

@@ -19,7 +19,7 @@ import numpy as np
 from bus_config.defaults import MAX_CMD_RATE
 from concord.analysis.series import Series
 from plant.integrators import step
-from plant.kinematics import global_chords, matmul, relative_rotations, rotations_from_relative
+from plant.kinematics import global_chords, matmul, null_turn, relative_rotations, rotations_from_relative
 from recorder.messages import decoded
 from recorder.scene import waypoints_from_event
 
@@ -131,7 +131,8 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
                 segments = max(segments, msg.index)
         elif kind == "cmd":
             if msg.tick >= newest_sense and max(map(abs, (*msg.v, *msg.omega))) <= MAX_CMD_RATE:
-                cmds.setdefault(msg.tick, {}).setdefault((msg.stage, msg.index), (list(msg.v), list(msg.omega)))
+                cmds.setdefault(msg.tick, {}).setdefault((msg.stage, msg.index),
+                                                         (list(msg.v), list(msg.omega), list(msg.null_omega)))
         elif kind == "tip":
             if msg.stage == 0 and msg.tick not in tips:
                 tips[msg.tick] = list(msg.tip)
@@ -230,20 +231,25 @@ def unrecorded_ticks(last: int, tips: Mapping[int, Any], senses: Mapping[int, An
     return out
 
 
-def _integrate_final(p: Array, R: Array, cmds: dict[tuple[int, int], tuple[list[float], list[float]]], n: int,
+def _integrate_final(p: Array, R: Array, cmds: dict[tuple[int, int], tuple[list[float], ...]], n: int,
                      integrator: str, dt: float) -> tuple[Array, Array] | None:
-    """The plant's last step, re-run with the recorded commands of the last round (None if any is missing)."""
+    """The plant's last step, re-run with the recorded commands of the last round (None if any is missing),
+    their null-space turns (shape continuity) applied after it as the plant applies them."""
     stages = {"euler": 1, "rk4": 4}.get(integrator, 1)
     rates: dict[int, tuple[Array, Array]] = {}
+    turns = np.zeros((n, 3))
     for s in range(stages):
         v, w = np.zeros((n, 3)), np.zeros((n, 3))
         for i in range(1, n + 1):
             c = cmds.get((s, i))
             if c is None:
                 return None
-            v[i - 1], w[i - 1] = c
+            v[i - 1], w[i - 1] = c[0], c[1]
+            if s == 0 and c[2]:
+                turns[i - 1] = c[2]
         rates[s] = (v, w)
-    return step(integrator, p, R, dt, lambda _p, _R, s: rates[s])
+    p_next, R_next = step(integrator, p, R, dt, lambda _p, _R, s: rates[s])
+    return null_turn(p_next, R_next, turns, dt) if turns.any() else (p_next, R_next)
 
 
 def _event_label(ev: Any) -> str | None:

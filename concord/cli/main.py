@@ -68,6 +68,11 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectory", help="asu, or a .csv/.json waypoint file")
     p.add_argument("--spacing", type=_float, help="waypoint spacing of built-in trajectories, cm")
     p.add_argument("--integrator", choices=("euler", "rk4"), help="euler (default, as the paper) or rk4")
+    p.add_argument("--shape", choices=("free", "continuous"),
+                   help="free: the paper's law; continuous: tangent continuity through each segment's null space")
+    p.add_argument("--shape-gain", type=_float, dest="shape_gain", help="k_s of shape continuity, 1/s")
+    p.add_argument("--robot-file", type=path_arg, metavar="FILE",
+                   help="a robot description (robots/NAME.toml): lengths, length and bend limits, base clamp")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line last")
 
 
@@ -160,8 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _overrides(args: argparse.Namespace) -> dict:
     keys = ("segments", "segment_length", "init_bend", "gain", "gamma", "dt", "duration", "target",
-            "trajectory", "spacing", "integrator", "controller", "mode", "rate", "time_scale", "repair")
+            "trajectory", "spacing", "integrator", "controller", "mode", "rate", "time_scale", "repair", "shape",
+            "shape_gain")
     out = {k: getattr(args, k, None) for k in keys}
+    out["robot"] = getattr(args, "robot_file", None)
     if out["target"] is not None and len(out["target"]) not in (2, 3):
         raise ConfigError("--target: expected X Y [Z]")
     if out["target"] is not None and out["trajectory"] is not None:
@@ -175,7 +182,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     if args.scenario:
         scenario, base = load_scenario(args.scenario)
     args.scenario_keys = sorted(scenario or {})
-    cfg = make_config(scenario, _overrides(args))
+    cfg = make_config(scenario, _overrides(args), base)
     _note_settings_of_the_other_mode(args, cfg.mode)
     if not math.isclose(cfg.ticks * cfg.dt, cfg.duration, rel_tol=1e-9):
         print(f"concord: note: duration {cfg.duration:g} s is {cfg.duration / cfg.dt:.4g} steps of {cfg.dt:g} s; "
@@ -292,9 +299,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise ConfigError(f"--record: cannot write {args.record} ({exc.strerror or exc})") from None
         if args.out:
-            result = simulate(cfg, waypoints, record_chords=True)
+            result = simulate(cfg, waypoints, record_chords=True, watch=True)
     else:
-        result = simulate(cfg, waypoints, record_chords=keep_chords)
+        result = simulate(cfg, waypoints, record_chords=keep_chords, watch=True)
         summary = result.summary()
     if args.out:
         from concord.analysis.series import write_series

@@ -266,8 +266,10 @@ def delay_decays(errors: np.ndarray) -> tuple[bool, float]:
 
 def _delay_config(segments: int, time_scale: float, duration: float, rate: float, specs: list[str],
                   wall_delay: float) -> RunConfig:
+    # the paper's law (free shapes): the margin's model (concord/faults/margin.py) is of that loop
     return make_config(None, {"segments": segments, "mode": "realtime", "rate": rate, "time_scale": time_scale,
-                              "duration": duration, "faults": specs, "name": f"delay_{wall_delay * 1000:.0f}ms"})
+                              "duration": duration, "faults": specs, "name": f"delay_{wall_delay * 1000:.0f}ms",
+                              "shape": "free"})
 
 
 def _delay_row(cfg: RunConfig, wall_delay: float, tips: np.ndarray, final_error: float) -> dict:

@@ -237,7 +237,10 @@ class Launcher:
         return router
 
     def agent_args(self, i: int) -> list[str]:
-        return ["--index", str(i), "--mode", self.cfg.mode, *self.bus_args(f"seg{i}")]
+        cfg = self.cfg
+        return ["--index", str(i), "--mode", cfg.mode, "--shape", cfg.shape, "--shape-gain", repr(cfg.shape_gain),
+                *([] if cfg.clamped_base else ["--free-base"]), *(["--end"] if i == cfg.segments else []),
+                *self.bus_args(f"seg{i}")]
 
     def start(self) -> None:
         cfg = self.cfg

@@ -29,6 +29,8 @@ from segment_agent.core import AgentCore
 from tip_leader.core import LeaderCore
 
 QUIET = logging.getLogger("concord.loopback")
+#: what the plant's result says of the shape, passed into the summary
+SHAPE_FIELDS = ("length_range", "max_bend", "max_junction_angle", "limit_violations", "first_violation")
 QUIET.addHandler(logging.NullHandler())
 QUIET.propagate = False
 
@@ -39,7 +41,8 @@ def plant_settings(cfg: RunConfig, *, wait_recorder: bool = False, robot: str = 
     return PlantSettings(segments=cfg.segments, segment_length=cfg.segment_length, init_bend=cfg.init_bend,
                          dt=cfg.dt, duration=cfg.duration, integrator=cfg.integrator, mode=cfg.mode, rate=cfg.rate,
                          time_scale=cfg.time_scale, wait_recorder=wait_recorder, bridge=cfg.repair == "bridge",
-                         robot=robot, **timing)
+                         robot=robot, lengths=tuple(cfg.lengths) if cfg.lengths else None,
+                         length_limits=cfg.robot_model().length_limits, bend_limit=cfg.bend_limit, **timing)
 
 
 @dataclass
@@ -122,4 +125,5 @@ class LoopbackRun:
                              tips=np.array(result["tips"], dtype=float), waypoints=self.waypoints,
                              p_final=np.array(result["p"], dtype=float), R_final=np.array(result["R"], dtype=float),
                              initial_length=cfg.initial_length, mcap=mcap,
-                             extra={"controller": cfg.controller, "integrator": cfg.integrator})
+                             extra={"controller": cfg.controller, "integrator": cfg.integrator,
+                                    **{k: result[k] for k in SHAPE_FIELDS if k in result}})

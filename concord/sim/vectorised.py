@@ -16,6 +16,7 @@ from concord.config import RunConfig
 from concord.sim.centralized import centralized_rates
 from plant.integrators import step
 from plant.kinematics import global_chords, initial_state, null_turn, relative_rotations, tip_position
+from plant.robot import ShapeWatch
 from segment_agent.law import chain_rates
 from segment_agent.shape import chain_null_turns
 from tip_leader.law import Switcher, leader_term, tip_error
@@ -35,9 +36,12 @@ class SimResult:
     R_final: Array
     p_global: Array | None = None  # (T+1, N, 3)
     snapshots: list[tuple[int, Array, Array]] = field(default_factory=list)
+    shape: dict | None = None  # the extremes the shape went through and the limits it broke (plant.robot.ShapeWatch)
+    limit_events: list[tuple[int, int, str, float, float]] = field(default_factory=list)  # tick, segment, ...
 
     def summary(self, mcap: str | None = None, extra: dict | None = None) -> dict:
         cfg = self.config
+        extra = {**(self.shape or {}), **(extra or {})}
         return build_summary(
             segments=cfg.segments,
             gain=cfg.gain,
@@ -100,12 +104,14 @@ def simulate(
     snapshots: int = 8,
     progress: Callable[[int, Array, Switcher], None] | None = None,
     wrap_rates: Callable[[Rates, Switcher], Rates] | None = None,
+    watch: bool = False,
 ) -> SimResult:
     """Run ``cfg.ticks`` steps from the initial PCC shape; record the tip every tick.
 
     ``wrap_rates(rates, switcher)`` may wrap the rates function (e.g. to record every evaluation).
+    ``watch``: follow the shape's extremes and the robot's limits every tick (``SimResult.shape``).
     """
-    p, R = initial_state(cfg.segments, cfg.segment_length, cfg.init_bend)
+    p, R = initial_state(cfg.segments, np.array(cfg.start_lengths()), cfg.init_bend)
     ticks = cfg.ticks
     switcher = Switcher(waypoints, cfg.gamma)
     tips = np.empty((ticks + 1, 3))
@@ -122,9 +128,13 @@ def simulate(
         rates = baseline_rates(switcher, cfg.gain, seen)
     if wrap_rates is not None:
         rates = wrap_rates(rates, switcher)
+    shape = ShapeWatch(cfg.robot_model()) if watch else None
+    limit_events = []
     for k in range(ticks + 1):
         if chords is not None:
             chords[k] = global_chords(p, R)
+        if shape is not None:
+            limit_events += [(k, *broken) for broken in shape.observe(p, R, k)]
         if k in snap_at:
             snaps.append((k, p.copy(), R.copy()))
         if k == ticks:
@@ -138,4 +148,4 @@ def simulate(
             progress(k, tips[k], switcher)
         if k == ticks:
             break
-    return SimResult(cfg, waypoints, tips, p, R, chords, snaps)
+    return SimResult(cfg, waypoints, tips, p, R, chords, snaps, shape.summary() if shape else None, limit_events)

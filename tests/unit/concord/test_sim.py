@@ -109,7 +109,7 @@ def _reference_run(n: int, waypoints: Array, gain: float, gamma: float, dt: floa
 def test_sim_equals_reference_loop(n: int, integrator: str, waypoints: list[list[float]], ticks: int) -> None:
     wp = np.array(waypoints, dtype=float)
     cfg = make_config(None, {"segments": n, "gain": 4.0, "gamma": 0.2, "dt": 0.01, "duration": ticks * 0.01,
-                             "integrator": integrator, "target": waypoints[0]})
+                             "integrator": integrator, "target": waypoints[0], "shape": "free"})  # the paper's law
     res = simulate(cfg, wp, record_chords=False, snapshots=2)
     tips, p, R = _reference_run(n, wp, cfg.gain, cfg.gamma, cfg.dt, ticks, integrator)
     assert _same(res.tips, tips)

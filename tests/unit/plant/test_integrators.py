@@ -128,7 +128,7 @@ def test_unknown_integrator_is_named() -> None:
 
 
 def _closed_loop_state(integrator: str, dt: float, duration: float = 2.0) -> Array:
-    cfg = RunConfig(integrator=integrator, dt=dt, duration=duration)
+    cfg = RunConfig(integrator=integrator, dt=dt, duration=duration, shape="free")  # the paper's law, one integrator
     res = simulate(cfg, cfg.waypoints(), record_chords=False, snapshots=2)
     return np.concatenate((res.p_final.ravel(), res.R_final.ravel()))
 

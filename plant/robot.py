@@ -1,0 +1,199 @@
+"""A robot description: what a soft robot's segments can do (docs/design.md, "Robot description").
+
+Per segment its arc length at the start (segments need not be equal), the limits of its chord's
+length ``[L_min, L_max]`` (what the prismatic joint of its RPR link, or the arc, can stretch to), the
+largest bend ``|a_i|`` its arc can take, and whether the base is clamped (segment 1's frame fixed to
+the base frame, so its tangent continuity is enforced too).  A scenario names one with
+``robot = "robots/NAME.toml"`` or carries a ``[robot]`` table; ``concord.config`` reads and checks it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plant.kinematics import chord_lengths, chord_to_arc, junction_angles
+
+KEYS = ("name", "description", "segments", "lengths", "length", "length_limits", "bend_limit", "base")
+MAX_BYTES = 256 * 1024
+
+
+@dataclass(frozen=True)
+class Robot:
+    """The segments' start lengths and limits; ``None`` for a limit the robot does not have."""
+
+    lengths: tuple[float, ...]
+    length_limits: tuple[tuple[float, float], ...] | None = None  # per segment (L_min, L_max), cm
+    bend_limit: float | None = None  # rad, |a_i| <= bend_limit
+    clamped_base: bool = True
+    name: str = ""
+
+    @property
+    def segments(self) -> int:
+        return len(self.lengths)
+
+    def limits_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(L_min, L_max)`` per segment (0 and inf where the robot has none)."""
+        if self.length_limits is None:
+            return np.zeros(self.segments), np.full(self.segments, np.inf)
+        lo, hi = zip(*self.length_limits, strict=True)
+        return np.array(lo, dtype=float), np.array(hi, dtype=float)
+
+
+def uniform(segments: int, length: float) -> Robot:
+    """A robot of ``segments`` equal arcs with no limits (what a run without a description drives)."""
+    return Robot(tuple([float(length)] * segments), None, None, True, "")
+
+
+def _number(where: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
+        raise ValueError(f"{where}: expected a finite number, got {str(value)[:40]}")
+    return float(value)
+
+
+def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: str = "robot") -> Robot:
+    """A :class:`Robot` from a TOML table; ValueError naming the field for anything wrong.
+
+    ``segments``: the scenario's count, which the description must match (if it gives one).
+    """
+    unknown = sorted(set(data) - set(KEYS))
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(KEYS)})")
+    n = data.get("segments", segments)
+    if "lengths" in data:
+        raw = data["lengths"]
+        if not isinstance(raw, list) or not raw:
+            raise ValueError(f"{where}.lengths: expected a list of numbers")
+        lengths = [_number(f"{where}.lengths[{k}]", x) for k, x in enumerate(raw)]
+        if n is not None and len(lengths) != n:
+            raise ValueError(f"{where}.lengths: {len(lengths)} lengths for {n} segments")
+    else:
+        if n is None:
+            raise ValueError(f"{where}: give segments with length, or lengths")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"{where}.segments: expected an integer >= 1, got {n!r}")
+        lengths = [_number(f"{where}.length", data.get("length", 1.0))] * n
+    n = len(lengths)
+    if segments is not None and n != segments:
+        raise ValueError(f"{where}.segments: the description has {n} segments, the scenario {segments}")
+    for k, x in enumerate(lengths):
+        if x <= 0:
+            raise ValueError(f"{where}.lengths[{k}]: must be > 0, got {x:g}")
+    limits = None
+    if "length_limits" in data:
+        raw = data["length_limits"]
+        pairs = (raw if raw and isinstance(raw[0], list) else [raw] * n) if isinstance(raw, list) else []
+        if len(pairs) != n or not all(isinstance(q, list) and len(q) == 2 for q in pairs):
+            raise ValueError(f"{where}.length_limits: expected [L_min, L_max] or one such pair per segment")
+        limits = []
+        for k, (lo, hi) in enumerate(pairs):
+            lo, hi = _number(f"{where}.length_limits", lo), _number(f"{where}.length_limits", hi)
+            if not 0 <= lo < hi:
+                raise ValueError(f"{where}.length_limits[{k}]: needs 0 <= L_min < L_max, got [{lo:g}, {hi:g}]")
+            if not lo <= lengths[k] <= hi:
+                raise ValueError(f"{where}.length_limits[{k}]: the start length {lengths[k]:g} lies outside "
+                                 f"[{lo:g}, {hi:g}]")
+            limits.append((lo, hi))
+    bend = None
+    if "bend_limit" in data:
+        bend = _number(f"{where}.bend_limit", data["bend_limit"])
+        if not 0 < bend < 2 * math.pi:
+            raise ValueError(f"{where}.bend_limit: must lie in (0, 2 pi) rad, got {bend:g}")
+    base = data.get("base", "clamped")
+    if base not in ("clamped", "free"):
+        raise ValueError(f"{where}.base: must be clamped or free, got {str(base)[:20]!r}")
+    name = data.get("name", "")
+    if not isinstance(name, str):
+        raise ValueError(f"{where}.name: expected a string")
+    return Robot(tuple(lengths), tuple(limits) if limits else None, bend, base == "clamped", name)
+
+
+def load(path: str | Path, segments: int | None = None) -> Robot:
+    """A robot description from a file: TOML (``robots/NAME.toml``) or JSON (as a run directory keeps one);
+    ValueError naming the file and the field."""
+    path = Path(path)
+    try:
+        if not path.is_file():
+            raise ValueError("no such file" if not path.exists() else "not a regular file")
+        if path.stat().st_size > MAX_BYTES:
+            raise ValueError(f"larger than {MAX_BYTES} bytes")
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ValueError(f"robot {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"robot {path}: expected a table of keys")
+    return from_mapping(data, segments, f"robot {path}")
+
+
+def as_mapping(robot: Robot) -> dict[str, Any]:
+    """The description as :func:`from_mapping` takes it (what a run directory keeps, as JSON)."""
+    out: dict[str, Any] = {"name": robot.name, "lengths": list(robot.lengths),
+                           "base": "clamped" if robot.clamped_base else "free"}
+    if robot.length_limits is not None:
+        out["length_limits"] = [list(pair) for pair in robot.length_limits]
+    if robot.bend_limit is not None:
+        out["bend_limit"] = robot.bend_limit
+    return out
+
+
+class ShapeWatch:
+    """The extremes a run goes through, and each limit of the robot it breaks (once per excursion).
+
+    :meth:`observe` takes every tick's state; a segment that leaves its length limits or its bend limit
+    is reported then (``(segment, "length_min" | "length_max" | "bend", value, limit)``), and again only
+    after it came back inside.
+    """
+
+    def __init__(self, robot: Robot) -> None:
+        self.robot = robot
+        n = robot.segments
+        self.lo, self.hi = robot.limits_arrays()
+        self.length_min = np.full(n, np.inf)
+        self.length_max = np.zeros(n)
+        self.max_bend = 0.0
+        self.max_junction = 0.0
+        self.outside: set[tuple[int, str]] = set()
+        self.violations = 0
+        self.first: dict | None = None  # the first limit broken: {"tick", "segment", "limit", "value", "bound"}
+
+    def observe(self, p: np.ndarray, R: np.ndarray, tick: int) -> list[tuple[int, str, float, float]]:
+        lengths = chord_lengths(p)
+        bends = np.abs(chord_to_arc(p)[1])
+        np.minimum(self.length_min, lengths, out=self.length_min)
+        np.maximum(self.length_max, lengths, out=self.length_max)
+        self.max_bend = max(self.max_bend, float(bends.max()))
+        if len(p) > 1:
+            self.max_junction = max(self.max_junction, float(junction_angles(p, R).max()))
+        broken = []
+        checks = [("length_min", lengths < self.lo, lengths, self.lo),
+                  ("length_max", lengths > self.hi, lengths, self.hi)]
+        if self.robot.bend_limit is not None:
+            limit = np.full(len(p), self.robot.bend_limit)
+            checks.append(("bend", bends > limit, bends, limit))
+        for what, out, value, bound in checks:
+            for k in range(len(p)):
+                key = (k + 1, what)
+                if out[k] and key not in self.outside:
+                    self.outside.add(key)
+                    self.violations += 1
+                    broken.append((k + 1, what, float(value[k]), float(bound[k])))
+                    if self.first is None:
+                        self.first = {"tick": tick, "segment": k + 1, "limit": what, "value": float(value[k]),
+                                      "bound": float(bound[k])}
+                elif not out[k]:
+                    self.outside.discard(key)
+        return broken
+
+    def summary(self) -> dict:
+        """``length_range`` per segment, ``max_bend``, ``max_junction_angle``, ``limit_violations``."""
+        return {"length_range": [[float(a), float(b)] for a, b in zip(self.length_min, self.length_max, strict=True)],
+                "max_bend": self.max_bend, "max_junction_angle": self.max_junction,
+                "limit_violations": self.violations, "first_violation": self.first}
