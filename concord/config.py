@@ -7,6 +7,7 @@ import re
 import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -259,6 +260,8 @@ def _check_type(label: str, key: str, value: object) -> None:
         isinstance(value, list) and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in value)
     ):
         raise ConfigError(f"{label}: expected a list of numbers")
+    if key == "gain" and value == "auto":
+        return
     if key == "robot" and not isinstance(value, (str, dict)):
         raise ConfigError(f"{label}: expected a file name or a [robot] table, got {type(value).__name__}")
     if key in ("lengths", "length_limits", "bend_limit", "clamped_base"):
@@ -319,7 +322,40 @@ def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = 
             raise ConfigError(f"rate: time_scale / rate is the realtime step, at most {MAX_DT:g} s; rate "
                               f"{cfg.rate:g} Hz with time_scale {cfg.time_scale:g} gives {step:g} s")
         cfg.dt = step
+    if cfg.gain == "auto":
+        cfg.gain = auto_gain(cfg, base_dir)
     return validate(cfg)
+
+
+GAIN_MARGIN = 0.95  # --gain auto: this fraction of the largest gain that keeps every chord inside its limits
+
+
+def gain_limits(cfg: RunConfig, base_dir: Path | None = None) -> Any:
+    """The largest K that keeps every chord inside the robot's length limits (concord/analysis/gains.py)."""
+    from concord.analysis.gains import gain_bound
+    from plant.kinematics import global_chords, initial_state
+
+    robot = cfg.robot_model()
+    if robot.length_limits is None:
+        raise ConfigError("gain: a gain bound needs length limits: give a robot description with length_limits "
+                          "(robot = \"robots/NAME.toml\", or --robot-file)")
+    p, R = initial_state(cfg.segments, np.array(cfg.start_lengths()), cfg.init_bend)
+    lam = path_laplacian_lambda_max(cfg.segments)
+    if lam * cfg.dt >= STABLE_STEP.get(cfg.integrator, 2.0):
+        _check_stable(cfg)  # names the step that no gain makes stable
+    k_max = 0.999 * STABLE_STEP.get(cfg.integrator, 2.0) / cfg.dt
+    return gain_bound(global_chords(p, R), cfg.waypoints(base_dir), cfg.gamma, robot.limits_arrays(), k_max=k_max,
+                      duration=cfg.duration)
+
+
+def auto_gain(cfg: RunConfig, base_dir: Path | None) -> float:
+    """``--gain auto``: GAIN_MARGIN of :func:`gain_limits`'s bound; ConfigError when no gain keeps the chords in."""
+    bound = gain_limits(cfg, base_dir)
+    if bound.gain is None:
+        b = bound.binding
+        raise ConfigError(f"gain: no gain keeps every chord inside its limits: segment {b['segment']} breaks its "
+                          f"{b['limit']} {b['where']} (length {b['length']:.4g} cm)")
+    return GAIN_MARGIN * bound.gain
 
 
 MAX_DISTRIBUTED_SEGMENTS = D.MAX_DISTRIBUTED_SEGMENTS

@@ -23,6 +23,7 @@ from bus_config.transport.bus import Bus
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments
 from plant.core import PlantCore, PlantSettings
+from plant.robot import load as load_robot
 
 #: the run parameters the plant takes (bus_config.defaults.RUN_PARAMS)
 PARAMS = ("segments", "segment_length", "init_bend", "dt", "duration", "integrator", "mode", "rate", "time_scale",
@@ -36,6 +37,9 @@ def build_parser() -> ProcessArgumentParser:
                         help="also wait for the recorder's token (concord/<robot>/recorder/alive) before tick 0")
     parser.add_argument("--bridge", action="store_true", default=os.environ.get("CONCORD_REPAIR") == "bridge",
                         help="neighbours of a dead segment sum over each other (repair: bridge; env CONCORD_REPAIR)")
+    parser.add_argument("--robot-file", default=parser.env("--robot-file", "CONCORD_ROBOT_FILE"),
+                        help="a robot description (TOML, or JSON as a run directory keeps it): each segment's start "
+                             "length, its length and bend limits (env CONCORD_ROBOT_FILE)")
     parser.add_argument("--result", default=parser.env("--result", "CONCORD_RESULT"),
                         help="write the run's tips and final state here (JSON; env CONCORD_RESULT)")
     add_bus_arguments(parser)
@@ -70,6 +74,13 @@ def main(argv: list[str] | None = None) -> int:
     if problem:
         print(f"plant: error: {problem}", file=sys.stderr)
         return 2
+    robot = None
+    if args.robot_file:
+        try:
+            robot = load_robot(args.robot_file, args.segments)
+        except ValueError as exc:
+            print(f"plant: error: {parser.origin('--robot-file')}: {exc}", file=sys.stderr)
+            return 2
     log = setup_logging("plant")
     stop = StopFlag()
     try:
@@ -79,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     settings = PlantSettings(**{name: getattr(args, name) for name in PARAMS}, wait_recorder=args.wait_recorder,
                              bridge=args.bridge, robot=bus.robot)
+    if robot is not None:
+        settings.lengths, settings.length_limits, settings.bend_limit = robot.lengths, robot.length_limits, \
+            robot.bend_limit
     core = PlantCore(settings, log=log, no_agents_hint=no_agents_hint(args.profile))
     runtime = NodeRuntime(bus, core, log)
     install_delay_hook(runtime, "plant", log)

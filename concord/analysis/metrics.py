@@ -73,6 +73,10 @@ def path_rmse(tips: Array, waypoints: Array, arrivals: list[int]) -> float | Non
     return float(np.sqrt(np.mean(d * d)))
 
 
+#: what a run's shape went through (plant.robot.ShapeWatch), in every summary
+SHAPE_FIELDS = ("length_range", "max_bend", "max_junction_angle", "limit_violations", "first_violation")
+
+
 def build_summary(
     *,
     segments: int,
@@ -115,7 +119,7 @@ def build_summary(
         "final_target": waypoints[-1].tolist(),  # the point target, or a trajectory's last waypoint
         "final_arc_lengths": arc_len.tolist(),
         "final_bends": bend.tolist(),
-        "max_junction_angle": float(junction_angles(p_final, R_final).max()) if segments > 1 else 0.0,
+        "final_junction_angle": float(junction_angles(p_final, R_final).max()) if segments > 1 else 0.0,
         "arrival_ticks": hist.arrivals,
         "mcap": mcap,
     }

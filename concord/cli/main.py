@@ -55,12 +55,17 @@ def _float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
 
 
+def _gain(text: str) -> float | str:
+    return "auto" if text.strip().lower() == "auto" else _float(text)
+
+
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", nargs="?", help="scenario TOML file")
     p.add_argument("--segments", type=int, help="number of segments N")
     p.add_argument("--segment-length", type=_float, dest="segment_length", help="arc length of each segment, cm")
     p.add_argument("--init-bend", type=_float, dest="init_bend", help="initial bend of each arc, rad")
-    p.add_argument("--gain", type=_float, help="tip gain K, 1/s")
+    p.add_argument("--gain", type=_gain, help="tip gain K, 1/s, or auto: 0.95 of the largest K that keeps every chord "
+                   "inside the robot description's length limits (concord gains)")
     p.add_argument("--gamma", type=_float, help="waypoint switching radius, cm")
     p.add_argument("--dt", type=_float, help="time step, s")
     p.add_argument("--duration", type=_float, help="simulated time, s")
@@ -120,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(fresh credentials in <run-dir>/creds unless --creds; docs/secure.md)")
     up.add_argument("--creds", type=path_arg, metavar="DIR", help="secure: use this 'concord creds' directory")
     up.add_argument("--tls", action="store_true", help="secure: TLS links (a CA and router certificate, openssl)")
+
+    gains = sub.add_parser("gains", help="the largest gain whose chords stay inside the robot's length limits")
+    _add_run_flags(gains)
 
     faults = sub.add_parser("faults", help="run a suite of fault-injection scenarios and tabulate them")
     faults.add_argument("suite", nargs="?", help="a scenario TOML with [[faults]], or a directory of them")
@@ -198,11 +206,28 @@ def _print_summary(summary: dict, as_json: bool) -> None:
         f"waypoints reached {summary['waypoints_reached']}/{summary['waypoints']}",
     ]
     if summary.get("rmse") is not None:
-        lines.append(f"path RMSE {summary['rmse']:.6g} cm = {summary['rmse_pct_length']:.4g} % of length")
+        what = "path RMSE" if summary.get("waypoints", 1) > 1 else "RMS distance to the target after its arrival"
+        lines.append(f"{what} {summary['rmse']:.6g} cm = {summary['rmse_pct_length']:.4g} % of length")
+    lines.extend(_shape_lines(summary))
     lines.extend(_run_lines(summary))
     print("\n".join(lines))
     if as_json:
         print(json.dumps(_nonfinite_as_null(summary), allow_nan=False, default=_json_default))
+
+
+def _shape_lines(summary: dict) -> list[str]:
+    """What the robot's shape went through: junction angles, bends, chord lengths, and the limits it broke."""
+    if summary.get("length_range") is None:
+        return []
+    lo = min(r[0] for r in summary["length_range"])
+    hi = max(r[1] for r in summary["length_range"])
+    lines = [f"shape {summary.get('shape', '?')}: largest junction angle {summary['max_junction_angle']:.3g} rad, "
+             f"bends up to {summary['max_bend']:.3g} rad, chords {lo:.3g} to {hi:.3g} cm"]
+    first = summary.get("first_violation")
+    if first:
+        lines.append(f"robot limits broken {summary['limit_violations']} time(s); first at tick {first['tick']}: "
+                     f"segment {first['segment']} {first['limit']} {first['value']:.4g} (limit {first['bound']:.4g})")
+    return lines
 
 
 def failed_children(summary: dict) -> dict[str, int]:
@@ -705,13 +730,38 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_gains(args: argparse.Namespace) -> int:
+    """``concord gains``: the gain bound of the closed form (concord/analysis/gains.py), with the binding limit."""
+    from concord.config import GAIN_MARGIN, gain_limits
+
+    cfg, base = config_from_args(args)
+    bound = gain_limits(cfg, base)
+    out = {"gain_bound": bound.gain, "auto_gain": None if bound.gain is None else GAIN_MARGIN * bound.gain,
+           "binding": bound.binding, "dwells": bound.dwells, "segments": cfg.segments,
+           "length_limits": cfg.length_limits, "waypoints": len(cfg.waypoints(base)), "duration": cfg.duration}
+    b = bound.binding
+    if bound.gain is None:
+        print(f"no gain keeps every chord inside its limits: segment {b['segment']} breaks its {b['limit']} "
+              f"{b['where']} (length {b['length']:.4g} cm)")
+    else:
+        print(f"largest gain keeping every chord inside its limits: K = {bound.gain:.6g} 1/s"
+              + (f" (above it segment {b['segment']} breaks its {b['limit']})" if b.get("segment") else
+                 f" ({b['limit']})"))
+        print(f"--gain auto takes {GAIN_MARGIN:g} of it: K = {GAIN_MARGIN * bound.gain:.6g} 1/s")
+        if len(bound.dwells) > 1:
+            print("dwell per waypoint (eq. 37) at the bound: " + ", ".join(f"{d:.3g}" for d in bound.dwells) + " s")
+    if args.json:
+        print(json.dumps(_nonfinite_as_null(out), allow_nan=False, default=_json_default))
+    return EXIT_OK if bound.gain is not None else EXIT_NOT_CONVERGED
+
+
 def cmd_creds(args: argparse.Namespace) -> int:
     from concord.cli.creds import cmd_creds as run
 
     return run(args)
 
 
-COMMANDS = {"creds": cmd_creds,
+COMMANDS = {"creds": cmd_creds, "gains": cmd_gains,
             "sim": cmd_sim, "up": cmd_up, "faults": cmd_faults, "report": cmd_report, "bench": cmd_bench,
             "replay": cmd_replay, "resim": cmd_resim}
 

@@ -35,7 +35,7 @@ from bus_config.defaults import (
 from bus_config.node.files import write_atomically
 from bus_config.node.proc import parse_stats
 from bus_config.transport.session import free_port
-from concord.analysis.metrics import build_summary
+from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig
 
 
@@ -258,6 +258,7 @@ class Launcher:
             *(self.bus_args("plant") if router else ["--listen", self.endpoint]),
             *(["--wait-recorder"] if self.opts.recording else []),
             *(["--bridge"] if self.opts.bridge else []),
+            *(["--robot-file", str(self.write_robot())] if cfg.robot is not None else []),
         ])
         if not router and not _wait_port(self.port, plant.popen, 30.0):
             if plant.popen.poll() is not None and self.result_path.exists():
@@ -274,6 +275,14 @@ class Launcher:
         ])
         for i in range(1, cfg.segments + 1):
             self.spawn(f"seg{i}", "segment_agent", self.agent_args(i))
+
+    def write_robot(self) -> Path:
+        """The run's robot description, as the plant reads it (``<run-dir>/robot.json``)."""
+        from plant.robot import as_mapping
+
+        path = self.run_dir / "robot.json"
+        write_atomically(path, json.dumps(as_mapping(self.cfg.robot_model())))
+        return path
 
     def start_recorder(self, timeout: float = 30.0) -> Child:
         """The recorder, first after the plant: wait until it has subscribed, then announce the config."""
@@ -538,7 +547,9 @@ class Launcher:
         stats = self.process_stats()
         rejected = {name: s.get("rejected", 0) for name, s in stats.items()}
         extra = {
+            **{k: result[k] for k in SHAPE_FIELDS if k in result},  # the shape's extremes and limits (the plant's)
             "mode": cfg.mode,
+            "shape": cfg.shape,
             "controller": "consensus",
             "integrator": cfg.integrator,
             "status": result["status"],

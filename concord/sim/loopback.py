@@ -22,15 +22,13 @@ from bus_config import defaults as D
 from bus_config.transport.loopback import Loopback
 from bus_config.wire import codec
 from bus_config.wire.keys import Keys
-from concord.analysis.metrics import build_summary
+from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig
 from plant.core import PlantCore, PlantSettings
 from segment_agent.core import AgentCore
 from tip_leader.core import LeaderCore
 
 QUIET = logging.getLogger("concord.loopback")
-#: what the plant's result says of the shape, passed into the summary
-SHAPE_FIELDS = ("length_range", "max_bend", "max_junction_angle", "limit_violations", "first_violation")
 QUIET.addHandler(logging.NullHandler())
 QUIET.propagate = False
 
@@ -125,5 +123,5 @@ class LoopbackRun:
                              tips=np.array(result["tips"], dtype=float), waypoints=self.waypoints,
                              p_final=np.array(result["p"], dtype=float), R_final=np.array(result["R"], dtype=float),
                              initial_length=cfg.initial_length, mcap=mcap,
-                             extra={"controller": cfg.controller, "integrator": cfg.integrator,
+                             extra={"controller": cfg.controller, "integrator": cfg.integrator, "shape": cfg.shape,
                                     **{k: result[k] for k in SHAPE_FIELDS if k in result}})

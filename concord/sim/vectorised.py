@@ -53,7 +53,7 @@ class SimResult:
             R_final=self.R_final,
             initial_length=cfg.initial_length,
             mcap=mcap,
-            extra={"controller": cfg.controller, "integrator": cfg.integrator, **(extra or {})},
+            extra={"controller": cfg.controller, "integrator": cfg.integrator, "shape": cfg.shape, **(extra or {})},
         )
 
 
