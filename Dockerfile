@@ -7,8 +7,8 @@
 # (see docs/compose.md and tests/docker/run_compose_test.py):
 #   pip wheel -w wheels "setuptools>=68" <the core dependencies of pyproject.toml>
 #   docker build -t concord --build-arg BASE_IMAGE=concord-base:bookworm --build-arg WHEELHOUSE=wheels .
-# The image holds the core dependencies only (no viewer).  --build-arg EXTRAS=viz
-# adds the Rerun SDK and CLI (the recorder's --rerun streaming, the viewer service).
+# The image holds the core dependencies, the Rerun SDK and viewer among them (the recorder's
+# --rerun streaming, the viewer service); --build-arg EXTRAS=dev adds the test tools.
 #
 # Plain Dockerfile syntax (no BuildKit features), so the classic builder of an
 # older engine builds it too.  The base needs python3 >= 3.11 with venv.

@@ -13,7 +13,6 @@
 # router opens the client profile and connects to tcp/router:7447.  The
 # recording lands in ${CONCORD_RUNS:-./runs}/run.mcap, the plant's result in
 # plant_result.json next to it.  The Rerun web viewer is opt-in:
-#   CONCORD_EXTRAS=viz docker-compose build
 #   CONCORD_RERUN=rerun+http://viewer:9876/proxy docker-compose --profile viewer up -d --scale segment=5
 # Works with docker-compose 1.29 (compose v1) and docker compose v2.
 
@@ -105,7 +104,7 @@ services:
   recorder:
     image: *image
     # Every bus message into /runs/run.mcap; with CONCORD_RERUN set (needs an image
-    # built with CONCORD_EXTRAS=viz) also live to that Rerun server.
+    # also live to that Rerun server.
     command:
       - sh
       - -c

@@ -2,8 +2,7 @@
 
 import importlib.util
 
-RERUN_MISSING = ("the Rerun SDK is not installed: pip install \".[viz]\" in the repository (or the dev extra; "
-                 "an image: EXTRAS=viz)")
+RERUN_MISSING = "the Rerun SDK (rerun-sdk, one of concord's dependencies) is not installed: pip install . again"
 
 
 def rerun_save_path(target: str) -> str | None:
@@ -14,5 +13,5 @@ def rerun_save_path(target: str) -> str | None:
 
 
 def rerun_missing() -> bool:
-    """Whether the ``viz`` extra (rerun-sdk), which live streaming and replay need, is absent."""
+    """Whether rerun-sdk, which live streaming and replay need, is absent (a broken environment)."""
     return importlib.util.find_spec("rerun") is None

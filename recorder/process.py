@@ -58,6 +58,11 @@ class Recorder:
 
             stream = open_stream(args.rerun)
             view = RerunView(stream, every=args.rerun_every)
+            served = getattr(stream, "served_url", None)
+            if served:
+                log.info("serving the Rerun web viewer: %s", served)
+                if args.url_file:
+                    Path(args.url_file).write_text(served + "\n")
         self.rerun_stream = stream
         self.recording = Recording(args.out, scene_every=args.scene_every, chunk_size=args.chunk_size,
                                    flush_interval=args.flush_interval, compression=args.compression, view=view,
@@ -172,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--validate", choices=("parse", "full"), default="parse",
                         help="malformed = does not parse / wrong sizes (parse), or fails codec.decode (full)")
     parser.add_argument("--ready-file", help="create this file once subscribed (for launchers)")
+    parser.add_argument("--url-file", help="--rerun serve:...: write the web viewer's URL here (for launchers)")
     parser.add_argument("--ignore-sigint", action="store_true",
                         help="stop on SIGTERM only (a launcher stops the recorder last, after a Ctrl-C)")
     parser.add_argument("--expect-segments", type=int, default=0,

@@ -28,6 +28,7 @@ import threading
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 import rerun as rr
@@ -61,10 +62,30 @@ def _viewer_on_path() -> None:
         os.environ["PATH"] = os.pathsep.join([*paths, scripts]) if paths != [""] else scripts
 
 
+def serve_ports(target: str) -> tuple[int, int] | None:
+    """``serve:GRPC_PORT:WEB_PORT`` (what a launcher passes the recorder) as its two ports; None otherwise."""
+    parts = target.split(":")
+    if parts[0] != "serve" or len(parts) != 3 or not all(x.isdigit() for x in parts[1:]):
+        return None
+    return int(parts[1]), int(parts[2])
+
+
+def viewer_url(grpc_url: str, web_port: int, host: str = "127.0.0.1") -> str:
+    """The web viewer's page, already pointed at the stream: ``http://HOST:WEB/?url=rerun%2Bhttp://...``."""
+    return f"http://{host}:{web_port}/?url={quote(grpc_url, safe=':/')}"
+
+
 def open_stream(target: str, application_id: str = APP_ID, recording_id: str | None = None) -> rr.RecordingStream:
-    """A recording stream to ``spawn`` (a viewer), ``save:PATH`` / ``PATH.rrd``, or a ``rerun+http://`` URL."""
+    """A recording stream to ``spawn`` (a viewer), ``save:PATH`` / ``PATH.rrd``, a ``rerun+http://`` URL, or
+    ``serve:GRPC_PORT:WEB_PORT``: a gRPC server in this process that keeps what was logged for viewers that come
+    later, and Rerun's web viewer served over HTTP (its page: :func:`viewer_url`; ``rec.served_url``)."""
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
-    if target == "spawn":
+    ports = serve_ports(target)
+    if ports is not None:
+        grpc_url = rec.serve_grpc(grpc_port=ports[0])
+        rr.serve_web_viewer(web_port=ports[1], open_browser=False, connect_to=grpc_url)
+        rec.served_url = viewer_url(grpc_url, ports[1])  # type: ignore[attr-defined]
+    elif target == "spawn":
         _viewer_on_path()
         rec.spawn()
     elif (path := rerun_save_path(target)) is not None:
@@ -75,7 +96,7 @@ def open_stream(target: str, application_id: str = APP_ID, recording_id: str | N
     elif target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
         rec.connect_grpc(target)
     else:
-        raise ValueError(f"rerun target {target!r}: use spawn, save:PATH or a rerun+http://HOST:PORT/proxy URL")
+        raise ValueError(f"rerun target {target!r}: use spawn, serve, save:PATH or a rerun+http://HOST:PORT/proxy URL")
     return rec
 
 

@@ -116,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="MCAP file the recorder writes (default <run-dir>/run.mcap)")
     up.add_argument("--no-record", action="store_true", dest="no_record", help="run without the recorder")
     up.add_argument("--rerun", metavar="TARGET",
-                    help="stream live to Rerun: spawn, save:PATH or rerun+http://HOST:PORT/proxy")
+                    help="stream live to Rerun: spawn (a viewer here), serve[:PORT] (a web viewer served from this "
+                         "machine until Ctrl-C, for a headless one), save:PATH or rerun+http://HOST:PORT/proxy")
     up.add_argument("--topology", choices=("peer", "router"),
                     help=f"peer: the plant listens, every process a zenoh peer; router: a router process, every "
                          f"process its client (default: peer up to {PEER_MAX_SEGMENTS} segments, router above)")
@@ -210,6 +211,7 @@ def _print_summary(summary: dict, as_json: bool) -> None:
         lines.append(f"{what} {summary['rmse']:.6g} cm = {summary['rmse_pct_length']:.4g} % of length")
     lines.extend(_shape_lines(summary))
     lines.extend(_run_lines(summary))
+    lines.extend(f"next: {step}" for step in summary.get("next") or [])
     print("\n".join(lines))
     if as_json:
         print(json.dumps(_nonfinite_as_null(summary), allow_nan=False, default=_json_default))
@@ -443,6 +445,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge"))
+    print(f"concord up: {_run_goal(cfg, waypoints)}; {cfg.segments + 2 + launcher.opts.recording} processes; "
+          f"run directory {run_dir}", flush=True)
     try:
         summary, code = launcher.run()
     except StartRefusedError as exc:  # the recorder's path in use, a child that refused its profile
@@ -482,12 +486,36 @@ def cmd_up(args: argparse.Namespace) -> int:
     if summary.get("recording_error"):
         print(f"concord: error: the recording stopped early: cannot write {summary['recording_error']}; "
               "the file keeps what was written before (concord report and replay read it)", file=sys.stderr)
+    summary["next"] = _next_steps(run_dir, record, rerun_file)
     _print_summary(summary, args.json)
+    if launcher.opts.serving:
+        launcher.serve_until_stopped()  # a Ctrl-C that ends the serving is no failed run
     if code != 0:
         return code
     if summary.get("recording_error"):
         return EXIT_OUTPUT_FAILED
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
+
+
+def _run_goal(cfg: RunConfig, waypoints: object) -> str:
+    """``5 segments to (-1.5, 3.5, 0) cm, K 0.764 1/s, lockstep, continuous shapes``."""
+    wp = list(waypoints)  # type: ignore[call-overload]
+    goal = (f"to ({', '.join(f'{c:g}' for c in wp[0])}) cm" if len(wp) == 1 else
+            f"along {cfg.trajectory or 'a trajectory'} ({len(wp)} waypoints)")
+    return f"{cfg.segments} segments {goal}, K {cfg.gain:g} 1/s, {cfg.mode}, {cfg.shape} shapes"
+
+
+def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None) -> list[str]:
+    """What to do with a finished run: its figures, its Rerun file, its re-simulation."""
+    steps = []
+    if record is not None and record.exists():
+        where = run_dir if record == run_dir / "run.mcap" else record
+        steps += [f"concord report {where} --out {run_dir / 'figures'}",
+                  f"concord replay {where}   (writes {Path(record).with_suffix('.rrd')}; open it with rerun)",
+                  f"concord resim {where} --check"]
+    if rerun_file is not None and rerun_file.exists():
+        steps.append(f"rerun {rerun_file}   (the live stream, saved)")
+    return steps
 
 
 def cmd_faults(args: argparse.Namespace) -> int:

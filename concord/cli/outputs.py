@@ -27,9 +27,12 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
 
     A URL must answer now: a viewer that is not there costs a stream some 10 s of retries, then fails.
     """
+    if target == "serve" or target.startswith("serve:"):
+        web_port(flag, target)
+        return None
     if target != "spawn" and not target.startswith(("save:", *RERUN_URL_SCHEMES)) \
             and not target.endswith(".rrd"):
-        raise ConfigError(f"{flag}: {target!r}: use spawn, save:PATH or rerun+http://HOST:PORT/proxy")
+        raise ConfigError(f"{flag}: {target!r}: use spawn, serve[:PORT], save:PATH or rerun+http://HOST:PORT/proxy")
     from recorder import rerun_save_path
 
     path = rerun_save_path(target)
@@ -42,6 +45,22 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
             raise ConfigError(f"{flag}: {target!r}: a Rerun URL ends in /proxy, e.g. rerun+http://127.0.0.1:9876/proxy")
         check_answers(flag, target)
     return None
+
+
+def web_port(flag: str, target: str) -> int | None:
+    """``serve`` (None: a free port) or ``serve:PORT``, the web viewer's port, which must be free now."""
+    if target == "serve":
+        return None
+    text = target.removeprefix("serve:")
+    if not text.isdigit() or not 1 <= int(text) <= 65535:
+        raise ConfigError(f"{flag}: {target!r}: serve:PORT takes a port 1-65535")
+    port = int(text)
+    with socket.socket() as s:
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError as exc:
+            raise ConfigError(f"{flag}: port {port} is taken ({exc.strerror or exc}); give another") from None
+    return port
 
 
 def check_answers(flag: str, url: str) -> None:

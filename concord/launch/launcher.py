@@ -114,6 +114,11 @@ class Launch:
     scheme: str = "tcp"  # link protocol of the endpoint: tcp, or tls (the profiles carry the certificates)
 
     @property
+    def serving(self) -> bool:
+        """``--rerun serve``: the recorder serves a web viewer, and goes on until a stop signal after the run."""
+        return self.rerun is not None and (self.rerun == "serve" or self.rerun.startswith("serve:"))
+
+    @property
     def recording(self) -> bool:
         """Whether a recorder process takes part (an MCAP file or a live Rerun stream)."""
         return self.record is not None or self.rerun is not None
@@ -292,7 +297,13 @@ class Launcher:
                 "--expect-leader", "--expect-timeout", repr(self.opts.start_timeout), *self.bus_args("recorder")]
         if self.opts.record is not None:
             args += ["--out", str(self.opts.record)]
-        if self.opts.rerun is not None:
+        if self.opts.serving:  # a web viewer served from this machine: its ports picked here, its URL in a file
+            from concord.cli.outputs import web_port
+
+            web = web_port("--rerun", self.opts.rerun or "serve") or free_port()
+            self.url_file = self.run_dir / "rerun.url"
+            args += ["--rerun", f"serve:{free_port()}:{web}", "--url-file", str(self.url_file)]
+        elif self.opts.rerun is not None:
             args += ["--rerun", self.opts.rerun]
         rec = self.spawn("recorder", "recorder", args)
         deadline = time.monotonic() + timeout
@@ -374,6 +385,38 @@ class Launcher:
             self.pub_event(codec.encode_event(kind, "launcher", tick=tick, sim_time=max(self.injector.sim_time, 0.0),
                                               segment=segment, detail=detail))
 
+    def served_url(self, timeout: float = 30.0) -> str | None:
+        """The URL of the web viewer the recorder serves (``--rerun serve``), once it has written it."""
+        deadline = time.monotonic() + timeout
+        path = getattr(self, "url_file", None)
+        while path is not None and time.monotonic() < deadline:
+            if path.exists() and path.read_text().strip():
+                return path.read_text().strip()
+            rec = self.children.get("recorder")
+            if rec is None or rec.popen.poll() is not None:
+                return None
+            time.sleep(0.05)
+        return None
+
+    def serve_until_stopped(self) -> int:
+        """``--rerun serve``: after the run, the recorder keeps serving its viewer until Ctrl-C or SIGTERM;
+        then it finishes its MCAP.  Returns the signal (or 0 if the recorder ended first)."""
+        rec = self.children.get("recorder")
+        url = self.served_url()
+        if rec is None or rec.popen.poll() is not None:
+            return 0
+        print(f"concord: serving the run in Rerun's web viewer at {url}; Ctrl-C to stop", flush=True)
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            self.interrupted = None
+            while self.interrupted is None and rec.popen.poll() is None:
+                time.sleep(0.1)
+        finally:
+            self._stop({"recorder": rec}, 60.0)
+            for s, h in old.items():
+                signal.signal(s, h)
+        return self.interrupted or 0
+
     def stop_all(self, grace: float = 10.0) -> None:
         """SIGTERM every live child, then SIGKILL what is left after ``grace`` s; reap all.
 
@@ -386,8 +429,8 @@ class Launcher:
             self._stop({"plant": plant}, grace)
         others = {name: c for name, c in self.children.items() if c not in (plant, recorder, router)}
         self._stop(others, grace)
-        if recorder is not None:
-            self._stop({"recorder": recorder}, max(grace, 60.0))
+        if recorder is not None and not (self.opts.serving and self.interrupted is None):
+            self._stop({"recorder": recorder}, max(grace, 60.0))  # (a serving one goes on: serve_until_stopped)
         if router is not None:
             self._stop({"router": router}, grace)
         try:
@@ -481,8 +524,9 @@ class Launcher:
             running = self.children["plant"].popen.poll() is None  # no bus to join once it has ended
             if self.opts.faults and running:
                 self.start_faults()
-            bar = ProgressBar(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile) \
-                if self.opts.progress and running else None
+            if running:
+                bar = Progress(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile, tty=self.opts.progress)
+                bar.waypoints = len(self.waypoints)
             code = self.wait_plant(bar.draw if bar else None)
         finally:
             if bar is not None:
@@ -589,6 +633,8 @@ class Launcher:
                 kept = "; the MCAP is whole (concord replay draws it)" if self.opts.record else ""
                 print(f"concord: warning: the live Rerun stream ({self.opts.rerun}) failed: {rs['rerun_error']}"
                       f"{kept}", file=sys.stderr)
+        elif self.opts.serving and self.children.get("recorder") and self.children["recorder"].popen.poll() is None:
+            extra["recorder"] = {"serving": self.served_url(timeout=5.0)}  # still serving: its figures come at its end
         elif "recorder" in self.children:
             code = self.children["recorder"].popen.returncode
             print(f"concord: warning: the recorder ended without its closing counts (exit {code}); the recording "
@@ -602,17 +648,23 @@ class Launcher:
         )
 
 
-class ProgressBar:
-    """A one-line progress display (sim time, waypoints, error) fed by a monitor session on the bus."""
+PROGRESS_EVERY = 5.0  # s between progress lines when the output is no terminal
 
-    def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer") -> None:
+
+class Progress:
+    """How the run goes (tick, sim time, |E|, the waypoint), fed by a monitor session on the bus.
+
+    On a terminal a one-line bar redrawn in place (stdout); otherwise a line every ``PROGRESS_EVERY`` s
+    on stderr, so that a log or a pipe shows the run moving and ``--json``'s last stdout line stays JSON.
+    """
+
+    def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer", tty: bool = True) -> None:
         from bus_config.transport.bus import Bus
         from bus_config.wire import codec
 
-        self.cfg = cfg
-        self.sim_time = 0.0
-        self.error = float("nan")
-        self.waypoint = 0
+        self.cfg, self.tty = cfg, tty
+        self.tick, self.error, self.waypoint, self.waypoints = -1, float("nan"), 0, 1
+        self.next_line = time.monotonic() + PROGRESS_EVERY
         self.bus = Bus.open(profile, listen=[], connect=[endpoint], robot=robot, name="progress")
 
         def on_term(_key: str, payload: bytes) -> None:
@@ -620,20 +672,29 @@ class ProgressBar:
                 msg = codec.decode("term", payload)
             except codec.BadMessage:
                 return
-            self.sim_time, self.error, self.waypoint = msg.tick * cfg.dt, msg.error, msg.waypoint
+            self.tick, self.error, self.waypoint = msg.tick, msg.error, msg.waypoint
 
         self.bus.subscribe(self.bus.keys.term(), on_term)
 
+    def line(self) -> str:
+        """``tick 1200  t 12.00/40 s  |E| 1.2e-01 cm  waypoint 3/50``."""
+        t = max(self.tick, 0) * self.cfg.dt
+        where = f"  waypoint {self.waypoint + 1}/{self.waypoints}" if self.waypoints > 1 else ""
+        started = "waiting for the plant's first tick" if self.tick < 0 else f"|E| {self.error:.3e} cm"
+        return f"tick {max(self.tick, 0)}  t {t:.2f}/{self.cfg.duration:g} s  {started}{where}"
+
     def draw(self) -> None:
-        frac = min(1.0, self.sim_time / self.cfg.duration)
-        filled = int(30 * frac)
-        sys.stdout.write(
-            f"\r[{'#' * filled}{'.' * (30 - filled)}] t={self.sim_time:8.2f}/{self.cfg.duration:g} s"
-            f"  waypoint {self.waypoint + 1}  |E|={self.error:.3e} cm "
-        )
-        sys.stdout.flush()
+        if self.tty:
+            frac = min(1.0, max(self.tick, 0) * self.cfg.dt / self.cfg.duration)
+            filled = int(30 * frac)
+            sys.stdout.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {self.line()} ")
+            sys.stdout.flush()
+        elif time.monotonic() >= self.next_line:
+            self.next_line = time.monotonic() + PROGRESS_EVERY
+            print(f"concord: {self.line()}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
-        self.draw()
-        sys.stdout.write("\n")
+        if self.tty:
+            self.draw()
+            sys.stdout.write("\n")
         self.bus.close()

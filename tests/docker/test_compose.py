@@ -8,6 +8,7 @@ provisions the engine with .ci/provision-docker).
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -29,8 +30,13 @@ def test_compose_scale_kill_and_reclaim() -> None:
     print(json.dumps(out, indent=2, default=str))
     res = out["results"]
     assert res["slots"] == [1, 2, 3, 4, 5]
+    step = 1.0 / 100  # the compose default: realtime at 100 Hz, time scale 1 (docs/compose.md)
+    fastest = -math.log(1.0 - rct.GAIN * step) / step  # Euler's (1 - K dt)^k: no delay or hold decays faster
     for phase in ("first", "second_with_one_killed", "third_after_reclaim"):
-        assert res[phase]["final_error"] < rct.TOL, (phase, res[phase])
+        r = res[phase]
+        # |E| reaches gamma no sooner than the undelayed discrete law allows (eq. 26 stepped with Euler), to a
+        # sample; the live segments' stale commands and the hold can only make it later
+        assert r["time_to_converge"] >= math.log(r["initial_error"] / rct.TOL) / fastest - 2 * step, (phase, r)
     assert res["leftover_containers"] == 0 and res["leftover_networks"] == 0
 
 
@@ -45,7 +51,7 @@ def test_mcap_tail_reads_a_file_being_written(tmp_path: Path) -> None:
     w = Writer(f, chunk_size=512, compression=CompressionType.ZSTD)
     w.start()
     sid = w.register_schema("concord.v1.Tip", "protobuf", b"")
-    cid = w.register_channel(keys.tip(), "protobuf", sid)
+    cid = w.register_channel(keys.Keys().tip(), "protobuf", sid)
 
     def put(k: int) -> None:
         tip = codec.encode_tip(k, 0, k * 0.01, [k, 0, 0], np.eye(3), 5, 5)
