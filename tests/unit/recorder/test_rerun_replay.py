@@ -241,7 +241,8 @@ def test_replay_connect_takes_a_rerun_url_only(run3d: Recorded, tmp_path: Path, 
 @pytest.mark.parametrize("argv", [["replay", "MCAP"], ["up", "--rerun", "save:live.rrd", "--duration", "1"]])
 def test_without_the_rerun_sdk_the_fix_is_named_before_anything_runs(
         argv: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
-    """``replay`` and ``up --rerun`` need the viz extra: one line with the fix, exit 2, no process started
+    """``replay`` and ``up --rerun`` need rerun-sdk (a core dependency a broken environment may lack): one line with
+    the fix, exit 2, no process started
     (the unit lane refuses to start one, so ``up`` getting that far would fail here too)."""
     mcap = tmp_path / "run.mcap"
     mcap.write_bytes(b"\x89MCAP0\r\n")
@@ -250,7 +251,7 @@ def test_without_the_rerun_sdk_the_fix_is_named_before_anything_runs(
     monkeypatch.chdir(tmp_path)
     assert main([str(mcap) if a == "MCAP" else a for a in argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "pip install \".[viz]\" in the repository" in err[0], err
+    assert len(err) == 1 and "rerun-sdk" in err[0] and "pip install ." in err[0], err
     assert not (tmp_path / "runs").exists() and not (tmp_path / "run.rrd").exists()
 
 
@@ -263,7 +264,7 @@ def test_recorder_without_the_rerun_sdk_refuses_rerun_at_once(monkeypatch: pytes
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rerun" else real(name, *a))
     assert rp.main(["--rerun", "save:x.rrd", "--out", str(tmp_path / "r.mcap")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("recorder: error: --rerun: the Rerun SDK is not installed"), err
+    assert len(err) == 1 and err[0].startswith("recorder: error: --rerun: the Rerun SDK (rerun-sdk"), err
     assert not (tmp_path / "r.mcap").exists()
 
 
