@@ -76,6 +76,11 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shape", choices=("free", "continuous"),
                    help="free: the paper's law; continuous: tangent continuity through each segment's null space")
     p.add_argument("--shape-gain", type=_float, dest="shape_gain", help="k_s of shape continuity, 1/s")
+    p.add_argument("--plant", choices=("kinematic", "pcc"),
+                   help="kinematic (the paper's plant, default) or pcc (a PCC robot: two rates per arc, planar)")
+    p.add_argument("--realise", choices=("exact", "late", "naive"),
+                   help="--plant pcc: the frame rate relayed within the tick (exact, default), a tick late, or "
+                        "ignored (naive: it diverges)")
     p.add_argument("--robot-file", type=path_arg, metavar="FILE",
                    help="a robot description (robots/NAME.toml): lengths, length and bend limits, base clamp")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line last")
@@ -175,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _overrides(args: argparse.Namespace) -> dict:
     keys = ("segments", "segment_length", "init_bend", "gain", "gamma", "dt", "duration", "target",
             "trajectory", "spacing", "integrator", "controller", "mode", "rate", "time_scale", "repair", "shape",
-            "shape_gain")
+            "shape_gain", "plant", "realise")
     out = {k: getattr(args, k, None) for k in keys}
     out["robot"] = getattr(args, "robot_file", None)
     if out["target"] is not None and len(out["target"]) not in (2, 3):
@@ -265,9 +270,13 @@ def _run_lines(summary: dict) -> list[str]:
     if secure:
         lines.append(f"secure bus: router with passwords and access control{', TLS' if secure.get('tls') else ''}"
                      f" (credentials in {secure.get('creds')})")
-    faults = [f for f in summary.get("faults") or [] if f.get("phase") == "start"]
-    if faults:
-        lines.append("faults " + ", ".join(f"{f['spec']} (sim {f['sim_time']:.2f} s)" for f in faults))
+    for out in summary.get("fault_outcomes") or []:
+        seen = ("no detection (the recorder is nobody's peer)" if out.get("target") == "recorder" else
+                "not detected" if out["detection_ms"] is None else f"detected after {out['detection_ms']:.0f} ms")
+        back = ("not back within gamma by the end" if out["reconverge_s"] is None
+                else f"back within gamma {out['reconverge_s']:.2f} s after it")
+        worst = "" if out["max_error_after"] is None else f", largest |E| after it {out['max_error_after']:.3g} cm"
+        lines.append(f"fault {out['spec']} at sim {out['sim_time']:.2f} s: {seen}{worst}, {back}")
     if summary.get("run_dir"):
         lines.append(f"run {summary['run_dir']}" + (f"  recorded {summary['mcap']}" if summary.get("mcap") else ""))
     elif summary.get("mcap"):

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -122,6 +124,29 @@ def first_detection_ms(events: list[tuple[int, Any]]) -> float | None:
     return (min(hits) - t0) / 1e6 if hits else None
 
 
+def fault_outcomes(events: list[tuple[int, Any]], fired: list[dict], tips: np.ndarray, waypoints: np.ndarray,
+                   gamma: float, dt: float) -> list[dict]:
+    """Each fault that fired: when it was detected (ms after it, from the events ``(log_time_ns, event)``), the
+    largest tip error after it, and when the tip was back within gamma for good (s after it; None if never)."""
+    errors = replay_switching(tips, waypoints, gamma).errors
+    out = []
+    for fault in fired:
+        if fault.get("phase") != "start":
+            continue
+        spec = fault.get("spec")
+        ours = [(t, e) for t, e in events if e.kind not in ("fault", "fault_end") or _detail(e).get("spec") == spec]
+        detectable = fault.get("target") != "recorder" and any(e.kind == "fault" for _t, e in ours)
+        start = round(fault["sim_time"] / dt)
+        after = errors[min(len(errors) - 1, start):]
+        outside = np.nonzero(after >= gamma)[0]
+        back = None if len(outside) and outside[-1] == len(after) - 1 else \
+            (0.0 if len(outside) == 0 else float((outside[-1] + 1) * dt))
+        out.append({"spec": spec, "target": fault.get("target"), "sim_time": fault["sim_time"],
+                    "detection_ms": first_detection_ms(ours) if detectable else None,
+                    "max_error_after": float(after.max()) if len(after) else None, "reconverge_s": back})
+    return out
+
+
 def _detail(event: Any) -> dict[str, Any]:
     """An event's JSON detail as a dict (empty if it is none)."""
     try:
@@ -182,7 +207,7 @@ def run_suite(path: Path, run_root: Path | None = None) -> dict:
         earlier = [str(Path(run_root) / f.stem) for f, _ in suite if holds_a_run(Path(run_root) / f.stem)]
         if earlier:
             raise ConfigError(f"--run-root: {earlier[0]} holds an earlier run; give a new directory")
-    root = Path(run_root) if run_root else Path(tempfile.mkdtemp(prefix="concord-faults-"))
+    root = Path(run_root) if run_root else Path("runs") / f"faults-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     rows = []
     for file, cfg in suite:
         run_dir = root / file.stem

@@ -197,6 +197,7 @@ class Launcher:
         self._relay_next = time.monotonic() + START_RELAY_EVERY
         self._relayed = ""
         self.hurry = False  # a second stop signal: kill what is left instead of waiting out its grace
+        self.events: list[tuple[int, object]] = []  # every event heard during a fault run: (receive ns, event)
 
     # ------------------------------------------------------------------ processes
 
@@ -371,7 +372,14 @@ class Launcher:
             if msg.stage == 0:
                 injector.on_tip(msg.tick)
 
+        def on_event(_key: str, payload: bytes) -> None:  # the faults and their detections, for the summary
+            try:
+                self.events.append((time.time_ns(), codec.decode("event", payload)))
+            except codec.BadMessage:
+                return
+
         bus.subscribe(bus.keys.tip(), on_tip)
+        bus.subscribe(bus.keys.event(), on_event)
         if self.opts.recording:  # the recorder is up (start_recorder waited): let it see the first fault
             self.pub_event.wait_matching(5.0)
         injector.start()
@@ -558,6 +566,13 @@ class Launcher:
             return summary, EXIT_RUN_FAILED
         return summary, code
 
+    def _recorder_faulted(self) -> str | None:
+        """The spec of a fault that killed or stopped the recorder (so its missing counts are no failure)."""
+        for f in self.injector.fired if self.injector is not None else []:
+            if f.get("target") == "recorder" and f.get("action") in ("kill", "term") and f.get("phase") == "start":
+                return f.get("spec")
+        return None
+
     def process_stats(self) -> dict[str, dict]:
         out = {}
         for name, c in self.children.items():
@@ -612,6 +627,11 @@ class Launcher:
             "faults": self.injector.fired if self.injector is not None else [],
             "faults_not_fired": self.injector.unfired if self.injector is not None else [],
         }
+        if self.injector is not None and self.injector.fired:
+            from concord.faults.suite import fault_outcomes
+
+            extra["fault_outcomes"] = fault_outcomes(self.events, self.injector.fired, np.array(result["tips"]),
+                                                     self.waypoints, cfg.gamma, result["dt"])
         if cfg.mode == "lockstep":
             extra["cmd_timeout"] = self.opts.cmd_timeout
         if result.get("start_missing") or result.get("start_without_leader"):
@@ -635,6 +655,9 @@ class Launcher:
                       f"{kept}", file=sys.stderr)
         elif self.opts.serving and self.children.get("recorder") and self.children["recorder"].popen.poll() is None:
             extra["recorder"] = {"serving": self.served_url(timeout=5.0)}  # still serving: its figures come at its end
+        elif "recorder" in self.children and self._recorder_faulted():
+            print(f"concord: note: the recorder ended as fault {self._recorder_faulted()} asked (exit "
+                  f"{self.children['recorder'].popen.returncode}); the recording ends there", file=sys.stderr)
         elif "recorder" in self.children:
             code = self.children["recorder"].popen.returncode
             print(f"concord: warning: the recorder ended without its closing counts (exit {code}); the recording "

@@ -1,0 +1,63 @@
+"""Each fault's outcome in a run's summary: detection latency, the largest error after it, the time back within
+gamma (concord.faults.suite.fault_outcomes), on made-up events and a tip path whose errors are known."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from bus_config.wire import codec
+from concord.faults.suite import fault_outcomes
+
+DT, GAMMA, TARGET = 0.01, 0.01, np.array([1.0, 2.0, 0.0])
+
+
+def _event(kind: str, segment: int = 0, **detail: object) -> object:
+    return codec.decode("event", codec.encode_event(kind, "plant", segment=segment, detail=detail))
+
+
+def _tips(errors: np.ndarray) -> np.ndarray:
+    """A tip path whose distance to TARGET is ``errors`` at every tick (along x)."""
+    return TARGET + np.outer(errors, [1.0, 0.0, 0.0])
+
+
+def test_a_kill_detected_12_ms_after_it_with_the_error_bump_it_caused() -> None:
+    t = np.arange(1001) * DT
+    errors = 2.0 * np.exp(-1.0 * t)  # |E0| e^{-Kt}, K = 1
+    errors[300:] += 0.3 * np.exp(-2.0 * (t[300:] - 3.0))  # the fault at 3 s knocks the tip away, then it comes back
+    fired = [{"spec": "kill:seg3@3s", "target": "seg3", "phase": "start", "sim_time": 3.0}]
+    t0 = 1_000_000_000
+    events = [(t0 - 5_000_000, _event("join", 3)), (t0, _event("fault", 3, spec="kill:seg3@3s")),
+              (t0 + 12_000_000, _event("death", 3)), (t0 + 20_000_000, _event("death", 4))]
+    (out,) = fault_outcomes(events, fired, _tips(errors), TARGET[None], GAMMA, DT)
+    assert out["detection_ms"] == 12.0
+    assert abs(out["max_error_after"] - errors[300:].max()) <= 4e-16 * errors.max()  # the tips' round-off
+    last_outside = np.nonzero(errors[300:] >= GAMMA)[0][-1]
+    assert out["reconverge_s"] == (last_outside + 1) * DT
+    # the closed form: back within gamma when 2 e^{-t} + 0.3 e^{-2 (t - 3)} = gamma, solved numerically
+    fine = np.linspace(3.0, 10.0, 700001)
+    cross = fine[np.nonzero(2 * np.exp(-fine) + 0.3 * np.exp(-2 * (fine - 3)) >= GAMMA)[0][-1]]
+    assert abs(3.0 + out["reconverge_s"] - cross) <= DT
+
+
+def test_a_second_faults_events_do_not_count_as_the_first_ones() -> None:
+    errors = np.full(601, 0.001)
+    fired = [{"spec": "kill:seg2@1s", "target": "seg2", "phase": "start", "sim_time": 1.0},
+             {"spec": "stop:seg4@2s+1sw", "target": "seg4", "phase": "start", "sim_time": 2.0}]
+    t1, t2 = 10**9, 2 * 10**9
+    events = [(t1, _event("fault", 2, spec="kill:seg2@1s")), (t1 + 7_000_000, _event("death", 2)),
+              (t2, _event("fault", 4, spec="stop:seg4@2s+1sw")), (t2 + 500_000_000, _event("stale", 4)),
+              (t2 + 1_000_000_000, _event("fault_end", 4, spec="stop:seg4@2s+1sw"))]
+    first, second = fault_outcomes(events, fired, _tips(errors), TARGET[None], GAMMA, DT)
+    assert first["detection_ms"] == 7.0 and second["detection_ms"] == 500.0
+    assert first["reconverge_s"] == second["reconverge_s"] == 0.0  # never left the gamma ball
+
+
+def test_a_recorder_fault_has_no_detection_and_a_tip_never_back_is_said() -> None:
+    errors = np.linspace(0.5, 0.2, 301)  # still outside gamma at the end
+    fired = [{"spec": "kill:recorder@1s", "target": "recorder", "phase": "start", "sim_time": 1.0}]
+    events = [(10**9, _event("fault", 0, spec="kill:recorder@1s"))]
+    (out,) = fault_outcomes(events, fired, _tips(errors), TARGET[None], GAMMA, DT)
+    assert out["detection_ms"] is None and out["reconverge_s"] is None
+    assert json.dumps(out)  # the summary's JSON takes it
