@@ -97,6 +97,7 @@ MAX_CMD_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as i
 #: the stability bound of ``x' = -a x`` stepped at dt: ``a dt`` must stay below it (real-axis stability limit)
 STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
 STALE_PERIODS = 2.5  # realtime: a command is never stale sooner than this many periods
+MAX_GAMMA_FRACTION = 0.25  # gamma (the switching radius) is at most this fraction of the robot's length
 
 # ------------------------------------------------------------------ the protocol's timing
 

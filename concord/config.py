@@ -60,6 +60,10 @@ class RunConfig:
     length_limits: list[list[float]] | None = None  # each segment's [L_min, L_max] of its chord, cm
     bend_limit: float | None = None  # rad
     clamped_base: bool = True
+    # the plant: the paper's (kinematic: three rates per segment) or a PCC robot's (two per arc; docs/design.md,
+    # "PCC plant"), on which each agent realises the law with the frame rate relayed exact, late or not (naive)
+    plant: str = "kinematic"
+    realise: str = "exact"
 
     @property
     def ticks(self) -> int:
@@ -79,7 +83,16 @@ class RunConfig:
         return Robot(tuple(self.start_lengths()), limits, self.bend_limit, self.clamped_base)
 
     def waypoints(self, base_dir: Path | None = None) -> np.ndarray:
-        """The leader's waypoint list: the point target, or the trajectory's points."""
+        """The leader's waypoint list: the point target, or the trajectory's points (in the plane z = 0 for a
+        PCC plant, which is planar)."""
+        points = self._waypoints(base_dir)
+        if self.plant == "pcc" and np.any(points[:, 2] != 0.0):
+            what = "target" if self.trajectory is None else f"trajectory {self.trajectory}"
+            raise ConfigError(f"{what}: the PCC plant is planar, a point off its plane z = 0 it cannot reach "
+                              f"(z = {points[np.flatnonzero(points[:, 2])[0], 2]:g}); give z = 0")
+        return points
+
+    def _waypoints(self, base_dir: Path | None) -> np.ndarray:
         if self.trajectory is not None:
             ref = self.trajectory
             if base_dir is not None and ref not in ("asu",) and not Path(ref).is_absolute():
@@ -105,6 +118,8 @@ _CHOICES = {
     "controller": ("consensus", "centralized"),
     "mode": D.RUN_PARAMS["mode"].choices,
     "repair": ("none", "bridge"),
+    "plant": ("kinematic", "pcc"),
+    "realise": ("exact", "late", "naive"),
 }
 
 
@@ -174,6 +189,9 @@ def validate(cfg: RunConfig) -> RunConfig:
         raise ConfigError("integrator: realtime mode integrates with euler (zero-order hold)")
     _check_stable(cfg)
     _check_shape_stable(cfg)
+    if cfg.gamma > D.MAX_GAMMA_FRACTION * cfg.initial_length:  # a radius the size of the robot: every run "converges"
+        raise ConfigError(f"gamma: {_brief(cfg.gamma)} cm is more than {D.MAX_GAMMA_FRACTION:g} of the robot's "
+                          f"length ({cfg.initial_length:g} cm): every run would count as converged")
     steps = cfg.duration / cfg.dt
     if not math.isfinite(steps) or steps > MAX_TICKS + 1:  # guard before cfg.ticks rounds to int
         raise ConfigError(f"duration: {cfg.duration:g} s at dt={cfg.dt:g} s exceeds the limit of {MAX_TICKS} steps")
@@ -202,7 +220,24 @@ def validate(cfg: RunConfig) -> RunConfig:
         )
     if not isinstance(cfg.faults, list) or not all(isinstance(f, str) for f in cfg.faults):
         raise ConfigError("faults: expected a list of fault specs")
+    _check_pcc(cfg)
     return cfg
+
+
+def _check_pcc(cfg: RunConfig) -> None:
+    """What the PCC plant needs: Euler (its stops hold a step), the consensus law, a clamped base, a planar
+    target (a trajectory's points are checked as they are read: ``RunConfig.waypoints``)."""
+    if cfg.plant != "pcc":
+        return
+    if cfg.integrator != "euler":
+        raise ConfigError(f"integrator: the PCC plant integrates with euler, not {cfg.integrator}")
+    if cfg.controller != "consensus":
+        raise ConfigError(f"controller: the PCC plant runs the consensus law, not {cfg.controller}")
+    if not cfg.clamped_base:
+        raise ConfigError("robot: the PCC plant's base is clamped; this robot's is free")
+    if cfg.target is not None and cfg.target[2] != 0.0:
+        raise ConfigError(f"target: the PCC plant is planar, a target off its plane z = 0 it cannot reach "
+                          f"(z = {cfg.target[2]:g}); give X Y")
 
 
 _TYPES = {f.name: f.type for f in fields(RunConfig)}

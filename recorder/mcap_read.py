@@ -266,6 +266,16 @@ def damage_note(complete: bool, bad_chunks: int) -> str:
     return ", ".join(parts)
 
 
+def nothing_read(records: int, complete: bool, bad_chunks: int, what: str = "concord messages") -> str:
+    """Why a file gave no run: damage that left nothing ("truncated file: no chunk complete, ...") or
+    a file with no concord run in it."""
+    note = damage_note(complete, bad_chunks)
+    if note:
+        return (f"{note}: no {what} survived (a recorder stopped before its first chunk closed, or the chunk "
+                f"that held them damaged); nothing to read")
+    return f"not a concord run (no {what} in its {records} records)"
+
+
 def read_messages(path: str | os.PathLike[str], kinds: Iterable[str] | None = None) -> Iterator[RawMessage]:
     """Shorthand: the messages of ``path`` (see :meth:`McapFile.messages`)."""
     with McapFile(path) as f:

@@ -36,7 +36,9 @@ class LeaderCore(CoreBase):
     """Switching state and term re-sends around the pure eq. 5-9 functions."""
 
     def __init__(self, waypoints: np.ndarray, gain: float, gamma: float, *, robot: str = D.ROBOT,
-                 resume: bool = False, log: logging.Logger | None = None) -> None:
+                 resume: bool = False, robot_length: float = D.SEGMENTS * D.SEGMENT_LENGTH,
+                 log: logging.Logger | None = None) -> None:
+        self.max_gamma = D.MAX_GAMMA_FRACTION * robot_length  # a target's gamma may be no larger
         self.log = log or logging.getLogger("leader")
         self.resume = resume
         self.keys = Keys(robot)
@@ -143,6 +145,9 @@ class LeaderCore(CoreBase):
     def _on_target(self, msg: Any) -> Outputs:
         points = validate_waypoints(np.array(msg.points, dtype=float).reshape(-1, 3), "target message")
         gamma = msg.gamma if msg.gamma > 0 else self.switcher.gamma
+        if gamma > self.max_gamma:
+            raise BadMessage("gamma", f"target.gamma {gamma:g} cm beyond {D.MAX_GAMMA_FRACTION:g} of the robot's "
+                                      f"length ({self.max_gamma:g} cm)")
         self.switcher = Switcher(points, gamma)
         self.log.info("new target: %d waypoint(s), gamma %g", len(points), gamma)
         return [self._event("target", 0, 0.0, {"waypoints": len(points), "gamma": gamma}),

@@ -76,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
                                     "the built-in trajectory)") from None
         if not (0 < args.robot_length < float("inf")):
             raise WaypointError(f"{parser.origin('--robot-length')}: must be a finite number > 0")
+        if args.gamma > D.MAX_GAMMA_FRACTION * args.robot_length:
+            raise WaypointError(f"{parser.origin('--gamma')}: {args.gamma:g} cm is more than {D.MAX_GAMMA_FRACTION:g} "
+                                f"of the robot's length ({args.robot_length:g} cm)")
         waypoints = waypoints_from_args(args)
     except WaypointError as exc:
         print(f"tip_leader: error: {exc}", file=sys.stderr)
@@ -87,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"tip_leader: error: {exc}", file=sys.stderr)
         return 2
-    core = LeaderCore(waypoints, args.gain, args.gamma, robot=bus.robot, resume=args.resume, log=log)
+    core = LeaderCore(waypoints, args.gain, args.gamma, robot=bus.robot, resume=args.resume,
+                      robot_length=args.robot_length, log=log)
     runtime = NodeRuntime(bus, core, log)
     install_delay_hook(runtime, "leader", log)
     log.info("up: %d waypoint(s), K %g, gamma %g", len(waypoints), args.gain, args.gamma)

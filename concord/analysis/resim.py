@@ -8,7 +8,10 @@ what agent i had for that round:
 * the ``state`` of each neighbour the sense names; a neighbour with a
   recorded ``death``/``stale`` event may also have been dropped from the sum;
 * with ``is_end``, the leader's ``term`` of the round addressed to segment i
-  (or none, if the leader was gone).
+  (or none, if the leader was gone);
+* on a PCC plant with the exact relay, the upstream neighbour's second ``state``
+  of the round, marked ``relayed`` (its frame-rate relay); with the late relay the
+  relay rides in the neighbour's state already.
 
 Each candidate set of inputs is fed, as the recorded bytes, to a fresh
 :class:`segment_agent.core.AgentCore` (the code the agent ran: its
@@ -39,9 +42,9 @@ from typing import Any
 from bus_config import defaults as D
 from bus_config.node.core import Publish
 from bus_config.wire import codec
-from recorder.mcap_read import McapFile, damage_note
+from recorder.mcap_read import McapFile, damage_note, nothing_read
 from recorder.messages import parse
-from segment_agent.core import AgentCore
+from segment_agent.core import REALISE, AgentCore
 
 QUIET = logging.getLogger("concord.resim")
 QUIET.addHandler(logging.NullHandler())
@@ -122,6 +125,7 @@ class Resim:
         self.cmd_rounds: set[tuple[int, Round]] = set()  # lockstep: the rounds of each agent's command so far
         self.cmd_ticks: dict[int, int] = {}  # realtime: each agent's newest command tick
         self.shape: dict[int, tuple[float, bool]] = {}  # segment (0: the run's) -> its shape gain and base clamp
+        self.realise: dict[int, str] = {}  # segment (0: the run's) -> how it realised the law on a PCC plant
 
     def _note_shape(self, event: Any) -> None:
         """The shape term an agent ran (its ``join`` event), or the run's (its ``config`` event: key 0)."""
@@ -134,10 +138,13 @@ class Resim:
         if event.kind == "config":
             gain = detail.get("shape_gain", 0.0) if detail.get("shape") == "continuous" else 0.0
             key = 0
+            realise = detail.get("realise", "") if detail.get("plant") == "pcc" else ""
         else:
-            gain, key = detail.get("shape_gain", 0.0), event.segment
+            gain, key, realise = detail.get("shape_gain", 0.0), event.segment, detail.get("realise", "")
         if isinstance(gain, (int, float)) and not isinstance(gain, bool) and gain >= 0:
             self.shape[key] = (float(gain), bool(detail.get("clamped_base", True)))
+        if realise in ("", *REALISE):
+            self.realise[key] = realise
 
     def _accepted(self, kind: str, data: bytes, index: int | None, msg: Any) -> bool:
         """Whether the message's receiver takes it: the agents' and the plant's validation
@@ -162,10 +169,13 @@ class Resim:
         self.cmd_rounds.add(here)
         return True
 
-    def _check_run(self, senses: dict, states: dict, terms: dict, pending: list, cmds: list) -> None:
-        """Check one run's commands against the inputs recorded for them."""
+    def _check_run(self, senses: dict, states: dict, terms: dict, pending: list, cmds: list,
+                   relays: dict | None = None) -> None:
+        """Check one run's commands against the inputs recorded for them (``relays``: the states marked
+        ``relayed``, by sender and round)."""
+        relays = relays or {}
         if self.mode == "realtime":
-            for cmd, _newest, prevs, nexts, terms_ in pending:
+            for cmd, _newest, prevs, nexts, terms_, relayed in pending:
                 i, k = cmd.index, cmd.tick
                 pj, nj = _links(senses.get((i, (k, cmd.stage))), i)
                 # the newest inputs recorded before the command, and those of the ticks around its own
@@ -174,13 +184,14 @@ class Resim:
                 extra_n = around(states, nj, k)
                 extra_t = around(terms, i, k)
                 self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p),
-                            _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True)
+                            _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True,
+                            relays=_candidates(relayed, ()))
         else:
             for cmd in cmds:
                 i, rnd = cmd.index, (cmd.tick, cmd.stage)
                 pj, nj = _links(senses.get((i, rnd)), i)
                 self._check(cmd, senses.get((i, rnd)), (states.get((pj, rnd)),), (states.get((nj, rnd)),),
-                            (terms.get((i, rnd)),), realtime=False)
+                            (terms.get((i, rnd)),), realtime=False, relays=(relays.get((pj, rnd)),))
 
     def _agent(self, i: int) -> AgentCheck:
         a = self.agents.get(i)
@@ -193,11 +204,13 @@ class Resim:
         # lockstep: inputs by round; realtime: the newest of each before the command
         senses: dict[tuple[int, Round], Any] = {}
         states: dict[tuple[int, Round], Any] = {}
+        relays: dict[tuple[int, Round], Any] = {}  # the states marked relayed (exact PCC relay)
         terms: dict[tuple[int, Round], Any] = {}
         recent_state: dict[int, deque[Any]] = {}
+        recent_relay: dict[int, deque[Any]] = {}
         recent_term: dict[int, deque[Any]] = {}
         newest_sense: dict[int, Any] = {}
-        pending: list[tuple[Any, Any, Any, Any, Any]] = []  # realtime: (cmd, sense, prevs, nexts, terms) snapshots
+        pending: list[tuple[Any, ...]] = []  # realtime: (cmd, sense, prevs, nexts, terms, relays) snapshots
         cmds: list[Any] = []
         newest_tick = -1  # of this run's senses so far
         next_mode: str | None = None  # from a start event of the next run
@@ -241,8 +254,9 @@ class Resim:
                     # The plant's sense of tick 0 again (its messages come in order, the agents' may
                     # not): a plant started another run on the bus this recorder still listened to.
                     # Check the run before against its own inputs, then start afresh.
-                    self._check_run(senses, states, terms, pending, cmds)
-                    for store in (senses, states, terms, recent_state, recent_term, newest_sense):
+                    self._check_run(senses, states, terms, pending, cmds, relays)
+                    for store in (senses, states, relays, terms, recent_state, recent_relay, recent_term,
+                                  newest_sense):
                         store.clear()
                     pending, cmds = [], []
                     self.runs += 1
@@ -257,7 +271,11 @@ class Resim:
                     newest_sense[msg.index] = msg
                 elif kind == "state":
                     states.setdefault((msg.index, rnd), msg)
-                    recent_state.setdefault(msg.index, deque(maxlen=RECENT)).appendleft(msg)
+                    if msg.relayed:
+                        relays.setdefault((msg.index, rnd), msg)
+                        recent_relay.setdefault(msg.index, deque(maxlen=RECENT)).appendleft(msg)
+                    else:
+                        recent_state.setdefault(msg.index, deque(maxlen=RECENT)).appendleft(msg)
                 elif kind == "term":
                     terms.setdefault((msg.index, rnd), msg)
                     recent_term.setdefault(msg.index, deque(maxlen=RECENT)).appendleft(msg)
@@ -266,16 +284,17 @@ class Resim:
                     i = msg.index
                     if self.mode == "realtime":
                         pending.append((msg, newest_sense.get(i), tuple(recent_state.get(i - 1, ())),
-                                        tuple(recent_state.get(i + 1, ())), tuple(recent_term.get(i, ()))))
+                                        tuple(recent_state.get(i + 1, ())), tuple(recent_term.get(i, ())),
+                                        tuple(recent_relay.get(i - 1, ()))))
             self.messages, self.complete, self.bad_chunks = f.seen, f.complete, f.bad_chunks
         if not self.concord_messages:
-            raise ValueError(f"not a concord run (no concord sense, state, command, term or event in its "
-                             f"{self.messages} records)")
-        self._check_run(senses, states, terms, pending, cmds)
+            raise ValueError(nothing_read(self.messages, self.complete, self.bad_chunks,
+                                          "concord sense, state, command, term or event"))
+        self._check_run(senses, states, terms, pending, cmds, relays)
         return self.report()
 
     def _check(self, cmd: Any, sense: Any, prevs: tuple[Any, ...], nexts: tuple[Any, ...], terms: tuple[Any, ...],
-               *, realtime: bool) -> None:
+               *, realtime: bool, relays: tuple[Any, ...] = (None,)) -> None:
         """One command against the agent's core; lockstep passes one candidate per input, realtime the recent ones.
 
         An input the agent must have had but the file lacks (its sense; in lockstep the state of a present
@@ -305,6 +324,8 @@ class Resim:
         pj, nj = _links(sense, i)
         prev_c = neighbours(pj, pj > 0, prevs)
         next_c = neighbours(nj, nj > 0, nexts)
+        exact = self._realise(i) == "exact" and pj > 0
+        relay_c = neighbours(pj, exact, relays) if exact else [None]
         term_c = list(terms) if sense.is_end else [None]
         if sense.is_end and not realtime and self._may_lack_term(cmd.tick) \
                 and all(t is not None for t in term_c):
@@ -313,12 +334,13 @@ class Resim:
         for prev in prev_c:
             for nxt in next_c:
                 for term in term_c:
-                    got = self._replay(i, sense, pj, prev, nj, nxt, term, realtime)
-                    if got == want:
-                        a.checked += 1
-                        a.ticks.add(cmd.tick)
-                        return
-                    first = first or got
+                    for relayed in relay_c:
+                        got = self._replay(i, sense, pj, prev, nj, nxt, term, realtime, relayed)
+                        if got == want:
+                            a.checked += 1
+                            a.ticks.add(cmd.tick)
+                            return
+                        first = first or got
         if missing or (sense.is_end and not realtime and all(t is None for t in term_c)):
             a.unverifiable += 1
             return
@@ -332,16 +354,21 @@ class Resim:
         self._note(a, cmd, why, v=list(replayed.v) if replayed else None,
                    omega=list(replayed.omega) if replayed else None)
 
+    def _realise(self, i: int) -> str:
+        """How agent i realised the law on a PCC plant (its join event, else the run's config; "": it did not)."""
+        return self.realise.get(i, self.realise.get(0, ""))
+
     def _replay(self, i: int, sense: Any, pj: int, prev: Any, nj: int, nxt: Any, term: Any,
-                realtime: bool) -> bytes | None:
+                realtime: bool, relayed: Any = None) -> bytes | None:
         """The command a fresh core of agent ``i`` sends for this sense and these inputs (None: none).
 
         A None input is one the agent did not have: in lockstep a neighbour it dropped as dead or a leader
-        gone (its token vanished), in realtime one not received yet.
+        gone (its token vanished), in realtime one not received yet.  ``relayed``: the upstream neighbour's
+        state marked relayed (exact PCC relay), fed before its state in realtime, after it in lockstep.
         """
         gain, clamped = self.shape.get(i, self.shape.get(0, (0.0, True)))
         core = AgentCore(i, "realtime" if realtime else "lockstep", robot=self.robot, log=QUIET, shape_gain=gain,
-                         clamped_base=clamped)
+                         clamped_base=clamped, realise=self._realise(i))
         core.start(0.0)
         keys = core.keys
         outs: list[Any] = []
@@ -351,6 +378,8 @@ class Resim:
         sense_in = (keys.sense(i), self.raw[id(sense)], 0.0)
         if not realtime:  # lockstep: the command goes out once the round's inputs are in
             outs += core.on_message(*sense_in)
+        elif relayed is not None:
+            outs += core.on_message(keys.state(pj), self.raw[id(relayed)], 0.0)
         for j, state in ((pj, prev), (nj, nxt)):
             if not j:
                 continue
@@ -358,6 +387,8 @@ class Resim:
                 outs += core.on_message(keys.state(j), self.raw[id(state)], 0.0)
             elif not realtime:
                 outs += core.on_liveliness(keys.alive(j), False, 0.0)
+        if relayed is not None and not realtime:
+            outs += core.on_message(keys.state(pj), self.raw[id(relayed)], 0.0)
         if term is not None:
             outs += core.on_message(keys.term(), self.raw[id(term)], 0.0)
         elif sense.is_end and not realtime:

@@ -17,9 +17,18 @@ from typing import Any
 import numpy as np
 
 from bus_config.defaults import MAX_CMD_RATE
-from concord.analysis.series import Series
+from concord.analysis.series import LimitBroken, Series
 from plant.integrators import step
-from plant.kinematics import global_chords, matmul, null_turn, relative_rotations, rotations_from_relative
+from plant.kinematics import (
+    chord_to_arc,
+    global_chords,
+    junction_angles,
+    matmul,
+    null_turn,
+    relative_rotations,
+    rotations_from_relative,
+)
+from recorder.mcap_read import nothing_read
 from recorder.messages import decoded
 from recorder.scene import waypoints_from_event
 
@@ -28,7 +37,11 @@ Rates = Callable[[Array, Array, int], tuple[Array, Array]]
 
 #: Event kinds that become markers in the figures (waypoint switches are drawn by the figures themselves).
 MARKER_KINDS = frozenset(("fault", "death", "stale", "join", "deadline_miss", "target", "start_incomplete",
-                          "rejoin", "restart", "handover"))
+                          "rejoin", "restart", "handover", "leader_lost", "leader_back"))
+#: Events that take a segment out of the chain (its chord held still), and those that bring it back.
+OUT_KINDS = frozenset(("death", "stale"))
+BACK_KINDS = frozenset(("rejoin", "join"))
+LIMIT_KINDS = frozenset(("length_min", "length_max", "bend"))
 
 
 # =============================================================================== MCAP -> arrays
@@ -144,7 +157,9 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
         elif kind == "event":
             events.append(msg)
     if not tips:
-        raise ValueError(f"{path}: no tip messages: not a concord run (or nothing survived)")
+        why = nothing_read(stats.get("messages", 0), stats.get("complete", True), stats.get("bad_chunks", 0),
+                           "tip messages")
+        raise ValueError(f"{path}: {why}")
     config: dict[str, Any] = {}
     start: dict[str, Any] = {}
     wp_list: list[list[float]] | None = None
@@ -263,6 +278,67 @@ def _event_label(ev: Any) -> str | None:
     return None
 
 
+def limits_broken(run: RunLog) -> list[LimitBroken]:
+    """The plant's ``limit`` events (one per excursion out of a robot limit), in the order recorded."""
+    out = []
+    for ev in run.events:
+        if ev.kind != "limit":
+            continue
+        d = _json(ev.detail)
+        try:
+            what, value, bound = str(d["limit"]), float(d["value"]), float(d["bound"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        if what in LIMIT_KINDS and 1 <= ev.segment <= run.segments:
+            out.append(LimitBroken(ev.sim_time or ev.tick * run.dt, int(ev.segment), what, value, bound))
+    return out
+
+
+def chain_note(run: RunLog) -> str | None:
+    """Why the consensus value ``|p_d| / N`` (eq. 33) does not hold at the end of ``run``, or None if it does.
+
+    A segment that died or was held still (``death``, ``stale``) and did not come back (``rejoin``, ``join``)
+    splits the chain: its chord stays where it was and the others agree on what is left; without the leader
+    (``leader_lost`` and no ``leader_back``) the chords agree on the tip instead of the target.
+    """
+    out: dict[int, float] = {}
+    leader_lost: float | None = None
+    for ev in run.events:
+        t = ev.sim_time or ev.tick * run.dt
+        if ev.kind in OUT_KINDS and ev.segment:
+            out.setdefault(int(ev.segment), t)
+        elif ev.kind in BACK_KINDS and ev.segment and ev.tick > 0:
+            out.pop(int(ev.segment), None)
+        elif ev.kind == "leader_lost":
+            leader_lost = t if leader_lost is None else leader_lost
+        elif ev.kind == "leader_back":
+            leader_lost = None
+    notes = []
+    if out:
+        segs = sorted(out)
+        who = f"segment {segs[0]}" if len(segs) == 1 else "segments " + ", ".join(map(str, segs))
+        notes.append(f"{who} out of the chain from t = {min(out.values()):.4g} s")
+    if leader_lost is not None:
+        notes.append(f"no leader from t = {leader_lost:.4g} s")
+    return "; ".join(notes) or None
+
+
+def _limits_of_config(config: dict[str, Any], segments: int) -> tuple[Array | None, float | None]:
+    """The robot's length limits (N, 2) and bend limit from the run's ``config`` event (RunConfig.to_dict)."""
+    lengths, bend = None, None
+    try:
+        raw = config.get("length_limits")
+        if raw is not None:
+            arr = np.array(raw, dtype=float).reshape(-1, 2)
+            lengths = arr if len(arr) == segments and np.isfinite(arr).all() else None
+        if config.get("bend_limit") is not None:
+            bend = float(config["bend_limit"])
+            bend = bend if np.isfinite(bend) and bend > 0 else None
+    except (TypeError, ValueError):
+        return None, None
+    return lengths, bend
+
+
 def series_from_run(run: RunLog, snapshots: int = 8) -> Series:
     """The figures' :class:`Series` of a :class:`RunLog`."""
     T = len(run.ticks) - 1
@@ -273,12 +349,15 @@ def series_from_run(run: RunLog, snapshots: int = 8) -> Series:
         label = _event_label(ev)
         if label is not None:
             events.append((ev.sim_time or ev.tick * run.dt, label))
+    length_limits, bend_limit = _limits_of_config(run.config, run.segments)
     series = Series(
         dt=run.dt, gain=run.gain, gamma=run.gamma, tips=run.tips, waypoints=run.waypoints, p_global=p_global,
         snap_ticks=snap_ticks, snap_p=run.p[snap_ticks].copy(), snap_R=run.R[snap_ticks].copy(), events=events,
         controller=str(run.config.get("controller") or "consensus"), unrecorded=run.unrecorded,
+        shape_ticks=run.ticks.copy(), bends=chord_to_arc(run.p)[1],
+        junctions=junction_angles(run.p, run.R) if run.segments > 1 else np.zeros((T + 1, 0)),
+        length_limits=length_limits, bend_limit=bend_limit, limits=limits_broken(run), chain_note=chain_note(run),
     )
     if np.isfinite(run.errors).all():
         series.errors = run.errors  # type: ignore[attr-defined]  # the leader's own |E|, which figures prefer
     return series
-

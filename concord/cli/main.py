@@ -21,10 +21,18 @@ from bus_config.defaults import (
     STALE,
     START_TIMEOUT,
 )
-from bus_config.node.files import in_use
+from bus_config.node.files import in_use, keep_earlier
 from bus_config.node.proc import exit_process
 from concord.cli.entry import print_run_end, stopped_early
-from concord.cli.outputs import RERUN_URL_SCHEMES, check_rerun_target, path_arg, same_file, writable_dir, writable_file
+from concord.cli.outputs import (
+    RERUN_URL_SCHEMES,
+    check_rerun_target,
+    kind_of,
+    path_arg,
+    same_file,
+    writable_dir,
+    writable_file,
+)
 from concord.config import (
     MAX_DISTRIBUTED_SEGMENTS,
     ConfigError,
@@ -33,6 +41,7 @@ from concord.config import (
     load_scenario,
     make_config,
 )
+from recorder.mcap_read import nothing_read
 
 EXIT_OUTPUT_FAILED = EXIT_RUN_FAILED  # replay: the viewer, server or file did not take the whole stream
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
@@ -328,6 +337,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from concord.sim.loopback import LoopbackRun
 
         writable_file("--record", args.record)
+        _keep_earlier("--record", Path(args.record))
         lockstep = RunConfig(**{**cfg.to_dict(), "mode": "lockstep"})  # sim steps realtime's dt in lockstep
         try:
             run = LoopbackRun(lockstep, waypoints, record=args.record)
@@ -343,6 +353,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from concord.analysis.series import write_series
 
         assert result is not None
+        for name in ("series.npz", "summary.json"):
+            _keep_earlier("--out", Path(args.out) / name)
         write_series(Path(args.out), result, summary)
     _print_summary(summary, args.json)
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
@@ -506,6 +518,16 @@ def cmd_up(args: argparse.Namespace) -> int:
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
 
+def _keep_earlier(flag: str, path: Path) -> None:
+    """An earlier run's file at ``path`` is renamed with its time, not written over (as ``up`` keeps them)."""
+    try:
+        kept = keep_earlier(path)
+    except OSError as exc:
+        raise ConfigError(f"{flag}: cannot move the earlier {path} aside ({exc.strerror or exc})") from None
+    if kept:
+        print(f"concord: note: {path} held an earlier run's file: kept as {kept}", file=sys.stderr)
+
+
 def _run_goal(cfg: RunConfig, waypoints: object) -> str:
     """``5 segments to (-1.5, 3.5, 0) cm, K 0.764 1/s, lockstep, continuous shapes``."""
     wp = list(waypoints)  # type: ignore[call-overload]
@@ -609,6 +631,12 @@ def _read_report_input(path: Path, read_series):  # -> concord.series.Series
     """A run's Series from an MCAP file, a run directory's series.npz, or a run directory's run.mcap."""
     if not path.exists():
         raise ConfigError(f"{path}: no such file or directory")
+    if path.is_dir():  # a run directory: its series.npz or its run.mcap, each of which must be a file
+        for name in ("series.npz", "run.mcap"):
+            if kind_of(path / name) is not None:
+                raise ConfigError(f"{path / name}: is {kind_of(path / name)}, not a file")
+    elif kind_of(path) is not None:
+        raise ConfigError(f"{path}: is {kind_of(path)}, not an MCAP file")
     if path.is_file() and _is_mcap(path):
         return _series_of_mcap(path)
     if path.is_file() and path.suffix != ".npz":
@@ -639,9 +667,12 @@ def _mcap_arg(text: str) -> Path:
     """An MCAP file given by name, or the ``run.mcap`` of a run directory (as ``concord up`` makes them)."""
     path = Path(text)
     if path.is_dir():
-        if not (path / "run.mcap").is_file():
+        if not (path / "run.mcap").exists():
             raise ConfigError(f"{text}: a directory with no run.mcap in it")
         path = path / "run.mcap"
+    what = kind_of(path)
+    if what is not None:
+        raise ConfigError(f"{path}: is {what}, not an MCAP file")
     if not path.is_file():
         raise ConfigError(f"{text}: no such MCAP file")
     if not _is_mcap(path):
@@ -693,8 +724,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise
     if not stats["decoded"]:
         _discard(partial)
-        print(f"concord: error: {args.mcap}: not a concord run (no concord messages in its "
-              f"{stats['messages']} records)", file=sys.stderr)
+        why = nothing_read(stats["messages"], stats.get("complete", True), stats.get("bad_chunks", 0))
+        print(f"concord: error: {args.mcap}: {why}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if partial is not None:
         os.replace(partial, out)

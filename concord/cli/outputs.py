@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import socket
+import stat
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -126,6 +127,37 @@ def writable_dir(flag: str, path: Path) -> Path:
     if not os.access(path, os.W_OK | os.X_OK):
         why = "read-only file system" if read_only(path) else "permission denied"
         raise ConfigError(f"{flag}: cannot write in {path} ({why})")
+    probe = path / f".concord-probe-{os.getpid()}"  # /proc and /sys say yes to access() and refuse a file
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"{flag}: cannot write in {path} ({exc.strerror or exc}): not a place for files") from None
+    return path
+
+
+def kind_of(path: Path) -> str | None:
+    """What ``path`` is when it is no regular file: "a directory", "a FIFO (named pipe)", ...; None otherwise
+    (a regular file, or nothing there)."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None
+    for test, what in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device")):
+        if test(mode):
+            return what
+    return None
+
+
+def regular_file(name: str, path: Path) -> Path:
+    """``path`` if it is a regular file; else one line saying what it is (a FIFO would hang a reader)."""
+    what = kind_of(path)
+    if what is not None:
+        raise ConfigError(f"{name}: {path} is {what}, not a file")
+    if not path.exists():
+        raise ConfigError(f"{name}: {path}: no such file")
     return path
 
 

@@ -37,6 +37,7 @@ from bus_config.node.proc import parse_stats
 from bus_config.transport.session import free_port
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig
+from concord.sim.pcc import pcc_fields
 
 
 @dataclass
@@ -246,6 +247,7 @@ class Launcher:
         cfg = self.cfg
         return ["--index", str(i), "--mode", cfg.mode, "--shape", cfg.shape, "--shape-gain", repr(cfg.shape_gain),
                 *([] if cfg.clamped_base else ["--free-base"]), *(["--end"] if i == cfg.segments else []),
+                *(["--plant", "pcc", "--realise", cfg.realise] if cfg.plant == "pcc" else []),
                 *self.bus_args(f"seg{i}")]
 
     def start(self) -> None:
@@ -261,6 +263,7 @@ class Launcher:
             "--time-scale", repr(cfg.time_scale), "--cmd-timeout", repr(self.opts.cmd_timeout),
             "--stale", repr(self.opts.stale), "--start-timeout", repr(self.opts.start_timeout),
             "--result", str(self.result_path), "--robot", self.opts.robot,
+            *(["--plant", "pcc"] if cfg.plant == "pcc" else []),
             *(self.bus_args("plant") if router else ["--listen", self.endpoint]),
             *(["--wait-recorder"] if self.opts.recording else []),
             *(["--bridge"] if self.opts.bridge else []),
@@ -277,6 +280,7 @@ class Launcher:
         wp_path.write_text(json.dumps({"waypoints": self.waypoints.tolist()}))
         self.spawn("leader", "tip_leader", [
             "--gain", repr(cfg.gain), "--gamma", repr(cfg.gamma), "--trajectory", str(wp_path),
+            "--robot-length", repr(cfg.initial_length),
             *self.bus_args("leader"),
         ])
         for i in range(1, cfg.segments + 1):
@@ -626,6 +630,7 @@ class Launcher:
             "replaced_processes": [{"name": c.name, "pid": c.pid, "exit_code": c.popen.poll()} for c in self.replaced],
             "faults": self.injector.fired if self.injector is not None else [],
             "faults_not_fired": self.injector.unfired if self.injector is not None else [],
+            **pcc_fields(cfg, result),  # the PCC plant's arcs, stops and damping (none for the paper's plant)
         }
         if self.injector is not None and self.injector.fired:
             from concord.faults.suite import fault_outcomes

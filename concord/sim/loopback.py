@@ -24,7 +24,9 @@ from bus_config.wire import codec
 from bus_config.wire.keys import Keys
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig
-from plant.core import PlantCore, PlantSettings
+from concord.sim.pcc import pcc_fields
+from plant.core import PlantSettings
+from plant.pcc_core import make_plant
 from segment_agent.core import AgentCore
 from tip_leader.core import LeaderCore
 
@@ -40,7 +42,8 @@ def plant_settings(cfg: RunConfig, *, wait_recorder: bool = False, robot: str = 
                          dt=cfg.dt, duration=cfg.duration, integrator=cfg.integrator, mode=cfg.mode, rate=cfg.rate,
                          time_scale=cfg.time_scale, wait_recorder=wait_recorder, bridge=cfg.repair == "bridge",
                          robot=robot, lengths=tuple(cfg.lengths) if cfg.lengths else None,
-                         length_limits=cfg.robot_model().length_limits, bend_limit=cfg.bend_limit, **timing)
+                         length_limits=cfg.robot_model().length_limits, bend_limit=cfg.bend_limit, plant=cfg.plant,
+                         **timing)
 
 
 @dataclass
@@ -65,9 +68,10 @@ class LoopbackRun:
 
             self.recorder = RecordingNode(self.record, robot=self.robot, log=self.log)
             self.bus.add("recorder", self.recorder)
-        self.plant = PlantCore(plant_settings(cfg, wait_recorder=False, robot=self.robot, **self.timing),
-                               log=self.log)
-        self.leader = LeaderCore(self.waypoints, cfg.gain, cfg.gamma, robot=self.robot, log=self.log)
+        self.plant = make_plant(plant_settings(cfg, wait_recorder=False, robot=self.robot, **self.timing),
+                                log=self.log)
+        self.leader = LeaderCore(self.waypoints, cfg.gain, cfg.gamma, robot=self.robot, log=self.log,
+                                 robot_length=cfg.initial_length)
         self.agents = {i: self.agent(i) for i in range(1, cfg.segments + 1)}
         self._tick_actions: dict[int, list[Callable[[], None]]] = {}
         self.bus.taps.append(self._on_tap)
@@ -82,7 +86,8 @@ class LoopbackRun:
         """Segment ``i``'s core as the run's settings make it (a restart makes another the same way)."""
         cfg = self.cfg
         return AgentCore(i, cfg.mode, robot=self.robot, log=self.log, clamped_base=cfg.clamped_base,
-                         shape_gain=cfg.shape_gain if cfg.shape == "continuous" else 0.0)
+                         shape_gain=cfg.shape_gain if cfg.shape == "continuous" else 0.0,
+                         realise=cfg.realise if cfg.plant == "pcc" else "")
 
     def announce_config(self) -> None:
         """The run's configuration as an ``event`` of kind ``config``, as ``concord up`` announces it."""
@@ -124,4 +129,5 @@ class LoopbackRun:
                              p_final=np.array(result["p"], dtype=float), R_final=np.array(result["R"], dtype=float),
                              initial_length=cfg.initial_length, mcap=mcap,
                              extra={"controller": cfg.controller, "integrator": cfg.integrator, "shape": cfg.shape,
-                                    **{k: result[k] for k in SHAPE_FIELDS if k in result}})
+                                    **{k: result[k] for k in SHAPE_FIELDS if k in result},
+                                    **pcc_fields(cfg, result)})
