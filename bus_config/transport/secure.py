@@ -181,12 +181,18 @@ class TlsFiles:
     private_key: Path
 
 
+#: the router's handshakes: a connection that has not logged in within 2 s is dropped, and up to 1024 may be in
+#: their handshake at once, so that idle connections (300 of them held a valid login off for 10 s) cannot
+#: take every slot; at most 1024 sessions (every identity of a 200-segment robot, several times over)
+ACCEPT = {"accept_timeout": 2000, "accept_pending": 1024, "max_sessions": 1024}
+
+
 def router_profile(dictionary: str | os.PathLike[str], acl: dict[str, Any], tls: TlsFiles | None = None) -> dict:
     """The secure router's zenoh config (listen endpoints are given at start: ``--listen``)."""
     config: dict[str, Any] = {
         "mode": "router",
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": os.fspath(dictionary)}}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": os.fspath(dictionary)}}, "unicast": dict(ACCEPT)},
         "access_control": acl,
     }
     if tls is not None:

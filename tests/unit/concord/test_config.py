@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_config.transport.secure import access_control, grants, identities, load_creds, write_creds
+from bus_config.transport.secure import access_control, grants, identities, load_creds, router_profile, write_creds
 from concord.cli.main import main as concord_main
 from concord.config import ConfigError
 from concord.faults.inject import parse_fault, parse_faults
@@ -110,6 +110,7 @@ def test_shipped_example_profile_is_what_the_generator_writes() -> None:
     shipped = json.loads("".join(ln for ln in text.splitlines(keepends=True) if not ln.lstrip().startswith("//")))
     assert shipped["access_control"] == access_control("arm", 5)
     assert shipped["transport"]["auth"]["usrpwd"]["dictionary_file"] == "dictionary.txt"
+    assert shipped == router_profile("dictionary.txt", access_control("arm", 5))  # the whole profile, as written
 
 
 def test_creds_command_writes_private_files_and_prints_no_password(tmp_path: Path, capsys) -> None:
