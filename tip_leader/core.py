@@ -150,7 +150,7 @@ class LeaderCore(CoreBase):
                                       f"length ({self.max_gamma:g} cm)")
         self.switcher = Switcher(points, gamma)
         self.log.info("new target: %d waypoint(s), gamma %g", len(points), gamma)
-        return [self._event("target", 0, 0.0, {"waypoints": len(points), "gamma": gamma}),
+        return [self._event("target", self.last_tick, self.last_time, {"waypoints": len(points), "gamma": gamma}),
                 *self._announce_waypoints(self.last_tick, self.last_time)]
 
     def on_timer(self, now: float) -> Outputs:

@@ -279,6 +279,11 @@ def _run_lines(summary: dict) -> list[str]:
     if secure:
         lines.append(f"secure bus: router with passwords and access control{', TLS' if secure.get('tls') else ''}"
                      f" (credentials in {secure.get('creds')})")
+    for change in summary.get("target_changes") or []:
+        last = change["waypoints"][-1]
+        lines.append(f"target changed over the bus at sim {change['sim_time']:.2f} s: {len(change['waypoints'])} "
+                     f"waypoint(s), to ({', '.join(f'{c:g}' for c in last)}); the error above is to the target in "
+                     "force at the end")
     for out in summary.get("fault_outcomes") or []:
         seen = ("no detection (the recorder is nobody's peer)" if out.get("target") == "recorder" else
                 "not detected" if out["detection_ms"] is None else f"detected after {out['detection_ms']:.0f} ms")

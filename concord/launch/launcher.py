@@ -198,7 +198,7 @@ class Launcher:
         self._relay_next = time.monotonic() + START_RELAY_EVERY
         self._relayed = ""
         self.hurry = False  # a second stop signal: kill what is left instead of waiting out its grace
-        self.events: list[tuple[int, object]] = []  # every event heard during a fault run: (receive ns, event)
+        self.events: list[tuple[int, object]] = []  # every event heard during the run (Progress): (receive ns, event)
 
     # ------------------------------------------------------------------ processes
 
@@ -376,14 +376,7 @@ class Launcher:
             if msg.stage == 0:
                 injector.on_tip(msg.tick)
 
-        def on_event(_key: str, payload: bytes) -> None:  # the faults and their detections, for the summary
-            try:
-                self.events.append((time.time_ns(), codec.decode("event", payload)))
-            except codec.BadMessage:
-                return
-
         bus.subscribe(bus.keys.tip(), on_tip)
-        bus.subscribe(bus.keys.event(), on_event)
         if self.opts.recording:  # the recorder is up (start_recorder waited): let it see the first fault
             self.pub_event.wait_matching(5.0)
         injector.start()
@@ -537,7 +530,8 @@ class Launcher:
             if self.opts.faults and running:
                 self.start_faults()
             if running:
-                bar = Progress(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile, tty=self.opts.progress)
+                bar = Progress(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile, tty=self.opts.progress,
+                               events=self.events)
                 bar.waypoints = len(self.waypoints)
             code = self.wait_plant(bar.draw if bar else None)
         finally:
@@ -667,13 +661,43 @@ class Launcher:
             code = self.children["recorder"].popen.returncode
             print(f"concord: warning: the recorder ended without its closing counts (exit {code}); the recording "
                   f"may be incomplete; see {self.children['recorder'].log_path}", file=sys.stderr)
-        return build_summary(
+        summary = build_summary(
             segments=cfg.segments, gain=cfg.gain, dt=result["dt"], gamma=cfg.gamma,
             tips=np.array(result["tips"], dtype=float), waypoints=self.waypoints,
             p_final=np.array(result["p"], dtype=float), R_final=np.array(result["R"], dtype=float),
             initial_length=cfg.initial_length, mcap=str(self.opts.record) if self.opts.record else None,
             extra=extra,
         )
+        return with_target_changes(summary, target_changes(self.events), np.array(result["tips"]), cfg.gamma)
+
+
+def target_changes(events: list[tuple[int, object]]) -> list[dict]:
+    """The targets the leader took over the bus during the run, each as its ``target`` event and the waypoint
+    list its next ``waypoints`` events carried: ``{"tick", "sim_time", "waypoints": [[x, y, z], ...]}``."""
+    from recorder.scene import waypoints_from_event
+
+    changes: list[dict] = []
+    for _t, ev in sorted(events, key=lambda item: item[0]):
+        if ev.source != "leader":  # type: ignore[attr-defined]
+            continue
+        if ev.kind == "target":  # type: ignore[attr-defined]
+            changes.append({"tick": ev.tick, "sim_time": ev.sim_time, "waypoints": None})  # type: ignore[attr-defined]
+        elif ev.kind == "waypoints" and changes and '"repeated"' not in ev.detail:  # type: ignore[attr-defined]
+            changes[-1]["waypoints"] = waypoints_from_event(ev.detail, changes[-1]["waypoints"])  # type: ignore
+    return [c for c in changes if c["waypoints"]]
+
+
+def with_target_changes(summary: dict, changes: list[dict], tips: np.ndarray, gamma: float) -> dict:
+    """A run whose target changed over the bus is measured against the target in force at its end, and lists
+    the changes (an operator's, or anyone's on an open bus: docs/secure.md)."""
+    if not changes:
+        return summary
+    final = np.array(changes[-1]["waypoints"][-1], dtype=float)
+    error = float(np.linalg.norm(tips[-1] - final))
+    summary.update(target_changes=changes, final_target=final.tolist(), final_error=error,
+                   converged=bool(error < gamma and summary.get("status") in (None, "ok")),
+                   scenario_target=summary.get("final_target"))
+    return summary
 
 
 PROGRESS_EVERY = 5.0  # s between progress lines when the output is no terminal
@@ -686,11 +710,13 @@ class Progress:
     on stderr, so that a log or a pipe shows the run moving and ``--json``'s last stdout line stays JSON.
     """
 
-    def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer", tty: bool = True) -> None:
+    def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer", tty: bool = True,
+                 events: list | None = None) -> None:
         from bus_config.transport.bus import Bus
         from bus_config.wire import codec
 
         self.cfg, self.tty = cfg, tty
+        self.events = events if events is not None else []  # every event of the run: (receive ns, event)
         self.tick, self.error, self.waypoint, self.waypoints = -1, float("nan"), 0, 1
         self.next_line = time.monotonic() + PROGRESS_EVERY
         self.bus = Bus.open(profile, listen=[], connect=[endpoint], robot=robot, name="progress")
@@ -702,7 +728,14 @@ class Progress:
                 return
             self.tick, self.error, self.waypoint = msg.tick, msg.error, msg.waypoint
 
+        def on_event(_key: str, payload: bytes) -> None:
+            try:
+                self.events.append((time.time_ns(), codec.decode("event", payload)))
+            except codec.BadMessage:
+                return
+
         self.bus.subscribe(self.bus.keys.term(), on_term)
+        self.bus.subscribe(self.bus.keys.event(), on_event)
 
     def line(self) -> str:
         """``tick 1200  t 12.00/40 s  |E| 1.2e-01 cm  waypoint 3/50``."""
