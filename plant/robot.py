@@ -61,57 +61,63 @@ def _number(where: str, value: Any) -> float:
 def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: str = "robot") -> Robot:
     """A :class:`Robot` from a TOML table; ValueError naming the field for anything wrong.
 
-    ``segments``: the scenario's count, which the description must match (if it gives one).
+    ``segments``: the scenario's count, which the description must match (if it gives one); ``where``: what the
+    table is, ``robot`` (a scenario's ``[robot]``: fields ``robot.lengths`` ...) or ``robot FILE:`` (a file:
+    fields ``robot FILE: lengths`` ...).
     """
+    def at(name: str) -> str:
+        return f"{where} {name}" if where.endswith(":") else f"{where}.{name}"
+
+    whole = where.rstrip(":")
     unknown = sorted(set(data) - set(KEYS))
     if unknown:
-        raise ValueError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(KEYS)})")
+        raise ValueError(f"{whole}: unknown key {unknown[0]!r} (known: {', '.join(KEYS)})")
     n = data.get("segments", segments)
     if "lengths" in data:
         raw = data["lengths"]
         if not isinstance(raw, list) or not raw:
-            raise ValueError(f"{where}.lengths: expected a list of numbers")
-        lengths = [_number(f"{where}.lengths[{k}]", x) for k, x in enumerate(raw)]
+            raise ValueError(f"{at('lengths')}: expected a list of numbers")
+        lengths = [_number(f"{at('lengths')}[{k}]", x) for k, x in enumerate(raw)]
         if n is not None and len(lengths) != n:
-            raise ValueError(f"{where}.lengths: {len(lengths)} lengths for {n} segments")
+            raise ValueError(f"{at('lengths')}: {len(lengths)} lengths for {n} segments")
     else:
         if n is None:
-            raise ValueError(f"{where}: give segments with length, or lengths")
+            raise ValueError(f"{whole}: give segments with length, or lengths")
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"{where}.segments: expected an integer >= 1, got {n!r}")
-        lengths = [_number(f"{where}.length", data.get("length", 1.0))] * n
+            raise ValueError(f"{at('segments')}: expected an integer >= 1, got {n!r}")
+        lengths = [_number(at('length'), data.get("length", 1.0))] * n
     n = len(lengths)
     if segments is not None and n != segments:
-        raise ValueError(f"{where}.segments: the description has {n} segments, the scenario {segments}")
+        raise ValueError(f"{at('segments')}: the description has {n} segments, the scenario {segments}")
     for k, x in enumerate(lengths):
         if x <= 0:
-            raise ValueError(f"{where}.lengths[{k}]: must be > 0, got {x:g}")
+            raise ValueError(f"{at('lengths')}[{k}]: must be > 0, got {x:g}")
     limits = None
     if "length_limits" in data:
         raw = data["length_limits"]
         pairs = (raw if raw and isinstance(raw[0], list) else [raw] * n) if isinstance(raw, list) else []
         if len(pairs) != n or not all(isinstance(q, list) and len(q) == 2 for q in pairs):
-            raise ValueError(f"{where}.length_limits: expected [L_min, L_max] or one such pair per segment")
+            raise ValueError(f"{at('length_limits')}: expected [L_min, L_max] or one such pair per segment")
         limits = []
         for k, (lo, hi) in enumerate(pairs):
-            lo, hi = _number(f"{where}.length_limits", lo), _number(f"{where}.length_limits", hi)
+            lo, hi = _number(at('length_limits'), lo), _number(at('length_limits'), hi)
             if not 0 <= lo < hi:
-                raise ValueError(f"{where}.length_limits[{k}]: needs 0 <= L_min < L_max, got [{lo:g}, {hi:g}]")
+                raise ValueError(f"{at('length_limits')}[{k}]: needs 0 <= L_min < L_max, got [{lo:g}, {hi:g}]")
             if not lo <= lengths[k] <= hi:
-                raise ValueError(f"{where}.length_limits[{k}]: the start length {lengths[k]:g} lies outside "
+                raise ValueError(f"{at('length_limits')}[{k}]: the start length {lengths[k]:g} lies outside "
                                  f"[{lo:g}, {hi:g}]")
             limits.append((lo, hi))
     bend = None
     if "bend_limit" in data:
-        bend = _number(f"{where}.bend_limit", data["bend_limit"])
+        bend = _number(at('bend_limit'), data["bend_limit"])
         if not 0 < bend < 2 * math.pi:
-            raise ValueError(f"{where}.bend_limit: must lie in (0, 2 pi) rad, got {bend:g}")
+            raise ValueError(f"{at('bend_limit')}: must lie in (0, 2 pi) rad, got {bend:g}")
     base = data.get("base", "clamped")
     if base not in ("clamped", "free"):
-        raise ValueError(f"{where}.base: must be clamped or free, got {str(base)[:20]!r}")
+        raise ValueError(f"{at('base')}: must be clamped or free, got {str(base)[:20]!r}")
     name = data.get("name", "")
     if not isinstance(name, str):
-        raise ValueError(f"{where}.name: expected a string")
+        raise ValueError(f"{at('name')}: expected a string")
     return Robot(tuple(lengths), tuple(limits) if limits else None, bend, base == "clamped", name)
 
 
@@ -130,7 +136,7 @@ def load(path: str | Path, segments: int | None = None) -> Robot:
         raise ValueError(f"robot {path}: {exc}") from None
     if not isinstance(data, dict):
         raise ValueError(f"robot {path}: expected a table of keys")
-    return from_mapping(data, segments, f"robot {path}")
+    return from_mapping(data, segments, f"robot {path}:")
 
 
 def as_mapping(robot: Robot) -> dict[str, Any]:
@@ -144,12 +150,58 @@ def as_mapping(robot: Robot) -> dict[str, Any]:
     return out
 
 
+class ShapeHistory:
+    """Every tick's signed bends ``a_i`` (N,) and junction angles (N-1,), thinned to a bounded size.
+
+    Rows are kept for the ticks that are multiples of ``stride``; when ``cap`` rows are held, every other one
+    is dropped and the stride doubles, so a run of any length keeps between ``cap / 2`` and ``cap`` rows, evenly
+    spaced (all of them for a run shorter than ``cap`` ticks).  What the figures draw over time
+    (recorder/figures.py); the limits broken are :class:`ShapeWatch`'s own, exact, per tick.
+    """
+
+    MAX_VALUES = 4_000_000  # floats held at most (bends and junction angles of every row together)
+
+    def __init__(self, segments: int, cap: int | None = None) -> None:
+        width = max(2 * segments - 1, 1)
+        self.cap = cap if cap is not None else max(64, min(8192, self.MAX_VALUES // width))
+        self.stride = 1
+        self.ticks: list[int] = []
+        self.bends: list[np.ndarray] = []
+        self.junctions: list[np.ndarray] = []
+
+    def add(self, tick: int, bends: np.ndarray, junctions: np.ndarray) -> None:
+        if tick % self.stride:
+            return
+        self.ticks.append(tick)
+        self.bends.append(np.array(bends, dtype=float))
+        self.junctions.append(np.array(junctions, dtype=float))
+        if len(self.ticks) >= self.cap:
+            self.stride *= 2
+            keep = [k for k, t in enumerate(self.ticks) if t % self.stride == 0]
+            self.ticks = [self.ticks[k] for k in keep]
+            self.bends = [self.bends[k] for k in keep]
+            self.junctions = [self.junctions[k] for k in keep]
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(ticks (S,), bends (S, N), junctions (S, N-1))``."""
+        n = len(self.bends[0]) if self.bends else 0
+        return (np.array(self.ticks, dtype=int), np.array(self.bends, dtype=float).reshape(-1, n),
+                np.array(self.junctions, dtype=float).reshape(-1, max(n - 1, 0)))
+
+
+class ShapeSummary(dict):
+    """:meth:`ShapeWatch.summary`'s dict (what goes into a run's JSON summary), with the run's
+    :class:`ShapeHistory` beside its keys as ``.history`` (a copy of the dict, ``{**summary}``, drops it)."""
+
+    history: ShapeHistory | None = None
+
+
 class ShapeWatch:
     """The extremes a run goes through, and each limit of the robot it breaks (once per excursion).
 
     :meth:`observe` takes every tick's state; a segment that leaves its length limits or its bend limit
     is reported then (``(segment, "length_min" | "length_max" | "bend", value, limit)``), and again only
-    after it came back inside.
+    after it came back inside.  ``history``: the bends and junction angles over time (:class:`ShapeHistory`).
     """
 
     def __init__(self, robot: Robot) -> None:
@@ -163,15 +215,19 @@ class ShapeWatch:
         self.outside: set[tuple[int, str]] = set()
         self.violations = 0
         self.first: dict | None = None  # the first limit broken: {"tick", "segment", "limit", "value", "bound"}
+        self.history = ShapeHistory(n)
 
     def observe(self, p: np.ndarray, R: np.ndarray, tick: int) -> list[tuple[int, str, float, float]]:
         lengths = chord_lengths(p)
-        bends = np.abs(chord_to_arc(p)[1])
+        signed = chord_to_arc(p)[1]
+        bends = np.abs(signed)
         np.minimum(self.length_min, lengths, out=self.length_min)
         np.maximum(self.length_max, lengths, out=self.length_max)
         self.max_bend = max(self.max_bend, float(bends.max()))
+        junctions = junction_angles(p, R) if len(p) > 1 else np.zeros(0)
         if len(p) > 1:
-            self.max_junction = max(self.max_junction, float(junction_angles(p, R).max()))
+            self.max_junction = max(self.max_junction, float(junctions.max()))
+        self.history.add(tick, signed, junctions)
         broken = []
         checks = [("length_min", lengths < self.lo, lengths, self.lo),
                   ("length_max", lengths > self.hi, lengths, self.hi)]
@@ -192,8 +248,12 @@ class ShapeWatch:
                     self.outside.discard(key)
         return broken
 
-    def summary(self) -> dict:
-        """``length_range`` per segment, ``max_bend``, ``max_junction_angle``, ``limit_violations``."""
-        return {"length_range": [[float(a), float(b)] for a, b in zip(self.length_min, self.length_max, strict=True)],
-                "max_bend": self.max_bend, "max_junction_angle": self.max_junction,
-                "limit_violations": self.violations, "first_violation": self.first}
+    def summary(self) -> ShapeSummary:
+        """``length_range`` per segment, ``max_bend``, ``max_junction_angle``, ``limit_violations``
+        (and ``.history``, not a key)."""
+        out = ShapeSummary(
+            length_range=[[float(a), float(b)] for a, b in zip(self.length_min, self.length_max, strict=True)],
+            max_bend=self.max_bend, max_junction_angle=self.max_junction, limit_violations=self.violations,
+            first_violation=self.first)
+        out.history = self.history
+        return out

@@ -3,14 +3,15 @@
 Entities (timelines ``tick`` and ``sim_time``; stage-0 samples only):
 
 ==========================  =====================================================
-``robot/arcs``              LineStrips3D: the soft arc of every segment (eq. 1)
+``robot/arcs``              LineStrips3D: the soft arc of every segment (eq. 1), in the warning
+                            colour while it breaks a limit of the robot (length or bend)
 ``robot/links``             LineStrips3D: the RPR links, i.e. the global chords
 ``robot/tip``               Points3D: the tip, one point per tick (its trail)
 ``robot/target``            Points3D: the active waypoint, when it changes
 ``robot/waypoints``         Points3D: the leader's waypoint list
 ``plots/error``             Scalars: |E| as the leader computed it (``term.error``)
 ``plots/length/<i>``        Scalars: prismatic length ``|p_i|`` of segment i
-``events``                  TextLog: every ``event`` message
+``events``                  TextLog: every ``event`` message (a ``limit`` broken at WARN level)
 ==========================  =====================================================
 
 Frames are chained from the segments' ``rel_i``; a segment without a sense in
@@ -34,7 +35,14 @@ import numpy as np
 import rerun as rr
 
 from bus_config.wire.keys import MAX_SEGMENTS
-from plant.kinematics import arc_points, chord_lengths, global_chords, rotations_from_relative, segment_bases
+from plant.kinematics import (
+    arc_points,
+    chord_lengths,
+    chord_to_arc,
+    global_chords,
+    rotations_from_relative,
+    segment_bases,
+)
 from recorder import rerun_save_path
 from recorder.scene import drawable_chord, drawable_point, waypoints_from_event
 
@@ -48,7 +56,10 @@ ERROR = "plots/error"
 LENGTH = "plots/length"
 EVENTS = "events"
 #: Event kinds logged at WARN level.
-WARN_KINDS = frozenset(("fault", "death", "stale", "deadline_miss", "start_incomplete", "timeout", "rejected"))
+WARN_KINDS = frozenset(("fault", "death", "stale", "deadline_miss", "start_incomplete", "timeout", "rejected",
+                        "limit"))
+ARC_COLOR = (31, 120, 180)
+WARN_COLOR = (230, 30, 30)  # an arc that breaks a limit of the robot
 #: Ticks per batch when arcs are computed (bounds memory on long replays).
 BLOCK = 2048
 
@@ -137,6 +148,14 @@ def close_stream(rec: rr.RecordingStream, timeout: float = CLOSE_TIMEOUT) -> Non
 
 def _event_text(msg: Any) -> str:
     detail = msg.detail
+    if msg.kind == "limit":
+        try:
+            d = json.loads(detail)
+            unit = "rad" if d["limit"] == "bend" else "cm"
+            side = "below" if d["limit"] == "length_min" else "above"
+            detail = f"{d['limit']} {float(d['value']):.4g} {unit}, {side} its limit {float(d['bound']):.4g} {unit}"
+        except (ValueError, KeyError, TypeError):
+            pass
     if msg.kind == "waypoints":
         try:
             d = json.loads(detail)
@@ -219,6 +238,7 @@ class RerunView:
         self.duplicates = 0
         self.messages = 0
         self.logged_ticks = 0
+        self.limits = RobotLimits()
 
     # ---------------------------------------------------------------- input
 
@@ -290,6 +310,7 @@ class RerunView:
             t = msg.sim_time or self._time(msg.tick)
             self._events.add(msg.tick, t, _event_text(msg))
             self._levels.append("WARN" if msg.kind in WARN_KINDS else "INFO")
+            self.limits.note(msg)
             if msg.kind == "waypoints" and not self._known_waypoints(msg.detail):
                 self._waypoints = waypoints_from_event(msg.detail, self._waypoints)
                 if self._waypoints:
@@ -406,11 +427,62 @@ class RerunView:
         arcs, links = chain_frames(P, REL, self.samples)
         index = self._index(ticks, [self._time(t) for t in ticks])
         parts = [n] * T
-        arc_cols = rr.LineStrips3D.columns(strips=arcs.reshape(T * n, self.samples, 3)).partition(parts)
+        breaking = self.limits.broken(P)
+        colors = None if breaking is None else np.where(breaking.reshape(T * n, 1), WARN_COLOR, ARC_COLOR)
+        arc_cols = rr.LineStrips3D.columns(strips=arcs.reshape(T * n, self.samples, 3),
+                                           colors=None if colors is None else colors.astype(np.uint8)).partition(parts)
         link_cols = rr.LineStrips3D.columns(strips=links.reshape(T * n, 2, 3)).partition(parts)
         self.rec.send_columns(ARCS, indexes=index, columns=arc_cols)
         self.rec.send_columns(LINKS, indexes=index, columns=link_cols)
         self.logged_ticks += T
+
+
+class RobotLimits:
+    """The robot's limits as the run told them: its ``config`` event (``length_limits``, ``bend_limit``), and
+    each ``limit`` event's bound for its segment."""
+
+    def __init__(self) -> None:
+        self.lo: dict[int, float] = {}
+        self.hi: dict[int, float] = {}
+        self.bend: dict[int, float] = {}  # per segment; 0: every segment
+        self.known = False
+
+    def note(self, msg: Any) -> None:
+        """Take the limits an event tells (others are ignored, and so is anything malformed)."""
+        if msg.kind not in ("config", "limit"):
+            return
+        try:
+            d = json.loads(msg.detail)
+            if msg.kind == "config":
+                for i, (lo, hi) in enumerate(d.get("length_limits") or [], start=1):
+                    self._set(self.lo, i, lo)
+                    self._set(self.hi, i, hi)
+                if d.get("bend_limit") is not None:
+                    self._set(self.bend, 0, d["bend_limit"])
+            elif 1 <= msg.segment <= MAX_SEGMENTS:
+                where = {"length_min": self.lo, "length_max": self.hi, "bend": self.bend}[d["limit"]]
+                if msg.segment not in where:
+                    self._set(where, msg.segment, d["bound"])
+        except (ValueError, KeyError, TypeError, AttributeError):
+            return
+
+    def _set(self, where: dict[int, float], i: int, value: Any) -> None:
+        x = float(value)
+        if np.isfinite(x) and 0 <= i <= MAX_SEGMENTS:
+            where[i] = x
+            self.known = True
+
+    def broken(self, P: np.ndarray) -> np.ndarray | None:
+        """``(T, N)`` bool: which arc of each configuration breaks a limit; None while no limit is known."""
+        if not self.known:
+            return None
+        n = P.shape[1]
+        index = range(1, n + 1)
+        lo = np.array([self.lo.get(i, -np.inf) for i in index])
+        hi = np.array([self.hi.get(i, np.inf) for i in index])
+        bend = np.array([self.bend.get(i, self.bend.get(0, np.inf)) for i in index])
+        lengths = chord_lengths(P)
+        return (lengths < lo) | (lengths > hi) | (np.abs(chord_to_arc(P)[1]) > bend)
 
 
 def chain_frames(P: np.ndarray, REL: np.ndarray, samples: int = 16) -> tuple[np.ndarray, np.ndarray]:

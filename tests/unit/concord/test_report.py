@@ -2,33 +2,64 @@
 
 ``read_run`` must give the run the plant made (tips, chords, frames: the plant's own result, bit for
 bit), also from a cut or damaged file, where it fills lost ticks forward and marks them; the figures must
-draw the paper's closed forms (``|E_0| e^{-Kt}``, ``|p_d| / N``) and break their curves where ticks were lost.
+draw the paper's closed forms (``|E_0| e^{-Kt}``, ``|p_d| / N`` while the chain is whole) and break their curves
+where ticks were lost; the shape's figures draw the bends and junction angles an independent computation gives
+from the recorded chords and frames, the robot's limits and every limit broken; event labels sit outside the
+curves; every figure has a PDF beside its PNG.
 """
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.text import Annotation
 from recordings import Recorded, cut, damaged_copy, record, records, small_chunks, write
 
 from bus_config.wire import codec
-from concord.analysis.runlog import read_run, series_from_run, unrecorded_ticks
+from concord.analysis.runlog import chain_note, read_run, series_from_run, unrecorded_ticks
 from concord.analysis.series import read_series
 from concord.cli.main import main
-from recorder.figures import lost_spans, merge_close_events, write_figures
+from concord.config import make_config
+from concord.sim.loopback import LoopbackRun
+from recorder.figures import MAX_NOTE_LINES, event_note, lost_spans, merge_close_events, write_figures
 from recorder.mcap_read import McapFile
 
 N = 5
 T = 150
 TARGET = [-1.5, 3.0, 1.0]
+EPS = np.finfo(float).eps
+FIGURES = ["lengths", "error", "tip", "bends", "shapes"]
+LIMITED = {"segments": N, "length": 1.0, "length_limits": [0.5, 1.5], "bend_limit": 1.0}
 
 
 @pytest.fixture(scope="module")
 def run3d(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
     return record(tmp_path_factory.mktemp("run") / "run.mcap", segments=N, duration=T * 0.01, target=TARGET)
+
+
+@pytest.fixture(scope="module")
+def limited(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
+    """A planar regulation on a robot whose chords may stretch from 0.5 to 1.5 cm and bend 1 rad: it breaks both
+    (segment 5 stretches beyond 1.5 cm, the arcs bend beyond 1 rad); its config event carries the limits."""
+    return record(tmp_path_factory.mktemp("limited") / "run.mcap", robot=LIMITED, duration=3.0)
+
+
+@pytest.fixture(scope="module")
+def killed(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A regulation whose segment 3 is killed at tick 100: the chain splits there for good."""
+    path = tmp_path_factory.mktemp("killed") / "run.mcap"
+    cfg = make_config(None, {"mode": "lockstep", "segments": N, "duration": 2.0})
+    run = LoopbackRun(cfg, cfg.waypoints(), record=path)
+    run.on_tick(100, lambda: run.bus.kill("seg3"))
+    run.run()
+    return path
 
 
 @pytest.fixture
@@ -154,7 +185,7 @@ def records_of_events(tmp_path: Path) -> list:
 def test_the_error_figure_draws_the_closed_form(run3d: Recorded, tmp_path: Path, drawn: dict[str, Figure]) -> None:
     """error.png: the recorded |E| and |E_0| e^{-K t} (eq. 26) with t = k dt; lengths.png: |p_d| / N (eq. 33)."""
     written = write_figures(series_from_run(read_run(run3d.path)), tmp_path / "figs")
-    assert {p.name for p in written} == {"error.png", "lengths.png", "shapes.png"}
+    assert [p.name for p in written] == [f"{name}.{ext}" for name in FIGURES for ext in ("png", "pdf")]
     ax = drawn["error.png"].axes[0]
     measured, closed = (np.asarray(line.get_ydata(), dtype=float) for line in ax.lines[:2])
     t = np.arange(T + 1) * 0.01
@@ -219,16 +250,215 @@ def test_a_centralized_run_is_named_and_draws_no_consensus_value(tmp_path: Path,
     assert "centralized controller" in drawn["error.png"].axes[0].get_title()
 
 
-def test_events_close_in_time_share_one_label() -> None:
-    """A fault and the death it causes 4 ms later are one line on the plot, not two overlapping labels."""
+def test_events_close_in_time_share_one_entry_that_names_them_all() -> None:
+    """A fault and the death it causes 4 ms later are one line on the plot, not two overlapping labels; the
+    entry names every event (no "+1 more"), a repeated one once with its count."""
     events = [(5.004, "death seg3"), (5.0, "fault seg3: kill"), (12.0, "rejoin seg3"), (12.5, "fault_end")]
-    assert merge_close_events(events, 0.2) == [(5.0, "fault seg3: kill / death seg3"), (12.0, "rejoin seg3"),
+    assert merge_close_events(events, 0.2) == [(5.0, "fault seg3: kill, death seg3"), (12.0, "rejoin seg3"),
                                                (12.5, "fault_end")]
-    assert merge_close_events(events, 1.0) == [(5.0, "fault seg3: kill / death seg3"),
-                                               (12.0, "rejoin seg3 / fault_end")]
+    assert merge_close_events(events, 1.0) == [(5.0, "fault seg3: kill, death seg3"),
+                                               (12.0, "rejoin seg3, fault_end")]
     assert merge_close_events([], 1.0) == []
-    many = [(1.0, "fault seg3: kill:seg3@1s"), (1.0, "fault seg2: stop:seg2@1s"), (1.01, "death seg3")]
-    assert merge_close_events(many, 0.1) == [(1.0, "fault seg3: kill:seg3@1s +2 more")]
+    many = [(1.0, "fault seg3: kill:seg3@1s"), (1.0, "fault seg2: stop:seg2@1s"), (1.01, "death seg3"),
+            (1.02, "deadline_miss"), (1.03, "deadline_miss")]
+    assert merge_close_events(many, 0.1) == [
+        (1.0, "fault seg3: kill:seg3@1s, fault seg2: stop:seg2@1s, death seg3, deadline_miss x2")]
+
+
+def test_the_event_list_is_whole_entries_and_says_what_it_leaves_out() -> None:
+    numbered = [(k, float(k), f"fault seg{k % 7 + 1}: kill:seg{k % 7 + 1}@{k}s") for k in range(1, 200)]
+    note = event_note(numbered)
+    lines = note.splitlines()
+    assert len(lines) == MAX_NOTE_LINES
+    listed = [k for k, _t, label in numbered if f"({k}) t = {k:.4g} s: {label}" in note]
+    assert listed == list(range(1, len(listed) + 1))  # whole entries, in order, none cut
+    assert lines[-1].startswith(f"... and {len(numbered) - len(listed)} more event")
+    assert f"from t = {len(listed) + 1:.4g} s on" in lines[-1]
+    assert event_note(numbered[:2]) == "events: (1) t = 1 s: fault seg2: kill:seg2@1s   (2) t = 2 s: fault seg3: " \
+                                       "kill:seg3@2s"
+
+
+def _lines(ax: object, prefix: str = "") -> list[Line2D]:
+    return [line for line in ax.lines if str(line.get_label()).startswith(prefix)]  # type: ignore[attr-defined]
+
+
+def _horizontal_at(ax: object) -> set[float]:
+    """The y values of the horizontal lines drawn across the axes (axhline)."""
+    return {float(line.get_ydata()[0]) for line in ax.lines  # type: ignore[attr-defined]
+            if len(line.get_ydata()) == 2 and line.get_ydata()[0] == line.get_ydata()[1]
+            and tuple(line.get_xdata()) == (0, 1)}
+
+
+def _recorded_limits(path: Path) -> list[tuple[float, int, str, float, float]]:
+    """The plant's limit events, decoded straight from the file (the ``mcap`` package, our schema)."""
+    out = []
+    for rec in records(path):
+        if rec[0].endswith("/event") and (ev := codec.decode("event", rec[5])).kind == "limit":
+            d = json.loads(ev.detail)
+            out.append((ev.sim_time, ev.segment, d["limit"], d["value"], d["bound"]))
+    return out
+
+
+def test_the_length_figure_draws_the_limits_and_marks_every_limit_broken(limited: Recorded, tmp_path: Path,
+                                                                        drawn: dict[str, Figure]) -> None:
+    """A line at L_min and at L_max (from the run's config event), a cross at the time and length of every
+    length limit the plant reported."""
+    run = read_run(limited.path)
+    assert run.config["length_limits"] == [[0.5, 1.5]] * N
+    write_figures(series_from_run(run), tmp_path / "figs")
+    ax = drawn["lengths.png"].axes[0]
+    assert {0.5, 1.5} <= _horizontal_at(ax)
+    want = [(t, v) for t, _i, what, v, _b in _recorded_limits(limited.path) if what.startswith("length")]
+    assert want and any(v > 1.5 for _t, v in want)
+    marks = [(float(line.get_xdata()[0]), float(line.get_ydata()[0])) for line in ax.lines
+             if line.get_marker() == "X"]
+    assert marks == want
+    assert "consensus" in " ".join(t.get_text() for t in ax.get_legend().get_texts())  # the chain stayed whole
+
+
+def _bends_by_hand(p: np.ndarray) -> np.ndarray:
+    """Twice the chord's angle to the frame's x axis, signed by the side it bends to (a planar run)."""
+    return 2.0 * np.arctan2(np.cross(np.array([1.0, 0.0, 0.0]), p)[..., 2], p[..., 0])
+
+
+def _junctions_by_hand(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Arc i ends along the half-turn about its global chord of its start tangent; the angle to the next one."""
+    gp = np.einsum("tnij,tnj->tni", R, p)
+    c = gp / np.linalg.norm(gp, axis=-1, keepdims=True)
+    t0 = R[..., :, 0]
+    end = 2.0 * np.sum(c * t0, axis=-1, keepdims=True) * c - t0
+    start = t0[:, 1:]
+    cross = np.linalg.norm(np.cross(end[:, :-1], start), axis=-1)
+    return np.arctan2(cross, np.sum(end[:, :-1] * start, axis=-1))
+
+
+def test_the_bends_figure_draws_every_bend_and_junction_angle(limited: Recorded, tmp_path: Path,
+                                                             drawn: dict[str, Figure]) -> None:
+    """bends.png: a_i(t) and the junction angles at every tick, as computed here from the recorded chords and
+    frames; the bend limit +-1 rad, and a cross at each bend limit broken (at +-|a_i| as the arc bends)."""
+    run = read_run(limited.path)
+    write_figures(series_from_run(run), tmp_path / "figs")
+    top, bottom = drawn["bends.png"].axes[:2]
+    bends = _lines(top, "segment ")
+    assert len(bends) == N
+    for i, line in enumerate(bends):
+        np.testing.assert_allclose(line.get_ydata(), _bends_by_hand(run.p[:, i]), rtol=0, atol=64 * EPS)
+    junctions = _lines(bottom, "junction ")
+    by_hand = _junctions_by_hand(run.p, run.R)
+    for j, line in enumerate(junctions):
+        np.testing.assert_allclose(line.get_ydata(), by_hand[:, j], rtol=0, atol=1e-12)
+    assert len(junctions) == N - 1 and by_hand.max() > 1e-3  # the run is continuous but not exactly
+    assert {1.0, -1.0} <= _horizontal_at(top)
+    want = [(t, i, v) for t, i, what, v, _b in _recorded_limits(limited.path) if what == "bend"]
+    marks = [(float(line.get_xdata()[0]), float(line.get_ydata()[0])) for line in top.lines
+             if line.get_marker() == "X"]
+    assert len(marks) == len(want) > 0
+    for (t, i, v), (mt, my) in zip(want, marks, strict=True):
+        tick = round(t / run.dt)
+        assert mt == t and my == pytest.approx(math.copysign(v, _bends_by_hand(run.p[tick, i - 1])), rel=8 * EPS)
+
+
+def test_a_bend_limit_broken_is_marked_on_the_side_the_arc_bends(tmp_path: Path, drawn: dict[str, Figure]) -> None:
+    """The plant reports |a_i|; an arc bent the negative way is marked at -|a_i|, where its line is."""
+    from concord.analysis.series import LimitBroken, Series
+
+    ticks = np.arange(11)
+    bends = np.stack((-0.1 * ticks, 0.05 * ticks), axis=1)  # segment 1 bends ever more negatively
+    series = Series(dt=0.1, gain=1.0, gamma=0.01, tips=np.zeros((11, 3)) + [1.0, 0.0, 0.0],
+                    waypoints=np.array([[1.0, 0.0, 0.0]]), p_global=None, snap_ticks=None, snap_p=None, snap_R=None,
+                    events=[], shape_ticks=ticks, bends=bends, junctions=np.zeros((11, 1)), bend_limit=0.75,
+                    limits=[LimitBroken(0.8, 1, "bend", 0.8, 0.75)])
+    write_figures(series, tmp_path / "figs")
+    (mark,) = [line for line in drawn["bends.png"].axes[0].lines if line.get_marker() == "X"]
+    assert (float(mark.get_xdata()[0]), float(mark.get_ydata()[0])) == (0.8, -0.8)
+
+
+def test_the_tip_figure_draws_each_coordinate_beside_the_targets(run3d: Recorded, tmp_path: Path,
+                                                                 drawn: dict[str, Figure]) -> None:
+    write_figures(series_from_run(read_run(run3d.path)), tmp_path / "figs")
+    ax = drawn["tip.png"].axes[0]
+    tips = np.array(run3d.result["tips"])
+    for c, name in enumerate("xyz"):  # a 3-D target: all three
+        (tip,) = _lines(ax, f"tip {name}")
+        (target,) = _lines(ax, f"target {name}")
+        np.testing.assert_array_equal(tip.get_ydata(), tips[:, c])
+        np.testing.assert_array_equal(target.get_ydata(), np.full(len(tips), TARGET[c]))
+        np.testing.assert_allclose(tip.get_xdata(), np.arange(T + 1) * 0.01, rtol=4 * EPS)
+
+
+def test_after_the_chain_splits_the_consensus_value_is_not_drawn(killed: Path, tmp_path: Path,
+                                                                 drawn: dict[str, Figure]) -> None:
+    """Segment 3 killed at 1 s: the chords agree on nothing like |p_d|/N any more; the legend says why."""
+    series = series_from_run(read_run(killed))
+    assert series.chain_note == "segment 3 out of the chain from t = 1 s"
+    write_figures(series, tmp_path / "figs")
+    ax = drawn["lengths.png"].axes[0]
+    texts = " ".join(t.get_text() for t in ax.get_legend().get_texts())
+    assert "consensus $" not in texts and "no consensus value" in texts and "segment 3" in texts
+    consensus = float(np.linalg.norm(read_run(killed).waypoints[-1])) / N
+    assert consensus not in _horizontal_at(ax)
+
+
+def _event(kind: str, segment: int, tick: int) -> SimpleNamespace:
+    return SimpleNamespace(kind=kind, segment=segment, tick=tick, sim_time=tick * 0.01, detail="{}")
+
+
+def test_the_chain_is_whole_again_once_every_segment_is_back() -> None:
+    def note(*events: SimpleNamespace) -> str | None:
+        return chain_note(SimpleNamespace(events=list(events), dt=0.01))  # type: ignore[arg-type]
+
+    assert note(_event("join", 3, 0)) is None
+    assert note(_event("death", 3, 100), _event("rejoin", 3, 300)) is None
+    assert note(_event("death", 3, 100), _event("stale", 2, 150), _event("rejoin", 3, 300)) == \
+        "segment 2 out of the chain from t = 1.5 s"
+    assert note(_event("death", 4, 100), _event("death", 2, 120)) == "segments 2, 4 out of the chain from t = 1 s"
+    assert note(_event("leader_lost", 0, 50)) == "no leader from t = 0.5 s"
+    assert note(_event("leader_lost", 0, 50), _event("leader_back", 0, 60)) is None
+
+
+def test_event_labels_sit_above_the_axes_and_are_listed_below(killed: Path, tmp_path: Path,
+                                                              drawn: dict[str, Figure]) -> None:
+    """Each event line is tagged with its number just above the top spine (outside the curves), and the list
+    below the axes names it: "(1) t = 1 s: death seg3"."""
+    write_figures(series_from_run(read_run(killed)), tmp_path / "figs")
+    for name in ("lengths.png", "error.png", "tip.png", "bends.png"):
+        fig = drawn[name]
+        notes = [a for ax in fig.axes for a in ax.texts if isinstance(a, Annotation)]
+        tags = [a for a in notes if a.get_text() == "1"]
+        assert len(tags) == 1, name
+        tag = tags[0]
+        assert tag.xy == (1.0, 1.0) and tag.xyann[1] > 0 and tag.get_va() == "bottom", name  # above y = 1 (axes)
+        listed = [a.get_text() for a in notes if a.get_text().startswith("events:")]
+        assert listed == ["events: (1) t = 1 s: death seg3"], (name, listed)
+        fig.draw_without_rendering()
+        ax = fig.axes[0]
+        assert tag.get_window_extent().y0 >= ax.get_window_extent().y1  # wholly above the plotting area
+
+
+def test_a_simulated_series_keeps_the_shape_and_the_limits_broken(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                                 drawn: dict[str, Figure]) -> None:
+    """``concord sim --out`` writes the shape's series and the limits into series.npz: its last row is the
+    summary's final bends and junction angle, its limits the run's limit events; ``concord report`` of the
+    directory draws them."""
+    robot = tmp_path / "limited.toml"
+    robot.write_text("segments = 5\nlength_limits = [0.5, 1.5]\nbend_limit = 1.0\n")
+    assert main(["sim", "--robot-file", str(robot), "--duration", "2", "--out", str(tmp_path / "run"),
+                 "--json"]) in (0, 1)
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    series = read_series(tmp_path / "run")
+    assert series.shape_ticks.tolist() == list(range(201))
+    assert series.bends[-1].tolist() == summary["final_bends"]
+    assert series.junctions[-1].max() == summary["final_junction_angle"]
+    np.testing.assert_array_equal(series.length_limits, [[0.5, 1.5]] * N)
+    assert series.bend_limit == 1.0
+    assert len(series.limits) == summary["limit_violations"] > 0
+    first = series.limits[0]
+    want = summary["first_violation"]
+    assert (round(first.time / 0.01), first.segment, first.limit, first.value, first.bound) == \
+        (want["tick"], want["segment"], want["limit"], want["value"], want["bound"])
+    write_figures(series, tmp_path / "figs")
+    assert {"bends.png", "bends.pdf"} <= set(drawn)
+    assert _lines(drawn["bends.png"].axes[0], "segment 1")[0].get_ydata().tolist() == series.bends[:, 0].tolist()
 
 
 # ---------------------------------------------------------------- concord report, in process
@@ -236,14 +466,19 @@ def test_events_close_in_time_share_one_label() -> None:
 
 def test_report_of_a_recording_writes_the_figures(run3d: Recorded, tmp_path: Path,
                                                   capsys: pytest.CaptureFixture) -> None:
+    """A PNG and, beside it for papers, a PDF of each figure."""
     assert main(["report", str(run3d.path), "--out", str(tmp_path / "figs")]) == 0
     out = capsys.readouterr()
-    assert [Path(p).name for p in out.out.split()] == ["lengths.png", "error.png", "shapes.png"]
-    assert all((tmp_path / "figs" / name).stat().st_size > 0 for name in ("lengths.png", "error.png", "shapes.png"))
+    names = [f"{name}.{ext}" for name in FIGURES for ext in ("png", "pdf")]
+    assert [Path(p).name for p in out.out.split()] == names
+    for name in names:
+        head = (tmp_path / "figs" / name).read_bytes()[:8]
+        assert head.startswith(b"\x89PNG" if name.endswith(".png") else b"%PDF-"), name
     assert out.err == ""
 
 
-def test_report_of_a_damaged_file_says_so(run3d: Recorded, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_report_of_a_damaged_file_says_so(run3d: Recorded, tmp_path: Path, capsys: pytest.CaptureFixture,
+                                          drawn: dict[str, Figure]) -> None:
     bad, _ = damaged_copy(run3d.path, tmp_path)
     assert main(["report", str(bad), "--out", str(tmp_path / "figs")]) == 0
     assert "1 damaged chunk skipped" in capsys.readouterr().err

@@ -177,6 +177,65 @@ def test_replay_draws_known_arcs_and_the_tip_of_eq21(tmp_path: Path) -> None:
     assert np.abs(np.array(want_arcs)[:2, :, 2]).max() == 0.0 and np.abs(np.array(want_arcs)[2, :, 2]).max() > 0.1
 
 
+def _arc_colors(rrd: Path) -> dict[int, list[int]]:
+    """tick -> the packed RGBA colour of every arc, as logged with the arcs."""
+    from rerun.chunk import RrdReader
+
+    out: dict[int, list[int]] = {}
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        if chunk.entity_path != "/robot/arcs" or chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        names = [n for n in rb.schema.names if n.endswith("colors")]
+        if names:
+            out.update(zip(rb.column("tick").to_pylist(), rb.column(names[0]).to_pylist(), strict=True))
+    return out
+
+
+def _rgba(rgb: tuple[int, int, int]) -> int:
+    return (rgb[0] << 24) | (rgb[1] << 16) | (rgb[2] << 8) | 0xFF
+
+
+def test_an_arc_is_drawn_in_the_warning_colour_while_it_breaks_a_limit(tmp_path: Path) -> None:
+    """A robot whose chords may stretch from 0.5 to 1.5 cm: at every tick each arc whose sensed chord (decoded
+    from the MCAP here) is longer than 1.5 cm is in the warning colour, every other one in the arcs' colour;
+    the plant's limit event is in the event log, at WARN level, saying what broke."""
+    from recorder.rerun_view import ARC_COLOR, WARN_COLOR
+
+    run = record(tmp_path / "limited.mcap", segments=N, duration=2.0,
+                 robot={"segments": N, "length": 1.0, "length_limits": [0.5, 1.5]})
+    rrd = tmp_path / "limited.rrd"
+    replay(run.path, f"save:{rrd}")
+    colors = _arc_colors(rrd)
+    senses = _mcap_values(run.path)["senses"]
+    assert sorted(colors) == sorted(senses)
+    broke = 0
+    for k, frame in senses.items():
+        long = [math.sqrt(sum(x * x for x in frame[i][0])) > 1.5 for i in range(1, N + 1)]
+        assert colors[k] == [_rgba(WARN_COLOR) if b else _rgba(ARC_COLOR) for b in long], k
+        broke += any(long)
+    assert 0 < broke < len(senses)  # it broke the limit for a while, then came back inside
+    texts = _rrd_columns(rrd)["/events"]
+    limits = [t for t in texts.values() if "limit seg5" in str(t)]
+    assert len(limits) == 1 and "length_max" in str(limits[0]) and "above its limit 1.5 cm" in str(limits[0])
+    levels = _event_levels(rrd)
+    assert levels[next(k for k, t in texts.items() if "limit seg5" in str(t))] == "WARN"
+
+
+def _event_levels(rrd: Path) -> dict[int, str]:
+    from rerun.chunk import RrdReader
+
+    out: dict[int, str] = {}
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        if chunk.entity_path != "/events" or chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        names = [n for n in rb.schema.names if n.endswith("level")]
+        for t, v in zip(rb.column("tick").to_pylist(), rb.column(names[0]).to_pylist(), strict=True):
+            out[t] = v[0] if isinstance(v, list) else v
+    return out
+
+
 # ---------------------------------------------------------------- cut and damaged files, bad input
 
 

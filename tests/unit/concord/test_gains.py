@@ -1,0 +1,138 @@
+"""Gain bounds (concord/analysis/gains.py, ``concord gains``, ``--gain auto``) against the simulation.
+
+The closed form of the global chords, ``d(Gp)/dt = -(L (x) I) Gp - e_N K E`` solved through the path
+Laplacian's modes, is checked against an RK4 run (its error falls as dt^4) and numpy's eigen-decomposition;
+the bound it gives is tight from both sides in ``concord sim``: at 0.98 of it no chord leaves its limits, at
+1.05 of it the binding one does (a regulation and a tracking run of five segments whose chords may stretch
+from 0.5 to 1.5 cm).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from concord.analysis.gains import chords, laplacian_modes
+from concord.cli.main import main
+from concord.config import load_scenario, make_config
+from concord.sim.vectorised import simulate
+
+Array = np.ndarray
+EPS = np.finfo(float).eps
+ROOT = Path(__file__).resolve().parents[3]
+REGULATION = ROOT / "scenarios" / "paper_regulation_k0.764.toml"
+LENGTHS_ONLY = "# five segments of 1 cm whose chords stretch from 0.5 to 1.5 cm\nsegments = 5\nlength = 1.0\n" \
+               "length_limits = [0.5, 1.5]\n"
+WAYPOINTS = "x,y,z\n-1.5,3.5,0\n-2.5,2.5,0.5\n-1.5,2.5,1.0\n"  # a 3-D path inside the robot's reach
+
+
+def _path_laplacian(n: int) -> Array:
+    """Degree minus adjacency of the path 1 - 2 - ... - n."""
+    adjacency = np.eye(n, k=1) + np.eye(n, k=-1)
+    return np.diag(adjacency.sum(axis=1)) - adjacency
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 15])
+def test_the_laplacian_modes_diagonalise_the_path_laplacian(n: int) -> None:
+    lam, v = laplacian_modes(n)
+    np.testing.assert_allclose(v.T @ v, np.eye(n), rtol=0, atol=16 * n * EPS)
+    np.testing.assert_allclose(v @ np.diag(lam) @ v.T, _path_laplacian(n), rtol=0, atol=16 * n * EPS)
+    np.testing.assert_allclose(lam, np.linalg.eigvalsh(_path_laplacian(n)), rtol=0, atol=16 * n * EPS)
+
+
+def test_the_closed_form_is_an_rk4_runs_chords_to_fourth_order() -> None:
+    """The global chords of ``concord sim`` (RK4, a 3-D target) against :func:`chords` at every tick: the
+    deviation is RK4's, falling by 2^4 when dt halves (an observed order within 1/2 of 4)."""
+    devs = []
+    for dt in (0.1, 0.05):
+        cfg = make_config(None, {"integrator": "rk4", "dt": dt, "duration": 10.0, "target": [-1.5, 3.0, 1.0],
+                                 "shape": "continuous"})
+        res = simulate(cfg, cfg.waypoints())
+        t = np.arange(cfg.ticks + 1) * dt
+        closed = chords(res.p_global[0], res.tips[0] - np.array(cfg.target), cfg.gain, t)
+        assert closed.shape == res.p_global.shape
+        devs.append(float(np.abs(res.p_global - closed).max()))
+    assert abs(math.log2(devs[0] / devs[1]) - 4.0) < 0.5, devs
+    assert devs[1] < 1e-5
+
+
+def test_the_closed_form_is_continuous_where_the_gain_meets_a_mode() -> None:
+    """``phi(lambda, K, t)`` takes its limit ``t e^{-K t}`` at K = lambda_m: no jump there."""
+    lam = laplacian_modes(5)[0]
+    gp0 = np.random.default_rng(7).normal(size=(5, 3))
+    e0, t = np.array([0.3, -0.2, 0.5]), np.linspace(0.0, 20.0, 201)
+    at = chords(gp0, e0, float(lam[2]), t)
+    beside = chords(gp0, e0, float(lam[2]) * (1 + 1e-7), t)
+    assert np.abs(at - beside).max() < 1e-5 * np.abs(at).max()
+
+
+def _gains(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, dict]:
+    capsys.readouterr()
+    code = main(["gains", *argv, "--json"])
+    out = capsys.readouterr().out.strip().splitlines()
+    return code, json.loads(out[-1])
+
+
+def _length_events(data: dict | None, over: dict, base: Path | None) -> list[tuple]:
+    cfg = make_config(data, over, base)
+    res = simulate(cfg, cfg.waypoints(base), record_chords=False, watch=True)
+    return [e for e in res.limit_events if e[2].startswith("length")]
+
+
+@pytest.mark.parametrize("case", ["regulation", "tracking"])
+def test_the_gain_bound_is_tight_from_both_sides(case: str, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """``concord gains``: at 0.98 of its bound the simulation (Euler, dt 0.01) keeps every chord inside
+    [0.5, 1.5] cm; at 1.05 of it the binding segment breaks the binding limit."""
+    robot = tmp_path / "lengths.toml"
+    robot.write_text(LENGTHS_ONLY)
+    if case == "regulation":
+        data, base = load_scenario(REGULATION)
+        argv, over = [str(REGULATION), "--duration", "10"], {"duration": 10.0}
+    else:
+        (tmp_path / "path.csv").write_text(WAYPOINTS)
+        data, base = None, None
+        over = {"trajectory": str(tmp_path / "path.csv"), "target": None, "duration": 10.0}
+        argv = ["--trajectory", str(tmp_path / "path.csv"), "--duration", "10"]
+    code, bound = _gains([*argv, "--robot-file", str(robot)], capsys)
+    assert code == 0 and bound["gain_bound"] is not None
+    assert bound["auto_gain"] == pytest.approx(0.95 * bound["gain_bound"], rel=4 * EPS)
+    assert bound["length_limits"] == [[0.5, 1.5]] * 5
+    over = {**over, "robot": str(robot), "shape": "free"}
+    assert _length_events(data, {**over, "gain": 0.98 * bound["gain_bound"]}, base) == []
+    broken = _length_events(data, {**over, "gain": 1.05 * bound["gain_bound"]}, base)
+    binding = bound["binding"]
+    assert (broken[0][1], broken[0][2]) == (binding["segment"], f"length_{binding['limit']}"), broken
+    if case == "tracking":
+        assert len(bound["dwells"]) == 3 and all(d > 0 for d in bound["dwells"])
+
+
+def test_gain_auto_takes_095_of_the_bound(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    robot = tmp_path / "lengths.toml"
+    robot.write_text(LENGTHS_ONLY)
+    _code, bound = _gains([str(REGULATION), "--duration", "10", "--robot-file", str(robot)], capsys)
+    assert main(["sim", str(REGULATION), "--duration", "10", "--robot-file", str(robot), "--gain", "auto",
+                 "--json"]) in (0, 1)
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["gain"] == pytest.approx(0.95 * bound["gain_bound"], rel=4 * EPS)
+    assert summary["limit_violations"] == 0
+
+
+def test_no_gain_keeps_the_chords_in_when_consensus_lies_outside(tmp_path: Path, capsys) -> None:
+    """A target nearer than N L_min: every chord ends at |p_d| / N < L_min whatever the gain (eq. 33)."""
+    robot = tmp_path / "lengths.toml"
+    robot.write_text(LENGTHS_ONLY)
+    code, bound = _gains(["--target", "1.0", "1.0", "--robot-file", str(robot)], capsys)
+    assert code == 1 and bound["gain_bound"] is None
+    assert bound["binding"]["where"] == "at consensus (|p_d|/N)"
+    assert bound["binding"]["length"] == pytest.approx(math.sqrt(2.0) / 5, rel=4 * EPS)
+
+
+@pytest.mark.parametrize("argv", [["sim", "--gain", "auto", "--duration", "1"], ["gains", "--duration", "1"]])
+def test_a_gain_bound_without_length_limits_is_refused(argv: list[str], capsys: pytest.CaptureFixture) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("concord: error: gain:") and "length limits" in err[0], err

@@ -1,0 +1,235 @@
+"""Robot descriptions (plant/robot.py, docs/design.md "Robot description") and the watch over a run's shape.
+
+* the shipped descriptions load and round-trip; unequal lengths drive the start shape (the tip is the sum of
+  the arcs, computed here from the circle, in the simulation and on the plant);
+* ``ShapeWatch`` keeps the extremes an independent computation finds (lengths as norms, bends as twice the
+  chord's angle to the tangent, junction angles from the half-turn about the chord) and reports each limit
+  broken once per excursion; its history keeps evenly spaced rows of what it saw;
+* the plant publishes each excursion as a ``limit`` event, with the segment, value and bound the per-tick
+  chords of the (bit-for-bit equal) simulation give;
+* a bad description is bad input: exit 2, one line naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bus_config.wire import codec
+from concord.cli.main import main
+from concord.config import make_config
+from concord.sim.loopback import LoopbackRun
+from concord.sim.vectorised import simulate
+from plant.robot import Robot, ShapeHistory, ShapeWatch, as_mapping, from_mapping, load
+
+Array = np.ndarray
+EPS = np.finfo(float).eps
+ROOT = Path(__file__).resolve().parents[3]
+ROBOTS = sorted((ROOT / "robots").glob("*.toml"))
+LIMITED = {"segments": 5, "length": 1.0, "length_limits": [0.5, 1.5]}
+
+
+@pytest.mark.parametrize("path", ROBOTS, ids=[p.stem for p in ROBOTS])
+def test_a_shipped_description_loads_and_round_trips(path: Path) -> None:
+    robot = load(path)
+    assert robot.name == path.stem and robot.segments >= 1
+    assert from_mapping(as_mapping(robot)) == robot
+    if robot.length_limits is not None:
+        assert all(lo <= length <= hi for length, (lo, hi) in zip(robot.lengths, robot.length_limits, strict=True))
+
+
+def test_the_tapered_robot_is_fifteen_centimetres() -> None:
+    robot = load(ROOT / "robots" / "tapered15.toml")
+    assert robot.segments == 15 and sum(robot.lengths) == pytest.approx(15.0, abs=1e-9)
+    assert list(robot.lengths) == sorted(robot.lengths, reverse=True)
+
+
+def _tip_of_arcs(lengths: list[float], bend: float) -> Array:
+    """The end of a chain of planar arcs, each bending by ``bend``, headings adding up: the circle's chord of
+    arc i from heading theta_i is ``(L_i / a) [sin(theta_i + a) - sin theta_i, cos theta_i - cos(theta_i + a)]``."""
+    tip, theta = np.zeros(3), 0.0
+    for length in lengths:
+        r = length / bend
+        tip += [r * (math.sin(theta + bend) - math.sin(theta)), r * (math.cos(theta) - math.cos(theta + bend)), 0.0]
+        theta += bend
+    return tip
+
+
+def test_unequal_lengths_drive_the_start_shape() -> None:
+    """The tapered robot starts as its fifteen arcs of 0.3 rad laid end to end, in the simulation and on the
+    plant of a distributed run (the loopback)."""
+    cfg = make_config(None, {"robot": str(ROOT / "robots" / "tapered15.toml"), "duration": 0.01, "mode": "lockstep"})
+    want = _tip_of_arcs(list(cfg.start_lengths()), cfg.init_bend)
+    assert cfg.initial_length == pytest.approx(15.0, abs=1e-9)
+    res = simulate(cfg, cfg.waypoints())
+    np.testing.assert_allclose(res.tips[0], want, rtol=0, atol=64 * EPS * 15)
+    plant = LoopbackRun(cfg, cfg.waypoints()).run()
+    assert np.array_equal(np.array(plant["tips"][0]), res.tips[0])  # the plant's start is the simulation's
+    equal = make_config(None, {"segments": 15, "duration": 0.01})
+    assert np.abs(simulate(equal, equal.waypoints()).tips[0] - want).max() > 0.1  # equal arcs end elsewhere
+
+
+# ---------------------------------------------------------------- the watch
+
+
+def _independent_shape(p: Array, R: Array) -> tuple[Array, Array, Array]:
+    """Lengths, |bends| and junction angles from their definitions: the bend is twice the chord's angle to the
+    frame's x axis; arc i ends along the half-turn about its chord of its start tangent."""
+    lengths = np.linalg.norm(p, axis=1)
+    ex = np.array([1.0, 0.0, 0.0])
+    bends = 2.0 * np.arctan2(np.linalg.norm(np.cross(ex, p), axis=1), p[:, 0])
+    junctions = []
+    for i in range(len(p) - 1):
+        c = R[i] @ p[i] / lengths[i]
+        end = (2.0 * np.outer(c, c) - np.eye(3)) @ R[i][:, 0]
+        start = R[i + 1][:, 0]
+        junctions.append(math.atan2(np.linalg.norm(np.cross(end, start)), end @ start))
+    return lengths, bends, np.array(junctions)
+
+
+def _random_rotations(rng: np.random.Generator, n: int) -> Array:
+    out = []
+    for _ in range(n):
+        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+        q = q * np.sign(np.diag(r))
+        out.append(q if np.linalg.det(q) > 0 else -q)
+    return np.array(out)
+
+
+def test_the_watch_keeps_the_extremes_of_an_independent_computation() -> None:
+    rng = np.random.default_rng(11)
+    n, ticks = 4, 30
+    watch = ShapeWatch(Robot((1.0,) * n))
+    seen = []
+    for k in range(ticks):
+        p, R = rng.normal(size=(n, 3)), _random_rotations(rng, n)
+        assert watch.observe(p, R, k) == []  # a robot without limits breaks none
+        seen.append(_independent_shape(p, R))
+    lengths = np.array([s[0] for s in seen])
+    summary = watch.summary()
+    np.testing.assert_allclose(np.array(summary["length_range"]), np.stack((lengths.min(0), lengths.max(0)), 1),
+                               rtol=4 * EPS)
+    assert summary["max_bend"] == pytest.approx(max(s[1].max() for s in seen), rel=64 * EPS)
+    assert summary["max_junction_angle"] == pytest.approx(max(s[2].max() for s in seen), rel=1e-12)
+    assert summary["limit_violations"] == 0 and summary["first_violation"] is None
+    ticks_kept, bends, junctions = summary.history.arrays()
+    assert ticks_kept.tolist() == list(range(ticks))
+    np.testing.assert_allclose(np.abs(bends), [s[1] for s in seen], rtol=64 * EPS)
+    np.testing.assert_allclose(junctions, [s[2] for s in seen], rtol=1e-12, atol=1e-14)
+    assert dict(summary) == {**summary} and "history" not in summary  # the JSON summary holds no series
+
+
+def _planar(length: float, bend: float) -> Array:
+    return np.array([length * math.cos(bend / 2), length * math.sin(bend / 2), 0.0])
+
+
+def test_each_limit_is_reported_once_per_excursion() -> None:
+    """Segment 2's chord goes above 1.5 cm twice and segment 1's bend beyond 2 rad once: three reports, each
+    when it leaves, with the value and the bound, none while it stays out."""
+    watch = ShapeWatch(Robot((1.0, 1.0), ((0.5, 1.5), (0.5, 1.5)), 2.0))
+    R = np.broadcast_to(np.eye(3), (2, 3, 3))
+    script = [(1.0, 0.3, 1.0), (1.0, 0.3, 1.6), (1.0, 2.5, 1.7), (1.0, 2.6, 1.2), (0.4, 0.3, 1.55), (1.0, 0.3, 1.0)]
+    got = []
+    for k, (len1, bend1, len2) in enumerate(script):
+        p = np.stack((_planar(len1, bend1), _planar(len2, 0.2)))
+        got += [(k, *b) for b in watch.observe(p, R, k)]
+    assert [g[:3] for g in got] == [(1, 2, "length_max"), (2, 1, "bend"), (4, 1, "length_min"),
+                                    (4, 2, "length_max")]
+    values = {(g[0], g[1]): (g[3], g[4]) for g in got}
+    assert values[(1, 2)] == (pytest.approx(1.6, rel=4 * EPS), 1.5)
+    assert values[(2, 1)] == (pytest.approx(2.5, rel=16 * EPS), 2.0)
+    assert values[(4, 1)] == (pytest.approx(0.4, rel=4 * EPS), 0.5)
+    summary = watch.summary()
+    assert summary["limit_violations"] == 4
+    assert summary["first_violation"] == {"tick": 1, "segment": 2, "limit": "length_max",
+                                          "value": pytest.approx(1.6, rel=4 * EPS), "bound": 1.5}
+
+
+def test_the_history_thins_to_evenly_spaced_rows() -> None:
+    """A cap of 8 rows: from tick 8 on every other row goes and the stride doubles; whatever the length, the
+    rows kept are the ticks that are multiples of the stride, and each holds what that tick gave."""
+    history = ShapeHistory(3, cap=8)
+    for k in range(100):
+        history.add(k, np.array([k, -k, 2.0 * k]), np.array([0.5 * k, 0.25 * k]))
+        ticks, bends, junctions = history.arrays()
+        assert 1 <= len(ticks) < 8 and np.all(ticks % history.stride == 0)
+        assert np.all(np.diff(ticks) == history.stride)
+        np.testing.assert_array_equal(bends[:, 0], ticks)
+        np.testing.assert_array_equal(junctions[:, 1], 0.25 * ticks)
+    assert history.stride == 16 and len(ticks) >= 4
+
+
+# ---------------------------------------------------------------- limit events on the plant
+
+
+def test_the_plant_publishes_each_excursion_as_a_limit_event() -> None:
+    """Regulation at K = 0.764 with chords limited to [0.5, 1.5] cm stretches segment 5 beyond 1.5 cm (the gain
+    bound is about 0.52, test_gains.py): the plant on the loopback says so once, at the tick, with the length
+    and the bound that the simulation's per-tick chords give."""
+    cfg = make_config(None, {"robot": LIMITED, "duration": 3.0, "mode": "lockstep"})
+    run = LoopbackRun(cfg, cfg.waypoints())
+    events: list = []
+
+    def tap(_t: float, _sender: str, key: str, payload: bytes) -> None:
+        if key == run.keys.event() and (ev := codec.decode("event", payload)).kind == "limit":
+            events.append(ev)
+
+    run.bus.taps.append(tap)
+    result = run.run()
+    lengths = np.linalg.norm(simulate(cfg, cfg.waypoints()).p_global, axis=2)  # (T+1, N)
+    lo, hi = 0.5, 1.5
+    want = []
+    for i in range(cfg.segments):
+        for what, out, bound in (("length_min", lengths[:, i] < lo, lo), ("length_max", lengths[:, i] > hi, hi)):
+            starts = np.flatnonzero(out & ~np.concatenate(([False], out[:-1])))
+            want += [(int(k), i + 1, what, float(lengths[k, i]), bound) for k in starts]
+    assert want, "the run must break a limit"
+    got = [(ev.tick, ev.segment, *_detail(ev)) for ev in events]
+    assert [(*g[:3], g[4]) for g in got] == [(*w[:3], w[4]) for w in sorted(want)]
+    for g, w in zip(got, sorted(want), strict=True):
+        assert g[3] == pytest.approx(w[3], rel=8 * EPS)
+    assert result["limit_violations"] == len(want) and result["first_violation"]["tick"] == min(w[0] for w in want)
+
+
+def _detail(ev: object) -> tuple[str, float, float]:
+    import json
+
+    d = json.loads(ev.detail)  # type: ignore[attr-defined]
+    return d["limit"], d["value"], d["bound"]
+
+
+# ---------------------------------------------------------------- bad input
+
+
+BAD = [
+    ("segments = 5\nlength_limits = [1.5, 0.5]\n", ["length_limits[0]", "L_min < L_max"]),
+    ("segments = 5\nlength_limits = [1.0, 1.0]\n", ["length_limits[0]", "L_min < L_max"]),
+    ("segments = 5\nbend_limit = 0\n", ["bend_limit", "(0, 2 pi)"]),
+    ("segments = 5\nbend_limit = -0.5\n", ["bend_limit", "(0, 2 pi)"]),
+    ("segments = 4\nlength = 1.0\n", ["segments", "4 segments, the scenario 5"]),
+    ("lengths = [1.0, 1.0, 1.0]\n", ["lengths", "3 lengths for 5 segments"]),
+    ("segments = 5\nstiffness = 3.0\n", ["unknown key 'stiffness'"]),
+    ("segments = 5\nlength_limits = [0.5, 0.9]\n", ["length_limits[0]", "start length 1 lies outside"]),
+]
+
+
+@pytest.mark.parametrize(("text", "words"), BAD)
+def test_a_bad_description_is_one_line_naming_the_field(text: str, words: list[str], tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture) -> None:
+    robot = tmp_path / "bad.toml"
+    robot.write_text(text)
+    assert main(["sim", "--segments", "5", "--robot-file", str(robot), "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"concord: error: robot {robot}: "), err
+    assert all(w in err[0] for w in words), err
+
+
+def test_a_bad_robot_table_in_a_scenario_names_the_field(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("segments = 5\nduration = 0.1\n[robot]\nsegments = 5\nbend_limit = 7.0\n")
+    assert main(["sim", str(scenario)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["concord: error: robot.bend_limit: must lie in (0, 2 pi) rad, got 7"], err
