@@ -68,6 +68,7 @@ class PlantSettings:
     lengths: tuple[float, ...] | None = None  # each arc's start length (a robot description's), else segment_length
     length_limits: tuple[tuple[float, float], ...] | None = None  # each chord's (L_min, L_max), cm
     bend_limit: float | None = None  # rad
+    plant: str = "kinematic"  # kinematic: the paper's plant (PlantCore); pcc: two rates per arc (plant/pcc_core.py)
 
     def robot_model(self) -> Robot:
         """The robot this plant is (plant/robot.py): its start lengths and limits."""
@@ -254,10 +255,7 @@ class PlantCore(CoreBase):
             _, i, msg = codec.decode_key(key, payload, max_index=self.n, robot=self.s.robot)
             if _ != "cmd":
                 raise BadMessage("key", f"{_} on the plant's command subscription")
-            v, w = tuple(msg.v), tuple(msg.omega)  # finite, 3 each (validated); arrays once per round
-            turn = tuple(msg.null_omega)  # none, or 3 finite values (validated)
-            if max(map(abs, v + w + turn)) > D.MAX_CMD_RATE:
-                raise BadMessage("range", f"cmd {i}: rate beyond {D.MAX_CMD_RATE:g}")
+            (v, w), turn = self._rates(i, msg)
             if self.s.mode == "lockstep":
                 if (msg.tick, msg.stage) != (self.tick, self.stage):
                     why = "future" if (msg.tick, msg.stage) > (self.tick, self.stage) else "stale"
@@ -286,6 +284,21 @@ class PlantCore(CoreBase):
         except BadMessage as exc:
             self.rejects.reject(exc.reason, str(exc), now)
         return []
+
+    def _rates(self, i: int, msg: Any) -> tuple[tuple[Vec, Vec], Vec]:
+        """What a validated command asks of segment i: ``(v_i, omega_i)`` and its null-space turn (or none)."""
+        v, w = tuple(msg.v), tuple(msg.omega)  # finite, 3 each (validated); arrays once per round
+        turn = tuple(msg.null_omega)  # none, or 3 finite values (validated)
+        if max(map(abs, v + w + turn)) > D.MAX_CMD_RATE:
+            raise BadMessage("range", f"cmd {i}: rate beyond {D.MAX_CMD_RATE:g}")
+        return (v, w), turn
+
+    def start_settings(self) -> dict:
+        """The run's set-up, as the ``start`` event tells it."""
+        s = self.s
+        return {"segments": s.segments, "mode": s.mode, "ticks": self.ticks, "dt": self.dt,
+                "integrator": s.integrator if s.mode == "lockstep" else "euler",
+                "segment_length": s.segment_length, "init_bend": s.init_bend}
 
     def on_timer(self, now: float) -> Outputs:
         if self.phase == "waiting":
@@ -361,9 +374,7 @@ class PlantCore(CoreBase):
                 "missing": self.start_missing, "leader": self.leader_alive,
                 "claimed": sorted(self.claims.snapshot(now)["reserved"])}))
         s = self.s
-        self.start_detail = {"segments": s.segments, "mode": s.mode, "ticks": self.ticks, "dt": self.dt,
-                             "integrator": s.integrator if s.mode == "lockstep" else "euler",
-                             "segment_length": s.segment_length, "init_bend": s.init_bend}
+        self.start_detail = self.start_settings()
         outs.append(self._event("start", detail=self.start_detail))
         if not stopping:
             self.log.info("start: %d segments, %s, %d ticks of %g s", s.segments, s.mode, self.ticks, self.dt)

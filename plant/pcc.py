@@ -112,3 +112,70 @@ def step(lengths: Array, bends: Array, dt: float, length_rates: Array, bend_rate
     if bend_limit is not None:
         a = np.clip(a, -bend_limit, bend_limit)
     return L, a
+
+
+# ------------------------------------------------------------------ the plant of a run (plant/pcc_core.py, concord sim)
+
+
+class Arm:
+    """One PCC robot's true state ``(L_i, a_i)`` and its stops, as the PCC plant core and ``concord sim --plant
+    pcc`` hold it: both call these methods, so their bits are the same (docs/design.md, "PCC plant").
+
+    ``low``/``high``: each arc's length stops (cm), ``bend_limit``: the bend stops at ``+-bend_limit`` (rad);
+    None: the robot has none.
+    """
+
+    def __init__(self, lengths: Array, bends: Array, low: Array | None = None, high: Array | None = None,
+                 bend_limit: float | None = None) -> None:
+        self.L = np.array(lengths, dtype=float)
+        self.a = np.array(bends, dtype=float)
+        self.limits = None if low is None or high is None else (np.asarray(low, float), np.asarray(high, float))
+        self.bend_limit = bend_limit
+        self.clamps = 0  # segment-ticks a stop held
+        self.held: list[tuple[int, str, float, float]] = []  # this step's stops: (segment, what, asked, bound)
+
+    @property
+    def n(self) -> int:
+        return len(self.L)
+
+    def chords(self) -> Array:
+        """``p_i`` (eq. 1), ``(N, 3)``."""
+        return chords(self.L, self.a)
+
+    def frame_angles(self) -> Array:
+        return frame_angles(self.a)
+
+    def tip(self, p: Array, theta: Array) -> Array:
+        """Eq. 21: the global chords summed in segment order."""
+        return chain_sum(rotate(p, theta))
+
+    def rel_angles(self, theta: Array, prev: dict[int, int] | None = None) -> Array:
+        """The angle of each ``rel_i``: ``a_{i-1}`` (0 for the first), or ``theta_i - theta_j`` for a segment
+        whose announced predecessor ``j = prev[i]`` is not ``i - 1`` (a bridged gap)."""
+        turn = relative_angles(self.a)
+        for i, j in (prev or {}).items():
+            if j and j != i - 1:
+                turn[i - 1] = theta[i - 1] - theta[j - 1]
+        return turn
+
+    def step(self, dt: float, length_rates: Array, bend_rates: Array) -> bool:
+        """Euler on the two rates, held at the stops; notes every stop that held (``held``, ``clamps``).
+        A step to a non-finite state is not taken (False)."""
+        free_L, free_a = step(self.L, self.a, dt, length_rates, bend_rates)
+        L, a = step(self.L, self.a, dt, length_rates, bend_rates, self.limits, self.bend_limit)
+        self.held = []
+        if self.limits is not None:
+            for k in np.flatnonzero(L != free_L):
+                what = "length_min" if free_L[k] < L[k] else "length_max"
+                self.held.append((int(k) + 1, what, float(free_L[k]), float(L[k])))
+        if self.bend_limit is not None:
+            for k in np.flatnonzero(a != free_a):
+                self.held.append((int(k) + 1, "bend", float(free_a[k]), float(a[k])))
+        self.clamps += len(self.held)
+        if not (np.isfinite(L).all() and np.isfinite(a).all()):
+            return False
+        self.L, self.a = L, a
+        return True
+
+    def frames(self) -> Array:
+        return frames(self.a)

@@ -22,7 +22,8 @@ from bus_config.node.runtime import NodeRuntime
 from bus_config.transport.bus import Bus
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments
-from plant.core import PlantCore, PlantSettings
+from plant.core import PlantSettings
+from plant.pcc_core import make_plant
 from plant.robot import load as load_robot
 
 #: the run parameters the plant takes (bus_config.defaults.RUN_PARAMS)
@@ -40,6 +41,10 @@ def build_parser() -> ProcessArgumentParser:
     parser.add_argument("--robot-file", default=parser.env("--robot-file", "CONCORD_ROBOT_FILE"),
                         help="a robot description (TOML, or JSON as a run directory keeps it): each segment's start "
                              "length, its length and bend limits (env CONCORD_ROBOT_FILE)")
+    parser.add_argument("--plant", choices=("kinematic", "pcc"), default=parser.env("--plant", "CONCORD_PLANT",
+                                                                                   "kinematic"),
+                        help="kinematic: the paper's plant (three rates per segment); pcc: a PCC robot that could be "
+                             "built (each arc's length and bend, planar, base clamped; env CONCORD_PLANT)")
     parser.add_argument("--result", default=parser.env("--result", "CONCORD_RESULT"),
                         help="write the run's tips and final state here (JSON; env CONCORD_RESULT)")
     add_bus_arguments(parser)
@@ -53,6 +58,8 @@ def _refused(args: argparse.Namespace, parser: ProcessArgumentParser) -> str | N
         return problem
     if os.environ.get("CONCORD_REPAIR", "none") not in ("none", "bridge", ""):
         return f"CONCORD_REPAIR: must be none or bridge, got {os.environ['CONCORD_REPAIR'][:20]!r}"
+    if args.plant == "pcc" and args.integrator != "euler":
+        return f"{parser.origin('--integrator')}: the PCC plant integrates with euler, not {args.integrator}"
     if args.result and (Path(args.result).is_dir() or not Path(args.result).parent.is_dir()):
         return (f"{parser.origin('--result')}: cannot write {args.result} (a directory, or in a directory that "
                 "does not exist)")
@@ -81,6 +88,10 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             print(f"plant: error: {parser.origin('--robot-file')}: {exc}", file=sys.stderr)
             return 2
+        if args.plant == "pcc" and not robot.clamped_base:
+            print(f"plant: error: {parser.origin('--robot-file')}: the PCC plant's base is clamped, this robot's "
+                  "is free", file=sys.stderr)
+            return 2
     log = setup_logging("plant")
     stop = StopFlag()
     try:
@@ -89,11 +100,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plant: error: {exc}", file=sys.stderr)
         return 2
     settings = PlantSettings(**{name: getattr(args, name) for name in PARAMS}, wait_recorder=args.wait_recorder,
-                             bridge=args.bridge, robot=bus.robot)
+                             bridge=args.bridge, robot=bus.robot, plant=args.plant)
     if robot is not None:
         settings.lengths, settings.length_limits, settings.bend_limit = robot.lengths, robot.length_limits, \
             robot.bend_limit
-    core = PlantCore(settings, log=log, no_agents_hint=no_agents_hint(args.profile))
+    core = make_plant(settings, log=log, no_agents_hint=no_agents_hint(args.profile))
     runtime = NodeRuntime(bus, core, log)
     install_delay_hook(runtime, "plant", log)
     status = "stopped"

@@ -12,6 +12,14 @@ recovered: the waiting agent re-sends its own, marked ``waiting``, after
 RESEND_AFTER and then ever less often, and a neighbour that sees such a
 re-send of its current round answers with its own state once.
 realtime: the command goes out on every sense, from the newest data at hand.
+
+On a PCC plant (``realise``: ``exact``, ``late`` or ``naive``; docs/design.md, "PCC plant") the law's
+``(v_i, omega_i)`` is realised as the arc's two rates ``(L_i', a_i')`` (``segment_agent.realise``), against
+the frame rate ``psi_i'`` relayed from the upstream neighbour j: ``late`` takes ``r_j`` from j's state of the
+round (what j realised the round before); ``exact`` waits for j's second state of the round, marked
+``relayed``, which j sends once its own command is out (lockstep: a sweep down the chain), and takes
+``r_j = psi_j' + a_j'`` of this round from it; ``naive`` ignores the frame.  No upstream neighbour (the first
+segment, or one dead or silent without a bridge): ``psi_i' = 0``.
 """
 
 from __future__ import annotations
@@ -27,18 +35,27 @@ from bus_config.wire import codec
 from bus_config.wire.codec import BadMessage
 from bus_config.wire.keys import Keys
 from segment_agent.local_law import FloatMsg, segment_command_floats
+from segment_agent.realise import realise as realise_rates
+from segment_agent.realise import relay
 from segment_agent.shape import base_mismatch, junction_mismatch, null_rate
 
 Round = tuple[int, int]
+#: how a segment realises the law on a PCC plant ("": it does not, the paper's plant takes (v, omega))
+REALISE = ("exact", "late", "naive")
 
 
 class AgentCore(CoreBase):
     """Segment ``index``'s rounds, neighbours and re-sends around the pure law (``segment_command_floats``)."""
 
     def __init__(self, index: int, mode: str = D.MODE, *, robot: str = D.ROBOT, end: bool = False, pid: int = 0,
-                 shape_gain: float = 0.0, clamped_base: bool = True, log: logging.Logger | None = None) -> None:
+                 shape_gain: float = 0.0, clamped_base: bool = True, realise: str = "",
+                 log: logging.Logger | None = None) -> None:
+        if realise and realise not in REALISE:
+            raise ValueError(f"realise: must be one of {', '.join(REALISE)} (or empty), got {realise!r}")
         self.i, self.mode, self.pid = index, mode, pid
-        self.shape_gain, self.clamped_base = shape_gain, clamped_base  # shape continuity (0: free shapes)
+        self.realise = realise  # on a PCC plant: exact, late or naive
+        # shape continuity (0: free shapes); a PCC robot's arcs are continuous by their kinematics: no null turn
+        self.shape_gain, self.clamped_base = (0.0 if realise else shape_gain), clamped_base
         self.log = log or logging.getLogger(f"seg{index}")
         self.keys = Keys(robot)
         self.k_sense, self.k_state, self.k_cmd = self.keys.sense(index), self.keys.state(index), self.keys.cmd(index)
@@ -66,6 +83,13 @@ class AgentCore(CoreBase):
         self.resends = 0
         self.answers = 0  # own states re-sent because a neighbour repeated its state (answer_repeat)
         self.answered: dict[int, float] = {}
+        # PCC: the frame rates relayed by the upstream neighbours, by round (lockstep) or the newest (realtime)
+        self.relays: dict[int, dict[Round, float]] = {}
+        self.latest_relay: dict[int, float] = {}
+        self.sent_relay = 0.0  # r_i of this agent's last command (late: its next state carries it)
+        self.relayed_bytes: bytes | None = None  # exact: the round's state marked relayed, once the command is out
+        self.max_damping = 0.0
+        self.damped = 0
         self.commands = 0
         self.joined = False
         self.join_by = self.quiet_by = 0.0
@@ -93,6 +117,7 @@ class AgentCore(CoreBase):
         if j in self.buffered:
             return []
         self.buffered[j] = {}
+        self.relays[j] = {}
         key = self.keys.state(j)
         self.state_keys[key] = j
         self.alive_keys[self.keys.alive(j)] = j
@@ -174,10 +199,12 @@ class AgentCore(CoreBase):
             self.log.info("a new run (round 0 after round %s)", self.round)
         for source in [("state", j) for j in self.buffered] + ["term"]:
             self.guard.reset(source)
-        for buf in [*self.buffered.values(), self.terms]:  # the new run's round 0 may be in already
+        for buf in [*self.buffered.values(), *self.relays.values(), self.terms]:  # the new run's round 0 may be in
             for old in [k for k in buf if k > (0, 0)]:
                 del buf[old]
         self.latest.clear()
+        self.latest_relay.clear()
+        self.sent_relay = 0.0
         self.latest_term = None
         self.done_round = None
 
@@ -211,7 +238,8 @@ class AgentCore(CoreBase):
                 outs += self.listen_to(j)
         p, rel = list(msg.p), list(msg.rel)  # plain floats (validated: 3 and 9, finite)
         self.sense = (p, rel, prev_j if prev_j != i else 0, next_j if next_j != i else 0, msg.is_end)
-        self.state_bytes = codec.encode_state(msg.tick, msg.stage, i, p, rel)
+        self.state_bytes = codec.encode_state(msg.tick, msg.stage, i, p, rel, relay=self._relay_out())
+        self.relayed_bytes = None
         outs.append(Publish(self.k_state, self.state_bytes))
         self.state_sent = now
         self.resend_gap = D.RESEND_AFTER
@@ -243,11 +271,15 @@ class AgentCore(CoreBase):
         except BadMessage as exc:
             if exc.reason != "duplicate":
                 raise
+            if msg.relayed:  # the second state of the round: its relay
+                return self._on_relay(j, msg, now)
             return self._answer_repeat(j, (msg.tick, msg.stage), now) if msg.waiting else []  # it still waits
         # a first copy marked waiting: its first copy was lost, and it may lack mine as well
         outs = self._answer_repeat(j, (msg.tick, msg.stage), now) if msg.waiting else []
         nb = (list(msg.p), list(msg.rel))
         self.latest[j] = nb
+        if self.realise == "late" or (msg.relayed and self.realise == "exact" and j < self.i):
+            self._keep_relay(j, (msg.tick, msg.stage), msg.relay)
         if self.mode == "lockstep":
             buf = self.buffered[j]
             buf[(msg.tick, msg.stage)] = nb
@@ -255,6 +287,29 @@ class AgentCore(CoreBase):
                 buf.pop(min(buf))
             outs += self._try_command(now)
         return outs
+
+    def _keep_relay(self, j: int, round_: Round, rate: float) -> None:
+        """The frame rate neighbour j relays for ``round_`` (the newest, in realtime)."""
+        self.latest_relay[j] = rate
+        if self.mode == "lockstep":
+            buf = self.relays[j]
+            buf[round_] = rate
+            if len(buf) > D.MAX_BUFFERED_ROUNDS:
+                buf.pop(min(buf))
+
+    def _on_relay(self, j: int, msg: Any, now: float) -> Outputs:
+        """Exact relay: neighbour j's state of a round it had sent already, marked ``relayed``: its ``r_j`` of the
+        round (taken from an upstream neighbour only, once)."""
+        if self.realise != "exact" or j > self.i:
+            return []
+        round_ = (msg.tick, msg.stage)
+        if self.mode == "lockstep":
+            if round_ in self.relays[j]:
+                return []  # a re-send for a neighbour that missed it: this agent had it
+            self._keep_relay(j, round_, msg.relay)
+            return self._try_command(now)
+        self._keep_relay(j, round_, msg.relay)
+        return []
 
     def _answer_repeat(self, j: int, round_: Round, now: float) -> Outputs:
         """Neighbour j re-sent its state of my current round, marked ``waiting``: it is still stuck, maybe for mine.
@@ -269,6 +324,8 @@ class AgentCore(CoreBase):
                 and now - self.answered.get(j, -math.inf) > D.RESEND_AFTER):
             self.answered[j] = now
             self.answers += 1
+            if self.realise == "exact" and self.done_round == round_ and self.relayed_bytes is not None:
+                return [Publish(self.k_state, self.relayed_bytes)]  # the state and this round's relay at once
             return [Publish(self.k_state, self.state_bytes)]
         return []
 
@@ -288,7 +345,7 @@ class AgentCore(CoreBase):
 
     def _purge(self) -> None:
         r = self.round
-        for buf in self.buffered.values():
+        for buf in [*self.buffered.values(), *self.relays.values()]:
             for old in [k for k in buf if k < r]:
                 del buf[old]
         for old in [k for k in self.terms if k < r]:
@@ -323,6 +380,9 @@ class AgentCore(CoreBase):
         have = self.inputs()
         if have is None:
             return []
+        psi = self._frame_rate()
+        if psi is None:
+            return []  # exact: wait for the upstream neighbour's command of this round (its relay)
         p, rel = self.sense[0], self.sense[1]
         v, w = segment_command_floats(p, rel, *have)
         round_ = self.round
@@ -331,9 +391,46 @@ class AgentCore(CoreBase):
             self.rejects.reject("nonfinite", f"round {round_}: the law overflowed; holding still", now)
             v, w = [0.0] * 3, [0.0] * 3
         null = self._null_turn(have) if self.shape_gain and round_[1] == 0 else None
+        pcc = self._realised(p, v, w, psi, now) if self.realise else None
         self.done_round = round_
         self.commands += 1
-        return [Publish(self.k_cmd, codec.encode_cmd(round_[0], round_[1], self.i, v, w, null))]
+        outs: Outputs = [Publish(self.k_cmd, codec.encode_cmd(round_[0], round_[1], self.i, v, w, null, pcc))]
+        if self.realise == "exact" and self.sense[3]:  # the relay for the downstream neighbour: a second state
+            self.relayed_bytes = codec.encode_state(round_[0], round_[1], self.i, p, rel, relay=self.sent_relay,
+                                                    relayed=True)
+            outs.append(Publish(self.k_state, self.relayed_bytes))
+        return outs
+
+    def _frame_rate(self) -> float | None:
+        """``psi_i'``, the rate at which this segment's frame turns, as relayed by its upstream neighbour j
+        (``r_j``): 0 with none (the first segment, or j dead or silent) or when naive; None: exact, lockstep,
+        and j's command of this round is not in yet."""
+        if self.realise in ("", "naive"):
+            return 0.0
+        assert self.sense is not None
+        prev_j = self.sense[2]
+        if not prev_j or prev_j in self.dead:
+            return 0.0
+        if self.mode == "lockstep":
+            return self.relays[prev_j].get(self.round)  # type: ignore[arg-type]
+        return self.latest_relay.get(prev_j, 0.0)
+
+    def _realised(self, p: list[float], v: list[float], w: list[float], psi: float, now: float
+                  ) -> tuple[float, float, float, float]:
+        """The law's ``(v_i, omega_i)`` as the arc's rates: ``(L', a', psi', damping)`` (segment_agent/realise.py);
+        the relay this agent passes on is ``psi' + a'``."""
+        l_rate, a_rate, mu = realise_rates(p, v, w, psi, naive=self.realise == "naive")
+        if not (math.isfinite(l_rate) and math.isfinite(a_rate)):
+            self.rejects.reject("nonfinite", f"round {self.round}: the realisation overflowed; holding still", now)
+            l_rate = a_rate = mu = 0.0
+        self.sent_relay = relay(psi, a_rate)
+        self.max_damping = max(self.max_damping, mu)
+        self.damped += mu > 0.0
+        return l_rate, a_rate, psi, mu
+
+    def _relay_out(self) -> float:
+        """What this agent's state carries down the chain: late, ``r_i`` of its last command; else 0."""
+        return self.sent_relay if self.realise == "late" else 0.0
 
     def _null_turn(self, have: tuple[FloatMsg | None, FloatMsg | None, list[float] | None]) -> list[float] | None:
         """Shape continuity: ``omega_i = -k_s (delta_{i-1} - D delta_i)`` from the junctions this segment shares
@@ -369,7 +466,8 @@ class AgentCore(CoreBase):
         self.state_sent = now
         self.resend_gap = min(2.0 * self.resend_gap, D.MAX_RESEND_GAP)
         self.resends += 1
-        return [Publish(self.k_state, codec.encode_state(self.round[0], self.round[1], self.i, p, rel, waiting=True))]
+        return [Publish(self.k_state, codec.encode_state(self.round[0], self.round[1], self.i, p, rel, waiting=True,
+                                                         relay=self._relay_out()))]
 
     def _announce_join(self) -> Outputs:
         """The ``join`` event, once a recorder's subscription is known (sent at once, it was lost now and
@@ -377,7 +475,7 @@ class AgentCore(CoreBase):
         self.joined = True
         self._set_timer()
         return [self._event("join", {"keys": list(self.subscriptions), "pid": self.pid, "shape_gain": self.shape_gain,
-                                     "clamped_base": self.clamped_base})]
+                                     "clamped_base": self.clamped_base, "realise": self.realise})]
 
     def _set_timer(self) -> None:
         times = [t for t in (self.quiet_by or None, None if self.joined else self.join_by,
@@ -385,6 +483,9 @@ class AgentCore(CoreBase):
         self.timer = min(times) if times else None
 
     def stats(self) -> dict:
-        return {"process": f"seg{self.i}", "commands": self.commands, "state_resends": self.resends,
-                "state_answers": self.answers, "rejected": self.rejects.total,
-                "rejected_by_reason": self.rejects.by_reason, "subscriptions": list(self.subscriptions)}
+        out = {"process": f"seg{self.i}", "commands": self.commands, "state_resends": self.resends,
+               "state_answers": self.answers, "rejected": self.rejects.total,
+               "rejected_by_reason": self.rejects.by_reason, "subscriptions": list(self.subscriptions)}
+        if self.realise:
+            out.update(realise=self.realise, max_damping=self.max_damping, damped_commands=self.damped)
+        return out

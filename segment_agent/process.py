@@ -20,7 +20,9 @@ from bus_config.transport.bus import Bus
 from bus_config.transport.claim import claim_slot, claimer_id
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments, profile_logs_in, profile_user
-from segment_agent.core import AgentCore
+from segment_agent.core import REALISE, AgentCore
+
+PLANTS = ("kinematic", "pcc")
 
 
 def _index_arg(text: str) -> int | str:
@@ -52,6 +54,12 @@ def build_parser() -> ProcessArgumentParser:
     parser.add_params("shape", "shape_gain")
     parser.add_argument("--free-base", action="store_true", default=os.environ.get("CONCORD_BASE") == "free",
                         help="shape continuity: the base is not clamped (segment 1's frame may turn; env CONCORD_BASE)")
+    parser.add_argument("--plant", choices=PLANTS, default=env("--plant", "CONCORD_PLANT", "kinematic"),
+                        help="the plant the commands drive: kinematic (the paper's, three rates per segment) or pcc "
+                             "(a PCC arc's two rates, the law realised through them; env CONCORD_PLANT)")
+    parser.add_argument("--realise", choices=REALISE, default=env("--realise", "CONCORD_REALISE", "exact"),
+                        help="--plant pcc: the frame rate relayed from the upstream neighbour within the tick "
+                             "(exact), one tick late (late), or ignored (naive: it diverges); env CONCORD_REALISE")
     parser.add_argument("--end", action="store_true",
                         help="this is the end segment of the robot (it listens for no segment after it, and to the "
                              "leader's term from the start); a launcher that knows N says so")
@@ -112,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         log = setup_logging(f"seg{slot.index}")
         log.info("claimed slot %d%s as %s", slot.index, " (the end segment)" if slot.is_end else "", claimer)
     core = AgentCore(args.index, args.mode, robot=bus.robot, end=end, pid=os.getpid(), log=log,
-                     shape_gain=args.shape_gain if args.shape == "continuous" else 0.0, clamped_base=not args.free_base)
+                     shape_gain=args.shape_gain if args.shape == "continuous" else 0.0, clamped_base=not args.free_base,
+                     realise=args.realise if args.plant == "pcc" else "")
     runtime = NodeRuntime(bus, core, log)
     install_delay_hook(runtime, f"seg{args.index}", log)
     t0 = time.monotonic()

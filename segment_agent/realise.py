@@ -63,7 +63,9 @@ def damping(smallest: float) -> float:
 
 def solve_damped(j: tuple[float, float, float, float], t0: float, t1: float) -> tuple[float, float, float]:
     """``x = J^T (J J^T + mu^2 I)^{-1} t`` for the 2x2 ``J``, ``mu`` growing from 0 as ``J``'s smallest singular
-    value falls below ``SIGMA_DAMP``; returns ``(x0, x1, mu)``.  With ``mu = 0`` it is ``J^{-1} t``."""
+    value falls below ``SIGMA_DAMP``; returns ``(x0, x1, mu)``.  With ``mu = 0`` it is ``J^{-1} t``.  Where the
+    normal matrix's determinant rounds to 0 (entries beyond ~1e20: a diverged run) ``x`` is NaN, never an
+    exception."""
     j00, j01, j10, j11 = j
     a, b, d = j00 * j00 + j01 * j01, j00 * j10 + j01 * j11, j10 * j10 + j11 * j11  # J J^T = [[a, b], [b, d]]
     half_trace, det = 0.5 * (a + d), a * d - b * b
@@ -72,6 +74,8 @@ def solve_damped(j: tuple[float, float, float, float], t0: float, t1: float) -> 
     m2 = mu * mu
     a, d = a + m2, d + m2
     det = a * d - b * b
+    if not det > 0.0:  # positive in exact arithmetic; 0 or NaN only where J's entries overflow (a length ~1e20)
+        return math.nan, math.nan, mu
     y0, y1 = (d * t0 - b * t1) / det, (a * t1 - b * t0) / det
     return j00 * y0 + j10 * y1, j01 * y0 + j11 * y1, mu
 

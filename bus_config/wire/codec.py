@@ -62,6 +62,7 @@ _FIXED: dict[str, tuple[tuple[str, int], ...]] = {
 _ROTATIONS: dict[str, tuple[str, ...]] = {"sense": ("rel",), "state": ("rel",), "tip": ("r_end",)}
 _SCALARS: dict[str, tuple[str, ...]] = {
     "sense": ("sim_time",),
+    "state": ("relay",),
     "term": ("error",),
     "tip": ("sim_time",),
     "target": ("gamma",),
@@ -69,6 +70,8 @@ _SCALARS: dict[str, tuple[str, ...]] = {
 }
 _STRINGS: dict[str, tuple[str, ...]] = {"event": ("kind", "source", "detail"), "control": ("command",)}
 _INDEXED = frozenset(("sense", "state", "cmd", "term"))
+#: a PCC command's realisation (docs/design.md, "PCC plant"): all four fields, or none
+PCC_FIELDS = ("length_rate", "bend_rate", "frame_rate", "damping")
 _isfinite = math.isfinite
 
 
@@ -119,6 +122,8 @@ def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> 
             raise BadMessage("size", f"cmd.null_omega has {len(msg.null_omega)} values, expected 0 or 3")
         if not all(map(_isfinite, msg.null_omega)):
             raise BadMessage("nonfinite", "cmd.null_omega holds NaN or inf")
+    if kind == "cmd" and any(map(msg.HasField, PCC_FIELDS)):
+        _check_pcc(msg)
     if kind == "term" and msg.error < 0.0:
         raise BadMessage("value", f"term.error {msg.error!r} is negative")
     elif kind == "target":
@@ -136,6 +141,19 @@ def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> 
     for name in _STRINGS.get(kind, ()):
         if len(getattr(msg, name)) > MAX_STRING:
             raise BadMessage("string", f"{kind}.{name} longer than {MAX_STRING} characters")
+
+
+def _check_pcc(msg: Any) -> None:
+    """A PCC command: ``length_rate``, ``bend_rate``, ``frame_rate`` and ``damping`` all there, finite, the damping
+    not negative."""
+    missing = [name for name in PCC_FIELDS if not msg.HasField(name)]
+    if missing:
+        raise BadMessage("size", f"cmd: a PCC command without {', '.join(missing)} (it carries all four or none)")
+    for name in PCC_FIELDS:
+        if not _isfinite(getattr(msg, name)):
+            raise BadMessage("nonfinite", f"cmd.{name} is {getattr(msg, name)!r}")
+    if msg.damping < 0.0:
+        raise BadMessage("value", f"cmd.damping {msg.damping!r} is negative")
 
 
 def decode(
@@ -267,22 +285,28 @@ def encode_sense(
     return msg.SerializeToString()
 
 
-def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike, waiting: bool = False) -> bytes:
-    """State (agent ``index`` -> neighbours); ``waiting`` marks a re-send of a round the sender is stuck in."""
-    msg = pb.State(tick=tick, stage=stage, index=index, waiting=waiting)
+def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike, waiting: bool = False,
+                 relay: float = 0.0, relayed: bool = False) -> bytes:
+    """State (agent ``index`` -> neighbours); ``waiting`` marks a re-send of a round the sender is stuck in;
+    ``relay``: the PCC frame rate it passes down the chain (0: none), of this round if ``relayed``, else of the
+    round before."""
+    msg = pb.State(tick=tick, stage=stage, index=index, waiting=waiting, relay=relay, relayed=relayed)
     msg.p.extend(_flat(p, 3, "p"))
     msg.rel.extend(_flat(rel, 9, "rel"))
     return msg.SerializeToString()
 
 
 def encode_cmd(tick: int, stage: int, index: int, v: ArrayLike, omega: ArrayLike,
-               null_omega: ArrayLike | None = None) -> bytes:
-    """Cmd (agent ``index`` -> plant); ``null_omega``: the shape term's null-space turn, or None."""
+               null_omega: ArrayLike | None = None, pcc: Sequence[float] | None = None) -> bytes:
+    """Cmd (agent ``index`` -> plant); ``null_omega``: the shape term's null-space turn, or None; ``pcc``: the
+    realisation on a PCC plant, ``(L', a', psi', damping)``, or None."""
     msg = pb.Cmd(tick=tick, stage=stage, index=index)
     msg.v.extend(_flat(v, 3, "v"))
     msg.omega.extend(_flat(omega, 3, "omega"))
     if null_omega is not None:
         msg.null_omega.extend(_flat(null_omega, 3, "null_omega"))
+    if pcc is not None:
+        msg.length_rate, msg.bend_rate, msg.frame_rate, msg.damping = pcc
     return msg.SerializeToString()
 
 

@@ -32,6 +32,8 @@ from bus_config import defaults as D
 from concord.analysis.metrics import path_rmse
 from concord.sim.pcc import MODES, PccBatch, PccSettings, initial_arcs, run_ticks, simulate_batch
 from plant import pcc
+from plant.robot import Robot as RobotDescription
+from plant.robot import load as load_robot
 from tip_leader.law import dwell_time
 from tip_leader.trajectories import asu, densify
 
@@ -48,6 +50,16 @@ class Robot:
     bend_max: float = 1.5 * math.pi
     length_range: tuple[float, float] = (0.2, 3.0)
     stops: bool = False
+
+    @classmethod
+    def of(cls, description: RobotDescription, init_bend: float = D.INIT_BEND, stops: bool = False) -> Robot:
+        """The map's robot from a robot description (plant/robot.py): its mean start length, its bend limit
+        (none: ``2 pi``, where the arc's chord vanishes) and the widest of its length limits (none: any length);
+        ``stops``: held there, as the PCC plant holds a run of that description."""
+        low, high = description.limits_arrays()
+        bend = description.bend_limit if description.bend_limit is not None else 2.0 * math.pi
+        return cls(float(np.mean(description.lengths)), float(init_bend), float(bend),
+                   (float(low.min()), float(high.max())), stops)
 
     def settings(self, mode: str, dt: float, gamma: float, **kw: object) -> PccSettings:
         if self.stops:
@@ -398,36 +410,137 @@ def draw_tracking(m: TrackingMap, path: Path) -> Path:
     return path
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m concord.analysis.domain", description=__doc__.splitlines()[0])
+# ------------------------------------------------------------------ the two plants side by side
+
+
+#: the paper's two tasks: 5-segment regulation (Fig. 5) and the 15-segment ASU (Fig. 9), the paper's law (free)
+TASKS: dict[str, dict] = {
+    "regulation": {"segments": 5, "gain": 0.764, "gamma": 0.01, "dt": 0.01, "duration": 20.0,
+                   "target": [-1.5, 3.5, 0.0], "shape": "free"},
+    "asu": {"segments": 15, "gain": 0.25, "gamma": 0.01, "dt": 0.05, "duration": 920.0, "trajectory": "asu",
+            "spacing": 1.0, "shape": "free"},
+}
+PLANTS = (("kinematic", {}), ("pcc exact", {"plant": "pcc", "realise": "exact"}),
+          ("pcc late", {"plant": "pcc", "realise": "late"}))
+
+
+def leg_deviation(tips: Array, waypoints: Array, gamma: float, gain: float, dt: float, floor: float = 1e-6) -> float:
+    """The largest ``| |E| / (|E_l| e^{-K (t - t_l)}) - 1 |`` over the legs of a run (a leg: from the switch to
+    waypoint l, at ``t_l`` with ``|E_l|``, to the next switch), while ``|E| > floor |E_l|``."""
+    from concord.analysis.metrics import replay_switching
+
+    hist = replay_switching(tips, waypoints, gamma)
+    starts = [0, *(k for k in hist.arrivals if k > 0 and hist.active[k] != hist.active[k - 1])]
+    ends = [*starts[1:], len(tips)]
+    worst = 0.0
+    for s0, s1 in zip(starts, ends, strict=True):
+        E = hist.errors[s0:s1]
+        expected = E[0] * np.exp(-gain * dt * np.arange(len(E)))
+        live = E > floor * E[0]
+        if live.any():
+            worst = max(worst, float(np.abs(E[live] / expected[live] - 1.0).max()))
+    return worst
+
+
+def results_rows(tasks: Sequence[str] = tuple(TASKS), plants: Sequence[tuple[str, dict]] = PLANTS,
+                 ticks_per_s: dict[tuple[str, str], float] | None = None, **overrides: object) -> list[dict]:
+    """Each task on each plant, in process (``concord sim``; the lockstep bus equals it bit for bit): waypoints
+    reached, path RMSE (% of the length; a single target: the RMS distance after its arrival), the deviation
+    from ``e^{-K t}`` (:func:`leg_deviation`), the largest bend and the lengths (arcs on the PCC plant, chords
+    on the paper's), and ``ticks_per_s`` of a distributed lockstep run where measured (``concord up``)."""
+    from concord.config import make_config
+    from concord.sim.vectorised import simulate
+
+    rows = []
+    for task in tasks:
+        for label, plant in plants:
+            cfg = make_config({**TASKS[task], **overrides}, plant)
+            waypoints = cfg.waypoints()
+            run = simulate(cfg, waypoints, record_chords=False, watch=True)
+            summary = run.summary()
+            ranges = np.array(summary["length_range"])
+            rows.append({"task": task, "plant": label, "segments": cfg.segments,
+                         "reached": summary["waypoints_reached"], "waypoints": summary["waypoints"],
+                         "rmse_pct": summary["rmse_pct_length"],
+                         "deviation": leg_deviation(run.tips, waypoints, cfg.gamma, cfg.gain, cfg.dt),
+                         "max_bend": summary["max_bend"], "length_low": float(ranges[:, 0].min()),
+                         "length_high": float(ranges[:, 1].max()),
+                         "ticks_per_s": (ticks_per_s or {}).get((task, label))})
+    return rows
+
+
+def results_table(rows: Sequence[dict]) -> str:
+    """:func:`results_rows` as a Markdown table (README-ready)."""
+    lines = ["| task | plant | reached | RMSE % of length | max dev. from e^{-Kt} | largest bend (rad) "
+             "| lengths, cm (chords; PCC: arcs) | ticks/s (lockstep, processes) |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        rmse = "-" if r["rmse_pct"] is None else f"{r['rmse_pct']:.4g}"
+        tps = "-" if r["ticks_per_s"] is None else f"{r['ticks_per_s']:.0f}"
+        lines.append(f"| {r['task']} (N = {r['segments']}) | {r['plant']} | {r['reached']}/{r['waypoints']} | {rmse} | "
+                     f"{r['deviation']:.3g} | {r['max_bend']:.3g} | {r['length_low']:.3g}-{r['length_high']:.3g} | "
+                     f"{tps} |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ the command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``concord domain`` and ``python -m concord.analysis.domain``."""
     parser.add_argument("--out", type=Path, default=None, help="directory for the PNG maps")
     parser.add_argument("--quick", action="store_true", help="a coarse grid (seconds)")
-    args = parser.parse_args(argv)
+    parser.add_argument("--robot-file", type=Path, default=None, metavar="FILE",
+                        help="a robot description (robots/NAME.toml): the maps judge runs against its bend and "
+                             "length limits (default: bends up to 1.5 pi, lengths 0.2 to 3 cm)")
+    parser.add_argument("--table", action="store_true",
+                        help="also the kinematic and PCC plants side by side on the paper's regulation and ASU "
+                             "(Markdown; about a minute)")
+
+
+def robot_arg(path: Path | None) -> Robot:
+    """The map's robot: a description's (:meth:`Robot.of`), or the default."""
+    return Robot() if path is None else Robot.of(load_robot(path))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the maps' tables (and with ``--table`` the two plants side by side); draw the maps to ``--out``."""
+    robot = robot_arg(args.robot_file)
     if args.quick:
-        reg = regulation_map(segments=(5,), gains=(0.764,), dts=(0.01, 0.2))
-        tracks = [tracking_map("asu", gains=(0.25,), dts=(0.05,), modes=("late",), max_ticks=20_000)]
+        reg = regulation_map(segments=(5,), gains=(0.764,), dts=(0.01, 0.2), robot=robot)
+        tracks = [tracking_map("asu", gains=(0.25,), dts=(0.05,), modes=("late",), max_ticks=20_000, robot=robot)]
     else:
         reg = regulation_map(segments=(5, 15), gains=(0.25, 0.764, 2.0), dts=(0.01, 0.05, 0.2, 0.5),
                              directions=tuple(np.linspace(-math.pi, math.pi, 8, endpoint=False)),
-                             distances=(0.3, 0.6, 0.9), max_ticks=6000)
+                             distances=(0.3, 0.6, 0.9), max_ticks=6000, robot=robot)
         tracks = [tracking_map(name, gains=(0.25, 0.5, 1.0), dts=(0.05, 0.1, 0.2), init_bends=(0.3, 0.05),
-                               max_ticks=20_000) for name in TRAJECTORIES]
-    print(regulation_table(reg))
+                               max_ticks=20_000, robot=robot) for name in TRAJECTORIES]
+    print(regulation_table(reg), flush=True)
     if not args.quick:
         held = regulation_map(modes=("late", "exact"), segments=(5,), gains=(0.25, 0.764, 2.0), dts=(0.01, 0.05, 0.2),
                               directions=tuple(np.linspace(-math.pi, math.pi, 8, endpoint=False)),
-                              distances=(0.3, 0.6, 0.9), robot=Robot(stops=True), max_ticks=6000)
+                              distances=(0.3, 0.6, 0.9), robot=Robot(**{**robot.__dict__, "stops": True}),
+                              max_ticks=6000)
         print("\nThe same, N = 5, the robot held at its description's limits by stops (clamps):\n")
         print(regulation_table(held))
     for t in tracks:
         print()
-        print(tracking_table(t))
+        print(tracking_table(t), flush=True)
+    if args.table:
+        print()
+        print(results_table(results_rows()))
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         draw_regulation(reg, args.out / "pcc_regulation.png")
         for t in tracks:
             draw_tracking(t, args.out / f"pcc_{t.trajectory}.png")
+        print(f"maps in {args.out}")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m concord.analysis.domain", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -126,6 +126,8 @@ class Resim:
         self.cmd_ticks: dict[int, int] = {}  # realtime: each agent's newest command tick
         self.shape: dict[int, tuple[float, bool]] = {}  # segment (0: the run's) -> its shape gain and base clamp
         self.realise: dict[int, str] = {}  # segment (0: the run's) -> how it realised the law on a PCC plant
+        self.realise_override: str | None = None  # replay every agent with this realisation instead (tests)
+        self.relay_rounds: dict[tuple[int, Round], Any] = {}  # the run's relayed states, by sender and round
 
     def _note_shape(self, event: Any) -> None:
         """The shape term an agent ran (its ``join`` event), or the run's (its ``config`` event: key 0)."""
@@ -174,6 +176,7 @@ class Resim:
         """Check one run's commands against the inputs recorded for them (``relays``: the states marked
         ``relayed``, by sender and round)."""
         relays = relays or {}
+        self.relay_rounds = relays
         if self.mode == "realtime":
             for cmd, _newest, prevs, nexts, terms_, relayed in pending:
                 i, k = cmd.index, cmd.tick
@@ -332,9 +335,9 @@ class Resim:
             term_c.append(None)  # the leader's token was gone for the agent although its term is on file
         first: bytes | None = None
         for prev in prev_c:
-            for nxt in next_c:
-                for term in term_c:
-                    for relayed in relay_c:
+            for relayed in self._relays_with(pj, prev, relay_c) if exact and realtime else relay_c:
+                for nxt in next_c:
+                    for term in term_c:
                         got = self._replay(i, sense, pj, prev, nj, nxt, term, realtime, relayed)
                         if got == want:
                             a.checked += 1
@@ -354,8 +357,19 @@ class Resim:
         self._note(a, cmd, why, v=list(replayed.v) if replayed else None,
                    omega=list(replayed.omega) if replayed else None)
 
+    def _relays_with(self, pj: int, prev: Any, others: list[Any]) -> list[Any]:
+        """Realtime, exact relay: the relayed states an agent can have had with the upstream state ``prev`` as its
+        newest: the relayed copy of its round (an upstream agent sends it with its command, right after the
+        state) or of the round before, or none yet."""
+        if prev is None:
+            return others
+        near = [self.relay_rounds.get((pj, (prev.tick - d, 0))) for d in (0, 1)]
+        return [*(m for m in near if m is not None), None]
+
     def _realise(self, i: int) -> str:
         """How agent i realised the law on a PCC plant (its join event, else the run's config; "": it did not)."""
+        if self.realise_override is not None:
+            return self.realise_override
         return self.realise.get(i, self.realise.get(0, ""))
 
     def _replay(self, i: int, sense: Any, pj: int, prev: Any, nj: int, nxt: Any, term: Any,

@@ -32,8 +32,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bus_config import defaults as D
+from concord.config import RunConfig
+from concord.sim.vectorised import SimResult
 from plant import pcc
-from segment_agent.local_law import segment_command_floats
+from plant.kinematics import rotz
+from plant.pcc_core import PccWatch
+from segment_agent.local_law import FloatMsg, segment_command_floats
 from segment_agent.realise import MAX_DAMPING, SERIES_HALF, SIGMA_DAMP, realise, relay
 from tip_leader.law import Switcher, error_norm_floats, leader_term_floats, tip_error_floats
 
@@ -613,3 +617,114 @@ def _agents_round(mode: str, view: PlantView, term: list[float], heard: list[flo
         psis.append(psi)
         sent.append(relay(psi, a_rate))
     return l_rates, a_rates, psis, sent
+
+
+# ---------------------------------------------------------- one run of a configuration (concord sim --plant pcc)
+
+
+def arm_of(cfg: RunConfig) -> pcc.Arm:
+    """The PCC robot of run ``cfg`` at its start: its description's lengths, stops and the start bend."""
+    robot = cfg.robot_model()
+    low, high = robot.limits_arrays() if robot.length_limits is not None else (None, None)
+    return pcc.Arm(np.array(robot.lengths), np.full(cfg.segments, float(cfg.init_bend)), low, high, robot.bend_limit)
+
+
+@dataclass
+class _Agent:
+    """One agent's part of a round, as ``segment_agent.core.AgentCore`` plays it (its nonfinite guards too)."""
+
+    sent: float = 0.0  # r_i of its last command
+    damped: int = 0
+    max_damping: float = 0.0
+
+    def command(self, realise_mode: str, p: list[float], rel: list[float], prev: FloatMsg | None,
+                nxt: FloatMsg | None, term: list[float] | None, psi: float) -> tuple[float, float]:
+        v, w = segment_command_floats(p, rel, prev, nxt, term)
+        if not all(map(math.isfinite, v + w)):
+            v, w = [0.0] * 3, [0.0] * 3
+        l_rate, a_rate, mu = realise(p, v, w, psi, naive=realise_mode == "naive")
+        if not (math.isfinite(l_rate) and math.isfinite(a_rate)):
+            l_rate = a_rate = mu = 0.0
+        self.sent = relay(psi, a_rate)
+        self.max_damping = max(self.max_damping, mu)
+        self.damped += mu > 0.0
+        return l_rate, a_rate
+
+
+def simulate_config(cfg: RunConfig, waypoints: Array, *, record_chords: bool = False, snapshots: int = 8
+                    ) -> SimResult:
+    """``concord sim --plant pcc``: the run ``cfg`` on the PCC plant, in one process, tick by tick.
+
+    The plant's half is ``plant.pcc.Arm`` (the PCC plant core's own), every agent's half its core's float
+    code in chain order (``segment_agent.local_law``, ``segment_agent.realise``), the leader's
+    ``tip_leader.law``; the relay as the protocol carries it (``late``: the state of round k carries what
+    the agent realised in round k-1; ``exact``: this round's command).  A lockstep run on the bus equals it
+    bit for bit (tests/unit/concord/test_pcc_loopback.py).
+    """
+    if cfg.plant != "pcc":
+        raise ValueError("simulate_config runs the PCC plant (plant = pcc)")
+    arm = arm_of(cfg)
+    n, ticks, mode = arm.n, cfg.ticks, cfg.realise
+    watch = PccWatch(cfg.robot_model())
+    switcher = Switcher(np.asarray(waypoints, dtype=float), cfg.gamma)
+    agents = [_Agent() for _ in range(n)]
+    tips = np.empty((ticks + 1, 3))
+    chords = np.empty((ticks + 1, n, 3)) if record_chords else None
+    snap_at = set(np.linspace(0, ticks, max(snapshots, 2)).round().astype(int).tolist())
+    snaps: list[tuple[int, Array, Array]] = []
+    max_rates = [0.0, 0.0]
+    for k in range(ticks + 1):
+        p, theta = arm.chords(), arm.frame_angles()
+        tip = arm.tip(p, theta).tolist()
+        tips[k] = tip
+        watch.observe(arm, p, theta)
+        if chords is not None:
+            chords[k] = pcc.rotate(p, theta)
+        if k in snap_at:
+            snaps.append((k, p.copy(), rotz(theta)))
+        if k == ticks:
+            break
+        switcher.update(tip)
+        term = leader_term_floats(rotz(theta[n - 1]).reshape(9).tolist(), tip_error_floats(tip, switcher.target_floats),
+                                  cfg.gain)
+        p_rows, rel_rows = p.tolist(), rotz(arm.rel_angles(theta)).reshape(n, 9).tolist()
+        heard = [a.sent for a in agents]  # late: what each state of this round carries
+        l_rates, a_rates = [], []
+        for i in range(n):
+            prev = (p_rows[i - 1], rel_rows[i - 1]) if i > 0 else None
+            nxt = (p_rows[i + 1], rel_rows[i + 1]) if i + 1 < n else None
+            psi = 0.0 if i == 0 or mode == "naive" else (heard[i - 1] if mode == "late" else agents[i - 1].sent)
+            l_rate, a_rate = agents[i].command(mode, p_rows[i], rel_rows[i], prev, nxt, term if i == n - 1 else None,
+                                               psi)
+            l_rates.append(l_rate)
+            a_rates.append(a_rate)
+        lr, ar = np.array(l_rates), np.array(a_rates)
+        max_rates = [max(max_rates[0], float(np.abs(lr).max())), max(max_rates[1], float(np.abs(ar).max()))]
+        arm.step(cfg.dt, lr, ar)
+        watch.held(arm, k + 1)
+    p, R = arm.chords(), arm.frames()
+    shape = {**watch.summary(), **pcc_summary(arm, mode, max(a.max_damping for a in agents),
+                                              sum(a.damped for a in agents), max_rates)}
+    return SimResult(cfg, np.asarray(waypoints, dtype=float), tips, p, R, chords, snaps, shape)
+
+
+#: what a PCC run's summary adds (``concord sim`` and the plant's result alike)
+PCC_SUMMARY_FIELDS = ("plant", "realise", "shape", "final_arc_lengths", "final_bends", "stops_held", "first_stop",
+                      "max_damping", "damped_commands", "max_length_rate", "max_bend_rate")
+
+
+def pcc_summary(arm: pcc.Arm, mode: str, max_damping: float, damped: int, max_rates: list[float]) -> dict:
+    """The PCC fields of a summary: the arcs' true end state (not the chords' implied one), the stops and damping."""
+    return {"plant": "pcc", "realise": mode, "shape": "continuous",  # a PCC robot's arcs are, by their kinematics
+            "final_arc_lengths": arm.L.tolist(), "final_bends": arm.a.tolist(),
+            "max_damping": max_damping, "damped_commands": damped, "max_length_rate": max_rates[0],
+            "max_bend_rate": max_rates[1]}
+
+
+def pcc_fields(cfg: RunConfig, result: dict) -> dict:
+    """The PCC fields of a distributed run's summary, from the plant's result (none for the paper's plant)."""
+    if result.get("plant") != "pcc":
+        return {}
+    return {"plant": "pcc", "realise": cfg.realise, "shape": "continuous", "final_arc_lengths": result["lengths"],
+            "final_bends": result["bends"],
+            **{k: result[k] for k in PCC_SUMMARY_FIELDS if k in result and k not in ("plant", "realise", "shape")}}

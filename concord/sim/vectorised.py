@@ -110,7 +110,14 @@ def simulate(
 
     ``wrap_rates(rates, switcher)`` may wrap the rates function (e.g. to record every evaluation).
     ``watch``: follow the shape's extremes and the robot's limits every tick (``SimResult.shape``).
+    A run on the PCC plant (``cfg.plant == "pcc"``) is ``concord.sim.pcc.simulate_config``'s (it always watches).
     """
+    if cfg.plant == "pcc":
+        if progress is not None or wrap_rates is not None:
+            raise ValueError("the PCC plant's simulation takes no progress or wrap_rates")
+        from concord.sim.pcc import simulate_config
+
+        return simulate_config(cfg, waypoints, record_chords=record_chords, snapshots=snapshots)
     p, R = initial_state(cfg.segments, np.array(cfg.start_lengths()), cfg.init_bend)
     ticks = cfg.ticks
     switcher = Switcher(waypoints, cfg.gamma)

@@ -97,6 +97,12 @@ def message_rules(kind: str, msg: Message, index: int | None, max_index: int | N
             broken.add("size")
     if kind == "cmd" and len(msg.null_omega) not in (0, 3):  # the shape term: none, or a 3-vector
         broken.add("size")
+    if kind == "cmd":  # a PCC plant's realisation: all four fields or none, the damping not negative
+        have = [msg.HasField(name) for name in ("length_rate", "bend_rate", "frame_rate", "damping")]
+        if any(have) and not all(have):
+            broken.add("size")
+        if msg.damping < 0:
+            broken.add("value")
     for f in msg.DESCRIPTOR.fields:  # every double of every message
         if f.type == f.TYPE_DOUBLE:
             values = list(getattr(msg, f.name)) if f.is_repeated else [getattr(msg, f.name)]

@@ -364,7 +364,7 @@ def test_a_bend_limit_broken_is_marked_on_the_side_the_arc_bends(tmp_path: Path,
 
     ticks = np.arange(11)
     bends = np.stack((-0.1 * ticks, 0.05 * ticks), axis=1)  # segment 1 bends ever more negatively
-    series = Series(dt=0.1, gain=1.0, gamma=0.01, tips=np.zeros((11, 3)) + [1.0, 0.0, 0.0],
+    series = Series(dt=0.1, gain=1.0, gamma=0.01, tips=np.tile([1.0, 0.0, 0.0], (11, 1)),
                     waypoints=np.array([[1.0, 0.0, 0.0]]), p_global=None, snap_ticks=None, snap_p=None, snap_R=None,
                     events=[], shape_ticks=ticks, bends=bends, junctions=np.zeros((11, 1)), bend_limit=0.75,
                     limits=[LimitBroken(0.8, 1, "bend", 0.8, 0.75)])

@@ -1,0 +1,70 @@
+"""``concord domain`` and the two plants side by side (concord/analysis/domain.py): the map's robot from a robot
+description, the deviation from ``e^{-K t}`` per leg against closed forms, the results table, and what the
+command refuses.  The maps themselves: tests/unit/concord/test_domain.py.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from concord.analysis import domain
+from concord.cli.main import main
+from plant.robot import Robot as RobotDescription
+
+
+def test_the_maps_robot_is_the_descriptions() -> None:
+    desc = RobotDescription((1.0, 1.2, 0.8), ((0.5, 1.5), (0.6, 1.8), (0.4, 1.2)), 2.5)
+    robot = domain.Robot.of(desc, init_bend=0.1, stops=True)
+    assert robot.segment_length == pytest.approx(1.0) and robot.bend_max == 2.5 and robot.stops
+    assert robot.length_range == (0.4, 1.8) and robot.init_bend == 0.1
+    free = domain.Robot.of(RobotDescription((1.0, 1.0)))
+    assert free.bend_max == 2.0 * math.pi and free.length_range == (0.0, math.inf) and not free.stops
+
+
+def test_leg_deviation_is_zero_on_the_closed_form_and_sees_a_departure() -> None:
+    """Tips on ``p_d + E0 e^{-K t}`` (two legs): no deviation; one sample off by 1 % of its |E|: 1 %."""
+    K, dt, gamma = 0.8, 0.01, 0.05
+    t = np.arange(900) * dt
+    start, first, second = np.array([3.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), np.array([1.0, 1.0, 0.0])
+    leg1 = first + (start - first) * np.exp(-K * t)[:, None]
+    switch = int(np.argmax(np.linalg.norm(leg1 - first, axis=1) < gamma))
+    tip_at = leg1[switch]
+    leg2 = second + (tip_at - second) * np.exp(-K * t)[:, None]
+    tips = np.vstack((leg1[:switch], leg2))
+    waypoints = np.array([first, second])
+    assert domain.leg_deviation(tips, waypoints, gamma, K, dt) == pytest.approx(0.0, abs=1e-12)
+    bent = tips.copy()
+    k = switch + 50
+    bent[k] = second + (tips[k] - second) * 1.01
+    assert domain.leg_deviation(bent, waypoints, gamma, K, dt) == pytest.approx(0.01, rel=1e-9)
+
+
+def test_the_results_table_sets_the_plants_side_by_side(capsys: pytest.CaptureFixture[str]) -> None:
+    rows = domain.results_rows(tasks=("regulation",), duration=2.0, ticks_per_s={("regulation", "pcc exact"): 80.0})
+    assert [r["plant"] for r in rows] == ["kinematic", "pcc exact", "pcc late"]
+    table = domain.results_table(rows)
+    lines = table.splitlines()
+    assert len(lines) == 2 + 3 and all(line.count("|") == 9 for line in lines)
+    assert "| 80 |" in lines[3] and lines[2].endswith("| - |")
+    # each row is its run's summary: the same figures as ``concord sim`` gives for it
+    exact = rows[1]
+    argv = ["sim", "--plant", "pcc", "--realise", "exact", "--segments", "5", "--gain", "0.764", "--dt", "0.01",
+            "--duration", "2", "--target", "-1.5", "3.5", "--json"]
+    capsys.readouterr()
+    main(argv)
+    summary = json.loads(capsys.readouterr().out.splitlines()[-1])
+    ranges = np.array(summary["length_range"])
+    assert (exact["max_bend"], exact["rmse_pct"], exact["reached"]) == (summary["max_bend"],
+                                                                        summary["rmse_pct_length"],
+                                                                        summary["waypoints_reached"])
+    assert (exact["length_low"], exact["length_high"]) == (ranges[:, 0].min(), ranges[:, 1].max())
+
+
+def test_concord_domain_refuses_a_missing_robot_file(capsys: pytest.CaptureFixture[str]) -> None:
+    capsys.readouterr()
+    assert main(["domain", "--quick", "--robot-file", "no/such.toml"]) == 2
+    assert "no such file" in capsys.readouterr().err

@@ -1,0 +1,198 @@
+"""Runs on the PCC plant: what the law does there, against the theory (docs/design.md, "PCC plant"); its
+recordings re-simulated bit for bit; the command line's ``--plant pcc`` and what it refuses.
+
+Theory.  With the exact relay a segment realises the law's global chord rate exactly, so in continuous
+time the tip error is the paper's ``|E0| e^{-K t}`` (eq. 24).  Euler on the arcs' two rates is first order:
+the discrete ``|E_k|`` departs from it by ``O(dt)`` uniformly on the window (here ``|E| > 1e-6 |E0|``, about
+18 s at K = 0.764): with an expansion ``c1 dt + c2 dt^2`` (both terms of one sign), halving dt divides the
+departure by 2 to 4.  (The paper's plant stepped by Euler follows ``|E0| (1 - K dt)^k`` instead; the PCC plant
+does not, its arcs being no linear coordinates of the chords.)  The lockstep bus equals ``concord sim
+--plant pcc`` bit for bit (tests/unit/concord/test_pcc_loopback.py), so these runs are the distributed ones.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from recordings import record, rewrite
+
+from bus_config.wire import codec
+from bus_config.wire import concord_pb2 as pb
+from bus_config.wire.keys import Keys
+from concord.analysis.resim import Resim, resim_check
+from concord.cli.main import main
+from concord.config import RunConfig, validate
+from concord.sim.pcc import simulate_config
+
+KEYS = Keys("arm")
+K = 0.764
+TARGET = [-1.5, 3.5, 0.0]
+WINDOW = 1e-6  # the must-show's window: while |E| > 1e-6 |E0|
+
+
+def regulation_deviation(dt: float, realise_mode: str = "exact") -> tuple[float, float]:
+    """``max | |E_k| / (|E0| e^{-K k dt}) - 1 |`` while ``|E_k| > 1e-6 |E0|`` (5 segments, the paper's K and
+    target), and the time the window closes."""
+    cfg = validate(RunConfig(segments=5, dt=dt, duration=18.5, gain=K, target=TARGET, plant="pcc",
+                             realise=realise_mode))
+    tips = simulate_config(cfg, cfg.waypoints()).tips
+    E = np.linalg.norm(tips - np.array(TARGET), axis=1)
+    k = np.arange(len(E))
+    live = E > WINDOW * E[0]
+    assert not live[-1], "the run must reach the end of the window"
+    dev = np.abs(E / (E[0] * np.exp(-K * k * dt)) - 1.0)[live]
+    return float(dev.max()), float(k[live][-1] * dt)
+
+
+@pytest.fixture(scope="module")
+def deviations() -> dict[float, tuple[float, float]]:
+    return {dt: regulation_deviation(dt) for dt in (0.01, 0.005)}
+
+
+def test_five_segment_regulation_follows_e_minus_kt_within_5_percent_down_to_1e6(deviations: dict) -> None:
+    dev, closes = deviations[0.005]
+    assert dev <= 0.05
+    assert closes == pytest.approx(np.log(1.0 / WINDOW) / K, abs=0.1)  # e^{-K t} reaches 1e-6 then: it decayed
+
+
+def test_the_departure_from_e_minus_kt_is_first_order_in_dt(deviations: dict) -> None:
+    coarse, fine = deviations[0.01][0], deviations[0.005][0]
+    assert 2.0 <= coarse / fine <= 4.0
+
+
+def test_the_naive_realisation_diverges(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--realise naive`` (``v_i`` alone, the frame's turn ignored) leaves the law's global chord rate
+    unrealised: the chain blows up, the tip ending farther than a thousand robot lengths off."""
+    capsys.readouterr()
+    code = main(["sim", "--plant", "pcc", "--realise", "naive", "--segments", "5", "--duration", "20", "--json"])
+    summary = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert code == 1 and summary["realise"] == "naive" and not summary["converged"]
+    assert summary["final_error"] > 1000 * summary["initial_length"]
+    assert max(abs(b) for b in summary["final_bends"]) > 2 * np.pi or max(map(abs, summary["final_arc_lengths"])) > 1e3
+
+
+# ------------------------------------------------------------------ recordings
+
+
+@pytest.fixture(scope="module", params=["exact", "late"])
+def recorded(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
+    path = tmp_path_factory.mktemp(request.param) / "run.mcap"
+    return record(path, segments=4, duration=0.4, target=[-1.0, 3.0], plant="pcc", realise=request.param)
+
+
+def test_resim_replays_every_pcc_command_bit_for_bit(recorded) -> None:
+    rep = resim_check(recorded.path)
+    assert rep["mismatches"] == 0 and rep["unverifiable"] == 0 and rep["refused"] == 0
+    assert rep["commands_checked"] == 4 * 40
+
+
+def test_resim_of_a_pcc_run_fails_with_another_realisation(recorded) -> None:
+    """The check can fail: exact replayed as late, every command that took a frame rate differs (not the first
+    segment's: its frame does not turn); late replayed as naive, every command (naive drops the turn too)."""
+    check = Resim(recorded.path)
+    exact = recorded.cfg.realise == "exact"
+    check.realise_override = "late" if exact else "naive"
+    rep = check.run()
+    per = {a["index"]: a["mismatches"] for a in rep["agents"]}
+    assert per == ({1: 0, 2: 40, 3: 40, 4: 40} if exact else {1: 40, 2: 40, 3: 40, 4: 40})
+
+
+def _nudged_relay(src: Path, dst: Path, index: int, tick: int, relayed: bool) -> None:
+    """``src`` with segment ``index``'s state of ``tick`` (its ``relayed`` copy, or the first) carrying its relay
+    changed by a part in 1e9."""
+    def change(topic: str, data: bytes) -> bytes:
+        if topic != KEYS.state(index):
+            return data
+        msg = pb.State.FromString(data)
+        if msg.tick != tick or msg.relayed != relayed:
+            return data
+        msg.relay = msg.relay * (1.0 + 1e-9) + 1e-12
+        return codec.encode(msg)
+
+    assert rewrite(src, dst, change) == 1
+
+
+def test_an_altered_relay_is_reported_at_its_downstream_neighbour_only(recorded, tmp_path: Path) -> None:
+    bad = tmp_path / "relay.mcap"
+    exact = recorded.cfg.realise == "exact"
+    _nudged_relay(recorded.path, bad, 2, 20, relayed=exact)  # exact: the relayed copy; late: the state itself
+    rep = resim_check(bad)
+    per = {a["index"]: a["mismatches"] for a in rep["agents"]}
+    assert per == {1: 0, 2: 0, 3: 1, 4: 0}
+
+
+def test_resim_of_a_pcc_run_with_a_dead_segment(tmp_path: Path) -> None:
+    from concord.config import make_config
+    from concord.sim.loopback import LoopbackRun
+
+    cfg = make_config(None, {"segments": 4, "duration": 0.6, "plant": "pcc", "realise": "exact",
+                             "target": [-1.0, 3.0]})
+    run = LoopbackRun(cfg, cfg.waypoints(), record=tmp_path / "run.mcap", latency=1e-3, timing={"cmd_timeout": 0.2})
+    run.on_tick(20, lambda: run.bus.kill("seg2"))
+    run.run()
+    rep = resim_check(tmp_path / "run.mcap")
+    assert rep["mismatches"] == 0 and rep["commands_checked"] >= 3 * 60
+
+
+# ------------------------------------------------------------------ the command line
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--target", "1", "2", "1"], ["target", "planar", "z = 1"]),
+    (["--integrator", "rk4"], ["integrator", "euler"]),
+    (["--controller", "centralized"], ["controller", "consensus"]),
+], ids=["spatial-target", "rk4", "centralized"])
+def test_sim_and_up_refuse_what_the_pcc_plant_cannot_do(argv: list[str], words: list[str],
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    for command in ("sim", "up"):
+        if command == "up" and "--controller" in argv:
+            continue
+        capsys.readouterr()
+        code = main([command, "--plant", "pcc", "--duration", "0.05", *argv])
+        err = capsys.readouterr().err
+        assert code == 2 and all(w in err for w in words), err
+        assert len(err.strip().splitlines()) == 1
+
+
+def test_a_spatial_trajectory_and_a_free_base_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "wp.csv").write_text("x,y,z\n1.0,2.0,0.0\n1.0,2.5,0.5\n")
+    (tmp_path / "free.toml").write_text('segments = 5\nlength = 1.0\nbase = "free"\n')
+    for argv, word in ((["--trajectory", str(tmp_path / "wp.csv")], "planar"),
+                       (["--robot-file", str(tmp_path / "free.toml")], "clamped")):
+        capsys.readouterr()
+        assert main(["sim", "--plant", "pcc", "--duration", "0.05", *argv]) == 2
+        assert word in capsys.readouterr().err
+
+
+def test_the_pcc_summary_reports_the_arcs_the_realisation_and_the_stops(capsys: pytest.CaptureFixture[str]) -> None:
+    capsys.readouterr()
+    code = main(["sim", "--plant", "pcc", "--realise", "late", "--duration", "0.5", "--json"])
+    summary = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert code == 1  # not converged in half a second
+    assert summary["plant"] == "pcc" and summary["realise"] == "late" and summary["stops_held"] == 0
+    assert summary["max_damping"] == 0.0 and summary["damped_commands"] == 0
+    assert len(summary["final_bends"]) == 5 and summary["max_bend"] >= max(map(abs, summary["final_bends"]))
+
+
+@pytest.mark.parametrize("realise_mode", ["exact", "late"])
+def test_a_realtime_pcc_run_converges_and_resimulates(tmp_path: Path, realise_mode: str) -> None:
+    """Realtime (100 Hz on the virtual clock, 1 ms a hop): each agent realises from the newest relay at hand,
+    and the tip error still falls about as e^{-K t}; every command of a recording is the agent's core on some
+    of the inputs recorded around it."""
+    from concord.config import make_config
+    from concord.sim.loopback import LoopbackRun
+
+    settings = {"segments": 3, "plant": "pcc", "realise": realise_mode, "mode": "realtime", "rate": 100.0,
+                "target": [-1.0, 2.5]}
+    cfg = make_config(None, {**settings, "duration": 3.0})
+    result = LoopbackRun(cfg, cfg.waypoints(), latency=1e-3).run()
+    E = np.linalg.norm(np.array(result["tips"]) - np.array(cfg.target), axis=1)
+    assert result["deadline_misses"] == 0 and result["stale_rounds"] == 0
+    assert np.all(np.diff(E[10:]) < 0) and E[-1] < 1.5 * E[0] * np.exp(-cfg.gain * cfg.duration)
+    short = make_config(None, {**settings, "duration": 0.5})
+    LoopbackRun(short, short.waypoints(), record=tmp_path / "run.mcap", latency=1e-3).run()
+    rep = resim_check(tmp_path / "run.mcap")
+    assert rep["mode"] == "realtime" and rep["mismatches"] == 0 and rep["commands_checked"] == 3 * 50

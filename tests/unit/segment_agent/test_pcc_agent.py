@@ -1,0 +1,137 @@
+"""Segment i realising the law on a PCC plant (segment_agent/core.py, segment_agent/realise.py; docs/design.md,
+"PCC plant"), driven input by input with explicit times: what it waits for, what it sends, the relay it
+carries, and the recovery of a relayed state that never arrived.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from typing import Any
+
+import pytest
+from fuzzing import rot_z
+
+from bus_config import defaults as D
+from bus_config.node.core import Outputs, Publish
+from bus_config.wire import codec
+from bus_config.wire.keys import Keys
+from segment_agent import realise
+from segment_agent.core import AgentCore
+from segment_agent.local_law import segment_command_floats
+
+K = Keys("arm")
+P1, P2, P3 = [0.95, 0.15, 0.0], [0.9, 0.25, 0.0], [0.85, 0.3, 0.0]
+REL = rot_z(0.3).reshape(-1).tolist()
+
+
+def agent(i: int, realise_mode: str) -> AgentCore:
+    core = AgentCore(i, "lockstep", realise=realise_mode, log=logging.getLogger(f"test.pcc{i}"))
+    core.start(0.0)
+    return core
+
+
+def sense(i: int, p: list[float], tick: int = 0, n: int = 3) -> bytes:
+    return codec.encode_sense(tick, 0, i, tick * 0.01, p, REL, i > 1, i < n, i == n)
+
+
+def published(outs: Outputs, key: str) -> list[Any]:
+    kind = key.rsplit("/", 1)[1]
+    return [codec.decode(kind, o.payload) for o in outs if type(o) is Publish and o.key == key]
+
+
+def test_exact_waits_for_the_upstream_relayed_state_and_realises_against_it() -> None:
+    a2 = agent(2, "exact")
+    outs = a2.on_message(K.sense(2), sense(2, P2), 0.0)
+    outs += a2.on_message(K.state(1), codec.encode_state(0, 0, 1, P1, REL), 0.0)
+    outs += a2.on_message(K.state(3), codec.encode_state(0, 0, 3, P3, REL), 0.0)
+    assert not published(outs, K.cmd(2))  # both states in, but not segment 1's relay of the round
+    r1 = 0.375
+    outs = a2.on_message(K.state(1), codec.encode_state(0, 0, 1, P1, REL, relay=r1, relayed=True), 0.0)
+    [cmd] = published(outs, K.cmd(2))
+    v, w = segment_command_floats(P2, REL, (P1, REL), (P3, REL))
+    assert (cmd.length_rate, cmd.bend_rate, cmd.damping) == realise.realise(P2, v, w, r1)
+    assert cmd.frame_rate == r1 and list(cmd.v) == v and list(cmd.omega) == w
+    [relayed] = published(outs, K.state(2))  # with the command: the state again, marked, with this round's relay
+    assert relayed.relayed and relayed.relay == r1 + cmd.bend_rate and list(relayed.p) == P2
+
+
+def test_late_takes_the_relay_in_the_upstream_state_and_carries_its_own_to_the_next_round() -> None:
+    a2 = agent(2, "late")
+    outs = a2.on_message(K.sense(2), sense(2, P2), 0.0)
+    [first] = published(outs, K.state(2))
+    assert first.relay == 0.0  # round 0: nothing realised yet
+    r1 = -0.25
+    outs = a2.on_message(K.state(1), codec.encode_state(0, 0, 1, P1, REL, relay=r1), 0.0)
+    outs += a2.on_message(K.state(3), codec.encode_state(0, 0, 3, P3, REL), 0.0)
+    [cmd] = published(outs, K.cmd(2))
+    assert cmd.frame_rate == r1 and not [s for s in published(outs, K.state(2)) if s.relayed]
+    [nxt] = published(a2.on_message(K.sense(2), sense(2, P2, tick=1), 0.01), K.state(2))
+    assert nxt.relay == r1 + cmd.bend_rate and not nxt.relayed
+
+
+@pytest.mark.parametrize("realise_mode", ["exact", "late", "naive"])
+def test_the_first_segment_turns_with_no_frame_before_it(realise_mode: str) -> None:
+    a1 = agent(1, realise_mode)
+    outs = a1.on_message(K.sense(1), sense(1, P1), 0.0)
+    outs += a1.on_message(K.state(2), codec.encode_state(0, 0, 2, P2, REL), 0.0)
+    [cmd] = published(outs, K.cmd(1))
+    v, w = segment_command_floats(P1, REL, None, (P2, REL))
+    assert cmd.frame_rate == 0.0
+    assert (cmd.length_rate, cmd.bend_rate) == realise.realise(P1, v, w, 0.0, naive=realise_mode == "naive")[:2]
+    assert bool(published(outs, K.state(1))[-1].relayed) is (realise_mode == "exact")
+
+
+def test_a_dead_upstream_neighbour_relays_nothing() -> None:
+    a2 = agent(2, "exact")
+    a2.on_liveliness(K.alive(1), True, 0.0)
+    outs = a2.on_message(K.sense(2), sense(2, P2), 0.0)
+    outs += a2.on_message(K.state(3), codec.encode_state(0, 0, 3, P3, REL), 0.0)
+    assert not published(outs, K.cmd(2))
+    [cmd] = published(a2.on_liveliness(K.alive(1), False, 0.0), K.cmd(2))
+    assert cmd.frame_rate == 0.0
+
+
+def test_a_lost_relayed_state_is_recovered_by_the_waiting_re_send() -> None:
+    """Segment 3 never got 2's relayed state (it was sent before their link was up): it re-sends its own
+    state marked waiting after RESEND_AFTER; 2 answers with its relayed state, and 3 commands."""
+    a2, a3 = agent(2, "exact"), agent(3, "exact")
+    outs2 = a2.on_message(K.sense(2), sense(2, P2), 0.0)
+    outs2 += a2.on_message(K.state(1), codec.encode_state(0, 0, 1, P1, REL, relay=0.0, relayed=False), 0.0)
+    outs2 += a2.on_message(K.state(1), codec.encode_state(0, 0, 1, P1, REL, relay=0.1, relayed=True), 0.0)
+    outs2 += a2.on_message(K.state(3), codec.encode_state(0, 0, 3, P3, REL), 0.0)
+    [cmd2] = published(outs2, K.cmd(2))
+    plain2 = next(o.payload for o in outs2 if type(o) is Publish and o.key == K.state(2))
+    outs3 = a3.on_message(K.sense(3), sense(3, P3), 0.0)
+    outs3 += a3.on_message(K.state(2), plain2, 0.0)  # the plain state arrives; its relayed copy is lost
+    outs3 += a3.on_message(K.term(), codec.encode_term(0, 0, 3, [0.1, -0.1, 0.0]), 0.0)
+    assert not published(outs3, K.cmd(3))
+    resend = a3.on_timer(D.RESEND_AFTER + 1e-3)
+    [waiting] = [o.payload for o in resend if type(o) is Publish and o.key == K.state(3)]
+    assert codec.decode("state", waiting).waiting
+    answer = a2.on_message(K.state(3), waiting, D.RESEND_AFTER + 2e-3)
+    [again] = published(answer, K.state(2))
+    assert again.relayed and again.relay == 0.1 + cmd2.bend_rate
+    [cmd3] = published(a3.on_message(K.state(2), answer[0].payload, D.RESEND_AFTER + 3e-3), K.cmd(3))
+    assert cmd3.frame_rate == again.relay
+
+
+def test_an_agent_on_a_pcc_plant_runs_no_null_space_turn_and_says_how_it_realises() -> None:
+    a2 = AgentCore(2, "lockstep", shape_gain=5.0, realise="late", log=logging.getLogger("test.pcc"))
+    assert a2.shape_gain == 0.0  # a PCC robot's arcs are continuous by their kinematics
+    a2.start(0.0)
+    [join] = published(a2._announce_join(), K.event())
+    assert json.loads(join.detail)["realise"] == "late"
+    with pytest.raises(ValueError, match="realise"):
+        AgentCore(2, realise="sideways")
+
+
+def test_a_realisation_that_overflows_holds_the_segment_still() -> None:
+    big = [1e200, 1e200, 0.0]
+    a1 = agent(1, "exact")
+    outs = a1.on_message(K.sense(1), codec.encode_sense(0, 0, 1, 0.0, big, REL, False, False, True), 0.0)
+    outs += a1.on_message(K.term(), codec.encode_term(0, 0, 1, [1e200, -1e200, 0.0]), 0.0)
+    [cmd] = published(outs, K.cmd(1))
+    assert (cmd.length_rate, cmd.bend_rate) == (0.0, 0.0) and a1.rejects.by_reason.get("nonfinite", 0) >= 1
+    assert all(map(math.isfinite, (cmd.frame_rate, cmd.damping)))
