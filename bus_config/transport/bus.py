@@ -25,8 +25,20 @@ QueryHandler = Callable[[str, "bytes | None"], "bytes | tuple[str, bytes] | None
 _BLOCK = zenoh.CongestionControl.BLOCK
 _RELIABLE = zenoh.Reliability.RELIABLE
 _PUT = zenoh.SampleKind.PUT
-PUMPED = os.environ.get("CONCORD_SUBSCRIBE", "thread") != "callback"
+#: How a subscription's samples reach its callback (``CONCORD_SUBSCRIBE``; docs/design.md, "Timing"):
+#: ``thread``, a Python thread blocked on the subscription's FIFO; ``callback``, zenoh-python's own
+#: Python thread fed by a queue; ``direct``, zenoh's receive thread itself, with no hand-off.
+DELIVERIES = ("thread", "callback", "direct")
+DEFAULT_DELIVERY = "thread"
 PUMP_CAPACITY = 4096
+
+
+def delivery_from_env() -> str:
+    """The ``CONCORD_SUBSCRIBE`` delivery, or the default; ValueError for an unknown one."""
+    value = os.environ.get("CONCORD_SUBSCRIBE") or DEFAULT_DELIVERY
+    if value not in DELIVERIES:
+        raise ValueError(f"CONCORD_SUBSCRIBE={value!r}: use one of {', '.join(DELIVERIES)}")
+    return value
 
 
 class BusPublisher:
@@ -83,6 +95,8 @@ class Bus:
         self.robot = validate_robot(robot)
         self.name = name
         self.keys = Keys(self.robot)
+        #: the default delivery of :meth:`subscribe`
+        self.delivery = delivery_from_env()
         self.log = logger if logger is not None else logging.getLogger(f"concord.bus.{name or 'process'}")
         #: Every key expression passed to :meth:`subscribe`, in order.
         self.declared_subscriptions: list[str] = []
@@ -158,16 +172,18 @@ class Bus:
 
     # ------------------------------------------------------------ subscribing
 
-    def subscribe(self, key: str, callback: SampleCallback, *, pumped: bool | None = None) -> zenoh.Subscriber:
+    def subscribe(self, key: str, callback: SampleCallback, *, delivery: str | None = None) -> zenoh.Subscriber:
         """Call ``callback(key, payload)`` for every PUT on ``key`` (DELETEs are ignored).
 
-        ``pumped`` (default: the ``CONCORD_SUBSCRIBE`` setting, ``thread``) delivers from a
-        Python thread blocked on the subscriber's FIFO instead of a zenoh callback: a call
-        into Python from zenoh's own threads costs several times more CPU per message.
+        ``delivery`` (one of :data:`DELIVERIES`; default: the bus's, from ``CONCORD_SUBSCRIBE``)
+        says which thread runs the callback.
         """
         key = str(key)
         failed = self._callback_failed
-        if PUMPED if pumped is None else pumped:
+        delivery = delivery or self.delivery
+        if delivery not in DELIVERIES:
+            raise ValueError(f"unknown delivery {delivery!r}: use one of {', '.join(DELIVERIES)}")
+        if delivery == "thread":
             sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(PUMP_CAPACITY))
             thread = threading.Thread(target=self._pump, args=(sub, key, callback), name=f"sub {key}", daemon=True)
             thread.start()
@@ -182,9 +198,17 @@ class Bus:
             except BaseException as exc:
                 failed(key, exc)
 
-        sub = self.session.declare_subscriber(key, on_sample)
+        handler = zenoh.handlers.Callback(on_sample, indirect=False) if delivery == "direct" else on_sample
+        sub = self.session.declare_subscriber(key, handler)
         self._entities.append(sub)
         self.declared_subscriptions.append(key)
+        return sub
+
+    def channel(self, key: str, capacity: int = PUMP_CAPACITY) -> zenoh.Subscriber:
+        """A subscription whose samples wait in a FIFO for the caller's own thread (``recv``, ``try_recv``)."""
+        sub = self.session.declare_subscriber(str(key), zenoh.handlers.FifoChannel(capacity))
+        self._entities.append(sub)
+        self.declared_subscriptions.append(str(key))
         return sub
 
     def _pump(self, sub: zenoh.Subscriber, key: str, callback: SampleCallback) -> None:

@@ -39,6 +39,10 @@ ENV_PROFILE = "CONCORD_PROFILE"
 ENV_LISTEN = "CONCORD_LISTEN"
 ENV_CONNECT = "CONCORD_CONNECT"
 ENV_ROBOT = "CONCORD_ROBOT"
+ENV_LOWLATENCY = "CONCORD_LOWLATENCY"
+#: zenoh settings that write a put on the publishing thread (no TX thread); they need QoS off, and every
+#: process of a bus must use them or none (``CONCORD_LOWLATENCY=1``)
+LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
 
 _ENDPOINT_RE = re.compile(r"[a-z][a-z0-9+.-]*/\S+")
 
@@ -149,6 +153,14 @@ def parse_profile(path: Path) -> zenoh.Config:
         raise ValueError(f"bad zenoh profile {path}: {_profile_error(exc, text)}") from None
 
 
+def lowlatency_from_env() -> bool:
+    """Whether ``CONCORD_LOWLATENCY`` asks for :data:`LOWLATENCY` (``1``; unset or ``0``: no)."""
+    value = os.environ.get(ENV_LOWLATENCY) or "0"
+    if value not in ("0", "1"):
+        raise ValueError(f"{ENV_LOWLATENCY}={value!r}: use 1 or 0")
+    return value == "1"
+
+
 def build_config(
     profile: str | os.PathLike[str] | None = None,
     listen: str | Iterable[str] | None = None,
@@ -164,7 +176,9 @@ def build_config(
         config.insert_json5("listen/endpoints", json.dumps(listen_eps))
     if connect_eps:
         config.insert_json5("connect/endpoints", json.dumps(connect_eps))
-    for key, value in (extra or {}).items():
+    settings = dict(LOWLATENCY) if lowlatency_from_env() else {}
+    settings.update(extra or {})
+    for key, value in settings.items():
         try:
             config.insert_json5(key, json.dumps(value))
         except Exception as exc:

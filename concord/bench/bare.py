@@ -25,7 +25,8 @@ import threading
 import time
 
 from bus_config.node.proc import exit_process
-from concord.bench.bus import cpu_seconds, runtime_env
+from concord.bench.bus import cpu_seconds
+from concord.bench.variants import VARIANTS, Variant
 
 WARMUP_TICKS = 100
 RECORD = struct.Struct("<q12d")  # tick, then p (3) and a rotation (9): a sense, a state or the tip
@@ -42,23 +43,70 @@ def _bus(endpoint: str, listen: bool, name: str):
     return Bus.open("peer", [endpoint] if listen else [], [] if listen else [endpoint], robot="bench", name=name)
 
 
+class _CommandsByCondition:
+    """The plant's commands of a tick, filled by the subscription's thread; the main thread waits on a Condition."""
+
+    def __init__(self, bus, segments: int) -> None:
+        self.cond, self.current, self.cmds, self.segments = threading.Condition(), 0, {}, segments
+        bus.subscribe("bare/*/cmd", self._on_cmd)
+
+    def _on_cmd(self, key: str, payload: bytes) -> None:
+        tick, *rates = RATES.unpack(payload)
+        with self.cond:
+            if tick == self.current:
+                self.cmds[int(key.split("/")[1])] = rates
+                if len(self.cmds) == self.segments:
+                    self.cond.notify()
+
+    def begin(self, tick: int) -> None:
+        with self.cond:
+            self.current = tick
+            self.cmds.clear()
+
+    def wait(self, timeout: float) -> dict | None:
+        with self.cond:
+            if self.cond.wait_for(lambda: len(self.cmds) == self.segments, timeout):
+                return dict(self.cmds)
+            return None
+
+
+class _CommandsByChannel:
+    """The plant's commands of a tick, taken by the main thread itself from the subscription's FIFO."""
+
+    def __init__(self, bus, segments: int) -> None:
+        self.sub, self.current, self.cmds, self.segments = bus.channel("bare/*/cmd"), 0, {}, segments
+
+    def begin(self, tick: int) -> None:
+        self.current, self.cmds = tick, {}
+
+    def _take(self, sample) -> None:
+        tick, *rates = RATES.unpack(sample.payload.to_bytes())
+        if tick == self.current:
+            self.cmds[int(str(sample.key_expr).split("/")[1])] = rates
+
+    def wait(self, timeout: float) -> dict | None:
+        deadline = time.perf_counter() + timeout
+        while len(self.cmds) < self.segments:
+            if timeout >= 1.0:  # a running loop blocks on the FIFO (the caller's timeout is a failure anyway)
+                self._take(self.sub.recv())
+                continue
+            sample = self.sub.try_recv()
+            if sample is not None:
+                self._take(sample)
+            elif time.perf_counter() >= deadline:
+                return None
+            else:
+                time.sleep(0.001)
+        return self.cmds
+
+
 def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
     """The clock: tick k publishes the senses and the tip, then waits for all N commands of k."""
     bus = _bus(endpoint, True, "bare-plant")
     senses = [bus.publisher(f"bare/{i}/sense", express=True) for i in range(1, segments + 1)]
     tip, quit_ = bus.publisher("bare/tip", express=True), bus.publisher("bare/quit", express=True)
-    cond = threading.Condition()
-    current, cmds = [0], {}
-
-    def on_cmd(key: str, payload: bytes) -> None:
-        tick, *rates = RATES.unpack(payload)
-        with cond:
-            if tick == current[0]:
-                cmds[int(key.split("/")[1])] = rates
-                if len(cmds) == segments:
-                    cond.notify()
-
-    bus.subscribe("bare/*/cmd", on_cmd)
+    wait = os.environ.get("CONCORD_PLANT_WAIT") or "condition"
+    commands = (_CommandsByChannel if wait == "channel" else _CommandsByCondition)(bus, segments)
     p = [[0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] for _ in range(segments)]  # p, then R = I
     total = WARMUP_TICKS + ticks
     start, opened = (0.0, 0.0), time.perf_counter()
@@ -66,19 +114,16 @@ def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
         for k in range(total):
             if k == WARMUP_TICKS:
                 start = (time.perf_counter(), cpu_seconds())
-            with cond:
-                current[0] = k
-                cmds.clear()
+            commands.begin(k)
             while True:
                 tip(RECORD.pack(k, *p[-1]))
                 for i in range(segments):
                     senses[i](RECORD.pack(k, *p[i]))
-                with cond:
-                    if cond.wait_for(lambda: len(cmds) == segments, RESEND_S if k == 0 else 30.0):
-                        rates = dict(cmds)
-                        break
+                rates = commands.wait(RESEND_S if k == 0 else 30.0)
+                if rates is not None:
+                    break
                 if k or time.perf_counter() - opened > START_TIMEOUT_S:
-                    raise RuntimeError(f"bare plant: tick {k} got {len(cmds)} of {segments} commands")
+                    raise RuntimeError(f"bare plant: tick {k} got {len(commands.cmds)} of {segments} commands")
             for i in range(segments):
                 row, v = p[i], rates[i + 1]
                 row[0] += 1e-3 * v[0]
@@ -153,16 +198,16 @@ def run_leader(endpoint: str) -> None:
     bus.close()
 
 
-def bare_loop(segments: int, ticks: int, timeout: float = 600.0, runtime: str | None = None) -> dict:
+def bare_loop(segments: int, ticks: int, timeout: float = 600.0, variant: Variant | None = None) -> dict:
     """Start the plant, N agents and the leader; the plant's figures (every child is reaped).
 
-    ``runtime``: a ``ZENOH_RUNTIME`` value for every process (None: zenoh's default).
+    ``variant``: how every process moves its messages (None: the default).
     """
     from bus_config.transport.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     base = [sys.executable, "-m", "concord.bench.bare", "--endpoint", endpoint, "--segments", str(segments)]
-    env = runtime_env(runtime)
+    env = (variant or VARIANTS["default"]).env()
     plant = subprocess.Popen([*base, "--role", "plant", "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True,
                              env=env)
     others = [subprocess.Popen([*base, "--role", "agent", "--index", str(i)], env=env)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import subprocess
 import sys
@@ -22,6 +21,7 @@ import threading
 import time
 
 from bus_config.node.proc import exit_process
+from concord.bench.variants import VARIANTS, Variant
 
 PAYLOAD = bytes(120)  # about the size of a State message
 WARMUP = 200
@@ -87,32 +87,17 @@ def _run(role: str, endpoint: str, round_trips: int) -> dict:
     return {"role": role, "round_trips": round_trips, "seconds": t1 - t0, "cpu_s": c1 - c0}
 
 
-# zenoh's tokio runtimes folded onto one worker thread per process (the ZENOH_RUNTIME variable).
-# The bench measures the floor with it beside zenoh's default; the processes keep the default.
-SINGLE_THREAD_RUNTIME = (
-    "(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), acc: (handover: app), net: (handover: app))"
-)
-
-
-def runtime_env(runtime: str | None) -> dict[str, str]:
-    """This process's environment for a child, with ``ZENOH_RUNTIME`` set to ``runtime`` (None: unset)."""
-    env = dict(os.environ)
-    env.pop("ZENOH_RUNTIME", None)
-    if runtime is not None:
-        env["ZENOH_RUNTIME"] = runtime
-    return env
-
-
-def bus_floor(round_trips: int = 2000, runtime: str | None = None) -> dict:
+def bus_floor(round_trips: int = 2000, variant: Variant | None = None) -> dict:
     """Ping-pong between two fresh processes; RTT and CPU per message (both sides together).
 
-    ``runtime``: a ``ZENOH_RUNTIME`` value for both processes (None: zenoh's default).
+    ``variant``: how both processes move their messages (None: the default).
     """
     from bus_config.transport.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "concord.bench.bus", "--round-trips", str(round_trips), "--endpoint", endpoint]
-    env = runtime_env(runtime)
+    variant = variant or VARIANTS["default"]
+    env = variant.env()
     procs = [subprocess.Popen([*cmd, "--role", role], stdout=subprocess.PIPE, text=True, env=env)
              for role in ("pong", "ping")]
     try:
@@ -127,7 +112,7 @@ def bus_floor(round_trips: int = 2000, runtime: str | None = None) -> dict:
     pong, ping = (json.loads(out.strip().splitlines()[-1]) for out in outs)
     cpu_per_round_trip = (ping["cpu_s"] + pong["cpu_s"]) / round_trips
     return {
-        "runtime": runtime or "zenoh default",
+        "variant": variant.name,
         "round_trips": round_trips,
         "rtt_us": ping["seconds"] / round_trips * 1e6,
         "cpu_per_round_trip_us": cpu_per_round_trip * 1e6,

@@ -1,9 +1,12 @@
-"""``concord bench loop``: ticks/s, tick latency, CPU and RSS of a real distributed run.
+"""``concord bench loop``: concord's distributed loop beside the bare loop, the bus floor and the realtime ceiling.
 
-Each size runs the plant, N agents and the leader as separate processes in
-lockstep (no recorder), then the in-process simulation of the same scenario
-and, in lockstep, the bare loop (``concord.bench.bare``: the same processes and
-messages, with none of concord's work), side by side in one invocation.
+Each repeat runs, for every size, concord in lockstep (the plant, N agents and the leader
+as processes, no recorder) and the bare loop (``concord.bench.bare``: the same processes
+and messages with none of concord's work), one right after the other in an order that
+alternates from repeat to repeat, so each ratio compares two runs a moment apart.  The
+bus floor (two processes in ping-pong) runs once per repeat.  With ``--ceiling`` each size
+then gets its highest sustained realtime rate (``concord.bench.realtime``).  The report
+gives medians and spreads over the repeats (docs/bench_loop.md).
 """
 
 from __future__ import annotations
@@ -11,27 +14,29 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+from concord.bench.ab import spread
 from concord.bench.bare import bare_loop
-from concord.bench.bus import SINGLE_THREAD_RUNTIME, bus_floor, cpu_ceiling, messages_per_tick
+from concord.bench.bus import bus_floor, cpu_ceiling, messages_per_tick
+from concord.bench.realtime import ceiling as realtime_ceiling
 from concord.config import make_config
 from concord.launch.launcher import Launch, Launcher
 from concord.sim.vectorised import simulate
 
-TARGETS = {5: 1000.0, 15: 500.0}
-RSS_TARGET_MB = 60.0
+RATIO_GOAL = 0.9  # concord's ticks/s over the bare loop's, measured in the same run
+RSS_GOAL_MB = 60.0  # an agent's peak resident memory
 
 
 def _sim_ticks_per_s(cfg) -> float:
-    waypoints = cfg.waypoints()
     t0 = time.perf_counter()
-    simulate(cfg, waypoints, record_chords=False, snapshots=2)
+    simulate(cfg, cfg.waypoints(), record_chords=False, snapshots=2)
     return cfg.ticks / (time.perf_counter() - t0)
 
 
-def bench_one(segments: int, mode: str, ticks: int, rate: float = 100.0) -> dict:
-    """One distributed run of ``ticks`` ticks, plus the in-process simulation of the same run."""
+def concord_run(segments: int, mode: str, ticks: int, rate: float = 100.0) -> dict:
+    """One distributed run of ``ticks`` ticks: ticks/s, tick latency, stale rounds, each process's CPU and RSS."""
     dt = 0.01
     cfg = make_config(None, {"segments": segments, "duration": ticks * dt, "dt": dt, "mode": mode, "rate": rate})
     with tempfile.TemporaryDirectory(prefix="concord-bench-") as tmp:
@@ -42,90 +47,106 @@ def bench_one(segments: int, mode: str, ticks: int, rate: float = 100.0) -> dict
         stats = launcher.process_stats()
     agents = [s for name, s in stats.items() if name.startswith("seg")]
     plant = stats.get("plant", {})
-    row = {
-        "segments": segments,
-        "mode": mode,
-        "ticks": summary["ticks"],
-        "ticks_per_s": summary["ticks_per_s"],
-        "tick_p50_ms": plant.get("tick_p50_ms"),
-        "tick_p99_ms": plant.get("tick_p99_ms"),
-        "sim_ticks_per_s": _sim_ticks_per_s(cfg),
+    return {
+        "ticks": summary["ticks"], "ticks_per_s": summary["ticks_per_s"],
+        "tick_p50_ms": plant.get("tick_p50_ms"), "tick_p99_ms": plant.get("tick_p99_ms"),
+        "stale_rounds": summary["stale_rounds"],
         "processes": {name: {"cpu_s": s.get("cpu_s"), "max_rss_mb": s.get("max_rss_mb")} for name, s in stats.items()},
         "agent_rss_mb_max": max((s.get("max_rss_mb", 0.0) for s in agents), default=None),
         "agent_cpu_s_mean": sum(s.get("cpu_s", 0.0) for s in agents) / len(agents) if agents else None,
-        "stale_rounds": summary["stale_rounds"],
+        "plant_cpu_s": plant.get("cpu_s"),
     }
-    if mode == "lockstep":
-        bare = bare_loop(segments, ticks)
-        row["bare_ticks_per_s"] = bare["ticks_per_s"]
-        row["ratio_to_bare"] = row["ticks_per_s"] / bare["ticks_per_s"]
-        # The same bare loop on zenoh's runtime folded onto one thread: the cheapest setting measured.
-        row["bare_single_thread_runtime_ticks_per_s"] = bare_loop(segments, ticks, runtime=SINGLE_THREAD_RUNTIME)[
-            "ticks_per_s"]
-        target = TARGETS.get(segments)
-        row["target_ticks_per_s"] = target
-        row["meets_target"] = None if target is None else row["ticks_per_s"] >= target
-    row["meets_rss_target"] = row["agent_rss_mb_max"] is not None and row["agent_rss_mb_max"] < RSS_TARGET_MB
-    return row
 
 
-def bench_loop(segments: list[int], mode: str, ticks: int, floor_round_trips: int = 2000) -> dict:
-    """All sizes, one after another in this invocation, then the bus floor and each size's CPU ceiling."""
-    rows = [bench_one(n, mode, ticks) for n in segments]
-    floor = bus_floor(floor_round_trips)  # the runtime the processes use
-    single = bus_floor(floor_round_trips, SINGLE_THREAD_RUNTIME)  # side by side, for comparison
+def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, floor_round_trips: int = 2000,
+               ceiling_s: float | None = None, concord: Callable[..., dict] = concord_run,
+               bare: Callable[..., dict] = bare_loop, floor: Callable[..., dict] = bus_floor,
+               ceiling: Callable[..., dict] = realtime_ceiling,
+               progress: Callable[[str], None] | None = None) -> dict:
+    """Interleaved pairs of concord and the bare loop per size and repeat, the floor per repeat, then ceilings."""
+    pairs: dict[int, list[dict]] = {n: [] for n in segments}
+    floors: list[dict] = []
+    for r in range(repeats):
+        floors.append(floor(floor_round_trips))
+        for n in segments:
+            first_bare = r % 2 == 1 and mode == "lockstep"
+            pair: dict = {"repeat": r}
+            if first_bare:
+                pair["bare"] = bare(n, ticks)
+            pair["concord"] = concord(n, mode, ticks)
+            if mode == "lockstep" and not first_bare:
+                pair["bare"] = bare(n, ticks)
+            if "bare" in pair:
+                pair["ratio"] = pair["concord"]["ticks_per_s"] / pair["bare"]["ticks_per_s"]
+            pairs[n].append(pair)
+            if progress:
+                progress(f"repeat {r + 1} of {repeats}, N = {n}: concord {pair['concord']['ticks_per_s']:.0f} ticks/s"
+                         + (f", bare {pair['bare']['ticks_per_s']:.0f}" if "bare" in pair else ""))
     cores = os.cpu_count() or 1
-    floor["cores"] = single["cores"] = cores
-    for row in rows:
-        n = row["segments"]
-        row["messages_per_tick"] = messages_per_tick(n)
-        row["cpu_ceiling_ticks_per_s"] = cpu_ceiling(n, floor["cpu_per_message_us"] * 1e-6, cores)
-        row["cpu_ceiling_single_thread_runtime"] = cpu_ceiling(n, single["cpu_per_message_us"] * 1e-6, cores)
-    return {"benchmark": "loop", "rows": rows, "bus_floor": floor, "bus_floor_single_thread_runtime": single}
+    cpu_per_message = spread([f["cpu_per_message_us"] for f in floors])
+    rows = []
+    for n in segments:
+        ps = pairs[n]
+        rss = [p["concord"]["agent_rss_mb_max"] for p in ps if p["concord"]["agent_rss_mb_max"] is not None]
+        row = {
+            "segments": n, "mode": mode, "ticks": ticks,
+            "concord_ticks_per_s": spread([p["concord"]["ticks_per_s"] for p in ps]),
+            "bare_ticks_per_s": spread([p["bare"]["ticks_per_s"] for p in ps if "bare" in p]),
+            "ratio_to_bare": spread([p["ratio"] for p in ps if "ratio" in p]),
+            "tick_p50_ms": spread([p["concord"]["tick_p50_ms"] for p in ps if p["concord"]["tick_p50_ms"]]),
+            "tick_p99_ms": spread([p["concord"]["tick_p99_ms"] for p in ps if p["concord"]["tick_p99_ms"]]),
+            "stale_rounds": sum(p["concord"]["stale_rounds"] or 0 for p in ps),
+            "agent_rss_mb_max": max(rss, default=None),
+            "messages_per_tick": messages_per_tick(n),
+            "cpu_ceiling_ticks_per_s": cpu_ceiling(n, cpu_per_message["median"] * 1e-6, cores),
+            "sim_ticks_per_s": _sim_ticks_per_s(make_config(None, {"segments": n, "duration": ticks * 0.01})),
+            "pairs": ps,
+        }
+        row["meets_ratio_goal"] = row["ratio_to_bare"]["median"] is not None and \
+            row["ratio_to_bare"]["median"] >= RATIO_GOAL
+        row["meets_rss_goal"] = row["agent_rss_mb_max"] is not None and row["agent_rss_mb_max"] < RSS_GOAL_MB
+        rows.append(row)
+    result = {"benchmark": "loop", "repeats": repeats, "cores": cores, "rows": rows,
+              "bus_floor": {"rtt_us": spread([f["rtt_us"] for f in floors]), "cpu_per_message_us": cpu_per_message,
+                            "round_trips": floor_round_trips}}
+    if ceiling_s is not None:
+        result["ceilings"] = [ceiling(n, ceiling_s, progress=progress) for n in segments]
+        for row, c in zip(rows, result["ceilings"], strict=True):
+            row["realtime_ceiling_hz"] = c["ceiling_hz"]
+            row["realtime_bracket_hz"] = c["bracket_hz"]
+    return result
+
+
+def _mid(s: dict, fmt: str = ".0f") -> str:
+    if s.get("median") is None:
+        return "-"
+    return f"{s['median']:{fmt}} [{s['low']:{fmt}}-{s['high']:{fmt}}]"
 
 
 def format_bench_loop(result: dict) -> str:
-    lines = [
-        f"{'N':>4} {'mode':>9} {'ticks':>6} {'ticks/s':>9} {'p50 ms':>7} {'p99 ms':>7} {'sim ticks/s':>11}"
-        f" {'agent RSS MB':>12} {'agent CPU s':>11} {'plant CPU s':>11} {'ceiling':>8} {'bare loop':>9}",
-    ]
+    """The table: medians [lowest-highest] over the repeats."""
+    lines = [f"{result['repeats']} repeats of interleaved pairs; median [lowest-highest]",
+             f"{'N':>4} {'concord ticks/s':>18} {'bare ticks/s':>18} {'ratio':>17} {'p99 ms':>16}"
+             f" {'stale':>5} {'agent RSS MB':>12} {'CPU ceiling':>11} {'realtime Hz':>11}"]
     for r in result["rows"]:
-        plant_cpu = r["processes"].get("plant", {}).get("cpu_s") or 0.0
-        p50 = r["tick_p50_ms"] if r["tick_p50_ms"] is not None else float("nan")
-        p99 = r["tick_p99_ms"] if r["tick_p99_ms"] is not None else float("nan")
-        lines.append(
-            f"{r['segments']:>4} {r['mode']:>9} {r['ticks']:>6} {r['ticks_per_s']:>9.0f} {p50:>7.2f}"
-            f" {p99:>7.2f} {r['sim_ticks_per_s']:>11.0f} {r['agent_rss_mb_max'] or 0:>12.1f}"
-            f" {r['agent_cpu_s_mean'] or 0:>11.2f} {plant_cpu:>11.2f} {r.get('cpu_ceiling_ticks_per_s', 0):>8.0f}"
-            f" {r.get('bare_ticks_per_s', 0):>9.0f}"
-        )
-    floor, single = result.get("bus_floor"), result.get("bus_floor_single_thread_runtime")
-    if floor:
-        lines.append(
-            f"bus floor (ping-pong of two processes, {floor['round_trips']} round trips): RTT {floor['rtt_us']:.0f} us,"
-            f" CPU {floor['cpu_per_message_us']:.0f} us per message (both ends)"
-        )
-    if single:
-        ceilings = " / ".join(f"{r['cpu_ceiling_single_thread_runtime']:.0f}" for r in result["rows"])
-        lines.append(
-            f"  same with ZENOH_RUNTIME on one thread: RTT {single['rtt_us']:.0f} us,"
-            f" CPU {single['cpu_per_message_us']:.0f} us per message; ceilings {ceilings} ticks/s"
-        )
-        lines.append(
-            f"ceiling = {floor['cores']} cores / (messages per tick x CPU per message), messages per tick ="
-            " (7N + 2) / 2: the most ticks/s the CPU allows if the processes did nothing but move messages"
-        )
-    if any("bare_ticks_per_s" in r for r in result["rows"]):
-        lines.append("bare loop = the same processes and messages with struct payloads and no validation, law or"
-                     " logging (concord.bench.bare), run right after each size")
-        singles = " / ".join(f"{r.get('bare_single_thread_runtime_ticks_per_s', 0):.0f}" for r in result["rows"])
-        lines.append(f"  same with ZENOH_RUNTIME on one thread: {singles} ticks/s")
+        ceiling = r.get("realtime_ceiling_hz")
+        rt = "-" if "realtime_bracket_hz" not in r else "none" if ceiling is None else f"{ceiling:.0f}"
+        lines.append(f"{r['segments']:>4} {_mid(r['concord_ticks_per_s']):>18} {_mid(r['bare_ticks_per_s']):>18}"
+                     f" {_mid(r['ratio_to_bare'], '.2f'):>17} {_mid(r['tick_p99_ms'], '.2f'):>16}"
+                     f" {r['stale_rounds']:>5} {r['agent_rss_mb_max'] or 0:>12.1f}"
+                     f" {r['cpu_ceiling_ticks_per_s']:>11.0f} {rt:>11}")
+    floor = result["bus_floor"]
+    lines.append(f"bus floor (two processes in ping-pong, {floor['round_trips']} round trips): RTT"
+                 f" {_mid(floor['rtt_us'])} us, CPU {_mid(floor['cpu_per_message_us'])} us per message")
+    lines.append(f"CPU ceiling = {result['cores']} cores / (messages per tick x CPU per message), messages per tick"
+                 " = (7N + 2) / 2: the most ticks/s if the processes did nothing but move messages")
+    lines.append("bare loop = the same processes and messages with struct payloads and no validation, law or"
+                 " logging (concord.bench.bare); ratio = concord / the bare loop run beside it")
     for r in result["rows"]:
-        target = r.get("target_ticks_per_s")
-        if target:
-            verdict = "MET" if r["meets_target"] else "MISSED"
-            lines.append(f"target N = {r['segments']}: >= {target:.0f} ticks/s, measured {r['ticks_per_s']:.0f}"
-                         f" (CPU ceiling {r.get('cpu_ceiling_ticks_per_s', 0):.0f},"
-                         f" bare loop {r.get('bare_ticks_per_s', 0):.0f},"
-                         f" {r.get('bare_single_thread_runtime_ticks_per_s', 0):.0f} on one thread)  {verdict}")
+        if r["ratio_to_bare"]["median"] is not None:
+            lines.append(f"goal N = {r['segments']}: ratio >= {RATIO_GOAL}, no stale round, agent RSS <"
+                         f" {RSS_GOAL_MB:.0f} MB: ratio {r['ratio_to_bare']['median']:.2f}, {r['stale_rounds']} stale,"
+                         f" {r['agent_rss_mb_max'] or 0:.1f} MB  "
+                         + ("MET" if r["meets_ratio_goal"] and r["meets_rss_goal"] and not r["stale_rounds"]
+                            else "MISSED"))
     return "\n".join(lines)

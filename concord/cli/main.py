@@ -17,6 +17,7 @@ from bus_config.defaults import (
     EXIT_NOT_CONVERGED,
     EXIT_OK,
     EXIT_RUN_FAILED,
+    MAX_REALTIME_RATE,
     PEER_MAX_SEGMENTS,
     STALE,
     START_TIMEOUT,
@@ -143,6 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     gains = sub.add_parser("gains", help="the largest gain whose chords stay inside the robot's length limits")
     _add_run_flags(gains)
+    from concord.analysis.domain import add_arguments as add_domain_arguments
+
+    add_domain_arguments(sub.add_parser("domain", help="where the law works on the PCC plant: maps and tables"))
 
     faults = sub.add_parser("faults", help="run a suite of fault-injection scenarios and tabulate them")
     faults.add_argument("suite", nargs="?", help="a scenario TOML with [[faults]], or a directory of them")
@@ -177,10 +181,21 @@ def build_parser() -> argparse.ArgumentParser:
     resim.add_argument("--json", action="store_true", help="print the report as one JSON line last")
 
     bench = sub.add_parser("bench", help="benchmarks (figures and JSON, not tests)")
-    bench.add_argument("what", choices=("sim", "record", "loop"))
-    bench.add_argument("--segments", type=int, nargs="+", help="loop: sizes N (default 5 15 50; --quick: 5)")
+    bench.add_argument("what", choices=("sim", "record", "loop", "ab", "realtime"),
+                       help="sim: the in-process simulation; record: the recorder; loop: concord beside the bare"
+                            " loop; ab: ways of moving messages compared; realtime: a rate held on wall-clock time")
+    bench.add_argument("--segments", type=int, nargs="+",
+                       help="loop, ab, realtime: sizes N (default 5 15 50, ab 5 15, realtime 5; --quick: 5)")
     bench.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="loop: timing mode")
-    bench.add_argument("--ticks", type=int, help="loop: ticks per size (default 2000; --quick: 300)")
+    bench.add_argument("--ticks", type=int, help="loop, ab: ticks per trial (default 2000, ab 1000; --quick: 300)")
+    bench.add_argument("--repeats", type=int, help="loop, ab: interleaved repeats (default 3; --quick: 1)")
+    bench.add_argument("--variants", nargs="+", metavar="NAME",
+                       help="ab: the ways to compare, the first is the baseline (default: all of them)")
+    bench.add_argument("--concord", action="store_true", help="ab: also run concord's own loop with each variant")
+    bench.add_argument("--rate", type=float, help="realtime: plant rate, Hz (default 500)")
+    bench.add_argument("--duration", type=float, help="realtime: s per run (default 60; --quick: 5)")
+    bench.add_argument("--ceiling", action="store_true",
+                       help="loop, realtime: find the highest rate sustained for --duration s by bisection")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
     return parser
@@ -284,7 +299,11 @@ def _run_lines(summary: dict) -> list[str]:
         lines.append(f"target changed over the bus at sim {change['sim_time']:.2f} s: {len(change['waypoints'])} "
                      f"waypoint(s), to ({', '.join(f'{c:g}' for c in last)}); the error above is to the target in "
                      "force at the end")
-    for out in summary.get("fault_outcomes") or []:
+    outcomes = summary.get("fault_outcomes") or []
+    fired = [f for f in summary.get("faults") or [] if f.get("phase") == "start"]
+    if fired and not outcomes:  # no outcome to give (a summary read back from an earlier version, say)
+        lines.append("faults " + ", ".join(f"{f['spec']} (sim {f['sim_time']:.2f} s)" for f in fired))
+    for out in outcomes:
         seen = ("no detection (the recorder is nobody's peer)" if out.get("target") == "recorder" else
                 "not detected" if out["detection_ms"] is None else f"detected after {out['detection_ms']:.0f} ms")
         back = ("not back within gamma by the end" if out["reconverge_s"] is None
@@ -773,19 +792,59 @@ def cmd_resim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
-    if args.what == "loop":
+def _bench_progress(line: str) -> None:
+    print(f"concord bench: {line}", file=sys.stderr, flush=True)
+
+
+def _bench_distributed(args: argparse.Namespace) -> int:
+    """``concord bench loop|ab|realtime`` (their flags checked first: a bad one costs no run)."""
+    from concord.bench.variants import VARIANTS, variant
+
+    quick, what = args.quick, args.what
+    default_sizes = {"loop": [5, 15, 50], "ab": [5, 15], "realtime": [5]}[what]
+    sizes = args.segments or ([5] if quick else default_sizes)
+    ticks = args.ticks if args.ticks is not None else 300 if quick else 1000 if what == "ab" else 2000
+    repeats = args.repeats if args.repeats is not None else 1 if quick else 3
+    duration = args.duration if args.duration is not None else 5.0 if quick else 60.0
+    rate = args.rate if args.rate is not None else 500.0
+    if ticks < 1 or repeats < 1 or any(not 1 <= n <= MAX_DISTRIBUTED_SEGMENTS for n in sizes):
+        raise ConfigError(f"--ticks and --repeats must be >= 1 and --segments between 1 and "
+                          f"{MAX_DISTRIBUTED_SEGMENTS}")
+    if not (math.isfinite(duration) and 0 < duration <= 3600):
+        raise ConfigError(f"--duration must be a number of s in (0, 3600], got {duration:g}")
+    if not (math.isfinite(rate) and 0 < rate <= MAX_REALTIME_RATE):
+        raise ConfigError(f"--rate must be in (0, {MAX_REALTIME_RATE:g}] Hz, got {rate:g}")
+    try:
+        variants = [variant(name) for name in (args.variants or list(VARIANTS))]
+    except ValueError as exc:
+        raise ConfigError(f"--variants: {exc}") from None
+    if what == "loop":
         from concord.bench.loop import bench_loop, format_bench_loop
 
-        sizes = args.segments or ([5] if args.quick else [5, 15, 50])
-        ticks = args.ticks if args.ticks is not None else 300 if args.quick else 2000
-        if ticks < 1 or any(not 1 <= n <= MAX_DISTRIBUTED_SEGMENTS for n in sizes):
-            raise ConfigError(f"--ticks must be >= 1 and --segments between 1 and {MAX_DISTRIBUTED_SEGMENTS}")
-        result = bench_loop(sizes, args.mode, ticks)
-        print(format_bench_loop(result), flush=True)
-        if args.json:
-            print(json.dumps(result))
-        return EXIT_OK
+        result = bench_loop(sizes, args.mode, ticks, repeats=repeats, ceiling_s=duration if args.ceiling else None,
+                            progress=_bench_progress)
+        text = format_bench_loop(result)
+    elif what == "ab":
+        from concord.bench.ab import bench_ab, format_bench_ab
+
+        result = bench_ab(sizes, variants, repeats, ticks, concord=args.concord, progress=_bench_progress)
+        text = format_bench_ab(result)
+    else:
+        from concord.bench.realtime import ceiling, format_bench_realtime, realtime_run
+
+        result = {"benchmark": "realtime", "runs": [realtime_run(n, rate, duration) for n in sizes]}
+        if args.ceiling:
+            result["ceilings"] = [ceiling(n, duration, progress=_bench_progress) for n in sizes]
+        text = format_bench_realtime(result)
+    print(text, flush=True)
+    if args.json:
+        print(json.dumps(result))
+    return EXIT_OK
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what in ("loop", "ab", "realtime"):
+        return _bench_distributed(args)
     if args.what == "record":
         from concord.bench.record import bench_record, format_bench_record
 
@@ -828,13 +887,27 @@ def cmd_gains(args: argparse.Namespace) -> int:
     return EXIT_OK if bound.gain is not None else EXIT_NOT_CONVERGED
 
 
+def cmd_domain(args: argparse.Namespace) -> int:
+    """``concord domain``: the PCC plant's maps over gain, step, target and N (concord/analysis/domain.py)."""
+    from concord.analysis.domain import run
+
+    if args.robot_file is not None and not args.robot_file.is_file():
+        raise ConfigError(f"--robot-file: {args.robot_file}: no such file")
+    if args.out is not None:
+        writable_dir("--out", args.out)
+    try:
+        return run(args)
+    except ValueError as exc:  # a robot description it cannot read
+        raise ConfigError(str(exc)) from None
+
+
 def cmd_creds(args: argparse.Namespace) -> int:
     from concord.cli.creds import cmd_creds as run
 
     return run(args)
 
 
-COMMANDS = {"creds": cmd_creds, "gains": cmd_gains,
+COMMANDS = {"creds": cmd_creds, "gains": cmd_gains, "domain": cmd_domain,
             "sim": cmd_sim, "up": cmd_up, "faults": cmd_faults, "report": cmd_report, "bench": cmd_bench,
             "replay": cmd_replay, "resim": cmd_resim}
 

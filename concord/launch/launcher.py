@@ -125,8 +125,8 @@ class Launch:
         return self.record is not None or self.rerun is not None
 
 
-#: CONCORD_* variables a child may inherit: logging and an experiment switch, never a run or bus setting
-INHERITED_SETTINGS = frozenset(("CONCORD_LOG", "CONCORD_SUBSCRIBE"))
+#: CONCORD_* variables a child may inherit: logging and the delivery switches, never a run or bus setting
+INHERITED_SETTINGS = frozenset(("CONCORD_LOG", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY"))
 
 
 def child_environment() -> dict[str, str]:

@@ -15,34 +15,39 @@ import sys
 import pytest
 
 import concord.bench.bare as bench_bare
-from concord.bench.bus import SINGLE_THREAD_RUNTIME
+from concord.bench.variants import VARIANTS
 
 pytestmark = pytest.mark.slow
+#: every way of moving messages that concord adopts or the A/B bench compares, except the one that deadlocks
+#: (lowlatency with direct callbacks: a put written from zenoh's receive thread; docs/bench_loop.md)
+WORKING = [name for name in VARIANTS if name != "lowlatency-direct"]
 
 
-@pytest.mark.parametrize("runtime", [None, SINGLE_THREAD_RUNTIME], ids=["default-runtime", "single-thread-runtime"])
-def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.MonkeyPatch,
-                                                            runtime: str | None) -> None:
+@pytest.mark.parametrize("name", WORKING)
+def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.MonkeyPatch, name: str) -> None:
     monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")  # the caller's value never leaks in
+    monkeypatch.setenv("CONCORD_SUBSCRIBE", "callback")
+    variant = VARIANTS[name]
     started: list[subprocess.Popen] = []
-    runtimes: list[str | None] = []
+    envs: list[dict] = []
     real_popen = subprocess.Popen
 
     def recording_popen(*args, **kwargs):
         proc = real_popen(*args, **kwargs)
         started.append(proc)
-        runtimes.append(kwargs["env"].get("ZENOH_RUNTIME"))
+        envs.append(kwargs["env"])
         return proc
 
     monkeypatch.setattr(bench_bare.subprocess, "Popen", recording_popen)
     try:
-        result = bench_bare.bare_loop(3, 80, timeout=600.0, runtime=runtime)
+        result = bench_bare.bare_loop(3, 80, timeout=600.0, variant=variant)
     finally:
         for proc in started:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    assert runtimes == [runtime] * 5
+    switches = ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_PLANT_WAIT")
+    assert [{k: env[k] for k in switches if k in env} for env in envs] == [variant.env({})] * 5
     assert result["segments"] == 3 and result["ticks"] == 80
     assert result["seconds"] > 0 and result["ticks_per_s"] == pytest.approx(80 / result["seconds"], rel=1e-12)
     assert len(started) == 3 + 2  # plant, 3 agents, leader

@@ -22,7 +22,7 @@ import pytest
 from fuzzing import valid
 from spawn import Procs, wait_until
 
-from bus_config.transport.bus import Bus
+from bus_config.transport.bus import DELIVERIES, Bus
 from bus_config.transport.session import (
     BusUnavailableError,
     add_bus_arguments,
@@ -156,8 +156,8 @@ def test_two_peers_exchange_through_the_plant_s_endpoint(plant: tuple[Bus, str],
     assert got == [("concord/arm/seg/1/state", 1), ("concord/arm/seg/1/state", 2)]
 
 
-@pytest.mark.parametrize("pumped", [True, False])
-def test_callback_errors_are_caught_and_counted(plant: tuple[Bus, str], closer: list, pumped: bool) -> None:
+@pytest.mark.parametrize("delivery", DELIVERIES)
+def test_callback_errors_are_caught_and_counted(plant: tuple[Bus, str], closer: list, delivery: str) -> None:
     _, endpoint = plant
     a = peer(closer, endpoint, "a")
     b = peer(closer, endpoint, "b")
@@ -166,8 +166,8 @@ def test_callback_errors_are_caught_and_counted(plant: tuple[Bus, str], closer: 
     def explode(key: str, payload: bytes) -> None:
         raise RuntimeError("boom")
 
-    b.subscribe(K.event(), explode, pumped=pumped)
-    b.subscribe(K.event(), lambda k, p: good.append(p), pumped=pumped)
+    b.subscribe(K.event(), explode, delivery=delivery)
+    b.subscribe(K.event(), lambda k, p: good.append(p), delivery=delivery)
     pub = a.publisher(K.event())
     assert pub.wait_matching(WAIT)
     for i in range(3):

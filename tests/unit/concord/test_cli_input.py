@@ -661,6 +661,20 @@ def test_the_bare_loops_processes_refuse_bad_arguments(argv: list[str], capsys: 
 
 
 @pytest.mark.parametrize("argv", [["loop", "--ticks", "0"], ["loop", "--segments", "0"],
-                                  ["loop", "--segments", "201"]])
+                                  ["loop", "--segments", "201"], ["ab", "--repeats", "0"],
+                                  ["realtime", "--segments", "0"]])
 def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], capsys: pytest.CaptureFixture) -> None:
-    one_error_line(run_main(["bench", *argv], capsys), ["--ticks must be >= 1", "--segments between 1 and 200"])
+    one_error_line(run_main(["bench", *argv], capsys), ["--ticks and --repeats must be >= 1",
+                                                        "--segments between 1 and 200"])
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["realtime", "--rate", "0"], "--rate must be in (0, 1000] Hz"),
+    (["realtime", "--rate", "1500"], "--rate must be in (0, 1000] Hz"),
+    (["realtime", "--duration", "nan"], "--duration must be a number of s"),
+    (["realtime", "--duration", "-1"], "--duration must be a number of s"),
+    (["ab", "--variants", "default", "warp"], "--variants: unknown variant 'warp'"),
+])
+def test_bench_distributed_refuses_bad_flags_before_any_run(argv: list[str], says: str,
+                                                            capsys: pytest.CaptureFixture) -> None:
+    one_error_line(run_main(["bench", *argv], capsys), [says])

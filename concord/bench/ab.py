@@ -1,0 +1,168 @@
+"""``concord bench ab``: ways of moving messages compared as interleaved A/B trials in one invocation.
+
+This machine's speed moves by 2x within minutes, so a figure means something only beside
+another measured a moment earlier.  Each repeat runs every variant once per size, in an
+order rotated from repeat to repeat, on the bare loop (``concord.bench.bare``), on the bus
+floor (``concord.bench.bus``) and, with ``--concord``, on concord's own lockstep loop.  Every
+trial is compared with the baseline's trial of the same repeat; the report gives medians
+and spreads (lowest and highest) of the figures and of those paired ratios.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import tempfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from concord.bench.bare import bare_loop
+from concord.bench.bus import bus_floor
+from concord.bench.variants import Variant
+
+_SWITCHES = ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_PLANT_WAIT")
+
+
+@contextmanager
+def variant_environment(variant: Variant) -> Iterator[None]:
+    """This process's environment switched to ``variant`` (for a launcher's children), restored after."""
+    saved = {var: os.environ.get(var) for var in _SWITCHES}
+    wanted = variant.env({})
+    try:
+        for var in _SWITCHES:
+            os.environ.pop(var, None)
+        os.environ.update(wanted)
+        yield
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
+
+def concord_loop(segments: int, ticks: int, variant: Variant) -> dict:
+    """One lockstep run of concord (no recorder) with ``variant``'s settings: ticks/s and stale rounds."""
+    from concord.config import make_config
+    from concord.launch.launcher import Launch, Launcher
+
+    cfg = make_config(None, {"segments": segments, "duration": ticks * 0.01, "dt": 0.01, "mode": "lockstep"})
+    with variant_environment(variant), tempfile.TemporaryDirectory(prefix="concord-ab-") as tmp:
+        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp)))
+        summary, code = launcher.run()
+    if summary is None:
+        raise RuntimeError(f"the run failed (exit {code})")
+    return {"ticks_per_s": summary["ticks_per_s"], "stale_rounds": summary["stale_rounds"]}
+
+
+def rotated(items: list, by: int) -> list:
+    """``items`` rotated left by ``by`` (each repeat starts with another variant)."""
+    if not items:
+        return []
+    by %= len(items)
+    return items[by:] + items[:by]
+
+
+def spread(values: list[float]) -> dict:
+    """Median, lowest and highest of ``values`` (None for none)."""
+    if not values:
+        return {"median": None, "low": None, "high": None, "n": 0}
+    return {"median": statistics.median(values), "low": min(values), "high": max(values), "n": len(values)}
+
+
+def _trial(run: Callable[[], dict]) -> dict:
+    try:
+        return run()
+    except Exception as exc:  # a variant that deadlocks or fails is a finding, not the end of the bench
+        return {"error": f"{type(exc).__name__}: {exc}"}
+
+
+def ab_trials(segments: list[int], variants: list[Variant], repeats: int, ticks: int, *,
+              floor_round_trips: int = 2000, concord: bool = False,
+              bare: Callable[..., dict] = bare_loop, floor: Callable[..., dict] = bus_floor,
+              loop: Callable[..., dict] = concord_loop, progress: Callable[[str], None] | None = None) -> list[dict]:
+    """Every trial, interleaved: repeat by repeat, each size, each variant in that repeat's rotated order."""
+    trials: list[dict] = []
+    for r in range(repeats):
+        order = rotated(variants, r)
+        for v in order:
+            trials.append({"bench": "floor", "repeat": r, "segments": None, "variant": v.name,
+                           **_trial(lambda v=v: floor(floor_round_trips, variant=v))})
+        for n in segments:
+            for v in order:
+                trials.append({"bench": "bare", "repeat": r, "segments": n, "variant": v.name,
+                               **_trial(lambda v=v, n=n: bare(n, ticks, variant=v))})
+                if concord:
+                    trials.append({"bench": "concord", "repeat": r, "segments": n, "variant": v.name,
+                                   **_trial(lambda v=v, n=n: loop(n, ticks, v))})
+        if progress:
+            progress(f"repeat {r + 1} of {repeats} done")
+    return trials
+
+
+def _figure(trial: dict) -> float | None:
+    """A trial's figure, larger is better: ticks/s, or round trips per s for the bus floor."""
+    if "error" in trial:
+        return None
+    if trial["bench"] == "floor":
+        return 1e6 / trial["rtt_us"]
+    return trial["ticks_per_s"]
+
+
+def summarise(trials: list[dict], baseline: str) -> list[dict]:
+    """Per bench, size and variant: the figure's spread over repeats and its paired ratio to ``baseline``."""
+    groups: dict[tuple, list[dict]] = {}
+    for t in trials:
+        groups.setdefault((t["bench"], t["segments"], t["variant"]), []).append(t)
+    out = []
+    for (bench, n, name), ts in groups.items():
+        base = {t["repeat"]: _figure(t) for t in groups.get((bench, n, baseline), [])}
+        figures = [f for f in map(_figure, ts) if f is not None]
+        ratios = [f / base[t["repeat"]] for t in ts
+                  if (f := _figure(t)) is not None and base.get(t["repeat"])]
+        row = {"bench": bench, "segments": n, "variant": name, "figure": spread(figures),
+               "ratio_to_baseline": spread(ratios), "failures": sum("error" in t for t in ts),
+               "errors": sorted({t["error"] for t in ts if "error" in t})}
+        if bench == "floor":
+            row["cpu_per_message_us"] = spread([t["cpu_per_message_us"] for t in ts if "error" not in t])
+        if bench == "concord":
+            row["stale_rounds"] = sum(t.get("stale_rounds", 0) for t in ts if "error" not in t)
+        out.append(row)
+    return out
+
+
+def bench_ab(segments: list[int], variants: list[Variant], repeats: int, ticks: int, **kw) -> dict:
+    """The trials and their summary (the first variant is the baseline)."""
+    trials = ab_trials(segments, variants, repeats, ticks, **kw)
+    return {"benchmark": "ab", "baseline": variants[0].name, "repeats": repeats, "ticks": ticks,
+            "variants": {v.name: v.about for v in variants}, "summary": summarise(trials, variants[0].name),
+            "trials": trials}
+
+
+def _num(value: float | None, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def format_bench_ab(result: dict) -> str:
+    """The summary as a table: median [low, high] of each figure and of its paired ratio to the baseline."""
+    lines = [f"{result['repeats']} interleaved repeats, {result['ticks']} ticks per loop trial;"
+             f" ratio = the trial / the baseline's trial of the same repeat ({result['baseline']})",
+             f"{'bench':>7} {'N':>3} {'variant':>19} {'median':>8} {'low':>8} {'high':>8}"
+             f" {'ratio':>6} {'low':>6} {'high':>6} {'failed':>6}  unit"]
+    for row in result["summary"]:
+        f, q = row["figure"], row["ratio_to_baseline"]
+        unit = "round trips/s" if row["bench"] == "floor" else "ticks/s"
+        if row["bench"] == "floor" and row["cpu_per_message_us"]["median"] is not None:
+            unit += f" (CPU {row['cpu_per_message_us']['median']:.0f} us/message)"
+        if row.get("stale_rounds"):
+            unit += f", {row['stale_rounds']} stale rounds"
+        lines.append(f"{row['bench']:>7} {row['segments'] or '':>3} {row['variant']:>19}"
+                     f" {_num(f['median'], '.0f'):>8} {_num(f['low'], '.0f'):>8} {_num(f['high'], '.0f'):>8}"
+                     f" {_num(q['median'], '.2f'):>6} {_num(q['low'], '.2f'):>6} {_num(q['high'], '.2f'):>6}"
+                     f" {row['failures']:>6}  {unit}")
+        for err in row["errors"][:1]:
+            lines.append(f"{'':>12}failed: {err[:100]}")
+    for name, about in result["variants"].items():
+        lines.append(f"  {name}: {about}")
+    return "\n".join(lines)

@@ -1,0 +1,80 @@
+"""Ways of moving a message that the benchmarks compare: the thread that delivers it, zenoh's runtimes,
+the thread that writes it, and where the plant waits for its commands (docs/bench_loop.md).
+
+A :class:`Variant` reaches a benchmark's child processes through their environment only
+(``CONCORD_SUBSCRIBE``, ``CONCORD_LOWLATENCY``, ``CONCORD_PLANT_WAIT``, ``ZENOH_RUNTIME``), so the same
+variant runs the bare loop, the bus floor and concord itself.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from bus_config.transport.bus import DEFAULT_DELIVERY, DELIVERIES
+
+#: zenoh's tokio runtimes folded onto one worker thread per process
+SINGLE_THREAD_RUNTIME = (
+    "(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), acc: (handover: app), net: (handover: app))"
+)
+PLANT_WAITS = ("condition", "channel")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One way of moving messages, as environment settings for every process of a run."""
+
+    name: str
+    delivery: str = DEFAULT_DELIVERY  # bus_config.transport.bus.DELIVERIES
+    runtime: str | None = None  # a ZENOH_RUNTIME value; None: zenoh's default
+    lowlatency: bool = False  # transport/unicast/lowlatency (puts written on the calling thread)
+    plant_wait: str = "condition"  # the bare plant: a Condition set by the pump, or its own channel
+    about: str = ""
+
+    def __post_init__(self) -> None:
+        if self.delivery not in DELIVERIES:
+            raise ValueError(f"variant {self.name}: unknown delivery {self.delivery!r}")
+        if self.plant_wait not in PLANT_WAITS:
+            raise ValueError(f"variant {self.name}: unknown plant wait {self.plant_wait!r}")
+
+    def env(self, base: dict[str, str] | None = None) -> dict[str, str]:
+        """``base`` (default: this process's environment) with this variant's settings and no others."""
+        env = dict(os.environ if base is None else base)
+        for var in ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_PLANT_WAIT"):
+            env.pop(var, None)
+        if self.runtime is not None:
+            env["ZENOH_RUNTIME"] = self.runtime
+        if self.delivery != DEFAULT_DELIVERY:
+            env["CONCORD_SUBSCRIBE"] = self.delivery
+        if self.lowlatency:
+            env["CONCORD_LOWLATENCY"] = "1"
+        if self.plant_wait != "condition":
+            env["CONCORD_PLANT_WAIT"] = self.plant_wait
+        return env
+
+
+VARIANTS: dict[str, Variant] = {v.name: v for v in (
+    Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh's default runtimes"),
+    Variant("callback", delivery="callback", about="zenoh-python's callback thread fed by a queue"),
+    Variant("direct", delivery="direct", about="callbacks run on zenoh's receive thread (no hand-off)"),
+    Variant("rx1", runtime="(rx: (worker_threads: 1))", about="zenoh's receive runtime on one worker thread"),
+    Variant("rx1-tx1", runtime="(rx: (worker_threads: 1), tx: (worker_threads: 1))",
+            about="receive and transmit runtimes on one worker thread each, kept apart"),
+    Variant("single", runtime=SINGLE_THREAD_RUNTIME, about="every zenoh runtime handed over to one thread"),
+    Variant("lowlatency", lowlatency=True, about="lowlatency transport, QoS off: a put is written by its caller"),
+    Variant("channel", plant_wait="channel", about="the bare plant's main thread waits on its command channel"),
+    Variant("lowlatency-direct", delivery="direct", lowlatency=True, about="lowlatency and direct callbacks"),
+    Variant("lowlatency-channel", lowlatency=True, plant_wait="channel", about="lowlatency and the plant's channel"),
+    Variant("single-channel", runtime=SINGLE_THREAD_RUNTIME, plant_wait="channel",
+            about="zenoh on one thread and the plant's channel"),
+    Variant("rx1-tx1-channel", runtime="(rx: (worker_threads: 1), tx: (worker_threads: 1))", plant_wait="channel",
+            about="rx and tx on one thread each, and the plant's channel"),
+)}
+
+
+def variant(name: str) -> Variant:
+    """The variant called ``name``; ValueError naming the known ones."""
+    try:
+        return VARIANTS[name]
+    except KeyError:
+        raise ValueError(f"unknown variant {name!r}: use one of {', '.join(VARIANTS)}") from None

@@ -1,0 +1,162 @@
+"""The benchmarks' arithmetic on injected runs: interleaving, paired ratios, spreads and the ceiling's
+bisection (the figures themselves are what ``concord bench`` reports, never asserted)."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import pytest
+
+from concord.bench.ab import ab_trials, rotated, spread, summarise, variant_environment
+from concord.bench.realtime import ceiling, sustained
+from concord.bench.variants import VARIANTS, Variant, variant
+
+
+def test_rotation_starts_each_repeat_with_the_next_variant() -> None:
+    assert [rotated([1, 2, 3], r) for r in range(4)] == [[1, 2, 3], [2, 3, 1], [3, 1, 2], [1, 2, 3]]
+    assert rotated([], 2) == []
+
+
+def test_spread_is_median_low_high() -> None:
+    assert spread([3.0, 1.0, 2.0, 10.0]) == {"median": 2.5, "low": 1.0, "high": 10.0, "n": 4}
+    assert spread([])["median"] is None
+
+
+def _fakes(speed: dict[str, float], drift: list[float], log: list):
+    """Runs whose figure is the variant's speed times the repeat's machine speed (``drift``)."""
+    repeat = [0]
+
+    def bare(n, ticks, variant):
+        log.append(("bare", n, variant.name))
+        if variant.name == "broken":
+            raise RuntimeError("deadlocked")
+        return {"ticks_per_s": speed[variant.name] * drift[repeat[0]] / n}
+
+    def floor(round_trips, variant):
+        log.append(("floor", None, variant.name))
+        return {"rtt_us": 1e6 / (speed[variant.name] * drift[repeat[0]]), "cpu_per_message_us": 100.0}
+
+    def progress(_line):
+        repeat[0] += 1
+
+    return bare, floor, progress
+
+
+def test_trials_interleave_and_paired_ratios_cancel_the_machine_drift() -> None:
+    a, b, broken = Variant("a"), Variant("b"), Variant("broken")
+    speed = {"a": 100.0, "b": 130.0, "broken": 1.0}
+    drift = [1.0, 2.0, 0.5]  # the machine's speed moves by 4x across the repeats
+    log: list = []
+    bare, floor, progress = _fakes(speed, drift, log)
+    trials = ab_trials([5, 15], [a, b, broken], 3, 100, bare=bare, floor=floor, progress=progress)
+    # Each repeat: the floor of every variant, then each size with every variant, the order rotated.
+    assert log[:9] == [("floor", None, "a"), ("floor", None, "b"), ("floor", None, "broken"),
+                       ("bare", 5, "a"), ("bare", 5, "b"), ("bare", 5, "broken"),
+                       ("bare", 15, "a"), ("bare", 15, "b"), ("bare", 15, "broken")]
+    assert [name for kind, n, name in log[9:12]] == ["b", "broken", "a"]
+    assert len(trials) == 3 * (3 + 2 * 3)
+    rows = {(r["bench"], r["segments"], r["variant"]): r for r in summarise(trials, "a")}
+    for n in (5, 15):
+        row = rows[("bare", n, "b")]
+        # Every paired ratio is exactly 1.3 although the figures spread over 4x.
+        assert row["ratio_to_baseline"]["low"] == pytest.approx(1.3)
+        assert row["ratio_to_baseline"]["high"] == pytest.approx(1.3)
+        assert row["figure"]["high"] / row["figure"]["low"] == pytest.approx(4.0)
+        assert rows[("bare", n, "broken")]["failures"] == 3
+        assert rows[("bare", n, "broken")]["errors"] == ["RuntimeError: deadlocked"]
+        assert rows[("bare", n, "broken")]["ratio_to_baseline"]["n"] == 0
+    assert rows[("floor", None, "b")]["ratio_to_baseline"]["median"] == pytest.approx(1.3)
+
+
+def test_a_variant_reaches_children_only_through_their_environment() -> None:
+    env = VARIANTS["lowlatency-channel"].env({"ZENOH_RUNTIME": "x", "CONCORD_SUBSCRIBE": "direct", "HOME": "/h"})
+    assert env == {"HOME": "/h", "CONCORD_LOWLATENCY": "1", "CONCORD_PLANT_WAIT": "channel"}
+    assert VARIANTS["default"].env({}) == {}
+    assert VARIANTS["rx1"].env({})["ZENOH_RUNTIME"] == "(rx: (worker_threads: 1))"
+    with pytest.raises(ValueError, match="unknown variant 'fast'"):
+        variant("fast")
+    with pytest.raises(ValueError, match="unknown delivery"):
+        Variant("x", delivery="telepathy")
+
+
+def test_variant_environment_is_restored(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CONCORD_SUBSCRIBE", "callback")
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    with variant_environment(VARIANTS["rx1"]):
+        assert os.environ["ZENOH_RUNTIME"] == "(rx: (worker_threads: 1))"
+        assert "CONCORD_SUBSCRIBE" not in os.environ
+    assert os.environ["CONCORD_SUBSCRIBE"] == "callback" and "ZENOH_RUNTIME" not in os.environ
+
+
+def _machine(limit: float):
+    runs: list[float] = []
+
+    def run(n, rate, duration):
+        runs.append(rate)
+        ok = rate <= limit
+        return {"segments": n, "rate_hz": rate, "duration_s": duration, "status": "ok",
+                "deadline_misses": 0 if ok else 3, "stale_rounds": 0}
+
+    return run, runs
+
+
+@pytest.mark.parametrize("limit", [37.0, 317.0, 999.0])
+def test_the_ceiling_brackets_the_highest_sustained_rate(limit: float) -> None:
+    run, runs = _machine(limit)
+    found = ceiling(5, 60.0, high=1000.0, low=20.0, steps=6, run=run)
+    good, bad = found["bracket_hz"]
+    assert good <= limit < bad and found["ceiling_hz"] == good
+    assert bad / good == pytest.approx(math.exp(math.log(1000.0 / 20.0) / 2 ** 6))
+    assert runs[:2] == [1000.0, 20.0] and len(runs) == 2 + 6
+    assert [p["sustained"] for p in found["probes"]] == [r <= limit for r in runs]
+
+
+def test_the_ceiling_at_the_ends_of_its_range() -> None:
+    assert ceiling(5, 1.0, high=1000.0, low=20.0, run=_machine(5000.0)[0])["ceiling_hz"] == 1000.0
+    none = ceiling(5, 1.0, high=1000.0, low=20.0, run=_machine(10.0)[0])
+    assert none["ceiling_hz"] is None and none["bracket_hz"] == [None, 20.0] and len(none["probes"]) == 2
+
+
+def test_a_failing_run_or_a_stale_round_does_not_sustain_a_rate() -> None:
+    def run(n, rate, duration):
+        if rate > 100:
+            raise RuntimeError("plant died")
+        return {"segments": n, "rate_hz": rate, "duration_s": duration, "status": "ok",
+                "deadline_misses": 0, "stale_rounds": 1 if rate > 50 else 0}
+
+    found = ceiling(5, 1.0, high=1000.0, low=20.0, run=run)
+    assert found["bracket_hz"][0] <= 50 < found["bracket_hz"][1]
+    assert "plant died" in found["probes"][0]["error"]
+    assert not sustained({"status": "stopped", "deadline_misses": 0, "stale_rounds": 0})
+
+
+def test_the_loop_bench_pairs_concord_with_the_bare_loop_run_beside_it() -> None:
+    from concord.bench.loop import bench_loop
+
+    order: list[str] = []
+    machine = iter([1.0, 1.0, 3.0, 3.0, 0.5, 0.5])  # each pair shares its moment's speed
+
+    def concord(n, mode, ticks):
+        order.append("concord")
+        return {"ticks_per_s": 80.0 * next(machine) / n, "tick_p50_ms": 1.0, "tick_p99_ms": 2.0,
+                "stale_rounds": 0, "agent_rss_mb_max": 41.0}
+
+    def bare(n, ticks):
+        order.append("bare")
+        return {"ticks_per_s": 100.0 * next(machine) / n}
+
+    def floor(round_trips):
+        order.append("floor")
+        return {"rtt_us": 200.0, "cpu_per_message_us": 150.0}
+
+    result = bench_loop([5], "lockstep", 50, repeats=3, concord=concord, bare=bare, floor=floor)
+    assert order == ["floor", "concord", "bare", "floor", "bare", "concord", "floor", "concord", "bare"]
+    row = result["rows"][0]
+    assert row["ratio_to_bare"] == {"median": pytest.approx(0.8), "low": pytest.approx(0.8),
+                                    "high": pytest.approx(0.8), "n": 3}
+    assert row["concord_ticks_per_s"]["high"] / row["concord_ticks_per_s"]["low"] == pytest.approx(6.0)
+    assert not row["meets_ratio_goal"] and row["meets_rss_goal"]
+    # The CPU ceiling: 2 cores over (7N + 2) / 2 messages of 150 us each, for N = 5.
+    assert row["cpu_ceiling_ticks_per_s"] == pytest.approx(result["cores"] / (18.5 * 150e-6))
+    assert "ceilings" not in result
