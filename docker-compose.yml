@@ -10,9 +10,10 @@
 # CONCORD_TARGET ("x,y,z"), CONCORD_GAIN, CONCORD_DURATION, CONCORD_MODE
 # (lockstep|realtime), ... see docs/compose.md.  Unset or empty, a setting takes
 # the process's default, the one every run takes (bus_config/defaults.py).  Everything but the
-# router opens the client profile and connects to tcp/router:7447.  The
-# recording lands in ${CONCORD_RUNS:-./runs}/run.mcap, the plant's result in
-# plant_result.json next to it.  The Rerun web viewer is opt-in:
+# router opens the client profile and connects to tcp/router:7447.  A run lands
+# in its run directory, ${CONCORD_RUNS:-./runs}/${CONCORD_RUN:-compose}/: the
+# recording run.mcap and the plant's result plant_result.json (concord report
+# runs/compose).  The Rerun web viewer is opt-in:
 #   CONCORD_RERUN=rerun+http://viewer:9876/proxy docker-compose --profile viewer up -d --scale segment=5
 # Works with docker-compose 1.29 (compose v1) and docker compose v2.
 
@@ -55,7 +56,10 @@ services:
     image: *image
     # Waits until all N slots are held, the leader is up and the recorder records
     # (or CONCORD_START_TIMEOUT s), then runs CONCORD_DURATION simulated seconds and exits.
-    command: python -m plant --wait-recorder
+    command:
+      - sh
+      - -c
+      - mkdir -p "/runs/$${CONCORD_RUN}" && exec python -m plant --wait-recorder
     environment:
       <<: *bus
       CONCORD_SEGMENTS: ${CONCORD_SEGMENTS:-}
@@ -70,7 +74,8 @@ services:
       CONCORD_STALE: ${CONCORD_STALE:-}
       CONCORD_START_TIMEOUT: ${CONCORD_START_TIMEOUT:-}
       CONCORD_CLAIM_HOLD: ${CONCORD_CLAIM_HOLD:-}
-      CONCORD_RESULT: /runs/plant_result.json
+      CONCORD_RUN: &run ${CONCORD_RUN:-compose}
+      CONCORD_RESULT: /runs/${CONCORD_RUN:-compose}/plant_result.json
     volumes:
       - ${CONCORD_RUNS:-./runs}:/runs
     depends_on: *after-router
@@ -103,14 +108,16 @@ services:
 
   recorder:
     image: *image
-    # Every bus message into /runs/run.mcap; with CONCORD_RERUN set (needs an image
-    # also live to that Rerun server.
+    # Every bus message into /runs/<run>/run.mcap; with CONCORD_RERUN set, also
+    # live to that Rerun server.
     command:
       - sh
       - -c
-      - exec python -m recorder --out /runs/run.mcap $${CONCORD_RERUN:+--rerun "$$CONCORD_RERUN"}
+      - mkdir -p "/runs/$${CONCORD_RUN}" &&
+        exec python -m recorder --out "/runs/$${CONCORD_RUN}/run.mcap" $${CONCORD_RERUN:+--rerun "$$CONCORD_RERUN"}
     environment:
       <<: *bus
+      CONCORD_RUN: *run
       CONCORD_RERUN: ${CONCORD_RERUN:-}
     volumes:
       - ${CONCORD_RUNS:-./runs}:/runs

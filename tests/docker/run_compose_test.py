@@ -52,6 +52,7 @@ BASE_IMAGE = "concord-base:bookworm"
 IMAGE = "concord:compose-test"
 CACHE = Path(os.environ.get("CONCORD_DOCKER_CACHE", "/var/cache/concord"))
 TARGETS = ((-1.5, 3.5, 0.0), (-1.0, 3.8, 0.0), (-2.0, 3.0, 0.0))
+RUN = "compose-test"  # the run directory under the mounted runs directory (CONCORD_RUN)
 TOL = 0.01  # cm: the leader's gamma; "converged" = every tip sample of the last HOLD s within it
 GAIN = 0.764  # the compose default K: |E(t)| = |E0| exp(-K t) (eq. 26)
 HOLD = 1.0  # s
@@ -335,6 +336,7 @@ class Compose:
             "CONCORD_SEGMENTS": str(segments), "CONCORD_MODE": "realtime", "CONCORD_DURATION": "3600",
             "CONCORD_TARGET": ",".join(map(str, TARGETS[0])), "CONCORD_RUNS": str(runs),
             "CONCORD_ROUTER_PORT": str(port), "CONCORD_ROUTER_BIND": "127.0.0.1", "CONCORD_ROBOT": ROBOT,
+            "CONCORD_RUN": RUN,
         }
 
     def __call__(self, *args: str, timeout: float = 1800, check: bool = True) -> subprocess.CompletedProcess:
@@ -427,7 +429,7 @@ def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict,
         t0 = time.monotonic()
         log(f"docker-compose up -d --scale segment={segments} (project {compose.project}, runs in {runs})")
         compose("up", "-d", "--no-build", "--scale", f"segment={segments}", timeout=600)
-        rec = Recording(runs / "run.mcap")
+        rec = Recording(runs / RUN / "run.mcap")
         start_t, _ = rec.wait_event("start", timeout=120, source="plant")
         timings["up_to_start"] = time.monotonic() - t0
         incomplete = rec.event("start_incomplete")
@@ -476,7 +478,7 @@ def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict,
         t0 = time.monotonic()
         compose.down()
         timings["down"] = time.monotonic() - t0
-        results["mcap_complete"] = mcap_complete(runs / "run.mcap")
+        results["mcap_complete"] = mcap_complete(runs / RUN / "run.mcap")
         if keep_runs is not None:
             shutil.copytree(runs, keep_runs, dirs_exist_ok=True)
         shutil.rmtree(work, ignore_errors=True)
