@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from plant import rows
 from plant.kinematics import chord_lengths, chord_to_arc, junction_angles
 
 KEYS = ("name", "description", "segments", "lengths", "length", "length_limits", "bend_limit", "base")
@@ -204,10 +205,12 @@ class ShapeWatch:
     after it came back inside.  ``history``: the bends and junction angles over time (:class:`ShapeHistory`).
     """
 
-    def __init__(self, robot: Robot) -> None:
+    def __init__(self, robot: Robot, history: bool = True) -> None:
         self.robot = robot
         n = robot.segments
         self.lo, self.hi = robot.limits_arrays()
+        self._lo, self._hi = self.lo.tolist(), self.hi.tolist()
+        self._limited = robot.length_limits is not None or robot.bend_limit is not None
         self.length_min = np.full(n, np.inf)
         self.length_max = np.zeros(n)
         self.max_bend = 0.0
@@ -215,9 +218,11 @@ class ShapeWatch:
         self.outside: set[tuple[int, str]] = set()
         self.violations = 0
         self.first: dict | None = None  # the first limit broken: {"tick", "segment", "limit", "value", "bound"}
-        self.history = ShapeHistory(n)
+        #: the bends and junction angles over time, for the figures (None: not kept, as by the plant process)
+        self.history = ShapeHistory(n) if history else None
 
     def observe(self, p: np.ndarray, R: np.ndarray, tick: int) -> list[tuple[int, str, float, float]]:
+        """One tick's state as arrays ``p (N, 3)``, ``R (N, 3, 3)``; the limits broken at it."""
         lengths = chord_lengths(p)
         signed = chord_to_arc(p)[1]
         bends = np.abs(signed)
@@ -227,24 +232,58 @@ class ShapeWatch:
         junctions = junction_angles(p, R) if len(p) > 1 else np.zeros(0)
         if len(p) > 1:
             self.max_junction = max(self.max_junction, float(junctions.max()))
-        self.history.add(tick, signed, junctions)
+        if self.history is not None:
+            self.history.add(tick, signed, junctions)
+        if not self._limited:
+            return []
+        return self._limits(lengths.tolist(), bends.tolist(), tick)
+
+    def observe_rows(self, p_rows: list[list[float]], r_rows: list[list[float]], tick: int
+                     ) -> list[tuple[int, str, float, float]]:
+        """:meth:`observe` of a state kept as float rows (``plant.rows``), without numpy: the same figures to a
+        few ulps (math's atan2 and hypot need not round as numpy's)."""
+        lengths = [rows.chord_length(p) for p in p_rows]
+        signed = [rows.bend(p) for p in p_rows]
+        bends = [abs(a) for a in signed]
+        lo, hi = self.length_min, self.length_max
+        for k, x in enumerate(lengths):
+            if x < lo[k]:
+                lo[k] = x
+            if x > hi[k]:
+                hi[k] = x
+        self.max_bend = max(self.max_bend, max(bends))
+        junctions = rows.junction_angles(p_rows, r_rows, signed)
+        if junctions:
+            self.max_junction = max(self.max_junction, max(junctions))
+        if self.history is not None:
+            self.history.add(tick, np.array(signed), np.array(junctions))
+        if not self._limited:
+            return []
+        return self._limits(lengths, bends, tick)
+
+    def _limits(self, lengths: list[float], bends: list[float], tick: int) -> list[tuple[int, str, float, float]]:
+        """Each limit a segment breaks now that it was inside of before (once per excursion)."""
+        lo, hi, bend_limit = self._lo, self._hi, self.robot.bend_limit
+        inside = all(lo[k] <= x <= hi[k] for k, x in enumerate(lengths)) and (
+            bend_limit is None or max(bends) <= bend_limit)
+        if inside and not self.outside:
+            return []
         broken = []
-        checks = [("length_min", lengths < self.lo, lengths, self.lo),
-                  ("length_max", lengths > self.hi, lengths, self.hi)]
-        if self.robot.bend_limit is not None:
-            limit = np.full(len(p), self.robot.bend_limit)
-            checks.append(("bend", bends > limit, bends, limit))
-        for what, out, value, bound in checks:
-            for k in range(len(p)):
+        checks = [("length_min", lengths, lo, lambda x, b: x < b), ("length_max", lengths, hi, lambda x, b: x > b)]
+        if bend_limit is not None:
+            checks.append(("bend", bends, [bend_limit] * len(bends), lambda x, b: x > b))
+        for what, values, bounds, beyond in checks:
+            for k, (value, bound) in enumerate(zip(values, bounds, strict=True)):
                 key = (k + 1, what)
-                if out[k] and key not in self.outside:
-                    self.outside.add(key)
-                    self.violations += 1
-                    broken.append((k + 1, what, float(value[k]), float(bound[k])))
-                    if self.first is None:
-                        self.first = {"tick": tick, "segment": k + 1, "limit": what, "value": float(value[k]),
-                                      "bound": float(bound[k])}
-                elif not out[k]:
+                if beyond(value, bound):
+                    if key not in self.outside:
+                        self.outside.add(key)
+                        self.violations += 1
+                        broken.append((k + 1, what, float(value), float(bound)))
+                        if self.first is None:
+                            self.first = {"tick": tick, "segment": k + 1, "limit": what, "value": float(value),
+                                          "bound": float(bound)}
+                else:
                     self.outside.discard(key)
         return broken
 

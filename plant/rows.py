@@ -135,6 +135,56 @@ def euler(p_rows: list[Row], r_rows: list[Row], dt: float, v_rows: list[Row], w_
     return p_next, r_next
 
 
+def null_turn(p_rows: list[Row], r_rows: list[Row], turns: list[Row], dt: float
+              ) -> tuple[list[Row], list[Row]] | None:
+    """``kinematics.null_turn`` bit for bit: frame i turned by ``exp(hat(w_i dt))`` and its chord by the inverse,
+    every segment (a zero turn too) by the same operations; None if some turn is beyond the series' range."""
+    p_next, r_next = [], []
+    for p, r, w in zip(p_rows, r_rows, turns, strict=True):
+        s0, s1, s2 = w[0] * dt, w[1] * dt, w[2] * dt
+        e, inverse = exp_small(s0, s1, s2), exp_small(-s0, -s1, -s2)
+        if e is None or inverse is None:
+            return None
+        p_next.append(global_chord(p, inverse))  # matvec(exp(-step), p), in matvec's order
+        r_next.append(times(r, e))
+    return p_next, r_next
+
+
+# ---------------------------------------------------------------- the shape (plant.robot.ShapeWatch's figures)
+# These follow plant.kinematics' formulas with math's functions: the same values to a few ulps, not the
+# same bits (numpy's atan2 and hypot need not round as math's); they feed only the watch's figures.
+
+
+def chord_length(p: Row) -> float:
+    """``|p_i|`` (``kinematics.chord_lengths``)."""
+    return math.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2])
+
+
+def bend(p: Row) -> float:
+    """The signed bend ``a_i = 2 atan2(offset, p_x)`` of a chord (``kinematics.chord_to_arc``)."""
+    offset = p[1] if p[2] == 0.0 else math.hypot(p[1], p[2])
+    return 2.0 * math.atan2(offset, p[0])
+
+
+def arc_end_tangent(p: Row, r: Row, a: float) -> Row:
+    """The global unit tangent at the end of arc i of bend ``a`` (``kinematics.arc_end_tangent``)."""
+    phi = 0.0 if p[2] == 0.0 else math.atan2(p[2], p[1])
+    c, s, ca, sa = math.cos(phi), math.sin(phi), math.cos(a), math.sin(a)
+    return global_chord([ca, c * sa, s * sa], r)
+
+
+def junction_angles(p_rows: list[Row], r_rows: list[Row], bends: list[float]) -> list[float]:
+    """The angle between each arc's end tangent and the next arc's base tangent (``kinematics.junction_angles``)."""
+    out = []
+    for k in range(len(p_rows) - 1):
+        e0, e1, e2 = arc_end_tangent(p_rows[k], r_rows[k], bends[k])
+        nxt = r_rows[k + 1]
+        b0, b1, b2 = nxt[0], nxt[3], nxt[6]  # frame x of segment k + 1
+        c0, c1, c2 = e1 * b2 - e2 * b1, e2 * b0 - e0 * b2, e0 * b1 - e1 * b0
+        out.append(math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), e0 * b0 + e1 * b1 + e2 * b2))
+    return out
+
+
 def all_finite(rows: list[Row]) -> bool:
     """Whether every value is finite (a NaN or an infinity makes the sum non-finite)."""
     return math.isfinite(sum(map(sum, rows))) or all(math.isfinite(x) for row in rows for x in row)

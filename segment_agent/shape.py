@@ -76,9 +76,12 @@ def junction_mismatch(p: Floats, rel_next: Floats) -> list[float] | None:
     h = (2.0 * q0 * q0 - 1.0, 2.0 * q0 * q1, 2.0 * q0 * q2,
          2.0 * q1 * q0, 2.0 * q1 * q1 - 1.0, 2.0 * q1 * q2,
          2.0 * q2 * q0, 2.0 * q2 * q1, 2.0 * q2 * q2 - 1.0)
-    r = rel_next
-    a = [h[3 * i] * r[j] + h[3 * i + 1] * r[3 + j] + h[3 * i + 2] * r[6 + j] for i in range(3) for j in range(3)]
-    return rotation_log([a[0], a[1], a[2], -a[3], -a[4], -a[5], -a[6], -a[7], -a[8]])  # D (2 q q^T - I) rel
+    h0, h1, h2, h3, h4, h5, h6, h7, h8 = h
+    r0, r1, r2, r3, r4, r5, r6, r7, r8 = rel_next
+    return rotation_log([  # D (2 q q^T - I) rel: rows 2 and 3 negated; each entry summed in the order i0, i1, i2
+        h0 * r0 + h1 * r3 + h2 * r6, h0 * r1 + h1 * r4 + h2 * r7, h0 * r2 + h1 * r5 + h2 * r8,
+        -(h3 * r0 + h4 * r3 + h5 * r6), -(h3 * r1 + h4 * r4 + h5 * r7), -(h3 * r2 + h4 * r5 + h5 * r8),
+        -(h6 * r0 + h7 * r3 + h8 * r6), -(h6 * r1 + h7 * r4 + h8 * r7), -(h6 * r2 + h7 * r5 + h8 * r8)])
 
 
 def base_mismatch(rel_first: Floats) -> list[float]:

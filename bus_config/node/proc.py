@@ -51,11 +51,28 @@ class StopFlag:
 
 
 def resource_usage() -> dict[str, float]:
-    """CPU seconds used so far and peak resident memory of this process."""
+    """CPU seconds used so far and peak resident memory of this process (its own image's)."""
     import resource
 
     ru = resource.getrusage(resource.RUSAGE_SELF)
-    return {"cpu_s": ru.ru_utime + ru.ru_stime, "max_rss_mb": ru.ru_maxrss / 1024.0}
+    return {"cpu_s": ru.ru_utime + ru.ru_stime, "max_rss_mb": peak_rss_mb(ru.ru_maxrss / 1024.0)}
+
+
+def peak_rss_mb(fallback: float) -> float:
+    """This image's peak resident memory, MB: ``VmHWM`` of /proc/self/status.
+
+    ``ru_maxrss`` is no measure of a process started by another: Linux carries the peak of the
+    forked copy of its parent into it at exec (a launcher of 60 MB made every child report 60 MB).
+    ``fallback`` where /proc has no such line.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return fallback
 
 def emit_stats(stats: dict[str, Any]) -> None:
     """Print the process's closing figures, with its CPU and peak RSS, as one ``STATS {json}`` line."""

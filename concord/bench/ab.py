@@ -49,7 +49,7 @@ def concord_loop(segments: int, ticks: int, variant: Variant) -> dict:
 
     cfg = make_config(None, {"segments": segments, "duration": ticks * 0.01, "dt": 0.01, "mode": "lockstep"})
     with variant_environment(variant), tempfile.TemporaryDirectory(prefix="concord-ab-") as tmp:
-        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp)))
+        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False))
         summary, code = launcher.run()
     if summary is None:
         raise RuntimeError(f"the run failed (exit {code})")

@@ -40,7 +40,7 @@ def concord_run(segments: int, mode: str, ticks: int, rate: float = 100.0) -> di
     dt = 0.01
     cfg = make_config(None, {"segments": segments, "duration": ticks * dt, "dt": dt, "mode": mode, "rate": rate})
     with tempfile.TemporaryDirectory(prefix="concord-bench-") as tmp:
-        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp)))
+        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False))
         summary, code = launcher.run()
         if summary is None:
             raise RuntimeError(f"the benchmark run failed (exit {code})")

@@ -29,7 +29,7 @@ def realtime_run(segments: int, rate: float, duration: float) -> dict:
 
     cfg = make_config(None, {"segments": segments, "mode": "realtime", "rate": rate, "duration": duration})
     with tempfile.TemporaryDirectory(prefix="concord-realtime-") as tmp:
-        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp)))
+        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False))
         summary, code = launcher.run()
         stats = launcher.process_stats()
     if summary is None:

@@ -99,14 +99,22 @@ def _random_rotations(rng: np.random.Generator, n: int) -> Array:
     return np.array(out)
 
 
-def test_the_watch_keeps_the_extremes_of_an_independent_computation() -> None:
+def _observe(watch: ShapeWatch, p: Array, R: Array, tick: int, form: str) -> list:
+    """The watch fed the state as arrays (the simulation) or as float rows (the plant's lockstep path)."""
+    if form == "rows":
+        return watch.observe_rows(p.tolist(), np.asarray(R).reshape(len(p), 9).tolist(), tick)
+    return watch.observe(p, R, tick)
+
+
+@pytest.mark.parametrize("form", ["arrays", "rows"])
+def test_the_watch_keeps_the_extremes_of_an_independent_computation(form: str) -> None:
     rng = np.random.default_rng(11)
     n, ticks = 4, 30
     watch = ShapeWatch(Robot((1.0,) * n))
     seen = []
     for k in range(ticks):
         p, R = rng.normal(size=(n, 3)), _random_rotations(rng, n)
-        assert watch.observe(p, R, k) == []  # a robot without limits breaks none
+        assert _observe(watch, p, R, k, form) == []  # a robot without limits breaks none
         seen.append(_independent_shape(p, R))
     lengths = np.array([s[0] for s in seen])
     summary = watch.summary()
@@ -126,7 +134,8 @@ def _planar(length: float, bend: float) -> Array:
     return np.array([length * math.cos(bend / 2), length * math.sin(bend / 2), 0.0])
 
 
-def test_each_limit_is_reported_once_per_excursion() -> None:
+@pytest.mark.parametrize("form", ["arrays", "rows"])
+def test_each_limit_is_reported_once_per_excursion(form: str) -> None:
     """Segment 2's chord goes above 1.5 cm twice and segment 1's bend beyond 2 rad once: three reports, each
     when it leaves, with the value and the bound, none while it stays out."""
     watch = ShapeWatch(Robot((1.0, 1.0), ((0.5, 1.5), (0.5, 1.5)), 2.0))
@@ -135,7 +144,7 @@ def test_each_limit_is_reported_once_per_excursion() -> None:
     got = []
     for k, (len1, bend1, len2) in enumerate(script):
         p = np.stack((_planar(len1, bend1), _planar(len2, 0.2)))
-        got += [(k, *b) for b in watch.observe(p, R, k)]
+        got += [(k, *b) for b in _observe(watch, p, R, k, form)]
     assert [g[:3] for g in got] == [(1, 2, "length_max"), (2, 1, "bend"), (4, 1, "length_min"),
                                     (4, 2, "length_max")]
     values = {(g[0], g[1]): (g[3], g[4]) for g in got}

@@ -122,3 +122,48 @@ def test_rows_cover_only_the_broadcasting_path() -> None:
     from bus_config.defaults import ROWS_MAX
 
     assert ROWS_MAX < COMPONENT_MIN
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_null_turn_is_numpys(n: int) -> None:
+    """Shape continuity's exact turn on rows: the same bits as ``kinematics.null_turn``, zero turns included."""
+    from plant.kinematics import null_turn
+
+    rng = np.random.default_rng(300 + n)
+    for trial in range(5):
+        p, R = _random_chain(n, rng)
+        turns = rng.standard_normal((n, 3)) * 10.0 ** rng.integers(-4, 1)
+        turns[rng.random(n) < 0.3] = 0.0  # segments with no turn take the same operations
+        if trial == 0:
+            turns[:] = -0.0
+        dt = 0.01
+        got = rows.null_turn(*_as_rows(p, R), turns.tolist(), dt)
+        big = (((turns * dt) ** 2).sum(axis=1) >= 0.01).any()
+        if big:
+            assert got is None  # beyond the series' range: numpy's
+            continue
+        want_p, want_R = null_turn(p, R, turns, dt)
+        assert got is not None
+        assert _bits(got[0]) == _bits(want_p) and _bits(got[1]) == _bits(want_R.reshape(n, 9))
+
+
+def test_a_turn_beyond_the_series_range_is_left_to_numpy() -> None:
+    p, R = _random_chain(3, np.random.default_rng(1))
+    assert rows.null_turn(*_as_rows(p, R), [[0.0, 0.0, 10.0], [0.0] * 3, [0.0] * 3], 0.01) is None
+
+
+@pytest.mark.parametrize("n", [2, 5, 15, 24])
+def test_the_shape_figures_on_rows_are_numpys_to_a_few_ulps(n: int) -> None:
+    from plant.kinematics import chord_lengths, chord_to_arc, junction_angles
+
+    rng = np.random.default_rng(400 + n)
+    for trial in range(10):
+        p, R = _random_chain(n, rng)
+        if trial % 2:
+            p[:, 2] = 0.0  # planar chords: the offset is p_y itself
+        p_rows, r_rows = _as_rows(p, R)
+        bends = [rows.bend(q) for q in p_rows]
+        np.testing.assert_allclose([rows.chord_length(q) for q in p_rows], chord_lengths(p), rtol=0, atol=0)
+        np.testing.assert_allclose(bends, chord_to_arc(p)[1], rtol=4e-16, atol=4e-16)
+        np.testing.assert_allclose(rows.junction_angles(p_rows, r_rows, bends), junction_angles(p, R),
+                                   rtol=1e-13, atol=1e-13)
