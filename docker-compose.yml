@@ -104,6 +104,9 @@ services:
       <<: *bus
       SEGMENT_INDEX: auto
       CONCORD_CLAIM_TIMEOUT: ${CONCORD_CLAIM_TIMEOUT:-0}
+      CONCORD_SHAPE: ${CONCORD_SHAPE:-}
+      CONCORD_SHAPE_GAIN: ${CONCORD_SHAPE_GAIN:-}
+      CONCORD_BASE: ${CONCORD_BASE:-}
     depends_on: *after-router
 
   recorder:

@@ -114,6 +114,7 @@ NO_SENSE_WARNING = 10.0  # s without a first sense before an agent says it hears
 POLL = 0.05  # s: a waiting plant looks at the clock at least this often
 SELF_PAUSE = 0.5  # s: a poll that came this much late means the plant itself was paused, not its agents
 START_REPORT_EVERY = 5.0  # s between the plant's "waiting ... for" lines while it starts
+PLANT_PROGRESS_EVERY = 5.0  # s between the plant's progress lines (tick, sim time, |E| to the last waypoint)
 ROWS_MAX = 24  # lockstep Euler on chains up to this many segments steps on float rows (plant.rows)
 
 # ------------------------------------------------------------------ exit codes

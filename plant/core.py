@@ -35,6 +35,7 @@ from bus_config.wire.codec import BadMessage, decode_claim, encode_claim_reply
 from bus_config.wire.keys import Keys
 from plant import rows
 from plant.claims import ClaimBook
+from plant.goal import GoalWatch
 from plant.integrators import Stages, stages, step
 from plant.kinematics import initial_state, null_turn, relative_rotations, tip_position
 from plant.robot import Robot, ShapeWatch
@@ -102,12 +103,12 @@ def rates_array(n: int, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[np.ndarray, n
     return v, w
 
 
-def latency_percentiles(seconds: list[float]) -> dict[str, float | None]:
-    """p50 and p99 of the lockstep tick latency, in ms."""
+def latency_percentiles(seconds: list[float], name: str = "tick") -> dict[str, float | None]:
+    """p50 and p99 of ``seconds``, in ms, as ``<name>_p50_ms`` and ``<name>_p99_ms``."""
     if not seconds:
-        return {"tick_p50_ms": None, "tick_p99_ms": None}
+        return {f"{name}_p50_ms": None, f"{name}_p99_ms": None}
     ms = np.array(seconds) * 1e3
-    return {"tick_p50_ms": float(np.percentile(ms, 50)), "tick_p99_ms": float(np.percentile(ms, 99))}
+    return {f"{name}_p50_ms": float(np.percentile(ms, 50)), f"{name}_p99_ms": float(np.percentile(ms, 99))}
 
 
 class PlantCore(CoreBase):
@@ -126,7 +127,13 @@ class PlantCore(CoreBase):
         self.k_alive_all, self.k_leader, self.k_recorder = k.seg_all("alive"), k.leader_alive(), k.recorder_alive()
         self.k_sense = [k.sense(i) for i in range(1, n + 1)]
         self.p, self.R = initial_state(n, np.array(s.lengths) if s.lengths else s.segment_length, s.init_bend)
-        self.shape = ShapeWatch(s.robot_model())  # the extremes reached and the limits broken
+        self.shape = ShapeWatch(s.robot_model(), history=False)  # the extremes reached and the limits broken
+        self.goal = GoalWatch()  # the leader's announced waypoints: for the log and the result only
+        self.progress_at = 0.0
+        # sense to command: from a round's senses (lockstep) or a tick's (realtime) to each command of it
+        self.sense_to_cmd: list[float] = []
+        self.round_opened = 0.0
+        self.sense_times: dict[int, float] = {}  # realtime: the publication time of each recent tick
         self.rejects = RejectCounter(self.log, name="plant rejected")
         self.claims = ClaimBook(n, s.claim_hold)
         self.live: set[int] = set()
@@ -177,7 +184,7 @@ class PlantCore(CoreBase):
         self.start_by, self.waited_from = now + self.s.start_timeout, now
         self.report_at = now + D.START_REPORT_EVERY
         self.timer = min(self.start_by, self.report_at)
-        return [Subscribe(self.k_cmd_all), Subscribe(self.k_control), Watch(self.k_alive_all),
+        return [Subscribe(self.k_cmd_all), Subscribe(self.k_control), Subscribe(self.k_event), Watch(self.k_alive_all),
                 Serve(self.keys.claim()), Watch(self.k_leader), Watch(self.k_recorder)]
 
     def _event(self, kind: str, segment: int = 0, detail: object = "") -> Publish:
@@ -248,9 +255,9 @@ class PlantCore(CoreBase):
     def on_message(self, key: str, payload: bytes, now: float) -> Outputs:
         try:
             if key == self.k_control:
-                if codec.decode("control", payload).command == "stop":
-                    self.stopped = True
-                    return self._progress(now)
+                return self._on_control(codec.decode("control", payload), now)
+            if key == self.k_event:
+                self._on_event(codec.decode("event", payload))
                 return []
             _, i, msg = codec.decode_key(key, payload, max_index=self.n, robot=self.s.robot)
             if _ != "cmd":
@@ -263,6 +270,7 @@ class PlantCore(CoreBase):
                 if i in self.round_cmds:
                     raise BadMessage("duplicate", f"cmd {i} repeated (two agents started with index {i}?)")
                 self.round_cmds[i] = (v, w)
+                self.sense_to_cmd.append(now - self.round_opened)
                 if turn and msg.stage == 0:
                     self.turns[i] = turn
                 if self.round_open and not (self.expected & self.live) - self.round_cmds.keys():
@@ -277,6 +285,9 @@ class PlantCore(CoreBase):
                 raise BadMessage("stale", f"cmd {i}: tick {msg.tick} is {self.tick - msg.tick} ticks old")
             self.cmd_ticks[i] = msg.tick
             self.latest_cmds[i] = (v, w, now)
+            sent = self.sense_times.get(msg.tick)
+            if sent is not None:
+                self.sense_to_cmd.append(now - sent)
             if turn:
                 self.latest_turns[i] = turn
             else:
@@ -284,6 +295,41 @@ class PlantCore(CoreBase):
         except BadMessage as exc:
             self.rejects.reject(exc.reason, str(exc), now)
         return []
+
+    def _on_event(self, msg: Any) -> None:
+        """An event on the bus: the leader's waypoints tell the plant what its log and result measure against."""
+        if self.goal.on_event(msg):
+            self.log.info("goal: %d waypoint(s), the last (%s) cm, gamma %s cm (the leader's waypoints event)",
+                          len(self.goal.waypoints or []), ", ".join(f"{c:g}" for c in self.goal.final or []),
+                          "?" if self.goal.gamma is None else f"{self.goal.gamma:g}")
+
+    def _note_tick(self, now: float) -> None:
+        """A tick's senses go out now: keep the time (realtime latency) and, every few seconds, log progress."""
+        if self.s.mode == "realtime":
+            self.sense_times[self.tick] = now
+            self.sense_times.pop(self.tick - self.max_cmd_lag - 1, None)
+        if now >= self.progress_at:
+            self.progress_at = now + D.PLANT_PROGRESS_EVERY
+            if self.tips:
+                self.log.info("%s", self.progress_line(self.tips[-1]))
+
+    def progress_line(self, tip: list[float]) -> str:
+        """``tick 120 of 4000, sim 1.20 s, |E| 0.312 cm to the last waypoint, not within gamma``."""
+        error, inside = self.goal.error(tip), self.goal.converged(tip)
+        where = ("no goal heard yet" if error is None else
+                 f"|E| {error:.3g} cm to the last waypoint, " + ("within gamma" if inside else "not within gamma"))
+        return f"tick {self.tick} of {self.ticks}, sim {self.tick * self.dt:.2f} s, {where}"
+
+    def _on_control(self, msg: Any, now: float) -> Outputs:
+        """A control message: ``stop`` ends the run at once, logged and recorded with the sender it names
+        (anyone on the open bus may send one; on the secure bus only the operator may)."""
+        sender = codec.sender_name(msg.sender) or "an unnamed sender"
+        if msg.command != "stop":
+            raise BadMessage("command", f"control command {msg.command[:40]!r} from {sender[:40]}: only stop is known")
+        self.log.warning("stop asked over the bus by %s at tick %d; ending the run", sender, self.tick)
+        self.stopped = True
+        return [self._event("control", 0, {"command": "stop", "sender": codec.sender_name(msg.sender)}),
+                *self._progress(now)]
 
     def _rates(self, i: int, msg: Any) -> tuple[tuple[Vec, Vec], Vec]:
         """What a validated command asks of segment i: ``(v_i, omega_i)`` and its null-space turn (or none)."""
@@ -401,6 +447,10 @@ class PlantCore(CoreBase):
             self.stage = 0
             if final:
                 outs += self._publish(self.p, self.R, 0, self.live - self.silent, final=True)
+        return self._finish(now, outs)
+
+    def _finish(self, now: float, outs: Outputs) -> Outputs:
+        """The end of every run: its status, a last log line of how it ended, ``run_end``."""
         if self.status == "ok" and (self.stopped or self.stop_asked):
             self.status = "stopped"
         self.t_end = now
@@ -408,6 +458,11 @@ class PlantCore(CoreBase):
         self.done = True
         self.timer = None
         self.round_open = False
+        if self.tips:  # tick 0 was reached: the run has end figures
+            end = self.goal.result(self.tips[-1] if self.tips else None)
+            error = "unknown (no goal heard)" if end["final_error"] is None else f"{end['final_error']:.6g} cm"
+            self.log.info("run end: status %s, %d ticks, final_error %s, converged %s", self.status, self.done_ticks,
+                          error, end["converged"])
         outs.append(self._event("run_end", detail={"status": self.status, "ticks": self.done_ticks}))
         return outs
 
@@ -475,8 +530,7 @@ class PlantCore(CoreBase):
         state = self.state
         self.tip_now = rows.tip(*state) if self.on_rows else tip_position(*state).tolist()
         self.tips.append(self.tip_now)
-        outs = self._watch(*((np.array(state[0]), np.array(state[1]).reshape(self.n, 3, 3)) if self.on_rows
-                             else state))
+        outs = self._watch_rows(*state) if self.on_rows else self._watch(*state)
         if self.tick == self.ticks or self.stop_asked or self.stopped:
             return self._end(now, outs)
         self.tick_started = now
@@ -490,8 +544,15 @@ class PlantCore(CoreBase):
 
     def _watch(self, p: np.ndarray, R: np.ndarray) -> Outputs:
         """This tick's shape against the robot's limits: an event for each limit a segment breaks."""
+        return self._limit_events(self.shape.observe(p, R, self.tick))
+
+    def _watch_rows(self, p_rows: list[list[float]], r_rows: list[list[float]]) -> Outputs:
+        """:meth:`_watch` of the state as float rows."""
+        return self._limit_events(self.shape.observe_rows(p_rows, r_rows, self.tick))
+
+    def _limit_events(self, broken: list[tuple[int, str, float, float]]) -> Outputs:
         return [self._event("limit", seg, {"limit": what, "value": value, "bound": bound})
-                for seg, what, value, bound in self.shape.observe(p, R, self.tick)]
+                for seg, what, value, bound in broken]
 
     def _open_round(self, stage: int, now: float, publish: Any) -> Outputs:
         """One bus round: play the sensors to the segments expected, then wait for their commands."""
@@ -499,7 +560,10 @@ class PlantCore(CoreBase):
         self.round_cmds = {}
         self.expected = self.live - self.silent
         self.round_open = True
+        if stage == 0:
+            self._note_tick(now)
         outs = publish(self.expected)
+        self.round_opened = now
         self.last_poll = now
         self.deadline = now + self.s.cmd_timeout
         self.timer = min(self.deadline, now + D.POLL)
@@ -557,7 +621,10 @@ class PlantCore(CoreBase):
                 return outs + self._open_round(stage, now, lambda active: self._publish(p_s, R_s, stage, active))
         if self.turns and finite:
             stepped = self._turned(stepped)
-            finite = bool(np.isfinite(np.asarray(stepped[0])).all() and np.isfinite(np.asarray(stepped[1])).all())
+            if self.on_rows:
+                finite = rows.all_finite(stepped[0]) and rows.all_finite(stepped[1])
+            else:
+                finite = bool(np.all(np.isfinite(stepped[0])) and np.all(np.isfinite(stepped[1])))
         self.tick_seconds.append(now - self.tick_started)
         self.stale_rounds += self.held_this_tick
         if finite:
@@ -570,10 +637,15 @@ class PlantCore(CoreBase):
     def _turned(self, state: tuple[Any, Any]) -> tuple[Any, Any]:
         """The step's null-space turns applied exactly (``plant.kinematics.null_turn``), on rows or arrays."""
         n = self.n
+        if self.on_rows:
+            turn_rows = [self.turns.get(i, ZERO) for i in range(1, n + 1)]
+            turned = rows.null_turn(state[0], state[1], turn_rows, self.dt)
+            if turned is not None:
+                return turned
         turns = np.zeros((n, 3))
         for i, w in self.turns.items():
             turns[i - 1] = w
-        if self.on_rows:
+        if self.on_rows:  # a turn of 0.1 rad or more in one step: numpy's
             p, R = null_turn(np.array(state[0]), np.array(state[1]).reshape(n, 3, 3), turns, self.dt)
             return p.tolist(), R.reshape(n, 9).tolist()
         return null_turn(state[0], state[1], turns, self.dt)
@@ -583,6 +655,7 @@ class PlantCore(CoreBase):
     def _realtime_publish(self, now: float) -> Outputs:
         """Tick k of a realtime run: note the tip, mark stale segments, play the sensors; the run may end here."""
         self.tips.append(tip_position(self.p, self.R).tolist())
+        self._note_tick(now)
         outs = self._watch(self.p, self.R) + self._mark_stale_realtime(now)
         active = self.live - self.silent
         if self.live & self.silent:  # a tick with some live segment held still (as in lockstep)
@@ -642,9 +715,11 @@ class PlantCore(CoreBase):
             "deadline_misses": self.deadline_misses, "stale_rounds": self.stale_rounds,
             "rejected": self.rejects.total, "rejected_by_reason": self.rejects.by_reason,
             "dt": self.dt, "start_missing": self.start_missing, "start_without_leader": not self.leader_at_start,
-            **latency_percentiles(self.tick_seconds), **self.shape.summary(),
+            **latency_percentiles(self.tick_seconds), **latency_percentiles(self.sense_to_cmd, "sense_to_cmd"),
+            **self.shape.summary(),
         }
 
     def result(self) -> dict:
         """The run's figures, every tick's tip and the final state (``plant_result.json``)."""
-        return {**self.stats(), "tips": self.tips, "p": np.asarray(self.p).tolist(), "R": np.asarray(self.R).tolist()}
+        return {**self.stats(), **self.goal.result(self.tips[-1] if self.tips else None), "tips": self.tips,
+                "p": np.asarray(self.p).tolist(), "R": np.asarray(self.R).tolist()}

@@ -181,20 +181,14 @@ class PccPlantCore(PlantCore):
             self.stage = 0
             if final:
                 outs += self._publish_arm(0, self.live - self.silent, final=True)
-        if self.status == "ok" and (self.stopped or self.stop_asked):
-            self.status = "stopped"
-        self.t_end = now
-        self.phase = "done"
-        self.done = True
-        self.timer = None
-        self.round_open = False
-        outs.append(self._event("run_end", detail={"status": self.status, "ticks": self.done_ticks}))
-        return outs
+        return self._finish(now, outs)
 
     # ------------------------------------------------------------------ realtime
 
     def _realtime_publish(self, now: float) -> Outputs:
-        outs = self._observe() + self._mark_stale_realtime(now)
+        outs = self._observe()
+        self._note_tick(now)
+        outs += self._mark_stale_realtime(now)
         active = self.live - self.silent
         if self.live & self.silent:
             self.stale_rounds += 1

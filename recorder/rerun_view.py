@@ -23,6 +23,7 @@ replays an MCAP at hundreds of thousands of messages per second.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import threading
@@ -34,6 +35,7 @@ from urllib.parse import quote
 import numpy as np
 import rerun as rr
 
+from bus_config.wire.codec import waypoints_from_event
 from bus_config.wire.keys import MAX_SEGMENTS
 from plant.kinematics import (
     arc_points,
@@ -44,7 +46,7 @@ from plant.kinematics import (
     segment_bases,
 )
 from recorder import rerun_save_path
-from recorder.scene import drawable_chord, drawable_point, waypoints_from_event
+from recorder.scene import drawable_chord, drawable_point
 
 APP_ID = "concord"
 ARCS = "robot/arcs"
@@ -298,8 +300,8 @@ class RerunView:
             if MAX_SEGMENTS >= msg.segments > self.segments:
                 self.segments = msg.segments
         elif kind == "term":
-            if msg.stage or not self._fresh(kind, 0, msg.tick):
-                return
+            if msg.stage or not (math.isfinite(msg.error) and msg.error >= 0.0) or not self._fresh(kind, 0, msg.tick):
+                return  # a term its receiver refuses (a NaN error) is not drawn
             t = self._time(msg.tick)
             self._error.add(msg.tick, t, msg.error)
             self._pending_terms.append((msg.tick, t, msg.waypoint))

@@ -10,7 +10,6 @@ keeps its last one.  Positions are in metres (concord works in cm).
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -22,7 +21,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from google.protobuf import descriptor_pb2
 
-from bus_config.wire.codec import BadMessage, check_rotation
+from bus_config.wire.codec import BadMessage, check_rotation, waypoints_from_event
 from bus_config.wire.keys import (
     MAX_SEGMENTS,  # scenes (and the Rerun view) draw no more: a message claiming more is hostile
 )
@@ -53,19 +52,6 @@ def scene_schema_bytes() -> bytes:
 
     add(SceneUpdate.DESCRIPTOR.file)
     return fds.SerializeToString(deterministic=True)
-
-
-def waypoints_from_event(detail: str, current: list[list[float]] | None = None) -> list[list[float]] | None:
-    """The waypoint list of a leader ``waypoints`` event (parts with ``start`` > 0 extend ``current``)."""
-    try:
-        d = json.loads(detail)
-        pts = [[float(c) for c in w] for w in d["waypoints"]]
-        start = int(d.get("start", 0))
-    except (ValueError, KeyError, TypeError):
-        return current
-    if start == 0 or current is None:
-        return pts
-    return current[:start] + pts
 
 
 def drawable_point(xyz: Sequence[float]) -> bool:

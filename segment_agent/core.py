@@ -60,6 +60,7 @@ class AgentCore(CoreBase):
         self.keys = Keys(robot)
         self.k_sense, self.k_state, self.k_cmd = self.keys.sense(index), self.keys.state(index), self.keys.cmd(index)
         self.k_event, self.k_term, self.k_leader = self.keys.event(), self.keys.term(), self.keys.leader_alive()
+        self.k_recorder = self.keys.recorder_alive()
         self.rejects = RejectCounter(self.log, name=f"seg{index} rejected")
         self.guard = TickGuard(max_ahead=D.MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=D.RESYNC_AFTER,
                                restart_after=D.RESTART_AFTER)
@@ -101,7 +102,7 @@ class AgentCore(CoreBase):
         for j in (self.i - 1, self.i + 1):
             if j >= 1 and not (self.end_at_start and j > self.i):  # the end segment has no successor to hear
                 outs += self.listen_to(j)
-        outs += [Watch(self.k_leader), Token(self.keys.alive(self.i)), Notify(self.k_event)]
+        outs += [Watch(self.k_leader), Watch(self.k_recorder), Token(self.keys.alive(self.i)), Notify(self.k_event)]
         if self.end_at_start:  # a claimed end slot: the first round need not wait for a term re-send
             outs += self._subscribe_term(now)
         self.join_by, self.quiet_by = now + D.JOIN_WAIT, now + D.NO_SENSE_WARNING
@@ -139,6 +140,10 @@ class AgentCore(CoreBase):
     # ------------------------------------------------------------------ inputs
 
     def on_liveliness(self, key: str, alive: bool, now: float) -> Outputs:
+        if key == self.k_recorder:
+            # A recorder's token comes after its subscriptions: the join reaches it now.  An event
+            # subscriber known before (the plant, a launcher) need not have been the recorder.
+            return self._announce_join(repeated=self.joined) if alive else []
         if key == self.k_leader:
             self.leader_alive = alive
             self.guard.reset("term")
@@ -469,13 +474,17 @@ class AgentCore(CoreBase):
         return [Publish(self.k_state, codec.encode_state(self.round[0], self.round[1], self.i, p, rel, waiting=True,
                                                          relay=self._relay_out()))]
 
-    def _announce_join(self) -> Outputs:
-        """The ``join`` event, once a recorder's subscription is known (sent at once, it was lost now and
-        then: the mesh had not reached the recorder yet), or after ``JOIN_WAIT`` s with none."""
+    def _announce_join(self, repeated: bool = False) -> Outputs:
+        """The ``join`` event (the shape term and realisation a resim replays this agent with), once an event
+        subscriber is known (sent at once, it was lost now and then: the mesh had not reached the recorder yet),
+        or after ``JOIN_WAIT`` s with none; and again, ``repeated``, to each recorder whose token appears."""
         self.joined = True
         self._set_timer()
-        return [self._event("join", {"keys": list(self.subscriptions), "pid": self.pid, "shape_gain": self.shape_gain,
-                                     "clamped_base": self.clamped_base, "realise": self.realise})]
+        detail = {"keys": list(self.subscriptions), "pid": self.pid, "shape_gain": self.shape_gain,
+                  "clamped_base": self.clamped_base, "realise": self.realise}
+        if repeated:
+            detail["repeated"] = True
+        return [self._event("join", detail)]
 
     def _set_timer(self) -> None:
         times = [t for t in (self.quiet_by or None, None if self.joined else self.join_by,

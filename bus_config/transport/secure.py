@@ -102,11 +102,11 @@ def grants(robot: str, segments: int, *, bridge: bool = False) -> dict[str, Gran
             put=(k.state(i), k.cmd(i)),
             sub=(k.sense(i), *states, k.term()),
             tokens=(k.alive(i),),
-            watch=(*alive, k.leader_alive()),
+            watch=(*alive, k.leader_alive(), k.recorder_alive()),
         )
     out["plant"] = Grants(
         put=(*(k.sense(i) for i in range(1, segments + 1)), k.tip(), k.event()),
-        sub=(k.seg_all("cmd"), k.control()),
+        sub=(k.seg_all("cmd"), k.control(), k.event()),  # events: the leader's waypoints, for its log
         watch=(k.seg_all("alive"), k.leader_alive(), k.recorder_alive()),
         serve=(k.claim(),),
     )

@@ -29,6 +29,7 @@ if TYPE_CHECKING:  # numpy is imported where arrays are used: an agent's process
 ROTATION_TOL = 1e-6
 #: Longest accepted Event / Control string, in characters.
 MAX_STRING = 4096
+MAX_SENDER = 80  # characters of a target's or control's sender kept in logs and events
 #: Most waypoints a Target may carry.
 MAX_TARGET_POINTS = 100_000
 #: Payloads longer than this are rejected before parsing.
@@ -68,7 +69,8 @@ _SCALARS: dict[str, tuple[str, ...]] = {
     "target": ("gamma",),
     "event": ("sim_time",),
 }
-_STRINGS: dict[str, tuple[str, ...]] = {"event": ("kind", "source", "detail"), "control": ("command",)}
+_STRINGS: dict[str, tuple[str, ...]] = {"event": ("kind", "source", "detail"), "control": ("command", "sender"),
+                                        "target": ("sender",)}
 _INDEXED = frozenset(("sense", "state", "cmd", "term"))
 #: a PCC command's realisation (docs/design.md, "PCC plant"): all four fields, or none
 PCC_FIELDS = ("length_rate", "bend_rate", "frame_rate", "damping")
@@ -92,20 +94,22 @@ def check_rotation(kind: str, name: str, r: Sequence[float]) -> None:
 
 
 def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> None:
+    values: dict[str, list[float]] = {}
     for name, n in _FIXED[kind]:
-        field = getattr(msg, name)
+        field = getattr(msg, name)[:]  # a list: one copy out of protobuf, then plain float arithmetic
         if len(field) != n:
             raise BadMessage("size", f"{kind}.{name} has {len(field)} values, expected {n}")
         if not _isfinite(sum(field)):  # a NaN or an inf among them, or a sum that overflows: look closer
             for x in field:
                 if not _isfinite(x):
                     raise BadMessage("nonfinite", f"{kind}.{name} holds {x!r}")
+        values[name] = field
     for name in _SCALARS.get(kind, ()):
         x = getattr(msg, name)
         if not _isfinite(x):
             raise BadMessage("nonfinite", f"{kind}.{name} is {x!r}")
     for name in _ROTATIONS.get(kind, ()):
-        check_rotation(kind, name, getattr(msg, name))
+        check_rotation(kind, name, values[name])
     if kind in _INDEXED:
         i = msg.index
         if i < 1 or (max_index is not None and i > max_index):
@@ -117,14 +121,16 @@ def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> 
         too_far = max_index is not None and nxt > max_index
         if (prev and not prev < msg.index) or (nxt and (nxt <= msg.index or too_far)):
             raise BadMessage("index", f"sense {msg.index}: neighbours {prev}/{nxt} out of order")
-    if kind == "cmd" and len(msg.null_omega):
-        if len(msg.null_omega) != 3:
-            raise BadMessage("size", f"cmd.null_omega has {len(msg.null_omega)} values, expected 0 or 3")
-        if not all(map(_isfinite, msg.null_omega)):
-            raise BadMessage("nonfinite", "cmd.null_omega holds NaN or inf")
-    if kind == "cmd" and any(map(msg.HasField, PCC_FIELDS)):
-        _check_pcc(msg)
-    if kind == "term" and msg.error < 0.0:
+    if kind == "cmd":
+        turn = msg.null_omega[:]
+        if turn:
+            if len(turn) != 3:
+                raise BadMessage("size", f"cmd.null_omega has {len(turn)} values, expected 0 or 3")
+            if not all(map(_isfinite, turn)):
+                raise BadMessage("nonfinite", "cmd.null_omega holds NaN or inf")
+        if any(map(msg.HasField, PCC_FIELDS)):
+            _check_pcc(msg)
+    elif kind == "term" and msg.error < 0.0:
         raise BadMessage("value", f"term.error {msg.error!r} is negative")
     elif kind == "target":
         n = len(msg.points)
@@ -177,9 +183,8 @@ def decode(
         raise BadMessage("parse", f"payload is {type(payload).__name__}, not bytes")
     if len(payload) > MAX_PAYLOAD:
         raise BadMessage("size", f"payload of {len(payload)} bytes is too large")
-    msg = cls()
     try:
-        msg.ParseFromString(bytes(payload))
+        msg = cls.FromString(payload if type(payload) is bytes else bytes(payload))
     except Exception as exc:  # DecodeError, RuntimeError, ...: all mean "does not parse"
         raise BadMessage("parse", f"{kind}: {type(exc).__name__}") from None
     try:
@@ -329,14 +334,14 @@ def encode_tip(
     return msg.SerializeToString()
 
 
-def encode_target(points: ArrayLike, gamma: float = 0.0) -> bytes:
-    """Target: one point (3,) or waypoints (M, 3); ``gamma`` 0 keeps the leader's."""
+def encode_target(points: ArrayLike, gamma: float = 0.0, sender: str = "") -> bytes:
+    """Target: one point (3,) or waypoints (M, 3); ``gamma`` 0 keeps the leader's; ``sender`` names who sends it."""
     import numpy as np
 
     a = np.asarray(points, dtype=np.float64)
     if a.size == 0 or a.size % 3 or a.size > 3 * MAX_TARGET_POINTS:
         raise ValueError(f"points needs 3*M values (1 <= M <= {MAX_TARGET_POINTS}), got shape {a.shape}")
-    msg = pb.Target(gamma=float(gamma))
+    msg = pb.Target(gamma=float(gamma), sender=sender)
     msg.points.extend(a.reshape(-1).tolist())
     return msg.SerializeToString()
 
@@ -358,9 +363,28 @@ def encode_event(
     return msg.SerializeToString()
 
 
-def encode_control(command: str) -> bytes:
-    """Control (launcher/operator -> plant), e.g. ``"stop"``."""
-    return pb.Control(command=command).SerializeToString()
+def encode_control(command: str, sender: str = "") -> bytes:
+    """Control (launcher/operator -> plant), e.g. ``"stop"``; ``sender`` names who sends it."""
+    return pb.Control(command=command, sender=sender).SerializeToString()
+
+
+def sender_name(sender: str) -> str:
+    """A target's or control's ``sender`` as logs and events carry it: its first ``MAX_SENDER`` characters, each
+    unprintable one as ``?`` (the field is any string up to ``MAX_STRING``; an event must stay valid)."""
+    return "".join(c if c.isprintable() else "?" for c in sender[:MAX_SENDER])
+
+
+def waypoints_from_event(detail: str, current: list[list[float]] | None = None) -> list[list[float]] | None:
+    """The waypoint list of a leader ``waypoints`` event (parts with ``start`` > 0 extend ``current``)."""
+    try:
+        d = json.loads(detail)
+        pts = [[float(c) for c in w] for w in d["waypoints"]]
+        start = int(d.get("start", 0))
+    except (ValueError, KeyError, TypeError):
+        return current
+    if start == 0 or current is None:
+        return pts
+    return current[:start] + pts
 
 
 def encode(msg: Message) -> bytes:
@@ -394,9 +418,8 @@ def _parse(cls: type, payload: bytes | bytearray | memoryview | None, what: str)
         raise BadMessage("parse", f"{what}: no payload")
     if len(payload) > MAX_CLAIM_PAYLOAD:
         raise BadMessage("size", f"{what} of {len(payload)} bytes is too large")
-    msg = cls()
     try:
-        msg.ParseFromString(bytes(payload))
+        msg = cls.FromString(payload if type(payload) is bytes else bytes(payload))
     except Exception as exc:  # any parse failure means "bad message"
         raise BadMessage("parse", f"{what}: {type(exc).__name__}") from None
     return msg

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from bus_config.defaults import MAX_CMD_RATE
+from bus_config.wire.codec import waypoints_from_event
 from concord.analysis.series import LimitBroken, Series
 from plant.integrators import step
 from plant.kinematics import (
@@ -30,7 +31,6 @@ from plant.kinematics import (
 )
 from recorder.mcap_read import nothing_read
 from recorder.messages import decoded
-from recorder.scene import waypoints_from_event
 
 Array = np.ndarray
 Rates = Callable[[Array, Array, int], tuple[Array, Array]]
@@ -269,10 +269,10 @@ def _integrate_final(p: Array, R: Array, cmds: dict[tuple[int, int], tuple[list[
 
 def _event_label(ev: Any) -> str | None:
     if ev.kind in MARKER_KINDS or ev.kind.startswith("fault"):
-        if ev.kind == "join" and ev.tick == 0:
-            return None  # the start-up joins
-        who = f" seg{ev.segment}" if ev.segment else ""
         d = _json(ev.detail)
+        if ev.kind == "join" and (ev.tick == 0 or d.get("repeated")):
+            return None  # the start-up joins, and an agent's join told again to a recorder that came later
+        who = f" seg{ev.segment}" if ev.segment else ""
         what = d.get("spec") or d.get("fault") or d.get("type") or ""
         return f"{ev.kind}{who}" + (f": {what}" if what else "")
     return None

@@ -252,8 +252,10 @@ def _shape_lines(summary: dict) -> list[str]:
         return []
     lo = min(r[0] for r in summary["length_range"])
     hi = max(r[1] for r in summary["length_range"])
-    lines = [f"shape {summary.get('shape', '?')}: largest junction angle {summary['max_junction_angle']:.3g} rad, "
-             f"bends up to {summary['max_bend']:.3g} rad, chords {lo:.3g} to {hi:.3g} cm"]
+    pcc = summary.get("plant") == "pcc"  # a PCC plant's lengths are its arcs', the paper's model's its chords
+    shape = "PCC arcs" if pcc else f"shape {summary.get('shape', '?')}"
+    lines = [f"{shape}: largest junction angle {summary['max_junction_angle']:.3g} rad, "
+             f"bends up to {summary['max_bend']:.3g} rad, {'arc lengths' if pcc else 'chords'} {lo:.3g} to {hi:.3g} cm"]
     first = summary.get("first_violation")
     if first:
         lines.append(f"robot limits broken {summary['limit_violations']} time(s); first at tick {first['tick']}: "
@@ -294,9 +296,13 @@ def _run_lines(summary: dict) -> list[str]:
     if secure:
         lines.append(f"secure bus: router with passwords and access control{', TLS' if secure.get('tls') else ''}"
                      f" (credentials in {secure.get('creds')})")
+    for stop in summary.get("bus_stops") or []:
+        lines.append(f"stopped over the bus at sim {stop['sim_time']:.2f} s by {stop['sender'] or 'an unnamed sender'}"
+                     " (anyone on an open bus may send a stop: --secure)")
     for change in summary.get("target_changes") or []:
         last = change["waypoints"][-1]
-        lines.append(f"target changed over the bus at sim {change['sim_time']:.2f} s: {len(change['waypoints'])} "
+        lines.append(f"target changed over the bus at sim {change['sim_time']:.2f} s"
+                     f" by {change.get('sender') or 'an unnamed sender'}: {len(change['waypoints'])} "
                      f"waypoint(s), to ({', '.join(f'{c:g}' for c in last)}); the error above is to the target in "
                      "force at the end")
     outcomes = summary.get("fault_outcomes") or []

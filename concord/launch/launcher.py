@@ -100,6 +100,9 @@ class Launch:
     stale: float = D.STALE
     start_timeout: float = START_TIMEOUT
     progress: bool = False
+    #: the launcher's own monitor session (progress, events for the summary); a benchmark runs without it, so
+    #: that only the control loop's processes are on the bus
+    monitor: bool = True
     children: dict[str, Child] = field(default_factory=dict)
     record: Path | None = None  # the MCAP the recorder writes (None: no file)
     faults: list = field(default_factory=list)  # concord.faults.Fault, fired during the run
@@ -529,7 +532,7 @@ class Launcher:
             running = self.children["plant"].popen.poll() is None  # no bus to join once it has ended
             if self.opts.faults and running:
                 self.start_faults()
-            if running:
+            if running and self.opts.monitor:
                 bar = Progress(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile, tty=self.opts.progress,
                                events=self.events)
                 bar.waypoints = len(self.waypoints)
@@ -668,23 +671,43 @@ class Launcher:
             initial_length=cfg.initial_length, mcap=str(self.opts.record) if self.opts.record else None,
             extra=extra,
         )
+        stops = bus_stops(self.events)
+        if stops:
+            summary["bus_stops"] = stops
         return with_target_changes(summary, target_changes(self.events), np.array(result["tips"]), cfg.gamma)
 
 
 def target_changes(events: list[tuple[int, object]]) -> list[dict]:
     """The targets the leader took over the bus during the run, each as its ``target`` event and the waypoint
     list its next ``waypoints`` events carried: ``{"tick", "sim_time", "waypoints": [[x, y, z], ...]}``."""
-    from recorder.scene import waypoints_from_event
+    from bus_config.wire.codec import waypoints_from_event
 
     changes: list[dict] = []
     for _t, ev in sorted(events, key=lambda item: item[0]):
         if ev.source != "leader":  # type: ignore[attr-defined]
             continue
         if ev.kind == "target":  # type: ignore[attr-defined]
-            changes.append({"tick": ev.tick, "sim_time": ev.sim_time, "waypoints": None})  # type: ignore[attr-defined]
+            changes.append({"tick": ev.tick, "sim_time": ev.sim_time, "waypoints": None,  # type: ignore[attr-defined]
+                            "sender": _detail(ev).get("sender", "")})
         elif ev.kind == "waypoints" and changes and '"repeated"' not in ev.detail:  # type: ignore[attr-defined]
             changes[-1]["waypoints"] = waypoints_from_event(ev.detail, changes[-1]["waypoints"])  # type: ignore
     return [c for c in changes if c["waypoints"]]
+
+
+def _detail(ev: object) -> dict:
+    """An event's JSON detail as a dict ({} for free text)."""
+    try:
+        detail = json.loads(ev.detail)  # type: ignore[attr-defined]
+    except ValueError:
+        return {}
+    return detail if isinstance(detail, dict) else {}
+
+
+def bus_stops(events: list[tuple[int, object]]) -> list[dict]:
+    """Every stop the plant took over the bus (``control`` events): ``{"tick", "sim_time", "sender"}``."""
+    return [{"tick": ev.tick, "sim_time": ev.sim_time, "sender": _detail(ev).get("sender", "")}  # type: ignore
+            for _t, ev in sorted(events, key=lambda item: item[0])
+            if ev.source == "plant" and ev.kind == "control"]  # type: ignore[attr-defined]
 
 
 def with_target_changes(summary: dict, changes: list[dict], tips: np.ndarray, gamma: float) -> dict:

@@ -154,8 +154,9 @@ def ensure_wheelhouse(log: Log = _log) -> float:
         CACHE.mkdir(parents=True, exist_ok=True)
         sh([sys.executable, "-m", "pip", "wheel", "--quiet", "--wheel-dir", str(tmp), *reqs], timeout=1800)
         (tmp / "DONE").write_text("\n".join(reqs))
-        for old in CACHE.glob("wheelhouse-*"):  # other dependency lists: stale
-            shutil.rmtree(old, ignore_errors=True)
+        for old in CACHE.glob("wheelhouse-*"):  # other dependency lists: stale (not the one just built)
+            if old != tmp:
+                shutil.rmtree(old, ignore_errors=True)
         shutil.move(str(tmp), str(cached))
     target = ROOT / "wheels"
     shutil.rmtree(target, ignore_errors=True)
@@ -337,6 +338,8 @@ class Compose:
             "CONCORD_TARGET": ",".join(map(str, TARGETS[0])), "CONCORD_RUNS": str(runs),
             "CONCORD_ROUTER_PORT": str(port), "CONCORD_ROUTER_BIND": "127.0.0.1", "CONCORD_ROBOT": ROBOT,
             "CONCORD_RUN": RUN,
+            # the paper's law, whose realtime loop has the closed-form bound test_compose.py asserts
+            "CONCORD_SHAPE": "free",
         }
 
     def __call__(self, *args: str, timeout: float = 1800, check: bool = True) -> subprocess.CompletedProcess:
@@ -386,7 +389,7 @@ def send_target(port: int, target: tuple[float, float, float], robot: str = ROBO
         pub = bus.publisher(keys.Keys(robot).target())
         if not pub.wait_matching(10.0):
             raise AssertionError("no subscriber of the target key (the leader) is reachable through the router")
-        pub(codec.encode_target([target]))
+        pub(codec.encode_target([target], sender="compose-test"))
         time.sleep(0.2)  # let the put leave before the session closes
     finally:
         bus.close()
@@ -403,7 +406,8 @@ def run(segments: int = 5, log: Log = _log, keep_runs: Path | None = None) -> di
     _compose_run(segments, log, keep_runs, timings, results)
     timings["total"] = time.monotonic() - t_all
     assert results["leftover_containers"] == 0 and results["leftover_networks"] == 0, results
-    assert results["mcap_complete"], "the recorder did not finish its MCAP on docker-compose down (SIGTERM)"
+    assert results["mcap_complete"], ("the recorder did not finish its MCAP on SIGTERM; its log:\n"
+                                      f"{results.get('recorder_log')}")
     for phase in ("first", "second_with_one_killed", "third_after_reclaim"):
         r = results[phase]
         # In sim time the tip error decays like eq. 26 with the compose default gain: measured within
@@ -471,6 +475,20 @@ def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict,
         results["third_after_reclaim"] = third
         log(f"slot {victim_slot} reclaimed, converged to {TARGETS[2]}: {third}")
         results["mcap_messages_read"] = rec.tail.messages
+
+        # The plant ends its run on SIGTERM: its log has shown progress, its last line and its result say
+        # how the run ended, measured against the leader's last target (the plant heard its waypoints).
+        compose("stop", "--timeout", "20", "plant", timeout=120)
+        plant_log = compose.logs(compose.containers("plant")[0])
+        result = json.loads((runs / RUN / "plant_result.json").read_text())
+        results["plant_end"] = {k: result.get(k) for k in ("status", "final_target", "final_error", "converged")}
+        results["plant_end"]["tip_error"] = math.dist(result["tips"][-1], TARGETS[2])
+        results["plant_end"]["progress_lines"] = sum("to the last waypoint" in ln for ln in plant_log.splitlines())
+        results["plant_end"]["end_line"] = next((ln for ln in plant_log.splitlines() if "run end:" in ln), None)
+        # The recorder finishes its MCAP on SIGTERM (as docker-compose down sends it)
+        recorder = compose.containers("recorder")
+        compose("stop", "--timeout", "20", "recorder", timeout=120)
+        results["recorder_log"] = compose.logs(recorder[0])[-3000:] if recorder else "(no recorder container)"
     except BaseException:
         log("FAILED; the last container logs:\n" + compose.tail_logs())
         raise

@@ -31,13 +31,20 @@ def test_compose_scale_kill_and_reclaim() -> None:
     res = out["results"]
     assert res["slots"] == [1, 2, 3, 4, 5]
     step = 1.0 / 100  # the compose default: realtime at 100 Hz, time scale 1 (docs/compose.md)
-    fastest = -math.log(1.0 - rct.GAIN * step) / step  # Euler's (1 - K dt)^k: no delay or hold decays faster
+    # The term answers the tip of the tick before: the tip's own root is the larger root of z^2 - z + K dt = 0
+    # (concord.faults.margin, lags of an undelayed realtime loop), a little faster than Euler's 1 - K dt.
+    fastest = -math.log((1.0 + math.sqrt(1.0 - 4.0 * rct.GAIN * step)) / 2.0) / step
     for phase in ("first", "second_with_one_killed", "third_after_reclaim"):
         r = res[phase]
-        # |E| reaches gamma no sooner than the undelayed discrete law allows (eq. 26 stepped with Euler), to a
-        # sample; the live segments' stale commands and the hold can only make it later
+        # |E| reaches gamma no sooner than the tip's own root allows, to a sample; the live segments' stale
+        # commands and the hold can only make it later
         assert r["time_to_converge"] >= math.log(r["initial_error"] / rct.TOL) / fastest - 2 * step, (phase, r)
     assert res["leftover_containers"] == 0 and res["leftover_networks"] == 0
+    end = res["plant_end"]
+    assert end["status"] == "stopped" and end["final_target"] == list(rct.TARGETS[2])
+    assert end["final_error"] == end["tip_error"] and end["converged"] is (end["tip_error"] < rct.TOL)
+    assert end["converged"], end  # the third target was reached and held before the stop
+    assert end["progress_lines"] >= 1 and "final_error" in end["end_line"] and "converged True" in end["end_line"]
 
 
 def test_mcap_tail_reads_a_file_being_written(tmp_path: Path) -> None:

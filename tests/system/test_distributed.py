@@ -157,10 +157,12 @@ def test_agents_subscribe_only_to_local_keys(tmp_path: Path) -> None:
         up.wait(timeout=300)
     for i in range(1, n + 1):
         stats = _stats(tmp_path / "run" / "logs" / f"seg{i}.log")
-        expected = {f"concord/arm/seg/{i}/sense", f"concord/arm/seg/{i + 1}/state"}
+        expected = {f"concord/arm/seg/{i}/sense"}
         if i > 1:
             expected.add(f"concord/arm/seg/{i - 1}/state")
-        if i == n:
+        if i < n:
+            expected.add(f"concord/arm/seg/{i + 1}/state")
+        else:  # the end segment has no successor to hear, and takes the leader's term
             expected.add("concord/arm/leader/term")
         assert set(stats["subscriptions"]) == expected, i
         assert stats["numpy_loaded"] is False, i  # the agent runs on plain floats (its RSS stays small)

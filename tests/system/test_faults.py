@@ -27,6 +27,7 @@ from concord.analysis.runlog import RunLog, read_run
 from concord.config import ConfigError, make_config
 from concord.faults.inject import parse_fault
 from concord.faults.margin import Lags, model_margin, root_radius, rotation_coupling
+from plant.kinematics import null_turn
 from recorder.mcap_read import read_messages
 
 pytestmark = pytest.mark.slow
@@ -83,18 +84,34 @@ def global_frames(run: RunLog) -> np.ndarray:
     return R
 
 
+def null_turns(run: RunLog) -> np.ndarray:
+    """``(T, N, 3)``: each tick's null-space turns (shape continuity) as the commands of its first stage carry
+    them, zero where a command carries none."""
+    turns = np.zeros((len(run.ticks), run.segments, 3))
+    for _c, _l, _p, _s, data in read_messages(run.path, ["cmd"]):
+        msg = codec.decode("cmd", data)
+        if msg.stage == 0 and msg.tick < len(run.ticks) and len(msg.null_omega) == 3:
+            turns[msg.tick, msg.index - 1] = list(msg.null_omega)
+    return turns
+
+
 def law_residual(run: RunLog) -> tuple[np.ndarray, np.ndarray]:
     """Per tick k, ``|sum_i R_i u_i + K E_k|`` with ``u_i = v_i + omega_i x p_i`` (``G G^+ u = u``, eq. 4) and the
-    rates read back from the recorded states (``p += dt v``, ``R <- R exp(dt omega)``); and its round-off bound:
-    a difference of two ticks' chords over dt and a few products per segment, summed over N."""
+    rates read back from the recorded states (``p += dt v``, ``R <- R exp(dt omega)``), once the plant's null-space
+    turn of each step (which leaves every global chord as it is) is undone; and its round-off bound: a
+    difference of two ticks' chords over dt and a few products per segment, summed over N."""
     R = global_frames(run)
-    step = np.einsum("knji,knjl->knil", R[:-1], R[1:])  # R_k^T R_{k+1} = exp(dt omega)
+    p_next, R_next = run.p[1:].copy(), R[1:].copy()
+    turns = null_turns(run)[: len(R) - 1]
+    if turns.any():
+        p_next, R_next = null_turn(p_next, R_next, -turns, run.dt)  # exp(-x) undoes exp(x) to a few ulps
+    step = np.einsum("knji,knjl->knil", R[:-1], R_next)  # R_k^T R_{k+1} = exp(dt omega)
     angle = np.arccos(np.clip((np.trace(step, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0))
     axis = np.stack([step[..., 2, 1] - step[..., 1, 2], step[..., 0, 2] - step[..., 2, 0],
                      step[..., 1, 0] - step[..., 0, 1]], axis=-1)
     scale = np.where(angle > 1e-8, angle / (2 * np.sin(np.maximum(angle, 1e-300))), 0.5)
     omega = axis * scale[..., None] / run.dt
-    v = (run.p[1:] - run.p[:-1]) / run.dt
+    v = (p_next - run.p[:-1]) / run.dt
     u_global = np.einsum("knij,knj->kni", R[:-1], v + np.cross(omega, run.p[:-1]))
     error = run.tips[:-1] - run.waypoints[-1]
     residual = np.linalg.norm(u_global.sum(axis=1) + run.gain * error, axis=1)
@@ -363,8 +380,9 @@ def test_realtime_at_a_rate_below_one_over_stale_still_moves(tmp_path: Path) -> 
     neighbour's state and the term of the tick before): tick 0's commands have neither (E_1 = E_0), then no
     root is slower than the largest modulus rho and none faster than the tip's own ``z^2 - z + h K = 0``."""
     run_dir = tmp_path / "run"
-    with Up(["--segments", "3", "--duration", "4", "--mode", "realtime", "--rate", "5", "--no-record", "--json"],
-            run_dir) as up:
+    # the paper's law (the roots below are its loop's; at dt 0.2 s the default shape gain is past its bound)
+    flags = ["--segments", "3", "--duration", "4", "--mode", "realtime", "--rate", "5", "--shape", "free"]
+    with Up([*flags, "--no-record", "--json"], run_dir) as up:
         code = up.wait(timeout=300)
         summary = up.summary()
     assert code in (0, 1), up.stderr[-2000:]
@@ -438,7 +456,7 @@ def test_a_plant_started_again_runs_with_the_same_agents_and_leader(procs, tmp_p
     run = read_run(mcap)
     assert run.runs_in_file == 2 and run.tips.tolist() == second["tips"]
     check = resim_check(mcap)
-    assert check["runs"] == 2 and check["mismatches"] == 0, check
+    assert check["runs"] == 2 and check["mismatches"] == 0, json.dumps(check)[:3000]
     assert check["commands_checked"] == 3 * (100 + 50), check
 
 

@@ -23,11 +23,11 @@ def test_the_summary_is_of_the_target_in_force(tmp_path: Path) -> None:
             watch.wait_tick(100)
             pub = watch.bus.publisher(watch.bus.keys.target())
             pub.wait_matching(10.0)
-            pub(codec.encode_target([new]))
+            pub(codec.encode_target([new], sender="operator-ana"))
             assert up.wait(timeout=300) == 0, up.stderr[-2000:]
     summary = up.summary()
     (change,) = summary["target_changes"]
-    assert change["waypoints"] == [new] and change["tick"] >= 100
+    assert change["waypoints"] == [new] and change["tick"] >= 100 and change["sender"] == "operator-ana"
     assert summary["final_target"] == new and summary["scenario_target"] == [-1.5, 3.5, 0.0]
     tips = np.array(json.loads((run_dir / "plant_result.json").read_text())["tips"])
     assert summary["final_error"] == float(np.linalg.norm(tips[-1] - new))
@@ -38,4 +38,30 @@ def test_the_summary_is_of_the_target_in_force(tmp_path: Path) -> None:
     assert summary["final_error"] <= 1.01 * e0 * math.exp(-GAIN * DT * (k - 2))
     assert summary["final_error"] >= 0.99 * e0 * math.exp(-GAIN * DT * (k + 1))  # and no faster than the law allows
     assert summary["converged"] and math.isfinite(summary["final_error"])
-    assert "target changed over the bus" in up.stdout
+    assert "target changed over the bus at sim" in up.stdout and "by operator-ana" in up.stdout
+    assert "new target over the bus from operator-ana" in (run_dir / "logs" / "leader.log").read_text()
+
+
+def test_a_stop_over_the_bus_is_logged_recorded_and_summarised_with_its_sender(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    run_dir = tmp_path / "run"
+    with Up(["--duration", "400", "--json"], run_dir) as up:
+        with TipWatch(endpoint_of(run_dir)) as watch:
+            watch.wait_tick(50)
+            pub = watch.bus.publisher(watch.bus.keys.control())
+            pub.wait_matching(10.0)
+            pub(codec.encode_control("stop", "mallory"))
+            code = up.wait(timeout=300)
+    assert code == 3, up.stderr[-2000:]  # the plant did not finish its run: exit 3, with a summary of it
+    summary = up.summary()
+    (stop,) = summary["bus_stops"]
+    assert stop["sender"] == "mallory" and stop["tick"] >= 50 and summary["status"] == "stopped"
+    assert summary["ticks"] < 40_000
+    assert "stopped over the bus at sim" in up.stdout and "by mallory" in up.stdout
+    assert "stop asked over the bus by mallory" in (run_dir / "logs" / "plant.log").read_text()
+    with open(run_dir / "run.mcap", "rb") as f:  # read back by the mcap library, as any other tool would
+        recorded = [codec.decode("event", m.data) for _s, ch, m in make_reader(f).iter_messages()
+                    if ch.topic.endswith("/event")]
+    (control,) = [e for e in recorded if e.kind == "control"]
+    assert json.loads(control.detail) == {"command": "stop", "sender": "mallory"} and control.source == "plant"

@@ -23,7 +23,8 @@ ALLOWED = {
     "concord": set(PACKAGES),
 }
 #: the sans-IO cores and what they are made of: messages and the time in, messages and timers out
-CORES = ("plant/core.py", "plant/claims.py", "segment_agent/core.py", "tip_leader/core.py", "recorder/core.py",
+CORES = ("plant/core.py", "plant/pcc_core.py", "plant/goal.py", "plant/claims.py",
+         "segment_agent/core.py", "tip_leader/core.py", "recorder/core.py",
          "bus_config/node/core.py", "bus_config/node/guards.py", "bus_config/transport/loopback.py")
 #: modules that give a clock, a thread or another process; a core imports none of them
 IO_MODULES = {"zenoh", "time", "datetime", "asyncio", "concurrent", "multiprocessing", "subprocess", "socket",

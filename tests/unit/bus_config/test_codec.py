@@ -33,7 +33,7 @@ SIZES: dict[str, dict[str, int]] = {
     "tip": {"tip": 3, "r_end": 9},
 }
 ROTATIONS = {"sense": "rel", "state": "rel", "tip": "r_end"}
-STRINGS = {"event": ("kind", "source", "detail"), "control": ("command",)}
+STRINGS = {"event": ("kind", "source", "detail"), "control": ("command", "sender"), "target": ("sender",)}
 #: the float evaluation of R R^T and det R differs from the exact value by far less than this (|entries| <= ~1)
 ROUND_OFF = 1e-12
 FUZZ = settings(max_examples=300, deadline=None, database=None,

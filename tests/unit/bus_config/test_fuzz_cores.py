@@ -482,6 +482,23 @@ def test_rerun_view_keeps_an_extrapolated_time_on_its_timeline(tmp_path: Any) ->
 
 
 @pytest.mark.filterwarnings("error::RuntimeWarning", "error:send_columns")
+def test_rerun_view_draws_no_term_whose_error_its_receiver_refuses(tmp_path: Any) -> None:
+    """A term with a NaN or negative |E| (the fuzz above once fed one) is not drawn; the genuine ones are."""
+    from recorder.messages import parse
+    from recorder.rerun_view import ERROR, RerunView, close_stream, open_stream
+
+    path = str(tmp_path / "v.rrd")
+    rec = open_stream("save:" + path)
+    view = RerunView(rec, every=1)
+    for tick, error in enumerate([1.5, math.nan, -1.0, math.inf, 0.5]):
+        view.add("tip", parse("tip", valid("tip", tick=tick)))
+        view.add("term", parse("term", codec.encode_term(tick, 0, 2, [0.1, 0.0, 0.0], 0, error)))
+    view.flush(final=True)
+    close_stream(rec)
+    assert rrd_numbers(path)[f"/{ERROR}"] == [1.5, 0.5]
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning", "error:send_columns")
 @given(data=st.data())
 @settings(max_examples=10, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 def test_rerun_view_draws_anything_it_is_fed_and_only_finite_numbers(

@@ -1,10 +1,13 @@
 """The plant's protocol (plant/core.py) driven input by input with explicit times: the start wait, the lockstep
-barrier and its timeouts, stops, the leader's absence, and the realtime period with its deadline misses."""
+barrier and its timeouts, stops, the leader's absence, the realtime period with its deadline misses, what
+the plant learns of the goal (its progress lines, its last line and its result: a compose run is watched
+through them) and its sense-to-command latency."""
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 from typing import Any
 
 import numpy as np
@@ -15,6 +18,7 @@ from bus_config.node.core import Outputs, Publish
 from bus_config.wire import codec
 from bus_config.wire.keys import Keys
 from plant.core import PlantCore, PlantSettings
+from plant.goal import GoalWatch
 from plant.integrators import step
 from plant.kinematics import initial_state, tip_position
 
@@ -326,15 +330,45 @@ def test_a_late_timer_after_the_plant_itself_paused_extends_the_deadline() -> No
     assert stale.segment == 2
 
 
-def test_a_control_stop_ends_the_run_at_once() -> None:
+def test_an_unknown_control_command_is_counted_and_changes_nothing() -> None:
+    plant = running()
+    plant.answer(0.0)
+    assert plant._take(plant.core.on_message(K.control(), codec.encode_control("noop", "mallory"), 0.1)) == []
+    assert plant.core.rejects.by_reason == {"command": 1} and not plant.core.done
+
+
+def test_a_control_stop_ends_the_run_at_once_logged_and_recorded_with_its_sender(
+        caplog: pytest.LogCaptureFixture) -> None:
     plant = running()
     plant.answer(0.0)
     plant.answer(0.0, (1,))
-    outs = plant._take(plant.core.on_message(K.control(), codec.encode_control("stop"), 0.1))
+    with caplog.at_level("WARNING"):
+        outs = plant._take(plant.core.on_message(K.control(), codec.encode_control("stop", "operator-ana"), 0.1))
     assert plant.core.done and plant.core.status == "stopped" and plant.core.done_ticks == 2
+    (control,) = events(outs, "control")
+    assert control.source == "plant" and control.tick == 1  # the tick whose round it arrived in
+    assert json.loads(control.detail) == {"command": "stop", "sender": "operator-ana"}
+    assert "stop asked over the bus by operator-ana at tick 1" in caplog.text
     assert json.loads(events(outs, "run_end")[0].detail) == {"status": "stopped", "ticks": 2}
     assert all(s.final for s in decoded(outs, "sense"))
-    assert plant._take(plant.core.on_message(K.control(), codec.encode_control("noop"), 0.2)) == []
+
+
+def test_a_stop_from_a_sender_of_any_length_or_character_is_recorded_validly() -> None:
+    plant = running()
+    plant.answer(0.0)
+    sender = "\n" * codec.MAX_STRING
+    outs = plant._take(plant.core.on_message(K.control(), codec.encode_control("stop", sender), 0.1))
+    (control,) = events(outs, "control")
+    codec.decode("event", codec.encode_event("control", "plant", detail=control.detail))
+    assert json.loads(control.detail)["sender"] == "?" * codec.MAX_SENDER and plant.core.status == "stopped"
+
+
+def test_a_stop_with_no_sender_says_so() -> None:
+    plant = running()
+    plant.answer(0.0)
+    outs = plant._take(plant.core.on_message(K.control(), codec.encode_control("stop"), 0.1))
+    assert json.loads(events(outs, "control")[0].detail)["sender"] == ""
+    assert plant.core.status == "stopped"
 
 
 def test_a_stop_signal_ends_the_run_after_the_whole_step() -> None:
@@ -471,3 +505,107 @@ def test_realtime_ends_after_its_ticks_with_a_final_sense() -> None:
     assert plant.core.done and plant.core.done_ticks == 20
     assert all(s.final and s.realtime for s in decoded(outs, "sense")[-3:])
     assert json.loads(events(outs, "run_end")[0].detail) == {"status": "ok", "ticks": 20}
+
+
+# ------------------------------------------------------------------ the goal, progress and latency
+
+
+
+def leader_waypoints(points: list[list[float]], gamma: float, *, start: int = 0, source: str = "leader") -> bytes:
+    return codec.encode_event("waypoints", source, tick=0, detail={"waypoints": points, "start": start,
+                                                                   "total": len(points), "gain": 1.0, "gamma": gamma})
+
+
+class Event:
+    def __init__(self, payload: bytes) -> None:
+        msg = codec.decode("event", payload)
+        self.source, self.kind, self.detail = msg.source, msg.kind, msg.detail
+
+
+def test_the_goal_is_the_last_waypoint_the_leader_announced() -> None:
+    goal = GoalWatch()
+    assert goal.result([0.0, 0.0, 1.0]) == {"final_target": None, "final_error": None, "converged": None}
+    assert not goal.on_event(Event(leader_waypoints([[9.0, 9.0, 9.0]], 0.5, source="seg2")))  # not the leader's
+    assert not goal.on_event(Event(codec.encode_event("join", "leader", detail={"waypoints": [[1, 2, 3]]})))
+    assert goal.on_event(Event(leader_waypoints([[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]], 0.25)))
+    assert goal.on_event(Event(leader_waypoints([[0.0, 4.0, 0.0]], 0.25, start=2)))  # a second part
+    assert goal.waypoints == [[1.0, 2.0, 0.0], [3.0, 4.0, 0.0], [0.0, 4.0, 0.0]] and goal.gamma == 0.25
+    assert not goal.on_event(Event(leader_waypoints([[1.0, 2.0, 0.0], [3.0, 4.0, 0.0], [0.0, 4.0, 0.0]], 0.25)))
+    tip = [0.3, 4.0, 0.4]
+    assert goal.error(tip) == pytest.approx(0.5, rel=1e-15)  # a 3-4-5 triangle scaled by 0.1
+    assert goal.converged(tip) is False and goal.converged([0.0, 4.0, 0.2]) is True
+    # a hostile announcement (a NaN waypoint, which JSON spells NaN) changes nothing
+    bad = codec.encode_event("waypoints", "leader", detail='{"waypoints": [[NaN, 0, 0]], "gamma": 0.1}')
+    assert not goal.on_event(Event(bad)) and goal.final == [0.0, 4.0, 0.0] and goal.gamma == 0.25
+
+
+def test_the_plant_logs_progress_and_ends_with_final_error_and_converged(caplog: pytest.LogCaptureFixture) -> None:
+    final = [0.5, 2.0, 0.0]
+    with caplog.at_level(logging.INFO, logger="test.plant"):
+        plant = Plant(duration=0.05)
+        plant._take(plant.core.on_message(K.event(), leader_waypoints([final], 0.01), 0.0))
+        plant.up(0.0)
+        for k in range(5):
+            plant.answer(0.001 * k)
+    assert plant.core.done and plant.core.status == "ok"
+    result = plant.core.result()
+    tip = np.array(result["tips"][-1])
+    expected = math.dist(tip.tolist(), final)
+    assert result["final_target"] == final and result["final_error"] == pytest.approx(expected, rel=1e-15)
+    assert result["converged"] is (expected < 0.01)
+    lines = [r.getMessage() for r in caplog.records]
+    assert any(ln.startswith("tick 0 of 5, sim 0.00 s, |E| ") and "to the last waypoint" in ln for ln in lines)
+    (end,) = [ln for ln in lines if ln.startswith("run end:")]
+    assert f"final_error {expected:.6g} cm" in end and f"converged {expected < 0.01}" in end
+
+
+def test_without_a_goal_the_plant_says_so(caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO, logger="test.plant"):
+        plant = running(duration=0.02)
+        for k in range(2):
+            plant.answer(0.001 * k)
+    assert plant.core.result()["final_error"] is None
+    assert any("final_error unknown (no goal heard)" in r.getMessage() for r in caplog.records)
+    assert any("no goal heard yet" in r.getMessage() for r in caplog.records)
+
+
+def test_progress_lines_come_every_few_seconds_of_the_plants_clock(caplog: pytest.LogCaptureFixture) -> None:
+    every = D.PLANT_PROGRESS_EVERY
+    with caplog.at_level(logging.INFO, logger="test.plant"):
+        plant = running(duration=1.0)
+        for k in range(100):  # 100 ticks over 4.5 progress periods of the injected clock
+            plant.answer(k * 4.5 * every / 100)
+    progress = [r.getMessage() for r in caplog.records if r.getMessage().startswith("tick ")]
+    assert len(progress) == 5  # at 0, 1, 2, 3 and 4 periods
+
+
+def test_lockstep_sense_to_command_latency_is_each_commands_wait_after_its_round() -> None:
+    plant = running(duration=0.02)
+    plant.cmd(1, 0.002)
+    plant.cmd(2, 0.005)
+    plant.cmd(3, 0.011)  # the round of tick 0 opened at 0.0
+    plant.answer(0.02)  # tick 1's round opened at 0.011
+    stats = plant.core.stats()
+    assert plant.core.sense_to_cmd == pytest.approx([0.002, 0.005, 0.011, 0.009, 0.009, 0.009], abs=1e-15)
+    assert stats["sense_to_cmd_p50_ms"] == pytest.approx(9.0) and stats["sense_to_cmd_p99_ms"] <= 11.0
+
+
+def test_realtime_sense_to_command_latency_is_from_the_senses_of_the_tick_answered() -> None:
+    plant = realtime()
+    plant.cmd(1, 0.004, tick=0)  # the senses of tick 0 went out at 0.0
+    t1 = tick(plant)  # tick 1 at 0.01
+    plant.cmd(2, t1 + 0.0025, tick=1)
+    plant.cmd(3, t1 + 0.003, tick=0)  # an answer to the older tick: its own sense time
+    assert plant.core.sense_to_cmd == pytest.approx([0.004, 0.0025, 0.013], abs=1e-12)
+
+
+def test_the_plant_takes_events_but_is_not_moved_by_them() -> None:
+    """Events only inform the log: a hostile one is counted, and the state does not change."""
+    plant = running()
+    before = plant.core.p.copy()
+    assert plant._take(plant.core.on_message(K.event(), b"\xff\x00garbage", 0.0)) == []
+    assert sum(plant.core.rejects.by_reason.values()) == 1
+    plant._take(plant.core.on_message(K.event(), leader_waypoints([[1.0, 1.0, 1.0]], 0.1), 0.0))
+    assert np.array_equal(plant.core.p, before) and events(plant.outs, "waypoints") == []
+
+

@@ -10,6 +10,7 @@ unmarked, at most once per RESEND_AFTER per neighbour; an unmarked copy (an answ
 
 from __future__ import annotations
 
+import json
 import logging
 from typing import Any
 
@@ -128,7 +129,8 @@ def assert_command(cmd: Any, expected: tuple[np.ndarray, np.ndarray]) -> None:
 def test_start_declares_its_sense_its_neighbours_the_leader_and_its_token() -> None:
     agent = Driven(2)
     assert agent.outs == [Subscribe(K.sense(2)), Subscribe(K.state(1)), Watch(K.alive(1)), Subscribe(K.state(3)),
-                          Watch(K.alive(3)), Watch(K.leader_alive()), Token(K.alive(2)), Notify(K.event())]
+                          Watch(K.alive(3)), Watch(K.leader_alive()), Watch(K.recorder_alive()), Token(K.alive(2)),
+                          Notify(K.event())]
     first = Driven(1)
     assert [o.key for o in first.outs if type(o) is Subscribe] == [K.sense(1), K.state(2)]  # no segment 0
     end = Driven(3, end=True)  # a claimed end slot listens to the term from the start
@@ -479,6 +481,24 @@ def test_the_join_goes_out_on_the_timer_when_no_subscriber_is_known() -> None:
     (join,) = events(agent.timer(5.0 + D.JOIN_WAIT))
     assert join.kind == "join"
     assert agent.core.on_matched(K.event(), 20.0) == []  # once
+
+
+def test_a_recorder_whose_token_appears_hears_the_join_first_or_again() -> None:
+    """An event subscriber known first may be the plant or a launcher, not the recorder: the recorder's token
+    (declared after its subscriptions) brings the join to it, again if it was out already."""
+    agent = Driven(1, pid=77, shape_gain=5.0)
+    assert Watch(K.recorder_alive()) in agent.outs
+    (first,) = events(agent.core.on_matched(K.event(), 1.0))  # the plant's subscription
+    (again,) = events(agent.core.on_liveliness(K.recorder_alive(), True, 2.0))
+    assert (again.kind, again.segment) == ("join", 1)
+    detail = json.loads(again.detail)
+    assert detail["repeated"] is True and detail["shape_gain"] == 5.0 and detail["pid"] == 77
+    assert "repeated" not in json.loads(first.detail)
+    assert agent.core.on_liveliness(K.recorder_alive(), False, 3.0) == []  # a recorder gone: nothing to tell
+    fresh = Driven(2)
+    (join,) = events(fresh.core.on_liveliness(K.recorder_alive(), True, 0.5))  # before any match: the first join
+    assert "repeated" not in json.loads(join.detail)
+    assert events(fresh.timer(D.JOIN_WAIT)) == [] and fresh.core.on_matched(K.event(), 9.0) == []
 
 
 def test_stats_count_commands_re_sends_answers_and_rejections() -> None:

@@ -178,13 +178,24 @@ def test_a_resumed_leader_takes_up_the_waypoint_nearest_the_tip(nearest: int) ->
     assert core.switcher.active == nearest
 
 
+def test_a_sender_of_any_length_or_character_leaves_a_valid_event() -> None:
+    """The sender may be up to MAX_STRING characters of anything; escaped as JSON it could outgrow an event."""
+    core = leader()
+    core.on_message(K.tip(), tip(7, [0.0, 0.0, 5.0]), 0.0)
+    sender = "\x00" * codec.MAX_STRING
+    outs = core.on_message(K.target(), codec.encode_target([[0.5, 0.5, 3.0]], 0.05, sender), 0.1)
+    (target,) = events(outs, "target")
+    codec.decode("event", codec.encode_event("target", "leader", detail=target.detail))  # a valid event
+    assert json.loads(target.detail)["sender"] == "?" * codec.MAX_SENDER
+
+
 def test_a_target_message_replaces_the_waypoints() -> None:
     core = leader()
     core.on_message(K.tip(), tip(7, [0.0, 0.0, 5.0]), 0.0)
     new = [[0.5, 0.5, 3.0], [1.0, 1.0, 2.0]]
-    outs = core.on_message(K.target(), codec.encode_target(new, 0.05), 0.1)
+    outs = core.on_message(K.target(), codec.encode_target(new, 0.05, "operator-ana"), 0.1)
     (target,) = events(outs, "target")
-    assert json.loads(target.detail) == {"waypoints": 2, "gamma": 0.05}
+    assert json.loads(target.detail) == {"waypoints": 2, "gamma": 0.05, "sender": "operator-ana"}
     (announce,) = events(outs, "waypoints")
     assert json.loads(announce.detail)["waypoints"] == new and announce.tick == 7
     at = np.array([0.0, 0.0, 5.0])
