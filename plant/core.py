@@ -323,12 +323,13 @@ class PlantCore(CoreBase):
     def _on_control(self, msg: Any, now: float) -> Outputs:
         """A control message: ``stop`` ends the run at once, logged and recorded with the sender it names
         (anyone on the open bus may send one; on the secure bus only the operator may)."""
-        sender = codec.sender_name(msg.sender) or "an unnamed sender"
+        name = codec.sender_name(msg.sender)
+        sender = name or "an unnamed sender"
         if msg.command != "stop":
             raise BadMessage("command", f"control command {msg.command[:40]!r} from {sender[:40]}: only stop is known")
         self.log.warning("stop asked over the bus by %s at tick %d; ending the run", sender, self.tick)
         self.stopped = True
-        return [self._event("control", 0, {"command": "stop", "sender": codec.sender_name(msg.sender)}),
+        return [self._event("control", 0, {"command": "stop", "sender": name}),
                 *self._progress(now)]
 
     def _rates(self, i: int, msg: Any) -> tuple[tuple[Vec, Vec], Vec]:
@@ -657,24 +658,37 @@ class PlantCore(CoreBase):
         self.tips.append(tip_position(self.p, self.R).tolist())
         self._note_tick(now)
         outs = self._watch(self.p, self.R) + self._mark_stale_realtime(now)
-        active = self.live - self.silent
-        if self.live & self.silent:  # a tick with some live segment held still (as in lockstep)
-            self.stale_rounds += 1
         last = self.tick == self.ticks
-        outs += self._publish(self.p, self.R, 0, active, final=last)
+        outs += self._publish(self.p, self.R, 0, self._active_realtime(), final=last)
+        return self._after_realtime_publish(now, outs, last)
+
+    def _active_realtime(self) -> set[int]:
+        """The segments that move this realtime tick; a tick with some live segment held still counts stale
+        (as in lockstep)."""
+        if self.live & self.silent:
+            self.stale_rounds += 1
+        return self.live - self.silent
+
+    def _after_realtime_publish(self, now: float, outs: Outputs, last: bool) -> Outputs:
+        """The run ends after tick k's senses (its last tick, or a stop), or waits for the next period."""
         if last or self.stop_asked or self.stopped:
             return self._end(now, outs)
         self.next_t += self.period
         self.timer = self.next_t
         return outs
 
-    def _realtime_tick(self, now: float) -> Outputs:
-        """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
+    def _note_lateness(self, now: float) -> None:
+        """A period that ended more than half a period late is a deadline miss; past a whole period the
+        schedule restarts from now (no backlog is caught up)."""
         late = now - self.next_t
         if late > 0.5 * self.period:
             self.deadline_misses += 1
             if late > self.period:
-                self.next_t = now  # do not try to catch up a backlog
+                self.next_t = now
+
+    def _realtime_tick(self, now: float) -> Outputs:
+        """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
+        self._note_lateness(now)
         cmds = {i: (v, w) for i, (v, w, t_recv) in self.latest_cmds.items()
                 if i in self.live and i not in self.silent and self.leader_alive and now - t_recv <= self.stale}
         v, w = rates_array(self.n, cmds)

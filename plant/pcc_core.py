@@ -189,24 +189,13 @@ class PccPlantCore(PlantCore):
         outs = self._observe()
         self._note_tick(now)
         outs += self._mark_stale_realtime(now)
-        active = self.live - self.silent
-        if self.live & self.silent:
-            self.stale_rounds += 1
         last = self.tick == self.ticks
-        outs += self._publish_arm(0, active, final=last)
-        if last or self.stop_asked or self.stopped:
-            return self._end(now, outs)
-        self.next_t += self.period
-        self.timer = self.next_t
-        return outs
+        outs += self._publish_arm(0, self._active_realtime(), final=last)
+        return self._after_realtime_publish(now, outs, last)
 
     def _realtime_tick(self, now: float) -> Outputs:
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
-        late = now - self.next_t
-        if late > 0.5 * self.period:
-            self.deadline_misses += 1
-            if late > self.period:
-                self.next_t = now
+        self._note_lateness(now)
         cmds = {i: (lr, ar) for i, (lr, ar, t_recv) in self.latest_cmds.items()
                 if i in self.live and i not in self.silent and self.leader_alive and now - t_recv <= self.stale}
         outs = self._step_arm(cmds, now)

@@ -149,10 +149,11 @@ class LeaderCore(CoreBase):
             raise BadMessage("gamma", f"target.gamma {gamma:g} cm beyond {D.MAX_GAMMA_FRACTION:g} of the robot's "
                                       f"length ({self.max_gamma:g} cm)")
         self.switcher = Switcher(points, gamma)
-        sender = codec.sender_name(msg.sender) or "an unnamed sender"
+        name = codec.sender_name(msg.sender)
+        sender = name or "an unnamed sender"
         self.log.warning("new target over the bus from %s: %d waypoint(s), gamma %g", sender, len(points), gamma)
         return [self._event("target", self.last_tick, self.last_time,
-                            {"waypoints": len(points), "gamma": gamma, "sender": codec.sender_name(msg.sender)}),
+                            {"waypoints": len(points), "gamma": gamma, "sender": name}),
                 *self._announce_waypoints(self.last_tick, self.last_time)]
 
     def on_timer(self, now: float) -> Outputs:
