@@ -11,8 +11,10 @@ and spreads (lowest and highest) of the figures and of those paired ratios.
 from __future__ import annotations
 
 import os
+import signal
 import statistics
 import tempfile
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -42,15 +44,47 @@ def variant_environment(variant: Variant) -> Iterator[None]:
                 os.environ[var] = value
 
 
-def concord_loop(segments: int, ticks: int, variant: Variant) -> dict:
-    """One lockstep run of concord (no recorder) with ``variant``'s settings: ticks/s and stale rounds."""
+#: s a concord trial may take to start (a variant whose links never come up fails instead of waiting a minute)
+TRIAL_START_TIMEOUT = 30.0
+#: lowest rate, ticks/s, a concord trial may run at before it is stopped as failed: a variant whose every
+#: round waits out the command timeout (1 s) would otherwise take ``ticks`` seconds
+TRIAL_SLOWEST = 10.0
+
+
+def trial_limit(ticks: int) -> float:
+    """Wall s after which a concord trial of ``ticks`` ticks is stopped and counted as failed."""
+    return TRIAL_START_TIMEOUT + 15.0 + ticks / TRIAL_SLOWEST
+
+
+def concord_loop(segments: int, ticks: int, variant: Variant, limit: float | None = None) -> dict:
+    """One lockstep run of concord (no recorder) with ``variant``'s settings: ticks/s and stale rounds.
+
+    A run still going after ``limit`` wall s (default :func:`trial_limit`) is stopped as a stop signal
+    would stop it, and the trial fails with ``RuntimeError``.
+    """
     from concord.config import make_config
     from concord.launch.launcher import Launch, Launcher
 
+    limit = trial_limit(ticks) if limit is None else limit
     cfg = make_config(None, {"segments": segments, "duration": ticks * 0.01, "dt": 0.01, "mode": "lockstep"})
     with variant_environment(variant), tempfile.TemporaryDirectory(prefix="concord-ab-") as tmp:
-        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False))
-        summary, code = launcher.run()
+        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False,
+                                                         start_timeout=TRIAL_START_TIMEOUT))
+        timed_out = threading.Event()
+
+        def stop() -> None:
+            timed_out.set()
+            launcher.interrupted = launcher.interrupted or signal.SIGTERM
+
+        timer = threading.Timer(limit, stop)
+        timer.daemon = True
+        timer.start()
+        try:
+            summary, code = launcher.run()
+        finally:
+            timer.cancel()
+    if timed_out.is_set():
+        raise RuntimeError(f"the run was stopped after {limit:g} s (slower than {TRIAL_SLOWEST:g} ticks/s)")
     if summary is None:
         raise RuntimeError(f"the run failed (exit {code})")
     return {"ticks_per_s": summary["ticks_per_s"], "stale_rounds": summary["stale_rounds"]}
@@ -84,18 +118,24 @@ def ab_trials(segments: list[int], variants: list[Variant], repeats: int, ticks:
               loop: Callable[..., dict] = concord_loop, progress: Callable[[str], None] | None = None) -> list[dict]:
     """Every trial, interleaved: repeat by repeat, each size, each variant in that repeat's rotated order."""
     trials: list[dict] = []
+
+    def add(bench: str, r: int, n: int | None, v: Variant, run: Callable[[], dict]) -> None:
+        trial = {"bench": bench, "repeat": r, "segments": n, "variant": v.name, **_trial(run)}
+        trials.append(trial)
+        if progress:
+            figure = _figure(trial)
+            said = trial["error"] if figure is None else f"{figure:.0f} {'round trips/s' if n is None else 'ticks/s'}"
+            progress(f"repeat {r + 1} of {repeats}: {bench}{'' if n is None else f' N={n}'} {v.name}: {said}")
+
     for r in range(repeats):
         order = rotated(variants, r)
         for v in order:
-            trials.append({"bench": "floor", "repeat": r, "segments": None, "variant": v.name,
-                           **_trial(lambda v=v: floor(floor_round_trips, variant=v))})
+            add("floor", r, None, v, lambda v=v: floor(floor_round_trips, variant=v))
         for n in segments:
             for v in order:
-                trials.append({"bench": "bare", "repeat": r, "segments": n, "variant": v.name,
-                               **_trial(lambda v=v, n=n: bare(n, ticks, variant=v))})
+                add("bare", r, n, v, lambda v=v, n=n: bare(n, ticks, variant=v))
                 if concord:
-                    trials.append({"bench": "concord", "repeat": r, "segments": n, "variant": v.name,
-                                   **_trial(lambda v=v, n=n: loop(n, ticks, v))})
+                    add("concord", r, n, v, lambda v=v, n=n: loop(n, ticks, v))
         if progress:
             progress(f"repeat {r + 1} of {repeats} done")
     return trials

@@ -15,6 +15,8 @@ import sys
 import pytest
 
 import concord.bench.bare as bench_bare
+import concord.launch.launcher as launcher_module
+from concord.bench.ab import concord_loop
 from concord.bench.variants import VARIANTS
 
 pytestmark = pytest.mark.slow
@@ -55,6 +57,31 @@ def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.
     assert len(started) == 3 + 2  # plant, 3 agents, leader
     # Every process ended on its own (the agents and the leader on the plant's quit message), exit 0.
     assert [proc.returncode for proc in started] == [0] * 5
+
+
+def test_a_concord_trial_past_its_limit_is_stopped_and_leaves_no_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A run of 10^6 ticks cannot end within 12 s: the A/B bench stops it there and counts the trial failed
+    # (a variant whose every round waits out the command timeout would otherwise hold the bench for hours).
+    started: list[subprocess.Popen] = []
+    real_popen = subprocess.Popen
+
+    def recording_popen(*args, **kwargs):
+        proc = real_popen(*args, **kwargs)
+        started.append(proc)
+        return proc
+
+    monkeypatch.setattr(launcher_module.subprocess, "Popen", recording_popen)
+    try:
+        with pytest.raises(RuntimeError, match="stopped after 12 s"):
+            concord_loop(3, 1_000_000, VARIANTS["default"], limit=12.0)
+        alive = [proc.args for proc in started if proc.poll() is None]
+    finally:
+        for proc in started:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert len(started) == 3 + 2  # plant, 3 agents, leader
+    assert alive == []
 
 
 def test_bench_sim_quick_reports_every_figure() -> None:

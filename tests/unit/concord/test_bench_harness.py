@@ -37,8 +37,13 @@ def _fakes(speed: dict[str, float], drift: list[float], log: list):
         log.append(("floor", None, variant.name))
         return {"rtt_us": 1e6 / (speed[variant.name] * drift[repeat[0]]), "cpu_per_message_us": 100.0}
 
-    def progress(_line):
-        repeat[0] += 1
+    def progress(line):
+        said.append(line)
+        if line.endswith("done"):
+            repeat[0] += 1
+
+    said: list[str] = []
+    progress.said = said  # type: ignore[attr-defined]
 
     return bare, floor, progress
 
@@ -67,6 +72,13 @@ def test_trials_interleave_and_paired_ratios_cancel_the_machine_drift() -> None:
         assert rows[("bare", n, "broken")]["errors"] == ["RuntimeError: deadlocked"]
         assert rows[("bare", n, "broken")]["ratio_to_baseline"]["n"] == 0
     assert rows[("floor", None, "b")]["ratio_to_baseline"]["median"] == pytest.approx(1.3)
+    # Every trial is told as it ends (a long bench shows where it is), then each repeat's end.
+    said = progress.said
+    assert len(said) == len(trials) + 3
+    assert said[0] == "repeat 1 of 3: floor a: 100 round trips/s"
+    assert said[3] == "repeat 1 of 3: bare N=5 a: 20 ticks/s"
+    assert said[5] == "repeat 1 of 3: bare N=5 broken: RuntimeError: deadlocked"
+    assert said[9] == "repeat 1 of 3 done"
 
 
 def test_a_variant_reaches_children_only_through_their_environment() -> None:
