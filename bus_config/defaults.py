@@ -101,6 +101,9 @@ MAX_GAMMA_FRACTION = 0.25  # gamma (the switching radius) is at most this fracti
 
 # ------------------------------------------------------------------ the protocol's timing
 
+#: commands per segment that may wait for a plant fallen behind (older ones are dropped, the newest kept): a
+#: lockstep round has at most one per segment outstanding, a realtime plant steps with the newest
+CMD_KEEP_PER_SEGMENT = 4
 RESEND_AFTER = 0.05  # s a lockstep round may wait before an agent re-sends its state (the leader its term)
 MAX_RESEND_GAP = 1.0  # s: an agent's wait doubles after each re-send in one round, up to this
 LEADER_MAX_RESENDS = 20  # per term; then the leader stays quiet until the next tip

@@ -184,8 +184,9 @@ class PlantCore(CoreBase):
         self.start_by, self.waited_from = now + self.s.start_timeout, now
         self.report_at = now + D.START_REPORT_EVERY
         self.timer = min(self.start_by, self.report_at)
-        return [Subscribe(self.k_cmd_all), Subscribe(self.k_control), Subscribe(self.k_event), Watch(self.k_alive_all),
-                Serve(self.keys.claim()), Watch(self.k_leader), Watch(self.k_recorder)]
+        return [Subscribe(self.k_cmd_all, keep=D.CMD_KEEP_PER_SEGMENT * self.n), Subscribe(self.k_control),
+                Subscribe(self.k_event), Watch(self.k_alive_all), Serve(self.keys.claim()), Watch(self.k_leader),
+                Watch(self.k_recorder)]
 
     def _event(self, kind: str, segment: int = 0, detail: object = "") -> Publish:
         return Publish(self.k_event, codec.encode_event(kind, "plant", tick=self.tick, sim_time=self.tick * self.dt,

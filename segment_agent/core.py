@@ -98,7 +98,9 @@ class AgentCore(CoreBase):
     # ------------------------------------------------------------------ start and declarations
 
     def start(self, now: float) -> Outputs:
-        outs: Outputs = [self._subscribe(self.k_sense)]
+        # the newest sense only: an agent fallen behind a realtime plant answers the newest configuration, not
+        # a backlog whose commands the plant would refuse as too old (in lockstep one sense waits at a time)
+        outs: Outputs = [self._subscribe(self.k_sense, keep=1)]
         for j in (self.i - 1, self.i + 1):
             if j >= 1 and not (self.end_at_start and j > self.i):  # the end segment has no successor to hear
                 outs += self.listen_to(j)
@@ -109,9 +111,9 @@ class AgentCore(CoreBase):
         self._set_timer()
         return outs
 
-    def _subscribe(self, key: str) -> Subscribe:
+    def _subscribe(self, key: str, keep: int = 0) -> Subscribe:
         self.subscriptions.append(key)
-        return Subscribe(key)
+        return Subscribe(key, keep)
 
     def listen_to(self, j: int) -> Outputs:
         """Listen to segment j's state and token (i±1 from the start; across a gap when bridged)."""
@@ -129,7 +131,7 @@ class AgentCore(CoreBase):
         if self.term_subscribed:
             return []
         self.term_subscribed = True
-        sub = self._subscribe(self.k_term)
+        sub = self._subscribe(self.k_term, keep=1)  # the newest term, as the newest sense
         return [sub, self._event("subscriptions", {"keys": list(self.subscriptions)})]
 
     def _event(self, kind: str, detail: dict) -> Publish:

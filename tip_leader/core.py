@@ -57,7 +57,8 @@ class LeaderCore(CoreBase):
         self.last_tick, self.last_time = 0, 0.0
 
     def start(self, now: float) -> Outputs:
-        return [Subscribe(self.k_tip), Subscribe(self.k_target), Watch(self.k_recorder),
+        # the newest tip only (a leader fallen behind a realtime plant answers its newest tip, not a backlog)
+        return [Subscribe(self.k_tip, keep=1), Subscribe(self.k_target), Watch(self.k_recorder),
                 Token(self.keys.leader_alive())]
 
     def _event(self, kind: str, tick: int, sim_time: float, detail: dict) -> Publish:

@@ -24,9 +24,16 @@ class Publish(NamedTuple):
 
 
 class Subscribe(NamedTuple):
-    """Deliver every message on the key expression ``key`` to :meth:`CoreBase.on_message`."""
+    """Deliver every message on the key expression ``key`` to :meth:`CoreBase.on_message`.
+
+    ``keep``: 0, every message waits its turn; k > 0, only the k newest wait, an older one is dropped when
+    a newer arrives (a stream whose newest readings are all that matter), so a core that falls behind
+    answers the newest, not a backlog.  A core that keeps up loses nothing; on the loopback bus a core takes
+    no time and nothing ever waits.
+    """
 
     key: str
+    keep: int = 0
 
 
 class Watch(NamedTuple):

@@ -79,7 +79,7 @@ class NodeRuntime:
                 send = pubs.get(out.key)
                 (send or self._publisher(out.key))(out.payload)
             elif type(out) is Subscribe:
-                self.bus.subscribe(out.key, self.on_message)
+                self.bus.subscribe(out.key, self.on_message, keep=out.keep)
             elif type(out) is Watch:
                 self.bus.watch_liveliness(out.key, self.on_liveliness)
             elif type(out) is Token:

@@ -172,11 +172,14 @@ class Bus:
 
     # ------------------------------------------------------------ subscribing
 
-    def subscribe(self, key: str, callback: SampleCallback, *, delivery: str | None = None) -> zenoh.Subscriber:
+    def subscribe(self, key: str, callback: SampleCallback, *, delivery: str | None = None,
+                  keep: int = 0) -> zenoh.Subscriber:
         """Call ``callback(key, payload)`` for every PUT on ``key`` (DELETEs are ignored).
 
         ``delivery`` (one of :data:`DELIVERIES`; default: the bus's, from ``CONCORD_SUBSCRIBE``)
-        says which thread runs the callback.
+        says which thread runs the callback.  ``keep`` > 0: a pumped subscription keeps only the ``keep``
+        newest samples waiting (a ring), so a callback that falls behind gets the newest, not a backlog;
+        the other deliveries have no queue of their own to trim.
         """
         key = str(key)
         failed = self._callback_failed
@@ -184,7 +187,8 @@ class Bus:
         if delivery not in DELIVERIES:
             raise ValueError(f"unknown delivery {delivery!r}: use one of {', '.join(DELIVERIES)}")
         if delivery == "thread":
-            sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(PUMP_CAPACITY))
+            queue = zenoh.handlers.RingChannel(keep) if keep > 0 else zenoh.handlers.FifoChannel(PUMP_CAPACITY)
+            sub = self.session.declare_subscriber(key, queue)
             thread = threading.Thread(target=self._pump, args=(sub, key, callback), name=f"sub {key}", daemon=True)
             thread.start()
             self._entities.append(sub)

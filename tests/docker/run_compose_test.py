@@ -257,6 +257,12 @@ class Recording:
         return [(t, math.dist(tip, target), st) for (t, tip), st in zip(self.tips, self.sim_times, strict=True)
                 if t >= t0]
 
+    def holds(self, t0: int, t1: int) -> int:
+        """How many times, between log times ``t0`` and ``t1``, the plant held a segment still: a command gone
+        stale (a loaded machine's late agent), or the leader lost."""
+        return sum(1 for t, e in self.events if t0 <= t <= t1 and e.source == "plant"
+                   and e.kind in ("stale", "leader_lost"))
+
     def wait_event(self, kind: str, timeout: float, **kw) -> tuple[int, object]:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -292,7 +298,8 @@ class Recording:
                     return {"initial_error": errs[0][1], "final_error": errs[-1][1],
                             "time_to_converge": first_in - errs[0][2], "samples": len(errs),
                             "wall_time": (errs[k][0] - errs[0][0]) / 1e9,
-                            "eq26_time": math.log(errs[0][1] / tol) / GAIN}
+                            "eq26_time": math.log(errs[0][1] / tol) / GAIN,
+                            "holds": self.holds(errs[0][0], errs[k][0])}
             time.sleep(0.3)
         errs = self.errors_since(since, target)
         raise AssertionError(f"no convergence to {target} within {timeout:.0f}s: {len(errs)} samples, "
@@ -411,8 +418,13 @@ def run(segments: int = 5, log: Log = _log, keep_runs: Path | None = None) -> di
     for phase in ("first", "second_with_one_killed", "third_after_reclaim"):
         r = results[phase]
         # In sim time the tip error decays like eq. 26 with the compose default gain: measured within
-        # 0.1 s of ln(|E0|/gamma)/K; the margin is for stale commands on a heavily loaded machine.
-        assert r["time_to_converge"] < 1.5 * r["eq26_time"] + 2, (phase, r)
+        # 0.1 s of ln(|E0|/gamma)/K when every command was fresh. A segment held still (its command older
+        # than CONCORD_STALE, as on a loaded machine) moves nothing for that while, and no bound on the time
+        # holds then: the phase is checked only for convergence and the lower bound of test_compose.py.
+        if r["holds"] == 0:
+            assert r["time_to_converge"] < 1.5 * r["eq26_time"] + 2, (phase, r)
+        else:
+            log(f"{phase}: the plant held a segment still {r['holds']} times; the time to converge is not bounded")
     return {"timings": timings, "results": results}
 
 

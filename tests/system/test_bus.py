@@ -156,6 +156,40 @@ def test_two_peers_exchange_through_the_plant_s_endpoint(plant: tuple[Bus, str],
     assert got == [("concord/arm/seg/1/state", 1), ("concord/arm/seg/1/state", 2)]
 
 
+def test_a_subscription_that_keeps_one_hands_a_callback_fallen_behind_the_newest(plant: tuple[Bus, str],
+                                                                                 closer: list) -> None:
+    """A pumped subscription with ``keep=1`` keeps one sample waiting: while the callback is busy with the first
+    of 50, the other 49 arrive, and it gets the newest next, not a backlog; a plain one gets all 50, in order."""
+    _, endpoint = plant
+    a = peer(closer, endpoint, "seg1")
+    b = peer(closer, endpoint, "seg2")
+    busy = threading.Event()
+    latest: list[bytes] = []
+    every: list[bytes] = []
+
+    def slow(_key: str, payload: bytes) -> None:
+        latest.append(payload)
+        if len(latest) == 1:
+            busy.wait(WAIT)  # held until every sample is sent
+
+    b.subscribe("t/latest", slow, delivery="thread", keep=1)
+    b.subscribe("t/every", lambda _k, p: every.append(p), delivery="thread")
+    pubs = {key: a.publisher(key) for key in ("t/latest", "t/every")}
+    assert all(pub.wait_matching(WAIT) for pub in pubs.values())
+    pubs["t/latest"](b"0")
+    assert wait_until(lambda: len(latest) == 1, WAIT)
+    for n in range(1, 50):
+        pubs["t/latest"](str(n).encode())
+        pubs["t/every"](str(n).encode())
+    pubs["t/every"](b"end")
+    assert wait_until(lambda: len(every) == 50, WAIT)  # every sample has reached b by now
+    busy.set()
+    assert wait_until(lambda: len(latest) == 2, WAIT)
+    time.sleep(0.5)  # nothing more may come
+    assert latest == [b"0", b"49"]
+    assert every == [str(n).encode() for n in range(1, 50)] + [b"end"]
+
+
 @pytest.mark.parametrize("delivery", DELIVERIES)
 def test_callback_errors_are_caught_and_counted(plant: tuple[Bus, str], closer: list, delivery: str) -> None:
     _, endpoint = plant

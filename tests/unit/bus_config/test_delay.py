@@ -160,7 +160,7 @@ class FakeBus:
 
         return put
 
-    def subscribe(self, key: str, callback: Any) -> None:
+    def subscribe(self, key: str, callback: Any, keep: int = 0) -> None:
         pass
 
     def undeclare(self) -> None:

@@ -56,7 +56,7 @@ class InlineBus:
         self.subs: list[tuple[str, Any]] = []
         self.puts: list[tuple[str, bytes]] = []
 
-    def subscribe(self, key: str, callback: Any) -> None:
+    def subscribe(self, key: str, callback: Any, keep: int = 0) -> None:
         self.subs.append((key, callback))
 
     def publisher(self, key: str, *, express: bool = False) -> Any:

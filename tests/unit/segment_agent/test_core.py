@@ -128,13 +128,14 @@ def assert_command(cmd: Any, expected: tuple[np.ndarray, np.ndarray]) -> None:
 
 def test_start_declares_its_sense_its_neighbours_the_leader_and_its_token() -> None:
     agent = Driven(2)
-    assert agent.outs == [Subscribe(K.sense(2)), Subscribe(K.state(1)), Watch(K.alive(1)), Subscribe(K.state(3)),
-                          Watch(K.alive(3)), Watch(K.leader_alive()), Watch(K.recorder_alive()), Token(K.alive(2)),
-                          Notify(K.event())]
+    # the newest sense and term only (a realtime agent fallen behind answers the newest); every state, in order
+    assert agent.outs == [Subscribe(K.sense(2), keep=1), Subscribe(K.state(1)), Watch(K.alive(1)),
+                          Subscribe(K.state(3)), Watch(K.alive(3)), Watch(K.leader_alive()), Watch(K.recorder_alive()),
+                          Token(K.alive(2)), Notify(K.event())]
     first = Driven(1)
     assert [o.key for o in first.outs if type(o) is Subscribe] == [K.sense(1), K.state(2)]  # no segment 0
     end = Driven(3, end=True)  # a claimed end slot listens to the term from the start
-    assert Subscribe(K.term()) in end.outs and Subscribe(K.term()) not in agent.outs
+    assert Subscribe(K.term(), keep=1) in end.outs and Subscribe(K.term(), keep=1) not in agent.outs
 
 
 # ------------------------------------------------------------------ lockstep rounds
@@ -252,7 +253,7 @@ def term(index: int, tick: int = 0, stage: int = 0, u: list[float] | None = None
 def test_the_live_end_waits_for_the_term_and_adds_it() -> None:
     end = Driven(3)
     outs = end.sense(0.0, index=3)
-    assert Subscribe(K.term()) in outs
+    assert Subscribe(K.term(), keep=1) in outs
     (sub_event,) = events(outs)
     assert sub_event.kind == "subscriptions" and K.term() in sub_event.detail
     end.state(2, 0.0, p=P_PREV)
@@ -266,7 +267,7 @@ def test_the_live_end_waits_for_the_term_and_adds_it() -> None:
 def test_a_segment_not_at_the_end_neither_listens_to_nor_waits_for_a_term() -> None:
     agent = Driven(2)
     outs = agent.sense(0.0)
-    assert Subscribe(K.term()) not in outs
+    assert Subscribe(K.term(), keep=1) not in outs
     agent.state(1, 0.0)
     assert len(commands(agent.state(3, 0.0))) == 1
 
@@ -289,7 +290,7 @@ def test_a_segment_that_becomes_the_end_takes_the_term_from_then_on() -> None:
     agent.state(1, 0.0)
     agent.state(3, 0.0)
     outs = agent.sense(0.0, tick=1, has_next=False, is_end=True)  # 3 died: 2 is the live end now
-    assert Subscribe(K.term()) in outs
+    assert Subscribe(K.term(), keep=1) in outs
     agent.state(1, 0.0, tick=1)
     assert len(agent.cmds()) == 1
     (cmd,) = commands(agent.msg(K.term(), term(2, tick=1), 0.0))

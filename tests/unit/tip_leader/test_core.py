@@ -50,7 +50,7 @@ def paper_term(tip_at: np.ndarray, target: np.ndarray, r_end: np.ndarray = R_END
 
 def test_start_declares_its_subscriptions_and_token() -> None:
     core = LeaderCore(WAYPOINTS, GAIN, GAMMA)
-    assert core.start(0.0) == [Subscribe(K.tip()), Subscribe(K.target()), Watch(K.recorder_alive()),
+    assert core.start(0.0) == [Subscribe(K.tip(), keep=1), Subscribe(K.target()), Watch(K.recorder_alive()),
                                Token(K.leader_alive())]
 
 
