@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             status = "no result"
         finally:
             core.rejects.flush()
-            emit_stats(core.stats())
+            emit_stats({**core.stats(), "superseded": bus.superseded})
             bus.close()
     if status == "no_agents":
         return 3

@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         runtime.run(stop)
     finally:
         core.rejects.flush()
-        emit_stats(core.stats())
+        emit_stats({**core.stats(), "superseded": bus.superseded})
         bus.close()
     return 0
 

@@ -106,6 +106,8 @@ class Bus:
         self.declared_queryables: list[str] = []
         self.callback_errors = RejectCounter(self.log, name=f"{name or 'bus'} callback errors")
         self.shutdown_callback_errors = 0
+        #: samples a subscription with ``keep`` dropped unread because newer ones were waiting
+        self.superseded = 0
         self._entities: list[Any] = []
         self._undeclared = False
         self._closed = False
@@ -177,9 +179,10 @@ class Bus:
         """Call ``callback(key, payload)`` for every PUT on ``key`` (DELETEs are ignored).
 
         ``delivery`` (one of :data:`DELIVERIES`; default: the bus's, from ``CONCORD_SUBSCRIBE``)
-        says which thread runs the callback.  ``keep`` > 0: a pumped subscription keeps only the ``keep``
-        newest samples waiting (a ring), so a callback that falls behind gets the newest, not a backlog;
-        the other deliveries have no queue of their own to trim.
+        says which thread runs the callback.  ``keep`` > 0: of the samples waiting when a pumped
+        subscription's callback returns, only the ``keep`` newest are delivered, so a callback that falls
+        behind gets the newest, not a backlog; the others are counted in :attr:`superseded`.  The other
+        deliveries have no queue of their own to trim.
         """
         key = str(key)
         failed = self._callback_failed
@@ -187,9 +190,9 @@ class Bus:
         if delivery not in DELIVERIES:
             raise ValueError(f"unknown delivery {delivery!r}: use one of {', '.join(DELIVERIES)}")
         if delivery == "thread":
-            queue = zenoh.handlers.RingChannel(keep) if keep > 0 else zenoh.handlers.FifoChannel(PUMP_CAPACITY)
-            sub = self.session.declare_subscriber(key, queue)
-            thread = threading.Thread(target=self._pump, args=(sub, key, callback), name=f"sub {key}", daemon=True)
+            sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(PUMP_CAPACITY))
+            thread = threading.Thread(target=self._pump, args=(sub, key, callback, keep), name=f"sub {key}",
+                                      daemon=True)
             thread.start()
             self._entities.append(sub)
             self.declared_subscriptions.append(key)
@@ -215,15 +218,24 @@ class Bus:
         self.declared_subscriptions.append(str(key))
         return sub
 
-    def _pump(self, sub: zenoh.Subscriber, key: str, callback: SampleCallback) -> None:
-        """Deliver a pumped subscription's samples until it is undeclared."""
+    def _pump(self, sub: zenoh.Subscriber, key: str, callback: SampleCallback, keep: int = 0) -> None:
+        """Deliver a pumped subscription's samples until it is undeclared (with ``keep``: the newest of those
+        waiting, the rest counted as superseded)."""
         try:
             for sample in sub:
-                try:
-                    if sample.kind == _PUT:
-                        callback(str(sample.key_expr), sample.payload.to_bytes())
-                except Exception as exc:
-                    self._callback_failed(key, exc)
+                batch = [sample]
+                if keep > 0:
+                    while (more := sub.try_recv()) is not None:
+                        batch.append(more)
+                    if len(batch) > keep:
+                        self.superseded += len(batch) - keep
+                        batch = batch[-keep:]
+                for s in batch:
+                    try:
+                        if s.kind == _PUT:
+                            callback(str(s.key_expr), s.payload.to_bytes())
+                    except Exception as exc:
+                        self._callback_failed(key, exc)
         except Exception:  # the subscriber or session went away
             return
 

@@ -510,17 +510,22 @@ class Launcher:
                 self.bus_lost = True  # every process talks through it: stop the plant, the run is over
                 plant.terminate()
             try:
-                return plant.wait(timeout=0.02)
+                code = plant.wait(timeout=0.02)
             except subprocess.TimeoutExpired:
-                while not self.respawns.empty():
-                    name, done = self.respawns.get()
-                    self.respawn(name)
-                    done.set()
-                self.relay_start_wait()
-                self.check_refusals()
-                if progress is not None and time.monotonic() - self._drawn > 0.2:
-                    self._drawn = time.monotonic()
-                    progress()
+                code = None
+            if code is not None:
+                if router is not None and router.popen.poll() is not None:
+                    self.bus_lost = True  # the plant ended on the router's death before we saw it die
+                return code
+            while not self.respawns.empty():
+                name, done = self.respawns.get()
+                self.respawn(name)
+                done.set()
+            self.relay_start_wait()
+            self.check_refusals()
+            if progress is not None and time.monotonic() - self._drawn > 0.2:
+                self._drawn = time.monotonic()
+                progress()
 
     # ------------------------------------------------------------------ run
 
@@ -619,6 +624,8 @@ class Launcher:
             "stale_rounds": result["stale_rounds"],
             "rejected_messages": sum(rejected.values()),
             "rejected_by_process": rejected,
+            # inputs a process dropped unread, newer ones waiting (docs/design.md, "Cores": keep)
+            "superseded_by_process": {name: s["superseded"] for name, s in stats.items() if "superseded" in s},
             "run_dir": str(self.run_dir),
             "processes": {name: c.pid for name, c in self.children.items()},
             "exit_codes": {name: c.popen.returncode for name, c in self.children.items()},

@@ -302,8 +302,12 @@ class Recording:
                             "holds": self.holds(errs[0][0], errs[k][0])}
             time.sleep(0.3)
         errs = self.errors_since(since, target)
+        tail = [e for t, e, _ in errs if errs and t >= errs[-1][0] - hold_ns]
         raise AssertionError(f"no convergence to {target} within {timeout:.0f}s: {len(errs)} samples, "
-                             f"last error {errs[-1][1] if errs else None}")
+                             f"last error {errs[-1][1] if errs else None}, worst of the last {hold:g} s "
+                             f"{max(tail) if tail else None}, below tol first at "
+                             f"{next((st for _t, e, st in errs if e < tol), None)} s sim, "
+                             f"{self.holds(errs[0][0], errs[-1][0]) if errs else 0} holds")
 
 
 # ============================================================================ 3, 5, 6. compose

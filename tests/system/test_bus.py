@@ -158,8 +158,9 @@ def test_two_peers_exchange_through_the_plant_s_endpoint(plant: tuple[Bus, str],
 
 def test_a_subscription_that_keeps_one_hands_a_callback_fallen_behind_the_newest(plant: tuple[Bus, str],
                                                                                  closer: list) -> None:
-    """A pumped subscription with ``keep=1`` keeps one sample waiting: while the callback is busy with the first
-    of 50, the other 49 arrive, and it gets the newest next, not a backlog; a plain one gets all 50, in order."""
+    """A pumped subscription with ``keep=1``: while the callback is busy with the first of 50, the other 49
+    arrive, and it gets the newest next, not a backlog, the 48 between counted as superseded; a plain one
+    gets all 50, in order."""
     _, endpoint = plant
     a = peer(closer, endpoint, "seg1")
     b = peer(closer, endpoint, "seg2")
@@ -186,7 +187,7 @@ def test_a_subscription_that_keeps_one_hands_a_callback_fallen_behind_the_newest
     busy.set()
     assert wait_until(lambda: len(latest) == 2, WAIT)
     time.sleep(0.5)  # nothing more may come
-    assert latest == [b"0", b"49"]
+    assert latest == [b"0", b"49"] and b.superseded == 48
     assert every == [str(n).encode() for n in range(1, 50)] + [b"end"]
 
 

@@ -217,8 +217,9 @@ def test_sigkill_of_an_agent_does_not_hang_the_run(tmp_path: Path) -> None:
 
 def test_garbage_on_every_key_is_counted_and_dropped(tmp_path: Path) -> None:
     """1000 random payloads on every key of the robot, each publisher matched first (reliable, blocking: every
-    one is delivered).  Each payload the codec cannot decode is one its receiver rejects; the rest (a garbage
-    tick of a valid message) it may reject too."""
+    one is delivered).  Each payload the codec cannot decode is one its receiver rejects, or, on a key whose
+    newest inputs alone matter (sense, term, tip, cmd: docs/design.md, "Cores"), one it dropped unread as
+    superseded while it was busy; the rest (a garbage tick of a valid message) it may reject too."""
     from bus_config.transport.bus import Bus
 
     n, per_key = 4, 1000
@@ -256,14 +257,18 @@ def test_garbage_on_every_key_is_counted_and_dropped(tmp_path: Path) -> None:
         code = up.wait(timeout=300)
         s = up.summary()
     assert code == 0 and s["converged"], s["final_error"]
-    rejected = s["rejected_by_process"]
-    assert rejected["plant"] >= sum(undecodable(k.cmd(i)) for i in range(1, n + 1))  # only the plant hears cmd
-    assert rejected["leader"] >= undecodable(k.tip()) + undecodable(k.target())
+    rejected, superseded = s["rejected_by_process"], s["superseded_by_process"]
+    assert set(superseded) == set(rejected) - {"recorder"}  # every node says how many it dropped unread
+    # only the plant hears cmd, the leader tip and target (target keeps every message), agent i its sense
+    assert rejected["plant"] + superseded["plant"] >= sum(undecodable(k.cmd(i)) for i in range(1, n + 1))
+    assert rejected["leader"] + superseded["leader"] >= undecodable(k.tip()) + undecodable(k.target())
+    assert rejected["leader"] >= undecodable(k.target())
     for i in range(1, n + 1):
-        assert rejected[f"seg{i}"] >= undecodable(k.sense(i)), i  # only agent i hears its sense
+        assert rejected[f"seg{i}"] + superseded[f"seg{i}"] >= undecodable(k.sense(i)), i
     # every state key is heard by at least one neighbour (the matched one), the term by the end agent
-    assert sum(rejected[f"seg{i}"] for i in range(1, n + 1)) >= sum(
+    assert sum(rejected[f"seg{i}"] + superseded[f"seg{i}"] for i in range(1, n + 1)) >= sum(
         undecodable(k.sense(i)) + undecodable(k.state(i)) for i in range(1, n + 1)) + undecodable(k.term())
+    assert sum(rejected[f"seg{i}"] for i in range(1, n + 1)) >= sum(undecodable(k.state(i)) for i in range(1, n + 1))
     assert min(undecodable(key) for key in garbage) > 0.9 * per_key  # the garbage is garbage
 
 
