@@ -5,10 +5,7 @@ watches and tokens, queryables), feeds it every input with the time on the
 process's monotonic clock, and publishes what it returns.  Inputs arrive on
 zenoh's and the subscriptions' threads; one lock makes the core see one input
 at a time, and the thread that delivered an input publishes the core's answer
-at once (a lockstep round costs no hand-off to another thread).  A message that
-arrives on the thread holding the lock, as zenoh delivers a node's own put to
-its own direct subscriber inside the put, waits in a queue and goes to the core
-as soon as the input being answered is done, in order.  The main
+at once (a lockstep round costs no hand-off to another thread).  The main
 thread fires the core's timer, checks for subscribers a core waits to know of
 (:class:`~bus_config.node.core.Notify`), and passes a stop signal on.
 """
@@ -18,7 +15,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -52,8 +48,6 @@ class NodeRuntime:
         self._raw: dict[str, Any] = {}  # key -> the bus's own publisher (its matching status)
         self._wrap: Callable[[Send, str], Send] | None = None
         self.notify: set[str] = set()
-        self._holder: int | None = None  # the thread feeding the core now
-        self._pending: deque[tuple[str, bytes]] = deque()  # messages that arrived on that thread meanwhile
 
     # ------------------------------------------------------------------ outputs
 
@@ -95,40 +89,19 @@ class NodeRuntime:
 
     # ------------------------------------------------------------------ inputs (bus threads)
 
-    def _feed(self, give: Callable[[], Outputs]) -> None:
-        """Under the lock (held by the caller): ``give()``'s outputs carried out, then every message that
-        arrived meanwhile on this thread."""
-        self._holder = threading.get_ident()
-        try:
-            self.apply(give())
-            pending = self._pending
-            while pending:
-                key, payload = pending.popleft()
-                self.apply(self.core.on_message(key, payload, self.clock()))
-        finally:
-            self._holder = None
-
     def on_message(self, key: str, payload: bytes) -> None:
-        if self._holder == threading.get_ident():  # our own put, delivered inside it: after this input
-            self._pending.append((key, payload))
-            return
         with self.lock:
-            self._feed(lambda: self.core.on_message(key, payload, self.clock()))
+            self.apply(self.core.on_message(key, payload, self.clock()))
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         with self.lock:
-            self._feed(lambda: self.core.on_liveliness(key, alive, self.clock()))
+            self.apply(self.core.on_liveliness(key, alive, self.clock()))
 
     def on_query(self, key: str, payload: bytes | None) -> bytes | None:
-        answer: list[bytes | None] = [None]
-
-        def give() -> Outputs:
-            answer[0], outs = self.core.on_query(key, payload, self.clock())
-            return outs
-
         with self.lock:
-            self._feed(give)
-        return answer[0]
+            reply, outs = self.core.on_query(key, payload, self.clock())
+            self.apply(outs)
+        return reply
 
     # ------------------------------------------------------------------ the main thread
 
@@ -139,7 +112,7 @@ class NodeRuntime:
         if not self.lock.acquire(timeout=-1 if timeout is None else timeout):
             return False
         try:
-            self._feed(lambda: getattr(self.core, method)(self.clock()))
+            self.apply(getattr(self.core, method)(self.clock()))
         finally:
             self.lock.release()
         return True
@@ -167,7 +140,7 @@ class NodeRuntime:
                 self._check_matches()
             if every is not None and self.lock.acquire(timeout=SLICE):
                 try:
-                    self._feed(lambda: every() or [])
+                    every()
                 finally:
                     self.lock.release()
             wait = SLICE if due is None else min(SLICE, due - now)
@@ -180,6 +153,6 @@ class NodeRuntime:
             if pub is not None and pub.matching and self.lock.acquire(timeout=SLICE):
                 try:
                     self.notify.discard(key)
-                    self._feed(lambda key=key: self.core.on_matched(key, self.clock()))
+                    self.apply(self.core.on_matched(key, self.clock()))
                 finally:
                     self.lock.release()

@@ -1,7 +1,6 @@
 """What keeps a process's main thread and its shutdown from hanging on a stuck callback or a stuck zenoh call:
-NodeRuntime.call's lock timeout (bus_config/node/runtime.py), its queue for a node's own put delivered inside
-the put, and Bus.undeclare's timeout (bus_config/transport/bus.py), all with in-memory stand-ins (no session
-is opened)."""
+NodeRuntime.call's lock timeout (bus_config/node/runtime.py) and Bus.undeclare's timeout
+(bus_config/transport/bus.py), both with in-memory stand-ins (no session is opened)."""
 
 from __future__ import annotations
 
@@ -10,7 +9,7 @@ from typing import Any
 
 from spawn import wait_until
 
-from bus_config.node.core import CoreBase, Outputs, Publish, Subscribe
+from bus_config.node.core import CoreBase, Outputs
 from bus_config.node.runtime import NodeRuntime
 from bus_config.transport.bus import Bus
 
@@ -44,66 +43,6 @@ def test_a_main_thread_chore_does_not_wait_forever_for_a_stuck_callback() -> Non
     finally:
         runtime.lock.release()
     assert runtime.call("on_timer", 0.1) is True and core.timers == 2
-
-
-class InlineBus:
-    """Delivers a put to this node's own subscriptions inside the put, on the putting thread, as zenoh does
-    for a direct (``indirect=False``) subscriber of the same session."""
-
-    name = "inline"
-
-    def __init__(self) -> None:
-        self.subs: list[tuple[str, Any]] = []
-        self.puts: list[tuple[str, bytes]] = []
-
-    def subscribe(self, key: str, callback: Any, keep: int = 0) -> None:
-        self.subs.append((key, callback))
-
-    def publisher(self, key: str, *, express: bool = False) -> Any:
-        def put(payload: bytes) -> None:
-            self.puts.append((key, payload))
-            for sub_key, callback in list(self.subs):
-                if sub_key == key:
-                    callback(key, payload)
-        return put
-
-
-class Echo(CoreBase):
-    """Hears its own key; each message it hears it answers with the next, up to three, then one more key."""
-
-    def __init__(self) -> None:
-        self.heard: list[tuple[bytes, bool]] = []  # (payload, whether the core was mid-input when it came)
-        self.busy = False
-
-    def start(self, now: float) -> Outputs:
-        return [Subscribe("k"), Publish("k", b"0")]
-
-    def on_message(self, key: str, payload: bytes, now: float) -> Outputs:
-        self.heard.append((payload, self.busy))
-        self.busy = True
-        try:
-            n = int(payload)
-            return [Publish("k", str(n + 1).encode()), Publish("other", payload)] if n < 3 else []
-        finally:
-            self.busy = False
-
-
-def test_a_put_delivered_to_its_own_node_inside_the_put_is_queued_not_deadlocked() -> None:
-    """With direct callbacks zenoh delivers a node's put to its own subscriber on the putting thread, which holds
-    the node's lock: every concord run with CONCORD_SUBSCRIBE=direct stalled at its start. The message now
-    waits until the input being answered is done, and the outputs keep their order."""
-    bus, core = InlineBus(), Echo()
-    runtime = NodeRuntime(bus, core, clock=lambda: 0.0)
-    worker = threading.Thread(target=runtime.call, args=("start",), daemon=True)
-    worker.start()
-    worker.join(10.0)
-    assert not worker.is_alive(), "the runtime deadlocked on its own delivery"
-    assert core.heard == [(b"0", False), (b"1", False), (b"2", False), (b"3", False)]  # one input at a time
-    # each answer's outputs all went out before the next message reached the core
-    assert bus.puts == [("k", b"0"), ("k", b"1"), ("other", b"0"), ("k", b"2"), ("other", b"1"),
-                        ("k", b"3"), ("other", b"2")]
-    assert runtime.lock.acquire(timeout=0.1)  # released
-    runtime.lock.release()
 
 
 def test_undeclare_with_a_timeout_does_not_wait_for_a_stuck_entity() -> None:
