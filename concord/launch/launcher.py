@@ -85,6 +85,11 @@ def _last_line(log_path: Path) -> str | None:
     return lines[-1][:300] if lines else None
 
 
+#: s the config announcement waits for its link to the recorder, then for the declarations that link carries
+CONFIG_LINK_WAIT = 10.0
+CONFIG_SETTLE = 0.1
+
+
 def default_topology(segments: int) -> str:
     """``peer`` up to PEER_MAX_SEGMENTS segments, ``router`` above."""
     return "peer" if segments <= PEER_MAX_SEGMENTS else "router"
@@ -336,6 +341,13 @@ class Launcher:
         with Bus.open(self.monitor_profile, listen=[], connect=[self.endpoint], robot=self.opts.robot,
                       name="launcher") as bus:
             pub = bus.publisher(bus.keys.event())
+            if self.opts.topology == "peer":
+                # The plant subscribes to events too, so a match alone may be the plant's: wait for the link to
+                # the recorder as well (peers route peer to peer; its subscription comes over that link).
+                deadline = time.monotonic() + CONFIG_LINK_WAIT
+                while len(bus.session.info.peers_zid()) < 2 and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                time.sleep(CONFIG_SETTLE)  # the declarations sent as the link opened
             pub.wait_matching(5.0)
             pub(codec.encode_event("config", "launcher", detail=detail))
 
