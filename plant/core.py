@@ -119,6 +119,7 @@ class PlantCore(CoreBase):
         s = self.s = settings
         self.log = log or logging.getLogger("plant")
         self.no_agents_hint = no_agents_hint
+        self.realtime = s.mode == "realtime"
         n = self.n = s.segments
         self.dt = s.step
         self.ticks = s.ticks

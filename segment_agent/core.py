@@ -257,6 +257,11 @@ class AgentCore(CoreBase):
         self._set_timer()
         return outs
 
+    @property
+    def realtime(self) -> bool:  # type: ignore[override]
+        """The run is realtime (the mode followed from the plant's senses)."""
+        return self.mode == "realtime"
+
     def _follow_mode(self, mode: str) -> Outputs:
         """The plant is the clock: take its timing mode (a realtime agent under a lockstep plant would
         answer each sense with the neighbours' states of the round before)."""

@@ -37,10 +37,11 @@ class LeaderCore(CoreBase):
 
     def __init__(self, waypoints: np.ndarray, gain: float, gamma: float, *, robot: str = D.ROBOT,
                  resume: bool = False, robot_length: float = D.SEGMENTS * D.SEGMENT_LENGTH,
-                 log: logging.Logger | None = None) -> None:
+                 mode: str = D.MODE, log: logging.Logger | None = None) -> None:
         self.max_gamma = D.MAX_GAMMA_FRACTION * robot_length  # a target's gamma may be no larger
         self.log = log or logging.getLogger("leader")
         self.resume = resume
+        self.realtime = mode == "realtime"  # the run's mode, as the launcher or CONCORD_MODE gives it
         self.keys = Keys(robot)
         self.k_tip, self.k_target, self.k_term = self.keys.tip(), self.keys.target(), self.keys.term()
         self.k_event, self.k_recorder = self.keys.event(), self.keys.recorder_alive()

@@ -27,7 +27,7 @@ from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_
 def build_parser() -> ProcessArgumentParser:
     parser = ProcessArgumentParser(prog="python -m tip_leader", description=__doc__.splitlines()[0])
     env = parser.env
-    parser.add_params("gain", "gamma")
+    parser.add_params("gain", "gamma", "mode")
     target = ",".join(f"{c:g}" for c in D.TARGET)
     parser.add_argument("--target", type=float, nargs="+", metavar="X", default=None,
                         help=f"X Y [Z] cm (env CONCORD_TARGET as X,Y[,Z]; default {target})")
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tip_leader: error: {exc}", file=sys.stderr)
         return 2
     core = LeaderCore(waypoints, args.gain, args.gamma, robot=bus.robot, resume=args.resume,
-                      robot_length=args.robot_length, log=log)
+                      robot_length=args.robot_length, mode=args.mode, log=log)
     runtime = NodeRuntime(bus, core, log)
     install_delay_hook(runtime, "leader", log)
     log.info("up: %d waypoint(s), K %g, gamma %g", len(waypoints), args.gain, args.gamma)

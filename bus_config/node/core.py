@@ -72,6 +72,9 @@ class CoreBase:
     timer: float | None = None
     #: the core has ended its run: its process may exit
     done: bool = False
+    #: the run is realtime: the control loop's messages go out with congestion control DROP, so that a
+    #: slow receiver (a recorder on a loaded machine) cannot hold the loop up (docs/design.md, "Congestion")
+    realtime: bool = False
 
     def start(self, now: float) -> Outputs:
         """The declarations (subscriptions, tokens) and first messages; called once, first."""

@@ -23,7 +23,8 @@ from bus_config.node.proc import StopFlag
 from bus_config.wire.keys import parse
 
 SLICE = 0.05  # s: the main thread looks at the timer, matches and the stop flag at least this often
-#: kinds published with zenoh's express flag (no batching): the control loop's messages
+#: kinds published with zenoh's express flag (no batching): the control loop's messages; in a realtime run
+#: (:attr:`~bus_config.node.core.CoreBase.realtime`) they also go out with congestion control DROP
 EXPRESS = frozenset(("sense", "state", "cmd", "term", "tip"))
 
 Send = Callable[[bytes], Any]
@@ -48,11 +49,13 @@ class NodeRuntime:
         self._raw: dict[str, Any] = {}  # key -> the bus's own publisher (its matching status)
         self._wrap: Callable[[Send, str], Send] | None = None
         self.notify: set[str] = set()
+        self.realtime = bool(core.realtime)  # what the publishers were declared for
 
     # ------------------------------------------------------------------ outputs
 
     def _publisher(self, key: str) -> Send:
-        pub = self.bus.publisher(key, express=_express(key))
+        loop = _express(key)
+        pub = self.bus.publisher(key, express=loop, drop=loop and self.realtime)
         self._raw[key] = pub
         send: Send = pub if self._wrap is None else self._wrap(pub, key)
         self.pubs[key] = send
@@ -65,8 +68,16 @@ class NodeRuntime:
             for key, pub in self._raw.items():
                 self.pubs[key] = wrap(pub, key)
 
+    def _follow_mode(self) -> None:
+        """The core's run turned realtime or lockstep: declare the loop's publishers again to match."""
+        self.realtime = bool(self.core.realtime)
+        for key in [key for key in self._raw if _express(key)]:
+            self._publisher(key)
+
     def apply(self, outs: Outputs) -> None:
         """Carry out a core's outputs (the caller holds :attr:`lock`)."""
+        if self.core.realtime != self.realtime:
+            self._follow_mode()
         pubs = self.pubs
         for out in outs:
             if type(out) is Publish:

@@ -23,6 +23,7 @@ LivelinessCallback = Callable[[str, bool], Any]
 QueryHandler = Callable[[str, "bytes | None"], "bytes | tuple[str, bytes] | None"]
 
 _BLOCK = zenoh.CongestionControl.BLOCK
+_DROP = zenoh.CongestionControl.DROP
 _RELIABLE = zenoh.Reliability.RELIABLE
 _PUT = zenoh.SampleKind.PUT
 #: How a subscription's samples reach its callback (``CONCORD_SUBSCRIBE``; docs/design.md, "Timing"):
@@ -42,7 +43,7 @@ def delivery_from_env() -> str:
 
 
 class BusPublisher:
-    """A declared publisher (reliable, congestion control BLOCK); call it with the payload."""
+    """A declared publisher (reliable; congestion control BLOCK, or DROP); call it with the payload."""
 
     __slots__ = ("_pub", "_put", "key")
 
@@ -159,10 +160,16 @@ class Bus:
 
     # ------------------------------------------------------------ publishing
 
-    def publisher(self, key: str, *, express: bool = False) -> BusPublisher:
-        """Declare a reliable, blocking publisher on ``key``; returns a callable(bytes)."""
+    def publisher(self, key: str, *, express: bool = False, drop: bool = False) -> BusPublisher:
+        """Declare a reliable publisher on ``key``; returns a callable(bytes).
+
+        Congestion control BLOCK (the default): a put waits while a link on its way has no room, so
+        nothing is lost, but one slow receiver holds up every message that shares a link or a router with
+        it.  ``drop``: congestion control DROP, a message is dropped on a link that has no room (only
+        there), and no receiver can hold up another (docs/design.md, "Congestion").
+        """
         pub = self.session.declare_publisher(
-            key, congestion_control=_BLOCK, reliability=_RELIABLE, express=express
+            key, congestion_control=_DROP if drop else _BLOCK, reliability=_RELIABLE, express=express
         )
         self._entities.append(pub)
         self.declared_publishers.append(str(key))

@@ -287,7 +287,7 @@ class Launcher:
         wp_path = self.run_dir / "waypoints.json"
         wp_path.write_text(json.dumps({"waypoints": self.waypoints.tolist()}))
         self.spawn("leader", "tip_leader", [
-            "--gain", repr(cfg.gain), "--gamma", repr(cfg.gamma), "--trajectory", str(wp_path),
+            "--gain", repr(cfg.gain), "--gamma", repr(cfg.gamma), "--mode", cfg.mode, "--trajectory", str(wp_path),
             "--robot-length", repr(cfg.initial_length),
             *self.bus_args("leader"),
         ])

@@ -7,6 +7,7 @@ provisions the engine with .ci/provision-docker).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import sys
@@ -18,6 +19,41 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import run_compose_test as rct
+
+from bus_config import defaults as D
+
+
+def max_lag(step: float) -> int:
+    """The most ticks the tip's term may be old when it steps the plant: one (the leader answers the tip of the
+    tick before), plus the age in ticks of the oldest command the realtime plant still applies (``STALE``,
+    docs/design.md, "Timing"); a loaded machine's late commands are anywhere within it."""
+    return 1 + math.floor(D.realtime_stale(D.STALE, 1.0 / step) / step + 1e-9)
+
+
+def fastest_tip_rate(gain: float, step: float, lag: int) -> float:
+    """The decay rate, 1/s, of ``E_{m+1} = E_m - K h E_{m-lag}``: its largest real root of
+    ``z^(lag+1) - z^lag + K h = 0`` (lag 1: ``z^2 - z + K h``, a little faster than Euler's ``1 - K h``).
+    A longer lag has a faster such root, so the largest lag bounds the time to converge from below."""
+    roots = np.roots([1.0, -1.0, *([0.0] * (lag - 1)), gain * step])
+    z = max(r.real for r in roots if abs(r.imag) < 1e-9 and r.real > 0)
+    return -math.log(z) / step
+
+
+def test_the_fastest_tip_root_grows_with_the_lag_and_is_eulers_without_one() -> None:
+    """lag 1 is the closed form ``(1 + sqrt(1 - 4 K h)) / 2``; every longer lag decays faster; each is a root
+    of its characteristic polynomial, and ``1 - K h - lag (K h)^2`` to second order."""
+    gain, step = rct.GAIN, 0.01
+    a = gain * step
+    assert fastest_tip_rate(gain, step, 1) == pytest.approx(-math.log((1 + math.sqrt(1 - 4 * a)) / 2) / step,
+                                                          rel=1e-12)
+    rates = [fastest_tip_rate(gain, step, lag) for lag in range(1, 12)]
+    assert all(b > r for r, b in itertools.pairwise(rates))
+    for lag, rate in zip(range(1, 12), rates, strict=True):
+        z = math.exp(-rate * step)
+        assert abs(z ** (lag + 1) - z ** lag + a) < 1e-12
+        second_order = -math.log(1 - a - lag * a * a) / step  # z = 1 - a - lag a^2 + O(lag^2 a^3)
+        assert abs(rate / second_order - 1) < 4 * (lag * a) ** 2, (lag, rate, second_order)
+    assert max_lag(step) == 11  # STALE 0.1 s at 100 Hz: 10 ticks, and the term's one
 
 
 @pytest.mark.docker
@@ -31,13 +67,10 @@ def test_compose_scale_kill_and_reclaim() -> None:
     res = out["results"]
     assert res["slots"] == [1, 2, 3, 4, 5]
     step = 1.0 / 100  # the compose default: realtime at 100 Hz, time scale 1 (docs/compose.md)
-    # The term answers the tip of the tick before: the tip's own root is the larger root of z^2 - z + K dt = 0
-    # (concord.faults.margin, lags of an undelayed realtime loop), a little faster than Euler's 1 - K dt.
-    fastest = -math.log((1.0 + math.sqrt(1.0 - 4.0 * rct.GAIN * step)) / 2.0) / step
+    fastest = fastest_tip_rate(rct.GAIN, step, max_lag(step))
     for phase in ("first", "second_with_one_killed", "third_after_reclaim"):
         r = res[phase]
-        # |E| reaches gamma no sooner than the tip's own root allows, to a sample; the live segments' stale
-        # commands and the hold can only make it later
+        # |E| reaches gamma no sooner than the fastest tip root the plant's staleness limit allows, to a sample
         assert r["time_to_converge"] >= math.log(r["initial_error"] / rct.TOL) / fastest - 2 * step, (phase, r)
     assert res["leftover_containers"] == 0 and res["leftover_networks"] == 0
     end = res["plant_end"]

@@ -154,7 +154,7 @@ class FakeBus:
         self.sent: list[tuple[str, bytes]] = []
         self.before_undeclare: list[Any] = []
 
-    def publisher(self, key: str, *, express: bool = False) -> Any:
+    def publisher(self, key: str, *, express: bool = False, drop: bool = False) -> Any:
         def put(payload: bytes) -> None:
             self.sent.append((key, bytes(payload)))
 

@@ -9,7 +9,7 @@ from typing import Any
 
 from spawn import wait_until
 
-from bus_config.node.core import CoreBase, Outputs
+from bus_config.node.core import CoreBase, Outputs, Publish
 from bus_config.node.runtime import NodeRuntime
 from bus_config.transport.bus import Bus
 
@@ -26,7 +26,7 @@ class Counting(CoreBase):
 class NoBus:
     name = "t"
 
-    def publisher(self, key: str, *, express: bool = False) -> Any:
+    def publisher(self, key: str, *, express: bool = False, drop: bool = False) -> Any:
         raise AssertionError("nothing is published here")
 
 
@@ -109,3 +109,62 @@ def test_a_failing_callback_is_counted_and_once_shutting_down_only_counted() -> 
     assert bus.undeclare() is True
     bus._callback_failed("concord/arm/event", RuntimeError("late"))
     assert bus.callback_errors.total == 3 and bus.shutdown_callback_errors == 1
+
+
+class Declaring:
+    """A bus that records each publisher declared: (key, express, drop), and each payload sent."""
+
+    name = "t"
+
+    def __init__(self) -> None:
+        self.declared: list[tuple[str, bool, bool]] = []
+        self.sent: list[tuple[str, bool, bytes]] = []
+
+    def publisher(self, key: str, *, express: bool = False, drop: bool = False) -> Any:
+        self.declared.append((key, express, drop))
+        return lambda payload: self.sent.append((key, drop, payload))
+
+
+class Switching(CoreBase):
+    """A core that publishes a state and an event on each timer, in the mode it is set to."""
+
+    def __init__(self, realtime: bool) -> None:
+        self.realtime = realtime
+
+    def on_timer(self, now: float) -> Outputs:
+        return [Publish("concord/arm/seg/1/state", b"s"), Publish("concord/arm/event", b"e")]
+
+
+def test_a_realtime_core_s_loop_messages_drop_under_congestion_and_a_lockstep_one_s_block() -> None:
+    """docs/design.md, "Congestion": in realtime the loop's kinds go out with DROP, events never do; a core
+    whose mode turns (an agent following its plant) has its loop publishers declared again to match."""
+    bus = Declaring()
+    core = Switching(realtime=False)
+    runtime = NodeRuntime(bus, core, clock=lambda: 0.0)
+    runtime.call("on_timer")
+    assert bus.declared == [("concord/arm/seg/1/state", True, False), ("concord/arm/event", False, False)]
+    core.realtime = True
+    runtime.call("on_timer")
+    assert bus.declared[2:] == [("concord/arm/seg/1/state", True, True)]  # the event's publisher stays
+    assert bus.sent[2:] == [("concord/arm/seg/1/state", True, b"s"), ("concord/arm/event", False, b"e")]
+    core.realtime = False
+    runtime.call("on_timer")
+    assert bus.declared[3:] == [("concord/arm/seg/1/state", True, False)]
+    assert bus.sent[4] == ("concord/arm/seg/1/state", False, b"s")
+
+
+def test_every_core_says_whether_its_run_is_realtime() -> None:
+    """The plant from its mode, an agent from the mode its senses carry, the leader from --mode."""
+    import numpy as np
+
+    from plant.core import PlantCore, PlantSettings
+    from segment_agent.core import AgentCore
+    from tip_leader.core import LeaderCore
+
+    for mode in ("lockstep", "realtime"):
+        assert PlantCore(PlantSettings(segments=2, mode=mode)).realtime is (mode == "realtime")
+        assert LeaderCore(np.array([[1.0, 2.0, 0.0]]), 1.0, 0.01, mode=mode).realtime is (mode == "realtime")
+        agent = AgentCore(1, mode)
+        assert agent.realtime is (mode == "realtime")
+    agent._follow_mode("lockstep")
+    assert agent.realtime is False
