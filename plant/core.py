@@ -399,10 +399,11 @@ class PlantCore(CoreBase):
             return []
         if self.phase == "running" and self.s.mode == "lockstep" and self.round_open:
             waiting = (self.expected & self.live) - self.round_cmds.keys()
-            # Every live agent silent: the clock waits for one to answer (up to the timeout), so that
-            # sim time does not run out while nobody controls the robot and nobody could rejoin.
-            idle = not self.expected and bool(self.live & self.silent) and not self.round_cmds
-            if not (waiting or idle) or self.stopped:
+            # Every live agent silent, or none live at all: the clock waits for one to answer or to join (up
+            # to the timeout), so that sim time does not run out while nobody controls the robot and nobody
+            # could rejoin (and a round that closed at once would open the next one, and so on, at once).
+            idle = not self.expected and not self.round_cmds and (bool(self.live & self.silent) or not self.live)
+            if not (waiting or idle) or self.stopped or (idle and self.stop_asked):  # nobody to wait for
                 return self._close_round(now)
         return []
 

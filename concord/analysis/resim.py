@@ -52,6 +52,7 @@ QUIET.propagate = False
 
 Round = tuple[int, int]
 RECENT = 4  # realtime: the newest inputs of each kind tried per command
+GAP_TICKS = RECENT  # realtime: a missing input this many ticks before a command makes it unverifiable
 # realtime: also the inputs of the ticks around the command's own: a neighbour held up leaves the agent with
 # its state of some ticks ago, and an agent that fell behind answers its sense with newer states in hand
 REALTIME_LAG_TICKS = 32
@@ -92,6 +93,15 @@ def _candidates(recent: tuple[Any, ...], extra: tuple[Any, ...]) -> tuple[Any, .
 
 #: tick offsets of :func:`around`, nearest first: 0, -1, +1, -2, +2, ...
 AROUND = tuple(sorted(range(-REALTIME_LAG_TICKS, REALTIME_AHEAD_TICKS + 1), key=lambda d: (abs(d), d > 0)))
+
+
+def _gap(streams: list[tuple[dict, Any, int]], tick: int) -> bool:
+    """Whether the recorder missed an input a realtime command of ``tick`` may have been made from: for a
+    stream (the inputs by (sender, round), what shows the sender sent one, the sender), a tick of the window
+    the agent's newest inputs come from (``GAP_TICKS`` before ``tick`` to the one after) at which the sender
+    sent but the file has no input.  A tick the sender skipped (it answered a newer sense) is no gap."""
+    return any((j, (t, 0)) in sent and (j, (t, 0)) not in store
+               for store, sent, j in streams for t in range(max(0, tick - GAP_TICKS), tick + 2))
 
 
 def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tuple[Any, ...]:
@@ -178,6 +188,7 @@ class Resim:
         relays = relays or {}
         self.relay_rounds = relays
         if self.mode == "realtime":
+            sent_cmd = {(c.index, (c.tick, c.stage)) for c in cmds}
             for cmd, _newest, prevs, nexts, terms_, relayed in pending:
                 i, k = cmd.index, cmd.tick
                 pj, nj = _links(senses.get((i, (k, cmd.stage))), i)
@@ -186,9 +197,14 @@ class Resim:
                 extra_p = around(states, pj, k)
                 extra_n = around(states, nj, k)
                 extra_t = around(terms, i, k)
-                self._check(cmd, senses.get((i, (k, cmd.stage))), _candidates(prevs, extra_p),
+                sense = senses.get((i, (k, cmd.stage)))
+                # what says an input was sent: a neighbour's command of the tick (it sends its state with it),
+                # the end's sense of the tick (the leader answers the tip sent with it)
+                streams = [(states, sent_cmd, j) for j in (pj, nj) if j > 0] + \
+                    ([(terms, senses, i)] if sense is not None and sense.is_end else [])
+                self._check(cmd, sense, _candidates(prevs, extra_p),
                             _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True,
-                            relays=_candidates(relayed, ()))
+                            relays=_candidates(relayed, ()), gap=lambda k=k, streams=streams: _gap(streams, k))
         else:
             for cmd in cmds:
                 i, rnd = cmd.index, (cmd.tick, cmd.stage)
@@ -297,12 +313,15 @@ class Resim:
         return self.report()
 
     def _check(self, cmd: Any, sense: Any, prevs: tuple[Any, ...], nexts: tuple[Any, ...], terms: tuple[Any, ...],
-               *, realtime: bool, relays: tuple[Any, ...] = (None,)) -> None:
+               *, realtime: bool, relays: tuple[Any, ...] = (None,), gap: Any = None) -> None:
         """One command against the agent's core; lockstep passes one candidate per input, realtime the recent ones.
 
         An input the agent must have had but the file lacks (its sense; in lockstep the state of a present
         neighbour that did not die; the term, unless the command matches without one) makes the command
-        unverifiable, not a mismatch: the recorder did not get it (e.g. the file ends there).
+        unverifiable, not a mismatch: the recorder did not get it (e.g. the file ends there).  Realtime:
+        ``gap()`` says whether a neighbour's states or the term have a tick missing from the file in the
+        window the check searches; a command no candidate gives is then unverifiable too (a realtime
+        recorder may miss a message under congestion: docs/design.md, "Congestion").
         """
         a = self._agent(cmd.index)
         if sense is None:
@@ -344,7 +363,8 @@ class Resim:
                             a.ticks.add(cmd.tick)
                             return
                         first = first or got
-        if missing or (sense.is_end and not realtime and all(t is None for t in term_c)):
+        if missing or (sense.is_end and not realtime and all(t is None for t in term_c)) \
+                or (gap is not None and gap()):
             a.unverifiable += 1
             return
         a.checked += 1

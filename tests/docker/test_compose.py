@@ -24,16 +24,20 @@ from bus_config import defaults as D
 
 
 def max_lag(step: float) -> int:
-    """The most ticks the tip's term may be old when it steps the plant: one (the leader answers the tip of the
-    tick before), plus the age in ticks of the oldest command the realtime plant still applies (``STALE``,
-    docs/design.md, "Timing"); a loaded machine's late commands are anywhere within it."""
-    return 1 + math.floor(D.realtime_stale(D.STALE, 1.0 / step) / step + 1e-9)
+    """The most ticks old the tip's term may be when it steps the realtime plant (plant/core.py): one (the
+    leader answers the tip of the tick before; assumed to keep up), plus the ticks a command may be old when
+    the plant takes it (``max_cmd_lag``, ``STALE`` in ticks), plus the ticks it then holds it (``STALE`` of wall
+    time after it came).  A loaded machine's late commands are anywhere within that."""
+    stale_ticks = math.ceil(D.realtime_stale(D.STALE, 1.0 / step) / step - 1e-9)
+    return 1 + 2 * stale_ticks
 
 
 def fastest_tip_rate(gain: float, step: float, lag: int) -> float:
     """The decay rate, 1/s, of ``E_{m+1} = E_m - K h E_{m-lag}``: its largest real root of
     ``z^(lag+1) - z^lag + K h = 0`` (lag 1: ``z^2 - z + K h``, a little faster than Euler's ``1 - K h``).
     A longer lag has a faster such root, so the largest lag bounds the time to converge from below."""
+    if lag < 1:
+        raise ValueError(f"lag must be at least 1 tick, got {lag}")
     roots = np.roots([1.0, -1.0, *([0.0] * (lag - 1)), gain * step])
     z = max(r.real for r in roots if abs(r.imag) < 1e-9 and r.real > 0)
     return -math.log(z) / step
@@ -46,14 +50,14 @@ def test_the_fastest_tip_root_grows_with_the_lag_and_is_eulers_without_one() -> 
     a = gain * step
     assert fastest_tip_rate(gain, step, 1) == pytest.approx(-math.log((1 + math.sqrt(1 - 4 * a)) / 2) / step,
                                                           rel=1e-12)
-    rates = [fastest_tip_rate(gain, step, lag) for lag in range(1, 12)]
+    rates = [fastest_tip_rate(gain, step, lag) for lag in range(1, 22)]
     assert all(b > r for r, b in itertools.pairwise(rates))
-    for lag, rate in zip(range(1, 12), rates, strict=True):
+    for lag, rate in zip(range(1, 22), rates, strict=True):
         z = math.exp(-rate * step)
         assert abs(z ** (lag + 1) - z ** lag + a) < 1e-12
         second_order = -math.log(1 - a - lag * a * a) / step  # z = 1 - a - lag a^2 + O(lag^2 a^3)
         assert abs(rate / second_order - 1) < 4 * (lag * a) ** 2, (lag, rate, second_order)
-    assert max_lag(step) == 11  # STALE 0.1 s at 100 Hz: 10 ticks, and the term's one
+    assert max_lag(step) == 21  # STALE 0.1 s at 100 Hz: 10 ticks late on arrival, 10 held, and the term's one
 
 
 @pytest.mark.docker

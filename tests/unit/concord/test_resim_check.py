@@ -23,6 +23,7 @@ from bus_config.wire import codec
 from bus_config.wire import concord_pb2 as pb
 from bus_config.wire.keys import Keys
 from concord.analysis.resim import (
+    GAP_TICKS,
     REALTIME_AHEAD_TICKS,
     REALTIME_LAG_TICKS,
     Resim,
@@ -179,6 +180,30 @@ def test_an_altered_input_is_reported_in_realtime(realtime: Recorded, tmp_path: 
     assert {a["index"] for a in rep["agents"] if a["mismatches"]} <= {1, 3}
     ticks = [m["tick"] for a in rep["agents"] for m in a["first_mismatches"]]
     assert all(50 <= t <= 50 + REALTIME_AHEAD_TICKS for t in ticks), ticks
+
+
+def test_a_realtime_input_the_recorder_missed_makes_commands_unverifiable_not_mismatches(
+        realtime: Recorded, tmp_path: Path) -> None:
+    """Realtime, a recorder may miss a message under congestion (docs/design.md, "Congestion"): segment 2's
+    states of ticks 48-52 dropped from the file, its commands of those ticks kept (so it did send them).  The
+    commands its neighbours made from them follow from no recorded choice, yet they are not mismatches: they
+    are unverifiable, and only at segments 1 and 3, near those ticks; every other command is still checked."""
+    lost = range(48, 53)
+
+    def drop(topic: str, data: bytes) -> bytes | None:
+        if topic == KEYS.state(2) and codec.decode("state", data).tick in lost:
+            return None
+        return data
+
+    holed = tmp_path / "holed.mcap"
+    assert rewrite(realtime.path, holed, drop) == len(lost)
+    rep = resim_check(holed)
+    assert rep["mode"] == "realtime" and rep["mismatches"] == 0
+    by_index = {a["index"]: a for a in rep["agents"]}
+    assert rep["unverifiable"] >= 1 and by_index[2]["unverifiable"] == 0
+    assert by_index[1]["unverifiable"] + by_index[3]["unverifiable"] == rep["unverifiable"]
+    assert sum(a["commands_checked"] for a in rep["agents"]) + rep["unverifiable"] == 300
+    assert rep["unverifiable"] <= 2 * (len(lost) + GAP_TICKS + 1)  # only commands whose window holds a hole
 
 
 # ---------------------------------------------------------------- hostile messages are refused, not mismatches

@@ -317,6 +317,31 @@ def test_every_live_agent_silent_makes_the_clock_wait_a_timeout_per_round() -> N
     assert rounds(outs) == [(3, 0)] and [e.segment for e in events(outs, "rejoin")] == [2]
 
 
+def test_every_agent_dead_makes_the_clock_wait_a_timeout_per_round_not_run_out() -> None:
+    """Every agent's token gone (a killed launcher's children leave before the plant sees its own stop): the
+    clock waits a timeout per round as for silent agents.  It used to close each empty round at once, opening
+    the next from inside the last, and a 60 000-tick run ended in a RecursionError instead of its figures."""
+    plant = running()
+    for i in (1, 2, 3):
+        plant.live(K.alive(i), False, 0.1)
+    assert plant.core.live == set() and plant.core.tick == 1  # the round the last death closed
+    plant.poll_until(1.0)
+    assert plant.core.tick == 1  # the empty round waits
+    plant.poll_until(1.1)
+    assert plant.core.tick == 2  # a timeout later it goes on, one round per timeout
+    outs = plant.live(K.alive(2), True, 1.2)  # one comes back: it takes part from the next round
+    assert [e.segment for e in events(outs, "join")] == [2]
+    plant.poll_until(2.1)
+    assert plant.core.tick == 3 and plant.core.expected == {2}
+    for i in (2,):
+        plant.live(K.alive(i), False, 2.2)
+    assert plant.core.tick == 4  # its death closed the round it was awaited in; the next one waits again
+    p_held, _ = state(plant.core)
+    plant.core.on_stop(2.3)  # a stop while nobody is there to answer ends the run at once, not a timeout later:
+    assert plant.core.done and plant.core.status == "stopped" and plant.core.tick == 5  # after the step it was in
+    assert np.array_equal(state(plant.core)[0], p_held)  # taken with everyone held still
+
+
 def test_a_late_timer_after_the_plant_itself_paused_extends_the_deadline() -> None:
     """A poll SELF_PAUSE late means the plant was stopped (not scheduled): its agents were not silent."""
     plant = running()
