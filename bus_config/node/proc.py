@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import select
 import signal
 import sys
-import threading
 from collections.abc import Callable
 from typing import Any, NoReturn
 
@@ -21,10 +21,17 @@ class StopFlag:
     process with SIGALRM's default action, even if a native call (a zenoh close)
     never returns.  A child whose launcher died gets SIGTERM (:func:`die_with_parent`)
     and so cannot outlive it by more than ``grace``.  ``grace=None``: no backstop.
+
+    The handler runs on the main thread between two bytecodes, wherever that thread is, so it takes no
+    lock: it sets a plain flag and writes a byte to a pipe that :meth:`wait` polls.  (It used to set a
+    ``threading.Event``; caught inside ``Event.wait`` while the main thread held the Event's lock, it waited
+    for that lock for good.)
     """
 
     def __init__(self, on_stop: Callable[[], None] | None = None, grace: float | None = STOP_GRACE_S) -> None:
-        self._event = threading.Event()
+        self._set = False
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_w, False)
         self.signal: int | None = None
         self._on_stop = on_stop
         self._grace = grace
@@ -36,18 +43,37 @@ class StopFlag:
             signal.signal(signal.SIGALRM, signal.SIG_DFL)
             signal.alarm(max(1, math.ceil(self._grace)))
         self.signal = signum
-        self._event.set()
+        self.set()
         if self._on_stop is not None:
             self._on_stop()
 
     def set(self) -> None:
-        self._event.set()
+        """Stop (from any thread, or the handler): the flag, and a byte that wakes every :meth:`wait`."""
+        if not self._set:
+            self._set = True
+            try:
+                os.write(self._wake_w, b"!")  # never read: the pipe stays readable
+            except OSError:
+                pass
 
     def __bool__(self) -> bool:
-        return self._event.is_set()
+        return self._set
 
     def wait(self, timeout: float) -> bool:
-        return self._event.wait(timeout)
+        """Until stopped or ``timeout`` s have passed; whether stopped."""
+        if not self._set:
+            poller = select.poll()
+            poller.register(self._wake_r, select.POLLIN)
+            poller.poll(max(0, math.ceil(timeout * 1000.0)))
+        return self._set
+
+    def close(self) -> None:
+        """Close the pipe (a process's one flag lives as long as the process; a test's many do not)."""
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
 
 
 def resource_usage() -> dict[str, float]:

@@ -151,9 +151,26 @@ def install_delay_hook(runtime: Any, name: str, log: logging.Logger | None = Non
                 delayer.set_delay(seconds)
             log.warning("delay fault: outgoing messages held back %.3f s", seconds)
 
-    def on_usr1(_signum: int, _frame: object) -> None:
-        # The handler runs on the main thread, which may hold the runtime's lock (a timer being fired):
-        # wrapping the publishers takes that lock, so it is done on a thread of its own.
-        threading.Thread(target=apply, name="concord-delay-fault", daemon=True).start()
+    # The handler runs on the main thread between two bytecodes, which may hold the runtime's lock (a timer
+    # being fired) or a lock of threading's own: it takes none, and only wakes a thread started here, which
+    # reads the delay and wraps the publishers (bus_config/node/proc.py, StopFlag, for the same reason).
+    wake_r, wake_w = os.pipe()
+    os.set_blocking(wake_w, False)
 
+    def serve() -> None:
+        while True:
+            try:
+                if not os.read(wake_r, 64):
+                    return
+            except OSError:
+                return
+            apply()
+
+    def on_usr1(_signum: int, _frame: object) -> None:
+        try:
+            os.write(wake_w, b"!")
+        except OSError:  # the pipe is full of signals not yet served: this one changes nothing
+            pass
+
+    threading.Thread(target=serve, name="concord-delay-fault", daemon=True).start()
     signal.signal(signal.SIGUSR1, on_usr1)

@@ -422,3 +422,35 @@ def test_a_delayed_leader_s_terms_come_late_and_in_order(plant: tuple[Bus, str],
     assert set(range(2, 12)) <= set(first)
     early = {t: first[t] - sent[t] for t in range(2, 12) if first[t] - sent[t] < delay}
     assert not early, early  # none sooner than the delay after its tip
+
+
+_SIGNAL_DURING_WAITS = textwrap.dedent("""
+    import os, random, signal, sys, threading, time
+    from bus_config.node.proc import StopFlag
+    rounds = int(sys.argv[1])
+    for k in range(rounds):
+        stop = StopFlag(grace=None)
+        delay = random.Random(k).uniform(0.0, 0.004)
+        threading.Timer(delay, os.kill, (os.getpid(), signal.SIGTERM)).start()
+        while not stop:  # the main thread's loop: short waits, as NodeRuntime.run's
+            stop.wait(0.0)  # the Event's lock is held for most of a wait that does not block
+        assert stop.signal == signal.SIGTERM
+        stop.close()
+    print("all", rounds, flush=True)
+""")
+
+
+def test_a_stop_signal_during_the_main_thread_s_waits_never_deadlocks(procs: Procs) -> None:
+    """The handler ran on the main thread inside ``Event.wait`` while that thread held the Event's own lock,
+    and ``Event.set`` waited for it for good (a plant's py-spy dump: ``Condition.__exit__`` ->
+    ``StopFlag._handle`` -> ``Event.set`` -> ``Condition.__enter__``): a killed launcher's plant hung until
+    the backstop, with no figures.  The handler takes no lock now; 2 000 signals, each at a random moment of a
+    loop of waits that do not block (the old flag deadlocked within the first few hundred), each end their
+    loop."""
+    rounds = 2000
+    child = procs.start("child", ["-c", _SIGNAL_DURING_WAITS, str(rounds)])
+    try:
+        code = child.wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        raise AssertionError(f"deadlocked: {procs.log('child')[-2000:]}") from None
+    assert code == 0 and f"all {rounds}" in procs.log("child"), procs.log("child")[-2000:]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from proc_helpers import Up, endpoint_of
 
 from concord.analysis.runlog import read_run
@@ -48,6 +49,7 @@ def held_intervals(events: list, segments: int, end_tick: int) -> list[tuple[int
     return out
 
 
+@pytest.mark.slow
 def test_a_slow_subscriber_does_not_hold_up_a_realtime_loop(tmp_path: Path, procs) -> None:
     run_dir = tmp_path / "run"
     args = ["--mode", "realtime", "--rate", str(RATE), "--topology", "router", "--segments", "5",
