@@ -41,7 +41,7 @@ class LeaderCore(CoreBase):
         self.max_gamma = D.MAX_GAMMA_FRACTION * robot_length  # a target's gamma may be no larger
         self.log = log or logging.getLogger("leader")
         self.resume = resume
-        self.realtime = mode == "realtime"  # the run's mode, as the launcher or CONCORD_MODE gives it
+        self.realtime = mode == "realtime"  # the run's mode: as given (--mode) until a tip tells the plant's
         self.keys = Keys(robot)
         self.k_tip, self.k_target, self.k_term = self.keys.tip(), self.keys.target(), self.keys.term()
         self.k_event, self.k_recorder = self.keys.event(), self.keys.recorder_alive()
@@ -84,6 +84,16 @@ class LeaderCore(CoreBase):
         self.announced = True
         return [self._event("waypoints", tick, sim_time, detail) for detail in details]
 
+    def _follow_mode(self, realtime: bool, tick: int, sim_time: float) -> Outputs:
+        """The plant is the clock: take its timing mode from its tips (a leader started by hand with the wrong
+        ``--mode`` would send its terms with the other mode's congestion control)."""
+        if realtime == self.realtime:
+            return []
+        mode = "realtime" if realtime else "lockstep"
+        self.log.warning("the plant runs %s; the leader follows it", mode)
+        self.realtime = realtime
+        return [self._event("mode", tick, sim_time, {"mode": mode})]
+
     # ------------------------------------------------------------------ inputs
 
     def on_liveliness(self, key: str, alive: bool, now: float) -> Outputs:
@@ -107,7 +117,7 @@ class LeaderCore(CoreBase):
 
     def _on_tip(self, msg: Any, now: float) -> Outputs:
         self.guard.check("plant", msg.tick, msg.stage, now)
-        outs: Outputs = []
+        outs: Outputs = self._follow_mode(msg.realtime, msg.tick, msg.sim_time)
         if (msg.tick, msg.stage) == (0, 0) and self.last_tick > 0:  # a plant started a new run: start over
             self.switcher = Switcher(self.switcher.waypoints, self.switcher.gamma)
             self.announced = False

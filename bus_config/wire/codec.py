@@ -325,10 +325,13 @@ def encode_term(
 
 
 def encode_tip(
-    tick: int, stage: int, sim_time: float, tip: ArrayLike, r_end: ArrayLike, segments: int, end_index: int = 0
+    tick: int, stage: int, sim_time: float, tip: ArrayLike, r_end: ArrayLike, segments: int, end_index: int = 0,
+    realtime: bool = False,
 ) -> bytes:
-    """Tip (plant -> leader, viewers); ``r_end`` is the frame of the live end segment ``end_index``."""
-    msg = pb.Tip(tick=tick, stage=stage, sim_time=float(sim_time), segments=segments, end_index=end_index)
+    """Tip (plant -> leader, viewers); ``r_end`` is the frame of the live end segment ``end_index``;
+    ``realtime``: the plant's mode, which the leader follows."""
+    msg = pb.Tip(tick=tick, stage=stage, sim_time=float(sim_time), segments=segments, end_index=end_index,
+                 realtime=realtime)
     msg.tip.extend(_flat(tip, 3, "tip"))
     msg.r_end.extend(_flat(r_end, 9, "r_end"))
     return msg.SerializeToString()

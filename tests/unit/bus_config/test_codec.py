@@ -219,8 +219,9 @@ def test_other_round_trips_bit_exact(tick: int, stage: int, index: int, p: np.nd
     assert bits(m.v) == bits(v) and bits(m.omega) == bits(w) and (m.tick, m.stage, m.index) == (tick, stage, index)
     m = codec.decode("term", codec.encode_term(tick, stage, index, u, wp, err), index=index)
     assert bits(m.u) == bits(u) and m.waypoint == wp and bits([m.error]) == bits([err])
-    m = codec.decode("tip", codec.encode_tip(tick, stage, t, tip, rel, segs, index))
+    m = codec.decode("tip", codec.encode_tip(tick, stage, t, tip, rel, segs, index, waiting))
     assert bits(m.tip) == bits(tip) and bits(m.r_end) == bits(rel) and (m.segments, m.end_index) == (segs, index)
+    assert m.realtime is waiting
     assert bits([m.sim_time]) == bits([t])
 
 

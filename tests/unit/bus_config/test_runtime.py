@@ -154,9 +154,11 @@ def test_a_realtime_core_s_loop_messages_drop_under_congestion_and_a_lockstep_on
 
 
 def test_every_core_says_whether_its_run_is_realtime() -> None:
-    """The plant from its mode, an agent from the mode its senses carry, the leader from --mode."""
+    """The plant from its mode, an agent from the mode its senses carry, the leader from --mode until a tip
+    carries the plant's."""
     import numpy as np
 
+    from bus_config.wire import codec
     from plant.core import PlantCore, PlantSettings
     from segment_agent.core import AgentCore
     from tip_leader.core import LeaderCore
@@ -168,3 +170,6 @@ def test_every_core_says_whether_its_run_is_realtime() -> None:
         assert agent.realtime is (mode == "realtime")
     agent._follow_mode("lockstep")
     assert agent.realtime is False
+    leader = LeaderCore(np.array([[1.0, 2.0, 0.0]]), 1.0, 0.01, mode="lockstep")
+    leader.on_message(leader.k_tip, codec.encode_tip(0, 0, 0.0, [0.0, 0.0, 1.0], np.eye(3), 2, 2, True), 0.0)
+    assert leader.realtime is True

@@ -24,8 +24,8 @@ R_END = rot_z(0.7) @ np.array([[1.0, 0.0, 0.0], [0.0, np.cos(0.4), -np.sin(0.4)]
 
 
 def tip(tick: int, at: np.ndarray | list[float], stage: int = 0, end: int = 5, segments: int = 5,
-        r_end: np.ndarray = R_END) -> bytes:
-    return codec.encode_tip(tick, stage, tick * 0.01, at, r_end, segments, end)
+        r_end: np.ndarray = R_END, realtime: bool = False) -> bytes:
+    return codec.encode_tip(tick, stage, tick * 0.01, at, r_end, segments, end, realtime)
 
 
 def terms(outs: Outputs) -> list[Any]:
@@ -222,3 +222,18 @@ def test_a_message_on_another_key_is_rejected_as_key() -> None:
     core = leader()
     core.on_message(K.state(2), b"", 0.0)
     assert core.rejects.by_reason == {"key": 1}
+
+
+@pytest.mark.parametrize("started, plant", [("lockstep", "realtime"), ("realtime", "lockstep")])
+def test_a_leader_follows_the_timing_mode_its_tips_carry(started: str, plant: str) -> None:
+    """The plant is the clock: a leader started with the other --mode takes the plant's from its first tip,
+    says so once in an event, and its term is the same eq. 6 either way."""
+    core = leader(mode=started)
+    at = np.array([0.3, 2.4, 0.9])
+    outs = core.on_message(K.tip(), tip(0, at, realtime=plant == "realtime"), 0.0)
+    assert core.realtime is (plant == "realtime")
+    assert [json.loads(e.detail) for e in events(outs, "mode")] == [{"mode": plant}]
+    (term,) = terms(outs)
+    np.testing.assert_array_equal(term.u, paper_term(at, WAYPOINTS[0]))
+    again = core.on_message(K.tip(), tip(1, at, realtime=plant == "realtime"), 0.01)
+    assert events(again, "mode") == [] and core.realtime is (plant == "realtime")
