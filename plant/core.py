@@ -143,6 +143,7 @@ class PlantCore(CoreBase):
         self.silent: set[int] = set()
         self.phase = "waiting"  # then "running", then "done"
         self.status = "ok"
+        self.alone_since: float | None = None  # when the last live agent went, while none is live
         self.stopped = False  # a control "stop": end at once
         self.stop_asked = False  # a signal: end after this step
         self.tick = 0
@@ -225,12 +226,15 @@ class PlantCore(CoreBase):
         outs = []
         if alive and i not in self.live:
             self.live.add(i)
+            self.alone_since = None
             self.silent.discard(i)
             outs.append(self._event("join", i))
             if self.tips:  # after the start: a return (a restarted agent, or one that came late)
                 self.log.info("segment %d joined (liveliness token); it takes part from the next round", i)
         elif not alive and i in self.live:
             self.live.discard(i)
+            if not self.live:
+                self.alone_since = now
             self.silent.discard(i)
             self.round_cmds.pop(i, None)
             self.latest_cmds.pop(i, None)
@@ -589,6 +593,13 @@ class PlantCore(CoreBase):
                              f" (neighbour {' and '.join(map(str, also))} silent too: it may be waiting "
                              "for its state)" if also else "")
         self.silent |= waiting
+        if (not self.live and self.alone_since is not None and now - self.alone_since >= self.s.start_timeout
+                and not self.stop_asked):
+            # nobody has controlled the robot for as long as the start waits for them: the run is over, not
+            # held for its remaining ticks at a timeout each (an hour at the defaults)
+            self.status = "agents_gone"
+            self.log.error("no segment agent live for %g s (start_timeout); the run ends", self.s.start_timeout)
+            self.stop_asked = True  # the round closes at once and the run ends after it
         return outs + self._close_round(now)
 
     def _close_round(self, now: float) -> Outputs:

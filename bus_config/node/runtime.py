@@ -47,6 +47,7 @@ class NodeRuntime:
         self.lock = threading.Lock()
         self.pubs: dict[str, Send] = {}
         self._raw: dict[str, Any] = {}  # key -> the bus's own publisher (its matching status)
+        self._declared: dict[tuple[str, bool], Any] = {}  # (key, drop) -> its publisher, kept across mode flips
         self._wrap: Callable[[Send, str], Send] | None = None
         self.notify: set[str] = set()
         self.realtime = bool(core.realtime)  # what the publishers were declared for
@@ -55,7 +56,10 @@ class NodeRuntime:
 
     def _publisher(self, key: str) -> Send:
         loop = _express(key)
-        pub = self.bus.publisher(key, express=loop, drop=loop and self.realtime)
+        drop = loop and self.realtime
+        pub = self._declared.get((key, drop))
+        if pub is None:  # a mode flipping back takes up the publisher declared before: none piles up
+            pub = self._declared[(key, drop)] = self.bus.publisher(key, express=loop, drop=drop)
         self._raw[key] = pub
         send: Send = pub if self._wrap is None else self._wrap(pub, key)
         self.pubs[key] = send
@@ -69,7 +73,8 @@ class NodeRuntime:
                 self.pubs[key] = wrap(pub, key)
 
     def _follow_mode(self) -> None:
-        """The core's run turned realtime or lockstep: declare the loop's publishers again to match."""
+        """The core's run turned realtime or lockstep: the loop's publishers of the other congestion control
+        (declared once each; a publisher left behind stays declared, for sends a delay fault still holds)."""
         self.realtime = bool(self.core.realtime)
         for key in [key for key in self._raw if _express(key)]:
             self._publisher(key)

@@ -164,7 +164,10 @@ def install_delay_hook(runtime: Any, name: str, log: logging.Logger | None = Non
                     return
             except OSError:
                 return
-            apply()
+            try:
+                apply()
+            except Exception as exc:  # the one thread serves every later signal too: it must not die
+                log.warning("delay fault: the delay could not be applied (%s: %s)", type(exc).__name__, exc)
 
     def on_usr1(_signum: int, _frame: object) -> None:
         try:

@@ -52,11 +52,13 @@ QUIET.propagate = False
 
 Round = tuple[int, int]
 RECENT = 4  # realtime: the newest inputs of each kind tried per command
-GAP_TICKS = RECENT  # realtime: a missing input this many ticks before a command makes it unverifiable
 # realtime: also the inputs of the ticks around the command's own: a neighbour held up leaves the agent with
 # its state of some ticks ago, and an agent that fell behind answers its sense with newer states in hand
 REALTIME_LAG_TICKS = 32
 REALTIME_AHEAD_TICKS = 32
+#: realtime: a missing input this many ticks before a command makes it unverifiable: the window the
+#: candidates come from (:func:`around`), so no input the check could have tried is missing unnoticed
+GAP_TICKS = REALTIME_LAG_TICKS
 START_SKEW_TICKS = 50  # a start event after more ticks than this of a run opens the next run
 
 
@@ -97,11 +99,11 @@ AROUND = tuple(sorted(range(-REALTIME_LAG_TICKS, REALTIME_AHEAD_TICKS + 1), key=
 
 def _gap(streams: list[tuple[dict, Any, int]], tick: int) -> bool:
     """Whether the recorder missed an input a realtime command of ``tick`` may have been made from: for a
-    stream (the inputs by (sender, round), what shows the sender sent one, the sender), a tick of the window
-    the agent's newest inputs come from (``GAP_TICKS`` before ``tick`` to the one after) at which the sender
-    sent but the file has no input.  A tick the sender skipped (it answered a newer sense) is no gap."""
-    return any((j, (t, 0)) in sent and (j, (t, 0)) not in store
-               for store, sent, j in streams for t in range(max(0, tick - GAP_TICKS), tick + 2))
+    stream (the inputs by (sender, round), what shows the sender had one to send, the sender), a tick of the
+    window the candidates come from (``GAP_TICKS`` before ``tick`` to ``REALTIME_AHEAD_TICKS`` after) at
+    which the sender had one but the file has none.  A tick with no such sign is no gap."""
+    return any(any((j, (t, 0)) in s for s in sent) and (j, (t, 0)) not in store
+               for store, sent, j in streams for t in range(max(0, tick - GAP_TICKS), tick + REALTIME_AHEAD_TICKS + 1))
 
 
 def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tuple[Any, ...]:
@@ -198,10 +200,11 @@ class Resim:
                 extra_n = around(states, nj, k)
                 extra_t = around(terms, i, k)
                 sense = senses.get((i, (k, cmd.stage)))
-                # what says an input was sent: a neighbour's command of the tick (it sends its state with it),
-                # the end's sense of the tick (the leader answers the tip sent with it)
-                streams = [(states, sent_cmd, j) for j in (pj, nj) if j > 0] + \
-                    ([(terms, senses, i)] if sense is not None and sense.is_end else [])
+                # what says an input was sent: a neighbour's command or sense of the tick (it answers its sense
+                # with its state, and sends its command after it; the recorder may lose both of its messages
+                # together), the end's sense of the tick (the leader answers the tip sent with it)
+                streams = [(states, (sent_cmd, senses), j) for j in (pj, nj) if j > 0] + \
+                    ([(terms, (senses,), i)] if sense is not None and sense.is_end else [])
                 self._check(cmd, sense, _candidates(prevs, extra_p),
                             _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True,
                             relays=_candidates(relayed, ()), gap=lambda k=k, streams=streams: _gap(streams, k))

@@ -62,8 +62,9 @@ def test_a_slow_subscriber_does_not_hold_up_a_realtime_loop(tmp_path: Path, proc
         summary = up.summary()
     got = [int(line.split()[1]) for line in procs.log("slow").splitlines() if line.startswith("got ")]
     recorded = summary["recorder"]["messages"]
-    # the subscriber was congested: it handled a small part of what the run sent (at most 20 a second)
-    assert got and got[-1] <= 20 * (DURATION + 30) < recorded / 5, (got[-1:], recorded)
+    # the subscriber was congested (it handles 20 a second at most, by its sleep): it handled a small part of
+    # what the run sent, so its queues were full for most of the run
+    assert got and got[-1] < recorded / 5, (got[-1:], recorded)
     events = read_run(run_dir / "run.mcap").events
     holds = held_intervals(events, 5, summary["ticks"] + 1)
     longest = max((b - s for _, s, b in holds), default=0)

@@ -7,6 +7,13 @@ from collections.abc import Iterator
 
 import pytest
 
+# matplotlib's first import on a machine builds its font cache by running fc-list: let it do so here, once,
+# before the lane refuses processes (else the first report test on a fresh machine fails on it)
+try:
+    import matplotlib.font_manager  # noqa: F401
+except ImportError:  # pragma: no cover - matplotlib is a dependency of the reports
+    pass
+
 
 class ProcessStartedError(AssertionError):
     """A unit test tried to start a process: it belongs in tests/system."""

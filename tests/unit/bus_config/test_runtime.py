@@ -137,7 +137,8 @@ class Switching(CoreBase):
 
 def test_a_realtime_core_s_loop_messages_drop_under_congestion_and_a_lockstep_one_s_block() -> None:
     """docs/design.md, "Congestion": in realtime the loop's kinds go out with DROP, events never do; a core
-    whose mode turns (an agent following its plant) has its loop publishers declared again to match."""
+    whose mode turns (an agent following its plant) has its loop publishers of the other kind declared to
+    match, once each: turning back takes up the first again (an agent under two plants declares no more)."""
     bus = Declaring()
     core = Switching(realtime=False)
     runtime = NodeRuntime(bus, core, clock=lambda: 0.0)
@@ -147,10 +148,11 @@ def test_a_realtime_core_s_loop_messages_drop_under_congestion_and_a_lockstep_on
     runtime.call("on_timer")
     assert bus.declared[2:] == [("concord/arm/seg/1/state", True, True)]  # the event's publisher stays
     assert bus.sent[2:] == [("concord/arm/seg/1/state", True, b"s"), ("concord/arm/event", False, b"e")]
-    core.realtime = False
-    runtime.call("on_timer")
-    assert bus.declared[3:] == [("concord/arm/seg/1/state", True, False)]
-    assert bus.sent[4] == ("concord/arm/seg/1/state", False, b"s")
+    for flip in range(6):
+        core.realtime = flip % 2 == 0
+        runtime.call("on_timer")
+        assert bus.sent[-2] == ("concord/arm/seg/1/state", core.realtime, b"s")
+    assert len(bus.declared) == 3
 
 
 def test_every_core_says_whether_its_run_is_realtime() -> None:

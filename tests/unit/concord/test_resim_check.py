@@ -182,28 +182,33 @@ def test_an_altered_input_is_reported_in_realtime(realtime: Recorded, tmp_path: 
     assert all(50 <= t <= 50 + REALTIME_AHEAD_TICKS for t in ticks), ticks
 
 
+@pytest.mark.parametrize("kinds", [("state",), ("state", "cmd")], ids=["states", "states-and-commands"])
 def test_a_realtime_input_the_recorder_missed_makes_commands_unverifiable_not_mismatches(
-        realtime: Recorded, tmp_path: Path) -> None:
+        realtime: Recorded, tmp_path: Path, kinds: tuple[str, ...]) -> None:
     """Realtime, a recorder may miss a message under congestion (docs/design.md, "Congestion"): segment 2's
-    states of ticks 48-52 dropped from the file, its commands of those ticks kept (so it did send them).  The
+    states of ticks 48-52 dropped from the file, with or without its commands of those ticks (a burst of loss
+    on its link takes both; its senses of those ticks, from the plant, show it had states to send).  The
     commands its neighbours made from them follow from no recorded choice, yet they are not mismatches: they
     are unverifiable, and only at segments 1 and 3, near those ticks; every other command is still checked."""
     lost = range(48, 53)
 
     def drop(topic: str, data: bytes) -> bytes | None:
-        if topic == KEYS.state(2) and codec.decode("state", data).tick in lost:
-            return None
+        for kind in kinds:
+            if topic == getattr(KEYS, kind)(2) and codec.decode(kind, data).tick in lost:
+                return None
         return data
 
     holed = tmp_path / "holed.mcap"
-    assert rewrite(realtime.path, holed, drop) == len(lost)
+    assert rewrite(realtime.path, holed, drop) == len(lost) * len(kinds)
     rep = resim_check(holed)
     assert rep["mode"] == "realtime" and rep["mismatches"] == 0
     by_index = {a["index"]: a for a in rep["agents"]}
     assert rep["unverifiable"] >= 1 and by_index[2]["unverifiable"] == 0
     assert by_index[1]["unverifiable"] + by_index[3]["unverifiable"] == rep["unverifiable"]
-    assert sum(a["commands_checked"] for a in rep["agents"]) + rep["unverifiable"] == 300
-    assert rep["unverifiable"] <= 2 * (len(lost) + GAP_TICKS + 1)  # only commands whose window holds a hole
+    commands = 300 - (len(lost) if "cmd" in kinds else 0)
+    assert sum(a["commands_checked"] for a in rep["agents"]) + rep["unverifiable"] == commands
+    # only commands whose window holds a hole, and none where no choice is missing
+    assert rep["unverifiable"] <= 2 * (len(lost) + GAP_TICKS + REALTIME_AHEAD_TICKS + 1)
 
 
 # ---------------------------------------------------------------- hostile messages are refused, not mismatches

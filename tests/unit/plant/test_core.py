@@ -342,6 +342,26 @@ def test_every_agent_dead_makes_the_clock_wait_a_timeout_per_round_not_run_out()
     assert np.array_equal(state(plant.core)[0], p_held)  # taken with everyone held still
 
 
+def test_a_lockstep_run_with_no_agent_for_start_timeout_ends_agents_gone() -> None:
+    """Every agent gone for good: the clock waits a timeout per round (above), and once nobody has been live for
+    start_timeout s the run ends with status agents_gone instead of waiting out every remaining tick; an agent
+    back within that time starts the count again."""
+    plant = running(duration=1.0, start_timeout=3.0)  # 100 ticks, 1 s timeout: 99 s held without the rule
+    for i in (1, 2, 3):
+        plant.live(K.alive(i), False, 0.1)
+    plant.poll_until(2.5)
+    assert plant.core.tick == 3 and not plant.core.done  # rounds closed at 1.1 and 2.1
+    plant.live(K.alive(1), True, 2.6)
+    plant.live(K.alive(1), False, 2.7)  # alone again from 2.7: the end comes 3 s after that, not after 0.1
+    plant.poll_until(5.0)
+    assert not plant.core.done
+    plant.poll_until(6.2)
+    assert plant.core.done and plant.core.status == "agents_gone"
+    assert 5.7 <= plant.core.last_poll <= 6.2 and plant.core.tick < 10
+    (end,) = events(plant.outs, "run_end")
+    assert json.loads(end.detail)["status"] == "agents_gone"
+
+
 def test_a_late_timer_after_the_plant_itself_paused_extends_the_deadline() -> None:
     """A poll SELF_PAUSE late means the plant was stopped (not scheduled): its agents were not silent."""
     plant = running()
