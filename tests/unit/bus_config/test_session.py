@@ -9,14 +9,17 @@ from pathlib import Path
 
 import pytest
 
+from bus_config import defaults as D
 from bus_config.transport.session import (
     add_bus_arguments,
     build_config,
     profile_path,
     profile_user,
+    restore_runtime,
     robot_from_env,
     split_endpoints,
     strip_rust_location,
+    use_default_runtime,
 )
 
 
@@ -151,3 +154,22 @@ def test_a_launched_run_takes_no_bus_setting_from_the_shell(monkeypatch: pytest.
     env = child_environment()
     assert not {"CONCORD_PROFILE", "CONCORD_REPAIR", "CONCORD_LISTEN", "CONCORD_CONNECT"} & set(env)
     assert env["CONCORD_LOG"] == "DEBUG" and env["PATH_KEEP_ME"] == "1"
+
+
+def test_zenoh_runs_on_concord_s_runtime_unless_the_environment_names_another() -> None:
+    """One worker thread for all of zenoh's runtimes in a node (docs/bench_loop.md), zenoh's own in the router,
+    unless ZENOH_RUNTIME says otherwise; an empty value (a compose file passes an unset variable so) counts as
+    unset.  The value set is taken back out once zenoh has read it; one the environment named stays."""
+    assert D.ZENOH_RUNTIME.count("handover: app") == 4 and "worker_threads: 1" in D.ZENOH_RUNTIME
+    for given in ({}, {"ZENOH_RUNTIME": ""}):
+        env = dict(given)
+        set_here = use_default_runtime(env)
+        assert set_here == D.ZENOH_RUNTIME and env == {"ZENOH_RUNTIME": D.ZENOH_RUNTIME}
+        restore_runtime(set_here, env)
+        assert env == {}
+    env = {}
+    assert use_default_runtime(env, runtime=D.ROUTER_ZENOH_RUNTIME) == "()" and env == {"ZENOH_RUNTIME": "()"}
+    env = {"ZENOH_RUNTIME": "(app: (worker_threads: 2))", "HOME": "/h"}
+    assert use_default_runtime(env) is None
+    restore_runtime(None, env)
+    assert env == {"ZENOH_RUNTIME": "(app: (worker_threads: 2))", "HOME": "/h"}
