@@ -124,7 +124,7 @@ ROWS_MAX = 24  # lockstep Euler on chains up to this many segments steps on floa
 ZENOH_RUNTIME = (
     "(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), acc: (handover: app), net: (handover: app))"
 )
-#: the router's: zenoh's own (a worker per core, tx and rx apart); on one thread the hub of 64 processes let
+#: the router's: zenoh's own layout (its tx, rx and other runtimes apart); on one thread the hub of 64 processes let
 #: their leases lapse at the start of a run
 ROUTER_ZENOH_RUNTIME = "()"
 

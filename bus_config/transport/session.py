@@ -197,6 +197,9 @@ def build_config(
     return config
 
 
+_runtime_chosen = False  # this process has opened a session: zenoh has read ZENOH_RUNTIME
+
+
 def use_default_runtime(environ: dict[str, str] | os._Environ[str] = os.environ,
                         runtime: str = D.ZENOH_RUNTIME) -> str | None:
     """Give zenoh ``runtime`` (:data:`bus_config.defaults.ZENOH_RUNTIME`) unless ``ZENOH_RUNTIME`` names others
@@ -234,7 +237,11 @@ def open_session(
     BusUnavailableError, a ValueError: the process reports it in one line and exits 2.
     """
     config = build_config(profile, listen, connect, extra)
-    set_here = use_default_runtime(runtime=runtime)
+    global _runtime_chosen
+    # zenoh reads the variable once, at the process's first open: set it for that one only (a later setenv
+    # would race other threads' getenv for nothing)
+    set_here = None if _runtime_chosen else use_default_runtime(runtime=runtime)
+    _runtime_chosen = True
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:

@@ -16,7 +16,7 @@ from bus_config.transport.bus import DEFAULT_DELIVERY, DELIVERIES
 
 #: zenoh's tokio runtimes folded onto one worker thread per process: concord's default
 SINGLE_THREAD_RUNTIME = D.ZENOH_RUNTIME
-#: zenoh's own runtimes (a worker per core, tx and rx apart): the default before the single thread was
+#: zenoh's own runtimes (its tx, rx and other runtimes apart): the default before the single thread was
 ZENOH_OWN_RUNTIME = "()"
 PLANT_WAITS = ("condition", "channel")
 
@@ -56,7 +56,7 @@ class Variant:
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh on one thread"),
-    Variant("zenoh", runtime=ZENOH_OWN_RUNTIME, about="zenoh's own runtimes: a worker per core, tx and rx apart"),
+    Variant("zenoh", runtime=ZENOH_OWN_RUNTIME, about="zenoh's own runtimes: tx, rx and the others apart"),
     Variant("callback", delivery="callback", about="zenoh-python's callback thread fed by a queue"),
     Variant("direct", delivery="direct", about="callbacks run on zenoh's receive thread (no hand-off)"),
     Variant("rx1", runtime="(rx: (worker_threads: 1))", about="zenoh's receive runtime on one worker thread"),

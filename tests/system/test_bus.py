@@ -322,7 +322,7 @@ THREADS = textwrap.dedent(
 def test_a_process_runs_zenoh_on_concord_s_runtime_unless_told_otherwise(plant: tuple[Bus, str],
                                                                          procs: Procs) -> None:
     """bus_config.defaults.ZENOH_RUNTIME takes effect: a process that names no runtime runs zenoh on fewer
-    threads than one given zenoh's own (``()``: a worker per core, tx and rx apart, as the router runs), the same
+    threads than one given zenoh's own (``()``: its tx, rx and other runtimes apart, as the router runs), the same
     work done."""
     _, endpoint = plant
     counts = {}

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from bus_config import defaults as D
 from bus_config.transport.session import (
@@ -158,8 +160,8 @@ def test_a_launched_run_takes_no_bus_setting_from_the_shell(monkeypatch: pytest.
 
 def test_zenoh_runs_on_concord_s_runtime_unless_the_environment_names_another() -> None:
     """One worker thread for all of zenoh's runtimes in a node (docs/bench_loop.md), zenoh's own in the router,
-    unless ZENOH_RUNTIME says otherwise; an empty value (a compose file passes an unset variable so) counts as
-    unset.  The value set is taken back out once zenoh has read it; one the environment named stays."""
+    unless ZENOH_RUNTIME says otherwise; an empty value counts as unset (zenoh cannot parse it).  The value set
+    is taken back out once zenoh has read it; one the environment named stays."""
     assert D.ZENOH_RUNTIME.count("handover: app") == 4 and "worker_threads: 1" in D.ZENOH_RUNTIME
     for given in ({}, {"ZENOH_RUNTIME": ""}):
         env = dict(given)
@@ -173,3 +175,37 @@ def test_zenoh_runs_on_concord_s_runtime_unless_the_environment_names_another() 
     assert use_default_runtime(env) is None
     restore_runtime(None, env)
     assert env == {"ZENOH_RUNTIME": "(app: (worker_threads: 2))", "HOME": "/h"}
+
+
+def test_the_runtime_is_in_the_environment_during_the_first_open_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """open_session sets the node's runtime for zenoh's first open and takes it back out, also when the open
+    fails; a later open sets nothing (zenoh read it already); the router opens on zenoh's own."""
+    from bus_config.transport import router, session
+
+    seen: list[str | None] = []
+
+    def fake_open(config: object) -> str:
+        seen.append(os.environ.get("ZENOH_RUNTIME"))
+        if len(seen) == 1:
+            raise zenoh.ZError("no route")
+        return "session"
+
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    monkeypatch.setattr(session, "_runtime_chosen", False)
+    monkeypatch.setattr(session.zenoh, "open", fake_open)
+    with pytest.raises(session.BusUnavailableError, match="cannot open the bus"):
+        session.open_session("peer", listen=[], connect=[])
+    assert seen == [D.ZENOH_RUNTIME] and "ZENOH_RUNTIME" not in os.environ
+    assert session.open_session("peer", listen=[], connect=[]) == "session"
+    assert seen == [D.ZENOH_RUNTIME, None] and "ZENOH_RUNTIME" not in os.environ
+
+    asked: list[str] = []
+
+    def router_open(*args: object, runtime: str = D.ZENOH_RUNTIME, **kw: object) -> None:
+        asked.append(runtime)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(router, "open_session", router_open)
+    monkeypatch.setattr(router, "StopFlag", lambda: None)
+    assert router.main(["--listen", "tcp/127.0.0.1:7447"]) == 2
+    assert asked == [D.ROUTER_ZENOH_RUNTIME] == ["()"]
