@@ -56,9 +56,10 @@ RECENT = 4  # realtime: the newest inputs of each kind tried per command
 # its state of some ticks ago, and an agent that fell behind answers its sense with newer states in hand
 REALTIME_LAG_TICKS = 32
 REALTIME_AHEAD_TICKS = 32
-#: realtime: a missing input this many ticks before a command makes it unverifiable: the window the
-#: candidates come from (:func:`around`), so no input the check could have tried is missing unnoticed
-GAP_TICKS = REALTIME_LAG_TICKS
+#: realtime: a missing input this many ticks before a command (to the one after) makes it unverifiable: the
+#: ticks the agent's newest inputs come from.  Not the candidates' whole window: a loss anywhere in 65 ticks
+#: would then hide an altered input near it (tests/system/test_resim.py saw 20 mismatches become unverifiable)
+GAP_TICKS = RECENT
 START_SKEW_TICKS = 50  # a start event after more ticks than this of a run opens the next run
 
 
@@ -100,10 +101,10 @@ AROUND = tuple(sorted(range(-REALTIME_LAG_TICKS, REALTIME_AHEAD_TICKS + 1), key=
 def _gap(streams: list[tuple[dict, Any, int]], tick: int) -> bool:
     """Whether the recorder missed an input a realtime command of ``tick`` may have been made from: for a
     stream (the inputs by (sender, round), what shows the sender had one to send, the sender), a tick of the
-    window the candidates come from (``GAP_TICKS`` before ``tick`` to ``REALTIME_AHEAD_TICKS`` after) at
-    which the sender had one but the file has none.  A tick with no such sign is no gap."""
+    window the agent's newest inputs come from (``GAP_TICKS`` before ``tick`` to the one after) at which the
+    sender had one but the file has none.  A tick with no such sign is no gap."""
     return any(any((j, (t, 0)) in s for s in sent) and (j, (t, 0)) not in store
-               for store, sent, j in streams for t in range(max(0, tick - GAP_TICKS), tick + REALTIME_AHEAD_TICKS + 1))
+               for store, sent, j in streams for t in range(max(0, tick - GAP_TICKS), tick + 2))
 
 
 def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tuple[Any, ...]:

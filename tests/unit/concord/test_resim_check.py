@@ -208,7 +208,7 @@ def test_a_realtime_input_the_recorder_missed_makes_commands_unverifiable_not_mi
     commands = 300 - (len(lost) if "cmd" in kinds else 0)
     assert sum(a["commands_checked"] for a in rep["agents"]) + rep["unverifiable"] == commands
     # only commands whose window holds a hole, and none where no choice is missing
-    assert rep["unverifiable"] <= 2 * (len(lost) + GAP_TICKS + REALTIME_AHEAD_TICKS + 1)
+    assert rep["unverifiable"] <= 2 * (len(lost) + GAP_TICKS + 1)
 
 
 # ---------------------------------------------------------------- hostile messages are refused, not mismatches
