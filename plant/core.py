@@ -512,7 +512,7 @@ class PlantCore(CoreBase):
         """The tip (with the frame of the live end segment ``end``), then every segment's sense."""
         t = self.tick * self.dt
         tick = self.tick
-        realtime = self.s.mode == "realtime"
+        realtime = self.realtime
         outs: Outputs = [Publish(self.k_tip, codec.encode_tip(tick, stage, t, tip, r_end, self.n, end, realtime))]
         encode, keys = codec.encode_sense, self.k_sense
         for i in range(1, self.n + 1):
