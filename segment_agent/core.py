@@ -69,7 +69,8 @@ class AgentCore(CoreBase):
         self.alive_keys: dict[str, int] = {}  # a neighbour's token -> its index
         self.buffered: dict[int, dict[Round, FloatMsg]] = {}
         self.latest: dict[int, FloatMsg] = {}
-        self.dead: set[int] = set()
+        self.dead: set[int] = set()  # neighbours whose token this agent saw vanish
+        self.left_out: set[int] = set()  # of those, the ones a sense has since left out: the plant saw them go
         self.terms: dict[Round, list[float]] = {}
         self.latest_term: list[float] | None = None
         self.leader_alive = True
@@ -154,6 +155,9 @@ class AgentCore(CoreBase):
         if j is None:
             return []
         (self.dead.discard if alive else self.dead.add)(j)
+        self.left_out.discard(j)
+        if not alive:
+            self.latest.pop(j, None)  # a realtime round never sums over the state of a process gone
         self.guard.reset(("state", j))  # a restarted neighbour starts its ticks afresh
         return self._try_command(now)
 
@@ -243,6 +247,8 @@ class AgentCore(CoreBase):
         for j in (prev_j, next_j):
             if j and j != i:
                 outs += self.listen_to(j)
+        if self.dead:
+            self._rejoined_by_plant((prev_j, next_j))
         p, rel = list(msg.p), list(msg.rel)  # plain floats (validated: 3 and 9, finite)
         self.sense = (p, rel, prev_j if prev_j != i else 0, next_j if next_j != i else 0, msg.is_end)
         self.state_bytes = codec.encode_state(msg.tick, msg.stage, i, p, rel, relay=self._relay_out())
@@ -256,6 +262,20 @@ class AgentCore(CoreBase):
         outs += self._try_command(now)
         self._set_timer()
         return outs
+
+    def _rejoined_by_plant(self, named: tuple[int, int]) -> None:
+        """A neighbour this agent saw die, which the plant left out of a sense since and now names again: the plant
+        has seen the token of its new process, which has not reached this agent yet (the new process's link to
+        this one can come up after its link to the plant).  The plant waits for its command this round, so this
+        agent waits for its state: summed on one side only, the pair's consensus terms would not cancel (eq. 5).
+        A dead neighbour the plant still names has died in a round the plant opened before it saw the death."""
+        for j in sorted(self.dead):
+            if j not in named:
+                self.left_out.add(j)
+            elif j in self.left_out:
+                self.dead.discard(j)
+                self.left_out.discard(j)
+                self.log.info("neighbour %d is back in the plant's sense before its token reached this agent", j)
 
     @property
     def realtime(self) -> bool:  # type: ignore[override]

@@ -222,6 +222,45 @@ def test_a_restarted_neighbour_starts_its_ticks_afresh() -> None:
     assert agent.core.rejects.by_reason == {}  # is not stale: the guard forgot the old process's ticks
 
 
+def test_a_neighbour_seen_dead_that_the_sense_still_names_is_left_out() -> None:
+    """The plant opened the round before it saw the death: the round goes on without the dead neighbour."""
+    agent = middle_agent_done_with_round_zero()
+    agent.live(K.alive(3), False, 0.1)
+    agent.sense(0.1, tick=1)  # names 3 still
+    (cmd,) = commands(agent.state(1, 0.1, tick=1))
+    assert_command(cmd, paper_command(P_MINE, REL, P_PREV, None))
+
+
+def test_a_neighbour_the_plant_takes_back_before_its_token_arrives_is_waited_for() -> None:
+    """A restarted neighbour: the plant saw its new token and names it again, before that token reached this
+    agent.  The agent waits for its state and sums over it, as the neighbour sums over this agent's (eq. 5)."""
+    agent = middle_agent_done_with_round_zero()
+    agent.live(K.alive(3), False, 0.1)
+    agent.sense(0.1, tick=1, has_next=False)  # the plant saw 3 go too
+    assert len(commands(agent.state(1, 0.1, tick=1))) == 1
+    agent.sense(0.2, tick=2)  # 3 is back in the plant's chain; its token has not arrived here
+    assert agent.state(1, 0.2, tick=2) == []  # waits for 3's state of the round
+    (cmd,) = commands(agent.state(3, 0.2, tick=2))
+    assert_command(cmd, paper_command(P_MINE, REL, P_PREV, P_NEXT))
+    agent.live(K.alive(3), True, 0.3)  # the token, late: nothing changes
+    agent.sense(0.3, tick=3)
+    agent.state(1, 0.3, tick=3)
+    assert len(agent.cmds()) == 3
+    (cmd,) = commands(agent.state(3, 0.3, tick=3))
+    assert_command(cmd, paper_command(P_MINE, REL, P_PREV, P_NEXT))
+
+
+def test_a_realtime_round_never_sums_over_a_dead_neighbours_last_state() -> None:
+    agent = Driven(2, mode="realtime")
+    agent.sense(0.0, realtime=True)
+    agent.state(1, 0.0)
+    agent.state(3, 0.0)
+    agent.live(K.alive(3), False, 0.1)
+    agent.live(K.alive(3), True, 0.2)  # a new process, no state from it yet
+    (cmd,) = commands(agent.sense(0.2, tick=1, realtime=True))
+    assert_command(cmd, paper_command(P_MINE, REL, P_PREV, None))
+
+
 def test_a_bridged_neighbour_from_the_sense_is_listened_to_and_summed_over() -> None:
     agent = Driven(3)
     agent.core.on_liveliness(K.alive(2), False, 0.0)  # 2 is dead; the plant bridges 1 and 3
