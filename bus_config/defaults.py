@@ -119,6 +119,14 @@ SELF_PAUSE = 0.5  # s: a poll that came this much late means the plant itself wa
 START_REPORT_EVERY = 5.0  # s between the plant's "waiting ... for" lines while it starts
 PLANT_PROGRESS_EVERY = 5.0  # s between the plant's progress lines (tick, sim time, |E| to the last waypoint)
 ROWS_MAX = 24  # lockstep Euler on chains up to this many segments steps on float rows (plant.rows)
+#: zenoh's runtimes in a node's process: all handed over to one worker thread, which wakes fewer threads per
+#: message (docs/bench_loop.md); a ZENOH_RUNTIME in the environment is taken instead (``()``: zenoh's own)
+ZENOH_RUNTIME = (
+    "(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), acc: (handover: app), net: (handover: app))"
+)
+#: the router's: zenoh's own layout (its tx, rx and other runtimes apart); on one thread the hub of 64 processes let
+#: their leases lapse at the start of a run
+ROUTER_ZENOH_RUNTIME = "()"
 
 # ------------------------------------------------------------------ exit codes
 

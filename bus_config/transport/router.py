@@ -19,6 +19,7 @@ import sys
 
 import zenoh
 
+from bus_config import defaults as D
 from bus_config.node.args import ProcessArgumentParser
 from bus_config.node.logs import setup_logging
 from bus_config.node.proc import StopFlag, exit_process
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopFlag()
     try:
         security = describe_security(build_config(profile, listen=listen, connect=connect))
-        session = open_session(profile, listen=listen, connect=connect)
+        session = open_session(profile, listen=listen, connect=connect, runtime=D.ROUTER_ZENOH_RUNTIME)
     except ValueError as exc:
         print(f"router: error: {exc}", file=sys.stderr)
         return 2

@@ -29,6 +29,7 @@ from typing import Any
 
 import zenoh
 
+from bus_config import defaults as D
 from bus_config.wire.keys import DEFAULT_ROBOT, validate_robot
 
 PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
@@ -196,13 +197,35 @@ def build_config(
     return config
 
 
+_runtime_chosen = False  # this process has opened a session: zenoh has read ZENOH_RUNTIME
+
+
+def use_default_runtime(environ: dict[str, str] | os._Environ[str] = os.environ,
+                        runtime: str = D.ZENOH_RUNTIME) -> str | None:
+    """Give zenoh ``runtime`` (:data:`bus_config.defaults.ZENOH_RUNTIME`) unless ``ZENOH_RUNTIME`` names others
+    (empty counts as unset).  Zenoh reads the variable once, when its first session starts, so this comes
+    before; returns the value set, or None when the environment's stands (see :func:`restore_runtime`)."""
+    if environ.get("ZENOH_RUNTIME"):
+        return None
+    environ["ZENOH_RUNTIME"] = runtime
+    return runtime
+
+
+def restore_runtime(set_here: str | None, environ: dict[str, str] | os._Environ[str] = os.environ) -> None:
+    """Take a runtime :func:`use_default_runtime` set back out of the environment once zenoh has read it, so
+    that the processes this one starts (a launcher's router and nodes) choose their own."""
+    if set_here is not None and environ.get("ZENOH_RUNTIME") == set_here:
+        del environ["ZENOH_RUNTIME"]
+
+
 def open_session(
     profile: str | os.PathLike[str] | None = None,
     listen: str | Iterable[str] | None = None,
     connect: str | Iterable[str] | None = None,
     extra: Mapping[str, Any] | None = None,
+    runtime: str = D.ZENOH_RUNTIME,
 ) -> zenoh.Session:
-    """Open the process's zenoh session.
+    """Open the process's zenoh session (on zenoh's ``runtime`` unless ``ZENOH_RUNTIME`` names another).
 
     ``profile``: ``peer`` (default), ``client``, ``router`` or a JSON5 file path;
     None reads ``CONCORD_PROFILE``.  ``listen``/``connect``: endpoints (a list or a
@@ -214,12 +237,19 @@ def open_session(
     BusUnavailableError, a ValueError: the process reports it in one line and exits 2.
     """
     config = build_config(profile, listen, connect, extra)
+    global _runtime_chosen
+    # zenoh reads the variable once, at the process's first open: set it for that one only (a later setenv
+    # would race other threads' getenv for nothing)
+    set_here = None if _runtime_chosen else use_default_runtime(runtime=runtime)
+    _runtime_chosen = True
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:
         reason = strip_rust_location(str(exc))[:240]
         hint = LOGIN_HINT if profile_logs_in(profile) else ""
         raise BusUnavailableError(f"cannot open the bus ({reason}){hint}") from None
+    finally:
+        restore_runtime(set_here)
 
 
 #: zenoh reports a refused login as a router it could not reach; a profile that logs in says so.

@@ -11,12 +11,13 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
+from bus_config import defaults as D
 from bus_config.transport.bus import DEFAULT_DELIVERY, DELIVERIES
 
-#: zenoh's tokio runtimes folded onto one worker thread per process
-SINGLE_THREAD_RUNTIME = (
-    "(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), acc: (handover: app), net: (handover: app))"
-)
+#: zenoh's tokio runtimes folded onto one worker thread per process: concord's default
+SINGLE_THREAD_RUNTIME = D.ZENOH_RUNTIME
+#: zenoh's own runtimes (its tx, rx and other runtimes apart): the default before the single thread was
+ZENOH_OWN_RUNTIME = "()"
 PLANT_WAITS = ("condition", "channel")
 
 
@@ -26,7 +27,7 @@ class Variant:
 
     name: str
     delivery: str = DEFAULT_DELIVERY  # bus_config.transport.bus.DELIVERIES
-    runtime: str | None = None  # a ZENOH_RUNTIME value; None: zenoh's default
+    runtime: str | None = None  # a ZENOH_RUNTIME value; None: concord's (bus_config.defaults.ZENOH_RUNTIME)
     lowlatency: bool = False  # transport/unicast/lowlatency (puts written on the calling thread)
     plant_wait: str = "condition"  # the bare plant: a Condition set by the pump, or its own channel
     about: str = ""
@@ -54,19 +55,19 @@ class Variant:
 
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
-    Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh's default runtimes"),
+    Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh on one thread"),
+    Variant("zenoh", runtime=ZENOH_OWN_RUNTIME, about="zenoh's own runtimes: tx, rx and the others apart"),
     Variant("callback", delivery="callback", about="zenoh-python's callback thread fed by a queue"),
     Variant("direct", delivery="direct", about="callbacks run on zenoh's receive thread (no hand-off)"),
     Variant("rx1", runtime="(rx: (worker_threads: 1))", about="zenoh's receive runtime on one worker thread"),
     Variant("rx1-tx1", runtime="(rx: (worker_threads: 1), tx: (worker_threads: 1))",
             about="receive and transmit runtimes on one worker thread each, kept apart"),
-    Variant("single", runtime=SINGLE_THREAD_RUNTIME, about="every zenoh runtime handed over to one thread"),
+    Variant("single", runtime=SINGLE_THREAD_RUNTIME, about="every zenoh runtime handed over to one thread (named)"),
     Variant("lowlatency", lowlatency=True, about="lowlatency transport, QoS off: a put is written by its caller"),
     Variant("channel", plant_wait="channel", about="the bare plant's main thread waits on its command channel"),
     Variant("lowlatency-direct", delivery="direct", lowlatency=True, about="lowlatency and direct callbacks"),
     Variant("lowlatency-channel", lowlatency=True, plant_wait="channel", about="lowlatency and the plant's channel"),
-    Variant("single-channel", runtime=SINGLE_THREAD_RUNTIME, plant_wait="channel",
-            about="zenoh on one thread and the plant's channel"),
+    Variant("default-channel", plant_wait="channel", about="zenoh on one thread and the plant's channel"),
     Variant("rx1-tx1-channel", runtime="(rx: (worker_threads: 1), tx: (worker_threads: 1))", plant_wait="channel",
             about="rx and tx on one thread each, and the plant's channel"),
 )}

@@ -302,6 +302,41 @@ def test_a_process_s_message_arrives_and_its_token_vanishes_when_it_is_killed(
     assert wait_until(lambda: ("concord/arm/seg/7/alive", False) in changes, WAIT)
 
 
+THREADS = textwrap.dedent(
+    """
+    import os, sys, time
+    from bus_config.transport.bus import Bus
+    bus = Bus.open("peer", listen=[], connect=[sys.argv[1]], name="threads")
+    got = []
+    bus.subscribe("concord/arm/threads", lambda k, p: got.append(p))
+    send = bus.publisher("concord/arm/threads")
+    for _ in range(50):
+        send(b"x")
+        time.sleep(0.01)
+    print("runtime", os.environ.get("ZENOH_RUNTIME", ""), "threads", len(os.listdir("/proc/self/task")), flush=True)
+    bus.close()
+    """
+)
+
+
+def test_a_process_runs_zenoh_on_concord_s_runtime_unless_told_otherwise(plant: tuple[Bus, str],
+                                                                         procs: Procs) -> None:
+    """bus_config.defaults.ZENOH_RUNTIME takes effect: a process that names no runtime runs zenoh on fewer
+    threads than one given zenoh's own (``()``: its tx, rx and other runtimes apart, as the router runs), the same
+    work done."""
+    _, endpoint = plant
+    counts = {}
+    for name, env in (("concord", {"ZENOH_RUNTIME": ""}), ("zenoh", {"ZENOH_RUNTIME": "()"})):
+        proc = procs.start(name, ["-c", THREADS, endpoint], env=env)
+        assert proc.wait(timeout=120) == 0, procs.logs()
+        words = procs.log(name).split()
+        counts[name] = int(words[words.index("threads") + 1])
+    # the default is taken back out of the environment once zenoh has read it: what this process starts chooses
+    # its own (a launcher's router runs zenoh's own runtimes); a runtime the environment named stays
+    assert "runtime  threads" in procs.log("concord") and "runtime () threads" in procs.log("zenoh"), procs.logs()
+    assert counts["concord"] < counts["zenoh"], counts
+
+
 def test_bus_close_is_idempotent_and_closes_the_session(plant: tuple[Bus, str]) -> None:
     _, endpoint = plant
     bus = Bus(open_session("peer", listen=[], connect=[endpoint]), name="x")

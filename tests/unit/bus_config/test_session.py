@@ -5,18 +5,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import pytest
+import zenoh
 
+from bus_config import defaults as D
 from bus_config.transport.session import (
     add_bus_arguments,
     build_config,
     profile_path,
     profile_user,
+    restore_runtime,
     robot_from_env,
     split_endpoints,
     strip_rust_location,
+    use_default_runtime,
 )
 
 
@@ -151,3 +156,56 @@ def test_a_launched_run_takes_no_bus_setting_from_the_shell(monkeypatch: pytest.
     env = child_environment()
     assert not {"CONCORD_PROFILE", "CONCORD_REPAIR", "CONCORD_LISTEN", "CONCORD_CONNECT"} & set(env)
     assert env["CONCORD_LOG"] == "DEBUG" and env["PATH_KEEP_ME"] == "1"
+
+
+def test_zenoh_runs_on_concord_s_runtime_unless_the_environment_names_another() -> None:
+    """One worker thread for all of zenoh's runtimes in a node (docs/bench_loop.md), zenoh's own in the router,
+    unless ZENOH_RUNTIME says otherwise; an empty value counts as unset (zenoh cannot parse it).  The value set
+    is taken back out once zenoh has read it; one the environment named stays."""
+    assert D.ZENOH_RUNTIME.count("handover: app") == 4 and "worker_threads: 1" in D.ZENOH_RUNTIME
+    for given in ({}, {"ZENOH_RUNTIME": ""}):
+        env = dict(given)
+        set_here = use_default_runtime(env)
+        assert set_here == D.ZENOH_RUNTIME and env == {"ZENOH_RUNTIME": D.ZENOH_RUNTIME}
+        restore_runtime(set_here, env)
+        assert env == {}
+    env = {}
+    assert use_default_runtime(env, runtime=D.ROUTER_ZENOH_RUNTIME) == "()" and env == {"ZENOH_RUNTIME": "()"}
+    env = {"ZENOH_RUNTIME": "(app: (worker_threads: 2))", "HOME": "/h"}
+    assert use_default_runtime(env) is None
+    restore_runtime(None, env)
+    assert env == {"ZENOH_RUNTIME": "(app: (worker_threads: 2))", "HOME": "/h"}
+
+
+def test_the_runtime_is_in_the_environment_during_the_first_open_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """open_session sets the node's runtime for zenoh's first open and takes it back out, also when the open
+    fails; a later open sets nothing (zenoh read it already); the router opens on zenoh's own."""
+    from bus_config.transport import router, session
+
+    seen: list[str | None] = []
+
+    def fake_open(config: object) -> str:
+        seen.append(os.environ.get("ZENOH_RUNTIME"))
+        if len(seen) == 1:
+            raise zenoh.ZError("no route")
+        return "session"
+
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    monkeypatch.setattr(session, "_runtime_chosen", False)
+    monkeypatch.setattr(session.zenoh, "open", fake_open)
+    with pytest.raises(session.BusUnavailableError, match="cannot open the bus"):
+        session.open_session("peer", listen=[], connect=[])
+    assert seen == [D.ZENOH_RUNTIME] and "ZENOH_RUNTIME" not in os.environ
+    assert session.open_session("peer", listen=[], connect=[]) == "session"
+    assert seen == [D.ZENOH_RUNTIME, None] and "ZENOH_RUNTIME" not in os.environ
+
+    asked: list[str] = []
+
+    def router_open(*args: object, runtime: str = D.ZENOH_RUNTIME, **kw: object) -> None:
+        asked.append(runtime)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(router, "open_session", router_open)
+    monkeypatch.setattr(router, "StopFlag", lambda: None)
+    assert router.main(["--listen", "tcp/127.0.0.1:7447"]) == 2
+    assert asked == [D.ROUTER_ZENOH_RUNTIME] == ["()"]

@@ -84,7 +84,8 @@ def test_trials_interleave_and_paired_ratios_cancel_the_machine_drift() -> None:
 def test_a_variant_reaches_children_only_through_their_environment() -> None:
     env = VARIANTS["lowlatency-channel"].env({"ZENOH_RUNTIME": "x", "CONCORD_SUBSCRIBE": "direct", "HOME": "/h"})
     assert env == {"HOME": "/h", "CONCORD_LOWLATENCY": "1", "CONCORD_PLANT_WAIT": "channel"}
-    assert VARIANTS["default"].env({}) == {}
+    assert VARIANTS["default"].env({}) == {}  # concord's own runtime (bus_config.defaults.ZENOH_RUNTIME)
+    assert VARIANTS["zenoh"].env({"ZENOH_RUNTIME": "x"})["ZENOH_RUNTIME"] == "()"  # zenoh's own
     assert VARIANTS["rx1"].env({})["ZENOH_RUNTIME"] == "(rx: (worker_threads: 1))"
     with pytest.raises(ValueError, match="unknown variant 'fast'"):
         variant("fast")
