@@ -14,6 +14,23 @@ from typing import Any, NoReturn
 STOP_GRACE_S = 30.0  # after a stop signal, the kernel ends a process whose shutdown hangs this long
 
 
+def wake_pipe() -> tuple[int, int]:
+    """A pipe through which a signal handler wakes a waiter without taking a lock: (read end, write end), the
+    write end non-blocking (see :func:`wake`)."""
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    return read_fd, write_fd
+
+
+def wake(write_fd: int) -> None:
+    """One byte into a wake pipe: a pipe full of bytes not yet read (its waiter is woken already) or a closed one
+    changes nothing."""
+    try:
+        os.write(write_fd, b"!")
+    except OSError:
+        pass
+
+
 class StopFlag:
     """Set by SIGTERM or SIGINT; the main loop checks it and shuts down cleanly.
 
@@ -30,8 +47,7 @@ class StopFlag:
 
     def __init__(self, on_stop: Callable[[], None] | None = None, grace: float | None = STOP_GRACE_S) -> None:
         self._set = False
-        self._wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self._wake_w, False)
+        self._wake_r, self._wake_w = wake_pipe()
         self.signal: int | None = None
         self._on_stop = on_stop
         self._grace = grace
@@ -51,10 +67,7 @@ class StopFlag:
         """Stop (from any thread, or the handler): the flag, and a byte that wakes every :meth:`wait`."""
         if not self._set:
             self._set = True
-            try:
-                os.write(self._wake_w, b"!")  # never read: the pipe stays readable
-            except OSError:
-                pass
+            wake(self._wake_w)  # never read: the pipe stays readable
 
     def __bool__(self) -> bool:
         return self._set

@@ -20,6 +20,8 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from bus_config.node.proc import wake, wake_pipe
+
 Payload = bytes | bytearray | memoryview
 Send = Callable[[Payload], Any]
 MAX_DELAY = 3600.0  # s
@@ -154,8 +156,7 @@ def install_delay_hook(runtime: Any, name: str, log: logging.Logger | None = Non
     # The handler runs on the main thread between two bytecodes, which may hold the runtime's lock (a timer
     # being fired) or a lock of threading's own: it takes none, and only wakes a thread started here, which
     # reads the delay and wraps the publishers (bus_config/node/proc.py, StopFlag, for the same reason).
-    wake_r, wake_w = os.pipe()
-    os.set_blocking(wake_w, False)
+    wake_r, wake_w = wake_pipe()
 
     def serve() -> None:
         while True:
@@ -170,10 +171,7 @@ def install_delay_hook(runtime: Any, name: str, log: logging.Logger | None = Non
                 log.warning("delay fault: the delay could not be applied (%s: %s)", type(exc).__name__, exc)
 
     def on_usr1(_signum: int, _frame: object) -> None:
-        try:
-            os.write(wake_w, b"!")
-        except OSError:  # the pipe is full of signals not yet served: this one changes nothing
-            pass
+        wake(wake_w)  # a pipe full of signals not yet served: this one changes nothing
 
     threading.Thread(target=serve, name="concord-delay-fault", daemon=True).start()
     signal.signal(signal.SIGUSR1, on_usr1)
