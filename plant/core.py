@@ -161,7 +161,8 @@ class PlantCore(CoreBase):
         # the start wait
         self.start_by = self.report_at = self.waited_from = 0.0
         # lockstep rounds
-        self.on_rows = s.integrator == "euler" and n <= D.ROWS_MAX and s.mode == "lockstep"
+        # Euler on float rows for short chains: lockstep's steps (rk4 is numpy's), and every realtime step
+        self.on_rows = n <= D.ROWS_MAX and (s.integrator == "euler" or s.mode == "realtime")
         self.state: tuple[Any, Any] = (self.p, self.R)
         self.expected: set[int] = set()
         self.round_cmds: dict[int, tuple[Vec, Vec]] = {}
@@ -439,13 +440,17 @@ class PlantCore(CoreBase):
                 self.log.info("--stale %g s is shorter than this rate allows; commands count as stale after %g s",
                               s.stale, self.stale)
             self.next_t = now
-            return outs + self._realtime_publish(now)
         if self.on_rows:
             self.state = (self.p.tolist(), self.R.reshape(self.n, 9).tolist())
+        if s.mode == "realtime":
+            return outs + self._realtime_publish(now)
         return outs + self._begin_tick(now)
 
     def _end(self, now: float, outs: Outputs, final: bool = True) -> Outputs:
         """The run is over: (lockstep) the last configuration for the record, then ``run_end``."""
+        if self.s.mode == "realtime" and self.on_rows:
+            p_rows, r_rows = self.state
+            self.p, self.R = np.array(p_rows), np.array(r_rows).reshape(self.n, 3, 3)
         if self.s.mode == "lockstep" and self.phase == "running":
             if self.on_rows:
                 p_rows, r_rows = self.state
@@ -474,6 +479,16 @@ class PlantCore(CoreBase):
         outs.append(self._event("run_end", detail={"status": self.status, "ticks": self.done_ticks}))
         return outs
 
+    def configuration(self) -> tuple[np.ndarray, np.ndarray]:
+        """The robot's configuration now, ``(p_i, R_i)`` as arrays, whatever form it is stepped in (float rows,
+        a lockstep stepper's arrays, or the realtime arrays)."""
+        if self.on_rows:
+            p_rows, r_rows = self.state
+            return np.array(p_rows), np.array(r_rows).reshape(self.n, 3, 3)
+        if self.s.mode == "lockstep" and self.phase == "running":
+            return np.asarray(self.state[0]), np.asarray(self.state[1])
+        return np.asarray(self.p), np.asarray(self.R)
+
     @property
     def done_ticks(self) -> int:
         return max(len(self.tips) - 1, 0)
@@ -501,11 +516,11 @@ class PlantCore(CoreBase):
         return self._play(tip_position(p, R).tolist(), end, R[end - 1], p.tolist(), rel_rows, links, stage, final)
 
     def _publish_rows(self, p_rows: list[list[float]], r_rows: list[list[float]], tip: list[float], stage: int,
-                      active: set[int]) -> Outputs:
+                      active: set[int], final: bool = False) -> Outputs:
         """:meth:`_publish` from the state as float rows (:mod:`plant.rows`), its tip computed already."""
         links = self.links(active)
         end = max(active) if active else self.n
-        return self._play(tip, end, r_rows[end - 1], p_rows, rows.sensed(r_rows, links), links, stage, False)
+        return self._play(tip, end, r_rows[end - 1], p_rows, rows.sensed(r_rows, links), links, stage, final)
 
     def _play(self, tip: list[float], end: int, r_end: Any, p_rows: list[list[float]], rel_rows: list[list[float]],
               links: dict[int, Links], stage: int, final: bool) -> Outputs:
@@ -614,21 +629,13 @@ class PlantCore(CoreBase):
         if not self.leader_alive:
             cmds = {}  # no goal: hold still (consensus alone would move the tip by O(dt^2) per step)
             self.turns = {}
-        n = self.n
         if self.on_rows:
-            p_rows, r_rows = self.state
-            v_rows = [cmds[i][0] if i in cmds else ZERO for i in range(1, n + 1)]
-            w_rows = [cmds[i][1] if i in cmds else ZERO for i in range(1, n + 1)]
-            stepped = rows.euler(p_rows, r_rows, self.dt, v_rows, w_rows)
-            if stepped is None:  # a step that turns a segment by 0.1 rad or more is numpy's
-                p, R = step("euler", np.array(p_rows), np.array(r_rows).reshape(n, 3, 3), self.dt,
-                            lambda *_: (np.array(v_rows), np.array(w_rows)))
-                stepped = p.tolist(), R.reshape(n, 9).tolist()
+            stepped = self._euler_rows(cmds)
             finite = rows.all_finite(stepped[0]) and rows.all_finite(stepped[1])
         else:
             assert self.stepper is not None
             try:
-                p_s, R_s, stage = self.stepper.send(rates_array(n, cmds))
+                p_s, R_s, stage = self.stepper.send(rates_array(self.n, cmds))
             except StopIteration as finished:
                 stepped = finished.value
                 finite = bool(np.all(np.isfinite(stepped[0])) and np.all(np.isfinite(stepped[1])))
@@ -648,6 +655,20 @@ class PlantCore(CoreBase):
             self.rejects.reject("nonfinite", f"tick {self.tick}: integration gave a non-finite state; held", now)
         self.tick += 1
         return outs + self._begin_tick(now)
+
+    def _euler_rows(self, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[list[list[float]], list[list[float]]]:
+        """One Euler step of the state as float rows (:mod:`plant.rows`), a segment without a command held still;
+        a step that turns a segment by 0.1 rad or more is numpy's."""
+        n = self.n
+        p_rows, r_rows = self.state
+        v_rows = [cmds[i][0] if i in cmds else ZERO for i in range(1, n + 1)]
+        w_rows = [cmds[i][1] if i in cmds else ZERO for i in range(1, n + 1)]
+        stepped = rows.euler(p_rows, r_rows, self.dt, v_rows, w_rows)
+        if stepped is None:
+            p, R = step("euler", np.array(p_rows), np.array(r_rows).reshape(n, 3, 3), self.dt,
+                        lambda *_: (np.array(v_rows), np.array(w_rows)))
+            stepped = p.tolist(), R.reshape(n, 9).tolist()
+        return stepped
 
     def _turned(self, state: tuple[Any, Any]) -> tuple[Any, Any]:
         """The step's null-space turns applied exactly (``plant.kinematics.null_turn``), on rows or arrays."""
@@ -669,6 +690,15 @@ class PlantCore(CoreBase):
 
     def _realtime_publish(self, now: float) -> Outputs:
         """Tick k of a realtime run: note the tip, mark stale segments, play the sensors; the run may end here."""
+        if self.on_rows:
+            p_rows, r_rows = self.state
+            tip = rows.tip(p_rows, r_rows)
+            self.tips.append(tip)
+            self._note_tick(now)
+            outs = self._watch_rows(p_rows, r_rows) + self._mark_stale_realtime(now)
+            last = self.tick == self.ticks
+            outs += self._publish_rows(p_rows, r_rows, tip, 0, self._active_realtime(), final=last)
+            return self._after_realtime_publish(now, outs, last)
         self.tips.append(tip_position(self.p, self.R).tolist())
         self._note_tick(now)
         outs = self._watch(self.p, self.R) + self._mark_stale_realtime(now)
@@ -705,9 +735,17 @@ class PlantCore(CoreBase):
         self._note_lateness(now)
         cmds = {i: (v, w) for i, (v, w, t_recv) in self.latest_cmds.items()
                 if i in self.live and i not in self.silent and self.leader_alive and now - t_recv <= self.stale}
+        self.turns = {i: t for i, t in self.latest_turns.items() if i in cmds}
+        if self.on_rows:
+            stepped = self._euler_rows(cmds)
+            if self.turns:
+                stepped = self._turned(stepped)
+            if rows.all_finite(stepped[0]) and rows.all_finite(stepped[1]):
+                self.state = stepped
+            self.tick += 1
+            return self._realtime_publish(now)
         v, w = rates_array(self.n, cmds)
         p, R = step("euler", self.p, self.R, self.dt, lambda *_: (v, w))
-        self.turns = {i: t for i, t in self.latest_turns.items() if i in cmds}
         if self.turns:
             p, R = self._turned((p, R))
         if np.all(np.isfinite(p)) and np.all(np.isfinite(R)):

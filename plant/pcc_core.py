@@ -204,6 +204,9 @@ class PccPlantCore(PlantCore):
 
     # ------------------------------------------------------------------ the result
 
+    def configuration(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.p), np.asarray(self.R)  # the arm's chords and frames, synced at every step
+
     def stats(self) -> dict:
         return {**super().stats(), "plant": "pcc", "max_damping": self.max_damping, "damped_commands": self.damped,
                 "max_length_rate": self.max_rates[0], "max_bend_rate": self.max_rates[1]}

@@ -102,9 +102,7 @@ def check(world: World) -> None:
         d.decoded()  # AssertionError (a crash) if a core sent something invalid
         d.published.clear()
     for d in world.plants.values():
-        state = d.core.state if d.core.s.mode == "lockstep" else (d.core.p, d.core.R)
-        p = np.asarray(state[0], dtype=float)
-        R = np.asarray(state[1], dtype=float).reshape(-1, 3, 3)
+        p, R = d.core.configuration()
         if not (np.isfinite(p).all() and np.isfinite(R).all()):
             raise AssertionError("the plant state is not finite")
         # a few ulps per step (tests/unit/bus_config/test_fuzz_cores.py): far below this in REBUILD_EVERY steps

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from typing import Any, NoReturn
 
 STOP_GRACE_S = 30.0  # after a stop signal, the kernel ends a process whose shutdown hangs this long
+SELECT_FD_LIMIT = 1024  # FD_SETSIZE: select() takes descriptors below this
 
 
 def wake_pipe() -> tuple[int, int]:
@@ -73,11 +74,19 @@ class StopFlag:
         return self._set
 
     def wait(self, timeout: float) -> bool:
-        """Until stopped or ``timeout`` s have passed; whether stopped."""
+        """Until stopped or ``timeout`` s have passed; whether stopped.
+
+        To the microsecond (``select``): poll's whole milliseconds would fire a realtime plant's 2-ms period up
+        to a millisecond late, half its period, which counts as a deadline miss.  A descriptor beyond
+        ``select``'s range waits in poll's milliseconds, rounded up.
+        """
         if not self._set:
-            poller = select.poll()
-            poller.register(self._wake_r, select.POLLIN)
-            poller.poll(max(0, math.ceil(timeout * 1000.0)))
+            if self._wake_r < SELECT_FD_LIMIT:
+                select.select([self._wake_r], [], [], max(0.0, timeout))
+            else:
+                poller = select.poll()
+                poller.register(self._wake_r, select.POLLIN)
+                poller.poll(max(0, math.ceil(timeout * 1000.0)))
         return self._set
 
     def close(self) -> None:

@@ -427,6 +427,30 @@ def test_a_stalled_realtime_plant_counts_its_deadline_misses_exactly() -> None:
     assert run.bus.now == pytest.approx(0.5 + 4 * period, abs=1e-9)  # the 4 periods lost are not caught up
 
 
+@pytest.mark.parametrize("shape", ["continuous", "free"])
+def test_a_realtime_run_on_float_rows_equals_it_on_numpy_bit_for_bit(shape: str,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The realtime plant steps short chains on float rows (plant/rows.py), as lockstep does: the same run on
+    numpy's arrays (ROWS_MAX 0) gives every tip and the final state to the bit, through a frozen agent held
+    still and back, and (continuous shapes) every step's null-space turns."""
+    from bus_config import defaults as D
+
+    def play() -> tuple[LoopbackRun, dict]:
+        cfg = run_cfg(duration=0.6, mode="realtime", rate=100.0, shape=shape)
+        run = LoopbackRun(cfg, cfg.waypoints(), timing={"stale": 0.05})
+        run.bus.at(0.2, lambda: run.bus.freeze("seg3"))
+        run.bus.at(0.35, lambda: run.bus.thaw("seg3"))
+        return run, run.run()
+
+    rows_run, on_rows = play()
+    monkeypatch.setattr(D, "ROWS_MAX", 0)
+    numpy_run, on_numpy = play()
+    assert rows_run.plant.on_rows and not numpy_run.plant.on_rows
+    assert on_rows["stale_rounds"] > 0 and on_rows["ticks"] == 60  # seg3 was held still for a while
+    for key in ("tips", "p", "R", "stale_rounds", "deadline_misses"):
+        assert on_rows[key] == on_numpy[key], key
+
+
 def test_an_unstalled_realtime_run_misses_no_deadline() -> None:
     cfg = run_cfg(segments=3, duration=0.3, mode="realtime", rate=100.0)
     result = LoopbackRun(cfg, cfg.waypoints()).run()

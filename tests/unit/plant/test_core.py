@@ -475,27 +475,28 @@ def tick(plant: Plant, late: float = 0.0) -> float:
 def test_realtime_ticks_on_the_period_timer_and_holds_each_newest_command() -> None:
     plant = realtime()
     assert plant.core.dt == 0.01 and plant.core.ticks == 20 and plant.core.timer == 0.01
-    p0 = plant.core.p.copy()
+    p0 = plant.core.configuration()[0]
     plant.cmd(1, 0.001, tick=0)  # answers tick 0's sense
     assert plant.timer(0.0099) == [] and plant.core.tick == 0  # early: nothing
     tick(plant)
     tick(plant)  # no newer command: the same one, held
     assert plant.core.tick == 2
     expected = p0[0] + 0.01 * np.array(V[1]) + 0.01 * np.array(V[1])
-    assert np.array_equal(plant.core.p[0], expected) and np.array_equal(plant.core.p[1:], p0[1:])
+    p = plant.core.configuration()[0]
+    assert np.array_equal(p[0], expected) and np.array_equal(p[1:], p0[1:])
     assert plant.core.deadline_misses == 0
 
 
 def test_realtime_commands_older_than_stale_count_as_zero() -> None:
     plant = realtime()
-    p0 = plant.core.p.copy()
+    p0 = plant.core.configuration()[0]
     plant.cmd(1, 0.005, tick=0)
     for _ in range(3):
         tick(plant)  # at 0.01, 0.02, 0.03 it is 0.005, 0.015, 0.025 s old: fresh, held
-    moved = plant.core.p.copy()
+    moved = plant.core.configuration()[0]
     assert np.array_equal(moved[0], p0[0] + 0.01 * np.array(V[1]) + 0.01 * np.array(V[1]) + 0.01 * np.array(V[1]))
     tick(plant)  # 0.035 s old now, beyond stale (0.03 s): zero
-    assert np.array_equal(plant.core.p, moved)
+    assert np.array_equal(plant.core.configuration()[0], moved)
 
 
 def test_realtime_marks_an_agent_stale_once_the_first_commands_had_time() -> None:
@@ -647,10 +648,12 @@ def test_realtime_sense_to_command_latency_is_from_the_senses_of_the_tick_answer
 def test_the_plant_takes_events_but_is_not_moved_by_them() -> None:
     """Events only inform the log: a hostile one is counted, and the state does not change."""
     plant = running()
-    before = plant.core.p.copy()
+    before = plant.core.configuration()
     assert plant._take(plant.core.on_message(K.event(), b"\xff\x00garbage", 0.0)) == []
     assert sum(plant.core.rejects.by_reason.values()) == 1
     plant._take(plant.core.on_message(K.event(), leader_waypoints([[1.0, 1.0, 1.0]], 0.1), 0.0))
-    assert np.array_equal(plant.core.p, before) and events(plant.outs, "waypoints") == []
+    after = plant.core.configuration()
+    assert np.array_equal(after[0], before[0]) and np.array_equal(after[1], before[1])
+    assert events(plant.outs, "waypoints") == []
 
 

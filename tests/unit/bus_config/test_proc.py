@@ -1,0 +1,80 @@
+"""The stop flag's waits (bus_config/node/proc.py): the timeout the kernel is asked for, and a flag set before.
+
+That a signal wakes a wait is tests/system/test_bus.py's (2 000 signals into waits).
+"""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from bus_config.node import proc
+from bus_config.node.proc import StopFlag
+
+
+@pytest.fixture
+def flag() -> Iterator[StopFlag]:
+    """A flag without a backstop; the signal handlers it installs are put back after."""
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    stop = StopFlag(grace=None)
+    yield stop
+    stop.close()
+    for sig, handler in saved.items():
+        signal.signal(sig, handler)
+
+
+class Recorded:
+    """Stands in for a select call: what it was asked, and nothing ready."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[Any, ...]] = []
+
+    def select(self, r: list[int], w: list[int], x: list[int], timeout: float) -> tuple[list, list, list]:
+        self.calls.append((tuple(r), timeout))
+        return [], [], []
+
+    def poller(self) -> Poller:
+        return Poller(self.calls)
+
+
+class Poller:
+    """Stands in for ``select.poll()``."""
+
+    def __init__(self, calls: list[tuple[Any, ...]]) -> None:
+        self.calls = calls
+
+    def register(self, fd: int, _events: int) -> None:
+        self.calls.append(("register", fd))
+
+    def poll(self, timeout: int) -> list:
+        self.calls.append(("poll", timeout))
+        return []
+
+
+def test_a_wait_asks_for_its_timeout_to_the_microsecond(flag: StopFlag, monkeypatch: pytest.MonkeyPatch) -> None:
+    """1.5 ms is 1.5 ms, not the 2 ms that poll's whole milliseconds make of it (a 500-Hz period's late fire)."""
+    rec = Recorded()
+    monkeypatch.setattr(proc.select, "select", rec.select)
+    assert flag.wait(0.0015) is False
+    assert flag.wait(-0.2) is False  # a due time already past: no wait at all
+    assert rec.calls == [((flag._wake_r,), 0.0015), ((flag._wake_r,), 0.0)]
+
+
+def test_a_descriptor_beyond_select_s_range_waits_in_whole_milliseconds(flag: StopFlag,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    rec = Recorded()
+    monkeypatch.setattr(proc, "SELECT_FD_LIMIT", 0)
+    monkeypatch.setattr(proc.select, "select", rec.select)
+    monkeypatch.setattr(proc.select, "poll", rec.poller)
+    assert flag.wait(0.0015) is False
+    assert rec.calls == [("register", flag._wake_r), ("poll", 2)]  # rounded up, never early
+
+
+def test_a_set_flag_returns_at_once(flag: StopFlag, monkeypatch: pytest.MonkeyPatch) -> None:
+    flag.set()
+    rec = Recorded()
+    monkeypatch.setattr(proc.select, "select", rec.select)
+    assert flag.wait(600.0) is True and rec.calls == []
