@@ -129,6 +129,7 @@ class Resim:
         self.bad_chunks = 0
         self.concord_messages = 0
         self.died: set[int] = set()  # segments with a recorded death/stale event
+        self.death_ticks: dict[int, set[int]] = {}  # segment -> the ticks of its recorded deaths
         self.leader_lost = False  # a recorded leader_lost event: an end agent may have gone without a term
         self.stopped_at: int | None = None  # the last tick of a run stopped by a signal
         self.runs = 1  # plant runs in the file (a recorder that outlived its plant records the next one too)
@@ -255,6 +256,8 @@ class Resim:
                 if kind == "event":
                     if msg.kind in ("death", "stale") and msg.segment:
                         self.died.add(msg.segment)
+                    if msg.kind == "death" and msg.segment:
+                        self.death_ticks.setdefault(msg.segment, set()).add(msg.tick)
                     if msg.kind == "leader_lost":
                         self.leader_lost = True
                     if msg.kind == "run_end":
@@ -322,7 +325,10 @@ class Resim:
 
         An input the agent must have had but the file lacks (its sense; in lockstep the state of a present
         neighbour that did not die; the term, unless the command matches without one) makes the command
-        unverifiable, not a mismatch: the recorder did not get it (e.g. the file ends there).  Realtime:
+        unverifiable, not a mismatch: the recorder did not get it (e.g. the file ends there).  So does, in the
+        round of a neighbour's death or the one before, a state of it the file lacks when the command matches
+        without it in no way: a process killed just after a put can have reached its neighbour and not the
+        recorder.  Realtime:
         ``gap()`` says whether a neighbour's states or the term have a tick missing from the file in the
         window the check searches; a command no candidate gives is then unverifiable too (a realtime
         recorder may miss a message under congestion: docs/design.md, "Congestion").
@@ -341,7 +347,7 @@ class Resim:
                 return [None]
             out = list(candidates)
             if not realtime:
-                if out == [None] and j not in self.died:
+                if out == [None] and (j not in self.died or self._dying(j, cmd.tick)):
                     missing = True
                 elif out[0] is not None and j in self.died:
                     out.append(None)  # its token may have vanished for the agent although its state is on file
@@ -436,6 +442,11 @@ class Resim:
         cmd_key = keys.cmd(i)
         sent = [out.payload for out in outs if type(out) is Publish and out.key == cmd_key]
         return sent[-1] if sent else None
+
+    def _dying(self, j: int, tick: int) -> bool:
+        """Whether ``tick`` is the round of a recorded death of segment ``j`` or the round before (the plant sees a
+        death within the round it happens in, or in the next)."""
+        return any(d - 1 <= tick <= d for d in self.death_ticks.get(j, ()))
 
     def _may_lack_term(self, tick: int) -> bool:
         """Lockstep: whether an end agent may have acted without the leader's term at ``tick``.

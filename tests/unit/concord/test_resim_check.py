@@ -277,6 +277,39 @@ def test_report_of_a_hostile_file_draws_without_numpy_warnings(lockstep: Recorde
 # ---------------------------------------------------------------- damaged and cut files
 
 
+def _with_a_death(src: Path, dst: Path, seg: int, death: int, lost: int) -> None:
+    """``src`` with a ``death`` event of segment ``seg`` at tick ``death`` (after its state of that tick) and its
+    state of tick ``lost`` gone from the file."""
+    recs = records(src)
+    event_schema = next(r for r in recs if r[0] == KEYS.event())
+    dead = codec.encode_event("death", "plant", tick=death, segment=seg, detail={"detected_by": "liveliness"})
+    out = []
+    for rec in recs:
+        topic, data = rec[0], rec[5]
+        tick = codec.decode("state", data).tick if topic == KEYS.state(seg) else None
+        if tick != lost:
+            out.append(rec)
+        if tick == death:
+            out.append((*event_schema[:4], rec[4], dead))
+    write(dst, out)
+
+
+@pytest.mark.parametrize("lost, unverifiable", [(60, 2), (59, 2), (65, 0)])
+def test_a_dying_neighbours_unrecorded_last_state_makes_commands_unverifiable(
+        lockstep: Recorded, tmp_path: Path, lost: int, unverifiable: int) -> None:
+    """A process killed just after a put can reach its neighbour and not the recorder: segment 3 dies at tick 60
+    and the file lacks its state of tick 60 (or 59), which 2 and 4 summed over.  Their commands of that tick
+    follow from no recorded input, and are unverifiable, not mismatches.  A state missing five ticks after the
+    death is no such loss: the commands that summed over it are mismatches."""
+    holed = tmp_path / "holed.mcap"
+    _with_a_death(lockstep.path, holed, seg=3, death=60, lost=lost)
+    rep = resim_check(holed)
+    by_index = {a["index"]: a for a in rep["agents"]}
+    assert rep["unverifiable"] == unverifiable == by_index[2]["unverifiable"] + by_index[4]["unverifiable"]
+    assert rep["mismatches"] == 2 - unverifiable
+    assert rep["commands_checked"] + rep["unverifiable"] == N * T
+
+
 def test_a_damaged_chunk_costs_checks_not_mismatches(lockstep: Recorded, tmp_path: Path,
                                                      capsys: pytest.CaptureFixture) -> None:
     bad, _bodies = damaged_copy(lockstep.path, tmp_path)
