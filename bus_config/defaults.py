@@ -118,7 +118,7 @@ POLL = 0.05  # s: a waiting plant looks at the clock at least this often
 SELF_PAUSE = 0.5  # s: a poll that came this much late means the plant itself was paused, not its agents
 START_REPORT_EVERY = 5.0  # s between the plant's "waiting ... for" lines while it starts
 PLANT_PROGRESS_EVERY = 5.0  # s between the plant's progress lines (tick, sim time, |E| to the last waypoint)
-ROWS_MAX = 24  # lockstep Euler on chains up to this many segments steps on float rows (plant.rows)
+ROWS_MAX = 24  # Euler on chains up to this many segments (lockstep, and all realtime) on float rows (plant.rows)
 #: zenoh's runtimes in a node's process: all handed over to one worker thread, which wakes fewer threads per
 #: message (docs/bench_loop.md); a ZENOH_RUNTIME in the environment is taken instead (``()``: zenoh's own)
 ZENOH_RUNTIME = (

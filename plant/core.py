@@ -786,6 +786,8 @@ class PlantCore(CoreBase):
         }
 
     def result(self) -> dict:
-        """The run's figures, every tick's tip and the final state (``plant_result.json``)."""
+        """The run's figures, every tick's tip and the state (``plant_result.json``; the last one, or where a
+        run that failed stopped)."""
+        p, R = self.configuration()
         return {**self.stats(), **self.goal.result(self.tips[-1] if self.tips else None), "tips": self.tips,
-                "p": np.asarray(self.p).tolist(), "R": np.asarray(self.R).tolist()}
+                "p": p.tolist(), "R": R.tolist()}

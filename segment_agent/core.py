@@ -70,7 +70,8 @@ class AgentCore(CoreBase):
         self.buffered: dict[int, dict[Round, FloatMsg]] = {}
         self.latest: dict[int, FloatMsg] = {}
         self.dead: set[int] = set()  # neighbours whose token this agent saw vanish
-        self.left_out: set[int] = set()  # of those, the ones a sense has since left out: the plant saw them go
+        self.left_out: set[int] = set()  # of those, the ones the plant has since dropped from beside this agent
+        self.named: tuple[int, int] = (0, 0)  # the neighbours the newest sense named
         self.terms: dict[Round, list[float]] = {}
         self.latest_term: list[float] | None = None
         self.leader_alive = True
@@ -156,8 +157,9 @@ class AgentCore(CoreBase):
             return []
         (self.dead.discard if alive else self.dead.add)(j)
         self.left_out.discard(j)
-        if not alive:
-            self.latest.pop(j, None)  # a realtime round never sums over the state of a process gone
+        if not alive:  # a realtime round never sums over the state, or the relayed rate, of a process gone
+            self.latest.pop(j, None)
+            self.latest_relay.pop(j, None)
         self.guard.reset(("state", j))  # a restarted neighbour starts its ticks afresh
         return self._try_command(now)
 
@@ -248,7 +250,8 @@ class AgentCore(CoreBase):
             if j and j != i:
                 outs += self.listen_to(j)
         if self.dead:
-            self._rejoined_by_plant((prev_j, next_j))
+            self._rejoined_by_plant((prev_j, next_j), alone=not (prev_j or next_j or msg.is_end))
+        self.named = (prev_j, next_j)
         p, rel = list(msg.p), list(msg.rel)  # plain floats (validated: 3 and 9, finite)
         self.sense = (p, rel, prev_j if prev_j != i else 0, next_j if next_j != i else 0, msg.is_end)
         self.state_bytes = codec.encode_state(msg.tick, msg.stage, i, p, rel, relay=self._relay_out())
@@ -263,15 +266,21 @@ class AgentCore(CoreBase):
         self._set_timer()
         return outs
 
-    def _rejoined_by_plant(self, named: tuple[int, int]) -> None:
-        """A neighbour this agent saw die, which the plant left out of a sense since and now names again: the plant
-        has seen the token of its new process, which has not reached this agent yet (the new process's link to
-        this one can come up after its link to the plant).  The plant waits for its command this round, so this
-        agent waits for its state: summed on one side only, the pair's consensus terms would not cancel (eq. 5).
-        A dead neighbour the plant still names has died in a round the plant opened before it saw the death."""
+    def _rejoined_by_plant(self, named: tuple[int, int], alone: bool) -> None:
+        """A neighbour this agent saw die, which the plant has dropped from beside this agent since and now names
+        again: the plant has seen the token of its new process, which has not reached this agent yet (the new
+        process's link to this one can come up after its link to the plant).  The plant waits for its command
+        this round, so this agent waits for its state: summed on one side only, the pair's consensus terms would
+        not cancel (eq. 5).
+
+        Dropped means named by the sense before and not by this one, while this agent takes part (a sense that
+        names nobody, a silent agent's, says nothing of its neighbours).  A dead neighbour the plant has not
+        dropped (it still names it, or names it newly across a bridge) is one whose death the plant has not
+        seen yet: the round goes on without it."""
         for j in sorted(self.dead):
             if j not in named:
-                self.left_out.add(j)
+                if j in self.named and not alone:
+                    self.left_out.add(j)
             elif j in self.left_out:
                 self.dead.discard(j)
                 self.left_out.discard(j)

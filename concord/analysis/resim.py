@@ -129,7 +129,7 @@ class Resim:
         self.bad_chunks = 0
         self.concord_messages = 0
         self.died: set[int] = set()  # segments with a recorded death/stale event
-        self.death_ticks: dict[int, set[int]] = {}  # segment -> the ticks of its recorded deaths
+        self.death_ticks: dict[int, set[int]] = {}  # segment -> the ticks of the plant's death events of it
         self.leader_lost = False  # a recorded leader_lost event: an end agent may have gone without a term
         self.stopped_at: int | None = None  # the last tick of a run stopped by a signal
         self.runs = 1  # plant runs in the file (a recorder that outlived its plant records the next one too)
@@ -256,7 +256,7 @@ class Resim:
                 if kind == "event":
                     if msg.kind in ("death", "stale") and msg.segment:
                         self.died.add(msg.segment)
-                    if msg.kind == "death" and msg.segment:
+                    if msg.kind == "death" and msg.segment and msg.source == "plant":
                         self.death_ticks.setdefault(msg.segment, set()).add(msg.tick)
                     if msg.kind == "leader_lost":
                         self.leader_lost = True
@@ -282,7 +282,7 @@ class Resim:
                     # Check the run before against its own inputs, then start afresh.
                     self._check_run(senses, states, terms, pending, cmds, relays)
                     for store in (senses, states, relays, terms, recent_state, recent_relay, recent_term,
-                                  newest_sense):
+                                  newest_sense, self.died, self.death_ticks):
                         store.clear()
                     pending, cmds = [], []
                     self.runs += 1

@@ -434,6 +434,18 @@ def test_a_realtime_run_on_float_rows_equals_it_on_numpy_bit_for_bit(shape: str,
     numpy's arrays (ROWS_MAX 0) gives every tip and the final state to the bit, through a frozen agent held
     still and back, and (continuous shapes) every step's null-space turns."""
     from bus_config import defaults as D
+    from plant import rows
+
+    stepped = {"euler": 0, "null_turn": 0}  # steps the rows took (not handed to numpy)
+
+    def counted(name: str) -> Any:
+        original = getattr(rows, name)
+
+        def call(*args: Any) -> Any:
+            out = original(*args)
+            stepped[name] += out is not None
+            return out
+        return call
 
     def play() -> tuple[LoopbackRun, dict]:
         cfg = run_cfg(duration=0.6, mode="realtime", rate=100.0, shape=shape)
@@ -442,13 +454,17 @@ def test_a_realtime_run_on_float_rows_equals_it_on_numpy_bit_for_bit(shape: str,
         run.bus.at(0.35, lambda: run.bus.thaw("seg3"))
         return run, run.run()
 
+    for name in stepped:
+        monkeypatch.setattr(rows, name, counted(name))
     rows_run, on_rows = play()
+    assert stepped["euler"] == 60 and (stepped["null_turn"] > 30 if shape == "continuous" else not stepped["null_turn"])
     monkeypatch.setattr(D, "ROWS_MAX", 0)
     numpy_run, on_numpy = play()
+    assert stepped["euler"] == 60  # none on rows this time
     assert rows_run.plant.on_rows and not numpy_run.plant.on_rows
     assert on_rows["stale_rounds"] > 0 and on_rows["ticks"] == 60  # seg3 was held still for a while
     for key in ("tips", "p", "R", "stale_rounds", "deadline_misses"):
-        assert on_rows[key] == on_numpy[key], key
+        assert json.dumps(on_rows[key]) == json.dumps(on_numpy[key]), key  # repr: every bit, -0.0 too
 
 
 def test_an_unstalled_realtime_run_misses_no_deadline() -> None:

@@ -277,12 +277,12 @@ def test_report_of_a_hostile_file_draws_without_numpy_warnings(lockstep: Recorde
 # ---------------------------------------------------------------- damaged and cut files
 
 
-def _with_a_death(src: Path, dst: Path, seg: int, death: int, lost: int) -> None:
+def _with_a_death(src: Path, dst: Path, seg: int, death: int, lost: int, source: str = "plant") -> None:
     """``src`` with a ``death`` event of segment ``seg`` at tick ``death`` (after its state of that tick) and its
     state of tick ``lost`` gone from the file."""
     recs = records(src)
     event_schema = next(r for r in recs if r[0] == KEYS.event())
-    dead = codec.encode_event("death", "plant", tick=death, segment=seg, detail={"detected_by": "liveliness"})
+    dead = codec.encode_event("death", source, tick=death, segment=seg, detail={"detected_by": "liveliness"})
     out = []
     for rec in recs:
         topic, data = rec[0], rec[5]
@@ -294,13 +294,14 @@ def _with_a_death(src: Path, dst: Path, seg: int, death: int, lost: int) -> None
     write(dst, out)
 
 
-@pytest.mark.parametrize("lost, unverifiable", [(60, 2), (59, 2), (65, 0)])
+@pytest.mark.parametrize("lost, unverifiable", [(60, 2), (59, 2), (58, 0), (61, 0), (65, 0)])
 def test_a_dying_neighbours_unrecorded_last_state_makes_commands_unverifiable(
         lockstep: Recorded, tmp_path: Path, lost: int, unverifiable: int) -> None:
     """A process killed just after a put can reach its neighbour and not the recorder: segment 3 dies at tick 60
     and the file lacks its state of tick 60 (or 59), which 2 and 4 summed over.  Their commands of that tick
-    follow from no recorded input, and are unverifiable, not mismatches.  A state missing five ticks after the
-    death is no such loss: the commands that summed over it are mismatches."""
+    follow from no recorded input, and are unverifiable, not mismatches.  A state missing a tick before that or
+    after the death is no such loss: the commands that summed over it are mismatches.  So is one beside a death
+    event the plant did not send (anyone on the open bus may send an event)."""
     holed = tmp_path / "holed.mcap"
     _with_a_death(lockstep.path, holed, seg=3, death=60, lost=lost)
     rep = resim_check(holed)
@@ -308,6 +309,9 @@ def test_a_dying_neighbours_unrecorded_last_state_makes_commands_unverifiable(
     assert rep["unverifiable"] == unverifiable == by_index[2]["unverifiable"] + by_index[4]["unverifiable"]
     assert rep["mismatches"] == 2 - unverifiable
     assert rep["commands_checked"] + rep["unverifiable"] == N * T
+    forged = tmp_path / "forged.mcap"
+    _with_a_death(lockstep.path, forged, seg=3, death=60, lost=lost, source="seg1")
+    assert resim_check(forged)["mismatches"] == 2
 
 
 def test_a_damaged_chunk_costs_checks_not_mismatches(lockstep: Recorded, tmp_path: Path,

@@ -250,6 +250,32 @@ def test_a_neighbour_the_plant_takes_back_before_its_token_arrives_is_waited_for
     assert_command(cmd, paper_command(P_MINE, REL, P_PREV, P_NEXT))
 
 
+def test_a_dead_neighbour_never_beside_the_agent_since_its_death_is_not_taken_back() -> None:
+    """Dropped from beside the agent means named by one sense and not by the next.  Segment 4, once a bridged
+    neighbour of 2, dies while 3 is back between them; when 3 dies too and the plant, not yet aware of 4's death,
+    bridges 2 to 4, the round goes on without 4 (it is not waited for: its state would never come)."""
+    agent = Driven(2)
+    agent.sense(0.0, tick=0, n=5, prev_index=1, next_index=4)  # 3 was gone: bridged to 4
+    agent.sense(0.0, tick=1, n=5)  # 3 is back
+    agent.live(K.alive(4), False, 0.1)
+    agent.sense(0.1, tick=2, n=5)  # 4 is not beside 2: nothing dropped
+    agent.live(K.alive(3), False, 0.2)
+    agent.sense(0.2, tick=3, n=5, prev_index=1, next_index=4)
+    (cmd,) = commands(agent.state(1, 0.2, tick=3))
+    assert_command(cmd, paper_command(P_MINE, REL, P_PREV, None))
+
+
+def test_a_silent_agents_sense_drops_no_neighbour() -> None:
+    """A sense that names nobody (the plant holds this agent still) says nothing of its neighbours: a neighbour
+    this agent saw die and the plant names again afterwards is one whose death the plant has not seen."""
+    agent = middle_agent_done_with_round_zero()
+    agent.live(K.alive(3), False, 0.1)
+    agent.sense(0.1, tick=1, has_prev=False, has_next=False)  # held still, sensed alone
+    agent.sense(0.2, tick=2)
+    (cmd,) = commands(agent.state(1, 0.2, tick=2))
+    assert_command(cmd, paper_command(P_MINE, REL, P_PREV, None))
+
+
 def test_a_realtime_round_never_sums_over_a_dead_neighbours_last_state() -> None:
     agent = Driven(2, mode="realtime")
     agent.sense(0.0, realtime=True)
