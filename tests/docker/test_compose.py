@@ -22,6 +22,7 @@ import run_compose_test as rct
 
 from bus_config import defaults as D
 
+EPS = float(np.finfo(float).eps)
 
 def max_lag(step: float) -> int:
     """The most ticks old the tip's term may be when it steps the realtime plant (plant/core.py): one (the
@@ -79,7 +80,10 @@ def test_compose_scale_kill_and_reclaim() -> None:
     assert res["leftover_containers"] == 0 and res["leftover_networks"] == 0
     end = res["plant_end"]
     assert end["status"] == "stopped" and end["final_target"] == list(rct.TARGETS[2])
-    assert end["final_error"] == end["tip_error"] and end["converged"] is (end["tip_error"] < rct.TOL)
+    # the plant's final_error is its last tip's distance to the target: math.dist (the harness's) rounds its own
+    # way, within a few ulps of the plant's sqrt of the summed squares
+    assert abs(end["final_error"] - end["tip_error"]) <= 4 * EPS * end["tip_error"], end
+    assert end["converged"] is (end["final_error"] < rct.TOL)
     assert end["converged"], end  # the third target was reached and held before the stop
     assert end["progress_lines"] >= 1 and "final_error" in end["end_line"] and "converged True" in end["end_line"]
 
