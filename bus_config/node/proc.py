@@ -49,6 +49,8 @@ class StopFlag:
     def __init__(self, on_stop: Callable[[], None] | None = None, grace: float | None = STOP_GRACE_S) -> None:
         self._set = False
         self._wake_r, self._wake_w = wake_pipe()
+        self._nudge_r, self._nudge_w = wake_pipe()  # ends one wait early, stops nothing (:meth:`nudge`)
+        os.set_blocking(self._nudge_r, False)
         self.signal: int | None = None
         self._on_stop = on_stop
         self._grace = grace
@@ -70,28 +72,38 @@ class StopFlag:
             self._set = True
             wake(self._wake_w)  # never read: the pipe stays readable
 
+    def nudge(self) -> None:
+        """End the current or next :meth:`wait` early without stopping (another thread moved a timer earlier)."""
+        wake(self._nudge_w)
+
     def __bool__(self) -> bool:
         return self._set
 
     def wait(self, timeout: float) -> bool:
-        """Until stopped or ``timeout`` s have passed; whether stopped.
+        """Until stopped, nudged or ``timeout`` s have passed; whether stopped.
 
         To the microsecond (``select``): poll's whole milliseconds would fire a realtime plant's 2-ms period up
         to a millisecond late, half its period, which counts as a deadline miss.  A descriptor beyond
         ``select``'s range waits in poll's milliseconds, rounded up.
         """
         if not self._set:
-            if self._wake_r < SELECT_FD_LIMIT:
-                select.select([self._wake_r], [], [], max(0.0, timeout))
+            fds = [self._wake_r, self._nudge_r]
+            if max(fds) < SELECT_FD_LIMIT:
+                select.select(fds, [], [], max(0.0, timeout))
             else:
                 poller = select.poll()
-                poller.register(self._wake_r, select.POLLIN)
+                for fd in fds:
+                    poller.register(fd, select.POLLIN)
                 poller.poll(max(0, math.ceil(timeout * 1000.0)))
+            try:
+                os.read(self._nudge_r, 4096)  # the nudges so far are spent
+            except OSError:  # none (BlockingIOError), or closed
+                pass
         return self._set
 
     def close(self) -> None:
         """Close the pipe (a process's one flag lives as long as the process; a test's many do not)."""
-        for fd in (self._wake_r, self._wake_w):
+        for fd in (self._wake_r, self._wake_w, self._nudge_r, self._nudge_w):
             try:
                 os.close(fd)
             except OSError:

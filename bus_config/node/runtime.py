@@ -13,6 +13,7 @@ thread fires the core's timer, checks for subscribers a core waits to know of
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -51,6 +52,8 @@ class NodeRuntime:
         self._wrap: Callable[[Send, str], Send] | None = None
         self.notify: set[str] = set()
         self.realtime = bool(core.realtime)  # what the publishers were declared for
+        self._stop: StopFlag | None = None  # the main thread's, while it runs
+        self._wake_at = -math.inf  # when the main thread's wait ends (-inf: not waiting, or woken already)
 
     # ------------------------------------------------------------------ outputs
 
@@ -108,16 +111,28 @@ class NodeRuntime:
     def on_message(self, key: str, payload: bytes) -> None:
         with self.lock:
             self.apply(self.core.on_message(key, payload, self.clock()))
+            self._timer_moved()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         with self.lock:
             self.apply(self.core.on_liveliness(key, alive, self.clock()))
+            self._timer_moved()
 
     def on_query(self, key: str, payload: bytes | None) -> bytes | None:
         with self.lock:
             reply, outs = self.core.on_query(key, payload, self.clock())
             self.apply(outs)
+            self._timer_moved()
         return reply
+
+    def _timer_moved(self) -> None:
+        """An input (on a bus thread, under the lock) set the core's timer before the end of the main thread's
+        wait: wake it (a realtime run's first period, set when the last agent joins, would otherwise wait out
+        the slice the main thread was in, tens of ms: a deadline miss)."""
+        due = self.core.timer
+        if due is not None and due < self._wake_at and self._stop is not None:
+            self._wake_at = -math.inf  # one nudge per wait: the main thread reads the timer before the next
+            self._stop.nudge()
 
     # ------------------------------------------------------------------ the main thread
 
@@ -139,6 +154,7 @@ class NodeRuntime:
 
         ``every()``: called under the lock on each pass of the main thread (at least every SLICE s).
         """
+        self._stop = stop
         if not started:
             self.call("start")
         stopping = False
@@ -159,9 +175,18 @@ class NodeRuntime:
                     every()
                 finally:
                     self.lock.release()
-            wait = SLICE if due is None else min(SLICE, due - now)
+            if not self.lock.acquire(timeout=SLICE):
+                continue
+            try:  # the timer as it is now, and the end of the wait, under the lock the inputs take (_timer_moved)
+                now = self.clock()
+                due = core.timer
+                wait = SLICE if due is None else min(SLICE, due - now)
+                self._wake_at = now + wait if wait > 0 else -math.inf
+            finally:
+                self.lock.release()
             if wait > 0:
                 stop.wait(wait)
+                self._wake_at = -math.inf
 
     def _check_matches(self) -> None:
         for key in sorted(self.notify):

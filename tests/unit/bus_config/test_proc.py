@@ -5,6 +5,7 @@ That a signal wakes a wait is tests/system/test_bus.py's (2 000 signals into wai
 
 from __future__ import annotations
 
+import select
 import signal
 from collections.abc import Iterator
 from typing import Any
@@ -60,7 +61,8 @@ def test_a_wait_asks_for_its_timeout_to_the_microsecond(flag: StopFlag, monkeypa
     monkeypatch.setattr(proc.select, "select", rec.select)
     assert flag.wait(0.0015) is False
     assert flag.wait(-0.2) is False  # a due time already past: no wait at all
-    assert rec.calls == [((flag._wake_r,), 0.0015), ((flag._wake_r,), 0.0)]
+    fds = (flag._wake_r, flag._nudge_r)
+    assert rec.calls == [(fds, 0.0015), (fds, 0.0)]
 
 
 def test_a_descriptor_beyond_select_s_range_waits_in_whole_milliseconds(flag: StopFlag,
@@ -70,7 +72,7 @@ def test_a_descriptor_beyond_select_s_range_waits_in_whole_milliseconds(flag: St
     monkeypatch.setattr(proc.select, "select", rec.select)
     monkeypatch.setattr(proc.select, "poll", rec.poller)
     assert flag.wait(0.0015) is False
-    assert rec.calls == [("register", flag._wake_r), ("poll", 2)]  # rounded up, never early
+    assert rec.calls == [("register", flag._wake_r), ("register", flag._nudge_r), ("poll", 2)]  # never early
 
 
 def test_a_set_flag_returns_at_once(flag: StopFlag, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -78,3 +80,17 @@ def test_a_set_flag_returns_at_once(flag: StopFlag, monkeypatch: pytest.MonkeyPa
     rec = Recorded()
     monkeypatch.setattr(proc.select, "select", rec.select)
     assert flag.wait(600.0) is True and rec.calls == []
+
+
+def _readable(fd: int) -> bool:
+    return bool(select.select([fd], [], [], 0.0)[0])
+
+
+def test_a_nudge_ends_one_wait_and_stops_nothing(flag: StopFlag) -> None:
+    """A nudge makes the wait's descriptor ready (the wait returns at once) and is spent by that wait; the flag
+    stays unset, and the next wait waits again."""
+    flag.nudge()
+    flag.nudge()
+    assert _readable(flag._nudge_r)
+    assert flag.wait(30.0) is False
+    assert not _readable(flag._nudge_r) and not flag

@@ -175,3 +175,44 @@ def test_every_core_says_whether_its_run_is_realtime() -> None:
     leader = LeaderCore(np.array([[1.0, 2.0, 0.0]]), 1.0, 0.01, mode="lockstep")
     leader.on_message(leader.k_tip, codec.encode_tip(0, 0, 0.0, [0.0, 0.0, 1.0], np.eye(3), 2, 2, True), 0.0)
     assert leader.realtime is True
+
+
+class TimerFromMessage(CoreBase):
+    """Sets its timer to the time a message names."""
+
+    def on_message(self, key: str, payload: bytes, now: float) -> Outputs:
+        self.timer = float(payload.decode())
+        return []
+
+
+class Nudges:
+    """Stands in for the main thread's StopFlag: counts nudges."""
+
+    def __init__(self) -> None:
+        self.nudges = 0
+
+    def __bool__(self) -> bool:
+        return False
+
+    def nudge(self) -> None:
+        self.nudges += 1
+
+
+def test_an_input_that_moves_the_timer_before_the_main_thread_s_wake_wakes_it() -> None:
+    """A realtime plant's first period is set by the last agent's join, on a bus thread, while the main thread
+    waits out a slice of up to 50 ms: that thread is woken when the new timer comes before its wait ends, and
+    not for a timer after it (nor twice for one wait)."""
+    core = TimerFromMessage()
+    runtime = NodeRuntime(NoBus(), core, clock=lambda: 0.0)
+    stop = Nudges()
+    runtime._stop = stop  # type: ignore[assignment]
+    runtime._wake_at = 0.05  # the main thread waits until then
+    runtime.on_message("k", b"0.08")
+    assert stop.nudges == 0  # after its wake: it will see the timer then
+    runtime.on_message("k", b"0.01")
+    assert stop.nudges == 1
+    runtime.on_message("k", b"0.005")
+    assert stop.nudges == 1  # woken already: it reads the timer before it waits again
+    runtime._wake_at = 1.0
+    runtime.on_message("k", b"0.5")
+    assert stop.nudges == 2
