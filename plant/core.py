@@ -448,15 +448,9 @@ class PlantCore(CoreBase):
 
     def _end(self, now: float, outs: Outputs, final: bool = True) -> Outputs:
         """The run is over: (lockstep) the last configuration for the record, then ``run_end``."""
-        if self.s.mode == "realtime" and self.on_rows:
-            p_rows, r_rows = self.state
-            self.p, self.R = np.array(p_rows), np.array(r_rows).reshape(self.n, 3, 3)
+        if self.phase == "running" and (self.on_rows or self.s.mode == "lockstep"):
+            self.p, self.R = self.configuration()
         if self.s.mode == "lockstep" and self.phase == "running":
-            if self.on_rows:
-                p_rows, r_rows = self.state
-                self.p, self.R = np.array(p_rows), np.array(r_rows).reshape(self.n, 3, 3)
-            else:
-                self.p, self.R = self.state
             self.stage = 0
             if final:
                 outs += self._publish(self.p, self.R, 0, self.live - self.silent, final=True)
@@ -631,22 +625,19 @@ class PlantCore(CoreBase):
             self.turns = {}
         if self.on_rows:
             stepped = self._euler_rows(cmds)
-            finite = rows.all_finite(stepped[0]) and rows.all_finite(stepped[1])
+            finite = self._all_finite(stepped)
         else:
             assert self.stepper is not None
             try:
                 p_s, R_s, stage = self.stepper.send(rates_array(self.n, cmds))
             except StopIteration as finished:
                 stepped = finished.value
-                finite = bool(np.all(np.isfinite(stepped[0])) and np.all(np.isfinite(stepped[1])))
+                finite = self._all_finite(stepped)
             else:
                 return outs + self._open_round(stage, now, lambda active: self._publish(p_s, R_s, stage, active))
         if self.turns and finite:
             stepped = self._turned(stepped)
-            if self.on_rows:
-                finite = rows.all_finite(stepped[0]) and rows.all_finite(stepped[1])
-            else:
-                finite = bool(np.all(np.isfinite(stepped[0])) and np.all(np.isfinite(stepped[1])))
+            finite = self._all_finite(stepped)
         self.tick_seconds.append(now - self.tick_started)
         self.stale_rounds += self.held_this_tick
         if finite:
@@ -655,6 +646,12 @@ class PlantCore(CoreBase):
             self.rejects.reject("nonfinite", f"tick {self.tick}: integration gave a non-finite state; held", now)
         self.tick += 1
         return outs + self._begin_tick(now)
+
+    def _all_finite(self, state: tuple[Any, Any]) -> bool:
+        """Every chord and frame entry of ``state`` (rows or arrays, as the plant steps) is finite."""
+        if self.on_rows:
+            return rows.all_finite(state[0]) and rows.all_finite(state[1])
+        return bool(np.all(np.isfinite(state[0])) and np.all(np.isfinite(state[1])))
 
     def _euler_rows(self, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[list[list[float]], list[list[float]]]:
         """One Euler step of the state as float rows (:mod:`plant.rows`), a segment without a command held still;
@@ -690,20 +687,15 @@ class PlantCore(CoreBase):
 
     def _realtime_publish(self, now: float) -> Outputs:
         """Tick k of a realtime run: note the tip, mark stale segments, play the sensors; the run may end here."""
-        if self.on_rows:
-            p_rows, r_rows = self.state
-            tip = rows.tip(p_rows, r_rows)
-            self.tips.append(tip)
-            self._note_tick(now)
-            outs = self._watch_rows(p_rows, r_rows) + self._mark_stale_realtime(now)
-            last = self.tick == self.ticks
-            outs += self._publish_rows(p_rows, r_rows, tip, 0, self._active_realtime(), final=last)
-            return self._after_realtime_publish(now, outs, last)
-        self.tips.append(tip_position(self.p, self.R).tolist())
+        p, R = self.state if self.on_rows else (self.p, self.R)
+        tip = rows.tip(p, R) if self.on_rows else tip_position(p, R).tolist()
+        self.tips.append(tip)
         self._note_tick(now)
-        outs = self._watch(self.p, self.R) + self._mark_stale_realtime(now)
+        outs = (self._watch_rows(p, R) if self.on_rows else self._watch(p, R)) + self._mark_stale_realtime(now)
         last = self.tick == self.ticks
-        outs += self._publish(self.p, self.R, 0, self._active_realtime(), final=last)
+        active = self._active_realtime()
+        outs += (self._publish_rows(p, R, tip, 0, active, final=last) if self.on_rows
+                 else self._publish(p, R, 0, active, final=last))
         return self._after_realtime_publish(now, outs, last)
 
     def _active_realtime(self) -> set[int]:
@@ -738,18 +730,16 @@ class PlantCore(CoreBase):
         self.turns = {i: t for i, t in self.latest_turns.items() if i in cmds}
         if self.on_rows:
             stepped = self._euler_rows(cmds)
-            if self.turns:
-                stepped = self._turned(stepped)
-            if rows.all_finite(stepped[0]) and rows.all_finite(stepped[1]):
-                self.state = stepped
-            self.tick += 1
-            return self._realtime_publish(now)
-        v, w = rates_array(self.n, cmds)
-        p, R = step("euler", self.p, self.R, self.dt, lambda *_: (v, w))
+        else:
+            v, w = rates_array(self.n, cmds)
+            stepped = step("euler", self.p, self.R, self.dt, lambda *_: (v, w))
         if self.turns:
-            p, R = self._turned((p, R))
-        if np.all(np.isfinite(p)) and np.all(np.isfinite(R)):
-            self.p, self.R = p, R
+            stepped = self._turned(stepped)
+        if self._all_finite(stepped):
+            if self.on_rows:
+                self.state = stepped
+            else:
+                self.p, self.R = stepped
         self.tick += 1
         return self._realtime_publish(now)
 

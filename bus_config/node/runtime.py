@@ -170,14 +170,11 @@ class NodeRuntime:
                 continue
             if self.notify:
                 self._check_matches()
-            if every is not None and self.lock.acquire(timeout=SLICE):
-                try:
-                    every()
-                finally:
-                    self.lock.release()
             if not self.lock.acquire(timeout=SLICE):
                 continue
             try:  # the timer as it is now, and the end of the wait, under the lock the inputs take (_timer_moved)
+                if every is not None:
+                    every()
                 now = self.clock()
                 due = core.timer
                 wait = SLICE if due is None else min(SLICE, due - now)
