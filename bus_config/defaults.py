@@ -52,6 +52,8 @@ START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader (and th
 CLAIM_HOLD = 5.0  # s a slot claimed by an --index auto agent stays reserved until its token appears
 SHAPE = "continuous"  # continuous: tangent continuity through each segment's null space; free: the paper's law as is
 SHAPE_GAIN = 5.0  # k_s, 1/s, of shape continuity (stable while dt k_s lambda_max(M M^T) < 2)
+RT_PRIORITY = 0  # the plant's SCHED_FIFO priority (0: the OS's default scheduling)
+MAX_RT_PRIORITY = 99  # the highest SCHED_FIFO priority (Linux)
 
 RUN_PARAMS: dict[str, Param] = {p.name: p for p in (
     Param("segments", SEGMENTS, "CONCORD_SEGMENTS", "N, the number of segments"),
@@ -77,6 +79,8 @@ RUN_PARAMS: dict[str, Param] = {p.name: p for p in (
     Param("shape", SHAPE, "CONCORD_SHAPE", "free: the paper's law; continuous: tangent continuity through each "
           "segment's null space", ("free", "continuous")),
     Param("shape_gain", SHAPE_GAIN, "CONCORD_SHAPE_GAIN", "k_s of shape continuity, 1/s"),
+    Param("rt_priority", RT_PRIORITY, "CONCORD_RT_PRIORITY", "the plant's threads on SCHED_FIFO at this priority, "
+          f"1-{MAX_RT_PRIORITY} (0: the OS's default scheduling; needs root, CAP_SYS_NICE or RLIMIT_RTPRIO)"),
 )}
 
 # ------------------------------------------------------------------ limits
@@ -150,6 +154,10 @@ def param_problem(name: str, value: Any) -> str | None:
         if isinstance(value, bool) or not isinstance(value, int):
             return "expected an integer"
         return None if 1 <= value <= MAX_SEGMENTS else f"must be between 1 and {MAX_SEGMENTS}"
+    if name == "rt_priority":
+        if isinstance(value, bool) or not isinstance(value, int):
+            return "expected an integer"
+        return None if 0 <= value <= MAX_RT_PRIORITY else f"must be between 0 and {MAX_RT_PRIORITY}"
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return "expected a number"
     try:

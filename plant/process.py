@@ -19,6 +19,7 @@ from bus_config.node.files import keep_earlier, write_atomically
 from bus_config.node.logs import setup_logging
 from bus_config.node.proc import StopFlag, emit_stats
 from bus_config.node.runtime import NodeRuntime
+from bus_config.node.sched import fifo_refusal, fifo_threads, run_on_fifo
 from bus_config.transport.bus import Bus
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments
@@ -33,7 +34,7 @@ PARAMS = ("segments", "segment_length", "init_bend", "dt", "duration", "integrat
 
 def build_parser() -> ProcessArgumentParser:
     parser = ProcessArgumentParser(prog="python -m plant", description=__doc__.splitlines()[0])
-    parser.add_params(*PARAMS)
+    parser.add_params(*PARAMS, "rt_priority")
     parser.add_argument("--wait-recorder", action="store_true",
                         help="also wait for the recorder's token (concord/<robot>/recorder/alive) before tick 0")
     parser.add_argument("--bridge", action="store_true", default=os.environ.get("CONCORD_REPAIR") == "bridge",
@@ -53,7 +54,7 @@ def build_parser() -> ProcessArgumentParser:
 
 def _refused(args: argparse.Namespace, parser: ProcessArgumentParser) -> str | None:
     """The first problem with the flags, naming each value as its flag or its variable."""
-    problem = parser.check_params(args, *PARAMS)
+    problem = parser.check_params(args, *PARAMS, "rt_priority")
     if problem:
         return problem
     if os.environ.get("CONCORD_REPAIR", "none") not in ("none", "bridge", ""):
@@ -74,6 +75,27 @@ def no_agents_hint(profile: str) -> str:
             "every agent needs the router's endpoint, CONCORD_CONNECT)")
 
 
+def realtime_scheduling(priority: int) -> str | None:
+    """With ``priority`` > 0 every thread of this process goes on SCHED_FIFO at it; the reason it cannot, or None."""
+    if not priority:
+        return None
+    problem = fifo_refusal(priority)
+    if problem is None:
+        try:
+            run_on_fifo(priority)
+        except OSError as exc:
+            problem = f"the OS refused SCHED_FIFO at priority {priority} ({exc.strerror or exc})"
+    return problem
+
+
+def scheduling_stats(priority: int) -> dict[str, int]:
+    """The closing figures of the scheduling asked for: the priority, and how many threads hold it of how many."""
+    if not priority:
+        return {}
+    on, total = fifo_threads(priority)
+    return {"rt_priority": priority, "fifo_threads": on, "threads": total}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -92,6 +114,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"plant: error: {parser.origin('--robot-file')}: the PCC plant's base is clamped, this robot's "
                   "is free", file=sys.stderr)
             return 2
+    problem = realtime_scheduling(args.rt_priority)
+    if problem:
+        print(f"plant: error: {parser.origin('--rt-priority')}: {problem}", file=sys.stderr)
+        return 2
     log = setup_logging("plant")
     stop = StopFlag()
     try:
@@ -125,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
             status = "no result"
         finally:
             core.rejects.flush()
-            emit_stats({**core.stats(), "superseded": bus.superseded})
+            emit_stats({**core.stats(), "superseded": bus.superseded, **scheduling_stats(args.rt_priority)})
             bus.close()
     if status == "no_agents":
         return 3

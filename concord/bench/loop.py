@@ -5,7 +5,8 @@ as processes, no recorder) and the bare loop (``concord.bench.bare``: the same p
 and messages with none of concord's work), one right after the other in an order that
 alternates from repeat to repeat, so each ratio compares two runs a moment apart.  The
 bus floor (two processes in ping-pong) runs once per repeat.  With ``--ceiling`` each size
-then gets its highest sustained realtime rate (``concord.bench.realtime``).  The report
+then gets its highest sustained realtime rate (``concord.bench.realtime``), the plant on
+SCHED_FIFO with ``--rt-priority``.  The report
 gives medians and spreads over the repeats (docs/bench_loop.md).
 """
 
@@ -15,12 +16,14 @@ import os
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 from concord.bench.ab import spread
 from concord.bench.bare import bare_loop
 from concord.bench.bus import bus_floor, cpu_ceiling, messages_per_tick
 from concord.bench.realtime import ceiling as realtime_ceiling
+from concord.bench.realtime import realtime_run
 from concord.config import make_config
 from concord.launch.launcher import Launch, Launcher
 from concord.sim.vectorised import simulate
@@ -61,9 +64,10 @@ def concord_run(segments: int, mode: str, ticks: int, rate: float = 100.0) -> di
 def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, floor_round_trips: int = 2000,
                ceiling_s: float | None = None, concord: Callable[..., dict] = concord_run,
                bare: Callable[..., dict] = bare_loop, floor: Callable[..., dict] = bus_floor,
-               ceiling: Callable[..., dict] = realtime_ceiling,
+               ceiling: Callable[..., dict] = realtime_ceiling, rt_priority: int = 0,
                progress: Callable[[str], None] | None = None) -> dict:
-    """Interleaved pairs of concord and the bare loop per size and repeat, the floor per repeat, then ceilings."""
+    """Interleaved pairs of concord and the bare loop per size and repeat, the floor per repeat, then ceilings
+    (the plant on SCHED_FIFO at ``rt_priority`` if it is > 0)."""
     pairs: dict[int, list[dict]] = {n: [] for n in segments}
     floors: list[dict] = []
     for r in range(repeats):
@@ -110,7 +114,9 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
               "bus_floor": {"rtt_us": spread([f["rtt_us"] for f in floors]), "cpu_per_message_us": cpu_per_message,
                             "round_trips": floor_round_trips}}
     if ceiling_s is not None:
-        result["ceilings"] = [ceiling(n, ceiling_s, progress=progress) for n in segments]
+        on_fifo = {"run": partial(realtime_run, rt_priority=rt_priority)} if rt_priority else {}
+        result["ceilings"] = [ceiling(n, ceiling_s, progress=progress, **on_fifo) for n in segments]
+        result["rt_priority"] = rt_priority
         for row, c in zip(rows, result["ceilings"], strict=True):
             row["realtime_ceiling_hz"] = c["ceiling_hz"]
             row["realtime_bracket_hz"] = c["bracket_hz"]
@@ -138,6 +144,8 @@ def format_bench_loop(result: dict) -> str:
     floor = result["bus_floor"]
     lines.append(f"bus floor (two processes in ping-pong, {floor['round_trips']} round trips): RTT"
                  f" {_mid(floor['rtt_us'])} us, CPU {_mid(floor['cpu_per_message_us'])} us per message")
+    if result.get("rt_priority"):
+        lines.append(f"realtime Hz: the plant's threads on SCHED_FIFO at priority {result['rt_priority']}")
     lines.append(f"CPU ceiling = {result['cores']} cores / (messages per tick x CPU per message), messages per tick"
                  " = (7N + 2) / 2: the most ticks/s if the processes did nothing but move messages")
     lines.append("bare loop = the same processes and messages with struct payloads and no validation, law or"

@@ -19,8 +19,10 @@ from bus_config.defaults import (
     EXIT_RUN_FAILED,
     MAX_REALTIME_RATE,
     PEER_MAX_SEGMENTS,
+    RT_PRIORITY,
     STALE,
     START_TIMEOUT,
+    param_problem,
 )
 from bus_config.node.files import in_use, keep_earlier
 from bus_config.node.proc import exit_process
@@ -63,6 +65,22 @@ def _float(text: str) -> float:
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def check_rt_priority(flag: str, priority: int | None) -> int:
+    """A ``--rt-priority``: the run parameter's rule, then whether the OS grants it here (ConfigError if not)."""
+    if priority is None:
+        return RT_PRIORITY
+    problem = param_problem("rt_priority", priority)
+    if problem:
+        raise ConfigError(f"{flag}: {problem}, got {priority}")
+    if priority:
+        from bus_config.node.sched import fifo_refusal
+
+        refusal = fifo_refusal(priority)
+        if refusal:
+            raise ConfigError(f"{flag} {priority}: {refusal}")
+    return priority
 
 
 def _gain(text: str) -> float | str:
@@ -123,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
                          f"present (default {START_TIMEOUT:g})")
     up.add_argument("--stale", type=_float, default=None,
                     help=f"realtime: commands older than this many wall s count as zero (default {STALE:g})")
+    up.add_argument("--rt-priority", type=int, default=None, dest="rt_priority", metavar="P",
+                    help="run the plant's threads on SCHED_FIFO at priority P, 1-99, so that each realtime period "
+                         "starts on time (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO; default 0: the OS's scheduling)")
     up.add_argument("--fault", action="append", default=[], metavar="SPEC",
                     help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s (repeatable)")
     up.add_argument("--repair", choices=("none", "bridge"),
@@ -194,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--concord", action="store_true", help="ab: also run concord's own loop with each variant")
     bench.add_argument("--rate", type=float, help="realtime: plant rate, Hz (default 500)")
     bench.add_argument("--duration", type=float, help="realtime: s per run (default 60; --quick: 5)")
+    bench.add_argument("--rt-priority", type=int, nargs="+", dest="rt_priority", metavar="P",
+                       help="realtime, loop's ceilings: the plant's SCHED_FIFO priority, 0 for the OS's scheduling "
+                            "(default 0); realtime runs several interleaved, --repeats times (default 1)")
     bench.add_argument("--ceiling", action="store_true",
                        help="loop, realtime: find the highest rate sustained for --duration s by bisection")
     bench.add_argument("--json", action="store_true")
@@ -278,6 +302,9 @@ def _run_lines(summary: dict) -> list[str]:
         lines.append(f"realtime {summary['achieved_rate_hz']:.1f} Hz of {summary['rate_hz']:g} Hz, "
                      f"{summary['deadline_misses']} deadline misses"
                      + (f", {stale} ticks with a segment held still (stale)" if stale else ""))
+    if summary.get("rt_priority"):
+        on, total = summary.get("plant_fifo_threads") or [None, None]
+        lines.append(f"the plant on SCHED_FIFO at priority {summary['rt_priority']} ({on} of {total} threads)")
     if summary.get("mode") == "lockstep" and stale:
         faulted = any(f.get("phase") == "start" for f in summary.get("faults") or [])
         lines.append(f"{stale} of {ticks} ticks held a silent segment still (no command within --cmd-timeout "
@@ -438,6 +465,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         if value is not None and not (math.isfinite(value) and value > 0):
             raise ConfigError(f"--{name.replace('_', '-')}: must be a finite number > 0")
     check_distributed(cfg)
+    args.rt_priority = check_rt_priority("--rt-priority", args.rt_priority)
     args.cmd_timeout = CMD_TIMEOUT if args.cmd_timeout is None else args.cmd_timeout
     args.stale = STALE if args.stale is None else args.stale
     args.start_timeout = START_TIMEOUT if args.start_timeout is None else args.start_timeout
@@ -492,7 +520,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(f"--run-dir: {run_dir} was taken by another run just now (its pids.json); "
                           "give a new directory")
     launcher = Launcher(cfg, waypoints, Launch(**secure, run_dir=run_dir, robot=robot, cmd_timeout=args.cmd_timeout,
-                                               start_timeout=args.start_timeout,
+                                               start_timeout=args.start_timeout, rt_priority=args.rt_priority,
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge"))
@@ -827,8 +855,11 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     if what == "loop":
         from concord.bench.loop import bench_loop, format_bench_loop
 
+        if len(args.rt_priority or []) > 1:
+            raise ConfigError("--rt-priority: loop takes one priority for its ceilings (realtime compares several)")
+        priority = check_rt_priority("--rt-priority", (args.rt_priority or [RT_PRIORITY])[0])
         result = bench_loop(sizes, args.mode, ticks, repeats=repeats, ceiling_s=duration if args.ceiling else None,
-                            progress=_bench_progress)
+                            rt_priority=priority, progress=_bench_progress)
         text = format_bench_loop(result)
     elif what == "ab":
         from concord.bench.ab import bench_ab, format_bench_ab
@@ -836,11 +867,11 @@ def _bench_distributed(args: argparse.Namespace) -> int:
         result = bench_ab(sizes, variants, repeats, ticks, concord=args.concord, progress=_bench_progress)
         text = format_bench_ab(result)
     else:
-        from concord.bench.realtime import ceiling, format_bench_realtime, realtime_run
+        from concord.bench.realtime import bench_realtime, format_bench_realtime
 
-        result = {"benchmark": "realtime", "runs": [realtime_run(n, rate, duration) for n in sizes]}
-        if args.ceiling:
-            result["ceilings"] = [ceiling(n, duration, progress=_bench_progress) for n in sizes]
+        priorities = [check_rt_priority("--rt-priority", p) for p in args.rt_priority or [RT_PRIORITY]]
+        result = bench_realtime(sizes, rate, duration, priorities, args.repeats or 1, ceiling_runs=args.ceiling,
+                                progress=_bench_progress)
         text = format_bench_realtime(result)
     print(text, flush=True)
     if args.json:

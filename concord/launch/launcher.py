@@ -104,6 +104,7 @@ class Launch:
     cmd_timeout: float = CMD_TIMEOUT
     stale: float = D.STALE
     start_timeout: float = START_TIMEOUT
+    rt_priority: int = D.RT_PRIORITY  # the plant's SCHED_FIFO priority (0: the OS's default scheduling)
     progress: bool = False
     #: the launcher's own monitor session (progress, events for the summary); a benchmark runs without it, so
     #: that only the control loop's processes are on the bus
@@ -272,6 +273,7 @@ class Launcher:
             "--stale", repr(self.opts.stale), "--start-timeout", repr(self.opts.start_timeout),
             "--result", str(self.result_path), "--robot", self.opts.robot,
             *(["--plant", "pcc"] if cfg.plant == "pcc" else []),
+            *(["--rt-priority", str(self.opts.rt_priority)] if self.opts.rt_priority else []),
             *(self.bus_args("plant") if router else ["--listen", self.endpoint]),
             *(["--wait-recorder"] if self.opts.recording else []),
             *(["--bridge"] if self.opts.bridge else []),
@@ -664,6 +666,10 @@ class Launcher:
             extra["rate_hz"] = cfg.rate
             extra["time_scale"] = cfg.time_scale
             extra["stale_s"] = realtime_stale(self.opts.stale, cfg.rate)  # as the plant applies it
+        if self.opts.rt_priority:  # the scheduling asked for, and what the plant's threads held at its end
+            plant = stats.get("plant", {})
+            extra["rt_priority"] = self.opts.rt_priority
+            extra["plant_fifo_threads"] = [plant.get("fifo_threads"), plant.get("threads")]
         if "recorder" in stats:
             rs = stats["recorder"]
             extra["recorder"] = {k: rs.get(k) for k in ("messages", "channels", "malformed", "bytes", "max_backlog",

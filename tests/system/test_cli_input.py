@@ -138,3 +138,20 @@ def test_a_run_dir_on_a_read_only_mount_says_so(tmp_path: Path) -> None:
                        ["--run-dir", "read-only file system"])
     finally:
         subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+def test_rt_priority_the_os_refuses_is_one_line_and_exit_2_with_nothing_made(tmp_path: Path) -> None:
+    """Without CAP_SYS_NICE (dropped from the process and what it may regain) SCHED_FIFO is refused: concord up says
+    so on one line before anything starts, makes no run directory, and the plant alone refuses the same way."""
+    require_root("dropping a capability with setpriv needs it first")
+    setpriv = require_tool("setpriv", "the refused --rt-priority test drops CAP_SYS_NICE")
+    drop = [setpriv, "--inh-caps=-sys_nice", "--bounding-set=-sys_nice", sys.executable]
+    run_dir = tmp_path / "run"
+    for argv, who in ((["-m", "concord", "up", "--mode", "realtime", "--rt-priority", "10", "--run-dir",
+                        str(run_dir)], "concord: error: --rt-priority 10"),
+                      (["-m", "plant", "--rt-priority", "10"], "plant: error: --rt-priority")):
+        proc = subprocess.run([*drop, *argv], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+        line = one_error_line(proc, ["SCHED_FIFO", "Operation not permitted", "CAP_SYS_NICE"])
+        assert line.startswith(who), line
+    assert not run_dir.exists()

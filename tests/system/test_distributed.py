@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from proc_helpers import TipWatch, Up, endpoint_of, last_json, pid_alive, run_cli
+from proc_helpers import TipWatch, Up, endpoint_of, last_json, pid_alive, require_root, run_cli
 
 from bus_config.wire import codec
 from bus_config.wire.keys import Keys
@@ -369,3 +369,37 @@ def test_a_run_that_cannot_happen_ends_json_with_a_failed_line(tmp_path: Path) -
     log.write_text("recorder: INFO x\nrecorder: error: /a/b.mcap: another process is writing it\n")
     assert _error_line(log, "recorder: error: ") == "/a/b.mcap: another process is writing it"
     assert _error_line(tmp_path / "missing.log", "recorder: error: ") is None
+
+
+def _policy(tid: int) -> tuple[int, int] | None:
+    """A thread's scheduling policy and priority, read from outside its process (None: it ended)."""
+    try:
+        return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+    except ProcessLookupError:
+        return None
+
+
+def _threads(pid: int) -> list[int]:
+    return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+
+
+def test_rt_priority_puts_every_plant_thread_and_no_other_process_on_sched_fifo(tmp_path: Path) -> None:
+    """--rt-priority 7: each thread of the plant, zenoh's started after the flag took effect included, runs on
+    SCHED_FIFO at 7, seen from outside the process while the run goes; the agents and the leader keep the OS's
+    scheduling; the plant's own count at its end agrees, and the run converges as any realtime run."""
+    require_root("SCHED_FIFO needs root (or CAP_SYS_NICE)")
+    run_dir = tmp_path / "run"
+    with Up(["--mode", "realtime", "--rate", "100", "--duration", "12", "--rt-priority", "7", "--json",
+             "--no-record"], run_dir) as up:
+        pids = up.wait_children(7)
+        up.wait_log("plant", "start: ")
+        plant = [_policy(t) for t in _threads(pids["plant"])]
+        others = [_policy(t) for name, pid in pids.items() if name != "plant" for t in _threads(pid)]
+        assert up.wait(timeout=300) == 0, up.stderr[-2000:]
+        s = up.summary()
+    plant = [p for p in plant if p is not None]
+    assert len(plant) >= 2 and set(plant) == {(os.SCHED_FIFO, 7)}, plant
+    assert others and all(p is None or p[0] == os.SCHED_OTHER for p in others), others
+    assert s["rt_priority"] == 7 and s["plant_fifo_threads"][0] == s["plant_fifo_threads"][1] >= 2, s
+    assert s["converged"], s["final_error"]
+    assert "the plant on SCHED_FIFO at priority 7" in up.stdout

@@ -137,6 +137,10 @@ def test_env_records_the_variable_behind_a_hand_made_flag(monkeypatch: pytest.Mo
     ("init_bend", -2 * math.pi, "must lie in (-2 pi, 2 pi)"), ("init_bend", math.nan, "must be a finite number"),
     ("mode", "realtime", None), ("mode", "fast", "must be one of lockstep, realtime"),
     ("integrator", "rk4", None), ("integrator", "RK4", "must be one of euler, rk4"),
+    ("rt_priority", 0, None), ("rt_priority", 1, None), ("rt_priority", D.MAX_RT_PRIORITY, None),
+    ("rt_priority", D.MAX_RT_PRIORITY + 1, f"must be between 0 and {D.MAX_RT_PRIORITY}"),
+    ("rt_priority", -1, f"must be between 0 and {D.MAX_RT_PRIORITY}"),
+    ("rt_priority", 10.0, "expected an integer"), ("rt_priority", True, "expected an integer"),
 ])
 def test_param_problem(name: str, value: object, problem: str | None) -> None:
     assert param_problem(name, value) == problem

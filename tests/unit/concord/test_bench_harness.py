@@ -9,7 +9,7 @@ import os
 import pytest
 
 from concord.bench.ab import ab_trials, rotated, spread, summarise, variant_environment
-from concord.bench.realtime import ceiling, sustained
+from concord.bench.realtime import bench_realtime, ceiling, format_bench_realtime, sustained
 from concord.bench.variants import VARIANTS, Variant, variant
 
 
@@ -173,3 +173,45 @@ def test_the_loop_bench_pairs_concord_with_the_bare_loop_run_beside_it() -> None
     # The CPU ceiling: 2 cores over (7N + 2) / 2 messages of 150 us each, for N = 5.
     assert row["cpu_ceiling_ticks_per_s"] == pytest.approx(result["cores"] / (18.5 * 150e-6))
     assert "ceilings" not in result
+
+
+def test_realtime_priorities_interleave_rotated_and_each_gets_its_misses_and_its_ceiling() -> None:
+    """Three repeats of two sizes and two priorities: within each size the priorities alternate in a rotated
+    order; the summary gives each (size, priority) the median and range of its own runs' misses, a failed run
+    left out of them but counted among the runs; each ceiling bisects with its own priority."""
+    calls: list[tuple[int, float, int]] = []
+    misses = {(5, 0): [4, 9, 1], (5, 10): [0, 0, 2], (15, 0): [7, 7, 8], (15, 10): [0, 1, 0]}
+
+    def run(n, rate, duration, rt_priority=0):
+        calls.append((n, rate, rt_priority))
+        k = sum(1 for c in calls if c[0] == n and c[2] == rt_priority and c[1] == 500.0) - 1
+        if rate != 500.0:  # a ceiling probe: priority 10 holds up to 300 Hz, the OS's scheduling to 100 Hz
+            ok = rate <= (300.0 if rt_priority else 100.0)
+            return {"segments": n, "rate_hz": rate, "duration_s": duration, "status": "ok", "achieved_rate_hz": rate,
+                    "deadline_misses": 0 if ok else 1, "stale_rounds": 0, "rt_priority": rt_priority,
+                    "sense_to_cmd_p50_ms": 1.0, "sense_to_cmd_p99_ms": 2.0}
+        if (n, rt_priority, k) == (15, 0, 1):
+            raise RuntimeError("the plant died")
+        return {"segments": n, "rate_hz": rate, "duration_s": duration, "status": "ok", "achieved_rate_hz": rate,
+                "deadline_misses": misses[n, rt_priority][k], "stale_rounds": 0, "rt_priority": rt_priority,
+                "sense_to_cmd_p50_ms": 1.0, "sense_to_cmd_p99_ms": 2.0}
+
+    result = bench_realtime([5, 15], 500.0, 60.0, [0, 10], 3, ceiling_runs=True, run=run)
+    main = [(n, p) for n, rate, p in calls if rate == 500.0]
+    assert main == [(5, 0), (5, 10), (15, 0), (15, 10), (5, 10), (5, 0), (15, 10), (15, 0),
+                    (5, 0), (5, 10), (15, 0), (15, 10)]
+    assert len(result["runs"]) == 12 and sum("error" in r for r in result["runs"]) == 1
+    by = {(s["segments"], s["rt_priority"]): s for s in result["summary"]}
+    assert (by[5, 0]["misses_median"], by[5, 0]["misses_range"], by[5, 0]["sustained"]) == (4, [1, 9], 0)
+    assert (by[5, 10]["misses_median"], by[5, 10]["misses_range"], by[5, 10]["sustained"]) == (0, [0, 2], 2)
+    assert (by[15, 0]["runs"], by[15, 0]["misses_median"], by[15, 0]["misses_range"]) == (3, 7.5, [7, 8])
+    assert by[15, 10]["sustained"] == 2
+    ceilings = {(c["segments"], c["rt_priority"]): c for c in result["ceilings"]}
+    for n in (5, 15):
+        assert ceilings[n, 0]["ceiling_hz"] <= 100.0 < ceilings[n, 0]["bracket_hz"][1]
+        assert ceilings[n, 10]["ceiling_hz"] <= 300.0 < ceilings[n, 10]["bracket_hz"][1]
+    text = format_bench_realtime(result)
+    assert "N = 5, plant on SCHED_FIFO 10: 2 of 3 runs sustained, deadline misses median 0 [0-2]" in text
+    assert "N = 15: 0 of 3 runs sustained, deadline misses median 7.5 [7-8]" in text
+    assert "failed: RuntimeError: the plant died" in text
+    assert f"ceiling N = 5, plant on SCHED_FIFO 10: {ceilings[5, 10]['ceiling_hz']:.0f} Hz sustained" in text

@@ -674,6 +674,9 @@ def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], capsys: pytest.
     (["realtime", "--duration", "nan"], "--duration must be a number of s"),
     (["realtime", "--duration", "-1"], "--duration must be a number of s"),
     (["ab", "--variants", "default", "warp"], "--variants: unknown variant 'warp'"),
+    (["realtime", "--rt-priority", "0", "100"], "--rt-priority: must be between 0 and 99, got 100"),
+    (["realtime", "--rt-priority", "-1"], "--rt-priority: must be between 0 and 99, got -1"),
+    (["loop", "--ceiling", "--rt-priority", "5", "6"], "--rt-priority: loop takes one priority"),
 ])
 def test_bench_distributed_refuses_bad_flags_before_any_run(argv: list[str], says: str,
                                                             capsys: pytest.CaptureFixture) -> None:
