@@ -74,8 +74,12 @@ services:
       CONCORD_STALE: ${CONCORD_STALE:-}
       CONCORD_START_TIMEOUT: ${CONCORD_START_TIMEOUT:-}
       CONCORD_CLAIM_HOLD: ${CONCORD_CLAIM_HOLD:-}
+      CONCORD_RT_PRIORITY: ${CONCORD_RT_PRIORITY:-}
       CONCORD_RUN: &run ${CONCORD_RUN:-compose}
       CONCORD_RESULT: /runs/${CONCORD_RUN:-compose}/plant_result.json
+    # CONCORD_RT_PRIORITY (1-99) puts the plant's threads on SCHED_FIFO, which the container may do only with
+    # this capability: uncomment it with the variable.
+    # cap_add: [SYS_NICE]
     volumes:
       - ${CONCORD_RUNS:-./runs}:/runs
     depends_on: *after-router

@@ -448,7 +448,7 @@ class PlantCore(CoreBase):
 
     def _end(self, now: float, outs: Outputs, final: bool = True) -> Outputs:
         """The run is over: (lockstep) the last configuration for the record, then ``run_end``."""
-        if self.phase == "running" and (self.on_rows or self.s.mode == "lockstep"):
+        if self.phase == "running":
             self.p, self.R = self.configuration()
         if self.s.mode == "lockstep" and self.phase == "running":
             self.stage = 0

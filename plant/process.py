@@ -19,7 +19,7 @@ from bus_config.node.files import keep_earlier, write_atomically
 from bus_config.node.logs import setup_logging
 from bus_config.node.proc import StopFlag, emit_stats
 from bus_config.node.runtime import NodeRuntime
-from bus_config.node.sched import fifo_refusal, fifo_threads, run_on_fifo
+from bus_config.node.sched import fifo_threads, refused, run_on_fifo
 from bus_config.transport.bus import Bus
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments
@@ -79,13 +79,11 @@ def realtime_scheduling(priority: int) -> str | None:
     """With ``priority`` > 0 every thread of this process goes on SCHED_FIFO at it; the reason it cannot, or None."""
     if not priority:
         return None
-    problem = fifo_refusal(priority)
-    if problem is None:
-        try:
-            run_on_fifo(priority)
-        except OSError as exc:
-            problem = f"the OS refused SCHED_FIFO at priority {priority} ({exc.strerror or exc})"
-    return problem
+    try:
+        run_on_fifo(priority)
+    except OSError as exc:
+        return refused(priority, exc.strerror or type(exc).__name__)
+    return None
 
 
 def scheduling_stats(priority: int) -> dict[str, int]:

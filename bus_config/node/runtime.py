@@ -148,12 +148,9 @@ class NodeRuntime:
             self.lock.release()
         return True
 
-    def run(self, stop: StopFlag, *, every: Callable[[], None] | None = None, started: bool = False) -> None:
+    def run(self, stop: StopFlag, *, started: bool = False) -> None:
         """Start the core (unless ``started``), then fire its timers until it is done; a stop signal goes
-        to its ``on_stop``.
-
-        ``every()``: called under the lock on each pass of the main thread (at least every SLICE s).
-        """
+        to its ``on_stop``."""
         self._stop = stop
         if not started:
             self.call("start")
@@ -173,8 +170,6 @@ class NodeRuntime:
             if not self.lock.acquire(timeout=SLICE):
                 continue
             try:  # the timer as it is now, and the end of the wait, under the lock the inputs take (_timer_moved)
-                if every is not None:
-                    every()
                 now = self.clock()
                 due = core.timer
                 wait = SLICE if due is None else min(SLICE, due - now)

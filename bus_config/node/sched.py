@@ -37,10 +37,13 @@ def fifo_refusal(priority: int) -> str | None:
     probe = threading.Thread(target=attempt, name="fifo-probe", daemon=True)
     probe.start()
     probe.join()
-    if why:
-        return (f"the OS refused SCHED_FIFO at priority {priority} ({why[0]}): it needs root, CAP_SYS_NICE or an "
-                f"RLIMIT_RTPRIO of at least {priority}")
-    return None
+    return refused(priority, why[0]) if why else None
+
+
+def refused(priority: int, why: str) -> str:
+    """The one line that says the OS refused SCHED_FIFO at ``priority`` (``why``: its error) and what it needs."""
+    return (f"the OS refused SCHED_FIFO at priority {priority} ({why}): it needs root, CAP_SYS_NICE or an "
+            f"RLIMIT_RTPRIO of at least {priority}")
 
 
 def run_on_fifo(priority: int) -> None:

@@ -103,13 +103,13 @@ def bench_realtime(sizes: list[int], rate: float, duration: float, priorities: l
         for n in sizes:
             for p in rotated(priorities, r):
                 try:
-                    result = run(n, rate, duration, p)
+                    one = run(n, rate, duration, p)
                 except Exception as exc:  # a run that failed is reported, and the others go on
-                    result = {"segments": n, "rate_hz": rate, "rt_priority": p, "status": "failed",
-                              "error": f"{type(exc).__name__}: {exc}"}
-                runs.append(result)
+                    one = {"segments": n, "rate_hz": rate, "rt_priority": p, "status": "failed",
+                           "error": f"{type(exc).__name__}: {exc}"}
+                runs.append(one)
                 if progress:
-                    progress(format_run(result))
+                    progress(format_run(one))
     result: dict = {"benchmark": "realtime", "runs": runs, "summary": summarise(runs, sizes, priorities)}
     if ceiling_runs:
         result["ceilings"] = [{**ceiling(n, duration, run=partial(run, rt_priority=p), progress=progress),

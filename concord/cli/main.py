@@ -142,8 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--stale", type=_float, default=None,
                     help=f"realtime: commands older than this many wall s count as zero (default {STALE:g})")
     up.add_argument("--rt-priority", type=int, default=None, dest="rt_priority", metavar="P",
-                    help="run the plant's threads on SCHED_FIFO at priority P, 1-99, so that each realtime period "
-                         "starts on time (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO; default 0: the OS's scheduling)")
+                    help="run the plant's threads on SCHED_FIFO at priority P, 1-99, in either mode, so that a "
+                         "realtime period starts on time (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO; default 0: the "
+                         "OS's scheduling)")
     up.add_argument("--fault", action="append", default=[], metavar="SPEC",
                     help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s (repeatable)")
     up.add_argument("--repair", choices=("none", "bridge"),
@@ -209,7 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="loop, ab, realtime: sizes N (default 5 15 50, ab 5 15, realtime 5; --quick: 5)")
     bench.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="loop: timing mode")
     bench.add_argument("--ticks", type=int, help="loop, ab: ticks per trial (default 2000, ab 1000; --quick: 300)")
-    bench.add_argument("--repeats", type=int, help="loop, ab: interleaved repeats (default 3; --quick: 1)")
+    bench.add_argument("--repeats", type=int,
+                       help="loop, ab, realtime: interleaved repeats (default 3, realtime 1; --quick: 1)")
     bench.add_argument("--variants", nargs="+", metavar="NAME",
                        help="ab: the ways to compare, the first is the baseline (default: all of them)")
     bench.add_argument("--concord", action="store_true", help="ab: also run concord's own loop with each variant")
@@ -304,7 +306,8 @@ def _run_lines(summary: dict) -> list[str]:
                      + (f", {stale} ticks with a segment held still (stale)" if stale else ""))
     if summary.get("rt_priority"):
         on, total = summary.get("plant_fifo_threads") or [None, None]
-        lines.append(f"the plant on SCHED_FIFO at priority {summary['rt_priority']} ({on} of {total} threads)")
+        held = f"{on} of {total} threads" if on is not None else "its threads' count unknown: no closing figures"
+        lines.append(f"the plant on SCHED_FIFO at priority {summary['rt_priority']} ({held})")
     if summary.get("mode") == "lockstep" and stale:
         faulted = any(f.get("phase") == "start" for f in summary.get("faults") or [])
         lines.append(f"{stale} of {ticks} ticks held a silent segment still (no command within --cmd-timeout "
@@ -830,6 +833,22 @@ def _bench_progress(line: str) -> None:
     print(f"concord bench: {line}", file=sys.stderr, flush=True)
 
 
+def _bench_priorities(args: argparse.Namespace) -> list[int]:
+    """The plant's SCHED_FIFO priorities of a benchmark (``[0]``: the OS's scheduling): realtime compares several,
+    each once; loop takes one, for its ceilings; the others run no realtime plant."""
+    given = args.rt_priority
+    if given is None:
+        return [RT_PRIORITY]
+    if args.what not in ("loop", "realtime"):
+        raise ConfigError(f"--rt-priority: bench {args.what} runs no realtime plant (loop's --ceiling and realtime do)")
+    if args.what == "loop" and (not args.ceiling or len(given) > 1):
+        raise ConfigError("--rt-priority: loop takes one priority, for its ceilings (--ceiling); realtime compares "
+                          "several")
+    if len(set(given)) < len(given):
+        raise ConfigError("--rt-priority: give each priority once")
+    return [check_rt_priority("--rt-priority", p) for p in given]
+
+
 def _bench_distributed(args: argparse.Namespace) -> int:
     """``concord bench loop|ab|realtime`` (their flags checked first: a bad one costs no run)."""
     from concord.bench.variants import VARIANTS, variant
@@ -852,14 +871,12 @@ def _bench_distributed(args: argparse.Namespace) -> int:
         variants = [variant(name) for name in (args.variants or list(VARIANTS))]
     except ValueError as exc:
         raise ConfigError(f"--variants: {exc}") from None
+    priorities = _bench_priorities(args)
     if what == "loop":
         from concord.bench.loop import bench_loop, format_bench_loop
 
-        if len(args.rt_priority or []) > 1:
-            raise ConfigError("--rt-priority: loop takes one priority for its ceilings (realtime compares several)")
-        priority = check_rt_priority("--rt-priority", (args.rt_priority or [RT_PRIORITY])[0])
         result = bench_loop(sizes, args.mode, ticks, repeats=repeats, ceiling_s=duration if args.ceiling else None,
-                            rt_priority=priority, progress=_bench_progress)
+                            rt_priority=priorities[0], progress=_bench_progress)
         text = format_bench_loop(result)
     elif what == "ab":
         from concord.bench.ab import bench_ab, format_bench_ab
@@ -869,9 +886,8 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     else:
         from concord.bench.realtime import bench_realtime, format_bench_realtime
 
-        priorities = [check_rt_priority("--rt-priority", p) for p in args.rt_priority or [RT_PRIORITY]]
-        result = bench_realtime(sizes, rate, duration, priorities, args.repeats or 1, ceiling_runs=args.ceiling,
-                                progress=_bench_progress)
+        result = bench_realtime(sizes, rate, duration, priorities, 1 if args.repeats is None else repeats,
+                                ceiling_runs=args.ceiling, progress=_bench_progress)
         text = format_bench_realtime(result)
     print(text, flush=True)
     if args.json:
@@ -882,6 +898,7 @@ def _bench_distributed(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what in ("loop", "ab", "realtime"):
         return _bench_distributed(args)
+    _bench_priorities(args)  # refuses a --rt-priority given to a benchmark that runs no plant
     if args.what == "record":
         from concord.bench.record import bench_record, format_bench_record
 

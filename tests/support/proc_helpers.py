@@ -137,6 +137,14 @@ def require_tool(tool: str, why: str) -> str:
     return path
 
 
+def without_sys_nice() -> list[str]:
+    """The command prefix that runs a child without CAP_SYS_NICE (dropped, and not to be regained) and with an
+    RLIMIT_RTPRIO of 0: no way left to SCHED_FIFO."""
+    prlimit = require_tool("prlimit", "the refused --rt-priority tests take RLIMIT_RTPRIO to 0 with it")
+    setpriv = require_tool("setpriv", "the refused --rt-priority tests drop CAP_SYS_NICE with it")
+    return [prlimit, "--rtprio=0", setpriv, "--inh-caps=-sys_nice", "--bounding-set=-sys_nice"]
+
+
 def require_root(why: str) -> None:
     """Skip unless root (the prerequisite is absent, not broken); as root every tool must be there."""
     import pytest

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from proc_helpers import require_root, require_tool, wait_port
+from proc_helpers import require_root, require_tool, wait_port, without_sys_nice
 
 from bus_config.transport.session import free_port
 
@@ -143,9 +143,8 @@ def test_a_run_dir_on_a_read_only_mount_says_so(tmp_path: Path) -> None:
 def test_rt_priority_the_os_refuses_is_one_line_and_exit_2_with_nothing_made(tmp_path: Path) -> None:
     """Without CAP_SYS_NICE (dropped from the process and what it may regain) SCHED_FIFO is refused: concord up says
     so on one line before anything starts, makes no run directory, and the plant alone refuses the same way."""
-    require_root("dropping a capability with setpriv needs it first")
-    setpriv = require_tool("setpriv", "the refused --rt-priority test drops CAP_SYS_NICE")
-    drop = [setpriv, "--inh-caps=-sys_nice", "--bounding-set=-sys_nice", sys.executable]
+    require_root("dropping a capability needs it first")
+    drop = [*without_sys_nice(), sys.executable]
     run_dir = tmp_path / "run"
     for argv, who in ((["-m", "concord", "up", "--mode", "realtime", "--rt-priority", "10", "--run-dir",
                         str(run_dir)], "concord: error: --rt-priority 10"),

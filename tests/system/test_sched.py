@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-import pytest
+from proc_helpers import require_root, without_sys_nice
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -32,13 +31,8 @@ def _child(code: str, prefix: list[str] | None = None) -> subprocess.CompletedPr
                           timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
-def _root() -> None:
-    if os.geteuid() != 0:
-        pytest.skip("not root: SCHED_FIFO needs root (or CAP_SYS_NICE)")
-
-
 def test_every_thread_and_each_one_started_later_runs_on_fifo_at_the_priority() -> None:
-    _root()
+    require_root("SCHED_FIFO needs root (or CAP_SYS_NICE)")
     done = _child(CHILD)
     assert done.returncode == 0, done.stderr
     on, total, at_other_priority = json.loads(done.stdout)
@@ -46,12 +40,9 @@ def test_every_thread_and_each_one_started_later_runs_on_fifo_at_the_priority() 
 
 
 def test_a_refusal_is_one_line_naming_what_it_needs() -> None:
-    _root()
-    setpriv = shutil.which("setpriv")
-    if setpriv is None:
-        pytest.fail("setpriv is missing (util-linux): the refusal test drops CAP_SYS_NICE with it")
+    require_root("dropping a capability needs it first")
     code = "from bus_config.node.sched import fifo_refusal; print(fifo_refusal(12))"
-    done = _child(code, [setpriv, "--inh-caps=-sys_nice", "--bounding-set=-sys_nice"])
+    done = _child(code, without_sys_nice())
     assert done.returncode == 0, done.stderr
     line = done.stdout.strip()
     assert "\n" not in line and line.startswith("the OS refused SCHED_FIFO at priority 12 (Operation not permitted)")

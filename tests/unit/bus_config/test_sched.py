@@ -7,11 +7,15 @@ import os
 
 import pytest
 
-from bus_config.node.sched import fifo_refusal, fifo_threads
+from bus_config.node.sched import fifo_refusal
 
 
 def test_the_probe_changes_no_thread_of_its_caller() -> None:
     if os.geteuid() != 0:
         pytest.skip("not root: SCHED_FIFO needs root (or CAP_SYS_NICE)")
+    mine = [int(tid) for tid in os.listdir("/proc/self/task")]  # before the probe: its thread may linger after
+    before = {tid: (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority) for tid in mine}
     assert fifo_refusal(3) is None
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER and fifo_threads(3)[0] == 0
+    assert all(p[0] != os.SCHED_FIFO for p in before.values()), before
+    after = {tid: (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority) for tid in mine}
+    assert after == before

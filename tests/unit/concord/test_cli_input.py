@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 from collections.abc import Callable
 from pathlib import Path
@@ -519,6 +520,30 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
         "bus: router topology (a router process, every other process its client)"]
 
 
+def test_the_summary_says_which_scheduling_the_plant_held() -> None:
+    assert cli._run_lines({"rt_priority": 10, "plant_fifo_threads": [11, 11]}) == [
+        "the plant on SCHED_FIFO at priority 10 (11 of 11 threads)"]
+    assert cli._run_lines({"rt_priority": 10, "plant_fifo_threads": [None, None]}) == [
+        "the plant on SCHED_FIFO at priority 10 (its threads' count unknown: no closing figures)"]
+    assert cli._run_lines({"rt_priority": 0, "status": "ok"}) == []
+
+
+def test_an_rt_priority_the_os_refuses_is_one_line_before_anything_starts(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The probe meets the OS's refusal (here a stand-in that refuses every thread): concord up and the realtime
+    benchmark say so on one line, exit 2, and make no run directory."""
+    def refuse(*_args: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    run_dir = tmp_path / "run"
+    says = ["--rt-priority 9: the OS refused SCHED_FIFO at priority 9 (Operation not permitted)", "CAP_SYS_NICE"]
+    one_error_line(run_main(["up", "--mode", "realtime", "--rt-priority", "9", "--run-dir", str(run_dir)], capsys),
+                   says)
+    one_error_line(run_main(["bench", "realtime", "--rt-priority", "0", "9"], capsys), says)
+    assert not run_dir.exists()
+
+
 def test_a_lockstep_summary_says_when_rounds_held_a_silent_segment() -> None:
     lines = cli._run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 199, "cmd_timeout": 0.003})
     assert any(ln.startswith("199 of 300 ticks held a silent segment still") and "differs from 'concord sim'" in ln
@@ -677,6 +702,10 @@ def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], capsys: pytest.
     (["realtime", "--rt-priority", "0", "100"], "--rt-priority: must be between 0 and 99, got 100"),
     (["realtime", "--rt-priority", "-1"], "--rt-priority: must be between 0 and 99, got -1"),
     (["loop", "--ceiling", "--rt-priority", "5", "6"], "--rt-priority: loop takes one priority"),
+    (["loop", "--rt-priority", "5"], "--rt-priority: loop takes one priority, for its ceilings (--ceiling)"),
+    (["ab", "--rt-priority", "5"], "--rt-priority: bench ab runs no realtime plant"),
+    (["sim", "--rt-priority", "5"], "--rt-priority: bench sim runs no realtime plant"),
+    (["realtime", "--rt-priority", "0", "7", "0"], "--rt-priority: give each priority once"),
 ])
 def test_bench_distributed_refuses_bad_flags_before_any_run(argv: list[str], says: str,
                                                             capsys: pytest.CaptureFixture) -> None:
