@@ -279,14 +279,19 @@ def delay_decays(errors: np.ndarray) -> tuple[bool, float]:
     Inside its margin the linear loop decays geometrically once the start's transient is gone, beyond it
     a root outside the unit circle grows: the run converges if its last quarter's largest error is below
     the quarter's before by DECAY (the ratio, ``rho^(ticks / 4)`` of the dominant root; DECAY moves the
-    boundary by a root modulus of ``1 - 0.05 / (ticks / 4)`` at most), or the error is at round-off.
+    boundary by a root modulus of ``1 - 0.05 / (ticks / 4)`` at most) and below the error it started
+    from, or the error is at round-off.  A run whose late error exceeds its start has grown out of the
+    small errors the linear loop describes: bounded by the arm's reach, its error then swings without
+    a trend, and a quarter that happens to swing less is no decay (a 0.3-s delay of processes, N = 5:
+    late errors of 10 to 440 cm from a start of 4.8, ratios from 0.92 to 5.9).
     """
     e = np.asarray(errors, dtype=float)
     q = len(e) // 4
     if q == 0 or not np.all(np.isfinite(e)):
         return False, math.nan
-    ratio = float(e[3 * q :].max() / e[2 * q : 3 * q].max()) if e[2 * q : 3 * q].max() > 0 else 0.0
-    return bool(e[-1] <= ROUNDOFF * e[0] or ratio < DECAY), ratio
+    late = e[3 * q :].max()
+    ratio = float(late / e[2 * q : 3 * q].max()) if e[2 * q : 3 * q].max() > 0 else 0.0
+    return bool(e[-1] <= ROUNDOFF * e[0] or (ratio < DECAY and late < e[0])), ratio
 
 
 def _delay_config(segments: int, time_scale: float, duration: float, rate: float, specs: list[str],

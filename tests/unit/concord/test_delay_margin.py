@@ -123,6 +123,11 @@ def test_delay_decays_reads_the_envelope_of_the_last_half() -> None:
     assert ratio == pytest.approx(0.999**250, rel=0.02) and ratio < DECAY
     assert delay_decays(np.r_[1.0, np.full(999, 1e-13)])[0]  # round-off
     assert not delay_decays(np.r_[1.0, np.full(998, 1e-3), np.nan])[0]
+    # grown out of the linear regime: swings far above the start, the last quarter's a little smaller
+    swung = np.r_[1.0, np.full(499, 50.0), 400.0 * wave[:250], 100.0 * wave[:250]]
+    ok, ratio = delay_decays(swung)
+    assert not ok and ratio < DECAY
+    assert delay_decays(np.r_[10.0, wave[1:] * 5.0 * 0.999**ticks[1:]])[0]  # an overshoot that decays below the start
 
 
 @pytest.fixture(scope="module")
