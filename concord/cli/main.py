@@ -216,10 +216,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="ab: the ways to compare, the first is the baseline (default: all of them)")
     bench.add_argument("--concord", action="store_true", help="ab: also run concord's own loop with each variant")
     bench.add_argument("--rate", type=float, help="realtime: plant rate, Hz (default 500)")
-    bench.add_argument("--duration", type=float, help="realtime: s per run (default 60; --quick: 5)")
+    bench.add_argument("--duration", type=float,
+                       help="realtime, loop's --ceiling: s per realtime run (default 60; --quick: 5)")
     bench.add_argument("--rt-priority", type=int, nargs="+", dest="rt_priority", metavar="P",
-                       help="realtime, loop's ceilings: the plant's SCHED_FIFO priority, 0 for the OS's scheduling "
-                            "(default 0); realtime runs several interleaved, --repeats times (default 1)")
+                       help="realtime, loop's --ceiling: the plant's SCHED_FIFO priority, 0 for the OS's scheduling "
+                            "(default 0; needs root, CAP_SYS_NICE or RLIMIT_RTPRIO); realtime takes several and runs "
+                            "them interleaved, each --repeats times; loop takes one")
     bench.add_argument("--ceiling", action="store_true",
                        help="loop, realtime: find the highest rate sustained for --duration s by bisection")
     bench.add_argument("--json", action="store_true")
