@@ -33,6 +33,12 @@ def cpu_seconds() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+def children_cpu_seconds() -> float:
+    """User plus system CPU of this process's children that have ended and been waited for, so far."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def messages_per_tick(segments: int) -> float:
     """Message-equivalents per lockstep tick: (puts + deliveries) / 2.
 

@@ -8,7 +8,11 @@ senses to taking an agent's command of tick k), p50 and p99.  ``--ceiling`` then
 bisection on a geometric scale, the highest rate sustained for the whole duration with no
 miss and no stale round (docs/bench_loop.md).  ``--rt-priority`` puts the plant's threads on
 SCHED_FIFO; several priorities (0: the OS's own scheduling) are run interleaved, ``--repeats``
-times, as an A/B.
+times, as an A/B.  ``--bare`` runs the bare loop in realtime (``concord.bench.bare``) beside
+each run, at the same rate and priority: what the message graph alone holds, and the share of
+the machine it takes, measured a moment apart.  Every run reports the CPU of all its
+processes over its wall time (``cores_busy``) and what the whole machine was busy with and
+lost to its host (``machine_busy``, ``machine_steal``, from /proc/stat).
 """
 
 from __future__ import annotations
@@ -16,12 +20,17 @@ from __future__ import annotations
 import math
 import statistics
 import tempfile
+import time
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
 from bus_config import defaults as D
 from concord.bench.ab import rotated
+from concord.bench.bus import children_cpu_seconds
+
+PROC_STAT = "/proc/stat"
+LOOPS = ("concord", "bare")
 
 CEILING_STEPS = 6  # bisection steps: the bracket's ratio shrinks to about its 64th root
 LOWEST_RATE = 20.0  # Hz: where the ceiling search starts looking
@@ -36,12 +45,16 @@ def realtime_run(segments: int, rate: float, duration: float, rt_priority: int =
     cfg = make_config(None, {"segments": segments, "mode": "realtime", "rate": rate, "duration": duration})
     with tempfile.TemporaryDirectory(prefix="concord-realtime-") as tmp:
         launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False, rt_priority=rt_priority))
-        summary, code = launcher.run()
+        cpu0, wall0 = children_cpu_seconds(), time.monotonic()
+        summary, code = launcher.run()  # every child is reaped: their CPU is in this process's children's
+        cpu = children_cpu_seconds() - cpu0
+        wall = time.monotonic() - wall0
         stats = launcher.process_stats()
     if summary is None:
         raise RuntimeError(f"the realtime run failed (exit {code})")
     plant = stats.get("plant", {})
     return {
+        "loop": "concord", "cpu_s": cpu, "cores_busy": cpu / wall if wall > 0 else None,
         "segments": segments, "rate_hz": rate, "duration_s": duration, "status": summary["status"],
         "ticks": summary["ticks"], "achieved_rate_hz": summary.get("achieved_rate_hz"),
         "deadline_misses": summary["deadline_misses"], "stale_rounds": summary["stale_rounds"],
@@ -50,6 +63,50 @@ def realtime_run(segments: int, rate: float, duration: float, rt_priority: int =
         "plant_cpu_s": plant.get("cpu_s"), "rt_priority": rt_priority,
         "plant_fifo_threads": plant.get("fifo_threads"), "plant_threads": plant.get("threads"),
     }
+
+
+def bare_run(segments: int, rate: float, duration: float, rt_priority: int = D.RT_PRIORITY) -> dict:
+    """The bare loop in realtime (``concord.bench.bare``), with the figures :func:`realtime_run` gives."""
+    from concord.bench.bare import bare_realtime
+
+    return bare_realtime(segments, rate, duration, rt_priority)
+
+
+def read_proc_stat(path: str = PROC_STAT) -> list[int]:
+    """The machine's CPU time so far by state (the ``cpu`` line of /proc/stat: user, nice, system, idle, iowait,
+    irq, softirq, steal, ...), in clock ticks."""
+    with open(path) as f:
+        fields = f.readline().split()
+    if not fields or fields[0] != "cpu":
+        raise ValueError(f"{path}: no cpu line")
+    return [int(x) for x in fields[1:]]
+
+
+def machine_shares(before: list[int], after: list[int]) -> dict[str, float | None]:
+    """Of the machine's time between two :func:`read_proc_stat` readings: the share it was busy (anything but
+    idle, iowait and steal) and the share its host took from it (steal); None for an empty interval.
+    Guest time is already counted in user and nice, so it is left out of the total."""
+    d = [b - a for a, b in zip(before, after, strict=False)][:8]
+    d += [0] * (8 - len(d))
+    total = sum(d)
+    if total <= 0:
+        return {"machine_busy": None, "machine_steal": None}
+    idle, iowait, steal = d[3], d[4], d[7]
+    return {"machine_busy": (total - idle - iowait - steal) / total, "machine_steal": steal / total}
+
+
+def measured(run: Callable[..., dict], *args: object, stat: Callable[[], list[int]] = read_proc_stat) -> dict:
+    """``run(*args)``, with the machine's shares over it (none where /proc/stat cannot be read)."""
+    try:
+        before = stat()
+    except (OSError, ValueError):
+        before = None
+    result = run(*args)
+    try:
+        shares = machine_shares(before, stat()) if before is not None else {}
+    except (OSError, ValueError):
+        shares = {}
+    return {**result, **shares}
 
 
 def sustained(run: dict) -> bool:
@@ -93,42 +150,55 @@ def ceiling(segments: int, duration: float, *, high: float = D.MAX_REALTIME_RATE
 
 
 def bench_realtime(sizes: list[int], rate: float, duration: float, priorities: list[int], repeats: int = 1, *,
-                   ceiling_runs: bool = False, run: Callable[..., dict] = realtime_run,
+                   ceiling_runs: bool = False, bare: bool = False, run: Callable[..., dict] = realtime_run,
+                   bare_loop: Callable[..., dict] = bare_run, stat: Callable[[], list[int]] = read_proc_stat,
                    progress: Callable[[str], None] | None = None) -> dict:
-    """Every size at ``rate`` with each priority, interleaved: repeat r runs the priorities rotated by r, so that
-    none always meets the same moment of the machine; then, with ``ceiling_runs``, each size's ceiling with each
-    priority.  ``summary`` gives each (size, priority) its runs' deadline misses, median and range."""
+    """Every size at ``rate`` with each priority (and with ``bare``, the bare loop at each), interleaved: repeat r
+    runs them rotated by r, so that none always meets the same moment of the machine; then, with
+    ``ceiling_runs``, each size's ceiling with each priority.  ``summary`` gives each (size, priority, loop) its
+    runs' deadline misses, median and range."""
+    loops = list(LOOPS) if bare else ["concord"]
+    runner = {"concord": run, "bare": bare_loop}
+    trials = [(p, loop) for p in priorities for loop in loops]
     runs: list[dict] = []
     for r in range(repeats):
         for n in sizes:
-            for p in rotated(priorities, r):
+            for p, loop in rotated(trials, r):
                 try:
-                    one = run(n, rate, duration, p)
+                    one = measured(runner[loop], n, rate, duration, p, stat=stat)
                 except Exception as exc:  # a run that failed is reported, and the others go on
                     one = {"segments": n, "rate_hz": rate, "rt_priority": p, "status": "failed",
                            "error": f"{type(exc).__name__}: {exc}"}
+                one["loop"] = loop
                 runs.append(one)
                 if progress:
                     progress(format_run(one))
-    result: dict = {"benchmark": "realtime", "runs": runs, "summary": summarise(runs, sizes, priorities)}
+    result: dict = {"benchmark": "realtime", "runs": runs, "summary": summarise(runs, sizes, priorities, loops)}
     if ceiling_runs:
         result["ceilings"] = [{**ceiling(n, duration, run=partial(run, rt_priority=p), progress=progress),
                                "rt_priority": p} for n in sizes for p in priorities]
     return result
 
 
-def summarise(runs: list[dict], sizes: list[int], priorities: list[int]) -> list[dict]:
-    """Per size and priority: how many runs, how many sustained, and their deadline misses (median, lowest,
-    highest; runs that failed left out)."""
+def summarise(runs: list[dict], sizes: list[int], priorities: list[int],
+              loops: list[str] | tuple[str, ...] = ("concord",)) -> list[dict]:
+    """Per size, priority and loop: how many runs, how many sustained, their deadline misses and the cores their
+    processes kept busy (median, lowest, highest; runs that failed left out)."""
     out = []
     for n in sizes:
         for p in priorities:
-            mine = [r for r in runs if r.get("segments") == n and r.get("rt_priority") == p]
-            misses = [r["deadline_misses"] for r in mine if "error" not in r]
-            out.append({"segments": n, "rt_priority": p, "runs": len(mine),
-                        "sustained": sum("error" not in r and sustained(r) for r in mine),
-                        "misses_median": statistics.median(misses) if misses else None,
-                        "misses_range": [min(misses), max(misses)] if misses else None})
+            for loop in loops:
+                mine = [r for r in runs if r.get("segments") == n and r.get("rt_priority") == p
+                        and r.get("loop", "concord") == loop]
+                ok = [r for r in mine if "error" not in r]
+                misses = [r["deadline_misses"] for r in ok]
+                busy = [r["cores_busy"] for r in ok if r.get("cores_busy") is not None]
+                out.append({"segments": n, "rt_priority": p, "loop": loop, "runs": len(mine),
+                            "sustained": sum(sustained(r) for r in ok),
+                            "misses_median": statistics.median(misses) if misses else None,
+                            "misses_range": [min(misses), max(misses)] if misses else None,
+                            "cores_busy_median": statistics.median(busy) if busy else None,
+                            "cores_busy_range": [min(busy), max(busy)] if busy else None})
     return out
 
 
@@ -141,14 +211,29 @@ def _scheduling(r: dict) -> str:
     return f", plant on SCHED_FIFO {p}" if p else ""
 
 
+def _loop(r: dict) -> str:
+    return "bare loop, " if r.get("loop") == "bare" else ""
+
+
+def _load(r: dict) -> str:
+    """The cores the run's processes kept busy, and the machine's busy and steal shares, where measured."""
+    parts = []
+    if r.get("cores_busy") is not None:
+        parts.append(f"{r['cores_busy']:.2f} cores busy")
+    if r.get("machine_busy") is not None:
+        parts.append(f"machine {100 * r['machine_busy']:.0f} % busy, {100 * r['machine_steal']:.1f} % stolen")
+    return f"; {', '.join(parts)}" if parts else ""
+
+
 def format_run(r: dict) -> str:
     """One run as a line."""
     if "error" in r:
-        return f"N = {r.get('segments', '?')} at {r['rate_hz']:.0f} Hz{_scheduling(r)}: failed: {r['error']}"
-    return (f"N = {r['segments']} at {r['rate_hz']:.0f} Hz{_scheduling(r)} for {r['duration_s']:g} s: achieved"
-            f" {_num(r['achieved_rate_hz'], '.1f')} Hz, {r['deadline_misses']} deadline misses,"
+        return (f"{_loop(r)}N = {r.get('segments', '?')} at {r['rate_hz']:.0f} Hz{_scheduling(r)}: failed:"
+                f" {r['error']}")
+    return (f"{_loop(r)}N = {r['segments']} at {r['rate_hz']:.0f} Hz{_scheduling(r)} for {r['duration_s']:g} s:"
+            f" achieved {_num(r['achieved_rate_hz'], '.1f')} Hz, {r['deadline_misses']} deadline misses,"
             f" {r['stale_rounds']} stale rounds, sense to command p50 {_num(r['sense_to_cmd_p50_ms'], '.2f')} ms"
-            f" p99 {_num(r['sense_to_cmd_p99_ms'], '.2f')} ms ({r['status']})")
+            f" p99 {_num(r['sense_to_cmd_p99_ms'], '.2f')} ms ({r['status']}){_load(r)}")
 
 
 def format_bench_realtime(result: dict) -> str:
@@ -157,8 +242,12 @@ def format_bench_realtime(result: dict) -> str:
     for s in result.get("summary", []):
         if s["runs"] > 1 and s["misses_range"] is not None:
             low, high = s["misses_range"]
-            lines.append(f"N = {s['segments']}{_scheduling(s)}: {s['sustained']} of {s['runs']} runs sustained, "
-                         f"deadline misses median {s['misses_median']:g} [{low}-{high}]")
+            busy = ""
+            if s.get("cores_busy_range"):
+                b_low, b_high = s["cores_busy_range"]
+                busy = f", cores busy median {s['cores_busy_median']:.2f} [{b_low:.2f}-{b_high:.2f}]"
+            lines.append(f"{_loop(s)}N = {s['segments']}{_scheduling(s)}: {s['sustained']} of {s['runs']} runs"
+                         f" sustained, deadline misses median {s['misses_median']:g} [{low}-{high}]{busy}")
     for c in result.get("ceilings", []):
         lines += ["  probe: " + format_run(p) for p in c["probes"]]
         good, bad = c["bracket_hz"]

@@ -9,6 +9,7 @@ tests/unit/concord/test_cli_input.py.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -57,6 +58,39 @@ def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.
     assert len(started) == 3 + 2  # plant, 3 agents, leader
     # Every process ended on its own (the agents and the leader on the plant's quit message), exit 0.
     assert [proc.returncode for proc in started] == [0] * 5
+
+
+@pytest.mark.parametrize("rt_priority", [0, 6])
+def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
+        monkeypatch: pytest.MonkeyPatch, rt_priority: int) -> None:
+    """The realtime bare loop: every period's tick published, every agent's answers counted, the set's CPU taken
+    from the reaped children (at most the machine's cores over the wall time), the plant on SCHED_FIFO if asked."""
+    started: list[subprocess.Popen] = []
+    real_popen = subprocess.Popen
+
+    def recording_popen(*args, **kwargs):
+        proc = real_popen(*args, **kwargs)
+        started.append(proc)
+        return proc
+
+    monkeypatch.setattr(bench_bare.subprocess, "Popen", recording_popen)
+    try:
+        result = bench_bare.bare_realtime(3, 50.0, 2.0, rt_priority)
+    finally:
+        for proc in started:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert len(started) == 3 + 2 and [proc.returncode for proc in started] == [0] * 5
+    assert (result["loop"], result["status"], result["ticks"]) == ("bare", "ok", 100)
+    assert result["achieved_rate_hz"] == pytest.approx(100 / result["seconds"], rel=1e-12)
+    assert result["sense_to_cmd_p50_ms"] is not None and result["sense_to_cmd_p50_ms"] <= result["sense_to_cmd_p99_ms"]
+    assert 0 < result["plant_cpu_s"] < result["cpu_s"]  # the set's CPU holds the plant's and the others'
+    assert 0 < result["cores_busy"] <= (os.cpu_count() or 1)
+    if rt_priority:
+        assert result["plant_threads"] > 0 and result["plant_fifo_threads"] == result["plant_threads"]
+    else:
+        assert result["plant_fifo_threads"] is None
 
 
 def test_a_concord_trial_past_its_limit_is_stopped_and_leaves_no_process(monkeypatch: pytest.MonkeyPatch) -> None:

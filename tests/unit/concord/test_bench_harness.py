@@ -5,11 +5,21 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 
 import pytest
 
 from concord.bench.ab import ab_trials, rotated, spread, summarise, variant_environment
-from concord.bench.realtime import bench_realtime, ceiling, format_bench_realtime, sustained
+from concord.bench.bare import any_stale, percentile_ms
+from concord.bench.realtime import (
+    bench_realtime,
+    ceiling,
+    format_bench_realtime,
+    machine_shares,
+    measured,
+    read_proc_stat,
+    sustained,
+)
 from concord.bench.variants import VARIANTS, Variant, variant
 
 
@@ -215,3 +225,84 @@ def test_realtime_priorities_interleave_rotated_and_each_gets_its_misses_and_its
     assert "N = 15: 0 of 3 runs sustained, deadline misses median 7.5 [7-8]" in text
     assert "failed: RuntimeError: the plant died" in text
     assert f"ceiling N = 5, plant on SCHED_FIFO 10: {ceilings[5, 10]['ceiling_hz']:.0f} Hz sustained" in text
+
+
+def test_realtime_bench_with_the_bare_loop_interleaves_every_priority_and_loop_and_summarises_each() -> None:
+    """``--bare``: each repeat runs every (priority, loop) once, rotated by the repeat; each run carries its loop and
+    the machine's shares over it; the summary gives each (size, priority, loop) its own misses and cores busy."""
+    calls: list[tuple[str, int]] = []
+    readings = iter([[100, 0, 50, 800, 0, 0, 0, 50, 0, 0], [400, 0, 150, 1100, 0, 0, 0, 150, 0, 0]] * 8)
+
+    def runner(loop: str, busy: dict[int, list[float]]):
+        def run(n, rate, duration, rt_priority=0):
+            calls.append((loop, rt_priority))
+            k = sum(1 for c in calls if c == (loop, rt_priority)) - 1
+            return {"segments": n, "rate_hz": rate, "duration_s": duration, "status": "ok",
+                    "achieved_rate_hz": rate, "deadline_misses": k if loop == "concord" else 0,
+                    "stale_rounds": 0, "rt_priority": rt_priority, "sense_to_cmd_p50_ms": 1.0,
+                    "sense_to_cmd_p99_ms": 2.0, "cores_busy": busy[rt_priority][k]}
+        return run
+
+    concord = runner("concord", {0: [1.9, 1.7], 10: [1.8, 2.0]})
+    bare = runner("bare", {0: [1.2, 1.4], 10: [1.3, 1.1]})
+    result = bench_realtime([15], 200.0, 60.0, [0, 10], 2, bare=True, run=concord, bare_loop=bare,
+                            stat=lambda: next(readings))
+    assert calls == [("concord", 0), ("bare", 0), ("concord", 10), ("bare", 10),
+                     ("bare", 0), ("concord", 10), ("bare", 10), ("concord", 0)]
+    assert [r["loop"] for r in result["runs"]] == [loop for loop, _p in calls]
+    # 300 + 100 busy ticks of 300 + 100 + 300 + 100 (the steal's 100 is neither busy nor idle)
+    for r in result["runs"]:
+        assert r["machine_busy"] == pytest.approx(0.5) and r["machine_steal"] == pytest.approx(0.125)
+    by = {(s["loop"], s["rt_priority"]): s for s in result["summary"]}
+    assert set(by) == {("concord", 0), ("concord", 10), ("bare", 0), ("bare", 10)}
+    assert (by["concord", 0]["misses_range"], by["concord", 0]["sustained"]) == ([0, 1], 1)
+    assert (by["bare", 10]["misses_range"], by["bare", 10]["sustained"]) == ([0, 0], 2)
+    assert by["concord", 10]["cores_busy_range"] == [1.8, 2.0]
+    assert by["bare", 0]["cores_busy_median"] == pytest.approx(1.3)
+    text = format_bench_realtime(result)
+    assert "bare loop, N = 15, plant on SCHED_FIFO 10: 2 of 2 runs sustained, deadline misses median 0 [0-0]," \
+           " cores busy median 1.20 [1.10-1.30]" in text
+    assert "; 1.90 cores busy, machine 50 % busy, 12.5 % stolen" in text
+
+
+def test_machine_shares_are_the_busy_and_stolen_parts_of_the_interval() -> None:
+    before = [10, 2, 5, 100, 3, 1, 1, 0, 7, 0]
+    after = [40, 2, 15, 160, 3, 1, 1, 20, 9, 0]  # +30 user, +10 system, +60 idle, +20 steal; guest left out
+    shares = machine_shares(before, after)
+    assert shares["machine_busy"] == pytest.approx(40 / 120)
+    assert shares["machine_steal"] == pytest.approx(20 / 120)
+    assert machine_shares(before, before) == {"machine_busy": None, "machine_steal": None}
+    assert machine_shares([1, 0, 0, 5], [3, 0, 0, 7])["machine_busy"] == pytest.approx(0.5)  # an old kernel's 4
+
+
+def test_proc_stat_is_read_from_its_cpu_line(tmp_path: Path) -> None:
+    good = tmp_path / "stat"
+    good.write_text("cpu  4 0 2 90 1 0 0 3 0 0\ncpu0 2 0 1 45 0 0 0 1 0 0\n")
+    assert read_proc_stat(str(good)) == [4, 0, 2, 90, 1, 0, 0, 3, 0, 0]
+    bad = tmp_path / "other"
+    bad.write_text("intr 1 2 3\n")
+    with pytest.raises(ValueError):
+        read_proc_stat(str(bad))
+
+
+def test_a_machine_whose_proc_stat_cannot_be_read_still_runs_the_bench() -> None:
+    def unreadable() -> list[int]:
+        raise OSError("no /proc here")
+
+    result = measured(lambda: {"deadline_misses": 0}, stat=unreadable)
+    assert result == {"deadline_misses": 0}
+
+
+def test_the_bare_plant_counts_a_tick_stale_as_the_realtime_plant_does() -> None:
+    limit = 0.1
+    assert not any_stale({1: 9.95, 2: 9.91}, 2, 10.0, limit)
+    assert any_stale({1: 9.95, 2: 9.89}, 2, 10.0, limit)  # agent 2's newest is 0.11 s old
+    assert any_stale({1: 9.95}, 2, 10.0, limit)  # agent 2 never answered
+
+
+def test_nearest_rank_percentiles() -> None:
+    assert percentile_ms([], 50) is None
+    seconds = [i / 1000 for i in range(1, 101)]  # 1..100 ms
+    assert percentile_ms(seconds, 50) == pytest.approx(50.0)
+    assert percentile_ms(seconds, 99) == pytest.approx(99.0)
+    assert percentile_ms([0.003], 99) == pytest.approx(3.0)
