@@ -18,6 +18,7 @@ lost to its host (``machine_busy``, ``machine_steal``, from /proc/stat).
 from __future__ import annotations
 
 import math
+import os
 import statistics
 import tempfile
 import time
@@ -82,17 +83,22 @@ def read_proc_stat(path: str = PROC_STAT) -> list[int]:
     return [int(x) for x in fields[1:]]
 
 
-def machine_shares(before: list[int], after: list[int]) -> dict[str, float | None]:
-    """Of the machine's time between two :func:`read_proc_stat` readings: the share it was busy (anything but
-    idle, iowait and steal) and the share its host took from it (steal); None for an empty interval.
-    Guest time is already counted in user and nice, so it is left out of the total."""
-    d = [b - a for a, b in zip(before, after, strict=False)][:8]
-    d += [0] * (8 - len(d))
-    total = sum(d)
-    if total <= 0:
+def machine_shares(before: list[int], after: list[int], wall: float, cores: int,
+                   ticks_per_s: float) -> dict[str, float | None]:
+    """Of the machine's time over ``wall`` s between two :func:`read_proc_stat` readings (``cores`` cores, the
+    counters in ``ticks_per_s``): the share it was busy (not idle, waiting on IO or taken by its host) and the
+    share its host took (steal); None for an empty interval.
+
+    Idle and steal are whole-interval clocks, but the busy counters are sampled at the kernel's tick, which
+    misses a loop that wakes and sleeps between ticks: busy is what the idle, IO-wait and steal clocks leave.
+    """
+    capacity = wall * cores * ticks_per_s
+    if capacity <= 0:
         return {"machine_busy": None, "machine_steal": None}
+    d = [b - a for a, b in zip(before, after, strict=False)] + [0] * 8
     idle, iowait, steal = d[3], d[4], d[7]
-    return {"machine_busy": (total - idle - iowait - steal) / total, "machine_steal": steal / total}
+    return {"machine_busy": min(1.0, max(0.0, 1.0 - (idle + iowait + steal) / capacity)),
+            "machine_steal": min(1.0, max(0.0, steal / capacity))}
 
 
 def measured(run: Callable[..., dict], *args: object, stat: Callable[[], list[int]] = read_proc_stat) -> dict:
@@ -101,9 +107,12 @@ def measured(run: Callable[..., dict], *args: object, stat: Callable[[], list[in
         before = stat()
     except (OSError, ValueError):
         before = None
+    start = time.monotonic()
     result = run(*args)
+    wall = time.monotonic() - start
     try:
-        shares = machine_shares(before, stat()) if before is not None else {}
+        shares = machine_shares(before, stat(), wall, os.cpu_count() or 1, os.sysconf("SC_CLK_TCK")) \
+            if before is not None else {}
     except (OSError, ValueError):
         shares = {}
     return {**result, **shares}

@@ -12,6 +12,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 
 import pytest
 
@@ -28,60 +29,50 @@ pytestmark = pytest.mark.slow
 WORKING = [name for name in VARIANTS if not VARIANTS[name].lowlatency]
 
 
-@pytest.mark.parametrize("name", WORKING)
-def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.MonkeyPatch, name: str) -> None:
-    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")  # the caller's value never leaks in
-    monkeypatch.setenv("CONCORD_SUBSCRIBE", "callback")
-    variant = VARIANTS[name]
-    started: list[subprocess.Popen] = []
-    envs: list[dict] = []
+@pytest.fixture
+def started(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[tuple[subprocess.Popen, dict]]]:
+    """Every process the bare loop starts, with its environment; any still running at the end is killed and
+    reaped, by its PID."""
+    procs: list[tuple[subprocess.Popen, dict]] = []
     real_popen = subprocess.Popen
 
     def recording_popen(*args, **kwargs):
         proc = real_popen(*args, **kwargs)
-        started.append(proc)
-        envs.append(kwargs["env"])
+        procs.append((proc, kwargs["env"]))
         return proc
 
     monkeypatch.setattr(bench_bare.subprocess, "Popen", recording_popen)
-    try:
-        result = bench_bare.bare_loop(3, 80, timeout=600.0, variant=variant)
-    finally:
-        for proc in started:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+    yield procs
+    for proc, _env in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.parametrize("name", WORKING)
+def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.MonkeyPatch, name: str,
+                                                            started: list[tuple[subprocess.Popen, dict]]) -> None:
+    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")  # the caller's value never leaks in
+    monkeypatch.setenv("CONCORD_SUBSCRIBE", "callback")
+    variant = VARIANTS[name]
+    result = bench_bare.bare_loop(3, 80, timeout=600.0, variant=variant)
+    envs = [env for _proc, env in started]
     switches = ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_PLANT_WAIT")
     assert [{k: env[k] for k in switches if k in env} for env in envs] == [variant.env({})] * 5
     assert result["segments"] == 3 and result["ticks"] == 80
     assert result["seconds"] > 0 and result["ticks_per_s"] == pytest.approx(80 / result["seconds"], rel=1e-12)
     assert len(started) == 3 + 2  # plant, 3 agents, leader
     # Every process ended on its own (the agents and the leader on the plant's quit message), exit 0.
-    assert [proc.returncode for proc in started] == [0] * 5
+    assert [proc.returncode for proc, _env in started] == [0] * 5
 
 
 @pytest.mark.parametrize("rt_priority", [0, 6])
 def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
-        monkeypatch: pytest.MonkeyPatch, rt_priority: int) -> None:
+        rt_priority: int, started: list[tuple[subprocess.Popen, dict]]) -> None:
     """The realtime bare loop: every period's tick published, every agent's answers counted, the set's CPU taken
     from the reaped children (at most the machine's cores over the wall time), the plant on SCHED_FIFO if asked."""
-    started: list[subprocess.Popen] = []
-    real_popen = subprocess.Popen
-
-    def recording_popen(*args, **kwargs):
-        proc = real_popen(*args, **kwargs)
-        started.append(proc)
-        return proc
-
-    monkeypatch.setattr(bench_bare.subprocess, "Popen", recording_popen)
-    try:
-        result = bench_bare.bare_realtime(3, 50.0, 2.0, rt_priority)
-    finally:
-        for proc in started:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-    assert len(started) == 3 + 2 and [proc.returncode for proc in started] == [0] * 5
+    result = bench_bare.bare_realtime(3, 50.0, 2.0, rt_priority)
+    assert len(started) == 3 + 2 and [proc.returncode for proc, _env in started] == [0] * 5
     assert (result["loop"], result["status"], result["ticks"]) == ("bare", "ok", 100)
     assert result["achieved_rate_hz"] == pytest.approx(100 / result["seconds"], rel=1e-12)
     assert result["sense_to_cmd_p50_ms"] is not None and result["sense_to_cmd_p50_ms"] <= result["sense_to_cmd_p99_ms"]

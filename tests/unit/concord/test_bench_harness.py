@@ -231,7 +231,7 @@ def test_realtime_bench_with_the_bare_loop_interleaves_every_priority_and_loop_a
     """``--bare``: each repeat runs every (priority, loop) once, rotated by the repeat; each run carries its loop and
     the machine's shares over it; the summary gives each (size, priority, loop) its own misses and cores busy."""
     calls: list[tuple[str, int]] = []
-    readings = iter([[100, 0, 50, 800, 0, 0, 0, 50, 0, 0], [400, 0, 150, 1100, 0, 0, 0, 150, 0, 0]] * 8)
+    readings = iter([[100, 0, 50, 800, 0, 0, 0, 50, 0, 0], [400, 0, 150, 800, 0, 0, 0, 50, 0, 0]] * 8)
 
     def runner(loop: str, busy: dict[int, list[float]]):
         def run(n, rate, duration, rt_priority=0):
@@ -250,9 +250,8 @@ def test_realtime_bench_with_the_bare_loop_interleaves_every_priority_and_loop_a
     assert calls == [("concord", 0), ("bare", 0), ("concord", 10), ("bare", 10),
                      ("bare", 0), ("concord", 10), ("bare", 10), ("concord", 0)]
     assert [r["loop"] for r in result["runs"]] == [loop for loop, _p in calls]
-    # 300 + 100 busy ticks of 300 + 100 + 300 + 100 (the steal's 100 is neither busy nor idle)
-    for r in result["runs"]:
-        assert r["machine_busy"] == pytest.approx(0.5) and r["machine_steal"] == pytest.approx(0.125)
+    for r in result["runs"]:  # no idle and no steal between the readings: the machine was busy all the time
+        assert r["machine_busy"] == 1.0 and r["machine_steal"] == 0.0
     by = {(s["loop"], s["rt_priority"]): s for s in result["summary"]}
     assert set(by) == {("concord", 0), ("concord", 10), ("bare", 0), ("bare", 10)}
     assert (by["concord", 0]["misses_range"], by["concord", 0]["sustained"]) == ([0, 1], 1)
@@ -262,17 +261,18 @@ def test_realtime_bench_with_the_bare_loop_interleaves_every_priority_and_loop_a
     text = format_bench_realtime(result)
     assert "bare loop, N = 15, plant on SCHED_FIFO 10: 2 of 2 runs sustained, deadline misses median 0 [0-0]," \
            " cores busy median 1.20 [1.10-1.30]" in text
-    assert "; 1.90 cores busy, machine 50 % busy, 12.5 % stolen" in text
+    assert "; 1.90 cores busy, machine 100 % busy, 0.0 % stolen" in text
 
 
-def test_machine_shares_are_the_busy_and_stolen_parts_of_the_interval() -> None:
+def test_machine_shares_are_what_the_idle_and_steal_clocks_leave_of_the_interval() -> None:
     before = [10, 2, 5, 100, 3, 1, 1, 0, 7, 0]
-    after = [40, 2, 15, 160, 3, 1, 1, 20, 9, 0]  # +30 user, +10 system, +60 idle, +20 steal; guest left out
-    shares = machine_shares(before, after)
-    assert shares["machine_busy"] == pytest.approx(40 / 120)
-    assert shares["machine_steal"] == pytest.approx(20 / 120)
-    assert machine_shares(before, before) == {"machine_busy": None, "machine_steal": None}
-    assert machine_shares([1, 0, 0, 5], [3, 0, 0, 7])["machine_busy"] == pytest.approx(0.5)  # an old kernel's 4
+    after = [40, 2, 15, 160, 13, 1, 1, 20, 9, 0]  # +60 idle, +10 iowait, +20 steal of 2 cores x 1 s x 100/s
+    shares = machine_shares(before, after, 1.0, 2, 100.0)
+    assert shares["machine_busy"] == pytest.approx(1 - 90 / 200)
+    assert shares["machine_steal"] == pytest.approx(20 / 200)
+    assert machine_shares(before, after, 0.0, 2, 100.0) == {"machine_busy": None, "machine_steal": None}
+    assert machine_shares([1, 0, 0, 5], [3, 0, 0, 7], 0.01, 2, 100.0)["machine_busy"] == pytest.approx(0.0)
+    assert machine_shares([1, 0, 0, 5], [3, 0, 0, 5], 0.01, 2, 100.0)["machine_steal"] == 0.0  # an old kernel's 4
 
 
 def test_proc_stat_is_read_from_its_cpu_line(tmp_path: Path) -> None:
