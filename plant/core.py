@@ -103,6 +103,14 @@ def rates_array(n: int, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[np.ndarray, n
     return v, w
 
 
+def period_lateness(now: float, due: float, period: float) -> tuple[bool, float]:
+    """A realtime period due at ``due`` that ended at ``now``: whether it is a deadline miss (more than half a
+    period late), and the time the schedule goes on from (``now`` once past a whole period: no backlog is
+    caught up)."""
+    late = now - due
+    return late > 0.5 * period, now if late > period else due
+
+
 def latency_percentiles(seconds: list[float], name: str = "tick") -> dict[str, float | None]:
     """p50 and p99 of ``seconds``, in ms, as ``<name>_p50_ms`` and ``<name>_p99_ms``."""
     if not seconds:
@@ -450,10 +458,10 @@ class PlantCore(CoreBase):
         """The run is over: (lockstep) the last configuration for the record, then ``run_end``."""
         if self.phase == "running":
             self.p, self.R = self.configuration()
-        if self.s.mode == "lockstep" and self.phase == "running":
-            self.stage = 0
-            if final:
-                outs += self._publish(self.p, self.R, 0, self.live - self.silent, final=True)
+            if self.s.mode == "lockstep":
+                self.stage = 0
+                if final:
+                    outs += self._publish(self.p, self.R, 0, self.live - self.silent, final=True)
         return self._finish(now, outs)
 
     def _finish(self, now: float, outs: Outputs) -> Outputs:
@@ -714,13 +722,8 @@ class PlantCore(CoreBase):
         return outs
 
     def _note_lateness(self, now: float) -> None:
-        """A period that ended more than half a period late is a deadline miss; past a whole period the
-        schedule restarts from now (no backlog is caught up)."""
-        late = now - self.next_t
-        if late > 0.5 * self.period:
-            self.deadline_misses += 1
-            if late > self.period:
-                self.next_t = now
+        missed, self.next_t = period_lateness(now, self.next_t, self.period)
+        self.deadline_misses += missed
 
     def _realtime_tick(self, now: float) -> Outputs:
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""

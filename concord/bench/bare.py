@@ -31,6 +31,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
+from typing import Any
 
 from bus_config import defaults as D
 from bus_config.node.proc import exit_process
@@ -43,7 +45,11 @@ RECORD = struct.Struct("<q12d")  # tick, then p (3) and a rotation (9): a sense,
 RATES = struct.Struct("<q6d")  # tick, v, omega: a command
 TERM = struct.Struct("<q3d")  # tick, u
 RESEND_S = 0.05  # tick 0 is re-sent until every process has answered (links come up one by one)
-START_TIMEOUT_S = 60.0
+START_TIMEOUT_S = D.START_TIMEOUT
+MAX_DURATION_S = 3600.0  # the longest realtime run (concord bench's --duration too)
+DEFAULT_DURATION_S = 10.0  # a realtime plant's run when run by hand without --duration
+#: an agent or the leader leaves on the plant's quit message, or after this (its plant gone unheard)
+LIFETIME_S = START_TIMEOUT_S + MAX_DURATION_S + 60.0
 
 
 def _bus(endpoint: str, listen: bool, name: str):
@@ -111,83 +117,93 @@ class _CommandsByChannel:
 
 
 class _NewestCommands:
-    """A realtime plant's commands: each agent's newest (its tick, rates, arrival), and each sense-to-command
-    latency; :meth:`begin` and :meth:`wait` serve the lockstep ticks that bring the links up first."""
+    """A realtime plant's commands as ``plant.core`` takes them: each agent's newest (its tick, rates, arrival),
+    a command from the future, not after the agent's last one, or more than ``max_lag`` ticks old left out;
+    and each sense-to-command latency.  :meth:`begin` and :meth:`wait` serve the lockstep warm-up."""
 
-    def __init__(self, bus, segments: int) -> None:
-        self.cond, self.current, self.segments = threading.Condition(), 0, segments
+    def __init__(self, bus: Any, segments: int, max_lag: int, keep: int) -> None:
+        self.cond, self.current, self.segments, self.max_lag = threading.Condition(), 0, segments, max_lag
         self.newest: dict[int, tuple[int, list[float], float]] = {}
         self.sent: dict[int, float] = {}  # tick -> when its senses went out (realtime ticks only)
         self.latencies: list[float] = []
-        bus.subscribe("bare/*/cmd", self._on_cmd)
+        self.warming = True  # the lockstep warm-up: wait() is woken when every agent has answered
+        bus.subscribe("bare/*/cmd", self._on_cmd, keep=keep)
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
         now = time.monotonic()
         tick, *rates = RATES.unpack(payload)
+        i = int(key.split("/")[1])
         with self.cond:
-            self.newest[int(key.split("/")[1])] = (tick, rates, now)
+            last = self.newest.get(i)
+            if tick > self.current or (last is not None and tick <= last[0]) or self.current - tick > self.max_lag:
+                return  # from the future, out of order, or answering a sense long gone (plant.core rejects it)
+            self.newest[i] = (tick, rates, now)
             sent = self.sent.get(tick)  # every agent's answer to a tick counts
             if sent is not None:
                 self.latencies.append(now - sent)
-            if tick == self.current and self._answered():
+            if self.warming and tick == self.current and self._answered():
                 self.cond.notify()
 
     def _answered(self) -> bool:
         return sum(t == self.current for t, _r, _at in self.newest.values()) == self.segments
 
-    def begin(self, tick: int) -> None:
+    def begin(self, tick: int, at: float | None = None) -> None:
+        """Tick ``tick`` is the current one; its senses go out at ``at`` (a realtime tick: latencies count)."""
         with self.cond:
             self.current = tick
+            if at is not None:
+                self.sent[tick] = at
+                self.sent.pop(tick - self.max_lag - 1, None)
 
-    def wait(self, timeout: float) -> dict | None:
+    def wait(self, timeout: float) -> bool:
         with self.cond:
-            if self.cond.wait_for(self._answered, timeout):
-                return {i: r for i, (_t, r, _at) in self.newest.items()}
-            return None
+            return self.cond.wait_for(self._answered, timeout)
 
-    def sensed(self, tick: int, at: float) -> None:
-        """Tick ``tick``'s senses went out at ``at``; the record of ticks long past is let go."""
+    def fresh(self, now: float, limit: float) -> tuple[list[tuple[int, list[float]]], bool]:
+        """The agents whose newest command arrived at most ``limit`` s before ``now``, with its rates, and whether
+        some agent's is older (or missing): a stale tick."""
         with self.cond:
-            self.sent[tick] = at
-            self.sent.pop(tick - 1000, None)
+            newest = list(self.newest.items())
+        fresh = [(i, rates) for i, (_t, rates, at) in newest if now - at <= limit]
+        return fresh, len(fresh) < self.segments
 
 
-def any_stale(newest: dict[int, float], segments: int, now: float, limit: float) -> bool:
-    """Whether some agent's newest command arrived more than ``limit`` s before ``now`` (or never): a stale tick,
-    as the realtime plant counts one (its ``stale`` limit, ``bus_config.defaults.realtime_stale``)."""
-    return any(now - newest.get(i, -math.inf) > limit for i in range(1, segments + 1))
-
-
-def percentile_ms(seconds: list[float], q: float) -> float | None:
-    """The ``q``-th percentile of ``seconds`` (nearest rank), in ms; None for none."""
-    if not seconds:
-        return None
-    ordered = sorted(seconds)
-    return 1e3 * ordered[min(len(ordered) - 1, max(0, math.ceil(q / 100.0 * len(ordered)) - 1))]
-
-
-def _lockstep_ticks(commands, publish, segments: int, ticks: int, opened: float) -> None:
-    """``ticks`` lockstep ticks (tick 0 re-sent until every agent has answered): the links are up after them."""
+def _warm_up(commands: _NewestCommands, publish: Callable[[int], None], ticks: int) -> None:
+    """``ticks`` lockstep ticks, each re-sent every RESEND_S until every agent has answered it (realtime
+    messages may be dropped): the plant's links to every agent and theirs back are up after them."""
     for k in range(ticks):
         commands.begin(k)
-        while True:
+        deadline = time.monotonic() + D.START_TIMEOUT
+        publish(k)
+        while not commands.wait(RESEND_S):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"bare plant: tick {k} not answered by every agent in {D.START_TIMEOUT:g} s")
             publish(k)
-            if commands.wait(RESEND_S if k == 0 else 30.0) is not None:
-                break
-            if k or time.perf_counter() - opened > START_TIMEOUT_S:
-                raise RuntimeError(f"bare plant: tick {k} got fewer than {segments} commands")
 
 
-def run_plant_realtime(endpoint: str, segments: int, rate: float, duration: float, rt_priority: int = 0) -> dict:
-    """The realtime clock: every period the senses and the tip of the next tick, the state stepped with the newest
-    commands; deadline misses and stale ticks counted as ``plant.core`` counts them."""
+def _step(p: list[list[float]], fresh: list[tuple[int, list[float]]], period: float) -> None:
+    """The bare state's trivial step: each fresh command's linear rate over one period."""
+    for i, v in fresh:
+        row = p[i - 1]
+        row[0] += period * v[0]
+        row[1] += period * v[1]
+        row[2] += period * v[2]
+
+
+def run_plant_realtime(endpoint: str, segments: int, rate: float, duration: float,
+                       rt_priority: int = D.RT_PRIORITY) -> dict:
+    """The realtime clock: every period the senses and the tip of the next tick, the state stepped with the fresh
+    newest commands; deadline misses and stale ticks counted by ``plant.core``'s rules."""
+    from plant.core import latency_percentiles, period_lateness
+
     if rt_priority:
         run_on_fifo(rt_priority)  # before the session opens: zenoh's threads inherit it
     bus = _bus(endpoint, True, "bare-plant")
     senses = [bus.publisher(f"bare/{i}/sense", express=True, drop=True) for i in range(1, segments + 1)]
     tip = bus.publisher("bare/tip", express=True, drop=True)
     quit_ = bus.publisher("bare/quit", express=True)
-    commands = _NewestCommands(bus, segments)
+    period, limit = 1.0 / rate, D.realtime_stale(D.STALE, rate)
+    commands = _NewestCommands(bus, segments, math.ceil(limit * rate), D.CMD_KEEP_PER_SEGMENT * segments)
     p = [[0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] for _ in range(segments)]
 
     def publish(k: int) -> None:
@@ -195,52 +211,46 @@ def run_plant_realtime(endpoint: str, segments: int, rate: float, duration: floa
         for i in range(segments):
             senses[i](RECORD.pack(k, *p[i]))
 
-    period, limit = 1.0 / rate, D.realtime_stale(D.STALE, rate)
-    ticks = max(1, round(rate * duration))
+    ticks = realtime_ticks(rate, duration)
+    misses = stale = 0
     try:
-        _lockstep_ticks(commands, publish, segments, WARMUP_TICKS, time.perf_counter())
-        commands.latencies.clear()
-        misses = stale = 0
+        _warm_up(commands, publish, WARMUP_TICKS)
+        with commands.cond:
+            commands.warming = False
+            commands.latencies.clear()
         start, cpu0 = time.monotonic(), cpu_seconds()
-        next_t = start
-        for k in range(WARMUP_TICKS, WARMUP_TICKS + ticks):
-            next_t += period
-            wait = next_t - time.monotonic()
+        due = start
+        for n, k in enumerate(range(WARMUP_TICKS, WARMUP_TICKS + ticks), start=1):
+            due += period
+            wait = due - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
             now = time.monotonic()
-            late = now - next_t
-            if late > 0.5 * period:  # as plant.core's _note_lateness
-                misses += 1
-                if late > period:
-                    next_t = now
-            with commands.cond:
-                newest = dict(commands.newest)
-            if now - start >= 2 * limit and any_stale({i: at for i, (_t, _r, at) in newest.items()},
-                                                              segments, now, limit):
-                stale += 1
-            for i, (_t, v, at) in newest.items():
-                if now - at <= limit:
-                    row = p[i - 1]
-                    row[0] += period * v[0]
-                    row[1] += period * v[1]
-                    row[2] += period * v[2]
-            commands.sensed(k, time.monotonic())
+            missed, due = period_lateness(now, due, period)
+            misses += missed
+            fresh, some_stale = commands.fresh(now, limit)
+            stale += some_stale and n * period >= 2 * limit  # the first commands are still on their way
+            _step(p, fresh, period)
+            commands.begin(k, now)
             publish(k)
         seconds, cpu = time.monotonic() - start, cpu_seconds() - cpu0
-        on_fifo, threads = fifo_threads(rt_priority) if rt_priority else (0, 0)
+        on_fifo, threads = fifo_threads(rt_priority) if rt_priority else (None, None)
     finally:
         for _ in range(3):
             quit_(b"1")
             time.sleep(0.05)
         bus.close()
     with commands.cond:
-        lat = list(commands.latencies)
+        latencies = list(commands.latencies)
     return {"loop": "bare", "segments": segments, "rate_hz": rate, "duration_s": duration, "status": "ok",
             "ticks": ticks, "seconds": seconds, "achieved_rate_hz": ticks / seconds, "deadline_misses": misses,
-            "stale_rounds": stale, "sense_to_cmd_p50_ms": percentile_ms(lat, 50),
-            "sense_to_cmd_p99_ms": percentile_ms(lat, 99), "plant_cpu_s": cpu, "rt_priority": rt_priority,
-            "plant_fifo_threads": on_fifo if rt_priority else None, "plant_threads": threads if rt_priority else None}
+            "stale_rounds": stale, **latency_percentiles(latencies, "sense_to_cmd"), "plant_cpu_s": cpu,
+            "rt_priority": rt_priority, "plant_fifo_threads": on_fifo, "plant_threads": threads}
+
+
+def realtime_ticks(rate: float, duration: float) -> int:
+    """The realtime ticks of ``duration`` s at ``rate`` Hz (at least one)."""
+    return max(1, round(rate * duration))
 
 
 def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
@@ -329,13 +339,14 @@ def run_agent(endpoint: str, segments: int, index: int, realtime: bool = False) 
             inputs.setdefault(tick, {})[source] = values
             try_cmd(tick)
 
-    bus.subscribe(f"bare/{index}/sense", on_sense)
+    newest_only = 1 if realtime else 0  # a realtime agent reads the newest sense and term (segment_agent.core)
+    bus.subscribe(f"bare/{index}/sense", on_sense, keep=newest_only)
     for j in neighbours:
         bus.subscribe(f"bare/{j}/state", on_input)
     if index == segments:
-        bus.subscribe("bare/term/u", on_input)
+        bus.subscribe("bare/term/u", on_input, keep=newest_only)
     bus.subscribe("bare/quit", lambda _k, _p: done.set())
-    done.wait(600.0)
+    done.wait(LIFETIME_S)
     bus.close()
 
 
@@ -348,9 +359,9 @@ def run_leader(endpoint: str, realtime: bool = False) -> None:
         tick, x, y, z, *_ = RECORD.unpack(payload)
         term(TERM.pack(tick, -x, -y, -z))
 
-    bus.subscribe("bare/tip", on_tip)
+    bus.subscribe("bare/tip", on_tip, keep=1 if realtime else 0)  # the newest tip, as tip_leader.core reads it
     bus.subscribe("bare/quit", lambda _k, _p: done.set())
-    done.wait(600.0)
+    done.wait(LIFETIME_S)
     bus.close()
 
 
@@ -362,37 +373,45 @@ def bare_loop(segments: int, ticks: int, timeout: float = 600.0, variant: Varian
     return _run_set(segments, ["--ticks", str(ticks)], timeout, variant)
 
 
-def bare_realtime(segments: int, rate: float, duration: float, rt_priority: int = 0,
+def bare_realtime(segments: int, rate: float, duration: float, rt_priority: int = D.RT_PRIORITY,
                   timeout: float | None = None) -> dict:
     """The bare loop in realtime at ``rate`` Hz for ``duration`` s, the plant on SCHED_FIFO at ``rt_priority``
     (0: the OS's scheduling): the plant's figures, with ``cpu_s``, the CPU of every process of the set, and
     ``cores_busy``, that over the run's wall time."""
-    limit = timeout if timeout is not None else START_TIMEOUT_S + 2.0 * duration + 30.0
+    from concord.launch.launcher import child_environment
+
+    run_s = realtime_ticks(rate, duration) / rate
+    limit = timeout if timeout is not None else 2.0 * START_TIMEOUT_S + 2.0 * run_s + 30.0
     return _run_set(segments, ["--rate", repr(rate), "--duration", repr(duration), "--rt-priority",
-                               str(rt_priority)], limit, None, realtime=True)
+                               str(rt_priority)], limit, child_environment(), realtime=True)
 
 
-def _run_set(segments: int, plant_args: list[str], timeout: float, variant: Variant | None,
+def _run_set(segments: int, plant_args: list[str], timeout: float, variant: Variant | dict[str, str] | None,
              realtime: bool = False) -> dict:
+    """The plant (``plant_args``), N agents and the leader, in the environment of ``variant`` (a dict: that
+    environment itself); the plant's figures.  Every process is reaped, by its PID, whatever happens."""
     from bus_config.transport.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     base = [sys.executable, "-m", "concord.bench.bare", "--endpoint", endpoint, "--segments", str(segments)]
     mode = ["--realtime"] if realtime else []
-    env = (variant or VARIANTS["default"]).env()
+    env = variant if isinstance(variant, dict) else (variant or VARIANTS["default"]).env()
     cpu0, wall0 = children_cpu_seconds(), time.monotonic()
-    plant = subprocess.Popen([*base, "--role", "plant", *plant_args], stdout=subprocess.PIPE, text=True, env=env)
-    others = [subprocess.Popen([*base, "--role", "agent", "--index", str(i), *mode], env=env)
-              for i in range(1, segments + 1)]
-    others.append(subprocess.Popen([*base, "--role", "leader", *mode], env=env))
+    plant: subprocess.Popen | None = None
+    others: list[subprocess.Popen] = []
     try:
+        plant = subprocess.Popen([*base, "--role", "plant", *plant_args], stdout=subprocess.PIPE, text=True,
+                                 env=env)
+        for i in range(1, segments + 1):
+            others.append(subprocess.Popen([*base, "--role", "agent", "--index", str(i), *mode], env=env))
+        others.append(subprocess.Popen([*base, "--role", "leader", *mode], env=env))
         out, _ = plant.communicate(timeout=timeout)
         if plant.returncode == 0:
             for proc in others:  # they leave on the plant's quit message
                 proc.wait(timeout=10.0)
     finally:
         for proc in [plant, *others]:
-            if proc.poll() is None:
+            if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait()
     if plant.returncode:
@@ -404,6 +423,25 @@ def _run_set(segments: int, plant_args: list[str], timeout: float, variant: Vari
     return result
 
 
+def _bad_flags(args: argparse.Namespace) -> str | None:
+    """What is wrong with the flags, as one line (None: nothing)."""
+    if args.segments < 1 or args.ticks < 1 or not 1 <= args.index <= args.segments:
+        return "need --segments >= 1, --ticks >= 1 and 1 <= --index <= N"
+    if args.rate is None:
+        if args.duration is not None or args.rt_priority is not None:
+            return "--duration and --rt-priority need --rate (a realtime plant)"
+        return None
+    if args.role != "plant":
+        return "--rate is the plant's (agents and the leader take --realtime)"
+    duration = DEFAULT_DURATION_S if args.duration is None else args.duration
+    priority = D.RT_PRIORITY if args.rt_priority is None else args.rt_priority
+    if not (0 < args.rate <= D.MAX_REALTIME_RATE and 0 < duration <= MAX_DURATION_S
+            and 0 <= priority <= D.MAX_RT_PRIORITY):
+        return (f"need 0 < --rate <= {D.MAX_REALTIME_RATE:g}, 0 < --duration <= {MAX_DURATION_S:g} and"
+                f" 0 <= --rt-priority <= {D.MAX_RT_PRIORITY}")
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m concord.bench.bare", description=__doc__.splitlines()[0])
     parser.add_argument("--role", choices=("plant", "agent", "leader"), required=True)
@@ -412,24 +450,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ticks", type=int, default=1000)
     parser.add_argument("--index", type=int, default=1)
     parser.add_argument("--rate", type=float, help="plant: realtime at this rate, Hz (else lockstep)")
-    parser.add_argument("--duration", type=float, default=10.0, help="plant, realtime: s")
-    parser.add_argument("--rt-priority", type=int, default=0, dest="rt_priority",
-                        help="plant, realtime: its threads' SCHED_FIFO priority (0: the OS's scheduling)")
+    parser.add_argument("--duration", type=float, help="plant, realtime: s (default 10)")
+    parser.add_argument("--rt-priority", type=int, dest="rt_priority",
+                        help="plant, realtime: its threads' SCHED_FIFO priority (default 0: the OS's scheduling)")
     parser.add_argument("--realtime", action="store_true", help="agent, leader: answer as in a realtime run")
     args = parser.parse_args(argv)
-    if args.segments < 1 or args.ticks < 1 or not 1 <= args.index <= args.segments:
-        print("bench_bare: error: need --segments >= 1, --ticks >= 1 and 1 <= --index <= N", file=sys.stderr)
+    problem = _bad_flags(args)
+    if problem:
+        print(f"bench_bare: error: {problem}", file=sys.stderr)
         return 2
-    realtime = args.rate is not None
-    if realtime and not (0 < args.rate <= D.MAX_REALTIME_RATE and 0 < args.duration <= 3600
-                         and 0 <= args.rt_priority <= D.MAX_RT_PRIORITY):
-        print(f"bench_bare: error: need 0 < --rate <= {D.MAX_REALTIME_RATE:g}, 0 < --duration <= 3600 and"
-              f" 0 <= --rt-priority <= {D.MAX_RT_PRIORITY}", file=sys.stderr)
-        return 2
+    if args.rate is not None and args.rt_priority:
+        from bus_config.node.sched import fifo_refusal
+
+        refusal = fifo_refusal(args.rt_priority)
+        if refusal:
+            print(f"bench_bare: error: --rt-priority {args.rt_priority}: {refusal}", file=sys.stderr)
+            return 2
     os.environ.setdefault("CONCORD_LOG", "WARNING")
     if args.role == "plant":
-        result = (run_plant_realtime(args.endpoint, args.segments, args.rate, args.duration, args.rt_priority)
-                  if realtime else run_plant(args.endpoint, args.segments, args.ticks))
+        result = (run_plant(args.endpoint, args.segments, args.ticks) if args.rate is None else
+                  run_plant_realtime(args.endpoint, args.segments, args.rate, args.duration or DEFAULT_DURATION_S,
+                                     args.rt_priority or D.RT_PRIORITY))
         print(json.dumps(result), flush=True)
     elif args.role == "agent":
         run_agent(args.endpoint, args.segments, args.index, args.realtime)

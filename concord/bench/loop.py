@@ -19,6 +19,7 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
+from bus_config import defaults as D
 from concord.bench.ab import spread
 from concord.bench.bare import bare_loop
 from concord.bench.bus import bus_floor, cpu_ceiling, messages_per_tick
@@ -64,7 +65,7 @@ def concord_run(segments: int, mode: str, ticks: int, rate: float = 100.0) -> di
 def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, floor_round_trips: int = 2000,
                ceiling_s: float | None = None, concord: Callable[..., dict] = concord_run,
                bare: Callable[..., dict] = bare_loop, floor: Callable[..., dict] = bus_floor,
-               ceiling: Callable[..., dict] = realtime_ceiling, rt_priority: int = 0,
+               ceiling: Callable[..., dict] = realtime_ceiling, rt_priority: int = D.RT_PRIORITY,
                progress: Callable[[str], None] | None = None) -> dict:
     """Interleaved pairs of concord and the bare loop per size and repeat, the floor per repeat, then ceilings
     (the plant on SCHED_FIFO at ``rt_priority`` if it is > 0)."""

@@ -12,7 +12,8 @@ times, as an A/B.  ``--bare`` runs the bare loop in realtime (``concord.bench.ba
 each run, at the same rate and priority: what the message graph alone holds, and the share of
 the machine it takes, measured a moment apart.  Every run reports the CPU of all its
 processes over its wall time (``cores_busy``) and what the whole machine was busy with and
-lost to its host (``machine_busy``, ``machine_steal``, from /proc/stat).
+lost to its host (``machine_busy``, ``machine_steal``, from /proc/stat); ``--threads`` adds each
+run's CPU by role and kind of thread (``concord.bench.threads``).
 """
 
 from __future__ import annotations
@@ -25,10 +26,12 @@ import time
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 from bus_config import defaults as D
 from concord.bench.ab import rotated
 from concord.bench.bus import children_cpu_seconds
+from concord.bench.threads import ThreadSampler, sampling_window
 
 PROC_STAT = "/proc/stat"
 LOOPS = ("concord", "bare")
@@ -101,21 +104,26 @@ def machine_shares(before: list[int], after: list[int], wall: float, cores: int,
             "machine_steal": min(1.0, max(0.0, steal / capacity))}
 
 
-def measured(run: Callable[..., dict], *args: object, stat: Callable[[], list[int]] = read_proc_stat) -> dict:
-    """``run(*args)``, with the machine's shares over it (none where /proc/stat cannot be read)."""
+def measured(run: Callable[..., dict], *args: object, stat: Callable[[], list[int]] = read_proc_stat,
+             clock: Callable[[], float] = time.monotonic, cores: int | None = None,
+             ticks_per_s: float | None = None) -> dict:
+    """``run(*args)``, with the machine's shares over it (none where /proc/stat cannot be read); ``cores`` and
+    ``ticks_per_s`` default to this machine's."""
     try:
         before = stat()
     except (OSError, ValueError):
         before = None
-    start = time.monotonic()
+    start = clock()
     result = run(*args)
-    wall = time.monotonic() - start
+    wall = clock() - start
+    if before is None:
+        return result
     try:
-        shares = machine_shares(before, stat(), wall, os.cpu_count() or 1, os.sysconf("SC_CLK_TCK")) \
-            if before is not None else {}
+        after = stat()
     except (OSError, ValueError):
-        shares = {}
-    return {**result, **shares}
+        return result
+    per_s = ticks_per_s if ticks_per_s is not None else os.sysconf("SC_CLK_TCK")
+    return {**result, **machine_shares(before, after, wall, cores or os.cpu_count() or 1, per_s)}
 
 
 def sustained(run: dict) -> bool:
@@ -158,14 +166,20 @@ def ceiling(segments: int, duration: float, *, high: float = D.MAX_REALTIME_RATE
     return {"segments": segments, "ceiling_hz": good, "bracket_hz": [good, bad], "probes": probes}
 
 
+def _sampler(duration: float) -> ThreadSampler:
+    return ThreadSampler(*sampling_window(duration)).start()
+
+
 def bench_realtime(sizes: list[int], rate: float, duration: float, priorities: list[int], repeats: int = 1, *,
-                   ceiling_runs: bool = False, bare: bool = False, run: Callable[..., dict] = realtime_run,
-                   bare_loop: Callable[..., dict] = bare_run, stat: Callable[[], list[int]] = read_proc_stat,
+                   ceiling_runs: bool = False, bare: bool = False, threads: bool = False,
+                   run: Callable[..., dict] = realtime_run, bare_loop: Callable[..., dict] = bare_run,
+                   stat: Callable[[], list[int]] = read_proc_stat, sample: Callable[[float], Any] = _sampler,
                    progress: Callable[[str], None] | None = None) -> dict:
     """Every size at ``rate`` with each priority (and with ``bare``, the bare loop at each), interleaved: repeat r
     runs them rotated by r, so that none always meets the same moment of the machine; then, with
     ``ceiling_runs``, each size's ceiling with each priority.  ``summary`` gives each (size, priority, loop) its
-    runs' deadline misses, median and range."""
+    runs' deadline misses, median and range.  ``threads``: each run's CPU by role and kind of thread, over the
+    middle of the run (:mod:`concord.bench.threads`)."""
     loops = list(LOOPS) if bare else ["concord"]
     runner = {"concord": run, "bare": bare_loop}
     trials = [(p, loop) for p in priorities for loop in loops]
@@ -173,11 +187,14 @@ def bench_realtime(sizes: list[int], rate: float, duration: float, priorities: l
     for r in range(repeats):
         for n in sizes:
             for p, loop in rotated(trials, r):
+                sampler = sample(duration) if threads else None
                 try:
                     one = measured(runner[loop], n, rate, duration, p, stat=stat)
                 except Exception as exc:  # a run that failed is reported, and the others go on
                     one = {"segments": n, "rate_hz": rate, "rt_priority": p, "status": "failed",
                            "error": f"{type(exc).__name__}: {exc}"}
+                if sampler is not None:
+                    one["threads"] = sampler.result()
                 one["loop"] = loop
                 runs.append(one)
                 if progress:
@@ -245,9 +262,23 @@ def format_run(r: dict) -> str:
             f" p99 {_num(r['sense_to_cmd_p99_ms'], '.2f')} ms ({r['status']}){_load(r)}")
 
 
+def format_threads(shares: dict[str, dict[str, float]]) -> str:
+    """A run's CPU by role and kind of thread, in cores, as one line."""
+    if not shares:
+        return "  threads: none sampled (the run ended before its window)"
+    parts = [f"{role} {s['all']:.3f} (main {s['main']:.3f}, python {s['python']:.3f}, zenoh {s['zenoh']:.3f})"
+             for role, s in sorted(shares.items())]
+    return "  threads, cores: " + "; ".join(parts)
+
+
 def format_bench_realtime(result: dict) -> str:
-    """Every run, each size's and priority's misses when there are several runs of it, then the ceilings."""
-    lines = [format_run(r) for r in result["runs"]]
+    """Every run (with its threads' CPU, if sampled), each size's and priority's misses when there are several
+    runs of it, then the ceilings."""
+    lines = []
+    for r in result["runs"]:
+        lines.append(format_run(r))
+        if "threads" in r:
+            lines.append(format_threads(r["threads"]))
     for s in result.get("summary", []):
         if s["runs"] > 1 and s["misses_range"] is not None:
             low, high = s["misses_range"]

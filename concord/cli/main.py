@@ -227,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--bare", action="store_true",
                        help="realtime: also run the bare loop in realtime beside each run (the same rate and "
                             "priority): what the message graph alone holds, and the cores it keeps busy")
+    bench.add_argument("--threads", action="store_true",
+                       help="realtime: each run's CPU by role (plant, agent, leader) and kind of thread (main, "
+                            "python, zenoh), in cores over the middle of the run")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
     return parser
@@ -877,8 +880,11 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(f"--variants: {exc}") from None
     priorities = _bench_priorities(args)
+    if args.threads and what != "realtime":
+        raise ConfigError(f"--threads: only bench realtime takes it, not bench {what}")
     if args.bare and what != "realtime":
-        raise ConfigError(f"--bare: bench {what} runs no realtime loop beside the bare one (realtime does)")
+        raise ConfigError(f"--bare: only bench realtime takes it, not bench {what} (bench loop always runs the bare"
+                          " loop, in lockstep)")
     if what == "loop":
         from concord.bench.loop import bench_loop, format_bench_loop
 
@@ -894,7 +900,8 @@ def _bench_distributed(args: argparse.Namespace) -> int:
         from concord.bench.realtime import bench_realtime, format_bench_realtime
 
         result = bench_realtime(sizes, rate, duration, priorities, 1 if args.repeats is None else repeats,
-                                ceiling_runs=args.ceiling, bare=args.bare, progress=_bench_progress)
+                                ceiling_runs=args.ceiling, bare=args.bare, threads=args.threads,
+                                progress=_bench_progress)
         text = format_bench_realtime(result)
     print(text, flush=True)
     if args.json:
@@ -906,8 +913,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what in ("loop", "ab", "realtime"):
         return _bench_distributed(args)
     _bench_priorities(args)  # refuses a --rt-priority given to a benchmark that runs no plant
-    if args.bare:
-        raise ConfigError(f"--bare: bench {args.what} runs no realtime loop beside the bare one (realtime does)")
+    for flag in ("bare", "threads"):
+        if getattr(args, flag):
+            raise ConfigError(f"--{flag}: only bench realtime takes it, not bench {args.what}")
     if args.what == "record":
         from concord.bench.record import bench_record, format_bench_record
 

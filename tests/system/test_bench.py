@@ -15,10 +15,12 @@ import sys
 from collections.abc import Iterator
 
 import pytest
+from proc_helpers import require_root
 
 import concord.bench.bare as bench_bare
 import concord.launch.launcher as launcher_module
 from concord.bench.ab import concord_loop
+from concord.bench.threads import ThreadSampler
 from concord.bench.variants import VARIANTS
 
 pytestmark = pytest.mark.slow
@@ -71,10 +73,20 @@ def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
         rt_priority: int, started: list[tuple[subprocess.Popen, dict]]) -> None:
     """The realtime bare loop: every period's tick published, every agent's answers counted, the set's CPU taken
     from the reaped children (at most the machine's cores over the wall time), the plant on SCHED_FIFO if asked."""
-    result = bench_bare.bare_realtime(3, 50.0, 2.0, rt_priority)
+    if rt_priority:
+        require_root("SCHED_FIFO needs root (or CAP_SYS_NICE)")
+    sampler = ThreadSampler(1.5, 1.0).start()  # --threads, over a second inside the run
+    result = bench_bare.bare_realtime(3, 50.0, 3.0, rt_priority)
+    shares = sampler.result()
     assert len(started) == 3 + 2 and [proc.returncode for proc, _env in started] == [0] * 5
-    assert (result["loop"], result["status"], result["ticks"]) == ("bare", "ok", 100)
-    assert result["achieved_rate_hz"] == pytest.approx(100 / result["seconds"], rel=1e-12)
+    assert (result["loop"], result["status"], result["ticks"]) == ("bare", "ok", 150)
+    assert result["achieved_rate_hz"] == pytest.approx(150 / result["seconds"], rel=1e-12)
+    # every role's threads were found and ran; zenoh's own threads are apart from Python's
+    assert set(shares) == {"plant", "agent", "leader"}, shares
+    for role in shares.values():
+        assert role["zenoh"] > 0 and role["python"] + role["main"] > 0
+        assert role["all"] == pytest.approx(role["main"] + role["python"] + role["zenoh"])
+        assert role["all"] <= (os.cpu_count() or 1)
     assert result["sense_to_cmd_p50_ms"] is not None and result["sense_to_cmd_p50_ms"] <= result["sense_to_cmd_p99_ms"]
     assert 0 < result["plant_cpu_s"] < result["cpu_s"]  # the set's CPU holds the plant's and the others'
     assert 0 < result["cores_busy"] <= (os.cpu_count() or 1)

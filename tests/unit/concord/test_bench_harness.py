@@ -9,8 +9,10 @@ from pathlib import Path
 
 import pytest
 
+import concord.bench.bare as bench_bare
 from concord.bench.ab import ab_trials, rotated, spread, summarise, variant_environment
-from concord.bench.bare import any_stale, percentile_ms
+from concord.bench.bare import RATES, _NewestCommands
+from concord.bench.bare import main as bare_main
 from concord.bench.realtime import (
     bench_realtime,
     ceiling,
@@ -21,6 +23,7 @@ from concord.bench.realtime import (
     sustained,
 )
 from concord.bench.variants import VARIANTS, Variant, variant
+from plant.core import period_lateness
 
 
 def test_rotation_starts_each_repeat_with_the_next_variant() -> None:
@@ -243,13 +246,21 @@ def test_realtime_bench_with_the_bare_loop_interleaves_every_priority_and_loop_a
                     "sense_to_cmd_p99_ms": 2.0, "cores_busy": busy[rt_priority][k]}
         return run
 
+    class Sampled:
+        def __init__(self, duration: float) -> None:
+            self.duration = duration
+
+        def result(self) -> dict:
+            return {"agent": {"main": 0.0, "python": 0.5, "zenoh": 0.25, "all": 0.75, "of": self.duration}}
+
     concord = runner("concord", {0: [1.9, 1.7], 10: [1.8, 2.0]})
     bare = runner("bare", {0: [1.2, 1.4], 10: [1.3, 1.1]})
-    result = bench_realtime([15], 200.0, 60.0, [0, 10], 2, bare=True, run=concord, bare_loop=bare,
-                            stat=lambda: next(readings))
+    result = bench_realtime([15], 200.0, 60.0, [0, 10], 2, bare=True, threads=True, run=concord, bare_loop=bare,
+                            stat=lambda: next(readings), sample=Sampled)
     assert calls == [("concord", 0), ("bare", 0), ("concord", 10), ("bare", 10),
                      ("bare", 0), ("concord", 10), ("bare", 10), ("concord", 0)]
     assert [r["loop"] for r in result["runs"]] == [loop for loop, _p in calls]
+    assert all(r["threads"]["agent"]["of"] == 60.0 for r in result["runs"])  # each run sampled over its own
     for r in result["runs"]:  # no idle and no steal between the readings: the machine was busy all the time
         assert r["machine_busy"] == 1.0 and r["machine_steal"] == 0.0
     by = {(s["loop"], s["rt_priority"]): s for s in result["summary"]}
@@ -262,6 +273,7 @@ def test_realtime_bench_with_the_bare_loop_interleaves_every_priority_and_loop_a
     assert "bare loop, N = 15, plant on SCHED_FIFO 10: 2 of 2 runs sustained, deadline misses median 0 [0-0]," \
            " cores busy median 1.20 [1.10-1.30]" in text
     assert "; 1.90 cores busy, machine 100 % busy, 0.0 % stolen" in text
+    assert text.count("  threads, cores: agent 0.750 (main 0.000, python 0.500, zenoh 0.250)") == 8
 
 
 def test_machine_shares_are_what_the_idle_and_steal_clocks_leave_of_the_interval() -> None:
@@ -285,6 +297,15 @@ def test_proc_stat_is_read_from_its_cpu_line(tmp_path: Path) -> None:
         read_proc_stat(str(bad))
 
 
+def test_a_run_is_measured_against_the_machine_over_its_own_wall_time() -> None:
+    readings = iter([[0, 0, 0, 1000, 0, 0, 0, 0], [300, 0, 100, 1500, 0, 0, 0, 100]])
+    clock = iter([50.0, 54.0])  # 4 s of 2 cores at 100 ticks/s: 800 ticks, 500 idle and 100 stolen
+    result = measured(lambda n: {"segments": n}, 5, stat=lambda: next(readings), clock=lambda: next(clock),
+                      cores=2, ticks_per_s=100.0)
+    assert result["segments"] == 5
+    assert result["machine_busy"] == pytest.approx(200 / 800) and result["machine_steal"] == pytest.approx(100 / 800)
+
+
 def test_a_machine_whose_proc_stat_cannot_be_read_still_runs_the_bench() -> None:
     def unreadable() -> list[int]:
         raise OSError("no /proc here")
@@ -293,16 +314,78 @@ def test_a_machine_whose_proc_stat_cannot_be_read_still_runs_the_bench() -> None
     assert result == {"deadline_misses": 0}
 
 
-def test_the_bare_plant_counts_a_tick_stale_as_the_realtime_plant_does() -> None:
-    limit = 0.1
-    assert not any_stale({1: 9.95, 2: 9.91}, 2, 10.0, limit)
-    assert any_stale({1: 9.95, 2: 9.89}, 2, 10.0, limit)  # agent 2's newest is 0.11 s old
-    assert any_stale({1: 9.95}, 2, 10.0, limit)  # agent 2 never answered
+class _FakeBus:
+    def __init__(self) -> None:
+        self.subscribed: dict[str, tuple] = {}
+
+    def subscribe(self, key: str, callback, keep: int = 0) -> None:
+        self.subscribed[key] = (callback, keep)
 
 
-def test_nearest_rank_percentiles() -> None:
-    assert percentile_ms([], 50) is None
-    seconds = [i / 1000 for i in range(1, 101)]  # 1..100 ms
-    assert percentile_ms(seconds, 50) == pytest.approx(50.0)
-    assert percentile_ms(seconds, 99) == pytest.approx(99.0)
-    assert percentile_ms([0.003], 99) == pytest.approx(3.0)
+def _cmd(tick: int) -> bytes:
+    return RATES.pack(tick, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0)
+
+
+def test_the_bare_realtime_plant_takes_commands_by_the_plants_rules(monkeypatch: pytest.MonkeyPatch) -> None:
+    """As plant.core takes a realtime command: none from the future, none not after the agent's last one, none
+    more than max_lag ticks old; the newest kept with its arrival; each answer to a sent tick a latency."""
+    clock = iter(float(t) for t in range(101, 200))  # each command arrives a second after the one before
+    monkeypatch.setattr(bench_bare.time, "monotonic", lambda: next(clock))
+    bus = _FakeBus()
+    commands = _NewestCommands(bus, segments=2, max_lag=3, keep=8)
+    on_cmd, keep = bus.subscribed["bare/*/cmd"]
+    assert keep == 8
+    commands.warming = False
+    commands.begin(10, at=100.0)
+    on_cmd("bare/1/cmd", _cmd(11))  # at 101: the future
+    on_cmd("bare/1/cmd", _cmd(6))  # at 102: 4 ticks old, more than max_lag
+    assert commands.newest == {}
+    on_cmd("bare/2/cmd", _cmd(7))  # at 103: 3 ticks old, taken
+    on_cmd("bare/1/cmd", _cmd(10))  # at 104
+    on_cmd("bare/1/cmd", _cmd(9))  # at 105: not after its last one
+    assert {i: (t, at) for i, (t, _r, at) in commands.newest.items()} == {1: (10, 104.0), 2: (7, 103.0)}
+    assert commands.latencies == [4.0]  # tick 10's senses went out at 100; tick 7's are not known
+    fresh, stale = commands.fresh(104.5, limit=1.0)
+    assert (fresh, stale) == ([(1, [1.0, 2.0, 3.0, 0.0, 0.0, 0.0])], True)  # agent 2's is 1.5 s old
+    fresh, stale = commands.fresh(104.0, limit=1.0)
+    assert sorted(i for i, _r in fresh) == [1, 2] and not stale  # 1.0 s old is still fresh, as in plant.core
+    assert commands.fresh(200.0, limit=1.0) == ([], True)
+
+
+def test_the_bare_warm_up_is_woken_when_every_agent_has_answered_the_tick() -> None:
+    bus = _FakeBus()
+    commands = _NewestCommands(bus, segments=2, max_lag=3, keep=8)
+    on_cmd, _keep = bus.subscribed["bare/*/cmd"]
+    commands.begin(0)
+    on_cmd("bare/1/cmd", _cmd(0))
+    assert not commands.wait(0.0)
+    on_cmd("bare/2/cmd", _cmd(0))
+    assert commands.wait(0.0)
+    commands.begin(1)
+    assert not commands.wait(0.0)  # tick 0's answers do not answer tick 1
+
+
+@pytest.mark.parametrize(("late", "miss", "restart"), [
+    (0.0, False, False), (0.5, False, False), (0.6, True, False), (1.0, True, False), (1.5, True, True)])
+def test_a_period_is_a_miss_past_half_a_period_and_restarts_the_schedule_past_a_whole_one(
+        late: float, miss: bool, restart: bool) -> None:
+    period, due = 0.25, 10.0  # binary fractions: the boundaries are exact
+    now = due + late * period
+    assert period_lateness(now, due, period) == (miss, now if restart else due)
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["--role", "agent", "--segments", "3", "--rate", "100"], "--rate is the plant's"),
+    (["--role", "plant", "--segments", "3", "--duration", "5"], "--duration and --rt-priority need --rate"),
+    (["--role", "plant", "--segments", "3", "--rt-priority", "5"], "--duration and --rt-priority need --rate"),
+    (["--role", "plant", "--segments", "3", "--rate", "0"], "need 0 < --rate <= 1000"),
+    (["--role", "plant", "--segments", "3", "--rate", "nan"], "need 0 < --rate <= 1000"),
+    (["--role", "plant", "--segments", "3", "--rate", "100", "--duration", "4000"], "0 < --duration <= 3600"),
+    (["--role", "plant", "--segments", "3", "--rate", "100", "--rt-priority", "100"], "0 <= --rt-priority <= 99"),
+    (["--role", "agent", "--segments", "3", "--index", "4"], "1 <= --index <= N"),
+])
+def test_the_bare_loops_processes_refuse_bad_flags_on_one_line(argv: list[str], says: str,
+                                                                capsys: pytest.CaptureFixture) -> None:
+    assert bare_main(["--endpoint", "tcp/127.0.0.1:1", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("bench_bare: error: ") and says in err[0], err

@@ -706,9 +706,11 @@ def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], capsys: pytest.
     (["ab", "--rt-priority", "5"], "--rt-priority: bench ab runs no realtime plant"),
     (["sim", "--rt-priority", "5"], "--rt-priority: bench sim runs no realtime plant"),
     (["realtime", "--rt-priority", "0", "7", "0"], "--rt-priority: give each priority once"),
-    (["loop", "--bare"], "--bare: bench loop runs no realtime loop beside the bare one (realtime does)"),
-    (["ab", "--bare"], "--bare: bench ab runs no realtime loop beside the bare one"),
-    (["sim", "--bare"], "--bare: bench sim runs no realtime loop beside the bare one"),
+    (["loop", "--bare"], "--bare: only bench realtime takes it, not bench loop (bench loop always runs the bare loop,"),
+    (["ab", "--bare"], "--bare: only bench realtime takes it, not bench ab"),
+    (["sim", "--bare"], "--bare: only bench realtime takes it, not bench sim"),
+    (["loop", "--threads"], "--threads: only bench realtime takes it, not bench loop"),
+    (["record", "--threads"], "--threads: only bench realtime takes it, not bench record"),
 ])
 def test_bench_distributed_refuses_bad_flags_before_any_run(argv: list[str], says: str,
                                                             capsys: pytest.CaptureFixture) -> None:

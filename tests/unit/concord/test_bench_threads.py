@@ -1,0 +1,82 @@
+"""``concord bench realtime --threads``: each role's CPU by kind of thread, read from a /proc tree (a fake one
+here; a real run's in tests/system/test_bench.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from concord.bench.threads import (
+    ThreadSampler,
+    kind_of,
+    role_of,
+    sampling_window,
+    snapshot,
+    thread_shares,
+)
+
+
+def _process(proc: Path, pid: int, ppid: int, cmdline: str, threads: dict[int, tuple[str, int]]) -> None:
+    d = proc / str(pid)
+    (d / "task").mkdir(parents=True)
+    (d / "stat").write_text(f"{pid} (python) S {ppid} {pid} 0 0\n")
+    (d / "cmdline").write_bytes(cmdline.replace(" ", "\0").encode() + b"\0")
+    for tid, (comm, ns) in threads.items():
+        t = d / "task" / str(tid)
+        t.mkdir()
+        (t / "comm").write_text(comm + "\n")
+        (t / "schedstat").write_text(f"{ns} 5000 12\n")
+
+
+def test_roles_and_kinds() -> None:
+    assert role_of("/venv/bin/python -m plant --segments 5") == "plant"
+    assert role_of("python -m segment_agent --index 3") == "agent"
+    assert role_of("python -m tip_leader --gain 1") == "leader"
+    assert role_of("python -m concord.bench.bare --endpoint e --segments 5 --role agent --index 2") == "agent"
+    assert role_of("python -m recorder --out x.mcap") == "other"
+    assert kind_of(10, 10, "python") == "main"
+    assert kind_of(10, 11, "python") == "python"
+    assert kind_of(10, 12, "app-0") == "zenoh"
+
+
+def test_a_snapshot_holds_every_thread_of_the_callers_children_only(tmp_path: Path) -> None:
+    _process(tmp_path, 100, 1, "python -m plant --segments 2", {100: ("python", 5), 101: ("app-0", 7)})
+    _process(tmp_path, 200, 1, "python -m segment_agent --index 1", {200: ("python", 11)})
+    _process(tmp_path, 300, 42, "python -m segment_agent --index 2", {300: ("python", 13), 301: ("python", 17)})
+    (tmp_path / "self").mkdir()  # not a process
+    snap = snapshot(1, proc=str(tmp_path))
+    assert snap == {(100, 100): ("plant", "main", 5), (100, 101): ("plant", "zenoh", 7),
+                    (200, 200): ("agent", "main", 11)}
+
+
+def test_shares_are_each_roles_cores_by_kind_over_the_window() -> None:
+    before = {(1, 1): ("plant", "main", 0), (1, 2): ("plant", "zenoh", 1_000_000_000),
+              (2, 2): ("agent", "main", 0), (2, 3): ("agent", "python", 0), (3, 3): ("agent", "main", 0)}
+    after = {(1, 1): ("plant", "main", 500_000_000), (1, 2): ("plant", "zenoh", 2_000_000_000),
+             (2, 2): ("agent", "main", 100_000_000), (2, 3): ("agent", "python", 900_000_000),
+             (3, 3): ("agent", "main", 1_000_000_000), (4, 4): ("leader", "main", 9_000_000_000)}
+    shares = thread_shares(before, after, 2.0)
+    assert shares["plant"] == pytest.approx({"main": 0.25, "python": 0.0, "zenoh": 0.5, "all": 0.75})
+    assert shares["agent"] == pytest.approx({"main": 0.55, "python": 0.45, "zenoh": 0.0, "all": 1.0})
+    assert "leader" not in shares  # a process that started within the window is not counted
+    assert thread_shares(before, after, 0.0) == {}
+
+
+def test_the_sampler_takes_its_two_snapshots_a_window_apart() -> None:
+    waits: list[float] = []
+    snaps = iter([{(1, 1): ("plant", "main", 0)}, {(1, 1): ("plant", "main", 3_000_000_000)}])
+    sampler = ThreadSampler(4.0, 6.0, take=lambda: next(snaps), wait=lambda s: waits.append(s) or False).start()
+    assert sampler.result()["plant"]["all"] == pytest.approx(0.5)
+    assert waits == [4.0, 6.0]
+
+
+def test_a_run_that_ends_before_the_window_has_no_sample() -> None:
+    sampler = ThreadSampler(3600.0, 10.0, take=lambda: pytest.fail("no snapshot before the window")).start()
+    assert sampler.result() == {}
+
+
+def test_the_window_is_the_middle_of_the_run() -> None:
+    assert sampling_window(60.0) == pytest.approx((21.0, 24.0))
+    start, window = sampling_window(10.0, start_s=1.0)
+    assert start == pytest.approx(4.0) and start + window < 1.0 + 10.0
