@@ -32,7 +32,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NoReturn
 
 from bus_config import defaults as D
 from bus_config.node.proc import exit_process
@@ -428,8 +428,10 @@ def _bad_flags(args: argparse.Namespace) -> str | None:
     if args.segments < 1 or args.ticks < 1 or not 1 <= args.index <= args.segments:
         return "need --segments >= 1, --ticks >= 1 and 1 <= --index <= N"
     if args.rate is None:
-        if args.duration is not None or args.rt_priority is not None:
-            return "--duration and --rt-priority need --rate (a realtime plant)"
+        given = [flag for flag, value in (("--duration", args.duration), ("--rt-priority", args.rt_priority))
+                 if value is not None]
+        if given:
+            return f"{' and '.join(given)} need{'s' if len(given) == 1 else ''} --rate (a realtime plant)"
         return None
     if args.role != "plant":
         return "--rate is the plant's (agents and the leader take --realtime)"
@@ -442,8 +444,13 @@ def _bad_flags(args: argparse.Namespace) -> str | None:
     return None
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, exit 2, no usage dump
+        self.exit(2, f"bench_bare: error: {message}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m concord.bench.bare", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="python -m concord.bench.bare", description=__doc__.splitlines()[0])
     parser.add_argument("--role", choices=("plant", "agent", "leader"), required=True)
     parser.add_argument("--endpoint", required=True)
     parser.add_argument("--segments", type=int, required=True)

@@ -265,7 +265,7 @@ def format_run(r: dict) -> str:
 def format_threads(shares: dict[str, dict[str, float]]) -> str:
     """A run's CPU by role and kind of thread, in cores, as one line."""
     if not shares:
-        return "  threads: none sampled (the run ended before its window)"
+        return "  threads: none sampled (the run ended before its window ended: a longer --duration has one)"
     parts = [f"{role} {s['all']:.3f} (main {s['main']:.3f}, python {s['python']:.3f}, zenoh {s['zenoh']:.3f})"
              for role, s in sorted(shares.items())]
     return "  threads, cores: " + "; ".join(parts)

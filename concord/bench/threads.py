@@ -1,8 +1,8 @@
 """Where a run's CPU goes, thread by thread: ``concord bench realtime --threads``.
 
 While a run goes, :class:`ThreadSampler` reads the run time of every thread of this process's
-children twice (``/proc/PID/task/TID/schedstat``, nanoseconds on the CPU), a window apart in
-the middle of the run, and :func:`thread_shares` sums each role's threads by kind, in cores:
+children twice (``/proc/PID/task/TID/schedstat``, nanoseconds on the CPU), a window apart over
+the middle half of the run, and :func:`thread_shares` sums each role's threads by kind, in cores:
 the process's ``main`` thread, ``zenoh``'s own threads (named by zenoh's runtime) and the
 other ``python`` threads (the subscriptions' pumps, zenoh-python's callbacks).  Roles are read
 from each child's command line: ``plant``, ``agent``, ``leader`` (concord's, or the bare
@@ -16,6 +16,7 @@ import threading
 from collections.abc import Callable
 
 PROC = "/proc"
+START_S = 1.5  # s from a run's launch to its first tick, about (its processes' start and the mesh's)
 Snapshot = dict[tuple[int, int], tuple[str, str, int]]  # (pid, tid) -> (role, kind, ns on the CPU)
 ROLES = (("-m plant", "plant"), ("--role plant", "plant"), ("-m segment_agent", "agent"), ("--role agent", "agent"),
          ("-m tip_leader", "leader"), ("--role leader", "leader"))
@@ -123,7 +124,7 @@ class ThreadSampler:
         return self._shares
 
 
-def sampling_window(duration: float, start_s: float = 3.0) -> tuple[float, float]:
-    """When to sample a run of ``duration`` s: from ``start_s`` plus 30 % of it, for 40 % of it (the middle,
-    past the processes' start)."""
-    return start_s + 0.3 * duration, 0.4 * duration
+def sampling_window(duration: float, start_s: float = START_S) -> tuple[float, float]:
+    """When to sample a run of ``duration`` s, counted from its launch: the middle half of its ticks, from
+    ``start_s`` (the processes' start) plus a quarter of the duration, for half of it."""
+    return start_s + 0.25 * duration, 0.5 * duration

@@ -376,8 +376,12 @@ def test_a_period_is_a_miss_past_half_a_period_and_restarts_the_schedule_past_a_
 
 @pytest.mark.parametrize(("argv", "says"), [
     (["--role", "agent", "--segments", "3", "--rate", "100"], "--rate is the plant's"),
-    (["--role", "plant", "--segments", "3", "--duration", "5"], "--duration and --rt-priority need --rate"),
-    (["--role", "plant", "--segments", "3", "--rt-priority", "5"], "--duration and --rt-priority need --rate"),
+    (["--role", "plant", "--segments", "3", "--duration", "5"], "--duration needs --rate"),
+    (["--role", "plant", "--segments", "3", "--rt-priority", "5"], "--rt-priority needs --rate"),
+    (["--role", "plant", "--segments", "3", "--rt-priority", "5", "--duration", "2"],
+     "--duration and --rt-priority need --rate"),
+    (["--role", "plant", "--segments", "3", "--rate", "abc"], "argument --rate: invalid float value: 'abc'"),
+    (["--role", "nosuch", "--segments", "3"], "argument --role: invalid choice"),
     (["--role", "plant", "--segments", "3", "--rate", "0"], "need 0 < --rate <= 1000"),
     (["--role", "plant", "--segments", "3", "--rate", "nan"], "need 0 < --rate <= 1000"),
     (["--role", "plant", "--segments", "3", "--rate", "100", "--duration", "4000"], "0 < --duration <= 3600"),
@@ -386,6 +390,10 @@ def test_a_period_is_a_miss_past_half_a_period_and_restarts_the_schedule_past_a_
 ])
 def test_the_bare_loops_processes_refuse_bad_flags_on_one_line(argv: list[str], says: str,
                                                                 capsys: pytest.CaptureFixture) -> None:
-    assert bare_main(["--endpoint", "tcp/127.0.0.1:1", *argv]) == 2
+    try:
+        code = bare_main(["--endpoint", "tcp/127.0.0.1:1", *argv])
+    except SystemExit as exc:  # argparse's own checks leave through parser.exit
+        code = exc.code
+    assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("bench_bare: error: ") and says in err[0], err

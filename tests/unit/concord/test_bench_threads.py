@@ -76,7 +76,7 @@ def test_a_run_that_ends_before_the_window_has_no_sample() -> None:
     assert sampler.result() == {}
 
 
-def test_the_window_is_the_middle_of_the_run() -> None:
-    assert sampling_window(60.0) == pytest.approx((21.0, 24.0))
-    start, window = sampling_window(10.0, start_s=1.0)
-    assert start == pytest.approx(4.0) and start + window < 1.0 + 10.0
+def test_the_window_is_the_middle_half_of_the_runs_ticks() -> None:
+    assert sampling_window(60.0, start_s=1.5) == pytest.approx((16.5, 30.0))
+    start, window = sampling_window(4.0, start_s=1.0)
+    assert (start, window) == pytest.approx((2.0, 2.0))  # ticks from 1 s to 5 s: their middle half
