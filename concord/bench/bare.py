@@ -48,6 +48,8 @@ RESEND_S = 0.05  # tick 0 is re-sent until every process has answered (links com
 START_TIMEOUT_S = D.START_TIMEOUT
 MAX_DURATION_S = 3600.0  # the longest realtime run (concord bench's --duration too)
 DEFAULT_DURATION_S = 10.0  # a realtime plant's run when run by hand without --duration
+EXIT_NO_BUS = 3  # a process could not open its bus (its port taken): the set is started again on another
+PORT_ATTEMPTS = 3
 #: an agent or the leader leaves on the plant's quit message, or after this (its plant gone unheard)
 LIFETIME_S = START_TIMEOUT_S + MAX_DURATION_S + 60.0
 
@@ -389,7 +391,24 @@ def bare_realtime(segments: int, rate: float, duration: float, rt_priority: int 
 def _run_set(segments: int, plant_args: list[str], timeout: float, variant: Variant | dict[str, str] | None,
              realtime: bool = False) -> dict:
     """The plant (``plant_args``), N agents and the leader, in the environment of ``variant`` (a dict: that
-    environment itself); the plant's figures.  Every process is reaped, by its PID, whatever happens."""
+    environment itself); the plant's figures.  A plant that finds its free port taken before it listens (another
+    process may take any port between the check and the bind) is started again on a new one."""
+    for attempt in range(1, PORT_ATTEMPTS + 1):
+        try:
+            return _run_set_once(segments, plant_args, timeout, variant, realtime)
+        except _PortTakenError:
+            if attempt == PORT_ATTEMPTS:
+                raise RuntimeError(f"the bare loop's plant found its port taken {PORT_ATTEMPTS} times") from None
+    raise AssertionError("unreachable")
+
+
+class _PortTakenError(Exception):
+    """The bare plant could not listen on the port it was given."""
+
+
+def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant: Variant | dict[str, str] | None,
+                  realtime: bool) -> dict:
+    """One try of :func:`_run_set`: every process is reaped, by its PID, whatever happens."""
     from bus_config.transport.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -414,6 +433,8 @@ def _run_set(segments: int, plant_args: list[str], timeout: float, variant: Vari
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait()
+    if plant.returncode == EXIT_NO_BUS:
+        raise _PortTakenError
     if plant.returncode:
         raise RuntimeError(f"the bare loop's plant failed (exit {plant.returncode})")
     result = json.loads(out.strip().splitlines()[-1])
@@ -474,15 +495,21 @@ def main(argv: list[str] | None = None) -> int:
             print(f"bench_bare: error: --rt-priority {args.rt_priority}: {refusal}", file=sys.stderr)
             return 2
     os.environ.setdefault("CONCORD_LOG", "WARNING")
-    if args.role == "plant":
-        result = (run_plant(args.endpoint, args.segments, args.ticks) if args.rate is None else
-                  run_plant_realtime(args.endpoint, args.segments, args.rate, args.duration or DEFAULT_DURATION_S,
-                                     args.rt_priority or D.RT_PRIORITY))
-        print(json.dumps(result), flush=True)
-    elif args.role == "agent":
-        run_agent(args.endpoint, args.segments, args.index, args.realtime)
-    else:
-        run_leader(args.endpoint, args.realtime)
+    from bus_config.transport.session import BusUnavailableError
+
+    try:
+        if args.role == "plant":
+            result = (run_plant(args.endpoint, args.segments, args.ticks) if args.rate is None else
+                      run_plant_realtime(args.endpoint, args.segments, args.rate,
+                                         args.duration or DEFAULT_DURATION_S, args.rt_priority or D.RT_PRIORITY))
+            print(json.dumps(result), flush=True)
+        elif args.role == "agent":
+            run_agent(args.endpoint, args.segments, args.index, args.realtime)
+        else:
+            run_leader(args.endpoint, args.realtime)
+    except BusUnavailableError as exc:  # e.g. the plant's port taken: the caller may try another
+        print(f"bench_bare: error: {exc}", file=sys.stderr)
+        return EXIT_NO_BUS
     return 0
 
 

@@ -38,6 +38,7 @@ def kind_of(pid: int, tid: int, comm: str) -> str:
 
 
 def _children(parent: int, proc: str) -> list[int]:
+    """The PIDs of ``parent``'s living children."""
     pids = []
     for name in os.listdir(proc):
         if not name.isdigit():
@@ -47,7 +48,7 @@ def _children(parent: int, proc: str) -> list[int]:
                 fields = f.read().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        if int(fields[1]) == parent:
+        if int(fields[1]) == parent and fields[0] != "Z":  # a child not yet reaped runs no thread
             pids.append(int(name))
     return pids
 

@@ -68,6 +68,26 @@ def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.
     assert [proc.returncode for proc, _env in started] == [0] * 5
 
 
+def test_a_bare_plant_whose_port_is_taken_is_started_again_on_another(
+        monkeypatch: pytest.MonkeyPatch, started: list[tuple[subprocess.Popen, dict]]) -> None:
+    """Any process may take a free port between the check and the plant's bind: the plant then says so (its own
+    exit code) and the set starts again on a new port, its first processes reaped."""
+    import socket
+
+    from bus_config.transport import session
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        ports = iter([held.getsockname()[1], session.free_port()])
+        monkeypatch.setattr(session, "free_port", lambda host="127.0.0.1": next(ports))
+        result = bench_bare.bare_loop(2, 30, timeout=300.0)
+    assert result["ticks"] == 30
+    plants = [proc for proc, _env in started if "plant" in proc.args]
+    assert [proc.returncode for proc in plants] == [bench_bare.EXIT_NO_BUS, 0]
+    assert len(started) == 2 * (2 + 2) and all(proc.poll() is not None for proc, _env in started)
+
+
 @pytest.mark.parametrize("rt_priority", [0, 6])
 def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
         rt_priority: int, started: list[tuple[subprocess.Popen, dict]]) -> None:
@@ -81,9 +101,10 @@ def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
     assert len(started) == 3 + 2 and [proc.returncode for proc, _env in started] == [0] * 5
     assert (result["loop"], result["status"], result["ticks"]) == ("bare", "ok", 150)
     assert result["achieved_rate_hz"] == pytest.approx(150 / result["seconds"], rel=1e-12)
-    # every role's threads were found and ran; zenoh's own threads are apart from Python's
-    assert set(shares) == {"plant", "agent", "leader"}, shares
-    for role in shares.values():
+    # every role's threads were found and ran; zenoh's own threads are apart from Python's (another child of the
+    # test process, if one is left from an earlier test, counts as "other")
+    assert {"plant", "agent", "leader"} <= set(shares) <= {"plant", "agent", "leader", "other"}, shares
+    for role in (shares[name] for name in ("plant", "agent", "leader")):
         assert role["zenoh"] > 0 and role["python"] + role["main"] > 0
         assert role["all"] == pytest.approx(role["main"] + role["python"] + role["zenoh"])
         assert role["all"] <= (os.cpu_count() or 1)

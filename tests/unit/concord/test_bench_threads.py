@@ -17,10 +17,11 @@ from concord.bench.threads import (
 )
 
 
-def _process(proc: Path, pid: int, ppid: int, cmdline: str, threads: dict[int, tuple[str, int]]) -> None:
+def _process(proc: Path, pid: int, ppid: int, cmdline: str, threads: dict[int, tuple[str, int]],
+             state: str = "S") -> None:
     d = proc / str(pid)
     (d / "task").mkdir(parents=True)
-    (d / "stat").write_text(f"{pid} (python) S {ppid} {pid} 0 0\n")
+    (d / "stat").write_text(f"{pid} (python) {state} {ppid} {pid} 0 0\n")
     (d / "cmdline").write_bytes(cmdline.replace(" ", "\0").encode() + b"\0")
     for tid, (comm, ns) in threads.items():
         t = d / "task" / str(tid)
@@ -44,6 +45,7 @@ def test_a_snapshot_holds_every_thread_of_the_callers_children_only(tmp_path: Pa
     _process(tmp_path, 100, 1, "python -m plant --segments 2", {100: ("python", 5), 101: ("app-0", 7)})
     _process(tmp_path, 200, 1, "python -m segment_agent --index 1", {200: ("python", 11)})
     _process(tmp_path, 300, 42, "python -m segment_agent --index 2", {300: ("python", 13), 301: ("python", 17)})
+    _process(tmp_path, 400, 1, "", {400: ("python", 19)}, state="Z")  # a child that ended, not yet reaped
     (tmp_path / "self").mkdir()  # not a process
     snap = snapshot(1, proc=str(tmp_path))
     assert snap == {(100, 100): ("plant", "main", 5), (100, 101): ("plant", "zenoh", 7),
