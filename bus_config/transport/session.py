@@ -58,8 +58,49 @@ def robot_from_env(default: str = DEFAULT_ROBOT) -> str:
     return validate_robot(os.environ.get(ENV_ROBOT) or default)
 
 
+EPHEMERAL_RANGE = "/proc/sys/net/ipv4/ip_local_port_range"
+LISTEN_PORTS_FROM = 10000  # free_port's first choice: from here to just below the ephemeral range
+PORT_TRIES = 64
+
+
+def ephemeral_range(path: str = EPHEMERAL_RANGE) -> tuple[int, int] | None:
+    """The ports the OS hands out to outgoing connections (Linux), or None where that cannot be read."""
+    try:
+        with open(path) as f:
+            low, high = (int(x) for x in f.read().split()[:2])
+    except (OSError, ValueError):
+        return None
+    return (low, high) if 0 < low <= high <= 65535 else None
+
+
+def listen_candidates(ephemeral: tuple[int, int] | None, rng: Any) -> list[int]:
+    """Ports to try for a listener, in random order: below the ephemeral range, which no outgoing connection of
+    any process can take between the check and the bind (none where that range starts too low to leave room)."""
+    if ephemeral is None or ephemeral[0] - LISTEN_PORTS_FROM < PORT_TRIES:
+        return []
+    return rng.sample(range(LISTEN_PORTS_FROM, ephemeral[0]), PORT_TRIES)
+
+
+def _bindable(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
 def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free right now on ``host`` (for tests and launchers)."""
+    """A TCP port that is free right now on ``host``, for a listener the caller starts next (tests, launchers).
+
+    Taken below the OS's ephemeral range where it can be: a port the OS picks for ``bind(0)`` comes from the
+    range that every outgoing connection draws from, so one of them could take it before the listener binds.
+    """
+    import random
+
+    for port in listen_candidates(ephemeral_range(), random.SystemRandom()):
+        if _bindable(host, port):
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
+import socket
 from pathlib import Path
 
 import pytest
@@ -13,8 +15,13 @@ import zenoh
 
 from bus_config import defaults as D
 from bus_config.transport.session import (
+    LISTEN_PORTS_FROM,
+    PORT_TRIES,
     add_bus_arguments,
     build_config,
+    ephemeral_range,
+    free_port,
+    listen_candidates,
     profile_path,
     profile_user,
     restore_runtime,
@@ -209,3 +216,31 @@ def test_the_runtime_is_in_the_environment_during_the_first_open_only(monkeypatc
     monkeypatch.setattr(router, "StopFlag", lambda: None)
     assert router.main(["--listen", "tcp/127.0.0.1:7447"]) == 2
     assert asked == [D.ROUTER_ZENOH_RUNTIME] == ["()"]
+
+
+def test_the_ephemeral_range_is_read_from_the_os_file(tmp_path: Path) -> None:
+    good = tmp_path / "range"
+    good.write_text("32768\t60999\n")
+    assert ephemeral_range(str(good)) == (32768, 60999)
+    for bad in ("", "60999 32768", "0 100", "a b"):
+        good.write_text(bad)
+        assert ephemeral_range(str(good)) is None, bad
+    assert ephemeral_range(str(tmp_path / "none")) is None
+
+
+def test_listen_candidates_lie_below_the_ephemeral_range_and_differ() -> None:
+    ports = listen_candidates((32768, 60999), random.Random(7))
+    assert len(ports) == PORT_TRIES == len(set(ports))
+    assert all(LISTEN_PORTS_FROM <= port < 32768 for port in ports)
+    assert listen_candidates(None, random.Random(7)) == []  # not Linux: bind(0) alone
+    assert listen_candidates((LISTEN_PORTS_FROM + 10, 60999), random.Random(7)) == []  # no room below it
+
+
+def test_a_free_port_is_one_no_outgoing_connection_can_take() -> None:
+    span = ephemeral_range()
+    port = free_port()
+    assert 0 < port <= 65535
+    if span is not None and span[0] - LISTEN_PORTS_FROM >= PORT_TRIES:
+        assert LISTEN_PORTS_FROM <= port < span[0]
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", port))  # it was free
