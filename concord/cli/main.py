@@ -880,11 +880,6 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(f"--variants: {exc}") from None
     priorities = _bench_priorities(args)
-    if args.threads and what != "realtime":
-        raise ConfigError(f"--threads: only bench realtime takes it, not bench {what}")
-    if args.bare and what != "realtime":
-        raise ConfigError(f"--bare: only bench realtime takes it, not bench {what} (bench loop always runs the bare"
-                          " loop, in lockstep)")
     if what == "loop":
         from concord.bench.loop import bench_loop, format_bench_loop
 
@@ -909,13 +904,22 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _refuse_realtime_only(args: argparse.Namespace) -> None:
+    """``--threads`` and ``--bare`` belong to bench realtime; any other benchmark refuses them."""
+    if args.what == "realtime":
+        return
+    if args.threads:
+        raise ConfigError(f"--threads: only bench realtime takes it, not bench {args.what}")
+    if args.bare:
+        why = " (bench loop always runs the bare loop, in lockstep)" if args.what == "loop" else ""
+        raise ConfigError(f"--bare: only bench realtime takes it, not bench {args.what}{why}")
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    _refuse_realtime_only(args)
     if args.what in ("loop", "ab", "realtime"):
         return _bench_distributed(args)
     _bench_priorities(args)  # refuses a --rt-priority given to a benchmark that runs no plant
-    for flag in ("bare", "threads"):
-        if getattr(args, flag):
-            raise ConfigError(f"--{flag}: only bench realtime takes it, not bench {args.what}")
     if args.what == "record":
         from concord.bench.record import bench_record, format_bench_record
 
