@@ -39,6 +39,7 @@ from plant.goal import GoalWatch
 from plant.integrators import Stages, stages, step
 from plant.kinematics import initial_state, null_turn, relative_rotations, tip_position
 from plant.robot import Robot, ShapeWatch
+from plant.tips import TipLog
 from plant.topology import Links, chain_links, sensed_rotations
 
 Vec = tuple[float, ...]  # three finite floats of a validated command
@@ -111,6 +112,11 @@ def period_lateness(now: float, due: float, period: float) -> tuple[bool, float]
     return late > 0.5 * period, now if late > period else due
 
 
+#: deadline misses whose times a plant keeps (:attr:`PlantCore.late_ticks`), for its process to compare with
+#: the cycle collector's pauses (bus_config/node/gcwatch.py)
+MAX_LATE_NOTED = 1000
+
+
 def latency_percentiles(seconds: list[float], name: str = "tick") -> dict[str, float | None]:
     """p50 and p99 of ``seconds``, in ms, as ``<name>_p50_ms`` and ``<name>_p99_ms``."""
     if not seconds:
@@ -156,8 +162,9 @@ class PlantCore(CoreBase):
         self.stop_asked = False  # a signal: end after this step
         self.tick = 0
         self.stage = 0
-        self.tips: list[list[float]] = []
+        self.tips = TipLog()  # no list per tick: nothing left behind for the cycle collector (plant/tips.py)
         self.deadline_misses = 0
+        self.late_ticks: list[tuple[float, float]] = []  # (due, begun) of the first MAX_LATE_NOTED misses
         self.tick_seconds: list[float] = []  # lockstep: the time of each tick's bus rounds
         self.stale_rounds = 0  # ticks in which some live segment was held still as silent
         self.start_missing: list[int] = []
@@ -722,8 +729,11 @@ class PlantCore(CoreBase):
         return outs
 
     def _note_lateness(self, now: float) -> None:
-        missed, self.next_t = period_lateness(now, self.next_t, self.period)
+        due = self.next_t
+        missed, self.next_t = period_lateness(now, due, self.period)
         self.deadline_misses += missed
+        if missed and len(self.late_ticks) < MAX_LATE_NOTED:
+            self.late_ticks.append((due, now))
 
     def _realtime_tick(self, now: float) -> Outputs:
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
@@ -772,6 +782,7 @@ class PlantCore(CoreBase):
             "ticks_per_s": done / wall if wall > 0 else None,
             "achieved_rate_hz": done / wall if wall > 0 else None,
             "deadline_misses": self.deadline_misses, "stale_rounds": self.stale_rounds,
+            "worst_miss_ms": max(((b - d) * 1e3 for d, b in self.late_ticks), default=None),
             "rejected": self.rejects.total, "rejected_by_reason": self.rejects.by_reason,
             "dt": self.dt, "start_missing": self.start_missing, "start_without_leader": not self.leader_at_start,
             **latency_percentiles(self.tick_seconds), **latency_percentiles(self.sense_to_cmd, "sense_to_cmd"),
@@ -782,5 +793,5 @@ class PlantCore(CoreBase):
         """The run's figures, every tick's tip and the state (``plant_result.json``; the last one, or where a
         run that failed stopped)."""
         p, R = self.configuration()
-        return {**self.stats(), **self.goal.result(self.tips[-1] if self.tips else None), "tips": self.tips,
+        return {**self.stats(), **self.goal.result(self.tips[-1] if self.tips else None), "tips": self.tips.tolist(),
                 "p": p.tolist(), "R": R.tolist()}

@@ -149,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
             status = "no result"
         finally:
             core.rejects.flush()
-            emit_stats({**core.stats(), "superseded": bus.superseded, **scheduling_stats(args.rt_priority)})
+            emit_stats({**core.stats(), "superseded": bus.superseded, **scheduling_stats(args.rt_priority),
+                        **runtime.gc.figures(), "misses_in_gc": runtime.gc.overlapping(core.late_ticks)})
             bus.close()
     if status == "no_agents":
         return 3

@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         if core.term_subscribed:
             log.info("subscribed %s", ", ".join(bus.declared_subscriptions))
         core.rejects.flush()
-        emit_stats({**core.stats(), "superseded": bus.superseded,
+        emit_stats({**core.stats(), "superseded": bus.superseded, **runtime.gc.figures(),
                     "numpy_loaded": "numpy" in sys.modules,  # never: ~15 MB of RSS
                     "wall": time.monotonic() - t0})
         bus.close()

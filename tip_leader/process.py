@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         runtime.run(stop)
     finally:
         core.rejects.flush()
-        emit_stats({**core.stats(), "superseded": bus.superseded})
+        emit_stats({**core.stats(), "superseded": bus.superseded, **runtime.gc.figures()})
         bus.close()
     return 0
 

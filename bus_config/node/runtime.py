@@ -20,6 +20,7 @@ from collections.abc import Callable
 from typing import Any
 
 from bus_config.node.core import Notify, Outputs, Publish, Serve, Subscribe, Token, Watch
+from bus_config.node.gcwatch import GcWatch
 from bus_config.node.proc import StopFlag
 from bus_config.wire.keys import parse
 
@@ -54,6 +55,7 @@ class NodeRuntime:
         self.realtime = bool(core.realtime)  # what the publishers were declared for
         self._stop: StopFlag | None = None  # the main thread's, while it runs
         self._wake_at = -math.inf  # when the main thread's wait ends (-inf: not waiting, or woken already)
+        self.gc = GcWatch(clock)  # the cycle collector's pauses while :meth:`run` runs, on the same clock
 
     # ------------------------------------------------------------------ outputs
 
@@ -150,8 +152,15 @@ class NodeRuntime:
 
     def run(self, stop: StopFlag, *, started: bool = False) -> None:
         """Start the core (unless ``started``), then fire its timers until it is done; a stop signal goes
-        to its ``on_stop``."""
+        to its ``on_stop``.  The cycle collector's pauses meanwhile are in :attr:`gc`."""
         self._stop = stop
+        self.gc.install()
+        try:
+            self._run(stop, started)
+        finally:
+            self.gc.remove()
+
+    def _run(self, stop: StopFlag, started: bool) -> None:
         if not started:
             self.call("start")
         stopping = False

@@ -215,6 +215,7 @@ def run_plant_realtime(endpoint: str, segments: int, rate: float, duration: floa
 
     ticks = realtime_ticks(rate, duration)
     misses = stale = 0
+    worst: float | None = None  # how late the latest of the missed ticks began, s
     try:
         _warm_up(commands, publish, WARMUP_TICKS)
         with commands.cond:
@@ -228,8 +229,11 @@ def run_plant_realtime(endpoint: str, segments: int, rate: float, duration: floa
             if wait > 0:
                 time.sleep(wait)
             now = time.monotonic()
-            missed, due = period_lateness(now, due, period)
-            misses += missed
+            missed, next_due = period_lateness(now, due, period)
+            if missed:
+                misses += 1
+                worst = max(worst or 0.0, now - due)
+            due = next_due
             fresh, some_stale = commands.fresh(now, limit)
             stale += some_stale and n * period >= 2 * limit  # the first commands are still on their way
             _step(p, fresh, period)
@@ -247,6 +251,7 @@ def run_plant_realtime(endpoint: str, segments: int, rate: float, duration: floa
     return {"loop": "bare", "segments": segments, "rate_hz": rate, "duration_s": duration, "status": "ok",
             "ticks": ticks, "seconds": seconds, "achieved_rate_hz": ticks / seconds, "deadline_misses": misses,
             "stale_rounds": stale, **latency_percentiles(latencies, "sense_to_cmd"), "plant_cpu_s": cpu,
+            "worst_miss_ms": None if worst is None else worst * 1e3,
             "rt_priority": rt_priority, "plant_fifo_threads": on_fifo, "plant_threads": threads}
 
 

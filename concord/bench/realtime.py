@@ -66,6 +66,8 @@ def realtime_run(segments: int, rate: float, duration: float, rt_priority: int =
         "sense_to_cmd_p99_ms": plant.get("sense_to_cmd_p99_ms"),
         "plant_cpu_s": plant.get("cpu_s"), "rt_priority": rt_priority,
         "plant_fifo_threads": plant.get("fifo_threads"), "plant_threads": plant.get("threads"),
+        "worst_miss_ms": plant.get("worst_miss_ms"), "misses_in_gc": plant.get("misses_in_gc"),
+        "plant_gc_collections": plant.get("gc_collections"), "plant_gc_longest_ms": plant.get("gc_longest_ms"),
     }
 
 
@@ -251,13 +253,22 @@ def _load(r: dict) -> str:
     return f"; {', '.join(parts)}" if parts else ""
 
 
+def miss_detail(r: dict) -> str:
+    """How late the worst missed tick began, and how many misses a collection of the plant's fell in."""
+    if not r.get("deadline_misses") or r.get("worst_miss_ms") is None:
+        return ""
+    gc = "" if r.get("misses_in_gc") is None else f", {r['misses_in_gc']} in a garbage collection of the plant"
+    return f" (the worst {r['worst_miss_ms']:.2f} ms late{gc})"
+
+
 def format_run(r: dict) -> str:
     """One run as a line."""
     if "error" in r:
         return (f"{_loop(r)}N = {r.get('segments', '?')} at {r['rate_hz']:.0f} Hz{_scheduling(r)}: failed:"
                 f" {r['error']}")
     return (f"{_loop(r)}N = {r['segments']} at {r['rate_hz']:.0f} Hz{_scheduling(r)} for {r['duration_s']:g} s:"
-            f" achieved {_num(r['achieved_rate_hz'], '.1f')} Hz, {r['deadline_misses']} deadline misses,"
+            f" achieved {_num(r['achieved_rate_hz'], '.1f')} Hz,"
+            f" {r['deadline_misses']} deadline misses{miss_detail(r)},"
             f" {r['stale_rounds']} stale rounds, sense to command p50 {_num(r['sense_to_cmd_p50_ms'], '.2f')} ms"
             f" p99 {_num(r['sense_to_cmd_p99_ms'], '.2f')} ms ({r['status']}){_load(r)}")
 

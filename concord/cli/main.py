@@ -309,8 +309,10 @@ def _run_lines(summary: dict) -> list[str]:
     lines = []
     stale, ticks = summary.get("stale_rounds") or 0, summary.get("ticks")
     if summary.get("mode") == "realtime" and summary.get("achieved_rate_hz") is not None:
+        from concord.bench.realtime import miss_detail
+
         lines.append(f"realtime {summary['achieved_rate_hz']:.1f} Hz of {summary['rate_hz']:g} Hz, "
-                     f"{summary['deadline_misses']} deadline misses"
+                     f"{summary['deadline_misses']} deadline misses{miss_detail(summary)}"
                      + (f", {stale} ticks with a segment held still (stale)" if stale else ""))
     if summary.get("rt_priority"):
         on, total = summary.get("plant_fifo_threads") or [None, None]

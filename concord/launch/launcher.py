@@ -635,6 +635,8 @@ class Launcher:
             "wall_time": result["wall"],
             "ticks_per_s": result["ticks_per_s"],
             "deadline_misses": result["deadline_misses"],
+            "worst_miss_ms": result.get("worst_miss_ms"),
+            "misses_in_gc": stats.get("plant", {}).get("misses_in_gc"),
             "stale_rounds": result["stale_rounds"],
             "rejected_messages": sum(rejected.values()),
             "rejected_by_process": rejected,

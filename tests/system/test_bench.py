@@ -111,6 +111,8 @@ def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
     assert result["sense_to_cmd_p50_ms"] is not None and result["sense_to_cmd_p50_ms"] <= result["sense_to_cmd_p99_ms"]
     assert 0 < result["plant_cpu_s"] < result["cpu_s"]  # the set's CPU holds the plant's and the others'
     assert 0 < result["cores_busy"] <= (os.cpu_count() or 1)
+    assert (result["worst_miss_ms"] is None) == (result["deadline_misses"] == 0)
+    assert result["worst_miss_ms"] is None or result["worst_miss_ms"] > 0.5 * 1e3 / 50.0
     if rt_priority:
         assert result["plant_threads"] > 0 and result["plant_fifo_threads"] == result["plant_threads"]
     else:

@@ -216,3 +216,29 @@ def test_an_input_that_moves_the_timer_before_the_main_thread_s_wake_wakes_it() 
     runtime._wake_at = 1.0
     runtime.on_message("k", b"0.5")
     assert stop.nudges == 2
+
+
+class CollectsOnTimer(CoreBase):
+    """A core whose one timer makes the cycle collector run, then ends the run."""
+
+    timer = 0.0
+
+    def on_timer(self, now: float) -> Outputs:
+        import gc
+
+        gc.collect()
+        self.done, self.timer = True, None
+        return []
+
+
+def test_the_runtime_watches_the_collector_while_it_runs_and_only_then() -> None:
+    """The pauses of a run (bus_config/node/gcwatch.py) are those of its run, on the runtime's clock, and its
+    watch is gone from the collector's callbacks when the run ends."""
+    import gc
+
+    runtime = NodeRuntime(NoBus(), CollectsOnTimer(), clock=lambda: 7.0)
+    gc.collect()  # before the run: not the run's
+    assert runtime.gc.figures()["gc_collections"] == [0, 0, 0]
+    runtime.run(Nudges(), started=True)  # type: ignore[arg-type]  # never asked to stop; its timer is due
+    assert runtime.gc.figures()["gc_collections"][2] == 1 and runtime.gc.pauses == [(7.0, 7.0)]
+    assert runtime.gc._on_gc not in gc.callbacks

@@ -424,6 +424,11 @@ def test_a_stalled_realtime_plant_counts_its_deadline_misses_exactly() -> None:
     result = run.run()
     assert result["deadline_misses"] == 2
     assert result["ticks"] == 50 and result["status"] == "ok"
+    # each miss noted as (due, begun): the ticks due at 0.11 and 0.31 s began when their stalls ended
+    (due1, begun1), (due2, begun2) = run.plant.late_ticks
+    assert (due1, begun1) == pytest.approx((0.11, 0.105 + 1.1 * period), abs=1e-9)
+    assert (due2, begun2) == pytest.approx((0.31, 0.305 + 4.5 * period), abs=1e-9)
+    assert result["worst_miss_ms"] == pytest.approx(4.0 * period * 1e3, abs=1e-6)
     assert run.bus.now == pytest.approx(0.5 + 4 * period, abs=1e-9)  # the 4 periods lost are not caught up
 
 
