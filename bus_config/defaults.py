@@ -122,6 +122,9 @@ POLL = 0.05  # s: a waiting plant looks at the clock at least this often
 SELF_PAUSE = 0.5  # s: a poll that came this much late means the plant itself was paused, not its agents
 START_REPORT_EVERY = 5.0  # s between the plant's "waiting ... for" lines while it starts
 PLANT_PROGRESS_EVERY = 5.0  # s between the plant's progress lines (tick, sim time, |E| to the last waypoint)
+#: late ticks, late wakes and the cycle collector's pauses a process keeps for its closing figures (the first so
+#: many; the counts go on past it): what made each deadline miss (docs/design.md, "The cycle collector")
+LATE_NOTED = 1000
 ROWS_MAX = 24  # Euler on chains up to this many segments (lockstep, and all realtime) on float rows (plant.rows)
 #: zenoh's runtimes in a node's process: all handed over to one worker thread, which wakes fewer threads per
 #: message (docs/bench_loop.md); a ZENOH_RUNTIME in the environment is taken instead (``()``: zenoh's own)

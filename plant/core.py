@@ -112,11 +112,6 @@ def period_lateness(now: float, due: float, period: float) -> tuple[bool, float]
     return late > 0.5 * period, now if late > period else due
 
 
-#: deadline misses whose times a plant keeps (:attr:`PlantCore.late_ticks`), for its process to compare with
-#: the cycle collector's pauses (bus_config/node/gcwatch.py)
-MAX_LATE_NOTED = 1000
-
-
 def latency_percentiles(seconds: list[float], name: str = "tick") -> dict[str, float | None]:
     """p50 and p99 of ``seconds``, in ms, as ``<name>_p50_ms`` and ``<name>_p99_ms``."""
     if not seconds:
@@ -164,7 +159,7 @@ class PlantCore(CoreBase):
         self.stage = 0
         self.tips = TipLog()  # no list per tick: nothing left behind for the cycle collector (plant/tips.py)
         self.deadline_misses = 0
-        self.late_ticks: list[tuple[float, float]] = []  # (due, begun) of the first MAX_LATE_NOTED misses
+        self.late_ticks: list[tuple[float, float]] = []  # (due, begun) of the first D.LATE_NOTED misses
         self.tick_seconds: list[float] = []  # lockstep: the time of each tick's bus rounds
         self.stale_rounds = 0  # ticks in which some live segment was held still as silent
         self.start_missing: list[int] = []
@@ -732,7 +727,7 @@ class PlantCore(CoreBase):
         due = self.next_t
         missed, self.next_t = period_lateness(now, due, self.period)
         self.deadline_misses += missed
-        if missed and len(self.late_ticks) < MAX_LATE_NOTED:
+        if missed and len(self.late_ticks) < D.LATE_NOTED:
             self.late_ticks.append((due, now))
 
     def _realtime_tick(self, now: float) -> Outputs:

@@ -130,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
             robot.bend_limit
     core = make_plant(settings, log=log, no_agents_hint=no_agents_hint(args.profile))
     runtime = NodeRuntime(bus, core, log)
+    if core.realtime:  # a wait that ends more than half a period late makes a deadline miss by itself
+        runtime.late_wake_s = 0.5 * core.period
     install_delay_hook(runtime, "plant", log)
     status = "stopped"
     try:
@@ -150,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             core.rejects.flush()
             emit_stats({**core.stats(), "superseded": bus.superseded, **scheduling_stats(args.rt_priority),
-                        **runtime.gc.figures(), "misses_in_gc": runtime.gc.overlapping(core.late_ticks)})
+                        **runtime.gc.figures(), "misses_in_gc": runtime.gc.overlapping(core.late_ticks),
+                        "misses_in_wake": runtime.late_in_wake(core.late_ticks) if core.realtime else None})
             bus.close()
     if status == "no_agents":
         return 3

@@ -12,8 +12,7 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
-#: pauses kept for :meth:`GcWatch.overlapping`; the counts go on past it
-MAX_PAUSES = 10_000
+from bus_config import defaults as D
 
 
 def overlapping(intervals: Iterable[tuple[float, float]], pauses: list[tuple[float, float]]) -> int:
@@ -33,9 +32,9 @@ def overlapping(intervals: Iterable[tuple[float, float]], pauses: list[tuple[flo
 
 class GcWatch:
     """Counts the collections of each generation from :meth:`install` on, with their longest and total time,
-    and keeps the first :data:`MAX_PAUSES` of them as ``(begin, end)`` on ``clock``."""
+    and keeps the first ``keep`` of them as ``(begin, end)`` on ``clock``."""
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic, keep: int = MAX_PAUSES) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic, keep: int = D.LATE_NOTED) -> None:
         self.clock, self.keep = clock, keep
         self.counts = [0, 0, 0]
         self.longest = self.total = 0.0

@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from bus_config import defaults as D
 from bus_config.node.core import Notify, Outputs, Publish, Serve, Subscribe, Token, Watch
 from bus_config.node.gcwatch import GcWatch
 from bus_config.node.proc import StopFlag
@@ -56,6 +57,10 @@ class NodeRuntime:
         self._stop: StopFlag | None = None  # the main thread's, while it runs
         self._wake_at = -math.inf  # when the main thread's wait ends (-inf: not waiting, or woken already)
         self.gc = GcWatch(clock)  # the cycle collector's pauses while :meth:`run` runs, on the same clock
+        #: with a time in s: every wait for the core's timer that ended more than this after the timer was due,
+        #: as ``(due, woke)`` (the first LATE_NOTED), so that a late tick can be told from a late wake
+        self.late_wake_s: float | None = None
+        self.late_wakes: list[tuple[float, float]] = []
 
     # ------------------------------------------------------------------ outputs
 
@@ -188,6 +193,19 @@ class NodeRuntime:
             if wait > 0:
                 stop.wait(wait)
                 self._wake_at = -math.inf
+                if self.late_wake_s is not None and due is not None:
+                    self._note_wake(due, self.clock())
+
+    def _note_wake(self, due: float, woke: float) -> None:
+        """A wait for the timer due at ``due`` ended at ``woke``: noted if that was more than :attr:`late_wake_s`
+        after it (the OS woke the thread late: it asked for the right time)."""
+        if woke - due > self.late_wake_s and len(self.late_wakes) < D.LATE_NOTED:  # type: ignore[operator]
+            self.late_wakes.append((due, woke))
+
+    def late_in_wake(self, late_ticks: list[tuple[float, float]]) -> int:
+        """How many of a core's late ticks ``(due, begun)`` began late because the wait for them ended late."""
+        dues = {due for due, _woke in self.late_wakes}
+        return sum(due in dues for due, _begun in late_ticks)
 
     def _check_matches(self) -> None:
         for key in sorted(self.notify):

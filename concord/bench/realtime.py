@@ -67,6 +67,7 @@ def realtime_run(segments: int, rate: float, duration: float, rt_priority: int =
         "plant_cpu_s": plant.get("cpu_s"), "rt_priority": rt_priority,
         "plant_fifo_threads": plant.get("fifo_threads"), "plant_threads": plant.get("threads"),
         "worst_miss_ms": plant.get("worst_miss_ms"), "misses_in_gc": plant.get("misses_in_gc"),
+        "misses_in_wake": plant.get("misses_in_wake"),
         "plant_gc_collections": plant.get("gc_collections"), "plant_gc_longest_ms": plant.get("gc_longest_ms"),
     }
 
@@ -254,11 +255,14 @@ def _load(r: dict) -> str:
 
 
 def miss_detail(r: dict) -> str:
-    """How late the worst missed tick began, and how many misses a collection of the plant's fell in."""
+    """How late the worst missed tick began; how many the OS woke late, and how many fell in a collection of the
+    plant's (where the plant's process said)."""
     if not r.get("deadline_misses") or r.get("worst_miss_ms") is None:
         return ""
-    gc = "" if r.get("misses_in_gc") is None else f", {r['misses_in_gc']} in a garbage collection of the plant"
-    return f" (the worst {r['worst_miss_ms']:.2f} ms late{gc})"
+    why = [f"{r[key]} {what}" for key, what in (("misses_in_wake", "woken late by the OS"),
+                                                ("misses_in_gc", "in a garbage collection of the plant"))
+           if r.get(key) is not None]
+    return f" (the worst {r['worst_miss_ms']:.2f} ms late{'; ' + ', '.join(why) if why else ''})"
 
 
 def format_run(r: dict) -> str:

@@ -637,6 +637,7 @@ class Launcher:
             "deadline_misses": result["deadline_misses"],
             "worst_miss_ms": result.get("worst_miss_ms"),
             "misses_in_gc": stats.get("plant", {}).get("misses_in_gc"),
+            "misses_in_wake": stats.get("plant", {}).get("misses_in_wake"),
             "stale_rounds": result["stale_rounds"],
             "rejected_messages": sum(rejected.values()),
             "rejected_by_process": rejected,

@@ -184,7 +184,7 @@ def test_realtime_converges_and_reports_the_rate_its_clock_allows(tmp_path: Path
     # the worst miss is more than half a period late; the plant's process says how many fell in its collector's
     assert (s["worst_miss_ms"] is None) == (s["deadline_misses"] == 0)
     assert s["worst_miss_ms"] is None or s["worst_miss_ms"] > 0.5 * 1e3 / s["rate_hz"]
-    assert 0 <= s["misses_in_gc"] <= s["deadline_misses"]
+    assert 0 <= s["misses_in_gc"] <= s["deadline_misses"] and 0 <= s["misses_in_wake"] <= s["deadline_misses"]
 
 
 def test_realtime_at_a_rate_the_loop_cannot_hold_counts_its_misses(tmp_path: Path) -> None:
@@ -198,6 +198,7 @@ def test_realtime_at_a_rate_the_loop_cannot_hold_counts_its_misses(tmp_path: Pat
     assert s["deadline_misses"] > 0
     assert s["achieved_rate_hz"] < s["rate_hz"]
     assert s["worst_miss_ms"] > 0.5 and 0 <= s["misses_in_gc"] <= s["deadline_misses"]  # half of 1 ms
+    assert 0 <= s["misses_in_wake"] <= s["deadline_misses"]
 
 
 def test_sigkill_of_an_agent_does_not_hang_the_run(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import threading
 from typing import Any
 
+import pytest
 from spawn import wait_until
 
 from bus_config.node.core import CoreBase, Outputs, Publish
@@ -242,3 +243,55 @@ def test_the_runtime_watches_the_collector_while_it_runs_and_only_then() -> None
     runtime.run(Nudges(), started=True)  # type: ignore[arg-type]  # never asked to stop; its timer is due
     assert runtime.gc.figures()["gc_collections"][2] == 1 and runtime.gc.pauses == [(7.0, 7.0)]
     assert runtime.gc._on_gc not in gc.callbacks
+
+
+class Oversleeps:
+    """Stands in for the main thread's StopFlag on a fake clock: each wait takes what it asked for, and the wait
+    that crosses ``late_at`` ``by`` s more."""
+
+    def __init__(self, clock: list[float], late_at: float, by: float) -> None:
+        self.clock, self.late_at, self.by = clock, late_at, by
+
+    def __bool__(self) -> bool:
+        return False
+
+    def nudge(self) -> None:
+        pass
+
+    def wait(self, timeout: float) -> bool:
+        end = self.clock[0] + timeout
+        self.clock[0] = end + (self.by if self.clock[0] < self.late_at <= end else 0.0)
+        return False
+
+
+class TwoTimers(CoreBase):
+    """Timers due at 1.0 and 2.0 s; notes when each fired, and ends after the second."""
+
+    def __init__(self) -> None:
+        self.timer: float | None = 1.0
+        self.fired: list[tuple[float, float]] = []
+
+    def on_timer(self, now: float) -> Outputs:
+        self.fired.append((self.timer or 0.0, now))
+        self.timer = 2.0 if self.timer == 1.0 else None
+        self.done = self.timer is None
+        return []
+
+
+def test_a_wait_that_ends_late_is_told_from_a_tick_that_began_late() -> None:
+    """The main thread asked to be woken when the timer was due; the OS woke it 4 ms after (the due 2.0 s), or on
+    time (1.0 s): only the late wake is noted, and a late tick is put down to its wake only if its wait ended
+    late (bus_config/node/runtime.py ``late_in_wake``)."""
+    clock = [0.9]
+    core = TwoTimers()
+    runtime = NodeRuntime(NoBus(), core, clock=lambda: clock[0])
+    runtime.late_wake_s = 0.001
+    runtime.run(Oversleeps(clock, late_at=2.0, by=0.004), started=True)  # type: ignore[arg-type]
+    assert core.fired == [(1.0, pytest.approx(1.0)), (2.0, pytest.approx(2.004))]
+    assert runtime.late_wakes == [(2.0, pytest.approx(2.004))]
+    assert runtime.late_in_wake([(2.0, 2.004)]) == 1
+    assert runtime.late_in_wake([(1.0, 1.003)]) == 0  # late, but not in its wait: the process's own
+    off = NodeRuntime(NoBus(), TwoTimers(), clock=lambda: clock[0])  # late_wake_s None: nothing noted
+    clock[0] = 0.9
+    off.run(Oversleeps(clock, late_at=2.0, by=0.004), started=True)  # type: ignore[arg-type]
+    assert off.late_wakes == []

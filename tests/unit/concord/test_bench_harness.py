@@ -404,7 +404,9 @@ def test_a_run_line_says_how_late_its_worst_miss_was_and_how_many_fell_in_a_coll
 
     run = {"segments": 5, "rate_hz": 500.0, "duration_s": 60.0, "status": "ok", "achieved_rate_hz": 500.0,
            "deadline_misses": 3, "stale_rounds": 0, "sense_to_cmd_p50_ms": 1.0, "sense_to_cmd_p99_ms": 2.0,
-           "rt_priority": 10, "worst_miss_ms": 2.256, "misses_in_gc": 1}
-    assert "3 deadline misses (the worst 2.26 ms late, 1 in a garbage collection of the plant)," in format_run(run)
+           "rt_priority": 10, "worst_miss_ms": 2.256, "misses_in_gc": 1, "misses_in_wake": 2}
+    assert ("3 deadline misses (the worst 2.26 ms late; 2 woken late by the OS, 1 in a garbage collection of the"
+            " plant),") in format_run(run)
     assert "0 deadline misses," in format_run({**run, "deadline_misses": 0, "worst_miss_ms": None})
-    assert "3 deadline misses (the worst 2.26 ms late)," in format_run({**run, "misses_in_gc": None})  # bare loop
+    bare = {**run, "misses_in_gc": None, "misses_in_wake": None}  # the bare loop's plant says neither
+    assert "3 deadline misses (the worst 2.26 ms late)," in format_run(bare)

@@ -514,9 +514,10 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
     assert cli._run_lines({"mode": "lockstep", "status": "ok", "faults": [], "mcap": None}) == []
     assert cli._run_lines({**summary, "stale_rounds": 32, "faults": [], "status": "ok", "mcap": None})[0] == \
         "realtime 99.9 Hz of 100 Hz, 3 deadline misses, 32 ticks with a segment held still (stale)"
-    assert cli._run_lines({**summary, "worst_miss_ms": 7.25, "misses_in_gc": 0, "status": "ok", "faults": [],
-                           "mcap": None})[0] == \
-        "realtime 99.9 Hz of 100 Hz, 3 deadline misses (the worst 7.25 ms late, 0 in a garbage collection of the plant)"
+    late = {**summary, "worst_miss_ms": 7.25, "misses_in_gc": 0, "misses_in_wake": 3, "status": "ok", "faults": [],
+            "mcap": None}
+    assert cli._run_lines(late)[0] == ("realtime 99.9 Hz of 100 Hz, 3 deadline misses (the worst 7.25 ms late; 3 woken"
+                                       " late by the OS, 0 in a garbage collection of the plant)")
     assert cli._run_lines({"secure": {"creds": "runs/r/creds", "tls": True}}) == [
         "secure bus: router with passwords and access control, TLS (credentials in runs/r/creds)"]
     assert cli._run_lines({"topology": "router"}) == [
