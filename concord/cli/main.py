@@ -203,25 +203,32 @@ def build_parser() -> argparse.ArgumentParser:
     resim.add_argument("--json", action="store_true", help="print the report as one JSON line last")
 
     bench = sub.add_parser("bench", help="benchmarks (figures and JSON, not tests)")
-    bench.add_argument("what", choices=("sim", "record", "loop", "ab", "realtime"),
+    bench.add_argument("what", choices=("sim", "record", "loop", "ab", "realtime", "wake"),
                        help="sim: the in-process simulation; record: the recorder; loop: concord beside the bare"
-                            " loop; ab: ways of moving messages compared; realtime: a rate held on wall-clock time")
+                            " loop; ab: ways of moving messages compared; realtime: a rate held on wall-clock time;"
+                            " wake: how late the OS wakes a thread that sleeps until each period")
     bench.add_argument("--segments", type=int, nargs="+",
                        help="loop, ab, realtime: sizes N (default 5 15 50, ab 5 15, realtime 5; --quick: 5)")
     bench.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="loop: timing mode")
     bench.add_argument("--ticks", type=int, help="loop, ab: ticks per trial (default 2000, ab 1000; --quick: 300)")
     bench.add_argument("--repeats", type=int,
-                       help="loop, ab, realtime: interleaved repeats (default 3, realtime 1; --quick: 1)")
+                       help="loop, ab, realtime, wake: interleaved repeats (default 3, realtime and wake 1; --quick:"
+                            " 1)")
     bench.add_argument("--variants", nargs="+", metavar="NAME",
                        help="ab: the ways to compare, the first is the baseline (default: all of them)")
     bench.add_argument("--concord", action="store_true", help="ab: also run concord's own loop with each variant")
-    bench.add_argument("--rate", type=float, help="realtime: plant rate, Hz (default 500)")
+    bench.add_argument("--rate", type=float, help="realtime: plant rate; wake: periods per s; Hz (default 500)")
     bench.add_argument("--duration", type=float,
-                       help="realtime, loop's --ceiling: s per realtime run (default 60; --quick: 5)")
+                       help="realtime, wake, loop's --ceiling: s per realtime run (default 60; --quick: 5)")
     bench.add_argument("--rt-priority", type=int, nargs="+", dest="rt_priority", metavar="P",
-                       help="realtime, loop's --ceiling: the plant's SCHED_FIFO priority, 0 for the OS's scheduling "
+                       help="realtime, wake, loop's --ceiling: the plant's (wake: the waking thread's) SCHED_FIFO "
+                            "priority, 0 for the OS's scheduling "
                             "(default 0; needs root, CAP_SYS_NICE or RLIMIT_RTPRIO); realtime takes several and runs "
-                            "them interleaved, each --repeats times; loop takes one")
+                            "them interleaved, each --repeats times (so does wake); loop takes one")
+    bench.add_argument("--beside", nargs="+", choices=("none", "idle", "busy"),
+                       help="wake: what runs beside the waking thread, a process per core: none, idle (a busy loop on "
+                            "SCHED_IDLE, which keeps a core from halting) or busy (a busy loop on the OS's scheduling);"
+                            " several are interleaved (default none)")
     bench.add_argument("--ceiling", action="store_true",
                        help="loop, realtime: find the highest rate sustained for --duration s by bisection")
     bench.add_argument("--bare", action="store_true",
@@ -849,8 +856,9 @@ def _bench_priorities(args: argparse.Namespace) -> list[int]:
     given = args.rt_priority
     if given is None:
         return [RT_PRIORITY]
-    if args.what not in ("loop", "realtime"):
-        raise ConfigError(f"--rt-priority: bench {args.what} runs no realtime plant (loop's --ceiling and realtime do)")
+    if args.what not in ("loop", "realtime", "wake"):
+        raise ConfigError(f"--rt-priority: bench {args.what} runs no realtime plant (loop's --ceiling, realtime "
+                          "and wake take it)")
     if args.what == "loop" and (not args.ceiling or len(given) > 1):
         raise ConfigError("--rt-priority: loop takes one priority, for its ceilings (--ceiling); realtime compares "
                           "several")
@@ -917,8 +925,37 @@ def _refuse_realtime_only(args: argparse.Namespace) -> None:
         raise ConfigError(f"--bare: only bench realtime takes it, not bench {args.what}{why}")
 
 
+def _bench_wake(args: argparse.Namespace) -> int:
+    """``concord bench wake``: the OS's timer wakes, on each priority beside each of ``--beside``."""
+    from concord.bench.wake import bench_wake, format_bench_wake
+
+    if args.segments:
+        raise ConfigError("--segments: bench wake runs no loop, only a thread that sleeps until each period")
+    repeats = 1 if args.repeats is None else args.repeats
+    duration = args.duration if args.duration is not None else 5.0 if args.quick else 60.0
+    rate = args.rate if args.rate is not None else 500.0
+    if repeats < 1:
+        raise ConfigError("--repeats must be >= 1")
+    if not (math.isfinite(duration) and 0 < duration <= 3600):
+        raise ConfigError(f"--duration must be a number of s in (0, 3600], got {duration:g}")
+    if not (math.isfinite(rate) and 0 < rate <= MAX_REALTIME_RATE):
+        raise ConfigError(f"--rate must be in (0, {MAX_REALTIME_RATE:g}] Hz, got {rate:g}")
+    beside = args.beside or ["none"]
+    if len(set(beside)) < len(beside):
+        raise ConfigError("--beside: give each once")
+    result = bench_wake(rate, duration, _bench_priorities(args), repeats, beside, progress=_bench_progress)
+    print(format_bench_wake(result), flush=True)
+    if args.json:
+        print(json.dumps(result))
+    return EXIT_OK
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     _refuse_realtime_only(args)
+    if args.beside and args.what != "wake":
+        raise ConfigError(f"--beside: only bench wake takes it, not bench {args.what}")
+    if args.what == "wake":
+        return _bench_wake(args)
     if args.what in ("loop", "ab", "realtime"):
         return _bench_distributed(args)
     _bench_priorities(args)  # refuses a --rt-priority given to a benchmark that runs no plant

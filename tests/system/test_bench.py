@@ -154,3 +154,37 @@ def test_bench_sim_quick_reports_every_figure() -> None:
     for key in ("segment_command_us", "segment_command_floats_us", "agent_round_us"):
         assert result[key] > 0, key
     assert set(result["targets"]) == {"sim_segment_steps_per_s_at_10000", "law_per_segment_cost_flat"}
+
+
+@pytest.mark.parametrize(("beside", "rt_priority"), [("none", 0), ("idle", 0), ("busy", 0), ("none", 6)])
+def test_a_wake_run_times_every_period_and_ends_every_process_it_starts(
+        beside: str, rt_priority: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``concord bench wake``'s run: one process that sleeps until each period, beside a spinner per core; its
+    figures hold together, and the run's process and every spinner have ended and been reaped by their PIDs."""
+    import concord.bench.wake as bench_wake
+
+    if rt_priority:
+        require_root("SCHED_FIFO needs root (or CAP_SYS_NICE)")
+    procs: list[subprocess.Popen] = []
+    real_popen = subprocess.Popen
+
+    def recording_popen(*args, **kwargs):
+        proc = real_popen(*args, **kwargs)
+        procs.append(proc)
+        return proc
+
+    monkeypatch.setattr(bench_wake.subprocess, "Popen", recording_popen)
+    try:
+        r = bench_wake.wake_run(200.0, 1.0, rt_priority, beside)
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    spinners = 0 if beside == "none" else (os.cpu_count() or 1)
+    assert len(procs) == 1 + spinners and r["spinners"] == spinners
+    assert [proc.returncode for proc in procs[:spinners]] == [-9] * spinners  # killed by wake_run, and reaped
+    assert procs[-1].returncode == 0  # the run itself ended on its own
+    assert (r["wakes"], r["rt_priority"], r["beside"]) == (200, rt_priority, beside)
+    assert 0 <= r["deadline_misses"] <= r["wakes"]
+    assert r["late_p50_us"] <= r["late_p99_us"] <= r["late_max_ms"] * 1e3

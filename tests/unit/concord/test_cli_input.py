@@ -715,6 +715,14 @@ def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], capsys: pytest.
     (["sim", "--bare"], "--bare: only bench realtime takes it, not bench sim"),
     (["loop", "--threads"], "--threads: only bench realtime takes it, not bench loop"),
     (["record", "--threads"], "--threads: only bench realtime takes it, not bench record"),
+    (["wake", "--threads"], "--threads: only bench realtime takes it, not bench wake"),
+    (["wake", "--segments", "5"], "--segments: bench wake runs no loop"),
+    (["wake", "--rate", "0"], "--rate must be in (0, 1000] Hz"),
+    (["wake", "--duration", "-1"], "--duration must be a number of s"),
+    (["wake", "--repeats", "0"], "--repeats must be >= 1"),
+    (["wake", "--rt-priority", "100"], "--rt-priority: must be between 0 and 99, got 100"),
+    (["wake", "--beside", "none", "none"], "--beside: give each once"),
+    (["realtime", "--beside", "idle"], "--beside: only bench wake takes it, not bench realtime"),
 ])
 def test_bench_distributed_refuses_bad_flags_before_any_run(argv: list[str], says: str,
                                                             capsys: pytest.CaptureFixture) -> None:
