@@ -160,6 +160,7 @@ class PlantCore(CoreBase):
         self.tips = TipLog()  # no list per tick: nothing left behind for the cycle collector (plant/tips.py)
         self.deadline_misses = 0
         self.late_ticks: list[tuple[float, float]] = []  # (due, begun) of the first D.LATE_NOTED misses
+        self.worst_late = 0.0  # s: the most any missed tick began late
         self.tick_seconds: list[float] = []  # lockstep: the time of each tick's bus rounds
         self.stale_rounds = 0  # ticks in which some live segment was held still as silent
         self.start_missing: list[int] = []
@@ -727,8 +728,10 @@ class PlantCore(CoreBase):
         due = self.next_t
         missed, self.next_t = period_lateness(now, due, self.period)
         self.deadline_misses += missed
-        if missed and len(self.late_ticks) < D.LATE_NOTED:
-            self.late_ticks.append((due, now))
+        if missed:
+            self.worst_late = max(self.worst_late, now - due)
+            if len(self.late_ticks) < D.LATE_NOTED:
+                self.late_ticks.append((due, now))
 
     def _realtime_tick(self, now: float) -> Outputs:
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
@@ -777,7 +780,7 @@ class PlantCore(CoreBase):
             "ticks_per_s": done / wall if wall > 0 else None,
             "achieved_rate_hz": done / wall if wall > 0 else None,
             "deadline_misses": self.deadline_misses, "stale_rounds": self.stale_rounds,
-            "worst_miss_ms": max(((b - d) * 1e3 for d, b in self.late_ticks), default=None),
+            "worst_miss_ms": self.worst_late * 1e3 if self.deadline_misses else None,
             "rejected": self.rejects.total, "rejected_by_reason": self.rejects.by_reason,
             "dt": self.dt, "start_missing": self.start_missing, "start_without_leader": not self.leader_at_start,
             **latency_percentiles(self.tick_seconds), **latency_percentiles(self.sense_to_cmd, "sense_to_cmd"),

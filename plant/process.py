@@ -152,8 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             core.rejects.flush()
             emit_stats({**core.stats(), "superseded": bus.superseded, **scheduling_stats(args.rt_priority),
-                        **runtime.gc.figures(), "misses_in_gc": runtime.gc.overlapping(core.late_ticks),
-                        "misses_in_wake": runtime.late_in_wake(core.late_ticks) if core.realtime else None})
+                        **runtime.gc.figures(), **(runtime.miss_causes(core.late_ticks) if core.realtime else {})})
             bus.close()
     if status == "no_agents":
         return 3

@@ -1,9 +1,9 @@
 """The tip of every tick, kept as one flat array of floats (docs/design.md, "Realtime scheduling").
 
 A list per tick would leave one object for Python's cycle collector behind each tick: every 700 of them
-start a young collection, and every ten of those a collection of up to 7 000 lists, which took 1-2.4 ms
-in the realtime plant, a deadline miss at 500 Hz.  Floats in an :class:`array.array` are no such objects,
-so a realtime tick leaves nothing behind for the collector.
+start a young collection, and every tenth of those an older one, which took 0.9-2.4 ms in the realtime
+plant: a deadline miss at 500 Hz when it came at the wrong moment.  Floats in an :class:`array.array` are
+no such objects, so a realtime tick leaves nothing behind for the collector.
 """
 
 from __future__ import annotations

@@ -14,25 +14,30 @@ from typing import Any
 
 from bus_config import defaults as D
 
+#: pauses shorter than this are counted but not kept: alone they make no deadline miss at the highest realtime
+#: rate (half its period is 0.5 ms), and the young collections of a long run would fill the list
+MIN_KEPT_PAUSE_S = 1e-4
 
-def overlapping(intervals: Iterable[tuple[float, float]], pauses: list[tuple[float, float]]) -> int:
-    """How many of ``intervals`` ``(begin, end)`` share some time with a pause ``(begin, end)``; ``pauses`` in
-    order of their beginning, as :class:`GcWatch` notes them (each interval looks at the pauses that began
-    before it ended)."""
+
+def in_pauses(interval: tuple[float, float], pauses: list[tuple[float, float]]) -> bool:
+    """Whether ``interval`` ``(begin, end)`` shares some time with a pause ``(begin, end)``; ``pauses`` in order
+    of their beginning, as :class:`GcWatch` keeps them (only those that began before the interval ended can)."""
     from bisect import bisect_left
 
-    starts = [b for b, _ in pauses]
-    hits = 0
-    for begin, end in intervals:
-        k = bisect_left(starts, end)  # the pauses that began before this interval ended
-        if any(pauses[j][1] > begin for j in range(k)):
-            hits += 1
-    return hits
+    begin, end = interval
+    k = bisect_left(pauses, (end, -float("inf")))  # the pauses that began before this interval ended
+    return any(pauses[j][1] > begin for j in range(k))
+
+
+def overlapping(intervals: Iterable[tuple[float, float]], pauses: list[tuple[float, float]]) -> int:
+    """How many of ``intervals`` share some time with a pause (:func:`in_pauses`)."""
+    return sum(in_pauses(interval, pauses) for interval in intervals)
 
 
 class GcWatch:
     """Counts the collections of each generation from :meth:`install` on, with their longest and total time,
-    and keeps the first ``keep`` of them as ``(begin, end)`` on ``clock``."""
+    and keeps the first ``keep`` of them that took :data:`MIN_KEPT_PAUSE_S` or more, as ``(begin, end)`` on
+    ``clock``."""
 
     def __init__(self, clock: Callable[[], float] = time.monotonic, keep: int = D.LATE_NOTED) -> None:
         self.clock, self.keep = clock, keep
@@ -66,7 +71,7 @@ class GcWatch:
         took = now - began
         self.total += took
         self.longest = max(self.longest, took)
-        if len(self.pauses) < self.keep:
+        if took >= MIN_KEPT_PAUSE_S and len(self.pauses) < self.keep:
             self.pauses.append((began, now))
 
     def figures(self) -> dict[str, Any]:
@@ -75,5 +80,9 @@ class GcWatch:
                 "gc_total_ms": self.total * 1e3}
 
     def overlapping(self, intervals: Iterable[tuple[float, float]]) -> int:
-        """How many of ``intervals`` (on this watch's clock) a collection it saw fell in."""
+        """How many of ``intervals`` (on this watch's clock) a collection it kept fell in."""
         return overlapping(intervals, self.pauses)
+
+    def in_pause(self, interval: tuple[float, float]) -> bool:
+        """Whether a collection it kept fell in ``interval``."""
+        return in_pauses(interval, self.pauses)

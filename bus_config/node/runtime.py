@@ -193,7 +193,7 @@ class NodeRuntime:
             if wait > 0:
                 stop.wait(wait)
                 self._wake_at = -math.inf
-                if self.late_wake_s is not None and due is not None:
+                if self.late_wake_s is not None and due is not None and core.timer == due:  # not moved meanwhile
                     self._note_wake(due, self.clock())
 
     def _note_wake(self, due: float, woke: float) -> None:
@@ -203,9 +203,19 @@ class NodeRuntime:
             self.late_wakes.append((due, woke))
 
     def late_in_wake(self, late_ticks: list[tuple[float, float]]) -> int:
-        """How many of a core's late ticks ``(due, begun)`` began late because the wait for them ended late."""
+        """How many of a core's late ticks ``(due, begun)`` began late because the wait for them ended late,
+        those in one of the cycle collector's pauses (:attr:`gc`) left out: the two counts are apart."""
         dues = {due for due, _woke in self.late_wakes}
-        return sum(due in dues for due, _begun in late_ticks)
+        return sum(1 for tick in late_ticks if tick[0] in dues and not self.gc.in_pause(tick))
+
+    def miss_causes(self, late_ticks: list[tuple[float, float]]) -> dict[str, int]:
+        """Of a realtime core's late ticks ``(due, begun)`` (the first ``LATE_NOTED``, all it keeps): how many
+        fell in a collection, how many others began when a wait that ended late ended, and how many others began
+        late in the process's own work; the three add up to ``misses_noted``."""
+        in_gc = self.gc.overlapping(late_ticks)
+        in_wake = self.late_in_wake(late_ticks)
+        return {"misses_noted": len(late_ticks), "misses_in_gc": in_gc, "misses_in_wake": in_wake,
+                "misses_in_work": len(late_ticks) - in_gc - in_wake}
 
     def _check_matches(self) -> None:
         for key in sorted(self.notify):

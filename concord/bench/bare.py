@@ -215,7 +215,7 @@ def run_plant_realtime(endpoint: str, segments: int, rate: float, duration: floa
 
     ticks = realtime_ticks(rate, duration)
     misses = stale = 0
-    worst: float | None = None  # how late the latest of the missed ticks began, s
+    worst: float | None = None  # the most any missed tick began late, s
     try:
         _warm_up(commands, publish, WARMUP_TICKS)
         with commands.cond:

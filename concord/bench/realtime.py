@@ -67,7 +67,8 @@ def realtime_run(segments: int, rate: float, duration: float, rt_priority: int =
         "plant_cpu_s": plant.get("cpu_s"), "rt_priority": rt_priority,
         "plant_fifo_threads": plant.get("fifo_threads"), "plant_threads": plant.get("threads"),
         "worst_miss_ms": plant.get("worst_miss_ms"), "misses_in_gc": plant.get("misses_in_gc"),
-        "misses_in_wake": plant.get("misses_in_wake"),
+        "misses_in_wake": plant.get("misses_in_wake"), "misses_in_work": plant.get("misses_in_work"),
+        "misses_noted": plant.get("misses_noted"),
         "plant_gc_collections": plant.get("gc_collections"), "plant_gc_longest_ms": plant.get("gc_longest_ms"),
     }
 
@@ -255,14 +256,17 @@ def _load(r: dict) -> str:
 
 
 def miss_detail(r: dict) -> str:
-    """How late the worst missed tick began; how many the OS woke late, and how many fell in a collection of the
-    plant's (where the plant's process said)."""
+    """How late the worst missed tick began; where the plant's process told them apart, how many began after a
+    wait that ended late, in a garbage collection, or late in the plant's own work."""
     if not r.get("deadline_misses") or r.get("worst_miss_ms") is None:
         return ""
-    why = [f"{r[key]} {what}" for key, what in (("misses_in_wake", "woken late by the OS"),
-                                                ("misses_in_gc", "in a garbage collection of the plant"))
-           if r.get(key) is not None]
-    return f" (the worst {r['worst_miss_ms']:.2f} ms late{'; ' + ', '.join(why) if why else ''})"
+    worst = f" (the worst {r['worst_miss_ms']:.2f} ms late"
+    if r.get("misses_in_wake") is None:
+        return worst + ")"
+    noted = r.get("misses_noted")
+    of = f" of the first {noted}" if noted is not None and noted < r["deadline_misses"] else ""
+    return (f"{worst};{of} {r['misses_in_wake']} after a wait that ended late, {r['misses_in_gc']} in a garbage"
+            f" collection, {r.get('misses_in_work', 0)} in the plant's own work)")
 
 
 def format_run(r: dict) -> str:

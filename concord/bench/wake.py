@@ -8,7 +8,7 @@ plant's own rule (``plant/core.py`` ``period_lateness``). No loop of processes c
 more reliably than this. ``--beside`` says what else runs meanwhile, one process per core:
 ``none``; ``idle``, a busy loop on SCHED_IDLE, which keeps a core from halting and gives way to any
 other thread; or ``busy``, a busy loop on the OS's scheduling, as a loop that keeps every core busy
-would (docs/bench_loop.md, "The machine's wakes").
+would (docs/bench_loop.md, "What made each deadline miss").
 
 ``python -m concord.bench.wake --rate HZ --duration S [--rt-priority P]`` prints one run's figures as
 JSON; ``--spin idle|busy`` is a process that runs beside it until it is killed.
@@ -27,12 +27,29 @@ from array import array
 from collections.abc import Callable
 from typing import NoReturn
 
+from bus_config import defaults as D
 from bus_config.node.proc import exit_process
 from concord.bench.ab import rotated
 
 BESIDE = ("none", "idle", "busy")
 SPIN_START_S = 0.5  # the spinners' time to start before the wakes are measured
 RUN_SLACK_S = 60.0  # a run's process is stopped this long after its duration
+MAX_DURATION_S = 3600.0  # the longest run (concord bench's --duration too)
+PARENT_CHECK_EVERY = 1_000_000  # a spinner's loops between looks at whether its parent is still there
+
+
+def rate_problem(rate: float, duration: float) -> str | None:
+    """Why a run of ``duration`` s at ``rate`` Hz cannot be made (None: it can): a finite rate up to the realtime
+    plant's highest, a duration up to an hour, and at least one period in it."""
+    import math
+
+    if not (math.isfinite(rate) and 0 < rate <= D.MAX_REALTIME_RATE):
+        return f"--rate must be in (0, {D.MAX_REALTIME_RATE:g}] Hz, got {rate:g}"
+    if not (math.isfinite(duration) and 0 < duration <= MAX_DURATION_S):
+        return f"--duration must be a number of s in (0, {MAX_DURATION_S:g}], got {duration:g}"
+    if duration * rate < 1:
+        return f"--duration {duration:g} s holds no period of {1 / rate:g} s: give at least one"
+    return None
 
 
 def wake_lateness(rate: float, duration: float, clock: Callable[[], float],
@@ -46,8 +63,7 @@ def wake_lateness(rate: float, duration: float, clock: Callable[[], float],
     lates = array("d")
     due = clock() + period
     for _ in range(max(1, round(rate * duration))):
-        left = due - clock()
-        if left > 0:
+        while (left := due - clock()) > 0:  # a wait that ends early (a signal) waits again, as the plant's does
             wait(left)
         now = clock()
         lates.append(now - due)
@@ -71,12 +87,16 @@ def lateness_figures(lates: array | list[float], rate: float) -> dict:
             "late_max_ms": ordered[-1] * 1e3}
 
 
-def spin(policy: str) -> NoReturn:
-    """Keep one core busy until killed (``idle``: on SCHED_IDLE, giving way to any other thread)."""
+def spin(policy: str) -> int:
+    """Keep one core busy until killed, or until the process that started it is gone (``idle``: on SCHED_IDLE,
+    giving way to any other thread)."""
     if policy == "idle":
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    while True:
-        pass
+    parent = os.getppid()
+    while os.getppid() == parent:
+        for _ in range(PARENT_CHECK_EVERY):
+            pass
+    return 0
 
 
 def _child(args: list[str]) -> list[str]:
@@ -91,7 +111,8 @@ def wake_run(rate: float, duration: float, rt_priority: int = 0, beside: str = "
     run: subprocess.Popen | None = None
     try:
         if beside != "none":
-            spinners = [subprocess.Popen(_child(["--spin", beside])) for _ in range(cores)]
+            for _ in range(cores):  # each one kept as it starts: a start that fails leaves none behind
+                spinners.append(subprocess.Popen(_child(["--spin", beside])))
             time.sleep(SPIN_START_S)
         run = subprocess.Popen(_child(["--rate", repr(rate), "--duration", repr(duration), "--rt-priority",
                                        str(rt_priority)]), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -103,7 +124,7 @@ def wake_run(rate: float, duration: float, rt_priority: int = 0, beside: str = "
             if proc is not None:
                 proc.wait()
     if run.returncode != 0:
-        raise RuntimeError(f"the wake run exited {run.returncode}: {err.strip().splitlines()[-1:] or ''}")
+        raise RuntimeError(f"the wake run exited {run.returncode}: {(err.strip().splitlines() or [''])[-1]}")
     return {**json.loads(out.strip().splitlines()[-1]), "beside": beside, "spinners": len(spinners)}
 
 
@@ -182,16 +203,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spin", choices=BESIDE[1:], help="instead: keep a core busy until killed")
     args = parser.parse_args(argv)
     if args.spin:
-        spin(args.spin)
-    from bus_config.defaults import MAX_RT_PRIORITY
+        return spin(args.spin)
     from bus_config.node.sched import fifo_refusal, run_on_fifo
 
     if args.rate is None or args.duration is None:
         parser.error("--rate and --duration are needed (or --spin)")
-    if not (0 < args.rate <= 1e5 and 0 < args.duration <= 3600):
-        parser.error("--rate must be in (0, 100000] Hz and --duration in (0, 3600] s")
-    if not 0 <= args.rt_priority <= MAX_RT_PRIORITY:
-        parser.error(f"--rt-priority must be between 0 and {MAX_RT_PRIORITY}")
+    problem = rate_problem(args.rate, args.duration)
+    if problem:
+        parser.error(problem)
+    if not 0 <= args.rt_priority <= D.MAX_RT_PRIORITY:
+        parser.error(f"--rt-priority must be between 0 and {D.MAX_RT_PRIORITY}")
     if args.rt_priority:
         refusal = fifo_refusal(args.rt_priority)
         if refusal:

@@ -927,19 +927,21 @@ def _refuse_realtime_only(args: argparse.Namespace) -> None:
 
 def _bench_wake(args: argparse.Namespace) -> int:
     """``concord bench wake``: the OS's timer wakes, on each priority beside each of ``--beside``."""
-    from concord.bench.wake import bench_wake, format_bench_wake
+    from concord.bench.wake import bench_wake, format_bench_wake, rate_problem
 
-    if args.segments:
-        raise ConfigError("--segments: bench wake runs no loop, only a thread that sleeps until each period")
+    loop_only = [flag for flag, given in (("--segments", args.segments), ("--ticks", args.ticks is not None),
+                                          ("--variants", args.variants), ("--concord", args.concord),
+                                          ("--ceiling", args.ceiling), ("--mode", args.mode != "lockstep")) if given]
+    if loop_only:
+        raise ConfigError(f"{loop_only[0]}: bench wake runs no loop, only a thread that sleeps until each period")
     repeats = 1 if args.repeats is None else args.repeats
     duration = args.duration if args.duration is not None else 5.0 if args.quick else 60.0
     rate = args.rate if args.rate is not None else 500.0
     if repeats < 1:
         raise ConfigError("--repeats must be >= 1")
-    if not (math.isfinite(duration) and 0 < duration <= 3600):
-        raise ConfigError(f"--duration must be a number of s in (0, 3600], got {duration:g}")
-    if not (math.isfinite(rate) and 0 < rate <= MAX_REALTIME_RATE):
-        raise ConfigError(f"--rate must be in (0, {MAX_REALTIME_RATE:g}] Hz, got {rate:g}")
+    problem = rate_problem(rate, duration)
+    if problem:
+        raise ConfigError(problem)
     beside = args.beside or ["none"]
     if len(set(beside)) < len(beside):
         raise ConfigError("--beside: give each once")

@@ -636,8 +636,9 @@ class Launcher:
             "ticks_per_s": result["ticks_per_s"],
             "deadline_misses": result["deadline_misses"],
             "worst_miss_ms": result.get("worst_miss_ms"),
-            "misses_in_gc": stats.get("plant", {}).get("misses_in_gc"),
-            "misses_in_wake": stats.get("plant", {}).get("misses_in_wake"),
+            # why the realtime plant's misses came late (docs/design.md, "The cycle collector"); None in lockstep
+            **{key: stats.get("plant", {}).get(key) for key in ("misses_noted", "misses_in_gc", "misses_in_wake",
+                                                                 "misses_in_work")},
             "stale_rounds": result["stale_rounds"],
             "rejected_messages": sum(rejected.values()),
             "rejected_by_process": rejected,

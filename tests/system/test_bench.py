@@ -176,6 +176,7 @@ def test_a_wake_run_times_every_period_and_ends_every_process_it_starts(
     monkeypatch.setattr(bench_wake.subprocess, "Popen", recording_popen)
     try:
         r = bench_wake.wake_run(200.0, 1.0, rt_priority, beside)
+        ended = [proc.returncode for proc in procs]  # before this test's own clean-up: wake_run's doing
     finally:
         for proc in procs:
             if proc.poll() is None:
@@ -183,8 +184,8 @@ def test_a_wake_run_times_every_period_and_ends_every_process_it_starts(
                 proc.wait()
     spinners = 0 if beside == "none" else (os.cpu_count() or 1)
     assert len(procs) == 1 + spinners and r["spinners"] == spinners
-    assert [proc.returncode for proc in procs[:spinners]] == [-9] * spinners  # killed by wake_run, and reaped
-    assert procs[-1].returncode == 0  # the run itself ended on its own
+    assert ended[:spinners] == [-9] * spinners  # killed by wake_run, and reaped (a returncode is set)
+    assert ended[-1] == 0  # the run itself ended on its own
     assert (r["wakes"], r["rt_priority"], r["beside"]) == (200, rt_priority, beside)
     assert 0 <= r["deadline_misses"] <= r["wakes"]
     assert r["late_p50_us"] <= r["late_p99_us"] <= r["late_max_ms"] * 1e3

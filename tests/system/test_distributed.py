@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from proc_helpers import TipWatch, Up, endpoint_of, last_json, pid_alive, require_root, run_cli
 
+from bus_config import defaults as D
 from bus_config.wire import codec
 from bus_config.wire.keys import Keys
 
@@ -184,7 +185,8 @@ def test_realtime_converges_and_reports_the_rate_its_clock_allows(tmp_path: Path
     # the worst miss is more than half a period late; the plant's process says how many fell in its collector's
     assert (s["worst_miss_ms"] is None) == (s["deadline_misses"] == 0)
     assert s["worst_miss_ms"] is None or s["worst_miss_ms"] > 0.5 * 1e3 / s["rate_hz"]
-    assert 0 <= s["misses_in_gc"] <= s["deadline_misses"] and 0 <= s["misses_in_wake"] <= s["deadline_misses"]
+    causes = [s["misses_in_gc"], s["misses_in_wake"], s["misses_in_work"]]
+    assert min(causes) >= 0 and sum(causes) == s["misses_noted"] == min(s["deadline_misses"], D.LATE_NOTED)
 
 
 def test_realtime_at_a_rate_the_loop_cannot_hold_counts_its_misses(tmp_path: Path) -> None:
@@ -197,8 +199,9 @@ def test_realtime_at_a_rate_the_loop_cannot_hold_counts_its_misses(tmp_path: Pat
     assert s["ticks"] == 2000 and s["status"] == "ok"
     assert s["deadline_misses"] > 0
     assert s["achieved_rate_hz"] < s["rate_hz"]
-    assert s["worst_miss_ms"] > 0.5 and 0 <= s["misses_in_gc"] <= s["deadline_misses"]  # half of 1 ms
-    assert 0 <= s["misses_in_wake"] <= s["deadline_misses"]
+    assert s["worst_miss_ms"] > 0.5  # half of 1 ms
+    causes = [s["misses_in_gc"], s["misses_in_wake"], s["misses_in_work"]]
+    assert min(causes) >= 0 and sum(causes) == s["misses_noted"] == min(s["deadline_misses"], D.LATE_NOTED)
 
 
 def test_sigkill_of_an_agent_does_not_hang_the_run(tmp_path: Path) -> None:

@@ -6,7 +6,7 @@ import gc
 
 import pytest
 
-from bus_config.node.gcwatch import GcWatch, overlapping
+from bus_config.node.gcwatch import MIN_KEPT_PAUSE_S, GcWatch, overlapping
 
 
 def test_an_interval_counts_when_it_shares_time_with_a_pause() -> None:
@@ -32,9 +32,21 @@ def test_the_watch_counts_each_generation_on_its_clock() -> None:
     assert figures["gc_collections"] == [1, 1, 1]
     assert figures["gc_longest_ms"] == pytest.approx(4.0) and figures["gc_total_ms"] == pytest.approx(7.0)
     assert watch.pauses == [(10.0, pytest.approx(10.001)), (pytest.approx(11.001), pytest.approx(11.005))]  # keep=2
+    assert watch.in_pause((11.002, 11.003)) and not watch.in_pause((11.005, 11.5))
     assert watch.overlapping([(11.002, 11.003), (12.0, 12.5)]) == 1
     watch._on_gc("stop", {"generation": 0})  # a stop without its start (installed mid-collection): not counted
     assert watch.figures()["gc_collections"] == [1, 1, 1]
+
+
+def test_a_pause_too_short_to_make_a_miss_is_counted_but_not_kept() -> None:
+    now = [0.0]
+    watch = GcWatch(clock=lambda: now[0])
+    for took in (MIN_KEPT_PAUSE_S / 2, 2 * MIN_KEPT_PAUSE_S):
+        watch._on_gc("start", {"generation": 0})
+        now[0] += took
+        watch._on_gc("stop", {"generation": 0})
+        now[0] += 1.0
+    assert watch.counts[0] == 2 and len(watch.pauses) == 1 and watch.pauses[0][0] == pytest.approx(1.00005)
 
 
 def test_an_installed_watch_sees_a_real_collection_and_a_removed_one_does_not() -> None:

@@ -399,14 +399,16 @@ def test_the_bare_loops_processes_refuse_bad_flags_on_one_line(argv: list[str], 
     assert len(err) == 1 and err[0].startswith("bench_bare: error: ") and says in err[0], err
 
 
-def test_a_run_line_says_how_late_its_worst_miss_was_and_how_many_fell_in_a_collection() -> None:
+def test_a_run_line_says_how_late_its_worst_miss_was_and_why_its_misses_came() -> None:
     from concord.bench.realtime import format_run
 
     run = {"segments": 5, "rate_hz": 500.0, "duration_s": 60.0, "status": "ok", "achieved_rate_hz": 500.0,
-           "deadline_misses": 3, "stale_rounds": 0, "sense_to_cmd_p50_ms": 1.0, "sense_to_cmd_p99_ms": 2.0,
-           "rt_priority": 10, "worst_miss_ms": 2.256, "misses_in_gc": 1, "misses_in_wake": 2}
-    assert ("3 deadline misses (the worst 2.26 ms late; 2 woken late by the OS, 1 in a garbage collection of the"
-            " plant),") in format_run(run)
+           "deadline_misses": 4, "stale_rounds": 0, "sense_to_cmd_p50_ms": 1.0, "sense_to_cmd_p99_ms": 2.0,
+           "rt_priority": 10, "worst_miss_ms": 2.256, "misses_noted": 4, "misses_in_gc": 1, "misses_in_wake": 2,
+           "misses_in_work": 1}
+    assert ("4 deadline misses (the worst 2.26 ms late; 2 after a wait that ended late, 1 in a garbage collection,"
+            " 1 in the plant's own work),") in format_run(run)
+    assert "; of the first 3 2 after a wait" in format_run({**run, "misses_noted": 3})  # the plant kept only 3
     assert "0 deadline misses," in format_run({**run, "deadline_misses": 0, "worst_miss_ms": None})
-    bare = {**run, "misses_in_gc": None, "misses_in_wake": None}  # the bare loop's plant says neither
-    assert "3 deadline misses (the worst 2.26 ms late)," in format_run(bare)
+    bare = {**run, "misses_noted": None, "misses_in_gc": None, "misses_in_wake": None, "misses_in_work": None}
+    assert "4 deadline misses (the worst 2.26 ms late)," in format_run(bare)  # the bare loop's plant tells none

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from concord.bench.wake import bench_wake, format_bench_wake, lateness_figures, wake_lateness
+from concord.bench.wake import bench_wake, format_bench_wake, lateness_figures, main, wake_lateness
 
 
 class Sleeper:
@@ -19,6 +19,14 @@ class Sleeper:
 
     def wait(self, seconds: float) -> None:
         self.now += seconds + self.over.get(self.waits, 0.0)
+        self.waits += 1
+
+
+class WokenEarly(Sleeper):
+    """Every other wait ends halfway (a signal, a nudge)."""
+
+    def wait(self, seconds: float) -> None:
+        self.now += seconds if self.waits % 2 else 0.5 * seconds
         self.waits += 1
 
 
@@ -65,3 +73,27 @@ def test_the_runs_are_interleaved_and_summed_up_per_priority_and_company() -> No
     text = format_bench_wake(result)
     assert "wakes at 500 Hz on SCHED_FIFO 10, beside busy: failed: RuntimeError: refused" in text
     assert "the OS's scheduling, beside none: 1 of 2 runs without a miss, misses median 0.5 [0-1]" in text
+
+
+def test_a_wait_that_ends_early_is_waited_again_not_counted_early() -> None:
+    sleeper = WokenEarly({})
+    lates = wake_lateness(200.0, 0.05, sleeper.clock, sleeper.wait)
+    assert list(lates) == pytest.approx([0.0] * 10, abs=1e-12) and sleeper.waits == 20
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["--rate", "x", "--duration", "1"], "argument --rate: invalid float value: 'x'"),
+    (["--rate", "0", "--duration", "1"], "--rate must be in (0, 1000] Hz"),
+    (["--rate", "1e-300", "--duration", "1"], "holds no period"),
+    (["--rate", "nan", "--duration", "1"], "--rate must be in (0, 1000] Hz"),
+    (["--rate", "500", "--duration", "inf"], "--duration must be a number of s in (0, 3600]"),
+    (["--rate", "500"], "--rate and --duration are needed"),
+    (["--rate", "500", "--duration", "1", "--rt-priority", "100"], "--rt-priority must be between 0 and 99"),
+    (["--spin", "hard"], "argument --spin: invalid choice"),
+])
+def test_the_run_s_own_flags_are_refused_on_one_line(argv: list[str], says: str,
+                                                    capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and err.startswith("bench_wake: error: ") and says in err

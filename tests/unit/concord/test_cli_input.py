@@ -514,10 +514,10 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
     assert cli._run_lines({"mode": "lockstep", "status": "ok", "faults": [], "mcap": None}) == []
     assert cli._run_lines({**summary, "stale_rounds": 32, "faults": [], "status": "ok", "mcap": None})[0] == \
         "realtime 99.9 Hz of 100 Hz, 3 deadline misses, 32 ticks with a segment held still (stale)"
-    late = {**summary, "worst_miss_ms": 7.25, "misses_in_gc": 0, "misses_in_wake": 3, "status": "ok", "faults": [],
-            "mcap": None}
-    assert cli._run_lines(late)[0] == ("realtime 99.9 Hz of 100 Hz, 3 deadline misses (the worst 7.25 ms late; 3 woken"
-                                       " late by the OS, 0 in a garbage collection of the plant)")
+    late = {**summary, "worst_miss_ms": 7.25, "misses_noted": 3, "misses_in_gc": 0, "misses_in_wake": 3,
+            "misses_in_work": 0, "status": "ok", "faults": [], "mcap": None}
+    assert cli._run_lines(late)[0] == ("realtime 99.9 Hz of 100 Hz, 3 deadline misses (the worst 7.25 ms late; 3 after"
+                                       " a wait that ended late, 0 in a garbage collection, 0 in the plant's own work)")
     assert cli._run_lines({"secure": {"creds": "runs/r/creds", "tls": True}}) == [
         "secure bus: router with passwords and access control, TLS (credentials in runs/r/creds)"]
     assert cli._run_lines({"topology": "router"}) == [
@@ -717,6 +717,13 @@ def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], capsys: pytest.
     (["record", "--threads"], "--threads: only bench realtime takes it, not bench record"),
     (["wake", "--threads"], "--threads: only bench realtime takes it, not bench wake"),
     (["wake", "--segments", "5"], "--segments: bench wake runs no loop"),
+    (["wake", "--ticks", "5"], "--ticks: bench wake runs no loop"),
+    (["wake", "--variants", "default"], "--variants: bench wake runs no loop"),
+    (["wake", "--concord"], "--concord: bench wake runs no loop"),
+    (["wake", "--ceiling"], "--ceiling: bench wake runs no loop"),
+    (["wake", "--mode", "realtime"], "--mode: bench wake runs no loop"),
+    (["wake", "--rate", "1", "--duration", "0.5"], "--duration 0.5 s holds no period of 1 s"),
+    (["wake", "--rate", "1e-300", "--duration", "1"], "--duration 1 s holds no period"),
     (["wake", "--rate", "0"], "--rate must be in (0, 1000] Hz"),
     (["wake", "--duration", "-1"], "--duration must be a number of s"),
     (["wake", "--repeats", "0"], "--repeats must be >= 1"),

@@ -429,6 +429,25 @@ def test_a_stalled_realtime_plant_counts_its_deadline_misses_exactly() -> None:
     assert (due1, begun1) == pytest.approx((0.11, 0.105 + 1.1 * period), abs=1e-9)
     assert (due2, begun2) == pytest.approx((0.31, 0.305 + 4.5 * period), abs=1e-9)
     assert result["worst_miss_ms"] == pytest.approx(4.0 * period * 1e3, abs=1e-6)
+
+
+
+def test_the_plant_keeps_its_first_misses_and_the_worst_of_all(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With room for one miss noted (defaults LATE_NOTED), the plant keeps the first and still reports the
+    lateness of the worst, the later one."""
+    from bus_config import defaults as D
+
+    monkeypatch.setattr(D, "LATE_NOTED", 1)
+    cfg = run_cfg(segments=3, duration=0.5, mode="realtime", rate=100.0, target=[-1.0, 2.0, 0.5])
+    run = LoopbackRun(cfg, cfg.waypoints())
+    period = 1.0 / cfg.rate
+    for at, length in [(0.105, 1.1 * period), (0.305, 4.5 * period)]:
+        run.bus.at(at, lambda: run.bus.freeze("plant"))
+        run.bus.at(at + length, lambda: run.bus.thaw("plant"))
+    result = run.run()
+    assert result["deadline_misses"] == 2 and len(run.plant.late_ticks) == 1
+    assert run.plant.late_ticks[0][0] == pytest.approx(0.11, abs=1e-9)
+    assert result["worst_miss_ms"] == pytest.approx(4.0 * period * 1e3, abs=1e-6)
     assert run.bus.now == pytest.approx(0.5 + 4 * period, abs=1e-9)  # the 4 periods lost are not caught up
 
 
