@@ -1,4 +1,4 @@
-"""The tip of every tick, kept as one flat array of floats (docs/design.md, "Realtime scheduling").
+"""The tip of every tick, kept as one flat array of floats (docs/design.md, "The cycle collector").
 
 A list per tick would leave one object for Python's cycle collector behind each tick: every 700 of them
 start a young collection, and every tenth of those an older one, which took 0.9-2.4 ms in the realtime

@@ -1,4 +1,4 @@
-"""The cycle collector's pauses in a process, as its adapter sees them (docs/design.md, "Realtime scheduling").
+"""The cycle collector's pauses in a process, as its adapter sees them (docs/design.md, "The cycle collector").
 
 A collection holds the GIL: no thread of the process runs Python until it ends.  :class:`GcWatch` notes
 when each one began and ended, on the adapter's clock, so that a process can say how many of its late

@@ -470,13 +470,20 @@ def _bad_flags(args: argparse.Namespace) -> str | None:
     return None
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line, exit 2, no usage dump
-        self.exit(2, f"bench_bare: error: {message}\n")
+class OneLineParser(argparse.ArgumentParser):
+    """argparse's errors as one line, ``<name>: error: ...``, and exit 2 (no usage dump)."""
+
+    def __init__(self, *args: Any, name: str, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.name = name
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.name}: error: {message}\n")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = _Parser(prog="python -m concord.bench.bare", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="python -m concord.bench.bare", description=__doc__.splitlines()[0],
+                           name="bench_bare")
     parser.add_argument("--role", choices=("plant", "agent", "leader"), required=True)
     parser.add_argument("--endpoint", required=True)
     parser.add_argument("--segments", type=int, required=True)

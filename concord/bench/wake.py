@@ -16,7 +16,6 @@ JSON; ``--spin idle|busy`` is a process that runs beside it until it is killed.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -25,16 +24,15 @@ import sys
 import time
 from array import array
 from collections.abc import Callable
-from typing import NoReturn
 
 from bus_config import defaults as D
 from bus_config.node.proc import exit_process
 from concord.bench.ab import rotated
+from concord.bench.bare import MAX_DURATION_S, OneLineParser
 
 BESIDE = ("none", "idle", "busy")
 SPIN_START_S = 0.5  # the spinners' time to start before the wakes are measured
 RUN_SLACK_S = 60.0  # a run's process is stopped this long after its duration
-MAX_DURATION_S = 3600.0  # the longest run (concord bench's --duration too)
 PARENT_CHECK_EVERY = 1_000_000  # a spinner's loops between looks at whether its parent is still there
 
 
@@ -147,11 +145,11 @@ def bench_wake(rate: float, duration: float, priorities: list[int], repeats: int
                 progress(format_wake_run(one))
     summary = []
     for p, b in trials:
-        ok = [x for x in runs if x.get("rt_priority") == p and x.get("beside") == b and "error" not in x]
+        mine = [x for x in runs if x.get("rt_priority") == p and x.get("beside") == b]
+        ok = [x for x in mine if "error" not in x]
         misses = [x["deadline_misses"] for x in ok]
         worst = [x["late_max_ms"] for x in ok if x.get("late_max_ms") is not None]
-        summary.append({"rt_priority": p, "beside": b, "runs": sum(x.get("rt_priority") == p and x.get("beside") == b
-                                                                   for x in runs),
+        summary.append({"rt_priority": p, "beside": b, "runs": len(mine),
                         "without_miss": sum(m == 0 for m in misses),
                         "misses_median": statistics.median(misses) if misses else None,
                         "misses_range": [min(misses), max(misses)] if misses else None,
@@ -189,13 +187,9 @@ def format_bench_wake(result: dict) -> str:
     return "\n".join(lines)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line, exit 2, no usage dump
-        self.exit(2, f"bench_wake: error: {message}\n")
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = _Parser(prog="python -m concord.bench.wake", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="python -m concord.bench.wake", description=__doc__.splitlines()[0],
+                           name="bench_wake")
     parser.add_argument("--rate", type=float, help="Hz")
     parser.add_argument("--duration", type=float, help="s")
     parser.add_argument("--rt-priority", type=int, default=0, dest="rt_priority",

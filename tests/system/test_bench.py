@@ -33,14 +33,14 @@ WORKING = [name for name in VARIANTS if not VARIANTS[name].lowlatency]
 
 @pytest.fixture
 def started(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[tuple[subprocess.Popen, dict]]]:
-    """Every process the bare loop starts, with its environment; any still running at the end is killed and
-    reaped, by its PID."""
+    """Every process a benchmark starts (the bare loop's, a wake run's), with its environment (None: this
+    process's); any still running at the end is killed and reaped, by its PID."""
     procs: list[tuple[subprocess.Popen, dict]] = []
     real_popen = subprocess.Popen
 
     def recording_popen(*args, **kwargs):
         proc = real_popen(*args, **kwargs)
-        procs.append((proc, kwargs["env"]))
+        procs.append((proc, kwargs.get("env")))
         return proc
 
     monkeypatch.setattr(bench_bare.subprocess, "Popen", recording_popen)
@@ -158,32 +158,17 @@ def test_bench_sim_quick_reports_every_figure() -> None:
 
 @pytest.mark.parametrize(("beside", "rt_priority"), [("none", 0), ("idle", 0), ("busy", 0), ("none", 6)])
 def test_a_wake_run_times_every_period_and_ends_every_process_it_starts(
-        beside: str, rt_priority: int, monkeypatch: pytest.MonkeyPatch) -> None:
+        beside: str, rt_priority: int, started: list[tuple[subprocess.Popen, dict]]) -> None:
     """``concord bench wake``'s run: one process that sleeps until each period, beside a spinner per core; its
     figures hold together, and the run's process and every spinner have ended and been reaped by their PIDs."""
     import concord.bench.wake as bench_wake
 
     if rt_priority:
         require_root("SCHED_FIFO needs root (or CAP_SYS_NICE)")
-    procs: list[subprocess.Popen] = []
-    real_popen = subprocess.Popen
-
-    def recording_popen(*args, **kwargs):
-        proc = real_popen(*args, **kwargs)
-        procs.append(proc)
-        return proc
-
-    monkeypatch.setattr(bench_wake.subprocess, "Popen", recording_popen)
-    try:
-        r = bench_wake.wake_run(200.0, 1.0, rt_priority, beside)
-        ended = [proc.returncode for proc in procs]  # before this test's own clean-up: wake_run's doing
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+    r = bench_wake.wake_run(200.0, 1.0, rt_priority, beside)
+    ended = [proc.returncode for proc, _env in started]  # before the fixture's clean-up: wake_run's doing
     spinners = 0 if beside == "none" else (os.cpu_count() or 1)
-    assert len(procs) == 1 + spinners and r["spinners"] == spinners
+    assert len(started) == 1 + spinners and r["spinners"] == spinners
     assert ended[:spinners] == [-9] * spinners  # killed by wake_run, and reaped (a returncode is set)
     assert ended[-1] == 0  # the run itself ended on its own
     assert (r["wakes"], r["rt_priority"], r["beside"]) == (200, rt_priority, beside)
