@@ -15,7 +15,9 @@ come back).  The round that completes a step starts the next at once.
 realtime: a fixed period (the core's timer), a zero-order hold of each
 segment's newest command, and commands older than ``stale`` s count as zero.
 Dead or silent segments are held still, and so is the whole robot while the
-leader is gone.
+leader is gone, and after its token is back until the live end's command
+holds its term (the token can reach the plant before the end segment, and
+before the leader hears the tip).
 """
 
 from __future__ import annotations
@@ -147,7 +149,13 @@ class PlantCore(CoreBase):
         self.rejects = RejectCounter(self.log, name="plant rejected")
         self.claims = ClaimBook(n, s.claim_hold)
         self.live: set[int] = set()
-        self.leader_alive = False
+        self.leader_alive = False  # its token
+        self.leader_in_loop = False  # its term moves the robot: the token, and since it came back a term
+        self.leader_token_tick: int | None = None  # the tick its token came back in, while no term has come
+        self.tip_bytes = b""  # the newest tip: sent again while a returned leader's term has not come
+        self.tip_resend_at = 0.0
+        self.tip_resends = 0
+        self.end_named = 0  # the live end the newest senses named, whose command holds the leader's term
         self.recorder_alive = not s.wait_recorder  # True: nobody to wait for
         self.silent: set[int] = set()
         self.phase = "waiting"  # then "running", then "done"
@@ -212,12 +220,19 @@ class PlantCore(CoreBase):
         if key == self.k_leader:
             outs: Outputs = []
             if alive != self.leader_alive and self.tips:
-                outs.append(self._event("leader_back" if alive else "leader_lost", 0, {"detected_by": "liveliness"}))
                 if alive:
-                    self.log.info("the leader is back")
+                    self.leader_token_tick = self.tick
+                    self.log.info("the leader's token is back; the robot stays still until the live end's command "
+                                  "holds its term")
+                    outs += self._resend_tip(now)  # it may have subscribed after this round's tip went out
                 else:
+                    outs.append(self._event("leader_lost", 0, {"detected_by": "liveliness"}))
                     self.log.warning("the leader is gone; holding the robot still until it is back")
             self.leader_alive = alive
+            if not alive:
+                self.leader_in_loop, self.leader_token_tick = False, None
+            elif not self.tips:  # before the start, which waits for the token: the first round waits for the term
+                self.leader_in_loop = True
             return outs + self._progress(now)
         if key == self.k_recorder:
             self.recorder_alive = self.recorder_alive or alive  # only the start waits for it
@@ -281,6 +296,7 @@ class PlantCore(CoreBase):
             if _ != "cmd":
                 raise BadMessage("key", f"{_} on the plant's command subscription")
             (v, w), turn = self._rates(i, msg)
+            back = self._leader_answered(i) if msg.with_term and self.leader_token_tick is not None else []
             if self.s.mode == "lockstep":
                 if (msg.tick, msg.stage) != (self.tick, self.stage):
                     why = "future" if (msg.tick, msg.stage) > (self.tick, self.stage) else "stale"
@@ -292,8 +308,8 @@ class PlantCore(CoreBase):
                 if turn and msg.stage == 0:
                     self.turns[i] = turn
                 if self.round_open and not (self.expected & self.live) - self.round_cmds.keys():
-                    return self._close_round(now)
-                return []
+                    return back + self._close_round(now)
+                return back
             # realtime: an agent answers the sense of a tick: never a later one, and in order
             if msg.tick > self.tick:
                 raise BadMessage("future", f"cmd {i}: tick {msg.tick}, now {self.tick}")
@@ -310,6 +326,7 @@ class PlantCore(CoreBase):
                 self.latest_turns[i] = turn
             else:
                 self.latest_turns.pop(i, None)
+            return back
         except BadMessage as exc:
             self.rejects.reject(exc.reason, str(exc), now)
         return []
@@ -350,6 +367,25 @@ class PlantCore(CoreBase):
         return [self._event("control", 0, {"command": "stop", "sender": name}),
                 *self._progress(now)]
 
+    def _leader_answered(self, i: int) -> Outputs:
+        """The command of segment i holds the leader's term: if i is the live end and the leader's token came back
+        since the robot was held for it, the leader is in the loop again and this round moves (``leader_back``)."""
+        if i != self.end_named or not self.leader_alive:
+            return []
+        token_tick, self.leader_token_tick, self.leader_in_loop = self.leader_token_tick, None, True
+        self.log.info("the leader is back: its term is in segment %d's command of tick %d", i, self.tick)
+        return [self._event("leader_back", 0, {"detected_by": "term", "token_tick": token_tick})]
+
+    def _resend_tip(self, now: float) -> Outputs:
+        """Lockstep, a returned leader whose term has not come: the open round's tip again, every
+        ``RESEND_AFTER`` s (its subscription can reach the plant after its token; it ignores a tip it answered)."""
+        if self.s.mode != "lockstep" or not self.round_open or not self.tip_bytes:
+            return []
+        self.tip_resend_at = now + D.RESEND_AFTER
+        self.timer = min(self.timer, self.tip_resend_at) if self.timer is not None else self.tip_resend_at
+        self.tip_resends += 1
+        return [Publish(self.k_tip, self.tip_bytes)]
+
     def _rates(self, i: int, msg: Any) -> tuple[tuple[Vec, Vec], Vec]:
         """What a validated command asks of segment i: ``(v_i, omega_i)`` and its null-space turn (or none)."""
         v, w = tuple(msg.v), tuple(msg.omega)  # finite, 3 each (validated); arrays once per round
@@ -381,10 +417,13 @@ class PlantCore(CoreBase):
         if now - self.last_poll > D.SELF_PAUSE:  # this process was stopped or not scheduled: not the agents' silence
             self.deadline += now - self.last_poll
         self.last_poll = now
+        outs = self._resend_tip(now) if self.leader_token_tick is not None and now >= self.tip_resend_at else []
         if now < self.deadline:
             self.timer = min(self.deadline, now + D.POLL)
-            return []
-        return self._time_out(now)
+            if outs:
+                self.timer = min(self.timer, self.tip_resend_at)
+            return outs
+        return outs + self._time_out(now)
 
     def on_stop(self, now: float) -> Outputs:
         self.stop_asked = True
@@ -429,6 +468,7 @@ class PlantCore(CoreBase):
         stopping = self.stop_asked
         self.start_missing = [] if stopping else self.missing()
         self.leader_at_start = self.leader_alive or stopping
+        self.leader_in_loop = self.leader_alive
         if not self.live and not stopping:
             self.status = "no_agents"
             self.log.error("no segment agent joined within %g s; %s", self.s.start_timeout, self.no_agents_hint)
@@ -533,7 +573,8 @@ class PlantCore(CoreBase):
         t = self.tick * self.dt
         tick = self.tick
         realtime = self.realtime
-        outs: Outputs = [Publish(self.k_tip, codec.encode_tip(tick, stage, t, tip, r_end, self.n, end, realtime))]
+        self.tip_bytes, self.end_named = codec.encode_tip(tick, stage, t, tip, r_end, self.n, end, realtime), end
+        outs: Outputs = [Publish(self.k_tip, self.tip_bytes)]
         encode, keys = codec.encode_sense, self.k_sense
         for i in range(1, self.n + 1):
             link = links.get(i, ALONE)
@@ -593,6 +634,7 @@ class PlantCore(CoreBase):
         outs = publish(self.expected)
         self.round_opened = now
         self.last_poll = now
+        self.tip_resend_at = now + D.RESEND_AFTER
         self.deadline = now + self.s.cmd_timeout
         self.timer = min(self.deadline, now + D.POLL)
         return outs + self._progress(now)
@@ -631,7 +673,7 @@ class PlantCore(CoreBase):
             self.turns = {i: w for i, w in self.turns.items() if i in held}
         self.held_this_tick |= bool(self.live & self.silent)  # a live segment held still (stale_rounds)
         outs = self._rejoin(set(self.round_cmds) - self.expected)
-        if not self.leader_alive:
+        if not self.leader_in_loop:
             cmds = {}  # no goal: hold still (consensus alone would move the tip by O(dt^2) per step)
             self.turns = {}
         if self.on_rows:
@@ -737,7 +779,7 @@ class PlantCore(CoreBase):
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
         self._note_lateness(now)
         cmds = {i: (v, w) for i, (v, w, t_recv) in self.latest_cmds.items()
-                if i in self.live and i not in self.silent and self.leader_alive and now - t_recv <= self.stale}
+                if i in self.live and i not in self.silent and self.leader_in_loop and now - t_recv <= self.stale}
         self.turns = {i: t for i, t in self.latest_turns.items() if i in cmds}
         if self.on_rows:
             stepped = self._euler_rows(cmds)
@@ -783,6 +825,7 @@ class PlantCore(CoreBase):
             "worst_miss_ms": self.worst_late * 1e3 if self.deadline_misses else None,
             "rejected": self.rejects.total, "rejected_by_reason": self.rejects.by_reason,
             "dt": self.dt, "start_missing": self.start_missing, "start_without_leader": not self.leader_at_start,
+            "tip_resends": self.tip_resends,
             **latency_percentiles(self.tick_seconds), **latency_percentiles(self.sense_to_cmd, "sense_to_cmd"),
             **self.shape.summary(),
         }

@@ -168,7 +168,7 @@ class PccPlantCore(PlantCore):
         cmds = {i: c for i, c in self.round_cmds.items() if i in held}
         self.held_this_tick |= bool(self.live & self.silent)
         outs = self._rejoin(set(self.round_cmds) - self.expected)
-        if not self.leader_alive:
+        if not self.leader_in_loop:
             cmds = {}  # no goal: hold still
         outs += self._step_arm(cmds, now)
         self.tick_seconds.append(now - self.tick_started)
@@ -197,7 +197,7 @@ class PccPlantCore(PlantCore):
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
         self._note_lateness(now)
         cmds = {i: (lr, ar) for i, (lr, ar, t_recv) in self.latest_cmds.items()
-                if i in self.live and i not in self.silent and self.leader_alive and now - t_recv <= self.stale}
+                if i in self.live and i not in self.silent and self.leader_in_loop and now - t_recv <= self.stale}
         outs = self._step_arm(cmds, now)
         self.tick += 1
         return outs + self._realtime_publish(now)

@@ -151,6 +151,8 @@ class AgentCore(CoreBase):
         if key == self.k_leader:
             self.leader_alive = alive
             self.guard.reset("term")
+            if not alive:  # a realtime round never sums over the term of a leader gone (a new one sends its own)
+                self.latest_term = None
             return self._try_command(now)
         j = self.alive_keys.get(key)
         if j is None:
@@ -435,7 +437,9 @@ class AgentCore(CoreBase):
         pcc = self._realised(p, v, w, psi, now) if self.realise else None
         self.done_round = round_
         self.commands += 1
-        outs: Outputs = [Publish(self.k_cmd, codec.encode_cmd(round_[0], round_[1], self.i, v, w, null, pcc))]
+        with_term = have[2] is not None  # the plant resumes a run held for the leader on such a command
+        outs: Outputs = [Publish(self.k_cmd, codec.encode_cmd(round_[0], round_[1], self.i, v, w, null, pcc,
+                                                              with_term))]
         if self.realise == "exact" and self.sense[3]:  # the relay for the downstream neighbour: a second state
             self.relayed_bytes = codec.encode_state(round_[0], round_[1], self.i, p, rel, relay=self.sent_relay,
                                                     relayed=True)

@@ -23,6 +23,7 @@ import itertools
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 from bus_config.node.core import Notify, Outputs, Publish, Serve, Subscribe, Token, Watch
@@ -58,6 +59,8 @@ class Node:
     alive: bool = True
     frozen: bool = False
     delay: float = 0.0
+    token_lag: float = 0.0  # s liveliness changes take to reach this node (its links come up late)
+    subscribe_lag: float = 0.0  # s its subscriptions take to reach the publishers after it declares them
     last_due: float = -1.0  # the due time of its latest publication: a later one never overtakes it
     backlog: deque = field(default_factory=deque)  # inputs that arrived while frozen, in order
     timer_at: float | None = None
@@ -82,11 +85,13 @@ class Loopback:
 
     # ------------------------------------------------------------------ nodes
 
-    def add(self, name: str, core: Any) -> Node:
-        """Attach ``core`` as node ``name`` and apply its :meth:`start` outputs."""
+    def add(self, name: str, core: Any, *, subscribe_lag: float = 0.0) -> Node:
+        """Attach ``core`` as node ``name`` and apply its :meth:`start` outputs; ``subscribe_lag``: each of its
+        subscriptions takes hold that many s after it declares it (its tokens at once), as a process's
+        declarations can reach a publisher after its token has."""
         if name in self.nodes and self.nodes[name].alive:
             raise ValueError(f"a node named {name!r} is on the bus already")
-        node = Node(name, core)
+        node = Node(name, core, subscribe_lag=subscribe_lag)
         self.nodes[name] = node
         self._routes.clear()
         self._apply(node, core.start(self.now))
@@ -124,6 +129,10 @@ class Loopback:
     def set_delay(self, name: str, seconds: float) -> None:
         """Hold every later publication of node ``name`` back ``seconds`` (order kept)."""
         self.nodes[name].delay = seconds
+
+    def set_token_lag(self, name: str, seconds: float) -> None:
+        """Every later liveliness change reaches node ``name`` ``seconds`` after it reaches the others."""
+        self.nodes[name].token_lag = seconds
 
     # ------------------------------------------------------------------ from outside
 
@@ -232,15 +241,16 @@ class Loopback:
                 node.last_due = due
                 self._push(due, "msg", (node.name, out.key, out.payload))
             elif type(out) is Subscribe:
-                node.subs.append(out.key)
-                self._routes.clear()
-                self._notify_matching(out.key)
+                if node.subscribe_lag > 0:
+                    self._push(self.now + node.subscribe_lag, "call", (partial(self._subscribe, node, out.key),))
+                else:
+                    self._subscribe(node, out.key)
             elif type(out) is Watch:
                 node.watches.append(out.key)
                 for other in self.nodes.values():
                     for token in sorted(other.tokens):
                         if self._matching(out.key, token):
-                            self._push(self.now + self.latency, "live", (token, True, node))
+                            self._push(self.now + self.latency + node.token_lag, "live", (token, True, node))
             elif type(out) is Token:
                 if out.key not in node.tokens:
                     node.tokens.add(out.key)
@@ -252,6 +262,12 @@ class Loopback:
                 self._notify_matching(None)
             else:
                 raise TypeError(f"{node.name}: not a core output: {out!r}")
+
+    def _subscribe(self, node: Node, key: str) -> None:
+        if node.alive:
+            node.subs.append(key)
+            self._routes.clear()
+            self._notify_matching(key)
 
     def _notify_matching(self, new_sub: str | None) -> None:
         """Tell every node waiting on a key (:class:`Notify`) that has a subscriber now."""
@@ -293,7 +309,9 @@ class Loopback:
     def _deliver_liveliness(self, token: str, alive: bool, only: Node | None) -> None:
         targets: Iterable[Node] = (only,) if only is not None else list(self.nodes.values())
         for node in targets:
-            if node.alive:
+            if only is None and node.token_lag > 0:
+                self._push(self.now + node.token_lag, "live", (token, alive, node))
+            elif node.alive:
                 for expr in node.watches:
                     if self._matching(expr, token):
                         self._call(node, "on_liveliness", token, alive)

@@ -302,10 +302,12 @@ def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike
 
 
 def encode_cmd(tick: int, stage: int, index: int, v: ArrayLike, omega: ArrayLike,
-               null_omega: ArrayLike | None = None, pcc: Sequence[float] | None = None) -> bytes:
+               null_omega: ArrayLike | None = None, pcc: Sequence[float] | None = None,
+               with_term: bool = False) -> bytes:
     """Cmd (agent ``index`` -> plant); ``null_omega``: the shape term's null-space turn, or None; ``pcc``: the
-    realisation on a PCC plant, ``(L', a', psi', damping)``, or None."""
-    msg = pb.Cmd(tick=tick, stage=stage, index=index)
+    realisation on a PCC plant, ``(L', a', psi', damping)``, or None; ``with_term``: the live end's command
+    holds the leader's term."""
+    msg = pb.Cmd(tick=tick, stage=stage, index=index, with_term=with_term)
     msg.v.extend(_flat(v, 3, "v"))
     msg.omega.extend(_flat(omega, 3, "omega"))
     if null_omega is not None:

@@ -375,6 +375,35 @@ def test_a_frozen_leader_makes_the_run_crawl_then_hold_still_until_a_new_leader(
     assert E[-1] < 0.5 * E[100]
 
 
+@pytest.mark.parametrize(("token_lag", "subscribe_lag"), [(0.03, 0.01), (0.01, 0.04)])
+def test_a_restarted_leader_moves_no_round_before_its_term_is_in(token_lag: float, subscribe_lag: float) -> None:
+    """The new leader's token reaches the plant before the end agent (``token_lag``), and its tip subscription
+    takes hold after its token (``subscribe_lag``): the plant holds the robot until the end's command holds the
+    term, sends the open round's tip again for a leader that missed it, and every round after obeys -K E."""
+    cfg = run_cfg(duration=2.0)
+    run, trace = fault_run(cfg)
+    new_leader = LeaderCore(cfg.waypoints(), cfg.gain, cfg.gamma, log=run.log)
+
+    def restart() -> None:
+        run.bus.set_token_lag("seg5", token_lag)
+        run.bus.add("leader", new_leader, subscribe_lag=subscribe_lag)
+
+    run.on_tick(50, lambda: run.bus.kill("leader"))
+    run.on_tick(100, restart)
+    result = run.run()
+    (lost,) = [e.tick for e in trace.of("leader_lost")]
+    (back,) = trace.of("leader_back")
+    assert lost == 50 and json.loads(back.detail) == {"detected_by": "term", "token_tick": 100}
+    assert back.tick > 100  # the token alone moved nothing
+    tips = np.array(result["tips"])
+    assert np.all(tips[lost:back.tick + 1] == tips[lost]) and not np.array_equal(tips[back.tick + 1], tips[lost])
+    assert trace.of("stale") == []  # a leader deaf to the round's first tip heard it again: no round timed out
+    last = max(k for k in trace.tip if (k, 0) in trace.cmds and len(trace.cmds[(k, 0)]) == 5)
+    assert_tip_obeys_minus_k_e(trace, range(back.tick, last + 1), lambda k: [1, 2, 3, 4, 5], np.array(TARGET_3D),
+                               cfg.gain)
+    assert np.all(np.diff(error_norm(tips[back.tick:], np.array(TARGET_3D))) < 0)  # Edot = -K E: every tick closer
+
+
 def test_a_restarted_leader_resumes_at_the_waypoint_nearest_the_tip() -> None:
     """A tracking run: the leader dies between waypoints 1 and 2, the robot holds still, and the restarted
     leader (resume) takes up the waypoint nearest the held tip, not the first, and the run reaches the last."""

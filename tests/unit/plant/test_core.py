@@ -53,17 +53,21 @@ class Plant:
         return outs
 
     def cmd(self, i: int, now: float, tick: int | None = None, stage: int | None = None,
-            v: list[float] | None = None, w: list[float] | None = None) -> Outputs:
+            v: list[float] | None = None, w: list[float] | None = None, term: bool = True) -> Outputs:
+        """Segment i's command; the live end's holds the leader's term (``term``), as an end agent's does while
+        it sees the leader."""
         tick = self.core.tick if tick is None else tick
         stage = self.core.stage if stage is None else stage
-        payload = codec.encode_cmd(tick, stage, i, v if v is not None else V[i], w if w is not None else W[i])
+        with_term = term and i == self.core.end_named
+        payload = codec.encode_cmd(tick, stage, i, v if v is not None else V[i], w if w is not None else W[i],
+                                   with_term=with_term)
         return self._take(self.core.on_message(K.cmd(i), payload, now))
 
-    def answer(self, now: float, who: tuple[int, ...] | None = None) -> Outputs:
+    def answer(self, now: float, who: tuple[int, ...] | None = None, term: bool = True) -> Outputs:
         """Every segment in ``who`` (all) commands its fixed rates for the current round."""
         outs: Outputs = []
         for i in who if who is not None else range(1, self.s.segments + 1):
-            outs += self.cmd(i, now)
+            outs += self.cmd(i, now, term=term)
         return outs
 
     def timer(self, now: float) -> Outputs:
@@ -434,12 +438,50 @@ def test_while_the_leader_is_gone_the_robot_is_held_exactly_still() -> None:
     (lost,) = events(plant.live(K.leader_alive(), False, 0.1), "leader_lost")
     assert json.loads(lost.detail) == {"detected_by": "liveliness"}
     for _ in range(2):
-        plant.answer(0.1)  # the agents still answer (without a term)
+        plant.answer(0.1, term=False)  # the agents still answer (without a term)
         p, R = state(plant.core)
         assert np.array_equal(p, held[0]) and np.array_equal(R, held[1])
-    assert events(plant.live(K.leader_alive(), True, 0.2), "leader_back")
-    plant.answer(0.2)
+    back = plant.live(K.leader_alive(), True, 0.2)
+    assert not events(back, "leader_back")  # its token alone: the end may not have seen it, nor it the tip
+    assert rounds(back) == [(3, 0)]  # the open round's tip again, for a leader that subscribed after it
+    plant.answer(0.2, term=False)  # the end agent had not seen the token: a round of consensus alone
+    p, R = state(plant.core)
+    assert np.array_equal(p, held[0]) and np.array_equal(R, held[1])
+    (resumed,) = events(plant.answer(0.2), "leader_back")  # the end's command holds the term: this round moves
+    assert resumed.tick == 4 and json.loads(resumed.detail) == {"detected_by": "term", "token_tick": 3}
     assert not np.array_equal(state(plant.core)[0], held[0])
+
+
+def test_a_returned_leader_is_sent_the_open_rounds_tip_until_its_term_comes() -> None:
+    """Lockstep: the end agent waits for the new leader's term, which needs the tip; the plant sends it again
+    every RESEND_AFTER s until the end's command holds the term, and no more after."""
+    plant = running()
+    plant.answer(0.0)
+    plant.live(K.leader_alive(), False, 0.05)
+    plant.answer(0.1, term=False)  # round 2 opens at 0.1
+    (again,) = decoded(plant.live(K.leader_alive(), True, 0.15), "tip")
+    assert (again.tick, again.stage) == (2, 0)
+    resent = decoded(plant.poll_until(0.15 + 2.5 * D.RESEND_AFTER), "tip")
+    assert [(m.tick, m.stage) for m in resent] == [(2, 0), (2, 0)]  # RESEND_AFTER and twice it after the token
+    assert all(m.SerializeToString() == again.SerializeToString() for m in resent)
+    assert plant.core.stats()["tip_resends"] == 3
+    assert events(plant.answer(0.3), "leader_back")  # the term is in: the next tip is the next tick's, sent once
+    assert decoded(plant.poll_until(0.3 + 0.9 * plant.s.cmd_timeout), "tip") == []
+    assert plant.core.stats()["tip_resends"] == 3
+
+
+def test_a_term_from_a_segment_not_the_live_end_does_not_resume_the_robot() -> None:
+    plant = running()
+    plant.answer(0.0)
+    held = state(plant.core)
+    plant.live(K.leader_alive(), False, 0.1)
+    plant.live(K.leader_alive(), True, 0.2)
+    assert plant.core.end_named == 3
+    payload = codec.encode_cmd(plant.core.tick, 0, 1, V[1], W[1], with_term=True)
+    outs = plant._take(plant.core.on_message(K.cmd(1), payload, 0.2))
+    outs += plant.answer(0.2, (2, 3), term=False)
+    assert rounds(outs) == [(2, 0)] and not events(outs, "leader_back")
+    assert np.array_equal(state(plant.core)[0], held[0])
 
 
 def test_rk4_plays_four_rounds_per_tick_and_steps_as_the_integrator() -> None:
