@@ -12,6 +12,10 @@ Topologies (endpoints are given at open time, never in the profile files):
   process opens ``profile="client", connect=[...]``; all traffic goes through
   the router.
 
+Links (a launcher's peers on one machine, :data:`LINKS`): ``tcp`` on 127.0.0.1, or ``unix``: the plant
+listens on ``unixsock-stream/<dir>/plant.sock`` and every other process on a socket of its own in the same
+directory (:func:`unix_endpoint`), so that the mesh gossip builds runs over unix sockets too.
+
 Environment fallbacks: ``CONCORD_PROFILE``, ``CONCORD_LISTEN``,
 ``CONCORD_CONNECT`` (comma-separated endpoints) and ``CONCORD_ROBOT``.
 """
@@ -23,6 +27,7 @@ import json
 import os
 import re
 import socket
+import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -104,6 +109,39 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+LINKS = D.LINKS  # how a launcher's peers on one machine reach each other (docs/design.md, "Links")
+#: the longest path a unix socket may have (Linux: sun_path holds 108 bytes with the NUL)
+UNIX_PATH_MAX = 107
+
+
+def socket_dir() -> Path:
+    """A new private directory for one run's unix sockets, under /tmp so that their paths stay short."""
+    return Path(tempfile.mkdtemp(prefix="concord-", dir="/tmp" if os.path.isdir("/tmp") else None))
+
+
+def unix_endpoint(directory: str | os.PathLike[str], name: str) -> str:
+    """The endpoint of process ``name``'s unix socket in ``directory``; ValueError if its path is too long."""
+    path = f"{os.fspath(directory)}/{name}.sock"
+    if len(path.encode()) > UNIX_PATH_MAX:
+        raise ValueError(f"unix socket path {path!r} is longer than {UNIX_PATH_MAX} bytes")
+    return f"unixsock-stream/{path}"
+
+
+def listening(endpoint: str) -> bool:
+    """Whether something accepts connections on ``tcp/HOST:PORT`` or ``unixsock-stream/PATH`` right now."""
+    proto, _, address = endpoint.partition("/")
+    if proto == "unixsock-stream":
+        family, target = socket.AF_UNIX, address
+    elif proto in ("tcp", "tls"):
+        host, _, port = address.rpartition(":")
+        family, target = socket.AF_INET, (host.strip("[]"), int(port))  # type: ignore[assignment]
+    else:
+        raise ValueError(f"cannot tell whether {endpoint!r} listens: tcp, tls or unixsock-stream only")
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex(target) == 0
 
 
 def split_endpoints(value: str | Iterable[str] | None) -> list[str]:

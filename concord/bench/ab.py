@@ -68,7 +68,7 @@ def concord_loop(segments: int, ticks: int, variant: Variant, limit: float | Non
     limit = trial_limit(ticks) if limit is None else limit
     cfg = make_config(None, {"segments": segments, "duration": ticks * 0.01, "dt": 0.01, "mode": "lockstep"})
     with variant_environment(variant), tempfile.TemporaryDirectory(prefix="concord-ab-") as tmp:
-        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False,
+        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False, link=variant.link,
                                                          start_timeout=TRIAL_START_TIMEOUT))
         timed_out = threading.Event()
 

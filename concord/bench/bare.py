@@ -26,6 +26,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import struct
 import subprocess
 import sys
@@ -54,11 +55,13 @@ PORT_ATTEMPTS = 3
 LIFETIME_S = START_TIMEOUT_S + MAX_DURATION_S + 60.0
 
 
-def _bus(endpoint: str, listen: bool, name: str):
-    """A peer session on loopback, opened and delivered as every concord process's (``transport.bus.Bus``)."""
+def _bus(endpoint: str, listen: bool, name: str, own: str | None = None):
+    """A peer session on loopback, opened and delivered as every concord process's (``transport.bus.Bus``);
+    ``own``: an endpoint this process listens on too (a unix socket of its own, as ``concord up --link unix``)."""
     from bus_config.transport.bus import Bus
 
-    return Bus.open("peer", [endpoint] if listen else [], [] if listen else [endpoint], robot="bench", name=name)
+    mine = [endpoint] if listen else ([own] if own else [])
+    return Bus.open("peer", mine, [] if listen else [endpoint], robot="bench", name=name)
 
 
 class _CommandsByCondition:
@@ -299,12 +302,12 @@ def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
             "plant_cpu_s": cpu}
 
 
-def run_agent(endpoint: str, segments: int, index: int, realtime: bool = False) -> None:
+def run_agent(endpoint: str, segments: int, index: int, realtime: bool = False, own: str | None = None) -> None:
     """Sense k in, state k out; the neighbours' states (and at the end the term) of k in, command k out.
 
     ``realtime``: the command goes out with the state, from the neighbours' newest states (and term), as a
     realtime agent answers (``segment_agent.core``)."""
-    bus = _bus(endpoint, False, f"bare-seg{index}")
+    bus = _bus(endpoint, False, f"bare-seg{index}", own)
     state = bus.publisher(f"bare/{index}/state", express=True, drop=realtime)
     cmd = bus.publisher(f"bare/{index}/cmd", express=True, drop=realtime)
     neighbours = [j for j in (index - 1, index + 1) if 1 <= j <= segments]
@@ -357,9 +360,9 @@ def run_agent(endpoint: str, segments: int, index: int, realtime: bool = False) 
     bus.close()
 
 
-def run_leader(endpoint: str, realtime: bool = False) -> None:
+def run_leader(endpoint: str, realtime: bool = False, own: str | None = None) -> None:
     """The tip in, the term out (to the end agent)."""
-    bus = _bus(endpoint, False, "bare-leader")
+    bus = _bus(endpoint, False, "bare-leader", own)
     term, done = bus.publisher("bare/term/u", express=True, drop=realtime), threading.Event()
 
     def on_tip(_key: str, payload: bytes) -> None:
@@ -414,12 +417,18 @@ class _PortTakenError(Exception):
 def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant: Variant | dict[str, str] | None,
                   realtime: bool) -> dict:
     """One try of :func:`_run_set`: every process is reaped, by its PID, whatever happens."""
-    from bus_config.transport.session import free_port
+    from bus_config.transport.session import free_port, socket_dir, unix_endpoint
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    chosen = None if isinstance(variant, dict) else variant or VARIANTS["default"]
+    sockets = socket_dir() if chosen is not None and chosen.link == "unix" else None
+    endpoint = unix_endpoint(sockets, "plant") if sockets else f"tcp/127.0.0.1:{free_port()}"
     base = [sys.executable, "-m", "concord.bench.bare", "--endpoint", endpoint, "--segments", str(segments)]
     mode = ["--realtime"] if realtime else []
-    env = variant if isinstance(variant, dict) else (variant or VARIANTS["default"]).env()
+
+    def own(name: str) -> list[str]:
+        return ["--listen", unix_endpoint(sockets, name)] if sockets else []
+
+    env = variant if isinstance(variant, dict) else chosen.env()  # type: ignore[union-attr]
     cpu0, wall0 = children_cpu_seconds(), time.monotonic()
     plant: subprocess.Popen | None = None
     others: list[subprocess.Popen] = []
@@ -427,8 +436,9 @@ def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant:
         plant = subprocess.Popen([*base, "--role", "plant", *plant_args], stdout=subprocess.PIPE, text=True,
                                  env=env)
         for i in range(1, segments + 1):
-            others.append(subprocess.Popen([*base, "--role", "agent", "--index", str(i), *mode], env=env))
-        others.append(subprocess.Popen([*base, "--role", "leader", *mode], env=env))
+            others.append(subprocess.Popen([*base, "--role", "agent", "--index", str(i), *mode, *own(f"seg{i}")],
+                                           env=env))
+        others.append(subprocess.Popen([*base, "--role", "leader", *mode, *own("leader")], env=env))
         out, _ = plant.communicate(timeout=timeout)
         if plant.returncode == 0:
             for proc in others:  # they leave on the plant's quit message
@@ -438,6 +448,8 @@ def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant:
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait()
+        if sockets is not None:
+            shutil.rmtree(sockets, ignore_errors=True)
     if plant.returncode == EXIT_NO_BUS:
         raise _PortTakenError
     if plant.returncode:
@@ -453,6 +465,16 @@ def _bad_flags(args: argparse.Namespace) -> str | None:
     """What is wrong with the flags, as one line (None: nothing)."""
     if args.segments < 1 or args.ticks < 1 or not 1 <= args.index <= args.segments:
         return "need --segments >= 1, --ticks >= 1 and 1 <= --index <= N"
+    if args.listen is not None:
+        if args.role == "plant":
+            return "--listen is an agent's or the leader's (the plant listens on --endpoint)"
+        from bus_config.transport.session import split_endpoints
+
+        try:
+            if len(split_endpoints(args.listen)) != 1:
+                return "--listen takes one endpoint"
+        except ValueError as exc:
+            return f"--listen: {exc}"
     if args.rate is None:
         given = [flag for flag, value in (("--duration", args.duration), ("--rt-priority", args.rt_priority))
                  if value is not None]
@@ -494,6 +516,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rt-priority", type=int, dest="rt_priority",
                         help="plant, realtime: its threads' SCHED_FIFO priority (default 0: the OS's scheduling)")
     parser.add_argument("--realtime", action="store_true", help="agent, leader: answer as in a realtime run")
+    parser.add_argument("--listen", help="agent, leader: also listen on this endpoint (a unix socket of its own)")
     args = parser.parse_args(argv)
     problem = _bad_flags(args)
     if problem:
@@ -516,9 +539,9 @@ def main(argv: list[str] | None = None) -> int:
                                          args.duration or DEFAULT_DURATION_S, args.rt_priority or D.RT_PRIORITY))
             print(json.dumps(result), flush=True)
         elif args.role == "agent":
-            run_agent(args.endpoint, args.segments, args.index, args.realtime)
+            run_agent(args.endpoint, args.segments, args.index, args.realtime, args.listen)
         else:
-            run_leader(args.endpoint, args.realtime)
+            run_leader(args.endpoint, args.realtime, args.listen)
     except BusUnavailableError as exc:  # e.g. the plant's port taken: the caller may try another
         print(f"bench_bare: error: {exc}", file=sys.stderr)
         return EXIT_NO_BUS

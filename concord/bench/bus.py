@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import shutil
 import subprocess
 import sys
 import threading
@@ -98,21 +99,25 @@ def bus_floor(round_trips: int = 2000, variant: Variant | None = None) -> dict:
 
     ``variant``: how both processes move their messages (None: the default).
     """
-    from bus_config.transport.session import free_port
+    from bus_config.transport.session import free_port, socket_dir, unix_endpoint
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "concord.bench.bus", "--round-trips", str(round_trips), "--endpoint", endpoint]
     variant = variant or VARIANTS["default"]
+    sockets = socket_dir() if variant.link == "unix" else None
+    endpoint = unix_endpoint(sockets, "pong") if sockets else f"tcp/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "concord.bench.bus", "--round-trips", str(round_trips), "--endpoint", endpoint]
     env = variant.env()
-    procs = [subprocess.Popen([*cmd, "--role", role], stdout=subprocess.PIPE, text=True, env=env)
-             for role in ("pong", "ping")]
+    procs = []
     try:
+        for role in ("pong", "ping"):
+            procs.append(subprocess.Popen([*cmd, "--role", role], stdout=subprocess.PIPE, text=True, env=env))
         outs = [p.communicate(timeout=180)[0] for p in procs]
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
                 p.wait()
+        if sockets is not None:
+            shutil.rmtree(sockets, ignore_errors=True)
     if any(p.returncode for p in procs):
         raise RuntimeError(f"the ping-pong processes failed (exit {[p.returncode for p in procs]})")
     pong, ping = (json.loads(out.strip().splitlines()[-1]) for out in outs)
@@ -129,7 +134,8 @@ def bus_floor(round_trips: int = 2000, variant: Variant | None = None) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m concord.bench.bus", description=__doc__.splitlines()[0])
     parser.add_argument("--role", choices=("ping", "pong"), required=True)
-    parser.add_argument("--endpoint", required=True, help="tcp/127.0.0.1:PORT (pong listens, ping connects)")
+    parser.add_argument("--endpoint", required=True,
+                        help="tcp/127.0.0.1:PORT or unixsock-stream/PATH (pong listens, ping connects)")
     parser.add_argument("--round-trips", type=int, default=2000)
     args = parser.parse_args(argv)
     if args.round_trips < 1:

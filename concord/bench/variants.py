@@ -1,9 +1,11 @@
 """Ways of moving a message that the benchmarks compare: the thread that delivers it, zenoh's runtimes,
-the thread that writes it, and where the plant waits for its commands (docs/bench_loop.md).
+the thread that writes it, where the plant waits for its commands, and the link between the processes
+(docs/bench_loop.md).
 
-A :class:`Variant` reaches a benchmark's child processes through their environment only
-(``CONCORD_SUBSCRIBE``, ``CONCORD_LOWLATENCY``, ``CONCORD_PLANT_WAIT``, ``ZENOH_RUNTIME``), so the same
-variant runs the bare loop, the bus floor and concord itself.
+A :class:`Variant` reaches a benchmark's child processes through their environment
+(``CONCORD_SUBSCRIBE``, ``CONCORD_LOWLATENCY``, ``CONCORD_PLANT_WAIT``, ``ZENOH_RUNTIME``) and, for the link,
+through the endpoints each benchmark gives them (:attr:`Variant.link`), so the same variant runs the bare
+loop, the bus floor and concord itself.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ class Variant:
     runtime: str | None = None  # a ZENOH_RUNTIME value; None: concord's (bus_config.defaults.ZENOH_RUNTIME)
     lowlatency: bool = False  # transport/unicast/lowlatency (puts written on the calling thread)
     plant_wait: str = "condition"  # the bare plant: a Condition set by the pump, or its own channel
+    link: str = D.LINK  # tcp on 127.0.0.1, or unix sockets (bus_config.defaults.LINKS)
     about: str = ""
 
     def __post_init__(self) -> None:
@@ -37,11 +40,14 @@ class Variant:
             raise ValueError(f"variant {self.name}: unknown delivery {self.delivery!r}")
         if self.plant_wait not in PLANT_WAITS:
             raise ValueError(f"variant {self.name}: unknown plant wait {self.plant_wait!r}")
+        if self.link not in D.LINKS:
+            raise ValueError(f"variant {self.name}: unknown link {self.link!r}")
 
     def env(self, base: dict[str, str] | None = None) -> dict[str, str]:
         """``base`` (default: this process's environment) with this variant's settings and no others."""
         env = dict(os.environ if base is None else base)
-        for var in ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_PLANT_WAIT"):
+        for var in ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_PLANT_WAIT",
+                    "CONCORD_LISTEN", "CONCORD_CONNECT"):  # endpoints: each benchmark gives its own
             env.pop(var, None)
         if self.runtime is not None:
             env["ZENOH_RUNTIME"] = self.runtime
@@ -57,6 +63,8 @@ class Variant:
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh on one thread"),
     Variant("zenoh", runtime=ZENOH_OWN_RUNTIME, about="zenoh's own runtimes: tx, rx and the others apart"),
+    Variant("tcp", link="tcp", about="zenoh on one thread, every link tcp on 127.0.0.1"),
+    Variant("unix", link="unix", about="zenoh on one thread, every link a unix socket (each process listens on one)"),
     Variant("callback", delivery="callback", about="zenoh-python's callback thread fed by a queue"),
     Variant("direct", delivery="direct", about="callbacks run on zenoh's receive thread (no hand-off)"),
     Variant("rx1", runtime="(rx: (worker_threads: 1))", about="zenoh's receive runtime on one worker thread"),

@@ -17,6 +17,8 @@ from bus_config.defaults import (
     EXIT_NOT_CONVERGED,
     EXIT_OK,
     EXIT_RUN_FAILED,
+    LINK,
+    LINKS,
     MAX_REALTIME_RATE,
     PEER_MAX_SEGMENTS,
     RT_PRIORITY,
@@ -158,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--topology", choices=("peer", "router"),
                     help=f"peer: the plant listens, every process a zenoh peer; router: a router process, every "
                          f"process its client (default: peer up to {PEER_MAX_SEGMENTS} segments, router above)")
+    up.add_argument("--link", choices=LINKS,
+                    help=f"peer topology: how the processes reach each other, tcp on 127.0.0.1 or unix sockets "
+                         f"(default {LINK})")
     up.add_argument("--secure", action="store_true",
                     help="router with authentication and access control, every process its own identity "
                          "(fresh credentials in <run-dir>/creds unless --creds; docs/secure.md)")
@@ -337,6 +342,8 @@ def _run_lines(summary: dict) -> list[str]:
                      f"{summary.get('start_timeout'):g} s")
     if summary.get("topology") == "router" and not summary.get("secure"):
         lines.append("bus: router topology (a router process, every other process its client)")
+    if summary.get("link") == "unix":
+        lines.append("bus: peers over unix sockets (--link unix)")
     if summary.get("status") not in (None, "ok"):
         lines.append(f"status {summary['status']}")
     secure = summary.get("secure")
@@ -521,6 +528,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         peers = cfg.segments + 2 + (not args.no_record)  # the plant, the agents, the leader (and the recorder)
         print(f"concord: note: {cfg.segments} segments: the router topology (a mesh of {peers} zenoh "
               "peers, each linked to every other, stalls here); --topology peer to insist", file=sys.stderr)
+    if args.link == "unix" and (secure_run or topology != "peer"):
+        raise ConfigError("--link unix: the open peer topology only (not with --topology router, --secure or --tls)")
+    link = args.link or (LINK if topology == "peer" and not secure_run else "tcp")
     made_run_dir = not run_dir.exists()
     writable_dir("--run-dir", run_dir)
     secure, secure_info = {}, None
@@ -543,7 +553,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                start_timeout=args.start_timeout, rt_priority=args.rt_priority,
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
-                                               bridge=cfg.repair == "bridge"))
+                                               bridge=cfg.repair == "bridge", link=link))
     print(f"concord up: {_run_goal(cfg, waypoints)}; {cfg.segments + 2 + launcher.opts.recording} processes; "
           f"run directory {run_dir}", flush=True)
     try:
@@ -568,6 +578,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             print_run_end("ended_early" if launcher.interrupted is not None else "cut_short", code, run_dir)
         return code
     summary["topology"] = secure.get("topology", "peer")
+    summary["link"] = link
     if secure_info is not None:
         summary["secure"] = secure_info
     for miss in summary.get("faults_not_fired") or []:

@@ -12,8 +12,8 @@ from __future__ import annotations
 import json
 import os
 import queue
+import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -34,7 +34,7 @@ from bus_config.defaults import (
 )
 from bus_config.node.files import write_atomically
 from bus_config.node.proc import parse_stats
-from bus_config.transport.session import free_port
+from bus_config.transport.session import LINKS, free_port, listening, socket_dir, unix_endpoint
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig
 from concord.sim.pcc import pcc_fields
@@ -122,6 +122,13 @@ class Launch:
     router_profile: str = "router"
     profiles: dict[str, str] = field(default_factory=dict)
     scheme: str = "tcp"  # link protocol of the endpoint: tcp, or tls (the profiles carry the certificates)
+    link: str = D.LINK  # peers: over tcp on 127.0.0.1, or unix sockets (bus_config.transport.session.LINKS)
+
+    def __post_init__(self) -> None:
+        if self.link not in LINKS:
+            raise ValueError(f"--link {self.link!r}: use one of {', '.join(LINKS)}")
+        if self.link == "unix" and (self.topology != "peer" or self.scheme != "tcp"):
+            raise ValueError("--link unix is for the open peer bus: not with --topology router, --secure or --tls")
 
     @property
     def serving(self) -> bool:
@@ -172,15 +179,13 @@ def default_run_dir(cfg: RunConfig) -> Path:
     return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
 
-def _wait_port(port: int, proc: subprocess.Popen, timeout: float) -> bool:
+def _wait_listening(endpoint: str, proc: subprocess.Popen, timeout: float) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             return False
-        with socket.socket() as s:
-            s.settimeout(0.2)
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return True
+        if listening(endpoint):
+            return True
         time.sleep(0.02)
     return False
 
@@ -192,8 +197,12 @@ class Launcher:
         self.cfg, self.waypoints, self.opts = cfg, waypoints, opts
         self.run_dir = opts.run_dir
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
-        self.port = free_port()
-        self.endpoint = f"{opts.scheme}/127.0.0.1:{self.port}"
+        self.sockets: Path | None = None  # --link unix: the run's socket directory (removed after the run)
+        if opts.link == "unix":
+            self.sockets = socket_dir()
+            self.endpoint = unix_endpoint(self.sockets, "plant")
+        else:
+            self.endpoint = f"{opts.scheme}/127.0.0.1:{free_port()}"
         self.children = opts.children
         self.replaced: list[Child] = []  # children a restart fault replaced (their log goes on in the same file)
         self.interrupted: int | None = None
@@ -230,8 +239,14 @@ class Launcher:
         """Every child started so far, name -> PID (restarted children keep their newest PID)."""
         write_atomically(self.run_dir / PIDS_FILE, json.dumps({name: c.pid for name, c in self.children.items()}))
 
+    def own_listen(self, name: str) -> list[str]:
+        """What session ``name`` listens on: with --link unix a socket of its own, whose endpoint gossip gives
+        the others (so every link of the mesh is a unix socket); else nothing (zenoh's default)."""
+        return [unix_endpoint(self.sockets, name)] if self.sockets is not None else []
+
     def bus_args(self, name: str = "") -> list[str]:
-        return ["--robot", self.opts.robot, "--connect", self.endpoint, *self.profile_args(name)]
+        own = ["--listen", *self.own_listen(name)] if self.sockets is not None and name else []
+        return ["--robot", self.opts.robot, "--connect", self.endpoint, *own, *self.profile_args(name)]
 
     def profile_args(self, name: str) -> list[str]:
         """``--profile`` of child ``name`` in the router topology (none with peers: the default profile)."""
@@ -248,7 +263,7 @@ class Launcher:
         """The router topology's router (first up, last down); every process connects to it."""
         router = self.spawn("router", "bus_config.transport.router", ["--profile", self.opts.router_profile,
                                                             "--listen", self.endpoint])
-        if not _wait_port(self.port, router.popen, 30.0):
+        if not _wait_listening(self.endpoint, router.popen, 30.0):
             raise RuntimeError(f"the router did not start listening on {self.endpoint}; see {router.log_path}")
         return router
 
@@ -279,7 +294,7 @@ class Launcher:
             *(["--bridge"] if self.opts.bridge else []),
             *(["--robot-file", str(self.write_robot())] if cfg.robot is not None else []),
         ])
-        if not router and not _wait_port(self.port, plant.popen, 30.0):
+        if not router and not _wait_listening(self.endpoint, plant.popen, 30.0):
             if plant.popen.poll() is not None and self.result_path.exists():
                 return  # it listened and ended before we looked (a start timeout shorter than a poll): see its result
             raise RuntimeError(f"the plant did not start listening on {self.endpoint}; see {plant.log_path}")
@@ -340,8 +355,8 @@ class Launcher:
         detail = {**self.cfg.to_dict(), "robot": self.opts.robot, "cmd_timeout": self.opts.cmd_timeout,
                   "stale": self.opts.stale, "ticks": self.cfg.ticks, "initial_length": self.cfg.initial_length,
                   "record": str(self.opts.record) if self.opts.record else None, "source": "concord up"}
-        with Bus.open(self.monitor_profile, listen=[], connect=[self.endpoint], robot=self.opts.robot,
-                      name="launcher") as bus:
+        with Bus.open(self.monitor_profile, listen=self.own_listen("launcher-config"), connect=[self.endpoint],
+                      robot=self.opts.robot, name="launcher") as bus:
             pub = bus.publisher(bus.keys.event())
             if self.opts.topology == "peer":
                 # The plant subscribes to events too, so a match alone may be the plant's: wait for the link to
@@ -378,8 +393,8 @@ class Launcher:
         from bus_config.wire import codec
         from concord.faults.inject import Injector
 
-        bus = Bus.open(self.monitor_profile, listen=[], connect=[self.endpoint], robot=self.opts.robot,
-                       name="launcher")
+        bus = Bus.open(self.monitor_profile, listen=self.own_listen("launcher"), connect=[self.endpoint],
+                       robot=self.opts.robot, name="launcher")
         self.monitor = bus
         self.injector = Injector(self, self.opts.faults, self.cfg.dt)  # realtime: time_scale / rate (make_config)
         self.pub_event = bus.publisher(bus.keys.event())
@@ -553,6 +568,7 @@ class Launcher:
                 self.start_faults()
             if running and self.opts.monitor:
                 bar = Progress(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile, tty=self.opts.progress,
+                               listen=self.own_listen("progress"),
                                events=self.events)
                 bar.waypoints = len(self.waypoints)
             code = self.wait_plant(bar.draw if bar else None)
@@ -564,6 +580,8 @@ class Launcher:
             if self.monitor is not None:
                 self.monitor.close()
             self.stop_all()
+            if self.sockets is not None:
+                shutil.rmtree(self.sockets, ignore_errors=True)
             for s, h in old.items():
                 signal.signal(s, h)
         if code is None:
@@ -763,7 +781,7 @@ class Progress:
     """
 
     def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer", tty: bool = True,
-                 events: list | None = None) -> None:
+                 events: list | None = None, listen: list[str] | None = None) -> None:
         from bus_config.transport.bus import Bus
         from bus_config.wire import codec
 
@@ -771,7 +789,7 @@ class Progress:
         self.events = events if events is not None else []  # every event of the run: (receive ns, event)
         self.tick, self.error, self.waypoint, self.waypoints = -1, float("nan"), 0, 1
         self.next_line = time.monotonic() + PROGRESS_EVERY
-        self.bus = Bus.open(profile, listen=[], connect=[endpoint], robot=robot, name="progress")
+        self.bus = Bus.open(profile, listen=listen or [], connect=[endpoint], robot=robot, name="progress")
 
         def on_term(_key: str, payload: bytes) -> None:
             try:

@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from proc_helpers import require_root
@@ -66,6 +67,25 @@ def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.
     assert len(started) == 3 + 2  # plant, 3 agents, leader
     # Every process ended on its own (the agents and the leader on the plant's quit message), exit 0.
     assert [proc.returncode for proc, _env in started] == [0] * 5
+    # the link: unix sockets, the plant's and one more for each other process (its own), removed after
+    sockets = [arg for proc, _env in started for arg in proc.args if str(arg).startswith("unixsock-stream/")]
+    assert len(sockets) == (5 + 4 if variant.link == "unix" else 0) and len(set(sockets)) == (5 if sockets else 0)
+    assert not any(Path(s.removeprefix("unixsock-stream/")).parent.exists() for s in sockets)
+
+
+@pytest.mark.parametrize("link", ["tcp", "unix"])
+def test_the_bus_floor_runs_on_either_link_and_leaves_nothing(link: str,
+                                                             started: list[tuple[subprocess.Popen, dict]]) -> None:
+    from concord.bench.bus import bus_floor
+
+    result = bus_floor(300, VARIANTS[link])
+    assert result["variant"] == link and result["round_trips"] == 300
+    assert result["rtt_us"] > 0 and result["cpu_per_message_us"] == pytest.approx(result["cpu_per_round_trip_us"] / 2)
+    endpoints = [arg for proc, _env in started for arg in proc.args if str(arg).startswith(("tcp/", "unixsock"))]
+    assert len(endpoints) == 2 and endpoints[0] == endpoints[1]  # pong listens where ping connects
+    assert endpoints[0].startswith("unixsock-stream//tmp/concord-" if link == "unix" else "tcp/127.0.0.1:")
+    assert [proc.returncode for proc, _env in started] == [0, 0]
+    assert not Path(endpoints[0].removeprefix("unixsock-stream/")).parent.exists() or link == "tcp"
 
 
 def test_a_bare_plant_whose_port_is_taken_is_started_again_on_another(

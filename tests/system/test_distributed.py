@@ -45,6 +45,48 @@ def test_lockstep_equals_in_process_simulation(tmp_path: Path) -> None:
     assert dist["rejected_messages"] == 0
 
 
+def established_links(pid: int) -> tuple[int, int]:
+    """How many of process ``pid``'s sockets are established TCP connections, and how many unix sockets."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[len("socket:["):-1])
+    tcp = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as f:
+            tcp |= {row.split()[9] for row in f.readlines()[1:] if row.split()[3] == "01"}  # 01: ESTABLISHED
+    with open("/proc/net/unix") as f:
+        unix = {row.split()[6] for row in f.readlines()[1:] if len(row.split()) > 6}
+    return len(inodes & tcp), len(inodes & unix)
+
+
+def test_a_run_on_unix_sockets_equals_the_simulation_and_links_no_tcp(tmp_path: Path) -> None:
+    """``--link unix``: every process listens on a socket of its own, so the whole mesh (the recorder's and the
+    launcher's links too) runs without one TCP connection; the run is the simulation's bit for bit, and its socket
+    directory is gone after it."""
+    flags = ["--segments", "5", "--target", "-2", "2.5", "--duration", "30", "--json"]
+    ref = last_json(run_cli(["sim", *flags]).stdout)
+    run_dir = tmp_path / "run"
+    with Up([*flags, "--link", "unix", "--cmd-timeout", "30"], run_dir) as up:
+        pids = up.wait_children(8)
+        up.wait_log("plant", "start:")
+        links = {name: established_links(pid) for name, pid in pids.items() if pid_alive(pid)}
+        endpoint = endpoint_of(run_dir)
+        assert up.wait(timeout=600) in (0, 1), up.stderr[-2000:]
+        dist = up.summary()
+    assert endpoint.startswith("unixsock-stream//tmp/concord-") and endpoint.endswith("/plant.sock")
+    assert len(links) == 8 and all(tcp == 0 and unix >= 7 for tcp, unix in links.values()), links  # 7 peers each
+    assert not Path(endpoint.removeprefix("unixsock-stream/")).parent.exists()
+    assert dist["link"] == "unix" and dist["ticks"] == ref["ticks"] == 3000
+    for key in CONTRACT:
+        assert dist[key] == ref[key], key  # bit for bit
+    assert dist["stale_rounds"] == 0 and dist["rejected_messages"] == 0
+
+
 def test_asu_fifteen_agents_match_the_simulation(tmp_path: Path) -> None:
     """The paper's 15-segment ASU scenario, its first 100 s (the first waypoints; the whole 920 s is
     ``concord up scenarios/paper_asu.toml``): the same arrivals, RMSE and final state, bit for bit."""

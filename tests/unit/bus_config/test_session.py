@@ -244,3 +244,50 @@ def test_a_free_port_is_one_no_outgoing_connection_can_take() -> None:
         assert LISTEN_PORTS_FROM <= port < span[0]
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", port))  # it was free
+
+
+def test_a_unix_socket_endpoint_names_its_process_and_fits_the_os_limit(tmp_path: Path) -> None:
+    from bus_config.transport.session import UNIX_PATH_MAX, socket_dir, unix_endpoint
+
+    made = socket_dir()
+    try:
+        assert made.is_dir() and oct(made.stat().st_mode & 0o777) == "0o700"  # the run's own
+        assert unix_endpoint(made, "seg12") == f"unixsock-stream/{made}/seg12.sock"
+        assert split_endpoints(unix_endpoint(made, "plant")) == [unix_endpoint(made, "plant")]
+    finally:
+        made.rmdir()
+    deep = "d" * (UNIX_PATH_MAX - len("/seg1.sock"))
+    assert len(unix_endpoint(deep, "seg1")) == len("unixsock-stream/") + UNIX_PATH_MAX  # the longest path taken
+    with pytest.raises(ValueError, match="longer than 107 bytes"):
+        unix_endpoint(deep + "d", "seg1")
+
+
+def test_listening_tells_a_unix_or_tcp_listener_from_none(tmp_path: Path) -> None:
+    from bus_config.transport.session import listening
+
+    path = tmp_path / "p.sock"
+    assert not listening(f"unixsock-stream/{path}")  # no file
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.bind(str(path))
+        assert not listening(f"unixsock-stream/{path}")  # bound, not listening
+        s.listen()
+        assert listening(f"unixsock-stream/{path}")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        assert not listening(f"tcp/127.0.0.1:{port}")
+        s.listen()
+        assert listening(f"tcp/127.0.0.1:{port}")
+    with pytest.raises(ValueError, match="tcp, tls or unixsock-stream only"):
+        listening("udp/127.0.0.1:7447")
+
+
+def test_a_launch_takes_a_unix_link_on_the_open_peer_bus_only(tmp_path: Path) -> None:
+    from concord.launch.launcher import Launch
+
+    assert Launch(run_dir=tmp_path, link="unix").link == "unix"
+    for bad in ({"topology": "router"}, {"scheme": "tls"}):
+        with pytest.raises(ValueError, match="--link unix is for the open peer bus"):
+            Launch(run_dir=tmp_path, link="unix", **bad)
+    with pytest.raises(ValueError, match="--link 'pigeon'"):
+        Launch(run_dir=tmp_path, link="pigeon")

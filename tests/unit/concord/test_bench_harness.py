@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 import concord.bench.bare as bench_bare
+from bus_config import defaults as D
 from concord.bench.ab import ab_trials, rotated, spread, summarise, variant_environment
 from concord.bench.bare import RATES, _NewestCommands
 from concord.bench.bare import main as bare_main
@@ -104,6 +105,11 @@ def test_a_variant_reaches_children_only_through_their_environment() -> None:
         variant("fast")
     with pytest.raises(ValueError, match="unknown delivery"):
         Variant("x", delivery="telepathy")
+    with pytest.raises(ValueError, match="unknown link"):
+        Variant("x", link="pigeon")
+    assert VARIANTS["unix"].link == "unix" and VARIANTS["tcp"].link == "tcp" and VARIANTS["default"].link == D.LINK
+    # the endpoints are each benchmark's to give: none inherited would put every agent on one socket
+    assert VARIANTS["unix"].env({"CONCORD_LISTEN": "unixsock-stream//tmp/a.sock", "CONCORD_CONNECT": "x"}) == {}
 
 
 def test_variant_environment_is_restored(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -387,6 +393,9 @@ def test_a_period_is_a_miss_past_half_a_period_and_restarts_the_schedule_past_a_
     (["--role", "plant", "--segments", "3", "--rate", "100", "--duration", "4000"], "0 < --duration <= 3600"),
     (["--role", "plant", "--segments", "3", "--rate", "100", "--rt-priority", "100"], "0 <= --rt-priority <= 99"),
     (["--role", "agent", "--segments", "3", "--index", "4"], "1 <= --index <= N"),
+    (["--role", "plant", "--segments", "3", "--listen", "unixsock-stream//tmp/p.sock"], "the plant listens on"),
+    (["--role", "agent", "--segments", "3", "--listen", "no endpoint"], "--listen: bad zenoh endpoint"),
+    (["--role", "leader", "--segments", "3", "--listen", "tcp/127.0.0.1:1,tcp/127.0.0.1:2"], "one endpoint"),
 ])
 def test_the_bare_loops_processes_refuse_bad_flags_on_one_line(argv: list[str], says: str,
                                                                 capsys: pytest.CaptureFixture) -> None:

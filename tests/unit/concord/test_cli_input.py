@@ -195,6 +195,9 @@ UP_BAD_CASES = [
      ["--run-dir", "old"], ["--run-dir", "holds a run, earlier or still going"]),
     ("run-dir-empty-path", {}, ["--run-dir", ""], ["--run-dir", "empty"]),
     ("secure-on-the-peer-topology", {}, ["--secure", "--topology", "peer"], ["--topology peer", "router"]),
+    ("unix-link-on-the-secure-bus", {}, ["--secure", "--link", "unix"], ["--link unix", "peer topology only"]),
+    ("unix-link-on-the-router", {}, ["--topology", "router", "--link", "unix"], ["--link unix", "--topology router"]),
+    ("unknown-link", {}, ["--link", "pigeon"], ["--link", "pigeon"]),
     ("realtime-step-too-long", {}, ["--mode", "realtime", "--rate", "0.1"], ["dt = 10 s", "diverge"]),
     ("realtime-rate-beyond-a-bus-round", {}, ["--mode", "realtime", "--rate", "100000", "--duration", "1"],
      ["rate", "at most 1000 Hz", "100000"]),
@@ -522,6 +525,8 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
         "secure bus: router with passwords and access control, TLS (credentials in runs/r/creds)"]
     assert cli._run_lines({"topology": "router"}) == [
         "bus: router topology (a router process, every other process its client)"]
+    assert cli._run_lines({"topology": "peer", "link": "unix"}) == ["bus: peers over unix sockets (--link unix)"]
+    assert cli._run_lines({"topology": "peer", "link": "tcp"}) == []
 
 
 def test_the_summary_says_which_scheduling_the_plant_held() -> None:
