@@ -131,8 +131,9 @@ ROWS_MAX = 24  # Euler on chains up to this many segments (lockstep, and all rea
 ZENOH_RUNTIME = (
     "(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), acc: (handover: app), net: (handover: app))"
 )
-#: how ``concord up``'s peers on one machine reach each other: ``tcp`` on 127.0.0.1, or ``unix`` sockets
-#: (bus_config.transport.session.LINKS; docs/design.md, "Links")
+#: how ``concord up``'s peers on one machine reach each other: ``tcp`` on 127.0.0.1, or ``unix`` sockets (a few
+#: percent faster, but a stopped process fills its peers' small socket buffers within seconds: docs/bench_loop.md;
+#: bus_config.transport.session.LINKS; docs/design.md, "Links")
 LINK = "tcp"
 LINKS = ("tcp", "unix")
 #: the router's: zenoh's own layout (its tx, rx and other runtimes apart); on one thread the hub of 64 processes let

@@ -23,7 +23,11 @@ class TickGuard:
 
     * ``max_ahead``: a tick more than this many ticks past the source's newest is
       rejected as ``future``, so that one forged far-future tick cannot make every
-      genuine message after it look stale;
+      genuine message after it look stale; unless the source's message before it was
+      rejected so too and this one follows that one within the window: the source has
+      moved on, and the receiver missed what came between (a receiver stopped for a while
+      is handed only the newest of its backlog, ``keep``).  Two forged ticks in that order
+      stall the source no longer than one inside the window does (``resync_after``);
     * ``max_stage``: a stage above it is rejected as ``range``;
     * ``resync_after``: once nothing from a source was accepted for this many
       seconds, its next message is accepted whatever its tick (a restarted
@@ -42,6 +46,7 @@ class TickGuard:
     ) -> None:
         self._newest: dict[Hashable, tuple[int, int]] = {}
         self._accepted_at: dict[Hashable, float] = {}
+        self._ahead: dict[Hashable, tuple[int, int]] = {}  # the source's last message refused as future
         self.max_ahead = max_ahead
         self.max_stage = max_stage
         self.resync_after = resync_after
@@ -69,9 +74,13 @@ class TickGuard:
                 if here < last:
                     raise BadMessage("stale", f"{source}: tick {tick} stage {stage} older than {last[0]}/{last[1]}")
                 if self.max_ahead is not None and tick - last[0] > self.max_ahead and not vouched:
-                    raise BadMessage("future", f"{source}: tick {tick} more than {self.max_ahead} past {last[0]}")
+                    ahead = self._ahead.get(source)
+                    if ahead is None or not (ahead < here and tick - ahead[0] <= self.max_ahead):
+                        self._ahead[source] = here
+                        raise BadMessage("future", f"{source}: tick {tick} more than {self.max_ahead} past {last[0]}")
         self._newest[source] = here
         self._accepted_at[source] = now
+        self._ahead.pop(source, None)
 
     def accept(self, source: Hashable, tick: int, stage: int, now: float) -> bool:
         """Like :meth:`check`, returning False instead of raising."""
@@ -90,9 +99,11 @@ class TickGuard:
         if source is None:
             self._newest.clear()
             self._accepted_at.clear()
+            self._ahead.clear()
         else:
             self._newest.pop(source, None)
             self._accepted_at.pop(source, None)
+            self._ahead.pop(source, None)
 
 
 class RejectCounter:

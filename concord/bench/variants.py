@@ -61,7 +61,8 @@ class Variant:
 
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
-    Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh on one thread"),
+    Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh on one thread, "
+                              f"{D.LINK} links"),
     Variant("zenoh", runtime=ZENOH_OWN_RUNTIME, about="zenoh's own runtimes: tx, rx and the others apart"),
     Variant("tcp", link="tcp", about="zenoh on one thread, every link tcp on 127.0.0.1"),
     Variant("unix", link="unix", about="zenoh on one thread, every link a unix socket (each process listens on one)"),

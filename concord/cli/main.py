@@ -48,6 +48,7 @@ from concord.config import (
 )
 from recorder.mcap_read import nothing_read
 
+LINK_NAMES = {"tcp": "tcp on 127.0.0.1", "unix": "unix sockets"}
 EXIT_OUTPUT_FAILED = EXIT_RUN_FAILED  # replay: the viewer, server or file did not take the whole stream
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
 MAX_BISECTION_STEPS = 12  # --delay-margin --steps: 12 halvings take the bracket below 0.1 ms
@@ -342,8 +343,8 @@ def _run_lines(summary: dict) -> list[str]:
                      f"{summary.get('start_timeout'):g} s")
     if summary.get("topology") == "router" and not summary.get("secure"):
         lines.append("bus: router topology (a router process, every other process its client)")
-    if summary.get("link") == "unix":
-        lines.append("bus: peers over unix sockets (--link unix)")
+    if summary.get("link") not in (None, LINK) and summary.get("topology") == "peer":
+        lines.append(f"bus: peers over {LINK_NAMES[summary['link']]} (--link {summary['link']})")
     if summary.get("status") not in (None, "ok"):
         lines.append(f"status {summary['status']}")
     secure = summary.get("secure")

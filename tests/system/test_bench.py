@@ -101,7 +101,7 @@ def test_a_bare_plant_whose_port_is_taken_is_started_again_on_another(
         held.listen()
         ports = iter([held.getsockname()[1], session.free_port()])
         monkeypatch.setattr(session, "free_port", lambda host="127.0.0.1": next(ports))
-        result = bench_bare.bare_loop(2, 30, timeout=300.0)
+        result = bench_bare.bare_loop(2, 30, timeout=300.0, variant=VARIANTS["tcp"])  # a port to take
     assert result["ticks"] == 30
     plants = [proc for proc, _env in started if "plant" in proc.args]
     assert [proc.returncode for proc in plants] == [bench_bare.EXIT_NO_BUS, 0]

@@ -64,24 +64,30 @@ def established_links(pid: int) -> tuple[int, int]:
     return len(inodes & tcp), len(inodes & unix)
 
 
-def test_a_run_on_unix_sockets_equals_the_simulation_and_links_no_tcp(tmp_path: Path) -> None:
+@pytest.mark.parametrize("link", D.LINKS)
+def test_a_run_on_either_link_equals_the_simulation_and_uses_that_link_alone(tmp_path: Path, link: str) -> None:
     """``--link unix``: every process listens on a socket of its own, so the whole mesh (the recorder's and the
-    launcher's links too) runs without one TCP connection; the run is the simulation's bit for bit, and its socket
-    directory is gone after it."""
+    launcher's links too) runs without one TCP connection, and its socket directory is gone after the run;
+    ``--link tcp``: every link is TCP.  Either run is the simulation's bit for bit."""
     flags = ["--segments", "5", "--target", "-2", "2.5", "--duration", "30", "--json"]
     ref = last_json(run_cli(["sim", *flags]).stdout)
     run_dir = tmp_path / "run"
-    with Up([*flags, "--link", "unix", "--cmd-timeout", "30"], run_dir) as up:
+    with Up([*flags, "--link", link, "--cmd-timeout", "30"], run_dir) as up:
         pids = up.wait_children(8)
         up.wait_log("plant", "start:")
         links = {name: established_links(pid) for name, pid in pids.items() if pid_alive(pid)}
         endpoint = endpoint_of(run_dir)
         assert up.wait(timeout=600) in (0, 1), up.stderr[-2000:]
         dist = up.summary()
-    assert endpoint.startswith("unixsock-stream//tmp/concord-") and endpoint.endswith("/plant.sock")
-    assert len(links) == 8 and all(tcp == 0 and unix >= 7 for tcp, unix in links.values()), links  # 7 peers each
-    assert not Path(endpoint.removeprefix("unixsock-stream/")).parent.exists()
-    assert dist["link"] == "unix" and dist["ticks"] == ref["ticks"] == 3000
+    assert len(links) == 8, links
+    if link == "unix":
+        assert endpoint.startswith("unixsock-stream//tmp/concord-") and endpoint.endswith("/plant.sock")
+        assert all(tcp == 0 and unix >= 7 for tcp, unix in links.values()), links  # 7 peers each
+        assert not Path(endpoint.removeprefix("unixsock-stream/")).parent.exists()
+    else:
+        assert endpoint.startswith("tcp/127.0.0.1:")
+        assert all(tcp >= 7 for tcp, _unix in links.values()), links
+    assert dist["link"] == link and dist["ticks"] == ref["ticks"] == 3000
     for key in CONTRACT:
         assert dist[key] == ref[key], key  # bit for bit
     assert dist["stale_rounds"] == 0 and dist["rejected_messages"] == 0

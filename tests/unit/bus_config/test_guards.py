@@ -49,6 +49,30 @@ def test_the_window_against_forged_far_future_ticks() -> None:
     fresh.check("q", 2**64 - 1, 0, 0.0)  # a source's first message sets where it is: nothing to be ahead of
 
 
+def test_a_far_jump_followed_in_order_is_the_source_moving_on_and_one_forged_tick_is_not() -> None:
+    """A receiver handed only the newest of its backlog (``keep``) sees its source jump far ahead: the first such
+    message is refused, the next one that follows it within the window is taken.  A lone forged far-future tick
+    leaves the genuine ones after it untouched, and a later jump needs two messages of its own again."""
+    g = TickGuard(max_ahead=64, resync_after=3.0)
+    g.check("plant", 541, 0, 0.0)
+    assert why(g, "plant", 620, 0, 0.01) == "future"  # 79 past: on its own it could be forged
+    g.check("plant", 653, 0, 0.02)  # 33 past that one, in order: the source is there
+    assert g.newest("plant") == (653, 0)
+    assert why(g, "plant", 653 + 65, 0, 0.03) == "future"
+    assert why(g, "plant", 653 + 65, 0, 0.04) == "future"  # the same tick again does not follow it
+    assert why(g, "plant", 653 + 65 + 65, 0, 0.05) == "future"  # nor one beyond the window past it
+    assert g.newest("plant") == (653, 0)
+    g.check("plant", 654, 0, 0.06)  # the genuine next tick: the lone far ones changed nothing
+    assert why(g, "plant", 2**64 - 1, 0, 0.07) == "future"  # forged
+    g.check("plant", 655, 0, 0.08)
+    assert why(g, "plant", 2**64 - 2, 0, 0.09) == "future"  # a second forged one, but after a genuine one
+    assert g.newest("plant") == (655, 0)
+    assert why(g, "plant", 654 + 65 + 1, 3, 0.1) == "future"
+    g.reset("plant")
+    g.check("plant", 10, 0, 0.11)  # a reset source starts afresh, no jump remembered
+    assert why(g, "plant", 10 + 65, 0, 0.12) == "future"
+
+
 def test_resync_after_a_quiet_spell_but_duplicates_stay_duplicates() -> None:
     g = TickGuard(max_ahead=64, max_stage=3, resync_after=3.0)
     g.check("p", 10, 0, 1000.0)

@@ -19,6 +19,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from bus_config import defaults as D
 from concord.cli import main as cli
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -525,8 +526,11 @@ def test_human_summary_of_a_distributed_run_names_timing_status_faults_and_files
         "secure bus: router with passwords and access control, TLS (credentials in runs/r/creds)"]
     assert cli._run_lines({"topology": "router"}) == [
         "bus: router topology (a router process, every other process its client)"]
-    assert cli._run_lines({"topology": "peer", "link": "unix"}) == ["bus: peers over unix sockets (--link unix)"]
-    assert cli._run_lines({"topology": "peer", "link": "tcp"}) == []
+    other = next(link for link in D.LINKS if link != D.LINK)  # the default link goes without saying
+    assert cli._run_lines({"topology": "peer", "link": D.LINK}) == []
+    assert cli._run_lines({"topology": "peer", "link": other}) == [f"bus: peers over {cli.LINK_NAMES[other]} "
+                                                                   f"(--link {other})"]
+    assert set(cli.LINK_NAMES) == set(D.LINKS)
 
 
 def test_the_summary_says_which_scheduling_the_plant_held() -> None:

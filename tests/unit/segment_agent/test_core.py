@@ -170,6 +170,22 @@ def test_a_state_two_rounds_ahead_is_refused_as_future() -> None:
     assert agent.core.rejects.by_reason == {"future": 1}
 
 
+def test_an_agent_stopped_for_a_while_takes_up_the_plants_round_from_its_backlog() -> None:
+    """Thawed after a stop, an agent is handed the newest sense of each batch of its backlog (keep 1), so the
+    rounds jump by more than MAX_AHEAD: the first jump is refused, the next sense in order is served at once (it
+    waited RESYNC_AFTER s before, and missed the rest of a short run)."""
+    agent = Driven(2)
+    agent.sense(0.0, tick=300)
+    agent.sense(0.002, tick=301)
+    jump = 301 + D.MAX_AHEAD + 15
+    assert agent.sense(2.0, tick=jump) == []
+    assert agent.core.rejects.by_reason == {"future": 1}
+    outs = agent.sense(2.001, tick=jump + 30)
+    assert agent.core.round == (jump + 30, 0)
+    assert [codec.decode("state", b).tick for b in published(outs, K.state(2))] == [jump + 30]
+    assert agent.sense(2.002, tick=jump + 31) and agent.core.rejects.total == 1
+
+
 def test_rk4_stages_are_rounds_of_their_own() -> None:
     agent = middle_agent_done_with_round_zero()
     agent.sense(0.0, stage=1)
