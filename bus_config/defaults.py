@@ -131,7 +131,7 @@ ROWS_MAX = 24  # Euler on chains up to this many segments (lockstep, and all rea
 ZENOH_RUNTIME = (
     "(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), acc: (handover: app), net: (handover: app))"
 )
-#: how ``concord up``'s peers on one machine reach each other: ``tcp`` on 127.0.0.1, or ``unix`` sockets (a few
+#: how ``concord up``'s peers on one machine reach each other: ``tcp``, or ``unix`` sockets (a few
 #: percent faster, but a stopped process fills its peers' small socket buffers within seconds: docs/bench_loop.md;
 #: bus_config.transport.session.LINKS; docs/design.md, "Links")
 LINK = "tcp"

@@ -296,7 +296,6 @@ class PlantCore(CoreBase):
             if _ != "cmd":
                 raise BadMessage("key", f"{_} on the plant's command subscription")
             (v, w), turn = self._rates(i, msg)
-            back = self._leader_answered(i) if msg.with_term and self.leader_token_tick is not None else []
             if self.s.mode == "lockstep":
                 if (msg.tick, msg.stage) != (self.tick, self.stage):
                     why = "future" if (msg.tick, msg.stage) > (self.tick, self.stage) else "stale"
@@ -304,6 +303,7 @@ class PlantCore(CoreBase):
                 if i in self.round_cmds:
                     raise BadMessage("duplicate", f"cmd {i} repeated (two agents started with index {i}?)")
                 self.round_cmds[i] = (v, w)
+                back = self._leader_answered(i, msg)
                 self.sense_to_cmd.append(now - self.round_opened)
                 if turn and msg.stage == 0:
                     self.turns[i] = turn
@@ -318,6 +318,7 @@ class PlantCore(CoreBase):
             if self.tick - msg.tick > self.max_cmd_lag:  # an agent working off a backlog (after a freeze)
                 raise BadMessage("stale", f"cmd {i}: tick {msg.tick} is {self.tick - msg.tick} ticks old")
             self.cmd_ticks[i] = msg.tick
+            back = self._leader_answered(i, msg)
             self.latest_cmds[i] = (v, w, now)
             sent = self.sense_times.get(msg.tick)
             if sent is not None:
@@ -367,10 +368,12 @@ class PlantCore(CoreBase):
         return [self._event("control", 0, {"command": "stop", "sender": name}),
                 *self._progress(now)]
 
-    def _leader_answered(self, i: int) -> Outputs:
-        """The command of segment i holds the leader's term: if i is the live end and the leader's token came back
-        since the robot was held for it, the leader is in the loop again and this round moves (``leader_back``)."""
-        if i != self.end_named or not self.leader_alive:
+    def _leader_answered(self, i: int, msg: Any) -> Outputs:
+        """Segment i's accepted command ``msg``: if it holds the leader's term, i is the live end, and the leader's
+        token came back since the robot was held for it, the leader is in the loop again and this round moves
+        (``leader_back``).  Only a stage-0 command resumes: an RK4 step moves whole or not at all."""
+        if (not msg.with_term or self.leader_token_tick is None or i != self.end_named or not self.leader_alive
+                or msg.stage != 0):
             return []
         token_tick, self.leader_token_tick, self.leader_in_loop = self.leader_token_tick, None, True
         self.log.info("the leader is back: its term is in segment %d's command of tick %d", i, self.tick)

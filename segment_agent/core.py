@@ -151,8 +151,10 @@ class AgentCore(CoreBase):
         if key == self.k_leader:
             self.leader_alive = alive
             self.guard.reset("term")
-            if not alive:  # a realtime round never sums over the term of a leader gone (a new one sends its own)
-                self.latest_term = None
+            # no round sums over a term of a leader gone, nor one in flight from it when a new one comes: the
+            # new leader sends its own (and again every RESEND_AFTER s), so the end's with_term is the new one's
+            self.latest_term = None
+            self.terms.clear()
             return self._try_command(now)
         j = self.alive_keys.get(key)
         if j is None:

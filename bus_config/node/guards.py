@@ -26,8 +26,11 @@ class TickGuard:
       genuine message after it look stale; unless the source's message before it was
       rejected so too and this one follows that one within the window: the source has
       moved on, and the receiver missed what came between (a receiver stopped for a while
-      is handed only the newest of its backlog, ``keep``).  Two forged ticks in that order
-      stall the source no longer than one inside the window does (``resync_after``);
+      is handed only the newest of its backlog, ``keep``).  Such a jump may be two forged
+      ticks in that order: the next message that goes on in order from where the source was
+      before it (within the window) is taken, and the source is back on that line, so the two
+      hold its genuine messages up for one of them, as one forged tick inside the window
+      would (a source that did move on sends no tick from before its jump again);
     * ``max_stage``: a stage above it is rejected as ``range``;
     * ``resync_after``: once nothing from a source was accepted for this many
       seconds, its next message is accepted whatever its tick (a restarted
@@ -47,6 +50,7 @@ class TickGuard:
         self._newest: dict[Hashable, tuple[int, int]] = {}
         self._accepted_at: dict[Hashable, float] = {}
         self._ahead: dict[Hashable, tuple[int, int]] = {}  # the source's last message refused as future
+        self._before_jump: dict[Hashable, tuple[int, int]] = {}  # where it was before its last jump taken
         self.max_ahead = max_ahead
         self.max_stage = max_stage
         self.resync_after = resync_after
@@ -72,12 +76,18 @@ class TickGuard:
             stalled |= self.restart_after is not None and here == (0, 0) and quiet > self.restart_after
             if not stalled:
                 if here < last:
-                    raise BadMessage("stale", f"{source}: tick {tick} stage {stage} older than {last[0]}/{last[1]}")
-                if self.max_ahead is not None and tick - last[0] > self.max_ahead and not vouched:
+                    before = self._before_jump.get(source)
+                    if not (self.max_ahead is not None and before is not None and before < here
+                            and tick - before[0] <= self.max_ahead):
+                        raise BadMessage("stale",
+                                         f"{source}: tick {tick} stage {stage} older than {last[0]}/{last[1]}")
+                    del self._before_jump[source]  # the jump was forged: the source goes on from where it was
+                elif self.max_ahead is not None and tick - last[0] > self.max_ahead and not vouched:
                     ahead = self._ahead.get(source)
                     if ahead is None or not (ahead < here and tick - ahead[0] <= self.max_ahead):
                         self._ahead[source] = here
                         raise BadMessage("future", f"{source}: tick {tick} more than {self.max_ahead} past {last[0]}")
+                    self._before_jump[source] = last
         self._newest[source] = here
         self._accepted_at[source] = now
         self._ahead.pop(source, None)
@@ -100,10 +110,12 @@ class TickGuard:
             self._newest.clear()
             self._accepted_at.clear()
             self._ahead.clear()
+            self._before_jump.clear()
         else:
             self._newest.pop(source, None)
             self._accepted_at.pop(source, None)
             self._ahead.pop(source, None)
+            self._before_jump.pop(source, None)
 
 
 class RejectCounter:

@@ -33,13 +33,16 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from bus_config import defaults as D
 from bus_config.node.proc import exit_process
 from bus_config.node.sched import fifo_threads, run_on_fifo
 from concord.bench.bus import children_cpu_seconds, cpu_seconds
 from concord.bench.variants import VARIANTS, Variant
+
+if TYPE_CHECKING:  # zenoh is imported by the processes that open a bus, not by the harness that starts them
+    from bus_config.transport.bus import Bus
 
 WARMUP_TICKS = 100
 RECORD = struct.Struct("<q12d")  # tick, then p (3) and a rotation (9): a sense, a state or the tip
@@ -55,7 +58,7 @@ PORT_ATTEMPTS = 3
 LIFETIME_S = START_TIMEOUT_S + MAX_DURATION_S + 60.0
 
 
-def _bus(endpoint: str, listen: bool, name: str, own: str | None = None):
+def _bus(endpoint: str, listen: bool, name: str, own: str | None = None) -> Bus:
     """A peer session on loopback, opened and delivered as every concord process's (``transport.bus.Bus``);
     ``own``: an endpoint this process listens on too (a unix socket of its own, as ``concord up --link unix``)."""
     from bus_config.transport.bus import Bus
@@ -419,20 +422,24 @@ def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant:
     """One try of :func:`_run_set`: every process is reaped, by its PID, whatever happens."""
     from bus_config.transport.session import free_port, socket_dir, unix_endpoint
 
-    chosen = None if isinstance(variant, dict) else variant or VARIANTS["default"]
-    sockets = socket_dir() if chosen is not None and chosen.link == "unix" else None
-    endpoint = unix_endpoint(sockets, "plant") if sockets else f"tcp/127.0.0.1:{free_port()}"
-    base = [sys.executable, "-m", "concord.bench.bare", "--endpoint", endpoint, "--segments", str(segments)]
+    if isinstance(variant, dict):
+        chosen, env = None, variant
+    else:
+        chosen = variant or VARIANTS["default"]
+        env = chosen.env()
     mode = ["--realtime"] if realtime else []
-
-    def own(name: str) -> list[str]:
-        return ["--listen", unix_endpoint(sockets, name)] if sockets else []
-
-    env = variant if isinstance(variant, dict) else chosen.env()  # type: ignore[union-attr]
     cpu0, wall0 = children_cpu_seconds(), time.monotonic()
     plant: subprocess.Popen | None = None
     others: list[subprocess.Popen] = []
+    sockets = None
     try:
+        sockets = socket_dir() if chosen is not None and chosen.link == "unix" else None
+        endpoint = unix_endpoint(sockets, "plant") if sockets else f"tcp/127.0.0.1:{free_port()}"
+        base = [sys.executable, "-m", "concord.bench.bare", "--endpoint", endpoint, "--segments", str(segments)]
+
+        def own(name: str) -> list[str]:
+            return ["--listen", unix_endpoint(sockets, name)] if sockets else []
+
         plant = subprocess.Popen([*base, "--role", "plant", *plant_args], stdout=subprocess.PIPE, text=True,
                                  env=env)
         for i in range(1, segments + 1):
@@ -450,6 +457,7 @@ def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant:
                 proc.wait()
         if sockets is not None:
             shutil.rmtree(sockets, ignore_errors=True)
+    assert plant is not None
     if plant.returncode == EXIT_NO_BUS:
         raise _PortTakenError
     if plant.returncode:

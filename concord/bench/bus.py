@@ -102,12 +102,13 @@ def bus_floor(round_trips: int = 2000, variant: Variant | None = None) -> dict:
     from bus_config.transport.session import free_port, socket_dir, unix_endpoint
 
     variant = variant or VARIANTS["default"]
-    sockets = socket_dir() if variant.link == "unix" else None
-    endpoint = unix_endpoint(sockets, "pong") if sockets else f"tcp/127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "concord.bench.bus", "--round-trips", str(round_trips), "--endpoint", endpoint]
     env = variant.env()
-    procs = []
+    procs: list[subprocess.Popen] = []
+    sockets = None
     try:
+        sockets = socket_dir() if variant.link == "unix" else None
+        endpoint = unix_endpoint(sockets, "pong") if sockets else f"tcp/127.0.0.1:{free_port()}"
+        cmd = [sys.executable, "-m", "concord.bench.bus", "--round-trips", str(round_trips), "--endpoint", endpoint]
         for role in ("pong", "ping"):
             procs.append(subprocess.Popen([*cmd, "--role", role], stdout=subprocess.PIPE, text=True, env=env))
         outs = [p.communicate(timeout=180)[0] for p in procs]

@@ -32,7 +32,7 @@ class Variant:
     runtime: str | None = None  # a ZENOH_RUNTIME value; None: concord's (bus_config.defaults.ZENOH_RUNTIME)
     lowlatency: bool = False  # transport/unicast/lowlatency (puts written on the calling thread)
     plant_wait: str = "condition"  # the bare plant: a Condition set by the pump, or its own channel
-    link: str = D.LINK  # tcp on 127.0.0.1, or unix sockets (bus_config.defaults.LINKS)
+    link: str = D.LINK  # tcp, or unix sockets (bus_config.defaults.LINKS)
     about: str = ""
 
     def __post_init__(self) -> None:
@@ -64,7 +64,7 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh on one thread, "
                               f"{D.LINK} links"),
     Variant("zenoh", runtime=ZENOH_OWN_RUNTIME, about="zenoh's own runtimes: tx, rx and the others apart"),
-    Variant("tcp", link="tcp", about="zenoh on one thread, every link tcp on 127.0.0.1"),
+    Variant("tcp", link="tcp", about="zenoh on one thread, every link tcp"),
     Variant("unix", link="unix", about="zenoh on one thread, every link a unix socket (each process listens on one)"),
     Variant("callback", delivery="callback", about="zenoh-python's callback thread fed by a queue"),
     Variant("direct", delivery="direct", about="callbacks run on zenoh's receive thread (no hand-off)"),
@@ -80,6 +80,19 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("rx1-tx1-channel", runtime="(rx: (worker_threads: 1), tx: (worker_threads: 1))", plant_wait="channel",
             about="rx and tx on one thread each, and the plant's channel"),
 )}
+
+
+def distinct(variants: list[Variant]) -> list[Variant]:
+    """``variants`` without any that moves messages as one before it does (``tcp`` is ``default`` while tcp is
+    concord's link): what ``concord bench ab`` runs when given no ``--variants``."""
+    seen: set[tuple] = set()
+    out = []
+    for v in variants:
+        how = (v.delivery, v.runtime, v.lowlatency, v.plant_wait, v.link)
+        if how not in seen:
+            seen.add(how)
+            out.append(v)
+    return out
 
 
 def variant(name: str) -> Variant:

@@ -48,7 +48,7 @@ from concord.config import (
 )
 from recorder.mcap_read import nothing_read
 
-LINK_NAMES = {"tcp": "tcp on 127.0.0.1", "unix": "unix sockets"}
+LINK_NAMES = {"tcp": "tcp", "unix": "unix sockets"}
 EXIT_OUTPUT_FAILED = EXIT_RUN_FAILED  # replay: the viewer, server or file did not take the whole stream
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
 MAX_BISECTION_STEPS = 12  # --delay-margin --steps: 12 halvings take the bracket below 0.1 ms
@@ -162,8 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"peer: the plant listens, every process a zenoh peer; router: a router process, every "
                          f"process its client (default: peer up to {PEER_MAX_SEGMENTS} segments, router above)")
     up.add_argument("--link", choices=LINKS,
-                    help=f"peer topology: how the processes reach each other, tcp on 127.0.0.1 or unix sockets "
-                         f"(default {LINK})")
+                    help=f"peer topology: how the processes reach each other, tcp or unix sockets (default {LINK})")
     up.add_argument("--secure", action="store_true",
                     help="router with authentication and access control, every process its own identity "
                          "(fresh credentials in <run-dir>/creds unless --creds; docs/secure.md)")
@@ -525,12 +524,14 @@ def cmd_up(args: argparse.Namespace) -> int:
     if secure_run and args.topology == "peer":
         raise ConfigError("--topology peer: a secure run needs the router topology")
     topology = args.topology or default_topology(cfg.segments)
+    if args.link == "unix" and (secure_run or topology != "peer"):
+        why = ("--secure" if args.secure else "--creds" if args.creds else "--tls") if secure_run else \
+            "--topology router" if args.topology else f"{cfg.segments} segments take the router topology"
+        raise ConfigError(f"--link unix: the open peer topology only, not with {why}")
     if args.topology is None and topology == "router" and not secure_run:
         peers = cfg.segments + 2 + (not args.no_record)  # the plant, the agents, the leader (and the recorder)
         print(f"concord: note: {cfg.segments} segments: the router topology (a mesh of {peers} zenoh "
               "peers, each linked to every other, stalls here); --topology peer to insist", file=sys.stderr)
-    if args.link == "unix" and (secure_run or topology != "peer"):
-        raise ConfigError("--link unix: the open peer topology only (not with --topology router, --secure or --tls)")
     link = args.link or (LINK if topology == "peer" and not secure_run else "tcp")
     made_run_dir = not run_dir.exists()
     writable_dir("--run-dir", run_dir)
@@ -881,7 +882,7 @@ def _bench_priorities(args: argparse.Namespace) -> list[int]:
 
 def _bench_distributed(args: argparse.Namespace) -> int:
     """``concord bench loop|ab|realtime`` (their flags checked first: a bad one costs no run)."""
-    from concord.bench.variants import VARIANTS, variant
+    from concord.bench.variants import VARIANTS, distinct, variant
 
     quick, what = args.quick, args.what
     default_sizes = {"loop": [5, 15, 50], "ab": [5, 15], "realtime": [5]}[what]
@@ -898,7 +899,7 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     if not (math.isfinite(rate) and 0 < rate <= MAX_REALTIME_RATE):
         raise ConfigError(f"--rate must be in (0, {MAX_REALTIME_RATE:g}] Hz, got {rate:g}")
     try:
-        variants = [variant(name) for name in (args.variants or list(VARIANTS))]
+        variants = [variant(name) for name in args.variants] if args.variants else distinct(list(VARIANTS.values()))
     except ValueError as exc:
         raise ConfigError(f"--variants: {exc}") from None
     priorities = _bench_priorities(args)

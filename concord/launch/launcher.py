@@ -197,12 +197,8 @@ class Launcher:
         self.cfg, self.waypoints, self.opts = cfg, waypoints, opts
         self.run_dir = opts.run_dir
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
-        self.sockets: Path | None = None  # --link unix: the run's socket directory (removed after the run)
-        if opts.link == "unix":
-            self.sockets = socket_dir()
-            self.endpoint = unix_endpoint(self.sockets, "plant")
-        else:
-            self.endpoint = f"{opts.scheme}/127.0.0.1:{free_port()}"
+        self.sockets: Path | None = None  # --link unix: the run's socket directory, made by start, removed by run
+        self.endpoint = "" if opts.link == "unix" else f"{opts.scheme}/127.0.0.1:{free_port()}"
         self.children = opts.children
         self.replaced: list[Child] = []  # children a restart fault replaced (their log goes on in the same file)
         self.interrupted: int | None = None
@@ -276,6 +272,9 @@ class Launcher:
 
     def start(self) -> None:
         cfg = self.cfg
+        if self.opts.link == "unix":
+            self.sockets = socket_dir()
+            self.endpoint = unix_endpoint(self.sockets, "plant")
         self.result_path = self.run_dir / "plant_result.json"
         router = self.opts.topology == "router"
         if router:
@@ -579,9 +578,11 @@ class Launcher:
                 self.injector.stop()
             if self.monitor is not None:
                 self.monitor.close()
-            self.stop_all()
-            if self.sockets is not None:
-                shutil.rmtree(self.sockets, ignore_errors=True)
+            try:
+                self.stop_all()
+            finally:
+                if self.sockets is not None:
+                    shutil.rmtree(self.sockets, ignore_errors=True)
             for s, h in old.items():
                 signal.signal(s, h)
         if code is None:

@@ -73,6 +73,25 @@ def test_a_far_jump_followed_in_order_is_the_source_moving_on_and_one_forged_tic
     assert why(g, "plant", 10 + 65, 0, 0.12) == "future"
 
 
+def test_two_forged_far_ticks_in_order_hold_the_genuine_ones_up_for_one_message() -> None:
+    g = TickGuard(max_ahead=64, resync_after=3.0)
+    g.check("plant", 100, 0, 0.0)
+    assert why(g, "plant", 2**64 - 2, 0, 0.01) == "future"
+    g.check("plant", 2**64 - 1, 0, 0.02)  # forged, in order: taken for a jump
+    g.check("plant", 101, 0, 0.03)  # the genuine next tick goes on from before the jump: back on that line
+    assert g.newest("plant") == (101, 0)
+    assert why(g, "plant", 101, 0, 0.04) == "duplicate" and why(g, "plant", 100, 0, 0.04) == "stale"
+    g.check("plant", 102, 0, 0.05)
+    # a genuine jump: the ticks from before it never come again, and a forged one from then is one message
+    assert why(g, "plant", 300, 0, 0.06) == "future"
+    g.check("plant", 301, 0, 0.07)
+    assert why(g, "plant", 250, 0, 0.08) == "stale"  # before the old line's window: not from it
+    g.check("plant", 150, 0, 0.09)  # forged on the old line, within its window: taken...
+    assert why(g, "plant", 302, 0, 0.10) == "future"  # ...so the genuine next one is held up
+    g.check("plant", 303, 0, 0.11)  # for that one message
+    assert g.newest("plant") == (303, 0)
+
+
 def test_resync_after_a_quiet_spell_but_duplicates_stay_duplicates() -> None:
     g = TickGuard(max_ahead=64, max_stage=3, resync_after=3.0)
     g.check("p", 10, 0, 1000.0)

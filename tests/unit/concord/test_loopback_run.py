@@ -398,6 +398,8 @@ def test_a_restarted_leader_moves_no_round_before_its_term_is_in(token_lag: floa
     tips = np.array(result["tips"])
     assert np.all(tips[lost:back.tick + 1] == tips[lost]) and not np.array_equal(tips[back.tick + 1], tips[lost])
     assert trace.of("stale") == []  # a leader deaf to the round's first tip heard it again: no round timed out
+    resent = run.plant.stats()["tip_resends"]
+    assert resent >= 1 and (resent > 1) == (subscribe_lag > token_lag)  # more than the one at the token if deaf
     last = max(k for k in trace.tip if (k, 0) in trace.cmds and len(trace.cmds[(k, 0)]) == 5)
     assert_tip_obeys_minus_k_e(trace, range(back.tick, last + 1), lambda k: [1, 2, 3, 4, 5], np.array(TARGET_3D),
                                cfg.gain)

@@ -484,6 +484,66 @@ def test_a_term_from_a_segment_not_the_live_end_does_not_resume_the_robot() -> N
     assert np.array_equal(state(plant.core)[0], held[0])
 
 
+def test_a_refused_command_with_the_term_does_not_resume_the_robot() -> None:
+    """Only an accepted command ends the hold: the live end's command of the round before, or of a round to come,
+    is refused as stale or future, and the robot stays still until the round's own command holds the term."""
+    plant = running()
+    plant.answer(0.0)
+    plant.live(K.leader_alive(), False, 0.1)
+    plant.answer(0.1, term=False)
+    held = state(plant.core)
+    plant.live(K.leader_alive(), True, 0.2)
+    k = plant.core.tick
+    outs = plant.cmd(3, 0.2, tick=k - 1) + plant.cmd(3, 0.2, tick=k + 1)
+    assert plant.core.rejects.by_reason == {"stale": 1, "future": 1} and not events(outs, "leader_back")
+    outs = plant.answer(0.2, term=False)
+    assert not events(outs, "leader_back") and np.array_equal(state(plant.core)[0], held[0])
+    assert events(plant.answer(0.3), "leader_back") and not np.array_equal(state(plant.core)[0], held[0])
+
+
+def test_an_rk4_step_resumes_whole_on_a_stage_0_term_only() -> None:
+    """The term first in a stage-1 command (the end agent saw the new leader's token mid-step) moves nothing: the
+    step's four stages are held, and the next step, whose stage-0 command holds the term, moves whole."""
+    plant = running(integrator="rk4")
+    for _ in range(4):
+        plant.answer(0.0)  # tick 0's four stages
+    plant.live(K.leader_alive(), False, 0.1)
+    for _ in range(4):
+        plant.answer(0.1, term=False)
+    held = state(plant.core)
+    plant.live(K.leader_alive(), True, 0.2)
+    plant.answer(0.2, term=False)  # stage 0 without the term
+    outs = []
+    for _ in range(3):
+        outs += plant.answer(0.2)  # stages 1-3 with it
+    assert not events(outs, "leader_back") and plant.core.stage == 0
+    assert np.array_equal(state(plant.core)[0], held[0]) and np.array_equal(state(plant.core)[1], held[1])
+    (back,) = events(plant.answer(0.3), "leader_back")
+    assert back.tick == plant.core.tick
+    for _ in range(3):
+        plant.answer(0.3)
+    moved = state(plant.core)
+    v, w = rates({i: (V[i], W[i]) for i in (1, 2, 3)})
+    p_ref, R_ref = step("rk4", *held, 0.01, lambda *_: (v, w))  # one whole step of the commands
+    assert np.array_equal(moved[0], p_ref) and np.array_equal(moved[1], R_ref)
+
+
+def test_a_realtime_plant_holds_after_the_leaders_token_until_the_ends_command_holds_its_term() -> None:
+    plant = realtime()
+    plant.cmd(3, 0.001, tick=0)
+    tick(plant)
+    plant.live(K.leader_alive(), False, 0.011)
+    plant.live(K.leader_alive(), True, 0.012)
+    held = plant.core.configuration()[0]
+    plant.cmd(3, 0.013, tick=1, term=False)
+    tick(plant)
+    assert np.array_equal(plant.core.configuration()[0], held)  # its token alone moves nothing
+    (back,) = events(plant.cmd(3, 0.023, tick=2), "leader_back")
+    assert json.loads(back.detail) == {"detected_by": "term", "token_tick": 1}
+    tick(plant)
+    assert not np.array_equal(plant.core.configuration()[0], held)
+
+
 def test_rk4_plays_four_rounds_per_tick_and_steps_as_the_integrator() -> None:
     plant = running(integrator="rk4")
     p0, R0 = state(plant.core)

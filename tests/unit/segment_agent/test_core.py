@@ -345,6 +345,33 @@ def test_the_live_end_waits_for_the_term_and_adds_it() -> None:
     assert_command(cmd, paper_command(P_MINE, REL, P_PREV, None, [0.3, -0.1, 0.2]))
 
 
+def test_a_command_says_whether_it_holds_the_leaders_term() -> None:
+    """with_term: the end's command with the term of its round; the end's while the leader is gone, and a middle
+    segment's, without.  A term of the leader gone, or one that was on its way from it, is never taken for the
+    new leader's: the round waits for the new one's."""
+    end = Driven(3)
+    end.sense(0.0, index=3)
+    end.state(2, 0.0, p=P_PREV)
+    (cmd,) = commands(end.msg(K.term(), term(3), 0.0), 3)
+    assert cmd.with_term
+    end.sense(0.01, index=3, tick=1)
+    end.state(2, 0.01, p=P_PREV, tick=1)
+    end.msg(K.term(), term(3, tick=1), 0.01)  # tick 1's term came...
+    end.live(K.leader_alive(), False, 0.02)  # ...and its leader went
+    end.sense(0.03, index=3, tick=2)
+    (cmd,) = commands(end.state(2, 0.03, p=P_PREV, tick=2), 3)
+    assert not cmd.with_term  # no leader: consensus alone, said so
+    end.sense(0.04, index=3, tick=3)
+    end.msg(K.term(), term(3, tick=3, u=[9.0, 9.0, 9.0]), 0.04)  # still on its way from the leader gone
+    end.live(K.leader_alive(), True, 0.05)  # the new leader's token
+    assert commands(end.state(2, 0.05, p=P_PREV, tick=3), 3) == []  # waits for the new leader's term
+    (cmd,) = commands(end.msg(K.term(), term(3, tick=3), 0.06), 3)
+    assert cmd.with_term
+    assert_command(cmd, paper_command(P_MINE, REL, P_PREV, None, [0.3, -0.1, 0.2]))
+    middle = middle_agent_done_with_round_zero()
+    assert [c.with_term for c in middle.cmds()] == [False]
+
+
 def test_a_segment_not_at_the_end_neither_listens_to_nor_waits_for_a_term() -> None:
     agent = Driven(2)
     outs = agent.sense(0.0)
