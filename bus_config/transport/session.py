@@ -116,9 +116,38 @@ LINKS = D.LINKS  # how a launcher's peers on one machine reach each other (docs/
 UNIX_PATH_MAX = 107
 
 
-def socket_dir() -> Path:
-    """A new private directory for one run's unix sockets, under /tmp so that their paths stay short."""
-    return Path(tempfile.mkdtemp(prefix="concord-", dir="/tmp" if os.path.isdir("/tmp") else None))
+SOCKET_DIR_RE = re.compile(r"concord-(\d+)-[A-Za-z0-9_]+")  # concord-<launcher pid>-<random>
+
+
+def socket_dir(root: str | None = None) -> Path:
+    """A new private directory for one run's unix sockets, ``concord-<pid>-<random>`` under /tmp so that their
+    paths stay short; those a killed launcher left behind go first (:func:`sweep_socket_dirs`)."""
+    root = root or ("/tmp" if os.path.isdir("/tmp") else tempfile.gettempdir())
+    sweep_socket_dirs(root)
+    return Path(tempfile.mkdtemp(prefix=f"concord-{os.getpid()}-", dir=root))
+
+
+def sweep_socket_dirs(root: str | os.PathLike[str]) -> list[Path]:
+    """Remove the socket directories in ``root`` of launchers no longer running (SIGKILL skips their clean-up):
+    this user's, named by :func:`socket_dir`, holding nothing but sockets and their lock files; the ones removed."""
+    removed = []
+    for entry in Path(root).iterdir():
+        match = SOCKET_DIR_RE.fullmatch(entry.name)
+        if match is None or entry.is_symlink() or not entry.is_dir():
+            continue
+        try:
+            if entry.stat().st_uid != os.getuid() or Path(f"/proc/{match[1]}").exists():
+                continue
+            files = list(entry.iterdir())
+            if any(not f.name.endswith((".sock", ".sock.lock")) or f.is_dir() for f in files):
+                continue
+            for f in files:
+                f.unlink()
+            entry.rmdir()
+        except OSError:
+            continue
+        removed.append(entry)
+    return removed
 
 
 def unix_endpoint(directory: str | os.PathLike[str], name: str) -> str:

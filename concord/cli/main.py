@@ -131,7 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     up = sub.add_parser("up", help="plant + N agents + leader, each its own OS process, over Zenoh")
     _add_run_flags(up)
-    up.add_argument("--mode", choices=("lockstep", "realtime"))
+    up.add_argument("--mode", choices=("lockstep", "realtime"),
+                    help="lockstep (default): each tick waits for every command; realtime: the plant on its period")
     up.add_argument("--rate", type=_float, help="realtime: plant rate, Hz")
     up.add_argument("--time-scale", type=_float, dest="time_scale", help="realtime: simulated s per wall s")
     up.add_argument("--run-dir", type=path_arg,
@@ -149,7 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "realtime period starts on time (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO; default 0: the "
                          "OS's scheduling)")
     up.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                    help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s (repeatable)")
+                    help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s, "
+                         "restart:leader@6s, term:recorder@4s; times are sim s, or wall s with w (+2sw) "
+                         "(repeatable; docs/design.md, Faults)")
     up.add_argument("--repair", choices=("none", "bridge"),
                     help="bridge: the two neighbours of a dead segment sum over each other")
     up.add_argument("--record", type=path_arg, metavar="PATH",
@@ -190,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     report = sub.add_parser("report", help="the paper's figures as PNG")
     report.add_argument("run", help="a RUN.mcap, or a run directory (series.npz of 'concord sim --out', or run.mcap)")
-    report.add_argument("--out", type=path_arg, required=True, help="directory for the PNG files")
+    report.add_argument("--out", type=path_arg, required=True, help="directory for the PNG and PDF files")
 
     replay = sub.add_parser("replay", help="an MCAP of a run into Rerun (also a truncated one)")
     replay.add_argument("mcap", help="RUN.mcap, or a run directory (its run.mcap)")
@@ -364,8 +367,12 @@ def _run_lines(summary: dict) -> list[str]:
     if fired and not outcomes:  # no outcome to give (a summary read back from an earlier version, say)
         lines.append("faults " + ", ".join(f"{f['spec']} (sim {f['sim_time']:.2f} s)" for f in fired))
     for out in outcomes:
-        seen = ("no detection (the recorder is nobody's peer)" if out.get("target") == "recorder" else
-                "not detected" if out["detection_ms"] is None else f"detected after {out['detection_ms']:.0f} ms")
+        if "recovery_ms" in out:  # a restart: how long until the process was back in the loop
+            seen = ("not back in the loop by the end" if out["recovery_ms"] is None else
+                    f"back in the loop after {out['recovery_ms']:.0f} ms")
+        else:
+            seen = ("no detection (the recorder is nobody's peer)" if out.get("target") == "recorder" else
+                    "not detected" if out["detection_ms"] is None else f"detected after {out['detection_ms']:.0f} ms")
         back = ("not back within gamma by the end" if out["reconverge_s"] is None
                 else f"back within gamma {out['reconverge_s']:.2f} s after it")
         worst = "" if out["max_error_after"] is None else f", largest |E| after it {out['max_error_after']:.3g} cm"
@@ -525,8 +532,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError("--topology peer: a secure run needs the router topology")
     topology = args.topology or default_topology(cfg.segments)
     if args.link == "unix" and (secure_run or topology != "peer"):
-        why = ("--secure" if args.secure else "--creds" if args.creds else "--tls") if secure_run else \
-            "--topology router" if args.topology else f"{cfg.segments} segments take the router topology"
+        why = (("--secure" if args.secure else "--creds" if args.creds else "--tls") if secure_run else
+               "--topology router" if args.topology else
+               f"the router topology, which {cfg.segments} segments take (above {PEER_MAX_SEGMENTS}; "
+               "--topology peer to insist)")
         raise ConfigError(f"--link unix: the open peer topology only, not with {why}")
     if args.topology is None and topology == "router" and not secure_run:
         peers = cfg.segments + 2 + (not args.no_record)  # the plant, the agents, the leader (and the recorder)

@@ -124,10 +124,27 @@ def first_detection_ms(events: list[tuple[int, Any]]) -> float | None:
     return (min(hits) - t0) / 1e6 if hits else None
 
 
+def recovery_ms(events: list[tuple[int, Any]], t0: int, target: str) -> float | None:
+    """ms from a restart fault at ``t0`` (ns) until its target is back in the loop, from the events: the plant's
+    ``leader_back`` for the leader (once the live end's command holds the new leader's term), its ``join`` of
+    segment N for segN; None if neither came."""
+    if target == "leader":
+        def back(e: Any) -> bool:
+            return e.kind == "leader_back"
+    else:
+        index = int(target[3:]) if target.startswith("seg") and target[3:].isdigit() else -1
+
+        def back(e: Any) -> bool:
+            return e.kind == "join" and e.source == "plant" and e.segment == index
+    hits = [t for t, e in events if t >= t0 and back(e)]
+    return (min(hits) - t0) / 1e6 if hits else None
+
+
 def fault_outcomes(events: list[tuple[int, Any]], fired: list[dict], tips: np.ndarray, waypoints: np.ndarray,
                    gamma: float, dt: float) -> list[dict]:
-    """Each fault that fired: when it was detected (ms after it, from the events ``(log_time_ns, event)``), the
-    largest tip error after it, and when the tip was back within gamma for good (s after it; None if never)."""
+    """Each fault that fired: when it was detected (ms after it, from the events ``(log_time_ns, event)``; for a
+    restart, when its target was back in the loop, :func:`recovery_ms`), the largest tip error after it, and when
+    the tip was back within gamma for good (s after it; None if never)."""
     errors = replay_switching(tips, waypoints, gamma).errors
     out = []
     for fault in fired:
@@ -136,13 +153,17 @@ def fault_outcomes(events: list[tuple[int, Any]], fired: list[dict], tips: np.nd
         spec = fault.get("spec")
         ours = [(t, e) for t, e in events if e.kind not in ("fault", "fault_end") or _detail(e).get("spec") == spec]
         detectable = fault.get("target") != "recorder" and any(e.kind == "fault" for _t, e in ours)
+        restart = (fault.get("action") or str(spec).partition(":")[0]) == "restart" and detectable
+        t0 = next((t for t, e in ours if e.kind == "fault"), None)
         start = round(fault["sim_time"] / dt)
         after = errors[min(len(errors) - 1, start):]
         outside = np.nonzero(after >= gamma)[0]
         back = None if len(outside) and outside[-1] == len(after) - 1 else \
             (0.0 if len(outside) == 0 else float((outside[-1] + 1) * dt))
         out.append({"spec": spec, "target": fault.get("target"), "sim_time": fault["sim_time"],
-                    "detection_ms": first_detection_ms(ours) if detectable else None,
+                    "detection_ms": first_detection_ms(ours) if detectable and not restart else None,
+                    **({"recovery_ms": recovery_ms(ours, t0, str(fault.get("target"))) if t0 is not None else None}
+                       if restart else {}),
                     "max_error_after": float(after.max()) if len(after) else None, "reconverge_s": back})
     return out
 

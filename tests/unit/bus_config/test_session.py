@@ -249,9 +249,10 @@ def test_a_free_port_is_one_no_outgoing_connection_can_take() -> None:
 def test_a_unix_socket_endpoint_names_its_process_and_fits_the_os_limit(tmp_path: Path) -> None:
     from bus_config.transport.session import UNIX_PATH_MAX, socket_dir, unix_endpoint
 
-    made = socket_dir()
+    made = socket_dir(str(tmp_path))
     try:
         assert made.is_dir() and oct(made.stat().st_mode & 0o777) == "0o700"  # the run's own
+        assert made.name.startswith(f"concord-{os.getpid()}-")
         assert unix_endpoint(made, "seg12") == f"unixsock-stream/{made}/seg12.sock"
         assert split_endpoints(unix_endpoint(made, "plant")) == [unix_endpoint(made, "plant")]
     finally:
@@ -291,3 +292,26 @@ def test_a_launch_takes_a_unix_link_on_the_open_peer_bus_only(tmp_path: Path) ->
             Launch(run_dir=tmp_path, link="unix", **bad)
     with pytest.raises(ValueError, match="--link 'pigeon'"):
         Launch(run_dir=tmp_path, link="pigeon")
+
+
+def test_socket_directories_of_launchers_gone_are_swept_and_nothing_else(tmp_path: Path) -> None:
+    """A SIGKILLed launcher leaves its socket directory: the next one removes it, but never one whose launcher
+    runs, one holding anything but sockets, or anything named otherwise."""
+    from bus_config.transport.session import socket_dir, sweep_socket_dirs
+
+    dead = next(pid for pid in range(4_000_000, 4_100_000) if not Path(f"/proc/{pid}").exists())
+    left = tmp_path / f"concord-{dead}-abc123"
+    running = tmp_path / f"concord-{os.getpid()}-def456"
+    foreign = tmp_path / f"concord-{dead}-ghi789"
+    other = tmp_path / "concord-compose-x1"
+    for d in (left, running, foreign, other):
+        d.mkdir()
+        (d / "seg1.sock").touch()
+        (d / "seg1.sock.lock").touch()
+    (foreign / "notes.txt").write_text("not a socket")
+    assert sweep_socket_dirs(tmp_path) == [left]
+    assert not left.exists() and running.exists() and (foreign / "notes.txt").exists() and other.exists()
+    again = tmp_path / f"concord-{dead}-jkl012"
+    again.mkdir()
+    made = socket_dir(str(tmp_path))  # a new launcher sweeps first
+    assert not again.exists() and made.exists()

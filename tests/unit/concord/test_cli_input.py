@@ -199,7 +199,7 @@ UP_BAD_CASES = [
     ("unix-link-on-the-secure-bus", {}, ["--secure", "--link", "unix"], ["--link unix", "not with --secure"]),
     ("unix-link-on-the-router", {}, ["--topology", "router", "--link", "unix"], ["--link unix", "--topology router"]),
     ("unix-link-above-the-peer-limit", {}, ["--segments", "61", "--link", "unix"],
-     ["--link unix", "61 segments take the router topology"]),
+     ["--link unix", "the router topology, which 61 segments take (above 60; --topology peer to insist)"]),
     ("unknown-link", {}, ["--link", "pigeon"], ["--link", "pigeon"]),
     ("realtime-step-too-long", {}, ["--mode", "realtime", "--rate", "0.1"], ["dt = 10 s", "diverge"]),
     ("realtime-rate-beyond-a-bus-round", {}, ["--mode", "realtime", "--rate", "100000", "--duration", "1"],

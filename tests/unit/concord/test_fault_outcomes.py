@@ -61,3 +61,38 @@ def test_a_recorder_fault_has_no_detection_and_a_tip_never_back_is_said() -> Non
     (out,) = fault_outcomes(events, fired, _tips(errors), TARGET[None], GAMMA, DT)
     assert out["detection_ms"] is None and out["reconverge_s"] is None
     assert json.dumps(out)  # the summary's JSON takes it
+
+
+def _plant_event(kind: str, segment: int = 0) -> object:
+    return codec.decode("event", codec.encode_event(kind, "plant", segment=segment))
+
+
+def test_a_restart_is_back_in_the_loop_when_the_plant_says_so_not_detected() -> None:
+    """A restart is no fault to detect: its outcome is how long until its process is back in the loop, the
+    plant's leader_back for the leader (its term in the end's command), the plant's join of the segment for an
+    agent; a join the agent itself announces, or one of another segment, is not it."""
+    errors = np.full(1201, 0.001)
+    fired = [{"spec": "kill:leader@2s", "target": "leader", "action": "kill", "phase": "start", "sim_time": 2.0},
+             {"spec": "restart:leader@5s", "target": "leader", "action": "restart", "phase": "start",
+              "sim_time": 5.0},
+             {"spec": "restart:seg3@8s", "target": "seg3", "action": "restart", "phase": "start", "sim_time": 8.0},
+             {"spec": "restart:seg4@9s", "target": "seg4", "action": "restart", "phase": "start", "sim_time": 9.0}]
+    s = 10**9
+    events = [(2 * s, _event("fault", 0, spec="kill:leader@2s", target="leader")),
+              (2 * s + 13_000_000, _event("leader_lost")),
+              (5 * s, _event("fault", 0, spec="restart:leader@5s", target="leader")),
+              (6 * s + 870_000_000, _plant_event("leader_back")),
+              (8 * s, _event("fault", 3, spec="restart:seg3@8s")),
+              (8 * s + 90_000_000, codec.decode("event", codec.encode_event("join", "seg3", segment=3))),
+              (8 * s + 95_000_000, _plant_event("join", 2)), (8 * s + 150_000_000, _plant_event("join", 3)),
+              (9 * s, _event("fault", 4, spec="restart:seg4@9s"))]
+    kill, leader, seg3, seg4 = fault_outcomes(events, fired, _tips(errors), TARGET[None], GAMMA, DT)
+    assert kill["detection_ms"] == 13.0 and "recovery_ms" not in kill
+    assert leader["detection_ms"] is None and leader["recovery_ms"] == 1870.0
+    assert seg3["recovery_ms"] == 150.0
+    assert seg4["recovery_ms"] is None  # never back
+    from concord.cli.main import _run_lines
+
+    lines = _run_lines({"fault_outcomes": [kill, leader, seg4], "faults": fired})
+    assert any("restart:leader@5s at sim 5.00 s: back in the loop after 1870 ms" in line for line in lines), lines
+    assert any("restart:seg4@9s at sim 9.00 s: not back in the loop by the end" in line for line in lines), lines
