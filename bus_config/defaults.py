@@ -133,7 +133,7 @@ ZENOH_RUNTIME = (
 )
 #: how ``concord up``'s peers on one machine reach each other: ``tcp``, or ``unix`` sockets (a few
 #: percent faster, but a stopped process fills its peers' small socket buffers within seconds: docs/bench_loop.md;
-#: bus_config.transport.session.LINKS; docs/design.md, "Links")
+#: docs/design.md, "Links")
 LINK = "tcp"
 LINKS = ("tcp", "unix")
 #: the router's: zenoh's own layout (its tx, rx and other runtimes apart); on one thread the hub of 64 processes let

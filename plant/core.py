@@ -150,7 +150,6 @@ class PlantCore(CoreBase):
         self.claims = ClaimBook(n, s.claim_hold)
         self.live: set[int] = set()
         self.leader_alive = False  # its token
-        self.leader_in_loop = False  # its term moves the robot: the token, and since it came back a term
         self.leader_token_tick: int | None = None  # the tick its token came back in, while no term has come
         self.tip_bytes = b""  # the newest tip: sent again while a returned leader's term has not come
         self.tip_resend_at = 0.0
@@ -230,9 +229,7 @@ class PlantCore(CoreBase):
                     self.log.warning("the leader is gone; holding the robot still until it is back")
             self.leader_alive = alive
             if not alive:
-                self.leader_in_loop, self.leader_token_tick = False, None
-            elif not self.tips:  # before the start, which waits for the token: the first round waits for the term
-                self.leader_in_loop = True
+                self.leader_token_tick = None
             return outs + self._progress(now)
         if key == self.k_recorder:
             self.recorder_alive = self.recorder_alive or alive  # only the start waits for it
@@ -368,6 +365,12 @@ class PlantCore(CoreBase):
         return [self._event("control", 0, {"command": "stop", "sender": name}),
                 *self._progress(now)]
 
+    @property
+    def leader_in_loop(self) -> bool:
+        """The leader's term moves the robot: its token is up and, if it came back during the run, the live end's
+        command has held its term since (before the start the first round waits for the term anyway)."""
+        return self.leader_alive and self.leader_token_tick is None
+
     def _leader_answered(self, i: int, msg: Any) -> Outputs:
         """Segment i's accepted command ``msg``: if it holds the leader's term, i is the live end, and the leader's
         token came back since the robot was held for it, the leader is in the loop again and this round moves
@@ -375,7 +378,7 @@ class PlantCore(CoreBase):
         if (not msg.with_term or self.leader_token_tick is None or i != self.end_named or not self.leader_alive
                 or msg.stage != 0):
             return []
-        token_tick, self.leader_token_tick, self.leader_in_loop = self.leader_token_tick, None, True
+        token_tick, self.leader_token_tick = self.leader_token_tick, None
         self.log.info("the leader is back: its term is in segment %d's command of tick %d", i, self.tick)
         return [self._event("leader_back", 0, {"detected_by": "term", "token_tick": token_tick})]
 
@@ -471,7 +474,6 @@ class PlantCore(CoreBase):
         stopping = self.stop_asked
         self.start_missing = [] if stopping else self.missing()
         self.leader_at_start = self.leader_alive or stopping
-        self.leader_in_loop = self.leader_alive
         if not self.live and not stopping:
             self.status = "no_agents"
             self.log.error("no segment agent joined within %g s; %s", self.s.start_timeout, self.no_agents_hint)
@@ -781,8 +783,9 @@ class PlantCore(CoreBase):
     def _realtime_tick(self, now: float) -> Outputs:
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
         self._note_lateness(now)
+        moving = self.live - self.silent if self.leader_in_loop else set()
         cmds = {i: (v, w) for i, (v, w, t_recv) in self.latest_cmds.items()
-                if i in self.live and i not in self.silent and self.leader_in_loop and now - t_recv <= self.stale}
+                if i in moving and now - t_recv <= self.stale}
         self.turns = {i: t for i, t in self.latest_turns.items() if i in cmds}
         if self.on_rows:
             stepped = self._euler_rows(cmds)

@@ -196,8 +196,9 @@ class PccPlantCore(PlantCore):
     def _realtime_tick(self, now: float) -> Outputs:
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
         self._note_lateness(now)
+        moving = self.live - self.silent if self.leader_in_loop else set()
         cmds = {i: (lr, ar) for i, (lr, ar, t_recv) in self.latest_cmds.items()
-                if i in self.live and i not in self.silent and self.leader_in_loop and now - t_recv <= self.stale}
+                if i in moving and now - t_recv <= self.stale}
         outs = self._step_arm(cmds, now)
         self.tick += 1
         return outs + self._realtime_publish(now)

@@ -12,7 +12,7 @@ Topologies (endpoints are given at open time, never in the profile files):
   process opens ``profile="client", connect=[...]``; all traffic goes through
   the router.
 
-Links (a launcher's peers on one machine, :data:`LINKS`): ``tcp`` on 127.0.0.1, or ``unix``: the plant
+Links (a launcher's peers on one machine, ``bus_config.defaults.LINKS``): ``tcp``, or ``unix``: the plant
 listens on ``unixsock-stream/<dir>/plant.sock`` and every other process on a socket of its own in the same
 directory (:func:`unix_endpoint`), so that the mesh gossip builds runs over unix sockets too.
 
@@ -111,7 +111,6 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-LINKS = D.LINKS  # how a launcher's peers on one machine reach each other (docs/design.md, "Links")
 #: the longest path a unix socket may have (Linux: sun_path holds 108 bytes with the NUL)
 UNIX_PATH_MAX = 107
 

@@ -43,6 +43,11 @@ class Variant:
         if self.link not in D.LINKS:
             raise ValueError(f"variant {self.name}: unknown link {self.link!r}")
 
+    @property
+    def settings(self) -> tuple:
+        """How it moves messages, its name and words aside: two variants alike in these are one."""
+        return self.delivery, self.runtime, self.lowlatency, self.plant_wait, self.link
+
     def env(self, base: dict[str, str] | None = None) -> dict[str, str]:
         """``base`` (default: this process's environment) with this variant's settings and no others."""
         env = dict(os.environ if base is None else base)
@@ -88,9 +93,8 @@ def distinct(variants: list[Variant]) -> list[Variant]:
     seen: set[tuple] = set()
     out = []
     for v in variants:
-        how = (v.delivery, v.runtime, v.lowlatency, v.plant_wait, v.link)
-        if how not in seen:
-            seen.add(how)
+        if v.settings not in seen:
+            seen.add(v.settings)
             out.append(v)
     return out
 

@@ -34,7 +34,7 @@ from bus_config.defaults import (
 )
 from bus_config.node.files import write_atomically
 from bus_config.node.proc import parse_stats
-from bus_config.transport.session import LINKS, free_port, listening, socket_dir, unix_endpoint
+from bus_config.transport.session import free_port, listening, socket_dir, unix_endpoint
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig
 from concord.sim.pcc import pcc_fields
@@ -122,11 +122,11 @@ class Launch:
     router_profile: str = "router"
     profiles: dict[str, str] = field(default_factory=dict)
     scheme: str = "tcp"  # link protocol of the endpoint: tcp, or tls (the profiles carry the certificates)
-    link: str = D.LINK  # peers: over tcp on 127.0.0.1, or unix sockets (bus_config.transport.session.LINKS)
+    link: str = D.LINK  # peers: over tcp, or unix sockets (bus_config.defaults.LINKS)
 
     def __post_init__(self) -> None:
-        if self.link not in LINKS:
-            raise ValueError(f"--link {self.link!r}: use one of {', '.join(LINKS)}")
+        if self.link not in D.LINKS:
+            raise ValueError(f"--link {self.link!r}: use one of {', '.join(D.LINKS)}")
         if self.link == "unix" and (self.topology != "peer" or self.scheme != "tcp"):
             raise ValueError("--link unix is for the open peer bus: not with --topology router, --secure or --tls")
 

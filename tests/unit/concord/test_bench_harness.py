@@ -109,12 +109,9 @@ def test_a_variant_reaches_children_only_through_their_environment() -> None:
         Variant("x", link="pigeon")
     assert VARIANTS["unix"].link == "unix" and VARIANTS["tcp"].link == "tcp" and VARIANTS["default"].link == D.LINK
     unlike = [v.name for v in distinct(list(VARIANTS.values()))]  # bench ab's set when given none
-    def how(name: str) -> tuple:
-        v = VARIANTS[name]
-        return v.delivery, v.runtime, v.lowlatency, v.plant_wait, v.link
-
-    assert unlike[0] == "default" and len({how(n) for n in unlike}) == len(unlike)  # no two alike
-    assert D.LINK not in unlike and all(how(n) in {how(k) for k in unlike} for n in VARIANTS)  # the link's: default
+    kept = {VARIANTS[n].settings for n in unlike}
+    assert unlike[0] == "default" and len(kept) == len(unlike)  # no two alike
+    assert D.LINK not in unlike and all(v.settings in kept for v in VARIANTS.values())  # the link's: the default's
     # the endpoints are each benchmark's to give: none inherited would put every agent on one socket
     assert VARIANTS["unix"].env({"CONCORD_LISTEN": "unixsock-stream//tmp/a.sock", "CONCORD_CONNECT": "x"}) == {}
 
