@@ -39,7 +39,7 @@ from bus_config import defaults as D
 from bus_config.node.proc import exit_process
 from bus_config.node.sched import fifo_threads, run_on_fifo
 from concord.bench.bus import children_cpu_seconds, cpu_seconds
-from concord.bench.variants import VARIANTS, Variant
+from concord.bench.variants import DEFAULT_PLANT_WAIT, ENV_PLANT_WAIT, PLANT_WAITS, VARIANTS, Variant
 
 if TYPE_CHECKING:  # zenoh is imported by the processes that open a bus, not by the harness that starts them
     from bus_config.transport.bus import Bus
@@ -95,10 +95,25 @@ class _CommandsByCondition:
 
 
 class _CommandsByChannel:
-    """The plant's commands of a tick, taken by the main thread itself from the subscription's FIFO."""
+    """The plant's commands of a tick, taken by the main thread itself from the subscription's FIFO.
+
+    A running loop blocks on the FIFO, which has no timeout: a watchdog thread, looking once a second, ends the
+    process when a tick has waited longer than its ``wait`` allowed (the Condition's failure, told the same way)."""
 
     def __init__(self, bus, segments: int) -> None:
         self.sub, self.current, self.cmds, self.segments = bus.channel("bare/*/cmd"), 0, {}, segments
+        self.waiting_since: float | None = None  # when the main thread began a blocking wait, and for how long
+        self.allowed = 0.0
+        threading.Thread(target=self._watch, name="bare-plant-watchdog", daemon=True).start()
+
+    def _watch(self) -> None:
+        while True:
+            time.sleep(1.0)
+            since = self.waiting_since
+            if since is not None and time.perf_counter() - since > self.allowed:
+                print(f"bench_bare: error: bare plant: tick {self.current} got {len(self.cmds)} of "
+                      f"{self.segments} commands", file=sys.stderr, flush=True)
+                os._exit(1)
 
     def begin(self, tick: int) -> None:
         self.current, self.cmds = tick, {}
@@ -112,6 +127,7 @@ class _CommandsByChannel:
         deadline = time.perf_counter() + timeout
         while len(self.cmds) < self.segments:
             if timeout >= 1.0:  # a running loop blocks on the FIFO (the caller's timeout is a failure anyway)
+                self.allowed, self.waiting_since = timeout, self.waiting_since or time.perf_counter()
                 self._take(self.sub.recv())
                 continue
             sample = self.sub.try_recv()
@@ -121,6 +137,7 @@ class _CommandsByChannel:
                 return None
             else:
                 time.sleep(0.001)
+        self.waiting_since = None
         return self.cmds
 
 
@@ -266,13 +283,21 @@ def realtime_ticks(rate: float, duration: float) -> int:
     return max(1, round(rate * duration))
 
 
+def plant_wait_from_env() -> str:
+    """How the bare plant waits for its commands: ``CONCORD_PLANT_WAIT`` (unset or empty: the default); ValueError
+    for another value."""
+    wait = os.environ.get(ENV_PLANT_WAIT) or DEFAULT_PLANT_WAIT
+    if wait not in PLANT_WAITS:
+        raise ValueError(f"{ENV_PLANT_WAIT}={wait!r}: use one of {', '.join(PLANT_WAITS)}")
+    return wait
+
+
 def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
     """The clock: tick k publishes the senses and the tip, then waits for all N commands of k."""
     bus = _bus(endpoint, True, "bare-plant")
     senses = [bus.publisher(f"bare/{i}/sense", express=True) for i in range(1, segments + 1)]
     tip, quit_ = bus.publisher("bare/tip", express=True), bus.publisher("bare/quit", express=True)
-    wait = os.environ.get("CONCORD_PLANT_WAIT") or "condition"
-    commands = (_CommandsByChannel if wait == "channel" else _CommandsByCondition)(bus, segments)
+    commands = (_CommandsByChannel if plant_wait_from_env() == "channel" else _CommandsByCondition)(bus, segments)
     p = [[0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] for _ in range(segments)]  # p, then R = I
     total = WARMUP_TICKS + ticks
     start, opened = (0.0, 0.0), time.perf_counter()
@@ -527,6 +552,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", help="agent, leader: also listen on this endpoint (a unix socket of its own)")
     args = parser.parse_args(argv)
     problem = _bad_flags(args)
+    if problem is None and args.role == "plant":
+        try:
+            plant_wait_from_env()
+        except ValueError as exc:
+            problem = str(exc)
     if problem:
         print(f"bench_bare: error: {problem}", file=sys.stderr)
         return 2

@@ -20,7 +20,12 @@ from bus_config.transport.bus import DEFAULT_DELIVERY, DELIVERIES
 SINGLE_THREAD_RUNTIME = D.ZENOH_RUNTIME
 #: zenoh's own runtimes (its tx, rx and other runtimes apart): the default before the single thread was
 ZENOH_OWN_RUNTIME = "()"
-PLANT_WAITS = ("condition", "channel")
+#: how the bare plant waits for a tick's commands: on its command channel itself (one hop from zenoh's thread, as
+#: concord's plant, whose core runs on its subscription's thread), or woken by a Condition that its subscription's
+#: own Python thread sets (a hop more: the bare loop's default before; docs/bench_loop.md)
+PLANT_WAITS = ("channel", "condition")
+DEFAULT_PLANT_WAIT = "channel"
+ENV_PLANT_WAIT = "CONCORD_PLANT_WAIT"
 
 
 @dataclass(frozen=True)
@@ -31,7 +36,7 @@ class Variant:
     delivery: str = DEFAULT_DELIVERY  # bus_config.transport.bus.DELIVERIES
     runtime: str | None = None  # a ZENOH_RUNTIME value; None: concord's (bus_config.defaults.ZENOH_RUNTIME)
     lowlatency: bool = False  # transport/unicast/lowlatency (puts written on the calling thread)
-    plant_wait: str = "condition"  # the bare plant: a Condition set by the pump, or its own channel
+    plant_wait: str = DEFAULT_PLANT_WAIT  # the bare plant: its own channel, or a Condition set by the pump
     link: str = D.LINK  # tcp, or unix sockets (bus_config.defaults.LINKS)
     about: str = ""
 
@@ -51,7 +56,7 @@ class Variant:
     def env(self, base: dict[str, str] | None = None) -> dict[str, str]:
         """``base`` (default: this process's environment) with this variant's settings and no others."""
         env = dict(os.environ if base is None else base)
-        for var in ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_PLANT_WAIT",
+        for var in ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", ENV_PLANT_WAIT,
                     "CONCORD_LISTEN", "CONCORD_CONNECT"):  # endpoints: each benchmark gives its own
             env.pop(var, None)
         if self.runtime is not None:
@@ -60,15 +65,19 @@ class Variant:
             env["CONCORD_SUBSCRIBE"] = self.delivery
         if self.lowlatency:
             env["CONCORD_LOWLATENCY"] = "1"
-        if self.plant_wait != "condition":
-            env["CONCORD_PLANT_WAIT"] = self.plant_wait
+        if self.plant_wait != DEFAULT_PLANT_WAIT:
+            env[ENV_PLANT_WAIT] = self.plant_wait
         return env
 
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh on one thread, "
-                              f"{D.LINK} links"),
-    Variant("zenoh", runtime=ZENOH_OWN_RUNTIME, about="zenoh's own runtimes: tx, rx and the others apart"),
+                              f"{D.LINK} links, the bare plant on its own command channel"),
+    Variant("zenoh", runtime=ZENOH_OWN_RUNTIME, plant_wait="condition",
+            about="the default when the loop's goals were set: zenoh's own runtimes (tx, rx and the others apart), "
+                  "the bare plant woken by a Condition"),
+    Variant("condition", plant_wait="condition",
+            about="the bare plant's main thread woken by a Condition its subscription's thread sets"),
     Variant("tcp", link="tcp", about="zenoh on one thread, every link tcp"),
     Variant("unix", link="unix", about="zenoh on one thread, every link a unix socket (each process listens on one)"),
     Variant("callback", delivery="callback", about="zenoh-python's callback thread fed by a queue"),
@@ -78,7 +87,7 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             about="receive and transmit runtimes on one worker thread each, kept apart"),
     Variant("single", runtime=SINGLE_THREAD_RUNTIME, about="every zenoh runtime handed over to one thread (named)"),
     Variant("lowlatency", lowlatency=True, about="lowlatency transport, QoS off: a put is written by its caller"),
-    Variant("channel", plant_wait="channel", about="the bare plant's main thread waits on its command channel"),
+    Variant("channel", plant_wait="channel", about="the bare plant takes its commands from their channel"),
     Variant("lowlatency-direct", delivery="direct", lowlatency=True, about="lowlatency and direct callbacks"),
     Variant("lowlatency-channel", lowlatency=True, plant_wait="channel", about="lowlatency and the plant's channel"),
     Variant("default-channel", plant_wait="channel", about="zenoh on one thread and the plant's channel"),

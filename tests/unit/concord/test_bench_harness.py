@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import math
 import os
+import threading
+import time
+import types
 from pathlib import Path
 
 import pytest
@@ -96,8 +99,12 @@ def test_trials_interleave_and_paired_ratios_cancel_the_machine_drift() -> None:
 
 
 def test_a_variant_reaches_children_only_through_their_environment() -> None:
-    env = VARIANTS["lowlatency-channel"].env({"ZENOH_RUNTIME": "x", "CONCORD_SUBSCRIBE": "direct", "HOME": "/h"})
-    assert env == {"HOME": "/h", "CONCORD_LOWLATENCY": "1", "CONCORD_PLANT_WAIT": "channel"}
+    env = VARIANTS["lowlatency"].env({"ZENOH_RUNTIME": "x", "CONCORD_SUBSCRIBE": "direct", "HOME": "/h",
+                                      "CONCORD_PLANT_WAIT": "condition"})
+    assert env == {"HOME": "/h", "CONCORD_LOWLATENCY": "1"}  # the bare plant on its channel, the default
+    assert VARIANTS["condition"].env({}) == {"CONCORD_PLANT_WAIT": "condition"}
+    # the goals' yardstick: zenoh's own runtimes and the bare plant woken by a Condition, as the default then was
+    assert VARIANTS["zenoh"].env({}) == {"ZENOH_RUNTIME": "()", "CONCORD_PLANT_WAIT": "condition"}
     assert VARIANTS["default"].env({}) == {}  # concord's own runtime (bus_config.defaults.ZENOH_RUNTIME)
     assert VARIANTS["zenoh"].env({"ZENOH_RUNTIME": "x"})["ZENOH_RUNTIME"] == "()"  # zenoh's own
     assert VARIANTS["rx1"].env({})["ZENOH_RUNTIME"] == "(rx: (worker_threads: 1))"
@@ -362,6 +369,59 @@ def test_the_bare_realtime_plant_takes_commands_by_the_plants_rules(monkeypatch:
     assert commands.fresh(200.0, limit=1.0) == ([], True)
 
 
+class _Sample:
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr, self.payload = key, self
+
+    def to_bytes(self) -> bytes:
+        return _cmd(5)
+
+
+class _BlockingChannel:
+    """A command FIFO that yields its samples one by one, blocking while empty until ``released``."""
+
+    def __init__(self) -> None:
+        self.samples: list[_Sample] = []
+        self.released = threading.Event()
+
+    def recv(self) -> _Sample:
+        while not self.samples:
+            self.released.wait()
+            self.released.clear()
+        return self.samples.pop(0)
+
+    def try_recv(self) -> _Sample | None:
+        return self.samples.pop(0) if self.samples else None
+
+
+def test_a_bare_plant_on_its_channel_takes_a_ticks_commands_and_ends_a_wait_past_its_timeout(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    """The channel's plant blocks on its FIFO, which has no timeout: its watchdog ends the process (exit 1, the
+    Condition plant's words) once a tick has waited longer than the wait allowed, and not while ticks come."""
+    fifo = _BlockingChannel()
+    exits: list[int] = []
+
+    def exit_(code: int) -> None:  # instead of ending the test process: give the plant its last command
+        exits.append(code)
+        fifo.samples.append(_Sample("bare/2/cmd", b""))
+        fifo.released.set()
+
+    monkeypatch.setattr(bench_bare.os, "_exit", exit_)
+    bus = types.SimpleNamespace(channel=lambda key: fifo)
+    commands = bench_bare._CommandsByChannel(bus, segments=2)
+    commands.begin(5)
+    fifo.samples += [_Sample("bare/1/cmd", b""), _Sample("bare/2/cmd", b"")]
+    assert commands.wait(1.0) == {1: [1.0, 2.0, 3.0, 0.0, 0.0, 0.0], 2: [1.0, 2.0, 3.0, 0.0, 0.0, 0.0]}
+    time.sleep(2.2)  # two looks of the watchdog with nobody waiting
+    assert exits == []
+    commands.begin(5)
+    fifo.samples.append(_Sample("bare/1/cmd", b""))
+    started = time.perf_counter()
+    assert sorted(commands.wait(1.0)) == [1, 2]  # agent 2's command came only when the watchdog ended the wait
+    assert exits == [1] and time.perf_counter() - started >= 1.0
+    assert capsys.readouterr().err.splitlines() == ["bench_bare: error: bare plant: tick 5 got 1 of 2 commands"]
+
+
 def test_the_bare_warm_up_is_woken_when_every_agent_has_answered_the_tick() -> None:
     bus = _FakeBus()
     commands = _NewestCommands(bus, segments=2, max_lag=3, keep=8)
@@ -402,7 +462,9 @@ def test_a_period_is_a_miss_past_half_a_period_and_restarts_the_schedule_past_a_
     (["--role", "leader", "--segments", "3", "--listen", "tcp/127.0.0.1:1,tcp/127.0.0.1:2"], "one endpoint"),
 ])
 def test_the_bare_loops_processes_refuse_bad_flags_on_one_line(argv: list[str], says: str,
-                                                                capsys: pytest.CaptureFixture) -> None:
+                                                                capsys: pytest.CaptureFixture,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("CONCORD_PLANT_WAIT", raising=False)
     try:
         code = bare_main(["--endpoint", "tcp/127.0.0.1:1", *argv])
     except SystemExit as exc:  # argparse's own checks leave through parser.exit
@@ -410,6 +472,17 @@ def test_the_bare_loops_processes_refuse_bad_flags_on_one_line(argv: list[str], 
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("bench_bare: error: ") and says in err[0], err
+
+
+@pytest.mark.parametrize("wait", ["poll", "Channel", " "])
+def test_a_bare_plant_refuses_an_unknown_wait_on_one_line(wait: str, capsys: pytest.CaptureFixture,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """``CONCORD_PLANT_WAIT`` other than channel or condition: exit 2 before any bus opens (an agent does not read
+    it)."""
+    monkeypatch.setenv("CONCORD_PLANT_WAIT", wait)
+    assert bare_main(["--endpoint", "tcp/127.0.0.1:1", "--role", "plant", "--segments", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"bench_bare: error: CONCORD_PLANT_WAIT={wait!r}: use one of channel, condition"]
 
 
 def test_a_run_line_says_how_late_its_worst_miss_was_and_why_its_misses_came() -> None:
