@@ -100,8 +100,14 @@ class _CommandsByChannel:
     A running loop blocks on the FIFO, which has no timeout: a watchdog thread, looking once a second, ends the
     process when a tick has waited longer than its ``wait`` allowed (the Condition's failure, told the same way)."""
 
-    def __init__(self, bus, segments: int) -> None:
+    def __init__(self, bus, segments: int, put_kind: Any = None) -> None:
         self.sub, self.current, self.cmds, self.segments = bus.channel("bare/*/cmd"), 0, {}, segments
+        if put_kind is None:
+            import zenoh
+
+            put_kind = zenoh.SampleKind.PUT
+        self.put_kind = put_kind  # a sample of another kind (a delete) is no command, as the pump skips it
+        self.dropped = 0  # samples that were no command: another kind, or a payload that does not unpack
         self.waiting_since: float | None = None  # when the main thread began a blocking wait, and for how long
         self.allowed = 0.0
         threading.Thread(target=self._watch, name="bare-plant-watchdog", daemon=True).start()
@@ -114,30 +120,41 @@ class _CommandsByChannel:
                 print(f"bench_bare: error: bare plant: tick {self.current} got {len(self.cmds)} of "
                       f"{self.segments} commands", file=sys.stderr, flush=True)
                 os._exit(1)
+                return  # (os._exit does not return; a test's stand-in for it does)
 
     def begin(self, tick: int) -> None:
         self.current, self.cmds = tick, {}
 
     def _take(self, sample) -> None:
-        tick, *rates = RATES.unpack(sample.payload.to_bytes())
+        if sample.kind != self.put_kind:
+            self.dropped += 1
+            return
+        try:
+            tick, *rates = RATES.unpack(sample.payload.to_bytes())
+            i = int(str(sample.key_expr).split("/")[1])
+        except (struct.error, ValueError, IndexError):
+            self.dropped += 1
+            return
         if tick == self.current:
-            self.cmds[int(str(sample.key_expr).split("/")[1])] = rates
+            self.cmds[i] = rates
 
     def wait(self, timeout: float) -> dict | None:
         deadline = time.perf_counter() + timeout
-        while len(self.cmds) < self.segments:
-            if timeout >= 1.0:  # a running loop blocks on the FIFO (the caller's timeout is a failure anyway)
-                self.allowed, self.waiting_since = timeout, self.waiting_since or time.perf_counter()
-                self._take(self.sub.recv())
-                continue
-            sample = self.sub.try_recv()
-            if sample is not None:
-                self._take(sample)
-            elif time.perf_counter() >= deadline:
-                return None
-            else:
-                time.sleep(0.001)
-        self.waiting_since = None
+        try:
+            while len(self.cmds) < self.segments:
+                if timeout >= 1.0:  # a running loop blocks on the FIFO (the caller's timeout is a failure anyway)
+                    self.allowed, self.waiting_since = timeout, self.waiting_since or time.perf_counter()
+                    self._take(self.sub.recv())
+                    continue
+                sample = self.sub.try_recv()
+                if sample is not None:
+                    self._take(sample)
+                elif time.perf_counter() >= deadline:
+                    return None
+                else:
+                    time.sleep(0.001)
+        finally:
+            self.waiting_since = None
         return self.cmds
 
 
@@ -552,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", help="agent, leader: also listen on this endpoint (a unix socket of its own)")
     args = parser.parse_args(argv)
     problem = _bad_flags(args)
-    if problem is None and args.role == "plant":
+    if problem is None and args.role == "plant" and args.rate is None:  # a realtime plant has one wait of its own
         try:
             plant_wait_from_env()
         except ValueError as exc:

@@ -87,12 +87,11 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             about="receive and transmit runtimes on one worker thread each, kept apart"),
     Variant("single", runtime=SINGLE_THREAD_RUNTIME, about="every zenoh runtime handed over to one thread (named)"),
     Variant("lowlatency", lowlatency=True, about="lowlatency transport, QoS off: a put is written by its caller"),
-    Variant("channel", plant_wait="channel", about="the bare plant takes its commands from their channel"),
     Variant("lowlatency-direct", delivery="direct", lowlatency=True, about="lowlatency and direct callbacks"),
-    Variant("lowlatency-channel", lowlatency=True, plant_wait="channel", about="lowlatency and the plant's channel"),
-    Variant("default-channel", plant_wait="channel", about="zenoh on one thread and the plant's channel"),
-    Variant("rx1-tx1-channel", runtime="(rx: (worker_threads: 1), tx: (worker_threads: 1))", plant_wait="channel",
-            about="rx and tx on one thread each, and the plant's channel"),
+    Variant("lowlatency-condition", lowlatency=True, plant_wait="condition",
+            about="lowlatency and the bare plant woken by a Condition"),
+    Variant("rx1-tx1-condition", runtime="(rx: (worker_threads: 1), tx: (worker_threads: 1))",
+            plant_wait="condition", about="rx and tx on one thread each, and the bare plant woken by a Condition"),
 )}
 
 

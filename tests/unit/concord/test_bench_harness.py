@@ -370,24 +370,32 @@ def test_the_bare_realtime_plant_takes_commands_by_the_plants_rules(monkeypatch:
 
 
 class _Sample:
-    def __init__(self, key: str, payload: bytes) -> None:
-        self.key_expr, self.payload = key, self
+    def __init__(self, segment: int, tick: int = 5, kind: str = "PUT", payload: bytes | None = None) -> None:
+        self.key_expr, self.kind, self.payload = f"bare/{segment}/cmd", kind, self
+        self.bytes = _cmd(tick) if payload is None else payload
 
     def to_bytes(self) -> bytes:
-        return _cmd(5)
+        return self.bytes
 
 
 class _BlockingChannel:
-    """A command FIFO that yields its samples one by one, blocking while empty until ``released``."""
+    """A command FIFO that yields its samples one by one and blocks while empty (a test that would hang fails)."""
 
     def __init__(self) -> None:
         self.samples: list[_Sample] = []
-        self.released = threading.Event()
+        self.arrived = threading.Event()
+        self.closed = False
+
+    def put(self, *samples: _Sample) -> None:
+        self.samples += samples
+        self.arrived.set()
 
     def recv(self) -> _Sample:
+        if self.closed:
+            raise RuntimeError("the subscriber is undeclared")
         while not self.samples:
-            self.released.wait()
-            self.released.clear()
+            assert self.arrived.wait(10.0), "the watchdog never ended the wait"
+            self.arrived.clear()
         return self.samples.pop(0)
 
     def try_recv(self) -> _Sample | None:
@@ -397,29 +405,35 @@ class _BlockingChannel:
 def test_a_bare_plant_on_its_channel_takes_a_ticks_commands_and_ends_a_wait_past_its_timeout(
         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
     """The channel's plant blocks on its FIFO, which has no timeout: its watchdog ends the process (exit 1, the
-    Condition plant's words) once a tick has waited longer than the wait allowed, and not while ticks come."""
+    Condition plant's words) once a tick has waited longer than the wait allowed, and not while ticks come; an
+    older tick's command, a delete and a payload that does not unpack are no command of the tick."""
     fifo = _BlockingChannel()
     exits: list[int] = []
 
-    def exit_(code: int) -> None:  # instead of ending the test process: give the plant its last command
+    def exit_(code: int) -> None:  # instead of ending the test's process; the watchdog's thread ends after it
         exits.append(code)
-        fifo.samples.append(_Sample("bare/2/cmd", b""))
-        fifo.released.set()
+        fifo.put(_Sample(2, tick=commands.current))  # and the test goes on: agent 2's command comes after all
 
     monkeypatch.setattr(bench_bare.os, "_exit", exit_)
-    bus = types.SimpleNamespace(channel=lambda key: fifo)
-    commands = bench_bare._CommandsByChannel(bus, segments=2)
+    commands = bench_bare._CommandsByChannel(types.SimpleNamespace(channel=lambda key: fifo), segments=2,
+                                             put_kind="PUT")
     commands.begin(5)
-    fifo.samples += [_Sample("bare/1/cmd", b""), _Sample("bare/2/cmd", b"")]
-    assert commands.wait(1.0) == {1: [1.0, 2.0, 3.0, 0.0, 0.0, 0.0], 2: [1.0, 2.0, 3.0, 0.0, 0.0, 0.0]}
+    fifo.put(_Sample(1, tick=4), _Sample(2, kind="DELETE"), _Sample(2, payload=b"short"), _Sample(1), _Sample(2))
+    rates = [1.0, 2.0, 3.0, 0.0, 0.0, 0.0]
+    assert commands.wait(1.0) == {1: rates, 2: rates} and commands.dropped == 2  # tick 4's is not dropped: old
     time.sleep(2.2)  # two looks of the watchdog with nobody waiting
     assert exits == []
-    commands.begin(5)
-    fifo.samples.append(_Sample("bare/1/cmd", b""))
+    commands.begin(6)
+    fifo.put(_Sample(1, tick=6), _Sample(2, tick=5))  # agent 2's answer to tick 5 does not answer tick 6
     started = time.perf_counter()
-    assert sorted(commands.wait(1.0)) == [1, 2]  # agent 2's command came only when the watchdog ended the wait
+    assert sorted(commands.wait(1.0)) == [1, 2]  # agent 2's came only once the watchdog had ended the wait
     assert exits == [1] and time.perf_counter() - started >= 1.0
-    assert capsys.readouterr().err.splitlines() == ["bench_bare: error: bare plant: tick 5 got 1 of 2 commands"]
+    fifo.closed = True  # a wait that an exception ends is over: nothing watches it any more
+    commands.begin(7)
+    with pytest.raises(RuntimeError, match="undeclared"):
+        commands.wait(1.0)
+    assert commands.waiting_since is None
+    assert capsys.readouterr().err.splitlines() == ["bench_bare: error: bare plant: tick 6 got 1 of 2 commands"]
 
 
 def test_the_bare_warm_up_is_woken_when_every_agent_has_answered_the_tick() -> None:
