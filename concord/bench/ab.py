@@ -186,7 +186,8 @@ def _num(value: float | None, fmt: str) -> str:
 
 def format_bench_ab(result: dict) -> str:
     """The summary as a table: median [low, high] of each figure and of its paired ratio to the baseline."""
-    lines = [f"{result['repeats']} interleaved repeats, {result['ticks']} ticks per loop trial;"
+    repeats = result["repeats"]
+    lines = [f"{repeats} interleaved repeat{'s' if repeats != 1 else ''}, {result['ticks']} ticks per loop trial;"
              f" ratio = the trial / the baseline's trial of the same repeat ({result['baseline']})",
              f"{'bench':>7} {'N':>3} {'variant':>19} {'median':>8} {'low':>8} {'high':>8}"
              f" {'ratio':>6} {'low':>6} {'high':>6} {'failed':>6}  unit"]

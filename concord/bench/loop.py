@@ -132,7 +132,8 @@ def _mid(s: dict, fmt: str = ".0f") -> str:
 
 def format_bench_loop(result: dict) -> str:
     """The table: medians [lowest-highest] over the repeats."""
-    lines = [f"{result['repeats']} repeats of interleaved pairs; median [lowest-highest]",
+    lines = [f"{result['repeats']} repeat{'s' if result['repeats'] != 1 else ''} of interleaved pairs; "
+             "median [lowest-highest]",
              f"{'N':>4} {'concord ticks/s':>18} {'bare ticks/s':>18} {'ratio':>17} {'p99 ms':>16}"
              f" {'stale':>5} {'agent RSS MB':>12} {'CPU ceiling':>11} {'realtime Hz':>11}"]
     for r in result["rows"]:

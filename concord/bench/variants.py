@@ -51,7 +51,8 @@ class Variant:
     @property
     def settings(self) -> tuple:
         """How it moves messages, its name and words aside: two variants alike in these are one."""
-        return self.delivery, self.runtime, self.lowlatency, self.plant_wait, self.link
+        runtime = D.ZENOH_RUNTIME if self.runtime is None else self.runtime  # what the processes end up on
+        return self.delivery, runtime, self.lowlatency, self.plant_wait, self.link
 
     def env(self, base: dict[str, str] | None = None) -> dict[str, str]:
         """``base`` (default: this process's environment) with this variant's settings and no others."""

@@ -119,6 +119,7 @@ def test_a_variant_reaches_children_only_through_their_environment() -> None:
     kept = {VARIANTS[n].settings for n in unlike}
     assert unlike[0] == "default" and len(kept) == len(unlike)  # no two alike
     assert D.LINK not in unlike and all(v.settings in kept for v in VARIANTS.values())  # the link's: the default's
+    assert "single" not in unlike  # concord's own runtime written out is the default's, not another variant
     # the endpoints are each benchmark's to give: none inherited would put every agent on one socket
     assert VARIANTS["unix"].env({"CONCORD_LISTEN": "unixsock-stream//tmp/a.sock", "CONCORD_CONNECT": "x"}) == {}
 
