@@ -67,6 +67,13 @@ def _bus(endpoint: str, listen: bool, name: str, own: str | None = None) -> Bus:
     return Bus.open("peer", mine, [] if listen else [endpoint], robot="bench", name=name)
 
 
+def parse_command(key: str, payload: bytes) -> tuple[int, int, list[float]]:
+    """A bare command: its segment (from ``bare/<i>/cmd``), its tick and its six rates; struct.error, ValueError or
+    IndexError for one that is not."""
+    tick, *rates = RATES.unpack(payload)
+    return int(key.split("/")[1]), tick, rates
+
+
 class _CommandsByCondition:
     """The plant's commands of a tick, filled by the subscription's thread; the main thread waits on a Condition."""
 
@@ -75,10 +82,10 @@ class _CommandsByCondition:
         bus.subscribe("bare/*/cmd", self._on_cmd)
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
-        tick, *rates = RATES.unpack(payload)
+        i, tick, rates = parse_command(key, payload)
         with self.cond:
             if tick == self.current:
-                self.cmds[int(key.split("/")[1])] = rates
+                self.cmds[i] = rates
                 if len(self.cmds) == self.segments:
                     self.cond.notify()
 
@@ -130,8 +137,7 @@ class _CommandsByChannel:
             self.dropped += 1
             return
         try:
-            tick, *rates = RATES.unpack(sample.payload.to_bytes())
-            i = int(str(sample.key_expr).split("/")[1])
+            i, tick, rates = parse_command(str(sample.key_expr), sample.payload.to_bytes())
         except (struct.error, ValueError, IndexError):
             self.dropped += 1
             return
@@ -139,22 +145,23 @@ class _CommandsByChannel:
             self.cmds[i] = rates
 
     def wait(self, timeout: float) -> dict | None:
-        deadline = time.perf_counter() + timeout
-        try:
-            while len(self.cmds) < self.segments:
-                if timeout >= 1.0:  # a running loop blocks on the FIFO (the caller's timeout is a failure anyway)
-                    self.allowed, self.waiting_since = timeout, self.waiting_since or time.perf_counter()
+        if timeout >= 1.0:  # a running loop blocks on the FIFO (the caller's timeout is a failure anyway)
+            self.allowed, self.waiting_since = timeout, time.perf_counter()
+            try:
+                while len(self.cmds) < self.segments:
                     self._take(self.sub.recv())
-                    continue
-                sample = self.sub.try_recv()
-                if sample is not None:
-                    self._take(sample)
-                elif time.perf_counter() >= deadline:
-                    return None
-                else:
-                    time.sleep(0.001)
-        finally:
-            self.waiting_since = None
+            finally:
+                self.waiting_since = None
+            return self.cmds
+        deadline = time.perf_counter() + timeout
+        while len(self.cmds) < self.segments:
+            sample = self.sub.try_recv()
+            if sample is not None:
+                self._take(sample)
+            elif time.perf_counter() >= deadline:
+                return None
+            else:
+                time.sleep(0.001)
         return self.cmds
 
 
@@ -173,8 +180,7 @@ class _NewestCommands:
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
         now = time.monotonic()
-        tick, *rates = RATES.unpack(payload)
-        i = int(key.split("/")[1])
+        i, tick, rates = parse_command(key, payload)
         with self.cond:
             last = self.newest.get(i)
             if tick > self.current or (last is not None and tick <= last[0]) or self.current - tick > self.max_lag:
