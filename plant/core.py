@@ -138,6 +138,7 @@ class PlantCore(CoreBase):
         self.k_cmd_all, self.k_control, self.k_event, self.k_tip = k.seg_all("cmd"), k.control(), k.event(), k.tip()
         self.k_alive_all, self.k_leader, self.k_recorder = k.seg_all("alive"), k.leader_alive(), k.recorder_alive()
         self.k_sense = [k.sense(i) for i in range(1, n + 1)]
+        self.cmd_index = {k.cmd(i): i for i in range(1, n + 1)}  # the keys a command of 1..N comes on
         self.p, self.R = initial_state(n, np.array(s.lengths) if s.lengths else s.segment_length, s.init_bend)
         self.shape = ShapeWatch(s.robot_model(), history=False)  # the extremes reached and the limits broken
         self.goal = GoalWatch()  # the leader's announced waypoints: for the log and the result only
@@ -289,9 +290,13 @@ class PlantCore(CoreBase):
             if key == self.k_event:
                 self._on_event(codec.decode("event", payload))
                 return []
-            _, i, msg = codec.decode_key(key, payload, max_index=self.n, robot=self.s.robot)
-            if _ != "cmd":
-                raise BadMessage("key", f"{_} on the plant's command subscription")
+            i = self.cmd_index.get(key)
+            if i is None:  # no key of a command of 1..N: decode_key says what is wrong with it
+                kind, i, msg = codec.decode_key(key, payload, max_index=self.n, robot=self.s.robot)
+                if kind != "cmd":
+                    raise BadMessage("key", f"{kind} on the plant's command subscription")
+            else:
+                msg = codec.decode("cmd", payload, index=i, max_index=self.n)
             (v, w), turn = self._rates(i, msg)
             if self.s.mode == "lockstep":
                 if (msg.tick, msg.stage) != (self.tick, self.stage):

@@ -256,7 +256,7 @@ class AgentCore(CoreBase):
         if self.dead:
             self._rejoined_by_plant((prev_j, next_j), alone=not (prev_j or next_j or msg.is_end))
         self.named = (prev_j, next_j)
-        p, rel = list(msg.p), list(msg.rel)  # plain floats (validated: 3 and 9, finite)
+        p, rel = msg.p[:], msg.rel[:]  # plain floats (validated: 3 and 9, finite)
         self.sense = (p, rel, prev_j if prev_j != i else 0, next_j if next_j != i else 0, msg.is_end)
         self.state_bytes = codec.encode_state(msg.tick, msg.stage, i, p, rel, relay=self._relay_out())
         self.relayed_bytes = None
@@ -321,7 +321,7 @@ class AgentCore(CoreBase):
             return self._answer_repeat(j, (msg.tick, msg.stage), now) if msg.waiting else []  # it still waits
         # a first copy marked waiting: its first copy was lost, and it may lack mine as well
         outs = self._answer_repeat(j, (msg.tick, msg.stage), now) if msg.waiting else []
-        nb = (list(msg.p), list(msg.rel))
+        nb = (msg.p[:], msg.rel[:])
         self.latest[j] = nb
         if self.realise == "late" or (msg.relayed and self.realise == "exact" and j < self.i):
             self._keep_relay(j, (msg.tick, msg.stage), msg.relay)
@@ -379,7 +379,7 @@ class AgentCore(CoreBase):
             return []  # meant for another segment (failover elsewhere)
         self._check_ahead("term", msg.tick)
         self.guard.check("term", msg.tick, msg.stage, now, vouched=self._vouched(msg.tick))
-        u = list(msg.u)
+        u = msg.u[:]
         self.latest_term = u
         if self.mode != "lockstep":
             return []
@@ -529,9 +529,15 @@ class AgentCore(CoreBase):
         return [self._event("join", detail)]
 
     def _set_timer(self) -> None:
-        times = [t for t in (self.quiet_by or None, None if self.joined else self.join_by,
-                             self.state_sent + self.resend_gap if self._stuck() else None) if t]
-        self.timer = min(times) if times else None
+        """The earliest of the quiet warning, the join announcement and the next re-send that is due (None)."""
+        timer = self.quiet_by or None
+        if not self.joined and self.join_by and (timer is None or self.join_by < timer):
+            timer = self.join_by
+        if self._stuck():
+            resend = self.state_sent + self.resend_gap
+            if resend and (timer is None or resend < timer):
+                timer = resend
+        self.timer = timer
 
     def stats(self) -> dict:
         out = {"process": f"seg{self.i}", "commands": self.commands, "state_resends": self.resends,

@@ -3,7 +3,8 @@
 ``decode`` is the only way an incoming payload should become a message: for
 any bytes it either returns a validated protobuf message or raises
 :class:`BadMessage` (never anything else).  Encoders take numpy arrays (or
-sequences) and keep float64 bits exactly; they check sizes, not values.
+sequences) and keep float64 bits exactly; they check sizes, not values.  The loop's five messages are
+written by :mod:`bus_config.wire.writer`, byte for byte as protobuf writes them.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from google.protobuf.message import Message
 
 from bus_config.wire import concord_pb2 as pb
 from bus_config.wire import keys as _keys
+from bus_config.wire import writer
 from bus_config.wire.schema import MESSAGE_TYPES
 
 if TYPE_CHECKING:  # numpy is imported where arrays are used: an agent's process never loads it (RSS)
@@ -49,29 +51,8 @@ class BadMessage(ValueError):  # noqa: N818 - the name is part of the API
 
 # --------------------------------------------------------------------------- decode
 
-# kind -> ((repeated double field, exact length), ...)
-_FIXED: dict[str, tuple[tuple[str, int], ...]] = {
-    "sense": (("p", 3), ("rel", 9)),
-    "state": (("p", 3), ("rel", 9)),
-    "cmd": (("v", 3), ("omega", 3)),
-    "term": (("u", 3),),
-    "tip": (("tip", 3), ("r_end", 9)),
-    "target": (),
-    "event": (),
-    "control": (),
-}
-_ROTATIONS: dict[str, tuple[str, ...]] = {"sense": ("rel",), "state": ("rel",), "tip": ("r_end",)}
-_SCALARS: dict[str, tuple[str, ...]] = {
-    "sense": ("sim_time",),
-    "state": ("relay",),
-    "term": ("error",),
-    "tip": ("sim_time",),
-    "target": ("gamma",),
-    "event": ("sim_time",),
-}
 _STRINGS: dict[str, tuple[str, ...]] = {"event": ("kind", "source", "detail"), "control": ("command", "sender"),
                                         "target": ("sender",)}
-_INDEXED = frozenset(("sense", "state", "cmd", "term"))
 #: a PCC command's realisation (docs/design.md, "PCC plant"): all four fields, or none
 PCC_FIELDS = ("length_rate", "bend_rate", "frame_rate", "damping")
 _isfinite = math.isfinite
@@ -93,60 +74,118 @@ def check_rotation(kind: str, name: str, r: Sequence[float]) -> None:
         raise BadMessage("rotation", f"{kind}.{name} has det {det:.9g}, not +1")
 
 
-def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> None:
-    values: dict[str, list[float]] = {}
-    for name, n in _FIXED[kind]:
-        field = getattr(msg, name)[:]  # a list: one copy out of protobuf, then plain float arithmetic
-        if len(field) != n:
-            raise BadMessage("size", f"{kind}.{name} has {len(field)} values, expected {n}")
-        if not _isfinite(sum(field)):  # a NaN or an inf among them, or a sum that overflows: look closer
-            for x in field:
-                if not _isfinite(x):
-                    raise BadMessage("nonfinite", f"{kind}.{name} holds {x!r}")
-        values[name] = field
-    for name in _SCALARS.get(kind, ()):
-        x = getattr(msg, name)
-        if not _isfinite(x):
-            raise BadMessage("nonfinite", f"{kind}.{name} is {x!r}")
-    for name in _ROTATIONS.get(kind, ()):
-        check_rotation(kind, name, values[name])
-    if kind in _INDEXED:
-        i = msg.index
-        if i < 1 or (max_index is not None and i > max_index):
-            raise BadMessage("index", f"{kind}.index {i} outside 1..{max_index if max_index is not None else 'N'}")
-        if index is not None and i != index:
-            raise BadMessage("index", f"{kind}.index {i} but expected {index}")
-    if kind == "sense":
-        prev, nxt = msg.prev_index, msg.next_index
-        too_far = max_index is not None and nxt > max_index
-        if (prev and not prev < msg.index) or (nxt and (nxt <= msg.index or too_far)):
-            raise BadMessage("index", f"sense {msg.index}: neighbours {prev}/{nxt} out of order")
-    if kind == "cmd":
-        turn = msg.null_omega[:]
-        if turn:
-            if len(turn) != 3:
-                raise BadMessage("size", f"cmd.null_omega has {len(turn)} values, expected 0 or 3")
-            if not all(map(_isfinite, turn)):
-                raise BadMessage("nonfinite", "cmd.null_omega holds NaN or inf")
-        if any(map(msg.HasField, PCC_FIELDS)):
-            _check_pcc(msg)
-    elif kind == "term" and msg.error < 0.0:
+def _floats(kind: str, name: str, field: list[float], n: int) -> list[float]:
+    """``field`` (a list copied out of a repeated double) if it holds ``n`` finite values; else BadMessage."""
+    if len(field) != n:
+        raise BadMessage("size", f"{kind}.{name} has {len(field)} values, expected {n}")
+    if not _isfinite(sum(field)):  # a NaN or an inf among them, or a sum that overflows: look closer
+        for x in field:
+            if not _isfinite(x):
+                raise BadMessage("nonfinite", f"{kind}.{name} holds {x!r}")
+    return field
+
+
+def _finite(kind: str, name: str, x: float) -> None:
+    if not _isfinite(x):
+        raise BadMessage("nonfinite", f"{kind}.{name} is {x!r}")
+
+
+def _check_index(kind: str, i: int, index: int | None, max_index: int | None) -> None:
+    """A segment index in 1..max_index, equal to ``index`` (the key's) when given."""
+    if i < 1 or (max_index is not None and i > max_index):
+        raise BadMessage("index", f"{kind}.index {i} outside 1..{max_index if max_index is not None else 'N'}")
+    if index is not None and i != index:
+        raise BadMessage("index", f"{kind}.index {i} but expected {index}")
+
+
+def _validate_sense(msg: Any, index: int | None, max_index: int | None) -> None:
+    _floats("sense", "p", msg.p[:], 3)
+    rel = _floats("sense", "rel", msg.rel[:], 9)
+    _finite("sense", "sim_time", msg.sim_time)
+    check_rotation("sense", "rel", rel)
+    i = msg.index
+    _check_index("sense", i, index, max_index)
+    prev, nxt = msg.prev_index, msg.next_index
+    too_far = max_index is not None and nxt > max_index
+    if (prev and not prev < i) or (nxt and (nxt <= i or too_far)):
+        raise BadMessage("index", f"sense {i}: neighbours {prev}/{nxt} out of order")
+
+
+def _validate_state(msg: Any, index: int | None, max_index: int | None) -> None:
+    _floats("state", "p", msg.p[:], 3)
+    rel = _floats("state", "rel", msg.rel[:], 9)
+    _finite("state", "relay", msg.relay)
+    check_rotation("state", "rel", rel)
+    _check_index("state", msg.index, index, max_index)
+
+
+def _validate_cmd(msg: Any, index: int | None, max_index: int | None) -> None:
+    _floats("cmd", "v", msg.v[:], 3)
+    _floats("cmd", "omega", msg.omega[:], 3)
+    _check_index("cmd", msg.index, index, max_index)
+    turn = msg.null_omega[:]
+    if turn:
+        if len(turn) != 3:
+            raise BadMessage("size", f"cmd.null_omega has {len(turn)} values, expected 0 or 3")
+        if not all(map(_isfinite, turn)):
+            raise BadMessage("nonfinite", "cmd.null_omega holds NaN or inf")
+    if any(map(msg.HasField, PCC_FIELDS)):
+        _check_pcc(msg)
+
+
+def _validate_term(msg: Any, index: int | None, max_index: int | None) -> None:
+    _floats("term", "u", msg.u[:], 3)
+    _finite("term", "error", msg.error)
+    _check_index("term", msg.index, index, max_index)
+    if msg.error < 0.0:
         raise BadMessage("value", f"term.error {msg.error!r} is negative")
-    elif kind == "target":
-        n = len(msg.points)
-        if n == 0 or n % 3 or n > 3 * MAX_TARGET_POINTS:
-            raise BadMessage("size", f"target.points has {n} values, expected 3*k with 1 <= k <= {MAX_TARGET_POINTS}")
-        if not all(map(_isfinite, msg.points)):
-            raise BadMessage("nonfinite", "target.points holds NaN or inf")
-        if msg.gamma < 0.0:
-            raise BadMessage("gamma", f"target.gamma {msg.gamma!r} is negative")
-    elif kind == "event":
-        seg = msg.segment
-        if seg < 0 or (max_index is not None and seg > max_index):
-            raise BadMessage("index", f"event.segment {seg} outside 0..{max_index if max_index is not None else 'N'}")
-    for name in _STRINGS.get(kind, ()):
+
+
+def _validate_tip(msg: Any, index: int | None, max_index: int | None) -> None:
+    _floats("tip", "tip", msg.tip[:], 3)
+    r_end = _floats("tip", "r_end", msg.r_end[:], 9)
+    _finite("tip", "sim_time", msg.sim_time)
+    check_rotation("tip", "r_end", r_end)
+
+
+def _validate_target(msg: Any, index: int | None, max_index: int | None) -> None:
+    _finite("target", "gamma", msg.gamma)
+    n = len(msg.points)
+    if n == 0 or n % 3 or n > 3 * MAX_TARGET_POINTS:
+        raise BadMessage("size", f"target.points has {n} values, expected 3*k with 1 <= k <= {MAX_TARGET_POINTS}")
+    if not all(map(_isfinite, msg.points)):
+        raise BadMessage("nonfinite", "target.points holds NaN or inf")
+    if msg.gamma < 0.0:
+        raise BadMessage("gamma", f"target.gamma {msg.gamma!r} is negative")
+    _check_strings("target", msg)
+
+
+def _validate_event(msg: Any, index: int | None, max_index: int | None) -> None:
+    _finite("event", "sim_time", msg.sim_time)
+    seg = msg.segment
+    if seg < 0 or (max_index is not None and seg > max_index):
+        raise BadMessage("index", f"event.segment {seg} outside 0..{max_index if max_index is not None else 'N'}")
+    _check_strings("event", msg)
+
+
+def _validate_control(msg: Any, index: int | None, max_index: int | None) -> None:
+    _check_strings("control", msg)
+
+
+def _check_strings(kind: str, msg: Any) -> None:
+    for name in _STRINGS[kind]:
         if len(getattr(msg, name)) > MAX_STRING:
             raise BadMessage("string", f"{kind}.{name} longer than {MAX_STRING} characters")
+
+
+#: kind -> its validator, each rule written out (a generic walk over the fields cost a third more per message)
+_VALIDATORS = {"sense": _validate_sense, "state": _validate_state, "cmd": _validate_cmd, "term": _validate_term,
+               "tip": _validate_tip, "target": _validate_target, "event": _validate_event,
+               "control": _validate_control}
+
+
+def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> None:
+    _VALIDATORS[kind](msg, index, max_index)
 
 
 def _check_pcc(msg: Any) -> None:
@@ -188,7 +227,7 @@ def decode(
     except Exception as exc:  # DecodeError, RuntimeError, ...: all mean "does not parse"
         raise BadMessage("parse", f"{kind}: {type(exc).__name__}") from None
     try:
-        _validate(kind, msg, index, max_index)
+        _VALIDATORS[kind](msg, index, max_index)
     except BadMessage:
         raise
     except Exception as exc:  # defensive: validation must never leak another type
@@ -282,12 +321,8 @@ def encode_sense(
     final: bool = False,
 ) -> bytes:
     """Sense (plant -> agent ``index``); ``rel`` is (3, 3) or 9 row-major values."""
-    msg = pb.Sense(tick=tick, stage=stage, index=index, sim_time=float(sim_time),
-                   has_prev=bool(has_prev), has_next=bool(has_next), is_end=bool(is_end),
-                   prev_index=prev_index, next_index=next_index, realtime=bool(realtime), final=bool(final))
-    msg.p.extend(_flat(p, 3, "p"))
-    msg.rel.extend(_flat(rel, 9, "rel"))
-    return msg.SerializeToString()
+    return writer.sense(tick, stage, index, sim_time, _flat(p, 3, "p"), _flat(rel, 9, "rel"), has_prev, has_next,
+                        is_end, prev_index, next_index, realtime, final)
 
 
 def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike, waiting: bool = False,
@@ -295,10 +330,7 @@ def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike
     """State (agent ``index`` -> neighbours); ``waiting`` marks a re-send of a round the sender is stuck in;
     ``relay``: the PCC frame rate it passes down the chain (0: none), of this round if ``relayed``, else of the
     round before."""
-    msg = pb.State(tick=tick, stage=stage, index=index, waiting=waiting, relay=relay, relayed=relayed)
-    msg.p.extend(_flat(p, 3, "p"))
-    msg.rel.extend(_flat(rel, 9, "rel"))
-    return msg.SerializeToString()
+    return writer.state(tick, stage, index, _flat(p, 3, "p"), _flat(rel, 9, "rel"), waiting, relay, relayed)
 
 
 def encode_cmd(tick: int, stage: int, index: int, v: ArrayLike, omega: ArrayLike,
@@ -307,23 +339,15 @@ def encode_cmd(tick: int, stage: int, index: int, v: ArrayLike, omega: ArrayLike
     """Cmd (agent ``index`` -> plant); ``null_omega``: the shape term's null-space turn, or None; ``pcc``: the
     realisation on a PCC plant, ``(L', a', psi', damping)``, or None; ``with_term``: the live end's command
     holds the leader's term."""
-    msg = pb.Cmd(tick=tick, stage=stage, index=index, with_term=with_term)
-    msg.v.extend(_flat(v, 3, "v"))
-    msg.omega.extend(_flat(omega, 3, "omega"))
-    if null_omega is not None:
-        msg.null_omega.extend(_flat(null_omega, 3, "null_omega"))
-    if pcc is not None:
-        msg.length_rate, msg.bend_rate, msg.frame_rate, msg.damping = pcc
-    return msg.SerializeToString()
+    return writer.cmd(tick, stage, index, _flat(v, 3, "v"), _flat(omega, 3, "omega"),
+                      None if null_omega is None else _flat(null_omega, 3, "null_omega"), pcc, with_term)
 
 
 def encode_term(
     tick: int, stage: int, index: int, u: ArrayLike, waypoint: int = 0, error: float = 0.0
 ) -> bytes:
     """LeaderTerm (leader -> end segment ``index``)."""
-    msg = pb.LeaderTerm(tick=tick, stage=stage, index=index, waypoint=waypoint, error=float(error))
-    msg.u.extend(_flat(u, 3, "u"))
-    return msg.SerializeToString()
+    return writer.term(tick, stage, index, _flat(u, 3, "u"), waypoint, error)
 
 
 def encode_tip(
@@ -332,11 +356,8 @@ def encode_tip(
 ) -> bytes:
     """Tip (plant -> leader, viewers); ``r_end`` is the frame of the live end segment ``end_index``;
     ``realtime``: the plant's mode, which the leader follows."""
-    msg = pb.Tip(tick=tick, stage=stage, sim_time=float(sim_time), segments=segments, end_index=end_index,
-                 realtime=realtime)
-    msg.tip.extend(_flat(tip, 3, "tip"))
-    msg.r_end.extend(_flat(r_end, 9, "r_end"))
-    return msg.SerializeToString()
+    return writer.tip(tick, stage, sim_time, _flat(tip, 3, "tip"), _flat(r_end, 9, "r_end"), segments, end_index,
+                      realtime)
 
 
 def encode_target(points: ArrayLike, gamma: float = 0.0, sender: str = "") -> bytes:
