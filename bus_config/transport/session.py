@@ -46,6 +46,10 @@ ENV_LISTEN = "CONCORD_LISTEN"
 ENV_CONNECT = "CONCORD_CONNECT"
 ENV_ROBOT = "CONCORD_ROBOT"
 ENV_LOWLATENCY = "CONCORD_LOWLATENCY"
+#: ``CONCORD_QOS=0``: zenoh's QoS off alone, one queue a link instead of one per priority (a benchmark variant;
+#: every process of a bus must agree)
+ENV_QOS = "CONCORD_QOS"
+NO_QOS = {"transport/unicast/qos/enabled": False}
 #: zenoh settings that write a put on the publishing thread (no TX thread); they need QoS off, and every
 #: process of a bus must use them or none (``CONCORD_LOWLATENCY=1``)
 LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
@@ -274,6 +278,14 @@ def lowlatency_from_env() -> bool:
     return value == "1"
 
 
+def qos_from_env() -> bool:
+    """Whether ``CONCORD_QOS`` leaves zenoh's QoS on (unset or ``1``; ``0``: off, :data:`NO_QOS`)."""
+    value = os.environ.get(ENV_QOS) or "1"
+    if value not in ("0", "1"):
+        raise ValueError(f"{ENV_QOS}={value!r}: use 1 or 0")
+    return value == "1"
+
+
 def build_config(
     profile: str | os.PathLike[str] | None = None,
     listen: str | Iterable[str] | None = None,
@@ -290,6 +302,7 @@ def build_config(
     if connect_eps:
         config.insert_json5("connect/endpoints", json.dumps(connect_eps))
     settings = dict(TX_QUEUE)
+    settings.update(NO_QOS if not qos_from_env() else {})
     settings.update(LOWLATENCY if lowlatency_from_env() else {})
     settings.update(extra or {})
     for key, value in settings.items():

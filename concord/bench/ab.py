@@ -21,9 +21,8 @@ from pathlib import Path
 
 from concord.bench.bare import bare_loop
 from concord.bench.bus import bus_floor
+from concord.bench.variants import SWITCHES as _SWITCHES
 from concord.bench.variants import Variant
-
-_SWITCHES = ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_PLANT_WAIT")
 
 
 @contextmanager

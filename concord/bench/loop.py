@@ -23,6 +23,7 @@ from bus_config import defaults as D
 from concord.bench.ab import spread
 from concord.bench.bare import bare_loop
 from concord.bench.bus import bus_floor, cpu_ceiling, messages_per_tick
+from concord.bench.python_cost import python_per_tick
 from concord.bench.realtime import ceiling as realtime_ceiling
 from concord.bench.realtime import realtime_run
 from concord.config import make_config
@@ -66,9 +67,11 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
                ceiling_s: float | None = None, concord: Callable[..., dict] = concord_run,
                bare: Callable[..., dict] = bare_loop, floor: Callable[..., dict] = bus_floor,
                ceiling: Callable[..., dict] = realtime_ceiling, rt_priority: int = D.RT_PRIORITY,
+               python: Callable[..., dict] = python_per_tick,
                progress: Callable[[str], None] | None = None) -> dict:
-    """Interleaved pairs of concord and the bare loop per size and repeat, the floor per repeat, then ceilings
-    (the plant on SCHED_FIFO at ``rt_priority`` if it is > 0)."""
+    """Interleaved pairs of concord and the bare loop per size and repeat, the floor per repeat, each pair
+    followed by the Python of concord's cores a tick on the loopback bus, then ceilings (the plant on SCHED_FIFO
+    at ``rt_priority`` if it is > 0)."""
     pairs: dict[int, list[dict]] = {n: [] for n in segments}
     floors: list[dict] = []
     for r in range(repeats):
@@ -83,6 +86,9 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
                 pair["bare"] = bare(n, ticks)
             if "bare" in pair:
                 pair["ratio"] = pair["concord"]["ticks_per_s"] / pair["bare"]["ticks_per_s"]
+                # a ratio of RATIO_GOAL leaves concord this much more than the bare loop's tick, in ms
+                pair["allowance_ms"] = 1e3 / pair["bare"]["ticks_per_s"] * (1.0 / RATIO_GOAL - 1.0)
+            pair["python"] = python(n, mode, ticks)
             pairs[n].append(pair)
             if progress:
                 progress(f"repeat {r + 1} of {repeats}, N = {n}: concord {pair['concord']['ticks_per_s']:.0f} ticks/s"
@@ -100,6 +106,10 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
             "ratio_to_bare": spread([p["ratio"] for p in ps if "ratio" in p]),
             "tick_p50_ms": spread([p["concord"]["tick_p50_ms"] for p in ps if p["concord"]["tick_p50_ms"]]),
             "tick_p99_ms": spread([p["concord"]["tick_p99_ms"] for p in ps if p["concord"]["tick_p99_ms"]]),
+            "cores_python_ms": spread([p["python"]["cores_ms"] for p in ps]),
+            "python_by_role_ms": {role: spread([p["python"][f"{role}_ms"] for p in ps])["median"]
+                                  for role in ("plant", "agent", "leader", "bus")},
+            "allowance_ms": spread([p["allowance_ms"] for p in ps if "allowance_ms" in p]),
             "stale_rounds": sum(p["concord"]["stale_rounds"] or 0 for p in ps),
             "agent_rss_mb_max": max(rss, default=None),
             "messages_per_tick": messages_per_tick(n),
@@ -135,14 +145,14 @@ def format_bench_loop(result: dict) -> str:
     lines = [f"{result['repeats']} repeat{'s' if result['repeats'] != 1 else ''} of interleaved pairs; "
              "median [lowest-highest]",
              f"{'N':>4} {'concord ticks/s':>18} {'bare ticks/s':>18} {'ratio':>17} {'p99 ms':>16}"
-             f" {'stale':>5} {'agent RSS MB':>12} {'CPU ceiling':>11} {'realtime Hz':>11}"]
+             f" {'stale':>5} {'agent RSS MB':>12} {'CPU ceiling':>11} {'realtime Hz':>11} {'Python ms':>17}"]
     for r in result["rows"]:
         ceiling = r.get("realtime_ceiling_hz")
         rt = "-" if "realtime_bracket_hz" not in r else "none" if ceiling is None else f"{ceiling:.0f}"
         lines.append(f"{r['segments']:>4} {_mid(r['concord_ticks_per_s']):>18} {_mid(r['bare_ticks_per_s']):>18}"
                      f" {_mid(r['ratio_to_bare'], '.2f'):>17} {_mid(r['tick_p99_ms'], '.2f'):>16}"
                      f" {r['stale_rounds']:>5} {r['agent_rss_mb_max'] or 0:>12.1f}"
-                     f" {r['cpu_ceiling_ticks_per_s']:>11.0f} {rt:>11}")
+                     f" {r['cpu_ceiling_ticks_per_s']:>11.0f} {rt:>11} {_mid(r['cores_python_ms'], '.2f'):>17}")
     floor = result["bus_floor"]
     lines.append(f"bus floor (two processes in ping-pong, {floor['round_trips']} round trips): RTT"
                  f" {_mid(floor['rtt_us'])} us, CPU {_mid(floor['cpu_per_message_us'])} us per message")
@@ -152,6 +162,19 @@ def format_bench_loop(result: dict) -> str:
                  " = (7N + 2) / 2: the most ticks/s if the processes did nothing but move messages")
     lines.append("bare loop = the same processes and messages with struct payloads and no validation, law or"
                  " logging (concord.bench.bare); ratio = concord / the bare loop run beside it")
+    lines.append("Python ms = the work of concord's cores a tick (plant, agents, leader), run on the loopback bus"
+                 " after each pair (concord.bench.python_cost): no message crosses a process")
+    for r in result["rows"]:
+        role = r["python_by_role_ms"]
+        allowance = r["allowance_ms"]["median"]
+        cores_ms = r["cores_python_ms"]["median"]
+        lines.append(f"N = {r['segments']}: the cores' Python {cores_ms:.2f} ms a tick"
+                     f" (plant {role['plant']:.2f}, an agent {role['agent']:.3f}, leader {role['leader']:.3f}),"
+                     f" at least {cores_ms / result['cores']:.2f} ms of the tick spread evenly over"
+                     f" {result['cores']} cores"
+                     + ("" if allowance is None else
+                        f"; a ratio of {RATIO_GOAL} leaves concord {allowance:.2f} ms a tick more than the bare"
+                        " loop's"))
     for r in result["rows"]:
         if r["ratio_to_bare"]["median"] is not None:
             lines.append(f"goal N = {r['segments']}: ratio >= {RATIO_GOAL}, no stale round, agent RSS <"

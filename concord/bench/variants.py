@@ -3,7 +3,7 @@ the thread that writes it, where the plant waits for its commands, and the link 
 (docs/bench_loop.md).
 
 A :class:`Variant` reaches a benchmark's child processes through their environment
-(``CONCORD_SUBSCRIBE``, ``CONCORD_LOWLATENCY``, ``CONCORD_PLANT_WAIT``, ``ZENOH_RUNTIME``) and, for the link,
+(:data:`SWITCHES`) and, for the link,
 through the endpoints each benchmark gives them (:attr:`Variant.link`), so the same variant runs the bare
 loop, the bus floor and concord itself.
 """
@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 from bus_config import defaults as D
 from bus_config.transport.bus import DEFAULT_DELIVERY, DELIVERIES
+from bus_config.transport.session import ENV_LOWLATENCY, ENV_QOS
 
 #: zenoh's tokio runtimes folded onto one worker thread per process: concord's default
 SINGLE_THREAD_RUNTIME = D.ZENOH_RUNTIME
@@ -26,6 +27,8 @@ ZENOH_OWN_RUNTIME = "()"
 PLANT_WAITS = ("channel", "condition")
 DEFAULT_PLANT_WAIT = "channel"
 ENV_PLANT_WAIT = "CONCORD_PLANT_WAIT"
+#: the environment variables a variant sets (every other one it leaves as it is)
+SWITCHES = ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", ENV_LOWLATENCY, ENV_QOS, ENV_PLANT_WAIT)
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,7 @@ class Variant:
     delivery: str = DEFAULT_DELIVERY  # bus_config.transport.bus.DELIVERIES
     runtime: str | None = None  # a ZENOH_RUNTIME value; None: concord's (bus_config.defaults.ZENOH_RUNTIME)
     lowlatency: bool = False  # transport/unicast/lowlatency (puts written on the calling thread)
+    qos: bool = True  # zenoh's QoS (lowlatency turns it off in any case)
     plant_wait: str = DEFAULT_PLANT_WAIT  # the bare plant: its own channel, or a Condition set by the pump
     link: str = D.LINK  # tcp, or unix sockets (bus_config.defaults.LINKS)
     about: str = ""
@@ -52,20 +56,21 @@ class Variant:
     def settings(self) -> tuple:
         """How it moves messages, its name and words aside: two variants alike in these are one."""
         runtime = D.ZENOH_RUNTIME if self.runtime is None else self.runtime  # what the processes end up on
-        return self.delivery, runtime, self.lowlatency, self.plant_wait, self.link
+        return self.delivery, runtime, self.lowlatency, self.qos and not self.lowlatency, self.plant_wait, self.link
 
     def env(self, base: dict[str, str] | None = None) -> dict[str, str]:
         """``base`` (default: this process's environment) with this variant's settings and no others."""
         env = dict(os.environ if base is None else base)
-        for var in ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", ENV_PLANT_WAIT,
-                    "CONCORD_LISTEN", "CONCORD_CONNECT"):  # endpoints: each benchmark gives its own
+        for var in (*SWITCHES, "CONCORD_LISTEN", "CONCORD_CONNECT"):  # endpoints: each benchmark gives its own
             env.pop(var, None)
         if self.runtime is not None:
             env["ZENOH_RUNTIME"] = self.runtime
         if self.delivery != DEFAULT_DELIVERY:
             env["CONCORD_SUBSCRIBE"] = self.delivery
         if self.lowlatency:
-            env["CONCORD_LOWLATENCY"] = "1"
+            env[ENV_LOWLATENCY] = "1"
+        if not self.qos:
+            env[ENV_QOS] = "0"
         if self.plant_wait != DEFAULT_PLANT_WAIT:
             env[ENV_PLANT_WAIT] = self.plant_wait
         return env
@@ -88,6 +93,7 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             about="receive and transmit runtimes on one worker thread each, kept apart"),
     Variant("single", runtime=SINGLE_THREAD_RUNTIME, about="every zenoh runtime handed over to one thread (named)"),
     Variant("lowlatency", lowlatency=True, about="lowlatency transport, QoS off: a put is written by its caller"),
+    Variant("noqos", qos=False, about="zenoh's QoS off alone: one queue a link, not one per priority"),
     Variant("lowlatency-direct", delivery="direct", lowlatency=True, about="lowlatency and direct callbacks"),
     Variant("lowlatency-condition", lowlatency=True, plant_wait="condition",
             about="lowlatency and the bare plant woken by a Condition"),

@@ -142,7 +142,7 @@ class Launch:
 
 
 #: CONCORD_* variables a child may inherit: logging and the delivery switches, never a run or bus setting
-INHERITED_SETTINGS = frozenset(("CONCORD_LOG", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY"))
+INHERITED_SETTINGS = frozenset(("CONCORD_LOG", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_QOS"))
 
 
 def child_environment() -> dict[str, str]:

@@ -60,7 +60,7 @@ def test_bare_loop_runs_every_tick_and_every_process_leaves(monkeypatch: pytest.
     variant = VARIANTS[name]
     result = bench_bare.bare_loop(3, 80, timeout=600.0, variant=variant)
     envs = [env for _proc, env in started]
-    switches = ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_PLANT_WAIT")
+    switches = ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_QOS", "CONCORD_PLANT_WAIT")
     assert [{k: env[k] for k in switches if k in env} for env in envs] == [variant.env({})] * 5
     assert result["segments"] == 3 and result["ticks"] == 80
     assert result["seconds"] > 0 and result["ticks_per_s"] == pytest.approx(80 / result["seconds"], rel=1e-12)

@@ -152,6 +152,22 @@ def test_the_router_takes_a_profile_file_from_the_environment_and_says_whether_i
         "authentication off, access control off"
 
 
+def test_qos_is_on_unless_concord_qos_turns_it_off_and_lowlatency_turns_it_off_in_any_case(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("CONCORD_QOS", raising=False)
+    monkeypatch.delenv("CONCORD_LOWLATENCY", raising=False)
+    assert setting(build_config(), "transport/unicast/qos/enabled") is True
+    monkeypatch.setenv("CONCORD_QOS", "0")
+    assert setting(build_config(), "transport/unicast/qos/enabled") is False
+    assert setting(build_config(), "transport/unicast/lowlatency") is False  # QoS off alone
+    monkeypatch.setenv("CONCORD_QOS", "1")
+    monkeypatch.setenv("CONCORD_LOWLATENCY", "1")
+    assert setting(build_config(), "transport/unicast/qos/enabled") is False
+    monkeypatch.setenv("CONCORD_QOS", "off")
+    with pytest.raises(ValueError, match="CONCORD_QOS='off': use 1 or 0"):
+        build_config()
+
+
 def test_a_launched_run_takes_no_bus_setting_from_the_shell(monkeypatch: pytest.MonkeyPatch) -> None:
     """CONCORD_PROFILE=client exported for remote agents broke a local `concord up`; CONCORD_REPAIR bridged."""
     from concord.launch.launcher import child_environment

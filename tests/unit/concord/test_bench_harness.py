@@ -108,6 +108,10 @@ def test_a_variant_reaches_children_only_through_their_environment() -> None:
     assert VARIANTS["default"].env({}) == {}  # concord's own runtime (bus_config.defaults.ZENOH_RUNTIME)
     assert VARIANTS["zenoh"].env({"ZENOH_RUNTIME": "x"})["ZENOH_RUNTIME"] == "()"  # zenoh's own
     assert VARIANTS["rx1"].env({})["ZENOH_RUNTIME"] == "(rx: (worker_threads: 1))"
+    assert VARIANTS["noqos"].env({"CONCORD_QOS": "1"}) == {"CONCORD_QOS": "0"}
+    assert VARIANTS["default"].env({"CONCORD_QOS": "0"}) == {}  # a QoS the shell turned off does not leak in
+    # lowlatency turns QoS off itself: written out too, it is the same variant
+    assert Variant("x", lowlatency=True, qos=False).settings == VARIANTS["lowlatency"].settings
     with pytest.raises(ValueError, match="unknown variant 'fast'"):
         variant("fast")
     with pytest.raises(ValueError, match="unknown delivery"):
@@ -176,7 +180,7 @@ def test_a_failing_run_or_a_stale_round_does_not_sustain_a_rate() -> None:
 
 
 def test_the_loop_bench_pairs_concord_with_the_bare_loop_run_beside_it() -> None:
-    from concord.bench.loop import bench_loop
+    from concord.bench.loop import bench_loop, format_bench_loop
 
     order: list[str] = []
     machine = iter([1.0, 1.0, 3.0, 3.0, 0.5, 0.5])  # each pair shares its moment's speed
@@ -194,8 +198,17 @@ def test_the_loop_bench_pairs_concord_with_the_bare_loop_run_beside_it() -> None
         order.append("floor")
         return {"rtt_us": 200.0, "cpu_per_message_us": 150.0}
 
-    result = bench_loop([5], "lockstep", 50, repeats=3, concord=concord, bare=bare, floor=floor)
-    assert order == ["floor", "concord", "bare", "floor", "bare", "concord", "floor", "concord", "bare"]
+    python_ms = iter([0.5, 0.7, 0.6])
+
+    def python(n, mode, ticks):
+        order.append("python")
+        plant = next(python_ms)
+        return {"plant_ms": plant, "agent_ms": 0.1, "leader_ms": 0.05, "bus_ms": 0.2,
+                "cores_ms": plant + 0.1 * n + 0.05}
+
+    result = bench_loop([5], "lockstep", 50, repeats=3, concord=concord, bare=bare, floor=floor, python=python)
+    assert order == ["floor", "concord", "bare", "python", "floor", "bare", "concord", "python",
+                     "floor", "concord", "bare", "python"]
     row = result["rows"][0]
     assert row["ratio_to_bare"] == {"median": pytest.approx(0.8), "low": pytest.approx(0.8),
                                     "high": pytest.approx(0.8), "n": 3}
@@ -204,6 +217,18 @@ def test_the_loop_bench_pairs_concord_with_the_bare_loop_run_beside_it() -> None
     # The CPU ceiling: 2 cores over (7N + 2) / 2 messages of 150 us each, for N = 5.
     assert row["cpu_ceiling_ticks_per_s"] == pytest.approx(result["cores"] / (18.5 * 150e-6))
     assert "ceilings" not in result
+    # The cores' Python: the median of the three runs after the pairs, and each role's median.
+    assert row["cores_python_ms"]["median"] == pytest.approx(0.6 + 0.5 + 0.05)
+    assert row["python_by_role_ms"]["plant"] == pytest.approx(0.6)
+    # What a ratio of 0.9 leaves: a ninth of the bare loop's tick (20, 6.67 and 40 ticks/s at N = 5).
+    bare_ms = sorted(1e3 / (100.0 * m / 5) for m in (1.0, 3.0, 0.5))
+    assert row["allowance_ms"]["median"] == pytest.approx(bare_ms[1] / 9.0)
+    assert row["allowance_ms"]["low"] == pytest.approx(bare_ms[0] / 9.0)
+    text = format_bench_loop(result)
+    assert "the cores' Python 1.15 ms a tick (plant 0.60" in text
+    cores = result["cores"]
+    assert f"at least {(0.6 + 0.5 + 0.05) / cores:.2f} ms of the tick spread evenly over {cores} cores" in text
+    assert f"leaves concord {bare_ms[1] / 9.0:.2f} ms a tick more" in text
 
 
 def test_realtime_priorities_interleave_rotated_and_each_gets_its_misses_and_its_ceiling() -> None:

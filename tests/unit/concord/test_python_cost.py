@@ -1,0 +1,46 @@
+"""The Python of the cores a tick, on the loopback bus (concord/bench/python_cost.py): what is timed and how it
+adds up (the figures themselves are what ``concord bench loop`` reports, never asserted)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from concord.bench.python_cost import python_per_tick, time_inputs
+
+
+class _Core:
+    def __init__(self) -> None:
+        self.seen: list[str] = []
+
+    def on_message(self, key: str, payload: bytes, now: float) -> list:
+        self.seen.append(key)
+        time.sleep(0.01)
+        return ["out"]
+
+    def on_timer(self, now: float) -> list:
+        raise ValueError("the core's own error")
+
+
+def test_each_input_adds_its_time_to_its_role_and_passes_its_result_and_errors_through() -> None:
+    spent: dict[str, float] = {}
+    core = _Core()
+    time_inputs(core, "plant", spent)
+    assert core.on_message("k", b"", 0.0) == ["out"] and core.seen == ["k"]
+    assert spent["plant"] >= 0.01
+    before = spent["plant"]
+    with pytest.raises(ValueError, match="own error"):
+        core.on_timer(0.0)
+    assert spent["plant"] > before  # a failed input is timed too
+    assert not hasattr(core, "on_query")  # an input the core lacks is not made up
+
+
+def test_a_short_loopback_run_times_every_role_and_adds_them_up() -> None:
+    out = python_per_tick(3, "lockstep", 20)
+    assert out["ticks"] == 20
+    for role in ("plant_ms", "agents_ms", "leader_ms"):
+        assert out[role] > 0.0
+    assert out["cores_ms"] == pytest.approx(out["plant_ms"] + out["agents_ms"] + out["leader_ms"])
+    assert out["agent_ms"] == pytest.approx(out["agents_ms"] / 3)
+    assert out["bus_ms"] >= 0.0
