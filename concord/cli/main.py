@@ -1050,10 +1050,25 @@ COMMANDS = {"creds": cmd_creds, "gains": cmd_gains, "domain": cmd_domain,
             "replay": cmd_replay, "resim": cmd_resim}
 
 
+#: the commands that start processes, which inherit the bus switches of this one's environment
+LAUNCHING = frozenset(("up", "faults", "bench"))
+
+
+def _check_inherited_settings() -> None:
+    from concord.launch.launcher import check_inherited_settings
+
+    try:
+        check_inherited_settings()
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        if args.command in LAUNCHING:
+            _check_inherited_settings()
         return COMMANDS[args.command](args)
     except UsageError as exc:
         print(f"concord: error: {exc}", file=sys.stderr)

@@ -145,6 +145,17 @@ class Launch:
 INHERITED_SETTINGS = frozenset(("CONCORD_LOG", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_QOS"))
 
 
+def check_inherited_settings() -> None:
+    """Each bus switch a launched process inherits (:data:`INHERITED_SETTINGS`) is one it takes: ValueError naming
+    the variable otherwise (a process would refuse it only once started, and the run with it)."""
+    from bus_config.transport.bus import delivery_from_env
+    from bus_config.transport.session import lowlatency_from_env, qos_from_env
+
+    delivery_from_env()
+    lowlatency_from_env()
+    qos_from_env()
+
+
 def child_environment() -> dict[str, str]:
     """The launcher's environment without the CONCORD_* settings a process would take as defaults:
     every setting of a launched run comes from the run's flags, not from the shell (a

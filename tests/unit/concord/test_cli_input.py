@@ -227,6 +227,19 @@ def test_up_refuses_bad_input_before_anything_starts(here: Path, capsys: pytest.
     assert wrote_nothing(here, files)
 
 
+@pytest.mark.parametrize("command", [["up"], ["faults", "suite.toml"], ["bench", "loop", "--quick"]])
+@pytest.mark.parametrize(("var", "value"), [("CONCORD_QOS", "off"), ("CONCORD_LOWLATENCY", "yes"),
+                                            ("CONCORD_SUBSCRIBE", "telepathy")])
+def test_a_bus_switch_the_processes_would_refuse_is_refused_before_any_starts(
+        here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], command: list[str], var: str,
+        value: str) -> None:
+    """A launched process inherits the bus switches (concord/launch/launcher.py INHERITED_SETTINGS): a bad one is
+    the command's bad input, one line and exit 2, not a plant that never listens."""
+    monkeypatch.setenv(var, value)
+    one_error_line(run_main(command, capsys), [f"{var}={value!r}"])
+    assert not (here / "runs").exists()
+
+
 @pytest.mark.parametrize(("files", "argv", "words"), [
     ({"afile": ""}, ["suite.toml", "--run-root", "afile"], ["--run-root", "afile"]),
     ({}, ["suite.toml", "--run-root", ""], ["--run-root", "empty"]),
@@ -670,6 +683,7 @@ def _process_main(module: str) -> Callable[[list[str]], int | None]:
     ("segment_agent", {"SEGMENT_INDEX": "1", "CONCORD_CLAIM_TIMEOUT": "-1"}, ["CONCORD_CLAIM_TIMEOUT='-1'"]),
     ("recorder", {"CONCORD_ROBOT": "a/b"}, ["CONCORD_ROBOT='a/b'", "--robot"]),
     ("plant", {"CONCORD_CONNECT": "garbage"}, ["CONCORD_CONNECT", "garbage"]),
+    ("segment_agent", {"SEGMENT_INDEX": "1", "CONCORD_QOS": "2"}, ["CONCORD_QOS='2'", "use 1 or 0"]),
 ])
 def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
         here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, module: str, env: dict,
