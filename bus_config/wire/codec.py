@@ -3,8 +3,7 @@
 ``decode`` is the only way an incoming payload should become a message: for
 any bytes it either returns a validated protobuf message or raises
 :class:`BadMessage` (never anything else).  Encoders take numpy arrays (or
-sequences) and keep float64 bits exactly; they check sizes, not values.  The loop's five messages are
-written by :mod:`bus_config.wire.writer`, byte for byte as protobuf writes them.
+sequences) and keep float64 bits exactly; they check sizes, not values.
 """
 
 from __future__ import annotations
@@ -19,7 +18,6 @@ from google.protobuf.message import Message
 
 from bus_config.wire import concord_pb2 as pb
 from bus_config.wire import keys as _keys
-from bus_config.wire import writer
 from bus_config.wire.schema import MESSAGE_TYPES
 
 if TYPE_CHECKING:  # numpy is imported where arrays are used: an agent's process never loads it (RSS)
@@ -184,10 +182,6 @@ _VALIDATORS = {"sense": _validate_sense, "state": _validate_state, "cmd": _valid
                "control": _validate_control}
 
 
-def _validate(kind: str, msg: Any, index: int | None, max_index: int | None) -> None:
-    _VALIDATORS[kind](msg, index, max_index)
-
-
 def _check_pcc(msg: Any) -> None:
     """A PCC command: ``length_rate``, ``bend_rate``, ``frame_rate`` and ``damping`` all there, finite, the damping
     not negative."""
@@ -321,8 +315,12 @@ def encode_sense(
     final: bool = False,
 ) -> bytes:
     """Sense (plant -> agent ``index``); ``rel`` is (3, 3) or 9 row-major values."""
-    return writer.sense(tick, stage, index, sim_time, _flat(p, 3, "p"), _flat(rel, 9, "rel"), has_prev, has_next,
-                        is_end, prev_index, next_index, realtime, final)
+    msg = pb.Sense(tick=tick, stage=stage, index=index, sim_time=float(sim_time),
+                   has_prev=bool(has_prev), has_next=bool(has_next), is_end=bool(is_end),
+                   prev_index=prev_index, next_index=next_index, realtime=bool(realtime), final=bool(final))
+    msg.p.extend(_flat(p, 3, "p"))
+    msg.rel.extend(_flat(rel, 9, "rel"))
+    return msg.SerializeToString()
 
 
 def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike, waiting: bool = False,
@@ -330,7 +328,10 @@ def encode_state(tick: int, stage: int, index: int, p: ArrayLike, rel: ArrayLike
     """State (agent ``index`` -> neighbours); ``waiting`` marks a re-send of a round the sender is stuck in;
     ``relay``: the PCC frame rate it passes down the chain (0: none), of this round if ``relayed``, else of the
     round before."""
-    return writer.state(tick, stage, index, _flat(p, 3, "p"), _flat(rel, 9, "rel"), waiting, relay, relayed)
+    msg = pb.State(tick=tick, stage=stage, index=index, waiting=waiting, relay=relay, relayed=relayed)
+    msg.p.extend(_flat(p, 3, "p"))
+    msg.rel.extend(_flat(rel, 9, "rel"))
+    return msg.SerializeToString()
 
 
 def encode_cmd(tick: int, stage: int, index: int, v: ArrayLike, omega: ArrayLike,
@@ -339,15 +340,23 @@ def encode_cmd(tick: int, stage: int, index: int, v: ArrayLike, omega: ArrayLike
     """Cmd (agent ``index`` -> plant); ``null_omega``: the shape term's null-space turn, or None; ``pcc``: the
     realisation on a PCC plant, ``(L', a', psi', damping)``, or None; ``with_term``: the live end's command
     holds the leader's term."""
-    return writer.cmd(tick, stage, index, _flat(v, 3, "v"), _flat(omega, 3, "omega"),
-                      None if null_omega is None else _flat(null_omega, 3, "null_omega"), pcc, with_term)
+    msg = pb.Cmd(tick=tick, stage=stage, index=index, with_term=with_term)
+    msg.v.extend(_flat(v, 3, "v"))
+    msg.omega.extend(_flat(omega, 3, "omega"))
+    if null_omega is not None:
+        msg.null_omega.extend(_flat(null_omega, 3, "null_omega"))
+    if pcc is not None:
+        msg.length_rate, msg.bend_rate, msg.frame_rate, msg.damping = pcc
+    return msg.SerializeToString()
 
 
 def encode_term(
     tick: int, stage: int, index: int, u: ArrayLike, waypoint: int = 0, error: float = 0.0
 ) -> bytes:
     """LeaderTerm (leader -> end segment ``index``)."""
-    return writer.term(tick, stage, index, _flat(u, 3, "u"), waypoint, error)
+    msg = pb.LeaderTerm(tick=tick, stage=stage, index=index, waypoint=waypoint, error=float(error))
+    msg.u.extend(_flat(u, 3, "u"))
+    return msg.SerializeToString()
 
 
 def encode_tip(
@@ -356,8 +365,11 @@ def encode_tip(
 ) -> bytes:
     """Tip (plant -> leader, viewers); ``r_end`` is the frame of the live end segment ``end_index``;
     ``realtime``: the plant's mode, which the leader follows."""
-    return writer.tip(tick, stage, sim_time, _flat(tip, 3, "tip"), _flat(r_end, 9, "r_end"), segments, end_index,
-                      realtime)
+    msg = pb.Tip(tick=tick, stage=stage, sim_time=float(sim_time), segments=segments, end_index=end_index,
+                 realtime=realtime)
+    msg.tip.extend(_flat(tip, 3, "tip"))
+    msg.r_end.extend(_flat(r_end, 9, "r_end"))
+    return msg.SerializeToString()
 
 
 def encode_target(points: ArrayLike, gamma: float = 0.0, sender: str = "") -> bytes:

@@ -3,10 +3,11 @@
 Each repeat runs, for every size, concord in lockstep (the plant, N agents and the leader
 as processes, no recorder) and the bare loop (``concord.bench.bare``: the same processes
 and messages with none of concord's work), one right after the other in an order that
-alternates from repeat to repeat, so each ratio compares two runs a moment apart.  The
-bus floor (two processes in ping-pong) runs once per repeat.  With ``--ceiling`` each size
-then gets its highest sustained realtime rate (``concord.bench.realtime``), the plant on
-SCHED_FIFO with ``--rt-priority``.  The report
+alternates from repeat to repeat, so each ratio compares two runs a moment apart; after each pair,
+the same run's cores on the loopback bus, in one process (``concord.bench.python_cost``), give
+concord's own Python a tick.  The bus floor (two processes in ping-pong) runs once per repeat.
+With ``--ceiling`` each size then gets its highest sustained realtime rate
+(``concord.bench.realtime``), the plant on SCHED_FIFO with ``--rt-priority``.  The report
 gives medians and spreads over the repeats (docs/bench_loop.md).
 """
 

@@ -1,6 +1,6 @@
 """``concord bench sim``: throughput of the simulation, cost of the law, decentralized vs centralized.
 
-Three measurements, each the best of a few repeats (wall clock, ``time.perf_counter``):
+Four measurements, each the best of a few repeats (wall clock, ``time.perf_counter``):
 
 * segment-steps per second of ``concord.sim.simulate`` (Euler, ``record_chords=False``)
   at N = 15, 1 000 and 10 000, each run long enough to last about a second;
@@ -9,6 +9,8 @@ Three measurements, each the best of a few repeats (wall clock, ``time.perf_coun
   ``segment_command_floats`` call (what one agent runs), and one whole agent round in
   process (its sense and two neighbours' states decoded, the law, its state and command
   encoded; the bus replaced by no-op publishers);
+* the codec: a sense, a state and a command encoded and decoded (``bus_config/wire/codec.py``: decoding
+  validates);
 * the cost of one control step, decentralized (leader term eq. 6 + ``chain_rates``) against
   the centralized resolved-rate baseline (``centralized_rates``, pseudo-inverse of the 3 x 6N
   tip Jacobian), timed side by side in one interleaved loop.
@@ -56,6 +58,7 @@ def bench_sim(quick: bool = False) -> dict:
     command_us = _segment_command_cost(law_seconds, 3 if quick else 5)
     floats_us = _segment_command_floats_cost(law_seconds, 3 if quick else 5)
     round_us = _agent_round_cost(law_seconds, 3 if quick else 5)
+    codec_us = _codec_costs(law_seconds, 3 if quick else 5)
     control = [_control_step(n, law_seconds, 3 if quick else 5) for n in control_sizes]
     big = next(r for r in sim if r["segments"] == 10_000)
     base = next(r for r in law if r["segments"] == 1_000)
@@ -75,6 +78,7 @@ def bench_sim(quick: bool = False) -> dict:
         "segment_command_us": command_us,
         "segment_command_floats_us": floats_us,
         "agent_round_us": round_us,
+        "codec_us": codec_us,
         "control_step": control,
         "targets": {
             "sim_segment_steps_per_s_at_10000": {
@@ -111,6 +115,9 @@ def format_bench(result: dict) -> str:
     lines.append(f"  segment_command_floats (one segment, what an agent runs): {floats_us:.2f} us per call")
     lines.append(f"  one agent round in process (decode sense + 2 states, law, encode state + cmd):"
                  f" {result['agent_round_us']:.1f} us")
+    codec_us = result["codec_us"]
+    lines.append("  the codec, us per message (bus_config/wire/codec.py): "
+                 + ", ".join(f"{what} {codec_us[what]:.2f}" for what in codec_us))
     lines.append("control step: decentralized (leader term + chain_rates) vs centralized (J^+, J is 3 x 6N)")
     lines.append(f"  {'N':>7} {'decentral us':>13} {'central us':>11} {'central/decentral':>18}")
     for r in result["control_step"]:
@@ -270,6 +277,32 @@ def _agent_round_cost(seconds: float, repeats: int) -> float:
             raise RuntimeError(f"the agent sent {agent.commands - before} commands in {rounds} rounds")
         best = min(best, elapsed / rounds)
     return best * 1e6
+
+
+def _codec_costs(seconds: float, repeats: int) -> dict[str, float]:
+    """Microseconds to encode, and to decode and validate, a sense, a state and a command of a chain's middle
+    segment, as the loop sends them (the command with a null-space turn)."""
+    from bus_config.wire import codec
+
+    p, R = _random_chain(3, seed=5)
+    rel = relative_rotations(R)
+    p2, rel2 = p[1].tolist(), rel[1].reshape(9).tolist()
+    v, w, turn = [0.1, -0.2, 0.3], [0.01, 0.02, -0.03], [0.0, 0.0, 0.001]
+    encoders: dict[str, Callable[[], bytes]] = {
+        "sense": lambda: codec.encode_sense(1234, 0, 2, 12.34, p2, rel2, True, True, False, 1, 3),
+        "state": lambda: codec.encode_state(1234, 0, 2, p2, rel2),
+        "cmd": lambda: codec.encode_cmd(1234, 0, 2, v, w, turn),
+    }
+    out: dict[str, float] = {}
+    for kind, encode in encoders.items():
+        payload = encode()
+        out[f"encode {kind}"] = 1e6 * _best_of(encode, _calls_for(encode, seconds), repeats)
+
+        def decode(kind: str = kind, payload: bytes = payload) -> object:
+            return codec.decode(kind, payload, index=2, max_index=3)
+
+        out[f"decode {kind}"] = 1e6 * _best_of(decode, _calls_for(decode, seconds), repeats)
+    return out
 
 
 def _control_step(n: int, seconds: float, repeats: int) -> dict:

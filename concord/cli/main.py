@@ -1050,8 +1050,9 @@ COMMANDS = {"creds": cmd_creds, "gains": cmd_gains, "domain": cmd_domain,
             "replay": cmd_replay, "resim": cmd_resim}
 
 
-#: the commands that start processes, which inherit the bus switches of this one's environment
-LAUNCHING = frozenset(("up", "faults", "bench"))
+#: the commands that start concord's processes or the bare loop's with this one's environment (bench ab gives each
+#: of its variants its own switches; bench sim, record and wake start none of them)
+LAUNCHING = frozenset((("up", None), ("faults", None), ("bench", "loop"), ("bench", "realtime")))
 
 
 def _check_inherited_settings() -> None:
@@ -1067,7 +1068,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        if args.command in LAUNCHING:
+        if (args.command, getattr(args, "what", None)) in LAUNCHING:
             _check_inherited_settings()
         return COMMANDS[args.command](args)
     except UsageError as exc:

@@ -173,6 +173,9 @@ def test_bench_sim_quick_reports_every_figure() -> None:
     # The agent round harness raises unless every round produced exactly one command.
     for key in ("segment_command_us", "segment_command_floats_us", "agent_round_us"):
         assert result[key] > 0, key
+    ways = ("encode", "decode")
+    assert set(result["codec_us"]) == {f"{way} {kind}" for way in ways for kind in ("sense", "state", "cmd")}
+    assert all(us > 0 for us in result["codec_us"].values())
     assert set(result["targets"]) == {"sim_segment_steps_per_s_at_10000", "law_per_segment_cost_flat"}
 
 

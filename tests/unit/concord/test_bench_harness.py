@@ -220,7 +220,7 @@ def test_the_loop_bench_pairs_concord_with_the_bare_loop_run_beside_it() -> None
     # The cores' Python: the median of the three runs after the pairs, and each role's median.
     assert row["cores_python_ms"]["median"] == pytest.approx(0.6 + 0.5 + 0.05)
     assert row["python_by_role_ms"]["plant"] == pytest.approx(0.6)
-    # What a ratio of 0.9 leaves: a ninth of the bare loop's tick (20, 6.67 and 40 ticks/s at N = 5).
+    # What a ratio of 0.9 leaves: a ninth of the bare loop's tick (20, 60 and 10 ticks/s at N = 5: 50, 16.7, 100 ms).
     bare_ms = sorted(1e3 / (100.0 * m / 5) for m in (1.0, 3.0, 0.5))
     assert row["allowance_ms"]["median"] == pytest.approx(bare_ms[1] / 9.0)
     assert row["allowance_ms"]["low"] == pytest.approx(bare_ms[0] / 9.0)

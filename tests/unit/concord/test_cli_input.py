@@ -227,7 +227,8 @@ def test_up_refuses_bad_input_before_anything_starts(here: Path, capsys: pytest.
     assert wrote_nothing(here, files)
 
 
-@pytest.mark.parametrize("command", [["up"], ["faults", "suite.toml"], ["bench", "loop", "--quick"]])
+@pytest.mark.parametrize("command", [["up"], ["faults", "suite.toml"], ["bench", "loop", "--quick"],
+                                     ["bench", "realtime", "--quick"]])
 @pytest.mark.parametrize(("var", "value"), [("CONCORD_QOS", "off"), ("CONCORD_LOWLATENCY", "yes"),
                                             ("CONCORD_SUBSCRIBE", "telepathy")])
 def test_a_bus_switch_the_processes_would_refuse_is_refused_before_any_starts(

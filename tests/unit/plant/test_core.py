@@ -759,3 +759,19 @@ def test_the_plant_takes_events_but_is_not_moved_by_them() -> None:
     assert events(plant.outs, "waypoints") == []
 
 
+
+
+def test_a_command_on_a_key_that_is_no_command_of_1_to_n_is_refused_by_what_is_wrong_with_the_key() -> None:
+    """The plant takes its N command keys from a table; any other key on its subscription is parsed as before:
+    a segment beyond N, another robot's key, a state on the command wildcard, a command whose index is not its
+    key's."""
+    plant = running()
+    plant.answer(0.0)  # round (1, 0) is open
+    payload = codec.encode_cmd(1, 0, 4, V[1], W[1])
+    plant.core.on_message(K.cmd(4), payload, 0.0)
+    plant.core.on_message(Keys("other").cmd(1), codec.encode_cmd(1, 0, 1, V[1], W[1]), 0.0)
+    plant.core.on_message(K.state(1), codec.encode_state(1, 0, 1, [0.0] * 3, np.eye(3)), 0.0)
+    plant.core.on_message(K.cmd(2), codec.encode_cmd(1, 0, 1, V[1], W[1]), 0.0)
+    assert plant.core.rejects.by_reason == {"index": 2, "key": 2}
+    assert plant.core.tick == 1 and not plant.core.round_cmds  # none of them counted
+    assert rounds(plant.answer(0.0)) == [(2, 0)]
