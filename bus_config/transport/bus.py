@@ -34,9 +34,9 @@ DEFAULT_DELIVERY = "thread"
 PUMP_CAPACITY = 4096
 
 
-def delivery_from_env() -> str:
+def delivery_from_env(environ: Mapping[str, str] = os.environ) -> str:
     """The ``CONCORD_SUBSCRIBE`` delivery, or the default; ValueError for an unknown one."""
-    value = os.environ.get("CONCORD_SUBSCRIBE") or DEFAULT_DELIVERY
+    value = environ.get("CONCORD_SUBSCRIBE") or DEFAULT_DELIVERY
     if value not in DELIVERIES:
         raise ValueError(f"CONCORD_SUBSCRIBE={value!r}: use one of {', '.join(DELIVERIES)}")
     return value

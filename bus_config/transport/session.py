@@ -270,17 +270,17 @@ def parse_profile(path: Path) -> zenoh.Config:
         raise ValueError(f"bad zenoh profile {path}: {_profile_error(exc, text)}") from None
 
 
-def lowlatency_from_env() -> bool:
+def lowlatency_from_env(environ: Mapping[str, str] = os.environ) -> bool:
     """Whether ``CONCORD_LOWLATENCY`` asks for :data:`LOWLATENCY` (``1``; unset or ``0``: no)."""
-    value = os.environ.get(ENV_LOWLATENCY) or "0"
+    value = environ.get(ENV_LOWLATENCY) or "0"
     if value not in ("0", "1"):
         raise ValueError(f"{ENV_LOWLATENCY}={value!r}: use 1 or 0")
     return value == "1"
 
 
-def qos_from_env() -> bool:
+def qos_from_env(environ: Mapping[str, str] = os.environ) -> bool:
     """Whether ``CONCORD_QOS`` leaves zenoh's QoS on (unset or ``1``; ``0``: off, :data:`NO_QOS`)."""
-    value = os.environ.get(ENV_QOS) or "1"
+    value = environ.get(ENV_QOS) or "1"
     if value not in ("0", "1"):
         raise ValueError(f"{ENV_QOS}={value!r}: use 1 or 0")
     return value == "1"

@@ -27,6 +27,7 @@ from concord.bench.bus import bus_floor, cpu_ceiling, messages_per_tick
 from concord.bench.python_cost import python_per_tick
 from concord.bench.realtime import ceiling as realtime_ceiling
 from concord.bench.realtime import realtime_run
+from concord.bench.variants import Variant, variant_from_env
 from concord.config import make_config
 from concord.launch.launcher import Launch, Launcher
 from concord.sim.vectorised import simulate
@@ -68,23 +69,26 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
                ceiling_s: float | None = None, concord: Callable[..., dict] = concord_run,
                bare: Callable[..., dict] = bare_loop, floor: Callable[..., dict] = bus_floor,
                ceiling: Callable[..., dict] = realtime_ceiling, rt_priority: int = D.RT_PRIORITY,
-               python: Callable[..., dict] = python_per_tick,
+               python: Callable[..., dict] = python_per_tick, variant: Variant | None = None,
                progress: Callable[[str], None] | None = None) -> dict:
     """Interleaved pairs of concord and the bare loop per size and repeat, the floor per repeat, each pair
     followed by the Python of concord's cores a tick on the loopback bus, then ceilings (the plant on SCHED_FIFO
-    at ``rt_priority`` if it is > 0)."""
+    at ``rt_priority`` if it is > 0).  The bare loop and the floor move their messages as ``variant`` says (None: as
+    this process's environment gives concord's processes, ``variant_from_env``), so each pair compares like with
+    like."""
+    variant = variant or variant_from_env()
     pairs: dict[int, list[dict]] = {n: [] for n in segments}
     floors: list[dict] = []
     for r in range(repeats):
-        floors.append(floor(floor_round_trips))
+        floors.append(floor(floor_round_trips, variant=variant))
         for n in segments:
             first_bare = r % 2 == 1 and mode == "lockstep"
             pair: dict = {"repeat": r}
             if first_bare:
-                pair["bare"] = bare(n, ticks)
+                pair["bare"] = bare(n, ticks, variant=variant)
             pair["concord"] = concord(n, mode, ticks)
             if mode == "lockstep" and not first_bare:
-                pair["bare"] = bare(n, ticks)
+                pair["bare"] = bare(n, ticks, variant=variant)
             if "bare" in pair:
                 pair["ratio"] = pair["concord"]["ticks_per_s"] / pair["bare"]["ticks_per_s"]
                 # a ratio of RATIO_GOAL leaves concord this much more than the bare loop's tick, in ms
@@ -109,7 +113,7 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
             "tick_p99_ms": spread([p["concord"]["tick_p99_ms"] for p in ps if p["concord"]["tick_p99_ms"]]),
             "cores_python_ms": spread([p["python"]["cores_ms"] for p in ps]),
             "python_by_role_ms": {role: spread([p["python"][f"{role}_ms"] for p in ps])["median"]
-                                  for role in ("plant", "agent", "leader", "bus")},
+                                  for role in ("plant", "agent", "leader", "rest")},
             "allowance_ms": spread([p["allowance_ms"] for p in ps if "allowance_ms" in p]),
             "stale_rounds": sum(p["concord"]["stale_rounds"] or 0 for p in ps),
             "agent_rss_mb_max": max(rss, default=None),
@@ -122,7 +126,7 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
             row["ratio_to_bare"]["median"] >= RATIO_GOAL
         row["meets_rss_goal"] = row["agent_rss_mb_max"] is not None and row["agent_rss_mb_max"] < RSS_GOAL_MB
         rows.append(row)
-    result = {"benchmark": "loop", "repeats": repeats, "cores": cores, "rows": rows,
+    result = {"benchmark": "loop", "repeats": repeats, "cores": cores, "rows": rows, "switches": variant.env({}),
               "bus_floor": {"rtt_us": spread([f["rtt_us"] for f in floors]), "cpu_per_message_us": cpu_per_message,
                             "round_trips": floor_round_trips}}
     if ceiling_s is not None:
@@ -143,8 +147,10 @@ def _mid(s: dict, fmt: str = ".0f") -> str:
 
 def format_bench_loop(result: dict) -> str:
     """The table: medians [lowest-highest] over the repeats."""
-    lines = [f"{result['repeats']} repeat{'s' if result['repeats'] != 1 else ''} of interleaved pairs; "
-             "median [lowest-highest]",
+    paired = any(r["ratio_to_bare"]["median"] is not None for r in result["rows"])
+    lines = [f"{result['repeats']} repeat{'s' if result['repeats'] != 1 else ''}"
+             + (" of interleaved pairs" if paired else " (realtime: no bare loop beside)")
+             + "; median [lowest-highest]",
              f"{'N':>4} {'concord ticks/s':>18} {'bare ticks/s':>18} {'ratio':>17} {'p99 ms':>16}"
              f" {'stale':>5} {'agent RSS MB':>12} {'CPU ceiling':>11} {'realtime Hz':>11} {'Python ms':>17}"]
     for r in result["rows"]:
@@ -159,15 +165,21 @@ def format_bench_loop(result: dict) -> str:
                  f" {_mid(floor['rtt_us'])} us, CPU {_mid(floor['cpu_per_message_us'])} us per message")
     if result.get("rt_priority"):
         lines.append(f"realtime Hz: the plant's threads on SCHED_FIFO at priority {result['rt_priority']}")
+    if result.get("switches"):
+        lines.append("moving messages with " + " ".join(f"{k}={v}" for k, v in sorted(result["switches"].items()))
+                     + " from this environment, for every process of this benchmark")
     lines.append(f"CPU ceiling = {result['cores']} cores / (messages per tick x CPU per message), messages per tick"
                  " = (7N + 2) / 2: the most ticks/s if the processes did nothing but move messages")
-    lines.append("bare loop = the same processes and messages with struct payloads and no validation, law or"
-                 " logging (concord.bench.bare); ratio = concord / the bare loop run beside it")
+    if paired:
+        lines.append("bare loop = the same processes and messages with struct payloads and no validation, law or"
+                     " logging (concord.bench.bare); ratio = concord / the bare loop run beside it")
     lines.append("Python ms = the work of concord's cores a tick (plant, agents, leader), run on the loopback bus"
-                 " after each pair (concord.bench.python_cost): no message crosses a process")
+                 " after each run (concord.bench.python_cost): no message crosses a process; each input timed by the"
+                 " wall clock, so a busy machine shows more")
     for r in result["rows"]:
         role = r["python_by_role_ms"]
         allowance = r["allowance_ms"]["median"]
+        bare_tps = r["bare_ticks_per_s"]["median"]
         cores_ms = r["cores_python_ms"]["median"]
         lines.append(f"N = {r['segments']}: the cores' Python {cores_ms:.2f} ms a tick"
                      f" (plant {role['plant']:.2f}, an agent {role['agent']:.3f}, leader {role['leader']:.3f}),"
@@ -175,7 +187,7 @@ def format_bench_loop(result: dict) -> str:
                      f" {result['cores']} cores"
                      + ("" if allowance is None else
                         f"; a ratio of {RATIO_GOAL} leaves concord {allowance:.2f} ms a tick more than the bare"
-                        " loop's"))
+                        f" loop's {1e3 / bare_tps:.2f} ms (the median of each pair's)"))
     for r in result["rows"]:
         if r["ratio_to_bare"]["median"] is not None:
             lines.append(f"goal N = {r['segments']}: ratio >= {RATIO_GOAL}, no stale round, agent RSS <"

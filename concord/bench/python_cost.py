@@ -4,7 +4,7 @@ The loopback bus (``concord.sim.loopback``) runs the plant, the agents and the l
 process, fed the same bytes as in a distributed run, so no message crosses a process and no
 thread is woken: what a tick takes there is the work of the cores themselves (decode, validate,
 the law, the shape term, the step, encode).  Each core's inputs are timed as they are fed, by the
-wall clock (one thread: on an otherwise idle machine, its CPU); ``bus_ms`` is the rest of the run:
+wall clock (one thread: on an otherwise idle machine, its CPU); ``rest_ms`` is the rest of the run:
 the loopback bus's queue and delivery, which a real bus replaces with zenoh's, the timing itself and
 the plant's closing figures.
 """
@@ -45,7 +45,7 @@ def time_inputs(core: Any, role: str, spent: dict[str, float]) -> None:
 def python_per_tick(segments: int, mode: str, ticks: int, dt: float = 0.01, rate: float = 100.0) -> dict:
     """One loopback run of ``ticks`` ticks as ``concord bench loop`` runs concord (``concord.bench.loop``
     ``concord_run``): ms a tick of the plant, all the agents, one agent on average, the leader, the three together
-    (``cores_ms``) and the rest (``bus_ms``)."""
+    (``cores_ms``) and the rest (``rest_ms``)."""
     cfg = make_config(None, {"segments": segments, "duration": ticks * dt, "dt": dt, "mode": mode, "rate": rate})
     run = LoopbackRun(cfg, cfg.waypoints())
     spent: dict[str, float] = {}
@@ -63,4 +63,4 @@ def python_per_tick(segments: int, mode: str, ticks: int, dt: float = 0.01, rate
     cores = ms["plant"] + ms["agents"] + ms["leader"]
     return {"segments": segments, "ticks": done, "plant_ms": ms["plant"], "agents_ms": ms["agents"],
             "agent_ms": ms["agents"] / segments, "leader_ms": ms["leader"], "cores_ms": cores,
-            "bus_ms": max(0.0, 1e3 * wall / done - cores)}
+            "rest_ms": max(0.0, 1e3 * wall / done - cores)}

@@ -257,11 +257,11 @@ def bench_record(quick: bool = False) -> dict[str, Any]:
 
 def _replay_input(path: Path, ticks: int) -> Path:
     """A long N = 15 run to replay: ``concord sim --record`` of ``ticks`` ticks (47 messages each, plus /scene)."""
-    from concord.analysis.runlog import record_sim
     from concord.config import make_config
+    from concord.sim.loopback import LoopbackRun
 
     cfg = make_config(None, {"segments": SEGMENTS, "duration": ticks * 0.01, "target": [-4.0, 9.0, 1.0]})
-    record_sim(cfg, cfg.waypoints(None), path)
+    LoopbackRun(cfg, cfg.waypoints(None), record=path).run()
     return path
 
 

@@ -3,7 +3,9 @@
 Four measurements, each the best of a few repeats (wall clock, ``time.perf_counter``):
 
 * segment-steps per second of ``concord.sim.simulate`` (Euler, ``record_chords=False``)
-  at N = 15, 1 000 and 10 000, each run long enough to last about a second;
+  at N = 15, 1 000 and 10 000, each run long enough to last about a second: the paper's law
+  alone (free shapes), which the target is for, and at N = 15 and 1 000 with continuous shapes
+  (the default), whose shape term each segment works out in Python on floats, as its agent does;
 * the per-segment cost of the law (eq. 3-4): ``chain_rates`` over N segments divided by N,
   at N = 15, 100, 1 000, 10 000, one ``segment_command`` call (numpy) and one
   ``segment_command_floats`` call (what one agent runs), and one whole agent round in
@@ -40,6 +42,7 @@ from tip_leader.law import leader_term, tip_error
 Array = np.ndarray
 
 SIM_SIZES = (15, 1_000, 10_000)
+CONTINUOUS_SIZES = (15, 1_000)
 LAW_SIZES = (15, 100, 1_000, 10_000)
 CONTROL_SIZES = (5, 15, 50, 200, 1_000)
 SIM_TARGET = 10_000_000.0  # segment-steps/s at N = 10 000
@@ -54,6 +57,7 @@ def bench_sim(quick: bool = False) -> dict:
     law_seconds = 0.02 if quick else 0.2
     control_sizes = CONTROL_SIZES[:-1] if quick else CONTROL_SIZES
     sim = [_sim_throughput(n, sim_seconds, repeats) for n in SIM_SIZES]
+    sim_continuous = [_sim_throughput(n, sim_seconds, repeats, shape="continuous") for n in CONTINUOUS_SIZES]
     law = [_law_cost(n, law_seconds, 3 if quick else 5) for n in LAW_SIZES]
     command_us = _segment_command_cost(law_seconds, 3 if quick else 5)
     floats_us = _segment_command_floats_cost(law_seconds, 3 if quick else 5)
@@ -74,6 +78,7 @@ def bench_sim(quick: bool = False) -> dict:
             "cpus": os.cpu_count(),
         },
         "sim": sim,
+        "sim_continuous": sim_continuous,
         "law": law,
         "segment_command_us": command_us,
         "segment_command_floats_us": floats_us,
@@ -101,11 +106,10 @@ def bench_sim(quick: bool = False) -> dict:
 def format_bench(result: dict) -> str:
     """The human-readable tables of a ``bench_sim`` result."""
     lines = ["simulation (Euler, no chord recording)"]
-    lines.append(f"  {'N':>7} {'ticks':>7} {'seconds':>8} {'segment-steps/s':>16}")
-    for r in result["sim"]:
-        lines.append(
-            f"  {r['segments']:>7} {r['ticks']:>7} {r['seconds']:>8.3f} {r['segment_steps_per_s']:>16.4g}"
-        )
+    lines.append(f"  {'N':>7} {'shapes':>11} {'ticks':>7} {'seconds':>8} {'segment-steps/s':>16}")
+    for r in result["sim"] + result["sim_continuous"]:
+        lines.append(f"  {r['segments']:>7} {r['shape']:>11} {r['ticks']:>7} {r['seconds']:>8.3f}"
+                     f" {r['segment_steps_per_s']:>16.4g}")
     lines.append("law (eq. 3-4), chain_rates over the whole chain")
     lines.append(f"  {'N':>7} {'per call us':>12} {'per segment ns':>15}")
     for r in result["law"]:
@@ -167,12 +171,13 @@ def _calls_for(fn: Callable[[], object], seconds: float) -> int:
     return max(1, int(seconds / one))
 
 
-def _sim_throughput(n: int, seconds: float, repeats: int) -> dict:
-    """Segment-steps/s of ``simulate`` at N segments, a run of about ``seconds``."""
+def _sim_throughput(n: int, seconds: float, repeats: int, shape: str = "free") -> dict:
+    """Segment-steps/s of ``simulate`` at N segments with ``shape`` shapes, a run of about ``seconds``."""
     dt = 0.01
 
     def run(ticks: int) -> float:
-        cfg = make_config(None, {"segments": n, "dt": dt, "duration": ticks * dt, "gain": GAIN, "target": TARGET})
+        cfg = make_config(None, {"segments": n, "dt": dt, "duration": ticks * dt, "gain": GAIN, "target": TARGET,
+                                 "shape": shape})
         wp = cfg.waypoints()
         gc.collect()
         t0 = time.perf_counter()
@@ -187,7 +192,7 @@ def _sim_throughput(n: int, seconds: float, repeats: int) -> dict:
         ticks = max(probe, int(ticks * seconds / first))
         first = run(ticks)
     best = min([first] + [run(ticks) for _ in range(repeats - 1)])
-    return {"segments": n, "ticks": ticks, "seconds": best, "segment_steps_per_s": n * ticks / best}
+    return {"segments": n, "shape": shape, "ticks": ticks, "seconds": best, "segment_steps_per_s": n * ticks / best}
 
 
 def _random_chain(n: int, seed: int) -> tuple[Array, Array]:

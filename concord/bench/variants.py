@@ -11,6 +11,7 @@ loop, the bus floor and concord itself.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from bus_config import defaults as D
@@ -100,6 +101,18 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("rx1-tx1-condition", runtime="(rx: (worker_threads: 1), tx: (worker_threads: 1))",
             plant_wait="condition", about="rx and tx on one thread each, and the bare plant woken by a Condition"),
 )}
+
+
+def variant_from_env(environ: Mapping[str, str] = os.environ) -> Variant:
+    """The way of moving messages ``environ`` gives the processes launched with it (``environment``): what a
+    benchmark gives its bare loop and floor beside a concord run that inherits the same switches. ValueError for a
+    switch the processes would refuse."""
+    from bus_config.transport.bus import delivery_from_env
+    from bus_config.transport.session import lowlatency_from_env, qos_from_env
+
+    return Variant("environment", delivery=delivery_from_env(environ), runtime=environ.get("ZENOH_RUNTIME") or None,
+                   lowlatency=lowlatency_from_env(environ), qos=qos_from_env(environ),
+                   about="the switches of this environment, as the launched processes inherit them")
 
 
 def distinct(variants: list[Variant]) -> list[Variant]:

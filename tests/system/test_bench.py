@@ -170,6 +170,9 @@ def test_bench_sim_quick_reports_every_figure() -> None:
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert [r["segments"] for r in result["sim"]] == [15, 1_000, 10_000]
+    assert {r["shape"] for r in result["sim"]} == {"free"}  # the target is the paper's law alone
+    continuous = [(r["segments"], r["shape"]) for r in result["sim_continuous"]]
+    assert continuous == [(15, "continuous"), (1_000, "continuous")]
     # The agent round harness raises unless every round produced exactly one command.
     for key in ("segment_command_us", "segment_command_floats_us", "agent_round_us"):
         assert result[key] > 0, key
@@ -177,6 +180,20 @@ def test_bench_sim_quick_reports_every_figure() -> None:
     assert set(result["codec_us"]) == {f"{way} {kind}" for way in ways for kind in ("sense", "state", "cmd")}
     assert all(us > 0 for us in result["codec_us"].values())
     assert set(result["targets"]) == {"sim_segment_steps_per_s_at_10000", "law_per_segment_cost_flat"}
+
+
+def test_bench_record_quick_records_every_trial_and_replays_a_recorded_run() -> None:
+    """Every trial published and recorded messages, and the replay input, a 2 000-tick N = 15 run recorded through
+    the cores on the loopback bus, holds at least its 47 messages a tick, all replayed into a Rerun file."""
+    out = subprocess.run([sys.executable, "-m", "concord", "bench", "record", "--quick", "--json"],
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert [t["name"] for t in result["trials"]] == ["x1", "x4", "flat_out"]
+    assert all(t["published"] > 0 and 0 < t["recorded"] <= t["published"] for t in result["trials"])
+    replay = result["replay"]
+    assert "error" not in replay, replay
+    assert replay["messages"] >= 2000 * (3 * 15 + 2) and replay["rrd_bytes"] > 0
 
 
 @pytest.mark.parametrize(("beside", "rt_priority"), [("none", 0), ("idle", 0), ("busy", 0), ("none", 6)])

@@ -26,7 +26,7 @@ from concord.bench.realtime import (
     read_proc_stat,
     sustained,
 )
-from concord.bench.variants import VARIANTS, Variant, distinct, variant
+from concord.bench.variants import VARIANTS, Variant, distinct, variant, variant_from_env
 from plant.core import period_lateness
 
 
@@ -128,6 +128,16 @@ def test_a_variant_reaches_children_only_through_their_environment() -> None:
     assert VARIANTS["unix"].env({"CONCORD_LISTEN": "unixsock-stream//tmp/a.sock", "CONCORD_CONNECT": "x"}) == {}
 
 
+def test_the_environment_s_variant_is_the_switches_a_launched_process_inherits() -> None:
+    assert variant_from_env({}).settings == VARIANTS["default"].settings and variant_from_env({}).env({}) == {}
+    env = {"CONCORD_QOS": "0", "CONCORD_SUBSCRIBE": "callback", "ZENOH_RUNTIME": "()", "PATH": "/bin"}
+    mine = variant_from_env(env)
+    assert mine.env({}) == {"CONCORD_QOS": "0", "CONCORD_SUBSCRIBE": "callback", "ZENOH_RUNTIME": "()"}
+    assert variant_from_env({"CONCORD_LOWLATENCY": "1"}).settings == VARIANTS["lowlatency"].settings
+    with pytest.raises(ValueError, match="CONCORD_QOS='2'"):
+        variant_from_env({"CONCORD_QOS": "2"})
+
+
 def test_variant_environment_is_restored(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("CONCORD_SUBSCRIBE", "callback")
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
@@ -190,23 +200,31 @@ def test_the_loop_bench_pairs_concord_with_the_bare_loop_run_beside_it() -> None
         return {"ticks_per_s": 80.0 * next(machine) / n, "tick_p50_ms": 1.0, "tick_p99_ms": 2.0,
                 "stale_rounds": 0, "agent_rss_mb_max": 41.0}
 
-    def bare(n, ticks):
+    def bare(n, ticks, variant):
         order.append("bare")
+        given.append(variant)
         return {"ticks_per_s": 100.0 * next(machine) / n}
 
-    def floor(round_trips):
+    def floor(round_trips, variant):
         order.append("floor")
+        given.append(variant)
         return {"rtt_us": 200.0, "cpu_per_message_us": 150.0}
+
+    given: list[Variant] = []
 
     python_ms = iter([0.5, 0.7, 0.6])
 
     def python(n, mode, ticks):
         order.append("python")
         plant = next(python_ms)
-        return {"plant_ms": plant, "agent_ms": 0.1, "leader_ms": 0.05, "bus_ms": 0.2,
+        return {"plant_ms": plant, "agent_ms": 0.1, "leader_ms": 0.05, "rest_ms": 0.2,
                 "cores_ms": plant + 0.1 * n + 0.05}
 
-    result = bench_loop([5], "lockstep", 50, repeats=3, concord=concord, bare=bare, floor=floor, python=python)
+    quiet = variant_from_env({"CONCORD_QOS": "0", "HOME": "/h"})
+    result = bench_loop([5], "lockstep", 50, repeats=3, concord=concord, bare=bare, floor=floor, python=python,
+                        variant=quiet)
+    # the bare loop and the floor move their messages as the environment has concord's processes move theirs
+    assert given == [quiet] * 6 and result["switches"] == {"CONCORD_QOS": "0"}
     assert order == ["floor", "concord", "bare", "python", "floor", "bare", "concord", "python",
                      "floor", "concord", "bare", "python"]
     row = result["rows"][0]
@@ -228,7 +246,8 @@ def test_the_loop_bench_pairs_concord_with_the_bare_loop_run_beside_it() -> None
     assert "the cores' Python 1.15 ms a tick (plant 0.60" in text
     cores = result["cores"]
     assert f"at least {(0.6 + 0.5 + 0.05) / cores:.2f} ms of the tick spread evenly over {cores} cores" in text
-    assert f"leaves concord {bare_ms[1] / 9.0:.2f} ms a tick more" in text
+    assert f"leaves concord {bare_ms[1] / 9.0:.2f} ms a tick more than the bare loop's {bare_ms[1]:.2f} ms" in text
+    assert "moving messages with CONCORD_QOS=0 from this environment, for every process of this benchmark" in text
 
 
 def test_realtime_priorities_interleave_rotated_and_each_gets_its_misses_and_its_ceiling() -> None:

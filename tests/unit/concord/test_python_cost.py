@@ -43,4 +43,4 @@ def test_a_short_loopback_run_times_every_role_and_adds_them_up() -> None:
         assert out[role] > 0.0
     assert out["cores_ms"] == pytest.approx(out["plant_ms"] + out["agents_ms"] + out["leader_ms"])
     assert out["agent_ms"] == pytest.approx(out["agents_ms"] / 3)
-    assert out["bus_ms"] >= 0.0
+    assert out["rest_ms"] >= 0.0
