@@ -482,6 +482,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         Launch,
         Launcher,
         StartRefusedError,
+        bus_switches,
         claim_run_dir,
         default_run_dir,
         default_topology,
@@ -565,8 +566,9 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
+    switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())
     print(f"concord up: {_run_goal(cfg, waypoints)}; {cfg.segments + 2 + launcher.opts.recording} processes; "
-          f"run directory {run_dir}", flush=True)
+          f"run directory {run_dir}{switches}", flush=True)
     try:
         summary, code = launcher.run()
     except StartRefusedError as exc:  # the recorder's path in use, a child that refused its profile

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -154,6 +155,13 @@ def check_inherited_settings() -> None:
     delivery_from_env()
     lowlatency_from_env()
     qos_from_env()
+
+
+def bus_switches(environ: Mapping[str, str] = os.environ) -> dict[str, str]:
+    """The bus switches set in ``environ`` that a launched process inherits (``ZENOH_RUNTIME`` too): what a run's
+    first line names, since they change how every message moves (docs/design.md, "Zenoh's threads")."""
+    names = sorted((INHERITED_SETTINGS - {"CONCORD_LOG"}) | {"ZENOH_RUNTIME"})
+    return {name: environ[name] for name in names if environ.get(name)}
 
 
 def child_environment() -> dict[str, str]:

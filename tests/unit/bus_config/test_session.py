@@ -168,6 +168,15 @@ def test_qos_is_on_unless_concord_qos_turns_it_off_and_lowlatency_turns_it_off_i
         build_config()
 
 
+def test_a_run_names_the_bus_switches_its_processes_inherit_and_nothing_else() -> None:
+    from concord.launch.launcher import bus_switches
+
+    env = {"CONCORD_QOS": "0", "CONCORD_LOG": "DEBUG", "CONCORD_PROFILE": "client", "ZENOH_RUNTIME": "()",
+           "CONCORD_SUBSCRIBE": "", "HOME": "/h"}
+    assert bus_switches(env) == {"CONCORD_QOS": "0", "ZENOH_RUNTIME": "()"}  # set, inherited, and a bus switch
+    assert bus_switches({}) == {}
+
+
 def test_a_launched_run_takes_no_bus_setting_from_the_shell(monkeypatch: pytest.MonkeyPatch) -> None:
     """CONCORD_PROFILE=client exported for remote agents broke a local `concord up`; CONCORD_REPAIR bridged."""
     from concord.launch.launcher import child_environment
