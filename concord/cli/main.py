@@ -1058,10 +1058,12 @@ LAUNCHING = frozenset((("up", None), ("faults", None), ("bench", "loop"), ("benc
 
 
 def _check_inherited_settings() -> None:
-    from concord.launch.launcher import check_inherited_settings
+    """The bus switches a launched process inherits, read as the benchmarks read them (ConfigError for one the
+    processes would refuse: they would refuse it only once started, and the run with it)."""
+    from concord.bench.variants import variant_from_env
 
     try:
-        check_inherited_settings()
+        variant_from_env()
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 

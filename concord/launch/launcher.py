@@ -146,17 +146,6 @@ class Launch:
 INHERITED_SETTINGS = frozenset(("CONCORD_LOG", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_QOS"))
 
 
-def check_inherited_settings() -> None:
-    """Each bus switch a launched process inherits (:data:`INHERITED_SETTINGS`) is one it takes: ValueError naming
-    the variable otherwise (a process would refuse it only once started, and the run with it)."""
-    from bus_config.transport.bus import delivery_from_env
-    from bus_config.transport.session import lowlatency_from_env, qos_from_env
-
-    delivery_from_env()
-    lowlatency_from_env()
-    qos_from_env()
-
-
 def bus_switches(environ: Mapping[str, str] = os.environ) -> dict[str, str]:
     """The bus switches set in ``environ`` that a launched process inherits (``ZENOH_RUNTIME`` too): what a run's
     first line names, since they change how every message moves (docs/design.md, "Zenoh's threads")."""
