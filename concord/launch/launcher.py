@@ -39,6 +39,7 @@ from bus_config.transport.session import free_port, listening, socket_dir, unix_
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig
 from concord.sim.pcc import pcc_fields
+from plant.core import brief_list
 
 
 @dataclass
@@ -575,9 +576,8 @@ class Launcher:
                 self.start_faults()
             if running and self.opts.monitor:
                 bar = Progress(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile, tty=self.opts.progress,
-                               listen=self.own_listen("progress"),
-                               events=self.events)
-                bar.waypoints = len(self.waypoints)
+                               listen=self.own_listen("progress"), events=self.events,
+                               waypoints=len(self.waypoints), plant_log=str(self.children["plant"].log_path))
             code = self.wait_plant(bar.draw if bar else None)
         finally:
             if bar is not None:
@@ -780,54 +780,112 @@ def with_target_changes(summary: dict, changes: list[dict], tips: np.ndarray, ga
 
 
 PROGRESS_EVERY = 5.0  # s between progress lines when the output is no terminal
+HELD_WINDOW = 10.0  # s: a segment the plant held still this recently is named on the progress line
+
+
+class ProgressView:
+    """What the progress line says, from what the monitor session hears: the plant's tips (its tick, over the
+    monitor's own link to the plant), the leader's terms (``|E|`` and the waypoint) and the plant's events: a
+    ``stale`` segment is held still (no command within the timeout) until its ``rejoin``, ``join`` or ``death``.
+    A segment held within the last ``HELD_WINDOW`` s is named too, so that one held at every round and back at
+    the next (a pair of agents whose link never came up) shows.  No bus and no clock: ``now`` is passed in."""
+
+    def __init__(self, dt: float, duration: float, waypoints: int = 1, plant_log: str = "the plant's log") -> None:
+        self.dt, self.duration, self.waypoints, self.plant_log = dt, duration, waypoints, plant_log
+        self.tick, self.error, self.waypoint, self.term_heard = -1, float("nan"), 0, False
+        self.silent: set[int] = set()  # held still now, by the plant's events
+        self.held: dict[int, float] = {}  # segment -> when the newest stale event named it
+
+    def on_tip(self, tick: int) -> None:
+        self.tick = max(self.tick, tick)
+
+    def on_term(self, tick: int, error: float, waypoint: int) -> None:
+        self.tick = max(self.tick, tick)
+        self.error, self.waypoint, self.term_heard = error, waypoint, True
+
+    def on_event(self, kind: str, segment: int, now: float) -> None:
+        if segment <= 0:
+            return
+        if kind == "stale":
+            self.silent.add(segment)
+            self.held[segment] = now
+        elif kind in ("rejoin", "join", "death"):
+            self.silent.discard(segment)
+
+    def fraction(self) -> float:
+        """How much of the run's sim time has passed, 0..1."""
+        return min(1.0, max(self.tick, 0) * self.dt / self.duration) if self.duration > 0 else 1.0
+
+    def line(self, now: float) -> str:
+        """``tick 1200  t 12.00/40 s  |E| 1.2e-01 cm  waypoint 3/50``, and the segments held still lately."""
+        t = max(self.tick, 0) * self.dt
+        if self.tick < 0:
+            started = "waiting for the plant's first tick"
+        elif not self.term_heard:
+            started = "no term heard from the leader yet"
+        else:
+            started = f"|E| {self.error:.3e} cm"
+        where = f"  waypoint {self.waypoint + 1}/{self.waypoints}" if self.waypoints > 1 and self.term_heard else ""
+        held = sorted(self.silent | {i for i, at in self.held.items() if now - at <= HELD_WINDOW})
+        still = (f"  held still: segment{'s' if len(held) > 1 else ''} {brief_list(held)[1:-1]} (no command "
+                 f"within the timeout; see {self.plant_log})") if held else ""
+        return f"tick {max(self.tick, 0)}  t {t:.2f}/{self.duration:g} s  {started}{where}{still}"
 
 
 class Progress:
-    """How the run goes (tick, sim time, |E|, the waypoint), fed by a monitor session on the bus.
+    """How the run goes (:class:`ProgressView`), fed by a monitor session on the bus.
 
     On a terminal a one-line bar redrawn in place (stdout); otherwise a line every ``PROGRESS_EVERY`` s
     on stderr, so that a log or a pipe shows the run moving and ``--json``'s last stdout line stays JSON.
     """
 
     def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer", tty: bool = True,
-                 events: list | None = None, listen: list[str] | None = None) -> None:
+                 events: list | None = None, listen: list[str] | None = None, waypoints: int = 1,
+                 plant_log: str = "the plant's log") -> None:
         from bus_config.transport.bus import Bus
         from bus_config.wire import codec
 
-        self.cfg, self.tty = cfg, tty
+        self.tty = tty
+        self.view = ProgressView(cfg.dt, cfg.duration, waypoints, plant_log)
         self.events = events if events is not None else []  # every event of the run: (receive ns, event)
-        self.tick, self.error, self.waypoint, self.waypoints = -1, float("nan"), 0, 1
         self.next_line = time.monotonic() + PROGRESS_EVERY
         self.bus = Bus.open(profile, listen=listen or [], connect=[endpoint], robot=robot, name="progress")
+        view = self.view
+
+        def on_tip(_key: str, payload: bytes) -> None:
+            try:
+                view.on_tip(codec.decode("tip", payload).tick)
+            except codec.BadMessage:
+                return
 
         def on_term(_key: str, payload: bytes) -> None:
             try:
                 msg = codec.decode("term", payload)
             except codec.BadMessage:
                 return
-            self.tick, self.error, self.waypoint = msg.tick, msg.error, msg.waypoint
+            view.on_term(msg.tick, msg.error, msg.waypoint)
 
         def on_event(_key: str, payload: bytes) -> None:
             try:
-                self.events.append((time.time_ns(), codec.decode("event", payload)))
+                msg = codec.decode("event", payload)
             except codec.BadMessage:
                 return
+            self.events.append((time.time_ns(), msg))
+            view.on_event(msg.kind, msg.segment, time.monotonic())
 
+        self.bus.subscribe(self.bus.keys.tip(), on_tip)
         self.bus.subscribe(self.bus.keys.term(), on_term)
         self.bus.subscribe(self.bus.keys.event(), on_event)
 
     def line(self) -> str:
-        """``tick 1200  t 12.00/40 s  |E| 1.2e-01 cm  waypoint 3/50``."""
-        t = max(self.tick, 0) * self.cfg.dt
-        where = f"  waypoint {self.waypoint + 1}/{self.waypoints}" if self.waypoints > 1 else ""
-        started = "waiting for the plant's first tick" if self.tick < 0 else f"|E| {self.error:.3e} cm"
-        return f"tick {max(self.tick, 0)}  t {t:.2f}/{self.cfg.duration:g} s  {started}{where}"
+        return self.view.line(time.monotonic())
 
     def draw(self) -> None:
         if self.tty:
-            frac = min(1.0, max(self.tick, 0) * self.cfg.dt / self.cfg.duration)
-            filled = int(30 * frac)
-            sys.stdout.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {self.line()} ")
+            filled = int(30 * self.view.fraction())
+            bar = f"[{'#' * filled}{'.' * (30 - filled)}] {self.line()}"
+            width = shutil.get_terminal_size().columns - 1  # a wrapped line would not be redrawn in place
+            sys.stdout.write(f"\r{bar[:width]}\x1b[K")  # cleared to the end: a shorter line leaves no tail
             sys.stdout.flush()
         elif time.monotonic() >= self.next_line:
             self.next_line = time.monotonic() + PROGRESS_EVERY

@@ -1,0 +1,74 @@
+"""The progress line of ``concord up`` (concord/launch/launcher.py ``ProgressView``): what it says from what the
+monitor hears, with the time passed in."""
+
+from __future__ import annotations
+
+from concord.launch.launcher import HELD_WINDOW, ProgressView
+
+
+def view() -> ProgressView:
+    return ProgressView(dt=0.01, duration=40.0, waypoints=1, plant_log="/run/logs/plant.log")
+
+
+def test_before_any_tick_it_waits_for_the_plant() -> None:
+    assert "waiting for the plant's first tick" in view().line(0.0)
+
+
+def test_the_plants_tip_moves_the_tick_without_a_term() -> None:
+    """The tip comes over the monitor's own link to the plant: a leader unheard does not hide the run's progress."""
+    v = view()
+    v.on_tip(593)
+    line = v.line(0.0)
+    assert line.startswith("tick 593  t 5.93/40 s")
+    assert "no term heard from the leader yet" in line
+    assert "first tick" not in line
+    assert v.fraction() == 593 * 0.01 / 40.0
+
+
+def test_the_term_gives_the_error_and_a_late_term_moves_no_tick_back() -> None:
+    v = view()
+    v.on_tip(10)
+    v.on_term(9, 0.25, 0)
+    line = v.line(0.0)
+    assert line.startswith("tick 10 ")
+    assert "|E| 2.500e-01 cm" in line
+
+
+def test_waypoints_are_named_once_a_term_says_which() -> None:
+    v = ProgressView(0.01, 40.0, waypoints=50)
+    v.on_tip(3)
+    assert "waypoint" not in v.line(0.0)
+    v.on_term(3, 1.0, 2)
+    assert "waypoint 3/50" in v.line(0.0)
+
+
+def test_a_segment_is_held_from_its_stale_event_until_it_is_back() -> None:
+    v = view()
+    v.on_tip(5)
+    v.on_event("stale", 15, now=2.0)
+    v.on_event("stale", 14, now=1.0)
+    v.on_event("rejoin", 3, now=1.0)  # not a hold
+    v.on_event("stale", 0, now=1.0)  # no segment
+    line = v.line(100.0)  # silent still, however long ago it went
+    assert "held still: segments 14, 15" in line
+    assert "/run/logs/plant.log" in line
+    v.on_event("rejoin", 14, now=101.0)
+    v.on_event("death", 15, now=101.0)
+    assert "held still" not in v.line(101.0 + HELD_WINDOW)
+
+
+def test_a_segment_held_at_every_round_and_back_at_the_next_shows_for_the_window() -> None:
+    """A pair whose link never came up: the plant holds it at each round's timeout and it is back at the next."""
+    v = view()
+    v.on_tip(5)
+    v.on_event("stale", 15, now=2.0)
+    v.on_event("rejoin", 15, now=2.1)
+    v.on_event("stale", 14, now=1.0)
+    v.on_event("join", 14, now=1.1)
+    assert "held still: segments 14, 15 (" in v.line(1.0 + HELD_WINDOW)
+    assert "held still: segment 15 (" in v.line(1.5 + HELD_WINDOW)
+    assert "held still" not in v.line(2.5 + HELD_WINDOW)
+
+
+def test_a_zero_duration_is_all_done() -> None:
+    assert ProgressView(0.01, 0.0).fraction() == 1.0
