@@ -48,6 +48,7 @@ WARMUP_TICKS = 100
 RECORD = struct.Struct("<q12d")  # tick, then p (3) and a rotation (9): a sense, a state or the tip
 RATES = struct.Struct("<q6d")  # tick, v, omega: a command
 TERM = struct.Struct("<q3d")  # tick, u
+WATCHDOG_EVERY_S = 1.0  # the channel plant's watchdog looks this often at a blocking wait
 RESEND_S = 0.05  # tick 0 is re-sent until every process has answered (links come up one by one)
 START_TIMEOUT_S = D.START_TIMEOUT
 MAX_DURATION_S = 3600.0  # the longest realtime run (concord bench's --duration too)
@@ -104,30 +105,41 @@ class _CommandsByCondition:
 class _CommandsByChannel:
     """The plant's commands of a tick, taken by the main thread itself from the subscription's FIFO.
 
-    A running loop blocks on the FIFO, which has no timeout: a watchdog thread, looking once a second, ends the
-    process when a tick has waited longer than its ``wait`` allowed (the Condition's failure, told the same way)."""
+    A running loop blocks on the FIFO, which has no timeout: a watchdog thread, looking every
+    ``WATCHDOG_EVERY_S``, ends the process when a tick has waited longer than its ``wait`` allowed (the
+    Condition's failure, told the same way)."""
 
-    def __init__(self, bus, segments: int, put_kind: Any = None) -> None:
+    def __init__(self, bus, segments: int, put_kind: Any = None, clock: Callable[[], float] = time.perf_counter,
+                 watchdog: bool = True) -> None:
         self.sub, self.current, self.cmds, self.segments = bus.channel("bare/*/cmd"), 0, {}, segments
         if put_kind is None:
             import zenoh
 
             put_kind = zenoh.SampleKind.PUT
         self.put_kind = put_kind  # a sample of another kind (a delete) is no command, as the pump skips it
+        self.clock = clock
         self.dropped = 0  # samples that were no command: another kind, or a payload that does not unpack
         self.waiting_since: float | None = None  # when the main thread began a blocking wait, and for how long
         self.allowed = 0.0
-        threading.Thread(target=self._watch, name="bare-plant-watchdog", daemon=True).start()
+        if watchdog:  # a test drives :meth:`look` itself, on a clock of its own
+            threading.Thread(target=self._watch, name="bare-plant-watchdog", daemon=True).start()
 
     def _watch(self) -> None:
         while True:
-            time.sleep(1.0)
-            since = self.waiting_since
-            if since is not None and time.perf_counter() - since > self.allowed:
-                print(f"bench_bare: error: bare plant: tick {self.current} got {len(self.cmds)} of "
-                      f"{self.segments} commands", file=sys.stderr, flush=True)
-                os._exit(1)
-                return  # (os._exit does not return; a test's stand-in for it does)
+            time.sleep(WATCHDOG_EVERY_S)
+            self.look()
+
+    def look(self) -> bool:
+        """One look of the watchdog: a blocking wait begun more than its allowance ago ends the process (exit 1,
+        the Condition plant's words); True if it did (``os._exit`` does not return; a test's stand-in for it
+        does)."""
+        since = self.waiting_since
+        if since is None or self.clock() - since <= self.allowed:
+            return False
+        print(f"bench_bare: error: bare plant: tick {self.current} got {len(self.cmds)} of "
+              f"{self.segments} commands", file=sys.stderr, flush=True)
+        os._exit(1)
+        return True
 
     def begin(self, tick: int) -> None:
         self.current, self.cmds = tick, {}
@@ -146,7 +158,7 @@ class _CommandsByChannel:
 
     def wait(self, timeout: float) -> dict | None:
         if timeout >= 1.0:  # a running loop blocks on the FIFO (the caller's timeout is a failure anyway)
-            self.allowed, self.waiting_since = timeout, time.perf_counter()
+            self.allowed, self.waiting_since = timeout, self.clock()
             try:
                 while len(self.cmds) < self.segments:
                     self._take(self.sub.recv())

@@ -67,10 +67,16 @@ def test_a_reader_that_leaves_early_ends_the_output_without_a_traceback(tmp_path
     """``concord sim | head -2`` sometimes ended in a BrokenPipeError traceback."""
     proc = subprocess.Popen([sys.executable, "-m", "concord", "sim", "--duration", "0.5", "--json"], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)})
-    assert proc.stdout is not None and proc.stderr is not None
-    proc.stdout.close()  # the reader is gone before the summary is printed
-    err = proc.stderr.read().decode()
-    assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err
+    try:
+        assert proc.stdout is not None
+        proc.stdout.close()  # the reader is gone before the summary is printed
+        _out, err_bytes = proc.communicate(timeout=120)
+        err = err_bytes.decode()
+        assert proc.returncode == 141 and "Traceback" not in err, err
+    finally:  # by its PID, whatever failed above
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
 
 
 def test_a_process_that_cannot_reach_its_router_says_so_in_one_line(tmp_path: Path) -> None:

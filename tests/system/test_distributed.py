@@ -237,17 +237,18 @@ def test_realtime_converges_and_reports_the_rate_its_clock_allows(tmp_path: Path
     assert min(causes) >= 0 and sum(causes) == s["misses_noted"] == min(s["deadline_misses"], D.LATE_NOTED)
 
 
-def test_realtime_at_a_rate_the_loop_cannot_hold_counts_its_misses(tmp_path: Path) -> None:
-    """1 kHz with 10 agents: each tick's messages (11 senses out, 10 commands in, on 12 processes) take more
-    than 1 ms of two cores, so ticks come late: misses are counted and the rate achieved falls short."""
-    with Up(["--mode", "realtime", "--rate", "1000", "--segments", "10", "--duration", "2", "--json", "--no-record"],
-            tmp_path / "run") as up:
+def test_a_realtime_plant_stopped_for_50_ms_counts_its_misses(tmp_path: Path) -> None:
+    """100 Hz with the plant stopped (SIGSTOP) for 50 ms of wall time at sim 1 s: the tick due while it was
+    stopped begins at least 40 ms late (a whole stop less the 10-ms period it may have fallen into), more than
+    half a period, so it is a deadline miss; a machine's load can only make it later.  Each miss is told apart
+    by its cause, and the causes add up."""
+    with Up(["--mode", "realtime", "--rate", "100", "--segments", "5", "--duration", "3", "--json", "--no-record",
+             "--fault", "stop:plant@1s+0.05sw"], tmp_path / "run") as up:
         assert up.wait(timeout=300) in (0, 1), up.stderr[-2000:]
         s = up.summary()
-    assert s["ticks"] == 2000 and s["status"] == "ok"
-    assert s["deadline_misses"] > 0
-    assert s["achieved_rate_hz"] < s["rate_hz"]
-    assert s["worst_miss_ms"] > 0.5  # half of 1 ms
+    assert s["ticks"] == 300 and s["status"] == "ok"
+    assert s["deadline_misses"] >= 1
+    assert s["worst_miss_ms"] >= 40.0 - 1e-6
     causes = [s["misses_in_gc"], s["misses_in_wake"], s["misses_in_work"]]
     assert min(causes) >= 0 and sum(causes) == s["misses_noted"] == min(s["deadline_misses"], D.LATE_NOTED)
 

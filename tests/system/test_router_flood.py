@@ -1,13 +1,14 @@
 """Idle connections cannot block logins: 300 TCP connections held open on the secure router, and a valid login
-still succeeds at once (they once held it off until their 10 s handshake timeout).  Loopback only, bounded in
-count and in time; every process and socket is ended at the end."""
+still succeeds (they once held it off until their handshake timeout, when zenoh let only 100 handshakes wait at
+once).  The router of the test waits 10 minutes for a handshake instead of its 2 s, so a login held off by the
+idle connections could not come in within the login's 60 s: no time is measured.  Loopback only, bounded in
+count; every process and socket is ended at the end."""
 
 from __future__ import annotations
 
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from proc_helpers import wait_port
@@ -15,7 +16,8 @@ from proc_helpers import wait_port
 from bus_config.transport.session import free_port
 
 IDLE = 300
-LOGIN_BOUND_S = 5.0  # well under the old 10 s: the login may wait for the CPU on a loaded machine, not for a slot
+SHIPPED = '"accept_timeout": 2000'  # the secure router's handshake timeout, ms (bus_config/transport/secure.py)
+PATIENT = '"accept_timeout": 600000'  # the test's: far beyond the login's 60 s
 
 
 def test_a_valid_login_succeeds_while_300_idle_connections_are_held(tmp_path: Path, procs) -> None:
@@ -23,6 +25,9 @@ def test_a_valid_login_succeeds_while_300_idle_connections_are_held(tmp_path: Pa
     made = subprocess.run([sys.executable, "-m", "concord", "creds", "--segments", "2", "--out", str(creds)],
                           capture_output=True, text=True, timeout=60)
     assert made.returncode == 0, made.stderr
+    profile = (creds / "router.json5").read_text()
+    assert profile.count(SHIPPED) == 1
+    (creds / "router.json5").write_text(profile.replace(SHIPPED, PATIENT))
     port = free_port()
     procs.module("router", "bus_config.transport.router", "--profile", str(creds / "router.json5"),
                  "--listen", f"tcp/127.0.0.1:{port}")
@@ -31,18 +36,15 @@ def test_a_valid_login_succeeds_while_300_idle_connections_are_held(tmp_path: Pa
     try:
         for _ in range(IDLE):
             idle.append(socket.create_connection(("127.0.0.1", port), timeout=5))
-        t0 = time.monotonic()
         login = subprocess.run(
             [sys.executable, "-c", "import sys\nfrom bus_config.transport.session import open_session\n"
              f"open_session({str(creds / 'operator.json5')!r}, [], ['tcp/127.0.0.1:{port}']).close()\nprint('in')"],
             capture_output=True, text=True, timeout=60)
-        took = time.monotonic() - t0
     finally:
         for s in idle:
             s.close()
     assert len(idle) == IDLE
     assert login.returncode == 0 and login.stdout.strip() == "in", login.stderr[-500:]
-    assert took < LOGIN_BOUND_S, took
     # and a wrong password is still refused under the same flood
     bad = (creds / "operator.json5").read_text().replace('"password": "', '"password": "x')
     (tmp_path / "wrong.json5").write_text(bad)

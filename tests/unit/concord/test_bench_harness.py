@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import math
 import os
-import threading
-import time
 import types
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -424,23 +423,26 @@ class _Sample:
 
 
 class _BlockingChannel:
-    """A command FIFO that yields its samples one by one and blocks while empty (a test that would hang fails)."""
+    """A command FIFO that yields its samples one by one; while it is empty, the time moves on by the watchdog's
+    period and the watchdog looks (``on_empty``), as it would while the main thread blocked; a wait that no look
+    ends fails the test instead of hanging it."""
 
     def __init__(self) -> None:
         self.samples: list[_Sample] = []
-        self.arrived = threading.Event()
         self.closed = False
+        self.on_empty: Callable[[], None] = lambda: None
 
     def put(self, *samples: _Sample) -> None:
         self.samples += samples
-        self.arrived.set()
 
     def recv(self) -> _Sample:
         if self.closed:
             raise RuntimeError("the subscriber is undeclared")
-        while not self.samples:
-            assert self.arrived.wait(10.0), "the watchdog never ended the wait"
-            self.arrived.clear()
+        for _look in range(100):
+            if self.samples:
+                break
+            self.on_empty()
+        assert self.samples, "the watchdog never ended the wait"
         return self.samples.pop(0)
 
     def try_recv(self) -> _Sample | None:
@@ -451,33 +453,41 @@ def test_a_bare_plant_on_its_channel_takes_a_ticks_commands_and_ends_a_wait_past
         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
     """The channel's plant blocks on its FIFO, which has no timeout: its watchdog ends the process (exit 1, the
     Condition plant's words) once a tick has waited longer than the wait allowed, and not while ticks come; an
-    older tick's command, a delete and a payload that does not unpack are no command of the tick."""
+    older tick's command, a delete and a payload that does not unpack are no command of the tick.  The time is
+    the test's: each look of the watchdog comes a period after the one before."""
     fifo = _BlockingChannel()
     exits: list[int] = []
+    now = [100.0]
 
-    def exit_(code: int) -> None:  # instead of ending the test's process; the watchdog's thread ends after it
+    def exit_(code: int) -> None:  # instead of ending the test's process
         exits.append(code)
         fifo.put(_Sample(2, tick=commands.current))  # and the test goes on: agent 2's command comes after all
 
+    def look() -> None:
+        now[0] += bench_bare.WATCHDOG_EVERY_S
+        commands.look()
+
     monkeypatch.setattr(bench_bare.os, "_exit", exit_)
     commands = bench_bare._CommandsByChannel(types.SimpleNamespace(channel=lambda key: fifo), segments=2,
-                                             put_kind="PUT")
+                                             put_kind="PUT", clock=lambda: now[0], watchdog=False)
+    fifo.on_empty = look
     commands.begin(5)
     fifo.put(_Sample(1, tick=4), _Sample(2, kind="DELETE"), _Sample(2, payload=b"short"), _Sample(1), _Sample(2))
     rates = [1.0, 2.0, 3.0, 0.0, 0.0, 0.0]
     assert commands.wait(1.0) == {1: rates, 2: rates} and commands.dropped == 2  # tick 4's is not dropped: old
-    time.sleep(2.2)  # two looks of the watchdog with nobody waiting
+    assert commands.waiting_since is None
+    for _ in range(3):
+        look()  # looks with nobody waiting, however long: no exit
     assert exits == []
     commands.begin(6)
     fifo.put(_Sample(1, tick=6), _Sample(2, tick=5))  # agent 2's answer to tick 5 does not answer tick 6
-    started = time.perf_counter()
-    assert sorted(commands.wait(1.0)) == [1, 2]  # agent 2's came only once the watchdog had ended the wait
-    assert exits == [1] and time.perf_counter() - started >= 1.0
+    assert commands.wait(2.5) == {1: rates, 2: rates}  # agent 2's came only once the watchdog had ended the wait
+    assert exits == [1] and now[0] == 106.0  # the looks at 1, 2 s are within 2.5 s; the one at 3 s is not
     fifo.closed = True  # a wait that an exception ends is over: nothing watches it any more
     commands.begin(7)
     with pytest.raises(RuntimeError, match="undeclared"):
         commands.wait(1.0)
-    assert commands.waiting_since is None
+    assert commands.waiting_since is None and not commands.look()
     assert capsys.readouterr().err.splitlines() == ["bench_bare: error: bare plant: tick 6 got 1 of 2 commands"]
 
 

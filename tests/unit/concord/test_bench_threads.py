@@ -74,8 +74,12 @@ def test_the_sampler_takes_its_two_snapshots_a_window_apart() -> None:
 
 
 def test_a_run_that_ends_before_the_window_has_no_sample() -> None:
-    sampler = ThreadSampler(3600.0, 10.0, take=lambda: pytest.fail("no snapshot before the window")).start()
+    """``result`` stops the wait for the window: no snapshot is taken (the sampler's thread counts it, since a
+    failure raised on that thread would not fail the test)."""
+    taken: list[int] = []
+    sampler = ThreadSampler(3600.0, 10.0, take=lambda: taken.append(1) or {}).start()
     assert sampler.result() == {}
+    assert taken == []
 
 
 def test_the_window_is_the_middle_half_of_the_runs_ticks() -> None:

@@ -93,12 +93,20 @@ def test_a_continuous_run_has_the_free_runs_tip_at_every_tick(case: str, integra
 
 
 def test_the_tip_error_keeps_its_closed_forms() -> None:
-    """RK4: ``|E_k| = |E0| e^{-K k dt}`` to 1e-6 relative (RK4's O(dt^4), 1e-10 here); Euler: its deviation from
-    ``|E0| (1 - K dt)^k`` (the Lie-Euler step's O(dt) terms) is the free run's, to round-off."""
+    """RK4: ``|E_k| = |E0| e^{-K k dt}`` up to RK4's O(dt^4): halving dt divides the deviation by 2^4 (order 4
+    within 0.5), free and continuous alike; Euler: its deviation from ``|E0| (1 - K dt)^k`` (the Lie-Euler step's
+    O(dt) terms) is the free run's, to round-off."""
     free, cont = _pair("regulation", "rk4")
     for res in (free, cont):
-        dev, checked = theory.exponential_deviation(theory.error_norms(res), res.config.gain, res.config.dt)
-        assert dev <= 1e-6 and checked == len(res.tips)
+        devs = []
+        for dt in (2 * res.config.dt, res.config.dt):
+            run = res if dt == res.config.dt else simulate(RunConfig(**{**res.config.to_dict(), "dt": dt}),
+                                                           np.array([res.config.target]), watch=True)
+            dev, checked = theory.exponential_deviation(theory.error_norms(run), run.config.gain, dt)
+            assert checked == len(run.tips)  # every sample is above the window
+            devs.append(dev)
+        order = math.log2(devs[0] / devs[1])
+        assert abs(order - 4.0) < 0.5, (res.config.shape, devs)
     devs = []
     for res in _pair("regulation", "euler"):
         E = theory.error_norms(res)

@@ -300,17 +300,18 @@ def test_end_shape_is_the_zigzag_of_equal_parallel_chords(exact_runs: sim.PccBat
 def test_exact_pcc_follows_the_papers_plant() -> None:
     """Exact realisation: the same global chord ODE as the paper's plant, so the same tips and, as bends, the
     alternating sums of its chord angles (``implied_arcs``); both Euler, so they part by O(dt): halving dt
-    halves the gap."""
-    gaps_tip, gaps_bend = [], []
+    halves the gap of the tips, of the last bends and of the largest bend of the run."""
+    gaps_tip, gaps_bend, gaps_peak = [], [], []
     for dt in (0.02, 0.01):
         ticks = round(3.0 / dt)
         kin = sim.simulate_batch(sim.PccSettings(dt=dt, mode="kinematic"), K, TARGET, *sim.initial_arcs(1, N), ticks)
         ex = sim.simulate_batch(sim.PccSettings(dt=dt, mode="exact"), K, TARGET, *sim.initial_arcs(1, N), ticks)
         gaps_tip.append(np.abs(kin.tips - ex.tips).max())
         gaps_bend.append(np.abs(kin.bends - ex.bends).max())
-        assert kin.bend_peak[0] == pytest.approx(ex.bend_peak[0], rel=0.05)
+        gaps_peak.append(abs(kin.bend_peak[0] - ex.bend_peak[0]))  # the largest |a| of any tick
     assert 1.5 < gaps_tip[0] / gaps_tip[1] < 2.5
     assert 1.5 < gaps_bend[0] / gaps_bend[1] < 2.5
+    assert 1.5 < gaps_peak[0] / gaps_peak[1] < 2.5
     assert gaps_tip[1] < 0.01 * np.abs(TARGET).max()
 
 

@@ -183,7 +183,9 @@ def test_centralized_and_consensus_reach_the_target_with_different_shapes(capsys
     cons, cent = _sim_json(capsys, *args), _sim_json(capsys, *args, "--controller", "centralized")
     pd = np.array([-1.5, 3.5, 0.0])
     for s in (cons, cent):
-        assert s["converged"] and s["final_error"] < 0.01  # within gamma (e^{-0.764 * 20} |E0| = 1e-6 cm)
+        # eq. 24 under Euler: |E_k| = |E0| (1 - K dt)^k (1e-6 cm here), up to the Lie-Euler step's O(dt) terms
+        assert s["converged"] and s["final_error"] == pytest.approx(s["initial_error"] * (1 - 0.764 * 0.01) ** 2000,
+                                                                    rel=2e-2)
         assert s["final_error"] == pytest.approx(np.linalg.norm(np.subtract(s["final_tip"], pd)), rel=4 * EPS)
         gp = np.array(s["final_p_global"])
         np.testing.assert_allclose(gp.sum(axis=0), s["final_tip"], rtol=0, atol=1e-12)  # eq. 21

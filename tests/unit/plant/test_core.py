@@ -735,7 +735,8 @@ def test_lockstep_sense_to_command_latency_is_each_commands_wait_after_its_round
     plant.answer(0.02)  # tick 1's round opened at 0.011
     stats = plant.core.stats()
     assert plant.core.sense_to_cmd == pytest.approx([0.002, 0.005, 0.011, 0.009, 0.009, 0.009], abs=1e-15)
-    assert stats["sense_to_cmd_p50_ms"] == pytest.approx(9.0) and stats["sense_to_cmd_p99_ms"] <= 11.0
+    # sorted 2, 5, 9, 9, 9, 11 ms: the median 9; the 99th percentile 0.99 * 5 = 4.95 of the way, 9 + 0.95 * 2
+    assert stats["sense_to_cmd_p50_ms"] == pytest.approx(9.0) and stats["sense_to_cmd_p99_ms"] == pytest.approx(10.9)
 
 
 def test_realtime_sense_to_command_latency_is_from_the_senses_of_the_tick_answered() -> None:

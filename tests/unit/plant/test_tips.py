@@ -58,16 +58,19 @@ def _tracked_reachable(root: Any) -> int:
 @pytest.mark.parametrize("mode, plant", [("realtime", "kinematic"), ("lockstep", "kinematic"),
                                          ("realtime", "pcc"), ("lockstep", "pcc")])
 def test_no_core_keeps_an_object_per_tick_for_the_collector(mode: str, plant: str) -> None:
-    """Twice the ticks, the same number of tracked objects held by the plant, the leader and every agent (the
-    plant's list per tick held one more each tick: 1 000 more here)."""
-    held = []
-    for duration in (2.0, 4.0):
-        cfg = RunConfig(segments=5, mode=mode, rate=500.0, dt=0.002, duration=duration, plant=plant,
-                        integrator="euler")
-        run = LoopbackRun(cfg, cfg.waypoints())
-        result = run.run()
-        assert result["status"] == "ok" and result["ticks"] == round(duration * 500)
+    """At tick 1 000 and at tick 2 000 of one run, the same number of tracked objects held by the plant, the leader
+    and every agent (the plant's list per tick held one more each tick: 1 000 more here).  Counted within one run,
+    so that nothing the run shares with others (loggers, caches) moves the count."""
+    cfg = RunConfig(segments=5, mode=mode, rate=500.0, dt=0.002, duration=5.0, plant=plant, integrator="euler")
+    run = LoopbackRun(cfg, cfg.waypoints())
+    held: list[dict[str, int]] = []
+
+    def count() -> None:
         held.append({"plant": _tracked_reachable(run.plant), "leader": _tracked_reachable(run.leader),
                      **{f"seg{i}": _tracked_reachable(agent) for i, agent in run.agents.items()}})
-    for core in held[0]:  # the 1 000 ticks more left (nearly) nothing behind in any core
-        assert held[1][core] - held[0][core] < 50, (core, held)
+
+    run.on_tick(1000, count)
+    run.on_tick(2000, count)
+    result = run.run()
+    assert result["status"] == "ok" and result["ticks"] == 2500 and len(held) == 2
+    assert held[1] == held[0], held  # the 1 000 ticks between left nothing behind in any core
