@@ -66,6 +66,7 @@ def test_no_core_keeps_an_object_per_tick_for_the_collector(mode: str, plant: st
     held: list[dict[str, int]] = []
 
     def count() -> None:
+        gc.collect()  # a collection stops tracking the tuples of atoms it meets: counted after one, counts compare
         held.append({"plant": _tracked_reachable(run.plant), "leader": _tracked_reachable(run.leader),
                      **{f"seg{i}": _tracked_reachable(agent) for i, agent in run.agents.items()}})
 
