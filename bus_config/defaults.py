@@ -52,6 +52,7 @@ START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader (and th
 CLAIM_HOLD = 5.0  # s a slot claimed by an --index auto agent stays reserved until its token appears
 SHAPE = "continuous"  # continuous: tangent continuity through each segment's null space; free: the paper's law as is
 SHAPE_GAIN = 5.0  # k_s, 1/s, of shape continuity (stable while dt k_s lambda_max(M M^T) < 2)
+REALISE = "exact"  # on a PCC plant, how an agent realises the law: the frame rate relayed within the tick
 RT_PRIORITY = 0  # the plant's SCHED_FIFO priority (0: the OS's default scheduling)
 MAX_RT_PRIORITY = 99  # the highest SCHED_FIFO priority (Linux)
 

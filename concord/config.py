@@ -63,7 +63,7 @@ class RunConfig:
     # the plant: the paper's (kinematic: three rates per segment) or a PCC robot's (two per arc; docs/design.md,
     # "PCC plant"), on which each agent realises the law with the frame rate relayed exact, late or not (naive)
     plant: str = "kinematic"
-    realise: str = "exact"
+    realise: str = D.REALISE
 
     @property
     def ticks(self) -> int:

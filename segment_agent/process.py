@@ -57,7 +57,7 @@ def build_parser() -> ProcessArgumentParser:
     parser.add_argument("--plant", choices=PLANTS, default=env("--plant", "CONCORD_PLANT", "kinematic"),
                         help="the plant the commands drive: kinematic (the paper's, three rates per segment) or pcc "
                              "(a PCC arc's two rates, the law realised through them; env CONCORD_PLANT)")
-    parser.add_argument("--realise", choices=REALISE, default=env("--realise", "CONCORD_REALISE", "exact"),
+    parser.add_argument("--realise", choices=REALISE, default=env("--realise", "CONCORD_REALISE", D.REALISE),
                         help="--plant pcc: the frame rate relayed from the upstream neighbour within the tick "
                              "(exact), one tick late (late), or ignored (naive: it diverges); env CONCORD_REALISE")
     parser.add_argument("--end", action="store_true",

@@ -443,11 +443,11 @@ def leg_deviation(tips: Array, waypoints: Array, gamma: float, gain: float, dt: 
 
 
 def results_rows(tasks: Sequence[str] = tuple(TASKS), plants: Sequence[tuple[str, dict]] = PLANTS,
-                 ticks_per_s: dict[tuple[str, str], float] | None = None, **overrides: object) -> list[dict]:
+                 **overrides: object) -> list[dict]:
     """Each task on each plant, in process (``concord sim``; the lockstep bus equals it bit for bit): waypoints
     reached, path RMSE (% of the length; a single target: the RMS distance after its arrival), the deviation
     from ``e^{-K t}`` (:func:`leg_deviation`), the largest bend and the lengths (arcs on the PCC plant, chords
-    on the paper's), and ``ticks_per_s`` of a distributed lockstep run where measured (``concord up``)."""
+    on the paper's)."""
     from concord.config import make_config
     from concord.sim.vectorised import simulate
 
@@ -464,21 +464,18 @@ def results_rows(tasks: Sequence[str] = tuple(TASKS), plants: Sequence[tuple[str
                          "rmse_pct": summary["rmse_pct_length"],
                          "deviation": leg_deviation(run.tips, waypoints, cfg.gamma, cfg.gain, cfg.dt),
                          "max_bend": summary["max_bend"], "length_low": float(ranges[:, 0].min()),
-                         "length_high": float(ranges[:, 1].max()),
-                         "ticks_per_s": (ticks_per_s or {}).get((task, label))})
+                         "length_high": float(ranges[:, 1].max())})
     return rows
 
 
 def results_table(rows: Sequence[dict]) -> str:
     """:func:`results_rows` as a Markdown table (README-ready)."""
     lines = ["| task | plant | reached | RMSE % of length | max dev. from e^{-Kt} | largest bend (rad) "
-             "| lengths, cm (chords; PCC: arcs) | ticks/s (lockstep, processes) |", "|---|---|---|---|---|---|---|---|"]
+             "| lengths, cm (chords; PCC: arcs) |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         rmse = "-" if r["rmse_pct"] is None else f"{r['rmse_pct']:.4g}"
-        tps = "-" if r["ticks_per_s"] is None else f"{r['ticks_per_s']:.0f}"
         lines.append(f"| {r['task']} (N = {r['segments']}) | {r['plant']} | {r['reached']}/{r['waypoints']} | {rmse} | "
-                     f"{r['deviation']:.3g} | {r['max_bend']:.3g} | {r['length_low']:.3g}-{r['length_high']:.3g} | "
-                     f"{tps} |")
+                     f"{r['deviation']:.3g} | {r['max_bend']:.3g} | {r['length_low']:.3g}-{r['length_high']:.3g} |")
     return "\n".join(lines)
 
 

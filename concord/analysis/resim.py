@@ -56,6 +56,9 @@ RECENT = 4  # realtime: the newest inputs of each kind tried per command
 # its state of some ticks ago, and an agent that fell behind answers its sense with newer states in hand
 REALTIME_LAG_TICKS = 32
 REALTIME_AHEAD_TICKS = 32
+#: what an agent process runs unless its flags or environment say otherwise (segment_agent/process.py)
+AGENT_DEFAULT_SHAPE = (D.SHAPE_GAIN if D.SHAPE == "continuous" else 0.0, True)
+AGENT_DEFAULT_REALISE = D.REALISE
 #: realtime: a missing input this many ticks before a command (to the one after) makes it unverifiable: the
 #: ticks the agent's newest inputs come from.  Not the candidates' whole window: a loss anywhere in 65 ticks
 #: would then hide an altered input near it (tests/system/test_resim.py saw 20 mismatches become unverifiable)
@@ -142,6 +145,8 @@ class Resim:
         self.realise: dict[int, str] = {}  # segment (0: the run's) -> how it realised the law on a PCC plant
         self.realise_override: str | None = None  # replay every agent with this realisation instead (tests)
         self.relay_rounds: dict[tuple[int, Round], Any] = {}  # the run's relayed states, by sender and round
+        self.defaulted: set[int] = set()  # agents with no settings on file, replayed with an agent's defaults
+        self.pcc_cmds = False  # some command carried a PCC realisation: its agent ran on a PCC plant
 
     def _note_shape(self, event: Any) -> None:
         """The shape term an agent ran (its ``join`` event), or the run's (its ``config`` event: key 0)."""
@@ -253,6 +258,8 @@ class Resim:
                         continue
                     self.raw[id(msg)] = data
                     self.robot = ch.robot or self.robot
+                    if kind == "cmd" and not self.pcc_cmds and msg.HasField("length_rate"):
+                        self.pcc_cmds = True
                 if kind == "event":
                     if msg.kind in ("death", "stale") and msg.segment:
                         self.died.add(msg.segment)
@@ -397,10 +404,24 @@ class Resim:
         return [*(m for m in near if m is not None), None]
 
     def _realise(self, i: int) -> str:
-        """How agent i realised the law on a PCC plant (its join event, else the run's config; "": it did not)."""
+        """How agent i realised the law on a PCC plant (its join event, else the run's config; "": it did not;
+        with neither on file, an agent's default: ``exact`` on a PCC plant)."""
         if self.realise_override is not None:
             return self.realise_override
-        return self.realise.get(i, self.realise.get(0, ""))
+        if i in self.realise or 0 in self.realise:
+            return self.realise.get(i, self.realise.get(0, ""))
+        self.defaulted.add(i)
+        return AGENT_DEFAULT_REALISE if self.pcc_cmds else ""
+
+    def _shape_of(self, i: int) -> tuple[float, bool]:
+        """Agent i's shape gain and base clamp: its join event, else the run's config; with neither on file (a
+        segment may publish no event on the secure bus, and a run started by hand has no launcher's config
+        event), what an agent process runs unless told otherwise (``AGENT_DEFAULT_SHAPE``)."""
+        found = self.shape.get(i, self.shape.get(0))
+        if found is not None:
+            return found
+        self.defaulted.add(i)
+        return AGENT_DEFAULT_SHAPE
 
     def _replay(self, i: int, sense: Any, pj: int, prev: Any, nj: int, nxt: Any, term: Any,
                 realtime: bool, relayed: Any = None) -> bytes | None:
@@ -410,7 +431,7 @@ class Resim:
         gone (its token vanished), in realtime one not received yet.  ``relayed``: the upstream neighbour's
         state marked relayed (exact PCC relay), fed before its state in realtime, after it in lockstep.
         """
-        gain, clamped = self.shape.get(i, self.shape.get(0, (0.0, True)))
+        gain, clamped = self._shape_of(i)
         core = AgentCore(i, "realtime" if realtime else "lockstep", robot=self.robot, log=QUIET, shape_gain=gain,
                          clamped_base=clamped, realise=self._realise(i))
         core.start(0.0)
@@ -469,7 +490,7 @@ class Resim:
             "agents": agents, "commands_checked": sum(a["commands_checked"] for a in agents),
             "mismatches": sum(a["mismatches"] for a in agents), "malformed": self.malformed,
             "unverifiable": sum(a["unverifiable"] for a in agents), "refused": self.refused,
-            "exact": self.mode == "lockstep", "runs": self.runs,
+            "exact": self.mode == "lockstep", "runs": self.runs, "defaulted": sorted(self.defaulted),
         }
 
 
@@ -491,6 +512,13 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
                                                      if a["unverifiable"] else ""))
         for m in a["first_mismatches"][:1]:
             yield f"         first: tick {m['tick']} stage {m['stage']}: {m['why']}"
+    if report.get("defaulted"):
+        gain, clamped = AGENT_DEFAULT_SHAPE
+        yield (f"  seg {', '.join(map(str, report['defaulted']))}: no join event and no launcher's config event "
+               "on file (on the secure bus a segment publishes no event; a run started by hand has no launcher), "
+               f"so replayed with an agent's defaults: shape gain {gain:g}, base "
+               f"{'clamped' if clamped else 'free'}, realisation {AGENT_DEFAULT_REALISE} on a PCC plant; "
+               "an agent started otherwise mismatches")
     verdict = "bit-exact" if report["mismatches"] == 0 else "MISMATCH"
     if not report["commands_checked"]:
         verdict = "nothing to check (no agent command with its inputs on file)"

@@ -184,14 +184,16 @@ def build_parser() -> argparse.ArgumentParser:
                         help="instead: bisect the uniform agent delay where convergence is lost (realtime)")
     faults.add_argument("--steps", type=int, default=None,
                         help="--delay-margin: bisection steps (default: until the bracket is within 5 %% of it)")
-    faults.add_argument("--run-root", type=path_arg, help="where each run's directory goes (default: a temp dir)")
+    faults.add_argument("--run-root", type=path_arg,
+                        help="where each run's directory goes (default: runs/faults-<time>-<pid>/ for a suite, "
+                             "a temp dir for --delay-margin)")
     faults.add_argument("--json", action="store_true", help="print the results as one JSON line last")
 
     from concord.cli.creds import add_parser as add_creds_parser
 
     add_creds_parser(sub)
 
-    report = sub.add_parser("report", help="the paper's figures as PNG")
+    report = sub.add_parser("report", help="the paper's figures as PNG and PDF")
     report.add_argument("run", help="a RUN.mcap, or a run directory (series.npz of 'concord sim --out', or run.mcap)")
     report.add_argument("--out", type=path_arg, required=True, help="directory for the PNG and PDF files")
 
@@ -307,9 +309,20 @@ def _shape_lines(summary: dict) -> list[str]:
              f"bends up to {summary['max_bend']:.3g} rad, {'arc lengths' if pcc else 'chords'} {lo:.3g} to {hi:.3g} cm"]
     first = summary.get("first_violation")
     if first:
+        value, bound = apart(first["value"], first["bound"])
         lines.append(f"robot limits broken {summary['limit_violations']} time(s); first at tick {first['tick']}: "
-                     f"segment {first['segment']} {first['limit']} {first['value']:.4g} (limit {first['bound']:.4g})")
+                     f"segment {first['segment']} {first['limit']} {value} (limit {bound})")
     return lines
+
+
+def apart(value: float, bound: float, digits: int = 4) -> tuple[str, str]:
+    """``value`` and ``bound`` to ``digits`` significant digits, or to as many more as they need to read apart
+    (a length of 1.5005 beyond a limit of 1.5 is not ``1.5 (limit 1.5)``)."""
+    for d in range(digits, 18):
+        a, b = f"{value:.{d}g}", f"{bound:.{d}g}"
+        if a != b or value == bound:
+            return a, b
+    return repr(value), repr(bound)
 
 
 def failed_children(summary: dict) -> dict[str, int]:
@@ -567,7 +580,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
     switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())
-    print(f"concord up: {_run_goal(cfg, waypoints)}; {cfg.segments + 2 + launcher.opts.recording} processes; "
+    processes = cfg.segments + 2 + launcher.opts.recording + (launcher.opts.topology == "router")  # the router
+    print(f"concord up: {_run_goal(cfg, waypoints)}; {processes} processes; "
           f"run directory {run_dir}{switches}", flush=True)
     try:
         summary, code = launcher.run()
@@ -692,14 +706,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     from zipfile import BadZipFile
 
     from concord.analysis.series import read_series
-    from recorder.figures import write_figures
+    from recorder.figures import figure_paths, write_figures
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
     try:
         series = _read_report_input(Path(args.run), read_series)
-        paths = write_figures(series, writable_dir("--out", out))
+        writable_dir("--out", out)
+        for path in figure_paths(out):  # an earlier report's figures are kept, renamed with their time
+            _keep_earlier("--out", path)
+        paths = write_figures(series, out)
     except ConfigError:
         raise
     except FileNotFoundError as exc:
@@ -830,6 +847,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"concord: error: {args.mcap}: {why}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if partial is not None:
+        try:
+            _keep_earlier("--save", out)  # an earlier file there (a live run's stream, say) is kept, renamed
+        except ConfigError:
+            _discard(partial)
+            raise
         os.replace(partial, out)
     stats["target"] = target
     print(f"{stats['decoded']} of {stats['messages']} messages drawn ({stats['ticks']} ticks{_damage(stats)}) "
@@ -902,9 +924,12 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     repeats = args.repeats if args.repeats is not None else 1 if quick else 3
     duration = args.duration if args.duration is not None else 5.0 if quick else 60.0
     rate = args.rate if args.rate is not None else 500.0
-    if ticks < 1 or repeats < 1 or any(not 1 <= n <= MAX_DISTRIBUTED_SEGMENTS for n in sizes):
-        raise ConfigError(f"--ticks and --repeats must be >= 1 and --segments between 1 and "
-                          f"{MAX_DISTRIBUTED_SEGMENTS}")
+    for flag, value in (("--ticks", ticks), ("--repeats", repeats)):
+        if value < 1:
+            raise ConfigError(f"{flag} must be >= 1, got {value}")
+    beyond = [n for n in sizes if not 1 <= n <= MAX_DISTRIBUTED_SEGMENTS]
+    if beyond:
+        raise ConfigError(f"--segments must be between 1 and {MAX_DISTRIBUTED_SEGMENTS}, got {beyond[0]}")
     if not (math.isfinite(duration) and 0 < duration <= 3600):
         raise ConfigError(f"--duration must be a number of s in (0, 3600], got {duration:g}")
     if not (math.isfinite(rate) and 0 < rate <= MAX_REALTIME_RATE):

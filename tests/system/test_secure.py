@@ -232,13 +232,14 @@ def secure_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[dict,
 
 
 def test_secure_run_equals_the_open_one(secure_run) -> None:
-    ref, dist, run_dir, _out = secure_run
+    ref, dist, run_dir, out = secure_run
     assert dist["converged"] and ref["converged"]
     assert dist["ticks"] == ref["ticks"] == 900
     for key in CONTRACT:
         assert dist[key] == ref[key], key  # bit for bit
     assert dist["topology"] == "router" and dist["secure"]["access_control"] == "default deny"
     assert set(dist["processes"]) == {"router", "plant", "leader", "recorder", "seg1", "seg2", "seg3"}
+    assert f"; {len(dist['processes'])} processes; " in out.splitlines()[0]  # the start line counts the router
     assert dist["rejected_messages"] == 0 and dist["stale_rounds"] == 0
     recorder_log = (run_dir / "logs" / "recorder.log").read_text()
     assert dist["exit_codes"] == dict.fromkeys(dist["processes"], 0), recorder_log[-2000:]

@@ -337,6 +337,32 @@ def test_resim_and_replay_take_a_run_directory_as_report_does(here: Path, capsys
         one_error_line(run_main([command, "empty_run"], capsys), ["empty_run", "no run.mcap"])
 
 
+def test_a_second_replay_and_report_keep_the_first_ones_files(here: Path, capsys: pytest.CaptureFixture,
+                                                             small_run: bytes) -> None:
+    """Nothing is written over: an .rrd or a figure already there is renamed with its time (as ``sim --out`` and
+    ``up`` keep an earlier run's files), and the note says where it went."""
+    (here / "run1").mkdir()
+    (here / "run1" / "run.mcap").write_bytes(small_run)
+    (here / "live.rrd").write_bytes(b"a stream saved live")
+    replayed = run_main(["replay", "run1", "--save", "live.rrd"], capsys)
+    assert replayed.code == 0, replayed.err
+    kept = list(here.glob("live.*.rrd"))
+    assert len(kept) == 1 and kept[0].read_bytes() == b"a stream saved live"
+    assert f"kept as {kept[0].name}" in replayed.err and (here / "live.rrd").stat().st_size > 100
+    first = run_main(["report", "run1", "--out", "figs"], capsys)
+    assert first.code == 0, first.err
+    before = {p.name: p.read_bytes() for p in (here / "figs").iterdir()}
+    assert {"error.png", "error.pdf", "tip.png"} <= set(before)
+    second = run_main(["report", "run1", "--out", "figs"], capsys)
+    assert second.code == 0, second.err
+    after = sorted(p.name for p in (here / "figs").iterdir())
+    assert len(after) == 2 * len(before)  # every figure twice: the new one and the earlier one, renamed
+    for name, data in before.items():
+        stem, suffix = name.rsplit(".", 1)
+        earlier = list((here / "figs").glob(f"{stem}.*.{suffix}"))
+        assert len(earlier) == 1 and earlier[0].read_bytes() == data, name
+
+
 def test_report_names_its_out_flag_and_a_run_dir_without_a_run(here: Path, capsys: pytest.CaptureFixture,
                                                                small_run: bytes) -> None:
     (here / "run.mcap").write_bytes(small_run)
@@ -715,12 +741,19 @@ def test_the_bare_loops_processes_refuse_bad_arguments(argv: list[str], capsys: 
     assert ran.code == EXIT_BAD_INPUT and ran.err.count("\n") == 1, ran.err
 
 
-@pytest.mark.parametrize("argv", [["loop", "--ticks", "0"], ["loop", "--segments", "0"],
-                                  ["loop", "--segments", "201"], ["ab", "--repeats", "0"],
-                                  ["realtime", "--segments", "0"]])
-def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], capsys: pytest.CaptureFixture) -> None:
-    one_error_line(run_main(["bench", *argv], capsys), ["--ticks and --repeats must be >= 1",
-                                                        "--segments between 1 and 200"])
+@pytest.mark.parametrize(("argv", "says"), [
+    (["loop", "--ticks", "0"], "--ticks must be >= 1, got 0"),
+    (["loop", "--segments", "5", "0"], "--segments must be between 1 and 200, got 0"),
+    (["loop", "--segments", "201"], "--segments must be between 1 and 200, got 201"),
+    (["ab", "--repeats", "0"], "--repeats must be >= 1, got 0"),
+    (["realtime", "--segments", "-5"], "--segments must be between 1 and 200, got -5"),
+])
+def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], says: str, capsys: pytest.CaptureFixture) -> None:
+    """The line names the flag given wrong, and no other."""
+    ran = run_main(["bench", *argv], capsys)
+    one_error_line(ran, [says])
+    flags = {"--ticks", "--repeats", "--segments"} - {says.split()[0]}
+    assert not any(flag in ran.err for flag in flags), ran.err
 
 
 @pytest.mark.parametrize(("argv", "says"), [
@@ -760,3 +793,26 @@ def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], capsys: pytest.
 def test_bench_distributed_refuses_bad_flags_before_any_run(argv: list[str], says: str,
                                                             capsys: pytest.CaptureFixture) -> None:
     one_error_line(run_main(["bench", *argv], capsys), [says])
+
+
+def test_a_broken_limit_reads_apart_from_its_bound(capsys: pytest.CaptureFixture[str]) -> None:
+    """K = 0.53 is just above the largest gain the soft robot's length limits allow (``concord gains``): its
+    chord of 1.5005 cm broke the 1.5-cm limit, and the line must not read ``1.5 (limit 1.5)``."""
+    root = Path(__file__).resolve().parents[3]
+    code = cli.main(["sim", str(root / "scenarios/paper_regulation_k0.764.toml"), "--robot-file",
+                 str(root / "robots/soft5.toml"), "--gain", "0.53", "--json"])
+    out = capsys.readouterr().out.splitlines()
+    first = json.loads(out[-1])["first_violation"]
+    assert code in (0, 1) and first is not None and first["value"] > first["bound"]
+    line = next(line for line in out if line.startswith("robot limits broken"))
+    shown, limit = line.rsplit(" (limit ", 1)
+    assert float(shown.rsplit(" ", 1)[1]) > float(limit.rstrip(")")) == first["bound"]
+
+
+@pytest.mark.parametrize(("value", "bound", "shown"), [
+    (1.50050, 1.5, ("1.5005", "1.5")), (2.25, 1.5, ("2.25", "1.5")), (1.5, 1.5, ("1.5", "1.5")),
+    (1.5000000000000002, 1.5, ("1.5000000000000002", "1.5")), (-0.123456789, -0.1234567, ("-0.1234568", "-0.1234567")),
+])
+def test_apart_gives_the_fewest_digits_that_tell_two_numbers_apart(value: float, bound: float,
+                                                                   shown: tuple[str, str]) -> None:
+    assert cli.apart(value, bound) == shown

@@ -44,12 +44,12 @@ def test_leg_deviation_is_zero_on_the_closed_form_and_sees_a_departure() -> None
 
 
 def test_the_results_table_sets_the_plants_side_by_side(capsys: pytest.CaptureFixture[str]) -> None:
-    rows = domain.results_rows(tasks=("regulation",), duration=2.0, ticks_per_s={("regulation", "pcc exact"): 80.0})
+    rows = domain.results_rows(tasks=("regulation",), duration=2.0)
     assert [r["plant"] for r in rows] == ["kinematic", "pcc exact", "pcc late"]
     table = domain.results_table(rows)
     lines = table.splitlines()
-    assert len(lines) == 2 + 3 and all(line.count("|") == 9 for line in lines)
-    assert "| 80 |" in lines[3] and lines[2].endswith("| - |")
+    assert len(lines) == 2 + 3 and all(line.count("|") == 8 for line in lines)
+    assert [line.split(" | ")[1] for line in lines[2:]] == ["kinematic", "pcc exact", "pcc late"]
     # each row is its run's summary: the same figures as ``concord sim`` gives for it
     exact = rows[1]
     argv = ["sim", "--plant", "pcc", "--realise", "exact", "--segments", "5", "--gain", "0.764", "--dt", "0.01",

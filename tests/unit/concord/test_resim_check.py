@@ -107,6 +107,43 @@ def test_cli_report_and_exit_codes(lockstep: Recorded, capsys: pytest.CaptureFix
     assert lines[0] == f"{lockstep.path}: lockstep run, {rep['messages']} messages"
 
 
+def _without_settings(src: Path, dst: Path) -> int:
+    """``src`` without the agents' join events and any launcher's config event (a run on the secure bus, where a
+    segment may publish no event, started by hand); how many were dropped."""
+    def drop(topic: str, data: bytes) -> bytes | None:
+        return None if topic == KEYS.event() and codec.decode("event", data).kind in ("join", "config") else data
+
+    return rewrite(src, dst, drop)
+
+
+def test_agents_with_no_settings_on_file_are_replayed_with_an_agents_defaults(lockstep: Recorded, tmp_path: Path,
+                                                                               capsys: pytest.CaptureFixture) -> None:
+    """The recording's agents ran an agent's defaults (continuous shapes, k_s = D.SHAPE_GAIN): without their join
+    events the check is still bit-exact, and it says whose settings it took as the defaults."""
+    assert lockstep.cfg.shape == "continuous" and lockstep.cfg.shape_gain == D.SHAPE_GAIN > 0
+    assert resim_check(lockstep.path)["defaulted"] == []  # the join events are on file
+    bare = tmp_path / "bare.mcap"
+    assert _without_settings(lockstep.path, bare) >= N
+    code, lines, _ = _cli(capsys, str(bare), "--check")
+    assert code == 0 and lines[-1] == f"{N * T} commands checked, 0 mismatches: bit-exact"
+    assert any(line.startswith("  seg 1, 2, 3, 4, 5: no join event") and f"shape gain {D.SHAPE_GAIN:g}" in line
+               for line in lines)
+    assert resim_check(bare)["defaulted"] == list(range(1, N + 1))
+
+
+def test_agents_that_ran_otherwise_mismatch_and_the_report_says_why(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture) -> None:
+    """Agents that ran k_s = 2 with no settings on file: replayed at the default k_s they mismatch (the shape term
+    is in every command), and the report names the defaults it took."""
+    run = record(tmp_path / "run.mcap", segments=3, duration=0.2, shape_gain=2.0)
+    bare = tmp_path / "bare.mcap"
+    _without_settings(run.path, bare)
+    assert resim_check(run.path)["mismatches"] == 0
+    code, lines, _ = _cli(capsys, str(bare), "--check")
+    assert code == 1 and "MISMATCH" in lines[-1]
+    assert any(line.startswith("  seg 1, 2, 3: no join event") for line in lines)
+
+
 # ---------------------------------------------------------------- an altered file fails
 
 
@@ -348,6 +385,7 @@ def test_realtime_command_made_before_the_first_term_checks_out() -> None:
     term_bytes = codec.encode_term(0, 0, 2, [0.5, -0.2, 0.0])
     v, w = segment_command(np.array(p), rel, NeighbourMsg(np.array(prev_p), rel), None, None)
     resim = Resim("unused.mcap")
+    resim.shape[0] = (0.0, True)  # the run's settings, as a config event gives them: free shapes (the law alone)
     sense, state, term = parse("sense", sense_bytes, 2), parse("state", state_bytes, 1), parse("term", term_bytes)
     for msg, data in ((sense, sense_bytes), (state, state_bytes), (term, term_bytes)):
         resim.raw[id(msg)] = data
@@ -380,7 +418,8 @@ def test_realtime_command_from_newer_neighbour_states_checks_out(tmp_path: Path)
     prev_p, next_p = [1.0, 0.2, 0.0], [0.8, -0.1, 0.0]
     v, w = segment_command(np.array(p2), rel, NeighbourMsg(np.array(prev_p), rel), NeighbourMsg(np.array(next_p), rel),
                            None)
-    recs = [(KEYS.event(), codec.encode_event("start", "plant", detail={"mode": "realtime"})),
+    recs = [(KEYS.event(), codec.encode_event("config", "launcher", detail={"shape": "free"})),  # the law alone
+            (KEYS.event(), codec.encode_event("start", "plant", detail={"mode": "realtime"})),
             (KEYS.sense(2), codec.encode_sense(10, 0, 2, 0.1, p2, rel, True, True, False, 1, 3, realtime=True))]
     for t in range(0, 40):  # both neighbours well ahead; the one the agent used is among many newer ones
         recs.append((KEYS.state(1), codec.encode_state(t, 0, 1, prev_p if t == 27 else [1.0, 0.0, 0.1 * t], rel)))
