@@ -32,6 +32,7 @@ import numpy as np
 from bus_config import defaults as D
 from bus_config.node.core import CoreBase, Outputs, Publish, Serve, Subscribe, Watch
 from bus_config.node.guards import RejectCounter
+from bus_config.node.text import brief_list
 from bus_config.wire import codec
 from bus_config.wire.codec import BadMessage, decode_claim, encode_claim_reply
 from bus_config.wire.keys import Keys
@@ -87,13 +88,6 @@ class PlantSettings:
     @property
     def ticks(self) -> int:
         return round(self.duration / self.step)
-
-
-def brief_list(items: list[int], most: int = 12) -> str:
-    """``[1, 2, 3]``, or the first ``most`` and a count of the rest."""
-    if len(items) <= most:
-        return str(items)
-    return f"[{', '.join(map(str, items[:most]))}, ... {len(items) - most} more]"
 
 
 def rates_array(n: int, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[np.ndarray, np.ndarray]:

@@ -51,12 +51,6 @@ _FLOOR = 1e-16  # log-scale floor for |E|, cm
 
 
 FORMATS = (".png", ".pdf")  # every figure as a PNG and, for papers, a PDF beside it
-FIGURES = ("lengths", "error", "tip", "bends", "shapes")  # what :func:`write_figures` may write, by name
-
-
-def figure_paths(out: Path) -> list[Path]:
-    """Every file :func:`write_figures` may write into ``out``."""
-    return [Path(out) / f"{name}{suffix}" for name in FIGURES for suffix in FORMATS]
 
 
 def write_figures(series: Any, out: Path) -> list[Path]:

@@ -35,6 +35,7 @@ from urllib.parse import quote
 import numpy as np
 import rerun as rr
 
+from bus_config.node.text import apart
 from bus_config.wire.codec import waypoints_from_event
 from bus_config.wire.keys import MAX_SEGMENTS
 from plant.kinematics import (
@@ -155,7 +156,8 @@ def _event_text(msg: Any) -> str:
             d = json.loads(detail)
             unit = "rad" if d["limit"] == "bend" else "cm"
             side = "below" if d["limit"] == "length_min" else "above"
-            detail = f"{d['limit']} {float(d['value']):.4g} {unit}, {side} its limit {float(d['bound']):.4g} {unit}"
+            value, bound = apart(float(d["value"]), float(d["bound"]))
+            detail = f"{d['limit']} {value} {unit}, {side} its limit {bound} {unit}"
         except (ValueError, KeyError, TypeError):
             pass
     if msg.kind == "waypoints":

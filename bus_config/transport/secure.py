@@ -120,7 +120,7 @@ def grants(robot: str, segments: int, *, bridge: bool = False) -> dict[str, Gran
     out["viewer"] = Grants(sub=(k.all(),), watch=(k.all(),))
     out["operator"] = Grants(
         put=(k.event(), k.target(), k.control()),
-        sub=(k.tip(), k.term()),
+        sub=(k.tip(), k.term(), k.event()),  # events: the launcher's progress line, fault outcomes and summary
     )
     return out
 

@@ -41,6 +41,7 @@ from typing import Any
 
 from bus_config import defaults as D
 from bus_config.node.core import Publish
+from bus_config.node.text import brief_list
 from bus_config.wire import codec
 from recorder.mcap_read import McapFile, damage_note, nothing_read
 from recorder.messages import parse
@@ -146,7 +147,8 @@ class Resim:
         self.realise_override: str | None = None  # replay every agent with this realisation instead (tests)
         self.relay_rounds: dict[tuple[int, Round], Any] = {}  # the run's relayed states, by sender and round
         self.defaulted: set[int] = set()  # agents with no settings on file, replayed with an agent's defaults
-        self.pcc_cmds = False  # some command carried a PCC realisation: its agent ran on a PCC plant
+        self.pcc_cmds = False  # some command of the run carried a PCC realisation: its agents ran on a PCC plant
+        self.pcc_defaulted = False  # an agent of a PCC run was replayed with the default realisation
 
     def _note_shape(self, event: Any) -> None:
         """The shape term an agent ran (its ``join`` event), or the run's (its ``config`` event: key 0)."""
@@ -243,6 +245,8 @@ class Resim:
         cmds: list[Any] = []
         newest_tick = -1  # of this run's senses so far
         next_mode: str | None = None  # from a start event of the next run
+        ended = False  # this run's run_end is in: a join or config event after it is the next run's
+        next_settings: list[Any] = []  # those events, noted once this run is checked
         with McapFile(self.path) as f:
             for ch, _lt, _pt, _seq, data in f.messages(("sense", "state", "cmd", "term", "event")):
                 kind = ch.kind
@@ -269,8 +273,9 @@ class Resim:
                         self.leader_lost = True
                     if msg.kind == "run_end":
                         self.stopped_at = _stopped_at(msg.detail)
+                        ended = True
                     if msg.kind in ("join", "config"):
-                        self._note_shape(msg)
+                        (next_settings.append if ended else self._note_shape)(msg)
                     if msg.kind == "start":
                         try:
                             detail = json.loads(msg.detail)
@@ -293,6 +298,12 @@ class Resim:
                         store.clear()
                     pending, cmds = [], []
                     self.runs += 1
+                    self.shape.clear()  # each run's agents are replayed with that run's settings
+                    self.realise.clear()
+                    self.pcc_cmds = False
+                    for ev in next_settings:
+                        self._note_shape(ev)
+                    next_settings, ended = [], False
                     newest_tick = 0
                     if next_mode is not None:
                         self.mode, next_mode = next_mode, None
@@ -411,6 +422,7 @@ class Resim:
         if i in self.realise or 0 in self.realise:
             return self.realise.get(i, self.realise.get(0, ""))
         self.defaulted.add(i)
+        self.pcc_defaulted |= self.pcc_cmds
         return AGENT_DEFAULT_REALISE if self.pcc_cmds else ""
 
     def _shape_of(self, i: int) -> tuple[float, bool]:
@@ -491,6 +503,8 @@ class Resim:
             "mismatches": sum(a["mismatches"] for a in agents), "malformed": self.malformed,
             "unverifiable": sum(a["unverifiable"] for a in agents), "refused": self.refused,
             "exact": self.mode == "lockstep", "runs": self.runs, "defaulted": sorted(self.defaulted),
+            "defaults": {"shape_gain": AGENT_DEFAULT_SHAPE[0], "clamped_base": AGENT_DEFAULT_SHAPE[1],
+                         "realise": AGENT_DEFAULT_REALISE if self.pcc_defaulted else ""},
         }
 
 
@@ -513,12 +527,11 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
         for m in a["first_mismatches"][:1]:
             yield f"         first: tick {m['tick']} stage {m['stage']}: {m['why']}"
     if report.get("defaulted"):
-        gain, clamped = AGENT_DEFAULT_SHAPE
-        yield (f"  seg {', '.join(map(str, report['defaulted']))}: no join event and no launcher's config event "
-               "on file (on the secure bus a segment publishes no event; a run started by hand has no launcher), "
-               f"so replayed with an agent's defaults: shape gain {gain:g}, base "
-               f"{'clamped' if clamped else 'free'}, realisation {AGENT_DEFAULT_REALISE} on a PCC plant; "
-               "an agent started otherwise mismatches")
+        d = report["defaults"]
+        used = f"k_s {d['shape_gain']:g}, base {'clamped' if d['clamped_base'] else 'free'}" + (
+            f", realise {d['realise']}" if d["realise"] else "")
+        yield (f"  seg {brief_list(report['defaulted'])[1:-1]}: no settings on file (no join or config event), "
+               f"replayed with an agent's defaults ({used})")
     verdict = "bit-exact" if report["mismatches"] == 0 else "MISMATCH"
     if not report["commands_checked"]:
         verdict = "nothing to check (no agent command with its inputs on file)"

@@ -8,6 +8,8 @@ import math
 import os
 import shutil
 import sys
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 from bus_config.defaults import (
@@ -28,6 +30,7 @@ from bus_config.defaults import (
 )
 from bus_config.node.files import in_use, keep_earlier
 from bus_config.node.proc import exit_process
+from bus_config.node.text import apart
 from concord.cli.entry import print_run_end, stopped_early
 from concord.cli.outputs import (
     RERUN_URL_SCHEMES,
@@ -313,16 +316,6 @@ def _shape_lines(summary: dict) -> list[str]:
         lines.append(f"robot limits broken {summary['limit_violations']} time(s); first at tick {first['tick']}: "
                      f"segment {first['segment']} {first['limit']} {value} (limit {bound})")
     return lines
-
-
-def apart(value: float, bound: float, digits: int = 4) -> tuple[str, str]:
-    """``value`` and ``bound`` to ``digits`` significant digits, or to as many more as they need to read apart
-    (a length of 1.5005 beyond a limit of 1.5 is not ``1.5 (limit 1.5)``)."""
-    for d in range(digits, 18):
-        a, b = f"{value:.{d}g}", f"{bound:.{d}g}"
-        if a != b or value == bound:
-            return a, b
-    return repr(value), repr(bound)
 
 
 def failed_children(summary: dict) -> dict[str, int]:
@@ -706,17 +699,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     from zipfile import BadZipFile
 
     from concord.analysis.series import read_series
-    from recorder.figures import figure_paths, write_figures
+    from recorder.figures import write_figures
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
     try:
         series = _read_report_input(Path(args.run), read_series)
-        writable_dir("--out", out)
-        for path in figure_paths(out):  # an earlier report's figures are kept, renamed with their time
-            _keep_earlier("--out", path)
-        paths = write_figures(series, out)
+        paths = _write_beside(writable_dir("--out", out), lambda partial: write_figures(series, partial))
     except ConfigError:
         raise
     except FileNotFoundError as exc:
@@ -728,6 +718,23 @@ def cmd_report(args: argparse.Namespace) -> int:
     for path in paths:
         print(path)
     return EXIT_OK
+
+
+def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
+    """``write(dir)`` into a hidden directory in ``out``, then each file it wrote moved into ``out``, an earlier
+    file of that name kept, renamed with its time: a failure midway leaves ``out`` as it was."""
+    partial = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
+    try:
+        written = write(partial)
+        moved = []
+        for path in written:
+            target = out / path.name
+            _keep_earlier("--out", target)
+            os.replace(path, target)
+            moved.append(target)
+        return moved
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
 
 
 def _require_rerun(what: str) -> None:
@@ -818,6 +825,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if same_file(out, path):
             raise ConfigError(f"--save: {out} is the MCAP being replayed; name another file"
                               + ("" if args.save else " with --save"))
+        if out.is_file() and in_use(out):  # known before the replay, not after it
+            raise ConfigError(f"--save: another process is writing {out} (a live run's stream?); name another file")
         target = f"save:{out}"
     _require_rerun("replay")
     from recorder.replay import replay
@@ -852,7 +861,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
         except ConfigError:
             _discard(partial)
             raise
-        os.replace(partial, out)
+        try:
+            os.replace(partial, out)
+        except OSError as exc:
+            _discard(partial)
+            print(f"concord: error: --save: cannot write {out} ({exc.strerror or exc})", file=sys.stderr)
+            return EXIT_OUTPUT_FAILED
     stats["target"] = target
     print(f"{stats['decoded']} of {stats['messages']} messages drawn ({stats['ticks']} ticks{_damage(stats)}) "
           f"-> {target} in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")

@@ -35,11 +35,11 @@ from bus_config.defaults import (
 )
 from bus_config.node.files import write_atomically
 from bus_config.node.proc import parse_stats
+from bus_config.node.text import brief_list
 from bus_config.transport.session import free_port, listening, socket_dir, unix_endpoint
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig
 from concord.sim.pcc import pcc_fields
-from plant.core import brief_list
 
 
 @dataclass
@@ -788,13 +788,15 @@ class ProgressView:
     monitor's own link to the plant), the leader's terms (``|E|`` and the waypoint) and the plant's events: a
     ``stale`` segment is held still (no command within the timeout) until its ``rejoin``, ``join`` or ``death``.
     A segment held within the last ``HELD_WINDOW`` s is named too, so that one held at every round and back at
-    the next (a pair of agents whose link never came up) shows.  No bus and no clock: ``now`` is passed in."""
+    the next (a pair of agents whose link never came up) shows.  No bus, no clock and no lock: ``now`` is passed
+    in, and :class:`Progress` feeds it one input at a time."""
 
     def __init__(self, dt: float, duration: float, waypoints: int = 1, plant_log: str = "the plant's log") -> None:
         self.dt, self.duration, self.waypoints, self.plant_log = dt, duration, waypoints, plant_log
         self.tick, self.error, self.waypoint, self.term_heard = -1, float("nan"), 0, False
         self.silent: set[int] = set()  # held still now, by the plant's events
         self.held: dict[int, float] = {}  # segment -> when the newest stale event named it
+        self._noted: set[int] = set()  # segments whose first hold has had its note
 
     def on_tip(self, tick: int) -> None:
         self.tick = max(self.tick, tick)
@@ -816,9 +818,16 @@ class ProgressView:
         """How much of the run's sim time has passed, 0..1."""
         return min(1.0, max(self.tick, 0) * self.dt / self.duration) if self.duration > 0 else 1.0
 
+    def held_now(self, now: float) -> list[int]:
+        """The segments held still now or within the last ``HELD_WINDOW`` s."""
+        return sorted(self.silent | {i for i, at in self.held.items() if now - at <= HELD_WINDOW})
+
     def line(self, now: float) -> str:
-        """``tick 1200  t 12.00/40 s  |E| 1.2e-01 cm  waypoint 3/50``, and the segments held still lately."""
+        """``tick 1200  t 12.00/40 s  held still: segment 3  |E| 1.2e-01 cm  waypoint 3/50`` (what matters
+        first: a terminal's bar is cut at its width)."""
         t = max(self.tick, 0) * self.dt
+        held = self.held_now(now)
+        still = f"  held still: segment{'s' if len(held) > 1 else ''} {brief_list(held)[1:-1]}" if held else ""
         if self.tick < 0:
             started = "waiting for the plant's first tick"
         elif not self.term_heard:
@@ -826,17 +835,22 @@ class ProgressView:
         else:
             started = f"|E| {self.error:.3e} cm"
         where = f"  waypoint {self.waypoint + 1}/{self.waypoints}" if self.waypoints > 1 and self.term_heard else ""
-        held = sorted(self.silent | {i for i, at in self.held.items() if now - at <= HELD_WINDOW})
-        still = (f"  held still: segment{'s' if len(held) > 1 else ''} {brief_list(held)[1:-1]} (no command "
-                 f"within the timeout; see {self.plant_log})") if held else ""
-        return f"tick {max(self.tick, 0)}  t {t:.2f}/{self.duration:g} s  {started}{where}{still}"
+        return f"tick {max(self.tick, 0)}  t {t:.2f}/{self.duration:g} s{still}  {started}{where}"
+
+    def notes(self) -> list[str]:
+        """Once for each segment the plant holds still for the first time: why, and where to read more."""
+        new = sorted(set(self.held) - self._noted)
+        self._noted.update(new)
+        return [f"segment {i} held still: no command within the timeout (see {self.plant_log})" for i in new]
 
 
 class Progress:
     """How the run goes (:class:`ProgressView`), fed by a monitor session on the bus.
 
     On a terminal a one-line bar redrawn in place (stdout); otherwise a line every ``PROGRESS_EVERY`` s
-    on stderr, so that a log or a pipe shows the run moving and ``--json``'s last stdout line stays JSON.
+    on stderr, so that a log or a pipe shows the run moving and ``--json``'s last stdout line stays JSON. A
+    segment's first hold is a note of its own line, at once. The view is fed on the subscriptions' threads and
+    read on the main thread, under one lock.
     """
 
     def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer", tty: bool = True,
@@ -847,49 +861,62 @@ class Progress:
 
         self.tty = tty
         self.view = ProgressView(cfg.dt, cfg.duration, waypoints, plant_log)
+        self.lock = threading.Lock()
         self.events = events if events is not None else []  # every event of the run: (receive ns, event)
         self.next_line = time.monotonic() + PROGRESS_EVERY
         self.bus = Bus.open(profile, listen=listen or [], connect=[endpoint], robot=robot, name="progress")
-        view = self.view
+        view, lock = self.view, self.lock
 
         def on_tip(_key: str, payload: bytes) -> None:
             try:
-                view.on_tip(codec.decode("tip", payload).tick)
+                tick = codec.decode("tip", payload).tick
             except codec.BadMessage:
                 return
+            with lock:
+                view.on_tip(tick)
 
         def on_term(_key: str, payload: bytes) -> None:
             try:
                 msg = codec.decode("term", payload)
             except codec.BadMessage:
                 return
-            view.on_term(msg.tick, msg.error, msg.waypoint)
+            with lock:
+                view.on_term(msg.tick, msg.error, msg.waypoint)
 
         def on_event(_key: str, payload: bytes) -> None:
             try:
                 msg = codec.decode("event", payload)
             except codec.BadMessage:
                 return
-            self.events.append((time.time_ns(), msg))
-            view.on_event(msg.kind, msg.segment, time.monotonic())
+            with lock:
+                self.events.append((time.time_ns(), msg))
+                view.on_event(msg.kind, msg.segment, time.monotonic())
 
         self.bus.subscribe(self.bus.keys.tip(), on_tip)
         self.bus.subscribe(self.bus.keys.term(), on_term)
         self.bus.subscribe(self.bus.keys.event(), on_event)
 
     def line(self) -> str:
-        return self.view.line(time.monotonic())
+        with self.lock:
+            return self.view.line(time.monotonic())
 
     def draw(self) -> None:
+        with self.lock:
+            notes, line, fraction = self.view.notes(), self.view.line(time.monotonic()), self.view.fraction()
         if self.tty:
-            filled = int(30 * self.view.fraction())
-            bar = f"[{'#' * filled}{'.' * (30 - filled)}] {self.line()}"
+            filled = int(30 * fraction)
+            bar = f"[{'#' * filled}{'.' * (30 - filled)}] {line}"
             width = shutil.get_terminal_size().columns - 1  # a wrapped line would not be redrawn in place
+            for note in notes:  # on a line of its own, above the bar
+                sys.stdout.write(f"\r\x1b[Kconcord: {note}\n")
             sys.stdout.write(f"\r{bar[:width]}\x1b[K")  # cleared to the end: a shorter line leaves no tail
             sys.stdout.flush()
-        elif time.monotonic() >= self.next_line:
+            return
+        for note in notes:
+            print(f"concord: {note}", file=sys.stderr, flush=True)
+        if time.monotonic() >= self.next_line:
             self.next_line = time.monotonic() + PROGRESS_EVERY
-            print(f"concord: {self.line()}", file=sys.stderr, flush=True)
+            print(f"concord: {line}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self.tty:

@@ -13,10 +13,11 @@ from pathlib import Path
 
 from proc_helpers import wait_port
 
+from bus_config.transport.secure import ACCEPT
 from bus_config.transport.session import free_port
 
 IDLE = 300
-SHIPPED = '"accept_timeout": 2000'  # the secure router's handshake timeout, ms (bus_config/transport/secure.py)
+SHIPPED = f'"accept_timeout": {ACCEPT["accept_timeout"]}'  # the secure router's handshake timeout, ms
 PATIENT = '"accept_timeout": 600000'  # the test's: far beyond the login's 60 s
 
 

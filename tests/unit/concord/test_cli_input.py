@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from bus_config import defaults as D
+from bus_config.node.text import apart
 from concord.cli import main as cli
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -361,6 +362,25 @@ def test_a_second_replay_and_report_keep_the_first_ones_files(here: Path, capsys
         stem, suffix = name.rsplit(".", 1)
         earlier = list((here / "figs").glob(f"{stem}.*.{suffix}"))
         assert len(earlier) == 1 and earlier[0].read_bytes() == data, name
+
+
+def test_a_report_that_fails_midway_leaves_its_out_directory_as_it_was(
+        here: Path, capsys: pytest.CaptureFixture, small_run: bytes, monkeypatch: pytest.MonkeyPatch) -> None:
+    import recorder.figures
+
+    (here / "run.mcap").write_bytes(small_run)
+    (here / "figs").mkdir()
+    (here / "figs" / "error.png").write_bytes(b"an earlier report's")
+
+    def half_written(series: object, out: Path) -> list[Path]:
+        (out / "error.png").write_bytes(b"half")
+        raise ValueError("the drawing failed")
+
+    monkeypatch.setattr(recorder.figures, "write_figures", half_written)
+    one_error_line(run_main(["report", "run.mcap", "--out", "figs"], capsys), ["cannot make the report",
+                                                                                "the drawing failed"])
+    assert [p.name for p in (here / "figs").iterdir()] == ["error.png"]  # no partial directory left either
+    assert (here / "figs" / "error.png").read_bytes() == b"an earlier report's"
 
 
 def test_report_names_its_out_flag_and_a_run_dir_without_a_run(here: Path, capsys: pytest.CaptureFixture,
@@ -815,4 +835,4 @@ def test_a_broken_limit_reads_apart_from_its_bound(capsys: pytest.CaptureFixture
 ])
 def test_apart_gives_the_fewest_digits_that_tell_two_numbers_apart(value: float, bound: float,
                                                                    shown: tuple[str, str]) -> None:
-    assert cli.apart(value, bound) == shown
+    assert apart(value, bound) == shown

@@ -93,6 +93,7 @@ def test_acl_grants_follow_the_design() -> None:
     assert set(g["plant"].put) == {f"{p}/seg/{i}/sense" for i in range(1, 6)} | {f"{p}/tip", f"{p}/event"}
     assert set(g["leader"].put) == {f"{p}/leader/term", f"{p}/event"} and g["leader"].tokens == (f"{p}/leader/alive",)
     assert g["viewer"].put == () and g["viewer"].tokens == () and g["recorder"].put == ()
+    assert set(g["operator"].sub) == {f"{p}/tip", f"{p}/leader/term", f"{p}/event"}  # the launcher's progress
     assert grants("arm", 5, bridge=True)["seg3"].sub[1] == f"{p}/seg/*/state"
     acl = access_control("arm", 5)
     assert acl["default_permission"] == "deny" and acl["enabled"] is True

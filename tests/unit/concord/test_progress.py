@@ -50,8 +50,7 @@ def test_a_segment_is_held_from_its_stale_event_until_it_is_back() -> None:
     v.on_event("rejoin", 3, now=1.0)  # not a hold
     v.on_event("stale", 0, now=1.0)  # no segment
     line = v.line(100.0)  # silent still, however long ago it went
-    assert "held still: segments 14, 15" in line
-    assert "/run/logs/plant.log" in line
+    assert line.startswith("tick 5  t 0.05/40 s  held still: segments 14, 15  ")  # first: a bar is cut
     v.on_event("rejoin", 14, now=101.0)
     v.on_event("death", 15, now=101.0)
     assert "held still" not in v.line(101.0 + HELD_WINDOW)
@@ -65,9 +64,21 @@ def test_a_segment_held_at_every_round_and_back_at_the_next_shows_for_the_window
     v.on_event("rejoin", 15, now=2.1)
     v.on_event("stale", 14, now=1.0)
     v.on_event("join", 14, now=1.1)
-    assert "held still: segments 14, 15 (" in v.line(1.0 + HELD_WINDOW)
-    assert "held still: segment 15 (" in v.line(1.5 + HELD_WINDOW)
+    assert "held still: segments 14, 15  " in v.line(1.0 + HELD_WINDOW)
+    assert "held still: segment 15  " in v.line(1.5 + HELD_WINDOW)
     assert "held still" not in v.line(2.5 + HELD_WINDOW)
+
+
+def test_each_segments_first_hold_is_one_note_naming_the_plants_log() -> None:
+    v = view()
+    assert v.notes() == []
+    v.on_event("stale", 3, now=1.0)
+    assert v.notes() == ["segment 3 held still: no command within the timeout (see /run/logs/plant.log)"]
+    v.on_event("rejoin", 3, now=2.0)
+    v.on_event("stale", 3, now=3.0)  # held again: no second note
+    v.on_event("stale", 4, now=3.0)
+    assert [note.split(":")[0] for note in v.notes()] == ["segment 4 held still"]
+    assert v.notes() == []
 
 
 def test_a_zero_duration_is_all_done() -> None:

@@ -64,9 +64,14 @@ def killed(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture
 def drawn(monkeypatch: pytest.MonkeyPatch) -> dict[str, Figure]:
-    """The figures ``write_figures`` saves, by file name (nothing is written)."""
+    """The figures ``write_figures`` saves, by file name (each file written empty: no drawing)."""
     figs: dict[str, Figure] = {}
-    monkeypatch.setattr(Figure, "savefig", lambda fig, path, *a, **k: figs.__setitem__(Path(path).name, fig))
+
+    def save(fig: Figure, path: object, *_a: object, **_k: object) -> None:
+        figs[Path(str(path)).name] = fig
+        Path(str(path)).write_bytes(b"")
+
+    monkeypatch.setattr(Figure, "savefig", save)
     return figs
 
 

@@ -126,9 +126,11 @@ def test_agents_with_no_settings_on_file_are_replayed_with_an_agents_defaults(lo
     assert _without_settings(lockstep.path, bare) >= N
     code, lines, _ = _cli(capsys, str(bare), "--check")
     assert code == 0 and lines[-1] == f"{N * T} commands checked, 0 mismatches: bit-exact"
-    assert any(line.startswith("  seg 1, 2, 3, 4, 5: no join event") and f"shape gain {D.SHAPE_GAIN:g}" in line
-               for line in lines)
-    assert resim_check(bare)["defaulted"] == list(range(1, N + 1))
+    assert f"  seg 1, 2, 3, 4, 5: no settings on file (no join or config event), replayed with an agent's defaults " \
+           f"(k_s {D.SHAPE_GAIN:g}, base clamped)" in lines
+    report = resim_check(bare)
+    assert report["defaulted"] == list(range(1, N + 1)) and report["defaults"] == {
+        "shape_gain": D.SHAPE_GAIN, "clamped_base": True, "realise": ""}
 
 
 def test_agents_that_ran_otherwise_mismatch_and_the_report_says_why(tmp_path: Path,
@@ -141,7 +143,33 @@ def test_agents_that_ran_otherwise_mismatch_and_the_report_says_why(tmp_path: Pa
     assert resim_check(run.path)["mismatches"] == 0
     code, lines, _ = _cli(capsys, str(bare), "--check")
     assert code == 1 and "MISMATCH" in lines[-1]
-    assert any(line.startswith("  seg 1, 2, 3: no join event") for line in lines)
+    assert any(line.startswith("  seg 1, 2, 3: no settings on file") for line in lines)
+
+
+def test_a_pcc_run_with_no_settings_on_file_is_replayed_with_the_default_realisation(tmp_path: Path) -> None:
+    """On a PCC plant an agent's default realisation is D.REALISE: told by the commands' PCC fields."""
+    run = record(tmp_path / "run.mcap", segments=3, duration=0.2, plant="pcc")
+    assert run.cfg.realise == D.REALISE
+    bare = tmp_path / "bare.mcap"
+    _without_settings(run.path, bare)
+    report = resim_check(bare)
+    assert (report["mismatches"], report["commands_checked"]) == (0, 3 * 20)
+    assert report["defaulted"] == [1, 2, 3] and report["defaults"]["realise"] == D.REALISE
+
+
+def test_each_run_of_a_file_is_replayed_with_its_own_settings(tmp_path: Path) -> None:
+    """A run with no settings on file, then a run whose agents joined with k_s = 2: the first run's commands
+    are not replayed with the second run's settings, though its join events come before the first is checked."""
+    by_hand = tmp_path / "by_hand.mcap"
+    _without_settings(record(tmp_path / "a.mcap", segments=3, duration=0.3).path, by_hand)
+    launched = record(tmp_path / "b.mcap", segments=3, duration=0.2, shape_gain=2.0)
+    first, second = records(by_hand), records(launched.path)
+    offset = first[-1][4] + 1_000_000_000
+    both = tmp_path / "both.mcap"
+    write(both, first + [(*r[:4], r[4] + offset, r[5]) for r in second])
+    report = resim_check(both)
+    assert (report["runs"], report["mismatches"], report["commands_checked"]) == (2, 0, 3 * (30 + 20))
+    assert report["defaulted"] == [1, 2, 3]
 
 
 # ---------------------------------------------------------------- an altered file fails

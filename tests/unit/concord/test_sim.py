@@ -183,7 +183,8 @@ def test_centralized_and_consensus_reach_the_target_with_different_shapes(capsys
     cons, cent = _sim_json(capsys, *args), _sim_json(capsys, *args, "--controller", "centralized")
     pd = np.array([-1.5, 3.5, 0.0])
     for s in (cons, cent):
-        # eq. 24 under Euler: |E_k| = |E0| (1 - K dt)^k (1e-6 cm here), up to the Lie-Euler step's O(dt) terms
+        # eq. 24 under Euler: |E_k| = |E0| (1 - K dt)^k (1e-6 cm here), up to the Lie-Euler step's O(K dt) terms
+        # (K dt = 0.76 %; consensus measures 1.03 %, centralized 3e-5): 2 % is that order, a wrong K is not
         assert s["converged"] and s["final_error"] == pytest.approx(s["initial_error"] * (1 - 0.764 * 0.01) ** 2000,
                                                                     rel=2e-2)
         assert s["final_error"] == pytest.approx(np.linalg.norm(np.subtract(s["final_tip"], pd)), rel=4 * EPS)

@@ -60,7 +60,8 @@ def _tracked_reachable(root: Any) -> int:
 def test_no_core_keeps_an_object_per_tick_for_the_collector(mode: str, plant: str) -> None:
     """At tick 1 000 and at tick 2 000 of one run, the same number of tracked objects held by the plant, the leader
     and every agent (the plant's list per tick held one more each tick: 1 000 more here).  Counted within one run,
-    so that nothing the run shares with others (loggers, caches) moves the count."""
+    so that nothing the run shares with others (loggers, caches) moves the count.  What is counted is what the
+    collector walks, its pauses' cost; objects it does not track (floats, tuples of atoms) cost it nothing."""
     cfg = RunConfig(segments=5, mode=mode, rate=500.0, dt=0.002, duration=5.0, plant=plant, integrator="euler")
     run = LoopbackRun(cfg, cfg.waypoints())
     held: list[dict[str, int]] = []

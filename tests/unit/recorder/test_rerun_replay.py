@@ -218,6 +218,8 @@ def test_an_arc_is_drawn_in_the_warning_colour_while_it_breaks_a_limit(tmp_path:
     texts = _rrd_columns(rrd)["/events"]
     limits = [t for t in texts.values() if "limit seg5" in str(t)]
     assert len(limits) == 1 and "length_max" in str(limits[0]) and "above its limit 1.5 cm" in str(limits[0])
+    shown = str(limits[0]).split("length_max ", 1)[1].split(" cm", 1)[0]
+    assert float(shown) > 1.5  # written with the digits that tell it from its limit
     levels = _event_levels(rrd)
     assert levels[next(k for k, t in texts.items() if "limit seg5" in str(t))] == "WARN"
 
