@@ -103,6 +103,10 @@ MAX_CMD_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as i
 STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
 STALE_PERIODS = 2.5  # realtime: a command is never stale sooner than this many periods
 MAX_GAMMA_FRACTION = 0.25  # gamma (the switching radius) is at most this fraction of the robot's length
+GAIN_MARGIN = 0.95  # --gain auto: this fraction of the largest gain that keeps every chord inside its limits
+SIGMA_DAMP = 0.05  # PCC realisation: the smallest singular value of J_f (cm) below which the solve is damped
+MAX_DAMPING = 0.1  # cm: the PCC realisation's damping at a singular J_f
+MAX_CREDS_SEGMENTS = 10_000  # concord creds writes credentials for at most this many segments
 
 # ------------------------------------------------------------------ the protocol's timing
 
@@ -140,6 +144,15 @@ LINKS = ("tcp", "unix")
 #: the router's: zenoh's own layout (its tx, rx and other runtimes apart); on one thread the hub of 64 processes let
 #: their leases lapse at the start of a run
 ROUTER_ZENOH_RUNTIME = "()"
+#: room for a burst in every link's queue of data messages (zenoh's default: 2 batches; an express message
+#: takes a batch of its own, and the plant puts N + 1 of them at once): a realtime run's messages, which
+#: drop when no batch is free for 1 ms, are not lost on a link whose send thread wakes late (docs/design.md,
+#: "Congestion").  Batches are allocated only when used.
+TX_QUEUE = {"transport/link/tx/queue/size/data": 16}
+FLUSH_INTERVAL = 0.1  # s: the recorder closes its open MCAP chunk at least this often (a killed one loses it)
+CHUNK_SIZE = 128 * 1024  # bytes: the recorder's MCAP chunk closes when it grows beyond this, uncompressed
+PROGRESS_EVERY = 5.0  # s between concord up's progress lines when its output is no terminal
+HELD_WINDOW = 10.0  # s: a segment the plant held still this recently is named on concord up's progress line
 
 # ------------------------------------------------------------------ exit codes
 

@@ -362,9 +362,6 @@ def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = 
     return validate(cfg)
 
 
-GAIN_MARGIN = 0.95  # --gain auto: this fraction of the largest gain that keeps every chord inside its limits
-
-
 def gain_limits(cfg: RunConfig, base_dir: Path | None = None) -> Any:
     """The largest K that keeps every chord inside the robot's length limits (concord/analysis/gains.py)."""
     from concord.analysis.gains import gain_bound
@@ -384,13 +381,13 @@ def gain_limits(cfg: RunConfig, base_dir: Path | None = None) -> Any:
 
 
 def auto_gain(cfg: RunConfig, base_dir: Path | None) -> float:
-    """``--gain auto``: GAIN_MARGIN of :func:`gain_limits`'s bound; ConfigError when no gain keeps the chords in."""
+    """``--gain auto``: D.GAIN_MARGIN of :func:`gain_limits`'s bound; ConfigError when no gain keeps the chords in."""
     bound = gain_limits(cfg, base_dir)
     if bound.gain is None:
         b = bound.binding
         raise ConfigError(f"gain: no gain keeps every chord inside its limits: segment {b['segment']} breaks its "
                           f"{b['limit']} {b['where']} (length {b['length']:.4g} cm)")
-    return GAIN_MARGIN * bound.gain
+    return D.GAIN_MARGIN * bound.gain
 
 
 MAX_DISTRIBUTED_SEGMENTS = D.MAX_DISTRIBUTED_SEGMENTS

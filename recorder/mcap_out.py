@@ -22,16 +22,13 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
+from bus_config import defaults as D
 from bus_config.node.files import hold_lock
 from bus_config.wire import keys as _keys
 from bus_config.wire.schema import MESSAGE_TYPES, file_descriptor_set_bytes, schema_name
 
 #: Topic of the derived Foxglove scene.
 SCENE_TOPIC = "/scene"
-#: Default uncompressed chunk size: a chunk closes when it grows beyond this.
-CHUNK_SIZE = 128 * 1024
-#: Default age, in seconds, after which the open chunk is closed and written.
-FLUSH_INTERVAL = 0.1
 #: MCAP profile string of concord files.
 PROFILE = "concord"
 
@@ -100,8 +97,8 @@ class McapLog:
         self,
         path: str | os.PathLike[str],
         *,
-        chunk_size: int = CHUNK_SIZE,
-        flush_interval: float = FLUSH_INTERVAL,
+        chunk_size: int = D.CHUNK_SIZE,
+        flush_interval: float = D.FLUSH_INTERVAL,
         compression: str = "zstd",
         library: str = "concord-recorder",
         clock: Callable[[], float] = time.monotonic,

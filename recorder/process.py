@@ -20,6 +20,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from bus_config import defaults as D
 from bus_config.node.args import ProcessArgumentParser
 from bus_config.node.core import Outputs, Subscribe, Token, Watch
 from bus_config.node.files import keep_earlier
@@ -29,7 +30,6 @@ from bus_config.transport.bus import Bus
 from bus_config.transport.session import add_bus_arguments
 from recorder import RERUN_MISSING, rerun_missing
 from recorder.core import RecorderCore
-from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL
 from recorder.recording import Recording
 
 VIEW_INTERVAL = 0.1  # s between live Rerun batches
@@ -170,9 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--rerun-every", type=int, default=1, help="draw arcs every k-th tick in Rerun")
     parser.add_argument("--scene-every", type=int, default=10,
                         help="write a foxglove.SceneUpdate on /scene every k-th tick (0: none)")
-    parser.add_argument("--flush-interval", type=float, default=FLUSH_INTERVAL,
+    parser.add_argument("--flush-interval", type=float, default=D.FLUSH_INTERVAL,
                         help="close the open MCAP chunk after this many s (crash loss bound)")
-    parser.add_argument("--chunk-size", type=int, default=CHUNK_SIZE, help="uncompressed MCAP chunk size, bytes")
+    parser.add_argument("--chunk-size", type=int, default=D.CHUNK_SIZE, help="uncompressed MCAP chunk size, bytes")
     parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     parser.add_argument("--validate", choices=("parse", "full"), default="parse",
                         help="malformed = does not parse / wrong sizes (parse), or fails codec.decode (full)")

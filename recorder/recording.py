@@ -17,9 +17,10 @@ import logging
 import os
 from typing import Any
 
+from bus_config import defaults as D
 from bus_config.node.core import Outputs
 from recorder.core import Filed, RecorderCore, as_ns
-from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL, SCENE_TOPIC, ChannelInfo, McapLog
+from recorder.mcap_out import SCENE_TOPIC, ChannelInfo, McapLog
 from recorder.scene import SCENE_SCHEMA, SceneBuilder, scene_schema_bytes
 
 VIEW_KINDS = frozenset(("sense", "tip", "term", "event"))
@@ -28,8 +29,8 @@ VIEW_KINDS = frozenset(("sense", "tip", "term", "event"))
 class Recording:
     """An MCAP file, its scene channel and an optional live Rerun view, fed :class:`Filed` messages."""
 
-    def __init__(self, out: str | os.PathLike[str] | None, *, scene_every: int = 10, chunk_size: int = CHUNK_SIZE,
-                 flush_interval: float = FLUSH_INTERVAL, compression: str = "zstd", library: str = "concord-recorder",
+    def __init__(self, out: str | os.PathLike[str] | None, *, scene_every: int = 10, chunk_size: int = D.CHUNK_SIZE,
+                 flush_interval: float = D.FLUSH_INTERVAL, compression: str = "zstd", library: str = "concord-recorder",
                  view: Any = None, log: logging.Logger | None = None, malformed: Any = None) -> None:
         self.out = out
         self.log = log or logging.getLogger("recorder")

@@ -23,9 +23,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from bus_config import defaults as D
+
 Floats = Sequence[float]
-SIGMA_DAMP = 0.05  # the smallest singular value of J_f (cm) below which the solve is damped
-MAX_DAMPING = 0.1  # cm: the damping at a singular J_f
 SERIES_HALF = 1e-4  # |a/2| below this: L/|p| from its series (no cancellation above: sin is accurate)
 SERIES_BEND = 1e-2  # |a| below this: J_f from its series (plant.pcc.SERIES_BEND)
 
@@ -53,17 +53,17 @@ def chord_jacobian(length: float, bend: float) -> tuple[float, float, float, flo
 
 
 def damping(smallest: float) -> float:
-    """``mu``: 0 while ``J_f``'s smallest singular value is at least ``SIGMA_DAMP``, rising to ``MAX_DAMPING``
+    """``mu``: 0 while ``J_f``'s smallest singular value is at least ``D.SIGMA_DAMP``, rising to ``D.MAX_DAMPING``
     as it falls to 0."""
-    if smallest >= SIGMA_DAMP:
+    if smallest >= D.SIGMA_DAMP:
         return 0.0
-    r = smallest / SIGMA_DAMP
-    return MAX_DAMPING * math.sqrt(1.0 - r * r)
+    r = smallest / D.SIGMA_DAMP
+    return D.MAX_DAMPING * math.sqrt(1.0 - r * r)
 
 
 def solve_damped(j: tuple[float, float, float, float], t0: float, t1: float) -> tuple[float, float, float]:
     """``x = J^T (J J^T + mu^2 I)^{-1} t`` for the 2x2 ``J``, ``mu`` growing from 0 as ``J``'s smallest singular
-    value falls below ``SIGMA_DAMP``; returns ``(x0, x1, mu)``.  With ``mu = 0`` it is ``J^{-1} t``.  Where the
+    value falls below ``D.SIGMA_DAMP``; returns ``(x0, x1, mu)``.  With ``mu = 0`` it is ``J^{-1} t``.  Where the
     normal matrix's determinant rounds to 0 (entries beyond ~1e20: a diverged run) ``x`` is NaN, never an
     exception."""
     j00, j01, j10, j11 = j

@@ -44,6 +44,7 @@ from typing import Any
 
 import zenoh
 
+from bus_config import defaults as D
 from bus_config.transport.session import parse_profile
 from bus_config.wire.keys import Keys, validate_index, validate_robot
 
@@ -51,8 +52,6 @@ from bus_config.wire.keys import Keys, validate_index, validate_robot
 #: viewer, and the operator (the launcher's own sessions: config and fault events, the
 #: progress bar; a person sending targets or ``stop``).
 SERVICES: tuple[str, ...] = ("plant", "leader", "recorder", "viewer", "operator")
-#: ``concord creds`` refuses more segments than this (a distributed run has at most 200).
-MAX_SEGMENTS = 10_000
 #: Bytes of randomness in each password (``secrets.token_urlsafe``: no ``:`` and no newline).
 PASSWORD_BYTES = 24
 
@@ -349,8 +348,8 @@ def write_creds(directory: str | os.PathLike[str], robot: str, segments: int, *,
     """
     validate_robot(robot)
     validate_index(segments)
-    if segments > MAX_SEGMENTS:
-        raise ValueError(f"segments: at most {MAX_SEGMENTS}, got {segments}")
+    if segments > D.MAX_CREDS_SEGMENTS:
+        raise ValueError(f"segments: at most {D.MAX_CREDS_SEGMENTS}, got {segments}")
     d = Path(directory)
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(d, 0o700)

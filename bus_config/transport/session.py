@@ -53,11 +53,6 @@ NO_QOS = {"transport/unicast/qos/enabled": False}
 #: zenoh settings that write a put on the publishing thread (no TX thread); they need QoS off, and every
 #: process of a bus must use them or none (``CONCORD_LOWLATENCY=1``)
 LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
-#: room for a burst in every link's queue of data messages (zenoh's default: 2 batches; an express message
-#: takes a batch of its own, and the plant puts N + 1 of them at once): a realtime run's messages, which
-#: drop when no batch is free for 1 ms, are not lost on a link whose send thread wakes late (docs/design.md,
-#: "Congestion").  Batches are allocated only when used.
-TX_QUEUE = {"transport/link/tx/queue/size/data": 16}
 
 _ENDPOINT_RE = re.compile(r"[a-z][a-z0-9+.-]*/\S+")
 
@@ -301,7 +296,7 @@ def build_config(
         config.insert_json5("listen/endpoints", json.dumps(listen_eps))
     if connect_eps:
         config.insert_json5("connect/endpoints", json.dumps(connect_eps))
-    settings = dict(TX_QUEUE)
+    settings = dict(D.TX_QUEUE)
     settings.update(NO_QOS if not qos_from_env() else {})
     settings.update(LOWLATENCY if lowlatency_from_env() else {})
     settings.update(extra or {})

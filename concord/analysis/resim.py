@@ -528,8 +528,8 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
             yield f"         first: tick {m['tick']} stage {m['stage']}: {m['why']}"
     if report.get("defaulted"):
         d = report["defaults"]
-        used = f"k_s {d['shape_gain']:g}, base {'clamped' if d['clamped_base'] else 'free'}" + (
-            f", realise {d['realise']}" if d["realise"] else "")
+        used = (f"realise {d['realise']}, no null-space turn" if d["realise"] else  # a PCC agent's arcs are tangent
+                f"k_s {d['shape_gain']:g}, base {'clamped' if d['clamped_base'] else 'free'}")
         yield (f"  seg {brief_list(report['defaulted'])[1:-1]}: no settings on file (no join or config event), "
                f"replayed with an agent's defaults ({used})")
     verdict = "bit-exact" if report["mismatches"] == 0 else "MISMATCH"

@@ -22,7 +22,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from bus_config.transport.secure import MAX_SEGMENTS, Creds, TlsError, identities, load_creds, write_creds
+from bus_config import defaults as D
+from bus_config.transport.secure import Creds, TlsError, identities, load_creds, write_creds
 from bus_config.wire.keys import validate_robot
 from concord.cli.outputs import path_arg
 from concord.config import ConfigError
@@ -83,8 +84,8 @@ def describe(creds: Creds) -> dict[str, Any]:
 
 def cmd_creds(args: argparse.Namespace) -> int:
     """``concord creds``: write the directory, print where everything is."""
-    if not 1 <= args.segments <= MAX_SEGMENTS:
-        raise ConfigError(f"--segments: must be between 1 and {MAX_SEGMENTS}, got {args.segments}")
+    if not 1 <= args.segments <= D.MAX_CREDS_SEGMENTS:
+        raise ConfigError(f"--segments: must be between 1 and {D.MAX_CREDS_SEGMENTS}, got {args.segments}")
     try:
         robot = validate_robot(args.robot)
     except ValueError as exc:

@@ -19,6 +19,7 @@ from bus_config.defaults import (
     EXIT_NOT_CONVERGED,
     EXIT_OK,
     EXIT_RUN_FAILED,
+    GAIN_MARGIN,
     LINK,
     LINKS,
     MAX_REALTIME_RATE,
@@ -1043,7 +1044,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_gains(args: argparse.Namespace) -> int:
     """``concord gains``: the gain bound of the closed form (concord/analysis/gains.py), with the binding limit."""
-    from concord.config import GAIN_MARGIN, gain_limits
+    from concord.config import gain_limits
 
     cfg, base = config_from_args(args)
     bound = gain_limits(cfg, base)

@@ -779,15 +779,13 @@ def with_target_changes(summary: dict, changes: list[dict], tips: np.ndarray, ga
     return summary
 
 
-PROGRESS_EVERY = 5.0  # s between progress lines when the output is no terminal
-HELD_WINDOW = 10.0  # s: a segment the plant held still this recently is named on the progress line
 
 
 class ProgressView:
     """What the progress line says, from what the monitor session hears: the plant's tips (its tick, over the
     monitor's own link to the plant), the leader's terms (``|E|`` and the waypoint) and the plant's events: a
     ``stale`` segment is held still (no command within the timeout) until its ``rejoin``, ``join`` or ``death``.
-    A segment held within the last ``HELD_WINDOW`` s is named too, so that one held at every round and back at
+    A segment held within the last ``D.HELD_WINDOW`` s is named too, so that one held at every round and back at
     the next (a pair of agents whose link never came up) shows.  No bus, no clock and no lock: ``now`` is passed
     in, and :class:`Progress` feeds it one input at a time."""
 
@@ -819,8 +817,8 @@ class ProgressView:
         return min(1.0, max(self.tick, 0) * self.dt / self.duration) if self.duration > 0 else 1.0
 
     def held_now(self, now: float) -> list[int]:
-        """The segments held still now or within the last ``HELD_WINDOW`` s."""
-        return sorted(self.silent | {i for i, at in self.held.items() if now - at <= HELD_WINDOW})
+        """The segments held still now or within the last ``D.HELD_WINDOW`` s."""
+        return sorted(self.silent | {i for i, at in self.held.items() if now - at <= D.HELD_WINDOW})
 
     def line(self, now: float) -> str:
         """``tick 1200  t 12.00/40 s  held still: segment 3  |E| 1.2e-01 cm  waypoint 3/50`` (what matters
@@ -847,7 +845,7 @@ class ProgressView:
 class Progress:
     """How the run goes (:class:`ProgressView`), fed by a monitor session on the bus.
 
-    On a terminal a one-line bar redrawn in place (stdout); otherwise a line every ``PROGRESS_EVERY`` s
+    On a terminal a one-line bar redrawn in place (stdout); otherwise a line every ``D.PROGRESS_EVERY`` s
     on stderr, so that a log or a pipe shows the run moving and ``--json``'s last stdout line stays JSON. A
     segment's first hold is a note of its own line, at once. The view is fed on the subscriptions' threads and
     read on the main thread, under one lock.
@@ -863,7 +861,7 @@ class Progress:
         self.view = ProgressView(cfg.dt, cfg.duration, waypoints, plant_log)
         self.lock = threading.Lock()
         self.events = events if events is not None else []  # every event of the run: (receive ns, event)
-        self.next_line = time.monotonic() + PROGRESS_EVERY
+        self.next_line = time.monotonic() + D.PROGRESS_EVERY
         self.bus = Bus.open(profile, listen=listen or [], connect=[endpoint], robot=robot, name="progress")
         view, lock = self.view, self.lock
 
@@ -915,7 +913,7 @@ class Progress:
         for note in notes:
             print(f"concord: {note}", file=sys.stderr, flush=True)
         if time.monotonic() >= self.next_line:
-            self.next_line = time.monotonic() + PROGRESS_EVERY
+            self.next_line = time.monotonic() + D.PROGRESS_EVERY
             print(f"concord: {line}", file=sys.stderr, flush=True)
 
     def close(self) -> None:

@@ -38,7 +38,7 @@ from plant import pcc
 from plant.kinematics import rotz
 from plant.pcc_core import PccWatch
 from segment_agent.local_law import FloatMsg, segment_command_floats
-from segment_agent.realise import MAX_DAMPING, SERIES_HALF, SIGMA_DAMP, realise, relay
+from segment_agent.realise import SERIES_HALF, realise, relay
 from tip_leader.law import Switcher, error_norm_floats, leader_term_floats, tip_error_floats
 
 Array = np.ndarray
@@ -246,8 +246,8 @@ def solver(lengths: Array, bends: Array) -> Solver:
     a, b, d = j00 * j00 + j01 * j01, j00 * j10 + j01 * j11, j10 * j10 + j11 * j11
     half_trace, det = 0.5 * (a + d), a * d - b * b
     smallest = np.sqrt(np.maximum(half_trace - np.sqrt(np.maximum(half_trace * half_trace - det, 0.0)), 0.0))
-    r = smallest / SIGMA_DAMP
-    mu = np.where(smallest >= SIGMA_DAMP, 0.0, MAX_DAMPING * np.sqrt(np.maximum(1.0 - r * r, 0.0)))
+    r = smallest / D.SIGMA_DAMP
+    mu = np.where(smallest >= D.SIGMA_DAMP, 0.0, D.MAX_DAMPING * np.sqrt(np.maximum(1.0 - r * r, 0.0)))
     m2 = mu * mu
     a, d = a + m2, d + m2
     return Solver(j00, j01, j10, j11, a, b, d, a * d - b * b, smallest, mu)

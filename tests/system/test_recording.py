@@ -313,7 +313,7 @@ def _loss_bound(rate: float, smallest: int) -> float:
     payload plus 31 bytes of record and message headers) and at most FLUSH_INTERVAL s old (``maybe_flush``
     closes it then), plus what it had received and not filed yet, at most a flush interval's worth at
     ``rate`` (its loop files the queue between two flush checks)."""
-    from recorder.mcap_out import CHUNK_SIZE, FLUSH_INTERVAL
+    from bus_config.defaults import CHUNK_SIZE, FLUSH_INTERVAL
 
     open_chunk = min(CHUNK_SIZE / (smallest + 31) + 1, rate * FLUSH_INTERVAL)
     return open_chunk + rate * FLUSH_INTERVAL

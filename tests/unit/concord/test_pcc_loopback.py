@@ -273,7 +273,7 @@ def test_damping_near_a_singular_chord_is_in_the_command_and_the_summary() -> No
     run, wire = wired(cfg)
     result = run.run()
     damped = [m.damping for c in wire.cmds.values() for m in c.values()]
-    assert min(damped) > 0.0 and max(damped) <= realise.MAX_DAMPING
+    assert min(damped) > 0.0 and max(damped) <= D.MAX_DAMPING
     assert result["damped_commands"] == len(damped) and result["max_damping"] == max(damped)
     summary = run.summary(result)
     assert summary["damped_commands"] == len(damped) and summary["max_damping"] == max(damped)

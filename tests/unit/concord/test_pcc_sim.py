@@ -21,6 +21,7 @@ import math
 import numpy as np
 import pytest
 
+from bus_config.defaults import SIGMA_DAMP
 from concord.analysis.metrics import replay_switching
 from concord.config import RunConfig
 from concord.sim import pcc as sim
@@ -28,7 +29,6 @@ from concord.sim.vectorised import simulate
 from plant import pcc
 from segment_agent.law import chain_rates
 from segment_agent.local_law import segment_command_floats
-from segment_agent.realise import SIGMA_DAMP
 
 Array = np.ndarray
 EPS = np.finfo(float).eps

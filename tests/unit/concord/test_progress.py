@@ -3,7 +3,8 @@ monitor hears, with the time passed in."""
 
 from __future__ import annotations
 
-from concord.launch.launcher import HELD_WINDOW, ProgressView
+from bus_config.defaults import HELD_WINDOW
+from concord.launch.launcher import ProgressView
 
 
 def view() -> ProgressView:

@@ -155,6 +155,7 @@ def test_a_pcc_run_with_no_settings_on_file_is_replayed_with_the_default_realisa
     report = resim_check(bare)
     assert (report["mismatches"], report["commands_checked"]) == (0, 3 * 20)
     assert report["defaulted"] == [1, 2, 3] and report["defaults"]["realise"] == D.REALISE
+    assert any(line.endswith(f"(realise {D.REALISE}, no null-space turn)") for line in format_report(report))
 
 
 def test_each_run_of_a_file_is_replayed_with_its_own_settings(tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ import math
 import numpy as np
 import pytest
 
+from bus_config import defaults as D
 from plant import pcc
 from plant.kinematics import relative_rotations, rotz
 from segment_agent import realise
@@ -161,9 +162,9 @@ def test_solve_damped_is_the_inverse_when_well_conditioned_and_damped_near_2pi()
     near = realise.chord_jacobian(1.0, 2 * math.pi - 1e-3)
     smallest = np.linalg.svd(np.array(near).reshape(2, 2), compute_uv=False)[-1]
     x0, x1, mu = realise.solve_damped(near, 1.0, 1.0)
-    assert smallest < realise.SIGMA_DAMP
-    r = smallest / realise.SIGMA_DAMP
-    assert mu == pytest.approx(realise.MAX_DAMPING * math.sqrt(1 - r * r), rel=1e-9)
+    assert smallest < D.SIGMA_DAMP
+    r = smallest / D.SIGMA_DAMP
+    assert mu == pytest.approx(D.MAX_DAMPING * math.sqrt(1 - r * r), rel=1e-9)
     m = np.array(near).reshape(2, 2)
     expected = m.T @ np.linalg.solve(m @ m.T + mu * mu * np.eye(2), [1.0, 1.0])
     np.testing.assert_allclose([x0, x1], expected, rtol=1e-9)
