@@ -153,6 +153,7 @@ FLUSH_INTERVAL = 0.1  # s: the recorder closes its open MCAP chunk at least this
 CHUNK_SIZE = 128 * 1024  # bytes: the recorder's MCAP chunk closes when it grows beyond this, uncompressed
 PROGRESS_EVERY = 5.0  # s between concord up's progress lines when its output is no terminal
 HELD_WINDOW = 10.0  # s: a segment the plant held still this recently is named on concord up's progress line
+PROGRESS_BAR = 20  # characters of concord up's bar on a terminal (the line after it is cut at the width)
 
 # ------------------------------------------------------------------ exit codes
 

@@ -902,8 +902,8 @@ class Progress:
         with self.lock:
             notes, line, fraction = self.view.notes(), self.view.line(time.monotonic()), self.view.fraction()
         if self.tty:
-            filled = int(30 * fraction)
-            bar = f"[{'#' * filled}{'.' * (30 - filled)}] {line}"
+            filled = int(D.PROGRESS_BAR * fraction)
+            bar = f"[{'#' * filled}{'.' * (D.PROGRESS_BAR - filled)}] {line}"
             width = shutil.get_terminal_size().columns - 1  # a wrapped line would not be redrawn in place
             for note in notes:  # on a line of its own, above the bar
                 sys.stdout.write(f"\r\x1b[Kconcord: {note}\n")
