@@ -779,8 +779,6 @@ def with_target_changes(summary: dict, changes: list[dict], tips: np.ndarray, ga
     return summary
 
 
-
-
 class ProgressView:
     """What the progress line says, from what the monitor session hears: the plant's tips (its tick, over the
     monitor's own link to the plant), the leader's terms (``|E|`` and the waypoint) and the plant's events: a
@@ -893,10 +891,6 @@ class Progress:
         self.bus.subscribe(self.bus.keys.tip(), on_tip)
         self.bus.subscribe(self.bus.keys.term(), on_term)
         self.bus.subscribe(self.bus.keys.event(), on_event)
-
-    def line(self) -> str:
-        with self.lock:
-            return self.view.line(time.monotonic())
 
     def draw(self) -> None:
         with self.lock:
