@@ -241,7 +241,7 @@ class Resim:
         recent_relay: dict[int, deque[Any]] = {}
         recent_term: dict[int, deque[Any]] = {}
         newest_sense: dict[int, Any] = {}
-        pending: list[tuple[Any, ...]] = []  # realtime: (cmd, sense, prevs, nexts, terms, relays) snapshots
+        pending: list[tuple[Any, ...]] = []  # every command: (cmd, sense, prevs, nexts, terms, relays), for realtime
         cmds: list[Any] = []
         newest_tick = -1  # of this run's senses so far
         next_mode: str | None = None  # from a start event of the next run
@@ -326,10 +326,11 @@ class Resim:
                 else:
                     cmds.append(msg)
                     i = msg.index
-                    if self.mode == "realtime":
-                        pending.append((msg, newest_sense.get(i), tuple(recent_state.get(i - 1, ())),
-                                        tuple(recent_state.get(i + 1, ())), tuple(recent_term.get(i, ())),
-                                        tuple(recent_relay.get(i - 1, ()))))
+                    # whatever the mode so far: a run's start event may come after its first commands, and a
+                    # realtime run checks every command from these snapshots
+                    pending.append((msg, newest_sense.get(i), tuple(recent_state.get(i - 1, ())),
+                                    tuple(recent_state.get(i + 1, ())), tuple(recent_term.get(i, ())),
+                                    tuple(recent_relay.get(i - 1, ()))))
             self.messages, self.complete, self.bad_chunks = f.seen, f.complete, f.bad_chunks
         if not self.concord_messages:
             raise ValueError(nothing_read(self.messages, self.complete, self.bad_chunks,

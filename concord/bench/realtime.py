@@ -188,9 +188,13 @@ def bench_realtime(sizes: list[int], rate: float, duration: float, priorities: l
     runner = {"concord": run, "bare": bare_loop}
     trials = [(p, loop) for p in priorities for loop in loops]
     runs: list[dict] = []
+    total = repeats * len(sizes) * len(trials)
     for r in range(repeats):
         for n in sizes:
             for p, loop in rotated(trials, r):
+                if progress:  # the run's figures come in the report; here, what runs now and how many are left
+                    progress(f"run {len(runs) + 1} of {total}: {_loop({'loop': loop})}N = {n} at {rate:.0f} Hz"
+                             f"{_scheduling({'rt_priority': p})} for {duration:g} s")
                 sampler = sample(duration) if threads else None
                 try:
                     one = measured(runner[loop], n, rate, duration, p, stat=stat)
@@ -201,8 +205,6 @@ def bench_realtime(sizes: list[int], rate: float, duration: float, priorities: l
                     one["threads"] = sampler.result()
                 one["loop"] = loop
                 runs.append(one)
-                if progress:
-                    progress(format_run(one))
     result: dict = {"benchmark": "realtime", "runs": runs, "summary": summarise(runs, sizes, priorities, loops)}
     if ceiling_runs:
         result["ceilings"] = [{**ceiling(n, duration, run=partial(run, rt_priority=p), progress=progress),

@@ -43,6 +43,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
@@ -59,6 +60,7 @@ HOLD = 1.0  # s
 ROBOT = "arm"
 
 Log = Callable[[str], None]
+T = TypeVar("T")
 
 
 class Skip(Exception):  # noqa: N818 - a test outcome, not an error
@@ -390,8 +392,9 @@ class Compose:
         self("down", "-v", "--remove-orphans", "--timeout", "5", check=False, timeout=300)
 
 
-def send_target(port: int, target: tuple[float, float, float], robot: str = ROBOT) -> None:
-    """Publish a point target on ``concord/<robot>/target`` through the router's published port."""
+def send_target(port: int, target: tuple[float, float, float], taken: Callable[[], T], robot: str = ROBOT) -> T:
+    """Publish a point target on ``concord/<robot>/target`` through the router's published port, and keep the
+    session open until ``taken()`` (which waits for the leader's word that it took the target) returns."""
     from bus_config.transport.bus import Bus
     from bus_config.wire import codec, keys
 
@@ -401,7 +404,7 @@ def send_target(port: int, target: tuple[float, float, float], robot: str = ROBO
         if not pub.wait_matching(10.0):
             raise AssertionError("no subscriber of the target key (the leader) is reachable through the router")
         pub(codec.encode_target([target], sender="compose-test"))
-        time.sleep(0.2)  # let the put leave before the session closes
+        return taken()
     finally:
         bus.close()
 
@@ -471,8 +474,8 @@ def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict,
         sh(["docker", "kill", victim], timeout=60)
         kill_ns = time.time_ns()
         rec.wait_event("death", timeout=30, after=kill_ns - 2_000_000_000, segment=victim_slot, source="plant")
-        send_target(compose.port, TARGETS[1])
-        target_t, _ = rec.wait_event("target", timeout=30, after=kill_ns - 2_000_000_000, source="leader")
+        target_t, _ = send_target(compose.port, TARGETS[1], lambda: rec.wait_event(
+            "target", timeout=30, after=kill_ns - 2_000_000_000, source="leader"))
         second = rec.wait_converged(TARGETS[1], target_t, timeout=120)
         timings["kill_and_converge_second_target"] = time.monotonic() - t0
         results["second_with_one_killed"] = second
@@ -484,8 +487,8 @@ def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict,
         sh(["docker", "start", victim], timeout=60)
         rec.wait_event("join", timeout=60, after=restart_ns - 1_000_000_000, segment=victim_slot, source="plant")
         assert compose.slot_of(victim) == victim_slot
-        send_target(compose.port, TARGETS[2])
-        target_t, _ = rec.wait_event("target", timeout=30, after=restart_ns, source="leader")
+        target_t, _ = send_target(compose.port, TARGETS[2], lambda: rec.wait_event(
+            "target", timeout=30, after=restart_ns, source="leader"))
         third = rec.wait_converged(TARGETS[2], target_t, timeout=120)
         timings["reclaim_and_converge_third_target"] = time.monotonic() - t0
         results["third_after_reclaim"] = third

@@ -12,7 +12,8 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -21,7 +22,7 @@ from proc_helpers import require_root
 import concord.bench.bare as bench_bare
 import concord.launch.launcher as launcher_module
 from concord.bench.ab import concord_loop
-from concord.bench.threads import ThreadSampler
+from concord.bench.threads import ThreadSampler, snapshot
 from concord.bench.variants import VARIANTS
 
 pytestmark = pytest.mark.slow
@@ -108,6 +109,25 @@ def test_a_bare_plant_whose_port_is_taken_is_started_again_on_another(
     assert len(started) == 2 * (2 + 2) and all(proc.poll() is not None for proc, _env in started)
 
 
+def _once_every_role_runs(stop: threading.Event) -> Callable[[float], bool]:
+    """A :class:`ThreadSampler` wait whose first wait lasts until this process's children run every role's
+    zenoh threads (the run's processes are up, however long the machine takes to start them); then each
+    lasts its seconds.  Like the sampler's own, it returns True once ``stop`` is set."""
+    first = [True]
+
+    def wait(seconds: float) -> bool:
+        if not first[0]:
+            return stop.wait(seconds)
+        first[0] = False
+        while not stop.wait(0.05):
+            roles = {role for role, kind, _ns in snapshot(os.getpid()).values() if kind == "zenoh"}
+            if {"plant", "agent", "leader"} <= roles:
+                return False
+        return True
+
+    return wait
+
+
 @pytest.mark.parametrize("rt_priority", [0, 6])
 def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
         rt_priority: int, started: list[tuple[subprocess.Popen, dict]]) -> None:
@@ -115,8 +135,10 @@ def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
     from the reaped children (at most the machine's cores over the wall time), the plant on SCHED_FIFO if asked."""
     if rt_priority:
         require_root("SCHED_FIFO needs root (or CAP_SYS_NICE)")
-    sampler = ThreadSampler(1.5, 1.0).start()  # --threads, over a second inside the run
+    stop = threading.Event()
+    sampler = ThreadSampler(0.0, 1.0, wait=_once_every_role_runs(stop)).start()  # --threads, over a second of it
     result = bench_bare.bare_realtime(3, 50.0, 3.0, rt_priority)
+    stop.set()
     shares = sampler.result()
     assert len(started) == 3 + 2 and [proc.returncode for proc, _env in started] == [0] * 5
     assert (result["loop"], result["status"], result["ticks"]) == ("bare", "ok", 150)

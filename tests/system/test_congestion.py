@@ -20,7 +20,11 @@ from concord.analysis.runlog import read_run
 
 RATE = 100  # Hz, the default realtime rate
 DURATION = 40  # s: a loop held up by a full queue is held from about 20 s on
-LONGEST_HOLD_S = 3.0  # a loaded machine may hold a segment still for a moment; a held-up loop holds it for good
+# What tells a held-up loop from a loaded machine's moments, with room for both: held up, every segment is held
+# from when the queues fill to the run's end (with BLOCK: from tick 1772 for 1603 ticks, 40 % of the run's ticks);
+# a loaded machine may hold a segment still for a moment, never for a quarter of the run
+LONGEST_HOLD_S = DURATION / 4
+MOST_STALE = 0.25  # of the run's ticks
 
 SLOW_SUBSCRIBER = """
 import sys, time
@@ -69,4 +73,4 @@ def test_a_slow_subscriber_does_not_hold_up_a_realtime_loop(tmp_path: Path, proc
     holds = held_intervals(events, 5, summary["ticks"] + 1)
     longest = max((b - s for _, s, b in holds), default=0)
     assert longest < LONGEST_HOLD_S * RATE, (longest, holds, summary["stale_rounds"])
-    assert summary["stale_rounds"] < 0.05 * summary["ticks"], summary["stale_rounds"]
+    assert summary["stale_rounds"] < MOST_STALE * summary["ticks"], summary["stale_rounds"]

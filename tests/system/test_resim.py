@@ -9,11 +9,12 @@ The in-process checks are tests/unit/concord/test_resim_check.py.
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 import pytest
 from proc_helpers import Up, run_cli
-from recordings import rewrite
+from recordings import records, rewrite
 
 from bus_config.wire import codec
 from bus_config.wire import concord_pb2 as pb
@@ -56,10 +57,18 @@ def realtime_mcap(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_realtime_distributed_run_zero_mismatches(realtime_mcap: Path) -> None:
-    """Every command of a realtime run is the law on some of the inputs recorded around it."""
+    """Every command of a realtime run is the law on some of the inputs recorded around it: each recorded
+    command is checked or, if an input of its window is missing from the file, unverifiable; with every state
+    of the run on file, none is."""
     rep = _resim(realtime_mcap)
     assert rep["mode"] == "realtime" and rep["mismatches"] == 0
-    assert all(a["commands_checked"] > 0 for a in rep["agents"]), rep["agents"]
+    count = Counter(topic for topic, *_ in records(realtime_mcap))
+    by_index = {a["index"]: a for a in rep["agents"]}
+    assert sorted(by_index) == [1, 2, 3, 4, 5]
+    for i, a in by_index.items():
+        assert a["commands_checked"] + a["unverifiable"] == count[KEYS.cmd(i)] > 0, (i, a)
+    if all(count[KEYS.state(i)] == count[KEYS.cmd(i)] for i in by_index):  # the recorder lost none of them
+        assert rep["unverifiable"] == 0, rep["agents"]
 
 
 def test_realtime_recording_with_altered_states_is_reported(realtime_mcap: Path, tmp_path: Path) -> None:

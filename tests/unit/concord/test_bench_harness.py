@@ -316,8 +316,16 @@ def test_realtime_bench_with_the_bare_loop_interleaves_every_priority_and_loop_a
 
     concord = runner("concord", {0: [1.9, 1.7], 10: [1.8, 2.0]})
     bare = runner("bare", {0: [1.2, 1.4], 10: [1.3, 1.1]})
+    said: list[tuple[str, int]] = []
     result = bench_realtime([15], 200.0, 60.0, [0, 10], 2, bare=True, threads=True, run=concord, bare_loop=bare,
-                            stat=lambda: next(readings), sample=Sampled)
+                            stat=lambda: next(readings), sample=Sampled,
+                            progress=lambda line: said.append((line, len(calls))))
+    # each run is announced before it starts, counted; its figures come once, in the report
+    assert [k for _line, k in said] == list(range(8))
+    assert said[0][0] == "run 1 of 8: N = 15 at 200 Hz for 60 s"
+    assert said[1][0] == "run 2 of 8: bare loop, N = 15 at 200 Hz for 60 s"
+    assert said[7][0] == "run 8 of 8: N = 15 at 200 Hz for 60 s"
+    assert said[2][0] == "run 3 of 8: N = 15 at 200 Hz, plant on SCHED_FIFO 10 for 60 s"
     assert calls == [("concord", 0), ("bare", 0), ("concord", 10), ("bare", 10),
                      ("bare", 0), ("concord", 10), ("bare", 10), ("concord", 0)]
     assert [r["loop"] for r in result["runs"]] == [loop for loop, _p in calls]

@@ -61,6 +61,12 @@ def test_the_papers_plant_reaches_every_target_at_eulers_rate_well_inside_the_bo
     assert max(3.0, 0.764) * max(np.asarray(DTS)[stable[0, 0, :, 0, 0]]) < 1.25  # lambda_max(3) = 3
     assert reg.arrived[kin][stable].all() and reg.faithful[kin][stable].all()
     assert not reg.diverged[kin][stable].any()
+    # the departure from (1 - K dt)^k is the frame step's O(dt^2) a step, O(dt) over the run: a quarter of the
+    # step, a quarter of the departure (and the higher orders' less); a wrong gain departs by as much at any step
+    dev = reg.deviation[kin][0, 0]  # (dt, direction, distance)
+    fine, coarse = DTS.index(0.05), DTS.index(0.2)
+    assert np.all(dev[coarse] > 0)
+    assert np.all(dev[fine] <= 0.3 * dev[coarse]), dev[fine] / dev[coarse]
 
 
 @pytest.mark.parametrize("mode", ["late", "exact", "kinematic"])

@@ -13,6 +13,7 @@ does not, its arcs being no linear coordinates of the chords.)  The lockstep bus
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -183,8 +184,10 @@ def test_the_pcc_summary_reports_the_arcs_the_realisation_and_the_stops(capsys: 
 @pytest.mark.parametrize("realise_mode", ["exact", "late"])
 def test_a_realtime_pcc_run_converges_and_resimulates(tmp_path: Path, realise_mode: str) -> None:
     """Realtime (100 Hz on the virtual clock, 1 ms a hop): each agent realises from the newest relay at hand,
-    and the tip error still falls about as e^{-K t}; every command of a recording is the agent's core on some
-    of the inputs recorded around it."""
+    and the tip error still falls as the loop's roots say: tick 0's commands have no term (E_1 = E_0), then
+    no slower than ``1 - K dt`` (no lag) and no faster than the tip's ``z^2 - z + K dt = 0`` (the term a tick
+    late), each to the PCC arcs' Euler departure (docs/design.md: 1.4 % while |E| >= gamma at this step);
+    every command of a recording is the agent's core on some of the inputs recorded around it."""
     from concord.config import make_config
     from concord.sim.loopback import LoopbackRun
 
@@ -194,7 +197,11 @@ def test_a_realtime_pcc_run_converges_and_resimulates(tmp_path: Path, realise_mo
     result = LoopbackRun(cfg, cfg.waypoints(), latency=1e-3).run()
     E = np.linalg.norm(np.array(result["tips"]) - np.array(cfg.target), axis=1)
     assert result["deadline_misses"] == 0 and result["stale_rounds"] == 0
-    assert np.all(np.diff(E[10:]) < 0) and E[-1] < 1.5 * E[0] * np.exp(-cfg.gain * cfg.duration)
+    assert np.all(np.diff(E[10:]) < 0)
+    h, k, departure = cfg.dt, len(E) - 1, 0.014
+    slowest, fastest = 1 - cfg.gain * h, (1 + math.sqrt(1 - 4 * h * cfg.gain)) / 2
+    assert E[1] == E[0]
+    assert (1 - departure) * fastest ** (k - 1) < E[-1] / E[0] < (1 + departure) * slowest ** (k - 1)
     short = make_config(None, {**settings, "duration": 0.5})
     LoopbackRun(short, short.waypoints(), record=tmp_path / "run.mcap", latency=1e-3).run()
     rep = resim_check(tmp_path / "run.mcap")

@@ -97,6 +97,22 @@ def test_realtime_recording_zero_mismatches(realtime: Recorded) -> None:
     assert [a["commands_checked"] for a in rep["agents"]] == [100] * 3  # every tick of every agent
 
 
+
+def test_realtime_commands_recorded_before_the_start_event_are_checked_too(realtime: Recorded, tmp_path: Path) -> None:
+    """The start event (which names the mode) recorded after the first commands, as a real recorder may get it:
+    those commands are checked against the inputs before them like every other, none left out of the count."""
+    recs = records(realtime.path)
+    kinds = [codec.decode("event", r[5]).kind if r[0] == KEYS.event() else "" for r in recs]
+    start = kinds.index("start")
+    first_cmds = [n for n, r in enumerate(recs) if r[0].endswith("/cmd")][:2]
+    assert start < first_cmds[0]
+    moved = recs[:start] + recs[start + 1:first_cmds[1]] + [recs[start]] + recs[first_cmds[1]:]
+    late = tmp_path / "late_start.mcap"
+    write(late, moved)
+    rep = resim_check(late)
+    assert rep["mode"] == "realtime" and rep["mismatches"] == 0 and rep["unverifiable"] == 0
+    assert [a["commands_checked"] for a in rep["agents"]] == [100] * 3
+
 def test_cli_report_and_exit_codes(lockstep: Recorded, capsys: pytest.CaptureFixture) -> None:
     code, lines, _err = _cli(capsys, str(lockstep.path), "--check", "--json")
     assert code == 0
