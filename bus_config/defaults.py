@@ -98,7 +98,13 @@ MAX_REALTIME_RATE = 1000.0  # Hz: a distributed realtime plant's period must lea
 MAX_TIME_SCALE = 1.0e4
 MAX_COORD = 1.0e6  # cm from the base: waypoints and targets
 MAX_WAYPOINTS = 100_000
-MAX_CMD_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as implausible
+MAX_CMD_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as implausible; a term's u too
+MAX_CHORD = MAX_COORD + MAX_SEGMENT_LENGTH  # cm: a sensed or stated chord's coordinates (a target's reach, and one)
+ROTATION_TOL = 1e-6  # the orthonormality and determinant checks on a message's rotations
+MAX_STRING = 4096  # characters: the longest event or control string
+MAX_SENDER = 80  # characters of a target's or control's sender kept in logs and events
+MAX_PAYLOAD = 8 * MAX_WAYPOINTS * 3 + 65536  # bytes: a longer payload is rejected before parsing
+MAX_STAGE = 3  # the highest integrator stage of a round: RK4's four evaluations are stages 0..3
 #: the stability bound of ``x' = -a x`` stepped at dt: ``a dt`` must stay below it (real-axis stability limit)
 STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
 STALE_PERIODS = 2.5  # realtime: a command is never stale sooner than this many periods
@@ -199,9 +205,16 @@ def param_problem(name: str, value: Any) -> str | None:
     return None
 
 
-#: run parameters with an upper bound (the rest need only be finite and > 0)
+MAX_START_TIMEOUT = 86_400.0  # s: a plant waits at most a day for its agents (started by hand, say)
+MAX_CMD_TIMEOUT = 3600.0  # s: lockstep, the longest a round may wait for a silent agent
+MAX_STALE = 3600.0  # s: realtime, the oldest command that still counts
+MAX_CLAIM_HOLD = 3600.0  # s: the longest a claimed slot stays reserved without its token
+
+#: run parameters with an upper bound (the rest need only be finite and > 0); a timeout beyond its bound
+#: would overflow a wait (``threading.Event.wait(1e300)`` raises) or hold a run for ever
 _UPPER = {"segment_length": MAX_SEGMENT_LENGTH, "gain": MAX_GAIN, "dt": MAX_DT, "rate": MAX_RATE,
-          "time_scale": MAX_TIME_SCALE}
+          "time_scale": MAX_TIME_SCALE, "start_timeout": MAX_START_TIMEOUT, "cmd_timeout": MAX_CMD_TIMEOUT,
+          "stale": MAX_STALE, "claim_hold": MAX_CLAIM_HOLD}
 
 
 def path_laplacian_lambda_max(n: int) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import re
 import tomllib
 from dataclasses import asdict, dataclass, field, fields
@@ -110,6 +111,18 @@ class RunConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def config_event_detail(cfg: RunConfig, *, robot: str, cmd_timeout: float, stale: float,
+                        record: str | os.PathLike[str] | None, source: str) -> dict[str, Any]:
+    """The detail of a run's ``config`` event: its configuration, the plant's timing and where it is recorded.
+
+    The one builder of it (pure), for ``concord up`` (``concord.launch.launcher``) and an in-process run
+    (``concord.sim.loopback``) alike, so that ``concord resim`` and ``concord.analysis.runlog`` read the same
+    keys whichever wrote the recording; ``source`` names which did.
+    """
+    return {**cfg.to_dict(), "robot": robot, "cmd_timeout": cmd_timeout, "stale": stale, "ticks": cfg.ticks,
+            "initial_length": cfg.initial_length, "record": str(record) if record else None, "source": source}
 
 
 _CHOICES = {

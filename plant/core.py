@@ -135,13 +135,13 @@ class PlantCore(CoreBase):
         self.cmd_index = {k.cmd(i): i for i in range(1, n + 1)}  # the keys a command of 1..N comes on
         self.p, self.R = initial_state(n, np.array(s.lengths) if s.lengths else s.segment_length, s.init_bend)
         self.shape = ShapeWatch(s.robot_model(), history=False)  # the extremes reached and the limits broken
-        self.goal = GoalWatch()  # the leader's announced waypoints: for the log and the result only
         self.progress_at = 0.0
         # sense to command: from a round's senses (lockstep) or a tick's (realtime) to each command of it
         self.sense_to_cmd: list[float] = []
         self.round_opened = 0.0
         self.sense_times: dict[int, float] = {}  # realtime: the publication time of each recent tick
         self.rejects = RejectCounter(self.log, name="plant rejected")
+        self.goal = GoalWatch(self.rejects)  # the leader's announced waypoints: for the log and the result only
         self.claims = ClaimBook(n, s.claim_hold)
         self.live: set[int] = set()
         self.leader_alive = False  # its token
@@ -168,7 +168,8 @@ class PlantCore(CoreBase):
         self.start_missing: list[int] = []
         self.leader_at_start = True
         self.start_detail: dict | None = None  # the run's set-up, once tick 0 is near
-        self.t_start = self.t_end = 0.0
+        self.t_start: float | None = None  # when tick 0 was near (None: the run never started)
+        self.t_end: float | None = None
         self._links_key: frozenset[int] | None = None
         self._links: dict[int, Links] = {}
         # the start wait
@@ -282,7 +283,7 @@ class PlantCore(CoreBase):
             if key == self.k_control:
                 return self._on_control(codec.decode("control", payload), now)
             if key == self.k_event:
-                self._on_event(codec.decode("event", payload))
+                self._on_event(codec.decode("event", payload), now)
                 return []
             i = self.cmd_index.get(key)
             if i is None:  # no key of a command of 1..N: decode_key says what is wrong with it
@@ -328,9 +329,10 @@ class PlantCore(CoreBase):
             self.rejects.reject(exc.reason, str(exc), now)
         return []
 
-    def _on_event(self, msg: Any) -> None:
-        """An event on the bus: the leader's waypoints tell the plant what its log and result measure against."""
-        if self.goal.on_event(msg):
+    def _on_event(self, msg: Any, now: float) -> None:
+        """An event on the bus: the leader's waypoints tell the plant what its log and result measure against
+        (one log line per announcement of a new list; a refused part is counted in ``rejects``)."""
+        if self.goal.on_event(msg, now):
             self.log.info("goal: %d waypoint(s), the last (%s) cm, gamma %s cm (the leader's waypoints event)",
                           len(self.goal.waypoints or []), ", ".join(f"{c:g}" for c in self.goal.final or []),
                           "?" if self.goal.gamma is None else f"{self.goal.gamma:g}")
@@ -820,7 +822,8 @@ class PlantCore(CoreBase):
     # ------------------------------------------------------------------ the result
 
     def stats(self) -> dict:
-        wall = self.t_end - self.t_start if self.t_end else 0.0
+        start, end = self.t_start, self.t_end  # a run that never started took no wall time
+        wall = end - start if start is not None and end is not None else 0.0
         done = self.done_ticks
         return {
             "process": "plant", "status": self.status, "ticks": done, "wall": wall,

@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from bus_config.wire.codec import waypoints_from_event
+from bus_config.wire.codec import BadMessage
+from bus_config.wire.waypoints import Announcements
+
+if TYPE_CHECKING:
+    from bus_config.node.guards import RejectCounter
 
 
 def tip_distance(tip: Sequence[float], point: Sequence[float]) -> float:
@@ -22,25 +26,37 @@ def tip_distance(tip: Sequence[float], point: Sequence[float]) -> float:
 
 
 class GoalWatch:
-    """The leader's announced waypoints and gamma; the error to the final waypoint and whether it is within gamma."""
+    """The leader's announced waypoints and gamma; the error to the final waypoint and whether it is within gamma.
 
-    def __init__(self) -> None:
-        self.waypoints: list[list[float]] | None = None
-        self.gamma: float | None = None
+    The parts of the announcements are put together by :class:`Announcements` (in place, each event's
+    JSON parsed once); a part it refuses is counted by ``rejects``, if given, under its reason.
+    """
 
-    def on_event(self, event: Any) -> bool:
-        """Take a leader ``waypoints`` event (any other event is not about the goal); whether it changed it."""
+    def __init__(self, rejects: RejectCounter | None = None) -> None:
+        self.announced = Announcements()
+        self.rejects = rejects
+
+    @property
+    def waypoints(self) -> list[list[float]] | None:
+        """The announced list as received so far (None: no announcement heard)."""
+        return self.announced.points or None
+
+    @property
+    def gamma(self) -> float | None:
+        """The leader's switching radius as last announced (None: not heard)."""
+        return self.announced.gamma
+
+    def on_event(self, event: Any, now: float = 0.0) -> bool:
+        """Take a leader ``waypoints`` event (any other event is not about the goal); whether it completed an
+        announcement of a list other than the last one (a new goal to log)."""
         if event.source != "leader" or event.kind != "waypoints":
             return False
-        points = waypoints_from_event(event.detail, self.waypoints)
-        if not points or any(len(p) != 3 or not all(map(math.isfinite, p)) for p in points):
+        try:
+            return self.announced.take(event.detail).new
+        except BadMessage as exc:
+            if self.rejects is not None:
+                self.rejects.reject(exc.reason, str(exc), now)
             return False
-        changed = points != self.waypoints
-        self.waypoints = points
-        gamma = _gamma(event.detail)
-        if gamma is not None:
-            self.gamma = gamma
-        return changed
 
     @property
     def final(self) -> list[float] | None:
@@ -62,15 +78,3 @@ class GoalWatch:
         if tip is None:
             return {"final_target": self.final, "final_error": None, "converged": None}
         return {"final_target": self.final, "final_error": self.error(tip), "converged": self.converged(tip)}
-
-
-def _gamma(detail: str) -> float | None:
-    import json
-
-    try:
-        value = json.loads(detail).get("gamma")
-    except (ValueError, AttributeError):
-        return None
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
-        return float(value)
-    return None

@@ -40,11 +40,13 @@ class PccWatch:
         self.length_max = np.zeros(n)
         self.max_bend = 0.0
         self.max_junction = 0.0
+        self.observed = False  # a step was observed: the extremes above mean something
         self.at_stop: set[tuple[int, str]] = set()
         self.stops = 0  # segment-ticks a stop held
         self.first_stop: dict | None = None
 
     def observe(self, arm: pcc.Arm, p: Array, theta: Array) -> None:
+        self.observed = True
         np.minimum(self.length_min, arm.L, out=self.length_min)
         np.maximum(self.length_max, arm.L, out=self.length_max)
         self.max_bend = max(self.max_bend, float(np.abs(arm.a).max()))
@@ -63,8 +65,11 @@ class PccWatch:
         return fresh
 
     def summary(self) -> dict:
-        return {"length_range": [[float(a), float(b)] for a, b in zip(self.length_min, self.length_max, strict=True)],
-                "max_bend": self.max_bend, "max_junction_angle": self.max_junction, "limit_violations": 0,
+        """As ``ShapeWatch.summary``: before any step the extremes are None."""
+        seen = self.observed
+        ranges = [[float(a), float(b)] for a, b in zip(self.length_min, self.length_max, strict=True)]
+        return {"length_range": ranges if seen else None, "max_bend": self.max_bend if seen else None,
+                "max_junction_angle": self.max_junction if seen else None, "limit_violations": 0,
                 "first_violation": None, "stops_held": self.stops, "first_stop": self.first_stop}
 
 

@@ -8,7 +8,6 @@ The protocol itself is in ``plant/core.py``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -20,6 +19,7 @@ from bus_config.node.logs import setup_logging
 from bus_config.node.proc import StopFlag, emit_stats
 from bus_config.node.runtime import NodeRuntime
 from bus_config.node.sched import fifo_threads, refused, run_on_fifo
+from bus_config.node.text import strict_json
 from bus_config.transport.bus import Bus
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.result:
                 if kept := keep_earlier(args.result):
                     log.warning("%s held an earlier run's result: kept as %s", args.result, kept)
-                write_atomically(Path(args.result), json.dumps(result))
+                write_atomically(Path(args.result), strict_json(result))
         except OSError as exc:
             log.error("cannot write the result %s (%s)", args.result, exc.strerror or exc)
             status = "no result"

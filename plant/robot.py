@@ -215,6 +215,7 @@ class ShapeWatch:
         self.length_max = np.zeros(n)
         self.max_bend = 0.0
         self.max_junction = 0.0
+        self.observed = False  # a tick was observed: the extremes above mean something
         self.outside: set[tuple[int, str]] = set()
         self.violations = 0
         self.first: dict | None = None  # the first limit broken: {"tick", "segment", "limit", "value", "bound"}
@@ -223,6 +224,7 @@ class ShapeWatch:
 
     def observe(self, p: np.ndarray, R: np.ndarray, tick: int) -> list[tuple[int, str, float, float]]:
         """One tick's state as arrays ``p (N, 3)``, ``R (N, 3, 3)``; the limits broken at it."""
+        self.observed = True
         lengths = chord_lengths(p)
         signed = chord_to_arc(p)[1]
         bends = np.abs(signed)
@@ -242,6 +244,7 @@ class ShapeWatch:
                      ) -> list[tuple[int, str, float, float]]:
         """:meth:`observe` of a state kept as float rows (``plant.rows``), without numpy: the same figures to a
         few ulps (math's atan2 and hypot need not round as numpy's)."""
+        self.observed = True
         lengths = [rows.chord_length(p) for p in p_rows]
         signed = [rows.bend(p) for p in p_rows]
         bends = [abs(a) for a in signed]
@@ -289,10 +292,12 @@ class ShapeWatch:
 
     def summary(self) -> ShapeSummary:
         """``length_range`` per segment, ``max_bend``, ``max_junction_angle``, ``limit_violations``
-        (and ``.history``, not a key)."""
+        (and ``.history``, not a key).  Before any tick the extremes are None (a summary is strict JSON)."""
+        seen = self.observed
         out = ShapeSummary(
-            length_range=[[float(a), float(b)] for a, b in zip(self.length_min, self.length_max, strict=True)],
-            max_bend=self.max_bend, max_junction_angle=self.max_junction, limit_violations=self.violations,
-            first_violation=self.first)
+            length_range=[[float(a), float(b)] for a, b in zip(self.length_min, self.length_max, strict=True)]
+            if seen else None,
+            max_bend=self.max_bend if seen else None, max_junction_angle=self.max_junction if seen else None,
+            limit_violations=self.violations, first_violation=self.first)
         out.history = self.history
         return out

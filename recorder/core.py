@@ -11,7 +11,11 @@ every publisher knows the recorder before the run starts.
 :meth:`RecorderCore.file` does what filing one message needs: its kind and
 segment index by its key, whether it parses (a malformed payload is recorded
 all the same, and counted), and its publish time: the message's sim time, or
-its tick's.  Writing the file and drawing are :class:`recorder.recording.Recording`'s.
+its tick's.  A key that is not a message key a robot of at most ``D.MAX_SEGMENTS``
+segments can have (another robot's, a key of no kind, a liveliness key, an index past
+the limit) is counted, logged at most once a second, and dropped: it gets no cache
+entry, no channel and no line in the stats, so hostile keys cost no memory.  Writing
+the file and drawing are :class:`recorder.recording.Recording`'s.
 """
 
 from __future__ import annotations
@@ -23,13 +27,17 @@ from bus_config import defaults as D
 from bus_config.node.core import CoreBase, Outputs, Subscribe, Token, Watch
 from bus_config.node.guards import RejectCounter
 from bus_config.wire.codec import BadMessage
-from bus_config.wire.keys import Keys, parse
+from bus_config.wire.keys import ROBOT_KINDS, SEGMENT_KINDS, Keys, parse
+from bus_config.wire.schema import MESSAGE_TYPES
 from recorder.messages import parse as parse_message
 
 SIM_TIMED = frozenset(("sense", "tip"))
 TICK_TIMED = frozenset(("state", "cmd", "term"))
 TICK_MEMORY = 4096  # ticks whose sim time is remembered for the tick-only messages
 MAX_NS = 2**63 - 1  # MCAP times are uint64 ns; a hostile sim time (NaN, inf, negative, huge) falls back
+#: The message keys a robot of at most ``D.MAX_SEGMENTS`` segments can have: the most the recorder files.
+MAX_KEYS = (sum(k in MESSAGE_TYPES for k in ROBOT_KINDS)
+            + sum(k in MESSAGE_TYPES for k in SEGMENT_KINDS) * D.MAX_SEGMENTS)
 
 
 def as_ns(seconds: float, fallback: int) -> int:
@@ -67,6 +75,7 @@ class RecorderCore(CoreBase):
         self.declared = False
         self.kinds: dict[str, tuple[str | None, int | None]] = {}
         self.malformed = RejectCounter(self.log, name="recorder: malformed (recorded anyway)")
+        self.dropped = RejectCounter(self.log, name="recorder: not a message key of this robot (dropped)")
         self.unknown = 0
         self.tick_ns: dict[int, int] = {}
         self.dt: float | None = None
@@ -103,27 +112,35 @@ class RecorderCore(CoreBase):
     # ------------------------------------------------------------------ filing
 
     def kind_of(self, key: str) -> tuple[str | None, int | None]:
-        """The concord kind and segment index of ``key``; ``(None, None)`` for a key of no message."""
+        """The concord kind and segment index of ``key``; ``(None, None)`` for a key of no message of this robot.
+
+        Only message keys are cached, so the cache holds at most :data:`MAX_KEYS` entries.
+        """
         found = self.kinds.get(key)
         if found is None:
-            try:
-                _robot, kind, index = parse(key)
-            except ValueError:
-                kind, index = None, None
-            if kind == "alive":
-                kind, index = None, None
-            if kind is None:
-                self.log.warning("recording %s without a schema: not a concord message key", key[:200])
-            found = self.kinds[key] = (kind, index)
+            found = self._classify(key)
+            if found[0] is None:
+                return found
+            self.kinds[key] = found
         return found
+
+    def _classify(self, key: str) -> tuple[str | None, int | None]:
+        try:
+            robot, kind, index = parse(key)
+        except ValueError:
+            return None, None
+        if robot != self.keys.robot or kind not in MESSAGE_TYPES or (index is not None and index > D.MAX_SEGMENTS):
+            return None, None
+        return kind, index
 
     def file(self, key: str, payload: bytes, log_time: int, now: float) -> Filed:
         """One received message, classified, parsed and timed (``log_time`` in ns, ``now`` in s)."""
         kind, index = self.kind_of(key)
         pub = log_time
         msg = None
-        if kind is None:
+        if kind is None:  # dropped: counted, logged at most once a second, never written
             self.unknown += 1
+            self.dropped.reject("key", key[:200], now)
             return Filed(key, payload, None, None, None, log_time, pub)
         try:
             msg = parse_message(kind, payload, index, self.validate)
@@ -157,3 +174,8 @@ class RecorderCore(CoreBase):
     def stats(self) -> dict:
         return {"malformed": self.malformed.total, "malformed_by_reason": self.malformed.by_reason,
                 "unknown_keys": self.unknown}
+
+    def flush(self) -> None:
+        """Log the rejections not logged yet (at the end of a run)."""
+        self.malformed.flush()
+        self.dropped.flush()

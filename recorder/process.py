@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             rec.finish()
         finally:
-            core.malformed.flush()
+            core.flush()
             emit_stats(rec.stats(time.monotonic() - t0))
             bus.close()
     return 3 if rec.recording.file_error else 0

@@ -1,10 +1,10 @@
 """What a recorder writes: the MCAP (every payload verbatim), the derived Foxglove scene and the live Rerun view.
 
 :class:`Recording` takes the :class:`recorder.core.Filed` messages of a
-:class:`recorder.core.RecorderCore` and writes them: one MCAP channel per key
-with its kind's protobuf schema (log_time = receive time, publish_time = sim
-time, sequence = per-channel count), every ``scene_every``-th tick a
-``foxglove.SceneUpdate`` on ``/scene``, and the entities of
+:class:`recorder.core.RecorderCore` and writes them: one MCAP channel per message key
+(at most :data:`recorder.core.MAX_KEYS`; a key of no kind is dropped) with its kind's
+protobuf schema (log_time = receive time, publish_time = sim time, sequence = per-channel count),
+every ``scene_every``-th tick a ``foxglove.SceneUpdate`` on ``/scene``, and the entities of
 :mod:`recorder.rerun_view` when a live stream is open.  A full disk stops the
 file (the chunks written before stay readable) and a failing viewer stops the
 stream; neither stops the other.  The recorder process and an in-process run
@@ -57,7 +57,13 @@ class Recording:
         return info
 
     def write(self, filed: Filed, now: float) -> None:
-        """File one message: the MCAP, then the scene and the view (whose failures never stop the file)."""
+        """File one message: the MCAP, then the scene and the view (whose failures never stop the file).
+
+        A message of no kind (a key that is no message key of this robot, counted by the core) is dropped:
+        the channels, and the stats that list them, hold only the keys a robot can have.
+        """
+        if filed.kind is None:
+            return
         info = self.channels.get(filed.key) or self._channel(filed)
         if self.mcap is not None:
             try:
@@ -169,3 +175,4 @@ class RecordingNode(RecorderCore):
 
     def close(self) -> None:
         self.recording.finish(self.last_ns + 1)
+        self.flush()

@@ -36,8 +36,9 @@ import numpy as np
 import rerun as rr
 
 from bus_config.node.text import apart
-from bus_config.wire.codec import waypoints_from_event
+from bus_config.wire.codec import BadMessage
 from bus_config.wire.keys import MAX_SEGMENTS
+from bus_config.wire.waypoints import Announcements, Part
 from plant.kinematics import (
     arc_points,
     chord_lengths,
@@ -149,7 +150,8 @@ def close_stream(rec: rr.RecordingStream, timeout: float = CLOSE_TIMEOUT) -> Non
         raise StreamNotClosedError(f"the Rerun stream did not take its last data: {' '.join(str(failed[0]).split())}")
 
 
-def _event_text(msg: Any) -> str:
+def _event_text(msg: Any, part: Part | None = None) -> str:
+    """The event's line in the log; ``part``: a waypoints event's part as taken (its JSON is not parsed again)."""
     detail = msg.detail
     if msg.kind == "limit":
         try:
@@ -160,12 +162,8 @@ def _event_text(msg: Any) -> str:
             detail = f"{d['limit']} {value} {unit}, {side} its limit {bound} {unit}"
         except (ValueError, KeyError, TypeError):
             pass
-    if msg.kind == "waypoints":
-        try:
-            d = json.loads(detail)
-            detail = f"{len(d['waypoints'])} waypoint(s)" + (f" from {d['start']}" if d.get("start") else "")
-        except (ValueError, KeyError, TypeError):
-            pass
+    if part is not None:
+        detail = f"{len(part.points)} waypoint(s)" + (f" from {part.start}" if part.start else "")
     seg = f" seg{msg.segment}" if msg.segment else ""
     return f"[{msg.source}] {msg.kind}{seg}: {detail}" if detail else f"[{msg.source}] {msg.kind}{seg}"
 
@@ -234,7 +232,9 @@ class RerunView:
         self._newest_frame = -1
         self._fill_p: dict[int, list[float]] = {}
         self._fill_rel: dict[int, list[float]] = {}
-        self._waypoints: list[list[float]] | None = None
+        self._announced = Announcements()  # the waypoints events' list, put together in place
+        self._waypoints: list[list[float]] | None = None  # the list drawn (the announced one, not a copy)
+        self.waypoints_refused: dict[str, int] = {}  # waypoints parts refused, per reason
         self._active: int | None = None
         self._pending_terms: list[tuple[int, float, int]] = []
         self._static_done = False
@@ -312,25 +312,30 @@ class RerunView:
             if msg.sim_time:
                 self._note_time(msg.tick, msg.sim_time)
             t = msg.sim_time or self._time(msg.tick)
-            self._events.add(msg.tick, t, _event_text(msg))
+            part = self._take_waypoints(msg.tick, t, msg.detail) if msg.kind == "waypoints" else None
+            self._events.add(msg.tick, t, _event_text(msg, part))
             self._levels.append("WARN" if msg.kind in WARN_KINDS else "INFO")
             self.limits.note(msg)
-            if msg.kind == "waypoints" and not self._known_waypoints(msg.detail):
-                self._waypoints = waypoints_from_event(msg.detail, self._waypoints)
-                if self._waypoints:
-                    self._waypoint_rows.add(msg.tick, t, [list(w) for w in self._waypoints])
-                    self._active = None  # a new list: log the target again
-                    self._resolve_targets()
 
-    def _known_waypoints(self, detail: str) -> bool:
-        """A leader's repeat of waypoints already drawn (for a recorder that came late): nothing new to log."""
+    def _take_waypoints(self, tick: int, t: float, detail: str) -> Part | None:
+        """A waypoints event's part into the announced list; the list is drawn unless the part is the leader's
+        repeat of what is drawn already (for a recorder that came late).  The list's row is the announced list
+        itself, one row while its parts come (sent as it then is at the next flush): no copy per part."""
         try:
-            d = json.loads(detail)
-            start, pts = int(d.get("start", 0)), [[float(c) for c in w] for w in d["waypoints"]]
-        except (ValueError, KeyError, TypeError, AttributeError):
-            return False
-        known = self._waypoints
-        return bool(d.get("repeated")) and known is not None and known[start:start + len(pts)] == pts
+            taken = self._announced.take(detail)
+        except BadMessage as exc:
+            self.waypoints_refused[exc.reason] = self.waypoints_refused.get(exc.reason, 0) + 1
+            return None
+        if taken.part.repeated and taken.same:
+            return taken.part
+        points = self._announced.points
+        rows = self._waypoint_rows
+        if not (rows.values and rows.values[-1] is points):
+            rows.add(tick, t, points)
+        self._waypoints = points
+        self._active = None  # a new list: log the target again
+        self._resolve_targets()
+        return taken.part
 
     def add_all(self, messages: Iterable[tuple[str, Any]]) -> None:
         """:meth:`add` for ``(kind, message)`` pairs."""

@@ -21,10 +21,11 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from google.protobuf import descriptor_pb2
 
-from bus_config.wire.codec import BadMessage, check_rotation, waypoints_from_event
+from bus_config.wire.codec import BadMessage, check_rotation
 from bus_config.wire.keys import (
     MAX_SEGMENTS,  # scenes (and the Rerun view) draw no more: a message claiming more is hostile
 )
+from bus_config.wire.waypoints import Announcements
 from plant.kinematics import arc_points, rotations_from_relative
 
 #: Scenes draw only sim times a scene's timestamp can hold (s; about 3000 years).
@@ -133,8 +134,14 @@ class SceneBuilder:
         self.emitted: int | None = None
         self.tip: np.ndarray | None = None
         self.active = 0
-        self.waypoints: list[list[float]] | None = None
+        self.announced = Announcements()  # the waypoints events' list, put together in place
+        self.refused: dict[str, int] = {}  # waypoints parts refused, per reason
         self.scenes = 0
+
+    @property
+    def waypoints(self) -> list[list[float]] | None:
+        """The announced waypoint list as received so far (None: none heard)."""
+        return self.announced.points or None
 
     def add(self, kind: str, msg: Any) -> tuple[int, float, bytes] | None:
         """Feed one message; returns ``(tick, sim_time, SceneUpdate bytes)`` when a scene is due."""
@@ -160,7 +167,10 @@ class SceneBuilder:
             if msg.stage == 0:
                 self.active = int(msg.waypoint)
         elif kind == "event" and msg.kind == "waypoints":
-            self.waypoints = waypoints_from_event(msg.detail, self.waypoints)
+            try:
+                self.announced.take(msg.detail)
+            except BadMessage as exc:
+                self.refused[exc.reason] = self.refused.get(exc.reason, 0) + 1
         return None
 
     def _emit(self) -> tuple[int, float, bytes] | None:

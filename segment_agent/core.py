@@ -62,7 +62,7 @@ class AgentCore(CoreBase):
         self.k_event, self.k_term, self.k_leader = self.keys.event(), self.keys.term(), self.keys.leader_alive()
         self.k_recorder = self.keys.recorder_alive()
         self.rejects = RejectCounter(self.log, name=f"seg{index} rejected")
-        self.guard = TickGuard(max_ahead=D.MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=D.RESYNC_AFTER,
+        self.guard = TickGuard(max_ahead=D.MAX_AHEAD, max_stage=D.MAX_STAGE, resync_after=D.RESYNC_AFTER,
                                restart_after=D.RESTART_AFTER)
         self.subscriptions: list[str] = []
         self.state_keys: dict[str, int] = {}  # a neighbour's state key -> its index
@@ -309,10 +309,30 @@ class AgentCore(CoreBase):
         it jumped from that neighbour's last one (both were frozen, or their messages dropped meanwhile)."""
         return self.round is not None and tick >= self.round[0] - 1
 
+    def _new_round(self, source: Any, msg: Any, seen: dict, now: float) -> bool:
+        """Whether a neighbour's state or the term is of a round this agent may still use (else it is dropped);
+        BadMessage ``duplicate`` for one it holds, or another reason for one it refuses.
+
+        Lockstep keeps each round apart (``seen``: the buffered rounds): a round this agent has left is of no
+        use (a restarted neighbour's first states may be of any tick); any other round within ``_check_ahead``
+        is taken, so that a forged round ahead (a stage the run does not have) takes only its own place and the
+        genuine rounds before it still come in.  Realtime takes only what is newer than the source's newest.
+        """
+        if self.mode != "lockstep":
+            self.guard.check(source, msg.tick, msg.stage, now, vouched=self._vouched(msg.tick))
+            return True
+        round_ = (msg.tick, msg.stage)
+        if msg.stage > D.MAX_STAGE:
+            raise BadMessage("range", f"{source}: stage {msg.stage} above {D.MAX_STAGE}")
+        if round_ in seen:
+            raise BadMessage("duplicate", f"{source}: tick {msg.tick} stage {msg.stage} seen already")
+        return self.round is None or round_ >= self.round
+
     def _on_state(self, j: int, msg: Any, now: float) -> Outputs:
         self._check_ahead(f"state {j}", msg.tick)
         try:
-            self.guard.check(("state", j), msg.tick, msg.stage, now, vouched=self._vouched(msg.tick))
+            if not self._new_round(("state", j), msg, self.buffered[j], now):
+                return []
         except BadMessage as exc:
             if exc.reason != "duplicate":
                 raise
@@ -378,7 +398,8 @@ class AgentCore(CoreBase):
         if msg.index != self.i:
             return []  # meant for another segment (failover elsewhere)
         self._check_ahead("term", msg.tick)
-        self.guard.check("term", msg.tick, msg.stage, now, vouched=self._vouched(msg.tick))
+        if not self._new_round("term", msg, self.terms, now):
+            return []
         u = msg.u[:]
         self.latest_term = u
         if self.mode != "lockstep":

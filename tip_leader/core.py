@@ -48,12 +48,13 @@ class LeaderCore(CoreBase):
         self.gain = gain
         self.switcher = Switcher(waypoints, gamma)
         self.rejects = RejectCounter(self.log, name="leader rejected")
-        self.guard = TickGuard(max_ahead=D.MAX_AHEAD, max_stage=codec.MAX_STAGE, resync_after=D.RESYNC_AFTER,
+        self.guard = TickGuard(max_ahead=D.MAX_AHEAD, max_stage=D.MAX_STAGE, resync_after=D.RESYNC_AFTER,
                                restart_after=D.RESTART_AFTER)
         self.last_term: bytes | None = None
         self.last_sent = 0.0
         self.resends = 0
         self.terms_sent = 0
+        self.duplicates = 0  # tips seen already (re-deliveries, the plant's resends)
         self.announced = False  # the waypoint list goes out as an event with the first tip
         self.last_tick, self.last_time = 0, 0.0
 
@@ -78,7 +79,7 @@ class LeaderCore(CoreBase):
             parts = [pts[k : k + step] for k in range(0, len(pts), step)]
             details = [{"waypoints": part, "start": k * step, "total": len(pts), "gain": self.gain, "gamma": sw.gamma,
                         **({"repeated": True} if repeated else {})} for k, part in enumerate(parts)]
-            if step == 1 or all(len(json.dumps(d, separators=(",", ":"))) <= codec.MAX_STRING for d in details):
+            if step == 1 or all(len(json.dumps(d, separators=(",", ":"))) <= D.MAX_STRING for d in details):
                 break
             step = max(1, step // 2)
         self.announced = True
@@ -111,7 +112,9 @@ class LeaderCore(CoreBase):
             raise BadMessage("key", f"nothing of the leader's arrives on {key[:80]}")
         except (BadMessage, WaypointError) as exc:
             reason = exc.reason if isinstance(exc, BadMessage) else "target"
-            if reason != "duplicate":
+            if reason == "duplicate":  # a re-delivery, or the plant's tip sent again: counted, not logged
+                self.duplicates += 1
+            else:
                 self.rejects.reject(reason, str(exc), now)
             return []
 
@@ -140,12 +143,11 @@ class LeaderCore(CoreBase):
                                          "of": len(sw.waypoints)}))
         error = tip_error_floats(tip, sw.target_floats)
         u = leader_term_floats(r_end, error, self.gain)
-        end = msg.end_index or msg.segments
-        if end < 1:
-            raise BadMessage("index", f"tip {msg.tick}: names no end segment (segments {msg.segments})")
+        end = msg.end_index or msg.segments  # the codec holds it to 1..segments
         norm = error_norm_floats(error)
-        if not (all(map(math.isfinite, u)) and math.isfinite(norm)):  # a tip so far off that the term overflows
-            raise BadMessage("nonfinite", f"tip {msg.tick}: the term overflows; none sent")
+        if not (max(map(abs, u)) <= D.MAX_CMD_RATE and math.isfinite(norm)):  # no agent could take it
+            raise BadMessage("range", f"tip {msg.tick}: the term {max(map(abs, u)):.3g} is beyond a command's limit "
+                                      f"({D.MAX_CMD_RATE:g}); none sent")
         self.last_term = codec.encode_term(msg.tick, msg.stage, end, u, sw.active, norm)
         outs.append(Publish(self.k_term, self.last_term))
         self.last_sent = now
@@ -183,5 +185,6 @@ class LeaderCore(CoreBase):
         return [Publish(self.k_term, self.last_term)]
 
     def stats(self) -> dict:
-        return {"process": "leader", "terms": self.terms_sent, "rejected": self.rejects.total,
-                "rejected_by_reason": self.rejects.by_reason, "waypoints_reached": self.switcher.reached}
+        return {"process": "leader", "terms": self.terms_sent, "duplicates": self.duplicates,
+                "rejected": self.rejects.total, "rejected_by_reason": self.rejects.by_reason,
+                "waypoints_reached": self.switcher.reached}

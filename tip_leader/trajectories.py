@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from bus_config.defaults import MAX_COORD, MAX_WAYPOINTS  # the one limit of both, the bus's too (cm; points)
+
 Array = np.ndarray
 
-MAX_WAYPOINTS = 100_000
 MAX_FILE_BYTES = 16 * 1024 * 1024
-MAX_COORD = 1.0e6  # cm
 
 BUILTIN = ("asu",)
 

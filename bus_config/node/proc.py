@@ -11,6 +11,8 @@ import sys
 from collections.abc import Callable
 from typing import Any, NoReturn
 
+from bus_config.node.text import strict_json
+
 STOP_GRACE_S = 30.0  # after a stop signal, the kernel ends a process whose shutdown hangs this long
 SELECT_FD_LIMIT = 1024  # FD_SETSIZE: select() takes descriptors below this
 
@@ -137,7 +139,7 @@ def peak_rss_mb(fallback: float) -> float:
 def emit_stats(stats: dict[str, Any]) -> None:
     """Print the process's closing figures, with its CPU and peak RSS, as one ``STATS {json}`` line."""
     stats = {**stats, **resource_usage()}
-    print(STATS_PREFIX + json.dumps(stats, sort_keys=True, default=str), file=sys.stderr, flush=True)
+    print(STATS_PREFIX + strict_json(stats, sort_keys=True, default=str), file=sys.stderr, flush=True)
 
 def parse_stats(text: str) -> dict[str, Any] | None:
     """The last ``STATS`` line of a process's stderr, if any."""

@@ -1,6 +1,28 @@
-"""Lists and numbers written short for a log line, a progress line or a report (pure)."""
+"""Lists and numbers written short for a log line, a progress line or a report, and strict JSON (pure)."""
 
 from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+
+def finite_or_null(obj: Any) -> Any:
+    """``obj`` with every NaN or infinity (in dicts, lists, tuples, arrays) as None: strict JSON has no such numbers."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_null(v) for v in obj]
+    if hasattr(obj, "tolist"):  # a numpy array or scalar
+        return finite_or_null(obj.tolist())
+    return obj
+
+
+def strict_json(obj: Any, **kw: Any) -> str:
+    """``json.dumps`` of ``obj`` as strict JSON (``allow_nan=False``), a non-finite number written as null."""
+    return json.dumps(finite_or_null(obj), allow_nan=False, **kw)
 
 
 def brief_list(items: list[int], most: int = 12) -> str:

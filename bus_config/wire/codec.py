@@ -16,6 +16,18 @@ from typing import TYPE_CHECKING, Any
 
 from google.protobuf.message import Message
 
+from bus_config.defaults import (
+    MAX_CHORD,
+    MAX_CMD_RATE,
+    MAX_COORD,
+    MAX_PAYLOAD,
+    MAX_SEGMENT_LENGTH,
+    MAX_SEGMENTS,
+    MAX_SENDER,
+    MAX_STRING,
+    MAX_WAYPOINTS,
+    ROTATION_TOL,
+)
 from bus_config.wire import concord_pb2 as pb
 from bus_config.wire import keys as _keys
 from bus_config.wire.schema import MESSAGE_TYPES
@@ -25,17 +37,7 @@ if TYPE_CHECKING:  # numpy is imported where arrays are used: an agent's process
 
     ArrayLike = Sequence[float] | np.ndarray
 
-#: Tolerance of the orthonormality and determinant checks on rotations.
-ROTATION_TOL = 1e-6
-#: Longest accepted Event / Control string, in characters.
-MAX_STRING = 4096
-MAX_SENDER = 80  # characters of a target's or control's sender kept in logs and events
-#: Most waypoints a Target may carry.
-MAX_TARGET_POINTS = 100_000
-#: Payloads longer than this are rejected before parsing.
-MAX_PAYLOAD = 8 * MAX_TARGET_POINTS * 3 + 65536
-#: Highest integrator stage of a round: RK4's four evaluations are stages 0..3.
-MAX_STAGE = 3
+MAX_TARGET_POINTS = MAX_WAYPOINTS  # the most waypoints a Target may carry
 
 
 class BadMessage(ValueError):  # noqa: N818 - the name is part of the API
@@ -83,6 +85,12 @@ def _floats(kind: str, name: str, field: list[float], n: int) -> list[float]:
     return field
 
 
+def _bounded(kind: str, name: str, field: list[float], bound: float) -> None:
+    """Every value of ``field`` (finite already) within ``bound`` in magnitude; else BadMessage ``range``."""
+    if max(field) > bound or min(field) < -bound:
+        raise BadMessage("range", f"{kind}.{name} beyond +-{bound:g}: {max(map(abs, field))!r}")
+
+
 def _finite(kind: str, name: str, x: float) -> None:
     if not _isfinite(x):
         raise BadMessage("nonfinite", f"{kind}.{name} is {x!r}")
@@ -97,7 +105,7 @@ def _check_index(kind: str, i: int, index: int | None, max_index: int | None) ->
 
 
 def _validate_sense(msg: Any, index: int | None, max_index: int | None) -> None:
-    _floats("sense", "p", msg.p[:], 3)
+    _bounded("sense", "p", _floats("sense", "p", msg.p[:], 3), MAX_CHORD)
     rel = _floats("sense", "rel", msg.rel[:], 9)
     _finite("sense", "sim_time", msg.sim_time)
     check_rotation("sense", "rel", rel)
@@ -110,7 +118,7 @@ def _validate_sense(msg: Any, index: int | None, max_index: int | None) -> None:
 
 
 def _validate_state(msg: Any, index: int | None, max_index: int | None) -> None:
-    _floats("state", "p", msg.p[:], 3)
+    _bounded("state", "p", _floats("state", "p", msg.p[:], 3), MAX_CHORD)
     rel = _floats("state", "rel", msg.rel[:], 9)
     _finite("state", "relay", msg.relay)
     check_rotation("state", "rel", rel)
@@ -132,7 +140,7 @@ def _validate_cmd(msg: Any, index: int | None, max_index: int | None) -> None:
 
 
 def _validate_term(msg: Any, index: int | None, max_index: int | None) -> None:
-    _floats("term", "u", msg.u[:], 3)
+    _bounded("term", "u", _floats("term", "u", msg.u[:], 3), MAX_CMD_RATE)
     _finite("term", "error", msg.error)
     _check_index("term", msg.index, index, max_index)
     if msg.error < 0.0:
@@ -140,10 +148,14 @@ def _validate_term(msg: Any, index: int | None, max_index: int | None) -> None:
 
 
 def _validate_tip(msg: Any, index: int | None, max_index: int | None) -> None:
-    _floats("tip", "tip", msg.tip[:], 3)
+    tip = _floats("tip", "tip", msg.tip[:], 3)
     r_end = _floats("tip", "r_end", msg.r_end[:], 9)
     _finite("tip", "sim_time", msg.sim_time)
     check_rotation("tip", "r_end", r_end)
+    n = msg.segments
+    if not 1 <= n <= MAX_SEGMENTS or msg.end_index > n:
+        raise BadMessage("index", f"tip: end segment {msg.end_index} of {n} segments (1..{MAX_SEGMENTS})")
+    _bounded("tip", "tip", tip, MAX_COORD + n * MAX_SEGMENT_LENGTH)
 
 
 def _validate_target(msg: Any, index: int | None, max_index: int | None) -> None:
@@ -410,19 +422,6 @@ def sender_name(sender: str) -> str:
     """A target's or control's ``sender`` as logs and events carry it: its first ``MAX_SENDER`` characters, each
     unprintable one as ``?`` (the field is any string up to ``MAX_STRING``; an event must stay valid)."""
     return "".join(c if c.isprintable() else "?" for c in sender[:MAX_SENDER])
-
-
-def waypoints_from_event(detail: str, current: list[list[float]] | None = None) -> list[list[float]] | None:
-    """The waypoint list of a leader ``waypoints`` event (parts with ``start`` > 0 extend ``current``)."""
-    try:
-        d = json.loads(detail)
-        pts = [[float(c) for c in w] for w in d["waypoints"]]
-        start = int(d.get("start", 0))
-    except (ValueError, KeyError, TypeError):
-        return current
-    if start == 0 or current is None:
-        return pts
-    return current[:start] + pts
 
 
 def encode(msg: Message) -> bytes:

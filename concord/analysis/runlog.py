@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from bus_config.defaults import MAX_CMD_RATE
-from bus_config.wire.codec import waypoints_from_event
+from bus_config.wire.codec import BadMessage
+from bus_config.wire.waypoints import Announcements
 from concord.analysis.series import LimitBroken, Series
 from plant.integrators import step
 from plant.kinematics import (
@@ -162,25 +163,24 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
         raise ValueError(f"{path}: {why}")
     config: dict[str, Any] = {}
     start: dict[str, Any] = {}
-    wp_list: list[list[float]] | None = None
-    gain = gamma = None
+    announced = Announcements()  # the waypoints events' list, put together in place
     for ev in events:
         if ev.kind == "config" and not config:
             config = _json(ev.detail)
         elif ev.kind == "start" and not start:
             start = _json(ev.detail)
         elif ev.kind == "waypoints":
-            wp_list = waypoints_from_event(ev.detail, wp_list)
-            d = _json(ev.detail)
-            gain = d.get("gain", gain)
-            gamma = d.get("gamma", gamma)
+            try:
+                announced.take(ev.detail)
+            except BadMessage:
+                pass  # a part that neither starts nor continues the list, or is no list of points
     T = max(tips)
     dt = start.get("dt") or config.get("dt")
     if not dt:
         later = [t for t in tip_time if t > 0]
         dt = tip_time[later[0]] / later[0] if later else 1.0
-    gain = float(gain if gain is not None else config.get("gain", float("nan")))
-    gamma = float(gamma if gamma is not None else config.get("gamma", float("nan")))
+    gain = announced.gain if announced.gain is not None else float(config.get("gain", float("nan")))
+    gamma = announced.gamma if announced.gamma is not None else float(config.get("gamma", float("nan")))
     integrator = str(start.get("integrator") or config.get("integrator") or "euler")
     mode = str(start.get("mode") or config.get("mode") or "lockstep")
     n = segments
@@ -218,8 +218,8 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
             P[T], R[T] = final
             REL[T] = relative_rotations(R[T])
             final_from_cmds = True
-    if wp_list:
-        waypoints = np.array(wp_list, dtype=float).reshape(-1, 3)
+    if announced.points:
+        waypoints = np.array(announced.points, dtype=float).reshape(-1, 3)
     elif config.get("target") is not None:
         waypoints = np.array([config["target"]], dtype=float).reshape(-1, 3)
     else:

@@ -10,12 +10,13 @@ and ``bend_limit`` (NaN: none), and the limits broken, ``limit_ticks``, ``limit_
 
 from __future__ import annotations
 
-import json
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from bus_config.node.text import strict_json
 
 Array = np.ndarray
 
@@ -75,7 +76,7 @@ def write_series(out: Path, result, summary: dict) -> None:  # result: concord.s
         controller=np.array(cfg.controller),
         **_shape_arrays(result),
     )
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "summary.json").write_text(strict_json(summary, indent=1))
 
 
 def _shape_arrays(result) -> dict[str, Array]:  # result: concord.sim.SimResult

@@ -31,10 +31,11 @@ from bus_config.defaults import (
 )
 from bus_config.node.files import in_use, keep_earlier
 from bus_config.node.proc import exit_process
-from bus_config.node.text import apart
+from bus_config.node.text import apart, strict_json
 from concord.cli.entry import print_run_end, stopped_early
 from concord.cli.outputs import (
     RERUN_URL_SCHEMES,
+    check_display,
     check_rerun_target,
     kind_of,
     path_arg,
@@ -298,7 +299,7 @@ def _print_summary(summary: dict, as_json: bool) -> None:
     lines.extend(f"next: {step}" for step in summary.get("next") or [])
     print("\n".join(lines))
     if as_json:
-        print(json.dumps(_nonfinite_as_null(summary), allow_nan=False, default=_json_default))
+        print(strict_json(summary, default=_json_default))
 
 
 def _shape_lines(summary: dict) -> list[str]:
@@ -312,10 +313,16 @@ def _shape_lines(summary: dict) -> list[str]:
     lines = [f"{shape}: largest junction angle {summary['max_junction_angle']:.3g} rad, "
              f"bends up to {summary['max_bend']:.3g} rad, {'arc lengths' if pcc else 'chords'} {lo:.3g} to {hi:.3g} cm"]
     first = summary.get("first_violation")
-    if first:
+    if first:  # the paper's plant moves chords and frames with no limits: it is watched, not held
         value, bound = apart(first["value"], first["bound"])
-        lines.append(f"robot limits broken {summary['limit_violations']} time(s); first at tick {first['tick']}: "
-                     f"segment {first['segment']} {first['limit']} {value} (limit {bound})")
+        lines.append(f"past the robot's limits {summary['limit_violations']} time(s) (a segment going past one; "
+                     f"this plant is not held at them); first at tick {first['tick']}: segment {first['segment']} "
+                     f"{first['limit']} {value} (limit {bound})")
+    stop = summary.get("first_stop")
+    if stop:  # a PCC plant holds an arc at its stops: the law's command is then not what the arc does
+        asked, bound = apart(stop["asked"], stop["bound"])
+        lines.append(f"held at its stops {summary['stops_held']} segment-tick(s); first at tick {stop['tick']}: "
+                     f"segment {stop['segment']} {stop['limit']} asked {asked} (stop {bound})")
     return lines
 
 
@@ -389,19 +396,6 @@ def _run_lines(summary: dict) -> list[str]:
     elif summary.get("mcap"):
         lines.append(f"recorded {summary['mcap']}")
     return lines
-
-
-def _nonfinite_as_null(obj: object) -> object:
-    """The summary with every NaN or infinity as None: strict JSON has no such numbers."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _nonfinite_as_null(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_nonfinite_as_null(v) for v in obj]
-    if hasattr(obj, "tolist"):
-        return _nonfinite_as_null(obj.tolist())
-    return obj
 
 
 def _json_default(obj: object) -> object:
@@ -502,10 +496,11 @@ def cmd_up(args: argparse.Namespace) -> int:
         robot = validate_robot(args.robot)
     except ValueError as exc:
         raise ConfigError(f"--robot: {exc}") from None
-    for name in ("cmd_timeout", "stale", "start_timeout"):
+    for name in ("cmd_timeout", "stale", "start_timeout"):  # the processes' one rule (bounds included)
         value = getattr(args, name)
-        if value is not None and not (math.isfinite(value) and value > 0):
-            raise ConfigError(f"--{name.replace('_', '-')}: must be a finite number > 0")
+        problem = None if value is None else param_problem(name, value)
+        if problem:
+            raise ConfigError(f"--{name.replace('_', '-')}: {problem}, got {value:g}")
     check_distributed(cfg)
     args.rt_priority = check_rt_priority("--rt-priority", args.rt_priority)
     args.cmd_timeout = CMD_TIMEOUT if args.cmd_timeout is None else args.cmd_timeout
@@ -568,6 +563,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     if not claim_run_dir(run_dir):
         raise ConfigError(f"--run-dir: {run_dir} was taken by another run just now (its pids.json); "
                           "give a new directory")
+    for flag, path in (("--record", record), ("--rerun", rerun_file)):  # an earlier file there is kept, renamed
+        if path is not None:
+            _keep_earlier(flag, path)
     launcher = Launcher(cfg, waypoints, Launch(**secure, run_dir=run_dir, robot=robot, cmd_timeout=args.cmd_timeout,
                                                start_timeout=args.start_timeout, rt_priority=args.rt_priority,
                                                stale=args.stale, progress=sys.stdout.isatty(),
@@ -643,7 +641,8 @@ def _run_goal(cfg: RunConfig, waypoints: object) -> str:
     wp = list(waypoints)  # type: ignore[call-overload]
     goal = (f"to ({', '.join(f'{c:g}' for c in wp[0])}) cm" if len(wp) == 1 else
             f"along {cfg.trajectory or 'a trajectory'} ({len(wp)} waypoints)")
-    return f"{cfg.segments} segments {goal}, K {cfg.gain:g} 1/s, {cfg.mode}, {cfg.shape} shapes"
+    segments = f"{cfg.segments} segment{'s' if cfg.segments != 1 else ''}"
+    return f"{segments} {goal}, K {cfg.gain:g} 1/s, {cfg.mode}, {cfg.shape} shapes"
 
 
 def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None) -> list[str]:
@@ -820,6 +819,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         target = args.connect
     elif args.spawn:
         target = "spawn"
+        check_display("--spawn")
     else:
         out = check_rerun_target("save:" + (args.save or str(path.with_suffix(".rrd"))), "--save")
         assert out is not None
@@ -1063,7 +1063,7 @@ def cmd_gains(args: argparse.Namespace) -> int:
         if len(bound.dwells) > 1:
             print("dwell per waypoint (eq. 37) at the bound: " + ", ".join(f"{d:.3g}" for d in bound.dwells) + " s")
     if args.json:
-        print(json.dumps(_nonfinite_as_null(out), allow_nan=False, default=_json_default))
+        print(strict_json(out, default=_json_default))
     return EXIT_OK if bound.gain is not None else EXIT_NOT_CONVERGED
 
 

@@ -6,6 +6,8 @@ import argparse
 import os
 import socket
 import stat
+import sys
+from collections.abc import Mapping
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -31,6 +33,9 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
     if target == "serve" or target.startswith("serve:"):
         web_port(flag, target)
         return None
+    if target == "spawn":
+        check_display(f"{flag} spawn")
+        return None
     if target != "spawn" and not target.startswith(("save:", *RERUN_URL_SCHEMES)) \
             and not target.endswith(".rrd"):
         raise ConfigError(f"{flag}: {target!r}: use spawn, serve[:PORT], save:PATH or rerun+http://HOST:PORT/proxy")
@@ -46,6 +51,16 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
             raise ConfigError(f"{flag}: {target!r}: a Rerun URL ends in /proxy, e.g. rerun+http://127.0.0.1:9876/proxy")
         check_answers(flag, target)
     return None
+
+
+def check_display(flag: str, env: Mapping[str, str] | None = None, platform: str | None = None) -> None:
+    """A viewer spawned on Linux needs a display (X11's DISPLAY or Wayland's); without one it fails some 10 s
+    into the run, in lines of the viewer's own logs."""
+    env = os.environ if env is None else env
+    if (platform or sys.platform).startswith("linux") and not (env.get("DISPLAY") or env.get("WAYLAND_DISPLAY")
+                                                               or env.get("WAYLAND_SOCKET")):
+        raise ConfigError(f"{flag}: no display here (DISPLAY and WAYLAND_DISPLAY are unset); serve a web viewer "
+                          "(up --rerun serve) or save a file (up --rerun save:PATH, replay --save)")
 
 
 def web_port(flag: str, target: str) -> int | None:

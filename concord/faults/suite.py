@@ -422,6 +422,7 @@ def delay_margin(segments: int = 5, lo: float = 0.05, hi: float = 0.30, steps: i
         "model_margin_sim_s": model["sim_s"],
         "theory_tau_star_s": delay_margin_theory(segments),
         "lambda_max": path_laplacian_lambda_max(segments),
+        "run_root": None if root is None else str(root),  # the runs' directories (a temporary one unless given)
     }
 
 
@@ -437,4 +438,6 @@ def format_delay_margin(result: dict) -> list[str]:
               f"characteristic equation: {model['sim_s']:.4f} s (first unstable at {model['ticks']} ticks of "
               f"command lag; root moduli {model['radius_below']:.5f} below it, {model['radius_at']:.5f} at it)",
               f"theory tau* = pi / (2 lambda_max) = {result['theory_tau_star_s']:.4f} s (every term delayed alike)"]
+    if result.get("run_root"):
+        lines.append(f"the runs: {result['run_root']}")
     return lines

@@ -38,7 +38,7 @@ from bus_config.node.proc import parse_stats
 from bus_config.node.text import brief_list
 from bus_config.transport.session import free_port, listening, socket_dir, unix_endpoint
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
-from concord.config import RunConfig
+from concord.config import RunConfig, config_event_detail
 from concord.sim.pcc import pcc_fields
 
 
@@ -355,14 +355,17 @@ class Launcher:
         self.announce_config()
         return rec
 
+    def config_detail(self) -> dict:
+        """The detail of the run's ``config`` event (``concord.config.config_event_detail``)."""
+        return config_event_detail(self.cfg, robot=self.opts.robot, cmd_timeout=self.opts.cmd_timeout,
+                                   stale=self.opts.stale, record=self.opts.record, source="concord up")
+
     def announce_config(self) -> None:
         """Publish the run configuration as an ``event`` of kind ``config`` (the recorder files it)."""
         from bus_config.transport.bus import Bus
         from bus_config.wire import codec
 
-        detail = {**self.cfg.to_dict(), "robot": self.opts.robot, "cmd_timeout": self.opts.cmd_timeout,
-                  "stale": self.opts.stale, "ticks": self.cfg.ticks, "initial_length": self.cfg.initial_length,
-                  "record": str(self.opts.record) if self.opts.record else None, "source": "concord up"}
+        detail = self.config_detail()
         with Bus.open(self.monitor_profile, listen=self.own_listen("launcher-config"), connect=[self.endpoint],
                       robot=self.opts.robot, name="launcher") as bus:
             pub = bus.publisher(bus.keys.event())
@@ -735,19 +738,26 @@ class Launcher:
 
 def target_changes(events: list[tuple[int, object]]) -> list[dict]:
     """The targets the leader took over the bus during the run, each as its ``target`` event and the waypoint
-    list its next ``waypoints`` events carried: ``{"tick", "sim_time", "waypoints": [[x, y, z], ...]}``."""
-    from bus_config.wire.codec import waypoints_from_event
+    list its next ``waypoints`` events carried: ``{"tick", "sim_time", "waypoints": [[x, y, z], ...]}``.
+    Each change's list is put together in place (bus_config/wire/waypoints.py); a part it refuses is left out."""
+    from bus_config.wire.codec import BadMessage
+    from bus_config.wire.waypoints import Announcements
 
-    changes: list[dict] = []
+    changes: list[tuple[dict, Announcements]] = []
     for _t, ev in sorted(events, key=lambda item: item[0]):
         if ev.source != "leader":  # type: ignore[attr-defined]
             continue
         if ev.kind == "target":  # type: ignore[attr-defined]
-            changes.append({"tick": ev.tick, "sim_time": ev.sim_time, "waypoints": None,  # type: ignore[attr-defined]
-                            "sender": _detail(ev).get("sender", "")})
+            changes.append(({"tick": ev.tick, "sim_time": ev.sim_time, "waypoints": None,  # type: ignore[attr-defined]
+                             "sender": _detail(ev).get("sender", "")}, Announcements()))
         elif ev.kind == "waypoints" and changes and '"repeated"' not in ev.detail:  # type: ignore[attr-defined]
-            changes[-1]["waypoints"] = waypoints_from_event(ev.detail, changes[-1]["waypoints"])  # type: ignore
-    return [c for c in changes if c["waypoints"]]
+            try:
+                changes[-1][1].take(ev.detail)  # type: ignore[attr-defined]
+            except BadMessage:
+                pass
+    for change, announced in changes:
+        change["waypoints"] = announced.points or None
+    return [change for change, _announced in changes if change["waypoints"]]
 
 
 def _detail(ev: object) -> dict:
@@ -783,9 +793,9 @@ class ProgressView:
     """What the progress line says, from what the monitor session hears: the plant's tips (its tick, over the
     monitor's own link to the plant), the leader's terms (``|E|`` and the waypoint) and the plant's events: a
     ``stale`` segment is held still (no command within the timeout) until its ``rejoin``, ``join`` or ``death``.
-    A segment held within the last ``D.HELD_WINDOW`` s is named too, so that one held at every round and back at
-    the next (a pair of agents whose link never came up) shows.  No bus, no clock and no lock: ``now`` is passed
-    in, and :class:`Progress` feeds it one input at a time."""
+    A segment back since a hold within the last ``D.HELD_WINDOW`` s is named as held lately, so that one held
+    at every round and back at the next (a pair of agents whose link never came up) shows.  No bus, no clock and
+    no lock: ``now`` is passed in, and :class:`Progress` feeds it one input at a time."""
 
     def __init__(self, dt: float, duration: float, waypoints: int = 1, plant_log: str = "the plant's log") -> None:
         self.dt, self.duration, self.waypoints, self.plant_log = dt, duration, waypoints, plant_log
@@ -814,16 +824,19 @@ class ProgressView:
         """How much of the run's sim time has passed, 0..1."""
         return min(1.0, max(self.tick, 0) * self.dt / self.duration) if self.duration > 0 else 1.0
 
-    def held_now(self, now: float) -> list[int]:
-        """The segments held still now or within the last ``D.HELD_WINDOW`` s."""
-        return sorted(self.silent | {i for i, at in self.held.items() if now - at <= D.HELD_WINDOW})
+    def held_now(self, now: float) -> tuple[list[int], list[int]]:
+        """The segments held still now, and those back since a hold within the last ``D.HELD_WINDOW`` s."""
+        lately = {i for i, at in self.held.items() if now - at <= D.HELD_WINDOW} - self.silent
+        return sorted(self.silent), sorted(lately)
 
     def line(self, now: float) -> str:
         """``tick 1200  t 12.00/40 s  held still: segment 3  |E| 1.2e-01 cm  waypoint 3/50`` (what matters
-        first: a terminal's bar is cut at its width)."""
+        first: a terminal's bar is cut at its width); a segment back since a hold of the last ``HELD_WINDOW`` s
+        as ``held lately: segment 4``."""
         t = max(self.tick, 0) * self.dt
-        held = self.held_now(now)
-        still = f"  held still: segment{'s' if len(held) > 1 else ''} {brief_list(held)[1:-1]}" if held else ""
+        still = "".join(f"  {what}: segment{'s' if len(which) > 1 else ''} {brief_list(which)[1:-1]}"
+                        for what, which in zip(("held still", "held lately"), self.held_now(now), strict=True)
+                        if which)
         if self.tick < 0:
             started = "waiting for the plant's first tick"
         elif not self.term_heard:

@@ -23,7 +23,7 @@ from bus_config.transport.loopback import Loopback
 from bus_config.wire import codec
 from bus_config.wire.keys import Keys
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
-from concord.config import RunConfig
+from concord.config import RunConfig, config_event_detail
 from concord.sim.pcc import pcc_fields
 from plant.core import PlantSettings
 from plant.pcc_core import make_plant
@@ -89,11 +89,15 @@ class LoopbackRun:
                          shape_gain=cfg.shape_gain if cfg.shape == "continuous" else 0.0,
                          realise=cfg.realise if cfg.plant == "pcc" else "")
 
+    def config_detail(self) -> dict:
+        """The detail of the run's ``config`` event, built as ``concord up`` builds it (with the plant's timing)."""
+        s = self.plant.s
+        return config_event_detail(self.cfg, robot=self.robot, cmd_timeout=s.cmd_timeout, stale=s.stale,
+                                   record=self.record, source="concord sim")
+
     def announce_config(self) -> None:
         """The run's configuration as an ``event`` of kind ``config``, as ``concord up`` announces it."""
-        cfg = self.cfg
-        detail = {**cfg.to_dict(), "robot": self.robot, "ticks": cfg.ticks, "initial_length": cfg.initial_length,
-                  "source": "concord sim"}
+        detail = self.config_detail()
         self.bus.publish(self.keys.event(), codec.encode_event("config", "sim", detail=detail), sender="sim")
 
     # ------------------------------------------------------------------ faults, by tick

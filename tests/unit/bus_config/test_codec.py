@@ -21,6 +21,7 @@ from google.protobuf.message import Message
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bus_config import defaults as D
 from bus_config.wire import codec
 from bus_config.wire import concord_pb2 as pb
 from bus_config.wire.codec import BadMessage
@@ -125,6 +126,15 @@ def message_rules(kind: str, msg: Message, index: int | None, max_index: int | N
             broken.add("index")
     if kind == "term" and msg.error < 0:
         broken.add("value")
+    # magnitudes no genuine run sends: a chord past a target's reach and a segment, a term past the command limit,
+    # a tip past a target's reach and every segment; a tip's count of segments and its end among them
+    bounds = {"sense": ("p", D.MAX_CHORD), "state": ("p", D.MAX_CHORD), "term": ("u", D.MAX_CMD_RATE),
+              "tip": ("tip", D.MAX_COORD + msg.segments * D.MAX_SEGMENT_LENGTH) if kind == "tip" else None}
+    name, bound = bounds.get(kind) or (None, 0.0)
+    if name is not None and any(math.isfinite(x) and abs(x) > bound for x in getattr(msg, name)):
+        broken.add("range")
+    if kind == "tip" and not (1 <= msg.segments <= D.MAX_SEGMENTS and msg.end_index <= msg.segments):
+        broken.add("index")
     if kind == "target":
         n = len(msg.points)
         if n == 0 or n % 3 or n > 3 * codec.MAX_TARGET_POINTS:
@@ -169,6 +179,10 @@ any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
 ticks = st.integers(min_value=0, max_value=2**64 - 1)
 stages = st.integers(min_value=0, max_value=2**32 - 1)
 indices = st.integers(min_value=1, max_value=64)
+chords = st.floats(min_value=-D.MAX_CHORD, max_value=D.MAX_CHORD, width=64)  # what a sense or state may carry
+rates = st.floats(min_value=-D.MAX_CMD_RATE, max_value=D.MAX_CMD_RATE, width=64)  # a term's
+tips = st.floats(min_value=-D.MAX_COORD - 64 * D.MAX_SEGMENT_LENGTH, max_value=D.MAX_COORD + 64 * D.MAX_SEGMENT_LENGTH,
+                 width=64)  # a tip of at least 64 segments
 
 
 def arrays(n: int, elements: st.SearchStrategy[float] = finite) -> st.SearchStrategy[np.ndarray]:
@@ -190,7 +204,7 @@ def rotations(draw: st.DrawFn) -> np.ndarray:
     ])
 
 
-@given(tick=ticks, stage=stages, index=indices, t=finite, p=arrays(3), rel=rotations(), flags=st.lists(
+@given(tick=ticks, stage=stages, index=indices, t=finite, p=arrays(3, chords), rel=rotations(), flags=st.lists(
     st.booleans(), min_size=5, max_size=5))
 @settings(max_examples=150, deadline=None, database=None)
 def test_sense_round_trip_bit_exact(tick: int, stage: int, index: int, t: float, p: np.ndarray, rel: np.ndarray,
@@ -206,9 +220,9 @@ def test_sense_round_trip_bit_exact(tick: int, stage: int, index: int, t: float,
     assert bits(codec.mat3(msg.rel)) == bits(rel) and codec.mat3(msg.rel).shape == (3, 3)
 
 
-@given(tick=ticks, stage=stages, index=indices, p=arrays(3), rel=rotations(), v=arrays(3), w=arrays(3),
-       u=arrays(3), err=st.floats(min_value=0, allow_infinity=False), wp=stages, t=finite, tip=arrays(3),
-       segs=stages, waiting=st.booleans())
+@given(tick=ticks, stage=stages, index=indices, p=arrays(3, chords), rel=rotations(), v=arrays(3), w=arrays(3),
+       u=arrays(3, rates), err=st.floats(min_value=0, allow_infinity=False), wp=stages, t=finite, tip=arrays(3, tips),
+       segs=st.integers(min_value=64, max_value=D.MAX_SEGMENTS), waiting=st.booleans())
 @settings(max_examples=150, deadline=None, database=None)
 def test_other_round_trips_bit_exact(tick: int, stage: int, index: int, p: np.ndarray, rel: np.ndarray, v: np.ndarray,
                                      w: np.ndarray, u: np.ndarray, err: float, wp: int, t: float, tip: np.ndarray,
@@ -328,10 +342,11 @@ def test_decode_rejects_bad_sense(over: dict[str, Any], why: str) -> None:
 
 
 @pytest.mark.parametrize("over", [{"prev_index": 1}, {"next_index": 3}, {"next_index": 5},
-                                  {"index": 5, "prev_index": 4}, {"p": [1.7e308, 1.7e308, 0.0]}, {"sim_time": -1e300}])
+                                  {"index": 5, "prev_index": 4}, {"p": [D.MAX_CHORD, D.MAX_CHORD, -D.MAX_CHORD]},
+                                  {"sim_time": -1e300}])
 def test_decode_accepts_sense_at_each_boundary(over: dict[str, Any]) -> None:
-    """The other side of each rule: neighbours just before and after (up to N), the highest index, and a vector
-    whose sum overflows although each value is finite."""
+    """The other side of each rule: neighbours just before and after (up to N), the highest index, and a chord at
+    the bound of every coordinate."""
     codec.decode("sense", sense(**over), max_index=5)
     assert broken_rules("sense", sense(**over), None, 5)[0] == set()
 
@@ -366,7 +381,21 @@ def test_without_a_bound_any_positive_index_and_neighbour_pass() -> None:
         ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], GENERIC * 1.001, 3), {}, "rotation"),
         ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], -GENERIC, 3), {}, "rotation"),  # det -1
         ("tip", pb.Tip(tip=[0.0] * 3, r_end=[1.0, 0, 0, 0, 1, 0, 0, 0]).SerializeToString(), {}, "size"),
-        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], GENERIC, 2**32 - 1, 2**32 - 1), {"max_index": 3}, None),
+        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], GENERIC, D.MAX_SEGMENTS, D.MAX_SEGMENTS), {"max_index": 3},
+         None),
+        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], GENERIC, D.MAX_SEGMENTS + 1), {}, "index"),
+        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], GENERIC, 0), {}, "index"),
+        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], GENERIC, 3, 4), {}, "index"),  # its end beyond its segments
+        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, D.MAX_COORD + 3 * D.MAX_SEGMENT_LENGTH], GENERIC, 3), {}, None),
+        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, -np.nextafter(D.MAX_COORD + 3 * D.MAX_SEGMENT_LENGTH, np.inf)],
+                                 GENERIC, 3), {}, "range"),
+        ("state", codec.encode_state(1, 0, 2, [D.MAX_CHORD, -D.MAX_CHORD, 0], GENERIC), {}, None),
+        ("state", codec.encode_state(1, 0, 2, [0, np.nextafter(D.MAX_CHORD, np.inf), 0], GENERIC), {}, "range"),
+        ("sense", codec.encode_sense(1, 0, 2, 0.0, [-1e200, 0, 0], GENERIC, True, True), {}, "range"),
+        ("term", codec.encode_term(1, 0, 2, [0, 0, -D.MAX_CMD_RATE], 0, 1.0), {}, None),
+        # a vector whose sum overflows although each value is finite (the plant bounds a command's rates itself)
+        ("cmd", codec.encode_cmd(1, 0, 2, [1.7e308, 1.7e308, 0.0], [0, 0, 0]), {}, None),
+        ("term", codec.encode_term(1, 0, 2, [0, 0, np.nextafter(D.MAX_CMD_RATE, np.inf)], 0, 1.0), {}, "range"),
         ("state", codec.encode_state(1, 0, 4, [0, 0, 0], GENERIC), {"index": 3}, "index"),
         ("state", codec.encode_state(1, 0, 4, [0, 0, 0], GENERIC), {"max_index": 3}, "index"),
         ("state", codec.encode_state(1, 0, 0, [0, 0, 0], GENERIC), {}, "index"),

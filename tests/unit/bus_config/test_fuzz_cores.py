@@ -109,16 +109,34 @@ def test_agent_rejects_far_future_ticks_and_holds_still_when_its_law_overflows()
     assert core.rejects.by_reason == {"future": 3}
     agent_round(d, 3, 11)
     assert [m.tick for m in d.sent("cmd")] == [10, 11]
-    # a neighbour state so large that the law overflows: the round is answered with a zero command
+    # a neighbour state so large that the law would overflow is no chord of any robot: refused, and the round
+    # waits for the genuine one
     d.message(K.sense(3), valid("sense", tick=12, index=3))
     d.message(K.state(2), valid("state", tick=12, index=2, p=[1.7e308, 1.7e308, 0.0]))
     d.message(K.term(), valid("term", tick=12, index=3))
+    assert core.rejects.by_reason["range"] == 1 and d.sent("cmd")[-1].tick == 11
+    d.message(K.state(2), valid("state", tick=12, index=2))
     last = d.sent("cmd")[-1]
-    assert last.tick == 12 and list(last.v) == [0.0] * 3 and list(last.omega) == [0.0] * 3
-    assert core.rejects.by_reason["nonfinite"] == 1
+    assert last.tick == 12 and all(map(math.isfinite, [*last.v, *last.omega]))
     agent_round(d, 3, 13)
     assert d.sent("cmd")[-1].tick == 13 and any(d.sent("cmd")[-1].v)  # the next round is a real command
 
+
+@pytest.mark.parametrize("forged", [(11, 3), (11, 1), (12, 0)])
+def test_a_forged_lockstep_round_ahead_takes_only_its_own_place(forged: tuple[int, int]) -> None:
+    """Lockstep: a neighbour's state and the term of a round ahead that the run does not have (a stage past
+    Euler's one, a tick past the next) come first; the genuine rounds before it are still taken, so every round
+    is answered at once, with its own command."""
+    d = agent(3)
+    agent_round(d, 3, 10)
+    tick, stage = forged
+    d.message(K.state(2), valid("state", tick=tick, stage=stage, index=2, n=N))
+    d.message(K.term(), valid("term", tick=tick, stage=stage, index=3, n=N))
+    for k in (11, 12):
+        agent_round(d, 3, k)
+        assert d.sent("cmd")[-1].tick == k
+    assert [m.tick for m in d.sent("cmd")] == [10, 11, 12]
+    assert d.core.rejects.total == 0 or forged == (12, 0)  # 12/0 ahead of round 10 by two: refused as future
 
 @pytest.mark.parametrize("who", ["agent", "leader"])
 def test_a_forged_tick_inside_the_window_stalls_a_core_only_until_it_resyncs(who: str) -> None:
@@ -144,7 +162,7 @@ def test_a_forged_tick_inside_the_window_stalls_a_core_only_until_it_resyncs(who
 def test_agent_stages_beyond_rk4_and_stale_rounds_are_refused() -> None:
     d = agent(2)
     agent_round(d, 2, 10)
-    d.message(K.sense(2), valid("sense", tick=11, stage=codec.MAX_STAGE + 1, index=2))
+    d.message(K.sense(2), valid("sense", tick=11, stage=D.MAX_STAGE + 1, index=2))
     d.message(K.sense(2), valid("sense", tick=9, index=2))
     d.message(K.state(1), valid("state", tick=12, index=1))  # two rounds ahead of this agent's own
     assert d.core.rejects.by_reason == {"range": 1, "stale": 1, "future": 1}
@@ -191,15 +209,15 @@ def test_leader_survives_hostile_input_and_is_not_poisoned(data: st.DataObject) 
     assert d.subscriptions == [K.tip(), K.target()]
 
 
-def test_leader_rejects_a_tip_whose_term_would_overflow() -> None:
+def test_leader_rejects_a_tip_beyond_any_robots_reach_and_answers_the_genuine_one() -> None:
+    """A tip past a target's reach and every segment (whose term could overflow) is refused before it changes the
+    leader: the genuine tip of the same tick is then answered, not taken for a duplicate."""
     d = leader()
     d.message(K.tip(), valid("tip", tick=10, tip=[1e300, 1e300, 0.0]))
-    d.message(K.tip(), valid("tip", tick=11, tip=[1.7e308, -1.7e308, 1.7e308]))
-    terms = d.sent("term")  # whatever went out is valid (decoded): a finite term and error
-    overflowed = d.core.rejects.by_reason.get("nonfinite", 0)
-    assert len(terms) + overflowed == 2 and overflowed >= 1  # each tip gave a valid term or was refused
-    d.message(K.tip(), valid("tip", tick=12))
-    assert d.sent("term")[-1].tick == 12
+    d.message(K.tip(), valid("tip", tick=10, tip=[1.7e308, -1.7e308, 1.7e308]))
+    assert d.core.rejects.by_reason == {"range": 2} and d.sent("term") == []
+    d.message(K.tip(), valid("tip", tick=10))
+    assert [t.tick for t in d.sent("term")] == [10]
 
 
 def test_leader_refuses_bad_targets_and_keeps_its_waypoints() -> None:
@@ -407,7 +425,8 @@ def test_recorder_files_anything_verbatim_and_draws_only_what_is_a_robot(
         feed("concord/arm/not/a/key", b"\xff", 1)
         rec.finish(2_000_000)
     assert core.malformed.by_reason.get("view", 0) == 0  # the scene copes by itself; the catch-all stays idle
-    assert core.unknown == 1
+    assert core.unknown == 2  # the key of no message, and the index past D.MAX_SEGMENTS: dropped
+    fed = [(key, payload) for key, payload in fed if key not in (K.sense(big), "concord/arm/not/a/key")]
     with open(out, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         recorded = [(ch.topic, bytes(m.data)) for _s, ch, m in reader.iter_messages(log_time_order=False)

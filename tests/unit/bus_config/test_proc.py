@@ -94,3 +94,16 @@ def test_a_nudge_ends_one_wait_and_stops_nothing(flag: StopFlag) -> None:
     assert _readable(flag._nudge_r)
     assert flag.wait(30.0) is False
     assert not _readable(flag._nudge_r) and not flag
+
+
+def test_stats_lines_are_strict_json(capsys: pytest.CaptureFixture[str]) -> None:
+    """A non-finite figure goes out as null: strict parsers (``parse_constant`` refusing) read the line."""
+    import json
+
+    import numpy as np
+
+    proc.emit_stats({"wall": float("inf"), "range": [[float("inf"), 0.0]], "rate": np.float64("nan"), "ok": 1.5})
+    line = capsys.readouterr().err.strip()
+    assert "Infinity" not in line and "NaN" not in line
+    got = json.loads(line[len(proc.STATS_PREFIX):], parse_constant=lambda c: pytest.fail(f"non-strict {c}"))
+    assert (got["wall"], got["range"], got["rate"], got["ok"]) == (None, [[None, 0.0]], None, 1.5)

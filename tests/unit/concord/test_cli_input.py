@@ -12,6 +12,7 @@ import json
 import math
 import os
 import signal
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
@@ -20,8 +21,9 @@ import numpy as np
 import pytest
 
 from bus_config import defaults as D
-from bus_config.node.text import apart
+from bus_config.node.text import apart, strict_json
 from concord.cli import main as cli
+from concord.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[3]
 SCENARIOS = ROOT / "scenarios"
@@ -212,6 +214,10 @@ UP_BAD_CASES = [
     ("realtime-rate-so-low-the-step-is-huge", {}, ["--mode", "realtime", "--rate", "1e-9"],
      ["rate", "1e-09 Hz", "at most 10 s"]),
     ("start-timeout-zero", {}, ["--start-timeout", "0"], ["--start-timeout", "> 0"]),
+    ("start-timeout-huge", {}, ["--start-timeout", "1e300"], ["--start-timeout", f"<= {D.MAX_START_TIMEOUT:g}"]),
+    ("cmd-timeout-huge", {}, ["--cmd-timeout", "1e300"], ["--cmd-timeout", f"<= {D.MAX_CMD_TIMEOUT:g}"]),
+    ("cmd-timeout-just-beyond", {}, ["--cmd-timeout", "3600.5"], ["--cmd-timeout", "<= 3600", "3600.5"]),
+    ("stale-huge", {}, ["--mode", "realtime", "--stale", "1e300"], ["--stale", f"<= {D.MAX_STALE:g}"]),
     ("record-and-no-record", {}, ["--record", "a.mcap", "--no-record"], ["--record and --no-record"]),
 ]
 
@@ -299,6 +305,50 @@ def small_run(tmp_path_factory: pytest.TempPathFactory) -> bytes:
     path = tmp_path_factory.mktemp("small") / "run.mcap"
     assert cli.main(["sim", "--segments", "3", "--duration", "0.2", "--record", str(path)]) in (0, 1)
     return path.read_bytes()
+
+
+def test_a_viewer_to_spawn_needs_a_display_on_linux(here: Path, capsys: pytest.CaptureFixture,
+                                                    monkeypatch: pytest.MonkeyPatch, small_run: bytes) -> None:
+    """With no display, ``--rerun spawn`` and ``replay --spawn`` say so at once and point to serve and save
+    (the viewer would fail some 10 s in, in lines of its own logs); with one, or off Linux, nothing is said."""
+    from concord.cli.outputs import check_display
+
+    check_display("--spawn", {"DISPLAY": ":0"}, "linux")
+    check_display("--spawn", {"WAYLAND_DISPLAY": "wayland-0"}, "linux")
+    check_display("--spawn", {}, "darwin")
+    with pytest.raises(ConfigError, match="no display"):
+        check_display("--spawn", {"DISPLAY": ""}, "linux")
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    (here / "run.mcap").write_bytes(small_run)
+    for argv in (["up", "--rerun", "spawn"], ["replay", "run.mcap", "--spawn"]):
+        one_error_line(run_main(argv, capsys), ["spawn", "no display", "serve", "save"])
+    assert sorted(p.name for p in here.iterdir()) == ["run.mcap"]  # nothing ran, nothing written
+
+
+def test_up_keeps_an_earlier_file_at_its_record_and_rerun_paths(here: Path, capsys: pytest.CaptureFixture,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """``up --record F --rerun save:G`` on files already there: each is renamed with its time before the run
+    starts (the launcher, here one that starts nothing), and a note names where it went."""
+    import concord.launch.launcher as launcher_module
+
+    class StartedError(Exception):
+        pass
+
+    def no_launch(*_args: object, **_kwargs: object) -> None:
+        raise StartedError
+
+    monkeypatch.setattr(launcher_module, "Launcher", no_launch)
+    (here / "old.mcap").write_bytes(b"an earlier recording")
+    (here / "old.rrd").write_bytes(b"an earlier stream")
+    with pytest.raises(StartedError):
+        cli.main(["up", "--segments", "2", "--record", "old.mcap", "--rerun", "save:old.rrd", "--run-dir", "r"])
+    err = capsys.readouterr().err
+    for name, ext, data in (("old", ".mcap", b"an earlier recording"), ("old", ".rrd", b"an earlier stream")):
+        (kept,) = here.glob(f"{name}.*{ext}")
+        assert kept.read_bytes() == data and not (here / f"{name}{ext}").exists()
+        assert f"{name}{ext} held an earlier run's file: kept as {kept.name}" in err, err
 
 
 @pytest.mark.parametrize(("name", "argv", "words"), [
@@ -637,8 +687,8 @@ def test_a_summary_names_what_the_run_started_without() -> None:
 
 
 def test_the_json_summary_has_null_for_a_number_that_is_not_finite() -> None:
-    assert cli._nonfinite_as_null({"e": float("nan"), "l": [1.0, float("inf")], "n": 3}) == {
-        "e": None, "l": [1.0, None], "n": 3}
+    summary = {"e": float("nan"), "l": [1.0, float("inf")], "a": np.array([-np.inf, 2.0]), "n": 3}
+    assert json.loads(strict_json(summary)) == {"e": None, "l": [1.0, None], "a": [None, 2.0], "n": 3}
 
 
 def test_the_suite_table_names_a_fault_that_did_not_happen_and_the_run_status() -> None:
@@ -697,6 +747,8 @@ def test_the_delay_margin_lines_name_the_bracket_the_model_and_tau_star() -> Non
     assert lines[3].startswith("characteristic equation: 0.3400 s (first unstable at 17 ticks")
     assert lines[4] == "theory tau* = pi / (2 lambda_max) = 0.4342 s (every term delayed alike)"
     assert format_delay_margin({**result, "bracket_sim_s": None})[2].startswith("measured margin (sim): none")
+    assert len(lines) == 5 and format_delay_margin({**result, "run_root": "/tmp/concord-delay-x"})[5] == \
+        "the runs: /tmp/concord-delay-x"  # where the runs' directories are, when there are any
 
 
 # ----------------------------------------------------------------------------- the processes' flags, in process
@@ -731,6 +783,10 @@ def _process_main(module: str) -> Callable[[list[str]], int | None]:
     ("recorder", {"CONCORD_ROBOT": "a/b"}, ["CONCORD_ROBOT='a/b'", "--robot"]),
     ("plant", {"CONCORD_CONNECT": "garbage"}, ["CONCORD_CONNECT", "garbage"]),
     ("segment_agent", {"SEGMENT_INDEX": "1", "CONCORD_QOS": "2"}, ["CONCORD_QOS='2'", "use 1 or 0"]),
+    ("plant", {"CONCORD_CLAIM_HOLD": "1e300"}, ["CONCORD_CLAIM_HOLD='1e300'", "--claim-hold", "<= 3600"]),
+    ("plant", {"CONCORD_START_TIMEOUT": "1e300"}, ["CONCORD_START_TIMEOUT='1e300'", "--start-timeout", "<= 86400"]),
+    ("plant", {"CONCORD_CMD_TIMEOUT": "1e300"}, ["--cmd-timeout", "<= 3600"]),
+    ("plant", {"CONCORD_STALE": "1e300"}, ["CONCORD_STALE='1e300'", "--stale", "<= 3600"]),
 ])
 def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
         here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, module: str, env: dict,
@@ -824,9 +880,24 @@ def test_a_broken_limit_reads_apart_from_its_bound(capsys: pytest.CaptureFixture
     out = capsys.readouterr().out.splitlines()
     first = json.loads(out[-1])["first_violation"]
     assert code in (0, 1) and first is not None and first["value"] > first["bound"]
-    line = next(line for line in out if line.startswith("robot limits broken"))
+    line = next(line for line in out if line.startswith("past the robot's limits"))
     shown, limit = line.rsplit(" (limit ", 1)
     assert float(shown.rsplit(" ", 1)[1]) > float(limit.rstrip(")")) == first["bound"]
+
+
+def test_a_pcc_run_held_at_its_stops_says_so(capsys: pytest.CaptureFixture[str]) -> None:
+    """The soft robot at the paper's gain on the PCC plant: its arcs reach their length stops and are held there,
+    which is why the tip need not converge; the summary names the stops, as the JSON counts them."""
+    root = Path(__file__).resolve().parents[3]
+    code = cli.main(["sim", "--plant", "pcc", "--robot-file", str(root / "robots/soft5.toml"), "--duration", "3",
+                     "--json"])
+    out = capsys.readouterr().out.splitlines()
+    summary = json.loads(out[-1])
+    stop = summary["first_stop"]
+    assert code in (0, 1) and summary["stops_held"] > 0 and stop is not None
+    line = next(line for line in out if line.startswith("held at its stops"))
+    assert line.startswith(f"held at its stops {summary['stops_held']} segment-tick(s); first at tick {stop['tick']}: "
+                           f"segment {stop['segment']} {stop['limit']} asked ")
 
 
 @pytest.mark.parametrize(("value", "bound", "shown"), [

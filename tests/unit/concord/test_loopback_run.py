@@ -528,3 +528,35 @@ def test_an_unstalled_realtime_run_misses_no_deadline() -> None:
     assert result["deadline_misses"] == 0 and result["stale_rounds"] == 0 and result["ticks"] == 30
     E = error_norm(np.array(result["tips"]), np.array(TARGET_3D))
     assert E[-1] < E[0]
+
+
+def test_up_and_sim_announce_the_same_config_and_resim_and_runlog_read_either_alike(tmp_path: Any) -> None:
+    """One builder (concord.config.config_event_detail) for ``concord up``'s and the loopback run's ``config``
+    event: the same keys and values (timing included) but for where it is recorded and who says it; the
+    recorded one reads back whole (runlog) and sets the run's shape term as the other would (resim)."""
+    from concord.analysis.resim import Resim
+    from concord.analysis.runlog import read_run
+    from concord.launch.launcher import Launch, Launcher
+
+    cfg = run_cfg(segments=3, duration=0.05, shape="continuous", shape_gain=2.0)
+    waypoints = cfg.waypoints()
+    timing = {"cmd_timeout": 2.5, "stale": 0.3}
+    launch = Launch(run_dir=tmp_path / "up", record=tmp_path / "up.mcap", **timing)
+    up = Launcher(cfg, waypoints, launch).config_detail()
+    record = tmp_path / "sim.mcap"
+    run = LoopbackRun(cfg, waypoints, record=record, timing=timing)
+    sim = run.config_detail()
+    assert list(up) == list(sim)  # the same keys, in the same order
+    assert (up["source"], sim["source"]) == ("concord up", "concord sim")
+    assert (up["cmd_timeout"], up["stale"], sim["cmd_timeout"], sim["stale"]) == (2.5, 0.3, 2.5, 0.3)
+    assert (up["record"], sim["record"]) == (str(tmp_path / "up.mcap"), str(record))
+    same = {k: v for k, v in up.items() if k not in ("source", "record")}
+    assert same == {k: v for k, v in sim.items() if k not in ("source", "record")}
+    run.run()
+    assert read_run(record).config == json.loads(json.dumps(sim, allow_nan=False))  # strict JSON, read back whole
+    shapes = []
+    for detail in (up, sim):
+        resim = Resim(record)
+        resim._note_shape(codec.decode("event", codec.encode_event("config", "x", detail=detail)))
+        shapes.append((resim.shape, resim.realise))
+    assert shapes[0] == shapes[1] == ({0: (2.0, True)}, {0: ""})

@@ -54,7 +54,7 @@ def test_a_segment_is_held_from_its_stale_event_until_it_is_back() -> None:
     assert line.startswith("tick 5  t 0.05/40 s  held still: segments 14, 15  ")  # first: a bar is cut
     v.on_event("rejoin", 14, now=101.0)
     v.on_event("death", 15, now=101.0)
-    assert "held still" not in v.line(101.0 + HELD_WINDOW)
+    assert "held" not in v.line(101.0)  # back, and their holds began long before the window
 
 
 def test_a_segment_held_at_every_round_and_back_at_the_next_shows_for_the_window() -> None:
@@ -65,9 +65,12 @@ def test_a_segment_held_at_every_round_and_back_at_the_next_shows_for_the_window
     v.on_event("rejoin", 15, now=2.1)
     v.on_event("stale", 14, now=1.0)
     v.on_event("join", 14, now=1.1)
-    assert "held still: segments 14, 15  " in v.line(1.0 + HELD_WINDOW)
-    assert "held still: segment 15  " in v.line(1.5 + HELD_WINDOW)
-    assert "held still" not in v.line(2.5 + HELD_WINDOW)
+    line = v.line(1.0 + HELD_WINDOW)
+    assert "held lately: segments 14, 15  " in line and "held still" not in line  # both are back
+    assert "held lately: segment 15  " in v.line(1.5 + HELD_WINDOW)
+    assert "held" not in v.line(2.5 + HELD_WINDOW)
+    v.on_event("stale", 14, now=3.0)  # held again, 15 back since a hold within the window
+    assert "held still: segment 14  held lately: segment 15  " in v.line(3.0)
 
 
 def test_each_segments_first_hold_is_one_note_naming_the_plants_log() -> None:

@@ -163,6 +163,39 @@ def test_no_agent_at_all_is_no_run() -> None:
     assert decoded(outs, "sense") == []  # nothing sensed, not even a final configuration
 
 
+@pytest.mark.parametrize("plant_kind", ["kinematic", "pcc"])
+def test_a_run_that_never_started_took_no_wall_time_and_has_no_extremes(plant_kind: str) -> None:
+    """No tick ran: the wall time is 0 (not the monotonic clock's value) and the shape's extremes are None, so the
+    result and the stats are strict JSON (no Infinity)."""
+    from plant.pcc_core import make_plant
+
+    s = PlantSettings(segments=2, dt=0.01, duration=0.05, start_timeout=0.5, plant=plant_kind)
+    core = make_plant(s, log=logging.getLogger("test.plant"))
+    core.start(337.5)  # a monotonic clock's value, as a process sees it
+    while core.timer is not None:
+        core.on_timer(core.timer)
+    assert core.status == "no_agents"
+    stats, result = core.stats(), core.result()
+    assert stats["wall"] == 0.0 and stats["ticks_per_s"] is None and stats["achieved_rate_hz"] is None
+    for what in (stats, result):
+        assert (what["length_range"], what["max_bend"], what["max_junction_angle"]) == (None, None, None)
+        json.dumps(what, allow_nan=False)  # raises on an Infinity or a NaN
+
+
+def test_a_run_that_ran_has_its_wall_time_and_its_extremes() -> None:
+    plant = Plant(now=100.0)
+    plant.up(100.0)
+    plant.poll_until(100.0)
+    k = 0
+    while not plant.core.done:
+        k += 1
+        plant.answer(100.0 + 0.1 * k)
+    assert plant.core.stats()["wall"] == pytest.approx(0.1 * k)  # from tick 0 to the end, not from the clock's 0
+    stats = plant.core.stats()
+    assert len(stats["length_range"]) == 3 and all(math.isfinite(x) for r in stats["length_range"] for x in r)
+    assert stats["max_bend"] is not None and stats["max_junction_angle"] is not None
+
+
 def test_a_plant_that_waits_for_the_recorder_starts_with_it() -> None:
     plant = Plant(wait_recorder=True)
     plant.up(0.0)
@@ -685,6 +718,26 @@ def test_the_goal_is_the_last_waypoint_the_leader_announced() -> None:
     # a hostile announcement (a NaN waypoint, which JSON spells NaN) changes nothing
     bad = codec.encode_event("waypoints", "leader", detail='{"waypoints": [[NaN, 0, 0]], "gamma": 0.1}')
     assert not goal.on_event(Event(bad)) and goal.final == [0.0, 4.0, 0.0] and goal.gamma == 0.25
+
+
+def test_forged_waypoints_parts_are_refused_counted_and_logged_at_a_bounded_rate(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """The review's forgery: 2000 events of 50 points at start 10**9 grew the goal to 100,000 waypoints with
+    2000 log lines and no rejection.  A part must restart the list or continue it, within MAX_WAYPOINTS."""
+    plant = Plant()
+    forged = codec.encode_event("waypoints", "leader", detail={"waypoints": [[1.0, 2.0, 3.0]] * 50, "start": 10**9})
+    with caplog.at_level(logging.INFO, logger="test.plant"):
+        for k in range(2000):
+            assert plant.core.on_message(K.event(), forged, k * 1e-4) == []  # 0.2 s of the plant's clock
+        assert plant.core.goal.waypoints is None and plant.core.rejects.by_reason == {"size": 2000}
+        plant.core.on_message(K.event(), leader_waypoints([[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]], 0.25), 0.3)
+        plant.core.on_message(K.event(), leader_waypoints([[0.0, 4.0, 0.0]], 0.25, start=5), 0.3)  # past the end
+        plant.core.on_message(K.event(), leader_waypoints([[0.0, 4.0, 0.0]], 0.25, start=1), 0.3)  # inside it
+    assert plant.core.goal.waypoints == [[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]]
+    assert plant.core.rejects.by_reason == {"size": 2000, "order": 2} and plant.core.result()["rejected"] == 2002
+    lines = [r.getMessage() for r in caplog.records]
+    assert sum("rejected" in ln for ln in lines) == 2  # one per reason within its interval, not one per event
+    assert sum(ln.startswith("goal:") for ln in lines) == 1
 
 
 def test_the_plant_logs_progress_and_ends_with_final_error_and_converged(caplog: pytest.LogCaptureFixture) -> None:

@@ -189,6 +189,51 @@ def test_a_key_of_no_concord_message_is_filed_without_a_kind() -> None:
     assert core.stats() == {"malformed": 0, "malformed_by_reason": {}, "unknown_keys": 2}
 
 
+class Lines(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__()
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
+def test_hostile_keys_are_counted_and_dropped_without_a_cache_entry_a_channel_or_a_log_line_each() -> None:
+    """Junk keys, malformed keys, another robot's and indices past the segment limit: counted, one log line
+    (rate-limited, the same ``now``), nothing cached, no channel opened, nothing listed in the stats."""
+    from bus_config.defaults import MAX_SEGMENTS
+    from recorder.core import MAX_KEYS
+    from recorder.recording import Recording
+
+    log = logging.getLogger("test.recorder.hostile_keys")
+    lines = Lines()
+    log.addHandler(lines)
+    log.propagate = False
+    try:
+        core = RecorderCore("arm", log=log)
+        rec = Recording(None, log=log, malformed=core.malformed)
+        n = 2000
+        hostile = [k for i in range(n) for k in (f"{K.root}/junk/{i}", f"{K.root}/seg/0{i}/sense",
+                                                  f"{K.root}/seg/{MAX_SEGMENTS + 1 + i}/cmd",
+                                                  f"concord/other/seg/{i + 1}/state")]
+        for key in hostile:
+            filed = core.file(key, b"\xff", LOG_NS, 5.0)
+            assert filed.kind is None
+            rec.write(filed, 5.0)
+        assert core.unknown == len(hostile) and core.dropped.by_reason == {"key": len(hostile)}
+        assert core.kinds == {} and rec.channels == {} and rec.stats()["channels"] == {}
+        assert len(lines.lines) == 1  # the first; the rest wait for the next report
+        core.flush()
+        assert len(lines.lines) == 2 and f"rejected {len(hostile) - 1} message(s) [key]" in lines.lines[1]
+        for key in (K.sense(MAX_SEGMENTS), K.tip(), K.sense(MAX_SEGMENTS)):  # the limit itself is a robot's key
+            rec.write(core.file(key, b"\xff", LOG_NS, 6.0), 6.0)
+        assert set(core.kinds) == set(rec.channels) == {K.sense(MAX_SEGMENTS), K.tip()}
+        assert rec.stats()["channels"] == {K.sense(MAX_SEGMENTS): 2, K.tip(): 1}
+        assert core.unknown == len(hostile) and MAX_KEYS == 3 * MAX_SEGMENTS + 5
+    finally:
+        log.removeHandler(lines)
+
+
 def test_the_tick_memory_keeps_the_newest_half_when_full() -> None:
     core = recorder()
     for t in range(TICK_MEMORY + 1):

@@ -211,11 +211,20 @@ def test_a_target_beyond_the_workspace_bound_is_rejected_as_target() -> None:
     assert core.rejects.by_reason == {"target": 1} and core.switcher.waypoints.tolist() == WAYPOINTS.tolist()
 
 
-def test_a_term_that_overflows_is_not_sent() -> None:
+def test_a_term_no_agent_could_take_is_not_sent() -> None:
+    """A tip is at most a target's reach and every segment's length from the base (the codec's bound; beyond, it
+    is refused); at the highest gain the farthest such tip makes a term far past a command's limit, which the
+    agents would refuse: the leader sends none; a term at the limit goes out."""
     core = LeaderCore(WAYPOINTS, D.MAX_GAIN, GAMMA)
     core.start(0.0)
-    assert terms(core.on_message(K.tip(), tip(0, [1e306, 1e306, 1e306]), 0.0)) == []
-    assert core.rejects.by_reason == {"nonfinite": 1}
+    far = D.MAX_COORD + 5 * D.MAX_SEGMENT_LENGTH
+    assert terms(core.on_message(K.tip(), tip(0, [np.nextafter(far, np.inf), 0.0, 0.0]), 0.0)) == []
+    assert terms(core.on_message(K.tip(), tip(1, [far, -far, far]), 0.0)) == []
+    assert core.rejects.by_reason == {"range": 2}
+    target = np.asarray(WAYPOINTS[0], dtype=float)
+    at = target + np.array([0.0, 0.0, 0.999 * D.MAX_CMD_RATE / D.MAX_GAIN])
+    (term,) = terms(core.on_message(K.tip(), tip(2, at), 0.0))
+    assert max(map(abs, term.u)) <= D.MAX_CMD_RATE and term.error > 0
 
 
 def test_a_message_on_another_key_is_rejected_as_key() -> None:
