@@ -122,8 +122,19 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line last")
 
 
+def _version() -> str:
+    """The installed package's version (a checkout that is not installed has none)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("concord")
+    except PackageNotFoundError:
+        return "(not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="concord", description="Decentralized consensus control of soft continuum robots.")
+    parser.add_argument("--version", action="version", version=f"concord {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     sim = sub.add_parser("sim", help="in-process simulation, no bus")
@@ -278,6 +289,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     args.scenario_keys = sorted(scenario or {})
     cfg = make_config(scenario, _overrides(args), base)
     _note_settings_of_the_other_mode(args, cfg.mode)
+    for line in plant_notes(cfg.plant, given=_given(args, ("realise", "shape", "shape_gain", "gain"))):
+        print(f"concord: note: {line}", file=sys.stderr)
     if not math.isclose(cfg.ticks * cfg.dt, cfg.duration, rel_tol=1e-9):
         print(f"concord: note: duration {cfg.duration:g} s is {cfg.duration / cfg.dt:.4g} steps of {cfg.dt:g} s; "
               f"the run takes {cfg.ticks} ({cfg.ticks * cfg.dt:g} s)", file=sys.stderr)
@@ -454,6 +467,30 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 #: flags of ``concord up`` (and scenario keys) that only one timing mode uses
 MODE_FLAGS = {"lockstep": ("cmd_timeout",), "realtime": ("rate", "time_scale", "stale")}
+
+
+def _given(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, object]:
+    """The flags among ``names`` given on the command line, and those keys of the scenario file (by value)."""
+    keys = getattr(args, "scenario_keys", [])
+    return {n: getattr(args, n, None) for n in names if getattr(args, n, None) is not None or n in keys}
+
+
+def plant_notes(plant: str, given: dict[str, object]) -> list[str]:
+    """What the run's plant makes of the settings given: the paper's plant realises nothing; a PCC robot's arcs
+    are tangent by their kinematics (no null-space turn), and ``--gain auto`` bounds their chords, which are
+    shorter than the arcs (``L = c / sinc(a / 2)``), so its arcs may still reach their stops."""
+    notes = []
+    if plant != "pcc" and "realise" in given:
+        notes.append("--realise only applies on the PCC plant (--plant pcc); the paper's plant takes the law as it is")
+    if plant == "pcc":
+        shape = [f"--{n.replace('_', '-')}" for n in ("shape", "shape_gain") if n in given]
+        if shape:
+            notes.append(f"{' and '.join(shape)}: a PCC robot's arcs are joined tangentially by their kinematics, "
+                         "so its agents add no null-space turn")
+        if given.get("gain") == "auto":
+            notes.append("--gain auto bounds the chords (concord/analysis/gains.py); a PCC robot's arcs are longer "
+                         "than their chords, so they may still reach their length stops")
+    return notes
 
 
 def _note_settings_of_the_other_mode(args: argparse.Namespace, mode: str) -> None:
@@ -688,6 +725,12 @@ def _run_faults(args: argparse.Namespace) -> int:
         return EXIT_OK
     if not args.suite:
         raise ConfigError("faults: give a suite file or directory, or --delay-margin")
+    from concord.faults.suite import load_suite
+
+    unfaulted = [file.name for file, cfg in load_suite(Path(args.suite)) if not cfg.faults]
+    if unfaulted:
+        print(f"concord: note: {', '.join(unfaulted)}: no [[faults]]; run{'s' if len(unfaulted) == 1 else ''} "
+              "without a fault", file=sys.stderr)
     result = run_suite(Path(args.suite), writable_dir("--run-root", Path(args.run_root)) if args.run_root else None)
     print(format_suite(result), flush=True)
     if args.json:
@@ -1047,6 +1090,9 @@ def cmd_gains(args: argparse.Namespace) -> int:
     from concord.config import gain_limits
 
     cfg, base = config_from_args(args)
+    if cfg.plant == "pcc":
+        print("concord: note: the bound is the paper's plant's chords; a PCC robot's arcs are longer than their "
+              "chords (L = c / sinc(a / 2)), so at it they may still reach their length stops", file=sys.stderr)
     bound = gain_limits(cfg, base)
     out = {"gain_bound": bound.gain, "auto_gain": None if bound.gain is None else GAIN_MARGIN * bound.gain,
            "binding": bound.binding, "dwells": bound.dwells, "segments": cfg.segments,

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import signal
+import socket
+import struct
 import subprocess
 import sys
 import textwrap
@@ -19,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from fuzzing import valid
 from spawn import Procs, wait_until
 
@@ -107,7 +110,11 @@ def test_router_with_two_clients(closer: list) -> None:
 
 
 def test_start_order_does_not_matter(closer: list) -> None:
-    """A peer started before the plant, and a client started before its router, both get through."""
+    """A peer started before the plant, and a client started before its router, both get through.
+
+    The client's wait is made observable: a plain TCP listener stands on the router's port until the client
+    has tried to connect to it (and is left waiting: the stand-in speaks no zenoh), and only then, with the
+    client still inside its open, is the router started there."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     early = Bus(open_session("peer", listen=[], connect=[endpoint]), name="early")
     closer.append(early)
@@ -115,25 +122,40 @@ def test_start_order_does_not_matter(closer: list) -> None:
     closer.append(late_plant)
     assert wait_until(lambda: list(early.session.info.peers_zid()), WAIT)
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    routers: list = []
-    client_opening = threading.Event()
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    opened: list = []
+    failed: list[BaseException] = []
 
-    def start_router() -> None:
-        client_opening.wait(WAIT)
-        time.sleep(0.3)  # the client is (most likely) waiting for it by now; either order must work
-        routers.append(open_session("router", listen=[endpoint], connect=[]))
+    def open_client() -> None:
+        try:
+            opened.append(open_session("client", listen=[], connect=[endpoint]))  # waits for the router
+        except BaseException as exc:
+            failed.append(exc)
 
-    starter = threading.Thread(target=start_router)
-    starter.start()
+    with socket.socket() as stand_in:
+        stand_in.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        stand_in.bind(("127.0.0.1", port))
+        stand_in.listen()
+        stand_in.settimeout(WAIT)
+        client = threading.Thread(target=open_client)
+        client.start()
+        try:
+            conn, _ = stand_in.accept()  # the client is trying to reach its router: the precondition, seen
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # reset: no TIME_WAIT
+            conn.close()
+        except BaseException:
+            client.join(WAIT)
+            raise
     try:
-        client_opening.set()
-        client = open_session("client", listen=[], connect=[endpoint])  # waits for the router
-        closer.append(client)
+        assert client.is_alive() and not opened and not failed, (opened, failed)  # it is still waiting
+        router = open_session("router", listen=[endpoint], connect=[])
+        closer.append(router)
     finally:
-        starter.join()
-        closer.extend(routers)
-    assert wait_until(lambda: [str(z) for z in client.info.routers_zid()] == [str(routers[0].zid())], WAIT)
+        client.join(WAIT)
+        closer.extend(opened)
+    assert not failed and opened, failed
+    assert wait_until(lambda: [str(z) for z in opened[0].info.routers_zid()] == [str(router.zid())], WAIT)
 
 
 # ======================================================================= the Bus
@@ -160,7 +182,7 @@ def test_a_subscription_that_keeps_one_hands_a_callback_fallen_behind_the_newest
                                                                                  closer: list) -> None:
     """A pumped subscription with ``keep=1``: while the callback is busy with the first of 50, the other 49
     arrive, and it gets the newest next, not a backlog, the 48 between counted as superseded; a plain one
-    gets all 50, in order."""
+    gets all 50, in order.  Nothing else comes: a sentinel published after them is the next and last."""
     _, endpoint = plant
     a = peer(closer, endpoint, "seg1")
     b = peer(closer, endpoint, "seg2")
@@ -186,8 +208,11 @@ def test_a_subscription_that_keeps_one_hands_a_callback_fallen_behind_the_newest
     assert wait_until(lambda: len(every) == 50, WAIT)  # every sample has reached b by now
     busy.set()
     assert wait_until(lambda: len(latest) == 2, WAIT)
-    time.sleep(0.5)  # nothing more may come
-    assert latest == [b"0", b"49"] and b.superseded == 48
+    # a barrier: a sentinel after them on the same key comes in order, behind anything else still due, and
+    # alone (a sample still waiting with it would be superseded and counted)
+    pubs["t/latest"](b"end")
+    assert wait_until(lambda: latest[-1:] == [b"end"], WAIT), latest
+    assert latest == [b"0", b"49", b"end"] and b.superseded == 48, (latest, b.superseded)
     assert every == [str(n).encode() for n in range(1, 50)] + [b"end"]
 
 
@@ -348,11 +373,18 @@ def test_bus_close_is_idempotent_and_closes_the_session(plant: tuple[Bus, str]) 
 
 
 def test_undeclare_ends_delivery_but_keeps_the_session(plant: tuple[Bus, str]) -> None:
-    """After undeclare() no sample arrives and the token is gone, yet the session is open until close()."""
+    """After undeclare() no sample arrives and the token is gone, yet the session is open until close().
+
+    That nothing arrives is shown with a barrier: a subscriber declared on the same session after the
+    undeclare gets the sample sent then and a sentinel behind it (one publisher, one key: in order), and the
+    undeclared subscription's pump thread has ended, so no callback of it can still be on its way."""
     sender, endpoint = plant
     bus = Bus(open_session("peer", listen=[], connect=[endpoint]), name="x")
     got: list[bytes] = []
-    bus.subscribe(K.tip(), lambda k, p: got.append(p))
+    threads = set(threading.enumerate())
+    bus.subscribe(K.tip(), lambda k, p: got.append(p), delivery="thread")
+    pump = [t for t in threading.enumerate() if t not in threads and t.name == f"sub {K.tip()}"]
+    assert len(pump) == 1, pump
     bus.declare_token(K.alive(1))
     alive: list[bool] = []
     sender.watch_liveliness(K.alive(1), lambda k, a: alive.append(a))
@@ -364,8 +396,23 @@ def test_undeclare_ends_delivery_but_keeps_the_session(plant: tuple[Bus, str]) -
     assert not bus.closed and not bus.session.is_closed()
     assert wait_until(lambda: not pub.matching, WAIT)
     assert wait_until(lambda: alive[-1:] == [False], WAIT)
-    pub(b"after")
-    time.sleep(0.3)  # nothing may arrive: after any wait, got is unchanged
+    assert wait_until(lambda: not pump[0].is_alive(), WAIT), "the undeclared subscription still pumps"
+    witness = bus.session.declare_subscriber(K.tip(), zenoh.handlers.FifoChannel(16))  # the open session's own
+    try:
+        assert pub.wait_matching(WAIT)
+        pub(b"after")
+        pub(b"sentinel")
+        seen: list[bytes] = []
+
+        def sentinel_seen() -> bool:
+            while (sample := witness.try_recv()) is not None:
+                seen.append(sample.payload.to_bytes())
+            return seen[-1:] == [b"sentinel"]
+
+        assert wait_until(sentinel_seen, WAIT), seen
+    finally:
+        witness.undeclare()
+    assert seen == [b"after", b"sentinel"]  # "after" reached the process, behind nothing else
     assert got == [b"before"]
     bus.close()
     assert bus.closed and bus.session.is_closed()

@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 from proc_helpers import Up, kill_all, last_json, pid_alive, read_pids, run_cli
 
 from bus_config.wire import codec
@@ -126,12 +125,21 @@ def ticks_off_the_law(run: RunLog) -> list[int]:
 
 def test_kill_a_middle_agent(suite) -> None:
     row = suite["kill_middle"]
-    assert row["converged"]
-    # detected by the closed link, not by a lapsed lease (zenoh's default lease, 10 s, under any load)
-    lease_ms = json.loads(zenoh.Config().get_json("transport/link/tx/lease"))
-    assert row["detection_ms"] is not None and row["detection_ms"] < lease_ms, (row["detection_ms"], lease_ms)
+    assert row["converged"] and row["detection_ms"] is not None
     run = _run(row)
-    death = next(e for _t, e in _events(row) if e.kind == "death" and e.segment == 4)
+    events = [e for _t, e in _events(row)]
+    death = next(e for e in events if e.kind == "death" and e.segment == 4)
+    fault = next(e for e in events if e.kind == "fault")
+    # Detected by the closed link, not by a timeout, counted in ticks (lockstep: the plant waits for seg4 in the
+    # round the kill cut into, and no tick passes while it does).  Its token went at once: no round waited out
+    # the command timeout for it (a lease, 10 s, would have come after one, and hundreds of ticks later), and the
+    # death falls in the round after seg4's last command (or the next, if that command reached the plant and not
+    # the recorder), at or after the tick the launcher had seen when it fired the kill.
+    assert json.loads(death.detail) == {"detected_by": "liveliness"}, death.detail
+    assert not [e.tick for e in events if (e.kind, e.segment) == ("stale", 4)], "seg4 was waited out first"
+    last_cmd = max(m.tick for m in (codec.decode("cmd", d) for _c, _l, _p, _s, d in read_messages(run.path, ["cmd"]))
+                   if m.index == 4)
+    assert fault.tick <= death.tick <= last_cmd + 2, (fault.tick, death.tick, last_cmd)
     # the law at every tick but the round of the kill (a neighbour may have summed over the state of that round)
     assert set(ticks_off_the_law(run)) <= {death.tick}
     # The dead segment stays frozen: its sensor reports the same global chord from the death on,
@@ -182,15 +190,21 @@ def test_freeze_and_resume(suite) -> None:
     # Once back, the agent stays: one stale and one rejoin (its neighbours' states, which jumped
     # ahead while it was stopped, are taken at once, not refused as forged for seconds).
     assert kinds.count(("stale", 3)) == 1 and kinds.count(("rejoin", 3)) == 1, kinds
-    # "+2sw": the SIGSTOP lasts 2 s of wall time (the launcher's fault events carry the wall clock); in sim
-    # time it would have been over in a few hundred ms, the rounds going on without the frozen agent.
+    # "+2sw": the SIGSTOP lasts at least 2 s of wall time (the launcher's fault events carry the wall clock);
+    # how much longer a loaded machine takes to send SIGCONT is no concern of the protocol, so no bound above.
     start = next(json.loads(e.detail) for _t, e in events if e.kind == "fault")
     end = next(json.loads(e.detail) for _t, e in events if e.kind == "fault_end")
-    assert 2.0 <= end["wall"] - start["wall"] < 2.0 + 30.0, (start, end)
-    stale = next(e.tick for _t, e in events if (e.kind, e.segment) == ("stale", 3))
+    assert end["wall"] - start["wall"] >= 2.0, (start, end)
+    # In ticks (the launcher's fault events carry the newest tick it had seen, at or before the plant's): detected
+    # by a command timeout at or after the tick the freeze began (the plant waits in that round: no tick passes),
+    # before the thaw, and back after it.
+    fault = next(e.tick for _t, e in events if e.kind == "fault")
+    stale_event = next(e for _t, e in events if (e.kind, e.segment) == ("stale", 3))
+    stale = stale_event.tick
     rejoin = next(e.tick for _t, e in events if (e.kind, e.segment) == ("rejoin", 3))
     thawed = next(e.tick for _t, e in events if e.kind == "fault_end")
-    assert stale <= thawed <= rejoin
+    assert json.loads(stale_event.detail)["detected_by"] == "cmd timeout", stale_event.detail
+    assert fault <= stale <= thawed <= rejoin, (fault, stale, thawed, rejoin)
     # stale_rounds counts every tick seg3 (and a neighbour caught waiting for it) was held still
     assert rejoin - stale + 1 <= row["stale_rounds"] <= rejoin + 1, (row["stale_rounds"], stale, rejoin)
     run = _run(row)
@@ -267,12 +281,40 @@ def test_delay_in_realtime_is_inside_the_loops_margin_and_converges(suite) -> No
 
 
 def test_kill_the_recorder_keeps_the_mcap_readable(suite, tmp_path: Path) -> None:
+    """``kill:recorder@3s``: the MCAP is read up to its last complete chunk, and that is the run up to near the
+    kill.  Its tips are every tick from 0 on, without a gap, the plant's own bit for bit; what the kill cost is
+    at most the open chunk (CHUNK_SIZE of records, a count of ticks the file's own bytes per tick give) and a
+    queue behind it, allowed as much again; replay draws every one of those ticks."""
+    from bus_config.defaults import CHUNK_SIZE
+    from recorder.mcap_read import McapFile
+
     row = suite["kill_recorder"]
     assert row["converged"]
-    mcap = Path(row["run_dir"]) / "run.mcap"
-    r = run_cli(["replay", str(mcap), "--save", str(tmp_path / "out.rrd")])
+    run_dir = Path(row["run_dir"])
+    mcap = run_dir / "run.mcap"
+    plant = json.loads((run_dir / "plant_result.json").read_text())
+    fault = parse_fault("kill:recorder@3s")
+    killed_at = round(fault.at / plant["dt"])  # fired once the launcher had seen this tick's tip: the plant was there
+    tips: dict[int, list[float]] = {}
+    record_bytes = 0
+    with McapFile(mcap) as mf:
+        for ch, _l, _p, _s, data in mf.messages():
+            record_bytes += len(data) + 31  # the payload and its record and message headers
+            if ch.kind == "tip":
+                msg = codec.decode("tip", data)
+                if msg.stage == 0:
+                    tips.setdefault(msg.tick, list(msg.tip))
+        assert not mf.complete  # cut by the kill: no summary, read chunk by chunk
+    last = max(tips)
+    assert sorted(tips) == list(range(last + 1)), "a gap in the recorded ticks"
+    assert [tips[k] for k in range(last + 1)] == plant["tips"][: last + 1]
+    chunk_ticks = CHUNK_SIZE / (record_bytes / (last + 1))
+    assert killed_at - 2 * chunk_ticks - 1 <= last < len(plant["tips"]) - 1, (killed_at, last, chunk_ticks)
+    r = run_cli(["replay", str(mcap), "--save", str(tmp_path / "out.rrd"), "--json"])
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "out.rrd").stat().st_size > 0
+    replayed = last_json(r.stdout)
+    assert replayed["complete"] is False and replayed["bad_chunks"] == 0, replayed
+    assert replayed["ticks"] == last + 1, (replayed["ticks"], last)
 
 
 def test_every_fault_and_detection_is_an_event_in_mcap_and_rrd(suite, tmp_path: Path) -> None:
@@ -555,19 +597,56 @@ def test_an_agent_beyond_a_shorter_robot_joins_the_next_longer_run_cleanly(procs
 # ----------------------------------------------------------------------------- the delay margin of processes
 
 
+DURATION = 30.0  # s of sim time of each delayed run (delay_margin's default)
+
+
 def test_the_process_bisection_brackets_the_characteristic_equations_margin(tmp_path: Path) -> None:
-    """``concord faults --delay-margin`` with two bisection steps (four realtime runs of processes): the
-    margin the characteristic equation gives lies in the bracket, or within one bisection step of it (a
-    loaded machine's timing may shift a run's lags by a tick near the boundary).  tau* is printed beside it
-    as the theory's comparison (every term delayed alike)."""
-    done = run_cli(["faults", "--delay-margin", "--steps", "2", "--run-root", str(tmp_path), "--json"], timeout=1200)
-    assert done.returncode == 0, done.stderr[-3000:]
-    result = last_json(done.stdout)
+    """The delay margin of real processes against the loop's characteristic equation (concord.faults.margin): the
+    bisection of ``concord faults --delay-margin`` (concord.faults.suite.delay_margin) started on a bracket of
+    ``n* - 3 + 1/2`` and ``n* + 3 + 1/2`` periods of every agent's delay, ``n*`` the first command lag the
+    equation finds unstable (17 at N = 5, 100 Hz, time scale 2: 0.145 and 0.205 s of wall delay).  The first
+    must converge and the second must not, each judged by delay_decays, so the bracket it reports holds the
+    model's margin.
+
+    Both are decided by the loop, not by the machine: half a period off the tick boundary, ``floor(d rate)``
+    is ``n* - 3`` and ``n* + 3``, whose largest roots (about 0.996 and 1.004) shrink or grow a quarter of the
+    run (375 ticks) by a factor of about 0.2 and 4, far from DECAY; and the three ticks on either side take
+    up 30 ms of timing each way (an agent's own latency lengthens a lag, a plant falling behind its period
+    shortens one), where the module docstring allows a loaded machine one tick near the boundary.  tau* is
+    given beside it as the theory's comparison (every term delayed alike)."""
+    from concord.faults.margin import process_lags
+    from concord.faults.suite import DECAY, delay_margin_theory, format_delay_margin
+
+    rate, scale, segments = 100.0, 2.0, 5  # delay_margin's defaults, as the CLI runs it
+    model = model_margin(segments, rate, scale, GAIN, np.array([-1.5, 3.5, 0.0]))
+    n = model["ticks"]
+    h, c = scale / rate, model["rotation_coupling"]
+    inside, beyond = root_radius(segments, h, GAIN, process_lags(n - 3), c), \
+        root_radius(segments, h, GAIN, process_lags(n + 3), c)
+    quarter = round(DURATION / h) // 4
+    assert inside**quarter < DECAY and beyond**quarter > 1, (inside, beyond)  # as delay_decays judges a run
+    lo, hi = (n - 3 + 0.5) / rate, (n + 3 + 0.5) / rate
+    script = ("import json, sys\nfrom pathlib import Path\nfrom concord.faults.suite import delay_margin\n"
+              f"r = delay_margin({segments}, lo={lo!r}, hi={hi!r}, steps=0, time_scale={scale!r}, rate={rate!r}, "
+              f"duration={DURATION!r}, run_root=Path({str(tmp_path)!r}))\nprint(json.dumps(r))\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=ROOT)
+    try:
+        out, err = proc.communicate(timeout=1200)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for tag in ("d0", "d1"):
+            kill_all(read_pids(tmp_path / tag))
+    assert proc.returncode == 0, err[-3000:]
+    result = last_json(out)
     runs = result["runs"]
-    assert len(runs) == 4 and runs[0]["converged"] and not runs[-1]["converged"], runs
-    good, bad = result["bracket_sim_s"]
-    step = bad - good
-    model = result["model"]["sim_s"]
-    assert good - step <= model <= bad + step, (good, bad, model)
-    assert result["model"] == model_margin(5, 100.0, 2.0, GAIN, np.array([-1.5, 3.5, 0.0]))
-    assert f"theory tau* = pi / (2 lambda_max) = {result['theory_tau_star_s']:.4f} s" in done.stdout
+    assert [r["wall_delay_s"] for r in runs] == [lo, hi], runs
+    assert runs[0]["converged"], ("inside the margin and diverged", runs[0])
+    assert not runs[1]["converged"], ("beyond the margin and converged", runs[1])
+    assert result["bracket_sim_s"] == [lo * scale, hi * scale]
+    assert lo * scale < result["model_margin_sim_s"] == model["sim_s"] < hi * scale
+    assert result["model"] == model and result["theory_tau_star_s"] == delay_margin_theory(segments)
+    lines = format_delay_margin(result)
+    assert f"theory tau* = pi / (2 lambda_max) = {delay_margin_theory(segments):.4f} s" in "\n".join(lines)

@@ -246,12 +246,10 @@ def rk4_live_run(tmp_path_factory: pytest.TempPathFactory, rerun_env: dict[str, 
             code = up.wait(timeout=300)
             assert code in (0, 1), up.stderr
             summary = up.summary()
-        size = -1
-        for _ in range(40):  # until the server has written what it got (its file stops growing)
-            time.sleep(0.5)
-            if live.exists() and live.stat().st_size == size:
-                break
-            size = live.stat().st_size if live.exists() else -1
+        # The recorder flushed its stream and disconnected before it exited (recorder.rerun_view.close_stream):
+        # the server has all of it. Read its file until every per-tick entity holds every stage-0 round, 0..T.
+        rounds = summary["ticks"] + 1
+        assert wait_until(lambda: _has_rows(live, rounds), 120, poll=0.5), (rounds, _read_entities(live))
     finally:
         try:
             os.killpg(server.pid, signal.SIGKILL)
@@ -290,6 +288,30 @@ def _entities(rrd: Path) -> dict[str, int]:
     return dict(out)
 
 
+#: the per-tick entities of a live stream, one row per stage-0 round (the last configuration drawn with the
+#: final tip)
+PER_TICK = ("/robot/arcs", "/robot/links", "/plots/length/3", "/robot/tip", "/plots/error")
+
+
+def _read_entities(rrd: Path) -> dict[str, int] | None:
+    """:func:`_entities` of a file a server is still writing; None while it is not there or ends torn."""
+    import warnings
+
+    if not rrd.exists():
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # no footer yet
+            return _entities(rrd)
+    except Exception:  # a record half written: read again later
+        return None
+
+
+def _has_rows(rrd: Path, rounds: int) -> bool:
+    got = _read_entities(rrd)
+    return got is not None and all(got.get(e, 0) >= rounds for e in PER_TICK)
+
+
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the server was killed, as a viewer would be
 def test_live_stream_has_the_entities_of_replay(rk4_live_run: dict, rerun_env: dict[str, str]) -> None:
     replayed = rk4_live_run["base"] / "replay.rrd"
@@ -300,56 +322,61 @@ def test_live_stream_has_the_entities_of_replay(rk4_live_run: dict, rerun_env: d
               "/events", *(f"/plots/length/{i}" for i in range(1, N + 1))}
     assert wanted <= set(rep)
     assert {e for e in live if not e.startswith("/__")} == {e for e in rep if not e.startswith("/__")}
-    rows = {"/robot/arcs": 201, "/robot/links": 201, "/plots/length/3": 201, "/robot/tip": 201, "/plots/error": 201}
-    for e, n in rows.items():  # stage-0 rounds 0..200: the last configuration is drawn with the final tip
-        assert live[e] == rep[e] == n, (e, live[e], rep[e])
+    for e in PER_TICK:  # stage-0 rounds 0..200: the last configuration is drawn with the final tip
+        assert live[e] == rep[e] == 201, (e, live[e], rep[e])
 
 
 # ================================================================================ crash safety
 
 
-def _loss_bound(rate: float, smallest: int) -> float:
-    """What a SIGKILLed recorder may lose: its open chunk, at most CHUNK_SIZE bytes of records (each the
-    payload plus 31 bytes of record and message headers) and at most FLUSH_INTERVAL s old (``maybe_flush``
-    closes it then), plus what it had received and not filed yet, at most a flush interval's worth at
-    ``rate`` (its loop files the queue between two flush checks)."""
-    from bus_config.defaults import CHUNK_SIZE, FLUSH_INTERVAL
-
-    open_chunk = min(CHUNK_SIZE / (smallest + 31) + 1, rate * FLUSH_INTERVAL)
-    return open_chunk + rate * FLUSH_INTERVAL
+def _unrecorded(seen: list[tuple[float, bytes]], recorded: list[bytes]) -> list[float] | None:
+    """The receive times of the messages of one channel an observer saw that are not on file, or None if the
+    file is no prefix of the channel: the file holds the channel from its first message, the observer (which
+    may have joined late) an unbroken stretch of it, in the same order (one publisher, reliable); the file's
+    messages must be the same bytes as the observer's where the two overlap, and what is not on file is what
+    follows the file's last."""
+    payloads = [p for _t, p in seen]
+    for skip in range(len(recorded) + 1):  # how many of the channel's first messages came before the observer
+        overlap = recorded[skip:][: len(payloads)]  # (the file may go on past what the observer saw by the kill)
+        if payloads[: len(overlap)] == overlap:
+            return [t for t, _p in seen[len(overlap):]]
+    return None
 
 
 def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, rerun_env: dict[str, str]) -> None:
+    """A recorder SIGKILLed mid-run keeps every closed chunk: each channel on file is a prefix of what an
+    observer on the bus saw (same bytes, no gap), and what is missing was all received in the last moments
+    before the kill.  The recorder closes its chunk once it is FLUSH_INTERVAL old (checked after every pass
+    over its queue), so what it may lose is that open chunk and the queue behind it: messages it got within
+    about FLUSH_INTERVAL before the kill, plus one pass.  The bound is 2 FLUSH_INTERVAL of the observer's own
+    receive times (a burst after a stall counts as what it is: many messages in the last window); the
+    recorder's loop must not stall a whole flush interval, as its design (docs/design.md) presumes."""
+    from bus_config.defaults import FLUSH_INTERVAL
     from bus_config.transport.bus import Bus
     from recorder.mcap_read import McapFile
 
     run_dir = tmp_path / "run"
-    counts: Counter = Counter()
-    smallest = [10**9]
+    seen: dict[str, list[tuple[float, bytes]]] = {}
     lock = threading.Lock()
 
-    def count(key: str, payload: bytes) -> None:
+    def note(key: str, payload: bytes) -> None:
         with lock:
-            counts[key] += 1
-            smallest[0] = min(smallest[0], len(payload))
+            seen.setdefault(key, []).append((time.monotonic(), payload))
 
     with Up(["--segments", str(N), "--duration", "600", "--json"], run_dir) as up:
         observer = Bus.open("peer", listen=[], connect=[endpoint_of(run_dir)], name="observer")
         try:
-            observer.subscribe("concord/arm/**", count)
+            observer.subscribe("concord/arm/**", note, delivery="thread")  # one FIFO: the observer's order
             with TipWatch(endpoint_of(run_dir)) as watch:
-                watch.wait_tick(100, timeout=240)  # the run is going
-                with lock:
-                    n0, t0 = sum(counts.values()), time.monotonic()
-                watch.wait_tick(watch.tick + 300, timeout=240)
+                watch.wait_tick(400, timeout=240)  # the run is going, chunks have been closed
             pids = read_pids(run_dir)
             with lock:
                 os.kill(pids["recorder"], signal.SIGKILL)
-                before = dict(counts)
-                rate = (sum(before.values()) - n0) / (time.monotonic() - t0)
+                killed = time.monotonic()
+                before = {k: list(v) for k, v in seen.items()}
             with TipWatch(endpoint_of(run_dir)) as watch:
-                seen = watch.tick
-                watch.wait_tick(seen + 50, timeout=120)  # the run goes on without its recorder
+                at = watch.tick
+                watch.wait_tick(at + 50, timeout=120)  # the run goes on without its recorder
             assert up.proc.poll() is None and pid_alive(pids["plant"])
             up.proc.send_signal(signal.SIGTERM)
             code = up.wait(timeout=120)
@@ -358,8 +385,10 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
         assert code == 128 + signal.SIGTERM, up.stderr
     assert not pid_alive(pids["recorder"])
     path = run_dir / "run.mcap"
+    recorded: dict[str, list[bytes]] = {}
     with McapFile(path) as mf:
-        recorded = Counter(ch.topic for ch, *_ in mf.messages())
+        for ch, _l, _p, _s, data in mf.messages():
+            recorded.setdefault(ch.topic, []).append(data)
         assert not mf.complete
     # mcap's own stream reader agrees on what survived (it raises at the torn end, or at the missing footer)
     from mcap.reader import NonSeekingReader
@@ -371,10 +400,19 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
                 theirs[ch.topic] += 1
         except Exception:
             pass
-    assert theirs == recorded
-    keys = [k for k in before if not k.endswith("/event")]
-    lost = sum(max(0, before[k] - recorded[k]) for k in keys)
-    assert lost <= _loss_bound(rate, smallest[0]), (lost, rate, smallest[0])
+    assert theirs == Counter({k: len(v) for k, v in recorded.items()})
+    keys = [k for k in before if not k.endswith("/event")]  # events have several publishers: no one order
+    rounds = {KEYS.of(kind, i) for kind in ("sense", "state", "cmd") for i in range(1, N + 1)} | {KEYS.term(),
+                                                                                                  KEYS.tip()}
+    assert rounds <= set(keys) and all(recorded.get(k) for k in keys), (sorted(keys), sorted(recorded))
+    lost: dict[str, list[float]] = {}
+    for k in keys:
+        times = _unrecorded(before[k], recorded[k])
+        assert times is not None, f"{k}: the file is not the start of what the observer saw"
+        lost[k] = times
+    late = killed - 2 * FLUSH_INTERVAL
+    early = {k: (len(old), round(killed - old[0], 3)) for k, ts in lost.items() if (old := [t for t in ts if t < late])}
+    assert not early, ("lost, though received over 2 flush intervals before the kill (how many, the oldest s)", early)
     # the tools work on what is left
     rrd = tmp_path / "cut.rrd"
     r = run_cli(["replay", str(path), "--save", str(rrd), "--json"], env=rerun_env)

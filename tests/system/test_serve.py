@@ -6,6 +6,7 @@ gRPC server the recorder holds and saves what it receives), then checked for the
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -23,6 +24,43 @@ def _rerun() -> list[str]:
     return [str(Path(sys.executable).parent / "rerun")]
 
 
+def _per_round(rounds: int) -> dict[str, int]:
+    """The rows a viewer gets of a finished run the recorder still serves: one per stage-0 round of each series,
+    and of the robot's configuration every round but the newest, which the view draws when it is told the
+    stream ends (recorder.rerun_view.RerunView.flush), at the stop."""
+    return {"/plots/error": rounds, "/plots/length/1": rounds, "/robot/tip": rounds,
+            "/robot/arcs": rounds - 1, "/robot/links": rounds - 1}
+
+
+def _whole(path: Path) -> bool:
+    """The plant's result is written (and whole: it may be read while it is being written)."""
+    try:
+        return "tips" in json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+
+
+def _rows(rrd: Path) -> dict[str, int] | None:
+    """Rows per entity of an .rrd the viewer is still saving; None while it is not there or ends torn."""
+    from rerun.chunk import RrdReader
+
+    if not rrd.exists():
+        return None
+    rows: dict[str, int] = {}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a stream being saved has no footer
+            for c in RrdReader(str(rrd)).stream().to_chunks():
+                rows[c.entity_path] = rows.get(c.entity_path, 0) + (0 if c.is_static else c.num_rows)
+    except Exception:  # a record half written: read again later
+        return None
+    return rows
+
+
+def _every_round(rows: dict[str, int] | None, rounds: int) -> bool:
+    return rows is not None and all(rows.get(e, 0) >= n for e, n in _per_round(rounds).items())
+
+
 def test_serve_gives_a_page_and_a_stream_until_ctrl_c(tmp_path: Path, rerun_env: dict[str, str]) -> None:
     run_dir = tmp_path / "run"
     with Up(["--duration", "3", "--gain", "4", "--rerun", "serve"], run_dir) as up:  # converges: exit 0
@@ -35,33 +73,30 @@ def test_serve_gives_a_page_and_a_stream_until_ctrl_c(tmp_path: Path, rerun_env:
         assert url.startswith("http://127.0.0.1:") and "?url=rerun%2Bhttp://" in url, url
         page = urllib.request.urlopen(url.split("?")[0], timeout=30).read().decode(errors="replace")
         assert "<html" in page.lower() and "rerun" in page.lower()
-        # the run ends; the recorder goes on serving (its viewer is still up) until the stop signal
+        # the run ends; the recorder goes on serving (its viewer is still up) until the stop signal: a viewer that
+        # connects after the end is given the whole run
         deadline = time.monotonic() + 120
-        while not (run_dir / "plant_result.json").exists() and time.monotonic() < deadline:
+        result = run_dir / "plant_result.json"
+        while not _whole(result) and time.monotonic() < deadline:
+            assert up.proc.poll() is None, up.proc.communicate()
             time.sleep(0.1)
-        time.sleep(1.0)
+        rounds = len(json.loads(result.read_text())["tips"])  # stage-0 rounds 0..T
         recorder = read_pids(run_dir)["recorder"]
-        assert up.proc.poll() is None and pid_alive(recorder)
         back = tmp_path / "back.rrd"
         reader = subprocess.Popen([*_rerun(), unquote(url.split("url=", 1)[1]), "--save", str(back),
                                    "--port", "auto"], env=rerun_env, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL, process_group=0)
-        try:  # the server keeps the whole run for a late viewer: wait until the saved file stops growing
-            deadline, size, still = time.monotonic() + 90, -1, 0
-            while time.monotonic() < deadline and still < 10:
-                now = back.stat().st_size if back.exists() else 0
-                still = still + 1 if now == size and now > 0 else 0
-                size = now
-                time.sleep(0.3)
+        try:  # until the late viewer has saved every round of the run (a positive read: the server is serving)
+            deadline, rows = time.monotonic() + 120, None
+            while time.monotonic() < deadline and not _every_round(rows := _rows(back), rounds):
+                assert reader.poll() is None, f"the viewer ended ({reader.returncode})"
+                time.sleep(0.2)
         finally:
             os.killpg(reader.pid, signal.SIGTERM)
             reader.wait(timeout=30)
-        from rerun.chunk import RrdReader
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # a saved stream that was stopped has no footer
-            entities = {c.entity_path for c in RrdReader(str(back)).stream().to_chunks()}
-        assert {"/robot/arcs", "/plots/error", "/plots/length/1", "/events"} <= entities, entities
+        assert rows is not None and {e: rows.get(e) for e in _per_round(rounds)} == _per_round(rounds), (rounds, rows)
+        assert "/events" in rows, rows
+        assert up.proc.poll() is None and pid_alive(recorder)  # and it goes on serving after that read
         up.proc.send_signal(signal.SIGINT)  # Ctrl-C: the serving ends, the recorder finishes its MCAP
         assert up.wait(timeout=120) == 0, up.stderr[-2000:]
         assert "serving the run in Rerun's web viewer at" in up.stdout

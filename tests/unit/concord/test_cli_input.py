@@ -885,6 +885,43 @@ def test_a_broken_limit_reads_apart_from_its_bound(capsys: pytest.CaptureFixture
     assert float(shown.rsplit(" ", 1)[1]) > float(limit.rstrip(")")) == first["bound"]
 
 
+def test_a_suite_scenario_without_faults_is_noted(here: Path, capsys: pytest.CaptureFixture[str],
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    import concord.faults.suite as suite
+
+    monkeypatch.setattr(suite, "run_suite", lambda *_a: {"runs": []})  # no processes: the note comes before them
+    (here / "plain.toml").write_text("segments = 3\n")
+    (here / "killed.toml").write_text('segments = 3\n[[faults]]\nspec = "kill:seg2@1s"\n')
+    ran = run_main(["faults", str(here)], capsys)
+    assert "concord: note: plain.toml: no [[faults]]; runs without a fault" in ran.err, ran.err
+    assert "killed.toml" not in ran.err
+
+
+def test_version_is_the_projects(capsys: pytest.CaptureFixture[str]) -> None:
+    import tomllib
+
+    root = Path(__file__).resolve().parents[3]
+    project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
+    ran = run_main(["--version"], capsys)
+    assert (ran.code, ran.out.strip()) == (0, f"concord {project['version']}")
+
+
+def test_settings_the_plant_makes_nothing_of_are_noted() -> None:
+    assert cli.plant_notes("kinematic", {}) == [] and cli.plant_notes("pcc", {"realise": "late", "gain": 0.5}) == []
+    (realise,) = cli.plant_notes("kinematic", {"realise": "late", "shape": "free"})
+    assert realise.startswith("--realise only applies on the PCC plant")
+    shape, auto = cli.plant_notes("pcc", {"shape": "free", "shape_gain": 2.0, "gain": "auto"})
+    assert shape.startswith("--shape and --shape-gain: ") and "no null-space turn" in shape
+    assert auto.startswith("--gain auto bounds the chords") and "length stops" in auto
+
+
+def test_gains_on_the_pcc_plant_says_what_it_bounds(capsys: pytest.CaptureFixture[str]) -> None:
+    root = Path(__file__).resolve().parents[3]
+    ran = run_main(["gains", "--plant", "pcc", "--robot-file", str(root / "robots/soft5.toml")], capsys)
+    assert ran.code == 0 and "largest gain keeping every chord inside its limits" in ran.out
+    assert "concord: note: the bound is the paper's plant's chords; a PCC robot's arcs are longer" in ran.err
+
+
 def test_a_pcc_run_held_at_its_stops_says_so(capsys: pytest.CaptureFixture[str]) -> None:
     """The soft robot at the paper's gain on the PCC plant: its arcs reach their length stops and are held there,
     which is why the tip need not converge; the summary names the stops, as the JSON counts them."""
