@@ -53,6 +53,13 @@ CLAIM_HOLD = 5.0  # s a slot claimed by an --index auto agent stays reserved unt
 SHAPE = "continuous"  # continuous: tangent continuity through each segment's null space; free: the paper's law as is
 SHAPE_GAIN = 5.0  # k_s, 1/s, of shape continuity (stable while dt k_s lambda_max(M M^T) < 2)
 REALISE = "exact"  # on a PCC plant, how an agent realises the law: the frame rate relayed within the tick
+REALISATIONS = ("exact", "late", "naive")  # ... within the tick, a tick late, or not at all (naive: it diverges)
+PLANT = "kinematic"  # the paper's plant (three rates per segment); pcc: a PCC robot's (two rates per arc)
+PLANTS = ("kinematic", "pcc")
+CONTROLLER = "consensus"  # concord sim: the decentralized law; centralized: the resolved-rate baseline
+CONTROLLERS = ("consensus", "centralized")
+REPAIR = "none"  # how a dead segment's neighbours go on: none, or bridge (they sum over each other)
+REPAIRS = ("none", "bridge")
 RT_PRIORITY = 0  # the plant's SCHED_FIFO priority (0: the OS's default scheduling)
 MAX_RT_PRIORITY = 99  # the highest SCHED_FIFO priority (Linux)
 
@@ -112,6 +119,10 @@ MAX_GAMMA_FRACTION = 0.25  # gamma (the switching radius) is at most this fracti
 GAIN_MARGIN = 0.95  # --gain auto: this fraction of the largest gain that keeps every chord inside its limits
 SIGMA_DAMP = 0.05  # PCC realisation: the smallest singular value of J_f (cm) below which the solve is damped
 MAX_DAMPING = 0.1  # cm: the PCC realisation's damping at a singular J_f
+#: |a| below this: a PCC arc's J_f from its series, in the plant (plant.pcc) and in the agent's realisation
+#: (segment_agent.realise) alike.  The trig forms lose about eps / |a| to cancellation, the series (to a^4) errs by
+#: about a^6 / 5000: both near 1e-14 here, far below either alone at 1e-4 or 1e-1.
+SERIES_BEND = 1e-2
 MAX_CREDS_SEGMENTS = 10_000  # concord creds writes credentials for at most this many segments
 
 # ------------------------------------------------------------------ the protocol's timing
@@ -127,15 +138,24 @@ RESYNC_AFTER = 3.0  # s without an accepted message before a source's ticks are 
 RESTART_AFTER = 0.1  # s without a message before one of round (0, 0) starts a new run
 MAX_BUFFERED_ROUNDS = 64  # lockstep rounds an agent buffers ahead per neighbour
 MAX_NEIGHBOURS = 64  # distinct neighbours (bridging) an agent ever listens to
+CLAIM_QUERY_TIMEOUT = 1.0  # s an --index auto agent waits for the plant's answers to one claim query
+CLAIM_RETRY = (0.1, 1.0)  # s: the wait between claim queries doubles from the first to the second
 JOIN_WAIT = 10.0  # s an agent's join event waits for a recorder's subscription to be known
 NO_SENSE_WARNING = 10.0  # s without a first sense before an agent says it hears no plant
 POLL = 0.05  # s: a waiting plant looks at the clock at least this often
+#: s: a node's main thread looks at its core's timer, the subscribers the core waits to know of and the stop flag
+#: at least this often (node.runtime; the plant core's own look at the clock is POLL)
+NODE_SLICE = 0.05
 SELF_PAUSE = 0.5  # s: a poll that came this much late means the plant itself was paused, not its agents
 START_REPORT_EVERY = 5.0  # s between the plant's "waiting ... for" lines while it starts
 PLANT_PROGRESS_EVERY = 5.0  # s between the plant's progress lines (tick, sim time, |E| to the last waypoint)
 #: late ticks, late wakes and the cycle collector's pauses a process keeps for its closing figures (the first so
 #: many; the counts go on past it): what made each deadline miss (docs/design.md, "The cycle collector")
 LATE_NOTED = 1000
+#: chains of at least this many segments take the component-major path of the numpy kernels (plant.kinematics,
+#: segment_agent.law): each component one contiguous run over the chain, in the same operations and order (the
+#: same bits)
+COMPONENT_MIN = 128
 ROWS_MAX = 24  # Euler on chains up to this many segments (lockstep, and all realtime) on float rows (plant.rows)
 #: zenoh's runtimes in a node's process: all handed over to one worker thread, which wakes fewer threads per
 #: message (docs/bench_loop.md); a ZENOH_RUNTIME in the environment is taken instead (``()``: zenoh's own)
@@ -147,9 +167,12 @@ ZENOH_RUNTIME = (
 #: docs/design.md, "Links")
 LINK = "tcp"
 LINKS = ("tcp", "unix")
-#: the router's: zenoh's own layout (its tx, rx and other runtimes apart); on one thread the hub of 64 processes let
-#: their leases lapse at the start of a run
-ROUTER_ZENOH_RUNTIME = "()"
+ZENOH_OWN_RUNTIME = "()"  # zenoh's own runtimes (its tx, rx and other runtimes apart)
+#: the router's: zenoh's own layout; on one thread the hub of 64 processes let their leases lapse at the start of a
+#: run
+ROUTER_ZENOH_RUNTIME = ZENOH_OWN_RUNTIME
+ROUTER_PORT = 7447  # a zenoh router's port: zenoh's own default, the router process's and concord creds' lines
+ROUTER_LISTEN = f"tcp/0.0.0.0:{ROUTER_PORT}"  # the router process's endpoint when given none
 #: room for a burst in every link's queue of data messages (zenoh's default: 2 batches; an express message
 #: takes a batch of its own, and the plant puts N + 1 of them at once): a realtime run's messages, which
 #: drop when no batch is free for 1 ms, are not lost on a link whose send thread wakes late (docs/design.md,

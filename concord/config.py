@@ -16,9 +16,10 @@ from bus_config import defaults as D
 from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
 from plant.robot import Robot
 from plant.robot import from_mapping as robot_from_mapping
-from plant.robot import load as load_robot
+from plant.robot_file import load as load_robot
 from segment_agent.shape import null_stability_bound
-from tip_leader.trajectories import WaypointError, read_text_limited, resolve_trajectory, validate_waypoints
+from tip_leader.trajectories import WaypointError, validate_waypoints
+from tip_leader.trajectory_file import read_text_limited, resolve_trajectory
 
 MAX_SCENARIO_BYTES = 1024 * 1024
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path
@@ -45,13 +46,13 @@ class RunConfig:
     trajectory: str | None = None
     spacing: float = D.SPACING
     integrator: str = D.INTEGRATOR
-    controller: str = "consensus"
+    controller: str = D.CONTROLLER
     # distributed run
     mode: str = D.MODE
     rate: float = D.RATE
     time_scale: float = D.TIME_SCALE
     faults: list[str] = field(default_factory=list)
-    repair: str = "none"
+    repair: str = D.REPAIR
     # the robot and its shape
     shape: str = D.SHAPE
     shape_gain: float = D.SHAPE_GAIN
@@ -63,7 +64,7 @@ class RunConfig:
     clamped_base: bool = True
     # the plant: the paper's (kinematic: three rates per segment) or a PCC robot's (two per arc; docs/design.md,
     # "PCC plant"), on which each agent realises the law with the frame rate relayed exact, late or not (naive)
-    plant: str = "kinematic"
+    plant: str = D.PLANT
     realise: str = D.REALISE
 
     @property
@@ -128,11 +129,11 @@ def config_event_detail(cfg: RunConfig, *, robot: str, cmd_timeout: float, stale
 _CHOICES = {
     "shape": D.RUN_PARAMS["shape"].choices,
     "integrator": D.RUN_PARAMS["integrator"].choices,
-    "controller": ("consensus", "centralized"),
+    "controller": D.CONTROLLERS,
     "mode": D.RUN_PARAMS["mode"].choices,
-    "repair": ("none", "bridge"),
-    "plant": ("kinematic", "pcc"),
-    "realise": ("exact", "late", "naive"),
+    "repair": D.REPAIRS,
+    "plant": D.PLANTS,
+    "realise": D.REALISATIONS,
 }
 
 

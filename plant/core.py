@@ -73,7 +73,7 @@ class PlantSettings:
     lengths: tuple[float, ...] | None = None  # each arc's start length (a robot description's), else segment_length
     length_limits: tuple[tuple[float, float], ...] | None = None  # each chord's (L_min, L_max), cm
     bend_limit: float | None = None  # rad
-    plant: str = "kinematic"  # kinematic: the paper's plant (PlantCore); pcc: two rates per arc (plant/pcc_core.py)
+    plant: str = D.PLANT  # kinematic: the paper's plant (PlantCore); pcc: two rates per arc (plant/pcc_core.py)
 
     def robot_model(self) -> Robot:
         """The robot this plant is (plant/robot.py): its start lengths and limits."""

@@ -18,6 +18,8 @@ import threading
 
 import numpy as np
 
+from bus_config import defaults as D
+
 Array = np.ndarray
 
 _SMALL_ANGLE = 1e-6
@@ -27,7 +29,7 @@ _SMALL_ANGLE = 1e-6
 # (N, 3, 3) views, so every component is one contiguous run over the chain and
 # each step is a handful of SIMD loops.  The elementwise operations and their
 # order are exactly those of the broadcasting path, so both give the same bits.
-COMPONENT_MIN = 128
+COMPONENT_MIN = D.COMPONENT_MIN
 
 
 _VEC, _MAT = (3,), (3, 3)

@@ -14,12 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from bus_config.defaults import SERIES_BEND  # |a| below this: J_f from its series (the agent's realisation's too)
 from plant.kinematics import arc_to_chord, rotz
 
 Array = np.ndarray
-#: |a| below this: J_f from its series.  The trig forms lose about eps / |a| to cancellation, the series
-#: (to a^4) errs by about a^6 / 5000: both near 1e-14 here, far below either alone at 1e-4 or 1e-1.
-SERIES_BEND = 1e-2
 
 
 def frame_angles(bends: Array, base: float = 0.0) -> Array:

@@ -25,7 +25,7 @@ from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments
 from plant.core import PlantSettings
 from plant.pcc_core import make_plant
-from plant.robot import load as load_robot
+from plant.robot_file import load as load_robot
 
 #: the run parameters the plant takes (bus_config.defaults.RUN_PARAMS)
 PARAMS = ("segments", "segment_length", "init_bend", "dt", "duration", "integrator", "mode", "rate", "time_scale",
@@ -42,8 +42,7 @@ def build_parser() -> ProcessArgumentParser:
     parser.add_argument("--robot-file", default=parser.env("--robot-file", "CONCORD_ROBOT_FILE"),
                         help="a robot description (TOML, or JSON as a run directory keeps it): each segment's start "
                              "length, its length and bend limits (env CONCORD_ROBOT_FILE)")
-    parser.add_argument("--plant", choices=("kinematic", "pcc"), default=parser.env("--plant", "CONCORD_PLANT",
-                                                                                   "kinematic"),
+    parser.add_argument("--plant", choices=D.PLANTS, default=parser.env("--plant", "CONCORD_PLANT", D.PLANT),
                         help="kinematic: the paper's plant (three rates per segment); pcc: a PCC robot that could be "
                              "built (each arc's length and bend, planar, base clamped; env CONCORD_PLANT)")
     parser.add_argument("--result", default=parser.env("--result", "CONCORD_RESULT"),
@@ -57,7 +56,7 @@ def _refused(args: argparse.Namespace, parser: ProcessArgumentParser) -> str | N
     problem = parser.check_params(args, *PARAMS, "rt_priority")
     if problem:
         return problem
-    if os.environ.get("CONCORD_REPAIR", "none") not in ("none", "bridge", ""):
+    if os.environ.get("CONCORD_REPAIR", D.REPAIR) not in (*D.REPAIRS, ""):
         return f"CONCORD_REPAIR: must be none or bridge, got {os.environ['CONCORD_REPAIR'][:20]!r}"
     if args.plant == "pcc" and args.integrator != "euler":
         return f"{parser.origin('--integrator')}: the PCC plant integrates with euler, not {args.integrator}"
@@ -100,29 +99,29 @@ def main(argv: list[str] | None = None) -> int:
     problem = _refused(args, parser)
     if problem:
         print(f"plant: error: {problem}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     robot = None
     if args.robot_file:
         try:
             robot = load_robot(args.robot_file, args.segments)
         except ValueError as exc:
             print(f"plant: error: {parser.origin('--robot-file')}: {exc}", file=sys.stderr)
-            return 2
+            return D.EXIT_BAD_INPUT
         if args.plant == "pcc" and not robot.clamped_base:
             print(f"plant: error: {parser.origin('--robot-file')}: the PCC plant's base is clamped, this robot's "
                   "is free", file=sys.stderr)
-            return 2
+            return D.EXIT_BAD_INPUT
     problem = realtime_scheduling(args.rt_priority)
     if problem:
         print(f"plant: error: {parser.origin('--rt-priority')}: {problem}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     log = setup_logging("plant")
     stop = StopFlag()
     try:
         bus = Bus.from_args(args, name="plant")
     except ValueError as exc:
         print(f"plant: error: {exc}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     settings = PlantSettings(**{name: getattr(args, name) for name in PARAMS}, wait_recorder=args.wait_recorder,
                              bridge=args.bridge, robot=bus.robot, plant=args.plant)
     if robot is not None:
@@ -155,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                         **runtime.gc.figures(), **(runtime.miss_causes(core.late_ticks) if core.realtime else {})})
             bus.close()
     if status == "no_agents":
-        return 3
+        return D.EXIT_RUN_FAILED
     if status == "stopped" and stop.signal is not None:
         return D.EXIT_SIGNAL + stop.signal  # a stop asked for (docker-compose down, Ctrl-C) is no failed run
-    return 0 if status == "ok" else 3
+    return D.EXIT_OK if status == "ok" else D.EXIT_RUN_FAILED

@@ -5,16 +5,14 @@ length ``[L_min, L_max]`` (what the prismatic joint of its RPR link, or the arc,
 largest bend ``|a_i|`` its arc can take, and whether the base is clamped (segment 1's frame fixed to
 the base frame, so its tangent continuity is enforced too).  A scenario names one with
 ``robot = "robots/NAME.toml"`` or carries a ``[robot]`` table; ``concord.config`` reads and checks it.
+This module reads no file (a core imports it): :mod:`plant.robot_file` loads one.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,7 +21,6 @@ from plant import rows
 from plant.kinematics import chord_lengths, chord_to_arc, junction_angles
 
 KEYS = ("name", "description", "segments", "lengths", "length", "length_limits", "bend_limit", "base")
-MAX_BYTES = 256 * 1024
 
 
 @dataclass(frozen=True)
@@ -120,24 +117,6 @@ def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: st
     if not isinstance(name, str):
         raise ValueError(f"{at('name')}: expected a string")
     return Robot(tuple(lengths), tuple(limits) if limits else None, bend, base == "clamped", name)
-
-
-def load(path: str | Path, segments: int | None = None) -> Robot:
-    """A robot description from a file: TOML (``robots/NAME.toml``) or JSON (as a run directory keeps one);
-    ValueError naming the file and the field."""
-    path = Path(path)
-    try:
-        if not path.is_file():
-            raise ValueError("no such file" if not path.exists() else "not a regular file")
-        if path.stat().st_size > MAX_BYTES:
-            raise ValueError(f"larger than {MAX_BYTES} bytes")
-        text = path.read_text(encoding="utf-8")
-        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
-        raise ValueError(f"robot {path}: {exc}") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"robot {path}: expected a table of keys")
-    return from_mapping(data, segments, f"robot {path}:")
 
 
 def as_mapping(robot: Robot) -> dict[str, Any]:

@@ -209,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     problem = _check(args)
     if problem:
         print(f"recorder: error: {problem}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     log = setup_logging("recorder")
     stop = StopFlag(grace=STOP_GRACE_S)
     if args.ignore_sigint:
@@ -223,12 +223,12 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{exc.filename}: " if isinstance(exc, OSError) and exc.filename else ""
         what = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
         print(f"recorder: error: {where}{what}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     try:
         bus = Bus.from_args(args, name="recorder")
     except ValueError as exc:
         print(f"recorder: error: {exc}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     t0 = time.monotonic()
     try:
         rec.attach(bus)
@@ -244,4 +244,4 @@ def main(argv: list[str] | None = None) -> int:
             core.flush()
             emit_stats(rec.stats(time.monotonic() - t0))
             bus.close()
-    return 3 if rec.recording.file_error else 0
+    return D.EXIT_RUN_FAILED if rec.recording.file_error else D.EXIT_OK

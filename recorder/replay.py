@@ -10,10 +10,9 @@ import os
 import time
 from typing import Any
 
-from recorder.messages import decoded
+from recorder.mcap_messages import decoded
+from recorder.recording import VIEW_KINDS
 from recorder.rerun_view import RerunView, close_stream, open_stream
-
-VIEW_KINDS = ("sense", "tip", "term", "event")
 
 
 def replay(

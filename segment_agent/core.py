@@ -34,14 +34,12 @@ from bus_config.node.guards import RejectCounter, TickGuard
 from bus_config.wire import codec
 from bus_config.wire.codec import BadMessage
 from bus_config.wire.keys import Keys
-from segment_agent.local_law import FloatMsg, segment_command_floats
+from segment_agent.local_law import FloatMsg, segment_command_floats, sense_links
 from segment_agent.realise import realise as realise_rates
 from segment_agent.realise import relay
 from segment_agent.shape import base_mismatch, junction_mismatch, null_rate
 
 Round = tuple[int, int]
-#: how a segment realises the law on a PCC plant ("": it does not, the paper's plant takes (v, omega))
-REALISE = ("exact", "late", "naive")
 
 
 class AgentCore(CoreBase):
@@ -50,8 +48,8 @@ class AgentCore(CoreBase):
     def __init__(self, index: int, mode: str = D.MODE, *, robot: str = D.ROBOT, end: bool = False, pid: int = 0,
                  shape_gain: float = 0.0, clamped_base: bool = True, realise: str = "",
                  log: logging.Logger | None = None) -> None:
-        if realise and realise not in REALISE:
-            raise ValueError(f"realise: must be one of {', '.join(REALISE)} (or empty), got {realise!r}")
+        if realise and realise not in D.REALISATIONS:  # "": it does not, the paper's plant takes (v, omega)
+            raise ValueError(f"realise: must be one of {', '.join(D.REALISATIONS)} (or empty), got {realise!r}")
         self.i, self.mode, self.pid = index, mode, pid
         self.realise = realise  # on a PCC plant: exact, late or naive
         # shape continuity (0: free shapes); a PCC robot's arcs are continuous by their kinematics: no null turn
@@ -248,16 +246,15 @@ class AgentCore(CoreBase):
             self._new_run()
         self.round = (msg.tick, msg.stage)
         i = self.i
-        prev_j = msg.prev_index or (i - 1 if msg.has_prev and i > 1 else 0)
-        next_j = msg.next_index or (i + 1 if msg.has_next else 0)
+        prev_j, next_j = sense_links(msg, i)
         for j in (prev_j, next_j):
-            if j and j != i:
+            if j:
                 outs += self.listen_to(j)
         if self.dead:
             self._rejoined_by_plant((prev_j, next_j), alone=not (prev_j or next_j or msg.is_end))
         self.named = (prev_j, next_j)
         p, rel = msg.p[:], msg.rel[:]  # plain floats (validated: 3 and 9, finite)
-        self.sense = (p, rel, prev_j if prev_j != i else 0, next_j if next_j != i else 0, msg.is_end)
+        self.sense = (p, rel, prev_j, next_j, msg.is_end)
         self.state_bytes = codec.encode_state(msg.tick, msg.stage, i, p, rel, relay=self._relay_out())
         self.relayed_bytes = None
         outs.append(Publish(self.k_state, self.state_bytes))

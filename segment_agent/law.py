@@ -14,13 +14,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus_config import defaults as D
+
 Array = np.ndarray
 
 # Chains of at least this many segments take the component-major path: every
 # component is one contiguous run over the chain (results are (N, 3) views of
 # (3, N) buffers).  The elementwise operations and their order are those of the
 # per-segment functions, so the bits are the same (tests/unit/segment_agent/test_law.py).
-COMPONENT_MIN = 128
+COMPONENT_MIN = D.COMPONENT_MIN
 
 
 def _chain_len(p: Array, *others: Array) -> int:

@@ -8,6 +8,7 @@ no numpy: an agent's process never loads it, which keeps its memory small.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 Floats = Sequence[float]
 #: A neighbour's ``(p_j, rel_j)`` as plain floats: 3 and 9 (row-major) values.
@@ -54,3 +55,15 @@ def segment_command_floats(
     v = [(u0 + p0 * pu) * scale, (u1 + p1 * pu) * scale, (u2 + p2 * pu) * scale]
     w = [(p1 * u2 - p2 * u1) * scale, (p2 * u0 - p0 * u2) * scale, (p0 * u1 - p1 * u0) * scale]
     return v, w
+
+
+def sense_links(sense: Any, i: int) -> tuple[int, int]:
+    """The neighbours ``(prev, next)`` a sense to segment ``i`` names, as its agent reads them; 0 for none.
+
+    Its ``prev_index``/``next_index`` when set (a bridge across a dead segment), else ``i - 1``/``i + 1`` as
+    ``has_prev``/``has_next`` say (segment 1 has none before it); never ``i`` itself.  The one rule of the agent
+    (``AgentCore``) and of ``concord resim``, which replays it.
+    """
+    prev = sense.prev_index or (i - 1 if sense.has_prev and i > 1 else 0)
+    nxt = sense.next_index or (i + 1 if sense.has_next else 0)
+    return (0 if prev == i else prev), (0 if nxt == i else nxt)

@@ -20,9 +20,7 @@ from bus_config.transport.bus import Bus
 from bus_config.transport.claim import claim_slot, claimer_id
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments, profile_logs_in, profile_user
-from segment_agent.core import REALISE, AgentCore
-
-PLANTS = ("kinematic", "pcc")
+from segment_agent.core import AgentCore
 
 
 def _index_arg(text: str) -> int | str:
@@ -48,16 +46,16 @@ def build_parser() -> ProcessArgumentParser:
     parser.add_argument("--claim-timeout", type=float, default=env("--claim-timeout", "CONCORD_CLAIM_TIMEOUT", "0"),
                         help="--index auto: give up after this many s without a slot (0: keep asking; "
                              "env CONCORD_CLAIM_TIMEOUT)")
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=env("--mode", "CONCORD_MODE", D.MODE),
+    parser.add_argument("--mode", choices=D.RUN_PARAMS["mode"].choices, default=env("--mode", "CONCORD_MODE", D.MODE),
                         help="the timing mode to expect (env CONCORD_MODE); the agent follows the mode the plant's "
                              "senses carry, and logs a change")
     parser.add_params("shape", "shape_gain")
     parser.add_argument("--free-base", action="store_true", default=os.environ.get("CONCORD_BASE") == "free",
                         help="shape continuity: the base is not clamped (segment 1's frame may turn; env CONCORD_BASE)")
-    parser.add_argument("--plant", choices=PLANTS, default=env("--plant", "CONCORD_PLANT", "kinematic"),
+    parser.add_argument("--plant", choices=D.PLANTS, default=env("--plant", "CONCORD_PLANT", D.PLANT),
                         help="the plant the commands drive: kinematic (the paper's, three rates per segment) or pcc "
                              "(a PCC arc's two rates, the law realised through them; env CONCORD_PLANT)")
-    parser.add_argument("--realise", choices=REALISE, default=env("--realise", "CONCORD_REALISE", D.REALISE),
+    parser.add_argument("--realise", choices=D.REALISATIONS, default=env("--realise", "CONCORD_REALISE", D.REALISE),
                         help="--plant pcc: the frame rate relayed from the upstream neighbour within the tick "
                              "(exact), one tick late (late), or ignored (naive: it diverges); env CONCORD_REALISE")
     parser.add_argument("--end", action="store_true",
@@ -93,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     problem = _refused(args, parser)
     if problem:
         print(f"segment_agent: error: {problem}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     auto = args.index == "auto"
     log = setup_logging("seg?" if auto else f"seg{args.index}")
     stop = StopFlag()
@@ -101,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         bus = Bus.from_args(args, name="seg" if auto else f"seg{args.index}")
     except ValueError as exc:
         print(f"segment_agent: error: {exc}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     end = args.end
     if auto:
         claimer = claimer_id()

@@ -27,7 +27,6 @@ from bus_config import defaults as D
 
 Floats = Sequence[float]
 SERIES_HALF = 1e-4  # |a/2| below this: L/|p| from its series (no cancellation above: sin is accurate)
-SERIES_BEND = 1e-2  # |a| below this: J_f from its series (plant.pcc.SERIES_BEND)
 
 
 def arc_of_chord(p: Floats) -> tuple[float, float]:
@@ -43,7 +42,7 @@ def chord_jacobian(length: float, bend: float) -> tuple[float, float, float, flo
     """``J_f`` row-major: ``(dpx/dL, dpx/da, dpy/dL, dpy/da)`` (``plant.pcc.chord_jacobian`` on one segment)."""
     a = bend
     a2 = a * a
-    if abs(a) < SERIES_BEND:
+    if abs(a) < D.SERIES_BEND:  # the plant's series (plant.pcc)
         return (1.0 - a2 / 6.0 + a2 * a2 / 120.0,
                 length * (a * (-1.0 / 3.0 + a2 / 30.0 - a2 * a2 / 840.0)),
                 a * (0.5 - a2 / 24.0 + a2 * a2 / 720.0),

@@ -21,7 +21,8 @@ from bus_config.transport.bus import Bus
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments
 from tip_leader.core import LeaderCore
-from tip_leader.trajectories import WaypointError, resolve_trajectory, validate_waypoints
+from tip_leader.trajectories import WaypointError, validate_waypoints
+from tip_leader.trajectory_file import resolve_trajectory
 
 
 def build_parser() -> ProcessArgumentParser:
@@ -82,14 +83,14 @@ def main(argv: list[str] | None = None) -> int:
         waypoints = waypoints_from_args(args)
     except WaypointError as exc:
         print(f"tip_leader: error: {exc}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     log = setup_logging("leader")
     stop = StopFlag()
     try:
         bus = Bus.from_args(args, name="leader")
     except ValueError as exc:
         print(f"tip_leader: error: {exc}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     core = LeaderCore(waypoints, args.gain, args.gamma, robot=bus.robot, resume=args.resume,
                       robot_length=args.robot_length, mode=args.mode, log=log)
     runtime = NodeRuntime(bus, core, log)

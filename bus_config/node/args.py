@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
-from bus_config.defaults import RUN_PARAMS, param_problem
+from bus_config.defaults import EXIT_BAD_INPUT, RUN_PARAMS, param_problem
 
 
 class ProcessArgumentParser(argparse.ArgumentParser):
@@ -62,7 +62,7 @@ class ProcessArgumentParser(argparse.ArgumentParser):
             if self.origin(flag) != flag:  # the bad value came from the environment
                 message = f"{self.origin(flag)}: {message[named.end():]}"
                 break
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
 
     def parse_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
                    namespace: argparse.Namespace | None = None) -> argparse.Namespace:

@@ -11,7 +11,7 @@ import sys
 def setup_logging(name: str, level: str | None = None) -> logging.Logger:
     """Log to stderr as ``<name>: LEVEL message``; level from CONCORD_LOG (default INFO)."""
     die_with_parent()
-    level = (level or os.environ.get("CONCORD_LOG", "INFO")).upper()
+    level = (level or os.environ.get(ENV_LOG, "INFO")).upper()
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter(f"{name}: %(levelname)s %(message)s"))
     root = logging.getLogger()
@@ -20,9 +20,10 @@ def setup_logging(name: str, level: str | None = None) -> logging.Logger:
     root.setLevel(getattr(logging, level) if known else logging.INFO)
     log = logging.getLogger(name)
     if not known:
-        log.warning("CONCORD_LOG=%s is not a level (%s); logging at INFO", level[:20], ", ".join(LOG_LEVELS))
+        log.warning("%s=%s is not a level (%s); logging at INFO", ENV_LOG, level[:20], ", ".join(LOG_LEVELS))
     return log
 
+ENV_LOG = "CONCORD_LOG"  # the processes' log level (default INFO)
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 def die_with_parent() -> None:

@@ -25,7 +25,7 @@ from bus_config.node.gcwatch import GcWatch
 from bus_config.node.proc import StopFlag
 from bus_config.wire.keys import parse
 
-SLICE = 0.05  # s: the main thread looks at the timer, matches and the stop flag at least this often
+SLICE = D.NODE_SLICE  # s: the main thread looks at the timer, matches and the stop flag at least this often
 #: kinds published with zenoh's express flag (no batching): the control loop's messages; in a realtime run
 #: (:attr:`~bus_config.node.core.CoreBase.realtime`) they also go out with congestion control DROP
 EXPRESS = frozenset(("sense", "state", "cmd", "term", "tip"))

@@ -31,14 +31,15 @@ _PUT = zenoh.SampleKind.PUT
 #: Python thread fed by a queue; ``direct``, zenoh's receive thread itself, with no hand-off.
 DELIVERIES = ("thread", "callback", "direct")
 DEFAULT_DELIVERY = "thread"
+ENV_DELIVERY = "CONCORD_SUBSCRIBE"
 PUMP_CAPACITY = 4096
 
 
 def delivery_from_env(environ: Mapping[str, str] = os.environ) -> str:
     """The ``CONCORD_SUBSCRIBE`` delivery, or the default; ValueError for an unknown one."""
-    value = environ.get("CONCORD_SUBSCRIBE") or DEFAULT_DELIVERY
+    value = environ.get(ENV_DELIVERY) or DEFAULT_DELIVERY
     if value not in DELIVERIES:
-        raise ValueError(f"CONCORD_SUBSCRIBE={value!r}: use one of {', '.join(DELIVERIES)}")
+        raise ValueError(f"{ENV_DELIVERY}={value!r}: use one of {', '.join(DELIVERIES)}")
     return value
 
 

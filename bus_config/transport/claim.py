@@ -19,8 +19,10 @@ out slots one query at a time (its core handles one input at a time), and a slot
 reserved for one claimer is not free for another.
 
 The plant's end is its core (``plant.claims.ClaimBook`` behind
-``PlantCore.on_query``); the agent's end is :func:`claim_slot` here; the
-payloads are in ``bus_config.wire.codec``.  The agent learns only its own index and whether it is the end, never N.
+``PlantCore.on_query``); the agent's end is a core too (``bus_config.node.claim.ClaimCore``: when to ask,
+the backoff, the deadline, which reply to take), and :func:`claim_slot` here is its adapter (the query, the
+waits); the payloads are in ``bus_config.wire.codec``.  The agent learns only its own index and whether it
+is the end, never N.
 """
 
 from __future__ import annotations
@@ -33,7 +35,9 @@ import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from bus_config.wire.codec import BadMessage, Slot, decode_claim_reply, encode_claim
+from bus_config import defaults as D
+from bus_config.node.claim import ClaimCore, Claimed, GiveUp, Query, Step
+from bus_config.wire.codec import Slot
 
 
 def claimer_id() -> str:
@@ -54,8 +58,8 @@ def claim_slot(
     *,
     stop: _Waiter | None = None,
     timeout: float = 0.0,
-    query_timeout: float = 1.0,
-    retry: tuple[float, float] = (0.1, 1.0),
+    query_timeout: float = D.CLAIM_QUERY_TIMEOUT,
+    retry: tuple[float, float] = D.CLAIM_RETRY,
     log: logging.Logger | None = None,
     clock: Callable[[], float] = time.monotonic,
 ) -> Slot | None:
@@ -63,33 +67,35 @@ def claim_slot(
 
     Retries with a delay that doubles from ``retry[0]`` to ``retry[1]`` s while
     the plant does not answer (not up yet) or has no free slot.  ``clock`` measures ``timeout``;
-    the waits between queries are ``stop.wait`` (``time.sleep`` without ``stop``).
+    the waits between queries are ``stop.wait`` (``time.sleep`` without ``stop``).  A garbled reply, one
+    for another claimer or one naming an index outside ``1..MAX_SEGMENTS`` is counted, logged (at most once
+    a second per reason) and dropped (:class:`~bus_config.node.claim.ClaimCore` decides all this).
     """
     log = log or logging.getLogger("concord.claim")
+    core = ClaimCore(claimer, timeout=timeout, retry=retry, log=log)
     key = bus.keys.claim()
-    request = encode_claim(claimer)
-    deadline = clock() + timeout if timeout > 0 else None
-    delay = retry[0]
-    last_reason = ""
-    while not stop:
-        reason = "no plant answers"
-        for _reply_key, payload in bus.get(key, request, timeout=query_timeout):
-            try:
-                slot = decode_claim_reply(payload, claimer)
-            except BadMessage as exc:
-                log.debug("ignoring a claim reply: %s", exc)
-                continue
-            if slot is not None:
-                return slot
-            reason = "every slot is taken"
-        if reason != last_reason:
-            log.info("claim %s: %s; asking again", claimer, reason)
-            last_reason = reason
-        if deadline is not None and clock() >= deadline:
-            return None
-        if stop is None:
-            time.sleep(delay)
-        elif stop.wait(delay):
-            return None
-        delay = min(delay * 2, retry[1])
-    return None
+    step: Step = core.start(clock())
+    try:
+        while True:
+            if isinstance(step, Claimed):
+                return step.slot
+            if isinstance(step, GiveUp):
+                log.debug("claim %s: giving up: %s", claimer, step.reason)
+                return None
+            if isinstance(step, Query):
+                if stop:
+                    step = core.on_stop(clock())
+                    continue
+                claimed = None
+                for _reply_key, payload in bus.get(key, step.payload, timeout=query_timeout):
+                    claimed = core.on_reply(payload, clock())
+                    if claimed is not None:
+                        break
+                step = claimed if claimed is not None else core.on_query_end(clock())
+            elif stop is None:
+                time.sleep(step.delay)
+                step = core.on_timer(clock())
+            else:
+                step = core.on_stop(clock()) if stop.wait(step.delay) else core.on_timer(clock())
+    finally:
+        core.rejects.flush()

@@ -33,7 +33,7 @@ from bus_config.transport.session import (
     open_session,
 )
 
-DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+DEFAULT_LISTEN = D.ROUTER_LISTEN
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         listen = _flatten(args.listen) or _flatten(os.environ.get(ENV_LISTEN) or None) or [DEFAULT_LISTEN]
     except (ValueError, argparse.ArgumentTypeError) as exc:
         print(f"router: error: {ENV_LISTEN}: {exc}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     connect = _flatten(args.connect) or []
     profile = args.profile or router_profile_from_env()
     log = setup_logging("router")
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         session = open_session(profile, listen=listen, connect=connect, runtime=D.ROUTER_ZENOH_RUNTIME)
     except ValueError as exc:
         print(f"router: error: {exc}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     except Exception as exc:  # zenoh.ZError: e.g. the port is taken
         print(f"router: error: cannot open the router session on {', '.join(listen)}: {exc}", file=sys.stderr)
         return 1

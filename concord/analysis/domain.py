@@ -33,7 +33,7 @@ from concord.analysis.metrics import path_rmse
 from concord.sim.pcc import MODES, PccBatch, PccSettings, initial_arcs, run_ticks, simulate_batch
 from plant import pcc
 from plant.robot import Robot as RobotDescription
-from plant.robot import load as load_robot
+from plant.robot_file import load as load_robot
 from tip_leader.law import dwell_time
 from tip_leader.trajectories import asu, densify
 

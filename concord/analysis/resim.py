@@ -45,7 +45,8 @@ from bus_config.node.text import brief_list
 from bus_config.wire import codec
 from recorder.mcap_read import McapFile, damage_note, nothing_read
 from recorder.messages import parse
-from segment_agent.core import REALISE, AgentCore
+from segment_agent.core import AgentCore
+from segment_agent.local_law import sense_links
 
 QUIET = logging.getLogger("concord.resim")
 QUIET.addHandler(logging.NullHandler())
@@ -166,7 +167,7 @@ class Resim:
             gain, key, realise = detail.get("shape_gain", 0.0), event.segment, detail.get("realise", "")
         if isinstance(gain, (int, float)) and not isinstance(gain, bool) and gain >= 0:
             self.shape[key] = (float(gain), bool(detail.get("clamped_base", True)))
-        if realise in ("", *REALISE):
+        if realise in ("", *D.REALISATIONS):
             self.realise[key] = realise
 
     def _accepted(self, kind: str, data: bytes, index: int | None, msg: Any) -> bool:
@@ -552,9 +553,6 @@ def _stopped_at(detail: str) -> int | None:
 
 
 def _links(sense: Any, i: int) -> tuple[int, int]:
-    """The neighbours a sense names, as the agent reads them: (prev, next), 0 for none."""
-    if sense is None:
-        return i - 1, i + 1
-    prev = sense.prev_index or (i - 1 if sense.has_prev and i > 1 else 0)
-    nxt = sense.next_index or (i + 1 if sense.has_next else 0)
-    return (0 if prev == i else prev), (0 if nxt == i else nxt)
+    """The neighbours a sense names, as the agent reads them (``sense_links``): (prev, next), 0 for none; both
+    chain neighbours when no sense is on file."""
+    return (i - 1, i + 1) if sense is None else sense_links(sense, i)

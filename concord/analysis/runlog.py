@@ -30,8 +30,8 @@ from plant.kinematics import (
     relative_rotations,
     rotations_from_relative,
 )
+from recorder.mcap_messages import decoded
 from recorder.mcap_read import nothing_read
-from recorder.messages import decoded
 
 Array = np.ndarray
 Rates = Callable[[Array, Array, int], tuple[Array, Array]]

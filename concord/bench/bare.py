@@ -36,6 +36,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from bus_config import defaults as D
+from bus_config.node.logs import ENV_LOG
 from bus_config.node.proc import exit_process
 from bus_config.node.sched import fifo_threads, run_on_fifo
 from concord.bench.bus import children_cpu_seconds, cpu_seconds
@@ -568,7 +569,7 @@ class OneLineParser(argparse.ArgumentParser):
         self.name = name
 
     def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.name}: error: {message}\n")
+        self.exit(D.EXIT_BAD_INPUT, f"{self.name}: error: {message}\n")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -594,15 +595,15 @@ def main(argv: list[str] | None = None) -> int:
             problem = str(exc)
     if problem:
         print(f"bench_bare: error: {problem}", file=sys.stderr)
-        return 2
+        return D.EXIT_BAD_INPUT
     if args.rate is not None and args.rt_priority:
         from bus_config.node.sched import fifo_refusal
 
         refusal = fifo_refusal(args.rt_priority)
         if refusal:
             print(f"bench_bare: error: --rt-priority {args.rt_priority}: {refusal}", file=sys.stderr)
-            return 2
-    os.environ.setdefault("CONCORD_LOG", "WARNING")
+            return D.EXIT_BAD_INPUT
+    os.environ.setdefault(ENV_LOG, "WARNING")
     from bus_config.transport.session import BusUnavailableError
 
     try:

@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 
+from bus_config.defaults import EXIT_BAD_INPUT
 from bus_config.node.proc import exit_process
 from concord.bench.variants import VARIANTS, Variant
 
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.round_trips < 1:
         print("bench_bus: error: --round-trips must be >= 1", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     try:
         result = _run(args.role, args.endpoint, args.round_trips)
     except (RuntimeError, ValueError) as exc:

@@ -31,11 +31,14 @@ from typing import Any
 
 import numpy as np
 
+from bus_config.defaults import EXIT_BAD_INPUT
 from bus_config.node.proc import exit_process
 
 LOCKSTEP_N15_FALLBACK = 330.0  # ticks/s, a crude prototype's figure, when not measured
 SEGMENTS = 15
 REPLAY_TARGET = 100_000.0  # messages/s
+KEPT_UP_LAG_S = 1.0  # a trial kept up: the recorder no further behind than this at its worst ...
+KEPT_UP_DRAIN_S = 2.0  # ... and its queue drained within this once the publisher stopped
 
 
 # =============================================================================== publisher process
@@ -87,7 +90,7 @@ def publish_main(argv: list[str] | None = None) -> int:
         keys = [k.tip(), *(k.sense(i) for i in seg), *(k.state(i) for i in seg), *(k.cmd(i) for i in seg), k.term()]
         pubs = [bus.publisher(key, express=True) for key in keys]
         seen = []
-        bus.watch_liveliness(f"concord/{args.robot}/recorder/alive", lambda _k, a: seen.append(a))
+        bus.watch_liveliness(k.recorder_alive(), lambda _k, a: seen.append(a))
         deadline = time.monotonic() + 30
         while not (seen and all(p.wait_matching(0.0) for p in pubs)) and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -122,6 +125,7 @@ def _python() -> list[str]:
 
 def _lockstep_run(record: bool, duration: float = 5.0) -> dict[str, Any] | None:
     """A real ``concord up`` lockstep run at N = 15; with ``record``, its MCAP checked for losses."""
+    from bus_config.wire.keys import Keys
     from recorder.mcap_read import McapFile
     from recorder.messages import parse
 
@@ -143,8 +147,9 @@ def _lockstep_run(record: bool, duration: float = 5.0) -> dict[str, Any] | None:
                 for ch, _l, _p, _s, data in f.messages(("sense", "state", "cmd", "tip", "term")):
                     m = parse(ch.kind, data)
                     rounds.setdefault(ch.topic, set()).add((m.tick, m.stage))
-            want = {f"concord/arm/seg/{i}/{k}": T for i in range(1, SEGMENTS + 1) for k in ("sense", "state", "cmd")}
-            want.update({"concord/arm/tip": T + 1, "concord/arm/leader/term": T + 1})
+            keys = Keys()  # concord up's robot
+            want = {keys.of(k, i): T for i in range(1, SEGMENTS + 1) for k in ("sense", "state", "cmd")}
+            want.update({keys.tip(): T + 1, keys.term(): T + 1})
             missing = sum(n - len(rounds.get(topic, ())) for topic, n in want.items())
             out.update(expected_rounds=sum(want.values()), missing_rounds=missing,
                        recorder=summary.get("recorder"), bytes=Path(summary["mcap"]).stat().st_size)
@@ -166,6 +171,7 @@ def _trial(tmp: Path, name: str, ticks: int, rate: float) -> dict[str, Any]:
     """One recorder run against one publisher run."""
     from bus_config.node.proc import parse_stats
     from bus_config.transport.session import free_port
+    from bus_config.wire.keys import PREFIX
     from recorder.mcap_read import McapFile
 
     port = free_port()
@@ -192,7 +198,7 @@ def _trial(tmp: Path, name: str, ticks: int, rate: float) -> dict[str, Any]:
     with McapFile(out) as f:
         counts = f.counts()
         complete = f.complete
-    recorded = sum(c for topic, c in counts.items() if topic.startswith("concord/"))
+    recorded = sum(c for topic, c in counts.items() if topic.startswith(f"{PREFIX}/"))
     published = int(pstats.get("published", 0))
     messages = sum(counts.values())
     sent_per_s = pstats.get("messages_per_s") or 0.0
@@ -203,7 +209,8 @@ def _trial(tmp: Path, name: str, ticks: int, rate: float) -> dict[str, Any]:
         "publish_seconds": pstats.get("seconds"), "messages_per_s": pstats.get("messages_per_s"),
         "ticks_per_s": ticks / pstats["seconds"] if pstats.get("seconds") else None,
         "recorder_max_backlog": rstats.get("max_backlog"), "recorder_drain_s": drain,
-        "recorder_max_lag_s": lag, "kept_up": bool(lag is not None and lag <= 1.0 and drain <= 2.0),
+        "recorder_max_lag_s": lag,
+        "kept_up": bool(lag is not None and lag <= KEPT_UP_LAG_S and drain <= KEPT_UP_DRAIN_S),
         "recorder_cpu_s": rstats.get("cpu_s"),
         "malformed": rstats.get("malformed"),
         "bytes": out.stat().st_size, "bytes_per_message": out.stat().st_size / messages if messages else None,
@@ -285,10 +292,11 @@ def format_bench_record(result: dict[str, Any]) -> str:
     lines = [f"lockstep N={result['segments']}: {result['lockstep_ticks_per_s']:.0f} ticks/s "
              f"= {result['lockstep_messages_per_s']:.0f} messages/s ({result['lockstep_source']})",
              f"{'trial':>9} {'ticks/s':>9} {'msgs/s':>9} {'published':>10} {'recorded':>9} {'lost':>5} "
-             f"{'lag s':>6} {'B/msg':>6}"]
+             f"{'lag s':>6} {'drain s':>7} {'kept up':>7} {'B/msg':>6}"]
     for t in result["trials"]:
         lines.append(f"{t['name']:>9} {t['ticks_per_s'] or 0:9.0f} {t['messages_per_s'] or 0:9.0f} "
                      f"{t['published']:10d} {t['recorded']:9d} {t['lost']:5d} {t['recorder_max_lag_s'] or 0:6.2f} "
+                     f"{t['recorder_drain_s'] or 0:7.2f} {'yes' if t['kept_up'] else 'no':>7} "
                      f"{t['bytes_per_message'] or 0:6.1f}")
     r = result["replay"]
     if "messages_per_s" in r:
@@ -300,8 +308,8 @@ def format_bench_record(result: dict[str, Any]) -> str:
             extra = f", {run['missing_rounds']} of {run['expected_rounds']} rounds missing in the MCAP" \
                 if "missing_rounds" in run else ""
             lines.append(f"{name}: {run['ticks']} ticks at {run['ticks_per_s']:.0f} ticks/s{extra}")
-    lines.append(f"sustained with zero loss: {result['sustained_messages_per_s']:.0f} messages/s; "
-                 f"targets: {result['targets']}")
+    lines.append(f"sustained (no loss, kept up: lag <= {KEPT_UP_LAG_S:g} s and drain <= {KEPT_UP_DRAIN_S:g} s): "
+                 f"{result['sustained_messages_per_s']:.0f} messages/s; targets: {result['targets']}")
     return "\n".join(lines)
 
 
@@ -309,4 +317,4 @@ if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "publish":
         exit_process(publish_main(sys.argv[2:]))
     print("usage: python -m concord.bench.record publish --connect EP [--rate TICKS_PER_S]", file=sys.stderr)
-    sys.exit(2)
+    sys.exit(EXIT_BAD_INPUT)

@@ -31,6 +31,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from bus_config import defaults as D
 from concord.config import make_config
 from concord.sim.centralized import centralized_rates
 from concord.sim.vectorised import simulate
@@ -47,7 +48,6 @@ LAW_SIZES = (15, 100, 1_000, 10_000)
 CONTROL_SIZES = (5, 15, 50, 200, 1_000)
 SIM_TARGET = 10_000_000.0  # segment-steps/s at N = 10 000
 FLAT_LIMIT = 1.5  # per-segment law cost at the largest N may be at most this times the cost at N = 1 000
-GAIN = 0.764
 TARGET = [-1.5, 3.5, 1.0]  # cm; 3D, so every component of the law is exercised
 
 
@@ -176,7 +176,7 @@ def _sim_throughput(n: int, seconds: float, repeats: int, shape: str = "free") -
     dt = 0.01
 
     def run(ticks: int) -> float:
-        cfg = make_config(None, {"segments": n, "dt": dt, "duration": ticks * dt, "gain": GAIN, "target": TARGET,
+        cfg = make_config(None, {"segments": n, "dt": dt, "duration": ticks * dt, "gain": D.GAIN, "target": TARGET,
                                  "shape": shape})
         wp = cfg.waypoints()
         gc.collect()
@@ -211,7 +211,7 @@ def _law_cost(n: int, seconds: float, repeats: int) -> dict:
     """``chain_rates`` on N segments: time per call and per segment."""
     p, R = _random_chain(n, seed=n)
     rel = relative_rotations(R)
-    term = leader_term(R[-1], np.array([0.3, -0.2, 0.1]), GAIN)
+    term = leader_term(R[-1], np.array([0.3, -0.2, 0.1]), D.GAIN)
 
     def call() -> object:
         return chain_rates(p, rel, term)
@@ -317,10 +317,10 @@ def _control_step(n: int, seconds: float, repeats: int) -> dict:
     error = tip_error(tip_position(p, R), np.array(TARGET))
 
     def decentralized() -> object:
-        return chain_rates(p, rel, leader_term(R[-1], error, GAIN))
+        return chain_rates(p, rel, leader_term(R[-1], error, D.GAIN))
 
     def centralized() -> object:
-        return centralized_rates(p, R, error, GAIN)
+        return centralized_rates(p, R, error, D.GAIN)
 
     n_dec = _calls_for(decentralized, seconds / repeats / 2)
     n_cen = _calls_for(centralized, seconds / repeats / 2)

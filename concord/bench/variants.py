@@ -15,13 +15,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from bus_config import defaults as D
-from bus_config.transport.bus import DEFAULT_DELIVERY, DELIVERIES
+from bus_config.transport.bus import DEFAULT_DELIVERY, DELIVERIES, ENV_DELIVERY
 from bus_config.transport.session import ENV_LOWLATENCY, ENV_QOS
 
 #: zenoh's tokio runtimes folded onto one worker thread per process: concord's default
 SINGLE_THREAD_RUNTIME = D.ZENOH_RUNTIME
 #: zenoh's own runtimes (its tx, rx and other runtimes apart): the default before the single thread was
-ZENOH_OWN_RUNTIME = "()"
+ZENOH_OWN_RUNTIME = D.ZENOH_OWN_RUNTIME
 #: how the bare plant waits for a tick's commands: on its command channel itself (one hop from zenoh's thread, as
 #: concord's plant, whose core runs on its subscription's thread), or woken by a Condition that its subscription's
 #: own Python thread sets (a hop more: the bare loop's default before; docs/bench_loop.md)
@@ -29,7 +29,7 @@ PLANT_WAITS = ("channel", "condition")
 DEFAULT_PLANT_WAIT = "channel"
 ENV_PLANT_WAIT = "CONCORD_PLANT_WAIT"
 #: the environment variables a variant sets (every other one it leaves as it is)
-SWITCHES = ("ZENOH_RUNTIME", "CONCORD_SUBSCRIBE", ENV_LOWLATENCY, ENV_QOS, ENV_PLANT_WAIT)
+SWITCHES = ("ZENOH_RUNTIME", ENV_DELIVERY, ENV_LOWLATENCY, ENV_QOS, ENV_PLANT_WAIT)
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,7 @@ class Variant:
         if self.runtime is not None:
             env["ZENOH_RUNTIME"] = self.runtime
         if self.delivery != DEFAULT_DELIVERY:
-            env["CONCORD_SUBSCRIBE"] = self.delivery
+            env[ENV_DELIVERY] = self.delivery
         if self.lowlatency:
             env[ENV_LOWLATENCY] = "1"
         if not self.qos:

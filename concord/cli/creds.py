@@ -103,8 +103,8 @@ def cmd_creds(args: argparse.Namespace) -> int:
     print(f"credentials for robot {robot!r}, {args.segments} segment(s), in {creds.directory} "
           "(directory 0700, files 0600; no password is printed)")
     print(f"router:  python -m bus_config.transport.router --profile {creds.router_profile} "
-          f"--listen {scheme}/0.0.0.0:7447")
-    print(f"clients: --profile {creds.directory}/<identity>.json5 --connect {scheme}/<router host>:7447"
+          f"--listen {scheme}/0.0.0.0:{D.ROUTER_PORT}")
+    print(f"clients: --profile {creds.directory}/<identity>.json5 --connect {scheme}/<router host>:{D.ROUTER_PORT}"
           f"  (identities seg1..seg{args.segments}, plant, leader, recorder, viewer, operator)")
     if args.json:
         print(json.dumps(describe(creds)))

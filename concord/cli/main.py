@@ -14,6 +14,7 @@ from pathlib import Path
 
 from bus_config.defaults import (
     CMD_TIMEOUT,
+    CONTROLLERS,
     EXIT_BAD_INPUT,
     EXIT_BROKEN_PIPE,
     EXIT_NOT_CONVERGED,
@@ -24,7 +25,11 @@ from bus_config.defaults import (
     LINKS,
     MAX_REALTIME_RATE,
     PEER_MAX_SEGMENTS,
+    PLANTS,
+    REALISATIONS,
+    REPAIRS,
     RT_PRIORITY,
+    RUN_PARAMS,
     STALE,
     START_TIMEOUT,
     param_problem,
@@ -108,13 +113,14 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target", type=_float, nargs="+", metavar="X", help="point target: X Y [Z], cm")
     p.add_argument("--trajectory", help="asu, or a .csv/.json waypoint file")
     p.add_argument("--spacing", type=_float, help="waypoint spacing of built-in trajectories, cm")
-    p.add_argument("--integrator", choices=("euler", "rk4"), help="euler (default, as the paper) or rk4")
-    p.add_argument("--shape", choices=("free", "continuous"),
+    p.add_argument("--integrator", choices=RUN_PARAMS["integrator"].choices,
+                   help="euler (default, as the paper) or rk4")
+    p.add_argument("--shape", choices=RUN_PARAMS["shape"].choices,
                    help="free: the paper's law; continuous: tangent continuity through each segment's null space")
     p.add_argument("--shape-gain", type=_float, dest="shape_gain", help="k_s of shape continuity, 1/s")
-    p.add_argument("--plant", choices=("kinematic", "pcc"),
+    p.add_argument("--plant", choices=PLANTS,
                    help="kinematic (the paper's plant, default) or pcc (a PCC robot: two rates per arc, planar)")
-    p.add_argument("--realise", choices=("exact", "late", "naive"),
+    p.add_argument("--realise", choices=REALISATIONS,
                    help="--plant pcc: the frame rate relayed within the tick (exact, default), a tick late, or "
                         "ignored (naive: it diverges)")
     p.add_argument("--robot-file", type=path_arg, metavar="FILE",
@@ -139,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser("sim", help="in-process simulation, no bus")
     _add_run_flags(sim)
-    sim.add_argument("--controller", choices=("consensus", "centralized"),
+    sim.add_argument("--controller", choices=CONTROLLERS,
                      help="consensus (eq. 3-5, default) or the centralized minimum-norm baseline")
     sim.add_argument("--out", type=path_arg, help="write the run's series (series.npz, summary.json) to this directory")
     sim.add_argument("--record", type=path_arg, metavar="PATH",
@@ -147,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     up = sub.add_parser("up", help="plant + N agents + leader, each its own OS process, over Zenoh")
     _add_run_flags(up)
-    up.add_argument("--mode", choices=("lockstep", "realtime"),
+    up.add_argument("--mode", choices=RUN_PARAMS["mode"].choices,
                     help="lockstep (default): each tick waits for every command; realtime: the plant on its period")
     up.add_argument("--rate", type=_float, help="realtime: plant rate, Hz")
     up.add_argument("--time-scale", type=_float, dest="time_scale", help="realtime: simulated s per wall s")
@@ -169,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s, "
                          "restart:leader@6s, term:recorder@4s; times are sim s, or wall s with w (+2sw) "
                          "(repeatable; docs/design.md, Faults)")
-    up.add_argument("--repair", choices=("none", "bridge"),
+    up.add_argument("--repair", choices=REPAIRS,
                     help="bridge: the two neighbours of a dead segment sum over each other")
     up.add_argument("--record", type=path_arg, metavar="PATH",
                     help="MCAP file the recorder writes (default <run-dir>/run.mcap)")
@@ -235,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
                             " wake: how late the OS wakes a thread that sleeps until each period")
     bench.add_argument("--segments", type=int, nargs="+",
                        help="loop, ab, realtime: sizes N (default 5 15 50, ab 5 15, realtime 5; --quick: 5)")
-    bench.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="loop: timing mode")
+    bench.add_argument("--mode", choices=RUN_PARAMS["mode"].choices, default="lockstep", help="loop: timing mode")
     bench.add_argument("--ticks", type=int, help="loop, ab: ticks per trial (default 2000, ab 1000; --quick: 300)")
     bench.add_argument("--repeats", type=int,
                        help="loop, ab, realtime, wake: interleaved repeats (default 3, realtime and wake 1; --quick:"
@@ -287,7 +293,14 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     if args.scenario:
         scenario, base = load_scenario(args.scenario)
     args.scenario_keys = sorted(scenario or {})
-    cfg = make_config(scenario, _overrides(args), base)
+    overrides = _overrides(args)
+    try:
+        cfg = make_config(scenario, overrides, base)
+    except ConfigError as exc:  # a value of the file's, not overridden by a flag: name the file, as its types are
+        key = str(exc).split(":", 1)[0]
+        if scenario and key in scenario and overrides.get(key) is None and not str(exc).startswith("scenario "):
+            raise ConfigError(f"scenario {args.scenario}: {exc}") from None
+        raise
     _note_settings_of_the_other_mode(args, cfg.mode)
     for line in plant_notes(cfg.plant, given=_given(args, ("realise", "shape", "shape_gain", "gain"))):
         print(f"concord: note: {line}", file=sys.stderr)

@@ -34,9 +34,11 @@ from bus_config.defaults import (
     realtime_stale,
 )
 from bus_config.node.files import write_atomically
+from bus_config.node.logs import ENV_LOG
 from bus_config.node.proc import parse_stats
 from bus_config.node.text import brief_list
-from bus_config.transport.session import free_port, listening, socket_dir, unix_endpoint
+from bus_config.transport.bus import ENV_DELIVERY
+from bus_config.transport.session import ENV_LOWLATENCY, ENV_QOS, free_port, listening, socket_dir, unix_endpoint
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig, config_event_detail
 from concord.sim.pcc import pcc_fields
@@ -144,13 +146,13 @@ class Launch:
 
 
 #: CONCORD_* variables a child may inherit: logging and the delivery switches, never a run or bus setting
-INHERITED_SETTINGS = frozenset(("CONCORD_LOG", "CONCORD_SUBSCRIBE", "CONCORD_LOWLATENCY", "CONCORD_QOS"))
+INHERITED_SETTINGS = frozenset((ENV_LOG, ENV_DELIVERY, ENV_LOWLATENCY, ENV_QOS))
 
 
 def bus_switches(environ: Mapping[str, str] = os.environ) -> dict[str, str]:
     """The bus switches set in ``environ`` that a launched process inherits (``ZENOH_RUNTIME`` too): what a run's
     first line names, since they change how every message moves (docs/design.md, "Zenoh's threads")."""
-    names = sorted((INHERITED_SETTINGS - {"CONCORD_LOG"}) | {"ZENOH_RUNTIME"})
+    names = sorted((INHERITED_SETTINGS - {ENV_LOG}) | {"ZENOH_RUNTIME"})
     return {name: environ[name] for name in names if environ.get(name)}
 
 

@@ -1,7 +1,9 @@
 """The layout's rules: dependencies point one way, and a node core is a plain state machine (docs/design.md).
 
-Every core module imports no zenoh, reads no clock and starts no thread, and neither does any
-project module it imports; ``ruff`` runs in tests/system/test_tools.py (a subprocess).
+Every core module imports no zenoh, reads no clock, starts no thread and reads or writes no file, and neither
+does any project module it imports (nor the packages around them, whose ``__init__`` an import runs); a loader
+(plant/robot_file.py, tip_leader/trajectory_file.py, recorder/mcap_messages.py) lives apart from the model
+it fills, for the process adapter to call.  ``ruff`` runs in tests/system/test_tools.py (a subprocess).
 """
 
 from __future__ import annotations
@@ -25,13 +27,22 @@ ALLOWED = {
 #: the sans-IO cores and what they are made of: messages and the time in, messages and timers out
 CORES = ("plant/core.py", "plant/pcc_core.py", "plant/goal.py", "plant/claims.py",
          "segment_agent/core.py", "tip_leader/core.py", "recorder/core.py",
-         "bus_config/node/core.py", "bus_config/node/guards.py", "bus_config/transport/loopback.py")
+         "bus_config/node/core.py", "bus_config/node/guards.py", "bus_config/node/claim.py",
+         "bus_config/transport/loopback.py")
 #: modules that give a clock, a thread or another process; a core imports none of them
 IO_MODULES = {"zenoh", "time", "datetime", "asyncio", "concurrent", "multiprocessing", "subprocess", "socket",
               "selectors", "signal", "sched"}
 #: calls that read a clock or start a thread (``threading.local``, a buffer pool's, is neither)
 FORBIDDEN_CALLS = {"monotonic", "monotonic_ns", "perf_counter", "perf_counter_ns", "time_ns", "process_time", "now",
                    "utcnow", "sleep", "Thread", "Timer", "start_new_thread"}
+#: modules that read or write files or look at the file system; a core imports none of them (its process
+#: adapter reads the robot description, the waypoint file or the MCAP and hands the core what it read)
+FILE_MODULES = {"os", "io", "pathlib", "tomllib", "shutil", "tempfile", "glob", "fileinput", "mmap", "fcntl", "stat",
+                "builtins", "codecs", "gzip", "bz2", "lzma", "zipfile", "tarfile", "sqlite3", "shelve", "dbm"}
+#: names that open, read or write a file (``open`` itself, a ``Path``'s, numpy's): a core neither calls nor
+#: passes on any of them
+FILE_NAMES = {"open", "fdopen", "read_text", "read_bytes", "write_text", "write_bytes", "loadtxt", "savetxt",
+              "genfromtxt", "fromfile", "tofile", "savez", "savez_compressed", "memmap", "FileHandler"}
 
 
 def _imports(path: Path) -> set[str]:
@@ -59,7 +70,8 @@ def _module_file(name: str) -> Path | None:
 
 
 def _closure(path: Path) -> set[Path]:
-    """``path`` and every project module it imports, transitively."""
+    """``path`` and every project module it imports, transitively, with the packages around each (importing
+    ``a.b.c`` runs ``a/__init__.py`` and ``a/b/__init__.py`` first)."""
     seen, todo = set(), [path]
     while todo:
         here = todo.pop()
@@ -67,7 +79,18 @@ def _closure(path: Path) -> set[Path]:
             continue
         seen.add(here)
         todo += [f for name in _imports(here) if (f := _module_file(name)) is not None]
+        todo += [d / "__init__.py" for d in here.parents if d != ROOT and ROOT in d.parents
+                 and (d / "__init__.py").is_file()]
     return seen
+
+
+def _file_io(path: Path) -> list[str]:
+    """What of file IO ``path`` imports or names (empty: none)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    modules = {n.split(".")[0] for n in _imports(path)} & FILE_MODULES
+    names = ({n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}
+             | {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)}) & FILE_NAMES
+    return [f"imports {sorted(modules)}"] * bool(modules) + [f"names {sorted(names)}"] * bool(names)
 
 
 def _project_packages(path: Path) -> set[str]:
@@ -98,6 +121,22 @@ def test_a_core_imports_no_zenoh_reads_no_clock_and_starts_no_thread(core: str) 
         calls = {node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
                  for node in ast.walk(ast.parse(path.read_text())) if isinstance(node, ast.Call)}
         assert not calls & FORBIDDEN_CALLS, f"{where} (imported by {core}) calls {sorted(calls & FORBIDDEN_CALLS)}"
+
+
+@pytest.mark.parametrize("core", CORES)
+def test_a_core_reads_and_writes_no_file(core: str) -> None:
+    """Neither a core nor any project module it imports imports a file or file-system module (``os``, ``io``,
+    ``pathlib``, ``tomllib``, ...) or names ``open`` or another reader or writer of files."""
+    for path in sorted(_closure(ROOT / core)):
+        found = _file_io(path)
+        assert not found, f"{path.relative_to(ROOT)} (imported by {core}) {' and '.join(found)}"
+
+
+@pytest.mark.parametrize("loader", ["plant/robot_file.py", "tip_leader/trajectory_file.py",
+                                    "recorder/mcap_messages.py", "plant/process.py"])
+def test_the_file_rule_finds_a_loader(loader: str) -> None:
+    """The check can fail: a loader (and a process adapter, which imports one) breaks it."""
+    assert any(_file_io(p) for p in _closure(ROOT / loader)), loader
 
 
 def test_the_rule_above_finds_a_clock() -> None:

@@ -575,3 +575,20 @@ def test_a_run_line_says_how_late_its_worst_miss_was_and_why_its_misses_came() -
     assert "0 deadline misses," in format_run({**run, "deadline_misses": 0, "worst_miss_ms": None})
     bare = {**run, "misses_noted": None, "misses_in_gc": None, "misses_in_wake": None, "misses_in_work": None}
     assert "4 deadline misses (the worst 2.26 ms late)," in format_run(bare)  # the bare loop's plant tells none
+
+
+def test_the_record_table_says_which_trials_kept_up_and_by_what_rule() -> None:
+    """A trial that lost nothing but fell behind is not sustained: its row says so, and the last line names the
+    rule, so that "lost 0" beside "0 messages/s sustained" reads as what it is."""
+    from concord.bench.record import KEPT_UP_DRAIN_S, KEPT_UP_LAG_S, format_bench_record
+
+    trial = {"name": "flat_out", "ticks_per_s": 900.0, "messages_per_s": 42300.0, "published": 10, "recorded": 10,
+             "lost": 0, "recorder_max_lag_s": 3.5, "recorder_drain_s": 4.0, "kept_up": False, "bytes_per_message": 90.0}
+    result = {"segments": 15, "lockstep_ticks_per_s": 300.0, "lockstep_messages_per_s": 14100.0,
+              "lockstep_source": "measured", "trials": [trial], "replay": {}, "sustained_messages_per_s": 0.0,
+              "targets": {}}
+    lines = format_bench_record(result).splitlines()
+    assert "drain s kept up" in lines[1]
+    assert lines[2].split()[-2] == "no" and lines[2].split()[5] == "0"
+    assert lines[-1].startswith(f"sustained (no loss, kept up: lag <= {KEPT_UP_LAG_S:g} s and drain <= "
+                                f"{KEPT_UP_DRAIN_S:g} s): 0 messages/s")

@@ -94,6 +94,9 @@ def here(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 # Each case: (id, files to create {name: text}, argv after "sim", words that must appear in the stderr line)
 BAD_CASES = [
     ("segments-zero", {}, ["--segments", "0"], ["segments"]),
+    ("scenario-value-names-its-file", {"s.toml": "gain = nan\n"}, ["s.toml"], ["scenario s.toml: gain", "finite"]),
+    ("scenario-value-among-keys", {"s.toml": "segments = 3\ngamma = -1.0\n"}, ["s.toml"],
+     ["scenario s.toml: gamma"]),
     ("gain-negative", {}, ["--gain", "-1"], ["gain"]),
     ("dt-zero", {}, ["--dt", "0"], ["dt"]),
     ("gamma-zero", {}, ["--gamma", "0"], ["gamma"]),
@@ -177,6 +180,9 @@ def test_sim_refuses_bad_input_with_exit_2_and_one_line(here: Path, capsys: pyte
 # `concord up` cases that must stop before any process starts or any run directory is made
 UP_BAD_CASES = [
     ("segments-zero", {}, ["--segments", "0"], ["segments"]),
+    ("scenario-value-names-its-file", {"s.toml": "gain = nan\n"}, ["s.toml"], ["scenario s.toml: gain", "finite"]),
+    ("scenario-value-among-keys", {"s.toml": "segments = 3\ngamma = -1.0\n"}, ["s.toml"],
+     ["scenario s.toml: gamma"]),
     ("mode-unknown", {}, ["--mode", "warp"], ["--mode", "warp"]),
     ("rate-negative", {}, ["--rate", "-5"], ["rate"]),
     ("segments-beyond-one-process-each", {}, ["--segments", "500"], ["segments", "at most 200"]),

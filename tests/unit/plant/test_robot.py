@@ -23,7 +23,8 @@ from concord.cli.main import main
 from concord.config import make_config
 from concord.sim.loopback import LoopbackRun
 from concord.sim.vectorised import simulate
-from plant.robot import Robot, ShapeHistory, ShapeWatch, as_mapping, from_mapping, load
+from plant.robot import Robot, ShapeHistory, ShapeWatch, as_mapping, from_mapping
+from plant.robot_file import load
 
 Array = np.ndarray
 EPS = np.finfo(float).eps

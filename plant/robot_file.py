@@ -1,0 +1,33 @@
+"""A robot description read from a file (the model it gives is plant/robot.py, which reads no file).
+
+A scenario names one with ``robot = "robots/NAME.toml"``; a run directory keeps the one a run used as
+JSON.  A process or ``concord`` reads it here and hands the core the :class:`~plant.robot.Robot`.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+from plant.robot import Robot, from_mapping
+
+MAX_BYTES = 256 * 1024
+
+
+def load(path: str | Path, segments: int | None = None) -> Robot:
+    """A robot description from a file: TOML (``robots/NAME.toml``) or JSON (as a run directory keeps one);
+    ValueError naming the file and the field."""
+    path = Path(path)
+    try:
+        if not path.is_file():
+            raise ValueError("no such file" if not path.exists() else "not a regular file")
+        if path.stat().st_size > MAX_BYTES:
+            raise ValueError(f"larger than {MAX_BYTES} bytes")
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ValueError(f"robot {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"robot {path}: expected a table of keys")
+    return from_mapping(data, segments, f"robot {path}:")

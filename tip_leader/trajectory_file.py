@@ -1,0 +1,148 @@
+"""A trajectory by name or from a waypoint file (CSV or JSON): what the leader's process and ``concord`` read.
+
+The pure part (the waypoint check, the built-in letters) is :mod:`tip_leader.trajectories`, which reads no
+file; this module does.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import stat
+from pathlib import Path
+
+import numpy as np
+
+from bus_config.defaults import MAX_COORD, MAX_WAYPOINTS
+from tip_leader.trajectories import BUILTIN, Array, WaypointError, asu, validate_waypoints
+
+MAX_FILE_BYTES = 16 * 1024 * 1024
+
+
+def read_text_limited(path: str | Path, limit: int) -> str:
+    """The UTF-8 text of ``path``, a regular file of at most ``limit`` bytes; else ValueError (one line).
+
+    Never reads more than ``limit + 1`` bytes: a FIFO, a device (``/dev/zero``) or a
+    sparse 10 GB file is refused, not attempted.
+    """
+    path = Path(path)
+    try:
+        info = path.stat()
+    except OSError as exc:
+        raise ValueError(f"cannot read ({exc.strerror or type(exc).__name__})") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError("cannot read (not a regular file)")
+    if info.st_size > limit:
+        raise ValueError(f"{info.st_size} bytes exceeds the limit of {limit} bytes")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as exc:
+        raise ValueError(f"cannot read ({exc.strerror or type(exc).__name__})") from None
+    if len(data) > limit:
+        raise ValueError(f"more than the limit of {limit} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError("cannot read as UTF-8 text") from None
+
+
+def _number_or_none(cell: str) -> float | None:
+    try:
+        return float(cell)
+    except ValueError:
+        return None
+
+
+def is_header_cell(cell: str) -> bool:
+    """A column name such as ``x`` or ``y_cm``: it begins with a letter or ``_`` (``2;2;2`` does not)."""
+    return cell[:1].isalpha() or cell[:1] == "_"
+
+
+def _rows_from_csv(text: str, source: str) -> list[list[float]]:
+    rows: list[list[float]] = []
+    header_allowed = True  # one header line, before any data (comments and blank lines may precede it)
+    for lineno, row in enumerate(csv.reader(io.StringIO(text)), start=1):
+        cells = [c.strip() for c in row]
+        if not cells or all(c == "" for c in cells) or cells[0].startswith("#"):
+            continue
+        values = [_number_or_none(c) for c in cells]
+        if None in values:
+            if not rows and header_allowed and all(map(is_header_cell, cells)):  # a header line such as "x,y,z"
+                header_allowed = False
+                continue
+            raise WaypointError(f"{source}: line {lineno}: not a number in {row!r}")
+        rows.append(values)
+        if len(rows[-1]) not in (2, 3):
+            raise WaypointError(f"{source}: line {lineno}: expected 2 or 3 values, got {len(rows[-1])}")
+        if len(rows[-1]) != len(rows[0]):
+            raise WaypointError(f"{source}: line {lineno}: {len(rows[-1])} values where the first row has "
+                                f"{len(rows[0])}")
+        if len(rows) > MAX_WAYPOINTS:
+            raise WaypointError(f"{source}: more than {MAX_WAYPOINTS} waypoints")
+    return rows
+
+
+def _rows_from_json(text: str, source: str) -> list:
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise WaypointError(f"{source}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    except RecursionError:
+        raise WaypointError(f"{source}: invalid JSON (nested too deeply)") from None
+    except ValueError as exc:  # e.g. an integer of more than 4300 digits
+        raise WaypointError(f"{source}: invalid JSON ({exc})") from None
+    if isinstance(data, dict):
+        if set(data) - {"waypoints"} or "waypoints" not in data:
+            raise WaypointError(f"{source}: expected a list or an object with only a 'waypoints' key")
+        data = data["waypoints"]
+    if not isinstance(data, list):
+        raise WaypointError(f"{source}: expected a list of [x, y] or [x, y, z] points")
+    rows = []
+    for k, item in enumerate(data):
+        if isinstance(item, dict):
+            try:
+                item = [item["x"], item["y"], item.get("z", 0.0)]
+            except KeyError as exc:
+                raise WaypointError(f"{source}: waypoint {k}: missing {exc.args[0]!r}") from None
+        if not isinstance(item, list) or len(item) not in (2, 3):
+            raise WaypointError(f"{source}: waypoint {k}: expected 2 or 3 numbers")
+        if rows and len(item) != len(rows[0]):
+            raise WaypointError(f"{source}: waypoint {k}: {len(item)} coordinates where waypoint 0 has "
+                                f"{len(rows[0])}")
+        if not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in item):
+            raise WaypointError(f"{source}: waypoint {k}: coordinates must be numbers")
+        try:
+            rows.append([float(c) for c in item])
+        except OverflowError:  # an integer too large for a float
+            raise WaypointError(f"{source}: waypoint {k} lies farther than {MAX_COORD:g} cm from the base") from None
+    return rows
+
+
+def load_waypoints(path: str | Path) -> Array:
+    """Read waypoints from a ``.csv`` (x,y[,z] per line, optional header) or ``.json`` file."""
+    path = Path(path)
+    source = str(path)
+    try:
+        text = read_text_limited(path, MAX_FILE_BYTES)
+    except ValueError as exc:
+        raise WaypointError(f"{source}: {exc}") from None
+    if not text.strip():
+        raise WaypointError(f"{source}: the file is empty")
+    rows = _rows_from_json(text, source) if path.suffix.lower() == ".json" else _rows_from_csv(text, source)
+    if not rows:
+        raise WaypointError(f"{source}: no waypoints")
+    return validate_waypoints(np.array(rows, dtype=float), source)
+
+
+def resolve_trajectory(name_or_path: str, robot_length: float, spacing: float) -> Array:
+    """A built-in trajectory name, or a waypoint file path."""
+    if name_or_path in BUILTIN:
+        return validate_waypoints(asu(robot_length, spacing), f"trajectory {name_or_path}")
+    path = Path(name_or_path)
+    if path.suffix.lower() not in (".csv", ".json"):
+        raise WaypointError(
+            f"trajectory: unknown name {name_or_path!r} (built in: {', '.join(BUILTIN)}; or a .csv/.json file)"
+        )
+    return load_waypoints(path)
