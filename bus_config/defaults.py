@@ -106,7 +106,9 @@ MAX_TIME_SCALE = 1.0e4
 MAX_COORD = 1.0e6  # cm from the base: waypoints and targets
 MAX_WAYPOINTS = 100_000
 MAX_CMD_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as implausible; a term's u too
-MAX_CHORD = MAX_COORD + MAX_SEGMENT_LENGTH  # cm: a sensed or stated chord's coordinates (a target's reach, and one)
+#: cm: a sensed or stated chord's, or the tip's, coordinates beyond this are no run's: far past any reach MAX_COORD
+#: and the segments allow, however a run overshoots its target (K dt up to 2); a bound against overflow in the law
+MAX_POSITION = 1.0e12
 ROTATION_TOL = 1e-6  # the orthonormality and determinant checks on a message's rotations
 MAX_STRING = 4096  # characters: the longest event or control string
 MAX_SENDER = 80  # characters of a target's or control's sender kept in logs and events
@@ -173,6 +175,7 @@ ZENOH_OWN_RUNTIME = "()"  # zenoh's own runtimes (its tx, rx and other runtimes 
 ROUTER_ZENOH_RUNTIME = ZENOH_OWN_RUNTIME
 ROUTER_PORT = 7447  # a zenoh router's port: zenoh's own default, the router process's and concord creds' lines
 ROUTER_LISTEN = f"tcp/0.0.0.0:{ROUTER_PORT}"  # the router process's endpoint when given none
+LOOPBACK_LISTEN = "tcp/127.0.0.1:0"  # a peer of a bus on this machine listens here (any free port), not on all
 #: room for a burst in every link's queue of data messages (zenoh's default: 2 batches; an express message
 #: takes a batch of its own, and the plant puts N + 1 of them at once): a realtime run's messages, which
 #: drop when no batch is free for 1 ms, are not lost on a link whose send thread wakes late (docs/design.md,

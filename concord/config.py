@@ -14,12 +14,13 @@ import numpy as np
 
 from bus_config import defaults as D
 from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
+from bus_config.node.files import read_text_limited
 from plant.robot import Robot
 from plant.robot import from_mapping as robot_from_mapping
 from plant.robot_file import load as load_robot
 from segment_agent.shape import null_stability_bound
 from tip_leader.trajectories import WaypointError, validate_waypoints
-from tip_leader.trajectory_file import read_text_limited, resolve_trajectory
+from tip_leader.trajectory_file import resolve_trajectory
 
 MAX_SCENARIO_BYTES = 1024 * 1024
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path

@@ -10,6 +10,7 @@ import json
 import tomllib
 from pathlib import Path
 
+from bus_config.node.files import read_text_limited
 from plant.robot import Robot, from_mapping
 
 MAX_BYTES = 256 * 1024
@@ -20,13 +21,9 @@ def load(path: str | Path, segments: int | None = None) -> Robot:
     ValueError naming the file and the field."""
     path = Path(path)
     try:
-        if not path.is_file():
-            raise ValueError("no such file" if not path.exists() else "not a regular file")
-        if path.stat().st_size > MAX_BYTES:
-            raise ValueError(f"larger than {MAX_BYTES} bytes")
-        text = path.read_text(encoding="utf-8")
+        text = read_text_limited(path, MAX_BYTES)  # a regular file, at most MAX_BYTES, UTF-8
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:
         raise ValueError(f"robot {path}: {exc}") from None
     if not isinstance(data, dict):
         raise ValueError(f"robot {path}: expected a table of keys")

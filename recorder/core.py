@@ -76,7 +76,6 @@ class RecorderCore(CoreBase):
         self.kinds: dict[str, tuple[str | None, int | None]] = {}
         self.malformed = RejectCounter(self.log, name="recorder: malformed (recorded anyway)")
         self.dropped = RejectCounter(self.log, name="recorder: not a message key of this robot (dropped)")
-        self.unknown = 0
         self.tick_ns: dict[int, int] = {}
         self.dt: float | None = None
 
@@ -139,7 +138,6 @@ class RecorderCore(CoreBase):
         pub = log_time
         msg = None
         if kind is None:  # dropped: counted, logged at most once a second, never written
-            self.unknown += 1
             self.dropped.reject("key", key[:200], now)
             return Filed(key, payload, None, None, None, log_time, pub)
         try:
@@ -173,7 +171,7 @@ class RecorderCore(CoreBase):
 
     def stats(self) -> dict:
         return {"malformed": self.malformed.total, "malformed_by_reason": self.malformed.by_reason,
-                "unknown_keys": self.unknown}
+                "unknown_keys": self.dropped.total}
 
     def flush(self) -> None:
         """Log the rejections not logged yet (at the end of a run)."""

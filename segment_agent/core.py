@@ -311,9 +311,10 @@ class AgentCore(CoreBase):
         BadMessage ``duplicate`` for one it holds, or another reason for one it refuses.
 
         Lockstep keeps each round apart (``seen``: the buffered rounds): a round this agent has left is of no
-        use (a restarted neighbour's first states may be of any tick); any other round within ``_check_ahead``
-        is taken, so that a forged round ahead (a stage the run does not have) takes only its own place and the
-        genuine rounds before it still come in.  Realtime takes only what is newer than the source's newest.
+        use (a restarted neighbour's first states may be of any tick), but for round (0, 0), a new run's; any
+        other round within ``_check_ahead`` is taken, so that a forged round ahead (a stage the run does not
+        have) takes only its own place and the genuine rounds before it still come in.  Realtime takes only what
+        is newer than the source's newest.
         """
         if self.mode != "lockstep":
             self.guard.check(source, msg.tick, msg.stage, now, vouched=self._vouched(msg.tick))
@@ -323,7 +324,8 @@ class AgentCore(CoreBase):
             raise BadMessage("range", f"{source}: stage {msg.stage} above {D.MAX_STAGE}")
         if round_ in seen:
             raise BadMessage("duplicate", f"{source}: tick {msg.tick} stage {msg.stage} seen already")
-        return self.round is None or round_ >= self.round
+        # round (0, 0) after later ones: a plant's new run, whose first states and term may come before its sense
+        return self.round is None or round_ >= self.round or round_ == (0, 0)
 
     def _on_state(self, j: int, msg: Any, now: float) -> Outputs:
         self._check_ahead(f"state {j}", msg.tick)

@@ -110,9 +110,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             if slot is None:
                 bus.close()
-        if slot is None:
-            log.warning("no slot claimed (%s)", "stopped" if stop else f"none within {args.claim_timeout:g}s")
-            return 0 if stop else 1
+        if slot is None:  # claim_slot said why
+            return D.EXIT_OK if stop else D.EXIT_RUN_FAILED
         args.index, end = slot.index, slot.is_end
         bus.name = f"seg{slot.index}"
         log = setup_logging(f"seg{slot.index}")

@@ -119,35 +119,40 @@ class LeaderCore(CoreBase):
             return []
 
     def _on_tip(self, msg: Any, now: float) -> Outputs:
+        """The term of a tip; every check comes before anything of the leader changes, so that a tip it refuses
+        (stale, a duplicate, a term no agent could take) leaves the genuine one of its tick to be answered."""
+        tip, r_end = list(msg.tip), list(msg.r_end)  # plain floats (validated: 3 and 9, finite, bounded)
+        new_run = (msg.tick, msg.stage) == (0, 0) and self.last_tick > 0  # a plant started a new run: start over
+        sw = self.switcher
+        sw = Switcher(sw.waypoints, sw.gamma) if new_run else Switcher(sw.waypoints, sw.gamma, sw.active, sw.reached)
+        if self.resume:
+            sw = resume_nearest(sw, np.array(tip))
+        before = sw.reached
+        switched = sw.update(tip) if msg.stage == 0 else False
+        error = tip_error_floats(tip, sw.target_floats)
+        u = leader_term_floats(r_end, error, self.gain)
+        norm = error_norm_floats(error)
+        if not (max(map(abs, u)) <= D.MAX_CMD_RATE and math.isfinite(norm)):  # no agent could take it
+            raise BadMessage("range", f"tip {msg.tick}: the term {max(map(abs, u)):.3g} is beyond a command's limit "
+                                      f"({D.MAX_CMD_RATE:g}); none sent")
         self.guard.check("plant", msg.tick, msg.stage, now)
+        # taken: from here on the tip changes the leader
         outs: Outputs = self._follow_mode(msg.realtime, msg.tick, msg.sim_time)
-        if (msg.tick, msg.stage) == (0, 0) and self.last_tick > 0:  # a plant started a new run: start over
-            self.switcher = Switcher(self.switcher.waypoints, self.switcher.gamma)
+        if new_run:
             self.announced = False
             self.log.info("a new run (tick 0 after tick %d): from the first waypoint again", self.last_tick)
         self.last_tick, self.last_time = msg.tick, msg.sim_time
         if not self.announced:
             outs += self._announce_waypoints(msg.tick, msg.sim_time)
-        tip, r_end = list(msg.tip), list(msg.r_end)  # plain floats (validated: 3 and 9, finite)
         if self.resume:
-            self.switcher = resume_nearest(self.switcher, np.array(tip))
             self.resume = False
-            self.log.info("resumed at waypoint %d of %d", self.switcher.active + 1, len(self.switcher.waypoints))
-        sw = self.switcher
-        if msg.stage == 0:
-            before = sw.reached
-            switched = sw.update(tip)
-            if sw.reached > before:
-                outs.append(self._event("waypoint", msg.tick, msg.sim_time,
-                                        {"reached": sw.reached - 1, "next": sw.active if switched else None,
-                                         "of": len(sw.waypoints)}))
-        error = tip_error_floats(tip, sw.target_floats)
-        u = leader_term_floats(r_end, error, self.gain)
+            self.log.info("resumed at waypoint %d of %d", sw.active + 1, len(sw.waypoints))
+        self.switcher = sw
+        if sw.reached > before:
+            outs.append(self._event("waypoint", msg.tick, msg.sim_time,
+                                    {"reached": sw.reached - 1, "next": sw.active if switched else None,
+                                     "of": len(sw.waypoints)}))
         end = msg.end_index or msg.segments  # the codec holds it to 1..segments
-        norm = error_norm_floats(error)
-        if not (max(map(abs, u)) <= D.MAX_CMD_RATE and math.isfinite(norm)):  # no agent could take it
-            raise BadMessage("range", f"tip {msg.tick}: the term {max(map(abs, u)):.3g} is beyond a command's limit "
-                                      f"({D.MAX_CMD_RATE:g}); none sent")
         self.last_term = codec.encode_term(msg.tick, msg.stage, end, u, sw.active, norm)
         outs.append(Publish(self.k_term, self.last_term))
         self.last_sent = now

@@ -9,43 +9,15 @@ from __future__ import annotations
 import csv
 import io
 import json
-import stat
 from pathlib import Path
 
 import numpy as np
 
 from bus_config.defaults import MAX_COORD, MAX_WAYPOINTS
+from bus_config.node.files import read_text_limited
 from tip_leader.trajectories import BUILTIN, Array, WaypointError, asu, validate_waypoints
 
 MAX_FILE_BYTES = 16 * 1024 * 1024
-
-
-def read_text_limited(path: str | Path, limit: int) -> str:
-    """The UTF-8 text of ``path``, a regular file of at most ``limit`` bytes; else ValueError (one line).
-
-    Never reads more than ``limit + 1`` bytes: a FIFO, a device (``/dev/zero``) or a
-    sparse 10 GB file is refused, not attempted.
-    """
-    path = Path(path)
-    try:
-        info = path.stat()
-    except OSError as exc:
-        raise ValueError(f"cannot read ({exc.strerror or type(exc).__name__})") from None
-    if not stat.S_ISREG(info.st_mode):
-        raise ValueError("cannot read (not a regular file)")
-    if info.st_size > limit:
-        raise ValueError(f"{info.st_size} bytes exceeds the limit of {limit} bytes")
-    try:
-        with open(path, "rb") as f:
-            data = f.read(limit + 1)
-    except OSError as exc:
-        raise ValueError(f"cannot read ({exc.strerror or type(exc).__name__})") from None
-    if len(data) > limit:
-        raise ValueError(f"more than the limit of {limit} bytes")
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError:
-        raise ValueError("cannot read as UTF-8 text") from None
 
 
 def _number_or_none(cell: str) -> float | None:
@@ -103,7 +75,7 @@ def _rows_from_json(text: str, source: str) -> list:
     for k, item in enumerate(data):
         if isinstance(item, dict):
             try:
-                item = [item["x"], item["y"], item.get("z", 0.0)]
+                item = [item["x"], item["y"], *([item["z"]] if "z" in item else [])]
             except KeyError as exc:
                 raise WaypointError(f"{source}: waypoint {k}: missing {exc.args[0]!r}") from None
         if not isinstance(item, list) or len(item) not in (2, 3):

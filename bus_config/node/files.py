@@ -1,4 +1,4 @@
-"""Files a run writes: atomically, never over an earlier run's, locked while written."""
+"""Files a run writes (atomically, never over an earlier run's, locked while written), and reads (bounded)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,9 @@ import contextlib
 import errno
 import fcntl
 import os
+import stat
 import time
+from pathlib import Path
 
 
 def keep_earlier(path: str | os.PathLike[str]) -> str | None:
@@ -62,3 +64,31 @@ def write_atomically(path: str | os.PathLike[str], text: str) -> None:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def read_text_limited(path: str | Path, limit: int) -> str:
+    """The UTF-8 text of ``path``, a regular file of at most ``limit`` bytes; else ValueError (one line).
+
+    Never reads more than ``limit + 1`` bytes: a FIFO, a device (``/dev/zero``) or a
+    sparse 10 GB file is refused, not attempted.
+    """
+    path = Path(path)
+    try:
+        info = path.stat()
+    except OSError as exc:
+        raise ValueError(f"cannot read ({exc.strerror or type(exc).__name__})") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError("cannot read (not a regular file)")
+    if info.st_size > limit:
+        raise ValueError(f"{info.st_size} bytes exceeds the limit of {limit} bytes")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as exc:
+        raise ValueError(f"cannot read ({exc.strerror or type(exc).__name__})") from None
+    if len(data) > limit:
+        raise ValueError(f"more than the limit of {limit} bytes")
+    try:
+        return data.decode("utf-8-sig")  # a byte-order mark, as a spreadsheet's "CSV UTF-8" starts, is no text
+    except UnicodeDecodeError:
+        raise ValueError("cannot read as UTF-8 text") from None

@@ -80,7 +80,7 @@ def claim_slot(
             if isinstance(step, Claimed):
                 return step.slot
             if isinstance(step, GiveUp):
-                log.debug("claim %s: giving up: %s", claimer, step.reason)
+                log.warning("no slot claimed (%s)", step.reason)  # the core's reason: stopped, or which wait ran out
                 return None
             if isinstance(step, Query):
                 if stop:

@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         return D.EXIT_BAD_INPUT
     except Exception as exc:  # zenoh.ZError: e.g. the port is taken
         print(f"router: error: cannot open the router session on {', '.join(listen)}: {exc}", file=sys.stderr)
-        return 1
+        return D.EXIT_RUN_FAILED
     log.info("up: zid %s, listening on %s; profile %s; %s", session.info.zid(), ", ".join(listen), profile, security)
     try:
         while not stop.wait(1.0):

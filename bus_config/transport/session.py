@@ -23,6 +23,7 @@ Environment fallbacks: ``CONCORD_PROFILE``, ``CONCORD_LISTEN``,
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import os
 import re
@@ -281,6 +282,18 @@ def qos_from_env(environ: Mapping[str, str] = os.environ) -> bool:
     return value == "1"
 
 
+def on_loopback(endpoint: str) -> bool:
+    """Whether a zenoh endpoint is on this machine only: a unix socket, or TCP/TLS to a loopback address."""
+    proto, _, address = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    host = address.rsplit(":", 1)[0].strip("[]").split("#", 1)[0]
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
 def build_config(
     profile: str | os.PathLike[str] | None = None,
     listen: str | Iterable[str] | None = None,
@@ -292,6 +305,11 @@ def build_config(
     config = parse_profile(path)
     listen_eps = _endpoints_or_env(listen, ENV_LISTEN)
     connect_eps = _endpoints_or_env(connect, ENV_CONNECT)
+    mode = json.loads(config.get_json("mode") or "null")
+    if not listen_eps and mode == "peer" and connect_eps and all(map(on_loopback, connect_eps)):
+        # a peer of a bus on this machine: zenoh's default listener (tcp/[::]:0) would take connections from
+        # any host, and gossip would hand its every interface to the others
+        listen_eps = [D.LOOPBACK_LISTEN]
     if listen_eps:
         config.insert_json5("listen/endpoints", json.dumps(listen_eps))
     if connect_eps:
@@ -305,7 +323,6 @@ def build_config(
             config.insert_json5(key, json.dumps(value))
         except Exception as exc:
             raise ValueError(f"bad zenoh setting {key}={value!r}: {_one_line(exc)}") from None
-    mode = json.loads(config.get_json("mode") or "null")
     configured = json.loads(config.get_json("connect/endpoints") or "[]")
     if mode == "client" and not configured:
         raise ValueError("the client profile needs a connect endpoint (--connect or CONCORD_CONNECT)")

@@ -17,11 +17,9 @@ from typing import TYPE_CHECKING, Any
 from google.protobuf.message import Message
 
 from bus_config.defaults import (
-    MAX_CHORD,
     MAX_CMD_RATE,
-    MAX_COORD,
     MAX_PAYLOAD,
-    MAX_SEGMENT_LENGTH,
+    MAX_POSITION,
     MAX_SEGMENTS,
     MAX_SENDER,
     MAX_STRING,
@@ -86,8 +84,9 @@ def _floats(kind: str, name: str, field: list[float], n: int) -> list[float]:
 
 
 def _bounded(kind: str, name: str, field: list[float], bound: float) -> None:
-    """Every value of ``field`` (finite already) within ``bound`` in magnitude; else BadMessage ``range``."""
-    if max(field) > bound or min(field) < -bound:
+    """Each value of the 3-vector ``field`` (finite already) within ``bound`` in magnitude; else BadMessage range."""
+    x, y, z = field
+    if not (-bound <= x <= bound and -bound <= y <= bound and -bound <= z <= bound):
         raise BadMessage("range", f"{kind}.{name} beyond +-{bound:g}: {max(map(abs, field))!r}")
 
 
@@ -105,7 +104,7 @@ def _check_index(kind: str, i: int, index: int | None, max_index: int | None) ->
 
 
 def _validate_sense(msg: Any, index: int | None, max_index: int | None) -> None:
-    _bounded("sense", "p", _floats("sense", "p", msg.p[:], 3), MAX_CHORD)
+    _bounded("sense", "p", _floats("sense", "p", msg.p[:], 3), MAX_POSITION)
     rel = _floats("sense", "rel", msg.rel[:], 9)
     _finite("sense", "sim_time", msg.sim_time)
     check_rotation("sense", "rel", rel)
@@ -118,7 +117,7 @@ def _validate_sense(msg: Any, index: int | None, max_index: int | None) -> None:
 
 
 def _validate_state(msg: Any, index: int | None, max_index: int | None) -> None:
-    _bounded("state", "p", _floats("state", "p", msg.p[:], 3), MAX_CHORD)
+    _bounded("state", "p", _floats("state", "p", msg.p[:], 3), MAX_POSITION)
     rel = _floats("state", "rel", msg.rel[:], 9)
     _finite("state", "relay", msg.relay)
     check_rotation("state", "rel", rel)
@@ -155,7 +154,7 @@ def _validate_tip(msg: Any, index: int | None, max_index: int | None) -> None:
     n = msg.segments
     if not 1 <= n <= MAX_SEGMENTS or msg.end_index > n:
         raise BadMessage("index", f"tip: end segment {msg.end_index} of {n} segments (1..{MAX_SEGMENTS})")
-    _bounded("tip", "tip", tip, MAX_COORD + n * MAX_SEGMENT_LENGTH)
+    _bounded("tip", "tip", tip, MAX_POSITION)
 
 
 def _validate_target(msg: Any, index: int | None, max_index: int | None) -> None:

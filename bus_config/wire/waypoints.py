@@ -134,6 +134,8 @@ class Announcements:
         restart = part.start == 0
         if not restart and part.start != held:
             raise BadMessage("order", f"waypoints part starts at {part.start}, the list holds {held}")
+        if not restart and self.points is self.complete:  # an ended announcement takes no more parts
+            raise BadMessage("order", f"waypoints part at {part.start} after the announcement of {held} ended")
         done = self.complete
         same = (restart or self._same) and done is not None and self._matches(done, part)
         if restart:

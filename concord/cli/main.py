@@ -30,6 +30,7 @@ from bus_config.defaults import (
     REPAIRS,
     RT_PRIORITY,
     RUN_PARAMS,
+    SHAPE,
     STALE,
     START_TIMEOUT,
     param_problem,
@@ -182,7 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--no-record", action="store_true", dest="no_record", help="run without the recorder")
     up.add_argument("--rerun", metavar="TARGET",
                     help="stream live to Rerun: spawn (a viewer here), serve[:PORT] (a web viewer served from this "
-                         "machine until Ctrl-C, for a headless one), save:PATH or rerun+http://HOST:PORT/proxy")
+                         "machine until Ctrl-C, for a headless one; on every interface, unauthenticated: Rerun's "
+                         "servers take no address), save:PATH or rerun+http://HOST:PORT/proxy")
     up.add_argument("--topology", choices=("peer", "router"),
                     help=f"peer: the plant listens, every process a zenoh peer; router: a router process, every "
                          f"process its client (default: peer up to {PEER_MAX_SEGMENTS} segments, router above)")
@@ -302,7 +304,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
             raise ConfigError(f"scenario {args.scenario}: {exc}") from None
         raise
     _note_settings_of_the_other_mode(args, cfg.mode)
-    for line in plant_notes(cfg.plant, given=_given(args, ("realise", "shape", "shape_gain", "gain"))):
+    for line in plant_notes(cfg.plant, given=_given(args, ("realise", "shape", "shape_gain", "gain")), shape=cfg.shape):
         print(f"concord: note: {line}", file=sys.stderr)
     if not math.isclose(cfg.ticks * cfg.dt, cfg.duration, rel_tol=1e-9):
         print(f"concord: note: duration {cfg.duration:g} s is {cfg.duration / cfg.dt:.4g} steps of {cfg.dt:g} s; "
@@ -488,13 +490,15 @@ def _given(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, object
     return {n: getattr(args, n, None) for n in names if getattr(args, n, None) is not None or n in keys}
 
 
-def plant_notes(plant: str, given: dict[str, object]) -> list[str]:
+def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE) -> list[str]:
     """What the run's plant makes of the settings given: the paper's plant realises nothing; a PCC robot's arcs
     are tangent by their kinematics (no null-space turn), and ``--gain auto`` bounds their chords, which are
     shorter than the arcs (``L = c / sinc(a / 2)``), so its arcs may still reach their stops."""
     notes = []
     if plant != "pcc" and "realise" in given:
         notes.append("--realise only applies on the PCC plant (--plant pcc); the paper's plant takes the law as it is")
+    if plant != "pcc" and shape == "free" and "shape_gain" in given:
+        notes.append("--shape-gain only applies with --shape continuous; this run's shapes are free")
     if plant == "pcc":
         shape = [f"--{n.replace('_', '-')}" for n in ("shape", "shape_gain") if n in given]
         if shape:
@@ -572,8 +576,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     record = writable_file("--record", args.record) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
     if holds_a_run(run_dir):
-        raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going (its pids.json); give a new "
-                          "directory, or remove that one first")
+        raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going (its pids.json or "
+                          "plant_result.json); give a new directory, or remove that one first")
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
     if record is not None and in_use(record):
@@ -581,6 +585,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     if record is not None and rerun_file is not None and same_file(record, rerun_file):
         raise ConfigError(f"--rerun: {args.rerun} is the MCAP the recorder writes; save the stream elsewhere")
     secure_run = bool(args.secure or args.creds or args.tls)
+    if secure_run and args.rerun is not None and (args.rerun == "serve" or args.rerun.startswith("serve:")):
+        raise ConfigError("--rerun serve: Rerun's viewer would serve the run on every interface, unauthenticated, "
+                          "beside a secure bus; save it (--rerun save:PATH) or replay the recording")
     if secure_run and args.topology == "peer":
         raise ConfigError("--topology peer: a secure run needs the router topology")
     topology = args.topology or default_topology(cfg.segments)
@@ -683,7 +690,7 @@ def _keep_earlier(flag: str, path: Path) -> None:
     except OSError as exc:
         raise ConfigError(f"{flag}: cannot move the earlier {path} aside ({exc.strerror or exc})") from None
     if kept:
-        print(f"concord: note: {path} held an earlier run's file: kept as {kept}", file=sys.stderr)
+        print(f"concord: note: {path} held an earlier file: kept as {kept}", file=sys.stderr)
 
 
 def _run_goal(cfg: RunConfig, waypoints: object) -> str:
@@ -692,19 +699,34 @@ def _run_goal(cfg: RunConfig, waypoints: object) -> str:
     goal = (f"to ({', '.join(f'{c:g}' for c in wp[0])}) cm" if len(wp) == 1 else
             f"along {cfg.trajectory or 'a trajectory'} ({len(wp)} waypoints)")
     segments = f"{cfg.segments} segment{'s' if cfg.segments != 1 else ''}"
-    return f"{segments} {goal}, K {cfg.gain:g} 1/s, {cfg.mode}, {cfg.shape} shapes"
+    shapes = "PCC arcs" if cfg.plant == "pcc" else f"{cfg.shape} shapes"  # arcs are tangent by their kinematics
+    return f"{segments} {goal}, K {cfg.gain:g} 1/s, {cfg.mode}, {shapes}"
+
+
+def command_as_run(argv0: str | None = None, which: Callable[[str], str | None] = shutil.which) -> str:
+    """How to run ``concord`` again as this one was: ``concord`` if that is on the PATH and the same program,
+    else the path it was run by (``.venv/bin/concord`` from a venv not activated), or ``python -m concord``."""
+    argv0 = sys.argv[0] if argv0 is None else argv0
+    if Path(argv0).name != "concord":  # python -m concord
+        return f"{sys.executable} -m concord"
+    found = which("concord")
+    if found and Path(found).resolve() == Path(argv0).resolve():
+        return "concord"
+    return argv0
 
 
 def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None) -> list[str]:
     """What to do with a finished run: its figures, its Rerun file, its re-simulation."""
     steps = []
+    me = command_as_run()
     if record is not None and record.exists():
         where = run_dir if record == run_dir / "run.mcap" else record
-        steps += [f"concord report {where} --out {run_dir / 'figures'}",
-                  f"concord replay {where}   (writes {Path(record).with_suffix('.rrd')}; open it with rerun)",
-                  f"concord resim {where} --check"]
+        steps += [f"{me} report {where} --out {run_dir / 'figures'}",
+                  f"{me} replay {where}   (writes {Path(record).with_suffix('.rrd')}; open it with rerun)",
+                  f"{me} resim {where} --check"]
     if rerun_file is not None and rerun_file.exists():
-        steps.append(f"rerun {rerun_file}   (the live stream, saved)")
+        viewer = "rerun" if me == "concord" else str(Path(sys.executable).with_name("rerun"))
+        steps.append(f"{viewer} {rerun_file}   (the live stream, saved)")
     return steps
 
 

@@ -279,7 +279,9 @@ def format_suite(result: dict) -> str:
         )
         lines.extend(f"  {r['scenario']}: fault {miss} did not happen" for miss in r.get("not_fired") or [])
     lines.append("detect ms: from the first fault to a death or stale event of its own target "
-                 "(leader_lost for the leader)")
+                 "(leader_lost for the leader); conv: the tip within gamma at the end; reconv s: sim time from "
+                 "the first fault until the tip last entered the gamma ball; max |E|: the largest tip error "
+                 "after the fault (cm); lost: ticks the plant ran that the recording lacks (a killed recorder's)")
     if result.get("run_root"):
         lines.append(f"runs (logs and MCAP of each) in {result['run_root']}")
     return "\n".join(lines)

@@ -166,9 +166,14 @@ def child_environment() -> dict[str, str]:
 PIDS_FILE = "pids.json"  # every child's PID, written at the start of a run and kept after it
 
 
+#: the files of a run directory that a new run would write over (its recording is kept, renamed, instead)
+RUN_FILES = (PIDS_FILE, "plant_result.json", "waypoints.json", "bus.json", "robot.json")
+
+
 def holds_a_run(run_dir: Path) -> bool:
-    """Whether ``run_dir`` already holds a run (its PID file): a new one would overwrite its files."""
-    return (run_dir / PIDS_FILE).exists()
+    """Whether ``run_dir`` already holds a run (its PID file, or another file of a run's, such as a compose run's
+    result): a new one would write over its files."""
+    return any((run_dir / name).exists() for name in RUN_FILES)
 
 
 def claim_run_dir(run_dir: Path) -> bool:

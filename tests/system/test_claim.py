@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 from spawn import Procs, wait_until
 
+from bus_config import defaults as D
 from bus_config.transport.bus import Bus
 from bus_config.transport.session import free_port
 from bus_config.wire import codec
@@ -153,5 +154,5 @@ def test_agent_stopped_while_claiming_exits_cleanly(procs: Procs) -> None:
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=WAIT) == 0
     timed = procs.module("b", "segment_agent", "--index", "auto", "--connect", endpoint, "--claim-timeout", "0.5")
-    assert timed.wait(timeout=WAIT) == 1
+    assert timed.wait(timeout=WAIT) == D.EXIT_RUN_FAILED  # no slot: its run failed
     assert "no slot claimed" in procs.log("b") and "none within 0.5s" in procs.log("b")

@@ -128,9 +128,9 @@ def message_rules(kind: str, msg: Message, index: int | None, max_index: int | N
         broken.add("value")
     # magnitudes no genuine run sends: a chord past a target's reach and a segment, a term past the command limit,
     # a tip past a target's reach and every segment; a tip's count of segments and its end among them
-    bounds = {"sense": ("p", D.MAX_CHORD), "state": ("p", D.MAX_CHORD), "term": ("u", D.MAX_CMD_RATE),
-              "tip": ("tip", D.MAX_COORD + msg.segments * D.MAX_SEGMENT_LENGTH) if kind == "tip" else None}
-    name, bound = bounds.get(kind) or (None, 0.0)
+    bounds = {"sense": ("p", D.MAX_POSITION), "state": ("p", D.MAX_POSITION), "term": ("u", D.MAX_CMD_RATE),
+              "tip": ("tip", D.MAX_POSITION)}
+    name, bound = bounds.get(kind, (None, 0.0))
     if name is not None and any(math.isfinite(x) and abs(x) > bound for x in getattr(msg, name)):
         broken.add("range")
     if kind == "tip" and not (1 <= msg.segments <= D.MAX_SEGMENTS and msg.end_index <= msg.segments):
@@ -179,10 +179,9 @@ any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
 ticks = st.integers(min_value=0, max_value=2**64 - 1)
 stages = st.integers(min_value=0, max_value=2**32 - 1)
 indices = st.integers(min_value=1, max_value=64)
-chords = st.floats(min_value=-D.MAX_CHORD, max_value=D.MAX_CHORD, width=64)  # what a sense or state may carry
+chords = st.floats(min_value=-D.MAX_POSITION, max_value=D.MAX_POSITION, width=64)  # a sense's, a state's, a tip's
 rates = st.floats(min_value=-D.MAX_CMD_RATE, max_value=D.MAX_CMD_RATE, width=64)  # a term's
-tips = st.floats(min_value=-D.MAX_COORD - 64 * D.MAX_SEGMENT_LENGTH, max_value=D.MAX_COORD + 64 * D.MAX_SEGMENT_LENGTH,
-                 width=64)  # a tip of at least 64 segments
+tips = chords
 
 
 def arrays(n: int, elements: st.SearchStrategy[float] = finite) -> st.SearchStrategy[np.ndarray]:
@@ -342,8 +341,8 @@ def test_decode_rejects_bad_sense(over: dict[str, Any], why: str) -> None:
 
 
 @pytest.mark.parametrize("over", [{"prev_index": 1}, {"next_index": 3}, {"next_index": 5},
-                                  {"index": 5, "prev_index": 4}, {"p": [D.MAX_CHORD, D.MAX_CHORD, -D.MAX_CHORD]},
-                                  {"sim_time": -1e300}])
+                                  {"index": 5, "prev_index": 4},
+                                  {"p": [D.MAX_POSITION, D.MAX_POSITION, -D.MAX_POSITION]}, {"sim_time": -1e300}])
 def test_decode_accepts_sense_at_each_boundary(over: dict[str, Any]) -> None:
     """The other side of each rule: neighbours just before and after (up to N), the highest index, and a chord at
     the bound of every coordinate."""
@@ -386,11 +385,10 @@ def test_without_a_bound_any_positive_index_and_neighbour_pass() -> None:
         ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], GENERIC, D.MAX_SEGMENTS + 1), {}, "index"),
         ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], GENERIC, 0), {}, "index"),
         ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, 1], GENERIC, 3, 4), {}, "index"),  # its end beyond its segments
-        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, D.MAX_COORD + 3 * D.MAX_SEGMENT_LENGTH], GENERIC, 3), {}, None),
-        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, -np.nextafter(D.MAX_COORD + 3 * D.MAX_SEGMENT_LENGTH, np.inf)],
-                                 GENERIC, 3), {}, "range"),
-        ("state", codec.encode_state(1, 0, 2, [D.MAX_CHORD, -D.MAX_CHORD, 0], GENERIC), {}, None),
-        ("state", codec.encode_state(1, 0, 2, [0, np.nextafter(D.MAX_CHORD, np.inf), 0], GENERIC), {}, "range"),
+        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, D.MAX_POSITION], GENERIC, 3), {}, None),
+        ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, -np.nextafter(D.MAX_POSITION, np.inf)], GENERIC, 3), {}, "range"),
+        ("state", codec.encode_state(1, 0, 2, [D.MAX_POSITION, -D.MAX_POSITION, 0], GENERIC), {}, None),
+        ("state", codec.encode_state(1, 0, 2, [0, np.nextafter(D.MAX_POSITION, np.inf), 0], GENERIC), {}, "range"),
         ("sense", codec.encode_sense(1, 0, 2, 0.0, [-1e200, 0, 0], GENERIC, True, True), {}, "range"),
         ("term", codec.encode_term(1, 0, 2, [0, 0, -D.MAX_CMD_RATE], 0, 1.0), {}, None),
         # a vector whose sum overflows although each value is finite (the plant bounds a command's rates itself)

@@ -425,7 +425,7 @@ def test_recorder_files_anything_verbatim_and_draws_only_what_is_a_robot(
         feed("concord/arm/not/a/key", b"\xff", 1)
         rec.finish(2_000_000)
     assert core.malformed.by_reason.get("view", 0) == 0  # the scene copes by itself; the catch-all stays idle
-    assert core.unknown == 2  # the key of no message, and the index past D.MAX_SEGMENTS: dropped
+    assert core.dropped.total == 2  # the key of no message, and the index past D.MAX_SEGMENTS: dropped
     fed = [(key, payload) for key, payload in fed if key not in (K.sense(big), "concord/arm/not/a/key")]
     with open(out, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])

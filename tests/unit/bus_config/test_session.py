@@ -22,6 +22,7 @@ from bus_config.transport.session import (
     ephemeral_range,
     free_port,
     listen_candidates,
+    on_loopback,
     profile_path,
     profile_user,
     restore_runtime,
@@ -51,6 +52,24 @@ def test_the_built_in_profiles() -> None:
     client = build_config("client", connect=["tcp/127.0.0.1:7447"])
     assert setting(client, "mode") == "client" and setting(client, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
     assert profile_path(None) == profile_path("peer")  # the default
+
+
+def test_a_peer_of_a_bus_on_this_machine_listens_on_loopback_only() -> None:
+    """A peer given no listen endpoint that connects only to this machine listens on 127.0.0.1 (zenoh's default
+    listener, tcp/[::]:0, takes connections from any host, and gossip hands it to every other peer); one that
+    connects to another host, a client, or one given its own listener keeps what it has."""
+    for connect in (["tcp/127.0.0.1:7447"], ["tcp/[::1]:7447"], ["tcp/localhost:7447"],
+                    ["unixsock-stream//tmp/x/plant.sock"]):
+        assert setting(build_config("peer", connect=connect), "listen/endpoints") == [D.LOOPBACK_LISTEN], connect
+    zenohs = setting(build_config("peer"), "listen/endpoints")  # zenoh's own default (no connect: a lone peer)
+    assert zenohs != [D.LOOPBACK_LISTEN]
+    assert setting(build_config("peer", connect=["tcp/10.0.0.5:7447"]), "listen/endpoints") == zenohs
+    assert setting(build_config("peer", connect=["tcp/127.0.0.1:1", "tcp/10.0.0.5:2"]), "listen/endpoints") == zenohs
+    assert setting(build_config("peer", listen=["tcp/0.0.0.0:7000"], connect=["tcp/127.0.0.1:1"]),
+                   "listen/endpoints") == ["tcp/0.0.0.0:7000"]
+    client = setting(build_config("client", connect=["tcp/127.0.0.1:7447"]), "listen/endpoints")
+    assert client != [D.LOOPBACK_LISTEN]
+    assert on_loopback("tls/127.0.0.1:7447") and not on_loopback("tcp/192.0.2.2:7447")
 
 
 def test_settings_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:

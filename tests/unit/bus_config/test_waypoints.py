@@ -98,7 +98,7 @@ def test_a_part_starting_anywhere_but_0_or_the_end_of_the_list_is_refused_and_ch
     with pytest.raises(BadMessage) as no_list:
         acc.take(part([A], start=1))  # continues a list not heard
     assert no_list.value.reason == "order" and acc.points == []
-    acc.take(part([A, B, C]))
+    acc.take(part([A, B, C], total=4))
     held = acc.points
     for start in (1, 2, 4, 10**9 - 1):  # inside the list, or beyond its end
         with pytest.raises(BadMessage) as exc:
@@ -107,15 +107,28 @@ def test_a_part_starting_anywhere_but_0_or_the_end_of_the_list_is_refused_and_ch
         assert acc.points is held and acc.points == [A, B, C]
     with pytest.raises(BadMessage, match="starts at 4, the list holds 3"):
         acc.take(part([E], start=4))
-    acc.take(part([E], start=3))  # the end of the list: taken
-    assert acc.points == [A, B, C, E]
+    acc.take(part([E], start=3, total=4))  # the end of the list: taken
+    assert acc.points == [A, B, C, E] and acc.complete is acc.points
+
+
+def test_an_ended_announcement_takes_no_more_parts() -> None:
+    """The leader names every part's total: once it is reached the list is complete, and what consumers hold as
+    complete is never extended (a forged continuation would have changed their list under them)."""
+    acc = Announcements()
+    acc.take(part([A, B], total=2))
+    done = acc.complete
+    with pytest.raises(BadMessage, match="after the announcement of 2 ended") as exc:
+        acc.take(part([C], start=2, total=3))
+    assert exc.value.reason == "order" and done == [A, B] and acc.complete is done
+    acc.take(part([C]))  # a new list, from 0
+    assert acc.complete == [C] and done == [A, B]
 
 
 def test_the_list_is_kept_within_the_one_limit() -> None:
     assert Announcements().limit == D.MAX_WAYPOINTS == trajectories.MAX_WAYPOINTS == codec.MAX_TARGET_POINTS
     acc = Announcements(limit=4)
-    acc.take(part([A, B]))
-    acc.take(part([C, E], start=2))  # exactly the limit
+    acc.take(part([A, B], total=4))
+    acc.take(part([C, E], start=2, total=4))  # exactly the limit
     for detail in (part([A], start=4), part([A, B, C, E, A]), part([A], total=5), part([A], start=10**9)):
         with pytest.raises(BadMessage) as exc:
             acc.take(detail)

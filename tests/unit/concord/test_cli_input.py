@@ -203,8 +203,11 @@ UP_BAD_CASES = [
      ["--rerun", "nothing answers at 127.0.0.1:1"]),
     ("run-dir-holds-an-earlier-run", {"old/pids.json": "{}", "old/run.mcap": "an earlier run"},
      ["--run-dir", "old"], ["--run-dir", "holds a run, earlier or still going"]),
+    ("run-dir-holds-a-compose-run", {"old/plant_result.json": "{}", "old/waypoints.json": "[[0, 3]]"},
+     ["--run-dir", "old"], ["--run-dir", "holds a run"]),
     ("run-dir-empty-path", {}, ["--run-dir", ""], ["--run-dir", "empty"]),
     ("secure-on-the-peer-topology", {}, ["--secure", "--topology", "peer"], ["--topology peer", "router"]),
+    ("secure-beside-a-served-viewer", {}, ["--secure", "--rerun", "serve"], ["--rerun serve", "unauthenticated"]),
     ("unix-link-on-the-secure-bus", {}, ["--secure", "--link", "unix"], ["--link unix", "not with --secure"]),
     ("unix-link-on-the-router", {}, ["--topology", "router", "--link", "unix"], ["--link unix", "--topology router"]),
     ("unix-link-above-the-peer-limit", {}, ["--segments", "61", "--link", "unix"],
@@ -354,7 +357,7 @@ def test_up_keeps_an_earlier_file_at_its_record_and_rerun_paths(here: Path, caps
     for name, ext, data in (("old", ".mcap", b"an earlier recording"), ("old", ".rrd", b"an earlier stream")):
         (kept,) = here.glob(f"{name}.*{ext}")
         assert kept.read_bytes() == data and not (here / f"{name}{ext}").exists()
-        assert f"{name}{ext} held an earlier run's file: kept as {kept.name}" in err, err
+        assert f"{name}{ext} held an earlier file: kept as {kept.name}" in err, err
 
 
 @pytest.mark.parametrize(("name", "argv", "words"), [
@@ -903,6 +906,37 @@ def test_a_suite_scenario_without_faults_is_noted(here: Path, capsys: pytest.Cap
     assert "killed.toml" not in ran.err
 
 
+def test_waypoint_files_in_every_form_the_design_names(here: Path) -> None:
+    """docs/design.md's waypoint files: a CSV with a header (and a spreadsheet's byte-order mark), a JSON list of
+    lists or of {x, y} objects, bare or as {"waypoints": ...}: each the same points."""
+    from tip_leader.trajectory_file import load_waypoints
+
+    want = [[-1.0, 3.0, 0.0], [-1.5, 3.5, 0.0], [-2.0, 3.0, 0.0]]
+    files = {
+        "plain.csv": "x,y\n-1,3\n-1.5,3.5\n-2,3\n",
+        "bom.csv": "\ufeffx,y\n-1,3\n-1.5,3.5\n-2,3\n",
+        "lists.json": "[[-1, 3], [-1.5, 3.5], [-2, 3]]",
+        "mixed.json": '{"waypoints": [[-1, 3], [-1.5, 3.5], {"x": -2, "y": 3}]}',
+        "objects.json": '[{"x": -1, "y": 3, "z": 0}, {"x": -1.5, "y": 3.5, "z": 0}, {"x": -2, "y": 3, "z": 0}]',
+    }
+    for name, text in files.items():
+        (here / name).write_text(text, encoding="utf-8")
+        got = load_waypoints(here / name).tolist()
+        assert got == want, (name, got)
+
+
+def test_the_next_commands_run_concord_as_this_one_was(tmp_path: Path) -> None:
+    """After the README's install the venv is not activated: the next commands name .venv/bin/concord, as typed;
+    ``concord`` when that is the one on the PATH; ``python -m concord`` as run."""
+    venv = tmp_path / ".venv" / "bin"
+    venv.mkdir(parents=True)
+    (venv / "concord").write_text("")
+    assert cli.command_as_run(".venv/bin/concord", lambda _name: None) == ".venv/bin/concord"
+    assert cli.command_as_run(str(venv / "concord"), lambda _name: str(venv / "concord")) == "concord"
+    assert cli.command_as_run(str(venv / "concord"), lambda _name: "/usr/bin/concord") == str(venv / "concord")
+    assert cli.command_as_run("/x/concord/__main__.py", lambda _name: None) == f"{sys.executable} -m concord"
+
+
 def test_version_is_the_projects(capsys: pytest.CaptureFixture[str]) -> None:
     import tomllib
 
@@ -919,6 +953,9 @@ def test_settings_the_plant_makes_nothing_of_are_noted() -> None:
     shape, auto = cli.plant_notes("pcc", {"shape": "free", "shape_gain": 2.0, "gain": "auto"})
     assert shape.startswith("--shape and --shape-gain: ") and "no null-space turn" in shape
     assert auto.startswith("--gain auto bounds the chords") and "length stops" in auto
+    assert cli.plant_notes("kinematic", {"shape_gain": 5.0}, shape="free") == [
+        "--shape-gain only applies with --shape continuous; this run's shapes are free"]
+    assert cli.plant_notes("kinematic", {"shape_gain": 5.0}, shape="continuous") == []
 
 
 def test_gains_on_the_pcc_plant_says_what_it_bounds(capsys: pytest.CaptureFixture[str]) -> None:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from bus_config import defaults as D
 from bus_config.wire import codec
 from concord.config import RunConfig
 from concord.sim.loopback import LoopbackRun
@@ -560,3 +561,20 @@ def test_up_and_sim_announce_the_same_config_and_resim_and_runlog_read_either_al
         resim._note_shape(codec.decode("event", codec.encode_event("config", "x", detail=detail)))
         shapes.append((resim.shape, resim.realise))
     assert shapes[0] == shapes[1] == ({0: (2.0, True)}, {0: ""})
+
+
+def test_a_run_that_overshoots_a_far_target_is_no_message_any_core_refuses() -> None:
+    """K dt = 1.4 (inside Euler's bound of 2) overshoots: one segment's tip goes past its target at the farthest
+    a target may be, beyond MAX_COORD, and its error still falls as |1 - K dt|^k. Every sense, state, term and
+    tip of it is within the codec's bounds: no core refuses one, and the run converges."""
+    from concord.config import make_config
+
+    cfg = make_config(None, {"segments": 1, "dt": 10.0, "gain": 0.14, "target": [0.99 * D.MAX_COORD, 0.0, 0.0],
+                             "duration": 600.0, "shape": "free"})
+    run = LoopbackRun(cfg, cfg.waypoints())
+    result = run.run()
+    tips = np.asarray(result["tips"])
+    assert np.abs(tips[:, 0]).max() > D.MAX_COORD  # the overshoot this is about
+    cores = [run.plant, run.leader, *run.agents.values()]
+    assert [c.rejects.total for c in cores] == [0] * len(cores)
+    assert result["stale_rounds"] == 0 and np.linalg.norm(tips[-1] - cfg.target) < cfg.gamma

@@ -692,9 +692,12 @@ def test_realtime_ends_after_its_ticks_with_a_final_sense() -> None:
 
 
 
-def leader_waypoints(points: list[list[float]], gamma: float, *, start: int = 0, source: str = "leader") -> bytes:
+def leader_waypoints(points: list[list[float]], gamma: float, *, start: int = 0, source: str = "leader",
+                     total: int | None = None) -> bytes:
+    """The leader's event of a list's part (``total``: the whole list's length; this part's end by default)."""
+    total = start + len(points) if total is None else total
     return codec.encode_event("waypoints", source, tick=0, detail={"waypoints": points, "start": start,
-                                                                   "total": len(points), "gain": 1.0, "gamma": gamma})
+                                                                   "total": total, "gain": 1.0, "gamma": gamma})
 
 
 class Event:
@@ -708,8 +711,8 @@ def test_the_goal_is_the_last_waypoint_the_leader_announced() -> None:
     assert goal.result([0.0, 0.0, 1.0]) == {"final_target": None, "final_error": None, "converged": None}
     assert not goal.on_event(Event(leader_waypoints([[9.0, 9.0, 9.0]], 0.5, source="seg2")))  # not the leader's
     assert not goal.on_event(Event(codec.encode_event("join", "leader", detail={"waypoints": [[1, 2, 3]]})))
-    assert goal.on_event(Event(leader_waypoints([[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]], 0.25)))
-    assert goal.on_event(Event(leader_waypoints([[0.0, 4.0, 0.0]], 0.25, start=2)))  # a second part
+    assert not goal.on_event(Event(leader_waypoints([[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]], 0.25, total=3)))
+    assert goal.on_event(Event(leader_waypoints([[0.0, 4.0, 0.0]], 0.25, start=2)))  # the second part ends it
     assert goal.waypoints == [[1.0, 2.0, 0.0], [3.0, 4.0, 0.0], [0.0, 4.0, 0.0]] and goal.gamma == 0.25
     assert not goal.on_event(Event(leader_waypoints([[1.0, 2.0, 0.0], [3.0, 4.0, 0.0], [0.0, 4.0, 0.0]], 0.25)))
     tip = [0.3, 4.0, 0.4]

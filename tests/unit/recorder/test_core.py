@@ -202,7 +202,6 @@ def test_hostile_keys_are_counted_and_dropped_without_a_cache_entry_a_channel_or
     """Junk keys, malformed keys, another robot's and indices past the segment limit: counted, one log line
     (rate-limited, the same ``now``), nothing cached, no channel opened, nothing listed in the stats."""
     from bus_config.defaults import MAX_SEGMENTS
-    from recorder.core import MAX_KEYS
     from recorder.recording import Recording
 
     log = logging.getLogger("test.recorder.hostile_keys")
@@ -220,7 +219,7 @@ def test_hostile_keys_are_counted_and_dropped_without_a_cache_entry_a_channel_or
             filed = core.file(key, b"\xff", LOG_NS, 5.0)
             assert filed.kind is None
             rec.write(filed, 5.0)
-        assert core.unknown == len(hostile) and core.dropped.by_reason == {"key": len(hostile)}
+        assert core.stats()["unknown_keys"] == len(hostile) and core.dropped.by_reason == {"key": len(hostile)}
         assert core.kinds == {} and rec.channels == {} and rec.stats()["channels"] == {}
         assert len(lines.lines) == 1  # the first; the rest wait for the next report
         core.flush()
@@ -229,7 +228,7 @@ def test_hostile_keys_are_counted_and_dropped_without_a_cache_entry_a_channel_or
             rec.write(core.file(key, b"\xff", LOG_NS, 6.0), 6.0)
         assert set(core.kinds) == set(rec.channels) == {K.sense(MAX_SEGMENTS), K.tip()}
         assert rec.stats()["channels"] == {K.sense(MAX_SEGMENTS): 2, K.tip(): 1}
-        assert core.unknown == len(hostile) and MAX_KEYS == 3 * MAX_SEGMENTS + 5
+        assert core.dropped.total == len(hostile)
     finally:
         log.removeHandler(lines)
 

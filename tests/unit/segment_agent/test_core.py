@@ -544,6 +544,21 @@ def test_round_zero_after_a_pause_starts_a_new_run() -> None:
     assert cmd.tick == 0 and agent.core.rejects.by_reason == {}
 
 
+def test_a_new_runs_first_state_may_come_before_its_sense() -> None:
+    """A plant started again: a neighbour's state of round (0, 0) reaches this agent before the plant's sense of
+    it does; it is kept for the new run, which is answered as soon as its sense and the other state are in."""
+    agent = middle_agent_done_with_round_zero()
+    for t in range(1, 6):
+        agent.sense(0.0, tick=t)
+        agent.state(1, 0.0, tick=t)
+        agent.state(3, 0.0, tick=t)
+    later = D.RESTART_AFTER * 2
+    assert agent.state(1, later) == []  # round (0, 0) of the new run, early
+    agent.sense(later)
+    (cmd,) = commands(agent.state(3, later))
+    assert cmd.tick == 0 and agent.core.rejects.by_reason == {}
+
+
 def test_a_sense_of_round_zero_right_after_a_later_round_is_stale() -> None:
     agent = middle_agent_done_with_round_zero()
     agent.sense(0.0, tick=1)

@@ -127,15 +127,18 @@ def test_an_agent_on_a_pcc_plant_runs_no_null_space_turn_and_says_how_it_realise
         AgentCore(2, realise="sideways")
 
 
-def test_no_sense_and_term_the_codec_admits_make_a_realisation_that_overflows() -> None:
-    """A chord and a term past what any run sends are refused; at the bounds, the realisation is finite."""
+def test_no_sense_and_term_the_codec_admits_make_a_command_that_is_not_finite() -> None:
+    """A chord past any run's and a term past a command's limit are refused; at the bounds (a chord of 1e12 cm,
+    where J_f's normal matrix loses every digit) a realisation that fails holds the segment still, counted."""
     a1 = agent(1, "exact")
     beyond = a1.on_message(K.sense(1), codec.encode_sense(0, 0, 1, 0.0, [1e200, 1e200, 0.0], REL, False, False,
                                                             True), 0.0)
     assert beyond == [] and a1.rejects.by_reason == {"range": 1}
-    big = [D.MAX_CHORD, D.MAX_CHORD, 0.0]
+    big = [D.MAX_POSITION, D.MAX_POSITION, 0.0]
     outs = a1.on_message(K.sense(1), codec.encode_sense(0, 0, 1, 0.0, big, REL, False, False, True), 0.0)
     outs += a1.on_message(K.term(), codec.encode_term(0, 0, 1, [D.MAX_CMD_RATE, -D.MAX_CMD_RATE, 0.0]), 0.0)
     [cmd] = published(outs, K.cmd(1))
     assert all(map(math.isfinite, (cmd.length_rate, cmd.bend_rate, cmd.frame_rate, cmd.damping)))
-    assert a1.rejects.by_reason == {"range": 1}
+    assert a1.rejects.by_reason in ({"range": 1}, {"range": 1, "nonfinite": 1})
+    if "nonfinite" in a1.rejects.by_reason:
+        assert (cmd.length_rate, cmd.bend_rate) == (0.0, 0.0)

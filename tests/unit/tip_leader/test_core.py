@@ -211,20 +211,36 @@ def test_a_target_beyond_the_workspace_bound_is_rejected_as_target() -> None:
     assert core.rejects.by_reason == {"target": 1} and core.switcher.waypoints.tolist() == WAYPOINTS.tolist()
 
 
-def test_a_term_no_agent_could_take_is_not_sent() -> None:
-    """A tip is at most a target's reach and every segment's length from the base (the codec's bound; beyond, it
-    is refused); at the highest gain the farthest such tip makes a term far past a command's limit, which the
-    agents would refuse: the leader sends none; a term at the limit goes out."""
+def test_a_term_no_agent_could_take_is_not_sent_and_the_tip_changes_nothing() -> None:
+    """At the highest gain a tip 2000 cm off makes a term past a command's limit, which the agents would refuse:
+    the leader sends none, and the refused tip changes nothing: the genuine tip of the same tick is answered and
+    the waypoints are announced with it (they go out with the first tip taken); a term at the limit goes out."""
     core = LeaderCore(WAYPOINTS, D.MAX_GAIN, GAMMA)
     core.start(0.0)
-    far = D.MAX_COORD + 5 * D.MAX_SEGMENT_LENGTH
-    assert terms(core.on_message(K.tip(), tip(0, [np.nextafter(far, np.inf), 0.0, 0.0]), 0.0)) == []
-    assert terms(core.on_message(K.tip(), tip(1, [far, -far, far]), 0.0)) == []
-    assert core.rejects.by_reason == {"range": 2}
     target = np.asarray(WAYPOINTS[0], dtype=float)
+    far = target + np.array([2000.0, 0.0, 0.0])
+    assert core.on_message(K.tip(), tip(1, far), 0.0) == []  # no term, no event
+    assert core.rejects.by_reason == {"range": 1} and not core.announced
     at = target + np.array([0.0, 0.0, 0.999 * D.MAX_CMD_RATE / D.MAX_GAIN])
-    (term,) = terms(core.on_message(K.tip(), tip(2, at), 0.0))
-    assert max(map(abs, term.u)) <= D.MAX_CMD_RATE and term.error > 0
+    outs = core.on_message(K.tip(), tip(1, at), 0.0)  # the genuine tip of tick 1: no duplicate
+    (term,) = terms(outs)
+    assert term.tick == 1 and max(map(abs, term.u)) <= D.MAX_CMD_RATE and term.error > 0
+    events = [codec.decode("event", o.payload).kind for o in outs if type(o) is Publish and o.key == K.event()]
+    assert "waypoints" in events and core.duplicates == 0
+
+
+def test_a_refused_tip_at_a_waypoint_does_not_move_the_leader_on() -> None:
+    """A tip inside waypoint 0's ball whose term (to waypoint 1, then) is refused leaves the leader on waypoint 0:
+    the switch is made with the term only."""
+    core = LeaderCore(WAYPOINTS, D.MAX_GAIN, GAMMA)
+    core.start(0.0)
+    core.on_message(K.tip(), tip(1, WAYPOINTS[0] + np.array([0.0, 0.0, 1.0])), 0.0)  # taken: |E| 1 cm
+    assert core.switcher.active == 0
+    forged = np.asarray(WAYPOINTS[0]) + np.array([0.0, 0.0, 0.5 * GAMMA])  # inside the ball...
+    forged_tip = codec.encode_tip(2, 0, 0.02, forged, R_END, 5, 5, False)
+    core.gain = 2 * D.MAX_CMD_RATE / (0.5 * GAMMA)  # ... but whose term (to waypoint 1) is past the limit
+    assert terms(core.on_message(K.tip(), forged_tip, 0.0)) == [] and core.rejects.by_reason == {"range": 1}
+    assert (core.switcher.active, core.switcher.reached) == (0, 0)
 
 
 def test_a_message_on_another_key_is_rejected_as_key() -> None:
