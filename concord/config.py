@@ -173,11 +173,12 @@ def _check_stable(cfg: RunConfig) -> None:
     limit = STABLE_STEP.get(cfg.integrator)
     if limit is None:
         return  # an unknown integrator is named by the choices check
-    fastest, what = max((cfg.gain, "gain K"), (path_laplacian_lambda_max(cfg.segments), "lambda_max of the consensus"))
+    fastest, what, field = max((cfg.gain, "gain K", "gain and dt"),
+                               (path_laplacian_lambda_max(cfg.segments), "lambda_max of the consensus", "dt"))
     if fastest * cfg.dt >= limit:
         fix = "raise rate, lower time_scale or the gain" if cfg.mode == "realtime" else "lower dt or the gain"
-        raise ConfigError(f"dt: {what} = {fastest:g} 1/s times dt = {cfg.dt:g} s is {fastest * cfg.dt:g}, not below "
-                          f"{limit:g} ({cfg.integrator}): the discrete law would diverge; {fix}")
+        raise ConfigError(f"{field}: {what} = {fastest:g} 1/s times dt = {cfg.dt:g} s is {fastest * cfg.dt:g}, not "
+                          f"below {limit:g} ({cfg.integrator}): the discrete law would diverge; {fix}")
 
 
 def _check_shape_stable(cfg: RunConfig) -> None:
@@ -187,9 +188,10 @@ def _check_shape_stable(cfg: RunConfig) -> None:
         return
     lam = null_stability_bound(cfg.segments, cfg.clamped_base)
     if cfg.dt * cfg.shape_gain * lam >= 2.0:
-        raise ConfigError(f"shape_gain: k_s = {cfg.shape_gain:g} 1/s at dt = {cfg.dt:g} s gives dt k_s lambda_max = "
-                          f"{cfg.dt * cfg.shape_gain * lam:.4g} (lambda_max(M M^T) = {lam:.4g}), not below 2: the "
-                          f"junctions would not settle; give a shape_gain below {2.0 / (cfg.dt * lam):.4g}")
+        raise ConfigError(f"shape_gain and dt: k_s = {cfg.shape_gain:g} 1/s (continuous shapes) at dt = {cfg.dt:g} s "
+                          f"gives dt k_s lambda_max = {cfg.dt * cfg.shape_gain * lam:.4g} (lambda_max(M M^T) = "
+                          f"{lam:.4g}), not below 2: the junctions would not settle; give a shape_gain below "
+                          f"{2.0 / (cfg.dt * lam):.4g}, or --shape free")
 
 
 def validate(cfg: RunConfig) -> RunConfig:

@@ -544,17 +544,20 @@ def cmd_up(args: argparse.Namespace) -> int:
         holds_a_run,
     )
 
+    if args.segments is not None and not 1 <= args.segments <= MAX_DISTRIBUTED_SEGMENTS:  # up's limit, not sim's
+        raise ConfigError(f"--segments: must be between 1 and {MAX_DISTRIBUTED_SEGMENTS} for a distributed run "
+                          f"(one process each), got {args.segments}")
+    for name in ("cmd_timeout", "stale", "start_timeout"):  # the processes' one rule (bounds included), before
+        value = getattr(args, name)                       # any note on the flags
+        problem = None if value is None else param_problem(name, value)
+        if problem:
+            raise ConfigError(f"--{name.replace('_', '-')}: {problem}, got {value:g}")
     cfg, base = config_from_args(args)
     waypoints = cfg.waypoints(base)
     try:
         robot = validate_robot(args.robot)
     except ValueError as exc:
         raise ConfigError(f"--robot: {exc}") from None
-    for name in ("cmd_timeout", "stale", "start_timeout"):  # the processes' one rule (bounds included)
-        value = getattr(args, name)
-        problem = None if value is None else param_problem(name, value)
-        if problem:
-            raise ConfigError(f"--{name.replace('_', '-')}: {problem}, got {value:g}")
     check_distributed(cfg)
     args.rt_priority = check_rt_priority("--rt-priority", args.rt_priority)
     args.cmd_timeout = CMD_TIMEOUT if args.cmd_timeout is None else args.cmd_timeout

@@ -146,7 +146,7 @@ BAD_CASES = [
     ("record-under-a-file-says-so", {"afile": ""}, ["--record", "afile/x/run.mcap"], ["--record", "is a file"]),
     ("record-the-centralized-baseline", {}, ["--controller", "centralized", "--record", "run.mcap"],
      ["--record", "centralized", "no bus"]),
-    ("gain-times-dt-diverges", {}, ["--gain", "1000"], ["gain K = 1000", "10", "diverge"]),
+    ("gain-times-dt-diverges", {}, ["--gain", "1000"], ["gain and dt: gain K = 1000", "10", "diverge"]),
     ("dt-too-large-for-the-consensus", {}, ["--dt", "0.6", "--duration", "10"], ["lambda_max", "diverge"]),
     ("rk4-has-a-wider-bound", {}, ["--gain", "300", "--integrator", "rk4"], ["2.785", "rk4"]),
     ("realtime-scenario-rk4", {"s.toml": 'mode = "realtime"\nintegrator = "rk4"\n'}, ["s.toml"],
@@ -179,13 +179,14 @@ def test_sim_refuses_bad_input_with_exit_2_and_one_line(here: Path, capsys: pyte
 
 # `concord up` cases that must stop before any process starts or any run directory is made
 UP_BAD_CASES = [
-    ("segments-zero", {}, ["--segments", "0"], ["segments"]),
+    ("segments-zero", {}, ["--segments", "0"], ["--segments", "between 1 and 200"]),
     ("scenario-value-names-its-file", {"s.toml": "gain = nan\n"}, ["s.toml"], ["scenario s.toml: gain", "finite"]),
     ("scenario-value-among-keys", {"s.toml": "segments = 3\ngamma = -1.0\n"}, ["s.toml"],
      ["scenario s.toml: gamma"]),
     ("mode-unknown", {}, ["--mode", "warp"], ["--mode", "warp"]),
     ("rate-negative", {}, ["--rate", "-5"], ["rate"]),
-    ("segments-beyond-one-process-each", {}, ["--segments", "500"], ["segments", "at most 200"]),
+    ("segments-beyond-one-process-each", {}, ["--segments", "500"], ["--segments", "between 1 and 200", "500"]),
+    ("stale-nan-in-lockstep", {}, ["--stale", "nan"], ["--stale", "finite"]),  # one line: no note on the mode first
     ("fault-no-such-segment", {}, ["--fault", "kill:seg9@1s"], ["kill:seg9@1s", "segment 9"]),
     ("run-dir-is-a-file", {"afile": ""}, ["--run-dir", "afile"], ["--run-dir", "afile"]),
     ("record-under-a-file", {"afile": ""}, ["--record", "afile/run.mcap"], ["--record", "afile"]),

@@ -235,6 +235,6 @@ def test_a_shape_gain_beyond_its_bound_is_refused(capsys: pytest.CaptureFixture)
     k_s = 2.0 / (0.01 * 3.6825070656623624) * 1.001  # lambda_max for five clamped segments
     assert main(["sim", "--shape-gain", f"{k_s}", "--dt", "0.01", "--segments", "5", "--duration", "0.1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("concord: error: shape_gain:") and "below 2" in err[0], err
+    assert len(err) == 1 and err[0].startswith("concord: error: shape_gain and dt:") and "below 2" in err[0], err
     assert main(["sim", "--shape-gain", f"{k_s / 1.002}", "--dt", "0.01", "--segments", "5",
                  "--duration", "0.1"]) in (0, 1)
