@@ -27,7 +27,12 @@ _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's 
 
 
 class ConfigError(ValueError):
-    """Bad input: the message names the field and the reason, on one line."""
+    """Bad input: the message names the field and the reason, on one line (``field: reason``)."""
+
+    @property
+    def field(self) -> str:
+        """The field the message names first (a scenario key, a flag, or ``scenario FILE``)."""
+        return str(self).split(":", 1)[0]
 
 
 @dataclass

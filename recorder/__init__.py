@@ -12,6 +12,11 @@ def rerun_save_path(target: str) -> str | None:
     return target if target.endswith(".rrd") and "://" not in target else None
 
 
+def rerun_serves(target: str | None) -> bool:
+    """Whether a Rerun target serves a web viewer from the recorder (``serve`` or ``serve:PORT``)."""
+    return target is not None and (target == "serve" or target.startswith("serve:"))
+
+
 def rerun_missing() -> bool:
     """Whether rerun-sdk, which live streaming and replay need, is absent (a broken environment)."""
     return importlib.util.find_spec("rerun") is None

@@ -27,6 +27,7 @@ import math
 import os
 import sys
 import threading
+from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -234,7 +235,7 @@ class RerunView:
         self._fill_rel: dict[int, list[float]] = {}
         self._announced = Announcements()  # the waypoints events' list, put together in place
         self._waypoints: list[list[float]] | None = None  # the list drawn (the announced one, not a copy)
-        self.waypoints_refused: dict[str, int] = {}  # waypoints parts refused, per reason
+        self.waypoints_refused: Counter[str] = Counter()  # waypoints parts refused, per reason
         self._active: int | None = None
         self._pending_terms: list[tuple[int, float, int]] = []
         self._static_done = False
@@ -324,7 +325,7 @@ class RerunView:
         try:
             taken = self._announced.take(detail)
         except BadMessage as exc:
-            self.waypoints_refused[exc.reason] = self.waypoints_refused.get(exc.reason, 0) + 1
+            self.waypoints_refused[exc.reason] += 1
             return None
         if taken.part.repeated and taken.same:
             return taken.part

@@ -11,6 +11,7 @@ keeps its last one.  Positions are in metres (concord works in cm).
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
@@ -135,7 +136,7 @@ class SceneBuilder:
         self.tip: np.ndarray | None = None
         self.active = 0
         self.announced = Announcements()  # the waypoints events' list, put together in place
-        self.refused: dict[str, int] = {}  # waypoints parts refused, per reason
+        self.refused: Counter[str] = Counter()  # waypoints parts refused, per reason
         self.scenes = 0
 
     @property
@@ -170,7 +171,7 @@ class SceneBuilder:
             try:
                 self.announced.take(msg.detail)
             except BadMessage as exc:
-                self.refused[exc.reason] = self.refused.get(exc.reason, 0) + 1
+                self.refused[exc.reason] += 1
         return None
 
     def _emit(self) -> tuple[int, float, bytes] | None:

@@ -57,6 +57,7 @@ from concord.config import (
     load_scenario,
     make_config,
 )
+from recorder import rerun_serves
 from recorder.mcap_read import nothing_read
 
 LINK_NAMES = {"tcp": "tcp", "unix": "unix sockets"}
@@ -299,8 +300,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     try:
         cfg = make_config(scenario, overrides, base)
     except ConfigError as exc:  # a value of the file's, not overridden by a flag: name the file, as its types are
-        key = str(exc).split(":", 1)[0]
-        if scenario and key in scenario and overrides.get(key) is None and not str(exc).startswith("scenario "):
+        if scenario and exc.field in scenario and overrides.get(exc.field) is None:
             raise ConfigError(f"scenario {args.scenario}: {exc}") from None
         raise
     _note_settings_of_the_other_mode(args, cfg.mode)
@@ -490,6 +490,11 @@ def _given(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, object
     return {n: getattr(args, n, None) for n in names if getattr(args, n, None) is not None or n in keys}
 
 
+#: what the gain bound is on a PCC plant (concord/analysis/gains.py bounds the paper's plant's chords)
+PCC_CHORD_BOUND = ("the chords, not the arcs: a PCC robot's arcs are longer than their chords (L = c / sinc(a / 2)), "
+                   "so they may still reach their length stops")
+
+
 def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE) -> list[str]:
     """What the run's plant makes of the settings given: the paper's plant realises nothing; a PCC robot's arcs
     are tangent by their kinematics (no null-space turn), and ``--gain auto`` bounds their chords, which are
@@ -505,8 +510,7 @@ def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE) -> lis
             notes.append(f"{' and '.join(shape)}: a PCC robot's arcs are joined tangentially by their kinematics, "
                          "so its agents add no null-space turn")
         if given.get("gain") == "auto":
-            notes.append("--gain auto bounds the chords (concord/analysis/gains.py); a PCC robot's arcs are longer "
-                         "than their chords, so they may still reach their length stops")
+            notes.append(f"--gain auto bounds {PCC_CHORD_BOUND}")
     return notes
 
 
@@ -588,7 +592,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if record is not None and rerun_file is not None and same_file(record, rerun_file):
         raise ConfigError(f"--rerun: {args.rerun} is the MCAP the recorder writes; save the stream elsewhere")
     secure_run = bool(args.secure or args.creds or args.tls)
-    if secure_run and args.rerun is not None and (args.rerun == "serve" or args.rerun.startswith("serve:")):
+    if secure_run and rerun_serves(args.rerun):
         raise ConfigError("--rerun serve: Rerun's viewer would serve the run on every interface, unauthenticated, "
                           "beside a secure bus; save it (--rerun save:PATH) or replay the recording")
     if secure_run and args.topology == "peer":
@@ -1129,8 +1133,7 @@ def cmd_gains(args: argparse.Namespace) -> int:
 
     cfg, base = config_from_args(args)
     if cfg.plant == "pcc":
-        print("concord: note: the bound is the paper's plant's chords; a PCC robot's arcs are longer than their "
-              "chords (L = c / sinc(a / 2)), so at it they may still reach their length stops", file=sys.stderr)
+        print(f"concord: note: this gain bound keeps in {PCC_CHORD_BOUND}", file=sys.stderr)
     bound = gain_limits(cfg, base)
     out = {"gain_bound": bound.gain, "auto_gain": None if bound.gain is None else GAIN_MARGIN * bound.gain,
            "binding": bound.binding, "dwells": bound.dwells, "segments": cfg.segments,

@@ -30,7 +30,9 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
 
     A URL must answer now: a viewer that is not there costs a stream some 10 s of retries, then fails.
     """
-    if target == "serve" or target.startswith("serve:"):
+    from recorder import rerun_save_path, rerun_serves
+
+    if rerun_serves(target):
         web_port(flag, target)
         return None
     if target == "spawn":
@@ -39,8 +41,6 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
     if target != "spawn" and not target.startswith(("save:", *RERUN_URL_SCHEMES)) \
             and not target.endswith(".rrd"):
         raise ConfigError(f"{flag}: {target!r}: use spawn, serve[:PORT], save:PATH or rerun+http://HOST:PORT/proxy")
-    from recorder import rerun_save_path
-
     path = rerun_save_path(target)
     if path is not None:
         if not path:

@@ -137,7 +137,9 @@ class Launch:
     @property
     def serving(self) -> bool:
         """``--rerun serve``: the recorder serves a web viewer, and goes on until a stop signal after the run."""
-        return self.rerun is not None and (self.rerun == "serve" or self.rerun.startswith("serve:"))
+        from recorder import rerun_serves
+
+        return rerun_serves(self.rerun)
 
     @property
     def recording(self) -> bool:

@@ -963,7 +963,7 @@ def test_gains_on_the_pcc_plant_says_what_it_bounds(capsys: pytest.CaptureFixtur
     root = Path(__file__).resolve().parents[3]
     ran = run_main(["gains", "--plant", "pcc", "--robot-file", str(root / "robots/soft5.toml")], capsys)
     assert ran.code == 0 and "largest gain keeping every chord inside its limits" in ran.out
-    assert "concord: note: the bound is the paper's plant's chords; a PCC robot's arcs are longer" in ran.err
+    assert "concord: note: this gain bound keeps in the chords, not the arcs: a PCC robot's arcs are longer" in ran.err
 
 
 def test_a_pcc_run_held_at_its_stops_says_so(capsys: pytest.CaptureFixture[str]) -> None:
