@@ -301,6 +301,8 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
         _check_type(f"scenario {path}: {key}", key, value)
     if "target" in data and "trajectory" in data:
         raise ConfigError(f"scenario {path}: target and trajectory: give one, not both")
+    if "name" not in data and _RUN_NAME.fullmatch(path.stem):
+        data["name"] = path.stem  # its run directories are named for the file, not "default"
     return data, path.parent
 
 

@@ -101,16 +101,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"segment_agent: error: {exc}", file=sys.stderr)
         return D.EXIT_BAD_INPUT
     end = args.end
+    claim: dict[str, object] = {}  # the slot claim's figures, for STATS
     if auto:
         claimer = claimer_id()
         log.info("claiming a slot as %s", claimer)
         slot = None
         try:
-            slot = claim_slot(bus, claimer, stop=stop, timeout=args.claim_timeout, log=log)
+            slot = claim_slot(bus, claimer, stop=stop, timeout=args.claim_timeout, log=log, figures=claim)
         finally:
             if slot is None:
                 bus.close()
         if slot is None:  # claim_slot said why
+            emit_stats({"claim": claim})
             return D.EXIT_OK if stop else D.EXIT_RUN_FAILED
         args.index, end = slot.index, slot.is_end
         bus.name = f"seg{slot.index}"
@@ -131,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             log.info("subscribed %s", ", ".join(bus.declared_subscriptions))
         core.rejects.flush()
         emit_stats({**core.stats(), "superseded": bus.superseded, **runtime.gc.figures(),
+                    **({"claim": claim} if auto else {}),
                     "numpy_loaded": "numpy" in sys.modules,  # never: ~15 MB of RSS
                     "wall": time.monotonic() - t0})
         bus.close()

@@ -62,6 +62,7 @@ def claim_slot(
     retry: tuple[float, float] = D.CLAIM_RETRY,
     log: logging.Logger | None = None,
     clock: Callable[[], float] = time.monotonic,
+    figures: dict[str, Any] | None = None,
 ) -> Slot | None:
     """Ask the plant for a slot until one is given; None on ``stop`` or after ``timeout`` s (0: no limit).
 
@@ -69,7 +70,8 @@ def claim_slot(
     the plant does not answer (not up yet) or has no free slot.  ``clock`` measures ``timeout``;
     the waits between queries are ``stop.wait`` (``time.sleep`` without ``stop``).  A garbled reply, one
     for another claimer or one naming an index outside ``1..MAX_SEGMENTS`` is counted, logged (at most once
-    a second per reason) and dropped (:class:`~bus_config.node.claim.ClaimCore` decides all this).
+    a second per reason) and dropped (:class:`~bus_config.node.claim.ClaimCore` decides all this).  ``figures``,
+    if given, gets the claim's queries, replies and rejected replies when it ends (the agent's ``STATS`` line).
     """
     log = log or logging.getLogger("concord.claim")
     core = ClaimCore(claimer, timeout=timeout, retry=retry, log=log)
@@ -99,3 +101,5 @@ def claim_slot(
                 step = core.on_stop(clock()) if stop.wait(step.delay) else core.on_timer(clock())
     finally:
         core.rejects.flush()
+        if figures is not None:
+            figures.update(core.stats())

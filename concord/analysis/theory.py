@@ -11,12 +11,12 @@ the closed forms with the same functions:
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from bus_config.node.text import strict_json
 from concord.analysis.metrics import replay_switching
 from concord.config import RunConfig, load_scenario, make_config
 from concord.sim.vectorised import SimResult, simulate
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     f = figures()
     print("\n".join(format_figures(f)))
     if args.json:
-        print(json.dumps(f))
+        print(strict_json(f))
     return 0
 
 

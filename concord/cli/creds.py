@@ -14,7 +14,6 @@ process as a client of it under its own identity (:func:`secure_launch`).
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import shutil
 import subprocess
@@ -23,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_config import defaults as D
+from bus_config.node.text import strict_json
 from bus_config.transport.secure import Creds, TlsError, identities, load_creds, write_creds
 from bus_config.wire.keys import validate_robot
 from concord.cli.outputs import path_arg
@@ -107,7 +107,7 @@ def cmd_creds(args: argparse.Namespace) -> int:
     print(f"clients: --profile {creds.directory}/<identity>.json5 --connect {scheme}/<router host>:{D.ROUTER_PORT}"
           f"  (identities seg1..seg{args.segments}, plant, leader, recorder, viewer, operator)")
     if args.json:
-        print(json.dumps(describe(creds)))
+        print(strict_json(describe(creds)))
     return 0
 
 

@@ -7,9 +7,10 @@ imports, and until the launcher installs its own handlers.
 
 from __future__ import annotations
 
-import json
 import signal
 import sys
+
+from bus_config.node.text import strict_json
 
 
 class EarlyStop(KeyboardInterrupt):
@@ -26,7 +27,7 @@ def _raise_early_stop(signum: int, _frame: object) -> None:
 
 def print_run_end(status: str, code: int, run_dir: object | None) -> None:
     """The last stdout line of an ``up --json`` that has no summary: how it ended, and where its files are."""
-    print(json.dumps({"status": status, "exit": code, "run_dir": None if run_dir is None else str(run_dir)}),
+    print(strict_json({"status": status, "exit": code, "run_dir": None if run_dir is None else str(run_dir)}),
           flush=True)
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import shutil
@@ -414,6 +413,7 @@ def _run_lines(summary: dict) -> list[str]:
                     f"back in the loop after {out['recovery_ms']:.0f} ms")
         else:
             seen = ("no detection (the recorder is nobody's peer)" if out.get("target") == "recorder" else
+                    "the run ended with it" if out.get("target") == "plant" else
                     "not detected" if out["detection_ms"] is None else f"detected after {out['detection_ms']:.0f} ms")
         back = ("not back within gamma by the end" if out["reconverge_s"] is None
                 else f"back within gamma {out['reconverge_s']:.2f} s after it")
@@ -746,7 +746,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
         if exc.partial is not None:
             print(format_suite(exc.partial), flush=True)
             if args.json:  # a script reading the last line gets the runs so far too
-                print(json.dumps({**exc.partial, "interrupted": True}, default=_json_default), flush=True)
+                print(strict_json({**exc.partial, "interrupted": True}, default=_json_default), flush=True)
         print(f"concord: faults: {exc}; the runs so far are above", file=sys.stderr)
         return exc.code
 
@@ -763,20 +763,22 @@ def _run_faults(args: argparse.Namespace) -> int:
         result = delay_margin(steps=args.steps, run_root=root)
         print("\n".join(format_delay_margin(result)))
         if args.json:
-            print(json.dumps(result))
+            print(strict_json(result))
         return EXIT_OK
     if not args.suite:
         raise ConfigError("faults: give a suite file or directory, or --delay-margin")
     from concord.faults.suite import load_suite
 
-    unfaulted = [file.name for file, cfg in load_suite(Path(args.suite)) if not cfg.faults]
+    suite = load_suite(Path(args.suite))
+    unfaulted = [file.name for file, cfg in suite if not cfg.faults]
     if unfaulted:
         print(f"concord: note: {', '.join(unfaulted)}: no [[faults]]; run{'s' if len(unfaulted) == 1 else ''} "
               "without a fault", file=sys.stderr)
-    result = run_suite(Path(args.suite), writable_dir("--run-root", Path(args.run_root)) if args.run_root else None)
+    result = run_suite(Path(args.suite), writable_dir("--run-root", Path(args.run_root)) if args.run_root else None,
+                       suite)
     print(format_suite(result), flush=True)
     if args.json:
-        print(json.dumps(result, default=_json_default))
+        print(strict_json(result, default=_json_default))
     return EXIT_OK if all(r.get("converged") for r in result["runs"]) else EXIT_NOT_CONVERGED
 
 
@@ -957,7 +959,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     print(f"{stats['decoded']} of {stats['messages']} messages drawn ({stats['ticks']} ticks{_damage(stats)}) "
           f"-> {target} in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")
     if args.json:
-        print(json.dumps(stats))
+        print(strict_json(stats))
     return EXIT_OK
 
 
@@ -986,7 +988,7 @@ def cmd_resim(args: argparse.Namespace) -> int:
     for line in format_report(report):
         print(line)
     if args.json:
-        print(json.dumps(report))
+        print(strict_json(report))
     if args.check and (report["mismatches"] or not report["commands_checked"]):
         return EXIT_NOT_CONVERGED
     return EXIT_OK
@@ -1059,7 +1061,7 @@ def _bench_distributed(args: argparse.Namespace) -> int:
         text = format_bench_realtime(result)
     print(text, flush=True)
     if args.json:
-        print(json.dumps(result))
+        print(strict_json(result))
     return EXIT_OK
 
 
@@ -1097,7 +1099,7 @@ def _bench_wake(args: argparse.Namespace) -> int:
     result = bench_wake(rate, duration, _bench_priorities(args), repeats, beside, progress=_bench_progress)
     print(format_bench_wake(result), flush=True)
     if args.json:
-        print(json.dumps(result))
+        print(strict_json(result))
     return EXIT_OK
 
 
@@ -1116,14 +1118,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         result = bench_record(quick=args.quick)
         print(format_bench_record(result), flush=True)
         if args.json:
-            print(json.dumps(result))
+            print(strict_json(result))
         return EXIT_OK
     from concord.bench.sim import bench_sim, format_bench
 
     result = bench_sim(quick=args.quick)
     print(format_bench(result), flush=True)
     if args.json:
-        print(json.dumps(result))
+        print(strict_json(result))
     return EXIT_OK
 
 

@@ -221,9 +221,11 @@ class SuiteInterruptedError(Exception):
         self.code, self.partial = code, partial
 
 
-def run_suite(path: Path, run_root: Path | None = None) -> dict:
-    """Run every scenario of the suite; return the rows."""
-    suite = load_suite(path)
+def run_suite(path: Path, run_root: Path | None = None,
+              suite: list[tuple[Path, RunConfig]] | None = None) -> dict:
+    """Run every scenario of the suite at ``path`` (``suite``: its scenarios, :func:`load_suite` read already);
+    return the rows."""
+    suite = load_suite(path) if suite is None else suite
     if run_root is not None:
         earlier = [str(Path(run_root) / f.stem) for f, _ in suite if holds_a_run(Path(run_root) / f.stem)]
         if earlier:

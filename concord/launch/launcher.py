@@ -610,7 +610,12 @@ class Launcher:
         if code >= 128:  # the plant was stopped by a signal (a fault): the run is cut short
             code = EXIT_RUN_FAILED
         if not self.result_path.exists():
-            return self.cut_short_summary(), EXIT_RUN_FAILED
+            summary = self.cut_short_summary()
+            if summary is not None:
+                by = self._faulted("plant")
+                print(f"concord: the plant died at sim {summary['sim_time']:.2f} s{f' ({by})' if by else ''}, before "
+                      "the run was done: the summary is of the recording up to there", file=sys.stderr)
+            return summary, EXIT_RUN_FAILED
         result = json.loads(self.result_path.read_text())
         if not result.get("tips"):  # no agent came: the plant ran nothing
             why = (f"no segment agent joined within --start-timeout {self.opts.start_timeout:g} s"
@@ -625,10 +630,11 @@ class Launcher:
             return summary, EXIT_RUN_FAILED
         return summary, code
 
-    def _recorder_faulted(self) -> str | None:
-        """The spec of a fault that killed or stopped the recorder (so its missing counts are no failure)."""
+    def _faulted(self, target: str) -> str | None:
+        """The spec of a fault that killed or stopped ``target`` (the recorder's: its missing counts are no
+        failure; the plant's: why the run was cut short)."""
         for f in self.injector.fired if self.injector is not None else []:
-            if f.get("target") == "recorder" and f.get("action") in ("kill", "term") and f.get("phase") == "start":
+            if f.get("target") == target and f.get("action") in ("kill", "term") and f.get("phase") == "start":
                 return f.get("spec")
         return None
 
@@ -725,8 +731,8 @@ class Launcher:
                       f"{kept}", file=sys.stderr)
         elif self.opts.serving and self.children.get("recorder") and self.children["recorder"].popen.poll() is None:
             extra["recorder"] = {"serving": self.served_url(timeout=5.0)}  # still serving: its figures come at its end
-        elif "recorder" in self.children and self._recorder_faulted():
-            print(f"concord: note: the recorder ended as fault {self._recorder_faulted()} asked (exit "
+        elif "recorder" in self.children and self._faulted("recorder"):
+            print(f"concord: note: the recorder ended as fault {self._faulted('recorder')} asked (exit "
                   f"{self.children['recorder'].popen.returncode}); the recording ends there", file=sys.stderr)
         elif "recorder" in self.children:
             code = self.children["recorder"].popen.returncode

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -567,6 +568,19 @@ def test_a_killed_plant_without_a_recording_ends_cut_short(tmp_path: Path) -> No
     assert done.returncode == 3, done.stderr[-2000:]
     assert last_json(done.stdout)["status"] == "cut_short", done.stdout[-500:]
     assert "the plant died" in done.stderr
+
+
+def test_a_killed_plant_with_a_recording_says_where_the_run_ended(tmp_path: Path) -> None:
+    """The plant dies and the recording tells what it did: exit 3, a summary of the recording up to there, a
+    line on stderr that names the fault and the sim time, and the fault's line that the run ended with it."""
+    done = run_cli(["up", "--segments", "3", "--duration", "60", "--json", "--fault", "kill:plant@1s",
+                    "--run-dir", str(tmp_path / "run")])
+    assert done.returncode == 3, done.stderr[-2000:]
+    summary = last_json(done.stdout)
+    assert summary["status"] == "cut_short" and summary["sim_time"] < 60, done.stdout[-500:]
+    assert (f"the plant died at sim {summary['sim_time']:.2f} s (kill:plant@1s), before the run was done"
+            in done.stderr), done.stderr[-2000:]
+    assert re.search(r"fault kill:plant@1s at sim 1\.\d\d s: the run ended with it", done.stdout), done.stdout[-1000:]
 
 
 def test_an_agent_beyond_a_shorter_robot_joins_the_next_longer_run_cleanly(procs, tmp_path: Path) -> None:

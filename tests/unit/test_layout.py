@@ -144,3 +144,23 @@ def test_the_rule_above_finds_a_clock() -> None:
     adapter = _closure(ROOT / "plant/process.py")
     assert any("zenoh" in p.read_text() for p in adapter)
     assert any({n.split(".")[0] for n in _imports(p)} & IO_MODULES for p in adapter)
+
+
+def _prints_json_dumps(source: str) -> list[int]:
+    """The lines of ``source`` that print ``json.dumps(...)``: JSON a user's strict parser may refuse (NaN)."""
+    return [node.lineno for node in ast.walk(ast.parse(source))
+            if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "print" and node.args
+            and isinstance(call := node.args[0], ast.Call) and isinstance(call.func, ast.Attribute)
+            and call.func.attr == "dumps" and getattr(call.func.value, "id", "") == "json"]
+
+
+def test_a_command_prints_strict_json() -> None:
+    """Every ``--json`` line of the CLI and the analysis tools goes through ``strict_json`` (a non-finite figure
+    as null; docs/design.md, "Command line"), never a bare ``json.dumps``, which writes NaN and Infinity."""
+    for path in sorted([*(ROOT / "concord" / "cli").glob("*.py"), *(ROOT / "concord" / "analysis").glob("*.py")]):
+        assert not _prints_json_dumps(path.read_text()), f"{path.relative_to(ROOT)} prints json.dumps"
+
+
+def test_the_json_rule_finds_a_print() -> None:
+    """The check can fail: a bare ``print(json.dumps(x))`` breaks it."""
+    assert _prints_json_dumps("import json\nprint(1)\nprint(json.dumps({'a': float('nan')}))\n") == [3]

@@ -167,9 +167,11 @@ def test_an_agent_asks_until_the_plant_is_up_then_gets_the_lowest_slot() -> None
     bus = Loopback()
     client = LoopbackClient(bus)
     waits = Waits(then={3: lambda: bus.add("plant", plant(2))})  # the plant comes up during the 3rd wait
-    slot = claim_slot(client, "a", stop=waits, log=QUIET)
+    figures: dict = {}
+    slot = claim_slot(client, "a", stop=waits, log=QUIET, figures=figures)
     assert slot == Slot(1, False)
     assert client.queries == 4 and waits.waits == [0.1, 0.2, 0.4]  # the wait doubles while nobody answers
+    assert figures == {"queries": 4, "replies": 1, "rejected": {}}  # for the agent's STATS line
     assert claim_slot(client, "a", stop=Waits(), log=QUIET) == Slot(1, False)  # a retry: the same slot
     assert claim_slot(client, "b", stop=Waits(), log=QUIET) == Slot(2, True)  # the last slot is the end
 

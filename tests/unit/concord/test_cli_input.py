@@ -988,3 +988,18 @@ def test_a_pcc_run_held_at_its_stops_says_so(capsys: pytest.CaptureFixture[str])
 def test_apart_gives_the_fewest_digits_that_tell_two_numbers_apart(value: float, bound: float,
                                                                    shown: tuple[str, str]) -> None:
     assert apart(value, bound) == shown
+
+
+def test_a_scenario_with_no_name_names_its_runs_for_its_file(tmp_path: Path) -> None:
+    """A scenario's run directories are ``runs/<name>-...``: with no ``name``, its file's name, not ``default``;
+    a file whose name is no run name (a space in it) leaves the default, and a ``name`` given wins."""
+    from concord.config import load_scenario, make_config
+    from concord.launch.launcher import default_run_dir
+
+    for file, text, name in (("arm_test.toml", "segments = 3\n", "arm_test"),
+                             ("my arm.toml", "segments = 3\n", "default"),
+                             ("arm_test2.toml", 'name = "given"\nsegments = 3\n', "given")):
+        (tmp_path / file).write_text(text)
+        cfg = make_config(load_scenario(tmp_path / file)[0], {})
+        assert cfg.name == name
+        assert default_run_dir(cfg).name.startswith(f"{name}-")
