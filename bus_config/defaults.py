@@ -60,6 +60,11 @@ CONTROLLER = "consensus"  # concord sim: the decentralized law; centralized: the
 CONTROLLERS = ("consensus", "centralized")
 REPAIR = "none"  # how a dead segment's neighbours go on: none, or bridge (they sum over each other)
 REPAIRS = ("none", "bridge")
+#: the settings of the processes beside RUN_PARAMS, each with its environment variable (its flag's default)
+ENV_PLANT = "CONCORD_PLANT"  # --plant of the plant and of every agent
+ENV_REALISE = "CONCORD_REALISE"  # an agent's --realise
+ENV_REPAIR = "CONCORD_REPAIR"  # the plant's --bridge: bridge
+ENV_BASE = "CONCORD_BASE"  # an agent's --free-base: free
 RT_PRIORITY = 0  # the plant's SCHED_FIFO priority (0: the OS's default scheduling)
 MAX_RT_PRIORITY = 99  # the highest SCHED_FIFO priority (Linux)
 

@@ -15,6 +15,7 @@ import numpy as np
 from bus_config import defaults as D
 from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
 from bus_config.node.files import read_text_limited
+from plant.pcc_core import base_problem, integrator_problem
 from plant.robot import Robot
 from plant.robot import from_mapping as robot_from_mapping
 from plant.robot_file import load as load_robot
@@ -192,11 +193,12 @@ def _check_shape_stable(cfg: RunConfig) -> None:
     if cfg.shape != "continuous":
         return
     lam = null_stability_bound(cfg.segments, cfg.clamped_base)
-    if cfg.dt * cfg.shape_gain * lam >= 2.0:
+    limit = STABLE_STEP["euler"]  # the null turns are an Euler step of their own in every integrator
+    if cfg.dt * cfg.shape_gain * lam >= limit:
         raise ConfigError(f"shape_gain and dt: k_s = {cfg.shape_gain:g} 1/s (continuous shapes) at dt = {cfg.dt:g} s "
                           f"gives dt k_s lambda_max = {cfg.dt * cfg.shape_gain * lam:.4g} (lambda_max(M M^T) = "
-                          f"{lam:.4g}), not below 2: the junctions would not settle; give a shape_gain below "
-                          f"{2.0 / (cfg.dt * lam):.4g}, or --shape free")
+                          f"{lam:.4g}), not below {limit:g}: the junctions would not settle; give a shape_gain below "
+                          f"{limit / (cfg.dt * lam):.4g}, or --shape free")
 
 
 def validate(cfg: RunConfig) -> RunConfig:
@@ -251,12 +253,12 @@ def _check_pcc(cfg: RunConfig) -> None:
     target (a trajectory's points are checked as they are read: ``RunConfig.waypoints``)."""
     if cfg.plant != "pcc":
         return
-    if cfg.integrator != "euler":
-        raise ConfigError(f"integrator: the PCC plant integrates with euler, not {cfg.integrator}")
+    if (problem := integrator_problem(cfg.integrator)) is not None:
+        raise ConfigError(f"integrator: {problem}")
     if cfg.controller != "consensus":
         raise ConfigError(f"controller: the PCC plant runs the consensus law, not {cfg.controller}")
-    if not cfg.clamped_base:
-        raise ConfigError("robot: the PCC plant's base is clamped; this robot's is free")
+    if (problem := base_problem(cfg.clamped_base)) is not None:
+        raise ConfigError(f"robot: {problem}")
     if cfg.target is not None and cfg.target[2] != 0.0:
         raise ConfigError(f"target: the PCC plant is planar, a target off its plane z = 0 it cannot reach "
                           f"(z = {cfg.target[2]:g}); give X Y")
@@ -396,10 +398,10 @@ def gain_limits(cfg: RunConfig, base_dir: Path | None = None) -> Any:
         raise ConfigError("gain: a gain bound needs length limits: give a robot description with length_limits "
                           "(robot = \"robots/NAME.toml\", or --robot-file)")
     p, R = initial_state(cfg.segments, np.array(cfg.start_lengths()), cfg.init_bend)
-    lam = path_laplacian_lambda_max(cfg.segments)
-    if lam * cfg.dt >= STABLE_STEP.get(cfg.integrator, 2.0):
+    limit = STABLE_STEP[cfg.integrator]  # a validated configuration's integrator
+    if path_laplacian_lambda_max(cfg.segments) * cfg.dt >= limit:
         _check_stable(cfg)  # names the step that no gain makes stable
-    k_max = 0.999 * STABLE_STEP.get(cfg.integrator, 2.0) / cfg.dt
+    k_max = 0.999 * limit / cfg.dt  # just inside the step's bound
     return gain_bound(global_chords(p, R), cfg.waypoints(base_dir), cfg.gamma, robot.limits_arrays(), k_max=k_max,
                       duration=cfg.duration)
 
@@ -408,9 +410,7 @@ def auto_gain(cfg: RunConfig, base_dir: Path | None) -> float:
     """``--gain auto``: D.GAIN_MARGIN of :func:`gain_limits`'s bound; ConfigError when no gain keeps the chords in."""
     bound = gain_limits(cfg, base_dir)
     if bound.gain is None:
-        b = bound.binding
-        raise ConfigError(f"gain: no gain keeps every chord inside its limits: segment {b['segment']} breaks its "
-                          f"{b['limit']} {b['where']} (length {b['length']:.4g} cm)")
+        raise ConfigError(f"gain: {bound.no_gain()}")
     return D.GAIN_MARGIN * bound.gain
 
 
@@ -418,10 +418,19 @@ MAX_DISTRIBUTED_SEGMENTS = D.MAX_DISTRIBUTED_SEGMENTS
 MAX_REALTIME_RATE = D.MAX_REALTIME_RATE
 
 
+def distributed_segments_problem(segments: int) -> str | None:
+    """What is wrong with ``segments`` for a distributed run (one process each), or None; the caller names the
+    field (``segments`` of a scenario, ``--segments`` of ``up`` or ``bench``)."""
+    if not 1 <= segments <= MAX_DISTRIBUTED_SEGMENTS:
+        return (f"must be between 1 and {MAX_DISTRIBUTED_SEGMENTS} for a distributed run (one process each), "
+                f"got {segments}")
+    return None
+
+
 def check_distributed(cfg: RunConfig) -> RunConfig:
     """What a distributed run (``concord up``, ``concord faults``) needs beyond :func:`validate`."""
-    if cfg.segments > MAX_DISTRIBUTED_SEGMENTS:
-        raise ConfigError(f"segments: at most {MAX_DISTRIBUTED_SEGMENTS} for a distributed run (one process each)")
+    if (problem := distributed_segments_problem(cfg.segments)) is not None:
+        raise ConfigError(f"segments: {problem}")
     if cfg.mode == "realtime" and cfg.rate > MAX_REALTIME_RATE:
         raise ConfigError(f"rate: at most {MAX_REALTIME_RATE:g} Hz for a distributed realtime run, got {cfg.rate:g}: "
                           "one bus round of a tick takes milliseconds here (for a finer step, lockstep)")

@@ -130,16 +130,6 @@ def matvec(m: Array, v: Array) -> Array:
     return out
 
 
-def matTvec(m: Array, v: Array) -> Array:
-    """``m.T @ v`` over leading batch dims, in a fixed summation order."""
-    n = _chain_len((m, v), (_MAT, _VEC))
-    if not n:
-        return m[..., 0, :] * v[..., 0, None] + m[..., 1, :] * v[..., 1, None] + m[..., 2, :] * v[..., 2, None]
-    M, out = _rows(m), vec_buffer(n)
-    _sum3(out.T, M[0], v[:, 0], M[1], v[:, 1], M[2], v[:, 2], aligned((3,), n))
-    return out
-
-
 def matmul(a: Array, b: Array) -> Array:
     """``a @ b`` for stacks of 3x3 matrices, in a fixed summation order."""
     n = _chain_len((a, b), (_MAT, _MAT))

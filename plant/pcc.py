@@ -129,7 +129,6 @@ class Arm:
         self.a = np.array(bends, dtype=float)
         self.limits = None if low is None or high is None else (np.asarray(low, float), np.asarray(high, float))
         self.bend_limit = bend_limit
-        self.clamps = 0  # segment-ticks a stop held
         self.held: list[tuple[int, str, float, float]] = []  # this step's stops: (segment, what, asked, bound)
 
     @property
@@ -157,7 +156,7 @@ class Arm:
         return turn
 
     def step(self, dt: float, length_rates: Array, bend_rates: Array) -> bool:
-        """Euler on the two rates, held at the stops; notes every stop that held (``held``, ``clamps``).
+        """Euler on the two rates, held at the stops; notes every stop that held (``held``).
         A step to a non-finite state is not taken (False)."""
         free_L, free_a = step(self.L, self.a, dt, length_rates, bend_rates)
         L, a = step(self.L, self.a, dt, length_rates, bend_rates, self.limits, self.bend_limit)
@@ -169,7 +168,6 @@ class Arm:
         if self.bend_limit is not None:
             for k in np.flatnonzero(a != free_a):
                 self.held.append((int(k) + 1, "bend", float(free_a[k]), float(a[k])))
-        self.clamps += len(self.held)
         if not (np.isfinite(L).all() and np.isfinite(a).all()):
             return False
         self.L, self.a = L, a

@@ -24,7 +24,7 @@ from bus_config.transport.bus import Bus
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments
 from plant.core import PlantSettings
-from plant.pcc_core import make_plant
+from plant.pcc_core import base_problem, integrator_problem, make_plant
 from plant.robot_file import load as load_robot
 
 #: the run parameters the plant takes (bus_config.defaults.RUN_PARAMS)
@@ -37,14 +37,14 @@ def build_parser() -> ProcessArgumentParser:
     parser.add_params(*PARAMS, "rt_priority")
     parser.add_argument("--wait-recorder", action="store_true",
                         help="also wait for the recorder's token (concord/<robot>/recorder/alive) before tick 0")
-    parser.add_argument("--bridge", action="store_true", default=os.environ.get("CONCORD_REPAIR") == "bridge",
-                        help="neighbours of a dead segment sum over each other (repair: bridge; env CONCORD_REPAIR)")
+    parser.add_argument("--bridge", action="store_true", default=os.environ.get(D.ENV_REPAIR) == "bridge",
+                        help=f"neighbours of a dead segment sum over each other (repair: bridge; env {D.ENV_REPAIR})")
     parser.add_argument("--robot-file", default=parser.env("--robot-file", "CONCORD_ROBOT_FILE"),
                         help="a robot description (TOML, or JSON as a run directory keeps it): each segment's start "
                              "length, its length and bend limits (env CONCORD_ROBOT_FILE)")
-    parser.add_argument("--plant", choices=D.PLANTS, default=parser.env("--plant", "CONCORD_PLANT", D.PLANT),
+    parser.add_argument("--plant", choices=D.PLANTS, default=parser.env("--plant", D.ENV_PLANT, D.PLANT),
                         help="kinematic: the paper's plant (three rates per segment); pcc: a PCC robot that could be "
-                             "built (each arc's length and bend, planar, base clamped; env CONCORD_PLANT)")
+                             f"built (each arc's length and bend, planar, base clamped; env {D.ENV_PLANT})")
     parser.add_argument("--result", default=parser.env("--result", "CONCORD_RESULT"),
                         help="write the run's tips and final state here (JSON; env CONCORD_RESULT)")
     add_bus_arguments(parser)
@@ -56,10 +56,10 @@ def _refused(args: argparse.Namespace, parser: ProcessArgumentParser) -> str | N
     problem = parser.check_params(args, *PARAMS, "rt_priority")
     if problem:
         return problem
-    if os.environ.get("CONCORD_REPAIR", D.REPAIR) not in (*D.REPAIRS, ""):
-        return f"CONCORD_REPAIR: must be none or bridge, got {os.environ['CONCORD_REPAIR'][:20]!r}"
-    if args.plant == "pcc" and args.integrator != "euler":
-        return f"{parser.origin('--integrator')}: the PCC plant integrates with euler, not {args.integrator}"
+    if os.environ.get(D.ENV_REPAIR, D.REPAIR) not in (*D.REPAIRS, ""):
+        return f"{D.ENV_REPAIR}: must be {' or '.join(D.REPAIRS)}, got {os.environ[D.ENV_REPAIR][:20]!r}"
+    if args.plant == "pcc" and (problem := integrator_problem(args.integrator)) is not None:
+        return f"{parser.origin('--integrator')}: {problem}"
     if args.result and (Path(args.result).is_dir() or not Path(args.result).parent.is_dir()):
         return (f"{parser.origin('--result')}: cannot write {args.result} (a directory, or in a directory that "
                 "does not exist)")
@@ -107,9 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             print(f"plant: error: {parser.origin('--robot-file')}: {exc}", file=sys.stderr)
             return D.EXIT_BAD_INPUT
-        if args.plant == "pcc" and not robot.clamped_base:
-            print(f"plant: error: {parser.origin('--robot-file')}: the PCC plant's base is clamped, this robot's "
-                  "is free", file=sys.stderr)
+        if args.plant == "pcc" and (problem := base_problem(robot.clamped_base)) is not None:
+            print(f"plant: error: {parser.origin('--robot-file')}: {problem}", file=sys.stderr)
             return D.EXIT_BAD_INPUT
     problem = realtime_scheduling(args.rt_priority)
     if problem:

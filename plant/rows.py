@@ -12,11 +12,13 @@ entries, row-major.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from itertools import pairwise
 
 from plant.kinematics import _COS_SERIES, _SERIES_THETA2, _SIN_SERIES
 
 Row = list[float]
+Rates = Sequence[Sequence[float]]  # a rate per segment (a command's: a tuple of three)
 _PAIRWISE_BLOCK = 128  # numpy's PW_BLOCKSIZE
 
 
@@ -119,7 +121,7 @@ def exp_small(w0: float, w1: float, w2: float) -> Row | None:
             q02 - a1, q12 + a0, 1.0 - (s0 + s1) * b]
 
 
-def euler(p_rows: list[Row], r_rows: list[Row], dt: float, v_rows: list[Row], w_rows: list[Row]
+def euler(p_rows: list[Row], r_rows: list[Row], dt: float, v_rows: Rates, w_rows: Rates
           ) -> tuple[list[Row], list[Row]] | None:
     """One explicit Euler step, ``p += v dt`` and ``R <- R exp(hat(w dt))`` (``integrators.euler_stages``).
 
@@ -135,7 +137,7 @@ def euler(p_rows: list[Row], r_rows: list[Row], dt: float, v_rows: list[Row], w_
     return p_next, r_next
 
 
-def null_turn(p_rows: list[Row], r_rows: list[Row], turns: list[Row], dt: float
+def null_turn(p_rows: list[Row], r_rows: list[Row], turns: Rates, dt: float
               ) -> tuple[list[Row], list[Row]] | None:
     """``kinematics.null_turn`` bit for bit: frame i turned by ``exp(hat(w_i dt))`` and its chord by the inverse,
     every segment (a zero turn too) by the same operations; None if some turn is beyond the series' range."""

@@ -42,6 +42,17 @@ from segment_agent.shape import base_mismatch, junction_mismatch, null_rate
 Round = tuple[int, int]
 
 
+def run_shape_gain(shape: str | None, shape_gain: float) -> float:
+    """The null-space gain k_s an agent of a run runs: the run's ``shape_gain`` for continuous shapes, 0 (the
+    paper's law, free shapes) otherwise; the process, the loopback run and resim all take it from here."""
+    return shape_gain if shape == "continuous" else 0.0
+
+
+def run_realise(plant: str | None, realise: str) -> str:
+    """The realisation an agent of a run uses: the run's ``realise`` on a PCC plant, none ("") on the paper's."""
+    return realise if plant == "pcc" else ""
+
+
 class AgentCore(CoreBase):
     """Segment ``index``'s rounds, neighbours and re-sends around the pure law (``segment_command_floats``)."""
 
@@ -60,8 +71,7 @@ class AgentCore(CoreBase):
         self.k_event, self.k_term, self.k_leader = self.keys.event(), self.keys.term(), self.keys.leader_alive()
         self.k_recorder = self.keys.recorder_alive()
         self.rejects = RejectCounter(self.log, name=f"seg{index} rejected")
-        self.guard = TickGuard(max_ahead=D.MAX_AHEAD, max_stage=D.MAX_STAGE, resync_after=D.RESYNC_AFTER,
-                               restart_after=D.RESTART_AFTER)
+        self.guard = TickGuard.for_node()
         self.subscriptions: list[str] = []
         self.state_keys: dict[str, int] = {}  # a neighbour's state key -> its index
         self.alive_keys: dict[str, int] = {}  # a neighbour's token -> its index

@@ -20,7 +20,7 @@ from bus_config.transport.bus import Bus
 from bus_config.transport.claim import claim_slot, claimer_id
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments, profile_logs_in, profile_user
-from segment_agent.core import AgentCore
+from segment_agent.core import AgentCore, run_realise, run_shape_gain
 
 
 def _index_arg(text: str) -> int | str:
@@ -46,18 +46,20 @@ def build_parser() -> ProcessArgumentParser:
     parser.add_argument("--claim-timeout", type=float, default=env("--claim-timeout", "CONCORD_CLAIM_TIMEOUT", "0"),
                         help="--index auto: give up after this many s without a slot (0: keep asking; "
                              "env CONCORD_CLAIM_TIMEOUT)")
-    parser.add_argument("--mode", choices=D.RUN_PARAMS["mode"].choices, default=env("--mode", "CONCORD_MODE", D.MODE),
-                        help="the timing mode to expect (env CONCORD_MODE); the agent follows the mode the plant's "
+    mode = D.RUN_PARAMS["mode"]
+    parser.add_argument("--mode", choices=mode.choices, default=env("--mode", mode.env, mode.default),
+                        help=f"the timing mode to expect (env {mode.env}); the agent follows the mode the plant's "
                              "senses carry, and logs a change")
     parser.add_params("shape", "shape_gain")
-    parser.add_argument("--free-base", action="store_true", default=os.environ.get("CONCORD_BASE") == "free",
-                        help="shape continuity: the base is not clamped (segment 1's frame may turn; env CONCORD_BASE)")
-    parser.add_argument("--plant", choices=D.PLANTS, default=env("--plant", "CONCORD_PLANT", D.PLANT),
+    parser.add_argument("--free-base", action="store_true", default=os.environ.get(D.ENV_BASE) == "free",
+                        help="shape continuity: the base is not clamped (segment 1's frame may turn; "
+                             f"env {D.ENV_BASE})")
+    parser.add_argument("--plant", choices=D.PLANTS, default=env("--plant", D.ENV_PLANT, D.PLANT),
                         help="the plant the commands drive: kinematic (the paper's, three rates per segment) or pcc "
-                             "(a PCC arc's two rates, the law realised through them; env CONCORD_PLANT)")
-    parser.add_argument("--realise", choices=D.REALISATIONS, default=env("--realise", "CONCORD_REALISE", D.REALISE),
+                             f"(a PCC arc's two rates, the law realised through them; env {D.ENV_PLANT})")
+    parser.add_argument("--realise", choices=D.REALISATIONS, default=env("--realise", D.ENV_REALISE, D.REALISE),
                         help="--plant pcc: the frame rate relayed from the upstream neighbour within the tick "
-                             "(exact), one tick late (late), or ignored (naive: it diverges); env CONCORD_REALISE")
+                             f"(exact), one tick late (late), or ignored (naive: it diverges); env {D.ENV_REALISE}")
     parser.add_argument("--end", action="store_true",
                         help="this is the end segment of the robot (it listens for no segment after it, and to the "
                              "leader's term from the start); a launcher that knows N says so")
@@ -119,8 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         log = setup_logging(f"seg{slot.index}")
         log.info("claimed slot %d%s as %s", slot.index, " (the end segment)" if slot.is_end else "", claimer)
     core = AgentCore(args.index, args.mode, robot=bus.robot, end=end, pid=os.getpid(), log=log,
-                     shape_gain=args.shape_gain if args.shape == "continuous" else 0.0, clamped_base=not args.free_base,
-                     realise=args.realise if args.plant == "pcc" else "")
+                     shape_gain=run_shape_gain(args.shape, args.shape_gain), clamped_base=not args.free_base,
+                     realise=run_realise(args.plant, args.realise))
     runtime = NodeRuntime(bus, core, log)
     install_delay_hook(runtime, f"seg{args.index}", log)
     t0 = time.monotonic()
@@ -137,4 +139,4 @@ def main(argv: list[str] | None = None) -> int:
                     "numpy_loaded": "numpy" in sys.modules,  # never: ~15 MB of RSS
                     "wall": time.monotonic() - t0})
         bus.close()
-    return 0
+    return D.EXIT_OK

@@ -48,8 +48,7 @@ class LeaderCore(CoreBase):
         self.gain = gain
         self.switcher = Switcher(waypoints, gamma)
         self.rejects = RejectCounter(self.log, name="leader rejected")
-        self.guard = TickGuard(max_ahead=D.MAX_AHEAD, max_stage=D.MAX_STAGE, resync_after=D.RESYNC_AFTER,
-                               restart_after=D.RESTART_AFTER)
+        self.guard = TickGuard.for_node()
         self.last_term: bytes | None = None
         self.last_sent = 0.0
         self.resends = 0

@@ -70,11 +70,12 @@ def main(argv: list[str] | None = None) -> int:
             raise WaypointError(problem)
         if args.robot_length is None:  # the robot's own length, as the plant of the same settings has it
             try:
-                args.robot_length = (int(os.environ.get("CONCORD_SEGMENTS") or D.SEGMENTS)
-                                     * float(os.environ.get("CONCORD_SEGMENT_LENGTH") or D.SEGMENT_LENGTH))
+                segments, length = D.RUN_PARAMS["segments"].env, D.RUN_PARAMS["segment_length"].env
+                args.robot_length = (int(os.environ.get(segments) or D.SEGMENTS)
+                                     * float(os.environ.get(length) or D.SEGMENT_LENGTH))
             except ValueError:
-                raise WaypointError("CONCORD_SEGMENTS, CONCORD_SEGMENT_LENGTH: expected numbers (they size "
-                                    "the built-in trajectory)") from None
+                raise WaypointError(f"{segments}, {length}: expected numbers (they size the built-in "
+                                    "trajectory)") from None
         if not (0 < args.robot_length < float("inf")):
             raise WaypointError(f"{parser.origin('--robot-length')}: must be a finite number > 0")
         if args.gamma > D.MAX_GAMMA_FRACTION * args.robot_length:
@@ -102,6 +103,6 @@ def main(argv: list[str] | None = None) -> int:
         core.rejects.flush()
         emit_stats({**core.stats(), "superseded": bus.superseded, **runtime.gc.figures()})
         bus.close()
-    return 0
+    return D.EXIT_OK
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Hashable
 
+from bus_config import defaults as D
 from bus_config.wire.codec import BadMessage
 
 
@@ -55,6 +56,12 @@ class TickGuard:
         self.max_stage = max_stage
         self.resync_after = resync_after
         self.restart_after = restart_after
+
+    @classmethod
+    def for_node(cls) -> TickGuard:
+        """The guard every node core keeps: the protocol's window, stages and resyncs (bus_config/defaults.py)."""
+        return cls(max_ahead=D.MAX_AHEAD, max_stage=D.MAX_STAGE, resync_after=D.RESYNC_AFTER,
+                   restart_after=D.RESTART_AFTER)
 
     def check(self, source: Hashable, tick: int, stage: int, now: float, vouched: bool = False) -> None:
         """Accept and remember (tick, stage) at time ``now``, or raise BadMessage ``stale``, ``duplicate``,

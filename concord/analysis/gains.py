@@ -108,6 +108,12 @@ class GainBound:
     dwells: list[float]  # at that gain, eq. 37 per waypoint
     binding: dict  # which segment and which limit bind (or are broken at any gain)
 
+    def no_gain(self) -> str:
+        """Why no gain keeps the chords inside (``gain`` None): the segment and the limit it breaks at any gain."""
+        b = self.binding
+        return (f"no gain keeps every chord inside its limits: segment {b['segment']} breaks its {b['limit']} "
+                f"{b['where']} (length {b['length']:.4g} cm)")
+
 
 def violation(env: ChordEnvelope, limits: tuple[Array, Array]) -> tuple[int, str, float] | None:
     """The worst limit broken, ``(segment 1..N, "min"|"max", length)``, or None."""

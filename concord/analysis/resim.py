@@ -45,7 +45,7 @@ from bus_config.node.text import brief_list
 from bus_config.wire import codec
 from recorder.mcap_read import McapFile, damage_note, nothing_read
 from recorder.messages import parse
-from segment_agent.core import AgentCore
+from segment_agent.core import AgentCore, run_realise, run_shape_gain
 from segment_agent.local_law import sense_links
 
 QUIET = logging.getLogger("concord.resim")
@@ -59,7 +59,7 @@ RECENT = 4  # realtime: the newest inputs of each kind tried per command
 REALTIME_LAG_TICKS = 32
 REALTIME_AHEAD_TICKS = 32
 #: what an agent process runs unless its flags or environment say otherwise (segment_agent/process.py)
-AGENT_DEFAULT_SHAPE = (D.SHAPE_GAIN if D.SHAPE == "continuous" else 0.0, True)
+AGENT_DEFAULT_SHAPE = (run_shape_gain(D.SHAPE, D.SHAPE_GAIN), True)
 AGENT_DEFAULT_REALISE = D.REALISE
 #: realtime: a missing input this many ticks before a command (to the one after) makes it unverifiable: the
 #: ticks the agent's newest inputs come from.  Not the candidates' whole window: a loss anywhere in 65 ticks
@@ -160,9 +160,9 @@ class Resim:
         if not isinstance(detail, dict):
             return
         if event.kind == "config":
-            gain = detail.get("shape_gain", 0.0) if detail.get("shape") == "continuous" else 0.0
+            gain = run_shape_gain(detail.get("shape"), detail.get("shape_gain", 0.0))
             key = 0
-            realise = detail.get("realise", "") if detail.get("plant") == "pcc" else ""
+            realise = run_realise(detail.get("plant"), detail.get("realise", ""))
         else:
             gain, key, realise = detail.get("shape_gain", 0.0), event.segment, detail.get("realise", "")
         if isinstance(gain, (int, float)) and not isinstance(gain, bool) and gain >= 0:

@@ -606,8 +606,8 @@ class Launcher:
             for s, h in old.items():
                 signal.signal(s, h)
         if code is None:
-            return None, 128 + (self.interrupted or signal.SIGINT)
-        if code >= 128:  # the plant was stopped by a signal (a fault): the run is cut short
+            return None, D.EXIT_SIGNAL + (self.interrupted or signal.SIGINT)
+        if code >= D.EXIT_SIGNAL:  # the plant was stopped by a signal (a fault): the run is cut short
             code = EXIT_RUN_FAILED
         if not self.result_path.exists():
             summary = self.cut_short_summary()
@@ -623,7 +623,7 @@ class Launcher:
             raise RuntimeError(f"the plant ran no tick: {why}; see {self.children['plant'].log_path}")
         summary = self.summary(result)
         if self.interrupted is not None:  # while the run closed: the result stands, the exit says it was stopped
-            code = 128 + self.interrupted
+            code = D.EXIT_SIGNAL + self.interrupted
         if self.bus_lost:  # the router died: the run did not happen as the plant reports it
             summary["status"], summary["router_died"] = "cut_short", True
             print("concord: the router died before the plant was done: the run is cut short", file=sys.stderr)

@@ -27,7 +27,7 @@ from concord.config import RunConfig, config_event_detail
 from concord.sim.pcc import pcc_fields
 from plant.core import PlantSettings
 from plant.pcc_core import make_plant
-from segment_agent.core import AgentCore
+from segment_agent.core import AgentCore, run_realise, run_shape_gain
 from tip_leader.core import LeaderCore
 
 QUIET = logging.getLogger("concord.loopback")
@@ -86,8 +86,8 @@ class LoopbackRun:
         """Segment ``i``'s core as the run's settings make it (a restart makes another the same way)."""
         cfg = self.cfg
         return AgentCore(i, cfg.mode, robot=self.robot, log=self.log, clamped_base=cfg.clamped_base,
-                         shape_gain=cfg.shape_gain if cfg.shape == "continuous" else 0.0,
-                         realise=cfg.realise if cfg.plant == "pcc" else "")
+                         shape_gain=run_shape_gain(cfg.shape, cfg.shape_gain),
+                         realise=run_realise(cfg.plant, cfg.realise))
 
     def config_detail(self) -> dict:
         """The detail of the run's ``config`` event, built as ``concord up`` builds it (with the plant's timing)."""
