@@ -75,6 +75,9 @@ services:
       CONCORD_START_TIMEOUT: ${CONCORD_START_TIMEOUT:-}
       CONCORD_CLAIM_HOLD: ${CONCORD_CLAIM_HOLD:-}
       CONCORD_RT_PRIORITY: ${CONCORD_RT_PRIORITY:-}
+      CONCORD_PLANT: ${CONCORD_PLANT:-}  # pcc: a PCC robot's plant (the agents take the same)
+      CONCORD_REPAIR: ${CONCORD_REPAIR:-}  # bridge: a dead segment's neighbours sum over each other
+      CONCORD_ROBOT_FILE: ${CONCORD_ROBOT_FILE:-}  # a robot description inside the container, e.g. under /runs
       CONCORD_RUN: &run ${CONCORD_RUN:-compose}
       CONCORD_RESULT: /runs/${CONCORD_RUN:-compose}/plant_result.json
     # CONCORD_RT_PRIORITY (1-99) puts the plant's threads on SCHED_FIFO, which the container may do only with
@@ -111,6 +114,8 @@ services:
       CONCORD_SHAPE: ${CONCORD_SHAPE:-}
       CONCORD_SHAPE_GAIN: ${CONCORD_SHAPE_GAIN:-}
       CONCORD_BASE: ${CONCORD_BASE:-}
+      CONCORD_PLANT: ${CONCORD_PLANT:-}
+      CONCORD_REALISE: ${CONCORD_REALISE:-}
     depends_on: *after-router
 
   recorder:

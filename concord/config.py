@@ -23,7 +23,6 @@ from segment_agent.shape import null_stability_bound
 from tip_leader.trajectories import WaypointError, validate_waypoints
 from tip_leader.trajectory_file import resolve_trajectory
 
-MAX_SCENARIO_BYTES = 1024 * 1024
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path
 
 
@@ -271,7 +270,7 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
     """Read a scenario TOML file into a dict of RunConfig keys; unknown keys are errors."""
     path = Path(path)
     try:
-        text = read_text_limited(path, MAX_SCENARIO_BYTES)
+        text = read_text_limited(path, D.MAX_SCENARIO_BYTES)
     except ValueError as exc:  # missing, a directory, a FIFO or device, too large, not UTF-8
         raise ConfigError(f"scenario {path}: {exc}") from None
     try:

@@ -10,10 +10,9 @@ import json
 import tomllib
 from pathlib import Path
 
+from bus_config.defaults import MAX_ROBOT_FILE_BYTES
 from bus_config.node.files import read_text_limited
 from plant.robot import Robot, from_mapping
-
-MAX_BYTES = 256 * 1024
 
 
 def load(path: str | Path, segments: int | None = None) -> Robot:
@@ -21,7 +20,7 @@ def load(path: str | Path, segments: int | None = None) -> Robot:
     ValueError naming the file and the field."""
     path = Path(path)
     try:
-        text = read_text_limited(path, MAX_BYTES)  # a regular file, at most MAX_BYTES, UTF-8
+        text = read_text_limited(path, MAX_ROBOT_FILE_BYTES)  # a regular file, not too long, UTF-8
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (ValueError, RecursionError) as exc:
         raise ValueError(f"robot {path}: {exc}") from None

@@ -1,9 +1,5 @@
 """The recorder: every bus message to MCAP, Rerun streaming, replay and figures."""
 
-import importlib.util
-
-RERUN_MISSING = "the Rerun SDK (rerun-sdk, one of concord's dependencies) is not installed: pip install . again"
-
 
 def rerun_save_path(target: str) -> str | None:
     """The file a Rerun target saves to (``save:PATH`` or a plain ``PATH.rrd``), or None for a viewer or URL."""
@@ -15,8 +11,3 @@ def rerun_save_path(target: str) -> str | None:
 def rerun_serves(target: str | None) -> bool:
     """Whether a Rerun target serves a web viewer from the recorder (``serve`` or ``serve:PORT``)."""
     return target is not None and (target == "serve" or target.startswith("serve:"))
-
-
-def rerun_missing() -> bool:
-    """Whether rerun-sdk, which live streaming and replay need, is absent (a broken environment)."""
-    return importlib.util.find_spec("rerun") is None

@@ -99,7 +99,7 @@ class McapLog:
         *,
         chunk_size: int = D.CHUNK_SIZE,
         flush_interval: float = D.FLUSH_INTERVAL,
-        compression: str = "zstd",
+        compression: str = D.COMPRESSION,
         library: str = "concord-recorder",
         clock: Callable[[], float] = time.monotonic,
     ) -> None:

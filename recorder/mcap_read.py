@@ -27,7 +27,6 @@ from bus_config.wire import keys as _keys
 
 MAGIC = b"\x89MCAP0\r\n"
 
-OP_HEADER = 0x01
 OP_FOOTER = 0x02
 OP_SCHEMA = 0x03
 OP_CHANNEL = 0x04
@@ -47,6 +46,18 @@ RawMessage = tuple["McapChannel", int, int, int, bytes]
 
 class McapReadError(ValueError):
     """The file is not an MCAP file (bad magic) or cannot be opened."""
+
+
+def is_mcap(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a regular file that begins as an MCAP file does (False when it cannot be read; a FIFO
+    is not opened, which would wait for a writer)."""
+    if not os.path.isfile(path):
+        return False
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
 
 
 @dataclass

@@ -28,7 +28,6 @@ from bus_config.node.logs import setup_logging
 from bus_config.node.proc import StopFlag, emit_stats
 from bus_config.transport.bus import Bus
 from bus_config.transport.session import add_bus_arguments
-from recorder import RERUN_MISSING, rerun_missing
 from recorder.core import RecorderCore
 from recorder.recording import Recording
 
@@ -70,7 +69,6 @@ class Recorder:
         self.lock = threading.Lock()  # the core's liveliness input (zenoh thread) against its timer (main thread)
         self.max_backlog = 0
         self.last_rx = time.monotonic()
-        self.received = 0
         self.bus: Bus | None = None
         self._next_view = time.monotonic() + VIEW_INTERVAL
 
@@ -119,7 +117,6 @@ class Recorder:
             write(file(key, payload, log_time, now), now)
             n += 1
         if n:
-            self.received += n
             self.last_rx = time.monotonic()
         return n
 
@@ -167,13 +164,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = ProcessArgumentParser(prog="python -m recorder", description=__doc__.splitlines()[0])
     parser.add_argument("--out", help="MCAP file to write (RUN.mcap)")
     parser.add_argument("--rerun", help="stream live to Rerun: spawn, save:PATH or rerun+http://HOST:PORT/proxy")
-    parser.add_argument("--rerun-every", type=int, default=1, help="draw arcs every k-th tick in Rerun")
-    parser.add_argument("--scene-every", type=int, default=10,
+    parser.add_argument("--rerun-every", type=int, default=D.RERUN_EVERY, help="draw arcs every k-th tick in Rerun")
+    parser.add_argument("--scene-every", type=int, default=D.SCENE_EVERY,
                         help="write a foxglove.SceneUpdate on /scene every k-th tick (0: none)")
     parser.add_argument("--flush-interval", type=float, default=D.FLUSH_INTERVAL,
                         help="close the open MCAP chunk after this many s (crash loss bound)")
     parser.add_argument("--chunk-size", type=int, default=D.CHUNK_SIZE, help="uncompressed MCAP chunk size, bytes")
-    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    parser.add_argument("--compression", choices=D.COMPRESSIONS, default=D.COMPRESSION)
     parser.add_argument("--validate", choices=("parse", "full"), default="parse",
                         help="malformed = does not parse / wrong sizes (parse), or fails codec.decode (full)")
     parser.add_argument("--ready-file", help="create this file once subscribed (for launchers)")
@@ -183,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--expect-segments", type=int, default=0,
                         help="declare the recorder token only after seeing the tokens of agents 1..N")
     parser.add_argument("--expect-leader", action="store_true", help="... and the leader's token")
-    parser.add_argument("--expect-timeout", type=float, default=60.0, help="s to wait for the expected tokens")
+    parser.add_argument("--expect-timeout", type=float, default=D.START_TIMEOUT,
+                        help="s to wait for the expected tokens (then the token is declared all the same)")
     add_bus_arguments(parser)
     return parser
 
@@ -197,10 +195,12 @@ def _check(args: argparse.Namespace) -> str | None:
         return "--chunk-size: must be at least 1024 bytes"
     if args.scene_every < 0 or args.rerun_every < 1:
         return "--scene-every must be >= 0 and --rerun-every >= 1"
+    if not 0 <= args.expect_segments <= D.MAX_DISTRIBUTED_SEGMENTS:
+        return f"--expect-segments: must be between 0 and {D.MAX_DISTRIBUTED_SEGMENTS}, got {args.expect_segments}"
+    if not 0 <= args.expect_timeout <= D.MAX_START_TIMEOUT:  # NaN fails both
+        return f"--expect-timeout: must be between 0 and {D.MAX_START_TIMEOUT:g} s, got {args.expect_timeout:g}"
     if args.out and Path(args.out).is_dir():
         return f"--out: {args.out} is a directory"
-    if args.rerun and rerun_missing():
-        return f"--rerun: {RERUN_MISSING}"
     return None
 
 

@@ -19,6 +19,7 @@ from typing import Any
 
 from bus_config import defaults as D
 from bus_config.node.core import Outputs
+from bus_config.node.text import one_line
 from recorder.core import Filed, RecorderCore, as_ns
 from recorder.mcap_out import SCENE_TOPIC, ChannelInfo, McapLog
 from recorder.scene import SCENE_SCHEMA, SceneBuilder, scene_schema_bytes
@@ -29,8 +30,9 @@ VIEW_KINDS = frozenset(("sense", "tip", "term", "event"))
 class Recording:
     """An MCAP file, its scene channel and an optional live Rerun view, fed :class:`Filed` messages."""
 
-    def __init__(self, out: str | os.PathLike[str] | None, *, scene_every: int = 10, chunk_size: int = D.CHUNK_SIZE,
-                 flush_interval: float = D.FLUSH_INTERVAL, compression: str = "zstd", library: str = "concord-recorder",
+    def __init__(self, out: str | os.PathLike[str] | None, *, scene_every: int = D.SCENE_EVERY,
+                 chunk_size: int = D.CHUNK_SIZE, flush_interval: float = D.FLUSH_INTERVAL,
+                 compression: str = D.COMPRESSION, library: str = "concord-recorder",
                  view: Any = None, log: logging.Logger | None = None, malformed: Any = None) -> None:
         self.out = out
         self.log = log or logging.getLogger("recorder")
@@ -137,7 +139,7 @@ class Recording:
 
     def rerun_failed(self, what: str, exc: BaseException) -> None:
         """Log a live-stream failure and keep it, on one line, for the run's summary."""
-        self.rerun_error = " ".join(str(exc).split())
+        self.rerun_error = one_line(exc)
         self.log.warning("%s: %s", what, self.rerun_error)
 
     def stats(self) -> dict[str, Any]:
@@ -159,7 +161,7 @@ class RecordingNode(RecorderCore):
     delivery, so the file reads in order and another tool's timeline is the run's.
     """
 
-    def __init__(self, out: str | os.PathLike[str], *, robot: str = "arm", scene_every: int = 10,
+    def __init__(self, out: str | os.PathLike[str], *, robot: str = D.ROBOT, scene_every: int = D.SCENE_EVERY,
                  library: str = "concord-sim", log: logging.Logger | None = None) -> None:
         super().__init__(robot, log=log)
         self.recording = Recording(out, scene_every=scene_every, chunk_size=1024 * 1024, flush_interval=3600.0,

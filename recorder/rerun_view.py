@@ -28,7 +28,6 @@ import os
 import sys
 import threading
 from collections import Counter
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -36,7 +35,7 @@ from urllib.parse import quote
 import numpy as np
 import rerun as rr
 
-from bus_config.node.text import apart
+from bus_config.node.text import apart, one_line
 from bus_config.wire.codec import BadMessage
 from bus_config.wire.keys import MAX_SEGMENTS
 from bus_config.wire.waypoints import Announcements, Part
@@ -148,7 +147,7 @@ def close_stream(rec: rr.RecordingStream, timeout: float = CLOSE_TIMEOUT) -> Non
     if not done.wait(timeout + 2.0):
         raise StreamNotClosedError(f"the Rerun stream did not close within {timeout + 2.0:g} s")
     if failed:
-        raise StreamNotClosedError(f"the Rerun stream did not take its last data: {' '.join(str(failed[0]).split())}")
+        raise StreamNotClosedError(f"the Rerun stream did not take its last data: {one_line(failed[0])}")
 
 
 def _event_text(msg: Any, part: Part | None = None) -> str:
@@ -337,12 +336,6 @@ class RerunView:
         self._active = None  # a new list: log the target again
         self._resolve_targets()
         return taken.part
-
-    def add_all(self, messages: Iterable[tuple[str, Any]]) -> None:
-        """:meth:`add` for ``(kind, message)`` pairs."""
-        add = self.add
-        for kind, msg in messages:
-            add(kind, msg)
 
     def _resolve_targets(self) -> None:
         wps = self._waypoints

@@ -22,6 +22,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from google.protobuf import descriptor_pb2
 
+from bus_config import defaults as D
 from bus_config.wire.codec import BadMessage, check_rotation
 from bus_config.wire.keys import (
     MAX_SEGMENTS,  # scenes (and the Rerun view) draw no more: a message claiming more is hostile
@@ -124,7 +125,7 @@ def build_scene(
 class SceneBuilder:
     """Assembles scenes from a stream of decoded messages; :meth:`add` returns one when it is due."""
 
-    def __init__(self, every: int = 10, samples: int = 16) -> None:
+    def __init__(self, every: int = D.SCENE_EVERY, samples: int = 16) -> None:
         self.every = max(1, int(every))
         self.samples = samples
         self.p: dict[int, np.ndarray] = {}
@@ -137,7 +138,6 @@ class SceneBuilder:
         self.active = 0
         self.announced = Announcements()  # the waypoints events' list, put together in place
         self.refused: Counter[str] = Counter()  # waypoints parts refused, per reason
-        self.scenes = 0
 
     @property
     def waypoints(self) -> list[list[float]] | None:
@@ -189,7 +189,6 @@ class SceneBuilder:
                 p[i - 1], rel[i - 1] = v, self.rel[i]
         wps = np.array(self.waypoints, dtype=float) if self.waypoints else None
         target = wps[min(self.active, len(wps) - 1)] if wps is not None and len(wps) else None
-        self.scenes += 1
         return tick, self.sim_time, build_scene(p, rel, self.sim_time, self.tip, target, wps, self.samples)
 
     def finish(self) -> tuple[int, float, bytes] | None:

@@ -13,11 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_config.defaults import MAX_COORD, MAX_WAYPOINTS
+from bus_config.defaults import MAX_COORD, MAX_WAYPOINT_FILE_BYTES, MAX_WAYPOINTS
 from bus_config.node.files import read_text_limited
 from tip_leader.trajectories import BUILTIN, Array, WaypointError, asu, validate_waypoints
-
-MAX_FILE_BYTES = 16 * 1024 * 1024
 
 
 def _number_or_none(cell: str) -> float | None:
@@ -97,7 +95,7 @@ def load_waypoints(path: str | Path) -> Array:
     path = Path(path)
     source = str(path)
     try:
-        text = read_text_limited(path, MAX_FILE_BYTES)
+        text = read_text_limited(path, MAX_WAYPOINT_FILE_BYTES)
     except ValueError as exc:
         raise WaypointError(f"{source}: {exc}") from None
     if not text.strip():

@@ -19,10 +19,12 @@ class ProcessArgumentParser(argparse.ArgumentParser):
     Defaults are given as strings (:meth:`env`), so argparse converts them with the flag's
     ``type`` like a command-line value; their ``choices`` are checked here too.  An error in a
     value that came from the environment names the variable (:meth:`origin`), not only the flag.
+    ``name``: how an error names the process, ``<name>: error: ...`` (default: ``prog``).
     """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, name: str | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self.name = name or self.prog
         self.env_of: dict[str, str] = {}  # flag -> the environment variable behind its default
         self._given: list[str] = []  # the command line's option words, as typed (maybe abbreviated)
 
@@ -62,7 +64,7 @@ class ProcessArgumentParser(argparse.ArgumentParser):
             if self.origin(flag) != flag:  # the bad value came from the environment
                 message = f"{self.origin(flag)}: {message[named.end():]}"
                 break
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+        self.exit(EXIT_BAD_INPUT, f"{self.name}: error: {message}\n")
 
     def parse_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
                    namespace: argparse.Namespace | None = None) -> argparse.Namespace:

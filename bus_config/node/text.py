@@ -25,6 +25,11 @@ def strict_json(obj: Any, **kw: Any) -> str:
     return json.dumps(finite_or_null(obj), allow_nan=False, **kw)
 
 
+def one_line(text: object) -> str:
+    """``text`` (an exception's message, say) on one line: every run of whitespace, newlines too, one space."""
+    return " ".join(str(text).split())
+
+
 def brief_list(items: list[int], most: int = 12) -> str:
     """``[1, 2, 3]``, or the first ``most`` and a count of the rest."""
     if len(items) <= most:

@@ -13,9 +13,10 @@ from typing import Any
 
 import zenoh
 
+from bus_config import defaults as D
 from bus_config.node.guards import RejectCounter
 from bus_config.transport.session import open_session, session_from_args
-from bus_config.wire.keys import DEFAULT_ROBOT, Keys, validate_robot
+from bus_config.wire.keys import Keys, validate_robot
 
 Payload = bytes | bytearray | memoryview
 SampleCallback = Callable[[str, bytes], Any]
@@ -88,7 +89,7 @@ class Bus:
     def __init__(
         self,
         session: zenoh.Session,
-        robot: str = DEFAULT_ROBOT,
+        robot: str = D.ROBOT,
         name: str = "",
         *,
         logger: logging.Logger | None = None,
@@ -125,7 +126,7 @@ class Bus:
         listen: str | list[str] | None = None,
         connect: str | list[str] | None = None,
         *,
-        robot: str = DEFAULT_ROBOT,
+        robot: str = D.ROBOT,
         name: str = "",
         extra: Mapping[str, Any] | None = None,
     ) -> Bus:
@@ -135,7 +136,7 @@ class Bus:
     @classmethod
     def from_args(cls, args: argparse.Namespace, name: str = "", extra: Mapping[str, Any] | None = None) -> Bus:
         """Open the session given by :func:`bus_config.transport.session.add_bus_arguments` arguments."""
-        return cls(session_from_args(args, extra), getattr(args, "robot", DEFAULT_ROBOT), name)
+        return cls(session_from_args(args, extra), getattr(args, "robot", D.ROBOT), name)
 
     def __enter__(self) -> Bus:
         return self

@@ -33,8 +33,6 @@ from bus_config.transport.session import (
     open_session,
 )
 
-DEFAULT_LISTEN = D.ROUTER_LISTEN
-
 
 def build_parser() -> argparse.ArgumentParser:
     parser = ProcessArgumentParser(prog="python -m bus_config.transport.router", description=__doc__.splitlines()[0])
@@ -42,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"zenoh profile: router (default) or a .json5 path (env {ENV_PROFILE} if it names a file)")
     parser.add_argument("--listen", action="append", type=_endpoints_arg, default=None,
                         help=f"endpoint(s) to listen on, comma-separated, repeatable "
-                             f"(env {ENV_LISTEN}; default {DEFAULT_LISTEN})")
+                             f"(env {ENV_LISTEN}; default {D.ROUTER_LISTEN})")
     parser.add_argument("--connect", action="append", type=_endpoints_arg, default=None,
                         help="other routers to connect to (optional)")
     return parser
@@ -64,7 +62,7 @@ def describe_security(config: zenoh.Config) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        listen = _flatten(args.listen) or _flatten(os.environ.get(ENV_LISTEN) or None) or [DEFAULT_LISTEN]
+        listen = _flatten(args.listen) or _flatten(os.environ.get(ENV_LISTEN) or None) or [D.ROUTER_LISTEN]
     except (ValueError, argparse.ArgumentTypeError) as exc:
         print(f"router: error: {ENV_LISTEN}: {exc}", file=sys.stderr)
         return D.EXIT_BAD_INPUT
@@ -90,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         log.info("stopping (signal %s)", stop.signal)
         session.close()
-    return 0
+    return D.EXIT_OK
 
 
 if __name__ == "__main__":

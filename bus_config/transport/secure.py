@@ -45,6 +45,7 @@ from typing import Any
 import zenoh
 
 from bus_config import defaults as D
+from bus_config.node.text import one_line
 from bus_config.transport.session import parse_profile
 from bus_config.wire.keys import Keys, validate_index, validate_robot
 
@@ -387,7 +388,7 @@ def load_creds(directory: str | os.PathLike[str]) -> Creds:
     except FileNotFoundError:
         raise ValueError(f"{d}: not a credentials directory (no {MANIFEST}; make one with 'concord creds')") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{d / MANIFEST}: unreadable ({' '.join(str(exc).split())})") from None
+        raise ValueError(f"{d / MANIFEST}: unreadable ({one_line(exc)})") from None
     d = d.resolve()
     tls_files = TlsFiles(d / TLS_DIR / "ca.pem", d / TLS_DIR / "router.pem", d / TLS_DIR / "router.key") if tls \
         else None

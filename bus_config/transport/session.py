@@ -36,7 +36,8 @@ from typing import Any
 import zenoh
 
 from bus_config import defaults as D
-from bus_config.wire.keys import DEFAULT_ROBOT, validate_robot
+from bus_config.node.text import one_line
+from bus_config.wire.keys import validate_robot
 
 PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
 PROFILES: tuple[str, ...] = ("peer", "client", "router")
@@ -56,11 +57,6 @@ NO_QOS = {"transport/unicast/qos/enabled": False}
 LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
 
 _ENDPOINT_RE = re.compile(r"[a-z][a-z0-9+.-]*/\S+")
-
-
-def robot_from_env(default: str = DEFAULT_ROBOT) -> str:
-    """The robot name from ``CONCORD_ROBOT`` (validated), else ``default``."""
-    return validate_robot(os.environ.get(ENV_ROBOT) or default)
 
 
 EPHEMERAL_RANGE = "/proc/sys/net/ipv4/ip_local_port_range"
@@ -222,16 +218,12 @@ def profile_path(profile: str | os.PathLike[str] | None = None) -> Path:
     raise ValueError(f"unknown zenoh profile {text!r}: use one of {', '.join(PROFILES)} or a .json5 file path")
 
 
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split())
-
-
 _SECRET_RE = re.compile(r"password|usrpwd|private_key", re.IGNORECASE)
 
 
 def _profile_error(exc: BaseException, text: str) -> str:
     """Why a profile does not parse; for a file with credentials only where, never the text it quotes."""
-    message = _one_line(exc)
+    message = one_line(exc)
     if not _SECRET_RE.search(text):
         return message
     where = re.search(r"line:? ?\d+(,? column:? ?\d+)?", message)
@@ -241,7 +233,7 @@ def _profile_error(exc: BaseException, text: str) -> str:
 
 def strip_rust_location(message: str) -> str:
     """A zenoh error without the Rust source locations it carries (``at /root/.cargo/...rs:61``)."""
-    return re.sub(r"\s*\bat \S+\.rs:\d+\.?", "", " ".join(message.split()))
+    return re.sub(r"\s*\bat \S+\.rs:\d+\.?", "", one_line(message))
 
 
 def _endpoints_or_env(given: str | Iterable[str] | None, var: str) -> list[str]:
@@ -266,20 +258,22 @@ def parse_profile(path: Path) -> zenoh.Config:
         raise ValueError(f"bad zenoh profile {path}: {_profile_error(exc, text)}") from None
 
 
+def _switch_from_env(environ: Mapping[str, str], var: str, default: bool) -> bool:
+    """A ``0``/``1`` switch of the environment (unset or empty: ``default``); ValueError for any other value."""
+    value = environ.get(var) or ("1" if default else "0")
+    if value not in ("0", "1"):
+        raise ValueError(f"{var}={value!r}: use 1 or 0")
+    return value == "1"
+
+
 def lowlatency_from_env(environ: Mapping[str, str] = os.environ) -> bool:
     """Whether ``CONCORD_LOWLATENCY`` asks for :data:`LOWLATENCY` (``1``; unset or ``0``: no)."""
-    value = environ.get(ENV_LOWLATENCY) or "0"
-    if value not in ("0", "1"):
-        raise ValueError(f"{ENV_LOWLATENCY}={value!r}: use 1 or 0")
-    return value == "1"
+    return _switch_from_env(environ, ENV_LOWLATENCY, default=False)
 
 
 def qos_from_env(environ: Mapping[str, str] = os.environ) -> bool:
     """Whether ``CONCORD_QOS`` leaves zenoh's QoS on (unset or ``1``; ``0``: off, :data:`NO_QOS`)."""
-    value = environ.get(ENV_QOS) or "1"
-    if value not in ("0", "1"):
-        raise ValueError(f"{ENV_QOS}={value!r}: use 1 or 0")
-    return value == "1"
+    return _switch_from_env(environ, ENV_QOS, default=True)
 
 
 def on_loopback(endpoint: str) -> bool:
@@ -322,7 +316,7 @@ def build_config(
         try:
             config.insert_json5(key, json.dumps(value))
         except Exception as exc:
-            raise ValueError(f"bad zenoh setting {key}={value!r}: {_one_line(exc)}") from None
+            raise ValueError(f"bad zenoh setting {key}={value!r}: {one_line(exc)}") from None
     configured = json.loads(config.get_json("connect/endpoints") or "[]")
     if mode == "client" and not configured:
         raise ValueError("the client profile needs a connect endpoint (--connect or CONCORD_CONNECT)")
@@ -452,7 +446,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     group.add_argument(
         "--robot",
         type=_robot_arg,
-        default=env("--robot", ENV_ROBOT, DEFAULT_ROBOT),
+        default=env("--robot", ENV_ROBOT, D.ROBOT),
         help=f"robot name, the key prefix concord/<robot>/ (env {ENV_ROBOT}; default %(default)s)",
     )
     return parser

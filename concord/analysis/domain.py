@@ -218,6 +218,7 @@ def circle(robot_length: float, spacing: float = D.SPACING) -> Array:
 
 
 TRAJECTORIES = {"asu": asu, "circle": circle}
+QUICK_TRAJECTORIES = ("asu",)  # --quick tracks this one
 TRACK_AXES = ("mode", "gain", "dt", "init_bend")
 TRACK_FIELDS = ("success", "diverged", "complete", "within", "reached", "rmse_pct", "bend_peak", "length_low",
                 "length_high", "sigma_low", "clamps", "sim_time")
@@ -499,12 +500,19 @@ def robot_arg(path: Path | None) -> Robot:
     return Robot() if path is None else Robot.of(load_robot(path))
 
 
+def map_files(out: Path, quick: bool) -> dict[str, Path]:
+    """Where ``--out`` draws each map: ``regulation`` and every trajectory tracked (``--quick``: asu only)."""
+    names = QUICK_TRAJECTORIES if quick else TRAJECTORIES
+    return {"regulation": out / "pcc_regulation.png", **{name: out / f"pcc_{name}.png" for name in names}}
+
+
 def run(args: argparse.Namespace) -> int:
     """Print the maps' tables (and with ``--table`` the two plants side by side); draw the maps to ``--out``."""
     robot = robot_arg(args.robot_file)
     if args.quick:
         reg = regulation_map(segments=(5,), gains=(0.764,), dts=(0.01, 0.2), robot=robot)
-        tracks = [tracking_map("asu", gains=(0.25,), dts=(0.05,), modes=("late",), max_ticks=20_000, robot=robot)]
+        tracks = [tracking_map(name, gains=(0.25,), dts=(0.05,), modes=("late",), max_ticks=20_000, robot=robot)
+                  for name in QUICK_TRAJECTORIES]
     else:
         reg = regulation_map(segments=(5, 15), gains=(0.25, 0.764, 2.0), dts=(0.01, 0.05, 0.2, 0.5),
                              directions=tuple(np.linspace(-math.pi, math.pi, 8, endpoint=False)),
@@ -527,9 +535,10 @@ def run(args: argparse.Namespace) -> int:
         print(results_table(results_rows()))
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        draw_regulation(reg, args.out / "pcc_regulation.png")
+        files = map_files(args.out, args.quick)
+        draw_regulation(reg, files["regulation"])
         for t in tracks:
-            draw_tracking(t, args.out / f"pcc_{t.trajectory}.png")
+            draw_tracking(t, files[t.trajectory])
         print(f"maps in {args.out}")
     return 0
 

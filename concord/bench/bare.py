@@ -33,9 +33,10 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import TYPE_CHECKING, Any
 
 from bus_config import defaults as D
+from bus_config.node.args import ProcessArgumentParser
 from bus_config.node.logs import ENV_LOG
 from bus_config.node.proc import exit_process
 from bus_config.node.sched import fifo_threads, run_on_fifo
@@ -51,13 +52,12 @@ RATES = struct.Struct("<q6d")  # tick, v, omega: a command
 TERM = struct.Struct("<q3d")  # tick, u
 WATCHDOG_EVERY_S = 1.0  # the channel plant's watchdog looks this often at a blocking wait
 RESEND_S = 0.05  # tick 0 is re-sent until every process has answered (links come up one by one)
-START_TIMEOUT_S = D.START_TIMEOUT
 MAX_DURATION_S = 3600.0  # the longest realtime run (concord bench's --duration too)
 DEFAULT_DURATION_S = 10.0  # a realtime plant's run when run by hand without --duration
 EXIT_NO_BUS = 3  # a process could not open its bus (its port taken): the set is started again on another
 PORT_ATTEMPTS = 3
 #: an agent or the leader leaves on the plant's quit message, or after this (its plant gone unheard)
-LIFETIME_S = START_TIMEOUT_S + MAX_DURATION_S + 60.0
+LIFETIME_S = D.START_TIMEOUT + MAX_DURATION_S + 60.0
 
 
 def _bus(endpoint: str, listen: bool, name: str, own: str | None = None) -> Bus:
@@ -349,7 +349,7 @@ def run_plant(endpoint: str, segments: int, ticks: int) -> dict:
                 rates = commands.wait(RESEND_S if k == 0 else 30.0)
                 if rates is not None:
                     break
-                if k or time.perf_counter() - opened > START_TIMEOUT_S:
+                if k or time.perf_counter() - opened > D.START_TIMEOUT:
                     raise RuntimeError(f"bare plant: tick {k} got {len(commands.cmds)} of {segments} commands")
             for i in range(segments):
                 row, v = p[i], rates[i + 1]
@@ -455,7 +455,7 @@ def bare_realtime(segments: int, rate: float, duration: float, rt_priority: int 
     from concord.launch.launcher import child_environment
 
     run_s = realtime_ticks(rate, duration) / rate
-    limit = timeout if timeout is not None else 2.0 * START_TIMEOUT_S + 2.0 * run_s + 30.0
+    limit = timeout if timeout is not None else 2.0 * D.START_TIMEOUT + 2.0 * run_s + 30.0
     return _run_set(segments, ["--rate", repr(rate), "--duration", repr(duration), "--rt-priority",
                                str(rt_priority)], limit, child_environment(), realtime=True)
 
@@ -561,20 +561,9 @@ def _bad_flags(args: argparse.Namespace) -> str | None:
     return None
 
 
-class OneLineParser(argparse.ArgumentParser):
-    """argparse's errors as one line, ``<name>: error: ...``, and exit 2 (no usage dump)."""
-
-    def __init__(self, *args: Any, name: str, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.name = name
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(D.EXIT_BAD_INPUT, f"{self.name}: error: {message}\n")
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = OneLineParser(prog="python -m concord.bench.bare", description=__doc__.splitlines()[0],
-                           name="bench_bare")
+    parser = ProcessArgumentParser(prog="python -m concord.bench.bare", description=__doc__.splitlines()[0],
+                                   name="bench_bare")
     parser.add_argument("--role", choices=("plant", "agent", "leader"), required=True)
     parser.add_argument("--endpoint", required=True)
     parser.add_argument("--segments", type=int, required=True)

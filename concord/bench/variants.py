@@ -18,10 +18,6 @@ from bus_config import defaults as D
 from bus_config.transport.bus import DEFAULT_DELIVERY, DELIVERIES, ENV_DELIVERY
 from bus_config.transport.session import ENV_LOWLATENCY, ENV_QOS
 
-#: zenoh's tokio runtimes folded onto one worker thread per process: concord's default
-SINGLE_THREAD_RUNTIME = D.ZENOH_RUNTIME
-#: zenoh's own runtimes (its tx, rx and other runtimes apart): the default before the single thread was
-ZENOH_OWN_RUNTIME = D.ZENOH_OWN_RUNTIME
 #: how the bare plant waits for a tick's commands: on its command channel itself (one hop from zenoh's thread, as
 #: concord's plant, whose core runs on its subscription's thread), or woken by a Condition that its subscription's
 #: own Python thread sets (a hop more: the bare loop's default before; docs/bench_loop.md)
@@ -80,7 +76,7 @@ class Variant:
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("default", about="pumped subscriptions (a Python thread per subscription), zenoh on one thread, "
                               f"{D.LINK} links, the bare plant on its own command channel"),
-    Variant("zenoh", runtime=ZENOH_OWN_RUNTIME, plant_wait="condition",
+    Variant("zenoh", runtime=D.ZENOH_OWN_RUNTIME, plant_wait="condition",
             about="the default when the loop's goals were set: zenoh's own runtimes (tx, rx and the others apart), "
                   "the bare plant woken by a Condition"),
     Variant("condition", plant_wait="condition",
@@ -92,7 +88,7 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("rx1", runtime="(rx: (worker_threads: 1))", about="zenoh's receive runtime on one worker thread"),
     Variant("rx1-tx1", runtime="(rx: (worker_threads: 1), tx: (worker_threads: 1))",
             about="receive and transmit runtimes on one worker thread each, kept apart"),
-    Variant("single", runtime=SINGLE_THREAD_RUNTIME, about="every zenoh runtime handed over to one thread (named)"),
+    Variant("single", runtime=D.ZENOH_RUNTIME, about="every zenoh runtime handed over to one thread (named)"),
     Variant("lowlatency", lowlatency=True, about="lowlatency transport, QoS off: a put is written by its caller"),
     Variant("noqos", qos=False, about="zenoh's QoS off alone: one queue a link, not one per priority"),
     Variant("lowlatency-direct", delivery="direct", lowlatency=True, about="lowlatency and direct callbacks"),

@@ -26,9 +26,10 @@ from array import array
 from collections.abc import Callable
 
 from bus_config import defaults as D
+from bus_config.node.args import ProcessArgumentParser
 from bus_config.node.proc import exit_process
 from concord.bench.ab import rotated
-from concord.bench.bare import MAX_DURATION_S, OneLineParser
+from concord.bench.bare import MAX_DURATION_S
 
 BESIDE = ("none", "idle", "busy")
 SPIN_START_S = 0.5  # the spinners' time to start before the wakes are measured
@@ -188,8 +189,8 @@ def format_bench_wake(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = OneLineParser(prog="python -m concord.bench.wake", description=__doc__.splitlines()[0],
-                           name="bench_wake")
+    parser = ProcessArgumentParser(prog="python -m concord.bench.wake", description=__doc__.splitlines()[0],
+                                   name="bench_wake")
     parser.add_argument("--rate", type=float, help="Hz")
     parser.add_argument("--duration", type=float, help="s")
     parser.add_argument("--rt-priority", type=int, default=0, dest="rt_priority",

@@ -34,7 +34,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("creds", help="credentials and the access-control list of a secure bus (see docs/secure.md)")
     p.add_argument("--segments", type=int, required=True, help="number of segments N (identities seg1..segN)")
     p.add_argument("--out", type=path_arg, required=True, help="directory to write (created mode 0700; files 0600)")
-    p.add_argument("--robot", default="arm", help="robot name: the ACL covers concord/<robot>/...")
+    p.add_argument("--robot", default=D.ROBOT, help="robot name: the ACL covers concord/<robot>/...")
     p.add_argument("--bridge", action="store_true",
                    help="allow --repair bridge: segments may listen to any segment's state and token")
     p.add_argument("--tls", action="store_true", help="also make a CA and a router certificate (needs openssl)")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import signal
 import sys
 
+from bus_config import defaults as D
 from bus_config.node.text import strict_json
 
 
@@ -32,8 +33,8 @@ def print_run_end(status: str, code: int, run_dir: object | None) -> None:
 
 
 def stopped_early(stop: KeyboardInterrupt, argv: list[str]) -> int:
-    """Exit code 128 + the signal, with the ``ended_early`` line that ``up --json`` promises."""
-    code = 128 + getattr(stop, "signum", signal.SIGINT)
+    """Exit code ``D.EXIT_SIGNAL`` (128) + the signal, with the ``ended_early`` line that ``up --json`` promises."""
+    code = D.EXIT_SIGNAL + getattr(stop, "signum", signal.SIGINT)
     print("concord: interrupted", file=sys.stderr)
     if argv[:1] == ["up"] and "--json" in argv:
         print_run_end("ended_early", code, None)

@@ -22,11 +22,12 @@ from bus_config.defaults import (
     GAIN_MARGIN,
     LINK,
     LINKS,
-    MAX_REALTIME_RATE,
+    MAX_RT_PRIORITY,
     PEER_MAX_SEGMENTS,
     PLANTS,
     REALISATIONS,
     REPAIRS,
+    ROBOT,
     RT_PRIORITY,
     RUN_PARAMS,
     SHAPE,
@@ -36,7 +37,7 @@ from bus_config.defaults import (
 )
 from bus_config.node.files import in_use, keep_earlier
 from bus_config.node.proc import exit_process
-from bus_config.node.text import apart, strict_json
+from bus_config.node.text import apart, one_line, strict_json
 from concord.cli.entry import print_run_end, stopped_early
 from concord.cli.outputs import (
     RERUN_URL_SCHEMES,
@@ -44,25 +45,29 @@ from concord.cli.outputs import (
     check_rerun_target,
     kind_of,
     path_arg,
+    regular_file,
     same_file,
     writable_dir,
     writable_file,
 )
 from concord.config import (
-    MAX_DISTRIBUTED_SEGMENTS,
     ConfigError,
     RunConfig,
     check_distributed,
+    distributed_segments_problem,
     load_scenario,
     make_config,
 )
 from recorder import rerun_serves
-from recorder.mcap_read import nothing_read
+from recorder.mcap_read import is_mcap, nothing_read
 
 LINK_NAMES = {"tcp": "tcp", "unix": "unix sockets"}
 EXIT_OUTPUT_FAILED = EXIT_RUN_FAILED  # replay: the viewer, server or file did not take the whole stream
 MAX_SERIES_SEGMENT_TICKS = 20_000_000  # segments x ticks kept for series.npz: 480 MB of chords
 MAX_BISECTION_STEPS = 12  # --delay-margin --steps: 12 halvings take the bracket below 0.1 ms
+BENCH_RATE = 500.0  # Hz: bench realtime's plant rate, bench wake's periods per s
+BENCH_DURATION = 60.0  # s: a bench realtime or wake run, a bench loop --ceiling trial
+BENCH_QUICK_DURATION = 5.0  # s: the same with --quick
 
 
 class UsageError(Exception):
@@ -81,19 +86,19 @@ def _float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
 
 
-def check_rt_priority(flag: str, priority: int | None) -> int:
+def check_rt_priority(priority: int | None) -> int:
     """A ``--rt-priority``: the run parameter's rule, then whether the OS grants it here (ConfigError if not)."""
     if priority is None:
         return RT_PRIORITY
     problem = param_problem("rt_priority", priority)
     if problem:
-        raise ConfigError(f"{flag}: {problem}, got {priority}")
+        raise ConfigError(f"--rt-priority: {problem}, got {priority}")
     if priority:
         from bus_config.node.sched import fifo_refusal
 
         refusal = fifo_refusal(priority)
         if refusal:
-            raise ConfigError(f"{flag} {priority}: {refusal}")
+            raise ConfigError(f"--rt-priority {priority}: {refusal}")
     return priority
 
 
@@ -106,8 +111,8 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--segments", type=int, help="number of segments N")
     p.add_argument("--segment-length", type=_float, dest="segment_length", help="arc length of each segment, cm")
     p.add_argument("--init-bend", type=_float, dest="init_bend", help="initial bend of each arc, rad")
-    p.add_argument("--gain", type=_gain, help="tip gain K, 1/s, or auto: 0.95 of the largest K that keeps every chord "
-                   "inside the robot description's length limits (concord gains)")
+    p.add_argument("--gain", type=_gain, help=f"tip gain K, 1/s, or auto: {GAIN_MARGIN:g} of the largest K that keeps "
+                   "every chord inside the robot description's length limits (concord gains)")
     p.add_argument("--gamma", type=_float, help="waypoint switching radius, cm")
     p.add_argument("--dt", type=_float, help="time step, s")
     p.add_argument("--duration", type=_float, help="simulated time, s")
@@ -160,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--time-scale", type=_float, dest="time_scale", help="realtime: simulated s per wall s")
     up.add_argument("--run-dir", type=path_arg,
                     help="where logs, PIDs and results go (default runs/<name>-<time>-<pid>)")
-    up.add_argument("--robot", default="arm", help="robot name: keys are concord/<robot>/...")
+    up.add_argument("--robot", default=ROBOT, help="robot name: keys are concord/<robot>/...")
     up.add_argument("--cmd-timeout", type=_float, default=None,
                     help=f"lockstep: hold an agent still after this many wall s of silence (default {CMD_TIMEOUT:g})")
     up.add_argument("--start-timeout", type=_float, default=None,
@@ -169,9 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--stale", type=_float, default=None,
                     help=f"realtime: commands older than this many wall s count as zero (default {STALE:g})")
     up.add_argument("--rt-priority", type=int, default=None, dest="rt_priority", metavar="P",
-                    help="run the plant's threads on SCHED_FIFO at priority P, 1-99, in either mode, so that a "
-                         "realtime period starts on time (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO; default 0: the "
-                         "OS's scheduling)")
+                    help=f"run the plant's threads on SCHED_FIFO at priority P, 1-{MAX_RT_PRIORITY}, in either mode, "
+                         "so that a realtime period starts on time (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO; "
+                         "default 0: the OS's scheduling)")
     up.add_argument("--fault", action="append", default=[], metavar="SPEC",
                     help="inject a fault, e.g. kill:seg3@5s, stop:seg2@3s+2s, delay:seg4=50ms@2s+5s, "
                          "restart:leader@6s, term:recorder@4s; times are sim s, or wall s with w (+2sw) "
@@ -251,9 +256,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--variants", nargs="+", metavar="NAME",
                        help="ab: the ways to compare, the first is the baseline (default: all of them)")
     bench.add_argument("--concord", action="store_true", help="ab: also run concord's own loop with each variant")
-    bench.add_argument("--rate", type=float, help="realtime: plant rate; wake: periods per s; Hz (default 500)")
+    bench.add_argument("--rate", type=float,
+                       help=f"realtime: plant rate; wake: periods per s; Hz (default {BENCH_RATE:g})")
     bench.add_argument("--duration", type=float,
-                       help="realtime, wake, loop's --ceiling: s per realtime run (default 60; --quick: 5)")
+                       help=f"realtime, wake, loop's --ceiling: s per realtime run (default {BENCH_DURATION:g}; "
+                            f"--quick: {BENCH_QUICK_DURATION:g})")
     bench.add_argument("--rt-priority", type=int, nargs="+", dest="rt_priority", metavar="P",
                        help="realtime, wake, loop's --ceiling: the plant's (wake: the waking thread's) SCHED_FIFO "
                             "priority, 0 for the OS's scheduling "
@@ -326,7 +333,7 @@ def _print_summary(summary: dict, as_json: bool) -> None:
     lines.extend(f"next: {step}" for step in summary.get("next") or [])
     print("\n".join(lines))
     if as_json:
-        print(strict_json(summary, default=_json_default))
+        print(strict_json(summary))
 
 
 def _shape_lines(summary: dict) -> list[str]:
@@ -424,12 +431,6 @@ def _run_lines(summary: dict) -> list[str]:
     elif summary.get("mcap"):
         lines.append(f"recorded {summary['mcap']}")
     return lines
-
-
-def _json_default(obj: object) -> object:
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    raise TypeError(type(obj).__name__)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -535,6 +536,12 @@ def _up_failed(args: argparse.Namespace, run_dir: Path, line: str, code: int) ->
     return code
 
 
+def run_processes(segments: int, recording: bool, router: bool) -> int:
+    """The processes of a distributed run: the plant, the agents, the leader, the recorder when one records or
+    streams (``Launch.recording``), and the router of the router topology."""
+    return segments + 2 + recording + router
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     from bus_config.wire.keys import validate_robot
     from concord.launch.launcher import (
@@ -548,9 +555,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         holds_a_run,
     )
 
-    if args.segments is not None and not 1 <= args.segments <= MAX_DISTRIBUTED_SEGMENTS:  # up's limit, not sim's
-        raise ConfigError(f"--segments: must be between 1 and {MAX_DISTRIBUTED_SEGMENTS} for a distributed run "
-                          f"(one process each), got {args.segments}")
+    if args.segments is not None and (problem := distributed_segments_problem(args.segments)):  # up's, not sim's
+        raise ConfigError(f"--segments: {problem}")
     for name in ("cmd_timeout", "stale", "start_timeout"):  # the processes' one rule (bounds included), before
         value = getattr(args, name)                       # any note on the flags
         problem = None if value is None else param_problem(name, value)
@@ -563,7 +569,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(f"--robot: {exc}") from None
     check_distributed(cfg)
-    args.rt_priority = check_rt_priority("--rt-priority", args.rt_priority)
+    args.rt_priority = check_rt_priority(args.rt_priority)
     args.cmd_timeout = CMD_TIMEOUT if args.cmd_timeout is None else args.cmd_timeout
     args.stale = STALE if args.stale is None else args.stale
     args.start_timeout = START_TIMEOUT if args.start_timeout is None else args.start_timeout
@@ -572,7 +578,6 @@ def cmd_up(args: argparse.Namespace) -> int:
     rerun_file = None
     if args.rerun is not None:
         rerun_file = check_rerun_target(args.rerun)
-        _require_rerun("--rerun")
     from concord.faults.inject import parse_faults
 
     try:
@@ -605,7 +610,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                "--topology peer to insist)")
         raise ConfigError(f"--link unix: the open peer topology only, not with {why}")
     if args.topology is None and topology == "router" and not secure_run:
-        peers = cfg.segments + 2 + (not args.no_record)  # the plant, the agents, the leader (and the recorder)
+        peers = run_processes(cfg.segments, recording=record is not None or args.rerun is not None, router=False)
         print(f"concord: note: {cfg.segments} segments: the router topology (a mesh of {peers} zenoh "
               "peers, each linked to every other, stalls here); --topology peer to insist", file=sys.stderr)
     link = args.link or (LINK if topology == "peer" and not secure_run else "tcp")
@@ -636,7 +641,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
     switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())
-    processes = cfg.segments + 2 + launcher.opts.recording + (launcher.opts.topology == "router")  # the router
+    processes = run_processes(cfg.segments, launcher.opts.recording, launcher.opts.topology == "router")
     print(f"concord up: {_run_goal(cfg, waypoints)}; {processes} processes; "
           f"run directory {run_dir}{switches}", flush=True)
     try:
@@ -746,7 +751,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
         if exc.partial is not None:
             print(format_suite(exc.partial), flush=True)
             if args.json:  # a script reading the last line gets the runs so far too
-                print(strict_json({**exc.partial, "interrupted": True}, default=_json_default), flush=True)
+                print(strict_json({**exc.partial, "interrupted": True}), flush=True)
         print(f"concord: faults: {exc}; the runs so far are above", file=sys.stderr)
         return exc.code
 
@@ -778,7 +783,7 @@ def _run_faults(args: argparse.Namespace) -> int:
                        suite)
     print(format_suite(result), flush=True)
     if args.json:
-        print(strict_json(result, default=_json_default))
+        print(strict_json(result))
     return EXIT_OK if all(r.get("converged") for r in result["runs"]) else EXIT_NOT_CONVERGED
 
 
@@ -797,10 +802,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     except ConfigError:
         raise
     except FileNotFoundError as exc:
-        print(f"concord: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"concord: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (OSError, ValueError, KeyError, BadZipFile) as exc:  # not a run, a damaged series.npz, a bad --out
-        print(f"concord: error: {args.run}: cannot make the report: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"concord: error: {args.run}: cannot make the report: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     for path in paths:
         print(path)
@@ -824,22 +829,6 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
         shutil.rmtree(partial, ignore_errors=True)
 
 
-def _require_rerun(what: str) -> None:
-    """``what`` needs the ``viz`` extra: fail up front, with the fix, if it is missing."""
-    from recorder import RERUN_MISSING, rerun_missing
-
-    if rerun_missing():
-        raise ConfigError(f"{what}: {RERUN_MISSING}")
-
-
-def _is_mcap(path: Path) -> bool:
-    try:
-        with open(path, "rb") as f:
-            return f.read(8) == b"\x89MCAP0\r\n"
-    except OSError:
-        return False
-
-
 def _read_report_input(path: Path, read_series):  # -> concord.series.Series
     """A run's Series from an MCAP file, a run directory's series.npz, or a run directory's run.mcap."""
     if not path.exists():
@@ -850,7 +839,7 @@ def _read_report_input(path: Path, read_series):  # -> concord.series.Series
                 raise ConfigError(f"{path / name}: is {kind_of(path / name)}, not a file")
     elif kind_of(path) is not None:
         raise ConfigError(f"{path}: is {kind_of(path)}, not an MCAP file")
-    if path.is_file() and _is_mcap(path):
+    if path.is_file() and is_mcap(path):
         return _series_of_mcap(path)
     if path.is_file() and path.suffix != ".npz":
         raise ConfigError(f"{path}: not an MCAP file (give RUN.mcap, a run directory or its series.npz)")
@@ -888,7 +877,7 @@ def _mcap_arg(text: str) -> Path:
         raise ConfigError(f"{path}: is {what}, not an MCAP file")
     if not path.is_file():
         raise ConfigError(f"{text}: no such MCAP file")
-    if not _is_mcap(path):
+    if not is_mcap(path):
         raise ConfigError(f"{text}: not an MCAP file")
     return path
 
@@ -916,7 +905,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if out.is_file() and in_use(out):  # known before the replay, not after it
             raise ConfigError(f"--save: another process is writing {out} (a live run's stream?); name another file")
         target = f"save:{out}"
-    _require_rerun("replay")
     from recorder.replay import replay
 
     # An .rrd is written beside its name and moved there only once the replay is whole: a failed or
@@ -933,7 +921,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return EXIT_OUTPUT_FAILED
     except (OSError, ValueError, RuntimeError) as exc:  # RuntimeError: the viewer went away mid-stream
         _discard(partial)
-        print(f"concord: error: {args.mcap}: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"concord: error: {args.mcap}: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except BaseException:
         _discard(partial)
@@ -983,7 +971,7 @@ def cmd_resim(args: argparse.Namespace) -> int:
     try:
         report = resim_check(path)
     except (OSError, ValueError) as exc:
-        print(f"concord: error: {args.mcap}: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"concord: error: {args.mcap}: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     for line in format_report(report):
         print(line)
@@ -1012,7 +1000,21 @@ def _bench_priorities(args: argparse.Namespace) -> list[int]:
                           "several")
     if len(set(given)) < len(given):
         raise ConfigError("--rt-priority: give each priority once")
-    return [check_rt_priority("--rt-priority", p) for p in given]
+    return [check_rt_priority(p) for p in given]
+
+
+def _bench_rate_duration(args: argparse.Namespace) -> tuple[float, float]:
+    """A benchmark's ``--rate`` and ``--duration``, defaults taken (``--quick``: a shorter run); ConfigError for a
+    run they cannot make."""
+    from concord.bench.wake import rate_problem
+
+    rate = BENCH_RATE if args.rate is None else args.rate
+    duration = (args.duration if args.duration is not None else BENCH_QUICK_DURATION if args.quick
+                else BENCH_DURATION)
+    problem = rate_problem(rate, duration)
+    if problem:
+        raise ConfigError(problem)
+    return rate, duration
 
 
 def _bench_distributed(args: argparse.Namespace) -> int:
@@ -1024,18 +1026,13 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     sizes = args.segments or ([5] if quick else default_sizes)
     ticks = args.ticks if args.ticks is not None else 300 if quick else 1000 if what == "ab" else 2000
     repeats = args.repeats if args.repeats is not None else 1 if quick else 3
-    duration = args.duration if args.duration is not None else 5.0 if quick else 60.0
-    rate = args.rate if args.rate is not None else 500.0
     for flag, value in (("--ticks", ticks), ("--repeats", repeats)):
         if value < 1:
             raise ConfigError(f"{flag} must be >= 1, got {value}")
-    beyond = [n for n in sizes if not 1 <= n <= MAX_DISTRIBUTED_SEGMENTS]
-    if beyond:
-        raise ConfigError(f"--segments must be between 1 and {MAX_DISTRIBUTED_SEGMENTS}, got {beyond[0]}")
-    if not (math.isfinite(duration) and 0 < duration <= 3600):
-        raise ConfigError(f"--duration must be a number of s in (0, 3600], got {duration:g}")
-    if not (math.isfinite(rate) and 0 < rate <= MAX_REALTIME_RATE):
-        raise ConfigError(f"--rate must be in (0, {MAX_REALTIME_RATE:g}] Hz, got {rate:g}")
+    for n in sizes:
+        if problem := distributed_segments_problem(n):
+            raise ConfigError(f"--segments: {problem}")
+    rate, duration = _bench_rate_duration(args)
     try:
         variants = [variant(name) for name in args.variants] if args.variants else distinct(list(VARIANTS.values()))
     except ValueError as exc:
@@ -1078,7 +1075,7 @@ def _refuse_realtime_only(args: argparse.Namespace) -> None:
 
 def _bench_wake(args: argparse.Namespace) -> int:
     """``concord bench wake``: the OS's timer wakes, on each priority beside each of ``--beside``."""
-    from concord.bench.wake import bench_wake, format_bench_wake, rate_problem
+    from concord.bench.wake import bench_wake, format_bench_wake
 
     loop_only = [flag for flag, given in (("--segments", args.segments), ("--ticks", args.ticks is not None),
                                           ("--variants", args.variants), ("--concord", args.concord),
@@ -1086,13 +1083,9 @@ def _bench_wake(args: argparse.Namespace) -> int:
     if loop_only:
         raise ConfigError(f"{loop_only[0]}: bench wake runs no loop, only a thread that sleeps until each period")
     repeats = 1 if args.repeats is None else args.repeats
-    duration = args.duration if args.duration is not None else 5.0 if args.quick else 60.0
-    rate = args.rate if args.rate is not None else 500.0
     if repeats < 1:
         raise ConfigError("--repeats must be >= 1")
-    problem = rate_problem(rate, duration)
-    if problem:
-        raise ConfigError(problem)
+    rate, duration = _bench_rate_duration(args)
     beside = args.beside or ["none"]
     if len(set(beside)) < len(beside):
         raise ConfigError("--beside: give each once")
@@ -1142,8 +1135,7 @@ def cmd_gains(args: argparse.Namespace) -> int:
            "length_limits": cfg.length_limits, "waypoints": len(cfg.waypoints(base)), "duration": cfg.duration}
     b = bound.binding
     if bound.gain is None:
-        print(f"no gain keeps every chord inside its limits: segment {b['segment']} breaks its {b['limit']} "
-              f"{b['where']} (length {b['length']:.4g} cm)")
+        print(bound.no_gain())
     else:
         print(f"largest gain keeping every chord inside its limits: K = {bound.gain:.6g} 1/s"
               + (f" (above it segment {b['segment']} breaks its {b['limit']})" if b.get("segment") else
@@ -1152,18 +1144,20 @@ def cmd_gains(args: argparse.Namespace) -> int:
         if len(bound.dwells) > 1:
             print("dwell per waypoint (eq. 37) at the bound: " + ", ".join(f"{d:.3g}" for d in bound.dwells) + " s")
     if args.json:
-        print(strict_json(out, default=_json_default))
+        print(strict_json(out))
     return EXIT_OK if bound.gain is not None else EXIT_NOT_CONVERGED
 
 
 def cmd_domain(args: argparse.Namespace) -> int:
     """``concord domain``: the PCC plant's maps over gain, step, target and N (concord/analysis/domain.py)."""
-    from concord.analysis.domain import run
+    from concord.analysis.domain import map_files, run
 
-    if args.robot_file is not None and not args.robot_file.is_file():
-        raise ConfigError(f"--robot-file: {args.robot_file}: no such file")
+    if args.robot_file is not None:
+        regular_file("--robot-file", args.robot_file)
     if args.out is not None:
         writable_dir("--out", args.out)
+        for path in map_files(args.out, args.quick).values():  # an earlier map is kept, not drawn over
+            _keep_earlier("--out", path)
     try:
         return run(args)
     except ValueError as exc:  # a robot description it cannot read

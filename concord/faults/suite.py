@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from bus_config import defaults as D
 from bus_config.wire import codec
 from concord.analysis.metrics import replay_switching
 from concord.config import (
@@ -238,7 +239,7 @@ def run_suite(path: Path, run_root: Path | None = None,
         faults = parse_faults(cfg.faults, cfg.segments, cfg.duration)
         waypoints = cfg.waypoints(file.parent)
         launcher = Launcher(cfg, waypoints, Launch(run_dir=run_dir, record=record, faults=faults,
-                                                   bridge=cfg.repair == "bridge", cmd_timeout=0.5))
+                                                   bridge=cfg.repair == "bridge", cmd_timeout=D.FAULT_CMD_TIMEOUT))
         summary, code = launcher.run()
         if summary is None:
             how = "interrupted" if launcher.interrupted is not None else "failed"

@@ -84,6 +84,14 @@ def test_a_bad_typed_value_names_only_the_flag(monkeypatch: pytest.MonkeyPatch,
     assert "argument --mode: invalid choice: 'fast'" in line
 
 
+def test_an_error_names_the_process_as_told(capsys: pytest.CaptureFixture[str]) -> None:
+    """``name``: how the one line names the process (the bench's processes: ``bench_bare``), not its ``prog``."""
+    p = ProcessArgumentParser(prog="python -m some.module", name="some_process")
+    p.add_argument("--count", type=int)
+    assert refused(p, ["--count", "x"], capsys).startswith("some_process: error: argument --count: invalid int")
+    assert "usage: python -m some.module" in p.format_usage()
+
+
 def test_check_params_names_the_flag_or_its_variable(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("CONCORD_DT", "-0.01")
     p = parser("dt", "gain")

@@ -14,6 +14,7 @@ import pytest
 import zenoh
 
 from bus_config import defaults as D
+from bus_config.node.args import ProcessArgumentParser
 from bus_config.transport.session import (
     LISTEN_PORTS_FROM,
     PORT_TRIES,
@@ -26,7 +27,6 @@ from bus_config.transport.session import (
     profile_path,
     profile_user,
     restore_runtime,
-    robot_from_env,
     split_endpoints,
     strip_rust_location,
     use_default_runtime,
@@ -72,7 +72,8 @@ def test_a_peer_of_a_bus_on_this_machine_listens_on_loopback_only() -> None:
     assert on_loopback("tls/127.0.0.1:7447") and not on_loopback("tcp/192.0.2.2:7447")
 
 
-def test_settings_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_settings_from_the_environment(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    assert add_bus_arguments(argparse.ArgumentParser()).parse_args([]).robot == D.ROBOT
     monkeypatch.setenv("CONCORD_PROFILE", "client")
     monkeypatch.setenv("CONCORD_CONNECT", "tcp/127.0.0.1:7001, tcp/127.0.0.1:7002")
     monkeypatch.setenv("CONCORD_LISTEN", "tcp/127.0.0.1:7009")
@@ -82,14 +83,15 @@ def test_settings_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     assert setting(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7001", "tcp/127.0.0.1:7002"]
     assert setting(cfg, "listen/endpoints") == ["tcp/127.0.0.1:7009"]
     assert setting(build_config(connect=["tcp/127.0.0.1:7003"]), "connect/endpoints") == ["tcp/127.0.0.1:7003"]
-    assert robot_from_env() == "r7"
     parser = add_bus_arguments(argparse.ArgumentParser())
     args = parser.parse_args(["--listen", "tcp/127.0.0.1:7003", "--connect", "tcp/127.0.0.1:7004,tcp/127.0.0.1:7005"])
     assert (args.profile, args.robot) == ("client", "r7")
     assert args.connect == [["tcp/127.0.0.1:7004", "tcp/127.0.0.1:7005"]]
-    monkeypatch.setenv("CONCORD_ROBOT", "bad/robot")
-    with pytest.raises(ValueError):
-        robot_from_env()
+    monkeypatch.setenv("CONCORD_ROBOT", "bad/robot")  # refused as a process refuses it: one line, exit 2
+    with pytest.raises(SystemExit) as stop:
+        add_bus_arguments(ProcessArgumentParser(prog="node")).parse_args([])
+    err = capsys.readouterr().err
+    assert stop.value.code == D.EXIT_BAD_INPUT and err.count("\n") == 1 and "CONCORD_ROBOT='bad/robot'" in err, err
     monkeypatch.setenv("CONCORD_CONNECT", "127.0.0.1:7001")
     with pytest.raises(ValueError, match="CONCORD_CONNECT \\(environment\\): bad zenoh endpoint"):
         build_config()

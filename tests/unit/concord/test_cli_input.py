@@ -808,6 +808,20 @@ def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
     one_error_line(run_main([], capsys, _process_main(module)), words)
 
 
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--out", "x.mcap", "--expect-timeout", "nan"], ["--expect-timeout", "nan"]),
+    (["--out", "x.mcap", "--expect-timeout", "-1"], ["--expect-timeout", "between 0 and 86400"]),
+    (["--out", "x.mcap", "--expect-segments", "-1"], ["--expect-segments", "-1"]),
+    (["--out", "x.mcap", "--expect-segments", "201"], ["--expect-segments", "between 0 and 200"]),
+])
+def test_the_recorder_refuses_a_bad_wait_for_its_peers(here: Path, capsys: pytest.CaptureFixture, argv: list[str],
+                                                       words: list[str]) -> None:
+    """How long and for whom the recorder waits before its token: a NaN or negative wait, or a count of agents
+    no run has, is bad input (one line, exit 2), and no file is written."""
+    one_error_line(run_main(argv, capsys, _process_main("recorder")), words)
+    assert not (here / "x.mcap").exists()
+
+
 def test_a_flag_on_the_command_line_is_named_even_when_its_variable_is_set(here: Path, monkeypatch, capsys) -> None:
     """The command line wins over the environment, and so does its name in the error."""
     monkeypatch.setenv("CONCORD_DT", "abc")
@@ -829,16 +843,19 @@ def test_the_bare_loops_processes_refuse_bad_arguments(argv: list[str], capsys: 
 
 @pytest.mark.parametrize(("argv", "says"), [
     (["loop", "--ticks", "0"], "--ticks must be >= 1, got 0"),
-    (["loop", "--segments", "5", "0"], "--segments must be between 1 and 200, got 0"),
-    (["loop", "--segments", "201"], "--segments must be between 1 and 200, got 201"),
+    (["loop", "--segments", "5", "0"], "--segments: must be between 1 and 200 for a distributed run (one process "
+                                       "each), got 0"),
+    (["loop", "--segments", "201"], "--segments: must be between 1 and 200 for a distributed run (one process each), "
+                                    "got 201"),
     (["ab", "--repeats", "0"], "--repeats must be >= 1, got 0"),
-    (["realtime", "--segments", "-5"], "--segments must be between 1 and 200, got -5"),
+    (["realtime", "--segments", "-5"], "--segments: must be between 1 and 200 for a distributed run (one process "
+                                       "each), got -5"),
 ])
 def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], says: str, capsys: pytest.CaptureFixture) -> None:
     """The line names the flag given wrong, and no other."""
     ran = run_main(["bench", *argv], capsys)
     one_error_line(ran, [says])
-    flags = {"--ticks", "--repeats", "--segments"} - {says.split()[0]}
+    flags = {"--ticks", "--repeats", "--segments"} - {says.split()[0].rstrip(":")}
     assert not any(flag in ran.err for flag in flags), ran.err
 
 

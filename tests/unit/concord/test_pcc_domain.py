@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -68,3 +69,26 @@ def test_concord_domain_refuses_a_missing_robot_file(capsys: pytest.CaptureFixtu
     capsys.readouterr()
     assert main(["domain", "--quick", "--robot-file", "no/such.toml"]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_concord_domain_says_a_robot_file_that_is_a_directory_is_one(tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture) -> None:
+    assert main(["domain", "--quick", "--robot-file", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"concord: error: --robot-file: {tmp_path} is a directory, not a file"], err
+
+
+def test_concord_domain_keeps_earlier_maps_in_its_out_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """No command writes over a file: a map of an earlier ``--out`` run is renamed with its time before the maps
+    are drawn (the drawing itself, 20 s of maps, is left out here: ``run`` only records what it would write)."""
+    files = domain.map_files(tmp_path, quick=True)
+    assert set(files) == {"regulation", *domain.QUICK_TRAJECTORIES}
+    files["regulation"].write_text("an earlier map")
+    drawn: list[set[str]] = []
+    monkeypatch.setattr(domain, "run", lambda args: drawn.append({p.name for p in tmp_path.iterdir()}) or 0)
+    assert main(["domain", "--quick", "--out", str(tmp_path)]) == 0
+    kept = [p for p in drawn[0] if p.startswith("pcc_regulation.") and p != "pcc_regulation.png"]
+    assert drawn == [set(kept)] and len(kept) == 1, drawn  # moved aside before the run, nothing else there
+    assert (tmp_path / kept[0]).read_text() == "an earlier map"
+    assert "held an earlier file" in capsys.readouterr().err

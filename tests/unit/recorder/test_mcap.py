@@ -23,7 +23,7 @@ from bus_config.wire.keys import Keys
 from bus_config.wire.schema import MESSAGE_TYPES, file_descriptor_set_bytes
 from concord.config import RunConfig
 from concord.sim.vectorised import simulate
-from recorder.mcap_read import McapFile, McapReadError
+from recorder.mcap_read import MAGIC, McapFile, McapReadError, is_mcap
 from recorder.recording import RecordingNode
 
 N = 5
@@ -266,6 +266,16 @@ def test_a_damaged_chunk_is_skipped_and_counted(euler_run: Recorded, tmp_path: P
         assert mf.complete and mf.bad_chunks == 1 and mf.chunks == len(bodies) - 1
     assert 0 in tip_ticks and T in tip_ticks  # the first and the last chunks are read
     assert len(tip_ticks) < T + 1  # the damaged one's ticks are not
+
+
+def test_is_mcap_reads_the_magic_of_a_regular_file_only(tmp_path: Path) -> None:
+    import os
+
+    (tmp_path / "a.mcap").write_bytes(MAGIC + b"rest")
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap at all")
+    os.mkfifo(tmp_path / "fifo.mcap")  # not opened: that would wait for a writer
+    assert is_mcap(tmp_path / "a.mcap")
+    assert not any(is_mcap(tmp_path / name) for name in ("junk.mcap", "fifo.mcap", "missing.mcap", "."))
 
 
 def test_not_an_mcap_file_is_named(tmp_path: Path) -> None:

@@ -8,7 +8,6 @@ explicit rotations, and the tip as the sum of the chords (eq. 21).  What needs t
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -297,36 +296,6 @@ def test_replay_connect_takes_a_rerun_url_only(run3d: Recorded, tmp_path: Path, 
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert all(w in err for w in words), err
     assert not (tmp_path / "x.rrd").exists()
-
-
-@pytest.mark.parametrize("argv", [["replay", "MCAP"], ["up", "--rerun", "save:live.rrd", "--duration", "1"]])
-def test_without_the_rerun_sdk_the_fix_is_named_before_anything_runs(
-        argv: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
-    """``replay`` and ``up --rerun`` need rerun-sdk (a core dependency a broken environment may lack): one line with
-    the fix, exit 2, no process started
-    (the unit lane refuses to start one, so ``up`` getting that far would fail here too)."""
-    mcap = tmp_path / "run.mcap"
-    mcap.write_bytes(b"\x89MCAP0\r\n")
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rerun" else real(name, *a))
-    monkeypatch.chdir(tmp_path)
-    assert main([str(mcap) if a == "MCAP" else a for a in argv]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "rerun-sdk" in err[0] and "pip install ." in err[0], err
-    assert not (tmp_path / "runs").exists() and not (tmp_path / "run.rrd").exists()
-
-
-def test_recorder_without_the_rerun_sdk_refuses_rerun_at_once(monkeypatch: pytest.MonkeyPatch,
-                                                              capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
-    """``python -m recorder --rerun ...`` (as compose runs it) names the fix instead of a traceback in its log."""
-    import recorder.process as rp
-
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rerun" else real(name, *a))
-    assert rp.main(["--rerun", "save:x.rrd", "--out", str(tmp_path / "r.mcap")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("recorder: error: --rerun: the Rerun SDK (rerun-sdk"), err
-    assert not (tmp_path / "r.mcap").exists()
 
 
 # ---------------------------------------------------------------- the view's details
