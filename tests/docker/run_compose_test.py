@@ -23,6 +23,10 @@
    target is reached with all N.
 6. ``docker-compose down -v`` and the runs directory are removed in a ``finally``.
 
+:func:`run_pcc` runs compose once more, in lockstep on the PCC plant (``CONCORD_PLANT=pcc`` to the plant and
+every agent) with a robot description handed to the plant (``CONCORD_ROBOT_FILE``): the run ends by itself,
+and its result and the agents' commands are what ``test_compose.py`` compares with ``concord sim``.
+
 Why realtime: the plant's clock is the wall clock, so a container kill lands in a
 run that keeps going at a fixed rate, the dead segment's command goes stale and is
 held at zero, and "converged" means "within gamma and staying there" in wall time.
@@ -58,6 +62,11 @@ TOL = 0.01  # cm: the leader's gamma; "converged" = every tip sample of the last
 GAIN = 0.764  # the compose default K: |E(t)| = |E0| exp(-K t) (eq. 26)
 HOLD = 1.0  # s
 ROBOT = "arm"
+PCC_RUN = "compose-pcc"
+#: a robot description the PCC run takes from the runs directory (/runs in the plant's container): arcs that
+#: taper, so that a run that ignored it (equal arcs of 1 cm) ends elsewhere
+PCC_ROBOT = 'name = "taper5"\nlengths = [1.2, 1.1, 1.0, 0.9, 0.8]\nbase = "clamped"\n'
+PCC_DURATION = 10.0  # sim s: 1 000 lockstep ticks
 
 Log = Callable[[str], None]
 T = TypeVar("T")
@@ -336,7 +345,8 @@ def compose_command() -> list[str]:
 class Compose:
     """One compose project (its own name, runs directory, router port)."""
 
-    def __init__(self, segments: int, runs: Path, port: int, log: Log = _log) -> None:
+    def __init__(self, segments: int, runs: Path, port: int, log: Log = _log,
+                 settings: dict[str, str] | None = None) -> None:
         self.segments = segments
         self.runs = runs
         self.port = port
@@ -353,6 +363,7 @@ class Compose:
             "CONCORD_RUN": RUN,
             # the paper's law, whose realtime loop has the closed-form bound test_compose.py asserts
             "CONCORD_SHAPE": "free",
+            **(settings or {}),
         }
 
     def __call__(self, *args: str, timeout: float = 1800, check: bool = True) -> subprocess.CompletedProcess:
@@ -527,6 +538,57 @@ def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict,
         results["leftover_networks"] = len(networks)
         # each build of the test image leaves the one it replaced untagged (some 500 MB a run)
         sh(["docker", "image", "prune", "-f"], check=False, timeout=300)
+
+
+def run_pcc(segments: int = 5, log: Log = _log) -> dict:
+    """Compose in lockstep on the PCC plant, a robot description given to the plant: the plant's result (its
+    status, stale rounds, last tip) and how many of the recorded commands carry the PCC arc's rates."""
+    from bus_config.transport.session import free_port
+    from bus_config.wire import codec
+    from recorder.mcap_read import read_messages
+
+    require_engine()
+    ensure_base_image(log)
+    ensure_wheelhouse(log)
+    work = Path(tempfile.mkdtemp(prefix="concord-compose-pcc-"))
+    runs = work / "runs"
+    runs.mkdir()
+    (runs / "taper5.toml").write_text(PCC_ROBOT)
+    settings = {"CONCORD_PLANT": "pcc", "CONCORD_MODE": "lockstep", "CONCORD_DURATION": f"{PCC_DURATION:g}",
+                "CONCORD_ROBOT_FILE": "/runs/taper5.toml", "CONCORD_RUN": PCC_RUN,
+                "CONCORD_CMD_TIMEOUT": "30"}  # no round held for a slow container: the run is the simulation's
+    compose = Compose(segments, runs, free_port(), log, settings)
+    results: dict[str, object] = {}
+    try:
+        compose("build", "router")
+        log(f"docker-compose up -d --scale segment={segments}: the PCC plant in lockstep for {PCC_DURATION:g} s")
+        compose("up", "-d", "--no-build", "--scale", f"segment={segments}", timeout=600)
+        result_file = runs / PCC_RUN / "plant_result.json"
+        deadline = time.monotonic() + 600
+        while not result_file.exists() and time.monotonic() < deadline:
+            time.sleep(1.0)
+        assert result_file.exists(), "the plant wrote no result within 600 s"
+        time.sleep(1.0)  # written at once (plant/process.py writes it whole), then the plant exits
+        result = json.loads(result_file.read_text())
+        results.update({k: result.get(k) for k in ("status", "stale_rounds", "final_error", "converged")})
+        results["ticks"], results["last_tip"] = len(result["tips"]) - 1, result["tips"][-1]
+        compose("stop", "--timeout", "20", "recorder", timeout=120)
+        cmds = pcc = 0
+        for channel, *_times, data in read_messages(runs / PCC_RUN / "run.mcap", kinds=("cmd",)):
+            msg = codec.decode("cmd", data, index=channel.index)
+            cmds += 1
+            pcc += msg.HasField("length_rate")
+        results["cmds"], results["pcc_cmds"] = cmds, pcc
+    except BaseException:
+        log("FAILED; the last container logs:\n" + compose.tail_logs())
+        raise
+    finally:
+        compose.down()
+        shutil.rmtree(work, ignore_errors=True)
+        leftovers = sh(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={compose.project}"],
+                       check=False, timeout=60).stdout.decode().split()
+        results["leftover_containers"] = len(leftovers)
+    return results
 
 
 def main(argv: list[str] | None = None) -> int:

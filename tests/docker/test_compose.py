@@ -7,6 +7,8 @@ provisions the engine with .ci/provision-docker).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import itertools
 import json
 import math
@@ -86,6 +88,39 @@ def test_compose_scale_kill_and_reclaim() -> None:
     assert end["converged"] is (end["final_error"] < rct.TOL)
     assert end["converged"], end  # the third target was reached and held before the stop
     assert end["progress_lines"] >= 1 and "final_error" in end["end_line"] and "converged True" in end["end_line"]
+
+
+def _sim_pcc(robot_file: Path | None) -> dict:
+    """``concord sim`` of the compose PCC run's settings (the compose defaults: 5 segments, the default
+    target, K, gamma and dt), on the robot description or on equal arcs."""
+    from concord.cli.main import main
+
+    flags = ["sim", "--plant", "pcc", "--duration", f"{rct.PCC_DURATION:g}", "--json"]
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        main([*flags, *(["--robot-file", str(robot_file)] if robot_file else [])])
+    return json.loads(out.getvalue().strip().splitlines()[-1])
+
+
+@pytest.mark.docker
+@pytest.mark.slow
+def test_compose_runs_the_pcc_plant_on_a_robot_description(tmp_path: Path) -> None:
+    """docker-compose hands CONCORD_PLANT to the plant and every agent and CONCORD_ROBOT_FILE to the plant: in
+    lockstep the run is the simulation of that robot, bit for bit, and every command is a PCC arc's."""
+    try:
+        res = rct.run_pcc(segments=5)
+    except rct.Skip as exc:
+        pytest.skip(str(exc))
+    print(json.dumps(res, indent=2, default=str))
+    robot = tmp_path / "taper5.toml"
+    robot.write_text(rct.PCC_ROBOT)
+    sim, equal_arcs = _sim_pcc(robot), _sim_pcc(None)
+    assert res["leftover_containers"] == 0
+    assert res["stale_rounds"] == 0 and res["ticks"] == sim["ticks"] == round(rct.PCC_DURATION / D.DT), res
+    assert res["last_tip"] == sim["final_tip"], (res, sim["final_tip"])  # bit for bit
+    assert sim["final_tip"] != equal_arcs["final_tip"]  # the description made a difference, and compose passed it
+    assert res["cmds"] >= 5 * res["ticks"] and res["pcc_cmds"] == res["cmds"], res  # every agent on the PCC plant
+    assert res["converged"] is sim["converged"] is True
 
 
 def test_mcap_tail_reads_a_file_being_written(tmp_path: Path) -> None:
