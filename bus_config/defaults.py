@@ -49,6 +49,7 @@ TIME_SCALE = 1.0  # simulated s per wall s, realtime
 CMD_TIMEOUT = 1.0  # s, lockstep: a live agent silent this long is held still for the round
 STALE = 0.1  # s, realtime: a command older than this counts as zero (never under STALE_PERIODS periods)
 START_TIMEOUT = 60.0  # s the plant waits for every agent and the leader (and the recorder) before tick 0
+MAX_DELAY = 3600.0  # s: the longest delay a delay fault may hold a process's messages back
 FAULT_CMD_TIMEOUT = 0.5  # s, concord faults: a run's command timeout, so a dead or frozen agent is seen soon
 CLAIM_HOLD = 5.0  # s a slot claimed by an --index auto agent stays reserved until its token appears
 SHAPE = "continuous"  # continuous: tangent continuity through each segment's null space; free: the paper's law as is

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import re
@@ -20,7 +21,7 @@ from plant.robot import Robot
 from plant.robot import from_mapping as robot_from_mapping
 from plant.robot_file import load as load_robot
 from segment_agent.shape import null_stability_bound
-from tip_leader.trajectories import WaypointError, validate_waypoints
+from tip_leader.trajectories import BUILTIN, WaypointError, validate_waypoints
 from tip_leader.trajectory_file import resolve_trajectory
 
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path
@@ -102,12 +103,11 @@ class RunConfig:
 
     def _waypoints(self, base_dir: Path | None) -> np.ndarray:
         if self.trajectory is not None:
-            ref = self.trajectory
-            if base_dir is not None and ref not in ("asu",) and not Path(ref).is_absolute():
-                candidate = base_dir / ref
-                ref = str(candidate) if candidate.exists() else ref
+            if (missing := trajectory_missing(self.trajectory, base_dir)) is not None:
+                raise ConfigError(f"trajectory: {missing}")
             try:
-                return resolve_trajectory(ref, self.initial_length, self.spacing)
+                return resolve_trajectory(trajectory_path(self.trajectory, base_dir), self.initial_length,
+                                          self.spacing)
             except WaypointError as exc:
                 raise ConfigError(str(exc)) from None
         assert self.target is not None
@@ -118,6 +118,43 @@ class RunConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _is_file_ref(ref: str) -> bool:
+    """A trajectory that names a waypoint file (not a built-in name; an unknown name the loader refuses)."""
+    return ref not in BUILTIN and Path(ref).suffix.lower() in (".csv", ".json")
+
+
+def trajectory_path(ref: str, base_dir: Path | None) -> str:
+    """Where a trajectory file is read: a relative path beside the scenario (in ``base_dir``) if it is there,
+    else as given (from the current directory)."""
+    if base_dir is not None and _is_file_ref(ref) and not Path(ref).is_absolute():
+        candidate = base_dir / ref
+        if candidate.exists():
+            return str(candidate)
+    return ref
+
+
+def trajectory_missing(ref: str, base_dir: Path | None) -> str | None:
+    """For a trajectory file that is nowhere :func:`trajectory_path` looks: what it says, naming each place."""
+    if not _is_file_ref(ref) or Path(trajectory_path(ref, base_dir)).exists():
+        return None
+    here = Path(ref).absolute()
+    if base_dir is None or Path(ref).is_absolute():
+        return f"{ref}: no such file ({here})"
+    beside = (base_dir / ref).absolute()
+    if beside == here:
+        return f"{ref}: no such file in the scenario's directory, which is the current one ({here})"
+    return f"{ref}: no such file beside the scenario ({beside}) nor in the current directory ({here})"
+
+
+def _check_trajectory_found(cfg: RunConfig, base_dir: Path | None) -> None:
+    """A scenario's (``base_dir``: its directory) trajectory file that is in neither place it is looked for is
+    refused while the scenario is read, where its file is named (a caller without ``base_dir``, such as a fault
+    suite, reads the waypoints from the scenario's directory later: :meth:`RunConfig.waypoints` says it then)."""
+    if base_dir is not None and isinstance(cfg.trajectory, str):
+        if (missing := trajectory_missing(cfg.trajectory, base_dir)) is not None:
+            raise ConfigError(f"trajectory: {missing}")
 
 
 def config_event_detail(cfg: RunConfig, *, robot: str, cmd_timeout: float, stale: float,
@@ -189,7 +226,7 @@ def _check_stable(cfg: RunConfig) -> None:
 def _check_shape_stable(cfg: RunConfig) -> None:
     """Shape continuity's null-space rule decays its junction mismatches at ``k_s M M^T``: an Euler step of it
     is stable for ``dt k_s lambda_max(M M^T) < 2`` (segment_agent/shape.py)."""
-    if cfg.shape != "continuous":
+    if cfg.shape != "continuous" or cfg.controller != "consensus":  # the centralized baseline has no shape term
         return
     lam = null_stability_bound(cfg.segments, cfg.clamped_base)
     limit = STABLE_STEP["euler"]  # the null turns are an Euler step of their own in every integrator
@@ -298,7 +335,7 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
         data["faults"] = specs
     for key, value in data.items():
         if key not in _TYPES:
-            raise ConfigError(f"scenario {path}: unknown key {key!r}")
+            raise ConfigError(f"scenario {path}: {_unknown_key(key)}")
         _check_type(f"scenario {path}: {key}", key, value)
     if "target" in data and "trajectory" in data:
         raise ConfigError(f"scenario {path}: target and trajectory: give one, not both")
@@ -307,7 +344,25 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
     return data, path.parent
 
 
+#: a scenario's keys: RunConfig's fields but those only a robot description sets
+SCENARIO_KEYS = tuple(k for k in _TYPES if k not in ("lengths", "length_limits", "bend_limit", "clamped_base"))
+
+
+def _unknown_key(key: str) -> str:
+    """``unknown key 'segmets' (did you mean 'segments'? known: ...)``: one line."""
+    near = difflib.get_close_matches(key, SCENARIO_KEYS, n=3)
+    hint = f"did you mean {' or '.join(repr(k) for k in near)}? " if near else ""
+    return f"unknown key {_brief(repr(key))} ({hint}known: {', '.join(SCENARIO_KEYS)})"
+
+
+def is_auto(value: object) -> bool:
+    """``gain = "auto"`` (any case, as ``--gain auto``): the gain is :func:`auto_gain`'s."""
+    return isinstance(value, str) and value.strip().lower() == "auto"
+
+
 def _check_type(label: str, key: str, value: object) -> None:
+    if key == "gain" and is_auto(value):
+        return
     kind = _TYPES[key]
     ok = {
         "int": isinstance(value, int) and not isinstance(value, bool),
@@ -315,13 +370,12 @@ def _check_type(label: str, key: str, value: object) -> None:
         "str": isinstance(value, str),
     }
     if kind in ok and not ok[kind]:
-        raise ConfigError(f"{label}: expected {kind}, got {type(value).__name__}")
+        also = ' or "auto"' if key == "gain" else ""
+        raise ConfigError(f"{label}: expected {kind}{also}, got {type(value).__name__}")
     if key == "target" and not (
         isinstance(value, list) and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in value)
     ):
         raise ConfigError(f"{label}: expected a list of numbers")
-    if key == "gain" and value == "auto":
-        return
     if key == "robot" and not isinstance(value, (str, dict)):
         raise ConfigError(f"{label}: expected a file name or a [robot] table, got {type(value).__name__}")
     if key in ("lengths", "length_limits", "bend_limit", "clamped_base"):
@@ -332,16 +386,17 @@ def _check_type(label: str, key: str, value: object) -> None:
         raise ConfigError(f"{label}: must be one of {', '.join(_CHOICES[key])}, got {_brief(repr(value))}")
 
 
-def read_robot(ref: str | dict, base_dir: Path | None, segments: int | None) -> Robot:
+def read_robot(ref: str | dict, base_dir: Path | None, segments: int | None,
+               segments_from: str | None = None) -> Robot:
     """A robot description from a file or a ``[robot]`` table; ConfigError naming the field otherwise.
-    ``segments``: the count the run was given, if it was."""
+    ``segments``: the count the run was given, if it was; ``segments_from``: who gave it (``--segments 5``)."""
     try:
         if isinstance(ref, dict):
-            return robot_from_mapping(ref, segments, "robot")
+            return robot_from_mapping(ref, segments, "robot", segments_from)
         path = Path(ref)
         if not path.is_absolute() and base_dir is not None and (base_dir / path).exists():
             path = base_dir / path
-        return load_robot(path, segments)
+        return load_robot(path, segments, segments_from)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
@@ -368,7 +423,10 @@ def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = 
                 setattr(cfg, key, value)
     if cfg.robot is not None:
         given = any(source.get("segments") is not None for source in (scenario or {}, overrides))
-        apply_robot(cfg, read_robot(cfg.robot, base_dir, cfg.segments if given else None))
+        who = (f"--segments {_brief(cfg.segments)}" if overrides.get("segments") is not None
+               else f"the scenario's segments = {_brief(cfg.segments)}")
+        apply_robot(cfg, read_robot(cfg.robot, base_dir, cfg.segments if given else None, who))
+    _check_trajectory_found(cfg, base_dir)
     if cfg.mode == "realtime":  # the step is one period of simulated time: time_scale / rate
         cfg.rate = _param("rate", cfg.rate)
         cfg.time_scale = _param("time_scale", cfg.time_scale)
@@ -382,7 +440,7 @@ def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = 
             raise ConfigError(f"rate: time_scale / rate is the realtime step, at most {MAX_DT:g} s; rate "
                               f"{cfg.rate:g} Hz with time_scale {cfg.time_scale:g} gives {step:g} s")
         cfg.dt = step
-    if cfg.gain == "auto":
+    if is_auto(cfg.gain):  # --gain auto, or gain = "auto" in the scenario
         cfg.gain = auto_gain(cfg, base_dir)
     return validate(cfg)
 

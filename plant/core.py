@@ -406,7 +406,8 @@ class PlantCore(CoreBase):
         s = self.s
         return {"segments": s.segments, "mode": s.mode, "ticks": self.ticks, "dt": self.dt,
                 "integrator": s.integrator if s.mode == "lockstep" else "euler",
-                "segment_length": s.segment_length, "init_bend": s.init_bend}
+                "segment_length": s.segment_length, "init_bend": s.init_bend,
+                **({"lengths": list(s.lengths)} if s.lengths else {})}  # a robot description's, which start the arcs
 
     def on_timer(self, now: float) -> Outputs:
         if self.phase == "waiting":
@@ -655,11 +656,17 @@ class PlantCore(CoreBase):
             # still for this round, and i rejoins at the next one, which it plays without it.
             link = links.get(i, ALONE)
             also = [j for j in (link.prev, link.next) if j and j in waiting]
+            # the live end's command waits for the leader's term too: a frozen or slow leader (whose token
+            # stays until its lease lapses) shows first as this segment's silence
+            term = link.is_end and self.leader_alive
             outs.append(self._event("stale", i, {"detected_by": "cmd timeout", "timeout_s": self.s.cmd_timeout,
-                                                 **({"neighbours_silent": also} if also else {})}))
+                                                 **({"neighbours_silent": also} if also else {}),
+                                                 **({"waits_for_term": True} if term else {})}))
+            why = [f"neighbour {' and '.join(map(str, also))} silent too: it may be waiting for its state"] if also \
+                else []
+            why += ["the live end: it may be waiting for the leader's term"] if term else []
             self.log.warning("segment %d silent for %.2fs; holding it still%s", i, self.s.cmd_timeout,
-                             f" (neighbour {' and '.join(map(str, also))} silent too: it may be waiting "
-                             "for its state)" if also else "")
+                             f" ({'; '.join(why)})" if why else "")
         self.silent |= waiting
         if (not self.live and self.alone_since is not None and now - self.alone_since >= self.s.start_timeout
                 and not self.stop_asked):

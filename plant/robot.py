@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from bus_config.defaults import MAX_SEGMENTS
 from plant import rows
 from plant.kinematics import chord_lengths, chord_to_arc, junction_angles
 
@@ -50,43 +51,73 @@ def uniform(segments: int, length: float) -> Robot:
     return Robot(tuple([float(length)] * segments), None, None, True, "")
 
 
+def _shown(value: Any) -> str:
+    """``value`` for an error message, as written (``'3'`` for a string), in at most 40 characters."""
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:37]}..."
+
+
 def _number(where: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
-        raise ValueError(f"{where}: expected a finite number, got {str(value)[:40]}")
-    return float(value)
+    try:
+        x = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
+    except OverflowError:  # an integer too large for a float (a JSON description's)
+        x = math.inf
+    if not math.isfinite(x):
+        raise ValueError(f"{where}: expected a finite number, got {_shown(value)}")
+    return x
 
 
-def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: str = "robot") -> Robot:
+def _count_problem(n: Any) -> str | None:
+    """What is wrong with a segment count (None: an integer in 1..MAX_SEGMENTS)."""
+    if isinstance(n, bool) or not isinstance(n, int):
+        return f"expected an integer, got {_shown(n)}"
+    return None if 1 <= n <= MAX_SEGMENTS else f"must be between 1 and {MAX_SEGMENTS}, got {_shown(n)}"
+
+
+def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: str = "robot",
+                 segments_from: str | None = None) -> Robot:
     """A :class:`Robot` from a TOML table; ValueError naming the field for anything wrong.
 
-    ``segments``: the scenario's count, which the description must match (if it gives one); ``where``: what the
-    table is, ``robot`` (a scenario's ``[robot]``: fields ``robot.lengths`` ...) or ``robot FILE:`` (a file:
-    fields ``robot FILE: lengths`` ...).
+    ``segments``: the run's count (a scenario's or a flag's), which the description must match (the description
+    sets N); ``segments_from``: who gave it, for the message (``--segments 5``; default ``the run's segments =
+    5``); ``where``: what the table is, ``robot`` (a scenario's ``[robot]``: fields ``robot.lengths`` ...) or
+    ``robot FILE:`` (a file: fields ``robot FILE: lengths`` ...).
     """
     def at(name: str) -> str:
         return f"{where} {name}" if where.endswith(":") else f"{where}.{name}"
 
     whole = where.rstrip(":")
+    given = segments_from or f"the run's segments = {_shown(segments)}"
     unknown = sorted(set(data) - set(KEYS))
     if unknown:
         raise ValueError(f"{whole}: unknown key {unknown[0]!r} (known: {', '.join(KEYS)})")
-    n = data.get("segments", segments)
+    if "length" in data and "lengths" in data:
+        raise ValueError(f"{whole}: give one of length and lengths, not both")
+    own = data.get("segments")  # the description's own count
+    if own is not None and (problem := _count_problem(own)):
+        raise ValueError(f"{at('segments')}: {problem}")
     if "lengths" in data:
         raw = data["lengths"]
         if not isinstance(raw, list) or not raw:
             raise ValueError(f"{at('lengths')}: expected a list of numbers")
+        if len(raw) > MAX_SEGMENTS:
+            raise ValueError(f"{at('lengths')}: {len(raw)} lengths, more than {MAX_SEGMENTS} segments")
         lengths = [_number(f"{at('lengths')}[{k}]", x) for k, x in enumerate(raw)]
-        if n is not None and len(lengths) != n:
-            raise ValueError(f"{at('lengths')}: {len(lengths)} lengths for {n} segments")
+        if own is not None and len(lengths) != own:
+            raise ValueError(f"{at('lengths')}: {len(lengths)} lengths for the description's segments = {own}")
+        counted = f"{len(lengths)} lengths"
     else:
+        n = own if own is not None else segments
         if n is None:
             raise ValueError(f"{whole}: give segments with length, or lengths")
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"{at('segments')}: expected an integer >= 1, got {n!r}")
+        if own is None and (problem := _count_problem(n)):  # the run's count, which sizes the robot here
+            raise ValueError(f"{whole}: {given}: {problem}")
         lengths = [_number(at('length'), data.get("length", 1.0))] * n
+        counted = f"segments = {n}"
     n = len(lengths)
     if segments is not None and n != segments:
-        raise ValueError(f"{at('segments')}: the description has {n} segments, the scenario {segments}")
+        raise ValueError(f"{whole}: {given} disagrees with the description's {counted}: the description sets N "
+                         f"(leave the count out, or give {n})")
     for k, x in enumerate(lengths):
         if x <= 0:
             raise ValueError(f"{at('lengths')}[{k}]: must be > 0, got {x:g}")

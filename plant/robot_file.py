@@ -15,9 +15,10 @@ from bus_config.node.files import read_text_limited
 from plant.robot import Robot, from_mapping
 
 
-def load(path: str | Path, segments: int | None = None) -> Robot:
+def load(path: str | Path, segments: int | None = None, segments_from: str | None = None) -> Robot:
     """A robot description from a file: TOML (``robots/NAME.toml``) or JSON (as a run directory keeps one);
-    ValueError naming the file and the field."""
+    ValueError naming the file and the field.  ``segments``: the run's count, if it was given, which the file
+    must match; ``segments_from``: who gave it, for the message (``--segments 5``)."""
     path = Path(path)
     try:
         text = read_text_limited(path, MAX_ROBOT_FILE_BYTES)  # a regular file, not too long, UTF-8
@@ -26,4 +27,4 @@ def load(path: str | Path, segments: int | None = None) -> Robot:
         raise ValueError(f"robot {path}: {exc}") from None
     if not isinstance(data, dict):
         raise ValueError(f"robot {path}: expected a table of keys")
-    return from_mapping(data, segments, f"robot {path}:")
+    return from_mapping(data, segments, f"robot {path}:", segments_from)

@@ -36,7 +36,7 @@ def validate_waypoints(points: Array, source: str = "waypoints") -> Array:
     big = np.abs(pts) > MAX_COORD  # far whatever the rest; and it keeps the norm below from overflowing
     far = np.flatnonzero(big.any(axis=1) | (np.linalg.norm(np.where(big, 0.0, pts), axis=1) > MAX_COORD))
     if len(far):
-        where = f"waypoint {far[0]}" if pts.shape[0] > 1 else "the point"
+        where = f"waypoint {far[0] + 1}" if pts.shape[0] > 1 else "the point"  # counted from 1, as a file's
         raise WaypointError(f"{source}: {where} lies farther than {MAX_COORD:g} cm from the base")
     if pts.shape[1] == 2:
         pts = np.hstack((pts, np.zeros((pts.shape[0], 1))))

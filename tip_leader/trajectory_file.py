@@ -30,31 +30,56 @@ def is_header_cell(cell: str) -> bool:
     return cell[:1].isalpha() or cell[:1] == "_"
 
 
+#: the headers a waypoint CSV may have: its columns are read in this order, whatever a header says
+HEADERS = (("x", "y"), ("x", "y", "z"))
+POINT_KEYS = ("x", "y", "z")  # the keys of a JSON point object
+
+
+def _header_problem(row: list[str]) -> str | None:
+    """What is wrong with a CSV header line (None: it is ``x,y`` or ``x,y,z``, any case, spaces allowed)."""
+    names = tuple(c.strip().lower() for c in row)
+    if names in HEADERS:
+        return None
+    shown = ",".join(row)[:40]
+    if len(names) > 1 and names[-1] == "" and names[:-1] in HEADERS:
+        return f"the header {shown!r} ends in a comma (an empty column): give x,y or x,y,z"
+    return f"the header must be x,y or x,y,z (the columns are read in that order), got {shown!r}"
+
+
 def _rows_from_csv(text: str, source: str) -> list[list[float]]:
     rows: list[list[float]] = []
-    header_allowed = True  # one header line, before any data (comments and blank lines may precede it)
+    width: int | None = None  # the header's columns, or the first row's
+    first = True  # the first line that is not blank or a comment: a header (not numbers) or the first row
     for lineno, row in enumerate(csv.reader(io.StringIO(text)), start=1):
         cells = [c.strip() for c in row]
         if not cells or all(c == "" for c in cells) or cells[0].startswith("#"):
             continue
         values = [_number_or_none(c) for c in cells]
+        if first and all(v is None for v in values) and any(map(is_header_cell, cells)):  # a header line
+            first = False
+            problem = _header_problem(row)
+            if problem:
+                raise WaypointError(f"{source}: line {lineno}: {problem}")
+            width = len(cells)
+            continue
+        first = False
         if None in values:
-            if not rows and header_allowed and all(map(is_header_cell, cells)):  # a header line such as "x,y,z"
-                header_allowed = False
-                continue
             raise WaypointError(f"{source}: line {lineno}: not a number in {row!r}")
-        rows.append(values)
-        if len(rows[-1]) not in (2, 3):
-            raise WaypointError(f"{source}: line {lineno}: expected 2 or 3 values, got {len(rows[-1])}")
-        if len(rows[-1]) != len(rows[0]):
-            raise WaypointError(f"{source}: line {lineno}: {len(rows[-1])} values where the first row has "
-                                f"{len(rows[0])}")
+        if len(values) not in (2, 3):
+            raise WaypointError(f"{source}: line {lineno}: expected 2 or 3 values, got {len(values)}")
+        if width is None:
+            width = len(values)
+        elif len(values) != width:
+            what = "the header names" if not rows else "the first row has"
+            raise WaypointError(f"{source}: line {lineno}: {len(values)} values where {what} {width}")
+        rows.append(values)  # type: ignore[arg-type]  # no None among them
         if len(rows) > MAX_WAYPOINTS:
             raise WaypointError(f"{source}: more than {MAX_WAYPOINTS} waypoints")
     return rows
 
 
 def _rows_from_json(text: str, source: str) -> list:
+    """The points of a JSON waypoint file; errors count the points from 1, as the CSV's count its lines."""
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -70,8 +95,12 @@ def _rows_from_json(text: str, source: str) -> list:
     if not isinstance(data, list):
         raise WaypointError(f"{source}: expected a list of [x, y] or [x, y, z] points")
     rows = []
-    for k, item in enumerate(data):
+    for k, item in enumerate(data, start=1):
         if isinstance(item, dict):
+            unknown = [key for key in item if key not in POINT_KEYS]
+            if unknown:
+                raise WaypointError(f"{source}: waypoint {k}: unknown key {str(unknown[0])[:40]!r} "
+                                    f"(allowed: {', '.join(POINT_KEYS)})")
             try:
                 item = [item["x"], item["y"], *([item["z"]] if "z" in item else [])]
             except KeyError as exc:
@@ -79,7 +108,7 @@ def _rows_from_json(text: str, source: str) -> list:
         if not isinstance(item, list) or len(item) not in (2, 3):
             raise WaypointError(f"{source}: waypoint {k}: expected 2 or 3 numbers")
         if rows and len(item) != len(rows[0]):
-            raise WaypointError(f"{source}: waypoint {k}: {len(item)} coordinates where waypoint 0 has "
+            raise WaypointError(f"{source}: waypoint {k}: {len(item)} coordinates where waypoint 1 has "
                                 f"{len(rows[0])}")
         if not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in item):
             raise WaypointError(f"{source}: waypoint {k}: coordinates must be numbers")
@@ -91,7 +120,7 @@ def _rows_from_json(text: str, source: str) -> list:
 
 
 def load_waypoints(path: str | Path) -> Array:
-    """Read waypoints from a ``.csv`` (x,y[,z] per line, optional header) or ``.json`` file."""
+    """Read waypoints from a ``.csv`` (x,y[,z] per line, optional header ``x,y`` or ``x,y,z``) or ``.json`` file."""
     path = Path(path)
     source = str(path)
     try:

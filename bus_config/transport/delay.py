@@ -20,11 +20,12 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from bus_config.defaults import MAX_DELAY
 from bus_config.node.proc import wake, wake_pipe
 
 Payload = bytes | bytearray | memoryview
 Send = Callable[[Payload], Any]
-MAX_DELAY = 3600.0  # s
+
 
 
 class Delayer:

@@ -336,6 +336,34 @@ def regulation_table(m: RegulationMap) -> str:
     return "\n".join(lines)
 
 
+def regulation_legend(m: RegulationMap) -> str:
+    """What the regulation tables' columns say (:func:`_regulation_fields`, with the map's criteria and robot)."""
+    c, r = m.criteria, m.robot
+    low, high = r.length_range
+    return "\n".join((
+        "Each share is of the grid's runs over the axes a table does not name (realisation: how each agent realises "
+        "the law on the PCC plant; kinematic: the paper's plant):",
+        "- success: arrived, within and faithful, and not diverged (success by an axis: the same, by its value)",
+        f"- arrived: the tip entered the gamma ball ({c.gamma:g} cm) within {c.reach_factor:g} times eq. 37's dwell "
+        "T = ln(|E0| / gamma) / K and was inside it at the end",
+        f"- within: every bend |a| <= {r.bend_max:.3g} rad and every length in {low:g} to {high:g} cm, all the run "
+        "long (kinematic: the bends and lengths its chords imply)",
+        f"- faithful: |E| stayed within 1 +- {c.fidelity:g} of Euler's |E0| |1 - K dt|^k (eq. 24 stepped) until "
+        "the ball",
+        f"- diverged: a length or |E| beyond {PccSettings.blowup:g} cm, or not finite (the run stops there)",
+    ))
+
+
+def tracking_legend(m: TrackingMap) -> str:
+    """What the tracking tables' columns say (:func:`_tracking_fields`)."""
+    return "\n".join((
+        "reached: waypoints reached; RMSE %: the path RMSE, % of the robot's length (-: not every waypoint "
+        "reached); largest bend (rad) and lengths (cm): the extremes of the run;",
+        f"success: every waypoint reached, within the robot's description, not diverged, and RMSE % at most "
+        f"{m.criteria.rmse_pct:g}",
+    ))
+
+
 def tracking_table(m: TrackingMap) -> str:
     """One row per run of the grid (Markdown)."""
     lines = [f"{m.trajectory}, N = {m.segments}, {m.waypoints} waypoints, robot: |a| <= {m.robot.bend_max:.3g} rad, "
@@ -527,9 +555,14 @@ def run(args: argparse.Namespace) -> int:
                               max_ticks=6000)
         print("\nThe same, N = 5, the robot held at its description's limits by stops (clamps):\n")
         print(regulation_table(held))
+    print()
+    print(regulation_legend(reg), flush=True)
     for t in tracks:
         print()
         print(tracking_table(t), flush=True)
+    if tracks:
+        print()
+        print(tracking_legend(tracks[0]), flush=True)
     if args.table:
         print()
         print(results_table(results_rows()))

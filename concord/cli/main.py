@@ -9,23 +9,29 @@ import shutil
 import sys
 import tempfile
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from bus_config.defaults import (
     CMD_TIMEOUT,
+    CONTROLLER,
     CONTROLLERS,
     EXIT_BAD_INPUT,
     EXIT_BROKEN_PIPE,
     EXIT_NOT_CONVERGED,
     EXIT_OK,
     EXIT_RUN_FAILED,
+    FAULT_CMD_TIMEOUT,
     GAIN_MARGIN,
     LINK,
     LINKS,
     MAX_RT_PRIORITY,
     PEER_MAX_SEGMENTS,
+    PLANT,
     PLANTS,
     REALISATIONS,
+    REALISE,
+    REPAIR,
     REPAIRS,
     ROBOT,
     RT_PRIORITY,
@@ -33,6 +39,7 @@ from bus_config.defaults import (
     SHAPE,
     STALE,
     START_TIMEOUT,
+    TARGET,
     param_problem,
 )
 from bus_config.node.files import in_use, keep_earlier
@@ -55,6 +62,7 @@ from concord.config import (
     RunConfig,
     check_distributed,
     distributed_segments_problem,
+    is_auto,
     load_scenario,
     make_config,
 )
@@ -68,6 +76,12 @@ MAX_BISECTION_STEPS = 12  # --delay-margin --steps: 12 halvings take the bracket
 BENCH_RATE = 500.0  # Hz: bench realtime's plant rate, bench wake's periods per s
 BENCH_DURATION = 60.0  # s: a bench realtime or wake run, a bench loop --ceiling trial
 BENCH_QUICK_DURATION = 5.0  # s: the same with --quick
+
+
+#: what a fault suite's runs take that ``concord up``'s do not (concord/faults/suite.py run_suite)
+SUITE_TIMEOUT = (f"Every run's command timeout is {FAULT_CMD_TIMEOUT:g} s, not concord up's {CMD_TIMEOUT:g} s "
+                 "(--cmd-timeout's default), so that a stopped or frozen agent is held still and detected sooner")
+SUITE_FOOTER = SUITE_TIMEOUT[0].lower() + SUITE_TIMEOUT[1:]  # under the suite's table and its legend
 
 
 class UsageError(Exception):
@@ -106,29 +120,51 @@ def _gain(text: str) -> float | str:
     return "auto" if text.strip().lower() == "auto" else _float(text)
 
 
+def default_text(value: object) -> str:
+    """``(default X)`` of a flag's help, from its value in bus_config/defaults.py (a point as ``X Y Z``)."""
+    if isinstance(value, (tuple, list)):
+        shown = " ".join(f"{c:g}" for c in value)
+    elif isinstance(value, float):
+        shown = f"{value:g}"
+    else:
+        shown = str(value)
+    return f"(default {shown})"
+
+
+def _param_default(name: str) -> str:
+    return default_text(RUN_PARAMS[name].default)
+
+
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", nargs="?", help="scenario TOML file")
-    p.add_argument("--segments", type=int, help="number of segments N")
-    p.add_argument("--segment-length", type=_float, dest="segment_length", help="arc length of each segment, cm")
-    p.add_argument("--init-bend", type=_float, dest="init_bend", help="initial bend of each arc, rad")
-    p.add_argument("--gain", type=_gain, help=f"tip gain K, 1/s, or auto: {GAIN_MARGIN:g} of the largest K that keeps "
-                   "every chord inside the robot description's length limits (concord gains)")
-    p.add_argument("--gamma", type=_float, help="waypoint switching radius, cm")
-    p.add_argument("--dt", type=_float, help="time step, s")
-    p.add_argument("--duration", type=_float, help="simulated time, s")
-    p.add_argument("--target", type=_float, nargs="+", metavar="X", help="point target: X Y [Z], cm")
-    p.add_argument("--trajectory", help="asu, or a .csv/.json waypoint file")
-    p.add_argument("--spacing", type=_float, help="waypoint spacing of built-in trajectories, cm")
+    p.add_argument("scenario", nargs="?", help="scenario TOML file (its keys stand in for the defaults below)")
+    p.add_argument("--segments", type=int, help=f"number of segments N {_param_default('segments')}")
+    p.add_argument("--segment-length", type=_float, dest="segment_length",
+                   help=f"arc length of each segment, cm {_param_default('segment_length')}")
+    p.add_argument("--init-bend", type=_float, dest="init_bend",
+                   help=f"initial bend of each arc, rad {_param_default('init_bend')}")
+    p.add_argument("--gain", type=_gain, help=f"tip gain K, 1/s {_param_default('gain')}, or auto: {GAIN_MARGIN:g} of "
+                   "the largest K that keeps every chord inside the robot description's length limits (concord gains)")
+    p.add_argument("--gamma", type=_float, help=f"waypoint switching radius, cm {_param_default('gamma')}")
+    p.add_argument("--dt", type=_float, help=f"time step, s {_param_default('dt')}")
+    p.add_argument("--duration", type=_float, help=f"simulated time, s {_param_default('duration')}")
+    p.add_argument("--target", type=_float, nargs="+", metavar="X",
+                   help=f"point target: X Y [Z], cm {default_text(TARGET)}")
+    p.add_argument("--trajectory", help="asu, or a .csv/.json waypoint file (instead of --target)")
+    p.add_argument("--spacing", type=_float,
+                   help=f"waypoint spacing of built-in trajectories, cm {_param_default('spacing')}")
     p.add_argument("--integrator", choices=RUN_PARAMS["integrator"].choices,
-                   help="euler (default, as the paper) or rk4")
+                   help=f"euler (as the paper) or rk4 {_param_default('integrator')}")
     p.add_argument("--shape", choices=RUN_PARAMS["shape"].choices,
-                   help="free: the paper's law; continuous: tangent continuity through each segment's null space")
-    p.add_argument("--shape-gain", type=_float, dest="shape_gain", help="k_s of shape continuity, 1/s")
+                   help="free: the paper's law; continuous: tangent continuity through each segment's null space "
+                        f"{_param_default('shape')}")
+    p.add_argument("--shape-gain", type=_float, dest="shape_gain",
+                   help=f"k_s of shape continuity, 1/s {_param_default('shape_gain')}")
     p.add_argument("--plant", choices=PLANTS,
-                   help="kinematic (the paper's plant, default) or pcc (a PCC robot: two rates per arc, planar)")
+                   help=f"kinematic: the paper's plant; pcc: a PCC robot, two rates per arc, planar "
+                        f"{default_text(PLANT)}")
     p.add_argument("--realise", choices=REALISATIONS,
-                   help="--plant pcc: the frame rate relayed within the tick (exact, default), a tick late, or "
-                        "ignored (naive: it diverges)")
+                   help="--plant pcc: exact, the frame rate relayed within the tick; late, a tick late; naive, "
+                        f"ignored (it diverges) {default_text(REALISE)}")
     p.add_argument("--robot-file", type=path_arg, metavar="FILE",
                    help="a robot description (robots/NAME.toml): lengths, length and bend limits, base clamp")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line last")
@@ -152,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("sim", help="in-process simulation, no bus")
     _add_run_flags(sim)
     sim.add_argument("--controller", choices=CONTROLLERS,
-                     help="consensus (eq. 3-5, default) or the centralized minimum-norm baseline")
+                     help=f"consensus (eq. 3-5) or centralized, the minimum-norm baseline {default_text(CONTROLLER)}")
     sim.add_argument("--out", type=path_arg, help="write the run's series (series.npz, summary.json) to this directory")
     sim.add_argument("--record", type=path_arg, metavar="PATH",
                      help="write the run's bus traffic to this MCAP file (the channels of 'concord up')")
@@ -160,12 +196,14 @@ def build_parser() -> argparse.ArgumentParser:
     up = sub.add_parser("up", help="plant + N agents + leader, each its own OS process, over Zenoh")
     _add_run_flags(up)
     up.add_argument("--mode", choices=RUN_PARAMS["mode"].choices,
-                    help="lockstep (default): each tick waits for every command; realtime: the plant on its period")
-    up.add_argument("--rate", type=_float, help="realtime: plant rate, Hz")
-    up.add_argument("--time-scale", type=_float, dest="time_scale", help="realtime: simulated s per wall s")
+                    help="lockstep: each tick waits for every command; realtime: the plant on its period "
+                         f"{_param_default('mode')}")
+    up.add_argument("--rate", type=_float, help=f"realtime: plant rate, Hz {_param_default('rate')}")
+    up.add_argument("--time-scale", type=_float, dest="time_scale",
+                    help=f"realtime: simulated s per wall s {_param_default('time_scale')}")
     up.add_argument("--run-dir", type=path_arg,
                     help="where logs, PIDs and results go (default runs/<name>-<time>-<pid>)")
-    up.add_argument("--robot", default=ROBOT, help="robot name: keys are concord/<robot>/...")
+    up.add_argument("--robot", default=ROBOT, help=f"robot name: keys are concord/<robot>/... {default_text(ROBOT)}")
     up.add_argument("--cmd-timeout", type=_float, default=None,
                     help=f"lockstep: hold an agent still after this many wall s of silence (default {CMD_TIMEOUT:g})")
     up.add_argument("--start-timeout", type=_float, default=None,
@@ -182,14 +220,17 @@ def build_parser() -> argparse.ArgumentParser:
                          "restart:leader@6s, term:recorder@4s; times are sim s, or wall s with w (+2sw) "
                          "(repeatable; docs/design.md, Faults)")
     up.add_argument("--repair", choices=REPAIRS,
-                    help="bridge: the two neighbours of a dead segment sum over each other")
+                    help=f"bridge: the two neighbours of a dead segment sum over each other; none: the chain "
+                         f"may split there, each part reaching consensus within itself {default_text(REPAIR)}")
     up.add_argument("--record", type=path_arg, metavar="PATH",
                     help="MCAP file the recorder writes (default <run-dir>/run.mcap)")
     up.add_argument("--no-record", action="store_true", dest="no_record", help="run without the recorder")
     up.add_argument("--rerun", metavar="TARGET",
-                    help="stream live to Rerun: spawn (a viewer here), serve[:PORT] (a web viewer served from this "
-                         "machine until Ctrl-C, for a headless one; on every interface, unauthenticated: Rerun's "
-                         "servers take no address), save:PATH or rerun+http://HOST:PORT/proxy")
+                    help="stream live to Rerun: spawn (a viewer here), serve[:WEB[:GRPC]] (a web viewer served from "
+                         "this machine until Ctrl-C, for a headless one: its page on port WEB reads the run from "
+                         "port GRPC, free ones unless given; on every interface, unauthenticated: Rerun's servers "
+                         "take no address; from another machine, an ssh tunnel of both ports, which the run prints), "
+                         "save:PATH or rerun+http://HOST:PORT/proxy")
     up.add_argument("--topology", choices=("peer", "router"),
                     help=f"peer: the plant listens, every process a zenoh peer; router: a router process, every "
                          f"process its client (default: peer up to {PEER_MAX_SEGMENTS} segments, router above)")
@@ -198,8 +239,10 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--secure", action="store_true",
                     help="router with authentication and access control, every process its own identity "
                          "(fresh credentials in <run-dir>/creds unless --creds; docs/secure.md)")
-    up.add_argument("--creds", type=path_arg, metavar="DIR", help="secure: use this 'concord creds' directory")
-    up.add_argument("--tls", action="store_true", help="secure: TLS links (a CA and router certificate, openssl)")
+    up.add_argument("--creds", type=path_arg, metavar="DIR",
+                    help="use this 'concord creds' directory (implies --secure)")
+    up.add_argument("--tls", action="store_true",
+                    help="TLS links: a CA and router certificate, openssl (implies --secure)")
 
     gains = sub.add_parser("gains", help="the largest gain whose chords stay inside the robot's length limits")
     _add_run_flags(gains)
@@ -207,7 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_domain_arguments(sub.add_parser("domain", help="where the law works on the PCC plant: maps and tables"))
 
-    faults = sub.add_parser("faults", help="run a suite of fault-injection scenarios and tabulate them")
+    faults = sub.add_parser("faults", help="run a suite of fault-injection scenarios and tabulate them",
+                            description=f"Run each scenario of a suite as 'concord up' does, with its [[faults]], "
+                                        f"and tabulate them. {SUITE_TIMEOUT}.")
     faults.add_argument("suite", nargs="?", help="a scenario TOML with [[faults]], or a directory of them")
     faults.add_argument("--delay-margin", action="store_true",
                         help="instead: bisect the uniform agent delay where convergence is lost (realtime)")
@@ -302,6 +347,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     if args.scenario:
         scenario, base = load_scenario(args.scenario)
     args.scenario_keys = sorted(scenario or {})
+    args.scenario_values = dict(scenario or {})
     overrides = _overrides(args)
     try:
         cfg = make_config(scenario, overrides, base)
@@ -310,8 +356,12 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
             raise ConfigError(f"scenario {args.scenario}: {exc}") from None
         raise
     _note_settings_of_the_other_mode(args, cfg.mode)
-    for line in plant_notes(cfg.plant, given=_given(args, ("realise", "shape", "shape_gain", "gain")), shape=cfg.shape):
+    given = _given(args, ("realise", "shape", "shape_gain", "gain"))
+    for line in plant_notes(cfg.plant, given=given, shape=cfg.shape, named={n: _named(args, n) for n in given}):
         print(f"concord: note: {line}", file=sys.stderr)
+    if is_auto(given.get("gain")) and cfg.bend_limit is not None and getattr(args, "command", None) != "gains":
+        auto = "--gain auto" if args.gain is not None else _named(args, "gain")
+        print(f"concord: note: {bend_note(cfg.plant, cfg.bend_limit, auto)}", file=sys.stderr)
     if not math.isclose(cfg.ticks * cfg.dt, cfg.duration, rel_tol=1e-9):
         print(f"concord: note: duration {cfg.duration:g} s is {cfg.duration / cfg.dt:.4g} steps of {cfg.dt:g} s; "
               f"the run takes {cfg.ticks} ({cfg.ticks * cfg.dt:g} s)", file=sys.stderr)
@@ -410,6 +460,11 @@ def _run_lines(summary: dict) -> list[str]:
                      f" by {change.get('sender') or 'an unnamed sender'}: {len(change['waypoints'])} "
                      f"waypoint(s), to ({', '.join(f'{c:g}' for c in last)}); the error above is to the target in "
                      "force at the end")
+    gone = summary.get("leader_gone")
+    if gone:
+        held = f" ({ticks - gone['tick']} ticks)" if isinstance(ticks, int) and ticks >= gone["tick"] else ""
+        lines.append(f"no leader from sim {gone['sim_time']:.2f} s to the end (leader_lost, no leader_back): the "
+                     f"plant held the robot still from there{held}, for want of the leader's term")
     outcomes = summary.get("fault_outcomes") or []
     fired = [f for f in summary.get("faults") or [] if f.get("phase") == "start"]
     if fired and not outcomes:  # no outcome to give (a summary read back from an earlier version, say)
@@ -437,6 +492,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from concord.sim.vectorised import simulate
 
     cfg, base = config_from_args(args)
+    if args.record and cfg.controller != "consensus":
+        raise ConfigError("--record: a recording is the bus traffic of the distributed protocol, and the "
+                          "centralized baseline has no bus; record a consensus run (or give --out)")
     waypoints = cfg.waypoints(base)
     if cfg.faults:
         from concord.faults.inject import parse_faults
@@ -445,16 +503,22 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print(f"concord: note: sim injects no faults ({len(cfg.faults)} in the scenario); "
               "'concord up' and 'concord faults' do", file=sys.stderr)
     if args.out:
+        from concord.launch.launcher import holds_a_run
+
+        if holds_a_run(Path(args.out)):  # its report would be of this sim's series, not of the run's recording
+            raise ConfigError(f"--out: {args.out} holds a 'concord up' run (its pids.json or plant_result.json); "
+                              "give a directory of its own")
         if cfg.segments * (cfg.ticks + 1) > MAX_SERIES_SEGMENT_TICKS:
             raise ConfigError(f"--out: {cfg.segments} segments x {cfg.ticks + 1} ticks of chords is more than "
                               f"{MAX_SERIES_SEGMENT_TICKS:.0e} (the series keeps every tick); shorten the run")
         writable_dir("--out", Path(args.out))
     keep_chords = bool(args.out)  # only series.npz needs every tick's chords
     result = None
+    named = {"shape": _named(args, "shape"), **{n: _named(args, n) for n in _given(args, ("shape_gain",))}}
+    for line in baseline_notes(cfg.controller, cfg.shape, named):  # once the input is checked: a refusal is one line
+        print(f"concord: note: {line}", file=sys.stderr)
+        cfg = replace(cfg, shape="free")  # as it runs (concord.sim.vectorised): the summary's shape says so
     if args.record:
-        if cfg.controller != "consensus":
-            raise ConfigError("--record: a recording is the bus traffic of the distributed protocol, and the "
-                              "centralized baseline has no bus; record a consensus run (or give --out)")
         from concord.sim.loopback import LoopbackRun
 
         writable_file("--record", args.record)
@@ -487,8 +551,21 @@ MODE_FLAGS = {"lockstep": ("cmd_timeout",), "realtime": ("rate", "time_scale", "
 
 def _given(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, object]:
     """The flags among ``names`` given on the command line, and those keys of the scenario file (by value)."""
-    keys = getattr(args, "scenario_keys", [])
-    return {n: getattr(args, n, None) for n in names if getattr(args, n, None) is not None or n in keys}
+    keys, values = getattr(args, "scenario_keys", []), getattr(args, "scenario_values", {})
+    return {n: values.get(n) if getattr(args, n, None) is None else getattr(args, n)
+            for n in names if getattr(args, n, None) is not None or n in keys}
+
+
+def _named(args: argparse.Namespace, name: str) -> str:
+    """How a note names a setting by where it came from: its flag (``--shape``), the scenario's key with its
+    value and file (``shape = "free" (s.toml)``), or the default (``shape continuous (the default)``)."""
+    if getattr(args, name, None) is not None:
+        return "--" + name.replace("_", "-")
+    values = getattr(args, "scenario_values", {})
+    if name in values:
+        value = values[name]
+        return f"{name} = {chr(34) + value + chr(34) if isinstance(value, str) else value} ({args.scenario})"
+    return f"{name} {RUN_PARAMS[name].default} (the default)"
 
 
 #: what the gain bound is on a PCC plant (concord/analysis/gains.py bounds the paper's plant's chords)
@@ -496,23 +573,47 @@ PCC_CHORD_BOUND = ("the chords, not the arcs: a PCC robot's arcs are longer than
                    "so they may still reach their length stops")
 
 
-def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE) -> list[str]:
+def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE,
+                named: dict[str, str] | None = None) -> list[str]:
     """What the run's plant makes of the settings given: the paper's plant realises nothing; a PCC robot's arcs
     are tangent by their kinematics (no null-space turn), and ``--gain auto`` bounds their chords, which are
-    shorter than the arcs (``L = c / sinc(a / 2)``), so its arcs may still reach their stops."""
+    shorter than the arcs (``L = c / sinc(a / 2)``), so its arcs may still reach their stops.  ``named``: how to
+    name each setting given (:func:`_named`: a scenario's key by its file), its flag when not there."""
+    def name(key: str) -> str:
+        return (named or {}).get(key) or "--" + key.replace("_", "-")
+
     notes = []
     if plant != "pcc" and "realise" in given:
-        notes.append("--realise only applies on the PCC plant (--plant pcc); the paper's plant takes the law as it is")
+        notes.append(f"{name('realise')} only applies on the PCC plant (--plant pcc); the paper's plant takes the law "
+                     "as it is")
     if plant != "pcc" and shape == "free" and "shape_gain" in given:
-        notes.append("--shape-gain only applies with --shape continuous; this run's shapes are free")
+        notes.append(f"{name('shape_gain')} only applies with --shape continuous; this run's shapes are free")
     if plant == "pcc":
-        shape = [f"--{n.replace('_', '-')}" for n in ("shape", "shape_gain") if n in given]
-        if shape:
-            notes.append(f"{' and '.join(shape)}: a PCC robot's arcs are joined tangentially by their kinematics, "
+        shapes = [name(n) for n in ("shape", "shape_gain") if n in given]
+        if shapes:
+            notes.append(f"{' and '.join(shapes)}: a PCC robot's arcs are joined tangentially by their kinematics, "
                          "so its agents add no null-space turn")
-        if given.get("gain") == "auto":
-            notes.append(f"--gain auto bounds {PCC_CHORD_BOUND}")
+        if is_auto(given.get("gain")):
+            auto = "--gain auto" if name("gain") == "--gain" else name("gain")
+            notes.append(f"{auto} bounds {PCC_CHORD_BOUND}")
     return notes
+
+
+def bend_note(plant: str, bend_limit: float, what: str) -> str:
+    """The gain bound (concord/analysis/gains.py) keeps the chords' lengths inside their limits, not the bends."""
+    then = (f"its arcs may still reach their bend stops (bend_limit {bend_limit:g} rad)" if plant == "pcc" else
+            f"the run may still break bend_limit {bend_limit:g} rad")
+    return f"{what} keeps the chords' lengths in, not the bends: {then}"
+
+
+def baseline_notes(controller: str, shape: str, named: dict[str, str]) -> list[str]:
+    """What the centralized baseline makes of the shape settings: nothing (it has no null-space term), so a
+    continuous shape, given or the default, runs free.  ``named``: how to name the shape and, if given, the shape
+    gain (:func:`_named`)."""
+    if controller != "centralized" or shape != "continuous":
+        return []
+    return [f"{' and '.join(named[n] for n in ('shape', 'shape_gain') if n in named)}: the centralized baseline has "
+            "no shape continuity; the run is free"]
 
 
 def _note_settings_of_the_other_mode(args: argparse.Namespace, mode: str) -> None:
@@ -552,6 +653,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         claim_run_dir,
         default_run_dir,
         default_topology,
+        exit_text,
         holds_a_run,
     )
 
@@ -672,14 +774,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     for miss in summary.get("faults_not_fired") or []:
         print(f"concord: warning: fault {miss['spec']} ({miss['phase']}) did not happen: {miss['reason']}",
               file=sys.stderr)
-    for fault in summary.get("faults") or []:
-        if fault.get("target") == "recorder" and fault.get("action") in ("kill", "term") \
-                and fault.get("phase") == "start":
-            print(f"concord: note: fault {fault['spec']} ended the recorder at sim {fault['sim_time']:.2f} s: "
-                  "the recording ends there", file=sys.stderr)
     for name, child_code in (failed_children(summary) if code == 0 else {}).items():
         how = ("did not leave after SIGTERM and was killed" if name in (summary.get("killed_after_grace") or [])
-               else f"exited with code {child_code} (not by an injected fault)")
+               else f"ended ({exit_text(child_code)}), not by an injected fault")
         print(f"concord: warning: {name} {how}; see {run_dir}/logs/{name}.log", file=sys.stderr)
     if summary.get("recording_error"):
         print(f"concord: error: the recording stopped early: cannot write {summary['recording_error']}; "
@@ -742,14 +839,25 @@ def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None) -> 
     return steps
 
 
+def suite_table(result: dict) -> str:
+    """The suite's table (concord/faults/suite.py ``format_suite``), with the runs' command timeout said under its
+    legend (the runs' directory, when named, stays last)."""
+    from concord.faults.suite import format_suite
+
+    lines = format_suite(result).split("\n")
+    legend = next((k for k, line in enumerate(lines) if line.startswith("detect ms:")), len(lines) - 1)
+    lines.insert(legend + 1, SUITE_FOOTER)
+    return "\n".join(lines)
+
+
 def cmd_faults(args: argparse.Namespace) -> int:
-    from concord.faults.suite import SuiteInterruptedError, format_suite
+    from concord.faults.suite import SuiteInterruptedError
 
     try:
         return _run_faults(args)
     except SuiteInterruptedError as exc:  # the first Ctrl-C ends the whole suite, not just its current run
         if exc.partial is not None:
-            print(format_suite(exc.partial), flush=True)
+            print(suite_table(exc.partial), flush=True)
             if args.json:  # a script reading the last line gets the runs so far too
                 print(strict_json({**exc.partial, "interrupted": True}), flush=True)
         print(f"concord: faults: {exc}; the runs so far are above", file=sys.stderr)
@@ -757,7 +865,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def _run_faults(args: argparse.Namespace) -> int:
-    from concord.faults.suite import delay_margin, format_delay_margin, format_suite, run_suite
+    from concord.faults.suite import delay_margin, format_delay_margin, run_suite
 
     if args.steps is not None and not (args.delay_margin and 0 <= args.steps <= MAX_BISECTION_STEPS):
         raise ConfigError(f"--steps: only with --delay-margin, and between 0 and {MAX_BISECTION_STEPS}")
@@ -781,7 +889,7 @@ def _run_faults(args: argparse.Namespace) -> int:
               "without a fault", file=sys.stderr)
     result = run_suite(Path(args.suite), writable_dir("--run-root", Path(args.run_root)) if args.run_root else None,
                        suite)
-    print(format_suite(result), flush=True)
+    print(suite_table(result), flush=True)
     if args.json:
         print(strict_json(result))
     return EXIT_OK if all(r.get("converged") for r in result["runs"]) else EXIT_NOT_CONVERGED
@@ -797,7 +905,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
     try:
-        series = _read_report_input(Path(args.run), read_series)
+        series, source, why = _read_report_input(Path(args.run), read_series)
         paths = _write_beside(writable_dir("--out", out), lambda partial: write_figures(series, partial))
     except ConfigError:
         raise
@@ -807,6 +915,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     except (OSError, ValueError, KeyError, BadZipFile) as exc:  # not a run, a damaged series.npz, a bad --out
         print(f"concord: error: {args.run}: cannot make the report: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if source != Path(args.run):  # a run directory's file (a file named is the one read)
+        print(f"concord: report of {source}{why}", file=sys.stderr)  # after the figures: a failure is one line
     for path in paths:
         print(path)
     return EXIT_OK
@@ -829,8 +939,9 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
         shutil.rmtree(partial, ignore_errors=True)
 
 
-def _read_report_input(path: Path, read_series):  # -> concord.series.Series
-    """A run's Series from an MCAP file, a run directory's series.npz, or a run directory's run.mcap."""
+def _read_report_input(path: Path, read_series) -> tuple[object, Path, str]:
+    """A run's Series (concord.series.Series) from an MCAP file, a run directory's series.npz, or a run
+    directory's run.mcap; with the file it read and, for a directory that holds both, why that one."""
     if not path.exists():
         raise ConfigError(f"{path}: no such file or directory")
     if path.is_dir():  # a run directory: its series.npz or its run.mcap, each of which must be a file
@@ -840,15 +951,23 @@ def _read_report_input(path: Path, read_series):  # -> concord.series.Series
     elif kind_of(path) is not None:
         raise ConfigError(f"{path}: is {kind_of(path)}, not an MCAP file")
     if path.is_file() and is_mcap(path):
-        return _series_of_mcap(path)
+        return _series_of_mcap(path), path, ""
     if path.is_file() and path.suffix != ".npz":
         raise ConfigError(f"{path}: not an MCAP file (give RUN.mcap, a run directory or its series.npz)")
-    if path.is_dir() and not (path / "series.npz").exists():
-        if (path / "run.mcap").exists():
-            return _series_of_mcap(path / "run.mcap")
+    if path.is_file():
+        return read_series(path), path, ""
+    series, mcap = path / "series.npz", path / "run.mcap"
+    if not series.exists() and not mcap.exists():
         raise ConfigError(f"{path}: holds neither series.npz ('concord sim --out') nor run.mcap ('concord up'); "
                           "give the MCAP file itself if the run was recorded elsewhere")
-    return read_series(path)
+    chosen, why = (series if series.exists() else mcap), ""
+    if series.exists() and mcap.exists():  # two runs, perhaps (a sim's --out beside an earlier recording)
+        chosen = mcap if mcap.stat().st_mtime > series.stat().st_mtime else series
+        other = series if chosen == mcap else mcap
+        why = f": {path} holds both series.npz and run.mcap, and this is the newer (give {other} for the other)"
+    if chosen == mcap:
+        return _series_of_mcap(mcap), mcap, why
+    return read_series(series), series, why
 
 
 def _series_of_mcap(path: Path):  # -> concord.series.Series
@@ -1130,6 +1249,8 @@ def cmd_gains(args: argparse.Namespace) -> int:
     if cfg.plant == "pcc":
         print(f"concord: note: this gain bound keeps in {PCC_CHORD_BOUND}", file=sys.stderr)
     bound = gain_limits(cfg, base)
+    if cfg.bend_limit is not None:  # after the bound: a run it refuses is one line
+        print(f"concord: note: {bend_note(cfg.plant, cfg.bend_limit, 'this gain bound')}", file=sys.stderr)
     out = {"gain_bound": bound.gain, "auto_gain": None if bound.gain is None else GAIN_MARGIN * bound.gain,
            "binding": bound.binding, "dwells": bound.dwells, "segments": cfg.segments,
            "length_limits": cfg.length_limits, "waypoints": len(cfg.waypoints(base)), "duration": cfg.duration}

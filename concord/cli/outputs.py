@@ -33,14 +33,14 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
     from recorder import rerun_save_path, rerun_serves
 
     if rerun_serves(target):
-        web_port(flag, target)
+        serve_ports(flag, target)
         return None
     if target == "spawn":
         check_display(f"{flag} spawn")
         return None
     if target != "spawn" and not target.startswith(("save:", *RERUN_URL_SCHEMES)) \
             and not target.endswith(".rrd"):
-        raise ConfigError(f"{flag}: {target!r}: use spawn, serve[:PORT], save:PATH or rerun+http://HOST:PORT/proxy")
+        raise ConfigError(f"{flag}: {target!r}: use spawn, serve[:WEB[:GRPC]], save:PATH or rerun+http://HOST:PORT/proxy")
     path = rerun_save_path(target)
     if path is not None:
         if not path:
@@ -59,24 +59,40 @@ def check_display(flag: str, env: Mapping[str, str] | None = None, platform: str
     env = os.environ if env is None else env
     if (platform or sys.platform).startswith("linux") and not (env.get("DISPLAY") or env.get("WAYLAND_DISPLAY")
                                                                or env.get("WAYLAND_SOCKET")):
-        raise ConfigError(f"{flag}: no display here (DISPLAY and WAYLAND_DISPLAY are unset); serve a web viewer "
-                          "(up --rerun serve) or save a file (up --rerun save:PATH, replay --save)")
+        instead = ("serve a web viewer (--rerun serve) or save a file (--rerun save:PATH)" if flag.startswith("--rerun")
+                   else "write a file instead (--save FILE.rrd, or no flag: RUN.rrd beside the MCAP) and open it "
+                        "with rerun where there is a display")
+        raise ConfigError(f"{flag}: no display here (DISPLAY and WAYLAND_DISPLAY are unset); {instead}")
 
 
-def web_port(flag: str, target: str) -> int | None:
-    """``serve`` (None: a free port) or ``serve:PORT``, the web viewer's port, which must be free now."""
+def serve_ports(flag: str, target: str) -> tuple[int | None, int | None]:
+    """``serve``, ``serve:WEB`` or ``serve:WEB:GRPC``: the web viewer's port and the port its page reads the run
+    from (Rerun's gRPC server), None for one to pick; each given port must be free now."""
     if target == "serve":
-        return None
-    text = target.removeprefix("serve:")
-    if not text.isdigit() or not 1 <= int(text) <= 65535:
-        raise ConfigError(f"{flag}: {target!r}: serve:PORT takes a port 1-65535")
-    port = int(text)
-    with socket.socket() as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError as exc:
-            raise ConfigError(f"{flag}: port {port} is taken ({exc.strerror or exc}); give another") from None
-    return port
+        return None, None
+    parts = target.removeprefix("serve:").split(":")
+    if len(parts) > 2 or not all(p.isdigit() and 1 <= int(p) <= 65535 for p in parts):
+        raise ConfigError(f"{flag}: {target!r}: serve:WEB[:GRPC] takes ports 1-65535 (the web page's, then the "
+                          "data's)")
+    ports = [int(p) for p in parts]
+    if len(ports) == 2 and ports[0] == ports[1]:
+        raise ConfigError(f"{flag}: {target!r}: the web page and the data need two different ports")
+    for port in ports:
+        with socket.socket() as s:
+            try:
+                s.bind(("0.0.0.0", port))
+            except OSError as exc:
+                raise ConfigError(f"{flag}: port {port} is taken ({exc.strerror or exc}); give another") from None
+    return ports[0], ports[1] if len(ports) == 2 else None
+
+
+def tunnel_line(web: int, grpc: int, host: str | None = None) -> str:
+    """How a browser on another machine reaches a served viewer: its page reads the run from 127.0.0.1 (and
+    Rerun's data server takes requests of local pages only), so both ports go through one ssh tunnel."""
+    host = host or socket.gethostname()
+    return (f"from another machine: ssh -L {web}:127.0.0.1:{web} -L {grpc}:127.0.0.1:{grpc} {host}, then open "
+            f"that URL there (the page on port {web} reads the run from port {grpc}; --rerun serve:{web}:{grpc} "
+            "serves the next run on the same ports)")
 
 
 def check_answers(flag: str, url: str) -> None:

@@ -9,9 +9,10 @@ the first tip, the duration since the fault began)::
     delay:seg3=50ms@5s+10s   hold back every outgoing message of that process 50 ms, for 10 s
     restart:seg3@9s          start the process again (killing it first if it still runs)
 
-Targets are ``segN``, ``leader``, ``plant`` and ``recorder``.  Delays are injected in
-the process's own bus layer (``bus_config.transport.bus.Bus.set_delay``), signalled with SIGUSR1
-and a file ``<fault dir>/<name>.delay``; a process with no delay set pays nothing.
+Times, durations and amounts are finite numbers such as ``5``, ``2.5`` or ``1e3``; a delay's amount is
+above 0 and below ``MAX_DELAY`` (what a process takes).  Targets are ``segN``, ``leader``, ``plant`` and
+``recorder``.  Delays are injected in the process's own bus layer (``bus_config.transport.bus.Bus.set_delay``),
+signalled with SIGUSR1 and a file ``<fault dir>/<name>.delay``; a process with no delay set pays nothing.
 """
 
 from __future__ import annotations
@@ -25,13 +26,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from bus_config.defaults import MAX_DELAY
 from bus_config.node.files import write_atomically
 from concord.config import ConfigError
+from concord.config import _brief as brief  # a part of a spec, in at most 40 characters
 
 ACTIONS = ("kill", "term", "stop", "delay", "restart")
-_TIME = r"(\d+(?:\.\d+)?)(ms|s)(w)?"
+_NUMBER = r"\d+(?:\.\d+)?(?:[eE][+-]?\d+)?"  # 5, 2.5 or 1e3: never negative, so no sign
+_TIME = rf"({_NUMBER})(ms|s)(w)?"
 _SPEC = re.compile(
-    rf"^(?P<action>[a-z]+):(?P<target>[a-z]+\d*)(?:=(?P<amount>\d+(?:\.\d+)?)(?P<unit>ms|s))?"
+    rf"^(?P<action>[a-z]+):(?P<target>[a-z]+\d*)(?:=(?P<amount>{_NUMBER})(?P<unit>ms|s))?"
     rf"@(?P<at>{_TIME})(?:\+(?P<dur>{_TIME}))?$"
 )
 
@@ -57,7 +61,7 @@ class Fault:
 def _seconds(text: str) -> tuple[float, bool]:
     m = re.fullmatch(_TIME, text)
     assert m is not None
-    value = float(m.group(1)) / (1000.0 if m.group(2) == "ms" else 1.0)
+    value = float(m.group(1)) / (1000.0 if m.group(2) == "ms" else 1.0)  # inf for 1e400 (or 400 digits)
     return value, m.group(3) == "w"
 
 
@@ -76,10 +80,20 @@ def parse_fault(spec: str, segments: int | None = None) -> Fault:
     if segments is not None and target.startswith("seg") and int(target[3:]) > segments:
         raise ConfigError(f"fault {spec!r}: there is no segment {target[3:]} in a robot of {segments}")
     at, wall = _seconds(m.group("at"))
+    if not math.isfinite(at):
+        raise ConfigError(f"fault {spec!r}: the time {brief(m.group('at'))} is not a finite number of seconds")
     duration, duration_wall = _seconds(m.group("dur")) if m.group("dur") else (None, False)
+    if duration is not None and not math.isfinite(duration):
+        raise ConfigError(f"fault {spec!r}: the duration {brief(m.group('dur'))} is not a finite number of seconds")
     amount = None
     if m.group("amount"):
         amount = float(m.group("amount")) / (1000.0 if m.group("unit") == "ms" else 1.0)
+        shown = brief(m.group("amount") + m.group("unit"))
+        if action == "delay" and amount <= 0.0:
+            raise ConfigError(f"fault {spec!r}: the delay's amount must be > 0, got {shown}")
+        if action == "delay" and not amount < MAX_DELAY:  # what a process refuses (inf included)
+            raise ConfigError(f"fault {spec!r}: the delay's amount {shown} is beyond its limit: it must be below "
+                              f"{MAX_DELAY:g} s")
     if action in ("stop", "delay") and duration is None:
         raise ConfigError(f"fault {spec!r}: {action} needs a duration, e.g. @5s+2s")
     if action not in ("stop", "delay") and duration is not None:
@@ -89,7 +103,7 @@ def parse_fault(spec: str, segments: int | None = None) -> Fault:
     if action == "stop" and target == "plant" and not duration_wall:
         raise ConfigError(f"fault {spec!r}: sim time stops with the plant; give the duration in wall time, "
                           f"e.g. +{m.group('dur')}w")
-    if action == "delay" and not amount:
+    if action == "delay" and amount is None:
         raise ConfigError(f"fault {spec!r}: delay needs an amount, e.g. delay:seg3=50ms@5s+10s")
     if action != "delay" and amount is not None:
         raise ConfigError(f"fault {spec!r}: only delay takes =AMOUNT")
@@ -98,8 +112,6 @@ def parse_fault(spec: str, segments: int | None = None) -> Fault:
                           "the plant)")
     if action == "restart" and target in ("plant", "recorder"):
         raise ConfigError(f"fault {spec!r}: the {target} cannot be restarted within a run")
-    if not all(math.isfinite(x) for x in (at, duration or 0.0, amount or 0.0)):
-        raise ConfigError(f"fault {spec!r}: times must be finite")
     return Fault(spec.strip(), action, target, at, wall, duration, amount, duration_wall)
 
 

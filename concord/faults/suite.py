@@ -69,9 +69,9 @@ def load_suite(path: Path) -> list[tuple[Path, RunConfig]]:
     """Every scenario of the suite, validated before anything runs."""
     out = []
     for file in suite_files(path):
-        data, _base = load_scenario(file)
-        try:
-            cfg = check_distributed(make_config(data, {}))
+        data, base = load_scenario(file)
+        try:  # a relative robot file or trajectory is the scenario's neighbour, as for concord up
+            cfg = check_distributed(make_config(data, {}, base))
             parse_faults(cfg.faults, cfg.segments, cfg.duration)
         except ConfigError as exc:
             raise ConfigError(f"{file}: {exc}") from None
@@ -104,9 +104,10 @@ def _recorded_tip_ticks(mcap: Path) -> set[int]:
 def first_detection_ms(events: list[tuple[int, Any]]) -> float | None:
     """ms from the first fault to its detection, from the recorded events ``(log_time_ns, event)``.
 
-    A detection is a ``death`` or ``stale`` event of the faulted segment (``leader_lost`` for the
-    leader), logged between the fault's start and ``DETECTION_SLACK_NS`` after its end (a kill has
-    no end).  Anything else, such as another segment held still under load, is no detection of it.
+    A detection is a ``death`` or ``stale`` event of the faulted segment (for the leader, ``leader_lost``,
+    or the ``stale`` of the live end that waits for its term: a frozen leader keeps its token until its lease
+    lapses), logged between the fault's start and ``DETECTION_SLACK_NS`` after its end (a kill has no end).
+    Anything else, such as another segment held still under load, is no detection of it.
     """
     starts = [(t, e) for t, e in events if e.kind == "fault"]
     if not starts:
@@ -117,7 +118,7 @@ def first_detection_ms(events: list[tuple[int, Any]]) -> float | None:
     t_end = ends[0] + DETECTION_SLACK_NS if ends else float("inf")
     if detail.get("target") == "leader":
         def detects(e: Any) -> bool:
-            return e.kind == "leader_lost"
+            return e.kind == "leader_lost" or (e.kind == "stale" and bool(_detail(e).get("waits_for_term")))
     else:
         def detects(e: Any) -> bool:
             return e.kind in ("death", "stale") and fault.segment > 0 and e.segment == fault.segment

@@ -231,6 +231,7 @@ class Launcher:
         self._relayed = ""
         self.hurry = False  # a second stop signal: kill what is left instead of waiting out its grace
         self.events: list[tuple[int, object]] = []  # every event heard during the run (Progress): (receive ns, event)
+        self.served_ports: tuple[int, int] | None = None  # --rerun serve: the web page's port and the data's
 
     # ------------------------------------------------------------------ processes
 
@@ -345,11 +346,15 @@ class Launcher:
         if self.opts.record is not None:
             args += ["--out", str(self.opts.record)]
         if self.opts.serving:  # a web viewer served from this machine: its ports picked here, its URL in a file
-            from concord.cli.outputs import web_port
+            from concord.cli.outputs import serve_ports
 
-            web = web_port("--rerun", self.opts.rerun or "serve") or free_port()
+            web, grpc = serve_ports("--rerun", self.opts.rerun or "serve")
+            web = web or free_port()
+            while grpc is None or grpc == web:  # a port picked may be the one given, free but not yet taken
+                grpc = free_port()
             self.url_file = self.run_dir / "rerun.url"
-            args += ["--rerun", f"serve:{free_port()}:{web}", "--url-file", str(self.url_file)]
+            self.served_ports = (web, grpc)
+            args += ["--rerun", f"serve:{grpc}:{web}", "--url-file", str(self.url_file)]
         elif self.opts.rerun is not None:
             args += ["--rerun", self.opts.rerun]
         rec = self.spawn("recorder", "recorder", args)
@@ -463,6 +468,10 @@ class Launcher:
         if rec is None or rec.popen.poll() is not None:
             return 0
         print(f"concord: serving the run in Rerun's web viewer at {url}; Ctrl-C to stop", flush=True)
+        if self.served_ports is not None:
+            from concord.cli.outputs import tunnel_line
+
+            print(f"concord: {tunnel_line(*self.served_ports)}", flush=True)
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             self.interrupted = None
@@ -630,13 +639,18 @@ class Launcher:
             return summary, EXIT_RUN_FAILED
         return summary, code
 
+    def _fault_of(self, target: str) -> dict | None:
+        """The fault that killed or stopped ``target``, as fired (its spec, sim time, ...)."""
+        for f in self.injector.fired if self.injector is not None else []:
+            if f.get("target") == target and f.get("action") in ("kill", "term") and f.get("phase") == "start":
+                return f
+        return None
+
     def _faulted(self, target: str) -> str | None:
         """The spec of a fault that killed or stopped ``target`` (the recorder's: its missing counts are no
         failure; the plant's: why the run was cut short)."""
-        for f in self.injector.fired if self.injector is not None else []:
-            if f.get("target") == target and f.get("action") in ("kill", "term") and f.get("phase") == "start":
-                return f.get("spec")
-        return None
+        fault = self._fault_of(target)
+        return None if fault is None else fault.get("spec")
 
     def process_stats(self) -> dict[str, dict]:
         out = {}
@@ -731,13 +745,15 @@ class Launcher:
                       f"{kept}", file=sys.stderr)
         elif self.opts.serving and self.children.get("recorder") and self.children["recorder"].popen.poll() is None:
             extra["recorder"] = {"serving": self.served_url(timeout=5.0)}  # still serving: its figures come at its end
-        elif "recorder" in self.children and self._faulted("recorder"):
-            print(f"concord: note: the recorder ended as fault {self._faulted('recorder')} asked (exit "
-                  f"{self.children['recorder'].popen.returncode}); the recording ends there", file=sys.stderr)
-        elif "recorder" in self.children:
+        elif "recorder" in self.children and not self._faulted("recorder"):  # (a fault's: its note, below)
             code = self.children["recorder"].popen.returncode
-            print(f"concord: warning: the recorder ended without its closing counts (exit {code}); the recording "
-                  f"may be incomplete; see {self.children['recorder'].log_path}", file=sys.stderr)
+            print(f"concord: warning: the recorder ended without its closing counts ({exit_text(code)}); the "
+                  f"recording may be incomplete; see {self.children['recorder'].log_path}", file=sys.stderr)
+        ended = self._fault_of("recorder")
+        if ended is not None and "recorder" in self.children:  # one note, with its counts or without them
+            print(f"concord: note: fault {ended.get('spec')} ended the recorder at sim {ended.get('sim_time', 0.0):.2f}"
+                  f" s ({exit_text(self.children['recorder'].popen.returncode)}): the recording ends there",
+                  file=sys.stderr)
         summary = build_summary(
             segments=cfg.segments, gain=cfg.gain, dt=result["dt"], gamma=cfg.gamma,
             tips=np.array(result["tips"], dtype=float), waypoints=self.waypoints,
@@ -748,7 +764,24 @@ class Launcher:
         stops = bus_stops(self.events)
         if stops:
             summary["bus_stops"] = stops
+        gone = leader_gone(self.events)
+        if gone is not None:  # the plant held the robot still from there to the end, for want of a leader
+            summary["leader_gone"] = gone
         return with_target_changes(summary, target_changes(self.events), np.array(result["tips"]), cfg.gamma)
+
+
+def exit_text(code: int | None) -> str:
+    """A child's exit as docs/design.md gives it: ``exit 137, killed by SIGKILL`` for one a signal ended (Popen's
+    ``-9``: 128 + the signal), ``exit N`` otherwise."""
+    if code is None:
+        return "not ended"
+    if code >= 0:
+        return f"exit {code}"
+    try:
+        name = signal.Signals(-code).name
+    except ValueError:
+        name = f"signal {-code}"
+    return f"exit {D.EXIT_SIGNAL - code}, killed by {name}"
 
 
 def target_changes(events: list[tuple[int, object]]) -> list[dict]:
@@ -791,6 +824,20 @@ def bus_stops(events: list[tuple[int, object]]) -> list[dict]:
             if ev.source == "plant" and ev.kind == "control"]  # type: ignore[attr-defined]
 
 
+def leader_gone(events: list[tuple[int, object]]) -> dict | None:
+    """The plant's last ``leader_lost`` with no ``leader_back`` after it, ``{"tick", "sim_time"}``: from there to
+    the end the plant held the robot still (no term, no goal); None if the leader was there at the end."""
+    gone = None
+    for _t, ev in sorted(events, key=lambda item: item[0]):
+        if ev.source != "plant":  # type: ignore[attr-defined]
+            continue
+        if ev.kind == "leader_lost" and gone is None:  # type: ignore[attr-defined]
+            gone = {"tick": ev.tick, "sim_time": ev.sim_time}  # type: ignore[attr-defined]
+        elif ev.kind == "leader_back":  # type: ignore[attr-defined]
+            gone = None
+    return gone
+
+
 def with_target_changes(summary: dict, changes: list[dict], tips: np.ndarray, gamma: float) -> dict:
     """A run whose target changed over the bus is measured against the target in force at its end, and lists
     the changes (an operator's, or anyone's on an open bus: docs/secure.md)."""
@@ -817,6 +864,7 @@ class ProgressView:
         self.tick, self.error, self.waypoint, self.term_heard = -1, float("nan"), 0, False
         self.silent: set[int] = set()  # held still now, by the plant's events
         self.held: dict[int, float] = {}  # segment -> when the newest stale event named it
+        self.why: dict[int, str] = {}  # segment -> why its first hold may not be its own (the stale event's detail)
         self._noted: set[int] = set()  # segments whose first hold has had its note
 
     def on_tip(self, tick: int) -> None:
@@ -826,12 +874,14 @@ class ProgressView:
         self.tick = max(self.tick, tick)
         self.error, self.waypoint, self.term_heard = error, waypoint, True
 
-    def on_event(self, kind: str, segment: int, now: float) -> None:
+    def on_event(self, kind: str, segment: int, now: float, detail: dict | None = None) -> None:
         if segment <= 0:
             return
         if kind == "stale":
             self.silent.add(segment)
             self.held[segment] = now
+            if segment not in self.why:
+                self.why[segment] = hold_reason(detail or {})
         elif kind in ("rejoin", "join", "death"):
             self.silent.discard(segment)
 
@@ -865,7 +915,25 @@ class ProgressView:
         """Once for each segment the plant holds still for the first time: why, and where to read more."""
         new = sorted(set(self.held) - self._noted)
         self._noted.update(new)
-        return [f"segment {i} held still: no command within the timeout (see {self.plant_log})" for i in new]
+        return [f"segment {i} held still: no command within the timeout ({self.why.get(i) or ''}"
+                f"{'; ' if self.why.get(i) else ''}see {self.plant_log})" for i in new]
+
+
+def hold_reason(detail: dict) -> str:
+    """Why a segment the plant held still (its ``stale`` event's detail) may not be silent of itself: a neighbour
+    silent too, whose state it may be waiting for (``neighbours_silent``), or the live end waiting for the leader's
+    term (``waits_for_term``); "" when the detail says neither."""
+    why = []
+    given = detail.get("neighbours_silent")
+    silent = [j for j in given if isinstance(j, int) and not isinstance(j, bool)] if isinstance(given, list) else []
+    if silent:
+        names = " and ".join(str(j) for j in silent)
+        many = len(silent) > 1
+        why.append(f"its neighbour{'s' if many else ''} {names} {'are' if many else 'is'} silent too: it may be "
+                   f"waiting for {'their' if many else 'its'} state")
+    if detail.get("waits_for_term") is True:
+        why.append("the live end: it may be waiting for the leader's term")
+    return "; ".join(why)
 
 
 class Progress:
@@ -914,7 +982,8 @@ class Progress:
                 return
             with lock:
                 self.events.append((time.time_ns(), msg))
-                view.on_event(msg.kind, msg.segment, time.monotonic())
+                view.on_event(msg.kind, msg.segment, time.monotonic(),
+                              _detail(msg) if msg.kind == "stale" else None)
 
         self.bus.subscribe(self.bus.keys.tip(), on_tip)
         self.bus.subscribe(self.bus.keys.term(), on_term)

@@ -268,7 +268,7 @@ def test_sigkill_of_an_agent_does_not_hang_the_run(tmp_path: Path) -> None:
     assert "segment 3 died" in plant_log
     # no injected fault killed it: the launcher says so on stderr, and only of seg3
     warnings = [ln for ln in up.stderr.splitlines() if ln.startswith("concord: warning:")]
-    assert warnings == [f"concord: warning: seg3 exited with code -9 (not by an injected fault); "
+    assert warnings == [f"concord: warning: seg3 ended (exit 137, killed by SIGKILL), not by an injected fault; "
                         f"see {run_dir}/logs/seg3.log"], up.stderr
     assert s["converged"], s["final_error"]
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import sys
 from collections.abc import Callable
@@ -106,7 +107,7 @@ BAD_CASES = [
     ("csv-two-headers", {"h.csv": "# wp\nx,y\nfoo,bar\n1,2\n"}, ["--trajectory", "h.csv"], ["h.csv", "line 3"]),
     ("csv-empty", {"empty.csv": ""}, ["--trajectory", "empty.csv"], ["empty.csv", "empty"]),
     ("json-string-coord", {"str.json": '[[1.0, 2.0], [1.5, "2"]]'}, ["--trajectory", "str.json"],
-     ["str.json", "waypoint 1"]),
+     ["str.json", "waypoint 2"]),  # counted from 1, as a CSV's lines
     ("scenario-unknown-key", {"s.toml": "segments = 5\nsegmants = 6\n"}, ["s.toml"], ["segmants"]),
     ("scenario-wrong-type", {"s.toml": 'segments = "five"\n'}, ["s.toml"], ["segments"]),
     ("scenario-not-toml", {"s.toml": "segments = 5\nthis is [ not toml\n"}, ["s.toml"], ["s.toml", "TOML"]),
@@ -129,7 +130,7 @@ BAD_CASES = [
     ("scenario-target-400-digits", {"s.toml": f"target = [{'9' * 400}, 1]\n"}, ["s.toml"], ["target"]),
     ("scenario-integer-5000-digits", {"s.toml": f"dt = {'9' * 5000}\n"}, ["s.toml"], ["s.toml", "TOML"]),
     ("json-coordinate-400-digits", {"w.json": f"[[1{'0' * 400}, 2]]"}, ["--trajectory", "w.json"],
-     ["w.json", "waypoint 0"]),
+     ["w.json", "waypoint 1 lies"]),
     ("json-integer-5000-digits", {"w.json": f"[[1{'0' * 5000}, 2]]"}, ["--trajectory", "w.json"],
      ["w.json", "JSON"]),
     ("csv-typo-in-first-row", {"t.csv": "l.5,3\n-1,3\n"}, ["--trajectory", "t.csv"], ["t.csv", "line 1"]),
@@ -156,11 +157,12 @@ BAD_CASES = [
     ("csv-first-row-other-delimiter", {"d.csv": "2;2;2\n1,1,1\n"}, ["--trajectory", "d.csv"], ["d.csv", "line 1"]),
     ("csv-space-separated", {"s.csv": "2 2 2\n"}, ["--trajectory", "s.csv"], ["s.csv", "line 1"]),
     ("csv-rows-mix-widths", {"m.csv": "x,y\n1,2\n1,2,3\n"}, ["--trajectory", "m.csv"], ["m.csv", "line 3"]),
-    ("json-rows-mix-widths", {"m.json": "[[1, 2], [1, 2, 3]]"}, ["--trajectory", "m.json"], ["m.json", "waypoint 1"]),
+    ("json-rows-mix-widths", {"m.json": "[[1, 2], [1, 2, 3]]"}, ["--trajectory", "m.json"],
+     ["m.json", "waypoint 2: 3 coordinates where waypoint 1 has 2"]),
     ("target-farther-than-the-limit", {}, ["--target", "900000", "900000", "900000"],
      ["target", "1e+06 cm from the base"]),
     ("csv-waypoint-farther-than-the-limit", {"f.csv": "1,1\n800000,800000\n"}, ["--trajectory", "f.csv"],
-     ["f.csv", "waypoint 1", "from the base"]),
+     ["f.csv", "waypoint 2", "from the base"]),
     ("gamma-negative-with-json", {}, ["--gamma", "-0.5", "--json"], ["gamma"]),
 ]
 
@@ -332,8 +334,9 @@ def test_a_viewer_to_spawn_needs_a_display_on_linux(here: Path, capsys: pytest.C
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setattr(sys, "platform", "linux")
     (here / "run.mcap").write_bytes(small_run)
-    for argv in (["up", "--rerun", "spawn"], ["replay", "run.mcap", "--spawn"]):
-        one_error_line(run_main(argv, capsys), ["spawn", "no display", "serve", "save"])
+    one_error_line(run_main(["up", "--rerun", "spawn"], capsys), ["spawn", "no display", "--rerun serve", "save:"])
+    line = one_error_line(run_main(["replay", "run.mcap", "--spawn"], capsys), ["spawn", "no display", "--save"])
+    assert "serve" not in line  # replay has no serve
     assert sorted(p.name for p in here.iterdir()) == ["run.mcap"]  # nothing ran, nothing written
 
 
@@ -741,6 +744,13 @@ def test_detection_is_of_the_faulted_process_within_the_fault() -> None:
     leader = [(1000 * ms, fault("fault", "kill:leader@1s", "leader", 0)), (1100 * ms, ev("death", 2)),
               (1900 * ms, ev("leader_lost", 0))]
     assert first_detection_ms(leader) == 900.0
+    # a frozen leader keeps its token: the live end's stale, waiting for the term, is its detection; another
+    # segment's stale is not
+    frozen = [(1000 * ms, fault("fault", "stop:leader@1s+3sw", "leader", 0)),
+              (4000 * ms, fault("fault_end", "stop:leader@1s+3sw", "leader", 0)), (1500 * ms, ev("stale", 4))]
+    assert first_detection_ms(frozen) is None
+    frozen.append((2100 * ms, SimpleNamespace(kind="stale", segment=5, detail=json.dumps({"waits_for_term": True}))))
+    assert first_detection_ms(frozen) == 1100.0
     assert first_detection_ms([(0, ev("stale", 1))]) is None  # no fault at all
 
 
@@ -1020,3 +1030,243 @@ def test_a_scenario_with_no_name_names_its_runs_for_its_file(tmp_path: Path) -> 
         cfg = make_config(load_scenario(tmp_path / file)[0], {})
         assert cfg.name == name
         assert default_run_dir(cfg).name.startswith(f"{name}-")
+
+
+def test_serve_takes_the_web_port_and_the_data_port_and_says_how_to_reach_both() -> None:
+    """``--rerun serve[:WEB[:GRPC]]``: the page's port and the port it reads the run from, free ones when not
+    given; the line printed beside the URL tunnels both from another machine."""
+    import socket
+
+    from concord.cli.outputs import check_rerun_target, serve_ports, tunnel_line
+
+    with socket.socket() as a, socket.socket() as b:
+        a.bind(("0.0.0.0", 0))
+        b.bind(("0.0.0.0", 0))
+        web, grpc = a.getsockname()[1], b.getsockname()[1]
+    assert serve_ports("--rerun", "serve") == (None, None)
+    assert serve_ports("--rerun", f"serve:{web}") == (web, None)
+    assert serve_ports("--rerun", f"serve:{web}:{grpc}") == (web, grpc)
+    assert check_rerun_target(f"serve:{web}:{grpc}") is None
+    for bad, says in ((f"serve:{web}:{web}", "two different ports"), ("serve:1:2:3", "serve:WEB[:GRPC]"),
+                      ("serve:80:x", "serve:WEB[:GRPC]"), ("serve:0", "ports 1-65535")):
+        with pytest.raises(ConfigError, match=re.escape(says)):
+            serve_ports("--rerun", bad)
+    with socket.socket() as taken:
+        taken.bind(("0.0.0.0", 0))
+        port = taken.getsockname()[1]
+        with pytest.raises(ConfigError, match=f"port {port} is taken"):
+            serve_ports("--rerun", f"serve:{web}:{port}")
+    line = tunnel_line(8080, 9877, "robot-lab")
+    assert "ssh -L 8080:127.0.0.1:8080 -L 9877:127.0.0.1:9877 robot-lab" in line and "--rerun serve:8080:9877" in line
+
+
+def test_sim_out_refuses_a_directory_that_holds_a_concord_up_run(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """Its series.npz would stand beside the run's run.mcap, and the report of that directory be the sim's."""
+    files = {"run1/pids.json": "{}", "run1/run.mcap": "a run's recording"}
+    make_files(here, files)
+    one_error_line(run_main(["sim", "--duration", "0.05", "--out", "run1"], capsys),
+                   ["--out", "run1", "holds a 'concord up' run"])
+    assert sorted(p.name for p in (here / "run1").iterdir()) == ["pids.json", "run.mcap"]
+
+
+def test_report_says_which_file_it_read_and_of_two_the_newer(here: Path, capsys: pytest.CaptureFixture,
+                                                             small_run: bytes) -> None:
+    (here / "run1").mkdir()
+    (here / "run1" / "run.mcap").write_bytes(small_run)
+    ran = run_main(["report", "run1", "--out", "figs"], capsys)
+    assert ran.code == 0, ran.err
+    assert f"concord: report of {Path('run1') / 'run.mcap'}\n" in ran.err
+    named = run_main(["report", "run1/run.mcap", "--out", "figs"], capsys)  # the file named is the one read
+    assert named.code == 0 and "report of" not in named.err, named.err
+    assert run_main(["sim", "--segments", "3", "--duration", "0.2", "--out", "sim1"], capsys).code in (0, 1)
+    ran = run_main(["report", "sim1", "--out", "figs"], capsys)
+    assert ran.code == 0 and f"concord: report of {Path('sim1') / 'series.npz'}\n" in ran.err, ran.err
+    os.replace(here / "sim1" / "series.npz", here / "run1" / "series.npz")
+    mcap, series = here / "run1" / "run.mcap", here / "run1" / "series.npz"
+    for newer, other in ((mcap, series), (series, mcap)):
+        os.utime(other, (1e9, 1e9))
+        os.utime(newer, (2e9, 2e9))
+        ran = run_main(["report", "run1", "--out", "figs"], capsys)
+        assert ran.code == 0, ran.err
+        said = [ln for ln in ran.err.splitlines() if ln.startswith("concord: report of")]
+        assert said == [f"concord: report of {Path('run1') / newer.name}: run1 holds both series.npz and run.mcap, "
+                        f"and this is the newer (give {Path('run1') / other.name} for the other)"], ran.err
+
+
+# ----------------------------------------------------------------------------- a new user's walk (config.py)
+
+
+def test_a_scenarios_missing_trajectory_names_the_scenario_and_where_it_looked(here: Path,
+                                                                                capsys: pytest.CaptureFixture) -> None:
+    """A relative trajectory is read beside the scenario, else from the current directory: both are named."""
+    make_files(here, {"sub/s.toml": 'trajectory = "nosuch.csv"\n', "here.toml": 'trajectory = "nosuch.csv"\n'})
+    line = one_error_line(run_main(["sim", "sub/s.toml", "--duration", "0.05"], capsys), [
+        f"scenario {Path('sub/s.toml')}: trajectory: nosuch.csv: no such file beside the scenario "
+        f"({here / 'sub' / 'nosuch.csv'}) nor in the current directory ({here / 'nosuch.csv'})"])
+    assert "cannot read" not in line
+    one_error_line(run_main(["sim", "here.toml", "--duration", "0.05"], capsys), [
+        f"scenario here.toml: trajectory: nosuch.csv: no such file in the scenario's directory, which is the "
+        f"current one ({here / 'nosuch.csv'})"])
+    make_files(here, {"nosuch.csv": "x,y\n-1,3\n"})  # from the current directory, when it is not beside
+    assert run_main(["sim", "sub/s.toml", "--duration", "0.05"], capsys).code in (0, 1)
+
+
+def test_gain_auto_in_a_scenario_is_the_flags(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """``gain = "auto"`` was refused ("expected float, got str") though ``--gain auto`` works."""
+    robot = str(ROOT / "robots" / "soft5.toml")  # length limits [0.5, 1.5]
+    make_files(here, {"s.toml": f'gain = "auto"\nrobot = "{robot}"\nduration = 0.05\n',
+                      "upper.toml": f'gain = "Auto"\nrobot = "{robot}"\nduration = 0.05\n'})
+    flag = last_json(run_main(["sim", "--gain", "auto", "--robot-file", robot, "--duration", "0.05", "--json"],
+                              capsys))["gain"]
+    assert flag != GAIN and flag > 0
+    for name in ("s.toml", "upper.toml"):
+        ran = run_main(["sim", name, "--json"], capsys)
+        assert last_json(ran)["gain"] == flag, ran.err
+    make_files(here, {"fast.toml": 'gain = "fast"\n', "nolimits.toml": 'gain = "auto"\n'})
+    one_error_line(run_main(["sim", "fast.toml"], capsys), ['scenario fast.toml: gain: expected float or "auto"'])
+    one_error_line(run_main(["sim", "nolimits.toml"], capsys), ["scenario nolimits.toml: gain", "length limits"])
+
+
+def test_an_unknown_scenario_key_lists_the_known_ones(here: Path, capsys: pytest.CaptureFixture) -> None:
+    make_files(here, {"s.toml": "segmets = 5\n"})
+    line = one_error_line(run_main(["sim", "s.toml"], capsys), [
+        "scenario s.toml: unknown key 'segmets' (did you mean 'segments'? known: name, description, segments,",
+        "gain", "trajectory", "faults", "robot", "realise)"])
+    assert "lengths" not in line and "clamped_base" not in line  # a robot description's, not a scenario's
+
+
+def test_the_centralized_baseline_notes_that_it_runs_free(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """It has no null-space term: a continuous shape, given or the default, is noted and the summary says free."""
+    for argv, named in ((["--controller", "centralized"], f"shape {D.SHAPE} (the default)"),
+                        (["--controller", "centralized", "--shape", "continuous", "--shape-gain", "2"],
+                         "--shape and --shape-gain")):
+        ran = run_main(["sim", *argv, "--duration", "0.05", "--json"], capsys)
+        assert ran.code in (0, 1), ran.err
+        assert f"concord: note: {named}: the centralized baseline has no shape continuity; the run is free" in ran.err
+        assert last_json(ran)["shape"] == "free" and "shape free: " in ran.out
+    ran = run_main(["sim", "--controller", "centralized", "--shape", "free", "--duration", "0.05"], capsys)
+    assert ran.code in (0, 1) and "centralized" not in ran.err, ran.err
+    consensus = run_main(["sim", "--duration", "0.05", "--json"], capsys)  # the law's own shape term: no note
+    assert "note" not in consensus.err and last_json(consensus)["shape"] == D.SHAPE
+
+
+def test_a_scenario_setting_the_plant_makes_nothing_of_is_named_by_its_file(here: Path,
+                                                                           capsys: pytest.CaptureFixture) -> None:
+    (here / "s.toml").write_text('shape = "free"\ngain = "auto"\nduration = 0.05\n')
+    soft = str(ROOT / "robots" / "soft5.toml")
+    ran = run_main(["sim", "s.toml", "--plant", "pcc", "--robot-file", soft], capsys)
+    assert ran.code in (0, 1), ran.err
+    assert 'concord: note: shape = "free" (s.toml): a PCC robot\'s arcs are joined tangentially' in ran.err
+    assert "--shape" not in ran.err  # not given on the command line
+    assert 'concord: note: gain = "auto" (s.toml) bounds the chords, not the arcs' in ran.err
+    flagged = run_main(["sim", "s.toml", "--plant", "pcc", "--robot-file", soft, "--shape", "free"], capsys)
+    assert "concord: note: --shape: a PCC robot's arcs" in flagged.err, flagged.err
+
+
+def test_gains_and_gain_auto_say_the_bound_does_not_cover_bends(here: Path, capsys: pytest.CaptureFixture) -> None:
+    from plant.robot_file import load
+
+    soft = ROOT / "robots" / "soft5.toml"
+    bend = load(soft).bend_limit
+    assert bend is not None
+    says = f"keeps the chords' lengths in, not the bends: the run may still break bend_limit {bend:g} rad"
+    ran = run_main(["gains", "--robot-file", str(soft)], capsys)
+    assert ran.code == 0 and f"concord: note: this gain bound {says}" in ran.err, ran.err
+    assert run_main(["sim", "--gain", "auto", "--robot-file", str(soft), "--duration", "0.05"],
+                    capsys).err.count(f"concord: note: --gain auto {says}") == 1
+    pcc = run_main(["gains", "--plant", "pcc", "--robot-file", str(soft)], capsys)
+    assert f"its arcs may still reach their bend stops (bend_limit {bend:g} rad)" in pcc.err, pcc.err
+    (here / "r.toml").write_text("segments = 5\nlength = 1.0\nlength_limits = [0.5, 1.5]\n")  # no bend_limit
+    assert "bend" not in run_main(["gains", "--robot-file", "r.toml"], capsys).err
+
+
+def _help(argv: list[str], capsys: pytest.CaptureFixture) -> str:
+    ran = run_main([*argv, "--help"], capsys)
+    assert ran.code == 0, ran.err
+    return " ".join(ran.out.split())  # argparse wraps its lines
+
+
+def _flag_helps(command: str) -> dict[str, str]:
+    """Each flag of ``concord COMMAND`` and its help text, as the parser holds them."""
+    import argparse
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+    return {flag: action.help or "" for action in sub._actions for flag in action.option_strings}
+
+
+@pytest.mark.parametrize("command", ["sim", "up"])
+def test_the_help_of_sim_and_up_gives_every_run_parameters_default(command: str,
+                                                                   capsys: pytest.CaptureFixture) -> None:
+    text, helps = _help([command], capsys), _flag_helps(command)
+    names = ["segments", "segment_length", "init_bend", "gain", "gamma", "dt", "duration", "spacing", "integrator",
+             "shape", "shape_gain", *(["mode", "rate", "time_scale"] if command == "up" else [])]
+    for name in names:
+        flag, value = D.RUN_PARAMS[name].flag, D.RUN_PARAMS[name].default
+        shown = f"{value:g}" if isinstance(value, float) else str(value)
+        assert f"(default {shown})" in helps[flag], (flag, helps[flag])
+        assert f"(default {shown})" in text
+    assert f"(default {' '.join(f'{c:g}' for c in D.TARGET)})" in helps["--target"]
+    others = {"--plant": D.PLANT, "--realise": D.REALISE,
+              **({"--controller": D.CONTROLLER} if command == "sim" else {"--repair": D.REPAIR, "--robot": D.ROBOT})}
+    for flag, value in others.items():
+        assert f"(default {value})" in helps[flag], (flag, helps[flag])
+    if command == "up":
+        for flag in ("--creds", "--tls"):
+            assert "implies --secure" in helps[flag], flag
+
+
+def test_faults_says_its_runs_take_a_shorter_command_timeout(capsys: pytest.CaptureFixture) -> None:
+    text = _help(["faults"], capsys)
+    assert f"command timeout is {D.FAULT_CMD_TIMEOUT:g} s, not concord up's {D.CMD_TIMEOUT:g} s" in text
+    row = {"scenario": "s", "faults": "kill:seg3@1s", "detection_ms": 10.0, "converged": True, "reconverge_s": 1.0,
+           "final_error": 1e-3, "max_error_after_fault": 0.5, "lost_ticks": 0, "status": "ok", "not_fired": []}
+    lines = cli.suite_table({"runs": [row], "run_root": "runs/x"}).splitlines()
+    legend = next(k for k, line in enumerate(lines) if line.startswith("detect ms:"))
+    assert lines[legend + 1] == cli.SUITE_FOOTER and lines[-1] == "runs (logs and MCAP of each) in runs/x"
+    assert f"every run's command timeout is {D.FAULT_CMD_TIMEOUT:g} s" in cli.SUITE_FOOTER
+
+
+def test_a_leader_lost_and_not_back_is_a_summary_line() -> None:
+    from concord.launch.launcher import leader_gone
+
+    def ev(kind: str, tick: int, source: str = "plant") -> SimpleNamespace:
+        return SimpleNamespace(kind=kind, tick=tick, sim_time=tick * 0.01, source=source, segment=0, detail="{}")
+
+    assert leader_gone([]) is None
+    assert leader_gone([(1, ev("leader_lost", 200)), (2, ev("leader_back", 260))]) is None  # a restarted leader
+    back_and_lost = [(3, ev("leader_lost", 300)), (1, ev("leader_lost", 200)), (2, ev("leader_back", 260)),
+                     (4, ev("leader_lost", 310, source="launcher"))]
+    assert leader_gone(back_and_lost) == {"tick": 300, "sim_time": 3.0}
+    lines = cli._run_lines({"mode": "lockstep", "ticks": 400, "leader_gone": {"tick": 300, "sim_time": 3.0}})
+    assert ("no leader from sim 3.00 s to the end (leader_lost, no leader_back): the plant held the robot still from "
+            "there (100 ticks), for want of the leader's term") in lines, lines
+    assert not any("leader" in ln for ln in cli._run_lines({"mode": "lockstep", "ticks": 400}))
+
+
+def test_a_recorder_a_fault_ended_is_one_note_with_its_exit_as_the_docs_give_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from concord.config import RunConfig
+    from concord.launch.launcher import Child, Launch, Launcher, exit_text
+    from plant.kinematics import initial_state
+
+    assert exit_text(-signal.SIGKILL) == "exit 137, killed by SIGKILL" and exit_text(0) == "exit 0"
+    assert exit_text(-signal.SIGTERM) == f"exit {D.EXIT_SIGNAL + signal.SIGTERM}, killed by SIGTERM"
+    cfg = RunConfig(segments=3, duration=0.03)
+    waypoints = cfg.waypoints()
+    launcher = Launcher(cfg, waypoints, Launch(run_dir=tmp_path, record=tmp_path / "run.mcap"))
+    log = tmp_path / "logs" / "recorder.log"
+    log.write_text("")  # killed: no closing counts
+    popen = SimpleNamespace(returncode=-signal.SIGKILL, poll=lambda: -signal.SIGKILL, pid=123)
+    launcher.children["recorder"] = Child("recorder", [], popen, log)  # type: ignore[arg-type]
+    fired = [{"spec": "kill:recorder@0.01s", "target": "recorder", "action": "kill", "phase": "start",
+              "sim_time": 0.01}]
+    launcher.injector = SimpleNamespace(fired=fired, unfired=[])  # type: ignore[assignment]
+    p, R = initial_state(3, np.ones(3), cfg.init_bend)
+    result = {"status": "ok", "wall": 0.1, "ticks_per_s": 30.0, "deadline_misses": 0, "stale_rounds": 0,
+              "dt": 0.01, "tips": [[0.5, 2.5, 0.0]] * 4, "p": p.tolist(), "R": R.tolist()}
+    capsys.readouterr()
+    launcher.summary(result)
+    notes = [ln for ln in capsys.readouterr().err.splitlines() if "recorder" in ln]
+    assert notes == ["concord: note: fault kill:recorder@0.01s ended the recorder at sim 0.01 s (exit 137, killed "
+                     "by SIGKILL): the recording ends there"], notes

@@ -74,6 +74,28 @@ def test_a_refused_fault_spec_says_what_is_wrong(bad: str, words: str) -> None:
         parse_fault(bad, 5)
 
 
+@pytest.mark.parametrize(("bad", "words"), [
+    ("delay:seg3=0ms@1s+1s", "the delay's amount must be > 0, got 0ms"),
+    ("delay:seg3=0.0s@1s+1s", "the delay's amount must be > 0, got 0.0s"),
+    ("kill:seg3@1e400s", "the time 1e400s is not a finite number of seconds"),
+    (f"kill:seg3@1{'0' * 400}s", "the time 1000000000000000000000000000000000000... is not a finite"),
+    ("stop:seg3@1s+1e400sw", "the duration 1e400sw is not a finite number of seconds"),
+    ("delay:seg3=1e9ms@1s+1s", "the delay's amount 1e9ms is beyond its limit: it must be below 3600 s"),
+    ("delay:seg3=3600s@1s+1s", "the delay's amount 3600s is beyond its limit"),  # what a process refuses
+])
+def test_a_fault_specs_bad_number_is_named(bad: str, words: str) -> None:
+    """Found by a walk: a zero delay was 'needs an amount', and an exponent or an infinite time only the grammar."""
+    with pytest.raises(ConfigError) as info:
+        parse_fault(bad, 5)
+    assert words in str(info.value) and "expected ACTION" not in str(info.value), str(info.value)
+
+
+def test_fault_numbers_may_have_an_exponent() -> None:
+    f = parse_fault("delay:seg3=5e1ms@1e1s+2.5e0s", 5)
+    assert (f.amount, f.at, f.duration) == (0.05, 10.0, 2.5)
+    assert parse_fault("delay:seg3=3599s@1s+1s", 5).amount == 3599.0  # just inside the limit
+
+
 def test_a_fault_after_the_run_is_refused_unless_it_is_in_wall_time() -> None:
     with pytest.raises(ConfigError, match="at 30 s of sim time, but the run ends at 8 s"):
         parse_faults(["kill:seg2@1s", "kill:seg3@30s"], 5, duration=8.0)

@@ -133,3 +133,23 @@ def test_circle_trajectory_is_a_densified_circle() -> None:
     # its corners are 0.59 cm apart: densifying to 1 cm keeps just them, all on the circle
     np.testing.assert_allclose(np.linalg.norm(wps - centre, axis=1), 0.3 * 15.0, rtol=1e-12)
     assert np.linalg.norm(np.diff(wps, axis=0), axis=1).max() <= 1.0 + 1e-12
+
+
+def test_the_tables_have_a_legend_of_their_columns(reg: domain.RegulationMap, monkeypatch: pytest.MonkeyPatch,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """success | arrived | within | faithful | diverged, each said under the tables, with the map's criteria."""
+    import argparse
+
+    track = domain.tracking_map("asu", segments=3, modes=("late",), gains=(0.25,), dts=(0.2,), max_ticks=20)
+    monkeypatch.setattr(domain, "regulation_map", lambda **_kw: reg)
+    monkeypatch.setattr(domain, "tracking_map", lambda *_a, **_kw: track)
+    assert domain.run(argparse.Namespace(quick=True, robot_file=None, table=False, out=None)) == 0
+    out = capsys.readouterr().out
+    legend = out.split(domain.regulation_table(reg), 1)[1]
+    for column in ("success", "arrived", "within", "faithful", "diverged"):
+        assert f"\n- {column}: " in legend, column
+    c = reg.criteria
+    assert f"gamma ball ({c.gamma:g} cm) within {c.reach_factor:g} times eq. 37's dwell" in legend
+    assert f"within 1 +- {c.fidelity:g} of Euler's" in legend and f"|a| <= {reg.robot.bend_max:.3g} rad" in legend
+    tracking = out.split(domain.tracking_table(track), 1)[1]
+    assert "reached: waypoints reached" in tracking and f"RMSE % at most {c.rmse_pct:g}" in tracking

@@ -262,6 +262,25 @@ def test_a_killed_end_agent_hands_the_term_to_the_nearest_live_segment() -> None
     assert_tip_obeys_minus_k_e(trace, range(51, 200), lambda k: [1, 2, 3, 4], np.array(TARGET_3D), cfg.gain)
 
 
+def test_a_frozen_leader_shows_as_the_live_ends_silence_and_the_stale_event_says_so() -> None:
+    """A frozen leader keeps its token (until its lease lapses), so the plant sees only that the end segment's
+    command does not come, which waits for the leader's term: its stale event says it is the live end that may
+    be waiting for the term.  The plant then plays segment 4 as the live end, which waits for the term in turn,
+    and says the same; no other segment is held."""
+    cfg = run_cfg(duration=2.0)
+    run, trace = fault_run(cfg)
+
+    def freeze() -> None:
+        run.bus.freeze("leader")
+        run.bus.at(run.bus.now + 0.5, lambda: run.bus.thaw("leader"))  # longer than cmd_timeout
+
+    run.on_tick(50, freeze)
+    run.run()
+    held = [(e.segment, json.loads(e.detail)) for e in trace.of("stale")]
+    term = {"detected_by": "cmd timeout", "timeout_s": 0.2, "waits_for_term": True}
+    assert held == [(5, term), (4, term)], held
+
+
 def test_a_frozen_agent_and_its_waiting_neighbours_go_stale_then_rejoin() -> None:
     """A freeze longer than cmd_timeout: 3 sends no state, so 2 and 4 wait for it; all three time out, and the
     neighbours' stale events name it.  2 and 4, sensed alone, answer at once; 3 rejoins once thawed."""

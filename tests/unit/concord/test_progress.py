@@ -87,3 +87,22 @@ def test_each_segments_first_hold_is_one_note_naming_the_plants_log() -> None:
 
 def test_a_zero_duration_is_all_done() -> None:
     assert ProgressView(0.01, 0.0).fraction() == 1.0
+
+
+def test_a_hold_that_may_be_a_silent_neighbours_or_the_leaders_says_so() -> None:
+    """The plant's stale event says when the held segment's neighbour was silent too (it may only be waiting for
+    its state) or when it is the live end (waiting for the leader's term): the note passes that on."""
+    v = view()
+    v.on_event("stale", 1, now=1.0, detail={"detected_by": "cmd timeout", "neighbours_silent": [2]})
+    v.on_event("stale", 3, now=1.0, detail={"neighbours_silent": [2, 4]})
+    v.on_event("stale", 5, now=1.0, detail={"waits_for_term": True})
+    v.on_event("stale", 6, now=1.0, detail={"neighbours_silent": "2", "waits_for_term": "yes"})  # not the plant's
+    assert v.notes() == [
+        "segment 1 held still: no command within the timeout (its neighbour 2 is silent too: it may be waiting "
+        "for its state; see /run/logs/plant.log)",
+        "segment 3 held still: no command within the timeout (its neighbours 2 and 4 are silent too: it may be "
+        "waiting for their state; see /run/logs/plant.log)",
+        "segment 5 held still: no command within the timeout (the live end: it may be waiting for the leader's "
+        "term; see /run/logs/plant.log)",
+        "segment 6 held still: no command within the timeout (see /run/logs/plant.log)",
+    ]

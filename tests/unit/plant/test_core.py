@@ -135,6 +135,17 @@ def test_the_run_starts_once_every_segment_and_the_leader_are_up() -> None:
     assert plant.core.stats()["start_missing"] == [] and not plant.core.stats()["start_without_leader"]
 
 
+def test_the_start_event_gives_a_robot_descriptions_lengths() -> None:
+    """Arcs of a robot description's own lengths: the ``start`` event says them (its ``segment_length`` is not
+    what the arcs start at), and the first sense is of those arcs."""
+    plant = Plant(lengths=(1.5, 1.2, 1.0))
+    outs = plant.up(0.5)
+    (start,) = events(outs, "start")
+    assert json.loads(start.detail)["lengths"] == [1.5, 1.2, 1.0]
+    p0, _R0 = initial_state(3, np.array([1.5, 1.2, 1.0]), D.INIT_BEND)
+    assert [list(s.p) for s in decoded(outs, "sense")] == p0.tolist()
+
+
 def test_the_start_waits_start_timeout_then_runs_with_those_present(caplog: pytest.LogCaptureFixture) -> None:
     plant = Plant()
     plant.up(1.0, segments=(1, 3), leader=False)
@@ -323,7 +334,8 @@ def test_a_silent_neighbour_too_is_named_on_the_stale_events() -> None:
     outs = plant.poll_until(1.0)
     details = {e.segment: json.loads(e.detail) for e in events(outs, "stale")}
     assert details == {2: {"detected_by": "cmd timeout", "timeout_s": 1.0, "neighbours_silent": [3]},
-                       3: {"detected_by": "cmd timeout", "timeout_s": 1.0, "neighbours_silent": [2]}}
+                       3: {"detected_by": "cmd timeout", "timeout_s": 1.0, "neighbours_silent": [2],
+                           "waits_for_term": True}}  # 3, the live end, may be waiting for the leader's term too
 
 
 def test_a_silent_agent_rejoins_with_a_command_of_the_current_round() -> None:

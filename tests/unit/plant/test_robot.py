@@ -219,10 +219,20 @@ BAD = [
     ("segments = 5\nlength_limits = [1.0, 1.0]\n", ["length_limits[0]", "L_min < L_max"]),
     ("segments = 5\nbend_limit = 0\n", ["bend_limit", "(0, 2 pi)"]),
     ("segments = 5\nbend_limit = -0.5\n", ["bend_limit", "(0, 2 pi)"]),
-    ("segments = 4\nlength = 1.0\n", ["segments", "4 segments, the scenario 5"]),
-    ("lengths = [1.0, 1.0, 1.0]\n", ["lengths", "3 lengths for 5 segments"]),
+    # --segments 5 against the file: the flag disagrees, and the description sets N (not the file's fault)
+    ("segments = 4\nlength = 1.0\n", ["--segments 5 disagrees with the description's segments = 4",
+                                       "the description sets N"]),
+    ("lengths = [1.0, 1.0, 1.0]\n", ["--segments 5 disagrees with the description's 3 lengths",
+                                     "the description sets N"]),
     ("segments = 5\nstiffness = 3.0\n", ["unknown key 'stiffness'"]),
     ("segments = 5\nlength_limits = [0.5, 0.9]\n", ["length_limits[0]", "start length 1 lies outside"]),
+    # found by a walk: both of length and lengths was lengths alone; a count beyond the limit did not name the
+    # file; a string showed as the number it spells
+    ("length = 2\nlengths = [1, 1, 1, 1, 1]\n", ["give one of length and lengths, not both"]),
+    ("segments = 300000\n", ["segments: must be between 1 and 100000, got 300000"]),
+    ("segments = 5\nbend_limit = \"3\"\n", ["bend_limit: expected a finite number, got '3'"]),
+    ("lengths = [1, \"1\", 1, 1, 1]\n", ["lengths[1]: expected a finite number, got '1'"]),
+    ("segments = 5\nlengths = [1, 1, 1, 1]\n", ["lengths: 4 lengths for the description's segments = 5"]),
 ]
 
 
@@ -243,3 +253,24 @@ def test_a_bad_robot_table_in_a_scenario_names_the_field(tmp_path: Path, capsys:
     assert main(["sim", str(scenario)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["concord: error: robot.bend_limit: must lie in (0, 2 pi) rad, got 7"], err
+
+
+def test_a_scenarios_count_against_a_description_names_the_scenario(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture) -> None:
+    """The scenario's segments, not the description, is what disagrees (the description sets N); without a
+    count the description's four segments run."""
+    (tmp_path / "r.toml").write_text("lengths = [1, 1, 1, 1]\n")
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('segments = 5\nrobot = "r.toml"\nduration = 0.05\n')
+    assert main(["sim", str(scenario)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the scenario's segments = 5 disagrees with the description's 4 lengths" in err[0], err
+    assert "the description sets N" in err[0], err
+    assert from_mapping({"lengths": [1.0] * 4}).segments == 4
+
+
+def test_a_run_count_beyond_the_limit_is_refused_before_a_robot_is_built() -> None:
+    """``length`` with the run's count: a count of a billion is one line, not a list of a billion lengths."""
+    with pytest.raises(ValueError, match="--segments 1000000000: must be between 1 and 100000"):
+        from_mapping({"length": 1.0}, 10**9, "robot r.toml:", "--segments 1000000000")
+    assert from_mapping({"length": 2.0}, 3).lengths == (2.0, 2.0, 2.0)
