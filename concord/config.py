@@ -7,7 +7,7 @@ import math
 import os
 import re
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +16,8 @@ import numpy as np
 from bus_config import defaults as D
 from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
 from bus_config.node.files import read_text_limited
-from plant.pcc_core import base_problem, integrator_problem
+from bus_config.node.text import brief
+from plant.pcc import base_problem, integrator_problem
 from plant.robot import Robot
 from plant.robot import from_mapping as robot_from_mapping
 from plant.robot_file import load as load_robot
@@ -24,6 +25,7 @@ from segment_agent.shape import null_stability_bound
 from tip_leader.trajectories import BUILTIN, WaypointError, validate_waypoints
 from tip_leader.trajectory_file import resolve_trajectory
 
+AUTO_PROBE_GAIN = 1e-9  # 1/s: --gain auto's stand-in while the other fields are checked (it binds no bound)
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path
 
 
@@ -150,8 +152,8 @@ def trajectory_missing(ref: str, base_dir: Path | None) -> str | None:
 
 def _check_trajectory_found(cfg: RunConfig, base_dir: Path | None) -> None:
     """A scenario's (``base_dir``: its directory) trajectory file that is in neither place it is looked for is
-    refused while the scenario is read, where its file is named (a caller without ``base_dir``, such as a fault
-    suite, reads the waypoints from the scenario's directory later: :meth:`RunConfig.waypoints` says it then)."""
+    refused while the scenario is read, where its file is named (a caller without ``base_dir`` reads the waypoints
+    later: :meth:`RunConfig.waypoints` says it then)."""
     if base_dir is not None and isinstance(cfg.trajectory, str):
         if (missing := trajectory_missing(cfg.trajectory, base_dir)) is not None:
             raise ConfigError(f"trajectory: {missing}")
@@ -182,8 +184,7 @@ _CHOICES = {
 
 def _brief(value: object) -> str:
     """``value`` for an error message: at most 40 characters (a 400-digit integer stays one short line)."""
-    text = str(value)
-    return text if len(text) <= 40 else f"{text[:37]}..."
+    return brief(str(value))
 
 
 def _param(name: str, value: object) -> float:
@@ -441,6 +442,8 @@ def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = 
                               f"{cfg.rate:g} Hz with time_scale {cfg.time_scale:g} gives {step:g} s")
         cfg.dt = step
     if is_auto(cfg.gain):  # --gain auto, or gain = "auto" in the scenario
+        # every other field first, with a gain too small to bind anything: the bound needs a sound step and robot
+        validate(replace(cfg, gain=AUTO_PROBE_GAIN))
         cfg.gain = auto_gain(cfg, base_dir)
     return validate(cfg)
 
@@ -473,6 +476,12 @@ def auto_gain(cfg: RunConfig, base_dir: Path | None) -> float:
 
 MAX_DISTRIBUTED_SEGMENTS = D.MAX_DISTRIBUTED_SEGMENTS
 MAX_REALTIME_RATE = D.MAX_REALTIME_RATE
+
+
+#: what a fault suite's runs take that ``concord up``'s do not (concord/faults/suite.py ``run_suite``): said in
+#: ``concord faults --help`` and under the suite's table
+SUITE_TIMEOUT = (f"Every run's command timeout is {D.FAULT_CMD_TIMEOUT:g} s, not concord up's {D.CMD_TIMEOUT:g} s "
+                 "(--cmd-timeout's default), so that a stopped or frozen agent is held still and detected sooner")
 
 
 def distributed_segments_problem(segments: int) -> str | None:

@@ -17,6 +17,18 @@ import numpy as np
 from bus_config.defaults import SERIES_BEND  # |a| below this: J_f from its series (the agent's realisation's too)
 from plant.kinematics import arc_to_chord, rotz
 
+
+def integrator_problem(integrator: str) -> str | None:
+    """Why the PCC plant cannot take ``integrator``, or None: it integrates with euler (its stops hold a step, not
+    a stage); the run's settings, the plant's flags and the core itself ask here."""
+    return None if integrator == "euler" else f"the PCC plant integrates with euler, not {integrator}"
+
+
+def base_problem(clamped_base: bool) -> str | None:
+    """Why the PCC plant cannot drive a robot of this base, or None: its base is clamped."""
+    return None if clamped_base else "the PCC plant's base is clamped; this robot's is free"
+
+
 Array = np.ndarray
 
 

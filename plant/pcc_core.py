@@ -73,23 +73,12 @@ class PccWatch:
                 "first_violation": None, "stops_held": self.stops, "first_stop": self.first_stop}
 
 
-def integrator_problem(integrator: str) -> str | None:
-    """Why the PCC plant cannot take ``integrator``, or None: it integrates with euler (its stops hold a step, not
-    a stage); the run's settings, the plant's flags and the core itself ask here."""
-    return None if integrator == "euler" else f"the PCC plant integrates with euler, not {integrator}"
-
-
-def base_problem(clamped_base: bool) -> str | None:
-    """Why the PCC plant cannot drive a robot of this base, or None: its base is clamped."""
-    return None if clamped_base else "the PCC plant's base is clamped; this robot's is free"
-
-
 class PccPlantCore(PlantCore):
     """The plant with the PCC robot's state; rounds, waits and timing are :class:`PlantCore`'s."""
 
     def __init__(self, settings: PlantSettings, *, log: logging.Logger | None = None,
                  no_agents_hint: str = "is every process on this bus?") -> None:
-        if (problem := integrator_problem(settings.integrator)) is not None:
+        if (problem := pcc.integrator_problem(settings.integrator)) is not None:
             raise ValueError(problem)
         super().__init__(settings, log=log, no_agents_hint=no_agents_hint)
         robot = settings.robot_model()

@@ -24,7 +24,8 @@ from bus_config.transport.bus import Bus
 from bus_config.transport.delay import install_delay_hook
 from bus_config.transport.session import add_bus_arguments
 from plant.core import PlantSettings
-from plant.pcc_core import base_problem, integrator_problem, make_plant
+from plant.pcc import base_problem, integrator_problem
+from plant.pcc_core import make_plant
 from plant.robot_file import load as load_robot
 
 #: the run parameters the plant takes (bus_config.defaults.RUN_PARAMS)
@@ -33,7 +34,7 @@ PARAMS = ("segments", "segment_length", "init_bend", "dt", "duration", "integrat
 
 
 def build_parser() -> ProcessArgumentParser:
-    parser = ProcessArgumentParser(prog="python -m plant", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m plant", description=__doc__.splitlines()[0], name="plant")
     parser.add_params(*PARAMS, "rt_priority")
     parser.add_argument("--wait-recorder", action="store_true",
                         help="also wait for the recorder's token (concord/<robot>/recorder/alive) before tick 0")
@@ -102,14 +103,18 @@ def main(argv: list[str] | None = None) -> int:
         return D.EXIT_BAD_INPUT
     robot = None
     if args.robot_file:
+        given = parser.given("--segments")  # else the description sets N
+        who = parser.origin("--segments")  # the flag, or the variable with its value
         try:
-            robot = load_robot(args.robot_file, args.segments)
+            robot = load_robot(args.robot_file, args.segments if given else None,
+                               (f"--segments {args.segments}" if who == "--segments" else who) if given else None)
         except ValueError as exc:
             print(f"plant: error: {parser.origin('--robot-file')}: {exc}", file=sys.stderr)
             return D.EXIT_BAD_INPUT
         if args.plant == "pcc" and (problem := base_problem(robot.clamped_base)) is not None:
             print(f"plant: error: {parser.origin('--robot-file')}: {problem}", file=sys.stderr)
             return D.EXIT_BAD_INPUT
+        args.segments = len(robot.lengths)
     problem = realtime_scheduling(args.rt_priority)
     if problem:
         print(f"plant: error: {parser.origin('--rt-priority')}: {problem}", file=sys.stderr)

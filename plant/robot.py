@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from bus_config.defaults import MAX_SEGMENTS
+from bus_config.defaults import MAX_SEGMENTS, param_problem
+from bus_config.node.text import brief
 from plant import rows
 from plant.kinematics import chord_lengths, chord_to_arc, junction_angles
 
@@ -53,8 +54,7 @@ def uniform(segments: int, length: float) -> Robot:
 
 def _shown(value: Any) -> str:
     """``value`` for an error message, as written (``'3'`` for a string), in at most 40 characters."""
-    text = repr(value)
-    return text if len(text) <= 40 else f"{text[:37]}..."
+    return brief(repr(value))
 
 
 def _number(where: str, value: Any) -> float:
@@ -68,10 +68,9 @@ def _number(where: str, value: Any) -> float:
 
 
 def _count_problem(n: Any) -> str | None:
-    """What is wrong with a segment count (None: an integer in 1..MAX_SEGMENTS)."""
-    if isinstance(n, bool) or not isinstance(n, int):
-        return f"expected an integer, got {_shown(n)}"
-    return None if 1 <= n <= MAX_SEGMENTS else f"must be between 1 and {MAX_SEGMENTS}, got {_shown(n)}"
+    """What is wrong with a segment count (the run parameter's rule, ``param_problem``), with the value."""
+    problem = param_problem("segments", n)
+    return None if problem is None else f"{problem}, got {_shown(n)}"
 
 
 def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: str = "robot",

@@ -161,7 +161,7 @@ class Recorder:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = ProcessArgumentParser(prog="python -m recorder", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m recorder", description=__doc__.splitlines()[0], name="recorder")
     parser.add_argument("--out", help="MCAP file to write (RUN.mcap)")
     parser.add_argument("--rerun", help="stream live to Rerun: spawn, save:PATH or rerun+http://HOST:PORT/proxy")
     parser.add_argument("--rerun-every", type=int, default=D.RERUN_EVERY, help="draw arcs every k-th tick in Rerun")
@@ -195,8 +195,8 @@ def _check(args: argparse.Namespace) -> str | None:
         return "--chunk-size: must be at least 1024 bytes"
     if args.scene_every < 0 or args.rerun_every < 1:
         return "--scene-every must be >= 0 and --rerun-every >= 1"
-    if not 0 <= args.expect_segments <= D.MAX_DISTRIBUTED_SEGMENTS:
-        return f"--expect-segments: must be between 0 and {D.MAX_DISTRIBUTED_SEGMENTS}, got {args.expect_segments}"
+    if not 0 <= args.expect_segments <= D.MAX_SEGMENTS:  # as many as a plant started by hand may have
+        return f"--expect-segments: must be between 0 and {D.MAX_SEGMENTS}, got {args.expect_segments}"
     if not 0 <= args.expect_timeout <= D.MAX_START_TIMEOUT:  # NaN fails both
         return f"--expect-timeout: must be between 0 and {D.MAX_START_TIMEOUT:g} s, got {args.expect_timeout:g}"
     if args.out and Path(args.out).is_dir():

@@ -77,8 +77,9 @@ def _viewer_on_path() -> None:
         os.environ["PATH"] = os.pathsep.join([*paths, scripts]) if paths != [""] else scripts
 
 
-def serve_ports(target: str) -> tuple[int, int] | None:
-    """``serve:GRPC_PORT:WEB_PORT`` (what a launcher passes the recorder) as its two ports; None otherwise."""
+def served_ports(target: str) -> tuple[int, int] | None:
+    """``serve:WEB_PORT:GRPC_PORT`` (what a launcher passes the recorder, in the order ``concord up --rerun``
+    takes them) as ``(web, grpc)``; None otherwise."""
     parts = target.split(":")
     if parts[0] != "serve" or len(parts) != 3 or not all(x.isdigit() for x in parts[1:]):
         return None
@@ -92,14 +93,15 @@ def viewer_url(grpc_url: str, web_port: int, host: str = "127.0.0.1") -> str:
 
 def open_stream(target: str, application_id: str = APP_ID, recording_id: str | None = None) -> rr.RecordingStream:
     """A recording stream to ``spawn`` (a viewer), ``save:PATH`` / ``PATH.rrd``, a ``rerun+http://`` URL, or
-    ``serve:GRPC_PORT:WEB_PORT``: a gRPC server in this process that keeps what was logged for viewers that come
+    ``serve:WEB_PORT:GRPC_PORT``: a gRPC server in this process that keeps what was logged for viewers that come
     later, and Rerun's web viewer served over HTTP (its page: :func:`viewer_url`; ``rec.served_url``)."""
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
-    ports = serve_ports(target)
+    ports = served_ports(target)
     if ports is not None:
-        grpc_url = rec.serve_grpc(grpc_port=ports[0])
-        rr.serve_web_viewer(web_port=ports[1], open_browser=False, connect_to=grpc_url)
-        rec.served_url = viewer_url(grpc_url, ports[1])  # type: ignore[attr-defined]
+        web, grpc = ports
+        grpc_url = rec.serve_grpc(grpc_port=grpc)
+        rr.serve_web_viewer(web_port=web, open_browser=False, connect_to=grpc_url)
+        rec.served_url = viewer_url(grpc_url, web)  # type: ignore[attr-defined]
     elif target == "spawn":
         _viewer_on_path()
         rec.spawn()

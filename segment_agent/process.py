@@ -36,7 +36,8 @@ def _index_arg(text: str) -> int | str:
 
 
 def build_parser() -> ProcessArgumentParser:
-    parser = ProcessArgumentParser(prog="python -m segment_agent", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m segment_agent", description=__doc__.splitlines()[0],
+                                   name="segment_agent")
     env = parser.env
     parser.add_argument(
         "--index", type=_index_arg, default=env("--index", "SEGMENT_INDEX"),

@@ -26,7 +26,7 @@ from tip_leader.trajectory_file import resolve_trajectory
 
 
 def build_parser() -> ProcessArgumentParser:
-    parser = ProcessArgumentParser(prog="python -m tip_leader", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m tip_leader", description=__doc__.splitlines()[0], name="tip_leader")
     env = parser.env
     parser.add_params("gain", "gamma", "mode")
     target = ",".join(f"{c:g}" for c in D.TARGET)

@@ -50,6 +50,11 @@ class ProcessArgumentParser(argparse.ArgumentParser):
                 return f"{self.origin(RUN_PARAMS[name].flag)}: {problem}"
         return None
 
+    def given(self, flag: str) -> bool:
+        """Whether ``flag`` was given: typed on the command line, or its variable set (not empty)."""
+        var = self.env_of.get(flag)
+        return any(flag.startswith(word) for word in self._given) or bool(var and os.environ.get(var))
+
     def origin(self, flag: str) -> str:
         """How an error names ``flag``'s value: the flag, or the variable it came from."""
         var = self.env_of.get(flag)

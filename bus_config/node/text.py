@@ -25,6 +25,21 @@ def strict_json(obj: Any, **kw: Any) -> str:
     return json.dumps(finite_or_null(obj), allow_nan=False, **kw)
 
 
+def json_object(text: Any) -> dict[str, Any]:
+    """The dict a JSON object's text holds (an event's detail); {} for free text, a JSON value that is no object,
+    or nesting past the parser's depth."""
+    try:
+        value = json.loads(text)
+    except (ValueError, TypeError, RecursionError):
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def brief(text: str, most: int = 40) -> str:
+    """``text`` for an error message in at most ``most`` characters (a 400-digit number stays one short line)."""
+    return text if len(text) <= most else f"{text[:most - 3]}..."
+
+
 def one_line(text: object) -> str:
     """``text`` (an exception's message, say) on one line: every run of whitespace, newlines too, one space."""
     return " ".join(str(text).split())

@@ -35,7 +35,8 @@ from bus_config.transport.session import (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = ProcessArgumentParser(prog="python -m bus_config.transport.router", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m bus_config.transport.router", description=__doc__.splitlines()[0],
+                                   name="router")
     parser.add_argument("--profile", default=None,
                         help=f"zenoh profile: router (default) or a .json5 path (env {ENV_PROFILE} if it names a file)")
     parser.add_argument("--listen", action="append", type=_endpoints_arg, default=None,

@@ -21,7 +21,6 @@ from bus_config.defaults import (
     EXIT_NOT_CONVERGED,
     EXIT_OK,
     EXIT_RUN_FAILED,
-    FAULT_CMD_TIMEOUT,
     GAIN_MARGIN,
     LINK,
     LINKS,
@@ -58,6 +57,7 @@ from concord.cli.outputs import (
     writable_file,
 )
 from concord.config import (
+    SUITE_TIMEOUT,
     ConfigError,
     RunConfig,
     check_distributed,
@@ -78,10 +78,6 @@ BENCH_DURATION = 60.0  # s: a bench realtime or wake run, a bench loop --ceiling
 BENCH_QUICK_DURATION = 5.0  # s: the same with --quick
 
 
-#: what a fault suite's runs take that ``concord up``'s do not (concord/faults/suite.py run_suite)
-SUITE_TIMEOUT = (f"Every run's command timeout is {FAULT_CMD_TIMEOUT:g} s, not concord up's {CMD_TIMEOUT:g} s "
-                 "(--cmd-timeout's default), so that a stopped or frozen agent is held still and detected sooner")
-SUITE_FOOTER = SUITE_TIMEOUT[0].lower() + SUITE_TIMEOUT[1:]  # under the suite's table and its legend
 
 
 class UsageError(Exception):
@@ -359,6 +355,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     given = _given(args, ("realise", "shape", "shape_gain", "gain"))
     for line in plant_notes(cfg.plant, given=given, shape=cfg.shape, named={n: _named(args, n) for n in given}):
         print(f"concord: note: {line}", file=sys.stderr)
+    for line in description_notes(cfg, _given(args, ("segment_length", "spacing")), lambda n: _named(args, n)):
+        print(f"concord: note: {line}", file=sys.stderr)
     if is_auto(given.get("gain")) and cfg.bend_limit is not None and getattr(args, "command", None) != "gains":
         auto = "--gain auto" if args.gain is not None else _named(args, "gain")
         print(f"concord: note: {bend_note(cfg.plant, cfg.bend_limit, auto)}", file=sys.stderr)
@@ -475,7 +473,8 @@ def _run_lines(summary: dict) -> list[str]:
                     f"back in the loop after {out['recovery_ms']:.0f} ms")
         else:
             seen = ("no detection (the recorder is nobody's peer)" if out.get("target") == "recorder" else
-                    "the run ended with it" if out.get("target") == "plant" else
+                    "the run ended with it" if out.get("target") == "plant" and out.get("action") in ("kill", "term")
+                    else
                     "not detected" if out["detection_ms"] is None else f"detected after {out['detection_ms']:.0f} ms")
         back = ("not back within gamma by the end" if out["reconverge_s"] is None
                 else f"back within gamma {out['reconverge_s']:.2f} s after it")
@@ -503,7 +502,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print(f"concord: note: sim injects no faults ({len(cfg.faults)} in the scenario); "
               "'concord up' and 'concord faults' do", file=sys.stderr)
     if args.out:
-        from concord.launch.launcher import holds_a_run
+        from concord.launch.run_dir import holds_a_run
 
         if holds_a_run(Path(args.out)):  # its report would be of this sim's series, not of the run's recording
             raise ConfigError(f"--out: {args.out} holds a 'concord up' run (its pids.json or plant_result.json); "
@@ -599,6 +598,27 @@ def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE,
     return notes
 
 
+def description_notes(cfg: RunConfig, given: dict[str, object], named: Callable[..., str]) -> list[str]:
+    """Settings the run's robot description or waypoints make nothing of: the arcs' start lengths of a robot
+    description over ``segment_length``, and ``spacing`` where no built-in trajectory is densified."""
+    from tip_leader.trajectories import BUILTIN
+
+    notes = []
+    if "segment_length" in given and cfg.lengths is not None:
+        notes.append(f"{named('segment_length')}: the robot description sets each arc's start length "
+                     f"({_span(cfg.lengths)} cm)")
+    if "spacing" in given and cfg.trajectory not in BUILTIN:
+        notes.append(f"{named('spacing')}: only a built-in trajectory ({', '.join(sorted(BUILTIN))}) is densified; "
+                     "this run's waypoints are taken as given")
+    return notes
+
+
+def _span(values: list[float]) -> str:
+    """``1`` for equal values, else ``0.6 to 1.4``."""
+    low, high = min(values), max(values)
+    return f"{low:g}" if low == high else f"{low:g} to {high:g}"
+
+
 def bend_note(plant: str, bend_limit: float, what: str) -> str:
     """The gain bound (concord/analysis/gains.py) keeps the chords' lengths inside their limits, not the bends."""
     then = (f"its arcs may still reach their bend stops (bend_limit {bend_limit:g} rad)" if plant == "pcc" else
@@ -650,12 +670,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         Launcher,
         StartRefusedError,
         bus_switches,
-        claim_run_dir,
-        default_run_dir,
         default_topology,
         exit_text,
-        holds_a_run,
     )
+    from concord.launch.run_dir import claim_run_dir, default_run_dir, holds_a_run
 
     if args.segments is not None and (problem := distributed_segments_problem(args.segments)):  # up's, not sim's
         raise ConfigError(f"--segments: {problem}")
@@ -839,25 +857,14 @@ def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None) -> 
     return steps
 
 
-def suite_table(result: dict) -> str:
-    """The suite's table (concord/faults/suite.py ``format_suite``), with the runs' command timeout said under its
-    legend (the runs' directory, when named, stays last)."""
-    from concord.faults.suite import format_suite
-
-    lines = format_suite(result).split("\n")
-    legend = next((k for k, line in enumerate(lines) if line.startswith("detect ms:")), len(lines) - 1)
-    lines.insert(legend + 1, SUITE_FOOTER)
-    return "\n".join(lines)
-
-
 def cmd_faults(args: argparse.Namespace) -> int:
-    from concord.faults.suite import SuiteInterruptedError
+    from concord.faults.suite import SuiteInterruptedError, format_suite
 
     try:
         return _run_faults(args)
     except SuiteInterruptedError as exc:  # the first Ctrl-C ends the whole suite, not just its current run
         if exc.partial is not None:
-            print(suite_table(exc.partial), flush=True)
+            print(format_suite(exc.partial), flush=True)
             if args.json:  # a script reading the last line gets the runs so far too
                 print(strict_json({**exc.partial, "interrupted": True}), flush=True)
         print(f"concord: faults: {exc}; the runs so far are above", file=sys.stderr)
@@ -865,7 +872,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def _run_faults(args: argparse.Namespace) -> int:
-    from concord.faults.suite import delay_margin, format_delay_margin, run_suite
+    from concord.faults.suite import delay_margin, format_delay_margin, format_suite, run_suite
 
     if args.steps is not None and not (args.delay_margin and 0 <= args.steps <= MAX_BISECTION_STEPS):
         raise ConfigError(f"--steps: only with --delay-margin, and between 0 and {MAX_BISECTION_STEPS}")
@@ -889,7 +896,7 @@ def _run_faults(args: argparse.Namespace) -> int:
               "without a fault", file=sys.stderr)
     result = run_suite(Path(args.suite), writable_dir("--run-root", Path(args.run_root)) if args.run_root else None,
                        suite)
-    print(suite_table(result), flush=True)
+    print(format_suite(result), flush=True)
     if args.json:
         print(strict_json(result))
     return EXIT_OK if all(r.get("converged") for r in result["runs"]) else EXIT_NOT_CONVERGED

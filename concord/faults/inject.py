@@ -28,8 +28,8 @@ from pathlib import Path
 
 from bus_config.defaults import MAX_DELAY
 from bus_config.node.files import write_atomically
+from bus_config.node.text import brief  # a part of a spec, in at most 40 characters
 from concord.config import ConfigError
-from concord.config import _brief as brief  # a part of a spec, in at most 40 characters
 
 ACTIONS = ("kill", "term", "stop", "delay", "restart")
 _NUMBER = r"\d+(?:\.\d+)?(?:[eE][+-]?\d+)?"  # 5, 2.5 or 1e3: never negative, so no sign

@@ -35,9 +35,11 @@ from typing import Any
 import numpy as np
 
 from bus_config import defaults as D
+from bus_config.node.text import json_object
 from bus_config.wire import codec
 from concord.analysis.metrics import replay_switching
 from concord.config import (
+    SUITE_TIMEOUT,
     ConfigError,
     RunConfig,
     check_distributed,
@@ -47,7 +49,8 @@ from concord.config import (
 )
 from concord.faults.inject import parse_faults
 from concord.faults.margin import model_margin
-from concord.launch.launcher import Launch, Launcher, holds_a_run
+from concord.launch.launcher import Launch, Launcher
+from concord.launch.run_dir import holds_a_run
 from recorder.mcap_read import read_messages
 
 DETECTION_SLACK_NS = 250_000_000  # a detection sent just before the fault ended may be logged just after
@@ -155,14 +158,15 @@ def fault_outcomes(events: list[tuple[int, Any]], fired: list[dict], tips: np.nd
         spec = fault.get("spec")
         ours = [(t, e) for t, e in events if e.kind not in ("fault", "fault_end") or _detail(e).get("spec") == spec]
         detectable = fault.get("target") != "recorder" and any(e.kind == "fault" for _t, e in ours)
-        restart = (fault.get("action") or str(spec).partition(":")[0]) == "restart" and detectable
+        action = fault.get("action") or str(spec).partition(":")[0]
+        restart = action == "restart" and detectable
         t0 = next((t for t, e in ours if e.kind == "fault"), None)
         start = round(fault["sim_time"] / dt)
         after = errors[min(len(errors) - 1, start):]
         outside = np.nonzero(after >= gamma)[0]
         back = None if len(outside) and outside[-1] == len(after) - 1 else \
             (0.0 if len(outside) == 0 else float((outside[-1] + 1) * dt))
-        out.append({"spec": spec, "target": fault.get("target"), "sim_time": fault["sim_time"],
+        out.append({"spec": spec, "target": fault.get("target"), "action": action, "sim_time": fault["sim_time"],
                     "detection_ms": first_detection_ms(ours) if detectable and not restart else None,
                     **({"recovery_ms": recovery_ms(ours, t0, str(fault.get("target"))) if t0 is not None else None}
                        if restart else {}),
@@ -172,11 +176,7 @@ def fault_outcomes(events: list[tuple[int, Any]], fired: list[dict], tips: np.nd
 
 def _detail(event: Any) -> dict[str, Any]:
     """An event's JSON detail as a dict (empty if it is none)."""
-    try:
-        detail = json.loads(event.detail)
-    except (ValueError, TypeError):
-        return {}
-    return detail if isinstance(detail, dict) else {}
+    return json_object(event.detail)
 
 
 def analyse(cfg: RunConfig, summary: dict, mcap: Path, tips: np.ndarray, waypoints: np.ndarray) -> dict:
@@ -257,7 +257,6 @@ def run_suite(path: Path, run_root: Path | None = None,
 
 def _tips_of(launcher: Launcher) -> np.ndarray:
     """Every tick's tip: the plant's result, or the recording if the plant died."""
-    import json
 
     if launcher.result_path.exists():
         return np.array(json.loads(launcher.result_path.read_text())["tips"], dtype=float)
@@ -282,10 +281,12 @@ def format_suite(result: dict) -> str:
             f" {r['final_error']:>10.2e} {worst:>8} {r['lost_ticks']:>5}  {r.get('status') or 'ok'}"
         )
         lines.extend(f"  {r['scenario']}: fault {miss} did not happen" for miss in r.get("not_fired") or [])
-    lines.append("detect ms: from the first fault to a death or stale event of its own target "
-                 "(leader_lost for the leader); conv: the tip within gamma at the end; reconv s: sim time from "
-                 "the first fault until the tip last entered the gamma ball; max |E|: the largest tip error "
-                 "after the fault (cm); lost: ticks the plant ran that the recording lacks (a killed recorder's)")
+    lines.append("detect ms: from the first fault to a death or stale event of its own target (for the leader, "
+                 "leader_lost or the live end's stale waiting for its term); conv: the tip within gamma at the end; "
+                 "reconv s: sim time from the first fault until the tip last entered the gamma ball; max |E|: the "
+                 "largest tip error after the fault (cm); lost: ticks the plant ran that the recording lacks (a "
+                 "killed recorder's)")
+    lines.append(SUITE_TIMEOUT[0].lower() + SUITE_TIMEOUT[1:])
     if result.get("run_root"):
         lines.append(f"runs (logs and MCAP of each) in {result['run_root']}")
     return "\n".join(lines)

@@ -36,11 +36,12 @@ from bus_config.defaults import (
 from bus_config.node.files import write_atomically
 from bus_config.node.logs import ENV_LOG
 from bus_config.node.proc import parse_stats
-from bus_config.node.text import brief_list
+from bus_config.node.text import brief_list, json_object
 from bus_config.transport.bus import ENV_DELIVERY
 from bus_config.transport.session import ENV_LOWLATENCY, ENV_QOS, free_port, listening, socket_dir, unix_endpoint
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
 from concord.config import RunConfig, config_event_detail
+from concord.launch.run_dir import PIDS_FILE
 from concord.sim.pcc import pcc_fields
 
 
@@ -163,38 +164,6 @@ def child_environment() -> dict[str, str]:
     every setting of a launched run comes from the run's flags, not from the shell (a
     CONCORD_PROFILE=client exported for remote agents broke the local run)."""
     return {k: v for k, v in os.environ.items() if not k.startswith("CONCORD_") or k in INHERITED_SETTINGS}
-
-
-PIDS_FILE = "pids.json"  # every child's PID, written at the start of a run and kept after it
-
-
-#: the files of a run directory that a new run would write over (its recording is kept, renamed, instead)
-RUN_FILES = (PIDS_FILE, "plant_result.json", "waypoints.json", "bus.json", "robot.json")
-
-
-def holds_a_run(run_dir: Path) -> bool:
-    """Whether ``run_dir`` already holds a run (its PID file, or another file of a run's, such as a compose run's
-    result): a new one would write over its files."""
-    return any((run_dir / name).exists() for name in RUN_FILES)
-
-
-def claim_run_dir(run_dir: Path) -> bool:
-    """Take ``run_dir`` for a run by creating its PID file, atomically; False if a run holds it already.
-
-    Two ``concord up`` started at once with one ``--run-dir`` both passed :func:`holds_a_run` and
-    then shared its logs and results; only one of them can create the file.
-    """
-    try:
-        fd = os.open(run_dir / PIDS_FILE, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-    except FileExistsError:
-        return False
-    with os.fdopen(fd, "w") as f:
-        f.write("{}")
-    return True
-
-
-def default_run_dir(cfg: RunConfig) -> Path:
-    return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
 
 def _wait_listening(endpoint: str, proc: subprocess.Popen, timeout: float) -> bool:
@@ -354,7 +323,7 @@ class Launcher:
                 grpc = free_port()
             self.url_file = self.run_dir / "rerun.url"
             self.served_ports = (web, grpc)
-            args += ["--rerun", f"serve:{grpc}:{web}", "--url-file", str(self.url_file)]
+            args += ["--rerun", f"serve:{web}:{grpc}", "--url-file", str(self.url_file)]
         elif self.opts.rerun is not None:
             args += ["--rerun", self.opts.rerun]
         rec = self.spawn("recorder", "recorder", args)
@@ -705,10 +674,11 @@ class Launcher:
             "superseded_by_process": {name: s["superseded"] for name, s in stats.items() if "superseded" in s},
             "run_dir": str(self.run_dir),
             "processes": {name: c.pid for name, c in self.children.items()},
-            "exit_codes": {name: c.popen.returncode for name, c in self.children.items()},
+            "exit_codes": {name: shell_exit(c.popen.returncode) for name, c in self.children.items()},
             "killed_after_grace": [name for name, c in self.children.items() if c.killed_after_grace],
-            # processes a restart fault replaced: name, PID and how each ended (-9: SIGKILL)
-            "replaced_processes": [{"name": c.name, "pid": c.pid, "exit_code": c.popen.poll()} for c in self.replaced],
+            # processes a restart fault replaced: name, PID and how each ended (137: SIGKILL, as a shell says it)
+            "replaced_processes": [{"name": c.name, "pid": c.pid, "exit_code": shell_exit(c.popen.poll())}
+                                   for c in self.replaced],
             "faults": self.injector.fired if self.injector is not None else [],
             "faults_not_fired": self.injector.unfired if self.injector is not None else [],
             **pcc_fields(cfg, result),  # the PCC plant's arcs, stops and damping (none for the paper's plant)
@@ -770,6 +740,12 @@ class Launcher:
         return with_target_changes(summary, target_changes(self.events), np.array(result["tips"]), cfg.gamma)
 
 
+def shell_exit(code: int | None) -> int | None:
+    """A child's exit code as a shell gives it (docs/design.md, "Defaults"): Popen's ``-9`` is 137, 128 + the
+    signal that ended it."""
+    return D.EXIT_SIGNAL - code if code is not None and code < 0 else code
+
+
 def exit_text(code: int | None) -> str:
     """A child's exit as docs/design.md gives it: ``exit 137, killed by SIGKILL`` for one a signal ended (Popen's
     ``-9``: 128 + the signal), ``exit N`` otherwise."""
@@ -810,11 +786,7 @@ def target_changes(events: list[tuple[int, object]]) -> list[dict]:
 
 def _detail(ev: object) -> dict:
     """An event's JSON detail as a dict ({} for free text)."""
-    try:
-        detail = json.loads(ev.detail)  # type: ignore[attr-defined]
-    except ValueError:
-        return {}
-    return detail if isinstance(detail, dict) else {}
+    return json_object(ev.detail)  # type: ignore[attr-defined]
 
 
 def bus_stops(events: list[tuple[int, object]]) -> list[dict]:

@@ -563,13 +563,9 @@ def run_pcc(segments: int = 5, log: Log = _log) -> dict:
         compose("build", "router")
         log(f"docker-compose up -d --scale segment={segments}: the PCC plant in lockstep for {PCC_DURATION:g} s")
         compose("up", "-d", "--no-build", "--scale", f"segment={segments}", timeout=600)
-        result_file = runs / PCC_RUN / "plant_result.json"
-        deadline = time.monotonic() + 600
-        while not result_file.exists() and time.monotonic() < deadline:
-            time.sleep(1.0)
-        assert result_file.exists(), "the plant wrote no result within 600 s"
-        time.sleep(1.0)  # written at once (plant/process.py writes it whole), then the plant exits
-        result = json.loads(result_file.read_text())
+        (plant,) = compose.containers("plant")
+        sh(["docker", "wait", plant], timeout=600)  # the lockstep run ends by itself, its result written
+        result = json.loads((runs / PCC_RUN / "plant_result.json").read_text())
         results.update({k: result.get(k) for k in ("status", "stale_rounds", "final_error", "converged")})
         results["ticks"], results["last_tip"] = len(result["tips"]) - 1, result["tips"][-1]
         compose("stop", "--timeout", "20", "recorder", timeout=120)

@@ -268,7 +268,7 @@ def test_sigkill_of_an_agent_does_not_hang_the_run(tmp_path: Path) -> None:
     assert "segment 3 died" in plant_log
     # no injected fault killed it: the launcher says so on stderr, and only of seg3
     warnings = [ln for ln in up.stderr.splitlines() if ln.startswith("concord: warning:")]
-    assert warnings == [f"concord: warning: seg3 ended (exit 137, killed by SIGKILL), not by an injected fault; "
+    assert warnings == [f"concord: warning: seg3 ended (exit 137), not by an injected fault; "
                         f"see {run_dir}/logs/seg3.log"], up.stderr
     assert s["converged"], s["final_error"]
 
@@ -333,7 +333,7 @@ def test_garbage_on_every_key_is_counted_and_dropped(tmp_path: Path) -> None:
 def test_two_runs_started_at_once_on_one_run_dir_do_not_share_it(tmp_path: Path) -> None:
     """Both passed the 'holds an earlier run' check and then wrote into one directory. The PID file is now
     created exclusively: one run takes the directory, the other is refused (exit 2, one line)."""
-    from concord.launch.launcher import claim_run_dir
+    from concord.launch.run_dir import claim_run_dir
 
     assert claim_run_dir(tmp_path) and not claim_run_dir(tmp_path)
     run_dir = tmp_path / "shared"

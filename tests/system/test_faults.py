@@ -235,7 +235,7 @@ def test_kill_and_restart_rejoins_to_consensus(suite) -> None:
     joins = [i for i, k in enumerate(kinds) if k == ("join", 3)]
     assert joins and joins[-1] > kinds.index(("death", 3)), "no join after the death"
     # the summary still names the killed process the restart replaced, and how it ended
-    assert [(p["name"], p["exit_code"]) for p in row["replaced_processes"]] == [("seg3", -9)], row
+    assert [(p["name"], p["exit_code"]) for p in row["replaced_processes"]] == [("seg3", 128 + 9)], row
     assert row["converged"]
     run = _run(row)
     death = next(e.tick for _t, e in _events(row) if (e.kind, e.segment) == ("death", 3))
@@ -359,7 +359,7 @@ def test_faults_fire_in_sim_time_without_a_recorder_and_a_missed_one_is_reported
     fired = [f for f in summary["faults"] if f["phase"] == "start"]
     assert [f["spec"] for f in fired] == ["kill:seg3@2s"]
     assert 2.0 <= fired[0]["sim_time"] < 20.0, fired
-    assert summary["exit_codes"]["seg3"] == -9 and summary["exit_codes"]["seg2"] == 0
+    assert summary["exit_codes"]["seg3"] == 128 + 9 and summary["exit_codes"]["seg2"] == 0  # as a shell says it
     assert summary["faults_not_fired"] == [{"spec": "kill:seg2@500sw", "phase": "start",
                                             "reason": "the run ended first"}]
     assert "fault kill:seg2@500sw (start) did not happen: the run ended first" in up.stderr
@@ -580,7 +580,8 @@ def test_a_killed_plant_with_a_recording_says_where_the_run_ended(tmp_path: Path
     assert summary["status"] == "cut_short" and summary["sim_time"] < 60, done.stdout[-500:]
     assert (f"the plant died at sim {summary['sim_time']:.2f} s (kill:plant@1s), before the run was done"
             in done.stderr), done.stderr[-2000:]
-    assert re.search(r"fault kill:plant@1s at sim 1\.\d\d s: the run ended with it", done.stdout), done.stdout[-1000:]
+    line = re.search(r"fault kill:plant@1s at sim (\d+\.\d\d) s: the run ended with it", done.stdout)
+    assert line and 1.0 <= float(line.group(1)) <= summary["sim_time"] + 0.01, done.stdout[-1000:]  # fired at a tip
 
 
 def test_an_agent_beyond_a_shorter_robot_joins_the_next_longer_run_cleanly(procs, tmp_path: Path) -> None:

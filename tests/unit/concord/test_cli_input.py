@@ -715,7 +715,8 @@ def test_the_suite_table_names_a_fault_that_did_not_happen_and_the_run_status() 
     assert lines[1].split()[-4:] == ["1.00e-03", "-", "0", "ok"]
     assert lines[2] == "  late: fault stop:seg3@7s+5sw (end): the run ended first did not happen"
     assert lines[3].split()[-3:] == ["4.800", "0", "cut_short"]
-    assert lines[-1].startswith("detect ms: from the first fault to a death or stale event of its own target")
+    assert lines[-2].startswith("detect ms: from the first fault to a death or stale event of its own target")
+    assert lines[-1].startswith("every run's command timeout is")
 
 
 def test_detection_is_of_the_faulted_process_within_the_fault() -> None:
@@ -822,7 +823,7 @@ def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
     (["--out", "x.mcap", "--expect-timeout", "nan"], ["--expect-timeout", "nan"]),
     (["--out", "x.mcap", "--expect-timeout", "-1"], ["--expect-timeout", "between 0 and 86400"]),
     (["--out", "x.mcap", "--expect-segments", "-1"], ["--expect-segments", "-1"]),
-    (["--out", "x.mcap", "--expect-segments", "201"], ["--expect-segments", "between 0 and 200"]),
+    (["--out", "x.mcap", "--expect-segments", "100001"], ["--expect-segments", "between 0 and 100000"]),
 ])
 def test_the_recorder_refuses_a_bad_wait_for_its_peers(here: Path, capsys: pytest.CaptureFixture, argv: list[str],
                                                        words: list[str]) -> None:
@@ -986,6 +987,24 @@ def test_settings_the_plant_makes_nothing_of_are_noted() -> None:
     assert cli.plant_notes("kinematic", {"shape_gain": 5.0}, shape="continuous") == []
 
 
+def test_settings_a_robot_description_or_the_waypoints_make_nothing_of_are_noted(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A walk: --segment-length beside a robot description of its own lengths, and --spacing with no built-in
+    trajectory to densify, changed nothing and said nothing.  Each is a note now; with a built-in trajectory, or
+    no description, none."""
+    root = Path(__file__).resolve().parents[3]
+    taper = ["--robot-file", str(root / "robots/tapered15.toml")]
+    ran = run_main(["sim", *taper, "--segment-length", "2", "--spacing", "0.5", "--duration", "0.02"], capsys)
+    notes = [ln for ln in ran.err.splitlines() if ln.startswith("concord: note:")]
+    assert notes == ["concord: note: --segment-length: the robot description sets each arc's start length "
+                     "(0.6 to 1.4 cm)",
+                     "concord: note: --spacing: only a built-in trajectory (asu) is densified; this run's waypoints "
+                     "are taken as given"], ran.err
+    quiet = run_main(["sim", "--segment-length", "2", "--trajectory", "asu", "--spacing", "0.5", "--duration",
+                      "0.02"], capsys)
+    assert "note:" not in quiet.err, quiet.err
+
+
 def test_gains_on_the_pcc_plant_says_what_it_bounds(capsys: pytest.CaptureFixture[str]) -> None:
     root = Path(__file__).resolve().parents[3]
     ran = run_main(["gains", "--plant", "pcc", "--robot-file", str(root / "robots/soft5.toml")], capsys)
@@ -1021,7 +1040,7 @@ def test_a_scenario_with_no_name_names_its_runs_for_its_file(tmp_path: Path) -> 
     """A scenario's run directories are ``runs/<name>-...``: with no ``name``, its file's name, not ``default``;
     a file whose name is no run name (a space in it) leaves the default, and a ``name`` given wins."""
     from concord.config import load_scenario, make_config
-    from concord.launch.launcher import default_run_dir
+    from concord.launch.run_dir import default_run_dir
 
     for file, text, name in (("arm_test.toml", "segments = 3\n", "arm_test"),
                              ("my arm.toml", "segments = 3\n", "default"),
@@ -1221,10 +1240,15 @@ def test_faults_says_its_runs_take_a_shorter_command_timeout(capsys: pytest.Capt
     assert f"command timeout is {D.FAULT_CMD_TIMEOUT:g} s, not concord up's {D.CMD_TIMEOUT:g} s" in text
     row = {"scenario": "s", "faults": "kill:seg3@1s", "detection_ms": 10.0, "converged": True, "reconverge_s": 1.0,
            "final_error": 1e-3, "max_error_after_fault": 0.5, "lost_ticks": 0, "status": "ok", "not_fired": []}
-    lines = cli.suite_table({"runs": [row], "run_root": "runs/x"}).splitlines()
+    from concord.faults.suite import format_suite
+
+    lines = format_suite({"runs": [row], "run_root": "runs/x"}).splitlines()
     legend = next(k for k, line in enumerate(lines) if line.startswith("detect ms:"))
-    assert lines[legend + 1] == cli.SUITE_FOOTER and lines[-1] == "runs (logs and MCAP of each) in runs/x"
-    assert f"every run's command timeout is {D.FAULT_CMD_TIMEOUT:g} s" in cli.SUITE_FOOTER
+    assert "the live end's stale waiting for its term" in lines[legend]  # how a frozen leader is detected
+    assert lines[legend + 1] == (f"every run's command timeout is {D.FAULT_CMD_TIMEOUT:g} s, not concord up's "
+                                 f"{D.CMD_TIMEOUT:g} s (--cmd-timeout's default), so that a stopped or frozen agent "
+                                 "is held still and detected sooner")
+    assert lines[-1] == "runs (logs and MCAP of each) in runs/x"
 
 
 def test_a_leader_lost_and_not_back_is_a_summary_line() -> None:
@@ -1252,6 +1276,9 @@ def test_a_recorder_a_fault_ended_is_one_note_with_its_exit_as_the_docs_give_it(
 
     assert exit_text(-signal.SIGKILL) == "exit 137, killed by SIGKILL" and exit_text(0) == "exit 0"
     assert exit_text(-signal.SIGTERM) == f"exit {D.EXIT_SIGNAL + signal.SIGTERM}, killed by SIGTERM"
+    from concord.launch.launcher import shell_exit
+
+    assert shell_exit(-signal.SIGKILL) == 137 and shell_exit(3) == 3 and shell_exit(None) is None
     cfg = RunConfig(segments=3, duration=0.03)
     waypoints = cfg.waypoints()
     launcher = Launcher(cfg, waypoints, Launch(run_dir=tmp_path, record=tmp_path / "run.mcap"))
@@ -1270,3 +1297,42 @@ def test_a_recorder_a_fault_ended_is_one_note_with_its_exit_as_the_docs_give_it(
     notes = [ln for ln in capsys.readouterr().err.splitlines() if "recorder" in ln]
     assert notes == ["concord: note: fault kill:recorder@0.01s ended the recorder at sim 0.01 s (exit 137, killed "
                      "by SIGKILL): the recording ends there"], notes
+
+
+@pytest.mark.parametrize(("flags", "words"), [
+    (["--dt", "1", "--duration", "5"], ["dt:", "lambda_max", "not below 2"]),
+    (["--dt", "0"], ["dt:", "> 0"]),
+    (["--dt", "inf"], ["dt:", "finite"]),
+])
+def test_gain_auto_checks_the_step_before_it_bounds_the_gain(here: Path, capsys: pytest.CaptureFixture[str],
+                                                             flags: list[str], words: list[str]) -> None:
+    """--gain auto (or gain = "auto") bounds the gain on the run's step: a step no gain makes stable, or no
+    step at all, is bad input on one line (it was a TypeError or a ZeroDivisionError), named as the step's."""
+    robot = str(Path(__file__).resolve().parents[3] / "robots" / "soft5.toml")
+    one_error_line(run_main(["sim", "--gain", "auto", "--robot-file", robot, *flags], capsys), words)
+    (here / "s.toml").write_text(f'gain = "auto"\nrobot = "{robot}"\ndt = {flags[1] if flags[1] != "inf" else 1e400}\n')
+    one_error_line(run_main(["sim", "s.toml"], capsys), words[:1])
+
+
+def test_the_plant_takes_its_segment_count_from_a_robot_description_unless_one_is_given(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """A review: ``python -m plant --robot-file`` of 15 arcs was refused for a count of 5 nobody gave (the flag's
+    default), so compose's CONCORD_ROBOT_FILE could only take 5 arcs.  With no --segments and no
+    CONCORD_SEGMENTS the description sets N; a count given by either that disagrees is named as given."""
+    from bus_config.node.args import ProcessArgumentParser
+    from plant.process import build_parser
+
+    robot = str(Path(__file__).resolve().parents[3] / "robots" / "tapered15.toml")
+    monkeypatch.delenv("CONCORD_SEGMENTS", raising=False)
+    parser = build_parser()
+    parser.parse_args(["--robot-file", robot])
+    assert not parser.given("--segments")
+    one_error_line(run_main(["--robot-file", robot, "--segments", "5"], capsys, _process_main("plant")),
+                   ["--segments 5 disagrees with the description's 15 lengths"])
+    monkeypatch.setenv("CONCORD_SEGMENTS", "4")
+    again = ProcessArgumentParser(prog="p")
+    again.add_params("segments")
+    again.parse_args([])
+    assert again.given("--segments")
+    one_error_line(run_main(["--robot-file", robot], capsys, _process_main("plant")),
+                   ["CONCORD_SEGMENTS='4' (environment, for --segments) disagrees", "15 lengths"])

@@ -1,0 +1,41 @@
+"""A run directory of ``concord up``: its name, whether it holds a run, and taking it for one (docs/design.md,
+"Command line").  Apart from the launcher so that a command that only asks (``concord sim --out``) loads no bus."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from concord.config import RunConfig
+
+PIDS_FILE = "pids.json"  # every child's PID, written at the start of a run and kept after it
+
+
+#: the files of a run directory that a new run would write over (its recording is kept, renamed, instead)
+RUN_FILES = (PIDS_FILE, "plant_result.json", "waypoints.json", "bus.json", "robot.json")
+
+
+def holds_a_run(run_dir: Path) -> bool:
+    """Whether ``run_dir`` already holds a run (its PID file, or another file of a run's, such as a compose run's
+    result): a new one would write over its files."""
+    return any((run_dir / name).exists() for name in RUN_FILES)
+
+
+def claim_run_dir(run_dir: Path) -> bool:
+    """Take ``run_dir`` for a run by creating its PID file, atomically; False if a run holds it already.
+
+    Two ``concord up`` started at once with one ``--run-dir`` both passed :func:`holds_a_run` and
+    then shared its logs and results; only one of them can create the file.
+    """
+    try:
+        fd = os.open(run_dir / PIDS_FILE, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        f.write("{}")
+    return True
+
+
+def default_run_dir(cfg: RunConfig) -> Path:
+    return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
