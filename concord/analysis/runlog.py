@@ -7,7 +7,6 @@ that :func:`recorder.figures.write_figures` draws.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -17,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from bus_config.defaults import MAX_CMD_RATE
+from bus_config.node.text import json_object
 from bus_config.wire.codec import BadMessage
 from bus_config.wire.waypoints import Announcements
 from concord.analysis.series import LimitBroken, Series
@@ -94,12 +94,9 @@ def chain_frames(rel: Array, prev: Array) -> Array:
     return R
 
 
-def _json(detail: str) -> dict[str, Any]:
-    try:
-        out = json.loads(detail)
-    except ValueError:
-        return {}
-    return out if isinstance(out, dict) else {}
+def event_detail(event: Any) -> dict[str, Any]:
+    """An event's detail as the dict its JSON holds; {} for free text or anything else a peer put there."""
+    return json_object(event.detail)
 
 
 def read_run(path: str | os.PathLike[str]) -> RunLog:
@@ -166,9 +163,9 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
     announced = Announcements()  # the waypoints events' list, put together in place
     for ev in events:
         if ev.kind == "config" and not config:
-            config = _json(ev.detail)
+            config = event_detail(ev)
         elif ev.kind == "start" and not start:
-            start = _json(ev.detail)
+            start = event_detail(ev)
         elif ev.kind == "waypoints":
             try:
                 announced.take(ev.detail)
@@ -269,7 +266,7 @@ def _integrate_final(p: Array, R: Array, cmds: dict[tuple[int, int], tuple[list[
 
 def _event_label(ev: Any) -> str | None:
     if ev.kind in MARKER_KINDS or ev.kind.startswith("fault"):
-        d = _json(ev.detail)
+        d = event_detail(ev)
         if ev.kind == "join" and (ev.tick == 0 or d.get("repeated")):
             return None  # the start-up joins, and an agent's join told again to a recorder that came later
         who = f" seg{ev.segment}" if ev.segment else ""
@@ -284,7 +281,7 @@ def limits_broken(run: RunLog) -> list[LimitBroken]:
     for ev in run.events:
         if ev.kind != "limit":
             continue
-        d = _json(ev.detail)
+        d = event_detail(ev)
         try:
             what, value, bound = str(d["limit"]), float(d["value"]), float(d["bound"])
         except (KeyError, TypeError, ValueError):

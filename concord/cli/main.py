@@ -358,8 +358,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     for line in description_notes(cfg, _given(args, ("segment_length", "spacing")), lambda n: _named(args, n)):
         print(f"concord: note: {line}", file=sys.stderr)
     if is_auto(given.get("gain")) and cfg.bend_limit is not None and getattr(args, "command", None) != "gains":
-        auto = "--gain auto" if args.gain is not None else _named(args, "gain")
-        print(f"concord: note: {bend_note(cfg.plant, cfg.bend_limit, auto)}", file=sys.stderr)
+        print(f"concord: note: {bend_note(cfg.plant, cfg.bend_limit, _auto_named(_named(args, 'gain')))}",
+              file=sys.stderr)
     if not math.isclose(cfg.ticks * cfg.dt, cfg.duration, rel_tol=1e-9):
         print(f"concord: note: duration {cfg.duration:g} s is {cfg.duration / cfg.dt:.4g} steps of {cfg.dt:g} s; "
               f"the run takes {cfg.ticks} ({cfg.ticks * cfg.dt:g} s)", file=sys.stderr)
@@ -555,11 +555,21 @@ def _given(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, object
             for n in names if getattr(args, n, None) is not None or n in keys}
 
 
+def _flag(name: str) -> str:
+    """``--shape-gain`` for ``shape_gain``: the flag of a setting (as ``Param.flag``, for those outside RUN_PARAMS)."""
+    return "--" + name.replace("_", "-")
+
+
+def _auto_named(gain: str) -> str:
+    """How a note names ``--gain auto`` given how it names the gain (:func:`_named`; a scenario's key as it is)."""
+    return "--gain auto" if gain == "--gain" else gain
+
+
 def _named(args: argparse.Namespace, name: str) -> str:
     """How a note names a setting by where it came from: its flag (``--shape``), the scenario's key with its
     value and file (``shape = "free" (s.toml)``), or the default (``shape continuous (the default)``)."""
     if getattr(args, name, None) is not None:
-        return "--" + name.replace("_", "-")
+        return _flag(name)
     values = getattr(args, "scenario_values", {})
     if name in values:
         value = values[name]
@@ -579,7 +589,7 @@ def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE,
     shorter than the arcs (``L = c / sinc(a / 2)``), so its arcs may still reach their stops.  ``named``: how to
     name each setting given (:func:`_named`: a scenario's key by its file), its flag when not there."""
     def name(key: str) -> str:
-        return (named or {}).get(key) or "--" + key.replace("_", "-")
+        return (named or {}).get(key) or _flag(key)
 
     notes = []
     if plant != "pcc" and "realise" in given:
@@ -593,8 +603,7 @@ def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE,
             notes.append(f"{' and '.join(shapes)}: a PCC robot's arcs are joined tangentially by their kinematics, "
                          "so its agents add no null-space turn")
         if is_auto(given.get("gain")):
-            auto = "--gain auto" if name("gain") == "--gain" else name("gain")
-            notes.append(f"{auto} bounds {PCC_CHORD_BOUND}")
+            notes.append(f"{_auto_named(name('gain'))} bounds {PCC_CHORD_BOUND}")
     return notes
 
 
@@ -642,7 +651,7 @@ def _note_settings_of_the_other_mode(args: argparse.Namespace, mode: str) -> Non
     for other, names in MODE_FLAGS.items():
         if other == mode:
             continue
-        given = [f"--{n.replace('_', '-')}" for n in names if getattr(args, n, None) is not None]
+        given = [_flag(n) for n in names if getattr(args, n, None) is not None]
         given += [f"{n} ({args.scenario})" for n in names if n in keys and getattr(args, n, None) is None]
         if given:
             verb = "applies" if len(given) == 1 else "apply"
@@ -681,7 +690,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         value = getattr(args, name)                       # any note on the flags
         problem = None if value is None else param_problem(name, value)
         if problem:
-            raise ConfigError(f"--{name.replace('_', '-')}: {problem}, got {value:g}")
+            raise ConfigError(f"{_flag(name)}: {problem}, got {value:g}")
     cfg, base = config_from_args(args)
     waypoints = cfg.waypoints(base)
     try:

@@ -35,9 +35,9 @@ from typing import Any
 import numpy as np
 
 from bus_config import defaults as D
-from bus_config.node.text import json_object
 from bus_config.wire import codec
 from concord.analysis.metrics import replay_switching
+from concord.analysis.runlog import event_detail
 from concord.config import (
     SUITE_TIMEOUT,
     ConfigError,
@@ -116,12 +116,13 @@ def first_detection_ms(events: list[tuple[int, Any]]) -> float | None:
     if not starts:
         return None
     t0, fault = starts[0]
-    detail = _detail(fault)
-    ends = [t for t, e in events if e.kind == "fault_end" and t >= t0 and _detail(e).get("spec") == detail.get("spec")]
+    detail = event_detail(fault)
+    ends = [t for t, e in events
+            if e.kind == "fault_end" and t >= t0 and event_detail(e).get("spec") == detail.get("spec")]
     t_end = ends[0] + DETECTION_SLACK_NS if ends else float("inf")
     if detail.get("target") == "leader":
         def detects(e: Any) -> bool:
-            return e.kind == "leader_lost" or (e.kind == "stale" and bool(_detail(e).get("waits_for_term")))
+            return e.kind == "leader_lost" or (e.kind == "stale" and bool(event_detail(e).get("waits_for_term")))
     else:
         def detects(e: Any) -> bool:
             return e.kind in ("death", "stale") and fault.segment > 0 and e.segment == fault.segment
@@ -156,7 +157,8 @@ def fault_outcomes(events: list[tuple[int, Any]], fired: list[dict], tips: np.nd
         if fault.get("phase") != "start":
             continue
         spec = fault.get("spec")
-        ours = [(t, e) for t, e in events if e.kind not in ("fault", "fault_end") or _detail(e).get("spec") == spec]
+        ours = [(t, e) for t, e in events
+                if e.kind not in ("fault", "fault_end") or event_detail(e).get("spec") == spec]
         detectable = fault.get("target") != "recorder" and any(e.kind == "fault" for _t, e in ours)
         action = fault.get("action") or str(spec).partition(":")[0]
         restart = action == "restart" and detectable
@@ -174,9 +176,6 @@ def fault_outcomes(events: list[tuple[int, Any]], fired: list[dict], tips: np.nd
     return out
 
 
-def _detail(event: Any) -> dict[str, Any]:
-    """An event's JSON detail as a dict (empty if it is none)."""
-    return json_object(event.detail)
 
 
 def analyse(cfg: RunConfig, summary: dict, mcap: Path, tips: np.ndarray, waypoints: np.ndarray) -> dict:

@@ -36,10 +36,11 @@ from bus_config.defaults import (
 from bus_config.node.files import write_atomically
 from bus_config.node.logs import ENV_LOG
 from bus_config.node.proc import parse_stats
-from bus_config.node.text import brief_list, json_object
+from bus_config.node.text import brief_list
 from bus_config.transport.bus import ENV_DELIVERY
 from bus_config.transport.session import ENV_LOWLATENCY, ENV_QOS, free_port, listening, socket_dir, unix_endpoint
 from concord.analysis.metrics import SHAPE_FIELDS, build_summary
+from concord.analysis.runlog import event_detail
 from concord.config import RunConfig, config_event_detail
 from concord.launch.run_dir import PIDS_FILE
 from concord.sim.pcc import pcc_fields
@@ -773,7 +774,7 @@ def target_changes(events: list[tuple[int, object]]) -> list[dict]:
             continue
         if ev.kind == "target":  # type: ignore[attr-defined]
             changes.append(({"tick": ev.tick, "sim_time": ev.sim_time, "waypoints": None,  # type: ignore[attr-defined]
-                             "sender": _detail(ev).get("sender", "")}, Announcements()))
+                             "sender": event_detail(ev).get("sender", "")}, Announcements()))
         elif ev.kind == "waypoints" and changes and '"repeated"' not in ev.detail:  # type: ignore[attr-defined]
             try:
                 changes[-1][1].take(ev.detail)  # type: ignore[attr-defined]
@@ -784,14 +785,11 @@ def target_changes(events: list[tuple[int, object]]) -> list[dict]:
     return [change for change, _announced in changes if change["waypoints"]]
 
 
-def _detail(ev: object) -> dict:
-    """An event's JSON detail as a dict ({} for free text)."""
-    return json_object(ev.detail)  # type: ignore[attr-defined]
 
 
 def bus_stops(events: list[tuple[int, object]]) -> list[dict]:
     """Every stop the plant took over the bus (``control`` events): ``{"tick", "sim_time", "sender"}``."""
-    return [{"tick": ev.tick, "sim_time": ev.sim_time, "sender": _detail(ev).get("sender", "")}  # type: ignore
+    return [{"tick": ev.tick, "sim_time": ev.sim_time, "sender": event_detail(ev).get("sender", "")}  # type: ignore
             for _t, ev in sorted(events, key=lambda item: item[0])
             if ev.source == "plant" and ev.kind == "control"]  # type: ignore[attr-defined]
 
@@ -955,7 +953,7 @@ class Progress:
             with lock:
                 self.events.append((time.time_ns(), msg))
                 view.on_event(msg.kind, msg.segment, time.monotonic(),
-                              _detail(msg) if msg.kind == "stale" else None)
+                              event_detail(msg) if msg.kind == "stale" else None)
 
         self.bus.subscribe(self.bus.keys.tip(), on_tip)
         self.bus.subscribe(self.bus.keys.term(), on_term)
