@@ -357,9 +357,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
         print(f"concord: note: {line}", file=sys.stderr)
     for line in description_notes(cfg, _given(args, ("segment_length", "spacing")), lambda n: _named(args, n)):
         print(f"concord: note: {line}", file=sys.stderr)
-    if is_auto(given.get("gain")) and cfg.bend_limit is not None and getattr(args, "command", None) != "gains":
-        print(f"concord: note: {bend_note(cfg.plant, cfg.bend_limit, _auto_named(_named(args, 'gain')))}",
-              file=sys.stderr)
+    auto = is_auto(given.get("gain")) and getattr(args, "command", None) != "gains"
+    if auto and (note := gain_bound_note(cfg.plant, cfg.bend_limit, _auto_named(_named(args, "gain")))):
+        print(f"concord: note: {note}", file=sys.stderr)
     if not math.isclose(cfg.ticks * cfg.dt, cfg.duration, rel_tol=1e-9):
         print(f"concord: note: duration {cfg.duration:g} s is {cfg.duration / cfg.dt:.4g} steps of {cfg.dt:g} s; "
               f"the run takes {cfg.ticks} ({cfg.ticks * cfg.dt:g} s)", file=sys.stderr)
@@ -577,17 +577,12 @@ def _named(args: argparse.Namespace, name: str) -> str:
     return f"{name} {RUN_PARAMS[name].default} (the default)"
 
 
-#: what the gain bound is on a PCC plant (concord/analysis/gains.py bounds the paper's plant's chords)
-PCC_CHORD_BOUND = ("the chords, not the arcs: a PCC robot's arcs are longer than their chords (L = c / sinc(a / 2)), "
-                   "so they may still reach their length stops")
-
-
 def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE,
                 named: dict[str, str] | None = None) -> list[str]:
     """What the run's plant makes of the settings given: the paper's plant realises nothing; a PCC robot's arcs
-    are tangent by their kinematics (no null-space turn), and ``--gain auto`` bounds their chords, which are
-    shorter than the arcs (``L = c / sinc(a / 2)``), so its arcs may still reach their stops.  ``named``: how to
-    name each setting given (:func:`_named`: a scenario's key by its file), its flag when not there."""
+    are tangent by their kinematics (no null-space turn).  ``named``: how to name each setting given
+    (:func:`_named`: a scenario's key by its file), its flag when not there.  What ``--gain auto`` leaves out is
+    :func:`gain_bound_note`'s."""
     def name(key: str) -> str:
         return (named or {}).get(key) or _flag(key)
 
@@ -602,8 +597,6 @@ def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE,
         if shapes:
             notes.append(f"{' and '.join(shapes)}: a PCC robot's arcs are joined tangentially by their kinematics, "
                          "so its agents add no null-space turn")
-        if is_auto(given.get("gain")):
-            notes.append(f"{_auto_named(name('gain'))} bounds {PCC_CHORD_BOUND}")
     return notes
 
 
@@ -628,11 +621,18 @@ def _span(values: list[float]) -> str:
     return f"{low:g}" if low == high else f"{low:g} to {high:g}"
 
 
-def bend_note(plant: str, bend_limit: float, what: str) -> str:
-    """The gain bound (concord/analysis/gains.py) keeps the chords' lengths inside their limits, not the bends."""
-    then = (f"its arcs may still reach their bend stops (bend_limit {bend_limit:g} rad)" if plant == "pcc" else
-            f"the run may still break bend_limit {bend_limit:g} rad")
-    return f"{what} keeps the chords' lengths in, not the bends: {then}"
+def gain_bound_note(plant: str, bend_limit: float | None, what: str) -> str | None:
+    """What the gain bound ``what`` (concord/analysis/gains.py: the chords' lengths inside their limits) leaves
+    out, in one note: the bends, under a ``bend_limit``, and on a PCC plant the arcs, which are longer than their
+    chords (``L = c / sinc(a / 2)``); None when it leaves out nothing the robot limits."""
+    bends = f"bend_limit {bend_limit:g} rad" if bend_limit is not None else ""
+    if plant == "pcc":
+        stops = f"their length and bend stops ({bends})" if bends else "their length stops"
+        return (f"{what} keeps the chords' lengths in, not the arcs'{' or their bends' if bends else ''}: a PCC "
+                f"robot's arcs are longer than their chords (L = c / sinc(a / 2)), so they may still reach {stops}")
+    if bends:
+        return f"{what} keeps the chords' lengths in, not the bends: the run may still break {bends}"
+    return None
 
 
 def baseline_notes(controller: str, shape: str, named: dict[str, str]) -> list[str]:
@@ -1262,11 +1262,9 @@ def cmd_gains(args: argparse.Namespace) -> int:
     from concord.config import gain_limits
 
     cfg, base = config_from_args(args)
-    if cfg.plant == "pcc":
-        print(f"concord: note: this gain bound keeps in {PCC_CHORD_BOUND}", file=sys.stderr)
     bound = gain_limits(cfg, base)
-    if cfg.bend_limit is not None:  # after the bound: a run it refuses is one line
-        print(f"concord: note: {bend_note(cfg.plant, cfg.bend_limit, 'this gain bound')}", file=sys.stderr)
+    if note := gain_bound_note(cfg.plant, cfg.bend_limit, "this gain bound"):  # after the bound: a run it refuses
+        print(f"concord: note: {note}", file=sys.stderr)                     # is one line
     out = {"gain_bound": bound.gain, "auto_gain": None if bound.gain is None else GAIN_MARGIN * bound.gain,
            "binding": bound.binding, "dwells": bound.dwells, "segments": cfg.segments,
            "length_limits": cfg.length_limits, "waypoints": len(cfg.waypoints(base)), "duration": cfg.duration}

@@ -979,9 +979,8 @@ def test_settings_the_plant_makes_nothing_of_are_noted() -> None:
     assert cli.plant_notes("kinematic", {}) == [] and cli.plant_notes("pcc", {"realise": "late", "gain": 0.5}) == []
     (realise,) = cli.plant_notes("kinematic", {"realise": "late", "shape": "free"})
     assert realise.startswith("--realise only applies on the PCC plant")
-    shape, auto = cli.plant_notes("pcc", {"shape": "free", "shape_gain": 2.0, "gain": "auto"})
+    (shape,) = cli.plant_notes("pcc", {"shape": "free", "shape_gain": 2.0, "gain": "auto"})
     assert shape.startswith("--shape and --shape-gain: ") and "no null-space turn" in shape
-    assert auto.startswith("--gain auto bounds the chords") and "length stops" in auto
     assert cli.plant_notes("kinematic", {"shape_gain": 5.0}, shape="free") == [
         "--shape-gain only applies with --shape continuous; this run's shapes are free"]
     assert cli.plant_notes("kinematic", {"shape_gain": 5.0}, shape="continuous") == []
@@ -1009,7 +1008,8 @@ def test_gains_on_the_pcc_plant_says_what_it_bounds(capsys: pytest.CaptureFixtur
     root = Path(__file__).resolve().parents[3]
     ran = run_main(["gains", "--plant", "pcc", "--robot-file", str(root / "robots/soft5.toml")], capsys)
     assert ran.code == 0 and "largest gain keeping every chord inside its limits" in ran.out
-    assert "concord: note: this gain bound keeps in the chords, not the arcs: a PCC robot's arcs are longer" in ran.err
+    assert "concord: note: this gain bound keeps the chords' lengths in, not the arcs' or their bends: a PCC robot's " \
+        "arcs are longer" in ran.err
 
 
 def test_a_pcc_run_held_at_its_stops_says_so(capsys: pytest.CaptureFixture[str]) -> None:
@@ -1177,7 +1177,7 @@ def test_a_scenario_setting_the_plant_makes_nothing_of_is_named_by_its_file(here
     assert ran.code in (0, 1), ran.err
     assert 'concord: note: shape = "free" (s.toml): a PCC robot\'s arcs are joined tangentially' in ran.err
     assert "--shape" not in ran.err  # not given on the command line
-    assert 'concord: note: gain = "auto" (s.toml) bounds the chords, not the arcs' in ran.err
+    assert 'concord: note: gain = "auto" (s.toml) keeps the chords\' lengths in, not the arcs\'' in ran.err
     flagged = run_main(["sim", "s.toml", "--plant", "pcc", "--robot-file", soft, "--shape", "free"], capsys)
     assert "concord: note: --shape: a PCC robot's arcs" in flagged.err, flagged.err
 
@@ -1194,9 +1194,18 @@ def test_gains_and_gain_auto_say_the_bound_does_not_cover_bends(here: Path, caps
     assert run_main(["sim", "--gain", "auto", "--robot-file", str(soft), "--duration", "0.05"],
                     capsys).err.count(f"concord: note: --gain auto {says}") == 1
     pcc = run_main(["gains", "--plant", "pcc", "--robot-file", str(soft)], capsys)
-    assert f"its arcs may still reach their bend stops (bend_limit {bend:g} rad)" in pcc.err, pcc.err
+    assert pcc.err.count("concord: note:") == 1, pcc.err  # one note for the arcs and the bends
+    assert (f"concord: note: this gain bound keeps the chords' lengths in, not the arcs' or their bends: a PCC "
+            f"robot's arcs are longer than their chords (L = c / sinc(a / 2)), so they may still reach their length "
+            f"and bend stops (bend_limit {bend:g} rad)") in pcc.err, pcc.err
+    up = run_main(["sim", "--plant", "pcc", "--gain", "auto", "--robot-file", str(soft), "--duration", "0.05"], capsys)
+    assert up.err.count("concord: note:") == 1 and "--gain auto keeps the chords' lengths in, not the arcs' or" \
+        in up.err, up.err
     (here / "r.toml").write_text("segments = 5\nlength = 1.0\nlength_limits = [0.5, 1.5]\n")  # no bend_limit
     assert "bend" not in run_main(["gains", "--robot-file", "r.toml"], capsys).err
+    arcs = run_main(["gains", "--plant", "pcc", "--robot-file", "r.toml"], capsys).err
+    assert "bend" not in arcs and "so they may still reach their length stops" in arcs, arcs
+    assert cli.gain_bound_note("kinematic", None, "x") is None
 
 
 def _help(argv: list[str], capsys: pytest.CaptureFixture) -> str:
