@@ -26,7 +26,7 @@ from tip_leader.trajectories import BUILTIN, WaypointError, validate_waypoints
 from tip_leader.trajectory_file import resolve_trajectory
 
 AUTO_PROBE_GAIN = 1e-9  # 1/s: --gain auto's stand-in while the other fields are checked (it binds no bound)
-_RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path
+RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # a run directory's name, never a path
 
 
 class ConfigError(ValueError):
@@ -274,7 +274,7 @@ def validate(cfg: RunConfig) -> RunConfig:
         raise ConfigError("trajectory: expected a name or a file path")
     if not isinstance(cfg.name, str) or not isinstance(cfg.description, str):
         raise ConfigError("name: expected a string")
-    if not _RUN_NAME.fullmatch(cfg.name):
+    if not RUN_NAME.fullmatch(cfg.name):
         raise ConfigError(
             f"name: {cfg.name[:40]!r} is not a run name (1-64 letters, digits, '.', '_' or '-', "
             "starting with a letter or digit; it names the run's directory)"
@@ -340,7 +340,7 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
         _check_type(f"scenario {path}: {key}", key, value)
     if "target" in data and "trajectory" in data:
         raise ConfigError(f"scenario {path}: target and trajectory: give one, not both")
-    if "name" not in data and _RUN_NAME.fullmatch(path.stem):
+    if "name" not in data and RUN_NAME.fullmatch(path.stem):
         data["name"] = path.stem  # its run directories are named for the file, not "default"
     return data, path.parent
 

@@ -7,7 +7,7 @@ import os
 import time
 from pathlib import Path
 
-from concord.config import RunConfig
+from concord.config import RUN_NAME, RunConfig
 
 PIDS_FILE = "pids.json"  # every child's PID, written at the start of a run and kept after it
 
@@ -37,5 +37,13 @@ def claim_run_dir(run_dir: Path) -> bool:
     return True
 
 
+def run_name(cfg: RunConfig) -> str:
+    """What a run's directory is named for: its scenario's ``name`` (or file), else its robot description's file,
+    else ``default``."""
+    if cfg.name == RunConfig.name and isinstance(cfg.robot, str) and RUN_NAME.fullmatch(Path(cfg.robot).stem):
+        return Path(cfg.robot).stem
+    return cfg.name
+
+
 def default_run_dir(cfg: RunConfig) -> Path:
-    return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    return Path("runs") / f"{run_name(cfg)}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"

@@ -1051,6 +1051,18 @@ def test_a_scenario_with_no_name_names_its_runs_for_its_file(tmp_path: Path) -> 
         assert default_run_dir(cfg).name.startswith(f"{name}-")
 
 
+def test_a_run_with_no_scenario_names_its_runs_for_its_robot_description() -> None:
+    """No scenario: ``runs/<robot file's name>-...`` with a robot description, ``default-...`` without one; a
+    scenario's name wins over the robot's."""
+    from concord.config import make_config
+    from concord.launch.run_dir import default_run_dir
+
+    soft = str(ROOT / "robots" / "soft5.toml")
+    assert default_run_dir(make_config(None, {"robot": soft})).name.startswith("soft5-")
+    assert default_run_dir(make_config(None, {})).name.startswith("default-")
+    assert default_run_dir(make_config({"name": "mine"}, {"robot": soft})).name.startswith("mine-")
+
+
 def test_serve_takes_the_web_port_and_the_data_port_and_says_how_to_reach_both() -> None:
     """``--rerun serve[:WEB[:GRPC]]``: the page's port and the port it reads the run from, free ones when not
     given; the line printed beside the URL tunnels both from another machine."""
