@@ -50,6 +50,8 @@ def regulation_deviation(dt: float, realise_mode: str = "exact") -> tuple[float,
 
 @pytest.fixture(scope="module")
 def deviations() -> dict[float, tuple[float, float]]:
+    """dt 0.01 and 0.005 only (about 2 s): docs/results.md's and docs/design.md's figures at dt 0.002 and 0.001
+    (0.76 % and 0.32 %) are this function run by hand, 3 and 6 s more, and no test here checks them."""
     return {dt: regulation_deviation(dt) for dt in (0.01, 0.005)}
 
 

@@ -1,0 +1,163 @@
+"""The path metric of every summary (``concord.analysis.metrics``) against geometry worked out by hand.
+
+* ``point_to_polyline``: a point whose perpendicular foot falls on a segment is at its perpendicular distance;
+  one beyond a segment's end (or before its start) is at its distance to that end point; the nearest of several
+  segments counts; a repeated waypoint (a zero-length segment) is a point, with no 0/0; in 3D as in the plane.
+* ``path_rmse`` (docs/design.md, "Trajectory tracking"): the RMS distance of every tip sample to the waypoint
+  polyline from the first waypoint's arrival to the last's, both ends counted; a run that misses a waypoint is
+  counted to its end; a single target (regulation) from its arrival to the end.  A tip held a constant ``c`` off a
+  straight path gives exactly ``c``; a regulation under the Euler discrete law ``E_k = E_a (1 - K dt)^(k - a)``
+  gives the geometric sum ``|E_a| sqrt((1 - r^(2n)) / (n (1 - r^2)))`` over its ``n`` samples.
+* ``build_summary``: the same RMSE, in cm and as a percentage of the initial length.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from concord.analysis.metrics import build_summary, path_rmse, point_to_polyline, replay_switching
+from plant.kinematics import initial_state
+
+EPS = np.finfo(float).eps
+
+
+def _pts(*rows: tuple[float, ...]) -> np.ndarray:
+    return np.array([list(r) + [0.0] * (3 - len(r)) for r in rows], dtype=float)
+
+
+# ---------------------------------------------------------------- point_to_polyline
+
+
+def test_a_point_beside_a_segment_is_at_its_perpendicular_distance() -> None:
+    seg = _pts((0, 0), (2, 0))
+    d = point_to_polyline(_pts((0.5, 3), (1.5, -4), (2, 0.25), (0, 1), (1, 0)), seg)
+    np.testing.assert_allclose(d, [3.0, 4.0, 0.25, 1.0, 0.0], rtol=0, atol=4 * EPS)
+
+
+def test_a_point_beyond_an_end_is_at_its_distance_to_that_end() -> None:
+    """3-4-5 triangles off both ends: the perpendicular distance to the line (4) would be wrong."""
+    seg = _pts((0, 0), (2, 0))
+    d = point_to_polyline(_pts((5, 4), (-3, -4), (2 + 3, -4), (-3, 4)), seg)
+    np.testing.assert_allclose(d, [5.0, 5.0, 5.0, 5.0], rtol=0, atol=8 * EPS)
+
+
+def test_the_nearest_segment_counts() -> None:
+    """An L: (0,0) -> (2,0) -> (2,2).  (1, 0.5) is 0.5 from the first leg and 1 from the second; (1.5, 1) is 1 and
+    0.5; (3, 3) is beyond the L's end (2, 2), sqrt(2); (3, -1) is beyond the corner of both legs, sqrt(2); (1, -1)
+    is 1 below the first leg; (2, 1) lies on the second."""
+    ell = _pts((0, 0), (2, 0), (2, 2))
+    d = point_to_polyline(_pts((1, 0.5), (1.5, 1), (3, 3), (3, -1), (1, -1), (2, 1)), ell)
+    np.testing.assert_allclose(d, [0.5, 0.5, math.sqrt(2), math.sqrt(2), 1.0, 0.0], rtol=0, atol=8 * EPS)
+
+
+def test_a_repeated_waypoint_is_a_point_and_divides_nothing_by_zero() -> None:
+    """A zero-length segment has no direction: its distance is to the point, finite, with no floating-point
+    warning (every error is raised here); a polyline of one repeated point is that point."""
+    q = _pts((3, 4), (0, 0), (-1, 0), (1, 0.5))
+    with np.errstate(all="raise"):
+        alone = point_to_polyline(q, _pts((0, 0), (0, 0)))
+        single = point_to_polyline(q, _pts((0, 0)))
+        doubled = point_to_polyline(q, _pts((0, 0), (0, 0), (2, 0), (2, 0)))
+    np.testing.assert_allclose(alone, [5.0, 0.0, 1.0, math.sqrt(1.25)], rtol=0, atol=4 * EPS)
+    np.testing.assert_array_equal(single, alone)
+    np.testing.assert_allclose(doubled, [math.sqrt(1 + 16), 0.0, 1.0, 0.5], rtol=0, atol=4 * EPS)
+    assert np.all(np.isfinite(alone)) and np.all(np.isfinite(doubled))
+
+
+def test_points_in_3d() -> None:
+    """A segment along z from (1, 1, 0) to (1, 1, 2): beside it at (1 + 3, 1 + 4, 1) it is 5 off; above its end
+    at (1, 1, 2 + 2) it is 2; beyond the end at (1 + 2, 1 + 2, 2 + 1) it is 3 (2^2 + 2^2 + 1^2 = 9)."""
+    seg = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 2.0]])
+    q = np.array([[4.0, 5.0, 1.0], [1.0, 1.0, 4.0], [3.0, 3.0, 3.0], [1.0, 1.0, -0.5]])
+    np.testing.assert_allclose(point_to_polyline(q, seg), [5.0, 2.0, 3.0, 0.5], rtol=0, atol=8 * EPS)
+
+
+def test_many_points_are_each_measured() -> None:
+    """More points than one block of the bounded-memory loop: every one measured, none left at its initial value.
+    Points at a distance ``c_k`` off the segment (0,0,0)-(1,0,0), around it in y and z."""
+    n = 10_007
+    x = np.linspace(0.0, 1.0, n)
+    c = 0.1 + 0.9 * np.arange(n) / n
+    phi = np.arange(n) * 0.7
+    q = np.column_stack([x, c * np.cos(phi), c * np.sin(phi)])
+    np.testing.assert_allclose(point_to_polyline(q, _pts((0, 0), (1, 0))), c, rtol=4 * EPS, atol=0)
+
+
+# ---------------------------------------------------------------- path_rmse and its window
+
+
+def _offset_walk(c: float, *, before: float, after: float, per_leg: int = 4) -> tuple[np.ndarray, np.ndarray,
+                                                                                        list[int]]:
+    """Waypoints at x = 0..5 on the x axis; the tip far off (``before``) for 3 ticks, then walking along y = c
+    through every waypoint's x (there it arrives: ``c`` is inside gamma), then off again (``after``) for 3 ticks."""
+    wps = _pts(*[(float(j), 0.0) for j in range(6)])
+    head = [(0.0, before)] * 3
+    walk = [(j / per_leg, c) for j in range(5 * per_leg + 1)]
+    tail = [(5.0, after)] * 3
+    tips = _pts(*head, *walk, *tail)
+    arrivals = [3 + j * per_leg for j in range(6)]
+    return tips, wps, arrivals
+
+
+def test_a_tip_a_constant_distance_off_a_straight_path_has_that_rmse() -> None:
+    c = 0.004
+    tips, wps, arrivals = _offset_walk(c, before=7.0, after=-3.0)
+    assert replay_switching(tips, wps, gamma=0.01).arrivals == arrivals
+    assert path_rmse(tips, wps, arrivals) == pytest.approx(c, rel=4 * EPS, abs=0)
+
+
+def test_the_window_is_first_arrival_to_last_arrival_both_counted() -> None:
+    """Distances 100 before the window and 50 after it (never counted); inside, 3 at the first arrival, 4 at the
+    last and 0 between: sqrt((9 + 16) / 4) = 2.5.  Dropping either end, or counting one more sample, differs."""
+    wps = _pts((0, 0), (1, 0), (2, 0))
+    tips = _pts((0, 100), (0, 3), (0.5, 0), (1.5, 0), (2, 4), (2, 50), (2, 50))
+    assert path_rmse(tips, wps, [1, 2, 4]) == pytest.approx(2.5, rel=4 * EPS, abs=0)
+    # the same samples with the last waypoint never reached: counted to the end of the run
+    expected = math.sqrt((9 + 16 + 2 * 2500) / 6)
+    assert path_rmse(tips, wps, [1, 2]) == pytest.approx(expected, rel=4 * EPS, abs=0)
+
+
+def test_no_arrival_no_rmse() -> None:
+    wps = _pts((0, 0), (1, 0))
+    assert path_rmse(_pts((0, 5), (0, 4)), wps, []) is None
+
+
+def test_regulation_rmse_is_the_euler_laws_geometric_sum_from_arrival_to_the_end() -> None:
+    """A single target, a tip error ``E_k = E_0 r^k`` (``r = 1 - K dt``, the Euler discrete law) along a 3D
+    direction.  It arrives at the first k with ``|E_0| r^k < gamma``, ``a = ceil(log(gamma / |E_0|) / log r)``,
+    and from there the RMSE over the ``n = T - a + 1`` samples to the end is
+    ``sqrt(sum_{j<n} (|E_a| r^j)^2 / n) = |E_a| sqrt((1 - r^(2n)) / (n (1 - r^2)))``."""
+    K, dt, gamma, e0, T = 0.764, 0.01, 0.01, 4.842, 2000
+    r = 1.0 - K * dt
+    target = np.array([-1.5, 3.5, 0.5])
+    u = np.array([2.0, -1.0, 2.0]) / 3.0
+    E = e0 * r ** np.arange(T + 1)
+    tips = target + E[:, None] * u
+    a = math.ceil(math.log(gamma / e0) / math.log(r))
+    assert e0 * r ** (a - 1) >= gamma > e0 * r**a  # a is the first tick inside gamma
+    hist = replay_switching(tips, target[None, :], gamma)
+    assert hist.arrivals == [a]
+    n = T - a + 1
+    e_a = e0 * r**a
+    expected = e_a * math.sqrt((1.0 - r ** (2 * n)) / (n * (1.0 - r * r)))
+    # round-off: a few ulps of |target| in each distance, which an RMS does not amplify, and the sum's n ulps
+    tol = 4 * EPS * float(np.abs(target).max()) + n * EPS * expected
+    assert path_rmse(tips, target[None, :], hist.arrivals) == pytest.approx(expected, rel=0, abs=tol)
+
+
+# ---------------------------------------------------------------- the summary's headline figure
+
+
+def test_the_summary_reports_the_rmse_in_cm_and_as_a_percentage_of_the_initial_length() -> None:
+    c, length, gamma = 0.004, 12.5, 0.01
+    tips, wps, arrivals = _offset_walk(c, before=7.0, after=-3.0)
+    p, R = initial_state(3, 1.0, 0.3)
+    s = build_summary(segments=3, gain=0.25, dt=0.05, gamma=gamma, tips=tips, waypoints=wps, p_final=p, R_final=R,
+                      initial_length=length, mcap=None)
+    assert s["arrival_ticks"] == arrivals and s["waypoints_reached"] == s["waypoints"] == 6
+    assert s["rmse"] == pytest.approx(c, rel=4 * EPS, abs=0)
+    assert s["rmse_pct_length"] == pytest.approx(100.0 * c / length, rel=8 * EPS, abs=0)
+    assert s["final_error"] == pytest.approx(3.0, rel=4 * EPS)  # held 3 off the last waypoint at the end
