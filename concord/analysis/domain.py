@@ -22,7 +22,8 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
-from collections.abc import Sequence
+import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -514,7 +515,7 @@ def results_table(rows: Sequence[dict]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``concord domain`` and ``python -m concord.analysis.domain``."""
     parser.add_argument("--out", type=Path, default=None, help="directory for the PNG maps")
-    parser.add_argument("--quick", action="store_true", help="a coarse grid (seconds)")
+    parser.add_argument("--quick", action="store_true", help="a coarse grid (about 20 s)")
     parser.add_argument("--robot-file", type=Path, default=None, metavar="FILE",
                         help="a robot description (robots/NAME.toml): the maps judge runs against its bend and "
                              "length limits (default: bends up to 1.5 pi, lengths 0.2 to 3 cm)")
@@ -534,9 +535,18 @@ def map_files(out: Path, quick: bool) -> dict[str, Path]:
     return {"regulation": out / "pcc_regulation.png", **{name: out / f"pcc_{name}.png" for name in names}}
 
 
-def run(args: argparse.Namespace) -> int:
-    """Print the maps' tables (and with ``--table`` the two plants side by side); draw the maps to ``--out``."""
+def _stage(what: str) -> None:
+    """A progress line on stderr before each map: the full maps take minutes with nothing on stdout meanwhile."""
+    print(f"concord domain: {what} ...", file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace, keep_earlier: Callable[[Path], object] | None = None) -> int:
+    """Print the maps' tables (and with ``--table`` the two plants side by side); draw the maps to ``--out``.
+
+    ``keep_earlier(path)``: called for each map's file just before the maps are drawn, once every map is made (an
+    earlier map moved aside; a run refused or stopped before then leaves ``--out`` as it was)."""
     robot = robot_arg(args.robot_file)
+    _stage("the regulation map" + ("" if args.quick else ", N = 5 and 15 (the longest part)"))
     if args.quick:
         reg = regulation_map(segments=(5,), gains=(0.764,), dts=(0.01, 0.2), robot=robot)
         tracks = [tracking_map(name, gains=(0.25,), dts=(0.05,), modes=("late",), max_ticks=20_000, robot=robot)
@@ -545,10 +555,14 @@ def run(args: argparse.Namespace) -> int:
         reg = regulation_map(segments=(5, 15), gains=(0.25, 0.764, 2.0), dts=(0.01, 0.05, 0.2, 0.5),
                              directions=tuple(np.linspace(-math.pi, math.pi, 8, endpoint=False)),
                              distances=(0.3, 0.6, 0.9), max_ticks=6000, robot=robot)
-        tracks = [tracking_map(name, gains=(0.25, 0.5, 1.0), dts=(0.05, 0.1, 0.2), init_bends=(0.3, 0.05),
-                               max_ticks=20_000, robot=robot) for name in TRAJECTORIES]
+        tracks = []
+        for name in TRAJECTORIES:
+            _stage(f"tracking {name}")
+            tracks.append(tracking_map(name, gains=(0.25, 0.5, 1.0), dts=(0.05, 0.1, 0.2), init_bends=(0.3, 0.05),
+                                       max_ticks=20_000, robot=robot))
     print(regulation_table(reg), flush=True)
     if not args.quick:
+        _stage("the regulation map held at the robot's stops")
         held = regulation_map(modes=("late", "exact"), segments=(5,), gains=(0.25, 0.764, 2.0), dts=(0.01, 0.05, 0.2),
                               directions=tuple(np.linspace(-math.pi, math.pi, 8, endpoint=False)),
                               distances=(0.3, 0.6, 0.9), robot=Robot(**{**robot.__dict__, "stops": True}),
@@ -569,6 +583,9 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         files = map_files(args.out, args.quick)
+        for path in files.values():
+            if keep_earlier is not None:
+                keep_earlier(path)
         draw_regulation(reg, files["regulation"])
         for t in tracks:
             draw_tracking(t, files[t.trajectory])

@@ -14,6 +14,8 @@ process as a client of it under its own identity (:func:`secure_launch`).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import re
 import shutil
 import subprocess
@@ -23,7 +25,7 @@ from typing import Any
 
 from bus_config import defaults as D
 from bus_config.node.text import strict_json
-from bus_config.transport.secure import Creds, TlsError, identities, load_creds, write_creds
+from bus_config.transport.secure import MANIFEST, TLS_DIR, Creds, TlsError, identities, load_creds, write_creds
 from bus_config.wire.keys import validate_robot
 from concord.cli.outputs import path_arg
 from concord.config import ConfigError
@@ -68,6 +70,47 @@ def _make(directory: Path, robot: str, segments: int, *, bridge: bool, tls: bool
         raise ConfigError(f"--out: cannot write {directory} ({exc.strerror or exc})") from None
 
 
+def _earlier_set(out: Path) -> tuple[list[str], bool] | None:
+    """The identities and TLS of the credentials ``--force`` replaces (their manifest's), None with none there."""
+    try:
+        manifest = json.loads((out / MANIFEST).read_text(encoding="utf-8"))
+        names = [str(n) for n in manifest["identities"]]
+        return names, bool(manifest.get("tls", False))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # no set of ours there: only the new one's files are written
+
+
+def _remove_the_rest(out: Path, earlier: tuple[list[str], bool], names: list[str], tls: bool) -> None:
+    """``--force``: the earlier set's profiles that the new one has not (and its TLS files, if the new set has
+    none) are removed, so that no identity's password outlives its replacement; nothing else is touched."""
+    old_names, old_tls = earlier
+    gone = [n for n in old_names if n not in set(names) and _IDENTITY.fullmatch(n)]
+    for name in gone:
+        (out / f"{name}.json5").unlink(missing_ok=True)
+    if old_tls and not tls:
+        for name in TLS_FILES:
+            (out / TLS_DIR / name).unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            (out / TLS_DIR).rmdir()  # only if nothing else is in it
+    if gone or (old_tls and not tls):
+        what = [f"{len(gone)} profile{'s' if len(gone) != 1 else ''} ({_names_span(gone)})"] if gone else []
+        what += ["the TLS files"] if old_tls and not tls else []
+        print(f"concord: note: --force: removed the earlier set's {' and '.join(what)}", file=sys.stderr)
+
+
+def _names_span(names: list[str]) -> str:
+    """``seg3..seg201`` for a run of segment identities, else the names."""
+    segs = [int(n[3:]) for n in names if n.startswith("seg") and n[3:].isdigit()]
+    if len(segs) == len(names) and len(segs) > 2 and segs == list(range(segs[0], segs[0] + len(segs))):
+        return f"seg{segs[0]}..seg{segs[-1]}"
+    return ", ".join(names)
+
+
+#: an identity's name as a profile's file names it (never a path)
+_IDENTITY = re.compile(r"[A-Za-z0-9_-]{1,64}")
+TLS_FILES = ("ca.pem", "router.pem", "router.key")
+
+
 def describe(creds: Creds) -> dict[str, Any]:
     """Paths of a credentials directory, for people and for ``--json`` (no secret in it)."""
     out: dict[str, Any] = {
@@ -98,7 +141,10 @@ def cmd_creds(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out: {out} exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not args.force:
         raise ConfigError(f"--out: {out} is not empty (give --force to replace the credentials in it)")
+    earlier = _earlier_set(out) if args.force else None
     creds = _make(out, robot, args.segments, bridge=args.bridge, tls=args.tls, hosts=hosts)
+    if earlier is not None:
+        _remove_the_rest(out, earlier, identities(args.segments), args.tls)
     scheme = creds.scheme
     print(f"credentials for robot {robot!r}, {args.segments} segment(s), in {creds.directory} "
           "(directory 0700, files 0600; no password is printed)")

@@ -289,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
                             " wake: how late the OS wakes a thread that sleeps until each period")
     bench.add_argument("--segments", type=int, nargs="+",
                        help="loop, ab, realtime: sizes N (default 5 15 50, ab 5 15, realtime 5; --quick: 5)")
-    bench.add_argument("--mode", choices=RUN_PARAMS["mode"].choices, default="lockstep", help="loop: timing mode")
+    bench.add_argument("--mode", choices=RUN_PARAMS["mode"].choices, help="loop: timing mode (default lockstep)")
     bench.add_argument("--ticks", type=int, help="loop, ab: ticks per trial (default 2000, ab 1000; --quick: 300)")
     bench.add_argument("--repeats", type=int,
                        help="loop, ab, realtime, wake: interleaved repeats (default 3, realtime and wake 1; --quick:"
@@ -1176,8 +1176,9 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     if what == "loop":
         from concord.bench.loop import bench_loop, format_bench_loop
 
-        result = bench_loop(sizes, args.mode, ticks, repeats=repeats, ceiling_s=duration if args.ceiling else None,
-                            rt_priority=priorities[0], progress=_bench_progress)
+        result = bench_loop(sizes, args.mode or "lockstep", ticks, repeats=repeats,
+                            ceiling_s=duration if args.ceiling else None, rt_priority=priorities[0],
+                            progress=_bench_progress)
         text = format_bench_loop(result)
     elif what == "ab":
         from concord.bench.ab import bench_ab, format_bench_ab
@@ -1197,26 +1198,40 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _refuse_realtime_only(args: argparse.Namespace) -> None:
-    """``--threads`` and ``--bare`` belong to bench realtime; any other benchmark refuses them."""
-    if args.what == "realtime":
-        return
-    if args.threads:
-        raise ConfigError(f"--threads: only bench realtime takes it, not bench {args.what}")
-    if args.bare:
-        why = " (bench loop always runs the bare loop, in lockstep)" if args.what == "loop" else ""
-        raise ConfigError(f"--bare: only bench realtime takes it, not bench {args.what}{why}")
+#: the benchmarks that take each of bench's flags (``--rt-priority``: :func:`_bench_priorities`; ``--json`` and
+#: ``--quick``: every one); a flag given to another is refused, not left unread
+BENCH_FLAGS: dict[str, tuple[str, ...]] = {
+    "segments": ("loop", "ab", "realtime"), "mode": ("loop",), "ticks": ("loop", "ab"),
+    "repeats": ("loop", "ab", "realtime", "wake"), "variants": ("ab",), "concord": ("ab",),
+    "rate": ("realtime", "wake"), "duration": ("realtime", "wake", "loop"), "beside": ("wake",),
+    "ceiling": ("loop", "realtime"), "bare": ("realtime",), "threads": ("realtime",),
+}
+
+
+def _refuse_flags_of_other_benchmarks(args: argparse.Namespace) -> None:
+    """A flag only other benchmarks take (:data:`BENCH_FLAGS`) is refused, naming them; so is loop's ``--duration``
+    without its ``--ceiling``."""
+    what = args.what
+    for name, takers in BENCH_FLAGS.items():
+        value = getattr(args, name)
+        if value is None or value is False or what in takers:
+            continue
+        flag = _flag(name)
+        if what == "wake" and {"loop", "ab"} & set(takers):  # a loop's flag
+            raise ConfigError(f"{flag}: bench wake runs no loop, only a thread that sleeps until each period")
+        why = " (bench loop always runs the bare loop, in lockstep)" if (name, what) == ("bare", "loop") else ""
+        named = takers[0] if len(takers) == 1 else f"{', '.join(takers[:-1])} and {takers[-1]}"
+        verb = "takes" if len(takers) == 1 else "take"
+        raise ConfigError(f"{flag}: only bench {named} {verb} it, not bench {what}{why}")
+    if what == "loop" and args.duration is not None and not args.ceiling:
+        raise ConfigError("--duration: bench loop takes it for its realtime ceilings (--ceiling); its lockstep runs "
+                          "are --ticks long")
 
 
 def _bench_wake(args: argparse.Namespace) -> int:
     """``concord bench wake``: the OS's timer wakes, on each priority beside each of ``--beside``."""
     from concord.bench.wake import bench_wake, format_bench_wake
 
-    loop_only = [flag for flag, given in (("--segments", args.segments), ("--ticks", args.ticks is not None),
-                                          ("--variants", args.variants), ("--concord", args.concord),
-                                          ("--ceiling", args.ceiling), ("--mode", args.mode != "lockstep")) if given]
-    if loop_only:
-        raise ConfigError(f"{loop_only[0]}: bench wake runs no loop, only a thread that sleeps until each period")
     repeats = 1 if args.repeats is None else args.repeats
     if repeats < 1:
         raise ConfigError("--repeats must be >= 1")
@@ -1232,9 +1247,7 @@ def _bench_wake(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    _refuse_realtime_only(args)
-    if args.beside and args.what != "wake":
-        raise ConfigError(f"--beside: only bench wake takes it, not bench {args.what}")
+    _refuse_flags_of_other_benchmarks(args)
     if args.what == "wake":
         return _bench_wake(args)
     if args.what in ("loop", "ab", "realtime"):
@@ -1261,6 +1274,8 @@ def cmd_gains(args: argparse.Namespace) -> int:
     """``concord gains``: the gain bound of the closed form (concord/analysis/gains.py), with the binding limit."""
     from concord.config import gain_limits
 
+    if args.gain is not None:  # a scenario's gain is the scenario's own; a flag's is meant for this command
+        print("concord: note: --gain: concord gains finds the gain; the one given is left out", file=sys.stderr)
     cfg, base = config_from_args(args)
     bound = gain_limits(cfg, base)
     if note := gain_bound_note(cfg.plant, cfg.bend_limit, "this gain bound"):  # after the bound: a run it refuses
@@ -1285,18 +1300,18 @@ def cmd_gains(args: argparse.Namespace) -> int:
 
 def cmd_domain(args: argparse.Namespace) -> int:
     """``concord domain``: the PCC plant's maps over gain, step, target and N (concord/analysis/domain.py)."""
-    from concord.analysis.domain import map_files, run
+    from concord.analysis.domain import robot_arg, run
 
     if args.robot_file is not None:
         regular_file("--robot-file", args.robot_file)
     if args.out is not None:
         writable_dir("--out", args.out)
-        for path in map_files(args.out, args.quick).values():  # an earlier map is kept, not drawn over
-            _keep_earlier("--out", path)
     try:
-        return run(args)
-    except ValueError as exc:  # a robot description it cannot read
+        robot_arg(args.robot_file)  # a robot description it cannot read is refused before anything is made
+    except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    # an earlier map is kept, not drawn over: moved aside once the new maps are made, just before they are drawn
+    return run(args, keep_earlier=lambda path: _keep_earlier("--out", path))
 
 
 def cmd_creds(args: argparse.Namespace) -> int:

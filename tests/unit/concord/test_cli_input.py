@@ -903,6 +903,14 @@ def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], says: str, caps
     (["wake", "--rt-priority", "100"], "--rt-priority: must be between 0 and 99, got 100"),
     (["wake", "--beside", "none", "none"], "--beside: give each once"),
     (["realtime", "--beside", "idle"], "--beside: only bench wake takes it, not bench realtime"),
+    (["sim", "--segments", "3"], "--segments: only bench loop, ab and realtime take it, not bench sim"),
+    (["record", "--ticks", "5"], "--ticks: only bench loop and ab take it, not bench record"),
+    (["loop", "--variants", "zenoh"], "--variants: only bench ab takes it, not bench loop"),
+    (["realtime", "--ticks", "5"], "--ticks: only bench loop and ab take it, not bench realtime"),
+    (["ab", "--rate", "100"], "--rate: only bench realtime and wake take it, not bench ab"),
+    (["ab", "--mode", "realtime"], "--mode: only bench loop takes it, not bench ab"),
+    (["sim", "--repeats", "2"], "--repeats: only bench loop, ab, realtime and wake take it, not bench sim"),
+    (["loop", "--duration", "5"], "--duration: bench loop takes it for its realtime ceilings (--ceiling)"),
 ])
 def test_bench_distributed_refuses_bad_flags_before_any_run(argv: list[str], says: str,
                                                             capsys: pytest.CaptureFixture) -> None:
@@ -1215,6 +1223,9 @@ def test_gains_and_gain_auto_say_the_bound_does_not_cover_bends(here: Path, caps
         in up.err, up.err
     (here / "r.toml").write_text("segments = 5\nlength = 1.0\nlength_limits = [0.5, 1.5]\n")  # no bend_limit
     assert "bend" not in run_main(["gains", "--robot-file", "r.toml"], capsys).err
+    given = run_main(["gains", "--robot-file", "r.toml", "--gain", "5"], capsys)
+    assert given.code == 0 and given.err.splitlines() == [
+        "concord: note: --gain: concord gains finds the gain; the one given is left out"], given.err
     arcs = run_main(["gains", "--plant", "pcc", "--robot-file", "r.toml"], capsys).err
     assert "bend" not in arcs and "so they may still reach their length stops" in arcs, arcs
     assert cli.gain_bound_note("kinematic", None, "x") is None

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -78,17 +80,60 @@ def test_concord_domain_says_a_robot_file_that_is_a_directory_is_one(tmp_path: P
     assert err == [f"concord: error: --robot-file: {tmp_path} is a directory, not a file"], err
 
 
+def _maps_made_at_once(monkeypatch: pytest.MonkeyPatch, out: Path, drawn: list[set[str]],
+                       made: Callable[[], None] = lambda: None) -> None:
+    """``run``'s maps and tables made at once (the 20 s of maps left out); ``drawn`` gets ``out``'s files as the
+    regulation map is drawn, and ``made()`` runs as the regulation map is made."""
+    def regulation(**_kw: object) -> str:
+        made()
+        return "map"
+
+    monkeypatch.setattr(domain, "regulation_map", regulation)
+    monkeypatch.setattr(domain, "tracking_map", lambda name, **_kw: SimpleNamespace(trajectory=name))
+    for name in ("regulation_table", "regulation_legend", "tracking_table", "tracking_legend"):
+        monkeypatch.setattr(domain, name, lambda *_a: "")
+    monkeypatch.setattr(domain, "draw_regulation", lambda _m, _p: drawn.append({p.name for p in out.iterdir()}))
+    monkeypatch.setattr(domain, "draw_tracking", lambda _t, _p: None)
+
+
 def test_concord_domain_keeps_earlier_maps_in_its_out_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                                 capsys: pytest.CaptureFixture[str]) -> None:
-    """No command writes over a file: a map of an earlier ``--out`` run is renamed with its time before the maps
-    are drawn (the drawing itself, 20 s of maps, is left out here: ``run`` only records what it would write)."""
+    """No command writes over a file: a map of an earlier ``--out`` run is renamed with its time once the new maps
+    are made, just before they are drawn."""
     files = domain.map_files(tmp_path, quick=True)
     assert set(files) == {"regulation", *domain.QUICK_TRAJECTORIES}
     files["regulation"].write_text("an earlier map")
     drawn: list[set[str]] = []
-    monkeypatch.setattr(domain, "run", lambda args: drawn.append({p.name for p in tmp_path.iterdir()}) or 0)
+    there: list[set[str]] = []
+    _maps_made_at_once(monkeypatch, tmp_path, drawn, made=lambda: there.append({p.name for p in tmp_path.iterdir()}))
     assert main(["domain", "--quick", "--out", str(tmp_path)]) == 0
+    assert there == [{"pcc_regulation.png"}]  # still in its place while the maps are made
     kept = [p for p in drawn[0] if p.startswith("pcc_regulation.") and p != "pcc_regulation.png"]
-    assert drawn == [set(kept)] and len(kept) == 1, drawn  # moved aside before the run, nothing else there
+    assert drawn == [set(kept)] and len(kept) == 1, drawn  # moved aside before the drawing, nothing else there
     assert (tmp_path / kept[0]).read_text() == "an earlier map"
-    assert "held an earlier file" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "held an earlier file" in err and "concord domain: the regulation map ..." in err, err
+
+
+def test_concord_domain_refused_or_stopped_leaves_its_out_directory_as_it_was(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """Bad input moves nothing (a robot description with its length limits the wrong way round), and neither does
+    a stop while the maps are made."""
+    files = domain.map_files(tmp_path, quick=True)
+    files["regulation"].write_text("an earlier map")
+    bad = tmp_path / "inverted.toml"
+    bad.write_text("segments = 5\nlength = 1.0\nlength_limits = [1.5, 0.5]\n")
+    assert main(["domain", "--quick", "--out", str(tmp_path), "--robot-file", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("concord: error:"), err
+    assert {p.name for p in tmp_path.iterdir()} == {"pcc_regulation.png", "inverted.toml"}
+
+    def stop() -> None:
+        raise KeyboardInterrupt
+
+    drawn: list[set[str]] = []
+    _maps_made_at_once(monkeypatch, tmp_path, drawn, made=stop)
+    with pytest.raises(KeyboardInterrupt):
+        domain.run(SimpleNamespace(robot_file=None, quick=True, table=False, out=tmp_path),
+                   keep_earlier=lambda _p: pytest.fail("moved aside before the maps were made"))
+    assert files["regulation"].read_text() == "an earlier map" and drawn == []
