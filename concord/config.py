@@ -141,6 +141,12 @@ def trajectory_missing(ref: str, base_dir: Path | None) -> str | None:
     """For a trajectory file that is nowhere :func:`trajectory_path` looks: what it says, naming each place."""
     if not _is_file_ref(ref) or Path(trajectory_path(ref, base_dir)).exists():
         return None
+    return nowhere(ref, base_dir)
+
+
+def nowhere(ref: str, base_dir: Path | None) -> str:
+    """A scenario's file (a trajectory, a robot description) found in neither place it is looked for, beside the
+    scenario (``base_dir``) and in the current directory: what it says, naming each place."""
     here = Path(ref).absolute()
     if base_dir is None or Path(ref).is_absolute():
         return f"{ref}: no such file ({here})"
@@ -397,6 +403,8 @@ def read_robot(ref: str | dict, base_dir: Path | None, segments: int | None,
         path = Path(ref)
         if not path.is_absolute() and base_dir is not None and (base_dir / path).exists():
             path = base_dir / path
+        if base_dir is not None and not path.exists():  # a scenario's: say where it was looked for
+            raise ConfigError(f"robot: {nowhere(ref, base_dir)}")
         return load_robot(path, segments, segments_from)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -348,7 +349,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     try:
         cfg = make_config(scenario, overrides, base)
     except ConfigError as exc:  # a value of the file's, not overridden by a flag: name the file, as its types are
-        if scenario and exc.field in scenario and overrides.get(exc.field) is None:
+        key = re.match(r"[A-Za-z_]*", exc.field).group()  # robot.bend_limit: a [robot] table's
+        if scenario and key in scenario and overrides.get(key) is None:
             raise ConfigError(f"scenario {args.scenario}: {exc}") from None
         raise
     _note_settings_of_the_other_mode(args, cfg.mode)
@@ -487,6 +489,16 @@ def _run_lines(summary: dict) -> list[str]:
     return lines
 
 
+def _scenario_faults(args: argparse.Namespace, cfg: RunConfig) -> list:
+    """The scenario file's ``[[faults]]``, parsed; a bad one names the file, as the file's other errors do."""
+    from concord.faults.inject import parse_faults
+
+    try:
+        return parse_faults(cfg.faults, cfg.segments, cfg.duration)
+    except ConfigError as exc:
+        raise ConfigError(f"scenario {args.scenario}: faults: {exc}") from None
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from concord.sim.vectorised import simulate
 
@@ -496,9 +508,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                           "centralized baseline has no bus; record a consensus run (or give --out)")
     waypoints = cfg.waypoints(base)
     if cfg.faults:
-        from concord.faults.inject import parse_faults
-
-        parse_faults(cfg.faults, cfg.segments, cfg.duration)  # a bad spec is bad input here too
+        _scenario_faults(args, cfg)  # a bad spec is bad input here too
         print(f"concord: note: sim injects no faults ({len(cfg.faults)} in the scenario); "
               "'concord up' and 'concord faults' do", file=sys.stderr)
     if args.out:
@@ -709,11 +719,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         rerun_file = check_rerun_target(args.rerun)
     from concord.faults.inject import parse_faults
 
-    try:
-        faults = parse_faults(cfg.faults, cfg.segments, cfg.duration)
-    except ConfigError as exc:  # the scenario file's [[faults]]: name the file, as its other errors do
-        raise ConfigError(f"scenario {args.scenario}: faults: {exc}") from None
-    faults += parse_faults(args.fault, cfg.segments, cfg.duration)
+    faults = _scenario_faults(args, cfg) + parse_faults(args.fault, cfg.segments, cfg.duration)
     record = writable_file("--record", args.record) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
     if holds_a_run(run_dir):

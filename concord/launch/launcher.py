@@ -568,7 +568,8 @@ class Launcher:
             if running and self.opts.monitor:
                 bar = Progress(self.endpoint, self.opts.robot, self.cfg, self.monitor_profile, tty=self.opts.progress,
                                listen=self.own_listen("progress"), events=self.events,
-                               waypoints=len(self.waypoints), plant_log=str(self.children["plant"].log_path))
+                               waypoints=len(self.waypoints), plant_log=str(self.children["plant"].log_path),
+                               start_timeout=self.opts.start_timeout)
             code = self.wait_plant(bar.draw if bar else None)
         finally:
             if bar is not None:
@@ -829,9 +830,12 @@ class ProgressView:
     at every round and back at the next (a pair of agents whose link never came up) shows.  No bus, no clock and
     no lock: ``now`` is passed in, and :class:`Progress` feeds it one input at a time."""
 
-    def __init__(self, dt: float, duration: float, waypoints: int = 1, plant_log: str = "the plant's log") -> None:
+    def __init__(self, dt: float, duration: float, waypoints: int = 1, plant_log: str = "the plant's log",
+                 segments: int = 0, start_timeout: float = START_TIMEOUT) -> None:
         self.dt, self.duration, self.waypoints, self.plant_log = dt, duration, waypoints, plant_log
+        self.segments, self.start_timeout = segments, start_timeout
         self.tick, self.error, self.waypoint, self.term_heard = -1, float("nan"), 0, False
+        self.dead: dict[int, float] = {}  # segment -> when its death event came (gone until it joins again)
         self.silent: set[int] = set()  # held still now, by the plant's events
         self.held: dict[int, float] = {}  # segment -> when the newest stale event named it
         self.why: dict[int, str] = {}  # segment -> why its first hold may not be its own (the stale event's detail)
@@ -854,6 +858,10 @@ class ProgressView:
                 self.why[segment] = hold_reason(detail or {})
         elif kind in ("rejoin", "join", "death"):
             self.silent.discard(segment)
+            if kind == "death":
+                self.dead[segment] = now
+            else:
+                self.dead.pop(segment, None)
 
     def fraction(self) -> float:
         """How much of the run's sim time has passed, 0..1."""
@@ -879,6 +887,10 @@ class ProgressView:
         else:
             started = f"|E| {self.error:.3e} cm"
         where = f"  waypoint {self.waypoint + 1}/{self.waypoints}" if self.waypoints > 1 and self.term_heard else ""
+        if self.segments and len(self.dead) >= self.segments:  # every agent gone: the plant waits, then ends
+            left = max(0.0, self.start_timeout - (now - max(self.dead.values())))
+            still = (f"  no segment agent live: the run ends if none is back within {left:.0f} s "
+                     f"(--start-timeout {self.start_timeout:g})")
         return f"tick {max(self.tick, 0)}  t {t:.2f}/{self.duration:g} s{still}  {started}{where}"
 
     def notes(self) -> list[str]:
@@ -917,12 +929,13 @@ class Progress:
 
     def __init__(self, endpoint: str, robot: str, cfg: RunConfig, profile: str = "peer", tty: bool = True,
                  events: list | None = None, listen: list[str] | None = None, waypoints: int = 1,
-                 plant_log: str = "the plant's log") -> None:
+                 plant_log: str = "the plant's log", start_timeout: float = START_TIMEOUT) -> None:
         from bus_config.transport.bus import Bus
         from bus_config.wire import codec
 
         self.tty = tty
-        self.view = ProgressView(cfg.dt, cfg.duration, waypoints, plant_log)
+        self.view = ProgressView(cfg.dt, cfg.duration, waypoints, plant_log, segments=cfg.segments,
+                                 start_timeout=start_timeout)
         self.lock = threading.Lock()
         self.events = events if events is not None else []  # every event of the run: (receive ns, event)
         self.next_line = time.monotonic() + D.PROGRESS_EVERY

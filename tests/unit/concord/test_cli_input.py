@@ -1368,3 +1368,26 @@ def test_the_plant_takes_its_segment_count_from_a_robot_description_unless_one_i
     assert again.given("--segments")
     one_error_line(run_main(["--robot-file", robot], capsys, _process_main("plant")),
                    ["CONCORD_SEGMENTS='4' (environment, for --segments) disagrees", "15 lengths"])
+
+
+@pytest.mark.parametrize("command", ["sim", "up"])
+@pytest.mark.parametrize(("text", "says"), [
+    ('faults = ["kill:seg9@1s"]\n', "scenario s.toml: faults: fault 'kill:seg9@1s': there is no segment 9 in a robot "
+                                    "of 5"),
+    ("[robot]\nsegments = 5\nlength = 1.0\nbend_limit = 9\n", "scenario s.toml: robot.bend_limit: must lie in"),
+])
+def test_a_scenarios_faults_and_robot_table_name_the_file(here: Path, command: str, text: str, says: str,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    (here / "s.toml").write_text("segments = 5\n" + text)
+    one_error_line(run_main([command, "s.toml", "--duration", "0.05"], capsys), [f"concord: error: {says}"])
+
+
+def test_a_scenarios_robot_file_found_nowhere_names_where_it_was_looked_for(here: Path,
+                                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    (here / "sub").mkdir()
+    (here / "sub" / "s.toml").write_text('segments = 5\nrobot = "soft5.toml"\n')
+    line = one_error_line(run_main(["sim", "sub/s.toml"], capsys), ["concord: error: scenario sub/s.toml: robot: "])
+    assert line.endswith(f"soft5.toml: no such file beside the scenario ({here / 'sub' / 'soft5.toml'}) nor in the "
+                         f"current directory ({here / 'soft5.toml'})"), line
+    (here / "soft5.toml").write_text((ROOT / "robots" / "soft5.toml").read_text())  # the current directory's
+    assert run_main(["sim", "sub/s.toml", "--duration", "0.05"], capsys).code in (0, 1)

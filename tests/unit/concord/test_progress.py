@@ -106,3 +106,19 @@ def test_a_hold_that_may_be_a_silent_neighbours_or_the_leaders_says_so() -> None
         "term; see /run/logs/plant.log)",
         "segment 6 held still: no command within the timeout (see /run/logs/plant.log)",
     ]
+
+
+def test_with_every_agent_dead_it_says_how_long_the_plant_waits_for_one() -> None:
+    """The plant ends a run with no agent live once ``start_timeout`` has passed since the last died
+    (plant/core.py ``_time_out``); meanwhile its tick stands still, and the line says why and for how long."""
+    v = ProgressView(0.01, 40.0, segments=2, start_timeout=60.0)
+    v.on_tip(25)
+    v.on_event("death", 1, 10.0)
+    assert "no segment agent live" not in v.line(10.0)  # one of two gone: the run goes on
+    v.on_event("death", 2, 12.0)
+    line = v.line(42.0)
+    assert "tick 25  t 0.25/40 s  no segment agent live: the run ends if none is back within 30 s " \
+           "(--start-timeout 60)" in line, line
+    assert "within 0 s" in v.line(80.0)
+    v.on_event("join", 2, 50.0)  # a restarted agent: live again
+    assert "no segment agent live" not in v.line(50.0)
