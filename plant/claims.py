@@ -37,8 +37,8 @@ def choose_slot(
     for i in range(1, n + 1):
         if i in held:
             continue
-        r = reservations.get(i)
-        if r is not None and r.until > now:
+        other = reservations.get(i)
+        if other is not None and other.until > now:
             continue
         return i
     return 0

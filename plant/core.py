@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -205,7 +206,7 @@ class PlantCore(CoreBase):
                 Subscribe(self.k_event), Watch(self.k_alive_all), Serve(self.keys.claim()), Watch(self.k_leader),
                 Watch(self.k_recorder)]
 
-    def _event(self, kind: str, segment: int = 0, detail: object = "") -> Publish:
+    def _event(self, kind: str, segment: int = 0, detail: str | Mapping[str, Any] = "") -> Publish:
         return Publish(self.k_event, codec.encode_event(kind, "plant", tick=self.tick, sim_time=self.tick * self.dt,
                                                         segment=segment, detail=detail))
 
@@ -290,6 +291,7 @@ class PlantCore(CoreBase):
                 kind, i, msg = codec.decode_key(key, payload, max_index=self.n, robot=self.s.robot)
                 if kind != "cmd":
                     raise BadMessage("key", f"{kind} on the plant's command subscription")
+                assert i is not None  # a cmd key names its segment (keys.parse)
             else:
                 msg = codec.decode("cmd", payload, index=i, max_index=self.n)
             (v, w), turn = self._rates(i, msg)
@@ -753,7 +755,8 @@ class PlantCore(CoreBase):
 
     def _realtime_publish(self, now: float) -> Outputs:
         """Tick k of a realtime run: note the tip, mark stale segments, play the sensors; the run may end here."""
-        p, R = self.state if self.on_rows else (self.p, self.R)
+        state: tuple[Any, Any] = self.state if self.on_rows else (self.p, self.R)  # rows or arrays, as on_rows says
+        p, R = state
         tip = rows.tip(p, R) if self.on_rows else tip_position(p, R).tolist()
         self.tips.append(tip)
         self._note_tick(now)
@@ -797,16 +800,17 @@ class PlantCore(CoreBase):
         self.turns = {i: t for i, t in self.latest_turns.items() if i in cmds}
         if self.on_rows:
             stepped = self._euler_rows(cmds)
+            if self.turns:
+                stepped = self._turned(stepped)
+            if self._all_finite(stepped):
+                self.state = stepped
         else:
             v, w = rates_array(self.n, cmds)
-            stepped = step("euler", self.p, self.R, self.dt, lambda *_: (v, w))
-        if self.turns:
-            stepped = self._turned(stepped)
-        if self._all_finite(stepped):
-            if self.on_rows:
-                self.state = stepped
-            else:
-                self.p, self.R = stepped
+            arrays = step("euler", self.p, self.R, self.dt, lambda *_: (v, w))
+            if self.turns:
+                arrays = self._turned(arrays)
+            if self._all_finite(arrays):
+                self.p, self.R = arrays
         self.tick += 1
         return self._realtime_publish(now)
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import sys
 import threading
+from typing import Any
 
 import numpy as np
 
@@ -48,6 +49,8 @@ def _chain_len(arrays: tuple[Array, ...], tails: tuple[tuple[int, ...], ...]) ->
 
 _pools = threading.local()
 _POOL_DEPTH = 8
+#: A pooled buffer, mutable: [raw array, its aligned run, raw's reference count when only the pool holds it].
+_PoolEntry = list[Any]
 
 
 def aligned(lead: tuple[int, ...], n: int) -> Array:
@@ -65,7 +68,7 @@ def aligned(lead: tuple[int, ...], n: int) -> Array:
 
 def _recycled(count: int) -> Array:
     """A 64-byte aligned float64 run of ``count`` that nobody else references (this thread's pool)."""
-    pools = getattr(_pools, "by_size", None)
+    pools: dict[int, list[_PoolEntry]] | None = getattr(_pools, "by_size", None)
     if pools is None:
         pools = _pools.by_size = {}
     pool = pools.get(count)

@@ -112,9 +112,13 @@ def tip(lengths: Array, bends: Array, base: float = 0.0) -> Array:
     return chain_sum(global_chords(lengths, bends, base))
 
 
-def step(lengths: Array, bends: Array, dt: float, length_rates: Array, bend_rates: Array,
-         limits: tuple[float, float] | None = None, bend_limit: float | None = None) -> tuple[Array, Array]:
-    """One Euler step of the two rates, held at the robot's limits (a real segment's stops)."""
+def step(lengths: Array, bends: Array, dt: float | Array, length_rates: Array, bend_rates: Array,
+         limits: tuple[float, float] | tuple[Array, Array] | None = None, bend_limit: float | None = None
+         ) -> tuple[Array, Array]:
+    """One Euler step of the two rates, held at the robot's limits (a real segment's stops).
+
+    ``dt``: one step, or one per run (``concord.sim.pcc``'s batch); ``limits``: ``(L_min, L_max)``, for every arc
+    alike or per arc (:class:`Arm`'s arrays)."""
     L = lengths + dt * length_rates
     a = bends + dt * bend_rates
     if limits is not None:

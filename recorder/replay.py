@@ -35,6 +35,7 @@ def replay(
     n = 0
     try:
         for ch, _log_time, msg in decoded(path, VIEW_KINDS, stats=stats):
+            assert ch.kind is not None  # decoded yields only channels of a message kind
             add(ch.kind, msg)
             n += 1
         view.flush(final=True)

@@ -40,6 +40,8 @@ from segment_agent.realise import relay
 from segment_agent.shape import base_mismatch, junction_mismatch, null_rate
 
 Round = tuple[int, int]
+#: One of an agent's buffers by round: a neighbour's states, its relayed frame rates, or the leader's terms.
+RoundBuffer = dict[Round, FloatMsg] | dict[Round, float] | dict[Round, list[float]]
 
 
 def run_shape_gain(shape: str | None, shape_gain: float) -> float:
@@ -224,7 +226,8 @@ class AgentCore(CoreBase):
             self.log.info("a new run (round 0 after round %s)", self.round)
         for source in [("state", j) for j in self.buffered] + ["term"]:
             self.guard.reset(source)
-        for buf in [*self.buffered.values(), *self.relays.values(), self.terms]:  # the new run's round 0 may be in
+        bufs: list[RoundBuffer] = [*self.buffered.values(), *self.relays.values(), self.terms]
+        for buf in bufs:  # the new run's round 0 may be in
             for old in [k for k in buf if k > (0, 0)]:
                 del buf[old]
         self.latest.clear()
@@ -420,7 +423,9 @@ class AgentCore(CoreBase):
 
     def _purge(self) -> None:
         r = self.round
-        for buf in [*self.buffered.values(), *self.relays.values()]:
+        assert r is not None  # called by _on_sense once it has set the round
+        bufs: list[RoundBuffer] = [*self.buffered.values(), *self.relays.values()]
+        for buf in bufs:
             for old in [k for k in buf if k < r]:
                 del buf[old]
         for old in [k for k in self.terms if k < r]:

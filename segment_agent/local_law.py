@@ -8,20 +8,26 @@ no numpy: an agent's process never loads it, which keeps its memory small.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:  # the agent's process never loads numpy (see above); concord.sim.pcc passes arrays
+    import numpy as np
 
 Floats = Sequence[float]
 #: A neighbour's ``(p_j, rel_j)`` as plain floats: 3 and 9 (row-major) values.
 FloatMsg = tuple[Floats, Floats]
+#: What the law computes on: a float (an agent), or an array of one component over many segments or runs
+#: (``concord.sim.pcc``: the same operations elementwise).
+Num = TypeVar("Num", float, "np.ndarray")
 
 
 def segment_command_floats(
-    p: Floats,
-    rel: Floats,
-    prev: FloatMsg | None,
-    next_: FloatMsg | None,
-    leader_term: Floats | None = None,
-) -> tuple[list[float], list[float]]:
+    p: Sequence[Num],
+    rel: Sequence[Num],
+    prev: tuple[Sequence[Num], Sequence[Num]] | None,
+    next_: tuple[Sequence[Num], Sequence[Num]] | None,
+    leader_term: Sequence[Num] | None = None,
+) -> tuple[list[Num], list[Num]]:
     """Eq. 3 (``u_i``, plus the leader term at the end), then eq. 4 (``G^+ u_i``) for segment i.
 
     ``p``: my chord (3 values); ``rel``: my relative rotation (9, row-major);

@@ -24,6 +24,7 @@ import math
 from collections.abc import Sequence
 
 from bus_config import defaults as D
+from segment_agent.local_law import Num
 
 Floats = Sequence[float]
 SERIES_HALF = 1e-4  # |a/2| below this: L/|p| from its series (no cancellation above: sin is accurate)
@@ -95,6 +96,7 @@ def realise(p: Floats, v: Floats, omega: Floats, psi_rate: float, naive: bool = 
     return solve_damped(chord_jacobian(length, bend), t0, t1)
 
 
-def relay(psi_rate: float, bend_rate: float) -> float:
-    """What segment i passes down the chain: the rate of the next frame, ``psi_i' + a_i'``."""
+def relay(psi_rate: Num, bend_rate: Num) -> Num:
+    """What segment i passes down the chain: the rate of the next frame, ``psi_i' + a_i'`` (floats, or arrays:
+    ``concord.sim.pcc``)."""
     return psi_rate + bend_rate

@@ -5,10 +5,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
 Array = np.ndarray
+#: What the float versions below compute on: floats (the leader's process), or one array per component
+#: (``concord.sim.pcc``, a batch of runs: the same operations elementwise).
+Num = TypeVar("Num", float, Array)
 
 
 def tip_error(tip: Array, target: Array) -> Array:
@@ -31,12 +35,12 @@ def error_norm(error: Array) -> float:
 # so the same bits (tests/unit/tip_leader/test_law.py), without numpy's per-call cost on 3-vectors.
 
 
-def tip_error_floats(tip: Sequence[float], target: Sequence[float]) -> list[float]:
-    """Eq. 5 on floats (``tip_error``)."""
+def tip_error_floats(tip: Sequence[Num] | Array, target: Sequence[Num]) -> list[Num]:
+    """Eq. 5 on floats (``tip_error``); ``tip`` may be an array (:meth:`Switcher.update`)."""
     return [tip[0] - target[0], tip[1] - target[1], tip[2] - target[2]]
 
 
-def leader_term_floats(r_end: Sequence[float], error: Sequence[float], gain: float) -> list[float]:
+def leader_term_floats(r_end: Sequence[Num], error: Sequence[Num], gain: float | Num) -> list[Num]:
     """Eq. 6 on floats (``leader_term``); ``r_end`` is ``R_N``'s nine entries, row-major."""
     k0, k1, k2 = gain * error[0], gain * error[1], gain * error[2]
     return [-(r_end[j] * k0 + r_end[3 + j] * k1 + r_end[6 + j] * k2) for j in range(3)]

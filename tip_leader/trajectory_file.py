@@ -94,7 +94,7 @@ def _rows_from_json(text: str, source: str) -> list:
         data = data["waypoints"]
     if not isinstance(data, list):
         raise WaypointError(f"{source}: expected a list of [x, y] or [x, y, z] points")
-    rows = []
+    rows: list[list[float]] = []
     for k, item in enumerate(data, start=1):
         if isinstance(item, dict):
             unknown = [key for key in item if key not in POINT_KEYS]

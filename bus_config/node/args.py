@@ -65,10 +65,11 @@ class ProcessArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         named = re.match(r"argument ([-\w/]+): ", message)  # argparse names a flag as "-x/--xx"
-        for flag in named.group(1).split("/") if named else ():
-            if self.origin(flag) != flag:  # the bad value came from the environment
-                message = f"{self.origin(flag)}: {message[named.end():]}"
-                break
+        if named:
+            for flag in named.group(1).split("/"):
+                if self.origin(flag) != flag:  # the bad value came from the environment
+                    message = f"{self.origin(flag)}: {message[named.end():]}"
+                    break
         self.exit(EXIT_BAD_INPUT, f"{self.name}: error: {message}\n")
 
     def parse_args(self, args: Sequence[str] | None = None,  # type: ignore[override]

@@ -64,7 +64,8 @@ class BusPublisher:
     @property
     def matching(self) -> bool:
         """Whether a subscriber matching this key is currently known."""
-        return bool(self._pub.matching_status.matching)
+        # zenoh's stub says matching_status is a bool; at runtime it is a MatchingStatus with .matching
+        return bool(self._pub.matching_status.matching)  # type: ignore[attr-defined]
 
     def wait_matching(self, timeout: float = 5.0, poll: float = 0.001) -> bool:
         """Wait until a matching subscriber is known (the gossip mesh forms after open)."""
@@ -215,10 +216,10 @@ class Bus:
                 failed(key, exc)
 
         handler = zenoh.handlers.Callback(on_sample, indirect=False) if delivery == "direct" else on_sample
-        sub = self.session.declare_subscriber(key, handler)
-        self._entities.append(sub)
+        background = self.session.declare_subscriber(key, handler)  # a Subscriber[None]: no handler of its own
+        self._entities.append(background)
         self.declared_subscriptions.append(key)
-        return sub
+        return background
 
     def channel(self, key: str, capacity: int = PUMP_CAPACITY) -> zenoh.Subscriber:
         """A subscription whose samples wait in a FIFO for the caller's own thread (``recv``, ``try_recv``)."""

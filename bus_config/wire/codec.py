@@ -12,7 +12,7 @@ import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from google.protobuf.message import Message
 
@@ -449,7 +449,10 @@ def _check_claimer(claimer: str) -> str:
     return claimer
 
 
-def _parse(cls: type, payload: bytes | bytearray | memoryview | None, what: str) -> Any:
+_Claims = TypeVar("_Claims", pb.Claim, pb.ClaimReply)
+
+
+def _parse(cls: type[_Claims], payload: bytes | bytearray | memoryview | None, what: str) -> _Claims:
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise BadMessage("parse", f"{what}: no payload")
     if len(payload) > MAX_CLAIM_PAYLOAD:

@@ -1,7 +1,7 @@
-"""Regenerate ``bus_config/wire/concord_pb2.py`` from ``concord.proto``.
+"""Regenerate ``bus_config/wire/concord_pb2.py`` and its type stub ``concord_pb2.pyi`` from ``concord.proto``.
 
-    python -m bus_config.wire.gen           # rewrite the committed module
-    python -m bus_config.wire.gen --check   # exit 1 if the committed module is stale
+    python -m bus_config.wire.gen           # rewrite the committed module and stub
+    python -m bus_config.wire.gen --check   # exit 1 if the committed module or stub is stale
 
 protoc always runs with ``-I <bus_config dir>`` on the bare file name
 ``concord.proto``, so no absolute path leaks into the output and the bytes
@@ -19,10 +19,11 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 PROTO = HERE / "concord.proto"
 MODULE = HERE / "concord_pb2.py"
+STUB = HERE / "concord_pb2.pyi"
 
 
 def generate(out_dir: Path) -> Path:
-    """Run protoc (python_out only) into ``out_dir``; return the generated file."""
+    """Run protoc (python_out and pyi_out) into ``out_dir``; return the generated module (its stub is beside it)."""
     try:
         from grpc_tools import protoc
     except ImportError as exc:  # pragma: no cover - depends on the env
@@ -35,6 +36,7 @@ def generate(out_dir: Path) -> Path:
         f"-I{HERE}",
         f"-I{well_known}",
         f"--python_out={out_dir}",
+        f"--pyi_out={out_dir}",
         PROTO.name,
     ]
     rc = protoc.main(args)
@@ -43,39 +45,47 @@ def generate(out_dir: Path) -> Path:
     return Path(out_dir) / "concord_pb2.py"
 
 
-def check() -> bool:
-    """True if the committed module equals a fresh generation (prints a diff otherwise)."""
+def _fresh() -> tuple[bytes, bytes]:
+    """A fresh generation's module and stub bytes."""
     with tempfile.TemporaryDirectory() as tmp:
-        fresh = generate(Path(tmp)).read_bytes()
-    current = MODULE.read_bytes() if MODULE.exists() else b""
-    if fresh == current:
-        return True
-    diff = difflib.unified_diff(
-        current.decode(errors="replace").splitlines(),
-        fresh.decode(errors="replace").splitlines(),
-        "committed/concord_pb2.py",
-        "fresh/concord_pb2.py",
-        lineterm="",
-    )
-    print("\n".join(list(diff)[:60]), file=sys.stderr)
-    return False
+        module = generate(Path(tmp))
+        return module.read_bytes(), module.with_suffix(".pyi").read_bytes()
+
+
+def check() -> bool:
+    """True if the committed module and stub equal a fresh generation (prints a diff otherwise)."""
+    current = True
+    for committed, fresh in zip((MODULE, STUB), _fresh(), strict=True):
+        now = committed.read_bytes() if committed.exists() else b""
+        if fresh == now:
+            continue
+        current = False
+        diff = difflib.unified_diff(
+            now.decode(errors="replace").splitlines(),
+            fresh.decode(errors="replace").splitlines(),
+            f"committed/{committed.name}",
+            f"fresh/{committed.name}",
+            lineterm="",
+        )
+        print("\n".join(list(diff)[:60]), file=sys.stderr)
+    return current
 
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
     parser = argparse.ArgumentParser(prog="python -m bus_config.wire.gen", description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help="only verify that concord_pb2.py is current")
+    parser.add_argument("--check", action="store_true", help="only verify that concord_pb2.py(i) are current")
     args = parser.parse_args(argv)
     if args.check:
         if check():
-            print("bus_config/wire/concord_pb2.py is current")
+            print("bus_config/wire/concord_pb2.py and concord_pb2.pyi are current")
             return 0
-        print("bus_config/wire/concord_pb2.py is stale: run python -m bus_config.wire.gen", file=sys.stderr)
+        print("bus_config/wire/concord_pb2.py(i) is stale: run python -m bus_config.wire.gen", file=sys.stderr)
         return 1
-    with tempfile.TemporaryDirectory() as tmp:
-        fresh = generate(Path(tmp)).read_bytes()
-    MODULE.write_bytes(fresh)
-    print(f"wrote {MODULE}")
+    module, stub = _fresh()
+    MODULE.write_bytes(module)
+    STUB.write_bytes(stub)
+    print(f"wrote {MODULE} and {STUB}")
     return 0
 
 

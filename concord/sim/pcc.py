@@ -605,7 +605,10 @@ def _agents_round(mode: str, view: PlantView, term: list[float], heard: list[flo
     n = view.p[0].shape[-1]
     p = [[float(c[0, i]) for c in view.p] for i in range(n)]
     rel = [[float(c[0, i]) for c in view.rel] for i in range(n)]
-    l_rates, a_rates, psis, sent = [], [], [], []
+    l_rates: list[float] = []
+    a_rates: list[float] = []
+    psis: list[float] = []
+    sent: list[float] = []
     for i in range(n):
         prev = (p[i - 1], rel[i - 1]) if i > 0 else None
         nxt = (p[i + 1], rel[i + 1]) if i + 1 < n else None

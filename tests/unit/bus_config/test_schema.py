@@ -59,7 +59,10 @@ def test_gen_check_detects_a_stale_module_and_regenerates_it(tmp_path: Path, mon
                                                               capsys: pytest.CaptureFixture[str]) -> None:
     stale = tmp_path / "concord_pb2.py"
     stale.write_bytes(gen.MODULE.read_bytes() + b"# edited by hand\n")
+    stub = tmp_path / "concord_pb2.pyi"
+    stub.write_bytes(gen.STUB.read_bytes())
     monkeypatch.setattr(gen, "MODULE", stale)
+    monkeypatch.setattr(gen, "STUB", stub)
     assert gen.check() is False
     assert "-# edited by hand" in capsys.readouterr().err  # the diff shows the committed line that differs
     assert gen.main(["--check"]) == 1
@@ -68,3 +71,21 @@ def test_gen_check_detects_a_stale_module_and_regenerates_it(tmp_path: Path, mon
     assert gen.check() is True
     stale.unlink()
     assert gen.check() is False  # a missing module is stale too
+
+
+def test_gen_check_detects_a_stale_stub_and_regenerates_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """The type stub concord_pb2.pyi (what mypy reads for the generated classes) is held current like the module."""
+    module = tmp_path / "concord_pb2.py"
+    module.write_bytes(gen.MODULE.read_bytes())
+    stale = tmp_path / "concord_pb2.pyi"
+    stale.write_bytes(gen.STUB.read_bytes() + b"# edited by hand\n")
+    monkeypatch.setattr(gen, "MODULE", module)
+    monkeypatch.setattr(gen, "STUB", stale)
+    assert gen.check() is False
+    assert "-# edited by hand" in capsys.readouterr().err
+    assert gen.main([]) == 0
+    assert gen.check() is True
+    assert b"class Sense(" in stale.read_bytes()
+    stale.unlink()
+    assert gen.check() is False  # a missing stub is stale too
