@@ -15,18 +15,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from consensus import chord_modes
+from consensus import chord_modes, path_laplacian
 from proc_helpers import run_cli
 
 from concord.analysis import theory
 from concord.analysis.metrics import point_to_polyline, replay_switching
 from concord.config import RunConfig
-from concord.sim.vectorised import SimResult
+from concord.sim.vectorised import Rates, SimResult, simulate
 from plant.kinematics import global_chords, initial_state
 from tip_leader.trajectories import asu
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
+EPS = np.finfo(float).eps
 
 
 @pytest.fixture(scope="module")
@@ -44,43 +45,111 @@ def test_four_lines_of_figures_then_the_json(figures: tuple[list[str], dict]) ->
     assert lines[:4] == theory.format_figures(f)
 
 
-def _relative_deviation(cfg: RunConfig) -> tuple[np.ndarray, np.ndarray]:
-    """|E_k / (|E_0| e^{-K k dt}) - 1| and |E_k| / |E_0| per tick."""
-    E = theory.error_norms(theory.run(cfg))
-    return np.abs(E / (E[0] * np.exp(-cfg.gain * np.arange(len(E)) * cfg.dt)) - 1.0), E / E[0]
+def _relative_deviation(cfg: RunConfig) -> tuple[np.ndarray, np.ndarray, SimResult]:
+    """|E_k / (|E_0| e^{-K k dt}) - 1| and |E_k| / |E_0| per tick; and the run."""
+    res = theory.run(cfg)
+    E = theory.error_norms(res)
+    return np.abs(E / (E[0] * np.exp(-cfg.gain * np.arange(len(E)) * cfg.dt)) - 1.0), E / E[0], res
+
+
+def _rk4_size(res: SimResult) -> float:
+    """The size RK4's error may have in |E| / (|E0| e^{-Kt}) (tests/unit/concord/test_theory.py): the tip's own
+    mode, ``P(-K h)^k`` against ``e^{-K k h}`` (P the RK4 polynomial), and the N chords' part, each of the size of
+    RK4's error on the linear closed loop, ``max |P(-A h)^k Y0 - e^{-A k h} Y0|``, against |E0|.  No simulation in
+    it but the start."""
+    cfg = res.config
+    n, h, K, pd = cfg.segments, cfg.dt, cfg.gain, np.array(cfg.target)
+    k = np.arange(len(res.tips))
+    z = -K * h
+    own = np.abs((1.0 + z + z**2 / 2 + z**3 / 6 + z**4 / 24) ** k * np.exp(K * h * k) - 1.0).max()
+    m = -h * (path_laplacian(n) + K * np.outer(np.eye(n)[-1], np.ones(n)))
+    m2 = m @ m
+    growth = np.eye(n) + m + m2 / 2 + m2 @ m / 6 + m2 @ m2 / 24
+    exact = chord_modes(res.p_global[0], pd, K).chords(k * h) - pd / n
+    y, linear = res.p_global[0] - pd / n, 0.0
+    for exact_k in exact:
+        linear = max(linear, float(np.abs(y - exact_k).max()))
+        y = growth @ y
+    return float(own + n * linear / np.linalg.norm(res.tips[0] - pd))
 
 
 def test_exponential_deviation_at_dt_001_is_rk4s(figures: tuple[list[str], dict]) -> None:
     """The printed deviation from |E0| e^{-Kt} (RK4, dt 0.01) is RK4's error where |E| is large: against dt 0.02
-    it falls sixteenfold (an observed order within 1/2 of 4) while |E| > 1e-3 |E0|.  Late in the window it
-    meets the round-off of |tip - p_d| (a few ulps of |p_d| against an |E| of 1e-8 |E0|), which no step removes.
+    it falls sixteenfold (an observed order within 1/2 of 4) while |E| > 1e-3 |E0|, and it is of RK4's size
+    there (``_rk4_size``).  Late in the window it meets the round-off of |tip - p_d| (a few ulps of |p_d| against
+    an |E| of 1e-8 |E0|), which no step removes: an ulp of |tip| per chord per step, which the loop carries at
+    most ``1 / (K dt)`` steps (``Edot = -K E`` for any state), ``N eps |tip| / (K dt |E|)`` relative.
     K = 0.764 (and the 3D target) leave the window (|E| = 1e-8 |E0|) by 25 s, so the same 25 s here give the
-    printed figure; K = 0.0382's figure covers 250 s, of which the first 20 s are checked."""
+    printed figure; K = 0.0382's figure covers 250 s, of which the first 20 s are checked.  docs/results.md's
+    figures (2.4e-7, 8.7e-9, 6.0e-7) bound the printed ones to their last digit."""
     _lines, f = figures
     exp = f["exponential_max_rel_deviation_rk4"]
     assert set(exp) == {"K=0.764", "K=0.0382", "3D target (2,2,2)"}
-    cases = {"K=0.764": ({}, 25.0), "K=0.0382": ({"gain": 0.0382}, 20.0),
-             "3D target (2,2,2)": ({"target": [2.0, 2.0, 2.0]}, 25.0)}
-    for name, (extra, duration) in cases.items():
+    cases = {"K=0.764": ({}, 25.0, 2.45e-7), "K=0.0382": ({"gain": 0.0382}, 20.0, 8.75e-9),
+             "3D target (2,2,2)": ({"target": [2.0, 2.0, 2.0]}, 25.0, 6.05e-7)}
+    for name, (extra, duration, claim) in cases.items():
         base = theory.scenario("paper_regulation_k0.764.toml", integrator="rk4", duration=duration, **extra)
-        coarse, _ = _relative_deviation(RunConfig(**{**base.to_dict(), "dt": 0.02}))
-        fine, size = _relative_deviation(RunConfig(**{**base.to_dict(), "dt": 0.01}))
+        coarse, _, _ = _relative_deviation(RunConfig(**{**base.to_dict(), "dt": 0.02}))
+        fine, size, res = _relative_deviation(RunConfig(**{**base.to_dict(), "dt": 0.01}))
         early = size[::2] > 1e-3  # on the coarse run's ticks (every second one of the fine run)
         assert len(early) == len(coarse)
         assert abs(math.log2(coarse[early].max() / fine[::2][early].max()) - 4) < 0.5, name
+        rk4 = _rk4_size(res)
+        assert fine[size > 1e-3].max() <= rk4, name
         window = size > theory.EXP_WINDOW
+        cfg = res.config
+        E = size * np.linalg.norm(res.tips[0] - np.array(cfg.target))
+        round_off = cfg.segments * EPS * np.abs(res.tips).max() / (cfg.gain * cfg.dt * E)
+        assert np.all(fine[window] <= rk4 + round_off[window]), name
         if duration == 25.0:
             assert not window[-1]  # the window ended within the run: these are all of the printed figure's samples
             assert exp[name] == fine[window].max(), name
         else:
             assert exp[name] >= fine[window].max(), name
+        assert exp[name] < claim, name
+
+
+def _euler_bound(cfg: RunConfig) -> tuple[SimResult, np.ndarray]:
+    """An Euler run and, per tick, a bound on ``|E_k - (1 - K h)^k E_0|`` from its own rates: a Lie-Euler step
+    leaves ``E_{k+1} = (1 - K h) E_k + d_k``, ``|d_k| <= sum_i h^2 |w||v| + (e^{|w| h} - 1 - |w| h)(|p| + |v| h)``
+    (tests/unit/concord/test_theory.py ``_euler_run``), plus an ulp of each chord per step."""
+    rec: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def wrap(rates: Rates, _switcher: object) -> Rates:
+        def recorded(p: np.ndarray, R: np.ndarray, stage: int) -> tuple[np.ndarray, np.ndarray]:
+            v, w = rates(p, R, stage)
+            rec.append((p.copy(), np.array(v), np.array(w)))
+            return v, w
+        return recorded
+
+    res = simulate(cfg, cfg.waypoints(), snapshots=2, wrap_rates=wrap)
+    assert len(rec) == cfg.ticks
+    h, q = cfg.dt, 1.0 - cfg.gain * cfg.dt
+    bound = np.zeros(cfg.ticks + 1)
+    for k, (p, v, w) in enumerate(rec):
+        wn, vn, pn = (np.linalg.norm(x, axis=1) for x in (w, v, p))
+        step = float(np.sum(h * h * wn * vn + (np.expm1(wn * h) - wn * h) * (pn + vn * h)) + 4 * EPS * pn.sum())
+        bound[k + 1] = q * bound[k] + step
+    return res, bound
 
 
 def test_euler_deviation_halves_with_dt(figures: tuple[list[str], dict]) -> None:
+    """The printed deviation from ``|E0| (1 - K dt)^k`` (10 s, K 0.764) is first order in dt, is what the same
+    run's tips give, and is within what the Lie-Euler steps' second-order terms can make (``_euler_bound``, which
+    the error vector keeps to at every tick); docs/results.md's 6.2e-5 and 3.3e-5 bound it to their last digit."""
     _lines, f = figures
     euler = f["euler_discrete_rate_deviation_k0.764"]
     assert set(euler) == {"dt=0.01", "dt=0.005"}
     assert abs(math.log2(euler["dt=0.01"] / euler["dt=0.005"]) - 1) < 0.5
+    for dt, claim in ((0.01, 6.25e-5), (0.005, 3.35e-5)):
+        res, bound = _euler_bound(RunConfig(gain=0.764, dt=dt, duration=10.0, integrator="euler"))
+        E_vec = res.tips - np.array(res.config.target)
+        q = (1.0 - 0.764 * dt) ** np.arange(len(E_vec))
+        assert np.all(np.linalg.norm(E_vec - q[:, None] * E_vec[0], axis=1) <= bound)
+        E = np.linalg.norm(E_vec, axis=1)
+        measured = float(np.abs(E - E[0] * q).max() / E[0])
+        assert euler[f"dt={dt:g}"] == pytest.approx(measured, rel=1e-12)  # so the printed figure, a norm's
+        assert euler[f"dt={dt:g}"] < claim  # deviation, is within the vector's bound too
 
 
 def test_consensus_rate_is_lambda2_within_the_other_modes(figures: tuple[list[str], dict]) -> None:

@@ -28,7 +28,7 @@ from concord.config import RunConfig, load_scenario, make_config
 from concord.sim.vectorised import SimResult, consensus_rates, simulate
 from plant.integrators import step
 from plant.kinematics import chord_to_arc, global_chords, junction_angles, null_turn, relative_rotations
-from segment_agent.shape import base_mismatch, junction_mismatch, rotation_log
+from segment_agent.shape import base_mismatch, junction_mismatch, null_stability_bound, rotation_log
 from tip_leader.law import Switcher
 
 Array = np.ndarray
@@ -51,10 +51,12 @@ def _lambda2(n: int) -> float:
 # ---------------------------------------------------------------- the tip is the free run's
 
 
-CASES = {  # scenario, overrides: a regulation, a 3-D target, a tracking run (15 segments through the letters)
+CASES = {  # scenario, overrides: a regulation, a 3-D target, a tracking run (15 segments through the letters), and
+    # the regulation as shipped (50 s: docs/results.md's "2.49 -> 0.191 rad" is its largest junction angle)
     "regulation": ("regulation_continuous.toml", {"duration": 5.0}),
     "3-D target": ("regulation_continuous.toml", {"duration": 5.0, "target": [-1.5, 3.0, 1.0]}),
     "tracking": ("paper_asu_continuous.toml", {"duration": 40.0}),
+    "regulation, as shipped": ("regulation_continuous.toml", {}),
 }
 
 
@@ -64,7 +66,7 @@ def _pair(case: str, integrator: str) -> tuple[SimResult, SimResult]:
     runs = []
     for shape in ("free", "continuous"):
         cfg, wps = _scenario(name, **over, integrator=integrator, shape=shape)
-        runs.append(simulate(cfg, wps, watch=True))
+        runs.append(simulate(cfg, wps, watch=True, snapshots=cfg.ticks + 1))  # every tick's state
     return runs[0], runs[1]
 
 
@@ -78,18 +80,71 @@ def _round_off(res: SimResult) -> float:
     return cfg.segments * EPS * scale / (cfg.dt * rho)
 
 
+def _wrap(angle: Array) -> Array:
+    """An angle in [-pi, pi)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _mismatch_series(res: SimResult) -> Array:
+    """Every tick's mismatches (base first if clamped), (T + 1, rows, 3), from the run's per-tick snapshots."""
+    assert len(res.snapshots) == res.config.ticks + 1
+    return np.array([_mismatches(p, R, res.config.clamped_base).reshape(-1, 3) for _, p, R in res.snapshots])
+
+
+def _filtered(free_z: Array, cfg: RunConfig) -> Array:
+    """The continuous run's planar mismatches, predicted from the free run's alone (T + 1, rows).
+
+    In the plane frame i is ``Rz(theta_i)`` and a mismatch is an angle: ``delta = M theta - 2 beta`` (mod 2 pi;
+    ``delta_0 = theta_1``, ``delta_j = theta_j + theta_{j+1} - 2 beta_j``, beta the chords' angles).  Both runs
+    have the same global chords, and the law turns both runs' frames by the same angle each step (its rates
+    turn with the frame); the continuous run's frames turn by ``dt w`` more, ``w = -k_s M^T delta_cont``.  So
+    ``e = delta_cont - delta_free = M (theta_cont - theta_free)`` moves, exactly (angles add), as
+    ``e_{k+1} = e_k - dt k_s M M^T delta_cont,k`` from ``e_0 = 0``: the free run's mismatches through the rule."""
+    m = null_matrix(cfg.segments, cfg.clamped_base, planar=True)
+    step = cfg.dt * cfg.shape_gain * (m @ m.T)
+    e = np.zeros(free_z.shape[1])
+    out = np.empty_like(free_z)
+    for k, delta_free in enumerate(free_z):
+        out[k] = _wrap(delta_free + e)
+        e = e - step @ out[k]
+    return out
+
+
 @pytest.mark.parametrize(("case", "integrator"), [("regulation", "euler"), ("regulation", "rk4"),
-                                                   ("3-D target", "euler"), ("tracking", "euler")])
+                                                   ("3-D target", "euler"), ("tracking", "euler"),
+                                                   ("regulation, as shipped", "euler")])
 def test_a_continuous_run_has_the_free_runs_tip_at_every_tick(case: str, integrator: str) -> None:
     """The null turn leaves every global chord, and the law's step is equivariant under it: tips equal to
     round-off, tick for tick, and the final global chords to 1e-9; while the shapes differ (the junctions
-    close)."""
+    close).  In the plane the continuous run's mismatches are the free run's through the rule (``_filtered``),
+    at every tick to round-off (an ulp of each angle a step, adding up at most linearly), and so is its largest
+    junction angle: a shape gain 0.1 % off fails.  The 3-D target's out-of-plane turns do not commute, so there
+    the rule holds to first order only; that case keeps a bound on the measured figure (below)."""
     free, cont = _pair(case, integrator)
     assert np.abs(cont.tips - free.tips).max() <= _round_off(free)
     final_free, final_cont = free.summary()["final_p_global"], cont.summary()["final_p_global"]
     np.testing.assert_allclose(final_cont, final_free, rtol=1e-9, atol=1e-9 * np.abs(final_free).max())
-    assert cont.shape["max_junction_angle"] < 0.5 * free.shape["max_junction_angle"]
     assert np.abs(chord_to_arc(cont.p_final)[1] - chord_to_arc(free.p_final)[1]).max() > 0.1
+    largest_free, largest_cont = free.shape["max_junction_angle"], cont.shape["max_junction_angle"]
+    if case == "3-D target":
+        # measured 0.122 of the free run's; the planar regulation from the same start over the same 5 s has
+        # 0.129 (a consequence of _filtered, exactly): 0.15 leaves the out-of-plane part 16 %
+        assert largest_cont < 0.15 * largest_free
+        return
+    cfg = cont.config
+    free_d, cont_d = _mismatch_series(free), _mismatch_series(cont)
+    assert np.all(free_d[:, :, :2] == 0.0) and np.all(cont_d[:, :, :2] == 0.0)  # planar: about z only
+    want = _filtered(free_d[:, :, 2], cfg)
+    tol = cfg.ticks * 8 * EPS * math.pi
+    assert np.abs(_wrap(cont_d[:, :, 2] - want)).max() <= tol
+    junctions = 1 if cfg.clamped_base else 0  # the watch's junction angles leave the base out
+    assert abs(largest_cont - np.abs(want[:, junctions:]).max()) <= tol
+    assert abs(largest_free - np.abs(free_d[:, junctions:, 2]).max()) <= tol
+    if case == "regulation, as shipped":
+        # docs/results.md: 2.49 rad (free) -> 0.191 rad, a ratio 0.0767 that depends on the free run's growth
+        # alone (a measurement: no closed form); 0.08 is that ratio to the rounding of its two figures (at most
+        # 0.1915 / 2.485 = 0.0771) with 4 % to spare
+        assert largest_cont < 0.08 * largest_free
 
 
 def test_the_tip_error_keeps_its_closed_forms() -> None:
@@ -231,8 +286,18 @@ def test_at_consensus_a_clamped_continuous_chain_alternates_bends_of_twice_the_c
 
 
 def test_a_shape_gain_beyond_its_bound_is_refused(capsys: pytest.CaptureFixture) -> None:
-    """dt k_s lambda_max(M M^T) >= 2 makes the junctions diverge: exit 2, one line naming shape_gain."""
-    k_s = 2.0 / (0.01 * 3.6825070656623624) * 1.001  # lambda_max for five clamped segments
+    """dt k_s lambda_max(M M^T) >= 2 makes the junctions diverge: exit 2, one line naming shape_gain.
+
+    For N clamped segments M M^T is tridiagonal, 1 then 2 on the diagonal and 1 beside it (similar to the
+    path Laplacian grounded at one end), so its eigenvalues are ``2 + 2 cos(2 k pi / (2N + 1))``, k = 1..N,
+    and the largest ``2 + 2 cos(2 pi / (2N + 1))``: the same as tests/support/shapes.py's M gives
+    (3-D, with D) and as the code's bound (segment_agent/shape.py ``null_stability_bound``, by bisection)."""
+    n = 5
+    lam_max = 2.0 + 2.0 * math.cos(2.0 * math.pi / (2 * n + 1))
+    m = null_matrix(n, True)
+    assert np.linalg.eigvalsh(m @ m.T).max() == pytest.approx(lam_max, rel=64 * EPS)
+    assert null_stability_bound(n, True) == pytest.approx(lam_max, rel=64 * EPS)
+    k_s = 2.0 / (0.01 * lam_max) * 1.001
     assert main(["sim", "--shape-gain", f"{k_s}", "--dt", "0.01", "--segments", "5", "--duration", "0.1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("concord: error: shape_gain and dt:") and "below 2" in err[0], err

@@ -3,36 +3,54 @@ adds up (the figures themselves are what ``concord bench loop`` reports, never a
 
 from __future__ import annotations
 
-import time
+from types import SimpleNamespace
 
 import pytest
 
+from concord.bench import python_cost
 from concord.bench.python_cost import python_per_tick, time_inputs
 
 
-class _Core:
+class _Clock:
+    """A fake ``time.perf_counter``: it moves only when a test's core says so, and counts its reads."""
+
     def __init__(self) -> None:
+        self.now, self.reads = 100.0, 0
+
+    def perf_counter(self) -> float:
+        self.reads += 1
+        return self.now
+
+
+class _Core:
+    def __init__(self, clock: _Clock) -> None:
+        self.clock = clock
         self.seen: list[str] = []
 
     def on_message(self, key: str, payload: bytes, now: float) -> list:
         self.seen.append(key)
-        time.sleep(0.01)
+        self.clock.now += 0.25  # the input's work, on the fake clock (binary fractions: the sums are exact)
         return ["out"]
 
     def on_timer(self, now: float) -> list:
+        self.clock.now += 0.125
         raise ValueError("the core's own error")
 
 
-def test_each_input_adds_its_time_to_its_role_and_passes_its_result_and_errors_through() -> None:
+def test_each_input_adds_its_time_to_its_role_and_passes_its_result_and_errors_through(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = _Clock()
+    monkeypatch.setattr(python_cost, "time", SimpleNamespace(perf_counter=clock.perf_counter))
     spent: dict[str, float] = {}
-    core = _Core()
+    core = _Core(clock)
     time_inputs(core, "plant", spent)
+    assert spent == {"plant": 0.0} and clock.reads == 0  # wrapping reads no clock
+    clock.now += 1.0  # time outside an input is no input's
     assert core.on_message("k", b"", 0.0) == ["out"] and core.seen == ["k"]
-    assert spent["plant"] >= 0.01
-    before = spent["plant"]
+    assert spent["plant"] == 0.25 and clock.reads == 2  # one read before the input, one after
     with pytest.raises(ValueError, match="own error"):
         core.on_timer(0.0)
-    assert spent["plant"] > before  # a failed input is timed too
+    assert spent["plant"] == 0.25 + 0.125 and clock.reads == 4  # a failed input is timed too
     assert not hasattr(core, "on_query")  # an input the core lacks is not made up
 
 

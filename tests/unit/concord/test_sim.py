@@ -178,15 +178,27 @@ def _sim_json(capsys: pytest.CaptureFixture, *argv: str) -> dict:
 
 
 def test_centralized_and_consensus_reach_the_target_with_different_shapes(capsys: pytest.CaptureFixture) -> None:
-    """``concord sim`` (in process), both controllers: eq. 21's tip reaches p_d; only consensus gives p_d / N."""
+    """``concord sim`` (in process), both controllers: eq. 21's tip reaches p_d; only consensus gives p_d / N.
+
+    Eq. 24 under Euler: ``|E_k| = |E0| (1 - K dt)^k`` (1e-6 cm here) up to the Lie-Euler step's O(dt) terms, so
+    each controller's departure ``d(dt) = |E_k| / (|E0| (1 - K dt)^k) - 1`` halves with dt (an observed order
+    within 1/2 of 1; a wrong K adds ``-(dK) T``, which does not shrink: 1.5 % for a gain 0.1 % off), and d(dt),
+    the tolerance, is what the pair measures, ``|d(dt) - d(dt/2)| / (1 - 2^{-1/2})``: each controller its own
+    (consensus about 1.6 %, centralized 5e-5, the step of its frames' turn)."""
     args = ("--segments", "5", "--gain", "0.764", "--duration", "20", "--target", "-1.5", "3.5", "0")
-    cons, cent = _sim_json(capsys, *args), _sim_json(capsys, *args, "--controller", "centralized")
+    runs = {ctrl: {dt: _sim_json(capsys, *args, "--controller", ctrl, "--dt", f"{dt:g}") for dt in (0.01, 0.005)}
+            for ctrl in ("consensus", "centralized")}
+    cons, cent = runs["consensus"][0.01], runs["centralized"][0.01]
     pd = np.array([-1.5, 3.5, 0.0])
-    for s in (cons, cent):
-        # eq. 24 under Euler: |E_k| = |E0| (1 - K dt)^k (1e-6 cm here), up to the Lie-Euler step's O(K dt) terms
-        # (K dt = 0.76 %; consensus measures 1.03 %, centralized 3e-5): 2 % is that order, a wrong K is not
+    for ctrl, by_dt in runs.items():
+        d = {dt: s["final_error"] / (s["initial_error"] * (1 - 0.764 * dt) ** round(20.0 / dt)) - 1.0
+             for dt, s in by_dt.items()}
+        assert d[0.01] / d[0.005] > 0 and abs(math.log2(d[0.01] / d[0.005]) - 1.0) < 0.5, (ctrl, d)
+        tol = abs(d[0.01] - d[0.005]) / (1.0 - 2.0**-0.5)
+        s = by_dt[0.01]
         assert s["converged"] and s["final_error"] == pytest.approx(s["initial_error"] * (1 - 0.764 * 0.01) ** 2000,
-                                                                    rel=2e-2)
+                                                                    rel=tol), (ctrl, d)
+    for s in (cons, cent):
         assert s["final_error"] == pytest.approx(np.linalg.norm(np.subtract(s["final_tip"], pd)), rel=4 * EPS)
         gp = np.array(s["final_p_global"])
         np.testing.assert_allclose(gp.sum(axis=0), s["final_tip"], rtol=0, atol=1e-12)  # eq. 21

@@ -11,8 +11,11 @@ With ``G G^+ = I`` the closed loop is linear in the global chords (tests/support
 
 Tolerances: a simulation differs from the closed form by its integrator's error, ``C h^p`` (p = 4 for RK4, 1
 for Euler).  Each check runs two steps h and h/2 and asserts that the deviation falls by 2^p (an observed
-order within 1/2 of p: a wrong law leaves an error that does not shrink with h); values that must be exact
-(a dwell in whole ticks) are asserted exactly, with the margin the measured error allows.
+order within 1/2 of p: a wrong law leaves an error that does not shrink with h), and bounds its size too (an
+error that shrinks at the right order can still be too large): Euler's by the second-order remainder of each
+Lie-Euler step, summed as the closed loop carries it; RK4's by RK4's own error on the linear closed loop,
+``P(-A h)^k`` against ``e^{-A k h}`` (P the RK4 polynomial).  Values that must be exact (a dwell in whole ticks)
+are asserted exactly, with the margin the measured error allows.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from consensus import ChordModes, chord_modes, path_eigenvalues, path_laplacian
 from concord.analysis import theory
 from concord.analysis.metrics import replay_switching
 from concord.config import RunConfig
-from concord.sim.vectorised import SimResult
+from concord.sim.vectorised import Rates, SimResult, simulate
 
 Array = np.ndarray
 EPS = np.finfo(float).eps
@@ -59,6 +62,86 @@ def _modes(res: SimResult) -> ChordModes:
 def _consensus_error(chords: Array, target: Array) -> Array:
     """``max_i |Gp_i - p_d / N|`` per tick."""
     return np.linalg.norm(chords - target / chords.shape[-2], axis=-1).max(axis=-1)
+
+
+def _consensus_bound(x0: Array, target: Array, gain: float, t: Array) -> tuple[Array, Array]:
+    """What the exact closed loop leaves of ``Gp_i - p_d / N`` at times t: bounds on ``max_i |Y_i|`` per
+    coordinate, (T, 3), and on ``max_i |Y_i|`` itself, (T,).
+
+    ``Y = X - p_d / N`` splits into its mean, ``1 E^T / N`` (the tip error, ``E(t) = E0 e^{-K t}``), and its spread
+    ``P Y`` (``P = I - 1 1^T / N``), which obeys ``d(PY)/dt = -L PY - K P e_N E^T`` (``P L = L``, ``L 1 = 0``).
+    L is symmetric and at least lambda_2 on the spread, so by variation of constants
+    ``|PY(t)| <= e^{-lambda_2 t} |PY(0)| + K |P e_N| |E0| (e^{-lambda_2 t} - e^{-K t}) / (K - lambda_2)``
+    (Frobenius norms; ``|P e_N| = sqrt(1 - 1/N)``), and ``max_i |Y_i| <= |PY| + |E| / N``.  The coordinates
+    are independent systems, so the same holds column by column."""
+    n = len(x0)
+    lam2 = path_eigenvalues(n)[1]
+    t = np.asarray(t, dtype=float)[:, None]
+    y0 = x0 - target / n
+    spread = np.linalg.norm(y0 - y0.mean(axis=0), axis=0)  # (3,) |PY(0)| per coordinate
+    e0 = y0.sum(axis=0)  # (3,) E0
+    forced = (np.exp(-lam2 * t) - np.exp(-gain * t)) / (gain - lam2)
+    lead = gain * math.sqrt(1.0 - 1.0 / n)
+    columns = np.exp(-lam2 * t) * spread + lead * forced * np.abs(e0) + np.exp(-gain * t) * np.abs(e0) / n
+    whole = (np.exp(-lam2 * t) * np.linalg.norm(spread) + lead * forced * np.linalg.norm(e0)
+             + np.exp(-gain * t) * np.linalg.norm(e0) / n)
+    return columns, whole[:, 0]
+
+
+def _rk4_growth(z: float) -> float:
+    """RK4's step on ``y' = lambda y``, z = lambda h: ``y_{k+1} = P(z) y_k``, ``P = 1 + z + z^2/2 + z^3/6 + z^4/24``."""
+    return 1.0 + z + z**2 / 2.0 + z**3 / 6.0 + z**4 / 24.0
+
+
+def _rk4_growth_matrix(m: Array) -> Array:
+    """``P(m)`` for a matrix: RK4's step on ``dY/dt = -A Y`` is ``Y_{k+1} = P(-A h) Y_k``."""
+    m2 = m @ m
+    return np.eye(len(m)) + m + m2 / 2.0 + m2 @ m / 6.0 + m2 @ m2 / 24.0
+
+
+def _linear_rk4_deviation(res: SimResult) -> Array:
+    """RK4's own error on the linear closed loop ``dY/dt = -A Y`` (tests/support/consensus.py), from the run's
+    start: per tick ``max |P(-A h)^k Y0 - e^{-A k h} Y0|`` over the chords' coordinates, the size of the error
+    an RK4 step makes on these modes, with no simulation in it."""
+    cfg = res.config
+    n, pd = cfg.segments, np.array(cfg.target)
+    a = path_laplacian(n) + cfg.gain * np.outer(np.eye(n)[-1], np.ones(n))
+    growth = _rk4_growth_matrix(-cfg.dt * a)
+    exact = _modes(res).chords(_times(res)) - pd / n
+    y = res.p_global[0] - pd / n
+    out = np.empty(len(exact))
+    for k in range(len(exact)):
+        out[k] = np.abs(y - exact[k]).max()
+        y = growth @ y
+    return out
+
+
+def _euler_run(cfg: RunConfig) -> tuple[SimResult, Array]:
+    """An Euler run, and per tick a bound on ``|E_k - (1 - K h)^k E_0|`` from the step's own rates.
+
+    A Lie-Euler step moves chord i to ``R exp(hat(w h)) (p + v h) = R p + h R u + R r`` (``u = v + w x p``,
+    ``r = h^2 w x v + (exp(hat(w h)) - I - hat(w h)) (p + v h)``), and the law makes ``sum_i R_i u_i = -K E``
+    (the consensus terms cancel; a null turn after it moves no global chord).  So
+    ``E_{k+1} = (1 - K h) E_k + d_k`` with ``|d_k| <= sum_i h^2 |w||v| + (e^{|w| h} - 1 - |w| h)(|p| + |v| h)``,
+    and ``E_k - (1 - K h)^k E_0 = sum_j (1 - K h)^{k-1-j} d_j``; plus round-off, an ulp of each chord per step."""
+    rec: list[tuple[Array, Array, Array]] = []
+
+    def wrap(rates: Rates, _switcher: object) -> Rates:  # the simulation's own rates, recorded
+        def recorded(p: Array, R: Array, stage: int) -> tuple[Array, Array]:
+            v, w = rates(p, R, stage)
+            rec.append((p.copy(), np.array(v), np.array(w)))
+            return v, w
+        return recorded
+
+    res = simulate(cfg, cfg.waypoints(), snapshots=2, wrap_rates=wrap)
+    assert len(rec) == cfg.ticks  # one evaluation a step
+    h, q = cfg.dt, 1.0 - cfg.gain * cfg.dt
+    bound = np.zeros(cfg.ticks + 1)
+    for k, (p, v, w) in enumerate(rec):
+        wn, vn, pn = (np.linalg.norm(x, axis=1) for x in (w, v, p))
+        step = float(np.sum(h * h * wn * vn + (np.expm1(wn * h) - wn * h) * (pn + vn * h)) + 4 * EPS * pn.sum())
+        bound[k + 1] = q * bound[k] + step
+    return res, bound
 
 
 # ---------------------------------------------------------------- 1. the spectrum
@@ -111,41 +194,103 @@ def rk4_pair(request: pytest.FixtureRequest) -> list[SimResult]:
 
 
 def test_tip_error_is_exponential_to_rk4_order(rk4_pair: list[SimResult]) -> None:
-    """|E_k| = |E0| e^{-K k h} (eq. 24-26), up to RK4's O(h^4)."""
+    """|E_k| = |E0| e^{-K k h} (eq. 24-26), up to RK4's O(h^4), and of RK4's size.
+
+    The tip's own mode alone would give ``P(-K h)^k`` against ``e^{-K k h}`` (RK4 on Edot = -K E, a closed form);
+    but an RKMK4 step moves each chord through its frame, ``R exp(sigma) p``, so the law's cancellation holds at
+    every stage and not across the step, and the frames add terms of the chords' size: the N chords' (eq. 21
+    sums them), each of the size of RK4's error on the linear loop, D (``_linear_rk4_deviation``), against
+    |E0|.  That part is no closed form: measured, it is 0.15 to 2.8 times ``D / |E0|`` (the bound allows N = 5),
+    and the tip's own mode is 4e-5 (K = 0.0382) to 0.85 (3D target) of the whole deviation."""
     devs = []
     for res in rk4_pair:
+        cfg = res.config
         E = theory.error_norms(res)
-        dev, checked = theory.exponential_deviation(E, res.config.gain, res.config.dt)
+        dev, checked = theory.exponential_deviation(E, cfg.gain, cfg.dt)
         assert checked == len(E)  # e^{-0.764 * 20} = 2e-7 of E0: every sample is above the window's 1e-8
+        k = np.arange(len(E))
+        own = np.abs(_rk4_growth(-cfg.gain * cfg.dt) ** k * np.exp(cfg.gain * cfg.dt * k) - 1.0).max()
+        assert dev <= own + cfg.segments * _linear_rk4_deviation(res).max() / E[0], (dev, own)
         devs.append(dev)
     _assert_order(*devs, 4)
 
 
 def test_chords_follow_the_closed_loop_solution_to_rk4_order(rk4_pair: list[SimResult]) -> None:
-    """Every global chord Gp_i(t) is the linear solution of eq. 3-6, up to RK4's O(h^4)."""
-    devs = [float(np.abs(res.p_global - _modes(res).chords(_times(res))).max()) for res in rk4_pair]
+    """Every global chord Gp_i(t) is the linear solution of eq. 3-6, up to RK4's O(h^4), and of the size of
+    RK4's own error on that linear loop (``P(-A h)^k`` against ``e^{-A k h}``, no simulation in it): the frames'
+    terms (see above) are of that order and size, measured 0.93 to 2.3 times it; 3 times bounds it, so an error
+    constant grown by a third fails."""
+    devs = []
+    for res in rk4_pair:
+        dev = float(np.abs(res.p_global - _modes(res).chords(_times(res))).max())
+        assert dev <= 3.0 * _linear_rk4_deviation(res).max()
+        devs.append(dev)
     _assert_order(*devs, 4)
 
 
 def test_3d_target_leaves_the_plane() -> None:
-    """Out of plane: the start is planar (z = 0, frames about z); the chords reach z = p_d,z / N and the frames tilt."""
-    res = _rk4_pair("3D target")[1]
-    pd = np.array(res.config.target)
+    """Out of plane: the start is planar (z = 0, frames about z); the chords reach z = p_d,z / N and the frames tilt.
+
+    The closed form keeps within its slow-mode bound (``_consensus_bound``) at every tick; in z the start has
+    no spread (every chord at z = 0), so all that is left there is what the tip error's z forces through the
+    leader's term.  The run's final chords are the closed form's within the integrator's own error, as the two
+    steps measure it: with an observed order of at least 3.5, ``|X_h/2 - X| <= |X_h - X_h/2| / (2^3.5 - 1)``."""
+    coarse, res = _rk4_pair("3D target")
+    cfg = res.config
+    pd, n = np.array(cfg.target), cfg.segments
     assert np.all(res.p_global[0][:, 2] == 0.0)
+    t = _times(res)
+    exact = _modes(res).chords(t)
+    columns, whole = _consensus_bound(res.p_global[0], pd, cfg.gain, t)
+    slack = 64 * EPS * np.linalg.norm(pd)  # the closed form's own round-off (an eigendecomposition)
+    assert np.all(_consensus_error(exact, pd) <= whole + slack)
+    assert np.all(np.abs(exact - pd / n).max(axis=1) <= columns + slack)
+    assert columns[-1, 2] < 1e-2 * abs(pd[2]) / n  # the bound in z: z = 0 is far from p_d,z / N = 0.4
     final = res.p_global[-1]
-    exact = _modes(res).chords([20.0])[0]
-    left = _consensus_error(final, pd)  # what the slow mode has left: the closed form's, to RK4's error
-    assert abs(left - _consensus_error(exact, pd)) <= np.linalg.norm(final - exact, axis=1).max()
-    assert np.abs(final[:, 2] - pd[2] / 5).max() <= left
+    own = float(np.abs(coarse.p_global[-1] - final).max()) / (2**3.5 - 1)
+    assert float(np.abs(final - exact[-1]).max()) <= own
+    assert np.abs(final[:, 2] - pd[2] / n).max() <= columns[-1, 2] + own + slack
+    assert _consensus_error(final, pd) <= whole[-1] + math.sqrt(3) * own + slack
     assert np.abs(res.R_final[:, :2, 2]).max() > 1e-2  # the frames' z axes left global z
 
 
 def test_tip_error_euler_follows_its_discrete_rate_to_first_order() -> None:
-    """Euler: |E_k| = |E0| (1 - K h)^k, up to O(h) (the second-order terms of each Lie-Euler step)."""
-    cfg = RunConfig(gain=0.764, duration=10.0, integrator="euler")
-    devs = [theory.discrete_rate_deviation(theory.error_norms(r), r.config.gain, r.config.dt)
-            for r in _runs(cfg, (0.02, 0.01))]
+    """Euler: |E_k| = |E0| (1 - K h)^k, up to O(h) (the second-order terms of each Lie-Euler step), and no more
+    than those terms make: at every tick the tip error vector is within ``_euler_run``'s bound of
+    ``(1 - K h)^k E_0``, which its norm's deviation then is too."""
+    devs = []
+    for h in (0.02, 0.01):
+        res, bound = _euler_run(RunConfig(gain=0.764, duration=10.0, integrator="euler", dt=h))
+        cfg = res.config
+        E_vec = res.tips - np.array(cfg.target)
+        q = (1.0 - cfg.gain * h) ** np.arange(len(E_vec))
+        assert np.all(np.linalg.norm(E_vec - q[:, None] * E_vec[0], axis=1) <= bound)
+        dev = theory.discrete_rate_deviation(theory.error_norms(res), cfg.gain, h)
+        assert dev <= bound.max() / np.linalg.norm(E_vec[0])
+        devs.append(dev)
     _assert_order(*devs, 1)
+
+
+def test_euler_figures_of_the_design() -> None:
+    """docs/design.md ("What the paper proves"): over 200 ticks of the bent 5-segment start |E_k| departs from
+    ``|E0| (1 - K dt)^k`` by at most 0.010 %, and by 0.0054 % over the same 2 s at dt = 0.005 (each bound here
+    to its last printed digit); from ``|E0| e^{-Kt}`` it departs by 0.59 %, of which ``(1 - K dt)^k``'s own is
+    0.585 % (a closed form: ``(1 - K dt)^200 e^{2K} - 1``, checked here as the design prints it)."""
+    K, T = 0.764, 2.0
+    rel = {}
+    for h, claim in ((0.01, 0.0105e-2), (0.005, 0.00545e-2)):
+        res = theory.run(RunConfig(gain=K, duration=T, integrator="euler", dt=h))
+        E = theory.error_norms(res)
+        k = np.arange(len(E))
+        rel[h] = float(np.abs(E / (E[0] * (1.0 - K * h) ** k) - 1.0).max())
+        assert rel[h] < claim, (h, rel[h])
+        if h == 0.01:
+            assert len(E) == 201
+            own = (1.0 - K * h) ** 200 * math.exp(K * T) - 1.0  # the discrete rate against the exponential
+            assert 0.5845e-2 <= -own < 0.5855e-2, own
+            departure = E[-1] / (E[0] * math.exp(-K * T)) - 1.0
+            assert 0.585e-2 <= -departure < 0.595e-2, departure
+    _assert_order(rel[0.01], rel[0.005], 1)
 
 
 # ---------------------------------------------------------------- 3. consensus (eq. 33)
@@ -164,10 +309,18 @@ def test_every_chord_reaches_pd_over_n_in_the_shipped_scenario() -> None:
     assert _consensus_error(res.p_global[0], pd) > 0.1  # the start is far from consensus
     left = _consensus_error(res.p_global[-1], pd)
     exact = _consensus_error(modes.chords([T])[0], pd)
-    assert abs(left / exact - (1.0 - lam2 * h) ** cfg.ticks * math.exp(lam2 * T)) < lam2 * h
-    # |p_i| = |Gp_i| (a rotation keeps lengths): every prismatic length is within that of |p_d| / N
+    euler = (1.0 - lam2 * h) ** cfg.ticks * math.exp(lam2 * T)
+    assert abs(left / exact - euler) < lam2 * h
+    # the closed form within its slow-mode bound (e^{-lambda_2 T} of the start's spread, and the tip's forcing)
+    _columns, whole = _consensus_bound(res.p_global[0], pd, cfg.gain, [T])
+    assert exact <= whole[0]
+    # the frames stay rotations (each step's product and exponential round to a few ulps, at most linearly), so
+    # |p_i| = |R_i p_i| to that: every prismatic length reaches |p_d| / N as the chords do, within the bound
+    frames = np.abs(np.einsum("nji,njk->nik", res.R_final, res.R_final) - np.eye(3)).max()
+    assert frames <= 4 * EPS * cfg.ticks
     lengths = np.linalg.norm(res.p_final, axis=1)
-    assert np.abs(lengths - np.linalg.norm(pd) / 5).max() <= left + 8 * EPS * np.linalg.norm(pd)
+    assert np.all(np.abs(lengths - np.linalg.norm(res.p_global[-1], axis=1)) <= (3 * frames + 4 * EPS) * lengths)
+    assert np.abs(lengths - np.linalg.norm(pd) / 5).max() <= whole[0] * (euler + lam2 * h) + 8 * EPS * lengths.max()
 
 
 def _slope_weights(t: Array) -> Array:

@@ -252,7 +252,7 @@ def test_a_bad_robot_table_in_a_scenario_names_the_field(tmp_path: Path, capsys:
     scenario.write_text("segments = 5\nduration = 0.1\n[robot]\nsegments = 5\nbend_limit = 7.0\n")
     assert main(["sim", str(scenario)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["concord: error: robot.bend_limit: must lie in (0, 2 pi) rad, got 7"], err
+    assert err == [f"concord: error: scenario {scenario}: robot.bend_limit: must lie in (0, 2 pi) rad, got 7"], err
 
 
 def test_a_scenarios_count_against_a_description_names_the_scenario(tmp_path: Path,
