@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from bus_config.defaults import MAX_SEGMENTS, param_problem
+from bus_config.defaults import MAX_SEGMENT_LENGTH, MAX_SEGMENTS, param_problem
 from bus_config.node.text import brief
 from plant import rows
 from plant.kinematics import chord_lengths, chord_to_arc, junction_angles
@@ -117,9 +117,10 @@ def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: st
     if segments is not None and n != segments:
         raise ValueError(f"{whole}: {given} disagrees with the description's {counted}: the description sets N "
                          f"(leave the count out, or give {n})")
-    for k, x in enumerate(lengths):
-        if x <= 0:
-            raise ValueError(f"{at('lengths')}[{k}]: must be > 0, got {x:g}")
+    for k, x in enumerate(lengths):  # each arc's start length by the rule of --segment-length's
+        if problem := param_problem("segment_length", x):
+            where = at('lengths') + f"[{k}]" if "lengths" in data else at('length')
+            raise ValueError(f"{where}: {problem}, got {x:g}")
     limits = None
     if "length_limits" in data:
         raw = data["length_limits"]
@@ -129,8 +130,9 @@ def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: st
         limits = []
         for k, (lo, hi) in enumerate(pairs):
             lo, hi = _number(at('length_limits'), lo), _number(at('length_limits'), hi)
-            if not 0 <= lo < hi:
-                raise ValueError(f"{at('length_limits')}[{k}]: needs 0 <= L_min < L_max, got [{lo:g}, {hi:g}]")
+            if not 0 <= lo < hi <= MAX_SEGMENT_LENGTH:
+                raise ValueError(f"{at('length_limits')}[{k}]: needs 0 <= L_min < L_max <= {MAX_SEGMENT_LENGTH:g}, "
+                                 f"got [{lo:g}, {hi:g}]")
             if not lo <= lengths[k] <= hi:
                 raise ValueError(f"{at('length_limits')}[{k}]: the start length {lengths[k]:g} lies outside "
                                  f"[{lo:g}, {hi:g}]")

@@ -233,6 +233,11 @@ BAD = [
     ("segments = 5\nbend_limit = \"3\"\n", ["bend_limit: expected a finite number, got '3'"]),
     ("lengths = [1, \"1\", 1, 1, 1]\n", ["lengths[1]: expected a finite number, got '1'"]),
     ("segments = 5\nlengths = [1, 1, 1, 1]\n", ["lengths: 4 lengths for the description's segments = 5"]),
+    # found by the fourth walk: a start length beyond --segment-length's bound ran, to inf, NaN or a traceback
+    ("segments = 5\nlength = 1e300\n", ["length: must be <= 10000, got 1e+300"]),
+    ("lengths = [1, 1, 20000, 1, 1]\n", ["lengths[2]: must be <= 10000, got 20000"]),
+    ("lengths = [1, 1, 0, 1, 1]\n", ["lengths[2]: must be a finite number > 0, got 0"]),
+    ("segments = 5\nlength_limits = [0.5, 1e300]\n", ["length_limits[0]", "L_max <= 10000"]),
 ]
 
 
