@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -22,8 +23,10 @@ class WaypointError(ValueError):
     """A waypoint list or file that cannot be used; the message is one line."""
 
 
-def validate_waypoints(points: Array, source: str = "waypoints") -> Array:
-    """Check shape ``(m, 3)``, 1 <= m <= MAX_WAYPOINTS, finite and bounded; return float64."""
+def validate_waypoints(points: Array, source: str = "waypoints", lines: Sequence[int] | None = None) -> Array:
+    """Check shape ``(m, 3)``, 1 <= m <= MAX_WAYPOINTS, finite and bounded; return float64.  A bad point is named
+    by its number from 1 (``waypoint 3``), by ``lines[k]`` when given (a CSV file's: ``line 7``), or as ``the point``
+    when it is the only one."""
     pts = np.asarray(points, dtype=float)
     if pts.ndim != 2 or pts.shape[1] not in (2, 3):
         raise WaypointError(f"{source}: expected rows of 2 or 3 coordinates")
@@ -31,12 +34,18 @@ def validate_waypoints(points: Array, source: str = "waypoints") -> Array:
         raise WaypointError(f"{source}: no waypoints")
     if pts.shape[0] > MAX_WAYPOINTS:
         raise WaypointError(f"{source}: {pts.shape[0]} waypoints exceeds the limit of {MAX_WAYPOINTS}")
-    if not np.all(np.isfinite(pts)):
-        raise WaypointError(f"{source}: coordinates must be finite numbers")
+    def named(k: int) -> str:
+        if lines is not None:
+            return f"line {lines[k]}"
+        return f"waypoint {k + 1}" if pts.shape[0] > 1 else "the point"  # counted from 1, as a file's
+
+    bad = np.flatnonzero(~np.isfinite(pts).all(axis=1))
+    if len(bad):
+        raise WaypointError(f"{source}: {named(int(bad[0]))}: coordinates must be finite numbers")
     big = np.abs(pts) > MAX_COORD  # far whatever the rest; and it keeps the norm below from overflowing
     far = np.flatnonzero(big.any(axis=1) | (np.linalg.norm(np.where(big, 0.0, pts), axis=1) > MAX_COORD))
     if len(far):
-        where = f"waypoint {far[0] + 1}" if pts.shape[0] > 1 else "the point"  # counted from 1, as a file's
+        where = named(int(far[0])) + (": the point" if lines is not None else "")
         raise WaypointError(f"{source}: {where} lies farther than {MAX_COORD:g} cm from the base")
     if pts.shape[1] == 2:
         pts = np.hstack((pts, np.zeros((pts.shape[0], 1))))

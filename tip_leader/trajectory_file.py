@@ -46,7 +46,8 @@ def _header_problem(row: list[str]) -> str | None:
     return f"the header must be x,y or x,y,z (the columns are read in that order), got {shown!r}"
 
 
-def _rows_from_csv(text: str, source: str) -> list[list[float]]:
+def _rows_from_csv(text: str, source: str, lines: list[int] | None = None) -> list[list[float]]:
+    """The points of a CSV waypoint file; ``lines`` gets each point's line number (from 1)."""
     rows: list[list[float]] = []
     width: int | None = None  # the header's columns, or the first row's
     first = True  # the first line that is not blank or a comment: a header (not numbers) or the first row
@@ -73,6 +74,8 @@ def _rows_from_csv(text: str, source: str) -> list[list[float]]:
             what = "the header names" if not rows else "the first row has"
             raise WaypointError(f"{source}: line {lineno}: {len(values)} values where {what} {width}")
         rows.append(values)  # type: ignore[arg-type]  # no None among them
+        if lines is not None:
+            lines.append(lineno)
         if len(rows) > MAX_WAYPOINTS:
             raise WaypointError(f"{source}: more than {MAX_WAYPOINTS} waypoints")
     return rows
@@ -129,10 +132,11 @@ def load_waypoints(path: str | Path) -> Array:
         raise WaypointError(f"{source}: {exc}") from None
     if not text.strip():
         raise WaypointError(f"{source}: the file is empty")
-    rows = _rows_from_json(text, source) if path.suffix.lower() == ".json" else _rows_from_csv(text, source)
+    lines: list[int] | None = None if path.suffix.lower() == ".json" else []
+    rows = _rows_from_json(text, source) if lines is None else _rows_from_csv(text, source, lines)
     if not rows:
         raise WaypointError(f"{source}: no waypoints")
-    return validate_waypoints(np.array(rows, dtype=float), source)
+    return validate_waypoints(np.array(rows, dtype=float), source, lines)
 
 
 def resolve_trajectory(name_or_path: str, robot_length: float, spacing: float) -> Array:

@@ -386,16 +386,22 @@ def _print_summary(summary: dict, as_json: bool) -> None:
         print(strict_json(summary))
 
 
+def _g3(x: object) -> str:
+    """A summary's figure to three digits, ``n/a`` for one it could not give (non-finite: null)."""
+    return f"{x:.3g}" if isinstance(x, (int, float)) and not isinstance(x, bool) else "n/a"
+
+
 def _shape_lines(summary: dict) -> list[str]:
     """What the robot's shape went through: junction angles, bends, chord lengths, and the limits it broke."""
     if summary.get("length_range") is None:
         return []
-    lo = min(r[0] for r in summary["length_range"])
-    hi = max(r[1] for r in summary["length_range"])
+    ends = [x for r in summary["length_range"] for x in (r or []) if isinstance(x, (int, float))]
+    lo, hi = (min(ends), max(ends)) if ends else (None, None)  # a figure that went non-finite is null in it
     pcc = summary.get("plant") == "pcc"  # a PCC plant's lengths are its arcs', the paper's model's its chords
     shape = "PCC arcs" if pcc else f"shape {summary.get('shape', '?')}"
-    lines = [f"{shape}: largest junction angle {summary['max_junction_angle']:.3g} rad, "
-             f"bends up to {summary['max_bend']:.3g} rad, {'arc lengths' if pcc else 'chords'} {lo:.3g} to {hi:.3g} cm"]
+    lines = [f"{shape}: largest junction angle {_g3(summary.get('max_junction_angle'))} rad, "
+             f"bends up to {_g3(summary.get('max_bend'))} rad, {'arc lengths' if pcc else 'chords'} {_g3(lo)} to "
+             f"{_g3(hi)} cm"]
     first = summary.get("first_violation")
     if first:  # the paper's plant moves chords and frames with no limits: it is watched, not held
         value, bound = apart(first["value"], first["bound"])

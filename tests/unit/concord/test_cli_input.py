@@ -162,7 +162,7 @@ BAD_CASES = [
     ("target-farther-than-the-limit", {}, ["--target", "900000", "900000", "900000"],
      ["target", "1e+06 cm from the base"]),
     ("csv-waypoint-farther-than-the-limit", {"f.csv": "1,1\n800000,800000\n"}, ["--trajectory", "f.csv"],
-     ["f.csv", "waypoint 2", "from the base"]),
+     ["f.csv", "line 2: the point", "from the base"]),
     ("gamma-negative-with-json", {}, ["--gamma", "-0.5", "--json"], ["gamma"]),
 ]
 
@@ -1391,3 +1391,14 @@ def test_a_scenarios_robot_file_found_nowhere_names_where_it_was_looked_for(here
                          f"current directory ({here / 'soft5.toml'})"), line
     (here / "soft5.toml").write_text((ROOT / "robots" / "soft5.toml").read_text())  # the current directory's
     assert run_main(["sim", "sub/s.toml", "--duration", "0.05"], capsys).code in (0, 1)
+
+
+def test_shape_lines_of_a_summary_whose_figures_went_non_finite() -> None:
+    """A distributed run's summary comes as strict JSON, a non-finite figure as null: the summary says n/a for it,
+    not a TypeError (a walk's robot of 1e300-cm arcs ended so before such lengths were refused)."""
+    summary = {"length_range": [[None, None], [0.5, 1.5]], "max_junction_angle": None, "max_bend": 0.25,
+               "shape": "continuous"}
+    assert cli._shape_lines(summary) == [
+        "shape continuous: largest junction angle n/a rad, bends up to 0.25 rad, chords 0.5 to 1.5 cm"]
+    summary["length_range"] = [[None, None]]
+    assert cli._shape_lines(summary)[0].endswith("chords n/a to n/a cm")

@@ -45,6 +45,7 @@ def test_a_json_point_with_an_unknown_key_is_refused(tmp_path: Path, point: str)
     ('[[0, 3], [1, "2"]]', "waypoint 2: coordinates must be numbers"),
     ('[[0, 3], [1]]', "waypoint 2: expected 2 or 3 numbers"),
     ('[[0, 3], [1, 2], [900000, 900000]]', "waypoint 3 lies farther than"),
+    ('[[0, 3], [1, 2], [1e400, 2]]', "waypoint 3: coordinates must be finite numbers"),  # JSON's inf
 ])
 def test_json_errors_count_points_from_1(tmp_path: Path, text: str, words: str) -> None:
     message = _refused(tmp_path, "w.json", text)
@@ -76,3 +77,15 @@ def test_a_csv_header_of_x_y_or_x_y_z_reads_and_names_the_width_of_its_rows(tmp_
                         ("x,y\nfoo,bar\n1,2\n", "line 2: not a number")):  # one header only, first
         message = _refused(tmp_path, "d.csv", text)
         assert words in message and "header" not in message, message
+
+
+@pytest.mark.parametrize(("text", "words"), [
+    ("x,y\n1,2\n# a comment\n\nnan,1\n", "line 5: coordinates must be finite numbers"),
+    ("# corners\nx,y\n1,2\n3,4\n2e6,1\n", "line 5: the point lies farther than 1e+06 cm from the base"),
+    ("1,2\n-inf,4\n", "line 2: coordinates must be finite numbers"),
+])
+def test_csv_errors_name_the_line_of_a_bad_point(tmp_path: Path, text: str, words: str) -> None:
+    """A point that is not finite, or too far, by its line (comments, blank lines and the header counted), as the
+    file's other errors are."""
+    message = _refused(tmp_path, "w.csv", text)
+    assert message == words, message
