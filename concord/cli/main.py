@@ -1091,7 +1091,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
             print(f"concord: error: --save: cannot write {out} ({exc.strerror or exc})", file=sys.stderr)
             return EXIT_OUTPUT_FAILED
     stats["target"] = target
-    print(f"{stats['decoded']} of {stats['messages']} messages drawn ({stats['ticks']} ticks{_damage(stats)}) "
+    from recorder.recording import VIEW_KINDS
+
+    drawn = ", ".join(f"{kind}s" for kind in sorted(VIEW_KINDS))
+    print(f"{stats['decoded']} of {stats['messages']} messages drawn ({drawn}; the others, such as states and "
+          f"commands, are not drawn) ({stats['ticks']} ticks{_damage(stats)}) "
           f"-> {target} in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")
     if args.json:
         print(strict_json(stats))
