@@ -515,7 +515,8 @@ def results_table(rows: Sequence[dict]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``concord domain`` and ``python -m concord.analysis.domain``."""
     parser.add_argument("--out", type=Path, default=None, help="directory for the PNG maps")
-    parser.add_argument("--quick", action="store_true", help="a coarse grid (about 20 s)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a coarse grid: about 20 s, where the full grid takes about 6 min on two cores")
     parser.add_argument("--robot-file", type=Path, default=None, metavar="FILE",
                         help="a robot description (robots/NAME.toml): the maps judge runs against its bend and "
                              "length limits (default: bends up to 1.5 pi, lengths 0.2 to 3 cm)")
