@@ -26,7 +26,7 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -47,6 +47,10 @@ from plant.tips import TipLog
 from plant.topology import Links, chain_links, sensed_rotations
 
 Vec = tuple[float, ...]  # three finite floats of a validated command
+#: One rate of a segment's command as a plant holds it (``round_cmds``, ``latest_cmds``), as its ``_rates`` makes
+#: it: a 3-vector (``v_i``, ``omega_i``) on the paper's plant, a float (``L_i'``, ``a_i'``) on the PCC plant.
+Rate = Vec | float
+VecCmds = dict[int, tuple[Vec, Vec]]  # the paper's plant's commands of a step: segment -> (v_i, omega_i)
 ALONE = Links(0, 0, False)
 ZERO: Vec = (0.0, 0.0, 0.0)
 
@@ -180,7 +184,7 @@ class PlantCore(CoreBase):
         self.on_rows = n <= D.ROWS_MAX and (s.integrator == "euler" or s.mode == "realtime")
         self.state: tuple[Any, Any] = (self.p, self.R)
         self.expected: set[int] = set()
-        self.round_cmds: dict[int, tuple[Vec, Vec]] = {}
+        self.round_cmds: dict[int, tuple[Rate, Rate]] = {}
         self.turns: dict[int, Vec] = {}  # the step's null-space turns (shape continuity), from its stage-0 commands
         self.round_open = False
         self.deadline = self.last_poll = self.tick_started = 0.0
@@ -188,7 +192,7 @@ class PlantCore(CoreBase):
         self.stepper: Stages | None = None
         self.tip_now: list[float] = []
         # realtime
-        self.latest_cmds: dict[int, tuple[Vec, Vec, float]] = {}
+        self.latest_cmds: dict[int, tuple[Rate, Rate, float]] = {}
         self.latest_turns: dict[int, Vec] = {}
         self.cmd_ticks: dict[int, int] = {}  # the tick of each segment's newest command
         self.period = 1.0 / s.rate
@@ -395,7 +399,7 @@ class PlantCore(CoreBase):
         self.tip_resends += 1
         return [Publish(self.k_tip, self.tip_bytes)]
 
-    def _rates(self, i: int, msg: Any) -> tuple[tuple[Vec, Vec], Vec]:
+    def _rates(self, i: int, msg: Any) -> tuple[tuple[Rate, Rate], Vec]:
         """What a validated command asks of segment i: ``(v_i, omega_i)`` and its null-space turn (or none)."""
         v, w = tuple(msg.v), tuple(msg.omega)  # finite, 3 each (validated); arrays once per round
         turn = tuple(msg.null_omega)  # none, or 3 finite values (validated)
@@ -683,7 +687,7 @@ class PlantCore(CoreBase):
         """The round's commands are in (or timed out): the next stage's round, or the step and the next tick."""
         self.round_open = False
         held = self.expected & self.live  # an agent whose token vanished in the round is held still
-        cmds = {i: c for i, c in self.round_cmds.items() if i in held}
+        cmds = cast(VecCmds, {i: c for i, c in self.round_cmds.items() if i in held})  # this plant's _rates: vectors
         if self.stage == 0:
             self.turns = {i: w for i, w in self.turns.items() if i in held}
         self.held_this_tick |= bool(self.live & self.silent)  # a live segment held still (stale_rounds)
@@ -795,8 +799,8 @@ class PlantCore(CoreBase):
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
         self._note_lateness(now)
         moving = self.live - self.silent if self.leader_in_loop else set()
-        cmds = {i: (v, w) for i, (v, w, t_recv) in self.latest_cmds.items()
-                if i in moving and now - t_recv <= self.stale}
+        cmds = cast(VecCmds, {i: (v, w) for i, (v, w, t_recv) in self.latest_cmds.items()  # this plant's _rates
+                              if i in moving and now - t_recv <= self.stale})
         self.turns = {i: t for i, t in self.latest_turns.items() if i in cmds}
         if self.on_rows:
             stepped = self._euler_rows(cmds)

@@ -13,7 +13,7 @@ the two rates (an agent started for the paper's plant) is refused: that segment 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from plant.kinematics import junction_angles, rotz
 from plant.robot import Robot
 
 Array = np.ndarray
+PccCmds = dict[int, tuple[float, float]]  # the PCC plant's commands of a step: segment -> (L_i', a_i')
 
 
 class PccWatch:
@@ -96,7 +97,7 @@ class PccPlantCore(PlantCore):
 
     # ------------------------------------------------------------------ commands
 
-    def _rates(self, i: int, msg: Any) -> tuple[tuple[Any, Any], tuple[float, ...]]:
+    def _rates(self, i: int, msg: Any) -> tuple[tuple[float, float], tuple[float, ...]]:
         if not msg.HasField("length_rate"):
             raise BadMessage("plant", f"cmd {i} carries no (L', a'): an agent for the paper's plant on a PCC plant "
                                       "(start it with --plant pcc)")
@@ -139,7 +140,7 @@ class PccPlantCore(PlantCore):
         self.shape.observe(self.arm, p, theta)
         return []
 
-    def _step_arm(self, cmds: dict[int, tuple[float, float]], now: float) -> Outputs:
+    def _step_arm(self, cmds: PccCmds, now: float) -> Outputs:
         """One Euler step of every arc; a segment without a command holds still."""
         n = self.n
         l_rates = np.array([cmds[i][0] if i in cmds else 0.0 for i in range(1, n + 1)])
@@ -170,7 +171,7 @@ class PccPlantCore(PlantCore):
     def _close_round(self, now: float) -> Outputs:
         self.round_open = False
         held = self.expected & self.live  # an agent whose token vanished in the round is held still
-        cmds = {i: c for i, c in self.round_cmds.items() if i in held}
+        cmds = cast(PccCmds, {i: c for i, c in self.round_cmds.items() if i in held})  # this plant's _rates: floats
         self.held_this_tick |= bool(self.live & self.silent)
         outs = self._rejoin(set(self.round_cmds) - self.expected)
         if not self.leader_in_loop:
@@ -202,8 +203,8 @@ class PccPlantCore(PlantCore):
         """The period is over: step with each segment's newest fresh command (a zero-order hold), then tick k+1."""
         self._note_lateness(now)
         moving = self.live - self.silent if self.leader_in_loop else set()
-        cmds = {i: (lr, ar) for i, (lr, ar, t_recv) in self.latest_cmds.items()
-                if i in moving and now - t_recv <= self.stale}
+        cmds = cast(PccCmds, {i: (lr, ar) for i, (lr, ar, t_recv) in self.latest_cmds.items()  # this plant's _rates
+                              if i in moving and now - t_recv <= self.stale})
         outs = self._step_arm(cmds, now)
         self.tick += 1
         return outs + self._realtime_publish(now)

@@ -52,7 +52,7 @@ class Filed(NamedTuple):
     key: str
     payload: bytes
     kind: str | None  # None: not a concord message key
-    index: int | None
+    segment: int | None  # the segment index the key names; None for a robot-wide kind or no message key
     msg: Any  # the parsed message, None if malformed or of no known kind
     log_time: int  # ns, when it was received
     publish_time: int  # ns of sim time (or the receive time when the message carries none)

@@ -54,7 +54,7 @@ class Recording:
 
     def _channel(self, filed: Filed) -> ChannelInfo:
         info = self.mcap.channel(filed.key) if self.mcap is not None else \
-            ChannelInfo(len(self.channels) + 1, filed.key, filed.kind, filed.index)
+            ChannelInfo(len(self.channels) + 1, filed.key, filed.kind, filed.segment)
         self.channels[filed.key] = info
         return info
 

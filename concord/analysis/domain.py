@@ -450,8 +450,9 @@ TASKS: dict[str, dict] = {
     "asu": {"segments": 15, "gain": 0.25, "gamma": 0.01, "dt": 0.05, "duration": 920.0, "trajectory": "asu",
             "spacing": 1.0, "shape": "free"},
 }
-PLANTS = (("kinematic", {}), ("pcc exact", {"plant": "pcc", "realise": "exact"}),
-          ("pcc late", {"plant": "pcc", "realise": "late"}))
+PLANTS: tuple[tuple[str, dict[str, str]], ...] = (
+    ("kinematic", {}), ("pcc exact", {"plant": "pcc", "realise": "exact"}),
+    ("pcc late", {"plant": "pcc", "realise": "late"}))
 
 
 def leg_deviation(tips: Array, waypoints: Array, gamma: float, gain: float, dt: float, floor: float = 1e-6) -> float:

@@ -136,8 +136,8 @@ def gain_bound(gp0: Array, waypoints: Array, gamma: float, limits: tuple[Array, 
     end = float(np.linalg.norm(final))
     start = np.linalg.norm(gp0, axis=1)
     for i in range(gp0.shape[0]):
-        for what, broken in (("min", min(start[i], end) < lmin[i]), ("max", max(start[i], end) > lmax[i])):
-            if broken:
+        for what, outside in (("min", min(start[i], end) < lmin[i]), ("max", max(start[i], end) > lmax[i])):
+            if outside:
                 at = "at the start" if (start[i] < lmin[i] or start[i] > lmax[i]) else "at consensus (|p_d|/N)"
                 return GainBound(None, [], {"segment": i + 1, "limit": what, "where": at,
                                             "length": float(start[i] if at == "at the start" else end)})

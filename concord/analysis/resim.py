@@ -251,6 +251,7 @@ class Resim:
         with McapFile(self.path) as f:
             for ch, _lt, _pt, _seq, data in f.messages(("sense", "state", "cmd", "term", "event")):
                 kind = ch.kind
+                assert kind is not None  # messages(kinds) yields only channels of those kinds
                 try:
                     msg = parse(kind, data, ch.index)
                 except ValueError:

@@ -35,6 +35,7 @@ from recorder.mcap_read import nothing_read
 
 Array = np.ndarray
 Rates = Callable[[Array, Array, int], tuple[Array, Array]]
+RoundCmd = tuple[list[float], list[float], list[float]]  # a recorded command's v, omega and null_omega
 
 #: Event kinds that become markers in the figures (waypoint switches are drawn by the figures themselves).
 MARKER_KINDS = frozenset(("fault", "death", "stale", "join", "deadline_miss", "target", "start_incomplete",
@@ -110,9 +111,9 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
     stats: dict[str, Any] = {}
     tips: dict[int, list[float]] = {}
     tip_time: dict[int, float] = {}
-    senses: dict[int, dict[int, tuple[Any, Any]]] = {}
+    senses: dict[int, dict[int, tuple[Any, Any, int]]] = {}  # (p, rel, prev_index) of each stage-0 sense
     errors: dict[int, float] = {}
-    cmds: dict[int, dict[tuple[int, int], tuple[list[float], list[float]]]] = {}
+    cmds: dict[int, dict[tuple[int, int], RoundCmd]] = {}
     events: list[Any] = []
     segments = 0
     newest_sense = -1
@@ -243,7 +244,7 @@ def unrecorded_ticks(last: int, tips: Mapping[int, Any], senses: Mapping[int, An
     return out
 
 
-def _integrate_final(p: Array, R: Array, cmds: dict[tuple[int, int], tuple[list[float], ...]], n: int,
+def _integrate_final(p: Array, R: Array, cmds: Mapping[tuple[int, int], RoundCmd], n: int,
                      integrator: str, dt: float) -> tuple[Array, Array] | None:
     """The plant's last step, re-run with the recorded commands of the last round (None if any is missing),
     their null-space turns (shape continuity) applied after it as the plant applies them."""

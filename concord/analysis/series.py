@@ -74,7 +74,7 @@ def write_series(out: Path, result, summary: dict) -> None:  # result: concord.s
         snap_p=np.array([s[1] for s in result.snapshots]),
         snap_R=np.array([s[2] for s in result.snapshots]),
         controller=np.array(cfg.controller),
-        **_shape_arrays(result),
+        **_shape_arrays(result),  # type: ignore[arg-type]  # its keys are array names, never allow_pickle
     )
     (out / "summary.json").write_text(strict_json(summary, indent=1))
 

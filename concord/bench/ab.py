@@ -10,6 +10,7 @@ and spreads (lowest and highest) of the figures and of those paired ratios.
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import statistics
@@ -129,12 +130,12 @@ def ab_trials(segments: list[int], variants: list[Variant], repeats: int, ticks:
     for r in range(repeats):
         order = rotated(variants, r)
         for v in order:
-            add("floor", r, None, v, lambda v=v: floor(floor_round_trips, variant=v))
+            add("floor", r, None, v, functools.partial(floor, floor_round_trips, variant=v))
         for n in segments:
             for v in order:
-                add("bare", r, n, v, lambda v=v, n=n: bare(n, ticks, variant=v))
+                add("bare", r, n, v, functools.partial(bare, n, ticks, variant=v))
                 if concord:
-                    add("concord", r, n, v, lambda v=v, n=n: loop(n, ticks, v))
+                    add("concord", r, n, v, functools.partial(loop, n, ticks, v))
         if progress:
             progress(f"repeat {r + 1} of {repeats} done")
     return trials
@@ -158,8 +159,8 @@ def summarise(trials: list[dict], baseline: str) -> list[dict]:
     for (bench, n, name), ts in groups.items():
         base = {t["repeat"]: _figure(t) for t in groups.get((bench, n, baseline), [])}
         figures = [f for f in map(_figure, ts) if f is not None]
-        ratios = [f / base[t["repeat"]] for t in ts
-                  if (f := _figure(t)) is not None and base.get(t["repeat"])]
+        ratios = [f / b for t in ts
+                  if (f := _figure(t)) is not None and (b := base.get(t["repeat"]))]
         row = {"bench": bench, "segments": n, "variant": name, "figure": spread(figures),
                "ratio_to_baseline": spread(ratios), "failures": sum("error" in t for t in ts),
                "errors": sorted({t["error"] for t in ts if "error" in t})}

@@ -79,6 +79,8 @@ def parse_command(key: str, payload: bytes) -> tuple[int, int, list[float]]:
 class _CommandsByCondition:
     """The plant's commands of a tick, filled by the subscription's thread; the main thread waits on a Condition."""
 
+    cmds: dict[int, list[float]]  # segment -> its six rates
+
     def __init__(self, bus, segments: int) -> None:
         self.cond, self.current, self.cmds, self.segments = threading.Condition(), 0, {}, segments
         bus.subscribe("bare/*/cmd", self._on_cmd)
@@ -109,6 +111,8 @@ class _CommandsByChannel:
     A running loop blocks on the FIFO, which has no timeout: a watchdog thread, looking every
     ``WATCHDOG_EVERY_S``, ends the process when a tick has waited longer than its ``wait`` allowed (the
     Condition's failure, told the same way)."""
+
+    cmds: dict[int, list[float]]  # segment -> its six rates
 
     def __init__(self, bus, segments: int, put_kind: Any = None, clock: Callable[[], float] = time.perf_counter,
                  watchdog: bool = True) -> None:
@@ -376,7 +380,7 @@ def run_agent(endpoint: str, segments: int, index: int, realtime: bool = False, 
     cmd = bus.publisher(f"bare/{index}/cmd", express=True, drop=realtime)
     neighbours = [j for j in (index - 1, index + 1) if 1 <= j <= segments]
     lock, done = threading.Lock(), threading.Event()
-    mine: dict[int, tuple] = {}
+    mine: dict[int, list[float]] = {}
     inputs: dict[int, dict] = {}
     needs = len(neighbours) + (index == segments)
 
@@ -509,8 +513,8 @@ def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant:
         others.append(subprocess.Popen([*base, "--role", "leader", *mode, *own("leader")], env=env))
         out, _ = plant.communicate(timeout=timeout)
         if plant.returncode == 0:
-            for proc in others:  # they leave on the plant's quit message
-                proc.wait(timeout=10.0)
+            for other in others:  # they leave on the plant's quit message
+                other.wait(timeout=10.0)
     finally:
         for proc in [plant, *others]:
             if proc is not None and proc.poll() is None:

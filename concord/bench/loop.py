@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 from bus_config import defaults as D
 from concord.bench.ab import spread
@@ -104,7 +105,7 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
     for n in segments:
         ps = pairs[n]
         rss = [p["concord"]["agent_rss_mb_max"] for p in ps if p["concord"]["agent_rss_mb_max"] is not None]
-        row = {
+        row: dict[str, Any] = {  # a JSON row of the result
             "segments": n, "mode": mode, "ticks": ticks,
             "concord_ticks_per_s": spread([p["concord"]["ticks_per_s"] for p in ps]),
             "bare_ticks_per_s": spread([p["bare"]["ticks_per_s"] for p in ps if "bare" in p]),
@@ -126,9 +127,10 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
             row["ratio_to_bare"]["median"] >= RATIO_GOAL
         row["meets_rss_goal"] = row["agent_rss_mb_max"] is not None and row["agent_rss_mb_max"] < RSS_GOAL_MB
         rows.append(row)
-    result = {"benchmark": "loop", "repeats": repeats, "cores": cores, "rows": rows, "switches": variant.env({}),
-              "bus_floor": {"rtt_us": spread([f["rtt_us"] for f in floors]), "cpu_per_message_us": cpu_per_message,
-                            "round_trips": floor_round_trips}}
+    result: dict[str, Any] = {
+        "benchmark": "loop", "repeats": repeats, "cores": cores, "rows": rows, "switches": variant.env({}),
+        "bus_floor": {"rtt_us": spread([f["rtt_us"] for f in floors]), "cpu_per_message_us": cpu_per_message,
+                      "round_trips": floor_round_trips}}
     if ceiling_s is not None:
         on_fifo = {"run": partial(realtime_run, rt_priority=rt_priority)} if rt_priority else {}
         result["ceilings"] = [ceiling(n, ceiling_s, progress=progress, **on_fifo) for n in segments]

@@ -145,6 +145,7 @@ def _lockstep_run(record: bool, duration: float = 5.0) -> dict[str, Any] | None:
             rounds: dict[str, set[tuple[int, int]]] = {}
             with McapFile(summary["mcap"]) as f:
                 for ch, _l, _p, _s, data in f.messages(("sense", "state", "cmd", "tip", "term")):
+                    assert ch.kind is not None  # messages(kinds) yields only channels of those kinds
                     m = parse(ch.kind, data)
                     rounds.setdefault(ch.topic, set()).add((m.tick, m.stage))
             keys = Keys()  # concord up's robot

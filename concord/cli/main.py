@@ -12,6 +12,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any, NoReturn
 
 from bus_config.defaults import (
     CMD_TIMEOUT,
@@ -86,7 +87,7 @@ class UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2, no usage dump
+    def error(self, message: str) -> NoReturn:  # one line, exit 2, no usage dump
         raise UsageError(message)
 
 
@@ -349,7 +350,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
     try:
         cfg = make_config(scenario, overrides, base)
     except ConfigError as exc:  # a value of the file's, not overridden by a flag: name the file, as its types are
-        key = re.match(r"[A-Za-z_]*", exc.field).group()  # robot.bend_limit: a [robot] table's
+        head = re.match(r"[A-Za-z_]*", exc.field)
+        assert head is not None  # the pattern matches the empty string too
+        key = head.group()  # robot.bend_limit: a [robot] table's
         if scenario and key in scenario and overrides.get(key) is None:
             raise ConfigError(f"scenario {args.scenario}: {exc}") from None
         raise
@@ -757,7 +760,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     link = args.link or (LINK if topology == "peer" and not secure_run else "tcp")
     made_run_dir = not run_dir.exists()
     writable_dir("--run-dir", run_dir)
-    secure, secure_info = {}, None
+    secure: dict[str, Any] = {}  # the Launch fields of a secure run (secure_launch)
+    secure_info: dict[str, Any] | None = None
     if secure_run:
         from concord.cli.creds import secure_launch
 
@@ -1079,6 +1083,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"concord: error: {args.mcap}: {why}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if partial is not None:
+        assert out is not None  # partial is named after out
         try:
             _keep_earlier("--save", out)  # an earlier file there (a live run's stream, say) is kept, renamed
         except ConfigError:

@@ -206,6 +206,7 @@ class Injector:
 
     def _end_of(self, fault: Fault) -> tuple[float, str]:
         """When a fault that began now ends: a wall duration from now, a sim one from the sim time now."""
+        assert fault.duration is not None  # _run asks only for a fault with a duration
         if fault.duration_wall:
             return time.monotonic() + fault.duration, "mono"
         return self.sim_time + fault.duration, "sim"
@@ -231,13 +232,13 @@ class Injector:
         action = fault.action
         if phase == "start":
             if action == "restart":
-                if alive:
+                if alive and pid is not None:  # pid is None only without a child, which is not alive
                     os.kill(pid, signal.SIGKILL)
                     child.popen.wait()
                 if not self.launcher.request_respawn(fault.target).wait(30.0):
                     raise RuntimeError(f"{fault.target} was not restarted")
                 pid = self.launcher.children[fault.target].pid
-            elif not alive:
+            elif not alive or pid is None:  # no child (pid None) is not alive either
                 raise ProcessLookupError(f"{fault.target} is not running")
             elif action == "kill":
                 os.kill(pid, signal.SIGKILL)
@@ -246,10 +247,11 @@ class Injector:
             elif action == "stop":
                 os.kill(pid, signal.SIGSTOP)
             elif action == "delay":
+                assert fault.amount is not None  # parse_fault: a delay has an amount
                 write_delay(self.launcher.fault_dir, fault.target, fault.amount)
                 _signal_when_caught(pid, signal.SIGUSR1, fault.target)
         else:
-            if not alive:
+            if not alive or pid is None:  # no child (pid None) is not alive either
                 return
             if action == "stop":
                 os.kill(pid, signal.SIGCONT)

@@ -105,7 +105,9 @@ def loop_matrix(segments: int, h: float, gain: float, lags: Lags, coupling: floa
     U[:-1] += nb[1:] - own[:-1]  # the successor's
     U[-1] -= gain * X[lags.term].sum(axis=0)  # the leader's term at the end
     if coupling and lags.state:
-        drift = h * coupling * sum(u_ago(lags.cmd + k) for k in range(1, lags.state + 1))
+        turned = sum(u_ago(lags.cmd + k) for k in range(1, lags.state + 1))
+        assert isinstance(turned, np.ndarray)  # a sum of lags.state >= 1 arrays, never the empty sum's 0
+        drift = h * coupling * turned
         U[1:] += drift[:-1]  # the predecessor's frame turned while its state was on its way
         U[:-1] += drift[:-1]  # and my own, since the successor's state was sent
     applied = U if lags.cmd == 0 else u_ago(lags.cmd)

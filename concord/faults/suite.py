@@ -82,7 +82,7 @@ def load_suite(path: Path) -> list[tuple[Path, RunConfig]]:
     return out
 
 
-def _events(mcap: Path) -> list[tuple[int, object]]:
+def _events(mcap: Path) -> list[tuple[int, Any]]:  # (log time, the decoded Event)
     out = []
     for _channel, log_time, _pub, _seq, data in read_messages(mcap, ["event"]):
         try:
@@ -261,7 +261,9 @@ def _tips_of(launcher: Launcher) -> np.ndarray:
         return np.array(json.loads(launcher.result_path.read_text())["tips"], dtype=float)
     from concord.analysis.runlog import read_run
 
-    return read_run(launcher.opts.record).tips
+    record = launcher.opts.record
+    assert record is not None  # no plant result: Launcher.run had a summary only from the recording
+    return read_run(record).tips
 
 
 def format_suite(result: dict) -> str:
@@ -421,9 +423,9 @@ def delay_margin(segments: int = 5, lo: float = 0.05, hi: float = 0.30, steps: i
         "time_scale": time_scale,
         "rate_hz": rate,
         "runs": sorted(runs, key=lambda r: r["wall_delay_s"]),
-        "bracket_wall_s": None if good is None else [good, bad],
-        "bracket_sim_s": None if good is None else [good * time_scale, bad * time_scale],
-        "measured_margin_sim_s": None if good is None else 0.5 * (good + bad) * time_scale,
+        "bracket_wall_s": None if good is None or bad is None else [good, bad],  # both None, or neither
+        "bracket_sim_s": None if good is None or bad is None else [good * time_scale, bad * time_scale],
+        "measured_margin_sim_s": None if good is None or bad is None else 0.5 * (good + bad) * time_scale,
         "model": model,
         "model_margin_sim_s": model["sim_s"],
         "theory_tau_star_s": delay_margin_theory(segments),

@@ -21,6 +21,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -44,6 +45,10 @@ from concord.analysis.runlog import event_detail
 from concord.config import RunConfig, config_event_detail
 from concord.launch.run_dir import PIDS_FILE
 from concord.sim.pcc import pcc_fields
+
+if TYPE_CHECKING:
+    from bus_config.transport.bus import Bus
+    from concord.faults.inject import Injector
 
 
 @dataclass
@@ -191,8 +196,8 @@ class Launcher:
         self.replaced: list[Child] = []  # children a restart fault replaced (their log goes on in the same file)
         self.interrupted: int | None = None
         self.fault_dir = self.run_dir / "faults"
-        self.monitor = None
-        self.injector = None
+        self.monitor: Bus | None = None  # the fault session (start_faults)
+        self.injector: Injector | None = None
         self._drawn = 0.0
         self.respawns: queue.SimpleQueue = queue.SimpleQueue()  # names to start again, on the main thread
         self.bus_lost = False  # the router died during the run
@@ -413,7 +418,8 @@ class Launcher:
         from bus_config.wire import codec
 
         if self.monitor is not None:
-            tick = round(max(self.injector.sim_time, 0.0) / self.injector.dt) if self.injector else 0
+            assert self.injector is not None  # start_faults made both, and only the injector calls this
+            tick = round(max(self.injector.sim_time, 0.0) / self.injector.dt)
             self.pub_event(codec.encode_event(kind, "launcher", tick=tick, sim_time=max(self.injector.sim_time, 0.0),
                                               segment=segment, detail=detail))
 

@@ -106,7 +106,7 @@ class PccBatch:
         """``(B,)``: how many waypoints each run reached."""
         return (self.arrivals >= 0).sum(axis=1)
 
-    def arrival_list(self, run: int) -> list[int]:
+    def arrival_list(self, run: int | np.integer) -> list[int]:
         """The arrival ticks of run ``run``, as ``concord.analysis.metrics.path_rmse`` takes them."""
         a = self.arrivals[run]
         return a[a >= 0].tolist()

@@ -1,4 +1,4 @@
-"""The repository's tools as a user runs them: the generated module's check, ruff, the bus layer's imports,
+"""The repository's tools as a user runs them: the generated module's check, ruff, mypy, the bus layer's imports,
 and ``concord up`` refusing a recording path another run is writing."""
 
 from __future__ import annotations
@@ -21,12 +21,18 @@ def run(*argv: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
 def test_the_generated_module_is_current() -> None:
     done = run("-m", "bus_config.wire.gen", "--check")
     assert done.returncode == 0, done.stdout + done.stderr
-    assert "is current" in done.stdout
+    assert "concord_pb2.py and concord_pb2.pyi are current" in done.stdout
 
 
 def test_ruff_finds_nothing_in_the_repository() -> None:
     done = run("-m", "ruff", "check", "--no-cache", str(ROOT))
     assert done.returncode == 0, done.stdout[-5000:] + done.stderr[-2000:]
+
+
+def test_mypy_finds_nothing_in_the_packages(tmp_path: Path) -> None:
+    """The packages type-check (pyproject.toml ``[tool.mypy]``), the protobuf module by its generated stub."""
+    done = run("-m", "mypy", "--cache-dir", str(tmp_path / "mypy"))
+    assert done.returncode == 0 and "Success: no issues found" in done.stdout, done.stdout[-5000:] + done.stderr[-2000:]
 
 
 def test_the_bus_layer_loads_no_project_math_package() -> None:

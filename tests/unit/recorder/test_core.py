@@ -105,7 +105,7 @@ def tip(tick: int, sim_time: float) -> bytes:
 def test_sim_timed_messages_are_filed_at_their_sim_time() -> None:
     core = recorder()
     filed = core.file(K.sense(2), sense(7, 0.07, 2), LOG_NS, 1.0)
-    assert (filed.kind, filed.index, filed.msg.tick) == ("sense", 2, 7)
+    assert (filed.kind, filed.segment, filed.msg.tick) == ("sense", 2, 7)
     assert filed.publish_time == round(0.07 * 1e9) and filed.log_time == LOG_NS
     assert core.file(K.tip(), tip(8, 0.08), LOG_NS, 1.0).publish_time == round(0.08 * 1e9)
 
@@ -169,7 +169,7 @@ def test_a_malformed_message_is_counted_and_still_filed() -> None:
     for key, payload, reason in cases:  # (a state on seg/3's key that says 2: index)
         filed = core.file(key, payload, LOG_NS, 1.0)
         assert filed.payload == payload and filed.msg is None and filed.publish_time == LOG_NS
-        assert (filed.kind, filed.index) == (("state", 3) if key == K.state(3) else ("tip", None))
+        assert (filed.kind, filed.segment) == (("state", 3) if key == K.state(3) else ("tip", None))
         assert core.malformed.by_reason.get(reason) == 1, reason
     assert core.stats()["malformed"] == 3
 
@@ -185,7 +185,7 @@ def test_a_key_of_no_concord_message_is_filed_without_a_kind() -> None:
     core = recorder()
     for key in (f"{K.root}/something/else", K.alive(2)):
         filed = core.file(key, b"raw", LOG_NS, 1.0)
-        assert (filed.kind, filed.index, filed.msg, filed.publish_time) == (None, None, None, LOG_NS)
+        assert (filed.kind, filed.segment, filed.msg, filed.publish_time) == (None, None, None, LOG_NS)
     assert core.stats() == {"malformed": 0, "malformed_by_reason": {}, "unknown_keys": 2}
 
 
