@@ -394,16 +394,18 @@ def _check_type(label: str, key: str, value: object) -> None:
 
 
 def read_robot(ref: str | dict, base_dir: Path | None, segments: int | None,
-               segments_from: str | None = None) -> Robot:
+               segments_from: str | None = None, from_scenario: bool = True) -> Robot:
     """A robot description from a file or a ``[robot]`` table; ConfigError naming the field otherwise.
-    ``segments``: the count the run was given, if it was; ``segments_from``: who gave it (``--segments 5``)."""
+    ``segments``: the count the run was given, if it was; ``segments_from``: who gave it (``--segments 5``);
+    ``from_scenario``: the scenario's ``robot`` (a file found nowhere names the places it was looked for), not
+    ``--robot-file``'s (its loader names the file)."""
     try:
         if isinstance(ref, dict):
             return robot_from_mapping(ref, segments, "robot", segments_from)
         path = Path(ref)
         if not path.is_absolute() and base_dir is not None and (base_dir / path).exists():
             path = base_dir / path
-        if base_dir is not None and not path.exists():  # a scenario's: say where it was looked for
+        if from_scenario and base_dir is not None and not path.exists():  # say where it was looked for
             raise ConfigError(f"robot: {nowhere(ref, base_dir)}")
         return load_robot(path, segments, segments_from)
     except ValueError as exc:
@@ -434,7 +436,8 @@ def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = 
         given = any(source.get("segments") is not None for source in (scenario or {}, overrides))
         who = (f"--segments {_brief(cfg.segments)}" if overrides.get("segments") is not None
                else f"the scenario's segments = {_brief(cfg.segments)}")
-        apply_robot(cfg, read_robot(cfg.robot, base_dir, cfg.segments if given else None, who))
+        apply_robot(cfg, read_robot(cfg.robot, base_dir, cfg.segments if given else None, who,
+                                    from_scenario=overrides.get("robot") is None))
     _check_trajectory_found(cfg, base_dir)
     if cfg.mode == "realtime":  # the step is one period of simulated time: time_scale / rate
         cfg.rate = _param("rate", cfg.rate)

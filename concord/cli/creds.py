@@ -25,7 +25,16 @@ from typing import Any
 
 from bus_config import defaults as D
 from bus_config.node.text import strict_json
-from bus_config.transport.secure import MANIFEST, TLS_DIR, Creds, TlsError, identities, load_creds, write_creds
+from bus_config.transport.secure import (
+    MANIFEST,
+    ROUTER_PROFILE,
+    TLS_DIR,
+    Creds,
+    TlsError,
+    identities,
+    load_creds,
+    write_creds,
+)
 from bus_config.wire.keys import validate_robot
 from concord.cli.outputs import path_arg
 from concord.config import ConfigError
@@ -74,8 +83,10 @@ def _earlier_set(out: Path) -> tuple[list[str], bool] | None:
     """The identities and TLS of the credentials ``--force`` replaces (their manifest's), None with none there."""
     try:
         manifest = json.loads((out / MANIFEST).read_text(encoding="utf-8"))
-        names = [str(n) for n in manifest["identities"]]
-        return names, bool(manifest.get("tls", False))
+        names = manifest["identities"]
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            return None  # not a manifest this command wrote: nothing of it is removed
+        return names, manifest.get("tls") is True
     except (OSError, ValueError, KeyError, TypeError):
         return None  # no set of ours there: only the new one's files are written
 
@@ -84,7 +95,8 @@ def _remove_the_rest(out: Path, earlier: tuple[list[str], bool], names: list[str
     """``--force``: the earlier set's profiles that the new one has not (and its TLS files, if the new set has
     none) are removed, so that no identity's password outlives its replacement; nothing else is touched."""
     old_names, old_tls = earlier
-    gone = [n for n in old_names if n not in set(names) and _IDENTITY.fullmatch(n)]
+    keep = {*names, Path(ROUTER_PROFILE).stem}  # the new set's own files, the router's profile among them
+    gone = [n for n in old_names if n not in keep and _IDENTITY.fullmatch(n)]
     for name in gone:
         (out / f"{name}.json5").unlink(missing_ok=True)
     if old_tls and not tls:

@@ -1295,9 +1295,10 @@ def cmd_gains(args: argparse.Namespace) -> int:
     """``concord gains``: the gain bound of the closed form (concord/analysis/gains.py), with the binding limit."""
     from concord.config import gain_limits
 
-    if args.gain is not None:  # a scenario's gain is the scenario's own; a flag's is meant for this command
+    gain_given, args.gain = args.gain is not None, None  # a flag's gain is left out, unchecked (a scenario's
+    cfg, base = config_from_args(args)                   # is the scenario's own, checked as its other keys)
+    if gain_given:
         print("concord: note: --gain: concord gains finds the gain; the one given is left out", file=sys.stderr)
-    cfg, base = config_from_args(args)
     bound = gain_limits(cfg, base)
     if note := gain_bound_note(cfg.plant, cfg.bend_limit, "this gain bound"):  # after the bound: a run it refuses
         print(f"concord: note: {note}", file=sys.stderr)                     # is one line

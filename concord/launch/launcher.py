@@ -837,9 +837,9 @@ class ProgressView:
     no lock: ``now`` is passed in, and :class:`Progress` feeds it one input at a time."""
 
     def __init__(self, dt: float, duration: float, waypoints: int = 1, plant_log: str = "the plant's log",
-                 segments: int = 0, start_timeout: float = START_TIMEOUT) -> None:
+                 segments: int = 0, start_timeout: float = START_TIMEOUT, mode: str = "lockstep") -> None:
         self.dt, self.duration, self.waypoints, self.plant_log = dt, duration, waypoints, plant_log
-        self.segments, self.start_timeout = segments, start_timeout
+        self.segments, self.start_timeout, self.mode = segments, start_timeout, mode
         self.tick, self.error, self.waypoint, self.term_heard = -1, float("nan"), 0, False
         self.dead: dict[int, float] = {}  # segment -> when its death event came (gone until it joins again)
         self.silent: set[int] = set()  # held still now, by the plant's events
@@ -893,7 +893,9 @@ class ProgressView:
         else:
             started = f"|E| {self.error:.3e} cm"
         where = f"  waypoint {self.waypoint + 1}/{self.waypoints}" if self.waypoints > 1 and self.term_heard else ""
-        if self.segments and len(self.dead) >= self.segments:  # every agent gone: the plant waits, then ends
+        if self.segments and len(self.dead) >= self.segments and self.mode != "lockstep":
+            still = "  no segment agent live: the robot is held still until one joins"  # realtime: ticks go on
+        elif self.segments and len(self.dead) >= self.segments:  # lockstep: the plant waits, then ends the run
             left = max(0.0, self.start_timeout - (now - max(self.dead.values())))
             still = (f"  no segment agent live: the run ends if none is back within {left:.0f} s "
                      f"(--start-timeout {self.start_timeout:g})")
@@ -941,7 +943,7 @@ class Progress:
 
         self.tty = tty
         self.view = ProgressView(cfg.dt, cfg.duration, waypoints, plant_log, segments=cfg.segments,
-                                 start_timeout=start_timeout)
+                                 start_timeout=start_timeout, mode=cfg.mode)
         self.lock = threading.Lock()
         self.events = events if events is not None else []  # every event of the run: (receive ns, event)
         self.next_line = time.monotonic() + D.PROGRESS_EVERY

@@ -1223,9 +1223,10 @@ def test_gains_and_gain_auto_say_the_bound_does_not_cover_bends(here: Path, caps
         in up.err, up.err
     (here / "r.toml").write_text("segments = 5\nlength = 1.0\nlength_limits = [0.5, 1.5]\n")  # no bend_limit
     assert "bend" not in run_main(["gains", "--robot-file", "r.toml"], capsys).err
-    given = run_main(["gains", "--robot-file", "r.toml", "--gain", "5"], capsys)
-    assert given.code == 0 and given.err.splitlines() == [
-        "concord: note: --gain: concord gains finds the gain; the one given is left out"], given.err
+    for gain in ("5", "-1", "1e9"):  # left out, so not checked either: a note, not a refusal after it
+        given = run_main(["gains", "--robot-file", "r.toml", "--gain", gain], capsys)
+        assert given.code == 0 and given.err.splitlines() == [
+            "concord: note: --gain: concord gains finds the gain; the one given is left out"], given.err
     arcs = run_main(["gains", "--plant", "pcc", "--robot-file", "r.toml"], capsys).err
     assert "bend" not in arcs and "so they may still reach their length stops" in arcs, arcs
     assert cli.gain_bound_note("kinematic", None, "x") is None
@@ -1389,6 +1390,8 @@ def test_a_scenarios_robot_file_found_nowhere_names_where_it_was_looked_for(here
     line = one_error_line(run_main(["sim", "sub/s.toml"], capsys), ["concord: error: scenario sub/s.toml: robot: "])
     assert line.endswith(f"soft5.toml: no such file beside the scenario ({here / 'sub' / 'soft5.toml'}) nor in the "
                          f"current directory ({here / 'soft5.toml'})"), line
+    flag = one_error_line(run_main(["sim", "sub/s.toml", "--robot-file", "nope.toml"], capsys), ["nope.toml"])
+    assert "beside the scenario" not in flag and "scenario sub/s.toml" not in flag, flag  # the flag's, not the file's
     (here / "soft5.toml").write_text((ROOT / "robots" / "soft5.toml").read_text())  # the current directory's
     assert run_main(["sim", "sub/s.toml", "--duration", "0.05"], capsys).code in (0, 1)
 

@@ -39,3 +39,16 @@ def test_force_into_a_directory_of_no_set_writes_the_new_set_and_removes_nothing
     assert main(["creds", "--segments", "1", "--out", str(out), "--force"]) == 0
     assert (out / "seg9.json5").read_text() == "{}" and load_creds(out).segments == 1
     assert "removed" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("identities", [["router", "seg1"], "seg12", [1, 2]])
+def test_force_never_removes_the_new_sets_files_whatever_the_old_manifest_says(
+        tmp_path: Path, identities: object, capsys: pytest.CaptureFixture[str]) -> None:
+    """A hand-edited manifest: a list naming the router's profile, a string (not a list of names), numbers."""
+    out = tmp_path / "creds"
+    assert main(["creds", "--segments", "2", "--out", str(out)]) == 0
+    manifest = json.loads((out / "creds.json").read_text())
+    (out / "creds.json").write_text(json.dumps({**manifest, "identities": identities}))
+    assert main(["creds", "--segments", "1", "--out", str(out), "--force"]) == 0
+    assert load_creds(out).segments == 1 and (out / "router.json5").is_file()
+    assert (out / "seg1.json5").is_file()

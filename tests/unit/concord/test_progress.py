@@ -122,3 +122,14 @@ def test_with_every_agent_dead_it_says_how_long_the_plant_waits_for_one() -> Non
     assert "within 0 s" in v.line(80.0)
     v.on_event("join", 2, 50.0)  # a restarted agent: live again
     assert "no segment agent live" not in v.line(50.0)
+
+
+def test_with_every_agent_dead_a_realtime_run_holds_the_robot_and_counts_nothing_down() -> None:
+    """Only a lockstep plant ends a run with no agent live (plant/core.py ``_time_out``); a realtime one ticks on to
+    the end of its duration, holding every segment still."""
+    v = ProgressView(0.01, 40.0, segments=1, start_timeout=60.0, mode="realtime")
+    v.on_tip(25)
+    v.on_event("death", 1, 10.0)
+    line = v.line(100.0)
+    assert "no segment agent live: the robot is held still until one joins" in line, line
+    assert "start-timeout" not in line and "run ends" not in line, line
