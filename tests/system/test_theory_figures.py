@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from consensus import chord_modes, path_laplacian
+from euler_bound import euler_run_with_bound
 from proc_helpers import run_cli
 
 from concord.analysis import theory
 from concord.analysis.metrics import point_to_polyline, replay_switching
 from concord.config import RunConfig
-from concord.sim.vectorised import Rates, SimResult, simulate
+from concord.sim.vectorised import SimResult
 from plant.kinematics import global_chords, initial_state
 from tip_leader.trajectories import asu
 
@@ -109,40 +110,17 @@ def test_exponential_deviation_at_dt_001_is_rk4s(figures: tuple[list[str], dict]
         assert exp[name] < claim, name
 
 
-def _euler_bound(cfg: RunConfig) -> tuple[SimResult, np.ndarray]:
-    """An Euler run and, per tick, a bound on ``|E_k - (1 - K h)^k E_0|`` from its own rates: a Lie-Euler step
-    leaves ``E_{k+1} = (1 - K h) E_k + d_k``, ``|d_k| <= sum_i h^2 |w||v| + (e^{|w| h} - 1 - |w| h)(|p| + |v| h)``
-    (tests/unit/concord/test_theory.py ``_euler_run``), plus an ulp of each chord per step."""
-    rec: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-
-    def wrap(rates: Rates, _switcher: object) -> Rates:
-        def recorded(p: np.ndarray, R: np.ndarray, stage: int) -> tuple[np.ndarray, np.ndarray]:
-            v, w = rates(p, R, stage)
-            rec.append((p.copy(), np.array(v), np.array(w)))
-            return v, w
-        return recorded
-
-    res = simulate(cfg, cfg.waypoints(), snapshots=2, wrap_rates=wrap)
-    assert len(rec) == cfg.ticks
-    h, q = cfg.dt, 1.0 - cfg.gain * cfg.dt
-    bound = np.zeros(cfg.ticks + 1)
-    for k, (p, v, w) in enumerate(rec):
-        wn, vn, pn = (np.linalg.norm(x, axis=1) for x in (w, v, p))
-        step = float(np.sum(h * h * wn * vn + (np.expm1(wn * h) - wn * h) * (pn + vn * h)) + 4 * EPS * pn.sum())
-        bound[k + 1] = q * bound[k] + step
-    return res, bound
-
-
 def test_euler_deviation_halves_with_dt(figures: tuple[list[str], dict]) -> None:
     """The printed deviation from ``|E0| (1 - K dt)^k`` (10 s, K 0.764) is first order in dt, is what the same
-    run's tips give, and is within what the Lie-Euler steps' second-order terms can make (``_euler_bound``, which
-    the error vector keeps to at every tick); docs/results.md's 6.2e-5 and 3.3e-5 bound it to their last digit."""
+    run's tips give, and is within what the Lie-Euler steps' second-order terms can make
+    (tests/support/euler_bound.py, which the error vector keeps to at every tick); docs/results.md's 6.2e-5 and
+    3.3e-5 bound it to their last digit."""
     _lines, f = figures
     euler = f["euler_discrete_rate_deviation_k0.764"]
     assert set(euler) == {"dt=0.01", "dt=0.005"}
     assert abs(math.log2(euler["dt=0.01"] / euler["dt=0.005"]) - 1) < 0.5
     for dt, claim in ((0.01, 6.25e-5), (0.005, 3.35e-5)):
-        res, bound = _euler_bound(RunConfig(gain=0.764, dt=dt, duration=10.0, integrator="euler"))
+        res, bound = euler_run_with_bound(RunConfig(gain=0.764, dt=dt, duration=10.0, integrator="euler"))
         E_vec = res.tips - np.array(res.config.target)
         q = (1.0 - 0.764 * dt) ** np.arange(len(E_vec))
         assert np.all(np.linalg.norm(E_vec - q[:, None] * E_vec[0], axis=1) <= bound)

@@ -26,11 +26,12 @@ import math
 import numpy as np
 import pytest
 from consensus import ChordModes, chord_modes, path_eigenvalues, path_laplacian
+from euler_bound import euler_run_with_bound
 
 from concord.analysis import theory
 from concord.analysis.metrics import replay_switching
 from concord.config import RunConfig
-from concord.sim.vectorised import Rates, SimResult, simulate
+from concord.sim.vectorised import SimResult
 
 Array = np.ndarray
 EPS = np.finfo(float).eps
@@ -114,34 +115,6 @@ def _linear_rk4_deviation(res: SimResult) -> Array:
         out[k] = np.abs(y - exact[k]).max()
         y = growth @ y
     return out
-
-
-def _euler_run(cfg: RunConfig) -> tuple[SimResult, Array]:
-    """An Euler run, and per tick a bound on ``|E_k - (1 - K h)^k E_0|`` from the step's own rates.
-
-    A Lie-Euler step moves chord i to ``R exp(hat(w h)) (p + v h) = R p + h R u + R r`` (``u = v + w x p``,
-    ``r = h^2 w x v + (exp(hat(w h)) - I - hat(w h)) (p + v h)``), and the law makes ``sum_i R_i u_i = -K E``
-    (the consensus terms cancel; a null turn after it moves no global chord).  So
-    ``E_{k+1} = (1 - K h) E_k + d_k`` with ``|d_k| <= sum_i h^2 |w||v| + (e^{|w| h} - 1 - |w| h)(|p| + |v| h)``,
-    and ``E_k - (1 - K h)^k E_0 = sum_j (1 - K h)^{k-1-j} d_j``; plus round-off, an ulp of each chord per step."""
-    rec: list[tuple[Array, Array, Array]] = []
-
-    def wrap(rates: Rates, _switcher: object) -> Rates:  # the simulation's own rates, recorded
-        def recorded(p: Array, R: Array, stage: int) -> tuple[Array, Array]:
-            v, w = rates(p, R, stage)
-            rec.append((p.copy(), np.array(v), np.array(w)))
-            return v, w
-        return recorded
-
-    res = simulate(cfg, cfg.waypoints(), snapshots=2, wrap_rates=wrap)
-    assert len(rec) == cfg.ticks  # one evaluation a step
-    h, q = cfg.dt, 1.0 - cfg.gain * cfg.dt
-    bound = np.zeros(cfg.ticks + 1)
-    for k, (p, v, w) in enumerate(rec):
-        wn, vn, pn = (np.linalg.norm(x, axis=1) for x in (w, v, p))
-        step = float(np.sum(h * h * wn * vn + (np.expm1(wn * h) - wn * h) * (pn + vn * h)) + 4 * EPS * pn.sum())
-        bound[k + 1] = q * bound[k] + step
-    return res, bound
 
 
 # ---------------------------------------------------------------- 1. the spectrum
@@ -256,11 +229,11 @@ def test_3d_target_leaves_the_plane() -> None:
 
 def test_tip_error_euler_follows_its_discrete_rate_to_first_order() -> None:
     """Euler: |E_k| = |E0| (1 - K h)^k, up to O(h) (the second-order terms of each Lie-Euler step), and no more
-    than those terms make: at every tick the tip error vector is within ``_euler_run``'s bound of
+    than those terms make: at every tick the tip error vector is within the bound of tests/support/euler_bound.py of
     ``(1 - K h)^k E_0``, which its norm's deviation then is too."""
     devs = []
     for h in (0.02, 0.01):
-        res, bound = _euler_run(RunConfig(gain=0.764, duration=10.0, integrator="euler", dt=h))
+        res, bound = euler_run_with_bound(RunConfig(gain=0.764, duration=10.0, integrator="euler", dt=h))
         cfg = res.config
         E_vec = res.tips - np.array(cfg.target)
         q = (1.0 - cfg.gain * h) ** np.arange(len(E_vec))
