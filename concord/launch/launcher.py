@@ -893,12 +893,13 @@ class ProgressView:
         else:
             started = f"|E| {self.error:.3e} cm"
         where = f"  waypoint {self.waypoint + 1}/{self.waypoints}" if self.waypoints > 1 and self.term_heard else ""
-        if self.segments and len(self.dead) >= self.segments and self.mode != "lockstep":
-            still = "  no segment agent live: the robot is held still until one joins"  # realtime: ticks go on
-        elif self.segments and len(self.dead) >= self.segments:  # lockstep: the plant waits, then ends the run
-            left = max(0.0, self.start_timeout - (now - max(self.dead.values())))
-            still = (f"  no segment agent live: the run ends if none is back within {left:.0f} s "
-                     f"(--start-timeout {self.start_timeout:g})")
+        if self.segments and len(self.dead) >= self.segments:  # every agent gone
+            if self.mode == "lockstep":  # the plant waits for one, then ends the run (plant/core.py _time_out)
+                left = max(0.0, self.start_timeout - (now - max(self.dead.values())))
+                still = (f"  no segment agent live: the run ends if none is back within {left:.0f} s "
+                         f"(--start-timeout {self.start_timeout:g})")
+            else:  # realtime: the ticks go on
+                still = "  no segment agent live: the robot is held still until one joins"
         return f"tick {max(self.tick, 0)}  t {t:.2f}/{self.duration:g} s{still}  {started}{where}"
 
     def notes(self) -> list[str]:
