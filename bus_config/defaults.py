@@ -201,6 +201,28 @@ PROGRESS_EVERY = 5.0  # s between concord up's progress lines when its output is
 HELD_WINDOW = 10.0  # s: a segment the plant held still this recently is named on concord up's progress line
 PROGRESS_BAR = 20  # characters of concord up's bar on a terminal (the line after it is cut at the width)
 
+# ------------------------------------------------------------------ the processes' start and stop
+
+NODE_STOP_GRACE = 30.0  # s: after a stop signal, the kernel ends a node process whose shutdown hangs this long
+#: s: the recorder's backstop after SIGTERM, room to finish a long MCAP (the launcher waits LAUNCH_RECORDER_GRACE)
+RECORDER_STOP_GRACE = 120.0
+RECORDER_SETTLE = 0.1  # s of silence the recorder awaits after SIGTERM before its session closes ...
+RECORDER_MAX_SETTLE = 1.0  # ... for at most this long
+#: s: the recorder's undeclare of its subscriptions; a stuck one once cost a run its MCAP summary. Short:
+#: docker-compose down stops the router beside the recorder and gives each container 5 s before SIGKILL, and
+#: settling takes up to RECORDER_MAX_SETTLE before it
+RECORDER_UNDECLARE_TIMEOUT = 1.0
+VIEW_INTERVAL = 0.1  # s between the recorder's live Rerun batches
+RERUN_CLOSE_TIMEOUT = 10.0  # s a Rerun stream may take to deliver its last batch and close
+LAUNCH_STOP_GRACE = 10.0  # s concord up gives each process after SIGTERM before SIGKILL ...
+LAUNCH_RECORDER_GRACE = 60.0  # ... and the recorder, which finishes its MCAP
+#: s concord up waits for the router or the plant to listen, for the recorder to subscribe, or for it to say
+#: where it serves Rerun
+LAUNCH_WAIT = 30.0
+CONFIG_LINK_WAIT = 10.0  # s concord up's config session waits for its link into the mesh
+CONFIG_SETTLE = 0.1  # s after that link opens, for the declarations sent as it opened
+HOOK_WAIT = 10.0  # s a process (just restarted) may take to install its delay hook (a fault run's delay)
+
 # ------------------------------------------------------------------ exit codes
 
 EXIT_OK = 0  # converged

@@ -31,15 +31,6 @@ from bus_config.transport.session import add_bus_arguments
 from recorder.core import RecorderCore
 from recorder.recording import Recording
 
-VIEW_INTERVAL = 0.1  # s between live Rerun batches
-SETTLE = 0.1  # s of silence awaited after SIGTERM before the session closes
-MAX_SETTLE = 1.0
-# s; a stuck undeclare once cost a run its MCAP summary and the recorder's figures. Short: docker-compose
-# down stops the router beside the recorder and gives each container 5 s before SIGKILL (the compose test
-# once found the MCAP unfinished), and settling takes up to MAX_SETTLE before it.
-UNDECLARE_TIMEOUT = 1.0
-STOP_GRACE_S = 120.0  # after SIGTERM, room to finish a long MCAP (the launcher waits 60 s) before the backstop
-
 
 class Recorder:
     """The queue on the zenoh thread; filing, the MCAP, the scene and Rerun on the main thread."""
@@ -70,7 +61,7 @@ class Recorder:
         self.max_backlog = 0
         self.last_rx = time.monotonic()
         self.bus: Bus | None = None
-        self._next_view = time.monotonic() + VIEW_INTERVAL
+        self._next_view = time.monotonic() + D.VIEW_INTERVAL
 
     def attach(self, bus: Bus) -> None:
         """Subscribe to the robot's keys and watch for the peers the core expects (its token follows)."""
@@ -124,7 +115,7 @@ class Recorder:
         """Close old chunks; send the live Rerun batch; the core's timer."""
         self.recording.flush_due()
         if self.recording.view is not None and time.monotonic() >= self._next_view:
-            self._next_view = time.monotonic() + VIEW_INTERVAL
+            self._next_view = time.monotonic() + D.VIEW_INTERVAL
             self.recording.flush_view()
         self._timer()
 
@@ -134,12 +125,12 @@ class Recorder:
             if not self.drain():
                 stop.wait(0.002)
             self.housekeeping()
-        deadline = time.monotonic() + MAX_SETTLE
-        while time.monotonic() < deadline and time.monotonic() - self.last_rx < SETTLE:
+        deadline = time.monotonic() + D.RECORDER_MAX_SETTLE
+        while time.monotonic() < deadline and time.monotonic() - self.last_rx < D.RECORDER_SETTLE:
             if not self.drain():
                 time.sleep(0.005)
         if self.bus is not None:
-            self.bus.undeclare(timeout=UNDECLARE_TIMEOUT)  # the file must be finished even if zenoh hangs
+            self.bus.undeclare(timeout=D.RECORDER_UNDECLARE_TIMEOUT)  # the file must be finished even if zenoh hangs
         while self.drain():
             pass
 
@@ -211,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recorder: error: {problem}", file=sys.stderr)
         return D.EXIT_BAD_INPUT
     log = setup_logging("recorder")
-    stop = StopFlag(grace=STOP_GRACE_S)
+    stop = StopFlag(grace=D.RECORDER_STOP_GRACE)
     if args.ignore_sigint:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.setswitchinterval(0.0005)  # hand the GIL to the zenoh callback thread quickly
@@ -237,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
             Path(args.ready_file).write_text(str(os.getpid()))
         rec.run(stop)
     finally:
-        bus.undeclare(timeout=UNDECLARE_TIMEOUT)  # no sample after this; the session closes once the files are out
+        # no sample after this; the session closes once the files are out
+        bus.undeclare(timeout=D.RECORDER_UNDECLARE_TIMEOUT)
         try:
             rec.finish()
         finally:

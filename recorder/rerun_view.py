@@ -35,6 +35,7 @@ from urllib.parse import quote
 import numpy as np
 import rerun as rr
 
+from bus_config import defaults as D
 from bus_config.node.text import apart, one_line
 from bus_config.wire.codec import BadMessage
 from bus_config.wire.keys import MAX_SEGMENTS
@@ -117,14 +118,13 @@ def open_stream(target: str, application_id: str = APP_ID, recording_id: str | N
     return rec
 
 
-CLOSE_TIMEOUT = 10.0  # s a stream may take to deliver its last batch and close
 
 
 class StreamNotClosedError(RuntimeError):
     """The stream's sink did not take its last data in time (a viewer or server that stopped reading)."""
 
 
-def close_stream(rec: rr.RecordingStream, timeout: float = CLOSE_TIMEOUT) -> None:
+def close_stream(rec: rr.RecordingStream, timeout: float = D.RERUN_CLOSE_TIMEOUT) -> None:
     """Flush and disconnect (an .rrd sink writes its footer), in at most about ``timeout`` s.
 
     A gRPC peer that accepts the connection but never reads would hold a plain ``flush()``

@@ -11,9 +11,9 @@ import sys
 from collections.abc import Callable
 from typing import Any, NoReturn
 
+from bus_config import defaults as D
 from bus_config.node.text import strict_json
 
-STOP_GRACE_S = 30.0  # after a stop signal, the kernel ends a process whose shutdown hangs this long
 SELECT_FD_LIMIT = 1024  # FD_SETSIZE: select() takes descriptors below this
 
 
@@ -48,7 +48,7 @@ class StopFlag:
     for that lock for good.)
     """
 
-    def __init__(self, on_stop: Callable[[], None] | None = None, grace: float | None = STOP_GRACE_S) -> None:
+    def __init__(self, on_stop: Callable[[], None] | None = None, grace: float | None = D.NODE_STOP_GRACE) -> None:
         self._set = False
         self._wake_r, self._wake_w = wake_pipe()
         self._nudge_r, self._nudge_w = wake_pipe()  # ends one wait early, stops nothing (:meth:`nudge`)

@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from bus_config import defaults as D
 from bus_config.defaults import MAX_DELAY
 from bus_config.node.files import write_atomically
 from bus_config.node.text import brief  # a part of a spec, in at most 40 characters
@@ -115,9 +116,6 @@ def parse_fault(spec: str, segments: int | None = None) -> Fault:
     return Fault(spec.strip(), action, target, at, wall, duration, amount, duration_wall)
 
 
-HOOK_WAIT = 10.0  # s a process (just restarted) may take to install its delay hook
-
-
 def catches(pid: int, sig: int) -> bool:
     """Whether process ``pid`` has a handler for ``sig`` (``SigCgt`` of /proc/<pid>/status)."""
     try:
@@ -130,7 +128,7 @@ def catches(pid: int, sig: int) -> bool:
     return False
 
 
-def _signal_when_caught(pid: int, sig: int, name: str, wait: float = HOOK_WAIT) -> None:
+def _signal_when_caught(pid: int, sig: int, name: str, wait: float = D.HOOK_WAIT) -> None:
     """Send ``sig`` once ``pid`` handles it: its default action (SIGUSR1: terminate) would kill a process
     that has not installed its hook yet, such as one restarted a moment ago."""
     deadline = time.monotonic() + wait

@@ -97,8 +97,6 @@ def _last_line(log_path: Path) -> str | None:
 
 
 #: s the config announcement waits for its link to the recorder, then for the declarations that link carries
-CONFIG_LINK_WAIT = 10.0
-CONFIG_SETTLE = 0.1
 
 
 def default_topology(segments: int) -> str:
@@ -253,7 +251,7 @@ class Launcher:
         """The router topology's router (first up, last down); every process connects to it."""
         router = self.spawn("router", "bus_config.transport.router", ["--profile", self.opts.router_profile,
                                                             "--listen", self.endpoint])
-        if not _wait_listening(self.endpoint, router.popen, 30.0):
+        if not _wait_listening(self.endpoint, router.popen, D.LAUNCH_WAIT):
             raise RuntimeError(f"the router did not start listening on {self.endpoint}; see {router.log_path}")
         return router
 
@@ -287,7 +285,7 @@ class Launcher:
             *(["--bridge"] if self.opts.bridge else []),
             *(["--robot-file", str(self.write_robot())] if cfg.robot is not None else []),
         ])
-        if not router and not _wait_listening(self.endpoint, plant.popen, 30.0):
+        if not router and not _wait_listening(self.endpoint, plant.popen, D.LAUNCH_WAIT):
             if plant.popen.poll() is not None and self.result_path.exists():
                 return  # it listened and ended before we looked (a start timeout shorter than a poll): see its result
             raise RuntimeError(f"the plant did not start listening on {self.endpoint}; see {plant.log_path}")
@@ -312,7 +310,7 @@ class Launcher:
         write_atomically(path, json.dumps(as_mapping(self.cfg.robot_model())))
         return path
 
-    def start_recorder(self, timeout: float = 30.0) -> Child:
+    def start_recorder(self, timeout: float = D.LAUNCH_WAIT) -> Child:
         """The recorder, first after the plant: wait until it has subscribed, then announce the config."""
         ready = self.run_dir / "recorder.ready"
         ready.unlink(missing_ok=True)
@@ -361,10 +359,10 @@ class Launcher:
             if self.opts.topology == "peer":
                 # The plant subscribes to events too, so a match alone may be the plant's: wait for the link to
                 # the recorder as well (peers route peer to peer; its subscription comes over that link).
-                deadline = time.monotonic() + CONFIG_LINK_WAIT
+                deadline = time.monotonic() + D.CONFIG_LINK_WAIT
                 while len(bus.session.info.peers_zid()) < 2 and time.monotonic() < deadline:
                     time.sleep(0.01)
-                time.sleep(CONFIG_SETTLE)  # the declarations sent as the link opened
+                time.sleep(D.CONFIG_SETTLE)  # the declarations sent as the link opened
             pub.wait_matching(5.0)
             pub(codec.encode_event("config", "launcher", detail=detail))
 
@@ -423,7 +421,7 @@ class Launcher:
             self.pub_event(codec.encode_event(kind, "launcher", tick=tick, sim_time=max(self.injector.sim_time, 0.0),
                                               segment=segment, detail=detail))
 
-    def served_url(self, timeout: float = 30.0) -> str | None:
+    def served_url(self, timeout: float = D.LAUNCH_WAIT) -> str | None:
         """The URL of the web viewer the recorder serves (``--rerun serve``), once it has written it."""
         deadline = time.monotonic() + timeout
         path = getattr(self, "url_file", None)
@@ -454,12 +452,12 @@ class Launcher:
             while self.interrupted is None and rec.popen.poll() is None:
                 time.sleep(0.1)
         finally:
-            self._stop({"recorder": rec}, 60.0)
+            self._stop({"recorder": rec}, D.LAUNCH_RECORDER_GRACE)
             for s, h in old.items():
                 signal.signal(s, h)
         return self.interrupted or 0
 
-    def stop_all(self, grace: float = 10.0) -> None:
+    def stop_all(self, grace: float = D.LAUNCH_STOP_GRACE) -> None:
         """SIGTERM every live child, then SIGKILL what is left after ``grace`` s; reap all.
 
         The plant goes first, so that no agent or leader is gone while it still steps (a segment it
@@ -471,8 +469,8 @@ class Launcher:
             self._stop({"plant": plant}, grace)
         others = {name: c for name, c in self.children.items() if c not in (plant, recorder, router)}
         self._stop(others, grace)
-        if recorder is not None and not (self.opts.serving and self.interrupted is None):
-            self._stop({"recorder": recorder}, max(grace, 60.0))  # (a serving one goes on: serve_until_stopped)
+        if recorder is not None and not (self.opts.serving and self.interrupted is None):  # a serving one goes on
+            self._stop({"recorder": recorder}, max(grace, D.LAUNCH_RECORDER_GRACE))  # (serve_until_stopped)
         if router is not None:
             self._stop({"router": router}, grace)
         try:
