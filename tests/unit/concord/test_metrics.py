@@ -161,3 +161,36 @@ def test_the_summary_reports_the_rmse_in_cm_and_as_a_percentage_of_the_initial_l
     assert s["rmse"] == pytest.approx(c, rel=4 * EPS, abs=0)
     assert s["rmse_pct_length"] == pytest.approx(100.0 * c / length, rel=8 * EPS, abs=0)
     assert s["final_error"] == pytest.approx(3.0, rel=4 * EPS)  # held 3 off the last waypoint at the end
+
+
+def test_the_summarys_figures_are_those_of_the_state_and_the_run_it_is_given() -> None:
+    """The PCC start of three arcs ``(L, a0)`` (tangent-continuous), its last frame turned about z by t with its
+    chord turned back (the same global chord): the summary's global chords are ``R_i p_i`` and sum to eq. 21's
+    tip, one arc ``(3 L, 3 a0)``; the arcs are ``(L, a0)`` but the last, whose chord now lies at ``a0/2 - t`` in its
+    frame, bend ``a0 - 2 t`` and length ``|p| (a/2) / sin(a/2)``; the largest junction angle is t, at the one
+    junction opened.  Of the run: T ticks of dt, the error at tick 0, and converged only if the tip ends inside
+    gamma of the last waypoint having reached every one (this one reached all, and left)."""
+    L, a0, t, dt, gamma = 1.0, 0.3, 0.2, 0.05, 0.01
+    p, R = initial_state(3, L, a0)
+    turn = np.array([[math.cos(t), -math.sin(t), 0.0], [math.sin(t), math.cos(t), 0.0], [0.0, 0.0, 1.0]])
+    R[2] = R[2] @ turn
+    p[2] = turn.T @ p[2]
+    tips, wps, _ = _offset_walk(0.004, before=7.0, after=-3.0)
+    tips[0] = [0.0, 9.0, 0.0]  # tick 0 alone farther off
+    s = build_summary(segments=3, gain=0.25, dt=dt, gamma=gamma, tips=tips, waypoints=wps, p_final=p, R_final=R,
+                      initial_length=3 * L, mcap=None)
+    gp = np.array(s["final_p_global"])
+    np.testing.assert_allclose(gp, [R[i] @ p[i] for i in range(3)], rtol=0, atol=8 * EPS)
+    chord = 2.0 * math.sin(a0 / 2.0) / a0  # |p| of an arc (1, a0)
+    whole = 3 * L * np.array([math.sin(3 * a0), 2.0 * math.sin(1.5 * a0) ** 2, 0.0]) / (3 * a0)  # eq. 1 of (3L, 3a0)
+    np.testing.assert_allclose(gp.sum(axis=0), whole, rtol=0, atol=32 * EPS)
+    bend = a0 - 2.0 * t
+    np.testing.assert_allclose(s["final_bends"], [a0, a0, bend], rtol=0, atol=16 * EPS)
+    np.testing.assert_allclose(s["final_arc_lengths"], [L, L, chord * L * (bend / 2) / math.sin(bend / 2)], rtol=0,
+                               atol=16 * EPS)
+    np.testing.assert_allclose(s["final_lengths"], [chord * L] * 3, rtol=0, atol=8 * EPS)
+    assert s["final_junction_angle"] == pytest.approx(t, rel=0, abs=64 * EPS)
+    assert s["ticks"] == len(tips) - 1 and s["sim_time"] == pytest.approx((len(tips) - 1) * dt, rel=4 * EPS)
+    assert s["initial_error"] == pytest.approx(9.0, rel=4 * EPS)  # (0, 9) off the first waypoint (0, 0)
+    assert s["waypoints_reached"] == 6 and s["final_error"] == pytest.approx(3.0, rel=4 * EPS)
+    assert s["converged"] is False

@@ -394,3 +394,29 @@ def test_centralized_exponential_law_to_rk4_order() -> None:
     devs = [theory.exponential_deviation(theory.error_norms(r), r.config.gain, r.config.dt)[0]
             for r in _runs(cfg, (0.1, 0.05))]
     _assert_order(*devs, 4)
+
+
+# ---------------------------------------------------------------- the measures themselves, on series of known deviation
+
+
+def test_exponential_deviation_is_the_largest_relative_departure_above_the_window() -> None:
+    """``|E_k| = |E0| e^{-K k h} (1 + d_k)`` with a known ``d_k`` (1e-3 sin k over the first 1000 ticks), down to a
+    round-off floor of 1e-11 |E0|: the measure is ``max |d_k|`` over the samples above ``EXP_WINDOW |E0|``, whose
+    number is the ticks with ``e^{-K k h} > EXP_WINDOW``, ``floor(log(1 / EXP_WINDOW) / (K h)) + 1``; the floor
+    below the window (far from the exponential) is not counted."""
+    K, h, e0 = 0.764, 0.01, 4.0
+    k = np.arange(4000)
+    d = np.where(k < 1000, 1e-3 * np.sin(k), 0.0)
+    E = np.maximum(e0 * np.exp(-K * h * k) * (1.0 + d), 1e-11 * e0)
+    dev, samples = theory.exponential_deviation(E, K, h)
+    assert samples == math.floor(math.log(1.0 / theory.EXP_WINDOW) / (K * h)) + 1
+    assert dev == pytest.approx(float(np.abs(d).max()), rel=1e-9)
+
+
+def test_discrete_rate_deviation_is_the_largest_departure_from_the_euler_rate_over_e0() -> None:
+    """``|E_k| = |E0| ((1 - K h)^k + c_k)`` with a known ``c_k``: the measure is ``max |c_k|``, relative to |E0|."""
+    K, h, e0 = 0.764, 0.01, 4.0
+    k = np.arange(1000)
+    c = 2e-4 * np.sin(0.37 * k) * np.exp(-0.001 * k)
+    dev = theory.discrete_rate_deviation(e0 * ((1.0 - K * h) ** k + c), K, h)
+    assert dev == pytest.approx(float(np.abs(c).max()), rel=1e-9)

@@ -150,3 +150,30 @@ def test_order_on_the_closed_loop(integrator: str, dt: float, ref_dt: float, ord
     error at dt (1/256 of it at dt/2); RK4 at Euler's step is O(h^4) against Euler's O(h).
     """
     assert abs(_observed_order(integrator, dt, ref_dt) - order) < 0.5
+
+
+def test_rk4_is_fourth_order_on_non_commuting_rates() -> None:
+    """``R' = hat(a) R + R hat(b)`` (a fixed spatial rate a and body rate b) has the solution
+    ``R(t) = exp(hat(a) t) R0 exp(hat(b) t)``; its body rate ``R^T R' = hat(R^T a + b)`` turns with the frame,
+    so the stages' rotation vectors do not commute with their rates and RKMK4 needs ``dexp^{-1}`` to its
+    ``sigma x (sigma x w) / 12`` term to stay fourth order (without it, or with any term wrong, the order falls
+    to 2 or 3).  Halving h divides the error at T = 1 by 2^4, to within 1/2 in the observed order."""
+    rng = np.random.default_rng(RNG_SEED + 3)
+    n = 3
+    a, b = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    p0, R0 = rng.normal(size=(n, 3)), _random_rotations(rng, n)
+
+    def rates(_p: Array, R: Array, _stage: int) -> tuple[Array, Array]:
+        return np.zeros((n, 3)), np.einsum("nji,nj->ni", R, a) + b  # body rate R^T a + b
+
+    T = 1.0
+    exact = np.stack([_rodrigues(a[i] * T) @ R0[i] @ _rodrigues(b[i] * T) for i in range(n)])
+    errors = []
+    for h in (0.1, 0.05):
+        p, R = p0, R0
+        for _ in range(round(T / h)):
+            p, R = step("rk4", p, R, h, rates)
+        np.testing.assert_array_equal(p, p0)  # no chord rate: the chords do not move
+        errors.append(float(np.abs(R - exact).max()))
+    assert errors[1] > 1e3 * EPS  # far above round-off: the ratio measures the method
+    assert abs(math.log2(errors[0] / errors[1]) - 4) < 0.5, errors

@@ -342,3 +342,22 @@ def test_arc_points_endpoints_3d() -> None:
         # consecutive samples are equally spaced chords of arc length L/8: 2 r sin(a/16)
         gaps = np.linalg.norm(np.diff(pts[i], axis=0), axis=1)
         np.testing.assert_allclose(gaps, 2 * radius * abs(math.sin(a[i] / 16.0)), rtol=1e-11)
+
+
+@pytest.mark.parametrize("angle", [1e-8, 1e-6, 1e-3, 0.03, 0.05, 0.0999, 0.09999999, 0.1, 0.3, 1.0])
+def test_exp_so3_small_entries_are_rodrigues_to_a_few_ulps_of_themselves(angle: float) -> None:
+    """Rodrigues in closed form: about z, ``exp(hat(t e_z)) = Rz(t)``; about ``u = (1, 1, 0)/sqrt 2`` the entry
+    (0, 1) is ``(1 - cos t) u_0 u_1 = sin^2(t/2)`` and (0, 2) is ``sin(t) u_1``.  These entries are small (of size
+    t or t^2), so an error of a few ulps of 1 would hide in the tests above; here each must hold to a few ulps of
+    itself, as ``sin t / t`` and ``(1 - cos t)/t^2`` must in their series (t < 0.1: every term kept to t^8) and in
+    their trig forms.  The references are evaluated without cancellation (``1 - cos t = 2 sin^2(t/2)``)."""
+    t = angle
+    Ez = exp_so3(np.array([0.0, 0.0, t]))
+    assert abs(Ez[1, 0] - math.sin(t)) <= 2 * EPS * math.sin(t)
+    assert abs(Ez[0, 1] + math.sin(t)) <= 2 * EPS * math.sin(t)
+    assert abs(Ez[0, 0] - math.cos(t)) <= EPS and Ez[0, 2] == Ez[1, 2] == Ez[2, 0] == Ez[2, 1] == 0.0
+    r = 1.0 / math.sqrt(2.0)
+    E = exp_so3(np.array([t * r, t * r, 0.0]))
+    vers = math.sin(t / 2.0) ** 2  # (1 - cos t) / 2
+    assert abs(E[0, 1] - vers) <= 8 * EPS * vers
+    assert abs(E[0, 2] - math.sin(t) * r) <= 4 * EPS * math.sin(t) * r

@@ -168,3 +168,51 @@ def test_solve_damped_is_the_inverse_when_well_conditioned_and_damped_near_2pi()
     m = np.array(near).reshape(2, 2)
     expected = m.T @ np.linalg.solve(m @ m.T + mu * mu * np.eye(2), [1.0, 1.0])
     np.testing.assert_allclose([x0, x1], expected, rtol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["exact", "naive"])
+def test_realise_moves_the_global_chord_as_the_law_asks(mode: str) -> None:
+    """docs/design.md, "The realisation": ``d(R_i p_i)/dt = R_i (J_f (L', a') + psi' z x p_i)``, and the agent solves
+    ``J_f (L', a') = v_i + (omega_z - psi') z x p_i``, so the chord moves in its frame at ``v_i + omega_z z x p_i``,
+    the law's ``u_i`` (planar: omega along z), whatever the frame's own turn psi'; ``naive`` ignores the frame,
+    ``J_f (L', a') = v_i``.  Away from ``a = +-2 pi`` (no damping) this holds to the solve's conditioning."""
+    rng = np.random.default_rng(RNG_SEED + 8)
+    naive = mode == "naive"
+    for _ in range(50):
+        length, bend = rng.uniform(0.5, 2.0), rng.uniform(-3.0, 3.0)
+        p = pcc.chords(length, bend)
+        v = np.array([*rng.normal(size=2), 0.0])
+        omega = np.array([0.0, 0.0, rng.normal()])
+        psi = float(rng.normal())
+        length_rate, bend_rate, mu = realise.realise(p.tolist(), v.tolist(), omega.tolist(), psi, naive=naive)
+        assert mu == 0.0
+        z_cross_p = np.array([-p[1], p[0], 0.0])
+        j = pcc.chord_jacobian(length, bend)
+        in_frame = np.array([*(j @ [length_rate, bend_rate]), 0.0])  # J_f (L', a')
+        moved = in_frame + psi * z_cross_p  # the chord's rate in the frame, with the frame turning at psi'
+        want = v if naive else v + omega[2] * z_cross_p
+        got = in_frame if naive else moved
+        scale = np.linalg.cond(j) * (1.0 + np.abs(want).max() + abs(psi) * np.abs(p).max())
+        np.testing.assert_allclose(got, want, rtol=0, atol=64 * EPS * scale)
+
+
+def test_the_arm_holds_each_stop_and_names_it() -> None:
+    """docs/design.md, "PCC plant": each length is held in its ``[L_min, L_max]`` and each bend within
+    ``+-bend_limit``; every stop that held is noted as (segment from 1, what, the length or bend asked, the stop)."""
+    arm = pcc.Arm([1.0, 1.0, 1.0, 1.0], [0.1, 0.2, -0.3, 0.0], low=[0.5] * 4, high=[1.5] * 4, bend_limit=1.0)
+    assert arm.step(0.1, np.array([-8.0, 8.0, 0.0, 1.0]), np.array([0.0, 0.0, -9.0, 1.0]))
+    np.testing.assert_array_equal(arm.L, [0.5, 1.5, 1.0, 1.0 + 0.1 * 1.0])
+    np.testing.assert_array_equal(arm.a, [0.1, 0.2, -1.0, 0.1])
+    assert arm.held == [(1, "length_min", 1.0 + 0.1 * -8.0, 0.5), (2, "length_max", 1.0 + 0.1 * 8.0, 1.5),
+                        (3, "bend", -0.3 + 0.1 * -9.0, -1.0)]
+
+
+def test_the_arm_takes_no_step_to_a_state_that_is_not_a_number() -> None:
+    """A step whose rates are not finite is not taken: the arm keeps its state (its chords, tip and frames stay
+    those of a robot) and says so."""
+    arm = pcc.Arm([1.0, 2.0], [0.3, -0.4])
+    before = arm.L.copy(), arm.a.copy()
+    assert not arm.step(0.01, np.array([0.0, math.nan]), np.array([0.0, 0.0]))
+    assert not arm.step(0.01, np.array([0.0, 0.0]), np.array([math.inf, 0.0]))
+    np.testing.assert_array_equal(arm.L, before[0])
+    np.testing.assert_array_equal(arm.a, before[1])

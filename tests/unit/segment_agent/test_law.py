@@ -271,3 +271,23 @@ def test_float_law_equals_numpy_law(magnitude: float) -> None:
             assert _same(v, fv), (trial, mask)
             assert _same(w, fw), (trial, mask)
             assert all(type(x) is float for x in fv + fw)
+
+
+@pytest.mark.parametrize("n", [3, BIG])
+def test_a_dead_segment_takes_no_part_whatever_its_state_or_the_leaders_term(n: int) -> None:
+    """Eq. 3 sums over live neighbours only, so a dead segment's own state (here not even a number) enters no
+    one's input, and a dead segment has no input and no rates, even when the leader's term is addressed to it
+    (the default: segment N, here dead).  Every live segment's rates are those of the same chain with the dead
+    segments' states replaced by anything else."""
+    rng = np.random.default_rng(3000 + n)
+    p, R, term = _random_chain(rng, n)
+    rel = relative_rotations(R)
+    live = np.ones(n, dtype=bool)
+    live[[1, n - 1]] = False
+    v_ref, w_ref = chain_rates(p, rel, None, live=live)  # no term: the live segments' rates without it
+    p_bad, rel_bad = p.copy(), rel.copy()
+    p_bad[~live], rel_bad[~live] = np.nan, np.nan
+    u = chain_inputs(p_bad, rel_bad, term, live=live)
+    v, w = chain_rates(p_bad, rel_bad, term, live=live)
+    assert not np.any(u[~live]) and not np.any(v[~live]) and not np.any(w[~live])
+    assert _same(v[live], v_ref[live]) and _same(w[live], w_ref[live])

@@ -220,3 +220,45 @@ def test_a_null_turn_leaves_every_global_chord_and_the_tip() -> None:
         np.testing.assert_allclose(tip_position(p2, R2), tip_position(p, R), rtol=0, atol=16 * n * EPS * scale)
         assert np.abs(R2 - R).max(axis=(1, 2)).min() > 1e-3 and np.abs(p2 - p).max(axis=1).min() > 1e-4
         np.testing.assert_allclose(R2, R @ np.array([rodrigues(w * dt) for w in turns]), rtol=0, atol=16 * EPS)
+
+
+@pytest.mark.parametrize("gap", [1e-3, 1e-7, 1e-8, 1e-10])
+def test_rotation_log_near_a_half_turn_is_the_rotation_itself(gap: float) -> None:
+    """``exp(log(m)) = m`` at ``theta = pi - gap``.  Below a half-turn the rotation by ``theta`` about a and the one
+    about -a differ by ``2 sin(theta)`` in their entries, so the vector's sign must come from the skew part,
+    even where (``sin(theta) < 1e-6``) its axis comes from the symmetric part; the round trip holds to a few
+    ulps there (the comparison above allows either sign, for a vector of norm near pi); where the skew part gives
+    the axis its conditioning ``theta / sin(theta)`` applies.  Axes with zero components and negative largest
+    components included."""
+    rng = np.random.default_rng(SEED)
+    axes = [*np.eye(3), *-np.eye(3), np.array([-0.6, 0.0, -0.8]), np.array([0.0, -0.8, 0.6]),
+            *rng.normal(size=(20, 3))]
+    theta = math.pi - gap
+    cond = theta / math.sin(theta) if math.sin(theta) >= 1e-6 else 1.0
+    for a in axes:
+        a = a / np.linalg.norm(a)
+        m = rodrigues(theta * a)
+        got = np.array(rotation_log(_rows(m)))
+        assert abs(np.linalg.norm(got) - theta) <= 16 * EPS * cond
+        np.testing.assert_allclose(rodrigues(got), m, rtol=0, atol=64 * EPS * cond, err_msg=str(a))
+
+
+def test_a_turn_from_data_that_is_no_number_is_no_turn() -> None:
+    """A segment that hears a relative rotation that is not a number (a corrupted message) computes no turn
+    (None) rather than one that is not a number: applied (None as zero), the turns still leave every global
+    chord as it was (the null space), and finite."""
+    rng = np.random.default_rng(SEED)
+    n = 5
+    R = np.array([random_rotation(rng) for _ in range(n)])
+    p = rng.normal(size=(n, 3))
+    rel = relative_rotations(R).reshape(n, 9)
+    rel[2] = np.nan  # what segments 2 and 3 share: the junction between them
+    for clamped in (True, False):
+        turns = chain_null_turns(p.tolist(), rel.tolist(), 2.0, clamped)
+        assert turns[1] is None and turns[2] is None
+        assert all(t is not None for k, t in enumerate(turns) if k not in (1, 2))
+        omega = np.array([t if t is not None else [0.0, 0.0, 0.0] for t in turns])
+        p2, R2 = null_turn(p, R, omega, 0.05)
+        assert np.all(np.isfinite(p2)) and np.all(np.isfinite(R2))
+        np.testing.assert_allclose(global_chords(p2, R2), global_chords(p, R), rtol=0,
+                                   atol=16 * EPS * float(np.abs(p).max()))

@@ -21,7 +21,15 @@ from tip_leader.law import (
     tip_error,
     tip_error_floats,
 )
-from tip_leader.trajectories import MAX_WAYPOINTS, WaypointError, asu, asu_corners, densify
+from tip_leader.trajectories import (
+    MAX_COORD,
+    MAX_WAYPOINTS,
+    WaypointError,
+    asu,
+    asu_corners,
+    densify,
+    validate_waypoints,
+)
 
 Array = np.ndarray
 EPS = np.finfo(float).eps
@@ -172,3 +180,74 @@ def test_asu_letters_fit_their_box_and_stay_within_reach() -> None:
     assert np.linalg.norm(np.diff(pts, axis=0), axis=1).max() <= 1.0 + 1e-12
     np.testing.assert_array_equal(pts[0], corners[0])
     np.testing.assert_array_equal(pts[-1], corners[-1])
+
+
+def test_the_last_waypoint_is_reached_once_however_long_the_tip_stays() -> None:
+    """Eq. 7-9: ``reached`` counts waypoints whose ball the tip entered, so it never exceeds their number; a tip
+    that stays in the last ball (regulation) reaches it once, and nothing switches."""
+    sw = Switcher(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), 0.1)
+    assert sw.update([1.0, 0.0, 0.0]) and (sw.active, sw.reached) == (1, 1)
+    for _ in range(5):
+        assert not sw.update([0.0, 1.0, 0.0])
+    assert (sw.active, sw.reached, sw.done) == (1, 2, True)
+
+
+def test_densify_cuts_an_edge_of_k_spacings_into_k_pieces() -> None:
+    """The fewest equal pieces no longer than the spacing: ``ceil(|edge| / spacing)`` of the edge's true length.
+    An edge whose length is k spacings only up to rounding (coordinates such as 0.1 and 0.4 are not exact) is
+    k pieces, not k + 1."""
+    for k in range(1, 31):
+        a, b = 0.1, 0.1 + k * 0.1
+        pts = densify(np.array([[a, 0.0, 0.0], [b, 0.0, 0.0]]), 0.1)
+        assert len(pts) == k + 1, (k, b - a)
+        np.testing.assert_allclose(np.diff(pts[:, 0]), (b - a) / k, rtol=0, atol=4 * EPS * b)  # ulps of the coordinates
+
+
+def test_densify_counts_an_edge_shorter_than_the_spacing_as_a_piece_before_refusing() -> None:
+    """The count checked against MAX_WAYPOINTS is the count made: ``1 + sum max(1, ceil(|edge| / spacing))``.
+    A long edge of MAX_WAYPOINTS - 3 spacings and four short ones make MAX_WAYPOINTS + 2 points: refused,
+    though the short edges' lengths add up to only two spacings."""
+    long_end = float(MAX_WAYPOINTS - 3)
+    corners = np.array([[0.0, 0.0, 0.0], [long_end, 0.0, 0.0], *[[long_end + 0.5 * j, 0.0, 0.0] for j in range(1, 5)]])
+    with pytest.raises(WaypointError, match=f"more than the limit of {MAX_WAYPOINTS}"):
+        densify(corners, 1.0)
+
+
+def test_asu_letters_are_the_letters() -> None:
+    """Each letter in its own box (origin at its lower left, w = 0.18 L wide, h = 0.25 L high):
+    the A's legs run from its feet (0, 0) and (w, 0) to its apex (w/2, h), and its crossbar's ends lie on the
+    legs at one height; the S is its own point reflection through its centre (w/2, h/2), traced backwards; the U
+    its own mirror image in x = w/2, traced backwards."""
+    L = 15.0
+    w, h, gap = 0.18 * L, 0.25 * L, 0.07 * L
+    corners = asu_corners(L)[:, :2]
+    x0, y0 = -(3 * w + 2 * gap) / 2.0, 0.42 * L
+    letters = [corners[:5], corners[5:11], corners[11:]]
+    letters = [c - [x0 + k * (w + gap), y0] for k, c in enumerate(letters)]
+    tol = 8 * EPS * L
+    a, s, u = letters
+    for c in letters:
+        np.testing.assert_allclose([c[:, 0].min(), c[:, 0].max(), c[:, 1].min(), c[:, 1].max()], [0, w, 0, h],
+                                   rtol=0, atol=tol)
+    np.testing.assert_allclose(a[:3], [[0, 0], [w / 2, h], [w, 0]], rtol=0, atol=tol)
+
+    def on_segment(q: Array, p0: Array, p1: Array) -> bool:
+        d, e = p1 - p0, q - p0
+        return abs(d[0] * e[1] - d[1] * e[0]) <= tol * L and -tol <= d @ e <= d @ d + tol
+
+    assert on_segment(a[3], a[1], a[2]) and on_segment(a[4], a[0], a[1])  # the crossbar's ends on the legs
+    assert abs(a[3, 1] - a[4, 1]) <= tol and tol < a[3, 1] < h - tol
+    np.testing.assert_allclose(s + s[::-1], np.tile([w, h], (len(s), 1)), rtol=0, atol=tol)
+    np.testing.assert_allclose(u[:, 0] + u[::-1, 0], w, rtol=0, atol=tol)
+    np.testing.assert_allclose(u[:, 1], u[::-1, 1], rtol=0, atol=tol)
+
+
+def test_a_waypoint_exactly_at_the_coordinate_limit_is_within_it() -> None:
+    """A waypoint is refused when it lies farther than MAX_COORD from the base: one exactly that far (along an
+    axis, or at (0.6, 0.8) of it, whose norm is exact) is not; the next float beyond it is."""
+    ok = validate_waypoints(np.array([[MAX_COORD, 0.0, 0.0], [0.6 * MAX_COORD, 0.8 * MAX_COORD, 0.0]]))
+    assert ok.shape == (2, 3)
+    beyond = float(np.nextafter(MAX_COORD, math.inf))
+    for point in ([beyond, 0.0, 0.0], [0.0, 0.6 * MAX_COORD, 0.8 * beyond]):
+        with pytest.raises(WaypointError, match="lies farther than"):
+            validate_waypoints(np.array([point]))
