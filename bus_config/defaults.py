@@ -221,6 +221,9 @@ LAUNCH_RECORDER_GRACE = 60.0  # ... and the recorder, which finishes its MCAP
 LAUNCH_WAIT = 30.0
 CONFIG_LINK_WAIT = 10.0  # s concord up's config session waits for its link into the mesh
 CONFIG_SETTLE = 0.1  # s after that link opens, for the declarations sent as it opened
+#: s: a stop signal this soon after the first is the same stop (``timeout -s INT`` signals concord up, then its
+#: process group); a later one kills what is still closing
+SAME_STOP_S = 0.5
 HOOK_WAIT = 10.0  # s a process (just restarted) may take to install its delay hook (a fault run's delay)
 
 # ------------------------------------------------------------------ exit codes

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 import math
 import os
 import re
@@ -16,7 +15,7 @@ import numpy as np
 from bus_config import defaults as D
 from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
 from bus_config.node.files import read_text_limited
-from bus_config.node.text import brief
+from bus_config.node.text import brief, unknown_key
 from plant.pcc import base_problem, integrator_problem
 from plant.robot import Robot
 from plant.robot import from_mapping as robot_from_mapping
@@ -342,7 +341,7 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
         data["faults"] = specs
     for key, value in data.items():
         if key not in _TYPES:
-            raise ConfigError(f"scenario {path}: {_unknown_key(key)}")
+            raise ConfigError(f"scenario {path}: {unknown_key(key, SCENARIO_KEYS)}")
         _check_type(f"scenario {path}: {key}", key, value)
     if "target" in data and "trajectory" in data:
         raise ConfigError(f"scenario {path}: target and trajectory: give one, not both")
@@ -353,13 +352,6 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
 
 #: a scenario's keys: RunConfig's fields but those only a robot description sets
 SCENARIO_KEYS = tuple(k for k in _TYPES if k not in ("lengths", "length_limits", "bend_limit", "clamped_base"))
-
-
-def _unknown_key(key: str) -> str:
-    """``unknown key 'segmets' (did you mean 'segments'? known: ...)``: one line."""
-    near = difflib.get_close_matches(key, SCENARIO_KEYS, n=3)
-    hint = f"did you mean {' or '.join(repr(k) for k in near)}? " if near else ""
-    return f"unknown key {_brief(repr(key))} ({hint}known: {', '.join(SCENARIO_KEYS)})"
 
 
 def is_auto(value: object) -> bool:
@@ -459,14 +451,15 @@ def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = 
     return validate(cfg)
 
 
-def gain_limits(cfg: RunConfig, base_dir: Path | None = None) -> Any:
-    """The largest K that keeps every chord inside the robot's length limits (concord/analysis/gains.py)."""
+def gain_limits(cfg: RunConfig, base_dir: Path | None = None, field: str = "gain") -> Any:
+    """The largest K that keeps every chord inside the robot's length limits (concord/analysis/gains.py);
+    ``field`` names what asked for it in an error (``--gain auto``'s ``gain``, or ``concord gains``)."""
     from concord.analysis.gains import gain_bound
     from plant.kinematics import global_chords, initial_state
 
     robot = cfg.robot_model()
     if robot.length_limits is None:
-        raise ConfigError("gain: a gain bound needs length limits: give a robot description with length_limits "
+        raise ConfigError(f"{field}: a gain bound needs length limits: give a robot description with length_limits "
                           "(robot = \"robots/NAME.toml\", or --robot-file)")
     p, R = initial_state(cfg.segments, np.array(cfg.start_lengths()), cfg.init_bend)
     limit = STABLE_STEP[cfg.integrator]  # a validated configuration's integrator

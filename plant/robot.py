@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from bus_config.defaults import MAX_SEGMENT_LENGTH, MAX_SEGMENTS, param_problem
-from bus_config.node.text import brief
+from bus_config.node.text import brief, unknown_key
 from plant import rows
 from plant.kinematics import chord_lengths, chord_to_arc, junction_angles
 
@@ -89,7 +89,7 @@ def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: st
     given = segments_from or f"the run's segments = {_shown(segments)}"
     unknown = sorted(set(data) - set(KEYS))
     if unknown:
-        raise ValueError(f"{whole}: unknown key {unknown[0]!r} (known: {', '.join(KEYS)})")
+        raise ValueError(f"{whole}: {unknown_key(unknown[0], KEYS)}")
     if "length" in data and "lengths" in data:
         raise ValueError(f"{whole}: give one of length and lengths, not both")
     own = data.get("segments")  # the description's own count

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 from typing import Any
@@ -38,6 +39,13 @@ def json_object(text: Any) -> dict[str, Any]:
 def brief(text: str, most: int = 40) -> str:
     """``text`` for an error message in at most ``most`` characters (a 400-digit number stays one short line)."""
     return text if len(text) <= most else f"{text[:most - 3]}..."
+
+
+def unknown_key(key: str, known: tuple[str, ...]) -> str:
+    """``unknown key 'segmets' (did you mean 'segments'? known: ...)``: one line, the key cut short."""
+    near = difflib.get_close_matches(key, known, n=3)
+    hint = f"did you mean {' or '.join(repr(k) for k in near)}? " if near else ""
+    return f"unknown key {brief(repr(key))} ({hint}known: {', '.join(known)})"
 
 
 def one_line(text: object) -> str:

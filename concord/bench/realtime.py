@@ -280,7 +280,14 @@ def format_run(r: dict) -> str:
             f" achieved {_num(r['achieved_rate_hz'], '.1f')} Hz,"
             f" {r['deadline_misses']} deadline misses{miss_detail(r)},"
             f" {r['stale_rounds']} stale rounds, sense to command p50 {_num(r['sense_to_cmd_p50_ms'], '.2f')} ms"
-            f" p99 {_num(r['sense_to_cmd_p99_ms'], '.2f')} ms ({r['status']}){_load(r)}")
+            f" p99 {_num(r['sense_to_cmd_p99_ms'], '.2f')} ms; {_verdict(r)}{_load(r)}")
+
+
+def _verdict(r: dict) -> str:
+    """Whether the run was sustained (no miss, no stale round), or how it ended when it did not run out."""
+    if r["status"] != "ok":
+        return f"the run ended {r['status']}"
+    return "sustained" if sustained(r) else "not sustained"
 
 
 def format_threads(shares: dict[str, dict[str, float]]) -> str:

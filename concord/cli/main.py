@@ -258,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="--delay-margin: bisection steps (default: until the bracket is within 5 %% of it)")
     faults.add_argument("--run-root", type=path_arg,
                         help="where each run's directory goes (default: runs/faults-<time>-<pid>/ for a suite, "
-                             "a temp dir for --delay-margin)")
+                             "runs/delay-margin-<time>-<pid>/ for --delay-margin)")
     faults.add_argument("--json", action="store_true", help="print the results as one JSON line last")
 
     from concord.cli.creds import add_parser as add_creds_parser
@@ -971,6 +971,20 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
         shutil.rmtree(partial, ignore_errors=True)
 
 
+def _runs_hint(path: Path, recorded: bool = False) -> str:
+    """Which run directories lie directly inside ``path`` (a fault suite's ``--run-root``), as the end of an
+    error ("" for none); ``recorded``: only those with a ``run.mcap``."""
+    names = ("run.mcap",) if recorded else ("run.mcap", "series.npz")
+    try:
+        runs = sorted(d.name for d in path.iterdir() if d.is_dir() and any((d / n).is_file() for n in names))
+    except OSError:
+        return ""
+    if len(runs) == 1:
+        return f"it holds the run directory {runs[0]}: give that"
+    more = ", ..." if len(runs) > 3 else ""
+    return f"it holds {len(runs)} run directories ({', '.join(runs[:3])}{more}): give one" if runs else ""
+
+
 def _read_report_input(path: Path, read_series) -> tuple[object, Path, str]:
     """A run's Series (concord.series.Series) from an MCAP file, a run directory's series.npz, or a run
     directory's run.mcap; with the file it read and, for a directory that holds both, why that one."""
@@ -991,7 +1005,7 @@ def _read_report_input(path: Path, read_series) -> tuple[object, Path, str]:
     series, mcap = path / "series.npz", path / "run.mcap"
     if not series.exists() and not mcap.exists():
         raise ConfigError(f"{path}: holds neither series.npz ('concord sim --out') nor run.mcap ('concord up'); "
-                          "give the MCAP file itself if the run was recorded elsewhere")
+                          + (_runs_hint(path) or "give the MCAP file itself if the run was recorded elsewhere"))
     chosen, why = (series if series.exists() else mcap), ""
     if series.exists() and mcap.exists():  # two runs, perhaps (a sim's --out beside an earlier recording)
         chosen = mcap if mcap.stat().st_mtime > series.stat().st_mtime else series
@@ -1021,7 +1035,8 @@ def _mcap_arg(text: str) -> Path:
     path = Path(text)
     if path.is_dir():
         if not (path / "run.mcap").exists():
-            raise ConfigError(f"{text}: a directory with no run.mcap in it")
+            runs = _runs_hint(path, recorded=True)
+            raise ConfigError(f"{text}: a directory with no run.mcap in it{'; ' + runs if runs else ''}")
         path = path / "run.mcap"
     what = kind_of(path)
     if what is not None:
@@ -1151,7 +1166,10 @@ def _bench_priorities(args: argparse.Namespace) -> list[int]:
     if args.what not in ("loop", "realtime", "wake"):
         raise ConfigError(f"--rt-priority: bench {args.what} runs no realtime plant (loop's --ceiling, realtime "
                           "and wake take it)")
-    if args.what == "loop" and (not args.ceiling or len(given) > 1):
+    if args.what == "loop" and not args.ceiling:
+        raise ConfigError("--rt-priority: bench loop's lockstep runs have no realtime plant; it takes a priority "
+                          "only for its realtime ceilings (--ceiling)")
+    if args.what == "loop" and len(given) > 1:
         raise ConfigError("--rt-priority: loop takes one priority, for its ceilings (--ceiling); realtime compares "
                           "several")
     if len(set(given)) < len(given):
@@ -1299,7 +1317,7 @@ def cmd_gains(args: argparse.Namespace) -> int:
     cfg, base = config_from_args(args)                   # is the scenario's own, checked as its other keys)
     if gain_given:
         print("concord: note: --gain: concord gains finds the gain; the one given is left out", file=sys.stderr)
-    bound = gain_limits(cfg, base)
+    bound = gain_limits(cfg, base, field="concord gains")
     if note := gain_bound_note(cfg.plant, cfg.bend_limit, "this gain bound"):  # after the bound: a run it refuses
         print(f"concord: note: {note}", file=sys.stderr)                     # is one line
     out = {"gain_bound": bound.gain, "auto_gain": None if bound.gain is None else GAIN_MARGIN * bound.gain,

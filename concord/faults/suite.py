@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -406,8 +405,8 @@ def delay_margin(segments: int = 5, lo: float = 0.05, hi: float = 0.30, steps: i
     time that is ``delay * time_scale``.  ``loopback``: the runs on the loopback bus instead of processes.
     """
     root = Path(run_root) if run_root else None
-    if root is None and not loopback:
-        root = Path(tempfile.mkdtemp(prefix="concord-delay-"))
+    if root is None and not loopback:  # beside the fault suite's runs (run_suite), kept to be looked at
+        root = Path("runs") / f"delay-margin-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
     def run(delay: float, tag: str) -> dict:
         if loopback:
@@ -430,7 +429,7 @@ def delay_margin(segments: int = 5, lo: float = 0.05, hi: float = 0.30, steps: i
         "model_margin_sim_s": model["sim_s"],
         "theory_tau_star_s": delay_margin_theory(segments),
         "lambda_max": path_laplacian_lambda_max(segments),
-        "run_root": None if root is None else str(root),  # the runs' directories (a temporary one unless given)
+        "run_root": None if root is None else str(root),  # the runs' directories
     }
 
 

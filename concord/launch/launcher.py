@@ -10,6 +10,7 @@ child; children also get SIGTERM if the launcher itself dies.
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import shutil
@@ -203,6 +204,7 @@ class Launcher:
         self._relay_next = time.monotonic() + START_RELAY_EVERY
         self._relayed = ""
         self.hurry = False  # a second stop signal: kill what is left instead of waiting out its grace
+        self._first_signal_at = -math.inf  # when the first stop signal came (monotonic s)
         self.events: list[tuple[int, object]] = []  # every event heard during the run (Progress): (receive ns, event)
         self.served_ports: tuple[int, int] | None = None  # --rerun serve: the web page's port and the data's
 
@@ -340,7 +342,19 @@ class Launcher:
                 raise RuntimeError(f"the recorder did not start{': ' + why if why else ''}; see {rec.log_path}")
             time.sleep(0.02)
         self.announce_config()
+        if self.opts.serving:  # to watch the run live, the URL is wanted now, not after the run
+            self._print_served("watch the run live in Rerun's web viewer at {url}", self.served_url(timeout=5.0))
         return rec
+
+    def _print_served(self, line: str, url: str | None) -> None:
+        """``line`` with the served viewer's ``url`` (None: not written yet), and the tunnel to it."""
+        if url is None:
+            url = f"the URL the recorder writes to {getattr(self, 'url_file', 'rerun.url')} (not there yet)"
+        print(f"concord: {line.format(url=url)}", flush=True)
+        if self.served_ports is not None:
+            from concord.cli.outputs import tunnel_line
+
+            print(f"concord: {tunnel_line(*self.served_ports)}", flush=True)
 
     def config_detail(self) -> dict:
         """The detail of the run's ``config`` event (``concord.config.config_event_detail``)."""
@@ -441,11 +455,7 @@ class Launcher:
         url = self.served_url()
         if rec is None or rec.popen.poll() is not None:
             return 0
-        print(f"concord: serving the run in Rerun's web viewer at {url}; Ctrl-C to stop", flush=True)
-        if self.served_ports is not None:
-            from concord.cli.outputs import tunnel_line
-
-            print(f"concord: {tunnel_line(*self.served_ports)}", flush=True)
+        self._print_served("serving the run in Rerun's web viewer at {url}; Ctrl-C to stop", url)
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             self.interrupted = None
@@ -497,10 +507,13 @@ class Launcher:
                 c.popen.wait()
 
     def _on_signal(self, signum: int, _frame: object) -> None:
-        """The first stop signal ends the run in order; one more kills whatever is still closing."""
-        if self.interrupted is not None:
+        """The first stop signal ends the run in order; one more kills whatever is still closing (one within
+        ``SAME_STOP_S`` of the first is the same stop: ``timeout -s INT`` signals the process, then its group)."""
+        now = time.monotonic()
+        if self.interrupted is not None and now - self._first_signal_at >= D.SAME_STOP_S:
             self.hurry = True
-        self.interrupted = self.interrupted or signum
+        if self.interrupted is None:
+            self.interrupted, self._first_signal_at = signum, now
 
     def relay_start_wait(self) -> None:
         """Until the plant starts, pass on its 'waiting ... for' lines (every 5 s): a large N takes a while."""

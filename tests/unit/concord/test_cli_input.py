@@ -459,6 +459,24 @@ def test_report_names_its_out_flag_and_a_run_dir_without_a_run(here: Path, capsy
     assert not (here / "figs").exists()
 
 
+def test_a_directory_of_runs_is_named_with_the_runs_it_holds(here: Path, capsys: pytest.CaptureFixture,
+                                                              small_run: bytes) -> None:
+    """A fault suite's --run-root holds a run directory per scenario: report, replay and resim name them."""
+    for name in ("b_kill", "a_stop"):
+        (here / "suite" / name).mkdir(parents=True)
+        (here / "suite" / name / "run.mcap").write_bytes(small_run)
+    (here / "suite" / "notes").mkdir()  # no run in it: not named
+    one_error_line(run_main(["report", "suite", "--out", "figs"], capsys),
+                   ["suite: holds neither", "it holds 2 run directories (a_stop, b_kill): give one"])
+    for argv in (["replay", "suite", "--save", "x.rrd"], ["resim", "suite", "--check"]):
+        one_error_line(run_main(argv, capsys),
+                       ["suite: a directory with no run.mcap in it; it holds 2 run directories (a_stop, b_kill)"])
+    (here / "suite" / "b_kill" / "run.mcap").unlink()
+    one_error_line(run_main(["replay", "suite", "--save", "x.rrd"], capsys),
+                   ["it holds the run directory a_stop: give that"])
+    assert not (here / "figs").exists() and not (here / "x.rrd").exists()
+
+
 def test_sim_says_it_injects_no_faults(here: Path, capsys: pytest.CaptureFixture) -> None:
     (here / "s.toml").write_text('duration = 0.05\n[[faults]]\nspec = "kill:seg3@0.02s"\n')
     ran = run_main(["sim", "s.toml", "--json"], capsys)
@@ -879,7 +897,8 @@ def test_bench_loop_refuses_sizes_it_cannot_run(argv: list[str], says: str, caps
     (["realtime", "--rt-priority", "0", "100"], "--rt-priority: must be between 0 and 99, got 100"),
     (["realtime", "--rt-priority", "-1"], "--rt-priority: must be between 0 and 99, got -1"),
     (["loop", "--ceiling", "--rt-priority", "5", "6"], "--rt-priority: loop takes one priority"),
-    (["loop", "--rt-priority", "5"], "--rt-priority: loop takes one priority, for its ceilings (--ceiling)"),
+    (["loop", "--rt-priority", "5"], "--rt-priority: bench loop's lockstep runs have no realtime plant; it takes a "
+     "priority only for its realtime ceilings (--ceiling)"),
     (["ab", "--rt-priority", "5"], "--rt-priority: bench ab runs no realtime plant"),
     (["sim", "--rt-priority", "5"], "--rt-priority: bench sim runs no realtime plant"),
     (["realtime", "--rt-priority", "0", "7", "0"], "--rt-priority: give each priority once"),

@@ -131,8 +131,11 @@ def test_no_gain_keeps_the_chords_in_when_consensus_lies_outside(tmp_path: Path,
     assert bound["binding"]["length"] == pytest.approx(math.sqrt(2.0) / 5, rel=4 * EPS)
 
 
-@pytest.mark.parametrize("argv", [["sim", "--gain", "auto", "--duration", "1"], ["gains", "--duration", "1"]])
-def test_a_gain_bound_without_length_limits_is_refused(argv: list[str], capsys: pytest.CaptureFixture) -> None:
+@pytest.mark.parametrize(("argv", "asker"), [(["sim", "--gain", "auto", "--duration", "1"], "gain"),
+                                             (["gains", "--duration", "1"], "concord gains")])
+def test_a_gain_bound_without_length_limits_is_refused(argv: list[str], asker: str,
+                                                       capsys: pytest.CaptureFixture) -> None:
+    """One line, naming what asked for the bound: ``--gain auto``'s field, or the command (no gain was given)."""
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("concord: error: gain:") and "length limits" in err[0], err
+    assert len(err) == 1 and err[0].startswith(f"concord: error: {asker}:") and "length limits" in err[0], err

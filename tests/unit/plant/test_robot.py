@@ -238,6 +238,8 @@ BAD = [
     ("lengths = [1, 1, 20000, 1, 1]\n", ["lengths[2]: must be <= 10000, got 20000"]),
     ("lengths = [1, 1, 0, 1, 1]\n", ["lengths[2]: must be a finite number > 0, got 0"]),
     ("segments = 5\nlength_limits = [0.5, 1e300]\n", ["length_limits[0]", "L_max <= 10000"]),
+    # found by the fifth walk: a typo got no hint, where a scenario's does
+    ("lenght = 2\n", ["unknown key 'lenght' (did you mean 'length' or 'lengths'?"]),
 ]
 
 
