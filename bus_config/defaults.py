@@ -197,7 +197,7 @@ COMPRESSION = "zstd"  # the recorder's MCAP chunks (zstd, lz4 or none)
 COMPRESSIONS = ("zstd", "lz4", "none")
 SCENE_EVERY = 10  # ticks: the recorder writes a foxglove.SceneUpdate on /scene every k-th tick
 RERUN_EVERY = 1  # ticks: the recorder draws the arcs in Rerun every k-th tick
-PROGRESS_EVERY = 5.0  # s between concord up's progress lines when its output is no terminal
+PROGRESS_EVERY = 5.0  # s between concord up's progress lines when its output is no terminal, and concord sim's
 HELD_WINDOW = 10.0  # s: a segment the plant held still this recently is named on concord up's progress line
 PROGRESS_BAR = 20  # characters of concord up's bar on a terminal (the line after it is cut at the width)
 

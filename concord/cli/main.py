@@ -548,9 +548,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise ConfigError(f"--record: cannot write {args.record} ({exc.strerror or exc})") from None
         if args.out:
-            result = simulate(cfg, waypoints, record_chords=True, watch=True)
+            result = simulate(cfg, waypoints, record_chords=True, watch=True, progress=_sim_progress(cfg, waypoints))
     else:
-        result = simulate(cfg, waypoints, record_chords=keep_chords, watch=True)
+        result = simulate(cfg, waypoints, record_chords=keep_chords, watch=True, progress=_sim_progress(cfg, waypoints))
         summary = result.summary()
     if args.out:
         from concord.analysis.series import write_series
@@ -561,6 +561,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
         write_series(Path(args.out), result, summary)
     _print_summary(summary, args.json)
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
+
+
+def _sim_progress(cfg: RunConfig, waypoints: Any) -> Any:
+    """``concord sim``'s progress lines on stderr for a long run (the PCC plant's simulation takes none)."""
+    from concord.cli.sim_progress import SimProgress
+
+    return None if cfg.plant == "pcc" else SimProgress(cfg.ticks, cfg.dt, len(waypoints))
 
 
 #: flags of ``concord up`` (and scenario keys) that only one timing mode uses
