@@ -97,9 +97,6 @@ def _last_line(log_path: Path) -> str | None:
     return lines[-1][:300] if lines else None
 
 
-#: s the config announcement waits for its link to the recorder, then for the declarations that link carries
-
-
 def default_topology(segments: int) -> str:
     """``peer`` up to PEER_MAX_SEGMENTS segments, ``router`` above."""
     return "peer" if segments <= PEER_MAX_SEGMENTS else "router"
