@@ -366,6 +366,11 @@ def test_without_a_bound_any_positive_index_and_neighbour_pass() -> None:
         ("cmd", codec.encode_cmd(1, 0, 1, [0, 0, 0], [float("nan"), 0, 0]), {}, "nonfinite"),
         ("cmd", pb.Cmd(index=1, v=[0.0] * 3, omega=[0.0] * 2).SerializeToString(), {}, "size"),
         ("cmd", pb.Cmd(index=1, v=[0.0] * 4, omega=[0.0] * 3).SerializeToString(), {}, "size"),
+        # the shape term's null-space turn: none or 3 values, each finite (the plant turns a frame by it)
+        ("cmd", codec.encode_cmd(1, 0, 1, [0, 0, 0], [0, 0, 0], [0.5, -0.25, 0.0]), {}, None),
+        ("cmd", codec.encode_cmd(1, 0, 1, [0, 0, 0], [0, 0, 0], [0.0, float("nan"), 0.0]), {}, "nonfinite"),
+        ("cmd", codec.encode_cmd(1, 0, 1, [0, 0, 0], [0, 0, 0], [0.0, 0.0, float("-inf")]), {}, "nonfinite"),
+        ("cmd", pb.Cmd(index=1, v=[0.0] * 3, omega=[0.0] * 3, null_omega=[0.0] * 2).SerializeToString(), {}, "size"),
         ("term", codec.encode_term(1, 0, 2, [0, 0, 0], 0, float("nan")), {}, "nonfinite"),
         ("term", codec.encode_term(1, 0, 2, [0, 0, float("-inf")], 0, 1.0), {}, "nonfinite"),
         ("term", codec.encode_term(1, 0, 2, [0, 0, 0], 0, -1.0), {}, "value"),

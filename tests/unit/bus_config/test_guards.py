@@ -149,3 +149,31 @@ def test_reject_counter_counts_everything_and_logs_each_reason_once_per_interval
     assert rc.by_reason == {"size": 8, "nonfinite": 1, "ValueError": 1}
     rc.by_reason["size"] = 0  # a copy
     assert rc.counts["size"] == 8
+
+
+def test_after_a_jump_taken_no_tick_from_before_it_is_taken_again() -> None:
+    """Back from a forged jump, the source goes on from where it was: a replay of where it was, or of a tick it
+    has passed since, is stale, as it would be without the jump."""
+    g = TickGuard(max_ahead=64, resync_after=3.0)
+    g.check("plant", 100, 0, 0.0)
+    assert why(g, "plant", 2**64 - 2, 0, 0.01) == "future"
+    g.check("plant", 2**64 - 1, 0, 0.02)  # forged, in order: taken for a jump from (100, 0)
+    assert why(g, "plant", 100, 0, 0.03) == "stale"  # where it was before the jump: no message after it
+    assert why(g, "plant", 99, 3, 0.03) == "stale"
+    g.check("plant", 101, 0, 0.04)  # the genuine next one: back on the old line
+    g.check("plant", 110, 0, 0.05)
+    assert why(g, "plant", 105, 0, 0.06) == "stale"  # passed since: the jump is over
+    assert why(g, "plant", 101, 2, 0.06) == "stale"
+
+
+def test_a_reset_source_forgets_its_jump_too() -> None:
+    g = TickGuard(max_ahead=64, resync_after=3.0)
+    g.check("seg3", 100, 0, 0.0)
+    assert why(g, "seg3", 2**64 - 2, 0, 0.01) == "future"
+    g.check("seg3", 2**64 - 1, 0, 0.02)  # a jump from (100, 0) taken
+    g.reset("seg3")  # a restarted neighbour: its ticks afresh
+    g.check("seg3", 200, 0, 0.03)
+    assert why(g, "seg3", 150, 0, 0.04) == "stale"  # no old line to go back to
+    g.reset()
+    g.check("seg3", 2**64 - 1, 0, 0.05)
+    assert why(g, "seg3", 150, 0, 0.06) == "stale"

@@ -81,6 +81,7 @@ def test_key_round_trip(robot: str, index: int) -> None:
         "concord/arm/seg/x/sense", "concord/arm/seg/*/cmd", "concord/arm/seg/1/bogus", "concord/arm/**",
         "concord/arm/leader", "concord/arm/tip/extra", "concord/a b/tip", "concord/arm/claim",
         "concord/arm/leader/alive", "concord/arm/seg/12345678901/sense", f"concord/arm/seg/{2**32}/cmd", "", None,
+        "concord/arm/seg/1/sense/extra", "concord/arm/seg/2/cmd/**",  # a segment key with more after its kind
     ],
 )
 def test_parse_rejects_foreign_keys(key: object) -> None:

@@ -174,6 +174,21 @@ def test_a_part_says_its_gain_gamma_and_whether_it_is_a_repeat() -> None:
     assert (q.total, q.gain, q.gamma, q.repeated) == (None, None, None, False)
 
 
+@pytest.mark.parametrize("gamma", [0.0, -0.0])
+def test_a_gamma_of_zero_is_no_radius_and_keeps_the_one_held(gamma: float) -> None:
+    """Only a positive gamma is a radius: a ball of radius 0 no tip reaches would hold the run at a waypoint."""
+    assert parse_part(part([A], gamma=gamma)).gamma is None
+    acc = Announcements()
+    acc.take(part([A], gamma=0.5))
+    acc.take(part([B], gamma=gamma))
+    assert acc.points == [B] and acc.gamma == 0.5
+
+
+@pytest.mark.parametrize("flag", [1, "true", "yes", [True], {"repeated": True}])
+def test_only_a_json_true_marks_a_part_repeated(flag: object) -> None:
+    assert parse_part(part([A], repeated=flag)).repeated is False
+
+
 def test_the_plant_takes_a_100000_point_announcement_parsing_each_part_once_and_holds_its_bits(
         long_target: tuple[np.ndarray, list[bytes], list[str]], monkeypatch: pytest.MonkeyPatch,
         caplog: pytest.LogCaptureFixture) -> None:

@@ -26,8 +26,10 @@ from concord.analysis.resim import (
     GAP_TICKS,
     REALTIME_AHEAD_TICKS,
     REALTIME_LAG_TICKS,
+    START_SKEW_TICKS,
     Resim,
     _candidates,
+    _gap,
     _stopped_at,
     around,
     format_report,
@@ -526,3 +528,65 @@ def test_a_late_start_event_is_one_run_and_two_runs_are_two(tmp_path: Path) -> N
     run, alone = read_run(both), read_run(b.path)
     assert run.runs_in_file == 2 and np.array_equal(run.tips, alone.tips)
     assert [e.kind for e in run.events if e.kind == "start"] == ["start"]
+
+
+def test_a_realtime_commands_repeat_of_its_tick_is_refused_not_checked(realtime: Recorded, tmp_path: Path) -> None:
+    """The realtime plant takes each agent's commands of rising ticks only: a second command of a tick (a rogue
+    peer's, after the genuine one) is refused, as the plant refuses it, and is no mismatch."""
+    out = []
+    for rec in records(realtime.path):
+        out.append(rec)
+        if rec[0] == KEYS.cmd(2) and codec.decode("cmd", rec[5]).tick == 50:
+            out.append((*rec[:5], codec.encode_cmd(50, 0, 2, [0.5, 0.5, 0.0], [0.0, 0.0, 0.1])))
+    assert len(out) == len(records(realtime.path)) + 1
+    bad = tmp_path / "repeat.mcap"
+    write(bad, out)
+    rep = resim_check(bad)
+    assert rep["mode"] == "realtime" and (rep["mismatches"], rep["unverifiable"], rep["refused"]) == (0, 0, 1)
+    assert [a["commands_checked"] for a in rep["agents"]] == [100] * 3
+
+
+def test_an_end_agent_may_lack_the_term_in_a_stopped_runs_last_two_rounds_only() -> None:
+    """The leader may leave first in a run a signal stopped: from the round before its last one on; after a
+    leader_lost event, anywhere."""
+    resim = Resim("unread.mcap")
+    assert not any(resim._may_lack_term(t) for t in range(100))
+    resim.stopped_at = 50
+    assert [t for t in range(45, 55) if resim._may_lack_term(t)] == list(range(49, 55))
+    resim.stopped_at, resim.leader_lost = None, True
+    assert resim._may_lack_term(0)
+
+
+def test_a_realtime_gap_is_a_missing_input_from_gap_ticks_before_to_the_tick_after() -> None:
+    """A sign that sender 2 had an input of tick t to send, and none on file: a gap for a command of tick k only
+    when t lies in k - GAP_TICKS .. k + 1."""
+    k = 40
+    for t, want in ((k - GAP_TICKS - 1, False), (k - GAP_TICKS, True), (k, True), (k + 1, True), (k + 2, False)):
+        assert _gap([({}, ({(2, (t, 0))},), 2)], k) is want, t
+    assert not _gap([({(2, (k, 0)): "on file"}, ({(2, (k, 0))},), 2)], k)
+
+
+def test_a_realtime_start_event_heard_some_ticks_late_is_this_runs(realtime: Recorded, tmp_path: Path) -> None:
+    """A recorder may hear the plant's start event after a few ticks of the run: it names this run's mode (only
+    one after more than START_SKEW_TICKS ticks opens the next run)."""
+    recs = records(realtime.path)
+    start = next(r for r in recs if r[0] == KEYS.event() and codec.decode("event", r[5]).kind == "start")
+    rest = [r for r in recs if r is not start]
+    late = START_SKEW_TICKS // 2
+    at = next(k for k, r in enumerate(rest) if r[0] == KEYS.sense(1) and codec.decode("sense", r[5]).tick == late)
+    moved = tmp_path / "late_start.mcap"
+    write(moved, [*rest[:at], start, *rest[at:]])
+    rep = resim_check(moved)
+    assert (rep["mode"], rep["runs"], rep["mismatches"], rep["unverifiable"]) == ("realtime", 1, 0, 0)
+    assert [a["commands_checked"] for a in rep["agents"]] == [100] * 3
+
+
+def test_a_join_events_shape_gain_is_taken_only_as_a_number_not_below_0() -> None:
+    """An agent's settings come from its join event; a gain that is no shape gain (negative, a flag) is not
+    taken, and the agent is replayed with the run's or an agent's default."""
+    for gain in (-1.0, True, "5"):
+        resim = Resim("unread.mcap")
+        resim._note_shape(pb.Event(kind="join", segment=2, detail=json.dumps({"shape_gain": gain})))
+        assert 2 not in resim.shape, gain
+    resim._note_shape(pb.Event(kind="join", segment=2, detail=json.dumps({"shape_gain": 5, "clamped_base": False})))
+    assert resim.shape[2] == (5.0, False)

@@ -240,3 +240,20 @@ def test_the_tick_memory_keeps_the_newest_half_when_full() -> None:
     assert len(core.tick_ns) == TICK_MEMORY // 2 and min(core.tick_ns) == TICK_MEMORY + 1 - TICK_MEMORY // 2
     state = codec.encode_state(3, 0, 2, [0.5, 0.1, 0.9], R)  # a forgotten tick: tick * dt
     assert core.file(K.state(2), state, LOG_NS, 1.0).publish_time == round(3 * 0.01 * 1e9)
+
+
+def test_tick_0_is_sim_time_0_before_any_stamped_tick() -> None:
+    core = recorder()
+    state = codec.encode_state(0, 0, 2, [0.5, 0.1, 0.9], R)
+    assert core.dt is None and core.file(K.state(2), state, LOG_NS, 1.0).publish_time == 0
+
+
+def test_a_ticks_first_stamp_holds_against_a_later_message_of_the_tick() -> None:
+    """Every sense and the tip of a tick carry its sim time: the first one filed stamps it, and a later one saying
+    otherwise (or nothing a time can be) does not move the tick's other messages."""
+    core = recorder()
+    core.file(K.tip(), tip(5, 0.05), LOG_NS, 1.0)
+    core.file(K.sense(1), sense(5, 7.0), LOG_NS, 1.0)
+    core.file(K.sense(2), sense(5, math.nan, 2), LOG_NS, 1.0)
+    state = codec.encode_state(5, 0, 2, [0.5, 0.1, 0.9], R)
+    assert core.file(K.state(2), state, LOG_NS, 1.0).publish_time == round(0.05 * 1e9)

@@ -633,3 +633,186 @@ def test_stats_count_commands_re_sends_answers_and_rejections() -> None:
     assert stats["process"] == "seg2" and stats["commands"] == 1 and stats["state_answers"] == 1
     assert stats["rejected"] == 1 and stats["rejected_by_reason"] == {"future": 1}
     assert stats["subscriptions"] == [K.sense(2), K.state(1), K.state(3)]
+
+
+# ------------------------------------------------------------------ found by the mutation campaign
+
+
+def test_a_sense_or_state_whose_index_is_not_its_keys_is_refused_as_index() -> None:
+    agent = Driven(2)
+    assert agent.msg(K.sense(2), sense(index=3), 0.0) == []  # segment 3's sense on 2's key: no round of 2's
+    assert agent.core.round is None and agent.states() == []
+    agent.sense(0.0)
+    agent.state(1, 0.0)
+    assert agent.msg(K.state(3), state(1), 0.0) == []  # 1's state on 3's key: not 3's
+    assert agent.cmds() == [] and agent.core.rejects.by_reason == {"index": 2}
+    (cmd,) = commands(agent.state(3, 0.0))
+    assert_command(cmd, paper_command(P_MINE, REL, P_PREV, P_NEXT))
+
+
+def test_a_realtime_state_more_than_max_ahead_past_the_agents_round_is_refused_as_future() -> None:
+    agent = Driven(2, "realtime")
+    agent.sense(0.0, realtime=True)
+    agent.state(1, 0.001, tick=D.MAX_AHEAD, p=[0.5, 0.5, 0.5])  # within the window: jitter
+    agent.state(3, 0.002, tick=D.MAX_AHEAD + 1)
+    assert agent.core.rejects.by_reason == {"future": 1}
+    (cmd,) = commands(agent.sense(0.01, tick=1, realtime=True))
+    assert_command(cmd, paper_command(P_MINE, REL, [0.5, 0.5, 0.5], None))
+
+
+def test_a_state_of_a_stage_no_integrator_has_is_refused_and_pushes_no_genuine_round_out() -> None:
+    agent = middle_agent_done_with_round_zero()
+    agent.state(1, 0.0, tick=1)  # genuine, a round early
+    forged = range(D.MAX_STAGE + 1, D.MAX_STAGE + 2 + D.MAX_BUFFERED_ROUNDS)  # RK4 has stages 0..MAX_STAGE
+    for stage in forged:
+        assert agent.state(1, 0.0, tick=1, stage=stage) == []
+    assert agent.core.rejects.by_reason == {"range": len(forged)}
+    agent.sense(0.0, tick=1)
+    (cmd,) = commands(agent.state(3, 0.0, tick=1))
+    assert cmd.tick == 1
+    assert_command(cmd, paper_command(P_MINE, REL, P_PREV, P_NEXT))
+
+
+def test_a_realtime_end_takes_no_term_of_a_leader_gone_once_a_new_one_is_up() -> None:
+    end = Driven(3, "realtime")
+    end.sense(0.0, index=3, realtime=True)
+    end.msg(K.term(), term(3), 0.001)
+    (cmd,) = commands(end.sense(0.01, index=3, tick=1, realtime=True), 3)
+    assert cmd.with_term
+    end.live(K.leader_alive(), False, 0.011)
+    end.live(K.leader_alive(), True, 0.012)  # a new leader: no term from it yet
+    (cmd,) = commands(end.sense(0.02, index=3, tick=2, realtime=True), 3)
+    assert not cmd.with_term
+    assert_command(cmd, paper_command(P_MINE, REL, None, None))
+    end.msg(K.term(), term(3, tick=2, u=[0.1, 0.0, 0.0]), 0.021)  # the new leader's
+    (cmd,) = commands(end.sense(0.03, index=3, tick=3, realtime=True), 3)
+    assert cmd.with_term
+    assert_command(cmd, paper_command(P_MINE, REL, None, None, [0.1, 0.0, 0.0]))
+
+
+def test_a_realtime_neighbour_restarted_starts_its_ticks_afresh() -> None:
+    agent = Driven(2, "realtime")
+    agent.sense(0.0, realtime=True)
+    agent.state(1, 0.001, tick=10)  # the old process's newest
+    agent.live(K.alive(1), False, 0.002)
+    agent.live(K.alive(1), True, 0.003)
+    agent.state(1, 0.004, tick=3, p=[0.5, 0.5, 0.5])  # whatever tick the new process sends first
+    assert agent.core.rejects.by_reason == {}
+    (cmd,) = commands(agent.sense(0.01, tick=1, realtime=True))
+    assert_command(cmd, paper_command(P_MINE, REL, [0.5, 0.5, 0.5], None))
+
+
+def test_a_realtime_neighbour_far_past_its_last_tick_is_taken_at_the_agents_own_round_only() -> None:
+    """Both frozen, or their messages dropped meanwhile: a neighbour's tick far past its last one is genuine at this
+    agent's own round or the one before, which the plant's senses vouch for; before that it is refused as future."""
+    agent = Driven(2, "realtime")
+    agent.sense(0.0, realtime=True)
+    agent.state(1, 0.0)
+    agent.state(3, 0.0)
+    r = 10 * D.MAX_AHEAD
+    agent.sense(1.0, tick=r - 1, realtime=True)  # far: refused on its own...
+    agent.sense(1.001, tick=r, realtime=True)  # ...taken when the next one follows it
+    assert agent.core.round == (r, 0) and agent.core.rejects.by_reason == {"future": 1}
+    agent.state(1, 1.002, tick=r - 1, p=[0.5, 0.5, 0.5])  # the round before the agent's: vouched for
+    agent.state(3, 1.003, tick=r - 2, p=[0.1, 0.2, 0.3])  # before that: a jump nothing vouches for
+    assert agent.core.rejects.by_reason == {"future": 2}
+    (cmd,) = commands(agent.sense(1.01, tick=r + 1, realtime=True))
+    assert_command(cmd, paper_command(P_MINE, REL, [0.5, 0.5, 0.5], P_NEXT))
+
+
+def test_a_re_sent_term_or_a_re_delivered_sense_is_a_duplicate_not_a_rejection() -> None:
+    """The leader re-sends its term every RESEND_AFTER s: the end drops the copies silently (counted, they would
+    be logged as rejections every second of a slow round)."""
+    end = Driven(3)
+    end.sense(0.0, index=3)
+    end.state(2, 0.0, p=P_PREV)
+    assert len(commands(end.msg(K.term(), term(3), 0.0), 3)) == 1
+    assert end.msg(K.term(), term(3), D.RESEND_AFTER) == []
+    assert end.msg(K.sense(3), sense(index=3), D.RESEND_AFTER) == []
+    assert end.core.rejects.total == 0 and end.core.commands == 1
+
+
+def test_a_realtime_new_run_holds_no_term_of_the_run_before() -> None:
+    end = Driven(3, "realtime")
+    for t in range(3):
+        end.sense(0.01 * t, index=3, tick=t, realtime=True)
+        end.msg(K.term(), term(3, tick=t), 0.01 * t)
+    later = 0.02 + 2 * D.RESTART_AFTER
+    (cmd,) = commands(end.sense(later, index=3, realtime=True), 3)  # a plant started again: round (0, 0)
+    assert not cmd.with_term
+    assert_command(cmd, paper_command(P_MINE, REL, None, None))
+
+
+def test_the_null_turn_takes_no_junction_across_a_bridge() -> None:
+    """Shape continuity turns a frame by the junctions it shares with its adjacent neighbours: a neighbour across a
+    bridged gap shares none with it."""
+    bridged = Driven(3, shape_gain=5.0)
+    bridged.live(K.alive(2), False, 0.0)
+    bridged.sense(0.0, index=3, n=4, prev_index=1, next_index=4)
+    bridged.state(1, 0.0)
+    (cmd,) = commands(bridged.state(4, 0.0), 3)
+    alone = Driven(3, shape_gain=5.0)  # the same junction after it, none before
+    alone.sense(0.0, index=3, n=4, has_prev=False)
+    (ref,) = commands(alone.state(4, 0.0), 3)
+    assert len(cmd.null_omega) == 3 and any(cmd.null_omega)
+    assert list(cmd.null_omega) == list(ref.null_omega)
+
+
+def test_the_null_turn_rides_on_stage_0_commands_only() -> None:
+    """The plant turns each frame once per step, by the stage-0 command's turn; later RK4 stages carry none."""
+    agent = Driven(2, shape_gain=5.0)
+    for stage in (0, 1):
+        agent.sense(0.0, stage=stage)
+        agent.state(1, 0.0, stage=stage)
+        agent.state(3, 0.0, stage=stage)
+    first, second = agent.cmds()
+    assert (first.stage, second.stage) == (0, 1)
+    assert len(first.null_omega) == 3 and list(second.null_omega) == []
+
+
+def test_a_realtime_new_run_takes_its_neighbours_ticks_afresh() -> None:
+    """A plant started again after RESTART_AFTER s of quiet: a neighbour's states of the new run count, though its
+    last state of the old run came later than the plant's last sense (its quiet is shorter)."""
+    agent = Driven(2, "realtime")
+    for t in range(3):
+        agent.sense(0.01 * t, tick=t, realtime=True)
+    t0 = 0.02
+    agent.state(1, t0 + D.RESTART_AFTER / 2, tick=2)  # late, as realtime states are
+    new = t0 + 1.25 * D.RESTART_AFTER
+    agent.sense(new, realtime=True)  # the new run's round (0, 0)
+    agent.state(1, new, p=[0.5, 0.5, 0.5])  # the new run's state of round 0
+    assert agent.core.rejects.by_reason == {}
+    (cmd,) = commands(agent.sense(new + 0.01, tick=1, realtime=True))
+    assert_command(cmd, paper_command(P_MINE, REL, [0.5, 0.5, 0.5], None))
+
+
+def test_a_realtime_new_leaders_terms_start_afresh() -> None:
+    end = Driven(3, "realtime")
+    end.sense(0.0, index=3, realtime=True)
+    end.msg(K.term(), term(3, tick=10), 0.001)  # the old leader's newest
+    end.live(K.leader_alive(), False, 0.002)
+    end.live(K.leader_alive(), True, 0.003)
+    end.msg(K.term(), term(3, tick=2, u=[0.1, 0.0, 0.0]), 0.004)  # whatever tick the new leader sends first
+    assert end.core.rejects.by_reason == {}
+    (cmd,) = commands(end.sense(0.01, index=3, tick=2, realtime=True), 3)
+    assert cmd.with_term
+    assert_command(cmd, paper_command(P_MINE, REL, None, None, [0.1, 0.0, 0.0]))
+
+
+def test_a_new_run_forgets_the_old_runs_states_of_every_round_after_0_0() -> None:
+    """A run stopped in tick 0's second RK4 stage and started again: the new run's stage-1 states are its own."""
+    agent = Driven(2)
+    agent.sense(0.0)
+    agent.state(1, 0.0)
+    agent.state(3, 0.0)
+    agent.sense(0.0, stage=1)
+    agent.state(1, 0.0, stage=1, p=[9.0, 9.0, 9.0])  # the old run's
+    later = 2 * D.RESTART_AFTER
+    agent.sense(later)  # round (0, 0) of a new run
+    agent.state(1, later)
+    agent.state(3, later)
+    agent.sense(later, stage=1)
+    agent.state(1, later, stage=1, p=[0.5, 0.5, 0.5])
+    (cmd,) = commands(agent.state(3, later, stage=1))
+    assert (cmd.tick, cmd.stage) == (0, 1)
+    assert_command(cmd, paper_command(P_MINE, REL, [0.5, 0.5, 0.5], P_NEXT))

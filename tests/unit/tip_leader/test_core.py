@@ -262,3 +262,28 @@ def test_a_leader_follows_the_timing_mode_its_tips_carry(started: str, plant: st
     np.testing.assert_array_equal(term.u, paper_term(at, WAYPOINTS[0]))
     again = core.on_message(K.tip(), tip(1, at, realtime=plant == "realtime"), 0.01)
     assert events(again, "mode") == [] and core.realtime is (plant == "realtime")
+
+
+# ------------------------------------------------------------------ found by the mutation campaign
+
+
+def test_tick_zero_after_tick_one_starts_a_new_run_too() -> None:
+    """The shortest run before a new one: its tick 1 was the last tip the leader answered."""
+    core = leader()
+    core.on_message(K.tip(), tip(0, WAYPOINTS[0]), 0.0)
+    core.on_message(K.tip(), tip(1, WAYPOINTS[1]), 0.01)
+    assert core.switcher.active == 2
+    outs = core.on_message(K.tip(), tip(0, [0.0, 0.0, 5.0]), 0.01 + 2 * D.RESTART_AFTER)
+    assert (core.switcher.active, core.switcher.reached) == (0, 0)
+    assert len(events(outs, "waypoints")) == 1
+    (term,) = terms(outs)
+    assert term.waypoint == 0 and core.rejects.total == 0
+
+
+def test_a_tip_the_plant_sends_again_is_counted_a_duplicate_and_answered_once() -> None:
+    core = leader()
+    at = [0.0, 0.0, 5.0]
+    assert len(terms(core.on_message(K.tip(), tip(3, at), 0.3))) == 1
+    assert core.on_message(K.tip(), tip(3, at), 0.3 + D.RESEND_AFTER) == []  # the plant's re-send of its tip
+    stats = core.stats()
+    assert (stats["duplicates"], stats["rejected"], stats["terms"]) == (1, 0, 1)
