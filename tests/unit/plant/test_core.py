@@ -844,3 +844,108 @@ def test_a_command_on_a_key_that_is_no_command_of_1_to_n_is_refused_by_what_is_w
     assert plant.core.rejects.by_reason == {"index": 2, "key": 2}
     assert plant.core.tick == 1 and not plant.core.round_cmds  # none of them counted
     assert rounds(plant.answer(0.0)) == [(2, 0)]
+
+
+# ------------------------------------------------------------------ found by the mutation campaign
+
+
+def turn_cmd(plant: Plant, i: int, turn: list[float], now: float, stage: int | None = None) -> Outputs:
+    """Segment i's command of the current round (its fixed rates) with the shape term's null-space turn."""
+    payload = codec.encode_cmd(plant.core.tick, plant.core.stage if stage is None else stage, i, V[i], W[i], turn,
+                               with_term=i == plant.core.end_named)
+    return plant._take(plant.core.on_message(K.cmd(i), payload, now))
+
+
+def test_a_null_turn_beyond_the_rate_limit_is_refused_as_range_and_the_round_waits() -> None:
+    plant = running()
+    plant.answer(0.0, (1, 2))
+    assert turn_cmd(plant, 3, [0.0, 0.0, 2 * D.MAX_CMD_RATE], 0.0) == []
+    assert plant.core.rejects.by_reason == {"range": 1} and plant.core.tick == 0  # not taken: 3 is awaited
+    assert rounds(plant.cmd(3, 0.0)) == [(1, 0)]
+
+
+def test_an_rk4_step_turns_by_its_stage_0_commands_turn_only() -> None:
+    """The null-space turn is applied once per step, after it: the stage-0 command's; a later stage's is none."""
+    runs = []
+    for later in ([0.4, -0.3, 0.2], None):
+        plant = running(integrator="rk4")
+        for stage in range(4):
+            plant.answer(0.0, (1, 3))
+            turn = [0.1, 0.2, -0.3] if stage == 0 else later
+            if turn is None:
+                plant.cmd(2, 0.0)
+            else:
+                turn_cmd(plant, 2, turn, 0.0)
+        assert plant.core.tick == 1
+        runs.append(state(plant.core))
+    assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
+    plain = running(integrator="rk4")
+    for _ in range(4):
+        plain.answer(0.0)
+    assert not np.array_equal(state(plain.core)[1][1], runs[0][1][1])  # the stage-0 turn did turn segment 2
+
+
+def test_a_segment_that_dies_in_the_round_is_held_still_turn_and_all() -> None:
+    plant = running()
+    p0, R0 = state(plant.core)
+    turn_cmd(plant, 3, [0.1, 0.2, -0.3], 0.0)
+    plant.live(K.alive(3), False, 0.05)  # its token vanished before the round closed
+    assert rounds(plant.answer(0.1, (1, 2))) == [(1, 0)]
+    p1, R1 = state(plant.core)
+    assert np.array_equal(p1[2], p0[2]) and np.array_equal(R1[2], R0[2])
+    assert not np.array_equal(p1[:2], p0[:2])
+
+
+def test_a_recorder_seen_once_before_the_start_is_not_waited_for_again() -> None:
+    """Only the start waits for a recorder; one whose token came and went (a restarted one is on its way) has
+    seen every publisher by then."""
+    plant = Plant(wait_recorder=True)
+    plant.live(K.recorder_alive(), True, 0.1)
+    plant.live(K.recorder_alive(), False, 0.2)
+    outs = plant.up(0.3)
+    assert rounds(outs) == [(0, 0)] and len(events(outs, "start")) == 1
+
+
+def test_a_realtime_plant_keeps_the_sense_times_of_the_ticks_a_command_may_answer_only() -> None:
+    """No tracked object per tick (docs/design.md, "The cycle collector"): the send times of ticks no command may
+    still answer (older than ``max_cmd_lag``) are let go."""
+    plant = realtime()
+    for _ in range(5 * plant.core.max_cmd_lag):
+        tick(plant)
+    kept = plant.core.sense_times
+    assert len(kept) <= plant.core.max_cmd_lag + 1
+    assert min(kept) >= plant.core.tick - plant.core.max_cmd_lag
+
+
+def test_an_rk4_plants_tip_names_the_live_end_and_its_frame_after_a_death() -> None:
+    plant = running(integrator="rk4")
+    plant.answer(0.0, (1, 2))
+    outs = plant.live(K.alive(3), False, 0.1)
+    (tip,) = decoded(outs, "tip")
+    assert (tip.tick, tip.stage, tip.end_index) == (0, 1, 2)  # the next stage's round, without 3
+    senses = {s.index: s for s in decoded(outs, "sense")}
+    assert senses[2].is_end and not senses[3].is_end
+    for _ in range(3):  # the step's other stages: 1 and 2 answer
+        outs = plant.answer(0.2, (1, 2))
+    (tip,) = decoded(outs, "tip")
+    _p, R = state(plant.core)
+    assert (tip.tick, tip.stage, tip.end_index) == (1, 0, 2) and list(tip.r_end) == R[1].reshape(9).tolist()
+
+
+def test_a_segment_restarted_within_the_round_it_died_in_is_not_waited_for() -> None:
+    """Its command in, its token gone and a new one up within one round (a restart): the round's sense went to
+    the process gone, so the round closes on the others' commands with no wait and no stale event, the segment
+    held still for it, and the next round senses it again ("a restarted agent takes part from the next round")."""
+    plant = running()
+    p0, _ = state(plant.core)
+    plant.cmd(3, 0.0)
+    plant.live(K.alive(3), False, 0.01)
+    plant.live(K.alive(3), True, 0.02)
+    plant.answer(0.03, (1,))
+    outs = plant.cmd(2, 0.04)
+    assert rounds(outs) == [(1, 0)] and not events(plant.outs, "stale")
+    assert plant.core.silent == set() and plant.core.tick_seconds == [pytest.approx(0.04)]
+    p1, _ = state(plant.core)
+    assert np.array_equal(p1[2], p0[2]) and not np.array_equal(p1[:2], p0[:2])  # the restarted one held still
+    assert {s.index for s in decoded(outs, "sense")} == {1, 2, 3}
+    assert 3 in plant.core.expected  # and waited for from this round on
