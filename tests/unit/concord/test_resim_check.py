@@ -12,7 +12,9 @@ from __future__ import annotations
 import json
 import struct
 import warnings
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -37,8 +39,11 @@ from concord.analysis.resim import (
 )
 from concord.analysis.runlog import read_run
 from concord.cli.main import main
+from concord.config import make_config
+from concord.sim.loopback import LoopbackRun
 from recorder.mcap_out import McapLog
 from recorder.messages import parse
+from segment_agent.core import AgentCore
 from segment_agent.law import NeighbourMsg, segment_command
 
 KEYS = Keys("arm")
@@ -590,3 +595,193 @@ def test_a_join_events_shape_gain_is_taken_only_as_a_number_not_below_0() -> Non
         assert 2 not in resim.shape, gain
     resim._note_shape(pb.Event(kind="join", segment=2, detail=json.dumps({"shape_gain": 5, "clamped_base": False})))
     assert resim.shape[2] == (5.0, False)
+
+
+# ---------------------------------------------------------------- faults recorded on the loopback bus
+
+FAULT_LATENCY = 1e-3  # s per hop: the virtual clock moves with every round, so a fault can fall inside one
+
+
+def _fault_recording(path: Path, faults: Callable[[LoopbackRun], None], **settings: Any) -> tuple[Recorded, list]:
+    """A lockstep run of ``settings`` recorded on the loopback bus, ``faults(run)`` set up on it first (delays,
+    faults by tick); the recorded run and the events on file."""
+    cfg = make_config(None, {"mode": "lockstep", **settings})
+    run = LoopbackRun(cfg, cfg.waypoints(), record=path, latency=FAULT_LATENCY, timing={"cmd_timeout": 0.05})
+    faults(run)
+    result = run.run()
+    events = [codec.decode("event", r[5]) for r in records(path) if r[0] == KEYS.event()]
+    return Recorded(path, cfg, cfg.waypoints(), result, {}), events
+
+
+def _killed_after_its_put(name: str, tick: int) -> Callable[[LoopbackRun], None]:
+    """Node ``name``'s messages take 3 hops longer than the others' all along, and it is killed half a hop after
+    the round of ``tick`` opens: its put of that round is out, and reaches the others after its token's loss."""
+    def faults(run: LoopbackRun) -> None:
+        run.bus.set_delay(name, 3 * FAULT_LATENCY)
+        run.on_tick(tick, lambda: run.bus.at(run.bus.now + FAULT_LATENCY / 2, lambda: run.bus.kill(name)))
+
+    return faults
+
+
+def test_a_neighbour_killed_after_its_put_was_left_out_though_its_state_is_on_file(tmp_path: Path) -> None:
+    """Segment 3 is killed just after it put its state of tick 5, which reaches 2, 4 and the recorder after its
+    token's loss: 2 and 4 made their commands of that round without it (the law of a neighbour gone, its
+    token's loss fed to the core), yet its state is on file.  Every command checks out: a dead neighbour's state
+    on file may have gone unused."""
+    kill = 5
+    run, events = _fault_recording(tmp_path / "killed.mcap", _killed_after_its_put("seg3", kill), segments=5,
+                                   duration=0.1)
+    assert [(e.tick, e.segment) for e in events if e.kind == "death"] == [(kill, 3)]
+    on_file = {codec.decode("state", r[5]).tick for r in records(run.path) if r[0] == KEYS.state(3)}
+    assert on_file == set(range(kill + 1))  # its state of the round it died in is on file
+    ticks = run.result["ticks"]
+    rep = resim_check(run.path)
+    assert (rep["mismatches"], rep["unverifiable"], rep["refused"]) == (0, 0, 0)
+    # 3 made the commands of the rounds before its death; the others, one a tick
+    assert {a["index"]: a["commands_checked"] for a in rep["agents"]} == {
+        i: kill if i == 3 else ticks for i in range(1, 6)}
+
+
+def test_an_end_agent_that_lost_the_leader_before_its_put_term_came_is_checked_without_it(tmp_path: Path) -> None:
+    """The leader is killed just after it put its term of tick 5, which reaches the end segment and the recorder
+    after its token's loss: the end made its command of that round without a term, yet the term is on file.
+    After the leader_lost event the check allows a command without it: every command checks out."""
+    kill = 5
+    run, events = _fault_recording(tmp_path / "leader.mcap", _killed_after_its_put("leader", kill), segments=3,
+                                   duration=0.1)
+    assert [e.tick for e in events if e.kind == "leader_lost"] == [kill]
+    terms = [codec.decode("term", r[5]) for r in records(run.path) if r[0] == KEYS.term()]
+    assert [(t.tick, t.index) for t in terms] == [(k, 3) for k in range(kill + 1)]  # tick 5's is on file
+    rep = resim_check(run.path)
+    assert (rep["mismatches"], rep["unverifiable"], rep["refused"]) == (0, 0, 0)
+    assert rep["commands_checked"] == 3 * run.result["ticks"]
+
+
+def _frozen(name: str, tick: int, seconds: float) -> Callable[[LoopbackRun], None]:
+    """Node ``name`` stopped (SIGSTOP) as the round of ``tick`` opens, for ``seconds``."""
+    def faults(run: LoopbackRun) -> None:
+        def stop() -> None:
+            run.bus.freeze(name)
+            run.bus.at(run.bus.now + seconds, lambda: run.bus.thaw(name))
+
+        run.on_tick(tick, stop)
+
+    return faults
+
+
+def test_a_stale_neighbour_may_have_been_dropped_from_the_sum_as_a_dead_one(tmp_path: Path) -> None:
+    """Segment 2 frozen at tick 5 longer than cmd_timeout: the plant's stale events name it (and 1 and 3, which
+    waited for it); thawed, it rejoins.  The faithful file checks out.  With its state of a later round gone from
+    the file, 1's and 3's commands of that round are checked against the law without it, as for a dead
+    neighbour's (a stale one may have been dropped from the sum): they are mismatches, not unverifiable.  Without
+    the stale events on file, 2 is a present neighbour whose state the recorder missed: unverifiable."""
+    run, events = _fault_recording(tmp_path / "frozen.mcap", _frozen("seg2", 5, 0.08), segments=3, duration=0.3)
+    stale = [e for e in events if e.kind == "stale"]
+    assert {e.segment for e in stale} == {1, 2, 3} and not [e for e in events if e.kind == "death"]
+    back = next(e.tick for e in events if e.kind == "rejoin" and e.segment == 2)
+    lost = back + 5
+    assert lost < run.result["ticks"]
+    faithful = resim_check(run.path)
+    assert (faithful["mismatches"], faithful["unverifiable"]) == (0, 0)
+
+    def drop(topic: str, data: bytes) -> bytes | None:
+        return None if topic == KEYS.state(2) and codec.decode("state", data).tick == lost else data
+
+    holed = tmp_path / "holed.mcap"
+    assert rewrite(run.path, holed, drop) == 1
+    rep = resim_check(holed)
+    assert {a["index"]: (a["mismatches"], a["unverifiable"]) for a in rep["agents"]} == {
+        1: (1, 0), 2: (0, 0), 3: (1, 0)}
+    assert [m["tick"] for a in rep["agents"] for m in a["first_mismatches"]] == [lost, lost]
+    assert rep["commands_checked"] == faithful["commands_checked"]
+
+    def no_stale(topic: str, data: bytes) -> bytes | None:
+        return None if topic == KEYS.event() and codec.decode("event", data).kind == "stale" else data
+
+    unmarked = tmp_path / "unmarked.mcap"
+    assert rewrite(holed, unmarked, no_stale) == len(stale)
+    rep = resim_check(unmarked)
+    assert {a["index"]: (a["mismatches"], a["unverifiable"]) for a in rep["agents"]} == {
+        1: (0, 1), 2: (0, 0), 3: (0, 1)}
+
+
+# ---------------------------------------------------------------- runs in one file: where one ends
+
+
+def _one_after_the_other(first: Path, second: Path, dst: Path) -> Path:
+    """The records of ``first``, then those of ``second`` a second later: a recorder that outlived a plant
+    recorded the next run on the bus too."""
+    a, b = records(first), records(second)
+    offset = a[-1][4] + 1_000_000_000
+    write(dst, a + [(*r[:4], r[4] + offset, r[5]) for r in b])
+    return dst
+
+
+def test_a_run_with_no_settings_on_file_after_one_with_settings_is_replayed_with_an_agents_defaults(
+        tmp_path: Path) -> None:
+    """A launched run whose agents joined with k_s = 2, then a run started by hand with no settings on file (its
+    agents ran an agent's defaults): the second run is not replayed with the first run's settings."""
+    launched = record(tmp_path / "a.mcap", segments=3, duration=0.2, shape_gain=2.0)
+    plain = record(tmp_path / "b.mcap", segments=3, duration=0.1)
+    assert launched.cfg.shape_gain != plain.cfg.shape_gain == D.SHAPE_GAIN
+    by_hand = tmp_path / "by_hand.mcap"
+    _without_settings(plain.path, by_hand)
+    report = resim_check(_one_after_the_other(launched.path, by_hand, tmp_path / "both.mcap"))
+    assert (report["runs"], report["mismatches"], report["unverifiable"]) == (2, 0, 0)
+    assert report["commands_checked"] == 3 * (launched.result["ticks"] + plain.result["ticks"])
+    assert report["defaulted"] == [1, 2, 3]  # the second run's agents
+
+
+def test_a_one_tick_run_is_a_run_of_its_own(tmp_path: Path) -> None:
+    """A run of one tick (its senses: tick 0, and the final one of tick 1), then another run: the plant's tick 0
+    again opens the second run, whose commands are checked against its own inputs, none refused as a repeat of
+    the first run's rounds."""
+    short = record(tmp_path / "a.mcap", segments=3, duration=0.01)
+    ticks = sorted({codec.decode("sense", r[5]).tick for r in records(short.path) if r[0].endswith("/sense")})
+    assert ticks == [0, 1] and short.result["ticks"] == 1
+    after = record(tmp_path / "b.mcap", segments=3, duration=0.1, init_bend=0.5)
+    report = resim_check(_one_after_the_other(short.path, after.path, tmp_path / "both.mcap"))
+    assert (report["runs"], report["mismatches"], report["unverifiable"], report["refused"]) == (2, 0, 0, 0)
+    assert report["commands_checked"] == 3 * (short.result["ticks"] + after.result["ticks"])
+
+
+# ---------------------------------------------------------------- realtime on the PCC plant: the exact relay
+
+
+def _turn_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_a_realtime_command_from_an_upstream_state_and_the_relay_of_the_round_before_checks_out(
+        tmp_path: Path) -> None:
+    """Realtime, PCC plant, exact relay: segment 1 puts its state of tick 10 and then, with its command, the
+    state marked relayed; on a real bus segment 2's sense of tick 10 can come between the two (the loopback
+    delivers them together).  Its command is then made from 1's state of tick 10 and the relay of tick 9 (the
+    agent's core, fed in that order): the check tries the relay of the round before the upstream state's, and the
+    command checks out.  With the relay of the state's own round, or with the state of tick 9, it follows from no
+    choice (the two states and the two relays differ)."""
+    p2, rel2 = [0.95, 0.25, 0.0], _turn_z(0.4)
+    state1 = {t: codec.encode_state(t, 0, 1, [0.97, 0.1 + 0.01 * t, 0.0], _turn_z(0.05 * t)) for t in (9, 10)}
+    relayed1 = {t: codec.encode_state(t, 0, 1, [0.97, 0.1 + 0.01 * t, 0.0], _turn_z(0.05 * t), relay=0.1 * t,
+                                      relayed=True) for t in (9, 10)}
+    state3 = codec.encode_state(10, 0, 3, [0.9, -0.2, 0.0], _turn_z(-0.3))
+    sense2 = codec.encode_sense(10, 0, 2, 0.1, p2, rel2, True, True, False, 1, 3, realtime=True)
+    agent = AgentCore(2, "realtime", realise="exact")
+    agent.start(0.0)
+    heard = [(KEYS.state(1), state1[9]), (KEYS.state(1), relayed1[9]), (KEYS.state(1), state1[10]),
+             (KEYS.state(3), state3), (KEYS.sense(2), sense2)]  # 1's relayed state of tick 10 not in yet
+    outs = [out for key, data in heard for out in agent.on_message(key, data, 0.0)]
+    (cmd,) = [out.payload for out in outs if getattr(out, "key", None) == KEYS.cmd(2)]
+    assert codec.decode("cmd", cmd).HasField("length_rate")  # a PCC command
+    recs = [(KEYS.event(), codec.encode_event("config", "launcher", detail={"plant": "pcc", "realise": "exact"})),
+            (KEYS.event(), codec.encode_event("start", "plant", detail={"mode": "realtime"})),
+            *heard, (KEYS.cmd(2), cmd), (KEYS.state(1), relayed1[10])]
+    path = tmp_path / "relay.mcap"
+    log = McapLog(path)
+    for n, (key, payload) in enumerate(recs):
+        log.write_topic(key, payload, log_time=n + 1)
+    log.close()
+    rep = Resim(path).run()
+    assert rep["mode"] == "realtime" and rep["defaulted"] == [] and rep["agents"][0]["index"] == 2
+    assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (1, 0, 0), rep
