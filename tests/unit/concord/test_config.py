@@ -227,3 +227,37 @@ def test_an_agent_given_another_segments_credentials_is_refused(tmp_path: Path, 
     assert code == 2
     line = one_line(stderr)
     assert "logs in as seg2" in line and "--index 2" in line
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+def test_a_gain_at_the_integrators_step_bound_is_refused_just_below_it_taken() -> None:
+    """Euler's error factor is 1 - K dt: at K dt = 2 (STABLE_STEP["euler"]) it is -1, an oscillation that never
+    decays, so the bound is strict; 200 1/s x 0.01 s is 2 exactly in floating point."""
+    from bus_config.defaults import STABLE_STEP
+    from concord.config import RunConfig, validate
+
+    assert 200.0 * 0.01 == STABLE_STEP["euler"]
+    with pytest.raises(ConfigError) as info:
+        validate(RunConfig(gain=200.0, dt=0.01, shape="free"))
+    assert info.value.field == "gain and dt"
+    assert validate(RunConfig(gain=199.9, dt=0.01, shape="free")).gain == 199.9
+
+
+def test_a_shape_gain_beyond_the_null_space_rules_step_bound_is_refused() -> None:
+    """Continuous shapes decay the junction mismatches at k_s M M^T, an Euler step of them stable for
+    dt k_s lambda_max(M M^T) < 2; M M^T of a clamped chain of N is tridiagonal, 1 then 2 on its diagonal, 1
+    beside it (its largest eigenvalue computed here by numpy)."""
+    import numpy as np
+
+    from concord.config import RunConfig, validate
+
+    n, dt = 5, 0.01
+    mmt = np.diag([1.0] + [2.0] * (n - 1)) + np.eye(n, k=1) + np.eye(n, k=-1)
+    bound = 2.0 / (dt * float(np.linalg.eigvalsh(mmt).max()))
+    with pytest.raises(ConfigError) as info:
+        validate(RunConfig(segments=n, dt=dt, shape="continuous", shape_gain=bound * 1.001))
+    assert info.value.field == "shape_gain and dt"
+    assert validate(RunConfig(segments=n, dt=dt, shape="continuous", shape_gain=bound * 0.999)).shape_gain > 0
+    assert validate(RunConfig(segments=n, dt=dt, shape="free", shape_gain=bound * 1.001)).shape == "free"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from bus_config.wire import codec
 from concord.faults.suite import fault_outcomes
@@ -96,3 +97,75 @@ def test_a_restart_is_back_in_the_loop_when_the_plant_says_so_not_detected() -> 
     lines = _run_lines({"fault_outcomes": [kill, leader, seg4], "faults": fired})
     assert any("restart:leader@5s at sim 5.00 s: back in the loop after 1870 ms" in line for line in lines), lines
     assert any("restart:seg4@9s at sim 9.00 s: not back in the loop by the end" in line for line in lines), lines
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+def test_a_detection_up_to_the_slack_after_the_fault_end_counts() -> None:
+    """The window is the fault's start to DETECTION_SLACK_NS after its end, both ends included: a stale
+    logged at the end plus the slack is the detection, one logged a nanosecond later is not."""
+    from concord.faults.suite import DETECTION_SLACK_NS, first_detection_ms
+
+    t0, spec = 10**9, "stop:seg3@1s+1sw"
+    end = t0 + 10**9
+    events = [(t0, _event("fault", 3, spec=spec)), (end, _event("fault_end", 3, spec=spec))]
+    assert first_detection_ms([*events, (end + DETECTION_SLACK_NS + 1, _event("stale", 3))]) is None
+    at_edge = first_detection_ms([*events, (end + DETECTION_SLACK_NS, _event("stale", 3))])
+    assert at_edge == (end + DETECTION_SLACK_NS - t0) / 1e6
+
+
+def test_a_tip_on_the_gamma_sphere_at_the_end_is_not_back_within_gamma() -> None:
+    """Within gamma is |E| < gamma (eq. 7-9, the leader's switching rule): a tip whose last error is gamma
+    itself never came back; one whose last error is a float below gamma came back at the tick after the last
+    one outside."""
+    origin = np.zeros((1, 3))
+    approach = np.linspace(0.5, 2 * GAMMA, 300)
+    fired = [{"spec": "kill:seg2@0s", "target": "seg2", "phase": "start", "sim_time": 0.0}]
+    events = [(0, _event("fault", 2, spec="kill:seg2@0s"))]
+    for last, back in ((GAMMA, None), (float(np.nextafter(GAMMA, 0.0)), 300 * DT)):
+        errors = np.r_[approach, last]
+        (out,) = fault_outcomes(events, fired, np.outer(errors, [1.0, 0.0, 0.0]), origin, GAMMA, DT)
+        assert out["reconverge_s"] == back, (last, out)
+
+
+def test_a_restart_whose_fault_event_is_not_on_file_claims_no_recovery() -> None:
+    """Without the restart's own ``fault`` event there is no time to count its recovery from: the outcome makes
+    no claim of one (not "never back in the loop")."""
+    fired = [{"spec": "restart:seg3@1s", "target": "seg3", "action": "restart", "phase": "start", "sim_time": 1.0}]
+    (out,) = fault_outcomes([], fired, _tips(np.full(201, 0.001)), TARGET[None], GAMMA, DT)
+    assert "recovery_ms" not in out and out["detection_ms"] is None
+
+
+def test_delay_decays_ratio_of_a_geometric_decay_is_rho_to_the_quarter() -> None:
+    """For |E_k| = rho^k (monotone) each quarter's largest error is its first: the ratio is rho^(n // 4)
+    exactly as the docstring's closed form says, for n a multiple of 4 and not."""
+    from concord.faults.suite import delay_decays
+
+    for n, rho in ((1000, 0.999), (1003, 0.998), (8, 0.5)):
+        ok, ratio = delay_decays(rho ** np.arange(n))
+        assert ratio == pytest.approx(rho ** (n // 4), rel=1e-12) and ok
+
+
+def test_delay_decays_needs_a_quarter_to_judge() -> None:
+    """Fewer than four errors have no last quarter: not converged, no ratio (no exception)."""
+    from concord.faults.suite import delay_decays
+
+    for errors in ([], [1.0], [1.0, 0.5, 0.25]):
+        ok, ratio = delay_decays(np.array(errors))
+        assert ok is False and np.isnan(ratio)
+
+
+def test_bisect_delay_needs_a_bracket_and_keeps_it_on_the_margin() -> None:
+    """On a made-up loop that converges below 0.2 s: a bracket whose upper end converges too is no bracket
+    (no runs beyond the two); one that holds it narrows to within precision of its lower end, around 0.2."""
+    from concord.faults.suite import bisect_delay
+
+    def run(delay: float, _tag: str) -> dict:
+        return {"wall_delay_s": delay, "converged": delay < 0.2}
+
+    runs, good, bad = bisect_delay(run, 0.05, 0.15, 0.05)
+    assert (good, bad, len(runs)) == (None, None, 2)
+    runs, good, bad = bisect_delay(run, 0.05, 0.30, 0.05)
+    assert good is not None and bad is not None
+    assert good < 0.2 <= bad and bad - good <= 0.05 * good

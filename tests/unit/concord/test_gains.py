@@ -139,3 +139,59 @@ def test_a_gain_bound_without_length_limits_is_refused(argv: list[str], asker: s
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"concord: error: {asker}:") and "length limits" in err[0], err
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+STRAIGHT = np.tile([0.0, 1.0, 0.0], (5, 1))  # five straight 1-cm chords along y
+LIMITS = (np.full(5, 0.5), np.full(5, 1.5))
+
+
+@pytest.mark.parametrize("target", [[-1.5, 3.0, 0.0], [-3.0, 2.0, 0.0], [2.5, -2.5, 0.0]])
+def test_the_bound_is_the_largest_gain_that_keeps_the_chords_in(target: list[float]) -> None:
+    """At the bound itself the closed form breaks no limit; one bisection tolerance above it (2 rel_tol) the
+    binding segment breaks the binding limit: the bound is the largest safe gain, not the first unsafe one."""
+    from concord.analysis.gains import envelope, gain_bound, violation
+
+    wps, rel_tol = np.array([target]), 1e-4
+    bound = gain_bound(STRAIGHT, wps, 0.01, LIMITS, k_max=100.0, duration=10.0, rel_tol=rel_tol)
+    assert bound.gain is not None and bound.binding["segment"] is not None
+    assert violation(envelope(STRAIGHT, wps, bound.gain, 0.01, 10.0), LIMITS) is None
+    above = violation(envelope(STRAIGHT, wps, bound.gain * (1 + 2 * rel_tol), 0.01, 10.0), LIMITS)
+    assert above is not None and above[:2] == (bound.binding["segment"], bound.binding["limit"])
+
+
+def test_a_chord_longer_than_its_limit_at_the_start_is_named_at_the_start() -> None:
+    from concord.analysis.gains import gain_bound
+
+    gp0 = STRAIGHT.copy()
+    gp0[2] = [0.0, 2.0, 0.0]  # segment 3 starts beyond L_max = 1.5
+    bound = gain_bound(gp0, np.array([[-1.5, 3.0, 0.0]]), 0.01, LIMITS, k_max=100.0, duration=10.0)
+    assert bound.gain is None
+    assert bound.binding == {"segment": 3, "limit": "max", "where": "at the start", "length": 2.0}
+
+
+def test_consensus_is_checked_at_the_last_waypoint_not_the_first() -> None:
+    """Eq. 33: every chord ends at p_d / N of the last waypoint; a first waypoint in reach does not hide a last
+    one nearer than N L_min."""
+    from concord.analysis.gains import gain_bound
+
+    wps = np.array([[-1.5, 3.0, 0.0], [1.0, 1.0, 0.0]])
+    bound = gain_bound(STRAIGHT, wps, 0.01, LIMITS, k_max=100.0, duration=10.0)
+    assert bound.gain is None and bound.binding["where"] == "at consensus (|p_d|/N)"
+    assert bound.binding["length"] == pytest.approx(math.sqrt(2.0) / 5, rel=4 * EPS)
+
+
+def test_the_last_waypoint_is_followed_only_for_what_is_left_of_the_run() -> None:
+    """One segment (L = 0): Gp(t) = w + (Gp(0) - w) e^{-K t} per waypoint.  From x = 1 to w1 = 2 (dwell
+    T1 = log(1 / gamma) / K, eq. 37, ending at 2 - gamma) then to w2 = 3 the chord only grows, so its longest
+    is at the run's end, D - T1 into the second leg: 3 - (1 + gamma) e^{-K (D - T1)}."""
+    from concord.analysis.gains import envelope
+
+    gain, gamma = 2.0, 0.01
+    t1 = math.log(1.0 / gamma) / gain
+    duration = t1 + 1.0
+    env = envelope(np.array([[1.0, 0.0, 0.0]]), np.array([[2.0, 0.0, 0.0], [3.0, 0.0, 0.0]]), gain, gamma, duration)
+    assert env.dwells[0] == pytest.approx(t1, rel=4 * EPS)
+    assert env.lo[0] == pytest.approx(1.0, rel=4 * EPS)
+    assert env.hi[0] == pytest.approx(3.0 - (1.0 + gamma) * math.exp(-gain * (duration - t1)), rel=1e-12)

@@ -13,8 +13,10 @@ does not, its arcs being no linear coordinates of the chords.)  The lockstep bus
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -208,3 +210,71 @@ def test_a_realtime_pcc_run_converges_and_resimulates(tmp_path: Path, realise_mo
     LoopbackRun(short, short.waypoints(), record=tmp_path / "run.mcap", latency=1e-3).run()
     rep = resim_check(tmp_path / "run.mcap")
     assert rep["mode"] == "realtime" and rep["mismatches"] == 0 and rep["commands_checked"] == 3 * 50
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+def _pcc_plant(segments: int = 3) -> Any:
+    """A PCC plant core of ``segments`` unit arcs, started, every agent and the leader up: round (0, 0) open."""
+    from plant.core import PlantSettings
+    from plant.pcc_core import make_plant
+
+    core = make_plant(PlantSettings(segments=segments, dt=0.01, duration=0.05, cmd_timeout=1.0, start_timeout=10.0,
+                                    plant="pcc"), log=logging.getLogger("test.pcc"))
+    core.start(0.0)
+    for i in range(1, segments + 1):
+        core.on_liveliness(KEYS.alive(i), True, 0.0)
+    core.on_liveliness(KEYS.leader_alive(), True, 0.0)
+    assert (core.tick, core.stage) == (0, 0)
+    return core
+
+
+def _pcc_cmd(core: Any, i: int, rates: tuple[float, float] | None) -> None:
+    pcc = None if rates is None else (*rates, 0.0, 0.0)
+    payload = codec.encode_cmd(core.tick, core.stage, i, [0.0] * 3, [0.0] * 3, pcc=pcc,
+                               with_term=i == core.end_named)
+    core.on_message(KEYS.cmd(i), payload, 0.0)
+
+
+def test_a_pcc_command_beyond_max_cmd_rate_or_without_its_rates_is_refused() -> None:
+    """Either rate beyond D.MAX_CMD_RATE is a ``range`` reject, a command of the paper's plant (no (L', a')) a
+    ``plant`` one; none of them counts for the round.  Rates up to the bound are taken, and the round's Euler
+    step moves each arc by dt times its rates (docs/design.md, "PCC plant")."""
+    from bus_config import defaults as D
+
+    core = _pcc_plant()
+    _pcc_cmd(core, 3, (2 * D.MAX_CMD_RATE, 0.0))
+    _pcc_cmd(core, 1, (0.0, -1.5 * D.MAX_CMD_RATE))
+    _pcc_cmd(core, 2, None)
+    assert core.rejects.by_reason == {"range": 2, "plant": 1} and core.tick == 0
+    rates = {1: (0.5, -0.25), 2: (-0.125, 0.75), 3: (0.0, -2.0)}
+    L0, a0 = core.arm.L.copy(), core.arm.a.copy()
+    for i, r in rates.items():
+        _pcc_cmd(core, i, r)
+    assert core.tick == 1  # every command of the round taken: an Euler step
+    np.testing.assert_array_equal(core.arm.L, L0 + 0.01 * np.array([rates[i][0] for i in (1, 2, 3)]))
+    np.testing.assert_array_equal(core.arm.a, a0 + 0.01 * np.array([rates[i][1] for i in (1, 2, 3)]))
+    stats = core.stats()
+    assert (stats["max_length_rate"], stats["max_bend_rate"]) == (0.5, 2.0)  # the largest |L'| and |a'|
+    edge = _pcc_plant(1)
+    _pcc_cmd(edge, 1, (D.MAX_CMD_RATE * 1e-6, -D.MAX_CMD_RATE))  # at the bound: no reject
+    assert edge.rejects.by_reason == {} and edge.tick == 1
+
+
+def test_a_stop_is_reported_once_per_excursion_and_counted_per_segment_tick() -> None:
+    """PccWatch.held: a stop the arm reaches is news once; held on, it is counted (stops_held, segment-ticks)
+    but not told again; after the segment left it, reaching it again is a new excursion."""
+    from types import SimpleNamespace
+
+    from plant.pcc_core import PccWatch
+    from plant.robot import Robot
+
+    watch = PccWatch(Robot((1.0, 1.0), ((0.5, 1.5), (0.5, 1.5))))
+    at_max, at_min = (1, "length_max", 1.6, 1.5), (2, "length_min", 0.4, 0.5)
+    news = [watch.held(SimpleNamespace(held=held), tick) for tick, held in
+            enumerate([[at_max], [at_max, at_min], [at_min], [], [at_max]], start=1)]
+    assert news == [[at_max], [at_min], [], [], [at_max]]
+    summary = watch.summary()
+    assert summary["stops_held"] == 1 + 2 + 1 + 0 + 1 and summary["limit_violations"] == 0
+    assert summary["first_stop"] == {"tick": 1, "segment": 1, "limit": "length_max", "asked": 1.6, "bound": 1.5}

@@ -248,3 +248,22 @@ def test_a_plant_with_every_slot_held_starts_at_once() -> None:
     bus.run(until=0.0)  # latency 0: the whole lockstep run settles at the instant it starts
     assert core.done and core.status == "ok" and "start_incomplete" not in events.kinds()
     assert core.t_start == 0.0 and len(core.tips) == core.ticks + 1
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+def test_the_plant_counts_a_tip_as_converged_strictly_inside_gamma() -> None:
+    """plant/goal.py: converged is |tip - final waypoint| < gamma, the leader's switching rule (eq. 7-9): a tip
+    on the gamma sphere is not, one just inside it is (3-4-5: the distance is exact)."""
+    from plant.goal import GoalWatch
+
+    goal = GoalWatch()
+    assert goal.converged([3.0, 4.0, 0.0]) is None  # nothing announced yet
+    event = codec.decode("event", codec.encode_event("waypoints", "leader", detail={
+        "waypoints": [[9.0, 9.0, 0.0], [0.0, 0.0, 0.0]], "gamma": 5.0, "gain": 1.0}))
+    assert goal.on_event(event) is True
+    assert goal.error([3.0, 4.0, 0.0]) == 5.0
+    assert goal.converged([3.0, 4.0, 0.0]) is False
+    assert goal.converged([3.0, 3.999, 0.0]) is True
+    assert goal.result([3.0, 4.0, 0.0]) == {"final_target": [0.0, 0.0, 0.0], "final_error": 5.0, "converged": False}

@@ -76,3 +76,17 @@ def test_no_core_keeps_an_object_per_tick_for_the_collector(mode: str, plant: st
     result = run.run()
     assert result["status"] == "ok" and result["ticks"] == 2500 and len(held) == 2
     assert held[1] == held[0], held  # the 1 000 ticks between left nothing behind in any core
+
+
+def test_two_logs_are_equal_when_their_tips_are() -> None:
+    """Equality is tip for tip, not by length: a log of other tips, or of one more, is another log."""
+    a, b, c = TipLog(), TipLog(), TipLog()
+    for tip in ([0.0, 1.0, 2.0], [3.0, 4.0, 5.0]):
+        a.append(tip)
+        b.append(tip)
+    c.append([0.0, 1.0, 2.0])
+    c.append([3.0, 4.0, 5.5])
+    assert a == b and a != c
+    assert a == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]] and a != [[0.0, 1.0, 2.0], [3.0, 4.0, 5.5]]
+    b.append([6.0, 7.0, 8.0])
+    assert a != b

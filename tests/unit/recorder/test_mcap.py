@@ -285,3 +285,60 @@ def test_not_an_mcap_file_is_named(tmp_path: Path) -> None:
         McapFile(junk)
     with pytest.raises(McapReadError, match="cannot read"):
         McapFile(tmp_path / "missing.mcap")
+
+
+# ---------------------------------------------------------------- found by a mutation campaign
+
+
+def _data_end(data: bytes) -> int:
+    """Where the data-end record of an MCAP file ends (the summary section follows it)."""
+    import struct
+
+    pos = len(MAGIC)
+    while True:
+        op, length = struct.unpack_from("<BQ", data, pos)
+        pos += 9 + length
+        if op == 0x0F:
+            return pos
+
+
+def test_a_file_cut_after_its_data_end_is_complete(euler_run: Recorded, tmp_path: Path) -> None:
+    """A writer killed while it wrote the summary section left every message: the data-end record is where a
+    complete data section ends, the rest (summary, footer) is no data."""
+    small = tmp_path / "small.mcap"
+    total = small_chunks(euler_run.path, small)
+    data = small.read_bytes()
+    end = _data_end(data)
+    assert end < len(data)  # a summary section follows
+    part = cut(small, tmp_path / "no_summary.mcap", end)
+    with McapFile(part) as mf:
+        assert sum(1 for _ in mf.messages()) == total
+        assert mf.complete and mf.truncated_bytes == 0 and mf.bad_chunks == 0
+
+
+def test_a_second_pass_counts_what_the_first_did(euler_run: Recorded) -> None:
+    with McapFile(euler_run.path) as mf:
+        first = sum(1 for _ in mf.messages())
+        seen = mf.seen
+        assert seen == first  # every message's channel is known: all of them yielded
+        assert sum(1 for _ in mf.messages(("tip",))) == T + 1
+        assert mf.seen == seen  # not the two passes added
+
+
+def test_a_chunk_whose_uncompressed_size_is_wrong_is_skipped(euler_run: Recorded, tmp_path: Path) -> None:
+    """The chunk's records and CRC are intact, its uncompressed-size field (after start and end time) one too
+    large: the chunk does not say what it holds, so it is counted damaged and reading goes on after it."""
+    import struct
+
+    small = tmp_path / "small.mcap"
+    small_chunks(euler_run.path, small)
+    data = bytearray(small.read_bytes())
+    bodies = chunk_bodies(bytes(data))
+    start, _end = bodies[len(bodies) // 2]
+    (usize,) = struct.unpack_from("<Q", data, start + 16)
+    struct.pack_into("<Q", data, start + 16, usize + 1)
+    bad = tmp_path / "usize.mcap"
+    bad.write_bytes(bytes(data))
+    with McapFile(bad) as mf:
+        list(mf.messages())
+        assert mf.complete and mf.bad_chunks == 1 and mf.chunks == len(bodies) - 1

@@ -89,3 +89,35 @@ def test_csv_errors_name_the_line_of_a_bad_point(tmp_path: Path, text: str, word
     file's other errors are."""
     message = _refused(tmp_path, "w.csv", text)
     assert message == words, message
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+def test_a_header_cell_may_begin_with_an_underscore(tmp_path: Path) -> None:
+    """``_x,_y`` is a header (a column name may begin with ``_``), refused as one, not as numbers."""
+    message = _refused(tmp_path, "w.csv", "_x,_y\n1,2\n")
+    assert "line 1: the header must be x,y or x,y,z" in message and "not a number" not in message, message
+
+
+def test_a_json_object_takes_only_its_waypoints_key(tmp_path: Path) -> None:
+    message = _refused(tmp_path, "w.json", '{"waypoints": [[0, 3]], "gamma": 0.1}')
+    assert message == "expected a list or an object with only a 'waypoints' key", message
+
+
+def test_a_json_boolean_is_no_coordinate(tmp_path: Path) -> None:
+    """JSON true is no number, though Python's bool is an int."""
+    assert "waypoint 2: coordinates must be numbers" in _refused(tmp_path, "w.json", "[[0, 3], [true, 2]]")
+
+
+def test_a_json_file_is_read_as_json_whatever_the_case_of_its_suffix(tmp_path: Path) -> None:
+    assert _load(tmp_path, "W.JSON", '{"waypoints": [[-1, 3, 0.5]]}') == [[-1.0, 3.0, 0.5]]
+
+
+def test_a_csv_of_max_waypoints_reads_and_one_more_is_refused(tmp_path: Path) -> None:
+    from bus_config.defaults import MAX_WAYPOINTS
+
+    rows = "".join(f"{k % 7 - 3},{k % 5 + 1}\n" for k in range(MAX_WAYPOINTS))
+    assert len(_load(tmp_path, "max.csv", rows)) == MAX_WAYPOINTS
+    message = _refused(tmp_path, "over.csv", rows + "1,2\n")
+    assert message == f"more than {MAX_WAYPOINTS} waypoints", message
