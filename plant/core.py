@@ -253,9 +253,6 @@ class PlantCore(CoreBase):
             self.live.add(i)
             self.alone_since = None
             self.silent.discard(i)
-            # back within the round it died in (a restart): this round's sense went to the process gone, so the
-            # round does not wait for it; it takes part from the next round
-            self.expected.discard(i)
             outs.append(self._event("join", i))
             if self.tips:  # after the start: a return (a restarted agent, or one that came late)
                 self.log.info("segment %d joined (liveliness token); it takes part from the next round", i)

@@ -932,20 +932,22 @@ def test_an_rk4_plants_tip_names_the_live_end_and_its_frame_after_a_death() -> N
     assert (tip.tick, tip.stage, tip.end_index) == (1, 0, 2) and list(tip.r_end) == R[1].reshape(9).tolist()
 
 
-def test_a_segment_restarted_within_the_round_it_died_in_is_not_waited_for() -> None:
-    """Its command in, its token gone and a new one up within one round (a restart): the round's sense went to
-    the process gone, so the round closes on the others' commands with no wait and no stale event, the segment
-    held still for it, and the next round senses it again ("a restarted agent takes part from the next round")."""
+def test_a_segment_back_within_the_round_it_died_in_is_held_still_by_the_timeout() -> None:
+    """Its command in, its token gone and a new one up within one round: the round waits for it as for any
+    segment it sensed (a new process has no sense of this round and sends nothing, a flickering one may answer,
+    and its neighbours, which hold it live again, wait for its state), so the round ends by the command timeout,
+    the segment held still with a stale event, and it takes part again once it answers a later round."""
     plant = running()
     p0, _ = state(plant.core)
     plant.cmd(3, 0.0)
     plant.live(K.alive(3), False, 0.01)
     plant.live(K.alive(3), True, 0.02)
-    plant.answer(0.03, (1,))
-    outs = plant.cmd(2, 0.04)
-    assert rounds(outs) == [(1, 0)] and not events(plant.outs, "stale")
-    assert plant.core.silent == set() and plant.core.tick_seconds == [pytest.approx(0.04)]
+    assert rounds(plant.answer(0.03, (1, 2))) == []  # still waiting for 3
+    outs = plant.poll_until(1.0)
+    assert rounds(outs) == [(1, 0)]
+    (stale,) = events(outs, "stale")
+    assert stale.segment == 3 and plant.core.silent == {3}
     p1, _ = state(plant.core)
-    assert np.array_equal(p1[2], p0[2]) and not np.array_equal(p1[:2], p0[:2])  # the restarted one held still
-    assert {s.index for s in decoded(outs, "sense")} == {1, 2, 3}
-    assert 3 in plant.core.expected  # and waited for from this round on
+    assert np.array_equal(p1[2], p0[2]) and not np.array_equal(p1[:2], p0[:2])
+    plant.answer(1.0, (3, 1, 2))  # the next round: 3 answers first (sensed alone), and is back from the round after
+    assert plant.core.silent == set() and events(plant.outs, "rejoin")
