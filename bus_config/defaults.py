@@ -216,9 +216,12 @@ VIEW_INTERVAL = 0.1  # s between the recorder's live Rerun batches
 RERUN_CLOSE_TIMEOUT = 10.0  # s a Rerun stream may take to deliver its last batch and close
 LAUNCH_STOP_GRACE = 10.0  # s concord up gives each process after SIGTERM before SIGKILL ...
 LAUNCH_RECORDER_GRACE = 60.0  # ... and the recorder, which finishes its MCAP
-#: s concord up waits for the router or the plant to listen, for the recorder to subscribe, or for it to say
-#: where it serves Rerun
+#: s concord up waits for the router or the plant to listen, for the recorder to subscribe, or (after the run)
+#: for it to say where it serves Rerun
 LAUNCH_WAIT = 30.0
+LAUNCH_URL_WAIT = 5.0  # s concord up waits for the served URL while the run goes on (the recorder is up already)
+LAUNCH_MATCH_WAIT = 5.0  # s concord up's config and fault events wait for the recorder's subscription to match
+THREAD_JOIN_WAIT = 5.0  # s a stop waits for its helper thread (the fault injector's, a delay's sender) to end
 CONFIG_LINK_WAIT = 10.0  # s concord up's config session waits for its link into the mesh
 CONFIG_SETTLE = 0.1  # s after that link opens, for the declarations sent as it opened
 #: s: a stop signal this soon after the first is the same stop (``timeout -s INT`` signals concord up, then its

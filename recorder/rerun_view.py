@@ -118,8 +118,6 @@ def open_stream(target: str, application_id: str = APP_ID, recording_id: str | N
     return rec
 
 
-
-
 class StreamNotClosedError(RuntimeError):
     """The stream's sink did not take its last data in time (a viewer or server that stopped reading)."""
 

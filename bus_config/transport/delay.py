@@ -20,6 +20,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from bus_config import defaults as D
 from bus_config.defaults import MAX_DELAY
 from bus_config.node.proc import wake, wake_pipe
 
@@ -107,7 +108,7 @@ class Delayer:
                 self._send(send, payload)
             self._cond.notify_all()
         if self._thread is not None and threading.current_thread() is not self._thread:
-            self._thread.join(timeout=5.0)
+            self._thread.join(timeout=D.THREAD_JOIN_WAIT)
 
 
 class Delayed:

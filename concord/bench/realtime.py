@@ -286,7 +286,7 @@ def format_run(r: dict) -> str:
 def _verdict(r: dict) -> str:
     """Whether the run was sustained (no miss, no stale round), or how it ended when it did not run out."""
     if r["status"] != "ok":
-        return f"the run ended {r['status']}"
+        return f"not sustained: the run ended early (status {r['status']})"
     return "sustained" if sustained(r) else "not sustained"
 
 

@@ -58,6 +58,7 @@ from concord.cli.outputs import (
     writable_dir,
     writable_file,
 )
+from concord.cli.sim_progress import SimProgress
 from concord.config import (
     SUITE_TIMEOUT,
     ConfigError,
@@ -563,10 +564,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
 
-def _sim_progress(cfg: RunConfig, waypoints: Any) -> Any:
+def _sim_progress(cfg: RunConfig, waypoints: Any) -> SimProgress | None:
     """``concord sim``'s progress lines on stderr for a long run (the PCC plant's simulation takes none)."""
-    from concord.cli.sim_progress import SimProgress
-
     return None if cfg.plant == "pcc" else SimProgress(cfg.ticks, cfg.dt, len(waypoints))
 
 

@@ -186,7 +186,7 @@ class Injector:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=D.THREAD_JOIN_WAIT)
 
     @property
     def unfired(self) -> list[dict]:

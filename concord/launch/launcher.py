@@ -340,7 +340,8 @@ class Launcher:
             time.sleep(0.02)
         self.announce_config()
         if self.opts.serving:  # to watch the run live, the URL is wanted now, not after the run
-            self._print_served("watch the run live in Rerun's web viewer at {url}", self.served_url(timeout=5.0))
+            url = self.served_url(timeout=D.LAUNCH_URL_WAIT)
+            self._print_served("watch the run live in Rerun's web viewer at {url}", url)
         return rec
 
     def _print_served(self, line: str, url: str | None) -> None:
@@ -374,7 +375,7 @@ class Launcher:
                 while len(bus.session.info.peers_zid()) < 2 and time.monotonic() < deadline:
                     time.sleep(0.01)
                 time.sleep(D.CONFIG_SETTLE)  # the declarations sent as the link opened
-            pub.wait_matching(5.0)
+            pub.wait_matching(D.LAUNCH_MATCH_WAIT)
             pub(codec.encode_event("config", "launcher", detail=detail))
 
     def request_respawn(self, name: str) -> threading.Event:
@@ -419,7 +420,7 @@ class Launcher:
 
         bus.subscribe(bus.keys.tip(), on_tip)
         if self.opts.recording:  # the recorder is up (start_recorder waited): let it see the first fault
-            self.pub_event.wait_matching(5.0)
+            self.pub_event.wait_matching(D.LAUNCH_MATCH_WAIT)
         injector.start()
 
     def log_event(self, kind: str, segment: int, detail: dict) -> None:
@@ -730,7 +731,8 @@ class Launcher:
                 print(f"concord: warning: the live Rerun stream ({self.opts.rerun}) failed: {rs['rerun_error']}"
                       f"{kept}", file=sys.stderr)
         elif self.opts.serving and self.children.get("recorder") and self.children["recorder"].popen.poll() is None:
-            extra["recorder"] = {"serving": self.served_url(timeout=5.0)}  # still serving: its figures come at its end
+            # still serving: its figures come at its end
+            extra["recorder"] = {"serving": self.served_url(timeout=D.LAUNCH_URL_WAIT)}
         elif "recorder" in self.children and not self._faulted("recorder"):  # (a fault's: its note, below)
             code = self.children["recorder"].popen.returncode
             print(f"concord: warning: the recorder ended without its closing counts ({exit_text(code)}); the "

@@ -100,6 +100,9 @@ def test_serve_gives_a_page_and_a_stream_until_ctrl_c(tmp_path: Path, rerun_env:
         up.proc.send_signal(signal.SIGINT)  # Ctrl-C: the serving ends, the recorder finishes its MCAP
         assert up.wait(timeout=120) == 0, up.stderr[-2000:]
         assert "serving the run in Rerun's web viewer at" in up.stdout
+        # the URL came as the run started too, before the summary (a viewer can watch it live)
+        live = up.stdout.find("watch the run live in Rerun's web viewer at http://")
+        assert 0 <= live < up.stdout.index("waypoints reached"), up.stdout[:2000]
         assert not pid_alive(recorder)
     from concord.analysis.resim import resim_check
 

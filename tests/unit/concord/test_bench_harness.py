@@ -577,6 +577,22 @@ def test_a_run_line_says_how_late_its_worst_miss_was_and_why_its_misses_came() -
     assert "4 deadline misses (the worst 2.26 ms late)," in format_run(bare)  # the bare loop's plant tells none
 
 
+def test_a_run_line_says_whether_the_run_was_sustained() -> None:
+    """Sustained: it ran out with no deadline miss and no stale round (concord/bench/realtime.py ``sustained``)."""
+    from concord.bench.realtime import format_run
+
+    run = {"segments": 5, "rate_hz": 500.0, "duration_s": 60.0, "status": "ok", "achieved_rate_hz": 500.0,
+           "deadline_misses": 0, "stale_rounds": 0, "sense_to_cmd_p50_ms": 1.0, "sense_to_cmd_p99_ms": 2.0,
+           "rt_priority": 10, "worst_miss_ms": None, "misses_noted": 0, "misses_in_gc": 0, "misses_in_wake": 0,
+           "misses_in_work": 0}
+    assert format_run(run).endswith("ms; sustained")
+    missed = {**run, "deadline_misses": 1, "worst_miss_ms": 1.5, "misses_noted": 1, "misses_in_wake": 1}
+    assert format_run(missed).endswith("ms; not sustained")
+    assert format_run({**run, "stale_rounds": 2}).endswith("ms; not sustained")
+    assert format_run({**run, "status": "agents_gone"}).endswith("not sustained: the run ended early (status "
+                                                                 "agents_gone)")
+
+
 def test_the_record_table_says_which_trials_kept_up_and_by_what_rule() -> None:
     """A trial that lost nothing but fell behind is not sustained: its row says so, and the last line names the
     rule, so that "lost 0" beside "0 messages/s sustained" reads as what it is."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import time
 import types
 from pathlib import Path
 
@@ -26,7 +27,8 @@ class FakeClock:
 @pytest.fixture
 def clocked(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> tuple[Launcher, FakeClock]:
     clock = FakeClock()
-    monkeypatch.setattr(launch_mod, "time", types.SimpleNamespace(monotonic=clock.monotonic))
+    real = {name: getattr(time, name) for name in dir(time) if not name.startswith("_")}
+    monkeypatch.setattr(launch_mod, "time", types.SimpleNamespace(**{**real, "monotonic": clock.monotonic}))
     return Launcher(RunConfig(), np.zeros((1, 3)), Launch(run_dir=tmp_path / "run")), clock
 
 
