@@ -278,3 +278,60 @@ def test_a_stop_is_reported_once_per_excursion_and_counted_per_segment_tick() ->
     summary = watch.summary()
     assert summary["stops_held"] == 1 + 2 + 1 + 0 + 1 and summary["limit_violations"] == 0
     assert summary["first_stop"] == {"tick": 1, "segment": 1, "limit": "length_max", "asked": 1.6, "bound": 1.5}
+
+
+def test_a_pcc_plant_without_its_leader_holds_every_arc_exactly_still() -> None:
+    """No leader in the loop, no goal: the agents' commands still close the rounds, but the arm does not move
+    (docs/design.md, "PCC plant"); with the leader the same commands moved it."""
+    core = _pcc_plant()
+    rates = {1: (0.5, -0.25), 2: (-0.125, 0.75), 3: (0.25, 1.0)}
+    L0, a0 = core.arm.L.copy(), core.arm.a.copy()
+    for i, r in rates.items():
+        _pcc_cmd(core, i, r)
+    assert core.tick == 1 and not np.array_equal(core.arm.L, L0) and not np.array_equal(core.arm.a, a0)
+    core.on_liveliness(KEYS.leader_alive(), False, 0.0)
+    L1, a1 = core.arm.L.copy(), core.arm.a.copy()
+    for tick in (2, 3):
+        for i, r in rates.items():
+            _pcc_cmd(core, i, r)
+        assert core.tick == tick  # the round closed on its commands ...
+        np.testing.assert_array_equal(core.arm.L, L1)  # ... and held the arcs
+        np.testing.assert_array_equal(core.arm.a, a1)
+
+
+def test_a_realtime_pcc_plant_drops_a_command_older_than_the_staleness_limit() -> None:
+    """Realtime at 100 Hz, stale 0.03 s: a command is held while fresh (each period an Euler step of its rates)
+    and counts as zero once older than the limit, before the staleness marking starts (2 * stale in)."""
+    from plant.core import PlantSettings
+    from plant.pcc_core import make_plant
+
+    core = make_plant(PlantSettings(segments=2, duration=0.2, mode="realtime", rate=100.0, stale=0.03,
+                                    plant="pcc"), log=logging.getLogger("test.pcc"))
+    core.start(0.0)
+    for key in (KEYS.alive(1), KEYS.alive(2), KEYS.leader_alive()):
+        core.on_liveliness(key, True, 0.0)
+    assert core.stale == 0.03 and core.dt == 0.01
+    L, a = core.arm.L.copy(), core.arm.a.copy()
+    core.on_message(KEYS.cmd(1), codec.encode_cmd(0, 0, 1, [0.0] * 3, [0.0] * 3, pcc=(0.5, -0.25, 0.0, 0.0)), 0.005)
+    for _ in range(3):  # at 0.01, 0.02, 0.03 it is 0.005, 0.015, 0.025 s old: fresh, held
+        core.on_timer(core.timer)
+        L[0] += 0.01 * 0.5
+        a[0] += 0.01 * -0.25
+    np.testing.assert_array_equal(core.arm.L, L)
+    np.testing.assert_array_equal(core.arm.a, a)
+    core.on_timer(core.timer)  # 0.035 s old: stale, zero
+    assert core.tick == 4 and core.silent == set()  # not marked silent yet: the filter alone holds it
+    np.testing.assert_array_equal(core.arm.L, L)
+    np.testing.assert_array_equal(core.arm.a, a)
+
+
+def test_the_pcc_watch_takes_the_size_of_a_negative_bend() -> None:
+    """PccWatch's max_bend is the largest |a_i|: a bend of -0.8 beside +0.2 is 0.8, exactly."""
+    from plant import pcc
+    from plant.pcc_core import PccWatch
+    from plant.robot import Robot
+
+    watch = PccWatch(Robot((1.0, 1.0)))
+    arm = pcc.Arm(np.array([1.0, 1.0]), np.array([0.2, -0.8]))
+    watch.observe(arm, arm.chords(), arm.frame_angles())
+    assert watch.summary()["max_bend"] == 0.8

@@ -281,3 +281,54 @@ def test_a_run_count_beyond_the_limit_is_refused_before_a_robot_is_built() -> No
     with pytest.raises(ValueError, match="--segments 1000000000: must be between 1 and 100000"):
         from_mapping({"length": 1.0}, 10**9, "robot r.toml:", "--segments 1000000000")
     assert from_mapping({"length": 2.0}, 3).lengths == (2.0, 2.0, 2.0)
+
+
+# ---------------------------------------------------------------- found by a mutation campaign (plant/robot.py)
+
+
+PAIR = [0.5, 1.5]
+BAD_TABLES = [
+    ({"segments": 5, "length_limits": [-0.5, 1.5]}, "length_limits[0]: needs 0 <= L_min < L_max"),
+    ({"segments": 2, "length_limits": [0.5, 1.5, 2.0]}, "length_limits: expected [L_min, L_max] or one such pair"),
+    ({"segments": 2, "length_limits": [PAIR, [0.5, 1.5, 2.0]]}, "length_limits: expected [L_min, L_max] or one such"),
+    ({"segments": 3, "length_limits": [PAIR, PAIR]}, "length_limits: expected [L_min, L_max] or one such pair per"),
+    ({"segments": 3, "length_limits": [PAIR] * 4}, "length_limits: expected [L_min, L_max] or one such pair per"),
+    ({"lengths": [1.0, 1.0, 1.0], "length_limits": [PAIR, PAIR, [1.5, 0.5]]}, "length_limits[2]: needs 0 <= L_min"),
+    ({"lengths": [1.0, 1.0, 2.0], "length_limits": [PAIR, PAIR, PAIR]}, "length_limits[2]: the start length 2 lies"),
+    ({"segments": 5, "bend_limit": 2 * math.pi}, "bend_limit: must lie in (0, 2 pi) rad, got 6.28319"),
+    ({"segments": 5, "length": True}, "length: expected a finite number, got True"),
+    ({"segments": 5, "bend_limit": True}, "bend_limit: expected a finite number, got True"),
+    ({"segments": 5, "length_limits": [False, 1.5]}, "length_limits: expected a finite number, got False"),
+    ({"segments": 5, "base": "floating"}, "base: must be clamped or free, got 'floating'"),
+    ({"segments": 5, "name": 3}, "name: expected a string"),
+    ({"lengths": []}, "lengths: expected a list of numbers"),
+    ({"segments": 2, "length_limits": [10**400, 1.5]}, "length_limits: expected a finite number, got 1000"),
+]
+
+
+@pytest.mark.parametrize(("data", "words"), BAD_TABLES, ids=[w.split(":")[0] + f"-{k}" for k, (_d, w) in
+                                                              enumerate(BAD_TABLES)])
+def test_a_bad_table_is_one_line_naming_the_field_and_index(data: dict, words: str) -> None:
+    """docs/design.md, "Robot description": ``0 <= L_min < L_max``, one pair or one per segment, each start
+    length inside its own pair, ``bend_limit`` in the open ``(0, 2 pi)``, ``base`` clamped or free, a string
+    ``name``, at least one length; a bool is no number (TOML's ``true`` is not 1), nor an integer too large for
+    a float (a JSON description's)."""
+    with pytest.raises(ValueError) as info:
+        from_mapping(data, None, "robot r.toml:")
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(f"robot r.toml: {words}"), message
+
+
+def test_the_limits_just_inside_the_documented_bounds_are_taken() -> None:
+    """The other side of the bounds above: L_min = 0, start lengths on their limits (inside is closed), the
+    largest bend below 2 pi, a free base, and exactly MAX_SEGMENTS lengths (one more is refused); a per-segment
+    pair list is kept in segment order."""
+    from bus_config.defaults import MAX_SEGMENTS
+
+    below = math.nextafter(2 * math.pi, 0.0)
+    robot = from_mapping({"lengths": [1.5, 1.0], "length_limits": [[0.0, 1.5], [1.0, 3.0]], "bend_limit": below,
+                          "base": "free", "name": "r"})
+    assert robot == Robot((1.5, 1.0), ((0.0, 1.5), (1.0, 3.0)), below, False, "r")
+    assert from_mapping({"lengths": [1.0] * MAX_SEGMENTS}).segments == MAX_SEGMENTS
+    with pytest.raises(ValueError, match=f"lengths: {MAX_SEGMENTS + 1} lengths, more than {MAX_SEGMENTS} segments"):
+        from_mapping({"lengths": [1.0] * (MAX_SEGMENTS + 1)})
