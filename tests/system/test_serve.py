@@ -11,10 +11,12 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 import warnings
 from pathlib import Path
+from typing import Any
 from urllib.parse import unquote
 
 from proc_helpers import Up, pid_alive, read_pids
@@ -61,9 +63,25 @@ def _every_round(rows: dict[str, int] | None, rounds: int) -> bool:
     return rows is not None and all(rows.get(e, 0) >= n for e, n in _per_round(rounds).items())
 
 
+def _read_lines(stream: Any, needle: str) -> tuple[list[str], threading.Event]:
+    """Every line of ``stream``, read on a thread as it comes, and an event set once a line holds ``needle``."""
+    lines: list[str] = []
+    seen = threading.Event()
+
+    def read() -> None:
+        for line in stream:
+            lines.append(line)
+            if needle in line:
+                seen.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    return lines, seen
+
+
 def test_serve_gives_a_page_and_a_stream_until_ctrl_c(tmp_path: Path, rerun_env: dict[str, str]) -> None:
     run_dir = tmp_path / "run"
     with Up(["--duration", "3", "--gain", "4", "--rerun", "serve"], run_dir) as up:  # converges: exit 0
+        lines, serving = _read_lines(up.proc.stdout, "serving the run in Rerun's web viewer at")
         url_file = run_dir / "rerun.url"
         deadline = time.monotonic() + 120
         while not (url_file.exists() and url_file.read_text().strip()) and time.monotonic() < deadline:
@@ -97,12 +115,16 @@ def test_serve_gives_a_page_and_a_stream_until_ctrl_c(tmp_path: Path, rerun_env:
         assert rows is not None and {e: rows.get(e) for e in _per_round(rounds)} == _per_round(rounds), (rounds, rows)
         assert "/events" in rows, rows
         assert up.proc.poll() is None and pid_alive(recorder)  # and it goes on serving after that read
-        up.proc.send_signal(signal.SIGINT)  # Ctrl-C: the serving ends, the recorder finishes its MCAP
-        assert up.wait(timeout=120) == 0, up.stderr[-2000:]
-        assert "serving the run in Rerun's web viewer at" in up.stdout
+        # Ctrl-C once the launcher says it serves until one: the serving ends, the recorder finishes its MCAP (a
+        # Ctrl-C before that line, while the launcher still closes the run, is the run's and exits 130)
+        assert serving.wait(timeout=120), "".join(lines)[-2000:]
+        up.proc.send_signal(signal.SIGINT)
+        code = up.proc.wait(timeout=120)
+        assert code == 0, (up.proc.stderr.read() if up.proc.stderr else "")[-2000:]
+        out = "".join(lines)
         # the URL came as the run started too, before the summary (a viewer can watch it live)
-        live = up.stdout.find("watch the run live in Rerun's web viewer at http://")
-        assert 0 <= live < up.stdout.index("waypoints reached"), up.stdout[:2000]
+        live = out.find("watch the run live in Rerun's web viewer at http://")
+        assert 0 <= live < out.index("waypoints reached"), out[:2000]
         assert not pid_alive(recorder)
     from concord.analysis.resim import resim_check
 
