@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fake_clock import FakeClock
 
 from bus_config import defaults as D
 from concord.config import RunConfig
@@ -16,17 +17,9 @@ from concord.launch import launcher as launch_mod
 from concord.launch.launcher import Launch, Launcher
 
 
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def monotonic(self) -> float:
-        return self.now
-
-
 @pytest.fixture
 def clocked(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> tuple[Launcher, FakeClock]:
-    clock = FakeClock()
+    clock = FakeClock(100.0)
     real = {name: getattr(time, name) for name in dir(time) if not name.startswith("_")}
     monkeypatch.setattr(launch_mod, "time", types.SimpleNamespace(**{**real, "monotonic": clock.monotonic}))
     return Launcher(RunConfig(), np.zeros((1, 3)), Launch(run_dir=tmp_path / "run")), clock

@@ -70,6 +70,17 @@ def realtime(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
     return Recorded(path, cfg, cfg.waypoints(), run.run(), {})
 
 
+def _logged(path: Path, recs: list[tuple[str, bytes]],
+            keep: Callable[[str, bytes], bool] = lambda _key, _payload: True) -> Path:
+    """An MCAP of the bus messages ``recs`` (key, payload) that ``keep`` keeps, the n-th logged at n + 1 ns."""
+    log = McapLog(path)
+    for n, (key, payload) in enumerate(recs):
+        if keep(key, payload):
+            log.write_topic(key, payload, log_time=n + 1)
+    log.close()
+    return path
+
+
 def _cli(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, list[str], str]:
     code = main(["resim", *argv])
     out = capsys.readouterr()
@@ -477,20 +488,13 @@ def test_realtime_command_from_newer_neighbour_states_checks_out(tmp_path: Path)
         recs.append((KEYS.state(1), codec.encode_state(t, 0, 1, prev_p if t == 27 else [1.0, 0.0, 0.1 * t], rel)))
         recs.append((KEYS.state(3), codec.encode_state(t, 0, 3, next_p if t == 18 else [0.7, 0.0, 0.1 * t], rel)))
     recs.append((KEYS.cmd(2), codec.encode_cmd(10, 0, 2, v, w)))
-    path = tmp_path / "behind.mcap"
-    log = McapLog(path)
-    for n, (key, payload) in enumerate(recs):
-        log.write_topic(key, payload, log_time=n + 1)
-    log.close()
+    path = _logged(tmp_path / "behind.mcap", recs)
     rep = Resim(path).run()
     assert rep["mode"] == "realtime" and rep["agents"][0]["index"] == 2
     assert (rep["commands_checked"], rep["mismatches"]) == (1, 0), rep
     # and with the one state it came from gone, no choice explains it
-    log = McapLog(path)
-    for n, (key, payload) in enumerate(recs):
-        if not (key == KEYS.state(1) and codec.decode("state", payload).tick == 27):
-            log.write_topic(key, payload, log_time=n + 1)
-    log.close()
+    _logged(path, recs, keep=lambda key, payload: not (key == KEYS.state(1)
+                                                      and codec.decode("state", payload).tick == 27))
     assert Resim(path).run()["mismatches"] == 1
 
 
@@ -777,11 +781,6 @@ def test_a_realtime_command_from_an_upstream_state_and_the_relay_of_the_round_be
     recs = [(KEYS.event(), codec.encode_event("config", "launcher", detail={"plant": "pcc", "realise": "exact"})),
             (KEYS.event(), codec.encode_event("start", "plant", detail={"mode": "realtime"})),
             *heard, (KEYS.cmd(2), cmd), (KEYS.state(1), relayed1[10])]
-    path = tmp_path / "relay.mcap"
-    log = McapLog(path)
-    for n, (key, payload) in enumerate(recs):
-        log.write_topic(key, payload, log_time=n + 1)
-    log.close()
-    rep = Resim(path).run()
+    rep = Resim(_logged(tmp_path / "relay.mcap", recs)).run()
     assert rep["mode"] == "realtime" and rep["defaulted"] == [] and rep["agents"][0]["index"] == 2
     assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (1, 0, 0), rep

@@ -5,23 +5,16 @@ from __future__ import annotations
 import io
 
 import numpy as np
+from fake_clock import FakeClock
 
 from concord.cli.sim_progress import LOOK_EVERY, SimProgress
 from tip_leader.law import Switcher
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
 def test_a_line_every_period_and_none_before_the_first() -> None:
     """A line only once ``every`` s have passed since the start (a short run prints none), then once per period,
     at a tick the clock is looked at; the error is |tip - active waypoint| (a 3-4-5 triangle: 5 cm)."""
-    clock, out = Clock(), io.StringIO()
+    clock, out = FakeClock(), io.StringIO()
     switcher = Switcher(np.array([[0.0, 0.0, 0.0], [3.0, 4.0, 0.0]]), 0.01)
     switcher.active = switcher.reached = 1
     progress = SimProgress(1000, 0.01, 2, every=5.0, clock=clock, out=out)
