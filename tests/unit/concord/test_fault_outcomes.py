@@ -4,6 +4,7 @@ gamma (concord.faults.suite.fault_outcomes), on made-up events and a tip path wh
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -169,3 +170,69 @@ def test_bisect_delay_needs_a_bracket_and_keeps_it_on_the_margin() -> None:
     runs, good, bad = bisect_delay(run, 0.05, 0.30, 0.05)
     assert good is not None and bad is not None
     assert good < 0.2 <= bad and bad - good <= 0.05 * good
+
+
+# ---------------------------------------------------------------- a row of the suite's table, from a real recording
+
+
+def test_lost_ticks_counts_the_tip_samples_missing_from_the_recording(tmp_path: Path) -> None:
+    """A run of T ticks has T + 1 tips (tick 0 is the start): recorded whole, none is lost; with three ticks'
+    tips dropped from the file, three are; a tick's tip recorded twice is one tick, and a look-ahead stage's
+    tip (stage > 0) is no tick's sample."""
+    from recordings import rewrite
+
+    from concord.config import make_config
+    from concord.faults.suite import analyse
+    from concord.sim.loopback import LoopbackRun
+
+    cfg = make_config(None, {"segments": 3, "duration": 0.2, "mode": "lockstep", "integrator": "rk4"})
+    path = tmp_path / "run.mcap"
+    run = LoopbackRun(cfg, cfg.waypoints(), record=path)
+    result = run.run()
+    summary = run.summary(result, str(path))
+    tips = np.array(result["tips"], dtype=float)
+    assert summary["ticks"] == len(tips) - 1 == round(cfg.duration / cfg.dt)
+
+    def row(mcap: Path) -> dict:
+        return analyse(cfg, summary, mcap, tips, cfg.waypoints())
+
+    assert row(path)["lost_ticks"] == 0
+
+    def tick(topic: str, data: bytes) -> tuple[int, int] | None:
+        if not topic.endswith("/tip"):
+            return None
+        msg = codec.decode("tip", data)
+        return msg.tick, msg.stage
+
+    gone = {3, 7, 11}
+    dropped = tmp_path / "dropped.mcap"
+    n = rewrite(path, dropped, lambda topic, data: None if (tick(topic, data) or (-1, -1))[0] in gone else data)
+    assert n >= len(gone)
+    assert row(dropped)["lost_ticks"] == len(gone)
+
+    stages = tmp_path / "stages.mcap"  # only the look-ahead stages' tips kept: every tick's sample is lost
+    rewrite(path, stages, lambda topic, data: None if (tick(topic, data) or (-1, 1))[1] == 0 else data)
+    assert row(stages)["lost_ticks"] == summary["ticks"] + 1
+
+
+def test_delay_decays_at_its_boundaries() -> None:
+    """Each inequality of the rule at equality: a ratio of exactly DECAY is no decay; a late error equal to the
+    start's has not decayed; a last error of exactly ROUNDOFF times the start's is round-off, converged."""
+    from concord.faults.suite import DECAY, ROUNDOFF, delay_decays
+
+    def quarters(first: float, third: float, fourth: float, last: float | None = None) -> np.ndarray:
+        e = np.concatenate([[first], np.full(3, first / 2), np.full(4, 0.0), np.full(4, third), np.full(4, fourth)])
+        if last is not None:
+            e[-1] = last
+        return e
+
+    assert delay_decays(quarters(2.0, 1.0, DECAY)) == (False, DECAY)
+    assert delay_decays(quarters(2.0, 1.0, np.nextafter(DECAY, 0.0)))[0] is True
+    ok, ratio = delay_decays(quarters(1.0, 2.0, 1.0))  # ratio 0.5, but the late error is the start's
+    assert (ok, ratio) == (False, 0.5)
+    assert delay_decays(quarters(1.0, 2.0, np.nextafter(1.0, 0.0)))[0] is True
+    flat = quarters(1.0, 1e-12, 1e-12, last=ROUNDOFF * 1.0)  # ratio 1: no decay, but at round-off
+    assert delay_decays(flat) == (True, 1.0)
+    assert delay_decays(quarters(1.0, 1e-12, 1e-12, last=np.nextafter(ROUNDOFF, 1.0)))[0] is False
+    ok, ratio = delay_decays(quarters(1.0, 0.0, 0.0, last=0.0))  # a third quarter of zeros: the ratio is 0
+    assert (ok, ratio) == (True, 0.0)
