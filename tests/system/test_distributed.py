@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import select
 import signal
 import subprocess
 import sys
@@ -389,13 +390,18 @@ def test_a_second_stop_signal_kills_what_is_still_closing(tmp_path: Path) -> Non
     stubborn = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('up', flush=True); " \
                "time.sleep(120)"
 
+    started: list[subprocess.Popen] = []  # killed by PID at the end, whatever fails first
+
     def start(name: str) -> Child:
         popen = subprocess.Popen([sys.executable, "-c", stubborn], stdout=subprocess.PIPE, text=True)
-        assert popen.stdout is not None and popen.stdout.readline() == "up\n"  # its SIGTERM is ignored now
+        started.append(popen)
+        assert popen.stdout is not None
+        ready, _, _ = select.select([popen.stdout], [], [], 60.0)  # a backstop: a child that never says "up"
+        assert ready and popen.stdout.readline() == "up\n"  # its SIGTERM is ignored now
         return Child(name, [], popen, tmp_path / f"{name}.log")
 
-    first, second = start("a"), start("b")
     try:
+        first, second = start("a"), start("b")
         launcher._on_signal(signal.SIGINT, None)
         assert launcher.interrupted == signal.SIGINT and not launcher.hurry
         t0 = time.monotonic()
@@ -407,9 +413,9 @@ def test_a_second_stop_signal_kills_what_is_still_closing(tmp_path: Path) -> Non
         launcher._stop({"b": second}, grace=600.0)
         assert time.monotonic() - t0 < 300 and second.killed_after_grace  # not its 600 s grace
     finally:
-        for c in (first, second):
-            c.popen.kill()
-            c.popen.wait()
+        for popen in started:
+            popen.kill()
+            popen.wait()
 
 
 def test_a_run_that_cannot_happen_ends_json_with_a_failed_line(tmp_path: Path) -> None:

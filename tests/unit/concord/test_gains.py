@@ -195,3 +195,40 @@ def test_the_last_waypoint_is_followed_only_for_what_is_left_of_the_run() -> Non
     assert env.dwells[0] == pytest.approx(t1, rel=4 * EPS)
     assert env.lo[0] == pytest.approx(1.0, rel=4 * EPS)
     assert env.hi[0] == pytest.approx(3.0 - (1.0 + gamma) * math.exp(-gain * (duration - t1)), rel=1e-12)
+
+
+def _expm(m: Array) -> Array:
+    """``e^m`` by scaling and squaring of its Taylor series (no SciPy here): accurate to round-off for any m,
+    defective ones included (K equal to a mode makes the chords' system one)."""
+    s = max(0, math.ceil(math.log2(max(np.abs(m).sum(axis=1).max(), 1e-300) / 0.25)))
+    a = m / 2.0**s
+    out, term = np.eye(len(m)), np.eye(len(m))
+    for k in range(1, 25):
+        term = term @ a / k
+        out = out + term
+    for _ in range(s):
+        out = out @ out
+    return out
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e-6, 1e-4, 1e-2], ids=["at", "1e-6", "1e-4", "1e-2"])
+def test_the_closed_form_is_the_linear_systems_exponential_near_and_at_a_mode(offset: float) -> None:
+    """``d(Gp)/dt = -(L (x) I) Gp - e_N K E``, ``dE/dt = -K E`` is linear: per coordinate ``[Gp; E]`` follows
+    ``e^{M t}``, ``M = [[-L, -K e_N], [0, -K]]``, which needs no eigenvectors and holds at K = lambda_m (where the
+    system is defective) as anywhere.  The closed form's ``phi`` takes its limit ``t e^{-K t}`` only where
+    ``|lambda - K|`` is round-off (1e-9); a relative offset of 1e-4 from the mode must already be the general
+    form.  Tolerance: ``phi``'s cancellation, ``eps / (|lambda - K| t)``, at the offsets here at most 1e-9."""
+    n = 5
+    lam = laplacian_modes(n)[0]
+    gain = float(lam[2]) * (1.0 + offset)
+    rng = np.random.default_rng(11)
+    gp0, e0 = rng.normal(size=(n, 3)), np.array([0.3, -0.2, 0.5])
+    t = np.array([0.5, 2.0, 5.0, 20.0])
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n] = -_path_laplacian(n)
+    m[n - 1, n] = -gain
+    m[n, n] = -gain
+    want = np.stack([np.stack([(_expm(m * tk) @ np.r_[gp0[:, c], e0[c]])[:n] for c in range(3)], axis=1)
+                     for tk in t])
+    got = chords(gp0, e0, gain, t)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * np.abs(want).max())

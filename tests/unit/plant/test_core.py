@@ -204,7 +204,20 @@ def test_a_run_that_ran_has_its_wall_time_and_its_extremes() -> None:
     assert plant.core.stats()["wall"] == pytest.approx(0.1 * k)  # from tick 0 to the end, not from the clock's 0
     stats = plant.core.stats()
     assert len(stats["length_range"]) == 3 and all(math.isfinite(x) for r in stats["length_range"] for x in r)
-    assert stats["max_bend"] is not None and stats["max_junction_angle"] is not None
+    # the extremes over every state of the run, tick 0 to the last, replayed here with the same Euler steps
+    from plant.kinematics import chord_to_arc, junction_angles
+
+    p, R = initial_state(3, D.SEGMENT_LENGTH, D.INIT_BEND)
+    v, w = rates({i: (V[i], W[i]) for i in (1, 2, 3)})
+    seen = [(p, R)]
+    for _ in range(k):
+        p, R = step("euler", p, R, 0.01, lambda *_: (v, w))
+        seen.append((p, R))
+    assert np.allclose(state(plant.core)[0], p, rtol=0, atol=1e-12)  # the plant went through these states
+    bend = max(float(np.abs(chord_to_arc(q)[1]).max()) for q, _ in seen)
+    junction = max(float(junction_angles(q, S).max()) for q, S in seen)
+    assert stats["max_bend"] == pytest.approx(bend, rel=1e-12) and stats["max_bend"] > D.INIT_BEND
+    assert stats["max_junction_angle"] == pytest.approx(junction, rel=1e-9) and junction > 0.0
 
 
 def test_a_plant_that_waits_for_the_recorder_starts_with_it() -> None:

@@ -216,3 +216,37 @@ def test_the_arm_takes_no_step_to_a_state_that_is_not_a_number() -> None:
     assert not arm.step(0.01, np.array([0.0, 0.0]), np.array([math.inf, 0.0]))
     np.testing.assert_array_equal(arm.L, before[0])
     np.testing.assert_array_equal(arm.a, before[1])
+
+
+def test_the_damping_rises_as_sqrt_1_minus_r_squared_across_its_whole_band() -> None:
+    """docs/design.md, "PCC plant": ``mu = 0`` while J_f's smallest singular value s is at least SIGMA_DAMP, rising
+    to MAX_DAMPING as s falls to 0, as ``MAX_DAMPING sqrt(1 - r^2)``, ``r = s / SIGMA_DAMP`` (realise.damping).
+    Checked across the band (r from about 0.1 to 0.95, not only near r = 0 where any curve with the right end
+    value passes), in the agent's solve and in the batch simulation's (concord.sim.pcc.solver), which must agree
+    bit for bit; s from numpy's SVD, mu to the closed form's conditioning in r."""
+    from concord.sim.pcc import solver
+
+    bends = np.linspace(5.45, 6.2, 16)
+    seen = []
+    for bend in bends:
+        j = realise.chord_jacobian(1.0, float(bend))
+        s = np.linalg.svd(np.array(j).reshape(2, 2), compute_uv=False)[-1]
+        r = s / D.SIGMA_DAMP
+        assert 0.0 < r < 1.0
+        want = D.MAX_DAMPING * math.sqrt(1.0 - r * r)
+        x0, x1, mu = realise.solve_damped(j, 1.0, -0.5)
+        # s from the 2x2 closed form loses ~eps / r^2 relative; mu's sensitivity to r is r^2 / (1 - r^2)
+        assert mu == pytest.approx(want, rel=1e-9 * (1.0 + 1.0 / (1.0 - r * r))), (bend, r)
+        m = np.array(j).reshape(2, 2)
+        expected = m.T @ np.linalg.solve(m @ m.T + mu * mu * np.eye(2), [1.0, -0.5])
+        np.testing.assert_allclose([x0, x1], expected, rtol=1e-9)
+        seen.append(r)
+    assert min(seen) < 0.15 and max(seen) > 0.75  # the band was crossed
+    batch = solver(np.ones(len(bends)), bends)
+    np.testing.assert_array_equal(batch.mu, [realise.solve_damped(realise.chord_jacobian(1.0, float(b)), 1.0, 0.0)[2]
+                                             for b in bends])
+    # continuous at the band's edge: just inside it the damping is tiny, never a jump to MAX_DAMPING
+    edge = next(b for b in np.linspace(5.0, 5.6, 6001)
+                if np.linalg.svd(np.array(realise.chord_jacobian(1.0, float(b))).reshape(2, 2),
+                                 compute_uv=False)[-1] < D.SIGMA_DAMP)
+    assert 0.0 < realise.solve_damped(realise.chord_jacobian(1.0, float(edge)), 1.0, 0.0)[2] < 0.05 * D.MAX_DAMPING

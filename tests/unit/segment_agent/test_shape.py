@@ -50,7 +50,7 @@ def _mismatches(p: Array, R: Array, clamped: bool) -> Array:
 # ---------------------------------------------------------------- rotation_log
 
 
-ANGLES = [0.0, 1e-300, 1e-12, 1e-8, 1e-4, 0.1, 1.0, 2.5, math.pi - 1e-3, math.pi - 1e-6 * 1.5, math.pi - 1e-7,
+ANGLES = [0.0, 1e-300, 1e-12, 1e-8, 5e-6, 1e-4, 0.1, 1.0, 2.5, math.pi - 1e-3, math.pi - 1e-6 * 1.5, math.pi - 1e-7,
           math.pi - 1e-10, math.pi]
 
 
@@ -58,7 +58,8 @@ ANGLES = [0.0, 1e-300, 1e-12, 1e-8, 1e-4, 0.1, 1.0, 2.5, math.pi - 1e-3, math.pi
 def test_rotation_log_inverts_the_exponential(theta: float) -> None:
     """``log(exp(theta a)) = theta a``. The matrix holds each entry to an ulp; near a half-turn its skew part,
     ``2 sin(theta) a``, is small, so the vector is known to ``eps theta / sin(theta)`` there (the branch that
-    takes the axis from the symmetric part, sin(theta) < 1e-6, is as good as an ulp)."""
+    takes the axis from the symmetric part, sin(theta) < 1e-6, is as good as an ulp). Small vectors are held to ulps
+    of themselves, not of 1: the series branch (theta below 1e-12) must not be taken where its error shows."""
     rng = np.random.default_rng(SEED)
     s = math.sin(theta)
     cond = 1.0 if theta < 1.0 else (theta / s if s >= 1e-6 else 1.0)
@@ -70,7 +71,7 @@ def test_rotation_log_inverts_the_exponential(theta: float) -> None:
         err = np.abs(got - w).max()
         if math.pi - theta < 1e-6:  # a half-turn's axis has no sign: -pi a is the same rotation
             err = min(err, np.abs(got + w).max())
-        assert err <= 16 * EPS * max(theta, 1.0) * cond, (theta, got, w)
+        assert err <= 16 * EPS * theta * cond, (theta, got, w)  # relative: a small vector to ulps of itself
         assert np.linalg.norm(got) <= math.pi * (1 + 2 * EPS)
 
 
