@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -45,9 +46,27 @@ def last_json(stdout: str) -> dict:
     return json.loads(stdout.strip().splitlines()[-1])
 
 
+def run_dirs_of(args: list[str]) -> list[Path]:
+    """The run directories a command line names: ``--run-dir DIR``, or each run under ``--run-root DIR``."""
+    dirs: list[Path] = []
+    for flag, value in itertools.pairwise(args):
+        if flag == "--run-dir":
+            dirs.append(Path(value))
+        elif flag == "--run-root" and Path(value).is_dir():
+            dirs.extend(d for d in Path(value).iterdir() if d.is_dir())
+    return dirs
+
+
 def run_cli(args: list[str], timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([*CONCORD, *args], capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, **(env or {})})
+    """``concord ARGS`` to its end.  If it does not end (its timeout, an interrupt), it is killed and so is every
+    process its runs listed in pids.json, by PID; a run that ended has reaped its own."""
+    try:
+        return subprocess.run([*CONCORD, *args], capture_output=True, text=True, timeout=timeout,
+                              env={**os.environ, **(env or {})})
+    except BaseException:
+        for run_dir in run_dirs_of(args):
+            kill_all(read_pids(run_dir))
+        raise
 
 
 class Up:

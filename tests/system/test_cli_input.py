@@ -104,12 +104,14 @@ def test_a_plant_nobody_joins_runs_nothing_and_says_why(tmp_path: Path) -> None:
 def test_a_plant_that_starts_without_some_agents_says_which(procs, tmp_path: Path) -> None:
     """Agent 1 of 2 and no leader: the plant starts after --start-timeout with segment 2 held still, and its
     result names what was missing (``concord up`` printed ``ok`` and nothing about it).  The timeout leaves
-    agent 1 room to start on a loaded machine."""
+    agent 1 room to join on a loaded machine: it starts first, and keeps trying the plant's endpoint until the
+    plant listens, so the start timeout is not a race with a Python start."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     result = tmp_path / "result.json"
+    procs.module("seg1", "segment_agent", "--index", "1", "--connect", endpoint)
+    assert procs.wait_log("seg1", "up:", 120), procs.logs()
     plant = procs.module("plant", "plant", "--segments", "2", "--start-timeout", "15", "--duration", "0.05",
                          "--cmd-timeout", "0.2", "--listen", endpoint, "--result", str(result))
-    procs.module("seg1", "segment_agent", "--index", "1", "--connect", endpoint)
     assert plant.wait(timeout=120) == 0, procs.logs()
     assert "starting without segments [2] and the leader" in procs.log("plant"), procs.logs()
     saved = json.loads(result.read_text())

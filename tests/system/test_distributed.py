@@ -238,18 +238,28 @@ def test_realtime_converges_and_reports_the_rate_its_clock_allows(tmp_path: Path
     assert min(causes) >= 0 and sum(causes) == s["misses_noted"] == min(s["deadline_misses"], D.LATE_NOTED)
 
 
-def test_a_realtime_plant_stopped_for_50_ms_counts_its_misses(tmp_path: Path) -> None:
-    """100 Hz with the plant stopped (SIGSTOP) for 50 ms of wall time at sim 1 s: the tick due while it was
-    stopped begins at least 40 ms late (a whole stop less the 10-ms period it may have fallen into), more than
-    half a period, so it is a deadline miss; a machine's load can only make it later.  Each miss is told apart
-    by its cause, and the causes add up."""
+STOP_S = 0.4  # s of wall time the realtime plant is stopped for
+
+
+def test_a_realtime_plant_stopped_for_stop_s_counts_its_misses(tmp_path: Path) -> None:
+    """100 Hz with the plant stopped (SIGSTOP) for STOP_S of wall time at sim 1 s: the tick due while it was
+    stopped begins at least STOP_S - 10 ms late (a whole stop less the 10-ms period it may have fallen into), more
+    than half a period, so it is a deadline miss; a machine's load can only make it later, which is why the stop
+    must be long beside the machine's own stalls (50 ms was not: a run with the stop a no-op missed by 22 ms).
+    Each miss is told apart by its cause, and the causes add up."""
     with Up(["--mode", "realtime", "--rate", "100", "--segments", "5", "--duration", "3", "--json", "--no-record",
-             "--fault", "stop:plant@1s+0.05sw"], tmp_path / "run") as up:
+             "--fault", f"stop:plant@1s+{STOP_S}sw"], tmp_path / "run") as up:
         assert up.wait(timeout=300) in (0, 1), up.stderr[-2000:]
         s = up.summary()
     assert s["ticks"] == 300 and s["status"] == "ok"
+    # the stop happened, to the plant, for its wall time (without this a loaded machine's own misses pass the rest)
+    assert [(f["phase"], f["pid"]) for f in s["faults"]] == [("start", s["processes"]["plant"]),
+                                                              ("end", s["processes"]["plant"])], s["faults"]
+    assert s["faults"][1]["wall"] - s["faults"][0]["wall"] >= STOP_S and not s["faults_not_fired"]
     assert s["deadline_misses"] >= 1
-    assert s["worst_miss_ms"] >= 40.0 - 1e-6
+    # a whole stop less the period it may have fallen into: ten times what this loaded 2-core VM's own stalls gave a
+    # 3 s run with the stop a no-op (a 22 ms worst miss), so the figure is the stop's, not the machine's
+    assert s["worst_miss_ms"] >= (STOP_S - 0.01) * 1e3 - 1e-6
     causes = [s["misses_in_gc"], s["misses_in_wake"], s["misses_in_work"]]
     assert min(causes) >= 0 and sum(causes) == s["misses_noted"] == min(s["deadline_misses"], D.LATE_NOTED)
 
@@ -338,8 +348,10 @@ def test_two_runs_started_at_once_on_one_run_dir_do_not_share_it(tmp_path: Path)
 
     assert claim_run_dir(tmp_path) and not claim_run_dir(tmp_path)
     run_dir = tmp_path / "shared"
-    ups = [Up(["--segments", "2", "--duration", "0.2", "--no-record"], run_dir) for _ in range(2)]
+    ups: list[Up] = []
     try:
+        for _ in range(2):
+            ups.append(Up(["--segments", "2", "--duration", "0.2", "--no-record"], run_dir))
         codes = sorted(up.wait(timeout=180) for up in ups)
     finally:
         for up in ups:

@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from proc_helpers import Up, kill_all, last_json, pid_alive, read_pids, run_cli
+from proc_helpers import Up, kill_all, last_json, pid_alive, read_pids, run_cli, run_dirs_of
 
+from bus_config import defaults as D
 from bus_config.wire import codec
 from concord.analysis.runlog import RunLog, read_run
 from concord.config import ConfigError, make_config
@@ -41,8 +42,14 @@ EPS = float(np.finfo(float).eps)
 def suite(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
     """``concord faults scenarios/faults --json``, once, rows by scenario name."""
     root = tmp_path_factory.mktemp("faults")
-    r = subprocess.run([sys.executable, "-m", "concord", "faults", str(ROOT / "scenarios" / "faults"),
-                        "--run-root", str(root), "--json"], capture_output=True, text=True, timeout=1800, cwd=ROOT)
+    argv = ["faults", str(ROOT / "scenarios" / "faults"), "--run-root", str(root), "--json"]
+    try:
+        r = subprocess.run([sys.executable, "-m", "concord", *argv], capture_output=True, text=True, timeout=1800,
+                           cwd=ROOT)
+    except BaseException:  # killed at its timeout: so is every process its runs started, by PID
+        for run_dir in run_dirs_of(argv):
+            kill_all(read_pids(run_dir))
+        raise
     assert r.returncode in (0, 1), r.stderr[-2000:]
     result = last_json(r.stdout)
     assert result["run_root"] == str(root)  # and the table says where the runs are
@@ -206,8 +213,17 @@ def test_freeze_and_resume(suite) -> None:
     thawed = next(e.tick for _t, e in events if e.kind == "fault_end")
     assert json.loads(stale_event.detail)["detected_by"] == "cmd timeout", stale_event.detail
     assert fault <= stale <= thawed <= rejoin, (fault, stale, thawed, rejoin)
-    # stale_rounds counts every tick seg3 (and a neighbour caught waiting for it) was held still
-    assert rejoin - stale + 1 <= row["stale_rounds"] <= rejoin + 1, (row["stale_rounds"], stale, rejoin)
+    # stale_rounds counts every tick seg3 (and a neighbour caught waiting for it) was held still: each segment
+    # from the tick of its stale event to that of its rejoin, both held (lockstep closes the round that timed out,
+    # and the one the rejoining command arrives in, with the segment still held)
+    held: set[int] = set()
+    for i in range(1, 6):
+        went = [e.tick for _t, e in events if (e.kind, e.segment) == ("stale", i)]
+        back = [e.tick for _t, e in events if (e.kind, e.segment) == ("rejoin", i)]
+        assert len(back) == len(went), (i, went, back)  # every segment held was back by the end
+        for a, b in zip(went, back, strict=True):
+            held |= set(range(a, b + 1))
+    assert row["stale_rounds"] == len(held), (row["stale_rounds"], sorted(held))
     run = _run(row)
     assert set(ticks_off_the_law(run)) <= {stale}  # the round the freeze cut into; never after the rejoin
     moved = np.abs(run.p[rejoin + 2 :, 2] - run.p[rejoin + 1, 2]).max()
@@ -279,6 +295,27 @@ def test_delay_in_realtime_is_inside_the_loops_margin_and_converges(suite) -> No
     margin = model_margin(5, 100.0, 1.0, GAIN, np.array([-1.5, 3.5, 0.0]))
     assert spec.amount is not None and spec.amount < margin["wall_s"]
     assert row["mode"] == "realtime" and row["converged"] and row["final_error"] < make_config(None, {}).gamma
+    assert row["not_fired"] == [], row["not_fired"]
+    assert_delayed(row, 3, spec.amount)
+
+
+def assert_delayed(row: dict, index: int, delay: float) -> None:
+    """The delay was in force: between the fault's events, segment ``index``'s state of a tick reached the recorder
+    at least ``delay`` after the sense of that tick did, for most ticks (a lower bound: load only adds to it; the
+    first ticks, before the agent's SIGUSR1 handler ran, may be early).  With the delay a no-op the median lag on
+    this 2-core machine under load was 12 ms, and 4 % of the ticks lagged 50 ms."""
+    sense_at: dict[int, int] = {}
+    state_at: dict[int, int] = {}
+    for ch, log_time, _p, _s, data in read_messages(Path(row["run_dir"]) / "run.mcap", ["sense", "state"]):
+        if ch.index == index:
+            msg = codec.decode(ch.kind, data)
+            (sense_at if ch.kind == "sense" else state_at).setdefault(msg.tick, log_time)
+    events = [e for _t, e in _events(row)]
+    begun = next(e.tick for e in events if e.kind == "fault")
+    ended = next(e.tick for e in events if e.kind == "fault_end")
+    lags = [state_at[k] - sense_at[k] for k in range(begun, ended) if k in state_at and k in sense_at]
+    assert len(lags) > (ended - begun) // 4, (len(lags), begun, ended)
+    assert float(np.median(lags)) >= delay * 1e9, (np.median(lags) / 1e6, "ms")
 
 
 def test_kill_the_recorder_keeps_the_mcap_readable(suite, tmp_path: Path) -> None:
@@ -401,7 +438,7 @@ def test_every_agent_frozen_the_clock_waits_and_all_rejoin(tmp_path: Path) -> No
     """Lockstep with every agent stopped at once: the plant (the clock) waits a --cmd-timeout per round
     for an answer instead of running out the sim time with nobody, so all three rejoin and it converges."""
     run_dir = tmp_path / "run"
-    with Up(["--segments", "3", "--duration", "10", "--no-record", "--json",
+    with Up(["--segments", "3", "--duration", "10", "--json",
              *[a for i in (1, 2, 3) for a in ("--fault", f"stop:seg{i}@1s+3sw")]], run_dir) as up:
         code = up.wait(timeout=300)
         assert code == 0, up.stderr[-2000:]
@@ -410,10 +447,18 @@ def test_every_agent_frozen_the_clock_waits_and_all_rejoin(tmp_path: Path) -> No
     plant_log = (run_dir / "logs" / "plant.log").read_text()
     for i in (1, 2, 3):
         assert f"segment {i} is back" in plant_log, plant_log[-2000:]
-    ends = [f for f in summary["faults"] if f["phase"] == "end"]
-    # 3 s of wall time at one tick per 1 s timeout while nobody answers: far from the 4 s of sim time left
-    # over had the clock run on without them
-    assert len(ends) == 3 and all(f["sim_time"] < 5.0 for f in ends), ends
+    fired = {(f["target"], f["phase"]): f for f in summary["faults"]}
+    assert len(fired) == 6, summary["faults"]
+    # While nobody answers, a round closes only at its deadline, --cmd-timeout (1 s) after it opened: from the
+    # plant's stale event (its own tick) to the SIGCONT (the tick the launcher had seen then, at most the
+    # plant's) at most wall / timeout + 1 rounds pass, on any machine: a slower one makes fewer, never more.
+    # (The old check, "sim time < 5 s at the SIGCONT", passed an idle round of 50 ms, 40 rounds in the 3 s.)
+    events = read_run(run_dir / "run.mcap").events
+    for i in (1, 2, 3):
+        stale = next(e.tick for e in events if (e.kind, e.segment) == ("stale", i))
+        thawed = next(e.tick for e in events if e.kind == "fault_end" and json.loads(e.detail)["target"] == f"seg{i}")
+        wall = fired[(f"seg{i}", "end")]["wall"] - fired[(f"seg{i}", "start")]["wall"]
+        assert 0 <= thawed - stale <= wall / D.CMD_TIMEOUT + 1, (i, stale, thawed, wall)
 
 
 def test_realtime_at_a_rate_below_one_over_stale_still_moves(tmp_path: Path) -> None:
@@ -551,10 +596,20 @@ def test_a_frozen_plant_changes_nothing_in_lockstep(tmp_path: Path) -> None:
     flags = ["--segments", "3", "--duration", "3"]
     sim = last_json(run_cli(["sim", *flags, "--json"]).stdout)
     run_dir = tmp_path / "run"
-    done = run_cli(["up", *flags, "--json", "--no-record", "--cmd-timeout", "0.5", "--fault", "stop:plant@1s+1.5sw",
-                    "--run-dir", str(run_dir)])
-    assert done.returncode == (0 if sim["converged"] else 1), done.stderr[-2000:]
-    up = last_json(done.stdout)
+    with Up([*flags, "--json", "--no-record", "--cmd-timeout", "0.5", "--fault", "stop:plant@1s+1.5sw"],
+            run_dir) as running:
+        stat = Path(f"/proc/{running.wait_children(5)['plant']}/stat")
+        stopped = False  # the plant seen stopped (state T): the fault's records alone are written whatever SIGSTOP did
+        while running.proc.poll() is None and not stopped:
+            try:
+                stopped = stat.read_text().rsplit(")", 1)[1].split()[0] == "T"
+            except OSError:
+                break
+            time.sleep(0.01)
+        code = running.wait(timeout=300)
+        up = running.summary()
+    assert code == (0 if sim["converged"] else 1), running.stderr[-2000:]
+    assert stopped, "the plant was never seen stopped"
     assert [f["phase"] for f in up["faults"]] == ["start", "end"]  # it was frozen, and for longer than the timeout
     assert up["stale_rounds"] == 0, (run_dir / "logs" / "plant.log").read_text()[-2000:]
     assert up["final_p_global"] == sim["final_p_global"] and up["final_error"] == sim["final_error"]

@@ -345,12 +345,13 @@ def _unrecorded(seen: list[tuple[float, bytes]], recorded: list[bytes]) -> list[
 
 def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, rerun_env: dict[str, str]) -> None:
     """A recorder SIGKILLed mid-run keeps every closed chunk: each channel on file is a prefix of what an
-    observer on the bus saw (same bytes, no gap), and what is missing was all received in the last moments
-    before the kill.  The recorder closes its chunk once it is FLUSH_INTERVAL old (checked after every pass
-    over its queue), so what it may lose is that open chunk and the queue behind it: messages it got within
-    about FLUSH_INTERVAL before the kill, plus one pass.  The bound is 2 FLUSH_INTERVAL of the observer's own
-    receive times (a burst after a stall counts as what it is: many messages in the last window); the
-    recorder's loop must not stall a whole flush interval, as its design (docs/design.md) presumes."""
+    observer on the bus saw (same bytes, no gap), and what is missing is what came after the file's last
+    message, on every channel: the recorder files its one queue in order, so nothing lost was received before
+    the newest message on file (the observer's receive times against the recorder's log times, both the wall
+    clock, less FLUSH_INTERVAL for one message reaching two subscribers at slightly different moments), however
+    slow the recorder was.  The recorder closes its chunk once it is FLUSH_INTERVAL old, so what it may lose is
+    that open chunk and the queue behind it: a backstop of 5 FLUSH_INTERVAL before the kill holds the flush to
+    its interval (a recorder that closed chunks a second apart would fail it) with room for a loaded machine."""
     from bus_config.defaults import FLUSH_INTERVAL
     from bus_config.transport.bus import Bus
     from recorder.mcap_read import McapFile
@@ -361,7 +362,7 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
 
     def note(key: str, payload: bytes) -> None:
         with lock:
-            seen.setdefault(key, []).append((time.monotonic(), payload))
+            seen.setdefault(key, []).append((time.time(), payload))  # the wall clock, as the recorder's log time
 
     with Up(["--segments", str(N), "--duration", "600", "--json"], run_dir) as up:
         observer = Bus.open("peer", listen=[], connect=[endpoint_of(run_dir)], name="observer")
@@ -372,7 +373,7 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
             pids = read_pids(run_dir)
             with lock:
                 os.kill(pids["recorder"], signal.SIGKILL)
-                killed = time.monotonic()
+                killed = time.time()
                 before = {k: list(v) for k, v in seen.items()}
             with TipWatch(endpoint_of(run_dir)) as watch:
                 at = watch.tick
@@ -386,9 +387,11 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
     assert not pid_alive(pids["recorder"])
     path = run_dir / "run.mcap"
     recorded: dict[str, list[bytes]] = {}
+    last_filed = 0
     with McapFile(path) as mf:
-        for ch, _l, _p, _s, data in mf.messages():
+        for ch, log_time, _p, _s, data in mf.messages():
             recorded.setdefault(ch.topic, []).append(data)
+            last_filed = max(last_filed, log_time)
         assert not mf.complete
     # mcap's own stream reader agrees on what survived (it raises at the torn end, or at the missing footer)
     from mcap.reader import NonSeekingReader
@@ -410,9 +413,13 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
         times = _unrecorded(before[k], recorded[k])
         assert times is not None, f"{k}: the file is not the start of what the observer saw"
         lost[k] = times
-    late = killed - 2 * FLUSH_INTERVAL
+    filed = last_filed / 1e9 - FLUSH_INTERVAL
+    early = {k: (len(old), round(filed - old[0], 3)) for k, ts in lost.items() if (old := [t for t in ts if t < filed])}
+    assert not early, ("lost, though received before the newest message on file (how many, how much earlier s)",
+                       early)
+    late = killed - 5 * FLUSH_INTERVAL
     early = {k: (len(old), round(killed - old[0], 3)) for k, ts in lost.items() if (old := [t for t in ts if t < late])}
-    assert not early, ("lost, though received over 2 flush intervals before the kill (how many, the oldest s)", early)
+    assert not early, ("lost, though received over 5 flush intervals before the kill (how many, the oldest s)", early)
     # the tools work on what is left
     rrd = tmp_path / "cut.rrd"
     r = run_cli(["replay", str(path), "--save", str(rrd), "--json"], env=rerun_env)

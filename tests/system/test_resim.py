@@ -67,6 +67,8 @@ def test_realtime_distributed_run_zero_mismatches(realtime_mcap: Path) -> None:
     assert sorted(by_index) == [1, 2, 3, 4, 5]
     for i, a in by_index.items():
         assert a["commands_checked"] + a["unverifiable"] == count[KEYS.cmd(i)] > 0, (i, a)
+        # a lost state makes only the few commands around it unverifiable: most of every agent's are checked
+        assert a["commands_checked"] > count[KEYS.cmd(i)] // 2, (i, a)
     if all(count[KEYS.state(i)] == count[KEYS.cmd(i)] for i in by_index):  # the recorder lost none of them
         assert rep["unverifiable"] == 0, rep["agents"]
 

@@ -11,6 +11,7 @@ import numpy as np
 from proc_helpers import TipWatch, Up, endpoint_of
 
 from bus_config.wire import codec
+from recorder.mcap_read import read_messages
 
 GAIN, DT = 4.0, 0.01  # fast: |E| shrinks as e^{-K t} (RK4), to gamma in well under a second of sim time
 
@@ -31,12 +32,20 @@ def test_the_summary_is_of_the_target_in_force(tmp_path: Path) -> None:
     assert summary["final_target"] == new and summary["scenario_target"] == [-1.5, 3.5, 0.0]
     tips = np.array(json.loads((run_dir / "plant_result.json").read_text())["tips"])
     assert summary["final_error"] == float(np.linalg.norm(tips[-1] - new))
-    # from the change on, the tip obeys Edot = -K E toward the new target (RK4: e^{-K t} to well under 1 %): the
-    # target reaches the leader within two ticks of the one its event names
-    k = len(tips) - 1 - change["tick"]
-    e0 = float(np.linalg.norm(tips[change["tick"]] - new))
-    assert summary["final_error"] <= 1.01 * e0 * math.exp(-GAIN * DT * (k - 2))
-    assert summary["final_error"] >= 0.99 * e0 * math.exp(-GAIN * DT * (k + 1))  # and no faster than the law allows
+    # From the first tick whose recorded term is of the new target on (it reaches the leader within a tick or two
+    # of the one its event names, maybe between two stages of a tick), the tip obeys Edot = -K E toward it: RK4
+    # at K dt = 0.04 follows e^{-K t} to a few parts in 1e6 over these ticks (the in-process run of the same
+    # gain, step and integrator from the default start: 2.4e-6 at most over 300 ticks), so 1e-4 is a margin.
+    terms = {}
+    for _c, _log, _pub, _seq, data in read_messages(run_dir / "run.mcap", ["term"]):
+        msg = codec.decode("term", data)
+        if msg.stage == 0:
+            terms[msg.tick] = msg.error
+    k0 = next(k for k in sorted(terms) if k >= change["tick"]
+              and abs(terms[k] - np.linalg.norm(tips[k] - new)) <= 1e-12 * np.linalg.norm(tips[k] - new))
+    assert k0 <= change["tick"] + 2, (k0, change)
+    e0, k = float(np.linalg.norm(tips[k0] - new)), len(tips) - 1 - k0
+    assert abs(summary["final_error"] / (e0 * math.exp(-GAIN * DT * k)) - 1.0) < 1e-4, (summary["final_error"], e0, k)
     assert summary["converged"] and math.isfinite(summary["final_error"])
     assert "target changed over the bus at sim" in up.stdout and "by operator-ana" in up.stdout
     assert "new target over the bus from operator-ana" in (run_dir / "logs" / "leader.log").read_text()
