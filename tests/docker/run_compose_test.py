@@ -375,12 +375,15 @@ class Compose:
         out = self("ps", "-q", service).stdout.decode().split()
         return [c for c in out if c]
 
-    def logs(self, container: str) -> str:
-        proc = sh(["docker", "logs", container], check=False, timeout=60)
+    def logs(self, container: str, since_ns: int | None = None) -> str:
+        """The container's output (``since_ns``: only what it wrote from that Unix time on, in ns)."""
+        since = [] if since_ns is None else ["--since", f"{since_ns / 1e9:.3f}"]
+        proc = sh(["docker", "logs", *since, container], check=False, timeout=60)
         return (proc.stdout + proc.stderr).decode(errors="replace")
 
-    def slot_of(self, container: str) -> int | None:
-        for line in reversed(self.logs(container).splitlines()):
+    def slot_of(self, container: str, since_ns: int | None = None) -> int | None:
+        """The slot the container's agent last claimed (``since_ns``: in what it wrote from then on)."""
+        for line in reversed(self.logs(container, since_ns).splitlines()):
             if "claimed slot" in line:
                 return int(line.split("claimed slot")[1].split()[0])
         return None
@@ -497,7 +500,8 @@ def _compose_run(segments: int, log: Log, keep_runs: Path | None, timings: dict,
         restart_ns = time.time_ns()
         sh(["docker", "start", victim], timeout=60)
         rec.wait_event("join", timeout=60, after=restart_ns - 1_000_000_000, segment=victim_slot, source="plant")
-        assert compose.slot_of(victim) == victim_slot
+        # claimed by the restarted process: only its own output counts (the killed one's said the same slot)
+        assert compose.slot_of(victim, since_ns=restart_ns) == victim_slot
         target_t, _ = send_target(compose.port, TARGETS[2], lambda: rec.wait_event(
             "target", timeout=30, after=restart_ns, source="leader"))
         third = rec.wait_converged(TARGETS[2], target_t, timeout=120)
