@@ -340,6 +340,10 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
                 raise ConfigError(f"scenario {path}: faults: expected strings")
         data["faults"] = specs
     for key, value in data.items():
+        if key not in _TYPES and key in D.RUN_PARAMS:  # a process's setting, not the run's
+            param = D.RUN_PARAMS[key]
+            raise ConfigError(f"scenario {path}: {key} is no scenario key: give it as the flag {param.flag} "
+                              f"(or the environment variable {param.env})")
         if key not in _TYPES:
             raise ConfigError(f"scenario {path}: {unknown_key(key, SCENARIO_KEYS)}")
         _check_type(f"scenario {path}: {key}", key, value)

@@ -541,7 +541,12 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
     if report["mode"] == "realtime" and report["mismatches"] == 0:
         verdict += (f" (realtime: for some choice among the inputs recorded from {REALTIME_LAG_TICKS} ticks "
                     f"before each command to {REALTIME_AHEAD_TICKS} after)")
-    yield f"{report['commands_checked']} commands checked, {report['mismatches']} mismatches: {verdict}"
+    checked, wrong = report["commands_checked"], report["mismatches"]
+    yield f"{checked} command{'' if checked == 1 else 's'} checked, {wrong} {_mismatches(wrong)}: {verdict}"
+
+
+def _mismatches(n: int) -> str:
+    return "mismatch" if n == 1 else "mismatches"
 
 
 def _stopped_at(detail: str) -> int | None:

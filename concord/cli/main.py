@@ -531,6 +531,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
             raise ConfigError(f"--out: {cfg.segments} segments x {cfg.ticks + 1} ticks of chords is more than "
                               f"{MAX_SERIES_SEGMENT_TICKS:.0e} (the series keeps every tick); shorten the run")
         writable_dir("--out", Path(args.out))
+        for name in ("series.npz", "summary.json"):  # told now, not after the run
+            if (what := kind_of(Path(args.out) / name)) is not None:
+                raise ConfigError(f"--out: {Path(args.out) / name} is {what}, where an output goes; name another --out")
     keep_chords = bool(args.out)  # only series.npz needs every tick's chords
     result = None
     named = {"shape": _named(args, "shape"), **{n: _named(args, n) for n in _given(args, ("shape_gain",))}}
@@ -557,9 +560,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from concord.analysis.series import write_series
 
         assert result is not None
-        for name in ("series.npz", "summary.json"):
-            _keep_earlier("--out", Path(args.out) / name)
-        write_series(Path(args.out), result, summary)
+
+        def write(partial: Path) -> list[Path]:
+            write_series(partial, result, summary)
+            return [partial / "series.npz", partial / "summary.json"]
+
+        try:
+            _write_beside(Path(args.out), write)  # both files, or neither (an earlier run's kept, renamed)
+        except OSError as exc:  # a full disk, say
+            print(f"concord: error: --out: cannot write the series in {args.out} ({exc.strerror or one_line(exc)})",
+                  file=sys.stderr)
+            return EXIT_OUTPUT_FAILED
     _print_summary(summary, args.json)
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
@@ -944,13 +955,22 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out: {out} exists and is not a directory")
     try:
         series, source, why = _read_report_input(Path(args.run), read_series)
-        paths = _write_beside(writable_dir("--out", out), lambda partial: write_figures(series, partial))
     except ConfigError:
         raise
     except FileNotFoundError as exc:
         print(f"concord: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (OSError, ValueError, KeyError, BadZipFile) as exc:  # not a run, a damaged series.npz, a bad --out
+    except (OSError, ValueError, KeyError, BadZipFile) as exc:  # not a run, a damaged series.npz
+        print(f"concord: error: {args.run}: cannot make the report: {one_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = writable_dir("--out", out)
+    try:
+        paths = _write_beside(out, lambda partial: write_figures(series, partial))
+    except OSError as exc:  # a full disk, say: the figures written so far were in the hidden directory, gone
+        print(f"concord: error: --out: cannot write the figures in {out} ({exc.strerror or one_line(exc)})",
+              file=sys.stderr)
+        return EXIT_OUTPUT_FAILED
+    except (ValueError, KeyError) as exc:  # the series read could not be drawn: the input's, as a bad file is
         print(f"concord: error: {args.run}: cannot make the report: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if source != Path(args.run):  # a run directory's file (a file named is the one read)
@@ -966,6 +986,10 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
     partial = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
     try:
         written = write(partial)
+        for path in written:  # every name checked before any file moves: all of them land, or none
+            what = kind_of(out / path.name)
+            if what is not None:
+                raise ConfigError(f"--out: {out / path.name} is {what}, where an output goes; name another --out")
         moved = []
         for path in written:
             target = out / path.name
@@ -1337,8 +1361,9 @@ def cmd_gains(args: argparse.Namespace) -> int:
               + (f" (above it segment {b['segment']} breaks its {b['limit']})" if b.get("segment") else
                  f" ({b['limit']})"))
         print(f"--gain auto takes {GAIN_MARGIN:g} of it: K = {GAIN_MARGIN * bound.gain:.6g} 1/s")
-        if len(bound.dwells) > 1:
-            print("dwell per waypoint (eq. 37) at the bound: " + ", ".join(f"{d:.3g}" for d in bound.dwells) + " s")
+        if bound.dwells:  # the time to within gamma of each waypoint at the bound (of the target, for one)
+            what = "dwell per waypoint" if len(bound.dwells) > 1 else "dwell at the target"
+            print(f"{what} (eq. 37) at the bound: " + ", ".join(f"{d:.3g}" for d in bound.dwells) + " s")
     if args.json:
         print(strict_json(out))
     return EXIT_OK if bound.gain is not None else EXIT_NOT_CONVERGED
@@ -1346,12 +1371,15 @@ def cmd_gains(args: argparse.Namespace) -> int:
 
 def cmd_domain(args: argparse.Namespace) -> int:
     """``concord domain``: the PCC plant's maps over gain, step, target and N (concord/analysis/domain.py)."""
-    from concord.analysis.domain import robot_arg, run
+    from concord.analysis.domain import map_files, robot_arg, run
 
     if args.robot_file is not None:
         regular_file("--robot-file", args.robot_file)
     if args.out is not None:
         writable_dir("--out", args.out)
+        for path in map_files(args.out, args.quick).values():  # told now, not after minutes of maps
+            if (what := kind_of(path)) is not None:
+                raise ConfigError(f"--out: {path} is {what}, where a map goes; name another --out")
     try:
         robot_arg(args.robot_file)  # a robot description it cannot read is refused before anything is made
     except ValueError as exc:

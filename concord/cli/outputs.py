@@ -121,6 +121,9 @@ def writable_file(flag: str, path: str | Path) -> Path:
     path = Path(text)
     if path.is_dir() or text.endswith(os.sep):
         raise ConfigError(f"{flag}: {text} is a directory")
+    what = kind_of(path)
+    if what is not None:  # a device or a FIFO there would be replaced by the file, or block its writer
+        raise ConfigError(f"{flag}: {text} is {what}, not a file; name another")
     existed = path.exists()
     made = [d for d in path.parents if not d.exists()]  # deepest first
     try:

@@ -1193,6 +1193,20 @@ def test_an_unknown_scenario_key_lists_the_known_ones(here: Path, capsys: pytest
     assert "lengths" not in line and "clamped_base" not in line  # a robot description's, not a scenario's
 
 
+def test_a_process_setting_in_a_scenario_names_its_flag(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """Every run parameter that is no scenario key (the command timeout, the staleness limit, ...) is a flag and an
+    environment variable of the processes: a scenario that sets it is told which, not given the list of keys."""
+    from concord.config import SCENARIO_KEYS
+
+    flags_only = [p for name, p in D.RUN_PARAMS.items() if name not in SCENARIO_KEYS]
+    assert {p.name for p in flags_only} >= {"cmd_timeout", "stale", "start_timeout", "rt_priority"}
+    for param in flags_only:
+        make_files(here, {"s.toml": f"{param.name} = 1\n"})
+        line = one_error_line(run_main(["sim", "s.toml"], capsys), [
+            f"scenario s.toml: {param.name} is no scenario key", param.flag, param.env])
+        assert "known:" not in line
+
+
 def test_the_centralized_baseline_notes_that_it_runs_free(here: Path, capsys: pytest.CaptureFixture) -> None:
     """It has no null-space term: a continuous shape, given or the default, is noted and the summary says free."""
     for argv, named in ((["--controller", "centralized"], f"shape {D.SHAPE} (the default)"),
@@ -1424,3 +1438,117 @@ def test_shape_lines_of_a_summary_whose_figures_went_non_finite() -> None:
         "shape continuous: largest junction angle n/a rad, bends up to 0.25 rad, chords 0.5 to 1.5 cm"]
     summary["length_range"] = [[None, None]]
     assert cli._shape_lines(summary)[0].endswith("chords n/a to n/a cm")
+
+
+# ---------------------------------------------------------------- outputs that are no regular file, outputs that fail
+
+
+def test_an_output_path_that_is_a_fifo_is_refused_and_left_as_it_was(here: Path, capsys: pytest.CaptureFixture,
+                                                                     small_run: bytes) -> None:
+    """``replay --save``, ``sim --record`` and ``up --record`` on a FIFO (or a device): one line, exit 2, the node
+    still there (the file was renamed into its place, or its writer would block on it)."""
+    import stat
+
+    (here / "run.mcap").write_bytes(small_run)
+    os.mkfifo(here / "pipe.rrd")
+    for argv in (["replay", "run.mcap", "--save", "pipe.rrd"], ["sim", "--duration", "0.05", "--record", "pipe.rrd"],
+                 ["up", "--duration", "0.05", "--record", "pipe.rrd"]):
+        flag = argv[-2]
+        one_error_line(run_main(argv, capsys), [flag, "pipe.rrd", "FIFO", "not a file"])
+        assert stat.S_ISFIFO((here / "pipe.rrd").stat().st_mode), argv
+    assert sorted(p.name for p in here.iterdir()) == ["pipe.rrd", "run.mcap"]
+
+
+def test_sim_out_over_a_directory_where_its_summary_goes_is_refused_before_the_run(
+        here: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A directory named ``summary.json`` in ``--out``: told before the run (none runs), not a traceback after it."""
+    import concord.sim.vectorised as vectorised
+
+    (here / "out" / "summary.json").mkdir(parents=True)
+    monkeypatch.setattr(vectorised, "simulate", lambda *a, **k: pytest.fail("the run began"))
+    one_error_line(run_main(["sim", "--duration", "0.05", "--out", "out"], capsys),
+                   ["--out", "summary.json", "is a directory"])
+    assert [p.name for p in (here / "out").iterdir()] == ["summary.json"]
+
+
+def test_sim_out_that_cannot_be_written_is_one_line_exit_3_and_leaves_no_half(
+        here: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A full disk while the series is written: one line, exit 3 (an output failed), and ``--out`` as it was, an
+    earlier run's summary.json in place and no series.npz without its summary."""
+    import errno
+
+    import concord.analysis.series as series
+
+    (here / "out").mkdir()
+    (here / "out" / "summary.json").write_text("an earlier run's")
+    real = series.write_series
+
+    def full(out: Path, result: object, summary: dict) -> None:
+        real(out, result, summary)  # both written, in the hidden directory ...
+        raise OSError(errno.ENOSPC, "No space left on device")  # ... and then the disk is full
+
+    monkeypatch.setattr(series, "write_series", full)
+    ran = run_main(["sim", "--duration", "0.05", "--out", "out"], capsys)
+    lines = [ln for ln in ran.err.splitlines() if ln.strip()]
+    assert ran.code == 3 and "Traceback" not in ran.err, (ran.code, ran.err)
+    assert len(lines) == 1 and "--out" in lines[0] and "No space left on device" in lines[0], ran.err
+    assert [p.name for p in (here / "out").iterdir()] == ["summary.json"]
+    assert (here / "out" / "summary.json").read_text() == "an earlier run's"
+
+
+def test_a_report_whose_figure_name_is_taken_by_a_directory_moves_no_figure(
+        here: Path, capsys: pytest.CaptureFixture, small_run: bytes) -> None:
+    """``error.png`` a directory in ``--out``: one line naming it, exit 2, and no figure moved in (all or none);
+    the hidden directory the figures were drawn in is not named, and gone."""
+    (here / "run.mcap").write_bytes(small_run)
+    (here / "figs" / "error.png").mkdir(parents=True)
+    line = one_error_line(run_main(["report", "run.mcap", "--out", "figs"], capsys),
+                          ["--out", "error.png", "is a directory"])
+    assert ".partial" not in line
+    assert [p.name for p in (here / "figs").iterdir()] == ["error.png"]
+
+
+def test_a_report_that_cannot_be_written_is_exit_3_and_leaves_out_as_it_was(
+        here: Path, capsys: pytest.CaptureFixture, small_run: bytes, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A full disk while the figures are drawn: one line, exit 3 (an output failed, not bad input), nothing in
+    ``--out``."""
+    import errno
+
+    import recorder.figures
+
+    (here / "run.mcap").write_bytes(small_run)
+
+    def full(series: object, out: Path) -> list[Path]:
+        (out / "error.png").write_bytes(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(recorder.figures, "write_figures", full)
+    ran = run_main(["report", "run.mcap", "--out", "figs"], capsys)
+    lines = [ln for ln in ran.err.splitlines() if ln.strip()]
+    assert ran.code == 3 and len(lines) == 1 and "No space left on device" in lines[0], (ran.code, ran.err)
+    assert ".partial" not in lines[0] and list((here / "figs").iterdir()) == []
+
+
+def test_gains_gives_the_dwell_at_the_bound_in_text_too(capsys: pytest.CaptureFixture[str]) -> None:
+    """docs/design.md, "Gain bounds": the bound, its binding segment and the dwell per waypoint (eq. 37,
+    ``T = -(1/K) ln(gamma / |E0|)``), which the text gave only for more than one waypoint; the dwell from the
+    bound and the start's error (the sim's initial error of the same run)."""
+    soft = str(Path(__file__).resolve().parents[3] / "robots/soft5.toml")
+    data = last_json(run_main(["gains", "--robot-file", soft, "--json"], capsys))
+    start = last_json(run_main(["sim", "--robot-file", soft, "--duration", "0.01", "--json"], capsys))
+    want = -math.log(start["gamma"] / start["initial_error"]) / data["gain_bound"]
+    assert data["dwells"] == [pytest.approx(want, rel=1e-12)]
+    text = run_main(["gains", "--robot-file", soft], capsys).out
+    assert f"dwell at the target (eq. 37) at the bound: {want:.3g} s" in text, text
+
+
+def test_domain_out_over_a_directory_where_a_map_goes_is_refused_before_the_maps(
+        here: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The maps take minutes: a map's name taken by a directory is told at once, exit 2, and none is made."""
+    import concord.analysis.domain as domain
+
+    (here / "maps" / "pcc_regulation.png").mkdir(parents=True)
+    monkeypatch.setattr(domain, "run", lambda *a, **k: pytest.fail("the maps began"))
+    one_error_line(run_main(["domain", "--quick", "--out", "maps"], capsys),
+                   ["--out", "pcc_regulation.png", "is a directory", "map"])
+    assert [p.name for p in (here / "maps").iterdir()] == ["pcc_regulation.png"]

@@ -241,7 +241,7 @@ def test_one_altered_command_is_reported(lockstep: Recorded, tmp_path: Path, cap
     assert rep["mismatches"] == 1 and rep["commands_checked"] == N * T
     seg3 = rep["agents"][2]
     assert seg3["index"] == 3 and seg3["mismatches"] == 1 and seg3["first_mismatches"][0]["tick"] == 45
-    assert "MISMATCH" in lines[-2]
+    assert lines[-2] == f"{N * T} commands checked, 1 mismatch: MISMATCH"
     assert _cli(capsys, str(bad))[0] == 0  # without --check the exit code is 0
 
 
