@@ -148,9 +148,14 @@ def install_delay_hook(runtime: Any, name: str, log: logging.Logger | None = Non
                 return
             delayer = state.get("delayer")
             if seconds > 0 and delayer is None:
-                delayer = state["delayer"] = Delayer(seconds, lambda what, exc: log.warning("%s failed: %s", what, exc))
-                runtime.wrap_publishers(lambda send, key: Delayed(send, key, delayer))
-                runtime.bus.before_undeclare.append(delayer.close)
+                fresh = Delayer(seconds, lambda what, exc: log.warning("%s failed: %s", what, exc))
+                try:
+                    runtime.wrap_publishers(lambda send, key: Delayed(send, key, fresh))
+                except BaseException:  # kept only once it delays: the next signal tries the wrap again
+                    fresh.close()
+                    raise
+                state["delayer"] = fresh
+                runtime.bus.before_undeclare.append(fresh.close)
             elif delayer is not None:
                 delayer.set_delay(seconds)
             log.warning("delay fault: outgoing messages held back %.3f s", seconds)

@@ -187,3 +187,23 @@ def test_the_agent_s_index_argument(monkeypatch: pytest.MonkeyPatch, capsys: pyt
     monkeypatch.setenv("SEGMENT_INDEX", "zero")
     line = refused(build_parser(), [], capsys)
     assert "SEGMENT_INDEX='zero' (environment, for --index)" in line
+
+
+def test_given_sees_a_typed_flag_however_written_and_its_variable(monkeypatch: pytest.MonkeyPatch,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """``given(flag)``: typed (in full, abbreviated, or as ``--flag=value``) or its variable set and not empty;
+    a bare ``--`` is no flag (it would otherwise be the prefix of every one, and a bad value from the environment
+    would be put down to the command line)."""
+    p = parser("gain", "segments")
+    p.parse_args(["--gain=1.5"])
+    assert p.given("--gain") and not p.given("--segments")
+    p.parse_args(["--seg", "3"])  # argparse's abbreviation
+    assert p.given("--segments") and not p.given("--gain")
+    monkeypatch.setenv("CONCORD_GAIN", "abc")
+    assert refused(parser("gain"), ["--"], capsys).startswith("proc: error: CONCORD_GAIN='abc' (environment")
+    monkeypatch.delenv("CONCORD_GAIN")
+    monkeypatch.setenv("CONCORD_SEGMENTS", "4")
+    p.parse_args([])
+    assert p.given("--segments") and not p.given("--gain")
+    monkeypatch.setenv("CONCORD_SEGMENTS", "")
+    assert not p.given("--segments")

@@ -307,3 +307,73 @@ def test_the_loopback_delay_keeps_the_order_when_it_shrinks() -> None:
     bus.run()
     assert [k for k, _ in listener.got] == [0, 1], listener.got
     assert listener.got[0] == (0, 1.0)
+
+
+# ======================================================================= edges
+
+
+def test_close_wakes_a_thread_that_waits_with_nothing_queued() -> None:
+    """close() notifies the condition: a sender thread waiting for a first send (no timeout) ends at once
+    rather than outliving the close (its join would give up after THREAD_JOIN_WAIT)."""
+    d = Delayer(0.5, never)
+    assert d._thread is not None
+    assert wait_until(lambda: len(d._cond._waiters) == 1, 30.0)  # type: ignore[attr-defined]  # in wait(None)
+    d.close()
+    assert not d._thread.is_alive()
+
+
+def test_a_zero_delay_installs_nothing_and_ends_a_running_delay(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                                usr1: None, caplog: pytest.LogCaptureFixture) -> None:
+    """``0`` is a valid delay (the end of a delay fault): as the first signal it wraps nothing; after a delay
+    it sets the delayer's delay to 0, so that later sends (with no backlog) go straight out."""
+    monkeypatch.setenv("CONCORD_FAULT_DIR", str(tmp_path))
+    bus = FakeBus()
+    runtime = NodeRuntime(bus, Echo())
+    runtime.call("start")
+    log = logging.getLogger("test.delay.zero")
+    install_delay_hook(runtime, "seg1", log)
+    with caplog.at_level(logging.WARNING, logger="test.delay.zero"):
+        fire("0", tmp_path)
+        assert wait_until(lambda: len(caplog.records) == 1, 30.0), caplog.records
+        assert "held back 0.000 s" in caplog.records[0].getMessage()
+        assert runtime._wrap is None and bus.before_undeclare == []
+        caplog.clear()
+        fire("0.25", tmp_path)
+        assert wait_until(lambda: len(caplog.records) == 1, 30.0)
+        caplog.clear()
+        fire("0", tmp_path)
+        assert wait_until(lambda: len(caplog.records) == 1, 30.0)
+    delayer = bus.before_undeclare[0].__self__
+    assert delayer.delay == 0.0
+    runtime.on_message("in", b"now")
+    assert bus.sent == [("concord/arm/event", b"now")]  # no delay, no backlog: a plain put at once
+    runtime.bus.undeclare()
+
+
+def test_a_failure_to_apply_a_delay_leaves_the_hook_serving(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                            usr1: None, caplog: pytest.LogCaptureFixture) -> None:
+    """The one thread that serves SIGUSR1 must not die of an error while applying a delay (any exception):
+    the failure is logged and the next signal is served, wrapping the publishers then (a delayer kept from the
+    failed wrap used to make it only log "held back" and delay nothing)."""
+    monkeypatch.setenv("CONCORD_FAULT_DIR", str(tmp_path))
+    bus = FakeBus()
+    runtime = NodeRuntime(bus, Echo())
+    real_wrap = runtime.wrap_publishers
+    calls: list[int] = []
+
+    def flaky_wrap(wrap: Any) -> None:
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("session gone")
+        real_wrap(wrap)
+
+    runtime.wrap_publishers = flaky_wrap  # type: ignore[method-assign]
+    log = logging.getLogger("test.delay.flaky")
+    install_delay_hook(runtime, "seg1", log)
+    with caplog.at_level(logging.WARNING, logger="test.delay.flaky"):
+        fire("0.25", tmp_path)
+        assert wait_until(lambda: any("could not be applied" in r.getMessage() for r in caplog.records), 30.0)
+        caplog.clear()
+        fire("0.5", tmp_path)  # served by the same thread
+        assert wait_until(lambda: any("held back 0.500 s" in r.getMessage() for r in caplog.records), 30.0)
+    assert len(calls) == 2  # the second signal wrapped them

@@ -107,3 +107,99 @@ def test_stats_lines_are_strict_json(capsys: pytest.CaptureFixture[str]) -> None
     assert "Infinity" not in line and "NaN" not in line
     got = json.loads(line[len(proc.STATS_PREFIX):], parse_constant=lambda c: pytest.fail(f"non-strict {c}"))
     assert (got["wall"], got["range"], got["rate"], got["ok"]) == (None, [[None, 0.0]], None, 1.5)
+
+
+# ---------------------------------------------------------------------- edges
+
+
+def test_a_wake_into_a_full_or_closed_pipe_changes_nothing() -> None:
+    """A signal handler must never block nor raise: a pipe full of bytes not yet read (its waiter is woken
+    already) takes no more, and a closed one is ignored (bus_config/node/proc.py ``wake``)."""
+    import os
+
+    r, w = proc.wake_pipe()
+    try:
+        for _ in range(70_000):  # more than a Linux pipe's 64 KiB
+            proc.wake(w)
+        assert _readable(r)
+    finally:
+        os.close(r)
+        os.close(w)
+    proc.wake(w)  # closed now: nothing happens
+
+
+def test_the_first_stop_signal_arms_the_backstop_once_and_every_signal_stops(monkeypatch: pytest.MonkeyPatch) -> None:
+    """StopFlag's handler: the first signal arms SIGALRM ``grace`` s later (whole seconds, at least 1), a second
+    does not re-arm it; the flag is set, the signal is named and ``on_stop`` runs."""
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    alarms: list[int] = []
+    monkeypatch.setattr(proc.signal, "alarm", alarms.append)
+    monkeypatch.setattr(proc.signal, "signal", lambda sig, handler: None)  # no handler is really installed
+    called: list[bool] = []
+    stop = StopFlag(on_stop=lambda: called.append(True), grace=0.2)
+    try:
+        stop._handle(signal.SIGTERM, None)
+        stop._handle(signal.SIGINT, None)
+        assert alarms == [1] and bool(stop) and stop.signal == signal.SIGINT and called == [True, True]
+        assert _readable(stop._wake_r)
+    finally:
+        stop.close()
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
+
+def test_setting_the_flag_twice_writes_one_byte(flag: StopFlag) -> None:
+    """The wake pipe is never read: one byte keeps it readable for every wait, so a second set adds none."""
+    import os
+
+    flag.set()
+    flag.set()
+    assert os.read(flag._wake_r, 64) == b"!"
+
+
+def test_a_descriptor_at_select_s_limit_is_beyond_its_range(flag: StopFlag, monkeypatch: pytest.MonkeyPatch) -> None:
+    """select() takes descriptors *below* FD_SETSIZE: one equal to it waits in poll's milliseconds, rounded up."""
+    rec = Recorded()
+    monkeypatch.setattr(proc, "SELECT_FD_LIMIT", max(flag._wake_r, flag._nudge_r))
+    monkeypatch.setattr(proc.select, "select", rec.select)
+    monkeypatch.setattr(proc.select, "poll", rec.poller)
+    assert flag.wait(0.0012) is False
+    assert rec.calls[-1] == ("poll", 2)  # 1.2 ms is 2 whole ms, never 1: a wait never ends early
+
+
+def test_peak_rss_is_vmhwm_in_mb_or_the_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
+    import io
+
+    monkeypatch.setattr(proc, "open", lambda *a, **k: io.StringIO("Name:\tx\nVmHWM:\t  2048 kB\n"), raising=False)
+    assert proc.peak_rss_mb(7.0) == 2.0
+    monkeypatch.setattr(proc, "open", lambda *a, **k: io.StringIO("Name:\tx\n"), raising=False)
+    assert proc.peak_rss_mb(7.0) == 7.0
+
+
+def test_cpu_seconds_are_user_and_system_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    import resource
+    from types import SimpleNamespace
+
+    monkeypatch.setattr(resource, "getrusage", lambda who: SimpleNamespace(ru_utime=1.25, ru_stime=0.5, ru_maxrss=0))
+    assert proc.resource_usage()["cpu_s"] == 1.75
+
+
+def test_parse_stats_takes_the_last_stats_line_and_a_garbled_one_is_none() -> None:
+    """A process writes one STATS line on exit; a restarted one's log holds two: the last is its figures."""
+    text = 'log\nSTATS {"n": 1}\nmore\nSTATS {"n": 2}\nend\n'
+    assert proc.parse_stats(text) == {"n": 2}
+    assert proc.parse_stats('STATS {"n": 1}\nSTATS {garbled\n') is None  # not the earlier run's
+    assert proc.parse_stats("no figures\n") is None
+
+
+def test_a_zero_grace_still_arms_a_one_second_backstop(monkeypatch: pytest.MonkeyPatch) -> None:
+    """alarm(0) would cancel the alarm: a grace of 0 s arms the shortest backstop there is, 1 s."""
+    alarms: list[int] = []
+    monkeypatch.setattr(proc.signal, "alarm", alarms.append)
+    monkeypatch.setattr(proc.signal, "signal", lambda sig, handler: None)
+    stop = StopFlag(grace=0.0)
+    try:
+        stop._handle(signal.SIGTERM, None)
+    finally:
+        stop.close()
+    assert alarms == [1]

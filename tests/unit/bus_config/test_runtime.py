@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 from spawn import wait_until
 
-from bus_config.node.core import CoreBase, Outputs, Publish
+from bus_config.node.core import CoreBase, Notify, Outputs, Publish, Subscribe
 from bus_config.node.runtime import NodeRuntime
 from bus_config.transport.bus import Bus
 
@@ -324,3 +324,271 @@ def test_a_wait_whose_timer_moved_meanwhile_is_not_put_down_to_the_old_one() -> 
     runtime.run(Moving(clock, late_at=1.0, by=0.004), started=True)  # type: ignore[arg-type]
     assert runtime.late_wakes == []  # the wait that ended 4 ms after 1.0 s was no longer waiting for 1.0 s
     assert core.fired[0] == (1.5, pytest.approx(1.5))
+
+
+# ---------------------------------------------------------------------- the adapter's contract
+
+
+class Entities:
+    """A bus that records every declaration a runtime makes and every send, with publishers whose matching
+    status a test sets."""
+
+    name = "t"
+
+    def __init__(self) -> None:
+        self.declared: list[tuple[str, bool, bool]] = []
+        self.sent: list[tuple[str, bytes]] = []
+        self.subscribed: list[tuple[str, int]] = []
+        self.pubs: dict[str, Any] = {}
+
+    def publisher(self, key: str, *, express: bool = False, drop: bool = False) -> Any:
+        self.declared.append((key, express, drop))
+        bus = self
+
+        class Pub:
+            matching = False
+
+            def __call__(self, payload: bytes) -> None:
+                bus.sent.append((key, payload))
+
+        pub = self.pubs[key] = Pub()
+        return pub
+
+    def subscribe(self, key: str, callback: Any, *, keep: int = 0) -> None:
+        self.subscribed.append((key, keep))
+
+
+class Outputting(CoreBase):
+    """Returns, from each input, the outputs a test set beforehand (and notes what it was fed)."""
+
+    def __init__(self, realtime: bool = False) -> None:
+        self.realtime = realtime
+        self.outs: list[Any] = []
+        self.fed: list[str] = []
+
+    def _give(self, what: str) -> Outputs:
+        self.fed.append(what)
+        outs, self.outs = self.outs, []
+        return outs
+
+    def start(self, now: float) -> Outputs:
+        return self._give("start")
+
+    def on_timer(self, now: float) -> Outputs:
+        return self._give("timer")
+
+    def on_query(self, key: str, payload: bytes | None, now: float) -> tuple[bytes | None, Outputs]:
+        return b"reply", self._give("query")
+
+    def on_matched(self, key: str, now: float) -> Outputs:
+        return self._give(f"matched {key}")
+
+
+def test_an_event_is_never_published_with_drop_even_when_its_publisher_is_declared_in_realtime() -> None:
+    """docs/design.md, "Congestion": only the loop's kinds (sense, state, cmd, term, tip) drop; an event and a
+    key of no kind at all go out express-free and blocking, whatever the run's mode."""
+    bus = Entities()
+    core = Outputting(realtime=True)
+    runtime = NodeRuntime(bus, core, clock=lambda: 0.0)
+    core.outs = [Publish("concord/arm/event", b"e"), Publish("concord/arm/seg/2/cmd", b"c"),
+                 Publish("not/a/concord/key", b"x")]
+    runtime.call("on_timer")
+    assert bus.declared == [("concord/arm/event", False, False), ("concord/arm/seg/2/cmd", True, True),
+                            ("not/a/concord/key", False, False)]
+
+
+def test_a_publisher_declared_after_the_wrap_goes_through_it_too() -> None:
+    """wrap_publishers routes every publication "now and later" (a delay fault applied before a key's first
+    message must hold that message back as well)."""
+    bus = Entities()
+    core = Outputting()
+    runtime = NodeRuntime(bus, core, clock=lambda: 0.0)
+    held: list[tuple[str, bytes]] = []
+    runtime.wrap_publishers(lambda send, key: lambda payload: held.append((key, payload)))
+    core.outs = [Publish("concord/arm/seg/1/state", b"s")]
+    runtime.call("on_timer")
+    assert held == [("concord/arm/seg/1/state", b"s")] and bus.sent == []
+
+
+def test_a_subscription_keeps_what_the_core_asked_for() -> None:
+    """A ``Subscribe(keep=k)`` reaches the bus with its k (the agent keeps 1 sense: docs/design.md, "Cores")."""
+    bus = Entities()
+    core = Outputting()
+    runtime = NodeRuntime(bus, core, clock=lambda: 0.0)
+    core.outs = [Subscribe("concord/arm/seg/1/sense", keep=1), Subscribe("concord/arm/event")]
+    runtime.call("start")
+    assert bus.subscribed == [("concord/arm/seg/1/sense", 1), ("concord/arm/event", 0)]
+
+
+def test_something_that_is_no_core_output_is_refused() -> None:
+    """apply raises on a value that is none of the outputs: a core's bug is not silently a no-op."""
+    core = Outputting()
+    runtime = NodeRuntime(Entities(), core, clock=lambda: 0.0)
+    core.outs = [("concord/arm/event", b"e")]
+    with pytest.raises(TypeError, match="not a core output"):
+        runtime.call("on_timer")
+
+
+def test_a_query_s_outputs_are_carried_out_and_its_reply_returned() -> None:
+    bus = Entities()
+    core = Outputting()
+    runtime = NodeRuntime(bus, core, clock=lambda: 0.0)
+    core.outs = [Publish("concord/arm/event", b"claimed")]
+    assert runtime.on_query("concord/arm/claim", None) == b"reply"
+    assert bus.sent == [("concord/arm/event", b"claimed")]
+
+
+def test_a_notify_declares_the_publisher_and_reports_its_first_subscriber_once() -> None:
+    """``Notify(key)``: on_matched is called once a subscriber of ``key`` is known, not before it, and only
+    once (the main thread checks the publisher's matching status: bus_config/node/runtime.py ``_check_matches``)."""
+    bus = Entities()
+    core = Outputting()
+    runtime = NodeRuntime(bus, core, clock=lambda: 0.0)
+    core.outs = [Notify("concord/arm/event")]
+    runtime.call("start")
+    assert [key for key, _e, _d in bus.declared] == ["concord/arm/event"]  # declared, so it can match
+    runtime._check_matches()
+    assert core.fed == ["start"]  # no subscriber yet
+    bus.pubs["concord/arm/event"].matching = True
+    runtime._check_matches()
+    runtime._check_matches()
+    assert core.fed == ["start", "matched concord/arm/event"]
+
+
+class StopAfter:
+    """Stands in for the main thread's StopFlag on a fake clock: set after ``after`` waits; each wait takes
+    what it asked for and may run ``during`` (an input on a bus thread)."""
+
+    def __init__(self, clock: list[float], after: int | None = None, during: Any = None) -> None:
+        self.clock, self.after, self.during = clock, after, during
+        self.waits = 0
+        self.nudges = 0
+
+    def __bool__(self) -> bool:
+        return self.after is not None and self.waits >= self.after
+
+    def nudge(self) -> None:
+        self.nudges += 1
+
+    def wait(self, timeout: float) -> bool:
+        self.waits += 1
+        assert self.waits < 1000, "the run never ended"
+        if self.during is not None:
+            self.during()
+        self.clock[0] += timeout
+        return bool(self)
+
+
+class SlowStop(CoreBase):
+    """Asked to stop, it ends at its next timer (the plant ends after the step it is in): counts on_stop."""
+
+    def __init__(self) -> None:
+        self.stops = 0
+        self.starts = 0
+        self.timer: float | None = None
+
+    def start(self, now: float) -> Outputs:
+        self.starts += 1
+        return []
+
+    def on_stop(self, now: float) -> Outputs:
+        self.stops += 1
+        assert self.stops < 100, "on_stop again and again"
+        self.timer = now + 0.2
+        return []
+
+    def on_timer(self, now: float) -> Outputs:
+        self.done = self.stops > 0
+        self.timer = None
+        return []
+
+
+def test_a_stop_signal_reaches_on_stop_once_and_the_run_ends_when_the_core_is_done() -> None:
+    """docs/design.md, "Processes": the main thread passes a stop on (``on_stop``), once, and runs on until the
+    core is done; ``start`` is called unless the caller started the core itself."""
+    clock = [0.0]
+    core = SlowStop()
+    runtime = NodeRuntime(NoBus(), core, clock=lambda: clock[0])
+    runtime.run(StopAfter(clock, after=2))  # type: ignore[arg-type]
+    assert (core.starts, core.stops, core.done) == (1, 1, True)
+    assert clock[0] >= 0.2  # it waited for the core's last step, not a busy loop of on_stops
+    started = SlowStop()
+    NodeRuntime(NoBus(), started, clock=lambda: clock[0]).run(StopAfter(clock, after=0), started=True)  # type: ignore[arg-type]
+    assert (started.starts, started.stops) == (0, 1)
+
+
+def test_the_main_thread_watches_for_the_subscribers_a_core_waits_for() -> None:
+    """A Notify is answered while the main thread runs: it checks the matching status between its waits."""
+    clock = [0.0]
+    bus = Entities()
+    core = Outputting()
+    core.outs = [Notify("concord/arm/event")]
+    runtime = NodeRuntime(bus, core, clock=lambda: clock[0])
+
+    def subscriber_comes() -> None:
+        bus.pubs["concord/arm/event"].matching = True
+
+    runtime.run(StopAfter(clock, after=3, during=subscriber_comes))  # type: ignore[arg-type]
+    assert "matched concord/arm/event" in core.fed
+
+
+def test_an_input_during_a_real_wait_that_moves_the_timer_earlier_nudges_the_main_thread() -> None:
+    """The main thread's wait is what _timer_moved compares with: an input on a bus thread during that wait
+    that sets a timer before its end wakes it (one nudge)."""
+    clock = [0.0]
+    core = TimerFromMessage()
+    runtime = NodeRuntime(NoBus(), core, clock=lambda: clock[0])
+    fired: list[bool] = []
+
+    def input_arrives() -> None:
+        if not fired:
+            fired.append(True)
+            runtime.on_message("k", b"0.01")  # before the end of the 50-ms slice it waits
+
+    stop = StopAfter(clock, after=1, during=input_arrives)
+    runtime.run(stop, started=True)  # type: ignore[arg-type]
+    assert stop.nudges == 1
+
+
+def test_a_timer_due_exactly_at_the_end_of_the_wait_needs_no_nudge() -> None:
+    """Woken "when the new timer comes before its wait ends": one due at that very end is seen then."""
+    core = TimerFromMessage()
+    runtime = NodeRuntime(NoBus(), core, clock=lambda: 0.0)
+    stop = Nudges()
+    runtime._stop = stop  # type: ignore[assignment]
+    runtime._wake_at = 0.5
+    runtime.on_message("k", b"0.5")
+    assert stop.nudges == 0
+
+
+def test_a_wait_that_ended_late_after_its_timer_moved_later_is_not_noted() -> None:
+    """The wait for 1.0 s ends 4 ms late, but an input moved the timer to 1.5 s during it: that wait was no longer
+    for 1.0 s, so nothing is noted against it (``core.timer == due``)."""
+    clock = [0.96]
+    core = MovesItsTimer()
+    runtime = NodeRuntime(NoBus(), core, clock=lambda: clock[0])
+    runtime.late_wake_s = 0.001
+
+    class Moving(Oversleeps):
+        def wait(self, timeout: float) -> bool:
+            if core.timer == 1.0:  # an input moves it later during the one wait that crosses 1.0 s
+                core.timer = 1.5
+            return super().wait(timeout)
+
+    runtime.run(Moving(clock, late_at=1.0, by=0.004), started=True)  # type: ignore[arg-type]
+    assert clock[0] > 1.0 and runtime.late_wakes == []
+    assert core.fired[0][0] == 1.5
+
+
+def test_a_wake_just_the_threshold_late_is_not_noted_and_the_notes_are_capped(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Noted: a wait that ended *more* than late_wake_s after its timer; at most LATE_NOTED of them."""
+    from bus_config import defaults as D
+
+    runtime = NodeRuntime(NoBus(), CoreBase(), clock=lambda: 0.0)
+    runtime.late_wake_s = 0.5
+    runtime._note_wake(2.0, 2.5)  # exactly the threshold
+    assert runtime.late_wakes == []
+    monkeypatch.setattr(D, "LATE_NOTED", 2)
+    for due in (1.0, 2.0, 3.0):
+        runtime._note_wake(due, due + 1.0)
+    assert runtime.late_wakes == [(1.0, 2.0), (2.0, 3.0)]
