@@ -194,3 +194,46 @@ def test_the_summarys_figures_are_those_of_the_state_and_the_run_it_is_given() -
     assert s["initial_error"] == pytest.approx(9.0, rel=4 * EPS)  # (0, 9) off the first waypoint (0, 0)
     assert s["waypoints_reached"] == 6 and s["final_error"] == pytest.approx(3.0, rel=4 * EPS)
     assert s["converged"] is False
+
+
+# ---------------------------------------------------------------- found by a mutation campaign
+
+
+def _summary(tips: np.ndarray, wps: np.ndarray, gamma: float, **extra: object) -> dict:
+    p, R = initial_state(2, 1.0, 0.3)
+    return build_summary(segments=2, gain=0.5, dt=0.1, gamma=gamma, tips=tips, waypoints=wps, p_final=p,
+                         R_final=R, initial_length=2.0, mcap="run.mcap", extra=dict(extra) or None)
+
+
+def test_a_run_that_ends_inside_gamma_without_reaching_every_waypoint_has_not_converged() -> None:
+    """Two waypoints 0.005 apart, gamma 0.01: the tip enters the first one's ball at the last tick, the leader
+    switches to the second (eq. 8), and the error to it, 0.003, is below gamma; but one waypoint of two was
+    reached, so the run has not converged (converged: every waypoint reached and the final error below gamma)."""
+    gamma = 0.01
+    wps = _pts((0.0, 0.0), (0.005, 0.0))
+    tips = _pts((0.0, 4.0), (0.0, 2.0), (0.002, 0.0))
+    s = _summary(tips, wps, gamma)
+    assert s["waypoints_reached"] == 1 and s["arrival_ticks"] == [2]
+    assert s["final_error"] == pytest.approx(0.003, rel=8 * EPS) and s["final_error"] < gamma
+    assert s["converged"] is False
+
+
+def test_the_summary_ends_with_the_last_tip_the_last_waypoint_and_what_it_is_told() -> None:
+    """``final_tip`` is the run's last sample and ``final_target`` the trajectory's last waypoint (not the first,
+    not the active one); the file and any extra keys are passed through."""
+    wps = _pts((0.0, 0.0), (1.0, 0.0), (2.0, 1.0))
+    tips = _pts((0.0, 3.0), (0.5, 0.5), (0.7, 0.1))
+    s = _summary(tips, wps, 0.01, integrator="rk4")
+    assert s["final_tip"] == tips[-1].tolist() and s["final_target"] == wps[-1].tolist()
+    assert s["mcap"] == "run.mcap" and s["integrator"] == "rk4"
+    assert s["waypoints"] == 3 and s["waypoints_reached"] == 0 and s["rmse"] is None
+
+
+def test_switch_errors_are_the_errors_right_after_each_switch_only() -> None:
+    """The E_l of eq. 37: one per switch (none for the last waypoint, which is held), each the distance from the
+    tip that switched to the next waypoint; the arrivals are every waypoint's, the last one's included."""
+    wps = _pts((0.0, 0.0), (3.0, 0.0), (3.0, 4.0))
+    tips = _pts((0.0, 1.0), (0.0, 0.001), (1.0, 0.0), (3.0, 0.002), (3.0, 2.0), (3.0, 3.999), (3.0, 4.0))
+    hist = replay_switching(tips, wps, gamma=0.01)
+    assert hist.arrivals == [1, 3, 5] and hist.active.tolist() == [0, 1, 1, 2, 2, 2, 2]
+    assert hist.switch_errors == pytest.approx([math.hypot(3.0, 0.001), 4.0 - 0.002], rel=4 * EPS)

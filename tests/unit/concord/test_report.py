@@ -505,3 +505,82 @@ def test_report_of_a_file_with_no_run_is_one_line(tmp_path: Path, capsys: pytest
     assert main(["report", str(events), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "no tip messages" in err, err
+
+
+# ---------------------------------------------------------------- found by a mutation campaign
+
+
+def _runs_file(path: Path, runs: list[tuple[int, list[str]]], repeat_first_tip: bool = False) -> Path:
+    """An MCAP of plant runs one after the other on one bus, written by hand: each ``(ticks, events)`` is a
+    ``start`` event, tips 0..ticks (tick 0 sent twice if ``repeat_first_tip``, as a re-send), then ``events``."""
+    from bus_config.wire.keys import Keys
+    from recorder.mcap_out import McapLog
+
+    keys = Keys("arm")
+    t = 1
+    with McapLog(path) as log:
+        for r, (ticks, after) in enumerate(runs):
+            log.write_topic(keys.event(), codec.encode_event("start", "plant", detail={"dt": 0.01, "run": r}), t)
+            t += 1
+            for k in [0, *([0] if repeat_first_tip else []), *range(1, ticks + 1)]:
+                log.write_topic(keys.tip(), codec.encode_tip(k, 0, 0.01 * k, [float(r), 0.0, 1.0], np.eye(3), 1, 1),
+                                t)
+                t += 1
+            for kind in after:
+                log.write_topic(keys.event(), codec.encode_event(kind, "plant", tick=ticks), t)
+                t += 1
+    return path
+
+
+def test_a_resent_tick_0_is_the_same_run(tmp_path: Path) -> None:
+    """A second tip of tick 0 before any later tick is a re-send, not a new run: one run, its events kept."""
+    run = read_run(_runs_file(tmp_path / "resent.mcap", [(3, ["run_end"])], repeat_first_tip=True))
+    assert run.runs_in_file == 1 and len(run.ticks) == 4
+    assert [e.kind for e in run.events] == ["start", "run_end"]
+
+
+def test_the_last_run_of_a_file_has_its_own_events_not_the_run_end_of_the_one_before(tmp_path: Path) -> None:
+    """Tick 0 again after later ticks starts the file's next run: the run read is the last, with the events that
+    came since the run before sent its last tick (its own start) but not that run's ``run_end``."""
+    run = read_run(_runs_file(tmp_path / "two.mcap", [(3, ["run_end"]), (2, [])]))
+    assert run.runs_in_file == 2 and len(run.ticks) == 3 and run.tips[0].tolist() == [1.0, 0.0, 1.0]
+    assert [(e.kind, json.loads(e.detail).get("run")) for e in run.events] == [("start", 1)]
+
+
+def test_the_chain_note_gives_when_the_chain_first_split_and_the_leader_was_first_lost() -> None:
+    """A segment stale again, or the leader lost again, before it came back: the note gives the first time."""
+    def note(*events: SimpleNamespace) -> str | None:
+        return chain_note(SimpleNamespace(events=list(events), dt=0.01))  # type: ignore[arg-type]
+
+    assert note(_event("stale", 2, 100), _event("stale", 2, 200)) == "segment 2 out of the chain from t = 1 s"
+    assert note(_event("leader_lost", 0, 50), _event("leader_lost", 0, 80)) == "no leader from t = 0.5 s"
+    assert note(_event("death", 2, 100), _event("join", 2, 0)) == "segment 2 out of the chain from t = 1 s"
+
+
+def test_limits_broken_are_those_of_the_robots_segments_at_their_sim_time() -> None:
+    """Each ``limit`` event of a segment 1..N becomes one excursion at its sim time (tick * dt only when it
+    carries none); one of a segment the robot lacks, or of no known limit, is not the robot's."""
+    from concord.analysis.runlog import limits_broken
+
+    def limit(segment: int, tick: int, sim_time: float, what: str = "length_max") -> SimpleNamespace:
+        return SimpleNamespace(kind="limit", segment=segment, tick=tick, sim_time=sim_time,
+                               detail=json.dumps({"limit": what, "value": 1.6, "bound": 1.5}))
+
+    run = SimpleNamespace(segments=3, dt=0.01,
+                          events=[limit(2, 10, 0.125), limit(3, 20, 0.0), limit(4, 30, 0.3), limit(1, 5, 0.05, "x")])
+    got = limits_broken(run)  # type: ignore[arg-type]
+    assert [(b.time, b.segment, b.limit, b.value, b.bound) for b in got] == [(0.125, 2, "length_max", 1.6, 1.5),
+                                                                             (20 * 0.01, 3, "length_max", 1.6, 1.5)]
+
+
+def test_a_join_told_again_to_a_late_recorder_is_no_marker() -> None:
+    """Start-up joins (tick 0) and a join repeated for a recorder that came late are not events of the run; a
+    join later in the run is, and so is a fault of any kind."""
+    from concord.analysis.runlog import _event_label
+
+    def ev(kind: str, tick: int, detail: dict) -> SimpleNamespace:
+        return SimpleNamespace(kind=kind, segment=2, tick=tick, sim_time=tick * 0.01, detail=json.dumps(detail))
+
+    assert _event_label(ev("join", 0, {})) is None and _event_label(ev("join", 40, {"repeated": True})) is None
+    assert _event_label(ev("join", 40, {})) == "join seg2"
+    assert _event_label(ev("fault_drop", 40, {"spec": "drop 0.5"})) == "fault_drop seg2: drop 0.5"

@@ -257,3 +257,24 @@ def test_a_ticks_first_stamp_holds_against_a_later_message_of_the_tick() -> None
     core.file(K.sense(2), sense(5, math.nan, 2), LOG_NS, 1.0)
     state = codec.encode_state(5, 0, 2, [0.5, 0.1, 0.9], R)
     assert core.file(K.state(2), state, LOG_NS, 1.0).publish_time == round(0.05 * 1e9)
+
+
+# ------------------------------------------------------------------ found by a mutation campaign (recorder/core.py)
+
+
+def test_as_ns_rounds_to_the_nearest_nanosecond() -> None:
+    """MCAP times are whole ns, the sim time's nearest: 2.6 ns is 3 ns, not the 2 a truncation gives, and a
+    time a hair below a whole ns (8.19 s is 8189999999.999999 ns in floating point) is that whole ns."""
+    assert as_ns(2.6e-9, 7) == 3 and as_ns(2.4e-9, 7) == 2
+    assert 8.19 * 1e9 < 8_190_000_000 and as_ns(8.19, 7) == 8_190_000_000
+
+
+def test_dt_is_taken_from_the_first_stamped_tick_after_0_and_kept() -> None:
+    """``tick * dt`` for an unstamped tick uses the dt of the first stamped tick after 0 (as tick_time says): a
+    later stamp that implies another step does not change it."""
+    core = recorder()
+    core.file(K.tip(), tip(5, 0.05), LOG_NS, 1.0)  # dt = 0.01
+    core.file(K.tip(), tip(10, 0.2), LOG_NS, 1.0)  # would say 0.02
+    assert core.dt == 0.05 / 5
+    state = codec.encode_state(40, 0, 2, [0.5, 0.1, 0.9], R)
+    assert core.file(K.state(2), state, LOG_NS, 1.0).publish_time == round(40 * (0.05 / 5) * 1e9)

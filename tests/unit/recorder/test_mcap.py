@@ -342,3 +342,263 @@ def test_a_chunk_whose_uncompressed_size_is_wrong_is_skipped(euler_run: Recorded
     with McapFile(bad) as mf:
         list(mf.messages())
         assert mf.complete and mf.bad_chunks == 1 and mf.chunks == len(bodies) - 1
+
+
+# ---------------------------------------------------------------- the writer itself (recorder/mcap_out.py)
+
+
+def _tip(tick: int) -> bytes:
+    return codec.encode_tip(tick, 0, tick * 0.01, [0.1, 0.2, 3.0], np.eye(3), 3, 3)
+
+
+def test_the_open_chunk_is_written_once_it_is_flush_interval_old(tmp_path: Path) -> None:
+    """The SIGKILL loss bound: ``maybe_flush`` closes the open chunk once the chunk's *first* message is
+    ``flush_interval`` s old (a steady stream does not keep postponing it), never an empty one, and what it
+    wrote reads back from the file before it is closed."""
+    from fake_clock import FakeClock
+
+    from recorder.mcap_out import McapLog
+
+    clock = FakeClock(10.0)
+    path = tmp_path / "flush.mcap"
+    log = McapLog(path, chunk_size=1 << 20, flush_interval=1.0, clock=clock)
+    try:
+        clock.now = 20.0
+        assert not log.maybe_flush() and log.flushes == 0  # nothing pending: no chunk to close
+        log.write_topic(KEYS.tip(), _tip(0), 1)  # the chunk opens at 20.0
+        clock.now = 20.6
+        log.write_topic(KEYS.tip(), _tip(1), 2)  # a later message does not reopen it
+        assert not log.maybe_flush()
+        clock.now = 21.0  # exactly flush_interval after its first message
+        assert log.maybe_flush() and log.flushes == 1
+        assert not log.maybe_flush() and log.flushes == 1  # nothing left pending
+        with McapFile(path) as mf:  # on disk now, though the file is still open
+            assert [seq for _c, _l, _p, seq, _d in mf.messages()] == [1, 2] and not mf.complete
+        clock.now = 30.0
+        log.write_topic(KEYS.tip(), _tip(2), 3)  # a new chunk opens at 30.0
+        clock.now = 30.9
+        assert not log.maybe_flush()
+        clock.now = 31.0
+        assert log.maybe_flush() and log.flushes == 2
+    finally:
+        log.close()
+
+
+def test_one_schema_per_message_kind_however_many_channels(tmp_path: Path) -> None:
+    """Every channel of a kind shares its kind's schema: N sense channels and a tip channel make two schemas,
+    and each channel carries its kind and segment index as metadata."""
+    from recorder.mcap_out import McapLog
+
+    path = tmp_path / "schemas.mcap"
+    with McapLog(path) as log:
+        for i in range(1, 4):
+            log.write_topic(KEYS.sense(i), codec.encode_sense(0, 0, i, 0.0, [1.0, 0.0, 0.0], np.eye(3), i > 1,
+                                                              i < 3, i == 3), i)
+        log.write_topic(KEYS.tip(), _tip(0), 9)
+    summary = _summary(path)
+    assert summary is not None
+    assert sorted(s.name for s in summary.schemas.values()) == [SCHEMA_OF["sense"], SCHEMA_OF["tip"]]
+    meta = {ch.topic: dict(ch.metadata) for ch in summary.channels.values()}
+    assert meta == {**{KEYS.sense(i): {"kind": "sense", "index": str(i)} for i in range(1, 4)},
+                    KEYS.tip(): {"kind": "tip"}}
+
+
+def test_a_new_recording_replaces_a_longer_file_at_its_path(tmp_path: Path) -> None:
+    """Whatever a path held before (a longer file) is gone: the file is exactly what the writer wrote, and it
+    reads back complete."""
+    from recorder.mcap_out import McapLog
+
+    path = tmp_path / "old.mcap"
+    path.write_bytes(b"\xaa" * 100_000)
+    with McapLog(path) as log:
+        log.write_topic(KEYS.tip(), _tip(0), 1)
+    assert path.stat().st_size == log.bytes_written < 100_000
+    with McapFile(path) as mf:
+        assert sum(1 for _ in mf.messages()) == 1 and mf.complete and mf.truncated_bytes == 0
+
+
+# ---------------------------------------------------------------- the recording (recorder/recording.py)
+
+
+def _sense(tick: int, index: int, n: int) -> bytes:
+    return codec.encode_sense(tick, 0, index, tick * 0.01, [1.0, 0.0, 0.0], np.eye(3), index > 1, index < n,
+                              index == n)
+
+
+def test_a_scene_carries_its_sim_time_and_the_last_due_one_is_written_at_finish(tmp_path: Path) -> None:
+    """A scene's publish time is the sim time of its tick (its log time the receive time of the sense it was
+    drawn at); a due scene the run's last senses never completed (the end segment's sense of tick 10 lost) is
+    written by ``finish``, at the finish's log time."""
+    from recorder.core import RecorderCore
+    from recorder.recording import Recording
+
+    out = tmp_path / "scene.mcap"
+    core = RecorderCore("arm")
+    rec = Recording(out, scene_every=10, malformed=core.malformed)
+    t0, t1, t_end = 5_000_000_000, 6_000_000_000, 7_000_000_000
+    rec.write(core.file(KEYS.sense(1), _sense(0, 1, 2), t0 - 1, 0.0), 0.0)
+    rec.write(core.file(KEYS.sense(2), _sense(0, 2, 2), t0, 0.0), 0.0)  # the end segment's: tick 0 drawn
+    rec.write(core.file(KEYS.sense(1), _sense(10, 1, 2), t1, 0.0), 0.0)  # tick 10 without its end sense
+    assert rec.stats()["scenes"] == 1
+    rec.finish(t_end)
+    with McapFile(out) as mf:
+        scenes = [(log_time, pub) for ch, log_time, pub, _s, _d in mf.messages() if ch.topic == "/scene"]
+        assert mf.complete
+    assert scenes == [(t0, 0), (t_end, round(10 * 0.01 * 1e9))]
+
+
+def test_a_write_that_fails_once_ends_the_file_there_and_says_why(tmp_path: Path) -> None:
+    """A full disk that frees again: the write that failed ends the file (nothing is written after it, lest
+    the file hold a hole), the failure is the one named, and every message is still counted."""
+    import errno
+
+    from recorder.core import RecorderCore
+    from recorder.recording import Recording
+
+    out = tmp_path / "once.mcap"
+    core = RecorderCore("arm")
+    rec = Recording(out, chunk_size=1, malformed=core.malformed)  # every message its own chunk, written at once
+    assert rec.mcap is not None
+    sink = rec.mcap._sink
+    real_write, calls = sink.write, []
+
+    def fail_once(data: bytes) -> int:
+        calls.append(len(data))
+        if len(calls) == 8:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(data)
+
+    sink.write = fail_once  # type: ignore[method-assign]
+    sizes, failed_at = [], None
+    for tick in range(50):
+        rec.write(core.file(KEYS.tip(), _tip(tick), 1_000 + tick, 0.0), 0.0)
+        sizes.append(out.stat().st_size)
+        if rec.file_error is not None and failed_at is None:
+            failed_at = tick
+    assert failed_at is not None and rec.file_error == f"{out}: No space left on device"
+    assert set(sizes[failed_at:]) == {sizes[failed_at]} and rec.mcap is None  # the file grew no more
+    rec.finish(10_000)
+    stats = rec.stats()
+    assert stats["file_error"] == f"{out}: No space left on device" and stats["channels"] == {KEYS.tip(): 50}
+    with McapFile(out) as mf:
+        ticks = [codec.decode("tip", m[4]).tick for m in mf.messages(("tip",))]
+        assert not mf.complete
+    assert ticks == list(range(len(ticks))) and 0 < len(ticks) < 50
+
+
+class _View:
+    """A live view that fails as told: ``add`` on its second message, ``flush`` always."""
+
+    def __init__(self) -> None:
+        self.added: list[str] = []
+        self.flushes = 0
+
+    def add(self, kind: str, msg: object) -> None:
+        self.added.append(kind)
+        if len(self.added) == 2:
+            raise ValueError("cannot draw this")
+
+    def flush(self, final: bool = False) -> None:
+        self.flushes += 1
+        raise ConnectionError("viewer gone")
+
+
+def test_a_failing_view_is_counted_and_dropped_and_never_costs_the_file(tmp_path: Path) -> None:
+    """The view is fed every parsed message of a drawn kind; a message it cannot draw is counted as a ``view``
+    rejection, a failing stream is dropped (said once, in the stats) and the file is written whole all the same."""
+    from recorder.core import RecorderCore
+    from recorder.recording import Recording
+
+    out = tmp_path / "view.mcap"
+    core = RecorderCore("arm")
+    view = _View()
+    rec = Recording(out, view=view, malformed=core.malformed)
+    for tick in range(3):
+        rec.write(core.file(KEYS.tip(), _tip(tick), 1_000 + tick, 0.0), 0.0)
+    assert view.added == ["tip"] * 3 and core.malformed.by_reason == {"view": 1}
+    rec.flush_view()
+    assert rec.view is None and rec.rerun_error is not None and "viewer gone" in rec.rerun_error
+    rec.write(core.file(KEYS.tip(), _tip(3), 1_003, 0.0), 0.0)
+    rec.finish(2_000)
+    assert view.added == ["tip"] * 3 and view.flushes == 1  # not fed, not flushed again
+    stats = rec.stats()
+    assert stats["channels"] == {KEYS.tip(): 4} and stats["messages"] == 4 and stats["file_error"] is None
+    with McapFile(out) as mf:
+        assert [codec.decode("tip", m[4]).tick for m in mf.messages(("tip",))] == [0, 1, 2, 3] and mf.complete
+
+
+def test_scene_every_0_writes_no_scene(tmp_path: Path) -> None:
+    """``--scene-every 0`` means no scene: no /scene channel, no scene count, only the messages heard."""
+    from recorder.core import RecorderCore
+    from recorder.recording import Recording
+
+    out = tmp_path / "noscene.mcap"
+    core = RecorderCore("arm")
+    rec = Recording(out, scene_every=0, malformed=core.malformed)
+    for tick in range(3):
+        rec.write(core.file(KEYS.sense(1), _sense(tick, 1, 1), 1_000 + tick, 0.0), 0.0)
+    rec.finish(2_000)
+    assert "scenes" not in rec.stats() and rec.scene is None
+    with McapFile(out) as mf:
+        assert [ch.topic for ch, *_ in mf.messages()] == [KEYS.sense(1)] * 3
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_every_offered_compression_reads_back(tmp_path: Path, compression: str) -> None:
+    from recorder.mcap_out import McapLog
+
+    path = tmp_path / f"{compression}.mcap"
+    with McapLog(path, compression=compression) as log:
+        log.write_topic(KEYS.tip(), _tip(0), 1)
+    with McapFile(path) as mf:
+        assert sum(1 for _ in mf.messages()) == 1 and mf.complete
+
+
+def test_an_unknown_compression_is_refused_before_the_file_is_touched(tmp_path: Path) -> None:
+    from recorder.mcap_out import McapLog
+
+    path = tmp_path / "gz.mcap"
+    with pytest.raises(ValueError, match="compression must be one of zstd, lz4, none"):
+        McapLog(path, compression="gzip")
+    assert not path.exists()
+
+
+def test_a_topic_of_no_message_kind_is_a_raw_channel_without_a_schema(tmp_path: Path) -> None:
+    """A liveliness key (a concord key of no message kind) and a foreign topic are written as raw bytes:
+    ``application/octet-stream``, schema 0, no kind metadata; only the concord message gets a schema.  Every
+    message is counted, per topic and in all."""
+    from recorder.mcap_out import McapLog
+
+    path = tmp_path / "raw.mcap"
+    with McapLog(path) as log:
+        assert log.write_topic(KEYS.alive(1), b"\x01", 1).kind is None
+        assert log.write_topic("/other/topic", b"\x02\x03", 2).kind is None
+        log.write_topic(KEYS.tip(), _tip(0), 3)
+        log.write_topic(KEYS.tip(), _tip(1), 4, 10_000_000)
+        assert log.messages == 4 and log.counts() == {KEYS.alive(1): 1, "/other/topic": 1, KEYS.tip(): 2}
+    summary = _summary(path)
+    assert summary is not None
+    got = {ch.topic: (ch.message_encoding, ch.schema_id, dict(ch.metadata)) for ch in summary.channels.values()}
+    assert got[KEYS.alive(1)] == got["/other/topic"] == ("application/octet-stream", 0, {})
+    assert [s.name for s in summary.schemas.values()] == [SCHEMA_OF["tip"]]
+    with McapFile(path) as mf:
+        assert [(ch.topic, data) for ch, _l, _p, _s, data in mf.messages()][:2] == [(KEYS.alive(1), b"\x01"),
+                                                                                    ("/other/topic", b"\x02\x03")]
+        # without a publish time of its own a message is published when it is logged
+        assert [(log_time, pub) for _c, log_time, pub, _s, _d in mf.messages()] == [(1, 1), (2, 2), (3, 3),
+                                                                                    (4, 10_000_000)]
+
+
+def test_closing_twice_writes_the_summary_once(tmp_path: Path) -> None:
+    """``close`` is idempotent: a second one (the ``with`` block's exit after an explicit close) neither fails
+    nor changes the file."""
+    from recorder.mcap_out import McapLog
+
+    path = tmp_path / "twice.mcap"
+    with McapLog(path) as log:
+        log.write_topic(KEYS.tip(), _tip(0), 1)
+        log.close()
+        size = path.stat().st_size
+    assert path.stat().st_size == size == log.bytes_written and log.closed
+    with McapFile(path) as mf:
+        assert sum(1 for _ in mf.messages()) == 1 and mf.complete

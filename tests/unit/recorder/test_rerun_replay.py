@@ -343,3 +343,18 @@ def test_a_repeated_waypoint_announcement_is_not_drawn_twice(tmp_path: Path) -> 
     assert len(view._waypoint_rows.ticks) == 3
     view.flush(final=True)
     close_stream(rec)
+
+
+def test_replay_draws_every_kth_ticks_arcs(tmp_path: Path) -> None:
+    """``every = k``: the arcs of ticks 0, k, 2k ... are drawn (the tick count says how many), every tip still."""
+    mcap = tmp_path / "five.mcap"
+    with McapLog(mcap) as log:
+        for k in range(5):
+            for i in (1, 2):
+                log.write_topic(KEYS.sense(i), codec.encode_sense(k, 0, i, 0.1 * k, [1.0, 0.0, 0.0], np.eye(3), i > 1,
+                                                                  i < 2, i == 2), 10 * k + i)
+            log.write_topic(KEYS.tip(), codec.encode_tip(k, 0, 0.1 * k, [2.0, 0.0, 0.0], np.eye(3), 2), 10 * k + 5)
+    rrd = tmp_path / "five.rrd"
+    assert replay(mcap, f"save:{rrd}", every=2)["ticks"] == len(range(0, 5, 2))
+    cols = _rrd_columns(rrd)
+    assert sorted(cols["/robot/arcs"]) == [0, 2, 4] and sorted(cols["/robot/tip"]) == list(range(5))
