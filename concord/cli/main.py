@@ -894,7 +894,9 @@ def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None) -> 
                   f"{me} replay {where}   (writes {Path(record).with_suffix('.rrd')}; open it with rerun)",
                   f"{me} resim {where} --check"]
     if rerun_file is not None and rerun_file.exists():
-        viewer = "rerun" if me == "concord" else str(Path(sys.executable).with_name("rerun"))
+        # beside concord as it was typed (.venv/bin/rerun for .venv/bin/concord), else beside this Python
+        viewer = ("rerun" if me == "concord" else str(Path(me).with_name("rerun")) if Path(me).name == "concord"
+                  else str(Path(sys.executable).with_name("rerun")))
         steps.append(f"{viewer} {rerun_file}   (the live stream, saved)")
     return steps
 

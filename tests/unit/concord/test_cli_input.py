@@ -1552,3 +1552,16 @@ def test_domain_out_over_a_directory_where_a_map_goes_is_refused_before_the_maps
     one_error_line(run_main(["domain", "--quick", "--out", "maps"], capsys),
                    ["--out", "pcc_regulation.png", "is a directory", "map"])
     assert [p.name for p in (here / "maps").iterdir()] == ["pcc_regulation.png"]
+
+
+def test_the_next_steps_name_rerun_as_concord_was_typed(here: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """After ``.venv/bin/concord up --rerun save:...`` every next step is typed the same way: the viewer is
+    ``.venv/bin/rerun``, beside concord as typed (it was the absolute path beside the interpreter); ``concord``
+    on the PATH gives ``rerun``."""
+    (here / "run").mkdir()
+    (here / "run" / "run.mcap").write_bytes(b"x")
+    (here / "live.rrd").write_bytes(b"x")
+    for me, viewer in ((".venv/bin/concord", ".venv/bin/rerun"), ("concord", "rerun")):
+        monkeypatch.setattr(cli, "command_as_run", lambda me=me: me)
+        steps = cli._next_steps(Path("run"), Path("run/run.mcap"), Path("live.rrd"))
+        assert [s.split()[0] for s in steps] == [me, me, me, viewer], steps
