@@ -824,6 +824,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                   f"logs in {run_dir}/logs", file=sys.stderr)
         else:
             print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
+            for step in _next_steps(run_dir, record, rerun_file):  # its recording holds the run up to the stop
+                print(f"next: {step}", flush=True)
         if args.json:  # a script reading the last line learns how it ended
             print_run_end("ended_early" if launcher.interrupted is not None else "cut_short", code, run_dir)
         return code

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import select
 import signal
 import subprocess
@@ -153,6 +154,13 @@ def test_ctrl_c_in_a_terminal_stops_the_plant_before_any_agent(tmp_path: Path) -
         code = up.wait(timeout=120)
     assert code == 128 + signal.SIGINT, up.stderr
     assert not [name for name, pid in pids.items() if pid_alive(pid)]
+    # the run's recording is there to read: the next steps name it, and the last line says how the run ended
+    lines = up.stdout.strip().splitlines()
+    steps = [ln for ln in lines if ln.startswith("next: ")]
+    named = [re.search(r" (report|replay|resim) (\S+)", ln) for ln in steps]
+    assert [m.groups() if m else None for m in named] == [("report", str(run_dir)), ("replay", str(run_dir)),
+                                                          ("resim", str(run_dir))], up.stdout
+    assert json.loads(lines[-1])["status"] == "ended_early"
     run = read_run(run_dir / "run.mcap")
     assert len(run.ticks) > 300
     assert not [e for e in run.events if e.kind == "death"]  # the plant never held a segment
