@@ -35,10 +35,14 @@ def hold_lock(fd: int) -> None:
     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
 
 def in_use(path: str | os.PathLike[str]) -> bool:
-    """Whether another process holds :func:`hold_lock` on the file at ``path`` (a recorder writing it)."""
+    """Whether another process holds :func:`hold_lock` on the file at ``path`` (a recorder writing it); no regular
+    file is (a FIFO would block the open until a writer came)."""
     try:
-        fd = os.open(path, os.O_RDONLY)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError:
+        return False
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
         return False
     try:
         fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)

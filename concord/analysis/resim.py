@@ -524,9 +524,9 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
         yield (f"  it holds {report['runs']} runs (a recorder that outlived its plant recorded the next one too); "
                "each run's commands are checked against that run's inputs")
     for a in report["agents"]:
+        unverified = f"  ({a['unverifiable']} without their inputs on file)" if a["unverifiable"] else ""
         yield (f"  seg{a['index']:<3} {a['ticks_checked']:7d} ticks  {a['commands_checked']:7d} commands  "
-               f"{a['mismatches']:5d} mismatches" + (f"  ({a['unverifiable']} without their inputs on file)"
-                                                     if a["unverifiable"] else ""))
+               f"{a['mismatches']:5d} {_mismatches(a['mismatches'])}{unverified}")
         for m in a["first_mismatches"][:1]:
             yield f"         first: tick {m['tick']} stage {m['stage']}: {m['why']}"
     if report.get("defaulted"):

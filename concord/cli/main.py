@@ -753,6 +753,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                           "plant_result.json); give a new directory, or remove that one first")
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
+        if (what := kind_of(record)) is not None:  # the recording's default place (--record checked its own)
+            raise ConfigError(f"--run-dir: {record} is {what}, where the recording goes; give another directory")
     if record is not None and in_use(record):
         raise ConfigError(f"--record: {record}: another recorder is writing it; give another path")
     if record is not None and rerun_file is not None and same_file(record, rerun_file):
@@ -896,8 +898,10 @@ def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None) -> 
                   f"{me} replay {where}   (writes {Path(record).with_suffix('.rrd')}; open it with rerun)",
                   f"{me} resim {where} --check"]
     if rerun_file is not None and rerun_file.exists():
-        # beside concord as it was typed (.venv/bin/rerun for .venv/bin/concord), else beside this Python
-        viewer = ("rerun" if me == "concord" else str(Path(me).with_name("rerun")) if Path(me).name == "concord"
+        # beside concord as it was typed (.venv/bin/rerun for .venv/bin/concord) if it is there, else beside
+        # this Python (python -m concord, a concord linked from elsewhere)
+        beside = me[: -len("concord")] + "rerun" if Path(me).name == "concord" else ""
+        viewer = ("rerun" if me == "concord" else beside if beside and os.path.isfile(beside)
                   else str(Path(sys.executable).with_name("rerun")))
         steps.append(f"{viewer} {rerun_file}   (the live stream, saved)")
     return steps
@@ -974,6 +978,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"concord: error: --out: cannot write the figures in {out} ({exc.strerror or one_line(exc)})",
               file=sys.stderr)
         return EXIT_OUTPUT_FAILED
+    except ConfigError:  # about --out (a ValueError too): its own line
+        raise
     except (ValueError, KeyError) as exc:  # the series read could not be drawn: the input's, as a bad file is
         print(f"concord: error: {args.run}: cannot make the report: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -985,21 +991,39 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
-    """``write(dir)`` into a hidden directory in ``out``, then each file it wrote moved into ``out``, an earlier
-    file of that name kept, renamed with its time: a failure midway leaves ``out`` as it was."""
+    """``write(dir)`` into a hidden directory in ``out``, then every file it wrote moved into ``out``, an earlier
+    file of that name kept, renamed with its time: all of them land, or none (a failure midway puts back what
+    it moved and renamed, and the hidden directory goes)."""
     partial = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
     try:
         written = write(partial)
-        for path in written:  # every name checked before any file moves: all of them land, or none
-            what = kind_of(out / path.name)
+        targets = [out / path.name for path in written]
+        for target in targets:  # every name checked before any file moves
+            what = kind_of(target)
             if what is not None:
-                raise ConfigError(f"--out: {out / path.name} is {what}, where an output goes; name another --out")
-        moved = []
-        for path in written:
-            target = out / path.name
-            _keep_earlier("--out", target)
-            os.replace(path, target)
-            moved.append(target)
+                raise ConfigError(f"--out: {target} is {what}, where an output goes; name another --out")
+        kept: list[tuple[Path, str]] = []  # (the earlier file's path, where it went)
+        moved: list[Path] = []
+        try:
+            for target in targets:
+                try:
+                    where = keep_earlier(target)
+                except OSError as exc:
+                    raise ConfigError(f"--out: cannot move the earlier {target} aside ({exc.strerror or exc})") \
+                        from None
+                if where:
+                    kept.append((target, where))
+            for path, target in zip(written, targets, strict=True):
+                os.replace(path, target)
+                moved.append(target)
+        except BaseException:
+            for target in moved:
+                target.unlink(missing_ok=True)
+            for target, where in kept:
+                os.replace(where, target)
+            raise
+        for target, where in kept:
+            print(f"concord: note: {target} held an earlier file: kept as {where}", file=sys.stderr)
         return moved
     finally:
         shutil.rmtree(partial, ignore_errors=True)
@@ -1389,7 +1413,12 @@ def cmd_domain(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     # an earlier map is kept, not drawn over: moved aside once the new maps are made, just before they are drawn
-    return run(args, keep_earlier=lambda path: _keep_earlier("--out", path))
+    try:
+        return run(args, keep_earlier=lambda path: _keep_earlier("--out", path))
+    except OSError as exc:  # a full disk while the maps are drawn
+        print(f"concord: error: --out: cannot write the maps in {args.out} ({exc.strerror or one_line(exc)})",
+              file=sys.stderr)
+        return EXIT_OUTPUT_FAILED
 
 
 def cmd_creds(args: argparse.Namespace) -> int:

@@ -329,29 +329,29 @@ def test_live_stream_has_the_entities_of_replay(rk4_live_run: dict, rerun_env: d
 # ================================================================================ crash safety
 
 
-def _unrecorded(seen: list[tuple[float, bytes]], recorded: list[bytes]) -> list[float] | None:
-    """The receive times of the messages of one channel an observer saw that are not on file, or None if the
-    file is no prefix of the channel: the file holds the channel from its first message, the observer (which
-    may have joined late) an unbroken stretch of it, in the same order (one publisher, reliable); the file's
-    messages must be the same bytes as the observer's where the two overlap, and what is not on file is what
-    follows the file's last."""
+def _unrecorded(seen: list[tuple[float, bytes]], recorded: list[bytes]) -> tuple[list[float], float | None] | None:
+    """The receive times of the messages of one channel an observer saw that are not on file, and the observer's
+    receive time of the last one on file it saw (None: it saw none); or None if the file is no prefix of the
+    channel: the file holds the channel from its first message, the observer (which may have joined late) an
+    unbroken stretch of it, in the same order (one publisher, reliable); the file's messages must be the same
+    bytes as the observer's where the two overlap, and what is not on file is what follows the file's last."""
     payloads = [p for _t, p in seen]
     for skip in range(len(recorded) + 1):  # how many of the channel's first messages came before the observer
         overlap = recorded[skip:][: len(payloads)]  # (the file may go on past what the observer saw by the kill)
         if payloads[: len(overlap)] == overlap:
-            return [t for t, _p in seen[len(overlap):]]
+            return [t for t, _p in seen[len(overlap):]], seen[len(overlap) - 1][0] if overlap else None
     return None
 
 
 def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, rerun_env: dict[str, str]) -> None:
     """A recorder SIGKILLed mid-run keeps every closed chunk: each channel on file is a prefix of what an
     observer on the bus saw (same bytes, no gap), and what is missing is what came after the file's last
-    message, on every channel: the recorder files its one queue in order, so nothing lost was received before
-    the newest message on file (the observer's receive times against the recorder's log times, both the wall
-    clock, less FLUSH_INTERVAL for one message reaching two subscribers at slightly different moments), however
-    slow the recorder was.  The recorder closes its chunk once it is FLUSH_INTERVAL old, so what it may lose is
-    that open chunk and the queue behind it: a backstop of 5 FLUSH_INTERVAL before the kill holds the flush to
-    its interval (a recorder that closed chunks a second apart would fail it) with room for a loaded machine."""
+    message, on every channel: the recorder files its one queue in order, so nothing lost reached the observer
+    before the newest message on file did (all by the observer's own clock, however far the recorder lagged;
+    less FLUSH_INTERVAL for two publishers' messages reaching two subscribers in a slightly different order).
+    The recorder closes its chunk once it is FLUSH_INTERVAL old, so what it may lose is that open chunk and the
+    queue behind it: a bound of 5 FLUSH_INTERVAL before the kill holds the flush to its interval (a recorder that
+    closed chunks a second apart would fail it) with room for a loaded machine."""
     from bus_config.defaults import FLUSH_INTERVAL
     from bus_config.transport.bus import Bus
     from recorder.mcap_read import McapFile
@@ -362,7 +362,7 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
 
     def note(key: str, payload: bytes) -> None:
         with lock:
-            seen.setdefault(key, []).append((time.time(), payload))  # the wall clock, as the recorder's log time
+            seen.setdefault(key, []).append((time.monotonic(), payload))
 
     with Up(["--segments", str(N), "--duration", "600", "--json"], run_dir) as up:
         observer = Bus.open("peer", listen=[], connect=[endpoint_of(run_dir)], name="observer")
@@ -373,7 +373,7 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
             pids = read_pids(run_dir)
             with lock:
                 os.kill(pids["recorder"], signal.SIGKILL)
-                killed = time.time()
+                killed = time.monotonic()
                 before = {k: list(v) for k, v in seen.items()}
             with TipWatch(endpoint_of(run_dir)) as watch:
                 at = watch.tick
@@ -387,11 +387,9 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
     assert not pid_alive(pids["recorder"])
     path = run_dir / "run.mcap"
     recorded: dict[str, list[bytes]] = {}
-    last_filed = 0
     with McapFile(path) as mf:
-        for ch, log_time, _p, _s, data in mf.messages():
+        for ch, _l, _p, _s, data in mf.messages():
             recorded.setdefault(ch.topic, []).append(data)
-            last_filed = max(last_filed, log_time)
         assert not mf.complete
     # mcap's own stream reader agrees on what survived (it raises at the torn end, or at the missing footer)
     from mcap.reader import NonSeekingReader
@@ -409,11 +407,14 @@ def test_sigkill_of_the_recorder_loses_at_most_the_open_chunk(tmp_path: Path, re
                                                                                                   KEYS.tip()}
     assert rounds <= set(keys) and all(recorded.get(k) for k in keys), (sorted(keys), sorted(recorded))
     lost: dict[str, list[float]] = {}
+    newest_filed = 0.0  # the observer's time of the newest message on file it saw, over every channel
     for k in keys:
-        times = _unrecorded(before[k], recorded[k])
-        assert times is not None, f"{k}: the file is not the start of what the observer saw"
-        lost[k] = times
-    filed = last_filed / 1e9 - FLUSH_INTERVAL
+        found = _unrecorded(before[k], recorded[k])
+        assert found is not None, f"{k}: the file is not the start of what the observer saw"
+        lost[k], last = found
+        newest_filed = max(newest_filed, last if last is not None else 0.0)
+    assert newest_filed > 0.0  # the observer saw what was filed (it subscribed before tick 400)
+    filed = newest_filed - FLUSH_INTERVAL
     early = {k: (len(old), round(filed - old[0], 3)) for k, ts in lost.items() if (old := [t for t in ts if t < filed])}
     assert not early, ("lost, though received before the newest message on file (how many, how much earlier s)",
                        early)

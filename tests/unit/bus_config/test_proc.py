@@ -114,7 +114,7 @@ def test_stats_lines_are_strict_json(capsys: pytest.CaptureFixture[str]) -> None
 
 def test_a_wake_into_a_full_or_closed_pipe_changes_nothing() -> None:
     """A signal handler must never block nor raise: a pipe full of bytes not yet read (its waiter is woken
-    already) takes no more, and a closed one is ignored (bus_config/node/proc.py ``wake``)."""
+    already) takes no more, and one with no reader left is ignored (bus_config/node/proc.py ``wake``)."""
     import os
 
     r, w = proc.wake_pipe()
@@ -125,7 +125,12 @@ def test_a_wake_into_a_full_or_closed_pipe_changes_nothing() -> None:
     finally:
         os.close(r)
         os.close(w)
-    proc.wake(w)  # closed now: nothing happens
+    r, w = proc.wake_pipe()
+    os.close(r)  # no reader left: the write fails (EPIPE), which the handler must swallow
+    try:
+        proc.wake(w)
+    finally:
+        os.close(w)
 
 
 def test_the_first_stop_signal_arms_the_backstop_once_and_every_signal_stops(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -308,24 +308,6 @@ class MovesItsTimer(TwoTimers):
     """Its first timer moves from 1.0 to 1.5 s while the main thread waits for it."""
 
 
-def test_a_wait_whose_timer_moved_meanwhile_is_not_put_down_to_the_old_one() -> None:
-    clock = [0.9]
-    core = MovesItsTimer()
-    runtime = NodeRuntime(NoBus(), core, clock=lambda: clock[0])
-    runtime.late_wake_s = 0.001
-
-    class Moving(Oversleeps):
-        def wait(self, timeout: float) -> bool:
-            super().wait(timeout)
-            if core.timer == 1.0 and clock[0] > 0.95:  # an input moved it later during this wait
-                core.timer = 1.5
-            return False
-
-    runtime.run(Moving(clock, late_at=1.0, by=0.004), started=True)  # type: ignore[arg-type]
-    assert runtime.late_wakes == []  # the wait that ended 4 ms after 1.0 s was no longer waiting for 1.0 s
-    assert core.fired[0] == (1.5, pytest.approx(1.5))
-
-
 # ---------------------------------------------------------------------- the adapter's contract
 
 

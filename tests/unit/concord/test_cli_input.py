@@ -1194,17 +1194,23 @@ def test_an_unknown_scenario_key_lists_the_known_ones(here: Path, capsys: pytest
 
 
 def test_a_process_setting_in_a_scenario_names_its_flag(here: Path, capsys: pytest.CaptureFixture) -> None:
-    """Every run parameter that is no scenario key (the command timeout, the staleness limit, ...) is a flag and an
-    environment variable of the processes: a scenario that sets it is told which, not given the list of keys."""
-    from concord.config import SCENARIO_KEYS
+    """Every run parameter that is no scenario key (the command timeout, the staleness limit, ...) is a flag: of
+    ``concord up``, which a scenario that sets it is told (and that flag is in ``concord up --help``), or of the
+    plant process alone; not the list of keys."""
+    from concord.config import PLANT_ONLY_PARAMS, SCENARIO_KEYS
 
     flags_only = [p for name, p in D.RUN_PARAMS.items() if name not in SCENARIO_KEYS]
     assert {p.name for p in flags_only} >= {"cmd_timeout", "stale", "start_timeout", "rt_priority"}
+    up_help = run_main(["up", "--help"], capsys).out
     for param in flags_only:
         make_files(here, {"s.toml": f"{param.name} = 1\n"})
         line = one_error_line(run_main(["sim", "s.toml"], capsys), [
-            f"scenario s.toml: {param.name} is no scenario key", param.flag, param.env])
+            f"scenario s.toml: {param.name} is no scenario key", param.flag])
         assert "known:" not in line
+        if param.name in PLANT_ONLY_PARAMS:
+            assert "python -m plant" in line and param.flag not in up_help, line
+        else:
+            assert f"a flag of concord up ({param.flag})" in line and param.flag in up_help, line
 
 
 def test_the_centralized_baseline_notes_that_it_runs_free(here: Path, capsys: pytest.CaptureFixture) -> None:
@@ -1504,7 +1510,7 @@ def test_a_report_whose_figure_name_is_taken_by_a_directory_moves_no_figure(
     (here / "figs" / "error.png").mkdir(parents=True)
     line = one_error_line(run_main(["report", "run.mcap", "--out", "figs"], capsys),
                           ["--out", "error.png", "is a directory"])
-    assert ".partial" not in line
+    assert line.startswith("concord: error: --out:") and ".partial" not in line  # about --out, not the run
     assert [p.name for p in (here / "figs").iterdir()] == ["error.png"]
 
 
@@ -1556,12 +1562,61 @@ def test_domain_out_over_a_directory_where_a_map_goes_is_refused_before_the_maps
 
 def test_the_next_steps_name_rerun_as_concord_was_typed(here: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """After ``.venv/bin/concord up --rerun save:...`` every next step is typed the same way: the viewer is
-    ``.venv/bin/rerun``, beside concord as typed (it was the absolute path beside the interpreter); ``concord``
-    on the PATH gives ``rerun``."""
+    ``.venv/bin/rerun``, beside concord as typed (it was the absolute path beside the interpreter), if it is
+    there; ``concord`` on the PATH gives ``rerun``."""
     (here / "run").mkdir()
     (here / "run" / "run.mcap").write_bytes(b"x")
     (here / "live.rrd").write_bytes(b"x")
-    for me, viewer in ((".venv/bin/concord", ".venv/bin/rerun"), ("concord", "rerun")):
+    (here / ".venv" / "bin").mkdir(parents=True)
+    (here / ".venv" / "bin" / "rerun").write_bytes(b"")
+    elsewhere = str(Path(sys.executable).with_name("rerun"))  # no rerun beside the concord typed: this Python's
+    for me, viewer in ((".venv/bin/concord", ".venv/bin/rerun"), ("./.venv/bin/concord", "./.venv/bin/rerun"),
+                       ("concord", "rerun"), ("/nowhere/bin/concord", elsewhere)):
         monkeypatch.setattr(cli, "command_as_run", lambda me=me: me)
         steps = cli._next_steps(Path("run"), Path("run/run.mcap"), Path("live.rrd"))
         assert [s.split()[0] for s in steps] == [me, me, me, viewer], steps
+
+
+def test_outputs_moved_in_are_all_put_back_when_one_move_fails(here: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """All or none: the second of two files fails to move in (a full disk, say): the first is taken out again,
+    the earlier file it replaced is back under its name, and no note says one was kept."""
+    import errno
+
+    (here / "out").mkdir()
+    (here / "out" / "a.txt").write_text("earlier a")
+
+    def write(partial: Path) -> list[Path]:
+        for name in ("a.txt", "b.txt"):
+            (partial / name).write_text(f"new {name}")
+        return [partial / "a.txt", partial / "b.txt"]
+
+    real, calls = os.replace, []
+
+    def flaky(src: object, dst: object) -> None:
+        calls.append(dst)
+        if Path(str(dst)).name == "b.txt":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(src, dst)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(cli.os, "replace", flaky)
+    with pytest.raises(OSError):
+        cli._write_beside(here / "out", write)
+    assert sorted(p.name for p in (here / "out").iterdir()) == ["a.txt"]
+    assert (here / "out" / "a.txt").read_text() == "earlier a"
+
+
+def test_domain_maps_that_cannot_be_written_are_one_line_and_exit_3(
+        here: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A full disk while the maps are drawn: one line naming --out, exit 3, no traceback."""
+    import errno
+
+    import concord.analysis.domain as domain
+
+    def full(*_a: object, **_k: object) -> int:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(domain, "run", full)
+    ran = run_main(["domain", "--quick", "--out", "maps"], capsys)
+    lines = [ln for ln in ran.err.splitlines() if ln.strip()]
+    assert ran.code == 3 and len(lines) == 1 and "Traceback" not in ran.err, (ran.code, ran.err)
+    assert lines[0].startswith("concord: error: --out:") and "No space left on device" in lines[0]

@@ -211,7 +211,8 @@ def test_lost_ticks_counts_the_tip_samples_missing_from_the_recording(tmp_path: 
     assert row(dropped)["lost_ticks"] == len(gone)
 
     stages = tmp_path / "stages.mcap"  # only the look-ahead stages' tips kept: every tick's sample is lost
-    rewrite(path, stages, lambda topic, data: None if (tick(topic, data) or (-1, 1))[1] == 0 else data)
+    assert rewrite(path, stages, lambda topic, data: None if (tick(topic, data) or (-1, 1))[1] == 0 else data) \
+        == summary["ticks"] + 1  # every tick's stage-0 tip dropped, one each
     assert row(stages)["lost_ticks"] == summary["ticks"] + 1
 
 
