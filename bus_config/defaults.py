@@ -98,6 +98,8 @@ RUN_PARAMS: dict[str, Param] = {p.name: p for p in (
           f"1-{MAX_RT_PRIORITY} (0: the OS's default scheduling; needs root, CAP_SYS_NICE or RLIMIT_RTPRIO)"),
 )}
 
+PLANT_ONLY_PARAMS = ("claim_hold",)  # of RUN_PARAMS, those only the plant process takes (concord up has no flag)
+
 # ------------------------------------------------------------------ limits
 
 MAX_SEGMENTS = 100_000  # segment indices run 1..MAX_SEGMENTS

@@ -342,7 +342,7 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
     for key, value in data.items():
         if key not in _TYPES and key in D.RUN_PARAMS:  # a process's setting, not the run's
             flag = D.RUN_PARAMS[key].flag
-            where = (f"the plant process's own ({flag} of python -m plant)" if key in PLANT_ONLY_PARAMS else
+            where = (f"the plant process's own ({flag} of python -m plant)" if key in D.PLANT_ONLY_PARAMS else
                      f"a flag of concord up ({flag})")
             raise ConfigError(f"scenario {path}: {key} is no scenario key: it is {where}")
         if key not in _TYPES:
@@ -356,7 +356,6 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
 
 
 #: a scenario's keys: RunConfig's fields but those only a robot description sets
-PLANT_ONLY_PARAMS = ("claim_hold",)  # run parameters only the plant process takes (concord up sets none)
 SCENARIO_KEYS = tuple(k for k in _TYPES if k not in ("lengths", "length_limits", "bend_limit", "clamped_base"))
 
 

@@ -1197,7 +1197,7 @@ def test_a_process_setting_in_a_scenario_names_its_flag(here: Path, capsys: pyte
     """Every run parameter that is no scenario key (the command timeout, the staleness limit, ...) is a flag: of
     ``concord up``, which a scenario that sets it is told (and that flag is in ``concord up --help``), or of the
     plant process alone; not the list of keys."""
-    from concord.config import PLANT_ONLY_PARAMS, SCENARIO_KEYS
+    from concord.config import SCENARIO_KEYS
 
     flags_only = [p for name, p in D.RUN_PARAMS.items() if name not in SCENARIO_KEYS]
     assert {p.name for p in flags_only} >= {"cmd_timeout", "stale", "start_timeout", "rt_priority"}
@@ -1207,7 +1207,7 @@ def test_a_process_setting_in_a_scenario_names_its_flag(here: Path, capsys: pyte
         line = one_error_line(run_main(["sim", "s.toml"], capsys), [
             f"scenario s.toml: {param.name} is no scenario key", param.flag])
         assert "known:" not in line
-        if param.name in PLANT_ONLY_PARAMS:
+        if param.name in D.PLANT_ONLY_PARAMS:
             assert "python -m plant" in line and param.flag not in up_help, line
         else:
             assert f"a flag of concord up ({param.flag})" in line and param.flag in up_help, line
