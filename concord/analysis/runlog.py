@@ -142,7 +142,8 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
                         del cmds[old]
                 segments = max(segments, msg.index)
         elif kind == "cmd":
-            if msg.tick >= newest_sense and max(map(abs, (*msg.v, *msg.omega))) <= MAX_CMD_RATE:
+            # the plant's bound on rates (plant/core.py _rates): the null-space turn's too
+            if msg.tick >= newest_sense and max(map(abs, (*msg.v, *msg.omega, *msg.null_omega))) <= MAX_CMD_RATE:
                 cmds.setdefault(msg.tick, {}).setdefault((msg.stage, msg.index),
                                                          (list(msg.v), list(msg.omega), list(msg.null_omega)))
         elif kind == "tip":

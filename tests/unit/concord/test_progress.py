@@ -133,3 +133,51 @@ def test_with_every_agent_dead_a_realtime_run_holds_the_robot_and_counts_nothing
     line = v.line(100.0)
     assert "no segment agent live: the robot is held still until one joins" in line, line
     assert "start-timeout" not in line and "run ends" not in line, line
+
+
+# ---------------------------------------------------------------- found by a mutation campaign
+
+
+def test_a_segments_note_gives_why_its_first_hold_came_not_a_later_ones() -> None:
+    """The note is of the first hold: a second stale event before the note, with another detail, changes not why
+    the first came."""
+    v = view()
+    v.on_event("stale", 2, now=1.0, detail={"neighbours_silent": [3]})
+    v.on_event("stale", 2, now=1.5, detail={"waits_for_term": True})
+    assert v.notes() == ["segment 2 held still: no command within the timeout (its neighbour 3 is silent too: it "
+                         "may be waiting for its state; see /run/logs/plant.log)"]
+
+
+def test_the_fraction_done_stops_at_one_past_the_runs_duration() -> None:
+    """A tick beyond duration / dt (the last tick, a late tip) is the whole run, never more."""
+    v = ProgressView(0.01, 1.0)
+    v.on_tip(50)
+    assert v.fraction() == 0.5
+    v.on_tip(150)
+    assert v.fraction() == 1.0
+
+
+def test_an_event_of_no_segment_holds_nothing() -> None:
+    """Events of segment 0 (the plant's, the leader's) name no segment: none is held or dead from them."""
+    v = ProgressView(0.01, 40.0, segments=1)
+    v.on_tip(1)
+    v.on_event("stale", 0, now=1.0)
+    v.on_event("death", 0, now=1.0)
+    assert v.held_now(1.0) == ([], []) and v.notes() == [] and "no segment agent live" not in v.line(1.0)
+
+
+def test_a_late_tip_moves_no_tick_back() -> None:
+    """Tips may come out of order (a re-sent or delayed one): the line shows the newest tick heard."""
+    v = view()
+    v.on_tip(120)
+    v.on_tip(80)
+    assert v.line(0.0).startswith("tick 120  t 1.20/40 s")
+
+
+def test_a_neighbour_named_by_true_is_no_segment() -> None:
+    """A JSON ``true`` among the silent neighbours is no segment number (Python's bool is an int): not named."""
+    from concord.launch.launcher import hold_reason
+
+    assert hold_reason({"neighbours_silent": [True, 4]}) == ("its neighbour 4 is silent too: it may be waiting for "
+                                                             "its state")
+    assert hold_reason({"neighbours_silent": [True]}) == ""

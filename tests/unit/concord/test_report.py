@@ -584,3 +584,264 @@ def test_a_join_told_again_to_a_late_recorder_is_no_marker() -> None:
     assert _event_label(ev("join", 0, {})) is None and _event_label(ev("join", 40, {"repeated": True})) is None
     assert _event_label(ev("join", 40, {})) == "join seg2"
     assert _event_label(ev("fault_drop", 40, {"spec": "drop 0.5"})) == "fault_drop seg2: drop 0.5"
+
+
+def _without_final_senses(run3d: Recorded) -> list:
+    return [r for r in records(run3d.path) if not (r[0].endswith("/sense") and codec.decode("sense", r[5]).tick == T)]
+
+
+def test_a_command_beyond_the_bound_on_turn_rates_is_not_the_one_the_plant_took(run3d: Recorded,
+                                                                              tmp_path: Path) -> None:
+    """The plant refuses a command whose ``|omega|`` (not only ``|v|``) is beyond MAX_CMD_RATE: one such before
+    each of the last round's commands is not used, and the last configuration is still the plant's."""
+    from bus_config.defaults import MAX_CMD_RATE
+
+    out = []
+    for rec in _without_final_senses(run3d):
+        if rec[0].endswith("/cmd") and (msg := codec.decode("cmd", rec[5])).tick == T - 1:
+            out.append((*rec[:5], codec.encode_cmd(T - 1, 0, msg.index, [0.0, 0.0, 0.0],
+                                                   [2 * MAX_CMD_RATE, 0.0, 0.0])))
+        out.append(rec)
+    write(tmp_path / "omega.mcap", out)
+    run = read_run(tmp_path / "omega.mcap")
+    assert run.final_from_cmds
+    np.testing.assert_allclose(run.p[-1], run3d.result["p"], rtol=0, atol=4 * EPS)
+    np.testing.assert_allclose(run.R[-1], run3d.result["R"], rtol=0, atol=8 * N * EPS)
+
+
+def test_a_repeated_tip_of_a_tick_is_not_the_tick_the_plant_sent(run3d: Recorded, tmp_path: Path) -> None:
+    """The first tip of a tick is the plant's; a later one of the same tick (a forged or re-sent copy, elsewhere)
+    changes nothing read."""
+    out = []
+    for rec in records(run3d.path):
+        out.append(rec)
+        if rec[0].endswith("/tip") and (msg := codec.decode("tip", rec[5])).tick in (1, T // 2, T):
+            out.append((*rec[:5], codec.encode_tip(msg.tick, 0, msg.sim_time, [9.0, 9.0, 9.0], np.eye(3),
+                                                   msg.segments)))
+    write(tmp_path / "twice.mcap", out)
+    run = read_run(tmp_path / "twice.mcap")
+    assert run.tips.tobytes() == np.array(run3d.result["tips"], dtype=float).tobytes()
+
+
+def test_a_command_recorded_before_its_rounds_sense_is_still_the_rounds(run3d: Recorded, tmp_path: Path) -> None:
+    """The recorder hears the plant and the agents over different links: an agent's command of round k may come
+    before the plant's sense of round k. It is of the newest round, not an older one: the last step is still
+    re-integrated from it (the file lacks the plant's final senses)."""
+    recs = _without_final_senses(run3d)
+    last_cmds = [r for r in recs if r[0].endswith("/cmd") and codec.decode("cmd", r[5]).tick == T - 1]
+    first_sense = next(i for i, r in enumerate(recs)
+                       if r[0].endswith("/sense") and codec.decode("sense", r[5]).tick == T - 1)
+    rest = [r for r in recs if not any(r is c for c in last_cmds)]
+    assert len(last_cmds) == N and len(rest) == len(recs) - N
+    write(tmp_path / "early.mcap", rest[:first_sense] + last_cmds + rest[first_sense:])
+    run = read_run(tmp_path / "early.mcap")
+    assert run.final_from_cmds and not run.unrecorded.any()
+    np.testing.assert_allclose(run.p[-1], run3d.result["p"], rtol=0, atol=4 * EPS)
+
+
+def test_the_error_of_a_tick_is_its_first_stage_0_term(run3d: Recorded, tmp_path: Path) -> None:
+    """``errors`` is the leader's |E| of each tick's stage-0 term as the end segment took it: a term of a later
+    stage heard first, or a repeat of the round's term after it, is not it (still |tip - target| per tick)."""
+    out = []
+    for rec in records(run3d.path):
+        term = codec.decode("term", rec[5]) if rec[0].endswith("/term") else None
+        if term is not None and term.stage == 0:
+            out.append((*rec[:5], codec.encode_term(term.tick, 1, term.index, term.u, term.waypoint, 99.0)))
+        out.append(rec)
+        if term is not None and term.stage == 0:
+            out.append((*rec[:5], codec.encode_term(term.tick, 0, term.index, term.u, term.waypoint, 77.0)))
+    write(tmp_path / "terms.mcap", out)
+    run = read_run(tmp_path / "terms.mcap")
+    np.testing.assert_allclose(run.errors, np.linalg.norm(run.tips - TARGET, axis=1), rtol=4 * EPS)
+
+
+def test_the_runs_config_and_start_are_their_first_events(run3d: Recorded, tmp_path: Path) -> None:
+    """A later ``config`` or ``start`` event (a peer's, or one told again) does not replace the run's own: the
+    config, dt, integrator and mode read are those the run began with."""
+    recs = records(run3d.path)
+    ev = next(r for r in recs if r[0].endswith("/event"))
+    t = recs[-1][4]
+    other = {"dt": 0.5, "integrator": "rk4", "mode": "realtime", "gain": 9.0, "segments": 2}
+    extra = [(*ev[:4], t, codec.encode_event("config", "launcher", detail=other)),
+             (*ev[:4], t, codec.encode_event("start", "plant", detail=other))]
+    write(tmp_path / "again.mcap", recs + extra)
+    run, first = read_run(tmp_path / "again.mcap"), read_run(run3d.path)
+    assert first.config and first.config.get("gain") != 9.0
+    assert run.config == first.config
+    assert (run.dt, run.integrator, run.mode) == (0.01, "euler", "lockstep")
+
+
+def _with_events_changed(recs: list, change: dict) -> list:
+    """``recs`` with the detail of each ``start`` and ``config`` event updated by ``change`` (its kind in the key)."""
+    out = []
+    for rec in recs:
+        if rec[0].endswith("/event") and (ev := codec.decode("event", rec[5])).kind in change:
+            detail = {**json.loads(ev.detail), **change[ev.kind]}
+            rec = (*rec[:5], codec.encode_event(ev.kind, ev.source, tick=ev.tick, sim_time=ev.sim_time,
+                                                segment=ev.segment, detail=detail))
+        out.append(rec)
+    return out
+
+
+def test_the_runs_dt_is_the_plants_start_not_the_config_told(run3d: Recorded, tmp_path: Path) -> None:
+    """The plant's ``start`` event says the step it ran; the ``config`` event's dt is a fallback only."""
+    write(tmp_path / "dt.mcap", _with_events_changed(records(run3d.path), {"config": {"dt": 0.02}}))
+    assert read_run(tmp_path / "dt.mcap").dt == 0.01
+
+
+def test_a_realtime_file_without_its_final_senses_is_not_integrated_from_commands(run3d: Recorded,
+                                                                                tmp_path: Path) -> None:
+    """Only a lockstep plant steps once per round with that round's commands; a realtime one takes whatever
+    command it holds each period, so its last tick is not re-integrated: it is filled forward and marked lost."""
+    recs = _with_events_changed(_without_final_senses(run3d), {"config": {"mode": "realtime"},
+                                                               "start": {"mode": "realtime"}})
+    write(tmp_path / "rt.mcap", recs)
+    run = read_run(tmp_path / "rt.mcap")
+    assert run.mode == "realtime" and not run.final_from_cmds
+    assert run.unrecorded[T] and not run.unrecorded[:T].any()
+    assert run.p[T].tobytes() == run.p[T - 1].tobytes()
+
+
+def test_ticks_before_the_first_tip_read_take_the_first_tip_read(run3d: Recorded, tmp_path: Path) -> None:
+    """A file whose first tips were lost: the ticks before the first tip read are filled with it (the nearest
+    known), not with any later one, and marked lost."""
+    lost = 5
+    recs = [r for r in records(run3d.path)
+            if not (r[0].endswith("/tip") and codec.decode("tip", r[5]).tick < lost)]
+    write(tmp_path / "late.mcap", recs)
+    run = read_run(tmp_path / "late.mcap")
+    tips = np.array(run3d.result["tips"], dtype=float)
+    np.testing.assert_array_equal(run.tips[:lost], np.broadcast_to(tips[lost], (lost, 3)))
+    assert run.tips[lost:].tobytes() == tips[lost:].tobytes()
+    assert run.unrecorded[:lost].all() and not run.unrecorded[lost:].any()
+
+
+def test_the_last_step_is_not_integrated_from_a_round_with_a_sense_lost(run3d: Recorded, tmp_path: Path) -> None:
+    """Re-integrating the last step needs every segment's sense of the last round: with one lost the start of the
+    step is not known (its chord only filled forward), so the last tick is not made up from the commands."""
+    recs = [r for r in _without_final_senses(run3d)
+            if not (r[0].endswith("/sense") and (m := codec.decode("sense", r[5])).tick == T - 1 and m.index == 2)]
+    write(tmp_path / "lost.mcap", recs)
+    run = read_run(tmp_path / "lost.mcap")
+    assert not run.final_from_cmds and run.unrecorded[T]
+
+
+def test_a_file_without_start_or_config_events_is_read_with_the_defaults(run3d: Recorded, tmp_path: Path) -> None:
+    """No ``start`` or ``config`` event (a recorder that came late): dt from the tips' sim times, the plant's
+    defaults (lockstep, Euler, bus_config.defaults), so the last step is still the plant's, re-integrated."""
+    from bus_config import defaults as D
+
+    recs = [r for r in _without_final_senses(run3d)
+            if not (r[0].endswith("/event") and codec.decode("event", r[5]).kind in ("start", "config"))]
+    write(tmp_path / "bare.mcap", recs)
+    run = read_run(tmp_path / "bare.mcap")
+    assert (run.integrator, run.mode) == (D.INTEGRATOR, D.MODE) == ("euler", "lockstep")
+    assert run.dt == pytest.approx(0.01, rel=1e-12) and run.final_from_cmds
+    np.testing.assert_allclose(run.p[-1], run3d.result["p"], rtol=0, atol=1e-12)
+
+
+def test_a_re_integrated_last_step_has_the_relative_rotations_of_its_frames(run3d: Recorded, tmp_path: Path) -> None:
+    """The last tick made from the commands gives ``rel`` too: the plant's own final senses' (to round-off), each
+    ``R_{i-1}^T R_i`` of the frames made (``rel_1 = R_1``)."""
+    write(tmp_path / "nofinal.mcap", _without_final_senses(run3d))
+    run, full = read_run(tmp_path / "nofinal.mcap"), read_run(run3d.path)
+    assert run.final_from_cmds
+    np.testing.assert_allclose(run.rel[T], full.rel[T], rtol=0, atol=64 * EPS)
+    np.testing.assert_allclose(run.rel[T, 0], run.R[T, 0], rtol=0, atol=4 * EPS)
+    np.testing.assert_allclose(run.rel[T, 1], run.R[T, 0].T @ run.R[T, 1], rtol=0, atol=8 * EPS)
+
+
+def test_without_waypoints_events_the_target_is_the_configs_else_the_last_tip(run3d: Recorded, tmp_path: Path) -> None:
+    """No ``waypoints`` event read: the waypoints are the config's target; without one either, the last tip."""
+    recs = [r for r in records(run3d.path)
+            if not (r[0].endswith("/event") and codec.decode("event", r[5]).kind == "waypoints")]
+    write(tmp_path / "nowp.mcap", recs)
+    np.testing.assert_array_equal(read_run(tmp_path / "nowp.mcap").waypoints, [TARGET])
+    write(tmp_path / "none.mcap", _with_events_changed(recs, {"config": {"target": None}}))
+    run = read_run(tmp_path / "none.mcap")
+    np.testing.assert_array_equal(run.waypoints, [run3d.result["tips"][-1]])
+
+
+def test_an_rk4_runs_last_step_is_re_integrated_from_its_four_stages(tmp_path: Path) -> None:
+    """RK4 takes four rounds of commands per tick (stages 0..3): the last step made again from them is the
+    plant's, to round-off."""
+    rk4 = record(tmp_path / "rk4.mcap", segments=3, duration=0.05, target=TARGET, integrator="rk4")
+    recs = [r for r in records(rk4.path)
+            if not (r[0].endswith("/sense") and codec.decode("sense", r[5]).tick == 5)]
+    write(tmp_path / "nofinal.mcap", recs)
+    run = read_run(tmp_path / "nofinal.mcap")
+    assert run.integrator == "rk4" and run.final_from_cmds
+    np.testing.assert_allclose(run.p[-1], rk4.result["p"], rtol=0, atol=1e-12)
+
+
+def test_event_labels_name_the_segment_only_when_there_is_one_and_prefer_the_spec() -> None:
+    """A join after tick 0 (tick 1 too) is a marker; a label names ``segN`` only for a segment's event; its text
+    is the fault's spec when the detail gives one, before the fault's kind."""
+    from concord.analysis.runlog import _event_label
+
+    def ev(kind: str, segment: int, tick: int, detail: dict) -> SimpleNamespace:
+        return SimpleNamespace(kind=kind, segment=segment, tick=tick, sim_time=tick * 0.01, detail=json.dumps(detail))
+
+    assert _event_label(ev("join", 3, 1, {})) == "join seg3"
+    assert _event_label(ev("fault", 0, 40, {"fault": "kill"})) == "fault: kill"
+    assert _event_label(ev("fault", 2, 40, {"fault": "kill", "spec": "kill:seg2@0.4s"})) == "fault seg2: kill:seg2@0.4s"
+
+
+def test_a_limit_event_of_no_segment_is_not_the_robots() -> None:
+    """Segment 0 (the plant's own events) is no segment of the robot: its ``limit`` event is no excursion."""
+    from concord.analysis.runlog import limits_broken
+
+    ev = SimpleNamespace(kind="limit", segment=0, tick=10, sim_time=0.1,
+                         detail=json.dumps({"limit": "bend", "value": 1.2, "bound": 1.0}))
+    assert limits_broken(SimpleNamespace(segments=3, dt=0.01, events=[ev])) == []  # type: ignore[arg-type]
+
+
+def test_the_figures_mark_an_event_at_its_sim_time(run3d: Recorded) -> None:
+    """An event's marker is at the sim time it carries (tick * dt only without one)."""
+    run = read_run(run3d.path)
+    run.events = [SimpleNamespace(kind="fault", segment=2, tick=10, sim_time=0.123, detail="{}"),
+                  SimpleNamespace(kind="fault", segment=3, tick=20, sim_time=0.0, detail="{}")]
+    assert series_from_run(run).events == [(0.123, "fault seg2"), (20 * run.dt, "fault seg3")]
+
+
+def test_only_the_first_stages_null_space_turn_is_applied(tmp_path: Path) -> None:
+    """The plant applies a command's null-space turn at stage 0 only (plant/core.py): one that a later RK4
+    stage's command carries (the same rates) changes nothing of the last step made again."""
+    rk4 = record(tmp_path / "rk4.mcap", segments=3, duration=0.05, target=TARGET, integrator="rk4")
+    out = []
+    for rec in records(rk4.path):
+        if rec[0].endswith("/sense") and codec.decode("sense", rec[5]).tick == 5:
+            continue
+        if rec[0].endswith("/cmd") and (m := codec.decode("cmd", rec[5])).tick == 4 and m.stage == 2:
+            out.append((*rec[:5], codec.encode_cmd(4, 2, m.index, list(m.v), list(m.omega), [0.5, -0.5, 0.5])))
+        out.append(rec)
+    write(tmp_path / "turned.mcap", out)
+    run = read_run(tmp_path / "turned.mcap")
+    assert run.final_from_cmds
+    np.testing.assert_allclose(run.p[-1], rk4.result["p"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(run.R[-1], rk4.result["R"], rtol=0, atol=1e-12)
+
+
+def test_a_command_the_plant_refuses_for_its_null_space_turn_is_not_the_run(tmp_path: Path) -> None:
+    """``read_run`` takes what the plant takes (plant/core.py ``_rates``): a command whose null-space turn is
+    beyond MAX_CMD_RATE is refused there, so it is no part of the run here either.  A copy of each last-round
+    command with a turn of twice the bound, put before the genuine one, and the final senses gone (so the last
+    step is re-integrated from the commands): the last frames are still the plant's own, to round-off."""
+    from bus_config.defaults import MAX_CMD_RATE
+
+    rec = record(tmp_path / "run.mcap", segments=3, duration=0.2, target=[-1.5, 3.0, 1.0])
+    last = round(0.2 / rec.cfg.dt)
+    out = []
+    for r in records(rec.path):
+        if r[0].endswith("/sense") and codec.decode("sense", r[5]).tick == last:
+            continue
+        if r[0].endswith("/cmd") and (m := codec.decode("cmd", r[5])).tick == last - 1:
+            out.append((*r[:5], codec.encode_cmd(last - 1, 0, m.index, list(m.v), list(m.omega),
+                                                 [2 * MAX_CMD_RATE, 0.0, 0.0])))
+        out.append(r)
+    forged = tmp_path / "forged.mcap"
+    write(forged, out)
+    run = read_run(forged)
+    assert run.final_from_cmds
+    assert np.abs(run.R[-1] - np.array(rec.result["R"])).max() < 1e-12
+    assert np.abs(run.p[-1] - np.array(rec.result["p"])).max() < 1e-12
