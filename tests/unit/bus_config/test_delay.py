@@ -200,14 +200,19 @@ def test_without_a_fault_directory_nothing_is_installed(monkeypatch: pytest.Monk
     assert signal.getsignal(signal.SIGUSR1) is before
 
 
-def test_sigusr1_holds_the_runtime_s_publications_back(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
-                                                       usr1: None, caplog: pytest.LogCaptureFixture) -> None:
+def hooked(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, log: logging.Logger) -> tuple[FakeBus, NodeRuntime]:
+    """A started runtime on a fake bus with the delay hook installed, its fault directory ``tmp_path``."""
     monkeypatch.setenv("CONCORD_FAULT_DIR", str(tmp_path))
     bus = FakeBus()
     runtime = NodeRuntime(bus, Echo())
     runtime.call("start")
-    log = logging.getLogger("test.delay")
     install_delay_hook(runtime, "seg1", log)
+    return bus, runtime
+
+
+def test_sigusr1_holds_the_runtime_s_publications_back(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                       usr1: None, caplog: pytest.LogCaptureFixture) -> None:
+    bus, runtime = hooked(monkeypatch, tmp_path, logging.getLogger("test.delay"))
     runtime.on_message("in", b"before")
     assert bus.sent == [("concord/arm/event", b"before")]  # no fault yet: a plain put
     with caplog.at_level(logging.WARNING, logger="test.delay"):
@@ -326,12 +331,7 @@ def test_a_zero_delay_installs_nothing_and_ends_a_running_delay(monkeypatch: pyt
                                                                 usr1: None, caplog: pytest.LogCaptureFixture) -> None:
     """``0`` is a valid delay (the end of a delay fault): as the first signal it wraps nothing; after a delay
     it sets the delayer's delay to 0, so that later sends (with no backlog) go straight out."""
-    monkeypatch.setenv("CONCORD_FAULT_DIR", str(tmp_path))
-    bus = FakeBus()
-    runtime = NodeRuntime(bus, Echo())
-    runtime.call("start")
-    log = logging.getLogger("test.delay.zero")
-    install_delay_hook(runtime, "seg1", log)
+    bus, runtime = hooked(monkeypatch, tmp_path, logging.getLogger("test.delay.zero"))
     with caplog.at_level(logging.WARNING, logger="test.delay.zero"):
         fire("0", tmp_path)
         assert wait_until(lambda: len(caplog.records) == 1, 30.0), caplog.records

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from chain_messages import sense_bytes
 from recordings import Recorded, chunk_bodies, cut, damaged_copy, record, small_chunks
 
 from bus_config.transport.loopback import Loopback
@@ -420,11 +421,6 @@ def test_a_new_recording_replaces_a_longer_file_at_its_path(tmp_path: Path) -> N
 # ---------------------------------------------------------------- the recording (recorder/recording.py)
 
 
-def _sense(tick: int, index: int, n: int) -> bytes:
-    return codec.encode_sense(tick, 0, index, tick * 0.01, [1.0, 0.0, 0.0], np.eye(3), index > 1, index < n,
-                              index == n)
-
-
 def test_a_scene_carries_its_sim_time_and_the_last_due_one_is_written_at_finish(tmp_path: Path) -> None:
     """A scene's publish time is the sim time of its tick (its log time the receive time of the sense it was
     drawn at); a due scene the run's last senses never completed (the end segment's sense of tick 10 lost) is
@@ -436,9 +432,9 @@ def test_a_scene_carries_its_sim_time_and_the_last_due_one_is_written_at_finish(
     core = RecorderCore("arm")
     rec = Recording(out, scene_every=10, malformed=core.malformed)
     t0, t1, t_end = 5_000_000_000, 6_000_000_000, 7_000_000_000
-    rec.write(core.file(KEYS.sense(1), _sense(0, 1, 2), t0 - 1, 0.0), 0.0)
-    rec.write(core.file(KEYS.sense(2), _sense(0, 2, 2), t0, 0.0), 0.0)  # the end segment's: tick 0 drawn
-    rec.write(core.file(KEYS.sense(1), _sense(10, 1, 2), t1, 0.0), 0.0)  # tick 10 without its end sense
+    rec.write(core.file(KEYS.sense(1), sense_bytes(0, 1, 2), t0 - 1, 0.0), 0.0)
+    rec.write(core.file(KEYS.sense(2), sense_bytes(0, 2, 2), t0, 0.0), 0.0)  # the end segment's: tick 0 drawn
+    rec.write(core.file(KEYS.sense(1), sense_bytes(10, 1, 2), t1, 0.0), 0.0)  # tick 10 without its end sense
     assert rec.stats()["scenes"] == 1
     rec.finish(t_end)
     with McapFile(out) as mf:
@@ -536,7 +532,7 @@ def test_scene_every_0_writes_no_scene(tmp_path: Path) -> None:
     core = RecorderCore("arm")
     rec = Recording(out, scene_every=0, malformed=core.malformed)
     for tick in range(3):
-        rec.write(core.file(KEYS.sense(1), _sense(tick, 1, 1), 1_000 + tick, 0.0), 0.0)
+        rec.write(core.file(KEYS.sense(1), sense_bytes(tick, 1, 1), 1_000 + tick, 0.0), 0.0)
     rec.finish(2_000)
     assert "scenes" not in rec.stats() and rec.scene is None
     with McapFile(out) as mf:

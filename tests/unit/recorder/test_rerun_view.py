@@ -10,8 +10,10 @@ from __future__ import annotations
 import json
 from typing import Any
 
+import chain_messages as chain
 import numpy as np
 import pytest
+from chain_messages import term, tip
 
 from bus_config.wire import codec
 from recorder.messages import parse
@@ -47,18 +49,8 @@ def view(every: int = 1) -> RerunView:
 
 def sense(tick: int, index: int, n: int, p: list[float] | None = None, stage: int = 0,
           sim_time: float | None = None) -> Any:
-    t = tick * 0.01 if sim_time is None else sim_time
-    data = codec.encode_sense(tick, stage, index, t, p or [float(index), 0.0, 0.0], np.eye(3), index > 1, index < n,
-                              index == n)
-    return parse("sense", data, index)
-
-
-def tip(tick: int, segments: int = 2) -> Any:
-    return parse("tip", codec.encode_tip(tick, 0, tick * 0.01, [0.1, 0.2, 1.9], np.eye(3), segments, segments))
-
-
-def term(tick: int, waypoint: int = 0, error: float = 1.0) -> Any:
-    return parse("term", codec.encode_term(tick, 0, 2, [0.0, 0.0, 0.0], waypoint, error), 2)
+    """A chain's sense (tests/support/chain_messages.py), its chord along x as long as its index unless given."""
+    return chain.sense(tick, index, n, p or [float(index), 0.0, 0.0], stage, sim_time)
 
 
 def event(kind: str, detail: Any = "", **kw: Any) -> Any:

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from chain_messages import TIP, sense, term, tip
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from bus_config.wire import codec
@@ -13,21 +14,6 @@ from recorder.messages import parse
 from recorder.scene import CM, SceneBuilder
 
 WAYPOINTS = [[1.0, 2.0, 0.0], [0.0, 3.0, 0.5], [-1.0, 2.5, 1.0]]
-TIP = [0.1, 0.2, 1.9]
-
-
-def sense(tick: int, index: int, n: int, sim_time: float | None = None, stage: int = 0) -> Any:
-    t = tick * 0.01 if sim_time is None else sim_time
-    data = codec.encode_sense(tick, stage, index, t, [1.0, 0.0, 0.0], np.eye(3), index > 1, index < n, index == n)
-    return parse("sense", data, index)
-
-
-def term(tick: int, waypoint: int, stage: int = 0) -> Any:
-    return parse("term", codec.encode_term(tick, stage, 2, [0.0, 0.0, 0.0], waypoint, 1.0), 2)
-
-
-def tip(tick: int) -> Any:
-    return parse("tip", codec.encode_tip(tick, 0, tick * 0.01, TIP, np.eye(3), 2, 2))
 
 
 def waypoints() -> Any:
