@@ -52,6 +52,7 @@ from concord.cli.outputs import (
     check_display,
     check_rerun_target,
     kind_of,
+    nothing_in_the_way,
     path_arg,
     regular_file,
     same_file,
@@ -532,8 +533,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                               f"{MAX_SERIES_SEGMENT_TICKS:.0e} (the series keeps every tick); shorten the run")
         writable_dir("--out", Path(args.out))
         for name in ("series.npz", "summary.json"):  # told now, not after the run
-            if (what := kind_of(Path(args.out) / name)) is not None:
-                raise ConfigError(f"--out: {Path(args.out) / name} is {what}, where an output goes; name another --out")
+            nothing_in_the_way("--out", Path(args.out) / name, "an output", "name another --out")
     keep_chords = bool(args.out)  # only series.npz needs every tick's chords
     result = None
     named = {"shape": _named(args, "shape"), **{n: _named(args, n) for n in _given(args, ("shape_gain",))}}
@@ -753,8 +753,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                           "plant_result.json); give a new directory, or remove that one first")
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
-        if (what := kind_of(record)) is not None:  # the recording's default place (--record checked its own)
-            raise ConfigError(f"--run-dir: {record} is {what}, where the recording goes; give another directory")
+        # the recording's default place (--record checked its own)
+        nothing_in_the_way("--run-dir", record, "the recording", "give another directory")
     if record is not None and in_use(record):
         raise ConfigError(f"--record: {record}: another recorder is writing it; give another path")
     if record is not None and rerun_file is not None and same_file(record, rerun_file):
@@ -999,9 +999,7 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
         written = write(partial)
         targets = [out / path.name for path in written]
         for target in targets:  # every name checked before any file moves
-            what = kind_of(target)
-            if what is not None:
-                raise ConfigError(f"--out: {target} is {what}, where an output goes; name another --out")
+            nothing_in_the_way("--out", target, "an output", "name another --out")
         kept: list[tuple[Path, str]] = []  # (the earlier file's path, where it went)
         moved: list[Path] = []
         try:
@@ -1406,8 +1404,7 @@ def cmd_domain(args: argparse.Namespace) -> int:
     if args.out is not None:
         writable_dir("--out", args.out)
         for path in map_files(args.out, args.quick).values():  # told now, not after minutes of maps
-            if (what := kind_of(path)) is not None:
-                raise ConfigError(f"--out: {path} is {what}, where a map goes; name another --out")
+            nothing_in_the_way("--out", path, "a map", "name another --out")
     try:
         robot_arg(args.robot_file)  # a robot description it cannot read is refused before anything is made
     except ValueError as exc:

@@ -185,6 +185,13 @@ def kind_of(path: Path) -> str | None:
     return None
 
 
+def nothing_in_the_way(flag: str, path: Path, goes: str, fix: str) -> None:
+    """Refuse, naming ``flag``, a directory, FIFO or device at ``path``, where ``goes`` (a file) is to go."""
+    what = kind_of(path)
+    if what is not None:
+        raise ConfigError(f"{flag}: {path} is {what}, where {goes} goes; {fix}")
+
+
 def regular_file(name: str, path: Path) -> Path:
     """``path`` if it is a regular file; else one line saying what it is (a FIFO would hang a reader)."""
     what = kind_of(path)
