@@ -111,6 +111,19 @@ def variant_from_env(environ: Mapping[str, str] = os.environ) -> Variant:
                    about="the switches of this environment, as the launched processes inherit them")
 
 
+#: what the commands that launch concord's processes say when the environment asks for zenoh's lowlatency transport
+LOWLATENCY_WARNING = (
+    f"{ENV_LOWLATENCY}=1 is a benchmark switch: concord's own processes can deadlock on it at their start, or hold "
+    "segments still for lack of a neighbour's state (docs/bench_loop.md, \"The lowlatency transport\")"
+)
+
+
+def switch_warnings(variant: Variant) -> list[str]:
+    """What to say, one line each, of the switches ``variant`` sets that concord's own processes do not run well on
+    (the bare loop and the bus floor run on them: docs/bench_loop.md)."""
+    return [LOWLATENCY_WARNING] if variant.lowlatency else []
+
+
 def distinct(variants: list[Variant]) -> list[Variant]:
     """``variants`` without any that moves messages as one before it does (``tcp`` is ``default`` while tcp is
     concord's link): what ``concord bench ab`` runs when given no ``--variants``."""

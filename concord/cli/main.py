@@ -1436,13 +1436,16 @@ LAUNCHING = frozenset((("up", None), ("faults", None), ("bench", "loop"), ("benc
 
 def _check_inherited_settings() -> None:
     """The bus switches a launched process inherits, read as the benchmarks read them (ConfigError for one the
-    processes would refuse: they would refuse it only once started, and the run with it)."""
-    from concord.bench.variants import variant_from_env
+    processes would refuse: they would refuse it only once started, and the run with it); a warning on stderr for
+    one they do not run well on."""
+    from concord.bench.variants import switch_warnings, variant_from_env
 
     try:
-        variant_from_env()
+        variant = variant_from_env()
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    for warning in switch_warnings(variant):
+        print(f"concord: warning: {warning}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

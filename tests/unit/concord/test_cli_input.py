@@ -260,6 +260,26 @@ def test_a_bus_switch_the_processes_would_refuse_is_refused_before_any_starts(
     assert not (here / "runs").exists()
 
 
+@pytest.mark.parametrize("command", [["up", "--segments", "0"], ["faults", "missing.toml"],
+                                     ["bench", "loop", "--segments", "0"], ["bench", "realtime", "--segments", "0"]])
+@pytest.mark.parametrize(("value", "warned"), [("1", True), ("0", False)])
+def test_the_lowlatency_switch_is_warned_of_once_by_every_command_that_launches_concord(
+        here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], command: list[str],
+        value: str, warned: bool) -> None:
+    """Concord's processes can deadlock on zenoh's lowlatency transport (docs/bench_loop.md): a command that starts
+    them says so on one line of stderr before anything else, and on CONCORD_LOWLATENCY=0 says nothing of it. The
+    command's bad input, refused after it, keeps any process from starting here."""
+    monkeypatch.setenv("CONCORD_LOWLATENCY", value)
+    ran = run_main(command, capsys)
+    assert ran.code == EXIT_BAD_INPUT
+    lines = [ln for ln in ran.err.splitlines() if ln.strip()]
+    warnings = [ln for ln in lines if ln.startswith("concord: warning: CONCORD_LOWLATENCY=1")]
+    assert len(warnings) == (1 if warned else 0), ran.err
+    if warned:
+        assert lines[0] == warnings[0] and "deadlock" in lines[0] and "docs/bench_loop.md" in lines[0]
+    assert not (here / "runs").exists()
+
+
 @pytest.mark.parametrize(("files", "argv", "words"), [
     ({"afile": ""}, ["suite.toml", "--run-root", "afile"], ["--run-root", "afile"]),
     ({}, ["suite.toml", "--run-root", ""], ["--run-root", "empty"]),
