@@ -825,8 +825,11 @@ def cmd_up(args: argparse.Namespace) -> int:
             print(f"concord: the plant died before the run was done; no recording to summarise (exit {code}); "
                   f"logs in {run_dir}/logs", file=sys.stderr)
         else:
-            print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
-            for step in _next_steps(run_dir, record, rerun_file):  # its recording holds the run up to the stop
+            ticked = record is not None and recorded_a_tick(record)
+            print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs"
+                  f"{'' if ticked or record is None else '; it was stopped before its first tick was recorded'}",
+                  file=sys.stderr)
+            for step in _next_steps(run_dir, record if ticked else None, rerun_file):  # the run up to the stop
                 print(f"next: {step}", flush=True)
         if args.json:  # a script reading the last line learns how it ended
             print_run_end("ended_early" if launcher.interrupted is not None else "cut_short", code, run_dir)
@@ -886,6 +889,18 @@ def command_as_run(argv0: str | None = None, which: Callable[[str], str | None] 
     if found and Path(found).resolve() == Path(argv0).resolve():
         return "concord"
     return argv0
+
+
+def recorded_a_tick(record: Path) -> bool:
+    """Whether the recording at ``record`` holds one of the plant's tips: a tick that report, replay and resim can
+    read (a run stopped in its start has none, or no readable file at all)."""
+    from recorder.mcap_read import McapFile
+
+    try:
+        with McapFile(record) as recording:
+            return any(True for _ in recording.messages(["tip"]))
+    except (OSError, ValueError):
+        return False
 
 
 def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None) -> list[str]:

@@ -1640,3 +1640,30 @@ def test_domain_maps_that_cannot_be_written_are_one_line_and_exit_3(
     lines = [ln for ln in ran.err.splitlines() if ln.strip()]
     assert ran.code == 3 and len(lines) == 1 and "Traceback" not in ran.err, (ran.code, ran.err)
     assert lines[0].startswith("concord: error: --out:") and "No space left on device" in lines[0]
+
+
+def test_a_run_stopped_before_its_first_tip_is_told_so_and_offered_no_reading_of_its_recording(
+        tmp_path: Path) -> None:
+    """``concord up`` stopped in its start offers report, replay and resim of its recording only once the recording
+    holds a tip (a tick those can read): a file of events alone, a file that is no MCAP and no file at all do not."""
+    from bus_config.wire import codec
+    from bus_config.wire.keys import Keys
+    from recorder.core import RecorderCore
+    from recorder.recording import Recording
+
+    keys = Keys("arm")
+    core = RecorderCore("arm")
+    events_only, ticked = tmp_path / "events.mcap", tmp_path / "ticked.mcap"
+    for path, with_tip in ((events_only, False), (ticked, True)):
+        rec = Recording(path, malformed=core.malformed)
+        rec.write(core.file(keys.event(), codec.encode_event("start", "plant", detail="5 segments"), 1_000, 0.0), 0.0)
+        if with_tip:
+            rec.write(core.file(keys.tip(), codec.encode_tip(0, 0, 0.0, [0.1, 0.2, 1.9], np.eye(3), 2, 2), 2_000,
+                                0.0), 0.0)
+        rec.finish(3_000)
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not an mcap at all")
+    assert cli.recorded_a_tick(ticked)
+    assert not cli.recorded_a_tick(events_only)
+    assert not cli.recorded_a_tick(garbage)
+    assert not cli.recorded_a_tick(tmp_path / "missing.mcap")
