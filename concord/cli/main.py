@@ -937,15 +937,17 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def _run_faults(args: argparse.Namespace) -> int:
-    from concord.faults.suite import delay_margin, format_delay_margin, format_suite, run_suite
+    from concord.faults.suite import default_run_root, delay_margin, format_delay_margin, format_suite, run_suite
+
+    def run_root(kind: str) -> Path:  # given or not, a place the runs can be written, checked before any starts
+        return writable_dir("--run-root", Path(args.run_root) if args.run_root else default_run_root(kind))
 
     if args.steps is not None and not (args.delay_margin and 0 <= args.steps <= MAX_BISECTION_STEPS):
         raise ConfigError(f"--steps: only with --delay-margin, and between 0 and {MAX_BISECTION_STEPS}")
     if args.delay_margin:
         if args.suite:
             raise ConfigError("--delay-margin runs its own scenario; give no suite")
-        root = writable_dir("--run-root", Path(args.run_root)) if args.run_root else None
-        result = delay_margin(steps=args.steps, run_root=root)
+        result = delay_margin(steps=args.steps, run_root=run_root("delay-margin"))
         print("\n".join(format_delay_margin(result)))
         if args.json:
             print(strict_json(result))
@@ -959,8 +961,7 @@ def _run_faults(args: argparse.Namespace) -> int:
     if unfaulted:
         print(f"concord: note: {', '.join(unfaulted)}: no [[faults]]; run{'s' if len(unfaulted) == 1 else ''} "
               "without a fault", file=sys.stderr)
-    result = run_suite(Path(args.suite), writable_dir("--run-root", Path(args.run_root)) if args.run_root else None,
-                       suite)
+    result = run_suite(Path(args.suite), run_root("faults"), suite)
     print(format_suite(result), flush=True)
     if args.json:
         print(strict_json(result))

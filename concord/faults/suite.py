@@ -221,6 +221,12 @@ class SuiteInterruptedError(Exception):
         self.code, self.partial = code, partial
 
 
+def default_run_root(kind: str) -> Path:
+    """Where a fault suite's runs (``kind`` ``faults``) or the delay margin's (``delay-margin``) go when no
+    ``--run-root`` is given: a new directory under ``runs/``, named for the time and this process."""
+    return Path("runs") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+
+
 def run_suite(path: Path, run_root: Path | None = None,
               suite: list[tuple[Path, RunConfig]] | None = None) -> dict:
     """Run every scenario of the suite at ``path`` (``suite``: its scenarios, :func:`load_suite` read already);
@@ -230,7 +236,7 @@ def run_suite(path: Path, run_root: Path | None = None,
         earlier = [str(Path(run_root) / f.stem) for f, _ in suite if holds_a_run(Path(run_root) / f.stem)]
         if earlier:
             raise ConfigError(f"--run-root: {earlier[0]} holds an earlier run; give a new directory")
-    root = Path(run_root) if run_root else Path("runs") / f"faults-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    root = Path(run_root) if run_root else default_run_root("faults")
     rows = []
     for file, cfg in suite:
         run_dir = root / file.stem
@@ -406,7 +412,7 @@ def delay_margin(segments: int = 5, lo: float = 0.05, hi: float = 0.30, steps: i
     """
     root = Path(run_root) if run_root else None
     if root is None and not loopback:  # beside the fault suite's runs (run_suite), kept to be looked at
-        root = Path("runs") / f"delay-margin-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+        root = default_run_root("delay-margin")
 
     def run(delay: float, tag: str) -> dict:
         if loopback:

@@ -1667,3 +1667,15 @@ def test_a_run_stopped_before_its_first_tip_is_told_so_and_offered_no_reading_of
     assert not cli.recorded_a_tick(events_only)
     assert not cli.recorded_a_tick(garbage)
     assert not cli.recorded_a_tick(tmp_path / "missing.mcap")
+
+
+@pytest.mark.parametrize("argv", [["faults", "s.toml"], ["faults", "--delay-margin", "--steps", "0"]])
+def test_a_fault_suite_whose_default_run_root_cannot_be_made_is_refused_before_any_run(
+        here: Path, capsys: pytest.CaptureFixture[str], argv: list[str]) -> None:
+    """With no ``--run-root``, the suite's and the delay margin's runs go under ``runs/``: where that cannot be
+    made (a file of that name here), the command says so in one line with exit 2 before any process starts, as
+    ``concord up`` does of its default run directory, not in a traceback from the first run's launch."""
+    make_files(here, {"s.toml": '[[faults]]\nspec = "kill:seg3@1s"\n', "runs": "a file, not a directory"})
+    line = one_error_line(run_main(argv, capsys), ["--run-root", "runs"])
+    assert "not a directory" in line.lower()
+    assert (here / "runs").read_text() == "a file, not a directory"
