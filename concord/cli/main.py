@@ -1483,13 +1483,34 @@ def main(argv: list[str] | None = None) -> int:
 def entry() -> None:
     """The ``concord`` console script: :func:`main`, then leave without the interpreter's teardown.
 
-    A reader that leaves early (``concord sim | head -2``) ends the output quietly, not in a traceback.
+    A reader that leaves early (``concord sim | head -2``) ends the output quietly, not in a traceback. An output
+    that cannot be written (``concord sim > file`` on a full disk) loses the rest of it and not the command: one
+    line on stderr says so, and a command that would have exited 0 or 1 exits 3.
     """
-    try:
-        code = main()
-    except BrokenPipeError:
-        code = EXIT_BROKEN_PIPE
+    code = run_with_kept_stdout_failure(main)
     exit_process(code)
+
+
+def run_with_kept_stdout_failure(command: Callable[[], int]) -> int:
+    """``command()``'s exit code, with this process's stdout one whose failure is kept
+    (:class:`concord.cli.outputs.KeptFailureStream`) and told in one line when it ends."""
+    from concord.cli.outputs import KeptFailureStream
+
+    stdout = sys.stdout = KeptFailureStream(sys.stdout)  # type: ignore[assignment]
+    try:
+        code = command()
+        stdout.flush()
+    except BrokenPipeError:
+        return EXIT_BROKEN_PIPE
+    finally:
+        sys.stdout = stdout._stream
+    if stdout.failure is not None:
+        why = stdout.failure.strerror or str(stdout.failure)
+        print(f"concord: error: cannot write to stdout ({why}); what this command printed after that is lost",
+              file=sys.stderr)
+        if code in (EXIT_OK, EXIT_NOT_CONVERGED):
+            return EXIT_OUTPUT_FAILED
+    return code
 
 
 if __name__ == "__main__":

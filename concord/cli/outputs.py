@@ -9,6 +9,7 @@ import stat
 import sys
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlsplit
 
 from concord.config import ConfigError
@@ -208,3 +209,36 @@ def read_only(path: Path) -> bool:
         return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
     except OSError:
         return False
+
+
+class KeptFailureStream:
+    """A text stream (the command's stdout) whose first failed write does not end the command: the failure (a
+    full disk, an I/O error) is kept in :attr:`failure` and whatever is written after it is dropped, so a run
+    goes on to its end and its own files; the command then says so and exits 3. A reader that left
+    (BrokenPipeError) is still raised: that ends a command quietly (exit 141)."""
+
+    def __init__(self, stream: Any) -> None:
+        self._stream = stream
+        self.failure: OSError | None = None
+
+    def write(self, text: str) -> int:
+        if self.failure is None:
+            try:
+                return int(self._stream.write(text))
+            except BrokenPipeError:
+                raise
+            except OSError as exc:
+                self.failure = exc
+        return len(text)
+
+    def flush(self) -> None:
+        if self.failure is None:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                raise
+            except OSError as exc:
+                self.failure = exc
+
+    def __getattr__(self, name: str) -> Any:  # isatty, fileno, encoding, ...: the stream's own
+        return getattr(self._stream, name)

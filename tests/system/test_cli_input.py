@@ -79,6 +79,21 @@ def test_a_reader_that_leaves_early_ends_the_output_without_a_traceback(tmp_path
             proc.wait(timeout=30)
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full, a file every write to fails")
+def test_an_output_that_cannot_be_written_is_one_line_and_exit_3_not_a_traceback(tmp_path: Path) -> None:
+    """``concord sim > file`` on a full disk: the run goes on to its end and says in one line that its output is
+    lost, exit 3 (an output failed), where it ended in an OSError traceback with exit 1, the code of a run that
+    did not converge."""
+    with open("/dev/full", "w") as full:
+        done = subprocess.run([sys.executable, "-m", "concord", "sim", "--duration", "0.5", "--json"], cwd=tmp_path,
+                              stdout=full, stderr=subprocess.PIPE, text=True, timeout=120,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
+    assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr
+    assert lines == ["concord: error: cannot write to stdout (No space left on device); what this command printed "
+                     "after that is lost"], lines
+
+
 def test_a_process_that_cannot_reach_its_router_says_so_in_one_line(tmp_path: Path) -> None:
     """A client with no router to connect to: one line naming the bus, exit 2, not zenoh's traceback."""
     port = free_port()  # nobody listens on it

@@ -1679,3 +1679,79 @@ def test_a_fault_suite_whose_default_run_root_cannot_be_made_is_refused_before_a
     line = one_error_line(run_main(argv, capsys), ["--run-root", "runs"])
     assert "not a directory" in line.lower()
     assert (here / "runs").read_text() == "a file, not a directory"
+
+
+class _FullAfter:
+    """A text stream that takes ``room`` characters and then fails every write and flush as a full disk does (or
+    as a reader that left, with ``error``), counting what it took."""
+
+    def __init__(self, room: int, error: OSError | None = None) -> None:
+        import errno
+
+        self.room, self.taken = room, ""
+        self.error = error or OSError(errno.ENOSPC, "No space left on device")
+
+    def write(self, text: str) -> int:
+        if len(self.taken) + len(text) > self.room:
+            raise self.error
+        self.taken += text
+        return len(text)
+
+    def flush(self) -> None:
+        if len(self.taken) >= self.room:
+            raise self.error
+
+    def isatty(self) -> bool:
+        return False
+
+
+@pytest.mark.parametrize(("code", "expected"), [(0, 3), (1, 3), (2, 2), (130, 130)])
+def test_a_stdout_that_fails_loses_the_rest_of_the_output_not_the_command(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], code: int, expected: int) -> None:
+    """The first failed write is kept and the rest dropped, so the command runs to its end (a run reaches its
+    files); then one line on stderr, and exit 3 for a command that would have ended 0 or 1 (the output failed),
+    its own code for one that failed or was stopped already. The stream is put back afterwards."""
+    stream = _FullAfter(room=10)
+    monkeypatch.setattr(sys, "stdout", stream)
+    ran_to_its_end: list[bool] = []
+
+    def command() -> int:
+        print("0123456789")  # ten characters fit; its newline is the first write that does not
+        print("after the failure", flush=True)
+        assert sys.stdout.isatty() is False  # the stream's own answers pass through
+        ran_to_its_end.append(True)
+        return code
+
+    capsys.readouterr()
+    assert cli.run_with_kept_stdout_failure(command) == expected
+    assert ran_to_its_end == [True] and sys.stdout is stream and stream.taken == "0123456789"  # nothing after
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert err == ["concord: error: cannot write to stdout (No space left on device); what this command printed "
+                   "after that is lost"]
+
+
+def test_a_reader_that_left_still_ends_the_command_quietly_with_141(monkeypatch: pytest.MonkeyPatch,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """A closed pipe is no failed output: the command ends there, exit 141 (128 + SIGPIPE), nothing on stderr."""
+    import errno
+
+    monkeypatch.setattr(sys, "stdout", _FullAfter(room=0, error=BrokenPipeError(errno.EPIPE, "Broken pipe")))
+    after: list[str] = []
+
+    def command() -> int:
+        print("the summary")
+        after.append("went on")
+        return 0
+
+    capsys.readouterr()
+    assert cli.run_with_kept_stdout_failure(command) == D.EXIT_BROKEN_PIPE
+    assert after == [] and capsys.readouterr().err == ""
+
+
+def test_a_stdout_that_takes_everything_changes_nothing(monkeypatch: pytest.MonkeyPatch,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    stream = _FullAfter(room=10_000)
+    monkeypatch.setattr(sys, "stdout", stream)
+    capsys.readouterr()
+    assert cli.run_with_kept_stdout_failure(lambda: print("a line") or 1) == 1
+    assert stream.taken == "a line\n" and capsys.readouterr().err == ""
