@@ -2,7 +2,8 @@
 
 Importing the CLI (numpy, protobuf, the launcher) takes a good part of a second; a Ctrl-C in that time
 printed a traceback, and a SIGTERM ended the process with no word. Both are handled here before those
-imports, and until the launcher installs its own handlers.
+imports, and until the launcher installs its own handlers. What is left is the interpreter's own start and the
+console script's first lines (some 40 ms here), before any code of concord's runs.
 """
 
 from __future__ import annotations
@@ -10,8 +11,8 @@ from __future__ import annotations
 import signal
 import sys
 
-from bus_config import defaults as D
-from bus_config.node.text import strict_json
+# Nothing else is imported before the handlers are in (entry): each import here widens the window in which a
+# Ctrl-C ends in the interpreter's traceback.
 
 
 class EarlyStop(KeyboardInterrupt):
@@ -28,12 +29,16 @@ def _raise_early_stop(signum: int, _frame: object) -> None:
 
 def print_run_end(status: str, code: int, run_dir: object | None) -> None:
     """The last stdout line of an ``up --json`` that has no summary: how it ended, and where its files are."""
+    from bus_config.node.text import strict_json
+
     print(strict_json({"status": status, "exit": code, "run_dir": None if run_dir is None else str(run_dir)}),
           flush=True)
 
 
 def stopped_early(stop: KeyboardInterrupt, argv: list[str]) -> int:
     """Exit code ``D.EXIT_SIGNAL`` (128) + the signal, with the ``ended_early`` line that ``up --json`` promises."""
+    from bus_config import defaults as D
+
     code = D.EXIT_SIGNAL + getattr(stop, "signum", signal.SIGINT)
     print("concord: interrupted", file=sys.stderr)
     if argv[:1] == ["up"] and "--json" in argv:

@@ -79,6 +79,19 @@ def test_a_reader_that_leaves_early_ends_the_output_without_a_traceback(tmp_path
             proc.wait(timeout=30)
 
 
+def test_the_console_script_imports_nothing_of_concords_before_its_stop_handlers(tmp_path: Path) -> None:
+    """Until ``entry`` installs its handlers, a Ctrl-C ends in the interpreter's traceback: the module the console
+    script imports first loads nothing beyond the interpreter's own (no bus_config, numpy, zenoh or protobuf)."""
+    probe = ("import sys; before = set(sys.modules); import concord.cli.entry; "
+             "print(' '.join(sorted(set(sys.modules) - before)))")
+    done = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode == 0, done.stderr
+    loaded = set(done.stdout.split())
+    assert "concord.cli.entry" in loaded
+    assert not {m for m in loaded if m.split(".")[0] in ("bus_config", "numpy", "zenoh", "google")}, loaded
+
+
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full, a file every write to fails")
 def test_an_output_that_cannot_be_written_is_one_line_and_exit_3_not_a_traceback(tmp_path: Path) -> None:
     """``concord sim > file`` on a full disk: the run goes on to its end and says in one line that its output is
