@@ -136,7 +136,8 @@ def _param_default(name: str) -> str:
 
 
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", nargs="?", help="scenario TOML file (its keys stand in for the defaults below)")
+    p.add_argument("scenario", nargs="?", type=path_arg,
+                   help="scenario TOML file (its keys stand in for the defaults below)")
     p.add_argument("--segments", type=int, help=f"number of segments N {_param_default('segments')}")
     p.add_argument("--segment-length", type=_float, dest="segment_length",
                    help=f"arc length of each segment, cm {_param_default('segment_length')}")
@@ -253,7 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     faults = sub.add_parser("faults", help="run a suite of fault-injection scenarios and tabulate them",
                             description=f"Run each scenario of a suite as 'concord up' does, with its [[faults]], "
                                         f"and tabulate them. {SUITE_TIMEOUT}.")
-    faults.add_argument("suite", nargs="?", help="a scenario TOML with [[faults]], or a directory of them")
+    faults.add_argument("suite", nargs="?", type=path_arg,
+                        help="a scenario TOML with [[faults]], or a directory of them")
     faults.add_argument("--delay-margin", action="store_true",
                         help="instead: bisect the uniform agent delay where convergence is lost (realtime)")
     faults.add_argument("--steps", type=int, default=None,
@@ -268,11 +270,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_creds_parser(sub)
 
     report = sub.add_parser("report", help="the paper's figures as PNG and PDF")
-    report.add_argument("run", help="a RUN.mcap, or a run directory (series.npz of 'concord sim --out', or run.mcap)")
+    report.add_argument("run", type=path_arg,
+                        help="a RUN.mcap, or a run directory (series.npz of 'concord sim --out', or run.mcap)")
     report.add_argument("--out", type=path_arg, required=True, help="directory for the PNG and PDF files")
 
     replay = sub.add_parser("replay", help="an MCAP of a run into Rerun (also a truncated one)")
-    replay.add_argument("mcap", help="RUN.mcap, or a run directory (its run.mcap)")
+    replay.add_argument("mcap", type=path_arg, help="RUN.mcap, or a run directory (its run.mcap)")
     where = replay.add_mutually_exclusive_group()
     where.add_argument("--save", type=path_arg, metavar="OUT.rrd",
                        help="write an .rrd file (default: RUN.rrd next to the MCAP)")
@@ -282,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--json", action="store_true", help="print the replay statistics as one JSON line last")
 
     resim = sub.add_parser("resim", help="re-run every agent's law on its recorded inputs; compare bit for bit")
-    resim.add_argument("mcap", help="RUN.mcap, or a run directory (its run.mcap)")
+    resim.add_argument("mcap", type=path_arg, help="RUN.mcap, or a run directory (its run.mcap)")
     resim.add_argument("--check", action="store_true", help="exit 1 if any recorded command differs from the law")
     resim.add_argument("--json", action="store_true", help="print the report as one JSON line last")
 

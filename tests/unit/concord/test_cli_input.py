@@ -1755,3 +1755,13 @@ def test_a_stdout_that_takes_everything_changes_nothing(monkeypatch: pytest.Monk
     capsys.readouterr()
     assert cli.run_with_kept_stdout_failure(lambda: print("a line") or 1) == 1
     assert stream.taken == "a line\n" and capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("argv", [["sim", ""], ["up", ""], ["gains", ""], ["faults", ""], ["report", "", "--out", "o"],
+                                  ["replay", ""], ["resim", ""]])
+def test_an_empty_path_where_a_command_takes_its_file_is_refused_not_taken_for_none(
+        here: Path, capsys: pytest.CaptureFixture[str], argv: list[str]) -> None:
+    """``concord sim ""`` ran the defaults as if no scenario were given, and ``resim ""`` named an empty path: an
+    empty scenario, suite or run is one line and exit 2, as an empty ``--out`` is."""
+    one_error_line(run_main(argv, capsys), ["needs a path, got an empty one"])
+    assert sorted(p.name for p in here.iterdir()) == []
