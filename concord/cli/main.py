@@ -1190,7 +1190,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     drawn = ", ".join(f"{kind}s" for kind in sorted(VIEW_KINDS))
     print(f"{stats['decoded']} of {stats['messages']} messages drawn ({drawn}; the others, such as states and "
-          f"commands, are not drawn) ({stats['ticks']} ticks{_damage(stats)}) "
+          f"commands, are not drawn) ({stats['ticks']} tick{'' if stats['ticks'] == 1 else 's'}{_damage(stats)}) "
           f"-> {target} in {stats['seconds']:.2f} s ({stats['messages_per_s'] or 0:.0f} messages/s)")
     if args.json:
         print(strict_json(stats))
