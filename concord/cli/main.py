@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import math
 import os
 import re
@@ -513,6 +515,28 @@ def _scenario_faults(args: argparse.Namespace, cfg: RunConfig) -> list:
         raise ConfigError(f"scenario {args.scenario}: faults: {exc}") from None
 
 
+def leaves_no_new_empty_out(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """``command`` (one that writes into ``--out``), whose ``--out`` directory, if the command made it, goes again
+    when it ends with nothing in it: refused, stopped, or its write failed (an empty directory is all ``rmdir``
+    takes, so nothing written is lost)."""
+
+    @functools.wraps(command)
+    def run(args: argparse.Namespace) -> int:
+        out = Path(args.out) if getattr(args, "out", None) else None
+        made = out is not None and not os.path.lexists(out)
+        code = EXIT_RUN_FAILED
+        try:
+            code = command(args)
+            return code
+        finally:
+            if made and code not in (EXIT_OK, EXIT_NOT_CONVERGED):
+                with contextlib.suppress(OSError):
+                    out.rmdir()  # type: ignore[union-attr]
+
+    return run
+
+
+@leaves_no_new_empty_out
 def cmd_sim(args: argparse.Namespace) -> int:
     from concord.sim.vectorised import simulate
 
@@ -971,6 +995,7 @@ def _run_faults(args: argparse.Namespace) -> int:
     return EXIT_OK if all(r.get("converged") for r in result["runs"]) else EXIT_NOT_CONVERGED
 
 
+@leaves_no_new_empty_out
 def cmd_report(args: argparse.Namespace) -> int:
     from zipfile import BadZipFile
 

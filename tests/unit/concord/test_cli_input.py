@@ -1537,7 +1537,7 @@ def test_a_report_whose_figure_name_is_taken_by_a_directory_moves_no_figure(
 def test_a_report_that_cannot_be_written_is_exit_3_and_leaves_out_as_it_was(
         here: Path, capsys: pytest.CaptureFixture, small_run: bytes, monkeypatch: pytest.MonkeyPatch) -> None:
     """A full disk while the figures are drawn: one line, exit 3 (an output failed, not bad input), nothing in
-    ``--out``."""
+    ``--out``, and the directory it made for them gone again."""
     import errno
 
     import recorder.figures
@@ -1552,7 +1552,7 @@ def test_a_report_that_cannot_be_written_is_exit_3_and_leaves_out_as_it_was(
     ran = run_main(["report", "run.mcap", "--out", "figs"], capsys)
     lines = [ln for ln in ran.err.splitlines() if ln.strip()]
     assert ran.code == 3 and len(lines) == 1 and "No space left on device" in lines[0], (ran.code, ran.err)
-    assert ".partial" not in lines[0] and list((here / "figs").iterdir()) == []
+    assert ".partial" not in lines[0] and not (here / "figs").exists()
 
 
 def test_gains_gives_the_dwell_at_the_bound_in_text_too(capsys: pytest.CaptureFixture[str]) -> None:
@@ -1765,3 +1765,39 @@ def test_an_empty_path_where_a_command_takes_its_file_is_refused_not_taken_for_n
     empty scenario, suite or run is one line and exit 2, as an empty ``--out`` is."""
     one_error_line(run_main(argv, capsys), ["needs a path, got an empty one"])
     assert sorted(p.name for p in here.iterdir()) == []
+
+
+def test_an_out_directory_the_command_made_goes_again_when_nothing_lands_in_it(
+        here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """``sim --out`` stopped during its run, or whose write failed (a full disk), left the directory it had just
+    made, empty; it goes now. One that was there before stays, and so does one that holds the output."""
+    import errno
+
+    import concord.sim.vectorised as vectorised
+
+    def stopped(*_a: object, **_k: object) -> None:
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(vectorised, "simulate", stopped)
+        assert run_main(["sim", "--duration", "0.05", "--out", "new"], capsys).code == 128 + signal.SIGINT
+        assert not (here / "new").exists()
+        (here / "there").mkdir()
+        assert run_main(["sim", "--duration", "0.05", "--out", "there"], capsys).code == 128 + signal.SIGINT
+        assert (here / "there").is_dir()  # not this command's to take away
+
+    def full(*_a: object) -> list[Path]:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with monkeypatch.context() as m:
+        m.setattr(cli, "_write_beside", full)
+        ran = run_main(["sim", "--duration", "0.05", "--out", "full"], capsys)
+        assert ran.code == 3 and "No space left on device" in ran.err
+        assert not (here / "full").exists()
+    assert run_main(["sim", "--duration", "0.05", "--out", "done"], capsys).code in (0, 1)
+    assert sorted(p.name for p in (here / "done").iterdir()) == ["series.npz", "summary.json"]
+    assert run_main(["report", "done", "--out", "figs"], capsys).code == 0
+    with monkeypatch.context() as m:
+        m.setattr(cli, "_write_beside", full)
+        assert run_main(["report", "done", "--out", "figs2"], capsys).code == 3
+        assert not (here / "figs2").exists() and any((here / "figs").iterdir())
