@@ -157,8 +157,8 @@ class SceneBuilder:
             i = msg.index
             self.p[i] = np.array(msg.p, dtype=float)
             self.rel[i] = np.array(msg.rel, dtype=float).reshape(3, 3)
-            if msg.is_end:
-                out = self._emit() or out
+            if msg.is_end and out is None:  # a scene just sent for the tick before: this one's waits for the
+                out = self._emit()  # next tick's first sense, or finish (add gives one scene at a time)
             return out
         if kind == "tip":
             if msg.stage == 0 and msg.segments <= MAX_SEGMENTS and drawable_point(msg.tip):

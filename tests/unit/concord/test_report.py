@@ -845,3 +845,174 @@ def test_a_command_the_plant_refuses_for_its_null_space_turn_is_not_the_run(tmp_
     assert run.final_from_cmds
     assert np.abs(run.R[-1] - np.array(rec.result["R"])).max() < 1e-12
     assert np.abs(run.p[-1] - np.array(rec.result["p"])).max() < 1e-12
+
+
+# ---------------------------------------------------------------- found by a second mutation campaign
+
+
+def test_a_tip_of_a_later_stage_is_neither_the_ticks_tip_nor_a_new_run(run3d: Recorded, tmp_path: Path) -> None:
+    """``tips`` are the stage-0 tips (an RK4 plant also sends one per trial stage): a later stage's tip heard before
+    a tick's stage-0 one is not that tick's, and a later stage's tip of tick 0 heard after later ticks starts no
+    new run (only a stage-0 tick 0 does)."""
+    out = []
+    for rec in records(run3d.path):
+        if rec[0].endswith("/tip") and (msg := codec.decode("tip", rec[5])).tick == 10:
+            out.append((*rec[:5], codec.encode_tip(10, 1, msg.sim_time, [9.0, 9.0, 9.0], np.eye(3), msg.segments)))
+        out.append(rec)
+    tip0 = next(r for r in out if r[0].endswith("/tip"))
+    out.append((*tip0[:4], out[-1][4], codec.encode_tip(0, 1, 0.0, [9.0, 9.0, 9.0], np.eye(3), N)))
+    write(tmp_path / "stages.mcap", out)
+    run = read_run(tmp_path / "stages.mcap")
+    assert run.runs_in_file == 1 and len(run.ticks) == T + 1
+    assert run.tips.tobytes() == np.array(run3d.result["tips"], dtype=float).tobytes()
+
+
+def test_a_command_at_exactly_the_bound_on_rates_is_one_the_plant_takes(run3d: Recorded, tmp_path: Path) -> None:
+    """The plant refuses only rates *beyond* MAX_CMD_RATE (plant/core.py ``_rates``): a last-round command whose
+    ``|omega|`` is the bound itself is the round's command, taken whether or not a genuine one follows it."""
+    from bus_config.defaults import MAX_CMD_RATE
+
+    only, first = [], []
+    for rec in _without_final_senses(run3d):
+        if rec[0].endswith("/cmd") and (msg := codec.decode("cmd", rec[5])).tick == T - 1:
+            at_bound = (*rec[:5], codec.encode_cmd(T - 1, 0, msg.index, [0.0, 0.0, 0.0], [0.0, 0.0, MAX_CMD_RATE]))
+            only.append(at_bound)
+            first += [at_bound, rec]
+        else:
+            only.append(rec)
+            first.append(rec)
+    write(tmp_path / "only.mcap", only)
+    write(tmp_path / "first.mcap", first)
+    alone, before = read_run(tmp_path / "only.mcap"), read_run(tmp_path / "first.mcap")
+    assert alone.final_from_cmds and before.final_from_cmds
+    assert alone.R[T].tobytes() == before.R[T].tobytes() and alone.p[T].tobytes() == before.p[T].tobytes()
+    assert np.abs(before.R[T] - np.array(run3d.result["R"])).max() > 1e-3  # the command at the bound was the one used
+
+
+def test_a_waypoints_part_that_continues_no_list_is_skipped(run3d: Recorded, tmp_path: Path) -> None:
+    """A ``waypoints`` part that neither starts nor continues the list (a forged or stray one) is refused by the
+    accumulator: the file is still read, with the list the leader announced."""
+    recs = records(run3d.path)
+    ev = next(r for r in recs if r[0].endswith("/event"))
+    stray = codec.encode_event("waypoints", "leader", detail={"waypoints": [[9.0, 9.0, 9.0]], "start": 5, "total": 9})
+    write(tmp_path / "stray.mcap", [*recs, (*ev[:4], recs[-1][4], stray)])
+    np.testing.assert_array_equal(read_run(tmp_path / "stray.mcap").waypoints, [TARGET])
+
+
+def test_the_runs_integrator_and_mode_are_the_plants_start_not_the_config_told(run3d: Recorded,
+                                                                             tmp_path: Path) -> None:
+    """The plant's ``start`` event says how it stepped (it runs Euler whenever it is realtime, whatever the config
+    asks); the ``config`` event's integrator and mode are fallbacks only, as its dt is."""
+    write(tmp_path / "told.mcap", _with_events_changed(records(run3d.path),
+                                                       {"config": {"integrator": "rk4", "mode": "realtime"}}))
+    run = read_run(tmp_path / "told.mcap")
+    assert run.config["integrator"] == "rk4" and (run.integrator, run.mode) == ("euler", "lockstep")
+
+
+def test_the_runs_gain_is_the_one_the_leader_announced(run3d: Recorded, tmp_path: Path) -> None:
+    """K and gamma are the leader's, as its ``waypoints`` events announce them (the K of the closed form
+    ``|E_0| e^{-Kt}``); the ``config`` event's are a fallback for a file without an announcement."""
+    write(tmp_path / "gain.mcap", _with_events_changed(records(run3d.path), {"config": {"gain": 9.0, "gamma": 0.5}}))
+    run, plain = read_run(tmp_path / "gain.mcap"), read_run(run3d.path)
+    assert run.config["gain"] == 9.0 and (run.gain, run.gamma) == (plain.gain, plain.gamma) != (9.0, 0.5)
+
+
+def test_a_file_of_tick_0_alone_without_senses_is_read(tmp_path: Path) -> None:
+    """A recording that ends after the plant's first tip (no sense heard): one tick, its chords unknown and so
+    marked unrecorded, nothing re-integrated."""
+    run = read_run(_runs_file(tmp_path / "first.mcap", [(0, [])]))
+    assert len(run.ticks) == 1 and run.tips.tolist() == [[0.0, 0.0, 1.0]]
+    assert not run.final_from_cmds and run.unrecorded.tolist() == [True]
+
+
+def test_terms_of_ticks_past_the_last_tip_read_are_not_the_run(run3d: Recorded, tmp_path: Path) -> None:
+    """The last tips lost (a cut or damaged end) while the leader's terms of those ticks were kept: the run ends at
+    the last tip read, and its errors are still ``|tip - target|`` of its own ticks."""
+    lost = 3
+    recs = [r for r in records(run3d.path) if not (r[0].endswith("/tip") and codec.decode("tip", r[5]).tick > T - lost)]
+    assert any(r[0].endswith("/term") and codec.decode("term", r[5]).tick > T - lost for r in recs)
+    write(tmp_path / "noend.mcap", recs)
+    run = read_run(tmp_path / "noend.mcap")
+    assert len(run.ticks) == T - lost + 1
+    np.testing.assert_allclose(run.errors, np.linalg.norm(run.tips - TARGET, axis=1), rtol=4 * EPS)
+
+
+def test_a_re_integrated_last_step_does_not_make_lost_middle_ticks_read(run3d: Recorded, tmp_path: Path) -> None:
+    """Only the last tick is made from the commands: a tick in the middle whose senses were all lost stays marked
+    unrecorded in a file whose final senses are re-integrated."""
+    gone = T // 3
+    recs = [r for r in _without_final_senses(run3d)
+            if not (r[0].endswith("/sense") and codec.decode("sense", r[5]).tick == gone)]
+    write(tmp_path / "hole.mcap", recs)
+    run = read_run(tmp_path / "hole.mcap")
+    assert run.final_from_cmds
+    assert np.flatnonzero(run.unrecorded).tolist() == [gone]
+
+
+def test_a_segment_not_sensed_yet_has_no_turn_relative_to_the_one_before(run3d: Recorded, tmp_path: Path) -> None:
+    """Segment 3's first senses lost: until its first sense read, its ``rel`` is the identity (no turn known) and its
+    frame, like every frame, is chained from ``rel`` (``R_3 = R_2 rel_3``), a rotation."""
+    lost = 5
+    recs = [r for r in records(run3d.path)
+            if not (r[0].endswith("/sense") and (m := codec.decode("sense", r[5])).index == 3 and m.tick < lost)]
+    write(tmp_path / "late3.mcap", recs)
+    run = read_run(tmp_path / "late3.mcap")
+    np.testing.assert_array_equal(run.rel[:lost, 2], np.broadcast_to(np.eye(3), (lost, 3, 3)))
+    np.testing.assert_allclose(run.R[:, 2], run.R[:, 1] @ run.rel[:, 2], rtol=0, atol=4 * EPS)
+    assert np.abs(run.R[1:lost, 1] - np.eye(3)).max() > 1e-9  # segment 2 turned meanwhile: R_3 follows it
+
+
+def test_the_chain_note_gives_the_sim_time_an_event_carries() -> None:
+    """The note's times are the events' own sim times (realtime runs: not tick * dt); tick * dt only without one."""
+    def note(*events: SimpleNamespace) -> str | None:
+        return chain_note(SimpleNamespace(events=list(events), dt=0.01))  # type: ignore[arg-type]
+
+    death = SimpleNamespace(kind="death", segment=3, tick=100, sim_time=1.234, detail="{}")
+    lost = SimpleNamespace(kind="leader_lost", segment=0, tick=50, sim_time=0.0, detail="{}")
+    assert note(death, lost) == "segment 3 out of the chain from t = 1.234 s; no leader from t = 0.5 s"
+
+
+def test_a_limit_event_whose_numbers_are_no_numbers_is_skipped() -> None:
+    """A ``limit`` event whose value or bound does not parse as a number (a peer's free text) is no excursion, and
+    does not stop the others being read."""
+    from concord.analysis.runlog import limits_broken
+
+    def limit(value: object) -> SimpleNamespace:
+        return SimpleNamespace(kind="limit", segment=1, tick=10, sim_time=0.1,
+                               detail=json.dumps({"limit": "bend", "value": value, "bound": 1.0}))
+
+    got = limits_broken(SimpleNamespace(segments=2, dt=0.01, events=[limit("n/a"), limit(1.2)]))  # type: ignore[arg-type]
+    assert [(b.segment, b.limit, b.value) for b in got] == [(1, "bend", 1.2)]
+
+
+def test_the_limits_drawn_are_only_a_config_events_valid_ones() -> None:
+    """The figures' robot limits come from the ``config`` event (RunConfig.to_dict): length limits only as one finite
+    ``[min, max]`` per segment, a bend limit only in (0, inf) (plant/robot.py accepts (0, 2 pi)); anything else in
+    the file (another robot's, a peer's junk) is no limit, and no error."""
+    from concord.analysis.runlog import _limits_of_config
+
+    lengths, bend = _limits_of_config({"length_limits": [[0.5, 1.5]] * 3, "bend_limit": 1.0}, 3)
+    assert lengths is not None and lengths.tolist() == [[0.5, 1.5]] * 3 and bend == 1.0
+    assert _limits_of_config({"length_limits": [[0.5, 1.5]] * 2}, 3) == (None, None)  # another robot's
+    assert _limits_of_config({"length_limits": [[0.5, float("nan")]] * 3}, 3) == (None, None)
+    for no_bend in (0.0, -1.0, float("inf"), float("nan")):
+        assert _limits_of_config({"bend_limit": no_bend}, 3) == (None, None), no_bend
+    assert _limits_of_config({"length_limits": "0.5 to 1.5", "bend_limit": 1.0}, 3) == (None, None)
+    assert _limits_of_config({"bend_limit": "stiff"}, 3) == (None, None)
+
+
+def test_the_snapshots_hold_the_first_and_the_last_tick_however_few_are_asked(run3d: Recorded) -> None:
+    """The shape's snapshots always include the start and the end of the run (as the simulator's do)."""
+    series = series_from_run(read_run(run3d.path), snapshots=1)
+    assert series.snap_ticks.tolist() == [0, T]
+
+
+def test_a_file_without_a_config_event_is_drawn_as_the_default_controllers(run3d: Recorded, tmp_path: Path) -> None:
+    """No ``config`` event (a recorder that came late): the controller is the default, consensus
+    (bus_config.defaults.CONTROLLER), so the figures draw its closed forms."""
+    from bus_config import defaults as D
+
+    recs = [r for r in records(run3d.path)
+            if not (r[0].endswith("/event") and codec.decode("event", r[5]).kind in ("start", "config"))]
+    write(tmp_path / "bare.mcap", recs)
+    assert series_from_run(read_run(tmp_path / "bare.mcap")).controller == D.CONTROLLER == "consensus"
