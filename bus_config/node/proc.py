@@ -162,7 +162,8 @@ def exit_process(code: int) -> NoReturn:
     """
     for stream in (sys.stdout, sys.stderr):
         try:
-            stream.flush()
+            if stream is not None:  # None: started with that descriptor closed
+                stream.flush()
         except (OSError, ValueError):  # a closed pipe (``concord ... | head``) or a closed stream
             pass
     os._exit(code)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import functools
 import math
 import os
@@ -515,23 +514,35 @@ def _scenario_faults(args: argparse.Namespace, cfg: RunConfig) -> list:
         raise ConfigError(f"scenario {args.scenario}: faults: {exc}") from None
 
 
+def missing_dirs(path: Path) -> list[Path]:
+    """``path`` and each parent of it that does not exist yet, the leaf first: what ``mkdir(parents=True)`` of it
+    would make."""
+    missing = []
+    while not os.path.lexists(path) and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    return missing
+
+
 def leaves_no_new_empty_out(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
-    """``command`` (one that writes into ``--out``), whose ``--out`` directory, if the command made it, goes again
-    when it ends with nothing in it: refused, stopped, or its write failed (an empty directory is all ``rmdir``
-    takes, so nothing written is lost)."""
+    """``command`` (one that writes into ``--out``), whose ``--out`` directory, if the command made it (and the
+    parents it made for it), goes again when it ends with nothing in it: refused, stopped, or its write failed (an
+    empty directory is all ``rmdir`` takes, so nothing written is lost)."""
 
     @functools.wraps(command)
     def run(args: argparse.Namespace) -> int:
-        out = Path(args.out) if getattr(args, "out", None) else None
-        made = out is not None and not os.path.lexists(out)
+        made = missing_dirs(Path(args.out)) if getattr(args, "out", None) else []
         code = EXIT_RUN_FAILED
         try:
             code = command(args)
             return code
         finally:
-            if made and code not in (EXIT_OK, EXIT_NOT_CONVERGED):
-                with contextlib.suppress(OSError):
-                    out.rmdir()  # type: ignore[union-attr]
+            if code not in (EXIT_OK, EXIT_NOT_CONVERGED):
+                for directory in made:  # the leaf first, then each parent the command made for it
+                    try:
+                        directory.rmdir()
+                    except OSError:  # something landed in it, or it was never made
+                        break
 
     return run
 
@@ -831,6 +842,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
+    _warn_of_switches(args)
     switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())
     processes = run_processes(cfg.segments, launcher.opts.recording, launcher.opts.topology == "router")
     print(f"concord up: {_run_goal(cfg, waypoints)}; {processes} processes; "
@@ -841,6 +853,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         return _up_failed(args, run_dir, f"error: {exc}", EXIT_BAD_INPUT)
     except RuntimeError as exc:
         return _up_failed(args, run_dir, str(exc), EXIT_RUN_FAILED)
+    except BrokenPipeError:  # the reader of stdout left (up --rerun serve | head -1): exit 141, as any command
+        raise
     except OSError as exc:  # the run directory cannot take a log or pids.json (a full disk)
         return _up_failed(args, run_dir, f"error: cannot write {exc.filename or run_dir}: {exc.strerror or exc}; "
                           "the run is stopped", EXIT_RUN_FAILED)
@@ -974,7 +988,9 @@ def _run_faults(args: argparse.Namespace) -> int:
     if args.delay_margin:
         if args.suite:
             raise ConfigError("--delay-margin runs its own scenario; give no suite")
-        result = delay_margin(steps=args.steps, run_root=run_root("delay-margin"))
+        root = run_root("delay-margin")
+        _warn_of_switches(args)
+        result = delay_margin(steps=args.steps, run_root=root)
         print("\n".join(format_delay_margin(result)))
         if args.json:
             print(strict_json(result))
@@ -988,7 +1004,9 @@ def _run_faults(args: argparse.Namespace) -> int:
     if unfaulted:
         print(f"concord: note: {', '.join(unfaulted)}: no [[faults]]; run{'s' if len(unfaulted) == 1 else ''} "
               "without a fault", file=sys.stderr)
-    result = run_suite(Path(args.suite), run_root("faults"), suite)
+    root = run_root("faults")
+    _warn_of_switches(args)
+    result = run_suite(Path(args.suite), root, suite)
     print(format_suite(result), flush=True)
     if args.json:
         print(strict_json(result))
@@ -1312,6 +1330,7 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(f"--variants: {exc}") from None
     priorities = _bench_priorities(args)
+    _warn_of_switches(args)  # bench loop and realtime run concord beside the bare loop (ab sets its own switches)
     if what == "loop":
         from concord.bench.loop import bench_loop, format_bench_loop
 
@@ -1439,6 +1458,7 @@ def cmd_gains(args: argparse.Namespace) -> int:
     return EXIT_OK if bound.gain is not None else EXIT_NOT_CONVERGED
 
 
+@leaves_no_new_empty_out
 def cmd_domain(args: argparse.Namespace) -> int:
     """``concord domain``: the PCC plant's maps over gain, step, target and N (concord/analysis/domain.py)."""
     from concord.analysis.domain import map_files, robot_arg, run
@@ -1478,17 +1498,22 @@ COMMANDS = {"creds": cmd_creds, "gains": cmd_gains, "domain": cmd_domain,
 LAUNCHING = frozenset((("up", None), ("faults", None), ("bench", "loop"), ("bench", "realtime")))
 
 
-def _check_inherited_settings() -> None:
+def _check_inherited_settings() -> list[str]:
     """The bus switches a launched process inherits, read as the benchmarks read them (ConfigError for one the
-    processes would refuse: they would refuse it only once started, and the run with it); a warning on stderr for
-    one they do not run well on."""
+    processes would refuse: they would refuse it only once started, and the run with it); the warnings to give,
+    once the command's input is checked, of those they do not run well on (:func:`_warn_of_switches`)."""
     from concord.bench.variants import switch_warnings, variant_from_env
 
     try:
-        variant = variant_from_env()
+        return switch_warnings(variant_from_env())
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    for warning in switch_warnings(variant):
+
+
+def _warn_of_switches(args: argparse.Namespace) -> None:
+    """Just before a command starts its processes, after every refusal of its input (one line each): a warning on
+    stderr for each bus switch of the environment they do not run well on."""
+    for warning in getattr(args, "switch_warnings", []):
         print(f"concord: warning: {warning}", file=sys.stderr)
 
 
@@ -1497,7 +1522,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         if (args.command, getattr(args, "what", None)) in LAUNCHING:
-            _check_inherited_settings()
+            args.switch_warnings = _check_inherited_settings()
         return COMMANDS[args.command](args)
     except UsageError as exc:
         print(f"concord: error: {exc}", file=sys.stderr)
@@ -1522,23 +1547,29 @@ def entry() -> None:
 def run_with_kept_stdout_failure(command: Callable[[], int]) -> int:
     """``command()``'s exit code, with this process's stdout one whose failure is kept
     (:class:`concord.cli.outputs.KeptFailureStream`) and told in one line when it ends."""
+    import errno
+
     from concord.cli.outputs import KeptFailureStream
 
-    stdout = sys.stdout = KeptFailureStream(sys.stdout)  # type: ignore[assignment]
+    closed = sys.stdout is None  # started with its stdout closed (concord ... >&-): nothing it prints goes anywhere
+    stdout = KeptFailureStream(sys.stdout, OSError(errno.EBADF, "it is closed") if closed else None)
+    sys.stdout = stdout  # type: ignore[assignment]
     try:
         code = command()
         stdout.flush()
+        if stdout.failure is not None:
+            why = stdout.failure.strerror or str(stdout.failure)
+            print(f"concord: error: cannot write to stdout ({why}); what this command printed after that is lost",
+                  file=sys.stderr)
+            if code in (EXIT_OK, EXIT_NOT_CONVERGED):
+                return EXIT_OUTPUT_FAILED
+        return code
     except BrokenPipeError:
         return EXIT_BROKEN_PIPE
+    except KeyboardInterrupt as stop:  # a stop signal after the command's own handlers were gone
+        return stopped_early(stop, sys.argv[1:])
     finally:
-        sys.stdout = stdout._stream
-    if stdout.failure is not None:
-        why = stdout.failure.strerror or str(stdout.failure)
-        print(f"concord: error: cannot write to stdout ({why}); what this command printed after that is lost",
-              file=sys.stderr)
-        if code in (EXIT_OK, EXIT_NOT_CONVERGED):
-            return EXIT_OUTPUT_FAILED
-    return code
+        sys.stdout = stdout.stream
 
 
 if __name__ == "__main__":

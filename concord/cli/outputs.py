@@ -217,14 +217,14 @@ class KeptFailureStream:
     goes on to its end and its own files; the command then says so and exits 3. A reader that left
     (BrokenPipeError) is still raised: that ends a command quietly (exit 141)."""
 
-    def __init__(self, stream: Any) -> None:
-        self._stream = stream
-        self.failure: OSError | None = None
+    def __init__(self, stream: Any, failure: OSError | None = None) -> None:
+        self.stream = stream  # the stream it stands in front of (None: a stdout closed from the start)
+        self.failure: OSError | None = failure
 
     def write(self, text: str) -> int:
         if self.failure is None:
             try:
-                return int(self._stream.write(text))
+                return int(self.stream.write(text))
             except BrokenPipeError:
                 raise
             except OSError as exc:
@@ -234,11 +234,14 @@ class KeptFailureStream:
     def flush(self) -> None:
         if self.failure is None:
             try:
-                self._stream.flush()
+                self.stream.flush()
             except BrokenPipeError:
                 raise
             except OSError as exc:
                 self.failure = exc
 
-    def __getattr__(self, name: str) -> Any:  # isatty, fileno, encoding, ...: the stream's own
-        return getattr(self._stream, name)
+    def isatty(self) -> bool:
+        return self.stream is not None and bool(self.stream.isatty())
+
+    def __getattr__(self, name: str) -> Any:  # fileno, encoding, ...: the stream's own
+        return getattr(self.stream, name)

@@ -107,6 +107,19 @@ def test_an_output_that_cannot_be_written_is_one_line_and_exit_3_not_a_traceback
                      "after that is lost"], lines
 
 
+def test_a_command_started_with_its_stdout_closed_says_so_in_one_line(tmp_path: Path) -> None:
+    """``concord sim >&-``: Python starts with no ``sys.stdout``; the command runs, says in one line that its output
+    went nowhere, and exits 3, where it ended in an AttributeError traceback (and ``up`` left its run directory
+    claimed)."""
+    done = subprocess.run([sys.executable, "-m", "concord", "sim", "--duration", "0.5"], cwd=tmp_path,
+                          stderr=subprocess.PIPE, text=True, timeout=120, preexec_fn=lambda: os.close(1),
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
+    assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr
+    assert lines == ["concord: error: cannot write to stdout (it is closed); what this command printed after that "
+                     "is lost"], lines
+
+
 def test_a_process_that_cannot_reach_its_router_says_so_in_one_line(tmp_path: Path) -> None:
     """A client with no router to connect to: one line naming the bus, exit 2, not zenoh's traceback."""
     port = free_port()  # nobody listens on it

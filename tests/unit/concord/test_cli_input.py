@@ -262,22 +262,39 @@ def test_a_bus_switch_the_processes_would_refuse_is_refused_before_any_starts(
 
 @pytest.mark.parametrize("command", [["up", "--segments", "0"], ["faults", "missing.toml"],
                                      ["bench", "loop", "--segments", "0"], ["bench", "realtime", "--segments", "0"]])
-@pytest.mark.parametrize(("value", "warned"), [("1", True), ("0", False)])
-def test_the_lowlatency_switch_is_warned_of_once_by_every_command_that_launches_concord(
-        here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], command: list[str],
-        value: str, warned: bool) -> None:
-    """Concord's processes can deadlock on zenoh's lowlatency transport (docs/bench_loop.md): a command that starts
-    them says so on one line of stderr before anything else, and on CONCORD_LOWLATENCY=0 says nothing of it. The
-    command's bad input, refused after it, keeps any process from starting here."""
-    monkeypatch.setenv("CONCORD_LOWLATENCY", value)
-    ran = run_main(command, capsys)
-    assert ran.code == EXIT_BAD_INPUT
-    lines = [ln for ln in ran.err.splitlines() if ln.strip()]
-    warnings = [ln for ln in lines if ln.startswith("concord: warning: CONCORD_LOWLATENCY=1")]
-    assert len(warnings) == (1 if warned else 0), ran.err
-    if warned:
-        assert lines[0] == warnings[0] and "deadlock" in lines[0] and "docs/bench_loop.md" in lines[0]
+def test_bad_input_beside_the_lowlatency_switch_is_still_one_line(
+        here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], command: list[str]) -> None:
+    """The warning of CONCORD_LOWLATENCY=1 comes once the input is checked, just before the processes start: a
+    refusal is the one line it always is, and no process starts here."""
+    monkeypatch.setenv("CONCORD_LOWLATENCY", "1")
+    line = one_error_line(run_main(command, capsys), [])
+    assert "LOWLATENCY" not in line
     assert not (here / "runs").exists()
+
+
+@pytest.mark.parametrize(("value", "warned"), [("1", True), ("0", False)])
+@pytest.mark.parametrize("command", [["up"], ["faults", "s.toml"], ["bench", "loop"], ["bench", "realtime"]])
+def test_the_lowlatency_switch_is_warned_of_once_by_every_command_that_launches_concord(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], command: list[str], value: str,
+        warned: bool) -> None:
+    """Concord's processes can deadlock on zenoh's lowlatency transport (docs/bench_loop.md): each command that
+    starts them has the warning to give (``_warn_of_switches``, called where it launches), one line on stderr,
+    and on CONCORD_LOWLATENCY=0 none."""
+    monkeypatch.setenv("CONCORD_LOWLATENCY", value)
+
+    def launches(args: object) -> int:
+        cli._warn_of_switches(args)  # type: ignore[arg-type]
+        return 0
+
+    monkeypatch.setitem(cli.COMMANDS, command[0], launches)
+    ran = run_main(command, capsys)
+    assert ran.code == 0
+    lines = [ln for ln in ran.err.splitlines() if ln.strip()]
+    if warned:
+        assert len(lines) == 1 and lines[0].startswith("concord: warning: CONCORD_LOWLATENCY=1 is a benchmark switch")
+        assert "deadlock" in lines[0] and "docs/bench_loop.md" in lines[0]
+    else:
+        assert lines == []
 
 
 @pytest.mark.parametrize(("files", "argv", "words"), [
@@ -1801,3 +1818,42 @@ def test_an_out_directory_the_command_made_goes_again_when_nothing_lands_in_it(
         m.setattr(cli, "_write_beside", full)
         assert run_main(["report", "done", "--out", "figs2"], capsys).code == 3
         assert not (here / "figs2").exists() and any((here / "figs").iterdir())
+
+
+def test_the_parents_an_out_directory_needed_go_too_and_domain_out_is_kept_alike(
+        here: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--out a/b/c`` makes ``a`` and ``a/b`` too: a command refused after making them (here a ``--record`` it
+    cannot write, checked after ``--out``) takes away every one it made and none that was there; ``domain --out``
+    refused for its robot file leaves nothing either."""
+    (here / "kept").mkdir()
+    ran = run_main(["sim", "--duration", "0.05", "--out", "kept/a/b/c", "--record", "/proc/nope/x.mcap"], capsys)
+    one_error_line(ran, ["--record"])
+    assert sorted(p.name for p in here.iterdir()) == ["kept"] and list((here / "kept").iterdir()) == []
+    (here / "bad.toml").write_text("garbage = [\n")
+    ran = run_main(["domain", "--quick", "--out", "d/new", "--robot-file", "bad.toml"], capsys)
+    assert ran.code == EXIT_BAD_INPUT
+    assert sorted(p.name for p in here.iterdir()) == ["bad.toml", "kept"]
+
+
+def test_missing_dirs_are_what_mkdir_with_parents_would_make(tmp_path: Path) -> None:
+    (tmp_path / "a").mkdir()
+    assert cli.missing_dirs(tmp_path / "a" / "b" / "c") == [tmp_path / "a" / "b" / "c", tmp_path / "a" / "b"]
+    assert cli.missing_dirs(tmp_path / "a") == []
+
+
+def test_up_whose_stdout_reader_left_mid_run_ends_with_141_not_a_failed_run(
+        here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """``concord up --rerun serve | head -1``: the launcher's own print (the served URL) meets a reader that left.
+    That is the quiet exit 141 of every command, not "cannot write runs/...: Broken pipe" with exit 3."""
+    import errno
+
+    from concord.launch.launcher import Launcher
+
+    def reader_left(_self: object) -> None:
+        raise BrokenPipeError(errno.EPIPE, "Broken pipe")
+
+    monkeypatch.setattr(Launcher, "run", reader_left)
+    capsys.readouterr()
+    code = cli.run_with_kept_stdout_failure(lambda: cli.main(["up", "--duration", "0.05", "--no-record"]))
+    assert code == D.EXIT_BROKEN_PIPE
+    assert "Broken pipe" not in capsys.readouterr().err
