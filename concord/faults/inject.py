@@ -158,9 +158,9 @@ def write_delay(fault_dir: Path, name: str, seconds: float) -> None:
 class Injector:
     """Fires a run's faults at their sim or wall times, on its own thread.
 
-    ``launcher`` provides ``children`` (name -> Child), ``respawn(name)``,
-    ``fault_dir`` and a bus session (``monitor``) on which sim time is read from
-    the tip and every injection is published as an ``event``.
+    ``launcher`` provides ``children`` (name -> Child), ``request_respawn(name)`` (an Event set once the
+    main thread has started it again), ``fault_dir`` and ``log_event``, by which every injection is
+    published as an ``event``; sim time comes from the tips it is given (:meth:`on_tip`).
     """
 
     def __init__(self, launcher, faults: list[Fault], dt: float) -> None:

@@ -14,7 +14,7 @@ import pytest
 from bus_config.transport.secure import access_control, grants, identities, load_creds, router_profile, write_creds
 from concord.cli.main import main as concord_main
 from concord.config import ConfigError
-from concord.faults.inject import parse_fault, parse_faults
+from concord.faults.inject import Injector, parse_fault, parse_faults
 from segment_agent.process import main as agent_main
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -261,3 +261,201 @@ def test_a_shape_gain_beyond_the_null_space_rules_step_bound_is_refused() -> Non
     assert info.value.field == "shape_gain and dt"
     assert validate(RunConfig(segments=n, dt=dt, shape="continuous", shape_gain=bound * 0.999)).shape_gain > 0
     assert validate(RunConfig(segments=n, dt=dt, shape="free", shape_gain=bound * 1.001)).shape == "free"
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+# (concord/faults/inject.py: the fault specs' grammar and the injector's schedule, docs/design.md "Faults")
+
+
+def test_fault_times_and_durations_in_ms_are_thousandths_of_a_second() -> None:
+    assert parse_fault("kill:seg3@500ms", 5).at == 0.5
+    f = parse_fault("stop:seg3@250msw+1500ms", 5)
+    assert (f.at, f.wall, f.duration, f.duration_wall) == (0.25, True, 1.5, False)
+
+
+def test_the_last_segment_of_the_robot_is_a_target_the_next_is_not() -> None:
+    assert parse_fault("kill:seg5@1s", 5).segment == 5
+    with pytest.raises(ConfigError, match="no segment 6 in a robot of 5"):
+        parse_fault("kill:seg6@1s", 5)
+
+
+def test_a_delay_needs_a_duration() -> None:
+    with pytest.raises(ConfigError, match="delay needs a duration"):
+        parse_fault("delay:seg3=50ms@5s", 5)
+
+
+def test_only_a_stop_of_the_plant_needs_its_duration_in_wall_time() -> None:
+    """The design: "only stop and delay take a duration, and stop:plant needs a wall one"."""
+    delayed = parse_fault("delay:plant=50ms@1s+2s", 5)
+    assert (delayed.target, delayed.duration, delayed.duration_wall) == ("plant", 2.0, False)
+    assert parse_fault("kill:plant@1s", 5).target == "plant"
+    assert parse_fault("stop:plant@1s+2sw", 5).duration_wall
+
+
+@pytest.mark.parametrize("bad", ["kill:seg3=1ms@1s", "stop:seg3=1ms@1s+1s", "restart:seg3=1s@1s"])
+def test_only_a_delay_takes_an_amount(bad: str) -> None:
+    with pytest.raises(ConfigError, match="only delay takes =AMOUNT"):
+        parse_fault(bad, 5)
+
+
+def test_a_fault_spec_is_kept_without_the_blanks_around_it() -> None:
+    assert parse_fault("  kill:seg3@5s \n", 5).spec == "kill:seg3@5s"
+
+
+def test_a_sim_time_fault_at_the_runs_very_end_is_refused_one_before_it_taken() -> None:
+    """parse_faults: a fault timed in sim time *at* or after the end is refused."""
+    with pytest.raises(ConfigError, match="the run ends at 8 s"):
+        parse_faults(["kill:seg3@8s"], 5, duration=8.0)
+    assert [f.at for f in parse_faults(["kill:seg3@7.5s"], 5, duration=8.0)] == [7.5]
+
+
+def test_catches_reads_the_handled_signals_bit_of_that_signal() -> None:
+    """SigCgt's bit n-1 is signal n: a handler on SIGUSR2 (12) is seen, SIGPIPE's (13) default is not."""
+    import os
+    import signal
+
+    from concord.faults.inject import catches
+
+    old_usr2 = signal.signal(signal.SIGUSR2, lambda signum, frame: None)
+    old_pipe = signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    try:
+        assert catches(os.getpid(), signal.SIGUSR2)
+        assert not catches(os.getpid(), signal.SIGPIPE)
+    finally:
+        signal.signal(signal.SIGUSR2, old_usr2)
+        signal.signal(signal.SIGPIPE, old_pipe)
+    assert not catches(0, signal.SIGUSR2)  # no /proc/0/status: no process, no handler
+
+
+class _Popen:
+    def __init__(self, code: int | None) -> None:
+        self.code = code
+
+    def poll(self) -> int | None:
+        return self.code
+
+
+class _Child:
+    def __init__(self, pid: int, code: int | None = None) -> None:
+        self.pid, self.popen = pid, _Popen(code)
+
+
+class _Launcher:
+    """What an Injector uses of a launcher, recording its events; ``on_event`` may act on each."""
+
+    def __init__(self, children: dict[str, _Child], fault_dir: Path) -> None:
+        self.children, self.fault_dir = children, fault_dir
+        self.events: list[tuple[str, int, dict]] = []
+        self.on_event: Callable[[str], None] = lambda kind: None
+
+    def log_event(self, kind: str, segment: int, record: dict) -> None:
+        self.events.append((kind, segment, record))
+        self.on_event(kind)
+
+
+def _signals(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int]]:
+    """os.kill of the injector recorded, never sent."""
+    from types import SimpleNamespace
+
+    from concord.faults import inject
+
+    sent: list[tuple[int, int]] = []
+    monkeypatch.setattr(inject, "os", SimpleNamespace(kill=lambda pid, sig: sent.append((pid, sig))))
+    return sent
+
+
+def _run_bounded(inj: Injector, limit: float = 10.0) -> None:
+    """``inj._run()`` on a thread of its own, stopped after ``limit`` s should it not end by itself: a change that
+    keeps a fault from coming due fails the test, not hangs it."""
+    import threading
+
+    worker = threading.Thread(target=inj._run, name="injector under test", daemon=True)
+    worker.start()
+    worker.join(limit)
+    if worker.is_alive():
+        inj._stop.set()
+        worker.join(5.0)
+        pytest.fail(f"the injector's loop did not end within {limit} s")
+
+
+def test_a_fault_is_due_at_its_own_sim_time_and_sim_time_never_goes_back(tmp_path: Path) -> None:
+    from concord.faults.inject import Injector
+
+    faults = [parse_fault("kill:seg3@1s", 5), parse_fault("kill:seg2@3600sw", 5)]
+    inj = Injector(_Launcher({}, tmp_path), faults, dt=0.5)
+
+    def due() -> list[str]:
+        return [f.spec for when, clock, _, f in inj._pending if inj._due(when, clock)]
+
+    assert due() == []  # no tip yet
+    inj.on_tip(2)  # 2 x 0.5 s: exactly the first fault's time
+    assert inj.sim_time == 1.0
+    assert due() == ["kill:seg3@1s"]  # the wall fault is an hour from the first tip, whatever the sim time
+    inj.on_tip(10_000)
+    inj.on_tip(1)  # a late tip does not take sim time back
+    assert inj.sim_time == 5000.0
+    assert due() == ["kill:seg3@1s"]
+
+
+def test_a_sim_duration_runs_from_when_the_fault_began_not_from_its_spec(tmp_path: Path) -> None:
+    import time
+
+    from concord.faults.inject import Injector
+
+    sim, wall = parse_fault("stop:seg3@1s+2s", 5), parse_fault("stop:seg3@1s+2sw", 5)
+    inj = Injector(_Launcher({}, tmp_path), [sim, wall], dt=0.5)
+    inj.on_tip(10)  # it begins late, at 5 s of sim time
+    assert inj._end_of(sim) == (7.0, "sim")
+    before = time.monotonic()
+    end, clock = inj._end_of(wall)
+    assert clock == "mono" and before + 2.0 <= end <= time.monotonic() + 2.0
+
+
+def test_a_stop_is_sent_then_continued_once_and_nothing_is_left_over(tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    import signal
+
+    from concord.faults.inject import Injector
+
+    sent = _signals(monkeypatch)
+    launcher = _Launcher({"seg3": _Child(4242)}, tmp_path)
+    inj = Injector(launcher, [parse_fault("stop:seg3@1s+1msw", 5)], dt=0.5)  # its end a millisecond later
+
+    def end_the_run(kind: str) -> None:
+        if kind != "fault" or len(launcher.events) > 2:
+            inj._stop.set()  # after its end, or should a start come again
+
+    launcher.on_event = end_the_run
+    inj.on_tip(4)  # 2 s: past its start
+    _run_bounded(inj)
+    assert sent == [(4242, signal.SIGSTOP), (4242, signal.SIGCONT)]
+    assert [(kind, r["phase"]) for kind, _, r in launcher.events] == [("fault", "start"), ("fault_end", "end")]
+    assert inj._pending == [] and inj.unfired == []
+
+
+def test_a_stop_that_began_is_not_reported_unfired_though_the_run_ended_before_its_end(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """unfired: faults that did not happen (their time never came, or their target was gone)."""
+    from concord.faults.inject import Injector
+
+    _signals(monkeypatch)
+    launcher = _Launcher({"seg3": _Child(4242)}, tmp_path)
+    late = parse_fault("kill:seg2@100s", 5)
+    inj = Injector(launcher, [parse_fault("stop:seg3@1s+2s", 5), late], dt=0.5)
+    launcher.on_event = lambda kind: inj._stop.set()  # the run ends right after the stop began
+    inj.on_tip(4)  # 2 s: past its start
+    _run_bounded(inj)
+    assert [(kind, r["phase"]) for kind, _, r in launcher.events] == [("fault", "start")]
+    assert inj.unfired == [{"spec": late.spec, "phase": "start", "reason": "the run ended first"}]
+
+
+def test_the_end_of_a_stop_on_a_process_gone_meanwhile_sends_nothing(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    from concord.faults.inject import Injector
+
+    sent = _signals(monkeypatch)
+    launcher = _Launcher({"seg3": _Child(4242, code=-9)}, tmp_path)  # it exited: its pid may be another's now
+    fault = parse_fault("stop:seg3@1s+2s", 5)
+    inj = Injector(launcher, [fault], dt=0.5)
+    inj._fire(fault, "end")
+    assert sent == [] and inj.fired == [] and launcher.events == []
