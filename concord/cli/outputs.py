@@ -7,7 +7,7 @@ import os
 import socket
 import stat
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
@@ -221,24 +221,22 @@ class KeptFailureStream:
         self.stream = stream  # the stream it stands in front of (None: a stdout closed from the start)
         self.failure: OSError | None = failure
 
-    def write(self, text: str) -> int:
+    def _unless_failed(self, act: Callable[[], object]) -> None:
+        """``act()`` on the stream while nothing has failed; its first failure kept (a broken pipe raised)."""
         if self.failure is None:
             try:
-                return int(self.stream.write(text))
+                act()
             except BrokenPipeError:
                 raise
             except OSError as exc:
                 self.failure = exc
-        return len(text)
+
+    def write(self, text: str) -> int:
+        self._unless_failed(lambda: self.stream.write(text))
+        return len(text)  # taken, whether written or dropped
 
     def flush(self) -> None:
-        if self.failure is None:
-            try:
-                self.stream.flush()
-            except BrokenPipeError:
-                raise
-            except OSError as exc:
-                self.failure = exc
+        self._unless_failed(lambda: self.stream.flush())
 
     def isatty(self) -> bool:
         return self.stream is not None and bool(self.stream.isatty())

@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 from proc_helpers import require_root, require_tool, wait_port, without_sys_nice
@@ -92,17 +93,23 @@ def test_the_console_script_imports_nothing_of_concords_before_its_stop_handlers
     assert not {m for m in loaded if m.split(".")[0] in ("bus_config", "numpy", "zenoh", "google")}, loaded
 
 
+def _sim_whose_stdout_fails(cwd: Path, **stdout: Any) -> list[str]:
+    """``concord sim --json`` with its stdout given as ``stdout`` (subprocess.run's ``stdout`` or ``preexec_fn``):
+    exit 3 with no traceback, asserted; its stderr's lines."""
+    done = subprocess.run([sys.executable, "-m", "concord", "sim", "--duration", "0.5", "--json"], cwd=cwd,
+                          stderr=subprocess.PIPE, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                          **stdout)
+    assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr
+    return [ln for ln in done.stderr.splitlines() if ln.strip()]
+
+
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full, a file every write to fails")
 def test_an_output_that_cannot_be_written_is_one_line_and_exit_3_not_a_traceback(tmp_path: Path) -> None:
     """``concord sim > file`` on a full disk: the run goes on to its end and says in one line that its output is
     lost, exit 3 (an output failed), where it ended in an OSError traceback with exit 1, the code of a run that
     did not converge."""
     with open("/dev/full", "w") as full:
-        done = subprocess.run([sys.executable, "-m", "concord", "sim", "--duration", "0.5", "--json"], cwd=tmp_path,
-                              stdout=full, stderr=subprocess.PIPE, text=True, timeout=120,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
-    lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
-    assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr
+        lines = _sim_whose_stdout_fails(tmp_path, stdout=full)
     assert lines == ["concord: error: cannot write to stdout (No space left on device); what this command printed "
                      "after that is lost"], lines
 
@@ -111,11 +118,7 @@ def test_a_command_started_with_its_stdout_closed_says_so_in_one_line(tmp_path: 
     """``concord sim >&-``: Python starts with no ``sys.stdout``; the command runs, says in one line that its output
     went nowhere, and exits 3, where it ended in an AttributeError traceback (and ``up`` left its run directory
     claimed)."""
-    done = subprocess.run([sys.executable, "-m", "concord", "sim", "--duration", "0.5"], cwd=tmp_path,
-                          stderr=subprocess.PIPE, text=True, timeout=120, preexec_fn=lambda: os.close(1),
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
-    lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
-    assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr
+    lines = _sim_whose_stdout_fails(tmp_path, preexec_fn=lambda: os.close(1))
     assert lines == ["concord: error: cannot write to stdout (it is closed); what this command printed after that "
                      "is lost"], lines
 
