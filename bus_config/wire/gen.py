@@ -10,11 +10,12 @@ depend only on the .proto and the grpcio-tools (protoc) version.
 
 from __future__ import annotations
 
-import argparse
 import difflib
 import sys
 import tempfile
 from pathlib import Path
+
+from bus_config.node.args import ProcessArgumentParser
 
 HERE = Path(__file__).resolve().parent
 PROTO = HERE / "concord.proto"
@@ -73,7 +74,7 @@ def check() -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
-    parser = argparse.ArgumentParser(prog="python -m bus_config.wire.gen", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m bus_config.wire.gen", description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="only verify that concord_pb2.py(i) are current")
     args = parser.parse_args(argv)
     if args.check:

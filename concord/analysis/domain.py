@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from bus_config import defaults as D
+from bus_config.node.args import ProcessArgumentParser
 from concord.analysis.metrics import path_rmse
 from concord.sim.pcc import MODES, PccBatch, PccSettings, initial_arcs, run_ticks, simulate_batch
 from plant import pcc
@@ -596,7 +597,7 @@ def run(args: argparse.Namespace, keep_earlier: Callable[[Path], object] | None 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m concord.analysis.domain", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m concord.analysis.domain", description=__doc__.splitlines()[0])
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

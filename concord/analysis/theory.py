@@ -10,12 +10,12 @@ the closed forms with the same functions:
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
 
 import numpy as np
 
+from bus_config.node.args import ProcessArgumentParser
 from bus_config.node.text import strict_json
 from concord.analysis.metrics import replay_switching
 from concord.config import RunConfig, load_scenario, make_config
@@ -113,7 +113,7 @@ def format_figures(f: dict) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m concord.analysis.theory", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m concord.analysis.theory", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print the figures as one JSON line last")
     args = parser.parse_args(argv)
     f = figures()

@@ -12,7 +12,6 @@ lockstep loop of N agents (``cpu_ceiling``).
 
 from __future__ import annotations
 
-import argparse
 import json
 import resource
 import shutil
@@ -22,6 +21,7 @@ import threading
 import time
 
 from bus_config.defaults import EXIT_BAD_INPUT
+from bus_config.node.args import ProcessArgumentParser
 from bus_config.node.proc import exit_process
 from concord.bench.variants import VARIANTS, Variant
 
@@ -134,7 +134,7 @@ def bus_floor(round_trips: int = 2000, variant: Variant | None = None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m concord.bench.bus", description=__doc__.splitlines()[0])
+    parser = ProcessArgumentParser(prog="python -m concord.bench.bus", description=__doc__.splitlines()[0])
     parser.add_argument("--role", choices=("ping", "pong"), required=True)
     parser.add_argument("--endpoint", required=True,
                         help="tcp/127.0.0.1:PORT or unixsock-stream/PATH (pong listens, ping connects)")

@@ -18,7 +18,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -32,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from bus_config.defaults import EXIT_BAD_INPUT
+from bus_config.node.args import ProcessArgumentParser
 from bus_config.node.proc import exit_process
 
 LOCKSTEP_N15_FALLBACK = 330.0  # ticks/s, a crude prototype's figure, when not measured
@@ -73,7 +73,7 @@ def publish_main(argv: list[str] | None = None) -> int:
     from bus_config.node.proc import emit_stats
     from bus_config.transport.bus import Bus
 
-    ap = argparse.ArgumentParser(prog="python -m concord.bench.record publish")
+    ap = ProcessArgumentParser(prog="python -m concord.bench.record publish")
     ap.add_argument("--connect", required=True)
     ap.add_argument("--robot", default="bench")
     ap.add_argument("--segments", type=int, default=SEGMENTS)

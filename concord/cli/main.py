@@ -287,7 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     resim = sub.add_parser("resim", help="re-run every agent's law on its recorded inputs; compare bit for bit")
     resim.add_argument("mcap", type=path_arg, help="RUN.mcap, or a run directory (its run.mcap)")
-    resim.add_argument("--check", action="store_true", help="exit 1 if any recorded command differs from the law")
+    resim.add_argument("--check", action="store_true",
+                       help="exit 1 if any recorded command differs from the law, or none was recorded to check")
     resim.add_argument("--json", action="store_true", help="print the report as one JSON line last")
 
     bench = sub.add_parser("bench", help="benchmarks (figures and JSON, not tests)")
@@ -870,7 +871,8 @@ def cmd_up(args: argparse.Namespace) -> int:
             print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs"
                   f"{'' if ticked or record is None else '; it was stopped before its first tick was recorded'}",
                   file=sys.stderr)
-            for step in _next_steps(run_dir, record if ticked else None, rerun_file):  # the run up to the stop
+            commanded = ticked and recorded_a_tick(record, "cmd")  # resim checks commands: none, nothing to check
+            for step in _next_steps(run_dir, record if ticked else None, rerun_file, resim=commanded):
                 print(f"next: {step}", flush=True)
         if args.json:  # a script reading the last line learns how it ended
             print_run_end("ended_early" if launcher.interrupted is not None else "cut_short", code, run_dir)
@@ -932,27 +934,28 @@ def command_as_run(argv0: str | None = None, which: Callable[[str], str | None] 
     return argv0
 
 
-def recorded_a_tick(record: Path) -> bool:
-    """Whether the recording at ``record`` holds one of the plant's tips: a tick that report, replay and resim can
-    read (a run stopped in its start has none, or no readable file at all)."""
+def recorded_a_tick(record: Path, kind: str = "tip") -> bool:
+    """Whether the recording at ``record`` holds one of the plant's tips: a tick that report and replay can read (a
+    run stopped in its start has none, or no readable file at all); with ``kind`` ``cmd``, an agent's command, which
+    resim checks (a run stopped before the first command has none to check)."""
     from recorder.mcap_read import McapFile
 
     try:
         with McapFile(record) as recording:
-            return any(True for _ in recording.messages(["tip"]))
+            return any(True for _ in recording.messages([kind]))
     except (OSError, ValueError):
         return False
 
 
-def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None) -> list[str]:
-    """What to do with a finished run: its figures, its Rerun file, its re-simulation."""
+def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None, resim: bool = True) -> list[str]:
+    """What to do with a finished run: its figures, its Rerun file, its re-simulation (unless not ``resim``)."""
     steps = []
     me = command_as_run()
     if record is not None and record.exists():
         where = run_dir if record == run_dir / "run.mcap" else record
         steps += [f"{me} report {where} --out {run_dir / 'figures'}",
-                  f"{me} replay {where}   (writes {Path(record).with_suffix('.rrd')}; open it with rerun)",
-                  f"{me} resim {where} --check"]
+                  f"{me} replay {where}   (writes {Path(record).with_suffix('.rrd')}; open it with rerun)"]
+        steps += [f"{me} resim {where} --check"] if resim else []
     if rerun_file is not None and rerun_file.exists():
         # beside concord as it was typed (.venv/bin/rerun for .venv/bin/concord) if it is there, else beside
         # this Python (python -m concord, a concord linked from elsewhere)
@@ -1502,8 +1505,12 @@ def _check_inherited_settings() -> list[str]:
     """The bus switches a launched process inherits, read as the benchmarks read them (ConfigError for one the
     processes would refuse: they would refuse it only once started, and the run with it); the warnings to give,
     once the command's input is checked, of those they do not run well on (:func:`_warn_of_switches`)."""
+    from bus_config.node.logs import log_level_problem
     from concord.bench.variants import switch_warnings, variant_from_env
 
+    problem = log_level_problem()
+    if problem:
+        raise ConfigError(problem)
     try:
         return switch_warnings(variant_from_env())
     except ValueError as exc:

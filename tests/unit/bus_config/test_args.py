@@ -207,3 +207,18 @@ def test_given_sees_a_typed_flag_however_written_and_its_variable(monkeypatch: p
     assert p.given("--segments") and not p.given("--gain")
     monkeypatch.setenv("CONCORD_SEGMENTS", "")
     assert not p.given("--segments")
+
+
+@pytest.mark.parametrize("module", ["concord.analysis.theory", "concord.analysis.domain", "concord.bench.bus",
+                                    "bus_config.wire.gen", "concord.bench.wake", "concord.bench.bare"])
+def test_every_python_m_tool_refuses_an_unknown_flag_in_one_line(module: str,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """The modules docs/results.md and the benchmarks run with ``python -m`` answer bad flags as the processes do."""
+    import importlib
+
+    main = importlib.import_module(module).main
+    with pytest.raises(SystemExit) as info:
+        main(["--no-such-flag"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "usage" not in err and ": error: " in err, err  # a required flag first, if any

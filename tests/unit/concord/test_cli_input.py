@@ -249,12 +249,13 @@ def test_up_refuses_bad_input_before_anything_starts(here: Path, capsys: pytest.
 @pytest.mark.parametrize("command", [["up"], ["faults", "suite.toml"], ["bench", "loop", "--quick"],
                                      ["bench", "realtime", "--quick"]])
 @pytest.mark.parametrize(("var", "value"), [("CONCORD_QOS", "off"), ("CONCORD_LOWLATENCY", "yes"),
-                                            ("CONCORD_SUBSCRIBE", "telepathy")])
+                                            ("CONCORD_SUBSCRIBE", "telepathy"), ("CONCORD_LOG", "bogus")])
 def test_a_bus_switch_the_processes_would_refuse_is_refused_before_any_starts(
         here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], command: list[str], var: str,
         value: str) -> None:
     """A launched process inherits the bus switches (concord/launch/launcher.py INHERITED_SETTINGS): a bad one is
-    the command's bad input, one line and exit 2, not a plant that never listens."""
+    the command's bad input, one line and exit 2, not a plant that never listens (or, of the log level, processes
+    that each say so only in their own log)."""
     monkeypatch.setenv(var, value)
     one_error_line(run_main(command, capsys), [f"{var}={value!r}"])
     assert not (here / "runs").exists()
@@ -1857,3 +1858,30 @@ def test_up_whose_stdout_reader_left_mid_run_ends_with_141_not_a_failed_run(
     code = cli.run_with_kept_stdout_failure(lambda: cli.main(["up", "--duration", "0.05", "--no-record"]))
     assert code == D.EXIT_BROKEN_PIPE
     assert "Broken pipe" not in capsys.readouterr().err
+
+
+def test_a_run_stopped_before_its_first_command_is_offered_no_resim(tmp_path: Path) -> None:
+    """``resim --check`` exits 1 when the recording holds no command to check, so ``concord up`` stopped before
+    the first one offers report and replay of its tips, not resim; one that holds a command offers all three."""
+    from bus_config.wire import codec
+    from bus_config.wire.keys import Keys
+    from recorder.core import RecorderCore
+    from recorder.recording import Recording
+
+    keys = Keys("arm")
+    core = RecorderCore("arm")
+    tips_only, commanded = tmp_path / "tips.mcap", tmp_path / "commanded.mcap"
+    for path, with_cmd in ((tips_only, False), (commanded, True)):
+        rec = Recording(path, malformed=core.malformed)
+        rec.write(core.file(keys.tip(), codec.encode_tip(0, 0, 0.0, [0.1, 0.2, 1.9], np.eye(3), 2, 2), 1_000,
+                            0.0), 0.0)
+        if with_cmd:
+            rec.write(core.file(keys.cmd(1), codec.encode_cmd(0, 0, 1, [0.1, 0.0, 0.0], [0.0, 0.0, 0.1]), 2_000,
+                                0.0), 0.0)
+        rec.finish(3_000)
+    assert cli.recorded_a_tick(tips_only) and cli.recorded_a_tick(commanded)
+    assert not cli.recorded_a_tick(tips_only, "cmd") and cli.recorded_a_tick(commanded, "cmd")
+    for resim in (False, True):
+        steps = cli._next_steps(tmp_path, tips_only, None, resim=resim)
+        said = [step.split("concord ", 1)[1].split()[0] for step in steps]  # the subcommand after concord
+        assert said == ["report", "replay"] + (["resim"] if resim else []), steps
