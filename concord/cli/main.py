@@ -871,7 +871,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs"
                   f"{'' if ticked or record is None else '; it was stopped before its first tick was recorded'}",
                   file=sys.stderr)
-            commanded = ticked and recorded_a_tick(record, "cmd")  # resim checks commands: none, nothing to check
+            commanded = record is not None and ticked and recorded_a_tick(record, "cmd")  # resim checks commands
             for step in _next_steps(run_dir, record if ticked else None, rerun_file, resim=commanded):
                 print(f"next: {step}", flush=True)
         if args.json:  # a script reading the last line learns how it ended
