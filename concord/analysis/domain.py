@@ -75,7 +75,8 @@ class Criteria:
     """What success is.
 
     A regulation run succeeds if it does not diverge, enters the gamma ball within ``reach_factor``
-    times the dwell time of eq. 37 (``T = ln(|E0|/gamma)/K``), is inside it at the end, its ``|E|``
+    times the dwell time of eq. 37 (``T = ln(|E0|/gamma)/K``; by the tick that saw it inside, which comes up to
+    one step after it entered), is inside it at the end, its ``|E|``
     stays within ``1 +- fidelity`` of Euler's ``|E0| |1 - K dt|^k`` (eq. 24 stepped) until then, and
     every bend and length stays within the robot's description.  A tracking run succeeds if it
     reaches every waypoint, within the description, with a path RMSE of at most ``rmse_pct`` % of the

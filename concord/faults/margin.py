@@ -162,7 +162,9 @@ def roots_outside(radius: float, segments: int, h: float, gain: float, lags: Lag
             return segments * (lags.cmd + 1) - round(float(turn.sum()) / (2.0 * math.pi))
         ends = np.append(theta[1:], 2.0 * math.pi)[fast]
         theta = np.sort(np.concatenate([theta, 0.5 * (theta[fast] + ends)]))
-    raise ArithmeticError("the characteristic equation has a root on the circle")
+    # the phase still jumps between points 2^-60 of the circle apart: a root on it, between two of them (an exact
+    # bound, h K = 1 with no lag: e^(+-i pi/3)); counted outside, as one on a point is
+    return segments * (lags.cmd + 1)
 
 
 def stable(segments: int, h: float, gain: float, lags: Lags, coupling: float = 0.0) -> bool:

@@ -209,3 +209,92 @@ def test_replies_meant_for_someone_else_or_garbled_are_ignored() -> None:
     bus = Loopback()
     bus.add("plant", plant(3))
     assert claim_slot(Noisy(bus), "me", stop=Waits(), log=QUIET) == Slot(1, False)
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+@pytest.mark.parametrize(("hostname", "host"), [("seg-3.local_a", "seg-3.local_a"), ("a b/c:d", "a_b_c_d"),
+                                                ("", "host")])
+def test_a_claimer_id_names_its_host_in_the_characters_a_claim_allows(
+        monkeypatch: pytest.MonkeyPatch, hostname: str, host: str) -> None:
+    """``<hostname>-<pid>-<hex>``: a hostname's letters, digits, '-', '_' and '.' as they are, any other
+    character as '_', and "host" for an empty one."""
+    import socket
+
+    monkeypatch.setattr(socket, "gethostname", lambda: hostname)
+    cid = claimer_id()
+    assert cid.startswith(f"{host}-{os.getpid()}-") and len(cid) == len(host) + len(str(os.getpid())) + 10
+    assert decode_claim(encode_claim(cid)) == cid
+
+
+def test_a_claimer_id_of_an_overlong_hostname_is_still_a_valid_claim(monkeypatch: pytest.MonkeyPatch) -> None:
+    import socket
+
+    monkeypatch.setattr(socket, "gethostname", lambda: "x" * (2 * MAX_CLAIMER))
+    cid = claimer_id()
+    assert cid.startswith("xxxx") and len(cid) <= MAX_CLAIMER
+    assert decode_claim(encode_claim(cid)) == cid
+
+
+def test_without_a_stop_flag_claim_slot_sleeps_the_doubling_delays(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No ``stop``: the waits between queries are ``time.sleep`` of the same doubling delays, up to the
+    deadline (here on a clock the sleeps move on)."""
+    import time
+
+    slept: list[float] = []
+
+    def sleep(delay: float) -> None:
+        assert len(slept) < 100, "the sleeps do not bring the deadline"
+        slept.append(delay)
+
+    monkeypatch.setattr(time, "sleep", sleep)
+    client = LoopbackClient(Loopback())  # no plant
+    assert claim_slot(client, "a", timeout=2.0, log=QUIET, clock=lambda: sum(slept)) is None
+    assert slept[:5] == [0.1, 0.2, 0.4, 0.8, 1.0] and sum(slept[:-1]) < 2.0 <= sum(slept)
+    assert client.queries == len(slept) + 1
+
+
+def test_claim_slot_passes_its_retry_delays_and_query_window_on() -> None:
+    class Timed(LoopbackClient):
+        windows: list[float]
+
+        def get(self, key: str, payload: bytes | None = None, timeout: float = 1.0) -> list[tuple[str, bytes]]:
+            self.windows.append(timeout)
+            return super().get(key, payload, timeout)
+
+    client = Timed(Loopback())
+    client.windows = []
+    waits = Waits()
+    assert claim_slot(client, "a", stop=waits, timeout=1.0, retry=(0.05, 0.3), query_timeout=0.25, log=QUIET,
+                      clock=waits.clock) is None
+    assert waits.waits[:5] == [0.05, 0.1, 0.2, 0.3, 0.3]
+    assert client.windows and set(client.windows) == {0.25}
+
+
+def test_every_rejected_reply_is_reported_by_the_end_of_the_claim() -> None:
+    """Rejections are logged at most once a second per reason; those not yet logged when the claim ends are
+    logged then (flushed), so the counts in the log lines add up to the claim's rejected replies."""
+    class Noisy(LoopbackClient):
+        def get(self, key: str, payload: bytes | None = None, timeout: float = 1.0) -> list[tuple[str, bytes]]:
+            return [(key, b"\xff\xff"), (key, b"\xff\xfe"), (key, b"\xff\xfd"), *super().get(key, payload, timeout)]
+
+    lines: list[str] = []
+
+    class Lines(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            lines.append(record.getMessage())
+
+    log, handler = logging.getLogger("test_claim_rejects"), Lines()
+    log.propagate = False
+    log.setLevel(logging.INFO)
+    log.addHandler(handler)
+    bus = Loopback()
+    bus.add("plant", plant(3))
+    figures: dict = {}
+    try:
+        assert claim_slot(Noisy(bus), "me", stop=Waits(), log=log, figures=figures) == Slot(1, False)
+    finally:
+        log.removeHandler(handler)
+    counts = [int(ln.split("rejected ")[1].split(" ")[0]) for ln in lines if "rejected" in ln]
+    assert sum(figures["rejected"].values()) == 3 and sum(counts) == 3 and len(counts) == 2

@@ -205,3 +205,26 @@ def test_the_plant_takes_a_100000_point_announcement_parsing_each_part_once_and_
     assert plant.goal.final == pts[-1].tolist()
     goal_lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("goal:")]
     assert len(goal_lines) == 1 and goal_lines[0].startswith(f"goal: {D.MAX_WAYPOINTS} waypoint(s)")
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+@pytest.mark.parametrize("c", [D.MAX_COORD, -D.MAX_COORD, int(D.MAX_COORD)], ids=["float", "negative", "int"])
+def test_a_coordinate_of_exactly_max_coord_is_within_it(c: float) -> None:
+    """docs/design.md: coordinates within MAX_COORD are taken; the bound itself is within (floats take the
+    fast path, an integer the checked one)."""
+    assert parse_part(part([[c, 0.0, 0.0]])).points == [[float(c), 0.0, 0.0]]
+    assert parse_part(part([[0.5, 0.5, 0.5], [0.0, c, 0.0]])).points[1] == [0.0, float(c), 0.0]
+
+
+def test_a_part_without_a_gain_keeps_the_one_held() -> None:
+    """As with gamma: a part that names no gain (or no number) leaves the gain the list was announced with."""
+    acc = Announcements()
+    acc.take(part([A], gain=0.764, gamma=0.5))
+    acc.take(part([A, B]))
+    assert acc.gain == 0.764 and acc.gamma == 0.5
+    acc.take(part([C], gain="fast"))
+    assert acc.gain == 0.764
+    acc.take(part([C], gain=2.0))
+    assert acc.gain == 2.0

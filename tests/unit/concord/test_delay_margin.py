@@ -162,3 +162,89 @@ def test_a_bisection_on_the_loopback_brackets_the_models_margin_within_5_percent
     converged = [r["wall_delay_s"] for r in result["runs"] if r["converged"]]
     diverged = [r["wall_delay_s"] for r in result["runs"] if not r["converged"]]
     assert max(converged) == good and min(diverged) == bad  # the runs agree with the bracket
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("coupling", [0.0, 0.37, 0.9], ids=["along-xbar", "across-xbar", "strong-drift"])
+def test_every_root_modulus_of_each_component_agrees_between_the_two_forms(n: int, coupling: float) -> None:
+    """The characteristic equation and the one-tick map are the same equation solved two ways (module
+    docstring), component by component: on a circle between any two neighbouring root moduli (away from the
+    tiny roots, where the count on a circle is ill-conditioned) the argument principle counts exactly the
+    eigenvalues outside it.  Catches a frame-drift or leader term changed on one side only."""
+    lags = process_lags(n)
+    roots = np.linalg.eigvals(loop_matrix(N, H, GAIN, lags, coupling))
+    moduli = np.unique(np.round(np.abs(roots), 9))
+    moduli = moduli[moduli > 0.5]
+    radii = (0.5 * (moduli[:-1] + moduli[1:]))[np.diff(moduli) > 1e-5].tolist()
+    assert len(radii) >= 3
+    for r in [*radii, 0.5 * (1.0 + moduli[-1])]:
+        assert roots_outside(r, N, H, GAIN, lags, coupling) == int(np.sum(np.abs(roots) > r)), r
+
+
+@pytest.mark.parametrize("hk", [0.3, 0.6, 0.9, 1.2])
+def test_one_segments_margin_is_levin_and_mays_bound_of_one_lag_more(hk: float) -> None:
+    """One segment has no neighbours (no drift, no consensus): its loop is ``x_{m+1} = x_m - h K x_{m-n-1}``
+    (the command n ticks late, the term one tick old), stable iff ``h K < 2 cos((n + 1) pi / (2 n + 3))``; at
+    h K >= 1 it is unstable without any delay (lag 0)."""
+    want = next(n for n in range(MAX_TEST_LAG) if hk >= levin_may_bound(n + 1))
+    assert first_unstable(1, hk, 1.0, process_lags) == want
+    assert first_unstable(1, hk, 1.0, process_lags, 0.5) == want  # one segment: the drift couples nothing
+    if want == 0:
+        margin = model_margin(1, 1.0, hk, 1.0, np.array([0.0, 0.0, 1.0]))
+        assert margin["ticks"] == 0 and math.isnan(margin["radius_below"]) and margin["radius_at"] >= 1.0
+
+
+MAX_TEST_LAG = 100
+
+
+def test_the_root_radius_is_found_beyond_the_first_circle_of_radius_2() -> None:
+    """No lag, one segment: the one root is ``1 - h K`` (Euler's step), here -2.3, outside the bisection's first
+    bracket [0, 2]."""
+    assert root_radius(1, 1.0, 3.3, Lags(cmd=0, state=0, term=0)) == pytest.approx(2.3, abs=2e-6)
+
+
+def test_a_root_on_the_circle_is_counted_outside_and_the_loop_not_stable() -> None:
+    """One segment without the leader's gain: ``x_{m+1} = x_m``, root z = 1 on the unit circle (the tip stays
+    where it is; it does not converge); and with h K = 1/2 the root 1/2 lies on the circle of radius 1/2."""
+    assert roots_outside(1.0, 1, H, 0.0, Lags(cmd=0, state=0, term=0)) == 1
+    assert not stable(1, H, 0.0, Lags(cmd=0, state=0, term=0))
+    assert roots_outside(0.5, 1, 0.5, 1.0, Lags(cmd=0, state=0, term=0)) == 1
+
+
+@pytest.mark.parametrize(("h", "gain", "n", "coupling"), [(0.1, 0.764, 6, 0.3), (0.3, 2.0, 1, 0.3)],
+                         ids=["along-unstable", "across-unstable"])
+def test_a_loop_is_stable_only_if_both_components_are(h: float, gain: float, n: int, coupling: float) -> None:
+    """Two segments where exactly one of the two components (along and across xbar) has a root outside the
+    unit circle: the loop is not stable either way."""
+    lags = process_lags(n)
+    along, across = (roots_outside(1.0, 2, h, gain, lags, c) for c in (0.0, coupling))
+    assert (along == 0) != (across == 0)  # the case: one component stable, the other not
+    assert stable(2, h, gain, lags, coupling) is False
+
+
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("coupling", [0.0, 0.37, 0.9], ids=["along-xbar", "across-xbar", "strong-drift"])
+def test_each_eigenvalue_of_the_one_tick_map_makes_the_characteristic_matrix_singular(n: int,
+                                                                                      coupling: float) -> None:
+    """The eigenvalues of the history map are the roots of ``det Q(z) = 0``: at each (away from the tiny ones)
+    ``Q`` is singular to round-off, its smallest singular value some 1e-14 of its largest."""
+    from concord.faults.margin import characteristic_matrix
+
+    lags = process_lags(n)
+    roots = np.linalg.eigvals(loop_matrix(N, H, GAIN, lags, coupling))
+    roots = roots[np.abs(roots) > 0.5]
+    assert len(roots) >= N
+    sv = np.linalg.svd(characteristic_matrix(roots, N, H, GAIN, lags, coupling), compute_uv=False)
+    assert np.max(sv[:, -1] / sv[:, 0]) < 1e-10
+
+
+def test_a_root_on_the_circle_between_any_two_points_is_counted_outside_too() -> None:
+    """h K = 1 exactly and no delay: one segment's loop ``x_{m+1} = x_m - x_{m-1}`` (the term one tick old) has the
+    roots of ``z^2 - z + 1``, ``e^(+-i pi/3)``, on the unit circle and on no point the circle is sampled at: the
+    tip oscillates and does not converge, so lag 0 is already unstable (an answer, not an ArithmeticError)."""
+    assert roots_outside(1.0, 1, 1.0, 1.0, process_lags(0)) == 1
+    assert first_unstable(1, 1.0, 1.0, process_lags) == 0
+    assert first_unstable(1, 0.999, 1.0, process_lags) == 1  # just inside Levin and May's bound for lag 0

@@ -232,3 +232,62 @@ def test_the_closed_form_is_the_linear_systems_exponential_near_and_at_a_mode(of
                      for tk in t])
     got = chords(gp0, e0, gain, t)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * np.abs(want).max())
+
+
+def test_the_dwell_is_zero_once_within_gamma() -> None:
+    """Eq. 37 holds for an error beyond gamma; within it (a waypoint already reached) the dwell is 0, never a
+    negative time nor a log of 0."""
+    from concord.analysis.gains import dwell
+
+    assert dwell(2.0, 0.1, 0.05) == 0.0 and dwell(2.0, 0.1, 0.0) == 0.0
+    assert dwell(2.0, 0.1, 1.0) == pytest.approx(math.log(10.0) / 2.0, rel=4 * EPS)
+
+
+def test_a_chord_exactly_at_its_limit_is_inside_it() -> None:
+    """The limits are [L_min, L_max], closed: a chord touching either bound breaks neither."""
+    from concord.analysis.gains import ChordEnvelope, violation
+
+    env = ChordEnvelope(lo=np.array([0.5, 0.9]), hi=np.array([1.2, 1.5]), dwells=[])
+    assert violation(env, (np.array([0.5, 0.5]), np.array([1.5, 1.5]))) is None
+    assert violation(env, (np.array([0.5, 0.5]), np.array([1.5, 1.4]))) == (2, "max", 1.5)
+
+
+def test_no_gain_keeps_the_chords_in_when_consensus_lies_beyond_l_max() -> None:
+    """A target farther than N L_max: every chord ends at |p_d| / N > L_max whatever the gain (eq. 33)."""
+    from concord.analysis.gains import gain_bound
+
+    bound = gain_bound(STRAIGHT, np.array([[6.0, 6.0, 0.0]]), 0.01, LIMITS, k_max=100.0, duration=10.0)
+    assert bound.gain is None
+    assert bound.binding == {"segment": 1, "limit": "max", "where": "at consensus (|p_d|/N)",
+                             "length": pytest.approx(math.sqrt(72.0) / 5, rel=4 * EPS)}
+
+
+def test_with_limits_no_gain_reaches_the_bound_is_k_max() -> None:
+    from concord.analysis.gains import gain_bound
+
+    wide = (np.full(5, 0.01), np.full(5, 100.0))
+    bound = gain_bound(STRAIGHT, np.array([[-1.5, 3.0, 0.0]]), 0.01, wide, k_max=3.0, duration=10.0)
+    assert bound.gain == 3.0 and bound.binding == {"segment": None, "limit": "stability (k_max)"}
+
+
+def test_the_bounds_dwells_are_eq_37_at_the_bound_itself() -> None:
+    """``dwells``: at the gain returned, eq. 37 per waypoint; the first from the start's error exactly."""
+    from concord.analysis.gains import gain_bound
+
+    wps, gamma = np.array([[-1.5, 3.0, 0.0], [-3.0, 2.0, 0.0]]), 0.01
+    bound = gain_bound(STRAIGHT, wps, gamma, LIMITS, k_max=100.0, duration=10.0)
+    assert bound.gain is not None and len(bound.dwells) == 2
+    e0 = float(np.linalg.norm(STRAIGHT.sum(axis=0) - wps[0]))
+    assert bound.dwells[0] == pytest.approx(math.log(e0 / gamma) / bound.gain, rel=1e-12)
+
+
+def test_without_a_duration_the_last_waypoint_is_followed_until_consensus() -> None:
+    """Two segments already at the target's sum (E = 0): only consensus moves them, ``Gp_1,2 = 1 +- e^{-2 t}``
+    along y (lambda_2 = 2).  Without a duration the envelope runs until consensus is 20 time constants in, so
+    the chords reach 1 cm from 2 and 0 cm to within e^-20, even at a fast gain."""
+    from concord.analysis.gains import envelope
+
+    env = envelope(np.array([[0.0, 2.0, 0.0], [0.0, 0.0, 0.0]]), np.array([[0.0, 2.0, 0.0]]), 1000.0, 0.01)
+    assert env.dwells == [0.0]
+    np.testing.assert_allclose(env.lo, [1.0, 0.0], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(env.hi, [2.0, 1.0], rtol=0, atol=1e-8)

@@ -237,3 +237,24 @@ def test_switch_errors_are_the_errors_right_after_each_switch_only() -> None:
     hist = replay_switching(tips, wps, gamma=0.01)
     assert hist.arrivals == [1, 3, 5] and hist.active.tolist() == [0, 1, 1, 2, 2, 2, 2]
     assert hist.switch_errors == pytest.approx([math.hypot(3.0, 0.001), 4.0 - 0.002], rel=4 * EPS)
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+def test_a_run_that_ends_exactly_on_the_gamma_sphere_has_not_converged() -> None:
+    """Converged: every waypoint reached and the final error below gamma, strictly (the leader's rule, eq. 7-9):
+    a tip that entered the ball and ends on its sphere (3-4-5: the distance is exact) has not."""
+    tips = _pts((0.0, 10.0), (0.0, 1.0), (3.0, 4.0))
+    s = _summary(tips, _pts((0.0, 0.0)), 5.0)
+    assert s["waypoints_reached"] == 1 and s["final_error"] == 5.0
+    assert s["converged"] is False
+    assert _summary(tips[:2], _pts((0.0, 0.0)), 5.0)["converged"] is True
+
+
+def test_a_one_segment_summary_has_no_junction_and_a_junction_angle_of_zero() -> None:
+    p, R = initial_state(1, 1.0, 0.3)
+    tips = _pts((0.0, 2.0), (0.0, 1.0))
+    s = build_summary(segments=1, gain=0.5, dt=0.1, gamma=0.01, tips=tips, waypoints=_pts((0.0, 1.0)), p_final=p,
+                      R_final=R, initial_length=1.0, mcap=None)
+    assert s["final_junction_angle"] == 0.0 and len(s["final_lengths"]) == 1

@@ -137,3 +137,104 @@ def test_concord_domain_refused_or_stopped_leaves_its_out_directory_as_it_was(
         domain.run(SimpleNamespace(robot_file=None, quick=True, table=False, out=tmp_path),
                    keep_earlier=lambda _p: pytest.fail("moved aside before the maps were made"))
     assert files["regulation"].read_text() == "an earlier map" and drawn == []
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+class _Batch(SimpleNamespace):
+    """The figures of a PccBatch the map's fields read, for runs made up by hand."""
+
+    @property
+    def ticks(self) -> int:
+        return len(self.errors) - 1
+
+    @property
+    def diverged(self) -> np.ndarray:
+        return self.diverged_at >= 0
+
+    @property
+    def reached(self) -> np.ndarray:
+        return (self.arrivals >= 0).sum(axis=1)
+
+    def arrival_list(self, run: int) -> list[int]:
+        a = self.arrivals[run]
+        return a[a >= 0].tolist()
+
+
+def _batch(errors: np.ndarray, arrivals: list[list[int]], dt: float, **figures: list[float]) -> _Batch:
+    b = errors.shape[1]
+    base = {"deviation_euler": [0.1] * b, "bend_peak": [1.0] * b, "length_low": [0.5] * b,
+            "length_high": [1.5] * b, "sigma_low": [0.3] * b, "bend_clamps": [0] * b, "length_clamps": [0] * b,
+            "diverged_at": [-1] * b}
+    base.update(figures)
+    return _Batch(errors=errors, arrivals=np.array(arrivals), dts=np.full(b, dt),
+                  **{k: np.array(v) for k, v in base.items()})
+
+
+def test_a_regulation_succeeds_only_by_every_criterion() -> None:
+    """Criteria: enter the gamma ball within reach_factor T (T of eq. 37; the run's tick, which comes up to one
+    step after the entry), be inside it at the end, |E| within 1 +- fidelity of Euler's (the bound itself
+    within), bends at most bend_max and lengths within the robot's range (both bounds within).  Five runs:
+    all good; entering on the first tick past 2T; back out of the ball at the end; Euler's deviation at the
+    fidelity and just above it; at the bend and length bounds, and a length below its range."""
+    gamma, dt, crit = 0.01, 0.01, domain.Criteria()
+    robot = domain.Robot(bend_max=2.0, length_range=(0.2, 3.0))
+    two_t = crit.reach_factor * math.log(1.0 / gamma)  # K = 1, |E0| = 1
+    late = math.floor(two_t / dt) + 1  # the first tick past 2T
+    runs = 7
+    errors = np.full((1200, runs), 0.005)
+    errors[0] = 1.0
+    errors[-1, 2] = 0.02  # run 2 ends outside the ball
+    arrivals = [[500], [late], [500], [500], [500], [500], [500]]
+    batch = _batch(errors, arrivals, dt, deviation_euler=[0.1, 0.1, 0.1, 0.5, 0.5 + 1e-9, 0.1, 0.1],
+                   bend_peak=[1.0] * 5 + [2.0, 1.0], length_low=[0.5] * 5 + [0.2, 0.1],
+                   length_high=[1.5] * 5 + [3.0, 1.5])
+    f = domain._regulation_fields(batch, np.ones(runs), 20.0, robot, crit)
+    assert f["arrived"].tolist() == [True, True, False, True, True, True, True]
+    assert f["faithful"].tolist() == [True, True, True, True, False, True, True]
+    assert f["within"].tolist() == [True] * 6 + [False]
+    assert f["success"].tolist() == [True, True, False, True, False, True, False]
+
+
+def test_a_tracking_run_succeeds_only_within_the_rmse_and_its_time_is_its_last_arrival() -> None:
+    """Tracking: every waypoint reached, within the robot, and a path RMSE of at most rmse_pct % of the length;
+    the sim time is the last arrival's (the run's end when it missed one)."""
+    wps = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    dt, length, crit = 0.01, 10.0, domain.Criteria()
+    ticks = 100
+    x = np.linspace(0.0, 1.0, ticks + 1)
+    near = np.stack((x, np.full_like(x, 0.001), np.zeros_like(x)), axis=1)  # 0.01 % of the length off the path
+    far = near + np.array([0.0, 0.1, 0.0])  # 1 %
+    tips = np.stack((near, far, near), axis=1)
+    errors = np.full((ticks + 1, 3), 0.005)
+    batch = _batch(errors, [[0, 80], [0, 80], [0, -1]], dt)
+    batch.tips = tips
+    f = domain._tracking_fields(batch, wps, length, domain.Robot(), crit)
+    assert f["complete"].tolist() == [True, True, False]
+    assert f["rmse_pct"][0] == pytest.approx(0.01, rel=1e-9) and f["rmse_pct"][1] > crit.rmse_pct
+    assert f["success"].tolist() == [True, False, False]
+    assert f["sim_time"].tolist() == pytest.approx([0.8, 0.8, 1.0], rel=1e-12)
+
+
+def test_the_tracking_time_is_twice_the_dwells_of_eq_37_along_the_legs() -> None:
+    from concord.sim.pcc import initial_arcs
+    from plant import pcc
+
+    L, a = initial_arcs(1, 3, 1.0, 0.3)
+    start = pcc.tip(L[:1], a[:1])[0]
+    wps = start + np.array([[0.5, 0.0, 0.0], [0.5, 0.2, 0.0]])
+    gain, crit = 0.8, domain.Criteria()
+    want = 2.0 * (math.log(0.5 / crit.gamma) + math.log(0.2 / crit.gamma)) / gain
+    assert domain._tracking_time(wps, L, a, gain, crit) == pytest.approx(want, rel=1e-12)
+
+
+def test_leg_deviation_ignores_the_round_off_floor_below_floor_times_e_l() -> None:
+    """One leg on ``p_d + E0 e^{-K t}`` that bottoms out at 1e-9 |E0| (round-off): the samples below
+    ``floor |E_l|`` (1e-6) are not compared, so the deviation stays at the round-off of |E| there (the floor's
+    samples would be some e^25 off)."""
+    K, dt = 0.8, 0.01
+    t = np.arange(4000) * dt
+    wp, start = np.array([1.0, 0.0, 0.0]), np.array([3.0, 0.0, 0.0])
+    tips = wp + (start - wp) * np.maximum(np.exp(-K * t), 1e-9)[:, None]
+    assert domain.leg_deviation(tips, wp[None, :], 0.05, K, dt) == pytest.approx(0.0, abs=1e-9)  # round-off of |E|

@@ -964,3 +964,46 @@ def test_a_segment_back_within_the_round_it_died_in_is_held_still_by_the_timeout
     assert np.array_equal(p1[2], p0[2]) and not np.array_equal(p1[:2], p0[:2])
     plant.answer(1.0, (3, 1, 2))  # the next round: 3 answers first (sensed alone), and is back from the round after
     assert plant.core.silent == set() and events(plant.outs, "rejoin")
+
+
+# ----------------------------------------------------------------------------- found by a mutation campaign
+
+
+def test_the_goal_shows_the_list_as_received_so_far_and_the_target_without_a_tip() -> None:
+    """plant/goal.py: ``waypoints`` is the announced list as received so far (a part of a longer list
+    included, and a restart's first part replacing a complete list), ``final`` its last point; the result
+    names the final target even before any tip is known."""
+    goal = GoalWatch()
+    assert not goal.on_event(Event(leader_waypoints([[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]], 0.25, total=3)))
+    assert goal.waypoints == [[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]] and goal.final == [3.0, 4.0, 0.0]
+    assert goal.on_event(Event(leader_waypoints([[0.0, 4.0, 0.0]], 0.25, start=2)))
+    assert not goal.on_event(Event(leader_waypoints([[5.0, 5.0, 5.0]], 0.25, total=2)))  # a new list begins
+    assert goal.waypoints == [[5.0, 5.0, 5.0]] and goal.final == [5.0, 5.0, 5.0]
+    assert goal.result(None) == {"final_target": [5.0, 5.0, 5.0], "final_error": None, "converged": None}
+
+
+def test_the_goal_counts_a_refused_part_at_the_time_it_came() -> None:
+    """A refused part is counted under its reason at its own time: two refusals of one reason further apart
+    than the counter's interval are both logged, two within it once."""
+    from bus_config.node.guards import RejectCounter
+
+    seen: list[str] = []
+
+    class Lines(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            seen.append(record.getMessage())
+
+    log, handler = logging.getLogger("test_goal_rejects"), Lines()
+    log.propagate = False
+    log.setLevel(logging.INFO)
+    log.addHandler(handler)
+    rejects = RejectCounter(log, interval=1.0)
+    goal = GoalWatch(rejects)
+    bad = Event(codec.encode_event("waypoints", "leader", detail='{"waypoints": [[NaN, 0, 0]]}'))
+    try:
+        for now in (10.0, 10.5, 12.0):
+            assert goal.on_event(bad, now) is False
+    finally:
+        log.removeHandler(handler)
+    assert rejects.by_reason == {"nonfinite": 3}
+    assert len(seen) == 2  # at 10 s and at 12 s; the one at 10.5 s waits for the next line
