@@ -13,7 +13,7 @@ import sys
 import numpy as np
 
 from bus_config import defaults as D
-from bus_config.node.args import ProcessArgumentParser
+from bus_config.node.args import POINT_METAVAR, ProcessArgumentParser
 from bus_config.node.logs import setup_logging
 from bus_config.node.proc import StopFlag, emit_stats
 from bus_config.node.runtime import NodeRuntime
@@ -30,8 +30,8 @@ def build_parser() -> ProcessArgumentParser:
     env = parser.env
     parser.add_params("gain", "gamma", "mode")
     target = ",".join(f"{c:g}" for c in D.TARGET)
-    parser.add_argument("--target", type=float, nargs="+", metavar="X", default=None,
-                        help=f"X Y [Z] cm (env CONCORD_TARGET as X,Y[,Z]; default {target})")
+    parser.add_argument("--target", type=float, nargs="+", metavar=POINT_METAVAR, default=None,
+                        help=f"point target, cm (env CONCORD_TARGET as X,Y[,Z]; default {target})")
     parser.add_argument("--trajectory", default=env("--trajectory", "CONCORD_TRAJECTORY"),
                         help="asu, or a .csv/.json waypoint file (overrides --target; env CONCORD_TRAJECTORY)")
     parser.add_argument("--robot-length", type=float, default=env("--robot-length", "CONCORD_ROBOT_LENGTH"),

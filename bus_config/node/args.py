@@ -11,6 +11,19 @@ from typing import Any, NoReturn
 
 from bus_config.defaults import EXIT_BAD_INPUT, RUN_PARAMS, param_problem
 
+#: the metavar of a point's flag (``--target``): its two or three coordinates, read as one, where argparse would
+#: show any number of them as ``X [X ...]``
+POINT_METAVAR = "X Y [Z]"
+
+
+class PointHelpFormatter(argparse.HelpFormatter):
+    """argparse's help, a point's flag (metavar :data:`POINT_METAVAR`) shown as ``--target X Y [Z]``."""
+
+    def _format_args(self, action: argparse.Action, default_metavar: str) -> str:
+        if action.metavar == POINT_METAVAR:
+            return POINT_METAVAR
+        return super()._format_args(action, default_metavar)
+
 
 class ProcessArgumentParser(argparse.ArgumentParser):
     """A process's flags: bad input, on the command line or in the environment variable behind a
@@ -23,6 +36,7 @@ class ProcessArgumentParser(argparse.ArgumentParser):
     """
 
     def __init__(self, *args: Any, name: str | None = None, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", PointHelpFormatter)
         super().__init__(*args, **kwargs)
         self.name = name or self.prog
         self.env_of: dict[str, str] = {}  # flag -> the environment variable behind its default

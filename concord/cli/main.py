@@ -44,6 +44,7 @@ from bus_config.defaults import (
     TARGET,
     param_problem,
 )
+from bus_config.node.args import POINT_METAVAR, PointHelpFormatter
 from bus_config.node.files import in_use, keep_earlier
 from bus_config.node.proc import exit_process
 from bus_config.node.text import apart, one_line, strict_json
@@ -90,6 +91,10 @@ class UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", PointHelpFormatter)  # --target X Y [Z]
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str) -> NoReturn:  # one line, exit 2, no usage dump
         raise UsageError(message)
 
@@ -149,8 +154,8 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gamma", type=_float, help=f"waypoint switching radius, cm {_param_default('gamma')}")
     p.add_argument("--dt", type=_float, help=f"time step, s {_param_default('dt')}")
     p.add_argument("--duration", type=_float, help=f"simulated time, s {_param_default('duration')}")
-    p.add_argument("--target", type=_float, nargs="+", metavar="X",
-                   help=f"point target: X Y [Z], cm {default_text(TARGET)}")
+    p.add_argument("--target", type=_float, nargs="+", metavar=POINT_METAVAR,
+                   help=f"point target, cm {default_text(TARGET)}")
     p.add_argument("--trajectory", help="asu, or a .csv/.json waypoint file (instead of --target)")
     p.add_argument("--spacing", type=_float,
                    help=f"waypoint spacing of built-in trajectories, cm {_param_default('spacing')}")

@@ -6,6 +6,7 @@ an error in a value that came from the environment names the variable.
 
 from __future__ import annotations
 
+import argparse
 import math
 
 import pytest
@@ -222,3 +223,28 @@ def test_every_python_m_tool_refuses_an_unknown_flag_in_one_line(module: str,
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "usage" not in err and ": error: " in err, err  # a required flag first, if any
+
+
+def test_a_point_flag_reads_as_its_two_or_three_coordinates_in_usage_and_help() -> None:
+    """``--target X Y [Z]``, not argparse's ``X [X ...]``, in a usage long enough to wrap too; other flags as
+    argparse shows them."""
+    from bus_config.node.args import POINT_METAVAR
+
+    p = ProcessArgumentParser(prog="python -m some.module")
+    for k in range(12):
+        p.add_argument(f"--flag-number-{k}", metavar="VALUE")
+    p.add_argument("--target", type=float, nargs="+", metavar=POINT_METAVAR)
+    p.add_argument("--many", type=float, nargs="+")
+    usage, text = p.format_usage(), p.format_help()
+    assert "[--target X Y [Z]]" in usage and "\n  --target X Y [Z]\n" in text
+    assert "--many MANY [MANY ...]" in text
+    assert p.parse_args(["--target", "1", "2"]).target == [1.0, 2.0]
+
+
+@pytest.mark.parametrize("command", ["sim", "up", "gains"])
+def test_concords_target_reads_as_a_point_in_every_run_commands_help(command: str) -> None:
+    from concord.cli.main import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse.Action) and a.dest == "command")
+    text = sub.choices[command].format_help()  # type: ignore[index]
+    assert "[--target X Y [Z]]" in text and "X [X ...]" not in text
