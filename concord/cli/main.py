@@ -762,7 +762,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         default_topology,
         exit_text,
     )
-    from concord.launch.run_dir import claim_run_dir, default_run_dir, holds_a_run
+    from concord.launch.run_dir import claim_run_dir, default_run_dir, holds_a_run, run_name
 
     if args.segments is not None and (problem := distributed_segments_problem(args.segments)):  # up's, not sim's
         raise ConfigError(f"--segments: {problem}")
@@ -792,6 +792,10 @@ def cmd_up(args: argparse.Namespace) -> int:
     faults = _scenario_faults(args, cfg) + parse_faults(args.fault, cfg.segments, cfg.duration)
     record = writable_file("--record", args.record) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
+    if not args.run_dir and args.scenario and "name" not in args.scenario_values and cfg.name == RunConfig.name:
+        print(f"concord: note: the scenario's file name {Path(args.scenario).stem[:40]!r} is no run name (up to 64 "
+              f"letters, digits, '.', '_' and '-'), so the run is named {run_name(cfg)}; a name key in the file "
+              "names it", file=sys.stderr)
     if holds_a_run(run_dir):
         raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going (its pids.json or "
                           "plant_result.json); give a new directory, or remove that one first")

@@ -1885,3 +1885,24 @@ def test_a_run_stopped_before_its_first_command_is_offered_no_resim(tmp_path: Pa
         steps = cli._next_steps(tmp_path, tips_only, None, resim=resim)
         said = [step.split("concord ", 1)[1].split()[0] for step in steps]  # the subcommand after concord
         assert said == ["report", "replay"] + (["resim"] if resim else []), steps
+
+
+@pytest.mark.parametrize(("name", "text", "noted"), [("my run!.toml", "segments = 3\n", True),
+                                                     ("ok.toml", "segments = 3\n", False),
+                                                     ("my run!.toml", 'segments = 3\nname = "mine"\n', False)])
+def test_up_notes_a_scenario_whose_file_name_cannot_name_its_run(
+        here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], name: str, text: str,
+        noted: bool) -> None:
+    """A run directory is named for its scenario's file, unless that is no run name (docs/design.md): then the run
+    is ``default-...``, and up says why in a note (before it starts anything: here its next check refuses)."""
+    from concord.launch import run_dir
+
+    make_files(here, {name: text})
+    monkeypatch.setattr(run_dir, "holds_a_run", lambda _d: True)  # stop up at the check after the note
+    ran = run_main(["up", name], capsys)
+    assert ran.code == EXIT_BAD_INPUT and "holds a run" in ran.err.splitlines()[-1]
+    notes = [ln for ln in ran.err.splitlines() if "is no run name" in ln]
+    assert len(notes) == noted
+    if noted:
+        assert "'my run!'" in notes[0] and "named default" in notes[0]
+    assert not (here / "runs").exists()
