@@ -141,12 +141,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--round-trips", type=int, default=2000)
     args = parser.parse_args(argv)
     if args.round_trips < 1:
-        print("bench_bus: error: --round-trips must be >= 1", file=sys.stderr)
+        print(f"{parser.prog}: error: --round-trips must be >= 1", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
         result = _run(args.role, args.endpoint, args.round_trips)
     except (RuntimeError, ValueError) as exc:
-        print(f"bench_bus: error: {exc}", file=sys.stderr)
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 1
     print(json.dumps(result), flush=True)
     return 0

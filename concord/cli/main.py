@@ -880,8 +880,8 @@ def cmd_up(args: argparse.Namespace) -> int:
             print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs"
                   f"{'' if ticked or record is None else '; it was stopped before its first tick was recorded'}",
                   file=sys.stderr)
-            commanded = record is not None and ticked and recorded_a_tick(record, "cmd")  # resim checks commands
-            for step in _next_steps(run_dir, record if ticked else None, rerun_file, resim=commanded):
+            checkable = record is not None and ticked and resim_has_work(record)
+            for step in _next_steps(run_dir, record if ticked else None, rerun_file, resim=checkable):
                 print(f"next: {step}", flush=True)
         if args.json:  # a script reading the last line learns how it ended
             print_run_end("ended_early" if launcher.interrupted is not None else "cut_short", code, run_dir)
@@ -943,17 +943,31 @@ def command_as_run(argv0: str | None = None, which: Callable[[str], str | None] 
     return argv0
 
 
-def recorded_a_tick(record: Path, kind: str = "tip") -> bool:
+def recorded_a_tick(record: Path, kind: str = "tip", tick: int = 0) -> bool:
     """Whether the recording at ``record`` holds one of the plant's tips: a tick that report and replay can read (a
-    run stopped in its start has none, or no readable file at all); with ``kind`` ``cmd``, an agent's command, which
-    resim checks (a run stopped before the first command has none to check)."""
+    run stopped in its start has none, or no readable file at all); with ``kind``, a message of that kind instead;
+    with ``tick``, one of that tick or later."""
+    from bus_config.wire import codec
     from recorder.mcap_read import McapFile
+
+    def reaches(data: bytes) -> bool:
+        try:
+            return codec.decode(kind, data).tick >= tick
+        except ValueError:  # a malformed message on file (the recorder keeps what it refuses): not the run's
+            return False
 
     try:
         with McapFile(record) as recording:
-            return any(True for _ in recording.messages([kind]))
+            return any(tick <= 0 or reaches(message[-1]) for message in recording.messages([kind]))
     except (OSError, ValueError):
         return False
+
+
+def resim_has_work(record: Path) -> bool:
+    """Whether ``resim --check`` of the recording at ``record`` has a command to check (else it exits 1): some
+    agent's command, and the plant's tip of tick 2, so that tick 1's commands came with their senses, neighbours'
+    states and term on file (a run stopped in its first round has commands whose inputs are not all there)."""
+    return recorded_a_tick(record, "cmd") and recorded_a_tick(record, "tip", 2)
 
 
 def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None, resim: bool = True) -> list[str]:
@@ -1506,20 +1520,30 @@ COMMANDS = {"creds": cmd_creds, "gains": cmd_gains, "domain": cmd_domain,
 
 
 #: the commands that start concord's processes or the bare loop's with this one's environment (bench ab gives each
-#: of its variants its own switches; bench sim, record and wake start none of them)
+#: of its variants its own switches; bench sim and wake start none of them)
 LAUNCHING = frozenset((("up", None), ("faults", None), ("bench", "loop"), ("bench", "realtime")))
+#: the others that start some of concord's processes, which log at this one's CONCORD_LOG: bench ab's concord runs
+#: and bench record's recorder
+LOGGING = frozenset((("bench", "ab"), ("bench", "record")))
+
+
+def _check_log_level() -> None:
+    """ConfigError for a ``CONCORD_LOG`` that is no level: each process started with it would say so only in its
+    own log, and log at INFO."""
+    from bus_config.node.logs import log_level_problem
+
+    problem = log_level_problem()
+    if problem:
+        raise ConfigError(problem)
 
 
 def _check_inherited_settings() -> list[str]:
     """The bus switches a launched process inherits, read as the benchmarks read them (ConfigError for one the
     processes would refuse: they would refuse it only once started, and the run with it); the warnings to give,
     once the command's input is checked, of those they do not run well on (:func:`_warn_of_switches`)."""
-    from bus_config.node.logs import log_level_problem
     from concord.bench.variants import switch_warnings, variant_from_env
 
-    problem = log_level_problem()
-    if problem:
-        raise ConfigError(problem)
+    _check_log_level()
     try:
         return switch_warnings(variant_from_env())
     except ValueError as exc:
@@ -1537,8 +1561,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        if (args.command, getattr(args, "what", None)) in LAUNCHING:
+        command = (args.command, getattr(args, "what", None))
+        if command in LAUNCHING:
             args.switch_warnings = _check_inherited_settings()
+        elif command in LOGGING:
+            _check_log_level()
         return COMMANDS[args.command](args)
     except UsageError as exc:
         print(f"concord: error: {exc}", file=sys.stderr)

@@ -145,7 +145,9 @@ MAX_TURN = math.pi / 4
 
 
 def roots_outside(radius: float, segments: int, h: float, gain: float, lags: Lags, coupling: float = 0.0) -> int:
-    """How many roots of the characteristic equation lie outside the circle ``|z| = radius`` (argument principle).
+    """How many roots of the characteristic equation lie outside the circle ``|z| = radius`` (argument principle);
+    with a root on the circle, all ``N (n + 1)`` of them (not a count: a mark of "not inside", which is all that
+    :func:`stable` and :func:`root_radius` ask).
 
     ``det Q`` grows as ``z^(N (n + 1))`` at infinity and has no pole but at 0, so the roots outside number
     ``N (n + 1)`` less its winding number about 0 along the circle.  The circle is sampled until the phase
@@ -161,9 +163,13 @@ def roots_outside(radius: float, segments: int, h: float, gain: float, lags: Lag
         if len(fast) == 0:
             return segments * (lags.cmd + 1) - round(float(turn.sum()) / (2.0 * math.pi))
         ends = np.append(theta[1:], 2.0 * math.pi)[fast]
-        theta = np.sort(np.concatenate([theta, 0.5 * (theta[fast] + ends)]))
-    # the phase still jumps between points 2^-60 of the circle apart: a root on it, between two of them (an exact
-    # bound, h K = 1 with no lag: e^(+-i pi/3)); counted outside, as one on a point is
+        middles = 0.5 * (theta[fast] + ends)
+        middles = middles[(middles > theta[fast]) & (middles < ends)]
+        if len(middles) == 0:  # the phase jumps between neighbouring floats: a root on the circle between two
+            break
+        theta = np.sort(np.concatenate([theta, middles]))
+    # a root on the circle between sample points (an exact bound: h K = 1 with no lag, e^(+-i pi/3)): counted
+    # outside, as one on a point is
     return segments * (lags.cmd + 1)
 
 

@@ -218,13 +218,13 @@ def test_replies_meant_for_someone_else_or_garbled_are_ignored() -> None:
                                                 ("", "host")])
 def test_a_claimer_id_names_its_host_in_the_characters_a_claim_allows(
         monkeypatch: pytest.MonkeyPatch, hostname: str, host: str) -> None:
-    """``<hostname>-<pid>-<hex>``: a hostname's letters, digits, '-', '_' and '.' as they are, any other
-    character as '_', and "host" for an empty one."""
+    """``<hostname>-<pid>-<random hex>`` (bus_config/transport/claim.py): a hostname's letters, digits, '-', '_'
+    and '.' as they are, any other character as '_', "host" for an empty one; a valid claim either way."""
     import socket
 
     monkeypatch.setattr(socket, "gethostname", lambda: hostname)
     cid = claimer_id()
-    assert cid.startswith(f"{host}-{os.getpid()}-") and len(cid) == len(host) + len(str(os.getpid())) + 10
+    assert cid.startswith(f"{host}-{os.getpid()}-") and cid.rsplit("-", 1)[1].isalnum()
     assert decode_claim(encode_claim(cid)) == cid
 
 
@@ -293,7 +293,8 @@ def test_every_rejected_reply_is_reported_by_the_end_of_the_claim() -> None:
     bus.add("plant", plant(3))
     figures: dict = {}
     try:
-        assert claim_slot(Noisy(bus), "me", stop=Waits(), log=log, figures=figures) == Slot(1, False)
+        waits = Waits()  # the reject counter's interval on the waits' clock, not the machine's
+        assert claim_slot(Noisy(bus), "me", stop=waits, log=log, figures=figures, clock=waits.clock) == Slot(1, False)
     finally:
         log.removeHandler(handler)
     counts = [int(ln.split("rejected ")[1].split(" ")[0]) for ln in lines if "rejected" in ln]

@@ -26,7 +26,8 @@ def test_anything_else_is_named_with_the_levels_to_use(value: str) -> None:
 @pytest.mark.parametrize(("value", "level"), [("", logging.INFO), ("debug", logging.DEBUG),
                                               ("ERROR", logging.ERROR)])
 def test_a_process_logs_at_the_level_asked_and_at_info_when_none_is(
-        monkeypatch: pytest.MonkeyPatch, value: str, level: int) -> None:
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], value: str, level: int) -> None:
+    """An empty ``CONCORD_LOG`` is none, as the launchers read it: INFO with no warning of a bad level."""
     root = logging.getLogger()
     handlers, kept_level = root.handlers[:], root.level
     monkeypatch.setenv(ENV_LOG, value)
@@ -34,6 +35,7 @@ def test_a_process_logs_at_the_level_asked_and_at_info_when_none_is(
     try:
         setup_logging("test-node")
         assert root.level == level
+        assert "is not a level" not in capsys.readouterr().err
     finally:
         root.handlers[:] = handlers
         root.setLevel(kept_level)

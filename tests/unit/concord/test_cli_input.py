@@ -261,6 +261,15 @@ def test_a_bus_switch_the_processes_would_refuse_is_refused_before_any_starts(
     assert not (here / "runs").exists()
 
 
+@pytest.mark.parametrize("command", [["bench", "ab", "--quick", "--concord"], ["bench", "record", "--quick"]])
+def test_a_log_level_that_is_none_is_refused_by_every_bench_that_starts_concords_processes(
+        here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], command: list[str]) -> None:
+    """bench ab's concord runs and bench record's recorder log at the environment's CONCORD_LOG, as up's processes
+    do: one that is no level is refused before any starts."""
+    monkeypatch.setenv("CONCORD_LOG", "chatty")
+    one_error_line(run_main(command, capsys), ["CONCORD_LOG='chatty'", "DEBUG"])
+
+
 @pytest.mark.parametrize("command", [["up", "--segments", "0"], ["faults", "missing.toml"],
                                      ["bench", "loop", "--segments", "0"], ["bench", "realtime", "--segments", "0"]])
 def test_bad_input_beside_the_lowlatency_switch_is_still_one_line(
@@ -1860,29 +1869,33 @@ def test_up_whose_stdout_reader_left_mid_run_ends_with_141_not_a_failed_run(
     assert "Broken pipe" not in capsys.readouterr().err
 
 
-def test_a_run_stopped_before_its_first_command_is_offered_no_resim(tmp_path: Path) -> None:
-    """``resim --check`` exits 1 when the recording holds no command to check, so ``concord up`` stopped before
-    the first one offers report and replay of its tips, not resim; one that holds a command offers all three."""
+def test_a_run_stopped_in_its_first_rounds_is_offered_resim_only_once_resim_has_a_command_to_check(
+        tmp_path: Path) -> None:
+    """``resim --check`` exits 1 when no command has its inputs on file, so ``concord up`` stopped early offers it
+    only for a recording that holds a command and tick 2's tip (``resim_has_work``): a recording of tick 0's tip and
+    a command alone has nothing to check, and is offered report and replay; a recording of a few ticks, by the same
+    recorder core and loopback bus as a distributed run's, is offered resim too, and resim does find commands."""
     from bus_config.wire import codec
     from bus_config.wire.keys import Keys
+    from concord.analysis.resim import resim_check
     from recorder.core import RecorderCore
     from recorder.recording import Recording
 
     keys = Keys("arm")
     core = RecorderCore("arm")
-    tips_only, commanded = tmp_path / "tips.mcap", tmp_path / "commanded.mcap"
-    for path, with_cmd in ((tips_only, False), (commanded, True)):
-        rec = Recording(path, malformed=core.malformed)
-        rec.write(core.file(keys.tip(), codec.encode_tip(0, 0, 0.0, [0.1, 0.2, 1.9], np.eye(3), 2, 2), 1_000,
-                            0.0), 0.0)
-        if with_cmd:
-            rec.write(core.file(keys.cmd(1), codec.encode_cmd(0, 0, 1, [0.1, 0.0, 0.0], [0.0, 0.0, 0.1]), 2_000,
-                                0.0), 0.0)
-        rec.finish(3_000)
-    assert cli.recorded_a_tick(tips_only) and cli.recorded_a_tick(commanded)
-    assert not cli.recorded_a_tick(tips_only, "cmd") and cli.recorded_a_tick(commanded, "cmd")
+    first_round = tmp_path / "first.mcap"
+    rec = Recording(first_round, malformed=core.malformed)
+    rec.write(core.file(keys.tip(), codec.encode_tip(0, 0, 0.0, [0.1, 0.2, 1.9], np.eye(3), 2, 2), 1_000, 0.0), 0.0)
+    rec.write(core.file(keys.cmd(1), codec.encode_cmd(0, 0, 1, [0.1, 0.0, 0.0], [0.0, 0.0, 0.1]), 2_000, 0.0), 0.0)
+    rec.finish(3_000)
+    few = tmp_path / "few.mcap"
+    assert cli.main(["sim", "--segments", "3", "--duration", "0.05", "--record", str(few)]) in (0, 1)
+    assert cli.recorded_a_tick(first_round, "cmd") and not cli.resim_has_work(first_round)
+    assert resim_check(first_round)["commands_checked"] == 0
+    assert cli.resim_has_work(few) and resim_check(few)["commands_checked"] > 0
+    assert not cli.resim_has_work(tmp_path / "missing.mcap")
     for resim in (False, True):
-        steps = cli._next_steps(tmp_path, tips_only, None, resim=resim)
+        steps = cli._next_steps(tmp_path, first_round, None, resim=resim)
         said = [step.split("concord ", 1)[1].split()[0] for step in steps]  # the subcommand after concord
         assert said == ["report", "replay"] + (["resim"] if resim else []), steps
 

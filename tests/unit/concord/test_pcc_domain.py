@@ -175,26 +175,27 @@ def _batch(errors: np.ndarray, arrivals: list[list[int]], dt: float, **figures: 
 def test_a_regulation_succeeds_only_by_every_criterion() -> None:
     """Criteria: enter the gamma ball within reach_factor T (T of eq. 37; the run's tick, which comes up to one
     step after the entry), be inside it at the end, |E| within 1 +- fidelity of Euler's (the bound itself
-    within), bends at most bend_max and lengths within the robot's range (both bounds within).  Five runs:
+    within), bends at most bend_max and lengths within the robot's range (both bounds within).  Eight runs:
     all good; entering on the first tick past 2T; back out of the ball at the end; Euler's deviation at the
-    fidelity and just above it; at the bend and length bounds, and a length below its range."""
+    fidelity and just above it; at the bend and length bounds; a length below its range; entering a tick later
+    than the first past 2T, which is more than a step late."""
     gamma, dt, crit = 0.01, 0.01, domain.Criteria()
     robot = domain.Robot(bend_max=2.0, length_range=(0.2, 3.0))
     two_t = crit.reach_factor * math.log(1.0 / gamma)  # K = 1, |E0| = 1
     late = math.floor(two_t / dt) + 1  # the first tick past 2T
-    runs = 7
+    runs = 8
     errors = np.full((1200, runs), 0.005)
     errors[0] = 1.0
     errors[-1, 2] = 0.02  # run 2 ends outside the ball
-    arrivals = [[500], [late], [500], [500], [500], [500], [500]]
-    batch = _batch(errors, arrivals, dt, deviation_euler=[0.1, 0.1, 0.1, 0.5, 0.5 + 1e-9, 0.1, 0.1],
-                   bend_peak=[1.0] * 5 + [2.0, 1.0], length_low=[0.5] * 5 + [0.2, 0.1],
-                   length_high=[1.5] * 5 + [3.0, 1.5])
+    arrivals = [[500], [late], [500], [500], [500], [500], [500], [late + 1]]
+    batch = _batch(errors, arrivals, dt, deviation_euler=[0.1, 0.1, 0.1, 0.5, 0.5 + 1e-9, 0.1, 0.1, 0.1],
+                   bend_peak=[1.0] * 5 + [2.0, 1.0, 1.0], length_low=[0.5] * 5 + [0.2, 0.1, 0.5],
+                   length_high=[1.5] * 5 + [3.0, 1.5, 1.5])
     f = domain._regulation_fields(batch, np.ones(runs), 20.0, robot, crit)
-    assert f["arrived"].tolist() == [True, True, False, True, True, True, True]
-    assert f["faithful"].tolist() == [True, True, True, True, False, True, True]
-    assert f["within"].tolist() == [True] * 6 + [False]
-    assert f["success"].tolist() == [True, True, False, True, False, True, False]
+    assert f["arrived"].tolist() == [True, True, False, True, True, True, True, False]
+    assert f["faithful"].tolist() == [True, True, True, True, False, True, True, True]
+    assert f["within"].tolist() == [True] * 6 + [False, True]
+    assert f["success"].tolist() == [True, True, False, True, False, True, False, False]
 
 
 def test_a_tracking_run_succeeds_only_within_the_rmse_and_its_time_is_its_last_arrival() -> None:
