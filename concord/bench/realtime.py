@@ -13,7 +13,7 @@ each run, at the same rate and priority: what the message graph alone holds, and
 the machine it takes, measured a moment apart.  Every run reports the CPU of all its
 processes over its wall time (``cores_busy``) and what the whole machine was busy with and
 lost to its host (``machine_busy``, ``machine_steal``, from /proc/stat); ``--threads`` adds each
-run's CPU by role and kind of thread (``concord.bench.threads``).
+run's CPU by role and kind of thread, and its threads' wakes a tick (``concord.bench.threads``).
 """
 
 from __future__ import annotations
@@ -203,6 +203,7 @@ def bench_realtime(sizes: list[int], rate: float, duration: float, priorities: l
                            "error": f"{type(exc).__name__}: {exc}"}
                 if sampler is not None:
                     one["threads"] = sampler.result()
+                    one["thread_wakes_per_tick"] = per_tick(sampler.wakes(), rate)
                 one["loop"] = loop
                 runs.append(one)
     result: dict = {"benchmark": "realtime", "runs": runs, "summary": summarise(runs, sizes, priorities, loops)}
@@ -290,13 +291,23 @@ def _verdict(r: dict) -> str:
     return "sustained" if sustained(r) else "not sustained"
 
 
-def format_threads(shares: dict[str, dict[str, float]]) -> str:
-    """A run's CPU by role and kind of thread, in cores, as one line."""
+def per_tick(wakes: dict[str, dict[str, float]], rate: float) -> dict[str, dict[str, float]]:
+    """Wakes a second by role and kind (``concord.bench.threads.thread_wakes``) as wakes a period of ``rate``."""
+    return {role: {kind: w / rate for kind, w in kinds.items()} for role, kinds in wakes.items()}
+
+
+def _by_kind(figures: dict[str, dict[str, float]], digits: int) -> str:
+    return "; ".join(f"{role} {s['all']:.{digits}f} (main {s['main']:.{digits}f}, python {s['python']:.{digits}f}, "
+                     f"zenoh {s['zenoh']:.{digits}f})" for role, s in sorted(figures.items()))
+
+
+def format_threads(shares: dict[str, dict[str, float]], wakes: dict[str, dict[str, float]] | None = None) -> str:
+    """A run's CPU by role and kind of thread, in cores, as one line; with ``wakes``, a second line of its threads'
+    wakes a tick."""
     if not shares:
         return "  threads: none sampled (the run ended before its window ended: a longer --duration has one)"
-    parts = [f"{role} {s['all']:.3f} (main {s['main']:.3f}, python {s['python']:.3f}, zenoh {s['zenoh']:.3f})"
-             for role, s in sorted(shares.items())]
-    return "  threads, cores: " + "; ".join(parts)
+    line = "  threads, cores: " + _by_kind(shares, 3)
+    return line + ("\n  threads, wakes a tick: " + _by_kind(wakes, 2) if wakes else "")
 
 
 def format_bench_realtime(result: dict) -> str:
@@ -306,7 +317,7 @@ def format_bench_realtime(result: dict) -> str:
     for r in result["runs"]:
         lines.append(format_run(r))
         if "threads" in r:
-            lines.append(format_threads(r["threads"]))
+            lines.append(format_threads(r["threads"], r.get("thread_wakes_per_tick")))
     for s in result.get("summary", []):
         if s["runs"] > 1 and s["misses_range"] is not None:
             low, high = s["misses_range"]

@@ -332,7 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "priority): what the message graph alone holds, and the cores it keeps busy")
     bench.add_argument("--threads", action="store_true",
                        help="realtime: each run's CPU by role (plant, agent: all agents, leader) and kind of thread "
-                            "(main, python, zenoh), in cores over the middle half of the run")
+                            "(main, python, zenoh), in cores, and the threads' wakes a tick, over the middle half of "
+                            "the run")
     bench.add_argument("--json", action="store_true", help="also print the result as one JSON line, last")
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
     return parser

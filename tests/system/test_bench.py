@@ -120,7 +120,7 @@ def _once_every_role_runs(stop: threading.Event) -> Callable[[float], bool]:
             return stop.wait(seconds)
         first[0] = False
         while not stop.wait(0.05):
-            roles = {role for role, kind, _ns in snapshot(os.getpid()).values() if kind == "zenoh"}
+            roles = {role for role, kind, *_counts in snapshot(os.getpid()).values() if kind == "zenoh"}
             if {"plant", "agent", "leader"} <= roles:
                 return False
         return True
@@ -139,7 +139,7 @@ def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
     sampler = ThreadSampler(0.0, 1.0, wait=_once_every_role_runs(stop)).start()  # --threads, over a second of it
     result = bench_bare.bare_realtime(3, 50.0, 3.0, rt_priority)
     stop.set()
-    shares = sampler.result()
+    shares, wakes = sampler.result(), sampler.wakes()
     assert len(started) == 3 + 2 and [proc.returncode for proc, _env in started] == [0] * 5
     assert (result["loop"], result["status"], result["ticks"]) == ("bare", "ok", 150)
     assert result["achieved_rate_hz"] == pytest.approx(150 / result["seconds"], rel=1e-12)
@@ -150,6 +150,10 @@ def test_the_bare_loop_in_realtime_runs_every_period_and_every_process_leaves(
         assert role["zenoh"] > 0 and role["python"] + role["main"] > 0
         assert role["all"] == pytest.approx(role["main"] + role["python"] + role["zenoh"])
         assert role["all"] <= (os.cpu_count() or 1)
+    # the bare plant's main thread sleeps until each period is due (50 Hz): at least one wake a period of the
+    # window, but for one at each end and a period it began late; every role's zenoh threads wake for its messages
+    assert wakes["plant"]["main"] >= 0.5 * 50.0, wakes
+    assert all(wakes[name]["zenoh"] > 0 for name in ("plant", "agent", "leader")), wakes
     assert result["sense_to_cmd_p50_ms"] is not None and result["sense_to_cmd_p50_ms"] <= result["sense_to_cmd_p99_ms"]
     assert 0 < result["plant_cpu_s"] < result["cpu_s"]  # the set's CPU holds the plant's and the others'
     assert 0 < result["cores_busy"] <= (os.cpu_count() or 1)

@@ -314,6 +314,9 @@ def test_realtime_bench_with_the_bare_loop_interleaves_every_priority_and_loop_a
         def result(self) -> dict:
             return {"agent": {"main": 0.0, "python": 0.5, "zenoh": 0.25, "all": 0.75, "of": self.duration}}
 
+        def wakes(self) -> dict:
+            return {"agent": {"main": 20.0, "python": 1000.0, "zenoh": 400.0, "all": 1420.0}}
+
     concord = runner("concord", {0: [1.9, 1.7], 10: [1.8, 2.0]})
     bare = runner("bare", {0: [1.2, 1.4], 10: [1.3, 1.1]})
     said: list[tuple[str, int]] = []
@@ -342,7 +345,8 @@ def test_realtime_bench_with_the_bare_loop_interleaves_every_priority_and_loop_a
     assert "bare loop, N = 15, plant on SCHED_FIFO 10: 2 of 2 runs sustained, deadline misses median 0 [0-0]," \
            " cores busy median 1.20 [1.10-1.30]" in text
     assert "; 1.90 cores busy, machine 100 % busy, 0.0 % stolen" in text
-    assert text.count("  threads, cores: agent 0.750 (main 0.000, python 0.500, zenoh 0.250)") == 8
+    assert text.count("  threads, cores: agent 0.750 (main 0.000, python 0.500, zenoh 0.250)\n"
+                      "  threads, wakes a tick: agent 7.10 (main 0.10, python 5.00, zenoh 2.00)") == 8  # at 200 Hz
 
 
 def test_machine_shares_are_what_the_idle_and_steal_clocks_leave_of_the_interval() -> None:

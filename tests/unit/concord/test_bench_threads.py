@@ -14,6 +14,7 @@ from concord.bench.threads import (
     sampling_window,
     snapshot,
     thread_shares,
+    thread_wakes,
 )
 
 
@@ -28,6 +29,8 @@ def _process(proc: Path, pid: int, ppid: int, cmdline: str, threads: dict[int, t
         t.mkdir()
         (t / "comm").write_text(comm + "\n")
         (t / "schedstat").write_text(f"{ns} 5000 12\n")
+        (t / "status").write_text(f"Name:\t{comm}\nvoluntary_ctxt_switches:\t{ns * 3}\n"
+                                  "nonvoluntary_ctxt_switches:\t4\n")
 
 
 def test_roles_and_kinds() -> None:
@@ -48,28 +51,33 @@ def test_a_snapshot_holds_every_thread_of_the_callers_children_only(tmp_path: Pa
     _process(tmp_path, 400, 1, "", {400: ("python", 19)}, state="Z")  # a child that ended, not yet reaped
     (tmp_path / "self").mkdir()  # not a process
     snap = snapshot(1, proc=str(tmp_path))
-    assert snap == {(100, 100): ("plant", "main", 5), (100, 101): ("plant", "zenoh", 7),
-                    (200, 200): ("agent", "main", 11)}
+    assert snap == {(100, 100): ("plant", "main", 5, 15), (100, 101): ("plant", "zenoh", 7, 21),
+                    (200, 200): ("agent", "main", 11, 33)}
 
 
 def test_shares_are_each_roles_cores_by_kind_over_the_window() -> None:
-    before = {(1, 1): ("plant", "main", 0), (1, 2): ("plant", "zenoh", 1_000_000_000),
-              (2, 2): ("agent", "main", 0), (2, 3): ("agent", "python", 0), (3, 3): ("agent", "main", 0)}
-    after = {(1, 1): ("plant", "main", 500_000_000), (1, 2): ("plant", "zenoh", 2_000_000_000),
-             (2, 2): ("agent", "main", 100_000_000), (2, 3): ("agent", "python", 900_000_000),
-             (3, 3): ("agent", "main", 1_000_000_000), (4, 4): ("leader", "main", 9_000_000_000)}
+    before = {(1, 1): ("plant", "main", 0, 10), (1, 2): ("plant", "zenoh", 1_000_000_000, 0),
+              (2, 2): ("agent", "main", 0, 0), (2, 3): ("agent", "python", 0, 5), (3, 3): ("agent", "main", 0, 0)}
+    after = {(1, 1): ("plant", "main", 500_000_000, 30), (1, 2): ("plant", "zenoh", 2_000_000_000, 800),
+             (2, 2): ("agent", "main", 100_000_000, 6), (2, 3): ("agent", "python", 900_000_000, 405),
+             (3, 3): ("agent", "main", 1_000_000_000, 4), (4, 4): ("leader", "main", 9_000_000_000, 99)}
     shares = thread_shares(before, after, 2.0)
     assert shares["plant"] == pytest.approx({"main": 0.25, "python": 0.0, "zenoh": 0.5, "all": 0.75})
     assert shares["agent"] == pytest.approx({"main": 0.55, "python": 0.45, "zenoh": 0.0, "all": 1.0})
     assert "leader" not in shares  # a process that started within the window is not counted
     assert thread_shares(before, after, 0.0) == {}
+    wakes = thread_wakes(before, after, 2.0)  # the sleeps that ended in the window, a second
+    assert wakes["plant"] == pytest.approx({"main": 10.0, "python": 0.0, "zenoh": 400.0, "all": 410.0})
+    assert wakes["agent"] == pytest.approx({"main": 5.0, "python": 200.0, "zenoh": 0.0, "all": 205.0})
+    assert "leader" not in wakes and thread_wakes(before, after, 0.0) == {}
 
 
 def test_the_sampler_takes_its_two_snapshots_a_window_apart() -> None:
     waits: list[float] = []
-    snaps = iter([{(1, 1): ("plant", "main", 0)}, {(1, 1): ("plant", "main", 3_000_000_000)}])
+    snaps = iter([{(1, 1): ("plant", "main", 0, 7)}, {(1, 1): ("plant", "main", 3_000_000_000, 607)}])
     sampler = ThreadSampler(4.0, 6.0, take=lambda: next(snaps), wait=lambda s: waits.append(s) or False).start()
     assert sampler.result()["plant"]["all"] == pytest.approx(0.5)
+    assert sampler.wakes()["plant"]["main"] == pytest.approx(100.0)
     assert waits == [4.0, 6.0]
 
 
