@@ -272,30 +272,20 @@ def test_claim_slot_passes_its_retry_delays_and_query_window_on() -> None:
     assert client.windows and set(client.windows) == {0.25}
 
 
-def test_every_rejected_reply_is_reported_by_the_end_of_the_claim() -> None:
+def test_every_rejected_reply_is_reported_by_the_end_of_the_claim(caplog: pytest.LogCaptureFixture) -> None:
     """Rejections are logged at most once a second per reason; those not yet logged when the claim ends are
     logged then (flushed), so the counts in the log lines add up to the claim's rejected replies."""
     class Noisy(LoopbackClient):
         def get(self, key: str, payload: bytes | None = None, timeout: float = 1.0) -> list[tuple[str, bytes]]:
             return [(key, b"\xff\xff"), (key, b"\xff\xfe"), (key, b"\xff\xfd"), *super().get(key, payload, timeout)]
 
-    lines: list[str] = []
-
-    class Lines(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            lines.append(record.getMessage())
-
-    log, handler = logging.getLogger("test_claim_rejects"), Lines()
-    log.propagate = False
-    log.setLevel(logging.INFO)
-    log.addHandler(handler)
+    log = logging.getLogger("test_claim_rejects")
+    caplog.set_level(logging.INFO, logger=log.name)
     bus = Loopback()
     bus.add("plant", plant(3))
     figures: dict = {}
-    try:
-        waits = Waits()  # the reject counter's interval on the waits' clock, not the machine's
-        assert claim_slot(Noisy(bus), "me", stop=waits, log=log, figures=figures, clock=waits.clock) == Slot(1, False)
-    finally:
-        log.removeHandler(handler)
+    waits = Waits()  # the reject counter's interval on the waits' clock, not the machine's
+    assert claim_slot(Noisy(bus), "me", stop=waits, log=log, figures=figures, clock=waits.clock) == Slot(1, False)
+    lines = [r.getMessage() for r in caplog.records if r.name == log.name]
     counts = [int(ln.split("rejected ")[1].split(" ")[0]) for ln in lines if "rejected" in ln]
     assert sum(figures["rejected"].values()) == 3 and sum(counts) == 3 and len(counts) == 2

@@ -982,28 +982,18 @@ def test_the_goal_shows_the_list_as_received_so_far_and_the_target_without_a_tip
     assert goal.result(None) == {"final_target": [5.0, 5.0, 5.0], "final_error": None, "converged": None}
 
 
-def test_the_goal_counts_a_refused_part_at_the_time_it_came() -> None:
+def test_the_goal_counts_a_refused_part_at_the_time_it_came(caplog: pytest.LogCaptureFixture) -> None:
     """A refused part is counted under its reason at its own time: two refusals of one reason further apart
     than the counter's interval are both logged, two within it once."""
     from bus_config.node.guards import RejectCounter
 
-    seen: list[str] = []
-
-    class Lines(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            seen.append(record.getMessage())
-
-    log, handler = logging.getLogger("test_goal_rejects"), Lines()
-    log.propagate = False
-    log.setLevel(logging.INFO)
-    log.addHandler(handler)
+    log = logging.getLogger("test_goal_rejects")
+    caplog.set_level(logging.INFO, logger=log.name)
     rejects = RejectCounter(log, interval=1.0)
     goal = GoalWatch(rejects)
     bad = Event(codec.encode_event("waypoints", "leader", detail='{"waypoints": [[NaN, 0, 0]]}'))
-    try:
-        for now in (10.0, 10.5, 12.0):
-            assert goal.on_event(bad, now) is False
-    finally:
-        log.removeHandler(handler)
+    for now in (10.0, 10.5, 12.0):
+        assert goal.on_event(bad, now) is False
     assert rejects.by_reason == {"nonfinite": 3}
+    seen = [r for r in caplog.records if r.name == log.name]
     assert len(seen) == 2  # at 10 s and at 12 s; the one at 10.5 s waits for the next line
