@@ -121,6 +121,24 @@ class RunConfig:
         return asdict(self)
 
 
+def robot_reach(cfg: RunConfig) -> float:
+    """How far from the base (the origin) the tip gets with no segment past its length, cm: the tip is the sum of
+    the global chords (eq. 21), so at most the sum of the chords' upper limits (``length_limits``), or else of
+    the arcs' start lengths (a chord is at most its arc, laid straight)."""
+    if cfg.length_limits:
+        return float(sum(hi for _, hi in cfg.length_limits))
+    return cfg.initial_length
+
+
+def farthest_waypoint(waypoints: np.ndarray) -> tuple[int, float] | None:
+    """The index of the waypoint farthest from the base and its distance, cm; None for no waypoint."""
+    if len(waypoints) == 0:
+        return None
+    distances = np.linalg.norm(np.asarray(waypoints, dtype=float), axis=1)
+    index = int(np.argmax(distances))
+    return index, float(distances[index])
+
+
 def _is_file_ref(ref: str) -> bool:
     """A trajectory that names a waypoint file (not a built-in name; an unknown name the loader refuses)."""
     return ref not in BUILTIN and Path(ref).suffix.lower() in (".csv", ".json")

@@ -28,6 +28,7 @@ from bus_config.node.logs import setup_logging
 from bus_config.node.proc import StopFlag, emit_stats
 from bus_config.transport.bus import Bus
 from bus_config.transport.session import add_bus_arguments
+from recorder import MCAP_SUFFIX, RRD_SUFFIX, misnamed, rerun_save_path
 from recorder.core import RecorderCore
 from recorder.recording import Recording
 
@@ -154,7 +155,7 @@ class Recorder:
 def build_parser() -> argparse.ArgumentParser:
     parser = ProcessArgumentParser(prog="python -m recorder", description=__doc__.splitlines()[0], name="recorder")
     parser.add_argument("--out", help="MCAP file to write (RUN.mcap)")
-    parser.add_argument("--rerun", help="stream live to Rerun: spawn, save:PATH or rerun+http://HOST:PORT/proxy")
+    parser.add_argument("--rerun", help="stream live to Rerun: spawn, save:OUT.rrd or rerun+http://HOST:PORT/proxy")
     parser.add_argument("--rerun-every", type=int, default=D.RERUN_EVERY, help="draw arcs every k-th tick in Rerun")
     parser.add_argument("--scene-every", type=int, default=D.SCENE_EVERY,
                         help="write a foxglove.SceneUpdate on /scene every k-th tick (0: none)")
@@ -192,6 +193,10 @@ def _check(args: argparse.Namespace) -> str | None:
         return f"--expect-timeout: must be between 0 and {D.MAX_START_TIMEOUT:g} s, got {args.expect_timeout:g}"
     if args.out and Path(args.out).is_dir():
         return f"--out: {args.out} is a directory"
+    if args.out and (problem := misnamed(args.out, MCAP_SUFFIX)):
+        return f"--out: {problem}"
+    if args.rerun and (saves := rerun_save_path(args.rerun)) is not None and (problem := misnamed(saves, RRD_SUFFIX)):
+        return f"--rerun: {problem}"
     return None
 
 

@@ -68,11 +68,13 @@ from concord.config import (
     RunConfig,
     check_distributed,
     distributed_segments_problem,
+    farthest_waypoint,
     is_auto,
     load_scenario,
     make_config,
+    robot_reach,
 )
-from recorder import rerun_serves
+from recorder import MCAP_SUFFIX, RRD_SUFFIX, rerun_serves
 from recorder.mcap_read import is_mcap, nothing_read
 
 LINK_NAMES = {"tcp": "tcp", "unix": "unix sockets"}
@@ -197,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--controller", choices=CONTROLLERS,
                      help=f"consensus (eq. 3-5) or centralized, the minimum-norm baseline {default_text(CONTROLLER)}")
     sim.add_argument("--out", type=path_arg, help="write the run's series (series.npz, summary.json) to this directory")
-    sim.add_argument("--record", type=path_arg, metavar="PATH",
+    sim.add_argument("--record", type=path_arg, metavar="FILE.mcap",
                      help="write the run's bus traffic to this MCAP file (the channels of 'concord up')")
 
     up = sub.add_parser("up", help="plant + N agents + leader, each its own OS process, over Zenoh")
@@ -229,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--repair", choices=REPAIRS,
                     help=f"bridge: the two neighbours of a dead segment sum over each other; none: the chain "
                          f"may split there, each part reaching consensus within itself {default_text(REPAIR)}")
-    up.add_argument("--record", type=path_arg, metavar="PATH",
+    up.add_argument("--record", type=path_arg, metavar="FILE.mcap",
                     help="MCAP file the recorder writes (default <run-dir>/run.mcap)")
     up.add_argument("--no-record", action="store_true", dest="no_record", help="run without the recorder")
     up.add_argument("--rerun", metavar="TARGET",
@@ -237,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "this machine until Ctrl-C, for a headless one: its page on port WEB reads the run from "
                          "port GRPC, free ones unless given; on every interface, unauthenticated: Rerun's servers "
                          "take no address; from another machine, an ssh tunnel of both ports, which the run prints), "
-                         "save:PATH or rerun+http://HOST:PORT/proxy")
+                         "save:OUT.rrd or rerun+http://HOST:PORT/proxy")
     up.add_argument("--topology", choices=("peer", "router"),
                     help=f"peer: the plant listens, every process a zenoh peer; router: a router process, every "
                          f"process its client (default: peer up to {PEER_MAX_SEGMENTS} segments, router above)")
@@ -563,6 +565,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise ConfigError("--record: a recording is the bus traffic of the distributed protocol, and the "
                           "centralized baseline has no bus; record a consensus run (or give --out)")
     waypoints = cfg.waypoints(base)
+    if args.record:
+        writable_file("--record", args.record, MCAP_SUFFIX)
     if cfg.faults:
         _scenario_faults(args, cfg)  # a bad spec is bad input here too
         print(f"concord: note: sim injects no faults ({len(cfg.faults)} in the scenario); "
@@ -585,10 +589,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     for line in baseline_notes(cfg.controller, cfg.shape, named):  # once the input is checked: a refusal is one line
         print(f"concord: note: {line}", file=sys.stderr)
         cfg = replace(cfg, shape="free")  # as it runs (concord.sim.vectorised): the summary's shape says so
+    if note := reach_note(cfg, waypoints):
+        print(f"concord: note: {note}", file=sys.stderr)
     if args.record:
         from concord.sim.loopback import LoopbackRun
 
-        writable_file("--record", args.record)
         _keep_earlier("--record", Path(args.record))
         lockstep = RunConfig(**{**cfg.to_dict(), "mode": "lockstep"})  # sim steps realtime's dt in lockstep
         try:
@@ -716,6 +721,24 @@ def gain_bound_note(plant: str, bend_limit: float | None, what: str) -> str | No
     return None
 
 
+def reach_note(cfg: RunConfig, waypoints: Any) -> str | None:
+    """A note when a waypoint lies farther from the base than the robot reaches (``robot_reach``): the paper's
+    model has no length limits, so it gets there all the same, by stretching its chords past their arcs."""
+    far = farthest_waypoint(waypoints)
+    reach = robot_reach(cfg)
+    if far is None or far[1] <= reach:
+        return None
+    index, distance = far
+    what = "the target" if cfg.trajectory is None else f"waypoint {index + 1} of trajectory {cfg.trajectory}"
+    where = f"{what} lies {distance:.4g} cm from the base"
+    if cfg.length_limits:
+        return (f"{where}, beyond the {reach:.4g} cm the robot reaches with every chord at its length limit: "
+                "it gets there only past its limits")
+    return (f"{where}, beyond the {reach:.4g} cm of the robot's arcs laid straight: the paper's model, which has no "
+            "length limits, gets there by stretching its chords past their arcs; a robot description (--robot-file, "
+            "robots/) sets limits")
+
+
 def baseline_notes(controller: str, shape: str, named: dict[str, str]) -> list[str]:
     """What the centralized baseline makes of the shape settings: nothing (it has no null-space term), so a
     continuous shape, given or the default, runs free.  ``named``: how to name the shape and, if given, the shape
@@ -791,7 +814,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from concord.faults.inject import parse_faults
 
     faults = _scenario_faults(args, cfg) + parse_faults(args.fault, cfg.segments, cfg.duration)
-    record = writable_file("--record", args.record) if args.record else None
+    record = writable_file("--record", args.record, MCAP_SUFFIX) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
     if not args.run_dir and args.scenario and "name" not in args.scenario_values and cfg.name == RunConfig.name:
         print(f"concord: note: the scenario's file name {Path(args.scenario).stem[:40]!r} is no run name (up to 64 "
@@ -853,6 +876,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
+    if note := reach_note(cfg, waypoints):
+        print(f"concord: note: {note}", file=sys.stderr)
     _warn_of_switches(args)
     switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())
     processes = run_processes(cfg.segments, launcher.opts.recording, launcher.opts.topology == "router")
@@ -978,7 +1003,7 @@ def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None, res
     if record is not None and record.exists():
         where = run_dir if record == run_dir / "run.mcap" else record
         steps += [f"{me} report {where} --out {run_dir / 'figures'}",
-                  f"{me} replay {where}   (writes {Path(record).with_suffix('.rrd')}; open it with rerun)"]
+                  f"{me} replay {where}   (writes {Path(record).with_suffix(RRD_SUFFIX)}; open it with rerun)"]
         steps += [f"{me} resim {where} --check"] if resim else []
     if rerun_file is not None and rerun_file.exists():
         # beside concord as it was typed (.venv/bin/rerun for .venv/bin/concord) if it is there, else beside
@@ -1208,7 +1233,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         target = "spawn"
         check_display("--spawn")
     else:
-        out = check_rerun_target("save:" + (args.save or str(path.with_suffix(".rrd"))), "--save")
+        out = check_rerun_target("save:" + (args.save or str(path.with_suffix(RRD_SUFFIX))), "--save")
         assert out is not None
         if same_file(out, path):
             raise ConfigError(f"--save: {out} is the MCAP being replayed; name another file"

@@ -31,7 +31,7 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
 
     A URL must answer now: a viewer that is not there costs a stream some 10 s of retries, then fails.
     """
-    from recorder import rerun_save_path, rerun_serves
+    from recorder import RRD_SUFFIX, rerun_save_path, rerun_serves
 
     if rerun_serves(target):
         serve_ports(flag, target)
@@ -41,12 +41,12 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
         return None
     if target != "spawn" and not target.startswith(("save:", *RERUN_URL_SCHEMES)) \
             and not target.endswith(".rrd"):
-        raise ConfigError(f"{flag}: {target!r}: use spawn, serve[:WEB[:GRPC]], save:PATH or rerun+http://HOST:PORT/proxy")
+        raise ConfigError(f"{flag}: {target!r}: use spawn, serve[:WEB[:GRPC]], save:OUT.rrd or rerun+http://HOST:PORT/proxy")
     path = rerun_save_path(target)
     if path is not None:
         if not path:
             raise ConfigError(f"{flag}: save:PATH needs a path")
-        return writable_file(flag, path)
+        return writable_file(flag, path, RRD_SUFFIX)
     if "://" in target:
         if urlsplit(target).path.rstrip("/") != "/proxy":  # the SDK refuses any other path, in the recorder
             raise ConfigError(f"{flag}: {target!r}: a Rerun URL ends in /proxy, e.g. rerun+http://127.0.0.1:9876/proxy")
@@ -112,12 +112,15 @@ def check_answers(flag: str, url: str) -> None:
                           "is the Rerun viewer or server running?") from None
 
 
-def writable_file(flag: str, path: str | Path) -> Path:
-    """Check, before anything runs, that ``path`` can be written as a file (making its parent directories).
+def writable_file(flag: str, path: str | Path, suffix: str | None = None) -> Path:
+    """Check, before anything runs, that ``path`` can be written as a file (making its parent directories),
+    and that its name ends in ``suffix`` if one is given (``recorder.MCAP_SUFFIX``, ``RRD_SUFFIX``).
 
     A file or directory that was not there before is removed again: nothing is left of the check
     (the writers make their own directories).
     """
+    from recorder import misnamed
+
     text = os.fspath(path)
     path = Path(text)
     if path.is_dir() or text.endswith(os.sep):
@@ -125,6 +128,8 @@ def writable_file(flag: str, path: str | Path) -> Path:
     what = kind_of(path)
     if what is not None:  # a device or a FIFO there would be replaced by the file, or block its writer
         raise ConfigError(f"{flag}: {text} is {what}, not a file; name another")
+    if suffix is not None and (problem := misnamed(text, suffix)):
+        raise ConfigError(f"{flag}: {problem}")
     existed = path.exists()
     made = [d for d in path.parents if not d.exists()]  # deepest first
     try:

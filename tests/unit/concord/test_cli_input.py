@@ -145,6 +145,8 @@ BAD_CASES = [
     ("out-empty-path", {}, ["--out", ""], ["--out", "empty"]),
     ("record-trailing-slash", {}, ["--record", "newdir/"], ["--record", "newdir/", "directory"]),
     ("record-under-a-file-says-so", {"afile": ""}, ["--record", "afile/x/run.mcap"], ["--record", "is a file"]),
+    ("record-named-as-rerun", {}, ["--record", "run.rrd"], ["--record", "run.rrd", "a Rerun recording", "*.mcap"]),
+    ("record-named-as-neither", {}, ["--record", "run"], ["--record", "run", "*.mcap"]),
     ("record-the-centralized-baseline", {}, ["--controller", "centralized", "--record", "run.mcap"],
      ["--record", "centralized", "no bus"]),
     ("gain-times-dt-diverges", {}, ["--gain", "1000"], ["gain and dt: gain K = 1000", "10", "diverge"]),
@@ -197,9 +199,12 @@ UP_BAD_CASES = [
     ("scenario-name-absolute", {"s.toml": 'name = "/tmp/elsewhere"\n'}, ["s.toml"], ["name"]),
     ("asu-spacing-tiny", {}, ["--trajectory", "asu", "--spacing", "1e-300"], ["asu", "spacing"]),
     ("rerun-save-onto-the-recording", {}, ["--record", "rec.mcap", "--rerun", "save:./rec.mcap"],
-     ["--rerun", "the MCAP the recorder writes"]),
+     ["--rerun", "rec.mcap", "an MCAP recording", "*.rrd"]),
     ("rerun-save-onto-the-default-recording", {}, ["--run-dir", "r", "--rerun", "save:r/run.mcap"],
      ["--rerun", "r/run.mcap"]),
+    ("record-named-as-rerun", {}, ["--record", "run.rrd"], ["--record", "run.rrd", "a Rerun recording", "*.mcap"]),
+    ("record-named-as-neither", {}, ["--record", "run.txt"], ["--record", "run.txt", "*.mcap"]),
+    ("rerun-save-named-as-neither", {}, ["--rerun", "save:view.txt"], ["--rerun", "view.txt", "*.rrd"]),
     ("rerun-save-trailing-slash", {}, ["--rerun", "save:newdir/"], ["--rerun", "directory"]),
     ("rerun-url-without-proxy", {}, ["--rerun", "rerun+http://127.0.0.1:9876"], ["--rerun", "ends in /proxy"]),
     ("rerun-url-nobody-answers", {}, ["--rerun", "rerun+http://127.0.0.1:1/proxy"],
@@ -244,6 +249,18 @@ def test_up_refuses_bad_input_before_anything_starts(here: Path, capsys: pytest.
                    words)
     assert not (here / "runs").exists()  # no run directory was made
     assert wrote_nothing(here, files)
+
+
+def test_up_refuses_a_rerun_file_that_is_the_recording_under_another_name(here: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """Names that end rightly can still be one file (a link): the stream would write over the recording."""
+    (here / "rec.mcap").write_bytes(b"an earlier recording")
+    (here / "view.rrd").symlink_to("rec.mcap")
+    one_error_line(run_main(["up", "--record", "rec.mcap", "--rerun", "save:view.rrd", "--duration", "0.05"], capsys),
+                   ["--rerun", "view.rrd", "the MCAP the recorder writes"])
+    assert (here / "rec.mcap").read_bytes() == b"an earlier recording"
+    assert (here / "view.rrd").is_symlink() and not (here / "runs").exists()
+    assert sorted(p.name for p in here.iterdir()) == ["rec.mcap", "view.rrd"]
 
 
 @pytest.mark.parametrize("command", [["up"], ["faults", "suite.toml"], ["bench", "loop", "--quick"],
@@ -412,15 +429,17 @@ def test_up_keeps_an_earlier_file_at_its_record_and_rerun_paths(here: Path, caps
 
 
 @pytest.mark.parametrize(("name", "argv", "words"), [
-    ("run.mcap", ["--save", "run.mcap"], ["--save", "run.mcap", "being replayed"]),
-    ("run.mcap", ["--save", "./run.mcap"], ["--save", "being replayed"]),
+    ("run.mcap", ["--save", "run.mcap"], ["--save", "run.mcap", "an MCAP recording", "*.rrd"]),
+    ("run.rrd", ["--save", "./run.rrd"], ["--save", "being replayed"]),
+    ("run.mcap", ["--save", "view.txt"], ["--save", "view.txt", "*.rrd"]),
     ("run.rrd", [], ["--save", "run.rrd", "being replayed", "name another file with --save"]),
     ("run.mcap", ["--save", "newdir/"], ["--save", "newdir/", "directory"]),
     ("run.mcap", ["--save", ""], ["--save", "empty"]),
     ("run.mcap", ["--connect", "rerun+http://127.0.0.1:1/proxy"], ["--connect", "nothing answers at 127.0.0.1:1"]),
     ("run.mcap", ["--connect", "http://x"], ["--connect", "http://x"]),
     ("run.mcap", ["--every", "0"], ["--every", ">= 1"]),
-], ids=["save-onto-input", "save-onto-input-relative", "default-onto-input", "save-trailing-slash",
+], ids=["save-named-as-the-input", "save-onto-input-relative", "save-named-as-neither", "default-onto-input",
+        "save-trailing-slash",
         "save-empty", "connect-nobody-answers", "connect-not-a-rerun-url", "every-zero"])
 def test_replay_refuses_an_output_it_cannot_or_must_not_write(here: Path, capsys: pytest.CaptureFixture,
                                                               small_run: bytes, name: str, argv: list[str],
@@ -889,13 +908,16 @@ def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
     (["--out", "x.mcap", "--expect-timeout", "-1"], ["--expect-timeout", "between 0 and 86400"]),
     (["--out", "x.mcap", "--expect-segments", "-1"], ["--expect-segments", "-1"]),
     (["--out", "x.mcap", "--expect-segments", "100001"], ["--expect-segments", "between 0 and 100000"]),
+    (["--out", "x.rrd"], ["--out", "x.rrd", "*.mcap"]),
+    (["--out", "x.mcap", "--rerun", "save:x.mcap"], ["--rerun", "x.mcap", "*.rrd"]),
+    (["--rerun", "save:x.txt"], ["--rerun", "x.txt", "*.rrd"]),
 ])
-def test_the_recorder_refuses_a_bad_wait_for_its_peers(here: Path, capsys: pytest.CaptureFixture, argv: list[str],
-                                                       words: list[str]) -> None:
+def test_the_recorder_refuses_a_bad_wait_for_its_peers_or_a_misnamed_file(here: Path, capsys: pytest.CaptureFixture,
+                                                                         argv: list[str], words: list[str]) -> None:
     """How long and for whom the recorder waits before its token: a NaN or negative wait, or a count of agents
-    no run has, is bad input (one line, exit 2), and no file is written."""
+    no run has, is bad input (one line, exit 2), as is a file named as another kind; and no file is written."""
     one_error_line(run_main(argv, capsys, _process_main("recorder")), words)
-    assert not (here / "x.mcap").exists()
+    assert not any(here.iterdir())
 
 
 def test_a_flag_on_the_command_line_is_named_even_when_its_variable_is_set(here: Path, monkeypatch, capsys) -> None:
