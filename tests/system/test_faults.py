@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from consensus import path_eigenvalues
 from proc_helpers import Up, kill_all, last_json, pid_alive, read_pids, run_cli, run_dirs_of
 
 from bus_config import defaults as D
@@ -126,6 +127,42 @@ def law_residual(run: RunLog) -> tuple[np.ndarray, np.ndarray]:
     return residual, np.full_like(residual, bound)
 
 
+def global_chords(run: RunLog) -> np.ndarray:
+    """``(T, N, 3)``: every tick's global chords ``Gp_i = R_i p_i``, from the recorded senses."""
+    return np.einsum("knij,knj->kni", global_frames(run), run.p)
+
+
+def disagreement(chords: np.ndarray, segments: list[int]) -> np.ndarray:
+    """Per tick, how far the chords of ``segments`` (1-based) are from agreeing: the largest coordinate of any
+    one's difference from their mean, cm."""
+    group = chords[:, [i - 1 for i in segments]]
+    return np.abs(group - group.mean(axis=1, keepdims=True)).max(axis=(1, 2))
+
+
+def decay_rate(spread: np.ndarray, k0: int, window_s: tuple[float, float], dt: float) -> float:
+    """The rate, 1/s, at which ``spread`` falls from ``window_s[0]`` to ``window_s[1]`` s after tick ``k0``."""
+    k1, k2 = (k0 + round(t / dt) for t in window_s)
+    assert k2 < len(spread) and spread[k2] > 1e-12, (k2, len(spread), spread[-1])  # a decay, not round-off
+    return math.log(spread[k1] / spread[k2]) / ((k2 - k1) * dt)
+
+
+def euler_rate(mu: float, dt: float) -> float:
+    """The rate, 1/s, of a mode of rate ``mu`` stepped by Euler: ``(1 - dt mu)^k = e^{-rate k dt}``."""
+    return -math.log1p(-dt * mu) / dt
+
+
+def lambda2(n: int) -> float:
+    """The slowest consensus mode of a chain of ``n`` segments, each talking to its neighbours: the path graph's
+    algebraic connectivity ``2 - 2 cos(pi / n)`` (eq. 33)."""
+    return float(path_eigenvalues(n)[1])
+
+
+# Measured rates agree with these to 0.1 % (a faster mode fading in the window); the chains a wrong repair would
+# make are 25 % and more apart: seven segments in a path (the dead one still counted) 0.198 against six's 0.268,
+# three 1.0 against the leader's K = 0.764.
+RATE_TOLERANCE = 0.01
+
+
 def ticks_off_the_law(run: RunLog) -> list[int]:
     residual, bound = law_residual(run)
     return [int(k) for k in np.nonzero(residual > bound)[0]]
@@ -165,12 +202,30 @@ def test_bridge_repairs_the_chain(suite) -> None:
     assert split["converged"] and bridged["converged"]
     death = next(e for _t, e in _events(bridged) if e.kind == "death" and e.segment == 4)
     assert set(ticks_off_the_law(_run(bridged))) <= {death.tick}  # summing across the gap keeps the law
-    live = [0, 1, 2, 4, 5, 6]
-    bl = np.array(bridged["final_lengths"])[live]
-    sl = np.array(split["final_lengths"])[live]
-    # Bridged: one connected chain, every live chord agrees; split: two groups that differ.
-    assert np.ptp(bl) < 1e-3 * bl.mean()
-    assert np.ptp(sl) > 10 * np.ptp(bl)
+    live = [1, 2, 3, 5, 6, 7]
+    # Bridged: one chain of the six live segments, whose disagreement fades at that chain's slowest consensus mode,
+    # eq. 33 for N = 6 (the leader's mode, K = 0.764, is faster), from the death to the run's last seconds.
+    run = _run(bridged)
+    spread = disagreement(global_chords(run), live)
+    k0, dt = death.tick + 1, run.dt
+    assert decay_rate(spread, k0, (10.0, 40.0), dt) == pytest.approx(euler_rate(lambda2(6), dt), rel=RATE_TOLERANCE)
+    # Split: two chains, 1-3 and 5-7. The first, without the leader, agrees at a chain of three's slowest mode
+    # (eq. 33: 1/s); the second, with the leader's term, at K, the slowest of its modes (K and the chain's 1 and 3).
+    run = _run(split)
+    chords, death = global_chords(run), next(e for _t, e in _events(split) if e.kind == "death" and e.segment == 4)
+    k0, dt = death.tick + 1, run.dt
+    assert decay_rate(disagreement(chords, [1, 2, 3]), k0, (5.0, 15.0), dt) == pytest.approx(
+        euler_rate(lambda2(3), dt), rel=RATE_TOLERANCE)
+    assert decay_rate(disagreement(chords, [5, 6, 7]), k0, (10.0, 30.0), dt) == pytest.approx(
+        euler_rate(GAIN, dt), rel=RATE_TOLERANCE)
+    # ... where each ends is known from the death on: the consensus terms of 1-3 cancel in pairs, so their sum
+    # stays (to the frames' steps R exp(dt omega), second order in dt: a few 1e-5 of the gap), and 5-7 take the rest
+    # of the target, the dead chord 4 frozen (eq. 21): the two chains end apart by the gap this predicts
+    first = chords[k0, :3].mean(axis=0)
+    second = (run.waypoints[-1] - chords[k0, 3] - 3 * first) / 3
+    gap = float(np.abs(first - second).max())
+    assert gap > 10 * D.GAMMA  # the chains end far apart, not within the run's tolerance of each other
+    assert np.abs(chords[-1, :3] - first).max() < 1e-3 * gap and np.abs(chords[-1, 4:] - second).max() < 1e-3 * gap
 
 
 def test_a_bridged_runs_recorded_frames_are_the_plants(suite) -> None:
@@ -256,8 +311,11 @@ def test_kill_and_restart_rejoins_to_consensus(suite) -> None:
     run = _run(row)
     death = next(e.tick for _t, e in _events(row) if (e.kind, e.segment) == ("death", 3))
     assert set(ticks_off_the_law(run)) <= {death}  # the kill's round; the new agent takes part from the next one
-    lengths = np.array(row["final_lengths"])
-    assert np.ptp(lengths) < 1e-4 * lengths.mean()
+    # from the rejoin on, the five agree at a chain of five's slowest consensus mode (eq. 33; K is faster)
+    joined = max(e.tick for _t, e in _events(row) if (e.kind, e.segment) == ("join", 3))
+    spread = disagreement(global_chords(run), [1, 2, 3, 4, 5])
+    assert decay_rate(spread, joined + 1, (5.0, 30.0), run.dt) == pytest.approx(euler_rate(lambda2(5), run.dt),
+                                                                                rel=RATE_TOLERANCE)
 
 
 def test_kill_the_end_segment_fails_over(suite) -> None:
