@@ -46,6 +46,66 @@ def test_leg_deviation_is_zero_on_the_closed_form_and_sees_a_departure() -> None
     assert domain.leg_deviation(bent, waypoints, gamma, K, dt) == pytest.approx(0.01, rel=1e-9)
 
 
+def _legs(K: float, dt: float, gamma: float, start: np.ndarray, waypoints: np.ndarray,
+          ticks: int = 900) -> tuple[np.ndarray, list[int]]:
+    """Tips on the closed form ``p_l + E_l e^{-K (t - t_l)}`` leg by leg from ``start``, each leg switching to the
+    next waypoint at the first tick within ``gamma`` of its own (the last one run for ``ticks``); the switches."""
+    t = np.arange(ticks) * dt
+    tips, switches, at = [], [], np.asarray(start, dtype=float)
+    for j, wp in enumerate(waypoints):
+        leg = wp + (at - wp) * np.exp(-K * t)[:, None]
+        if j == len(waypoints) - 1:
+            tips.append(leg)
+            break
+        switch = int(np.argmax(np.linalg.norm(leg - wp, axis=1) < gamma))
+        switches.append(sum(len(x) for x in tips) + switch)
+        tips.append(leg[:switch])
+        at = leg[switch]
+    return np.vstack(tips), switches
+
+
+WAYPOINTS = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def test_leg_deviation_sees_a_departure_in_the_first_leg_too() -> None:
+    K, dt, gamma = 0.8, 0.01, 0.05
+    tips, switches = _legs(K, dt, gamma, np.array([3.0, 0.0, 0.0]), WAYPOINTS[:2])
+    assert switches[0] > 100 and domain.leg_deviation(tips, WAYPOINTS[:2], gamma, K, dt) == pytest.approx(0, abs=1e-12)
+    bent = tips.copy()
+    bent[40] = WAYPOINTS[0] + (tips[40] - WAYPOINTS[0]) * 0.98  # 2 % short of e^{-K t} 0.4 s into the first leg
+    assert domain.leg_deviation(bent, WAYPOINTS[:2], gamma, K, dt) == pytest.approx(0.02, rel=1e-9)
+
+
+def test_leg_deviation_of_a_run_that_starts_at_its_first_waypoint_begins_with_its_second_leg() -> None:
+    """Within gamma of the first waypoint at tick 0: the switch is at once, and the run's legs go to the second
+    and third waypoints, on the closed form: no deviation (and no empty leg before them)."""
+    K, dt, gamma = 0.8, 0.01, 0.05
+    tips, switches = _legs(K, dt, gamma, WAYPOINTS[0] + [0.5 * gamma, 0.0, 0.0], WAYPOINTS)
+    assert switches[0] == 0 and switches[1] > 100
+    assert domain.leg_deviation(tips, WAYPOINTS, gamma, K, dt) == pytest.approx(0.0, abs=1e-12)
+    bent = tips.copy()
+    bent[30] = WAYPOINTS[1] + (tips[30] - WAYPOINTS[1]) * 1.03
+    assert domain.leg_deviation(bent, WAYPOINTS, gamma, K, dt) == pytest.approx(0.03, rel=1e-9)
+
+
+def test_a_regulation_batch_lasts_twice_the_slowest_dwell_and_its_hold() -> None:
+    """Eq. 37's dwell ``T = ln(|E0| / gamma) / K`` of every run in the batch: the batch lasts
+    ``max(reach_factor T + hold / K)`` (``Criteria``), whatever the tick cap."""
+    from plant import pcc
+
+    robot, criteria = domain.Robot(), domain.Criteria()
+    L, a = domain.initial_arcs(1, 3, robot.segment_length, robot.init_bend)
+    start = pcc.tip(L, a)[0]
+    gains = np.array([0.25, 2.0, 0.764])
+    waypoints = (start + np.array([[0.6, 0.0, 0.0], [0.0, -0.3, 0.0], [0.2, 0.2, 0.0]]))[:, None, :]
+    e0 = np.linalg.norm(waypoints[:, 0] - start, axis=1)
+    want = max(criteria.reach_factor * math.log(e / criteria.gamma) / k + criteria.hold / k
+               for k, e in zip(gains, e0, strict=True))
+    _batch, duration = domain._regulate("exact", 3, 0.05, gains, waypoints, robot, criteria, max_ticks=2)
+    assert duration == pytest.approx(want, rel=1e-12)
+    assert duration == pytest.approx(2 * math.log(0.6 / criteria.gamma) / 0.25 + 3.0 / 0.25, rel=1e-12)
+
+
 def test_the_results_table_sets_the_plants_side_by_side(capsys: pytest.CaptureFixture[str]) -> None:
     rows = domain.results_rows(tasks=("regulation",), duration=2.0)
     assert [r["plant"] for r in rows] == ["kinematic", "pcc exact", "pcc late"]
