@@ -130,6 +130,28 @@ def robot_reach(cfg: RunConfig) -> float:
     return cfg.initial_length
 
 
+def chord_limits(cfg: RunConfig) -> list[tuple[float, float]] | None:
+    """Each segment's shortest and longest chord, cm, by its length limits; None without limits.
+
+    The paper's model limits the chords themselves. The PCC plant limits its arcs, and an arc ``L`` bent by
+    ``a`` has the chord ``L sin(a/2) / (a/2)`` (eq. 1's ``sinc``), falling as it bends: its chord is at most the
+    longest arc, and at least the shortest arc at the largest bend (``bend_limit``; a full turn, 2 pi, without).
+    """
+    if not cfg.length_limits:
+        return None
+    if cfg.plant != "pcc":
+        return [(float(lo), float(hi)) for lo, hi in cfg.length_limits]
+    half = min(cfg.bend_limit if cfg.bend_limit is not None else 2 * math.pi, 2 * math.pi) / 2
+    shrink = math.sin(half) / half
+    return [(float(lo) * shrink, float(hi)) for lo, hi in cfg.length_limits]
+
+
+def consensus_chord(target: np.ndarray, segments: int) -> float:
+    """The length of every global chord at the law's end, cm: the consensus puts each at ``p_d / N`` (eq. 33:
+    every chord alike, their sum the target, eq. 21)."""
+    return float(np.linalg.norm(np.asarray(target, dtype=float))) / segments
+
+
 def farthest_waypoint(waypoints: np.ndarray) -> tuple[int, float] | None:
     """The index of the waypoint farthest from the base and its distance, cm; None for no waypoint."""
     if len(waypoints) == 0:

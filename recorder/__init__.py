@@ -11,9 +11,10 @@ def misnamed(path: str, suffix: str) -> str | None:
     A name ending in the other kind's suffix would be opened as the other kind (``rerun run.mcap`` reads an
     MCAP, ``rerun run.txt`` text); any other ending hides what the file is.
     """
-    if path.lower().endswith(suffix):
+    name = path.rsplit("/", 1)[-1].lower()  # the file's own name (the package's cores import no os)
+    if name.endswith(suffix) and len(name) > len(suffix):  # ".mcap" alone is a hidden file's name, no suffix
         return None
-    other = next((s for s in SUFFIX_KIND if s != suffix and path.lower().endswith(s)), None)
+    other = next((s for s in SUFFIX_KIND if s != suffix and name.endswith(s) and len(name) > len(s)), None)
     if other is not None:
         return f"{path} names {SUFFIX_KIND[other]} ({other}), and this writes {SUFFIX_KIND[suffix]}: name it *{suffix}"
     return f"{path}: name {SUFFIX_KIND[suffix]} *{suffix}"
@@ -23,7 +24,7 @@ def rerun_save_path(target: str) -> str | None:
     """The file a Rerun target saves to (``save:PATH`` or a plain ``PATH.rrd``), or None for a viewer or URL."""
     if target.startswith("save:"):
         return target.removeprefix("save:")
-    return target if target.endswith(".rrd") and "://" not in target else None
+    return target if target.lower().endswith(RRD_SUFFIX) and "://" not in target else None
 
 
 def rerun_serves(target: str | None) -> bool:

@@ -191,11 +191,14 @@ def _check(args: argparse.Namespace) -> str | None:
         return f"--expect-segments: must be between 0 and {D.MAX_SEGMENTS}, got {args.expect_segments}"
     if not 0 <= args.expect_timeout <= D.MAX_START_TIMEOUT:  # NaN fails both
         return f"--expect-timeout: must be between 0 and {D.MAX_START_TIMEOUT:g} s, got {args.expect_timeout:g}"
-    if args.out and Path(args.out).is_dir():
+    if args.out and (Path(args.out).is_dir() or args.out.endswith(os.sep)):
         return f"--out: {args.out} is a directory"
     if args.out and (problem := misnamed(args.out, MCAP_SUFFIX)):
         return f"--out: {problem}"
-    if args.rerun and (saves := rerun_save_path(args.rerun)) is not None and (problem := misnamed(saves, RRD_SUFFIX)):
+    saves = rerun_save_path(args.rerun) if args.rerun else None
+    if saves is not None and not saves:
+        return "--rerun: save:PATH needs a path"
+    if saves and (problem := misnamed(saves, RRD_SUFFIX)):
         return f"--rerun: {problem}"
     return None
 

@@ -67,6 +67,8 @@ from concord.config import (
     ConfigError,
     RunConfig,
     check_distributed,
+    chord_limits,
+    consensus_chord,
     distributed_segments_problem,
     farthest_waypoint,
     is_auto,
@@ -569,8 +571,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
         writable_file("--record", args.record, MCAP_SUFFIX)
     if cfg.faults:
         _scenario_faults(args, cfg)  # a bad spec is bad input here too
-        print(f"concord: note: sim injects no faults ({len(cfg.faults)} in the scenario); "
-              "'concord up' and 'concord faults' do", file=sys.stderr)
     if args.out:
         from concord.launch.run_dir import holds_a_run
 
@@ -585,16 +585,20 @@ def cmd_sim(args: argparse.Namespace) -> int:
             nothing_in_the_way("--out", Path(args.out) / name, "an output", "name another --out")
     keep_chords = bool(args.out)  # only series.npz needs every tick's chords
     result = None
+    notes = [f"sim injects no faults ({len(cfg.faults)} in the scenario); 'concord up' and 'concord faults' do"
+             ] if cfg.faults else []
     named = {"shape": _named(args, "shape"), **{n: _named(args, n) for n in _given(args, ("shape_gain",))}}
-    for line in baseline_notes(cfg.controller, cfg.shape, named):  # once the input is checked: a refusal is one line
-        print(f"concord: note: {line}", file=sys.stderr)
+    for line in baseline_notes(cfg.controller, cfg.shape, named):
+        notes.append(line)
         cfg = replace(cfg, shape="free")  # as it runs (concord.sim.vectorised): the summary's shape says so
-    if note := reach_note(cfg, waypoints):
-        print(f"concord: note: {note}", file=sys.stderr)
+    notes += reach_notes(cfg, waypoints)
+    if args.record:  # the last refusal there can be: then the notes (a refused run is one line)
+        _keep_earlier("--record", Path(args.record))
+    for line in notes:
+        print(f"concord: note: {line}", file=sys.stderr)
     if args.record:
         from concord.sim.loopback import LoopbackRun
 
-        _keep_earlier("--record", Path(args.record))
         lockstep = RunConfig(**{**cfg.to_dict(), "mode": "lockstep"})  # sim steps realtime's dt in lockstep
         try:
             run = LoopbackRun(lockstep, waypoints, record=args.record)
@@ -721,22 +725,54 @@ def gain_bound_note(plant: str, bend_limit: float | None, what: str) -> str | No
     return None
 
 
-def reach_note(cfg: RunConfig, waypoints: Any) -> str | None:
-    """A note when a waypoint lies farther from the base than the robot reaches (``robot_reach``): the paper's
-    model has no length limits, so it gets there all the same, by stretching its chords past their arcs."""
-    far = farthest_waypoint(waypoints)
-    reach = robot_reach(cfg)
-    if far is None or far[1] <= reach:
-        return None
-    index, distance = far
-    what = "the target" if cfg.trajectory is None else f"waypoint {index + 1} of trajectory {cfg.trajectory}"
-    where = f"{what} lies {distance:.4g} cm from the base"
-    if cfg.length_limits:
-        return (f"{where}, beyond the {reach:.4g} cm the robot reaches with every chord at its length limit: "
-                "it gets there only past its limits")
-    return (f"{where}, beyond the {reach:.4g} cm of the robot's arcs laid straight: the paper's model, which has no "
-            "length limits, gets there by stretching its chords past their arcs; a robot description (--robot-file, "
-            "robots/) sets limits")
+def reach_notes(cfg: RunConfig, waypoints: Any) -> list[str]:
+    """Notes on where the robot cannot go: a waypoint farther from the base than it reaches (``robot_reach``),
+    and an end the consensus puts outside a segment's chords (``consensus_chord``, ``chord_limits``).
+
+    Without limits the plant gets anywhere all the same, the paper's model by stretching its chords past their
+    arcs, the PCC plant by stretching its arcs. The paper's model is not held at its limits and goes past them;
+    the PCC plant's arcs stop at theirs (``plant.pcc.step``).
+    """
+    pcc = cfg.plant == "pcc"
+    notes = []
+    far, reach = farthest_waypoint(waypoints), robot_reach(cfg)
+    if far is not None and far[1] > reach:
+        index, distance = far
+        what = "the target" if cfg.trajectory is None else f"waypoint {index + 1} of trajectory {cfg.trajectory}"
+        where = f"{what} lies {distance:.4g} cm from the base"
+        if cfg.length_limits and pcc:
+            notes.append(f"{where}, beyond the {reach:.4g} cm the robot reaches with every arc at its length limit: "
+                         "the PCC plant holds its arcs at those stops, short of it")  # the tip: at most the arcs' sum
+        elif cfg.length_limits:
+            notes.append(f"{where}, beyond the {reach:.4g} cm the robot reaches with every chord at its length "
+                         "limit: it gets there only past its limits")
+        else:
+            how = ("the PCC plant, which has no length limits, gets there by stretching its arcs" if pcc else
+                   "the paper's model, which has no length limits, gets there by stretching its chords past their "
+                   "arcs")
+            notes.append(f"{where}, beyond the {reach:.4g} cm of the robot's arcs laid straight: {how}; a robot "
+                         "description (--robot-file, robots/) sets limits")
+    limits = chord_limits(cfg)
+    if limits and len(waypoints) and math.hypot(*waypoints[-1]) <= reach:  # else: said above
+        chord = consensus_chord(waypoints[-1], cfg.segments)
+        outside = [i + 1 for i, (lo, hi) in enumerate(limits) if not lo <= chord <= hi]
+        if outside:
+            segs = _segment_list(outside, cfg.segments)
+            end = "the target" if cfg.trajectory is None else "the last waypoint"
+            head = f"at {end} the consensus puts every chord at |p_d| / N = {chord:.4g} cm (eq. 33)"
+            notes.append(f"{head}, which the arcs of {segs} cannot make within their stops: the PCC plant holds "
+                         "them there, and may not get there" if pcc else
+                         f"{head}, outside the length limits of {segs}: the paper's model goes past them")
+    return notes
+
+
+def _segment_list(indices: list[int], segments: int) -> str:
+    """``segment 3``, ``segments 1, 2 and 5``, ``every segment`` (all ``segments`` of them)."""
+    if len(indices) == segments > 1:
+        return "every segment"
+    if len(indices) == 1:
+        return f"segment {indices[0]}"
+    return f"segments {', '.join(map(str, indices[:-1]))} and {indices[-1]}"
 
 
 def baseline_notes(controller: str, shape: str, named: dict[str, str]) -> list[str]:
@@ -876,8 +912,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
-    if note := reach_note(cfg, waypoints):
-        print(f"concord: note: {note}", file=sys.stderr)
+    for line in reach_notes(cfg, waypoints):
+        print(f"concord: note: {line}", file=sys.stderr)
     _warn_of_switches(args)
     switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())
     processes = run_processes(cfg.segments, launcher.opts.recording, launcher.opts.topology == "router")

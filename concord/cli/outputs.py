@@ -40,7 +40,7 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
         check_display(f"{flag} spawn")
         return None
     if target != "spawn" and not target.startswith(("save:", *RERUN_URL_SCHEMES)) \
-            and not target.endswith(".rrd"):
+            and not target.lower().endswith(RRD_SUFFIX):
         raise ConfigError(f"{flag}: {target!r}: use spawn, serve[:WEB[:GRPC]], save:OUT.rrd or rerun+http://HOST:PORT/proxy")
     path = rerun_save_path(target)
     if path is not None:
@@ -117,7 +117,8 @@ def writable_file(flag: str, path: str | Path, suffix: str | None = None) -> Pat
     and that its name ends in ``suffix`` if one is given (``recorder.MCAP_SUFFIX``, ``RRD_SUFFIX``).
 
     A file or directory that was not there before is removed again: nothing is left of the check
-    (the writers make their own directories).
+    (the writers make their own directories). A link is written through: its target is checked, and a link
+    whose target is not there yet stays as it was.
     """
     from recorder import misnamed
 
@@ -128,21 +129,24 @@ def writable_file(flag: str, path: str | Path, suffix: str | None = None) -> Pat
     what = kind_of(path)
     if what is not None:  # a device or a FIFO there would be replaced by the file, or block its writer
         raise ConfigError(f"{flag}: {text} is {what}, not a file; name another")
+    real = Path(os.path.realpath(text))  # what the writer makes: a link's target (a dangling link's too)
     if suffix is not None and (problem := misnamed(text, suffix)):
         raise ConfigError(f"{flag}: {problem}")
-    existed = path.exists()
-    made = [d for d in path.parents if not d.exists()]  # deepest first
+    if suffix is not None and (problem := misnamed(str(real), suffix)):
+        raise ConfigError(f"{flag}: {text} is a link: {problem}")
+    existed = real.exists()
+    made = [d for d in real.parents if not d.exists()]  # deepest first
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "ab"):
+        real.parent.mkdir(parents=True, exist_ok=True)
+        with open(real, "ab"):
             pass
     except (FileExistsError, NotADirectoryError):
         raise ConfigError(f"{flag}: cannot write {text} (a directory on its way is a file)") from None
     except (OSError, ValueError) as exc:  # ValueError: an embedded NUL byte
         raise ConfigError(f"{flag}: cannot write {text} ({getattr(exc, 'strerror', None) or exc})") from None
     finally:
-        if not existed and path.is_file():
-            path.unlink()
+        if not existed and real.is_file():
+            real.unlink()
         for d in made:
             try:
                 d.rmdir()

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from consensus import path_eigenvalues
+from consensus import path_eigenvalues, path_laplacian
 from proc_helpers import Up, kill_all, last_json, pid_alive, read_pids, run_cli, run_dirs_of
 
 from bus_config import defaults as D
@@ -132,18 +132,34 @@ def global_chords(run: RunLog) -> np.ndarray:
     return np.einsum("knij,knj->kni", global_frames(run), run.p)
 
 
-def disagreement(chords: np.ndarray, segments: list[int]) -> np.ndarray:
-    """Per tick, how far the chords of ``segments`` (1-based) are from agreeing: the largest coordinate of any
-    one's difference from their mean, cm."""
-    group = chords[:, [i - 1 for i in segments]]
-    return np.abs(group - group.mean(axis=1, keepdims=True)).max(axis=(1, 2))
+def chain_matrix(n: int, gain: float = 0.0) -> np.ndarray:
+    """``A`` of a chain of ``n`` segments' closed loop, ``dY/dt = -A Y`` (tests/support/consensus.py): the chain's
+    Laplacian, plus the leader's term on its last segment, ``K e_n 1^T``, if it has the leader."""
+    return path_laplacian(n) + gain * np.outer(np.eye(n)[-1], np.ones(n))
 
 
-def decay_rate(spread: np.ndarray, k0: int, window_s: tuple[float, float], dt: float) -> float:
-    """The rate, 1/s, at which ``spread`` falls from ``window_s[0]`` to ``window_s[1]`` s after tick ``k0``."""
+def slowest_mode(chords: np.ndarray, gain: float = 0.0, carried: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """A chain's slowest mode that fades: its rate ``mu`` (the least positive eigenvalue of ``A``) and, per tick,
+    how much of the chords ``(T, n, 3)`` is in it: ``|w^T Y|``, ``w`` its left eigenvector, ``Y = X - p' / n``
+    with ``p'`` what of the target the chain carries (``carried``, per tick; a chain without the leader has none,
+    and ``w^T 1 = 0``).  Under the law alone ``w^T Y`` falls by ``1 - dt mu`` a step, whatever the other modes do."""
+    n = chords.shape[1]
+    rates, left = np.linalg.eig(chain_matrix(n, gain).T)
+    assert np.abs(rates.imag).max() == 0.0
+    k = min((j for j in range(n) if rates[j].real > 1e-9), key=lambda j: rates[j].real)
+    w = left[:, k].real
+    y = np.einsum("i,kic->kc", w, chords)
+    if carried is not None:
+        y = y - w.sum() * carried / n
+    return float(rates[k].real), np.linalg.norm(y, axis=1)
+
+
+def mode_rate(amplitude: np.ndarray, k0: int, window_s: tuple[float, float], dt: float) -> float:
+    """The rate, 1/s, at which a mode's ``amplitude`` falls from ``window_s[0]`` to ``window_s[1]`` s after tick
+    ``k0``."""
     k1, k2 = (k0 + round(t / dt) for t in window_s)
-    assert k2 < len(spread) and spread[k2] > 1e-12, (k2, len(spread), spread[-1])  # a decay, not round-off
-    return math.log(spread[k1] / spread[k2]) / ((k2 - k1) * dt)
+    assert k2 < len(amplitude) and amplitude[k2] > 1e-9 * amplitude[k1], (k2, len(amplitude))  # a decay, not round-off
+    return math.log(amplitude[k1] / amplitude[k2]) / ((k2 - k1) * dt)
 
 
 def euler_rate(mu: float, dt: float) -> float:
@@ -157,10 +173,11 @@ def lambda2(n: int) -> float:
     return float(path_eigenvalues(n)[1])
 
 
-# Measured rates agree with these to 0.1 % (a faster mode fading in the window); the chains a wrong repair would
-# make are 25 % and more apart: seven segments in a path (the dead one still counted) 0.198 against six's 0.268,
-# three 1.0 against the leader's K = 0.764.
-RATE_TOLERANCE = 0.01
+# The plant steps each frame by R exp(dt omega), which leaves a chord's step linear in the law only to first order
+# in dt: the modes couple at second order, and a mode's measured rate agrees with Euler's to about 1e-4 (tens of
+# times closer than the chains a wrong repair would make: seven segments in a path, the dead one still counted,
+# 0.198 against six's 0.268; three without the leader 1 against K = 0.764).
+RATE_TOLERANCE = 1e-3
 
 
 def ticks_off_the_law(run: RunLog) -> list[int]:
@@ -202,25 +219,27 @@ def test_bridge_repairs_the_chain(suite) -> None:
     assert split["converged"] and bridged["converged"]
     death = next(e for _t, e in _events(bridged) if e.kind == "death" and e.segment == 4)
     assert set(ticks_off_the_law(_run(bridged))) <= {death.tick}  # summing across the gap keeps the law
-    live = [1, 2, 3, 5, 6, 7]
-    # Bridged: one chain of the six live segments, whose disagreement fades at that chain's slowest consensus mode,
-    # eq. 33 for N = 6 (the leader's mode, K = 0.764, is faster), from the death to the run's last seconds.
+    # Bridged: one chain of the six live segments (3 and 5 across the gap), carrying the target less the dead chord:
+    # its slowest mode fades at a chain of six's rate, eq. 33 (the leader's K = 0.764 is faster).
     run = _run(bridged)
-    spread = disagreement(global_chords(run), live)
-    k0, dt = death.tick + 1, run.dt
-    assert decay_rate(spread, k0, (10.0, 40.0), dt) == pytest.approx(euler_rate(lambda2(6), dt), rel=RATE_TOLERANCE)
-    # Split: two chains, 1-3 and 5-7. The first, without the leader, agrees at a chain of three's slowest mode
-    # (eq. 33: 1/s); the second, with the leader's term, at K, the slowest of its modes (K and the chain's 1 and 3).
+    chords, k0, dt = global_chords(run), death.tick + 1, run.dt
+    mu, amplitude = slowest_mode(chords[:, [0, 1, 2, 4, 5, 6]], run.gain, run.waypoints[-1] - chords[:, 3])
+    assert mu == pytest.approx(lambda2(6), rel=1e-12)
+    assert mode_rate(amplitude, k0, (1.0, 30.0), dt) == pytest.approx(euler_rate(mu, dt), rel=RATE_TOLERANCE)
+    # Split: two chains, 1-3 and 5-7. The first, without the leader, at a chain of three's rate (eq. 33: 1/s); the
+    # second, with the leader's term, at K, the slowest of its modes (K and the chain's 1 and 3): its tip error.
     run = _run(split)
-    chords, death = global_chords(run), next(e for _t, e in _events(split) if e.kind == "death" and e.segment == 4)
-    k0, dt = death.tick + 1, run.dt
-    assert decay_rate(disagreement(chords, [1, 2, 3]), k0, (5.0, 15.0), dt) == pytest.approx(
-        euler_rate(lambda2(3), dt), rel=RATE_TOLERANCE)
-    assert decay_rate(disagreement(chords, [5, 6, 7]), k0, (10.0, 30.0), dt) == pytest.approx(
-        euler_rate(GAIN, dt), rel=RATE_TOLERANCE)
-    # ... where each ends is known from the death on: the consensus terms of 1-3 cancel in pairs, so their sum
-    # stays (to the frames' steps R exp(dt omega), second order in dt: a few 1e-5 of the gap), and 5-7 take the rest
-    # of the target, the dead chord 4 frozen (eq. 21): the two chains end apart by the gap this predicts
+    chords, dt = global_chords(run), run.dt
+    k0 = next(e for _t, e in _events(split) if e.kind == "death" and e.segment == 4).tick + 1
+    mu, amplitude = slowest_mode(chords[:, :3])
+    assert mu == pytest.approx(lambda2(3), rel=1e-12)
+    assert mode_rate(amplitude, k0, (1.0, 10.0), dt) == pytest.approx(euler_rate(mu, dt), rel=RATE_TOLERANCE)
+    mu, amplitude = slowest_mode(chords[:, 4:], run.gain, run.waypoints[-1] - chords[:, 3] - chords[:, :3].sum(axis=1))
+    assert mu == pytest.approx(run.gain, rel=1e-12)
+    assert mode_rate(amplitude, k0, (1.0, 10.0), dt) == pytest.approx(euler_rate(mu, dt), rel=RATE_TOLERANCE)
+    # ... and where each ends is known from the death on: the consensus terms of 1-3 cancel in pairs, so their sum
+    # stays (to the frames' second-order steps: a few 1e-5 of the gap), and 5-7 take the rest of the target, the
+    # dead chord 4 frozen (eq. 21): the two chains end apart by the gap this predicts
     first = chords[k0, :3].mean(axis=0)
     second = (run.waypoints[-1] - chords[k0, 3] - 3 * first) / 3
     gap = float(np.abs(first - second).max())
@@ -311,11 +330,13 @@ def test_kill_and_restart_rejoins_to_consensus(suite) -> None:
     run = _run(row)
     death = next(e.tick for _t, e in _events(row) if (e.kind, e.segment) == ("death", 3))
     assert set(ticks_off_the_law(run)) <= {death}  # the kill's round; the new agent takes part from the next one
-    # from the rejoin on, the five agree at a chain of five's slowest consensus mode (eq. 33; K is faster)
+    # from the rejoin on, the five are one chain again, whose slowest mode fades at a chain of five's rate (eq. 33;
+    # K is faster)
     joined = max(e.tick for _t, e in _events(row) if (e.kind, e.segment) == ("join", 3))
-    spread = disagreement(global_chords(run), [1, 2, 3, 4, 5])
-    assert decay_rate(spread, joined + 1, (5.0, 30.0), run.dt) == pytest.approx(euler_rate(lambda2(5), run.dt),
-                                                                                rel=RATE_TOLERANCE)
+    mu, amplitude = slowest_mode(global_chords(run), run.gain, np.broadcast_to(run.waypoints[-1], (len(run.p), 3)))
+    assert mu == pytest.approx(lambda2(5), rel=1e-12)
+    assert mode_rate(amplitude, joined + 1, (1.0, 20.0), run.dt) == pytest.approx(euler_rate(mu, run.dt),
+                                                                                  rel=RATE_TOLERANCE)
 
 
 def test_kill_the_end_segment_fails_over(suite) -> None:

@@ -251,16 +251,33 @@ def test_up_refuses_bad_input_before_anything_starts(here: Path, capsys: pytest.
     assert wrote_nothing(here, files)
 
 
-def test_up_refuses_a_rerun_file_that_is_the_recording_under_another_name(here: Path,
-                                                                          capsys: pytest.CaptureFixture[str]) -> None:
-    """Names that end rightly can still be one file (a link): the stream would write over the recording."""
-    (here / "rec.mcap").write_bytes(b"an earlier recording")
-    (here / "view.rrd").symlink_to("rec.mcap")
-    one_error_line(run_main(["up", "--record", "rec.mcap", "--rerun", "save:view.rrd", "--duration", "0.05"], capsys),
-                   ["--rerun", "view.rrd", "the MCAP the recorder writes"])
-    assert (here / "rec.mcap").read_bytes() == b"an earlier recording"
-    assert (here / "view.rrd").is_symlink() and not (here / "runs").exists()
-    assert sorted(p.name for p in here.iterdir()) == ["rec.mcap", "view.rrd"]
+@pytest.mark.parametrize(("argv", "target"), [(["--record", "rec.mcap"], "rec.mcap"),
+                                              (["--run-dir", "r"], "r/run.mcap")],
+                         ids=["the-given-recording", "the-default-recording-not-there-yet"])
+def test_up_refuses_a_rerun_file_that_links_to_the_recording(here: Path, capsys: pytest.CaptureFixture[str],
+                                                             argv: list[str], target: str) -> None:
+    """A name that ends rightly can be a link to a file of the other kind (here the recording, there or not yet):
+    what the link's target is named decides, and the link stays as it was, its target unmade."""
+    if target == "rec.mcap":
+        (here / "rec.mcap").write_bytes(b"an earlier recording")
+    (here / "view.rrd").symlink_to(target)
+    one_error_line(run_main(["up", *argv, "--rerun", "save:view.rrd", "--duration", "0.05"], capsys),
+                   ["--rerun", "view.rrd is a link", "run.mcap" if target != "rec.mcap" else "rec.mcap",
+                    "an MCAP recording", "*.rrd"])
+    assert os.readlink(here / "view.rrd") == target and not (here / "runs").exists()
+    assert sorted(p.name for p in here.iterdir()) == sorted({"view.rrd", Path(target).parts[0]} - {"r"})
+    if target == "rec.mcap":
+        assert (here / "rec.mcap").read_bytes() == b"an earlier recording"
+
+
+def test_writing_through_a_dangling_link_is_checked_and_leaves_the_link(here: Path) -> None:
+    """The check writes where the writer would (the link's target, its directory made) and takes all of it back."""
+    from concord.cli.outputs import writable_file
+
+    (here / "x.mcap").symlink_to("sub/dir/target.mcap")
+    assert writable_file("--record", "x.mcap", ".mcap") == Path("x.mcap")
+    assert os.readlink(here / "x.mcap") == "sub/dir/target.mcap" and not (here / "sub").exists()
+    assert [p.name for p in here.iterdir()] == ["x.mcap"]
 
 
 @pytest.mark.parametrize("command", [["up"], ["faults", "suite.toml"], ["bench", "loop", "--quick"],
@@ -911,6 +928,8 @@ def test_a_process_with_a_bad_setting_in_its_environment_exits_2_in_one_line(
     (["--out", "x.rrd"], ["--out", "x.rrd", "*.mcap"]),
     (["--out", "x.mcap", "--rerun", "save:x.mcap"], ["--rerun", "x.mcap", "*.rrd"]),
     (["--rerun", "save:x.txt"], ["--rerun", "x.txt", "*.rrd"]),
+    (["--rerun", "save:"], ["--rerun", "save:PATH needs a path"]),
+    (["--out", "x.mcap/"], ["--out", "x.mcap/", "is a directory"]),
 ])
 def test_the_recorder_refuses_a_bad_wait_for_its_peers_or_a_misnamed_file(here: Path, capsys: pytest.CaptureFixture,
                                                                          argv: list[str], words: list[str]) -> None:
@@ -1089,7 +1108,8 @@ def test_settings_a_robot_description_or_the_waypoints_make_nothing_of_are_noted
     no description, none."""
     root = Path(__file__).resolve().parents[3]
     taper = ["--robot-file", str(root / "robots/tapered15.toml")]
-    ran = run_main(["sim", *taper, "--segment-length", "2", "--spacing", "0.5", "--duration", "0.02"], capsys)
+    ran = run_main(["sim", *taper, "--segment-length", "2", "--spacing", "0.5", "--duration", "0.02",
+                    "--target", "8", "8"], capsys)  # every chord at 0.75 cm at its end: inside every limit
     notes = [ln for ln in ran.err.splitlines() if ln.startswith("concord: note:")]
     assert notes == ["concord: note: --segment-length: the robot description sets each arc's start length "
                      "(0.6 to 1.4 cm)",

@@ -7,13 +7,14 @@ robot puts it exactly there.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from concord.cli import main as cli
-from concord.config import RunConfig, farthest_waypoint, make_config, robot_reach
+from concord.config import RunConfig, chord_limits, farthest_waypoint, make_config, robot_reach
 from plant.kinematics import initial_state, tip_position
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -39,9 +40,9 @@ def test_no_bent_robot_reaches_farther_than_its_reach() -> None:
 
 def test_with_length_limits_the_reach_is_every_chord_at_its_upper_limit() -> None:
     cfg = make_config(None, {"robot": str(ROOT / "robots" / "soft5.toml")})
-    assert cfg.length_limits is not None
-    assert robot_reach(cfg) == pytest.approx(sum(hi for _, hi in cfg.length_limits))
     assert robot_reach(cfg) == pytest.approx(5 * 1.5)  # the file's five chords of at most 1.5 cm
+    taper = make_config(None, {"robot": str(ROOT / "robots" / "tapered15.toml")})
+    assert robot_reach(taper) == pytest.approx(1.5 * 15.0)  # each stretches to 1.5 times its length, 15 cm in all
 
 
 def test_the_farthest_waypoint_is_found_by_its_distance_to_the_base() -> None:
@@ -52,27 +53,40 @@ def test_the_farthest_waypoint_is_found_by_its_distance_to_the_base() -> None:
 
 def test_no_note_for_a_target_within_reach_or_exactly_at_it() -> None:
     cfg = RunConfig(segments=5, segment_length=1.0)
-    assert cli.reach_note(cfg, np.array([[-1.5, 3.5, 0.0]])) is None
-    assert cli.reach_note(cfg, np.array([[3.0, 4.0, 0.0]])) is None  # 5 cm: the straight robot's tip
+    assert _note(cfg, np.array([[-1.5, 3.5, 0.0]])) is None
+    assert _note(cfg, np.array([[3.0, 4.0, 0.0]])) is None  # 5 cm: the straight robot's tip
 
 
 def test_a_target_beyond_reach_is_noted_with_its_distance_and_the_reach() -> None:
     cfg = RunConfig(segments=5, segment_length=1.0)
-    note = cli.reach_note(cfg, np.array([[100.0, 100.0, 0.0]]))
+    note = _note(cfg, np.array([[100.0, 100.0, 0.0]]))
     assert note is not None and note.startswith("the target lies 141.4 cm") and "beyond the 5 cm" in note
     assert "--robot-file" in note  # without limits, the way to set them
 
 
+def test_on_the_pcc_plant_the_note_says_its_arcs_stretch() -> None:
+    cfg = RunConfig(segments=5, segment_length=1.0, plant="pcc")
+    note = _note(cfg, np.array([[10.0, 0.0, 0.0]]))
+    assert note is not None and "the PCC plant" in note and "stretching its arcs;" in note and "chords" not in note
+
+
 def test_a_waypoint_beyond_reach_is_named_by_its_place_in_the_trajectory() -> None:
     cfg = RunConfig(segments=2, segment_length=1.0, target=None, trajectory="path.csv")
-    note = cli.reach_note(cfg, np.array([[1.0, 0.0, 0.0], [0.0, 2.5, 0.0], [0.5, 0.5, 0.0]]))
+    note = _note(cfg, np.array([[1.0, 0.0, 0.0], [0.0, 2.5, 0.0], [0.5, 0.5, 0.0]]))
     assert note is not None and note.startswith("waypoint 2 of trajectory path.csv lies 2.5 cm")
 
 
 def test_with_limits_the_note_says_the_run_goes_past_them() -> None:
     cfg = make_config(None, {"robot": str(ROOT / "robots" / "soft5.toml"), "target": [8.0, 0.0]})
-    note = cli.reach_note(cfg, cfg.waypoints())
+    note = _note(cfg, cfg.waypoints())
     assert note is not None and "beyond the 7.5 cm" in note and "past its limits" in note
+
+
+def _note(cfg: RunConfig, waypoints: np.ndarray) -> str | None:
+    """The one note of ``reach_notes``, or None."""
+    notes = cli.reach_notes(cfg, waypoints)
+    assert len(notes) <= 1, notes
+    return notes[0] if notes else None
 
 
 def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
@@ -88,7 +102,7 @@ def test_sim_notes_a_target_beyond_reach_once(tmp_path: Path, monkeypatch: pytes
                                               capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.chdir(tmp_path)
     code, err = _run(["sim", "--target", "100", "100", "--duration", "0.5"], capsys)
-    assert code in (0, 1)  # half a second does not converge from 137 cm away: exit 1, and the note all the same
+    assert code == 1  # half a second does not converge from 137 cm away: exit 1, and the note all the same
     assert [ln for ln in err.splitlines() if "beyond the" in ln] == [
         "concord: note: the target lies 141.4 cm from the base, beyond the 5 cm of the robot's arcs laid straight: "
         "the paper's model, which has no length limits, gets there by stretching its chords past their arcs; a robot "
@@ -97,13 +111,66 @@ def test_sim_notes_a_target_beyond_reach_once(tmp_path: Path, monkeypatch: pytes
     assert "beyond the" not in err
 
 
-def test_a_refusal_after_the_reach_check_is_still_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+def test_a_refused_run_with_a_target_beyond_reach_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                           capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.chdir(tmp_path)
     code, err = _run(["sim", "--target", "100", "100", "--record", "run.txt"], capsys)
     assert code == 2 and err.strip().splitlines() == ["concord: error: --record: run.txt: name an MCAP recording "
                                                       "*.mcap"]
     assert not any(tmp_path.iterdir())
+
+
+def test_sim_says_its_notes_only_once_nothing_can_refuse_the_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """The last refusal sim can make is keeping an earlier recording aside: its notes come after it."""
+    from concord.config import ConfigError
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "old.mcap").write_bytes(b"an earlier recording")
+
+    def refuse(flag: str, path: Path) -> None:
+        raise ConfigError(f"{flag}: cannot move the earlier {path} aside")
+
+    monkeypatch.setattr(cli, "_keep_earlier", refuse)
+    code, err = _run(["sim", "--target", "100", "100", "--record", "old.mcap"], capsys)
+    assert code == 2 and err.strip().splitlines() == ["concord: error: --record: cannot move the earlier old.mcap "
+                                                      "aside"]
+    code, err = _run(["sim", str(ROOT / "scenarios" / "faults" / "01_kill_middle.toml"), "--out", "old.mcap"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "injects no faults" not in err
+
+
+def test_chord_limits_are_the_limits_on_the_papers_model_and_the_arcs_chords_on_the_pcc_plant() -> None:
+    """A PCC arc ``L`` bent by ``a`` has the chord ``L sin(a/2) / (a/2)``: at most ``L_max`` (straight), at least
+    ``L_min`` bent to ``bend_limit``."""
+    soft = {"robot": str(ROOT / "robots" / "soft5.toml")}  # chords or arcs of 0.5 to 1.5 cm, bends up to 3 rad
+    assert chord_limits(make_config(None, soft)) == [(0.5, 1.5)] * 5
+    pcc = chord_limits(make_config(None, {**soft, "plant": "pcc"}))
+    assert pcc is not None and len(pcc) == 5
+    for lo, hi in pcc:
+        assert hi == 1.5 and lo == pytest.approx(0.5 * math.sin(1.5) / 1.5, rel=1e-15)
+    assert chord_limits(RunConfig()) is None
+
+
+@pytest.mark.parametrize(("target", "plant", "words"), [
+    ([14.0, 0.0], "kinematic", ["0.9333 cm", "outside the length limits of segment 15:", "goes past them"]),
+    ([14.0, 0.0], "pcc", ["0.9333 cm", "the arcs of segment 15 cannot make", "holds them there"]),
+    ([2.0, 0.0], "kinematic", ["0.1333 cm", "of every segment"]),  # under every L_min, 0.3 to 0.7 cm
+])
+def test_an_end_the_consensus_puts_outside_the_limits_is_noted(target: list[float], plant: str,
+                                                               words: list[str]) -> None:
+    """Eq. 33's end, every chord at ``p_d / N``, against each segment's limits (robots/tapered15.toml: 15 cm,
+    the tip's segment stretching to 0.9 cm at most): one note naming the segments it breaks."""
+    cfg = make_config(None, {"robot": str(ROOT / "robots" / "tapered15.toml"), "target": target, "plant": plant})
+    notes = cli.reach_notes(cfg, cfg.waypoints())
+    assert len(notes) == 1 and all(w in notes[0] for w in words), notes
+    inside = make_config(None, {"robot": str(ROOT / "robots" / "tapered15.toml"), "target": [8.0, 8.0]})
+    assert cli.reach_notes(inside, inside.waypoints()) == []  # 0.754 cm: inside every segment's limits
+
+
+def test_on_the_pcc_plant_with_stops_a_target_beyond_reach_is_short_of_it() -> None:
+    cfg = make_config(None, {"robot": str(ROOT / "robots" / "soft5.toml"), "target": [8.0, 0.0], "plant": "pcc"})
+    (note,) = cli.reach_notes(cfg, cfg.waypoints())
+    assert "beyond the 7.5 cm" in note and "holds its arcs at those stops, short of it" in note
 
 
 def test_up_notes_a_target_beyond_reach_before_it_starts_anything(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
