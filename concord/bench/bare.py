@@ -612,6 +612,9 @@ def main(argv: list[str] | None = None) -> int:
     except BusUnavailableError as exc:  # e.g. the plant's port taken: the caller may try another
         print(f"bench_bare: error: {exc}", file=sys.stderr)
         return EXIT_NO_BUS
+    except RuntimeError as exc:  # a tick whose commands never came (a mesh that did not form): the trial failed
+        print(f"bench_bare: error: {args.role}: {exc}", file=sys.stderr)
+        return D.EXIT_RUN_FAILED
     return 0
 
 

@@ -124,6 +124,11 @@ def switch_warnings(variant: Variant) -> list[str]:
     return [LOWLATENCY_WARNING] if variant.lowlatency else []
 
 
+#: what ``concord bench ab --quick`` compares when given no ``--variants``: the default against zenoh's own
+#: runtimes, the comparison the loop's goals are set against (docs/bench_loop.md)
+QUICK_VARIANTS = ("default", "zenoh")
+
+
 def distinct(variants: list[Variant]) -> list[Variant]:
     """``variants`` without any that moves messages as one before it does (``tcp`` is ``default`` while tcp is
     concord's link): what ``concord bench ab`` runs when given no ``--variants``."""

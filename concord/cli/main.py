@@ -214,7 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"realtime: simulated s per wall s {_param_default('time_scale')}")
     up.add_argument("--run-dir", type=path_arg,
                     help="where logs, PIDs and results go (default runs/<name>-<time>-<pid>)")
-    up.add_argument("--robot", default=ROBOT, help=f"robot name: keys are concord/<robot>/... {default_text(ROBOT)}")
+    up.add_argument("--robot", default=ROBOT,
+                    help=f"the bus's robot name: keys are concord/<robot>/... {default_text(ROBOT)}; not a robot "
+                         "description (its lengths and limits): that is --robot-file, or the scenario's robot key")
     up.add_argument("--cmd-timeout", type=_float, default=None,
                     help=f"lockstep: hold an agent still after this many wall s of silence (default {CMD_TIMEOUT:g})")
     up.add_argument("--start-timeout", type=_float, default=None,
@@ -313,7 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="loop, ab, realtime, wake: interleaved repeats (default 3, realtime and wake 1; --quick:"
                             " 1)")
     bench.add_argument("--variants", nargs="+", metavar="NAME",
-                       help="ab: the ways to compare, the first is the baseline (default: all of them)")
+                       help="ab: the ways to compare, the first is the baseline (default: all of them; --quick: "
+                            "default and zenoh)")
     bench.add_argument("--concord", action="store_true", help="ab: also run concord's own loop with each variant")
     bench.add_argument("--rate", type=float,
                        help=f"realtime: plant rate; wake: periods per s; Hz (default {BENCH_RATE:g})")
@@ -766,6 +769,20 @@ def reach_notes(cfg: RunConfig, waypoints: Any) -> list[str]:
     return notes
 
 
+def robot_name_notes(name: str, cfg: RunConfig, robots: Path = Path("robots")) -> list[str]:
+    """A note when ``up --robot NAME`` looks meant as a robot description: a scenario's key of the same name is
+    one (``robot = "robots/NAME.toml"``), and the flag only names the bus's keys."""
+    if name == ROBOT:
+        return []
+    keys = f"--robot {name} names the bus's keys (concord/{name}/...), not the robot the run drives"
+    if (robots / f"{name}.toml").is_file():
+        return [f"{keys}; {robots / name}.toml is a robot description: --robot-file {robots / name}.toml drives it"]
+    if cfg.robot is not None:
+        what = cfg.robot if isinstance(cfg.robot, str) else "the scenario's [robot] table"
+        return [f"{keys}, which is {what}"]
+    return []
+
+
 def _segment_list(indices: list[int], segments: int) -> str:
     """``segment 3``, ``segments 1, 2 and 5``, ``every segment`` (all ``segments`` of them)."""
     if len(indices) == segments > 1:
@@ -836,7 +853,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     try:
         robot = validate_robot(args.robot)
     except ValueError as exc:
-        raise ConfigError(f"--robot: {exc}") from None
+        raise ConfigError(f"--robot: {exc} (--robot names the bus's keys, concord/<robot>/...; a robot "
+                          "description is --robot-file FILE)") from None
     check_distributed(cfg)
     args.rt_priority = check_rt_priority(args.rt_priority)
     args.cmd_timeout = CMD_TIMEOUT if args.cmd_timeout is None else args.cmd_timeout
@@ -912,7 +930,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
-    for line in reach_notes(cfg, waypoints):
+    for line in reach_notes(cfg, waypoints) + robot_name_notes(args.robot, cfg):
         print(f"concord: note: {line}", file=sys.stderr)
     _warn_of_switches(args)
     switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())
@@ -1399,7 +1417,7 @@ def _bench_rate_duration(args: argparse.Namespace) -> tuple[float, float]:
 
 def _bench_distributed(args: argparse.Namespace) -> int:
     """``concord bench loop|ab|realtime`` (their flags checked first: a bad one costs no run)."""
-    from concord.bench.variants import VARIANTS, distinct, variant
+    from concord.bench.variants import QUICK_VARIANTS, VARIANTS, distinct, variant
 
     quick, what = args.quick, args.what
     default_sizes = {"loop": [5, 15, 50], "ab": [5, 15], "realtime": [5]}[what]
@@ -1414,11 +1432,13 @@ def _bench_distributed(args: argparse.Namespace) -> int:
             raise ConfigError(f"--segments: {problem}")
     rate, duration = _bench_rate_duration(args)
     try:
-        variants = [variant(name) for name in args.variants] if args.variants else distinct(list(VARIANTS.values()))
+        variants = ([variant(name) for name in args.variants] if args.variants else
+                    [variant(name) for name in QUICK_VARIANTS] if quick else distinct(list(VARIANTS.values())))
     except ValueError as exc:
         raise ConfigError(f"--variants: {exc}") from None
     priorities = _bench_priorities(args)
     _warn_of_switches(args)  # bench loop and realtime run concord beside the bare loop (ab sets its own switches)
+    failed = 0  # ab's trials that failed
     if what == "loop":
         from concord.bench.loop import bench_loop, format_bench_loop
 
@@ -1431,6 +1451,7 @@ def _bench_distributed(args: argparse.Namespace) -> int:
 
         result = bench_ab(sizes, variants, repeats, ticks, concord=args.concord, progress=_bench_progress)
         text = format_bench_ab(result)
+        failed = sum("error" in trial for trial in result["trials"])
     else:
         from concord.bench.realtime import bench_realtime, format_bench_realtime
 
@@ -1441,6 +1462,10 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     print(text, flush=True)
     if args.json:
         print(strict_json(result))
+    if failed:  # the table has the rest; the exit says it is not whole
+        print(f"concord bench ab: {failed} of {len(result['trials'])} trials failed (the table's failed column)",
+              file=sys.stderr)
+        return EXIT_RUN_FAILED
     return EXIT_OK
 
 

@@ -612,3 +612,46 @@ def test_the_record_table_says_which_trials_kept_up_and_by_what_rule() -> None:
     assert lines[2].split()[-2] == "no" and lines[2].split()[5] == "0"
     assert lines[-1].startswith(f"sustained (no loss, kept up: lag <= {KEPT_UP_LAG_S:g} s and drain <= "
                                 f"{KEPT_UP_DRAIN_S:g} s): 0 messages/s")
+
+
+def test_a_bare_process_whose_trial_fails_says_so_in_one_line(monkeypatch: pytest.MonkeyPatch,
+                                                              capsys: pytest.CaptureFixture) -> None:
+    """A tick whose commands never come (a mesh that did not form) ends the bare plant with one line and exit 3,
+    not a traceback: bench ab's table names the trial failed."""
+    monkeypatch.delenv("CONCORD_PLANT_WAIT", raising=False)
+
+    def no_commands(endpoint: str, segments: int, ticks: int) -> dict:
+        raise RuntimeError(f"bare plant: tick 0 got 2 of {segments} commands")
+
+    monkeypatch.setattr(bench_bare, "run_plant", no_commands)
+    assert bare_main(["--endpoint", "tcp/127.0.0.1:1", "--role", "plant", "--segments", "5"]) == D.EXIT_RUN_FAILED
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "bench_bare: error: plant: bare plant: tick 0 got 2 of 5 commands"]
+
+
+@pytest.mark.parametrize(("argv", "names"), [(["--quick"], ["default", "zenoh"]),
+                                             (["--quick", "--variants", "default", "unix"], ["default", "unix"]),
+                                             ([], [v.name for v in distinct(list(VARIANTS.values()))])])
+def test_bench_ab_compares_the_variants_asked_and_exits_3_when_a_trial_failed(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, argv: list[str], names: list[str]) -> None:
+    """``--quick`` compares the default with zenoh's own runtimes unless told which; a failed trial is in the
+    table, and the exit (3) says the benchmark is not whole."""
+    import concord.bench.ab as ab
+    from concord.cli.main import main
+
+    asked: list[list[str]] = []
+
+    def fake(sizes: list[int], variants: list[Variant], repeats: int, ticks: int, **_kw: object) -> dict:
+        asked.append([v.name for v in variants])
+        trials = [{"bench": "bare", "repeat": 0, "segments": 5, "variant": v.name, "ticks_per_s": 100.0}
+                  for v in variants]
+        trials[-1] = {**trials[-1], "error": "RuntimeError: the bare loop's plant failed (exit 3)"}
+        trials[-1].pop("ticks_per_s")
+        return {"benchmark": "ab", "trials": trials}
+
+    monkeypatch.setattr(ab, "bench_ab", fake)
+    monkeypatch.setattr(ab, "format_bench_ab", lambda result: "the table")
+    assert main(["bench", "ab", *argv]) == D.EXIT_RUN_FAILED
+    assert asked == [names]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"concord bench ab: 1 of {len(names)} trials failed (the table's failed column)"

@@ -15,6 +15,7 @@ import re
 import signal
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -204,6 +205,8 @@ UP_BAD_CASES = [
      ["--rerun", "r/run.mcap"]),
     ("record-named-as-rerun", {}, ["--record", "run.rrd"], ["--record", "run.rrd", "a Rerun recording", "*.mcap"]),
     ("record-named-as-neither", {}, ["--record", "run.txt"], ["--record", "run.txt", "*.mcap"]),
+    ("robot-a-description-file", {}, ["--robot", "robots/soft5.toml"], ["--robot", "robots/soft5.toml",
+                                                                         "a robot description is --robot-file"]),
     ("rerun-save-named-as-neither", {}, ["--rerun", "save:view.txt"], ["--rerun", "view.txt", "*.rrd"]),
     ("rerun-save-trailing-slash", {}, ["--rerun", "save:newdir/"], ["--rerun", "directory"]),
     ("rerun-url-without-proxy", {}, ["--rerun", "rerun+http://127.0.0.1:9876"], ["--rerun", "ends in /proxy"]),
@@ -268,6 +271,22 @@ def test_up_refuses_a_rerun_file_that_links_to_the_recording(here: Path, capsys:
     assert sorted(p.name for p in here.iterdir()) == sorted({"view.rrd", Path(target).parts[0]} - {"r"})
     if target == "rec.mcap":
         assert (here / "rec.mcap").read_bytes() == b"an earlier recording"
+
+
+def test_up_notes_a_robot_name_that_looks_meant_as_a_robot_description(here: Path) -> None:
+    """``--robot`` names the bus's keys; the scenario's ``robot`` key is a robot description (the same word): a
+    name with a description of that name in robots/, or beside a run's own description, gets a note; the default
+    and any other name none."""
+    from concord.config import make_config
+
+    make_files(here, {"robots/soft5.toml": "segments = 5\n"})
+    plain = make_config(None, {})
+    (note,) = cli.robot_name_notes("soft5", plain)
+    assert "--robot soft5 names the bus's keys (concord/soft5/...)" in note and "--robot-file robots/soft5.toml" in note
+    described = replace(plain, robot="robots/tapered15.toml")
+    (note,) = cli.robot_name_notes("arm2", described)
+    assert note.endswith("not the robot the run drives, which is robots/tapered15.toml")
+    assert cli.robot_name_notes("arm2", plain) == [] and cli.robot_name_notes(D.ROBOT, described) == []
 
 
 def test_writing_through_a_dangling_link_is_checked_and_leaves_the_link(here: Path) -> None:
