@@ -17,6 +17,7 @@ from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian
 from bus_config.node.files import read_text_limited
 from bus_config.node.text import brief, unknown_key
 from plant.pcc import base_problem, integrator_problem
+from plant.robot import KEYS as ROBOT_KEYS
 from plant.robot import Robot
 from plant.robot import from_mapping as robot_from_mapping
 from plant.robot_file import load as load_robot
@@ -349,6 +350,15 @@ def _check_pcc(cfg: RunConfig) -> None:
 _TYPES = {f.name: f.type for f in fields(RunConfig)}
 
 
+#: the keys only a robot description has (``plant.robot.KEYS`` less those a scenario has too)
+ROBOT_ONLY_KEYS = frozenset(ROBOT_KEYS) - {"name", "description", "segments"}
+
+
+def _a_robot_description(data: dict) -> bool:
+    """Whether a file read as a scenario is a robot description's: every key one of its, some only its."""
+    return set(data) <= set(ROBOT_KEYS) and bool(set(data) & ROBOT_ONLY_KEYS)
+
+
 def load_scenario(path: str | Path) -> tuple[dict, Path]:
     """Read a scenario TOML file into a dict of RunConfig keys; unknown keys are errors."""
     path = Path(path)
@@ -379,6 +389,10 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
             else:
                 raise ConfigError(f"scenario {path}: faults: expected strings")
         data["faults"] = specs
+    if _a_robot_description(data):
+        raise ConfigError(f"scenario {path}: a robot description, not a scenario (its keys "
+                          f"{', '.join(sorted(set(data) & ROBOT_ONLY_KEYS))}): give it as --robot-file {path}, or as "
+                          f"robot = \"{path}\" in a scenario")
     for key, value in data.items():
         if key not in _TYPES and key in D.RUN_PARAMS:  # a process's setting, not the run's
             flag = D.RUN_PARAMS[key].flag

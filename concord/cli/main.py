@@ -575,10 +575,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if cfg.faults:
         _scenario_faults(args, cfg)  # a bad spec is bad input here too
     if args.out:
-        from concord.launch.run_dir import holds_a_run
+        from concord.launch.run_dir import holds_a_run, its_run_files
 
         if holds_a_run(Path(args.out)):  # its report would be of this sim's series, not of the run's recording
-            raise ConfigError(f"--out: {args.out} holds a 'concord up' run (its pids.json or plant_result.json); "
+            raise ConfigError(f"--out: {args.out} holds a 'concord up' run ({its_run_files(Path(args.out))}); "
                               "give a directory of its own")
         if cfg.segments * (cfg.ticks + 1) > MAX_SERIES_SEGMENT_TICKS:
             raise ConfigError(f"--out: {cfg.segments} segments x {cfg.ticks + 1} ticks of chords is more than "
@@ -839,7 +839,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         default_topology,
         exit_text,
     )
-    from concord.launch.run_dir import claim_run_dir, default_run_dir, holds_a_run, run_name
+    from concord.launch.run_dir import claim_run_dir, default_run_dir, holds_a_run, its_run_files, run_name
 
     if args.segments is not None and (problem := distributed_segments_problem(args.segments)):  # up's, not sim's
         raise ConfigError(f"--segments: {problem}")
@@ -870,13 +870,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     faults = _scenario_faults(args, cfg) + parse_faults(args.fault, cfg.segments, cfg.duration)
     record = writable_file("--record", args.record, MCAP_SUFFIX) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
-    if not args.run_dir and args.scenario and "name" not in args.scenario_values and cfg.name == RunConfig.name:
-        print(f"concord: note: the scenario's file name {Path(args.scenario).stem[:40]!r} is no run name (up to 64 "
-              f"letters, digits, '.', '_' and '-'), so the run is named {run_name(cfg)}; a name key in the file "
-              "names it", file=sys.stderr)
+    notes = [f"the scenario's file name {Path(args.scenario).stem[:40]!r} is no run name (up to 64 letters, digits, "
+             f"'.', '_' and '-'), so the run is named {run_name(cfg)}; a name key in the file names it"
+             ] if not args.run_dir and args.scenario and "name" not in args.scenario_values and \
+        cfg.name == RunConfig.name else []  # said with the other notes, once nothing can refuse the run
     if holds_a_run(run_dir):
-        raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going (its pids.json or "
-                          "plant_result.json); give a new directory, or remove that one first")
+        raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going ({its_run_files(run_dir)}); "
+                          "give a new directory, or remove that one first")
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
         # the recording's default place (--record checked its own)
@@ -900,8 +900,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(f"--link unix: the open peer topology only, not with {why}")
     if args.topology is None and topology == "router" and not secure_run:
         peers = run_processes(cfg.segments, recording=record is not None or args.rerun is not None, router=False)
-        print(f"concord: note: {cfg.segments} segments: the router topology (a mesh of {peers} zenoh "
-              "peers, each linked to every other, stalls here); --topology peer to insist", file=sys.stderr)
+        notes.append(f"{cfg.segments} segments: the router topology (a mesh of {peers} zenoh peers, each linked to "
+                     "every other, stalls here); --topology peer to insist")
     link = args.link or (LINK if topology == "peer" and not secure_run else "tcp")
     made_run_dir = not run_dir.exists()
     writable_dir("--run-dir", run_dir)
@@ -930,7 +930,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
-    for line in reach_notes(cfg, waypoints) + robot_name_notes(args.robot, cfg):
+    for line in notes + reach_notes(cfg, waypoints) + robot_name_notes(args.robot, cfg):
         print(f"concord: note: {line}", file=sys.stderr)
     _warn_of_switches(args)
     switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())

@@ -16,10 +16,21 @@ PIDS_FILE = "pids.json"  # every child's PID, written at the start of a run and 
 RUN_FILES = (PIDS_FILE, "plant_result.json", "waypoints.json", "bus.json", "robot.json")
 
 
+def run_files_in(run_dir: Path) -> list[str]:
+    """The files of a run's (:data:`RUN_FILES`) that ``run_dir`` holds."""
+    return [name for name in RUN_FILES if (run_dir / name).exists()]
+
+
 def holds_a_run(run_dir: Path) -> bool:
     """Whether ``run_dir`` already holds a run (its PID file, or another file of a run's, such as a compose run's
     result): a new one would write over its files."""
-    return any((run_dir / name).exists() for name in RUN_FILES)
+    return bool(run_files_in(run_dir))
+
+
+def its_run_files(run_dir: Path) -> str:
+    """``its pids.json``, ``its bus.json and robot.json``: what makes ``run_dir`` a run's, for a refusal."""
+    names = run_files_in(run_dir) or list(RUN_FILES[:2])
+    return f"its {' and '.join(names) if len(names) <= 2 else ', '.join(names[:-1]) + ' and ' + names[-1]}"
 
 
 def claim_run_dir(run_dir: Path) -> bool:

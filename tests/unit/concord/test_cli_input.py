@@ -148,6 +148,8 @@ BAD_CASES = [
     ("record-under-a-file-says-so", {"afile": ""}, ["--record", "afile/x/run.mcap"], ["--record", "is a file"]),
     ("record-named-as-rerun", {}, ["--record", "run.rrd"], ["--record", "run.rrd", "a Rerun recording", "*.mcap"]),
     ("record-named-as-neither", {}, ["--record", "run"], ["--record", "run", "*.mcap"]),
+    ("scenario-a-robot-description", {"r.toml": 'segments = 5\nlength = 1.0\nbase = "clamped"\n'}, ["r.toml"],
+     ["r.toml", "a robot description, not a scenario", "(its keys base, length)", "--robot-file r.toml"]),
     ("record-the-centralized-baseline", {}, ["--controller", "centralized", "--record", "run.mcap"],
      ["--record", "centralized", "no bus"]),
     ("gain-times-dt-diverges", {}, ["--gain", "1000"], ["gain and dt: gain K = 1000", "10", "diverge"]),
@@ -205,6 +207,8 @@ UP_BAD_CASES = [
      ["--rerun", "r/run.mcap"]),
     ("record-named-as-rerun", {}, ["--record", "run.rrd"], ["--record", "run.rrd", "a Rerun recording", "*.mcap"]),
     ("record-named-as-neither", {}, ["--record", "run.txt"], ["--record", "run.txt", "*.mcap"]),
+    ("run-dir-with-a-runs-files", {"r/bus.json": "{}", "r/robot.json": "{}"}, ["--run-dir", "r"],
+     ["--run-dir", "holds a run", "(its bus.json and robot.json)"]),
     ("robot-a-description-file", {}, ["--robot", "robots/soft5.toml"], ["--robot", "robots/soft5.toml",
                                                                          "a robot description is --robot-file"]),
     ("rerun-save-named-as-neither", {}, ["--rerun", "save:view.txt"], ["--rerun", "view.txt", "*.rrd"]),
@@ -1968,15 +1972,26 @@ def test_up_notes_a_scenario_whose_file_name_cannot_name_its_run(
         here: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], name: str, text: str,
         noted: bool) -> None:
     """A run directory is named for its scenario's file, unless that is no run name (docs/design.md): then the run
-    is ``default-...``, and up says why in a note (before it starts anything: here its next check refuses)."""
-    from concord.launch import run_dir
+    is ``default-...``, and up says why in a note, before it starts anything (here the call after its notes stops
+    it) and only once nothing can refuse the run (a refusal is one line)."""
+
+    class StartedError(Exception):
+        pass
+
+    def stop(_args: object) -> None:
+        raise StartedError
 
     make_files(here, {name: text})
-    monkeypatch.setattr(run_dir, "holds_a_run", lambda _d: True)  # stop up at the check after the note
-    ran = run_main(["up", name], capsys)
-    assert ran.code == EXIT_BAD_INPUT and "holds a run" in ran.err.splitlines()[-1]
-    notes = [ln for ln in ran.err.splitlines() if "is no run name" in ln]
+    monkeypatch.setattr(cli, "_warn_of_switches", stop)
+    capsys.readouterr()
+    with pytest.raises(StartedError):
+        cli.main(["up", name])
+    notes = [ln for ln in capsys.readouterr().err.splitlines() if "is no run name" in ln]
     assert len(notes) == noted
     if noted:
         assert "'my run!'" in notes[0] and "named default" in notes[0]
-    assert not (here / "runs").exists()
+    from concord.launch import run_dir
+
+    monkeypatch.setattr(run_dir, "holds_a_run", lambda _d: True)  # refused: one line, and no note before it
+    ran = run_main(["up", name], capsys)
+    assert ran.code == EXIT_BAD_INPUT and len(ran.err.strip().splitlines()) == 1 and "holds a run" in ran.err
