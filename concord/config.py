@@ -297,8 +297,11 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check_stable(cfg)
     _check_shape_stable(cfg)
     if cfg.gamma > D.MAX_GAMMA_FRACTION * cfg.initial_length:  # a radius the size of the robot: every run "converges"
+        made = (f"{cfg.segments} segments of segment_length {cfg.segment_length:g} cm" if cfg.lengths is None else
+                "its description's lengths")
         raise ConfigError(f"gamma: {_brief(cfg.gamma)} cm is more than {D.MAX_GAMMA_FRACTION:g} of the robot's "
-                          f"length ({cfg.initial_length:g} cm): every run would count as converged")
+                          f"length ({cfg.initial_length:g} cm: {made}): every run would count as converged; give a "
+                          "smaller gamma or a longer robot")
     steps = cfg.duration / cfg.dt
     if not math.isfinite(steps) or steps > MAX_TICKS + 1:  # guard before cfg.ticks rounds to int
         raise ConfigError(f"duration: {cfg.duration:g} s at dt={cfg.dt:g} s exceeds the limit of {MAX_TICKS} steps")

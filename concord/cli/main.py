@@ -376,19 +376,24 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Path | None]:
         if scenario and key in scenario and overrides.get(key) is None:
             raise ConfigError(f"scenario {args.scenario}: {exc}") from None
         raise
-    _note_settings_of_the_other_mode(args, cfg.mode)
+    notes = settings_of_the_other_mode(args, cfg.mode)
     given = _given(args, ("realise", "shape", "shape_gain", "gain"))
-    for line in plant_notes(cfg.plant, given=given, shape=cfg.shape, named={n: _named(args, n) for n in given}):
-        print(f"concord: note: {line}", file=sys.stderr)
-    for line in description_notes(cfg, _given(args, ("segment_length", "spacing")), lambda n: _named(args, n)):
-        print(f"concord: note: {line}", file=sys.stderr)
+    notes += plant_notes(cfg.plant, given=given, shape=cfg.shape, named={n: _named(args, n) for n in given})
+    notes += description_notes(cfg, _given(args, ("segment_length", "spacing")), lambda n: _named(args, n))
     auto = is_auto(given.get("gain")) and getattr(args, "command", None) != "gains"
     if auto and (note := gain_bound_note(cfg.plant, cfg.bend_limit, _auto_named(_named(args, "gain")))):
-        print(f"concord: note: {note}", file=sys.stderr)
+        notes.append(note)
     if not math.isclose(cfg.ticks * cfg.dt, cfg.duration, rel_tol=1e-9):
-        print(f"concord: note: duration {cfg.duration:g} s is {cfg.duration / cfg.dt:.4g} steps of {cfg.dt:g} s; "
-              f"the run takes {cfg.ticks} ({cfg.ticks * cfg.dt:g} s)", file=sys.stderr)
+        notes.append(f"duration {cfg.duration:g} s is {cfg.duration / cfg.dt:.4g} steps of {cfg.dt:g} s; the run "
+                     f"takes {cfg.ticks} ({cfg.ticks * cfg.dt:g} s)")
+    args.config_notes = notes  # each command says them once nothing can refuse its run (a refusal is one line)
     return cfg, base
+
+
+def say_notes(notes: list[str]) -> None:
+    """Each note, one line on stderr."""
+    for line in notes:
+        print(f"concord: note: {line}", file=sys.stderr)
 
 
 def _print_summary(summary: dict, as_json: bool) -> None:
@@ -588,8 +593,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
             nothing_in_the_way("--out", Path(args.out) / name, "an output", "name another --out")
     keep_chords = bool(args.out)  # only series.npz needs every tick's chords
     result = None
-    notes = [f"sim injects no faults ({len(cfg.faults)} in the scenario); 'concord up' and 'concord faults' do"
-             ] if cfg.faults else []
+    notes = list(args.config_notes)
+    if cfg.faults:
+        notes.append(f"sim injects no faults ({len(cfg.faults)} in the scenario); 'concord up' and 'concord faults' "
+                     "do")
+    if cfg.mode == "realtime":
+        notes.append(f"sim steps in lockstep: the scenario's mode realtime sets only its step, time_scale / rate = "
+                     f"{cfg.dt:g} s; its timing is concord up's")
     named = {"shape": _named(args, "shape"), **{n: _named(args, n) for n in _given(args, ("shape_gain",))}}
     for line in baseline_notes(cfg.controller, cfg.shape, named):
         notes.append(line)
@@ -597,8 +607,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     notes += reach_notes(cfg, waypoints)
     if args.record:  # the last refusal there can be: then the notes (a refused run is one line)
         _keep_earlier("--record", Path(args.record))
-    for line in notes:
-        print(f"concord: note: {line}", file=sys.stderr)
+    say_notes(notes)
     if args.record:
         from concord.sim.loopback import LoopbackRun
 
@@ -695,11 +704,13 @@ def plant_notes(plant: str, given: dict[str, object], shape: str = SHAPE,
 
 def description_notes(cfg: RunConfig, given: dict[str, object], named: Callable[..., str]) -> list[str]:
     """Settings the run's robot description or waypoints make nothing of: the arcs' start lengths of a robot
-    description over ``segment_length``, and ``spacing`` where no built-in trajectory is densified."""
+    description over a ``segment_length`` other than theirs, and ``spacing`` where no built-in trajectory is
+    densified."""
     from tip_leader.trajectories import BUILTIN
 
     notes = []
-    if "segment_length" in given and cfg.lengths is not None:
+    if "segment_length" in given and cfg.lengths is not None and any(length != given["segment_length"]
+                                                                      for length in cfg.lengths):  # else: the same
         notes.append(f"{named('segment_length')}: the robot description sets each arc's start length "
                      f"({_span(cfg.lengths)} cm)")
     if "spacing" in given and cfg.trajectory not in BUILTIN:
@@ -802,9 +813,10 @@ def baseline_notes(controller: str, shape: str, named: dict[str, str]) -> list[s
             "no shape continuity; the run is free"]
 
 
-def _note_settings_of_the_other_mode(args: argparse.Namespace, mode: str) -> None:
-    """A note on stderr for each given flag or scenario key that the run's timing mode does not use."""
+def settings_of_the_other_mode(args: argparse.Namespace, mode: str) -> list[str]:
+    """A note for each given flag or scenario key that the run's timing mode does not use."""
     keys = getattr(args, "scenario_keys", [])
+    notes = []
     for other, names in MODE_FLAGS.items():
         if other == mode:
             continue
@@ -812,7 +824,8 @@ def _note_settings_of_the_other_mode(args: argparse.Namespace, mode: str) -> Non
         given += [f"{n} ({args.scenario})" for n in names if n in keys and getattr(args, n, None) is None]
         if given:
             verb = "applies" if len(given) == 1 else "apply"
-            print(f"concord: note: {', '.join(given)} only {verb} in {other} mode; this run is {mode}", file=sys.stderr)
+            notes.append(f"{', '.join(given)} only {verb} in {other} mode; this run is {mode}")
+    return notes
 
 
 def _up_failed(args: argparse.Namespace, run_dir: Path, line: str, code: int) -> int:
@@ -870,10 +883,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     faults = _scenario_faults(args, cfg) + parse_faults(args.fault, cfg.segments, cfg.duration)
     record = writable_file("--record", args.record, MCAP_SUFFIX) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
-    notes = [f"the scenario's file name {Path(args.scenario).stem[:40]!r} is no run name (up to 64 letters, digits, "
-             f"'.', '_' and '-'), so the run is named {run_name(cfg)}; a name key in the file names it"
-             ] if not args.run_dir and args.scenario and "name" not in args.scenario_values and \
-        cfg.name == RunConfig.name else []  # said with the other notes, once nothing can refuse the run
+    notes = list(args.config_notes)  # said once nothing can refuse the run
+    if not args.run_dir and args.scenario and "name" not in args.scenario_values and cfg.name == RunConfig.name:
+        notes.append(f"the scenario's file name {Path(args.scenario).stem[:40]!r} is no run name (up to 64 letters, "
+                     f"digits, '.', '_' and '-'), so the run is named {run_name(cfg)}; a name key in the file names "
+                     "it")
     if holds_a_run(run_dir):
         raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going ({its_run_files(run_dir)}); "
                           "give a new directory, or remove that one first")
@@ -930,8 +944,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
-    for line in notes + reach_notes(cfg, waypoints) + robot_name_notes(args.robot, cfg):
-        print(f"concord: note: {line}", file=sys.stderr)
+    say_notes(notes + reach_notes(cfg, waypoints) + robot_name_notes(args.robot, cfg))
     _warn_of_switches(args)
     switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())
     processes = run_processes(cfg.segments, launcher.opts.recording, launcher.opts.topology == "router")
@@ -1550,8 +1563,9 @@ def cmd_gains(args: argparse.Namespace) -> int:
     if gain_given:
         print("concord: note: --gain: concord gains finds the gain; the one given is left out", file=sys.stderr)
     bound = gain_limits(cfg, base, field="concord gains")
-    if note := gain_bound_note(cfg.plant, cfg.bend_limit, "this gain bound"):  # after the bound: a run it refuses
-        print(f"concord: note: {note}", file=sys.stderr)                     # is one line
+    say_notes(args.config_notes)  # after the bound: a run it refuses is one line
+    if note := gain_bound_note(cfg.plant, cfg.bend_limit, "this gain bound"):
+        print(f"concord: note: {note}", file=sys.stderr)
     out = {"gain_bound": bound.gain, "auto_gain": None if bound.gain is None else GAIN_MARGIN * bound.gain,
            "binding": bound.binding, "dwells": bound.dwells, "segments": cfg.segments,
            "length_limits": cfg.length_limits, "waypoints": len(cfg.waypoints(base)), "duration": cfg.duration}

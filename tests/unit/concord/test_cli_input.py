@@ -692,30 +692,28 @@ def test_a_scenario_key_of_the_other_timing_mode_is_noted_like_its_flag(tmp_path
     """``rate = 50`` in a lockstep scenario was dropped without a word (the flag got a note)."""
     s_toml = tmp_path / "s.toml"
     s_toml.write_text('mode = "lockstep"\nrate = 50\ntime_scale = 2\n')
-    capsys.readouterr()
-    cli.config_from_args(cli.build_parser().parse_args([command, str(s_toml)]))
-    cli.config_from_args(cli.build_parser().parse_args([command, str(s_toml), "--rate", "60"]
-                                                       if command == "up" else [command, str(s_toml)]))
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert lines[0] == (f"concord: note: rate ({s_toml}), time_scale ({s_toml}) only apply in realtime mode; "
-                        "this run is lockstep")
+    lines = []
+    for argv in ([command, str(s_toml)], [command, str(s_toml), "--rate", "60"] if command == "up" else None):
+        if argv is not None:
+            args = cli.build_parser().parse_args(argv)
+            cli.config_from_args(args)
+            lines += args.config_notes
+    assert lines[0] == f"rate ({s_toml}), time_scale ({s_toml}) only apply in realtime mode; this run is lockstep"
     if command == "up":  # a flag that overrides the key is named as the flag
-        assert lines[1] == (f"concord: note: --rate, time_scale ({s_toml}) only apply in realtime mode; "
-                            "this run is lockstep")
+        assert lines[1] == f"--rate, time_scale ({s_toml}) only apply in realtime mode; this run is lockstep"
 
 
 def test_up_notes_flags_that_its_timing_mode_does_not_use(capsys: pytest.CaptureFixture) -> None:
     """--rate in lockstep, or --cmd-timeout in realtime, used to be dropped without a word."""
 
-    def note(argv: list[str], mode: str) -> str:
-        cli._note_settings_of_the_other_mode(cli.build_parser().parse_args(["up", *argv]), mode)
-        return capsys.readouterr().err.strip()
+    def note(argv: list[str], mode: str) -> list[str]:
+        return cli.settings_of_the_other_mode(cli.build_parser().parse_args(["up", *argv]), mode)
 
-    assert note(["--rate", "50", "--time-scale", "2"], "lockstep") == \
-        "concord: note: --rate, --time-scale only apply in realtime mode; this run is lockstep"
-    assert note(["--cmd-timeout", "3"], "realtime") == \
-        "concord: note: --cmd-timeout only applies in lockstep mode; this run is realtime"
-    assert note(["--cmd-timeout", "3", "--segments", "3"], "lockstep") == ""
+    assert note(["--rate", "50", "--time-scale", "2"], "lockstep") == [
+        "--rate, --time-scale only apply in realtime mode; this run is lockstep"]
+    assert note(["--cmd-timeout", "3"], "realtime") == [
+        "--cmd-timeout only applies in lockstep mode; this run is realtime"]
+    assert note(["--cmd-timeout", "3", "--segments", "3"], "lockstep") == []
 
 
 def test_a_stop_signal_before_the_launcher_takes_over_is_an_orderly_exit(monkeypatch, capsys) -> None:
@@ -1995,3 +1993,39 @@ def test_up_notes_a_scenario_whose_file_name_cannot_name_its_run(
     monkeypatch.setattr(run_dir, "holds_a_run", lambda _d: True)  # refused: one line, and no note before it
     ran = run_main(["up", name], capsys)
     assert ran.code == EXIT_BAD_INPUT and len(ran.err.strip().splitlines()) == 1 and "holds a run" in ran.err
+
+
+@pytest.mark.parametrize("argv", [["sim", "--duration", "0.015", "--out", "afile"],
+                                  ["sim", "--duration", "0.015", "--record", "run.txt"],
+                                  ["up", "--rate", "50", "--run-dir", "afile"],
+                                  ["up", "--duration", "0.015", "--record", "x.rrd"]])
+def test_a_refused_run_is_one_line_with_no_note_before_it(here: Path, capsys: pytest.CaptureFixture[str],
+                                                          argv: list[str]) -> None:
+    """A setting the run makes nothing of (a duration of no whole number of steps, --rate in lockstep) is a note;
+    a run refused later says only why."""
+    make_files(here, {"afile": ""})
+    ran = run_main(argv, capsys)
+    assert ran.code == EXIT_BAD_INPUT and len(ran.err.strip().splitlines()) == 1, ran.err
+    assert "note" not in ran.err and wrote_nothing(here, {"afile": ""})
+
+
+def test_sim_notes_that_it_steps_a_realtime_scenario_in_lockstep(here: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    make_files(here, {"rt.toml": 'mode = "realtime"\nrate = 50\ntime_scale = 2\n'})
+    ran = run_main(["sim", "rt.toml", "--duration", "0.2"], capsys)
+    assert ran.code in (0, 1)
+    notes = [ln for ln in ran.err.splitlines() if "steps in lockstep" in ln]
+    assert notes == ["concord: note: sim steps in lockstep: the scenario's mode realtime sets only its step, "
+                     "time_scale / rate = 0.04 s; its timing is concord up's"]
+
+
+def test_a_segment_length_the_robot_description_agrees_with_gets_no_note() -> None:
+    """The README's gains example gives --segment-length 1 beside robots/soft5.toml, whose arcs are 1 cm: nothing
+    the run makes nothing of; a length other than the description's is noted."""
+    from concord.config import make_config
+
+    root = Path(__file__).resolve().parents[3]
+    cfg = make_config(None, {"robot": str(root / "robots" / "soft5.toml")})
+    assert cli.description_notes(cfg, {"segment_length": 1.0}, lambda n: "--segment-length") == []
+    (note,) = cli.description_notes(cfg, {"segment_length": 2.0}, lambda n: "--segment-length")
+    assert note == "--segment-length: the robot description sets each arc's start length (1 cm)"

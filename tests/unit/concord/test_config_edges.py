@@ -68,6 +68,9 @@ def test_gamma_may_be_a_quarter_of_the_robot_but_no_more() -> None:
     length = D.SEGMENTS * 8.0  # 40 cm: a quarter is 10 cm exactly
     assert make_config({"segment_length": 8.0, "gamma": D.MAX_GAMMA_FRACTION * length}, {}).gamma == 10.0
     refused("gamma", make_config, {"segment_length": 8.0, "gamma": 10.5}, {})
+    with pytest.raises(ConfigError) as tiny:  # the robot made too short for the default gamma: the line says how
+        make_config({"segment_length": 1e-300}, {})
+    assert f"({D.SEGMENTS * 1e-300:g} cm: {D.SEGMENTS} segments of segment_length 1e-300 cm)" in str(tiny.value)
 
 
 def test_a_run_has_between_one_and_max_ticks_steps() -> None:
