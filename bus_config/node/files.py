@@ -11,18 +11,24 @@ import time
 from pathlib import Path
 
 
-def keep_earlier(path: str | os.PathLike[str]) -> str | None:
+def file_stamp(path: str | os.PathLike[str]) -> str:
+    """``YYYYmmdd-HHMMSS`` of the file's modification time, as :func:`keep_earlier` names a kept file."""
+    return time.strftime("%Y%m%d-%H%M%S", time.localtime(os.path.getmtime(path)))
+
+
+def keep_earlier(path: str | os.PathLike[str], stamp: str | None = None) -> str | None:
     """A file of an earlier run at ``path`` is moved aside, not written over; returns where it went.
 
     ``run.mcap`` becomes ``run.<its mtime, YYYYmmdd-HHMMSS>.mcap`` (with ``-2``, ``-3``, ... if taken):
     a second ``docker-compose up`` on the same runs directory used to replace the first run's files.
+    ``stamp``: the time to name it by instead (one for a set of files written together).
     """
     if not os.path.isfile(path) or os.path.getsize(path) == 0:
         return None
     if in_use(path):  # a live run's file: moving it would leave that run writing under another name
         raise OSError(errno.EBUSY, "another process is writing it", os.fspath(path))
     stem, ext = os.path.splitext(os.fspath(path))
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(os.path.getmtime(path)))
+    stamp = stamp or file_stamp(path)
     target, n = f"{stem}.{stamp}{ext}", 1
     while os.path.exists(target):
         n += 1

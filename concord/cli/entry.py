@@ -8,6 +8,7 @@ console script's first lines (some 40 ms here), before any code of concord's run
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -27,12 +28,24 @@ def _raise_early_stop(signum: int, _frame: object) -> None:
     raise EarlyStop(signum)
 
 
-def print_run_end(status: str, code: int, run_dir: object | None) -> None:
-    """The last stdout line of an ``up --json`` that has no summary: how it ended, and where its files are."""
+def print_run_end(status: str, code: int, run_dir: object | None, reached: dict | None = None) -> None:
+    """The last stdout line of an ``up --json`` that has no summary: how it ended, where its files are and, if
+    known, where the run had got (``reached``: its tick, sim time, ``|E|`` and waypoint)."""
     from bus_config.node.text import strict_json
 
-    print(strict_json({"status": status, "exit": code, "run_dir": None if run_dir is None else str(run_dir)}),
-          flush=True)
+    line = {"status": status, "exit": code, "run_dir": None if run_dir is None else str(run_dir)}
+    print(strict_json({**line, **({"reached": reached} if reached else {})}), flush=True)
+
+
+def _flag_value(argv: list[str], flag: str) -> str | None:
+    """The value of ``flag`` in ``argv`` (``--flag V`` or ``--flag=V``), the last one given; None if none."""
+    value = None
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(flag + "="):
+            value = arg.split("=", 1)[1]
+    return value
 
 
 def stopped_early(stop: KeyboardInterrupt, argv: list[str]) -> int:
@@ -40,7 +53,10 @@ def stopped_early(stop: KeyboardInterrupt, argv: list[str]) -> int:
     from bus_config import defaults as D
 
     code = D.EXIT_SIGNAL + getattr(stop, "signum", signal.SIGINT)
-    print("concord: interrupted", file=sys.stderr)
+    record = _flag_value(argv, "--record") if argv[:1] == ["sim"] else None
+    kept = (f"; {record} keeps what was recorded (concord report, replay and resim read it)"
+            if record and os.path.isfile(record) and os.path.getsize(record) else "")
+    print(f"concord: interrupted{kept}", file=sys.stderr)
     if argv[:1] == ["up"] and "--json" in argv:
         print_run_end("ended_early", code, None)
     return code

@@ -45,7 +45,7 @@ from bus_config.defaults import (
     param_problem,
 )
 from bus_config.node.args import POINT_METAVAR, PointHelpFormatter
-from bus_config.node.files import in_use, keep_earlier
+from bus_config.node.files import file_stamp, in_use, keep_earlier
 from bus_config.node.proc import exit_process
 from bus_config.node.text import apart, one_line, strict_json
 from concord.cli.entry import print_run_end, stopped_early
@@ -970,14 +970,15 @@ def cmd_up(args: argparse.Namespace) -> int:
                   f"logs in {run_dir}/logs", file=sys.stderr)
         else:
             ticked = record is not None and recorded_a_tick(record)
-            print(f"concord: the run ended early (exit {code}); logs in {run_dir}/logs"
-                  f"{'' if ticked or record is None else '; it was stopped before its first tick was recorded'}",
-                  file=sys.stderr)
+            unrecorded = "" if ticked or record is None else "; it was stopped before its first tick was recorded"
+            print(f"concord: the run ended early (exit {code}){reached_text(launcher.reached, cfg.duration)}; logs in "
+                  f"{run_dir}/logs{unrecorded}", file=sys.stderr)
             checkable = record is not None and ticked and resim_has_work(record)
             for step in _next_steps(run_dir, record if ticked else None, rerun_file, resim=checkable):
                 print(f"next: {step}", flush=True)
         if args.json:  # a script reading the last line learns how it ended
-            print_run_end("ended_early" if launcher.interrupted is not None else "cut_short", code, run_dir)
+            print_run_end("ended_early" if launcher.interrupted is not None else "cut_short", code, run_dir,
+                          launcher.reached)
         return code
     summary["topology"] = secure.get("topology", "peer")
     summary["link"] = link
@@ -1012,6 +1013,14 @@ def _keep_earlier(flag: str, path: Path) -> None:
         raise ConfigError(f"{flag}: cannot move the earlier {path} aside ({exc.strerror or exc})") from None
     if kept:
         print(f"concord: note: {path} held an earlier file: kept as {kept}", file=sys.stderr)
+
+
+def reached_text(reached: dict | None, duration: float) -> str:
+    """``, at tick 975 (9.75 of 30 s), |E| 2.729e-03 cm``: where a run that ended early had got ("" if unknown)."""
+    if not reached:
+        return ""
+    error = f", |E| {reached['error']:.3e} cm" if "error" in reached else ""
+    return f", at tick {reached['tick']} ({reached['sim_time']:.2f} of {duration:g} s){error}"
 
 
 def _run_goal(cfg: RunConfig, waypoints: object) -> str:
@@ -1183,10 +1192,12 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
             nothing_in_the_way("--out", target, "an output", "name another --out")
         kept: list[tuple[Path, str]] = []  # (the earlier file's path, where it went)
         moved: list[Path] = []
+        earlier = [t for t in targets if t.is_file() and t.stat().st_size]
+        stamp = file_stamp(max(earlier, key=lambda t: t.stat().st_mtime)) if earlier else None  # one for the set
         try:
             for target in targets:
                 try:
-                    where = keep_earlier(target)
+                    where = keep_earlier(target, stamp)
                 except OSError as exc:
                     raise ConfigError(f"--out: cannot move the earlier {target} aside ({exc.strerror or exc})") \
                         from None
@@ -1201,8 +1212,11 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
             for target, where in kept:
                 os.replace(where, target)
             raise
-        for target, where in kept:
-            print(f"concord: note: {target} held an earlier file: kept as {where}", file=sys.stderr)
+        if len(kept) == 1:
+            print(f"concord: note: {kept[0][0]} held an earlier file: kept as {kept[0][1]}", file=sys.stderr)
+        elif kept:
+            print(f"concord: note: {out} held {len(kept)} earlier files of these names: each kept with {stamp} in "
+                  f"its name ({', '.join(Path(where).name for _t, where in kept[:2])}, ...)", file=sys.stderr)
         return moved
     finally:
         shutil.rmtree(partial, ignore_errors=True)

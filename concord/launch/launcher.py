@@ -193,6 +193,7 @@ class Launcher:
         self.interrupted: int | None = None
         self.fault_dir = self.run_dir / "faults"
         self.monitor: Bus | None = None  # the fault session (start_faults)
+        self.reached: dict | None = None  # where the run had got, by the progress view, once it is over (run)
         self.injector: Injector | None = None
         self._drawn = 0.0
         self.respawns: queue.SimpleQueue = queue.SimpleQueue()  # names to start again, on the main thread
@@ -588,6 +589,8 @@ class Launcher:
             code = self.wait_plant(bar.draw if bar else None)
         finally:
             if bar is not None:
+                with bar.lock:
+                    self.reached = bar.view.reached()
                 bar.close()
             if self.injector is not None:
                 self.injector.stop()
@@ -887,6 +890,16 @@ class ProgressView:
         """The segments held still now, and those back since a hold within the last ``D.HELD_WINDOW`` s."""
         lately = {i for i, at in self.held.items() if now - at <= D.HELD_WINDOW} - self.silent
         return sorted(self.silent), sorted(lately)
+
+    def reached(self) -> dict | None:
+        """Where the run had got when last heard: its tick, sim time and, once the leader's term came, ``|E|`` and
+        the waypoint (1-based); None before the plant's first tick."""
+        if self.tick < 0:
+            return None
+        out: dict = {"tick": self.tick, "sim_time": self.tick * self.dt}
+        if self.term_heard:
+            out.update(error=self.error, waypoint=self.waypoint + 1)
+        return out
 
     def line(self, now: float) -> str:
         """``tick 1200  t 12.00/40 s  held still: segment 3  |E| 1.2e-01 cm  waypoint 3/50`` (what matters

@@ -14,6 +14,7 @@ import os
 import re
 import signal
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -527,10 +528,18 @@ def test_a_second_replay_and_report_keep_the_first_ones_files(here: Path, capsys
     assert second.code == 0, second.err
     after = sorted(p.name for p in (here / "figs").iterdir())
     assert len(after) == 2 * len(before)  # every figure twice: the new one and the earlier one, renamed
+    stamps = set()
     for name, data in before.items():
         stem, suffix = name.rsplit(".", 1)
         earlier = list((here / "figs").glob(f"{stem}.*.{suffix}"))
         assert len(earlier) == 1 and earlier[0].read_bytes() == data, name
+        stamps.add(earlier[0].name.split(".")[1])
+    # the earlier set was one report: kept under one time (the newest of its files), said in one note
+    newest = max(os.path.getmtime(here / "figs" / n) for n in after if n.count(".") == 2)
+    assert stamps == {time.strftime("%Y%m%d-%H%M%S", time.localtime(newest))}
+    notes = [ln for ln in second.err.splitlines() if "earlier" in ln]
+    assert notes == [f"concord: note: figs held {len(before)} earlier files of these names: each kept with "
+                     f"{stamps.pop()} in its name ({notes[0].split('(')[-1]}"]
 
 
 def test_a_report_that_fails_midway_leaves_its_out_directory_as_it_was(

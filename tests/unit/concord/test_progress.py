@@ -181,3 +181,52 @@ def test_a_neighbour_named_by_true_is_no_segment() -> None:
     assert hold_reason({"neighbours_silent": [True, 4]}) == ("its neighbour 4 is silent too: it may be waiting for "
                                                              "its state")
     assert hold_reason({"neighbours_silent": [True]}) == ""
+
+
+def test_where_a_run_had_got_is_its_last_tick_and_once_a_term_came_its_error_and_waypoint() -> None:
+    """What ``concord up`` says of a run that ended early (``reached_text``, and the ``--json`` line's
+    ``reached``)."""
+    from concord.cli.main import reached_text
+
+    v = ProgressView(0.01, 30.0, waypoints=3)
+    assert v.reached() is None and reached_text(v.reached(), 30.0) == ""
+    v.on_tip(975)
+    assert v.reached() == {"tick": 975, "sim_time": 9.75}
+    assert reached_text(v.reached(), 30.0) == ", at tick 975 (9.75 of 30 s)"
+    v.on_term(980, 2.729e-3, 1)
+    assert v.reached() == {"tick": 980, "sim_time": 9.8, "error": 2.729e-3, "waypoint": 2}
+    assert reached_text(v.reached(), 30.0) == ", at tick 980 (9.80 of 30 s), |E| 2.729e-03 cm"
+
+
+def test_the_last_json_line_of_a_run_that_ended_early_says_where_it_had_got(capsys) -> None:
+    import json
+
+    from concord.cli.entry import print_run_end
+
+    print_run_end("ended_early", 130, "runs/x", {"tick": 5, "sim_time": 0.05})
+    print_run_end("ended_early", 130, None)
+    first, second = (json.loads(line) for line in capsys.readouterr().out.splitlines())
+    assert first == {"status": "ended_early", "exit": 130, "run_dir": "runs/x", "reached": {"tick": 5,
+                                                                                             "sim_time": 0.05}}
+    assert second == {"status": "ended_early", "exit": 130, "run_dir": None}
+
+
+def test_a_sim_stopped_while_it_records_says_its_recording_is_kept(tmp_path, capsys) -> None:
+    """Ctrl-C of ``sim --record`` leaves the MCAP written so far (its chunks closed as they go); the line says so,
+    and says nothing of a file that holds nothing."""
+    import signal
+
+    from concord.cli.entry import stopped_early
+
+    stop = KeyboardInterrupt()
+    record = tmp_path / "run.mcap"
+    record.write_bytes(b"chunks")
+    assert stopped_early(stop, ["sim", "--record", str(record)]) == 128 + signal.SIGINT
+    assert capsys.readouterr().err == (f"concord: interrupted; {record} keeps what was recorded (concord report, "
+                                       "replay and resim read it)\n")
+    assert stopped_early(stop, ["sim", f"--record={record}"]) == 130 and "keeps" in capsys.readouterr().err
+    record.write_bytes(b"")
+    assert stopped_early(stop, ["sim", "--record", str(record)]) == 130
+    assert capsys.readouterr().err == "concord: interrupted\n"
+    assert stopped_early(stop, ["up", "--record", str(tmp_path / "none.mcap")]) == 130
+    assert capsys.readouterr().err == "concord: interrupted\n"
