@@ -298,7 +298,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check_shape_stable(cfg)
     if cfg.gamma > D.MAX_GAMMA_FRACTION * cfg.initial_length:  # a radius the size of the robot: every run "converges"
         made = (f"{cfg.segments} segments of segment_length {cfg.segment_length:g} cm" if cfg.lengths is None else
-                "its description's lengths")
+                f"the robot description's {cfg.segments} arcs")
         raise ConfigError(f"gamma: {_brief(cfg.gamma)} cm is more than {D.MAX_GAMMA_FRACTION:g} of the robot's "
                           f"length ({cfg.initial_length:g} cm: {made}): every run would count as converged; give a "
                           "smaller gamma or a longer robot")

@@ -16,6 +16,12 @@ def file_stamp(path: str | os.PathLike[str]) -> str:
     return time.strftime("%Y%m%d-%H%M%S", time.localtime(os.path.getmtime(path)))
 
 
+def kept_name(path: str | os.PathLike[str], stamp: str) -> str:
+    """Where :func:`keep_earlier` keeps the file at ``path`` under ``stamp``: ``run.<stamp>.mcap``."""
+    stem, ext = os.path.splitext(os.fspath(path))
+    return f"{stem}.{stamp}{ext}"
+
+
 def keep_earlier(path: str | os.PathLike[str], stamp: str | None = None) -> str | None:
     """A file of an earlier run at ``path`` is moved aside, not written over; returns where it went.
 
@@ -27,12 +33,11 @@ def keep_earlier(path: str | os.PathLike[str], stamp: str | None = None) -> str 
         return None
     if in_use(path):  # a live run's file: moving it would leave that run writing under another name
         raise OSError(errno.EBUSY, "another process is writing it", os.fspath(path))
-    stem, ext = os.path.splitext(os.fspath(path))
     stamp = stamp or file_stamp(path)
-    target, n = f"{stem}.{stamp}{ext}", 1
+    target, n = kept_name(path, stamp), 1
     while os.path.exists(target):
         n += 1
-        target = f"{stem}.{stamp}-{n}{ext}"
+        target = kept_name(path, f"{stamp}-{n}")
     os.rename(path, target)
     return target
 

@@ -54,6 +54,7 @@ WATCHDOG_EVERY_S = 1.0  # the channel plant's watchdog looks this often at a blo
 RESEND_S = 0.05  # tick 0 is re-sent until every process has answered (links come up one by one)
 MAX_DURATION_S = 3600.0  # the longest realtime run (concord bench's --duration too)
 DEFAULT_DURATION_S = 10.0  # a realtime plant's run when run by hand without --duration
+EXIT_TRIAL_FAILED = 1  # the trial failed (a tick's commands never came): not started again, not EXIT_NO_BUS
 EXIT_NO_BUS = 3  # a process could not open its bus (its port taken): the set is started again on another
 PORT_ATTEMPTS = 3
 #: an agent or the leader leaves on the plant's quit message, or after this (its plant gone unheard)
@@ -495,6 +496,7 @@ def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant:
     mode = ["--realtime"] if realtime else []
     cpu0, wall0 = children_cpu_seconds(), time.monotonic()
     plant: subprocess.Popen | None = None
+    out, err = "", ""
     others: list[subprocess.Popen] = []
     sockets = None
     try:
@@ -505,13 +507,13 @@ def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant:
         def own(name: str) -> list[str]:
             return ["--listen", unix_endpoint(sockets, name)] if sockets else []
 
-        plant = subprocess.Popen([*base, "--role", "plant", *plant_args], stdout=subprocess.PIPE, text=True,
-                                 env=env)
+        plant = subprocess.Popen([*base, "--role", "plant", *plant_args], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, env=env)
         for i in range(1, segments + 1):
             others.append(subprocess.Popen([*base, "--role", "agent", "--index", str(i), *mode, *own(f"seg{i}")],
                                            env=env))
         others.append(subprocess.Popen([*base, "--role", "leader", *mode, *own("leader")], env=env))
-        out, _ = plant.communicate(timeout=timeout)
+        out, err = plant.communicate(timeout=timeout)
         if plant.returncode == 0:
             for other in others:  # they leave on the plant's quit message
                 other.wait(timeout=10.0)
@@ -526,7 +528,9 @@ def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant:
     if plant.returncode == EXIT_NO_BUS:
         raise _PortTakenError
     if plant.returncode:
-        raise RuntimeError(f"the bare loop's plant failed (exit {plant.returncode})")
+        said = [line for line in (err or "").splitlines() if line.strip()]
+        why = f": {said[-1].removeprefix('bench_bare: error: ')}" if said else ""
+        raise RuntimeError(f"the bare loop's plant failed (exit {plant.returncode}){why}")
     result = json.loads(out.strip().splitlines()[-1])
     if realtime:  # every child is reaped: their CPU is in this process's children's
         result["cpu_s"] = children_cpu_seconds() - cpu0
@@ -613,8 +617,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench_bare: error: {exc}", file=sys.stderr)
         return EXIT_NO_BUS
     except RuntimeError as exc:  # a tick whose commands never came (a mesh that did not form): the trial failed
-        print(f"bench_bare: error: {args.role}: {exc}", file=sys.stderr)
-        return D.EXIT_RUN_FAILED
+        print(f"bench_bare: error: {exc}", file=sys.stderr)
+        return EXIT_TRIAL_FAILED
     return 0
 
 

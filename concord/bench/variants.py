@@ -125,7 +125,7 @@ def switch_warnings(variant: Variant) -> list[str]:
 
 
 #: what ``concord bench ab --quick`` compares when given no ``--variants``: the default against zenoh's own
-#: runtimes, the comparison the loop's goals are set against (docs/bench_loop.md)
+#: runtimes, the default the goal of a faster bare loop was set against (docs/bench_loop.md)
 QUICK_VARIANTS = ("default", "zenoh")
 
 

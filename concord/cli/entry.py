@@ -37,15 +37,9 @@ def print_run_end(status: str, code: int, run_dir: object | None, reached: dict 
     print(strict_json({**line, **({"reached": reached} if reached else {})}), flush=True)
 
 
-def _flag_value(argv: list[str], flag: str) -> str | None:
-    """The value of ``flag`` in ``argv`` (``--flag V`` or ``--flag=V``), the last one given; None if none."""
-    value = None
-    for i, arg in enumerate(argv):
-        if arg == flag and i + 1 < len(argv):
-            value = argv[i + 1]
-        elif arg.startswith(flag + "="):
-            value = arg.split("=", 1)[1]
-    return value
+#: the recording ``concord sim --record`` is writing, once its writer has it open (set by the command): a stop then
+#: leaves what was written so far, and says so
+recording_underway: str | None = None
 
 
 def stopped_early(stop: KeyboardInterrupt, argv: list[str]) -> int:
@@ -53,7 +47,7 @@ def stopped_early(stop: KeyboardInterrupt, argv: list[str]) -> int:
     from bus_config import defaults as D
 
     code = D.EXIT_SIGNAL + getattr(stop, "signum", signal.SIGINT)
-    record = _flag_value(argv, "--record") if argv[:1] == ["sim"] else None
+    record = recording_underway
     kept = (f"; {record} keeps what was recorded (concord report, replay and resim read it)"
             if record and os.path.isfile(record) and os.path.getsize(record) else "")
     print(f"concord: interrupted{kept}", file=sys.stderr)

@@ -45,9 +45,10 @@ from bus_config.defaults import (
     param_problem,
 )
 from bus_config.node.args import POINT_METAVAR, PointHelpFormatter
-from bus_config.node.files import file_stamp, in_use, keep_earlier
+from bus_config.node.files import file_stamp, in_use, keep_earlier, kept_name
 from bus_config.node.proc import exit_process
 from bus_config.node.text import apart, one_line, strict_json
+from concord.cli import entry as early_entry
 from concord.cli.entry import print_run_end, stopped_early
 from concord.cli.outputs import (
     RERUN_URL_SCHEMES,
@@ -580,10 +581,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if cfg.faults:
         _scenario_faults(args, cfg)  # a bad spec is bad input here too
     if args.out:
-        from concord.launch.run_dir import holds_a_run, its_run_files
+        from concord.launch.run_dir import its_run_files, run_files_in
 
-        if holds_a_run(Path(args.out)):  # its report would be of this sim's series, not of the run's recording
-            raise ConfigError(f"--out: {args.out} holds a 'concord up' run ({its_run_files(Path(args.out))}); "
+        if held := run_files_in(Path(args.out)):  # its report would be of this sim's series, not of the run's
+            raise ConfigError(f"--out: {args.out} holds a 'concord up' run ({its_run_files(held)}); "
                               "give a directory of its own")
         if cfg.segments * (cfg.ticks + 1) > MAX_SERIES_SEGMENT_TICKS:
             raise ConfigError(f"--out: {cfg.segments} segments x {cfg.ticks + 1} ticks of chords is more than "
@@ -598,15 +599,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
         notes.append(f"sim injects no faults ({len(cfg.faults)} in the scenario); 'concord up' and 'concord faults' "
                      "do")
     if cfg.mode == "realtime":
-        notes.append(f"sim steps in lockstep: the scenario's mode realtime sets only its step, time_scale / rate = "
-                     f"{cfg.dt:g} s; its timing is concord up's")
+        notes.append(f"mode realtime: sim steps the run in lockstep at time_scale / rate = {cfg.dt:g} s; concord up "
+                     "runs it in realtime")
     named = {"shape": _named(args, "shape"), **{n: _named(args, n) for n in _given(args, ("shape_gain",))}}
     for line in baseline_notes(cfg.controller, cfg.shape, named):
         notes.append(line)
         cfg = replace(cfg, shape="free")  # as it runs (concord.sim.vectorised): the summary's shape says so
     notes += reach_notes(cfg, waypoints)
     if args.record:  # the last refusal there can be: then the notes (a refused run is one line)
-        _keep_earlier("--record", Path(args.record))
+        notes += _keep_all_earlier([("--record", Path(args.record))])
     say_notes(notes)
     if args.record:
         from concord.sim.loopback import LoopbackRun
@@ -614,7 +615,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         lockstep = RunConfig(**{**cfg.to_dict(), "mode": "lockstep"})  # sim steps realtime's dt in lockstep
         try:
             run = LoopbackRun(lockstep, waypoints, record=args.record)
+            early_entry.recording_underway = str(args.record)  # open: a stop from here on leaves what it wrote
             summary = run.summary(run.run(), mcap=str(args.record))
+            early_entry.recording_underway = None  # written whole
         except OSError as exc:
             raise ConfigError(f"--record: cannot write {args.record} ({exc.strerror or exc})") from None
         if args.out:
@@ -781,15 +784,17 @@ def reach_notes(cfg: RunConfig, waypoints: Any) -> list[str]:
 
 
 def robot_name_notes(name: str, cfg: RunConfig, robots: Path = Path("robots")) -> list[str]:
-    """A note when ``up --robot NAME`` looks meant as a robot description: a scenario's key of the same name is
-    one (``robot = "robots/NAME.toml"``), and the flag only names the bus's keys."""
+    """A note when ``up --robot NAME`` looks meant as a robot description (a scenario's key of the same name is
+    one, ``robot = "robots/NAME.toml"``, and the flag only names the bus's keys): a description of that name in
+    ``robots``, or the run's own description's name; any other name is the bus's keys, as given."""
     if name == ROBOT:
         return []
     keys = f"--robot {name} names the bus's keys (concord/{name}/...), not the robot the run drives"
     if (robots / f"{name}.toml").is_file():
         return [f"{keys}; {robots / name}.toml is a robot description: --robot-file {robots / name}.toml drives it"]
-    if cfg.robot is not None:
-        what = cfg.robot if isinstance(cfg.robot, str) else "the scenario's [robot] table"
+    named = Path(cfg.robot).stem if isinstance(cfg.robot, str) else (cfg.robot or {}).get("name")
+    if name == named:  # the description's own name: meant as it, maybe; the run drives it all the same
+        what = cfg.robot if isinstance(cfg.robot, str) else f"the scenario's [robot] table {name}"
         return [f"{keys}, which is {what}"]
     return []
 
@@ -852,7 +857,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         default_topology,
         exit_text,
     )
-    from concord.launch.run_dir import claim_run_dir, default_run_dir, holds_a_run, its_run_files, run_name
+    from concord.launch.run_dir import PIDS_FILE, claim_run_dir, default_run_dir, its_run_files, run_files_in, run_name
 
     if args.segments is not None and (problem := distributed_segments_problem(args.segments)):  # up's, not sim's
         raise ConfigError(f"--segments: {problem}")
@@ -888,8 +893,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         notes.append(f"the scenario's file name {Path(args.scenario).stem[:40]!r} is no run name (up to 64 letters, "
                      f"digits, '.', '_' and '-'), so the run is named {run_name(cfg)}; a name key in the file names "
                      "it")
-    if holds_a_run(run_dir):
-        raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going ({its_run_files(run_dir)}); "
+    if held := run_files_in(run_dir):
+        raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going ({its_run_files(held)}); "
                           "give a new directory, or remove that one first")
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
@@ -936,15 +941,20 @@ def cmd_up(args: argparse.Namespace) -> int:
     if not claim_run_dir(run_dir):
         raise ConfigError(f"--run-dir: {run_dir} was taken by another run just now (its pids.json); "
                           "give a new directory")
-    for flag, path in (("--record", record), ("--rerun", rerun_file)):  # an earlier file there is kept, renamed
-        if path is not None:
-            _keep_earlier(flag, path)
+    try:  # an earlier file there is kept, renamed (both or neither)
+        notes += _keep_all_earlier([(flag, path) for flag, path in (("--record", record), ("--rerun", rerun_file))
+                                    if path is not None])
+    except ConfigError:  # refused before anything ran: the run directory is given back as it was
+        (run_dir / PIDS_FILE).unlink(missing_ok=True)
+        if made_run_dir:
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    say_notes(notes + reach_notes(cfg, waypoints) + robot_name_notes(args.robot, cfg))
     launcher = Launcher(cfg, waypoints, Launch(**secure, run_dir=run_dir, robot=robot, cmd_timeout=args.cmd_timeout,
                                                start_timeout=args.start_timeout, rt_priority=args.rt_priority,
                                                stale=args.stale, progress=sys.stdout.isatty(),
                                                record=record, rerun=args.rerun, faults=faults,
                                                bridge=cfg.repair == "bridge", link=link))
-    say_notes(notes + reach_notes(cfg, waypoints) + robot_name_notes(args.robot, cfg))
     _warn_of_switches(args)
     switches = "".join(f"; {name}={value} from the environment" for name, value in bus_switches().items())
     processes = run_processes(cfg.segments, launcher.opts.recording, launcher.opts.topology == "router")
@@ -966,8 +976,8 @@ def cmd_up(args: argparse.Namespace) -> int:
               "chunk (concord report and replay read the rest)", file=sys.stderr)
     if summary is None:
         if launcher.interrupted is None:  # the plant died (a fault) and no recording tells what it did
-            print(f"concord: the plant died before the run was done; no recording to summarise (exit {code}); "
-                  f"logs in {run_dir}/logs", file=sys.stderr)
+            print(f"concord: the plant died before the run was done{reached_text(launcher.reached, cfg.duration)}; "
+                  f"no recording to summarise (exit {code}); logs in {run_dir}/logs", file=sys.stderr)
         else:
             ticked = record is not None and recorded_a_tick(record)
             unrecorded = "" if ticked or record is None else "; it was stopped before its first tick was recorded"
@@ -1005,18 +1015,38 @@ def cmd_up(args: argparse.Namespace) -> int:
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
 
-def _keep_earlier(flag: str, path: Path) -> None:
-    """An earlier run's file at ``path`` is renamed with its time, not written over (as ``up`` keeps them)."""
+def _keep_earlier(flag: str, path: Path, say: bool = True) -> str | None:
+    """An earlier run's file at ``path`` is renamed with its time, not written over (as ``up`` keeps them); the
+    note that says so, said unless ``say`` is False (then the caller says it)."""
     try:
         kept = keep_earlier(path)
     except OSError as exc:
         raise ConfigError(f"{flag}: cannot move the earlier {path} aside ({exc.strerror or exc})") from None
-    if kept:
-        print(f"concord: note: {path} held an earlier file: kept as {kept}", file=sys.stderr)
+    note = f"{path} held an earlier file: kept as {kept}" if kept else None
+    if note and say:
+        say_notes([note])
+    return note
+
+
+def _keep_all_earlier(files: list[tuple[str, Path]]) -> list[str]:
+    """:func:`_keep_earlier` of each (flag, path), or of none: a refusal puts back what it had moved. The notes."""
+    moved: list[tuple[Path, str]] = []
+    notes = []
+    try:
+        for flag, path in files:
+            if (note := _keep_earlier(flag, path, say=False)) is not None:
+                moved.append((path, note.rsplit("kept as ", 1)[1]))
+                notes.append(note)
+    except ConfigError:
+        for path, kept in reversed(moved):
+            os.replace(kept, path)
+        raise
+    return notes
 
 
 def reached_text(reached: dict | None, duration: float) -> str:
-    """``, at tick 975 (9.75 of 30 s), |E| 2.729e-03 cm``: where a run that ended early had got ("" if unknown)."""
+    """``, at tick 975 (9.75 of 30 s), |E| 2.729e-03 cm``: where a run that ended early had got, as its progress
+    view last heard it ("" if unknown; ``|E|`` is the leader's last term's)."""
     if not reached:
         return ""
     error = f", |E| {reached['error']:.3e} cm" if "error" in reached else ""
@@ -1125,14 +1155,15 @@ def _run_faults(args: argparse.Namespace) -> int:
         return EXIT_OK
     if not args.suite:
         raise ConfigError("faults: give a suite file or directory, or --delay-margin")
-    from concord.faults.suite import load_suite
+    from concord.faults.suite import check_run_root, load_suite
 
     suite = load_suite(Path(args.suite))
+    root = run_root("faults")
+    check_run_root(root, suite)
     unfaulted = [file.name for file, cfg in suite if not cfg.faults]
-    if unfaulted:
+    if unfaulted:  # once nothing can refuse the suite
         print(f"concord: note: {', '.join(unfaulted)}: no [[faults]]; run{'s' if len(unfaulted) == 1 else ''} "
               "without a fault", file=sys.stderr)
-    root = run_root("faults")
     _warn_of_switches(args)
     result = run_suite(Path(args.suite), root, suite)
     print(format_suite(result), flush=True)
@@ -1193,7 +1224,12 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
         kept: list[tuple[Path, str]] = []  # (the earlier file's path, where it went)
         moved: list[Path] = []
         earlier = [t for t in targets if t.is_file() and t.stat().st_size]
-        stamp = file_stamp(max(earlier, key=lambda t: t.stat().st_mtime)) if earlier else None  # one for the set
+        stamp = file_stamp(max(earlier, key=lambda t: t.stat().st_mtime)) if earlier else None  # one for the set,
+        if stamp is not None:                                                                   # free for each
+            base, n = stamp, 1
+            while any(os.path.exists(kept_name(t, stamp)) for t in earlier):
+                n += 1
+                stamp = f"{base}-{n}"
         try:
             for target in targets:
                 try:
@@ -1215,8 +1251,10 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
         if len(kept) == 1:
             print(f"concord: note: {kept[0][0]} held an earlier file: kept as {kept[0][1]}", file=sys.stderr)
         elif kept:
-            print(f"concord: note: {out} held {len(kept)} earlier files of these names: each kept with {stamp} in "
-                  f"its name ({', '.join(Path(where).name for _t, where in kept[:2])}, ...)", file=sys.stderr)
+            names = [Path(where).name for _t, where in kept]
+            shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+            print(f"concord: note: {out} held {len(kept)} earlier files: each kept as NAME.{stamp}.EXT ({shown})",
+                  file=sys.stderr)
         return moved
     finally:
         shutil.rmtree(partial, ignore_errors=True)
@@ -1574,10 +1612,9 @@ def cmd_gains(args: argparse.Namespace) -> int:
 
     gain_given, args.gain = args.gain is not None, None  # a flag's gain is left out, unchecked (a scenario's
     cfg, base = config_from_args(args)                   # is the scenario's own, checked as its other keys)
-    if gain_given:
-        print("concord: note: --gain: concord gains finds the gain; the one given is left out", file=sys.stderr)
     bound = gain_limits(cfg, base, field="concord gains")
-    say_notes(args.config_notes)  # after the bound: a run it refuses is one line
+    given_note = ["--gain: concord gains finds the gain; the one given is left out"] if gain_given else []
+    say_notes(given_note + args.config_notes)  # after the bound: a run it refuses is one line
     if note := gain_bound_note(cfg.plant, cfg.bend_limit, "this gain bound"):
         print(f"concord: note: {note}", file=sys.stderr)
     out = {"gain_bound": bound.gain, "auto_gain": None if bound.gain is None else GAIN_MARGIN * bound.gain,
@@ -1674,6 +1711,7 @@ def _warn_of_switches(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    early_entry.recording_underway = None  # this command's own, once it opens one (cmd_sim)
     try:
         args = parser.parse_args(argv)
         command = (args.command, getattr(args, "what", None))

@@ -227,15 +227,20 @@ def default_run_root(kind: str) -> Path:
     return Path("runs") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
 
+def check_run_root(run_root: Path, suite: list[tuple[Path, RunConfig]]) -> None:
+    """ConfigError if a run of the suite would go where an earlier run is (``run_root/<scenario>``)."""
+    earlier = [str(Path(run_root) / f.stem) for f, _ in suite if holds_a_run(Path(run_root) / f.stem)]
+    if earlier:
+        raise ConfigError(f"--run-root: {earlier[0]} holds an earlier run; give a new directory")
+
+
 def run_suite(path: Path, run_root: Path | None = None,
               suite: list[tuple[Path, RunConfig]] | None = None) -> dict:
     """Run every scenario of the suite at ``path`` (``suite``: its scenarios, :func:`load_suite` read already);
     return the rows."""
     suite = load_suite(path) if suite is None else suite
     if run_root is not None:
-        earlier = [str(Path(run_root) / f.stem) for f, _ in suite if holds_a_run(Path(run_root) / f.stem)]
-        if earlier:
-            raise ConfigError(f"--run-root: {earlier[0]} holds an earlier run; give a new directory")
+        check_run_root(run_root, suite)
     root = Path(run_root) if run_root else default_run_root("faults")
     rows = []
     for file, cfg in suite:

@@ -892,11 +892,11 @@ class ProgressView:
         return sorted(self.silent), sorted(lately)
 
     def reached(self) -> dict | None:
-        """Where the run had got when last heard: its tick, sim time and, once the leader's term came, ``|E|`` and
-        the waypoint (1-based); None before the plant's first tick."""
+        """Where the run had got, as last heard: its tick, sim time and, once the leader's term came, ``|E|`` and
+        the waypoint (1-based) of its last term; None before the plant's first tick."""
         if self.tick < 0:
             return None
-        out: dict = {"tick": self.tick, "sim_time": self.tick * self.dt}
+        out: dict = {"tick": self.tick, "sim_time": round(self.tick * self.dt, 9)}  # 0.3, not 0.30000000000000004
         if self.term_heard:
             out.update(error=self.error, waypoint=self.waypoint + 1)
         return out

@@ -27,9 +27,9 @@ def holds_a_run(run_dir: Path) -> bool:
     return bool(run_files_in(run_dir))
 
 
-def its_run_files(run_dir: Path) -> str:
-    """``its pids.json``, ``its bus.json and robot.json``: what makes ``run_dir`` a run's, for a refusal."""
-    names = run_files_in(run_dir) or list(RUN_FILES[:2])
+def its_run_files(names: list[str]) -> str:
+    """``its pids.json``, ``its bus.json and robot.json``: the files (:func:`run_files_in`) that make a directory
+    a run's, for a refusal."""
     return f"its {' and '.join(names) if len(names) <= 2 else ', '.join(names[:-1]) + ' and ' + names[-1]}"
 
 

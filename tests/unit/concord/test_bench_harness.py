@@ -616,17 +616,53 @@ def test_the_record_table_says_which_trials_kept_up_and_by_what_rule() -> None:
 
 def test_a_bare_process_whose_trial_fails_says_so_in_one_line(monkeypatch: pytest.MonkeyPatch,
                                                               capsys: pytest.CaptureFixture) -> None:
-    """A tick whose commands never come (a mesh that did not form) ends the bare plant with one line and exit 3,
-    not a traceback: bench ab's table names the trial failed."""
+    """A tick whose commands never come (a mesh that did not form) ends the bare plant with one line and exit 1,
+    not a traceback, and not the code of a port taken (which starts the set again)."""
     monkeypatch.delenv("CONCORD_PLANT_WAIT", raising=False)
 
     def no_commands(endpoint: str, segments: int, ticks: int) -> dict:
         raise RuntimeError(f"bare plant: tick 0 got 2 of {segments} commands")
 
     monkeypatch.setattr(bench_bare, "run_plant", no_commands)
-    assert bare_main(["--endpoint", "tcp/127.0.0.1:1", "--role", "plant", "--segments", "5"]) == D.EXIT_RUN_FAILED
-    assert capsys.readouterr().err.strip().splitlines() == [
-        "bench_bare: error: plant: bare plant: tick 0 got 2 of 5 commands"]
+    assert bare_main(["--endpoint", "tcp/127.0.0.1:1", "--role", "plant", "--segments", "5"]) == 1
+    assert bench_bare.EXIT_TRIAL_FAILED != bench_bare.EXIT_NO_BUS
+    assert capsys.readouterr().err.strip().splitlines() == ["bench_bare: error: bare plant: tick 0 got 2 of 5 commands"]
+
+
+class _FakeProcess:
+    """A child of the bare loop that has ended with ``code``, the plant saying ``said`` on its stderr."""
+
+    def __init__(self, code: int, said: str = "") -> None:
+        self.returncode, self.said = code, said
+
+    def communicate(self, timeout: float | None = None) -> tuple[str, str]:
+        return "", self.said
+
+    def wait(self, timeout: float | None = None) -> int:
+        return self.returncode
+
+    def poll(self) -> int:
+        return self.returncode
+
+
+@pytest.mark.parametrize(("code", "starts", "says"), [
+    (1, 1, "the bare loop's plant failed (exit 1): bare plant: tick 0 got 2 of 5 commands"),
+    (bench_bare.EXIT_NO_BUS, bench_bare.PORT_ATTEMPTS, f"port taken {bench_bare.PORT_ATTEMPTS} times")])
+def test_a_failed_bare_trial_is_started_once_and_names_its_cause(monkeypatch: pytest.MonkeyPatch, code: int,
+                                                                 starts: int, says: str) -> None:
+    """Only a port taken starts the set again; any other failure is the trial's, with the plant's own line."""
+    plants: list[list[str]] = []
+
+    def popen(argv: list[str], **_kw: object) -> _FakeProcess:
+        if "plant" in argv:
+            plants.append(argv)
+            return _FakeProcess(code, "bench_bare: error: bare plant: tick 0 got 2 of 5 commands\n")
+        return _FakeProcess(0)
+
+    monkeypatch.setattr(bench_bare.subprocess, "Popen", popen)
+    with pytest.raises(RuntimeError) as failed:
+        bench_bare._run_set(5, [], 10.0, None)
+    assert len(plants) == starts and says in str(failed.value)
 
 
 @pytest.mark.parametrize(("argv", "names"), [(["--quick"], ["default", "zenoh"]),
@@ -645,7 +681,8 @@ def test_bench_ab_compares_the_variants_asked_and_exits_3_when_a_trial_failed(
         asked.append([v.name for v in variants])
         trials = [{"bench": "bare", "repeat": 0, "segments": 5, "variant": v.name, "ticks_per_s": 100.0}
                   for v in variants]
-        trials[-1] = {**trials[-1], "error": "RuntimeError: the bare loop's plant failed (exit 3)"}
+        trials[-1] = {**trials[-1], "error": "RuntimeError: the bare loop's plant failed (exit 1): bare plant: tick 0 "
+                                             "got 2 of 5 commands"}
         trials[-1].pop("ticks_per_s")
         return {"benchmark": "ab", "trials": trials}
 

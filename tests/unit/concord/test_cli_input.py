@@ -280,7 +280,7 @@ def test_up_refuses_a_rerun_file_that_links_to_the_recording(here: Path, capsys:
 
 def test_up_notes_a_robot_name_that_looks_meant_as_a_robot_description(here: Path) -> None:
     """``--robot`` names the bus's keys; the scenario's ``robot`` key is a robot description (the same word): a
-    name with a description of that name in robots/, or beside a run's own description, gets a note; the default
+    name with a description of that name in robots/, or the run's own description's name, gets a note; the default
     and any other name none."""
     from concord.config import make_config
 
@@ -289,9 +289,13 @@ def test_up_notes_a_robot_name_that_looks_meant_as_a_robot_description(here: Pat
     (note,) = cli.robot_name_notes("soft5", plain)
     assert "--robot soft5 names the bus's keys (concord/soft5/...)" in note and "--robot-file robots/soft5.toml" in note
     described = replace(plain, robot="robots/tapered15.toml")
-    (note,) = cli.robot_name_notes("arm2", described)
+    (note,) = cli.robot_name_notes("tapered15", described)
     assert note.endswith("not the robot the run drives, which is robots/tapered15.toml")
-    assert cli.robot_name_notes("arm2", plain) == [] and cli.robot_name_notes(D.ROBOT, described) == []
+    table = replace(plain, robot={"name": "pcc15", "segments": 15})
+    (note,) = cli.robot_name_notes("pcc15", table)
+    assert note.endswith("which is the scenario's [robot] table pcc15")
+    for name, cfg in (("arm2", plain), ("arm2", described), ("arm2", table), (D.ROBOT, described)):
+        assert cli.robot_name_notes(name, cfg) == [], name  # a bus of its own beside a description: as given
 
 
 def test_writing_through_a_dangling_link_is_checked_and_leaves_the_link(here: Path) -> None:
@@ -538,8 +542,12 @@ def test_a_second_replay_and_report_keep_the_first_ones_files(here: Path, capsys
     newest = max(os.path.getmtime(here / "figs" / n) for n in after if n.count(".") == 2)
     assert stamps == {time.strftime("%Y%m%d-%H%M%S", time.localtime(newest))}
     notes = [ln for ln in second.err.splitlines() if "earlier" in ln]
-    assert notes == [f"concord: note: figs held {len(before)} earlier files of these names: each kept with "
-                     f"{stamps.pop()} in its name ({notes[0].split('(')[-1]}"]
+    stamp = stamps.pop()
+    shown = sorted(n for n in after if f".{stamp}." in n)
+    assert len(notes) == 1 and notes[0].startswith(f"concord: note: figs held {len(before)} earlier files: each kept "
+                                                   f"as NAME.{stamp}.EXT (")
+    listed = notes[0].split("(", 1)[1].removesuffix(")").split(", ")
+    assert listed[-1] == "..." and len(listed) == 4 and set(listed[:3]) <= set(shown)
 
 
 def test_a_report_that_fails_midway_leaves_its_out_directory_as_it_was(
@@ -1999,7 +2007,7 @@ def test_up_notes_a_scenario_whose_file_name_cannot_name_its_run(
         assert "'my run!'" in notes[0] and "named default" in notes[0]
     from concord.launch import run_dir
 
-    monkeypatch.setattr(run_dir, "holds_a_run", lambda _d: True)  # refused: one line, and no note before it
+    monkeypatch.setattr(run_dir, "run_files_in", lambda _d: ["pids.json"])  # refused: one line, and no note before it
     ran = run_main(["up", name], capsys)
     assert ran.code == EXIT_BAD_INPUT and len(ran.err.strip().splitlines()) == 1 and "holds a run" in ran.err
 
@@ -2023,9 +2031,9 @@ def test_sim_notes_that_it_steps_a_realtime_scenario_in_lockstep(here: Path,
     make_files(here, {"rt.toml": 'mode = "realtime"\nrate = 50\ntime_scale = 2\n'})
     ran = run_main(["sim", "rt.toml", "--duration", "0.2"], capsys)
     assert ran.code in (0, 1)
-    notes = [ln for ln in ran.err.splitlines() if "steps in lockstep" in ln]
-    assert notes == ["concord: note: sim steps in lockstep: the scenario's mode realtime sets only its step, "
-                     "time_scale / rate = 0.04 s; its timing is concord up's"]
+    notes = [ln for ln in ran.err.splitlines() if "lockstep" in ln]
+    assert notes == ["concord: note: mode realtime: sim steps the run in lockstep at time_scale / rate = 0.04 s; "
+                     "concord up runs it in realtime"]
 
 
 def test_a_segment_length_the_robot_description_agrees_with_gets_no_note() -> None:
@@ -2038,3 +2046,42 @@ def test_a_segment_length_the_robot_description_agrees_with_gets_no_note() -> No
     assert cli.description_notes(cfg, {"segment_length": 1.0}, lambda n: "--segment-length") == []
     (note,) = cli.description_notes(cfg, {"segment_length": 2.0}, lambda n: "--segment-length")
     assert note == "--segment-length: the robot description sets each arc's start length (1 cm)"
+
+
+def test_a_set_of_earlier_files_is_kept_under_one_time_free_for_every_one(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture) -> None:
+    """Two earlier files, and a third already kept under their time for one of them: both go under the next
+    free one, together, and the note names it."""
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("series.npz", "summary.json"):
+        (out / name).write_text(f"earlier {name}")
+        os.utime(out / name, (1_600_000_000, 1_600_000_000))
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(1_600_000_000))
+    (out / f"series.{stamp}.npz").write_text("kept long ago")
+
+    def write(partial: Path) -> list[Path]:
+        for name in ("series.npz", "summary.json"):
+            (partial / name).write_text(f"new {name}")
+        return [partial / "series.npz", partial / "summary.json"]
+
+    capsys.readouterr()
+    cli._write_beside(out, write)
+    assert (out / f"series.{stamp}-2.npz").read_text() == "earlier series.npz"
+    assert (out / f"summary.{stamp}-2.json").read_text() == "earlier summary.json"
+    assert (out / f"series.{stamp}.npz").read_text() == "kept long ago"
+    assert capsys.readouterr().err.strip() == (f"concord: note: {out} held 2 earlier files: each kept as "
+                                               f"NAME.{stamp}-2.EXT (series.{stamp}-2.npz, summary.{stamp}-2.json)")
+
+
+@pytest.mark.parametrize(("files", "argv"), [
+    ({}, ["gains", "--gain", "1", "--segments", "3"]),  # no limits to bound a gain by
+    ({"suite/a.toml": "segments = 3\n", "afile": ""}, ["faults", "suite", "--run-root", "afile"]),
+    ({"suite/a.toml": "segments = 3\n", "root/a/pids.json": "{}"}, ["faults", "suite", "--run-root", "root"]),
+])
+def test_gains_and_faults_say_no_note_before_a_refusal(here: Path, capsys: pytest.CaptureFixture[str], files: dict,
+                                                       argv: list[str]) -> None:
+    """``--gain`` given to gains, a suite's scenario with no [[faults]]: notes, said only once nothing refuses."""
+    make_files(here, files)
+    ran = run_main(argv, capsys)
+    assert ran.code == EXIT_BAD_INPUT and len(ran.err.strip().splitlines()) == 1 and "note" not in ran.err, ran.err

@@ -193,8 +193,13 @@ def test_where_a_run_had_got_is_its_last_tick_and_once_a_term_came_its_error_and
     v.on_tip(975)
     assert v.reached() == {"tick": 975, "sim_time": 9.75}
     assert reached_text(v.reached(), 30.0) == ", at tick 975 (9.75 of 30 s)"
+    v.on_tip(30)
+    assert v.reached() == {"tick": 975, "sim_time": 9.75}  # a late tip moves no tick back
     v.on_term(980, 2.729e-3, 1)
     assert v.reached() == {"tick": 980, "sim_time": 9.8, "error": 2.729e-3, "waypoint": 2}
+    short = ProgressView(0.1, 1.0)
+    short.on_tip(3)
+    assert short.reached() == {"tick": 3, "sim_time": 0.3}  # rounded: 3 * 0.1 is 0.30000000000000004
     assert reached_text(v.reached(), 30.0) == ", at tick 980 (9.80 of 30 s), |E| 2.729e-03 cm"
 
 
@@ -211,22 +216,25 @@ def test_the_last_json_line_of_a_run_that_ended_early_says_where_it_had_got(caps
     assert second == {"status": "ended_early", "exit": 130, "run_dir": None}
 
 
-def test_a_sim_stopped_while_it_records_says_its_recording_is_kept(tmp_path, capsys) -> None:
-    """Ctrl-C of ``sim --record`` leaves the MCAP written so far (its chunks closed as they go); the line says so,
-    and says nothing of a file that holds nothing."""
+def test_a_sim_stopped_while_it_records_says_its_recording_is_kept(tmp_path, capsys, monkeypatch) -> None:
+    """Ctrl-C of ``sim --record`` leaves the MCAP written so far (its chunks closed as they go): once the writer
+    has it open, the line says so; before that (an earlier run's file still in its place), or for a file that
+    holds nothing, it says nothing of it."""
     import signal
 
+    import concord.cli.entry as entry
     from concord.cli.entry import stopped_early
 
     stop = KeyboardInterrupt()
     record = tmp_path / "run.mcap"
-    record.write_bytes(b"chunks")
+    record.write_bytes(b"an earlier run's recording")
+    monkeypatch.setattr(entry, "recording_underway", None)
     assert stopped_early(stop, ["sim", "--record", str(record)]) == 128 + signal.SIGINT
+    assert capsys.readouterr().err == "concord: interrupted\n"
+    monkeypatch.setattr(entry, "recording_underway", str(record))
+    assert stopped_early(stop, ["sim", "--rec", str(record)]) == 130
     assert capsys.readouterr().err == (f"concord: interrupted; {record} keeps what was recorded (concord report, "
                                        "replay and resim read it)\n")
-    assert stopped_early(stop, ["sim", f"--record={record}"]) == 130 and "keeps" in capsys.readouterr().err
     record.write_bytes(b"")
     assert stopped_early(stop, ["sim", "--record", str(record)]) == 130
-    assert capsys.readouterr().err == "concord: interrupted\n"
-    assert stopped_early(stop, ["up", "--record", str(tmp_path / "none.mcap")]) == 130
     assert capsys.readouterr().err == "concord: interrupted\n"

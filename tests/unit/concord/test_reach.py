@@ -128,7 +128,7 @@ def test_sim_says_its_notes_only_once_nothing_can_refuse_the_run(tmp_path: Path,
     monkeypatch.chdir(tmp_path)
     (tmp_path / "old.mcap").write_bytes(b"an earlier recording")
 
-    def refuse(flag: str, path: Path) -> None:
+    def refuse(flag: str, path: Path, say: bool = True) -> None:
         raise ConfigError(f"{flag}: cannot move the earlier {path} aside")
 
     monkeypatch.setattr(cli, "_keep_earlier", refuse)
