@@ -778,7 +778,7 @@ def reach_notes(cfg: RunConfig, waypoints: Any) -> list[str]:
             end = "the target" if cfg.trajectory is None else "the last waypoint"
             head = f"at {end} the consensus puts every chord at |p_d| / N = {chord:.4g} cm (eq. 33)"
             notes.append(f"{head}, which the arcs of {segs} cannot make within their stops: the PCC plant holds "
-                         "them there, and may not get there" if pcc else
+                         "them at their stops, and may not reach it" if pcc else
                          f"{head}, outside the length limits of {segs}: the paper's model goes past them")
     return notes
 

@@ -153,7 +153,8 @@ def test_chord_limits_are_the_limits_on_the_papers_model_and_the_arcs_chords_on_
 
 @pytest.mark.parametrize(("target", "plant", "words"), [
     ([14.0, 0.0], "kinematic", ["0.9333 cm", "outside the length limits of segment 15:", "goes past them"]),
-    ([14.0, 0.0], "pcc", ["0.9333 cm", "the arcs of segment 15 cannot make", "holds them there"]),
+    ([14.0, 0.0], "pcc", ["0.9333 cm", "the arcs of segment 15 cannot make",
+                          "holds them at their stops, and may not reach it"]),
     ([2.0, 0.0], "kinematic", ["0.1333 cm", "of every segment"]),  # under every L_min, 0.3 to 0.7 cm
 ])
 def test_an_end_the_consensus_puts_outside_the_limits_is_noted(target: list[float], plant: str,
