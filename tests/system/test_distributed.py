@@ -135,7 +135,12 @@ def test_sigterm_stops_every_child(tmp_path: Path) -> None:
         code = up.wait(timeout=60)
     assert code == 128 + signal.SIGTERM
     assert not [name for name, pid in pids.items() if pid_alive(pid)]
-    assert up.summary() == {"status": "ended_early", "exit": code, "run_dir": str(tmp_path / "run")}  # --json
+    summary = up.summary()  # --json: how it ended, and where it had got if its progress view heard a tick
+    reached = summary.pop("reached", None)
+    assert summary == {"status": "ended_early", "exit": code, "run_dir": str(tmp_path / "run")}
+    if reached is not None:
+        assert reached["tick"] >= 0 and reached["sim_time"] == pytest.approx(reached["tick"] * 0.01)
+        assert f"the run ended early (exit {code}), at tick {reached['tick']} " in up.stderr, up.stderr
 
 
 def test_ctrl_c_in_a_terminal_stops_the_plant_before_any_agent(tmp_path: Path) -> None:
@@ -160,9 +165,15 @@ def test_ctrl_c_in_a_terminal_stops_the_plant_before_any_agent(tmp_path: Path) -
     named = [re.search(r" (report|replay|resim) (\S+)", ln) for ln in steps]
     assert [m.groups() if m else None for m in named] == [("report", str(run_dir)), ("replay", str(run_dir)),
                                                           ("resim", str(run_dir))], up.stdout
-    assert json.loads(lines[-1])["status"] == "ended_early"
+    end = json.loads(lines[-1])
+    assert end["status"] == "ended_early"
     run = read_run(run_dir / "run.mcap")
     assert len(run.ticks) > 300
+    # where it had got: past the tick the watch saw, no later than the recording's last, with the leader's |E|
+    reached = end["reached"]
+    assert 300 <= reached["tick"] <= len(run.ticks) + 1 and reached["waypoint"] == 1, reached
+    assert 0 < reached["error"] <= float(np.nanmax(run.errors)), reached
+    assert f"the run ended early (exit {code}), at tick {reached['tick']} " in up.stderr, up.stderr
     assert not [e for e in run.events if e.kind == "death"]  # the plant never held a segment
     errors = run.errors[np.isfinite(run.errors)]
     assert (np.diff(errors[-20:]) < 0).all(), errors[-20:]  # |E| fell every tick to the last one
@@ -443,7 +454,9 @@ def test_a_run_that_cannot_happen_ends_json_with_a_failed_line(tmp_path: Path) -
     last stdout line that says so (stdout was empty; the summary used to crash on the empty result)."""
     from concord.launch.launcher import _error_line
 
-    with Up(["--segments", "3", "--start-timeout", "0.001", "--json", "--no-record"], tmp_path / "run") as up:
+    # a target three segments reach (the default one, 3.8 cm away, is beyond them: a note of its own)
+    with Up(["--segments", "3", "--target", "-1", "2", "--start-timeout", "0.001", "--json", "--no-record"],
+            tmp_path / "run") as up:
         code = up.wait(timeout=120)
     assert code == 3, up.stderr
     assert up.summary() == {"status": "failed", "exit": 3, "run_dir": str(tmp_path / "run")}
