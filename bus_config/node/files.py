@@ -22,6 +22,16 @@ def kept_name(path: str | os.PathLike[str], stamp: str) -> str:
     return f"{stem}.{stamp}{ext}"
 
 
+def free_stamp(paths: list[str | os.PathLike[str]] | list[Path], stamp: str) -> str:
+    """``stamp``, else ``stamp-2``, ``stamp-3``, ...: the first under which no file of ``paths`` is kept yet
+    (:func:`kept_name`)."""
+    chosen, n = stamp, 1
+    while any(os.path.exists(kept_name(path, chosen)) for path in paths):
+        n += 1
+        chosen = f"{stamp}-{n}"
+    return chosen
+
+
 def keep_earlier(path: str | os.PathLike[str], stamp: str | None = None) -> str | None:
     """A file of an earlier run at ``path`` is moved aside, not written over; returns where it went.
 
@@ -33,11 +43,7 @@ def keep_earlier(path: str | os.PathLike[str], stamp: str | None = None) -> str 
         return None
     if in_use(path):  # a live run's file: moving it would leave that run writing under another name
         raise OSError(errno.EBUSY, "another process is writing it", os.fspath(path))
-    stamp = stamp or file_stamp(path)
-    target, n = kept_name(path, stamp), 1
-    while os.path.exists(target):
-        n += 1
-        target = kept_name(path, f"{stamp}-{n}")
+    target = kept_name(path, free_stamp([path], stamp or file_stamp(path)))
     os.rename(path, target)
     return target
 

@@ -45,7 +45,7 @@ from bus_config.defaults import (
     param_problem,
 )
 from bus_config.node.args import POINT_METAVAR, PointHelpFormatter
-from bus_config.node.files import file_stamp, in_use, keep_earlier, kept_name
+from bus_config.node.files import file_stamp, free_stamp, in_use, keep_earlier
 from bus_config.node.proc import exit_process
 from bus_config.node.text import apart, one_line, strict_json
 from concord.cli import entry as early_entry
@@ -1015,33 +1015,35 @@ def cmd_up(args: argparse.Namespace) -> int:
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
 
-def _keep_earlier(flag: str, path: Path, say: bool = True) -> str | None:
-    """An earlier run's file at ``path`` is renamed with its time, not written over (as ``up`` keeps them); the
-    note that says so, said unless ``say`` is False (then the caller says it)."""
+def _keep_earlier(flag: str, path: Path, stamp: str | None = None, say: bool = True) -> str | None:
+    """An earlier run's file at ``path`` is renamed with its time (or ``stamp``), not written over (as ``up`` keeps
+    them); where it went. Said in a note (:func:`kept_note`) unless ``say`` is False (then the caller says it)."""
     try:
-        kept = keep_earlier(path)
+        kept = keep_earlier(path, stamp)
     except OSError as exc:
         raise ConfigError(f"{flag}: cannot move the earlier {path} aside ({exc.strerror or exc})") from None
-    note = f"{path} held an earlier file: kept as {kept}" if kept else None
-    if note and say:
-        say_notes([note])
-    return note
+    if kept and say:
+        say_notes([kept_note(path, kept)])
+    return kept
+
+
+def kept_note(path: Path, kept: str) -> str:
+    """The note that an earlier file at ``path`` was kept, renamed, as ``kept``."""
+    return f"{path} held an earlier file: kept as {kept}"
 
 
 def _keep_all_earlier(files: list[tuple[str, Path]]) -> list[str]:
     """:func:`_keep_earlier` of each (flag, path), or of none: a refusal puts back what it had moved. The notes."""
     moved: list[tuple[Path, str]] = []
-    notes = []
     try:
         for flag, path in files:
-            if (note := _keep_earlier(flag, path, say=False)) is not None:
-                moved.append((path, note.rsplit("kept as ", 1)[1]))
-                notes.append(note)
+            if (kept := _keep_earlier(flag, path, say=False)) is not None:
+                moved.append((path, kept))
     except ConfigError:
         for path, kept in reversed(moved):
             os.replace(kept, path)
         raise
-    return notes
+    return [kept_note(path, kept) for path, kept in moved]
 
 
 def reached_text(reached: dict | None, duration: float) -> str:
@@ -1224,20 +1226,11 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
         kept: list[tuple[Path, str]] = []  # (the earlier file's path, where it went)
         moved: list[Path] = []
         earlier = [t for t in targets if t.is_file() and t.stat().st_size]
-        stamp = file_stamp(max(earlier, key=lambda t: t.stat().st_mtime)) if earlier else None  # one for the set,
-        if stamp is not None:                                                                   # free for each
-            base, n = stamp, 1
-            while any(os.path.exists(kept_name(t, stamp)) for t in earlier):
-                n += 1
-                stamp = f"{base}-{n}"
+        newest = max(earlier, key=lambda t: t.stat().st_mtime) if earlier else None
+        stamp = free_stamp(earlier, file_stamp(newest)) if newest else None  # one for the set, free for each
         try:
             for target in targets:
-                try:
-                    where = keep_earlier(target, stamp)
-                except OSError as exc:
-                    raise ConfigError(f"--out: cannot move the earlier {target} aside ({exc.strerror or exc})") \
-                        from None
-                if where:
+                if (where := _keep_earlier("--out", target, stamp, say=False)) is not None:
                     kept.append((target, where))
             for path, target in zip(written, targets, strict=True):
                 os.replace(path, target)
@@ -1249,7 +1242,7 @@ def _write_beside(out: Path, write: Callable[[Path], list[Path]]) -> list[Path]:
                 os.replace(where, target)
             raise
         if len(kept) == 1:
-            print(f"concord: note: {kept[0][0]} held an earlier file: kept as {kept[0][1]}", file=sys.stderr)
+            say_notes([kept_note(*kept[0])])
         elif kept:
             names = [Path(where).name for _t, where in kept]
             shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
