@@ -16,6 +16,7 @@ from bus_config import defaults as D
 from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
 from bus_config.node.files import read_text_limited
 from bus_config.node.text import brief, unknown_key
+from bus_config.wire import codec
 from plant.pcc import base_problem, integrator_problem
 from plant.robot import KEYS as ROBOT_KEYS
 from plant.robot import Robot
@@ -226,6 +227,29 @@ _CHOICES = {
     "plant": D.PLANTS,
     "realise": D.REALISATIONS,
 }
+
+
+#: a config event's fields beside the configuration, at their longest: the name of the robot's keys, a
+#: recording's path (PATH_MAX bytes, each one escaped in JSON) and the plant's two times in full precision
+_LONGEST_EXTRAS: dict[str, Any] = {"robot": "r" * 64, "cmd_timeout": -1.2345678901234567e-300,
+                                   "stale": -1.2345678901234567e-300, "record": "\u00e9" * 4096,
+                                   "source": "concord sim"}
+
+
+def config_event_problem(cfg: RunConfig) -> str | None:
+    """Why a run cannot announce its configuration (``field: reason``, the field the description or the robot,
+    whichever takes more of it), or None: its ``config`` event (:func:`config_event_detail`), wherever it is
+    recorded, would be longer than an event's detail may be (``MAX_DETAIL``), so that every core and reader would
+    refuse it and a recording would have no configuration."""
+    size = len(codec.detail_text(config_event_detail(cfg, **_LONGEST_EXTRAS)))
+    if size <= D.MAX_DETAIL:
+        return None
+    described = len(codec.detail_text({"description": cfg.description}))
+    field, fix = (("description", "give a shorter one") if 2 * described > size else
+                  ("robot", "give a robot description of fewer segments"))
+    return (f"{field}: the run's configuration takes {size} characters as its config event, more than the "
+            f"{D.MAX_DETAIL} an event carries (the description {described}, the robot's {cfg.segments} arcs and their "
+            f"limits most of the rest): {fix}")
 
 
 def _brief(value: object) -> str:
@@ -569,5 +593,7 @@ def check_distributed(cfg: RunConfig) -> RunConfig:
     if cfg.controller != "consensus":
         raise ConfigError(f"controller: {cfg.controller} runs in one process only ('concord sim'); "
                           "a distributed run is the consensus law")
+    if (problem := config_event_problem(cfg)) is not None:  # every distributed run announces it
+        raise ConfigError(problem)
     return cfg
 

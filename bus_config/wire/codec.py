@@ -18,6 +18,7 @@ from google.protobuf.message import Message
 
 from bus_config.defaults import (
     MAX_CMD_RATE,
+    MAX_DETAIL,
     MAX_PAYLOAD,
     MAX_POSITION,
     MAX_SEGMENTS,
@@ -49,7 +50,7 @@ class BadMessage(ValueError):  # noqa: N818 - the name is part of the API
 
 # --------------------------------------------------------------------------- decode
 
-_STRINGS: dict[str, tuple[str, ...]] = {"event": ("kind", "source", "detail"), "control": ("command", "sender"),
+_STRINGS: dict[str, tuple[str, ...]] = {"event": ("kind", "source"), "control": ("command", "sender"),
                                         "target": ("sender",)}
 #: a PCC command's realisation (docs/design.md, "PCC plant"): all four fields, or none
 PCC_FIELDS = ("length_rate", "bend_rate", "frame_rate", "damping")
@@ -175,6 +176,8 @@ def _validate_event(msg: Any, index: int | None, max_index: int | None) -> None:
     if seg < 0 or (max_index is not None and seg > max_index):
         raise BadMessage("index", f"event.segment {seg} outside 0..{max_index if max_index is not None else 'N'}")
     _check_strings("event", msg)
+    if len(msg.detail) > MAX_DETAIL:  # a run's config event is the longest a run sends
+        raise BadMessage("string", f"event.detail longer than {MAX_DETAIL} characters")
 
 
 def _validate_control(msg: Any, index: int | None, max_index: int | None) -> None:
@@ -395,6 +398,11 @@ def encode_target(points: ArrayLike, gamma: float = 0.0, sender: str = "") -> by
     return msg.SerializeToString()
 
 
+def detail_text(detail: Mapping[str, Any]) -> str:
+    """An event's mapping ``detail`` as the event carries it: compact JSON (at most ``MAX_DETAIL`` characters)."""
+    return json.dumps(detail, separators=(",", ":"), sort_keys=True, default=str)
+
+
 def encode_event(
     kind: str,
     source: str,
@@ -404,9 +412,9 @@ def encode_event(
     segment: int = 0,
     detail: str | Mapping[str, Any] = "",
 ) -> bytes:
-    """Event; a mapping ``detail`` is sent as compact JSON."""
+    """Event; a mapping ``detail`` is sent as compact JSON (:func:`detail_text`)."""
     if not isinstance(detail, str):
-        detail = json.dumps(detail, separators=(",", ":"), sort_keys=True, default=str)
+        detail = detail_text(detail)
     msg = pb.Event(tick=tick, sim_time=float(sim_time), kind=kind, source=source,
                    segment=segment, detail=detail)
     return msg.SerializeToString()

@@ -47,7 +47,7 @@ from bus_config.defaults import (
 from bus_config.node.args import POINT_METAVAR, PointHelpFormatter
 from bus_config.node.files import file_stamp, free_stamp, in_use, keep_earlier
 from bus_config.node.proc import exit_process
-from bus_config.node.text import apart, one_line, strict_json
+from bus_config.node.text import apart, brief, one_line, strict_json
 from concord.cli import entry as early_entry
 from concord.cli.entry import print_run_end, stopped_early
 from concord.cli.outputs import (
@@ -69,6 +69,7 @@ from concord.config import (
     RunConfig,
     check_distributed,
     chord_limits,
+    config_event_problem,
     consensus_chord,
     distributed_segments_problem,
     farthest_waypoint,
@@ -575,6 +576,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.record and cfg.controller != "consensus":
         raise ConfigError("--record: a recording is the bus traffic of the distributed protocol, and the "
                           "centralized baseline has no bus; record a consensus run (or give --out)")
+    if args.record and (problem := config_event_problem(cfg)) is not None:  # the recording would lack its config
+        raise ConfigError(problem)
     waypoints = cfg.waypoints(base)
     if args.record:
         writable_file("--record", args.record, MCAP_SUFFIX)
@@ -1603,8 +1606,12 @@ def cmd_gains(args: argparse.Namespace) -> int:
     """``concord gains``: the gain bound of the closed form (concord/analysis/gains.py), with the binding limit."""
     from concord.config import gain_limits
 
-    gain_given, args.gain = args.gain is not None, None  # a flag's gain is left out, unchecked (a scenario's
-    cfg, base = config_from_args(args)                   # is the scenario's own, checked as its other keys)
+    # a flag's gain is checked as sim checks it, then left out (a scenario's is checked as its other keys are)
+    gain_given = args.gain is not None
+    if gain_given and args.gain != "auto" and (problem := param_problem("gain", args.gain)):
+        raise ConfigError(f"gain: {problem}, got {brief(str(args.gain))}")
+    args.gain = None
+    cfg, base = config_from_args(args)
     bound = gain_limits(cfg, base, field="concord gains")
     given_note = ["--gain: concord gains finds the gain; the one given is left out"] if gain_given else []
     say_notes(given_note + args.config_notes)  # after the bound: a run it refuses is one line

@@ -106,10 +106,15 @@ class LoopbackRun:
         """Call ``action()`` when the plant's tip of ``tick`` (stage 0) goes out."""
         self._tick_actions.setdefault(tick, []).append(action)
 
-    def _on_tap(self, _t: float, _sender: str, key: str, payload: bytes) -> None:
-        if not self._tick_actions or key != self.keys.tip():
+    def _on_tap(self, _t: float, sender: str, key: str, payload: bytes) -> None:
+        """A tick's actions fire on the plant's own tip of that tick (another sender's, or a payload the codec
+        refuses, fires none: the run goes on, as every core refuses such a tip)."""
+        if not self._tick_actions or key != self.keys.tip() or sender != "plant":
             return
-        msg = codec.decode("tip", payload)
+        try:
+            msg = codec.decode("tip", payload)
+        except codec.BadMessage:
+            return
         if msg.stage == 0:
             for action in self._tick_actions.pop(msg.tick, ()):
                 action()

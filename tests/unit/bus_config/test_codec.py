@@ -34,7 +34,7 @@ SIZES: dict[str, dict[str, int]] = {
     "tip": {"tip": 3, "r_end": 9},
 }
 ROTATIONS = {"sense": "rel", "state": "rel", "tip": "r_end"}
-STRINGS = {"event": ("kind", "source", "detail"), "control": ("command", "sender"), "target": ("sender",)}
+STRINGS = {"event": ("kind", "source"), "control": ("command", "sender"), "target": ("sender",)}
 #: the float evaluation of R R^T and det R differs from the exact value by far less than this (|entries| <= ~1)
 ROUND_OFF = 1e-12
 FUZZ = settings(max_examples=300, deadline=None, database=None,
@@ -146,6 +146,8 @@ def message_rules(kind: str, msg: Message, index: int | None, max_index: int | N
     for name in STRINGS.get(kind, ()):
         if len(getattr(msg, name)) > codec.MAX_STRING:
             broken.add("string")
+    if kind == "event" and len(msg.detail) > D.MAX_DETAIL:
+        broken.add("string")
     return broken, borderline
 
 
@@ -393,6 +395,10 @@ def test_without_a_bound_any_positive_index_and_neighbour_pass() -> None:
         ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, D.MAX_POSITION], GENERIC, 3), {}, None),
         ("tip", codec.encode_tip(1, 0, 0.0, [0, 0, -np.nextafter(D.MAX_POSITION, np.inf)], GENERIC, 3), {}, "range"),
         ("state", codec.encode_state(1, 0, 2, [D.MAX_POSITION, -D.MAX_POSITION, 0], GENERIC), {}, None),
+        ("state", codec.encode_state(1, 0, 2, [-D.MAX_POSITION, 0, 0], GENERIC), {}, None),  # inclusive either side
+        ("sense", codec.encode_sense(1, 0, 2, 0.0, [-D.MAX_POSITION, 0, 0], GENERIC, True, True), {}, None),
+        ("term", codec.encode_term(1, 0, 2, [-D.MAX_CMD_RATE, 0, 0], 0, 1.0), {}, None),
+        ("term", codec.encode_term(1, 0, 2, [-np.nextafter(D.MAX_CMD_RATE, np.inf), 0, 0], 0, 1.0), {}, "range"),
         ("state", codec.encode_state(1, 0, 2, [0, np.nextafter(D.MAX_POSITION, np.inf), 0], GENERIC), {}, "range"),
         ("sense", codec.encode_sense(1, 0, 2, 0.0, [-1e200, 0, 0], GENERIC, True, True), {}, "range"),
         ("term", codec.encode_term(1, 0, 2, [0, 0, -D.MAX_CMD_RATE], 0, 1.0), {}, None),
@@ -440,11 +446,21 @@ def test_each_rule_and_its_boundary(kind: Any, payload: Any, kw: dict[str, Any],
     assert_decode_follows_the_rules(kind, payload, kw.get("index"), kw.get("max_index"))
 
 
-@pytest.mark.parametrize("name", ["kind", "source", "detail"])
-def test_each_event_string_is_bounded(name: str) -> None:
+@pytest.mark.parametrize("name, longest", [("kind", D.MAX_STRING), ("source", D.MAX_STRING),
+                                           ("detail", D.MAX_DETAIL)])
+def test_each_event_string_is_bounded(name: str, longest: int) -> None:
+    """An event's kind and source are short strings; its detail may be a run's whole configuration."""
     fields = {"kind": "x", "source": "plant", "detail": ""}
-    assert codec.decode("event", codec.encode_event(**{**fields, name: "y" * codec.MAX_STRING}))
-    assert reason("event", codec.encode_event(**{**fields, name: "y" * (codec.MAX_STRING + 1)})) == "string"
+    assert codec.decode("event", codec.encode_event(**{**fields, name: "y" * longest}))
+    assert reason("event", codec.encode_event(**{**fields, name: "y" * (longest + 1)})) == "string"
+
+
+def test_the_longest_event_of_every_string_fits_a_payload() -> None:
+    """An event with every string at its longest is still within the payload bound: that bound never refuses an
+    event the string bounds allow."""
+    longest = codec.encode_event("k" * D.MAX_STRING, "s" * D.MAX_STRING, tick=2**63 - 1, sim_time=-1e300,
+                                 segment=D.MAX_SEGMENTS, detail="d" * D.MAX_DETAIL)
+    assert len(longest) <= D.MAX_PAYLOAD and codec.decode("event", longest).detail == "d" * D.MAX_DETAIL
 
 
 def varint(n: int) -> bytes:

@@ -170,6 +170,10 @@ BAD_CASES = [
     ("csv-waypoint-farther-than-the-limit", {"f.csv": "1,1\n800000,800000\n"}, ["--trajectory", "f.csv"],
      ["f.csv", "line 2: the point", "from the base"]),
     ("gamma-negative-with-json", {}, ["--gamma", "-0.5", "--json"], ["gamma"]),
+    ("record-of-a-configuration-too-long-for-its-event",  # its config event would be refused by every reader
+     {"r.toml": "segments = 60000\nlength = 1.2345678901234567\nlength_limits = [0.1234567890123456, 2.3456789]\n"},
+     ["--robot-file", "r.toml", "--record", "x.mcap"],
+     ["robot: the run's configuration takes", "config event", f"more than the {D.MAX_DETAIL}", "60000 arcs"]),
 ]
 
 
@@ -244,6 +248,9 @@ UP_BAD_CASES = [
     ("cmd-timeout-just-beyond", {}, ["--cmd-timeout", "3600.5"], ["--cmd-timeout", "<= 3600", "3600.5"]),
     ("stale-huge", {}, ["--mode", "realtime", "--stale", "1e300"], ["--stale", f"<= {D.MAX_STALE:g}"]),
     ("record-and-no-record", {}, ["--record", "a.mcap", "--no-record"], ["--record and --no-record"]),
+    ("description-too-long-for-the-config-event",  # two bytes in the file, six characters in the event's JSON
+     {"s.toml": 'description = "' + "\u00e9" * (D.MAX_SCENARIO_BYTES // 2 - 40) + '"\n'}, ["s.toml"],
+     ["description: the run's configuration takes", "config event", "give a shorter one"]),
 ]
 
 
@@ -1389,10 +1396,16 @@ def test_gains_and_gain_auto_say_the_bound_does_not_cover_bends(here: Path, caps
         in up.err, up.err
     (here / "r.toml").write_text("segments = 5\nlength = 1.0\nlength_limits = [0.5, 1.5]\n")  # no bend_limit
     assert "bend" not in run_main(["gains", "--robot-file", "r.toml"], capsys).err
-    for gain in ("5", "-1", "1e9"):  # left out, so not checked either: a note, not a refusal after it
+    for gain in ("5", "1000", "auto"):  # a gain sim would take is left out: a note
         given = run_main(["gains", "--robot-file", "r.toml", "--gain", gain], capsys)
         assert given.code == 0 and given.err.splitlines() == [
             "concord: note: --gain: concord gains finds the gain; the one given is left out"], given.err
+    for gain in ("-1", "0", "nan", "inf", "1e9"):  # one sim refuses, gains refuses with sim's line
+        refused = run_main(["gains", "--robot-file", "r.toml", "--gain", gain], capsys)
+        sims = run_main(["sim", "--robot-file", "r.toml", "--gain", gain, "--duration", "0.05"], capsys)
+        assert refused.code == sims.code == 2 and refused.out == ""
+        assert refused.err.splitlines() == sims.err.splitlines() and len(refused.err.splitlines()) == 1, refused.err
+        assert refused.err.startswith("concord: error: gain: must be "), refused.err
     arcs = run_main(["gains", "--plant", "pcc", "--robot-file", "r.toml"], capsys).err
     assert "bend" not in arcs and "so they may still reach their length stops" in arcs, arcs
     assert cli.gain_bound_note("kinematic", None, "x") is None

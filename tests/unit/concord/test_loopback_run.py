@@ -48,7 +48,9 @@ class Trace:
         self.events: list[Any] = []
         run.bus.taps.append(self._tap)
 
-    def _tap(self, t: float, _sender: str, key: str, payload: bytes) -> None:
+    def _tap(self, t: float, sender: str, key: str, payload: bytes) -> None:
+        if sender not in self.run.bus.nodes:  # what a test injects is no part of the run's own traffic
+            return
         keys = self.run.keys
         if key == keys.tip():
             msg = codec.decode("tip", payload)
@@ -245,6 +247,20 @@ def test_a_killed_middle_agent_is_held_still_and_the_live_chain_still_obeys_minu
     assert_tip_obeys_minus_k_e(trace, range(200), live, np.array(TARGET_3D), cfg.gain)
     E = error_norm(np.array(result["tips"]), np.array(TARGET_3D))
     assert np.all(np.diff(E) < 0)  # it converges all along, the chain split or not
+
+
+def test_a_tick_action_fires_on_the_plants_own_tip_only() -> None:
+    """A tip the codec refuses, or a valid one of an earlier tick from another sender, fires no tick's action
+    and stops no run: the kill happens at the plant's own tip of its tick, as in a run with no such tip."""
+    cfg = run_cfg(duration=0.5)
+    run, trace = fault_run(cfg)
+    run.on_tick(30, lambda: run.bus.kill("seg3"))
+    forged = codec.encode_tip(30, 0, 0.3, [0.0, 0.0, 1.0], [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], 5, 5)
+    run.bus.publish(run.keys.tip(), b"\xff", sender="intruder")
+    run.bus.publish(run.keys.tip(), forged, sender="intruder")
+    result = run.run()
+    assert [(e.tick, e.segment) for e in trace.of("death")] == [(30, 3)]
+    assert result["status"] == "ok" and result["ticks"] == cfg.ticks
 
 
 def test_a_killed_end_agent_hands_the_term_to_the_nearest_live_segment() -> None:
@@ -580,6 +596,43 @@ def test_up_and_sim_announce_the_same_config_and_resim_and_runlog_read_either_al
         resim._note_shape(codec.decode("event", codec.encode_event("config", "x", detail=detail)))
         shapes.append((resim.shape, resim.realise))
     assert shapes[0] == shapes[1] == ({0: (2.0, True)}, {0: ""})
+
+
+def test_a_long_configuration_is_announced_whole_and_one_too_long_for_an_event_is_refused(tmp_path: Any) -> None:
+    """A run's config event carries its whole configuration: a description longer than an event's kind may be and a
+    robot of 120 arcs with their limits reach every core and the recording whole (the plant refuses nothing); a
+    configuration whose event would be longer than ``MAX_DETAIL`` is refused before the run, naming what made it
+    long, and the largest a scenario file can give a distributed run fits."""
+    from concord.analysis.runlog import read_run
+    from concord.config import config_event_problem, make_config
+
+    n = 120
+    lengths = [1.0 + k / 7919.0 for k in range(n)]  # full-precision floats, as a measured robot's
+    robot = {"segments": n, "lengths": lengths, "length_limits": [[0.5 + k / 6007.0, 1.5 + k / 5003.0]
+                                                                 for k in range(n)]}
+    cfg = make_config({"description": "d" * (2 * D.MAX_STRING), "robot": robot, "duration": 0.03,
+                       "target": [3.0, 40.0, 0.0]}, {})
+    assert config_event_problem(cfg) is None
+    record = tmp_path / "long.mcap"
+    run = LoopbackRun(cfg, cfg.waypoints(), record=record)
+    result = run.run()
+    assert result["rejected"] == 0 and run.plant.rejects.total == 0
+    config = read_run(record).config
+    assert config["description"] == cfg.description and config["lengths"] == lengths
+    assert config["length_limits"] == robot["length_limits"]
+
+    wide = make_config({"robot": {"segments": 60_000, "length": 1.2345678901234567,
+                                  "length_limits": [0.1234567890123456, 2.345678901234567]}}, {})
+    problem = config_event_problem(wide)
+    assert problem is not None and problem.startswith("robot: the run's configuration takes ") and \
+        "60000 arcs" in problem and f"more than the {D.MAX_DETAIL} an event carries" in problem, problem
+    biggest = {"segments": D.MAX_DISTRIBUTED_SEGMENTS, "length": 1.2345678901234567,
+               "length_limits": [0.1234567890123456, 2.345678901234567]}
+    ascii_ = make_config({"description": "d" * D.MAX_SCENARIO_BYTES, "robot": biggest}, {})
+    assert config_event_problem(ascii_) is None  # a scenario file's longest plain description, the most arcs up runs
+    said = make_config({"description": "\u00e9" * (D.MAX_SCENARIO_BYTES // 2), "robot": biggest}, {})  # 2 bytes each
+    problem = config_event_problem(said)  # escaped in JSON to six characters each
+    assert problem is not None and problem.startswith("description: ") and "give a shorter one" in problem, problem
 
 
 def test_a_run_that_overshoots_a_far_target_is_no_message_any_core_refuses() -> None:
