@@ -100,6 +100,16 @@ def test_series_exp_is_the_rotation_it_approximates() -> None:
     assert rows.exp_small(0.0, 0.0, 0.1) is None  # |w|^2 = 0.01: beyond the series' reach
 
 
+def test_the_series_ends_exactly_where_numpys_does() -> None:
+    """At |w|^2 exactly 0.01 numpy's ``exp_so3`` takes sin and cos, whose rounding the series does not share: the
+    rows leave it to numpy; one ulp below, both take the series, bit for bit."""
+    w = [0.03888016637260394, 0.034520610548565624, 0.08542048999035827]
+    assert w[0] * w[0] + w[1] * w[1] + w[2] * w[2] == 0.01
+    assert rows.exp_small(*w) is None
+    below = [w[0], w[1], float(np.nextafter(w[2], 0.0))]
+    assert _bits(rows.exp_small(*below)) == _bits(exp_so3(np.array([below]))[0].ravel())
+
+
 def test_the_default_start_is_stepped_on_rows() -> None:
     p, R = initial_state(5, 1.0, 0.3)
     got = rows.euler(*_as_rows(p, R), 0.01, [[0.1, 0.2, 0.0]] * 5, [[0.0, 0.0, 0.3]] * 5)
