@@ -2,7 +2,8 @@
 
 * ``lengths.png``: prismatic lengths ``|Gp_i| = |p_i|`` over time and the consensus
   value ``|p_d| / N`` (eq. 33; paper Fig. 4, 5) while the whole chain is under control,
-  the robot's length limits and every limit it broke;
+  the robot's length limits and every limit it broke; on the PCC plant, whose limits bound
+  the arcs, each arc's length ``L_i`` beside its chord;
 * ``error.png``: tip error ``|E(t)|`` against ``|E_0| e^{-K t}`` (eq. 24, 26; Fig. 6),
   restarted at every waypoint switch of a trajectory (eq. 7-9, 37);
 * ``tip.png``: the tip's x, y (and z) against time beside the active waypoint's;
@@ -259,32 +260,38 @@ def _title(ax: Axes, text: str, numbered: list) -> None:
 
 def _lengths_figure(series: Any, p_global: Array, waypoints: Array, events: list, path: Path) -> list[Path]:
     """Paper Fig. 4/5: every ``|Gp_i|``, the consensus value ``|p_d|/N`` (eq. 33) while it applies, the
-    robot's length limits and every length limit broken."""
+    robot's length limits and every length limit broken. On a PCC robot, whose limits bound its arcs, the arcs'
+    lengths are drawn solid beside the chords, dotted (:func:`pcc_arc_lengths`)."""
     n_ticks, n_seg, _ = p_global.shape
     s = _stride(n_ticks)
     t = _times(series, n_ticks)[::s]
     lengths = np.sqrt(np.sum(p_global[::s] ** 2, axis=2))  # (T', N)
     consensus = float(np.linalg.norm(waypoints[-1])) / n_seg
-    recorded_rows = np.isfinite(lengths).any(axis=1)
     fig = Figure(figsize=(8, 4.5), dpi=DPI, layout="constrained")
     ax = fig.add_subplot()
     colors = _segment_colors(n_seg)
+    arcs = pcc_arc_lengths(series, p_global)
+    t_main, main = arcs if arcs is not None else (t, lengths)
     if n_seg <= MAX_SEGMENT_LINES:
         for i in range(n_seg):
-            ax.plot(t, lengths[:, i], color=colors[i], lw=1.4, label=f"segment {i + 1}" if n_seg <= 10 else None)
+            ax.plot(t_main, main[:, i], color=colors[i], lw=1.4, label=f"segment {i + 1}" if n_seg <= 10 else None)
+            if arcs is not None:
+                ax.plot(t, lengths[:, i], color=colors[i], lw=0.9, ls=":",
+                        label=r"its chord $|{}^Gp_i|$ (dotted)" if i == n_seg - 1 else None)
         if n_seg > 10:  # too many for the legend: a colour bar names the segments
             _segment_colorbar(fig, ax, colors)
     else:
-        low, high, mean = np.full(len(t), np.nan), np.full(len(t), np.nan), np.full(len(t), np.nan)
-        low[recorded_rows], high[recorded_rows] = lengths[recorded_rows].min(axis=1), lengths[recorded_rows].max(axis=1)
-        mean[recorded_rows] = lengths[recorded_rows].mean(axis=1)
-        ax.fill_between(t, low, high, color="tab:blue", alpha=0.25, label=f"min-max over {n_seg} segments")
-        ax.plot(t, mean, color="tab:blue", lw=1.4, label="mean")
+        rows = np.isfinite(main).any(axis=1)
+        low, high, mean = (np.full(len(t_main), np.nan) for _ in range(3))
+        low[rows], high[rows], mean[rows] = main[rows].min(axis=1), main[rows].max(axis=1), main[rows].mean(axis=1)
+        ax.fill_between(t_main, low, high, color="tab:blue", alpha=0.25, label=f"min-max over {n_seg} segments")
+        ax.plot(t_main, mean, color="tab:blue", lw=1.4, label="mean")
     note = getattr(series, "chain_note", None)
     if _is_consensus(series) and not note:
         which = " (last waypoint)" if len(waypoints) > 1 else ""
+        whose = "the chords' " if arcs is not None else ""
         ax.axhline(consensus, color="k", ls="--", lw=1.2,
-                   label=rf"consensus $|p_d|/N${which} = {consensus:.4g} cm")
+                   label=rf"{whose}consensus $|p_d|/N${which} = {consensus:.4g} cm")
     elif _is_consensus(series):
         ax.plot([], [], ls="none", label="\n".join(textwrap.wrap(f"no consensus value |p_d|/N: {note}", 30)))
     _length_limits(ax, series, colors)
@@ -293,8 +300,9 @@ def _lengths_figure(series: Any, p_global: Array, waypoints: Array, events: list
     ax.set_xlim(t[0], t[-1] if len(t) > 1 else t[0] + float(series.dt))
     numbered = _mark_events(ax, events)
     ax.set_xlabel("time t [s]")
-    ax.set_ylabel(r"prismatic length $|{}^Gp_i|$ [cm]")
-    _title(ax, f"Segment lengths, N = {n_seg}, K = {float(series.gain):g} 1/s{_controller_note(series)}", numbered)
+    ax.set_ylabel(r"arc length $L_i$ [cm]" if arcs is not None else r"prismatic length $|{}^Gp_i|$ [cm]")
+    what = "Arc" if arcs is not None else "Segment"
+    _title(ax, f"{what} lengths, N = {n_seg}, K = {float(series.gain):g} 1/s{_controller_note(series)}", numbered)
     ax.grid(True, alpha=0.3)
     if n_seg <= 10:  # one entry per segment: outside the axes, where it hides no line
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
@@ -302,6 +310,17 @@ def _lengths_figure(series: Any, p_global: Array, waypoints: Array, events: list
         ax.legend(loc="best", fontsize=8)
     _note_events(ax, numbered)
     return _save(fig, path)
+
+
+def pcc_arc_lengths(series: Any, p_global: Array) -> tuple[Array, Array] | None:
+    """A PCC robot's arc lengths ``L_i`` (its length limits bound them; eq. 1: its chord is the arc shrunk by its
+    bend), every tick's as the chords are strided, with their times; None for the paper's model, whose limits bound
+    the chords."""
+    arcs = _array_or_none(getattr(series, "arc_lengths", None))
+    if arcs is None or arcs.shape != p_global.shape[:2]:
+        return None
+    s = _stride(len(arcs))
+    return _times(series, len(arcs))[::s], arcs[::s].astype(float)
 
 
 def length_limits(series: Any, n_seg: int) -> Array | None:

@@ -356,6 +356,7 @@ def series_from_run(run: RunLog, snapshots: int = 8) -> Series:
         shape_ticks=run.ticks.copy(), bends=chord_to_arc(run.p)[1],
         junctions=junction_angles(run.p, run.R) if run.segments > 1 else np.zeros((T + 1, 0)),
         length_limits=length_limits, bend_limit=bend_limit, limits=limits_broken(run), chain_note=chain_note(run),
+        arc_lengths=chord_to_arc(run.p)[0] if run.config.get("plant") == "pcc" else None,
     )
     if np.isfinite(run.errors).all():
         series.errors = run.errors  # type: ignore[attr-defined]  # the leader's own |E|, which figures prefer

@@ -56,6 +56,7 @@ class Series:
     bend_limit: float | None = None  # rad
     limits: list[LimitBroken] = field(default_factory=list)  # every limit broken (the plant's limit events)
     chain_note: str | None = None  # why the consensus value |p_d|/N does not apply (a segment out of the chain)
+    arc_lengths: Array | None = None  # (T+1, N) a PCC robot's arc lengths L_i, cm: its length limits bound these
 
 
 def write_series(out: Path, result, summary: dict) -> None:  # result: concord.sim.SimResult
@@ -86,6 +87,8 @@ def _shape_arrays(result) -> dict[str, Array]:  # result: concord.sim.SimResult
     history = getattr(result.shape, "history", None)  # plant.robot.ShapeSummary (a sim with watch=True)
     if history is not None and history.ticks:
         out["shape_ticks"], out["bends"], out["junctions"] = history.arrays()
+    if getattr(result, "arc_lengths", None) is not None:
+        out["arc_lengths"] = np.asarray(result.arc_lengths, dtype=float)
     if cfg.length_limits:
         out["length_limits"] = np.array(cfg.length_limits, dtype=float).reshape(-1, 2)
     out["bend_limit"] = np.array(np.nan if cfg.bend_limit is None else float(cfg.bend_limit))
@@ -133,6 +136,7 @@ def _series_of(z: np.lib.npyio.NpzFile) -> Series:
         snap_R=z["snap_R"],
         events=[],
         controller=str(z["controller"]) if "controller" in z.files else "consensus",
+        arc_lengths=_optional(z, "arc_lengths"),
         shape_ticks=_optional(z, "shape_ticks"),
         bends=_optional(z, "bends"),
         junctions=_optional(z, "junctions"),

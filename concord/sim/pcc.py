@@ -673,6 +673,7 @@ def simulate_config(cfg: RunConfig, waypoints: Array, *, record_chords: bool = F
     agents = [_Agent() for _ in range(n)]
     tips = np.empty((ticks + 1, 3))
     chords = np.empty((ticks + 1, n, 3)) if record_chords else None
+    arcs = np.empty((ticks + 1, n)) if record_chords else None
     snap_at = set(np.linspace(0, ticks, max(snapshots, 2)).round().astype(int).tolist())
     snaps: list[tuple[int, Array, Array]] = []
     max_rates = [0.0, 0.0]
@@ -681,8 +682,8 @@ def simulate_config(cfg: RunConfig, waypoints: Array, *, record_chords: bool = F
         tip = arm.tip(p, theta).tolist()
         tips[k] = tip
         watch.observe(arm, p, theta)
-        if chords is not None:
-            chords[k] = pcc.rotate(p, theta)
+        if chords is not None and arcs is not None:
+            chords[k], arcs[k] = pcc.rotate(p, theta), arm.L
         if k in snap_at:
             snaps.append((k, p.copy(), rotz(theta)))
         if k == ticks:
@@ -708,7 +709,7 @@ def simulate_config(cfg: RunConfig, waypoints: Array, *, record_chords: bool = F
     p, R = arm.chords(), arm.frames()
     shape = {**watch.summary(), **pcc_summary(arm, mode, max(a.max_damping for a in agents),
                                               sum(a.damped for a in agents), max_rates)}
-    return SimResult(cfg, np.asarray(waypoints, dtype=float), tips, p, R, chords, snaps, shape)
+    return SimResult(cfg, np.asarray(waypoints, dtype=float), tips, p, R, chords, snaps, shape, arc_lengths=arcs)
 
 
 #: what a PCC run's summary adds (``concord sim`` and the plant's result alike)

@@ -38,6 +38,7 @@ class SimResult:
     snapshots: list[tuple[int, Array, Array]] = field(default_factory=list)
     shape: dict | None = None  # the extremes the shape went through and the limits it broke (plant.robot.ShapeWatch)
     limit_events: list[tuple[int, int, str, float, float]] = field(default_factory=list)  # tick, segment, ...
+    arc_lengths: Array | None = None  # (T+1, N) a PCC robot's arc lengths L_i, cm, when the chords are recorded
 
     def summary(self, mcap: str | None = None, extra: dict | None = None) -> dict:
         cfg = self.config

@@ -321,6 +321,41 @@ def test_the_length_figure_draws_the_limits_and_marks_every_limit_broken(limited
     assert "consensus" in " ".join(t.get_text() for t in ax.get_legend().get_texts())  # the chain stayed whole
 
 
+def test_on_the_pcc_plant_the_length_figure_draws_the_arcs_its_limits_bound(
+        tmp_path: Path, capsys: pytest.CaptureFixture, drawn: dict[str, Figure]) -> None:
+    """A PCC robot's length limits stop its arcs, not its chords: the figure draws each arc ``L_i`` (solid, from a
+    recording the arc of eq. 1 inverted from the chord; from ``sim --out`` the plant's own) beside its chord, and the
+    arc that reached its stop runs along the L_max line while its chord, shorter by its bend, stays below it."""
+    robot = {**LIMITED, "bend_limit": 3.0}  # bends free enough for segment 5's arc to reach L_max
+    recorded = record(tmp_path / "pcc.mcap", robot=robot, plant="pcc", duration=2.0)
+    assert main(["sim", "--plant", "pcc", "--robot-file", str(_robot_file(tmp_path, robot)),
+                 "--duration", "2", "--out", str(tmp_path / "sim"), "--json"]) in (0, 1)
+    capsys.readouterr()
+    for series in (series_from_run(read_run(recorded.path)), read_series(tmp_path / "sim")):
+        drawn.clear()
+        write_figures(series, tmp_path / "figs")
+        ax = drawn["lengths.png"].axes[0]
+        assert ax.get_ylabel().startswith("arc length") and ax.get_title().startswith("Arc lengths")
+        arcs = series.arc_lengths
+        assert arcs is not None and arcs.shape == series.p_global.shape[:2]
+        chords = np.linalg.norm(series.p_global, axis=2)
+        for i in range(N):
+            (arc,) = _lines(ax, f"segment {i + 1}")
+            np.testing.assert_array_equal(arc.get_ydata(), arcs[:, i])
+        assert np.all(arcs >= chords - 1e-12)  # a chord is at most its arc (sinc <= 1)
+        held = np.isclose(arcs, 1.5, rtol=0, atol=1e-12)
+        assert held.any() and chords[held].max() < 1.5 - 1e-3  # at the stop the arc, bent, not the chord
+        assert arcs.max() <= 1.5 + 1e-12 and arcs.min() >= 0.5 - 1e-12
+    kinematic = series_from_run(read_run(record(tmp_path / "k.mcap", robot=LIMITED, duration=0.5).path))
+    assert kinematic.arc_lengths is None  # the paper's model: its limits bound the chords the figure draws
+
+
+def _robot_file(root: Path, robot: dict) -> Path:
+    path = root / "robot.toml"
+    path.write_text("".join(f"{k} = {json.dumps(v)}\n" for k, v in robot.items()))
+    return path
+
+
 def _bends_by_hand(p: np.ndarray) -> np.ndarray:
     """Twice the chord's angle to the frame's x axis, signed by the side it bends to (a planar run)."""
     return 2.0 * np.arctan2(np.cross(np.array([1.0, 0.0, 0.0]), p)[..., 2], p[..., 0])
