@@ -282,16 +282,30 @@ STABLE_STEP = D.STABLE_STEP
 
 def _check_stable(cfg: RunConfig) -> None:
     """The discrete law must decay: the tip error (rate K, eq. 24) and the consensus (rates up to
-    ``lambda_max`` of the Laplacian, eq. 33) each need ``rate x dt`` below the integrator's bound."""
+    ``lambda_max`` of the Laplacian, eq. 33) each need ``rate x dt`` below the integrator's bound; the refusal
+    gives the step (or, in realtime, the rate and time_scale that make it) that would do, and a gain only where
+    the gain binds (``lambda_max`` does not depend on it)."""
     limit = STABLE_STEP.get(cfg.integrator)
     if limit is None:
         return  # an unknown integrator is named by the choices check
-    fastest, what, field = max((cfg.gain, "gain K", "gain and dt"),
-                               (path_laplacian_lambda_max(cfg.segments), "lambda_max of the consensus", "dt"))
-    if fastest * cfg.dt >= limit:
-        fix = "raise rate, lower time_scale or the gain" if cfg.mode == "realtime" else "lower dt or the gain"
-        raise ConfigError(f"{field}: {what} = {fastest:g} 1/s times dt = {cfg.dt:g} s is {fastest * cfg.dt:g}, not "
-                          f"below {limit:g} ({cfg.integrator}): the discrete law would diverge; {fix}")
+    lam = path_laplacian_lambda_max(cfg.segments)
+    by_gain = cfg.gain >= lam
+    fastest, what = (cfg.gain, "gain K") if by_gain else (lam, "lambda_max of the consensus")
+    if fastest * cfg.dt < limit:
+        return
+    step = limit / fastest  # the longest stable step, s (exclusive)
+    if cfg.mode == "realtime":  # dt = time_scale / rate
+        field = "rate and time_scale"
+        fix = (f"give a rate above {cfg.time_scale / step:.4g} Hz or a time_scale below {cfg.rate * step:.4g} "
+               f"(dt = time_scale / rate below {step:.4g} s)")
+    else:
+        field = "dt"
+        fix = f"give a dt below {step:.4g} s"
+    if by_gain:
+        field = "gain, rate and time_scale" if cfg.mode == "realtime" else "gain and dt"
+        fix += f", or a gain below {limit / cfg.dt:.4g} 1/s"
+    raise ConfigError(f"{field}: {what} = {fastest:g} 1/s times dt = {cfg.dt:g} s is {fastest * cfg.dt:g}, not "
+                      f"below {limit:g} ({cfg.integrator}): the discrete law would diverge; {fix}")
 
 
 def _check_shape_stable(cfg: RunConfig) -> None:

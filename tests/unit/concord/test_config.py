@@ -245,6 +245,42 @@ def test_a_gain_at_the_integrators_step_bound_is_refused_just_below_it_taken() -
     assert validate(RunConfig(gain=199.9, dt=0.01, shape="free")).gain == 199.9
 
 
+@pytest.mark.parametrize(("settings", "field", "binds"), [
+    ({"dt": 0.6}, "dt", "lambda_max"),  # N = 5: lambda_max = 2 + 2 cos(pi/5) = 3.618 binds, not K
+    ({"gain": 300.0}, "gain and dt", "gain"),
+    ({"mode": "realtime", "time_scale": 300.0}, "rate and time_scale", "lambda_max"),
+    ({"mode": "realtime", "gain": 500.0}, "gain, rate and time_scale", "gain"),
+])
+def test_an_unstable_step_is_refused_with_the_step_that_would_do(settings: dict, field: str, binds: str) -> None:
+    """The refusal names what binds and the longest stable step, 2 / lambda_max (eq. 33's fastest consensus mode,
+    which no gain changes) or 2 / K (eq. 24): the settings it advises, each just inside, are taken."""
+    import math
+    import re
+
+    from concord.config import make_config
+
+    cfg = {"segments": 5, "shape": "free", **settings}
+    with pytest.raises(ConfigError) as info:
+        make_config(None, cfg)  # realtime: dt = time_scale / rate
+    text = str(info.value)
+    assert info.value.field == field, text
+    lam = 2.0 + 2.0 * math.cos(math.pi / 5)
+    rate = lam if binds == "lambda_max" else cfg["gain"]
+    step = 2.0 / rate
+    advised = {name: float(value) for name, value in
+               re.findall(r"a (dt|rate|time_scale|gain) (?:above|below) ([0-9.e+-]+)", text)}
+    if cfg.get("mode") == "realtime":
+        assert advised["rate"] == pytest.approx(300.0 / step if "time_scale" in settings else 1.0 / step, rel=1e-3)
+        make_config(None, {**cfg, "rate": advised["rate"] * 1.01})
+        make_config(None, {**cfg, "time_scale": advised["time_scale"] * 0.99})
+    else:
+        assert advised["dt"] == pytest.approx(step, rel=1e-3)
+        make_config(None, {**cfg, "dt": advised["dt"] * 0.99})
+    assert ("gain" in advised) == (binds == "gain")  # a gain is advised only where it binds
+    if binds == "gain":
+        make_config(None, {**cfg, "gain": advised["gain"] * 0.99})
+
+
 def test_a_shape_gain_beyond_the_null_space_rules_step_bound_is_refused() -> None:
     """Continuous shapes decay the junction mismatches at k_s M M^T, an Euler step of them stable for
     dt k_s lambda_max(M M^T) < 2; M M^T of a clamped chain of N is tridiagonal, 1 then 2 on its diagonal, 1
