@@ -179,6 +179,7 @@ class PlantCore(CoreBase):
         self._links: dict[int, Links] = {}
         # the start wait
         self.start_by = self.report_at = self.waited_from = 0.0
+        self.hinted = False  # the start's hint that nobody is on this bus, said once
         # lockstep rounds
         # Euler on float rows for short chains: lockstep's steps (rk4 is numpy's), and every realtime step
         self.on_rows = n <= D.ROWS_MAX and (s.integrator == "euler" or s.mode == "realtime")
@@ -420,6 +421,10 @@ class PlantCore(CoreBase):
             if now >= self.report_at:
                 self.report_at = now + D.START_REPORT_EVERY
                 self.log.info("%s", self.waiting_line(now - self.waited_from, now))
+                if not (self.live or self.leader_alive or self.hinted) and now - self.waited_from >= D.NO_SENSE_WARNING:
+                    self.hinted = True  # nobody at all: the bus is likely not one (the agents warn at this time too)
+                    self.log.warning("no agent and no leader in %.0fs; %s", now - self.waited_from,
+                                     self.no_agents_hint)
             self.timer = min(self.start_by, self.report_at)
             return self._progress(now)
         if self.phase != "running":

@@ -164,6 +164,26 @@ def test_the_start_waits_start_timeout_then_runs_with_those_present(caplog: pyte
     assert stats["start_missing"] == [2] and stats["start_without_leader"]
 
 
+def test_a_start_that_hears_nobody_says_what_to_check_once_at_the_agents_warning(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """No agent and no leader after NO_SENSE_WARNING s (when the agents warn of no plant): one warning with the
+    plant's hint; one that hears somebody gives none."""
+    for leader in (False, True):
+        plant = Plant(start_timeout=60.0)
+        plant.core.no_agents_hint = "give this plant --listen ENDPOINT"
+        if leader:
+            plant.live(K.leader_alive(), True, 0.0)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="test.plant"):
+            plant.poll_until(4 * D.NO_SENSE_WARNING)
+        hints = [r for r in caplog.records if "give this plant --listen ENDPOINT" in r.getMessage()]
+        if leader:
+            assert hints == []
+        else:
+            (hint,) = hints
+            assert hint.levelno == logging.WARNING and "no agent and no leader in 10s" in hint.getMessage()
+
+
 def test_no_agent_at_all_is_no_run() -> None:
     plant = Plant()
     plant.live(K.leader_alive(), True, 0.0)
