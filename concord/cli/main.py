@@ -568,6 +568,19 @@ def leaves_no_new_empty_out(command: Callable[[argparse.Namespace], int]) -> Cal
     return run
 
 
+def not_in_another_run(flag: str, record: Path, own: Path | None = None) -> None:
+    """A recording may not go into the directory of another ``concord up`` run (``own``: this run's): beside that
+    run's logs and results, ``report`` and ``resim`` of the directory would take it for that run's (ConfigError)."""
+    from concord.launch.run_dir import its_run_files, run_files_in
+
+    where = record.parent
+    if own is not None and where.resolve() == own.resolve():
+        return
+    if held := run_files_in(where):
+        raise ConfigError(f"{flag}: {where} holds another 'concord up' run ({its_run_files(held)}), which a "
+                          f"recording there would pass for; give a path of its own")
+
+
 @leaves_no_new_empty_out
 def cmd_sim(args: argparse.Namespace) -> int:
     from concord.sim.vectorised import simulate
@@ -581,6 +594,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     waypoints = cfg.waypoints(base)
     if args.record:
         writable_file("--record", args.record, MCAP_SUFFIX)
+        not_in_another_run("--record", Path(args.record))
     if cfg.faults:
         _scenario_faults(args, cfg)  # a bad spec is bad input here too
     if args.out:
@@ -899,6 +913,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     if held := run_files_in(run_dir):
         raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going ({its_run_files(held)}); "
                           "give a new directory, or remove that one first")
+    if record is not None:
+        not_in_another_run("--record", record, run_dir)
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
         # the recording's default place (--record checked its own)

@@ -159,7 +159,7 @@ BAD_CASES = [
     ("realtime-scenario-rk4", {"s.toml": 'mode = "realtime"\nintegrator = "rk4"\n'}, ["s.toml"],
      ["integrator", "euler"]),
     ("realtime-step-unstable", {"s.toml": 'mode = "realtime"\nrate = 10\ngain = 30\n'}, ["s.toml"],
-     ["dt = 0.1 s", "raise rate, lower time_scale"]),
+     ["dt = 0.1 s", "give a rate above 15 Hz or a time_scale below 0.6667", "a gain below 20"]),
     ("csv-first-row-other-delimiter", {"d.csv": "2;2;2\n1,1,1\n"}, ["--trajectory", "d.csv"], ["d.csv", "line 1"]),
     ("csv-space-separated", {"s.csv": "2 2 2\n"}, ["--trajectory", "s.csv"], ["s.csv", "line 1"]),
     ("csv-rows-mix-widths", {"m.csv": "x,y\n1,2\n1,2,3\n"}, ["--trajectory", "m.csv"], ["m.csv", "line 3"]),
@@ -170,6 +170,8 @@ BAD_CASES = [
     ("csv-waypoint-farther-than-the-limit", {"f.csv": "1,1\n800000,800000\n"}, ["--trajectory", "f.csv"],
      ["f.csv", "line 2: the point", "from the base"]),
     ("gamma-negative-with-json", {}, ["--gamma", "-0.5", "--json"], ["gamma"]),
+    ("record-into-another-runs-directory", {"old/pids.json": "{}", "old/run.mcap": "an earlier run's"},
+     ["--record", "old/run.mcap"], ["--record: old holds another 'concord up' run (its pids.json)"]),
     ("record-of-a-configuration-too-long-for-its-event",  # its config event would be refused by every reader
      {"r.toml": "segments = 60000\nlength = 1.2345678901234567\nlength_limits = [0.1234567890123456, 2.3456789]\n"},
      ["--robot-file", "r.toml", "--record", "x.mcap"],
@@ -248,6 +250,8 @@ UP_BAD_CASES = [
     ("cmd-timeout-just-beyond", {}, ["--cmd-timeout", "3600.5"], ["--cmd-timeout", "<= 3600", "3600.5"]),
     ("stale-huge", {}, ["--mode", "realtime", "--stale", "1e300"], ["--stale", f"<= {D.MAX_STALE:g}"]),
     ("record-and-no-record", {}, ["--record", "a.mcap", "--no-record"], ["--record and --no-record"]),
+    ("record-into-another-runs-directory", {"old/pids.json": "{}", "old/run.mcap": "an earlier run's"},
+     ["--record", "old/run.mcap"], ["--record: old holds another 'concord up' run (its pids.json)"]),
     ("description-too-long-for-the-config-event",  # two bytes in the file, six characters in the event's JSON
      {"s.toml": 'description = "' + "\u00e9" * (D.MAX_SCENARIO_BYTES // 2 - 40) + '"\n'}, ["s.toml"],
      ["description: the run's configuration takes", "config event", "give a shorter one"]),
