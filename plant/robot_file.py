@@ -22,9 +22,15 @@ def load(path: str | Path, segments: int | None = None, segments_from: str | Non
     path = Path(path)
     try:
         text = read_text_limited(path, MAX_ROBOT_FILE_BYTES)  # a regular file, not too long, UTF-8
-        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-    except (ValueError, RecursionError) as exc:
+    except ValueError as exc:
         raise ValueError(f"robot {path}: {exc}") from None
+    kind = "JSON" if path.suffix == ".json" else "TOML"  # by its name: a .json file, else a description's TOML
+    try:
+        data = json.loads(text) if kind == "JSON" else tomllib.loads(text)
+    except RecursionError:
+        raise ValueError(f"robot {path}: not valid {kind} (nested too deeply)") from None
+    except ValueError as exc:  # the parser's reason, or an integer of more than 4300 digits
+        raise ValueError(f"robot {path}: not valid {kind} ({exc})") from None
     if not isinstance(data, dict):
         raise ValueError(f"robot {path}: expected a table of keys")
     return from_mapping(data, segments, f"robot {path}:", segments_from)

@@ -25,6 +25,14 @@ class PointHelpFormatter(argparse.HelpFormatter):
         return super()._format_args(action, default_metavar)
 
 
+_ROLE = re.compile(r":[a-z]+:`~?([^`]+)`")  # :class:`plant.core.PlantCore` -> plant.core.PlantCore
+
+
+def plain_text(doc: str) -> str:
+    """A docstring's reStructuredText as plain text for a terminal: roles and literals without their marks."""
+    return _ROLE.sub(r"\1", doc).replace("``", "")
+
+
 class ProcessArgumentParser(argparse.ArgumentParser):
     """A process's flags: bad input, on the command line or in the environment variable behind a
     default, is one line on stderr and exit 2 (no usage dump, no traceback).
@@ -37,6 +45,8 @@ class ProcessArgumentParser(argparse.ArgumentParser):
 
     def __init__(self, *args: Any, name: str | None = None, **kwargs: Any) -> None:
         kwargs.setdefault("formatter_class", PointHelpFormatter)
+        if kwargs.get("description"):  # a module's docstring line: --help shows it as text, not as markup
+            kwargs["description"] = plain_text(kwargs["description"])
         super().__init__(*args, **kwargs)
         self.name = name or self.prog
         self.env_of: dict[str, str] = {}  # flag -> the environment variable behind its default

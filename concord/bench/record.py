@@ -310,7 +310,9 @@ def format_bench_record(result: dict[str, Any]) -> str:
                 if "missing_rounds" in run else ""
             lines.append(f"{name}: {run['ticks']} ticks at {run['ticks_per_s']:.0f} ticks/s{extra}")
     lines.append(f"sustained (no loss, kept up: lag <= {KEPT_UP_LAG_S:g} s and drain <= {KEPT_UP_DRAIN_S:g} s): "
-                 f"{result['sustained_messages_per_s']:.0f} messages/s; targets: {result['targets']}")
+                 f"{result['sustained_messages_per_s']:.0f} messages/s; targets: "
+                 + ", ".join(f"{name.replace('_', ' ')} {'met' if met else 'MISSED'}"
+                             for name, met in result["targets"].items()))
     return "\n".join(lines)
 
 

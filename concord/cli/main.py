@@ -129,7 +129,12 @@ def check_rt_priority(priority: int | None) -> int:
 
 
 def _gain(text: str) -> float | str:
-    return "auto" if text.strip().lower() == "auto" else _float(text)
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"neither a number nor auto: {text!r}") from None
 
 
 def default_text(value: object) -> str:
@@ -443,6 +448,10 @@ def _shape_lines(summary: dict) -> list[str]:
         asked, bound = apart(stop["asked"], stop["bound"])
         lines.append(f"held at its stops {summary['stops_held']} segment-tick(s); first at tick {stop['tick']}: "
                      f"segment {stop['segment']} {stop['limit']} asked {asked} (stop {bound})")
+    damped = summary.get("damped_commands")
+    if pcc and isinstance(damped, int) and damped > 0:  # near a singular arc the realisation is approximate
+        lines.append(f"damped near a singular arc {damped} command(s) (largest mu {_g3(summary.get('max_damping'))}): "
+                     "each realised the law's rates only approximately (docs/design.md, \"PCC plant\")")
     return lines
 
 
@@ -470,8 +479,9 @@ def _run_lines(summary: dict) -> list[str]:
     if summary.get("mode") == "lockstep" and stale:
         faulted = any(f.get("phase") == "start" for f in summary.get("faults") or [])
         lines.append(f"{stale} of {ticks} ticks held a silent segment still (no command within --cmd-timeout "
-                     f"{summary.get('cmd_timeout')} s), so this run differs from 'concord sim'"
-                     + ("" if faulted else "; on a slow machine, raise --cmd-timeout"))
+                     f"{summary.get('cmd_timeout')} s), "
+                     + ("as its faults make them" if faulted else
+                        "so this run differs from 'concord sim'; on a slow machine, raise --cmd-timeout"))
     if summary.get("start_missing") or summary.get("start_without_leader"):
         who = [f"segments {summary.get('start_missing')}"] if summary.get("start_missing") else []
         who += ["the leader"] if summary.get("start_without_leader") else []
@@ -1162,8 +1172,10 @@ def _run_faults(args: argparse.Namespace) -> int:
     def run_root(kind: str) -> Path:  # given or not, a place the runs can be written, checked before any starts
         return writable_dir("--run-root", Path(args.run_root) if args.run_root else default_run_root(kind))
 
-    if args.steps is not None and not (args.delay_margin and 0 <= args.steps <= MAX_BISECTION_STEPS):
-        raise ConfigError(f"--steps: only with --delay-margin, and between 0 and {MAX_BISECTION_STEPS}")
+    if args.steps is not None and not args.delay_margin:
+        raise ConfigError("--steps: only with --delay-margin (the bisection's steps)")
+    if args.steps is not None and not 0 <= args.steps <= MAX_BISECTION_STEPS:
+        raise ConfigError(f"--steps: must be between 0 and {MAX_BISECTION_STEPS}, got {args.steps}")
     if args.delay_margin:
         if args.suite:
             raise ConfigError("--delay-margin runs its own scenario; give no suite")
@@ -1193,6 +1205,16 @@ def _run_faults(args: argparse.Namespace) -> int:
     return EXIT_OK if all(r.get("converged") for r in result["runs"]) else EXIT_NOT_CONVERGED
 
 
+def cannot_report(run: str, exc: BaseException) -> str:
+    """``RUN: cannot make the report: why``, the input named once (a reader's reason may begin with it)."""
+    why = one_line(exc)
+    for name in (str(Path(run)), run):
+        if why.startswith(f"{name}: "):
+            why = why[len(name) + 2:]
+            break
+    return f"{run}: cannot make the report: {why}"
+
+
 @leaves_no_new_empty_out
 def cmd_report(args: argparse.Namespace) -> int:
     from zipfile import BadZipFile
@@ -1211,7 +1233,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"concord: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (OSError, ValueError, KeyError, BadZipFile) as exc:  # not a run, a damaged series.npz
-        print(f"concord: error: {args.run}: cannot make the report: {one_line(exc)}", file=sys.stderr)
+        print(f"concord: error: {cannot_report(args.run, exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     out = writable_dir("--out", out)
     try:
@@ -1223,7 +1245,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     except ConfigError:  # about --out (a ValueError too): its own line
         raise
     except (ValueError, KeyError) as exc:  # the series read could not be drawn: the input's, as a bad file is
-        print(f"concord: error: {args.run}: cannot make the report: {one_line(exc)}", file=sys.stderr)
+        print(f"concord: error: {cannot_report(args.run, exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if source != Path(args.run):  # a run directory's file (a file named is the one read)
         print(f"concord: report of {source}{why}", file=sys.stderr)  # after the figures: a failure is one line
@@ -1336,6 +1358,11 @@ def _mcap_arg(text: str) -> Path:
     path = Path(text)
     if path.is_dir():
         if not (path / "run.mcap").exists():
+            from concord.launch.run_dir import run_files_in
+
+            if run_files_in(path):  # a run's directory: its run kept no recording here
+                raise ConfigError(f"{text}: a run's directory with no run.mcap in it (a run with --no-record keeps "
+                                  "none, one with --record FILE keeps it there: give that file)")
             runs = _runs_hint(path, recorded=True)
             raise ConfigError(f"{text}: a directory with no run.mcap in it{'; ' + runs if runs else ''}")
         path = path / "run.mcap"

@@ -285,10 +285,11 @@ def format_suite(result: dict) -> str:
             lines.append(f"{r['scenario']:<26} {r['faults']:<34} {r['status']}")
             continue
         det = "-" if r["detection_ms"] is None else f"{r['detection_ms']:.1f}"
+        faults = r["faults"] + (f", repair {r['repair']}" if r.get("repair", D.REPAIR) != D.REPAIR else "")
         rec = "-" if r["reconverge_s"] is None else f"{r['reconverge_s']:.2f}"
         worst = "-" if r["max_error_after_fault"] is None else f"{r['max_error_after_fault']:.3f}"
         lines.append(
-            f"{r['scenario']:<26} {r['faults'][:34]:<34} {det:>9} {'yes' if r['converged'] else 'NO':>5} {rec:>8}"
+            f"{r['scenario']:<26} {faults[:34]:<34} {det:>9} {'yes' if r['converged'] else 'NO':>5} {rec:>8}"
             f" {r['final_error']:>10.2e} {worst:>8} {r['lost_ticks']:>5}  {r.get('status') or 'ok'}"
         )
         lines.extend(f"  {r['scenario']}: fault {miss} did not happen" for miss in r.get("not_fired") or [])

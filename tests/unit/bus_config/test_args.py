@@ -248,3 +248,23 @@ def test_concords_target_reads_as_a_point_in_every_run_commands_help(command: st
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse.Action) and a.dest == "command")
     text = sub.choices[command].format_help()  # type: ignore[index]
     assert "[--target X Y [Z]]" in text and "X [X ...]" not in text
+
+
+@pytest.mark.parametrize("module", ["plant.process", "segment_agent.process", "tip_leader.process",
+                                    "recorder.process", "bus_config.transport.router"])
+def test_a_process_help_shows_its_docstring_as_text_not_markup(module: str) -> None:
+    """``python -m plant --help`` began "``python -m plant``: the plant, :class:`plant.core.PlantCore`": the roles
+    and literal marks are taken off, the names kept."""
+    import importlib
+
+    from bus_config.node.args import plain_text
+
+    doc = importlib.import_module(module).__doc__
+    assert doc is not None
+    first = doc.splitlines()[0]
+    shown = ProcessArgumentParser(prog="p", description=first).format_help()
+    for mark in ("``", ":class:`", ":func:`", ":mod:`"):
+        assert mark not in shown, shown
+    assert " ".join(plain_text(first).split()) in " ".join(shown.split())  # argparse wraps its lines
+    assert plain_text(":class:`plant.core.PlantCore` and ``python -m plant``, :func:`~a.b`") == \
+        "plant.core.PlantCore and python -m plant, a.b"

@@ -612,6 +612,8 @@ def test_the_record_table_says_which_trials_kept_up_and_by_what_rule() -> None:
     assert lines[2].split()[-2] == "no" and lines[2].split()[5] == "0"
     assert lines[-1].startswith(f"sustained (no loss, kept up: lag <= {KEPT_UP_LAG_S:g} s and drain <= "
                                 f"{KEPT_UP_DRAIN_S:g} s): 0 messages/s")
+    met = format_bench_record({**result, "targets": {"keeps_up_n15": True, "replay_10x": False}}).splitlines()
+    assert met[-1].endswith("0 messages/s; targets: keeps up n15 met, replay 10x MISSED"), met[-1]
 
 
 def test_a_bare_process_whose_trial_fails_says_so_in_one_line(monkeypatch: pytest.MonkeyPatch,

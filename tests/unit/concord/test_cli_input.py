@@ -172,6 +172,11 @@ BAD_CASES = [
     ("gamma-negative-with-json", {}, ["--gamma", "-0.5", "--json"], ["gamma"]),
     ("record-into-another-runs-directory", {"old/pids.json": "{}", "old/run.mcap": "an earlier run's"},
      ["--record", "old/run.mcap"], ["--record: old holds another 'concord up' run (its pids.json)"]),
+    ("gain-neither-a-number-nor-auto", {}, ["--gain", "abc"], ["--gain: neither a number nor auto: 'abc'"]),
+    ("robot-file-read-as-toml", {"r.yaml": "segments: 5\n"}, ["--robot-file", "r.yaml"],
+     ["robot r.yaml: not valid TOML (", "line 1"]),
+    ("robot-file-json-broken", {"r.json": '{"segments": 5,'}, ["--robot-file", "r.json"],
+     ["robot r.json: not valid JSON ("]),
     ("record-of-a-configuration-too-long-for-its-event",  # its config event would be refused by every reader
      {"r.toml": "segments = 60000\nlength = 1.2345678901234567\nlength_limits = [0.1234567890123456, 2.3456789]\n"},
      ["--robot-file", "r.toml", "--record", "x.mcap"],
@@ -390,7 +395,7 @@ def test_the_lowlatency_switch_is_warned_of_once_by_every_command_that_launches_
     ({"s.toml": '[[faults]]\nspec = "kill:seg3@1s"\n', "root/s/pids.json": "{}"}, ["s.toml", "--run-root", "root"],
      ["--run-root", "earlier run"]),
     ({}, ["suite.toml", "--steps", "2"], ["--steps", "only with --delay-margin"]),
-    ({}, ["--delay-margin", "--steps", "-1"], ["--steps", "between 0 and"]),
+    ({}, ["--delay-margin", "--steps", "-1"], ["--steps: must be between 0 and 12, got -1"]),
     ({}, ["--delay-margin", "suite.toml"], ["--delay-margin", "no suite"]),
     ({}, [], ["give a suite file or directory, or --delay-margin"]),
 ], ids=["run-root-a-file", "run-root-empty", "centralized", "realtime-rk4", "run-root-holds-a-run",
@@ -580,6 +585,15 @@ def test_a_report_that_fails_midway_leaves_its_out_directory_as_it_was(
     assert (here / "figs" / "error.png").read_bytes() == b"an earlier report's"
 
 
+def test_report_of_a_cut_recording_names_it_once(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """The reader's reason begins with the file, which the report's line names already: once, then the reason."""
+    (here / "tiny.mcap").write_bytes(b"\x89MCAP0\r\n")  # the magic alone: no tip survived
+    line = one_error_line(run_main(["report", "tiny.mcap", "--out", "figs"], capsys),
+                          ["tiny.mcap: cannot make the report: truncated file"])
+    assert line.count("tiny.mcap") == 1, line
+    assert not (here / "figs").exists()
+
+
 def test_report_names_its_out_flag_and_a_run_dir_without_a_run(here: Path, capsys: pytest.CaptureFixture,
                                                                small_run: bytes) -> None:
     (here / "run.mcap").write_bytes(small_run)
@@ -609,6 +623,11 @@ def test_a_directory_of_runs_is_named_with_the_runs_it_holds(here: Path, capsys:
     one_error_line(run_main(["replay", "suite", "--save", "x.rrd"], capsys),
                    ["it holds the run directory a_stop: give that"])
     assert not (here / "figs").exists() and not (here / "x.rrd").exists()
+    (here / "unrecorded").mkdir()
+    (here / "unrecorded" / "pids.json").write_text("{}")  # a run of up --no-record
+    for argv in (["replay", "unrecorded", "--save", "x.rrd"], ["resim", "unrecorded", "--check"]):
+        one_error_line(run_main(argv, capsys), ["unrecorded: a run's directory with no run.mcap in it",
+                                                "--no-record keeps none", "--record FILE keeps it there"])
 
 
 def test_sim_says_it_injects_no_faults(here: Path, capsys: pytest.CaptureFixture) -> None:
@@ -840,6 +859,7 @@ def test_a_lockstep_summary_says_when_rounds_held_a_silent_segment() -> None:
                               "faults": [{"spec": "stop:seg2@1s+2sw", "phase": "start", "sim_time": 1.0}]})
     held = [ln for ln in faulted if "held a silent segment" in ln]
     assert held and "raise --cmd-timeout" not in held[0], faulted  # a freeze someone asked for: no advice
+    assert held[0].endswith("as its faults make them") and "differs from 'concord sim'" not in held[0], held
     assert not any("held" in ln for ln in cli._run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 0}))
 
 
@@ -866,6 +886,10 @@ def test_the_suite_table_names_a_fault_that_did_not_happen_and_the_run_status() 
     assert lines[2] == "  late: fault stop:seg3@7s+5sw (end): the run ended first did not happen"
     assert lines[3].split()[-3:] == ["4.800", "0", "cut_short"]
     assert lines[-2].startswith("detect ms: from the first fault to a death or stale event of its own target")
+    bridged = format_suite({"runs": [{**row, "faults": "kill:seg4@3s", "repair": "bridge", "not_fired": []},
+                                     {**row, "faults": "kill:seg4@3s", "repair": D.REPAIR, "not_fired": []}]})
+    assert [ln.split()[1:4] for ln in bridged.splitlines()[1:3]] == [["kill:seg4@3s,", "repair", "bridge"],
+                                                                      ["kill:seg4@3s", "-", "yes"]]
     assert lines[-1].startswith("every run's command timeout is")
 
 

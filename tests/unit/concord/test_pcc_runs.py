@@ -183,6 +183,20 @@ def test_the_pcc_summary_reports_the_arcs_the_realisation_and_the_stops(capsys: 
     main(["sim", "--plant", "pcc", "--realise", "late", "--duration", "0.5"])
     shape = next(ln for ln in capsys.readouterr().out.splitlines() if "junction angle" in ln)
     assert shape.startswith("PCC arcs:") and "arc lengths" in shape and "chords" not in shape, shape
+    assert "damped" not in capsys.readouterr().out  # none was
+
+
+def test_the_pcc_summary_says_how_many_commands_were_damped(capsys: pytest.CaptureFixture[str]) -> None:
+    """A target at the base drives the arcs toward L = 0, where the realisation is singular: the text summary
+    gives the count and the largest mu its --json line has."""
+    capsys.readouterr()
+    main(["sim", "--plant", "pcc", "--target", "0", "0", "--duration", "10", "--json"])
+    lines = capsys.readouterr().out.splitlines()
+    summary = json.loads(lines[-1])
+    assert summary["damped_commands"] > 0 and summary["max_damping"] > 0
+    (said,) = [ln for ln in lines if ln.startswith("damped near a singular arc")]
+    assert said.startswith(f"damped near a singular arc {summary['damped_commands']} command(s) (largest mu "
+                           f"{summary['max_damping']:.3g})"), said
 
 
 @pytest.mark.parametrize("realise_mode", ["exact", "late"])
