@@ -448,6 +448,9 @@ def _shape_lines(summary: dict) -> list[str]:
         asked, bound = apart(stop["asked"], stop["bound"])
         lines.append(f"held at its stops {summary['stops_held']} segment-tick(s); first at tick {stop['tick']}: "
                      f"segment {stop['segment']} {stop['limit']} asked {asked} (stop {bound})")
+    if pcc and lo is not None and lo < 0.0:  # with a description's stops an arc stays within [L_min, L_max]
+        lines.append(f"an arc's length went below 0 ({_g3(lo)} cm): without a robot description this plant has no "
+                     "length stops; give one with length_limits (--robot-file, robots/) for a robot that keeps them")
     damped = summary.get("damped_commands")
     if pcc and isinstance(damped, int) and damped > 0:  # near a singular arc the realisation is approximate
         lines.append(f"damped near a singular arc {damped} command(s) (largest mu {_g3(summary.get('max_damping'))}): "

@@ -192,11 +192,25 @@ def test_the_pcc_summary_says_how_many_commands_were_damped(capsys: pytest.Captu
     capsys.readouterr()
     main(["sim", "--plant", "pcc", "--target", "0", "0", "--duration", "10", "--json"])
     lines = capsys.readouterr().out.splitlines()
+    assert not any(ln.startswith("an arc's length went below 0") for ln in lines)  # its arcs are all still > 0
     summary = json.loads(lines[-1])
     assert summary["damped_commands"] > 0 and summary["max_damping"] > 0
     (said,) = [ln for ln in lines if ln.startswith("damped near a singular arc")]
     assert said.startswith(f"damped near a singular arc {summary['damped_commands']} command(s) (largest mu "
                            f"{summary['max_damping']:.3g})"), said
+
+
+def test_an_arc_below_zero_length_on_a_plant_without_stops_is_said() -> None:
+    """With no robot description the PCC plant has no length stops, and 30 s toward a target at the base take an
+    arc's length past 0 by round-off: the summary says so and how to give stops; with stops it cannot happen."""
+    from concord.cli.main import _shape_lines
+
+    lines = _shape_lines({"plant": "pcc", "length_range": [[-7.1e-06, 1.8]], "max_junction_angle": 0.0,
+                          "max_bend": 1.0})
+    (said,) = [ln for ln in lines if ln.startswith("an arc's length went below 0")]
+    assert "(-7.1e-06 cm)" in said and "--robot-file" in said
+    assert not any("below 0" in ln for ln in _shape_lines({"plant": "pcc", "length_range": [[0.0, 1.8]]}))
+    assert not any("below 0" in ln for ln in _shape_lines({"plant": "kinematic", "length_range": [[-1.0, 1.0]]}))
 
 
 @pytest.mark.parametrize("realise_mode", ["exact", "late"])
