@@ -119,7 +119,7 @@ MAX_CMD_RATE = 1.0e6  # |v| cm/s and |omega| rad/s beyond this are rejected as i
 #: and the segments allow, however a run overshoots its target (K dt up to 2); a bound against overflow in the law
 MAX_POSITION = 1.0e12
 ROTATION_TOL = 1e-6  # the orthonormality and determinant checks on a message's rotations
-MAX_STRING = 4096  # characters: the longest control string, or an event's kind or source
+MAX_STRING = 4096  # characters: the longest control string, target sender, or event kind or source
 MAX_SENDER = 80  # characters of a target's or control's sender kept in logs and events
 MAX_PAYLOAD = 8 * MAX_WAYPOINTS * 3 + 65536  # bytes: a longer payload is rejected before parsing
 MAX_SCENARIO_BYTES = 1024 * 1024  # a scenario file (TOML) longer than this is refused unread

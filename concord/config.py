@@ -280,30 +280,49 @@ def _finite(name: str, value: object) -> float:
 STABLE_STEP = D.STABLE_STEP
 
 
+def _below(x: float) -> float:
+    """``x`` to four significant digits, rounded down: a figure "below" it is below ``x`` too."""
+    return _four(x, math.floor)
+
+
+def _above(x: float) -> float:
+    """``x`` to four significant digits, rounded up: a figure "above" it is above ``x`` too."""
+    return _four(x, math.ceil)
+
+
+def _four(x: float, rounding: Any) -> float:
+    scale = 10.0 ** (3 - math.floor(math.log10(x)))
+    return rounding(x * scale) / scale
+
+
 def _check_stable(cfg: RunConfig) -> None:
     """The discrete law must decay: the tip error (rate K, eq. 24) and the consensus (rates up to
     ``lambda_max`` of the Laplacian, eq. 33) each need ``rate x dt`` below the integrator's bound; the refusal
-    gives the step (or, in realtime, the rate and time_scale that make it) that would do, and a gain only where
-    the gain binds (``lambda_max`` does not depend on it)."""
+    gives the step (or, in realtime, the rate and time_scale that make it) that would do, rounded to the safe side,
+    and a gain only where a lower gain alone would do (``lambda_max`` does not depend on it)."""
     limit = STABLE_STEP.get(cfg.integrator)
     if limit is None:
         return  # an unknown integrator is named by the choices check
     lam = path_laplacian_lambda_max(cfg.segments)
-    by_gain = cfg.gain >= lam
+    by_gain = cfg.gain > lam  # on a tie the consensus binds: no gain alone would do
     fastest, what = (cfg.gain, "gain K") if by_gain else (lam, "lambda_max of the consensus")
     if fastest * cfg.dt < limit:
         return
     step = limit / fastest  # the longest stable step, s (exclusive)
     if cfg.mode == "realtime":  # dt = time_scale / rate
         field = "rate and time_scale"
-        fix = (f"give a rate above {cfg.time_scale / step:.4g} Hz or a time_scale below {cfg.rate * step:.4g} "
-               f"(dt = time_scale / rate below {step:.4g} s)")
+        rate = _above(cfg.time_scale / step)
+        most = f" (a distributed run: at most {D.MAX_REALTIME_RATE:g} Hz)" if rate > D.MAX_REALTIME_RATE else ""
+        faster = "" if rate > D.MAX_RATE else f"a rate above {rate:g} Hz{most} or "
+        fix = (f"give {faster}a time_scale below {_below(cfg.rate * step):g} (dt = time_scale / rate below "
+               f"{_below(step):g} s)")
     else:
         field = "dt"
-        fix = f"give a dt below {step:.4g} s"
+        fix = f"give a dt below {_below(step):g} s"
     if by_gain:
         field = "gain, rate and time_scale" if cfg.mode == "realtime" else "gain and dt"
-        fix += f", or a gain below {limit / cfg.dt:.4g} 1/s"
+        if lam * cfg.dt < limit:  # a lower gain alone would do
+            fix += f", or a gain below {_below(limit / cfg.dt):g} 1/s"
     raise ConfigError(f"{field}: {what} = {fastest:g} 1/s times dt = {cfg.dt:g} s is {fastest * cfg.dt:g}, not "
                       f"below {limit:g} ({cfg.integrator}): the discrete law would diverge; {fix}")
 
@@ -607,7 +626,5 @@ def check_distributed(cfg: RunConfig) -> RunConfig:
     if cfg.controller != "consensus":
         raise ConfigError(f"controller: {cfg.controller} runs in one process only ('concord sim'); "
                           "a distributed run is the consensus law")
-    if (problem := config_event_problem(cfg)) is not None:  # every distributed run announces it
-        raise ConfigError(problem)
     return cfg
 

@@ -68,7 +68,8 @@ class LeaderCore(CoreBase):
     def _announce_waypoints(self, tick: int, sim_time: float, repeated: bool = False) -> Outputs:
         """Event ``waypoints``: the list being tracked, ``{"waypoints": [[x, y, z], ...], "gain", "gamma"}``.
 
-        A list too long for one event string goes out in parts; each part's ``start`` is its first index.
+        A list whose detail would pass ``MAX_STRING`` characters goes out in parts; each part's ``start`` is its
+        first index.
         ``repeated``: the same list again, for a recorder that came after it (``"repeated": true``).
         """
         sw = self.switcher

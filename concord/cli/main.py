@@ -77,6 +77,7 @@ from concord.config import (
     load_scenario,
     make_config,
     robot_reach,
+    validate,
 )
 from recorder import MCAP_SUFFIX, RRD_SUFFIX, rerun_serves
 from recorder.mcap_read import is_mcap, nothing_read
@@ -449,8 +450,8 @@ def _shape_lines(summary: dict) -> list[str]:
         lines.append(f"held at its stops {summary['stops_held']} segment-tick(s); first at tick {stop['tick']}: "
                      f"segment {stop['segment']} {stop['limit']} asked {asked} (stop {bound})")
     if pcc and lo is not None and lo < 0.0:  # with a description's stops an arc stays within [L_min, L_max]
-        lines.append(f"an arc's length went below 0 ({_g3(lo)} cm): without a robot description this plant has no "
-                     "length stops; give one with length_limits (--robot-file, robots/) for a robot that keeps them")
+        lines.append(f"an arc's length went below 0 ({_g3(lo)} cm): without length_limits (a robot description's) "
+                     "this plant has no length stops; give them (--robot-file, robots/) for a robot that keeps them")
     damped = summary.get("damped_commands")
     if pcc and isinstance(damped, int) and damped > 0:  # near a singular arc the realisation is approximate
         lines.append(f"damped near a singular arc {damped} command(s) (largest mu {_g3(summary.get('max_damping'))}): "
@@ -480,7 +481,8 @@ def _run_lines(summary: dict) -> list[str]:
         held = f"{on} of {total} threads" if on is not None else "its threads' count unknown: no closing figures"
         lines.append(f"the plant on SCHED_FIFO at priority {summary['rt_priority']} ({held})")
     if summary.get("mode") == "lockstep" and stale:
-        faulted = any(f.get("phase") == "start" for f in summary.get("faults") or [])
+        faulted = any(f.get("phase") == "start" and not str(f.get("spec", "")).startswith("kill:")  # a killed
+                      for f in summary.get("faults") or [])  # segment is out of the chain, not held
         lines.append(f"{stale} of {ticks} ticks held a silent segment still (no command within --cmd-timeout "
                      f"{summary.get('cmd_timeout')} s), "
                      + ("as its faults make them" if faulted else
@@ -582,16 +584,19 @@ def leaves_no_new_empty_out(command: Callable[[argparse.Namespace], int]) -> Cal
 
 
 def not_in_another_run(flag: str, record: Path, own: Path | None = None) -> None:
-    """A recording may not go into the directory of another ``concord up`` run (``own``: this run's): beside that
-    run's logs and results, ``report`` and ``resim`` of the directory would take it for that run's (ConfigError)."""
-    from concord.launch.run_dir import its_run_files, run_files_in
+    """A recording may not go into the directory of another ``concord up`` run (``own``: this run's), a link's
+    where it points: beside that run's logs and results, ``report`` and ``resim`` of the directory would take it for
+    that run's (ConfigError). A run's directory is one with a run's marks (``run_marks_in``), not any file a run
+    also writes (a user's own waypoints.json)."""
+    from concord.launch.run_dir import its_run_files, run_marks_in
 
-    where = record.parent
-    if own is not None and where.resolve() == own.resolve():
+    where = Path(os.path.realpath(record)).parent
+    if own is not None and where == own.resolve():
         return
-    if held := run_files_in(where):
-        raise ConfigError(f"{flag}: {where} holds another 'concord up' run ({its_run_files(held)}), which a "
-                          f"recording there would pass for; give a path of its own")
+    if held := run_marks_in(where):
+        raise ConfigError(f"{flag}: {record.parent if record.parent.resolve() == where else where} holds another "
+                          f"'concord up' run ({its_run_files(held)}), which a recording there would pass for; give a "
+                          "path of its own")
 
 
 @leaves_no_new_empty_out
@@ -928,6 +933,9 @@ def cmd_up(args: argparse.Namespace) -> int:
                           "give a new directory, or remove that one first")
     if record is not None:
         not_in_another_run("--record", record, run_dir)
+    recorded = record is not None or args.rerun is not None or not args.no_record  # a recorder is sent its config
+    if recorded and (problem := config_event_problem(cfg)) is not None:
+        raise ConfigError(problem)
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
         # the recording's default place (--record checked its own)
@@ -1361,9 +1369,9 @@ def _mcap_arg(text: str) -> Path:
     path = Path(text)
     if path.is_dir():
         if not (path / "run.mcap").exists():
-            from concord.launch.run_dir import run_files_in
+            from concord.launch.run_dir import run_marks_in
 
-            if run_files_in(path):  # a run's directory: its run kept no recording here
+            if run_marks_in(path):  # a run's directory: its run kept no recording here
                 raise ConfigError(f"{text}: a run's directory with no run.mcap in it (a run with --no-record keeps "
                                   "none, one with --record FILE keeps it there: give that file)")
             runs = _runs_hint(path, recorded=True)
@@ -1654,10 +1662,13 @@ def cmd_gains(args: argparse.Namespace) -> int:
 
     # a flag's gain is checked as sim checks it, then left out (a scenario's is checked as its other keys are)
     gain_given = args.gain is not None
-    if gain_given and args.gain != "auto" and (problem := param_problem("gain", args.gain)):
-        raise ConfigError(f"gain: {problem}, got {brief(str(args.gain))}")
+    given = args.gain
+    if gain_given and given != "auto" and (problem := param_problem("gain", given)):
+        raise ConfigError(f"gain: {problem}, got {brief(str(given))}")
     args.gain = None
     cfg, base = config_from_args(args)
+    if gain_given and given != "auto":  # and the step it would take (eq. 24's bound), with sim's line
+        validate(replace(cfg, gain=float(given)))
     bound = gain_limits(cfg, base, field="concord gains")
     given_note = ["--gain: concord gains finds the gain; the one given is left out"] if gain_given else []
     say_notes(given_note + args.config_notes)  # after the bound: a run it refuses is one line

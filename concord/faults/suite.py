@@ -42,6 +42,7 @@ from concord.config import (
     ConfigError,
     RunConfig,
     check_distributed,
+    config_event_problem,
     load_scenario,
     make_config,
     path_laplacian_lambda_max,
@@ -74,6 +75,8 @@ def load_suite(path: Path) -> list[tuple[Path, RunConfig]]:
         data, base = load_scenario(file)
         try:  # a relative robot file or trajectory is the scenario's neighbour, as for concord up
             cfg = check_distributed(make_config(data, {}, base))
+            if (problem := config_event_problem(cfg)) is not None:  # every suite run is recorded
+                raise ConfigError(problem)
             parse_faults(cfg.faults, cfg.segments, cfg.duration)
         except ConfigError as exc:
             raise ConfigError(f"{file}: {exc}") from None

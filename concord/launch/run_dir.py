@@ -21,6 +21,16 @@ def run_files_in(run_dir: Path) -> list[str]:
     return [name for name in RUN_FILES if (run_dir / name).exists()]
 
 
+#: the files only a run of ``concord up`` (its PID file) or of compose (its result) writes: what tells another run's
+#: directory from one that holds a user's own waypoints.json or robot.json
+RUN_MARKS = (PIDS_FILE, "plant_result.json")
+
+
+def run_marks_in(directory: Path) -> list[str]:
+    """The files of :data:`RUN_MARKS` that ``directory`` holds: none, or it is a run's directory."""
+    return [name for name in RUN_MARKS if (directory / name).exists()]
+
+
 def holds_a_run(run_dir: Path) -> bool:
     """Whether ``run_dir`` already holds a run (its PID file, or another file of a run's, such as a compose run's
     result): a new one would write over its files."""

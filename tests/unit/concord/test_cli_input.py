@@ -159,7 +159,7 @@ BAD_CASES = [
     ("realtime-scenario-rk4", {"s.toml": 'mode = "realtime"\nintegrator = "rk4"\n'}, ["s.toml"],
      ["integrator", "euler"]),
     ("realtime-step-unstable", {"s.toml": 'mode = "realtime"\nrate = 10\ngain = 30\n'}, ["s.toml"],
-     ["dt = 0.1 s", "give a rate above 15 Hz or a time_scale below 0.6667", "a gain below 20"]),
+     ["dt = 0.1 s", "give a rate above 15 Hz or a time_scale below 0.6666", "a gain below 20"]),
     ("csv-first-row-other-delimiter", {"d.csv": "2;2;2\n1,1,1\n"}, ["--trajectory", "d.csv"], ["d.csv", "line 1"]),
     ("csv-space-separated", {"s.csv": "2 2 2\n"}, ["--trajectory", "s.csv"], ["s.csv", "line 1"]),
     ("csv-rows-mix-widths", {"m.csv": "x,y\n1,2\n1,2,3\n"}, ["--trajectory", "m.csv"], ["m.csv", "line 3"]),
@@ -860,6 +860,10 @@ def test_a_lockstep_summary_says_when_rounds_held_a_silent_segment() -> None:
     held = [ln for ln in faulted if "held a silent segment" in ln]
     assert held and "raise --cmd-timeout" not in held[0], faulted  # a freeze someone asked for: no advice
     assert held[0].endswith("as its faults make them") and "differs from 'concord sim'" not in held[0], held
+    killed = cli._run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 5, "cmd_timeout": 1.0,
+                             "faults": [{"spec": "kill:seg2@1s", "phase": "start", "sim_time": 1.0}]})
+    (slow,) = [ln for ln in killed if "held a silent segment" in ln]  # a killed segment is left out, not held:
+    assert slow.endswith("raise --cmd-timeout"), slow  # these holds are the machine's
     assert not any("held" in ln for ln in cli._run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 0}))
 
 
@@ -1424,16 +1428,17 @@ def test_gains_and_gain_auto_say_the_bound_does_not_cover_bends(here: Path, caps
         in up.err, up.err
     (here / "r.toml").write_text("segments = 5\nlength = 1.0\nlength_limits = [0.5, 1.5]\n")  # no bend_limit
     assert "bend" not in run_main(["gains", "--robot-file", "r.toml"], capsys).err
-    for gain in ("5", "1000", "auto"):  # a gain sim would take is left out: a note
+    for gain in ("5", "199", "auto"):  # a gain sim would take is left out: a note (K dt = 1.99 at dt 0.01)
         given = run_main(["gains", "--robot-file", "r.toml", "--gain", gain], capsys)
         assert given.code == 0 and given.err.splitlines() == [
             "concord: note: --gain: concord gains finds the gain; the one given is left out"], given.err
-    for gain in ("-1", "0", "nan", "inf", "1e9"):  # one sim refuses, gains refuses with sim's line
+    for gain in ("-1", "0", "nan", "inf", "1e9", "200", "1000"):  # one sim refuses (K dt >= 2 from 200 on), gains
+        # refuses with sim's line
         refused = run_main(["gains", "--robot-file", "r.toml", "--gain", gain], capsys)
         sims = run_main(["sim", "--robot-file", "r.toml", "--gain", gain, "--duration", "0.05"], capsys)
         assert refused.code == sims.code == 2 and refused.out == ""
         assert refused.err.splitlines() == sims.err.splitlines() and len(refused.err.splitlines()) == 1, refused.err
-        assert refused.err.startswith("concord: error: gain: must be "), refused.err
+        assert refused.err.startswith(("concord: error: gain: must be ", "concord: error: gain and dt: ")), refused.err
     arcs = run_main(["gains", "--plant", "pcc", "--robot-file", "r.toml"], capsys).err
     assert "bend" not in arcs and "so they may still reach their length stops" in arcs, arcs
     assert cli.gain_bound_note("kinematic", None, "x") is None

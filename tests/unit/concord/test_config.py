@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from bus_config import defaults as D
 from bus_config.transport.secure import access_control, grants, identities, load_creds, router_profile, write_creds
 from concord.cli.main import main as concord_main
 from concord.config import ConfigError
@@ -245,15 +246,18 @@ def test_a_gain_at_the_integrators_step_bound_is_refused_just_below_it_taken() -
     assert validate(RunConfig(gain=199.9, dt=0.01, shape="free")).gain == 199.9
 
 
-@pytest.mark.parametrize(("settings", "field", "binds"), [
-    ({"dt": 0.6}, "dt", "lambda_max"),  # N = 5: lambda_max = 2 + 2 cos(pi/5) = 3.618 binds, not K
-    ({"gain": 300.0}, "gain and dt", "gain"),
-    ({"mode": "realtime", "time_scale": 300.0}, "rate and time_scale", "lambda_max"),
-    ({"mode": "realtime", "gain": 500.0}, "gain, rate and time_scale", "gain"),
+@pytest.mark.parametrize(("settings", "field", "binds", "gain_helps"), [
+    ({"dt": 0.6}, "dt", "lambda_max", False),  # N = 5: lambda_max = 2 + 2 cos(pi/5) = 3.618 binds, not K
+    ({"gain": 300.0}, "gain and dt", "gain", True),
+    ({"dt": 0.6, "gain": 10.0}, "gain and dt", "gain", False),  # K binds, but lambda_max dt = 2.17 too: no K would do
+    ({"mode": "realtime", "time_scale": 300.0}, "rate and time_scale", "lambda_max", False),
+    ({"mode": "realtime", "gain": 500.0}, "gain, rate and time_scale", "gain", True),
 ])
-def test_an_unstable_step_is_refused_with_the_step_that_would_do(settings: dict, field: str, binds: str) -> None:
+def test_an_unstable_step_is_refused_with_the_step_that_would_do(settings: dict, field: str, binds: str,
+                                                                 gain_helps: bool) -> None:
     """The refusal names what binds and the longest stable step, 2 / lambda_max (eq. 33's fastest consensus mode,
-    which no gain changes) or 2 / K (eq. 24): the settings it advises, each just inside, are taken."""
+    which no gain changes) or 2 / K (eq. 24), rounded to the safe side: every setting it advises is taken, and a
+    lower gain is advised only where it alone would do."""
     import math
     import re
 
@@ -265,20 +269,25 @@ def test_an_unstable_step_is_refused_with_the_step_that_would_do(settings: dict,
     text = str(info.value)
     assert info.value.field == field, text
     lam = 2.0 + 2.0 * math.cos(math.pi / 5)
-    rate = lam if binds == "lambda_max" else cfg["gain"]
-    step = 2.0 / rate
+    step = 2.0 / (lam if binds == "lambda_max" else cfg["gain"])
     advised = {name: float(value) for name, value in
                re.findall(r"a (dt|rate|time_scale|gain) (?:above|below) ([0-9.e+-]+)", text)}
+    dt = float(re.search(r"times dt = ([0-9.e+-]+) s", text).group(1))  # type: ignore[union-attr]
+    below, above = 1.0 - 1e-9, 1.0 + 1e-9  # just inside a figure rounded to the safe side (it may be the bound)
     if cfg.get("mode") == "realtime":
-        assert advised["rate"] == pytest.approx(300.0 / step if "time_scale" in settings else 1.0 / step, rel=1e-3)
-        make_config(None, {**cfg, "rate": advised["rate"] * 1.01})
-        make_config(None, {**cfg, "time_scale": advised["time_scale"] * 0.99})
+        assert advised["rate"] == pytest.approx(dt * cfg.get("rate", D.RATE) / step, rel=1e-3)
+        make_config(None, {**cfg, "rate": advised["rate"] * above})
+        make_config(None, {**cfg, "time_scale": advised["time_scale"] * below})
     else:
-        assert advised["dt"] == pytest.approx(step, rel=1e-3)
-        make_config(None, {**cfg, "dt": advised["dt"] * 0.99})
-    assert ("gain" in advised) == (binds == "gain")  # a gain is advised only where it binds
-    if binds == "gain":
-        make_config(None, {**cfg, "gain": advised["gain"] * 0.99})
+        assert advised["dt"] == pytest.approx(step, rel=1e-3) and advised["dt"] <= step
+        make_config(None, {**cfg, "dt": advised["dt"] * below})
+    assert ("gain" in advised) == gain_helps
+    if gain_helps:
+        assert advised["gain"] == pytest.approx(2.0 / dt, rel=1e-3)
+        make_config(None, {**cfg, "gain": advised["gain"] * below})
+    else:  # a gain that alone would make K dt stable leaves lambda_max dt as it was: still refused
+        with pytest.raises(ConfigError):
+            make_config(None, {**cfg, "gain": 0.999 * 2.0 / dt})
 
 
 def test_a_shape_gain_beyond_the_null_space_rules_step_bound_is_refused() -> None:

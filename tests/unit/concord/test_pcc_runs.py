@@ -181,9 +181,10 @@ def test_the_pcc_summary_reports_the_arcs_the_realisation_and_the_stops(capsys: 
     assert summary["max_damping"] == 0.0 and summary["damped_commands"] == 0
     assert len(summary["final_bends"]) == 5 and summary["max_bend"] >= max(map(abs, summary["final_bends"]))
     main(["sim", "--plant", "pcc", "--realise", "late", "--duration", "0.5"])
-    shape = next(ln for ln in capsys.readouterr().out.splitlines() if "junction angle" in ln)
+    out = capsys.readouterr().out
+    shape = next(ln for ln in out.splitlines() if "junction angle" in ln)
     assert shape.startswith("PCC arcs:") and "arc lengths" in shape and "chords" not in shape, shape
-    assert "damped" not in capsys.readouterr().out  # none was
+    assert "damped" not in out  # none was
 
 
 def test_the_pcc_summary_says_how_many_commands_were_damped(capsys: pytest.CaptureFixture[str]) -> None:
