@@ -585,6 +585,20 @@ def test_a_report_that_fails_midway_leaves_its_out_directory_as_it_was(
     assert (here / "figs" / "error.png").read_bytes() == b"an earlier report's"
 
 
+def test_a_recording_beside_a_users_own_files_is_taken_and_one_linked_into_a_run_is_not(
+        here: Path, capsys: pytest.CaptureFixture) -> None:
+    """A run's directory is known by its marks (pids.json, plant_result.json), not by a waypoints.json or
+    robot.json of the user's own; a link is judged by the directory it points into."""
+    make_files(here, {"waypoints.json": "[[1, 1], [2, 2]]", "robot.json": '{"segments": 5}'})
+    ran = run_main(["sim", "--trajectory", "waypoints.json", "--record", "x.mcap", "--duration", "0.05"], capsys)
+    assert ran.code in (0, 1) and (here / "x.mcap").is_file(), ran.err
+    make_files(here, {"old/pids.json": "{}"})
+    (here / "link.mcap").symlink_to("old/run.mcap")
+    one_error_line(run_main(["sim", "--record", "link.mcap", "--duration", "0.05"], capsys),
+                   ["--record:", "old holds another 'concord up' run (its pids.json)"])
+    assert not (here / "old" / "run.mcap").exists() and (here / "link.mcap").is_symlink()
+
+
 def test_report_of_a_cut_recording_names_it_once(here: Path, capsys: pytest.CaptureFixture) -> None:
     """The reader's reason begins with the file, which the report's line names already: once, then the reason."""
     (here / "tiny.mcap").write_bytes(b"\x89MCAP0\r\n")  # the magic alone: no tip survived
