@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import decimal
 import math
 import os
 import re
@@ -282,17 +283,17 @@ STABLE_STEP = D.STABLE_STEP
 
 def _below(x: float) -> float:
     """``x`` to four significant digits, rounded down: a figure "below" it is below ``x`` too."""
-    return _four(x, math.floor)
+    return _four(x, decimal.ROUND_FLOOR)
 
 
 def _above(x: float) -> float:
     """``x`` to four significant digits, rounded up: a figure "above" it is above ``x`` too."""
-    return _four(x, math.ceil)
+    return _four(x, decimal.ROUND_CEILING)
 
 
-def _four(x: float, rounding: Any) -> float:
-    scale = 10.0 ** (3 - math.floor(math.log10(x)))
-    return rounding(x * scale) / scale
+def _four(x: float, rounding: str) -> float:
+    """``x`` (finite, > 0) to four significant digits, rounded as ``rounding`` (a ``decimal`` rounding)."""
+    return float(decimal.Context(prec=4, rounding=rounding).create_decimal(x))
 
 
 def _check_stable(cfg: RunConfig) -> None:
@@ -312,8 +313,8 @@ def _check_stable(cfg: RunConfig) -> None:
     if cfg.mode == "realtime":  # dt = time_scale / rate
         field = "rate and time_scale"
         rate = _above(cfg.time_scale / step)
-        most = f" (a distributed run: at most {D.MAX_REALTIME_RATE:g} Hz)" if rate > D.MAX_REALTIME_RATE else ""
-        faster = "" if rate > D.MAX_RATE else f"a rate above {rate:g} Hz{most} or "
+        most = f" (a distributed run: at most {D.MAX_REALTIME_RATE:g} Hz)" if rate >= D.MAX_REALTIME_RATE else ""
+        faster = "" if rate >= D.MAX_RATE else f"a rate above {rate:g} Hz{most} or "  # none a rate can be
         fix = (f"give {faster}a time_scale below {_below(cfg.rate * step):g} (dt = time_scale / rate below "
                f"{_below(step):g} s)")
     else:

@@ -481,8 +481,8 @@ def _run_lines(summary: dict) -> list[str]:
         held = f"{on} of {total} threads" if on is not None else "its threads' count unknown: no closing figures"
         lines.append(f"the plant on SCHED_FIFO at priority {summary['rt_priority']} ({held})")
     if summary.get("mode") == "lockstep" and stale:
-        faulted = any(f.get("phase") == "start" and not str(f.get("spec", "")).startswith("kill:")  # a killed
-                      for f in summary.get("faults") or [])  # segment is out of the chain, not held
+        faulted = any(f.get("phase") == "start" and f.get("action") not in ("kill", "term")  # a process that
+                      for f in summary.get("faults") or [])  # ended is out of the chain, not held
         lines.append(f"{stale} of {ticks} ticks held a silent segment still (no command within --cmd-timeout "
                      f"{summary.get('cmd_timeout')} s), "
                      + ("as its faults make them" if faulted else

@@ -361,15 +361,16 @@ def test_leader_dies_the_tip_holds_then_converges(suite) -> None:
     assert len(held) > 10
     assert np.array_equal(held, np.broadcast_to(held[0], held.shape))  # exactly still
     assert not np.array_equal(run.tips[back.tick + 1], held[0])  # and it moves again
-    # Off the law exactly at the ticks whose live end's command lacked the leader's term: from the end agent's own
-    # sight of the leader's token going (which may come a few ticks before the plant's, on a loaded machine) to
-    # the new leader's first term; none before the kill.
+    # Off the law exactly at the ticks whose live end's command lacked the leader's term, from the end agent's own
+    # sight of the leader's token going (which may come ticks before the plant's, on a loaded machine) to the new
+    # leader's first term, and at the plant's leader_lost tick, which it holds whatever the command held (it may
+    # have seen the token go first); none before the kill.
     off = set(ticks_off_the_law(run))
     without = {m.tick for m in (codec.decode("cmd", d) for _c, _l, _p, _s, d in read_messages(run.path, ["cmd"]))
                if m.index == run.segments and m.stage == 0 and not m.with_term}
     fault = next(e for e in events if e.kind == "fault")
-    assert off == without, (sorted(off ^ without)[:10], lost.tick, back.tick)
-    assert set(range(lost.tick, back.tick)) <= without and fault.tick <= min(without) and max(without) < back.tick
+    assert without <= off <= without | {lost.tick}, (sorted(off ^ without)[:10], lost.tick, back.tick)
+    assert set(range(lost.tick + 1, back.tick)) <= without and fault.tick <= min(off) and max(without) < back.tick
     assert row["converged"]
 
 

@@ -875,7 +875,8 @@ def test_a_lockstep_summary_says_when_rounds_held_a_silent_segment() -> None:
     assert held and "raise --cmd-timeout" not in held[0], faulted  # a freeze someone asked for: no advice
     assert held[0].endswith("as its faults make them") and "differs from 'concord sim'" not in held[0], held
     killed = cli._run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 5, "cmd_timeout": 1.0,
-                             "faults": [{"spec": "kill:seg2@1s", "phase": "start", "sim_time": 1.0}]})
+                             "faults": [{"spec": "kill:seg2@1s", "action": "kill", "phase": "start", "sim_time": 1.0},
+                                        {"spec": "term:seg4@2s", "action": "term", "phase": "start", "sim_time": 2.0}]})
     (slow,) = [ln for ln in killed if "held a silent segment" in ln]  # a killed segment is left out, not held:
     assert slow.endswith("raise --cmd-timeout"), slow  # these holds are the machine's
     assert not any("held" in ln for ln in cli._run_lines({"mode": "lockstep", "ticks": 300, "stale_rounds": 0}))

@@ -290,6 +290,37 @@ def test_an_unstable_step_is_refused_with_the_step_that_would_do(settings: dict,
             make_config(None, {**cfg, "gain": 0.999 * 2.0 / dt})
 
 
+def test_advised_figures_are_rounded_to_the_safe_side_at_any_magnitude() -> None:
+    """Four digits, never past the value: "below" rounds down, "above" up, from 1e-306 to 1e300 (an exponent
+    scaled by hand overflowed at the small end)."""
+    import random
+
+    from concord.config import _above, _below
+
+    rng = random.Random(4)
+    for x in [1e-306, 5e-324, 1.0, 0.552786404500042, 1e23, 1e300, *(10 ** rng.uniform(-300, 300) for _ in range(500))]:
+        low, high = _below(x), _above(x)
+        assert low <= x <= high and float(f"{low:.4g}") == low and float(f"{high:.4g}") == high, x
+
+
+def test_no_rate_is_advised_that_a_rate_cannot_be() -> None:
+    """A realtime step that would need a rate at or above the largest a run takes is advised its time_scale only;
+    one at or above a distributed run's 1000 Hz says that limit."""
+    from concord.config import make_config
+
+    for time_scale, says_rate in ((200.0, False), (199.99, False), (2.0, True)):  # 1000 / 500 Hz needed at K 1000
+        with pytest.raises(ConfigError) as info:
+            make_config(None, {"mode": "realtime", "rate": 1000.0, "time_scale": time_scale, "gain": 1000.0})
+        text = str(info.value)
+        assert ("a rate above" in text) == says_rate and "a time_scale below" in text, text
+    with pytest.raises(ConfigError) as info:
+        make_config(None, {"mode": "realtime", "rate": 100.0, "time_scale": 1.0, "gain": 200.0})  # needs 100 Hz+
+    assert "a rate above 100 Hz or" in str(info.value) and "at most 1000 Hz" not in str(info.value)
+    with pytest.raises(ConfigError) as info:
+        make_config(None, {"mode": "realtime", "rate": 100.0, "time_scale": 10.0, "gain": 200.0})  # 1000 Hz+
+    assert "a rate above 1000 Hz (a distributed run: at most 1000 Hz) or" in str(info.value), str(info.value)
+
+
 def test_a_shape_gain_beyond_the_null_space_rules_step_bound_is_refused() -> None:
     """Continuous shapes decay the junction mismatches at k_s M M^T, an Euler step of them stable for
     dt k_s lambda_max(M M^T) < 2; M M^T of a clamped chain of N is tridiagonal, 1 then 2 on its diagonal, 1
