@@ -253,6 +253,12 @@ def config_event_problem(cfg: RunConfig) -> str | None:
             f"limits most of the rest): {fix}")
 
 
+def check_config_event(cfg: RunConfig) -> None:
+    """:func:`config_event_problem` as a refusal (ConfigError), where a run's recorder is sent its config event."""
+    if (problem := config_event_problem(cfg)) is not None:
+        raise ConfigError(problem)
+
+
 def _brief(value: object) -> str:
     """``value`` for an error message: at most 40 characters (a 400-digit integer stays one short line)."""
     return brief(str(value))

@@ -271,10 +271,10 @@ def _lengths_figure(series: Any, p_global: Array, waypoints: Array, events: list
     ax = fig.add_subplot()
     colors = _segment_colors(n_seg)
     arcs = pcc_arc_lengths(series, p_global)
-    t_main, main = arcs if arcs is not None else (t, lengths)
+    main = arcs[::s] if arcs is not None else lengths
     if n_seg <= MAX_SEGMENT_LINES:
         for i in range(n_seg):
-            ax.plot(t_main, main[:, i], color=colors[i], lw=1.4, label=f"segment {i + 1}" if n_seg <= 10 else None)
+            ax.plot(t, main[:, i], color=colors[i], lw=1.4, label=f"segment {i + 1}" if n_seg <= 10 else None)
             if arcs is not None:
                 ax.plot(t, lengths[:, i], color=colors[i], lw=0.9, ls=":",
                         label=r"its chord $|{}^Gp_i|$ (dotted)" if i == n_seg - 1 else None)
@@ -282,10 +282,10 @@ def _lengths_figure(series: Any, p_global: Array, waypoints: Array, events: list
             _segment_colorbar(fig, ax, colors)
     else:
         rows = np.isfinite(main).any(axis=1)
-        low, high, mean = (np.full(len(t_main), np.nan) for _ in range(3))
+        low, high, mean = (np.full(len(t), np.nan) for _ in range(3))
         low[rows], high[rows], mean[rows] = main[rows].min(axis=1), main[rows].max(axis=1), main[rows].mean(axis=1)
-        ax.fill_between(t_main, low, high, color="tab:blue", alpha=0.25, label=f"min-max over {n_seg} segments")
-        ax.plot(t_main, mean, color="tab:blue", lw=1.4, label="mean")
+        ax.fill_between(t, low, high, color="tab:blue", alpha=0.25, label=f"min-max over {n_seg} segments")
+        ax.plot(t, mean, color="tab:blue", lw=1.4, label="mean")
     note = getattr(series, "chain_note", None)
     if _is_consensus(series) and not note:
         which = " (last waypoint)" if len(waypoints) > 1 else ""
@@ -312,15 +312,11 @@ def _lengths_figure(series: Any, p_global: Array, waypoints: Array, events: list
     return _save(fig, path)
 
 
-def pcc_arc_lengths(series: Any, p_global: Array) -> tuple[Array, Array] | None:
-    """A PCC robot's arc lengths ``L_i`` (its length limits bound them; eq. 1: its chord is the arc shrunk by its
-    bend), every tick's as the chords are strided, with their times; None for the paper's model, whose limits bound
-    the chords."""
+def pcc_arc_lengths(series: Any, p_global: Array) -> Array | None:
+    """A PCC robot's arc lengths ``L_i`` at every tick of the chords ``(T, N)`` (its length limits bound them;
+    eq. 1: its chord is the arc shrunk by its bend); None for the paper's model, whose limits bound the chords."""
     arcs = _array_or_none(getattr(series, "arc_lengths", None))
-    if arcs is None or arcs.shape != p_global.shape[:2]:
-        return None
-    s = _stride(len(arcs))
-    return _times(series, len(arcs))[::s], arcs[::s].astype(float)
+    return None if arcs is None or arcs.shape != p_global.shape[:2] else arcs.astype(float)
 
 
 def length_limits(series: Any, n_seg: int) -> Array | None:

@@ -349,14 +349,15 @@ def series_from_run(run: RunLog, snapshots: int = 8) -> Series:
         if label is not None:
             events.append((ev.sim_time or ev.tick * run.dt, label))
     length_limits, bend_limit = _limits_of_config(run.config, run.segments)
+    arcs, bends = chord_to_arc(run.p)
     series = Series(
         dt=run.dt, gain=run.gain, gamma=run.gamma, tips=run.tips, waypoints=run.waypoints, p_global=p_global,
         snap_ticks=snap_ticks, snap_p=run.p[snap_ticks].copy(), snap_R=run.R[snap_ticks].copy(), events=events,
         controller=str(run.config.get("controller") or "consensus"), unrecorded=run.unrecorded,
-        shape_ticks=run.ticks.copy(), bends=chord_to_arc(run.p)[1],
+        shape_ticks=run.ticks.copy(), bends=bends,
         junctions=junction_angles(run.p, run.R) if run.segments > 1 else np.zeros((T + 1, 0)),
         length_limits=length_limits, bend_limit=bend_limit, limits=limits_broken(run), chain_note=chain_note(run),
-        arc_lengths=chord_to_arc(run.p)[0] if run.config.get("plant") == "pcc" else None,
+        arc_lengths=arcs if run.config.get("plant") == "pcc" else None,
     )
     if np.isfinite(run.errors).all():
         series.errors = run.errors  # type: ignore[attr-defined]  # the leader's own |E|, which figures prefer

@@ -67,9 +67,9 @@ from concord.config import (
     SUITE_TIMEOUT,
     ConfigError,
     RunConfig,
+    check_config_event,
     check_distributed,
     chord_limits,
-    config_event_problem,
     consensus_chord,
     distributed_segments_problem,
     farthest_waypoint,
@@ -586,14 +586,14 @@ def leaves_no_new_empty_out(command: Callable[[argparse.Namespace], int]) -> Cal
 def not_in_another_run(flag: str, record: Path, own: Path | None = None) -> None:
     """A recording may not go into the directory of another ``concord up`` run (``own``: this run's), a link's
     where it points: beside that run's logs and results, ``report`` and ``resim`` of the directory would take it for
-    that run's (ConfigError). A run's directory is one with a run's marks (``run_marks_in``), not any file a run
+    that run's (ConfigError). A run's directory is one with a run's marks (``RUN_MARKS``), not any file a run
     also writes (a user's own waypoints.json)."""
-    from concord.launch.run_dir import its_run_files, run_marks_in
+    from concord.launch.run_dir import RUN_MARKS, its_run_files, run_files_in
 
     where = Path(os.path.realpath(record)).parent
     if own is not None and where == own.resolve():
         return
-    if held := run_marks_in(where):
+    if held := run_files_in(where, RUN_MARKS):
         raise ConfigError(f"{flag}: {record.parent if record.parent.resolve() == where else where} holds another "
                           f"'concord up' run ({its_run_files(held)}), which a recording there would pass for; give a "
                           "path of its own")
@@ -607,8 +607,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.record and cfg.controller != "consensus":
         raise ConfigError("--record: a recording is the bus traffic of the distributed protocol, and the "
                           "centralized baseline has no bus; record a consensus run (or give --out)")
-    if args.record and (problem := config_event_problem(cfg)) is not None:  # the recording would lack its config
-        raise ConfigError(problem)
+    if args.record:
+        check_config_event(cfg)  # else the recording would lack its config
     waypoints = cfg.waypoints(base)
     if args.record:
         writable_file("--record", args.record, MCAP_SUFFIX)
@@ -934,8 +934,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     if record is not None:
         not_in_another_run("--record", record, run_dir)
     recorded = record is not None or args.rerun is not None or not args.no_record  # a recorder is sent its config
-    if recorded and (problem := config_event_problem(cfg)) is not None:
-        raise ConfigError(problem)
+    if recorded:
+        check_config_event(cfg)
     if record is None and not args.no_record:
         record = run_dir / "run.mcap"
         # the recording's default place (--record checked its own)
@@ -1369,9 +1369,9 @@ def _mcap_arg(text: str) -> Path:
     path = Path(text)
     if path.is_dir():
         if not (path / "run.mcap").exists():
-            from concord.launch.run_dir import run_marks_in
+            from concord.launch.run_dir import RUN_MARKS, run_files_in
 
-            if run_marks_in(path):  # a run's directory: its run kept no recording here
+            if run_files_in(path, RUN_MARKS):  # a run's directory: its run kept no recording here
                 raise ConfigError(f"{text}: a run's directory with no run.mcap in it (a run with --no-record keeps "
                                   "none, one with --record FILE keeps it there: give that file)")
             runs = _runs_hint(path, recorded=True)

@@ -41,8 +41,8 @@ from concord.config import (
     SUITE_TIMEOUT,
     ConfigError,
     RunConfig,
+    check_config_event,
     check_distributed,
-    config_event_problem,
     load_scenario,
     make_config,
     path_laplacian_lambda_max,
@@ -75,8 +75,7 @@ def load_suite(path: Path) -> list[tuple[Path, RunConfig]]:
         data, base = load_scenario(file)
         try:  # a relative robot file or trajectory is the scenario's neighbour, as for concord up
             cfg = check_distributed(make_config(data, {}, base))
-            if (problem := config_event_problem(cfg)) is not None:  # every suite run is recorded
-                raise ConfigError(problem)
+            check_config_event(cfg)  # every suite run is recorded
             parse_faults(cfg.faults, cfg.segments, cfg.duration)
         except ConfigError as exc:
             raise ConfigError(f"{file}: {exc}") from None

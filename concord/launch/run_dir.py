@@ -16,19 +16,14 @@ PIDS_FILE = "pids.json"  # every child's PID, written at the start of a run and 
 RUN_FILES = (PIDS_FILE, "plant_result.json", "waypoints.json", "bus.json", "robot.json")
 
 
-def run_files_in(run_dir: Path) -> list[str]:
-    """The files of a run's (:data:`RUN_FILES`) that ``run_dir`` holds."""
-    return [name for name in RUN_FILES if (run_dir / name).exists()]
-
-
 #: the files only a run of ``concord up`` (its PID file) or of compose (its result) writes: what tells another run's
 #: directory from one that holds a user's own waypoints.json or robot.json
 RUN_MARKS = (PIDS_FILE, "plant_result.json")
 
 
-def run_marks_in(directory: Path) -> list[str]:
-    """The files of :data:`RUN_MARKS` that ``directory`` holds: none, or it is a run's directory."""
-    return [name for name in RUN_MARKS if (directory / name).exists()]
+def run_files_in(run_dir: Path, names: tuple[str, ...] = RUN_FILES) -> list[str]:
+    """The files of a run's (:data:`RUN_FILES`, or ``names``: :data:`RUN_MARKS`) that ``run_dir`` holds."""
+    return [name for name in names if (run_dir / name).exists()]
 
 
 def holds_a_run(run_dir: Path) -> bool:
