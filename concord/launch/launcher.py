@@ -454,10 +454,10 @@ class Launcher:
         url = self.served_url()
         if rec is None or rec.popen.poll() is not None:
             return 0
-        self._print_served("serving the run in Rerun's web viewer at {url}; Ctrl-C to stop", url)
-        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        self.interrupted = None  # the handlers go in before the line that invites a Ctrl-C: one right after it
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}  # ends the serving
         try:
-            self.interrupted = None
+            self._print_served("serving the run in Rerun's web viewer at {url}; Ctrl-C to stop", url)
             while self.interrupted is None and rec.popen.poll() is None:
                 time.sleep(0.1)
         finally:

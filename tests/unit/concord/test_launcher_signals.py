@@ -40,3 +40,49 @@ def test_a_later_stop_signal_kills_what_is_still_closing(clocked: tuple[Launcher
     clock.now += D.SAME_STOP_S
     launcher._on_signal(signal.SIGINT, None)
     assert launcher.hurry and launcher.interrupted == signal.SIGTERM  # the first one names the stop
+
+
+class _Serving:
+    """A recorder that serves until it is sent SIGTERM (the Popen surface ``Launcher._stop`` uses)."""
+
+    def __init__(self) -> None:
+        self.code: int | None = None
+        self.signals: list[int] = []
+
+    def poll(self) -> int | None:
+        return self.code
+
+    def send_signal(self, signum: int) -> None:
+        self.signals.append(signum)
+
+    def terminate(self) -> None:
+        self.signals.append(signal.SIGTERM)
+        self.code = -signal.SIGTERM
+
+    def kill(self) -> None:
+        self.code = -signal.SIGKILL
+
+    def wait(self) -> int | None:
+        return self.code
+
+
+def test_a_ctrl_c_right_after_the_serving_line_ends_the_serving(monkeypatch: pytest.MonkeyPatch,
+                                                                tmp_path: Path) -> None:
+    """The line that invites the Ctrl-C comes once the handler that ends the serving is in: a Ctrl-C at once is
+    that stop (the recorder is sent SIGTERM and the launcher returns the signal), not an interrupted run."""
+    launcher = Launcher(RunConfig(), np.zeros((1, 3)), Launch(run_dir=tmp_path / "run"))
+    recorder = _Serving()
+    launcher.children["recorder"] = types.SimpleNamespace(popen=recorder, killed_after_grace=False)
+    monkeypatch.setattr(launcher, "served_url", lambda timeout=0.0: "http://127.0.0.1:9090/?url=x")
+    said: list[str] = []
+
+    def ctrl_c_as_it_is_said(line: str, url: str | None) -> None:
+        said.append(line)
+        signal.raise_signal(signal.SIGINT)  # the user's Ctrl-C, the moment the line is read
+
+    monkeypatch.setattr(launcher, "_print_served", ctrl_c_as_it_is_said)
+    before = signal.getsignal(signal.SIGINT)
+    assert launcher.serve_until_stopped() == signal.SIGINT
+    assert said and "Ctrl-C to stop" in said[0]
+    assert signal.SIGTERM in recorder.signals and recorder.poll() is not None
+    assert signal.getsignal(signal.SIGINT) is before  # the run's own handler is back
