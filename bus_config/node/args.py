@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from typing import Any, NoReturn
 
 from bus_config.defaults import EXIT_BAD_INPUT, RUN_PARAMS, param_problem
+from bus_config.node.text import flag_hints
 
 #: the metavar of a point's flag (``--target``): its two or three coordinates, read as one, where argparse would
 #: show any number of them as ``X [X ...]``
@@ -88,6 +89,7 @@ class ProcessArgumentParser(argparse.ArgumentParser):
         return f"{var}={os.environ[var][:40]!r} (environment, for {flag})"
 
     def error(self, message: str) -> NoReturn:
+        message = flag_hints(message, list(self._option_string_actions), self._given)
         named = re.match(r"argument ([-\w/]+): ", message)  # argparse names a flag as "-x/--xx"
         if named:
             for flag in named.group(1).split("/"):

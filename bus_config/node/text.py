@@ -48,6 +48,26 @@ def unknown_key(key: str, known: tuple[str, ...]) -> str:
     return f"unknown key {brief(repr(key))} ({hint}known: {', '.join(known)})"
 
 
+def flag_hints(message: str, known: list[str], typed: list[str] | tuple[str, ...] = ()) -> str:
+    """argparse's ``unrecognized arguments: --segmnets 5`` with ``(did you mean --segments?)`` for each word of it
+    that is a flag close to one of the ``known`` flags; so too ``the following arguments are required: --out`` for
+    the command line's words ``typed`` (``--ot``); ``message`` as it is otherwise."""
+    unknown, required = "unrecognized arguments: ", "the following arguments are required: "
+    if message.startswith(unknown):
+        words: list[str] | tuple[str, ...] = message[len(unknown):].split()
+    elif message.startswith(required):
+        words = typed
+    else:
+        return message
+    longs = [flag for flag in known if flag.startswith("--")]
+    near: list[str] = []
+    for word in words:
+        flag = word.split("=", 1)[0]
+        if flag.startswith("--") and not any(k.startswith(flag) for k in longs):  # none it abbreviates
+            near += [match for match in difflib.get_close_matches(flag, longs, n=1) if match not in near]
+    return f"{message} (did you mean {' or '.join(near)}?)" if near else message
+
+
 def one_line(text: object) -> str:
     """``text`` (an exception's message, say) on one line: every run of whitespace, newlines too, one space."""
     return " ".join(str(text).split())

@@ -47,7 +47,7 @@ from bus_config.defaults import (
 from bus_config.node.args import POINT_METAVAR, PointHelpFormatter
 from bus_config.node.files import file_stamp, free_stamp, in_use, keep_earlier
 from bus_config.node.proc import exit_process
-from bus_config.node.text import apart, brief, one_line, strict_json
+from bus_config.node.text import apart, brief, flag_hints, one_line, strict_json
 from concord.cli import entry as early_entry
 from concord.cli.entry import print_run_end, stopped_early
 from concord.cli.outputs import (
@@ -1766,6 +1766,15 @@ def _warn_of_switches(args: argparse.Namespace) -> None:
         print(f"concord: warning: {warning}", file=sys.stderr)
 
 
+def _flags_of(parser: argparse.ArgumentParser, words: list[str]) -> list[str]:
+    """The flags of the command ``words`` chose (``bench loop``'s for ``concord bench loop ...``)."""
+    for word in words:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if subs and word in subs[0].choices:
+            parser = subs[0].choices[word]
+    return list(parser._option_string_actions)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     early_entry.recording_underway = None  # this command's own, once it opens one (cmd_sim)
@@ -1778,7 +1787,8 @@ def main(argv: list[str] | None = None) -> int:
             _check_log_level()
         return COMMANDS[args.command](args)
     except UsageError as exc:
-        print(f"concord: error: {exc}", file=sys.stderr)
+        words = sys.argv[1:] if argv is None else argv
+        print(f"concord: error: {flag_hints(str(exc), _flags_of(parser, words), words)}", file=sys.stderr)
     except ConfigError as exc:
         print(f"concord: error: {exc}", file=sys.stderr)
     except KeyboardInterrupt as stop:  # before a launcher took the signals over (concord.cli.entry)

@@ -268,3 +268,8 @@ def test_a_process_help_shows_its_docstring_as_text_not_markup(module: str) -> N
     assert " ".join(plain_text(first).split()) in " ".join(shown.split())  # argparse wraps its lines
     assert plain_text(":class:`plant.core.PlantCore` and ``python -m plant``, :func:`~a.b`") == \
         "plant.core.PlantCore and python -m plant, a.b"
+
+
+def test_a_misspelt_flag_is_told_the_flag_it_is_near(capsys: pytest.CaptureFixture[str]) -> None:
+    line = refused(parser("gain", "dt"), ["--gian", "2"], capsys)
+    assert line == "proc: error: unrecognized arguments: --gian 2 (did you mean --gain?)"

@@ -2146,3 +2146,15 @@ def test_gains_and_faults_say_no_note_before_a_refusal(here: Path, capsys: pytes
     make_files(here, files)
     ran = run_main(argv, capsys)
     assert ran.code == EXIT_BAD_INPUT and len(ran.err.strip().splitlines()) == 1 and "note" not in ran.err, ran.err
+
+
+@pytest.mark.parametrize(("argv", "near"), [
+    (["up", "--segmnets", "5"], "--segments"),
+    (["sim", "--duraton", "1"], "--duration"),
+    (["bench", "loop", "--tiks", "5"], "--ticks"),  # the subcommand's own flags
+    (["report", "run.mcap", "--ot", "report"], "--out"),  # argparse says --out is missing: the word typed for it
+])
+def test_a_misspelt_flag_gets_the_flag_it_is_near(capsys: pytest.CaptureFixture[str], argv: list[str],
+                                                  near: str) -> None:
+    line = one_error_line(run_main(argv, capsys), [])
+    assert line.endswith(f"(did you mean {near}?)"), line
