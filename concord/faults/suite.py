@@ -278,20 +278,29 @@ def _tips_of(launcher: Launcher) -> np.ndarray:
     return read_run(record).tips
 
 
+def fault_cell(faults: str, repair: str, width: int = 34) -> str:
+    """A run's faults in the table's column of ``width``, with the repair when it is not the default: a list too
+    long for the column is cut with ``...`` before the repair, which is always shown."""
+    tail = f", repair {repair}" if repair != D.REPAIR else ""
+    if len(faults) + len(tail) <= width:
+        return faults + tail
+    return faults[:max(width - len(tail) - 3, 0)] + "..." + tail
+
+
 def format_suite(result: dict) -> str:
     head = f"{'scenario':<26} {'fault':<34} {'detect ms':>9} {'conv':>5} {'reconv s':>8} {'final |E|':>10}" \
            f" {'max |E|':>8} {'lost':>5}  status"
     lines = [head]
     for r in result["runs"]:
         if "converged" not in r:
-            lines.append(f"{r['scenario']:<26} {r['faults']:<34} {r['status']}")
+            lines.append(f"{r['scenario']:<26} {fault_cell(r['faults'], r.get('repair', D.REPAIR)):<34} {r['status']}")
             continue
         det = "-" if r["detection_ms"] is None else f"{r['detection_ms']:.1f}"
-        faults = r["faults"] + (f", repair {r['repair']}" if r.get("repair", D.REPAIR) != D.REPAIR else "")
+        faults = fault_cell(r["faults"], r.get("repair", D.REPAIR))
         rec = "-" if r["reconverge_s"] is None else f"{r['reconverge_s']:.2f}"
         worst = "-" if r["max_error_after_fault"] is None else f"{r['max_error_after_fault']:.3f}"
         lines.append(
-            f"{r['scenario']:<26} {faults[:34]:<34} {det:>9} {'yes' if r['converged'] else 'NO':>5} {rec:>8}"
+            f"{r['scenario']:<26} {faults:<34} {det:>9} {'yes' if r['converged'] else 'NO':>5} {rec:>8}"
             f" {r['final_error']:>10.2e} {worst:>8} {r['lost_ticks']:>5}  {r.get('status') or 'ok'}"
         )
         lines.extend(f"  {r['scenario']}: fault {miss} did not happen" for miss in r.get("not_fired") or [])

@@ -912,6 +912,19 @@ def test_the_suite_table_names_a_fault_that_did_not_happen_and_the_run_status() 
     assert lines[-1].startswith("every run's command timeout is")
 
 
+@pytest.mark.parametrize("faults", ["kill:seg4@3s", "kill:seg4@3s,stop:seg2@4s+1sw,delay:seg3@5s+2sw:20ms"])
+@pytest.mark.parametrize("repair", ["bridge", D.REPAIR])
+def test_the_suite_tables_fault_column_keeps_the_repair_of_a_long_list(faults: str, repair: str) -> None:
+    from concord.faults.suite import fault_cell
+
+    cell = fault_cell(faults, repair)
+    assert len(cell) <= 34
+    assert cell.endswith(", repair bridge") == (repair == "bridge")
+    listed = cell.removesuffix(", repair bridge")
+    assert listed == faults if len(faults) + len(cell) - len(listed) <= 34 else (
+        listed.endswith("...") and faults.startswith(listed[:-3]))
+
+
 def test_detection_is_of_the_faulted_process_within_the_fault() -> None:
     """A walk saw "detect 10680 ms" for a 50 ms delay nothing detects: the first stale event of any
     segment, long after the fault, had been taken for its detection."""
