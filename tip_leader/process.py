@@ -96,9 +96,11 @@ def main(argv: list[str] | None = None) -> int:
                       robot_length=args.robot_length, mode=args.mode, log=log)
     runtime = NodeRuntime(bus, core, log)
     install_delay_hook(runtime, "leader", log)
-    log.info("up: %d waypoint(s), K %g, gamma %g", len(waypoints), args.gain, args.gamma)
     try:
-        runtime.run(stop)
+        runtime.call("start")  # its subscriptions and token declared: the line below says it is up
+        log.info("up: %d waypoint(s), K %g, gamma %g; subscribed %s", len(waypoints), args.gain, args.gamma,
+                 ", ".join(bus.declared_subscriptions))
+        runtime.run(stop, started=True)
     finally:
         core.rejects.flush()
         emit_stats({**core.stats(), "superseded": bus.superseded, **runtime.gc.figures()})

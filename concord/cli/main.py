@@ -416,8 +416,14 @@ def _print_summary(summary: dict, as_json: bool) -> None:
         lines.append(f"{what} {summary['rmse']:.6g} cm = {summary['rmse_pct_length']:.4g} % of length")
     lines.extend(_shape_lines(summary))
     lines.extend(_run_lines(summary))
-    lines.extend(f"next: {step}" for step in summary.get("next") or [])
     print("\n".join(lines))
+    _print_next(summary, as_json)
+
+
+def _print_next(summary: dict, as_json: bool) -> None:
+    """A summary's next steps and, with ``--json``, the summary as the last line."""
+    for step in summary.get("next") or []:
+        print(f"next: {step}")
     if as_json:
         print(strict_json(summary))
 
@@ -1044,10 +1050,14 @@ def cmd_up(args: argparse.Namespace) -> int:
     if summary.get("recording_error"):
         print(f"concord: error: the recording stopped early: cannot write {summary['recording_error']}; "
               "the file keeps what was written before (concord report and replay read it)", file=sys.stderr)
-    summary["next"] = _next_steps(run_dir, record, rerun_file)
-    _print_summary(summary, args.json)
-    if launcher.opts.serving:
+    if launcher.opts.serving:  # the recorder finishes its MCAP once the serving ends: the next steps come then,
+        _print_summary(summary, False)  # and with --json the JSON line, last
         launcher.serve_until_stopped()  # a Ctrl-C that ends the serving is no failed run
+        summary["next"] = _next_steps(run_dir, record, rerun_file)
+        _print_next(summary, args.json)
+    else:
+        summary["next"] = _next_steps(run_dir, record, rerun_file)
+        _print_summary(summary, args.json)
     if code != 0:
         return code
     if summary.get("recording_error"):

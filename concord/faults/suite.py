@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -244,25 +245,38 @@ def run_suite(path: Path, run_root: Path | None = None,
     if run_root is not None:
         check_run_root(run_root, suite)
     root = Path(run_root) if run_root else default_run_root("faults")
-    rows = []
+    rows: list[dict] = []
+
+    def stopped(cfg: RunConfig, run_dir: Path, code: int) -> SuiteInterruptedError:
+        """The suite ends at this run: its row says so unless it has one, and no later run starts."""
+        if not rows or rows[-1]["run_dir"] != str(run_dir):
+            rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"interrupted (exit {code})",
+                         "run_dir": str(run_dir)})
+        return SuiteInterruptedError(code, {"suite": str(path), "run_root": str(root), "runs": rows})
+
     for file, cfg in suite:
         run_dir = root / file.stem
-        record = run_dir / "run.mcap"
-        faults = parse_faults(cfg.faults, cfg.segments, cfg.duration)
-        waypoints = cfg.waypoints(file.parent)
-        launcher = Launcher(cfg, waypoints, Launch(run_dir=run_dir, record=record, faults=faults,
-                                                   bridge=cfg.repair == "bridge", cmd_timeout=D.FAULT_CMD_TIMEOUT))
-        summary, code = launcher.run()
-        if summary is None:
-            how = "interrupted" if launcher.interrupted is not None else "failed"
-            rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"{how} (exit {code})",
-                         "run_dir": str(run_dir)})
-            if launcher.interrupted is not None:
-                raise SuiteInterruptedError(code, {"suite": str(path), "run_root": str(root), "runs": rows})
-            continue
-        row = analyse(cfg, summary, record, _tips_of(launcher), waypoints)
-        row["run_dir"] = str(run_dir)
-        rows.append(row)
+        try:  # a stop signal outside the launcher's run (while a run is analysed) ends the suite here as well
+            record = run_dir / "run.mcap"
+            faults = parse_faults(cfg.faults, cfg.segments, cfg.duration)
+            waypoints = cfg.waypoints(file.parent)
+            launcher = Launcher(cfg, waypoints, Launch(run_dir=run_dir, record=record, faults=faults,
+                                                       bridge=cfg.repair == "bridge",
+                                                       cmd_timeout=D.FAULT_CMD_TIMEOUT))
+            summary, code = launcher.run()
+            if summary is None:
+                if launcher.interrupted is not None:
+                    raise stopped(cfg, run_dir, code)
+                rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"failed (exit {code})",
+                             "run_dir": str(run_dir)})
+                continue
+            row = analyse(cfg, summary, record, _tips_of(launcher), waypoints)
+            row["run_dir"] = str(run_dir)
+            rows.append(row)
+            if launcher.interrupted is not None:  # a stop that came as the run closed: it is whole, the suite ends
+                raise stopped(cfg, run_dir, D.EXIT_SIGNAL + launcher.interrupted)
+        except KeyboardInterrupt as stop:
+            raise stopped(cfg, run_dir, D.EXIT_SIGNAL + getattr(stop, "signum", signal.SIGINT)) from None
     return {"suite": str(path), "run_root": str(root), "runs": rows}
 
 
@@ -371,8 +385,8 @@ def process_delay_run(segments: int, wall_delay: float, time_scale: float, durat
     launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=run_dir, faults=parse_faults(specs, segments),
                                                      stale=max(1.0, 4 * wall_delay)))
     summary, code = launcher.run()
-    if summary is None and launcher.interrupted is not None:
-        raise SuiteInterruptedError(code)
+    if launcher.interrupted is not None:  # a stop as the run closed ends the margin's runs too
+        raise SuiteInterruptedError(D.EXIT_SIGNAL + launcher.interrupted)
     if summary is None:
         raise RuntimeError(f"delay run failed (exit {code})")
     return {**_delay_row(cfg, wall_delay, _tips_of(launcher), summary["final_error"]), "run_dir": str(run_dir),

@@ -485,6 +485,8 @@ def test_a_delayed_leader_s_terms_come_late_and_in_order(plant: tuple[Bus, str],
     leader = procs.module("leader", "tip_leader", "--connect", endpoint, "--target", "0", "3", "0",
                           env={"CONCORD_FAULT_DIR": str(faults)})
     assert procs.wait_log("leader", "up:", 60.0) and tips.wait_matching(60.0), procs.logs()
+    up = next(ln for ln in procs.log("leader").splitlines() if " up: " in ln)  # said once it has subscribed
+    assert f"subscribed {K.tip()}, {K.target()}" in up, up
     tips(valid("tip", tick=1))
     assert wait_until(lambda: terms and terms[0][0] == 1, 60.0), procs.logs()  # no delay yet
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -63,8 +64,9 @@ def _every_round(rows: dict[str, int] | None, rounds: int) -> bool:
     return rows is not None and all(rows.get(e, 0) >= n for e, n in _per_round(rounds).items())
 
 
-def _read_lines(stream: Any, needle: str) -> tuple[list[str], threading.Event]:
-    """Every line of ``stream``, read on a thread as it comes, and an event set once a line holds ``needle``."""
+def _read_lines(stream: Any, needle: str) -> tuple[list[str], threading.Event, threading.Thread]:
+    """Every line of ``stream``, read on a thread as it comes, an event set once a line holds ``needle``, and the
+    thread (it ends at the stream's end)."""
     lines: list[str] = []
     seen = threading.Event()
 
@@ -74,14 +76,15 @@ def _read_lines(stream: Any, needle: str) -> tuple[list[str], threading.Event]:
             if needle in line:
                 seen.set()
 
-    threading.Thread(target=read, daemon=True).start()
-    return lines, seen
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    return lines, seen, reader
 
 
 def test_serve_gives_a_page_and_a_stream_until_ctrl_c(tmp_path: Path, rerun_env: dict[str, str]) -> None:
     run_dir = tmp_path / "run"
-    with Up(["--duration", "3", "--gain", "4", "--rerun", "serve"], run_dir) as up:  # converges: exit 0
-        lines, serving = _read_lines(up.proc.stdout, "serving the run in Rerun's web viewer at")
+    with Up(["--duration", "3", "--gain", "4", "--rerun", "serve", "--json"], run_dir) as up:  # converges: exit 0
+        lines, serving, read_out = _read_lines(up.proc.stdout, "serving the run in Rerun's web viewer at")
         url_file = run_dir / "rerun.url"
         deadline = time.monotonic() + 120
         while not (url_file.exists() and url_file.read_text().strip()) and time.monotonic() < deadline:
@@ -118,10 +121,19 @@ def test_serve_gives_a_page_and_a_stream_until_ctrl_c(tmp_path: Path, rerun_env:
         # Ctrl-C once the launcher says it serves until one: the serving ends, the recorder finishes its MCAP (a
         # Ctrl-C before that line, while the launcher still closes the run, is the run's and exits 130)
         assert serving.wait(timeout=120), "".join(lines)[-2000:]
+        served = list(lines)  # what it said while serving: the summary's figures, not yet its next steps
         up.proc.send_signal(signal.SIGINT)
         code = up.proc.wait(timeout=120)
         assert code == 0, (up.proc.stderr.read() if up.proc.stderr else "")[-2000:]
+        read_out.join(timeout=60)  # every line it wrote
+        assert any("waypoints reached" in ln for ln in served), served
+        assert not [ln for ln in served if ln.startswith("next: ") or ln.startswith("{")], served
         out = "".join(lines)
+        # once the serving ends the recording is whole: then the next steps, and the JSON line last
+        steps = [re.search(r" concord (report|replay|resim) ", ln) for ln in lines if ln.startswith("next: ")]
+        assert [m.group(1) if m else None for m in steps] == ["report", "replay", "resim"], out
+        summary = json.loads(lines[-1])
+        assert summary["converged"] and len(summary["next"]) == 3, summary
         # the URL came as the run started too, before the summary (a viewer can watch it live)
         live = out.find("watch the run live in Rerun's web viewer at http://")
         assert 0 <= live < out.index("waypoints reached"), out[:2000]

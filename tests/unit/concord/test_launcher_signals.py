@@ -6,6 +6,7 @@ import signal
 import time
 import types
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -86,3 +87,69 @@ def test_a_ctrl_c_right_after_the_serving_line_ends_the_serving(monkeypatch: pyt
     assert said and "Ctrl-C to stop" in said[0]
     assert signal.SIGTERM in recorder.signals and recorder.poll() is not None
     assert signal.getsignal(signal.SIGINT) is before  # the run's own handler is back
+
+
+class _SuiteRun:
+    """A fault suite's launcher that runs nothing: each run's summary, and the stop it saw (``interrupted``)."""
+
+    made: ClassVar[list[str]] = []
+    stop_at_close: ClassVar[dict[str, int]] = {}
+
+    def __init__(self, cfg: RunConfig, _waypoints: object, opts: Launch) -> None:
+        self.name, self.opts, self.interrupted = cfg.name, opts, None
+        _SuiteRun.made.append(cfg.name)
+
+    def run(self) -> tuple[dict, int]:
+        self.interrupted = _SuiteRun.stop_at_close.get(self.name)
+        return {"final_error": 0.0}, 0
+
+
+@pytest.fixture
+def three_runs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[tuple[Path, RunConfig]]:
+    from concord.faults import suite
+
+    _SuiteRun.made, _SuiteRun.stop_at_close = [], {}
+    monkeypatch.setattr(suite, "Launcher", _SuiteRun)
+    monkeypatch.setattr(suite, "_tips_of", lambda launcher: np.zeros((1, 3)))
+    monkeypatch.setattr(suite, "analyse", lambda cfg, *a: {"scenario": cfg.name, "faults": "", "status": "ok"})
+    return [(tmp_path / f"{name}.toml", RunConfig(name=name)) for name in ("one", "two", "three")]
+
+
+def test_a_ctrl_c_while_a_run_is_analysed_ends_the_suite_there(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                               three_runs: list) -> None:
+    """Between two runs the launcher's handlers are not in: a Ctrl-C then (here as the second run is analysed)
+    still ends the suite with the runs so far, that run's row saying it was interrupted, and starts no more."""
+    from concord.faults import suite
+
+    def ctrl_c_in_two(cfg: RunConfig, *_a: object) -> dict:
+        if cfg.name == "two":
+            signal.raise_signal(signal.SIGINT)
+        return {"scenario": cfg.name, "faults": "", "status": "ok"}
+
+    monkeypatch.setattr(suite, "analyse", ctrl_c_in_two)
+    with pytest.raises(suite.SuiteInterruptedError) as stopped:
+        suite.run_suite(tmp_path, tmp_path / "runs", suite=three_runs)
+    assert stopped.value.code == 128 + signal.SIGINT and _SuiteRun.made == ["one", "two"]
+    partial = stopped.value.partial
+    assert partial is not None
+    assert [(r["scenario"], r["status"]) for r in partial["runs"]] == [("one", "ok"), ("two", "interrupted (exit 130)")]
+    assert partial["runs"][1]["run_dir"] == str(tmp_path / "runs" / "two")
+
+
+def test_a_stop_that_came_as_a_run_closed_ends_the_suite_after_that_run(tmp_path: Path, three_runs: list) -> None:
+    """The run was whole (it has its summary and its row), but the stop was the user's: no later run starts."""
+    from concord.faults import suite
+
+    _SuiteRun.stop_at_close = {"one": signal.SIGTERM}
+    with pytest.raises(suite.SuiteInterruptedError) as stopped:
+        suite.run_suite(tmp_path, tmp_path / "runs", suite=three_runs)
+    assert stopped.value.code == 128 + signal.SIGTERM and _SuiteRun.made == ["one"]
+    assert stopped.value.partial is not None
+    assert [(r["scenario"], r["status"]) for r in stopped.value.partial["runs"]] == [("one", "ok")]
+
+
+def test_a_suite_with_no_stop_runs_every_scenario(tmp_path: Path, three_runs: list) -> None:
+    from concord.faults import suite
+
+    result = suite.run_suite(tmp_path, tmp_path / "runs", suite=three_runs)
+    assert _SuiteRun.made == ["one", "two", "three"] and [r["scenario"] for r in result["runs"]] == _SuiteRun.made
