@@ -48,24 +48,35 @@ def unknown_key(key: str, known: tuple[str, ...]) -> str:
     return f"unknown key {brief(repr(key))} ({hint}known: {', '.join(known)})"
 
 
+def near_flag(word: str, known: list[str]) -> str | None:
+    """The one of the ``known`` long flags a typed ``word`` (``--segmnets``, ``--tiks=5``) is a misspelling of, by
+    its name after the ``--``; None for a word that is no flag, one it abbreviates or names, or none near."""
+    flag = word.split("=", 1)[0]
+    longs = [k for k in known if k.startswith("--")]
+    if not flag.startswith("--") or len(flag) <= 2 or any(k.startswith(flag) for k in longs):
+        return None
+    match = difflib.get_close_matches(flag[2:], [k[2:] for k in longs], n=1)
+    return f"--{match[0]}" if match else None
+
+
 def flag_hints(message: str, known: list[str], typed: list[str] | tuple[str, ...] = ()) -> str:
     """argparse's ``unrecognized arguments: --segmnets 5`` with ``(did you mean --segments?)`` for each word of it
-    that is a flag close to one of the ``known`` flags; so too ``the following arguments are required: --out`` for
-    the command line's words ``typed`` (``--ot``); ``message`` as it is otherwise."""
+    that is a misspelt flag (:func:`near_flag`); ``the following arguments are required: ...``, which argparse says
+    before the words it did not know, with each misspelt word of the command line ``typed``
+    (``(--ot is not one of its flags: did you mean --out?)``); ``message`` as it is otherwise."""
     unknown, required = "unrecognized arguments: ", "the following arguments are required: "
     if message.startswith(unknown):
-        words: list[str] | tuple[str, ...] = message[len(unknown):].split()
-    elif message.startswith(required):
-        words = typed
-    else:
-        return message
-    longs = [flag for flag in known if flag.startswith("--")]
-    near: list[str] = []
-    for word in words:
-        flag = word.split("=", 1)[0]
-        if flag.startswith("--") and not any(k.startswith(flag) for k in longs):  # none it abbreviates
-            near += [match for match in difflib.get_close_matches(flag, longs, n=1) if match not in near]
-    return f"{message} (did you mean {' or '.join(near)}?)" if near else message
+        near: list[str] = []
+        for word in message[len(unknown):].split():
+            match = near_flag(word, known)
+            if match is not None and match not in near:
+                near.append(match)
+        return f"{message} (did you mean {' or '.join(near)}?)" if near else message
+    if message.startswith(required):
+        misspelt = [(word.split("=", 1)[0], match) for word in typed if (match := near_flag(word, known))]
+        said = "; ".join(f"{word} is not one of its flags: did you mean {match}?" for word, match in misspelt)
+        return f"{message} ({said})" if said else message
+    return message
 
 
 def one_line(text: object) -> str:

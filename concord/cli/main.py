@@ -7,13 +7,14 @@ import functools
 import math
 import os
 import re
+import shlex
 import shutil
 import sys
 import tempfile
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from bus_config.defaults import (
     CMD_TIMEOUT,
@@ -90,7 +91,8 @@ BENCH_RATE = 500.0  # Hz: bench realtime's plant rate, bench wake's periods per 
 BENCH_DURATION = 60.0  # s: a bench realtime or wake run, a bench loop --ceiling trial
 BENCH_QUICK_DURATION = 5.0  # s: the same with --quick
 
-
+if TYPE_CHECKING:
+    from concord.launch.launcher import Launcher
 
 
 class UsageError(Exception):
@@ -890,14 +892,7 @@ def run_processes(segments: int, recording: bool, router: bool) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     from bus_config.wire.keys import validate_robot
-    from concord.launch.launcher import (
-        Launch,
-        Launcher,
-        StartRefusedError,
-        bus_switches,
-        default_topology,
-        exit_text,
-    )
+    from concord.launch.launcher import Launch, Launcher, bus_switches, default_topology
     from concord.launch.run_dir import PIDS_FILE, claim_run_dir, default_run_dir, its_run_files, run_files_in, run_name
 
     if args.segments is not None and (problem := distributed_segments_problem(args.segments)):  # up's, not sim's
@@ -1007,6 +1002,17 @@ def cmd_up(args: argparse.Namespace) -> int:
     print(f"concord up: {_run_goal(cfg, waypoints)}; {processes} processes; "
           f"run directory {run_dir}{switches}", flush=True)
     try:
+        return _up_run(args, cfg, launcher, run_dir, record, rerun_file, secure, secure_info, link)
+    finally:
+        launcher.end_serving()  # a recorder left serving never outlives the command
+
+
+def _up_run(args: argparse.Namespace, cfg: RunConfig, launcher: Launcher, run_dir: Path, record: Path | None,
+            rerun_file: Path | None, secure: dict, secure_info: dict | None, link: str) -> int:
+    """``concord up``'s run, once it is launched: its summary, its serving (``--rerun serve``), its exit code."""
+    from concord.launch.launcher import StartRefusedError, exit_text
+
+    try:
         summary, code = launcher.run()
     except StartRefusedError as exc:  # the recorder's path in use, a child that refused its profile
         return _up_failed(args, run_dir, f"error: {exc}", EXIT_BAD_INPUT)
@@ -1053,7 +1059,17 @@ def cmd_up(args: argparse.Namespace) -> int:
     if launcher.opts.serving:  # the recorder finishes its MCAP once the serving ends: the next steps come then,
         _print_summary(summary, False)  # and with --json the JSON line, last
         launcher.serve_until_stopped()  # a Ctrl-C that ends the serving is no failed run
-        summary["next"] = _next_steps(run_dir, record, rerun_file)
+        launcher.served_summary(summary)  # the recorder's closing counts, now that it has them
+        if launcher.recorder_killed():
+            print("concord: a second stop signal killed the recorder before it finished its MCAP; the recording "
+                  "lacks its last chunk and its index (concord report and replay read the rest)", file=sys.stderr)
+        elif not summary.get("recording_error"):
+            print(f"concord: the serving ended{f'; {record} is finished' if record is not None else ''}",
+                  file=sys.stderr)
+        if summary.get("recording_error"):
+            print(f"concord: error: the recording stopped early: cannot write {summary['recording_error']}; "
+                  "the file keeps what was written before (concord report and replay read it)", file=sys.stderr)
+        summary["next"] = _next_steps(run_dir, record, rerun_file, resim=not launcher.recorder_killed())
         _print_next(summary, args.json)
     else:
         summary["next"] = _next_steps(run_dir, record, rerun_file)
@@ -1120,11 +1136,11 @@ def command_as_run(argv0: str | None = None, which: Callable[[str], str | None] 
     else the path it was run by (``.venv/bin/concord`` from a venv not activated), or ``python -m concord``."""
     argv0 = sys.argv[0] if argv0 is None else argv0
     if Path(argv0).name != "concord":  # python -m concord
-        return f"{sys.executable} -m concord"
+        return f"{shlex.quote(sys.executable)} -m concord"
     found = which("concord")
     if found and Path(found).resolve() == Path(argv0).resolve():
         return "concord"
-    return argv0
+    return shlex.quote(argv0)
 
 
 def recorded_a_tick(record: Path, kind: str = "tip", tick: int = 0) -> bool:
@@ -1156,12 +1172,12 @@ def resim_has_work(record: Path) -> bool:
 
 def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None, resim: bool = True) -> list[str]:
     """What to do with a finished run: its figures, its Rerun file, its re-simulation (unless not ``resim``)."""
-    steps = []
+    steps = []  # each a shell line as it can be pasted: its paths quoted, its note a comment
     me = command_as_run()
     if record is not None and record.exists():
-        where = run_dir if record == run_dir / "run.mcap" else record
-        steps += [f"{me} report {where} --out {run_dir / 'figures'}",
-                  f"{me} replay {where}   (writes {Path(record).with_suffix(RRD_SUFFIX)}; open it with rerun)"]
+        where = shlex.quote(str(run_dir if record == run_dir / "run.mcap" else record))
+        steps += [f"{me} report {where} --out {shlex.quote(str(run_dir / 'figures'))}",
+                  f"{me} replay {where}   # writes {Path(record).with_suffix(RRD_SUFFIX)}; open it with rerun"]
         steps += [f"{me} resim {where} --check"] if resim else []
     if rerun_file is not None and rerun_file.exists():
         # beside concord as it was typed (.venv/bin/rerun for .venv/bin/concord) if it is there, else beside
@@ -1169,7 +1185,7 @@ def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None, res
         beside = me[: -len("concord")] + "rerun" if Path(me).name == "concord" else ""
         viewer = ("rerun" if me == "concord" else beside if beside and os.path.isfile(beside)
                   else str(Path(sys.executable).with_name("rerun")))
-        steps.append(f"{viewer} {rerun_file}   (the live stream, saved)")
+        steps.append(f"{shlex.quote(viewer)} {shlex.quote(str(rerun_file))}   # the live stream, saved")
     return steps
 
 
@@ -1695,6 +1711,12 @@ def cmd_gains(args: argparse.Namespace) -> int:
               + (f" (above it segment {b['segment']} breaks its {b['limit']})" if b.get("segment") else
                  f" ({b['limit']})"))
         print(f"--gain auto takes {GAIN_MARGIN:g} of it: K = {GAIN_MARGIN * bound.gain:.6g} 1/s")
+        if not is_auto(cfg.gain):  # the gain the run would take: the scenario's, or the default
+            run_gain = float(cfg.gain)
+            out["run_gain"] = run_gain
+            print(f"this run's gain K = {run_gain:.6g} 1/s is "
+                  + ("above the bound: its chords would leave their length limits (give --gain auto, or a lower one)"
+                     if run_gain > bound.gain else "within the bound"))
         if bound.dwells:  # the time to within gamma of each waypoint at the bound (of the target, for one)
             what = "dwell per waypoint" if len(bound.dwells) > 1 else "dwell at the target"
             print(f"{what} (eq. 37) at the bound: " + ", ".join(f"{d:.3g}" for d in bound.dwells) + " s")

@@ -22,7 +22,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -202,6 +202,9 @@ class Launcher:
         self._relay_next = time.monotonic() + START_RELAY_EVERY
         self._relayed = ""
         self.hurry = False  # a second stop signal: kill what is left instead of waiting out its grace
+        #: the stop signals' earlier handlers while a recorder serves after the run (``--rerun serve``): the
+        #: launcher keeps the signals from its run until :meth:`end_serving`, so that no Ctrl-C falls between
+        self._held: dict[signal.Signals, Any] = {}
         self._first_signal_at = -math.inf  # when the first stop signal came (monotonic s)
         self.events: list[tuple[int, object]] = []  # every event heard during the run (Progress): (receive ns, event)
         self.served_ports: tuple[int, int] | None = None  # --rerun serve: the web page's port and the data's
@@ -449,22 +452,39 @@ class Launcher:
 
     def serve_until_stopped(self) -> int:
         """``--rerun serve``: after the run, the recorder keeps serving its viewer until Ctrl-C or SIGTERM;
-        then it finishes its MCAP.  Returns the signal (or 0 if the recorder ended first)."""
+        then it finishes its MCAP (:meth:`end_serving`).  Returns the signal (or 0 if the recorder ended first).
+
+        A stop signal that came since the run ended (the launcher kept the signals) ends the serving at once."""
         rec = self.children.get("recorder")
-        url = self.served_url()
-        if rec is None or rec.popen.poll() is not None:
-            return 0
-        self.interrupted = None  # the handlers go in before the line that invites a Ctrl-C: one right after it
-        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}  # ends the serving
+        if not self._held:  # the handlers go in before the line that invites a Ctrl-C: one right after it
+            self._held = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
+            url = self.served_url()
+            if rec is None or rec.popen.poll() is not None or self.interrupted is not None:
+                return self.interrupted or 0
             self._print_served("serving the run in Rerun's web viewer at {url}; Ctrl-C to stop", url)
             while self.interrupted is None and rec.popen.poll() is None:
                 time.sleep(0.1)
         finally:
-            self._stop({"recorder": rec}, D.LAUNCH_RECORDER_GRACE)
-            for s, h in old.items():
-                signal.signal(s, h)
+            self.end_serving()
         return self.interrupted or 0
+
+    def end_serving(self) -> None:
+        """A recorder still serving is stopped (SIGTERM: it finishes its MCAP; SIGKILL after its grace, or at a
+        second stop signal), and the stop signals go back to their earlier handlers.  Idempotent."""
+        rec = self.children.get("recorder")
+        try:
+            if self.opts.serving and rec is not None and rec.popen.poll() is None:
+                self._stop({"recorder": rec}, D.LAUNCH_RECORDER_GRACE)
+        finally:
+            for s, h in self._held.items():
+                signal.signal(s, h)
+            self._held = {}
+
+    def recorder_killed(self) -> bool:
+        """Whether the recorder was killed before it finished its MCAP (it did not leave after SIGTERM)."""
+        rec = self.children.get("recorder")
+        return rec is not None and rec.killed_after_grace
 
     def stop_all(self, grace: float = D.LAUNCH_STOP_GRACE) -> None:
         """SIGTERM every live child, then SIGKILL what is left after ``grace`` s; reap all.
@@ -601,8 +621,12 @@ class Launcher:
             finally:
                 if self.sockets is not None:
                     shutil.rmtree(self.sockets, ignore_errors=True)
-            for s, h in old.items():
-                signal.signal(s, h)
+            rec = self.children.get("recorder")
+            if self.opts.serving and rec is not None and rec.popen.poll() is None:
+                self._held = old  # it serves on: the signals stay the launcher's until end_serving
+            else:
+                for s, h in old.items():
+                    signal.signal(s, h)
         if code is None:
             return None, D.EXIT_SIGNAL + (self.interrupted or signal.SIGINT)
         if code >= D.EXIT_SIGNAL:  # the plant was stopped by a signal (a fault): the run is cut short
@@ -627,6 +651,41 @@ class Launcher:
             print("concord: the router died before the plant was done: the run is cut short", file=sys.stderr)
             return summary, EXIT_RUN_FAILED
         return summary, code
+
+    def recorder_fields(self, stats: dict[str, dict]) -> dict[str, Any]:
+        """The summary's ``recorder`` (its closing counts) and ``recording_error`` (its file failed), from the
+        processes' ``stats``, with the warnings they call for; while it still serves, the URL it serves."""
+        extra: dict[str, Any] = {}
+        if "recorder" in stats:
+            rs = stats["recorder"]
+            extra["recorder"] = {k: rs.get(k) for k in ("messages", "channels", "malformed", "bytes", "max_backlog",
+                                                        "rerun_error", "file_error")}
+            if rs.get("file_error"):
+                extra["recording_error"] = rs["file_error"]
+            if rs.get("rerun_error"):
+                kept = "; the MCAP is whole (concord replay draws it)" if self.opts.record else ""
+                print(f"concord: warning: the live Rerun stream ({self.opts.rerun}) failed: {rs['rerun_error']}"
+                      f"{kept}", file=sys.stderr)
+        elif self.opts.serving and self.children.get("recorder") and self.children["recorder"].popen.poll() is None:
+            # still serving: its figures come at its end (served_summary)
+            extra["recorder"] = {"serving": self.served_url(timeout=D.LAUNCH_URL_WAIT)}
+        elif "recorder" in self.children and not self._faulted("recorder"):  # (a fault's: its note, in summary)
+            code = self.children["recorder"].popen.returncode
+            print(f"concord: warning: the recorder ended without its closing counts ({exit_text(code)}); the "
+                  f"recording may be incomplete; see {self.children['recorder'].log_path}", file=sys.stderr)
+        return extra
+
+    def served_summary(self, summary: dict) -> None:
+        """A served run's ``summary`` once its recorder has ended (:meth:`end_serving`): the recorder's closing
+        counts and any error of its file, or the warning that it has none; its exit code, and whether it was
+        killed."""
+        summary.update(self.recorder_fields(self.process_stats()))
+        rec = self.children.get("recorder")
+        if rec is not None:
+            summary.setdefault("exit_codes", {})["recorder"] = shell_exit(rec.popen.returncode)
+            killed = summary.setdefault("killed_after_grace", [])
+            if rec.killed_after_grace and "recorder" not in killed:
+                killed.append("recorder")
 
     def _fault_of(self, target: str) -> dict | None:
         """The fault that killed or stopped ``target``, as fired (its spec, sim time, ...)."""
@@ -723,23 +782,7 @@ class Launcher:
             plant = stats.get("plant", {})
             extra["rt_priority"] = self.opts.rt_priority
             extra["plant_fifo_threads"] = [plant.get("fifo_threads"), plant.get("threads")]
-        if "recorder" in stats:
-            rs = stats["recorder"]
-            extra["recorder"] = {k: rs.get(k) for k in ("messages", "channels", "malformed", "bytes", "max_backlog",
-                                                        "rerun_error", "file_error")}
-            if rs.get("file_error"):
-                extra["recording_error"] = rs["file_error"]
-            if rs.get("rerun_error"):
-                kept = "; the MCAP is whole (concord replay draws it)" if self.opts.record else ""
-                print(f"concord: warning: the live Rerun stream ({self.opts.rerun}) failed: {rs['rerun_error']}"
-                      f"{kept}", file=sys.stderr)
-        elif self.opts.serving and self.children.get("recorder") and self.children["recorder"].popen.poll() is None:
-            # still serving: its figures come at its end
-            extra["recorder"] = {"serving": self.served_url(timeout=D.LAUNCH_URL_WAIT)}
-        elif "recorder" in self.children and not self._faulted("recorder"):  # (a fault's: its note, below)
-            code = self.children["recorder"].popen.returncode
-            print(f"concord: warning: the recorder ended without its closing counts ({exit_text(code)}); the "
-                  f"recording may be incomplete; see {self.children['recorder'].log_path}", file=sys.stderr)
+        extra.update(self.recorder_fields(stats))
         ended = self._fault_of("recorder")
         if ended is not None and "recorder" in self.children:  # one note, with its counts or without them
             print(f"concord: note: fault {ended.get('spec')} ended the recorder at sim {ended.get('sim_time', 0.0):.2f}"

@@ -126,6 +126,8 @@ def test_serve_gives_a_page_and_a_stream_until_ctrl_c(tmp_path: Path, rerun_env:
         code = up.proc.wait(timeout=120)
         assert code == 0, (up.proc.stderr.read() if up.proc.stderr else "")[-2000:]
         read_out.join(timeout=60)  # every line it wrote
+        err = up.proc.stderr.read() if up.proc.stderr else ""
+        assert f"concord: the serving ended; {run_dir / 'run.mcap'} is finished" in err, err[-2000:]
         assert any("waypoints reached" in ln for ln in served), served
         assert not [ln for ln in served if ln.startswith("next: ") or ln.startswith("{")], served
         out = "".join(lines)

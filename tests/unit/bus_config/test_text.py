@@ -24,7 +24,8 @@ def test_an_events_detail_is_its_json_object_or_nothing(text: str | None, expect
     assert json_object(text) == expected
 
 
-KNOWN = ["-h", "--help", "--segments", "--seed", "--ticks", "--json"]
+KNOWN = ["-h", "--help", "--segments", "--seed", "--ticks", "--json", "--out", "--tls", "--gain", "--record",
+         "--check"]
 
 
 @pytest.mark.parametrize(("message", "expected"), [
@@ -35,7 +36,12 @@ KNOWN = ["-h", "--help", "--segments", "--seed", "--ticks", "--json"]
     ("unrecognized arguments: --segmnets --segmets", "unrecognized arguments: --segmnets --segmets "
                                                       "(did you mean --segments?)"),  # one hint, once
     ("unrecognized arguments: --xyz 5", "unrecognized arguments: --xyz 5"),  # nothing near: no hint
+    # the two dashes are no likeness: a flag of another command is near none of these
+    ("unrecognized arguments: --fault kill:seg1@1s", "unrecognized arguments: --fault kill:seg1@1s"),
+    ("unrecognized arguments: --link unix", "unrecognized arguments: --link unix"),
+    ("unrecognized arguments: --rerun serve", "unrecognized arguments: --rerun serve"),
     ("unrecognized arguments: segments", "unrecognized arguments: segments"),  # a stray word, not a flag
+    ("unrecognized arguments: --", "unrecognized arguments: --"),
     ("unrecognized arguments: --segments", "unrecognized arguments: --segments"),  # a flag it has, out of place
     ("unrecognized arguments: --seg", "unrecognized arguments: --seg"),  # argparse's abbreviation of one
     ("argument --segments: expected one argument", "argument --segments: expected one argument"),
@@ -45,9 +51,15 @@ def test_a_misspelt_flag_is_told_the_flag_it_is_near(message: str, expected: str
     assert flag_hints(message, KNOWN, ["--segmnets", "--tiks"]) == expected  # the words quoted are the ones
 
 
-def test_a_required_flag_that_was_misspelt_is_named() -> None:
-    """argparse names the flag missing, not the word typed for it: the command line's words are the hint's."""
-    message = "the following arguments are required: --segments"
-    assert flag_hints(message, KNOWN, ["run", "--segmnets=3"]) == f"{message} (did you mean --segments?)"
-    assert flag_hints(message, KNOWN, ["run", "--seg", "3"]) == message  # an abbreviation: nothing misspelt
-    assert flag_hints(message, KNOWN) == message
+def test_a_required_argument_said_before_a_misspelt_word_names_that_word() -> None:
+    """argparse names what is missing before the words it did not know: the hint names the word typed, whatever
+    is missing (a flag, or a positional argument)."""
+    missing = "the following arguments are required: --out"
+    assert (flag_hints(missing, KNOWN, ["run", "--ot=figs"])
+            == f"{missing} (--ot is not one of its flags: did you mean --out?)")
+    positional = "the following arguments are required: mcap"
+    assert (flag_hints(positional, KNOWN, ["--chek"])
+            == f"{positional} (--chek is not one of its flags: did you mean --check?)")
+    assert flag_hints(missing, KNOWN, ["run", "--seg", "3"]) == missing  # an abbreviation: nothing misspelt
+    assert flag_hints(missing, KNOWN, ["run", "--fault", "kill:seg1@1s"]) == missing  # near none
+    assert flag_hints(missing, KNOWN) == missing

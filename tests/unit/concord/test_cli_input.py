@@ -923,6 +923,13 @@ def test_the_suite_tables_fault_column_keeps_the_repair_of_a_long_list(faults: s
     listed = cell.removesuffix(", repair bridge")
     assert listed == faults if len(faults) + len(cell) - len(listed) <= 34 else (
         listed.endswith("...") and faults.startswith(listed[:-3]))
+    from concord.faults.suite import format_suite
+
+    row = {"scenario": "s", "faults": faults, "repair": repair, "detection_ms": 1.0, "converged": True,
+           "reconverge_s": 1.0, "final_error": 1e-3, "max_error_after_fault": 0.1, "lost_ticks": 0, "status": "ok"}
+    failed = {"scenario": "f", "faults": faults, "repair": repair, "status": "failed (exit 3)"}
+    table = format_suite({"runs": [row, failed]}).splitlines()
+    assert [ln[27:27 + 34].rstrip() for ln in table[1:3]] == [cell, cell]  # the table's column is the cell
 
 
 def test_detection_is_of_the_faulted_process_within_the_fault() -> None:
@@ -2170,4 +2177,21 @@ def test_gains_and_faults_say_no_note_before_a_refusal(here: Path, capsys: pytes
 def test_a_misspelt_flag_gets_the_flag_it_is_near(capsys: pytest.CaptureFixture[str], argv: list[str],
                                                   near: str) -> None:
     line = one_error_line(run_main(argv, capsys), [])
-    assert line.endswith(f"(did you mean {near}?)"), line
+    assert line.endswith(f"did you mean {near}?)"), line
+
+
+def test_gains_says_whether_the_runs_own_gain_is_within_the_bound(here: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """The bound beside the gain the run would take (the scenario's, or the default): above it, the run's
+    chords leave their length limits, as a run of it shows, and below it they stay inside."""
+    soft = str(Path(__file__).resolve().parents[3] / "robots/soft5.toml")
+    bound = last_json(run_main(["gains", "--robot-file", soft, "--json"], capsys))["gain_bound"]
+    for gain in (0.9 * bound, 1.2 * bound):
+        (here / "s.toml").write_text(f"gain = {gain!r}\n")
+        ran = run_main(["gains", "s.toml", "--robot-file", soft, "--json"], capsys)
+        above = gain > bound
+        assert last_json(ran)["run_gain"] == gain
+        assert (f"this run's gain K = {gain:.6g} 1/s is {'above' if above else 'within'} the bound") in ran.out
+        run = last_json(run_main(["sim", "s.toml", "--robot-file", soft, "--json"], capsys))
+        inside = all(lo >= 0.5 and hi <= 1.5 for lo, hi in run["length_range"])  # soft5's length limits
+        assert inside != above, run["length_range"]  # (the bound is of the chords' lengths, not the bends)

@@ -6,7 +6,7 @@ import signal
 import time
 import types
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -71,7 +71,7 @@ def test_a_ctrl_c_right_after_the_serving_line_ends_the_serving(monkeypatch: pyt
                                                                 tmp_path: Path) -> None:
     """The line that invites the Ctrl-C comes once the handler that ends the serving is in: a Ctrl-C at once is
     that stop (the recorder is sent SIGTERM and the launcher returns the signal), not an interrupted run."""
-    launcher = Launcher(RunConfig(), np.zeros((1, 3)), Launch(run_dir=tmp_path / "run"))
+    launcher = Launcher(RunConfig(), np.zeros((1, 3)), Launch(run_dir=tmp_path / "run", rerun="serve"))
     recorder = _Serving()
     launcher.children["recorder"] = types.SimpleNamespace(popen=recorder, killed_after_grace=False)
     monkeypatch.setattr(launcher, "served_url", lambda timeout=0.0: "http://127.0.0.1:9090/?url=x")
@@ -87,6 +87,53 @@ def test_a_ctrl_c_right_after_the_serving_line_ends_the_serving(monkeypatch: pyt
     assert said and "Ctrl-C to stop" in said[0]
     assert signal.SIGTERM in recorder.signals and recorder.poll() is not None
     assert signal.getsignal(signal.SIGINT) is before  # the run's own handler is back
+
+
+
+def _serving_launcher(tmp_path: Path) -> tuple[Launcher, _Serving]:
+    launcher = Launcher(RunConfig(), np.zeros((1, 3)), Launch(run_dir=tmp_path / "run", rerun="serve"))
+    recorder = _Serving()
+    launcher.children["recorder"] = types.SimpleNamespace(popen=recorder, killed_after_grace=False, pid=2)
+    return launcher, recorder
+
+
+def test_the_run_keeps_the_stop_signals_while_its_recorder_serves_on(monkeypatch: pytest.MonkeyPatch,
+                                                                     tmp_path: Path) -> None:
+    """The run ends with its recorder serving: the launcher keeps SIGINT and SIGTERM (no Ctrl-C between the run
+    and the serving goes to the command's earlier handler) until end_serving, which stops the recorder."""
+    launcher, recorder = _serving_launcher(tmp_path)
+    plant = _Serving()
+    plant.code = 0  # it has ended the run
+    launcher.children["plant"] = types.SimpleNamespace(popen=plant, killed_after_grace=False, pid=1)
+    monkeypatch.setattr(launcher, "start", lambda: None)
+    monkeypatch.setattr(launcher, "wait_plant", lambda progress=None: None)
+    before = signal.getsignal(signal.SIGINT)
+    launcher.run()
+    assert signal.getsignal(signal.SIGINT) == launcher._on_signal and recorder.poll() is None  # it serves on
+    signal.raise_signal(signal.SIGINT)  # a Ctrl-C now is the launcher's: it ends the serving
+    assert launcher.interrupted == signal.SIGINT
+    assert launcher.serve_until_stopped() == signal.SIGINT
+    assert signal.SIGTERM in recorder.signals and signal.getsignal(signal.SIGINT) is before
+    launcher.end_serving()  # again: nothing more to do
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_a_stop_before_the_serving_line_ends_the_serving_without_it(monkeypatch: pytest.MonkeyPatch,
+                                                                    tmp_path: Path) -> None:
+    launcher, recorder = _serving_launcher(tmp_path)
+    monkeypatch.setattr(launcher, "served_url", lambda timeout=0.0: "http://127.0.0.1:9090/?url=x")
+    said: list[str] = []
+    monkeypatch.setattr(launcher, "_print_served", lambda line, url: said.append(line))
+    launcher.interrupted = signal.SIGTERM  # while the summary was printed
+    assert launcher.serve_until_stopped() == signal.SIGTERM
+    assert said == [] and signal.SIGTERM in recorder.signals
+
+
+def test_end_serving_stops_a_recorder_still_serving(tmp_path: Path) -> None:
+    """Every way out of concord up (cmd_up's finally) ends a serving recorder: it never outlives the command."""
+    launcher, recorder = _serving_launcher(tmp_path)
+    launcher.end_serving()
+    assert recorder.signals == [signal.SIGCONT, signal.SIGTERM] and recorder.poll() is not None
 
 
 class _SuiteRun:
@@ -115,6 +162,20 @@ def three_runs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[tuple[Pa
     return [(tmp_path / f"{name}.toml", RunConfig(name=name)) for name in ("one", "two", "three")]
 
 
+def _suite_stopped(tmp_path: Path, runs: list) -> Any:
+    """The SuiteInterruptedError that ends the suite of ``runs`` (a failure, not pytest's own stop, if the
+    KeyboardInterrupt escapes it)."""
+    from concord.faults import suite
+
+    try:
+        suite.run_suite(tmp_path, tmp_path / "runs", suite=runs)
+    except suite.SuiteInterruptedError as exc:
+        return exc
+    except KeyboardInterrupt:
+        pytest.fail("the stop signal escaped the suite: no table of the runs so far")
+    pytest.fail("the suite went on after the stop")
+
+
 def test_a_ctrl_c_while_a_run_is_analysed_ends_the_suite_there(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                                                three_runs: list) -> None:
     """Between two runs the launcher's handlers are not in: a Ctrl-C then (here as the second run is analysed)
@@ -127,25 +188,41 @@ def test_a_ctrl_c_while_a_run_is_analysed_ends_the_suite_there(monkeypatch: pyte
         return {"scenario": cfg.name, "faults": "", "status": "ok"}
 
     monkeypatch.setattr(suite, "analyse", ctrl_c_in_two)
-    with pytest.raises(suite.SuiteInterruptedError) as stopped:
-        suite.run_suite(tmp_path, tmp_path / "runs", suite=three_runs)
-    assert stopped.value.code == 128 + signal.SIGINT and _SuiteRun.made == ["one", "two"]
-    partial = stopped.value.partial
-    assert partial is not None
-    assert [(r["scenario"], r["status"]) for r in partial["runs"]] == [("one", "ok"), ("two", "interrupted (exit 130)")]
-    assert partial["runs"][1]["run_dir"] == str(tmp_path / "runs" / "two")
+    stopped = _suite_stopped(tmp_path, three_runs)
+    assert stopped.code == 128 + signal.SIGINT and _SuiteRun.made == ["one", "two"]
+    assert stopped.partial is not None
+    runs = stopped.partial["runs"]
+    assert [(r["scenario"], r["status"]) for r in runs] == [("one", "ok"), ("two", "interrupted (exit 130)")]
+    assert runs[1]["run_dir"] == str(tmp_path / "runs" / "two") and runs[1]["repair"] == D.REPAIR
+
+
+def test_a_ctrl_c_as_the_next_run_is_set_up_gives_it_no_row(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                            three_runs: list) -> None:
+    """A run that never started has no row: the table is of the runs that did."""
+    from concord.faults import suite
+
+    calls: list[int] = []
+
+    def ctrl_c_at_the_second(specs: list[str], *_a: object) -> list:
+        calls.append(1)
+        if len(calls) == 2:
+            signal.raise_signal(signal.SIGINT)
+        return []
+
+    monkeypatch.setattr(suite, "parse_faults", ctrl_c_at_the_second)
+    stopped = _suite_stopped(tmp_path, three_runs)
+    assert _SuiteRun.made == ["one"] and stopped.partial is not None
+    assert [(r["scenario"], r["status"]) for r in stopped.partial["runs"]] == [("one", "ok")]
 
 
 def test_a_stop_that_came_as_a_run_closed_ends_the_suite_after_that_run(tmp_path: Path, three_runs: list) -> None:
     """The run was whole (it has its summary and its row), but the stop was the user's: no later run starts."""
-    from concord.faults import suite
 
     _SuiteRun.stop_at_close = {"one": signal.SIGTERM}
-    with pytest.raises(suite.SuiteInterruptedError) as stopped:
-        suite.run_suite(tmp_path, tmp_path / "runs", suite=three_runs)
-    assert stopped.value.code == 128 + signal.SIGTERM and _SuiteRun.made == ["one"]
-    assert stopped.value.partial is not None
-    assert [(r["scenario"], r["status"]) for r in stopped.value.partial["runs"]] == [("one", "ok")]
+    stopped = _suite_stopped(tmp_path, three_runs)
+    assert stopped.code == 128 + signal.SIGTERM and _SuiteRun.made == ["one"]
+    assert stopped.partial is not None
+    assert [(r["scenario"], r["status"]) for r in stopped.partial["runs"]] == [("one", "ok")]
 
 
 def test_a_suite_with_no_stop_runs_every_scenario(tmp_path: Path, three_runs: list) -> None:
