@@ -116,7 +116,7 @@ def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: st
     n = len(lengths)
     if segments is not None and n != segments:
         raise ValueError(f"{whole}: {given} disagrees with the description's {counted}: the description sets N "
-                         f"(leave the count out, or give {n})")
+                         f"(leave that count out, or make it {n})")
     for k, x in enumerate(lengths):  # each arc's start length by the rule of --segment-length's
         if problem := param_problem("segment_length", x):
             where = at('lengths') + f"[{k}]" if "lengths" in data else at('length')

@@ -246,37 +246,41 @@ def run_suite(path: Path, run_root: Path | None = None,
         check_run_root(run_root, suite)
     root = Path(run_root) if run_root else default_run_root("faults")
     rows: list[dict] = []
+    started: list[tuple[RunConfig, Path]] = []  # each run whose launcher was made: the last may have no row yet
 
-    def stopped(cfg: RunConfig, run_dir: Path, code: int) -> SuiteInterruptedError:
-        """The suite ends at this run: its row says so unless it has one, and no later run starts."""
-        if not rows or rows[-1]["run_dir"] != str(run_dir):
-            rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"interrupted (exit {code})",
-                         "run_dir": str(run_dir)})
+    def row_of(cfg: RunConfig, run_dir: Path, status: str) -> dict:
+        return {"scenario": cfg.name, "faults": ", ".join(cfg.faults), "repair": cfg.repair, "status": status,
+                "run_dir": str(run_dir)}
+
+    def stopped(code: int) -> SuiteInterruptedError:
+        """The suite ends here: a run started and not done says so in its row, and no later run starts."""
+        if started and (not rows or rows[-1]["run_dir"] != str(started[-1][1])):
+            rows.append(row_of(*started[-1], f"interrupted (exit {code})"))
         return SuiteInterruptedError(code, {"suite": str(path), "run_root": str(root), "runs": rows})
 
-    for file, cfg in suite:
-        run_dir = root / file.stem
-        try:  # a stop signal outside the launcher's run (while a run is analysed) ends the suite here as well
+    try:  # a stop signal outside a launcher's run (while a run is analysed) ends the suite as well
+        for file, cfg in suite:
+            run_dir = root / file.stem
             record = run_dir / "run.mcap"
             faults = parse_faults(cfg.faults, cfg.segments, cfg.duration)
             waypoints = cfg.waypoints(file.parent)
             launcher = Launcher(cfg, waypoints, Launch(run_dir=run_dir, record=record, faults=faults,
                                                        bridge=cfg.repair == "bridge",
                                                        cmd_timeout=D.FAULT_CMD_TIMEOUT))
+            started.append((cfg, run_dir))
             summary, code = launcher.run()
             if summary is None:
                 if launcher.interrupted is not None:
-                    raise stopped(cfg, run_dir, code)
-                rows.append({"scenario": cfg.name, "faults": ", ".join(cfg.faults), "status": f"failed (exit {code})",
-                             "run_dir": str(run_dir)})
+                    raise stopped(code)
+                rows.append(row_of(cfg, run_dir, f"failed (exit {code})"))
                 continue
             row = analyse(cfg, summary, record, _tips_of(launcher), waypoints)
             row["run_dir"] = str(run_dir)
             rows.append(row)
             if launcher.interrupted is not None:  # a stop that came as the run closed: it is whole, the suite ends
-                raise stopped(cfg, run_dir, D.EXIT_SIGNAL + launcher.interrupted)
-        except KeyboardInterrupt as stop:
-            raise stopped(cfg, run_dir, D.EXIT_SIGNAL + getattr(stop, "signum", signal.SIGINT)) from None
+                raise stopped(D.EXIT_SIGNAL + launcher.interrupted)
+    except KeyboardInterrupt as stop:
+        raise stopped(D.EXIT_SIGNAL + getattr(stop, "signum", signal.SIGINT)) from None
     return {"suite": str(path), "run_root": str(root), "runs": rows}
 
 
