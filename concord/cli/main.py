@@ -292,12 +292,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_creds_parser(sub)
 
     report = sub.add_parser("report", help="the paper's figures as PNG and PDF")
-    report.add_argument("run", type=path_arg,
+    report.add_argument("run", type=path_arg, metavar="RUN",
                         help="a RUN.mcap, or a run directory (series.npz of 'concord sim --out', or run.mcap)")
     report.add_argument("--out", type=path_arg, required=True, help="directory for the PNG and PDF files")
 
     replay = sub.add_parser("replay", help="an MCAP of a run into Rerun (also a truncated one)")
-    replay.add_argument("mcap", type=path_arg, help="RUN.mcap, or a run directory (its run.mcap)")
+    replay.add_argument("mcap", type=path_arg, metavar="RUN", help="RUN.mcap, or a run directory (its run.mcap)")
     where = replay.add_mutually_exclusive_group()
     where.add_argument("--save", type=path_arg, metavar="OUT.rrd",
                        help="write an .rrd file (default: RUN.rrd next to the MCAP)")
@@ -307,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--json", action="store_true", help="print the replay statistics as one JSON line last")
 
     resim = sub.add_parser("resim", help="re-run every agent's law on its recorded inputs; compare bit for bit")
-    resim.add_argument("mcap", type=path_arg, help="RUN.mcap, or a run directory (its run.mcap)")
+    resim.add_argument("mcap", type=path_arg, metavar="RUN", help="RUN.mcap, or a run directory (its run.mcap)")
     resim.add_argument("--check", action="store_true",
                        help="exit 1 if any recorded command differs from the law, or none was recorded to check")
     resim.add_argument("--json", action="store_true", help="print the report as one JSON line last")
