@@ -49,33 +49,49 @@ def unknown_key(key: str, known: tuple[str, ...]) -> str:
 
 
 def near_flag(word: str, known: list[str]) -> str | None:
-    """The one of the ``known`` long flags a typed ``word`` (``--segmnets``, ``--tiks=5``) is a misspelling of, by
-    its name after the ``--``; None for a word that is no flag, one it abbreviates or names, or none near."""
+    """The one of the ``known`` long flags a typed ``word`` (``--segmnets``, ``--tiks=5``, ``--output``) is a
+    misspelling of, by its name after the ``--``: one it begins with, else the closest near enough; None for a word
+    that is no flag, one it abbreviates or names, or none near."""
     flag = word.split("=", 1)[0]
     longs = [k for k in known if k.startswith("--")]
     if not flag.startswith("--") or len(flag) <= 2 or any(k.startswith(flag) for k in longs):
         return None
-    match = difflib.get_close_matches(flag[2:], [k[2:] for k in longs], n=1)
+    name, names = flag[2:], [k[2:] for k in longs]
+    begun = [n for n in names if len(n) >= 3 and name.startswith(n)]  # --output for --out, --faults for --fault
+    if begun:
+        return f"--{max(begun, key=len)}"
+    match = difflib.get_close_matches(name, names, n=1, cutoff=NEAR_FLAG)
     return f"--{match[0]}" if match else None
 
 
-def flag_hints(message: str, known: list[str], typed: list[str] | tuple[str, ...] = ()) -> str:
+NEAR_FLAG = 0.7  # difflib's ratio from which a name is near (0.6, its default, takes --stale for --shape)
+
+
+def flag_hints(message: str, known: list[str], typed: list[str] | tuple[str, ...] = (),
+               elsewhere: dict[str, str] | None = None) -> str:
     """argparse's ``unrecognized arguments: --segmnets 5`` with ``(did you mean --segments?)`` for each word of it
-    that is a misspelt flag (:func:`near_flag`); ``the following arguments are required: ...``, which argparse says
-    before the words it did not know, with each misspelt word of the command line ``typed``
+    that is a misspelt flag (:func:`near_flag`), and ``--fault is a flag of concord up`` for one that is another
+    command's (``elsewhere``: flag -> the commands that take it); ``the following arguments are required: ...``,
+    which argparse says before the words it did not know, with each misspelt word of the command line ``typed``
     (``(--ot is not one of its flags: did you mean --out?)``); ``message`` as it is otherwise."""
     unknown, required = "unrecognized arguments: ", "the following arguments are required: "
+    elsewhere = elsewhere or {}
     if message.startswith(unknown):
         near: list[str] = []
+        others: list[str] = []
         for word in message[len(unknown):].split():
-            match = near_flag(word, known)
-            if match is not None and match not in near:
+            flag = word.split("=", 1)[0]
+            if flag in elsewhere and flag not in known:
+                if (theirs := f"{flag} is a flag of {elsewhere[flag]}") not in others:
+                    others.append(theirs)
+            elif (match := near_flag(word, known)) is not None and match not in near:
                 near.append(match)
-        return f"{message} (did you mean {' or '.join(near)}?)" if near else message
+        said = ([f"did you mean {' or '.join(near)}?"] if near else []) + others
+        return f"{message} ({'; '.join(said)})" if said else message
     if message.startswith(required):
         misspelt = [(word.split("=", 1)[0], match) for word in typed if (match := near_flag(word, known))]
-        said = "; ".join(f"{word} is not one of its flags: did you mean {match}?" for word, match in misspelt)
-        return f"{message} ({said})" if said else message
+        told = "; ".join(f"{word} is not one of its flags: did you mean {match}?" for word, match in misspelt)
+        return f"{message} ({told})" if told else message
     return message
 
 

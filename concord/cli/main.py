@@ -1058,18 +1058,12 @@ def _up_run(args: argparse.Namespace, cfg: RunConfig, launcher: Launcher, run_di
               "the file keeps what was written before (concord report and replay read it)", file=sys.stderr)
     if launcher.opts.serving:  # the recorder finishes its MCAP once the serving ends: the next steps come then,
         _print_summary(summary, False)  # and with --json the JSON line, last
+        served = "serving" in (summary.get("recorder") or {})  # (else it ended with the run, and was told of)
         launcher.serve_until_stopped()  # a Ctrl-C that ends the serving is no failed run
-        launcher.served_summary(summary)  # the recorder's closing counts, now that it has them
-        if launcher.recorder_killed():
-            print("concord: a second stop signal killed the recorder before it finished its MCAP; the recording "
-                  "lacks its last chunk and its index (concord report and replay read the rest)", file=sys.stderr)
-        elif not summary.get("recording_error"):
-            print(f"concord: the serving ended{f'; {record} is finished' if record is not None else ''}",
-                  file=sys.stderr)
-        if summary.get("recording_error"):
-            print(f"concord: error: the recording stopped early: cannot write {summary['recording_error']}; "
-                  "the file keeps what was written before (concord report and replay read it)", file=sys.stderr)
-        summary["next"] = _next_steps(run_dir, record, rerun_file, resim=not launcher.recorder_killed())
+        whole = True
+        if served:
+            whole = _served_end(launcher, summary, run_dir, record)
+        summary["next"] = _next_steps(run_dir, record, rerun_file, resim=whole)
         _print_next(summary, args.json)
     else:
         summary["next"] = _next_steps(run_dir, record, rerun_file)
@@ -1079,6 +1073,29 @@ def _up_run(args: argparse.Namespace, cfg: RunConfig, launcher: Launcher, run_di
     if summary.get("recording_error"):
         return EXIT_OUTPUT_FAILED
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
+
+
+def _served_end(launcher: Launcher, summary: dict, run_dir: Path, record: Path | None) -> bool:
+    """How the recorder of ``--rerun serve`` ended, once the serving has: its closing counts into ``summary``, and
+    one line: its recording finished, or why not. Whether its recording is whole."""
+    from concord.launch.launcher import exit_text
+
+    launcher.served_summary(summary)
+    code = launcher.children["recorder"].popen.returncode
+    if launcher.recorder_killed():
+        print("concord: a second stop signal killed the recorder before it finished its MCAP; the recording "
+              "lacks its last chunk and its index (concord report and replay read the rest)", file=sys.stderr)
+    elif summary.get("recording_error"):
+        print(f"concord: error: the recording stopped early: cannot write {summary['recording_error']}; "
+              "the file keeps what was written before (concord report and replay read it)", file=sys.stderr)
+    elif code != 0 or not summary["recorder"]:
+        print(f"concord: warning: the recorder ended ({exit_text(code)}) without its closing counts as the serving "
+              f"ended; the recording may be incomplete; see {run_dir}/logs/recorder.log", file=sys.stderr)
+    else:
+        print(f"concord: the serving ended{f'; {record} is finished' if record is not None else ''}",
+              file=sys.stderr)
+        return True
+    return False
 
 
 def _keep_earlier(flag: str, path: Path, stamp: str | None = None, say: bool = True) -> str | None:
@@ -1182,7 +1199,8 @@ def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None, res
     if rerun_file is not None and rerun_file.exists():
         # beside concord as it was typed (.venv/bin/rerun for .venv/bin/concord) if it is there, else beside
         # this Python (python -m concord, a concord linked from elsewhere)
-        beside = me[: -len("concord")] + "rerun" if Path(me).name == "concord" else ""
+        words = shlex.split(me)  # (as typed, unquoted)
+        beside = words[0][: -len("concord")] + "rerun" if len(words) == 1 and Path(words[0]).name == "concord" else ""
         viewer = ("rerun" if me == "concord" else beside if beside and os.path.isfile(beside)
                   else str(Path(sys.executable).with_name("rerun")))
         steps.append(f"{shlex.quote(viewer)} {shlex.quote(str(rerun_file))}   # the live stream, saved")
@@ -1696,8 +1714,7 @@ def cmd_gains(args: argparse.Namespace) -> int:
     if gain_given and given != "auto":  # and the step it would take (eq. 24's bound), with sim's line
         validate(replace(cfg, gain=float(given)))
     bound = gain_limits(cfg, base, field="concord gains")
-    given_note = ["--gain: concord gains finds the gain; the one given is left out"] if gain_given else []
-    say_notes(given_note + args.config_notes)  # after the bound: a run it refuses is one line
+    say_notes(args.config_notes)  # after the bound: a run it refuses is one line
     if note := gain_bound_note(cfg.plant, cfg.bend_limit, "this gain bound"):
         print(f"concord: note: {note}", file=sys.stderr)
     out = {"gain_bound": bound.gain, "auto_gain": None if bound.gain is None else GAIN_MARGIN * bound.gain,
@@ -1711,10 +1728,10 @@ def cmd_gains(args: argparse.Namespace) -> int:
               + (f" (above it segment {b['segment']} breaks its {b['limit']})" if b.get("segment") else
                  f" ({b['limit']})"))
         print(f"--gain auto takes {GAIN_MARGIN:g} of it: K = {GAIN_MARGIN * bound.gain:.6g} 1/s")
-        if not is_auto(cfg.gain):  # the gain the run would take: the scenario's, or the default
-            run_gain = float(cfg.gain)
+        if given != "auto":  # the gain the run would take: --gain's, else the scenario's or the default
+            run_gain = float(given if gain_given else cfg.gain)
             out["run_gain"] = run_gain
-            print(f"this run's gain K = {run_gain:.6g} 1/s is "
+            print(f"{'the gain given' if gain_given else 'the run gain (without --gain)'}, K = {run_gain:.6g} 1/s, is "
                   + ("above the bound: its chords would leave their length limits (give --gain auto, or a lower one)"
                      if run_gain > bound.gain else "within the bound"))
         if bound.dwells:  # the time to within gamma of each waypoint at the bound (of the target, for one)
@@ -1799,12 +1816,23 @@ def _warn_of_switches(args: argparse.Namespace) -> None:
 
 
 def _flags_of(parser: argparse.ArgumentParser, words: list[str]) -> list[str]:
-    """The flags of the command ``words`` chose (``bench loop``'s for ``concord bench loop ...``)."""
+    """The flags of the command ``words`` chose (``bench``'s for ``concord bench loop ...``)."""
     for word in words:
         subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
         if subs and word in subs[0].choices:
             parser = subs[0].choices[word]
     return list(parser._option_string_actions)
+
+
+def _flags_elsewhere(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """Each long flag of a ``concord`` command -> the commands that take it (``concord up or concord sim``)."""
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    takers: dict[str, list[str]] = {}
+    for name, sub in (subs[0].choices.items() if subs else []):
+        for flag in sub._option_string_actions:
+            if flag.startswith("--") and flag != "--help":
+                takers.setdefault(flag, []).append(f"concord {name}")
+    return {flag: " or ".join(names) for flag, names in takers.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1820,7 +1848,8 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[args.command](args)
     except UsageError as exc:
         words = sys.argv[1:] if argv is None else argv
-        print(f"concord: error: {flag_hints(str(exc), _flags_of(parser, words), words)}", file=sys.stderr)
+        hinted = flag_hints(str(exc), _flags_of(parser, words), words, _flags_elsewhere(parser))
+        print(f"concord: error: {hinted}", file=sys.stderr)
     except ConfigError as exc:
         print(f"concord: error: {exc}", file=sys.stderr)
     except KeyboardInterrupt as stop:  # before a launcher took the signals over (concord.cli.entry)

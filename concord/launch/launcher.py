@@ -205,6 +205,7 @@ class Launcher:
         #: the stop signals' earlier handlers while a recorder serves after the run (``--rerun serve``): the
         #: launcher keeps the signals from its run until :meth:`end_serving`, so that no Ctrl-C falls between
         self._held: dict[signal.Signals, Any] = {}
+        self.closed_by: int | None = None  # the stop signal that came before the run's children were stopped
         self._first_signal_at = -math.inf  # when the first stop signal came (monotonic s)
         self.events: list[tuple[int, object]] = []  # every event heard during the run (Progress): (receive ns, event)
         self.served_ports: tuple[int, int] | None = None  # --rerun serve: the web page's port and the data's
@@ -621,6 +622,7 @@ class Launcher:
             finally:
                 if self.sockets is not None:
                     shutil.rmtree(self.sockets, ignore_errors=True)
+            self.closed_by = self.interrupted  # a stop from here on, while a recorder serves, ends only the serving
             rec = self.children.get("recorder")
             if self.opts.serving and rec is not None and rec.popen.poll() is None:
                 self._held = old  # it serves on: the signals stay the launcher's until end_serving
@@ -644,8 +646,8 @@ class Launcher:
                    if result.get("status") == "no_agents" else f"status {result.get('status')}")
             raise RuntimeError(f"the plant ran no tick: {why}; see {self.children['plant'].log_path}")
         summary = self.summary(result)
-        if self.interrupted is not None:  # while the run closed: the result stands, the exit says it was stopped
-            code = D.EXIT_SIGNAL + self.interrupted
+        if self.closed_by is not None:  # while the run closed: the result stands, the exit says it was stopped
+            code = D.EXIT_SIGNAL + self.closed_by
         if self.bus_lost:  # the router died: the run did not happen as the plant reports it
             summary["status"], summary["router_died"] = "cut_short", True
             print("concord: the router died before the plant was done: the run is cut short", file=sys.stderr)
@@ -677,9 +679,12 @@ class Launcher:
 
     def served_summary(self, summary: dict) -> None:
         """A served run's ``summary`` once its recorder has ended (:meth:`end_serving`): the recorder's closing
-        counts and any error of its file, or the warning that it has none; its exit code, and whether it was
-        killed."""
-        summary.update(self.recorder_fields(self.process_stats()))
+        counts and any error of its file (none if it left none: the command says how it ended), its exit code,
+        and whether it was killed."""
+        stats = self.process_stats()
+        summary["recorder"] = {}  # no closing counts: the command says how it ended (cmd_up)
+        if "recorder" in stats:
+            summary.update(self.recorder_fields(stats))
         rec = self.children.get("recorder")
         if rec is not None:
             summary.setdefault("exit_codes", {})["recorder"] = shell_exit(rec.popen.returncode)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from bus_config.node.text import flag_hints, json_object
+from bus_config.node.text import flag_hints, json_object, near_flag
 
 
 @pytest.mark.parametrize(("text", "expected"), [
@@ -49,6 +49,24 @@ KNOWN = ["-h", "--help", "--segments", "--seed", "--ticks", "--json", "--out", "
 def test_a_misspelt_flag_is_told_the_flag_it_is_near(message: str, expected: str) -> None:
     assert flag_hints(message, KNOWN) == expected
     assert flag_hints(message, KNOWN, ["--segmnets", "--tiks"]) == expected  # the words quoted are the ones
+
+
+@pytest.mark.parametrize(("word", "near"), [
+    ("--output", "--out"), ("--jsons", "--json"),  # a known name it begins with
+    ("--stale", None), ("--repair", None), ("--save", None), ("--seed", None),  # 0.6-0.67 of --shape, --realise,
+    ("--gian", "--gain"), ("--chek", "--check"), ("--ot", "--out"), ("--realse", "--realise"),  # --secure: not near
+])
+def test_a_flag_is_near_one_it_begins_with_or_close_by_name(word: str, near: str | None) -> None:
+    assert near_flag(word, ["-h", "--shape", "--realise", "--secure", "--out", "--json", "--gain", "--check"]) == near
+
+
+def test_a_flag_of_another_command_is_named_as_its() -> None:
+    elsewhere = {"--fault": "concord up", "--save": "concord replay", "--segments": "concord up or concord sim"}
+    message = "unrecognized arguments: --fault kill:seg3@3s --segmnets 4 --save x.rrd"
+    assert flag_hints(message, KNOWN, elsewhere=elsewhere) == (
+        f"{message} (did you mean --segments?; --fault is a flag of concord up; --save is a flag of concord replay)")
+    assert flag_hints("unrecognized arguments: --fault", ["--fault"], elsewhere=elsewhere) == \
+        "unrecognized arguments: --fault"  # its own: out of place, not another command's
 
 
 def test_a_required_argument_said_before_a_misspelt_word_names_that_word() -> None:

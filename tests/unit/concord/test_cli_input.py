@@ -1463,10 +1463,16 @@ def test_gains_and_gain_auto_say_the_bound_does_not_cover_bends(here: Path, caps
         in up.err, up.err
     (here / "r.toml").write_text("segments = 5\nlength = 1.0\nlength_limits = [0.5, 1.5]\n")  # no bend_limit
     assert "bend" not in run_main(["gains", "--robot-file", "r.toml"], capsys).err
-    for gain in ("5", "199", "auto"):  # a gain sim would take is left out: a note (K dt = 1.99 at dt 0.01)
-        given = run_main(["gains", "--robot-file", "r.toml", "--gain", gain], capsys)
-        assert given.code == 0 and given.err.splitlines() == [
-            "concord: note: --gain: concord gains finds the gain; the one given is left out"], given.err
+    bound = last_json(run_main(["gains", "--robot-file", "r.toml", "--json"], capsys))["gain_bound"]
+    for gain in ("5", "199", "auto", f"{bound / 2!r}"):  # a gain sim would take (K dt = 1.99 at dt 0.01) is set
+        given = run_main(["gains", "--robot-file", "r.toml", "--gain", gain, "--json"], capsys)  # beside the bound
+        assert given.code == 0 and given.err == "", given.err
+        if gain == "auto":  # the gain auto takes is the line before
+            assert "run_gain" not in last_json(given) and "the gain given" not in given.out
+        else:
+            assert last_json(given)["run_gain"] == float(gain)
+            where = "above the bound" if float(gain) > bound else "within the bound"
+            assert f"the gain given, K = {float(gain):.6g} 1/s, is {where}" in given.out, given.out
     for gain in ("-1", "0", "nan", "inf", "1e9", "200", "1000"):  # one sim refuses (K dt >= 2 from 200 on), gains
         # refuses with sim's line
         refused = run_main(["gains", "--robot-file", "r.toml", "--gain", gain], capsys)
@@ -2191,7 +2197,34 @@ def test_gains_says_whether_the_runs_own_gain_is_within_the_bound(here: Path,
         ran = run_main(["gains", "s.toml", "--robot-file", soft, "--json"], capsys)
         above = gain > bound
         assert last_json(ran)["run_gain"] == gain
-        assert (f"this run's gain K = {gain:.6g} 1/s is {'above' if above else 'within'} the bound") in ran.out
+        assert (f"the run gain (without --gain), K = {gain:.6g} 1/s, is {'above' if above else 'within'} the bound"
+                in ran.out), ran.out
         run = last_json(run_main(["sim", "s.toml", "--robot-file", soft, "--json"], capsys))
         inside = all(lo >= 0.5 and hi <= 1.5 for lo, hi in run["length_range"])  # soft5's length limits
         assert inside != above, run["length_range"]  # (the bound is of the chords' lengths, not the bends)
+
+
+def test_the_next_steps_paste_as_shell_lines(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each next step is a line a shell runs as printed: its paths quoted (a space in them too), its note a
+    comment; the Rerun viewer named is the one beside the concord that was run."""
+    import shlex
+
+    bin_dir = tmp_path / "my venv" / "bin"
+    bin_dir.mkdir(parents=True)
+    for name in ("concord", "rerun"):
+        (bin_dir / name).write_text("")
+    run_dir = tmp_path / "runs here" / "run"
+    run_dir.mkdir(parents=True)
+    (run_dir / "run.mcap").write_bytes(b"x")
+    (run_dir / "live.rrd").write_bytes(b"x")
+    monkeypatch.setattr(sys, "argv", [str(bin_dir / "concord"), "up"])
+    monkeypatch.setattr(cli.shutil, "which", lambda _name: None)
+    steps = [shlex.split(step, comments=True) for step in
+             cli._next_steps(run_dir, run_dir / "run.mcap", run_dir / "live.rrd")]
+    me = str(bin_dir / "concord")
+    assert steps == [[me, "report", str(run_dir), "--out", str(run_dir / "figures")],
+                     [me, "replay", str(run_dir)],
+                     [me, "resim", str(run_dir), "--check"],
+                     [str(bin_dir / "rerun"), str(run_dir / "live.rrd")]]
+    assert [shlex.split(s, comments=True) for s in cli._next_steps(run_dir, run_dir / "run.mcap", None,
+                                                                   resim=False)] == steps[:2]

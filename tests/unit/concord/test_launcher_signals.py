@@ -49,8 +49,12 @@ class _Serving:
     def __init__(self) -> None:
         self.code: int | None = None
         self.signals: list[int] = []
+        self.polls = 0
 
     def poll(self) -> int | None:
+        self.polls += 1
+        if self.polls > 100 and self.code is None:  # a launcher that would serve on for ever: it ends, and the
+            self.code = 1  # test fails on what it asserts, not by hanging
         return self.code
 
     def send_signal(self, signum: int) -> None:
@@ -118,6 +122,34 @@ def test_the_run_keeps_the_stop_signals_while_its_recorder_serves_on(monkeypatch
     assert signal.getsignal(signal.SIGINT) is before
 
 
+def test_a_ctrl_c_as_a_served_runs_summary_is_made_keeps_the_runs_exit(monkeypatch: pytest.MonkeyPatch,
+                                                                     tmp_path: Path) -> None:
+    """The run is over (its children stopped, the recorder serving): a Ctrl-C while its summary is made ends the
+    serving to come, and the exit is the run's own, not 128 + the signal."""
+    import json
+
+    launcher, recorder = _serving_launcher(tmp_path)
+    plant = _Serving()
+    plant.code = 0
+    launcher.children["plant"] = types.SimpleNamespace(popen=plant, killed_after_grace=False, pid=1)
+    launcher.result_path = tmp_path / "run" / "plant_result.json"  # (start() names it)
+    launcher.result_path.write_text(json.dumps({"tips": [[0.0, 0.0, 0.0]]}))
+    monkeypatch.setattr(launcher, "start", lambda: None)
+    monkeypatch.setattr(launcher, "wait_plant", lambda progress=None: 0)
+
+    def summary_with_a_ctrl_c(result: dict) -> dict:
+        signal.raise_signal(signal.SIGINT)
+        return {"converged": True}
+
+    monkeypatch.setattr(launcher, "summary", summary_with_a_ctrl_c)
+    try:
+        assert launcher.run() == ({"converged": True}, 0)
+        assert launcher.interrupted == signal.SIGINT and recorder.poll() is None  # for the serving: it ends it
+        assert launcher.serve_until_stopped() == signal.SIGINT and signal.SIGTERM in recorder.signals
+    finally:
+        launcher.end_serving()
+
+
 def test_a_stop_before_the_serving_line_ends_the_serving_without_it(monkeypatch: pytest.MonkeyPatch,
                                                                     tmp_path: Path) -> None:
     launcher, recorder = _serving_launcher(tmp_path)
@@ -141,21 +173,22 @@ class _SuiteRun:
 
     made: ClassVar[list[str]] = []
     stop_at_close: ClassVar[dict[str, int]] = {}
+    failing: ClassVar[set[str]] = set()
 
     def __init__(self, cfg: RunConfig, _waypoints: object, opts: Launch) -> None:
         self.name, self.opts, self.interrupted = cfg.name, opts, None
         _SuiteRun.made.append(cfg.name)
 
-    def run(self) -> tuple[dict, int]:
+    def run(self) -> tuple[dict | None, int]:
         self.interrupted = _SuiteRun.stop_at_close.get(self.name)
-        return {"final_error": 0.0}, 0
+        return (None, 3) if self.name in _SuiteRun.failing else ({"final_error": 0.0}, 0)
 
 
 @pytest.fixture
 def three_runs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[tuple[Path, RunConfig]]:
     from concord.faults import suite
 
-    _SuiteRun.made, _SuiteRun.stop_at_close = [], {}
+    _SuiteRun.made, _SuiteRun.stop_at_close, _SuiteRun.failing = [], {}, set()
     monkeypatch.setattr(suite, "Launcher", _SuiteRun)
     monkeypatch.setattr(suite, "_tips_of", lambda launcher: np.zeros((1, 3)))
     monkeypatch.setattr(suite, "analyse", lambda cfg, *a: {"scenario": cfg.name, "faults": "", "status": "ok"})
@@ -230,3 +263,15 @@ def test_a_suite_with_no_stop_runs_every_scenario(tmp_path: Path, three_runs: li
 
     result = suite.run_suite(tmp_path, tmp_path / "runs", suite=three_runs)
     assert _SuiteRun.made == ["one", "two", "three"] and [r["scenario"] for r in result["runs"]] == _SuiteRun.made
+
+
+def test_a_failed_run_has_its_row_with_its_repair(tmp_path: Path, three_runs: list) -> None:
+    """A run with no figures (it failed) keeps its place in the table, and the table names its repair."""
+    from concord.faults import suite
+
+    _SuiteRun.failing = {"two"}
+    three_runs[1] = (three_runs[1][0], RunConfig(name="two", repair="bridge", faults=["kill:seg3@1s"]))
+    result = suite.run_suite(tmp_path, tmp_path / "runs", suite=three_runs)
+    failed = result["runs"][1]
+    assert (failed["scenario"], failed["status"], failed["repair"]) == ("two", "failed (exit 3)", "bridge")
+    assert "kill:seg3@1s, repair bridge" in suite.format_suite(result).splitlines()[2]
