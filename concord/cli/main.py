@@ -1236,7 +1236,13 @@ def _run_faults(args: argparse.Namespace) -> int:
             raise ConfigError("--delay-margin runs its own scenario; give no suite")
         root = run_root("delay-margin")
         _warn_of_switches(args)
-        result = delay_margin(steps=args.steps, run_root=root)
+        from concord.launch.launcher import StartRefusedError
+
+        try:
+            result = delay_margin(steps=args.steps, run_root=root)
+        except (RuntimeError, StartRefusedError) as exc:  # a run of processes failed: the bisection cannot go on
+            print(f"concord: error: faults --delay-margin: {one_line(exc)}; its runs are in {root}", file=sys.stderr)
+            return EXIT_RUN_FAILED
         print("\n".join(format_delay_margin(result)))
         if args.json:
             print(strict_json(result))

@@ -27,6 +27,7 @@ import json
 import math
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -35,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from bus_config import defaults as D
+from bus_config.node.text import one_line
 from bus_config.wire import codec
 from concord.analysis.metrics import replay_switching
 from concord.analysis.runlog import event_detail
@@ -50,7 +52,7 @@ from concord.config import (
 )
 from concord.faults.inject import parse_faults
 from concord.faults.margin import model_margin
-from concord.launch.launcher import Launch, Launcher
+from concord.launch.launcher import Launch, Launcher, StartRefusedError
 from concord.launch.run_dir import holds_a_run
 from recorder.mcap_read import read_messages
 
@@ -268,7 +270,13 @@ def run_suite(path: Path, run_root: Path | None = None,
                                                        bridge=cfg.repair == "bridge",
                                                        cmd_timeout=D.FAULT_CMD_TIMEOUT))
             started.append((cfg, run_dir))
-            summary, code = launcher.run()
+            try:
+                summary, code = launcher.run()
+            except (RuntimeError, StartRefusedError) as exc:  # no run to analyse (the plant ran no tick, a child
+                code = D.EXIT_BAD_INPUT if isinstance(exc, StartRefusedError) else D.EXIT_RUN_FAILED  # refused)
+                print(f"concord: faults: {cfg.name}: {one_line(exc)}", file=sys.stderr)
+                rows.append(row_of(cfg, run_dir, f"failed (exit {code})"))
+                continue
             if summary is None:
                 if launcher.interrupted is not None:
                     raise stopped(code)

@@ -2228,3 +2228,17 @@ def test_the_next_steps_paste_as_shell_lines(tmp_path: Path, monkeypatch: pytest
                      [str(bin_dir / "rerun"), str(run_dir / "live.rrd")]]
     assert [shlex.split(s, comments=True) for s in cli._next_steps(run_dir, run_dir / "run.mcap", None,
                                                                    resim=False)] == steps[:2]
+
+
+def test_a_delay_margin_run_that_fails_is_one_line_and_exit_3(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    import concord.faults.suite as suite
+
+    def failed(**_kw: object) -> dict:
+        raise RuntimeError("delay run failed (exit 3)")
+
+    monkeypatch.setattr(suite, "delay_margin", failed)
+    ran = run_main(["faults", "--delay-margin", "--run-root", str(tmp_path / "runs")], capsys)
+    assert ran.code == 3 and ran.out == ""
+    assert ran.err == f"concord: error: faults --delay-margin: delay run failed (exit 3); its runs are in " \
+                      f"{tmp_path / 'runs'}\n", ran.err

@@ -174,12 +174,15 @@ class _SuiteRun:
     made: ClassVar[list[str]] = []
     stop_at_close: ClassVar[dict[str, int]] = {}
     failing: ClassVar[set[str]] = set()
+    raising: ClassVar[set[str]] = set()
 
     def __init__(self, cfg: RunConfig, _waypoints: object, opts: Launch) -> None:
         self.name, self.opts, self.interrupted = cfg.name, opts, None
         _SuiteRun.made.append(cfg.name)
 
     def run(self) -> tuple[dict | None, int]:
+        if self.name in _SuiteRun.raising:
+            raise RuntimeError("the plant ran no tick: no segment agent joined within --start-timeout 30 s")
         self.interrupted = _SuiteRun.stop_at_close.get(self.name)
         return (None, 3) if self.name in _SuiteRun.failing else ({"final_error": 0.0}, 0)
 
@@ -188,7 +191,7 @@ class _SuiteRun:
 def three_runs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[tuple[Path, RunConfig]]:
     from concord.faults import suite
 
-    _SuiteRun.made, _SuiteRun.stop_at_close, _SuiteRun.failing = [], {}, set()
+    _SuiteRun.made, _SuiteRun.stop_at_close, _SuiteRun.failing, _SuiteRun.raising = [], {}, set(), set()
     monkeypatch.setattr(suite, "Launcher", _SuiteRun)
     monkeypatch.setattr(suite, "_tips_of", lambda launcher: np.zeros((1, 3)))
     monkeypatch.setattr(suite, "analyse", lambda cfg, *a: {"scenario": cfg.name, "faults": "", "status": "ok"})
@@ -275,3 +278,17 @@ def test_a_failed_run_has_its_row_with_its_repair(tmp_path: Path, three_runs: li
     failed = result["runs"][1]
     assert (failed["scenario"], failed["status"], failed["repair"]) == ("two", "failed (exit 3)", "bridge")
     assert "kill:seg3@1s, repair bridge" in suite.format_suite(result).splitlines()[2]
+
+
+def test_a_run_that_cannot_be_made_is_a_failed_row_and_the_suite_goes_on(tmp_path: Path, three_runs: list,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """A run the launcher gives up on (its plant ran no tick) is one line and a failed row, not a traceback that
+    loses the table; the runs after it are made."""
+    from concord.faults import suite
+
+    _SuiteRun.raising = {"two"}
+    result = suite.run_suite(tmp_path, tmp_path / "runs", suite=three_runs)
+    assert [(r["scenario"], r["status"]) for r in result["runs"]] == [
+        ("one", "ok"), ("two", "failed (exit 3)"), ("three", "ok")]
+    assert capsys.readouterr().err == ("concord: faults: two: the plant ran no tick: no segment agent joined within "
+                                       "--start-timeout 30 s\n")
