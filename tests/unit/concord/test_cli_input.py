@@ -2242,3 +2242,19 @@ def test_a_delay_margin_run_that_fails_is_one_line_and_exit_3(tmp_path: Path, mo
     assert ran.code == 3 and ran.out == ""
     assert ran.err == f"concord: error: faults --delay-margin: delay run failed (exit 3); its runs are in " \
                       f"{tmp_path / 'runs'}\n", ran.err
+
+
+@pytest.mark.parametrize(("what", "module", "name"), [("loop", "concord.bench.loop", "bench_loop"),
+                                                      ("realtime", "concord.bench.realtime", "bench_realtime")])
+def test_a_benchmark_whose_run_fails_is_one_line_and_exit_3(monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str], what: str,
+                                                            module: str, name: str) -> None:
+    import importlib
+
+    def failed(*_a: object, **_kw: object) -> dict:
+        raise RuntimeError("the benchmark run failed (exit 3)")
+
+    monkeypatch.setattr(importlib.import_module(module), name, failed)
+    ran = run_main(["bench", what, "--segments", "2"], capsys)
+    assert (ran.code, ran.out) == (3, "")
+    assert ran.err == f"concord: error: bench {what}: the benchmark run failed (exit 3)\n", ran.err
