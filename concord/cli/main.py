@@ -1604,32 +1604,26 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     priorities = _bench_priorities(args)
     _warn_of_switches(args)  # bench loop and realtime run concord beside the bare loop (ab sets its own switches)
     failed = 0  # ab's trials that failed
-    from concord.launch.launcher import StartRefusedError
+    if what == "loop":
+        from concord.bench.loop import bench_loop, format_bench_loop
 
-    try:
-        if what == "loop":
-            from concord.bench.loop import bench_loop, format_bench_loop
+        result = bench_loop(sizes, args.mode or "lockstep", ticks, repeats=repeats,
+                            ceiling_s=duration if args.ceiling else None, rt_priority=priorities[0],
+                            progress=_bench_progress)
+        text = format_bench_loop(result)
+    elif what == "ab":
+        from concord.bench.ab import bench_ab, format_bench_ab
 
-            result = bench_loop(sizes, args.mode or "lockstep", ticks, repeats=repeats,
-                                ceiling_s=duration if args.ceiling else None, rt_priority=priorities[0],
+        result = bench_ab(sizes, variants, repeats, ticks, concord=args.concord, progress=_bench_progress)
+        text = format_bench_ab(result)
+        failed = sum("error" in trial for trial in result["trials"])
+    else:
+        from concord.bench.realtime import bench_realtime, format_bench_realtime
+
+        result = bench_realtime(sizes, rate, duration, priorities, 1 if args.repeats is None else repeats,
+                                ceiling_runs=args.ceiling, bare=args.bare, threads=args.threads,
                                 progress=_bench_progress)
-            text = format_bench_loop(result)
-        elif what == "ab":
-            from concord.bench.ab import bench_ab, format_bench_ab
-
-            result = bench_ab(sizes, variants, repeats, ticks, concord=args.concord, progress=_bench_progress)
-            text = format_bench_ab(result)
-            failed = sum("error" in trial for trial in result["trials"])
-        else:
-            from concord.bench.realtime import bench_realtime, format_bench_realtime
-
-            result = bench_realtime(sizes, rate, duration, priorities, 1 if args.repeats is None else repeats,
-                                    ceiling_runs=args.ceiling, bare=args.bare, threads=args.threads,
-                                    progress=_bench_progress)
-            text = format_bench_realtime(result)
-    except (RuntimeError, StartRefusedError) as exc:  # a run of processes failed: no figures to give
-        print(f"concord: error: bench {what}: {one_line(exc)}", file=sys.stderr)
-        return EXIT_RUN_FAILED
+        text = format_bench_realtime(result)
     print(text, flush=True)
     if args.json:
         print(strict_json(result))
@@ -1689,6 +1683,17 @@ def _bench_wake(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    """``concord bench WHAT``: a benchmark whose processes or runs fail is one line and exit 3."""
+    from concord.launch.launcher import StartRefusedError
+
+    try:
+        return _bench(args)
+    except (RuntimeError, StartRefusedError) as exc:  # a run of processes failed: no figures to give
+        print(f"concord: error: bench {args.what}: {one_line(exc)}", file=sys.stderr)
+        return EXIT_RUN_FAILED
+
+
+def _bench(args: argparse.Namespace) -> int:
     _refuse_flags_of_other_benchmarks(args)
     if args.what == "wake":
         return _bench_wake(args)

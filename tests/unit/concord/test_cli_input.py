@@ -2245,7 +2245,9 @@ def test_a_delay_margin_run_that_fails_is_one_line_and_exit_3(tmp_path: Path, mo
 
 
 @pytest.mark.parametrize(("what", "module", "name"), [("loop", "concord.bench.loop", "bench_loop"),
-                                                      ("realtime", "concord.bench.realtime", "bench_realtime")])
+                                                      ("realtime", "concord.bench.realtime", "bench_realtime"),
+                                                      ("wake", "concord.bench.wake", "bench_wake"),
+                                                      ("sim", "concord.bench.sim", "bench_sim")])
 def test_a_benchmark_whose_run_fails_is_one_line_and_exit_3(monkeypatch: pytest.MonkeyPatch,
                                                             capsys: pytest.CaptureFixture[str], what: str,
                                                             module: str, name: str) -> None:
@@ -2255,6 +2257,6 @@ def test_a_benchmark_whose_run_fails_is_one_line_and_exit_3(monkeypatch: pytest.
         raise RuntimeError("the benchmark run failed (exit 3)")
 
     monkeypatch.setattr(importlib.import_module(module), name, failed)
-    ran = run_main(["bench", what, "--segments", "2"], capsys)
+    ran = run_main(["bench", what, *(["--segments", "2"] if what in ("loop", "realtime") else [])], capsys)
     assert (ran.code, ran.out) == (3, "")
     assert ran.err == f"concord: error: bench {what}: the benchmark run failed (exit 3)\n", ran.err
