@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -19,6 +20,19 @@ sys.path.insert(0, str(Path(__file__).parent / "support"))
 os.environ.setdefault("CONCORD_LOG", "INFO")
 
 from spawn import Procs
+
+
+@pytest.fixture(autouse=True)
+def stop_signals_put_back() -> Iterator[None]:
+    """Each test finds the stop signals as pytest set them, and leaves them so: a process's main run in the test
+    process (its StopFlag) or a launcher installs handlers for SIGINT and SIGTERM, and StopFlag's first signal
+    arms SIGALRM; one left behind would take a later test's signal, or end the whole session by SIGALRM."""
+    signals = (signal.SIGINT, signal.SIGTERM, signal.SIGALRM)
+    saved = {sig: signal.getsignal(sig) for sig in signals}
+    yield
+    signal.alarm(0)
+    for sig, handler in saved.items():
+        signal.signal(sig, handler)
 
 
 @pytest.fixture(scope="session")
