@@ -13,6 +13,7 @@ import pytest
 from fake_clock import FakeClock
 
 from bus_config import defaults as D
+from concord.cli.entry import EarlyStop
 from concord.config import RunConfig
 from concord.launch import launcher as launch_mod
 from concord.launch.launcher import Launch, Launcher
@@ -214,13 +215,14 @@ def _suite_stopped(tmp_path: Path, runs: list) -> Any:
 
 def test_a_ctrl_c_while_a_run_is_analysed_ends_the_suite_there(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                                                three_runs: list) -> None:
-    """Between two runs the launcher's handlers are not in: a Ctrl-C then (here as the second run is analysed)
-    still ends the suite with the runs so far, that run's row saying it was interrupted, and starts no more."""
+    """Between two runs the launcher's handlers are not in: a Ctrl-C then (here as the second run is analysed) is
+    the early handler's KeyboardInterrupt, and it still ends the suite with the runs so far, that run's row saying
+    it was interrupted, and starts no more."""
     from concord.faults import suite
 
     def ctrl_c_in_two(cfg: RunConfig, *_a: object) -> dict:
         if cfg.name == "two":
-            signal.raise_signal(signal.SIGINT)
+            raise EarlyStop(signal.SIGINT)  # what concord's early handler raises at a Ctrl-C (concord/cli/entry.py)
         return {"scenario": cfg.name, "faults": "", "status": "ok"}
 
     monkeypatch.setattr(suite, "analyse", ctrl_c_in_two)
@@ -242,7 +244,7 @@ def test_a_ctrl_c_as_the_next_run_is_set_up_gives_it_no_row(monkeypatch: pytest.
     def ctrl_c_at_the_second(specs: list[str], *_a: object) -> list:
         calls.append(1)
         if len(calls) == 2:
-            signal.raise_signal(signal.SIGINT)
+            raise EarlyStop(signal.SIGINT)
         return []
 
     monkeypatch.setattr(suite, "parse_faults", ctrl_c_at_the_second)
