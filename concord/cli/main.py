@@ -1054,15 +1054,12 @@ def _up_run(args: argparse.Namespace, cfg: RunConfig, launcher: Launcher, run_di
                else f"ended ({exit_text(child_code)}), not by an injected fault")
         print(f"concord: warning: {name} {how}; see {run_dir}/logs/{name}.log", file=sys.stderr)
     if summary.get("recording_error"):
-        print(f"concord: error: the recording stopped early: cannot write {summary['recording_error']}; "
-              "the file keeps what was written before (concord report and replay read it)", file=sys.stderr)
+        _say_recording_error(summary["recording_error"])
     if launcher.opts.serving:  # the recorder finishes its MCAP once the serving ends: the next steps come then,
         _print_summary(summary, False)  # and with --json the JSON line, last
         served = "serving" in (summary.get("recorder") or {})  # (else it ended with the run, and was told of)
         launcher.serve_until_stopped()  # a Ctrl-C that ends the serving is no failed run
-        whole = True
-        if served:
-            whole = _served_end(launcher, summary, run_dir, record)
+        whole = _served_end(launcher, summary, run_dir, record) if served else True
         summary["next"] = _next_steps(run_dir, record, rerun_file, resim=whole)
         _print_next(summary, args.json)
     else:
@@ -1073,6 +1070,11 @@ def _up_run(args: argparse.Namespace, cfg: RunConfig, launcher: Launcher, run_di
     if summary.get("recording_error"):
         return EXIT_OUTPUT_FAILED
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
+
+
+def _say_recording_error(error: str) -> None:
+    print(f"concord: error: the recording stopped early: cannot write {error}; the file keeps what was written "
+          "before (concord report and replay read it)", file=sys.stderr)
 
 
 def _served_end(launcher: Launcher, summary: dict, run_dir: Path, record: Path | None) -> bool:
@@ -1086,8 +1088,7 @@ def _served_end(launcher: Launcher, summary: dict, run_dir: Path, record: Path |
         print("concord: a second stop signal killed the recorder before it finished its MCAP; the recording "
               "lacks its last chunk and its index (concord report and replay read the rest)", file=sys.stderr)
     elif summary.get("recording_error"):
-        print(f"concord: error: the recording stopped early: cannot write {summary['recording_error']}; "
-              "the file keeps what was written before (concord report and replay read it)", file=sys.stderr)
+        _say_recording_error(summary["recording_error"])
     elif code != 0 or not summary["recorder"]:
         print(f"concord: warning: the recorder ended ({exit_text(code)}) without its closing counts as the serving "
               f"ended; the recording may be incomplete; see {run_dir}/logs/recorder.log", file=sys.stderr)
@@ -1832,20 +1833,23 @@ def _warn_of_switches(args: argparse.Namespace) -> None:
         print(f"concord: warning: {warning}", file=sys.stderr)
 
 
+def _commands_of(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """A parser's subcommands by name ({} for one without)."""
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return dict(subs[0].choices) if subs else {}
+
+
 def _flags_of(parser: argparse.ArgumentParser, words: list[str]) -> list[str]:
     """The flags of the command ``words`` chose (``bench``'s for ``concord bench loop ...``)."""
     for word in words:
-        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-        if subs and word in subs[0].choices:
-            parser = subs[0].choices[word]
+        parser = _commands_of(parser).get(word, parser)
     return list(parser._option_string_actions)
 
 
 def _flags_elsewhere(parser: argparse.ArgumentParser) -> dict[str, str]:
     """Each long flag of a ``concord`` command -> the commands that take it (``concord up or concord sim``)."""
-    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
     takers: dict[str, list[str]] = {}
-    for name, sub in (subs[0].choices.items() if subs else []):
+    for name, sub in _commands_of(parser).items():
         for flag in sub._option_string_actions:
             if flag.startswith("--") and flag != "--help":
                 takers.setdefault(flag, []).append(f"concord {name}")

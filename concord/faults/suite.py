@@ -248,7 +248,7 @@ def run_suite(path: Path, run_root: Path | None = None,
         check_run_root(run_root, suite)
     root = Path(run_root) if run_root else default_run_root("faults")
     rows: list[dict] = []
-    started: list[tuple[RunConfig, Path]] = []  # each run whose launcher was made: the last may have no row yet
+    current: tuple[RunConfig, Path] | None = None  # the run whose launcher was made last: it may have no row yet
 
     def row_of(cfg: RunConfig, run_dir: Path, status: str) -> dict:
         return {"scenario": cfg.name, "faults": ", ".join(cfg.faults), "repair": cfg.repair, "status": status,
@@ -256,8 +256,8 @@ def run_suite(path: Path, run_root: Path | None = None,
 
     def stopped(code: int) -> SuiteInterruptedError:
         """The suite ends here: a run started and not done says so in its row, and no later run starts."""
-        if started and (not rows or rows[-1]["run_dir"] != str(started[-1][1])):
-            rows.append(row_of(*started[-1], f"interrupted (exit {code})"))
+        if current is not None and (not rows or rows[-1]["run_dir"] != str(current[1])):
+            rows.append(row_of(*current, f"interrupted (exit {code})"))
         return SuiteInterruptedError(code, {"suite": str(path), "run_root": str(root), "runs": rows})
 
     try:  # a stop signal outside a launcher's run (while a run is analysed) ends the suite as well
@@ -269,7 +269,7 @@ def run_suite(path: Path, run_root: Path | None = None,
             launcher = Launcher(cfg, waypoints, Launch(run_dir=run_dir, record=record, faults=faults,
                                                        bridge=cfg.repair == "bridge",
                                                        cmd_timeout=D.FAULT_CMD_TIMEOUT))
-            started.append((cfg, run_dir))
+            current = (cfg, run_dir)
             try:
                 summary, code = launcher.run()
             except (RuntimeError, StartRefusedError) as exc:  # no run to analyse (the plant ran no tick, a child
