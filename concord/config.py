@@ -73,6 +73,7 @@ class RunConfig:
     length_limits: list[list[float]] | None = None  # each segment's [L_min, L_max] of its chord, cm
     bend_limit: float | None = None  # rad
     clamped_base: bool = True
+    robot_name: str = ""  # the description's own name (its name key), kept in a run directory's robot.json
     # the plant: the paper's (kinematic: three rates per segment) or a PCC robot's (two per arc; docs/design.md,
     # "PCC plant"), on which each agent realises the law with the frame rate relayed exact, late or not (naive)
     plant: str = D.PLANT
@@ -93,7 +94,7 @@ class RunConfig:
     def robot_model(self) -> Robot:
         """The robot the run drives (plant/robot.py)."""
         limits = tuple((float(lo), float(hi)) for lo, hi in self.length_limits) if self.length_limits else None
-        return Robot(tuple(self.start_lengths()), limits, self.bend_limit, self.clamped_base)
+        return Robot(tuple(self.start_lengths()), limits, self.bend_limit, self.clamped_base, self.robot_name)
 
     def waypoints(self, base_dir: Path | None = None) -> np.ndarray:
         """The leader's waypoint list: the point target, or the trajectory's points (in the plane z = 0 for a
@@ -476,8 +477,10 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
     return data, path.parent
 
 
+#: the run's keys a robot description sets (:func:`apply_robot`), never a scenario
+DESCRIPTION_KEYS = ("lengths", "length_limits", "bend_limit", "clamped_base", "robot_name")
 #: a scenario's keys: RunConfig's fields but those only a robot description sets
-SCENARIO_KEYS = tuple(k for k in _TYPES if k not in ("lengths", "length_limits", "bend_limit", "clamped_base"))
+SCENARIO_KEYS = tuple(k for k in _TYPES if k not in DESCRIPTION_KEYS)
 
 
 def is_auto(value: object) -> bool:
@@ -503,7 +506,7 @@ def _check_type(label: str, key: str, value: object) -> None:
         raise ConfigError(f"{label}: expected a list of numbers")
     if key == "robot" and not isinstance(value, (str, dict)):
         raise ConfigError(f"{label}: expected a file name or a [robot] table, got {type(value).__name__}")
-    if key in ("lengths", "length_limits", "bend_limit", "clamped_base"):
+    if key in DESCRIPTION_KEYS:
         raise ConfigError(f"{label}: set by a robot description (robot = \"robots/NAME.toml\" or a [robot] table)")
     if key == "trajectory" and not isinstance(value, str):
         raise ConfigError(f"{label}: expected str, got {type(value).__name__}")
@@ -537,6 +540,7 @@ def apply_robot(cfg: RunConfig, robot: Robot) -> None:
     cfg.length_limits = [list(pair) for pair in robot.length_limits] if robot.length_limits else None
     cfg.bend_limit = robot.bend_limit
     cfg.clamped_base = robot.clamped_base
+    cfg.robot_name = robot.name
 
 
 def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = None) -> RunConfig:

@@ -138,3 +138,26 @@ def test_a_distributed_run_s_limits_are_inclusive_and_it_runs_the_consensus_law(
     assert check_distributed(RunConfig(mode="realtime", rate=D.MAX_REALTIME_RATE)).rate == D.MAX_REALTIME_RATE
     refused("rate", check_distributed, RunConfig(mode="realtime", rate=D.MAX_REALTIME_RATE * 1.5))
     refused("controller", check_distributed, RunConfig(controller="centralized"))
+
+
+@pytest.mark.parametrize("toml", sorted((Path(__file__).resolve().parents[3] / "robots").glob("*.toml")),
+                         ids=lambda p: p.stem)
+def test_a_run_directory_keeps_the_robot_description_it_drives_its_name_included(toml: Path, tmp_path: Path) -> None:
+    """robot.json in a run directory (what the plant reads) is the description the run was given, read back the
+    same, its ``name`` too: a scenario's ``robot`` file and ``--robot-file`` alike; a scenario cannot set the name."""
+    import json
+
+    from concord.launch.launcher import Launch, Launcher
+    from plant.robot import from_mapping
+    from plant.robot_file import load as load_robot
+
+    given = load_robot(toml)
+    assert given.name  # every shipped description names itself
+    for scenario, overrides in (({"robot": str(toml)}, {}), ({}, {"robot": str(toml)})):
+        cfg = make_config(scenario, overrides)
+        launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=tmp_path, record=None))
+        kept = json.loads(launcher.write_robot().read_text())
+        assert kept["name"] == given.name and from_mapping(kept) == given
+    (tmp_path / "s.toml").write_text('robot_name = "x"\n')
+    assert "set by a robot description" in refused(f"scenario {tmp_path / 's.toml'}", load_scenario,
+                                                   tmp_path / "s.toml")
