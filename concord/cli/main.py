@@ -313,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     resim.add_argument("--json", action="store_true", help="print the report as one JSON line last")
 
     bench = sub.add_parser("bench", help="benchmarks (figures and JSON, not tests)")
-    bench.add_argument("what", choices=("sim", "record", "loop", "ab", "realtime", "wake"),
+    bench.add_argument("what", choices=BENCH_WHAT,
                        help="sim: the in-process simulation; record: the recorder; loop: concord beside the bare"
                             " loop; ab: ways of moving messages compared; realtime: a rate held on wall-clock time;"
                             " wake: how late the OS wakes a thread that sleeps until each period")
@@ -457,9 +457,6 @@ def _shape_lines(summary: dict) -> list[str]:
         asked, bound = apart(stop["asked"], stop["bound"])
         lines.append(f"held at its stops {summary['stops_held']} segment-tick(s); first at tick {stop['tick']}: "
                      f"segment {stop['segment']} {stop['limit']} asked {asked} (stop {bound})")
-    if pcc and lo is not None and lo < 0.0:  # with a description's stops an arc stays within [L_min, L_max]
-        lines.append(f"an arc's length went below 0 ({_g3(lo)} cm): without length_limits (a robot description's) "
-                     "this plant has no length stops; give them (--robot-file, robots/) for a robot that keeps them")
     damped = summary.get("damped_commands")
     if pcc and isinstance(damped, int) and damped > 0:  # near a singular arc the realisation is approximate
         lines.append(f"damped near a singular arc {damped} command(s) (largest mu {_g3(summary.get('max_damping'))}): "
@@ -1635,6 +1632,8 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+BENCH_WHAT = ("sim", "record", "loop", "ab", "realtime", "wake")  # concord bench's benchmarks
+
 #: the benchmarks that take each of bench's flags (``--rt-priority``: :func:`_bench_priorities`; ``--json`` and
 #: ``--quick``: every one); a flag given to another is refused, not left unread
 BENCH_FLAGS: dict[str, tuple[str, ...]] = {
@@ -1840,10 +1839,17 @@ def _commands_of(parser: argparse.ArgumentParser) -> dict[str, argparse.Argument
 
 
 def _flags_of(parser: argparse.ArgumentParser, words: list[str]) -> list[str]:
-    """The flags of the command ``words`` chose (``bench``'s for ``concord bench loop ...``)."""
+    """The flags of the command ``words`` chose; for ``concord bench WHAT ...``, those that benchmark takes
+    (:data:`BENCH_FLAGS`: ``bench wake --tiks`` is near no flag of wake's)."""
+    chosen: list[str] = []
     for word in words:
-        parser = _commands_of(parser).get(word, parser)
-    return list(parser._option_string_actions)
+        if (sub := _commands_of(parser).get(word)) is not None:
+            parser, chosen = sub, [*chosen, word]
+    flags = list(parser._option_string_actions)
+    if chosen == ["bench"] and (what := next((w for w in words if w in BENCH_WHAT), None)) is not None:
+        theirs = {_flag(name) for name, takers in BENCH_FLAGS.items() if what not in takers}
+        flags = [flag for flag in flags if flag not in theirs]
+    return flags
 
 
 def _flags_elsewhere(parser: argparse.ArgumentParser) -> dict[str, str]:

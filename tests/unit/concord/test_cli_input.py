@@ -2178,12 +2178,23 @@ def test_gains_and_faults_say_no_note_before_a_refusal(here: Path, capsys: pytes
     (["up", "--segmnets", "5"], "--segments"),
     (["sim", "--duraton", "1"], "--duration"),
     (["bench", "loop", "--tiks", "5"], "--ticks"),  # the subcommand's own flags
+    (["bench", "wake", "--rates", "5"], "--rate"),
+    (["bench", "realtime", "--segmnts", "5"], "--segments"),
     (["report", "run.mcap", "--ot", "report"], "--out"),  # argparse says --out is missing: the word typed for it
 ])
 def test_a_misspelt_flag_gets_the_flag_it_is_near(capsys: pytest.CaptureFixture[str], argv: list[str],
                                                   near: str) -> None:
     line = one_error_line(run_main(argv, capsys), [])
     assert line.endswith(f"did you mean {near}?)"), line
+
+
+@pytest.mark.parametrize("argv", [["bench", "wake", "--tiks", "5"], ["bench", "sim", "--segmnts", "5"],
+                                  ["bench", "wake", "--duration", "1", "--tiks", "5"]])
+def test_a_benchmark_is_offered_no_flag_only_others_take(capsys: pytest.CaptureFixture[str], argv: list[str]) -> None:
+    """bench is one parser, but a hint names only a flag the benchmark chosen takes (cli.BENCH_FLAGS): wake
+    and sim take neither --ticks nor --segments, so a word near them gets no hint."""
+    line = one_error_line(run_main(argv, capsys), ["unrecognized arguments"])
+    assert "did you mean" not in line, line
 
 
 def test_gains_says_whether_the_runs_own_gain_is_within_the_bound(here: Path,
