@@ -31,6 +31,9 @@ def base_problem(clamped_base: bool) -> str | None:
 
 Array = np.ndarray
 
+#: an arc's stops without a description's length limits: no arc is shorter than nothing
+NO_LENGTH_LIMITS = (0.0, np.inf)
+
 
 def frame_angles(bends: Array, base: float = 0.0) -> Array:
     """``theta_i = base + a_1 + ... + a_{i-1}``, summed in that order (``(..., N)``)."""
@@ -135,15 +138,17 @@ class Arm:
     """One PCC robot's true state ``(L_i, a_i)`` and its stops, as the PCC plant core and ``concord sim --plant
     pcc`` hold it: both call these methods, so their bits are the same (docs/design.md, "PCC plant").
 
-    ``low``/``high``: each arc's length stops (cm), ``bend_limit``: the bend stops at ``+-bend_limit`` (rad);
-    None: the robot has none.
+    ``low``/``high``: each arc's length stops (cm; None: the arc's own, :data:`NO_LENGTH_LIMITS`), ``bend_limit``:
+    the bend stops at ``+-bend_limit`` (rad; None: the robot has none).
     """
 
     def __init__(self, lengths: Array, bends: Array, low: Array | None = None, high: Array | None = None,
                  bend_limit: float | None = None) -> None:
         self.L = np.array(lengths, dtype=float)
         self.a = np.array(bends, dtype=float)
-        self.limits = None if low is None or high is None else (np.asarray(low, float), np.asarray(high, float))
+        if low is None or high is None:
+            low, high = np.full(self.a.shape, NO_LENGTH_LIMITS[0]), np.full(self.a.shape, NO_LENGTH_LIMITS[1])
+        self.limits = (np.asarray(low, float), np.asarray(high, float))
         self.bend_limit = bend_limit
         self.held: list[tuple[int, str, float, float]] = []  # this step's stops: (segment, what, asked, bound)
 
@@ -177,10 +182,9 @@ class Arm:
         free_L, free_a = step(self.L, self.a, dt, length_rates, bend_rates)
         L, a = step(self.L, self.a, dt, length_rates, bend_rates, self.limits, self.bend_limit)
         self.held = []
-        if self.limits is not None:
-            for k in np.flatnonzero(L != free_L):
-                what = "length_min" if free_L[k] < L[k] else "length_max"
-                self.held.append((int(k) + 1, what, float(free_L[k]), float(L[k])))
+        for k in np.flatnonzero(L != free_L):
+            what = "length_min" if free_L[k] < L[k] else "length_max"
+            self.held.append((int(k) + 1, what, float(free_L[k]), float(L[k])))
         if self.bend_limit is not None:
             for k in np.flatnonzero(a != free_a):
                 self.held.append((int(k) + 1, "bend", float(free_a[k]), float(a[k])))

@@ -83,7 +83,7 @@ class PccPlantCore(PlantCore):
             raise ValueError(problem)
         super().__init__(settings, log=log, no_agents_hint=no_agents_hint)
         robot = settings.robot_model()
-        low, high = robot.limits_arrays() if robot.length_limits is not None else (None, None)
+        low, high = robot.limits_arrays()  # without a description's limits, an arc's own: 0 <= L
         self.arm = pcc.Arm(np.array(robot.lengths), np.full(self.n, float(settings.init_bend)), low, high,
                            robot.bend_limit)
         self.on_rows = False

@@ -388,7 +388,8 @@ class _Stats:
 
 @dataclass
 class Stops:
-    """The robot's stops per run: ``|a| <= bend`` and ``low <= L <= high`` (``(B, 1)`` each; inf: none)."""
+    """The robot's stops per run: ``|a| <= bend`` and ``low <= L <= high`` (``(B, 1)`` each; inf: none; without
+    length limits ``0 <= L``, :data:`plant.pcc.NO_LENGTH_LIMITS`)."""
 
     bend: Array
     low: Array
@@ -401,7 +402,8 @@ class Stops:
         bend = settings.bend_limit if bend_limits is None else bend_limits
         lengths = settings.length_limits if length_limits is None else length_limits
         bend_col = np.broadcast_to(np.asarray(np.inf if bend is None else bend, dtype=float), (batch,))[:, None]
-        pair = np.broadcast_to(np.asarray((-np.inf, np.inf) if lengths is None else lengths, dtype=float), (batch, 2))
+        pair = np.broadcast_to(np.asarray(pcc.NO_LENGTH_LIMITS if lengths is None else lengths, dtype=float),
+                               (batch, 2))
         return cls(bend_col.copy(), pair[:, :1].copy(), pair[:, 1:].copy())
 
     def hold(self, L: Array, a: Array) -> tuple[Array, Array]:
@@ -590,8 +592,8 @@ def simulate_reference(settings: PccSettings, gain: float, waypoints: Array, len
         out.length_rates.append(l_rates)
         out.bend_rates.append(a_rates)
         out.relayed.append(psis)
-        L, a = pcc.step(L, a, settings.dt, np.array([l_rates]), np.array([a_rates]), settings.length_limits,
-                        settings.bend_limit)
+        L, a = pcc.step(L, a, settings.dt, np.array([l_rates]), np.array([a_rates]),
+                        settings.length_limits or pcc.NO_LENGTH_LIMITS, settings.bend_limit)
     out.lengths, out.bends = L[0], a[0]
     return out
 
@@ -628,7 +630,7 @@ def _agents_round(mode: str, view: PlantView, term: list[float], heard: list[flo
 def arm_of(cfg: RunConfig) -> pcc.Arm:
     """The PCC robot of run ``cfg`` at its start: its description's lengths, stops and the start bend."""
     robot = cfg.robot_model()
-    low, high = robot.limits_arrays() if robot.length_limits is not None else (None, None)
+    low, high = robot.limits_arrays()  # without a description's limits, an arc's own: 0 <= L
     return pcc.Arm(np.array(robot.lengths), np.full(cfg.segments, float(cfg.init_bend)), low, high, robot.bend_limit)
 
 

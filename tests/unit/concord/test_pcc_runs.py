@@ -68,15 +68,16 @@ def test_the_departure_from_e_minus_kt_is_first_order_in_dt(deviations: dict) ->
     assert 2.0 <= coarse / fine <= 4.0
 
 
-def test_the_naive_realisation_diverges(capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_naive_realisation_does_not_converge(capsys: pytest.CaptureFixture[str]) -> None:
     """``--realise naive`` (``v_i`` alone, the frame's turn ignored) leaves the law's global chord rate
-    unrealised: the chain blows up, the tip ending farther than a thousand robot lengths off."""
+    unrealised: where ``|E0| e^{-K t}`` would be 1e-7 of the start after 20 s, the tip is still most of its
+    way off, the arcs driven into their stop at zero length (a robot without length limits has that one)."""
     capsys.readouterr()
     code = main(["sim", "--plant", "pcc", "--realise", "naive", "--segments", "5", "--duration", "20", "--json"])
     summary = json.loads(capsys.readouterr().out.splitlines()[-1])
     assert code == 1 and summary["realise"] == "naive" and not summary["converged"]
-    assert summary["final_error"] > 1000 * summary["initial_length"]
-    assert max(abs(b) for b in summary["final_bends"]) > 2 * np.pi or max(map(abs, summary["final_arc_lengths"])) > 1e3
+    assert summary["final_error"] > 0.5 * summary["initial_error"], summary["final_error"]
+    assert min(lo for lo, _ in summary["length_range"]) == 0.0 and summary["stops_held"] > 0
 
 
 # ------------------------------------------------------------------ recordings
@@ -193,7 +194,6 @@ def test_the_pcc_summary_says_how_many_commands_were_damped(capsys: pytest.Captu
     capsys.readouterr()
     main(["sim", "--plant", "pcc", "--target", "0", "0", "--duration", "10", "--json"])
     lines = capsys.readouterr().out.splitlines()
-    assert not any(ln.startswith("an arc's length went below 0") for ln in lines)  # its arcs are all still > 0
     summary = json.loads(lines[-1])
     assert summary["damped_commands"] > 0 and summary["max_damping"] > 0
     (said,) = [ln for ln in lines if ln.startswith("damped near a singular arc")]
@@ -201,17 +201,17 @@ def test_the_pcc_summary_says_how_many_commands_were_damped(capsys: pytest.Captu
                            f"{summary['max_damping']:.3g})"), said
 
 
-def test_an_arc_below_zero_length_on_a_plant_without_stops_is_said() -> None:
-    """With no robot description the PCC plant has no length stops, and 30 s toward a target at the base take an
-    arc's length past 0 by round-off: the summary says so and how to give stops; with stops it cannot happen."""
-    from concord.cli.main import _shape_lines
-
-    lines = _shape_lines({"plant": "pcc", "length_range": [[-7.1e-06, 1.8]], "max_junction_angle": 0.0,
-                          "max_bend": 1.0})
-    (said,) = [ln for ln in lines if ln.startswith("an arc's length went below 0")]
-    assert "(-7.1e-06 cm)" in said and "--robot-file" in said
-    assert not any("below 0" in ln for ln in _shape_lines({"plant": "pcc", "length_range": [[0.0, 1.8]]}))
-    assert not any("below 0" in ln for ln in _shape_lines({"plant": "kinematic", "length_range": [[-1.0, 1.0]]}))
+def test_a_plant_without_length_limits_holds_its_arcs_at_zero_length(capsys: pytest.CaptureFixture[str]) -> None:
+    """With no robot description 30 s toward a target at the base drive the arcs to zero length (the free Euler
+    step took one past 0 by round-off): each is held at 0, never below, and the summary says where it held."""
+    capsys.readouterr()
+    code = main(["sim", "--plant", "pcc", "--target", "0", "0", "--duration", "30", "--json"])
+    lines = capsys.readouterr().out.splitlines()
+    summary = json.loads(lines[-1])
+    assert code == 0 and min(lo for lo, _ in summary["length_range"]) == 0.0 and summary["stops_held"] > 0
+    assert min(summary["final_arc_lengths"]) == 0.0
+    (said,) = [ln for ln in lines if ln.startswith("held at its stops")]
+    assert "length_min" in said and said.endswith("(stop 0)"), said
 
 
 @pytest.mark.parametrize("realise_mode", ["exact", "late"])

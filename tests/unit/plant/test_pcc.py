@@ -207,6 +207,20 @@ def test_the_arm_holds_each_stop_and_names_it() -> None:
                         (3, "bend", -0.3 + 0.1 * -9.0, -1.0)]
 
 
+def test_without_length_limits_an_arc_is_held_at_zero_length_and_never_below() -> None:
+    """docs/design.md, "PCC plant": with no description's length limits an arc's own stop holds, ``0 <= L``
+    (no arc is shorter than nothing) and no upper one; it is noted as a ``length_min`` stop at 0. The batch
+    simulation's stops (concord.sim.pcc) are the same."""
+    from concord.sim.pcc import PccSettings, Stops
+
+    arm = pcc.Arm([1.0, 1.0, 1.0], [0.1, 0.2, 0.3])
+    assert arm.step(0.1, np.array([-20.0, 1e6, -10.0]), np.zeros(3))
+    np.testing.assert_array_equal(arm.L, [0.0, 1.0 + 0.1 * 1e6, 0.0])
+    assert arm.held == [(1, "length_min", 1.0 + 0.1 * -20.0, 0.0)]  # -10 * 0.1 lands on 0 itself: not held
+    L, _ = Stops.of(PccSettings(), 3).hold(np.array([[-2.0], [0.0], [1e9]]), np.zeros((3, 1)))
+    np.testing.assert_array_equal(L, [[0.0], [0.0], [1e9]])
+
+
 def test_the_arm_takes_no_step_to_a_state_that_is_not_a_number() -> None:
     """A step whose rates are not finite is not taken: the arm keeps its state (its chords, tip and frames stay
     those of a robot) and says so."""
