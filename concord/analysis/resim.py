@@ -25,7 +25,10 @@ recorder's receive order is not the agent's); the check then passes a command
 if the law gives it bit for bit for some choice among the newest inputs recorded
 before it and those of the ticks around its own (``REALTIME_LAG_TICKS`` before to
 ``REALTIME_AHEAD_TICKS`` after: a neighbour held up, an agent fallen behind), or
-none of an input (not received yet, or its source dropped as dead).
+none of an input (not received yet, or its source dropped as dead); failing those, for
+one that works off a backlog of states (thawed after a stop: it answers the newest
+sense with the states its threads have taken so far), each neighbour's older states
+from the one its command before used (``BACKLOG_TICKS``, ``BACKLOG_TRIES``).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import json
 import logging
 import os
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -65,6 +68,12 @@ AGENT_DEFAULT_REALISE = D.REALISE
 #: ticks the agent's newest inputs come from.  Not the candidates' whole window: a loss anywhere in 65 ticks
 #: would then hide an altered input near it (tests/system/test_resim.py saw 20 mismatches become unverifiable)
 GAP_TICKS = RECENT
+#: realtime: an agent takes each neighbour's states in the order they come, so one thawed after a stop works off
+#: its backlog of them; a command no input of the window gives is tried with every state of each neighbour from
+#: the one its command before used, up to this many ticks back, and at most this many choices in all (more
+#: leave it unverifiable)
+BACKLOG_TICKS = 2000
+BACKLOG_TRIES = 20_000
 START_SKEW_TICKS = 50  # a start event after more ticks than this of a run opens the next run
 
 
@@ -110,6 +119,15 @@ def _gap(streams: list[tuple[dict, Any, int]], tick: int) -> bool:
     sender had one but the file has none.  A tick with no such sign is no gap."""
     return any(any((j, (t, 0)) in s for s in sent) and (j, (t, 0)) not in store
                for store, sent, j in streams for t in range(max(0, tick - GAP_TICKS), tick + 2))
+
+
+def backlog(by_round: dict[tuple[int, Round], Any], index: int, tick: int, since: int | None) -> list[Any]:
+    """Realtime: the states of ``index`` recorded for the ticks before :func:`around`'s window of ``tick``, from
+    ``since`` (the one the agent's command before used; else ``BACKLOG_TICKS`` back), newest first: what an agent
+    working off a backlog may still have had as the newest."""
+    first = max(0, tick - REALTIME_LAG_TICKS - BACKLOG_TICKS if since is None else since)
+    found = (by_round.get((index, (t, 0))) for t in range(tick - REALTIME_LAG_TICKS - 1, first - 1, -1))
+    return [m for m in found if m is not None]
 
 
 def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tuple[Any, ...]:
@@ -201,6 +219,7 @@ class Resim:
         self.relay_rounds = relays
         if self.mode == "realtime":
             sent_cmd = {(c.index, (c.tick, c.stage)) for c in cmds}
+            used: dict[tuple[int, int], int] = {}  # (agent, neighbour) -> the tick of the state its last command used
             for cmd, _newest, prevs, nexts, terms_, relayed in pending:
                 i, k = cmd.index, cmd.tick
                 pj, nj = _links(senses.get((i, (k, cmd.stage))), i)
@@ -215,9 +234,17 @@ class Resim:
                 # together), the end's sense of the tick (the leader answers the tip sent with it)
                 streams = [(states, (sent_cmd, senses), j) for j in (pj, nj) if j > 0] + \
                     ([(terms, (senses,), i)] if sense is not None and sense.is_end else [])
-                self._check(cmd, sense, _candidates(prevs, extra_p),
-                            _candidates(nexts, extra_n), _candidates(terms_, extra_t), realtime=True,
-                            relays=_candidates(relayed, ()), gap=lambda k=k, streams=streams: _gap(streams, k))
+                since = {j: used.get((i, j)) for j in (pj, nj)}
+
+                def older(k: int = k, since: dict = since, links: tuple[int, int] = (pj, nj)) -> tuple[list, ...]:
+                    return tuple(backlog(states, j, k, since[j]) if j > 0 else [] for j in links)
+
+                matched = self._check(cmd, sense, _candidates(prevs, extra_p), _candidates(nexts, extra_n),
+                                      _candidates(terms_, extra_t), realtime=True, relays=_candidates(relayed, ()),
+                                      gap=lambda k=k, streams=streams: _gap(streams, k), older=older)
+                for j, state in zip((pj, nj), matched or (), strict=False):
+                    if state is not None:
+                        used[(i, j)] = state.tick
         else:
             for cmd in cmds:
                 i, rnd = cmd.index, (cmd.tick, cmd.stage)
@@ -341,7 +368,8 @@ class Resim:
         return self.report()
 
     def _check(self, cmd: Any, sense: Any, prevs: tuple[Any, ...], nexts: tuple[Any, ...], terms: tuple[Any, ...],
-               *, realtime: bool, relays: tuple[Any, ...] = (None,), gap: Any = None) -> None:
+               *, realtime: bool, relays: tuple[Any, ...] = (None,), gap: Any = None,
+               older: Callable[[], tuple[list[Any], ...]] | None = None) -> tuple[Any, Any] | None:
         """One command against the agent's core; lockstep passes one candidate per input, realtime the recent ones.
 
         An input the agent must have had but the file lacks (its sense; in lockstep the state of a present
@@ -357,7 +385,7 @@ class Resim:
         a = self._agent(cmd.index)
         if sense is None:
             a.unverifiable += 1
-            return
+            return None
         i = cmd.index
         want = self.raw[id(cmd)]
         missing = False
@@ -384,29 +412,48 @@ class Resim:
                 and all(t is not None for t in term_c):
             term_c.append(None)  # the leader's token was gone for the agent although its term is on file
         first: bytes | None = None
-        for prev in prev_c:
-            for relayed in self._relays_with(pj, prev, relay_c) if exact and realtime else relay_c:
-                for nxt in next_c:
-                    for term in term_c:
-                        got = self._replay(i, sense, pj, prev, nj, nxt, term, realtime, relayed)
-                        if got == want:
-                            a.checked += 1
-                            a.ticks.add(cmd.tick)
-                            return
-                        first = first or got
+
+        def matching(prevs_: list[Any], nexts_: list[Any], tried: tuple[list[Any], list[Any]] | None = None
+                     ) -> tuple[Any, Any] | None:
+            nonlocal first
+            for prev in prevs_:
+                for relayed in self._relays_with(pj, prev, relay_c) if exact and realtime else relay_c:
+                    for nxt in nexts_:
+                        if tried is not None and any(prev is m for m in tried[0]) and any(nxt is m for m in tried[1]):
+                            continue  # a choice of the window, tried already
+                        for term in term_c:
+                            got = self._replay(i, sense, pj, prev, nj, nxt, term, realtime, relayed)
+                            if got == want:
+                                return prev, nxt
+                            first = first or got
+            return None
+
+        found = matching(prev_c, next_c)
+        if found is None and older is not None and any(backlogs := older()):  # an agent working off a backlog
+            backlog_p, backlog_n = backlogs[0] + prev_c, backlogs[1] + next_c
+            if len(backlog_p) * len(backlog_n) * len(term_c) > BACKLOG_TRIES:
+                a.unverifiable += 1
+                return None
+            found = matching(backlog_p, backlog_n, tried=(prev_c, next_c))
+        if found is not None:
+            a.checked += 1
+            a.ticks.add(cmd.tick)
+            return found
         if missing or (sense.is_end and not realtime and all(t is None for t in term_c)) \
                 or (gap is not None and gap()):
             a.unverifiable += 1
-            return
+            return None
         a.checked += 1
         a.ticks.add(cmd.tick)
         a.mismatches += 1
         why = "the agent's core sends another command" + (
             f" for every input recorded from tick {cmd.tick - REALTIME_LAG_TICKS} to "
-            f"{cmd.tick + REALTIME_AHEAD_TICKS}" if realtime else "")
+            f"{cmd.tick + REALTIME_AHEAD_TICKS}, and every neighbour's state since the one its command before used"
+            if realtime else "")
         replayed = codec.decode("cmd", first) if first else None
         self._note(a, cmd, why, v=list(replayed.v) if replayed else None,
                    omega=list(replayed.omega) if replayed else None)
+        return None
 
     def _relays_with(self, pj: int, prev: Any, others: list[Any]) -> list[Any]:
         """Realtime, exact relay: the relayed states an agent can have had with the upstream state ``prev`` as its
@@ -540,7 +587,8 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
         verdict = "nothing to check (no agent command with its inputs on file)"
     if report["mode"] == "realtime" and report["mismatches"] == 0:
         verdict += (f" (realtime: for some choice among the inputs recorded from {REALTIME_LAG_TICKS} ticks "
-                    f"before each command to {REALTIME_AHEAD_TICKS} after)")
+                    f"before each command to {REALTIME_AHEAD_TICKS} after, or a neighbour's older states from "
+                    "the one the command before used)")
     checked, wrong = report["commands_checked"], report["mismatches"]
     yield f"{checked} command{'' if checked == 1 else 's'} checked, {wrong} {_mismatches(wrong)}: {verdict}"
 

@@ -24,6 +24,7 @@ from bus_config import defaults as D
 from bus_config.wire import codec
 from bus_config.wire import concord_pb2 as pb
 from bus_config.wire.keys import Keys
+from concord.analysis import resim as resim_module
 from concord.analysis.resim import (
     GAP_TICKS,
     REALTIME_AHEAD_TICKS,
@@ -496,6 +497,60 @@ def test_realtime_command_from_newer_neighbour_states_checks_out(tmp_path: Path)
     _logged(path, recs, keep=lambda key, payload: not (key == KEYS.state(1)
                                                       and codec.decode("state", payload).tick == 27))
     assert Resim(path).run()["mismatches"] == 1
+
+
+def _thawed(tmp_path: Path, before: int, used: tuple[int, int], tick: int = 150) -> tuple[Path, list]:
+    """Seg 2 in realtime: its command of tick ``before`` from its neighbours' states of that tick; then stopped, and
+    thawed at ``tick``, where it answered the newest sense with the states of ticks ``used`` (prev, next) its
+    threads had worked off so far; every state up to ``tick`` recorded, as its neighbours sent them on."""
+    rel = np.eye(3)
+    p2 = [0.92, 0.2, 0.0]
+
+    def prev_p(t: int) -> list[float]:
+        return [1.0, 0.1, 0.001 * t]
+
+    def next_p(t: int) -> list[float]:  # no two pairs of ticks give the same sum (the law's consensus term)
+        return [0.8, -0.1 + 1e-5 * t * t, 0.002 * t]
+
+    def cmd(t: int, pt: int, nt: int) -> tuple[str, bytes]:
+        v, w = segment_command(np.array(p2), rel, NeighbourMsg(np.array(prev_p(pt)), rel),
+                               NeighbourMsg(np.array(next_p(nt)), rel), None)
+        return KEYS.cmd(2), codec.encode_cmd(t, 0, 2, v, w)
+
+    recs = [(KEYS.event(), codec.encode_event("config", "launcher", detail={"shape": "free"})),  # the law alone
+            (KEYS.event(), codec.encode_event("start", "plant", detail={"mode": "realtime"}))]
+    for t in range(tick + 1):
+        recs.append((KEYS.sense(2), codec.encode_sense(t, 0, 2, 0.01 * t, p2, rel, True, True, False, 1, 3,
+                                                       realtime=True)))
+        recs.append((KEYS.state(1), codec.encode_state(t, 0, 1, prev_p(t), rel)))
+        recs.append((KEYS.state(3), codec.encode_state(t, 0, 3, next_p(t), rel)))
+        if t == before:
+            recs.append(cmd(t, t, t))
+    recs.append(cmd(tick, *used))
+    return _logged(tmp_path / "thawed.mcap", recs), recs
+
+
+def test_a_realtime_agent_thawed_after_a_stop_checks_out_on_its_backlog(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """An agent stopped for a second answers, thawed, the newest sense (its one kept) with the neighbours' states
+    its threads have worked off by then, in the order they came: ticks far behind the sense (a `concord up
+    --mode realtime --fault stop:seg4@3s+1s` run was reported a mismatch for it). Such a command checks out with
+    states from those the command before used onward, and no older: an agent never goes back to a state older
+    than one it used; without the state it came from, it mismatches. More choices than the check tries leave it
+    unverifiable."""
+    path, recs = _thawed(tmp_path, before=50, used=(100, 95))
+    assert 100 - 95 > 0 and 150 - 95 > REALTIME_LAG_TICKS  # both beyond the window of the ticks around its own
+    rep = Resim(path).run()
+    assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (2, 0, 0), rep
+    _logged(path, recs, keep=lambda key, payload: not (key == KEYS.state(1)
+                                                      and codec.decode("state", payload).tick == 100))
+    assert Resim(path).run()["mismatches"] == 1
+    path, _ = _thawed(tmp_path, before=110, used=(100, 95))  # its command before used the states of tick 110
+    assert Resim(path).run()["mismatches"] == 1
+    monkeypatch.setattr(resim_module, "BACKLOG_TRIES", 100)
+    path, _ = _thawed(tmp_path, before=50, used=(100, 95))
+    rep = Resim(path).run()
+    assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (1, 0, 1), rep
 
 
 def test_a_run_stopped_by_a_signal_is_known_by_its_last_tick() -> None:
