@@ -108,6 +108,7 @@ PEER_MAX_SEGMENTS = 60  # above this, concord up takes the router topology (a pe
 MAX_TICKS = 100_000_000
 MAX_DT = 10.0  # s
 MAX_GAIN = 1.0e3  # 1/s
+MAX_SHAPE_GAIN = 1.0e6  # 1/s: junctions settling within a microsecond, which no step a run takes keeps stable
 MAX_SEGMENT_LENGTH = 1.0e4  # cm
 MAX_RATE = 100_000.0  # Hz, an in-process realtime scenario's step included
 MAX_REALTIME_RATE = 1000.0  # Hz: a distributed realtime plant's period must leave room for a bus round
@@ -285,9 +286,34 @@ MAX_CLAIM_HOLD = 3600.0  # s: the longest a claimed slot stays reserved without 
 
 #: run parameters with an upper bound (the rest need only be finite and > 0); a timeout beyond its bound
 #: would overflow a wait (``threading.Event.wait(1e300)`` raises) or hold a run for ever
-_UPPER = {"segment_length": MAX_SEGMENT_LENGTH, "gain": MAX_GAIN, "dt": MAX_DT, "rate": MAX_RATE,
+_UPPER = {"segment_length": MAX_SEGMENT_LENGTH, "gain": MAX_GAIN, "shape_gain": MAX_SHAPE_GAIN, "dt": MAX_DT,
+          "rate": MAX_RATE,
           "time_scale": MAX_TIME_SCALE, "start_timeout": MAX_START_TIMEOUT, "cmd_timeout": MAX_CMD_TIMEOUT,
           "stale": MAX_STALE, "claim_hold": MAX_CLAIM_HOLD}
+
+
+def run_length_problem(duration: float, step: float) -> str | None:
+    """Why ``duration`` s of ticks ``step`` s long (both valid on their own) is no run, or None: more than
+    ``MAX_TICKS`` steps, or none.  The one rule a scenario (``concord.config``) and the plant's flags both apply."""
+    steps = duration / step
+    if not math.isfinite(steps) or steps > MAX_TICKS + 1:  # before round() makes an int of it
+        return f"{duration:g} s at dt={step:g} s exceeds the limit of {MAX_TICKS} steps"
+    ticks = round(steps)
+    if ticks < 1:
+        return f"shorter than one step dt={step}"
+    if ticks > MAX_TICKS:
+        return f"{ticks} steps exceeds the limit of {MAX_TICKS}"
+    return None
+
+
+def realtime_step_problem(rate: float, time_scale: float) -> str | None:
+    """Why a realtime run's step, ``time_scale / rate`` simulated s a period, is too long (beyond ``MAX_DT``), or
+    None; the one rule a scenario and the plant's flags both apply."""
+    step = time_scale / rate
+    if step <= MAX_DT:
+        return None
+    return (f"time_scale / rate is the realtime step, at most {MAX_DT:g} s; rate {rate:g} Hz with time_scale "
+            f"{time_scale:g} gives {step:g} s")
 
 
 def path_laplacian_lambda_max(n: int) -> float:

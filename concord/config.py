@@ -14,7 +14,12 @@ from typing import Any
 import numpy as np
 
 from bus_config import defaults as D
-from bus_config.defaults import MAX_DT, MAX_TICKS, param_problem, path_laplacian_lambda_max
+from bus_config.defaults import (
+    param_problem,
+    path_laplacian_lambda_max,
+    realtime_step_problem,
+    run_length_problem,
+)
 from bus_config.node.files import read_text_limited
 from bus_config.node.text import brief, unknown_key
 from bus_config.wire import codec
@@ -367,13 +372,8 @@ def validate(cfg: RunConfig) -> RunConfig:
         raise ConfigError(f"gamma: {_brief(cfg.gamma)} cm is more than {D.MAX_GAMMA_FRACTION:g} of the robot's "
                           f"length ({cfg.initial_length:g} cm: {made}): every run would count as converged; give a "
                           "smaller gamma or a longer robot")
-    steps = cfg.duration / cfg.dt
-    if not math.isfinite(steps) or steps > MAX_TICKS + 1:  # guard before cfg.ticks rounds to int
-        raise ConfigError(f"duration: {cfg.duration:g} s at dt={cfg.dt:g} s exceeds the limit of {MAX_TICKS} steps")
-    if cfg.ticks < 1:
-        raise ConfigError(f"duration: shorter than one step dt={cfg.dt}")
-    if cfg.ticks > MAX_TICKS:
-        raise ConfigError(f"duration: {cfg.ticks} steps exceeds the limit of {MAX_TICKS}")
+    if (problem := run_length_problem(cfg.duration, cfg.dt)) is not None:
+        raise ConfigError(f"duration: {problem}")
     for key, choices in _CHOICES.items():
         value = getattr(cfg, key)
         if value not in choices:
@@ -570,9 +570,8 @@ def make_config(scenario: dict | None, overrides: dict, base_dir: Path | None = 
         if dt_given and not math.isclose(cfg.dt, step, rel_tol=1e-9):
             raise ConfigError(f"dt: a realtime run steps time_scale / rate = {step:g} s, "
                               f"not {cfg.dt:g}; set rate or time_scale instead")
-        if not step <= MAX_DT:
-            raise ConfigError(f"rate: time_scale / rate is the realtime step, at most {MAX_DT:g} s; rate "
-                              f"{cfg.rate:g} Hz with time_scale {cfg.time_scale:g} gives {step:g} s")
+        if (problem := realtime_step_problem(cfg.rate, cfg.time_scale)) is not None:
+            raise ConfigError(f"rate: {problem}")
         cfg.dt = step
     if is_auto(cfg.gain):  # --gain auto, or gain = "auto" in the scenario
         # every other field first, with a gain too small to bind anything: the bound needs a sound step and robot

@@ -57,6 +57,11 @@ def _refused(args: argparse.Namespace, parser: ProcessArgumentParser) -> str | N
     problem = parser.check_params(args, *PARAMS, "rt_priority")
     if problem:
         return problem
+    if args.mode == "realtime" and (problem := D.realtime_step_problem(args.rate, args.time_scale)) is not None:
+        return f"{parser.origin('--rate')}: {problem}"
+    step = args.time_scale / args.rate if args.mode == "realtime" else args.dt  # PlantSettings.step
+    if (problem := D.run_length_problem(args.duration, step)) is not None:
+        return f"{parser.origin('--duration')}: {problem}"
     if os.environ.get(D.ENV_REPAIR, D.REPAIR) not in (*D.REPAIRS, ""):
         return f"{D.ENV_REPAIR}: must be {' or '.join(D.REPAIRS)}, got {os.environ[D.ENV_REPAIR][:20]!r}"
     if args.plant == "pcc" and (problem := integrator_problem(args.integrator)) is not None:

@@ -13,6 +13,7 @@ import pytest
 
 from concord.cli.main import main as concord_main
 from plant.process import main as plant_main
+from segment_agent.process import main as agent_main
 from tip_leader.process import main as leader_main
 
 
@@ -125,8 +126,39 @@ def test_devices_fifos_and_deep_nesting_are_refused(tmp_path: Path, capsys: pyte
     ("duration = 1e300", "duration"), ("dt = 0.0", "dt"), ("gain = 1e9", "gain"),
     ('integrator = "leapfrog"', "integrator"), ("init_bend = 7.0", "init_bend"),
     ("segment_length = nan", "segment_length"), ("rate = 1e6", "rate"), ("time_scale = 0", "time_scale"),
+    ("shape_gain = 1e7", "shape_gain"),
 ])
 def test_values_in_scenarios_are_bounded(tmp_path: Path, capsys: pytest.CaptureFixture[str], line: str,
                                          field: str) -> None:
     (tmp_path / "s.toml").write_text(line + "\n")
     refused(concord_main, ["sim", str(tmp_path / "s.toml")], capsys, field)
+
+
+@pytest.mark.parametrize(("flags", "field", "words"), [
+    (["--duration", "1e308"], "duration", ["exceeds the limit of 100000000 steps"]),
+    (["--dt", "1e-300", "--duration", "10"], "duration", ["exceeds the limit"]),
+    (["--dt", "0.1", "--duration", "0.04"], "duration", ["shorter than one step"]),
+    (["--mode", "realtime", "--rate", "1e-300"], "rate", ["at most 10 s"]),
+    (["--mode", "realtime", "--rate", "1000", "--duration", "1e6"], "duration", ["exceeds the limit"]),
+])
+def test_a_plant_started_by_hand_refuses_a_run_concord_refuses(flags: list[str], field: str, words: list[str],
+                                                               tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """The step count and the realtime step bound two values together (bus_config/defaults.py
+    ``run_length_problem``, ``realtime_step_problem``): the plant process refuses them by the same rule, and
+    for the same reason, as ``concord up`` does, on one line with exit 2 naming the flag (it was a traceback,
+    or a run of 1e301 ticks)."""
+    by_hand = refused(plant_main, flags, capsys, f"plant: error: --{field}: ", *words)
+    launched = refused(concord_main, ["up", *flags, "--run-dir", str(tmp_path / "r")], capsys,
+                       f"concord: error: {field}: ")
+    assert by_hand.split(f"--{field}: ", 1)[1] == launched.split(f"{field}: ", 1)[1]
+    assert not (tmp_path / "r").exists()
+
+
+def test_an_agent_started_by_hand_refuses_a_shape_gain_beyond_its_bound(capsys: pytest.CaptureFixture[str]) -> None:
+    """k_s has an upper bound of its own (``MAX_SHAPE_GAIN``): an agent knows no step to check ``dt k_s
+    lambda_max < 2`` against, so a k_s no step keeps stable is refused by the one rule a scenario has too."""
+    from bus_config import defaults as D
+
+    refused(agent_main, ["--index", "1", "--shape-gain", "1e308"], capsys, "--shape-gain", f"{D.MAX_SHAPE_GAIN:g}")
+    assert D.param_problem("shape_gain", D.MAX_SHAPE_GAIN) is None
