@@ -427,6 +427,16 @@ def _a_robot_description(data: dict) -> bool:
     return set(data) <= set(ROBOT_KEYS) and bool(set(data) & ROBOT_ONLY_KEYS)
 
 
+def is_robot_description(path: Path) -> bool:
+    """Whether a TOML file is a robot description (:func:`_a_robot_description`); False for one that cannot be
+    read or parsed, which :func:`load_scenario` then names."""
+    try:
+        data = tomllib.loads(read_text_limited(path, D.MAX_SCENARIO_BYTES))
+    except (ValueError, RecursionError):  # TOMLDecodeError is a ValueError
+        return False
+    return _a_robot_description(data)
+
+
 def load_scenario(path: str | Path) -> tuple[dict, Path]:
     """Read a scenario TOML file into a dict of RunConfig keys; unknown keys are errors."""
     path = Path(path)

@@ -253,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "this machine until Ctrl-C, for a headless one: its page on port WEB reads the run from "
                          "port GRPC, free ones unless given; on every interface, unauthenticated: Rerun's servers "
                          "take no address; from another machine, an ssh tunnel of both ports, which the run prints), "
-                         "save:OUT.rrd or rerun+http://HOST:PORT/proxy")
+                         "save:OUT.rrd (or OUT.rrd) or rerun+http://HOST:PORT/proxy")
     up.add_argument("--topology", choices=("peer", "router"),
                     help=f"peer: the plant listens, every process a zenoh peer; router: a router process, every "
                          f"process its client (default: peer up to {PEER_MAX_SEGMENTS} segments, router above)")
@@ -1247,7 +1247,7 @@ def _run_faults(args: argparse.Namespace) -> int:
         return EXIT_OK
     if not args.suite:
         raise ConfigError("faults: give a suite file or directory, or --delay-margin")
-    from concord.faults.suite import check_run_root, load_suite
+    from concord.faults.suite import check_run_root, load_suite, suite_descriptions
 
     suite = load_suite(Path(args.suite))
     root = run_root("faults")
@@ -1256,6 +1256,10 @@ def _run_faults(args: argparse.Namespace) -> int:
     if unfaulted:  # once nothing can refuse the suite
         print(f"concord: note: {', '.join(unfaulted)}: no [[faults]]; run{'s' if len(unfaulted) == 1 else ''} "
               "without a fault", file=sys.stderr)
+    descriptions = [file.name for file in suite_descriptions(Path(args.suite))]
+    if descriptions:
+        print(f"concord: note: {', '.join(descriptions)}: a robot description, not a scenario: not run (a scenario "
+              "names it as robot = \"FILE\")", file=sys.stderr)
     _warn_of_switches(args)
     result = run_suite(Path(args.suite), root, suite)
     print(format_suite(result), flush=True)

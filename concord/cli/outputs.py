@@ -39,9 +39,14 @@ def check_rerun_target(target: str, flag: str = "--rerun") -> Path | None:
     if target == "spawn":
         check_display(f"{flag} spawn")
         return None
+    use = "use spawn, serve[:WEB[:GRPC]], save:OUT.rrd (or OUT.rrd) or rerun+http://HOST:PORT/proxy"
     if target != "spawn" and not target.startswith(("save:", *RERUN_URL_SCHEMES)) \
             and not target.lower().endswith(RRD_SUFFIX):
-        raise ConfigError(f"{flag}: {target!r}: use spawn, serve[:WEB[:GRPC]], save:OUT.rrd or rerun+http://HOST:PORT/proxy")
+        raise ConfigError(f"{flag}: {target!r}: {use}")
+    word, colon, rest = target.partition(":")
+    if colon and word.isalpha() and word not in ("save", "serve") and "://" not in target:  # sav:x.rrd, not a path
+        raise ConfigError(f"{flag}: {target!r}: {word}: is none of its forms ({use}); a file named so: ./{target}"
+                          + (f"; did you mean save:{rest}?" if rest.lower().endswith(RRD_SUFFIX) else ""))
     path = rerun_save_path(target)
     if path is not None:
         if not path:

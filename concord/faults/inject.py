@@ -33,6 +33,9 @@ from bus_config.node.text import brief  # a part of a spec, in at most 40 charac
 from concord.config import ConfigError
 
 ACTIONS = ("kill", "term", "stop", "delay", "restart")
+#: words for a fault that are not its action's name (the docs speak of freezing a process)
+ACTION_WORDS = {"freeze": "stop", "pause": "stop", "sigstop": "stop", "sigkill": "kill", "sigterm": "term",
+                "terminate": "term", "lag": "delay"}
 _NUMBER = r"\d+(?:\.\d+)?(?:[eE][+-]?\d+)?"  # 5, 2.5 or 1e3: never negative, so no sign
 _TIME = rf"({_NUMBER})(ms|s)(w)?"
 _SPEC = re.compile(
@@ -75,7 +78,9 @@ def parse_fault(spec: str, segments: int | None = None) -> Fault:
         raise ConfigError(f"fault {spec!r}: expected ACTION:TARGET[=AMOUNT]@TIME[+DURATION], e.g. kill:seg3@5s")
     action, target = m.group("action"), m.group("target")
     if action not in ACTIONS:
-        raise ConfigError(f"fault {spec!r}: unknown action {action!r} (one of {', '.join(ACTIONS)})")
+        meant = ACTION_WORDS.get(action.lower())
+        hint = f"; {action} is {meant} here: {spec.replace(action, meant, 1)}" if meant else ""
+        raise ConfigError(f"fault {spec!r}: unknown action {action!r} (one of {', '.join(ACTIONS)}){hint}")
     if not (re.fullmatch(r"seg[1-9]\d*", target) or target in ("leader", "plant", "recorder")):
         raise ConfigError(f"fault {spec!r}: unknown target {target!r} (segN, leader, plant or recorder)")
     if segments is not None and target.startswith("seg") and int(target[3:]) > segments:

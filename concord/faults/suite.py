@@ -46,6 +46,7 @@ from concord.config import (
     RunConfig,
     check_config_event,
     check_distributed,
+    is_robot_description,
     load_scenario,
     make_config,
     path_laplacian_lambda_max,
@@ -59,12 +60,19 @@ from recorder.mcap_read import read_messages
 DETECTION_SLACK_NS = 250_000_000  # a detection sent just before the fault ended may be logged just after
 
 
+def suite_descriptions(path: Path) -> list[Path]:
+    """The robot descriptions among a suite directory's ``*.toml`` (its scenarios may name them): not run."""
+    return [f for f in sorted(path.glob("*.toml")) if is_robot_description(f)] if path.is_dir() else []
+
+
 def suite_files(path: Path) -> list[Path]:
-    """The scenario files of a suite: one file, or every ``*.toml`` of a directory."""
+    """The scenario files of a suite: one file, or every ``*.toml`` of a directory but its robot descriptions."""
     if path.is_dir():
-        files = sorted(path.glob("*.toml"))
+        descriptions = suite_descriptions(path)
+        files = [f for f in sorted(path.glob("*.toml")) if f not in descriptions]
         if not files:
-            raise ConfigError(f"faults: no .toml scenario in {path}")
+            only = f" (only robot descriptions: {', '.join(f.name for f in descriptions)})" if descriptions else ""
+            raise ConfigError(f"faults: no .toml scenario in {path}{only}")
         return files
     if not path.exists():
         raise ConfigError(f"faults: {path} does not exist")

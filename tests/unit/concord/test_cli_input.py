@@ -226,6 +226,9 @@ UP_BAD_CASES = [
     ("rerun-save-named-as-neither", {}, ["--rerun", "save:view.txt"], ["--rerun", "view.txt", "*.rrd"]),
     ("rerun-save-trailing-slash", {}, ["--rerun", "save:newdir/"], ["--rerun", "directory"]),
     ("rerun-url-without-proxy", {}, ["--rerun", "rerun+http://127.0.0.1:9876"], ["--rerun", "ends in /proxy"]),
+    ("rerun-save-misspelt", {}, ["--rerun", "sav:x.rrd"], ["--rerun", "sav: is none of its forms",
+                                                          "did you mean save:x.rrd?", "./sav:x.rrd"]),
+    ("rerun-save-misspelt-into-a-directory", {}, ["--rerun", "sav:my/y.rrd"], ["did you mean save:my/y.rrd?"]),
     ("rerun-url-nobody-answers", {}, ["--rerun", "rerun+http://127.0.0.1:1/proxy"],
      ["--rerun", "nothing answers at 127.0.0.1:1"]),
     ("run-dir-holds-an-earlier-run", {"old/pids.json": "{}", "old/run.mcap": "an earlier run"},
@@ -1160,6 +1163,25 @@ def test_a_suite_scenario_without_faults_is_noted(here: Path, capsys: pytest.Cap
     ran = run_main(["faults", str(here)], capsys)
     assert "concord: note: plain.toml: no [[faults]]; runs without a fault" in ran.err, ran.err
     assert "killed.toml" not in ran.err
+
+
+def test_a_suite_directory_may_hold_the_robot_description_its_scenarios_name(
+        here: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    """A robot description among a suite's *.toml is not run as a scenario (it was refused, the whole suite
+    with it): the scenario naming it, a neighbour file, drives it, and a note says it was left out."""
+    import concord.faults.suite as suite
+
+    ran_with: list = []
+    monkeypatch.setattr(suite, "run_suite", lambda _path, _root, runs: ran_with.extend(runs) or {"runs": []})
+    robots = Path(__file__).resolve().parents[3] / "robots"
+    (here / "arm.toml").write_text((robots / "soft5.toml").read_text())
+    (here / "killed.toml").write_text('robot = "arm.toml"\n[[faults]]\nspec = "kill:seg2@1s"\n')
+    ran = run_main(["faults", str(here)], capsys)
+    assert [file.name for file, _cfg in ran_with] == ["killed.toml"]
+    assert ran_with[0][1].robot_name == "soft5" and ran_with[0][1].length_limits == [[0.5, 1.5]] * 5
+    assert "concord: note: arm.toml: a robot description, not a scenario: not run" in ran.err, ran.err
+    (here / "killed.toml").unlink()
+    one_error_line(run_main(["faults", str(here)], capsys), ["no .toml scenario", "only robot descriptions: arm.toml"])
 
 
 def test_waypoint_files_in_every_form_the_design_names(here: Path) -> None:

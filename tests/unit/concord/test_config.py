@@ -75,6 +75,16 @@ def test_a_refused_fault_spec_says_what_is_wrong(bad: str, words: str) -> None:
         parse_fault(bad, 5)
 
 
+def test_a_fault_named_as_the_docs_speak_of_it_gets_the_spec_that_does_it() -> None:
+    """The README speaks of freezing a process, the action is stop: the refusal gives the spec to use, and
+    that spec is one the parser takes."""
+    with pytest.raises(ConfigError) as info:
+        parse_fault("freeze:seg3@3s+1s", 5)
+    said = str(info.value)
+    assert said.endswith("; freeze is stop here: stop:seg3@3s+1s"), said
+    assert parse_fault(said.rsplit(": ", 1)[1], 5).action == "stop"
+
+
 @pytest.mark.parametrize(("bad", "words"), [
     ("delay:seg3=0ms@1s+1s", "the delay's amount must be > 0, got 0ms"),
     ("delay:seg3=0.0s@1s+1s", "the delay's amount must be > 0, got 0.0s"),
