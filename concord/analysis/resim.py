@@ -26,15 +26,17 @@ if the law gives it bit for bit for some choice among the newest inputs recorded
 before it and those of the ticks around its own (``REALTIME_LAG_TICKS`` before to
 ``REALTIME_AHEAD_TICKS`` after: a neighbour held up, an agent fallen behind), or
 none of an input (not received yet, or its source dropped as dead); failing those, for
-one that works off a backlog of states (thawed after a stop: it answers the newest
-sense with the states its threads have taken so far), each neighbour's older states
-from the one its command before used (``BACKLOG_TICKS``, ``BACKLOG_TRIES``).
+one that works off a backlog of states (thawed after a stop: it answers the sense it
+holds with the states its threads have taken so far), each neighbour's states from the
+one its command before used to the newest recorded before the command
+(``BACKLOG_TICKS``, ``BACKLOG_TRIES``).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -69,9 +71,9 @@ AGENT_DEFAULT_REALISE = D.REALISE
 #: would then hide an altered input near it (tests/system/test_resim.py saw 20 mismatches become unverifiable)
 GAP_TICKS = RECENT
 #: realtime: an agent takes each neighbour's states in the order they come, so one thawed after a stop works off
-#: its backlog of them; a command no input of the window gives is tried with every state of each neighbour from
-#: the one its command before used, up to this many ticks back, and at most this many choices in all (more
-#: leave it unverifiable)
+#: its backlog of them while it answers the sense it holds; a command no input of the window gives is tried with
+#: every state of each neighbour from the one its command before used (else this many ticks back) to the newest
+#: recorded before the command, and at most this many choices in all (more leave it unverifiable)
 BACKLOG_TICKS = 2000
 BACKLOG_TRIES = 20_000
 START_SKEW_TICKS = 50  # a start event after more ticks than this of a run opens the next run
@@ -121,13 +123,25 @@ def _gap(streams: list[tuple[dict, Any, int]], tick: int) -> bool:
                for store, sent, j in streams for t in range(max(0, tick - GAP_TICKS), tick + 2))
 
 
-def backlog(by_round: dict[tuple[int, Round], Any], index: int, tick: int, since: int | None) -> list[Any]:
-    """Realtime: the states of ``index`` recorded for the ticks before :func:`around`'s window of ``tick``, from
-    ``since`` (the one the agent's command before used; else ``BACKLOG_TICKS`` back), newest first: what an agent
-    working off a backlog may still have had as the newest."""
+def backlog(by_round: dict[tuple[int, Round], Any], index: int, tick: int, since: int | None,
+            newest: int | None) -> list[Any]:
+    """Realtime: the states of ``index`` recorded outside :func:`around`'s window of ``tick``, from ``since`` (the
+    one the agent's command before used; else ``BACKLOG_TICKS`` back) to ``newest`` (the newest recorded before
+    the command), newest first: what an agent working off a backlog may have had as its newest, whether the sense
+    it answered waited with it (a state far ahead of the sense) or came as the newest (far behind it)."""
     first = max(0, tick - REALTIME_LAG_TICKS - BACKLOG_TICKS if since is None else since)
-    found = (by_round.get((index, (t, 0))) for t in range(tick - REALTIME_LAG_TICKS - 1, first - 1, -1))
+    # (the agent may have had a state a little before the recorder did)
+    last = min(tick + REALTIME_AHEAD_TICKS if newest is None else newest + RECENT, first + BACKLOG_TICKS)
+    window = range(tick - REALTIME_LAG_TICKS, tick + REALTIME_AHEAD_TICKS + 1)
+    found = (by_round.get((index, (t, 0))) for t in range(last, first - 1, -1) if t not in window)
     return [m for m in found if m is not None]
+
+
+def _tick_of(state: Any, other: Any) -> int:
+    """A state's tick; for none (the agent had none yet), the other's, so that a pair with one is near."""
+    if state is not None:
+        return int(state.tick)
+    return int(other.tick) if other is not None else 0
 
 
 def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tuple[Any, ...]:
@@ -235,9 +249,12 @@ class Resim:
                 streams = [(states, (sent_cmd, senses), j) for j in (pj, nj) if j > 0] + \
                     ([(terms, (senses,), i)] if sense is not None and sense.is_end else [])
                 since = {j: used.get((i, j)) for j in (pj, nj)}
+                newest = {j: max((m.tick for m in recent), default=None) if j == side else None  # (not across a gap)
+                          for j, side, recent in ((pj, i - 1, prevs), (nj, i + 1, nexts))}
 
-                def older(k: int = k, since: dict = since, links: tuple[int, int] = (pj, nj)) -> tuple[list, ...]:
-                    return tuple(backlog(states, j, k, since[j]) if j > 0 else [] for j in links)
+                def older(k: int = k, since: dict = since, newest: dict = newest,
+                          links: tuple[int, int] = (pj, nj)) -> tuple[list, ...]:
+                    return tuple(backlog(states, j, k, since[j], newest[j]) if j > 0 else [] for j in links)
 
                 matched = self._check(cmd, sense, _candidates(prevs, extra_p), _candidates(nexts, extra_n),
                                       _candidates(terms_, extra_t), realtime=True, relays=_candidates(relayed, ()),
@@ -413,29 +430,34 @@ class Resim:
             term_c.append(None)  # the leader's token was gone for the agent although its term is on file
         first: bytes | None = None
 
-        def matching(prevs_: list[Any], nexts_: list[Any], tried: tuple[list[Any], list[Any]] | None = None
-                     ) -> tuple[Any, Any] | None:
+        def matching(pairs: Iterable[tuple[Any, Any]], budget: float = math.inf) -> tuple[Any, Any] | bool:
+            """The first pair (prev, next) whose replay is the command; False when none is, True when the budget
+            of replays ran out first."""
             nonlocal first
-            for prev in prevs_:
+            for prev, nxt in pairs:
                 for relayed in self._relays_with(pj, prev, relay_c) if exact and realtime else relay_c:
-                    for nxt in nexts_:
-                        if tried is not None and any(prev is m for m in tried[0]) and any(nxt is m for m in tried[1]):
-                            continue  # a choice of the window, tried already
-                        for term in term_c:
-                            got = self._replay(i, sense, pj, prev, nj, nxt, term, realtime, relayed)
-                            if got == want:
-                                return prev, nxt
-                            first = first or got
-            return None
+                    for term in term_c:
+                        budget -= 1
+                        if budget < 0:
+                            return True
+                        got = self._replay(i, sense, pj, prev, nj, nxt, term, realtime, relayed)
+                        if got == want:
+                            return prev, nxt
+                        first = first or got
+            return False
 
-        found = matching(prev_c, next_c)
-        if found is None and older is not None and any(backlogs := older()):  # an agent working off a backlog
-            backlog_p, backlog_n = backlogs[0] + prev_c, backlogs[1] + next_c
-            if len(backlog_p) * len(backlog_n) * len(term_c) > BACKLOG_TRIES:
+        found = matching((prev, nxt) for prev in prev_c for nxt in next_c)
+        if found is False and older is not None and any(backlogs := older()):  # an agent working off a backlog
+            window = {id(m) for m in (*prev_c, *next_c)}
+            pairs = [(prev, nxt) for prev in backlogs[0] + prev_c for nxt in backlogs[1] + next_c
+                     if id(prev) not in window or id(nxt) not in window]  # (the window's pairs are tried)
+            # the two neighbours' states are worked off side by side: pairs of near ticks first
+            pairs.sort(key=lambda pair: abs(_tick_of(pair[0], pair[1]) - _tick_of(pair[1], pair[0])))
+            found = matching(pairs, budget=BACKLOG_TRIES)
+            if found is True:
                 a.unverifiable += 1
                 return None
-            found = matching(backlog_p, backlog_n, tried=(prev_c, next_c))
-        if found is not None:
+        if isinstance(found, tuple):
             a.checked += 1
             a.ticks.add(cmd.tick)
             return found
@@ -448,7 +470,7 @@ class Resim:
         a.mismatches += 1
         why = "the agent's core sends another command" + (
             f" for every input recorded from tick {cmd.tick - REALTIME_LAG_TICKS} to "
-            f"{cmd.tick + REALTIME_AHEAD_TICKS}, and every neighbour's state since the one its command before used"
+            f"{cmd.tick + REALTIME_AHEAD_TICKS}, and every neighbour's state from the one its command before used"
             if realtime else "")
         replayed = codec.decode("cmd", first) if first else None
         self._note(a, cmd, why, v=list(replayed.v) if replayed else None,
@@ -587,8 +609,8 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
         verdict = "nothing to check (no agent command with its inputs on file)"
     if report["mode"] == "realtime" and report["mismatches"] == 0:
         verdict += (f" (realtime: for some choice among the inputs recorded from {REALTIME_LAG_TICKS} ticks "
-                    f"before each command to {REALTIME_AHEAD_TICKS} after, or a neighbour's older states from "
-                    "the one the command before used)")
+                    f"before each command to {REALTIME_AHEAD_TICKS} after, or a neighbour's states from the one "
+                    "the command before used to the newest recorded before it)")
     checked, wrong = report["commands_checked"], report["mismatches"]
     yield f"{checked} command{'' if checked == 1 else 's'} checked, {wrong} {_mismatches(wrong)}: {verdict}"
 

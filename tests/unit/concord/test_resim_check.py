@@ -499,10 +499,12 @@ def test_realtime_command_from_newer_neighbour_states_checks_out(tmp_path: Path)
     assert Resim(path).run()["mismatches"] == 1
 
 
-def _thawed(tmp_path: Path, before: int, used: tuple[int, int], tick: int = 150) -> tuple[Path, list]:
+def _thawed(tmp_path: Path, before: int, used: tuple[int, int], tick: int = 150, newest: int = 150
+            ) -> tuple[Path, list]:
     """Seg 2 in realtime: its command of tick ``before`` from its neighbours' states of that tick; then stopped, and
-    thawed at ``tick``, where it answered the newest sense with the states of ticks ``used`` (prev, next) its
-    threads had worked off so far; every state up to ``tick`` recorded, as its neighbours sent them on."""
+    thawed, when it answered its sense of ``tick`` (the newest, or the one it was stopped with) with the states of
+    ticks ``used`` (prev, next) its threads had worked off so far; every sense and state up to ``newest`` recorded
+    before that command, and on after it, as the plant and the neighbours went on."""
     rel = np.eye(3)
     p2 = [0.92, 0.2, 0.0]
 
@@ -519,25 +521,27 @@ def _thawed(tmp_path: Path, before: int, used: tuple[int, int], tick: int = 150)
 
     recs = [(KEYS.event(), codec.encode_event("config", "launcher", detail={"shape": "free"})),  # the law alone
             (KEYS.event(), codec.encode_event("start", "plant", detail={"mode": "realtime"}))]
-    for t in range(tick + 1):
+    for t in range(newest + 20):  # and the run goes on after it
         recs.append((KEYS.sense(2), codec.encode_sense(t, 0, 2, 0.01 * t, p2, rel, True, True, False, 1, 3,
                                                        realtime=True)))
         recs.append((KEYS.state(1), codec.encode_state(t, 0, 1, prev_p(t), rel)))
         recs.append((KEYS.state(3), codec.encode_state(t, 0, 3, next_p(t), rel)))
         if t == before:
             recs.append(cmd(t, t, t))
-    recs.append(cmd(tick, *used))
+        if t == newest:
+            recs.append(cmd(tick, *used))
     return _logged(tmp_path / "thawed.mcap", recs), recs
 
 
 def test_a_realtime_agent_thawed_after_a_stop_checks_out_on_its_backlog(tmp_path: Path,
                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    """An agent stopped for a second answers, thawed, the newest sense (its one kept) with the neighbours' states
-    its threads have worked off by then, in the order they came: ticks far behind the sense (a `concord up
-    --mode realtime --fault stop:seg4@3s+1s` run was reported a mismatch for it). Such a command checks out with
-    states from those the command before used onward, and no older: an agent never goes back to a state older
-    than one it used; without the state it came from, it mismatches. More choices than the check tries leave it
-    unverifiable."""
+    """An agent stopped for a second answers, thawed, the sense it holds (the newest, its one kept, or the one
+    it was stopped with) with the neighbours' states its threads have worked off by then, in the order they came:
+    far behind the sense, or far ahead of it (`concord up --mode realtime --fault stop:seg4@3s+1s` runs were
+    reported mismatches for both). Such a command checks out with states from those the command before used
+    onward, up to the newest recorded before it, and no others: an agent never goes back to a state older than
+    one it used, nor has one not sent yet; without the state it came from, it mismatches. More choices than the
+    check tries leave it unverifiable."""
     path, recs = _thawed(tmp_path, before=50, used=(100, 95))
     assert 100 - 95 > 0 and 150 - 95 > REALTIME_LAG_TICKS  # both beyond the window of the ticks around its own
     rep = Resim(path).run()
@@ -546,6 +550,14 @@ def test_a_realtime_agent_thawed_after_a_stop_checks_out_on_its_backlog(tmp_path
                                                       and codec.decode("state", payload).tick == 100))
     assert Resim(path).run()["mismatches"] == 1
     path, _ = _thawed(tmp_path, before=110, used=(100, 95))  # its command before used the states of tick 110
+    assert Resim(path).run()["mismatches"] == 1
+    # stopped holding its sense of tick 60: thawed, it answers it with states far ahead of it (ticks 130 and 120,
+    # beyond the window), newer ones recorded meanwhile; none newer than the newest recorded before the command
+    path, recs = _thawed(tmp_path, before=50, used=(130, 120), tick=60, newest=150)
+    assert 120 - 60 > REALTIME_AHEAD_TICKS
+    rep = Resim(path).run()
+    assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (2, 0, 0), rep
+    path, _ = _thawed(tmp_path, before=50, used=(130, 120), tick=60, newest=120)  # 130 came after the command
     assert Resim(path).run()["mismatches"] == 1
     monkeypatch.setattr(resim_module, "BACKLOG_TRIES", 100)
     path, _ = _thawed(tmp_path, before=50, used=(100, 95))
