@@ -92,6 +92,38 @@ def test_two_forged_far_ticks_in_order_hold_the_genuine_ones_up_for_one_message(
     assert g.newest("plant") == (303, 0)
 
 
+def test_a_refused_far_tick_is_followed_within_max_ahead_of_it_and_not_one_tick_more() -> None:
+    """Far-future ticks (more than ``max_ahead`` past the newest) are refused unless the source's message before was
+    refused so too and this one follows it within ``max_ahead`` (docs/design.md, "Agent"; ``TickGuard``): exactly
+    ``max_ahead`` past the refused tick is within the window and taken, one tick more is not and is refused."""
+    window = 64
+    g = TickGuard(max_ahead=window, resync_after=3.0)
+    g.check("plant", 100, 0, 0.0)
+    refused = 100 + window + 1
+    assert why(g, "plant", refused, 0, 0.01) == "future"
+    g.check("plant", refused + window, 0, 0.02)  # exactly the window past the refused one: the source moved on
+    assert g.newest("plant") == (refused + window, 0)
+    g = TickGuard(max_ahead=window, resync_after=3.0)
+    g.check("plant", 100, 0, 0.0)
+    assert why(g, "plant", refused, 0, 0.01) == "future"
+    assert why(g, "plant", refused + window + 1, 0, 0.02) == "future"  # one tick beyond it: could be forged
+    assert g.newest("plant") == (100, 0)
+
+
+def test_back_from_a_jump_within_max_ahead_of_where_the_source_was_and_not_one_tick_more() -> None:
+    """After a jump taken, the next message that goes on in order from where the source was before it, within
+    ``max_ahead``, is taken and puts the source back on that line (the jump was two forged ticks; ``TickGuard``,
+    docs/design.md "Agent"): exactly ``max_ahead`` past where it was is within the window, one tick more is stale."""
+    window = 64
+    g = TickGuard(max_ahead=window, resync_after=3.0)
+    g.check("plant", 100, 0, 0.0)
+    assert why(g, "plant", 2**64 - 2, 0, 0.01) == "future"
+    g.check("plant", 2**64 - 1, 0, 0.02)  # forged, in order: taken for a jump from (100, 0)
+    assert why(g, "plant", 100 + window + 1, 0, 0.03) == "stale"  # one tick beyond the window: not from that line
+    g.check("plant", 100 + window, 0, 0.04)  # exactly the window past where it was: back on the old line
+    assert g.newest("plant") == (100 + window, 0)
+
+
 def test_resync_after_a_quiet_spell_but_duplicates_stay_duplicates() -> None:
     g = TickGuard(max_ahead=64, max_stage=3, resync_after=3.0)
     g.check("p", 10, 0, 1000.0)

@@ -695,6 +695,39 @@ def test_realtime_marks_an_agent_stale_once_the_first_commands_had_time() -> Non
     assert plant.core.rejects.total == 0
 
 
+def test_a_realtime_command_exactly_stale_s_old_still_moves_its_segment_and_one_a_float_older_is_none() -> None:
+    """Realtime: a zero-order hold of each segment's newest command, and commands older than ``stale`` s count as
+    zero, the segment held still and marked ``stale`` (docs/design.md, "Plant"; ``_mark_stale_realtime``).  The hold
+    and the mark are the one rule: a command exactly ``stale`` s old is fresh (its segment moves by it, no mark); one
+    older by the next float is none, and the segment is held and marked in that same tick.  At 128 Hz with
+    ``stale`` 1/32 s (four periods) every time here is exact in binary, so the age is ``stale`` exactly."""
+    period, stale = 1 / 128, 1 / 32
+    received = 6 * period
+    for at, fresh in ((10 * period, True), (math.nextafter(10 * period, math.inf), False)):
+        plant = Plant(mode="realtime", rate=128.0, duration=0.25, stale=stale)
+        plant.up(0.0)
+        assert plant.core.dt == period and plant.core.stale == stale
+        for _ in range(6):
+            tick(plant)
+        plant.cmd(1, received, tick=6)  # as tick 6's senses go out
+        for _ in range(3):
+            tick(plant)  # 1, 2, 3 periods old: fresh, held
+        assert plant.core.tick == 9 and plant.core.silent == {2, 3}  # the marking is on (from 2 * stale of sim time)
+        assert (at - received == stale) is fresh and at - received >= stale
+        before = plant.core.configuration()[0]
+        outs = plant.timer(at)
+        after = plant.core.configuration()[0]
+        assert plant.core.tick == 10
+        if fresh:
+            assert np.array_equal(after[0], before[0] + period * np.array(V[1]))
+            assert events(outs, "stale") == [] and 1 not in plant.core.silent
+        else:
+            assert np.array_equal(after, before)
+            assert [(e.segment, e.tick) for e in events(outs, "stale")] == [(1, 10)]
+            assert plant.core.silent == {1, 2, 3}
+        assert np.array_equal(after[1:], before[1:])
+
+
 def test_realtime_refuses_commands_of_the_future_out_of_order_or_too_old() -> None:
     plant = realtime()
     for _ in range(5):
@@ -948,6 +981,39 @@ def test_a_realtime_plant_keeps_the_sense_times_of_the_ticks_a_command_may_answe
     kept = plant.core.sense_times
     assert len(kept) <= plant.core.max_cmd_lag + 1
     assert min(kept) >= plant.core.tick - plant.core.max_cmd_lag
+
+
+def test_the_command_window_is_the_whole_periods_the_staleness_limit_takes() -> None:
+    """``max_cmd_lag``: the periods ``stale`` s take, rounded up; 0.07 s at 100 Hz is 7 periods, not the 8 that
+    its product, 7.000000000000001, would round up to (a command answering a sense 80 ms old taken as fresh)."""
+    from plant.core import periods_in
+
+    assert 0.07 * 100 > 7
+    assert [periods_in(s, 100.0) for s in (0.07, 0.0701, 0.1, 0.025)] == [7, 8, 10, 3]
+    assert periods_in(1 / 32, 128.0) == 4 and periods_in(0.3, 10.0) == 3
+
+
+def test_a_realtime_command_max_cmd_lag_ticks_old_is_taken_from_its_ticks_senses_and_one_older_is_stale() -> None:
+    """Realtime: the plant takes a command up to ``max_cmd_lag`` ticks old (an older one answers a sense long gone),
+    and keeps the send time of every tick such a command may answer, for its sense-to-command latency (docs/design.md,
+    "Plant": in realtime from the senses of the tick a command answers, to the command).  So one exactly
+    ``max_cmd_lag`` ticks old is taken and its latency is from that tick's senses; one a tick older is stale; and the
+    send times kept are exactly those of the ``max_cmd_lag + 1`` ticks the window allows."""
+    plant = realtime()
+    lag = plant.core.max_cmd_lag
+    sent = {0: 0.0}  # tick 0's senses went out at the start
+    for k in range(1, 2 * lag + 1):
+        sent[k] = tick(plant)
+    now_tick = plant.core.tick
+    assert plant.core.sense_times == {k: sent[k] for k in range(now_tick - lag, now_tick + 1)}
+    now = sent[now_tick] + 0.004
+    before = list(plant.core.sense_to_cmd)
+    plant.cmd(1, now, tick=now_tick - lag - 1)
+    assert plant.core.rejects.by_reason == {"stale": 1} and plant.core.sense_to_cmd == before
+    plant.cmd(1, now, tick=now_tick - lag)
+    assert plant.core.rejects.by_reason == {"stale": 1}  # taken
+    assert plant.core.latest_cmds[1][2] == now
+    assert plant.core.sense_to_cmd == [*before, now - sent[now_tick - lag]]
 
 
 def test_an_rk4_plants_tip_names_the_live_end_and_its_frame_after_a_death() -> None:
