@@ -26,10 +26,11 @@ if the law gives it bit for bit for some choice among the newest inputs recorded
 before it and those of the ticks around its own (``REALTIME_LAG_TICKS`` before to
 ``REALTIME_AHEAD_TICKS`` after: a neighbour held up, an agent fallen behind), or
 none of an input (not received yet, or its source dropped as dead); failing those, for
-one that works off a backlog of states (thawed after a stop: it answers the sense it
-holds with the states its threads have taken so far), each neighbour's states from the
-one its command before used to the newest recorded before the command
-(``BACKLOG_TICKS``, ``BACKLOG_TRIES``).
+an agent held up (a neighbour's states went on by more than the window between its
+command before and this one: stopped, then thawed, it answers the sense it holds with
+the states it has worked off so far, in the order they came), each neighbour's states
+from the one its last command checked used to the newest recorded before the command
+(:func:`held_up`, :func:`backlog`, ``BACKLOG_TRIES``).
 """
 
 from __future__ import annotations
@@ -70,13 +71,14 @@ AGENT_DEFAULT_REALISE = D.REALISE
 #: ticks the agent's newest inputs come from.  Not the candidates' whole window: a loss anywhere in 65 ticks
 #: would then hide an altered input near it (tests/system/test_resim.py saw 20 mismatches become unverifiable)
 GAP_TICKS = RECENT
-#: realtime: an agent takes each neighbour's states in the order they come, so one thawed after a stop works off
-#: its backlog of them while it answers the sense it holds; a command no input of the window gives is tried with
-#: every state of each neighbour from the one its command before used (else this many ticks back) to the newest
-#: recorded before the command, and at most this many choices in all (more leave it unverifiable)
-BACKLOG_TICKS = 2000
+#: realtime: an agent takes each neighbour's states in the order they come, so one held up (stopped, then thawed)
+#: works off its backlog of them while it answers the sense it holds.  Held up: a neighbour's states went on by
+#: more than the window's ticks between the agent's command before and this one.  Its command, if no input of the
+#: window gives it, is tried with each neighbour's states from the one its last command checked used to the newest
+#: recorded before this one, pairs of near ticks first; after this many replays it is unverifiable
 BACKLOG_TRIES = 20_000
 START_SKEW_TICKS = 50  # a start event after more ticks than this of a run opens the next run
+NO_CHOICE, OUT_OF_TRIES = "no choice gives it", "out of tries"  # how a search for a command's inputs ends
 
 
 @dataclass
@@ -87,13 +89,14 @@ class AgentCheck:
     checked: int = 0
     mismatches: int = 0
     unverifiable: int = 0
+    backlog_too_long: int = 0  # of them: a held-up agent's backlog had more choices than BACKLOG_TRIES
     ticks: set[int] = field(default_factory=set)
     first_mismatches: list[dict[str, Any]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         return {"index": self.index, "commands_checked": self.checked, "ticks_checked": len(self.ticks),
                 "mismatches": self.mismatches, "unverifiable": self.unverifiable,
-                "first_mismatches": self.first_mismatches}
+                "backlog_too_long": self.backlog_too_long, "first_mismatches": self.first_mismatches}
 
 
 def _candidates(recent: tuple[Any, ...], extra: tuple[Any, ...]) -> tuple[Any, ...]:
@@ -126,22 +129,32 @@ def _gap(streams: list[tuple[dict, Any, int]], tick: int) -> bool:
 def backlog(by_round: dict[tuple[int, Round], Any], index: int, tick: int, since: int | None,
             newest: int | None) -> list[Any]:
     """Realtime: the states of ``index`` recorded outside :func:`around`'s window of ``tick``, from ``since`` (the
-    one the agent's command before used; else ``BACKLOG_TICKS`` back) to ``newest`` (the newest recorded before
-    the command), newest first: what an agent working off a backlog may have had as its newest, whether the sense
-    it answered waited with it (a state far ahead of the sense) or came as the newest (far behind it)."""
-    first = max(0, tick - REALTIME_LAG_TICKS - BACKLOG_TICKS if since is None else since)
-    # (the agent may have had a state a little before the recorder did)
-    last = min(tick + REALTIME_AHEAD_TICKS if newest is None else newest + RECENT, first + BACKLOG_TICKS)
+    one the agent's last command checked used; None: none, so no backlog) to ``newest`` (the newest recorded before
+    the command, and a few more the agent may have had before the recorder did; None: the window's end), oldest
+    first: what an agent working off a backlog may have had as its newest, whether the sense it answered waited
+    with it (states far ahead of the sense) or came as the newest (far behind it)."""
+    if since is None:
+        return []
+    last = tick + REALTIME_AHEAD_TICKS if newest is None else newest + RECENT
     window = range(tick - REALTIME_LAG_TICKS, tick + REALTIME_AHEAD_TICKS + 1)
-    found = (by_round.get((index, (t, 0))) for t in range(last, first - 1, -1) if t not in window)
+    found = (by_round.get((index, (t, 0))) for t in range(since, last + 1) if t not in window)
     return [m for m in found if m is not None]
 
 
-def _tick_of(state: Any, other: Any) -> int:
-    """A state's tick; for none (the agent had none yet), the other's, so that a pair with one is near."""
-    if state is not None:
-        return int(state.tick)
-    return int(other.tick) if other is not None else 0
+def held_up(newest: dict[int, int | None], heard: dict[int, int | None]) -> bool:
+    """Realtime: whether some neighbour's states went on by more than the window (``REALTIME_LAG_TICKS``) between
+    an agent's command before (``heard``: the newest of each recorded then) and this one (``newest``): the agent
+    was held up meanwhile (stopped, then thawed), and may be working off a backlog."""
+    return any(now is not None and (then := heard.get(j)) is not None and now - then > REALTIME_LAG_TICKS
+               for j, now in newest.items())
+
+
+def _nearness(pair: tuple[Any, Any], links: tuple[int, int]) -> tuple[int, int, int]:
+    """How to order a backlog's pairs: those with a state of every neighbour first, then the nearest two ticks
+    (an agent works off its two neighbours' backlogs side by side), then the oldest."""
+    missing = sum(1 for m, j in zip(pair, links, strict=True) if j > 0 and m is None)
+    ticks = [int(m.tick) for m in pair if m is not None]
+    return missing, max(ticks) - min(ticks) if ticks else 0, min(ticks) if ticks else 0
 
 
 def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tuple[Any, ...]:
@@ -233,7 +246,8 @@ class Resim:
         self.relay_rounds = relays
         if self.mode == "realtime":
             sent_cmd = {(c.index, (c.tick, c.stage)) for c in cmds}
-            used: dict[tuple[int, int], int] = {}  # (agent, neighbour) -> the tick of the state its last command used
+            used: dict[tuple[int, int], int] = {}  # (agent, neighbour) -> the tick of the state its last check used
+            heard: dict[int, dict[int, int | None]] = {}  # agent -> the newest state of each neighbour at its command
             for cmd, _newest, prevs, nexts, terms_, relayed in pending:
                 i, k = cmd.index, cmd.tick
                 pj, nj = _links(senses.get((i, (k, cmd.stage))), i)
@@ -248,17 +262,20 @@ class Resim:
                 # together), the end's sense of the tick (the leader answers the tip sent with it)
                 streams = [(states, (sent_cmd, senses), j) for j in (pj, nj) if j > 0] + \
                     ([(terms, (senses,), i)] if sense is not None and sense.is_end else [])
-                since = {j: used.get((i, j)) for j in (pj, nj)}
-                newest = {j: max((m.tick for m in recent), default=None) if j == side else None  # (not across a gap)
-                          for j, side, recent in ((pj, i - 1, prevs), (nj, i + 1, nexts))}
+                since: dict[int, int | None] = {j: used.get((i, j)) for j in (pj, nj)}
+                newest: dict[int, int | None] = {  # (recent_state is by i - 1 and i + 1: not across a gap)
+                    j: max((m.tick for m in recent), default=None) if j == side and j > 0 else None
+                    for j, side, recent in ((pj, i - 1, prevs), (nj, i + 1, nexts))}
 
-                def older(k: int = k, since: dict = since, newest: dict = newest,
+                def older(k: int = k, since: dict[int, int | None] = since, newest: dict[int, int | None] = newest,
                           links: tuple[int, int] = (pj, nj)) -> tuple[list, ...]:
                     return tuple(backlog(states, j, k, since[j], newest[j]) if j > 0 else [] for j in links)
 
                 matched = self._check(cmd, sense, _candidates(prevs, extra_p), _candidates(nexts, extra_n),
                                       _candidates(terms_, extra_t), realtime=True, relays=_candidates(relayed, ()),
-                                      gap=lambda k=k, streams=streams: _gap(streams, k), older=older)
+                                      gap=lambda k=k, streams=streams: _gap(streams, k),
+                                      older=older if held_up(newest, heard.get(i, {})) else None)
+                heard[i] = newest
                 for j, state in zip((pj, nj), matched or (), strict=False):
                     if state is not None:
                         used[(i, j)] = state.tick
@@ -335,6 +352,7 @@ class Resim:
                     continue
                 if kind == "sense" and msg.tick == 0 and msg.stage == 0 and newest_tick > 0:
                     self.cmd_rounds.clear()
+                    self.cmd_ticks.clear()  # realtime: the next run's ticks start again at 0
                     # The plant's sense of tick 0 again (its messages come in order, the agents' may
                     # not): a plant started another run on the bus this recorder still listened to.
                     # Check the run before against its own inputs, then start afresh.
@@ -430,32 +448,37 @@ class Resim:
             term_c.append(None)  # the leader's token was gone for the agent although its term is on file
         first: bytes | None = None
 
-        def matching(pairs: Iterable[tuple[Any, Any]], budget: float = math.inf) -> tuple[Any, Any] | bool:
-            """The first pair (prev, next) whose replay is the command; False when none is, True when the budget
-            of replays ran out first."""
+        def matching(pairs: Iterable[tuple[Any, Any]], budget: float = math.inf) -> tuple[Any, Any] | str:
+            """The first pair (prev, next) whose replay is the command; else ``NO_CHOICE``, or ``OUT_OF_TRIES``
+            when the budget of replays ran out first."""
             nonlocal first
             for prev, nxt in pairs:
                 for relayed in self._relays_with(pj, prev, relay_c) if exact and realtime else relay_c:
                     for term in term_c:
                         budget -= 1
                         if budget < 0:
-                            return True
+                            return OUT_OF_TRIES
                         got = self._replay(i, sense, pj, prev, nj, nxt, term, realtime, relayed)
                         if got == want:
                             return prev, nxt
                         first = first or got
-            return False
+            return NO_CHOICE
 
         found = matching((prev, nxt) for prev in prev_c for nxt in next_c)
-        if found is False and older is not None and any(backlogs := older()):  # an agent working off a backlog
+        if found == NO_CHOICE and older is not None and any(backlogs := older()):  # working off a backlog
             window = {id(m) for m in (*prev_c, *next_c)}
-            pairs = [(prev, nxt) for prev in backlogs[0] + prev_c for nxt in backlogs[1] + next_c
-                     if id(prev) not in window or id(nxt) not in window]  # (the window's pairs are tried)
-            # the two neighbours' states are worked off side by side: pairs of near ticks first
-            pairs.sort(key=lambda pair: abs(_tick_of(pair[0], pair[1]) - _tick_of(pair[1], pair[0])))
-            found = matching(pairs, budget=BACKLOG_TRIES)
-            if found is True:
+            prevs_b = [*(m for m in backlogs[0] if id(m) not in window), *prev_c]
+            nexts_b = [*(m for m in backlogs[1] if id(m) not in window), *next_c]
+            if len(prevs_b) * len(nexts_b) > BACKLOG_TRIES:  # (as many replays at least)
+                found = OUT_OF_TRIES
+            else:
+                pairs = [(prev, nxt) for prev in prevs_b for nxt in nexts_b
+                         if id(prev) not in window or id(nxt) not in window]  # (the window's are tried)
+                pairs.sort(key=lambda pair: _nearness(pair, (pj, nj)))
+                found = matching(pairs, budget=BACKLOG_TRIES)
+            if found == OUT_OF_TRIES:
                 a.unverifiable += 1
+                a.backlog_too_long += 1
                 return None
         if isinstance(found, tuple):
             a.checked += 1
@@ -470,7 +493,8 @@ class Resim:
         a.mismatches += 1
         why = "the agent's core sends another command" + (
             f" for every input recorded from tick {cmd.tick - REALTIME_LAG_TICKS} to "
-            f"{cmd.tick + REALTIME_AHEAD_TICKS}, and every neighbour's state from the one its command before used"
+            f"{cmd.tick + REALTIME_AHEAD_TICKS}" + (", and every neighbour's state from the one its last command "
+                                                    "checked used" if older is not None else "")
             if realtime else "")
         replayed = codec.decode("cmd", first) if first else None
         self._note(a, cmd, why, v=list(replayed.v) if replayed else None,
@@ -593,7 +617,10 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
         yield (f"  it holds {report['runs']} runs (a recorder that outlived its plant recorded the next one too); "
                "each run's commands are checked against that run's inputs")
     for a in report["agents"]:
-        unverified = f"  ({a['unverifiable']} without their inputs on file)" if a["unverifiable"] else ""
+        long = a.get("backlog_too_long", 0)
+        why = ([f"{a['unverifiable'] - long} without their inputs on file"] if a["unverifiable"] > long else []) + \
+            ([f"{long} of a held-up agent, its backlog more than {BACKLOG_TRIES} choices"] if long else [])
+        unverified = f"  ({', '.join(why)})" if why else ""
         yield (f"  seg{a['index']:<3} {a['ticks_checked']:7d} ticks  {a['commands_checked']:7d} commands  "
                f"{a['mismatches']:5d} {_mismatches(a['mismatches'])}{unverified}")
         for m in a["first_mismatches"][:1]:
@@ -609,8 +636,8 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
         verdict = "nothing to check (no agent command with its inputs on file)"
     if report["mode"] == "realtime" and report["mismatches"] == 0:
         verdict += (f" (realtime: for some choice among the inputs recorded from {REALTIME_LAG_TICKS} ticks "
-                    f"before each command to {REALTIME_AHEAD_TICKS} after, or a neighbour's states from the one "
-                    "the command before used to the newest recorded before it)")
+                    f"before each command to {REALTIME_AHEAD_TICKS} after; for an agent held up, each neighbour's "
+                    "states from the one its last command checked used to the newest recorded before it)")
     checked, wrong = report["commands_checked"], report["mismatches"]
     yield f"{checked} command{'' if checked == 1 else 's'} checked, {wrong} {_mismatches(wrong)}: {verdict}"
 

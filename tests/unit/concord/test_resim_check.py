@@ -538,14 +538,21 @@ def test_a_realtime_agent_thawed_after_a_stop_checks_out_on_its_backlog(tmp_path
     """An agent stopped for a second answers, thawed, the sense it holds (the newest, its one kept, or the one
     it was stopped with) with the neighbours' states its threads have worked off by then, in the order they came:
     far behind the sense, or far ahead of it (`concord up --mode realtime --fault stop:seg4@3s+1s` runs were
-    reported mismatches for both). Such a command checks out with states from those the command before used
-    onward, up to the newest recorded before it, and no others: an agent never goes back to a state older than
-    one it used, nor has one not sent yet; without the state it came from, it mismatches. More choices than the
-    check tries leave it unverifiable."""
+    reported mismatches for both). Held up so (a neighbour's states went on by more than the window between two
+    of its commands), such a command checks out with states from those its last command checked used onward, up
+    to the newest recorded before it, and no others: an agent never goes back to a state older than one it used,
+    nor has one not sent yet; without the state it came from, it mismatches, and with no command checked before
+    it, no state outside the window is tried. More choices than the check tries leave it unverifiable, said so."""
     path, recs = _thawed(tmp_path, before=50, used=(100, 95))
-    assert 100 - 95 > 0 and 150 - 95 > REALTIME_LAG_TICKS  # both beyond the window of the ticks around its own
+    assert 150 - 95 > REALTIME_LAG_TICKS  # both beyond the window of the ticks around its own
     rep = Resim(path).run()
     assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (2, 0, 0), rep
+    # its command before altered: no state is known to be its lower bound, so none outside the window is tried
+    cmd50 = next(k for k, (key, payload) in enumerate(recs) if key == KEYS.cmd(2))
+    altered = recs[cmd50][1][:-1] + bytes([recs[cmd50][1][-1] ^ 1])
+    _logged(path, [*recs[:cmd50], (KEYS.cmd(2), altered), *recs[cmd50 + 1:]])
+    rep = Resim(path).run()
+    assert (rep["commands_checked"], rep["mismatches"]) == (2, 2), rep
     _logged(path, recs, keep=lambda key, payload: not (key == KEYS.state(1)
                                                       and codec.decode("state", payload).tick == 100))
     assert Resim(path).run()["mismatches"] == 1
@@ -563,6 +570,8 @@ def test_a_realtime_agent_thawed_after_a_stop_checks_out_on_its_backlog(tmp_path
     path, _ = _thawed(tmp_path, before=50, used=(100, 95))
     rep = Resim(path).run()
     assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (1, 0, 1), rep
+    assert rep["agents"][0]["backlog_too_long"] == 1
+    assert "(1 of a held-up agent, its backlog more than 100 choices)" in "\n".join(format_report(rep))
 
 
 def test_a_run_stopped_by_a_signal_is_known_by_its_last_tick() -> None:
@@ -582,6 +591,23 @@ def _start_after_first_cmd(recs: list) -> list:
     rest = [r for r in recs if r is not start]
     first_cmd = next(k for k, r in enumerate(rest) if r[0].endswith("/cmd"))
     return [*rest[: first_cmd + 1], start, *rest[first_cmd + 1 :]]
+
+
+def test_two_realtime_runs_in_one_file_have_every_command_checked(tmp_path: Path) -> None:
+    """A realtime run's commands are taken only of newer ticks than each agent's last (as the plant takes them):
+    the second run's, whose ticks start again at 0, are checked as that run's, none refused for the first's."""
+    runs = []
+    for name, bend in (("a", 0.1), ("b", 0.5)):
+        cfg = make_config(None, {"segments": 3, "duration": 0.5, "mode": "realtime", "rate": 100.0,
+                                 "init_bend": bend})
+        LoopbackRun(cfg, cfg.waypoints(), record=tmp_path / f"{name}.mcap", latency=0.001).run()
+        runs.append(records(tmp_path / f"{name}.mcap"))
+    alone = [resim_check(tmp_path / f"{name}.mcap") for name in "ab"]
+    offset = runs[0][-1][4] + 1_000_000_000
+    write(tmp_path / "both.mcap", runs[0] + [(*r[:4], r[4] + offset, r[5]) for r in runs[1]])
+    both = resim_check(tmp_path / "both.mcap")
+    assert both["runs"] == 2 and both["mismatches"] == 0 and both["refused"] == 0, both
+    assert both["commands_checked"] == sum(r["commands_checked"] for r in alone) > 0
 
 
 def test_a_late_start_event_is_one_run_and_two_runs_are_two(tmp_path: Path) -> None:
