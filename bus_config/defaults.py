@@ -55,7 +55,7 @@ CLAIM_HOLD = 5.0  # s a slot claimed by an --index auto agent stays reserved unt
 SHAPE = "continuous"  # continuous: tangent continuity through each segment's null space; free: the paper's law as is
 SHAPE_GAIN = 5.0  # k_s, 1/s, of shape continuity (stable while dt k_s lambda_max(M M^T) < 2)
 REALISE = "exact"  # on a PCC plant, how an agent realises the law: the frame rate relayed within the tick
-REALISATIONS = ("exact", "late", "naive")  # ... within the tick, a tick late, or not at all (naive: it diverges)
+REALISATIONS = ("exact", "late", "naive")  # ... within the tick, a tick late, or not at all (naive: no convergence)
 PLANT = "kinematic"  # the paper's plant (three rates per segment); pcc: a PCC robot's (two rates per arc)
 PLANTS = ("kinematic", "pcc")
 CONTROLLER = "consensus"  # concord sim: the decentralized law; centralized: the resolved-rate baseline
@@ -319,6 +319,13 @@ def realtime_step_problem(rate: float, time_scale: float) -> str | None:
 def path_laplacian_lambda_max(n: int) -> float:
     """The largest eigenvalue of the n-node path Laplacian, ``2 + 2 cos(pi / n)`` (0 for one segment)."""
     return 2.0 + 2.0 * math.cos(math.pi / n) if n > 1 else 0.0
+
+
+def periods_in(seconds: float, rate: float) -> int:
+    """The whole periods of ``rate`` Hz that ``seconds`` takes, rounded up; a product a rounding error puts just
+    above a whole number (0.07 s at 100 Hz: 7.000000000000001) is that number."""
+    periods = seconds * rate
+    return math.ceil(periods - 1e-9 * max(1.0, periods))
 
 
 def realtime_stale(stale: float, rate: float) -> float:

@@ -23,7 +23,6 @@ before the leader hears the tip).
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, cast
@@ -103,13 +102,6 @@ def rates_array(n: int, cmds: dict[int, tuple[Vec, Vec]]) -> tuple[np.ndarray, n
         v[idx] = [c[0] for c in cmds.values()]
         w[idx] = [c[1] for c in cmds.values()]
     return v, w
-
-
-def periods_in(seconds: float, rate: float) -> int:
-    """The whole periods of ``rate`` Hz that ``seconds`` takes, rounded up; a product a rounding error puts just
-    above a whole number (0.07 s at 100 Hz: 7.000000000000001) is that number."""
-    periods = seconds * rate
-    return math.ceil(periods - 1e-9 * max(1.0, periods))
 
 
 def period_lateness(now: float, due: float, period: float) -> tuple[bool, float]:
@@ -205,7 +197,7 @@ class PlantCore(CoreBase):
         self.cmd_ticks: dict[int, int] = {}  # the tick of each segment's newest command
         self.period = 1.0 / s.rate
         self.stale = D.realtime_stale(s.stale, s.rate)
-        self.max_cmd_lag = periods_in(self.stale, s.rate)  # a command more ticks old answers a sense long gone
+        self.max_cmd_lag = D.periods_in(self.stale, s.rate)  # a command more ticks old answers a sense long gone
         self.next_t = 0.0
 
     # ------------------------------------------------------------------ declarations and events

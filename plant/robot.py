@@ -22,6 +22,7 @@ from bus_config.node.text import brief, unknown_key
 from plant import rows
 from plant.kinematics import chord_lengths, chord_to_arc, junction_angles
 
+MAX_NAME = 64  # characters of a description's name (as of a run's name)
 KEYS = ("name", "description", "segments", "lengths", "length", "length_limits", "bend_limit", "base")
 
 
@@ -148,6 +149,8 @@ def from_mapping(data: Mapping[str, Any], segments: int | None = None, where: st
     name = data.get("name", "")
     if not isinstance(name, str):
         raise ValueError(f"{at('name')}: expected a string")
+    if len(name) > MAX_NAME:  # it goes into the run's config event, with every other setting
+        raise ValueError(f"{at('name')}: at most {MAX_NAME} characters, got {len(name)}")
     return Robot(tuple(lengths), tuple(limits) if limits else None, bend, base == "clamped", name)
 
 

@@ -60,7 +60,8 @@ def build_parser() -> ProcessArgumentParser:
                              f"(a PCC arc's two rates, the law realised through them; env {D.ENV_PLANT})")
     parser.add_argument("--realise", choices=D.REALISATIONS, default=env("--realise", D.ENV_REALISE, D.REALISE),
                         help="--plant pcc: the frame rate relayed from the upstream neighbour within the tick "
-                             f"(exact), one tick late (late), or ignored (naive: it diverges); env {D.ENV_REALISE}")
+                             "(exact), one tick late (late), or ignored (naive: it does not converge); "
+                             f"env {D.ENV_REALISE}")
     parser.add_argument("--end", action="store_true",
                         help="this is the end segment of the robot (it listens for no segment after it, and to the "
                              "leader's term from the start); a launcher that knows N says so")

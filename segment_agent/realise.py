@@ -10,7 +10,7 @@ solving
     J_f (L', a') = v_i + (omega_i - psi_i') z x p_i,
 
 ``psi_i'`` relayed down the chain (its upstream neighbour's ``psi'`` plus that neighbour's ``a'``).
-``naive`` realises ``v_i`` alone and ignores the frame (it diverges).  Near a singular ``J_f`` (a
+``naive`` realises ``v_i`` alone and ignores the frame (it does not converge).  Near a singular ``J_f`` (a
 bend near +-2 pi, where the chord vanishes, or a length near 0) the solve is damped least squares,
 and the damping is returned.
 

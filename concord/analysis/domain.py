@@ -45,7 +45,8 @@ Array = np.ndarray
 @dataclass(frozen=True)
 class Robot:
     """The robot's description: its start and what it can do (bends ``|a| <= bend_max``, lengths in
-    ``length_range`` cm).  ``stops``: the plant holds it there (clamps); else leaving it is a failure."""
+    ``length_range`` cm).  ``stops``: the plant holds it there (clamps); else leaving it is a failure (an arc is
+    held at zero length all the same, as the PCC plant holds every arc: ``plant.pcc.NO_LENGTH_LIMITS``)."""
 
     segment_length: float = D.SEGMENT_LENGTH
     init_bend: float = D.INIT_BEND

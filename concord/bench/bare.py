@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import shutil
 import struct
@@ -269,7 +268,7 @@ def run_plant_realtime(endpoint: str, segments: int, rate: float, duration: floa
     tip = bus.publisher("bare/tip", express=True, drop=True)
     quit_ = bus.publisher("bare/quit", express=True)
     period, limit = 1.0 / rate, D.realtime_stale(D.STALE, rate)
-    commands = _NewestCommands(bus, segments, math.ceil(limit * rate), D.CMD_KEEP_PER_SEGMENT * segments)
+    commands = _NewestCommands(bus, segments, D.periods_in(limit, rate), D.CMD_KEEP_PER_SEGMENT * segments)
     p = [[0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] for _ in range(segments)]
 
     def publish(k: int) -> None:

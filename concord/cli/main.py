@@ -185,7 +185,7 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
                         f"{default_text(PLANT)}")
     p.add_argument("--realise", choices=REALISATIONS,
                    help="--plant pcc: exact, the frame rate relayed within the tick; late, a tick late; naive, "
-                        f"ignored (it diverges) {default_text(REALISE)}")
+                        f"ignored (it does not converge) {default_text(REALISE)}")
     p.add_argument("--robot-file", type=path_arg, metavar="FILE",
                    help="a robot description (robots/NAME.toml): lengths, length and bend limits, base clamp")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line last")
@@ -1850,10 +1850,25 @@ def _flags_of(parser: argparse.ArgumentParser, words: list[str]) -> list[str]:
         if (sub := _commands_of(parser).get(word)) is not None:
             parser, chosen = sub, [*chosen, word]
     flags = list(parser._option_string_actions)
-    if chosen == ["bench"] and (what := next((w for w in words if w in BENCH_WHAT), None)) is not None:
+    if chosen == ["bench"] and (what := _positional(parser, words[words.index("bench") + 1:])) in BENCH_WHAT:
         theirs = {_flag(name) for name, takers in BENCH_FLAGS.items() if what not in takers}
         flags = [flag for flag in flags if flag not in theirs]
     return flags
+
+
+def _positional(parser: argparse.ArgumentParser, words: list[str]) -> str | None:
+    """The first word of ``words`` that is no flag nor a flag's value (``bench --mode realtime loop``: loop)."""
+    skip: float = 0
+    for word in words:
+        if word.startswith("-"):
+            action = parser._option_string_actions.get(word.split("=", 1)[0])
+            nargs = action.nargs if action is not None and "=" not in word else 0
+            skip = math.inf if nargs in ("+", "*") else nargs if isinstance(nargs, int) else 1
+        elif skip > 0:
+            skip -= 1
+        else:
+            return word
+    return None
 
 
 def _flags_elsewhere(parser: argparse.ArgumentParser) -> dict[str, str]:

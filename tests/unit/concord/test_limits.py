@@ -126,7 +126,7 @@ def test_devices_fifos_and_deep_nesting_are_refused(tmp_path: Path, capsys: pyte
     ("duration = 1e300", "duration"), ("dt = 0.0", "dt"), ("gain = 1e9", "gain"),
     ('integrator = "leapfrog"', "integrator"), ("init_bend = 7.0", "init_bend"),
     ("segment_length = nan", "segment_length"), ("rate = 1e6", "rate"), ("time_scale = 0", "time_scale"),
-    ("shape_gain = 1e7", "shape_gain"),
+    ('shape = "free"\nshape_gain = 1e7', "shape_gain"),  # (free: no step to make it unstable, only its bound)
 ])
 def test_values_in_scenarios_are_bounded(tmp_path: Path, capsys: pytest.CaptureFixture[str], line: str,
                                          field: str) -> None:

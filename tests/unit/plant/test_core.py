@@ -986,7 +986,7 @@ def test_a_realtime_plant_keeps_the_sense_times_of_the_ticks_a_command_may_answe
 def test_the_command_window_is_the_whole_periods_the_staleness_limit_takes() -> None:
     """``max_cmd_lag``: the periods ``stale`` s take, rounded up; 0.07 s at 100 Hz is 7 periods, not the 8 that
     its product, 7.000000000000001, would round up to (a command answering a sense 80 ms old taken as fresh)."""
-    from plant.core import periods_in
+    from bus_config.defaults import periods_in
 
     assert 0.07 * 100 > 7
     assert [periods_in(s, 100.0) for s in (0.07, 0.0701, 0.1, 0.025)] == [7, 8, 10, 3]

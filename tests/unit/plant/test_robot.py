@@ -42,6 +42,16 @@ def test_a_shipped_description_loads_and_round_trips(path: Path) -> None:
         assert all(lo <= length <= hi for length, (lo, hi) in zip(robot.lengths, robot.length_limits, strict=True))
 
 
+def test_a_descriptions_name_has_at_most_64_characters() -> None:
+    """A name rides in the run's config event with every other setting: one of 64 characters is taken, one more
+    refused on one line naming the field."""
+    from plant.robot import MAX_NAME
+
+    assert from_mapping({"name": "a" * MAX_NAME, "segments": 2}).name == "a" * MAX_NAME
+    with pytest.raises(ValueError, match=r"name: at most 64 characters, got 65"):
+        from_mapping({"name": "a" * (MAX_NAME + 1), "segments": 2})
+
+
 def test_the_tapered_robot_is_fifteen_centimetres() -> None:
     robot = load(ROOT / "robots" / "tapered15.toml")
     assert robot.segments == 15 and sum(robot.lengths) == pytest.approx(15.0, abs=1e-9)
