@@ -273,3 +273,12 @@ def test_a_process_help_shows_its_docstring_as_text_not_markup(module: str) -> N
 def test_a_misspelt_flag_is_told_the_flag_it_is_near(capsys: pytest.CaptureFixture[str]) -> None:
     line = refused(parser("gain", "dt"), ["--gian", "2"], capsys)
     assert line == "proc: error: unrecognized arguments: --gian 2 (did you mean --gain?)"
+
+
+def test_a_run_parameter_another_process_takes_is_named_so_not_taken_for_a_misspelling(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """An agent given the plant's --cmd-timeout was asked whether it meant --claim-timeout: a flag of the run
+    parameters (RUN_PARAMS) that this process lacks is said to be another process's."""
+    line = refused(parser("gain", "dt"), ["--cmd-timeout", "1"], capsys)
+    assert line == ("proc: error: unrecognized arguments: --cmd-timeout 1 (--cmd-timeout is a flag of another "
+                    "process, not of proc)"), line
