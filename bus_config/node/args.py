@@ -90,7 +90,7 @@ class ProcessArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         # a run parameter this process does not take is another's (--cmd-timeout is the plant's), not a misspelling
-        others = {p.flag: f"another process, not of {self.prog}" for p in RUN_PARAMS.values()}
+        others = {p.flag: f"another process, not of {self.name}" for p in RUN_PARAMS.values()}
         message = flag_hints(message, list(self._option_string_actions), self._given, others)
         named = re.match(r"argument ([-\w/]+): ", message)  # argparse names a flag as "-x/--xx"
         if named:

@@ -89,7 +89,7 @@ class AgentCheck:
     checked: int = 0
     mismatches: int = 0
     unverifiable: int = 0
-    backlog_too_long: int = 0  # of them: a held-up agent's backlog had more choices than BACKLOG_TRIES
+    backlog_too_long: int = 0  # of them: held up, its backlog not searched through in BACKLOG_TRIES replays
     ticks: set[int] = field(default_factory=set)
     first_mismatches: list[dict[str, Any]] = field(default_factory=list)
 
@@ -141,20 +141,37 @@ def backlog(by_round: dict[tuple[int, Round], Any], index: int, tick: int, since
     return [m for m in found if m is not None]
 
 
-def held_up(newest: dict[int, int | None], heard: dict[int, int | None]) -> bool:
-    """Realtime: whether some neighbour's states went on by more than the window (``REALTIME_LAG_TICKS``) between
-    an agent's command before (``heard``: the newest of each recorded then) and this one (``newest``): the agent
-    was held up meanwhile (stopped, then thawed), and may be working off a backlog."""
-    return any(now is not None and (then := heard.get(j)) is not None and now - then > REALTIME_LAG_TICKS
+def held_up(newest: dict[int, int | None], heard: dict[int, int | None], tick: int) -> bool:
+    """Realtime: whether an agent's command of ``tick`` may come from a backlog of states: some neighbour's newest
+    recorded state (``newest``) went on by more than the window (``REALTIME_LAG_TICKS``) since the agent's command
+    before (``heard``: the newest of each then), or is more than the window (``REALTIME_AHEAD_TICKS``) ahead of the
+    sense it answers.  The agent (or a neighbour: a search it cannot fail for) was held up meanwhile: stopped,
+    then thawed, it answers the sense it holds with the states it has worked off so far."""
+    return any(now is not None and (now - tick > REALTIME_AHEAD_TICKS
+                                    or ((then := heard.get(j)) is not None and now - then > REALTIME_LAG_TICKS))
                for j, now in newest.items())
 
 
-def _nearness(pair: tuple[Any, Any], links: tuple[int, int]) -> tuple[int, int, int]:
-    """How to order a backlog's pairs: those with a state of every neighbour first, then the nearest two ticks
-    (an agent works off its two neighbours' backlogs side by side), then the oldest."""
-    missing = sum(1 for m, j in zip(pair, links, strict=True) if j > 0 and m is None)
-    ticks = [int(m.tick) for m in pair if m is not None]
-    return missing, max(ticks) - min(ticks) if ticks else 0, min(ticks) if ticks else 0
+def near_pairs(prevs: list[Any], nexts: list[Any], tried: set[int]) -> Iterable[tuple[Any, Any]]:
+    """The pairs (prev, next) of a backlog search, those of two states of near ticks first (an agent works off its
+    two neighbours' backlogs side by side), then those with none of one; a pair of two in ``tried`` (ids: the
+    window's, tried already) left out.  Made as they are taken: a long backlog's are never all built."""
+    states_p, states_n = [m for m in prevs if m is not None], [m for m in nexts if m is not None]
+    by_tick: dict[int, list[Any]] = {}
+    for m in states_n:
+        by_tick.setdefault(int(m.tick), []).append(m)
+    if states_p and by_tick:
+        span = max(max(by_tick), max(m.tick for m in states_p)) - min(min(by_tick), min(m.tick for m in states_p))
+        for d in range(span + 1):
+            for p in states_p:
+                for t in ((p.tick,) if d == 0 else (p.tick - d, p.tick + d)):
+                    for n in by_tick.get(t, ()):
+                        if id(p) not in tried or id(n) not in tried:
+                            yield p, n
+    none_p, none_n = None in prevs, None in nexts
+    for p, n in [*((p, None) for p in states_p if none_n), *((None, n) for n in states_n if none_p)]:
+        if id(p) not in tried or id(n) not in tried:
+            yield p, n
 
 
 def around(by_round: dict[tuple[int, Round], Any], index: int, tick: int) -> tuple[Any, ...]:
@@ -274,7 +291,7 @@ class Resim:
                 matched = self._check(cmd, sense, _candidates(prevs, extra_p), _candidates(nexts, extra_n),
                                       _candidates(terms_, extra_t), realtime=True, relays=_candidates(relayed, ()),
                                       gap=lambda k=k, streams=streams: _gap(streams, k),
-                                      older=older if held_up(newest, heard.get(i, {})) else None)
+                                      older=older if held_up(newest, heard.get(i, {}), k) else None)
                 heard[i] = newest
                 for j, state in zip((pj, nj), matched or (), strict=False):
                     if state is not None:
@@ -465,17 +482,13 @@ class Resim:
             return NO_CHOICE
 
         found = matching((prev, nxt) for prev in prev_c for nxt in next_c)
+        searched = False
         if found == NO_CHOICE and older is not None and any(backlogs := older()):  # working off a backlog
+            searched = True
             window = {id(m) for m in (*prev_c, *next_c)}
             prevs_b = [*(m for m in backlogs[0] if id(m) not in window), *prev_c]
             nexts_b = [*(m for m in backlogs[1] if id(m) not in window), *next_c]
-            if len(prevs_b) * len(nexts_b) > BACKLOG_TRIES:  # (as many replays at least)
-                found = OUT_OF_TRIES
-            else:
-                pairs = [(prev, nxt) for prev in prevs_b for nxt in nexts_b
-                         if id(prev) not in window or id(nxt) not in window]  # (the window's are tried)
-                pairs.sort(key=lambda pair: _nearness(pair, (pj, nj)))
-                found = matching(pairs, budget=BACKLOG_TRIES)
+            found = matching(near_pairs(prevs_b, nexts_b, window), budget=BACKLOG_TRIES)
             if found == OUT_OF_TRIES:
                 a.unverifiable += 1
                 a.backlog_too_long += 1
@@ -494,7 +507,7 @@ class Resim:
         why = "the agent's core sends another command" + (
             f" for every input recorded from tick {cmd.tick - REALTIME_LAG_TICKS} to "
             f"{cmd.tick + REALTIME_AHEAD_TICKS}" + (", and every neighbour's state from the one its last command "
-                                                    "checked used" if older is not None else "")
+                                                    "checked used" if searched else "")
             if realtime else "")
         replayed = codec.decode("cmd", first) if first else None
         self._note(a, cmd, why, v=list(replayed.v) if replayed else None,
@@ -619,7 +632,7 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
     for a in report["agents"]:
         long = a.get("backlog_too_long", 0)
         why = ([f"{a['unverifiable'] - long} without their inputs on file"] if a["unverifiable"] > long else []) + \
-            ([f"{long} of a held-up agent, its backlog more than {BACKLOG_TRIES} choices"] if long else [])
+            ([f"{long} held up, with a backlog too long to search in {BACKLOG_TRIES} replays"] if long else [])
         unverified = f"  ({', '.join(why)})" if why else ""
         yield (f"  seg{a['index']:<3} {a['ticks_checked']:7d} ticks  {a['commands_checked']:7d} commands  "
                f"{a['mismatches']:5d} {_mismatches(a['mismatches'])}{unverified}")

@@ -1861,7 +1861,9 @@ def _positional(parser: argparse.ArgumentParser, words: list[str]) -> str | None
     skip: float = 0
     for word in words:
         if word.startswith("-"):
-            action = parser._option_string_actions.get(word.split("=", 1)[0])
+            flag = word.split("=", 1)[0]
+            begun = [a for f, a in parser._option_string_actions.items() if f.startswith(flag)]  # --mo: --mode
+            action = parser._option_string_actions.get(flag) or (begun[0] if len(set(begun)) == 1 else None)
             nargs = action.nargs if action is not None and "=" not in word else 0
             skip = math.inf if nargs in ("+", "*") else nargs if isinstance(nargs, int) else 1
         elif skip > 0:

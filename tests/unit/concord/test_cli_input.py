@@ -2202,6 +2202,7 @@ def test_gains_and_faults_say_no_note_before_a_refusal(here: Path, capsys: pytes
     (["bench", "loop", "--tiks", "5"], "--ticks"),  # the subcommand's own flags
     (["bench", "wake", "--rates", "5"], "--rate"),
     (["bench", "--mode", "realtime", "loop", "--tiks", "5"], "--ticks"),  # realtime: a flag's value, not bench's
+    (["bench", "--mo", "realtime", "loop", "--tiks", "5"], "--ticks"),  # the flag abbreviated, as argparse takes it
     (["bench", "realtime", "--segmnts", "5"], "--segments"),
     (["report", "run.mcap", "--ot", "report"], "--out"),  # argparse says --out is missing: the word typed for it
 ])

@@ -499,12 +499,13 @@ def test_realtime_command_from_newer_neighbour_states_checks_out(tmp_path: Path)
     assert Resim(path).run()["mismatches"] == 1
 
 
-def _thawed(tmp_path: Path, before: int, used: tuple[int, int], tick: int = 150, newest: int = 150
-            ) -> tuple[Path, list]:
+def _thawed(tmp_path: Path, before: int, used: tuple[int, int], tick: int = 150, newest: int = 150,
+            then: tuple[int, int] | None = None) -> tuple[Path, list]:
     """Seg 2 in realtime: its command of tick ``before`` from its neighbours' states of that tick; then stopped, and
     thawed, when it answered its sense of ``tick`` (the newest, or the one it was stopped with) with the states of
     ticks ``used`` (prev, next) its threads had worked off so far; every sense and state up to ``newest`` recorded
-    before that command, and on after it, as the plant and the neighbours went on."""
+    before that command, and on after it, as the plant and the neighbours went on; ``then``: the states its next
+    command, of tick + 1, came from, logged right after it."""
     rel = np.eye(3)
     p2 = [0.92, 0.2, 0.0]
 
@@ -530,6 +531,8 @@ def _thawed(tmp_path: Path, before: int, used: tuple[int, int], tick: int = 150,
             recs.append(cmd(t, t, t))
         if t == newest:
             recs.append(cmd(tick, *used))
+            if then is not None:
+                recs.append(cmd(tick + 1, *then))
     return _logged(tmp_path / "thawed.mcap", recs), recs
 
 
@@ -566,12 +569,38 @@ def test_a_realtime_agent_thawed_after_a_stop_checks_out_on_its_backlog(tmp_path
     assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (2, 0, 0), rep
     path, _ = _thawed(tmp_path, before=50, used=(130, 120), tick=60, newest=120)  # 130 came after the command
     assert Resim(path).run()["mismatches"] == 1
+    # its next command too, for the sense of tick 61, from the next states of its backlog: still far behind the
+    # newest, so still searched from the states the one before used
+    path, _ = _thawed(tmp_path, before=50, used=(130, 120), tick=60, newest=150, then=(131, 122))
+    rep = Resim(path).run()
+    assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (3, 0, 0), rep
+    path, _ = _thawed(tmp_path, before=50, used=(130, 120), tick=60, newest=150, then=(129, 122))  # went back
+    assert Resim(path).run()["mismatches"] == 1
+    # a stop of 1.8 s: more pairs than the budget of replays, the near ticks among them found first
+    path, _ = _thawed(tmp_path, before=20, used=(150, 145), tick=200, newest=200)
+    rep = Resim(path).run()
+    assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (2, 0, 0), rep
+    assert (200 - 20) ** 2 > resim_module.BACKLOG_TRIES
     monkeypatch.setattr(resim_module, "BACKLOG_TRIES", 100)
     path, _ = _thawed(tmp_path, before=50, used=(100, 95))
     rep = Resim(path).run()
     assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (1, 0, 1), rep
     assert rep["agents"][0]["backlog_too_long"] == 1
-    assert "(1 of a held-up agent, its backlog more than 100 choices)" in "\n".join(format_report(rep))
+    assert "(1 held up, with a backlog too long to search in 100 replays)" in "\n".join(format_report(rep))
+
+
+def test_an_agent_is_held_up_when_its_neighbours_went_on_without_it_or_are_far_ahead_of_its_sense() -> None:
+    """Whether resim looks for a command's inputs beyond the window: a neighbour's newest state went on by more
+    than REALTIME_LAG_TICKS since the agent's command before, or is more than REALTIME_AHEAD_TICKS ahead of the
+    sense it answers; at the window's edge, or with nothing heard before and the sense recent, it is not."""
+    from concord.analysis.resim import held_up
+
+    lag, ahead = REALTIME_LAG_TICKS, REALTIME_AHEAD_TICKS
+    assert not held_up({1: 100 + lag, 3: 100}, {1: 100, 3: 100}, 100 + lag)
+    assert held_up({1: 101 + lag, 3: 100}, {1: 100, 3: 100}, 101 + lag)
+    assert not held_up({1: 100 + ahead}, {1: 100 + ahead - 1}, 100)
+    assert held_up({1: 101 + ahead}, {1: 100 + ahead}, 100)
+    assert not held_up({1: 500}, {}, 500) and not held_up({1: None, 3: None}, {1: 0, 3: 0}, 500)
 
 
 def test_a_run_stopped_by_a_signal_is_known_by_its_last_tick() -> None:
