@@ -123,6 +123,10 @@ def latency_percentiles(seconds: list[float], name: str = "tick") -> dict[str, f
 class PlantCore(CoreBase):
     """The plant: true state, sensors, the lockstep barrier or the realtime period (see the module docstring)."""
 
+    #: the plant's kind, in every sense: agents follow it (the paper's plant takes ``(v, omega)``; None leaves it
+    #: out of the senses, as a plant did before the field existed)
+    PCC: bool | None = False
+
     def __init__(self, settings: PlantSettings, *, log: logging.Logger | None = None,
                  no_agents_hint: str = "is every process on this bus?") -> None:
         s = self.s = settings
@@ -592,12 +596,12 @@ class PlantCore(CoreBase):
         realtime = self.realtime
         self.tip_bytes, self.end_named = codec.encode_tip(tick, stage, t, tip, r_end, self.n, end, realtime), end
         outs: Outputs = [Publish(self.k_tip, self.tip_bytes)]
-        encode, keys = codec.encode_sense, self.k_sense
+        encode, keys, pcc = codec.encode_sense, self.k_sense, self.PCC
         for i in range(1, self.n + 1):
             link = links.get(i, ALONE)
             outs.append(Publish(keys[i - 1], encode(tick, stage, i, t, p_rows[i - 1], rel_rows[i - 1], link.prev > 0,
                                                     link.next > 0, link.is_end, link.prev, link.next, realtime,
-                                                    final)))
+                                                    final, pcc)))
         return outs
 
     def _rejoin(self, indices: set[int]) -> Outputs:

@@ -77,6 +77,8 @@ class PccWatch:
 class PccPlantCore(PlantCore):
     """The plant with the PCC robot's state; rounds, waits and timing are :class:`PlantCore`'s."""
 
+    PCC = True  # agents follow it: they realise the law as each arc's two rates
+
     def __init__(self, settings: PlantSettings, *, log: logging.Logger | None = None,
                  no_agents_hint: str = "is every process on this bus?") -> None:
         if (problem := pcc.integrator_problem(settings.integrator)) is not None:
@@ -100,7 +102,7 @@ class PccPlantCore(PlantCore):
     def _rates(self, i: int, msg: Any) -> tuple[tuple[float, float], tuple[float, ...]]:
         if not msg.HasField("length_rate"):
             raise BadMessage("plant", f"cmd {i} carries no (L', a'): an agent for the paper's plant on a PCC plant "
-                                      "(start it with --plant pcc)")
+                                      "that does not follow the plant's kind (start it with --plant pcc)")
         rates = (msg.length_rate, msg.bend_rate)  # finite, with frame_rate and damping (validated)
         if max(map(abs, rates)) > D.MAX_CMD_RATE:
             raise BadMessage("range", f"cmd {i}: rate beyond {D.MAX_CMD_RATE:g}")

@@ -19,7 +19,9 @@ the frame rate ``psi_i'`` relayed from the upstream neighbour j: ``late`` takes 
 round (what j realised the round before); ``exact`` waits for j's second state of the round, marked
 ``relayed``, which j sends once its own command is out (lockstep: a sweep down the chain), and takes
 ``r_j = psi_j' + a_j'`` of this round from it; ``naive`` ignores the frame.  No upstream neighbour (the first
-segment, or one dead or silent without a bridge): ``psi_i' = 0``.
+segment, or one dead or silent without a bridge): ``psi_i' = 0``.  The agent follows the plant's kind, as it
+follows its mode: a sense that says the plant is a PCC robot's (``pcc``) has it realise the law (``pcc_realise``,
+its ``--realise``), one that says it is the paper's has it send ``(v_i, omega_i)`` alone, with its shape term.
 """
 
 from __future__ import annotations
@@ -60,12 +62,16 @@ class AgentCore(CoreBase):
 
     def __init__(self, index: int, mode: str = D.MODE, *, robot: str = D.ROBOT, end: bool = False, pid: int = 0,
                  shape_gain: float = 0.0, clamped_base: bool = True, realise: str = "",
-                 log: logging.Logger | None = None) -> None:
+                 pcc_realise: str = D.REALISE, log: logging.Logger | None = None) -> None:
         if realise and realise not in D.REALISATIONS:  # "": it does not, the paper's plant takes (v, omega)
             raise ValueError(f"realise: must be one of {', '.join(D.REALISATIONS)} (or empty), got {realise!r}")
+        if pcc_realise not in D.REALISATIONS:
+            raise ValueError(f"pcc_realise: must be one of {', '.join(D.REALISATIONS)}, got {pcc_realise!r}")
         self.i, self.mode, self.pid = index, mode, pid
-        self.realise = realise  # on a PCC plant: exact, late or naive
+        self.realise = realise  # on a PCC plant: exact, late or naive ("": the paper's plant)
+        self.pcc_realise = realise or pcc_realise  # what it realises once a sense says the plant is a PCC robot's
         # shape continuity (0: free shapes); a PCC robot's arcs are continuous by their kinematics: no null turn
+        self.own_shape_gain = shape_gain  # the gain it runs on the paper's plant
         self.shape_gain, self.clamped_base = (0.0 if realise else shape_gain), clamped_base
         self.log = log or logging.getLogger(f"seg{index}")
         self.keys = Keys(robot)
@@ -253,6 +259,8 @@ class AgentCore(CoreBase):
             raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {D.MAX_NEIGHBOURS} in all")
         self.guard.check("plant", msg.tick, msg.stage, now)
         outs = self._follow_mode("realtime" if msg.realtime else "lockstep")
+        if msg.pcc != bool(self.realise) and (msg.pcc or msg.HasField("pcc")):
+            outs += self._follow_plant(msg.pcc)
         if (msg.tick, msg.stage) == (0, 0) and (self.round is None or self.round > (0, 0)):
             # round 0 after a pause, or this agent's first round: what it heard before is no run of its
             # own (an agent beyond a shorter robot hears its neighbour's whole run, ticks and all)
@@ -314,6 +322,18 @@ class AgentCore(CoreBase):
         self.mode = mode
         return [self._event("mode", {"mode": mode})]
 
+    def _follow_plant(self, pcc: bool) -> Outputs:
+        """The plant says what it is: on a PCC robot's, realise the law as the arcs' two rates (``pcc_realise``);
+        on the paper's, send ``(v_i, omega_i)`` with the shape term (a PCC plant refuses commands without the two
+        rates, and the paper's plant would take no null turn from an agent realising the law)."""
+        self.realise = self.pcc_realise if pcc else ""
+        self.shape_gain = 0.0 if pcc else self.own_shape_gain
+        self.sent_relay = 0.0
+        plant = "pcc" if pcc else "kinematic"
+        self.log.warning("the plant is %s; this agent follows it (%s)", "a PCC robot's" if pcc else "the paper's",
+                         f"realising the law {self.realise}" if pcc else "no realisation")
+        return [self._event("plant", {"plant": plant, "realise": self.realise})]
+
     def _vouched(self, tick: int) -> bool:
         """A neighbour's tick at this agent's own round (``_check_ahead`` bounds it above): genuine, however far
         it jumped from that neighbour's last one (both were frozen, or their messages dropped meanwhile)."""
@@ -355,7 +375,9 @@ class AgentCore(CoreBase):
         outs = self._answer_repeat(j, (msg.tick, msg.stage), now) if msg.waiting else []
         nb = (msg.p[:], msg.rel[:])
         self.latest[j] = nb
-        if self.realise == "late" or (msg.relayed and self.realise == "exact" and j < self.i):
+        # kept by the realisation this agent would follow a PCC plant with: a relay may come before the sense that
+        # says the plant is one (the upstream neighbour heard its own first)
+        if self.pcc_realise == "late" or (msg.relayed and self.pcc_realise == "exact" and j < self.i):
             self._keep_relay(j, (msg.tick, msg.stage), msg.relay)
         if self.mode == "lockstep":
             buf = self.buffered[j]
@@ -377,7 +399,7 @@ class AgentCore(CoreBase):
     def _on_relay(self, j: int, msg: Any, now: float) -> Outputs:
         """Exact relay: neighbour j's state of a round it had sent already, marked ``relayed``: its ``r_j`` of the
         round (taken from an upstream neighbour only, once)."""
-        if self.realise != "exact" or j > self.i:
+        if self.pcc_realise != "exact" or j > self.i:
             return []
         round_ = (msg.tick, msg.stage)
         if self.mode == "lockstep":
@@ -557,8 +579,8 @@ class AgentCore(CoreBase):
         or after ``JOIN_WAIT`` s with none; and again, ``repeated``, to each recorder whose token appears."""
         self.joined = True
         self._set_timer()
-        detail = {"keys": list(self.subscriptions), "pid": self.pid, "shape_gain": self.shape_gain,
-                  "clamped_base": self.clamped_base, "realise": self.realise}
+        detail = {"keys": list(self.subscriptions), "pid": self.pid, "shape_gain": self.own_shape_gain,
+                  "clamped_base": self.clamped_base, "realise": self.realise, "pcc_realise": self.pcc_realise}
         if repeated:
             detail["repeated"] = True
         return [self._event("join", detail)]

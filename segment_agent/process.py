@@ -57,9 +57,10 @@ def build_parser() -> ProcessArgumentParser:
                              f"env {D.ENV_BASE})")
     parser.add_argument("--plant", choices=D.PLANTS, default=env("--plant", D.ENV_PLANT, D.PLANT),
                         help="the plant the commands drive: kinematic (the paper's, three rates per segment) or pcc "
-                             f"(a PCC arc's two rates, the law realised through them; env {D.ENV_PLANT})")
+                             "(a PCC arc's two rates, the law realised through them); the agent follows the kind "
+                             f"the plant's senses carry, and logs a change (env {D.ENV_PLANT})")
     parser.add_argument("--realise", choices=D.REALISATIONS, default=env("--realise", D.ENV_REALISE, D.REALISE),
-                        help="--plant pcc: the frame rate relayed from the upstream neighbour within the tick "
+                        help="on a PCC plant: the frame rate relayed from the upstream neighbour within the tick "
                              "(exact), one tick late (late), or ignored (naive: it does not converge); "
                              f"env {D.ENV_REALISE}")
     parser.add_argument("--end", action="store_true",
@@ -124,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("claimed slot %d%s as %s", slot.index, " (the end segment)" if slot.is_end else "", claimer)
     core = AgentCore(args.index, args.mode, robot=bus.robot, end=end, pid=os.getpid(), log=log,
                      shape_gain=run_shape_gain(args.shape, args.shape_gain), clamped_base=not args.free_base,
-                     realise=run_realise(args.plant, args.realise))
+                     realise=run_realise(args.plant, args.realise), pcc_realise=args.realise)
     runtime = NodeRuntime(bus, core, log)
     install_delay_hook(runtime, f"seg{args.index}", log)
     t0 = time.monotonic()

@@ -327,11 +327,15 @@ def encode_sense(
     next_index: int = 0,
     realtime: bool = False,
     final: bool = False,
+    pcc: bool | None = None,
 ) -> bytes:
-    """Sense (plant -> agent ``index``); ``rel`` is (3, 3) or 9 row-major values."""
+    """Sense (plant -> agent ``index``); ``rel`` is (3, 3) or 9 row-major values; ``pcc``: the plant's kind (None:
+    not said, as a plant said before the field existed)."""
     msg = pb.Sense(tick=tick, stage=stage, index=index, sim_time=float(sim_time),
                    has_prev=bool(has_prev), has_next=bool(has_next), is_end=bool(is_end),
                    prev_index=prev_index, next_index=next_index, realtime=bool(realtime), final=bool(final))
+    if pcc is not None:
+        msg.pcc = bool(pcc)
     msg.p.extend(_flat(p, 3, "p"))
     msg.rel.extend(_flat(rel, 9, "rel"))
     return msg.SerializeToString()

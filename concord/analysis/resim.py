@@ -208,6 +208,7 @@ class Resim:
         self.shape: dict[int, tuple[float, bool]] = {}  # segment (0: the run's) -> its shape gain and base clamp
         self.realise: dict[int, str] = {}  # segment (0: the run's) -> how it realised the law on a PCC plant
         self.realise_override: str | None = None  # replay every agent with this realisation instead (tests)
+        self.pcc_realise: dict[int, str] = {}  # segment (0: the run's) -> how it would follow a PCC plant's senses
         self.relay_rounds: dict[tuple[int, Round], Any] = {}  # the run's relayed states, by sender and round
         self.defaulted: set[int] = set()  # agents with no settings on file, replayed with an agent's defaults
         self.pcc_cmds = False  # some command of the run carried a PCC realisation: its agents ran on a PCC plant
@@ -225,12 +226,16 @@ class Resim:
             gain = run_shape_gain(detail.get("shape"), detail.get("shape_gain", 0.0))
             key = 0
             realise = run_realise(detail.get("plant"), detail.get("realise", ""))
+            follow = detail.get("realise")  # every agent's --realise (concord up passes the run's)
         else:
             gain, key, realise = detail.get("shape_gain", 0.0), event.segment, detail.get("realise", "")
+            follow = detail.get("pcc_realise", realise)
         if isinstance(gain, (int, float)) and not isinstance(gain, bool) and gain >= 0:
             self.shape[key] = (float(gain), bool(detail.get("clamped_base", True)))
         if realise in ("", *D.REALISATIONS):
             self.realise[key] = realise
+        if follow in D.REALISATIONS:
+            self.pcc_realise[key] = follow
 
     def _accepted(self, kind: str, data: bytes, index: int | None, msg: Any) -> bool:
         """Whether the message's receiver takes it: the agents' and the plant's validation
@@ -381,6 +386,7 @@ class Resim:
                     self.runs += 1
                     self.shape.clear()  # each run's agents are replayed with that run's settings
                     self.realise.clear()
+                    self.pcc_realise.clear()
                     self.pcc_cmds = False
                     for ev in next_settings:
                         self._note_shape(ev)
@@ -457,7 +463,7 @@ class Resim:
         pj, nj = _links(sense, i)
         prev_c = neighbours(pj, pj > 0, prevs)
         next_c = neighbours(nj, nj > 0, nexts)
-        exact = self._realise(i) == "exact" and pj > 0
+        exact = self._realise_for(i, sense) == "exact" and pj > 0
         relay_c = neighbours(pj, exact, relays) if exact else [None]
         term_c = list(terms) if sense.is_end else [None]
         if sense.is_end and not realtime and self._may_lack_term(cmd.tick) \
@@ -534,6 +540,21 @@ class Resim:
         self.pcc_defaulted |= self.pcc_cmds
         return AGENT_DEFAULT_REALISE if self.pcc_cmds else ""
 
+    def _realise_for(self, i: int, sense: Any) -> str:
+        """How agent i realised the law for this sense: as the plant's kind in it says (segment_agent/core.py
+        ``_follow_plant``: its ``pcc_realise`` on file, else an agent's default, on a PCC plant; none on the paper's),
+        or, for a sense that does not say (recorded before it did), as :meth:`_realise` finds."""
+        if self.realise_override is not None or not sense.HasField("pcc"):
+            return self._realise(i)
+        if not sense.pcc:
+            return ""
+        found = self.pcc_realise.get(i, self.pcc_realise.get(0))
+        if found is not None:
+            return found
+        self.defaulted.add(i)
+        self.pcc_defaulted = True
+        return AGENT_DEFAULT_REALISE
+
     def _shape_of(self, i: int) -> tuple[float, bool]:
         """Agent i's shape gain and base clamp: its join event, else the run's config; with neither on file (a
         segment may publish no event on the secure bus, and a run started by hand has no launcher's config
@@ -554,7 +575,7 @@ class Resim:
         """
         gain, clamped = self._shape_of(i)
         core = AgentCore(i, "realtime" if realtime else "lockstep", robot=self.robot, log=QUIET, shape_gain=gain,
-                         clamped_base=clamped, realise=self._realise(i))
+                         clamped_base=clamped, realise=self._realise_for(i, sense))
         core.start(0.0)
         keys = core.keys
         outs: list[Any] = []

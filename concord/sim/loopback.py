@@ -87,7 +87,7 @@ class LoopbackRun:
         cfg = self.cfg
         return AgentCore(i, cfg.mode, robot=self.robot, log=self.log, clamped_base=cfg.clamped_base,
                          shape_gain=run_shape_gain(cfg.shape, cfg.shape_gain),
-                         realise=run_realise(cfg.plant, cfg.realise))
+                         realise=run_realise(cfg.plant, cfg.realise), pcc_realise=cfg.realise)
 
     def config_detail(self) -> dict:
         """The detail of the run's ``config`` event, built as ``concord up`` builds it (with the plant's timing)."""

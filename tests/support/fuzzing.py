@@ -78,7 +78,8 @@ def valid(kind: str, *, tick: int = 10, stage: int = 0, index: int = 2, n: int =
     if kind == "sense":
         return codec.encode_sense(tick, stage, index, tick * 0.01, over.get("p", [0.9, 0.2, 0.0]), r,
                                   over.get("has_prev", index > 1), over.get("has_next", index < n),
-                                  over.get("is_end", index == n), realtime=over.get("realtime", False))
+                                  over.get("is_end", index == n), realtime=over.get("realtime", False),
+                                  pcc=over.get("pcc", False))  # a plant says its kind in every sense
     if kind == "state":
         return codec.encode_state(tick, stage, index, over.get("p", [0.9, 0.2, 0.0]), r, over.get("waiting", False))
     if kind == "cmd":

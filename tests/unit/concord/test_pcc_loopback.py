@@ -26,9 +26,11 @@ from bus_config.wire import codec
 from concord.config import RunConfig, make_config, validate
 from concord.sim.loopback import LoopbackRun
 from concord.sim.pcc import arm_of, simulate_config
+from concord.sim.vectorised import simulate
 from plant.kinematics import rotz
 from plant.pcc_core import PccPlantCore
 from segment_agent import realise
+from segment_agent.core import AgentCore, run_shape_gain
 
 EPS = float(np.finfo(float).eps)
 TARGET = [-1.5, 3.5, 0.0]
@@ -240,12 +242,59 @@ def test_a_frozen_segment_stalls_the_exact_sweep_below_it_for_one_round_then_the
 def test_the_pcc_plant_refuses_a_command_without_the_two_rates_and_holds_that_segment_still() -> None:
     cfg = pcc_cfg(realise="exact", duration=0.2)
     run, wire = wired(cfg, latency=LATENCY, timing={"cmd_timeout": 0.05})
-    run.agents[2].realise = ""  # an agent for the paper's plant: (v, omega) only
+    run.plant.PCC = None  # its senses do not say its kind, so an agent for the paper's plant stays one:
+    run.agents[2].realise = ""  # (v, omega) only
     result = run.run()
     assert result["rejected_by_reason"].get("plant", 0) >= 1
     L0, a0 = wire.arcs[0]
     assert wire.arcs[19][0][1] == L0[1] and wire.arcs[19][1][1] == a0[1]
     assert [e.segment for e in wire.of("stale")][:1] == [2]
+
+
+class AgentsStartedForThePapersPlant(LoopbackRun):
+    """Every agent started without ``--plant pcc`` (``realise`` ""), as processes started by hand are: each follows
+    the plant's kind from its senses, with ``pcc_realise``, the run's ``--realise``."""
+
+    def agent(self, i: int) -> AgentCore:
+        return AgentCore(i, self.cfg.mode, robot=self.robot, log=self.log, pcc_realise=self.cfg.realise,
+                         shape_gain=run_shape_gain(self.cfg.shape, self.cfg.shape_gain))
+
+
+class AgentsStartedForAPccPlant(LoopbackRun):
+    """Every agent started with ``--plant pcc``, under the plant of the paper's model."""
+
+    def agent(self, i: int) -> AgentCore:
+        return AgentCore(i, self.cfg.mode, robot=self.robot, log=self.log, realise=D.REALISE,
+                         shape_gain=run_shape_gain(self.cfg.shape, self.cfg.shape_gain))
+
+
+@pytest.mark.parametrize("realise_mode", ["exact", "late"])
+def test_agents_started_for_the_papers_plant_follow_a_pcc_plant_and_equal_the_simulation(realise_mode: str) -> None:
+    """A PCC plant with agents started for the paper's plant: they follow its kind from the first sense, so the run
+    is ``concord sim --plant pcc`` bit for bit (before, the plant refused every command and the run crawled at one
+    tick a command timeout), and each agent says so in a ``plant`` event."""
+    cfg = pcc_cfg(realise=realise_mode, duration=0.3)
+    run = AgentsStartedForThePapersPlant(cfg, cfg.waypoints(), latency=LATENCY)
+    wire = Wire(run)
+    result = run.run()
+    sim = simulate_config(cfg, cfg.waypoints())
+    assert result["status"] == "ok" and result["rejected"] == 0 and result["stale_rounds"] == 0
+    assert np.array_equal(np.array(result["tips"]), sim.tips)
+    assert np.array_equal(result["bends"], sim.shape["final_bends"])
+    assert sorted(e.segment for e in wire.of("plant")) == [1, 2, 3, 4, 5]
+    assert {e.detail for e in wire.of("plant")} == {json.dumps({"plant": "pcc", "realise": realise_mode},
+                                                               separators=(",", ":"))}
+
+
+def test_agents_started_for_a_pcc_plant_follow_the_papers_plant_and_equal_the_simulation() -> None:
+    """The reverse: agents started with ``--plant pcc`` under the paper's plant send ``(v, omega)`` and their shape
+    term (which a PCC agent drops), so the run with continuous shapes is the in-process simulation's bit for bit."""
+    cfg = make_config(None, {"segments": 4, "duration": 0.3, "target": [-1.0, 3.0]})
+    assert cfg.shape == "continuous" and cfg.shape_gain > 0
+    run = AgentsStartedForAPccPlant(cfg, cfg.waypoints())
+    result = run.run()
+    assert result["rejected"] == 0 and all(a.realise == "" for a in run.agents.values())
+    assert np.array_equal(np.array(result["tips"]), simulate(cfg, cfg.waypoints(), record_chords=False).tips)
 
 
 def test_the_pcc_plant_integrates_with_euler_only() -> None:

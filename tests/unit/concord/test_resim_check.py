@@ -193,6 +193,52 @@ def test_a_pcc_run_with_no_settings_on_file_is_replayed_with_the_default_realisa
     assert any(line.endswith(f"(realise {D.REALISE}, no null-space turn)") for line in format_report(report))
 
 
+class _Followers(LoopbackRun):
+    """Agents started without ``--plant pcc`` (as by hand), ``--realise`` the run's: they follow the plant's kind."""
+
+    def agent(self, i: int) -> AgentCore:
+        return AgentCore(i, self.cfg.mode, robot=self.robot, log=self.log, pcc_realise=self.cfg.realise)
+
+
+@pytest.mark.parametrize("realise_mode", ["exact", "late"])
+def test_agents_that_followed_a_pcc_plant_are_replayed_as_the_senses_say(tmp_path: Path, realise_mode: str) -> None:
+    """The replay follows the plant's kind in each recorded sense as the agents did: bit-exact with their settings
+    on file; without them, with an agent's default realisation (exact): bit-exact on an exact run, and on a late
+    run every command but the first segment's (whose frame rate is 0 either way) unverifiable, for an exact
+    replay needs the upstream neighbour's relayed state, which a late run never sends."""
+    cfg = make_config(None, {"mode": "lockstep", "segments": 3, "duration": 0.2, "plant": "pcc",
+                             "realise": realise_mode})
+    path = tmp_path / "run.mcap"
+    run = _Followers(cfg, cfg.waypoints(), record=path)
+    run.run()
+    assert {a.realise for a in run.agents.values()} == {realise_mode}
+    report = resim_check(path)
+    assert (report["mismatches"], report["commands_checked"], report["defaulted"]) == (0, 3 * 20, [])
+    bare = tmp_path / "bare.mcap"
+    _without_settings(path, bare)
+    report = resim_check(bare)
+    assert report["defaulted"] == [1, 2, 3] and report["defaults"]["realise"] == D.REALISE
+    checked = 3 * 20 if realise_mode == D.REALISE else 20
+    assert (report["mismatches"], report["commands_checked"], report["unverifiable"]) == (0, checked, 3 * 20 - checked)
+
+
+def test_a_pcc_run_whose_senses_do_not_say_the_plants_kind_is_told_by_its_commands(tmp_path: Path) -> None:
+    """A recording made before senses said the plant's kind: with no settings on file, its agents are replayed with
+    the default realisation because its commands carry PCC rates."""
+    cfg = make_config(None, {"mode": "lockstep", "segments": 3, "duration": 0.2, "plant": "pcc"})
+    path = tmp_path / "run.mcap"
+    run = LoopbackRun(cfg, cfg.waypoints(), record=path)
+    run.plant.PCC = None
+    run.run()
+    bare = tmp_path / "bare.mcap"
+    _without_settings(path, bare)
+    sense = next(codec.decode("sense", r[5]) for r in records(bare) if r[0] == KEYS.sense(1))
+    assert not sense.HasField("pcc")
+    report = resim_check(bare)
+    assert (report["mismatches"], report["commands_checked"]) == (0, 3 * 20)
+    assert report["defaulted"] == [1, 2, 3] and report["defaults"]["realise"] == D.REALISE
+
+
 def test_each_run_of_a_file_is_replayed_with_its_own_settings(tmp_path: Path) -> None:
     """A run with no settings on file, then a run whose agents joined with k_s = 2: the first run's commands
     are not replayed with the second run's settings, though its join events come before the first is checked."""

@@ -142,3 +142,78 @@ def test_no_sense_and_term_the_codec_admits_make_a_command_that_is_not_finite() 
     assert a1.rejects.by_reason in ({"range": 1}, {"range": 1, "nonfinite": 1})
     if "nonfinite" in a1.rejects.by_reason:
         assert (cmd.length_rate, cmd.bend_rate) == (0.0, 0.0)
+
+
+# ------------------------------------------------------------------ the plant's kind, followed
+
+
+def said(i: int, p: list[float], pcc: bool | None, tick: int = 0, n: int = 3) -> bytes:
+    """A sense whose plant says its kind (``pcc``; None: a plant that does not say it)."""
+    return codec.encode_sense(tick, 0, i, tick * 0.01, p, REL, i > 1, i < n, i == n, i - 1, 0 if i == n else i + 1,
+                              pcc=pcc)
+
+
+def round_of(a2: AgentCore, tick: int, pcc: bool | None, relay: float | None = None) -> list[Any]:
+    """Agent 2's command of ``tick``: its sense, both states, and segment 1's relayed state if ``relay``."""
+    outs = a2.on_message(K.sense(2), said(2, P2, pcc, tick), tick * 0.01)
+    outs += a2.on_message(K.state(1), codec.encode_state(tick, 0, 1, P1, REL), tick * 0.01)
+    outs += a2.on_message(K.state(3), codec.encode_state(tick, 0, 3, P3, REL), tick * 0.01)
+    if relay is not None:
+        outs += a2.on_message(K.state(1), codec.encode_state(tick, 0, 1, P1, REL, relay=relay, relayed=True),
+                              tick * 0.01)
+    return published(outs, K.cmd(2))
+
+
+def test_an_agent_started_for_the_papers_plant_follows_a_pcc_plants_senses_and_back() -> None:
+    """The plant's kind is in every sense: an agent started for the paper's plant (``realise`` "") realises the law
+    as the arc's two rates once a sense says the plant is a PCC robot's (with its ``pcc_realise``, the same
+    equation as an agent started for it), announces it, and sends ``(v, omega)`` with its shape term again once
+    a sense says the paper's; a sense that says nothing leaves it as it is."""
+    a2 = AgentCore(2, "lockstep", shape_gain=5.0, log=logging.getLogger("test.follow"))
+    a2.start(0.0)
+    v, w = segment_command_floats(P2, REL, (P1, REL), (P3, REL))
+    [cmd] = round_of(a2, 0, None)
+    assert not cmd.HasField("length_rate") and len(cmd.null_omega) == 3  # the paper's plant, its shape term
+    outs = a2.on_message(K.sense(2), said(2, P2, True, 1), 0.01)
+    [event] = [e for e in published(outs, K.event()) if e.kind == "plant"]
+    assert json.loads(event.detail) == {"plant": "pcc", "realise": D.REALISE}
+    outs += a2.on_message(K.state(1), codec.encode_state(1, 0, 1, P1, REL), 0.01)
+    outs += a2.on_message(K.state(3), codec.encode_state(1, 0, 3, P3, REL), 0.01)
+    assert not published(outs, K.cmd(2))  # exact: it waits for segment 1's relay, as an agent started for it does
+    r1 = 0.375
+    [cmd] = published(a2.on_message(K.state(1), codec.encode_state(1, 0, 1, P1, REL, relay=r1, relayed=True), 0.01),
+                      K.cmd(2))
+    assert (cmd.length_rate, cmd.bend_rate, cmd.damping) == realise.realise(P2, v, w, r1)
+    assert len(cmd.null_omega) == 0  # a PCC robot's arcs are tangent by their kinematics: no null turn
+    [cmd] = round_of(a2, 2, None, relay=r1)  # a sense that does not say: still PCC
+    assert cmd.HasField("length_rate")
+    outs = a2.on_message(K.sense(2), said(2, P2, False, 3), 0.03)
+    assert [json.loads(e.detail) for e in published(outs, K.event()) if e.kind == "plant"] == [
+        {"plant": "kinematic", "realise": ""}]
+    outs += a2.on_message(K.state(1), codec.encode_state(3, 0, 1, P1, REL), 0.03)
+    outs += a2.on_message(K.state(3), codec.encode_state(3, 0, 3, P3, REL), 0.03)
+    [cmd] = published(outs, K.cmd(2))
+    assert not cmd.HasField("length_rate") and len(cmd.null_omega) == 3
+    assert (list(cmd.v), list(cmd.omega)) == (v, w)
+
+
+@pytest.mark.parametrize("pcc_realise", ["exact", "late"])
+def test_a_relay_that_comes_before_the_sense_saying_pcc_is_kept(pcc_realise: str) -> None:
+    """Segment 1's states can reach agent 2 before agent 2's own first sense says the plant is a PCC robot's: their
+    relay is kept by the realisation the agent would follow with, so the round needs no re-send."""
+    a2 = AgentCore(2, "lockstep", pcc_realise=pcc_realise, log=logging.getLogger("test.follow"))
+    a2.start(0.0)
+    r1 = -0.125
+    early = codec.encode_state(5, 0, 1, P1, REL, relay=r1 if pcc_realise == "late" else 0.0)
+    outs = a2.on_message(K.state(1), early, 0.05)
+    if pcc_realise == "exact":
+        outs += a2.on_message(K.state(1), codec.encode_state(5, 0, 1, P1, REL, relay=r1, relayed=True), 0.05)
+    outs += a2.on_message(K.state(3), codec.encode_state(5, 0, 3, P3, REL), 0.05)
+    outs += a2.on_message(K.sense(2), said(2, P2, True, 5), 0.05)
+    [cmd] = published(outs, K.cmd(2))
+    assert cmd.frame_rate == r1 and a2.realise == pcc_realise
+
+
+def test_an_agent_refuses_a_realisation_it_does_not_know() -> None:
+    with pytest.raises(ValueError, match="pcc_realise"):
+        AgentCore(2, pcc_realise="sideways")
