@@ -437,13 +437,26 @@ def is_robot_description(path: Path) -> bool:
     return _a_robot_description(data)
 
 
+def _directory_hint(path: Path) -> str:
+    """What a directory given as a scenario may be meant for: a run's (report, replay, resim) or a suite's."""
+    from concord.launch.run_dir import RUN_MARKS, run_files_in
+
+    if not path.is_dir():
+        return ""
+    if run_files_in(path, RUN_MARKS) or (path / "run.mcap").is_file():
+        return f"; it is a run's directory: concord report|replay|resim {path}"
+    if any(path.glob("*.toml")):
+        return f"; a directory of scenarios is a fault suite: concord faults {path}"
+    return ""
+
+
 def load_scenario(path: str | Path) -> tuple[dict, Path]:
     """Read a scenario TOML file into a dict of RunConfig keys; unknown keys are errors."""
     path = Path(path)
     try:
         text = read_text_limited(path, D.MAX_SCENARIO_BYTES)
     except ValueError as exc:  # missing, a directory, a FIFO or device, too large, not UTF-8
-        raise ConfigError(f"scenario {path}: {exc}") from None
+        raise ConfigError(f"scenario {path}: {exc}{_directory_hint(path)}") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -540,7 +553,23 @@ def read_robot(ref: str | dict, base_dir: Path | None, segments: int | None,
             raise ConfigError(f"robot: {nowhere(ref, base_dir)}")
         return load_robot(path, segments, segments_from)
     except ValueError as exc:
+        if not isinstance(ref, dict) and (keys := _scenario_keys_of(Path(path))):
+            raise ConfigError(f"robot {path}: a scenario, not a robot description (its keys {', '.join(keys)}): "
+                              f"run it as concord up {path}") from None
         raise ConfigError(str(exc)) from None
+
+
+def _scenario_keys_of(path: Path) -> list[str]:
+    """A file given as a robot description that is a scenario's: the keys only a scenario has (none: it is not
+    one, or it cannot be read, which the robot's loader said)."""
+    try:
+        data = tomllib.loads(read_text_limited(path, D.MAX_ROBOT_FILE_BYTES))
+    except (OSError, ValueError, RecursionError):
+        return []
+    own = set(data) - set(ROBOT_KEYS)
+    if not own or set(data) & ROBOT_ONLY_KEYS or not own <= {*_TYPES, "faults", "robot"}:
+        return []
+    return sorted(own)[:4]
 
 
 def apply_robot(cfg: RunConfig, robot: Robot) -> None:

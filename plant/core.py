@@ -164,6 +164,7 @@ class PlantCore(CoreBase):
         self.status = "ok"
         self.alone_since: float | None = None  # when the last live agent went, while none is live
         self.stopped = False  # a control "stop": end at once
+        self.stops_after = 0  # stops asked once the run ends already (counted, not recorded)
         self.stop_asked = False  # a signal: end after this step
         self.tick = 0
         self.stage = 0
@@ -371,6 +372,12 @@ class PlantCore(CoreBase):
         sender = name or "an unnamed sender"
         if msg.command != "stop":
             raise BadMessage("command", f"control command {msg.command[:40]!r} from {sender[:40]}: only stop is known")
+        if self.stopped:  # a stop after the first: the run ends already (a flood adds no event, and one line)
+            if not self.stops_after:
+                self.log.warning("stop asked again over the bus by %s; the run ends already (further ones are "
+                                 "counted, not logged)", sender)
+            self.stops_after += 1
+            return []
         self.log.warning("stop asked over the bus by %s at tick %d; ending the run", sender, self.tick)
         self.stopped = True
         return [self._event("control", 0, {"command": "stop", "sender": name}),
@@ -464,7 +471,8 @@ class PlantCore(CoreBase):
         what = [f"{len(missing)} of {self.n} segments {brief_list(missing)}"
                 + (f" ({sorted(reserved)} claimed, token pending)" if reserved else "")] if missing else []
         what += [] if self.leader_alive else ["the leader"]
-        what += [] if self.recorder_alive else ["the recorder"]
+        if not self.recorder_alive:  # concord up's recorder declares its token once it has heard every process
+            what.append("the recorder" + (" (which waits for them too)" if what else ""))
         return f"waiting {waited:.0f}s for {', '.join(what) or 'nothing'}"
 
     def _progress(self, now: float) -> Outputs:
@@ -856,7 +864,7 @@ class PlantCore(CoreBase):
             "worst_miss_ms": self.worst_late * 1e3 if self.deadline_misses else None,
             "rejected": self.rejects.total, "rejected_by_reason": self.rejects.by_reason,
             "dt": self.dt, "start_missing": self.start_missing, "start_without_leader": not self.leader_at_start,
-            "tip_resends": self.tip_resends,
+            "tip_resends": self.tip_resends, "stops_after": self.stops_after,
             **latency_percentiles(self.tick_seconds), **latency_percentiles(self.sense_to_cmd, "sense_to_cmd"),
             **self.shape.summary(),
         }

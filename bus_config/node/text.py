@@ -60,8 +60,19 @@ def near_flag(word: str, known: list[str]) -> str | None:
     begun = [n for n in names if len(n) >= 3 and name.startswith(n)]  # --output for --out, --faults for --fault
     if begun:
         return f"--{max(begun, key=len)}"
+    swapped = [n for n in names if _one_swap_apart(name, n)]  # --otu for --out: a short name's ratio is low
+    if swapped:
+        return f"--{swapped[0]}"
     match = difflib.get_close_matches(name, names, n=1, cutoff=NEAR_FLAG)
     return f"--{match[0]}" if match else None
+
+
+def _one_swap_apart(a: str, b: str) -> bool:
+    """Whether ``a`` is ``b`` with two adjacent letters swapped."""
+    if len(a) != len(b) or a == b:
+        return False
+    diff = [k for k in range(len(a)) if a[k] != b[k]]
+    return len(diff) == 2 and diff[1] == diff[0] + 1 and a[diff[0]] == b[diff[1]] and a[diff[1]] == b[diff[0]]
 
 
 NEAR_FLAG = 0.7  # difflib's ratio from which a name is near (0.6, its default, takes --stale for --shape)

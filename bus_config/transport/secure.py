@@ -31,6 +31,7 @@ The pure functions here return plain dicts (JSON is valid JSON5);
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import secrets
@@ -257,6 +258,10 @@ def dump_profile(config: dict, comment: str) -> str:
 # --------------------------------------------------------------------------- TLS
 
 
+#: the TLS files of a credentials directory's ``tls/``: the CA's certificate, the router's certificate and key
+TLS_NAMES = ("ca.pem", "router.pem", "router.key")
+
+
 class TlsError(RuntimeError):
     """The TLS files could not be made (no ``openssl``, or it failed)."""
 
@@ -274,7 +279,7 @@ def make_tls(directory: Path, hosts: Iterable[str] = ("localhost", "127.0.0.1"))
     os.chmod(directory, 0o700)
     names = [h for h in hosts if h]
     san = ",".join(f"IP:{h}" if h.replace(".", "").isdigit() or ":" in h else f"DNS:{h}" for h in names)
-    ca, cert, key = directory / "ca.pem", directory / "router.pem", directory / "router.key"
+    ca, cert, key = (directory / name for name in TLS_NAMES)
     with tempfile.TemporaryDirectory(prefix="concord-ca-") as tmp:
         t = Path(tmp)
         (t / "ext.cnf").write_text(f"subjectAltName={san}\nbasicConstraints=CA:FALSE\n"
@@ -352,9 +357,29 @@ def write_creds(directory: str | os.PathLike[str], robot: str, segments: int, *,
     if segments > D.MAX_CREDS_SEGMENTS:
         raise ValueError(f"segments: at most {D.MAX_CREDS_SEGMENTS}, got {segments}")
     d = Path(directory)
+    made = not os.path.lexists(d)
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     d = d.resolve()
+    try:
+        return _write_set(d, robot, segments, bridge, tls, tls_hosts)
+    except BaseException:  # interrupted (Ctrl-C) or failed: no half-made set of secrets is left behind
+        _remove_set(d, identities(segments), made)
+        raise
+
+
+def _remove_set(d: Path, names: list[str], made: bool) -> None:
+    """Every file of a set :func:`write_creds` writes in ``d`` (and ``d``, if it made it); nothing else."""
+    for path in (d / MANIFEST, d / DICTIONARY, d / ROUTER_PROFILE, *(d / f"{name}.json5" for name in names),
+                 *(d / TLS_DIR / name for name in TLS_NAMES)):
+        with contextlib.suppress(OSError):
+            path.unlink(missing_ok=True)
+    for path in (d / TLS_DIR, *((d,) if made else ())):
+        with contextlib.suppress(OSError):
+            path.rmdir()  # only if nothing else is in it
+
+
+def _write_set(d: Path, robot: str, segments: int, bridge: bool, tls: bool, tls_hosts: Iterable[str]) -> Creds:
     tls_files = make_tls(d / TLS_DIR, tls_hosts) if tls else None
     names = identities(segments)
     passwords = {name: new_password() for name in names}
@@ -386,6 +411,8 @@ def load_creds(directory: str | os.PathLike[str]) -> Creds:
         robot, segments = validate_robot(manifest["robot"]), validate_index(manifest["segments"])
         bridge, tls = bool(manifest.get("bridge", False)), bool(manifest.get("tls", False))
     except FileNotFoundError:
+        if not os.path.lexists(d):
+            raise ValueError(f"{d}: no such directory (make one with 'concord creds --out {d}')") from None
         raise ValueError(f"{d}: not a credentials directory (no {MANIFEST}; make one with 'concord creds')") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{d / MANIFEST}: unreadable ({one_line(exc)})") from None

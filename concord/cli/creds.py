@@ -29,6 +29,7 @@ from bus_config.transport.secure import (
     MANIFEST,
     ROUTER_PROFILE,
     TLS_DIR,
+    TLS_NAMES,
     Creds,
     TlsError,
     identities,
@@ -100,7 +101,7 @@ def _remove_the_rest(out: Path, earlier: tuple[list[str], bool], names: list[str
     for name in gone:
         (out / f"{name}.json5").unlink(missing_ok=True)
     if old_tls and not tls:
-        for name in TLS_FILES:
+        for name in TLS_NAMES:
             (out / TLS_DIR / name).unlink(missing_ok=True)
         with contextlib.suppress(OSError):
             (out / TLS_DIR).rmdir()  # only if nothing else is in it
@@ -120,7 +121,6 @@ def _names_span(names: list[str]) -> str:
 
 #: an identity's name as a profile's file names it (never a path)
 _IDENTITY = re.compile(r"[A-Za-z0-9_-]{1,64}")
-TLS_FILES = ("ca.pem", "router.pem", "router.key")
 
 
 def describe(creds: Creds) -> dict[str, Any]:
@@ -151,9 +151,13 @@ def cmd_creds(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not args.force:
+    held = out.is_dir() and any(out.iterdir())
+    if held and not args.force:
         raise ConfigError(f"--out: {out} is not empty (give --force to replace the credentials in it)")
     earlier = _earlier_set(out) if args.force else None
+    if held and not (out / MANIFEST).is_file():
+        raise ConfigError(f"--out: {out} holds no credentials (no {MANIFEST} of 'concord creds'): --force replaces a "
+                          "set of credentials only; give a new or empty directory")
     creds = _make(out, robot, args.segments, bridge=args.bridge, tls=args.tls, hosts=hosts)
     if earlier is not None:
         _remove_the_rest(out, earlier, identities(args.segments), args.tls)

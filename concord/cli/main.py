@@ -488,8 +488,9 @@ def _run_lines(summary: dict) -> list[str]:
     if summary.get("mode") == "lockstep" and stale:
         faulted = any(f.get("phase") == "start" and f.get("action") not in ("kill", "term")  # a process that
                       for f in summary.get("faults") or [])  # ended is out of the chain, not held
-        lines.append(f"{stale} of {ticks} ticks held a silent segment still (no command within --cmd-timeout "
-                     f"{summary.get('cmd_timeout')} s), "
+        lines.append(f"{stale} of {ticks} ticks held a silent segment still (silent: no command within "
+                     f"--cmd-timeout {summary.get('cmd_timeout')} s, and none since; the ticks after that wait go on "
+                     "without it), "
                      + ("as its faults make them" if faulted else
                         "so this run differs from 'concord sim'; on a slow machine, raise --cmd-timeout"))
     if summary.get("start_missing") or summary.get("start_without_leader"):
@@ -553,6 +554,17 @@ def _scenario_faults(args: argparse.Namespace, cfg: RunConfig) -> list:
         return parse_faults(cfg.faults, cfg.segments, cfg.duration)
     except ConfigError as exc:
         raise ConfigError(f"scenario {args.scenario}: faults: {exc}") from None
+
+
+def _unmake(run_dir: Path, made: list[Path]) -> None:
+    """A run refused before anything ran: its directory, made for it, goes, and each parent made for it that is
+    empty now (``runs/``)."""
+    shutil.rmtree(run_dir, ignore_errors=True)
+    for parent in made[1:]:
+        try:
+            parent.rmdir()
+        except OSError:
+            break  # another run's, or not empty
 
 
 def missing_dirs(path: Path) -> list[Path]:
@@ -919,6 +931,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     from concord.faults.inject import parse_faults
 
     faults = _scenario_faults(args, cfg) + parse_faults(args.fault, cfg.segments, cfg.duration)
+    if args.fault:  # the run's configuration, as its config event records it, has every fault it runs
+        cfg = replace(cfg, faults=[*cfg.faults, *args.fault])
     record = writable_file("--record", args.record, MCAP_SUFFIX) if args.record else None
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(cfg)
     notes = list(args.config_notes)  # said once nothing can refuse the run
@@ -960,7 +974,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         notes.append(f"{cfg.segments} segments: the router topology (a mesh of {peers} zenoh peers, each linked to "
                      "every other, stalls here); --topology peer to insist")
     link = args.link or (LINK if topology == "peer" and not secure_run else "tcp")
-    made_run_dir = not run_dir.exists()
+    made_dirs = missing_dirs(run_dir)  # the run directory and any parent of it made for it (runs/), the leaf first
+    made_run_dir = bool(made_dirs)
     writable_dir("--run-dir", run_dir)
     secure: dict[str, Any] = {}  # the Launch fields of a secure run (secure_launch)
     secure_info: dict[str, Any] | None = None
@@ -972,7 +987,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                                                 bridge=cfg.repair == "bridge")
         except ConfigError:
             if made_run_dir:  # refused before anything ran: leave nothing behind
-                shutil.rmtree(run_dir, ignore_errors=True)
+                _unmake(run_dir, made_dirs)
             raise
     elif topology == "router":
         secure = {"topology": "router"}
@@ -985,7 +1000,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     except ConfigError:  # refused before anything ran: the run directory is given back as it was
         (run_dir / PIDS_FILE).unlink(missing_ok=True)
         if made_run_dir:
-            shutil.rmtree(run_dir, ignore_errors=True)
+            _unmake(run_dir, made_dirs)
         raise
     say_notes(notes + reach_notes(cfg, waypoints) + robot_name_notes(args.robot, cfg))
     launcher = Launcher(cfg, waypoints, Launch(**secure, run_dir=run_dir, robot=robot, cmd_timeout=args.cmd_timeout,
@@ -1059,8 +1074,9 @@ def _up_run(args: argparse.Namespace, cfg: RunConfig, launcher: Launcher, run_di
         whole = _served_end(launcher, summary, run_dir, record) if served else True
         summary["next"] = _next_steps(run_dir, record, rerun_file, resim=whole)
         _print_next(summary, args.json)
-    else:
-        summary["next"] = _next_steps(run_dir, record, rerun_file)
+    else:  # a run stopped in its first ticks (over the bus, say) may have nothing for resim to check
+        checkable = (summary.get("ticks") or 0) > 2 or (record is not None and resim_has_work(record))
+        summary["next"] = _next_steps(run_dir, record, rerun_file, resim=checkable)
         _print_summary(summary, args.json)
     if code != 0:
         return code
@@ -1223,7 +1239,13 @@ def _run_faults(args: argparse.Namespace) -> int:
     from concord.faults.suite import default_run_root, delay_margin, format_delay_margin, format_suite, run_suite
 
     def run_root(kind: str) -> Path:  # given or not, a place the runs can be written, checked before any starts
-        return writable_dir("--run-root", Path(args.run_root) if args.run_root else default_run_root(kind))
+        from concord.launch.run_dir import RUN_MARKS, its_run_files, run_files_in
+
+        root = writable_dir("--run-root", Path(args.run_root) if args.run_root else default_run_root(kind))
+        if held := run_files_in(root, RUN_MARKS):  # the suite's runs beside that run's files would pass for its
+            raise ConfigError(f"--run-root: {root} is the directory of a run ({its_run_files(held)}); give a new "
+                              "directory for the suite's runs")
+        return root
 
     if args.steps is not None and not args.delay_margin:
         raise ConfigError("--steps: only with --delay-margin (the bisection's steps)")
@@ -1426,6 +1448,10 @@ def _mcap_arg(text: str) -> Path:
             if run_files_in(path, RUN_MARKS):  # a run's directory: its run kept no recording here
                 raise ConfigError(f"{text}: a run's directory with no run.mcap in it (a run with --no-record keeps "
                                   "none, one with --record FILE keeps it there: give that file)")
+            if (path / "series.npz").is_file():  # concord sim --out's: its figures, no recording
+                raise ConfigError(f"{text}: the series of 'concord sim --out' (series.npz), no recording: "
+                                  "concord report draws it; replay and resim need a run's MCAP (concord sim "
+                                  "--record FILE, or concord up)")
             runs = _runs_hint(path, recorded=True)
             raise ConfigError(f"{text}: a directory with no run.mcap in it{'; ' + runs if runs else ''}")
         path = path / "run.mcap"

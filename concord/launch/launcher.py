@@ -281,7 +281,7 @@ class Launcher:
             "--integrator", cfg.integrator, "--mode", cfg.mode, "--rate", repr(cfg.rate),
             "--time-scale", repr(cfg.time_scale), "--cmd-timeout", repr(self.opts.cmd_timeout),
             "--stale", repr(self.opts.stale), "--start-timeout", repr(self.opts.start_timeout),
-            "--result", str(self.result_path), "--robot", self.opts.robot,
+            "--result", str(self.result_path), *([] if router else ["--robot", self.opts.robot]),  # bus_args has it
             *(["--plant", "pcc"] if cfg.plant == "pcc" else []),
             *(["--rt-priority", str(self.opts.rt_priority)] if self.opts.rt_priority else []),
             *(self.bus_args("plant") if router else ["--listen", self.endpoint]),
@@ -906,6 +906,7 @@ class ProgressView:
         self.silent: set[int] = set()  # held still now, by the plant's events
         self.held: dict[int, float] = {}  # segment -> when the newest stale event named it
         self.why: dict[int, str] = {}  # segment -> why its first hold may not be its own (the stale event's detail)
+        self.faulted: dict[int, str] = {}  # segment -> the spec of the launcher's fault acting on it now
         self._noted: set[int] = set()  # segments whose first hold has had its note
 
     def on_tip(self, tick: int) -> None:
@@ -921,8 +922,15 @@ class ProgressView:
         if kind == "stale":
             self.silent.add(segment)
             self.held[segment] = now
-            if segment not in self.why:
-                self.why[segment] = hold_reason(detail or {})
+            if segment not in self.why:  # its own fault first: its neighbours are silent because it is
+                spec = self.faulted.get(segment)
+                self.why[segment] = f"the fault {spec} acts on it" if spec else hold_reason(detail or {})
+        elif kind in ("fault", "fault_end"):  # the launcher's: a segment's own fault explains its hold
+            spec = (detail or {}).get("spec")
+            if kind == "fault" and isinstance(spec, str):
+                self.faulted[segment] = spec[:80]
+            else:
+                self.faulted.pop(segment, None)
         elif kind in ("rejoin", "join", "death"):
             self.silent.discard(segment)
             if kind == "death":
@@ -1046,7 +1054,7 @@ class Progress:
             with lock:
                 self.events.append((time.time_ns(), msg))
                 view.on_event(msg.kind, msg.segment, time.monotonic(),
-                              event_detail(msg) if msg.kind == "stale" else None)
+                              event_detail(msg) if msg.kind in ("stale", "fault", "fault_end") else None)
 
         self.bus.subscribe(self.bus.keys.tip(), on_tip)
         self.bus.subscribe(self.bus.keys.term(), on_term)

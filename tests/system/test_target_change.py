@@ -60,7 +60,8 @@ def test_a_stop_over_the_bus_is_logged_recorded_and_summarised_with_its_sender(t
             watch.wait_tick(50)
             pub = watch.bus.publisher(watch.bus.keys.control())
             pub.wait_matching(10.0)
-            pub(codec.encode_control("stop", "mallory"))
+            for _ in range(20):  # a flood: the first stop ends the run, the others are counted, not recorded
+                pub(codec.encode_control("stop", "mallory"))
             code = up.wait(timeout=300)
     assert code == 3, up.stderr[-2000:]  # the plant did not finish its run: exit 3, with a summary of it
     summary = up.summary()
@@ -68,7 +69,9 @@ def test_a_stop_over_the_bus_is_logged_recorded_and_summarised_with_its_sender(t
     assert stop["sender"] == "mallory" and stop["tick"] >= 50 and summary["status"] == "stopped"
     assert summary["ticks"] < 40_000
     assert "stopped over the bus at sim" in up.stdout and "by mallory" in up.stdout
-    assert "stop asked over the bus by mallory" in (run_dir / "logs" / "plant.log").read_text()
+    plant_log = (run_dir / "logs" / "plant.log").read_text()
+    assert plant_log.count("stop asked over the bus by mallory") == 1 and plant_log.count("stop asked again") <= 1
+    assert 0 <= json.loads((run_dir / "plant_result.json").read_text())["stops_after"] <= 19
     with open(run_dir / "run.mcap", "rb") as f:  # read back by the mcap library, as any other tool would
         recorded = [codec.decode("event", m.data) for _s, ch, m in make_reader(f).iter_messages()
                     if ch.topic.endswith("/event")]

@@ -55,6 +55,8 @@ def test_a_misspelt_flag_is_told_the_flag_it_is_near(message: str, expected: str
     ("--output", "--out"), ("--jsons", "--json"),  # a known name it begins with
     ("--stale", None), ("--repair", None), ("--save", None), ("--seed", None),  # 0.6-0.67 of --shape, --realise,
     ("--gian", "--gain"), ("--chek", "--check"), ("--ot", "--out"), ("--realse", "--realise"),  # --secure: not near
+    ("--otu", "--out"), ("--josn", "--json"), ("--sjon", "--json"),  # two letters swapped: a short name's ratio is low
+    ("--tuo", None), ("--otuo", None),  # not one adjacent swap
 ])
 def test_a_flag_is_near_one_it_begins_with_or_close_by_name(word: str, near: str | None) -> None:
     assert near_flag(word, ["-h", "--shape", "--realise", "--secure", "--out", "--json", "--gain", "--check"]) == near

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -26,7 +27,7 @@ import pytest
 from bus_config import defaults as D
 from bus_config.node.text import apart, strict_json
 from concord.cli import main as cli
-from concord.config import ConfigError
+from concord.config import ConfigError, config_event_detail
 
 ROOT = Path(__file__).resolve().parents[3]
 SCENARIOS = ROOT / "scenarios"
@@ -151,6 +152,9 @@ BAD_CASES = [
     ("record-named-as-neither", {}, ["--record", "run"], ["--record", "run", "*.mcap"]),
     ("scenario-a-robot-description", {"r.toml": 'segments = 5\nlength = 1.0\nbase = "clamped"\n'}, ["r.toml"],
      ["r.toml", "a robot description, not a scenario", "(its keys base, length)", "--robot-file r.toml"]),
+    ("robot-file-a-scenario", {"s.toml": 'duration = 5.0\ntarget = [-1.0, 2.0]\n[[faults]]\nspec = "kill:seg3@1s"\n'},
+     ["--robot-file", "s.toml"], ["robot s.toml: a scenario, not a robot description",
+                                  "(its keys duration, faults, target)", "concord up s.toml"]),
     ("record-the-centralized-baseline", {}, ["--controller", "centralized", "--record", "run.mcap"],
      ["--record", "centralized", "no bus"]),
     ("gain-times-dt-diverges", {}, ["--gain", "1000"], ["gain and dt: gain K = 1000", "10", "diverge"]),
@@ -260,6 +264,12 @@ UP_BAD_CASES = [
     ("record-and-no-record", {}, ["--record", "a.mcap", "--no-record"], ["--record and --no-record"]),
     ("record-into-another-runs-directory", {"old/pids.json": "{}", "old/run.mcap": "an earlier run's"},
      ["--record", "old/run.mcap"], ["--record: old holds another 'concord up' run (its pids.json)"]),
+    ("scenario-a-runs-directory", {"old/pids.json": "{}", "old/run.mcap": ""}, ["old"],
+     ["scenario old", "not a regular file", "a run's directory: concord report|replay|resim old"]),
+    ("scenario-a-suite", {"suite/a.toml": "", "suite/b.toml": ""}, ["suite"],
+     ["scenario suite", "a fault suite: concord faults suite"]),
+    ("creds-not-there", {}, ["--secure", "--creds", "cr_nope"], ["--creds", "cr_nope: no such directory",
+                                                                 "concord creds --out cr_nope"]),
     ("description-too-long-for-the-config-event",  # two bytes in the file, six characters in the event's JSON
      {"s.toml": 'description = "' + "\u00e9" * (D.MAX_SCENARIO_BYTES // 2 - 40) + '"\n'}, ["s.toml"],
      ["description: the run's configuration takes", "config event", "give a shorter one"]),
@@ -397,12 +407,16 @@ def test_the_lowlatency_switch_is_warned_of_once_by_every_command_that_launches_
      ["r.toml", "integrator", "euler"]),
     ({"s.toml": '[[faults]]\nspec = "kill:seg3@1s"\n', "root/s/pids.json": "{}"}, ["s.toml", "--run-root", "root"],
      ["--run-root", "earlier run"]),
+    ({"up/pids.json": "{}", "up/run.mcap": ""}, ["suite.toml", "--run-root", "up"],
+     ["--run-root", "up", "the directory of a run", "pids.json"]),
+    ({"up/plant_result.json": "{}"}, ["--delay-margin", "--run-root", "up"], ["--run-root", "plant_result.json"]),
     ({}, ["suite.toml", "--steps", "2"], ["--steps", "only with --delay-margin"]),
     ({}, ["--delay-margin", "--steps", "-1"], ["--steps: must be between 0 and 12, got -1"]),
     ({}, ["--delay-margin", "suite.toml"], ["--delay-margin", "no suite"]),
     ({}, [], ["give a suite file or directory, or --delay-margin"]),
 ], ids=["run-root-a-file", "run-root-empty", "centralized", "realtime-rk4", "run-root-holds-a-run",
-        "steps-without-margin", "steps-negative", "margin-and-suite", "nothing-to-run"])
+        "run-root-is-a-run", "margin-run-root-is-a-run", "steps-without-margin", "steps-negative", "margin-and-suite",
+        "nothing-to-run"])
 def test_faults_refuses_what_up_refuses(here: Path, capsys: pytest.CaptureFixture[str], files: dict,
                                         argv: list[str], words: list[str]) -> None:
     make_files(here, {"suite.toml": '[[faults]]\nspec = "kill:seg3@1s"\n', **files})
@@ -490,6 +504,38 @@ def test_up_keeps_an_earlier_file_at_its_record_and_rerun_paths(here: Path, caps
         (kept,) = here.glob(f"{name}.*{ext}")
         assert kept.read_bytes() == data and not (here / f"{name}{ext}").exists()
         assert f"{name}{ext} held an earlier file: kept as {kept.name}" in err, err
+
+
+def test_up_records_the_fault_flags_in_the_runs_configuration(here: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--fault`` adds to the scenario's ``[[faults]]``: the configuration the launcher gets (and its config event
+    records) has both, the scenario's first, so a recording says what the run ran."""
+    import concord.launch.launcher as launcher_module
+
+    class StartedError(Exception):
+        pass
+
+    got: list[Any] = []
+
+    def no_launch(cfg: Any, *_args: object, **_kwargs: object) -> None:
+        got.append(cfg)
+        raise StartedError
+
+    monkeypatch.setattr(launcher_module, "Launcher", no_launch)
+    (here / "s.toml").write_text('segments = 4\nduration = 5.0\n[[faults]]\nspec = "kill:seg2@1s"\n')
+    with pytest.raises(StartedError):
+        cli.main(["up", "s.toml", "--fault", "stop:seg3@2s+1s", "--fault", "delay:seg1=50ms@1s+1s", "--run-dir", "r"])
+    assert got[0].faults == ["kill:seg2@1s", "stop:seg3@2s+1s", "delay:seg1=50ms@1s+1s"]
+    assert config_event_detail(got[0], robot="arm", cmd_timeout=1.0, stale=0.1, record=None, source="up")[
+        "faults"] == got[0].faults
+
+
+def test_replay_and_resim_of_a_sims_series_say_it_has_no_recording(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """``concord sim --out DIR`` keeps the series, not an MCAP: replay and resim say so, and what makes one."""
+    make_files(here, {"series/series.npz": "", "series/summary.json": "{}"})
+    for argv in (["replay", "series"], ["resim", "series", "--check"]):
+        one_error_line(run_main(argv, capsys), ["series", "concord sim --out", "no recording", "concord report",
+                                                "--record FILE"])
+    assert sorted(p.name for p in (here / "series").iterdir()) == ["series.npz", "summary.json"]
 
 
 @pytest.mark.parametrize(("name", "argv", "words"), [

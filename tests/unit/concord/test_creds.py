@@ -31,14 +31,48 @@ def test_force_removes_the_profiles_the_new_set_has_not(tmp_path: Path, capsys: 
     assert "concord: note: --force: removed the earlier set's 4 profiles (seg3..seg6)" in err, err
 
 
-def test_force_into_a_directory_of_no_set_writes_the_new_set_and_removes_nothing(
+def test_force_into_a_directory_of_no_set_is_refused_and_touches_nothing(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--force`` replaces a set of credentials; a directory without one (a run's, say) is not made a home for
+    secrets, nor its mode changed."""
     out = tmp_path / "d"
-    out.mkdir()
-    (out / "seg9.json5").write_text("{}")  # not listed by any creds.json: not ours to remove
-    assert main(["creds", "--segments", "1", "--out", str(out), "--force"]) == 0
-    assert (out / "seg9.json5").read_text() == "{}" and load_creds(out).segments == 1
-    assert "removed" not in capsys.readouterr().err
+    out.mkdir(mode=0o755)
+    out.chmod(0o755)
+    (out / "seg9.json5").write_text("{}")  # not listed by any creds.json
+    assert main(["creds", "--segments", "1", "--out", str(out), "--force"]) == 2
+    err = capsys.readouterr().err
+    assert "holds no credentials (no creds.json" in err and err.count("\n") == 1, err
+    assert [p.name for p in out.iterdir()] == ["seg9.json5"] and (out / "seg9.json5").read_text() == "{}"
+    assert out.stat().st_mode & 0o777 == 0o755
+
+
+def test_an_interrupted_set_leaves_no_file_of_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C while the set is written (here, at its fourth file): none of its files is left, nor the directory it
+    made, so a second try needs no ``--force``; in a directory that was there, what else it held stays."""
+    from bus_config.transport import secure
+
+    real, calls = secure.write_private, []
+
+    def interrupted(path: Path, text: str) -> None:
+        calls.append(path)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        real(path, text)
+
+    monkeypatch.setattr(secure, "write_private", interrupted)
+    out = tmp_path / "creds"
+    with pytest.raises(KeyboardInterrupt):
+        secure.write_creds(out, "arm", 3)
+    assert not out.exists() and len(calls) == 4
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "notes.txt").write_text("mine")
+    calls.clear()
+    with pytest.raises(KeyboardInterrupt):
+        secure.write_creds(kept, "arm", 3)
+    assert [p.name for p in kept.iterdir()] == ["notes.txt"]
+    monkeypatch.setattr(secure, "write_private", real)
+    assert main(["creds", "--segments", "3", "--out", str(out)]) == 0 and load_creds(out).segments == 3
 
 
 @pytest.mark.parametrize("identities", [["router", "seg1"], "seg12", [1, 2]])
@@ -113,3 +147,28 @@ def test_a_creds_directory_readable_by_the_group_is_warned_of(tmp_path: Path,
     (out / "seg1.json5").chmod(0o640)
     secure_launch(tmp_path, 1, "arm", creds_dir=str(out))
     assert "seg1.json5 can be read by other users" in capsys.readouterr().err
+
+
+def test_a_set_interrupted_while_its_tls_files_are_made_leaves_none(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C at openssl's second step, the CA's certificate written already (by a stand-in for openssl: the unit
+    lane starts no process): neither it nor ``tls/`` is left."""
+    import subprocess
+
+    from bus_config.transport import secure
+
+    steps: list[list[str]] = []
+
+    def interrupted(argv: list[str], **_kwargs: object) -> subprocess.CompletedProcess:
+        steps.append(argv)
+        if len(steps) == 2:
+            raise KeyboardInterrupt
+        Path(argv[argv.index("-out") + 1]).write_text("a certificate")
+        return subprocess.CompletedProcess(argv, 0, "", "")
+
+    monkeypatch.setattr(secure.shutil, "which", lambda _name: "/usr/bin/openssl")
+    monkeypatch.setattr(secure.subprocess, "run", interrupted)
+    out = tmp_path / "creds"
+    with pytest.raises(KeyboardInterrupt):
+        secure.write_creds(out, "arm", 2, tls=True)
+    assert len(steps) == 2 and not out.exists()

@@ -244,3 +244,28 @@ def test_a_cut_short_run_is_summarised_from_its_recording_to_its_last_configurat
     assert s["final_lengths"] == chord_lengths(run.p[-1]).tolist()
     assert s["final_tip"] == run.tips[-1].tolist()
     assert Launcher(rec.cfg, rec.waypoints, Launch(run_dir=tmp_path / "n")).cut_short_summary() is None
+
+
+@pytest.mark.parametrize("topology", ["peer", "router"])
+def test_the_plant_is_given_the_robots_keys_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                 topology: str) -> None:
+    """Through a router the bus's flags carry ``--robot``; the plant's own list does not repeat it."""
+    from concord.config import make_config
+    from concord.launch.launcher import Launch, Launcher
+
+    class SpawnedError(Exception):
+        pass
+
+    argv: list[str] = []
+
+    def spawn(_self: Launcher, name: str, _module: str, args: list[str]) -> None:
+        argv.extend(args)
+        raise SpawnedError(name)
+
+    monkeypatch.setattr(Launcher, "spawn", spawn)
+    monkeypatch.setattr(Launcher, "start_router", lambda _self: None)
+    cfg = make_config(None, {"segments": 2})
+    launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=tmp_path, robot="arm2", topology=topology))
+    with pytest.raises(SpawnedError, match="plant"):
+        launcher.start()
+    assert argv.count("--robot") == 1 and argv[argv.index("--robot") + 1] == "arm2", argv

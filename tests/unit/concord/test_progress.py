@@ -89,6 +89,26 @@ def test_a_zero_duration_is_all_done() -> None:
     assert ProgressView(0.01, 0.0).fraction() == 1.0
 
 
+def test_a_hold_of_the_segment_a_fault_acts_on_names_the_fault_not_its_neighbours() -> None:
+    """A segment the launcher stopped is held with its neighbours silent too (they wait for its state): its note
+    names its own fault, theirs the stopped neighbour; after the fault's end a new hold is told as before."""
+    v = view()
+    v.on_event("fault", 3, now=0.5, detail={"spec": "stop:seg3@3s+2sw", "phase": "start"})
+    v.on_event("stale", 3, now=1.0, detail={"neighbours_silent": [2, 4]})
+    v.on_event("stale", 2, now=1.0, detail={"neighbours_silent": [3]})
+    assert v.notes() == [
+        "segment 2 held still: no command within the timeout (its neighbour 3 is silent too: it may be waiting "
+        "for its state; see /run/logs/plant.log)",
+        "segment 3 held still: no command within the timeout (the fault stop:seg3@3s+2sw acts on it; see "
+        "/run/logs/plant.log)",
+    ]
+    v.on_event("fault", 4, now=2.0, detail={"spec": "stop:seg4@5s+1s"})
+    v.on_event("fault_end", 4, now=3.0, detail={"spec": "stop:seg4@5s+1s"})
+    v.on_event("stale", 4, now=4.0, detail={"neighbours_silent": [3]})
+    assert v.notes() == ["segment 4 held still: no command within the timeout (its neighbour 3 is silent too: it "
+                         "may be waiting for its state; see /run/logs/plant.log)"]
+
+
 def test_a_hold_that_may_be_a_silent_neighbours_or_the_leaders_says_so() -> None:
     """The plant's stale event says when the held segment's neighbour was silent too (it may only be waiting for
     its state) or when it is the live end (waiting for the leader's term): the note passes that on."""

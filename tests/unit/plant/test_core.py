@@ -146,6 +146,16 @@ def test_the_start_event_gives_a_robot_descriptions_lengths() -> None:
     assert [list(s.p) for s in decoded(outs, "sense")] == p0.tolist()
 
 
+def test_the_start_line_says_a_recorder_it_waits_for_waits_for_the_others_too() -> None:
+    """The recorder declares its token once it has heard every agent and the leader: while one is missing, the line
+    says the recorder waits for them too (it is up, not lost); with the others in, it names the recorder alone."""
+    core = PlantCore(PlantSettings(segments=2, wait_recorder=True))
+    assert core.waiting_line(5.0, 0.0) == ("waiting 5s for 2 of 2 segments [1, 2], the leader, the recorder (which "
+                                           "waits for them too)")
+    core.live, core.leader_alive = {1, 2}, True
+    assert core.waiting_line(5.0, 0.0) == "waiting 5s for the recorder"
+
+
 def test_the_start_waits_start_timeout_then_runs_with_those_present(caplog: pytest.LogCaptureFixture) -> None:
     plant = Plant()
     plant.up(1.0, segments=(1, 3), leader=False)
@@ -478,6 +488,20 @@ def test_a_control_stop_ends_the_run_at_once_logged_and_recorded_with_its_sender
     assert "stop asked over the bus by operator-ana at tick 1" in caplog.text
     assert json.loads(events(outs, "run_end")[0].detail) == {"status": "stopped", "ticks": 2}
     assert all(s.final for s in decoded(outs, "sense"))
+
+
+def test_a_flood_of_stops_is_one_event_and_a_count(caplog: pytest.LogCaptureFixture) -> None:
+    """Stops after the first (anyone on the open bus may send them, as fast as it likes): no event each, one log
+    line, and their count in the closing figures."""
+    plant = running()
+    plant.answer(0.0)
+    outs: list = []
+    with caplog.at_level("WARNING"):
+        for k in range(50):
+            outs += plant._take(plant.core.on_message(K.control(), codec.encode_control("stop", f"m{k}"), 0.1))
+    assert [json.loads(e.detail)["sender"] for e in events(outs, "control")] == ["m0"]
+    assert caplog.text.count("stop asked again") == 1 and caplog.text.count("stop asked over the bus") == 1
+    assert plant.core.stats()["stops_after"] == 49
 
 
 def test_a_stop_from_a_sender_of_any_length_or_character_is_recorded_validly() -> None:
