@@ -213,6 +213,8 @@ class Resim:
         self.defaulted: set[int] = set()  # agents with no settings on file, replayed with an agent's defaults
         self.pcc_cmds = False  # some command of the run carried a PCC realisation: its agents ran on a PCC plant
         self.pcc_defaulted = False  # an agent of a PCC run was replayed with the default realisation
+        self.relay_seen: dict[int, str] = {}  # agent -> the realisation its recorded states show (exact, late)
+        self.inferred: dict[int, str] = {}  # agents with no settings on file replayed with the realisation shown
 
     def _note_shape(self, event: Any) -> None:
         """The shape term an agent ran (its ``join`` event), or the run's (its ``config`` event: key 0)."""
@@ -349,6 +351,8 @@ class Resim:
                     self.robot = ch.robot or self.robot
                     if kind == "cmd" and not self.pcc_cmds and msg.HasField("length_rate"):
                         self.pcc_cmds = True
+                    if kind == "state" and (msg.relayed or msg.relay):
+                        self._note_relay(msg.index, msg.relayed)
                 if kind == "event":
                     if msg.kind in ("death", "stale") and msg.segment:
                         self.died.add(msg.segment)
@@ -388,6 +392,7 @@ class Resim:
                     self.realise.clear()
                     self.pcc_realise.clear()
                     self.pcc_cmds = False
+                    self.relay_seen.clear()
                     for ev in next_settings:
                         self._note_shape(ev)
                     next_settings, ended = [], False
@@ -537,8 +542,27 @@ class Resim:
         if i in self.realise or 0 in self.realise:
             return self.realise.get(i, self.realise.get(0, ""))
         self.defaulted.add(i)
-        self.pcc_defaulted |= self.pcc_cmds
-        return AGENT_DEFAULT_REALISE if self.pcc_cmds else ""
+        if not self.pcc_cmds:
+            return ""
+        return self._default_realise(i)
+
+    def _note_relay(self, i: int, relayed: bool) -> None:
+        """Agent i sent a state carrying a relay: marked relayed, an exact agent's (its second state of a round);
+        unmarked with a frame rate in it, a late agent's (segment_agent/core.py ``_relay_out``)."""
+        self.relay_seen[i] = "exact" if relayed or self.relay_seen.get(i) == "exact" else "late"
+
+    def _default_realise(self, i: int) -> str:
+        """The realisation of an agent of a PCC run with no settings on file: as its recorded states show, else
+        as the run's other agents' show when they agree (the end segment relays to nobody), else an agent's
+        default (``AGENT_DEFAULT_REALISE``)."""
+        shown = self.relay_seen.get(i)
+        if shown is None and len(set(self.relay_seen.values())) == 1:
+            shown = next(iter(self.relay_seen.values()))
+        if shown is not None:
+            self.inferred[i] = shown
+            return shown
+        self.pcc_defaulted = True
+        return AGENT_DEFAULT_REALISE
 
     def _realise_for(self, i: int, sense: Any) -> str:
         """How agent i realised the law for this sense: as the plant's kind in it says (segment_agent/core.py
@@ -552,8 +576,7 @@ class Resim:
         if found is not None:
             return found
         self.defaulted.add(i)
-        self.pcc_defaulted = True
-        return AGENT_DEFAULT_REALISE
+        return self._default_realise(i)
 
     def _shape_of(self, i: int) -> tuple[float, bool]:
         """Agent i's shape gain and base clamp: its join event, else the run's config; with neither on file (a
@@ -635,6 +658,7 @@ class Resim:
             "exact": self.mode == "lockstep", "runs": self.runs, "defaulted": sorted(self.defaulted),
             "defaults": {"shape_gain": AGENT_DEFAULT_SHAPE[0], "clamped_base": AGENT_DEFAULT_SHAPE[1],
                          "realise": AGENT_DEFAULT_REALISE if self.pcc_defaulted else ""},
+            "realise_shown": {str(i): r for i, r in sorted(self.inferred.items())},
         }
 
 
@@ -661,7 +685,10 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
             yield f"         first: tick {m['tick']} stage {m['stage']}: {m['why']}"
     if report.get("defaulted"):
         d = report["defaults"]
-        used = (f"realise {d['realise']}, no null-space turn" if d["realise"] else  # a PCC agent's arcs are tangent
+        shown = sorted(set((report.get("realise_shown") or {}).values()))
+        realised = ([f"realise {'/'.join(shown)} as their recorded states show"] if shown else []) + \
+            ([f"realise {d['realise']}"] if d["realise"] else [])
+        used = (f"{' or '.join(realised)}, no null-space turn" if realised else  # a PCC agent's arcs are tangent
                 f"k_s {d['shape_gain']:g}, base {'clamped' if d['clamped_base'] else 'free'}")
         yield (f"  seg {brief_list(report['defaulted'])[1:-1]}: no settings on file (no join or config event), "
                f"replayed with an agent's defaults ({used})")

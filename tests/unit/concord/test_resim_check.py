@@ -181,15 +181,34 @@ def test_agents_that_ran_otherwise_mismatch_and_the_report_says_why(tmp_path: Pa
     assert any(line.startswith("  seg 1, 2, 3: no settings on file") for line in lines)
 
 
-def test_a_pcc_run_with_no_settings_on_file_is_replayed_with_the_default_realisation(tmp_path: Path) -> None:
-    """On a PCC plant an agent's default realisation is D.REALISE: told by the commands' PCC fields."""
-    run = record(tmp_path / "run.mcap", segments=3, duration=0.2, plant="pcc")
-    assert run.cfg.realise == D.REALISE
+@pytest.mark.parametrize("realise_mode", ["exact", "late"])
+def test_a_pcc_run_with_no_settings_on_file_is_replayed_with_the_realisation_its_states_show(
+        tmp_path: Path, realise_mode: str) -> None:
+    """No settings on file (a run by hand on the secure bus): an exact agent's states include ones marked relayed, a
+    late agent's carry a frame rate unmarked; the replay takes the realisation they show (the end segment, which
+    relays to nobody, the one the others show), and the report says so."""
+    run = record(tmp_path / "run.mcap", segments=3, duration=0.2, plant="pcc", realise=realise_mode)
     bare = tmp_path / "bare.mcap"
     _without_settings(run.path, bare)
     report = resim_check(bare)
     assert (report["mismatches"], report["commands_checked"]) == (0, 3 * 20)
-    assert report["defaulted"] == [1, 2, 3] and report["defaults"]["realise"] == D.REALISE
+    assert report["defaulted"] == [1, 2, 3] and report["defaults"]["realise"] == ""
+    assert report["realise_shown"] == {"1": realise_mode, "2": realise_mode, "3": realise_mode}
+    assert any(line.endswith(f"(realise {realise_mode} as their recorded states show, no null-space turn)")
+               for line in format_report(report))
+
+
+def test_a_pcc_run_whose_states_show_no_realisation_is_replayed_with_the_default(tmp_path: Path) -> None:
+    """Naive agents relay nothing: with no settings on file the replay takes an agent's default (exact) and says so.
+    The first segment, which ran naive (its frame's turn ignored), mismatches, as any agent started otherwise than
+    the defaults does; the others wait for a relay the run never sent, so their commands are unverifiable."""
+    run = record(tmp_path / "run.mcap", segments=3, duration=0.2, plant="pcc", realise="naive")
+    bare = tmp_path / "bare.mcap"
+    _without_settings(run.path, bare)
+    report = resim_check(bare)
+    by_seg = {a["index"]: (a["commands_checked"], a["mismatches"], a["unverifiable"]) for a in report["agents"]}
+    assert by_seg == {1: (20, 20, 0), 2: (0, 0, 20), 3: (0, 0, 20)}
+    assert report["defaults"]["realise"] == D.REALISE and report["realise_shown"] == {}
     assert any(line.endswith(f"(realise {D.REALISE}, no null-space turn)") for line in format_report(report))
 
 
@@ -203,9 +222,7 @@ class _Followers(LoopbackRun):
 @pytest.mark.parametrize("realise_mode", ["exact", "late"])
 def test_agents_that_followed_a_pcc_plant_are_replayed_as_the_senses_say(tmp_path: Path, realise_mode: str) -> None:
     """The replay follows the plant's kind in each recorded sense as the agents did: bit-exact with their settings
-    on file; without them, with an agent's default realisation (exact): bit-exact on an exact run, and on a late
-    run every command but the first segment's (whose frame rate is 0 either way) unverifiable, for an exact
-    replay needs the upstream neighbour's relayed state, which a late run never sends."""
+    on file, and without them (with the realisation their recorded states show)."""
     cfg = make_config(None, {"mode": "lockstep", "segments": 3, "duration": 0.2, "plant": "pcc",
                              "realise": realise_mode})
     path = tmp_path / "run.mcap"
@@ -217,14 +234,13 @@ def test_agents_that_followed_a_pcc_plant_are_replayed_as_the_senses_say(tmp_pat
     bare = tmp_path / "bare.mcap"
     _without_settings(path, bare)
     report = resim_check(bare)
-    assert report["defaulted"] == [1, 2, 3] and report["defaults"]["realise"] == D.REALISE
-    checked = 3 * 20 if realise_mode == D.REALISE else 20
-    assert (report["mismatches"], report["commands_checked"], report["unverifiable"]) == (0, checked, 3 * 20 - checked)
+    assert report["defaulted"] == [1, 2, 3] and set(report["realise_shown"].values()) == {realise_mode}
+    assert (report["mismatches"], report["commands_checked"], report["unverifiable"]) == (0, 3 * 20, 0)
 
 
 def test_a_pcc_run_whose_senses_do_not_say_the_plants_kind_is_told_by_its_commands(tmp_path: Path) -> None:
-    """A recording made before senses said the plant's kind: with no settings on file, its agents are replayed with
-    the default realisation because its commands carry PCC rates."""
+    """A recording made before senses said the plant's kind: with no settings on file, its agents are replayed as
+    agents of a PCC plant because its commands carry PCC rates, with the realisation their states show."""
     cfg = make_config(None, {"mode": "lockstep", "segments": 3, "duration": 0.2, "plant": "pcc"})
     path = tmp_path / "run.mcap"
     run = LoopbackRun(cfg, cfg.waypoints(), record=path)
@@ -236,7 +252,7 @@ def test_a_pcc_run_whose_senses_do_not_say_the_plants_kind_is_told_by_its_comman
     assert not sense.HasField("pcc")
     report = resim_check(bare)
     assert (report["mismatches"], report["commands_checked"]) == (0, 3 * 20)
-    assert report["defaulted"] == [1, 2, 3] and report["defaults"]["realise"] == D.REALISE
+    assert report["defaulted"] == [1, 2, 3] and set(report["realise_shown"].values()) == {D.REALISE}
 
 
 def test_each_run_of_a_file_is_replayed_with_its_own_settings(tmp_path: Path) -> None:
