@@ -445,8 +445,11 @@ def _directory_hint(path: Path) -> str:
         return ""
     if run_files_in(path, RUN_MARKS) or (path / "run.mcap").is_file():
         return f"; it is a run's directory: concord report|replay|resim {path}"
-    if any(path.glob("*.toml")):
-        return f"; a directory of scenarios is a fault suite: concord faults {path}"
+    tomls = sorted(path.glob("*.toml"))
+    if tomls and all(is_robot_description(f) for f in tomls):
+        return "; a directory of robot descriptions: give one of them as --robot-file FILE"
+    if tomls:
+        return f"; a directory of scenarios: give one of them, or run them as a fault suite (concord faults {path})"
     return ""
 
 

@@ -112,6 +112,7 @@ class AgentCore(CoreBase):
         self.commands = 0
         self.joined = False
         self.join_by = self.quiet_by = 0.0
+        self.changes = 0  # changes of the plant's mode or kind followed
 
     # ------------------------------------------------------------------ start and declarations
 
@@ -259,7 +260,7 @@ class AgentCore(CoreBase):
             raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {D.MAX_NEIGHBOURS} in all")
         self.guard.check("plant", msg.tick, msg.stage, now)
         outs = self._follow_mode("realtime" if msg.realtime else "lockstep")
-        if msg.pcc != bool(self.realise) and (msg.pcc or msg.HasField("pcc")):
+        if msg.HasField("pcc") and msg.pcc != bool(self.realise):
             outs += self._follow_plant(msg.pcc)
         if (msg.tick, msg.stage) == (0, 0) and (self.round is None or self.round > (0, 0)):
             # round 0 after a pause, or this agent's first round: what it heard before is no run of its
@@ -318,9 +319,22 @@ class AgentCore(CoreBase):
         answer each sense with the neighbours' states of the round before)."""
         if mode == self.mode:
             return []
-        self.log.warning("the plant runs %s; this agent follows it (it was %s)", mode, self.mode)
+        told = self._told_change()
+        if told is not None:
+            self.log.warning("the plant runs %s; this agent follows it (it was %s)%s", mode, self.mode, told)
         self.mode = mode
-        return [self._event("mode", {"mode": mode})]
+        return [] if told is None else [self._event("mode", {"mode": mode})]
+
+    def _told_change(self) -> str | None:
+        """A change of the plant's mode or kind, followed: the first two and then every power of two are logged and
+        announced (the log line's note, "" for the first two; None: not told), so that senses that keep flipping it
+        (a forger's, on the open bus) flood neither the log nor the bus."""
+        self.changes += 1
+        k = self.changes
+        if k > 2 and k & (k - 1):
+            return None
+        return f"; change {k} of the plant's mode or kind (from the third, only every power of two is told)" \
+            if k > 2 else ""
 
     def _follow_plant(self, pcc: bool) -> Outputs:
         """The plant says what it is: on a PCC robot's, realise the law as the arcs' two rates (``pcc_realise``);
@@ -329,9 +343,12 @@ class AgentCore(CoreBase):
         self.realise = self.pcc_realise if pcc else ""
         self.shape_gain = 0.0 if pcc else self.own_shape_gain
         self.sent_relay = 0.0
+        told = self._told_change()
+        if told is None:
+            return []
         plant = "pcc" if pcc else "kinematic"
-        self.log.warning("the plant is %s; this agent follows it (%s)", "a PCC robot's" if pcc else "the paper's",
-                         f"realising the law {self.realise}" if pcc else "no realisation")
+        self.log.warning("the plant is %s; this agent follows it (%s)%s", "a PCC robot's" if pcc else "the paper's",
+                         f"realising the law {self.realise}" if pcc else "no realisation", told)
         return [self._event("plant", {"plant": plant, "realise": self.realise})]
 
     def _vouched(self, tick: int) -> bool:
@@ -574,7 +591,9 @@ class AgentCore(CoreBase):
                                                          relay=self._relay_out()))]
 
     def _announce_join(self, repeated: bool = False) -> Outputs:
-        """The ``join`` event (the shape term and realisation a resim replays this agent with), once an event
+        """The ``join`` event (what a resim replays this agent with: the gain of its shape term on the paper's
+        plant, the realisation it runs now and the one it follows a PCC plant with; a replay takes the plant's kind
+        from each sense, as the agent does), once an event
         subscriber is known (sent at once, it was lost now and then: the mesh had not reached the recorder yet),
         or after ``JOIN_WAIT`` s with none; and again, ``repeated``, to each recorder whose token appears."""
         self.joined = True

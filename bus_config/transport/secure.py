@@ -357,41 +357,66 @@ def write_creds(directory: str | os.PathLike[str], robot: str, segments: int, *,
     if segments > D.MAX_CREDS_SEGMENTS:
         raise ValueError(f"segments: at most {D.MAX_CREDS_SEGMENTS}, got {segments}")
     d = Path(directory)
-    made = not os.path.lexists(d)
+    made = _missing(d)  # the directory and the parents of it this call makes, the leaf first
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     d = d.resolve()
+    stage = Path(tempfile.mkdtemp(prefix=".creds-", dir=d))  # 0700; the set is written here, then moved in
     try:
-        return _write_set(d, robot, segments, bridge, tls, tls_hosts)
-    except BaseException:  # interrupted (Ctrl-C) or failed: no half-made set of secrets is left behind
-        _remove_set(d, identities(segments), made)
+        creds = _write_set(stage, d, robot, segments, bridge, tls, tls_hosts)
+        _move_in(stage, d, identities(segments), tls)
+        return creds
+    except BaseException:  # interrupted (Ctrl-C) or failed: no half-made set is left, and an earlier one stays
+        shutil.rmtree(stage, ignore_errors=True)
+        for path in made:
+            with contextlib.suppress(OSError):
+                path.rmdir()  # only if nothing else is in it
         raise
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
-def _remove_set(d: Path, names: list[str], made: bool) -> None:
-    """Every file of a set :func:`write_creds` writes in ``d`` (and ``d``, if it made it); nothing else."""
-    for path in (d / MANIFEST, d / DICTIONARY, d / ROUTER_PROFILE, *(d / f"{name}.json5" for name in names),
-                 *(d / TLS_DIR / name for name in TLS_NAMES)):
-        with contextlib.suppress(OSError):
-            path.unlink(missing_ok=True)
-    for path in (d / TLS_DIR, *((d,) if made else ())):
-        with contextlib.suppress(OSError):
-            path.rmdir()  # only if nothing else is in it
+def _missing(path: Path) -> list[Path]:
+    """``path`` and each parent of it that does not exist yet, the leaf first."""
+    out = []
+    while not os.path.lexists(path) and path != path.parent:
+        out.append(path)
+        path = path.parent
+    return out
 
 
-def _write_set(d: Path, robot: str, segments: int, bridge: bool, tls: bool, tls_hosts: Iterable[str]) -> Creds:
-    tls_files = make_tls(d / TLS_DIR, tls_hosts) if tls else None
+def _set_files(names: list[str], tls: bool) -> list[str]:
+    """A set's files, relative to its directory; the manifest last (a set without it is no set)."""
+    return [*((f"{TLS_DIR}/{name}" for name in TLS_NAMES) if tls else ()), DICTIONARY,
+            *(f"{name}.json5" for name in names), ROUTER_PROFILE, MANIFEST]
+
+
+def _move_in(stage: Path, d: Path, names: list[str], tls: bool) -> None:
+    """Each file of the staged set into ``d``, over an earlier set's of the same name, the manifest last."""
+    if tls:
+        (d / TLS_DIR).mkdir(mode=0o700, exist_ok=True)
+        os.chmod(d / TLS_DIR, 0o700)
+    for rel in _set_files(names, tls):
+        os.replace(stage / rel, d / rel)
+
+
+def _write_set(stage: Path, d: Path, robot: str, segments: int, bridge: bool, tls: bool,
+               tls_hosts: Iterable[str]) -> Creds:
+    """The set's files in ``stage``, naming their paths in ``d``, where :func:`_move_in` puts them."""
+    if tls:
+        make_tls(stage / TLS_DIR, tls_hosts)
+    tls_files = TlsFiles(*(d / TLS_DIR / name for name in TLS_NAMES)) if tls else None
     names = identities(segments)
     passwords = {name: new_password() for name in names}
-    write_private(d / DICTIONARY, "".join(f"{name}:{passwords[name]}\n" for name in names))
+    write_private(stage / DICTIONARY, "".join(f"{name}:{passwords[name]}\n" for name in names))
     for name in names:
-        write_private(d / f"{name}.json5", dump_profile(
+        write_private(stage / f"{name}.json5", dump_profile(
             client_profile(name, passwords[name], tls_files),
             f"concord client profile of identity {name!r} (robot {robot!r}): secret, keep it 0600.\n"
             "Use: --profile THIS_FILE --connect <the router's endpoint>.",
         ))
     acl = access_control(robot, segments, bridge=bridge)
-    write_private(d / ROUTER_PROFILE, dump_profile(
+    write_private(stage / ROUTER_PROFILE, dump_profile(
         router_profile(d / DICTIONARY, acl, tls_files),
         f"concord secure router profile: robot {robot!r}, {segments} segments{', bridge' if bridge else ''}.\n"
         "Use: python -m bus_config.transport.router --profile THIS_FILE --listen <proto>/<host>:<port>\n"
@@ -399,7 +424,7 @@ def _write_set(d: Path, robot: str, segments: int, bridge: bool, tls: bool, tls_
     ))
     manifest = {"robot": robot, "segments": segments, "bridge": bridge, "tls": tls_files is not None,
                 "identities": names}
-    write_private(d / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    write_private(stage / MANIFEST, json.dumps(manifest, indent=2) + "\n")
     return Creds(d, robot, segments, bridge, tls_files)
 
 
@@ -412,7 +437,7 @@ def load_creds(directory: str | os.PathLike[str]) -> Creds:
         bridge, tls = bool(manifest.get("bridge", False)), bool(manifest.get("tls", False))
     except FileNotFoundError:
         if not os.path.lexists(d):
-            raise ValueError(f"{d}: no such directory (make one with 'concord creds --out {d}')") from None
+            raise ValueError(f"{d}: no such directory (make one with 'concord creds --segments N --out {d}')") from None
         raise ValueError(f"{d}: not a credentials directory (no {MANIFEST}; make one with 'concord creds')") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{d / MANIFEST}: unreadable ({one_line(exc)})") from None

@@ -228,7 +228,7 @@ class Resim:
             gain = run_shape_gain(detail.get("shape"), detail.get("shape_gain", 0.0))
             key = 0
             realise = run_realise(detail.get("plant"), detail.get("realise", ""))
-            follow = detail.get("realise")  # every agent's --realise (concord up passes the run's)
+            follow = detail.get("realise")  # the run's --realise (concord up passes it to every agent of a PCC run)
         else:
             gain, key, realise = detail.get("shape_gain", 0.0), event.segment, detail.get("realise", "")
             follow = detail.get("pcc_realise", realise)

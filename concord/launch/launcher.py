@@ -933,6 +933,8 @@ class ProgressView:
                 self.faulted.pop(segment, None)
         elif kind in ("rejoin", "join", "death"):
             self.silent.discard(segment)
+            if kind != "rejoin":  # a new process, or none: a kill's fault (which has no end) acts on it no more
+                self.faulted.pop(segment, None)
             if kind == "death":
                 self.dead[segment] = now
             else:

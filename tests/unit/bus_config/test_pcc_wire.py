@@ -95,7 +95,7 @@ def test_a_plant_of_the_papers_model_takes_a_pcc_commands_v_and_omega_and_ignore
     ``(v, omega)``, so the run is the paper's (the in-process simulation, bit for bit)."""
     cfg = make_config(None, {"segments": 4, "duration": 0.3, "shape": "free", "target": [-1.0, 3.0]})
     run = PccAgentsOnThePapersPlant(cfg, cfg.waypoints())
-    run.plant.PCC = None  # type: ignore[assignment]  # its senses leave the field out
+    run.plant.PCC = None  # its senses leave the field out
     result = run.run()
     assert result["rejected"] == 0 and all(a.realise == "exact" for a in run.agents.values())
     assert np.array_equal(np.array(result["tips"]), simulate(cfg, cfg.waypoints(), record_chords=False).tips)

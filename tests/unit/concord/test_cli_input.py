@@ -267,9 +267,11 @@ UP_BAD_CASES = [
     ("scenario-a-runs-directory", {"old/pids.json": "{}", "old/run.mcap": ""}, ["old"],
      ["scenario old", "not a regular file", "a run's directory: concord report|replay|resim old"]),
     ("scenario-a-suite", {"suite/a.toml": "", "suite/b.toml": ""}, ["suite"],
-     ["scenario suite", "a fault suite: concord faults suite"]),
+     ["scenario suite", "a directory of scenarios: give one of them", "(concord faults suite)"]),
+    ("scenario-a-directory-of-robots", {"robots/r.toml": 'segments = 5\nlength = 1.0\n'}, ["robots"],
+     ["scenario robots", "a directory of robot descriptions", "--robot-file FILE"]),
     ("creds-not-there", {}, ["--secure", "--creds", "cr_nope"], ["--creds", "cr_nope: no such directory",
-                                                                 "concord creds --out cr_nope"]),
+                                                                 "concord creds --segments N --out cr_nope"]),
     ("description-too-long-for-the-config-event",  # two bytes in the file, six characters in the event's JSON
      {"s.toml": 'description = "' + "\u00e9" * (D.MAX_SCENARIO_BYTES // 2 - 40) + '"\n'}, ["s.toml"],
      ["description: the run's configuration takes", "config event", "give a shorter one"]),

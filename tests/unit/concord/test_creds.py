@@ -172,3 +172,45 @@ def test_a_set_interrupted_while_its_tls_files_are_made_leaves_none(tmp_path: Pa
     with pytest.raises(KeyboardInterrupt):
         secure.write_creds(out, "arm", 2, tls=True)
     assert len(steps) == 2 and not out.exists()
+
+
+def test_a_force_that_fails_leaves_the_earlier_set_as_it_was(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """The new set is written beside the old and moved in whole: ``--force --tls`` without openssl is refused and
+    the earlier set, every file of it, still loads; a set asked for deep in new directories leaves none of them."""
+    from bus_config.transport import secure
+
+    out = tmp_path / "creds"
+    assert main(["creds", "--segments", "4", "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    monkeypatch.setattr(secure.shutil, "which", lambda _name: None)
+    assert main(["creds", "--segments", "2", "--out", str(out), "--force", "--tls"]) == 2
+    assert "openssl is not installed" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before and load_creds(out).segments == 4
+    assert main(["creds", "--segments", "2", "--out", str(tmp_path / "x" / "y" / "z"), "--tls"]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_every_path_a_profile_names_is_a_file_of_the_set_in_its_place(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """The set is written in a staging directory and moved in: the profiles name the files where they end up
+    (a stand-in for openssl makes the TLS files: the unit lane starts no process)."""
+    import subprocess
+
+    from bus_config.transport import secure
+
+    def openssl(argv: list[str], **_kwargs: object) -> subprocess.CompletedProcess:
+        for flag in ("-out", "-keyout"):
+            if flag in argv:
+                Path(argv[argv.index(flag) + 1]).write_text("pem")
+        return subprocess.CompletedProcess(argv, 0, "", "")
+
+    monkeypatch.setattr(secure.shutil, "which", lambda _name: "/usr/bin/openssl")
+    monkeypatch.setattr(secure.subprocess, "run", openssl)
+    out = tmp_path / "creds"
+    creds = secure.write_creds(out, "arm", 2, tls=True)
+    tls = creds.tls
+    assert tls is not None
+    named = {p for f in out.glob("*.json5") for p in secure._absolute_paths(f)}
+    assert named == {str(creds.dictionary), str(tls.ca), str(tls.certificate), str(tls.private_key)}
+    assert all(Path(p).is_file() for p in named) and sorted(p.name for p in out.iterdir() if p.is_dir()) == ["tls"]

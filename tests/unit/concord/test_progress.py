@@ -102,10 +102,16 @@ def test_a_hold_of_the_segment_a_fault_acts_on_names_the_fault_not_its_neighbour
         "segment 3 held still: no command within the timeout (the fault stop:seg3@3s+2sw acts on it; see "
         "/run/logs/plant.log)",
     ]
+    v.on_event("fault", 5, now=2.0, detail={"spec": "kill:seg5@1s"})  # a kill has no end: its death ends it here
+    v.on_event("death", 5, now=2.1)
+    v.on_event("join", 5, now=2.5)
+    v.on_event("stale", 5, now=3.0, detail={"neighbours_silent": [4]})
     v.on_event("fault", 4, now=2.0, detail={"spec": "stop:seg4@5s+1s"})
     v.on_event("fault_end", 4, now=3.0, detail={"spec": "stop:seg4@5s+1s"})
     v.on_event("stale", 4, now=4.0, detail={"neighbours_silent": [3]})
     assert v.notes() == ["segment 4 held still: no command within the timeout (its neighbour 3 is silent too: it "
+                         "may be waiting for its state; see /run/logs/plant.log)",
+                         "segment 5 held still: no command within the timeout (its neighbour 4 is silent too: it "
                          "may be waiting for its state; see /run/logs/plant.log)"]
 
 

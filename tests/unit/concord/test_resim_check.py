@@ -238,6 +238,41 @@ def test_agents_that_followed_a_pcc_plant_are_replayed_as_the_senses_say(tmp_pat
     assert (report["mismatches"], report["commands_checked"], report["unverifiable"]) == (0, 3 * 20, 0)
 
 
+class _ByHand(LoopbackRun):
+    """Agents started by hand (``plant``: the ``--plant`` each was given, ``--realise`` the run's, k_s the run's):
+    no launcher's config event, so resim has only their join events."""
+
+    started_for = "kinematic"
+
+    def agent(self, i: int) -> AgentCore:
+        realise = self.cfg.realise if self.started_for == "pcc" else ""
+        return AgentCore(i, self.cfg.mode, robot=self.robot, log=self.log, realise=realise,
+                         pcc_realise=self.cfg.realise, shape_gain=self.cfg.shape_gain)
+
+    def announce_config(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize(("plant", "started_for"), [("pcc", "kinematic"), ("kinematic", "pcc")])
+def test_agents_started_by_hand_are_replayed_from_their_join_events(tmp_path: Path, plant: str, started_for: str,
+                                                                    mode: str) -> None:
+    """No config event: each agent's join event says the gain it runs on the paper's plant (not the 0 it runs on a
+    PCC robot's) and the realisation it follows a PCC plant with (late here, not the default), so the replay, which
+    follows each sense's kind as the agents did, is bit-exact with no agent defaulted and none inferred."""
+    over = {"rate": 100.0, "duration": 0.3} if mode == "realtime" else {"duration": 0.2}
+    cfg = make_config(None, {"mode": mode, "segments": 3, "plant": plant, "realise": "late", "shape_gain": 2.0,
+                             **over})
+    path = tmp_path / "run.mcap"
+    run = _ByHand(cfg, cfg.waypoints(), record=path, latency=0.001)
+    run.started_for = started_for
+    run.run()
+    assert {a.realise for a in run.agents.values()} == {"late" if plant == "pcc" else ""}
+    report = resim_check(path)
+    assert report["mismatches"] == 0 and report["commands_checked"] > 0 and report["unverifiable"] == 0
+    assert report["defaulted"] == [] and report["realise_shown"] == {}
+
+
 def test_a_pcc_run_whose_senses_do_not_say_the_plants_kind_is_told_by_its_commands(tmp_path: Path) -> None:
     """A recording made before senses said the plant's kind: with no settings on file, its agents are replayed as
     agents of a PCC plant because its commands carry PCC rates, with the realisation their states show."""

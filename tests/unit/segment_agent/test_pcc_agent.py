@@ -217,3 +217,40 @@ def test_a_relay_that_comes_before_the_sense_saying_pcc_is_kept(pcc_realise: str
 def test_an_agent_refuses_a_realisation_it_does_not_know() -> None:
     with pytest.raises(ValueError, match="pcc_realise"):
         AgentCore(2, pcc_realise="sideways")
+
+
+@pytest.mark.parametrize(("started", "kind"), [("late", False), ("", True)])
+def test_the_join_event_says_what_a_replay_needs_whichever_kind_the_agent_follows_later(
+        started: str, kind: bool) -> None:
+    """The join event may go out before the first sense or after it: either way it says the gain the agent runs on
+    the paper's plant (not the 0 it runs on a PCC robot's) and the realisation it follows a PCC plant with, which
+    with the sense's kind are what a replay of any of its commands needs."""
+    for first_sense in (False, True):
+        a2 = AgentCore(2, "lockstep", shape_gain=2.0, realise=started, pcc_realise="late",
+                       log=logging.getLogger("test.join"))
+        a2.start(0.0)
+        if first_sense:
+            a2.on_message(K.sense(2), said(2, P2, kind), 0.0)
+        (join,) = [e for e in published(a2.on_matched(K.event(), 0.1), K.event()) if e.kind == "join"]
+        detail = json.loads(join.detail)
+        assert (detail["shape_gain"], detail["pcc_realise"]) == (2.0, "late"), (first_sense, detail)
+
+
+def test_senses_that_keep_flipping_the_plants_kind_flood_neither_the_log_nor_the_bus(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Each flip is followed (each round's command is of the kind its sense says), but only the first two changes and
+    then every power of two are logged and announced: 7 of 64."""
+    a2 = AgentCore(2, "lockstep", pcc_realise="late", log=logging.getLogger("test.flip"))
+    a2.start(0.0)
+    announced, kinds = 0, []
+    with caplog.at_level("WARNING", logger="test.flip"):
+        for tick in range(64):
+            outs = a2.on_message(K.sense(2), said(2, P2, tick % 2 == 0, tick), 0.0)
+            outs += a2.on_message(K.state(1), codec.encode_state(tick, 0, 1, P1, REL), 0.0)
+            outs += a2.on_message(K.state(3), codec.encode_state(tick, 0, 3, P3, REL), 0.0)
+            [cmd] = published(outs, K.cmd(2))
+            kinds.append(cmd.HasField("length_rate"))
+            announced += sum(e.kind == "plant" for e in published(outs, K.event()))
+    assert kinds == [tick % 2 == 0 for tick in range(64)]
+    assert announced == caplog.text.count("this agent follows it") == 7  # changes 1, 2, 4, 8, 16, 32, 64
+    assert "change 64 of the plant's mode or kind" in caplog.text
