@@ -75,7 +75,8 @@ services:
       CONCORD_START_TIMEOUT: ${CONCORD_START_TIMEOUT:-}
       CONCORD_CLAIM_HOLD: ${CONCORD_CLAIM_HOLD:-}
       CONCORD_RT_PRIORITY: ${CONCORD_RT_PRIORITY:-}
-      CONCORD_PLANT: ${CONCORD_PLANT:-}  # pcc: a PCC robot's plant (the agents take the same)
+      CONCORD_PLANT: ${CONCORD_PLANT:-}  # pcc: a PCC robot's plant (the agents follow it)
+      CONCORD_REALISE: ${CONCORD_REALISE:-}  # on a PCC plant, how every agent realises the law (they follow it)
       CONCORD_REPAIR: ${CONCORD_REPAIR:-}  # bridge: a dead segment's neighbours sum over each other
       CONCORD_ROBOT_FILE: ${CONCORD_ROBOT_FILE:-}  # a robot description inside the container, e.g. under /runs
       CONCORD_RUN: &run ${CONCORD_RUN:-compose}

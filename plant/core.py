@@ -78,6 +78,7 @@ class PlantSettings:
     length_limits: tuple[tuple[float, float], ...] | None = None  # each chord's (L_min, L_max), cm
     bend_limit: float | None = None  # rad
     plant: str = D.PLANT  # kinematic: the paper's plant (PlantCore); pcc: two rates per arc (plant/pcc_core.py)
+    realise: str = D.REALISE  # pcc: how every agent realises the law, said in every sense (the agents follow it)
 
     def robot_model(self) -> Robot:
         """The robot this plant is (plant/robot.py): its start lengths and limits."""
@@ -133,6 +134,7 @@ class PlantCore(CoreBase):
         self.log = log or logging.getLogger("plant")
         self.no_agents_hint = no_agents_hint
         self.realtime = s.mode == "realtime"
+        self.realise_said = s.realise if self.PCC else None  # the run's realisation, in every sense of a PCC plant
         n = self.n = s.segments
         self.dt = s.step
         self.ticks = s.ticks
@@ -604,12 +606,12 @@ class PlantCore(CoreBase):
         realtime = self.realtime
         self.tip_bytes, self.end_named = codec.encode_tip(tick, stage, t, tip, r_end, self.n, end, realtime), end
         outs: Outputs = [Publish(self.k_tip, self.tip_bytes)]
-        encode, keys, pcc = codec.encode_sense, self.k_sense, self.PCC
+        encode, keys, pcc, realise = codec.encode_sense, self.k_sense, self.PCC, self.realise_said
         for i in range(1, self.n + 1):
             link = links.get(i, ALONE)
             outs.append(Publish(keys[i - 1], encode(tick, stage, i, t, p_rows[i - 1], rel_rows[i - 1], link.prev > 0,
                                                     link.next > 0, link.is_end, link.prev, link.next, realtime,
-                                                    final, pcc)))
+                                                    final, pcc, realise)))
         return outs
 
     def _rejoin(self, indices: set[int]) -> Outputs:

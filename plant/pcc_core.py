@@ -83,6 +83,8 @@ class PccPlantCore(PlantCore):
                  no_agents_hint: str = "is every process on this bus?") -> None:
         if (problem := pcc.integrator_problem(settings.integrator)) is not None:
             raise ValueError(problem)
+        if settings.realise not in D.REALISATIONS:
+            raise ValueError(f"realise: must be one of {', '.join(D.REALISATIONS)}, got {settings.realise!r}")
         super().__init__(settings, log=log, no_agents_hint=no_agents_hint)
         robot = settings.robot_model()
         low, high = robot.limits_arrays()  # without a description's limits, an arc's own: 0 <= L
@@ -111,7 +113,7 @@ class PccPlantCore(PlantCore):
 
     def start_settings(self) -> dict:
         robot = self.s.robot_model()
-        return {**super().start_settings(), "plant": "pcc", "lengths": list(robot.lengths),
+        return {**super().start_settings(), "plant": "pcc", "realise": self.s.realise, "lengths": list(robot.lengths),
                 "length_limits": [list(x) for x in robot.length_limits] if robot.length_limits else None,
                 "bend_limit": robot.bend_limit}
 
@@ -217,7 +219,8 @@ class PccPlantCore(PlantCore):
         return np.asarray(self.p), np.asarray(self.R)  # the arm's chords and frames, synced at every step
 
     def stats(self) -> dict:
-        return {**super().stats(), "plant": "pcc", "max_damping": self.max_damping, "damped_commands": self.damped,
+        return {**super().stats(), "plant": "pcc", "realise": self.s.realise, "max_damping": self.max_damping,
+                "damped_commands": self.damped,
                 "max_length_rate": self.max_rates[0], "max_bend_rate": self.max_rates[1]}
 
     def result(self) -> dict:

@@ -46,6 +46,10 @@ def build_parser() -> ProcessArgumentParser:
     parser.add_argument("--plant", choices=D.PLANTS, default=parser.env("--plant", D.ENV_PLANT, D.PLANT),
                         help="kinematic: the paper's plant (three rates per segment); pcc: a PCC robot that could be "
                              f"built (each arc's length and bend, planar, base clamped; env {D.ENV_PLANT})")
+    parser.add_argument("--realise", choices=D.REALISATIONS, default=parser.env("--realise", D.ENV_REALISE, D.REALISE),
+                        help="--plant pcc: how every agent realises the law, said in every sense, which the agents "
+                             "follow: the frame rate relayed within the tick (exact), one tick late (late), or "
+                             f"ignored (naive: it does not converge); env {D.ENV_REALISE}")
     parser.add_argument("--result", default=parser.env("--result", "CONCORD_RESULT"),
                         help="write the run's tips and final state here (JSON; env CONCORD_RESULT)")
     add_bus_arguments(parser)
@@ -132,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plant: error: {exc}", file=sys.stderr)
         return D.EXIT_BAD_INPUT
     settings = PlantSettings(**{name: getattr(args, name) for name in PARAMS}, wait_recorder=args.wait_recorder,
-                             bridge=args.bridge, robot=bus.robot, plant=args.plant)
+                             bridge=args.bridge, robot=bus.robot, plant=args.plant, realise=args.realise)
     if robot is not None:
         settings.lengths, settings.length_limits, settings.bend_limit = robot.lengths, robot.length_limits, \
             robot.bend_limit

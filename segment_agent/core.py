@@ -102,9 +102,13 @@ class AgentCore(CoreBase):
         self.resends = 0
         self.answers = 0  # own states re-sent because a neighbour repeated its state (answer_repeat)
         self.answered: dict[int, float] = {}
-        # PCC: the frame rates relayed by the upstream neighbours, by round (lockstep) or the newest (realtime)
+        # PCC: the frame rates relayed by the upstream neighbours, by round (lockstep) or the newest (realtime): exact,
+        # in their states marked relayed; late, carried by their plain states (kept whatever this agent realises now:
+        # a neighbour's state can come before the sense that says the plant's kind and realisation)
         self.relays: dict[int, dict[Round, float]] = {}
         self.latest_relay: dict[int, float] = {}
+        self.carried: dict[int, dict[Round, float]] = {}
+        self.latest_carried: dict[int, float] = {}
         self.sent_relay = 0.0  # r_i of this agent's last command (late: its next state carries it)
         self.relayed_bytes: bytes | None = None  # exact: the round's state marked relayed, once the command is out
         self.max_damping = 0.0
@@ -140,6 +144,7 @@ class AgentCore(CoreBase):
             return []
         self.buffered[j] = {}
         self.relays[j] = {}
+        self.carried[j] = {}
         key = self.keys.state(j)
         self.state_keys[key] = j
         self.alive_keys[self.keys.alive(j)] = j
@@ -181,6 +186,7 @@ class AgentCore(CoreBase):
         if not alive:  # a realtime round never sums over the state, or the relayed rate, of a process gone
             self.latest.pop(j, None)
             self.latest_relay.pop(j, None)
+            self.latest_carried.pop(j, None)
         self.guard.reset(("state", j))  # a restarted neighbour starts its ticks afresh
         return self._try_command(now)
 
@@ -233,12 +239,13 @@ class AgentCore(CoreBase):
             self.log.info("a new run (round 0 after round %s)", self.round)
         for source in [("state", j) for j in self.buffered] + ["term"]:
             self.guard.reset(source)
-        bufs: list[RoundBuffer] = [*self.buffered.values(), *self.relays.values(), self.terms]
+        bufs: list[RoundBuffer] = [*self.buffered.values(), *self.relays.values(), *self.carried.values(), self.terms]
         for buf in bufs:  # the new run's round 0 may be in
             for old in [k for k in buf if k > (0, 0)]:
                 del buf[old]
         self.latest.clear()
         self.latest_relay.clear()
+        self.latest_carried.clear()
         self.sent_relay = 0.0
         self.latest_term = None
         self.done_round = None
@@ -260,8 +267,10 @@ class AgentCore(CoreBase):
             raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {D.MAX_NEIGHBOURS} in all")
         self.guard.check("plant", msg.tick, msg.stage, now)
         outs = self._follow_mode("realtime" if msg.realtime else "lockstep")
-        if msg.HasField("pcc") and msg.pcc != bool(self.realise):
-            outs += self._follow_plant(msg.pcc)
+        if msg.HasField("pcc"):  # the plant's kind, and on a PCC plant the run's realisation
+            realise = (msg.realise if msg.HasField("realise") else self.pcc_realise) if msg.pcc else ""
+            if realise != self.realise:
+                outs += self._follow_plant(realise)
         if (msg.tick, msg.stage) == (0, 0) and (self.round is None or self.round > (0, 0)):
             # round 0 after a pause, or this agent's first round: what it heard before is no run of its
             # own (an agent beyond a shorter robot hears its neighbour's whole run, ticks and all)
@@ -336,20 +345,24 @@ class AgentCore(CoreBase):
         return f"; change {k} of the plant's mode or kind (from the third, only every power of two is told)" \
             if k > 2 else ""
 
-    def _follow_plant(self, pcc: bool) -> Outputs:
-        """The plant says what it is: on a PCC robot's, realise the law as the arcs' two rates (``pcc_realise``);
-        on the paper's, send ``(v_i, omega_i)`` with the shape term (a PCC plant refuses commands without the two
-        rates, and the paper's plant would take no null turn from an agent realising the law)."""
-        self.realise = self.pcc_realise if pcc else ""
-        self.shape_gain = 0.0 if pcc else self.own_shape_gain
+    def _follow_plant(self, realise: str) -> Outputs:
+        """The plant says what it is: on a PCC robot's, realise the law as the arcs' two rates, as the run's
+        ``realise`` says (every agent alike: an exact agent below a late one would wait for a relay never sent); on
+        the paper's (``realise`` ""), send ``(v_i, omega_i)`` with the shape term (a PCC plant refuses commands
+        without the two rates, and the paper's plant would take no null turn from an agent realising the law)."""
+        was, self.realise = self.realise, realise
+        if realise:
+            self.pcc_realise = realise
+        self.shape_gain = 0.0 if realise else self.own_shape_gain
         self.sent_relay = 0.0
         told = self._told_change()
         if told is None:
             return []
-        plant = "pcc" if pcc else "kinematic"
-        self.log.warning("the plant is %s; this agent follows it (%s)%s", "a PCC robot's" if pcc else "the paper's",
-                         f"realising the law {self.realise}" if pcc else "no realisation", told)
-        return [self._event("plant", {"plant": plant, "realise": self.realise})]
+        plant = "pcc" if realise else "kinematic"
+        self.log.warning("the plant is %s; this agent follows it (it was %s)%s",
+                         f"a PCC robot's, realising the law {realise}" if realise else "the paper's",
+                         f"realising it {was}" if was else "for the paper's plant", told)
+        return [self._event("plant", {"plant": plant, "realise": realise})]
 
     def _vouched(self, tick: int) -> bool:
         """A neighbour's tick at this agent's own round (``_check_ahead`` bounds it above): genuine, however far
@@ -392,10 +405,10 @@ class AgentCore(CoreBase):
         outs = self._answer_repeat(j, (msg.tick, msg.stage), now) if msg.waiting else []
         nb = (msg.p[:], msg.rel[:])
         self.latest[j] = nb
-        # kept by the realisation this agent would follow a PCC plant with: a relay may come before the sense that
-        # says the plant is one (the upstream neighbour heard its own first)
-        if self.pcc_realise == "late" or (msg.relayed and self.pcc_realise == "exact" and j < self.i):
-            self._keep_relay(j, (msg.tick, msg.stage), msg.relay)
+        if msg.relay or j in self.latest_carried:  # late: the rate its plain state carries (none on the paper's plant)
+            self._keep(self.carried, self.latest_carried, j, (msg.tick, msg.stage), msg.relay)
+        if msg.relayed and j < self.i:  # exact: a first copy marked relayed (the plain one was lost)
+            self._keep(self.relays, self.latest_relay, j, (msg.tick, msg.stage), msg.relay)
         if self.mode == "lockstep":
             buf = self.buffered[j]
             buf[(msg.tick, msg.stage)] = nb
@@ -404,11 +417,12 @@ class AgentCore(CoreBase):
             outs += self._try_command(now)
         return outs
 
-    def _keep_relay(self, j: int, round_: Round, rate: float) -> None:
-        """The frame rate neighbour j relays for ``round_`` (the newest, in realtime)."""
-        self.latest_relay[j] = rate
+    def _keep(self, rounds: dict[int, dict[Round, float]], latest: dict[int, float], j: int, round_: Round,
+              rate: float) -> None:
+        """The frame rate neighbour j relays for ``round_`` (the newest, in realtime), exact or late."""
+        latest[j] = rate
         if self.mode == "lockstep":
-            buf = self.relays[j]
+            buf = rounds[j]
             buf[round_] = rate
             if len(buf) > D.MAX_BUFFERED_ROUNDS:
                 buf.pop(min(buf))
@@ -416,15 +430,15 @@ class AgentCore(CoreBase):
     def _on_relay(self, j: int, msg: Any, now: float) -> Outputs:
         """Exact relay: neighbour j's state of a round it had sent already, marked ``relayed``: its ``r_j`` of the
         round (taken from an upstream neighbour only, once)."""
-        if self.pcc_realise != "exact" or j > self.i:
+        if j > self.i:
             return []
         round_ = (msg.tick, msg.stage)
         if self.mode == "lockstep":
             if round_ in self.relays[j]:
                 return []  # a re-send for a neighbour that missed it: this agent had it
-            self._keep_relay(j, round_, msg.relay)
-            return self._try_command(now)
-        self._keep_relay(j, round_, msg.relay)
+            self._keep(self.relays, self.latest_relay, j, round_, msg.relay)
+            return self._try_command(now) if self.realise == "exact" else []
+        self._keep(self.relays, self.latest_relay, j, round_, msg.relay)
         return []
 
     def _answer_repeat(self, j: int, round_: Round, now: float) -> Outputs:
@@ -463,7 +477,7 @@ class AgentCore(CoreBase):
     def _purge(self) -> None:
         r = self.round
         assert r is not None  # called by _on_sense once it has set the round
-        bufs: list[RoundBuffer] = [*self.buffered.values(), *self.relays.values()]
+        bufs: list[RoundBuffer] = [*self.buffered.values(), *self.relays.values(), *self.carried.values()]
         for buf in bufs:
             for old in [k for k in buf if k < r]:
                 del buf[old]
@@ -532,8 +546,13 @@ class AgentCore(CoreBase):
         prev_j = self.sense[2]
         if not prev_j or prev_j in self.dead:
             return 0.0
-        if self.mode == "lockstep":
-            return self.relays[prev_j].get(self.round)  # type: ignore[arg-type]
+        round_ = self.round
+        assert round_ is not None  # a sense set it
+        lockstep = self.mode == "lockstep"
+        if self.realise == "late":  # carried by j's state of the round (in: the round's inputs are), 0 if none
+            return self.carried[prev_j].get(round_, 0.0) if lockstep else self.latest_carried.get(prev_j, 0.0)
+        if lockstep:
+            return self.relays[prev_j].get(round_)
         return self.latest_relay.get(prev_j, 0.0)
 
     def _realised(self, p: list[float], v: list[float], w: list[float], psi: float, now: float

@@ -60,7 +60,9 @@ def build_parser() -> ProcessArgumentParser:
                              "(a PCC arc's two rates, the law realised through them); the agent follows the kind "
                              f"the plant's senses carry, and logs a change (env {D.ENV_PLANT})")
     parser.add_argument("--realise", choices=D.REALISATIONS, default=env("--realise", D.ENV_REALISE, D.REALISE),
-                        help="on a PCC plant: the frame rate relayed from the upstream neighbour within the tick "
+                        help="on a PCC plant whose senses do not say the run's realisation (they do: the agent "
+                             "follows the plant's --realise, and logs a change): the frame rate relayed from the "
+                             "upstream neighbour within the tick "
                              "(exact), one tick late (late), or ignored (naive: it does not converge); "
                              f"env {D.ENV_REALISE}")
     parser.add_argument("--end", action="store_true",

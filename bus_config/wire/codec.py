@@ -25,6 +25,7 @@ from bus_config.defaults import (
     MAX_SENDER,
     MAX_STRING,
     MAX_WAYPOINTS,
+    REALISATIONS,
     ROTATION_TOL,
 )
 from bus_config.wire import concord_pb2 as pb
@@ -115,6 +116,8 @@ def _validate_sense(msg: Any, index: int | None, max_index: int | None) -> None:
     too_far = max_index is not None and nxt > max_index
     if (prev and not prev < i) or (nxt and (nxt <= i or too_far)):
         raise BadMessage("index", f"sense {i}: neighbours {prev}/{nxt} out of order")
+    if msg.HasField("realise") and msg.realise not in REALISATIONS:
+        raise BadMessage("value", f"sense {i}: realise {msg.realise[:20]!r} is none of {', '.join(REALISATIONS)}")
 
 
 def _validate_state(msg: Any, index: int | None, max_index: int | None) -> None:
@@ -328,14 +331,17 @@ def encode_sense(
     realtime: bool = False,
     final: bool = False,
     pcc: bool | None = None,
+    realise: str | None = None,
 ) -> bytes:
     """Sense (plant -> agent ``index``); ``rel`` is (3, 3) or 9 row-major values; ``pcc``: the plant's kind (None:
-    not said, as a plant said before the field existed)."""
+    not said, as a plant said before the field existed); ``realise``: a PCC run's realisation (None: not said)."""
     msg = pb.Sense(tick=tick, stage=stage, index=index, sim_time=float(sim_time),
                    has_prev=bool(has_prev), has_next=bool(has_next), is_end=bool(is_end),
                    prev_index=prev_index, next_index=next_index, realtime=bool(realtime), final=bool(final))
     if pcc is not None:
         msg.pcc = bool(pcc)
+    if realise is not None:
+        msg.realise = realise
     msg.p.extend(_flat(p, 3, "p"))
     msg.rel.extend(_flat(rel, 9, "rel"))
     return msg.SerializeToString()

@@ -7,7 +7,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class Sense(_message.Message):
-    __slots__ = ("tick", "stage", "index", "sim_time", "p", "rel", "has_prev", "has_next", "is_end", "prev_index", "next_index", "realtime", "final", "pcc")
+    __slots__ = ("tick", "stage", "index", "sim_time", "p", "rel", "has_prev", "has_next", "is_end", "prev_index", "next_index", "realtime", "final", "pcc", "realise")
     TICK_FIELD_NUMBER: _ClassVar[int]
     STAGE_FIELD_NUMBER: _ClassVar[int]
     INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -22,6 +22,7 @@ class Sense(_message.Message):
     REALTIME_FIELD_NUMBER: _ClassVar[int]
     FINAL_FIELD_NUMBER: _ClassVar[int]
     PCC_FIELD_NUMBER: _ClassVar[int]
+    REALISE_FIELD_NUMBER: _ClassVar[int]
     tick: int
     stage: int
     index: int
@@ -36,7 +37,8 @@ class Sense(_message.Message):
     realtime: bool
     final: bool
     pcc: bool
-    def __init__(self, tick: _Optional[int] = ..., stage: _Optional[int] = ..., index: _Optional[int] = ..., sim_time: _Optional[float] = ..., p: _Optional[_Iterable[float]] = ..., rel: _Optional[_Iterable[float]] = ..., has_prev: _Optional[bool] = ..., has_next: _Optional[bool] = ..., is_end: _Optional[bool] = ..., prev_index: _Optional[int] = ..., next_index: _Optional[int] = ..., realtime: _Optional[bool] = ..., final: _Optional[bool] = ..., pcc: _Optional[bool] = ...) -> None: ...
+    realise: str
+    def __init__(self, tick: _Optional[int] = ..., stage: _Optional[int] = ..., index: _Optional[int] = ..., sim_time: _Optional[float] = ..., p: _Optional[_Iterable[float]] = ..., rel: _Optional[_Iterable[float]] = ..., has_prev: _Optional[bool] = ..., has_next: _Optional[bool] = ..., is_end: _Optional[bool] = ..., prev_index: _Optional[int] = ..., next_index: _Optional[int] = ..., realtime: _Optional[bool] = ..., final: _Optional[bool] = ..., pcc: _Optional[bool] = ..., realise: _Optional[str] = ...) -> None: ...
 
 class State(_message.Message):
     __slots__ = ("tick", "stage", "index", "p", "rel", "waiting", "relay", "relayed")

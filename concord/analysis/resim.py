@@ -565,13 +565,16 @@ class Resim:
         return AGENT_DEFAULT_REALISE
 
     def _realise_for(self, i: int, sense: Any) -> str:
-        """How agent i realised the law for this sense: as the plant's kind in it says (segment_agent/core.py
-        ``_follow_plant``: its ``pcc_realise`` on file, else an agent's default, on a PCC plant; none on the paper's),
-        or, for a sense that does not say (recorded before it did), as :meth:`_realise` finds."""
+        """How agent i realised the law for this sense: as the plant's kind and realisation in it say
+        (segment_agent/core.py ``_follow_plant``; without the realisation, agent i's ``pcc_realise`` on file, else
+        what its states show, else an agent's default; none on the paper's plant), or, for a sense that does not say
+        the kind (recorded before senses did), as :meth:`_realise` finds."""
         if self.realise_override is not None or not sense.HasField("pcc"):
             return self._realise(i)
         if not sense.pcc:
             return ""
+        if sense.HasField("realise"):  # the run's, which every agent follows
+            return str(sense.realise)
         found = self.pcc_realise.get(i, self.pcc_realise.get(0))
         if found is not None:
             return found
@@ -605,7 +608,7 @@ class Resim:
         for j in (pj, nj):
             if j:
                 core.listen_to(j)
-        sense_in = (keys.sense(i), self.raw[id(sense)], 0.0)
+        sense_in = (keys.sense(i), self._sense_bytes(sense), 0.0)
         if not realtime:  # lockstep: the command goes out once the round's inputs are in
             outs += core.on_message(*sense_in)
         elif relayed is not None:
@@ -628,6 +631,15 @@ class Resim:
         cmd_key = keys.cmd(i)
         sent = [out.payload for out in outs if type(out) is Publish and out.key == cmd_key]
         return sent[-1] if sent else None
+
+    def _sense_bytes(self, sense: Any) -> bytes:
+        """The sense as recorded; with ``realise_override``, saying that realisation (the replay follows it)."""
+        raw = self.raw[id(sense)]
+        if self.realise_override is None or not sense.pcc:
+            return raw
+        other = type(sense).FromString(raw)
+        other.realise = self.realise_override
+        return bytes(other.SerializeToString())
 
     def _dying(self, j: int, tick: int) -> bool:
         """Whether ``tick`` is the round of a recorded death of segment ``j`` or the round before (the plant sees a

@@ -282,7 +282,7 @@ class Launcher:
             "--time-scale", repr(cfg.time_scale), "--cmd-timeout", repr(self.opts.cmd_timeout),
             "--stale", repr(self.opts.stale), "--start-timeout", repr(self.opts.start_timeout),
             "--result", str(self.result_path), *([] if router else ["--robot", self.opts.robot]),  # bus_args has it
-            *(["--plant", "pcc"] if cfg.plant == "pcc" else []),
+            *(["--plant", "pcc", "--realise", cfg.realise] if cfg.plant == "pcc" else []),
             *(["--rt-priority", str(self.opts.rt_priority)] if self.opts.rt_priority else []),
             *(self.bus_args("plant") if router else ["--listen", self.endpoint]),
             *(["--wait-recorder"] if self.opts.recording else []),

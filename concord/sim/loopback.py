@@ -43,7 +43,7 @@ def plant_settings(cfg: RunConfig, *, wait_recorder: bool = False, robot: str = 
                          time_scale=cfg.time_scale, wait_recorder=wait_recorder, bridge=cfg.repair == "bridge",
                          robot=robot, lengths=tuple(cfg.lengths) if cfg.lengths else None,
                          length_limits=cfg.robot_model().length_limits, bend_limit=cfg.bend_limit, plant=cfg.plant,
-                         **timing)
+                         realise=cfg.realise, **timing)
 
 
 @dataclass

@@ -60,24 +60,28 @@ def test_lockstep_pcc_equals_the_simulation_and_resimulates(tmp_path: Path, real
 
 
 def test_agents_started_by_hand_without_plant_pcc_follow_the_pcc_plant(procs: Procs, tmp_path: Path) -> None:
-    """A PCC plant, its agents and the leader started by hand, the agents without ``--plant pcc``: each follows the
-    plant's kind from its senses (a warning in its log), so no command is refused, no round is stale, and the run
-    ends at ``concord sim --plant pcc``'s tip bit for bit.  Before, the plant refused every command and the run
-    crawled at one tick a ``--cmd-timeout``."""
+    """A PCC plant (``--realise late``), its agents and the leader started by hand, the agents without ``--plant
+    pcc`` or with another ``--realise``: each follows the plant's kind and the run's realisation from its senses (a
+    warning in its log), so no command is refused, no round is stale, and the run ends at ``concord sim --plant pcc
+    --realise late``'s tip bit for bit.  Before, the plant refused every command and the run crawled at one tick a
+    ``--cmd-timeout``; agents started with different realisations stalled (lockstep) or went astray (realtime)."""
     n, endpoint, result = 3, f"tcp/127.0.0.1:{free_port()}", tmp_path / "result.json"
-    plant = procs.module("plant", "plant", "--plant", "pcc", "--segments", str(n), "--duration", "0.5",
-                         "--cmd-timeout", "30", "--start-timeout", "120", "--listen", endpoint, "--result", str(result))
+    plant = procs.module("plant", "plant", "--plant", "pcc", "--realise", "late", "--segments", str(n), "--duration",
+                         "0.5", "--cmd-timeout", "30", "--start-timeout", "120", "--listen", endpoint, "--result",
+                         str(result))
+    own = {1: [], 2: ["--realise", "exact"], 3: ["--plant", "pcc", "--realise", "naive"]}
     for i in range(1, n + 1):
-        procs.module(f"seg{i}", "segment_agent", "--index", str(i), "--connect", endpoint)
+        procs.module(f"seg{i}", "segment_agent", "--index", str(i), "--connect", endpoint, *own[i])
     procs.module("leader", "tip_leader", "--connect", endpoint, "--target", "-1", "2")
     assert plant.wait(timeout=300) == 0, procs.logs()
     saved = json.loads(result.read_text())
     assert saved["status"] == "ok" and saved["ticks"] == 50, saved["status"]
     assert saved["rejected"] == 0 and saved["stale_rounds"] == 0, saved["rejected_by_reason"]
+    assert saved["realise"] == "late"
     for i in range(1, n + 1):
-        assert "the plant is a PCC robot's; this agent follows it (realising the law exact)" in procs.log(f"seg{i}")
-    sim = run_cli(["sim", "--plant", "pcc", "--segments", str(n), "--duration", "0.5", "--target", "-1", "2",
-                   "--json"])
+        assert "the plant is a PCC robot's, realising the law late; this agent follows it" in procs.log(f"seg{i}")
+    sim = run_cli(["sim", "--plant", "pcc", "--realise", "late", "--segments", str(n), "--duration", "0.5",
+                   "--target", "-1", "2", "--json"])
     assert sim.returncode in (0, 1), sim.stderr
     assert saved["tips"][-1] == last_json(sim.stdout)["final_tip"]
 

@@ -124,6 +124,8 @@ def message_rules(kind: str, msg: Message, index: int | None, max_index: int | N
         prev, nxt = msg.prev_index, msg.next_index
         if (prev and prev >= msg.index) or (nxt and (nxt <= msg.index or (max_index is not None and nxt > max_index))):
             broken.add("index")
+        if msg.HasField("realise") and msg.realise not in D.REALISATIONS:  # a PCC run's realisation, if said
+            broken.add("value")
     if kind == "term" and msg.error < 0:
         broken.add("value")
     # magnitudes no genuine run sends: a chord past a target's reach and a segment, a term past the command limit,

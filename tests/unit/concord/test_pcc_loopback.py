@@ -286,6 +286,35 @@ def test_agents_started_for_the_papers_plant_follow_a_pcc_plant_and_equal_the_si
                                                                separators=(",", ":"))}
 
 
+class AgentsStartedEachTheirOwnWay(LoopbackRun):
+    """Agents started by hand with different ``--realise`` (and some with ``--plant pcc``): each follows the run's
+    realisation, which the plant's senses say."""
+
+    def agent(self, i: int) -> AgentCore:
+        own = D.REALISATIONS[i % len(D.REALISATIONS)]
+        return AgentCore(i, self.cfg.mode, robot=self.robot, log=self.log, realise=own if i % 2 else "",
+                         pcc_realise=own)
+
+
+@pytest.mark.parametrize("realise_mode", ["exact", "late"])
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_agents_started_with_different_realisations_follow_the_runs(realise_mode: str, mode: str) -> None:
+    """An exact agent below a late one waited for a relayed state never sent (lockstep: a tick a command timeout);
+    in realtime each took a frame rate of 0 and the run went astray.  Every agent now realises the law as the
+    plant's senses say: lockstep is ``concord sim --plant pcc`` bit for bit, and in realtime every command's frame
+    rate is the one its realisation relays, as in a run whose agents were started alike."""
+    over = {"mode": "realtime", "rate": 100.0} if mode == "realtime" else {}
+    cfg = pcc_cfg(realise=realise_mode, duration=0.3, **over)
+    run = AgentsStartedEachTheirOwnWay(cfg, cfg.waypoints(), latency=LATENCY)
+    assert len({a.pcc_realise for a in run.agents.values()}) == 3
+    result = run.run()
+    assert {a.realise for a in run.agents.values()} == {realise_mode} and result["rejected"] == 0
+    alike = LoopbackRun(cfg, cfg.waypoints(), latency=LATENCY).run()
+    assert np.array_equal(np.array(result["tips"]), np.array(alike["tips"]))
+    if mode == "lockstep":
+        assert np.array_equal(np.array(result["tips"]), simulate_config(cfg, cfg.waypoints()).tips)
+
+
 def test_agents_started_for_a_pcc_plant_follow_the_papers_plant_and_equal_the_simulation() -> None:
     """The reverse: agents started with ``--plant pcc`` under the paper's plant send ``(v, omega)`` and their shape
     term (which a PCC agent drops), so the run with continuous shapes is the in-process simulation's bit for bit."""

@@ -181,16 +181,41 @@ def test_agents_that_ran_otherwise_mismatch_and_the_report_says_why(tmp_path: Pa
     assert any(line.startswith("  seg 1, 2, 3: no settings on file") for line in lines)
 
 
-@pytest.mark.parametrize("realise_mode", ["exact", "late"])
-def test_a_pcc_run_with_no_settings_on_file_is_replayed_with_the_realisation_its_states_show(
+def _old_format(cfg: Any, path: Path) -> Path:
+    """A PCC run recorded as a plant recorded it before its senses said its kind and realisation, and with no
+    settings on file (no join or config event); the recording's path."""
+    run = LoopbackRun(cfg, cfg.waypoints(), record=path)
+    run.plant.PCC, run.plant.realise_said = None, None
+    run.run()
+    bare = path.with_name("bare.mcap")
+    _without_settings(path, bare)
+    sense = next(codec.decode("sense", r[5]) for r in records(bare) if r[0] == KEYS.sense(1))
+    assert not sense.HasField("pcc") and not sense.HasField("realise")
+    return bare
+
+
+@pytest.mark.parametrize("realise_mode", ["exact", "late", "naive"])
+def test_a_pcc_run_with_no_settings_on_file_is_replayed_with_the_realisation_its_senses_say(
         tmp_path: Path, realise_mode: str) -> None:
-    """No settings on file (a run by hand on the secure bus): an exact agent's states include ones marked relayed, a
-    late agent's carry a frame rate unmarked; the replay takes the realisation they show (the end segment, which
-    relays to nobody, the one the others show), and the report says so."""
+    """Every sense says the run's realisation, which every agent follows: with no settings on file (a run by hand on
+    the secure bus) each command is replayed with it, naive too, and none is taken from a default."""
     run = record(tmp_path / "run.mcap", segments=3, duration=0.2, plant="pcc", realise=realise_mode)
     bare = tmp_path / "bare.mcap"
     _without_settings(run.path, bare)
     report = resim_check(bare)
+    assert (report["mismatches"], report["commands_checked"], report["unverifiable"]) == (0, 3 * 20, 0)
+    assert report["defaults"]["realise"] == "" and report["realise_shown"] == {}
+
+
+@pytest.mark.parametrize("realise_mode", ["exact", "late"])
+def test_an_old_pcc_recording_with_no_settings_is_replayed_with_the_realisation_its_states_show(
+        tmp_path: Path, realise_mode: str) -> None:
+    """Recorded before senses said it: an exact agent's states include ones marked relayed, a late agent's carry a
+    frame rate unmarked; the replay takes the realisation they show (the end segment, which relays to nobody, the
+    one the others show), and the report says so."""
+    cfg = make_config(None, {"mode": "lockstep", "segments": 3, "duration": 0.2, "plant": "pcc",
+                             "realise": realise_mode})
+    report = resim_check(_old_format(cfg, tmp_path / "run.mcap"))
     assert (report["mismatches"], report["commands_checked"]) == (0, 3 * 20)
     assert report["defaulted"] == [1, 2, 3] and report["defaults"]["realise"] == ""
     assert report["realise_shown"] == {"1": realise_mode, "2": realise_mode, "3": realise_mode}
@@ -198,14 +223,12 @@ def test_a_pcc_run_with_no_settings_on_file_is_replayed_with_the_realisation_its
                for line in format_report(report))
 
 
-def test_a_pcc_run_whose_states_show_no_realisation_is_replayed_with_the_default(tmp_path: Path) -> None:
+def test_an_old_pcc_recording_whose_states_show_no_realisation_is_replayed_with_the_default(tmp_path: Path) -> None:
     """Naive agents relay nothing: with no settings on file the replay takes an agent's default (exact) and says so.
     The first segment, which ran naive (its frame's turn ignored), mismatches, as any agent started otherwise than
     the defaults does; the others wait for a relay the run never sent, so their commands are unverifiable."""
-    run = record(tmp_path / "run.mcap", segments=3, duration=0.2, plant="pcc", realise="naive")
-    bare = tmp_path / "bare.mcap"
-    _without_settings(run.path, bare)
-    report = resim_check(bare)
+    cfg = make_config(None, {"mode": "lockstep", "segments": 3, "duration": 0.2, "plant": "pcc", "realise": "naive"})
+    report = resim_check(_old_format(cfg, tmp_path / "run.mcap"))
     by_seg = {a["index"]: (a["commands_checked"], a["mismatches"], a["unverifiable"]) for a in report["agents"]}
     assert by_seg == {1: (20, 20, 0), 2: (0, 0, 20), 3: (0, 0, 20)}
     assert report["defaults"]["realise"] == D.REALISE and report["realise_shown"] == {}
@@ -234,7 +257,7 @@ def test_agents_that_followed_a_pcc_plant_are_replayed_as_the_senses_say(tmp_pat
     bare = tmp_path / "bare.mcap"
     _without_settings(path, bare)
     report = resim_check(bare)
-    assert report["defaulted"] == [1, 2, 3] and set(report["realise_shown"].values()) == {realise_mode}
+    assert report["defaulted"] == [1, 2, 3] and report["realise_shown"] == {}  # the senses say it
     assert (report["mismatches"], report["commands_checked"], report["unverifiable"]) == (0, 3 * 20, 0)
 
 
@@ -277,15 +300,7 @@ def test_a_pcc_run_whose_senses_do_not_say_the_plants_kind_is_told_by_its_comman
     """A recording made before senses said the plant's kind: with no settings on file, its agents are replayed as
     agents of a PCC plant because its commands carry PCC rates, with the realisation their states show."""
     cfg = make_config(None, {"mode": "lockstep", "segments": 3, "duration": 0.2, "plant": "pcc"})
-    path = tmp_path / "run.mcap"
-    run = LoopbackRun(cfg, cfg.waypoints(), record=path)
-    run.plant.PCC = None
-    run.run()
-    bare = tmp_path / "bare.mcap"
-    _without_settings(path, bare)
-    sense = next(codec.decode("sense", r[5]) for r in records(bare) if r[0] == KEYS.sense(1))
-    assert not sense.HasField("pcc")
-    report = resim_check(bare)
+    report = resim_check(_old_format(cfg, tmp_path / "run.mcap"))
     assert (report["mismatches"], report["commands_checked"]) == (0, 3 * 20)
     assert report["defaulted"] == [1, 2, 3] and set(report["realise_shown"].values()) == {D.REALISE}
 

@@ -147,10 +147,11 @@ def test_no_sense_and_term_the_codec_admits_make_a_command_that_is_not_finite() 
 # ------------------------------------------------------------------ the plant's kind, followed
 
 
-def said(i: int, p: list[float], pcc: bool | None, tick: int = 0, n: int = 3) -> bytes:
-    """A sense whose plant says its kind (``pcc``; None: a plant that does not say it)."""
+def said(i: int, p: list[float], pcc: bool | None, tick: int = 0, n: int = 3, realise: str | None = None) -> bytes:
+    """A sense whose plant says its kind (``pcc``; None: a plant that does not say it) and, on a PCC plant, the
+    run's realisation (None: it does not say)."""
     return codec.encode_sense(tick, 0, i, tick * 0.01, p, REL, i > 1, i < n, i == n, i - 1, 0 if i == n else i + 1,
-                              pcc=pcc)
+                              pcc=pcc, realise=realise)
 
 
 def round_of(a2: AgentCore, tick: int, pcc: bool | None, relay: float | None = None) -> list[Any]:
@@ -197,21 +198,51 @@ def test_an_agent_started_for_the_papers_plant_follows_a_pcc_plants_senses_and_b
     assert (list(cmd.v), list(cmd.omega)) == (v, w)
 
 
-@pytest.mark.parametrize("pcc_realise", ["exact", "late"])
-def test_a_relay_that_comes_before_the_sense_saying_pcc_is_kept(pcc_realise: str) -> None:
-    """Segment 1's states can reach agent 2 before agent 2's own first sense says the plant is a PCC robot's: their
-    relay is kept by the realisation the agent would follow with, so the round needs no re-send."""
-    a2 = AgentCore(2, "lockstep", pcc_realise=pcc_realise, log=logging.getLogger("test.follow"))
+@pytest.mark.parametrize("own", ["exact", "late"])
+@pytest.mark.parametrize("run", ["exact", "late", None])
+def test_a_relay_that_comes_before_the_sense_saying_pcc_is_kept(own: str, run: str | None) -> None:
+    """Segment 1's states can reach agent 2 before agent 2's own first sense says the plant is a PCC robot's and
+    the run's realisation (``run``; None: not said, the agent's ``own`` then): their relay is kept whatever the
+    agent realised then, so the round needs no re-send, and it is the one of the realisation followed."""
+    a2 = AgentCore(2, "lockstep", pcc_realise=own, log=logging.getLogger("test.follow"))
     a2.start(0.0)
+    realise_mode = run or own
     r1 = -0.125
-    early = codec.encode_state(5, 0, 1, P1, REL, relay=r1 if pcc_realise == "late" else 0.0)
+    early = codec.encode_state(5, 0, 1, P1, REL, relay=r1 if realise_mode == "late" else 0.0)
     outs = a2.on_message(K.state(1), early, 0.05)
-    if pcc_realise == "exact":
+    if realise_mode == "exact":
         outs += a2.on_message(K.state(1), codec.encode_state(5, 0, 1, P1, REL, relay=r1, relayed=True), 0.05)
     outs += a2.on_message(K.state(3), codec.encode_state(5, 0, 3, P3, REL), 0.05)
-    outs += a2.on_message(K.sense(2), said(2, P2, True, 5), 0.05)
+    outs += a2.on_message(K.sense(2), said(2, P2, True, 5, realise=run), 0.05)
     [cmd] = published(outs, K.cmd(2))
-    assert cmd.frame_rate == r1 and a2.realise == pcc_realise
+    assert cmd.frame_rate == r1 and a2.realise == realise_mode
+
+
+def test_an_agent_takes_the_runs_realisation_from_the_sense_not_its_own_flag() -> None:
+    """An agent started ``--realise exact`` in a late run: it realises late (it takes the rate segment 1's state
+    carries, and sends no relayed state), and says so once; an exact agent below a late one would have waited for a
+    relayed state never sent."""
+    a2 = AgentCore(2, "lockstep", realise="exact", log=logging.getLogger("test.follow"))
+    a2.start(0.0)
+    r1 = 0.25
+    outs = a2.on_message(K.sense(2), said(2, P2, True, 3, realise="late"), 0.03)
+    [event] = [e for e in published(outs, K.event()) if e.kind == "plant"]
+    assert json.loads(event.detail) == {"plant": "pcc", "realise": "late"}
+    outs += a2.on_message(K.state(1), codec.encode_state(3, 0, 1, P1, REL, relay=r1), 0.03)
+    outs += a2.on_message(K.state(3), codec.encode_state(3, 0, 3, P3, REL), 0.03)
+    [cmd] = published(outs, K.cmd(2))
+    v, w = segment_command_floats(P2, REL, (P1, REL), (P3, REL))
+    assert cmd.frame_rate == r1 and (cmd.length_rate, cmd.bend_rate, cmd.damping) == realise.realise(P2, v, w, r1)
+    assert not [st for st in published(outs, K.state(2)) if st.relayed]
+
+
+def test_a_sense_with_a_realisation_no_agent_knows_is_refused() -> None:
+    a2 = AgentCore(2, "lockstep", log=logging.getLogger("test.follow"))
+    a2.start(0.0)
+    bad = said(2, P2, True, 0, realise="sideways")
+    with pytest.raises(codec.BadMessage, match="realise 'sideways' is none of exact, late, naive"):
+        codec.decode("sense", bad, index=2)
+    assert a2.on_message(K.sense(2), bad, 0.0) == [] and a2.realise == "" and a2.rejects.total == 1
 
 
 def test_an_agent_refuses_a_realisation_it_does_not_know() -> None:
