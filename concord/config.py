@@ -628,6 +628,10 @@ def gain_limits(cfg: RunConfig, base_dir: Path | None = None, field: str = "gain
     from concord.analysis.gains import gain_bound
     from plant.kinematics import global_chords, initial_state
 
+    if cfg.plant == "pcc":  # its chords are no segment lengths, and its stops hold the arcs whatever the gain
+        raise ConfigError(f"{field}: the gain bound keeps the paper's plant's chords inside their length limits; a "
+                          "PCC robot's limits bound its arcs, held at their stops: give a gain (concord domain maps "
+                          "the PCC plant's gains)")
     robot = cfg.robot_model()
     if robot.length_limits is None:
         raise ConfigError(f"{field}: a gain bound needs length limits: give a robot description with length_limits "

@@ -550,10 +550,19 @@ class PlantCore(CoreBase):
         if self.tips:  # tick 0 was reached: the run has end figures
             end = self.goal.result(self.tips[-1] if self.tips else None)
             error = "unknown (no goal heard)" if end["final_error"] is None else f"{end['final_error']:.6g} cm"
-            self.log.info("run end: status %s, %d ticks, final_error %s, converged %s", self.status, self.done_ticks,
-                          error, end["converged"])
+            self.log.info("run end: status %s, %d ticks, final_error %s, converged %s%s", self.status, self.done_ticks,
+                          error, end["converged"], "".join(f", {what}" for what in self.end_notes()))
         outs.append(self._event("run_end", detail={"status": self.status, "ticks": self.done_ticks}))
         return outs
+
+    def end_notes(self) -> list[str]:
+        """What else the run end's log line says, when there is any: the stale rounds and deadline misses (the closing
+        figures have every count)."""
+        notes = [f"{self.stale_rounds} stale round{'s' if self.stale_rounds != 1 else ''}"] if self.stale_rounds else []
+        if self.deadline_misses:
+            notes.append(f"{self.deadline_misses} deadline miss{'es' if self.deadline_misses != 1 else ''} (worst "
+                         f"{self.worst_late * 1e3:.3g} ms late)")
+        return notes
 
     def configuration(self) -> tuple[np.ndarray, np.ndarray]:
         """The robot's configuration now, ``(p_i, R_i)`` as arrays, whatever form it is stepped in (float rows,

@@ -22,11 +22,19 @@ from bus_config.node.core import Outputs
 from bus_config.wire.codec import BadMessage
 from plant import pcc
 from plant.core import PlantCore, PlantSettings
-from plant.kinematics import junction_angles, rotz
+from plant.kinematics import rotz
 from plant.robot import Robot
 
 Array = np.ndarray
 PccCmds = dict[int, tuple[float, float]]  # the PCC plant's commands of a step: segment -> (L_i', a_i')
+
+
+def pcc_junction_angles(theta: Array, bends: Array) -> Array:
+    """The angle between arc i's end tangent, at ``theta_i + a_i``, and arc i+1's base tangent, ``theta_{i+1}``,
+    wrapped to ``[-pi, pi)`` (``(N-1,)``): the arcs' own state, not a reading of their chords, which an arc held at
+    ``L = 0`` (its chord 0, its bend kept) would take for a bend of 0."""
+    turn = theta[1:] - (theta[:-1] + bends[:-1])
+    return np.asarray((turn + np.pi) % (2.0 * np.pi) - np.pi)
 
 
 class PccWatch:
@@ -52,7 +60,7 @@ class PccWatch:
         np.maximum(self.length_max, arm.L, out=self.length_max)
         self.max_bend = max(self.max_bend, float(np.abs(arm.a).max()))
         if arm.n > 1:
-            self.max_junction = max(self.max_junction, float(junction_angles(p, rotz(theta)).max()))
+            self.max_junction = max(self.max_junction, float(np.abs(pcc_junction_angles(theta, arm.a)).max()))
 
     def held(self, arm: pcc.Arm, tick: int) -> list[tuple[int, str, float, float]]:
         """The stops the last step reached anew: ``(segment, limit, asked, bound)``."""
@@ -110,6 +118,12 @@ class PccPlantCore(PlantCore):
             raise BadMessage("range", f"cmd {i}: rate beyond {D.MAX_CMD_RATE:g}")
         self.damping[i] = msg.damping
         return rates, ()
+
+    def end_notes(self) -> list[str]:
+        """The run end's notes, and the segment-ticks its stops held."""
+        held = self.shape.stops
+        stops = [f"{held} segment-tick{'s' if held != 1 else ''} held at a stop"] if held else []
+        return [*super().end_notes(), *stops]
 
     def start_settings(self) -> dict:
         robot = self.s.robot_model()

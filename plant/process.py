@@ -129,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plant: error: {parser.origin('--rt-priority')}: {problem}", file=sys.stderr)
         return D.EXIT_BAD_INPUT
     log = setup_logging("plant")
+    if robot is not None and parser.given("--segment-length"):
+        log.warning("%s: left out: the robot description %s sets each arc's start length",
+                    parser.origin("--segment-length"), args.robot_file)
     stop = StopFlag()
     try:
         bus = Bus.from_args(args, name="plant")

@@ -56,8 +56,23 @@ class LeaderCore(CoreBase):
         self.duplicates = 0  # tips seen already (re-deliveries, the plant's resends)
         self.announced = False  # the waypoint list goes out as an event with the first tip
         self.last_tick, self.last_time = 0, 0.0
+        self.stages_seen = 1  # the most stages of a tick heard: 4 with rk4
+        self.step_checked = False
+        self.quiet_by = 0.0  # when to say that no tip came (0: said, or a tip came)
+
+    def _check_step(self, step: float) -> None:
+        """The plant's step, read off its first tips: with it, ``K dt`` at or beyond the integrator's bound makes
+        the error grow (eq. 6 in discrete time, ``E_{k+1} = (1 - K dt) E_k`` with Euler); ``concord`` refuses such
+        a gain before a run, a leader started by hand warns once it knows the step."""
+        integrator = "rk4" if self.stages_seen > 1 else "euler"
+        bound = D.STABLE_STEP[integrator]
+        if self.gain * step >= bound:
+            self.log.warning("gain K = %g 1/s with the plant's step %g s: K dt = %.3g, at or beyond %g, where %s lets "
+                             "the error grow; give a gain below %.4g 1/s", self.gain, step, self.gain * step, bound,
+                             integrator, bound / step)
 
     def start(self, now: float) -> Outputs:
+        self.quiet_by = self.timer = now + D.NO_SENSE_WARNING
         # the newest tip only (a leader fallen behind a realtime plant answers its newest tip, not a backlog)
         return [Subscribe(self.k_tip, keep=1), Subscribe(self.k_target), Watch(self.k_recorder),
                 Token(self.keys.leader_alive())]
@@ -142,6 +157,11 @@ class LeaderCore(CoreBase):
             self.announced = False
             self.log.info("a new run (tick 0 after tick %d): from the first waypoint again", self.last_tick)
         self.last_tick, self.last_time = msg.tick, msg.sim_time
+        self.quiet_by = 0.0
+        self.stages_seen = max(self.stages_seen, msg.stage + 1)
+        if not self.step_checked and msg.tick > 0 and msg.stage == 0:
+            self.step_checked = True
+            self._check_step(msg.sim_time / msg.tick)
         if not self.announced:
             outs += self._announce_waypoints(msg.tick, msg.sim_time)
         if self.resume:
@@ -176,7 +196,19 @@ class LeaderCore(CoreBase):
                 *self._announce_waypoints(self.last_tick, self.last_time)]
 
     def on_timer(self, now: float) -> Outputs:
-        """A new end segment may have subscribed after the term went out: send it again."""
+        """No tip yet after ``NO_SENSE_WARNING`` s: say so, once; and a new end segment may have subscribed after
+        the term went out: send it again."""
+        if self.quiet_by and now >= self.quiet_by:
+            self.quiet_by = 0.0
+            self.log.warning("no tip from the plant within %g s (a plant waits for every agent and the leader before "
+                             "its first tick; if none is up, check --connect and --profile)", D.NO_SENSE_WARNING)
+        outs = self._resend_term(now)
+        if self.quiet_by and (self.timer is None or self.quiet_by < self.timer):
+            self.timer = self.quiet_by
+        return outs
+
+    def _resend_term(self, now: float) -> Outputs:
+        """The last term again, every ``RESEND_AFTER`` s, at most ``LEADER_MAX_RESENDS`` times."""
         if self.last_term is None or self.resends >= D.LEADER_MAX_RESENDS:
             self.timer = None
             return []

@@ -90,7 +90,7 @@ class AgentCheck:
     mismatches: int = 0
     unverifiable: int = 0
     backlog_too_long: int = 0  # of them: held up, its backlog not searched through in BACKLOG_TRIES replays
-    ticks: set[int] = field(default_factory=set)
+    ticks: set[tuple[int, int]] = field(default_factory=set)  # (run, tick): a file may hold several runs
     first_mismatches: list[dict[str, Any]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
@@ -209,6 +209,7 @@ class Resim:
         self.realise: dict[int, str] = {}  # segment (0: the run's) -> how it realised the law on a PCC plant
         self.realise_override: str | None = None  # replay every agent with this realisation instead (tests)
         self.pcc_realise: dict[int, str] = {}  # segment (0: the run's) -> how it would follow a PCC plant's senses
+        self.configured = False  # the run has a launcher's config event (its agents end with it)
         self.relay_rounds: dict[tuple[int, Round], Any] = {}  # the run's relayed states, by sender and round
         self.defaulted: set[int] = set()  # agents with no settings on file, replayed with an agent's defaults
         self.pcc_cmds = False  # some command of the run carried a PCC realisation: its agents ran on a PCC plant
@@ -225,6 +226,7 @@ class Resim:
         if not isinstance(detail, dict):
             return
         if event.kind == "config":
+            self.configured = True
             gain = run_shape_gain(detail.get("shape"), detail.get("shape_gain", 0.0))
             key = 0
             realise = run_realise(detail.get("plant"), detail.get("realise", ""))
@@ -331,6 +333,7 @@ class Resim:
         cmds: list[Any] = []
         newest_tick = -1  # of this run's senses so far
         next_mode: str | None = None  # from a start event of the next run
+        mode_known = False  # this run's mode is known: from its start event, else from its first sense
         ended = False  # this run's run_end is in: a join or config event after it is the next run's
         next_settings: list[Any] = []  # those events, noted once this run is checked
         with McapFile(self.path) as f:
@@ -374,7 +377,7 @@ class Resim:
                         if newest_tick > START_SKEW_TICKS:
                             next_mode = mode  # the start of a next run, before its tick 0
                         else:
-                            self.mode = mode  # this run's (its start may come just after its first messages)
+                            self.mode, mode_known = mode, True  # this run's (it may come after its first messages)
                     continue
                 if kind == "sense" and msg.tick == 0 and msg.stage == 0 and newest_tick > 0:
                     self.cmd_rounds.clear()
@@ -388,19 +391,27 @@ class Resim:
                         store.clear()
                     pending, cmds = [], []
                     self.runs += 1
-                    self.shape.clear()  # each run's agents are replayed with that run's settings
-                    self.realise.clear()
-                    self.pcc_realise.clear()
+                    # each run's agents are replayed with that run's settings: those its join and config events
+                    # give, else, after a run started by hand (no config event), those of the run before (agents
+                    # that outlive a plant's run joined once); a launched run's agents end with it
+                    if self.configured:
+                        self.shape.clear()
+                        self.realise.clear()
+                        self.pcc_realise.clear()
+                    self.configured = False
                     self.pcc_cmds = False
                     self.relay_seen.clear()
                     for ev in next_settings:
                         self._note_shape(ev)
                     next_settings, ended = [], False
                     newest_tick = 0
+                    mode_known = next_mode is not None
                     if next_mode is not None:
                         self.mode, next_mode = next_mode, None
                 if kind == "sense":
                     newest_tick = max(newest_tick, msg.tick)
+                    if not mode_known:  # no start event (a recorder started mid-run): the plant's sense says it
+                        self.mode, mode_known = ("realtime" if msg.realtime else "lockstep"), True
                 rnd = (msg.tick, msg.stage)
                 if kind == "sense":
                     senses.setdefault((msg.index, rnd), msg)
@@ -506,14 +517,14 @@ class Resim:
                 return None
         if isinstance(found, tuple):
             a.checked += 1
-            a.ticks.add(cmd.tick)
+            a.ticks.add((self.runs, cmd.tick))
             return found
         if missing or (sense.is_end and not realtime and all(t is None for t in term_c)) \
                 or (gap is not None and gap()):
             a.unverifiable += 1
             return None
         a.checked += 1
-        a.ticks.add(cmd.tick)
+        a.ticks.add((self.runs, cmd.tick))
         a.mismatches += 1
         why = "the agent's core sends another command" + (
             f" for every input recorded from tick {cmd.tick - REALTIME_LAG_TICKS} to "

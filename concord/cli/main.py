@@ -782,15 +782,11 @@ def _span(values: list[float]) -> str:
 
 def gain_bound_note(plant: str, bend_limit: float | None, what: str) -> str | None:
     """What the gain bound ``what`` (concord/analysis/gains.py: the chords' lengths inside their limits) leaves
-    out, in one note: the bends, under a ``bend_limit``, and on a PCC plant the arcs, which are longer than their
-    chords (``L = c / sinc(a / 2)``); None when it leaves out nothing the robot limits."""
-    bends = f"bend_limit {bend_limit:g} rad" if bend_limit is not None else ""
-    if plant == "pcc":
-        stops = f"their length and bend stops ({bends})" if bends else "their length stops"
-        return (f"{what} keeps the chords' lengths in, not the arcs'{' or their bends' if bends else ''}: a PCC "
-                f"robot's arcs are longer than their chords (L = c / sinc(a / 2)), so they may still reach {stops}")
-    if bends:
-        return f"{what} keeps the chords' lengths in, not the bends: the run may still break {bends}"
+    out, in one note: the bends, under a ``bend_limit``; None when it leaves out nothing the robot limits (a PCC
+    plant has no such bound: :func:`concord.config.gain_limits` refuses it)."""
+    if plant != "pcc" and bend_limit is not None:
+        return (f"{what} keeps the chords' lengths in, not the bends: the run may still break bend_limit "
+                f"{bend_limit:g} rad")
     return None
 
 

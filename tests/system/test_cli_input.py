@@ -145,6 +145,14 @@ def test_a_plant_nobody_joins_runs_nothing_and_says_why(tmp_path: Path) -> None:
     assert saved["status"] == "no_agents" and saved["ticks"] == 0 and saved["tips"] == []
 
 
+def test_a_plant_given_a_segment_length_beside_a_robot_description_says_it_is_left_out(tmp_path: Path) -> None:
+    """``concord sim`` notes it; the plant started by hand said nothing and took the description's lengths."""
+    done = run(["-m", "plant", "--robot-file", str(ROOT / "robots" / "soft5.toml"), "--segment-length", "2",
+                "--start-timeout", "1", "--listen", f"tcp/127.0.0.1:{free_port()}"], ROOT)
+    assert done.returncode == 3, done.stderr  # no agent joined: the run did not happen, as above
+    assert "--segment-length: left out: the robot description" in done.stderr, done.stderr
+
+
 def test_a_plant_that_starts_without_some_agents_says_which(procs, tmp_path: Path) -> None:
     """Agent 1 of 2 and no leader: the plant starts after --start-timeout with segment 2 held still, and its
     result names what was missing (``concord up`` printed ``ok`` and nothing about it).  The timeout leaves

@@ -1302,12 +1302,17 @@ def test_settings_a_robot_description_or_the_waypoints_make_nothing_of_are_noted
     assert "note:" not in quiet.err, quiet.err
 
 
-def test_gains_on_the_pcc_plant_says_what_it_bounds(capsys: pytest.CaptureFixture[str]) -> None:
-    root = Path(__file__).resolve().parents[3]
-    ran = run_main(["gains", "--plant", "pcc", "--robot-file", str(root / "robots/soft5.toml")], capsys)
-    assert ran.code == 0 and "largest gain keeping every chord inside its limits" in ran.out
-    assert "concord: note: this gain bound keeps the chords' lengths in, not the arcs' or their bends: a PCC robot's " \
-        "arcs are longer" in ran.err
+def test_gains_and_gain_auto_on_the_pcc_plant_are_refused_for_they_bound_chords(
+        here: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The bound keeps the paper's plant's chords inside their length limits; a PCC robot's limits bound its arcs
+    (longer than their chords, and shorter chords when bent), which its stops hold: the bound is neither needed nor
+    enough there, and said "no gain" where the default gain converged.  Refused, in one line, naming concord domain."""
+    soft = str(ROOT / "robots" / "soft5.toml")
+    (here / "s.toml").write_text('gain = "auto"\nduration = 0.05\n')
+    for argv in (["gains", "--plant", "pcc", "--robot-file", soft],
+                 ["sim", "--plant", "pcc", "--gain", "auto", "--robot-file", soft, "--duration", "0.05"],
+                 ["sim", "s.toml", "--plant", "pcc", "--robot-file", soft]):
+        one_error_line(run_main(argv, capsys), ["gain", "a PCC robot's limits bound its arcs", "concord domain"])
 
 
 def test_a_pcc_run_held_at_its_stops_says_so(capsys: pytest.CaptureFixture[str]) -> None:
@@ -1501,13 +1506,12 @@ def test_the_centralized_baseline_notes_that_it_runs_free(here: Path, capsys: py
 
 def test_a_scenario_setting_the_plant_makes_nothing_of_is_named_by_its_file(here: Path,
                                                                            capsys: pytest.CaptureFixture) -> None:
-    (here / "s.toml").write_text('shape = "free"\ngain = "auto"\nduration = 0.05\n')
+    (here / "s.toml").write_text('shape = "free"\nduration = 0.05\n')
     soft = str(ROOT / "robots" / "soft5.toml")
     ran = run_main(["sim", "s.toml", "--plant", "pcc", "--robot-file", soft], capsys)
     assert ran.code in (0, 1), ran.err
     assert 'concord: note: shape = "free" (s.toml): a PCC robot\'s arcs are joined tangentially' in ran.err
     assert "--shape" not in ran.err  # not given on the command line
-    assert 'concord: note: gain = "auto" (s.toml) keeps the chords\' lengths in, not the arcs\'' in ran.err
     flagged = run_main(["sim", "s.toml", "--plant", "pcc", "--robot-file", soft, "--shape", "free"], capsys)
     assert "concord: note: --shape: a PCC robot's arcs" in flagged.err, flagged.err
 
@@ -1523,14 +1527,6 @@ def test_gains_and_gain_auto_say_the_bound_does_not_cover_bends(here: Path, caps
     assert ran.code == 0 and f"concord: note: this gain bound {says}" in ran.err, ran.err
     assert run_main(["sim", "--gain", "auto", "--robot-file", str(soft), "--duration", "0.05"],
                     capsys).err.count(f"concord: note: --gain auto {says}") == 1
-    pcc = run_main(["gains", "--plant", "pcc", "--robot-file", str(soft)], capsys)
-    assert pcc.err.count("concord: note:") == 1, pcc.err  # one note for the arcs and the bends
-    assert (f"concord: note: this gain bound keeps the chords' lengths in, not the arcs' or their bends: a PCC "
-            f"robot's arcs are longer than their chords (L = c / sinc(a / 2)), so they may still reach their length "
-            f"and bend stops (bend_limit {bend:g} rad)") in pcc.err, pcc.err
-    up = run_main(["sim", "--plant", "pcc", "--gain", "auto", "--robot-file", str(soft), "--duration", "0.05"], capsys)
-    assert up.err.count("concord: note:") == 1 and "--gain auto keeps the chords' lengths in, not the arcs' or" \
-        in up.err, up.err
     (here / "r.toml").write_text("segments = 5\nlength = 1.0\nlength_limits = [0.5, 1.5]\n")  # no bend_limit
     assert "bend" not in run_main(["gains", "--robot-file", "r.toml"], capsys).err
     bound = last_json(run_main(["gains", "--robot-file", "r.toml", "--json"], capsys))["gain_bound"]
@@ -1550,8 +1546,6 @@ def test_gains_and_gain_auto_say_the_bound_does_not_cover_bends(here: Path, caps
         assert refused.code == sims.code == 2 and refused.out == ""
         assert refused.err.splitlines() == sims.err.splitlines() and len(refused.err.splitlines()) == 1, refused.err
         assert refused.err.startswith(("concord: error: gain: must be ", "concord: error: gain and dt: ")), refused.err
-    arcs = run_main(["gains", "--plant", "pcc", "--robot-file", "r.toml"], capsys).err
-    assert "bend" not in arcs and "so they may still reach their length stops" in arcs, arcs
     assert cli.gain_bound_note("kinematic", None, "x") is None
 
 

@@ -212,6 +212,10 @@ def test_a_plant_without_length_limits_holds_its_arcs_at_zero_length(capsys: pyt
     assert min(summary["final_arc_lengths"]) == 0.0
     (said,) = [ln for ln in lines if ln.startswith("held at its stops")]
     assert "length_min" in said and said.endswith("(stop 0)"), said
+    # an arc held at L = 0 keeps its bend: its chord, 0, reads as a bend of 0, which put a junction angle of
+    # 2 pi - |a| (1.37 rad here) into the summary of arcs tangent by their kinematics
+    assert max(abs(a) for a, L in zip(summary["final_bends"], summary["final_arc_lengths"], strict=True) if L == 0) > 1
+    assert summary["max_junction_angle"] < 1e-12
 
 
 @pytest.mark.parametrize("realise_mode", ["exact", "late"])

@@ -117,6 +117,21 @@ def test_realtime_recording_zero_mismatches(realtime: Recorded) -> None:
 
 
 
+def test_a_realtime_recording_without_the_plants_start_event_is_checked_as_realtime(realtime: Recorded,
+                                                                                    tmp_path: Path) -> None:
+    """A recorder started after the plant (or restarted) has no start event: the mode is the one the plant's senses
+    say, not lockstep's default, which had every realtime command a mismatch."""
+    started_late = tmp_path / "no_start.mcap"
+
+    def drop(topic: str, data: bytes) -> bytes | None:
+        return None if topic == KEYS.event() and codec.decode("event", data).kind == "start" else data
+
+    rewrite(realtime.path, started_late, drop)
+    rep = resim_check(started_late)
+    assert rep["mode"] == "realtime" and rep["mismatches"] == 0 and rep["unverifiable"] == 0
+    assert [a["commands_checked"] for a in rep["agents"]] == [100] * 3
+
+
 def test_realtime_commands_recorded_before_the_start_event_are_checked_too(realtime: Recorded, tmp_path: Path) -> None:
     """The start event (which names the mode) recorded after the first commands, as a real recorder may get it:
     those commands are checked against the inputs before them like every other, none left out of the count."""
@@ -968,6 +983,24 @@ def test_a_run_with_no_settings_on_file_after_one_with_settings_is_replayed_with
     assert (report["runs"], report["mismatches"], report["unverifiable"]) == (2, 0, 0)
     assert report["commands_checked"] == 3 * (launched.result["ticks"] + plain.result["ticks"])
     assert report["defaulted"] == [1, 2, 3]  # the second run's agents
+
+
+def test_agents_that_outlive_a_plant_started_by_hand_keep_their_settings_into_its_next_run(tmp_path: Path) -> None:
+    """Processes started by hand, agents with k_s = 2 (no config event): the plant is stopped and started again,
+    the agents go on and do not join again, so the second run's settings are the first's: both runs bit-exact, no
+    agent defaulted, and each run's ticks counted."""
+    def by_hand(path: Path, duration: float) -> Any:
+        cfg = make_config(None, {"mode": "lockstep", "segments": 3, "duration": duration, "shape_gain": 2.0})
+        run = _ByHand(cfg, cfg.waypoints(), record=path)
+        return run.run()
+
+    first, second = by_hand(tmp_path / "a.mcap", 0.2), by_hand(tmp_path / "b.mcap", 0.1)
+    again = tmp_path / "again.mcap"
+    _without_settings(tmp_path / "b.mcap", again)  # the same agents: they joined in the first run only
+    report = resim_check(_one_after_the_other(tmp_path / "a.mcap", again, tmp_path / "both.mcap"))
+    assert (report["runs"], report["mismatches"], report["unverifiable"], report["defaulted"]) == (2, 0, 0, [])
+    assert report["commands_checked"] == 3 * (first["ticks"] + second["ticks"])
+    assert {a["ticks_checked"] for a in report["agents"]} == {first["ticks"] + second["ticks"]}
 
 
 def test_a_one_tick_run_is_a_run_of_its_own(tmp_path: Path) -> None:

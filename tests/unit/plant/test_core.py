@@ -1107,3 +1107,20 @@ def test_the_goal_counts_a_refused_part_at_the_time_it_came(caplog: pytest.LogCa
     assert rejects.by_reason == {"nonfinite": 3}
     seen = [r for r in caplog.records if r.name == log.name]
     assert len(seen) == 2  # at 10 s and at 12 s; the one at 10.5 s waits for the next line
+
+
+def test_the_run_end_line_names_the_stale_rounds_and_the_deadline_misses(caplog: pytest.LogCaptureFixture) -> None:
+    """The counts are in the closing figures; the log's last line says them too, when there are any."""
+    core = PlantCore(PlantSettings(segments=2))
+    assert core.end_notes() == []
+    core.stale_rounds, core.deadline_misses, core.worst_late = 3, 1, 0.0042
+    assert core.end_notes() == ["3 stale rounds", "1 deadline miss (worst 4.2 ms late)"]
+
+
+def test_the_pcc_plants_run_end_line_names_the_stops_held() -> None:
+    from plant.pcc_core import PccPlantCore
+
+    core = PccPlantCore(PlantSettings(segments=2, plant="pcc"))
+    assert core.end_notes() == []
+    core.shape.stops, core.stale_rounds = 257, 1
+    assert core.end_notes() == ["1 stale round", "257 segment-ticks held at a stop"]

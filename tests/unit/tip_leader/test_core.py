@@ -138,7 +138,23 @@ def test_the_term_is_re_sent_on_the_timer_at_most_leader_max_resends_times() -> 
 
 def test_no_term_no_re_send() -> None:
     core = leader()
-    assert core.timer is None and core.on_timer(1.0) == []
+    assert core.timer == D.NO_SENSE_WARNING and core.on_timer(1.0) == []  # the timer is the quiet warning's
+
+
+def test_a_leader_that_hears_no_tip_says_so_once(caplog: pytest.LogCaptureFixture) -> None:
+    """As an agent says when no sense comes: the plant may be elsewhere (--connect), or wait for others."""
+    core = leader()
+    with caplog.at_level("WARNING", logger="test.leader"):
+        assert core.on_timer(D.NO_SENSE_WARNING) == [] and core.timer is None
+        core.on_timer(2 * D.NO_SENSE_WARNING)
+    assert caplog.text.count("no tip from the plant within") == 1
+    heard = leader()
+    heard.on_message(K.tip(), tip(0, [0.0, 1.0, 0.0]), 0.5)
+    assert heard.timer == 0.5 + D.RESEND_AFTER  # a tip came: no warning is due
+    with caplog.at_level("WARNING", logger="test.leader"):
+        while heard.timer is not None:
+            heard.on_timer(heard.timer)
+    assert caplog.text.count("no tip from the plant within") == 1
 
 
 # ------------------------------------------------------------------ runs, resume, targets
@@ -287,3 +303,22 @@ def test_a_tip_the_plant_sends_again_is_counted_a_duplicate_and_answered_once() 
     assert core.on_message(K.tip(), tip(3, at), 0.3 + D.RESEND_AFTER) == []  # the plant's re-send of its tip
     stats = core.stats()
     assert (stats["duplicates"], stats["rejected"], stats["terms"]) == (1, 0, 1)
+
+
+@pytest.mark.parametrize(("gain", "stages", "warned"), [(199.0, 1, False), (200.0, 1, True), (250.0, 4, False),
+                                                         (278.5, 4, True)])
+def test_a_gain_the_plants_step_makes_unstable_is_warned_of_once(gain: float, stages: int, warned: bool,
+                                                                 caplog: pytest.LogCaptureFixture) -> None:
+    """The step is the plant's (0.01 s here, read off its tips), which a leader started by hand learns only from
+    them: ``K dt`` at Euler's 2 (its error ``(1 - K dt)^k``) or rk4's 2.785 (four stages a tick) is warned of, once."""
+    core = LeaderCore(WAYPOINTS, gain, GAMMA, log=logging.getLogger("test.leader"))
+    core.start(0.0)
+    with caplog.at_level("WARNING", logger="test.leader"):
+        for tick in range(3):
+            for stage in range(stages):
+                core.on_message(K.tip(), tip(tick, [0.0, 1.0, 0.0], stage=stage), 0.0)
+    said = [r.getMessage() for r in caplog.records if "K dt" in r.getMessage()]
+    assert len(said) == (1 if warned else 0), said
+    if warned:
+        bound = 2.0 if stages == 1 else 2.785
+        assert f"at or beyond {bound:g}" in said[0] and f"give a gain below {bound / 0.01:.4g} 1/s" in said[0]
