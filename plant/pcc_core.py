@@ -29,14 +29,6 @@ Array = np.ndarray
 PccCmds = dict[int, tuple[float, float]]  # the PCC plant's commands of a step: segment -> (L_i', a_i')
 
 
-def pcc_junction_angles(theta: Array, bends: Array) -> Array:
-    """The angle between arc i's end tangent, at ``theta_i + a_i``, and arc i+1's base tangent, ``theta_{i+1}``,
-    wrapped to ``[-pi, pi)`` (``(N-1,)``): the arcs' own state, not a reading of their chords, which an arc held at
-    ``L = 0`` (its chord 0, its bend kept) would take for a bend of 0."""
-    turn = theta[1:] - (theta[:-1] + bends[:-1])
-    return np.asarray((turn + np.pi) % (2.0 * np.pi) - np.pi)
-
-
 class PccWatch:
     """What the arcs went through: each arc's length range, the largest bend and junction angle, and every stop
     that held (once per excursion: a segment at a stop is reported when it reaches it, again only after it
@@ -48,7 +40,7 @@ class PccWatch:
         self.length_min = np.full(n, np.inf)
         self.length_max = np.zeros(n)
         self.max_bend = 0.0
-        self.max_junction = 0.0
+        self.max_junction = 0.0  # always: the arcs are tangent by their kinematics (see observe)
         self.observed = False  # a step was observed: the extremes above mean something
         self.at_stop: set[tuple[int, str]] = set()
         self.stops = 0  # segment-ticks a stop held
@@ -59,8 +51,9 @@ class PccWatch:
         np.minimum(self.length_min, arm.L, out=self.length_min)
         np.maximum(self.length_max, arm.L, out=self.length_max)
         self.max_bend = max(self.max_bend, float(np.abs(arm.a).max()))
-        if arm.n > 1:
-            self.max_junction = max(self.max_junction, float(np.abs(pcc_junction_angles(theta, arm.a)).max()))
+        # no junction angle: each arc's frame is the one before turned by that arc's bend (plant/pcc.py
+        # frame_angles), so every arc leaves its end tangent to the next; a reading of the chords would take an arc
+        # held at L = 0 (its chord 0, its bend kept) for a bend of 0, and a junction of 2 pi - |a|
 
     def held(self, arm: pcc.Arm, tick: int) -> list[tuple[int, str, float, float]]:
         """The stops the last step reached anew: ``(segment, limit, asked, bound)``."""
@@ -122,7 +115,8 @@ class PccPlantCore(PlantCore):
     def end_notes(self) -> list[str]:
         """The run end's notes, and the segment-ticks its stops held."""
         held = self.shape.stops
-        stops = [f"{held} segment-tick{'s' if held != 1 else ''} held at a stop"] if held else []
+        stops = [f"held at a stop {held} time{'s' if held != 1 else ''} (a segment-tick at two stops is two)"] \
+            if held else []
         return [*super().end_notes(), *stops]
 
     def start_settings(self) -> dict:

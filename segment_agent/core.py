@@ -13,15 +13,17 @@ RESEND_AFTER and then ever less often, and a neighbour that sees such a
 re-send of its current round answers with its own state once.
 realtime: the command goes out on every sense, from the newest data at hand.
 
-On a PCC plant (``realise``: ``exact``, ``late`` or ``naive``; docs/design.md, "PCC plant") the law's
-``(v_i, omega_i)`` is realised as the arc's two rates ``(L_i', a_i')`` (``segment_agent.realise``), against
+On a PCC plant (``realise``: ``exact``, ``late`` or ``naive``, the run's, as each sense says it; docs/design.md,
+"PCC plant") the law's ``(v_i, omega_i)`` is realised as the arc's two rates ``(L_i', a_i')`` (segment_agent/
+realise.py), against
 the frame rate ``psi_i'`` relayed from the upstream neighbour j: ``late`` takes ``r_j`` from j's state of the
 round (what j realised the round before); ``exact`` waits for j's second state of the round, marked
 ``relayed``, which j sends once its own command is out (lockstep: a sweep down the chain), and takes
 ``r_j = psi_j' + a_j'`` of this round from it; ``naive`` ignores the frame.  No upstream neighbour (the first
 segment, or one dead or silent without a bridge): ``psi_i' = 0``.  The agent follows the plant's kind, as it
-follows its mode: a sense that says the plant is a PCC robot's (``pcc``) has it realise the law (``pcc_realise``,
-its ``--realise``), one that says it is the paper's has it send ``(v_i, omega_i)`` alone, with its shape term.
+follows its mode: a sense that says the plant is a PCC robot's (``pcc``) has it realise the law as the sense says
+(``realise``; a sense that does not say it, by ``pcc_realise``, its ``--realise``), one that says it is the paper's
+has it send ``(v_i, omega_i)`` alone, with its shape term.
 """
 
 from __future__ import annotations
@@ -247,6 +249,7 @@ class AgentCore(CoreBase):
         self.latest_relay.clear()
         self.latest_carried.clear()
         self.sent_relay = 0.0
+        self.changes = 0  # a new run's changes of the plant's mode or kind are told afresh
         self.latest_term = None
         self.done_round = None
 
@@ -266,15 +269,15 @@ class AgentCore(CoreBase):
         if len(self.buffered) + len(new) > D.MAX_NEIGHBOURS:
             raise BadMessage("index", f"sense: neighbours {sorted(new)} beyond {D.MAX_NEIGHBOURS} in all")
         self.guard.check("plant", msg.tick, msg.stage, now)
+        if (msg.tick, msg.stage) == (0, 0) and (self.round is None or self.round > (0, 0)):
+            # round 0 after a pause, or this agent's first round: what it heard before is no run of its
+            # own (an agent beyond a shorter robot hears its neighbour's whole run, ticks and all)
+            self._new_run()
         outs = self._follow_mode("realtime" if msg.realtime else "lockstep")
         if msg.HasField("pcc"):  # the plant's kind, and on a PCC plant the run's realisation
             realise = (msg.realise if msg.HasField("realise") else self.pcc_realise) if msg.pcc else ""
             if realise != self.realise:
                 outs += self._follow_plant(realise)
-        if (msg.tick, msg.stage) == (0, 0) and (self.round is None or self.round > (0, 0)):
-            # round 0 after a pause, or this agent's first round: what it heard before is no run of its
-            # own (an agent beyond a shorter robot hears its neighbour's whole run, ticks and all)
-            self._new_run()
         self.round = (msg.tick, msg.stage)
         i = self.i
         prev_j, next_j = sense_links(msg, i)
@@ -405,7 +408,8 @@ class AgentCore(CoreBase):
         outs = self._answer_repeat(j, (msg.tick, msg.stage), now) if msg.waiting else []
         nb = (msg.p[:], msg.rel[:])
         self.latest[j] = nb
-        if msg.relay or j in self.latest_carried:  # late: the rate its plain state carries (none on the paper's plant)
+        if not msg.relayed and (msg.relay or j in self.latest_carried):  # late: a plain state's rate (none on the
+            # paper's plant: 0, and no neighbour that carried one)
             self._keep(self.carried, self.latest_carried, j, (msg.tick, msg.stage), msg.relay)
         if msg.relayed and j < self.i:  # exact: a first copy marked relayed (the plain one was lost)
             self._keep(self.relays, self.latest_relay, j, (msg.tick, msg.stage), msg.relay)

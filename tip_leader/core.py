@@ -57,6 +57,7 @@ class LeaderCore(CoreBase):
         self.announced = False  # the waypoint list goes out as an event with the first tip
         self.last_tick, self.last_time = 0, 0.0
         self.stages_seen = 1  # the most stages of a tick heard: 4 with rk4
+        self.first_tick: int | None = None  # the run's first tick this leader heard (it may start mid-run)
         self.step_checked = False
         self.quiet_by = 0.0  # when to say that no tip came (0: said, or a tip came)
 
@@ -158,8 +159,10 @@ class LeaderCore(CoreBase):
             self.log.info("a new run (tick 0 after tick %d): from the first waypoint again", self.last_tick)
         self.last_tick, self.last_time = msg.tick, msg.sim_time
         self.quiet_by = 0.0
+        if new_run or self.first_tick is None:  # the step is checked again for each run
+            self.first_tick, self.stages_seen, self.step_checked = msg.tick, 1, False
         self.stages_seen = max(self.stages_seen, msg.stage + 1)
-        if not self.step_checked and msg.tick > 0 and msg.stage == 0:
+        if not self.step_checked and msg.tick > self.first_tick + 1 and msg.stage == 0:  # a whole tick heard
             self.step_checked = True
             self._check_step(msg.sim_time / msg.tick)
         if not self.announced:

@@ -60,6 +60,7 @@ PASSWORD_BYTES = 24
 DICTIONARY = "dictionary.txt"
 ROUTER_PROFILE = "router.json5"
 MANIFEST = "creds.json"
+EARLIER = "creds.json.earlier"  # the earlier set's manifest while a new set is moved in (its identities, no secret)
 TLS_DIR = "tls"
 
 
@@ -260,6 +261,8 @@ def dump_profile(config: dict, comment: str) -> str:
 
 #: the TLS files of a credentials directory's ``tls/``: the CA's certificate, the router's certificate and key
 TLS_NAMES = ("ca.pem", "router.pem", "router.key")
+#: the prefix of a set's staging directory inside its target (one an interrupted set left is removed by the next)
+STAGING_PREFIX = ".creds-"
 
 
 class TlsError(RuntimeError):
@@ -341,7 +344,8 @@ class Creds:
 
 
 def write_creds(directory: str | os.PathLike[str], robot: str, segments: int, *, bridge: bool = False,
-                tls: bool = False, tls_hosts: Iterable[str] = ("localhost", "127.0.0.1")) -> Creds:
+                tls: bool = False, tls_hosts: Iterable[str] = ("localhost", "127.0.0.1"),
+                stale: Iterable[str] = ()) -> Creds:
     """Write a fresh credentials directory (mode 0700, every file 0600).
 
     * ``dictionary.txt``: the router's ``user:password`` lines;
@@ -349,6 +353,13 @@ def write_creds(directory: str | os.PathLike[str], robot: str, segments: int, *,
     * ``router.json5``: the router profile (usrpwd against the dictionary, the ACL);
     * ``creds.json``: robot, segment count and options, no secret;
     * ``tls/`` (with ``tls``): ``ca.pem``, ``router.pem``, ``router.key``.
+
+    The set is written in a staging directory inside ``directory`` and moved in file by file: first the earlier
+    set's manifest goes (it is no set from there on), then each new file over the old one of its name, then the
+    ``stale`` files (the earlier set's that the new one lacks, relative paths) go, and the manifest comes last
+    (the earlier manifest is kept aside as ``EARLIER`` until then). A set
+    that fails or is interrupted before the move leaves the earlier one as it was; one interrupted during it leaves no
+    manifest, so nothing loads it, and ``concord creds --force`` writes a whole one.
 
     Passwords come from :mod:`secrets` and are never returned or printed.
     """
@@ -361,10 +372,10 @@ def write_creds(directory: str | os.PathLike[str], robot: str, segments: int, *,
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     d = d.resolve()
-    stage = Path(tempfile.mkdtemp(prefix=".creds-", dir=d))  # 0700; the set is written here, then moved in
+    stage = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=d))  # 0700; the set is written here, then moved in
     try:
         creds = _write_set(stage, d, robot, segments, bridge, tls, tls_hosts)
-        _move_in(stage, d, identities(segments), tls)
+        _move_in(stage, d, identities(segments), tls, list(stale))
         return creds
     except BaseException:  # interrupted (Ctrl-C) or failed: no half-made set is left, and an earlier one stays
         shutil.rmtree(stage, ignore_errors=True)
@@ -391,13 +402,23 @@ def _set_files(names: list[str], tls: bool) -> list[str]:
             *(f"{name}.json5" for name in names), ROUTER_PROFILE, MANIFEST]
 
 
-def _move_in(stage: Path, d: Path, names: list[str], tls: bool) -> None:
-    """Each file of the staged set into ``d``, over an earlier set's of the same name, the manifest last."""
+def _move_in(stage: Path, d: Path, names: list[str], tls: bool, stale: list[str]) -> None:
+    """The staged set into ``d`` (see :func:`write_creds`): the earlier manifest out, each file over the old one of
+    its name, the ``stale`` files out, the manifest in."""
+    if (d / MANIFEST).exists():  # kept aside, so that a set interrupted here knows what the earlier one had
+        os.replace(d / MANIFEST, d / EARLIER)
     if tls:
         (d / TLS_DIR).mkdir(mode=0o700, exist_ok=True)
         os.chmod(d / TLS_DIR, 0o700)
-    for rel in _set_files(names, tls):
+    files = _set_files(names, tls)
+    for rel in files[:-1]:
         os.replace(stage / rel, d / rel)
+    for rel in stale:
+        (d / rel).unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        (d / TLS_DIR).rmdir()  # only if nothing is left in it
+    os.replace(stage / files[-1], d / files[-1])
+    (d / EARLIER).unlink(missing_ok=True)
 
 
 def _write_set(stage: Path, d: Path, robot: str, segments: int, bridge: bool, tls: bool,

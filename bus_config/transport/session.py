@@ -415,9 +415,12 @@ def _robot_arg(value: str) -> str:
 
 def _endpoints_arg(value: str) -> list[str]:
     try:
-        return split_endpoints(value)
+        endpoints = split_endpoints(value)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+    if not endpoints:  # an empty flag would leave the process on a bus of its own, waiting for nobody
+        raise argparse.ArgumentTypeError("expected a zenoh endpoint, e.g. tcp/127.0.0.1:7447; got none")
+    return endpoints
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -394,7 +394,7 @@ class Resim:
                     # each run's agents are replayed with that run's settings: those its join and config events
                     # give, else, after a run started by hand (no config event), those of the run before (agents
                     # that outlive a plant's run joined once); a launched run's agents end with it
-                    if self.configured:
+                    if self.configured or any(ev.kind == "config" for ev in next_settings):  # launched, before or now
                         self.shape.clear()
                         self.realise.clear()
                         self.pcc_realise.clear()

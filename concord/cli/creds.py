@@ -14,7 +14,6 @@ process as a client of it under its own identity (:func:`secure_launch`).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import re
 import shutil
@@ -26,8 +25,11 @@ from typing import Any
 from bus_config import defaults as D
 from bus_config.node.text import strict_json
 from bus_config.transport.secure import (
+    DICTIONARY,
+    EARLIER,
     MANIFEST,
     ROUTER_PROFILE,
+    STAGING_PREFIX,
     TLS_DIR,
     TLS_NAMES,
     Creds,
@@ -70,10 +72,11 @@ def tls_hosts(extra: list[str]) -> list[str]:
     return list(dict.fromkeys([*DEFAULT_TLS_HOSTS, *extra]))
 
 
-def _make(directory: Path, robot: str, segments: int, *, bridge: bool, tls: bool, hosts: list[str]) -> Creds:
-    """``hosts``: the router certificate's names, from :func:`tls_hosts`."""
+def _make(directory: Path, robot: str, segments: int, *, bridge: bool, tls: bool, hosts: list[str],
+          stale: list[str] | None = None) -> Creds:
+    """``hosts``: the router certificate's names, from :func:`tls_hosts`; ``stale``: :func:`_stale`'s files."""
     try:
-        return write_creds(directory, robot, segments, bridge=bridge, tls=tls, tls_hosts=hosts)
+        return write_creds(directory, robot, segments, bridge=bridge, tls=tls, tls_hosts=hosts, stale=stale or ())
     except TlsError as exc:
         raise ConfigError(f"--tls: {exc}") from None
     except OSError as exc:
@@ -81,34 +84,34 @@ def _make(directory: Path, robot: str, segments: int, *, bridge: bool, tls: bool
 
 
 def _earlier_set(out: Path) -> tuple[list[str], bool] | None:
-    """The identities and TLS of the credentials ``--force`` replaces (their manifest's), None with none there."""
-    try:
-        manifest = json.loads((out / MANIFEST).read_text(encoding="utf-8"))
-        names = manifest["identities"]
-        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
-            return None  # not a manifest this command wrote: nothing of it is removed
-        return names, manifest.get("tls") is True
-    except (OSError, ValueError, KeyError, TypeError):
-        return None  # no set of ours there: only the new one's files are written
+    """The identities and TLS of the credentials ``--force`` replaces (their manifest's, and that of a set before
+    them whose replacement was interrupted: ``EARLIER``), None with none there."""
+    found: tuple[list[str], bool] | None = None
+    for name in (EARLIER, MANIFEST):
+        try:
+            manifest = json.loads((out / name).read_text(encoding="utf-8"))
+            names = manifest["identities"]
+            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+                continue  # not a manifest this command wrote: nothing of it is removed
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # no set of ours there: only the new one's files are written
+        tls = manifest.get("tls") is True
+        found = (names, tls) if found is None else (list(dict.fromkeys([*found[0], *names])), found[1] or tls)
+    return found
 
 
-def _remove_the_rest(out: Path, earlier: tuple[list[str], bool], names: list[str], tls: bool) -> None:
-    """``--force``: the earlier set's profiles that the new one has not (and its TLS files, if the new set has
-    none) are removed, so that no identity's password outlives its replacement; nothing else is touched."""
+def _stale(earlier: tuple[list[str], bool], names: list[str], tls: bool) -> tuple[list[str], str]:
+    """``--force``: the earlier set's files the new one has not (its profiles of other identities, and its TLS files
+    if the new set has none), removed as the new set is moved in (``write_creds``'s ``stale``) so that no identity's
+    password outlives its replacement, and the note that says so ("" for none); nothing else is touched."""
     old_names, old_tls = earlier
     keep = {*names, Path(ROUTER_PROFILE).stem}  # the new set's own files, the router's profile among them
     gone = [n for n in old_names if n not in keep and _IDENTITY.fullmatch(n)]
-    for name in gone:
-        (out / f"{name}.json5").unlink(missing_ok=True)
-    if old_tls and not tls:
-        for name in TLS_NAMES:
-            (out / TLS_DIR / name).unlink(missing_ok=True)
-        with contextlib.suppress(OSError):
-            (out / TLS_DIR).rmdir()  # only if nothing else is in it
-    if gone or (old_tls and not tls):
-        what = [f"{len(gone)} profile{'s' if len(gone) != 1 else ''} ({_names_span(gone)})"] if gone else []
-        what += ["the TLS files"] if old_tls and not tls else []
-        print(f"concord: note: --force: removed the earlier set's {' and '.join(what)}", file=sys.stderr)
+    files = [f"{name}.json5" for name in gone] + ([f"{TLS_DIR}/{name}" for name in TLS_NAMES] if old_tls and not tls
+                                                  else [])
+    what = [f"{len(gone)} profile{'s' if len(gone) != 1 else ''} ({_names_span(gone)})"] if gone else []
+    what += ["the TLS files"] if old_tls and not tls else []
+    return files, (f"--force: removed the earlier set's {' and '.join(what)}" if what else "")
 
 
 def _names_span(names: list[str]) -> str:
@@ -151,16 +154,22 @@ def cmd_creds(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
+    for left in sorted(out.glob(f"{STAGING_PREFIX}*")) if out.is_dir() else []:  # a killed set's, never a set
+        if left.is_dir() and not left.is_symlink():
+            shutil.rmtree(left, ignore_errors=True)
+            print(f"concord: note: --out: removed {left.name}, the staging directory of a set interrupted before",
+                  file=sys.stderr)
     held = out.is_dir() and any(out.iterdir())
     if held and not args.force:
         raise ConfigError(f"--out: {out} is not empty (give --force to replace the credentials in it)")
     earlier = _earlier_set(out) if args.force else None
-    if held and not (out / MANIFEST).is_file():
+    if held and not any((out / name).is_file() for name in (MANIFEST, EARLIER, DICTIONARY, ROUTER_PROFILE)):
         raise ConfigError(f"--out: {out} holds no credentials (no {MANIFEST} of 'concord creds'): --force replaces a "
                           "set of credentials only; give a new or empty directory")
-    creds = _make(out, robot, args.segments, bridge=args.bridge, tls=args.tls, hosts=hosts)
-    if earlier is not None:
-        _remove_the_rest(out, earlier, identities(args.segments), args.tls)
+    stale, note = _stale(earlier, identities(args.segments), args.tls) if earlier is not None else ([], "")
+    creds = _make(out, robot, args.segments, bridge=args.bridge, tls=args.tls, hosts=hosts, stale=stale)
+    if note:
+        print(f"concord: note: {note}", file=sys.stderr)
     scheme = creds.scheme
     print(f"credentials for robot {robot!r}, {args.segments} segment(s), in {creds.directory} "
           "(directory 0700, files 0600; no password is printed)")

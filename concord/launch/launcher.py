@@ -276,7 +276,8 @@ class Launcher:
         if router:
             self.start_router()
         plant = self.spawn("plant", "plant", [
-            "--segments", str(cfg.segments), "--segment-length", repr(cfg.segment_length),
+            "--segments", str(cfg.segments),
+            *(["--segment-length", repr(cfg.segment_length)] if cfg.robot is None else []),  # else the description's
             "--init-bend", repr(cfg.init_bend), "--dt", repr(cfg.dt), "--duration", repr(cfg.duration),
             "--integrator", cfg.integrator, "--mode", cfg.mode, "--rate", repr(cfg.rate),
             "--time-scale", repr(cfg.time_scale), "--cmd-timeout", repr(self.opts.cmd_timeout),

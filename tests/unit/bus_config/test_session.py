@@ -361,3 +361,17 @@ def test_socket_directories_of_launchers_gone_are_swept_and_nothing_else(tmp_pat
     again.mkdir()
     made = socket_dir(str(tmp_path))  # a new launcher sweeps first
     assert not again.exists() and made.exists()
+
+
+@pytest.mark.parametrize("flag", ["--connect", "--listen"])
+@pytest.mark.parametrize("value", ["", " , "])
+def test_an_endpoint_flag_given_empty_is_refused(flag: str, value: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--connect ''`` left a process on a bus of its own, waiting for nobody; the variable empty is unset."""
+    import argparse
+
+    from bus_config.transport.session import add_bus_arguments
+
+    parser = add_bus_arguments(argparse.ArgumentParser(prog="p"))
+    with pytest.raises(SystemExit) as exit_:
+        parser.parse_args([flag, value])
+    assert exit_.value.code == 2 and "expected a zenoh endpoint" in capsys.readouterr().err

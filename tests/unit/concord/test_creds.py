@@ -214,3 +214,49 @@ def test_every_path_a_profile_names_is_a_file_of_the_set_in_its_place(tmp_path: 
     named = {p for f in out.glob("*.json5") for p in secure._absolute_paths(f)}
     assert named == {str(creds.dictionary), str(tls.ca), str(tls.certificate), str(tls.private_key)}
     assert all(Path(p).is_file() for p in named) and sorted(p.name for p in out.iterdir() if p.is_dir()) == ["tls"]
+
+
+@pytest.mark.parametrize("at", [1, 3, 5])
+def test_a_set_interrupted_while_it_is_moved_in_does_not_load_and_force_makes_a_whole_one(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], at: int) -> None:
+    """The earlier manifest is put aside first and the new one comes last: a Ctrl-C before the first move leaves the
+    earlier set; one between two later moves leaves a set that nothing loads (where a mix of old and new passwords
+    had loaded), and ``--force`` then writes a whole one, removing the earlier set's profiles the new one lacks."""
+    import os
+
+    from bus_config.transport import secure
+
+    out = tmp_path / "creds"
+    assert main(["creds", "--segments", "4", "--out", str(out)]) == 0
+    real, moves = os.replace, []
+
+    def interrupted(src: object, dst: object) -> None:
+        moves.append(dst)
+        if len(moves) == at:
+            raise KeyboardInterrupt
+        real(src, dst)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(secure.os, "replace", interrupted)
+    assert main(["creds", "--segments", "2", "--out", str(out), "--force"]) == 130  # concord: interrupted
+    monkeypatch.setattr(secure.os, "replace", real)
+    if at == 1:  # before the earlier manifest was put aside: the earlier set as it was
+        assert load_creds(out).segments == 4
+    else:
+        with pytest.raises(ValueError, match="not a credentials directory"):
+            load_creds(out)
+    assert not list(out.glob(".creds-*"))
+    capsys.readouterr()
+    assert main(["creds", "--segments", "2", "--out", str(out), "--force"]) == 0
+    assert load_creds(out).segments == 2 and _profiles(out) == set(identities(2))
+
+
+def test_a_killed_sets_staging_directory_is_removed_by_the_next(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """SIGKILL leaves the hidden staging directory, secrets and all: the next ``concord creds`` removes it and says
+    so, where it had refused a directory that looked empty."""
+    out = tmp_path / "creds"
+    (out / ".creds-x1y2").mkdir(parents=True)
+    (out / ".creds-x1y2" / "dictionary.txt").write_text("seg1:secret\n")
+    assert main(["creds", "--segments", "1", "--out", str(out)]) == 0
+    assert "removed .creds-x1y2, the staging directory of a set interrupted before" in capsys.readouterr().err
+    assert load_creds(out).segments == 1 and not (out / ".creds-x1y2").exists()

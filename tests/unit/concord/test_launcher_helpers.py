@@ -269,3 +269,28 @@ def test_the_plant_is_given_the_robots_keys_once(tmp_path: Path, monkeypatch: py
     with pytest.raises(SpawnedError, match="plant"):
         launcher.start()
     assert argv.count("--robot") == 1 and argv[argv.index("--robot") + 1] == "arm2", argv
+
+
+def test_a_plant_given_a_robot_description_is_not_given_a_segment_length(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """The description sets each arc's start length, and the plant says it leaves a --segment-length out."""
+    from concord.config import make_config
+    from concord.launch.launcher import Launch, Launcher
+
+    class SpawnedError(Exception):
+        pass
+
+    argvs: list[list[str]] = []
+
+    def spawn(_self: Launcher, _name: str, _module: str, args: list[str]) -> None:
+        argvs.append(args)
+        raise SpawnedError
+
+    monkeypatch.setattr(Launcher, "spawn", spawn)
+    root = Path(__file__).resolve().parents[3]
+    for overrides in ({"segments": 2}, {"robot": str(root / "robots" / "soft5.toml")}):
+        cfg = make_config(None, overrides)
+        with pytest.raises(SpawnedError):
+            Launcher(cfg, cfg.waypoints(), Launch(run_dir=tmp_path / str(len(argvs)), robot="arm")).start()
+    assert ["--segment-length" in argv for argv in argvs] == [True, False]
+    assert "--robot-file" in argvs[1]

@@ -1003,6 +1003,23 @@ def test_agents_that_outlive_a_plant_started_by_hand_keep_their_settings_into_it
     assert {a["ticks_checked"] for a in report["agents"]} == {first["ticks"] + second["ticks"]}
 
 
+def test_a_launched_run_after_one_by_hand_takes_its_own_config_not_the_carried_settings(tmp_path: Path) -> None:
+    """A by-hand run (k_s = 2, no config event), then a launched one (k_s the default) whose join events were lost:
+    its config event says its settings, which the by-hand run's carried ones do not shadow."""
+    cfg = make_config(None, {"mode": "lockstep", "segments": 3, "duration": 0.2, "shape_gain": 2.0})
+    _ByHand(cfg, cfg.waypoints(), record=tmp_path / "a.mcap").run()
+    launched = record(tmp_path / "b.mcap", segments=3, duration=0.1)
+    assert launched.cfg.shape_gain == D.SHAPE_GAIN != 2.0
+    joinless = tmp_path / "joinless.mcap"
+
+    def drop(topic: str, data: bytes) -> bytes | None:
+        return None if topic == KEYS.event() and codec.decode("event", data).kind == "join" else data
+
+    rewrite(launched.path, joinless, drop)
+    report = resim_check(_one_after_the_other(tmp_path / "a.mcap", joinless, tmp_path / "both.mcap"))
+    assert (report["runs"], report["mismatches"], report["unverifiable"], report["defaulted"]) == (2, 0, 0, [])
+
+
 def test_a_one_tick_run_is_a_run_of_its_own(tmp_path: Path) -> None:
     """A run of one tick (its senses: tick 0, and the final one of tick 1), then another run: the plant's tick 0
     again opens the second run, whose commands are checked against its own inputs, none refused as a repeat of

@@ -1123,4 +1123,4 @@ def test_the_pcc_plants_run_end_line_names_the_stops_held() -> None:
     core = PccPlantCore(PlantSettings(segments=2, plant="pcc"))
     assert core.end_notes() == []
     core.shape.stops, core.stale_rounds = 257, 1
-    assert core.end_notes() == ["1 stale round", "257 segment-ticks held at a stop"]
+    assert core.end_notes() == ["1 stale round", "held at a stop 257 times (a segment-tick at two stops is two)"]

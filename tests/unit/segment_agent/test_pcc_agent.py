@@ -147,11 +147,12 @@ def test_no_sense_and_term_the_codec_admits_make_a_command_that_is_not_finite() 
 # ------------------------------------------------------------------ the plant's kind, followed
 
 
-def said(i: int, p: list[float], pcc: bool | None, tick: int = 0, n: int = 3, realise: str | None = None) -> bytes:
+def said(i: int, p: list[float], pcc: bool | None, tick: int = 0, n: int = 3, realise: str | None = None,
+         realtime: bool = False) -> bytes:
     """A sense whose plant says its kind (``pcc``; None: a plant that does not say it) and, on a PCC plant, the
     run's realisation (None: it does not say)."""
     return codec.encode_sense(tick, 0, i, tick * 0.01, p, REL, i > 1, i < n, i == n, i - 1, 0 if i == n else i + 1,
-                              pcc=pcc, realise=realise)
+                              realtime=realtime, pcc=pcc, realise=realise)
 
 
 def round_of(a2: AgentCore, tick: int, pcc: bool | None, relay: float | None = None) -> list[Any]:
@@ -285,3 +286,62 @@ def test_senses_that_keep_flipping_the_plants_kind_flood_neither_the_log_nor_the
     assert kinds == [tick % 2 == 0 for tick in range(64)]
     assert announced == caplog.text.count("this agent follows it") == 7  # changes 1, 2, 4, 8, 16, 32, 64
     assert "change 64 of the plant's mode or kind" in caplog.text
+
+
+# ------------------------------------------------------------------ the relays kept, by round and newest
+
+
+def late_agent(mode: str = "lockstep") -> AgentCore:
+    a2 = AgentCore(2, mode, pcc_realise="late", log=logging.getLogger("test.carried"))
+    a2.start(0.0)
+    return a2
+
+
+def test_lockstep_late_takes_the_rate_of_its_rounds_state_not_the_newest() -> None:
+    """Segment 1 a round ahead (its state of round 6 in before segment 3's of round 5): round 5's command takes the
+    rate segment 1's state of round 5 carried."""
+    a2 = late_agent()
+    outs = a2.on_message(K.sense(2), said(2, P2, True, 5, realise="late"), 0.05)
+    outs += a2.on_message(K.state(1), codec.encode_state(5, 0, 1, P1, REL, relay=0.25), 0.05)
+    outs += a2.on_message(K.state(1), codec.encode_state(6, 0, 1, P1, REL, relay=-0.5), 0.05)
+    outs += a2.on_message(K.state(3), codec.encode_state(5, 0, 3, P3, REL), 0.05)
+    [cmd] = published(outs, K.cmd(2))
+    assert (cmd.tick, cmd.frame_rate) == (5, 0.25)
+
+
+def test_realtime_late_takes_the_newest_rate_even_once_it_is_zero() -> None:
+    """A rate of 0 after a rate that was not is kept too (the newest is what a realtime agent takes)."""
+    a2 = late_agent("realtime")
+    a2.on_message(K.state(1), codec.encode_state(5, 0, 1, P1, REL, relay=0.25), 0.05)
+    a2.on_message(K.state(1), codec.encode_state(6, 0, 1, P1, REL, relay=0.0), 0.06)
+    a2.on_message(K.state(3), codec.encode_state(6, 0, 3, P3, REL), 0.06)
+    [cmd] = published(a2.on_message(K.sense(2), said(2, P2, True, 6, realise="late", realtime=True), 0.06), K.cmd(2))
+    assert cmd.frame_rate == 0.0
+
+
+def test_a_neighbour_gone_or_a_new_run_takes_its_carried_rate_with_it() -> None:
+    """Realtime: a neighbour whose token went, and came back, has carried no rate since (0 until its next state);
+    a new run forgets the old run's rates."""
+    a2 = late_agent("realtime")
+    a2.on_message(K.state(1), codec.encode_state(5, 0, 1, P1, REL, relay=0.25), 0.05)
+    a2.on_liveliness(K.alive(1), False, 0.06)
+    a2.on_liveliness(K.alive(1), True, 0.07)
+    a2.on_message(K.state(3), codec.encode_state(6, 0, 3, P3, REL), 0.07)
+    assert a2.latest_carried == {}
+    other = late_agent()
+    other.on_message(K.sense(2), said(2, P2, True, 5, realise="late"), 0.05)
+    other.on_message(K.state(1), codec.encode_state(5, 0, 1, P1, REL, relay=0.25), 0.05)
+    other.on_message(K.sense(2), said(2, P2, True, 0, realise="late"), 0.05 + D.RESTART_AFTER + 1)  # a new run
+    assert other.latest_carried == {} and all(not buf for buf in other.carried.values())
+
+
+def test_a_relayed_first_copy_before_the_first_sense_is_kept_and_not_taken_for_a_carried_rate() -> None:
+    """The plain state lost: segment 1's state marked relayed comes first, before agent 2's own first sense says the
+    run is exact; it is the round's relay (no re-send needed), and no late rate."""
+    a2 = AgentCore(2, "lockstep", log=logging.getLogger("test.carried"))  # started for the paper's plant
+    a2.start(0.0)
+    outs = a2.on_message(K.state(1), codec.encode_state(5, 0, 1, P1, REL, relay=0.375, relayed=True), 0.05)
+    outs += a2.on_message(K.state(3), codec.encode_state(5, 0, 3, P3, REL), 0.05)
+    outs += a2.on_message(K.sense(2), said(2, P2, True, 5, realise="exact"), 0.05)
+    [cmd] = published(outs, K.cmd(2))
+    assert cmd.frame_rate == 0.375 and a2.latest_carried == {}

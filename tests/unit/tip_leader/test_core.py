@@ -311,14 +311,16 @@ def test_a_gain_the_plants_step_makes_unstable_is_warned_of_once(gain: float, st
                                                                  caplog: pytest.LogCaptureFixture) -> None:
     """The step is the plant's (0.01 s here, read off its tips), which a leader started by hand learns only from
     them: ``K dt`` at Euler's 2 (its error ``(1 - K dt)^k``) or rk4's 2.785 (four stages a tick) is warned of, once."""
-    core = LeaderCore(WAYPOINTS, gain, GAMMA, log=logging.getLogger("test.leader"))
-    core.start(0.0)
-    with caplog.at_level("WARNING", logger="test.leader"):
-        for tick in range(3):
-            for stage in range(stages):
-                core.on_message(K.tip(), tip(tick, [0.0, 1.0, 0.0], stage=stage), 0.0)
-    said = [r.getMessage() for r in caplog.records if "K dt" in r.getMessage()]
-    assert len(said) == (1 if warned else 0), said
+    for first in (0, 7):  # from the run's start, or started mid-run (its first tip stage 0 of tick 7)
+        caplog.clear()
+        core = LeaderCore(WAYPOINTS, gain, GAMMA, log=logging.getLogger("test.leader"))
+        core.start(0.0)
+        with caplog.at_level("WARNING", logger="test.leader"):
+            for tick in range(first, first + 4):
+                for stage in range(stages):
+                    core.on_message(K.tip(), tip(tick, [0.0, 1.0, 0.0], stage=stage), 0.0)
+        said = [r.getMessage() for r in caplog.records if "K dt" in r.getMessage()]
+        assert len(said) == (1 if warned else 0), (first, said)
     if warned:
         bound = 2.0 if stages == 1 else 2.785
         assert f"at or beyond {bound:g}" in said[0] and f"give a gain below {bound / 0.01:.4g} 1/s" in said[0]
