@@ -437,10 +437,20 @@ def is_robot_description(path: Path) -> bool:
     return _a_robot_description(data)
 
 
+#: files a scenario may be mistaken for, by their ending: what each is, and what takes it
+_OTHER_FILES = {".mcap": ("an MCAP recording", "concord report|replay|resim"),
+                ".rrd": ("a Rerun recording", ".venv/bin/rerun"),
+                ".npz": ("a series of concord sim --out", "concord report (its directory)")}
+
+
 def _directory_hint(path: Path) -> str:
-    """What a directory given as a scenario may be meant for: a run's (report, replay, resim) or a suite's."""
+    """What a directory or a file given as a scenario may be meant for: a run's directory (report, replay, resim),
+    a suite's, a recording."""
     from concord.launch.run_dir import RUN_MARKS, run_files_in
 
+    if path.suffix.lower() in _OTHER_FILES and path.is_file():
+        what, takes = _OTHER_FILES[path.suffix.lower()]
+        return f"; it is {what}, not a scenario: {takes} {path}"
     if not path.is_dir():
         return ""
     if run_files_in(path, RUN_MARKS) or (path / "run.mcap").is_file():
@@ -463,7 +473,7 @@ def load_scenario(path: str | Path) -> tuple[dict, Path]:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"scenario {path}: not valid TOML ({exc})") from None
+        raise ConfigError(f"scenario {path}: not valid TOML ({exc}){_directory_hint(path)}") from None
     except RecursionError:
         raise ConfigError(f"scenario {path}: not valid TOML (nested too deeply)") from None
     except ValueError as exc:  # e.g. an integer of more than 4300 digits

@@ -898,7 +898,15 @@ def run_processes(segments: int, recording: bool, router: bool) -> int:
 def cmd_up(args: argparse.Namespace) -> int:
     from bus_config.wire.keys import validate_robot
     from concord.launch.launcher import Launch, Launcher, bus_switches, default_topology
-    from concord.launch.run_dir import PIDS_FILE, claim_run_dir, default_run_dir, its_run_files, run_files_in, run_name
+    from concord.launch.run_dir import (
+        PIDS_FILE,
+        UP_REFUSES,
+        claim_run_dir,
+        default_run_dir,
+        its_run_files,
+        run_files_in,
+        run_name,
+    )
 
     if args.segments is not None and (problem := distributed_segments_problem(args.segments)):  # up's, not sim's
         raise ConfigError(f"--segments: {problem}")
@@ -936,7 +944,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         notes.append(f"the scenario's file name {Path(args.scenario).stem[:40]!r} is no run name (up to 64 letters, "
                      f"digits, '.', '_' and '-'), so the run is named {run_name(cfg)}; a name key in the file names "
                      "it")
-    if held := run_files_in(run_dir):
+    if held := run_files_in(run_dir, UP_REFUSES):
         raise ConfigError(f"--run-dir: {run_dir} holds a run, earlier or still going ({its_run_files(held)}); "
                           "give a new directory, or remove that one first")
     if record is not None:

@@ -14,6 +14,8 @@ PIDS_FILE = "pids.json"  # every child's PID, written at the start of a run and 
 
 #: the files of a run directory that a new run would write over (its recording is kept, renamed, instead)
 RUN_FILES = (PIDS_FILE, "plant_result.json", "waypoints.json", "bus.json", "robot.json")
+#: ... and for ``concord up``, the series of ``concord sim --out``, whose directory a run's files would mix with
+UP_REFUSES = (*RUN_FILES, "series.npz")
 
 
 #: the files only a run of ``concord up`` (its PID file) or of compose (its result) writes: what tells another run's

@@ -270,6 +270,10 @@ UP_BAD_CASES = [
      ["scenario suite", "a directory of scenarios: give one of them", "(concord faults suite)"]),
     ("scenario-a-directory-of-robots", {"robots/r.toml": 'segments = 5\nlength = 1.0\n'}, ["robots"],
      ["scenario robots", "a directory of robot descriptions", "--robot-file FILE"]),
+    ("scenario-an-mcap", {"run.mcap": "\x89MCAP0\r\n not toml"}, ["run.mcap"],
+     ["scenario run.mcap", "it is an MCAP recording, not a scenario: concord report|replay|resim run.mcap"]),
+    ("run-dir-holds-a-sim-series", {"old/series.npz": "", "old/summary.json": "{}"}, ["--run-dir", "old"],
+     ["--run-dir", "holds a run", "series.npz"]),
     ("creds-not-there", {}, ["--secure", "--creds", "cr_nope"], ["--creds", "cr_nope: no such directory",
                                                                  "concord creds --segments N --out cr_nope"]),
     ("description-too-long-for-the-config-event",  # two bytes in the file, six characters in the event's JSON
@@ -2158,7 +2162,8 @@ def test_up_notes_a_scenario_whose_file_name_cannot_name_its_run(
         assert "'my run!'" in notes[0] and "named default" in notes[0]
     from concord.launch import run_dir
 
-    monkeypatch.setattr(run_dir, "run_files_in", lambda _d: ["pids.json"])  # refused: one line, and no note before it
+    # refused: one line, and no note before it
+    monkeypatch.setattr(run_dir, "run_files_in", lambda _d, *_names: ["pids.json"])
     ran = run_main(["up", name], capsys)
     assert ran.code == EXIT_BAD_INPUT and len(ran.err.strip().splitlines()) == 1 and "holds a run" in ran.err
 
