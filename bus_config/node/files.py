@@ -113,3 +113,23 @@ def read_text_limited(path: str | Path, limit: int) -> str:
         return data.decode("utf-8-sig")  # a byte-order mark, as a spreadsheet's "CSV UTF-8" starts, is no text
     except UnicodeDecodeError:
         raise ValueError("cannot read as UTF-8 text") from None
+
+
+def missing_dirs(path: Path) -> list[Path]:
+    """``path`` and each parent of it that does not exist yet, the leaf first: what ``mkdir(parents=True)`` of it
+    would make."""
+    missing = []
+    while not os.path.lexists(path) and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    return missing
+
+
+def remove_empty(made: list[Path]) -> None:
+    """The directories :func:`missing_dirs` named, made since, removed again, the leaf first, as long as each is
+    empty (an empty directory is all ``rmdir`` takes, so nothing written is lost)."""
+    for directory in made:
+        try:
+            directory.rmdir()
+        except OSError:  # something landed in it, or it was never made: nor are its parents empty
+            break

@@ -46,6 +46,7 @@ from typing import Any
 import zenoh
 
 from bus_config import defaults as D
+from bus_config.node.files import missing_dirs, remove_empty
 from bus_config.node.text import one_line
 from bus_config.transport.session import parse_profile
 from bus_config.wire.keys import Keys, validate_index, validate_robot
@@ -368,7 +369,7 @@ def write_creds(directory: str | os.PathLike[str], robot: str, segments: int, *,
     if segments > D.MAX_CREDS_SEGMENTS:
         raise ValueError(f"segments: at most {D.MAX_CREDS_SEGMENTS}, got {segments}")
     d = Path(directory)
-    made = _missing(d)  # the directory and the parents of it this call makes, the leaf first
+    made = missing_dirs(d)  # the directory and the parents of it this call makes, the leaf first
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     d = d.resolve()
@@ -379,21 +380,10 @@ def write_creds(directory: str | os.PathLike[str], robot: str, segments: int, *,
         return creds
     except BaseException:  # interrupted (Ctrl-C) or failed: no half-made set is left, and an earlier one stays
         shutil.rmtree(stage, ignore_errors=True)
-        for path in made:
-            with contextlib.suppress(OSError):
-                path.rmdir()  # only if nothing else is in it
+        remove_empty(made)
         raise
     finally:
         shutil.rmtree(stage, ignore_errors=True)
-
-
-def _missing(path: Path) -> list[Path]:
-    """``path`` and each parent of it that does not exist yet, the leaf first."""
-    out = []
-    while not os.path.lexists(path) and path != path.parent:
-        out.append(path)
-        path = path.parent
-    return out
 
 
 def _set_files(names: list[str], tls: bool) -> list[str]:

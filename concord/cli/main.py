@@ -46,7 +46,7 @@ from bus_config.defaults import (
     param_problem,
 )
 from bus_config.node.args import POINT_METAVAR, PointHelpFormatter
-from bus_config.node.files import file_stamp, free_stamp, in_use, keep_earlier
+from bus_config.node.files import file_stamp, free_stamp, in_use, keep_earlier, missing_dirs, remove_empty
 from bus_config.node.proc import exit_process
 from bus_config.node.text import apart, brief, flag_hints, one_line, strict_json
 from concord.cli import entry as early_entry
@@ -560,21 +560,7 @@ def _unmake(run_dir: Path, made: list[Path]) -> None:
     """A run refused before anything ran: its directory, made for it, goes, and each parent made for it that is
     empty now (``runs/``)."""
     shutil.rmtree(run_dir, ignore_errors=True)
-    for parent in made[1:]:
-        try:
-            parent.rmdir()
-        except OSError:
-            break  # another run's, or not empty
-
-
-def missing_dirs(path: Path) -> list[Path]:
-    """``path`` and each parent of it that does not exist yet, the leaf first: what ``mkdir(parents=True)`` of it
-    would make."""
-    missing = []
-    while not os.path.lexists(path) and path != path.parent:
-        missing.append(path)
-        path = path.parent
-    return missing
+    remove_empty(made[1:])  # another run's, or not empty: kept
 
 
 def leaves_no_new_empty_out(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
@@ -591,11 +577,7 @@ def leaves_no_new_empty_out(command: Callable[[argparse.Namespace], int]) -> Cal
             return code
         finally:
             if code not in (EXIT_OK, EXIT_NOT_CONVERGED):
-                for directory in made:  # the leaf first, then each parent the command made for it
-                    try:
-                        directory.rmdir()
-                    except OSError:  # something landed in it, or it was never made
-                        break
+                remove_empty(made)  # the leaf first, then each parent the command made for it
 
     return run
 
