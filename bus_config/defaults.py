@@ -141,6 +141,9 @@ MAX_DAMPING = 0.1  # cm: the PCC realisation's damping at a singular J_f
 #: (segment_agent.realise) alike.  The trig forms lose about eps / |a| to cancellation, the series (to a^4) errs by
 #: about a^6 / 5000: both near 1e-14 here, far below either alone at 1e-4 or 1e-1.
 SERIES_BEND = 1e-2
+#: points along each PCC arc, base to end, for the clearance between arcs (plant/pcc.py arc_clearance): the polyline
+#: through them lies within (L / |a|) (1 - cos(a / 24)) of its arc, under 0.01 cm for an arc of 2.25 cm bent 4.4 rad
+CLEARANCE_POINTS = 13
 MAX_CREDS_SEGMENTS = 10_000  # concord creds writes credentials for at most this many segments
 
 # ------------------------------------------------------------------ the protocol's timing

@@ -12,9 +12,14 @@ frame turns at ``psi_i' = sum_{j < i} a_j'``.  Every function works on arrays of
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
-from bus_config.defaults import SERIES_BEND  # |a| below this: J_f from its series (the agent's realisation's too)
+from bus_config.defaults import (
+    CLEARANCE_POINTS,  # points along each arc for the clearance between arcs
+    SERIES_BEND,  # |a| below this: J_f from its series (the agent's realisation's too)
+)
 from plant.kinematics import arc_to_chord, rotz
 
 
@@ -129,6 +134,146 @@ def step(lengths: Array, bends: Array, dt: float | Array, length_rates: Array, b
     if bend_limit is not None:
         a = np.clip(a, -bend_limit, bend_limit)
     return L, a
+
+
+# ------------------------------------------------------------------ clearance: arcs that are not neighbours apart
+
+
+def arc_bases(lengths: Array, bends: Array, base: float = 0.0) -> Array:
+    """Where each arc begins: the sum of the global chords before it, in segment order (``(N, 2)``; the base's 0)."""
+    return _placed(np.asarray(lengths, dtype=float), np.asarray(bends, dtype=float), base)[2]
+
+
+def _placed(L: Array, a: Array, base: float, frames: tuple[Array, Array] | None = None
+            ) -> tuple[Array, Array, Array]:
+    """Each arc's frame angle, global chord (``(N, 2)``) and base (``(N, 2)``); ``frames``: the chords ``p_i``
+    (eq. 1) and frame angles, when computed already."""
+    p, theta = frames if frames is not None else (chords(L, a), frame_angles(a, base))
+    c, s = np.cos(theta), np.sin(theta)
+    g = np.empty((len(L), 2))
+    g[:, 0] = c * p[:, 0] - s * p[:, 1]
+    g[:, 1] = s * p[:, 0] + c * p[:, 1]
+    bases = np.zeros_like(g)
+    if len(g) > 1:
+        np.cumsum(g[:-1], axis=0, out=bases[1:])
+    return theta, g, bases
+
+
+def arc_polylines(lengths: Array, bends: Array, base: float = 0.0, points: int = CLEARANCE_POINTS) -> Array:
+    """``points`` points along each arc at equal arc length, base to end (``(N, points, 2)``): point k of arc i is
+    its base plus ``Rz(theta_i)`` of eq. 1 of the part of the arc up to ``s = k / (points - 1)`` (length ``s L_i``,
+    bend ``s a_i``).  The polyline through them lies within :func:`polyline_sagitta` of the arc."""
+    L, a = np.asarray(lengths, dtype=float), np.asarray(bends, dtype=float)
+    return _polylines(L, a, *_placed(L, a, base)[::2], points)
+
+
+def _polylines(L: Array, a: Array, theta: Array, bases: Array, points: int) -> Array:
+    s = np.linspace(0.0, 1.0, points)
+    return rotate(chords(L[:, None] * s, a[:, None] * s), theta[:, None])[..., :2] + bases[:, None, :]
+
+
+def polyline_sagitta(lengths: Array, bends: Array, points: int = CLEARANCE_POINTS) -> Array:
+    """How far each arc's polyline (:func:`arc_polylines`) lies from the arc at most: a piece bent ``phi = |a| /
+    (points - 1)`` on a circle of radius ``L / |a|`` is ``(L / |a|) (1 - cos(phi / 2))`` from its chord (0 when
+    straight)."""
+    L, a = np.asarray(lengths, dtype=float), np.abs(np.asarray(bends, dtype=float))
+    half = a / (2.0 * (points - 1))
+    safe = np.where(a > 0.0, a, 1.0)
+    return np.where(a > 0.0, L / safe * 2.0 * np.sin(half / 2.0) ** 2, 0.0)  # 1 - cos x = 2 sin^2(x / 2)
+
+
+def point_segment_distance(x: Array, y: Array, ax: Array, ay: Array, bx: Array, by: Array) -> Array:
+    """The distance from point ``(x, y)`` to the segment from ``(ax, ay)`` to ``(bx, by)`` (arrays, broadcast)."""
+    dx, dy = bx - ax, by - ay
+    dd = dx * dx + dy * dy
+    t = np.clip(((x - ax) * dx + (y - ay) * dy) / np.where(dd > 0.0, dd, 1.0), 0.0, 1.0)
+    ox, oy = ax + t * dx - x, ay + t * dy - y
+    return np.sqrt(ox * ox + oy * oy)
+
+
+def _side(ax: Array, ay: Array, bx: Array, by: Array, cx: Array, cy: Array) -> Array:
+    """The z of ``(b - a) x (c - a)``: which side of the line through a and b point c is on (0: on it)."""
+    return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+
+def polyline_distance(p: Array, q: Array) -> Array:
+    """The distance between polylines ``p`` and ``q`` (``(..., m, 2)`` and ``(..., n, 2)``): 0 where a piece of one
+    crosses a piece of the other, else the least distance from a vertex of either to a piece of the other (two
+    pieces that do not cross are nearest at an end of one of them)."""
+    px, py, qx, qy = p[..., 0], p[..., 1], q[..., 0], q[..., 1]
+    ax, bx = px[..., :-1, None], px[..., 1:, None]  # p's pieces down, q's across
+    ay, by = py[..., :-1, None], py[..., 1:, None]
+    cx, dx = qx[..., None, :-1], qx[..., None, 1:]
+    cy, dy = qy[..., None, :-1], qy[..., None, 1:]
+    to_p = point_segment_distance(qx[..., None, :], qy[..., None, :], ax, ay, bx, by).min(axis=(-2, -1))
+    to_q = point_segment_distance(px[..., :, None], py[..., :, None], cx, cy, dx, dy).min(axis=(-2, -1))
+    crossed = ((_side(ax, ay, bx, by, cx, cy) * _side(ax, ay, bx, by, dx, dy) < 0.0)
+               & (_side(cx, cy, dx, dy, ax, ay) * _side(cx, cy, dx, dy, bx, by) < 0.0)).any(axis=(-2, -1))
+    return np.where(crossed, 0.0, np.minimum(to_p, to_q))
+
+
+def arc_discs(lengths: Array, bends: Array, base: float = 0.0) -> tuple[Array, Array]:
+    """A disc about each arc that holds it (centres ``(N, 2)``, radii ``(N,)``): an arc of ``|a| <= pi`` lies in the
+    disc on its chord (its points see the chord at a right angle or more), a longer one on its own circle."""
+    L, a = np.asarray(lengths, dtype=float), np.asarray(bends, dtype=float)
+    return _discs(L, a, *_placed(L, a, base))
+
+
+def _discs(L: Array, a: Array, theta: Array, g: Array, bases: Array) -> tuple[Array, Array]:
+    centres = bases + g / 2.0
+    radii = np.hypot(g[:, 0], g[:, 1]) / 2.0
+    if np.abs(a).max() > np.pi:  # an arc bent more than half a turn: on its own circle, whose centre is L / a to
+        wide = np.abs(a) > np.pi  # the left of its base tangent
+        r = L[wide] / a[wide]
+        centres[wide] = bases[wide] + np.stack((-np.sin(theta[wide]), np.cos(theta[wide])), axis=-1) * r[:, None]
+        radii[wide] = np.abs(r)
+    return centres, radii
+
+
+@functools.lru_cache(maxsize=8)
+def _pairs(n: int) -> tuple[Array, Array]:
+    """Every pair of arcs that are not neighbours, ``i < j - 1`` (0-based)."""
+    return np.triu_indices(n, 2)
+
+
+def arc_clearance(lengths: Array, bends: Array, base: float = 0.0, points: int = CLEARANCE_POINTS,
+                  below: float = np.inf, frames: tuple[Array, Array] | None = None) -> tuple[float, int, int]:
+    """The least distance between two arcs that are not neighbours (``|i - j| >= 2``; neighbours meet at their
+    junction), and the two (1-based, ``i < j``): 0 where they cross, and ``(inf, 0, 0)`` for fewer than three arcs.
+
+    It is the distance of their polylines (:func:`arc_polylines`), within the two arcs' :func:`polyline_sagitta` of
+    theirs.  ``below``: only a pair that may come nearer than it is measured, and ``(inf, 0, 0)`` if none may.  A
+    pair is passed over if its discs (:func:`arc_discs`) are that far apart, or if its nearest vertices less half of
+    each polyline's longest piece (every point of a piece is within half of it of one of its ends) are farther
+    than the nearest vertices of any pair; the rest are measured piece by piece (:func:`polyline_distance`), so
+    the answer is that of measuring every pair.  ``frames``: the chords and frame angles, if computed already."""
+    L, a = np.asarray(lengths, dtype=float), np.asarray(bends, dtype=float)
+    n = len(L)
+    if n < 3:
+        return np.inf, 0, 0
+    i, j = _pairs(n)
+    placed = _placed(L, a, base, frames)
+    centres, radii = _discs(L, a, *placed)
+    dx, dy, reach = centres[i, 0] - centres[j, 0], centres[i, 1] - centres[j, 1], radii[i] + radii[j] + below
+    near = (dx * dx + dy * dy < reach * reach) & (reach > 0.0)  # the discs nearer than below
+    if not near.any():
+        return np.inf, 0, 0
+    i, j = i[near], j[near]
+    lines = _polylines(L, a, placed[0], placed[2], points)
+    piece = np.sqrt((np.diff(lines, axis=1) ** 2).sum(axis=-1)).max(axis=1)  # each polyline's longest piece
+    dx = lines[i, :, None, 0] - lines[j, None, :, 0]
+    dy = lines[i, :, None, 1] - lines[j, None, :, 1]
+    vertices = np.sqrt(dx * dx + dy * dy).min(axis=(-2, -1))
+    least = vertices - (piece[i] + piece[j]) / 2.0  # no nearer than this, and no farther than its vertices
+    maybe = (least <= vertices.min()) & (least < below)
+    if not maybe.any():
+        return np.inf, 0, 0
+    i, j = i[maybe], j[maybe]
+    dist = polyline_distance(lines[i], lines[j])
+    k = int(np.argmin(dist))
+    if dist[k] >= below:
+        return np.inf, 0, 0
+    return float(dist[k]), int(i[k]) + 1, int(j[k]) + 1
 
 
 # ------------------------------------------------------------------ the plant of a run (plant/pcc_core.py, concord sim)

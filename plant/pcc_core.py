@@ -30,10 +30,11 @@ PccCmds = dict[int, tuple[float, float]]  # the PCC plant's commands of a step: 
 
 
 class PccWatch:
-    """What the arcs went through: each arc's length range, the largest bend and junction angle, and every stop
-    that held (once per excursion: a segment at a stop is reported when it reaches it, again only after it
-    left it).  Its summary has the keys of ``plant.robot.ShapeWatch``'s, the lengths being arc lengths; the
-    stops hold the robot inside its description, so it breaks no limit."""
+    """What the arcs went through: each arc's length range, the largest bend and junction angle, every stop that
+    held (once per excursion: a segment at a stop is reported when it reaches it, again only after it left it),
+    and how near two arcs that are not neighbours came (``plant.pcc.arc_clearance``; 0: they crossed or touched,
+    which no robot's body can).  Its summary has the keys of ``plant.robot.ShapeWatch``'s, the lengths being arc
+    lengths; the stops hold the robot inside its description, so it breaks no limit."""
 
     def __init__(self, robot: Robot) -> None:
         n = robot.segments
@@ -45,9 +46,15 @@ class PccWatch:
         self.at_stop: set[tuple[int, str]] = set()
         self.stops = 0  # segment-ticks a stop held
         self.first_stop: dict | None = None
+        self.clearance = np.inf  # the least distance of two arcs not neighbours so far (inf: fewer than 3 arcs)
+        self.clearance_at: dict | None = None  # its tick and arcs, where it was first reached
 
-    def observe(self, arm: pcc.Arm, p: Array, theta: Array) -> None:
+    def observe(self, arm: pcc.Arm, p: Array, theta: Array, tick: int) -> None:
         self.observed = True
+        # only a pair that may come nearer than the nearest so far is measured
+        near, i, j = pcc.arc_clearance(arm.L, arm.a, below=self.clearance, frames=(p, theta))
+        if i:
+            self.clearance, self.clearance_at = near, {"tick": tick, "arcs": [i, j]}
         np.minimum(self.length_min, arm.L, out=self.length_min)
         np.maximum(self.length_max, arm.L, out=self.length_max)
         self.max_bend = max(self.max_bend, float(np.abs(arm.a).max()))
@@ -72,7 +79,8 @@ class PccWatch:
         ranges = [[float(a), float(b)] for a, b in zip(self.length_min, self.length_max, strict=True)]
         return {"length_range": ranges if seen else None, "max_bend": self.max_bend if seen else None,
                 "max_junction_angle": self.max_junction if seen else None, "limit_violations": 0,
-                "first_violation": None, "stops_held": self.stops, "first_stop": self.first_stop}
+                "first_violation": None, "stops_held": self.stops, "first_stop": self.first_stop,
+                "min_clearance": self.clearance if self.clearance_at else None, "clearance_at": self.clearance_at}
 
 
 class PccPlantCore(PlantCore):
@@ -149,7 +157,7 @@ class PccPlantCore(PlantCore):
         p, theta = self.view
         self.tip_now = self.arm.tip(p, theta).tolist()
         self.tips.append(self.tip_now)
-        self.shape.observe(self.arm, p, theta)
+        self.shape.observe(self.arm, p, theta, self.tick)
         return []
 
     def _step_arm(self, cmds: PccCmds, now: float) -> Outputs:

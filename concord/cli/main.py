@@ -457,6 +457,13 @@ def _shape_lines(summary: dict) -> list[str]:
         asked, bound = apart(stop["asked"], stop["bound"])
         lines.append(f"held at its stops {summary['stops_held']} segment-tick(s); first at tick {stop['tick']}: "
                      f"segment {stop['segment']} {stop['limit']} asked {asked} (stop {bound})")
+    at = summary.get("clearance_at")
+    if pcc and at:  # how near two arcs that are not neighbours came: a body thicker than that would touch itself
+        arcs = f"arcs {at['arcs'][0]} and {at['arcs'][1]}"
+        near = summary["min_clearance"]
+        lines.append(f"{arcs} cross or touch at tick {at['tick']}: no robot's body can" if near == 0 else
+                     f"arcs that are not neighbours at least {_g3(near)} cm apart (the nearest: {arcs}, at tick "
+                     f"{at['tick']})")
     damped = summary.get("damped_commands")
     if pcc and isinstance(damped, int) and damped > 0:  # near a singular arc the realisation is approximate
         lines.append(f"damped near a singular arc {damped} command(s) (largest mu {_g3(summary.get('max_damping'))}): "

@@ -683,7 +683,7 @@ def simulate_config(cfg: RunConfig, waypoints: Array, *, record_chords: bool = F
         p, theta = arm.chords(), arm.frame_angles()
         tip = arm.tip(p, theta).tolist()
         tips[k] = tip
-        watch.observe(arm, p, theta)
+        watch.observe(arm, p, theta, k)
         if chords is not None and arcs is not None:
             chords[k], arcs[k] = pcc.rotate(p, theta), arm.L
         if k in snap_at:
@@ -716,6 +716,7 @@ def simulate_config(cfg: RunConfig, waypoints: Array, *, record_chords: bool = F
 
 #: what a PCC run's summary adds (``concord sim`` and the plant's result alike)
 PCC_SUMMARY_FIELDS = ("plant", "realise", "shape", "final_arc_lengths", "final_bends", "stops_held", "first_stop",
+                      "min_clearance", "clearance_at",
                       "max_damping", "damped_commands", "max_length_rate", "max_bend_rate")
 
 

@@ -17,7 +17,8 @@ from bus_config.transport.session import free_port
 
 pytestmark = pytest.mark.slow
 CONTRACT = ("final_error", "final_lengths", "final_p_global", "final_tip", "initial_error", "final_arc_lengths",
-            "final_bends", "max_bend", "length_range", "arrival_ticks", "max_damping", "damped_commands", "stops_held")
+            "final_bends", "max_bend", "length_range", "arrival_ticks", "max_damping", "damped_commands", "stops_held",
+            "min_clearance", "clearance_at")
 
 
 def _agent_stats(run_dir: Path, i: int) -> dict:

@@ -1728,6 +1728,25 @@ def test_shape_lines_of_a_summary_whose_figures_went_non_finite() -> None:
     assert cli._shape_lines(summary)[0].endswith("chords n/a to n/a cm")
 
 
+def test_shape_lines_of_a_pcc_run_say_how_near_its_arcs_came_and_whether_they_crossed() -> None:
+    """The run's nearest arcs that are not neighbours from the sim itself (a five-arc robot curled by a bend of 1.5
+    rad each, whose last arc crosses its first), then one that stays clear."""
+    from concord.config import make_config
+    from concord.sim.pcc import simulate_config
+
+    cfg = make_config(None, {"plant": "pcc", "segments": 5, "init_bend": 1.5, "duration": 0.05})
+    summary = simulate_config(cfg, cfg.waypoints()).summary()
+    assert summary["min_clearance"] == 0 and summary["clearance_at"] == {"tick": 0, "arcs": [1, 5]}
+    assert "arcs 1 and 5 cross or touch at tick 0: no robot's body can" in cli._shape_lines(summary)
+    cfg = make_config(None, {"plant": "pcc", "segments": 5, "init_bend": 0.3, "duration": 0.05})
+    summary = simulate_config(cfg, cfg.waypoints()).summary()
+    clear = [line for line in cli._shape_lines(summary) if "not neighbours" in line]
+    assert summary["min_clearance"] > 0.9 and clear == [
+        f"arcs that are not neighbours at least {summary['min_clearance']:.3g} cm apart (the nearest: arcs "
+        f"{summary['clearance_at']['arcs'][0]} and {summary['clearance_at']['arcs'][1]}, at tick "
+        f"{summary['clearance_at']['tick']})"]
+
+
 # ---------------------------------------------------------------- outputs that are no regular file, outputs that fail
 
 

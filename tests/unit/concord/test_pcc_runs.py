@@ -366,5 +366,5 @@ def test_the_pcc_watch_takes_the_size_of_a_negative_bend() -> None:
 
     watch = PccWatch(Robot((1.0, 1.0)))
     arm = pcc.Arm(np.array([1.0, 1.0]), np.array([0.2, -0.8]))
-    watch.observe(arm, arm.chords(), arm.frame_angles())
+    watch.observe(arm, arm.chords(), arm.frame_angles(), 0)
     assert watch.summary()["max_bend"] == 0.8
