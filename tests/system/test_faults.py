@@ -174,10 +174,10 @@ def lambda2(n: int) -> float:
 
 
 # The plant steps each frame by R exp(dt omega), which leaves a chord's step linear in the law only to first order
-# in dt: the modes couple at second order, and a mode's measured rate agrees with Euler's to about 1e-4 (tens of
-# times closer than the chains a wrong repair would make: seven segments in a path, the dead one still counted,
-# 0.198 against six's 0.268; three without the leader 1 against K = 0.764).
-RATE_TOLERANCE = 1e-3
+# in dt: the modes couple at second order, and a mode's measured rate agrees with Euler's to within 6.4e-5
+# (docs/results.md; thousands of times closer than the chains a wrong repair would make: seven segments in a path,
+# the dead one still counted, 0.198 against six's 0.268; three without the leader 1 against K = 0.764).
+RATE_TOLERANCE = 2e-4
 
 
 def ticks_off_the_law(run: RunLog) -> list[int]:
@@ -244,7 +244,7 @@ def test_bridge_repairs_the_chain(suite) -> None:
     second = (run.waypoints[-1] - chords[k0, 3] - 3 * first) / 3
     gap = float(np.abs(first - second).max())
     assert gap > 10 * D.GAMMA  # the chains end far apart, not within the run's tolerance of each other
-    assert np.abs(chords[-1, :3] - first).max() < 1e-3 * gap and np.abs(chords[-1, 4:] - second).max() < 1e-3 * gap
+    assert np.abs(chords[-1, :3] - first).max() < 1e-4 * gap and np.abs(chords[-1, 4:] - second).max() < 1e-4 * gap
 
 
 def test_a_bridged_runs_recorded_frames_are_the_plants(suite) -> None:

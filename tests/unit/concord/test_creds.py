@@ -248,6 +248,22 @@ def test_a_set_interrupted_while_it_is_moved_in_does_not_load_and_force_makes_a_
     capsys.readouterr()
     assert main(["creds", "--segments", "2", "--out", str(out), "--force"]) == 0
     assert load_creds(out).segments == 2 and _profiles(out) == set(identities(2))
+    assert not (out / "creds.json.earlier").exists()  # a whole set moved in leaves no earlier manifest
+
+
+def test_a_whole_set_moved_in_leaves_no_earlier_manifest_for_the_next_force(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """4, then 2 with --force (which removes seg3's and seg4's profiles and says so), then 2 again: the second force
+    has no earlier set's extra profiles to remove, and says none (a manifest put aside and left would name them)."""
+    out = tmp_path / "creds"
+    assert main(["creds", "--segments", "4", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["creds", "--segments", "2", "--out", str(out), "--force"]) == 0
+    assert "removed the earlier set's 2 profiles" in capsys.readouterr().err
+    assert not (out / "creds.json.earlier").exists() and _profiles(out) == set(identities(2))
+    assert main(["creds", "--segments", "2", "--out", str(out), "--force"]) == 0
+    assert "removed the earlier set" not in capsys.readouterr().err
+    assert not (out / "creds.json.earlier").exists() and load_creds(out).segments == 2
 
 
 def test_a_killed_sets_staging_directory_is_removed_by_the_next(tmp_path: Path,

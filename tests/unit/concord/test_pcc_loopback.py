@@ -153,7 +153,9 @@ def test_exact_relay_sums_the_upstream_bend_rates_of_the_round_and_realises_the_
 
 def test_late_relay_is_the_upstream_relay_of_the_round_before() -> None:
     run, wire = wired(pcc_cfg(realise="late"), latency=LATENCY)
-    run.run()
+    result = run.run()
+    assert sorted(wire.cmds) == list(range(result["ticks"])) and result["ticks"] > 2  # every tick's commands seen
+    assert any(c.frame_rate != 0.0 for cmds in wire.cmds.values() for c in cmds.values())  # a relay was carried
     for k, cmds in wire.cmds.items():
         for i in range(1, 6):
             before = wire.cmds.get(k - 1)

@@ -400,12 +400,13 @@ def test_an_altered_input_is_reported(lockstep: Recorded, tmp_path: Path, kind: 
 
 def test_an_altered_input_is_reported_in_realtime(realtime: Recorded, tmp_path: Path) -> None:
     """Realtime: a command may come from any of the inputs of 32 ticks around; with one state altered, the
-    commands that used it follow from no choice: mismatches, at its neighbours (1 and 3) only."""
+    commands that used it follow from no choice: mismatches, at both its neighbours (1 and 3: each sums over its
+    neighbours' newest states, and 2's of tick 50 is the newest it holds for a period at least) and nowhere else."""
     bad = tmp_path / "state.mcap"
     _altered(realtime.path, bad, "state", 2, 50, lambda m: _nudge(m.p, 0))
     rep = resim_check(bad)
-    assert rep["mode"] == "realtime" and rep["mismatches"] >= 1
-    assert {a["index"] for a in rep["agents"] if a["mismatches"]} <= {1, 3}
+    assert rep["mode"] == "realtime" and rep["mismatches"] >= 2
+    assert {a["index"] for a in rep["agents"] if a["mismatches"]} == {1, 3}
     ticks = [m["tick"] for a in rep["agents"] for m in a["first_mismatches"]]
     assert all(50 <= t <= 50 + REALTIME_AHEAD_TICKS for t in ticks), ticks
 

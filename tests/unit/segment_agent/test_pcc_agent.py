@@ -139,9 +139,8 @@ def test_no_sense_and_term_the_codec_admits_make_a_command_that_is_not_finite() 
     outs += a1.on_message(K.term(), codec.encode_term(0, 0, 1, [D.MAX_CMD_RATE, -D.MAX_CMD_RATE, 0.0]), 0.0)
     [cmd] = published(outs, K.cmd(1))
     assert all(map(math.isfinite, (cmd.length_rate, cmd.bend_rate, cmd.frame_rate, cmd.damping)))
-    assert a1.rejects.by_reason in ({"range": 1}, {"range": 1, "nonfinite": 1})
-    if "nonfinite" in a1.rejects.by_reason:
-        assert (cmd.length_rate, cmd.bend_rate) == (0.0, 0.0)
+    assert a1.rejects.by_reason == {"range": 1, "nonfinite": 1}  # the realisation at the bounds overflows ...
+    assert (cmd.length_rate, cmd.bend_rate, cmd.frame_rate) == (0.0, 0.0, 0.0)  # ... and holds the segment still
 
 
 # ------------------------------------------------------------------ the plant's kind, followed
