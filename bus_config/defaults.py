@@ -133,6 +133,7 @@ MAX_STAGE = 3  # the highest integrator stage of a round: RK4's four evaluations
 #: the stability bound of ``x' = -a x`` stepped at dt: ``a dt`` must stay below it (real-axis stability limit)
 STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
 STALE_PERIODS = 2.5  # realtime: a command is never stale sooner than this many periods
+NEAR_BASE_FRACTION = 0.01  # every waypoint nearer the base than this fraction of the robot's length: a note (units?)
 MAX_GAMMA_FRACTION = 0.25  # gamma (the switching radius) is at most this fraction of the robot's length
 GAIN_MARGIN = 0.95  # --gain auto: this fraction of the largest gain that keeps every chord inside its limits
 SIGMA_DAMP = 0.05  # PCC realisation: the smallest singular value of J_f (cm) below which the solve is damped

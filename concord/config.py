@@ -106,20 +106,29 @@ class RunConfig:
         PCC plant, which is planar)."""
         points = self._waypoints(base_dir)
         if self.plant == "pcc" and np.any(points[:, 2] != 0.0):
+            off = np.flatnonzero(points[:, 2])
             what = "target" if self.trajectory is None else f"trajectory {self.trajectory}"
+            which = "" if self.trajectory is None else \
+                f"waypoint {off[0] + 1}{f' (and {len(off) - 1} more)' if len(off) > 1 else ''}, "
             raise ConfigError(f"{what}: the PCC plant is planar, a point off its plane z = 0 it cannot reach "
-                              f"(z = {points[np.flatnonzero(points[:, 2])[0], 2]:g}); give z = 0")
+                              f"({which}z = {points[off[0], 2]:g}); give z = 0")
         return points
 
     def _waypoints(self, base_dir: Path | None) -> np.ndarray:
         if self.trajectory is not None:
             if (missing := trajectory_missing(self.trajectory, base_dir)) is not None:
-                raise ConfigError(f"trajectory: {missing}")
+                raise ConfigError(f"trajectory {missing}")
+            path = trajectory_path(self.trajectory, base_dir)
+            if Path(path).suffix.lower() == ".toml" and Path(path).is_file():
+                kind = ("a robot description: --robot-file" if is_robot_description(Path(path)) else
+                        "a scenario: concord sim|up")
+                raise ConfigError(f"trajectory {self.trajectory}: a TOML file, not waypoints (a .csv or .json); it is "
+                                  f"{kind} {self.trajectory}")
             try:
-                return resolve_trajectory(trajectory_path(self.trajectory, base_dir), self.initial_length,
-                                          self.spacing)
-            except WaypointError as exc:
-                raise ConfigError(str(exc)) from None
+                return resolve_trajectory(path, self.initial_length, self.spacing)
+            except WaypointError as exc:  # every waypoint file's error named as the trajectory's
+                why = str(exc)
+                raise ConfigError(why if why.startswith("trajectory") else f"trajectory {why}") from None
         assert self.target is not None
         try:
             return validate_waypoints(np.array([self.target], dtype=float), "target")
@@ -440,7 +449,18 @@ def is_robot_description(path: Path) -> bool:
 #: files a scenario may be mistaken for, by their ending: what each is, and what takes it
 _OTHER_FILES = {".mcap": ("an MCAP recording", "concord report|replay|resim"),
                 ".rrd": ("a Rerun recording", ".venv/bin/rerun"),
-                ".npz": ("a series of concord sim --out", "concord report (its directory)")}
+                ".npz": ("a series of concord sim --out", "concord report (its directory)"),
+                ".csv": ("a waypoint file", "--trajectory"),
+                ".json": ("a waypoint file", "--trajectory")}
+
+
+def other_file_hint(path: Path, instead: str) -> str:
+    """``; it is a waypoint file, not a scenario: --trajectory FILE`` for a file of another kind given as
+    ``instead`` (a scenario, a robot description); "" for any other."""
+    if path.suffix.lower() in _OTHER_FILES and path.is_file():
+        what, takes = _OTHER_FILES[path.suffix.lower()]
+        return f"; it is {what}, not {instead}: {takes} {path}"
+    return ""
 
 
 def _directory_hint(path: Path) -> str:
@@ -448,9 +468,8 @@ def _directory_hint(path: Path) -> str:
     a suite's, a recording."""
     from concord.launch.run_dir import RUN_MARKS, run_files_in
 
-    if path.suffix.lower() in _OTHER_FILES and path.is_file():
-        what, takes = _OTHER_FILES[path.suffix.lower()]
-        return f"; it is {what}, not a scenario: {takes} {path}"
+    if other := other_file_hint(path, "a scenario"):
+        return other
     if not path.is_dir():
         return ""
     if run_files_in(path, RUN_MARKS) or (path / "run.mcap").is_file():
@@ -569,7 +588,8 @@ def read_robot(ref: str | dict, base_dir: Path | None, segments: int | None,
         if not isinstance(ref, dict) and (keys := _scenario_keys_of(Path(path))):
             raise ConfigError(f"robot {path}: a scenario, not a robot description (its keys {', '.join(keys)}): "
                               f"run it as concord up {path}") from None
-        raise ConfigError(str(exc)) from None
+        raise ConfigError(f"{exc}{'' if isinstance(ref, dict) else other_file_hint(Path(path), 'a robot description')}"
+                          ) from None
 
 
 def _scenario_keys_of(path: Path) -> list[str]:

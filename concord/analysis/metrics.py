@@ -95,7 +95,8 @@ def build_summary(
     hist = replay_switching(tips, waypoints, gamma)
     rmse = path_rmse(tips, waypoints, hist.arrivals)
     reached = len(hist.arrivals)
-    final_error = float(hist.errors[-1])
+    final_error = error_norm(tip_error(tips[-1], waypoints[-1]))  # to final_target, as the plant's result has it
+    done = reached == len(waypoints)
     arc_len, bend = chord_to_arc(p_final)
     ticks = len(tips) - 1
     summary = {
@@ -107,9 +108,13 @@ def build_summary(
         "sim_time": ticks * dt,
         "initial_error": float(hist.errors[0]),
         "final_error": final_error,
-        "converged": bool(final_error < gamma and reached == len(waypoints)),
+        "converged": bool(final_error < gamma and done),
         "waypoints": len(waypoints),
         "waypoints_reached": reached,
+        # a trajectory the run ended before: the waypoint the leader was heading for (1-based) and the tip's error to
+        # it, and the sim time of the last arrival (None: none reached)
+        "heading_for": None if done else {"waypoint": int(hist.active[-1]) + 1, "error": float(hist.errors[-1]),
+                                          "last_arrival_s": hist.arrivals[-1] * dt if hist.arrivals else None},
         "rmse": rmse,
         "rmse_pct_length": None if rmse is None else 100.0 * rmse / initial_length,
         "initial_length": initial_length,

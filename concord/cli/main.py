@@ -29,6 +29,7 @@ from bus_config.defaults import (
     LINK,
     LINKS,
     MAX_RT_PRIORITY,
+    NEAR_BASE_FRACTION,
     PEER_MAX_SEGMENTS,
     PLANT,
     PLANTS,
@@ -413,9 +414,13 @@ def _print_summary(summary: dict, as_json: bool) -> None:
         f"  ({'converged' if summary['converged'] else 'NOT converged'})",
         f"waypoints reached {summary['waypoints_reached']}/{summary['waypoints']}",
     ]
+    cut = summary.get("heading_for")
     if summary.get("rmse") is not None:
         what = "path RMSE" if summary.get("waypoints", 1) > 1 else "RMS distance to the target after its arrival"
-        lines.append(f"{what} {summary['rmse']:.6g} cm = {summary['rmse_pct_length']:.4g} % of length")
+        part = " (of the path so far)" if cut and summary["waypoints"] > 1 else ""
+        lines.append(f"{what} {summary['rmse']:.6g} cm = {summary['rmse_pct_length']:.4g} % of length{part}")
+    if cut and summary.get("waypoints", 1) > 1:
+        lines.append(_cut_short_line(summary, cut))
     lines.extend(_shape_lines(summary))
     lines.extend(_run_lines(summary))
     print("\n".join(lines))
@@ -428,6 +433,19 @@ def _print_next(summary: dict, as_json: bool) -> None:
         print(f"next: {step}")
     if as_json:
         print(strict_json(summary))
+
+
+def _cut_short_line(summary: dict, cut: dict) -> str:
+    """A trajectory the run ended before: where the leader was heading, and the time the rest would take at the
+    pace of the waypoints reached (a pace, not a promise: waypoints far apart take longer)."""
+    line = (f"the run ended heading for waypoint {cut['waypoint']} of {summary['waypoints']}, {_g3(cut['error'])} cm "
+            f"from it")
+    reached, last = summary["waypoints_reached"], cut.get("last_arrival_s")
+    if reached and last:
+        pace = last / reached
+        line += (f"; at the pace so far ({pace:.3g} s a waypoint) all {summary['waypoints']} take about "
+                 f"{pace * summary['waypoints']:.3g} s: give a longer --duration")
+    return line
 
 
 def _g3(x: object) -> str:
@@ -794,6 +812,10 @@ def reach_notes(cfg: RunConfig, waypoints: Any) -> list[str]:
         index, distance = far
         what = "the target" if cfg.trajectory is None else f"waypoint {index + 1} of trajectory {cfg.trajectory}"
         where = f"{what} lies {distance:.4g} cm from the base"
+        beyond = [k + 1 for k, point in enumerate(waypoints) if math.hypot(*point) > reach]
+        if len(beyond) > 1:  # how many, not only the farthest
+            where += f" (the farthest of {len(beyond)} of its {len(waypoints)} waypoints out of reach: " \
+                     f"{_spans(beyond)})"
         if cfg.length_limits and pcc:
             notes.append(f"{where}, beyond the {reach:.4g} cm the robot reaches with every arc at its length limit: "
                          "the PCC plant holds its arcs at those stops, short of it")  # the tip: at most the arcs' sum
@@ -806,6 +828,12 @@ def reach_notes(cfg: RunConfig, waypoints: Any) -> list[str]:
                    "arcs")
             notes.append(f"{where}, beyond the {reach:.4g} cm of the robot's arcs laid straight: {how}; a robot "
                          "description (--robot-file, robots/) sets limits")
+    length = sum(cfg.start_lengths())
+    if far is not None and far[1] < NEAR_BASE_FRACTION * length:  # coordinates in metres, or mm read as cm
+        what = f"the target lies {far[1]:.3g} cm from the base" if cfg.trajectory is None else \
+            f"every waypoint of trajectory {cfg.trajectory} lies within {far[1]:.3g} cm of the base"
+        notes.append(f"{what}, under {NEAR_BASE_FRACTION:.0%} of the robot's {length:.4g} cm: its segments shrink "
+                     "toward nothing to reach it (coordinates are in cm)")
     limits = chord_limits(cfg)
     if limits and len(waypoints) and math.hypot(*waypoints[-1]) <= reach:  # else: said above
         chord = consensus_chord(waypoints[-1], cfg.segments)
@@ -834,6 +862,18 @@ def robot_name_notes(name: str, cfg: RunConfig, robots: Path = Path("robots")) -
         what = cfg.robot if isinstance(cfg.robot, str) else f"the scenario's [robot] table {name}"
         return [f"{keys}, which is {what}"]
     return []
+
+
+def _spans(indices: list[int]) -> str:
+    """``4-18``, ``3, 7-9 and 12``: sorted 1-based indices as runs."""
+    runs: list[list[int]] = []
+    for k in indices:
+        if runs and k == runs[-1][1] + 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    parts = [f"{a}-{b}" if b > a else f"{a}" for a, b in runs]
+    return parts[0] if len(parts) == 1 else f"{', '.join(parts[:-1])} and {parts[-1]}"
 
 
 def _segment_list(indices: list[int], segments: int) -> str:

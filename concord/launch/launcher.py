@@ -884,7 +884,7 @@ def with_target_changes(summary: dict, changes: list[dict], tips: np.ndarray, ga
         return summary
     final = np.array(changes[-1]["waypoints"][-1], dtype=float)
     error = float(np.linalg.norm(tips[-1] - final))
-    summary.update(target_changes=changes, final_target=final.tolist(), final_error=error,
+    summary.update(target_changes=changes, final_target=final.tolist(), final_error=error, heading_for=None,
                    converged=bool(error < gamma and summary.get("status") in (None, "ok")),
                    scenario_target=summary.get("final_target"))
     return summary

@@ -2361,3 +2361,59 @@ def test_a_benchmark_whose_run_fails_is_one_line_and_exit_3(monkeypatch: pytest.
     ran = run_main(["bench", what, *(["--segments", "2"] if what in ("loop", "realtime") else [])], capsys)
     assert (ran.code, ran.out) == (3, "")
     assert ran.err == f"concord: error: bench {what}: the benchmark run failed (exit 3)\n", ran.err
+
+
+# ---------------------------------------------------------------- waypoint files: hints and notes (a new-user walk)
+
+
+def test_a_file_given_to_the_wrong_argument_says_which_takes_it(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """A waypoint file as the scenario or the robot description, a robot description or a scenario as the
+    trajectory: one line, exit 2, naming the flag or command that takes it; nothing written."""
+    (here / "w.csv").write_text("0,3.5\n1,3\n")
+    (here / "w.json").write_text("[[0, 3.5], [1, 3]]")
+    (here / "s.toml").write_text("segments = 3\n")
+    (here / "soft5.toml").write_text((ROOT / "robots" / "soft5.toml").read_text())
+    cases = [(["w.csv"], "it is a waypoint file, not a scenario: --trajectory w.csv"),
+             (["--robot-file", "w.json"], "it is a waypoint file, not a robot description: --trajectory w.json"),
+             (["--trajectory", "soft5.toml"], "a TOML file, not waypoints (a .csv or .json); it is a robot "
+                                              "description: --robot-file soft5.toml"),
+             (["--trajectory", "s.toml"], "it is a scenario: concord sim|up s.toml")]
+    for argv, hint in cases:
+        ran = run_main(["sim", *argv, "--duration", "0.05"], capsys)
+        assert ran.code == 2 and hint in ran.err and len(ran.err.strip().splitlines()) == 1, (argv, ran.err)
+    assert sorted(p.name for p in here.iterdir()) == ["s.toml", "soft5.toml", "w.csv", "w.json"]
+
+
+def test_every_waypoint_file_error_is_named_as_the_trajectorys(here: Path, capsys: pytest.CaptureFixture) -> None:
+    """Missing, a bad row, an empty column, off the PCC plant's plane: each line begins ``trajectory FILE:`` and
+    names the line or the waypoint (counted from 1)."""
+    (here / "comma.csv").write_text("0,3.5\n1,3,\n")
+    (here / "gap.csv").write_text("0,,3.5\n")
+    (here / "word.csv").write_text("0,3.5\n1,x\n")
+    (here / "z.csv").write_text("0,3.5,0\n0.5,3.5,0\n0,4,-0.5\n1,4,0.25\n")
+    cases = [(["--trajectory", "none.csv"], "trajectory none.csv: no such file"),
+             (["--trajectory", "comma.csv"], "trajectory comma.csv: line 2: ends in a comma (an empty column)"),
+             (["--trajectory", "gap.csv"], "trajectory gap.csv: line 1: has two commas together (an empty column)"),
+             (["--trajectory", "word.csv"], "trajectory word.csv: line 2: not a number in"),
+             (["--trajectory", "z.csv", "--plant", "pcc"],
+              "trajectory z.csv: the PCC plant is planar, a point off its plane z = 0 it cannot reach (waypoint 3 "
+              "(and 1 more), z = -0.5)")]
+    for argv, line in cases:
+        ran = run_main(["sim", *argv, "--duration", "0.05"], capsys)
+        assert ran.code == 2 and f"concord: error: {line}" in ran.err, (argv, ran.err)
+
+
+def test_a_trajectory_out_of_reach_is_counted_and_one_at_the_base_is_noted(here: Path,
+                                                                            capsys: pytest.CaptureFixture) -> None:
+    """Of six waypoints, 2-3 and 5 lie beyond the 4 cm of four straight arcs: the note names the farthest and
+    counts them; a trajectory within 1 % of the robot's length of the base (metres read as cm) gets a note."""
+    (here / "far.csv").write_text("0,3\n0,4.5\n0,5\n0,2\n4.2,0\n1,1\n")
+    ran = run_main(["sim", "--trajectory", "far.csv", "--segments", "4", "--duration", "0.05"], capsys)
+    assert "waypoint 3 of trajectory far.csv lies 5 cm from the base (the farthest of 3 of its 6 waypoints out of " \
+           "reach: 2-3 and 5), beyond the 4 cm" in ran.err, ran.err
+    (here / "metres.csv").write_text("0,0.035\n0.01,0.03\n")
+    ran = run_main(["sim", "--trajectory", "metres.csv", "--duration", "0.05"], capsys)
+    assert "every waypoint of trajectory metres.csv lies within 0.035 cm of the base, under 1% of the robot's 5 cm" \
+           in ran.err, ran.err
+    ran = run_main(["sim", "--trajectory", "far.csv", "--duration", "0.05"], capsys)
+    assert "of the base" not in ran.err and "out of reach" not in ran.err  # five arcs reach all of it

@@ -258,3 +258,31 @@ def test_a_one_segment_summary_has_no_junction_and_a_junction_angle_of_zero() ->
     s = build_summary(segments=1, gain=0.5, dt=0.1, gamma=0.01, tips=tips, waypoints=_pts((0.0, 1.0)), p_final=p,
                       R_final=R, initial_length=1.0, mcap=None)
     assert s["final_junction_angle"] == 0.0 and len(s["final_lengths"]) == 1
+
+
+def test_the_final_error_is_to_the_final_target_and_a_run_cut_short_says_where_it_was_heading() -> None:
+    """A trajectory the run ended before: ``final_error`` is the tip's distance to ``final_target``, the last
+    waypoint, as the plant's result has it (it had been the error to the waypoint the leader was heading for), and
+    ``heading_for`` names that waypoint (1-based), the tip's distance to it and the time of the last arrival."""
+    wps = _pts((0.0, 0.0), (3.0, 0.0), (3.0, 4.0))
+    tips = _pts((0.0, 1.0), (0.0, 0.001), (1.0, 0.0), (2.0, 0.0))  # reached the first at tick 1, heading for the second
+    s = _summary(tips, wps, 0.01)
+    assert s["final_target"] == [3.0, 4.0, 0.0] and s["final_error"] == math.hypot(1.0, 4.0)
+    assert s["heading_for"] == {"waypoint": 2, "error": 1.0, "last_arrival_s": 1 * s["dt"]}
+    assert s["converged"] is False and s["waypoints_reached"] == 1
+    done = _summary(_pts(*tips[:2, :2], (3.0, 0.0), (3.0, 4.0)), wps, 0.01)
+    assert done["heading_for"] is None and done["final_error"] == 0.0 and done["converged"] is True
+
+
+def test_the_summary_of_a_run_cut_short_says_so_and_what_the_rest_would_take() -> None:
+    """The human summary names the waypoint, and the whole trajectory's time at the pace of the waypoints reached
+    (the last arrival's time over their number, times all of them)."""
+    from concord.cli import main as cli
+
+    wps = _pts((0.0, 0.0), (3.0, 0.0), (3.0, 4.0), (0.0, 4.0))
+    tips = _pts((0.0, 1.0), (0.0, 0.001), (1.0, 0.0), (3.0, 0.001), (3.0, 2.0))
+    s = _summary(tips, wps, 0.01)
+    pace = 3 * s["dt"] / 2  # two reached, the second at tick 3
+    assert cli._cut_short_line(s, s["heading_for"]) == (
+        f"the run ended heading for waypoint 3 of 4, 2 cm from it; at the pace so far ({pace:.3g} s a waypoint) all 4 "
+        f"take about {4 * pace:.3g} s: give a longer --duration")
