@@ -1305,6 +1305,13 @@ def _run_faults(args: argparse.Namespace) -> int:
     from concord.faults.suite import check_run_root, load_suite, suite_descriptions
 
     suite = load_suite(Path(args.suite))
+    if not any(cfg.faults for _file, cfg in suite):  # nothing to inject: minutes of runs that test no fault
+        first = suite[0][0]
+        why = (f"{first} has no [[faults]]: nothing to inject; concord up {first} runs it as it is, or give it a "
+               "[[faults]] table" if len(suite) == 1 else
+               f"no scenario of {args.suite} has [[faults]]: nothing to inject; concord up FILE runs one as it is, or "
+               "give them [[faults]] tables")
+        raise ConfigError(f"faults: {why} (docs/design.md, \"Faults\")")
     root = run_root("faults")
     check_run_root(root, suite)
     unfaulted = [file.name for file, cfg in suite if not cfg.faults]

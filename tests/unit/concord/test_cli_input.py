@@ -1217,6 +1217,22 @@ def test_a_suite_scenario_without_faults_is_noted(here: Path, capsys: pytest.Cap
     assert "killed.toml" not in ran.err
 
 
+def test_a_suite_with_no_fault_to_inject_is_refused_before_any_run(here: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """One scenario without [[faults]], or a directory of them: exit 2 and one line that names concord up, before a
+    run directory is made (it had run them all, minutes, to a table of no fault)."""
+    (here / "plain.toml").write_text("segments = 3\n")
+    ran = run_main(["faults", "plain.toml"], capsys)
+    assert ran.code == EXIT_BAD_INPUT and len(ran.err.strip().splitlines()) == 1, ran.err
+    assert "plain.toml has no [[faults]]: nothing to inject; concord up plain.toml runs it as it is" in ran.err
+    (here / "suite").mkdir()
+    (here / "suite" / "a.toml").write_text("segments = 3\n")
+    (here / "suite" / "b.toml").write_text("segments = 4\n")
+    ran = run_main(["faults", "suite"], capsys)
+    assert ran.code == EXIT_BAD_INPUT and "no scenario of suite has [[faults]]" in ran.err, ran.err
+    assert sorted(p.name for p in here.iterdir()) == ["plain.toml", "suite"]  # no runs/ made
+
+
 def test_a_suite_directory_may_hold_the_robot_description_its_scenarios_name(
         here: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     """A robot description among a suite's *.toml is not run as a scenario (it was refused, the whole suite
@@ -2252,7 +2268,8 @@ def test_a_set_of_earlier_files_is_kept_under_one_time_free_for_every_one(tmp_pa
 @pytest.mark.parametrize(("files", "argv"), [
     ({}, ["gains", "--gain", "1", "--segments", "3"]),  # no limits to bound a gain by
     ({"suite/a.toml": "segments = 3\n", "afile": ""}, ["faults", "suite", "--run-root", "afile"]),
-    ({"suite/a.toml": "segments = 3\n", "root/a/pids.json": "{}"}, ["faults", "suite", "--run-root", "root"]),
+    ({"suite/a.toml": "segments = 3\n", "suite/b.toml": 'segments = 3\n[[faults]]\nspec = "kill:seg2@1s"\n',
+      "root/a/pids.json": "{}"}, ["faults", "suite", "--run-root", "root"]),
 ])
 def test_gains_and_faults_say_no_note_before_a_refusal(here: Path, capsys: pytest.CaptureFixture[str], files: dict,
                                                        argv: list[str]) -> None:
