@@ -81,8 +81,9 @@ NEAR_FLAG = 0.7  # difflib's ratio from which a name is near (0.6, its default, 
 def flag_hints(message: str, known: list[str], typed: list[str] | tuple[str, ...] = (),
                elsewhere: dict[str, str] | None = None) -> str:
     """argparse's ``unrecognized arguments: --segmnets 5`` with ``(did you mean --segments?)`` for each word of it
-    that is a misspelt flag (:func:`near_flag`), and ``--fault is a flag of concord up`` for one that is another
-    command's (``elsewhere``: flag -> the commands that take it); ``the following arguments are required: ...``,
+    that is a misspelt flag (:func:`near_flag`), ``--fault is a flag of concord up`` for one that is another
+    command's (``elsewhere``: flag -> the commands that take it) and ``--gian is near --gain, a flag of ...`` for a
+    misspelling of one; ``the following arguments are required: ...``,
     which argparse says before the words it did not know, with each misspelt word of the command line ``typed``
     (``(--ot is not one of its flags: did you mean --out?)``); ``message`` as it is otherwise."""
     unknown, required = "unrecognized arguments: ", "the following arguments are required: "
@@ -95,8 +96,12 @@ def flag_hints(message: str, known: list[str], typed: list[str] | tuple[str, ...
             if flag in elsewhere and flag not in known:
                 if (theirs := f"{flag} is a flag of {elsewhere[flag]}") not in others:
                     others.append(theirs)
-            elif (match := near_flag(word, known)) is not None and match not in near:
-                near.append(match)
+            elif (match := near_flag(word, known)) is not None:
+                if match not in near:
+                    near.append(match)
+            elif (match := near_flag(word, [f for f in elsewhere if f not in known])) is not None:
+                if (theirs := f"{flag} is near {match}, a flag of {elsewhere[match]}") not in others:
+                    others.append(theirs)
         said = ([f"did you mean {' or '.join(near)}?"] if near else []) + others
         return f"{message} ({'; '.join(said)})" if said else message
     if message.startswith(required):

@@ -71,6 +71,18 @@ def test_a_flag_of_another_command_is_named_as_its() -> None:
         "unrecognized arguments: --fault"  # its own: out of place, not another command's
 
 
+def test_a_misspelt_flag_of_another_command_is_named_as_near_it() -> None:
+    """A word near none of the command's own flags but near another's: named as near it, once; a word near one of
+    its own gets its own (the command's own ``--seed`` wins for ``--sed``)."""
+    elsewhere = {"--fault": "concord up", "--save": "concord replay"}
+    message = "unrecognized arguments: --fualt x --fualt y --svae z"
+    assert flag_hints(message, KNOWN, elsewhere=elsewhere) == (
+        f"{message} (--fualt is near --fault, a flag of concord up; --svae is near --save, a flag of concord replay)")
+    assert flag_hints("unrecognized arguments: --sed 1", ["--seed"], elsewhere={"--speed": "x"}) == \
+        "unrecognized arguments: --sed 1 (did you mean --seed?)"
+    assert flag_hints("unrecognized arguments: --zzz", KNOWN, elsewhere=elsewhere) == "unrecognized arguments: --zzz"
+
+
 def test_a_required_argument_said_before_a_misspelt_word_names_that_word() -> None:
     """argparse names what is missing before the words it did not know: the hint names the word typed, whatever
     is missing (a flag, or a positional argument)."""
