@@ -700,7 +700,8 @@ def format_report(report: dict[str, Any]) -> Iterable[str]:
     for a in report["agents"]:
         long = a.get("backlog_too_long", 0)
         why = ([f"{a['unverifiable'] - long} without their inputs on file"] if a["unverifiable"] > long else []) + \
-            ([f"{long} held up, with a backlog too long to search in {BACKLOG_TRIES} replays"] if long else [])
+            ([f"{long} after it or a neighbour was held up, with a backlog too long to search in {BACKLOG_TRIES} "
+              "replays"] if long else [])
         unverified = f"  ({', '.join(why)})" if why else ""
         yield (f"  seg{a['index']:<3} {a['ticks_checked']:7d} ticks  {a['commands_checked']:7d} commands  "
                f"{a['mismatches']:5d} {_mismatches(a['mismatches'])}{unverified}")

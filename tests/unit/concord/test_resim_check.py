@@ -714,7 +714,8 @@ def test_a_realtime_agent_thawed_after_a_stop_checks_out_on_its_backlog(tmp_path
     rep = Resim(path).run()
     assert (rep["commands_checked"], rep["mismatches"], rep["unverifiable"]) == (1, 0, 1), rep
     assert rep["agents"][0]["backlog_too_long"] == 1
-    assert "(1 held up, with a backlog too long to search in 100 replays)" in "\n".join(format_report(rep))
+    assert "(1 after it or a neighbour was held up, with a backlog too long to search in 100 replays)" in \
+        "\n".join(format_report(rep))
 
 
 def test_an_agent_is_held_up_when_its_neighbours_went_on_without_it_or_are_far_ahead_of_its_sense() -> None:
