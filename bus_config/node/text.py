@@ -93,7 +93,10 @@ def flag_hints(message: str, known: list[str], typed: list[str] | tuple[str, ...
         others: list[str] = []
         for word in message[len(unknown):].split():
             flag = word.split("=", 1)[0]
-            if flag in elsewhere and flag not in known:
+            if flag[:1] == "-" and flag[1:2] not in ("-", "") and len(flag) > 2 and f"-{flag}" in known:
+                if f"-{flag}" not in near:  # one dash for two: -duration
+                    near.append(f"-{flag}")
+            elif flag in elsewhere and flag not in known:
                 if (theirs := f"{flag} is a flag of {elsewhere[flag]}") not in others:
                     others.append(theirs)
             elif (match := near_flag(word, known)) is not None:

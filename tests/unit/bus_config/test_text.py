@@ -83,6 +83,11 @@ def test_a_misspelt_flag_of_another_command_is_named_as_near_it() -> None:
     assert flag_hints("unrecognized arguments: --zzz", KNOWN, elsewhere=elsewhere) == "unrecognized arguments: --zzz"
 
 
+def test_a_flag_typed_with_one_dash_is_offered_with_two() -> None:
+    assert flag_hints("unrecognized arguments: -ticks 5 -zz", KNOWN) == \
+        "unrecognized arguments: -ticks 5 -zz (did you mean --ticks?)"
+
+
 def test_a_required_argument_said_before_a_misspelt_word_names_that_word() -> None:
     """argparse names what is missing before the words it did not know: the hint names the word typed, whatever
     is missing (a flag, or a positional argument)."""
