@@ -133,7 +133,7 @@ MAX_STAGE = 3  # the highest integrator stage of a round: RK4's four evaluations
 #: the stability bound of ``x' = -a x`` stepped at dt: ``a dt`` must stay below it (real-axis stability limit)
 STABLE_STEP = {"euler": 2.0, "rk4": 2.785}
 STALE_PERIODS = 2.5  # realtime: a command is never stale sooner than this many periods
-NEAR_BASE_FRACTION = 0.01  # every waypoint nearer the base than this fraction of the robot's length: a note (units?)
+NEAR_BASE_FRACTION = 0.01  # every waypoint nearer the base than this fraction of the robot's length: a note
 MAX_GAMMA_FRACTION = 0.25  # gamma (the switching radius) is at most this fraction of the robot's length
 GAIN_MARGIN = 0.95  # --gain auto: this fraction of the largest gain that keeps every chord inside its limits
 SIGMA_DAMP = 0.05  # PCC realisation: the smallest singular value of J_f (cm) below which the solve is damped
@@ -145,6 +145,7 @@ SERIES_BEND = 1e-2
 #: points along each PCC arc, base to end, for the clearance between arcs (plant/pcc.py arc_clearance): the polyline
 #: through them lies within (L / |a|) (1 - cos(a / 24)) of its arc, under 0.01 cm for an arc of 2.25 cm bent 4.4 rad
 CLEARANCE_POINTS = 13
+CLEARANCE_CHUNK = 4096  # pairs of arcs whose points are compared at a time (bounded memory at any N)
 MAX_CREDS_SEGMENTS = 10_000  # concord creds writes credentials for at most this many segments
 
 # ------------------------------------------------------------------ the protocol's timing

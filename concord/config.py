@@ -126,9 +126,8 @@ class RunConfig:
                                   f"{kind} {self.trajectory}")
             try:
                 return resolve_trajectory(path, self.initial_length, self.spacing)
-            except WaypointError as exc:  # every waypoint file's error named as the trajectory's
-                why = str(exc)
-                raise ConfigError(why if why.startswith("trajectory") else f"trajectory {why}") from None
+            except WaypointError as exc:  # a waypoint file's error (it names the file) named as the trajectory's
+                raise ConfigError(f"trajectory {exc}" if _is_file_ref(self.trajectory) else str(exc)) from None
         assert self.target is not None
         try:
             return validate_waypoints(np.array([self.target], dtype=float), "target")
@@ -219,7 +218,7 @@ def _check_trajectory_found(cfg: RunConfig, base_dir: Path | None) -> None:
     later: :meth:`RunConfig.waypoints` says it then)."""
     if base_dir is not None and isinstance(cfg.trajectory, str):
         if (missing := trajectory_missing(cfg.trajectory, base_dir)) is not None:
-            raise ConfigError(f"trajectory: {missing}")
+            raise ConfigError(f"trajectory {missing}")
 
 
 def config_event_detail(cfg: RunConfig, *, robot: str, cmd_timeout: float, stale: float,

@@ -7,7 +7,8 @@ in its base frame is eq. 1, ``p_i = L_i [sin a_i / a_i, (1 - cos a_i) / a_i, 0]`
 is that chord and its relative rotation ``rel_i = R_{i-1}^T R_i = Rz(a_{i-1})``.  It actuates
 ``(L_i', a_i')``; its chord then moves in its frame by the Jacobian ``J_f = d p / d(L, a)``, and its
 frame turns at ``psi_i' = sum_{j < i} a_j'``.  Every function works on arrays of any leading shape
-(a batch of runs, then the segments), with the same operations whatever that shape.
+(a batch of runs, then the segments), with the same operations whatever that shape, but the clearance's, which
+take one robot.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import functools
 import numpy as np
 
 from bus_config.defaults import (
+    CLEARANCE_CHUNK,  # pairs of arcs measured at a time
     CLEARANCE_POINTS,  # points along each arc for the clearance between arcs
     SERIES_BEND,  # |a| below this: J_f from its series (the agent's realisation's too)
 )
@@ -230,7 +232,7 @@ def _discs(L: Array, a: Array, theta: Array, g: Array, bases: Array) -> tuple[Ar
     return centres, radii
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=2)
 def _pairs(n: int) -> tuple[Array, Array]:
     """Every pair of arcs that are not neighbours, ``i < j - 1`` (0-based)."""
     return np.triu_indices(n, 2)
@@ -239,41 +241,55 @@ def _pairs(n: int) -> tuple[Array, Array]:
 def arc_clearance(lengths: Array, bends: Array, base: float = 0.0, points: int = CLEARANCE_POINTS,
                   below: float = np.inf, frames: tuple[Array, Array] | None = None) -> tuple[float, int, int]:
     """The least distance between two arcs that are not neighbours (``|i - j| >= 2``; neighbours meet at their
-    junction), and the two (1-based, ``i < j``): 0 where they cross, and ``(inf, 0, 0)`` for fewer than three arcs.
+    junction) of one robot (``(N,)`` lengths and bends), and the two (1-based, ``i < j``): 0 where they cross, and
+    ``(inf, 0, 0)`` for fewer than three arcs.
 
     It is the distance of their polylines (:func:`arc_polylines`), within the two arcs' :func:`polyline_sagitta` of
-    theirs.  ``below``: only a pair that may come nearer than it is measured, and ``(inf, 0, 0)`` if none may.  A
-    pair is passed over if its discs (:func:`arc_discs`) are that far apart, or if its nearest vertices less half of
-    each polyline's longest piece (every point of a piece is within half of it of one of its ends) are farther
-    than the nearest vertices of any pair; the rest are measured piece by piece (:func:`polyline_distance`), so
-    the answer is that of measuring every pair.  ``frames``: the chords and frame angles, if computed already."""
+    theirs.  ``below``: only a pair that may come nearer than it is measured, and ``(inf, 0, 0)`` if none may.  No
+    answer is farther than the shortest chord between two arcs (arcs k - 1 and k + 1 are its ends); a pair is passed
+    over if its discs (:func:`arc_discs`) are farther apart than that or ``below``, or if its nearest vertices less
+    half of each polyline's longest piece (every point of a piece is within half of it of one of its ends) are
+    farther than the nearest vertices of any pair; the rest are measured piece by piece (:func:`polyline_distance`),
+    ``CLEARANCE_CHUNK`` pairs at a time, so the answer is that of measuring every pair.  ``frames``: the chords and
+    frame angles, if computed already."""
     L, a = np.asarray(lengths, dtype=float), np.asarray(bends, dtype=float)
+    if L.ndim != 1 or a.shape != L.shape:
+        raise ValueError(f"arc_clearance takes one robot's lengths and bends, (N,) each: got {L.shape}, {a.shape}")
     n = len(L)
-    if n < 3:
+    if n < 3 or below <= 0.0:  # nothing is nearer than 0
         return np.inf, 0, 0
-    i, j = _pairs(n)
     placed = _placed(L, a, base, frames)
+    chords_ = np.hypot(placed[1][1:-1, 0], placed[1][1:-1, 1])
+    bound = min(below, float(chords_.min()) * (1.0 + 1e-9) + 1e-12)  # an answer is no farther (round-off aside)
+    i, j = _pairs(n)
     centres, radii = _discs(L, a, *placed)
-    dx, dy, reach = centres[i, 0] - centres[j, 0], centres[i, 1] - centres[j, 1], radii[i] + radii[j] + below
-    near = (dx * dx + dy * dy < reach * reach) & (reach > 0.0)  # the discs nearer than below
+    dx, dy, reach = centres[i, 0] - centres[j, 0], centres[i, 1] - centres[j, 1], radii[i] + radii[j] + bound
+    near = (dx * dx + dy * dy < reach * reach) & (reach > 0.0)  # the discs nearer than the bound
     if not near.any():
         return np.inf, 0, 0
     i, j = i[near], j[near]
     lines = _polylines(L, a, placed[0], placed[2], points)
     piece = np.sqrt((np.diff(lines, axis=1) ** 2).sum(axis=-1)).max(axis=1)  # each polyline's longest piece
-    dx = lines[i, :, None, 0] - lines[j, None, :, 0]
-    dy = lines[i, :, None, 1] - lines[j, None, :, 1]
-    vertices = np.sqrt(dx * dx + dy * dy).min(axis=(-2, -1))
+    vertices = np.concatenate([_nearest_vertices(lines, i[k:k + CLEARANCE_CHUNK], j[k:k + CLEARANCE_CHUNK])
+                               for k in range(0, len(i), CLEARANCE_CHUNK)])
     least = vertices - (piece[i] + piece[j]) / 2.0  # no nearer than this, and no farther than its vertices
-    maybe = (least <= vertices.min()) & (least < below)
+    maybe = (least <= vertices.min()) & (least < bound)
     if not maybe.any():
         return np.inf, 0, 0
     i, j = i[maybe], j[maybe]
-    dist = polyline_distance(lines[i], lines[j])
+    dist = np.concatenate([polyline_distance(lines[i[k:k + CLEARANCE_CHUNK]], lines[j[k:k + CLEARANCE_CHUNK]])
+                           for k in range(0, len(i), CLEARANCE_CHUNK)])
     k = int(np.argmin(dist))
     if dist[k] >= below:
         return np.inf, 0, 0
     return float(dist[k]), int(i[k]) + 1, int(j[k]) + 1
+
+
+def _nearest_vertices(lines: Array, i: Array, j: Array) -> Array:
+    """For each pair (``i``, ``j``), the distance of the nearest two vertices of polylines i and j."""
+    dx = lines[i, :, None, 0] - lines[j, None, :, 0]
+    dy = lines[i, :, None, 1] - lines[j, None, :, 1]
+    return np.sqrt(dx * dx + dy * dy).min(axis=(-2, -1))
 
 
 # ------------------------------------------------------------------ the plant of a run (plant/pcc_core.py, concord sim)

@@ -47,14 +47,15 @@ class PccWatch:
         self.stops = 0  # segment-ticks a stop held
         self.first_stop: dict | None = None
         self.clearance = np.inf  # the least distance of two arcs not neighbours so far (inf: fewer than 3 arcs)
-        self.clearance_at: dict | None = None  # its tick and arcs, where it was first reached
+        self.clearance_at: dict | None = None  # its tick, arcs and accuracy (the two sagittas), where first reached
 
     def observe(self, arm: pcc.Arm, p: Array, theta: Array, tick: int) -> None:
         self.observed = True
         # only a pair that may come nearer than the nearest so far is measured
         near, i, j = pcc.arc_clearance(arm.L, arm.a, below=self.clearance, frames=(p, theta))
         if i:
-            self.clearance, self.clearance_at = near, {"tick": tick, "arcs": [i, j]}
+            within = float(pcc.polyline_sagitta(arm.L[[i - 1, j - 1]], arm.a[[i - 1, j - 1]]).sum())
+            self.clearance, self.clearance_at = near, {"tick": tick, "arcs": [i, j], "within": within}
         np.minimum(self.length_min, arm.L, out=self.length_min)
         np.maximum(self.length_max, arm.L, out=self.length_max)
         self.max_bend = max(self.max_bend, float(np.abs(arm.a).max()))

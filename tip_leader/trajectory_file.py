@@ -66,7 +66,8 @@ def _rows_from_csv(text: str, source: str, lines: list[int] | None = None) -> li
         first = False
         if None in values:
             if "" in cells and all(v is not None or c == "" for v, c in zip(values, cells, strict=True)):
-                where = "ends in a comma" if cells[-1] == "" else "has two commas together"
+                where = "ends in a comma" if cells[-1] == "" else "begins with a comma" if cells[0] == "" else \
+                    "has two commas together"
                 raise WaypointError(f"{source}: line {lineno}: {where} (an empty column) in {row!r}: give x,y or x,y,z")
             raise WaypointError(f"{source}: line {lineno}: not a number in {row!r}")
         if len(values) not in (2, 3):

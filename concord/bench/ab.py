@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from concord.bench import stopped
 from concord.bench.bare import bare_loop
 from concord.bench.bus import bus_floor
 from concord.bench.variants import SWITCHES as _SWITCHES
@@ -63,7 +64,7 @@ def concord_loop(segments: int, ticks: int, variant: Variant, limit: float | Non
     would stop it, and the trial fails with ``RuntimeError``.
     """
     from concord.config import make_config
-    from concord.launch.launcher import Launch, Launcher
+    from concord.launch.launcher import Launch, Launcher, stop_if_interrupted
 
     limit = trial_limit(ticks) if limit is None else limit
     cfg = make_config(None, {"segments": segments, "duration": ticks * 0.01, "dt": 0.01, "mode": "lockstep"})
@@ -83,6 +84,8 @@ def concord_loop(segments: int, ticks: int, variant: Variant, limit: float | Non
             summary, code = launcher.run()
         finally:
             timer.cancel()
+        if not timed_out.is_set():  # a stop of its own limit is the trial's failure; any other, the benchmark's end
+            stop_if_interrupted(launcher)
     if timed_out.is_set():
         raise RuntimeError(f"the run was stopped after {limit:g} s (slower than {TRIAL_SLOWEST:g} ticks/s)")
     if summary is None:
@@ -115,9 +118,11 @@ def _trial(run: Callable[[], dict]) -> dict:
 def ab_trials(segments: list[int], variants: list[Variant], repeats: int, ticks: int, *,
               floor_round_trips: int = 2000, concord: bool = False,
               bare: Callable[..., dict] = bare_loop, floor: Callable[..., dict] = bus_floor,
-              loop: Callable[..., dict] = concord_loop, progress: Callable[[str], None] | None = None) -> list[dict]:
-    """Every trial, interleaved: repeat by repeat, each size, each variant in that repeat's rotated order."""
-    trials: list[dict] = []
+              loop: Callable[..., dict] = concord_loop, progress: Callable[[str], None] | None = None,
+              into: list[dict] | None = None) -> list[dict]:
+    """Every trial, interleaved: repeat by repeat, each size, each variant in that repeat's rotated order (appended
+    to ``into`` as each ends, if given)."""
+    trials: list[dict] = [] if into is None else into
 
     def add(bench: str, r: int, n: int | None, v: Variant, run: Callable[[], dict]) -> None:
         trial = {"bench": bench, "repeat": r, "segments": n, "variant": v.name, **_trial(run)}
@@ -173,8 +178,17 @@ def summarise(trials: list[dict], baseline: str) -> list[dict]:
 
 
 def bench_ab(segments: list[int], variants: list[Variant], repeats: int, ticks: int, **kw) -> dict:
-    """The trials and their summary (the first variant is the baseline)."""
-    trials = ab_trials(segments, variants, repeats, ticks, **kw)
+    """The trials and their summary (the first variant is the baseline); a stop signal ends it with the trials that
+    ended (:class:`concord.bench.BenchStopped`)."""
+    trials: list[dict] = []
+    try:
+        ab_trials(segments, variants, repeats, ticks, into=trials, **kw)
+    except KeyboardInterrupt as stop:
+        raise stopped(stop, _ab_result(variants, repeats, ticks, trials) if trials else None) from None
+    return _ab_result(variants, repeats, ticks, trials)
+
+
+def _ab_result(variants: list[Variant], repeats: int, ticks: int, trials: list[dict]) -> dict:
     return {"benchmark": "ab", "baseline": variants[0].name, "repeats": repeats, "ticks": ticks,
             "variants": {v.name: v.about for v in variants}, "summary": summarise(trials, variants[0].name),
             "trials": trials}

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_config import defaults as D
+from concord.bench import stopped
 from concord.bench.ab import spread
 from concord.bench.bare import bare_loop
 from concord.bench.bus import bus_floor, cpu_ceiling, messages_per_tick
@@ -30,7 +31,7 @@ from concord.bench.realtime import ceiling as realtime_ceiling
 from concord.bench.realtime import realtime_run
 from concord.bench.variants import Variant, variant_from_env
 from concord.config import make_config
-from concord.launch.launcher import Launch, Launcher
+from concord.launch.launcher import Launch, Launcher, stop_if_interrupted
 from concord.sim.vectorised import simulate
 
 RATIO_GOAL = 0.9  # concord's ticks/s over the bare loop's, measured in the same run
@@ -50,6 +51,7 @@ def concord_run(segments: int, mode: str, ticks: int, rate: float = 100.0) -> di
     with tempfile.TemporaryDirectory(prefix="concord-bench-") as tmp:
         launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False))
         summary, code = launcher.run()
+        stop_if_interrupted(launcher)
         if summary is None:
             raise RuntimeError(f"the benchmark run failed (exit {code})")
         stats = launcher.process_stats()
@@ -80,25 +82,57 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
     variant = variant or variant_from_env()
     pairs: dict[int, list[dict]] = {n: [] for n in segments}
     floors: list[dict] = []
-    for r in range(repeats):
-        floors.append(floor(floor_round_trips, variant=variant))
-        for n in segments:
-            first_bare = r % 2 == 1 and mode == "lockstep"
-            pair: dict = {"repeat": r}
-            if first_bare:
-                pair["bare"] = bare(n, ticks, variant=variant)
-            pair["concord"] = concord(n, mode, ticks)
-            if mode == "lockstep" and not first_bare:
-                pair["bare"] = bare(n, ticks, variant=variant)
-            if "bare" in pair:
-                pair["ratio"] = pair["concord"]["ticks_per_s"] / pair["bare"]["ticks_per_s"]
-                # a ratio of RATIO_GOAL leaves concord this much more than the bare loop's tick, in ms
-                pair["allowance_ms"] = 1e3 / pair["bare"]["ticks_per_s"] * (1.0 / RATIO_GOAL - 1.0)
-            pair["python"] = python(n, mode, ticks)
-            pairs[n].append(pair)
-            if progress:
-                progress(f"repeat {r + 1} of {repeats}, N = {n}: concord {pair['concord']['ticks_per_s']:.0f} ticks/s"
-                         + (f", bare {pair['bare']['ticks_per_s']:.0f}" if "bare" in pair else ""))
+    try:
+        for r in range(repeats):
+            floors.append(floor(floor_round_trips, variant=variant))
+            for n in segments:
+                pairs[n].append(_pair(r, n, mode, ticks, concord, bare, python, variant))
+                if progress:
+                    pair = pairs[n][-1]
+                    progress(f"repeat {r + 1} of {repeats}, N = {n}: concord {pair['concord']['ticks_per_s']:.0f} "
+                             "ticks/s" + (f", bare {pair['bare']['ticks_per_s']:.0f}" if "bare" in pair else ""))
+    except KeyboardInterrupt as stop:  # the pairs that ended, not the one it stopped
+        done = [n for n in segments if pairs[n]]
+        raise stopped(stop, _loop_result(done, pairs, floors, mode, ticks, repeats, variant, floor_round_trips)
+                      if done and floors else None) from None
+    result = _loop_result(segments, pairs, floors, mode, ticks, repeats, variant, floor_round_trips)
+    if ceiling_s is not None:
+        on_fifo = {"run": partial(realtime_run, rt_priority=rt_priority)} if rt_priority else {}
+        result["ceilings"] = []
+        result["rt_priority"] = rt_priority
+        try:
+            for n, row in zip(segments, result["rows"], strict=True):
+                c = ceiling(n, ceiling_s, progress=progress, **on_fifo)
+                result["ceilings"].append(c)
+                row["realtime_ceiling_hz"] = c["ceiling_hz"]
+                row["realtime_bracket_hz"] = c["bracket_hz"]
+        except KeyboardInterrupt as stop:  # the pairs, and the ceilings found before it
+            raise stopped(stop, result) from None
+    return result
+
+
+def _pair(r: int, n: int, mode: str, ticks: int, concord: Callable[..., dict], bare: Callable[..., dict],
+          python: Callable[..., dict], variant: Variant) -> dict:
+    """Repeat ``r``'s pair at N = ``n``: concord and the bare loop, in turn first (lockstep), the ratio, and the
+    cores' Python on the loopback bus after them."""
+    first_bare = r % 2 == 1 and mode == "lockstep"
+    pair: dict = {"repeat": r}
+    if first_bare:
+        pair["bare"] = bare(n, ticks, variant=variant)
+    pair["concord"] = concord(n, mode, ticks)
+    if mode == "lockstep" and not first_bare:
+        pair["bare"] = bare(n, ticks, variant=variant)
+    if "bare" in pair:
+        pair["ratio"] = pair["concord"]["ticks_per_s"] / pair["bare"]["ticks_per_s"]
+        # a ratio of RATIO_GOAL leaves concord this much more than the bare loop's tick, in ms
+        pair["allowance_ms"] = 1e3 / pair["bare"]["ticks_per_s"] * (1.0 / RATIO_GOAL - 1.0)
+    pair["python"] = python(n, mode, ticks)
+    return pair
+
+
+def _loop_result(segments: list[int], pairs: dict[int, list[dict]], floors: list[dict], mode: str, ticks: int,
+                 repeats: int, variant: Variant, floor_round_trips: int) -> dict[str, Any]:
+    """The rows of the sizes ``segments`` from their pairs, and the bus floor."""
     cores = os.cpu_count() or 1
     cpu_per_message = spread([f["cpu_per_message_us"] for f in floors])
     rows = []
@@ -127,18 +161,9 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
             row["ratio_to_bare"]["median"] >= RATIO_GOAL
         row["meets_rss_goal"] = row["agent_rss_mb_max"] is not None and row["agent_rss_mb_max"] < RSS_GOAL_MB
         rows.append(row)
-    result: dict[str, Any] = {
-        "benchmark": "loop", "repeats": repeats, "cores": cores, "rows": rows, "switches": variant.env({}),
-        "bus_floor": {"rtt_us": spread([f["rtt_us"] for f in floors]), "cpu_per_message_us": cpu_per_message,
-                      "round_trips": floor_round_trips}}
-    if ceiling_s is not None:
-        on_fifo = {"run": partial(realtime_run, rt_priority=rt_priority)} if rt_priority else {}
-        result["ceilings"] = [ceiling(n, ceiling_s, progress=progress, **on_fifo) for n in segments]
-        result["rt_priority"] = rt_priority
-        for row, c in zip(rows, result["ceilings"], strict=True):
-            row["realtime_ceiling_hz"] = c["ceiling_hz"]
-            row["realtime_bracket_hz"] = c["bracket_hz"]
-    return result
+    return {"benchmark": "loop", "repeats": repeats, "cores": cores, "rows": rows, "switches": variant.env({}),
+            "bus_floor": {"rtt_us": spread([f["rtt_us"] for f in floors]), "cpu_per_message_us": cpu_per_message,
+                          "round_trips": floor_round_trips}}
 
 
 def _mid(s: dict, fmt: str = ".0f") -> str:

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_config import defaults as D
+from concord.bench import stopped
 from concord.bench.ab import rotated
 from concord.bench.bus import children_cpu_seconds
 from concord.bench.threads import ThreadSampler, sampling_window
@@ -44,13 +45,14 @@ def realtime_run(segments: int, rate: float, duration: float, rt_priority: int =
     """One realtime run of ``duration`` s at ``rate`` Hz (no recorder), the plant on SCHED_FIFO at
     ``rt_priority`` (0: the OS's scheduling): its timing figures."""
     from concord.config import make_config
-    from concord.launch.launcher import Launch, Launcher
+    from concord.launch.launcher import Launch, Launcher, stop_if_interrupted
 
     cfg = make_config(None, {"segments": segments, "mode": "realtime", "rate": rate, "duration": duration})
     with tempfile.TemporaryDirectory(prefix="concord-realtime-") as tmp:
         launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False, rt_priority=rt_priority))
         cpu0, wall0 = children_cpu_seconds(), time.monotonic()
         summary, code = launcher.run()  # every child is reaped: their CPU is in this process's children's
+        stop_if_interrupted(launcher)
         cpu = children_cpu_seconds() - cpu0
         wall = time.monotonic() - wall0
         stats = launcher.process_stats()
@@ -189,27 +191,40 @@ def bench_realtime(sizes: list[int], rate: float, duration: float, priorities: l
     trials = [(p, loop) for p in priorities for loop in loops]
     runs: list[dict] = []
     total = repeats * len(sizes) * len(trials)
-    for r in range(repeats):
-        for n in sizes:
-            for p, loop in rotated(trials, r):
-                if progress:  # the run's figures come in the report; here, what runs now and how many are left
-                    progress(f"run {len(runs) + 1} of {total}: {_loop({'loop': loop})}N = {n} at {rate:.0f} Hz"
-                             f"{_scheduling({'rt_priority': p})} for {duration:g} s")
-                sampler = sample(duration) if threads else None
-                try:
-                    one = measured(runner[loop], n, rate, duration, p, stat=stat)
-                except Exception as exc:  # a run that failed is reported, and the others go on
-                    one = {"segments": n, "rate_hz": rate, "rt_priority": p, "status": "failed",
-                           "error": f"{type(exc).__name__}: {exc}"}
-                if sampler is not None:
-                    one["threads"] = sampler.result()
-                    one["thread_wakes_per_tick"] = per_tick(sampler.wakes(), rate)
-                one["loop"] = loop
-                runs.append(one)
-    result: dict = {"benchmark": "realtime", "runs": runs, "summary": summarise(runs, sizes, priorities, loops)}
+
+    def so_far() -> dict:
+        return {"benchmark": "realtime", "runs": runs, "summary": summarise(runs, sizes, priorities, loops)}
+
+    try:
+        for r in range(repeats):
+            for n in sizes:
+                for p, loop in rotated(trials, r):
+                    if progress:  # the run's figures come in the report; here, what runs now and how many are left
+                        progress(f"run {len(runs) + 1} of {total}: {_loop({'loop': loop})}N = {n} at {rate:.0f} Hz"
+                                 f"{_scheduling({'rt_priority': p})} for {duration:g} s")
+                    sampler = sample(duration) if threads else None
+                    try:
+                        one = measured(runner[loop], n, rate, duration, p, stat=stat)
+                    except Exception as exc:  # a run that failed is reported, and the others go on
+                        one = {"segments": n, "rate_hz": rate, "rt_priority": p, "status": "failed",
+                               "error": f"{type(exc).__name__}: {exc}"}
+                    if sampler is not None:
+                        one["threads"] = sampler.result()
+                        one["thread_wakes_per_tick"] = per_tick(sampler.wakes(), rate)
+                    one["loop"] = loop
+                    runs.append(one)
+    except KeyboardInterrupt as stop:  # the runs that ended, not the one it stopped
+        raise stopped(stop, so_far() if runs else None) from None
+    result = so_far()
     if ceiling_runs:
-        result["ceilings"] = [{**ceiling(n, duration, run=partial(run, rt_priority=p), progress=progress),
-                               "rt_priority": p} for n in sizes for p in priorities]
+        result["ceilings"] = []
+        try:
+            for n in sizes:
+                for p in priorities:
+                    result["ceilings"].append({**ceiling(n, duration, run=partial(run, rt_priority=p),
+                                                         progress=progress), "rt_priority": p})
+        except KeyboardInterrupt as stop:  # the runs, and the ceilings found before it
+            raise stopped(stop, result) from None
     return result
 
 

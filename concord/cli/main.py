@@ -410,8 +410,10 @@ def say_notes(notes: list[str]) -> None:
 def _print_summary(summary: dict, as_json: bool) -> None:
     lines = [
         f"segments {summary['segments']}  gain {summary['gain']:g}  dt {summary['dt']:g}  ticks {summary['ticks']}",
-        f"tip error {summary['initial_error']:.6g} cm -> {summary['final_error']:.6g} cm"
-        f"  ({'converged' if summary['converged'] else 'NOT converged'})",
+        f"tip error {summary['initial_error']:.6g} cm"
+        + (" to waypoint 1" if summary.get("waypoints", 1) > 1 else "")
+        + f" -> {summary['final_error']:.6g} cm" + (" to the last" if summary.get("waypoints", 1) > 1 else "")
+        + f"  ({'converged' if summary['converged'] else 'NOT converged'})",
         f"waypoints reached {summary['waypoints_reached']}/{summary['waypoints']}",
     ]
     cut = summary.get("heading_for")
@@ -478,10 +480,11 @@ def _shape_lines(summary: dict) -> list[str]:
     at = summary.get("clearance_at")
     if pcc and at:  # how near two arcs that are not neighbours came: a body thicker than that would touch itself
         arcs = f"arcs {at['arcs'][0]} and {at['arcs'][1]}"
-        near = summary["min_clearance"]
+        near, within = summary["min_clearance"], at.get("within")
+        accuracy = f", to within {within:.2g} cm" if isinstance(within, float) and within > 0 else ""
         lines.append(f"{arcs} cross or touch at tick {at['tick']}: no robot's body can" if near == 0 else
-                     f"arcs that are not neighbours at least {_g3(near)} cm apart (the nearest: {arcs}, at tick "
-                     f"{at['tick']})")
+                     f"arcs that are not neighbours {_g3(near)} cm apart at the nearest ({arcs}, at tick "
+                     f"{at['tick']}{accuracy})")
     damped = summary.get("damped_commands")
     if pcc and isinstance(damped, int) and damped > 0:  # near a singular arc the realisation is approximate
         lines.append(f"damped near a singular arc {damped} command(s) (largest mu {_g3(summary.get('max_damping'))}): "
@@ -1671,30 +1674,32 @@ def _bench_distributed(args: argparse.Namespace) -> int:
         raise ConfigError(f"--variants: {exc}") from None
     priorities = _bench_priorities(args)
     _warn_of_switches(args)  # bench loop and realtime run concord beside the bare loop (ab sets its own switches)
-    failed = 0  # ab's trials that failed
-    if what == "loop":
-        from concord.bench.loop import bench_loop, format_bench_loop
+    from concord.bench import BenchStopped
+    from concord.bench.ab import bench_ab, format_bench_ab
+    from concord.bench.loop import bench_loop, format_bench_loop
+    from concord.bench.realtime import bench_realtime, format_bench_realtime
 
-        result = bench_loop(sizes, args.mode or "lockstep", ticks, repeats=repeats,
-                            ceiling_s=duration if args.ceiling else None, rt_priority=priorities[0],
-                            progress=_bench_progress)
-        text = format_bench_loop(result)
-    elif what == "ab":
-        from concord.bench.ab import bench_ab, format_bench_ab
-
-        result = bench_ab(sizes, variants, repeats, ticks, concord=args.concord, progress=_bench_progress)
-        text = format_bench_ab(result)
-        failed = sum("error" in trial for trial in result["trials"])
-    else:
-        from concord.bench.realtime import bench_realtime, format_bench_realtime
-
-        result = bench_realtime(sizes, rate, duration, priorities, 1 if args.repeats is None else repeats,
-                                ceiling_runs=args.ceiling, bare=args.bare, threads=args.threads,
+    form = {"loop": format_bench_loop, "ab": format_bench_ab, "realtime": format_bench_realtime}[what]
+    try:
+        if what == "loop":
+            result = bench_loop(sizes, args.mode or "lockstep", ticks, repeats=repeats,
+                                ceiling_s=duration if args.ceiling else None, rt_priority=priorities[0],
                                 progress=_bench_progress)
-        text = format_bench_realtime(result)
-    print(text, flush=True)
+        elif what == "ab":
+            result = bench_ab(sizes, variants, repeats, ticks, concord=args.concord, progress=_bench_progress)
+        else:
+            result = bench_realtime(sizes, rate, duration, priorities, 1 if args.repeats is None else repeats,
+                                    ceiling_runs=args.ceiling, bare=args.bare, threads=args.threads,
+                                    progress=_bench_progress)
+    except BenchStopped as stop:  # what ended before the stop, then the stop's exit
+        print(f"interrupted: what {what} measured before the stop\n{form(stop.partial)}", flush=True)
+        if args.json:
+            print(strict_json(stop.partial))
+        raise
+    print(form(result), flush=True)
     if args.json:
         print(strict_json(result))
+    failed = sum("error" in trial for trial in result["trials"]) if what == "ab" else 0  # ab's trials that failed
     if failed:  # the table has the rest; the exit says it is not whole
         print(f"concord bench ab: {failed} of {len(result['trials'])} trials failed (the table's failed column)",
               file=sys.stderr)

@@ -890,6 +890,15 @@ def with_target_changes(summary: dict, changes: list[dict], tips: np.ndarray, ga
     return summary
 
 
+def stop_if_interrupted(launcher: Launcher) -> None:
+    """A run a stop signal ended (Ctrl-C, SIGTERM: the launcher took it and stopped its processes): the stop, raised
+    again for the command that ran it (a benchmark then ends too, rather than count the run as one that failed)."""
+    from concord.cli.entry import EarlyStop
+
+    if launcher.interrupted is not None:
+        raise EarlyStop(launcher.interrupted)
+
+
 class ProgressView:
     """What the progress line says, from what the monitor session hears: the plant's tips (its tick, over the
     monitor's own link to the plant), the leader's terms (``|E|`` and the waypoint) and the plant's events: a

@@ -240,3 +240,59 @@ def test_a_wake_run_times_every_period_and_ends_every_process_it_starts(
     assert (r["wakes"], r["rt_priority"], r["beside"]) == (200, rt_priority, beside)
     assert 0 <= r["deadline_misses"] <= r["wakes"]
     assert r["late_p50_us"] <= r["late_p99_us"] <= r["late_max_ms"] * 1e3
+
+
+def _in_session(sid: int) -> list[int]:
+    """Every live process of session ``sid`` (``/proc/PID/stat``'s sixth field)."""
+    from proc_helpers import pid_alive
+
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(") ", 1)[1].split()
+            except (FileNotFoundError, IndexError, ProcessLookupError):
+                continue
+            if int(fields[3]) == sid and pid_alive(int(entry)):
+                found.append(int(entry))
+    return found
+
+
+def test_a_stop_signal_ends_a_realtime_benchmark_with_what_it_had_measured() -> None:
+    """SIGINT to the bench's own PID (not its processes') in its second run: it ends at once with 130, prints the
+    first run's figures and an interrupted JSON line, and leaves no process of its session (it had counted the
+    stopped run as failed and run the third)."""
+    import signal
+    import time
+
+    from proc_helpers import kill_all
+
+    argv = [sys.executable, "-m", "concord", "bench", "realtime", "--segments", "2", "--rate", "50", "--duration",
+            "8", "--repeats", "3", "--json"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True)  # type: ignore[arg-type]
+    reader.start()
+    try:
+        deadline = time.monotonic() + 240
+        while not any("run 2 of 3" in line for line in err) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert any("run 2 of 3" in line for line in err), "".join(err)[-2000:]
+        time.sleep(3.0)  # inside the second run
+        proc.send_signal(signal.SIGINT)
+        out = proc.stdout.read()  # type: ignore[union-attr]
+        code = proc.wait(timeout=60)
+        reader.join(timeout=10)
+        left = _in_session(proc.pid)
+    finally:
+        kill_all(_in_session(proc.pid))
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert code == 128 + signal.SIGINT, "".join(err)[-2000:]
+    assert not any("run 3 of 3" in line for line in err)
+    assert out.startswith("interrupted: what realtime measured before the stop")
+    partial = json.loads(out.strip().splitlines()[-1])
+    assert partial["interrupted"] is True and len(partial["runs"]) == 1 and "error" not in partial["runs"][0]
+    assert err[-1].strip() == "concord: interrupted" and left == []

@@ -3,6 +3,7 @@ bisection (the figures themselves are what ``concord bench`` reports, never asse
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import types
@@ -694,3 +695,122 @@ def test_bench_ab_compares_the_variants_asked_and_exits_3_when_a_trial_failed(
     assert asked == [names]
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == f"concord bench ab: 1 of {len(names)} trials failed (the table's failed column)"
+
+
+# ---------------------------------------------------------------- a stop signal in a benchmark
+
+
+def _loop_fakes(stop_at: int) -> dict:
+    """bench_loop's parts, concord's run stopped by a signal (the launcher's stop, raised again) on call ``stop_at``."""
+    from concord.cli.entry import EarlyStop
+
+    calls = {"concord": 0}
+
+    def concord(n, mode, ticks):
+        calls["concord"] += 1
+        if calls["concord"] == stop_at:
+            raise EarlyStop(15)
+        return {"ticks_per_s": 80.0, "tick_p50_ms": 1.0, "tick_p99_ms": 2.0, "stale_rounds": 0,
+                "agent_rss_mb_max": 41.0}
+
+    return {"concord": concord, "bare": lambda n, ticks, variant: {"ticks_per_s": 100.0},
+            "floor": lambda round_trips, variant: {"rtt_us": 200.0, "cpu_per_message_us": 150.0},
+            "python": lambda n, mode, ticks: {"plant_ms": 0.5, "agent_ms": 0.1, "leader_ms": 0.05, "rest_ms": 0.2,
+                                              "cores_ms": 1.0}}
+
+
+def test_a_stop_in_the_loop_bench_ends_it_with_the_pairs_that_ended() -> None:
+    """Stopped in the third pair (N = 5 and 15 done in repeat 1, N = 5 of repeat 2 stopped): the partial result has
+    both sizes' one pair each and says it was interrupted; stopped in the first, nothing was measured: the stop
+    itself."""
+    from concord.bench import BenchStopped
+    from concord.bench.loop import bench_loop, format_bench_loop
+    from concord.cli.entry import EarlyStop
+
+    with pytest.raises(BenchStopped) as stop:
+        bench_loop([5, 15], "lockstep", 50, repeats=2, **_loop_fakes(stop_at=3))
+    partial = stop.value.partial
+    assert stop.value.signum == 15 and partial["interrupted"] is True
+    assert [(r["segments"], r["concord_ticks_per_s"]["n"]) for r in partial["rows"]] == [(5, 1), (15, 1)]
+    assert "goal N = 5" in format_bench_loop(partial)
+    with pytest.raises(EarlyStop) as first:
+        bench_loop([5], "lockstep", 50, repeats=2, **_loop_fakes(stop_at=1))
+    assert not isinstance(first.value, BenchStopped) and first.value.signum == 15
+
+
+def test_a_stop_in_the_realtime_bench_keeps_its_runs_and_the_ceilings_found() -> None:
+    """Stopped in the third of four runs: the two that ended; stopped in N = 15's ceiling (its top rate missed, its
+    lowest held, the bisection under way), after N = 5's (its top rate held): the runs and N = 5's ceiling."""
+    from concord.bench import BenchStopped
+    from concord.cli.entry import EarlyStop
+
+    calls: list[float] = []
+    stop_at = 3
+
+    def run(n, rate, duration, rt_priority=0):
+        calls.append(rate)
+        if len(calls) == stop_at:
+            raise EarlyStop(2)
+        return {"segments": n, "rate_hz": rate, "duration_s": duration, "status": "ok", "achieved_rate_hz": rate,
+                "deadline_misses": int(n == 15 and rate > 100.0), "stale_rounds": 0, "rt_priority": rt_priority}
+
+    with pytest.raises(BenchStopped) as stop:
+        bench_realtime([5], 100.0, 10.0, [0], 4, run=run)
+    assert len(stop.value.partial["runs"]) == 2 and stop.value.partial["summary"][0]["runs"] == 2
+    assert "ceilings" not in stop.value.partial
+    calls.clear()
+    stop_at = 2 + 1 + 3  # the two runs, N = 5's one probe, then N = 15's top, lowest and first midpoint
+    with pytest.raises(BenchStopped) as stop:
+        bench_realtime([5, 15], 100.0, 10.0, [0], 1, ceiling_runs=True, run=run)
+    assert len(stop.value.partial["runs"]) == 2 and stop.value.signum == 2
+    assert [(c["segments"], c["ceiling_hz"]) for c in stop.value.partial["ceilings"]] == [(5, D.MAX_REALTIME_RATE)]
+
+
+def test_a_stop_in_bench_ab_keeps_the_trials_that_ended() -> None:
+    from concord.bench import BenchStopped
+    from concord.bench.ab import bench_ab
+    from concord.cli.entry import EarlyStop
+
+    seen: list[str] = []
+
+    def bare(n, ticks, variant):
+        seen.append(variant.name)
+        if len(seen) == 2:
+            raise EarlyStop(2)
+        return {"ticks_per_s": 100.0}
+
+    variants = [variant("default"), variant("zenoh")]
+    with pytest.raises(BenchStopped) as stop:
+        bench_ab([5], variants, 2, 50, bare=bare,
+                 floor=lambda round_trips, variant: {"rtt_us": 100.0, "cpu_per_message_us": 50.0})
+    trials = stop.value.partial["trials"]
+    assert [(t["bench"], t["variant"]) for t in trials] == [("floor", "default"), ("floor", "zenoh"),
+                                                            ("bare", "default")]
+    assert all("error" not in t for t in trials)  # the stopped trial is no failed one
+
+
+def test_a_run_a_stop_signal_ended_raises_the_stop_again() -> None:
+    from concord.cli.entry import EarlyStop
+    from concord.launch.launcher import stop_if_interrupted
+
+    stop_if_interrupted(types.SimpleNamespace(interrupted=None))  # type: ignore[arg-type]
+    with pytest.raises(EarlyStop) as stop:
+        stop_if_interrupted(types.SimpleNamespace(interrupted=15))  # type: ignore[arg-type]
+    assert stop.value.signum == 15
+
+
+def test_the_command_prints_what_a_stopped_benchmark_measured_and_exits_on_the_signal(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    import concord.bench.loop as loop
+    from concord.cli.main import main
+
+    real = loop.bench_loop
+    monkeypatch.setattr(loop, "bench_loop", lambda sizes, mode, ticks, **kw: real(
+        sizes, mode, ticks, repeats=2, **_loop_fakes(stop_at=2)))
+    assert main(["bench", "loop", "--segments", "5", "--ticks", "50", "--repeats", "2", "--json"]) == \
+        D.EXIT_SIGNAL + 15
+    out, err = capsys.readouterr()
+    lines = out.strip().splitlines()
+    assert lines[0] == "interrupted: what loop measured before the stop" and "goal N = 5" in out
+    assert json.loads(lines[-1])["interrupted"] is True and json.loads(lines[-1])["rows"][0]["segments"] == 5
+    assert err.strip().splitlines()[-1] == "concord: interrupted"

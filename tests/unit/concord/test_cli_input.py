@@ -1455,11 +1455,11 @@ def test_a_scenarios_missing_trajectory_names_the_scenario_and_where_it_looked(h
     """A relative trajectory is read beside the scenario, else from the current directory: both are named."""
     make_files(here, {"sub/s.toml": 'trajectory = "nosuch.csv"\n', "here.toml": 'trajectory = "nosuch.csv"\n'})
     line = one_error_line(run_main(["sim", "sub/s.toml", "--duration", "0.05"], capsys), [
-        f"scenario {Path('sub/s.toml')}: trajectory: nosuch.csv: no such file beside the scenario "
+        f"scenario {Path('sub/s.toml')}: trajectory nosuch.csv: no such file beside the scenario "
         f"({here / 'sub' / 'nosuch.csv'}) nor in the current directory ({here / 'nosuch.csv'})"])
     assert "cannot read" not in line
     one_error_line(run_main(["sim", "here.toml", "--duration", "0.05"], capsys), [
-        f"scenario here.toml: trajectory: nosuch.csv: no such file in the scenario's directory, which is the "
+        f"scenario here.toml: trajectory nosuch.csv: no such file in the scenario's directory, which is the "
         f"current one ({here / 'nosuch.csv'})"])
     make_files(here, {"nosuch.csv": "x,y\n-1,3\n"})  # from the current directory, when it is not beside
     assert run_main(["sim", "sub/s.toml", "--duration", "0.05"], capsys).code in (0, 1)
@@ -1752,15 +1752,16 @@ def test_shape_lines_of_a_pcc_run_say_how_near_its_arcs_came_and_whether_they_cr
 
     cfg = make_config(None, {"plant": "pcc", "segments": 5, "init_bend": 1.5, "duration": 0.05})
     summary = simulate_config(cfg, cfg.waypoints()).summary()
-    assert summary["min_clearance"] == 0 and summary["clearance_at"] == {"tick": 0, "arcs": [1, 5]}
+    assert summary["min_clearance"] == 0 and summary["clearance_at"]["tick"] == 0
+    assert summary["clearance_at"]["arcs"] == [1, 5] and summary["clearance_at"]["within"] > 0
     assert "arcs 1 and 5 cross or touch at tick 0: no robot's body can" in cli._shape_lines(summary)
     cfg = make_config(None, {"plant": "pcc", "segments": 5, "init_bend": 0.3, "duration": 0.05})
     summary = simulate_config(cfg, cfg.waypoints()).summary()
     clear = [line for line in cli._shape_lines(summary) if "not neighbours" in line]
+    at = summary["clearance_at"]
     assert summary["min_clearance"] > 0.9 and clear == [
-        f"arcs that are not neighbours at least {summary['min_clearance']:.3g} cm apart (the nearest: arcs "
-        f"{summary['clearance_at']['arcs'][0]} and {summary['clearance_at']['arcs'][1]}, at tick "
-        f"{summary['clearance_at']['tick']})"]
+        f"arcs that are not neighbours {summary['min_clearance']:.3g} cm apart at the nearest (arcs {at['arcs'][0]} "
+        f"and {at['arcs'][1]}, at tick {at['tick']}, to within {at['within']:.2g} cm)"]
 
 
 # ---------------------------------------------------------------- outputs that are no regular file, outputs that fail
@@ -2407,10 +2408,14 @@ def test_every_waypoint_file_error_is_named_as_the_trajectorys(here: Path, capsy
     (here / "comma.csv").write_text("0,3.5\n1,3,\n")
     (here / "gap.csv").write_text("0,,3.5\n")
     (here / "word.csv").write_text("0,3.5\n1,x\n")
+    (here / "lead.csv").write_text(",0,3.5\n")
+    (here / "trajectory.csv").write_text("0,y\n")  # a file whose name begins with the prefix
     (here / "z.csv").write_text("0,3.5,0\n0.5,3.5,0\n0,4,-0.5\n1,4,0.25\n")
     cases = [(["--trajectory", "none.csv"], "trajectory none.csv: no such file"),
              (["--trajectory", "comma.csv"], "trajectory comma.csv: line 2: ends in a comma (an empty column)"),
              (["--trajectory", "gap.csv"], "trajectory gap.csv: line 1: has two commas together (an empty column)"),
+             (["--trajectory", "lead.csv"], "trajectory lead.csv: line 1: begins with a comma (an empty column)"),
+             (["--trajectory", "trajectory.csv"], "trajectory trajectory.csv: line 1: not a number"),
              (["--trajectory", "word.csv"], "trajectory word.csv: line 2: not a number in"),
              (["--trajectory", "z.csv", "--plant", "pcc"],
               "trajectory z.csv: the PCC plant is planar, a point off its plane z = 0 it cannot reach (waypoint 3 "

@@ -132,7 +132,9 @@ def test_the_watch_keeps_the_runs_nearest_pair_and_where_it_was_first_reached() 
     best = min(range(60), key=lambda k: (every[k][0], k))
     summary = watch.summary()
     assert summary["min_clearance"] == every[best][0]
-    assert summary["clearance_at"] == {"tick": best, "arcs": list(every[best][1:])}
+    at = summary["clearance_at"]
+    assert {"tick": at["tick"], "arcs": at["arcs"]} == {"tick": best, "arcs": list(every[best][1:])}
+    assert at["within"] > 0  # the pair's two sagittas (bent arcs)
 
 
 def test_a_watch_of_two_arcs_says_nothing_of_clearance() -> None:
@@ -140,3 +142,36 @@ def test_a_watch_of_two_arcs_says_nothing_of_clearance() -> None:
     arm = pcc.Arm(np.ones(2), np.full(2, 3.0))
     watch.observe(arm, arm.chords(), arm.frame_angles(), 0)
     assert watch.summary()["min_clearance"] is None and watch.summary()["clearance_at"] is None
+
+
+def _every_pair(L: np.ndarray, a: np.ndarray) -> tuple[float, int, int]:
+    """The reference: every pair of arcs that are not neighbours measured piece by piece, the first nearest kept."""
+    lines = pcc.arc_polylines(L, a)
+    best = (math.inf, 0, 0)
+    for i in range(len(L)):
+        for j in range(i + 2, len(L)):
+            d = float(pcc.polyline_distance(lines[i], lines[j]))
+            if d < best[0]:
+                best = (d, i + 1, j + 1)
+    return best
+
+
+def test_the_answer_is_that_of_measuring_every_pair_on_hard_robots() -> None:
+    """Bends past a whole turn, arcs held at L = 0, straight arcs, equal arcs (ties): the pruned answer, value and
+    pair, is the every-pair one."""
+    rng = np.random.default_rng(6)
+    robots = [(np.ones(6), np.zeros(6)), (np.ones(7), np.full(7, 0.9)), (np.array([1.0, 0.0, 1.0, 0.0, 1.0]),
+                                                                         np.array([0.0, math.pi, 0.0, 1.0, 2.0]))]
+    for _ in range(40):
+        n = int(rng.integers(3, 10))
+        L = rng.uniform(0.0, 2.0, n) * (rng.uniform(size=n) > 0.15)  # some arcs at L = 0
+        a = rng.uniform(-9.0, 9.0, n) * (rng.uniform(size=n) > 0.15)  # some straight, some past 2 pi
+        robots.append((L, a))
+    for L, a in robots:
+        assert pcc.arc_clearance(L, a) == _every_pair(L, a), (L.tolist(), a.tolist())
+
+
+def test_nothing_is_nearer_than_nothing_and_one_robot_is_measured_at_a_time() -> None:
+    assert pcc.arc_clearance(np.ones(5), np.full(5, 1.5), below=0.0) == (math.inf, 0, 0)
+    with pytest.raises(ValueError, match="one robot"):
+        pcc.arc_clearance(np.ones((2, 4)), np.zeros((2, 4)))
