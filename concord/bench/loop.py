@@ -160,6 +160,8 @@ def _loop_result(segments: list[int], pairs: dict[int, list[dict]], floors: list
         row["meets_ratio_goal"] = row["ratio_to_bare"]["median"] is not None and \
             row["ratio_to_bare"]["median"] >= RATIO_GOAL
         row["meets_rss_goal"] = row["agent_rss_mb_max"] is not None and row["agent_rss_mb_max"] < RSS_GOAL_MB
+        # concord faster than the bare loop of its own messages: a moment of the machine, not of either loop
+        row["ratio_above_one"] = (row["ratio_to_bare"]["high"] or 0.0) > 1.0
         rows.append(row)
     return {"benchmark": "loop", "repeats": repeats, "cores": cores, "rows": rows, "switches": variant.env({}),
             "bus_floor": {"rtt_us": spread([f["rtt_us"] for f in floors]), "cpu_per_message_us": cpu_per_message,
@@ -220,6 +222,9 @@ def format_bench_loop(result: dict) -> str:
             lines.append(f"goal N = {r['segments']}: ratio >= {RATIO_GOAL}, no stale round, agent RSS <"
                          f" {RSS_GOAL_MB:.0f} MB: ratio {r['ratio_to_bare']['median']:.2f}, {r['stale_rounds']} stale,"
                          f" {r['agent_rss_mb_max'] or 0:.1f} MB  "
-                         + ("MET" if r["meets_ratio_goal"] and r["meets_rss_goal"] and not r["stale_rounds"]
+                         + (f"UNDECIDED: a pair had concord faster than the bare loop beside it (ratio "
+                            f"{r['ratio_to_bare']['high']:.2f}), which the machine's moments make, not the loops: "
+                            "run more --repeats" if r.get("ratio_above_one") else
+                            "MET" if r["meets_ratio_goal"] and r["meets_rss_goal"] and not r["stale_rounds"]
                             else "MISSED"))
     return "\n".join(lines)

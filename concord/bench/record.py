@@ -123,6 +123,13 @@ def _python() -> list[str]:
     return [sys.executable]
 
 
+def missing_rounds(seen: dict[str, set[tuple[int, int]]], want: dict[str, int]) -> int:
+    """How many of each topic's rounds ``(tick, 0)`` of ticks ``0 .. want[topic] - 1`` are not in ``seen`` (the
+    recording's rounds by topic): a run's extra rounds (the final sense's, a resent term's) are no offset for a
+    lost one."""
+    return sum(len({(k, 0) for k in range(n)} - seen.get(topic, set())) for topic, n in want.items())
+
+
 def _lockstep_run(record: bool, duration: float = 5.0) -> dict[str, Any] | None:
     """A real ``concord up`` lockstep run at N = 15; with ``record``, its MCAP checked for losses."""
     from bus_config.wire.keys import Keys
@@ -151,7 +158,7 @@ def _lockstep_run(record: bool, duration: float = 5.0) -> dict[str, Any] | None:
             keys = Keys()  # concord up's robot
             want = {keys.of(k, i): T for i in range(1, SEGMENTS + 1) for k in ("sense", "state", "cmd")}
             want.update({keys.tip(): T + 1, keys.term(): T + 1})
-            missing = sum(n - len(rounds.get(topic, ())) for topic, n in want.items())
+            missing = missing_rounds(rounds, want)
             out.update(expected_rounds=sum(want.values()), missing_rounds=missing,
                        recorder=summary.get("recorder"), bytes=Path(summary["mcap"]).stat().st_size)
         return out

@@ -29,6 +29,7 @@ from bus_config.defaults import (
     LINK,
     LINKS,
     MAX_RT_PRIORITY,
+    MAX_TICKS,
     NEAR_BASE_FRACTION,
     PEER_MAX_SEGMENTS,
     PLANT,
@@ -91,6 +92,7 @@ MAX_BISECTION_STEPS = 12  # --delay-margin --steps: 12 halvings take the bracket
 BENCH_RATE = 500.0  # Hz: bench realtime's plant rate, bench wake's periods per s
 BENCH_DURATION = 60.0  # s: a bench realtime or wake run, a bench loop --ceiling trial
 BENCH_QUICK_DURATION = 5.0  # s: the same with --quick
+THREADS_MIN_DURATION = 4.0  # s: the shortest run --threads samples (its middle half, START_S after its launch)
 
 if TYPE_CHECKING:
     from concord.launch.launcher import Launcher
@@ -320,7 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
                             " wake: how late the OS wakes a thread that sleeps until each period")
     bench.add_argument("--segments", type=int, nargs="+",
                        help="loop, ab, realtime: sizes N (default 5 15 50, ab 5 15, realtime 5; --quick: 5)")
-    bench.add_argument("--mode", choices=RUN_PARAMS["mode"].choices, help="loop: timing mode (default lockstep)")
+    bench.add_argument("--mode", choices=RUN_PARAMS["mode"].choices,
+                       help="loop: timing mode (lockstep, the default and only one: a realtime loop runs at its rate, "
+                            "which bench realtime measures)")
     bench.add_argument("--ticks", type=int, help="loop, ab: ticks per trial (default 2000, ab 1000; --quick: 300)")
     bench.add_argument("--repeats", type=int,
                        help="loop, ab, realtime, wake: interleaved repeats (default 3, realtime and wake 1; --quick:"
@@ -1651,6 +1655,11 @@ def _bench_rate_duration(args: argparse.Namespace) -> tuple[float, float]:
     return rate, duration
 
 
+def _twice(values: list) -> str:
+    """The first value of ``values`` that comes again."""
+    return str(next(v for k, v in enumerate(values) if v in values[:k]))
+
+
 def _bench_distributed(args: argparse.Namespace) -> int:
     """``concord bench loop|ab|realtime`` (their flags checked first: a bad one costs no run)."""
     from concord.bench.variants import QUICK_VARIANTS, VARIANTS, distinct, variant
@@ -1663,10 +1672,24 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     for flag, value in (("--ticks", ticks), ("--repeats", repeats)):
         if value < 1:
             raise ConfigError(f"{flag} must be >= 1, got {value}")
+    if ticks > MAX_TICKS:
+        raise ConfigError(f"--ticks: at most {MAX_TICKS}, got {brief(str(ticks))}")
+    if len(set(sizes)) < len(sizes):  # a size twice would pool its runs into one row, under half the repeats
+        raise ConfigError(f"--segments: {_twice(sizes)} given twice")
+    if args.variants and len(set(args.variants)) < len(args.variants):
+        raise ConfigError(f"--variants: {_twice(args.variants)} given twice (a variant against itself)")
     for n in sizes:
         if problem := distributed_segments_problem(n):
             raise ConfigError(f"--segments: {problem}")
     rate, duration = _bench_rate_duration(args)
+    if what == "loop" and args.mode == "realtime":  # its ticks/s would be the plant's rate, and no bare loop beside
+        raise ConfigError("--mode realtime: bench loop measures the lockstep loop's speed beside the bare loop; a "
+                          "realtime loop runs at its rate: bench realtime --rate HZ measures its misses, stale rounds "
+                          "and latency")
+    if args.threads and duration < THREADS_MIN_DURATION:
+        raise ConfigError(f"--threads: needs a --duration of at least {THREADS_MIN_DURATION:g} s, got {duration:g} "
+                          "(its window is the run's middle half, after its processes' start: a shorter run's would "
+                          "be their start)")
     try:
         variants = ([variant(name) for name in args.variants] if args.variants else
                     [variant(name) for name in QUICK_VARIANTS] if quick else distinct(list(VARIANTS.values())))

@@ -814,3 +814,34 @@ def test_the_command_prints_what_a_stopped_benchmark_measured_and_exits_on_the_s
     assert lines[0] == "interrupted: what loop measured before the stop" and "goal N = 5" in out
     assert json.loads(lines[-1])["interrupted"] is True and json.loads(lines[-1])["rows"][0]["segments"] == 5
     assert err.strip().splitlines()[-1] == "concord: interrupted"
+
+
+def test_the_record_bench_counts_each_lost_round_whatever_else_the_recording_holds() -> None:
+    """Rounds of ticks 0 .. n - 1 per topic: one lost is one missing, however many rounds beyond (the final sense,
+    a resent term) the recording holds; the counts never go below zero."""
+    from concord.bench.record import missing_rounds
+
+    full = {(k, 0) for k in range(4)}
+    assert missing_rounds({"a": full, "b": full | {(4, 0)}}, {"a": 4, "b": 5}) == 0
+    extra = (full - {(2, 0)}) | {(4, 0), (5, 0), (1, 1)}  # one lost, three beyond
+    assert missing_rounds({"a": extra}, {"a": 4}) == 1
+    assert missing_rounds({}, {"a": 4, "b": 2}) == 6
+
+
+def test_a_pair_with_concord_faster_than_its_bare_loop_leaves_the_goal_undecided() -> None:
+    """The bare loop moves concord's messages with no work: a pair in which concord ran faster is the machine's
+    moment, and the goal line says undecided, not met."""
+    from concord.bench.loop import bench_loop, format_bench_loop
+
+    speeds = iter([150.0, 100.0, 125.0, 80.0])  # pair 1: concord 150, then bare 100; pair 2: bare 125, concord 80
+
+    def concord(n, mode, ticks):
+        return {"ticks_per_s": next(speeds), "tick_p50_ms": 1.0, "tick_p99_ms": 2.0, "stale_rounds": 0,
+                "agent_rss_mb_max": 41.0}
+
+    fakes = {**_loop_fakes(stop_at=0), "concord": concord,
+             "bare": lambda n, ticks, variant: {"ticks_per_s": next(speeds)}}
+    result = bench_loop([5], "lockstep", 50, repeats=2, **fakes)
+    row = result["rows"][0]
+    assert row["ratio_above_one"] and row["meets_ratio_goal"]  # the median of 1.5 and 0.64, 1.07, is past 0.9 ...
+    assert "UNDECIDED: a pair had concord faster than the bare loop beside it (ratio 1.50)" in format_bench_loop(result)

@@ -1127,11 +1127,16 @@ def test_the_bare_loops_processes_refuse_bad_arguments(argv: list[str], capsys: 
 
 @pytest.mark.parametrize(("argv", "says"), [
     (["loop", "--ticks", "0"], "--ticks must be >= 1, got 0"),
+    (["loop", "--ticks", "10000000000000000000000"], "--ticks: at most 100000000, got 1"),
+    (["loop", "--segments", "5", "15", "5"], "--segments: 5 given twice"),
+    (["ab", "--variants", "default", "zenoh", "zenoh"], "--variants: zenoh given twice"),
     (["loop", "--segments", "5", "0"], "--segments: must be between 1 and 200 for a distributed run (one process "
                                        "each), got 0"),
     (["loop", "--segments", "201"], "--segments: must be between 1 and 200 for a distributed run (one process each), "
                                     "got 201"),
     (["ab", "--repeats", "0"], "--repeats must be >= 1, got 0"),
+    (["loop", "--mode", "realtime"], "--mode realtime: bench loop measures the lockstep loop's speed"),
+    (["realtime", "--threads", "--duration", "0.5"], "--threads: needs a --duration of at least 4 s, got 0.5"),
     (["realtime", "--segments", "-5"], "--segments: must be between 1 and 200 for a distributed run (one process "
                                        "each), got -5"),
 ])
