@@ -25,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -226,8 +227,10 @@ def _trial(tmp: Path, name: str, ticks: int, rate: float) -> dict[str, Any]:
     }
 
 
-def bench_record(quick: bool = False) -> dict[str, Any]:
-    """Run the trials and the replay measurement; a JSON-ready dict."""
+def bench_record(quick: bool = False, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run the trials and the replay measurement; a JSON-ready dict.  ``progress``: a line as each part begins."""
+    say = progress or (lambda _line: None)
+    say("the lockstep runs at N = 15 (one recorded), for the rate to record at")
     lockstep, source, bare, recorded_run = _lockstep_rate(quick)
     seconds = 3.0 if quick else 8.0
     factors = (1.0, 4.0) if quick else (1.0, 2.0, 4.0)
@@ -236,8 +239,11 @@ def bench_record(quick: bool = False) -> dict[str, Any]:
         tmp = Path(tmp_name)
         for f in factors:
             rate = lockstep * f
+            say(f"trial x{f:g}: the recorder beside a publisher at {rate:.0f} ticks/s for {seconds:g} s")
             trials.append(_trial(tmp, f"x{f:g}", max(50, int(rate * seconds)), rate))
+        say("trial flat_out: the publisher as fast as it can")
         trials.append(_trial(tmp, "flat_out", int(lockstep * 4 * seconds), 0.0))
+        say("the replay of a recorded run into a Rerun file")
         replay = _replay_speed(_replay_input(tmp / "replay.mcap", 2000 if quick else 6000), tmp / "replay.rrd")
     ok = [t for t in trials if t["lost"] == 0 and t["published"] > 0 and t["kept_up"]]
     best = max(ok, key=lambda t: t["messages_per_s"] or 0.0) if ok else None

@@ -1801,7 +1801,7 @@ def _bench(args: argparse.Namespace) -> int:
     if args.what == "record":
         from concord.bench.record import bench_record, format_bench_record
 
-        result = bench_record(quick=args.quick)
+        result = bench_record(quick=args.quick, progress=_bench_progress)
         print(format_bench_record(result), flush=True)
         if args.json:
             print(strict_json(result))

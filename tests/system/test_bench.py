@@ -216,6 +216,9 @@ def test_bench_record_quick_records_every_trial_and_replays_a_recorded_run() -> 
     assert out.returncode == 0, out.stderr[-2000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert [t["name"] for t in result["trials"]] == ["x1", "x4", "flat_out"]
+    said = [line for line in out.stderr.splitlines() if line.startswith("concord bench: ")]  # what runs, as it begins
+    assert [line.split(":")[1].strip() for line in said if ": trial " in line] == ["trial x1", "trial x4",
+                                                                                  "trial flat_out"], said
     assert all(t["published"] > 0 and 0 < t["recorded"] <= t["published"] for t in result["trials"])
     replay = result["replay"]
     assert "error" not in replay, replay
