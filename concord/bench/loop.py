@@ -197,6 +197,10 @@ def format_bench_loop(result: dict) -> str:
     if result.get("switches"):
         lines.append("moving messages with " + " ".join(f"{k}={v}" for k, v in sorted(result["switches"].items()))
                      + " from this environment, for every process of this benchmark")
+    lines.append("p99 ms = concord's tick, the plant's 99th percentile; stale = its stale rounds (a segment held"
+                 " still, its command not in by the command timeout); agent RSS MB = the largest agent's peak resident"
+                 " set; realtime Hz = the highest realtime rate sustained (no deadline miss, no stale round) for the"
+                 " probe's duration, by bisection")
     lines.append(f"CPU ceiling = {result['cores']} cores / (messages per tick x CPU per message), messages per tick"
                  " = (7N + 2) / 2: the most ticks/s if the processes did nothing but move messages")
     if paired:

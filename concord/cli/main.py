@@ -1655,6 +1655,15 @@ def _bench_rate_duration(args: argparse.Namespace) -> tuple[float, float]:
     return rate, duration
 
 
+def _load_line(load: dict) -> str:
+    """``the machine's load average (1, 5, 15 min): 0.4 0.9 1.2 at the start, ... at the end``."""
+    def shown(three: list[float]) -> str:
+        return " ".join(f"{x:.2g}" for x in three)
+
+    return (f"the machine's load average (1, 5, 15 min): {shown(load['start'])} at the start (other work), "
+            f"{shown(load['end'])} at the end (the benchmark's too), on {os.cpu_count() or 1} cores")
+
+
 def _twice(values: list) -> str:
     """The first value of ``values`` that comes again."""
     return str(next(v for k, v in enumerate(values) if v in values[:k]))
@@ -1703,6 +1712,7 @@ def _bench_distributed(args: argparse.Namespace) -> int:
     from concord.bench.realtime import bench_realtime, format_bench_realtime
 
     form = {"loop": format_bench_loop, "ab": format_bench_ab, "realtime": format_bench_realtime}[what]
+    load = list(os.getloadavg())  # the machine's load as the benchmark began, and as it ended: a busy moment shows
     try:
         if what == "loop":
             result = bench_loop(sizes, args.mode or "lockstep", ticks, repeats=repeats,
@@ -1719,7 +1729,9 @@ def _bench_distributed(args: argparse.Namespace) -> int:
         if args.json:
             print(strict_json(stop.partial))
         raise
+    result["load_average"] = {"start": load, "end": list(os.getloadavg())}
     print(form(result), flush=True)
+    print(_load_line(result["load_average"]), flush=True)
     if args.json:
         print(strict_json(result))
     failed = sum("error" in trial for trial in result["trials"]) if what == "ab" else 0  # ab's trials that failed

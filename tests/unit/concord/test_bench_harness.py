@@ -693,7 +693,9 @@ def test_bench_ab_compares_the_variants_asked_and_exits_3_when_a_trial_failed(
     monkeypatch.setattr(ab, "format_bench_ab", lambda result: "the table")
     assert main(["bench", "ab", *argv]) == D.EXIT_RUN_FAILED
     assert asked == [names]
-    err = capsys.readouterr().err.strip().splitlines()
+    out, err_text = capsys.readouterr()
+    assert "the machine's load average (1, 5, 15 min): " in out and " at the start (other work), " in out
+    err = err_text.strip().splitlines()
     assert err[-1] == f"concord bench ab: 1 of {len(names)} trials failed (the table's failed column)"
 
 
