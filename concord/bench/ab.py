@@ -84,8 +84,7 @@ def concord_loop(segments: int, ticks: int, variant: Variant, limit: float | Non
             summary, code = launcher.run()
         finally:
             timer.cancel()
-        if not timed_out.is_set():  # a stop of its own limit is the trial's failure; any other, the benchmark's end
-            stop_if_interrupted(launcher)
+            stop_if_interrupted(launcher)  # a stop signal ends the benchmark; the time limit's own stop, the trial
     if timed_out.is_set():
         raise RuntimeError(f"the run was stopped after {limit:g} s (slower than {TRIAL_SLOWEST:g} ticks/s)")
     if summary is None:
@@ -184,7 +183,8 @@ def bench_ab(segments: list[int], variants: list[Variant], repeats: int, ticks: 
     try:
         ab_trials(segments, variants, repeats, ticks, into=trials, **kw)
     except KeyboardInterrupt as stop:
-        raise stopped(stop, _ab_result(variants, repeats, ticks, trials) if trials else None) from None
+        done = 1 + max(t["repeat"] for t in trials) if trials else 0  # the repeats begun, the last maybe not ended
+        raise stopped(stop, _ab_result(variants, done, ticks, trials) if trials else None) from None
     return _ab_result(variants, repeats, ticks, trials)
 
 

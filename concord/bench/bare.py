@@ -506,12 +506,13 @@ def _run_set_once(segments: int, plant_args: list[str], timeout: float, variant:
         def own(name: str) -> list[str]:
             return ["--listen", unix_endpoint(sockets, name)] if sockets else []
 
+        # each in a process group of its own: a terminal's Ctrl-C reaches this process, which ends them (below)
         plant = subprocess.Popen([*base, "--role", "plant", *plant_args], stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True, env=env)
+                                 stderr=subprocess.PIPE, text=True, env=env, process_group=0)
         for i in range(1, segments + 1):
             others.append(subprocess.Popen([*base, "--role", "agent", "--index", str(i), *mode, *own(f"seg{i}")],
-                                           env=env))
-        others.append(subprocess.Popen([*base, "--role", "leader", *mode, *own("leader")], env=env))
+                                           env=env, process_group=0))
+        others.append(subprocess.Popen([*base, "--role", "leader", *mode, *own("leader")], env=env, process_group=0))
         out, err = plant.communicate(timeout=timeout)
         if plant.returncode == 0:
             for other in others:  # they leave on the plant's quit message

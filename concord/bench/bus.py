@@ -111,7 +111,8 @@ def bus_floor(round_trips: int = 2000, variant: Variant | None = None) -> dict:
         endpoint = unix_endpoint(sockets, "pong") if sockets else f"tcp/127.0.0.1:{free_port()}"
         cmd = [sys.executable, "-m", "concord.bench.bus", "--round-trips", str(round_trips), "--endpoint", endpoint]
         for role in ("pong", "ping"):
-            procs.append(subprocess.Popen([*cmd, "--role", role], stdout=subprocess.PIPE, text=True, env=env))
+            procs.append(subprocess.Popen([*cmd, "--role", role], stdout=subprocess.PIPE, text=True, env=env,
+                                          process_group=0))  # a terminal's Ctrl-C reaches this process, which ends them
         outs = [p.communicate(timeout=180)[0] for p in procs]
     finally:
         for p in procs:

@@ -50,8 +50,10 @@ def concord_run(segments: int, mode: str, ticks: int, rate: float = 100.0) -> di
     cfg = make_config(None, {"segments": segments, "duration": ticks * dt, "dt": dt, "mode": mode, "rate": rate})
     with tempfile.TemporaryDirectory(prefix="concord-bench-") as tmp:
         launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False))
-        summary, code = launcher.run()
-        stop_if_interrupted(launcher)
+        try:
+            summary, code = launcher.run()
+        finally:
+            stop_if_interrupted(launcher)  # a stop signal in the run, whatever became of the run
         if summary is None:
             raise RuntimeError(f"the benchmark run failed (exit {code})")
         stats = launcher.process_stats()
@@ -93,7 +95,8 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
                              "ticks/s" + (f", bare {pair['bare']['ticks_per_s']:.0f}" if "bare" in pair else ""))
     except KeyboardInterrupt as stop:  # the pairs that ended, not the one it stopped
         done = [n for n in segments if pairs[n]]
-        raise stopped(stop, _loop_result(done, pairs, floors, mode, ticks, repeats, variant, floor_round_trips)
+        got = max((len(pairs[n]) for n in done), default=0)  # the repeats begun, the last maybe not ended
+        raise stopped(stop, _loop_result(done, pairs, floors, mode, ticks, got, variant, floor_round_trips, sim=False)
                       if done and floors else None) from None
     result = _loop_result(segments, pairs, floors, mode, ticks, repeats, variant, floor_round_trips)
     if ceiling_s is not None:
@@ -109,6 +112,18 @@ def bench_loop(segments: list[int], mode: str, ticks: int, *, repeats: int = 3, 
         except KeyboardInterrupt as stop:  # the pairs, and the ceilings found before it
             raise stopped(stop, result) from None
     return result
+
+
+def _verdict(row: dict[str, Any]) -> str | None:
+    """The row's goal: ``missed`` by a stale round or the RSS whatever the ratio, else ``undecided`` if a pair had
+    concord faster than its bare loop, else ``met`` or ``missed`` by the ratio (None: no bare loop beside)."""
+    if row["ratio_to_bare"]["median"] is None:
+        return None
+    if row["stale_rounds"] or not row["meets_rss_goal"]:
+        return "missed"
+    if row["ratio_above_one"]:
+        return "undecided"
+    return "met" if row["meets_ratio_goal"] else "missed"
 
 
 def _pair(r: int, n: int, mode: str, ticks: int, concord: Callable[..., dict], bare: Callable[..., dict],
@@ -131,8 +146,9 @@ def _pair(r: int, n: int, mode: str, ticks: int, concord: Callable[..., dict], b
 
 
 def _loop_result(segments: list[int], pairs: dict[int, list[dict]], floors: list[dict], mode: str, ticks: int,
-                 repeats: int, variant: Variant, floor_round_trips: int) -> dict[str, Any]:
-    """The rows of the sizes ``segments`` from their pairs, and the bus floor."""
+                 repeats: int, variant: Variant, floor_round_trips: int, sim: bool = True) -> dict[str, Any]:
+    """The rows of the sizes ``segments`` from their pairs, and the bus floor; ``sim``: each row's in-process
+    simulation speed too (seconds of work: a stopped benchmark's rows go without it)."""
     cores = os.cpu_count() or 1
     cpu_per_message = spread([f["cpu_per_message_us"] for f in floors])
     rows = []
@@ -154,7 +170,8 @@ def _loop_result(segments: list[int], pairs: dict[int, list[dict]], floors: list
             "agent_rss_mb_max": max(rss, default=None),
             "messages_per_tick": messages_per_tick(n),
             "cpu_ceiling_ticks_per_s": cpu_ceiling(n, cpu_per_message["median"] * 1e-6, cores),
-            "sim_ticks_per_s": _sim_ticks_per_s(make_config(None, {"segments": n, "duration": ticks * 0.01})),
+            "sim_ticks_per_s": _sim_ticks_per_s(make_config(None, {"segments": n, "duration": ticks * 0.01}))
+            if sim else None,
             "pairs": ps,
         }
         row["meets_ratio_goal"] = row["ratio_to_bare"]["median"] is not None and \
@@ -162,6 +179,7 @@ def _loop_result(segments: list[int], pairs: dict[int, list[dict]], floors: list
         row["meets_rss_goal"] = row["agent_rss_mb_max"] is not None and row["agent_rss_mb_max"] < RSS_GOAL_MB
         # concord faster than the bare loop of its own messages: a moment of the machine, not of either loop
         row["ratio_above_one"] = (row["ratio_to_bare"]["high"] or 0.0) > 1.0
+        row["goal"] = _verdict(row)
         rows.append(row)
     return {"benchmark": "loop", "repeats": repeats, "cores": cores, "rows": rows, "switches": variant.env({}),
             "bus_floor": {"rtt_us": spread([f["rtt_us"] for f in floors]), "cpu_per_message_us": cpu_per_message,
@@ -228,7 +246,5 @@ def format_bench_loop(result: dict) -> str:
                          f" {r['agent_rss_mb_max'] or 0:.1f} MB  "
                          + (f"UNDECIDED: a pair had concord faster than the bare loop beside it (ratio "
                             f"{r['ratio_to_bare']['high']:.2f}), which the machine's moments make, not the loops: "
-                            "run more --repeats" if r.get("ratio_above_one") else
-                            "MET" if r["meets_ratio_goal"] and r["meets_rss_goal"] and not r["stale_rounds"]
-                            else "MISSED"))
+                            "run more --repeats" if r.get("goal") == "undecided" else str(r.get("goal")).upper()))
     return "\n".join(lines)

@@ -51,8 +51,10 @@ def realtime_run(segments: int, rate: float, duration: float, rt_priority: int =
     with tempfile.TemporaryDirectory(prefix="concord-realtime-") as tmp:
         launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path(tmp), monitor=False, rt_priority=rt_priority))
         cpu0, wall0 = children_cpu_seconds(), time.monotonic()
-        summary, code = launcher.run()  # every child is reaped: their CPU is in this process's children's
-        stop_if_interrupted(launcher)
+        try:
+            summary, code = launcher.run()  # every child is reaped: their CPU is in this process's children's
+        finally:
+            stop_if_interrupted(launcher)  # a stop signal in the run, whatever became of the run
         cpu = children_cpu_seconds() - cpu0
         wall = time.monotonic() - wall0
         stats = launcher.process_stats()

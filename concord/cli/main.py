@@ -1725,6 +1725,7 @@ def _bench_distributed(args: argparse.Namespace) -> int:
                                     ceiling_runs=args.ceiling, bare=args.bare, threads=args.threads,
                                     progress=_bench_progress)
     except BenchStopped as stop:  # what ended before the stop, then the stop's exit
+        stop.partial["load_average"] = {"start": load, "end": list(os.getloadavg())}
         print(f"interrupted: what {what} measured before the stop\n{form(stop.partial)}", flush=True)
         if args.json:
             print(strict_json(stop.partial))

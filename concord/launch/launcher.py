@@ -191,6 +191,7 @@ class Launcher:
         self.children = opts.children
         self.replaced: list[Child] = []  # children a restart fault replaced (their log goes on in the same file)
         self.interrupted: int | None = None
+        self.signalled: int | None = None  # the first stop signal this process took (interrupted may be a time limit's)
         self.fault_dir = self.run_dir / "faults"
         self.monitor: Bus | None = None  # the fault session (start_faults)
         self.reached: dict | None = None  # where the run had got, by the progress view, once it is over (run)
@@ -531,6 +532,8 @@ class Launcher:
         """The first stop signal ends the run in order; one more kills whatever is still closing (one within
         ``SAME_STOP_S`` of the first is the same stop: ``timeout -s INT`` signals the process, then its group)."""
         now = time.monotonic()
+        if self.signalled is None:
+            self.signalled = signum
         if self.interrupted is not None and now - self._first_signal_at >= D.SAME_STOP_S:
             self.hurry = True
         if self.interrupted is None:
@@ -891,12 +894,13 @@ def with_target_changes(summary: dict, changes: list[dict], tips: np.ndarray, ga
 
 
 def stop_if_interrupted(launcher: Launcher) -> None:
-    """A run a stop signal ended (Ctrl-C, SIGTERM: the launcher took it and stopped its processes): the stop, raised
-    again for the command that ran it (a benchmark then ends too, rather than count the run as one that failed)."""
+    """A run a stop signal came in (Ctrl-C, SIGTERM: the launcher took it and stopped its processes): the stop, raised
+    again for the command that ran it (a benchmark then ends too, rather than count the run as one that failed),
+    whatever else stopped the run or became of it."""
     from concord.cli.entry import EarlyStop
 
-    if launcher.interrupted is not None:
-        raise EarlyStop(launcher.interrupted)
+    if launcher.signalled is not None:  # a signal's, not a caller's own stop (bench ab's time limit)
+        raise EarlyStop(launcher.signalled)
 
 
 class ProgressView:

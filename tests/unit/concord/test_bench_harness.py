@@ -732,8 +732,9 @@ def test_a_stop_in_the_loop_bench_ends_it_with_the_pairs_that_ended() -> None:
     with pytest.raises(BenchStopped) as stop:
         bench_loop([5, 15], "lockstep", 50, repeats=2, **_loop_fakes(stop_at=3))
     partial = stop.value.partial
-    assert stop.value.signum == 15 and partial["interrupted"] is True
+    assert stop.value.signum == 15 and partial["interrupted"] is True and partial["repeats"] == 1
     assert [(r["segments"], r["concord_ticks_per_s"]["n"]) for r in partial["rows"]] == [(5, 1), (15, 1)]
+    assert format_bench_loop(partial).startswith("1 repeat of interleaved pairs")
     assert "goal N = 5" in format_bench_loop(partial)
     with pytest.raises(EarlyStop) as first:
         bench_loop([5], "lockstep", 50, repeats=2, **_loop_fakes(stop_at=1))
@@ -754,12 +755,14 @@ def test_a_stop_in_the_realtime_bench_keeps_its_runs_and_the_ceilings_found() ->
         if len(calls) == stop_at:
             raise EarlyStop(2)
         return {"segments": n, "rate_hz": rate, "duration_s": duration, "status": "ok", "achieved_rate_hz": rate,
-                "deadline_misses": int(n == 15 and rate > 100.0), "stale_rounds": 0, "rt_priority": rt_priority}
+                "deadline_misses": int(n == 15 and rate > 100.0), "stale_rounds": 0, "rt_priority": rt_priority,
+                "sense_to_cmd_p50_ms": 1.0, "sense_to_cmd_p99_ms": 2.0}
 
     with pytest.raises(BenchStopped) as stop:
         bench_realtime([5], 100.0, 10.0, [0], 4, run=run)
     assert len(stop.value.partial["runs"]) == 2 and stop.value.partial["summary"][0]["runs"] == 2
     assert "ceilings" not in stop.value.partial
+    assert "N = 5: 2 of 2 runs sustained" in format_bench_realtime(stop.value.partial)
     calls.clear()
     stop_at = 2 + 1 + 3  # the two runs, N = 5's one probe, then N = 15's top, lowest and first midpoint
     with pytest.raises(BenchStopped) as stop:
@@ -789,16 +792,37 @@ def test_a_stop_in_bench_ab_keeps_the_trials_that_ended() -> None:
     assert [(t["bench"], t["variant"]) for t in trials] == [("floor", "default"), ("floor", "zenoh"),
                                                             ("bare", "default")]
     assert all("error" not in t for t in trials)  # the stopped trial is no failed one
+    from concord.bench.ab import format_bench_ab
+
+    assert stop.value.partial["repeats"] == 1 and format_bench_ab(stop.value.partial).startswith("1 interleaved repeat")
 
 
 def test_a_run_a_stop_signal_ended_raises_the_stop_again() -> None:
     from concord.cli.entry import EarlyStop
     from concord.launch.launcher import stop_if_interrupted
 
-    stop_if_interrupted(types.SimpleNamespace(interrupted=None))  # type: ignore[arg-type]
-    with pytest.raises(EarlyStop) as stop:
-        stop_if_interrupted(types.SimpleNamespace(interrupted=15))  # type: ignore[arg-type]
-    assert stop.value.signum == 15
+    stop_if_interrupted(types.SimpleNamespace(interrupted=None, signalled=None))  # type: ignore[arg-type]
+    # a caller's own stop (bench ab's time limit sets interrupted) is no signal: the caller counts its run failed
+    stop_if_interrupted(types.SimpleNamespace(interrupted=15, signalled=None))  # type: ignore[arg-type]
+    with pytest.raises(EarlyStop) as stop:  # a signal, whatever stopped the run first
+        stop_if_interrupted(types.SimpleNamespace(interrupted=15, signalled=2))  # type: ignore[arg-type]
+    assert stop.value.signum == 2
+
+
+def test_the_launcher_keeps_the_first_stop_signal_even_after_a_callers_stop() -> None:
+    """bench ab's time limit sets ``interrupted`` itself; a Ctrl-C after it is still the launcher's ``signalled``
+    (the time limit's stop had swallowed it: the trial failed and the benchmark went on)."""
+    import signal
+
+    from concord.config import make_config
+    from concord.launch.launcher import Launch, Launcher
+
+    cfg = make_config(None, {"segments": 2, "duration": 0.1})
+    launcher = Launcher(cfg, cfg.waypoints(), Launch(run_dir=Path("/nonexistent-run"), monitor=False))
+    launcher.interrupted = signal.SIGTERM  # the time limit's
+    launcher._on_signal(signal.SIGINT, None)
+    launcher._on_signal(signal.SIGTERM, None)
+    assert launcher.signalled == signal.SIGINT and launcher.interrupted == signal.SIGTERM
 
 
 def test_the_command_prints_what_a_stopped_benchmark_measured_and_exits_on_the_signal(
@@ -846,4 +870,9 @@ def test_a_pair_with_concord_faster_than_its_bare_loop_leaves_the_goal_undecided
     result = bench_loop([5], "lockstep", 50, repeats=2, **fakes)
     row = result["rows"][0]
     assert row["ratio_above_one"] and row["meets_ratio_goal"]  # the median of 1.5 and 0.64, 1.07, is past 0.9 ...
+    assert row["goal"] == "undecided"
     assert "UNDECIDED: a pair had concord faster than the bare loop beside it (ratio 1.50)" in format_bench_loop(result)
+    speeds = iter([150.0, 100.0, 125.0, 80.0])
+    stale = {**fakes, "concord": lambda n, mode, ticks: {**concord(n, mode, ticks), "stale_rounds": 3}}
+    row = bench_loop([5], "lockstep", 50, repeats=2, **stale)["rows"][0]
+    assert row["goal"] == "missed"  # stale rounds miss the goal whatever the ratio

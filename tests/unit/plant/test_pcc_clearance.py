@@ -175,3 +175,13 @@ def test_nothing_is_nearer_than_nothing_and_one_robot_is_measured_at_a_time() ->
     assert pcc.arc_clearance(np.ones(5), np.full(5, 1.5), below=0.0) == (math.inf, 0, 0)
     with pytest.raises(ValueError, match="one robot"):
         pcc.arc_clearance(np.ones((2, 4)), np.zeros((2, 4)))
+
+
+def test_pairs_measured_a_few_at_a_time_give_the_same_answer(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``CLEARANCE_CHUNK`` pairs at a time: one, three or all at once, the same answer as measuring every pair."""
+    rng = np.random.default_rng(7)
+    robots = [(rng.uniform(0.2, 2.0, 9), rng.uniform(-6.0, 6.0, 9)) for _ in range(15)]
+    for chunk in (1, 3):
+        monkeypatch.setattr(pcc, "CLEARANCE_CHUNK", chunk)
+        for L, a in robots:
+            assert pcc.arc_clearance(L, a) == _every_pair(L, a)
