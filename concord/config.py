@@ -663,7 +663,9 @@ def gain_limits(cfg: RunConfig, base_dir: Path | None = None, field: str = "gain
                           "the PCC plant's gains)")
     robot = cfg.robot_model()
     if robot.length_limits is None:
-        raise ConfigError(f"{field}: a gain bound needs length limits: give a robot description with length_limits "
+        given = f"the robot description {robot.name} has no length_limits" if cfg.robot_name else \
+            "the run has no robot description"
+        raise ConfigError(f"{field}: a gain bound needs length limits, and {given}: give one with length_limits "
                           "(robot = \"robots/NAME.toml\", or --robot-file)")
     p, R = initial_state(cfg.segments, np.array(cfg.start_lengths()), cfg.init_bend)
     limit = STABLE_STEP[cfg.integrator]  # a validated configuration's integrator

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import difflib
 import functools
 import math
 import os
@@ -485,7 +486,8 @@ def _shape_lines(summary: dict) -> list[str]:
     if pcc and at:  # how near two arcs that are not neighbours came: a body thicker than that would touch itself
         arcs = f"arcs {at['arcs'][0]} and {at['arcs'][1]}"
         near, within = summary["min_clearance"], at.get("within")
-        accuracy = f", to within {within:.2g} cm" if isinstance(within, float) and within > 0 else ""
+        accuracy = f"; measured as polylines, within {within:.2g} cm of the arcs' distance" \
+            if isinstance(within, float) and within > 0 else ""
         lines.append(f"{arcs} cross or touch at tick {at['tick']}: no robot's body can" if near == 0 else
                      f"arcs that are not neighbours {_g3(near)} cm apart at the nearest ({arcs}, at tick "
                      f"{at['tick']}{accuracy})")
@@ -567,9 +569,14 @@ def _run_lines(summary: dict) -> list[str]:
                     "the run ended with it" if out.get("target") == "plant" and out.get("action") in ("kill", "term")
                     else
                     "not detected" if out["detection_ms"] is None else f"detected after {out['detection_ms']:.0f} ms")
-        back = ("not back within gamma by the end" if out["reconverge_s"] is None
-                else f"back within gamma {out['reconverge_s']:.2f} s after it")
-        worst = "" if out["max_error_after"] is None else f", largest |E| after it {out['max_error_after']:.3g} cm"
+        first = out.get("arrived_before") is False  # never within gamma before it: its arrival is the first
+        back = ("not within gamma by the end" if out["reconverge_s"] is None and first else
+                "not back within gamma by the end" if out["reconverge_s"] is None else
+                f"within gamma {out['reconverge_s']:.2f} s after it, for the first time (it had not arrived before it)"
+                if first else f"back within gamma {out['reconverge_s']:.2f} s after it")
+        worst = "" if out["max_error_after"] is None else \
+            f", |E| {out['max_error_after']:.3g} cm at it and no larger after" if out.get("error_grew") is False else \
+            f", largest |E| after it {out['max_error_after']:.3g} cm"
         lines.append(f"fault {out['spec']} at sim {out['sim_time']:.2f} s: {seen}{worst}, {back}")
     if summary.get("run_dir"):
         lines.append(f"run {summary['run_dir']}" + (f"  recorded {summary['mcap']}" if summary.get("mcap") else ""))
@@ -1245,20 +1252,26 @@ def _next_steps(run_dir: Path, record: Path | None, rerun_file: Path | None, res
     """What to do with a finished run: its figures, its Rerun file, its re-simulation (unless not ``resim``)."""
     steps = []  # each a shell line as it can be pasted: its paths quoted, its note a comment
     me = command_as_run()
+    viewer = _viewer_as_run(me)
     if record is not None and record.exists():
         where = shlex.quote(str(run_dir if record == run_dir / "run.mcap" else record))
         steps += [f"{me} report {where} --out {shlex.quote(str(run_dir / 'figures'))}",
-                  f"{me} replay {where}   # writes {Path(record).with_suffix(RRD_SUFFIX)}; open it with rerun"]
+                  f"{me} replay {where}   # writes {Path(record).with_suffix(RRD_SUFFIX)}; open it with "
+                  f"{shlex.quote(viewer)}"]
         steps += [f"{me} resim {where} --check"] if resim else []
     if rerun_file is not None and rerun_file.exists():
-        # beside concord as it was typed (.venv/bin/rerun for .venv/bin/concord) if it is there, else beside
-        # this Python (python -m concord, a concord linked from elsewhere)
-        words = shlex.split(me)  # (as typed, unquoted)
-        beside = words[0][: -len("concord")] + "rerun" if len(words) == 1 and Path(words[0]).name == "concord" else ""
-        viewer = ("rerun" if me == "concord" else beside if beside and os.path.isfile(beside)
-                  else str(Path(sys.executable).with_name("rerun")))
         steps.append(f"{shlex.quote(viewer)} {shlex.quote(str(rerun_file))}   # the live stream, saved")
     return steps
+
+
+def _viewer_as_run(me: str) -> str:
+    """The Rerun viewer as concord was run: ``rerun`` beside a ``concord`` on the PATH, ``.venv/bin/rerun`` beside
+    ``.venv/bin/concord`` if it is there, else beside this Python (python -m concord, a concord linked from
+    elsewhere)."""
+    words = shlex.split(me)  # (as typed, unquoted)
+    beside = words[0][: -len("concord")] + "rerun" if len(words) == 1 and Path(words[0]).name == "concord" else ""
+    return ("rerun" if me == "concord" else beside if beside and os.path.isfile(beside)
+            else str(Path(sys.executable).with_name("rerun")))
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
@@ -1855,7 +1868,9 @@ def cmd_gains(args: argparse.Namespace) -> int:
         print(f"largest gain keeping every chord inside its limits: K = {bound.gain:.6g} 1/s"
               + (f" (above it segment {b['segment']} breaks its {b['limit']})" if b.get("segment") else
                  f" ({b['limit']})"))
-        print(f"--gain auto takes {GAIN_MARGIN:g} of it: K = {GAIN_MARGIN * bound.gain:.6g} 1/s")
+        print(f"--gain auto takes {GAIN_MARGIN:g} of it: K = {GAIN_MARGIN * bound.gain:.6g} 1/s (the bound is the "
+              f"continuous-time law's; a run's Euler steps of dt = {cfg.dt:g} s pass it by O(K dt), so a gain just "
+              "below it can still break a limit by a little)")
         if given != "auto":  # the gain the run would take: --gain's, else the scenario's or the default
             run_gain = float(given if gain_given else cfg.gain)
             out["run_gain"] = run_gain
@@ -1990,6 +2005,20 @@ def _flags_elsewhere(parser: argparse.ArgumentParser) -> dict[str, str]:
     return {flag: " or ".join(names) for flag, names in takers.items()}
 
 
+def _command_hint(message: str, parser: argparse.ArgumentParser) -> str | None:
+    """No command, or one misspelt: the commands, and the one it is near (None: another error)."""
+    commands = next(list(a.choices) for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    if message == "the following arguments are required: command":
+        return f"give a command: {', '.join(commands)} (concord COMMAND --help for each; the README's quick start " \
+               "begins with concord up)"
+    typed = re.match(r"argument command: invalid choice: '([^']*)'", message)
+    if typed is None:
+        return None
+    near = difflib.get_close_matches(typed.group(1), commands, n=1, cutoff=0.6)
+    return (f"{typed.group(1)!r} is no command" + (f" (did you mean {near[0]}?)" if near else "")
+            + f"; the commands: {', '.join(commands)}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     early_entry.recording_underway = None  # this command's own, once it opens one (cmd_sim)
@@ -2003,7 +2032,8 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[args.command](args)
     except UsageError as exc:
         words = sys.argv[1:] if argv is None else argv
-        hinted = flag_hints(str(exc), _flags_of(parser, words), words, _flags_elsewhere(parser))
+        hinted = _command_hint(str(exc), parser) or flag_hints(str(exc), _flags_of(parser, words), words,
+                                                       _flags_elsewhere(parser))
         print(f"concord: error: {hinted}", file=sys.stderr)
     except ConfigError as exc:
         print(f"concord: error: {exc}", file=sys.stderr)

@@ -161,8 +161,9 @@ def recovery_ms(events: list[tuple[int, Any]], t0: int, target: str) -> float | 
 def fault_outcomes(events: list[tuple[int, Any]], fired: list[dict], tips: np.ndarray, waypoints: np.ndarray,
                    gamma: float, dt: float) -> list[dict]:
     """Each fault that fired: when it was detected (ms after it, from the events ``(log_time_ns, event)``; for a
-    restart, when its target was back in the loop, :func:`recovery_ms`), the largest tip error after it, and when
-    the tip was back within gamma for good (s after it; None if never)."""
+    restart, when its target was back in the loop, :func:`recovery_ms`), the largest tip error after it and whether
+    it grew past its value at the fault, when the tip was back within gamma for good (s after it; None if never),
+    and whether it had been within gamma before the fault at all."""
     errors = replay_switching(tips, waypoints, gamma).errors
     out = []
     for fault in fired:
@@ -184,7 +185,11 @@ def fault_outcomes(events: list[tuple[int, Any]], fired: list[dict], tips: np.nd
                     "detection_ms": first_detection_ms(ours) if detectable and not restart else None,
                     **({"recovery_ms": recovery_ms(ours, t0, str(fault.get("target"))) if t0 is not None else None}
                        if restart else {}),
-                    "max_error_after": float(after.max()) if len(after) else None, "reconverge_s": back})
+                    "max_error_after": float(after.max()) if len(after) else None, "reconverge_s": back,
+                    # the tip within gamma before the fault (else "back within gamma" is its first arrival), and
+                    # whether |E| ever grew past its value at the fault
+                    "arrived_before": bool(np.any(errors[:start] < gamma)),
+                    "error_grew": bool(len(after) and after.max() > after[0])})
     return out
 
 

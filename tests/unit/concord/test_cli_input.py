@@ -1766,7 +1766,8 @@ def test_shape_lines_of_a_pcc_run_say_how_near_its_arcs_came_and_whether_they_cr
     at = summary["clearance_at"]
     assert summary["min_clearance"] > 0.9 and clear == [
         f"arcs that are not neighbours {summary['min_clearance']:.3g} cm apart at the nearest (arcs {at['arcs'][0]} "
-        f"and {at['arcs'][1]}, at tick {at['tick']}, to within {at['within']:.2g} cm)"]
+        f"and {at['arcs'][1]}, at tick {at['tick']}; measured as polylines, within {at['within']:.2g} cm of the arcs' "
+        "distance)"]
 
 
 # ---------------------------------------------------------------- outputs that are no regular file, outputs that fail
@@ -1898,6 +1899,19 @@ def test_the_next_steps_name_rerun_as_concord_was_typed(here: Path, monkeypatch:
         monkeypatch.setattr(cli, "command_as_run", lambda me=me: me)
         steps = cli._next_steps(Path("run"), Path("run/run.mcap"), Path("live.rrd"))
         assert [s.split()[0] for s in steps] == [me, me, me, viewer], steps
+        assert steps[1].endswith(f"; open it with {viewer}"), steps  # the replay's file, the same viewer
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    ([], "give a command: sim, up, gains, domain, faults, creds, report, replay, resim, bench (concord COMMAND"),
+    (["rport", "x"], "'rport' is no command (did you mean report?); the commands: sim, up,"),
+    (["zzz"], "'zzz' is no command; the commands: sim, up,"),
+])
+def test_no_command_or_a_misspelt_one_lists_the_commands(argv: list[str], says: str,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    ran = run_main(argv, capsys)
+    assert ran.code == EXIT_BAD_INPUT and ran.err.startswith(f"concord: error: {says}"), ran.err
+    assert len(ran.err.strip().splitlines()) == 1
 
 
 def test_outputs_moved_in_are_all_put_back_when_one_move_fails(here: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -2444,3 +2458,14 @@ def test_a_trajectory_out_of_reach_is_counted_and_one_at_the_base_is_noted(here:
            in ran.err, ran.err
     ran = run_main(["sim", "--trajectory", "far.csv", "--duration", "0.05"], capsys)
     assert "of the base" not in ran.err and "out of reach" not in ran.err  # five arcs reach all of it
+
+
+def test_a_gain_bound_without_length_limits_says_whether_a_description_was_given(here: Path,
+                                                                                 capsys: pytest.CaptureFixture) -> None:
+    free = ROOT / "robots" / "free_base5.toml"  # a description with no length_limits
+    ran = run_main(["gains", "--robot-file", str(free)], capsys)
+    assert ran.code == EXIT_BAD_INPUT and "and the robot description free_base5 has no length_limits" in ran.err
+    ran = run_main(["gains"], capsys)
+    assert ran.code == EXIT_BAD_INPUT and "and the run has no robot description" in ran.err
+    ran = run_main(["gains", "--robot-file", str(ROOT / "robots" / "soft5.toml")], capsys)
+    assert ran.code == 0 and "the bound is the continuous-time law's; a run's Euler steps of dt = 0.01 s" in ran.out

@@ -237,3 +237,27 @@ def test_delay_decays_at_its_boundaries() -> None:
     assert delay_decays(quarters(1.0, 1e-12, 1e-12, last=np.nextafter(ROUNDOFF, 1.0)))[0] is False
     ok, ratio = delay_decays(quarters(1.0, 0.0, 0.0, last=0.0))  # a third quarter of zeros: the ratio is 0
     assert (ok, ratio) == (True, 0.0)
+
+
+def test_a_fault_before_the_first_arrival_is_told_from_one_that_knocked_the_tip_out() -> None:
+    """A fault while the tip is still on its way (never within gamma before it), whose |E| only falls after: its
+    line says the arrival is the first and the error no larger than at the fault; a fault after the arrival that
+    pushes the tip out says how far and when it was back."""
+    from concord.cli import main as cli
+
+    t = np.arange(1201) * DT
+    errors = 2.0 * np.exp(-t)  # within gamma from 5.3 s on
+    fired = [{"spec": "stop:seg2@1s+1sw", "target": "seg2", "phase": "start", "sim_time": 1.0}]
+    (early,) = fault_outcomes([], fired, _tips(errors), TARGET[None], GAMMA, DT)
+    assert early["arrived_before"] is False and early["error_grew"] is False
+    bumped = errors.copy()
+    bumped[600:] += 0.5 * np.exp(-2.0 * (t[600:] - 6.0)) * (t[600:] - 6.0)  # a bump that rises, then falls
+    late_fault = [{"spec": "kill:seg3@6s", "target": "seg3", "phase": "start", "sim_time": 6.0}]
+    (late,) = fault_outcomes([], late_fault, _tips(bumped), TARGET[None], GAMMA, DT)
+    assert late["arrived_before"] is True and late["error_grew"] is True
+    lines = cli._run_lines({"fault_outcomes": [early, late]})
+    said = [line for line in lines if line.startswith("fault ")]
+    assert f"|E| {early['max_error_after']:.3g} cm at it and no larger after, within gamma " \
+           f"{early['reconverge_s']:.2f} s after it, for the first time (it had not arrived before it)" in said[0]
+    assert f"largest |E| after it {late['max_error_after']:.3g} cm, back within gamma {late['reconverge_s']:.2f} s " \
+           "after it" in said[1]
