@@ -976,11 +976,12 @@ class ProgressView:
     def line(self, now: float) -> str:
         """``tick 1200  t 12.00/40 s  held still: segment 3  |E| 1.2e-01 cm  waypoint 3/50`` (what matters
         first: a terminal's bar is cut at its width); a segment back since a hold of the last ``HELD_WINDOW`` s
-        as ``held lately: segment 4``."""
+        as ``held lately: segment 4``, a dead one as ``dead: segment 3``."""
         t = max(self.tick, 0) * self.dt
         still = "".join(f"  {what}: segment{'s' if len(which) > 1 else ''} {brief_list(which)[1:-1]}"
-                        for what, which in zip(("held still", "held lately"), self.held_now(now), strict=True)
-                        if which)
+                        for what, which in zip(("held still", "held lately", "dead"),
+                                               (*self.held_now(now), sorted(self.dead)), strict=True)
+                        if which)  # a dead segment is held still by the plant until it joins again
         if self.tick < 0:
             started = "waiting for the plant's first tick"
         elif not self.term_heard:

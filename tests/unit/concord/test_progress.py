@@ -54,7 +54,11 @@ def test_a_segment_is_held_from_its_stale_event_until_it_is_back() -> None:
     assert line.startswith("tick 5  t 0.05/40 s  held still: segments 14, 15  ")  # first: a bar is cut
     v.on_event("rejoin", 14, now=101.0)
     v.on_event("death", 15, now=101.0)
-    assert "held" not in v.line(101.0)  # back, and their holds began long before the window
+    line = v.line(101.0)
+    assert "held" not in line  # back, and their holds began long before the window
+    assert "  dead: segment 15  " in line  # dead, and held still for it by the plant, until it joins again
+    v.on_event("join", 15, now=120.0)
+    assert "dead" not in v.line(120.0)
 
 
 def test_a_segment_held_at_every_round_and_back_at_the_next_shows_for_the_window() -> None:
