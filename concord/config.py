@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import decimal
+import json
 import math
 import os
 import re
@@ -455,7 +456,15 @@ _OTHER_FILES = {".mcap": ("an MCAP recording", "concord report|replay|resim"),
 
 def other_file_hint(path: Path, instead: str) -> str:
     """``; it is a waypoint file, not a scenario: --trajectory FILE`` for a file of another kind given as
-    ``instead`` (a scenario, a robot description); "" for any other."""
+    ``instead`` (a scenario, a robot description); "" for any other, and for a JSON file that holds an object but
+    ``waypoints`` (a robot description may be JSON, as a run directory keeps one)."""
+    if path.suffix.lower() == ".json" and path.is_file():
+        try:
+            data = json.loads(read_text_limited(path, D.MAX_ROBOT_FILE_BYTES))
+        except (OSError, ValueError, RecursionError):
+            return ""
+        if not (isinstance(data, list) or (isinstance(data, dict) and set(data) == {"waypoints"})):
+            return ""
     if path.suffix.lower() in _OTHER_FILES and path.is_file():
         what, takes = _OTHER_FILES[path.suffix.lower()]
         return f"; it is {what}, not {instead}: {takes} {path}"

@@ -2419,6 +2419,9 @@ def test_a_file_given_to_the_wrong_argument_says_which_takes_it(here: Path, caps
         ran = run_main(["sim", *argv, "--duration", "0.05"], capsys)
         assert ran.code == 2 and hint in ran.err and len(ran.err.strip().splitlines()) == 1, (argv, ran.err)
     assert sorted(p.name for p in here.iterdir()) == ["s.toml", "soft5.toml", "w.csv", "w.json"]
+    (here / "robot.json").write_text('{"segments": 2, "length": 1.0, "length_limits": [0.5, "x"]}')
+    ran = run_main(["sim", "--robot-file", "robot.json", "--duration", "0.05"], capsys)  # a robot's JSON, with an error
+    assert ran.code == 2 and "length_limits" in ran.err and "waypoint file" not in ran.err, ran.err
 
 
 def test_every_waypoint_file_error_is_named_as_the_trajectorys(here: Path, capsys: pytest.CaptureFixture) -> None:
